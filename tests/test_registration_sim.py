@@ -105,7 +105,8 @@ def test_stage_clouds_carry_the_true_spectra(cfg, pairs, tmp_path):
     assert all(v["method"] == "sift-demons-depth-joint" for v in rep["views"])
     for cloud, p, reg in zip(clouds, pairs, products.data["registrations"]):
         e = end_point_error(reg.mapping(), p.true_mapping, p.plant_mask)
-        assert e.mean() < 0.5, e.mean()
+        assert e.mean() < 0.3, e.mean()
+    assert np.isfinite(rep["joint"]["ecc"]) and min(rep["joint"]["covisible_px"]) > 100
     for cloud, p in zip(clouds, pairs):
         assert cloud.meta["frame"] == "station" and cloud.meta["angle_deg"] == p.angle_deg
         assert cloud.spectra.shape == (len(cloud), 25) and len(cloud) > 500
@@ -172,3 +173,19 @@ def test_stage_on_frames_from_the_simulated_devices(cfg, tmp_path):
     assert cloud.meta["frame"] == "camera:rgbd" and len(cloud) > 500
     entry = products.metrics["registration"]["views"][0]
     assert entry["method"] == "sift-demons-depth" and np.isfinite(entry["ssim"]) and entry["ssim_demons"] > 0.85
+
+
+def test_joint_ecc_on_covisible_pixels_beats_the_fit_to_demons(pairs):
+    """The joint camera model fitted to the Demons fields carries their occlusion-edge bias;
+    ECC over the co-visible pixels removes most of it (register.py, _refine_joint_ecc)."""
+    from processing.registration.register import consolidate_views
+
+    views = [_register(p) for p in pairs]
+    epe = {}
+    for name, params in {"fit": RegistrationParams(joint_ecc_smoothing_px=()), "ecc": RegistrationParams()}.items():
+        regs, summary = consolidate_views(views, params)
+        assert summary["joint"]
+        epe[name] = np.mean([end_point_error(r.mapping(), p.true_mapping, p.plant_mask).mean()
+                             for r, p in zip(regs, pairs)])
+    assert "ecc" not in consolidate_views(views, RegistrationParams(joint_ecc_smoothing_px=()))[1]
+    assert epe["ecc"] < 0.7 * epe["fit"], epe

@@ -223,3 +223,40 @@ def test_joint_camera_fit_uses_every_views_depth():
         fit_camera_joint([geoms[0], DepthGeometry(depth, fixed, other)], maps, masks)
     with pytest.raises(ValueError, match="one geometry, mapping and mask per view"):
         fit_camera_joint(geoms, maps[:1], masks)
+
+
+def test_covisible_region_drops_occluded_and_depth_edge_pixels():
+    """A near square (600 mm) in front of a wall (1000 mm); the moving camera 55 mm to the side
+    sees part of the wall next to the square hidden behind it (10 px of parallax)."""
+    from processing.registration.geometry import covisible_region
+
+    fixed = PinholeIntrinsics(200, 100, 100.0, 100.0, 99.5, 49.5)
+    moving = PinholeIntrinsics(200, 100, 100.0, 100.0, 99.5, 49.5)
+    depth = np.full((100, 200), 1000.0, np.float32)
+    depth[30:70, 80:120] = 600.0
+    geom = DepthGeometry(depth, fixed, moving)
+    pose = (np.zeros(3), np.array([-150.0, 0.0, 0.0]))  # moving camera centre at x = +150 mm
+    region = covisible_region(geom, pose, np.ones(depth.shape, bool), erode_px=0, jump_margin_px=2)
+
+    def u_moving(col: np.ndarray, z: float) -> np.ndarray:  # pure x translation keeps rows
+        x = (col - fixed.cx) / fixed.fx * z
+        return moving.fx * (x - 150.0) / z + moving.cx
+
+    cols = np.arange(200)
+    lo, hi = u_moving(np.array([79.5, 119.5]), 600.0)
+    hidden = (u_moving(cols, 1000.0) > lo) & (u_moving(cols, 1000.0) < hi)
+    hidden_px = np.zeros(depth.shape, bool)
+    hidden_px[30:70] = hidden & ((cols < 80) | (cols >= 120))
+    assert hidden_px.sum() > 300  # the test has an occlusion to find, most of it beyond the edge margin
+    assert hidden_px[:, :77].sum() + hidden_px[:, 123:].sum() > 200
+    assert not (region & hidden_px).any()
+    # the square itself and the wall far from it are seen; the depth edge is not
+    assert region[35:65, 85:115].all()
+    assert region[:20, 20:].all() and region[80:, 20:].all()
+    assert not region[:, :14].any()  # outside the moving frame (15 px of wall parallax)
+    assert not region[30:70, 79].any() and not region[30:70, 120].any()
+    # a mask restricts, an erosion shrinks it
+    mask = np.zeros(depth.shape, bool)
+    mask[30:70, 80:120] = True
+    inner = covisible_region(geom, pose, mask, erode_px=3)
+    assert inner.sum() > 0 and not inner[30:33].any() and (inner <= mask).all()

@@ -171,6 +171,66 @@ def fit_camera_joint(geoms: list[DepthGeometry], mappings: list, masks: list[NDA
     return _fit_pnp(np.concatenate(objs), np.concatenate(imgs), k.matrix(), ransac_px, seed)
 
 
+def covisible_region(geom: DepthGeometry, pose: tuple[NDArray, NDArray], mask: NDArray[np.bool_],
+                     erode_px: int = 1, jump_mm: float = 15.0, jump_margin_px: int = 2,
+                     occlusion_tol_mm: float = 5.0) -> NDArray[np.bool_]:
+    """Fixed pixels of ``mask`` whose intensity the moving camera really sees at the camera
+    model's mapping: valid depth, ``erode_px`` inside the mask's edge, not within
+    ``jump_margin_px`` of a depth discontinuity (a jump of more than ``jump_mm`` inside a 3 x 3
+    neighbourhood: mixed pixels and silhouettes, where the two viewpoints see different
+    surfaces), and not hidden from the moving camera by a nearer surface (a z-buffer of every
+    valid fixed pixel projected through ``pose``, min-filtered over 3 x 3 moving pixels so
+    gaps between projected samples cannot let a hidden surface through).
+
+    Why: at occlusion edges the G and 740 nm images show different surfaces (parallax), and
+    an intensity objective evaluated there is biased along the camera baseline; inside the
+    co-visible region the intensity correlation peaks at the true mapping (measured on the
+    simulated station: within 0.1 px)."""
+    m = np.asarray(mask, bool) & geom.valid
+    if erode_px > 0:
+        k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * erode_px + 1,) * 2)
+        m &= cv2.erode(m.astype(np.uint8), k).astype(bool)
+    z = np.where(geom.valid, geom.depth_mm, np.nan).astype(np.float32)
+    zmax = cv2.dilate(np.nan_to_num(z, nan=0.0), np.ones((3, 3), np.uint8))
+    zmin = cv2.erode(np.nan_to_num(z, nan=np.float32(1e9)), np.ones((3, 3), np.uint8))
+    jump = (zmax - zmin) > jump_mm  # also true next to invalid depth
+    if jump_margin_px > 0:
+        jump = cv2.dilate(jump.astype(np.uint8), np.ones((2 * jump_margin_px + 1,) * 2, np.uint8)).astype(bool)
+    m &= ~jump
+    if not m.any():
+        return m
+    # z-buffer of the moving camera, from the valid pixels around the region (an occluder of a
+    # plant pixel in the moving view lies within the parallax, a few tens of pixels, of it)
+    rr, cc = np.nonzero(m)
+    pad = 48
+    r0, r1 = max(rr.min() - pad, 0), min(rr.max() + pad + 1, m.shape[0])
+    c0, c1 = max(cc.min() - pad, 0), min(cc.max() + pad + 1, m.shape[1])
+    rows, cols = np.nonzero(geom.valid[r0:r1, c0:c1])
+    rows, cols = rows + r0, cols + c0
+    pts = geom.points(np.stack([cols, rows], 1).astype(float))
+    r, _ = cv2.Rodrigues(np.asarray(pose[0], float))
+    pm = pts @ r.T + np.asarray(pose[1], float).reshape(3)
+    mv = geom.moving
+    with np.errstate(invalid="ignore", divide="ignore"):
+        u = np.rint(mv.fx * pm[:, 0] / pm[:, 2] + mv.cx)
+        v = np.rint(mv.fy * pm[:, 1] / pm[:, 2] + mv.cy)
+    inside = np.isfinite(u) & np.isfinite(v) & (pm[:, 2] > 0) & (u >= 0) & (u < mv.width) & (v >= 0) & (v < mv.height)
+    flat = np.full(len(rows), -1, np.int64)
+    flat[inside] = v[inside].astype(np.int64) * mv.width + u[inside].astype(np.int64)
+    zbuf = np.full(mv.height * mv.width, np.float32(1e9), np.float32)
+    sel = np.nonzero(inside)[0]
+    order = sel[np.lexsort((pm[sel, 2], flat[sel]))]  # by moving pixel, nearest first
+    first = np.ones(len(order), bool)
+    first[1:] = flat[order[1:]] != flat[order[:-1]]
+    zbuf[flat[order[first]]] = pm[order[first], 2]
+    zbuf = cv2.erode(zbuf.reshape(mv.height, mv.width), np.ones((3, 3), np.uint8))
+    seen = np.zeros(geom.valid.shape, bool)
+    ok = np.zeros(len(rows), bool)
+    ok[sel] = pm[sel, 2] <= zbuf.ravel()[flat[sel]] + occlusion_tol_mm
+    seen[rows, cols] = ok
+    return m & seen
+
+
 def _pose_vec(pose: tuple[NDArray, NDArray]) -> NDArray:
     return np.concatenate([np.ravel(pose[0]), np.ravel(pose[1])]).astype(float)
 

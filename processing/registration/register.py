@@ -72,6 +72,12 @@ class RegistrationParams:
     ecc_iterations: int = 20
     # the stage: one camera model for all views of a capture (consolidate_views)
     joint_views: bool = True
+    # ... refined by ECC over every view's co-visible plant pixels (geometry.covisible_region),
+    # one pass per smoothing scale; () keeps the fit to the Demons fields
+    joint_ecc_smoothing_px: tuple[float, ...] = (1.0, 0.5)
+    joint_ecc_iterations: int = 30
+    covisible_jump_mm: float = 15.0
+    covisible_occlusion_tol_mm: float = 10.0
 
 
 def working_scale(fixed: PinholeIntrinsics | None, moving: PinholeIntrinsics | None) -> tuple[float, float]:
@@ -253,6 +259,9 @@ def consolidate_views(views: list[ViewRegistration], params: RegistrationParams 
                                      [v.prepared.fixed_mask for v in use], params.depth_ransac_px)
     if pose is None:
         return [v.registration for v in views], {"joint": False, "reason": "joint camera fit failed"}
+    ecc: dict = {}
+    if params.joint_ecc_smoothing_px:
+        pose, ecc = _refine_joint_ecc(use, pose, params)
     seconds = (time.perf_counter() - t0) / len(use)
     out = []
     for v in views:
@@ -268,8 +277,36 @@ def consolidate_views(views: list[ViewRegistration], params: RegistrationParams 
         joint.info.update({"ssim_demons": reg.info.get("ssim_demons", reg.ssim), "joint_inliers": inliers,
                            "moving_pose": {"rvec": np.asarray(pose[0]).tolist(), "tvec_mm": np.asarray(pose[1]).tolist()}})
         out.append(joint)
-    return out, {"joint": True, "inliers": inliers, "views": len(use), "seconds_per_view": seconds,
+    return out, {"joint": True, "inliers": inliers, "views": len(use), "seconds_per_view": seconds, **ecc,
                  "moving_pose": {"rvec": np.asarray(pose[0]).tolist(), "tvec_mm": np.asarray(pose[1]).tolist()}}
+
+
+def _refine_joint_ecc(views: list[ViewRegistration], pose: tuple[NDArray, NDArray], params: RegistrationParams
+                      ) -> tuple[tuple[NDArray, NDArray], dict]:
+    """ECC refinement of the joint camera model (:func:`.geometry.refine_camera_ecc_views`) on the
+    unsegmented G and 740 nm images, over each view's co-visible plant pixels under the fitted
+    pose (:func:`.geometry.covisible_region`).
+
+    Why: the Demons fields the joint model is fitted to are pulled along the camera baseline at
+    occlusion edges, where the two viewpoints see different surfaces; on the simulated station
+    the fitted model is then ~0.5 px off everywhere (it carries the bias), while the intensity
+    correlation over the co-visible pixels peaks within 0.1 px of the true mapping. ECC near an
+    already good pose converges in a few steps; the smoothing scales widen its capture range."""
+    from .geometry import EccView, covisible_region, refine_camera_ecc_views
+
+    ecc_views = []
+    for v in views:
+        region = covisible_region(v.geometry, pose, v.prepared.fixed_mask, jump_mm=params.covisible_jump_mm,
+                                  occlusion_tol_mm=params.covisible_occlusion_tol_mm)
+        pr = v.prepared
+        fixed = pr.fixed if pr.fixed_full is None else pr.fixed_full
+        moving = pr.moving if pr.moving_full is None else pr.moving_full
+        ecc_views.append(EccView(v.geometry, fixed, moving, region))
+    rho, its = float("nan"), []
+    for sigma in params.joint_ecc_smoothing_px:
+        pose, rho, it = refine_camera_ecc_views(ecc_views, pose, params.joint_ecc_iterations, sigma)
+        its.append(it)
+    return pose, {"ecc": rho, "ecc_iterations": its, "covisible_px": [int(e.region.sum()) for e in ecc_views]}
 
 
 def register_view(color: NDArray[np.uint8], depth_mm: NDArray | None, cube: NDArray, wavelengths_nm: NDArray,
