@@ -5,8 +5,9 @@ A worker (:func:`process_capture`) reads the capture back from its MCAP alone
 a replay give the same products), runs the station's ``processing.stages`` through
 :func:`plantfuse_station.pipeline.run_pipeline`, writes the products into a folder beside the
 MCAP, a ``products.json`` manifest and a ``products.mcap`` (every product file as an
-attachment, PNG quick-looks also as ``foxglove.CompressedImage`` messages, metrics and stage
-errors as metadata). A failing stage is recorded in the manifest; it never loses the capture.
+attachment, PNG quick-looks also as ``foxglove.CompressedImage`` messages, the final point
+clouds as ``foxglove.PointCloud`` messages on ``/products/cloud/...``, metrics and stage errors
+as metadata). A failing stage is recorded in the manifest; it never loses the capture.
 
 On the event loop the worker's future is awaited through :func:`drivers.sim.timeloop.hold_time`,
 so on virtual time the clock does not jump past real work that is still running.
@@ -71,8 +72,24 @@ def _jsonable(o: Any) -> Any:
     return repr(o)
 
 
-def write_products_mcap(path: Path, capture_id: str, summary: dict[str, Any]) -> Path:
-    """Record the products of one capture into ``path`` (an MCAP of its own)."""
+def product_clouds(data: dict[str, Any]) -> dict[str, Any]:
+    """The point clouds a pipeline left in ``products.data``, by topic suffix: the final
+    per-view clouds (reflectance after the correction stage, DN otherwise) and the merged
+    multiview model."""
+    out: dict[str, Any] = {}
+    for cloud in data.get("clouds") or []:
+        out[f"view{cloud.view_id:02d}"] = cloud
+    merged = data.get("multiview")
+    if merged is not None and getattr(merged, "cloud", None) is not None:
+        out["multiview"] = merged.cloud
+    return out
+
+
+def write_products_mcap(path: Path, capture_id: str, summary: dict[str, Any], clouds: dict[str, Any] | None = None
+                        ) -> Path:
+    """Record the products of one capture into ``path`` (an MCAP of its own); ``clouds``
+    (topic suffix -> :class:`processing.cloud.SpectralCloud`) become ``foxglove.PointCloud``
+    messages on ``/products/cloud/<suffix>``, in the frame the cloud names (``meta["frame"]``)."""
     from mcap.writer import CompressionType, Writer
     from mcap_protobuf.schema import register_schema
 
@@ -105,6 +122,18 @@ def write_products_mcap(path: Path, capture_id: str, summary: dict[str, Any]) ->
                     image_channel[key] = w.register_channel(f"/products/{key}", "protobuf", image_channel["schema"])
                 msg = schemas.CompressedImage(timestamp=schemas.stamp(t), frame_id=key, data=data, format="png")
                 w.add_message(image_channel[key], t, msg.SerializeToString(), t)
+        if clouds:
+            from processing.export import pointcloud_message
+
+            cloud_schema = None
+            for suffix, cloud in sorted(clouds.items()):
+                if len(cloud) == 0:
+                    continue
+                msg = pointcloud_message(cloud, t, frame_id=str(cloud.meta.get("frame", "station")))
+                if cloud_schema is None:
+                    cloud_schema = register_schema(w, type(msg))
+                ch = w.register_channel(f"/products/cloud/{suffix}", "protobuf", cloud_schema)
+                w.add_message(ch, t, msg.SerializeToString(), t)
         w.finish()
     tmp.replace(path)
     return path
@@ -124,6 +153,7 @@ def process_capture(mcap_path: str, out_dir: str | None, stages: list[str] | Non
     summary: dict[str, Any] = {"mcap_path": str(mcap), "products_dir": str(out), "files": {}, "metrics": {},
                                "errors": {}, "stages_run": [], "products_mcap": None, "manifest": None}
     capture_id = mcap.stem
+    clouds: dict[str, Any] = {}
     try:
         inputs = load_capture(mcap, Path(calibration_override) if calibration_override else None)
         capture_id = inputs.capture_id
@@ -131,6 +161,7 @@ def process_capture(mcap_path: str, out_dir: str | None, stages: list[str] | Non
         if inputs.calibration is None:
             inputs.extra.setdefault("calibration_problem", "no calibration")
         products = run_pipeline(inputs, out, names)
+        clouds = product_clouds(products.data)
         summary["files"] = {k: str(v) for k, v in products.files.items()}
         summary["metrics"] = json.loads(json.dumps(products.metrics, default=_jsonable))
         summary["errors"] = dict(products.errors)
@@ -147,9 +178,10 @@ def process_capture(mcap_path: str, out_dir: str | None, stages: list[str] | Non
         log.error("processing %s failed: %s\n%s", mcap, e, traceback.format_exc())
     summary["seconds"] = time.perf_counter() - t0
     try:
-        summary["products_mcap"] = str(write_products_mcap(out / "products.mcap", capture_id, summary))
+        summary["products_mcap"] = str(write_products_mcap(out / "products.mcap", capture_id, summary, clouds))
     except Exception as e:  # noqa: BLE001
         summary["errors"]["products_mcap"] = f"{type(e).__name__}: {e}"
+    del clouds
     manifest = out / "products.json"
     summary["manifest"] = str(manifest)
     manifest.write_text(json.dumps(summary, indent=2, default=_jsonable) + "\n")
