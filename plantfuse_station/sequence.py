@@ -27,6 +27,7 @@ from __future__ import annotations
 import asyncio
 import json
 import logging
+import os
 import shutil
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -150,16 +151,56 @@ def estimate_capture_bytes(cfg: StationConfig) -> int:
     return cfg.capture.views * view
 
 
-def check_disk(cfg: StationConfig, out_dir: Path) -> str:
-    """'' if there is room for a full capture plus ``storage.min_free_mb``, else the refusal."""
-    probe = out_dir
+def estimate_processing_bytes(cfg: StationConfig) -> tuple[int, int]:
+    """Disk the processing of one capture needs beyond the capture itself: (products beside the
+    capture, scratch). Pushbroom: the replayed cube's scratch file (one cube, see
+    :mod:`plantfuse_station.replay`) and, with the ``fusion`` stage, its ENVI export (another
+    cube); the clouds and pictures are small next to a cube, 5 % covers them. Snapshot frames
+    are small: the capture size again covers the products."""
+    stages = list(cfg.processing.stages)
+    if not stages:
+        return 0, 0
+    if isinstance(cfg.capture, PushbroomPlan):
+        d = cfg.devices
+        assert d.line_camera is not None
+        cube = int(cfg.expected_lines() * 1.15) * d.line_camera.pixels * d.line_camera.bands.count * 2
+        products = (cube if "fusion" in stages else 0) + cube // 20
+        return products, cube
+    return estimate_capture_bytes(cfg), 0
+
+
+def _free_bytes(path: Path) -> tuple[Path, int]:
+    probe = path
     while not probe.exists():
         probe = probe.parent
-    free = shutil.disk_usage(probe).free
-    need = estimate_capture_bytes(cfg) + int(cfg.storage.min_free_mb * 1e6)
+    return probe, shutil.disk_usage(probe).free
+
+
+def _same_disk(a: Path, b: Path) -> bool:
+    return os.stat(a).st_dev == os.stat(b).st_dev
+
+
+def check_disk(cfg: StationConfig, out_dir: Path) -> str:
+    """'' if there is room for a full capture, its processing (products and scratch, see
+    :func:`estimate_processing_bytes`) plus ``storage.min_free_mb``, else the refusal. The
+    scratch is counted on its own disk when ``$PLANTFUSE_CACHE_DIR`` puts it elsewhere."""
+    probe, free = _free_bytes(out_dir)
+    capture = estimate_capture_bytes(cfg)
+    products, scratch = estimate_processing_bytes(cfg)
+    reserve = int(cfg.storage.min_free_mb * 1e6)
+    env = os.environ.get("PLANTFUSE_CACHE_DIR")
+    if env and scratch:
+        sprobe, sfree = _free_bytes(Path(env))
+        if not _same_disk(sprobe, probe):
+            if sfree < scratch:
+                return (f"not enough free disk in PLANTFUSE_CACHE_DIR={env}: {sfree / 1e6:.0f} MB free, processing "
+                        f"needs {scratch / 1e6:.0f} MB of scratch")
+            scratch = 0
+    need = capture + products + scratch + reserve
     if free < need:
         return (f"not enough free disk in {out_dir}: {free / 1e6:.0f} MB free, a capture needs "
-                f"{estimate_capture_bytes(cfg) / 1e6:.0f} MB plus storage.min_free_mb "
+                f"{capture / 1e6:.0f} MB, its processing {(products + scratch) / 1e6:.0f} MB "
+                f"(stages {', '.join(cfg.processing.stages)}), plus storage.min_free_mb "
                 f"({cfg.storage.min_free_mb:.0f} MB)")
     return ""
 
