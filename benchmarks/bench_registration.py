@@ -14,7 +14,9 @@ the true mapping itself: the SSIM a perfect registration gets.
 Figures: ``ssim_mean`` (SSIM inside the plant mask, same scorer for every method),
 ``end_point_error_px`` (mean over plant pixels visible to both cameras, snapshot pixels),
 ``seconds_per_pair`` (median wall time of one registration incl. preprocessing; paper 1.93 s),
-``speedup_vs_intensity_baseline`` (intensity seconds / proposed seconds, same run), per-method
+``speedup_vs_intensity_baseline`` (intensity seconds / proposed seconds, same run),
+``ssim_truth_mean_same_viewpoint`` (the truth's SSIM with both cameras at one viewpoint, 3 views:
+the wavelengths' share of the SSIM ceiling; see :func:`truth_ssim_same_viewpoint`), per-method
 variants, and the machine's load average (the machine is shared: timings scale with it).
 """
 
@@ -32,6 +34,7 @@ from drivers.sim.world import SimWorld
 from plantfuse_station.config import load_station
 from processing.registration import RegistrationParams, baselines, register_view
 from processing.registration.metrics import end_point_error
+from processing.registration.preprocessing import prepare_pair
 from processing.registration.register import consolidate_views, registered_ssim
 from processing.registration.result import Registration, WorkGrid
 
@@ -50,6 +53,25 @@ def truth_registration(pair) -> Registration:
     h, w = pair.rgbd.depth_mm.shape
     return Registration("truth", np.eye(3), WorkGrid((1.0, 1.0), (0, 0), (h, w)), (h, w),
                         pair.spectral.cube.shape[:2], coarse_map=pair.projected_mapping)
+
+
+def truth_ssim_same_viewpoint(cfg, angles) -> float:
+    """The SSIM the true mapping scores when the snapshot camera sits where the RGB-D camera
+    is (same scorer, same scene, same intrinsics): what the two wavelengths alone allow, so the
+    gap to ``ssim_truth_mean`` is what the 55 mm viewpoint difference (occlusions, mixed edge
+    pixels, view-dependent highlights) costs."""
+    d = cfg.devices
+    snap = d.snapshot_camera.model_copy(update={"pose": d.depth.pose})
+    same = cfg.model_copy(update={"devices": d.model_copy(update={"snapshot_camera": snap})})
+    world = SimWorld.from_config(same)
+    scores = []
+    for k, angle in enumerate(angles):
+        pair = simulate_pair(world, float(angle), seed=k)
+        prep = prepare_pair(pair.rgbd.color, pair.rgbd.depth_mm, pair.spectral.cube, pair.spectral.wavelengths_nm,
+                            RegistrationParams().moving_nm, RegistrationParams().masks)
+        scores.append(registered_ssim(truth_registration(pair), prep.fixed, prep.moving, prep.fixed_mask,
+                                      prep.moving_mask))
+    return float(np.mean(scores))
 
 
 def run(quick: bool = False) -> list[Figure]:
@@ -123,6 +145,7 @@ def run(quick: bool = False) -> list[Figure]:
         Figure("seconds_per_pair", med(main, "s"), "s"),
         Figure("speedup_vs_intensity_baseline", med("intensity", "s") / med(main, "s"), "x"),
         Figure("ssim_truth_mean", mean("truth", "ssim")),
+        Figure("ssim_truth_mean_same_viewpoint", truth_ssim_same_viewpoint(cfg, angles[:: max(1, n // 3)][:3])),
     ]
     for m in METHODS:
         if m == main:
