@@ -2,7 +2,9 @@
 
 A schedule file (YAML, validated by pydantic) lists entries, each with either a ``cron``
 expression (croniter syntax, evaluated in the schedule's ``timezone``) or an ``every``
-interval (``90s``, ``15min``, ``2h``, ``1d``; slots at ``anchor + k * every``), an optional
+interval (``90s``, ``15min``, ``2h``, ``1d``; slots at ``anchor + k * every`` in elapsed time,
+so across a daylight-saving change their local clock times move by the hour, as systemd's
+monotonic timers do; a slot at a wall-clock time is a ``cron`` entry's job), an optional
 daily ``window`` (slots outside it do not fire) and the ``plants`` to image at each slot, one
 capture per plant in order.
 

@@ -9,6 +9,7 @@ import stat
 from datetime import datetime, timezone
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from drivers.sim.timeloop import run
@@ -47,6 +48,24 @@ def test_cron_and_window_in_timezone():
     t = next_slot_ns(e, T0, s.tz)  # 08:00 UTC = 10:00 CEST: next is 11:00 local -> outside; then 09:00 next day
     assert datetime.fromtimestamp(t / S, tz=s.tz).hour == 9
     assert next_slot_ns(e, t, s.tz) - t == 3600 * S
+
+
+def test_daylight_saving_change_cron_keeps_wall_clock_every_keeps_elapsed_time():
+    from plantfuse_station.scheduler import slots_between
+
+    s = Schedule.model_validate({"timezone": "Europe/Amsterdam", "entries": [
+        {"name": "c", "cron": "0 8 * * *", "plants": ["a"]},
+        {"name": "e", "every": "6h", "anchor": "2026-10-24T08:00:00+02:00", "plants": ["a"]}]})
+    cron, every = s.entries
+    start = int(datetime(2026, 10, 24, 0, 0, tzinfo=timezone.utc).timestamp()) * S  # CEST -> CET on the 25th
+    end = start + 3 * 86400 * S
+    days = slots_between(cron, start, end, s.tz)
+    assert [datetime.fromtimestamp(t / S, tz=s.tz).hour for t in days] == [8, 8, 8]
+    assert days[1] - days[0] == 25 * 3600 * S  # the day the clocks go back is 25 h long
+    slots = slots_between(every, start, end, s.tz)
+    assert set(np.diff(slots)) == {6 * 3600 * S}
+    local = [datetime.fromtimestamp(t / S, tz=s.tz).hour for t in slots]
+    assert local[:4] == [8, 14, 20, 2] and 1 in local  # after the change: 01:00, 07:00, ...
 
 
 def test_downtime_fires_only_latest_slot_within_grace():
