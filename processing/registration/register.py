@@ -10,7 +10,14 @@ Pipeline of :func:`register_view` (the stage's default, method ``"sift-demons-de
    (:mod:`.geometry`);
 3. Demons in blocks until the SSIM gain is <= e2 (:mod:`.fine`);
 4. (addition, needs depth) :func:`depth_consolidate`: the camera model fitted to the Demons
-   field (optionally refined by ECC) replaces the free-form field (why: see its docstring).
+   field (optionally refined by ECC) replaces the free-form field (why: see its docstring);
+5. (addition, the stage's default for a capture of several views) :func:`consolidate_views`:
+   one camera model for all views (the cameras are rigidly mounted), fitted to every view's
+   result and refined by ECC over the pixels both cameras see (:func:`_refine_joint_ecc`).
+   On the simulated station (``python -m benchmarks registration``, 15 views) this takes the
+   end-point error from 0.51 px (joint fit alone) to 0.27 px; one view alone cannot separate
+   the camera's rotation from its translation for a small, distant plant (per-view ECC on the
+   same pixels made it worse, 0.59 -> 0.63 px), several views at different holder angles can.
 
 ``RegistrationParams(depth_model=False, depth_refine=False)`` is the paper's method as
 published (method ``"sift-demons"``); the baselines are in :mod:`.baselines`.
