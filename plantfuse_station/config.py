@@ -128,7 +128,12 @@ StageConfig = Annotated[Union[SimStageConfig, ZaberStageConfig], Field(discrimin
 
 
 class SimRotationConfig(Strict):
+    """Simulated rotating holder; with ``serial: true`` the real Zaber rotary driver turns it
+    through a simulated controller on a pseudo-terminal (as the linear stage's ``serial``)."""
+
     kind: Literal["sim"]
+    serial: bool = False
+    deg_per_microstep: float = Field(default=0.000234375, gt=0)
     axis_position_mm: Vec3 = (0.0, 0.0, 0.0)
     max_speed_deg_s: float = Field(default=60.0, gt=0)
     accel_deg_s2: float = Field(default=120.0, gt=0)

@@ -73,7 +73,7 @@ def build_station(cfg: StationConfig) -> Station:
     d = cfg.devices
     closers: list[Any] = []
     stage = _build_stage(d.stage, world, closers) if d.stage is not None else None
-    rotation = _build_rotation(d.rotation, world) if d.rotation is not None else None
+    rotation = _build_rotation(d.rotation, world, closers) if d.rotation is not None else None
     line = _build_line_camera(d.line_camera, world) if d.line_camera is not None else None
     snap = _build_snapshot(d.snapshot_camera, world) if d.snapshot_camera is not None else None
     depth = _build_depth(d.depth, world)
@@ -106,7 +106,14 @@ def _build_stage(c, world, closers) -> LinearStage:
     return ZaberLinearStage.from_config("stage", c)
 
 
-def _build_rotation(c, world) -> RotationStage:
+def _build_rotation(c, world, closers) -> RotationStage:
+    if c.kind == "sim" and c.serial:
+        from drivers.sim.zaber_controller import SimSerialZaberRotation, SimZaberController
+
+        controller = SimZaberController(world.rotation, c.deg_per_microstep, rng=world.rng, name="rotation",
+                                        events=world.events)
+        closers.append(controller.close)
+        return SimSerialZaberRotation("rotation", controller, timeout_s=c.timeout_s)
     if c.kind == "sim":
         from drivers.sim.devices import SimRotationStage
 

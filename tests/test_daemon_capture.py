@@ -177,3 +177,27 @@ def test_snapshot_capture_all_views(tmp_path):
     assert len([k for k in res.product_files if k.startswith("preview_view")]) == 30
     d = inspect_capture(res.mcap_path)
     assert d["views"] == {"expected": 15, "recorded": 15}
+
+
+def test_snapshot_capture_turns_the_holder_through_the_zaber_driver(tmp_path):
+    """``rotation.serial: true``: the real Zaber rotary driver turns the simulated holder over
+    a pty; every view is taken at its angle (to a microstep) and the holder ends where it began."""
+    from drivers.sim.zaber_controller import SimSerialZaberRotation
+
+    cfg = load_station(CONFIGS / "daemon_snapshot.yaml")
+    d = cfg.devices
+    cfg = cfg.model_copy(update={"devices": d.model_copy(update={"rotation": d.rotation.model_copy(
+        update={"serial": True})})})
+    station = build_station(cfg)
+    assert isinstance(station.rotation, SimSerialZaberRotation)
+    res = run(capture_async(cfg, "snap-serial", tmp_path, process=False, station=station))
+    o = res.outcome
+    assert o.outcome == "completed", o.reason
+    assert o.views_recorded == 15
+    step = cfg.devices.rotation.deg_per_microstep
+    inputs = load_capture(res.mcap_path)
+    np.testing.assert_allclose([v.angle_deg for v in inputs.views], np.arange(15) * 24.0, atol=step)
+    moves = [line for _, line in station.rotation.controller.received if b"move abs" in line]
+    assert len(moves) >= 16  # start, 15 views (the first at the start angle), back to the start
+    assert station.world.rotation.position(station.world.rotation.segments[-1].t0) == pytest.approx(0.0, abs=step)
+    assert not any(lamp.on for lamp in station.world.lamps.values())

@@ -31,7 +31,7 @@ import numpy as np
 from drivers.base import DEFAULT_TIMEOUT_S
 from drivers.errors import ProtocolError
 from drivers.zaber import protocol as zp
-from drivers.zaber.stage import ZaberLinearStage
+from drivers.zaber.stage import ZaberLinearStage, ZaberRotationStage
 
 from .mechanics import AxisMechanics
 from .timeloop import expect_io
@@ -398,20 +398,37 @@ class _Reject(Exception):
         self.reason = reason
 
 
-class SimSerialZaberStage(ZaberLinearStage):
-    """The real :class:`ZaberLinearStage`, whose port is the pty of a :class:`SimZaberController`
-    started on :meth:`connect` (so the simulated station exercises the real serial driver).
-    Whoever built it closes the controller (the Station does, through its closers)."""
+class _OnSimulatedPort:
+    """Connect a real Zaber driver to the pty of its :class:`SimZaberController`, started on
+    :meth:`connect`. Whoever built the pair closes the controller (the Station does, through
+    its closers)."""
+
+    controller: SimZaberController
+
+    async def connect(self, timeout: float = DEFAULT_TIMEOUT_S) -> None:
+        port = self.controller.start()
+        self.port = self.transport.port = port  # type: ignore[attr-defined]
+        await super().connect(timeout)  # type: ignore[misc]
+
+    async def describe(self) -> dict[str, Any]:
+        return {**await super().describe(), "controller": "simulated Zaber controller (pseudo-terminal)"}  # type: ignore[misc]
+
+
+class SimSerialZaberStage(_OnSimulatedPort, ZaberLinearStage):
+    """The real :class:`ZaberLinearStage` on a simulated controller's pty, so the simulated
+    station exercises the real serial driver."""
 
     def __init__(self, name: str, controller: SimZaberController, **kwargs: Any) -> None:
         super().__init__(name, "(pty opened on connect)", device=controller.device, axis=controller.axis,
                          mm_per_microstep=controller.upm, **kwargs)
         self.controller = controller
 
-    async def connect(self, timeout: float = DEFAULT_TIMEOUT_S) -> None:
-        port = self.controller.start()
-        self.port = self.transport.port = port
-        await super().connect(timeout)
 
-    async def describe(self) -> dict[str, Any]:
-        return {**await super().describe(), "controller": "simulated Zaber controller (pseudo-terminal)"}
+class SimSerialZaberRotation(_OnSimulatedPort, ZaberRotationStage):
+    """The real :class:`ZaberRotationStage` (degrees) on a simulated controller's pty: the
+    snapshot station's holder turned by the bytes a Zaber rotary stage would get."""
+
+    def __init__(self, name: str, controller: SimZaberController, **kwargs: Any) -> None:
+        super().__init__(name, "(pty opened on connect)", device=controller.device, axis=controller.axis,
+                         deg_per_microstep=controller.upm, **kwargs)
+        self.controller = controller
