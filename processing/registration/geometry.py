@@ -173,7 +173,7 @@ def fit_camera_joint(geoms: list[DepthGeometry], mappings: list, masks: list[NDA
 
 def covisible_region(geom: DepthGeometry, pose: tuple[NDArray, NDArray], mask: NDArray[np.bool_],
                      erode_px: int = 1, jump_mm: float = 15.0, jump_margin_px: int = 2,
-                     occlusion_tol_mm: float = 5.0) -> NDArray[np.bool_]:
+                     occlusion_tol_mm: float = 10.0) -> NDArray[np.bool_]:
     """Fixed pixels of ``mask`` whose intensity the moving camera really sees at the camera
     model's mapping: valid depth, ``erode_px`` inside the mask's edge, not within
     ``jump_margin_px`` of a depth discontinuity (a jump of more than ``jump_mm`` inside a 3 x 3
@@ -199,10 +199,13 @@ def covisible_region(geom: DepthGeometry, pose: tuple[NDArray, NDArray], mask: N
     m &= ~jump
     if not m.any():
         return m
-    # z-buffer of the moving camera, from the valid pixels around the region (an occluder of a
-    # plant pixel in the moving view lies within the parallax, a few tens of pixels, of it)
+    # z-buffer of the moving camera, from the valid pixels around the region: an occluder of a
+    # region pixel in the moving view lies within the largest parallax of it (nearest depth
+    # against infinity, through the baseline |t|)
     rr, cc = np.nonzero(m)
-    pad = 48
+    z_near = float(np.min(geom.depth_mm[geom.valid]))
+    parallax = geom.fixed.fx * float(np.linalg.norm(pose[1])) / max(z_near, 1e-6)
+    pad = int(min(np.ceil(parallax) + 4, max(m.shape)))
     r0, r1 = max(rr.min() - pad, 0), min(rr.max() + pad + 1, m.shape[0])
     c0, c1 = max(cc.min() - pad, 0), min(cc.max() + pad + 1, m.shape[1])
     rows, cols = np.nonzero(geom.valid[r0:r1, c0:c1])
