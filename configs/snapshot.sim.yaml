@@ -6,6 +6,7 @@ station_id: snapshot-sim-01
 devices:
   rotation:
     kind: sim
+    serial: true              # the real Zaber rotary driver, over a pty to a simulated controller
     axis_position_mm: [0.0, 0.0, 0.0]
     max_speed_deg_s: 60.0
   snapshot_camera:
