@@ -13,6 +13,19 @@ The hemispheres are separated from their board by height above the board plane (
 mask is eroded so mixed edge pixels and edge normals (the paper's Discussion: "Points contained
 within a sliding window are adjacent in the image, but not necessarily in space") are dropped,
 and pixels at saturation are refused, not fitted.
+
+Normals of the references (:func:`reference_normals`): each connected reference blob is fitted
+with a sphere (the references *are* hemispheres) and a point's normal is its direction from the
+fitted centre; a blob the sphere does not fit (not a hemisphere, two touching blobs) keeps the
+windowed plane fit of :func:`processing.lightfield.normals_svd`. The paper fitted a plane to
+each 3 x 3 window, which is what the plant needs (leaves are nearly flat); on a 50 mm sphere a
+window is *not* flat, and toward the silhouette its pixels span ever more arc on the rim side,
+so the plane tilts outward: measured in the sim, the 7 x 7 fit overstates the view and
+incidence angles by 2 degrees at 40 degrees and 3.5 degrees at 60 degrees, which makes the
+hemisphere's signal look 5-15 % brighter than Lambert's law at those (wrong) angles, and the
+model then over-predicts the reference of flat leaves seen at grazing angles (their normals
+have no such bias) by the same amount. The sphere fit uses thousands of points, so its
+normals carry neither the bias nor the depth noise.
 """
 
 from __future__ import annotations
@@ -28,7 +41,7 @@ from processing.lightfield import (LightField, light_field_features, neighbour_s
 
 from .model import PushbroomCalibration
 
-__all__ = ["sample_bilinear", "board_plane_mask", "snapshot_reference_samples", "pushbroom_reference_samples",
+__all__ = ["sample_bilinear", "board_plane_mask", "fit_sphere", "reference_normals", "snapshot_reference_samples", "pushbroom_reference_samples",
            "ReferenceSamples"]
 
 
@@ -78,6 +91,62 @@ def board_plane_mask(points: np.ndarray, toward: np.ndarray, min_height_mm: floa
         abcd = -abcd
     height = points @ abcd[:3] + abcd[3]
     return valid & (height > min_height_mm), abcd
+
+
+def fit_sphere(points: np.ndarray) -> tuple[np.ndarray, float, np.ndarray]:
+    """Least-squares sphere through points (N, 3): (centre (3,), radius, signed radial residual
+    (N,) in mm). The algebraic fit ``|p|^2 = 2 c.p + k`` (linear in ``c`` and ``k``) on centred
+    points, then Gauss-Newton steps on the geometric distance ``|p - c| - r``."""
+    p = np.asarray(points, float).reshape(-1, 3)
+    if len(p) < 4:
+        raise ValueError(f"a sphere needs at least 4 points, got {len(p)}")
+    m = p.mean(0)
+    q = p - m
+    a = np.column_stack([2 * q, np.ones(len(q))])
+    sol, *_ = np.linalg.lstsq(a, (q * q).sum(1), rcond=None)
+    c, r = sol[:3], float(np.sqrt(max(sol[3] + sol[:3] @ sol[:3], 1e-12)))
+    for _ in range(3):
+        d = q - c
+        dist = np.linalg.norm(d, axis=1)
+        u = d / np.maximum(dist, 1e-12)[:, None]
+        jac = np.column_stack([-u, -np.ones(len(q))])  # d(|q - c| - r)/d(c, r)
+        step, *_ = np.linalg.lstsq(jac, -(dist - r), rcond=None)
+        c, r = c + step[:3], r + float(step[3])
+    resid = np.linalg.norm(q - c, axis=1) - r
+    return c + m, r, resid
+
+
+def reference_normals(points: np.ndarray, mask: np.ndarray, window: int = 7, min_blob: int = 200,
+                      max_rms_mm: float = 1.5, outlier_mm: float = 3.0, radius_mm: tuple[float, float] = (10.0, 200.0)
+                      ) -> tuple[np.ndarray, np.ndarray]:
+    """Normals (H, W, 3) of the reference points ``mask`` of an organised cloud, and the mask
+    without sphere-fit outliers: per 8-connected blob of at least ``min_blob`` points, a sphere
+    (:func:`fit_sphere`) with an RMS residual under ``max_rms_mm`` and a radius in ``radius_mm``
+    gives the normals of its points (outward); points farther than ``outlier_mm`` from it
+    (flying pixels, the board's edge) are dropped. Other blobs keep :func:`normals_svd`."""
+    normals = normals_svd(points, window, mask=mask)
+    keep = mask.copy()
+    n_lab, labels = cv2.connectedComponents(mask.astype(np.uint8), connectivity=8)
+    for lab in range(1, n_lab):
+        blob = labels == lab
+        if blob.sum() < min_blob:
+            continue
+        p = points[blob]
+        c, r, resid = fit_sphere(p)
+        inl = np.abs(resid) <= outlier_mm
+        if inl.sum() < min_blob:
+            continue
+        c, r, _ = fit_sphere(p[inl])  # refit without the outliers
+        resid = np.linalg.norm(p - c, axis=1) - r
+        inl = np.abs(resid) <= outlier_mm
+        if not (radius_mm[0] <= r <= radius_mm[1]) or np.sqrt(np.mean(resid[inl] ** 2)) > max_rms_mm:
+            continue
+        d = p - c
+        normals[blob] = d / np.linalg.norm(d, axis=1, keepdims=True)
+        out = np.zeros(blob.shape, bool)
+        out[blob] = ~inl
+        keep &= ~out
+    return normals, keep
 
 
 def _clean_mask(mask: np.ndarray, points: np.ndarray, erode_px: int, spread_factor: float = 3.0) -> np.ndarray:
@@ -135,7 +204,7 @@ def snapshot_reference_samples(depth_mm: np.ndarray, depth_intr: PinholeIntrinsi
     mask, _ = board_plane_mask(pts, cam_centre, min_height_mm)
     counts = {"reference_pixels": int(mask.sum())}
     mask = _clean_mask(mask, pts, erode_px)
-    normals = normals_svd(pts, normal_window, mask=mask)
+    normals, mask = reference_normals(pts, mask, normal_window)
     mask &= np.isfinite(normals).all(-1)
     mask &= ~surface_edges(pts, normals)
     counts["after_erosion"] = int(mask.sum())
@@ -194,7 +263,7 @@ def pushbroom_reference_samples(depth_mm: np.ndarray, cal: PushbroomCalibration,
     mask, _ = board_plane_mask(pts, cam - [0.0, depth_stage_position_mm, 0.0], min_height_mm)
     counts = {"reference_pixels": int(mask.sum())}
     mask = _clean_mask(mask, pts, erode_px)
-    normals = normals_svd(pts, normal_window, mask=mask)
+    normals, mask = reference_normals(pts, mask, normal_window)
     mask &= np.isfinite(normals).all(-1)
     u, v = g["u"], g["v"]
     mask &= np.isfinite(u) & np.isfinite(v) & (v >= 0) & (v <= cube.shape[1] - 1) & (u >= 0) & \
@@ -234,4 +303,4 @@ def snapshot_cloud(depth_mm: np.ndarray, depth_intr: PinholeIntrinsics, depth_po
                          grid_index=np.column_stack([rows[vis], cols[vis]]), grid_shape=depth_mm.shape,
                          view_origin_mm=spec_pose.translation.copy(), view_id=view_id,
                          attributes={"max_source_dn": peak, "spectral_uv": uv[vis].astype(np.float32)},
-                         meta={"mapping": "surveyed geometry"})
+                         meta={"mapping": "surveyed geometry", "depth_origin_mm": depth_pose.translation.tolist()})

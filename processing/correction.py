@@ -25,12 +25,13 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .cloud import SpectralCloud
-from .lightfield import LightField, light_field_features, normals_svd, orient_normals, shadowed, surface_edges
+from .lightfield import (LightField, light_field_features, normals_ray, normals_svd, orient_normals, shadowed,
+                         surface_edges)
 
 __all__ = ["FLAG_NEGATIVE", "FLAG_NEAR_ZERO", "FLAG_ABOVE_BOUND", "FLAG_NO_REFERENCE", "FLAG_SATURATED",
-           "FLAG_EDGE", "FLAG_SHADOW", "cloud_edges", "imaging_geometry",
+           "FLAG_EDGE", "FLAG_SHADOW", "FLAG_NORMAL", "cloud_edges", "imaging_geometry",
            "CorrectionBounds", "ReferencePredictor", "AnnReference", "SearchReference", "reflectance_from_rates",
-           "cloud_normals", "cloud_features", "correct_cloud", "flag_summary"]
+           "cloud_normals", "cloud_features", "correct_cloud", "flag_summary", "depth_origin"]
 
 FLAG_NEGATIVE = 1  # reflectance < 0 (plant signal below dark)
 FLAG_NEAR_ZERO = 2  # 0 <= reflectance < bounds.near_zero
@@ -39,9 +40,10 @@ FLAG_NO_REFERENCE = 8  # no features (no normal) or predicted reference below bo
 FLAG_SATURATED = 16  # the plant DN was at full scale
 FLAG_EDGE = 32  # within two pixels of another surface: mixed spectrum, unreliable normal
 FLAG_SHADOW = 64  # a lamp is blocked by another surface (cast shadow; not correctable, see lightfield.shadowed)
+FLAG_NORMAL = 128  # the normal's plane fit does not fit its window (fold, margin, another surface): unreliable
 FLAG_NAMES = {FLAG_NEGATIVE: "negative", FLAG_NEAR_ZERO: "near_zero", FLAG_ABOVE_BOUND: "above_bound",
               FLAG_NO_REFERENCE: "no_reference", FLAG_SATURATED: "saturated", FLAG_EDGE: "edge",
-              FLAG_SHADOW: "shadow"}
+              FLAG_SHADOW: "shadow", FLAG_NORMAL: "normal_fit"}
 
 
 @dataclass(frozen=True)
@@ -170,11 +172,31 @@ def imaging_geometry(cloud: SpectralCloud) -> tuple[np.ndarray, np.ndarray, np.n
     return pts, vo, np.asarray(cloud.attributes.get("points_lattice_mm", pts), float)
 
 
-def cloud_normals(cloud: SpectralCloud, window: int = 7) -> np.ndarray:
-    """Unit normals (N, 3) facing the viewer: the cloud's own, else the SVD plane fit over the
-    organised lattice (``grid_index``/``grid_shape``; see :func:`imaging_geometry`), else Open3D's
-    k-nearest-neighbour fit."""
+def depth_origin(cloud: SpectralCloud) -> np.ndarray | None:
+    """Centre (3,) of the depth camera whose image is the cloud's lattice, in the lattice's frame:
+    ``meta["depth_origin_mm"]``, else the translation of ``meta["depth_pose_station"]`` (the
+    fusion stage's clouds), else None."""
+    if cloud.meta.get("depth_origin_mm") is not None:
+        o = np.asarray(cloud.meta["depth_origin_mm"], float)
+        if o.shape != (3,) or not np.all(np.isfinite(o)):
+            raise ValueError(f"cloud meta depth_origin_mm must be 3 finite values, got {cloud.meta['depth_origin_mm']!r}")
+        return o
+    pose = cloud.meta.get("depth_pose_station")
+    if isinstance(pose, dict) and "translation_mm" in pose:
+        return np.asarray(pose["translation_mm"], float).reshape(3)
+    return None
+
+
+def cloud_normals(cloud: SpectralCloud, window: int = 7, return_residual: bool = False
+                  ) -> np.ndarray | tuple[np.ndarray, np.ndarray | None]:
+    """Unit normals (N, 3) facing the viewer: the cloud's own, else a plane fit over the organised
+    lattice (``grid_index``/``grid_shape``; see :func:`imaging_geometry`): along the depth
+    camera's rays (:func:`processing.lightfield.normals_ray`, unbiased for range noise) when
+    :func:`depth_origin` knows the camera, the SVD plane fit otherwise; without a lattice,
+    Open3D's k-nearest-neighbour fit. With ``return_residual`` also the ray fit's RMS range
+    residual per point (mm; None when the ray fit was not used)."""
     pts, view, lattice = imaging_geometry(cloud)
+    resid = None
     if cloud.normals is not None:
         n = np.asarray(cloud.normals, float)
     elif cloud.grid_index is not None and cloud.grid_shape is not None:
@@ -184,14 +206,20 @@ def cloud_normals(cloud: SpectralCloud, window: int = 7) -> np.ndarray:
         grid[r, c] = lattice
         on = np.zeros((h, w), bool)
         on[r, c] = True
-        n = normals_svd(grid, window, mask=on)[r, c]
+        origin = depth_origin(cloud)
+        if origin is not None:
+            n, res = normals_ray(grid, origin, window, mask=on, return_residual=True)
+            n, resid = n[r, c], res[r, c]
+        else:
+            n = normals_svd(grid, window, mask=on)[r, c]
     else:
         import open3d as o3d
 
         pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(lattice))
         pc.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(window * window))
         n = np.asarray(pc.normals)
-    return orient_normals(n, pts, view)
+    n = orient_normals(n, pts, view)
+    return (n, resid) if return_residual else n
 
 
 def cloud_edges(cloud: SpectralCloud, normals: np.ndarray, radius: int = 2, max_offset_mm: float = 3.0
@@ -217,8 +245,8 @@ def cloud_features(cloud: SpectralCloud, lamps_mm: np.ndarray, window: int = 7) 
 def correct_cloud(cloud: SpectralCloud, predictor: ReferencePredictor, lamps_mm: np.ndarray, integration_ms: float,
                   dark_dn: np.ndarray, reference_reflectance: np.ndarray, max_dn: int | None = None,
                   bounds: CorrectionBounds = CorrectionBounds(), reference_max: np.ndarray | None = None,
-                  window: int = 7, shadow_depth: tuple | None = None, edge_radius_px: int = 2
-                  ) -> tuple[SpectralCloud, dict[str, np.ndarray]]:
+                  window: int = 7, shadow_depth: tuple | None = None, edge_radius_px: int = 2,
+                  normal_residual_factor: float | None = 3.0) -> tuple[SpectralCloud, dict[str, np.ndarray]]:
     """Correct a DN cloud to reflectance. Returns the reflectance cloud (flags in
     ``attributes["reflectance_flags"]``, the features in ``attributes["light_field"]``) and the
     intermediate arrays (``reference_rate``, ``plant_rate``, ``flags``, ``features``).
@@ -226,13 +254,17 @@ def correct_cloud(cloud: SpectralCloud, predictor: ReferencePredictor, lamps_mm:
     Points within ``edge_radius_px`` of another surface get ``FLAG_EDGE`` (needs the organised
     lattice; the radius should cover the spectral pixel footprint on the depth lattice); with
     ``shadow_depth = (depth_mm, intrinsics, depth_pose)`` (the depth image the cloud came from and
-    the depth camera's pose in the cloud's frame) points a lamp cannot reach get ``FLAG_SHADOW``."""
+    the depth camera's pose in the cloud's frame) points a lamp cannot reach get ``FLAG_SHADOW``.
+    Where the normals come from the ray fit (:func:`cloud_normals`), points whose window fits
+    its plane worse than ``normal_residual_factor`` x the cloud's median residual (about the
+    depth noise) get ``FLAG_NORMAL``: their normal is not their surface's (measured in the sim,
+    those points carry most of the large normal errors, > 10 degrees)."""
     if cloud.quantity != "dn":
         raise ValueError(f"correct_cloud needs a DN cloud, got quantity {cloud.quantity!r}")
     if integration_ms <= 0:
         raise ValueError(f"integration_ms must be positive, got {integration_ms}")
     pts, view, _ = imaging_geometry(cloud)
-    normals = cloud_normals(cloud, window)
+    normals, resid = cloud_normals(cloud, window, return_residual=True)
     lf = light_field_features(pts, normals, view, lamps_mm)
     missing = [n for n in predictor.names if n not in lf.names]
     if missing:
@@ -247,6 +279,9 @@ def correct_cloud(cloud: SpectralCloud, predictor: ReferencePredictor, lamps_mm:
     edges = cloud_edges(cloud, normals, edge_radius_px) if edge_radius_px > 0 else None
     if edges is not None:
         flags[edges] |= FLAG_EDGE
+    if resid is not None and normal_residual_factor is not None and np.isfinite(resid).any():
+        with np.errstate(invalid="ignore"):
+            flags[~(resid <= normal_residual_factor * np.nanmedian(resid))] |= FLAG_NORMAL
     if shadow_depth is not None:
         lamps = np.atleast_2d(np.asarray(lamps_mm, float))
         sh = np.zeros(len(cloud), bool)

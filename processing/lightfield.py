@@ -11,6 +11,17 @@ per-window SVD (for tests), :func:`normals_cross` the fast equivalent (cross pro
 differences, no eigen-decomposition); ``benchmarks/bench_correction.py`` compares their accuracy
 against the sim's true normals and their speed.
 
+The plane fit of the SVD is a *total* least-squares fit: it assumes isotropic noise. A depth
+camera's noise is along its pixel rays (the pixel direction is exact, the range is not), and a
+total least-squares plane through points scattered along oblique rays tilts away from the rays:
+measured in the sim on flat leaves seen at 30-60 degrees, the 7 x 7 SVD normals overstate the
+view and incidence angles by about 1 degree, which biases the reference prediction by 1.5-2 %.
+:func:`normals_ray` fits the same plane as an ordinary least-squares regression along the rays
+instead (a plane ``n . P = d`` through points ``P = z (a, b, 1)`` of a camera at the origin is
+``1/z = (n . (a, b, 1)) / d``: linear in the exact ray coordinates ``(a, b)``, with the noise
+only in ``1/z``), which is unbiased for ray noise and needs only 2 x 2 solves, no
+eigen-decomposition. It needs the depth camera's centre in the points' frame.
+
 The paper's 8 features per point (Fig. 1C), for a lamp at ``L``, a viewer at ``V``, a point ``P`` with
 unit normal ``n``:
 
@@ -40,7 +51,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
 
-__all__ = ["normals_svd", "normals_svd_reference", "normals_cross", "neighbour_spread", "orient_normals",
+__all__ = ["normals_svd", "normals_ray", "normals_svd_reference", "normals_cross", "neighbour_spread", "orient_normals",
            "feature_names", "shadowed", "surface_edges", "light_field_features", "LightField", "feature_subset"]
 
 
@@ -107,6 +118,80 @@ def normals_svd(points: np.ndarray, window: int = 3, min_points: int = 5,
     quality = np.full(p.shape[:2], np.nan)
     quality.reshape(-1)[sel] = np.clip(w[:, 0], 0, None) / np.clip(w.sum(-1), 1e-12, None)
     return normals, quality
+
+
+def normals_ray(points: np.ndarray, origin: np.ndarray, window: int = 7, min_points: int = 5,
+                mask: np.ndarray | None = None, return_residual: bool = False
+                ) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
+    """Unit normals (H, W, 3; facing ``origin``) of an organised cloud (H, W, 3; NaN invalid)
+    seen by a depth camera centred at ``origin`` (3,), by a least-squares plane along the rays
+    over each ``window`` x ``window`` neighbourhood (see the module doc: unbiased for range
+    noise, where :func:`normals_svd` is not).
+
+    The rays are expressed in a frame centred on ``origin`` with its axis toward the cloud's
+    centroid (any such frame works: ``(a, b) = (x/z, y/z)`` does not change along a ray), and
+    ``1/z`` is regressed on ``(a, b)`` in each window from box-filtered sums. ``mask`` (H, W)
+    limits the solve to the pixels that need a normal. With ``return_residual`` also returns the
+    RMS range residual (mm, (H, W)) of each window's fit: about the depth noise on a smooth
+    surface, large where the window straddles a fold, a leaf margin or another surface, i.e.
+    where the normal is not the surface's (:func:`processing.correction.correct_cloud` flags them).
+    """
+    p = _check_grid(points)
+    if window < 3 or window % 2 == 0:
+        raise ValueError(f"window must be an odd size >= 3, got {window}")
+    o = np.asarray(origin, float).reshape(3)
+    valid = np.all(np.isfinite(p), axis=2)
+    out = np.full(p.shape, np.nan)
+    resid = np.full(p.shape[:2], np.nan)
+    if not valid.any():
+        return (out, resid) if return_residual else out
+    axis = p[valid].mean(0) - o
+    axis /= np.linalg.norm(axis)
+    helper = np.array([1.0, 0, 0]) if abs(axis[0]) < 0.9 else np.array([0, 1.0, 0])
+    ex = np.cross(helper, axis)
+    ex /= np.linalg.norm(ex)
+    rot = np.stack([ex, np.cross(axis, ex), axis])  # rows: the local frame's axes
+    q = (np.where(valid[..., None], p, 0.0) - o) @ rot.T
+    z = q[..., 2]
+    valid &= z > 0
+    zs = np.where(valid, z, 1.0)
+    scale = float(np.median(z[valid]))
+    a, b, w = q[..., 0] / zs, q[..., 1] / zs, scale / zs
+    # centre on global means: the box sums are differences of large cumulative sums otherwise
+    a0, b0, w0 = a[valid].mean(), b[valid].mean(), w[valid].mean()
+    a, b, w = (np.where(valid, v - m, 0.0) for v, m in ((a, a0), (b, b0), (w, w0)))
+    stack = np.stack([valid.astype(float), a, b, w, a * a, a * b, b * b, a * w, b * w, w * w], -1)
+    s = _box_sum(stack, window)
+    ok = valid & (s[..., 0] >= min_points)
+    if mask is not None:
+        ok &= np.asarray(mask, bool)
+    sel = np.flatnonzero(ok)
+    t = s.reshape(-1, 10)[sel]
+    n = t[:, 0]
+    ma, mb, mw = t[:, 1] / n, t[:, 2] / n, t[:, 3] / n
+    saa = t[:, 4] / n - ma * ma
+    sab = t[:, 5] / n - ma * mb
+    sbb = t[:, 6] / n - mb * mb
+    saw = t[:, 7] / n - ma * mw
+    sbw = t[:, 8] / n - mb * mw
+    det = saa * sbb - sab * sab
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ca = (sbb * saw - sab * sbw) / det
+        cb = (saa * sbw - sab * saw) / det
+    c1 = (mw + w0) - ca * (ma + a0) - cb * (mb + b0)  # intercept in the uncentred coordinates
+    # 1/z = ca a + cb b + c1 (scaled) is the plane with normal (ca, cb, c1) in the local frame
+    nl = np.column_stack([ca, cb, c1])
+    nl /= np.linalg.norm(nl, axis=1, keepdims=True)
+    nl[~(np.isfinite(nl).all(1) & (det > 0))] = np.nan
+    nl[nl[:, 2] > 0] *= -1.0  # face the camera (the local z axis points away from it)
+    out.reshape(-1, 3)[sel] = nl @ rot
+    if not return_residual:
+        return out
+    sww = t[:, 9] / n - mw * mw
+    var = np.clip(sww - ca * saw - cb * sbw, 0.0, None)  # residual variance of the regression
+    zc = scale / (mw + w0)  # range at the window, from its mean 1/z
+    resid.reshape(-1)[sel] = np.sqrt(var) * zc * zc / scale  # d(1/z) -> dz
+    return out, resid
 
 
 def neighbour_spread(points: np.ndarray, window: int = 3) -> np.ndarray:
