@@ -20,8 +20,13 @@
    included (``ann_seconds_per_image``, ``search_seconds_per_image``; paper 2.4 and 12.4 min in
    MATLAB) and the normal estimators on a 720 x 1280 depth image.
 
-The reference data set is cached in ``benchmarks/results/correction_reference.npz`` (keyed by
-the station file's content); delete it to recapture.
+Support: ``reflectance_rmse_supported_*`` repeat the comparison on the evaluated points whose
+features lie within the reference samples' reach (nearest training sample, in the model's
+min-max normalised feature space, no farther than the 99th percentile of the held-out test
+samples' nearest-sample distance); ``leaf_points_outside_support_pct`` says how many are not.
+
+The reference data set is cached in ``benchmarks/results/correction_reference_<key>.npz``
+(keyed by the station and geometry files and the sample-extraction code); delete it to recapture.
 """
 
 from __future__ import annotations
@@ -55,8 +60,12 @@ PAPER_IMAGE_POINTS = 911_120
 
 
 def reference_cache(cfg, positions: list[int]) -> Path:
-    key = hashlib.sha256(CONFIG.read_bytes() + repr(positions).encode()
-                         + geometry_path(cfg).read_bytes()).hexdigest()[:16]
+    """Keyed by the station and geometry files, the positions and the sample-extraction code
+    (:mod:`calibration.reference_data`: its masks and normals decide the samples)."""
+    import calibration.reference_data as extraction
+
+    key = hashlib.sha256(CONFIG.read_bytes() + repr(positions).encode() + geometry_path(cfg).read_bytes()
+                         + Path(extraction.__file__).read_bytes()).hexdigest()[:16]
     return ROOT / "benchmarks" / "results" / f"correction_reference_{key}.npz"
 
 
@@ -178,7 +187,7 @@ def run(quick: bool = False) -> list[Figure]:
     bounds = CorrectionBounds()
     ann = AnnReference(model)
     search = SearchReference(model)
-    rows = {"conv": [], "ann": [], "search": [], "ideal": [], "truth": [], "ok": [], "leaf": []}
+    rows = {"conv": [], "ann": [], "search": [], "ideal": [], "truth": [], "ok": [], "leaf": [], "features": []}
     corrected, conventional, use = [], [], []
     for v in views:
         c = v["cloud"]
@@ -195,6 +204,7 @@ def run(quick: bool = False) -> list[Figure]:
         rows["search"].append(rs.spectra)
         rows["truth"].append(v["albedo"])
         rows["ok"].append(ok)
+        rows["features"].append(info["features"])
         rows["leaf"].append(v["leaf"] & np.all(np.isfinite(conv), 1) & np.all(np.isfinite(rc.spectra), 1))
         corrected.append(rc)
         conventional.append(type(rc)(**{**rc.__dict__, "spectra": conv}))
@@ -203,6 +213,8 @@ def run(quick: bool = False) -> list[Figure]:
     ok, leaf = cat["ok"], cat["leaf"]
     ok &= np.all(np.isfinite(cat["ideal"]), 1) & np.all(np.isfinite(cat["search"]), 1)
     e = {m: _rmse_per_point(cat[m][ok], cat["truth"][ok]).mean() for m in ("conv", "ann", "search", "ideal")}
+    supported = _supported(model, ds, cat["features"][ok])
+    e_sup = {m: _rmse_per_point(cat[m][ok][supported], cat["truth"][ok][supported]).mean() for m in ("conv", "ann")}
     ref_err = np.abs(cat["ideal"][ok] / cat["ann"][ok] - 1.0)  # |predicted / ideal reference - 1|
     e_all = {m: _rmse_per_point(cat[m][leaf], cat["truth"][leaf]).mean() for m in ("conv", "ann", "search")}
     figs += [Figure("leaf_points_evaluated", float(ok.sum())),
@@ -216,7 +228,10 @@ def run(quick: bool = False) -> list[Figure]:
              Figure("reflectance_rmse_reduction_search_pct", 100.0 * (1 - e["search"] / e["conv"]), "%"),
              Figure("reflectance_rmse_all_leaf_uncorrected", float(e_all["conv"])),
              Figure("reflectance_rmse_all_leaf_ann", float(e_all["ann"])),
-             Figure("reflectance_rmse_all_leaf_reduction_pct", 100.0 * (1 - e_all["ann"] / e_all["conv"]), "%")]
+             Figure("reflectance_rmse_all_leaf_reduction_pct", 100.0 * (1 - e_all["ann"] / e_all["conv"]), "%"),
+             Figure("leaf_points_outside_support_pct", 100.0 * float(1 - supported.mean()), "%"),
+             Figure("reflectance_rmse_supported_ann", float(e_sup["ann"])),
+             Figure("reflectance_rmse_supported_reduction_pct", 100.0 * (1 - e_sup["ann"] / e_sup["conv"]), "%")]
 
     axis = np.asarray(geo.holder_axis.position_mm, float)
     direction = np.asarray(geo.holder_axis.direction, float)
@@ -254,6 +269,18 @@ def run(quick: bool = False) -> list[Figure]:
              Figure("normals_literal_svd3_seconds_720x1280",
                     best_of(lambda: normals_svd_reference(grid[:180]), 1) * 4, "s")]
     return figs
+
+
+def _supported(model, ds: ReferenceDataset, features: np.ndarray) -> np.ndarray:
+    """True for feature rows within the reach of the model's reference samples (module doc)."""
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(np.asarray(model.database_features, float))
+    test = np.isin(np.asarray(ds.groups), model.metrics.get("test_positions", []))
+    tf = np.asarray(ds.features, float)[test]
+    tf = tf[np.all(np.isfinite(tf), 1)]
+    reach = np.quantile(tree.query(model.normalise(tf), k=1, workers=-1)[0], 0.99)
+    return tree.query(model.normalise(features), k=1, workers=-1)[0] <= reach
 
 
 def cloud_normals_for_speed(cloud) -> np.ndarray:

@@ -173,20 +173,30 @@ class ReferenceModel:
         span = np.where(self.x_max > self.x_min, self.x_max - self.x_min, 1.0)
         return (f - self.x_min) / span
 
-    def predict(self, features: np.ndarray, chunk: int = 1 << 18) -> np.ndarray:
-        """Reference rate (N, B), DN per ms above dark; NaN rows where a feature is NaN."""
-        x = self.normalise(features).astype(np.float32)
-        out = np.full((len(x), len(self.wavelengths_nm)), np.nan, np.float32)
-        ok = np.all(np.isfinite(x), axis=1)
-        idx = np.flatnonzero(ok)
+    def predict(self, features: np.ndarray, chunk: int = 1 << 16) -> np.ndarray:
+        """Reference rate (N, B), DN per ms above dark; NaN rows where a feature is NaN. In
+        blocks of ``chunk`` rows (normalised, run and de-normalised while in the CPU cache)."""
+        f = np.asarray(features)
+        if f.ndim != 2 or f.shape[1] != len(self.names):
+            raise ValueError(f"features must be (N, {len(self.names)}) with columns {self.names}, got {f.shape}")
+        out = np.empty((len(f), len(self.wavelengths_nm)), np.float32)
+        x0 = self.x_min.astype(np.float32)
+        inv = (1.0 / np.where(self.x_max > self.x_min, self.x_max - self.x_min, 1.0)).astype(np.float32)
         span = (self.y_max - self.y_min).astype(np.float32)
         y0 = self.y_min.astype(np.float32)
         net = self.net
         with torch.inference_mode():
-            for s in range(0, len(idx), chunk):
-                sel = idx[s:s + chunk]
-                y = net(torch.from_numpy(np.ascontiguousarray(x[sel]))).numpy()
-                out[sel] = y * span + y0
+            for s in range(0, len(f), chunk):
+                x = f[s:s + chunk].astype(np.float32)
+                x -= x0
+                x *= inv
+                bad = ~np.isfinite(x).all(1)
+                x[bad] = 0.0
+                y = net(torch.from_numpy(x)).numpy()
+                y *= span
+                y += y0
+                y[bad] = np.nan
+                out[s:s + chunk] = y
         return out
 
     @property

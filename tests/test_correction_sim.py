@@ -105,8 +105,10 @@ def capture_views(cfg, angles):
 def test_correction_and_multiview_stages(trained, tmp_path):
     cfg, model_path = trained
     views = capture_views(cfg, [0.0, 30.0])
-    # this small test station's depth lattice is coarse: one pixel of edge margin, not two
-    inputs = CaptureInputs("c1", cfg, None, "snapshot", views=[v for v, _ in views], extra={"edge_radius_px": 1})
+    # this small test station's depth lattice is coarse (4 mm pixels): one pixel of edge margin, not two, 5 x 5
+    # normal windows, and no normal-fit flag (a window on its curved leaves deviates from a plane by more than
+    # the flag's floor; the flag is tested in test_correction_normals)
+    inputs = CaptureInputs("c1", cfg, None, "snapshot", views=[v for v, _ in views], extra={"edge_radius_px": 1, "normal_window": 5, "normal_residual_factor": None})
     from plantfuse_station.pipeline import Products, available_stages
 
     assert {"correction", "multiview"} <= set(available_stages())
@@ -125,12 +127,12 @@ def test_correction_and_multiview_stages(trained, tmp_path):
         assert flags.shape == c.spectra.shape
         leaf = c.attributes["plant_mask"] & ~np.any(flags != 0, 1)
         plant = c.attributes["plant_mask"]
-        assert leaf.sum() > 30, {n: int(np.any(flags[plant] & b, 1).sum()) for b, n in FLAG_NAMES.items()}
+        assert leaf.sum() > 30, str({n: int(np.any(flags[plant] & b, 1).sum()) for b, n in FLAG_NAMES.items()}) + f" of {plant.sum()}"
         errs.append(np.abs(c.spectra[leaf] - c.attributes["truth"][leaf]))
     assert np.median(np.concatenate(errs)) < 0.08
     m = products.metrics["correction"]
     assert set(FLAG_NAMES.values()) <= set(m["flags"]) and m["views"] == 2
-    assert products.metrics["multiview"]["voxels_multi_view"] > 0
+    assert products.metrics["multiview"]["voxels_multi_view"] > 0, str(m["flags"])
     import open3d as o3d
 
     pc = o3d.io.read_point_cloud(str(products.files["reflectance_ply_view0"]))

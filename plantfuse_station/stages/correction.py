@@ -23,7 +23,8 @@ import numpy as np
 from calibration.reference_model import ReferenceModel, load_reference_model
 from processing.segmentation import plant_mask
 from processing.cloud import SpectralCloud
-from processing.correction import AnnReference, CorrectionBounds, SearchReference, correct_cloud, flag_summary
+from processing.correction import (AnnReference, CorrectionBounds, SearchReference, correct_cloud, depth_origin,
+                                  flag_summary)
 from processing.export import write_ply
 
 from ..geometry import geometry_path, load_geometry, reference_model_path
@@ -127,9 +128,16 @@ def correction_stage(inputs: CaptureInputs, products: Products) -> None:
         if inputs.family == "snapshot" and gpath.exists() and 0 <= c.view_id < len(inputs.views):
             frame = inputs.views[c.view_id].rgbd
             shadow = (frame.depth_mm, frame.intrinsics, load_geometry(gpath, cfg.station_id).depth_pose())
+        if inputs.family == "snapshot" and gpath.exists() and depth_origin(c) is None:
+            # the normals' ray fit needs the RGB-D centre; registered clouds are in the station
+            # frame by the surveyed mounting (or a fit close to it)
+            c = dataclasses.replace(c, meta={**c.meta, "depth_origin_mm":
+                                             load_geometry(gpath, cfg.station_id).depth_pose().translation.tolist()})
         rc, info = correct_cloud(c, predictor, lamps, t_ms, dark, model.reference_reflectance, max_dn,
                                  CorrectionBounds(), model.y_max, shadow_depth=shadow,
-                                 edge_radius_px=int(inputs.extra.get("edge_radius_px", 2)))
+                                 edge_radius_px=int(inputs.extra.get("edge_radius_px", 2)),
+                                 window=int(inputs.extra.get("normal_window", 7)),
+                                 normal_residual_factor=inputs.extra.get("normal_residual_factor", 3.0))
         flags = info["flags"]
         flags_all.append(flags)
         if "plant_mask" in c.attributes:
