@@ -16,6 +16,8 @@
 3. Multiview: per-view clouds merged (holder rotation + ICP), voxels seen by several views, mean
    pairwise spectral distance between views, conventional versus corrected ->
    ``multiview_distance_reduction_pct`` (paper: 60.7 %).
+   ``leaf_normal_error_median_deg_{ray,svd}``: the evaluated leaf points' normals against the
+   sim's true ones, by the ray fit the correction uses and by the SVD plane fit.
 4. Speed for a 911,120-point image (the paper's data set size): ANN and KD-tree search, features
    included (``ann_seconds_per_image``, ``search_seconds_per_image``; paper 2.4 and 12.4 min in
    MATLAB) and the normal estimators on a 720 x 1280 depth image.
@@ -34,6 +36,7 @@ from __future__ import annotations
 import asyncio
 import hashlib
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -51,7 +54,7 @@ from plantfuse_station.reference_capture import SimReferenceRig, _depth_average,
 from plantfuse_station.station import build_station
 from processing.correction import (AnnReference, CorrectionBounds, SearchReference, correct_cloud,
                                    reflectance_from_rates)
-from processing.lightfield import light_field_features, normals_cross, normals_svd, normals_svd_reference
+from processing.lightfield import light_field_features, normals_cross, normals_ray, normals_svd, normals_svd_reference
 from processing.multiview import merge_views
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -243,6 +246,18 @@ def run(quick: bool = False) -> list[Figure]:
              Figure("multiview_distance_reduction_pct", 100.0 * (1 - dc / du), "%"),
              Figure("multiview_icp_rmse_mm", float(np.nanmean(mv_c.icp_rmse_mm)), "mm")]
 
+    # normals of the evaluated leaf points against the sim's true normals: ray fit (used) and SVD
+    errs = {"ray": [], "svd": []}
+    for v, ok_v in zip(views, use):
+        c = v["cloud"]
+        truth = v["normal_true"][ok_v]
+        for name, cc in (("ray", c), ("svd", replace(c, meta={k: x for k, x in c.meta.items()
+                                                            if k != "depth_origin_mm"}))):
+            n = cloud_normals_for_speed(cc)[ok_v]
+            errs[name].append(np.degrees(np.arccos(np.clip(np.abs(np.einsum("ij,ij->i", n, truth)), 0, 1))))
+    figs += [Figure(f"leaf_normal_error_median_deg_{k}", float(np.median(np.concatenate(e))), "deg")
+             for k, e in errs.items()]
+
     # speed on a 911,120-point image: features + prediction + reflectance and flags
     rng = np.random.default_rng(0)
     c0 = views[0]["cloud"]
@@ -263,7 +278,9 @@ def run(quick: bool = False) -> list[Figure]:
     cols, rows_ = np.meshgrid(np.arange(1280.0), np.arange(720.0))
     grid = np.dstack([rows_, cols, np.zeros((720, 1280))])
     grid[..., 2] = 800 + 20 * np.sin(grid[..., 0] / 40) + rng.normal(0, 0.5, (720, 1280))
-    figs += [Figure("normals_svd3_seconds_720x1280", best_of(lambda: normals_svd(grid, 3), 1), "s"),
+    figs += [Figure("normals_ray7_seconds_720x1280", best_of(lambda: normals_ray(grid, np.array([360.0, 640, 0]), 7), 1),
+                    "s"),
+             Figure("normals_svd3_seconds_720x1280", best_of(lambda: normals_svd(grid, 3), 1), "s"),
              Figure("normals_svd7_seconds_720x1280", best_of(lambda: normals_svd(grid, 7), 1), "s"),
              Figure("normals_cross_seconds_720x1280", best_of(lambda: normals_cross(grid), 1), "s"),
              Figure("normals_literal_svd3_seconds_720x1280",
