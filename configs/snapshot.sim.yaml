@@ -30,7 +30,9 @@ devices:
 capture:
   family: snapshot
   views: 15
-  depth_frames: 5
+  # RGB-D frames averaged per view: the correction's remaining error is leaf-normal noise at grazing
+  # incidence (python -m benchmarks correction: 5 frames 88.0 %, 15: 90.0 %, 20: 90.6 % RMSE reduction)
+  depth_frames: 20
 
 simulation:
   scene: plant
