@@ -136,15 +136,20 @@ def check_calibration(cfg: StationConfig) -> CalibrationCheck:
     return CalibrationCheck(path, data)
 
 
+def _line_cube_bytes(cfg: StationConfig, extra_lines: int = 0) -> int:
+    """Bytes of a pushbroom cube of the expected lines plus 15 % (run-up/out) and ``extra_lines``."""
+    lc = cfg.devices.line_camera
+    assert lc is not None
+    return (int(cfg.expected_lines() * 1.15) + extra_lines) * lc.pixels * lc.bands.count * 2
+
+
 def estimate_capture_bytes(cfg: StationConfig) -> int:
     """Uncompressed size of one capture's data (the recorder may compress; assume it does not)."""
     d = cfg.devices
     di = d.depth.intrinsics.to_intrinsics()
     depth_frame = di.width * di.height * (4 + (4 if d.depth.kind.endswith("tof") else 3))
     if isinstance(cfg.capture, PushbroomPlan):
-        assert d.line_camera is not None
-        lines = int(cfg.expected_lines() * 1.15) + 64  # run-up/out and slack
-        return lines * d.line_camera.pixels * d.line_camera.bands.count * 2 + cfg.capture.depth_frames * depth_frame
+        return _line_cube_bytes(cfg, extra_lines=64) + cfg.capture.depth_frames * depth_frame  # 64: slack
     assert d.snapshot_camera is not None
     si = d.snapshot_camera.intrinsics.to_intrinsics()
     view = si.width * si.height * d.snapshot_camera.bands.count * 2 + cfg.capture.depth_frames * depth_frame
@@ -161,9 +166,7 @@ def estimate_processing_bytes(cfg: StationConfig) -> tuple[int, int]:
     if not stages:
         return 0, 0
     if isinstance(cfg.capture, PushbroomPlan):
-        d = cfg.devices
-        assert d.line_camera is not None
-        cube = int(cfg.expected_lines() * 1.15) * d.line_camera.pixels * d.line_camera.bands.count * 2
+        cube = _line_cube_bytes(cfg)
         products = (cube if "fusion" in stages else 0) + cube // 20
         return products, cube
     return estimate_capture_bytes(cfg), 0
