@@ -8,10 +8,16 @@ simulation's camera truth gives the true fixed -> moving mapping (never used by 
 Methods: ``sift-demons-depth-joint`` (the stage's default: the paper's pipeline, the depth-aware
 camera model, one model for all views of the capture), ``sift-demons-depth`` (the same, each
 pair on its own), ``sift-demons`` (the paper's pipeline as published: 2-D models + Demons),
-``feature-only`` (SIFT + RANSAC affine) and ``intensity`` (Mattes MI affine). ``truth`` scores
-the true mapping itself: the SSIM a perfect registration gets.
+``feature-only`` (SIFT + RANSAC affine) and ``intensity`` (Mattes MI affine);
+``sift-demons-depth-calibrated``: each view alone through the station's stored camera model
+(:mod:`processing.registration.camera_model`), fitted as ``plantfuse calibrate registration``
+does from a capture of *another* simulated plant: what a capture of one view gets. ``truth``
+scores the true mapping itself: the SSIM a perfect registration gets.
 
-Figures: ``ssim_mean`` (SSIM inside the plant mask, same scorer for every method),
+Figures: ``ssim_mean`` (SSIM inside the fixed plant mask, both images restricted to it, same
+scorer for every method; ``*_own_masks``: the moving image keeps its own NDVI mask, see
+:func:`processing.registration.register.registered_ssim`),
+``end_point_error_px_single_view_calibrated`` (the stored-model row),
 ``end_point_error_px`` (mean over plant pixels visible to both cameras, snapshot pixels),
 ``seconds_per_pair`` (median wall time of one registration incl. preprocessing; paper 1.93 s),
 ``speedup_vs_intensity_baseline`` (intensity seconds / proposed seconds, same run),
@@ -35,11 +41,13 @@ from plantfuse_station.config import load_station
 from processing.registration import RegistrationParams, baselines, register_view
 from processing.registration.metrics import end_point_error
 from processing.registration.preprocessing import prepare_pair
-from processing.registration.register import consolidate_views, registered_ssim
+from processing.registration.camera_model import CameraModel
+from processing.registration.register import apply_camera_model, consolidate_views, registered_ssim
 from processing.registration.result import Registration, WorkGrid
 
 CONFIG = Path(__file__).resolve().parents[1] / "configs" / "snapshot.sim.yaml"
 JOINT = "sift-demons-depth-joint"
+CALIBRATED = "sift-demons-depth-calibrated"
 
 METHODS = {
     "sift-demons-depth": {},
@@ -74,13 +82,36 @@ def truth_ssim_same_viewpoint(cfg, angles) -> float:
     return float(np.mean(scores))
 
 
+def calibration_model(cfg, views: int) -> CameraModel:
+    """The station's stored camera model as ``plantfuse calibrate registration`` fits it, from a
+    ``views``-view capture of *another* plant (simulation seed + 1000), so the single-view figure
+    does not reuse the evaluated views."""
+    from plantfuse_station.commands.calibrate_registration import fit_camera_model
+    from plantfuse_station.pipeline import SnapshotView
+
+    other = cfg.model_copy(update={"simulation": cfg.simulation.model_copy(update={"seed": cfg.simulation.seed + 1000})})
+    world = SimWorld.from_config(other)
+    pairs = [simulate_pair(world, float(a), seed=100 + k) for k, a in enumerate(np.arange(views) * 360.0 / views)]
+    model, report = fit_camera_model([SnapshotView(p.angle_deg, p.rgbd, p.spectral) for p in pairs])
+    if model is None:
+        raise RuntimeError(f"calibration capture: {report['reason']}")
+    return CameraModel(model.rvec, model.tvec_mm, model.rgbd_intrinsics, model.snapshot_intrinsics,
+                       {"views": report["registered"]})
+
+
 def run(quick: bool = False) -> list[Figure]:
     cfg = load_station(CONFIG)
     world = SimWorld.from_config(cfg)
     n = 3 if quick else cfg.capture.views
     angles = np.arange(n) * 360.0 / n
-    names = [*METHODS, JOINT, "truth"]
-    rows: dict[str, dict[str, list[float]]] = {m: {"ssim": [], "epe": [], "p90": [], "s": []} for m in names}
+    names = [*METHODS, JOINT, CALIBRATED, "truth"]
+    rows: dict[str, dict[str, list[float]]] = {m: {"ssim": [], "ssim_own": [], "epe": [], "p90": [], "s": []}
+                                               for m in names}
+    def score(name: str, reg, prep) -> None:
+        for key, masks in (("ssim", "fixed"), ("ssim_own", "own")):
+            rows[name][key].append(registered_ssim(reg, prep.fixed, prep.moving, prep.fixed_mask, prep.moving_mask,
+                                                   masks=masks))
+
     render_s = []
     kept = []  # (pair, ViewRegistration of the default method) for the joint consolidation
     for k, angle in enumerate(angles):
@@ -95,20 +126,19 @@ def run(quick: bool = False) -> list[Figure]:
                                    spec.intrinsics, **kw)
             except Exception as e:  # noqa: BLE001 - a failed pair counts as a failure, not a crash
                 print(f"view {k} ({angle:.0f} deg) {name}: failed: {e}")
-                rows[name]["ssim"].append(np.nan)
-                rows[name]["epe"].append(np.nan)
+                for key in ("ssim", "ssim_own", "epe"):
+                    rows[name][key].append(np.nan)
                 continue
             reg, prep = vr.registration, vr.prepared
             if name == "sift-demons-depth":
                 kept.append((pair, vr))
             e = end_point_error(reg.mapping(), pair.true_mapping, pair.plant_mask)
-            rows[name]["ssim"].append(registered_ssim(reg, prep.fixed, prep.moving, prep.fixed_mask, prep.moving_mask))
+            score(name, reg, prep)
             rows[name]["epe"].append(float(np.mean(e)))
             rows[name]["p90"].append(float(np.percentile(e, 90)))
             rows[name]["s"].append(reg.seconds)
         if prep is not None:
-            tr = truth_registration(pair)
-            rows["truth"]["ssim"].append(registered_ssim(tr, prep.fixed, prep.moving, prep.fixed_mask, prep.moving_mask))
+            score("truth", truth_registration(pair), prep)
         print(f"view {k:2d} {angle:5.1f} deg: " + "  ".join(
             f"{m} ssim {rows[m]['ssim'][-1]:.3f} epe {rows[m]['epe'][-1]:.3f}" for m in METHODS), flush=True)
 
@@ -117,12 +147,24 @@ def run(quick: bool = False) -> list[Figure]:
         joint_regs, summary = consolidate_views([vr for _, vr in kept])
         for (pair, vr), reg in zip(kept, joint_regs):
             e = end_point_error(reg.mapping(), pair.true_mapping, pair.plant_mask)
-            rows[JOINT]["ssim"].append(reg.ssim)
+            score(JOINT, reg, vr.prepared)
             rows[JOINT]["epe"].append(float(np.mean(e)))
             rows[JOINT]["p90"].append(float(np.percentile(e, 90)))
             rows[JOINT]["s"].append(reg.seconds)
         print(f"joint camera model over {summary.get('views')} views: tvec_mm "
               f"{np.round(summary.get('moving_pose', {}).get('tvec_mm', []), 1)}")
+        # captures of one view: the station's stored camera model, calibrated on another plant
+        t0 = time.perf_counter()
+        model = calibration_model(cfg, n)
+        cal_s = time.perf_counter() - t0
+        for (pair, vr), reg in zip(kept, apply_camera_model([vr for _, vr in kept], model)):
+            e = end_point_error(reg.mapping(), pair.true_mapping, pair.plant_mask)
+            score(CALIBRATED, reg, vr.prepared)
+            rows[CALIBRATED]["epe"].append(float(np.mean(e)))
+            rows[CALIBRATED]["p90"].append(float(np.percentile(e, 90)))
+            rows[CALIBRATED]["s"].append(reg.seconds)
+        print(f"stored camera model from {model.info['views']} views of another plant ({cal_s:.0f} s): tvec_mm "
+              f"{np.round(model.tvec_mm, 1)}")
 
     def mean(m: str, key: str) -> float:
         v = np.asarray(rows[m][key], float)
@@ -132,11 +174,14 @@ def run(quick: bool = False) -> list[Figure]:
         v = np.asarray(rows[m][key], float)
         return float(np.nanmedian(v)) if v.size else float("nan")
 
-    print(f"\n{'method':24s} {'SSIM':>7s} {'EPE px':>8s} {'EPE p90':>8s} {'s/pair':>8s} {'failed':>6s}")
-    for m in [*METHODS, JOINT]:
+    print(f"\n{'method':28s} {'SSIM':>7s} {'SSIM own':>8s} {'EPE px':>8s} {'EPE p90':>8s} {'s/pair':>8s} {'failed':>6s}")
+    for m in [*METHODS, JOINT, CALIBRATED]:
         failed = int(np.sum(~np.isfinite(np.asarray(rows[m]["epe"], float))))
-        print(f"{m:24s} {mean(m, 'ssim'):7.3f} {mean(m, 'epe'):8.3f} {mean(m, 'p90'):8.3f} {med(m, 's'):8.3f} {failed:6d}")
-    print(f"{'truth':24s} {mean('truth', 'ssim'):7.3f} {0.0:8.3f}\n")
+        print(f"{m:28s} {mean(m, 'ssim'):7.3f} {mean(m, 'ssim_own'):8.3f} {mean(m, 'epe'):8.3f} {mean(m, 'p90'):8.3f} "
+              f"{med(m, 's'):8.3f} {failed:6d}")
+    print(f"{'truth':28s} {mean('truth', 'ssim'):7.3f} {mean('truth', 'ssim_own'):8.3f} {0.0:8.3f}\n")
+    print("SSIM: both images inside the fixed plant mask; SSIM own: the moving image with its own (NDVI) mask "
+          "(processing/registration/register.py, registered_ssim)\n")
     main = JOINT
     figs = [
         Figure("ssim_mean", mean(main, "ssim")),
@@ -145,13 +190,17 @@ def run(quick: bool = False) -> list[Figure]:
         Figure("seconds_per_pair", med(main, "s"), "s"),
         Figure("speedup_vs_intensity_baseline", med("intensity", "s") / med(main, "s"), "x"),
         Figure("ssim_truth_mean", mean("truth", "ssim")),
+        Figure("ssim_mean_own_masks", mean(main, "ssim_own")),
+        Figure("ssim_truth_mean_own_masks", mean("truth", "ssim_own")),
+        Figure("end_point_error_px_single_view_calibrated", mean(CALIBRATED, "epe"), "px"),
         Figure("ssim_truth_mean_same_viewpoint", truth_ssim_same_viewpoint(cfg, angles[:: max(1, n // 3)][:3])),
     ]
     for m in METHODS:
         if m == main:
             continue
         key = m.replace("-", "_")
-        figs += [Figure(f"ssim_mean_{key}", mean(m, "ssim")), Figure(f"end_point_error_px_{key}", mean(m, "epe"), "px"),
+        figs += [Figure(f"ssim_mean_{key}", mean(m, "ssim")), Figure(f"ssim_mean_own_masks_{key}", mean(m, "ssim_own")),
+                 Figure(f"end_point_error_px_{key}", mean(m, "epe"), "px"),
                  Figure(f"seconds_per_pair_{key}", med(m, "s"), "s")]
     figs += [Figure("pairs", float(n)), Figure("sim_render_seconds_per_pair", float(np.median(render_s)), "s"),
              Figure("load_average_1min", os.getloadavg()[0])]

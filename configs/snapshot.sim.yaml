@@ -42,8 +42,11 @@ simulation:
 
 processing:
   stages: [preview, registration, correction, multiview, traits]
-  # no calibration file: registration is image-based per capture; the surveyed mounting of the
-  # cameras and lamp is calibrations/snapshot-sim-01.geometry.yaml
+  # the registration camera model (snapshot camera pose in the RGB-D frame), fitted from a 15-view
+  # capture: plantfuse calibrate registration --config configs/snapshot.sim.yaml; captures of fewer
+  # than 8 views use it, the others fit their own and report the drift from it. The surveyed
+  # mounting of the cameras and lamp is calibrations/snapshot-sim-01.geometry.yaml
+  calibration: ../calibrations/snapshot-sim-01.json
 
 storage:
   output_dir: ../captures

@@ -21,6 +21,7 @@ COMMAND_MODULES = [
     "plantfuse_station.commands.reprocess",
     "plantfuse_station.commands.recover",
     "plantfuse_station.commands.calibrate_reference",
+    "plantfuse_station.commands.calibrate_registration",
 ]
 
 

@@ -113,7 +113,8 @@ def check_calibration(cfg: StationConfig) -> CalibrationCheck:
     """Load the station's calibration (``processing.calibration``) if it can be used.
 
     Pushbroom files go through :func:`calibration.model.load_calibration` (schema and station
-    id checked). Other families: a JSON object whose ``station_id``, if present, must match.
+    id checked). Other families: a JSON object whose ``station_id``, if present, must match;
+    a snapshot station's registration camera model, if present, must parse.
     """
     path = cfg.resolve(cfg.processing.calibration)
     if path is None:
@@ -131,6 +132,13 @@ def check_calibration(cfg: StationConfig) -> CalibrationCheck:
         if data.get("station_id", cfg.station_id) != cfg.station_id:
             raise ValueError(f"{path}: calibration is for station {data.get('station_id')!r}, "
                              f"not {cfg.station_id!r}")
+        if cfg.family == "snapshot":
+            from processing.registration.camera_model import camera_model_from_calibration
+
+            try:
+                camera_model_from_calibration(data)
+            except ValueError as e:
+                raise ValueError(f"{path}: {e}") from None
     except (ValueError, OSError) as e:
         return CalibrationCheck(path, None, str(e))
     return CalibrationCheck(path, data)

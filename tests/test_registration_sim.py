@@ -72,6 +72,29 @@ def test_proposed_versus_baselines(pairs):
     assert rows["paper"][1] > max(rows["feature"][1], rows["intensity"][1])
 
 
+def test_scorer_restricts_both_images_to_the_fixed_plant_mask(pairs):
+    """With the moving image's own mask, SSIM windows on the plant's edge see background that the
+    snapshot camera sees covered by a leaf (parallax): the true mapping itself is penalised."""
+    from processing.registration.result import Registration, WorkGrid
+
+    for p in pairs:
+        r, s = p.rgbd, p.spectral
+        vr = _register(p, params=RegistrationParams(demons=False, depth_refine=False))
+        pr = vr.prepared
+        h, w = r.depth_mm.shape
+        truth = Registration("truth", np.eye(3), WorkGrid((1.0, 1.0), (0, 0), (h, w)), (h, w), s.cube.shape[:2],
+                             coarse_map=p.projected_mapping)
+        fixed = registered_ssim(truth, pr.fixed, pr.moving, pr.fixed_mask, pr.moving_mask)
+        own = registered_ssim(truth, pr.fixed, pr.moving, pr.fixed_mask, pr.moving_mask, masks="own")
+        assert fixed > own + 0.05, (fixed, own)
+        # a mapping one pixel off scores lower than the truth under the default scorer
+        off = Registration("off", np.eye(3), truth.grid, (h, w), s.cube.shape[:2],
+                           coarse_map=p.projected_mapping + np.float32(1.0))
+        assert registered_ssim(off, pr.fixed, pr.moving, pr.fixed_mask, pr.moving_mask) < fixed - 0.01
+    with pytest.raises(ValueError, match="masks is 'both'"):
+        registered_ssim(truth, pr.fixed, pr.moving, pr.fixed_mask, pr.moving_mask, masks="both")
+
+
 def test_camera_model_in_the_adaptive_search(pairs):
     from processing.registration.coarse import CoarseParams
 

@@ -120,9 +120,10 @@ def _run_maybe_async(value: Any, simulated: bool) -> Any:
     return value
 
 
-def acquire(cfg: StationConfig, from_mcap: str | None, direct_sim: bool, work_dir: Path):
-    """The gauge capture's :class:`~plantfuse_station.pipeline.CaptureInputs`: replayed from an
-    MCAP, captured by the daemon's capture sequence, or (simulated stations) directly."""
+def acquire(cfg: StationConfig, from_mcap: str | None, direct_sim: bool, work_dir: Path, plant_id: str = "gauge"):
+    """The calibration capture's :class:`~plantfuse_station.pipeline.CaptureInputs` (the gauge's,
+    unless ``plant_id`` says otherwise): replayed from an MCAP, captured by the daemon's capture
+    sequence, or (simulated pushbroom stations) directly."""
     if from_mcap:
         try:
             from ..replay import load_capture
@@ -142,7 +143,7 @@ def acquire(cfg: StationConfig, from_mcap: str | None, direct_sim: bool, work_di
         # the gauge capture averages calibration.depth_frames depth frames
         cfg = cfg.model_copy(update={"capture": cfg.capture.model_copy(
             update={"depth_frames": cfg.calibration.depth_frames})})
-        result = _run_maybe_async(capture_once(cfg, "gauge", work_dir, process=False), cfg.is_simulated)
+        result = _run_maybe_async(capture_once(cfg, plant_id, work_dir, process=False), cfg.is_simulated)
         mcap = getattr(result, "mcap_path", result)
         if mcap is None:
             outcome = getattr(result, "outcome", None)

@@ -2,8 +2,11 @@
 
 For every view: register the snapshot cube to the RGB-D frame (preprocessing, adaptive feature
 coarse registration, Demons, depth-aware camera model); then, the two cameras being rigidly
-mounted together, fit one camera model to all views (``RegistrationParams.joint_views``); map all bands onto the plant's RGB-D points, hand the clouds to the
-later stages in ``products.data["clouds"]`` (one :class:`processing.cloud.SpectralCloud` per
+mounted together, fit one camera model to all views (``RegistrationParams.joint_views``), or,
+for a capture of fewer than ``RegistrationParams.joint_min_views`` views, use the station's
+stored camera model when the calibration has one (``calibration["snapshot_registration"]``,
+written by ``plantfuse calibrate registration``; :mod:`processing.registration.camera_model`);
+map all bands onto the plant's RGB-D points, hand the clouds to the later stages in ``products.data["clouds"]`` (one :class:`processing.cloud.SpectralCloud` per
 view, in view order) and write one PLY per view. A view that cannot be registered is reported in
 ``products.metrics["registration"]`` and skipped; the stage fails only if no view registers.
 
@@ -25,7 +28,8 @@ from processing.registration import RegistrationParams, register_view
 from processing.export import write_ply
 from processing.registration.pointcloud import spectral_cloud
 from processing.segmentation import ndvi
-from processing.registration.register import RegistrationError, consolidate_views
+from processing.registration.camera_model import CameraModelError, camera_model_from_calibration, mapping_drift_px
+from processing.registration.register import RegistrationError, apply_camera_model, consolidate_views
 
 log = logging.getLogger(__name__)
 POSE_KEYS = ("rgbd_to_station", "depth_to_station")
@@ -61,6 +65,10 @@ def registration_stage(inputs: CaptureInputs, products: Products, params: Regist
         raise ValueError("capture has no snapshot views")
     params = params or RegistrationParams()
     pose = rgbd_pose(inputs.calibration) or surveyed_rgbd_pose(inputs.station)
+    try:
+        model = camera_model_from_calibration(inputs.calibration)
+    except CameraModelError as e:
+        raise ValueError(f"calibration: {e}") from None
     report, done = [], []  # done: (view index, view, ViewRegistration)
     for i, view in enumerate(inputs.views):
         rgbd, spec = view.rgbd, view.spectral
@@ -79,8 +87,21 @@ def registration_stage(inputs: CaptureInputs, products: Products, params: Regist
         done.append((i, view, vr))
     joint: dict = {"joint": False, "reason": "disabled"}
     regs = [vr.registration for _, _, vr in done]
-    if params.joint_views and len(done) >= 2:
-        regs, joint = consolidate_views([vr for _, _, vr in done], params)
+    vrs = [vr for _, _, vr in done]
+    stored = _stored_model_report(model)
+    if model is not None and len(done) < params.joint_min_views:
+        try:
+            regs = apply_camera_model(vrs, model)
+            stored["used"] = True
+            joint = {"joint": False, "reason": f"{len(done)} views (< joint_min_views {params.joint_min_views}): "
+                                              "the stored camera model"}
+        except CameraModelError as e:
+            stored["problem"] = str(e)
+            log.warning("capture %s: stored registration camera model not used: %s", inputs.capture_id, e)
+    if not stored["used"] and params.joint_views and len(done) >= 2:
+        regs, joint = consolidate_views(vrs, params)
+        if model is not None and joint.get("joint") and "problem" not in stored:
+            _report_drift(stored, model, joint, vrs, params, inputs.capture_id)
     clouds = []
     for (i, view, vr), reg in zip(done, regs):
         rgbd, spec = view.rgbd, view.spectral
@@ -105,8 +126,37 @@ def registration_stage(inputs: CaptureInputs, products: Products, params: Regist
         "views": report, "registered": len(ok), "failed": len(report) - len(ok),
         "ssim_mean": float(np.mean([e["ssim"] for e in ok])) if ok else float("nan"),
         "seconds_per_view": float(np.mean([e["seconds"] for e in ok])) if ok else float("nan"),
-        "joint": joint}
+        "joint": joint, "camera_model": stored}
     if not ok:
         raise RegistrationError(f"no view registered: {[e['error'] for e in report]}")
     products.data["clouds"] = clouds
     products.data["registrations"] = regs
+
+
+def _stored_model_report(model) -> dict:
+    if model is None:
+        return {"stored": False, "used": False}
+    return {"stored": True, "used": False, "views": model.info.get("views"), "source": model.info.get("source"),
+            "created": model.info.get("created")}
+
+
+def _report_drift(stored: dict, model, joint: dict, vrs, params: RegistrationParams, capture_id: str) -> None:
+    """How far this capture's own joint camera model maps the plant from the stored model's
+    mapping (mean over views, snapshot pixels); a warning above
+    ``params.camera_model_drift_warn_px``: a camera may have moved on its adapter."""
+    pose = (np.asarray(joint["moving_pose"]["rvec"]), np.asarray(joint["moving_pose"]["tvec_mm"]))
+    vrs = [vr for vr in vrs if vr.geometry is not None]
+    try:
+        for vr in vrs:
+            model.check_cameras(vr.geometry.fixed, vr.geometry.moving)
+    except CameraModelError as e:
+        stored["problem"] = str(e)
+        return
+    drift = float(np.nanmean([mapping_drift_px(vr.geometry, pose, model.pose, vr.prepared.fixed_mask)
+                              for vr in vrs]))
+    stored["drift_px"] = drift
+    if drift > params.camera_model_drift_warn_px:
+        stored["warning"] = (f"this capture's camera model maps the plant {drift:.2f} px from the stored one "
+                             f"(> {params.camera_model_drift_warn_px} px): has a camera moved? "
+                             "recalibrate with plantfuse calibrate registration")
+        log.warning("capture %s: %s", capture_id, stored["warning"])

@@ -85,6 +85,11 @@ class RegistrationParams:
     joint_ecc_iterations: int = 30
     covisible_jump_mm: float = 15.0
     covisible_occlusion_tol_mm: float = 10.0
+    # with a stored camera model (camera_model.py): captures with fewer registered views use it
+    # (joint fits over 2-5 views: 0.3-1.0 px on the simulated station, over 8: 0.24-0.28 px);
+    # the others fit their own and report its distance from the stored one, warning above this
+    joint_min_views: int = 8
+    camera_model_drift_warn_px: float = 1.0
 
 
 def working_scale(fixed: PinholeIntrinsics | None, moving: PinholeIntrinsics | None) -> tuple[float, float]:
@@ -229,9 +234,21 @@ def depth_consolidate(reg: Registration, geometry: DepthGeometry, fixed: NDArray
 
 
 def registered_ssim(reg: Registration, fixed: NDArray, moving: NDArray, fixed_mask: NDArray[np.bool_],
-                    moving_mask: NDArray[np.bool_]) -> float:
+                    moving_mask: NDArray[np.bool_], masks: str = "fixed") -> float:
     """SSIM of any registration result on its working grid inside the fixed plant mask, with the
-    moving image brightness-balanced after warping (the common score of the comparison table)."""
+    moving image brightness-balanced after warping (the common score of the comparison table).
+
+    ``masks="fixed"`` (default): both images restricted to the *fixed* plant mask, as Demons'
+    own SSIM (step 3, ``fine_region_px``). ``"own"``: the warped moving image keeps its own
+    (NDVI) segmentation (the benchmark's ``ssim_mean_own_masks``). Why ``"fixed"``: with
+    ``"own"`` every SSIM window on the plant's edge also sees moving-image plant pixels
+    *outside* the fixed mask: background the snapshot camera sees covered by a leaf (parallax),
+    which any geometrically correct mapping must show there, and the two segmentations' edge
+    disagreement. On the simulated station the true mapping scores 0.79 under ``"own"`` and 0.92
+    under ``"fixed"``; the over-fitting free-form Demons field scores higher than the truth under
+    both (``python -m benchmarks registration``)."""
+    if masks not in ("fixed", "own"):
+        raise ValueError(f"masks is {masks!r}; expected 'fixed' or 'own'")
     fw, fwm, _ = scaled_fixed(np.asarray(fixed, np.float32), fixed_mask, reg.grid.scale)
     (c0, r0), (h, w) = reg.grid.origin, reg.grid.shape
     f, fm = fw[r0:r0 + h, c0:c0 + w], fwm[r0:r0 + h, c0:c0 + w]
@@ -239,6 +256,8 @@ def registered_ssim(reg: Registration, fixed: NDArray, moving: NDArray, fixed_ma
         raise ValueError("registration grid does not fit the fixed image")
     q = reg.working_mapping()
     m = cv2.remap(np.asarray(moving, np.float32), q[..., 0], q[..., 1], cv2.INTER_LINEAR, borderValue=0)
+    if masks == "fixed":
+        return masked_ssim(f, match_to(m, f, fm, fm), fm)
     mm = cv2.remap(moving_mask.astype(np.float32), q[..., 0], q[..., 1], cv2.INTER_NEAREST, borderValue=0) > 0.5
     return masked_ssim(f, match_to(m, f, mm, fm), fm)
 
@@ -286,6 +305,29 @@ def consolidate_views(views: list[ViewRegistration], params: RegistrationParams 
         out.append(joint)
     return out, {"joint": True, "inliers": inliers, "views": len(use), "seconds_per_view": seconds, **ecc,
                  "moving_pose": {"rvec": np.asarray(pose[0]).tolist(), "tvec_mm": np.asarray(pose[1]).tolist()}}
+
+
+def apply_camera_model(views: list[ViewRegistration], model) -> list[Registration]:
+    """Every view's registration replaced by the stored camera model's mapping
+    (:class:`.camera_model.CameraModel`, method ``...-depth-calibrated``); views without depth
+    keep their own. Raises :class:`.camera_model.CameraModelError` if the model was calibrated
+    for other cameras."""
+    out = []
+    for v in views:
+        reg = v.registration
+        if v.geometry is None:
+            out.append(reg)
+            continue
+        model.check_cameras(v.geometry.fixed, v.geometry.moving)
+        pr = v.prepared
+        cal = Registration(reg.method.removesuffix("-depth") + "-depth-calibrated", reg.transform, reg.grid,
+                           reg.fixed_shape, reg.moving_shape, None, float("nan"), reg.ssim_coarse, reg.seconds,
+                           dict(reg.info), v.geometry.full_map(*model.pose))
+        cal.ssim = registered_ssim(cal, pr.fixed, pr.moving, pr.fixed_mask, pr.moving_mask)
+        cal.info.update({"ssim_demons": reg.info.get("ssim_demons", reg.ssim), "moving_pose": {
+            "rvec": np.asarray(model.rvec).tolist(), "tvec_mm": np.asarray(model.tvec_mm).tolist()}})
+        out.append(cal)
+    return out
 
 
 def _refine_joint_ecc(views: list[ViewRegistration], pose: tuple[NDArray, NDArray], params: RegistrationParams

@@ -1,0 +1,163 @@
+"""``plantfuse calibrate registration --config STATION [--from CAPTURE.mcap] [--out CALIB.json]``:
+the snapshot station's registration camera model (:mod:`processing.registration.camera_model`).
+
+Captures (or replays) a multi-view capture of any plant on the holder, registers every view
+(001_..., "Multimodal image registration") and fits one camera model to all of them
+(:func:`processing.registration.register.consolidate_views`); the plant is the target, so no
+calibration object is needed. The model is written under ``snapshot_registration`` into the
+station's calibration JSON (``processing.calibration``, or ``--out``), keeping the file's other
+keys. A fit from fewer than ``--min-views`` registered views is not saved as current: it goes to
+``*.rejected.json`` beside it and the command exits with status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ..config import ConfigError, load_station
+
+EXIT_ERROR = 1
+EXIT_REJECTED = 2
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    from .calibrate import calibrate_group
+
+    text = "fit the snapshot camera's pose relative to the RGB-D camera from a multi-view capture"
+    p = calibrate_group(sub).add_parser("registration", help=text, description=text)
+    p.add_argument("--config", required=True, help="snapshot station file")
+    p.add_argument("--from", dest="from_mcap", help="use this recorded capture instead of capturing")
+    p.add_argument("--out", help="calibration JSON to update (default: the station's processing.calibration)")
+    p.add_argument("--min-views", type=int, default=8,
+                   help="registered views a fit needs to be saved (joint fits over fewer are unreliable)")
+    p.add_argument("--work-dir", help="where the capture is recorded (default: beside --out)")
+    p.set_defaults(func=run_registration)
+
+
+def run_registration(args: argparse.Namespace) -> int:
+    from calibration.model import CalibrationError
+
+    from .calibrate import acquire
+
+    try:
+        cfg = load_station(args.config)
+    except ConfigError as e:
+        print(e, file=sys.stderr)
+        return EXIT_ERROR
+    if cfg.family != "snapshot":
+        print(f"calibrate registration is for snapshot stations; {cfg.station_id} is {cfg.family!r}", file=sys.stderr)
+        return EXIT_ERROR
+    out = Path(args.out) if args.out else cfg.resolve(cfg.processing.calibration)
+    if out is None:
+        print("no --out and no processing.calibration in the station file: where should the model go?",
+              file=sys.stderr)
+        return EXIT_ERROR
+    try:
+        existing = _read_existing(out, cfg.station_id)
+    except ValueError as e:
+        print(e, file=sys.stderr)
+        return EXIT_ERROR
+    work = Path(args.work_dir) if args.work_dir else out.parent / f"{out.stem}-registration-capture"
+    t0 = time.perf_counter()
+    try:
+        inputs = acquire(cfg, args.from_mcap, False, work, plant_id="registration")
+    except CalibrationError as e:
+        print(f"calibration failed: {e}", file=sys.stderr)
+        return EXIT_ERROR
+    if not inputs.views:
+        print("calibration failed: the capture has no snapshot views", file=sys.stderr)
+        return EXIT_ERROR
+    model, report = fit_camera_model(inputs.views)
+    source = f"capture {args.from_mcap}" if args.from_mcap else f"capture of {cfg.station_id}"
+    where = f" (recorded under {work})" if not args.from_mcap else ""
+    print(f"{report['registered']} of {len(inputs.views)} views registered ({time.perf_counter() - t0:.1f} s){where}")
+    for line in report["failed"]:
+        print(f"  {line}")
+    if model is None:
+        print(f"calibration failed: {report['reason']}", file=sys.stderr)
+        return EXIT_ERROR
+    info = {"views": report["registered"], "inliers": report["inliers"], "ecc": report["ecc"],
+            "per_view_spread_px": report["per_view_spread_px"], "source": source,
+            "created": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds")}
+    model = type(model)(model.rvec, model.tvec_mm, model.rgbd_intrinsics, model.snapshot_intrinsics, info)
+    angle = float(np.degrees(np.linalg.norm(model.rvec)))
+    print(f"snapshot camera in the RGB-D frame: centre {np.round(report['centre_mm'], 1).tolist()} mm, "
+          f"rotation {angle:.2f} deg; per-view fits within {report['per_view_spread_px']:.2f} px of it (median)")
+    from .. import __version__
+    from processing.registration.camera_model import KEY
+
+    data = dict(existing)
+    data.update({"station_id": cfg.station_id, KEY: model.to_dict(), "software_version": __version__})
+    if report["registered"] < args.min_views:
+        rejected = out.with_name(out.stem + ".rejected.json")
+        rejected.write_text(json.dumps(data, indent=2) + "\n")
+        print(f"calibration REJECTED: {report['registered']} registered views < --min-views {args.min_views}; "
+              f"written to {rejected}, {out} left as it was", file=sys.stderr)
+        return EXIT_REJECTED
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(out.name + ".tmp")
+    tmp.write_text(json.dumps(data, indent=2) + "\n")
+    tmp.replace(out)
+    print(f"calibration saved: {out.resolve()} ({KEY})")
+    return 0
+
+
+def _read_existing(path: Path, station_id: str) -> dict:
+    if not path.exists():
+        return {}
+    try:
+        data = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path}: not JSON ({e.msg} at line {e.lineno}, column {e.colno}); "
+                         "not overwriting it") from None
+    if not isinstance(data, dict):
+        raise ValueError(f"{path}: expected a JSON object, not overwriting it")
+    if data.get("station_id", station_id) != station_id:
+        raise ValueError(f"{path}: calibration is for station {data.get('station_id')!r}, not {station_id!r}")
+    return data
+
+
+def fit_camera_model(views):
+    """Register every view and fit one camera model; returns (CameraModel or None, report)."""
+    import cv2
+
+    from processing.registration import RegistrationParams, register_view
+    from processing.registration.camera_model import CameraModel, mapping_drift_px
+    from processing.registration.register import RegistrationError, consolidate_views
+
+    params = RegistrationParams()
+    done, failed = [], []
+    for i, view in enumerate(views):
+        rgbd, spec = view.rgbd, view.spectral
+        if rgbd.color is None or rgbd.depth_mm is None:
+            failed.append(f"view {i}: RGB-D frame has no colour or depth")
+            continue
+        try:
+            done.append(register_view(rgbd.color, rgbd.depth_mm, spec.cube, spec.wavelengths_nm, rgbd.intrinsics,
+                                      spec.intrinsics, params))
+        except (RegistrationError, ValueError) as e:
+            failed.append(f"view {i}: {e}")
+    report = {"registered": len(done), "failed": failed}
+    if len(done) < 2:
+        return None, {**report, "reason": f"{len(done)} view(s) registered; a camera model needs at least 2"}
+    _, joint = consolidate_views(done, params)
+    if not joint.get("joint"):
+        return None, {**report, "reason": joint.get("reason", "joint camera fit failed")}
+    pose = (np.asarray(joint["moving_pose"]["rvec"], float), np.asarray(joint["moving_pose"]["tvec_mm"], float))
+    spread = [mapping_drift_px(v.geometry, (np.asarray(v.registration.info["moving_pose"]["rvec"]),
+                                            np.asarray(v.registration.info["moving_pose"]["tvec_mm"])),
+                               pose, v.prepared.fixed_mask)
+              for v in done if "moving_pose" in v.registration.info]
+    r, _ = cv2.Rodrigues(pose[0])
+    g = done[0].geometry
+    model = CameraModel(pose[0], pose[1], g.fixed, g.moving)
+    return model, {**report, "inliers": joint.get("inliers"), "ecc": joint.get("ecc"),
+                   "per_view_spread_px": float(np.median(spread)) if spread else float("nan"),
+                   "centre_mm": (-r.T @ pose[1]).tolist()}
