@@ -66,8 +66,10 @@ def truth_registration(pair) -> Registration:
 def truth_ssim_same_viewpoint(cfg, angles) -> float:
     """The SSIM the true mapping scores when the snapshot camera sits where the RGB-D camera
     is (same scorer, same scene, same intrinsics): what the two wavelengths alone allow, so the
-    gap to ``ssim_truth_mean`` is what the 55 mm viewpoint difference (occlusions, mixed edge
-    pixels, view-dependent highlights) costs."""
+    gap to ``ssim_truth_mean`` is what the 55 mm viewpoint difference (occlusions, view-dependent
+    highlights) costs (0.003 on the simulated station once silhouette pixels with background
+    depth leave the plant mask; 0.14 before, when those pixels were mapped with the floor's
+    parallax; see ``benchmarks/bench_registration_baseline.py``)."""
     d = cfg.devices
     snap = d.snapshot_camera.model_copy(update={"pose": d.depth.pose})
     same = cfg.model_copy(update={"devices": d.model_copy(update={"snapshot_camera": snap})})

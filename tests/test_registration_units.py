@@ -67,6 +67,24 @@ def test_rgbd_mask_uses_hue_and_depth():
         rgbd_plant_mask(color.astype(float), depth)
 
 
+def test_rgbd_mask_drops_silhouette_pixels_whose_depth_is_the_background():
+    color = np.zeros((40, 60, 3), np.uint8)
+    color[9:31, 9:51] = (90, 110, 40)  # leaf green, two leaves side by side
+    depth = np.full((40, 60), 1400.0, np.float32)  # the floor behind
+    depth[10:30, 10:30] = 1000.0  # front leaf; its one-pixel green rim has floor depth
+    depth[10:30, 30:50] = 1020.0  # a leaf 20 mm behind it: a real step, not a mixed pixel
+    m = rgbd_plant_mask(color, depth)
+    assert m[12:28, 12:48].all()  # both leaves, across their 20 mm step
+    assert not m[9, 10:50].any() and not m[10:30, 9].any() and not m[10:30, 50].any()  # the rim at 1400 mm
+    kept = rgbd_plant_mask(color, depth, MaskParams(edge_behind_mm=None))
+    assert kept[9, 12:48].all() and kept.sum() > m.sum()
+    # a two-pixel band of flying pixels needs a two-pixel neighbourhood
+    color[8:32, 8:52] = (90, 110, 40)
+    assert rgbd_plant_mask(color, depth)[8, 12:48].all()
+    wide = rgbd_plant_mask(color, depth, MaskParams(edge_behind_px=2))
+    assert not wide[8:10, 10:50].any() and wide[12:28, 12:48].all()
+
+
 def test_clean_mask_and_histogram_matching():
     m = np.zeros((30, 30), bool)
     m[5:20, 5:20] = True

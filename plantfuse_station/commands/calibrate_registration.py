@@ -76,7 +76,7 @@ def run_registration(args: argparse.Namespace) -> int:
         return EXIT_ERROR
     model, report = fit_camera_model(inputs.views)
     source = f"capture {args.from_mcap}" if args.from_mcap else f"capture of {cfg.station_id}"
-    where = f" (recorded under {work})" if not args.from_mcap else ""
+    where = f" (recorded under {work.resolve()})" if not args.from_mcap else ""
     print(f"{report['registered']} of {len(inputs.views)} views registered ({time.perf_counter() - t0:.1f} s){where}")
     for line in report["failed"]:
         print(f"  {line}")

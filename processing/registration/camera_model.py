@@ -6,9 +6,9 @@ The two cameras are rigidly mounted together, so the camera model that
 holds for every later capture until someone moves a camera on its adapter. A capture of one or a
 few views cannot determine that pose well itself (for a small, distant plant the camera's
 rotation trades against its translation): on the simulated station the per-view fit leaves
-0.3-0.6 px end-point error and a joint fit over 2-5 views 0.3-1.0 px, where a pose stored from an
-earlier 15-view capture of another plant gives 0.30 px (``python -m benchmarks registration``,
-``end_point_error_px_single_view_calibrated``). ``plantfuse calibrate registration`` writes it;
+0.41 px mean end-point error and a joint fit over 2-5 views 0.25-0.88 px (over 8: 0.23-0.27 px),
+where a pose stored from a 15-view capture of another plant gives 0.25 px
+(``python -m benchmarks registration``, ``end_point_error_px_single_view_calibrated``). ``plantfuse calibrate registration`` writes it;
 the registration stage uses it for captures with fewer views than
 ``RegistrationParams.joint_min_views`` and, for the others, reports how far the capture's own
 joint model has moved from it (:func:`mapping_drift_px`).

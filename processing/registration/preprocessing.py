@@ -1,7 +1,8 @@
 """Step 1 of 001_... "Multimodal image registration": segmentation and brightness balancing.
 
 * RGB-D plant mask: HSV thresholds on the colour image and a depth window on the registered
-  depth; spectral plant mask: NDVI threshold from the bands nearest red and NIR; both cleaned
+  depth, less the silhouette pixels whose depth lies on the background behind the plant (see
+  :func:`behind_neighbours`); spectral plant mask: NDVI threshold from the bands nearest red and NIR; both cleaned
   with morphological opening/closing and removal of small components.
 * Fixed image: the G channel of the colour image; moving image: the band nearest a chosen
   wavelength (the paper used band 7, 740.7 nm; chosen here by wavelength, not index, since the
@@ -29,6 +30,12 @@ class MaskParams:
     min_saturation: float = 0.15
     min_value: float = 0.04
     depth_range_mm: tuple[float, float] = (250.0, 2000.0)
+    # a mask pixel this far behind the nearest masked depth within edge_behind_px pixels is a
+    # mixed edge pixel whose depth ray hit the background (None: keep them); 1 px suits a depth
+    # image registered to colour with one-pixel mixed edges, a sensor with wider flying-pixel
+    # bands needs more (it also trims that much of a leaf's rim behind another leaf's edge)
+    edge_behind_mm: float | None = 30.0
+    edge_behind_px: int = 1
     red_nm: float = 670.0
     nir_nm: float = 800.0
     ndvi_threshold: float = 0.4
@@ -81,7 +88,27 @@ def rgbd_plant_mask(color: NDArray[np.uint8], depth_mm: NDArray | None, p: MaskP
             raise ValueError(f"depth_mm shape {d.shape} does not match color {color.shape[:2]}")
         with np.errstate(invalid="ignore"):
             m &= np.isfinite(d) & (d >= p.depth_range_mm[0]) & (d <= p.depth_range_mm[1])
-    return clean_mask(m, p.open_px, p.close_px, p.min_area_px)
+    m = clean_mask(m, p.open_px, p.close_px, p.min_area_px)
+    if depth_mm is not None and p.edge_behind_mm is not None:
+        m &= ~behind_neighbours(np.asarray(depth_mm, np.float32), m, p.edge_behind_mm, p.edge_behind_px)
+    return m
+
+
+def behind_neighbours(depth_mm: NDArray[np.float32], mask: NDArray[np.bool_], jump_mm: float,
+                      radius_px: int = 1) -> NDArray[np.bool_]:
+    """Pixels of ``mask`` more than ``jump_mm`` behind the nearest depth of ``mask`` within
+    ``radius_px`` (a (2r + 1)-square neighbourhood).
+
+    Why: a colour pixel on the plant's silhouette is partly leaf, partly background, and green
+    enough for the HSV test, but its depth (one ray, or the sensor's mixed return) is often the
+    background's: on the simulated station 3-4 % of the mask, ~0.4 m behind the leaves. Kept,
+    they become points floating behind the plant with leaf spectra, and the camera model maps
+    them with the background's parallax. The rim of a leaf seen behind another leaf's edge goes
+    too; those pixels mix the two leaves."""
+    z = np.where(mask & np.isfinite(depth_mm), depth_mm, np.float32(1e9)).astype(np.float32)
+    nearest = cv2.erode(z, np.ones((2 * radius_px + 1,) * 2, np.uint8))
+    with np.errstate(invalid="ignore"):
+        return mask & (depth_mm - nearest > jump_mm)
 
 
 def ndvi(cube: NDArray, wavelengths_nm: NDArray, red_nm: float = 670.0, nir_nm: float = 800.0,

@@ -86,7 +86,7 @@ class RegistrationParams:
     covisible_jump_mm: float = 15.0
     covisible_occlusion_tol_mm: float = 10.0
     # with a stored camera model (camera_model.py): captures with fewer registered views use it
-    # (joint fits over 2-5 views: 0.3-1.0 px on the simulated station, over 8: 0.24-0.28 px);
+    # (joint fits over 2-5 views: 0.25-0.88 px on the simulated station, over 8: 0.23-0.27 px);
     # the others fit their own and report its distance from the stored one, warning above this
     joint_min_views: int = 8
     camera_model_drift_warn_px: float = 1.0
@@ -206,8 +206,9 @@ def depth_consolidate(reg: Registration, geometry: DepthGeometry, fixed: NDArray
 
     Why: Demons maximises intensity agreement, and between a colour G channel and a 740 nm band
     the two agree best at a mapping that is *not* the true one (view-dependent highlights,
-    occlusion edges that differ between the viewpoints); on the simulated station the true
-    mapping scores SSIM 0.87-0.94 while Demons reaches 0.95 with a larger geometric error. The
+    occlusion edges that differ between the viewpoints): on the simulated station
+    (``python -m benchmarks registration``) its field stays 0.68 px from the true mapping while
+    scoring an SSIM (0.945) close to the truth's (0.962). The
     camera model cannot bend to fit those differences, but it does follow the parallax exactly,
     so fitted to the dense Demons field (thousands of correspondences) it averages the
     intensity-driven errors out. If the fit fails the input registration is returned unchanged."""
@@ -242,11 +243,10 @@ def registered_ssim(reg: Registration, fixed: NDArray, moving: NDArray, fixed_ma
     own SSIM (step 3, ``fine_region_px``). ``"own"``: the warped moving image keeps its own
     (NDVI) segmentation (the benchmark's ``ssim_mean_own_masks``). Why ``"fixed"``: with
     ``"own"`` every SSIM window on the plant's edge also sees moving-image plant pixels
-    *outside* the fixed mask: background the snapshot camera sees covered by a leaf (parallax),
-    which any geometrically correct mapping must show there, and the two segmentations' edge
-    disagreement. On the simulated station the true mapping scores 0.79 under ``"own"`` and 0.92
-    under ``"fixed"``; the over-fitting free-form Demons field scores higher than the truth under
-    both (``python -m benchmarks registration``)."""
+    *outside* the fixed mask: background that the snapshot camera sees covered by a leaf
+    (parallax), which any geometrically correct mapping must show there, and the two
+    segmentations' disagreement. On the simulated station the true mapping scores 0.79 under
+    ``"own"`` and 0.96 under ``"fixed"`` (``python -m benchmarks registration``)."""
     if masks not in ("fixed", "own"):
         raise ValueError(f"masks is {masks!r}; expected 'fixed' or 'own'")
     fw, fwm, _ = scaled_fixed(np.asarray(fixed, np.float32), fixed_mask, reg.grid.scale)
