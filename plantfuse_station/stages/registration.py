@@ -6,8 +6,9 @@ mounted together, fit one camera model to all views (``RegistrationParams.joint_
 for a capture of fewer than ``RegistrationParams.joint_min_views`` views, use the station's
 stored camera model when the calibration has one (``calibration["snapshot_registration"]``,
 written by ``plantfuse calibrate registration``; :mod:`processing.registration.camera_model`);
-map all bands onto the plant's RGB-D points, hand the clouds to the later stages in ``products.data["clouds"]`` (one :class:`processing.cloud.SpectralCloud` per
-view, in view order) and write one PLY per view. A view that cannot be registered is reported in
+map all bands onto the plant's RGB-D points, hand the clouds to the later stages in
+``products.data["clouds"]`` (one :class:`processing.cloud.SpectralCloud` per view, in view
+order) and write one PLY per view. A view that cannot be registered is reported in
 ``products.metrics["registration"]`` and skipped; the stage fails only if no view registers.
 
 Points are in the station frame when the calibration gives the RGB-D camera's pose
