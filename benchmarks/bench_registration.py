@@ -144,27 +144,25 @@ def run(quick: bool = False) -> list[Figure]:
         print(f"view {k:2d} {angle:5.1f} deg: " + "  ".join(
             f"{m} ssim {rows[m]['ssim'][-1]:.3f} epe {rows[m]['epe'][-1]:.3f}" for m in METHODS), flush=True)
 
+    def record(name: str, regs) -> None:
+        for (pair, vr), reg in zip(kept, regs):
+            e = end_point_error(reg.mapping(), pair.true_mapping, pair.plant_mask)
+            score(name, reg, vr.prepared)
+            rows[name]["epe"].append(float(np.mean(e)))
+            rows[name]["p90"].append(float(np.percentile(e, 90)))
+            rows[name]["s"].append(reg.seconds)
+
     # the stage's default: one camera model for all views of the capture
     if len(kept) >= 2:
         joint_regs, summary = consolidate_views([vr for _, vr in kept])
-        for (pair, vr), reg in zip(kept, joint_regs):
-            e = end_point_error(reg.mapping(), pair.true_mapping, pair.plant_mask)
-            score(JOINT, reg, vr.prepared)
-            rows[JOINT]["epe"].append(float(np.mean(e)))
-            rows[JOINT]["p90"].append(float(np.percentile(e, 90)))
-            rows[JOINT]["s"].append(reg.seconds)
+        record(JOINT, joint_regs)
         print(f"joint camera model over {summary.get('views')} views: tvec_mm "
               f"{np.round(summary.get('moving_pose', {}).get('tvec_mm', []), 1)}")
         # captures of one view: the station's stored camera model, calibrated on another plant
         t0 = time.perf_counter()
         model = calibration_model(cfg, n)
         cal_s = time.perf_counter() - t0
-        for (pair, vr), reg in zip(kept, apply_camera_model([vr for _, vr in kept], model)):
-            e = end_point_error(reg.mapping(), pair.true_mapping, pair.plant_mask)
-            score(CALIBRATED, reg, vr.prepared)
-            rows[CALIBRATED]["epe"].append(float(np.mean(e)))
-            rows[CALIBRATED]["p90"].append(float(np.percentile(e, 90)))
-            rows[CALIBRATED]["s"].append(reg.seconds)
+        record(CALIBRATED, apply_camera_model([vr for _, vr in kept], model))
         print(f"stored camera model from {model.info['views']} views of another plant ({cal_s:.0f} s): tvec_mm "
               f"{np.round(model.tvec_mm, 1)}")
 

@@ -289,20 +289,8 @@ def consolidate_views(views: list[ViewRegistration], params: RegistrationParams 
     if params.joint_ecc_smoothing_px:
         pose, ecc = _refine_joint_ecc(use, pose, params)
     seconds = (time.perf_counter() - t0) / len(use)
-    out = []
-    for v in views:
-        reg = v.registration
-        if v.geometry is None:
-            out.append(reg)
-            continue
-        pr = v.prepared
-        joint = Registration(reg.method.removesuffix("-depth") + "-depth-joint", reg.transform, reg.grid,
-                             reg.fixed_shape, reg.moving_shape, None, float("nan"), reg.ssim_coarse,
-                             reg.seconds + seconds, dict(reg.info), v.geometry.full_map(*pose))
-        joint.ssim = registered_ssim(joint, pr.fixed, pr.moving, pr.fixed_mask, pr.moving_mask)
-        joint.info.update({"ssim_demons": reg.info.get("ssim_demons", reg.ssim), "joint_inliers": inliers,
-                           "moving_pose": {"rvec": np.asarray(pose[0]).tolist(), "tvec_mm": np.asarray(pose[1]).tolist()}})
-        out.append(joint)
+    out = [v.registration if v.geometry is None else
+           _with_camera_pose(v, pose, "joint", seconds, {"joint_inliers": inliers}) for v in views]
     return out, {"joint": True, "inliers": inliers, "views": len(use), "seconds_per_view": seconds, **ecc,
                  "moving_pose": {"rvec": np.asarray(pose[0]).tolist(), "tvec_mm": np.asarray(pose[1]).tolist()}}
 
@@ -314,19 +302,25 @@ def apply_camera_model(views: list[ViewRegistration], model) -> list[Registratio
     for other cameras."""
     out = []
     for v in views:
-        reg = v.registration
         if v.geometry is None:
-            out.append(reg)
+            out.append(v.registration)
             continue
         model.check_cameras(v.geometry.fixed, v.geometry.moving)
-        pr = v.prepared
-        cal = Registration(reg.method.removesuffix("-depth") + "-depth-calibrated", reg.transform, reg.grid,
-                           reg.fixed_shape, reg.moving_shape, None, float("nan"), reg.ssim_coarse, reg.seconds,
-                           dict(reg.info), v.geometry.full_map(*model.pose))
-        cal.ssim = registered_ssim(cal, pr.fixed, pr.moving, pr.fixed_mask, pr.moving_mask)
-        cal.info.update({"ssim_demons": reg.info.get("ssim_demons", reg.ssim), "moving_pose": {
-            "rvec": np.asarray(model.rvec).tolist(), "tvec_mm": np.asarray(model.tvec_mm).tolist()}})
-        out.append(cal)
+        out.append(_with_camera_pose(v, model.pose, "calibrated"))
+    return out
+
+
+def _with_camera_pose(v: ViewRegistration, pose: tuple[NDArray, NDArray], kind: str, extra_seconds: float = 0.0,
+                      info: dict | None = None) -> Registration:
+    """``v``'s registration with its mapping replaced by the camera model ``pose`` (method
+    ``...-depth-<kind>``), scored like every other result."""
+    reg, pr = v.registration, v.prepared
+    out = Registration(reg.method.removesuffix("-depth") + f"-depth-{kind}", reg.transform, reg.grid,
+                       reg.fixed_shape, reg.moving_shape, None, float("nan"), reg.ssim_coarse,
+                       reg.seconds + extra_seconds, dict(reg.info), v.geometry.full_map(*pose))
+    out.ssim = registered_ssim(out, pr.fixed, pr.moving, pr.fixed_mask, pr.moving_mask)
+    out.info.update({"ssim_demons": reg.info.get("ssim_demons", reg.ssim), **(info or {}),
+                     "moving_pose": {"rvec": np.asarray(pose[0]).tolist(), "tvec_mm": np.asarray(pose[1]).tolist()}})
     return out
 
 
