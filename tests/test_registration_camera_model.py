@@ -188,3 +188,20 @@ def test_preflight_names_a_malformed_stored_model(cfg, tmp_path):
     assert ok.problem == "" and ok.data[KEY]["views"] == 15
     bad = check({**good, KEY: {**good[KEY], "rvec": [0, 0]}})
     assert bad.data is None and "snapshot_registration.rvec: expected 3 finite numbers" in bad.problem
+
+
+def test_calibration_commands_name_a_bad_capture_file(tmp_path, capsys):
+    from plantfuse_station.cli import main
+
+    garbage = tmp_path / "garbage.mcap"
+    garbage.write_bytes(bytes(range(256)) * 8)
+    out = tmp_path / "cal.json"
+    assert main(["calibrate", "registration", "--config", str(CONFIG), "--from", str(garbage), "--out", str(out)]) == 1
+    err = capsys.readouterr().err
+    assert "cannot read the capture" in err and "at byte 0: not an MCAP file" in err and not out.exists()
+    pushbroom = Path(__file__).parents[1] / "configs" / "pushbroom.sim.yaml"
+    assert main(["calibrate", "gauge", "--config", str(pushbroom), "--from", str(tmp_path / "missing.mcap"),
+                 "--out", str(out)]) == 1
+    assert "missing.mcap" in capsys.readouterr().err and not out.exists()
+    assert main(["calibrate", "registration", "--config", str(pushbroom), "--out", str(out)]) == 1
+    assert "is for snapshot stations" in capsys.readouterr().err

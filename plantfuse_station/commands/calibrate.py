@@ -129,7 +129,7 @@ def acquire(cfg: StationConfig, from_mcap: str | None, direct_sim: bool, work_di
             from ..replay import load_capture
         except ImportError as e:
             raise CalibrationError(f"replaying an MCAP needs plantfuse_station.replay ({e})") from None
-        return load_capture(from_mcap)
+        return _load_recorded(load_capture, from_mcap)
     capture_once = None
     if not direct_sim:
         try:
@@ -150,13 +150,22 @@ def acquire(cfg: StationConfig, from_mcap: str | None, direct_sim: bool, work_di
             raise CalibrationError(f"the gauge capture produced no recording ({outcome})")
         from ..replay import load_capture
 
-        return load_capture(mcap)
+        return _load_recorded(load_capture, mcap)
     if not cfg.is_simulated:
         raise CalibrationError("capturing a real station needs the daemon's capture sequence "
                                "(plantfuse_station.capture), which is not installed")
     from ..sim_gauge import simulate_gauge_capture
 
     return simulate_gauge_capture(cfg)
+
+
+def _load_recorded(load_capture, path):
+    """``load_capture(path)``, its file errors (not an MCAP, truncated, missing) as calibration
+    failures, so the command says what is wrong with the file instead of a traceback."""
+    try:
+        return load_capture(path)
+    except (ValueError, OSError) as e:
+        raise CalibrationError(f"cannot read the capture: {e}") from None
 
 
 def calibrate_inputs(inputs, cfg: StationConfig, model: str = "full"):
