@@ -28,6 +28,7 @@ variants, and the machine's load average (the machine is shared: timings scale w
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import time
 from pathlib import Path
@@ -97,8 +98,7 @@ def calibration_model(cfg, views: int) -> CameraModel:
     model, report = fit_camera_model([SnapshotView(p.angle_deg, p.rgbd, p.spectral) for p in pairs])
     if model is None:
         raise RuntimeError(f"calibration capture: {report['reason']}")
-    return CameraModel(model.rvec, model.tvec_mm, model.rgbd_intrinsics, model.snapshot_intrinsics,
-                       {"views": report["registered"]})
+    return dataclasses.replace(model, info={"views": report["registered"]})
 
 
 def run(quick: bool = False) -> list[Figure]:

@@ -13,6 +13,7 @@ keys. A fit from fewer than ``--min-views`` registered views is not saved as cur
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import datetime as dt
 import json
 import sys
@@ -86,7 +87,7 @@ def run_registration(args: argparse.Namespace) -> int:
     info = {"views": report["registered"], "inliers": report["inliers"], "ecc": report["ecc"],
             "per_view_spread_px": report["per_view_spread_px"], "source": source,
             "created": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds")}
-    model = type(model)(model.rvec, model.tvec_mm, model.rgbd_intrinsics, model.snapshot_intrinsics, info)
+    model = dataclasses.replace(model, info=info)
     angle = float(np.degrees(np.linalg.norm(model.rvec)))
     print(f"snapshot camera in the RGB-D frame: centre {np.round(report['centre_mm'], 1).tolist()} mm, "
           f"rotation {angle:.2f} deg; per-view fits within {report['per_view_spread_px']:.2f} px of it (median)")
@@ -128,25 +129,19 @@ def fit_camera_model(views):
     """Register every view and fit one camera model; returns (CameraModel or None, report)."""
     import cv2
 
-    from processing.registration import RegistrationParams, register_view
+    from plantfuse_station.stages.registration import register_views
+    from processing.registration import RegistrationParams
     from processing.registration.camera_model import CameraModel, mapping_drift_px
-    from processing.registration.register import RegistrationError, consolidate_views
+    from processing.registration.register import consolidate_views
 
     params = RegistrationParams()
-    done, failed = [], []
-    for i, view in enumerate(views):
-        rgbd, spec = view.rgbd, view.spectral
-        if rgbd.color is None or rgbd.depth_mm is None:
-            failed.append(f"view {i}: RGB-D frame has no colour or depth")
-            continue
-        try:
-            done.append(register_view(rgbd.color, rgbd.depth_mm, spec.cube, spec.wavelengths_nm, rgbd.intrinsics,
-                                      spec.intrinsics, params))
-        except (RegistrationError, ValueError) as e:
-            failed.append(f"view {i}: {e}")
+    entries, registered = register_views(views, params)
+    done = [vr for _, _, vr in registered if vr.geometry is not None]
+    failed = [f"view {e['view']}: {e['error']}" for e in entries if "error" in e]
+    failed += [f"view {i}: no depth" for i, _, vr in registered if vr.geometry is None]
     report = {"registered": len(done), "failed": failed}
     if len(done) < 2:
-        return None, {**report, "reason": f"{len(done)} view(s) registered; a camera model needs at least 2"}
+        return None, {**report, "reason": f"{len(done)} view(s) registered with depth; a camera model needs at least 2"}
     _, joint = consolidate_views(done, params)
     if not joint.get("joint"):
         return None, {**report, "reason": joint.get("reason", "joint camera fit failed")}

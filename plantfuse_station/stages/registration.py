@@ -58,6 +58,29 @@ def surveyed_rgbd_pose(cfg) -> Pose | None:
     return geo.depth_pose() if geo.depth_camera is not None else None
 
 
+def register_views(views, params: RegistrationParams, capture_id: str = "") -> tuple[list[dict], list]:
+    """Steps 1-3 for every view: a report entry per view (``error`` where it failed: no colour
+    image, no plant, no transform) and ``(view index, view, ViewRegistration)`` for those that
+    registered."""
+    report, done = [], []
+    for i, view in enumerate(views):
+        rgbd, spec = view.rgbd, view.spectral
+        entry = {"view": i, "angle_deg": float(view.angle_deg)}
+        report.append(entry)
+        if rgbd.color is None:
+            entry["error"] = "RGB-D frame has no colour image"
+            continue
+        try:
+            vr = register_view(rgbd.color, rgbd.depth_mm, spec.cube, spec.wavelengths_nm, rgbd.intrinsics,
+                               spec.intrinsics, params)
+        except (RegistrationError, ValueError) as e:
+            entry["error"] = str(e)
+            log.warning("capture %s view %d: registration failed: %s", capture_id, i, e)
+            continue
+        done.append((i, view, vr))
+    return report, done
+
+
 @register_stage("registration")
 def registration_stage(inputs: CaptureInputs, products: Products, params: RegistrationParams | None = None) -> None:
     if inputs.family != "snapshot":
@@ -70,22 +93,7 @@ def registration_stage(inputs: CaptureInputs, products: Products, params: Regist
         model = camera_model_from_calibration(inputs.calibration)
     except CameraModelError as e:
         raise ValueError(f"calibration: {e}") from None
-    report, done = [], []  # done: (view index, view, ViewRegistration)
-    for i, view in enumerate(inputs.views):
-        rgbd, spec = view.rgbd, view.spectral
-        entry = {"view": i, "angle_deg": float(view.angle_deg)}
-        report.append(entry)
-        if rgbd.color is None:
-            entry["error"] = "RGB-D frame has no colour image"
-            continue
-        try:
-            vr = register_view(rgbd.color, rgbd.depth_mm, spec.cube, spec.wavelengths_nm, rgbd.intrinsics,
-                               spec.intrinsics, params)
-        except (RegistrationError, ValueError) as e:
-            entry["error"] = str(e)
-            log.warning("capture %s view %d: registration failed: %s", inputs.capture_id, i, e)
-            continue
-        done.append((i, view, vr))
+    report, done = register_views(inputs.views, params, inputs.capture_id)
     joint: dict = {"joint": False, "reason": "disabled"}
     regs = [vr.registration for _, _, vr in done]
     vrs = [vr for _, _, vr in done]

@@ -25,12 +25,15 @@ File: the station's calibration JSON (``processing.calibration``), key ``snapsho
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from drivers.geometry import PinholeIntrinsics
+
+if TYPE_CHECKING:
+    from .geometry import DepthGeometry
 
 KEY = "snapshot_registration"
 
@@ -108,7 +111,7 @@ def camera_model_from_calibration(calibration: dict | None) -> CameraModel | Non
     return CameraModel.from_dict(calibration[KEY])
 
 
-def mapping_drift_px(geometry, pose_a: tuple[NDArray, NDArray], pose_b: tuple[NDArray, NDArray],
+def mapping_drift_px(geometry: DepthGeometry, pose_a: tuple[NDArray, NDArray], pose_b: tuple[NDArray, NDArray],
                      mask: NDArray[np.bool_]) -> float:
     """Mean distance (snapshot pixels) between the mappings of two poses over ``mask``'s pixels
     with valid depth: how far a capture's own camera model is from the stored one where it
