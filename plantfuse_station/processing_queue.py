@@ -85,17 +85,21 @@ def product_clouds(data: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-def write_products_mcap(path: Path, capture_id: str, summary: dict[str, Any], clouds: dict[str, Any] | None = None
-                        ) -> Path:
+def write_products_mcap(path: Path, capture_id: str, summary: dict[str, Any], clouds: dict[str, Any] | None = None,
+                        stamp_ns: int | None = None) -> Path:
     """Record the products of one capture into ``path`` (an MCAP of its own); ``clouds``
     (topic suffix -> :class:`processing.cloud.SpectralCloud`) become ``foxglove.PointCloud``
-    messages on ``/products/cloud/<suffix>``, in the frame the cloud names (``meta["frame"]``)."""
+    messages on ``/products/cloud/<suffix>``, in the frame the cloud names (``meta["frame"]``).
+
+    ``stamp_ns``: the time every message and attachment carries, the capture's start (on the
+    capture file's own clock), so that the products open on the capture's timeline next to it
+    (e.g. both files in Foxglove); the wall clock when it is unknown (0 or None)."""
     from mcap.writer import CompressionType, Writer
     from mcap_protobuf.schema import register_schema
 
     from . import __version__, schemas
 
-    t = time.time_ns()
+    t = int(stamp_ns) if stamp_ns else time.time_ns()
     tmp = path.with_suffix(".mcap.tmp")
     with open(tmp, "wb") as f:
         w = Writer(f, compression=CompressionType.ZSTD)
@@ -153,10 +157,11 @@ def process_capture(mcap_path: str, out_dir: str | None, stages: list[str] | Non
     summary: dict[str, Any] = {"mcap_path": str(mcap), "products_dir": str(out), "files": {}, "metrics": {},
                                "errors": {}, "stages_run": [], "products_mcap": None, "manifest": None}
     capture_id = mcap.stem
+    started_ns = 0
     clouds: dict[str, Any] = {}
     try:
         inputs = load_capture(mcap, Path(calibration_override) if calibration_override else None)
-        capture_id = inputs.capture_id
+        capture_id, started_ns = inputs.capture_id, inputs.started_ns
         names = list(stages) if stages is not None else list(inputs.station.processing.stages)
         if inputs.calibration is None:
             inputs.extra.setdefault("calibration_problem", "no calibration")
@@ -178,7 +183,8 @@ def process_capture(mcap_path: str, out_dir: str | None, stages: list[str] | Non
         log.error("processing %s failed: %s\n%s", mcap, e, traceback.format_exc())
     summary["seconds"] = time.perf_counter() - t0
     try:
-        summary["products_mcap"] = str(write_products_mcap(out / "products.mcap", capture_id, summary, clouds))
+        summary["products_mcap"] = str(write_products_mcap(out / "products.mcap", capture_id, summary, clouds,
+                                                                started_ns))
     except Exception as e:  # noqa: BLE001
         summary["errors"]["products_mcap"] = f"{type(e).__name__}: {e}"
     del clouds

@@ -145,6 +145,12 @@ def test_processing_wrote_preview_and_products_mcap(pushbroom_capture):
     assert rgb.shape == (res.outcome.lines_recorded, 64, 3) and rgb.std() > 5
     lg = scan_capture(res.products_mcap)
     assert "preview_rgb.png" in lg.attachments and lg.counts.get("/products/preview_rgb") == 1
+    # the products sit on the capture's timeline (its start, on the capture file's clock)
+    from mcap.reader import make_reader
+
+    with open(res.products_mcap, "rb") as f:
+        stamps = {m.log_time for _, _, m in make_reader(f).iter_messages()}
+    assert stamps == {res.outcome.started_ns} and res.outcome.started_ns > 0
 
 
 def test_snapshot_capture_all_views(tmp_path):

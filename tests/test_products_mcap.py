@@ -49,6 +49,14 @@ def test_clouds_are_written_as_foxglove_pointclouds(tmp_path: Path):
     assert holder.frame_id == "holder"
 
 
+def test_stamps_are_the_given_capture_time(tmp_path: Path):
+    summary = {"stages_run": [], "errors": {}, "metrics": {}, "files": {}}
+    path = write_products_mcap(tmp_path / "products.mcap", "cap-3", summary, {"view00": _cloud(10, 0)},
+                               stamp_ns=1_700_000_000_123_456_789)
+    with open(path, "rb") as f:
+        assert {m.log_time for _, _, m in make_reader(f).iter_messages()} == {1_700_000_000_123_456_789}
+
+
 def test_no_clouds_no_cloud_channels(tmp_path: Path):
     summary = {"stages_run": [], "errors": {}, "metrics": {}, "files": {}}
     path = write_products_mcap(tmp_path / "products.mcap", "cap-2", summary, product_clouds({}))
