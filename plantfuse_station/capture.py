@@ -32,6 +32,7 @@ class CaptureResult:
     product_files: dict[str, Path] = field(default_factory=dict)
     products_mcap: Path | None = None
     processing_errors: dict[str, str] = field(default_factory=dict)
+    processing_warnings: dict[str, list[str]] = field(default_factory=dict)
     metrics: dict[str, Any] = field(default_factory=dict)
     processing: ProcessingResult | None = None
 
@@ -48,7 +49,7 @@ class CaptureResult:
                 "products_dir": str(self.products_dir) if self.products_dir else None,
                 "product_files": {k: str(v) for k, v in self.product_files.items()},
                 "products_mcap": str(self.products_mcap) if self.products_mcap else None,
-                "processing_errors": self.processing_errors}
+                "processing_errors": self.processing_errors, "processing_warnings": self.processing_warnings}
 
 
 async def run_capture(station: Station, plant_id: str, out_dir: Path, *, process: bool = True,
@@ -100,6 +101,7 @@ def _apply(result: CaptureResult, proc: ProcessingResult) -> None:
     result.product_files = dict(proc.files)
     result.products_mcap = proc.products_mcap
     result.processing_errors = dict(proc.errors)
+    result.processing_warnings = {k: list(v) for k, v in proc.warnings.items()}
     result.metrics = dict(proc.metrics)
 
 

@@ -247,6 +247,8 @@ class Daemon:
             _apply(result, proc)
             rec["processing"] = "ok" if proc.ok else "errors"
             rec["processing_errors"] = proc.errors
+            if proc.warnings:
+                rec["processing_warnings"] = proc.warnings
             rec["products_dir"] = str(proc.products_dir)
         except Exception as e:  # noqa: BLE001
             rec["processing"] = f"failed: {e!r}"

@@ -80,6 +80,12 @@ class Products:
     data: dict[str, Any] = field(default_factory=dict)  # in-memory hand-over between stages
     errors: dict[str, str] = field(default_factory=dict)
     stages_run: list[str] = field(default_factory=list)
+    # things an operator should see although the stage succeeded (e.g. a camera seems to have
+    # moved since calibration): {stage: [message, ...]}, shown by `plantfuse capture` and status
+    warnings: dict[str, list[str]] = field(default_factory=dict)
+
+    def warn(self, stage: str, message: str) -> None:
+        self.warnings.setdefault(stage, []).append(message)
 
     def add_file(self, key: str, path: Path) -> Path:
         self.files[key] = Path(path)

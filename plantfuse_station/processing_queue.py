@@ -42,6 +42,7 @@ class ProcessingResult:
     products_mcap: Path | None = None
     manifest: Path | None = None
     seconds: float = 0.0
+    warnings: dict[str, list[str]] = field(default_factory=dict)
 
     @property
     def ok(self) -> bool:
@@ -52,7 +53,8 @@ class ProcessingResult:
         return cls(Path(d["mcap_path"]), Path(d["products_dir"]), {k: Path(v) for k, v in d["files"].items()},
                    d.get("metrics", {}), d.get("errors", {}), d.get("stages_run", []),
                    Path(d["products_mcap"]) if d.get("products_mcap") else None,
-                   Path(d["manifest"]) if d.get("manifest") else None, float(d.get("seconds", 0.0)))
+                   Path(d["manifest"]) if d.get("manifest") else None, float(d.get("seconds", 0.0)),
+                   {k: list(v) for k, v in d.get("warnings", {}).items()})
 
 
 def products_dir_for(mcap_path: Path) -> Path:
@@ -106,6 +108,7 @@ def write_products_mcap(path: Path, capture_id: str, summary: dict[str, Any], cl
         w.start(profile="plantfuse-products", library=f"plantfuse-station {__version__}")
         w.add_metadata("products", {"capture_id": capture_id, "stages_run": json.dumps(summary["stages_run"]),
                                     "errors": json.dumps(summary["errors"]),
+                                    "warnings": json.dumps(summary.get("warnings", {})),
                                     "metrics": json.dumps(summary["metrics"], default=_jsonable),
                                     "software_version": __version__})
         image_channel = None
@@ -155,7 +158,7 @@ def process_capture(mcap_path: str, out_dir: str | None, stages: list[str] | Non
     out = Path(out_dir) if out_dir else products_dir_for(mcap)
     out.mkdir(parents=True, exist_ok=True)
     summary: dict[str, Any] = {"mcap_path": str(mcap), "products_dir": str(out), "files": {}, "metrics": {},
-                               "errors": {}, "stages_run": [], "products_mcap": None, "manifest": None}
+                               "errors": {}, "warnings": {}, "stages_run": [], "products_mcap": None, "manifest": None}
     capture_id = mcap.stem
     started_ns = 0
     clouds: dict[str, Any] = {}
@@ -170,6 +173,7 @@ def process_capture(mcap_path: str, out_dir: str | None, stages: list[str] | Non
         summary["files"] = {k: str(v) for k, v in products.files.items()}
         summary["metrics"] = json.loads(json.dumps(products.metrics, default=_jsonable))
         summary["errors"] = dict(products.errors)
+        summary["warnings"] = {k: list(v) for k, v in products.warnings.items()}
         summary["stages_run"] = list(products.stages_run)
         if inputs.calibration is None:
             for name, err in summary["errors"].items():

@@ -121,6 +121,7 @@ def test_many_views_fit_their_own_model_and_report_drift(cfg, pairs, tmp_path):
     registration_stage(_inputs(cfg, pairs, {KEY: true_model(cfg, (6.0, 0.0, 0.0)).to_dict()}), moved, params)
     cm = moved.metrics["registration"]["camera_model"]
     assert cm["drift_px"] > 1.0 and "recalibrate" in cm["warning"]
+    assert near.warnings == {} and "recalibrate" in moved.warnings["registration"][0]
 
 
 def test_stale_or_malformed_model(cfg, pairs, tmp_path):
@@ -130,6 +131,7 @@ def test_stale_or_malformed_model(cfg, pairs, tmp_path):
     assert products.errors == {}, products.errors  # the capture's own fit instead, and why
     cm = products.metrics["registration"]["camera_model"]
     assert not cm["used"] and "calibrated for 409x216" in cm["problem"]
+    assert "calibrated for 409x216" in products.warnings["registration"][0]
     assert products.metrics["registration"]["views"][0]["method"] == "sift-demons-depth"
     broken = run_pipeline(_inputs(cfg, pairs[:1], {KEY: {**d, "tvec_mm": "near"}}), tmp_path / "b", ["registration"])
     assert "snapshot_registration.tvec_mm" in broken.errors["registration"]

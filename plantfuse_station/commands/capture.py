@@ -48,6 +48,9 @@ def _print_result(res: dict, as_json: bool) -> int:
             print(f"    products MCAP: {res['products_mcap']}")
         for stage, err in sorted(res.get("processing_errors", {}).items()):
             print(f"  stage {stage} failed: {err}")
+        for stage, msgs in sorted(res.get("processing_warnings", {}).items()):
+            for msg in msgs:
+                print(f"  stage {stage} warning: {msg}")
     return 0 if res["outcome"]["outcome"] == "completed" else 1
 
 

@@ -34,6 +34,8 @@ def format_status(st: dict, live: bool) -> str:
         rows.append(f"    {r.get('started_utc')}  {r['plant_id']:<12} {r['outcome']:<9} {r.get('source', '')}"
                     f" {r.get('entry', '')}  processing {r.get('processing')}  {r.get('mcap') or ''}"
                     + (f"  ({r['reason']})" if r.get("reason") else ""))
+        for stage, msgs in sorted((r.get("processing_warnings") or {}).items()):
+            rows.extend(f"      {stage} warning: {m}" for m in msgs)
     if not st.get("last"):
         rows.append("    none")
     rows.append("  next slots:")

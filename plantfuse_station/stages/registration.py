@@ -111,6 +111,9 @@ def registration_stage(inputs: CaptureInputs, products: Products, params: Regist
         regs, joint = consolidate_views(vrs, params)
         if model is not None and joint.get("joint") and "problem" not in stored:
             _report_drift(stored, model, joint, vrs, params, inputs.capture_id)
+    for key in ("warning", "problem"):
+        if key in stored:
+            products.warn("registration", f"stored camera model: {stored[key]}")
     clouds = []
     for (i, view, vr), reg in zip(done, regs):
         rgbd, spec = view.rgbd, view.spectral
