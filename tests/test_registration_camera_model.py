@@ -99,7 +99,7 @@ def test_single_view_capture_uses_the_stored_model(cfg, pairs, tmp_path):
     rep = products.metrics["registration"]
     assert rep["camera_model"]["stored"] and rep["camera_model"]["used"]
     assert rep["views"][0]["method"] == "sift-demons-depth-calibrated"
-    assert "joint_min_views" in rep["joint"]["reason"]
+    assert "stored_model_below_views" in rep["joint"]["reason"]
     reg = products.data["registrations"][0]
     e = end_point_error(reg.mapping(), pairs[0].true_mapping, pairs[0].plant_mask)
     assert e.mean() < 0.15, e.mean()  # the truth through noisy depth; the per-view fit leaves more
@@ -110,7 +110,7 @@ def test_single_view_capture_uses_the_stored_model(cfg, pairs, tmp_path):
 
 
 def test_many_views_fit_their_own_model_and_report_drift(cfg, pairs, tmp_path):
-    params = RegistrationParams(joint_min_views=2)
+    params = RegistrationParams(stored_model_below_views=2, joint_min_views=2)
     near = Products(tmp_path / "a")
     registration_stage(_inputs(cfg, pairs, {KEY: true_model(cfg).to_dict()}), near, params)
     rep = near.metrics["registration"]

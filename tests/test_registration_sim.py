@@ -119,9 +119,19 @@ def _inputs(cfg, pairs, calibration=None, views=None):
 
 def test_stage_clouds_carry_the_true_spectra(cfg, pairs, tmp_path):
     assert "registration" in available_stages()
+    from plantfuse_station.pipeline import Products
+    from plantfuse_station.stages.registration import registration_stage
+
     pose = cfg.devices.depth.pose.to_pose()  # test-only: stands in for a calibrated RGB-D pose
-    products = run_pipeline(_inputs(cfg, pairs, {"rgbd_to_station": pose.to_dict()}), tmp_path, ["registration"])
-    assert products.errors == {}, products.errors
+    inputs = _inputs(cfg, pairs, {"rgbd_to_station": pose.to_dict()})
+    # by default two views keep their own fits (a joint fit over two is worse on average) ...
+    default = run_pipeline(inputs, tmp_path / "default", ["registration"])
+    assert default.errors == {}, default.errors
+    assert "joint_min_views 4" in default.metrics["registration"]["joint"]["reason"]
+    assert all(v["method"] == "sift-demons-depth" for v in default.metrics["registration"]["views"])
+    # ... the joint fit, asked for, over these two
+    products = Products(tmp_path)
+    registration_stage(inputs, products, RegistrationParams(joint_min_views=2))
     clouds = products.data["clouds"]
     assert [c.view_id for c in clouds] == [0, 1]
     rep = products.metrics["registration"]

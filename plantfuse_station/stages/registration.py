@@ -3,8 +3,8 @@
 For every view: register the snapshot cube to the RGB-D frame (preprocessing, adaptive feature
 coarse registration, Demons, depth-aware camera model); then, the two cameras being rigidly
 mounted together, fit one camera model to all views (``RegistrationParams.joint_views``), or,
-for a capture of fewer than ``RegistrationParams.joint_min_views`` views, use the station's
-stored camera model when the calibration has one (``calibration["snapshot_registration"]``,
+for a capture of fewer than ``RegistrationParams.stored_model_below_views`` views, use the
+station's stored camera model when the calibration has one (``calibration["snapshot_registration"]``,
 written by ``plantfuse calibrate registration``; :mod:`processing.registration.camera_model`);
 map all bands onto the plant's RGB-D points, hand the clouds to the later stages in
 ``products.data["clouds"]`` (one :class:`processing.cloud.SpectralCloud` per view, in view
@@ -98,19 +98,23 @@ def registration_stage(inputs: CaptureInputs, products: Products, params: Regist
     regs = [vr.registration for _, _, vr in done]
     vrs = [vr for _, _, vr in done]
     stored = _stored_model_report(model)
-    if model is not None and len(done) < params.joint_min_views:
+    if model is not None and len(done) < params.stored_model_below_views:
         try:
             regs = apply_camera_model(vrs, model)
             stored["used"] = True
-            joint = {"joint": False, "reason": f"{len(done)} views (< joint_min_views {params.joint_min_views}): "
-                                              "the stored camera model"}
+            joint = {"joint": False, "reason": f"{len(done)} views (< stored_model_below_views "
+                                              f"{params.stored_model_below_views}): the stored camera model"}
         except CameraModelError as e:
             stored["problem"] = str(e)
             log.warning("capture %s: stored registration camera model not used: %s", inputs.capture_id, e)
-    if not stored["used"] and params.joint_views and len(done) >= 2:
-        regs, joint = consolidate_views(vrs, params)
-        if model is not None and joint.get("joint") and "problem" not in stored:
-            _report_drift(stored, model, joint, vrs, params, inputs.capture_id)
+    if not stored["used"] and params.joint_views:
+        if len(done) >= max(2, params.joint_min_views):
+            regs, joint = consolidate_views(vrs, params)
+            if model is not None and joint.get("joint") and "problem" not in stored:
+                _report_drift(stored, model, joint, vrs, params, inputs.capture_id)
+        else:
+            joint = {"joint": False, "reason": f"{len(done)} views (< joint_min_views {params.joint_min_views}): "
+                                              "each view's own fit"}
     for key in ("warning", "problem"):
         if key in stored:
             products.warn("registration", f"stored camera model: {stored[key]}")

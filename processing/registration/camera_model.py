@@ -10,7 +10,7 @@ rotation trades against its translation): on the simulated station the per-view 
 where a pose stored from a 15-view capture of another plant gives 0.25 px
 (``python -m benchmarks registration``, ``end_point_error_px_single_view_calibrated``). ``plantfuse calibrate registration`` writes it;
 the registration stage uses it for captures with fewer views than
-``RegistrationParams.joint_min_views`` and, for the others, reports how far the capture's own
+``RegistrationParams.stored_model_below_views`` and, for the others, reports how far the capture's own
 joint model has moved from it (:func:`mapping_drift_px`).
 
 File: the station's calibration JSON (``processing.calibration``), key ``snapshot_registration``::

@@ -77,18 +77,23 @@ class RegistrationParams:
     # station (it helped on an earlier version of the sim scene, hurt on the current one)
     ecc_smoothing_px: tuple[float, ...] = ()
     ecc_iterations: int = 20
-    # the stage: one camera model for all views of a capture (consolidate_views)
+    # the stage: one camera model for all views of a capture (consolidate_views), for captures
+    # of at least joint_min_views registered views; fewer keep their per-view fits (on the
+    # simulated station, 12 random subsets each: joint over 2 views 0.57 px mean against 0.43
+    # per view, over 3 0.40 against 0.40, over 4 0.32 against 0.43 and never worse)
     joint_views: bool = True
+    joint_min_views: int = 4
     # ... refined by ECC over every view's co-visible plant pixels (geometry.covisible_region),
     # one pass per smoothing scale; () keeps the fit to the Demons fields
     joint_ecc_smoothing_px: tuple[float, ...] = (1.0, 0.5)
     joint_ecc_iterations: int = 30
     covisible_jump_mm: float = 15.0
     covisible_occlusion_tol_mm: float = 10.0
-    # with a stored camera model (camera_model.py): captures with fewer registered views use it
-    # (joint fits over 2-5 views: 0.25-0.88 px on the simulated station, over 8: 0.23-0.27 px);
-    # the others fit their own and report its distance from the stored one, warning above this
-    joint_min_views: int = 8
+    # with a stored camera model (camera_model.py): captures of fewer registered views use it
+    # (joint fits over 2-5 views: 0.25-0.88 px on the simulated station, over 8: 0.23-0.27 px,
+    # the stored model 0.25 px); the others fit their own and report its distance from the
+    # stored one, warning above camera_model_drift_warn_px
+    stored_model_below_views: int = 8
     camera_model_drift_warn_px: float = 1.0
 
 
