@@ -207,3 +207,24 @@ def test_calibration_commands_name_a_bad_capture_file(tmp_path, capsys):
     assert "missing.mcap" in capsys.readouterr().err and not out.exists()
     assert main(["calibrate", "registration", "--config", str(pushbroom), "--out", str(out)]) == 1
     assert "is for snapshot stations" in capsys.readouterr().err
+
+
+def test_calibration_capture_refuses_hardware_a_running_daemon_owns(tmp_path, monkeypatch, capsys):
+    import socket
+
+    from plantfuse_station.cli import main
+
+    real = Path(__file__).parents[1] / "configs" / "pushbroom.real.example.yaml"
+    monkeypatch.setenv("XDG_RUNTIME_DIR", str(tmp_path))
+    station = load_station(real)
+    sock_path = tmp_path / "plantfuse" / f"{station.station_id}.sock"
+    sock_path.parent.mkdir(parents=True, exist_ok=True)
+    listener = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    listener.bind(str(sock_path))
+    listener.listen(1)
+    try:
+        assert main(["calibrate", "gauge", "--config", str(real), "--out", str(tmp_path / "cal.json")]) == 1
+    finally:
+        listener.close()
+    err = capsys.readouterr().err
+    assert "the daemon is running this station" in err and "--from" in err

@@ -130,6 +130,14 @@ def acquire(cfg: StationConfig, from_mcap: str | None, direct_sim: bool, work_di
         except ImportError as e:
             raise CalibrationError(f"replaying an MCAP needs plantfuse_station.replay ({e})") from None
         return _load_recorded(load_capture, from_mcap)
+    if not cfg.is_simulated:
+        from ..control import daemon_listening, socket_path
+
+        sock = socket_path(cfg)
+        if daemon_listening(sock):
+            raise CalibrationError(f"the daemon is running this station ({sock}) and owns its hardware: capture "
+                                   f"through it (plantfuse capture --config STATION --plant {plant_id}) and pass "
+                                   "the recording with --from")
     capture_once = None
     if not direct_sim:
         try:
