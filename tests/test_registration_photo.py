@@ -92,6 +92,18 @@ def test_baselines_recover_a_pure_affine(photo, method):
     assert reg.seconds > 0
 
 
+def test_intensity_baseline_is_reproducible(photo):
+    """Its metric samples pixels at random: a fixed seed gives the same transform every run
+    (SimpleITK reads seed 0 as the wall clock, which made the comparison table vary run to run)."""
+    affine = _affine(-3.0, 0.95, 0.0, 70.0, 40.0)
+    moving, _ = _known_warp(photo, (190, 200), affine, bump_px=0.0)
+    start = np.linalg.inv(np.vstack([_affine(-1.0, 1.0, 0.0, 75.0, 37.0), [0, 0, 1]]))
+    a, b = (baselines.intensity(photo, moving, initial=start, iterations=40) for _ in range(2))
+    np.testing.assert_allclose(a.transform, b.transform, rtol=0, atol=1e-6)  # threads sum in any order
+    with pytest.raises(ValueError, match="sitkWallClock"):
+        baselines.intensity(photo, moving, seed=0)
+
+
 def test_unrelated_images_fail_loudly(photo):
     noise = np.random.default_rng(1).random((200, 200)).astype(np.float32)
     from processing.registration.register import RegistrationError

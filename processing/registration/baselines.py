@@ -60,9 +60,13 @@ def feature_only(fixed: NDArray, moving: NDArray, fixed_mask: NDArray[np.bool_] 
 
 def intensity(fixed: NDArray, moving: NDArray, fixed_mask: NDArray[np.bool_] | None = None,
               moving_mask: NDArray[np.bool_] | None = None, scale: tuple[float, float] = (1.0, 1.0),
-              iterations: int = 200, bins: int = 32, seed: int = 0, initial: NDArray | None = None) -> Registration:
+              iterations: int = 200, bins: int = 32, seed: int = 1, initial: NDArray | None = None) -> Registration:
     """Mattes-MI affine registration; starts from ``initial`` (3x3, working px -> moving px) or,
-    by default, from the plant masks' centroids (a translation)."""
+    by default, from the plant masks' centroids (a translation). ``seed`` of the metric's random
+    sampling: any value but 0, which SimpleITK reads as ``sitkWallClock`` (a new sample set, and
+    a different result, on every run)."""
+    if seed == sitk.sitkWallClock:
+        raise ValueError("seed 0 is sitkWallClock in SimpleITK: the baseline would not be reproducible")
     t0 = time.perf_counter()
     fmask = np.ones(fixed.shape, bool) if fixed_mask is None else fixed_mask
     mmask = np.ones(moving.shape, bool) if moving_mask is None else moving_mask

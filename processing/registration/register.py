@@ -231,10 +231,21 @@ def depth_consolidate(reg: Registration, geometry: DepthGeometry, fixed: NDArray
         pose, rho, it = refine_camera_ecc(geometry, fixed, moving, region, pose, smooth_px=sigma,
                                           iterations=params.ecc_iterations)
         its.append(it)
-    out = Registration(reg.method + "-depth", reg.transform, reg.grid, reg.fixed_shape, reg.moving_shape, None,
-                       float("nan"), reg.ssim_coarse, reg.seconds, dict(reg.info), geometry.full_map(*pose))
+    return camera_registration(reg, geometry, pose, reg.method + "-depth", fixed, moving, fixed_mask, moving_mask,
+                               info={"dense_inliers": inliers, "ecc": rho, "ecc_iterations": its})
+
+
+def camera_registration(reg: Registration, geometry: DepthGeometry, pose: tuple[NDArray, NDArray], method: str,
+                        fixed: NDArray, moving: NDArray, fixed_mask: NDArray[np.bool_],
+                        moving_mask: NDArray[np.bool_], extra_seconds: float = 0.0, info: dict | None = None
+                        ) -> Registration:
+    """``reg`` with its mapping replaced by the camera model ``pose`` through ``geometry``,
+    named ``method`` and scored like every other result (:func:`registered_ssim`); the SSIM
+    ``reg`` reached (Demons') is kept as ``info["ssim_demons"]``."""
+    out = Registration(method, reg.transform, reg.grid, reg.fixed_shape, reg.moving_shape, None, float("nan"),
+                       reg.ssim_coarse, reg.seconds + extra_seconds, dict(reg.info), geometry.full_map(*pose))
     out.ssim = registered_ssim(out, fixed, moving, fixed_mask, moving_mask)
-    out.info.update({"ssim_demons": reg.ssim, "dense_inliers": inliers, "ecc": rho, "ecc_iterations": its,
+    out.info.update({"ssim_demons": reg.info.get("ssim_demons", reg.ssim), **(info or {}),
                      "moving_pose": {"rvec": np.asarray(pose[0]).tolist(), "tvec_mm": np.asarray(pose[1]).tolist()}})
     return out
 
@@ -317,16 +328,10 @@ def apply_camera_model(views: list[ViewRegistration], model) -> list[Registratio
 
 def _with_camera_pose(v: ViewRegistration, pose: tuple[NDArray, NDArray], kind: str, extra_seconds: float = 0.0,
                       info: dict | None = None) -> Registration:
-    """``v``'s registration with its mapping replaced by the camera model ``pose`` (method
-    ``...-depth-<kind>``), scored like every other result."""
+    """:func:`camera_registration` of one view (method ``...-depth-<kind>``)."""
     reg, pr = v.registration, v.prepared
-    out = Registration(reg.method.removesuffix("-depth") + f"-depth-{kind}", reg.transform, reg.grid,
-                       reg.fixed_shape, reg.moving_shape, None, float("nan"), reg.ssim_coarse,
-                       reg.seconds + extra_seconds, dict(reg.info), v.geometry.full_map(*pose))
-    out.ssim = registered_ssim(out, pr.fixed, pr.moving, pr.fixed_mask, pr.moving_mask)
-    out.info.update({"ssim_demons": reg.info.get("ssim_demons", reg.ssim), **(info or {}),
-                     "moving_pose": {"rvec": np.asarray(pose[0]).tolist(), "tvec_mm": np.asarray(pose[1]).tolist()}})
-    return out
+    return camera_registration(reg, v.geometry, pose, reg.method.removesuffix("-depth") + f"-depth-{kind}",
+                               pr.fixed, pr.moving, pr.fixed_mask, pr.moving_mask, extra_seconds, info)
 
 
 def _refine_joint_ecc(views: list[ViewRegistration], pose: tuple[NDArray, NDArray], params: RegistrationParams
