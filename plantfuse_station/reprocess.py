@@ -408,6 +408,7 @@ def _process(job: Job) -> Result:
         stages = list(job.stages) if job.stages is not None else list(inputs.station.processing.stages)
         products = run_pipeline(inputs, tmp, stages)
         del inputs  # the cube (memmap) goes before the next job arrives
+        warnings += [f"stage {k}: {m}" for k, msgs in products.warnings.items() for m in msgs]
         if products.errors:
             reason = "; ".join([f"stage {k}: {v}" for k, v in products.errors.items()] + warnings)
             return Result.failed(job, reason, **_info_kw(info))

@@ -3,6 +3,7 @@
 
 ``reprocess_summary`` writes a small deterministic product (per-band statistics of the cube as
 ``.npy`` and JSON) and nested metrics, so the index's trait columns have something to show.
+``reprocess_warn`` succeeds with a stage warning.
 ``reprocess_hang`` writes half a product and, for the plant named in ``$REPROCESS_TEST_HANG_PLANT``,
 drops a marker file (``$REPROCESS_TEST_HANG_MARKER``) and sleeps: the kill test SIGKILLs the run
 there, in the middle of a product. ``reprocess_crash`` kills its own worker process.
@@ -40,6 +41,12 @@ def summary(inputs: CaptureInputs, products: Products) -> None:
                                   "focal_length_px": cal.get("focal_length_px"),
                                   "bands": [{"nm": float(w), "mean_dn": float(m)}
                                             for w, m in zip(inputs.wavelengths_nm[:2], mean[:2])]}
+
+
+@register_stage("reprocess_warn")
+def warn(inputs: CaptureInputs, products: Products) -> None:
+    """Succeeds with a warning (as the registration stage does when a camera seems to have moved)."""
+    products.warn("reprocess_warn", f"check plant {inputs.plant_id}")
 
 
 @register_stage("reprocess_crash")

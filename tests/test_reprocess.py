@@ -193,6 +193,15 @@ def test_local_and_dask_give_identical_products_and_rerun_skips(season, tmp_path
     assert all(float(r["traits.focal_length_px"]) == 166.5 for r in rows)  # the override reached the stages
 
 
+def test_stage_warnings_reach_the_manifest(season, tmp_path):
+    root, captures, cal = season
+    report = run(captures[0], tmp_path / "w", workers=1, calibration=cal, stages=["reprocess_warn"])
+    assert outcomes(report) == {captures[0].name: "done"}
+    assert f"stage reprocess_warn: check plant {PLANTS[0]}" in report.results[0].reason
+    manifest = json.loads((tmp_path / "w" / captures[0].stem / rp.MANIFEST).read_text())
+    assert manifest["warnings"] == [f"stage reprocess_warn: check plant {PLANTS[0]}"]
+
+
 def test_changed_calibration_reprocesses_everything_and_workers_recycle(season, tmp_path):
     import json as _json
 
