@@ -18,6 +18,16 @@ devices:
     max_speed_mm_s: 25.0            # written to the controller (maxspeed) on connect
     accel_mm_s2: 100.0              # written to the controller (accel) on connect
     timeout_s: 2.0
+  # a positioner that brings the station to each plant (e.g. a long-travel Zaber axis carrying it
+  # over a bench), with named positions that schedules and `plantfuse capture --position` use:
+  # positioner:
+  #   kind: zaber
+  #   port: /dev/ttyUSB1
+  #   mm_per_microstep: 0.000124023
+  #   travel_mm: [0.0, 1500.0]
+  #   max_speed_mm_s: 100.0
+  #   accel_mm_s2: 200.0
+  # positions: {bench-A-1: 150.0, bench-A-2: 650.0, bench-A-3: 1150.0}
   line_camera:
     kind: genicam
     cti_file: /opt/genicam/producers/GenTLProducer.cti   # your camera vendor's GenTL producer

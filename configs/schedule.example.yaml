@@ -13,6 +13,11 @@ entries:
   - name: morning-bench-a
     cron: "0 8 * * *"            # every day at 08:00
     plants: [A-01, A-02, A-03, A-04]
+  # on a station with a positioner (devices.positioner + devices.positions), an entry can list
+  # positions instead of plants: the positioner moves to each before its capture
+  # - name: gantry-round
+  #   cron: "0 */3 * * *"
+  #   positions: [bench-A-1, bench-A-2, bench-B-1]
   - name: daytime-check
     every: 2h
     anchor: 2026-01-01T07:00:00

@@ -55,7 +55,7 @@ class CaptureResult:
 async def run_capture(station: Station, plant_id: str, out_dir: Path, *, process: bool = True,
                       queue: ProcessingQueue | None = None, hardware_lock: asyncio.Lock | None = None,
                       progress: Progress | None = None, wait_processing: bool = True,
-                      compression: str | None = None, started: Any = None
+                      compression: str | None = None, started: Any = None, position: str | None = None
                       ) -> tuple[CaptureResult, asyncio.Future | None]:
     """Capture on ``station`` and (``process``) queue the MCAP for processing.
 
@@ -63,13 +63,14 @@ async def run_capture(station: Station, plant_id: str, out_dir: Path, *, process
     (``wait_processing=False``), the future of its :class:`ProcessingResult`.
     A cancelled capture re-raises ``CancelledError`` after the station is safe and the file
     closed; the sequence's outcome is then ``aborted`` (``started(seq)`` is called with the
-    sequence first, so a caller can read it).
+    sequence first, so a caller can read it). ``position``: a named positioner position
+    (``devices.positions``) to move to first.
     """
     from .retry import with_retries
 
     with_retries(station)  # repeat the device calls that are safe to repeat (idempotent)
     seq = CaptureSequence(station, plant_id, Path(out_dir), hardware_lock=hardware_lock, progress=progress,
-                          compression=compression)
+                          compression=compression, position=position)
     if started is not None:
         started(seq)
     outcome = await seq.run()
@@ -125,14 +126,16 @@ def remove_sigterm() -> None:
 
 
 async def capture_async(cfg: StationConfig, plant_id: str, out_dir: Path, *, process: bool = True,
-                        progress: Progress | None = None, station: Station | None = None) -> CaptureResult:
+                        progress: Progress | None = None, station: Station | None = None,
+                        position: str | None = None) -> CaptureResult:
     """Build (unless given), connect, capture, process, close; SIGTERM aborts safely."""
     station = station or build_station(cfg)
     holder: dict[str, CaptureSequence] = {}
     await station.connect()
     try:
         task = asyncio.ensure_future(run_capture(station, plant_id, Path(out_dir), process=process,
-                                                 progress=progress, started=lambda s: holder.update(seq=s)))
+                                                 progress=progress, started=lambda s: holder.update(seq=s),
+                                                 position=position))
         install_sigterm(task)
         try:
             result, _ = await task
@@ -152,7 +155,8 @@ async def capture_async(cfg: StationConfig, plant_id: str, out_dir: Path, *, pro
 
 
 def capture_once(cfg: StationConfig, plant_id: str, out_dir: Path, *, process: bool = True,
-                 virtual: bool = True, progress: bool | Progress = False) -> CaptureResult:
+                 virtual: bool = True, progress: bool | Progress = False, position: str | None = None
+                 ) -> CaptureResult:
     """Run one capture on a fresh station and wait for its processing.
 
     ``virtual``: a simulated station runs on virtual time (much faster than real time);
@@ -168,7 +172,8 @@ def capture_once(cfg: StationConfig, plant_id: str, out_dir: Path, *, process: b
         from .progress import CaptureProgress
 
         with CaptureProgress(f"{cfg.station_id} / {plant_id}") as bar:
-            return run(capture_async(cfg, plant_id, out_dir, process=process, progress=bar.update),
-                       virtual=on_virtual)
+            return run(capture_async(cfg, plant_id, out_dir, process=process, progress=bar.update,
+                                     position=position), virtual=on_virtual)
     cb = progress if callable(progress) else None
-    return run(capture_async(cfg, plant_id, out_dir, process=process, progress=cb), virtual=on_virtual)
+    return run(capture_async(cfg, plant_id, out_dir, process=process, progress=cb, position=position),
+               virtual=on_virtual)

@@ -289,6 +289,11 @@ class DevicesConfig(Strict):
     snapshot_camera: SnapshotConfig | None = None
     depth: DepthConfig
     lights: list[LightConfig] = Field(min_length=1)
+    # a second linear axis that brings the station to a plant (gantry over a bench, conveyor):
+    # a capture with a position moves it there first; schedules can list positions
+    positioner: StageConfig | None = None
+    positions: dict[str, float] = Field(default_factory=dict,
+                                        description="named positioner positions (mm), e.g. {bench-A-1: 120.0}")
 
     @field_validator("lights")
     @classmethod
@@ -298,6 +303,18 @@ class DevicesConfig(Strict):
         if dup:
             raise ValueError(f"light names must be unique; repeated: {sorted(dup)}")
         return v
+
+    @model_validator(mode="after")
+    def _positions_reachable(self) -> DevicesConfig:
+        if self.positions and self.positioner is None:
+            raise ValueError(f"positions {sorted(self.positions)} need a positioner (devices.positioner)")
+        if self.positioner is not None:
+            lo, hi = self.positioner.travel_mm
+            for name, mm in self.positions.items():
+                if not lo <= mm <= hi:
+                    raise ValueError(f"position {name!r} at {mm} mm is outside the positioner's travel "
+                                     f"[{lo}, {hi}] mm")
+        return self
 
 
 # ------------------------------------------------------------------------------ capture plans

@@ -56,10 +56,11 @@ class Job:
     attempt: int = 0
     reply: asyncio.Future | None = None
     enqueued_ns: int = 0
+    position: str | None = None  # positioner position to capture at (devices.positions)
 
     def describe(self) -> dict[str, Any]:
         return {"plant_id": self.plant_id, "source": self.source, "entry": self.entry, "attempt": self.attempt,
-                "due_utc": _iso(self.due_ns), "due_ns": self.due_ns}
+                "due_utc": _iso(self.due_ns), "due_ns": self.due_ns, "position": self.position or ""}
 
 
 @dataclass
@@ -81,6 +82,10 @@ class Daemon:
                  until_ns: int | None = None, process: bool = True, station: Station | None = None) -> None:
         self.cfg = cfg
         self.schedule = schedule
+        if schedule is not None:
+            from .scheduler import check_positions
+
+            check_positions(schedule, cfg.devices.positions)  # ConfigError naming each unknown position
         self.out_dir = control.output_dir(cfg, out_dir)
         self.socket_path = control.socket_path(cfg, socket)
         self.status_path = Path(status) if status else control.status_path(cfg, self.out_dir)
@@ -180,7 +185,8 @@ class Daemon:
             holder: dict[str, Any] = {}
             self._capture_task = asyncio.ensure_future(run_capture(
                 self.station, job.plant_id, job.out_dir, process=job.process and self.process, queue=self.queue,
-                hardware_lock=self.lock, wait_processing=False, started=lambda s: holder.update(seq=s)))
+                hardware_lock=self.lock, wait_processing=False, started=lambda s: holder.update(seq=s),
+                position=job.position))
             try:
                 result, proc_fut = await self._capture_task
             except asyncio.CancelledError:
@@ -230,7 +236,7 @@ class Daemon:
         delay = policy.delay_s(job.attempt + 1)
         self.stats.retries += 1
         retry = Job(job.plant_id, "retry", now_ns() + int(delay * 1e9), job.out_dir, job.process, job.entry,
-                    job.attempt + 1)
+                    job.attempt + 1, position=job.position)
         log.warning("retrying %s (%s) in %.0f s (retry %d of %d)", job.plant_id, job.entry, delay,
                     retry.attempt, policy.attempts)
 
@@ -275,8 +281,8 @@ class Daemon:
                 self.skipped.append(m)
             for slot in slots:
                 busy = self._busy()  # the plants of one slot belong together
-                for plant in slot.plants:
-                    job = Job(plant, "schedule", slot.due_ns, self.out_dir, True, slot.entry)
+                for plant, position in slot.targets:
+                    job = Job(plant, "schedule", slot.due_ns, self.out_dir, True, slot.entry, position=position)
                     if busy and self.schedule.overlap == "skip":
                         self._skip(job, "a capture was running (overlap: skip)")
                         continue
@@ -314,12 +320,15 @@ class Daemon:
             plant = req.get("plant_id")
             if not isinstance(plant, str) or not plant:
                 raise ValueError("capture needs a non-empty 'plant_id'")
+            position = req.get("position")
+            if position is not None and (not isinstance(position, str) or not position):
+                raise ValueError(f"capture 'position' must be a non-empty string, got {position!r}")
             if self._stop is not None and self._stop.is_set():
                 return {"ok": False, "error": "daemon is stopping"}
             out = Path(req["out_dir"]) if req.get("out_dir") else self.out_dir
             fut = asyncio.get_running_loop().create_future()
-            self.submit(Job(plant, "manual", now_ns(), out, bool(req.get("process", True)), "manual", reply=fut),
-                        PRIORITY_MANUAL)
+            self.submit(Job(plant, "manual", now_ns(), out, bool(req.get("process", True)), "manual", reply=fut,
+                            position=position), PRIORITY_MANUAL)
             return await fut
         raise ValueError(f"unknown cmd {cmd!r} (status, capture, stop)")
 

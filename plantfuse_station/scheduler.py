@@ -86,7 +86,10 @@ class Entry(_Strict):
     every: float | None = Field(default=None, gt=0, description="interval (s, or '15min', '2h')")
     anchor: datetime | None = Field(default=None, description="interval slots are anchor + k*every")
     window: Window | None = None
-    plants: list[str] = Field(min_length=1)
+    plants: list[str] = Field(default_factory=list)
+    # or: named positioner positions (the station's devices.positions), one capture at each, the
+    # position's name standing for the plant there
+    positions: list[str] = Field(default_factory=list)
 
     @field_validator("every", mode="before")
     @classmethod
@@ -104,7 +107,14 @@ class Entry(_Strict):
     def _one_rule(self) -> Entry:
         if (self.cron is None) == (self.every is None):
             raise ValueError(f"entry {self.name!r}: give exactly one of cron or every")
+        if bool(self.plants) == bool(self.positions):
+            raise ValueError(f"entry {self.name!r}: give exactly one of plants or positions (a non-empty list)")
         return self
+
+    @property
+    def targets(self) -> list[tuple[str, str | None]]:
+        """(plant id, positioner position or None) of each capture of a slot, in order."""
+        return [(p, None) for p in self.plants] or [(p, p) for p in self.positions]
 
 
 class Schedule(_Strict):
@@ -143,6 +153,15 @@ class Schedule(_Strict):
     @property
     def tz(self) -> ZoneInfo:
         return ZoneInfo(self.timezone)
+
+
+def check_positions(schedule: Schedule, station_positions: dict[str, float], source: str = "schedule") -> None:
+    """Raise :class:`ConfigError` naming every entry position the station does not have."""
+    problems = [(f"entries.{k}.positions", f"unknown position {p!r}; the station has {sorted(station_positions) or 'none'}"
+                 " (devices.positions)", p)
+                for k, e in enumerate(schedule.entries) for p in e.positions if p not in station_positions]
+    if problems:
+        raise ConfigError(schedule.source_path or source, problems)
 
 
 def load_schedule(path: str | Path) -> Schedule:
@@ -206,7 +225,11 @@ def slots_between(entry: Entry, start_ns: int, end_ns: int, tz: ZoneInfo, limit:
 class Slot:
     entry: str
     due_ns: int
-    plants: list[str]
+    targets: list[tuple[str, str | None]]  # (plant id, position or None), see Entry.targets
+
+    @property
+    def plants(self) -> list[str]:
+        return [plant for plant, _ in self.targets]
 
 
 @dataclass
@@ -233,7 +256,7 @@ class SlotPlanner:
             t = now_ns
             for _ in range(n):
                 t = next_slot_ns(e, t, tz)
-                out.append({"entry": e.name, "due_ns": t, "due_utc": _iso(t), "plants": list(e.plants)})
+                out.append({"entry": e.name, "due_ns": t, "due_utc": _iso(t), "plants": [p for p, _ in e.targets]})
         return sorted(out, key=lambda d: d["due_ns"])[:n]
 
     def due(self, now_ns: int, count_limit: int = 1000) -> list[Slot]:
@@ -255,7 +278,7 @@ class SlotPlanner:
                 self.missed.append({"entry": e.name, "due_ns": latest, "due_utc": _iso(latest),
                                     "reason": f"more than {count_limit} slots missed; not all listed"})
             if keep:
-                fire.append(Slot(e.name, latest, list(e.plants)))
+                fire.append(Slot(e.name, latest, e.targets))
         self.last_seen_ns = max(self.last_seen_ns, now_ns)
         return sorted(fire, key=lambda s: s.due_ns)
 

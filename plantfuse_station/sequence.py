@@ -48,6 +48,7 @@ log = logging.getLogger(__name__)
 
 SATURATED_LINE_FRACTION = 0.01  # a line with more samples than this at full scale counts as saturated
 LATE_LINE_S = 0.25  # a line delivered later than this after its exposure ended counts as late
+POSITION_TOLERANCE_MM = 0.5  # a positioner that stops farther from its target failed the move
 
 Progress = Callable[[str, float, str], None]
 
@@ -88,6 +89,8 @@ class CaptureOutcome:
     device_retries_recovered: int = 0  # of those, calls a later attempt completed
     fault_device: str = ""  # the device whose error ended the capture, if any
     warnings: list[str] = field(default_factory=list)
+    position: str = ""  # the positioner position the capture was taken at ("" without one)
+    position_mm: float | None = None  # its measured position there
 
     @property
     def ok(self) -> bool:
@@ -243,10 +246,11 @@ class CaptureSequence:
 
     def __init__(self, station: Station, plant_id: str, out_dir: Path, *,
                  hardware_lock: asyncio.Lock | None = None, progress: Progress | None = None,
-                 compression: str | None = None, fsync: bool = True) -> None:
+                 compression: str | None = None, fsync: bool = True, position: str | None = None) -> None:
         self.station = station
         self.cfg: StationConfig = station.config
         self.plant_id = plant_id
+        self.position = position or None
         self.out_dir = Path(out_dir)
         self.lock = hardware_lock or asyncio.Lock()
         self.progress_cb = progress
@@ -306,6 +310,8 @@ class CaptureSequence:
                 await self.station.stage.position()
             except Exception as e:  # noqa: BLE001
                 problems.append(f"device {self.station.stage.name}: cannot read position: {e}")
+        if self.position is not None:
+            problems += self._position_problems()
         disk = check_disk(self.cfg, self.out_dir)
         if disk:
             problems.append(disk)
@@ -325,6 +331,32 @@ class CaptureSequence:
             self.outcome.calibration = str(self.calibration.path)
         if problems:
             raise PreflightError("; ".join(problems))
+
+    def _position_problems(self) -> list[str]:
+        known = self.cfg.devices.positions
+        if self.station.positioner is None:
+            return [f"position {self.position!r} asked for, but the station has no positioner (devices.positioner)"]
+        if self.position not in known:
+            return [f"unknown position {self.position!r}; the station has {sorted(known) or 'none'} "
+                    "(devices.positions)"]
+        return []
+
+    async def _go_to_position(self) -> None:
+        """Move the positioner to the capture's position (before lamps and depth: the plant must
+        be in place for both) and record where it stopped."""
+        positioner, pcfg = self.station.positioner, self.cfg.devices.positioner
+        assert positioner is not None and pcfg is not None and self.position is not None
+        target = self.cfg.devices.positions[self.position]
+        self._progress("positioning", 0.01, f"to {self.position} ({target:.1f} mm)")
+        self._event("positioning", position=self.position, target_mm=target)
+        lo, hi = pcfg.travel_mm
+        await positioner.move_to(target, wait=True, timeout=self._move_timeout(hi - lo, pcfg.max_speed_mm_s))
+        measured, _ = await positioner.position(timeout=pcfg.timeout_s)
+        if abs(measured - target) > POSITION_TOLERANCE_MM:
+            raise DeviceFault(positioner.name, f"stopped at {measured:.3f} mm, not at position {self.position!r} "
+                                               f"({target:.3f} mm)")
+        self.outcome.position, self.outcome.position_mm = self.position, float(measured)
+        self._event("positioned", position=self.position, target_mm=target, measured_mm=float(measured))
 
     # ------------------------------------------------------------------ run
     async def run(self) -> CaptureOutcome:
@@ -349,7 +381,9 @@ class CaptureSequence:
                             queue_messages=st.queue_messages, fsync=self.fsync).open()
         try:
             await self._write_header()
-            self._event("started", plant_id=self.plant_id, family=self.cfg.family)
+            self._event("started", plant_id=self.plant_id, family=self.cfg.family, position=self.position or "")
+            if self.position is not None:
+                await self._go_to_position()
             if isinstance(self.cfg.capture, PushbroomPlan):
                 await self._pushbroom(self.cfg.capture)
             else:
@@ -461,7 +495,7 @@ class CaptureSequence:
         cfg_json = self.cfg.model_dump_json(indent=2)
         self.rec.metadata("capture", {"capture_id": o.capture_id, "station_id": self.cfg.station_id,
                                       "plant_id": self.plant_id, "family": self.cfg.family,
-                                      "started_ns": o.started_ns,
+                                      "started_ns": o.started_ns, "position": self.position or "",
                                       "lines_expected": self.cfg.expected_lines() if self.cfg.family == "pushbroom" else 0,
                                       "views_expected": getattr(self.cfg.capture, "views", 0)})
         self.rec.metadata("software", {"plantfuse_station": __version__, "python": _python_version()})

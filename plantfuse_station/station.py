@@ -25,13 +25,15 @@ class Station:
     rotation: RotationStage | None = None
     line_camera: LineScanCamera | None = None
     snapshot_camera: SnapshotCamera | None = None
+    positioner: LinearStage | None = None
     world: Any = None  # drivers.sim.world.SimWorld for a simulated station
     _closers: list[Any] = field(default_factory=list)
     retry_log: list[Any] = field(default_factory=list)  # filled by plantfuse_station.retry.with_retries
 
     def devices(self) -> dict[str, Device]:
         out: dict[str, Device] = {}
-        for dev in (self.stage, self.rotation, self.line_camera, self.snapshot_camera, self.depth, *self.lights):
+        for dev in (self.stage, self.rotation, self.positioner, self.line_camera, self.snapshot_camera, self.depth,
+                    *self.lights):
             if dev is not None:
                 out[dev.name] = dev
         return out
@@ -73,37 +75,43 @@ def build_station(cfg: StationConfig) -> Station:
     d = cfg.devices
     closers: list[Any] = []
     stage = _build_stage(d.stage, world, closers) if d.stage is not None else None
+    positioner = (_build_stage(d.positioner, world, closers, "positioner", world.positioner if world else None)
+                  if d.positioner is not None else None)
     rotation = _build_rotation(d.rotation, world, closers) if d.rotation is not None else None
     line = _build_line_camera(d.line_camera, world) if d.line_camera is not None else None
     snap = _build_snapshot(d.snapshot_camera, world) if d.snapshot_camera is not None else None
     depth = _build_depth(d.depth, world)
     lights = [_build_light(light, world) for light in d.lights]
-    return Station(cfg, depth, lights, stage, rotation, line, snap, world, closers)
+    return Station(cfg, depth, lights, stage, rotation, line, snap, positioner, world, closers)
 
 
 def _kinds(cfg: StationConfig) -> list[str]:
     d = cfg.devices
-    kinds = [x.kind for x in (d.stage, d.rotation, d.line_camera, d.snapshot_camera, d.depth) if x is not None]
+    kinds = [x.kind for x in (d.stage, d.rotation, d.positioner, d.line_camera, d.snapshot_camera, d.depth)
+             if x is not None]
     return kinds + [light.kind for light in d.lights]
 
 
-def _build_stage(c, world, closers) -> LinearStage:
+def _build_stage(c, world, closers, name: str = "stage", axis=None) -> LinearStage:
+    """The scanning stage, or (``name``, sim ``axis``) another linear axis such as the positioner."""
+    if c.kind == "sim":
+        axis = axis if axis is not None else world.stage
     if c.kind == "sim" and c.serial:
         # the real Zaber driver, talking Zaber ASCII through a pty to the simulated controller
         from drivers.sim.zaber_controller import SimSerialZaberStage, SimZaberController
 
-        controller = SimZaberController(world.stage, c.mm_per_microstep, position_noise=c.position_noise_mm,
-                                        rng=world.rng, name="stage", events=world.events)
+        controller = SimZaberController(axis, c.mm_per_microstep, position_noise=c.position_noise_mm,
+                                        rng=world.rng, name=name, events=world.events)
         closers.append(controller.close)
-        return SimSerialZaberStage("stage", controller, travel_mm=c.travel_mm, max_speed_mm_s=c.max_speed_mm_s,
+        return SimSerialZaberStage(name, controller, travel_mm=c.travel_mm, max_speed_mm_s=c.max_speed_mm_s,
                                    accel_mm_s2=c.accel_mm_s2, timeout_s=c.timeout_s)
     if c.kind == "sim":
         from drivers.sim.devices import SimLinearStage
 
-        return SimLinearStage("stage", world, position_noise_mm=c.position_noise_mm)
+        return SimLinearStage(name, world, position_noise_mm=c.position_noise_mm, axis=axis)
     from drivers.zaber.stage import ZaberLinearStage
 
-    return ZaberLinearStage.from_config("stage", c)
+    return ZaberLinearStage.from_config(name, c)
 
 
 def _build_rotation(c, world, closers) -> RotationStage:

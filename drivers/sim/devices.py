@@ -109,11 +109,12 @@ class SimLinearStage(_SimConnection, LinearStage):
     """In-process simulated linear stage (``serial: false``); the serial path puts the real
     Zaber driver in front of :class:`drivers.sim.zaber_controller.SimZaberController`."""
 
-    def __init__(self, name: str, world: SimWorld, position_noise_mm: float = 0.0) -> None:
+    def __init__(self, name: str, world: SimWorld, position_noise_mm: float = 0.0,
+                 axis: AxisMechanics | None = None) -> None:
         super().__init__(name)
-        assert world.stage is not None
         self.world = world
-        self.axis: AxisMechanics = world.stage
+        self.axis: AxisMechanics = axis if axis is not None else world.stage  # default: the scanning stage
+        assert self.axis is not None
         self.travel_mm = (self.axis.low, self.axis.high)
         self.position_noise_mm = position_noise_mm
 

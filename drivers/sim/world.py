@@ -76,6 +76,10 @@ class SimWorld:
         world = cls(scene, lamps, seed=sim.seed, stage=stage, rotation=rotation, rotation_axis_mm=axis)
         world.config = cfg
         world.sim_config = sim
+        # the positioner brings the station to a plant; the simulated scene does not move with it
+        p = d.positioner
+        world.positioner = None if p is None else AxisMechanics(p.travel_mm[0], p.travel_mm[1], p.max_speed_mm_s,
+                                                                p.accel_mm_s2, position0=p.travel_mm[0])
         return world
 
     # ------------------------------------------------------------------ scene state

@@ -17,7 +17,9 @@ from ..config import ConfigError, load_station
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("capture", help="capture one plant now (through the daemon if it runs)")
     p.add_argument("--config", required=True, metavar="STATION", help="station file (YAML)")
-    p.add_argument("--plant", required=True, metavar="PLANT_ID")
+    p.add_argument("--plant", metavar="PLANT_ID", help="plant id (default: the --position name)")
+    p.add_argument("--position", metavar="NAME", help="move the positioner to this named position first "
+                                                      "(devices.positions)")
     p.add_argument("--out", default=None, metavar="DIR", help="output folder (default: storage.output_dir)")
     p.add_argument("--no-process", action="store_true", help="record only; skip the processing pipeline")
     p.add_argument("--realtime", action="store_true", help="sim stations: pace like the real station")
@@ -62,11 +64,20 @@ def run_capture_command(args: argparse.Namespace) -> int:
     except ConfigError as e:
         print(e, file=sys.stderr)
         return 2
+    plant = args.plant or args.position
+    if not plant:
+        print("give --plant PLANT_ID (or --position NAME, whose name then stands for the plant)", file=sys.stderr)
+        return 2
+    if args.position is not None and args.position not in cfg.devices.positions:
+        print(f"unknown position {args.position!r}; {cfg.station_id} has {sorted(cfg.devices.positions) or 'none'} "
+              "(devices.positions)", file=sys.stderr)
+        return 2
     out = output_dir(cfg, args.out)
     sock = socket_path(cfg, args.socket)
     if daemon_listening(sock):
         print(f"daemon running on {sock}: queueing the capture there", file=sys.stderr)
-        reply = asyncio.run(request(sock, {"cmd": "capture", "plant_id": args.plant, "out_dir": str(out.resolve()),
+        reply = asyncio.run(request(sock, {"cmd": "capture", "plant_id": plant, "position": args.position,
+                                           "out_dir": str(out.resolve()),
                                            "process": not args.no_process}))
         if not reply.get("ok"):
             print(f"daemon refused: {reply.get('error')}", file=sys.stderr)
@@ -74,6 +85,6 @@ def run_capture_command(args: argparse.Namespace) -> int:
         return _print_result(reply["result"], args.json)
     from ..capture import capture_once
 
-    res = capture_once(cfg, args.plant, out, process=not args.no_process, virtual=not args.realtime,
-                       progress=not args.no_progress and not args.json)
+    res = capture_once(cfg, plant, out, process=not args.no_process, virtual=not args.realtime,
+                       progress=not args.no_progress and not args.json, position=args.position)
     return _print_result(res.to_dict(), args.json)

@@ -48,6 +48,10 @@ def run_daemon(args: argparse.Namespace) -> int:
     try:
         cfg = load_station(args.config)
         schedule = load_schedule(args.schedule) if args.schedule else None
+        if schedule is not None:
+            from ..scheduler import check_positions
+
+            check_positions(schedule, cfg.devices.positions)
     except ConfigError as e:
         print(e, file=sys.stderr)
         return 2
