@@ -48,7 +48,7 @@ def test_positions_need_a_positioner_within_its_travel(tmp_path):
     assert cfg.devices.positions == POSITIONS
 
 
-def test_schedule_entries_name_plants_or_positions(tmp_path):
+def test_schedule_entries_name_plants_or_positions(tmp_path, capsys):
     s = Schedule.model_validate({"entries": [{"name": "a", "every": "10s", "positions": ["bench-1", "bench-2"]},
                                              {"name": "b", "every": "10s", "plants": ["p1"]}]})
     assert s.entries[0].targets == [("bench-1", "bench-1"), ("bench-2", "bench-2")]
@@ -64,6 +64,11 @@ def test_schedule_entries_name_plants_or_positions(tmp_path):
     with pytest.raises(ConfigError, match="bench-9"):
         Daemon(load_station(station_file(tmp_path, POSITIONER, POSITIONS)), load_schedule(bad),
                out_dir=tmp_path / "c", socket=tmp_path / "d.sock", status=tmp_path / "st.json")
+    from plantfuse_station.cli import main
+
+    station = station_file(tmp_path, POSITIONER, POSITIONS)
+    assert main(["run", "--config", str(station), "--schedule", str(bad), "--max-captures", "1"]) == 2
+    assert "unknown position 'bench-9'" in capsys.readouterr().err  # before the daemon starts
 
 
 def test_scheduled_positions_move_the_positioner_before_each_capture(tmp_path):
