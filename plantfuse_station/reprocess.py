@@ -696,15 +696,26 @@ def run_local(jobs: Sequence[Job], workers: int, tasks_per_child: int, on_result
     failures do not flood the terminal; the reasons are in the results and the index.
     """
     queue = list(jobs)
+    started_ns = time.time_ns()
     while queue:
         lost, queue = _run_pool(queue, workers, tasks_per_child, on_result, log_path)
         if lost:
             log.warning("a worker process died; rerunning %d capture(s) one at a time to find which", len(lost))
         for job in lost:
-            again, _ = _run_pool([job], 1, tasks_per_child, on_result, log_path)
+            again, _ = _run_pool([job], 1, tasks_per_child,
+                                 lambda res, job=job: on_result(_made_in_this_run(res, job, started_ns)), log_path)
             if again:
                 on_result(Result.failed(job, "worker process died while processing this capture "
                                              "(crashed, killed, or out of memory)"))
+
+
+def _made_in_this_run(res: Result, job: Job, started_ns: int) -> Result:
+    """A job lost with a broken pool may have committed its product just before the pool broke:
+    rerun, it is found unchanged ("skipped"), but it was made in this run, so it is "done"."""
+    manifest = Path(job.out_dir) / job.name / MANIFEST
+    if res.outcome == "skipped" and manifest.exists() and manifest.stat().st_mtime_ns >= started_ns:
+        return Result(**{**res.__dict__, "outcome": "done", "reason": "finished just before a worker process died"})
+    return res
 
 
 def _worker_init(log_path: str | None, level: int) -> None:

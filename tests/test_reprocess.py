@@ -150,6 +150,23 @@ def test_capture_digest_is_cached_until_the_file_changes(tmp_path, monkeypatch):
     assert rp.capture_digest(cap, cache) == hashlib.sha256(b"two").hexdigest() and len(calls) == 5
 
 
+def test_a_lost_job_whose_product_this_run_made_counts_as_done(tmp_path):
+    import os
+    import time
+
+    job = rp.Job("x.mcap", "week1/x", str(tmp_path), None)
+    skipped = rp.Result("x.mcap", "week1/x", "skipped", "unchanged")
+    (tmp_path / "week1" / "x").mkdir(parents=True)
+    manifest = tmp_path / "week1" / "x" / rp.MANIFEST
+    manifest.write_text("{}")
+    started = time.time_ns() - 10**9  # the run began a second before the product was committed
+    assert rp._made_in_this_run(skipped, job, started).outcome == "done"
+    os.utime(manifest, ns=(started - 10**9, started - 10**9))  # a product from an earlier run
+    assert rp._made_in_this_run(skipped, job, started).outcome == "skipped"
+    failed = rp.Result("x.mcap", "week1/x", "failed", "boom")
+    assert rp._made_in_this_run(failed, job, started) is failed
+
+
 def test_sha256_file_streams_in_chunks(tmp_path):
     p = tmp_path / "blob"
     data = os.urandom(3 * 1024 + 17)
@@ -307,7 +324,12 @@ def test_a_dying_worker_fails_its_capture_only(season, tmp_path, monkeypatch):
     monkeypatch.setenv("REPROCESS_TEST_CRASH_PLANT", PLANTS[1])  # spawned workers inherit it
     report = run(root, tmp_path / "out", workers=2, calibration=cal, stages=["reprocess_crash", "reprocess_summary"])
     got = outcomes(report)
-    assert got == {captures[0].name: "done", captures[1].name: "failed", captures[2].name: "done"}
+    assert got[captures[0].name] == "done" and got[captures[1].name] == "failed"
+    # the capture running beside the culprit may have committed its product just before the pool
+    # broke; rerun one at a time it is then found whole, and still reported done (made in this run)
+    assert got[captures[2].name] == "done", report.results[2].reason
+    manifest = json.loads((tmp_path / "out" / f"week2/{captures[2].stem}" / rp.MANIFEST).read_text())
+    assert manifest["outcome"] == "done" and {"band_mean.npy", "summary.json"} <= set(manifest["files"])
     assert "worker process died" in report.results[1].reason
     assert not (tmp_path / "out" / f"week1/{captures[1].stem}").exists()
 
