@@ -304,6 +304,14 @@ class DevicesConfig(Strict):
             raise ValueError(f"light names must be unique; repeated: {sorted(dup)}")
         return v
 
+    def position_problem(self, name: str) -> str:
+        """'' if a capture can be taken at position ``name``, else why not."""
+        if self.positioner is None:
+            return f"position {name!r} asked for, but the station has no positioner (devices.positioner)"
+        if name not in self.positions:
+            return f"unknown position {name!r}; the station has {sorted(self.positions) or 'none'} (devices.positions)"
+        return ""
+
     @model_validator(mode="after")
     def _positions_reachable(self) -> DevicesConfig:
         if self.positions and self.positioner is None:

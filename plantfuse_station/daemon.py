@@ -85,7 +85,7 @@ class Daemon:
         if schedule is not None:
             from .scheduler import check_positions
 
-            check_positions(schedule, cfg.devices.positions)  # ConfigError naming each unknown position
+            check_positions(schedule, cfg.devices)  # ConfigError naming each unknown position
         self.out_dir = control.output_dir(cfg, out_dir)
         self.socket_path = control.socket_path(cfg, socket)
         self.status_path = Path(status) if status else control.status_path(cfg, self.out_dir)

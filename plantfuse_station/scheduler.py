@@ -155,11 +155,11 @@ class Schedule(_Strict):
         return ZoneInfo(self.timezone)
 
 
-def check_positions(schedule: Schedule, station_positions: dict[str, float], source: str = "schedule") -> None:
-    """Raise :class:`ConfigError` naming every entry position the station does not have."""
-    problems = [(f"entries.{k}.positions", f"unknown position {p!r}; the station has {sorted(station_positions) or 'none'}"
-                 " (devices.positions)", p)
-                for k, e in enumerate(schedule.entries) for p in e.positions if p not in station_positions]
+def check_positions(schedule: Schedule, devices, source: str = "schedule") -> None:
+    """Raise :class:`ConfigError` naming every entry position the station (``devices``, its
+    :class:`~plantfuse_station.config.DevicesConfig`) cannot capture at."""
+    problems = [(f"entries.{k}.positions", devices.position_problem(p), p)
+                for k, e in enumerate(schedule.entries) for p in e.positions if devices.position_problem(p)]
     if problems:
         raise ConfigError(schedule.source_path or source, problems)
 

@@ -310,8 +310,8 @@ class CaptureSequence:
                 await self.station.stage.position()
             except Exception as e:  # noqa: BLE001
                 problems.append(f"device {self.station.stage.name}: cannot read position: {e}")
-        if self.position is not None:
-            problems += self._position_problems()
+        if self.position is not None and self.cfg.devices.position_problem(self.position):
+            problems.append(self.cfg.devices.position_problem(self.position))
         disk = check_disk(self.cfg, self.out_dir)
         if disk:
             problems.append(disk)
@@ -331,15 +331,6 @@ class CaptureSequence:
             self.outcome.calibration = str(self.calibration.path)
         if problems:
             raise PreflightError("; ".join(problems))
-
-    def _position_problems(self) -> list[str]:
-        known = self.cfg.devices.positions
-        if self.station.positioner is None:
-            return [f"position {self.position!r} asked for, but the station has no positioner (devices.positioner)"]
-        if self.position not in known:
-            return [f"unknown position {self.position!r}; the station has {sorted(known) or 'none'} "
-                    "(devices.positions)"]
-        return []
 
     async def _go_to_position(self) -> None:
         """Move the positioner to the capture's position (before lamps and depth: the plant must

@@ -59,7 +59,7 @@ def test_schedule_entries_name_plants_or_positions(tmp_path, capsys):
     bad = tmp_path / "s.yaml"
     bad.write_text("entries:\n  - {name: a, every: 10s, positions: [bench-1, bench-9]}\n")
     with pytest.raises(ConfigError) as e:
-        check_positions(load_schedule(bad), POSITIONS)
+        check_positions(load_schedule(bad), load_station(station_file(tmp_path, POSITIONER, POSITIONS)).devices)
     assert "entries.0.positions" in str(e.value) and "unknown position 'bench-9'" in str(e.value)
     with pytest.raises(ConfigError, match="bench-9"):
         Daemon(load_station(station_file(tmp_path, POSITIONER, POSITIONS)), load_schedule(bad),

@@ -68,9 +68,8 @@ def run_capture_command(args: argparse.Namespace) -> int:
     if not plant:
         print("give --plant PLANT_ID (or --position NAME, whose name then stands for the plant)", file=sys.stderr)
         return 2
-    if args.position is not None and args.position not in cfg.devices.positions:
-        print(f"unknown position {args.position!r}; {cfg.station_id} has {sorted(cfg.devices.positions) or 'none'} "
-              "(devices.positions)", file=sys.stderr)
+    if args.position is not None and cfg.devices.position_problem(args.position):
+        print(f"{cfg.station_id}: {cfg.devices.position_problem(args.position)}", file=sys.stderr)
         return 2
     out = output_dir(cfg, args.out)
     sock = socket_path(cfg, args.socket)

@@ -51,7 +51,7 @@ def run_daemon(args: argparse.Namespace) -> int:
         if schedule is not None:
             from ..scheduler import check_positions
 
-            check_positions(schedule, cfg.devices.positions)
+            check_positions(schedule, cfg.devices)
     except ConfigError as e:
         print(e, file=sys.stderr)
         return 2
