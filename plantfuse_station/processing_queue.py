@@ -186,16 +186,45 @@ def process_capture(mcap_path: str, out_dir: str | None, stages: list[str] | Non
         summary["errors"]["load"] = f"{type(e).__name__}: {e}"
         log.error("processing %s failed: %s\n%s", mcap, e, traceback.format_exc())
     summary["seconds"] = time.perf_counter() - t0
+    write_products_folder(out, capture_id, started_ns, summary, clouds)
+    del clouds
+    return summary
+
+
+def write_products_folder(out: Path, capture_id: str, started_ns: int, summary: dict[str, Any],
+                          clouds: dict[str, Any]) -> dict[str, Any]:
+    """The two files every products folder has, live or reprocessed: ``products.mcap``
+    (:func:`write_products_mcap`) and ``products.json`` (the summary, with the paths of the
+    files in the folder relative to it, so the folder can be moved). Fills ``summary``'s
+    ``products_mcap`` and ``manifest`` (absolute paths) and returns it."""
     try:
         summary["products_mcap"] = str(write_products_mcap(out / "products.mcap", capture_id, summary, clouds,
-                                                                started_ns))
-    except Exception as e:  # noqa: BLE001
+                                                           started_ns))
+    except Exception as e:  # noqa: BLE001 - the capture and the other products stay
         summary["errors"]["products_mcap"] = f"{type(e).__name__}: {e}"
-    del clouds
     manifest = out / "products.json"
     summary["manifest"] = str(manifest)
-    manifest.write_text(json.dumps(summary, indent=2, default=_jsonable) + "\n")
+    manifest.write_text(json.dumps(manifest_doc(summary, out), indent=2, default=_jsonable) + "\n")
     return summary
+
+
+def manifest_doc(summary: dict[str, Any], folder: Path) -> dict[str, Any]:
+    """``products.json``'s content: ``summary`` with paths inside ``folder`` made relative."""
+    def rel(v: Any) -> Any:
+        if v is None:
+            return None
+        p = Path(v)
+        try:
+            return p.relative_to(folder).as_posix() or "."
+        except ValueError:
+            return str(p)
+
+    doc = dict(summary)
+    doc["files"] = {k: rel(v) for k, v in summary.get("files", {}).items()}
+    for key in ("products_dir", "products_mcap", "manifest"):
+        if key in doc:
+            doc[key] = rel(doc[key])
+    return doc
 
 
 class ProcessingQueue:

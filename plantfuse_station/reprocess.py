@@ -407,12 +407,26 @@ def _process(job: Job) -> Result:
     try:
         stages = list(job.stages) if job.stages is not None else list(inputs.station.processing.stages)
         products = run_pipeline(inputs, tmp, stages)
+        inputs_extra = {k: inputs.extra.get(k) for k in ("truncated", "outcome", "calibration_source")}
         del inputs  # the cube (memmap) goes before the next job arrives
         warnings += [f"stage {k}: {m}" for k, msgs in products.warnings.items() for m in msgs]
         if products.errors:
             reason = "; ".join([f"stage {k}: {v}" for k, v in products.errors.items()] + warnings)
             return Result.failed(job, reason, **_info_kw(info))
         metrics, timings = split_timings(json_safe(products.metrics))
+        # the same products folder as a live capture's: products.mcap and products.json (no
+        # timings, no absolute paths: the same inputs give the same bytes)
+        from .processing_queue import product_clouds, write_products_folder
+
+        summary = {"mcap_path": capture.name, "products_dir": str(tmp), "files": dict(products.files),
+                   "metrics": metrics, "errors": {}, "warnings": dict(products.warnings),
+                   "stages_run": list(products.stages_run), "products_mcap": None, "manifest": None,
+                   "inputs": {"truncated": inputs_extra.get("truncated", ""),
+                              "outcome": (inputs_extra.get("outcome") or {}).get("outcome", "incomplete"),
+                              "calibration_source": Path(str(inputs_extra.get("calibration_source", ""))).name}}
+        write_products_folder(tmp, info["capture_id"], info["started_ns"], summary, product_clouds(products.data))
+        if summary["errors"]:
+            return Result.failed(job, f"products: {summary['errors']}", **_info_kw(info))
         manifest = {
             "format": MANIFEST_FORMAT,
             "outcome": "done",

@@ -25,6 +25,10 @@ class SpectralCloud:
     imaging time (what lamp directions need) is ``points_mm + imaging_shift_mm``, and
     ``view_origin_mm`` is the camera centre relative to that. ``meta["frame"]`` is "station" or
     "depth" (no station pose in the calibration).
+
+    ``rgb`` (N, 3) uint8: the colour every export shows (PLY ``red green blue``, the products
+    MCAP's ``foxglove.PointCloud``); a stage sets it where it has a better colour than the
+    pseudo-RGB of the spectra (:func:`processing.export.cloud_rgb`), e.g. the RGB-D frame's.
     """
 
     points_mm: np.ndarray  # (N, 3) float, station frame (pushbroom: at depth time, see above)
@@ -38,6 +42,7 @@ class SpectralCloud:
     view_id: int = 0
     attributes: dict[str, np.ndarray] = field(default_factory=dict)  # per-point extras (plant mask, leaf id, flags)
     meta: dict[str, Any] = field(default_factory=dict)
+    rgb: np.ndarray | None = None  # (N, 3) uint8 display colour; None: pseudo-RGB of the spectra
 
     def __len__(self) -> int:
         return len(self.points_mm)
@@ -51,4 +56,5 @@ class SpectralCloud:
 
         return SpectralCloud(self.points_mm[mask], self.spectra[mask], self.wavelengths_nm, sel(self.grid_index),
                              self.grid_shape, sel(self.view_origin_mm), sel(self.normals), self.quantity,
-                             self.view_id, {k: v[mask] for k, v in self.attributes.items()}, dict(self.meta))
+                             self.view_id, {k: v[mask] for k, v in self.attributes.items()}, dict(self.meta),
+                             sel(self.rgb))

@@ -303,6 +303,7 @@ def correct_cloud(cloud: SpectralCloud, predictor: ReferencePredictor, lamps_mm:
     attrs["light_field"] = lf.features.astype(np.float32)
     meta = {**cloud.meta, "correction_method": predictor.method, "light_field_names": lf.names,
             "flags": {name: bit for bit, name in FLAG_NAMES.items()}}
+    # the normals the features were computed with go with the cloud (and into its PLY)
     out = replace(cloud, spectra=refl, quantity="reflectance", attributes=attrs, meta=meta,
-                  normals=cloud.normals)
+                  normals=np.asarray(normals, np.float32))
     return out, {"reference_rate": ref_rate, "plant_rate": plant_rate, "flags": flags, "features": lf.features}

@@ -6,10 +6,15 @@ are built by pure functions (:func:`ply_header`, :func:`envi_header`, :func:`clo
 :func:`pointcloud_message`) that the tests check on their own.
 
 * PLY (binary little-endian): ``x y z`` float32, ``nx ny nz`` when the cloud has normals,
-  ``red green blue`` uchar (pseudo-RGB from the bands nearest 640/550/460 nm), then per-point
-  scalars (``ndvi``, ``leaf_id``, ...) and one float32 property per band, ``band_000`` ..., with
-  the wavelengths in a ``comment wavelengths_nm ...`` line. Open3D reads the positions and
-  colours; CloudCompare and plyfile-style readers also get every band as a scalar field.
+  ``red green blue`` uchar (:func:`cloud_rgb`: the cloud's own colour, else pseudo-RGB from the
+  bands nearest 640/550/460 nm), then per-point scalars (``ndvi``, ``leaf_id``, ...) and one
+  float32 property per band, ``band_000`` .... The wavelengths are in short header comments,
+  ``comment wavelengths_nm 000 400.000 401.031 ...`` (the first band's index, then up to
+  :data:`PLY_WAVELENGTHS_PER_COMMENT` values; RPly, the parser of Open3D and CloudCompare,
+  aborts on a header line over ~1,024 characters), and in a sidecar JSON beside the PLY
+  (:func:`ply_sidecar_path`, ``cloud.bands.json``) for tools that drop comments. See
+  ``docs/products.md``. Open3D reads the positions, normals and colours (the tensor API every
+  band as a point attribute); CloudCompare and plyfile also get every band as a scalar field.
 * ENVI: ``.hdr`` (samples = pixels per line, lines, bands, ``data type``, ``interleave``,
   ``byte order = 0``, ``wavelength = {...}``) and the raw file, written line block by line block
   from the (memmap) cube; BIL by default, the pushbroom's own order (a line of all bands).
@@ -28,6 +33,8 @@ import numpy as np
 from .cloud import SpectralCloud
 
 RGB_NM = (640.0, 550.0, 460.0)
+PLY_WAVELENGTHS_PER_COMMENT = 16  # ~150 characters a comment line: far under RPly's ~1,024
+PLY_MAX_HEADER_LINE = 1000
 ENVI_DTYPES = {np.dtype("uint8"): 1, np.dtype("int16"): 2, np.dtype("int32"): 3, np.dtype("float32"): 4,
                np.dtype("float64"): 5, np.dtype("uint16"): 12, np.dtype("uint32"): 13, np.dtype("int64"): 14,
                np.dtype("uint64"): 15}
@@ -61,6 +68,25 @@ def spectra_rgb(spectra: np.ndarray, wavelengths_nm: np.ndarray, percentiles: tu
     return out
 
 
+def cloud_rgb(cloud: SpectralCloud) -> np.ndarray:
+    """uint8 (N, 3) display colour of a cloud, the one every export uses (PLY and the products
+    MCAP show the same colours): ``cloud.rgb`` when a stage set it, else the pseudo-RGB of the
+    spectra, with points whose spectrum is not finite (flagged reflectance) grey."""
+    if cloud.rgb is not None:
+        rgb = np.asarray(cloud.rgb)
+        if rgb.shape != (len(cloud), 3):
+            raise ExportError(f"cloud rgb has shape {rgb.shape}, expected ({len(cloud)}, 3)")
+        return rgb.astype(np.uint8, copy=False)
+    spec = np.asarray(cloud.spectra, np.float32)
+    finite = np.all(np.isfinite(spec), 1)
+    if finite.all():
+        return spectra_rgb(spec, cloud.wavelengths_nm)
+    out = np.full((len(cloud), 3), 128, np.uint8)
+    if finite.any():
+        out[finite] = spectra_rgb(spec[finite], cloud.wavelengths_nm)
+    return out
+
+
 def scalar_rgb(values: np.ndarray, lo: float = -0.2, hi: float = 0.9, cmap: str = "RdYlGn") -> np.ndarray:
     import matplotlib
 
@@ -86,16 +112,66 @@ def cloud_vertex_dtype(cloud: SpectralCloud, scalars: dict[str, np.ndarray]) -> 
     return np.dtype(fields)
 
 
+def ply_wavelength_comments(wavelengths_nm: np.ndarray) -> list[str]:
+    """The wavelengths as short comments: ``wavelengths_nm <first band index> <nm> <nm> ...``."""
+    wl = np.asarray(wavelengths_nm, float)
+    n = PLY_WAVELENGTHS_PER_COMMENT
+    return [f"wavelengths_nm {a:03d} " + " ".join(f"{w:.3f}" for w in wl[a:a + n]) for a in range(0, len(wl), n)]
+
+
+def parse_ply_wavelengths(comments: Iterable[str], bands: int | None = None) -> np.ndarray:
+    """The wavelengths from a PLY's comments (without the ``comment`` keyword, as plyfile gives
+    them), written by :func:`ply_wavelength_comments`; ``bands``: the count to expect."""
+    found: dict[int, float] = {}
+    for c in comments:
+        parts = c.split()
+        if len(parts) < 3 or parts[0] != "wavelengths_nm":
+            continue
+        try:
+            first = int(parts[1])
+            values = [float(x) for x in parts[2:]]
+        except ValueError:
+            raise ExportError(f"PLY comment {c[:60]!r}...: not 'wavelengths_nm <band> <nm> ...'") from None
+        for k, w in enumerate(values):
+            found[first + k] = w
+    n = bands if bands is not None else len(found)
+    missing = [k for k in range(n) if k not in found]
+    if missing:
+        raise ExportError(f"PLY comments give no wavelength for band(s) {missing[:5]}{'...' if len(missing) > 5 else ''}")
+    return np.array([found[k] for k in range(n)])
+
+
 def ply_header(cloud: SpectralCloud, dtype: np.dtype, comments: Iterable[str] = ()) -> bytes:
     lines = ["ply", "format binary_little_endian 1.0",
              f"comment plantfuse-station spectral cloud: frame {cloud.meta.get('frame', '?')}, "
              f"quantity {cloud.quantity}, view {cloud.view_id}",
-             "comment wavelengths_nm " + " ".join(f"{w:.3f}" for w in np.asarray(cloud.wavelengths_nm, float))]
+             f"comment bands {cloud.spectra.shape[1]}: properties band_000 ..., wavelengths below and in the "
+             "sidecar .bands.json"]
+    lines += [f"comment {c}" for c in ply_wavelength_comments(cloud.wavelengths_nm)]
     lines += [f"comment {c}" for c in comments]
     lines.append(f"element vertex {len(cloud)}")
     lines += [f"property {_ply_type(dtype.fields[n][0])} {n}" for n in dtype.names]  # type: ignore[index]
     lines.append("end_header")
+    long = [ln[:40] for ln in lines if len(ln) > PLY_MAX_HEADER_LINE]
+    if long:
+        raise ExportError(f"PLY header line(s) over {PLY_MAX_HEADER_LINE} characters (RPly aborts): {long}")
     return ("\n".join(lines) + "\n").encode("ascii")
+
+
+def ply_sidecar_path(ply_path: str | Path) -> Path:
+    """``cloud.ply`` -> ``cloud.bands.json``: the bands of a PLY for tools that drop comments."""
+    p = Path(ply_path)
+    return p.with_name(p.stem + ".bands.json")
+
+
+def ply_sidecar(cloud: SpectralCloud, ply_name: str, dtype: np.dtype) -> dict[str, Any]:
+    wl = np.asarray(cloud.wavelengths_nm, float)
+    return {"ply": ply_name, "points": len(cloud), "quantity": cloud.quantity,
+            "unit": "reflectance (0-1)" if cloud.quantity == "reflectance" else "DN",
+            "frame": str(cloud.meta.get("frame", "")), "position_unit": "mm",
+            "properties": list(dtype.names or ()), "normals": cloud.normals is not None,
+            "bands": [{"property": f"band_{k:03d}", "wavelength_nm": float(w)} for k, w in enumerate(wl)],
+            "wavelength_units": "Nanometers"}
 
 
 def cloud_vertex_array(cloud: SpectralCloud, scalars: dict[str, np.ndarray], sl: slice,
@@ -118,21 +194,26 @@ def cloud_vertex_array(cloud: SpectralCloud, scalars: dict[str, np.ndarray], sl:
 
 def write_ply(path: str | Path, cloud: SpectralCloud, scalars: dict[str, np.ndarray] | None = None,
               rgb: np.ndarray | None = None, chunk: int = 32768) -> Path:
-    """Binary little-endian PLY of the cloud with every band as a vertex property."""
+    """Binary little-endian PLY of the cloud with every band as a vertex property, and its
+    sidecar :func:`ply_sidecar_path`. ``rgb`` overrides :func:`cloud_rgb` (the cloud's colour)."""
     path = Path(path)
     scalars = dict(scalars or {})
     for name, arr in scalars.items():
         if len(arr) != len(cloud):
             raise ExportError(f"PLY scalar {name!r} has {len(arr)} values for {len(cloud)} points")
-        if not name.isidentifier() or name in ("x", "y", "z", "red", "green", "blue"):
+        if not name.isidentifier() or name in ("x", "y", "z", "nx", "ny", "nz", "red", "green", "blue"):
             raise ExportError(f"PLY scalar name {name!r} is not usable")
-    rgb = spectra_rgb(cloud.spectra, cloud.wavelengths_nm) if rgb is None else np.asarray(rgb, np.uint8)
+    rgb = cloud_rgb(cloud) if rgb is None else np.asarray(rgb, np.uint8)
     dt = cloud_vertex_dtype(cloud, scalars)
     tmp = _atomic(path)
     with open(tmp, "wb") as f:
         f.write(ply_header(cloud, dt))
         for a in range(0, len(cloud), chunk):
             f.write(cloud_vertex_array(cloud, scalars, slice(a, a + chunk), rgb).tobytes())
+    side = ply_sidecar_path(path)
+    stmp = _atomic(side)
+    stmp.write_text(json.dumps(ply_sidecar(cloud, path.name, dt), indent=1) + "\n")
+    os.replace(stmp, side)
     os.replace(tmp, path)
     return path
 
@@ -370,7 +451,7 @@ def pointcloud_message(cloud: SpectralCloud, timestamp_ns: int, frame_id: str = 
 
     scalars = dict(scalars or {})
     bands = list(bands)
-    rgb = spectra_rgb(cloud.spectra, cloud.wavelengths_nm) if rgb is None else np.asarray(rgb, np.uint8)
+    rgb = cloud_rgb(cloud) if rgb is None else np.asarray(rgb, np.uint8)
     fields = [("x", "<f4", 7), ("y", "<f4", 7), ("z", "<f4", 7), ("red", "u1", 1), ("green", "u1", 1),
               ("blue", "u1", 1), ("alpha", "u1", 1)]
     fields += [(name, "<f4", 7) for name in scalars]

@@ -29,8 +29,9 @@ def test_replay_equals_live_run(tmp_path, capsys):
     manifest_live = json.loads((live.products_dir / "products.json").read_text())
     manifest_replay = json.loads((tmp_path / "replay" / "products.json").read_text())
     assert manifest_live["files"].keys() == manifest_replay["files"].keys() and manifest_live["files"]
-    for key, path in manifest_live["files"].items():
-        a, b = Path(path), Path(manifest_replay["files"][key])
+    for key, path in manifest_live["files"].items():  # paths relative to the products folder
+        a, b = live.products_dir / path, tmp_path / "replay" / manifest_replay["files"][key]
+        assert not Path(path).is_absolute() and a.is_file(), key
         assert a.read_bytes() == b.read_bytes(), key
         np.testing.assert_array_equal(cv2.imread(str(a), cv2.IMREAD_UNCHANGED), cv2.imread(str(b), cv2.IMREAD_UNCHANGED))
     assert manifest_live["metrics"] == manifest_replay["metrics"]

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from processing.cloud import SpectralCloud
-from processing.export import (envi_header, pointcloud_message, read_envi, write_envi, write_ply, write_quicklook,
-                               write_traits)
+from processing.export import (envi_header, parse_ply_wavelengths, ply_sidecar_path, pointcloud_message, read_envi,
+                               write_envi, write_ply, write_quicklook, write_traits)
 from processing.traits import LeafTraits
 
 
@@ -43,8 +43,10 @@ def test_ply_reads_back_in_open3d_and_plyfile(tmp_path) -> None:
     assert np.array_equal(v["leaf_id"], leaf)
     got = np.stack([v[f"band_{k:03d}"] for k in range(7)], 1)
     np.testing.assert_allclose(got, cloud.spectra)
-    wl_line = [c for c in ply.comments if c.startswith("wavelengths_nm")][0]
-    np.testing.assert_allclose([float(x) for x in wl_line.split()[1:]], cloud.wavelengths_nm, atol=1e-3)
+    np.testing.assert_allclose(parse_ply_wavelengths(ply.comments, 7), cloud.wavelengths_nm, atol=1e-3)
+    side = json.loads(ply_sidecar_path(path).read_text())
+    assert [b["property"] for b in side["bands"]] == [f"band_{k:03d}" for k in range(7)]
+    np.testing.assert_allclose([b["wavelength_nm"] for b in side["bands"]], cloud.wavelengths_nm)
 
 
 def test_ply_refuses_a_scalar_of_the_wrong_length(tmp_path) -> None:

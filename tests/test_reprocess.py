@@ -59,6 +59,26 @@ def tree_hashes(out: Path) -> dict[str, str]:
             and p.relative_to(out).parts[0] != rp.HASH_CACHE}
 
 
+def assert_mcap_colours_are_the_ply_colours(folder: Path) -> None:
+    import numpy as np
+    import plyfile
+    from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
+    from mcap.reader import make_reader
+
+    with open(folder / "products.mcap", "rb") as f:
+        msgs = [(c.topic, m.data) for _, c, m in make_reader(f).iter_messages()
+                if c.topic.startswith("/products/cloud/")]
+    assert [t for t, _ in msgs] == ["/products/cloud/view00"]
+    pc = PointCloud()
+    pc.ParseFromString(msgs[0][1])
+    off = {fld.name: fld.offset for fld in pc.fields}
+    raw = np.frombuffer(pc.data, np.uint8).reshape(-1, pc.point_stride)
+    v = plyfile.PlyData.read(str(folder / "cloud.ply"))["vertex"].data
+    assert len(raw) == len(v) > 0
+    for ch in ("red", "green", "blue"):
+        np.testing.assert_array_equal(raw[:, off[ch]], v[ch], err_msg=ch)
+
+
 def outcomes(report: rp.RunReport) -> dict[str, str]:
     return {Path(r.capture).name: r.outcome for r in report.results}
 
@@ -189,6 +209,12 @@ def test_local_and_dask_give_identical_products_and_rerun_skips(season, tmp_path
         assert {f"{name}/{k}": v["sha256"] for k, v in manifest["files"].items()} == \
             {k: v for k, v in products.items() if k.startswith(name + "/") and not k.endswith(rp.MANIFEST)}
         assert {"preview_rgb.png", "cloud.ply", "cube.hdr", "traits.json", "band_mean.npy"} <= set(manifest["files"])
+        # the same products folder as a live capture: products.json and products.mcap, whose
+        # cloud colours are the PLY's
+        assert {"products.json", "products.mcap", "cloud.bands.json"} <= set(manifest["files"])
+        pj = json.loads((tmp_path / "local" / name / "products.json").read_text())
+        assert pj["files"]["cloud_ply"] == "cloud.ply" and pj["products_mcap"] == "products.mcap"
+        assert_mcap_colours_are_the_ply_colours(tmp_path / "local" / name)
 
     again = run(root, tmp_path / "local", workers=1, calibration=cal, stages=FULL_STAGES)
     assert outcomes(again) == {c.name: "skipped" for c in captures}

@@ -25,22 +25,12 @@ from processing.segmentation import plant_mask
 from processing.cloud import SpectralCloud
 from processing.correction import (AnnReference, CorrectionBounds, SearchReference, correct_cloud, depth_origin,
                                   flag_summary)
-from processing.export import write_ply
+from processing.export import ply_sidecar_path, write_ply
 
 from ..geometry import geometry_path, load_geometry, reference_model_path
 from ..pipeline import CaptureInputs, Products, register_stage
 
 log = logging.getLogger(__name__)
-
-
-def _reflectance_rgb(cloud: SpectralCloud) -> np.ndarray:
-    """Colours for the PLY from the reflectance, NaN-safe (flagged points grey)."""
-    from processing.export import spectra_rgb
-
-    spec = np.nan_to_num(np.asarray(cloud.spectra, float), nan=0.0)
-    rgb = spectra_rgb(spec, cloud.wavelengths_nm)
-    rgb[~np.all(np.isfinite(cloud.spectra), 1)] = 128
-    return rgb
 
 
 def _quicklook(path: Path, wl: np.ndarray, before: list[np.ndarray], after: list[np.ndarray]) -> Path:
@@ -148,10 +138,12 @@ def correction_stage(inputs: CaptureInputs, products: Products) -> None:
         before.append(info["plant_rate"][plant])
         after.append(rc.spectra[good])
         # flags as one int per point: the OR of the per-band bits (the per-band array stays in memory)
+        # colours: the cloud's own (snapshot: RGB-D), else pseudo-RGB of the reflectance with
+        # flagged (NaN) points grey (processing.export.cloud_rgb), the same in the products MCAP
         ply = write_ply(products.path(f"reflectance_view{c.view_id:02d}.ply"), rc,
-                        {"reflectance_flags": np.bitwise_or.reduce(flags, axis=1).astype(np.int32)},
-                        rgb=_reflectance_rgb(rc))
+                        {"reflectance_flags": np.bitwise_or.reduce(flags, axis=1).astype(np.int32)})
         products.add_file(f"reflectance_ply_view{c.view_id}", ply)
+        products.add_file(f"reflectance_ply_view{c.view_id}_bands", ply_sidecar_path(ply))
         out.append(rc)
     products.data["clouds_dn"] = clouds
     products.data["clouds"] = out

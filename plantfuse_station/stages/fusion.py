@@ -18,7 +18,7 @@ import numpy as np
 
 from calibration.model import CalibrationError, PushbroomCalibration
 from plantfuse_station.pipeline import CaptureInputs, Products, register_stage
-from processing.export import write_envi, write_ply, write_quicklook
+from processing.export import ply_sidecar_path, write_envi, write_ply, write_quicklook
 from processing.fusion import FusionOptions, fuse_pushbroom
 from processing.segmentation import ndvi
 
@@ -63,7 +63,8 @@ def fusion_stage(inputs: CaptureInputs, products: Products) -> None:
 
     offset = float(inputs.extra.get("dark_dn", 0.0))
     vi = ndvi(cloud.spectra, cloud.wavelengths_nm, offset=offset) if len(cloud) else np.zeros(0)
-    products.add_file("cloud_ply", write_ply(products.path("cloud.ply"), cloud, {"ndvi": vi.astype(np.float32)}))
+    ply = products.add_file("cloud_ply", write_ply(products.path("cloud.ply"), cloud, {"ndvi": vi.astype(np.float32)}))
+    products.add_file("cloud_ply_bands", ply_sidecar_path(ply))
     if inputs.extra.get("export_cube", True):
         hdr, raw = write_envi(products.path("cube"), inputs.cube, inputs.wavelengths_nm,
                              extra={"plantfuse capture": inputs.capture_id})

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from processing.export import write_ply
+from processing.export import ply_sidecar_path, write_ply
 from processing.multiview import merge_views
 
 from ..geometry import geometry_path, load_geometry
@@ -40,7 +40,8 @@ def multiview_stage(inputs: CaptureInputs, products: Products) -> None:
         use.append(u)
     res = merge_views(clouds, angles, point, direction, use=use)
     products.data["multiview"] = res
-    products.add_file("multiview_ply", write_ply(products.path("multiview.ply"), res.cloud,
-                                                 {"views": res.voxel_views.astype(np.int32)}))
+    ply = products.add_file("multiview_ply", write_ply(products.path("multiview.ply"), res.cloud,
+                                                       {"views": res.voxel_views.astype(np.int32)}))
+    products.add_file("multiview_ply_bands", ply_sidecar_path(ply))
     products.metrics["multiview"] = {**res.spread, "views": len(clouds),
                                      "icp_rmse_mm": [float(x) for x in res.icp_rmse_mm]}

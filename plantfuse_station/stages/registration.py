@@ -26,7 +26,7 @@ import numpy as np
 from drivers.geometry import Pose
 from plantfuse_station.pipeline import CaptureInputs, Products, register_stage
 from processing.registration import RegistrationParams, register_view
-from processing.export import write_ply
+from processing.export import ply_sidecar_path, write_ply
 from processing.registration.pointcloud import spectral_cloud
 from processing.segmentation import ndvi
 from processing.registration.camera_model import CameraModelError, camera_model_from_calibration, mapping_drift_px
@@ -129,9 +129,12 @@ def registration_stage(inputs: CaptureInputs, products: Products, params: Regist
         dark = float(inputs.extra.get("dark_dn", 0.0))
         scalars = {"ndvi": ndvi(cloud.spectra, cloud.wavelengths_nm, offset=dark).astype(np.float32),
                    "row": rows.astype(np.int32), "col": cols.astype(np.int32)}
-        # true colour from the RGB-D frame (the snapshot bands start at 650 nm: no pseudo-RGB)
-        path = write_ply(products.path(f"cloud_view{i:02d}.ply"), cloud, scalars, rgb=rgbd.color[rows, cols])
+        # true colour from the RGB-D frame (the snapshot bands start at 650 nm: no pseudo-RGB);
+        # on the cloud, so the corrected cloud, its PLY and the products MCAP show it too
+        cloud.rgb = np.ascontiguousarray(rgbd.color[rows, cols], np.uint8)
+        path = write_ply(products.path(f"cloud_view{i:02d}.ply"), cloud, scalars)
         products.add_file(f"cloud_ply_view{i:02d}", path)
+        products.add_file(f"cloud_ply_view{i:02d}_bands", ply_sidecar_path(path))
         clouds.append(cloud)
         report[i].update({"method": reg.method, "ssim": reg.ssim, "ssim_coarse": reg.ssim_coarse,
                           "ssim_demons": reg.info.get("ssim_demons", reg.ssim), "seconds": reg.seconds,
