@@ -7,7 +7,6 @@ from pathlib import Path
 
 import pytest
 
-pytest.importorskip("plantfuse_station.capture", reason="needs the daemon (capture sequence, recorder)")
 
 from drivers.sim.timeloop import run  # noqa: E402
 from plantfuse_station import recorder as recorder_mod  # noqa: E402

@@ -9,7 +9,6 @@ from pathlib import Path
 
 import pytest
 
-pytest.importorskip("plantfuse_station.replay", reason="needs the daemon (replay, inspect)")
 
 from drivers.sim.timeloop import run  # noqa: E402
 from plantfuse_station.capture import capture_async  # noqa: E402

@@ -8,7 +8,6 @@ from pathlib import Path
 
 import pytest
 
-pytest.importorskip("plantfuse_station.scheduler", reason="needs the daemon's scheduler")
 
 from plantfuse_station.config import ConfigError  # noqa: E402
 from plantfuse_station.scheduler import load_schedule  # noqa: E402

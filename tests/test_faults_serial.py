@@ -8,8 +8,6 @@ import asyncio
 
 import pytest
 
-pytest.importorskip("drivers.zaber.stage", reason="needs the Zaber driver")
-pytest.importorskip("drivers.sim.zaber_controller", reason="needs the simulated Zaber controller")
 
 from drivers.errors import DeviceDisconnected, DeviceFault, DeviceTimeout, ProtocolError  # noqa: E402
 from drivers.sim.mechanics import AxisMechanics  # noqa: E402
@@ -172,7 +170,6 @@ def _serial_capture(tmp_path, arm):
 
 
 def test_capture_rides_through_a_garbled_reply(tmp_path):
-    pytest.importorskip("plantfuse_station.capture")
     res, unsafe, st = _serial_capture(tmp_path, lambda tap: tap.garble(1, to="host"))
     assert unsafe == [] and res.outcome.outcome == "completed", res.outcome.reason
 
@@ -180,7 +177,6 @@ def test_capture_rides_through_a_garbled_reply(tmp_path):
 def test_capture_fails_safe_when_the_port_vanishes_mid_scan(tmp_path):
     """The adapter drops out mid-scan for 2 s: the capture fails naming the stage; make-safe
     reconnects when it is back and stops the stage (checked on the simulated mechanics)."""
-    pytest.importorskip("plantfuse_station.capture")
 
     def arm(tap):
         tap.vanish()

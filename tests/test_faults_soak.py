@@ -7,11 +7,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import pytest
 
-pytest.importorskip("plantfuse_station.daemon", reason="needs the daemon (scheduler, job queue)")
-
-from tests.fakes.soak import FAULTS, run_soak  # noqa: E402
+from tests.fakes.soak import FAULTS, run_soak
 
 CFG = Path(__file__).parent / "configs" / "faults_pushbroom.yaml"
 
@@ -37,7 +34,6 @@ def test_soak_50_scheduled_captures_with_random_faults(tmp_path):
 def test_soak_with_the_stage_on_the_serial_line(tmp_path):
     """The same with the real Zaber driver over a pty and byte-level serial faults in the deck
     (garbled, dropped, delayed replies; the adapter vanishing mid-scan and coming back)."""
-    pytest.importorskip("drivers.zaber.stage")
     from tests.fakes.soak import SERIAL_FAULTS
 
     stats = run_soak(CFG.with_name("faults_serial.yaml"), tmp_path, captures=20, seed=3, serial=True)

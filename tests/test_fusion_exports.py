@@ -66,7 +66,8 @@ def test_envi_round_trip_from_a_memmap(tmp_path, interleave) -> None:
     back, wl_back = read_envi(hdr)
     assert np.array_equal(np.asarray(back), cube)
     np.testing.assert_allclose(wl_back, wl, atol=1e-3)
-    spectral = pytest.importorskip("spectral")
+    import spectral
+
     img = spectral.io.envi.open(str(hdr), str(raw))
     assert img.shape == cube.shape
     assert np.array_equal(np.asarray(img.load()), cube)

@@ -33,9 +33,7 @@ FULL_STAGES = ["preview", "fusion", "traits", "reprocess_summary"]  # with the r
 def season(tmp_path_factory):
     """Three real captures (different plants and scene seeds) in a two-folder season, and a
     calibration file, made once for the module."""
-    # capture_once and replay come with the daemon (issue 3); until it is merged there is nothing to replay
-    capture_once = pytest.importorskip("plantfuse_station.capture",
-                                       reason="needs the daemon's capture_once and replay").capture_once
+    from plantfuse_station.capture import capture_once
     from sim_truth import truth_calibration
 
     cfg = load_station(CONFIG)
