@@ -7,7 +7,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-
 from tests.fakes.soak import FAULTS, run_soak
 
 CFG = Path(__file__).parent / "configs" / "faults_pushbroom.yaml"
