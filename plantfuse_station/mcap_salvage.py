@@ -3,8 +3,11 @@
 A recording cut by SIGKILL or a full disk has no summary, no footer and usually a partial last
 chunk; a flipped bit on the card shows up as a chunk whose CRC (or zstd frame) no longer checks.
 The stock readers stop at the first such problem (``mcap.stream_reader.StreamReader`` raises
-``EndOfFile`` or ``CRCValidationError``; the seeking reader needs the footer). This module walks
-the file record by record over an ``mmap`` and keeps going:
+``EndOfFile`` or ``CRCValidationError``; the seeking reader needs the footer). This module reads
+the intact stretches with python-mcap's stream reader, as the spec frames records (extra bytes
+after a record's known fields are padding from a newer writer and are skipped; the suite reads
+the MCAP project's 416 conformance inputs exactly, ``tests/test_mcap_conformance.py``), and where
+that reader stops, takes the damaged record itself (over an ``mmap``) and hands back to it:
 
 * every top-level record is framed by ``opcode (1 byte) + length (8 bytes LE)``; a record that
   runs past the end of the file is the *truncation point*;
@@ -17,7 +20,11 @@ the file record by record over an ``mmap`` and keeps going:
   on the next record that verifies (a CRC-checked chunk or attachment, or a run of records that
   frame exactly) and reports the skipped byte range;
 * attachments with a CRC are verified the same way; the summary section (if the file is
-  complete) supplies channel definitions and the expected per-channel message counts.
+  complete) supplies channel definitions and the expected per-channel message counts, and its
+  chunk index shows a chunk that read as another record and was skipped whole (a flipped opcode
+  byte: python-mcap would take a chunk turned message index for a padded index);
+* an opcode the spec does not define is reported and skipped (or resynchronised over when its
+  length spans records that frame), rather than skipped without a word.
 
 Nothing here raises for damage inside the file; only a file that is not MCAP at all (bad magic)
 or cannot be opened raises :class:`McapFormatError`, whose message names the offset.
@@ -48,6 +55,7 @@ from typing import Iterable, Iterator
 
 from mcap.data_stream import ReadDataStream
 from mcap.opcode import Opcode
+from mcap.stream_reader import CRCValidationError, StreamReader, breakup_chunk
 from mcap.records import (Attachment, AttachmentIndex, Channel, Chunk, ChunkIndex, DataEnd, Footer, Header,
                           Message, MessageIndex, Metadata, MetadataIndex, Schema, Statistics, SummaryOffset)
 
@@ -82,6 +90,7 @@ class Damage:
 
     offset: int
     kind: str  # truncated | crc_mismatch | decompress_error | bad_record | unreadable_bytes | unknown_record
+    # | count_mismatch
     detail: str
     length: int = 0
     messages_lost: int | None = None  # known when the chunk could still be parsed
@@ -175,9 +184,10 @@ class _BadRecord(Exception):
 
 def _parse(opcode: int, body: bytes | memoryview, exact: bool = False):
     """Parse one record body with python-mcap's record readers. ``exact``: the known fields
-    must fill the body. The spec lets later versions append fields; this reader is strict
-    anyway (both passes use ``exact``), because the files it salvages come from python-mcap's
-    writer and a record with unexplained bytes is far more likely damaged than newer."""
+    must fill the body. The spec lets later versions append fields, and intact stretches are
+    read that way (python-mcap's stream reader); ``exact`` is for the salvage step and the
+    resynchronisation only, which judge bytes python-mcap could not read: there a record with
+    unexplained bytes is far more likely damaged than newer."""
     stream = ReadDataStream(io.BytesIO(body))
     n = len(body)
     try:
@@ -257,6 +267,21 @@ def _attachment_crc_ok(body: memoryview) -> bool:
     return crc == 0 or zlib.crc32(body[:-4]) == crc
 
 
+class _UnknownOpcode(Exception):
+    pass
+
+
+class _SpecReader(StreamReader):
+    """python-mcap's stream reader, stopping at an opcode the spec does not define instead of
+    skipping it: the spec lets readers skip those, but in our recordings one is a damaged byte
+    (a chunk whose opcode flipped would be lost without a word), so the salvage step decides."""
+
+    def _read_record(self, opcode: int, length: int):
+        if opcode not in _KNOWN:
+            raise _UnknownOpcode(opcode)
+        return super()._read_record(opcode, length)
+
+
 # ------------------------------------------------------------------------------ the reader
 class SalvageReader:
     """One linear pass over an MCAP file that yields every intact record (see module doc)."""
@@ -289,6 +314,9 @@ class SalvageReader:
         self._chunked = False
         self._no_sync_from: int | None = None
         self._from_damaged: set[int] = set()
+        self._summary_stats: Statistics | None = None
+        self._summary_chunks: dict[int, int] = {}  # chunk offset -> length, from the summary's chunk index
+        self._chunks_seen: set[int] = set()
         self._read_summary()
 
     def close(self) -> None:
@@ -334,7 +362,7 @@ class SalvageReader:
             op, length = _HEAD.unpack_from(mm, pos)
             if pos + 9 + length > start:
                 return  # summary does not frame: ignore it
-            if op in (Opcode.SCHEMA, Opcode.CHANNEL, Opcode.STATISTICS):
+            if op in (Opcode.SCHEMA, Opcode.CHANNEL, Opcode.STATISTICS, Opcode.CHUNK_INDEX):
                 try:
                     rec = _parse(op, mm[pos + 9:pos + 9 + length])
                 except _BadRecord:
@@ -343,14 +371,25 @@ class SalvageReader:
                     self._summary_schemas[rec.id] = rec
                 elif isinstance(rec, Channel):
                     self._summary_channels[rec.id] = rec
+                elif isinstance(rec, ChunkIndex):
+                    self._summary_chunks[rec.chunk_start_offset] = rec.chunk_length
                 else:
                     stats = rec
             pos += 9 + length
         self.report.has_summary = True
-        if stats is not None and self._summary_channels:
-            self.report.expected = {self._summary_channels[cid].topic: n
-                                    for cid, n in stats.channel_message_counts.items()
-                                    if cid in self._summary_channels}
+        self._summary_stats = stats
+        self._expected_counts(self._summary_channels)
+
+    def _expected_counts(self, channels: dict[int, Channel]) -> None:
+        """``report.expected`` from the summary statistics, by topic: with the summary's own
+        channel definitions, or (a summary without them) the data section's, after the pass."""
+        stats = self._summary_stats
+        if stats is not None and channels and self.report.expected is None:
+            self.report.expected = {}
+            for cid, n in stats.channel_message_counts.items():
+                if cid in channels:
+                    topic = channels[cid].topic
+                    self.report.expected[topic] = self.report.expected.get(topic, 0) + n
 
     # ---------------------------------------------------------------- framing
     def _frame(self, pos: int) -> tuple[int, int] | None:
@@ -421,93 +460,20 @@ class SalvageReader:
     def records(self) -> Iterator[Schema | Channel | tuple[Channel, Message] | Metadata | Attachment]:
         """Every intact record in file order: schemas and channels as they are defined (before
         the first message that uses them), messages as ``(channel, message)``, metadata and
-        attachments. Fills :attr:`report` as it goes."""
-        rep = self.report
-        mm = self._mm
-        pos = len(MAGIC)
+        attachments. Fills :attr:`report` as it goes.
+
+        Intact stretches are read by python-mcap's :class:`mcap.stream_reader.StreamReader`
+        (:meth:`_spec_run`: records as the spec frames them, padding after the known fields
+        allowed, CRCs checked); where it stops on a damaged record, :meth:`_salvage_step` takes
+        that one record (drops a bad chunk, resynchronises, reports a torn tail) and python-mcap
+        reads on from the next record."""
         pending: list[Message] = []  # messages whose channel is not known yet
-        in_summary = False
-        while True:
-            if pos == self.size:
-                break
-            fr = self._frame(pos)
-            if fr is None:
-                nxt = self._resync(pos + 1)
-                if nxt is None:
-                    rep.truncated_at = pos
-                    self._damage(self._truncation(pos))
-                    if self.partial:
-                        yield from self._partial_chunk(pos, pending)
-                    break
-                self._damage(Damage(pos, "unreadable_bytes", "record framing broken; resynchronised", nxt - pos))
-                pos = nxt
-                continue
-            op, length = fr
-            end = pos + 9 + length
-            if op not in _KNOWN:
-                nxt = self._resync(pos + 1)
-                if nxt is None:
-                    # nothing trustworthy follows: garbage to the end (often the zero-filled
-                    # blocks a filesystem leaves after a crash)
-                    rep.truncated_at = pos
-                    zeros = not any(mm[pos:self.size])
-                    self._damage(Damage(pos, "unreadable_bytes", f"no MCAP record in the last {self.size - pos} "
-                                        f"bytes{' (all zero: space allocated but never written)' if zeros else ''}",
-                                        self.size - pos))
-                    break
-                if nxt < end:
-                    rep.damage.append(Damage(pos, "unreadable_bytes", f"opcode 0x{op:02x} is not MCAP; "
-                                             "resynchronised", nxt - pos))
-                    pos = nxt
-                else:
-                    rep.damage.append(Damage(pos, "unknown_record", f"opcode 0x{op:02x} skipped", 9 + length))
-                    pos = end
-                continue
-            body = mm[pos + 9:end]
-            try:
-                rec = _parse(op, body, exact=True)
-            except _BadRecord as e:
-                nxt = self._resync(pos + 1)
-                stop = nxt if nxt is not None else end
-                self._damage(Damage(pos, "bad_record", str(e), stop - pos))
-                pos = stop
-                continue
-            if isinstance(rec, Chunk):
-                self._chunked = True
-                yield from self._chunk(pos, 9 + length, rec, pending)
-            elif isinstance(rec, DataEnd):
-                in_summary = True
-            elif isinstance(rec, (Schema, Channel)) and in_summary:
-                pass  # summary copies: read (CRC-checked) up front, used below for lost definitions
-            elif isinstance(rec, Schema):
-                yield from self._define(rec, None, pending)
-            elif isinstance(rec, Channel):
-                yield from self._define(None, rec, pending)
-            elif isinstance(rec, Message):
-                yield from self._message(rec, pending)
-            elif isinstance(rec, Header):
-                rep.profile, rep.library = rec.profile, rec.library
-            elif isinstance(rec, Metadata):
-                rep.metadata += 1
-                yield rec
-            elif isinstance(rec, Attachment):
-                if _attachment_crc_ok(memoryview(body)):
-                    rep.attachments += 1
-                    yield rec
-                else:
-                    rep.damage.append(Damage(pos, "crc_mismatch", f"attachment {rec.name!r}: CRC does not match",
-                                             9 + length))
-            elif isinstance(rec, Footer):
-                rep.intact_until = end
-                if mm[end:end + len(MAGIC)] == MAGIC and end + len(MAGIC) == self.size:
-                    rep.complete = True
-                    pos = self.size
-                    break
-                rep.damage.append(Damage(end, "bad_record", "footer not followed by the closing magic",
-                                         self.size - end))
-                break
-            rep.intact_until = end
-            pos = end
+        self._in_summary = False
+        pos: int | None = len(MAGIC)
+        while pos is not None and pos < self.size:
+            pos = yield from self._spec_run(pos, pending)
+            if pos is not None and pos < self.size:
+                pos = yield from self._salvage_step(pos, pending)
         # the summary may define channels whose defining chunk was lost
         if pending:
             for sch in self._summary_schemas.values():
@@ -516,9 +482,151 @@ class SalvageReader:
             for ch in self._summary_channels.values():
                 if ch.id not in self.channels:
                     yield from self._define(None, ch, pending)
+        rep = self.report
         rep.orphan_messages += len(pending)
         rep.schemas, rep.channels = len(self.schemas), len(self.channels)
+        self._expected_counts(self.channels)
+        self._check_against_summary()
         rep.finished = True
+
+    def _check_against_summary(self) -> None:
+        """A record can read as another kind and be skipped whole, as the spec lets readers skip
+        what follows the fields they know (a chunk whose opcode byte flipped to a message
+        index's, a length that grew over the next chunk): the summary's chunk index and
+        statistics show what went missing that way."""
+        rep = self.report
+        for off, length in sorted(self._summary_chunks.items()):
+            if off not in self._chunks_seen and not any(d.offset == off for d in rep.problems()):
+                rep.chunks_dropped.append(Damage(off, "bad_record", "the summary indexes a chunk here that did not "
+                                                 "read as one (its opcode or length is damaged)", length))
+        if rep.expected is not None and not rep.problems():
+            short = {t: (n, rep.messages.get(t, 0)) for t, n in rep.expected.items() if rep.messages.get(t, 0) != n}
+            if short:
+                rep.damage.append(Damage(rep.intact_until, "count_mismatch", "messages read differ from the "
+                                         f"summary statistics (topic: expected, read): {short}"))
+
+    def _spec_run(self, start: int, pending: list[Message]):
+        """Read records from ``start`` with python-mcap's stream reader until the file ends
+        (returns None) or a record does not read (returns its offset, for the salvage step).
+        From the file's start the data section CRC is checked too."""
+        f = self._file
+        at = start
+        f.seek(0 if start == len(MAGIC) else start)
+        reader = _SpecReader(f, skip_magic=start != len(MAGIC), emit_chunks=True, validate_crcs=True)
+        it = iter(reader.records)
+        while True:
+            try:
+                rec = next(it)
+            except CRCValidationError as e:
+                if isinstance(e.record, DataEnd):  # bytes outside the chunks changed: say so, read on
+                    self.report.damage.append(Damage(at, "crc_mismatch", f"data section CRC 0x{e.actual:08x} "
+                                                     f"!= recorded 0x{e.expected:08x}", 9 + 4))
+                return at
+            except Exception:  # noqa: BLE001 - EndOfFile, a field that does not parse, an unknown opcode
+                return at
+            end = f.tell()
+            fr = self._frame(at)
+            if fr is None or at + 9 + fr[1] != end:  # its length runs past the end of the file
+                return at
+            if isinstance(rec, Footer):
+                return self._footer(at, end)
+            yield from self._take(at, end, rec, pending)
+            self.report.intact_until = end
+            at = end
+
+    def _salvage_step(self, pos: int, pending: list[Message]):
+        """One record at ``pos`` that python-mcap could not read: returns where to go on
+        (None: nothing trustworthy follows)."""
+        rep, mm = self.report, self._mm
+        fr = self._frame(pos)
+        if fr is None:
+            nxt = self._resync(pos + 1)
+            if nxt is None:
+                rep.truncated_at = pos
+                self._damage(self._truncation(pos))
+                if self.partial:
+                    yield from self._partial_chunk(pos, pending)
+                return None
+            self._damage(Damage(pos, "unreadable_bytes", "record framing broken; resynchronised", nxt - pos))
+            return nxt
+        op, length = fr
+        end = pos + 9 + length
+        if op not in _KNOWN:
+            nxt = self._resync(pos + 1)
+            if nxt is None:
+                # nothing trustworthy follows: garbage to the end (often the zero-filled
+                # blocks a filesystem leaves after a crash)
+                rep.truncated_at = pos
+                zeros = not any(mm[pos:self.size])
+                self._damage(Damage(pos, "unreadable_bytes", f"no MCAP record in the last {self.size - pos} "
+                                    f"bytes{' (all zero: space allocated but never written)' if zeros else ''}",
+                                    self.size - pos))
+                return None
+            if nxt < end:
+                rep.damage.append(Damage(pos, "unreadable_bytes", f"opcode 0x{op:02x} is not MCAP; "
+                                         "resynchronised", nxt - pos))
+                return nxt
+            rep.damage.append(Damage(pos, "unknown_record", f"opcode 0x{op:02x} skipped", 9 + length))
+            return end
+        try:
+            rec = _parse(op, mm[pos + 9:end], exact=True)
+        except _BadRecord as e:
+            nxt = self._resync(pos + 1)
+            stop = nxt if nxt is not None else end
+            self._damage(Damage(pos, "bad_record", str(e), stop - pos))
+            return stop
+        if isinstance(rec, Footer):
+            return self._footer(pos, end)
+        yield from self._take(pos, end, rec, pending)
+        rep.intact_until = end
+        return end
+
+    def _take(self, pos: int, end: int, rec, pending: list[Message]):
+        """Use one top-level record read whole from ``[pos, end)``."""
+        rep = self.report
+        if isinstance(rec, Chunk):
+            self._chunked = True
+            yield from self._chunk(pos, end - pos, rec, pending)
+        elif isinstance(rec, DataEnd):
+            self._in_summary = True
+        elif isinstance(rec, (Schema, Channel)) and self._in_summary:
+            pass  # summary copies: read (CRC-checked) up front, used for lost definitions
+        elif isinstance(rec, Schema):
+            yield from self._define(rec, None, pending)
+        elif isinstance(rec, Channel):
+            yield from self._define(None, rec, pending)
+        elif isinstance(rec, Message):
+            yield from self._message(rec, pending)
+        elif isinstance(rec, Header):
+            rep.profile, rep.library = rec.profile, rec.library
+        elif isinstance(rec, Metadata):
+            rep.metadata += 1
+            yield rec
+        elif isinstance(rec, Attachment):
+            if self._attachment_crc_ok(pos, rec):
+                rep.attachments += 1
+                yield rec
+            else:
+                rep.damage.append(Damage(pos, "crc_mismatch", f"attachment {rec.name!r}: CRC does not match",
+                                         end - pos))
+
+    def _footer(self, pos: int, end: int) -> None:
+        rep = self.report
+        rep.intact_until = end
+        if self._mm[end:end + len(MAGIC)] == MAGIC and end + len(MAGIC) == self.size:
+            rep.complete = True
+        else:
+            rep.damage.append(Damage(end, "bad_record", "footer not followed by the closing magic", self.size - end))
+        return None
+
+    def _attachment_crc_ok(self, pos: int, rec: Attachment) -> bool:
+        """The attachment's CRC (0: not written) over its fields up to the data; it follows the
+        data, so any padding a newer writer appends comes after it."""
+        at = pos + 9 + 16 + 4 + len(rec.name.encode()) + 4 + len(rec.media_type.encode()) + 8 + len(rec.data)
+        if at + 4 > self.size:
+            return False
+        (crc,) = struct.unpack_from("<I", self._mm, at)
+        return crc == 0 or zlib.crc32(self._mm[pos + 9:at]) == crc
 
     def _damage(self, dmg: Damage) -> None:
         """File a problem: a skipped range that starts with a chunk opcode is a dropped chunk."""
@@ -576,6 +684,21 @@ class SalvageReader:
 
     def _chunk(self, pos: int, size: int, chunk: Chunk, pending: list[Message]):
         rep = self.report
+        self._chunks_seen.add(pos)
+        try:
+            recs = breakup_chunk(chunk, validate_crc=True)  # python-mcap: decompress, CRC, records
+        except Exception:  # noqa: BLE001 - damaged: find out what and keep what can be kept, below
+            pass
+        else:
+            rep.chunks_ok += 1
+            for r in recs:
+                if isinstance(r, Schema):
+                    yield from self._define(r, None, pending)
+                elif isinstance(r, Channel):
+                    yield from self._define(None, r, pending)
+                elif isinstance(r, Message):
+                    yield from self._message(r, pending)
+            return
         try:
             data = _decompress(chunk)
         except _BadRecord as e:

@@ -337,7 +337,8 @@ def test_killed_run_leaves_no_partial_product_and_rerun_completes(season, tmp_pa
     assert "skipped" in printed and "done" in printed
     for p in (first, second, third):
         manifest = json.loads((p / rp.MANIFEST).read_text())
-        assert set(manifest["files"]) == {"band_mean.npy", "summary.json", "first_half.bin", "second_half.bin"}
+        assert set(manifest["files"]) == {"band_mean.npy", "summary.json", "first_half.bin", "second_half.bin",
+                                          "products.json", "products.mcap"}
     assert not (out / rp.PARTIAL).exists()
     with open(out / rp.INDEX_CSV) as f:
         assert [r["outcome"] for r in csv.DictReader(f)] == ["skipped", "done", "done"]
