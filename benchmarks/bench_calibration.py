@@ -20,7 +20,7 @@ from benchmarks.common import Figure
 from calibration.model import PushbroomCalibration
 from plantfuse_station.commands.calibrate import calibrate_inputs, gauge_station
 from plantfuse_station.config import load_station
-from plantfuse_station.sim_gauge import simulate_gauge_capture
+from drivers.sim.gauge_capture import simulate_gauge_capture
 
 CONFIG = Path(__file__).resolve().parents[1] / "configs" / "pushbroom.sim.yaml"
 

@@ -50,7 +50,8 @@ from drivers.sim.timeloop import run as run_virtual
 from drivers.sim.world import build_scene
 from plantfuse_station.config import load_station
 from plantfuse_station.geometry import geometry_path, load_geometry
-from plantfuse_station.reference_capture import SimReferenceRig, _depth_average, capture_snapshot_references
+from drivers.sim.reference_rig import SimReferenceRig
+from plantfuse_station.reference_capture import _depth_average, capture_snapshot_references
 from plantfuse_station.station import build_station
 from processing.correction import (AnnReference, CorrectionBounds, SearchReference, correct_cloud,
                                    reflectance_from_rates)

@@ -16,7 +16,7 @@ from pathlib import Path
 from benchmarks.common import Figure
 from drivers.sim.mechanics import AxisMechanics
 from drivers.sim.timeloop import run as run_loop
-from drivers.sim.zaber_controller import SimZaberController
+from drivers.sim.zaber_controller import SimZaberController, announce_writes
 from drivers.zaber.stage import ZaberLinearStage
 from plantfuse_station.config import load_station
 
@@ -28,6 +28,7 @@ async def _queries(n: int) -> tuple[float, float]:
     mech = AxisMechanics(0.0, 300.0, 50.0, 200.0)
     ctl = SimZaberController(mech, 0.000047625)
     stage = ZaberLinearStage("stage", ctl.start(), travel_mm=(0.0, 300.0))
+    announce_writes(stage)  # same-loop peer: hold the clock for bytes in flight
     await stage.connect()
     try:
         await stage.move_at(14.04)

@@ -9,8 +9,12 @@ simulated run produces plausible UTC stamps that advance with simulated time.
 from __future__ import annotations
 
 import asyncio
+import concurrent.futures
 import time
 import weakref
+from typing import Any, Protocol, TypeVar
+
+T = TypeVar("T")
 
 _epochs: "weakref.WeakKeyDictionary[asyncio.AbstractEventLoop, tuple[float, int]]" = weakref.WeakKeyDictionary()
 
@@ -30,6 +34,25 @@ def now_ns(loop: asyncio.AbstractEventLoop | None = None) -> int:
         _epochs[loop] = epoch
     t0, wall0 = epoch
     return wall0 + int(round((loop.time() - t0) * 1e9))
+
+
+class HoldsTime(Protocol):
+    """A loop that keeps its own clock (the simulator's virtual time) and must not let it run
+    past real work it is waiting for: it is told of that work with ``track``."""
+
+    def track(self, fut: Any) -> asyncio.Future[Any]: ...
+
+
+def hold(fut: concurrent.futures.Future[T] | asyncio.Future[T]) -> asyncio.Future[T]:
+    """Await work running off the loop (a thread or process future). The clock is the running
+    loop, which whoever runs the code chose (asyncio's own on hardware, the simulator's
+    virtual-time loop on a simulated station): a loop that keeps its own time
+    (:class:`HoldsTime`) holds it while the work runs; on any other this only wraps the future."""
+    loop = asyncio.get_running_loop()
+    track = getattr(loop, "track", None)
+    if track is not None:
+        return track(fut)
+    return asyncio.wrap_future(fut) if isinstance(fut, concurrent.futures.Future) else fut
 
 
 def loop_time_of_ns(stamp_ns: int, loop: asyncio.AbstractEventLoop | None = None) -> float:

@@ -163,7 +163,7 @@ def capture_once(cfg: StationConfig, plant_id: str, out_dir: Path, *, process: b
     hardware always runs in real time. ``progress``: True shows a rich progress bar, or pass a
     callback ``(phase, fraction, detail)``.
     """
-    from drivers.sim.timeloop import run
+    from .station import run_on_station_clock
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -172,8 +172,9 @@ def capture_once(cfg: StationConfig, plant_id: str, out_dir: Path, *, process: b
         from .progress import CaptureProgress
 
         with CaptureProgress(f"{cfg.station_id} / {plant_id}") as bar:
-            return run(capture_async(cfg, plant_id, out_dir, process=process, progress=bar.update,
-                                     position=position), virtual=on_virtual)
+            return run_on_station_clock(cfg, capture_async(cfg, plant_id, out_dir, process=process,
+                                                           progress=bar.update, position=position),
+                                        virtual=on_virtual)
     cb = progress if callable(progress) else None
-    return run(capture_async(cfg, plant_id, out_dir, process=process, progress=cb, position=position),
-               virtual=on_virtual)
+    return run_on_station_clock(cfg, capture_async(cfg, plant_id, out_dir, process=process, progress=cb,
+                                                   position=position), virtual=on_virtual)

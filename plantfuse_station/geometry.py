@@ -161,10 +161,11 @@ def geometry_from_config(cfg: StationConfig, reference_spectrum: list[tuple[floa
     if reference_spectrum is None and reflectance is None:
         if not cfg.is_simulated:
             raise ValueError("give the reference material's reflectance for a real station")
-        from drivers.sim.spectra import ptfe
+        from .station import simulated_reference_reflectance
 
         wl = np.arange(400.0, 1001.0, 10.0)
-        reference_spectrum = [(float(w), round(float(r), 5)) for w, r in zip(wl, ptfe(wl))]
+        reference_spectrum = [(float(w), round(float(r), 5))
+                              for w, r in zip(wl, simulated_reference_reflectance(wl))]
     axis = None
     if d.rotation is not None:
         axis = HolderAxis(position_mm=tuple(d.rotation.axis_position_mm))

@@ -9,8 +9,9 @@ attachment, PNG quick-looks also as ``foxglove.CompressedImage`` messages, the f
 clouds as ``foxglove.PointCloud`` messages on ``/products/cloud/...``, metrics and stage errors
 as metadata). A failing stage is recorded in the manifest; it never loses the capture.
 
-On the event loop the worker's future is awaited through :func:`drivers.sim.timeloop.hold_time`,
-so on virtual time the clock does not jump past real work that is still running.
+On the event loop the worker's future is awaited through :func:`drivers.clock.hold`, so on a
+loop that keeps its own time (the simulator's virtual time) the clock does not jump past real
+work that is still running.
 """
 
 from __future__ import annotations
@@ -249,14 +250,14 @@ class ProcessingQueue:
 
     async def process(self, mcap_path: Path, out_dir: Path | None = None, stages: list[str] | None = None,
                       calibration_override: Path | None = None) -> ProcessingResult:
-        from drivers.sim.timeloop import hold_time
+        from drivers.clock import hold
 
         self.pending += 1
         try:
             fut = self._executor().submit(process_capture, str(mcap_path), str(out_dir) if out_dir else None,
                                           stages, str(calibration_override) if calibration_override else None)
             try:
-                summary = await hold_time(fut)
+                summary = await hold(fut)
             except concurrent.futures.process.BrokenProcessPool as e:
                 self._pool = None
                 out = out_dir or products_dir_for(Path(mcap_path))

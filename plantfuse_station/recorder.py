@@ -130,12 +130,12 @@ class Recorder:
         import asyncio
         import concurrent.futures
 
-        from drivers.sim.timeloop import hold_time
+        from drivers.clock import hold
 
         if self._closed:
             return
         with concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="recorder-close") as pool:
-            await hold_time(pool.submit(self.close))
+            await hold(pool.submit(self.close))
         await asyncio.sleep(0)
 
     async def drain(self) -> None:
@@ -143,12 +143,12 @@ class Recorder:
         queued so far: used before the scan so the line stream starts with an idle writer."""
         import concurrent.futures
 
-        from drivers.sim.timeloop import hold_time
+        from drivers.clock import hold
 
         if self._thread is None or self._closed or self._queue.unfinished_tasks == 0:
             return
         with concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="recorder-drain") as pool:
-            await hold_time(pool.submit(self._queue.join))
+            await hold(pool.submit(self._queue.join))
 
     # ------------------------------------------------------------------ producer side (event loop)
     def _put(self, item: tuple) -> None:

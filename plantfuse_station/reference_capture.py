@@ -45,17 +45,6 @@ class ReferenceRig(Protocol):
     async def move_to(self, index: int) -> dict[str, Any]: ...
 
 
-class SimReferenceRig:
-    """The simulated rig: :meth:`drivers.sim.world.SimWorld.set_reference_rig_position`."""
-
-    def __init__(self, world: Any) -> None:
-        self.world = world
-        self.positions = int(world.sim_config.reference_rig_positions)
-
-    async def move_to(self, index: int) -> dict[str, Any]:
-        return self.world.set_reference_rig_position(index)
-
-
 class OperatorRig:
     """A manual rig: the operator moves the hemispheres and presses Enter (read off the loop)."""
 

@@ -1,5 +1,10 @@
 """Station assembly: the drivers a config names, built by ``kind`` (real or sim).
 
+This module is the device registry, the one place outside ``drivers/sim/`` (and tests and
+benchmarks) that imports the simulator: a config ``kind`` maps to its driver class here, and a
+simulated station's world, clock (:func:`run_on_station_clock`), gauge capture and reference rig
+are reached through it (``tests/test_no_sim_in_production.py`` checks it).
+
 Real drivers import their vendor SDKs lazily, so a station file that asks for a device whose
 SDK is absent fails at connect time with :class:`drivers.errors.MissingDriverExtra`, naming the
 extra to install, and a sim station needs none of them.
@@ -9,11 +14,13 @@ from __future__ import annotations
 
 import asyncio
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Coroutine, TypeVar
 
 from drivers.base import DepthSensor, Device, Light, LinearStage, LineScanCamera, RotationStage, SnapshotCamera
 
 from .config import StationConfig
+
+T = TypeVar("T")
 
 
 @dataclass
@@ -68,7 +75,7 @@ class Station:
 def build_station(cfg: StationConfig) -> Station:
     """Construct (without connecting) the devices of ``cfg``."""
     world = None
-    if cfg.is_simulated or any(k.startswith("sim") for k in _kinds(cfg)):
+    if is_simulated(cfg):
         from drivers.sim.world import SimWorld
 
         world = SimWorld.from_config(cfg)
@@ -83,6 +90,46 @@ def build_station(cfg: StationConfig) -> Station:
     depth = _build_depth(d.depth, world)
     lights = [_build_light(light, world) for light in d.lights]
     return Station(cfg, depth, lights, stage, rotation, line, snap, positioner, world, closers)
+
+
+def is_simulated(cfg: StationConfig) -> bool:
+    """Does ``cfg`` need the simulated world (a sim station, or any device of a sim kind)?"""
+    return cfg.is_simulated or any(k.startswith("sim") for k in _kinds(cfg))
+
+
+def run_on_station_clock(cfg: StationConfig, main: Coroutine[Any, Any, T], *, virtual: bool = True,
+                         start_wall_ns: int | None = None) -> T:
+    """Run ``main`` on the clock the station lives on: a simulated station on the simulator's
+    virtual-time loop (``virtual=False``: paced like real time), hardware on asyncio's own loop.
+    Code that waits for real work off the loop holds that clock through :func:`drivers.clock.hold`."""
+    if is_simulated(cfg):
+        from drivers.sim.timeloop import run
+
+        return run(main, virtual=virtual, start_wall_ns=start_wall_ns)
+    return asyncio.run(main)
+
+
+def simulated_gauge_capture(cfg: StationConfig, **kwargs: Any):
+    """The simulator's gauge scan without the daemon (:func:`drivers.sim.gauge_capture.simulate_gauge_capture`)."""
+    from drivers.sim.gauge_capture import simulate_gauge_capture
+
+    return simulate_gauge_capture(cfg, **kwargs)
+
+
+def simulated_reference_rig(station: Station):
+    """The reference rig of a simulated station (:class:`drivers.sim.reference_rig.SimReferenceRig`)."""
+    if station.world is None:
+        raise ValueError(f"station {station.config.station_id!r} is not simulated: its rig is moved by the operator")
+    from drivers.sim.reference_rig import SimReferenceRig
+
+    return SimReferenceRig(station.world)
+
+
+def simulated_reference_reflectance(wavelengths_nm):
+    """The reflectance of the simulator's reference material (sintered PTFE) at ``wavelengths_nm``."""
+    from drivers.sim.spectra import ptfe
+
+    return ptfe(wavelengths_nm)
 
 
 def _kinds(cfg: StationConfig) -> list[str]:

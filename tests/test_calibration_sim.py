@@ -15,7 +15,7 @@ from calibration.gauge_fit import cube_corners, depth_corners
 from calibration.model import load_calibration
 from plantfuse_station.commands.calibrate import calibrate_inputs, register
 from plantfuse_station.config import load_yaml, parse_station
-from plantfuse_station.sim_gauge import simulate_gauge_capture
+from drivers.sim.gauge_capture import simulate_gauge_capture
 
 HERE = Path(__file__).resolve().parent
 SMALL = HERE / "configs" / "calibration_small.yaml"

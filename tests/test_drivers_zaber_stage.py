@@ -17,7 +17,7 @@ from drivers.clock import loop_time_of_ns
 from drivers.errors import DeviceDisconnected, DeviceFault, DeviceTimeout, ProtocolError
 from drivers.sim.mechanics import AxisMechanics
 from drivers.sim.timeloop import run
-from drivers.sim.zaber_controller import SimZaberController
+from drivers.sim.zaber_controller import SimZaberController, announce_writes
 from drivers.zaber.stage import ZaberLinearStage, ZaberRotationStage
 
 MM_PER_USTEP = 0.000047625
@@ -31,6 +31,7 @@ async def rig(position0: float = 50.0, noise: float = 0.0, travel=(0.0, 300.0), 
     port = ctl.start()
     stage = ZaberLinearStage("stage", port, mm_per_microstep=MM_PER_USTEP, travel_mm=travel,
                              max_speed_mm_s=max_speed, accel_mm_s2=200.0, timeout_s=1.0, **stage_kw)
+    announce_writes(stage)  # same-loop peer: hold the clock for bytes in flight
     await stage.connect()
     try:
         yield mech, ctl, stage
@@ -167,6 +168,7 @@ def test_wrong_axis_is_rejected_by_the_controller():
         mech = AxisMechanics(0, 300, 50, 200)
         ctl = SimZaberController(mech, MM_PER_USTEP)
         stage = ZaberLinearStage("stage", ctl.start(), axis=2, timeout_s=0.5)
+        announce_writes(stage)  # same-loop peer: hold the clock for bytes in flight
         with pytest.raises(DeviceFault, match="BADAXIS"):
             await stage.connect()
         ctl.close()
@@ -223,6 +225,7 @@ def test_unaddressed_device_times_out():
         mech = AxisMechanics(0, 300, 50, 200)
         ctl = SimZaberController(mech, MM_PER_USTEP, device=2)
         stage = ZaberLinearStage("stage", ctl.start(), device=1, timeout_s=0.2)
+        announce_writes(stage)  # same-loop peer: hold the clock for bytes in flight
         with pytest.raises(DeviceTimeout):
             await stage.connect()
         assert not stage.transport.is_open
@@ -289,6 +292,7 @@ def test_rotation_stage():
         mech = AxisMechanics(-1e9, 1e9, 60.0, 120.0)
         ctl = SimZaberController(mech, 0.000234375)
         rot = ZaberRotationStage("rotation", ctl.start(), deg_per_microstep=0.000234375, timeout_s=0.5)
+        announce_writes(rot)  # same-loop peer: hold the clock for bytes in flight
         await rot.connect()
         await rot.rotate_to(90.0)
         assert await rot.angle() == pytest.approx(90.0, abs=0.000234375)

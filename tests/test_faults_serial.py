@@ -12,7 +12,7 @@ import pytest
 from drivers.errors import DeviceDisconnected, DeviceFault, DeviceTimeout, ProtocolError  # noqa: E402
 from drivers.sim.mechanics import AxisMechanics  # noqa: E402
 from drivers.sim.timeloop import run  # noqa: E402
-from drivers.sim.zaber_controller import SimZaberController  # noqa: E402
+from drivers.sim.zaber_controller import SimZaberController, announce_writes  # noqa: E402
 from drivers.zaber.stage import ZaberLinearStage  # noqa: E402
 from plantfuse_station.retry import RetryingLinearStage, RetryPolicy  # noqa: E402
 from plantfuse_station.safety import make_safe_all  # noqa: E402
@@ -26,6 +26,7 @@ async def rig(tmp_path):
     ctl = SimZaberController(mech, UPM)
     tap = SerialTap(ctl.start(), str(tmp_path))
     stage = ZaberLinearStage("stage", tap.start(), timeout_s=0.5)
+    announce_writes(stage)  # same-loop peer: hold the clock for bytes in flight
     await stage.connect()
     return mech, ctl, tap, stage
 

@@ -398,6 +398,14 @@ class _Reject(Exception):
         self.reason = reason
 
 
+def announce_writes(device: Any) -> Any:
+    """Wire a real Zaber driver (its ``transport``) to a controller on the same virtual-time
+    loop: after each write the loop waits for the bytes in flight before its clock jumps
+    (:func:`drivers.sim.timeloop.expect_io`). Returns ``device``."""
+    device.transport.after_write = lambda fd: expect_io(writer_fd=fd)
+    return device
+
+
 class _OnSimulatedPort:
     """Connect a real Zaber driver to the pty of its :class:`SimZaberController`, started on
     :meth:`connect`. Whoever built the pair closes the controller (the Station does, through
@@ -422,6 +430,7 @@ class SimSerialZaberStage(_OnSimulatedPort, ZaberLinearStage):
         super().__init__(name, "(pty opened on connect)", device=controller.device, axis=controller.axis,
                          mm_per_microstep=controller.upm, **kwargs)
         self.controller = controller
+        announce_writes(self)
 
 
 class SimSerialZaberRotation(_OnSimulatedPort, ZaberRotationStage):
@@ -432,3 +441,4 @@ class SimSerialZaberRotation(_OnSimulatedPort, ZaberRotationStage):
         super().__init__(name, "(pty opened on connect)", device=controller.device, axis=controller.axis,
                          deg_per_microstep=controller.upm, **kwargs)
         self.controller = controller
+        announce_writes(self)

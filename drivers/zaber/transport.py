@@ -3,11 +3,11 @@
 The port is opened with pyserial (real ports, USB adapters and pseudo-terminals alike, so its
 termios setup -- raw mode, baud rate, 8N1 -- is what a real port gets), then read and written
 non-blocking on its file descriptor with ``loop.add_reader``/``add_writer``. Bytes that are
-already waiting are seen by the loop's poll, so this also works on the virtual-time loop of
-:mod:`drivers.sim.timeloop`.
+already waiting are seen by the loop's poll, so this also works on a loop with its own clock.
 
-On that loop the transport also announces each write (``loop.expect_io()``), so virtual time
-does not jump past bytes still in flight in the kernel to an in-loop peer.
+``after_write(fd)``, if set by whoever wires the transport to an in-loop peer (the simulator
+does, ``drivers.sim.zaber_controller.announce_writes``), is called after each write, so such a
+loop can wait for bytes still in flight in the kernel before letting its clock jump.
 
 Every read has a timeout (:class:`drivers.errors.DeviceTimeout`); a port that vanishes (EOF,
 EIO, the device node gone) makes every pending and later call raise
@@ -20,7 +20,7 @@ import asyncio
 import collections
 import errno
 import os
-from typing import Any
+from typing import Any, Callable
 
 from drivers.errors import DeviceDisconnected, DeviceTimeout
 
@@ -48,6 +48,7 @@ class SerialLineTransport:
         self._lost: str | None = "not connected"
         self.bytes_in = 0
         self.bytes_out = 0
+        self.after_write: Callable[[int], None] | None = None
 
     # ------------------------------------------------------------------ lifecycle
     @property
@@ -211,11 +212,8 @@ class SerialLineTransport:
                 return
             self.bytes_out += n
             del self._out[:n]
-            # on the virtual-time loop a peer in the same loop (the simulated controller) reads
-            # these bytes; let the loop wait for them before it jumps time (drivers.sim.timeloop)
-            expect = getattr(self._loop, "expect_io", None)
-            if expect is not None and not getattr(self._loop, "realtime", True):
-                expect(writer_fd=self._fd)
+            if self.after_write is not None:
+                self.after_write(self._fd)
 
     def _on_writable(self) -> None:
         self._flush()

@@ -15,7 +15,6 @@ the station, or ``--max-rms``) is not saved as current: it is written beside it 
 from __future__ import annotations
 
 import argparse
-import asyncio
 import csv
 import inspect
 import sys
@@ -110,13 +109,11 @@ def gauge_station(cfg: StationConfig) -> StationConfig:
     return cfg.model_copy(update={"simulation": cfg.simulation.model_copy(update={"scene": "gauge"})})
 
 
-def _run_maybe_async(value: Any, simulated: bool) -> Any:
+def _run_maybe_async(value: Any, cfg: StationConfig) -> Any:
     if inspect.iscoroutine(value):
-        if simulated:
-            from drivers.sim.timeloop import run
+        from ..station import run_on_station_clock
 
-            return run(value)
-        return asyncio.run(value)
+        return run_on_station_clock(cfg, value)
     return value
 
 
@@ -151,7 +148,7 @@ def acquire(cfg: StationConfig, from_mcap: str | None, direct_sim: bool, work_di
         # the gauge capture averages calibration.depth_frames depth frames
         cfg = cfg.model_copy(update={"capture": cfg.capture.model_copy(
             update={"depth_frames": cfg.calibration.depth_frames})})
-        result = _run_maybe_async(capture_once(cfg, plant_id, work_dir, process=False), cfg.is_simulated)
+        result = _run_maybe_async(capture_once(cfg, plant_id, work_dir, process=False), cfg)
         mcap = getattr(result, "mcap_path", result)
         if mcap is None:
             outcome = getattr(result, "outcome", None)
@@ -162,9 +159,9 @@ def acquire(cfg: StationConfig, from_mcap: str | None, direct_sim: bool, work_di
     if not cfg.is_simulated:
         raise CalibrationError("capturing a real station needs the daemon's capture sequence "
                                "(plantfuse_station.capture), which is not installed")
-    from ..sim_gauge import simulate_gauge_capture
+    from ..station import simulated_gauge_capture
 
-    return simulate_gauge_capture(cfg)
+    return simulated_gauge_capture(cfg)
 
 
 def _load_recorded(load_capture, path):

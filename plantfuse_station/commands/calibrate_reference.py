@@ -45,12 +45,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run_reference(args: argparse.Namespace) -> int:
     from calibration.reference_model import ReferenceDataset, train_reference_model
-    from drivers.sim.timeloop import run as run_loop
 
     from ..geometry import geometry_path, load_geometry, reference_model_path
-    from ..reference_capture import (OperatorRig, SimReferenceRig, capture_pushbroom_references,
+    from ..reference_capture import (OperatorRig, capture_pushbroom_references,
                                      capture_snapshot_references)
-    from ..station import build_station
+    from ..station import build_station, run_on_station_clock, simulated_reference_rig
 
     try:
         cfg = load_station(args.config)
@@ -71,7 +70,7 @@ def run_reference(args: argparse.Namespace) -> int:
                 print(f"pushbroom reference capture needs the station calibration: {e}", file=sys.stderr)
                 return 2
         station = build_station(cfg)
-        rig = SimReferenceRig(station.world) if station.world is not None else \
+        rig = simulated_reference_rig(station) if station.world is not None else \
             OperatorRig(cfg.simulation.reference_rig_positions if cfg.simulation else 70)
         positions = list(range(0, min(args.positions or rig.positions, rig.positions), max(1, args.stride)))
 
@@ -85,7 +84,7 @@ def run_reference(args: argparse.Namespace) -> int:
                 await station.make_safe()
                 await station.close()
 
-        ds, report = run_loop(go(), virtual=station.world is not None)
+        ds, report = run_on_station_clock(cfg, go())
         print(f"captured {len(ds)} reference samples at {len(positions)} rig positions")
         if args.dataset:
             ds.save_npz(args.dataset)

@@ -39,7 +39,6 @@ def _until_ns(value: str | None, start_ns: int) -> int | None:
 
 def run_daemon(args: argparse.Namespace) -> int:
     from drivers.clock import now_ns
-    from drivers.sim.timeloop import run
 
     from ..config import ConfigError, load_station
     from ..daemon import Daemon
@@ -72,4 +71,6 @@ def run_daemon(args: argparse.Namespace) -> int:
         print(f"daemon stopped: {d.stop_reason}; {d.stats.__dict__}", file=sys.stderr)
         return code
 
-    return run(main(), virtual=virtual)
+    from ..station import run_on_station_clock
+
+    return run_on_station_clock(cfg, main(), virtual=virtual)

@@ -169,6 +169,7 @@ async def tap_serial_stage(station) -> SerialTap:
     controller: a fresh :class:`~drivers.zaber.stage.ZaberLinearStage` on the tap's port takes
     the driver's place (behind the station's retry proxy). Call on the running loop, before
     ``station.connect()``; the station closes the tap."""
+    from drivers.sim.zaber_controller import announce_writes
     from drivers.zaber.stage import ZaberLinearStage
     from plantfuse_station.retry import _Retrying
 
@@ -181,6 +182,7 @@ async def tap_serial_stage(station) -> SerialTap:
     stage = ZaberLinearStage(holder.name, tap.start(), mm_per_microstep=holder.mm_per_microstep,
                              travel_mm=holder.travel_mm, max_speed_mm_s=holder.max_speed_mm_s,
                              accel_mm_s2=holder.accel_mm_s2, timeout_s=holder.io_timeout_s)
+    announce_writes(stage)  # same-loop peer: hold the clock for bytes in flight
     if parent is None:
         station.stage = stage
     else:

@@ -16,11 +16,11 @@ from __future__ import annotations
 import numpy as np
 
 from drivers.base import DepthFrame
-from drivers.sim.devices import SimDepthSensor, SimLineCamera, sensor_dn
-from drivers.sim.world import SimWorld
+from plantfuse_station.config import PushbroomPlan, StationConfig
+from plantfuse_station.pipeline import CaptureInputs
 
-from .config import PushbroomPlan, StationConfig
-from .pipeline import CaptureInputs
+from .devices import SimDepthSensor, SimLineCamera, sensor_dn
+from .world import SimWorld
 
 
 def simulate_gauge_capture(cfg: StationConfig, depth_frames: int | None = None,

@@ -1,0 +1,66 @@
+"""Issue 19, item 5: no simulator in production paths. Nothing under plantfuse_station/,
+processing/, calibration/ or the real drivers imports drivers.sim, except the device registry
+(plantfuse_station/station.py), which maps a config ``kind`` to its class and reaches a
+simulated station's world, clock, gauge capture and reference rig. An AST scan, so imports
+inside functions count too."""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+PRODUCTION = ("plantfuse_station", "processing", "calibration", "drivers")
+REGISTRY = {"plantfuse_station/station.py"}
+
+
+def sim_imports(source: str, module: str, is_package: bool = False) -> list[int]:
+    """Line numbers of ``drivers.sim`` imports in ``source`` (the code of ``module``): absolute,
+    ``from drivers import sim``, and relative ones resolved against the module's package."""
+    package = module.split(".") if is_package else module.split(".")[:-1]
+    found = []
+    for node in ast.walk(ast.parse(source)):
+        names: list[str] = []
+        if isinstance(node, ast.Import):
+            names = [a.name for a in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            base = package[: len(package) - node.level + 1] if node.level else []
+            head = ".".join(base + ([node.module] if node.module else []))
+            names = [head] + [f"{head}.{a.name}" for a in node.names]
+        if any(n == "drivers.sim" or n.startswith("drivers.sim.") for n in names):
+            found.append(node.lineno)
+    return found
+
+
+@pytest.mark.parametrize("code, module, hits", [
+    ("import drivers.sim.world", "plantfuse_station.x", 1),
+    ("from drivers.sim.timeloop import run", "plantfuse_station.x", 1),
+    ("from drivers import sim", "plantfuse_station.x", 1),
+    ("def f():\n    from drivers.sim import devices", "processing.x", 1),
+    ("from ..sim import devices", "drivers.zaber.stage", 1),
+    ("from .sim import world", "drivers", 1),
+    ("from . import clock", "drivers.zaber.stage", 0),
+    ("from drivers import clock", "plantfuse_station.x", 0),
+    ("import drivers.simple", "plantfuse_station.x", 0),
+])
+def test_the_scan_sees_every_form_of_import(code, module, hits) -> None:
+    assert len(sim_imports(code, module, is_package=module == "drivers")) == hits
+
+
+def test_only_the_device_registry_imports_the_simulator() -> None:
+    offenders = []
+    for top in PRODUCTION:
+        for path in sorted((ROOT / top).rglob("*.py")):
+            rel = path.relative_to(ROOT)
+            if rel.as_posix().startswith("drivers/sim/") or rel.as_posix() in REGISTRY:
+                continue
+            module = ".".join(rel.with_suffix("").parts)
+            is_pkg = path.name == "__init__.py"
+            if is_pkg:
+                module = module.rsplit(".__init__", 1)[0]
+            offenders += [f"{rel}:{n}" for n in sim_imports(path.read_text(), module, is_pkg)]
+    assert offenders == []
+    registry = ROOT / "plantfuse_station" / "station.py"
+    assert sim_imports(registry.read_text(), "plantfuse_station.station")  # the registry reaches the simulator
