@@ -27,7 +27,7 @@ from __future__ import annotations
 import asyncio
 import logging
 from dataclasses import dataclass
-from typing import Any, Awaitable, Callable, TypeVar
+from typing import Any, Awaitable, Callable, Iterator, TypeVar
 
 from drivers.base import (DepthFrame, DepthSensor, Device, DeviceHealth, Light, LinearStage, RotationStage,
                           SnapshotCamera, SnapshotFrame)
@@ -39,16 +39,25 @@ T = TypeVar("T")
 
 @dataclass(frozen=True)
 class RetryPolicy:
-    attempts: int = 3
+    """The station's one retry policy: how many attempts, and the exponential back-off between
+    them. Used by the device proxies here, the safe-state code (:data:`plantfuse_station.safety.SAFE_POLICY`)
+    and the scheduler's capture retries (:meth:`plantfuse_station.scheduler.RetryPolicy.policy`)."""
+
+    attempts: int = 3  # in all, the first included
     first_backoff_s: float = 0.25
     factor: float = 2.0
     max_backoff_s: float = 4.0
 
-    def delays(self):
-        d = self.first_backoff_s
-        for _ in range(self.attempts - 1):
-            yield min(d, self.max_backoff_s)
-            d *= self.factor
+    def delay_s(self, retry: int) -> float:
+        """The wait before retry number ``retry`` (1-based): ``first * factor^(retry-1)``, capped."""
+        if retry < 1:
+            raise ValueError(f"retry numbers start at 1, got {retry}")
+        return min(self.max_backoff_s, self.first_backoff_s * self.factor ** (retry - 1))
+
+    def delays(self) -> Iterator[float]:
+        """The waits between the attempts (``attempts - 1`` of them)."""
+        for retry in range(1, self.attempts):
+            yield self.delay_s(retry)
 
 
 @dataclass(frozen=True)

@@ -19,10 +19,13 @@ from dataclasses import dataclass, field
 from drivers.base import Device, Light, LinearStage
 from drivers.errors import DeviceDisconnected
 
+from .retry import RetryPolicy, reconnect
+
 log = logging.getLogger(__name__)
 
 ATTEMPTS = 6
 FIRST_BACKOFF_S = 0.2  # then 0.4, 0.8, 1.6, 3.2: a re-enumerating USB adapter is back within ~5 s
+SAFE_POLICY = RetryPolicy(attempts=ATTEMPTS, first_backoff_s=FIRST_BACKOFF_S, factor=2.0, max_backoff_s=3.2)
 CALL_TIMEOUT_S = 5.0
 STAGE_SETTLE_S = 3.0  # deceleration to rest after stop (50 mm/s at 200 mm/s^2 takes 0.25 s)
 
@@ -59,9 +62,9 @@ async def _verify(dev: Device) -> str:
     return ""
 
 
-async def _safe_one(dev: Device, result: SafeResult, attempts: int, first_backoff_s: float) -> None:
+async def _safe_one(dev: Device, result: SafeResult, policy: RetryPolicy) -> None:
     errors: list[str] = []
-    delay = first_backoff_s
+    attempts = policy.attempts
     for attempt in range(1, attempts + 1):
         result.attempts[dev.name] = attempt
         try:
@@ -77,8 +80,6 @@ async def _safe_one(dev: Device, result: SafeResult, attempts: int, first_backof
         except DeviceDisconnected as e:
             errors.append(f"{type(e).__name__}: {e}")
             try:
-                from .retry import reconnect
-
                 await asyncio.wait_for(reconnect(dev), CALL_TIMEOUT_S)
             except Exception as e2:  # noqa: BLE001 - next attempt after the back-off
                 errors.append(f"reconnect: {type(e2).__name__}: {e2}")
@@ -88,20 +89,22 @@ async def _safe_one(dev: Device, result: SafeResult, attempts: int, first_backof
             result.unsafe.append(dev.name)
             log.error("%s: NOT SAFE after %d attempts: %s", dev.name, attempts, errors[-1])
             break
-        await asyncio.sleep(delay)
-        delay *= 2
+        await asyncio.sleep(policy.delay_s(attempt))
     if errors:
         result.errors[dev.name] = errors
 
 
 async def make_safe_all(devices: dict[str, Device] | list[Device], *, attempts: int = ATTEMPTS,
                         first_backoff_s: float = FIRST_BACKOFF_S) -> SafeResult:
-    """Make every device safe concurrently, verify, retry with back-off; never raises (but is
-    cancellable). See the module docstring."""
+    """Make every device safe concurrently, verify, retry with back-off (:data:`SAFE_POLICY`,
+    or ``attempts``/``first_backoff_s`` in its place); never raises (but is cancellable). See the
+    module docstring."""
     devs = list(devices.values()) if isinstance(devices, dict) else list(devices)
+    policy = SAFE_POLICY if (attempts, first_backoff_s) == (ATTEMPTS, FIRST_BACKOFF_S) else \
+        RetryPolicy(attempts=attempts, first_backoff_s=first_backoff_s, factor=2.0, max_backoff_s=float("inf"))
     result = SafeResult()
-    await asyncio.gather(*(_safe_one(d, result, attempts, first_backoff_s) for d in devs))
+    await asyncio.gather(*(_safe_one(d, result, policy) for d in devs))
     return result
 
 
-__all__ = ["make_safe_all", "SafeResult", "ATTEMPTS", "FIRST_BACKOFF_S"]
+__all__ = ["make_safe_all", "SafeResult", "ATTEMPTS", "FIRST_BACKOFF_S", "SAFE_POLICY"]
