@@ -47,7 +47,6 @@ from calibration.reference_model import ReferenceDataset, train_reference_model
 from drivers.sim.render import Hits
 from drivers.sim.scene import TEFLON, Scene, SceneObject, plane_mesh
 from drivers.sim.timeloop import run as run_virtual
-from drivers.sim.world import build_scene
 from plantfuse_station.config import load_station
 from plantfuse_station.geometry import geometry_path, load_geometry
 from drivers.sim.reference_rig import SimReferenceRig

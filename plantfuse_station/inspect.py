@@ -15,7 +15,7 @@ from .replay import scan_capture
 
 
 def inspect_capture(path: str | Path) -> dict[str, Any]:
-    lines_meta = {"positions": 0, "min_mm": None, "max_mm": None}
+    lines_meta: dict[str, Any] = {"positions": 0, "min_mm": None, "max_mm": None}
     events: list[dict[str, Any]] = []
 
     def on_message(topic: str, m, _lg) -> None:

@@ -51,7 +51,7 @@ import struct
 import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterable, Iterator
+from typing import Any, Callable, Iterable, Iterator
 
 from mcap.data_stream import ReadDataStream
 from mcap.opcode import Opcode
@@ -62,7 +62,7 @@ from mcap.records import (Attachment, AttachmentIndex, Channel, Chunk, ChunkInde
 try:
     import zstandard
 except ImportError:  # pragma: no cover - mcap's zstd extra is a dependency
-    zstandard = None
+    zstandard = None  # type: ignore[assignment]
 try:
     import lz4.frame as lz4frame
 except ImportError:  # pragma: no cover
@@ -208,7 +208,7 @@ def _parse(opcode: int, body: bytes | memoryview, exact: bool = False):
     return rec
 
 
-_READERS = {
+_READERS: dict[int, Callable[[ReadDataStream], Any]] = {
     Opcode.HEADER: Header.read, Opcode.FOOTER: Footer.read, Opcode.SCHEMA: Schema.read,
     Opcode.CHANNEL: Channel.read, Opcode.CHUNK: Chunk.read, Opcode.METADATA: Metadata.read,
     Opcode.ATTACHMENT: Attachment.read, Opcode.DATA_END: DataEnd.read, Opcode.STATISTICS: Statistics.read,
@@ -244,7 +244,7 @@ def _decompress(chunk: Chunk) -> bytes:
 def _chunk_records(data: bytes) -> tuple[list, str | None]:
     """Records inside an uncompressed chunk; stops at the first that does not frame or parse
     and returns the reason (None when the whole chunk parsed)."""
-    out = []
+    out: list[Schema | Channel | Message] = []
     pos, n = 0, len(data)
     while pos < n:
         if n - pos < 9:
@@ -678,7 +678,7 @@ class SalvageReader:
                 yield from self._define(r, None, pending)
             elif isinstance(r, Channel):
                 yield from self._define(None, r, pending)
-            else:
+            elif isinstance(r, Message):
                 yield from self._message(r, pending)
         rep.unverified_messages += rep.total_messages - before
 
@@ -725,7 +725,7 @@ class SalvageReader:
                 yield from self._define(r, None, pending)
             elif isinstance(r, Channel):
                 yield from self._define(None, r, pending)
-            else:
+            elif isinstance(r, Message):
                 yield from self._message(r, pending)
 
     def _salvage_definitions(self, recs: list) -> None:

@@ -24,7 +24,7 @@ import time
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 import numpy as np
 from mcap.writer import CompressionType, Writer
@@ -94,7 +94,7 @@ class Recorder:
         self._closed = False
         self._channels: dict[str, int] = {}
         self._schemas: dict[str, int] = {}
-        self._file = None
+        self._file: BinaryIO | None = None
         self._writer: Writer | None = None
 
     # ------------------------------------------------------------------ lifecycle

@@ -169,6 +169,8 @@ _LINK = (DeviceTimeout, DeviceDisconnected, ProtocolError)
 
 
 class RetryingDepthSensor(_Retrying, DepthSensor):
+    inner: DepthSensor  # the wrapped driver, with its own interface
+
     def __init__(self, inner: DepthSensor, policy: RetryPolicy, log_: list[RetryEvent]) -> None:
         DepthSensor.__init__(self, inner.name)
         self._own(inner=inner, policy=policy, log=log_)
@@ -182,6 +184,8 @@ class RetryingDepthSensor(_Retrying, DepthSensor):
 
 
 class RetryingSnapshotCamera(_Retrying, SnapshotCamera):
+    inner: SnapshotCamera  # the wrapped driver, with its own interface
+
     def __init__(self, inner: SnapshotCamera, policy: RetryPolicy, log_: list[RetryEvent]) -> None:
         SnapshotCamera.__init__(self, inner.name)
         self._own(inner=inner, policy=policy, log=log_)
@@ -192,6 +196,8 @@ class RetryingSnapshotCamera(_Retrying, SnapshotCamera):
 
 
 class RetryingLight(_Retrying, Light):
+    inner: Light  # the wrapped driver, with its own interface
+
     def __init__(self, inner: Light, policy: RetryPolicy, log_: list[RetryEvent]) -> None:
         Light.__init__(self, inner.name)
         self._own(inner=inner, policy=policy, log=log_)
@@ -204,6 +210,8 @@ class RetryingLight(_Retrying, Light):
 
 
 class RetryingLinearStage(_Retrying, LinearStage):
+    inner: LinearStage  # the wrapped driver, with its own interface
+
     def __init__(self, inner: LinearStage, policy: RetryPolicy, log_: list[RetryEvent]) -> None:
         LinearStage.__init__(self, inner.name)
         self._own(inner=inner, policy=policy, log=log_)
@@ -230,6 +238,8 @@ class RetryingLinearStage(_Retrying, LinearStage):
 
 
 class RetryingRotationStage(_Retrying, RotationStage):
+    inner: RotationStage  # the wrapped driver, with its own interface
+
     def __init__(self, inner: RotationStage, policy: RetryPolicy, log_: list[RetryEvent]) -> None:
         RotationStage.__init__(self, inner.name)
         self._own(inner=inner, policy=policy, log=log_)

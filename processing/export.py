@@ -35,10 +35,10 @@ from .cloud import SpectralCloud
 RGB_NM = (640.0, 550.0, 460.0)
 PLY_WAVELENGTHS_PER_COMMENT = 16  # ~150 characters a comment line: far under RPly's ~1,024
 PLY_MAX_HEADER_LINE = 1000
-ENVI_DTYPES = {np.dtype("uint8"): 1, np.dtype("int16"): 2, np.dtype("int32"): 3, np.dtype("float32"): 4,
+ENVI_DTYPES: dict[np.dtype, int] = {np.dtype("uint8"): 1, np.dtype("int16"): 2, np.dtype("int32"): 3, np.dtype("float32"): 4,
                np.dtype("float64"): 5, np.dtype("uint16"): 12, np.dtype("uint32"): 13, np.dtype("int64"): 14,
                np.dtype("uint64"): 15}
-ENVI_CODES = {v: k for k, v in ENVI_DTYPES.items()}
+ENVI_CODES: dict[int, np.dtype] = {v: k for k, v in ENVI_DTYPES.items()}
 
 
 class ExportError(ValueError):
@@ -150,7 +150,8 @@ def ply_header(cloud: SpectralCloud, dtype: np.dtype, comments: Iterable[str] = 
     lines += [f"comment {c}" for c in ply_wavelength_comments(cloud.wavelengths_nm)]
     lines += [f"comment {c}" for c in comments]
     lines.append(f"element vertex {len(cloud)}")
-    lines += [f"property {_ply_type(dtype.fields[n][0])} {n}" for n in dtype.names]  # type: ignore[index]
+    fields: dict[str, Any] = dict(dtype.fields or {})
+    lines += [f"property {_ply_type(fields[n][0])} {n}" for n in dtype.names or ()]
     lines.append("end_header")
     long = [ln[:40] for ln in lines if len(ln) > PLY_MAX_HEADER_LINE]
     if long:
@@ -472,6 +473,7 @@ def pointcloud_message(cloud: SpectralCloud, timestamp_ns: int, frame_id: str = 
     msg.pose.orientation.w = 1.0
     msg.point_stride = dt.itemsize
     for name, _, code in fields:
-        msg.fields.append(PackedElementField(name=name, offset=dt.fields[name][1], type=code))  # type: ignore[index]
+        offset = dict(dt.fields or {})[name][1]
+        msg.fields.append(PackedElementField(name=name, offset=offset, type=code))  # type: ignore[arg-type]
     msg.data = arr.tobytes()
     return msg

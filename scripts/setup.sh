@@ -12,4 +12,4 @@ if ! ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; then
     echo "setup: libusb-1.0 is missing and apt-get is not available; install libusb-1.0 by hand" >&2
   fi
 fi
-python3 -m pip install --quiet --disable-pip-version-check -e ".[test]"
+python3 -m pip install --quiet --disable-pip-version-check -e ".[test,lint]"

@@ -127,7 +127,10 @@ def test_orient_normals():
 
 def test_fast_normals_faster_than_literal_svd():
     pts, _ = sphere_cloud(120, 160)
-    t0 = time.perf_counter(); normals_svd(pts); t_fast = time.perf_counter() - t0
-    t0 = time.perf_counter(); normals_svd_reference(pts); t_ref = time.perf_counter() - t0
-    t0 = time.perf_counter(); normals_cross(pts); t_cross = time.perf_counter() - t0
+    def seconds(fn) -> float:
+        t0 = time.perf_counter()
+        fn(pts)
+        return time.perf_counter() - t0
+
+    t_fast, t_ref, t_cross = seconds(normals_svd), seconds(normals_svd_reference), seconds(normals_cross)
     assert t_fast < t_ref and t_cross < t_ref

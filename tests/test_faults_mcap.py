@@ -122,7 +122,7 @@ def test_lost_channel_definition_is_taken_from_the_damaged_chunk(tmp_path):
     """The writer defines each channel only in the first chunk that used it; if that chunk is
     damaged and the file has no summary (truncated), later chunks keep their channel."""
     p = tmp_path / "a.mcap"
-    truth = write_sample(p, compression=CompressionType.NONE)
+    write_sample(p, compression=CompressionType.NONE)
     data = p.read_bytes()
     spans = chunk_layout(data)
     first = spans[0]

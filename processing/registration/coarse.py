@@ -33,7 +33,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from .metrics import masked_ssim, masked_ssim_fast
+from .metrics import masked_ssim_fast
 from .result import apply_h, warp_to_grid
 
 MODELS = ("similarity", "affine", "projective")  # the paper's Eq. 2 models

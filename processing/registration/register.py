@@ -50,7 +50,7 @@ from .fine import FineParams, demons_refine
 from .geometry import DepthGeometry
 from .metrics import masked_ssim
 from .preprocessing import PAPER_MOVING_NM, MaskParams, Prepared, match_to, prepare_pair
-from .result import Registration, WorkGrid, warp_to_grid
+from .result import Registration, WorkGrid
 
 
 class RegistrationError(RuntimeError):
