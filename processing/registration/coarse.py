@@ -231,8 +231,6 @@ def coarse_register(fixed: NDArray, moving: NDArray, fixed_mask: NDArray[np.bool
     :class:`~processing.registration.geometry.DepthGeometry`) and ``grid`` (the
     :class:`~processing.registration.result.WorkGrid` of ``fixed``), the "camera" model joins the
     search."""
-    from .geometry import fit_camera
-
     ff = sift_features(fixed, fixed_mask, p)
     fm = sift_features(moving, moving_mask, p)
     if len(ff.points) < 2 or len(fm.points) < 2:
@@ -249,41 +247,13 @@ def coarse_register(fixed: NDArray, moving: NDArray, fixed_mask: NDArray[np.bool
     if len(dd) < 2:
         return CoarseResult(None, float("nan"))
     d_lo, d_hi = float(dd.min()), float(dd.max())
-    cache: dict[tuple[str, bytes], tuple[float, object, int]] = {}
-    best = CoarseResult(None, -np.inf)
+    search = _GridSearch(ff, fm, dist, score, models, p, geometry, grid)
     prev = None
     for rnd in range(1, p.max_rounds + 1):
         cs = _nodes(c_lo, c_hi, p.n_c, keep_low=True)
         ds = _nodes(d_lo, d_hi, p.n_d, keep_low=False)
-        results: list[tuple[float, float, float]] = []  # (ssim, c, d)
-        for c in cs:
-            a, b, dist_ab = mutual_matches(dist, ff.response >= c, fm.response >= c)
-            for d in ds:
-                sel = dist_ab <= d + 1e-6
-                key_idx = np.stack([a[sel], b[sel]]).astype(np.int32).tobytes()
-                for model in models:
-                    key = (model, key_idx)
-                    if key not in cache:
-                        src, dst = ff.points[a[sel]], fm.points[b[sel]]
-                        if model == "camera":
-                            h, inl = fit_camera(geometry, grid.to_fixed(src), dst, p.ransac_px, p.seed) \
-                                if len(src) >= MIN_MATCHES["camera"] else (None, 0)
-                            s = score.camera(h) if h is not None else -np.inf
-                        else:
-                            h, inl = fit_model(model, src, dst, p.ransac_px, p.seed)
-                            s = score(h) if h is not None and plausible(h) else -np.inf
-                        cache[key] = (s, h, inl)
-                        best.evaluations += 1
-                    s, h, inl = cache[key]
-                    if np.isfinite(s):
-                        results.append((s, c, d))
-                        if s > best.ssim:
-                            best.ssim, best.model = s, model
-                            if model == "camera":
-                                best.pose, best.transform = h, None
-                            else:
-                                best.pose, best.transform = None, h
-                            best.c, best.d, best.matches, best.inliers = float(c), float(d), int(sel.sum()), inl
+        results = search.round(cs, ds)
+        best = search.best
         if not results:
             break
         round_best = max(r[0] for r in results)
@@ -295,15 +265,76 @@ def coarse_register(fixed: NDArray, moving: NDArray, fixed_mask: NDArray[np.bool
         top = sorted(results, key=lambda r: -r[0])[: p.top_k]
         c_lo, c_hi = _span([r[1] for r in top], cs, c_lo, c_hi)
         d_lo, d_hi = _span([r[2] for r in top], ds, d_lo, d_hi)
+    best = search.best
     if best.pose is not None:  # a homography stand-in for the camera model, fitted over the plant
-        x = score.crop_pixels()[score.fmask]
-        q = geometry.map_fixed(best.pose[0], best.pose[1], grid.to_fixed(x))
-        ok = np.isfinite(q).all(1)
-        hh, _ = cv2.findHomography(x[ok].astype(np.float32), q[ok].astype(np.float32), 0)
-        best.transform = hh
+        best.transform = _camera_homography(best.pose, score, geometry, grid)
     if best.transform is None:
         best.ssim = float("nan")
     return best
+
+
+class _GridSearch:
+    """One coarse search's state: every (model, match set) fitted and scored once (``cache``),
+    and the best result so far (``best``)."""
+
+    def __init__(self, ff, fm, dist, score, models: list[str], p: CoarseParams, geometry, grid) -> None:
+        self.ff, self.fm, self.dist, self.score = ff, fm, dist, score
+        self.models, self.p, self.geometry, self.grid = models, p, geometry, grid
+        self.cache: dict[tuple[str, bytes], tuple[float, object, int]] = {}
+        self.best = CoarseResult(None, -np.inf)
+
+    def round(self, cs, ds) -> list[tuple[float, float, float]]:
+        """Every (response threshold c, distance threshold d, model) of one round of the grid:
+        the finite scores as (ssim, c, d)."""
+        results: list[tuple[float, float, float]] = []
+        for c in cs:
+            a, b, dist_ab = mutual_matches(self.dist, self.ff.response >= c, self.fm.response >= c)
+            for d in ds:
+                sel = dist_ab <= d + 1e-6
+                key_idx = np.stack([a[sel], b[sel]]).astype(np.int32).tobytes()
+                for model in self.models:
+                    s, h, inl = self._scored(model, key_idx, a[sel], b[sel])
+                    if np.isfinite(s):
+                        results.append((s, c, d))
+                        if s > self.best.ssim:
+                            self._keep(s, model, h, c, d, int(sel.sum()), inl)
+        return results
+
+    def _scored(self, model: str, key_idx: bytes, ia, ib) -> tuple[float, object, int]:
+        key = (model, key_idx)
+        if key not in self.cache:
+            self.cache[key] = self._fit(model, self.ff.points[ia], self.fm.points[ib])
+            self.best.evaluations += 1
+        return self.cache[key]
+
+    def _fit(self, model: str, src, dst) -> tuple[float, object, int]:
+        p = self.p
+        if model == "camera":
+            from .geometry import fit_camera
+
+            h, inl = fit_camera(self.geometry, self.grid.to_fixed(src), dst, p.ransac_px, p.seed) \
+                if len(src) >= MIN_MATCHES["camera"] else (None, 0)
+            return (self.score.camera(h) if h is not None else -np.inf), h, inl
+        h, inl = fit_model(model, src, dst, p.ransac_px, p.seed)
+        return (self.score(h) if h is not None and plausible(h) else -np.inf), h, inl
+
+    def _keep(self, s: float, model: str, h, c: float, d: float, matches: int, inliers: int) -> None:
+        best = self.best
+        best.ssim, best.model = s, model
+        if model == "camera":
+            best.pose, best.transform = h, None
+        else:
+            best.pose, best.transform = None, h
+        best.c, best.d, best.matches, best.inliers = float(c), float(d), matches, inliers
+
+
+def _camera_homography(pose, score, geometry, grid):
+    """The homography that best stands in for the camera model's mapping over the plant."""
+    x = score.crop_pixels()[score.fmask]
+    q = geometry.map_fixed(pose[0], pose[1], grid.to_fixed(x))
+    ok = np.isfinite(q).all(1)
+    hh, _ = cv2.findHomography(x[ok].astype(np.float32), q[ok].astype(np.float32), 0)
+    return hh
 
 
 def transform_points(h: NDArray, pts: NDArray) -> NDArray:
