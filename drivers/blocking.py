@@ -16,6 +16,7 @@ from types import ModuleType
 from typing import Any, Callable
 
 from .errors import DeviceError, DeviceFault, DeviceTimeout, MissingDriverExtra
+from .aio import wait_for
 
 
 def require_module(device: str, module: str, extra: str) -> ModuleType:
@@ -37,7 +38,7 @@ class BlockingWorker:
             self._pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix=f"dev-{self.name}")
         loop = asyncio.get_running_loop()
         try:
-            return await asyncio.wait_for(loop.run_in_executor(self._pool, fn), timeout)
+            return await wait_for(loop.run_in_executor(self._pool, fn), timeout)
         except asyncio.TimeoutError:
             raise DeviceTimeout(self.name, f"{what} took longer than {timeout:.2f} s") from None
         except DeviceError:

@@ -18,7 +18,7 @@ from typing import Any
 
 from .config import StationConfig
 from .processing_queue import ProcessingQueue, ProcessingResult, products_dir_for
-from .sequence import CaptureOutcome, CaptureSequence, Progress
+from .sequence import CaptureOutcome, CaptureSequence, Progress, complete_despite_cancel
 from .station import Station, build_station
 
 log = logging.getLogger(__name__)
@@ -35,6 +35,8 @@ class CaptureResult:
     processing_warnings: dict[str, list[str]] = field(default_factory=dict)
     metrics: dict[str, Any] = field(default_factory=dict)
     processing: ProcessingResult | None = None
+    processing_aborted: str = ""  # the signal that stopped processing, if one did
+    processing_requested: bool = False
 
     @property
     def ok(self) -> bool:
@@ -49,7 +51,20 @@ class CaptureResult:
                 "products_dir": str(self.products_dir) if self.products_dir else None,
                 "product_files": {k: str(v) for k, v in self.product_files.items()},
                 "products_mcap": str(self.products_mcap) if self.products_mcap else None,
-                "processing_errors": self.processing_errors, "processing_warnings": self.processing_warnings}
+                "processing_errors": self.processing_errors, "processing_warnings": self.processing_warnings,
+                "processing_outcome": self.processing_outcome, "processing_aborted": self.processing_aborted}
+
+    @property
+    def processing_outcome(self) -> str:
+        """``not requested`` | ``not run`` | ``aborted`` | ``failed`` | ``completed``: apart from the
+        acquisition's outcome (a completed acquisition may have failed stages)."""
+        if self.processing_aborted:
+            return "aborted"
+        if not self.processing_requested:
+            return "not requested" if self.outcome.outcome not in ("refused", "aborted") else "not run"
+        if self.processing is None:
+            return "not run"
+        return "failed" if self.processing_errors else "completed"
 
 
 async def run_capture(station: Station, plant_id: str, out_dir: Path, *, process: bool = True,
@@ -77,6 +92,7 @@ async def run_capture(station: Station, plant_id: str, out_dir: Path, *, process
     result = CaptureResult(seq.mcap_path, outcome)
     if not process or seq.mcap_path is None or outcome.outcome == "refused":
         return result, None
+    result.processing_requested = True
     own_queue = queue is None
     q = queue or ProcessingQueue(station.config.processing.workers)
     if progress is not None:
@@ -87,6 +103,10 @@ async def run_capture(station: Station, plant_id: str, out_dir: Path, *, process
         return result, fut
     try:
         proc = await fut
+    except asyncio.CancelledError:
+        if own_queue:  # a stop signal: the workers are ours, end them now rather than wait
+            q.terminate()
+        raise
     finally:
         if own_queue:
             await q.aclose()
@@ -106,52 +126,99 @@ def _apply(result: CaptureResult, proc: ProcessingResult) -> None:
     result.metrics = dict(proc.metrics)
 
 
-def install_sigterm(task: asyncio.Task) -> None:
-    """SIGTERM (and SIGINT) cancel ``task`` with the signal's name as the reason."""
-    loop = asyncio.get_running_loop()
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        try:
-            loop.add_signal_handler(sig, task.cancel, sig.name)
-        except (NotImplementedError, RuntimeError, ValueError):  # not the main thread
-            pass
+from .signals import STOP_SIGNALS, defer, take_pending  # noqa: E402
 
 
-def remove_sigterm() -> None:
-    loop = asyncio.get_running_loop()
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        try:
-            loop.remove_signal_handler(sig)
-        except (NotImplementedError, RuntimeError, ValueError):
-            pass
+class SignalStop:
+    """Turn SIGINT, SIGTERM and SIGHUP into a cancellation of ``task`` named after the signal.
+
+    Every signal cancels again: a capture's make-safe path is shielded
+    (:func:`plantfuse_station.sequence.complete_despite_cancel`), so a second Ctrl-C never cuts
+    it short, while it does stop a wait on processing. ``signals`` lists what arrived."""
+
+    def __init__(self) -> None:
+        self.signals: list[str] = []
+        self._task: asyncio.Task | None = None
+        self._installed: list[signal.Signals] = []
+
+    def install(self, task: asyncio.Task) -> SignalStop:
+        self._task = task
+        loop = asyncio.get_running_loop()
+        for sig in STOP_SIGNALS:
+            try:
+                loop.add_signal_handler(sig, self._on_signal, sig)
+                self._installed.append(sig)
+            except (NotImplementedError, RuntimeError, ValueError):  # not the main thread
+                pass
+        return self
+
+    def _on_signal(self, sig: signal.Signals) -> None:
+        self.signals.append(sig.name)
+        if len(self.signals) == 1:
+            log.info("%s: stopping safely (again to skip waiting for processing)", sig.name)
+        if self._task is not None and not self._task.done():
+            self._task.cancel(sig.name)
+
+    def remove(self) -> None:
+        loop = asyncio.get_running_loop()
+        for sig in self._installed:
+            try:
+                loop.remove_signal_handler(sig)
+            except (NotImplementedError, RuntimeError, ValueError):
+                pass
+        self._installed.clear()
+
+
+def install_sigterm(task: asyncio.Task) -> SignalStop:
+    """SIGINT, SIGTERM and SIGHUP cancel ``task`` with the signal's name as the reason."""
+    return SignalStop().install(task)
 
 
 async def capture_async(cfg: StationConfig, plant_id: str, out_dir: Path, *, process: bool = True,
                         progress: Progress | None = None, station: Station | None = None,
                         position: str | None = None) -> CaptureResult:
-    """Build (unless given), connect, capture, process, close; SIGTERM aborts safely."""
+    """Build (unless given), connect, capture, process, close. A stop signal at any phase
+    (connecting included) aborts safely: the station is made safe, the file closed with the
+    outcome ``aborted``, the signal and the phase; during processing it stops the workers."""
     station = station or build_station(cfg)
     holder: dict[str, CaptureSequence] = {}
-    await station.connect()
+
+    async def connect_and_capture() -> CaptureResult:
+        await station.connect()
+        result, _ = await run_capture(station, plant_id, Path(out_dir), process=process, progress=progress,
+                                      started=lambda s: holder.update(seq=s), position=position)
+        return result
+
+    task = asyncio.ensure_future(connect_and_capture())
+    stop = install_sigterm(task)
+    early = take_pending()  # a signal that came while the process was starting
+    if early is not None:
+        stop._on_signal(getattr(signal, early))
     try:
-        task = asyncio.ensure_future(run_capture(station, plant_id, Path(out_dir), process=process,
-                                                 progress=progress, started=lambda s: holder.update(seq=s),
-                                                 position=position))
-        install_sigterm(task)
         try:
-            result, _ = await task
-            return result
+            return await task
         except asyncio.CancelledError as e:
+            why = str(e.args[0]) if e.args and e.args[0] else (stop.signals[0] if stop.signals else "cancelled")
             seq = holder.get("seq")
-            if seq is None:
-                raise
-            if seq.outcome.outcome in ("running", "completed"):  # cancelled while processing
-                seq.outcome.warnings.append(f"processing cancelled ({e.args[0] if e.args else 'cancelled'})")
+            if seq is None:  # stopped while connecting: nothing was recorded
+                o = CaptureOutcome("", plant_id, cfg.family, outcome="aborted", reason=why, phase="connect",
+                                   signal=why if why.startswith("SIG") else "")
+                return CaptureResult(None, o)
+            if seq.outcome.outcome in ("running", "completed", "incomplete"):  # cancelled while processing
+                seq.outcome.warnings.append(f"processing aborted ({why})")
+                result = CaptureResult(seq.mcap_path, seq.outcome, processing_aborted=why)
+                return result
             return CaptureResult(seq.mcap_path, seq.outcome)
-        finally:
-            remove_sigterm()
     finally:
-        await station.make_safe()
-        await station.close()
+        try:
+            await complete_despite_cancel(_close_station(station))
+        finally:
+            stop.remove()
+
+
+async def _close_station(station: Station) -> None:
+    await station.make_safe()
+    await station.close()
 
 
 def capture_once(cfg: StationConfig, plant_id: str, out_dir: Path, *, process: bool = True,
@@ -168,6 +235,7 @@ def capture_once(cfg: StationConfig, plant_id: str, out_dir: Path, *, process: b
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     on_virtual = virtual and cfg.is_simulated
+    defer()  # from here a stop signal aborts the capture safely (see plantfuse_station.signals)
     if progress is True:
         from .progress import CaptureProgress
 

@@ -25,21 +25,85 @@ COMMAND_MODULES = [
 ]
 
 
+def _global_options(parser: argparse.ArgumentParser, suppress: bool) -> None:
+    """``-v`` and ``--log-file``, accepted before and after the subcommand (the subparser's copy
+    does not overwrite a value given before it: its default is SUPPRESS)."""
+    default = argparse.SUPPRESS if suppress else None
+    parser.add_argument("-v", "--verbose", action="count", default=argparse.SUPPRESS if suppress else 0,
+                        help="more log output; tracebacks of errors (-vv: debug)")
+    parser.add_argument("--log-file", default=default, metavar="PATH",
+                        help="also write the log (INFO and up, tracebacks) to PATH")
+    parser.add_argument("--log-format", choices=["text", "json"], default=default,
+                        help="log line format of --log-file (json: one object a line, for journald / shippers)")
+
+
 def build_parser() -> argparse.ArgumentParser:
+    from . import __version__
+
     parser = argparse.ArgumentParser(prog="plantfuse", description=__doc__.splitlines()[0])
-    parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output")
+    parser.add_argument("--version", action="version", version=f"plantfuse {__version__}")
+    _global_options(parser, suppress=False)
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    real_add = sub.add_parser
+
+    def add_parser(*a, **kw):  # every subcommand takes the global options too
+        p = real_add(*a, **kw)
+        _global_options(p, suppress=True)
+        return p
+
+    sub.add_parser = add_parser  # type: ignore[method-assign]
     for name in COMMAND_MODULES:
         importlib.import_module(name).register(sub)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.WARNING - 10 * min(args.verbose, 2),
-                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    return int(args.func(args) or 0)
+    from .exit_codes import Exit
+    from .logs import setup_logging
+    from .signals import SignalExit, install_early
+
+    install_early()
+    args = None
+    try:
+        parser = build_parser()
+        args = parser.parse_args(argv)
+        setup_logging(args.verbose, getattr(args, "log_file", None), getattr(args, "log_format", None) or "text")
+        return int(args.func(args) or 0)
+    except SignalExit as e:
+        _say(f"plantfuse: stopped by {e.name}")
+        return e.exit_code
+    except KeyboardInterrupt:
+        _say("plantfuse: interrupted")
+        return 130
+    except BrokenPipeError:  # `plantfuse status | head`: the reader left; not an error of ours
+        _quiet_stdout()
+        return 0
+    except Exception as e:  # noqa: BLE001 - one line for the operator, the traceback in the log / with -v
+        logging.getLogger("plantfuse").error("unexpected error", exc_info=True)
+        _say(f"plantfuse: error: {type(e).__name__}: {e}" + ("" if args is not None and args.verbose
+                                                              else " (run with -v for the traceback)"))
+        if args is not None and args.verbose:
+            import traceback
+
+            traceback.print_exc()
+        return Exit.ERROR
+
+
+def _say(line: str) -> None:
+    try:
+        print(line, file=sys.stderr)
+    except OSError:  # the terminal is gone
+        pass
+
+
+def _quiet_stdout() -> None:
+    import os
+
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+    except OSError:
+        pass
 
 
 if __name__ == "__main__":

@@ -14,6 +14,8 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
+from drivers.aio import wait_for
+
 from .config import StationConfig
 
 
@@ -51,11 +53,11 @@ def write_json_atomic(path: Path, obj: Any) -> None:
 
 async def request(path: Path, obj: dict[str, Any], timeout: float | None = None) -> dict[str, Any]:
     """One JSON request line to the daemon, one JSON reply line back."""
-    reader, writer = await asyncio.wait_for(asyncio.open_unix_connection(str(path), limit=1 << 24), 5.0)
+    reader, writer = await wait_for(asyncio.open_unix_connection(str(path), limit=1 << 24), 5.0)
     try:
         writer.write(json.dumps(obj).encode() + b"\n")
         await writer.drain()
-        line = await asyncio.wait_for(reader.readline(), timeout)
+        line = await wait_for(reader.readline(), timeout)
         if not line:
             raise ConnectionError(f"{path}: daemon closed the connection without a reply")
         return json.loads(line)

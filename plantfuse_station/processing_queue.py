@@ -150,13 +150,21 @@ def process_capture(mcap_path: str, out_dir: str | None, stages: list[str] | Non
                     calibration_override: str | None = None) -> dict[str, Any]:
     """Worker entry point (runs in a child process): load, run the pipeline, write products.
     Never raises: failures are in the returned summary's ``errors``."""
+    from .logs import capture_log
+
+    mcap = Path(mcap_path)
+    out = Path(out_dir) if out_dir else products_dir_for(mcap)
+    out.mkdir(parents=True, exist_ok=True)
+    with capture_log(out / "capture.log"):  # stage tracebacks go there, not to the terminal
+        return _process_capture(mcap, out, stages, calibration_override)
+
+
+def _process_capture(mcap: Path, out: Path, stages: list[str] | None, calibration_override: str | None
+                     ) -> dict[str, Any]:
     from .pipeline import run_pipeline
     from .replay import load_capture
 
     t0 = time.perf_counter()
-    mcap = Path(mcap_path)
-    out = Path(out_dir) if out_dir else products_dir_for(mcap)
-    out.mkdir(parents=True, exist_ok=True)
     summary: dict[str, Any] = {"mcap_path": str(mcap), "products_dir": str(out), "files": {}, "metrics": {},
                                "errors": {}, "warnings": {}, "stages_run": [], "products_mcap": None, "manifest": None}
     capture_id = mcap.stem
@@ -198,6 +206,15 @@ def process_capture(mcap_path: str, out_dir: str | None, stages: list[str] | Non
     return summary
 
 
+def _worker_init() -> None:
+    """Workers leave Ctrl-C and a closed terminal to their parent: the terminal signals the
+    whole process group, and the parent decides (it ends them with SIGTERM when it stops)."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGHUP, signal.SIG_IGN)
+
+
 class ProcessingQueue:
     """Runs :func:`process_capture` for finished captures on a process pool.
 
@@ -215,7 +232,7 @@ class ProcessingQueue:
     def _executor(self) -> concurrent.futures.ProcessPoolExecutor:
         if self._pool is None:
             self._pool = concurrent.futures.ProcessPoolExecutor(
-                self.workers, mp_context=multiprocessing.get_context(self.mp_context))
+                self.workers, mp_context=multiprocessing.get_context(self.mp_context), initializer=_worker_init)
         return self._pool
 
     async def process(self, mcap_path: Path, out_dir: Path | None = None, stages: list[str] | None = None,
@@ -238,6 +255,17 @@ class ProcessingQueue:
             return result
         finally:
             self.pending -= 1
+
+    def terminate(self) -> None:
+        """End the workers now (a stop signal): queued work is dropped, running work killed."""
+        if self._pool is None:
+            return
+        pool, self._pool = self._pool, None
+        procs = list(getattr(pool, "_processes", {}).values())  # no public handle on the workers
+        pool.shutdown(wait=False, cancel_futures=True)
+        for proc in procs:
+            if proc.is_alive():
+                proc.terminate()
 
     def close(self, wait: bool = True) -> None:
         if self._pool is not None:

@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 
 from drivers.base import Device, Light, LinearStage
 from drivers.errors import DeviceDisconnected
+from drivers.aio import wait_for
 
 log = logging.getLogger(__name__)
 
@@ -49,11 +50,11 @@ class SafeResult:
 async def _verify(dev: Device) -> str:
     """'' if the device reads back safe, else what is wrong."""
     if isinstance(dev, Light):
-        if await asyncio.wait_for(dev.is_on(), CALL_TIMEOUT_S):
+        if await wait_for(dev.is_on(), CALL_TIMEOUT_S):
             return "read-back: lamp still on"
     elif isinstance(dev, LinearStage):
         try:
-            await asyncio.wait_for(dev.wait_idle(timeout=STAGE_SETTLE_S, poll_s=0.05), STAGE_SETTLE_S + CALL_TIMEOUT_S)
+            await wait_for(dev.wait_idle(timeout=STAGE_SETTLE_S, poll_s=0.05), STAGE_SETTLE_S + CALL_TIMEOUT_S)
         except asyncio.TimeoutError:
             return "read-back: stage still moving"
     return ""
@@ -65,7 +66,7 @@ async def _safe_one(dev: Device, result: SafeResult, attempts: int, first_backof
     for attempt in range(1, attempts + 1):
         result.attempts[dev.name] = attempt
         try:
-            await asyncio.wait_for(dev.make_safe(), CALL_TIMEOUT_S)
+            await wait_for(dev.make_safe(), CALL_TIMEOUT_S)
             problem = await _verify(dev)
             if not problem:
                 break
@@ -79,7 +80,7 @@ async def _safe_one(dev: Device, result: SafeResult, attempts: int, first_backof
             try:
                 from .retry import reconnect
 
-                await asyncio.wait_for(reconnect(dev), CALL_TIMEOUT_S)
+                await wait_for(reconnect(dev), CALL_TIMEOUT_S)
             except Exception as e2:  # noqa: BLE001 - next attempt after the back-off
                 errors.append(f"reconnect: {type(e2).__name__}: {e2}")
         except Exception as e:  # noqa: BLE001 - every failure is retried

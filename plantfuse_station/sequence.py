@@ -25,6 +25,7 @@ Any error, cancellation or SIGTERM: the line camera is stopped, every device mad
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import logging
 import os
@@ -38,6 +39,7 @@ import numpy as np
 from drivers.base import DepthFrame, LineFrame
 from drivers.clock import now_ns
 from drivers.errors import DeviceFault, DeviceTimeout
+from drivers.aio import wait_for
 
 from . import schemas
 from .config import PushbroomPlan, SnapshotPlan, StationConfig
@@ -49,12 +51,26 @@ log = logging.getLogger(__name__)
 SATURATED_LINE_FRACTION = 0.01  # a line with more samples than this at full scale counts as saturated
 LATE_LINE_S = 0.25  # a line delivered later than this after its exposure ended counts as late
 POSITION_TOLERANCE_MM = 0.5  # a positioner that stops farther from its target failed the move
+WATCHDOG_SLACK_S = 10.0  # added to every phase's watchdog limit (a loaded host, a slow device answer)
+RUNAWAY_MARGIN = 0.05  # a scan may record 5 % more lines than its run (run-up to run-out) plans
 
 Progress = Callable[[str, float, str], None]
 
 
 class PreflightError(RuntimeError):
     """The station is not fit to capture; the message names the device, file or figure."""
+
+
+class WatchdogAbort(RuntimeError):
+    """A phase overran its planned duration by the plan's ``watchdog_factor``."""
+
+    def __init__(self, phase: str, planned_s: float, limit_s: float) -> None:
+        super().__init__(f"watchdog: phase {phase} ran over {limit_s:.1f} s (planned {planned_s:.1f} s)")
+        self.phase = phase
+
+
+class RunawayScan(DeviceFault):
+    """The line stream went on past the lines the scan plans (a camera that does not stop)."""
 
 
 @dataclass
@@ -91,6 +107,9 @@ class CaptureOutcome:
     warnings: list[str] = field(default_factory=list)
     position: str = ""  # the positioner position the capture was taken at ("" without one)
     position_mm: float | None = None  # its measured position there
+    phase: str = ""  # the phase the capture was in when it ended other than completed
+    signal: str = ""  # the signal that aborted it (SIGINT, SIGTERM, SIGHUP), if one did
+    lines_max: int = 0  # the runaway guard: a scan stops with a fault beyond this many lines
 
     @property
     def ok(self) -> bool:
@@ -262,8 +281,28 @@ class CaptureSequence:
         self.rec: Recorder | None = None
         self._poll_t: list[int] = []
         self._poll_x: list[float] = []
+        self.phase = "start"
 
     # ------------------------------------------------------------------ helpers
+    @contextlib.asynccontextmanager
+    async def _phase(self, phase: str, planned_s: float):
+        """Run a phase under the watchdog: longer than ``watchdog_factor`` x ``planned_s`` +
+        ``WATCHDOG_SLACK_S`` raises :class:`WatchdogAbort` (the caller's cleanup makes safe)."""
+        self.phase = phase
+        limit = planned_s * self.cfg.capture.watchdog_factor + WATCHDOG_SLACK_S
+        timer = asyncio.timeout(limit)
+        try:
+            async with timer:
+                yield
+        except TimeoutError:
+            if timer.expired():
+                raise WatchdogAbort(phase, planned_s, limit) from None
+            raise
+
+    def _move_s(self, distance_mm: float, speed_mm_s: float, accel_mm_s2: float) -> float:
+        """Planned duration of a move: cruise plus acceleration and deceleration."""
+        return abs(distance_mm) / speed_mm_s + speed_mm_s / accel_mm_s2
+
     def _progress(self, phase: str, fraction: float, detail: str = "") -> None:
         if self.progress_cb is not None:
             try:
@@ -297,10 +336,10 @@ class CaptureSequence:
         problems: list[str] = []
         for name, dev in self.station.devices().items():
             try:
-                health = await asyncio.wait_for(dev.health(), 5.0)
+                health = await wait_for(dev.health(), 5.0)
                 if not health.ok:
-                    await asyncio.wait_for(dev.connect(), 10.0)  # one reconnect attempt
-                    health = await asyncio.wait_for(dev.health(), 5.0)
+                    await wait_for(dev.connect(), 10.0)  # one reconnect attempt
+                    health = await wait_for(dev.health(), 5.0)
                 if not health.ok:
                     problems.append(f"device {name} unhealthy: {health.detail or 'no detail'}")
             except Exception as e:  # noqa: BLE001
@@ -341,8 +380,9 @@ class CaptureSequence:
         self._progress("positioning", 0.01, f"to {self.position} ({target:.1f} mm)")
         self._event("positioning", position=self.position, target_mm=target)
         lo, hi = pcfg.travel_mm
-        await positioner.move_to(target, wait=True, timeout=self._move_timeout(hi - lo, pcfg.max_speed_mm_s))
-        measured, _ = await positioner.position(timeout=pcfg.timeout_s)
+        async with self._phase("positioning", self._move_s(hi - lo, pcfg.max_speed_mm_s, pcfg.accel_mm_s2)):
+            await positioner.move_to(target, wait=True, timeout=self._move_timeout(hi - lo, pcfg.max_speed_mm_s))
+            measured, _ = await positioner.position(timeout=pcfg.timeout_s)
         if abs(measured - target) > POSITION_TOLERANCE_MM:
             raise DeviceFault(positioner.name, f"stopped at {measured:.3f} mm, not at position {self.position!r} "
                                                f"({target:.3f} mm)")
@@ -358,6 +398,7 @@ class CaptureSequence:
         o = self.outcome
         o.started_ns = now_ns()
         o.capture_id = Path(capture_file_name(self.cfg.station_id, self.plant_id, o.started_ns)).stem
+        self.phase = "preflight"
         self._progress("preflight", 0.0)
         try:
             await self.preflight()
@@ -365,8 +406,16 @@ class CaptureSequence:
             o.outcome, o.reason, o.ended_ns = "refused", str(e), now_ns()
             log.error("capture %s refused: %s", o.capture_id, e)
             return o
+        except asyncio.CancelledError as e:  # nothing recorded yet, no device moved: no file
+            self._aborted(e)
+            o.ended_ns = now_ns()
+            raise
         self.mcap_path = unique_path(self.out_dir / f"{o.capture_id}.mcap")
         o.capture_id = self.mcap_path.stem
+        from .logs import capture_log
+
+        logs = contextlib.ExitStack()  # the capture's own log, beside its products (capture.log)
+        logs.enter_context(capture_log(self.mcap_path.with_suffix("") / "capture.log"))
         st = self.cfg.storage
         self.rec = Recorder(self.mcap_path, compression=self.compression, flush_interval_s=st.flush_interval_s,
                             queue_messages=st.queue_messages, fsync=self.fsync).open()
@@ -381,17 +430,33 @@ class CaptureSequence:
                 await self._snapshot(self.cfg.capture)
             o.outcome, o.reason = self._judge()
         except asyncio.CancelledError as e:
-            o.outcome = "aborted"
-            o.reason = (str(e.args[0]) if e.args and e.args[0] else "cancelled")
+            self._aborted(e)
             raise
+        except WatchdogAbort as e:
+            o.outcome, o.reason, o.phase = "aborted", str(e), e.phase
+            log.error("capture %s: %s", o.capture_id, e)
+            self._event_quiet("watchdog", phase=e.phase, message=str(e))
         except Exception as e:  # noqa: BLE001 - every failure ends in a safe station and a closed file
-            o.outcome, o.reason = "failed", f"{type(e).__name__}: {e}"
+            o.outcome, o.reason, o.phase = "failed", f"{type(e).__name__}: {e}", self.phase
             o.fault_device = getattr(e, "device", "")
-            log.exception("capture %s failed", o.capture_id)
-            self._event_quiet("fault", device=o.fault_device, error=type(e).__name__, message=str(e))
+            log.error("capture %s failed in phase %s: %s", o.capture_id, self.phase, e, exc_info=True)
+            self._event_quiet("fault", device=o.fault_device, error=type(e).__name__, message=str(e),
+                              phase=self.phase)
         finally:
-            await self._finish()
+            try:
+                # the hardware is made safe and the file closed even if cancelled again meanwhile
+                await complete_despite_cancel(self._finish())
+            finally:
+                logs.close()
         return o
+
+    def _aborted(self, e: asyncio.CancelledError) -> None:
+        o = self.outcome
+        why = str(e.args[0]) if e.args and e.args[0] else "cancelled"
+        o.outcome, o.reason, o.phase = "aborted", why, self.phase
+        if why.startswith("SIG"):
+            o.signal = why.split()[0]
+        log.info("capture %s aborted (%s) in phase %s", o.capture_id, why, self.phase)
 
     def _judge(self) -> tuple[str, str]:
         """``completed``, or ``incomplete`` with the counts when the data do not cover the plan:
@@ -436,12 +501,19 @@ class CaptureSequence:
         """Safe hardware, outcome recorded, file closed -- also when cancelled again meanwhile."""
         o = self.outcome
         cam = self.station.line_camera
-        if cam is not None:
+
+        async def stop_camera() -> list[str]:
+            if cam is None:
+                return []
             try:
-                await asyncio.wait_for(cam.stop(), 5.0)
-            except BaseException as e:  # noqa: BLE001
-                o.safe_errors.append(f"{cam.name}: stop failed: {e!r}")
-        o.safe_errors += await self.station.make_safe()
+                await wait_for(cam.stop(), 5.0)
+            except Exception as e:  # noqa: BLE001
+                return [f"{cam.name}: stop failed: {e!r}"]
+            return []
+
+        # lamps off and stage stopped do not wait for the camera (nor the camera for them)
+        cam_errors, safe_errors = await asyncio.gather(stop_camera(), self.station.make_safe())
+        o.safe_errors += cam_errors + safe_errors
         if self.station.stage is not None:
             try:  # stopped means at rest, not decelerating
                 await self.station.stage.wait_idle(timeout=10.0, poll_s=0.01)
@@ -554,31 +626,37 @@ class CaptureSequence:
         pre = max(lo, plan.scan_start_mm - run)
         post = min(hi, plan.scan_end_mm + run)
         warmup = max((lc.warmup_s for lc in self.cfg.devices.lights), default=0.0)
+        move_s = self._move_s(post - lo, scfg.max_speed_mm_s, scfg.accel_mm_s2)
         # lamps warm up while the stage runs to its start position
-        self._progress("warm-up", 0.02, f"lamps on, {warmup:.1f} s")
-        await self._lights(True)
-        self._event("lights_on", warmup_s=warmup)
-        t_warm = asyncio.get_running_loop().time() + warmup
-        await stage.move_to(pre, wait=True, timeout=self._move_timeout(abs(post - lo), scfg.max_speed_mm_s))
-        await asyncio.sleep(max(0.0, t_warm - asyncio.get_running_loop().time()))
-        await cam.configure(lcfg.frame_rate_hz, lcfg.integration_ms)
+        async with self._phase("warm-up", max(warmup, move_s)):
+            self._progress("warm-up", 0.02, f"lamps on, {warmup:.1f} s")
+            await self._lights(True)
+            self._event("lights_on", warmup_s=warmup)
+            t_warm = asyncio.get_running_loop().time() + warmup
+            await stage.move_to(pre, wait=True, timeout=self._move_timeout(abs(post - lo), scfg.max_speed_mm_s))
+            await asyncio.sleep(max(0.0, t_warm - asyncio.get_running_loop().time()))
+            await cam.configure(lcfg.frame_rate_hz, lcfg.integration_ms)
         # depth first, while the plant is still (the stage must not move meanwhile)
-        self._event("depth_start", frames=plan.depth_frames)
-        x0, _ = await self._poll_stage()
-        await self._depth_frames(plan.depth_frames, 0, "depth", 0.05, 0.1)
-        x1, _ = await self._poll_stage()
-        if abs(x1 - x0) > 0.05:
-            raise DeviceFault(stage.name, f"stage moved during the depth frames ({x0:.3f} -> {x1:.3f} mm)")
-        o.depth_stage_position_mm = float((x0 + x1) / 2)
-        self._event("depth_done", stage_position_mm=o.depth_stage_position_mm, frames=plan.depth_frames)
-        await self.rec.drain()  # the depth frames are on disk before the line stream starts
-        await self._scan(plan, pre, post)
-        self._event("return_start")
-        self._progress("return", 0.95, "stage back")
+        async with self._phase("depth", plan.depth_frames / self.cfg.devices.depth.frame_rate_hz):
+            self._event("depth_start", frames=plan.depth_frames)
+            x0, _ = await self._poll_stage()
+            await self._depth_frames(plan.depth_frames, 0, "depth", 0.05, 0.1)
+            x1, _ = await self._poll_stage()
+            if abs(x1 - x0) > 0.05:
+                raise DeviceFault(stage.name, f"stage moved during the depth frames ({x0:.3f} -> {x1:.3f} mm)")
+            o.depth_stage_position_mm = float((x0 + x1) / 2)
+            self._event("depth_done", stage_position_mm=o.depth_stage_position_mm, frames=plan.depth_frames)
+            await self.rec.drain()  # the depth frames are on disk before the line stream starts
+        scan_s = (post - pre) / plan.scan_speed_mm_s + lcfg.buffer_lines / lcfg.frame_rate_hz + 1.0
+        async with self._phase("run-up", scan_s):  # the poller renames it "scan" at the scan start
+            await self._scan(plan, pre, post)
         back_speed = plan.return_speed_mm_s or scfg.max_speed_mm_s
-        await stage.move_to(pre, speed_mm_s=back_speed, wait=True,
-                            timeout=self._move_timeout(post - pre, back_speed))
-        await self._lights(False)
+        async with self._phase("return", self._move_s(post - pre, back_speed, scfg.accel_mm_s2)):
+            self._event("return_start")
+            self._progress("return", 0.95, "stage back")
+            await stage.move_to(pre, speed_mm_s=back_speed, wait=True,
+                                timeout=self._move_timeout(post - pre, back_speed))
+            await self._lights(False)
         self._event("lights_off")
         self._event("done")
 
@@ -597,6 +675,10 @@ class CaptureSequence:
         scan_s = (post - pre) / plan.scan_speed_mm_s
         deadline = loop.time() + 2.0 * scan_s + 10.0
         dropped0 = cam.dropped_lines
+        # the runaway guard: the lines of the whole run (run-up to run-out) and the delivery
+        # lag, plus a margin; a stream that goes on beyond is a camera that did not stop
+        o.lines_max = int(np.ceil((scan_s + lcfg.buffer_lines * frame_period + 1.0) * lcfg.frame_rate_hz
+                                  * (1.0 + RUNAWAY_MARGIN)))
         pending: list[tuple[LineFrame, int]] = []  # lines whose mid-exposure is after the last poll
         last_index: int | None = None
         self._event("scan_start", start_mm=plan.scan_start_mm, end_mm=plan.scan_end_mm,
@@ -618,6 +700,7 @@ class CaptureSequence:
                 t_next += period
                 await asyncio.sleep(max(0.0, t_next - loop.time()))
                 x, _ = await self._poll_stage()
+                self.phase = "run-up" if x < plan.scan_start_mm else "scan"
                 self._progress("scan", 0.15 + 0.8 * min(1.0, max(0.0, (x - pre) / (post - pre))),
                                f"{x:.1f} mm, {o.lines_recorded} lines")
                 if x >= plan.scan_end_mm:
@@ -666,6 +749,9 @@ class CaptureSequence:
                     o.index_gap_lines += line.index - last_index - 1
                 last_index = line.index
                 o.lines_recorded += 1
+                if o.lines_recorded >= o.lines_max:
+                    raise RunawayScan(cam.name, f"runaway scan: {o.lines_recorded} lines recorded, the run "
+                                                f"plans at most {o.lines_max}")
                 if line.saturated_fraction > SATURATED_LINE_FRACTION:
                     o.lines_saturated += 1
                 if (t_rx - line.timestamp_ns) / 1e9 - line.exposure_ms / 1000.0 > LATE_LINE_S:
@@ -709,7 +795,11 @@ class CaptureSequence:
             done.set()
             for t in (poll_task, read_task):
                 t.cancel()
-            await asyncio.gather(poll_task, read_task, return_exceptions=True)
+            # bounded: a task that ignored its cancellation must not keep the hardware running
+            # (the camera is stopped and the station made safe after this, whatever they do)
+            _, stuck = await asyncio.wait({poll_task, read_task}, timeout=0.5)
+            for t in stuck:
+                log.error("capture %s: task %s did not end when cancelled", o.capture_id, t.get_name())
             if self._poll_t:
                 stamp_pending(True)
         await stage.stop()
@@ -735,44 +825,73 @@ class CaptureSequence:
         o = self.outcome
         o.views_expected = plan.views
         warmup = max((lc.warmup_s for lc in self.cfg.devices.lights), default=0.0)
-        self._progress("warm-up", 0.02, f"lamps on, {warmup:.1f} s")
-        await self._lights(True)
-        self._event("lights_on", warmup_s=warmup)
-        t_warm = asyncio.get_running_loop().time() + warmup
-        await rot.rotate_to(plan.start_angle_deg, timeout=60.0)
-        await asyncio.sleep(max(0.0, t_warm - asyncio.get_running_loop().time()))
+        turn_speed = getattr(rcfg, "max_speed_deg_s", 10.0)  # a Zaber holder: assume a slow one
+        turn_accel = getattr(rcfg, "accel_deg_s2", 20.0)
+        async with self._phase("warm-up", max(warmup, self._move_s(360.0, turn_speed, turn_accel))):
+            self._progress("warm-up", 0.02, f"lamps on, {warmup:.1f} s")
+            await self._lights(True)
+            self._event("lights_on", warmup_s=warmup)
+            t_warm = asyncio.get_running_loop().time() + warmup
+            await rot.rotate_to(plan.start_angle_deg, timeout=60.0)
+            await asyncio.sleep(max(0.0, t_warm - asyncio.get_running_loop().time()))
         axis = tuple(rcfg.axis_position_mm)
+        view_s = (self._move_s(360.0 / plan.views, turn_speed, turn_accel) + plan.settle_s
+                  + plan.depth_frames / self.cfg.devices.depth.frame_rate_hz + scfg.integration_ms / 1000.0 + 1.0)
         for view in range(plan.views):
-            base, span = 0.05 + 0.9 * view / plan.views, 0.9 / plan.views
-            angle = plan.start_angle_deg + 360.0 * view / plan.views
-            self._progress("views", base, f"view {view + 1}/{plan.views}: rotating to {angle:.1f} deg")
-            await rot.rotate_to(angle, timeout=60.0)
-            await asyncio.sleep(plan.settle_s)
-            measured = await rot.angle()
-            t = now_ns()
-            self.rec.proto(schemas.TOPIC_HOLDER, schemas.holder_transform(measured, t, axis), t, t, view)
-            self._event("view_start", view=view, angle_deg=measured, commanded_deg=angle)
-            await self._depth_frames(plan.depth_frames, view, "views", base, span * 0.5)
-            frame = await snap.capture(scfg.integration_ms)
-            t = now_ns()
-            if view == 0:
-                self.rec.proto(schemas.TOPIC_SNAPSHOT_CAL, schemas.camera_calibration(frame.intrinsics,
-                                                                                      frame.timestamp_ns,
-                                                                                      "snapshot_camera"),
-                               t, frame.timestamp_ns, view)
-            self.rec.snapshot(schemas.TOPIC_SNAPSHOT, frame.cube, frame.timestamp_ns, t, sequence=view)
-            self.rec.json(schemas.TOPIC_SNAPSHOT_META,
-                          {"view": view, "angle_deg": measured, "commanded_deg": angle,
-                           "bands": int(frame.cube.shape[2]), "rows": int(frame.cube.shape[0]),
-                           "cols": int(frame.cube.shape[1]), "wavelengths_nm": np.asarray(frame.wavelengths_nm),
-                           "exposure_ms": frame.exposure_ms, "timestamp_ns": frame.timestamp_ns,
-                           "sequence": frame.sequence}, t, frame.timestamp_ns, view)
-            o.views_recorded += 1
-            self._progress("views", base + span, f"view {view + 1}/{plan.views} done")
-        await rot.rotate_to(plan.start_angle_deg, timeout=60.0)
-        await self._lights(False)
+            async with self._phase("views", view_s):
+                base, span = 0.05 + 0.9 * view / plan.views, 0.9 / plan.views
+                angle = plan.start_angle_deg + 360.0 * view / plan.views
+                self._progress("views", base, f"view {view + 1}/{plan.views}: rotating to {angle:.1f} deg")
+                await rot.rotate_to(angle, timeout=60.0)
+                await asyncio.sleep(plan.settle_s)
+                measured = await rot.angle()
+                t = now_ns()
+                self.rec.proto(schemas.TOPIC_HOLDER, schemas.holder_transform(measured, t, axis), t, t, view)
+                self._event("view_start", view=view, angle_deg=measured, commanded_deg=angle)
+                await self._depth_frames(plan.depth_frames, view, "views", base, span * 0.5)
+                frame = await snap.capture(scfg.integration_ms)
+                t = now_ns()
+                if view == 0:
+                    self.rec.proto(schemas.TOPIC_SNAPSHOT_CAL, schemas.camera_calibration(frame.intrinsics,
+                                                                                          frame.timestamp_ns,
+                                                                                          "snapshot_camera"),
+                                   t, frame.timestamp_ns, view)
+                self.rec.snapshot(schemas.TOPIC_SNAPSHOT, frame.cube, frame.timestamp_ns, t, sequence=view)
+                self.rec.json(schemas.TOPIC_SNAPSHOT_META,
+                              {"view": view, "angle_deg": measured, "commanded_deg": angle,
+                               "bands": int(frame.cube.shape[2]), "rows": int(frame.cube.shape[0]),
+                               "cols": int(frame.cube.shape[1]), "wavelengths_nm": np.asarray(frame.wavelengths_nm),
+                               "exposure_ms": frame.exposure_ms, "timestamp_ns": frame.timestamp_ns,
+                               "sequence": frame.sequence}, t, frame.timestamp_ns, view)
+                o.views_recorded += 1
+                self._progress("views", base + span, f"view {view + 1}/{plan.views} done")
+        async with self._phase("return", self._move_s(360.0, turn_speed, turn_accel)):
+            await rot.rotate_to(plan.start_angle_deg, timeout=60.0)
+            await self._lights(False)
         self._event("lights_off")
         self._event("done")
+
+
+async def complete_despite_cancel(aw: Any) -> Any:
+    """Await ``aw`` to its end even when the awaiting task is cancelled (again) meanwhile: the
+    cancellation is re-raised once it is done. For the make-safe path, which a second Ctrl-C
+    must never cut short."""
+    task = asyncio.ensure_future(aw)
+    cancelled: asyncio.CancelledError | None = None
+    while True:
+        try:
+            result = await asyncio.shield(task)
+            break
+        except asyncio.CancelledError as e:
+            if task.done():
+                if task.cancelled():
+                    raise
+                result = task.result()
+                break
+            cancelled = e
+    if cancelled is not None:
+        raise cancelled
+    return result
 
 
 def _python_version() -> str:

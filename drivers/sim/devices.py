@@ -17,6 +17,7 @@ from drivers.base import (DepthFrame, DepthSensor, DeviceHealth, Light, LinearSt
                           LineScanCamera, RotationStage, SnapshotCamera, SnapshotFrame)
 from drivers.clock import now_ns
 from drivers.errors import DeviceDisconnected, DeviceFault, DeviceTimeout
+from drivers.aio import wait_for
 from drivers.geometry import LineCameraOptics, Pose
 
 from .mechanics import AxisMechanics
@@ -325,7 +326,7 @@ class SimLineCamera(_Threaded, LineScanCamera):
             raise DeviceFault(self.name, "acquisition not started")
         while True:
             try:
-                yield await asyncio.wait_for(self._queue.get(), timeout)
+                yield await wait_for(self._queue.get(), timeout)
             except asyncio.TimeoutError:
                 if self._task is not None and self._task.done() and self._task.exception() is not None:
                     raise DeviceFault(self.name, f"acquisition failed: {self._task.exception()!r}") from None

@@ -23,6 +23,7 @@ import os
 from typing import Any
 
 from drivers.errors import DeviceDisconnected, DeviceTimeout
+from drivers.aio import wait_for
 
 MAX_LINE = 4096  # a longer run without a newline is garbage; it is cut and handed up as a line
 
@@ -68,7 +69,7 @@ class SerialLineTransport:
                 serial.Serial(self.port, baudrate=self.baudrate, timeout=0, write_timeout=0, exclusive=True)
 
         try:
-            ser = await asyncio.wait_for(loop.run_in_executor(None, _open), timeout)
+            ser = await wait_for(loop.run_in_executor(None, _open), timeout)
         except asyncio.TimeoutError:
             raise DeviceTimeout(self.name, f"opening {self.port} took longer than {timeout:.1f} s") from None
         except (OSError, serial.SerialException) as e:
@@ -161,7 +162,7 @@ class SerialLineTransport:
         assert self._loop is not None
         self._waiter = self._loop.create_future()
         try:
-            await asyncio.wait_for(self._waiter, timeout)
+            await wait_for(self._waiter, timeout)
         except asyncio.TimeoutError:
             partial = bytes(self._buf)
             raise DeviceTimeout(self.name, f"no reply within {timeout:.3f} s"
@@ -190,7 +191,7 @@ class SerialLineTransport:
             self._drained = self._loop.create_future()
             self._loop.add_writer(self._fd, self._on_writable)
             try:
-                await asyncio.wait_for(self._drained, timeout)
+                await wait_for(self._drained, timeout)
             except asyncio.TimeoutError:
                 raise DeviceTimeout(self.name, f"write of {len(data)} bytes did not drain in {timeout:.3f} s") from None
             finally:

@@ -10,8 +10,10 @@ import argparse
 import asyncio
 import json
 import sys
+from pathlib import Path
 
 from ..config import ConfigError, load_station
+from ..exit_codes import Exit, capture_exit_code
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -30,30 +32,49 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _print_result(res: dict, as_json: bool) -> int:
+    """Print a capture result (paths, acquisition and processing outcomes apart); the exit code
+    (:mod:`plantfuse_station.exit_codes`)."""
+    code = capture_exit_code(res)
     if as_json:
-        print(json.dumps(res, indent=2))
-    else:
-        o = res["outcome"]
-        print(f"capture {o['capture_id'] or '-'}: {o['outcome']}" + (f" ({o['reason']})" if o["reason"] else ""))
-        if o.get("family") == "pushbroom" and o["outcome"] != "refused":
-            print(f"  lines: {o['lines_recorded']} recorded ({o['lines_expected']} expected), "
-                  f"{o['lines_lost']} lost, {o['lines_late']} late")
-        for w in o.get("warnings", []):
-            print(f"  warning: {w}")
-        if res.get("mcap_path"):
-            print(f"  MCAP:      {res['mcap_path']}")
-        if res.get("products_dir"):
-            print(f"  products:  {res['products_dir']}")
-        for key, path in sorted(res.get("product_files", {}).items()):
-            print(f"    {key}: {path}")
-        if res.get("products_mcap"):
-            print(f"    products MCAP: {res['products_mcap']}")
-        for stage, err in sorted(res.get("processing_errors", {}).items()):
-            print(f"  stage {stage} failed: {err}")
-        for stage, msgs in sorted(res.get("processing_warnings", {}).items()):
-            for msg in msgs:
-                print(f"  stage {stage} warning: {msg}")
-    return 0 if res["outcome"]["outcome"] == "completed" else 1
+        print(json.dumps({**res, "exit_code": int(code)}, indent=2))
+        return code
+    o = res["outcome"]
+    where = f" in phase {o['phase']}" if o.get("phase") and o["outcome"] in ("aborted", "failed") else ""
+    print(f"capture {o['capture_id'] or '-'}: acquisition {o['outcome']}{where}"
+          + (f" ({o['reason']})" if o["reason"] else ""))
+    if o.get("family") == "pushbroom" and o["outcome"] != "refused" and o.get("lines_recorded") is not None:
+        print(f"  lines: {o['lines_recorded']} recorded ({o['lines_expected']} expected), "
+              f"{o['lines_lost']} lost, {o['lines_late']} late")
+    for w in o.get("warnings", []):
+        print(f"  warning: {w}")
+    for problem in o.get("safe_errors", []):
+        print(f"  SAFETY: {problem}")
+    processing = res.get("processing_outcome", "")
+    if processing and processing != "not requested":
+        failed = sorted(res.get("processing_errors", {}))
+        print(f"  processing: {processing}" + (f" ({', '.join(failed)} failed)" if failed else "")
+              + (f" ({res['processing_aborted']})" if res.get("processing_aborted") else ""))
+    if res.get("mcap_path"):
+        print(f"  MCAP:      {res['mcap_path']}")
+    if res.get("products_dir"):
+        print(f"  products:  {res['products_dir']}")
+    for key, path in sorted(res.get("product_files", {}).items()):
+        print(f"    {key}: {path}")
+    if res.get("products_mcap"):
+        print(f"    products MCAP: {res['products_mcap']}")
+    for stage, err in sorted(res.get("processing_errors", {}).items()):
+        print(f"  stage {stage} failed: {_one_line(err)}")
+    for stage, msgs in sorted(res.get("processing_warnings", {}).items()):
+        for msg in msgs:
+            print(f"  stage {stage} warning: {msg}")
+    if res.get("products_dir") and res.get("processing_errors"):
+        print(f"  (stage tracebacks: {Path(res['products_dir']) / 'capture.log'})")
+    return code
+
+
+def _one_line(text: str) -> str:
+    line = str(text).strip().splitlines()[0] if str(text).strip() else ""
+    return line if len(line) <= 300 else line[:297] + "..."
 
 
 def run_capture_command(args: argparse.Namespace) -> int:
@@ -80,7 +101,7 @@ def run_capture_command(args: argparse.Namespace) -> int:
                                            "process": not args.no_process}))
         if not reply.get("ok"):
             print(f"daemon refused: {reply.get('error')}", file=sys.stderr)
-            return 1
+            return Exit.DAEMON
         return _print_result(reply["result"], args.json)
     from ..capture import capture_once
 

@@ -1,0 +1,84 @@
+"""Logging an operator can use: the console (WARNING, -v INFO, -vv DEBUG), an optional log file
+(``--log-file``, INFO and up, text or one JSON object a line with the station, capture id and
+phase when a record carries them), and a per-capture ``capture.log`` (:func:`capture_log`)."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import time
+from pathlib import Path
+from typing import Iterator
+
+TEXT_FORMAT = "%(asctime)s %(levelname)s %(name)s: %(message)s"
+
+
+class JsonFormatter(logging.Formatter):
+    """One JSON object a line: time, level, logger, message, station / capture_id / phase when
+    the record has them (``extra=``), the traceback as ``exc``."""
+
+    def format(self, record: logging.LogRecord) -> str:
+        out = {"time": time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime(record.created)) + f".{int(record.msecs):03d}Z",
+               "level": record.levelname, "logger": record.name, "message": record.getMessage()}
+        for key in ("station", "capture_id", "phase"):
+            value = getattr(record, key, None)
+            if value:
+                out[key] = value
+        if record.exc_info:
+            out["exc"] = self.formatException(record.exc_info)
+        return json.dumps(out)
+
+
+def setup_logging(verbose: int, log_file: str | None = None, log_format: str = "text") -> None:
+    root = logging.getLogger()
+    console_level = logging.WARNING - 10 * min(int(verbose or 0), 2)
+    console = logging.StreamHandler()
+    console.setLevel(console_level)
+    # tracebacks only with -v; the one line says what went wrong (the log file has them)
+    console.setFormatter(logging.Formatter(TEXT_FORMAT) if verbose else _OneLine(TEXT_FORMAT))
+    root.handlers[:] = [console]
+    level = console_level
+    if log_file:
+        handler = logging.FileHandler(log_file)
+        handler.setLevel(logging.INFO if console_level > logging.DEBUG else logging.DEBUG)
+        handler.setFormatter(JsonFormatter() if log_format == "json" else logging.Formatter(TEXT_FORMAT))
+        root.addHandler(handler)
+        level = min(level, handler.level)
+    root.setLevel(min(level, logging.INFO))  # INFO reaches the capture logs (capture_log)
+
+
+class _OneLine(logging.Formatter):
+    def format(self, record: logging.LogRecord) -> str:
+        saved = record.exc_info, record.exc_text
+        record.exc_info, record.exc_text = None, None
+        try:
+            return super().format(record)
+        finally:
+            record.exc_info, record.exc_text = saved
+
+
+@contextlib.contextmanager
+def capture_log(path: Path) -> Iterator[logging.Handler | None]:
+    """Append INFO and up (tracebacks included) to ``path`` while the block runs."""
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        handler: logging.Handler | None = logging.FileHandler(path)
+    except OSError:
+        handler = None
+    if handler is None:
+        yield None
+        return
+    handler.setLevel(logging.INFO)
+    handler.setFormatter(logging.Formatter(TEXT_FORMAT))
+    root = logging.getLogger()
+    old = root.level
+    if root.level > logging.INFO or root.level == logging.NOTSET:
+        root.setLevel(logging.INFO)
+    root.addHandler(handler)
+    try:
+        yield handler
+    finally:
+        root.removeHandler(handler)
+        handler.close()
+        root.setLevel(old)
