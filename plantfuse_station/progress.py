@@ -21,7 +21,10 @@ class CaptureProgress:
         return self
 
     def __exit__(self, *exc) -> None:
-        self._progress.__exit__(*exc)
+        try:
+            self._progress.__exit__(*exc)
+        except OSError:  # the terminal went away (SIGHUP): nothing left to draw on
+            pass
 
     def update(self, phase: str, fraction: float, detail: str = "") -> None:
         if self._task is None:

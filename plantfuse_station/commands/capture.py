@@ -33,11 +33,19 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def _print_result(res: dict, as_json: bool) -> int:
     """Print a capture result (paths, acquisition and processing outcomes apart); the exit code
-    (:mod:`plantfuse_station.exit_codes`)."""
+    (:mod:`plantfuse_station.exit_codes`), also when the terminal is gone (SIGHUP)."""
     code = capture_exit_code(res)
+    try:
+        _print(res, as_json, code)
+    except OSError:  # a closed terminal: the outcome is in the MCAP and the exit code
+        pass
+    return code
+
+
+def _print(res: dict, as_json: bool, code: int) -> None:
     if as_json:
         print(json.dumps({**res, "exit_code": int(code)}, indent=2))
-        return code
+        return
     o = res["outcome"]
     where = f" in phase {o['phase']}" if o.get("phase") and o["outcome"] in ("aborted", "failed") else ""
     print(f"capture {o['capture_id'] or '-'}: acquisition {o['outcome']}{where}"
@@ -69,7 +77,6 @@ def _print_result(res: dict, as_json: bool) -> int:
             print(f"  stage {stage} warning: {msg}")
     if res.get("products_dir") and res.get("processing_errors"):
         print(f"  (stage tracebacks: {Path(res['products_dir']) / 'capture.log'})")
-    return code
 
 
 def _one_line(text: str) -> str:
