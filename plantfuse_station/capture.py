@@ -19,7 +19,7 @@ from typing import Any
 from .config import StationConfig
 from .processing_queue import ProcessingQueue, ProcessingResult, products_dir_for
 from .sequence import CaptureOutcome, CaptureSequence, Progress, complete_despite_cancel
-from .station import Station, build_station
+from .station import Station, StationConnectError, build_station
 
 log = logging.getLogger(__name__)
 
@@ -197,6 +197,11 @@ async def capture_async(cfg: StationConfig, plant_id: str, out_dir: Path, *, pro
     try:
         try:
             return await task
+        except StationConnectError as e:  # nothing moved: refused, every missing device named
+            o = CaptureOutcome("", plant_id, cfg.family, outcome="refused", phase="connect",
+                               reason=f"{len(e.problems)} device(s) not available", devices_unavailable=e.problems)
+            log.error("capture refused: devices not available: %s", e, extra={"console": False})
+            return CaptureResult(None, o)
         except asyncio.CancelledError as e:
             why = str(e.args[0]) if e.args and e.args[0] else (stop.signals[0] if stop.signals else "cancelled")
             seq = holder.get("seq")

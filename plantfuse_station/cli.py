@@ -79,7 +79,7 @@ def main(argv: list[str] | None = None) -> int:
         _quiet_stdout()
         return 0
     except Exception as e:  # noqa: BLE001 - one line for the operator, the traceback in the log / with -v
-        logging.getLogger("plantfuse").error("unexpected error", exc_info=True)
+        logging.getLogger("plantfuse").error("unexpected error", exc_info=True, extra={"console": False})
         _say(f"plantfuse: error: {type(e).__name__}: {e}" + ("" if args is not None and args.verbose
                                                               else " (run with -v for the traceback)"))
         if args is not None and args.verbose:

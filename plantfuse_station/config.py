@@ -335,7 +335,7 @@ class PushbroomPlan(Strict):
     position_poll_hz: float = Field(default=20.0, gt=0)
     return_speed_mm_s: float | None = Field(default=None, gt=0)
     watchdog_factor: float = Field(default=3.0, gt=1, description="a phase running longer than this times "
-                                   "its planned duration (plus 10 s) is aborted, the station made safe")
+                                   "its planned duration (plus 30 s) is aborted, the station made safe")
 
     @model_validator(mode="after")
     def _order(self) -> PushbroomPlan:
@@ -356,7 +356,7 @@ class SnapshotPlan(Strict):
     depth_frames: int = Field(default=5, ge=1)
     settle_s: float = Field(default=0.2, ge=0)
     watchdog_factor: float = Field(default=3.0, gt=1, description="a phase running longer than this times "
-                                   "its planned duration (plus 10 s) is aborted, the station made safe")
+                                   "its planned duration (plus 30 s) is aborted, the station made safe")
 
 
 CapturePlan = Annotated[Union[PushbroomPlan, SnapshotPlan], Field(discriminator="family")]

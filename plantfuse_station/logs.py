@@ -37,6 +37,7 @@ def setup_logging(verbose: int, log_file: str | None = None, log_format: str = "
     console.setLevel(console_level)
     # tracebacks only with -v; the one line says what went wrong (the log file has them)
     console.setFormatter(logging.Formatter(TEXT_FORMAT) if verbose else _OneLine(TEXT_FORMAT))
+    console.addFilter(lambda record: getattr(record, "console", True))  # extra={"console": False}: log file only
     root.handlers[:] = [console]
     level = console_level
     if log_file:

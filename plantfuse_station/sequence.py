@@ -51,7 +51,7 @@ log = logging.getLogger(__name__)
 SATURATED_LINE_FRACTION = 0.01  # a line with more samples than this at full scale counts as saturated
 LATE_LINE_S = 0.25  # a line delivered later than this after its exposure ended counts as late
 POSITION_TOLERANCE_MM = 0.5  # a positioner that stops farther from its target failed the move
-WATCHDOG_SLACK_S = 10.0  # added to every phase's watchdog limit (a loaded host, a slow device answer)
+WATCHDOG_SLACK_S = 30.0  # added to every phase's limit: longer than a device call's own timeout and its retries, so the typed device error comes first
 RUNAWAY_MARGIN = 0.05  # a scan may record 5 % more lines than its run (run-up to run-out) plans
 
 Progress = Callable[[str, float, str], None]
@@ -110,6 +110,7 @@ class CaptureOutcome:
     phase: str = ""  # the phase the capture was in when it ended other than completed
     signal: str = ""  # the signal that aborted it (SIGINT, SIGTERM, SIGHUP), if one did
     lines_max: int = 0  # the runaway guard: a scan stops with a fault beyond this many lines
+    devices_unavailable: dict[str, str] = field(default_factory=dict)  # refused at connect: device -> reason
 
     @property
     def ok(self) -> bool:

@@ -16,6 +16,36 @@ from drivers.base import DepthSensor, Device, Light, LinearStage, LineScanCamera
 from .config import StationConfig
 
 
+class StationConnectError(RuntimeError):
+    """Devices that could not be connected, every one of them (name -> reason)."""
+
+    def __init__(self, problems: dict[str, str]) -> None:
+        self.problems = problems
+        super().__init__("; ".join(f"{name}: {why}" for name, why in problems.items()))
+
+
+def serial_port_hint(port: str) -> str:
+    """What to try when a serial port cannot be opened: the ports present (with their USB ids),
+    or the permission to fix."""
+    import os
+
+    if "://" in port:
+        return ""
+    if os.path.exists(port):
+        if not os.access(port, os.R_OK | os.W_OK):
+            return f"{port} exists but this user may not open it (add the user to the 'dialout' group, or a udev rule)"
+        return ""
+    try:
+        from serial.tools import list_ports
+
+        ports = [f"{p.device} ({p.vid:04x}:{p.pid:04x} {p.description})" if p.vid is not None else p.device
+                 for p in list_ports.comports()]
+    except Exception:  # noqa: BLE001 - the hint is a courtesy
+        ports = []
+    present = ", ".join(ports) if ports else "none"
+    return f"{port} is not present; serial ports present: {present} (check the cable, or set the port in the station file)"
+
+
 @dataclass
 class Station:
     config: StationConfig
@@ -29,6 +59,7 @@ class Station:
     world: Any = None  # drivers.sim.world.SimWorld for a simulated station
     _closers: list[Any] = field(default_factory=list)
     retry_log: list[Any] = field(default_factory=list)  # filled by plantfuse_station.retry.with_retries
+    never_connected: set[str] = field(default_factory=set)  # devices whose connect failed and never succeeded
 
     def devices(self) -> dict[str, Device]:
         out: dict[str, Device] = {}
@@ -39,8 +70,45 @@ class Station:
         return out
 
     async def connect(self, timeout: float = 10.0) -> None:
-        for dev in self.devices().values():
-            await dev.connect(timeout)
+        """Connect every device (all of them tried, concurrently); raises
+        :class:`StationConnectError` listing every one that failed, with a hint for serial ports."""
+        devices = self.devices()
+        results = await asyncio.gather(*(dev.connect(timeout) for dev in devices.values()), return_exceptions=True)
+        problems: dict[str, str] = {}
+        for (name, dev), res in zip(devices.items(), results):
+            if isinstance(res, asyncio.CancelledError):
+                raise res
+            if isinstance(res, BaseException):
+                if not isinstance(res, Exception):
+                    raise res
+                if getattr(dev, "_ever_connected", False) is False:
+                    self.never_connected.add(name)
+                problems[name] = self._connect_problem(name, res)
+            else:
+                self.never_connected.discard(name)
+                try:
+                    dev._ever_connected = True  # type: ignore[attr-defined]
+                except AttributeError:
+                    pass
+        if problems:
+            raise StationConnectError(problems)
+
+    def _connect_problem(self, name: str, e: Exception) -> str:
+        from drivers.errors import DeviceError
+
+        text = str(e) if isinstance(e, DeviceError) else f"{type(e).__name__}: {e}"
+        prefix = f"{name}: "
+        text = text[len(prefix):] if text.startswith(prefix) else text
+        port = self._port_of(name)
+        hint = serial_port_hint(port) if port else ""
+        return text + (f" -- {hint}" if hint else "")
+
+    def _port_of(self, name: str) -> str:
+        d = self.config.devices
+        for dev_name, c in (("stage", d.stage), ("rotation", d.rotation), ("positioner", d.positioner)):
+            if name == dev_name and c is not None:
+                return str(getattr(c, "port", "") or "")
+        return ""
 
     async def make_safe(self) -> list[str]:
         """Stop every motion and switch every lamp off, verified by read-back and retried with
@@ -48,7 +116,9 @@ class Station:
         so one failing device does not leave another unsafe."""
         from .safety import make_safe_all
 
-        return (await make_safe_all(self.devices())).messages()
+        # a device that never connected was never driven by us: "not safe" is not said of it
+        devices = {n: d for n, d in self.devices().items() if n not in self.never_connected}
+        return (await make_safe_all(devices)).messages()
 
     async def close(self) -> None:
         for dev in self.devices().values():

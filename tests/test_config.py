@@ -140,3 +140,20 @@ def test_config_check_validates_schedules_too(tmp_path: Path) -> None:
     assert run.returncode == 1
     assert "schedule.example.yaml: ok (schedule, 2 entries)" in run.stdout
     assert "entries.0.every: not a duration: '-5s'" in run.stderr
+
+
+def test_config_check_reports_each_missing_stage_file(tmp_path: Path) -> None:
+    """Issue 14 item 2: a missing processing.calibration (and reference model) is not `ok`."""
+    import yaml
+
+    data = yaml.safe_load((ROOT / "configs" / "pushbroom.sim.yaml").read_text())
+    data["processing"]["calibration"] = str(tmp_path / "nowhere.json")
+    data["processing"]["reference_model"] = str(tmp_path / "no-model.json")
+    path = tmp_path / "station.yaml"
+    path.write_text(yaml.safe_dump(data))
+    run = subprocess.run([sys.executable, "-m", "plantfuse_station.cli", "config", "check", str(path)],
+                         capture_output=True, text=True, cwd=ROOT)
+    assert run.returncode == 1
+    assert f"stage fusion needs the calibration: calibration file {tmp_path / 'nowhere.json'} does not exist" in run.stderr
+    assert f"stage correction needs the reference model: {tmp_path / 'no-model.json'} does not exist" in run.stderr
+    assert "ok (" not in run.stdout and "Traceback" not in run.stderr + run.stdout

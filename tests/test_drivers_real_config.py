@@ -19,9 +19,15 @@ from plantfuse_station.station import build_station
 EXAMPLE = Path(__file__).resolve().parents[1] / "configs" / "pushbroom.real.example.yaml"
 
 
-def test_example_passes_config_check(capsys):
-    assert run_check(argparse.Namespace(files=[str(EXAMPLE)])) == 0
-    assert "hardware" in capsys.readouterr().out
+def test_example_config_check_names_the_files_its_stages_miss(capsys):
+    """The example is valid, but a new station has no calibration nor reference model yet:
+    the check says so per stage (issue 14: it used to say ok)."""
+    assert run_check(argparse.Namespace(files=[str(EXAMPLE)])) == 1
+    err = capsys.readouterr().err
+    assert "2 missing file(s) for the configured stages" in err
+    assert "stage fusion needs the calibration: calibration file" in err and "pushbroom-lab-01.json does not exist" in err
+    assert "stage correction needs the reference model:" in err
+    assert "Traceback" not in err
 
 
 @pytest.mark.skipif(os.path.exists("/dev/ttyUSB0"), reason="a serial adapter is attached")

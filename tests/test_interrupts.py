@@ -194,7 +194,7 @@ def test_watchdog_aborts_a_phase_that_overruns(tmp_path):
     res, took = run(main())
     o = res.outcome
     assert o.outcome == "aborted" and o.phase == "depth" and o.reason.startswith("watchdog: phase depth")
-    assert took < 0.5 + 2 / 30 * 3 + 10 + 5
+    assert took < 0.5 + 2 / 30 * 3 + 30 + 5
     assert _lamps_off(station)
 
 

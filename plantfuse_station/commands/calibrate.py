@@ -226,6 +226,8 @@ def read_points_csv(path: str | Path) -> dict[str, np.ndarray]:
         text = path.read_text()
     except OSError as e:
         raise CalibrationError(f"{path}: cannot read: {e.strerror}") from None
+    except UnicodeDecodeError as e:
+        raise CalibrationError(f"{path}: not a text CSV file (byte {e.start} is not UTF-8)") from None
     rows = list(csv.reader(line for line in text.splitlines() if line.strip() and not line.lstrip().startswith("#")))
     if not rows:
         raise CalibrationError(f"{path}: empty file")

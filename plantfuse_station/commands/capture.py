@@ -53,6 +53,8 @@ def _print(res: dict, as_json: bool, code: int) -> None:
     if o.get("family") == "pushbroom" and o["outcome"] != "refused" and o.get("lines_recorded") is not None:
         print(f"  lines: {o['lines_recorded']} recorded ({o['lines_expected']} expected), "
               f"{o['lines_lost']} lost, {o['lines_late']} late")
+    for name, why in sorted(o.get("devices_unavailable", {}).items()):
+        print(f"  device {name}: {why}")
     for w in o.get("warnings", []):
         print(f"  warning: {w}")
     for problem in o.get("safe_errors", []):
@@ -100,6 +102,12 @@ def run_capture_command(args: argparse.Namespace) -> int:
         print(f"{cfg.station_id}: {cfg.devices.position_problem(args.position)}", file=sys.stderr)
         return 2
     out = output_dir(cfg, args.out)
+    from ._checks import output_dir_problem
+
+    problem = output_dir_problem(out, "--out" if args.out else "storage.output_dir")
+    if problem:
+        print(problem, file=sys.stderr)
+        return Exit.USAGE
     sock = socket_path(cfg, args.socket)
     if daemon_listening(sock):
         print(f"daemon running on {sock}: queueing the capture there", file=sys.stderr)

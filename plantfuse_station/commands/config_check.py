@@ -34,5 +34,16 @@ def run_check(args: argparse.Namespace) -> int:
             failed += 1
             continue
         sim = "simulated" if cfg.is_simulated else "hardware"
-        print(f"{path}: ok ({cfg.family} station {cfg.station_id!r}, {sim})")
+        from ..stage_files import stage_file_problems
+
+        problems = stage_file_problems(cfg)
+        missing = [p for p in problems if p.required]
+        if missing:
+            print(f"{path}: {len(missing)} missing file(s) for the configured stages "
+                  f"({', '.join(cfg.processing.stages)})", file=sys.stderr)
+            failed += 1
+        else:
+            print(f"{path}: ok ({cfg.family} station {cfg.station_id!r}, {sim})")
+        for p in problems:
+            print(f"  {p.line()}", file=sys.stderr if p.required else sys.stdout)
     return 1 if failed else 0

@@ -22,9 +22,12 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run_replay(args: argparse.Namespace) -> int:
     from ..processing_queue import process_capture
 
+    from ._checks import mcap_input_problem, output_dir_problem
+
     path = Path(args.file)
-    if not path.exists():
-        print(f"{path}: no such file", file=sys.stderr)
+    problem = mcap_input_problem(path) or output_dir_problem(Path(args.out))  # checked first: no stray output
+    if problem:
+        print(problem, file=sys.stderr)
         return 2
     stages = [s.strip() for s in args.stages.split(",") if s.strip()] if args.stages else None
     summary = process_capture(str(path), args.out, stages, args.calibration)

@@ -1,0 +1,52 @@
+"""The files a station's configured processing stages need, and which of them are missing.
+
+``plantfuse config check`` reports each (naming the stage), so that a missing calibration or
+reference model is found before a capture, not as a failed stage after it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+from .config import StationConfig
+
+
+@dataclass(frozen=True)
+class StageFileProblem:
+    stage: str
+    what: str  # calibration | reference model | geometry file
+    path: Path | None
+    problem: str
+    required: bool = True  # False: the stage has a fallback (said in ``problem``)
+
+    def line(self) -> str:
+        head = "stage" if self.required else "note: stage"
+        return f"{head} {self.stage} needs the {self.what}: {self.problem}"
+
+
+def stage_file_problems(cfg: StationConfig) -> list[StageFileProblem]:
+    from .geometry import geometry_path, reference_model_path
+    from .pipeline import stages_needing_calibration
+    from .sequence import check_calibration
+
+    stages = list(cfg.processing.stages)
+    out: list[StageFileProblem] = []
+    needing = stages_needing_calibration(stages)
+    if needing:
+        cal = check_calibration(cfg)
+        if cal.problem:
+            for stage in needing:
+                out.append(StageFileProblem(stage, "calibration", cal.path, cal.problem))
+    if "correction" in stages:
+        ref = reference_model_path(cfg)
+        if not ref.exists():
+            where = "processing.reference_model" if cfg.processing.reference_model else "the default path"
+            out.append(StageFileProblem("correction", "reference model", ref, f"{ref} does not exist ({where}; "
+                                        "train one with `plantfuse calibrate reference`)"))
+        geo = geometry_path(cfg)
+        if not geo.exists():
+            out.append(StageFileProblem("correction", "geometry file", geo,
+                                        f"{geo} does not exist; the lamp positions will come from the capture's "
+                                        "recorded lamps", required=False))
+    return out
