@@ -16,6 +16,7 @@ COMMAND_MODULES = [
     "plantfuse_station.commands.calibrate",
     "plantfuse_station.commands.run",
     "plantfuse_station.commands.status",
+    "plantfuse_station.commands.daemon_control",
     "plantfuse_station.commands.replay",
     "plantfuse_station.commands.inspect",
     "plantfuse_station.commands.reprocess",

@@ -19,11 +19,35 @@ from drivers.aio import wait_for
 from .config import StationConfig
 
 
+SERVICE_RUNTIME_DIR = Path("/run/plantfuse")  # the systemd service's RuntimeDirectory=plantfuse
+
+
 def runtime_dir() -> Path:
+    """Per user: ``$XDG_RUNTIME_DIR/plantfuse``; else the service's ``/run/plantfuse`` when this
+    user may write there; else ``/tmp/plantfuse-<uid>`` (mode 0700)."""
     base = os.environ.get("XDG_RUNTIME_DIR")
-    d = Path(base) / "plantfuse" if base else Path(tempfile.gettempdir()) / f"plantfuse-{os.getuid()}"
+    if base:
+        d = Path(base) / "plantfuse"
+    elif SERVICE_RUNTIME_DIR.is_dir() and os.access(SERVICE_RUNTIME_DIR, os.W_OK | os.X_OK):
+        d = SERVICE_RUNTIME_DIR
+    else:
+        d = Path(tempfile.gettempdir()) / f"plantfuse-{os.getuid()}"
     d.mkdir(mode=0o700, parents=True, exist_ok=True)
     return d
+
+
+def config_digest(cfg: StationConfig) -> str:
+    """What a station file says (not where it is): a request carries it, and a daemon that runs
+    a different configuration of the same station refuses the request."""
+    import hashlib
+
+    return hashlib.sha256(cfg.model_dump_json().encode()).hexdigest()[:16]
+
+
+def runtime_status_path(cfg: StationConfig) -> Path:
+    """A copy of the daemon's status in the runtime dir: ``status`` finds it from the config
+    alone, whatever ``--out`` the daemon was given."""
+    return runtime_dir() / f"{cfg.station_id}.status.json"
 
 
 def socket_path(cfg: StationConfig, override: str | Path | None = None) -> Path:

@@ -42,6 +42,15 @@ from .station import Station, build_station
 
 log = logging.getLogger(__name__)
 
+
+def _user() -> str:
+    import getpass
+
+    try:
+        return getpass.getuser()
+    except Exception:  # noqa: BLE001
+        return str(os.getuid())
+
 PRIORITY_MANUAL, PRIORITY_RETRY, PRIORITY_SCHEDULE = 0, 1, 2
 
 
@@ -103,6 +112,7 @@ class Daemon:
         self._seq = itertools.count()
         self._stop: asyncio.Event | None = None
         self._capture_task: asyncio.Task | None = None
+        self._cancel_requested = False
         self._background: set[asyncio.Task] = set()
         self._planner: SlotPlanner | None = None
         self._server: asyncio.AbstractServer | None = None
@@ -121,13 +131,30 @@ class Daemon:
                 "last": list(self.history)[-10:], "next": nxt, "skipped": list(self.skipped)[-20:],
                 "stats": self.stats.__dict__.copy(),
                 "schedule_last_seen_ns": self._planner.last_seen_ns if self._planner else None,
-                "schedule": self.schedule.source_path if self.schedule else None, "stop_reason": self.stop_reason}
+                "schedule": self.schedule.source_path if self.schedule else None, "stop_reason": self.stop_reason,
+                "config_path": self.cfg.source_path or "", "config_digest": control.config_digest(self.cfg),
+                "user": _user(), "stopped_utc": _iso(now_ns()) if self.state == "stopped" else None,
+                "simulated_time": self._simulated_time()}
+
+    def _simulated_time(self) -> bool:
+        from drivers.sim.timeloop import VirtualTimeLoop
+
+        try:
+            loop = asyncio.get_running_loop()
+        except RuntimeError:
+            return False
+        return isinstance(loop, VirtualTimeLoop) and not loop.realtime
 
     def _write_status(self) -> None:
+        st = self.status()
         try:
-            control.write_json_atomic(self.status_path, self.status())
+            control.write_json_atomic(self.status_path, st)
         except OSError as e:
             log.error("cannot write status %s: %s", self.status_path, e)
+        try:
+            control.write_json_atomic(control.runtime_status_path(self.cfg), {**st, "status_file": str(self.status_path)})
+        except OSError as e:
+            log.warning("cannot write the runtime status copy: %s", e)
 
     def _previous_last_seen(self) -> int | None:
         try:
@@ -192,10 +219,19 @@ class Daemon:
             except asyncio.CancelledError:
                 seq = holder.get("seq")
                 if seq is not None:
-                    self._record(job, CaptureResult(seq.mcap_path, seq.outcome))
+                    aborted = CaptureResult(seq.mcap_path, seq.outcome)
+                    self._record(job, aborted)
+                    if job.reply is not None and not job.reply.done():  # the client prints the outcome
+                        job.reply.set_result({"ok": True, "result": aborted.to_dict()})
                 if job.reply is not None and not job.reply.done():
                     job.reply.set_result({"ok": False, "error": f"capture aborted: {self.stop_reason or 'cancelled'}"})
-                raise
+                if not self._cancel_requested or (self._stop is not None and self._stop.is_set()):
+                    raise
+                self._cancel_requested = False
+                # plantfuse cancel: the capture ended safely (the sequence made the station safe);
+                # the daemon goes on serving
+                asyncio.current_task().uncancel()  # type: ignore[union-attr]
+                continue
             finally:
                 self._capture_task = None
                 self.current = None
@@ -316,7 +352,27 @@ class Daemon:
         if cmd == "stop":
             self._request_stop(str(req.get("reason", "stop requested on the control socket")), graceful=True)
             return {"ok": True}
+        if cmd == "cancel":
+            if self._capture_task is None or self.current is None:
+                return {"ok": True, "cancelled": None}
+            job = self.current
+            self._cancel_requested = True
+            self._capture_task.cancel(str(req.get("reason", "cancelled on the control socket (plantfuse cancel)")))
+            return {"ok": True, "cancelled": job.describe()}
+        if cmd == "queue":
+            pending = sorted(list(self._jobs._queue)) if self._jobs is not None else []  # type: ignore[attr-defined]
+            return {"ok": True, "current": self.current.describe() if self.current else None,
+                    "pending": [job.describe() for _, _, job in pending],
+                    "next": self._planner.upcoming(now_ns(), 10) if self._planner is not None else []}
         if cmd == "capture":
+            theirs = req.get("config_digest")
+            mine = control.config_digest(self.cfg)
+            if theirs is not None and theirs != mine:
+                return {"ok": False, "code": "config_mismatch",
+                        "error": f"this daemon runs {self.cfg.source_path or '(no file)'}, the request comes with "
+                                 f"{req.get('config_path') or 'another file'}: a different configuration of station "
+                                 f"{self.cfg.station_id} (digest {mine} here, {theirs} there); capture with "
+                                 f"--config {self.cfg.source_path}, or stop the daemon first (plantfuse stop)"}
             plant = req.get("plant_id")
             if not isinstance(plant, str) or not plant:
                 raise ValueError("capture needs a non-empty 'plant_id'")
@@ -330,7 +386,7 @@ class Daemon:
             self.submit(Job(plant, "manual", now_ns(), out, bool(req.get("process", True)), "manual", reply=fut,
                             position=position), PRIORITY_MANUAL)
             return await fut
-        raise ValueError(f"unknown cmd {cmd!r} (status, capture, stop)")
+        raise ValueError(f"unknown cmd {cmd!r} (status, capture, cancel, queue, stop)")
 
     async def _serve(self) -> None:
         path = self.socket_path
@@ -351,7 +407,7 @@ class Daemon:
         if self._stop is None or self._stop.is_set():
             return
         self.stop_reason = reason
-        log.warning("daemon stopping: %s", reason)
+        log.info("daemon stopping: %s", reason)
         self._graceful = graceful
         if not graceful and self._capture_task is not None:
             self._capture_task.cancel(reason)

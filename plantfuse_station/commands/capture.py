@@ -111,11 +111,13 @@ def run_capture_command(args: argparse.Namespace) -> int:
     sock = socket_path(cfg, args.socket)
     if daemon_listening(sock):
         print(f"daemon running on {sock}: queueing the capture there", file=sys.stderr)
+        from ..control import config_digest
+
         reply = asyncio.run(request(sock, {"cmd": "capture", "plant_id": plant, "position": args.position,
-                                           "out_dir": str(out.resolve()),
-                                           "process": not args.no_process}))
+                                           "out_dir": str(out.resolve()), "process": not args.no_process,
+                                           "config_digest": config_digest(cfg), "config_path": cfg.source_path}))
         if not reply.get("ok"):
-            print(f"daemon refused: {reply.get('error')}", file=sys.stderr)
+            print(f"daemon refused the capture: {reply.get('error')}", file=sys.stderr)
             return Exit.DAEMON
         return _print_result(reply["result"], args.json)
     from ..capture import capture_once

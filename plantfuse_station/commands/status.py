@@ -19,42 +19,108 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run_status)
 
 
-def format_status(st: dict, live: bool) -> str:
-    rows = [f"station {st['station_id']}: {st['state']}" + ("" if live else " (from the status file; daemon not "
-                                                              "reachable)") + f", updated {st.get('updated_utc')}"]
+DISK_WARN_CAPTURES = 10  # fewer captures than this still fit: a warning
+
+
+def _stats_line(stats: dict | None) -> str:
+    if not stats:
+        return "no captures yet"
+    n = stats.get("captures", 0)
+    parts = [f"{stats[k]} {k}" for k in ("completed", "incomplete", "failed", "refused", "aborted", "skipped",
+                                         "missed", "retries") if stats.get(k)]
+    return f"{n} capture(s)" + (f": {', '.join(parts)}" if parts else "")
+
+
+def processing_on_disk(rec: dict) -> str:
+    """A capture's processing as its files say (not as a stopped daemon last knew it)."""
+    mcap = rec.get("mcap")
+    if not mcap:
+        return "none"
+    from pathlib import Path as _P
+
+    from ..processing_queue import products_dir_for
+
+    manifest = products_dir_for(_P(mcap)) / "products.json"
+    if manifest.exists():
+        try:
+            errors = json.loads(manifest.read_text()).get("errors") or {}
+        except (OSError, ValueError):
+            return "products.json unreadable"
+        return "done" if not errors else f"done with failed stages: {', '.join(sorted(errors))}"
+    if not _P(mcap).exists():
+        return "capture file missing"
+    return str(rec.get("processing") or "not processed")
+
+
+def disk_lines(cfg, out_dir: Path) -> list[str]:
+    """Free disk where the captures go and how many captures (with their processing) still fit."""
+    from ..sequence import _free_bytes, estimate_capture_bytes, estimate_processing_bytes
+
+    try:
+        probe, free = _free_bytes(out_dir)
+    except OSError as e:
+        return [f"  disk: cannot read free space of {out_dir}: {e.strerror}"]
+    products, scratch = estimate_processing_bytes(cfg)
+    per_capture = estimate_capture_bytes(cfg) + products
+    reserve = int(cfg.storage.min_free_mb * 1e6)
+    fits = max(0, (free - reserve - scratch) // per_capture) if per_capture else 0
+    rows = [f"  disk: {free / 1e9:.1f} GB free in {probe}; {fits} more capture(s) fit "
+            f"({per_capture / 1e6:.0f} MB each with processing, keeping storage.min_free_mb {cfg.storage.min_free_mb:.0f} MB)"]
+    if fits < DISK_WARN_CAPTURES:
+        rows.append(f"  WARNING: disk space for only {fits} more capture(s)")
+    return rows
+
+
+def format_status(st: dict, live: bool, cfg=None, out_dir: Path | None = None) -> str:
+    simulated = " (simulated time)" if st.get("simulated_time") else ""
+    stopped = st.get("state") == "stopped"
+    if stopped:
+        head = f"station {st['station_id']}: stopped since {st.get('stopped_utc') or st.get('updated_utc')}{simulated}"
+    else:
+        head = (f"station {st['station_id']}: {st['state']}" + ("" if live else " (from the status file; daemon not "
+                "reachable)") + f", updated {st.get('updated_utc')}{simulated}")
+    rows = [head]
+    if st.get("config_path"):
+        rows.append(f"  config: {st['config_path']}" + (f" (user {st['user']})" if st.get("user") else ""))
     if st.get("stop_reason"):
         rows.append(f"  stop reason: {st['stop_reason']}")
-    if st.get("current"):
+    if st.get("current") and not stopped:
         c = st["current"]
         rows.append(f"  capturing: {c['plant_id']} ({c['source']} {c['entry']})")
-    rows.append(f"  queued: {st.get('queued', 0)}, processing: {st.get('processing_pending', 0)}, "
-                f"stats: {st.get('stats')}")
+    if not stopped:
+        rows.append(f"  queued: {st.get('queued', 0)}, processing: {st.get('processing_pending', 0)}")
+    rows.append(f"  stats: {_stats_line(st.get('stats'))}")
+    if cfg is not None and out_dir is not None:
+        rows.extend(disk_lines(cfg, out_dir))
     rows.append("  last captures:")
     for r in reversed(st.get("last", [])[-5:]):
+        processing = r.get("processing") if live else processing_on_disk(r)
         rows.append(f"    {r.get('started_utc')}  {r['plant_id']:<12} {r['outcome']:<9} {r.get('source', '')}"
-                    f" {r.get('entry', '')}  processing {r.get('processing')}  {r.get('mcap') or ''}"
+                    f" {r.get('entry', '')}  processing {processing}  {r.get('mcap') or ''}"
                     + (f"  ({r['reason']})" if r.get("reason") else ""))
         for stage, msgs in sorted((r.get("processing_warnings") or {}).items()):
             rows.extend(f"      {stage} warning: {m}" for m in msgs)
     if not st.get("last"):
         rows.append("    none")
-    rows.append("  next slots:")
-    for n in st.get("next", []):
-        rows.append(f"    {n['due_utc']}  {n['entry']}: {', '.join(n['plants'])}")
-    if not st.get("next"):
-        rows.append("    none scheduled")
+    if not stopped:
+        rows.append("  next slots:")
+        for n in st.get("next", []):
+            rows.append(f"    {n['due_utc']}  {n['entry']}: {', '.join(n['plants'])}")
+        if not st.get("next"):
+            rows.append("    none scheduled")
     return "\n".join(rows)
 
 
 def run_status(args: argparse.Namespace) -> int:
     from ..config import ConfigError, load_station
-    from ..control import daemon_listening, request, socket_path, status_path
+    from ..control import daemon_listening, output_dir, request, runtime_status_path, socket_path, status_path
+    from ..exit_codes import Exit
 
     try:
         cfg = load_station(args.config)
     except ConfigError as e:
         print(e, file=sys.stderr)
-        return 2
+        return Exit.USAGE
     sock = socket_path(cfg, args.socket)
     st, live = None, False
     if daemon_listening(sock):
@@ -64,14 +130,28 @@ def run_status(args: argparse.Namespace) -> int:
         except (OSError, ValueError, asyncio.TimeoutError) as e:
             print(f"{sock}: {e}", file=sys.stderr)
     if st is None:
-        path = Path(args.status) if args.status else status_path(cfg, args.out)
-        try:
-            st = json.loads(path.read_text())
-        except (OSError, ValueError) as e:
-            print(f"no daemon on {sock} and no readable status file {path}: {e}", file=sys.stderr)
-            return 1
+        candidates = [Path(args.status)] if args.status else (
+            [status_path(cfg, args.out)] if args.out else [runtime_status_path(cfg), status_path(cfg)])
+        for path in candidates:
+            try:
+                st = json.loads(path.read_text())
+                break
+            except (OSError, ValueError):
+                continue
+        if st is None:
+            print(f"station {cfg.station_id}: no daemon on {sock} and no status file "
+                  f"({', '.join(str(p) for p in candidates)}); has the daemon run? (plantfuse run --config ...)",
+                  file=sys.stderr)
+            return Exit.DAEMON
+        if st.get("state") not in ("stopped",) and not live:
+            st = {**st, "state": f"{st.get('state')} (daemon gone without stopping)"}
+    if not live:
+        for r in st.get("last", []):
+            r["processing"] = processing_on_disk(r)
+        st["next"] = []
+    out = Path(st.get("output_dir") or output_dir(cfg, args.out))
     if args.json:
         print(json.dumps({"live": live, **st}, indent=2))
     else:
-        print(format_status(st, live))
-    return 0
+        print(format_status(st, live, cfg, out))
+    return Exit.OK

@@ -1,0 +1,134 @@
+"""Issue 14, item 3: one daemon contract.
+
+A daemon (here in a thread, on its own event loop) owns the station; a client with another
+configuration of the same station is refused with both files named; ``plantfuse queue``,
+``cancel`` and ``stop`` talk to it; ``status`` with only the config is true after the stop.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import threading
+import time
+from pathlib import Path
+
+import yaml
+
+from plantfuse_station import control
+from plantfuse_station.cli import main
+from plantfuse_station.config import load_station
+from plantfuse_station.daemon import Daemon
+
+CONFIGS = Path(__file__).parent / "configs"
+
+
+def _configs(tmp_path: Path) -> tuple[Path, Path]:
+    data = yaml.safe_load((CONFIGS / "daemon_pushbroom.yaml").read_text())
+    data.setdefault("storage", {})["output_dir"] = str(tmp_path / "captures")
+    mine = tmp_path / "station.yaml"
+    mine.write_text(yaml.safe_dump(data))
+    data["capture"]["scan_end_mm"] = 140.0  # the same station, another geometry
+    other = tmp_path / "other.yaml"
+    other.write_text(yaml.safe_dump(data))
+    return mine, other
+
+
+class DaemonThread:
+    def __init__(self, cfg_path: Path) -> None:
+        self.cfg = load_station(cfg_path)
+        self.daemon = Daemon(self.cfg, process=False)
+        self.code: int | None = None
+        self.thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self) -> None:
+        self.code = asyncio.run(self.daemon.run())
+
+    def __enter__(self) -> DaemonThread:
+        self.thread.start()
+        sock = control.socket_path(self.cfg)
+        t0 = time.monotonic()
+        while not control.daemon_listening(sock):
+            assert time.monotonic() - t0 < 20, "daemon did not start"
+            time.sleep(0.05)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self.thread.is_alive():
+            main(["stop", "--config", str(self.cfg.source_path)])
+        self.thread.join(30)
+
+
+def test_a_client_with_another_config_is_refused_then_stop_and_status(tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("XDG_RUNTIME_DIR", str(tmp_path / "run"))
+    mine, other = _configs(tmp_path)
+    with DaemonThread(mine) as dt:
+        code = main(["capture", "--config", str(other), "--plant", "p", "--no-process"])
+        err = capsys.readouterr().err
+        assert code == 7
+        assert f"this daemon runs {mine}" in err and f"the request comes with {other}" in err
+        assert "a different configuration of station daemon-pb" in err and "Traceback" not in err
+        assert dt.daemon.stats.captures == 0  # nothing was recorded for the refused request
+
+        assert main(["queue", "--config", str(mine)]) == 0
+        out = capsys.readouterr().out
+        assert "station daemon-pb: idle" in out and "pending requests: 0" in out
+
+        assert main(["cancel", "--config", str(mine)]) == 0
+        assert "no capture running, nothing cancelled" in capsys.readouterr().out
+
+        # the same file is accepted and captured (the client prints the paths)
+        assert main(["capture", "--config", str(mine), "--plant", "p", "--no-process"]) == 0
+        out = capsys.readouterr().out
+        assert "acquisition completed" in out and "MCAP:" in out
+
+        assert main(["stop", "--config", str(mine)]) == 0
+        assert "stopping" in capsys.readouterr().out
+        dt.thread.join(30)
+        assert dt.code == 0
+
+    # status needs only the config, and is true after the stop
+    assert main(["status", "--config", str(mine)]) == 0
+    out = capsys.readouterr().out
+    assert "station daemon-pb: stopped since" in out
+    assert "next slots" not in out and "processing queued" not in out
+    assert "stats: 1 capture(s): 1 completed" in out
+    assert "more capture(s) fit" in out and "GB free" in out
+    assert f"config: {mine}" in out
+
+
+def test_no_daemon_gives_one_line_and_exit_7(tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("XDG_RUNTIME_DIR", str(tmp_path / "run"))
+    mine, _ = _configs(tmp_path)
+    for verb in ("stop", "cancel", "queue"):
+        assert main([verb, "--config", str(mine)]) == 7
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and "no daemon runs for station daemon-pb" in err
+    assert main(["status", "--config", str(mine)]) == 7
+    assert "has the daemon run?" in capsys.readouterr().err
+
+
+def test_cancel_aborts_the_running_capture_safely_and_the_daemon_goes_on(tmp_path, monkeypatch):
+    monkeypatch.setenv("XDG_RUNTIME_DIR", str(tmp_path / "run"))
+    mine, _ = _configs(tmp_path)
+    with DaemonThread(mine) as dt:
+        sock = control.socket_path(dt.cfg)
+        replies: dict = {}
+
+        def client() -> None:
+            replies["capture"] = asyncio.run(control.request(sock, {"cmd": "capture", "plant_id": "c",
+                                                                    "process": False}))
+
+        t = threading.Thread(target=client)
+        t.start()
+        t0 = time.monotonic()
+        while dt.daemon.current is None and time.monotonic() - t0 < 20:
+            time.sleep(0.02)
+        time.sleep(1.0)  # lamps on, warming up
+        assert main(["cancel", "--config", str(mine)]) == 0
+        t.join(30)
+        res = replies["capture"]
+        assert res["ok"] and res["result"]["outcome"]["outcome"] == "aborted"
+        assert "plantfuse cancel" in res["result"]["outcome"]["reason"]
+        assert not any(lamp.on for lamp in dt.daemon.station.world.lamps.values())
+        # still serving
+        assert asyncio.run(control.request(sock, {"cmd": "status"}))["status"]["state"] == "idle"
