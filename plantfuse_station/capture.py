@@ -126,7 +126,7 @@ def _apply(result: CaptureResult, proc: ProcessingResult) -> None:
     result.metrics = dict(proc.metrics)
 
 
-from .signals import STOP_SIGNALS, defer, take_pending  # noqa: E402
+from .signals import STOP_SIGNALS  # noqa: E402
 
 
 class SignalStop:
@@ -191,9 +191,6 @@ async def capture_async(cfg: StationConfig, plant_id: str, out_dir: Path, *, pro
 
     task = asyncio.ensure_future(connect_and_capture())
     stop = install_sigterm(task)
-    early = take_pending()  # a signal that came while the process was starting
-    if early is not None:
-        stop._on_signal(getattr(signal, early))
     try:
         try:
             return await task
@@ -240,7 +237,8 @@ def capture_once(cfg: StationConfig, plant_id: str, out_dir: Path, *, process: b
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     on_virtual = virtual and cfg.is_simulated
-    defer()  # from here a stop signal aborts the capture safely (see plantfuse_station.signals)
+    # until capture_async's own handlers are in place, nothing is connected: a stop signal
+    # ends the process at once (plantfuse_station.signals.install_early, if the CLI set it)
     if progress is True:
         from .progress import CaptureProgress
 

@@ -30,6 +30,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from drivers.aio import wait_for
 from drivers.clock import now_ns
 
 from . import control
@@ -38,7 +39,7 @@ from .config import StationConfig
 from .processing_queue import ProcessingQueue
 from .scheduler import Schedule, SlotPlanner, _iso
 from .sequence import CaptureOutcome
-from .station import Station, build_station
+from .station import Station, StationConnectError, build_station
 
 log = logging.getLogger(__name__)
 
@@ -52,6 +53,7 @@ def _user() -> str:
         return str(os.getuid())
 
 PRIORITY_MANUAL, PRIORITY_RETRY, PRIORITY_SCHEDULE = 0, 1, 2
+CONNECT_FIRST_RETRY_S, CONNECT_MAX_RETRY_S = 1.0, 60.0  # back-off while devices are missing
 
 
 @dataclass
@@ -113,6 +115,7 @@ class Daemon:
         self._stop: asyncio.Event | None = None
         self._capture_task: asyncio.Task | None = None
         self._cancel_requested = False
+        self.device_problems: dict[str, str] = {}
         self._background: set[asyncio.Task] = set()
         self._planner: SlotPlanner | None = None
         self._server: asyncio.AbstractServer | None = None
@@ -134,7 +137,7 @@ class Daemon:
                 "schedule": self.schedule.source_path if self.schedule else None, "stop_reason": self.stop_reason,
                 "config_path": self.cfg.source_path or "", "config_digest": control.config_digest(self.cfg),
                 "user": _user(), "stopped_utc": _iso(now_ns()) if self.state == "stopped" else None,
-                "simulated_time": self._simulated_time()}
+                "simulated_time": self._simulated_time(), "devices_waiting": dict(self.device_problems)}
 
     def _simulated_time(self) -> bool:
         from drivers.sim.timeloop import VirtualTimeLoop
@@ -381,6 +384,9 @@ class Daemon:
                 raise ValueError(f"capture 'position' must be a non-empty string, got {position!r}")
             if self._stop is not None and self._stop.is_set():
                 return {"ok": False, "error": "daemon is stopping"}
+            if self.device_problems:
+                return {"ok": False, "code": "waiting_for_devices", "error": "waiting for devices: " + "; ".join(
+                    f"{n}: {why}" for n, why in sorted(self.device_problems.items()))}
             out = Path(req["out_dir"]) if req.get("out_dir") else self.out_dir
             fut = asyncio.get_running_loop().create_future()
             self.submit(Job(plant, "manual", now_ns(), out, bool(req.get("process", True)), "manual", reply=fut,
@@ -401,6 +407,40 @@ class Daemon:
         finally:
             os.umask(old)
         os.chmod(path, 0o600)
+
+    # ------------------------------------------------------------------ devices
+    async def _connect_devices(self) -> bool:
+        """Connect the station; while devices are missing, say ``waiting for devices`` (status
+        and log, the reason per device) and retry with back-off. False if stopped meanwhile."""
+        assert self._stop is not None and self.station is not None
+        delay = CONNECT_FIRST_RETRY_S
+        while True:
+            try:
+                await self.station.connect()
+            except StationConnectError as e:
+                self.state = "waiting for devices"
+                self.device_problems = dict(e.problems)
+                for name, why in e.problems.items():
+                    log.warning("waiting for devices: %s: %s (retry in %.0f s)", name, why, delay,
+                                extra={"station": self.cfg.station_id})
+                self._write_status()
+                wait_s = delay
+                if self.until_ns is not None:
+                    wait_s = min(wait_s, max(0.0, (self.until_ns - now_ns()) / 1e9))
+                try:
+                    await wait_for(self._stop.wait(), wait_s)
+                except TimeoutError:
+                    pass
+                if self.until_ns is not None and now_ns() >= self.until_ns:
+                    self._request_stop("until reached (devices still missing)", graceful=True)
+                if self._stop.is_set():
+                    return False
+                delay = min(delay * 2, CONNECT_MAX_RETRY_S)
+                continue
+            if self.device_problems:
+                log.info("devices connected: %s", ", ".join(sorted(self.device_problems)))
+            self.device_problems = {}
+            return True
 
     # ------------------------------------------------------------------ run
     def _request_stop(self, reason: str, graceful: bool = False) -> None:
@@ -432,8 +472,9 @@ class Daemon:
         tasks: list[asyncio.Task] = []
         code = 0
         try:
-            await self.station.connect()
-            await self._serve()
+            await self._serve()  # first: status answers while the devices are awaited
+            if not await self._connect_devices():
+                return code
             self.state = "idle"
             self._write_status()
             log.info("daemon for %s listening on %s", self.cfg.station_id, self.socket_path)

@@ -1,11 +1,10 @@
-"""Stop signals before and around the event loop.
+"""Stop signals before a command's own handlers are in place.
 
-``plantfuse`` installs :func:`install_early` first thing: until a command takes over, SIGINT,
+``plantfuse`` installs :func:`install_early` first thing: until a command takes over (a
+capture's loop handlers, :class:`plantfuse_station.capture.SignalStop`; the daemon's), SIGINT,
 SIGTERM and SIGHUP raise :class:`SignalExit`, which the CLI turns into one line and the exit
-code ``128 + N`` (nothing has touched the hardware yet, so stopping at once is safe). A
-capture switches to :func:`defer` just before its event loop starts: a signal is then only
-noted in :data:`PENDING`, and the capture, once its own loop handlers are in place
-(:class:`plantfuse_station.capture.SignalStop`), aborts safely with it.
+code ``128 + N``. Nothing is connected before those handlers exist, so stopping at once is
+safe, and it is immediate (a signal noted for later would wait for the station to be built).
 """
 
 from __future__ import annotations
@@ -13,7 +12,6 @@ from __future__ import annotations
 import signal
 
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)  # Ctrl-C, kill / systemd, a closed terminal
-PENDING: list[str] = []
 
 
 class SignalExit(BaseException):
@@ -32,29 +30,9 @@ def _raise(signum: int, _frame) -> None:
     raise SignalExit(signal.Signals(signum).name)
 
 
-def _note(signum: int, _frame) -> None:
-    PENDING.append(signal.Signals(signum).name)
-
-
-def _install(handler) -> None:
+def install_early() -> None:
     for sig in STOP_SIGNALS:
         try:
-            signal.signal(sig, handler)
+            signal.signal(sig, _raise)
         except (ValueError, OSError):  # not the main thread
             pass
-
-
-def install_early() -> None:
-    _install(_raise)
-
-
-def defer() -> None:
-    """Note stop signals in :data:`PENDING` instead of raising (see the module docstring)."""
-    _install(_note)
-
-
-def take_pending() -> str | None:
-    """The first stop signal noted since :func:`defer`, if any (and forget them)."""
-    first = PENDING[0] if PENDING else None
-    PENDING.clear()
-    return first

@@ -132,3 +132,77 @@ def test_cancel_aborts_the_running_capture_safely_and_the_daemon_goes_on(tmp_pat
         assert not any(lamp.on for lamp in dt.daemon.station.world.lamps.values())
         # still serving
         assert asyncio.run(control.request(sock, {"cmd": "status"}))["status"]["state"] == "idle"
+
+
+def test_daemon_waits_for_a_missing_serial_port_and_captures_once_it_appears(tmp_path):
+    """Issue 14, item 5: no crash loop. The stage's serial port does not exist when the daemon
+    starts; it says `waiting for devices` with the reason, refuses captures meanwhile, retries
+    with back-off, and captures once the port (a pty served by the simulated Zaber controller)
+    appears."""
+    import os
+
+    from drivers.sim.timeloop import run
+    from drivers.sim.zaber_controller import SimZaberController
+    from drivers.zaber.stage import ZaberLinearStage
+    from plantfuse_station.station import build_station
+
+    cfg = load_station(CONFIGS / "daemon_pushbroom.yaml")
+    station = build_station(cfg)
+    port = tmp_path / "ttyPF0"
+    upm = 0.000047625
+    controller = SimZaberController(station.world.stage, upm, rng=station.world.rng, name="stage",
+                                    events=station.world.events)
+    station._closers.append(controller.close)
+    s = cfg.devices.stage
+    station.stage = ZaberLinearStage("stage", str(port), mm_per_microstep=upm, travel_mm=s.travel_mm,
+                                     max_speed_mm_s=s.max_speed_mm_s, accel_mm_s2=s.accel_mm_s2)
+    sock = tmp_path / "d.sock"
+    d = Daemon(cfg, station=station, out_dir=tmp_path / "captures", socket=sock, status=tmp_path / "st.json",
+               process=False)
+
+    async def client():
+        while not sock.exists():
+            await asyncio.sleep(0.1)
+        await asyncio.sleep(0.5)
+        waiting = (await control.request(sock, {"cmd": "status"}))["status"]
+        refused = await control.request(sock, {"cmd": "capture", "plant_id": "early", "process": False})
+        await asyncio.sleep(3.0)
+        os.symlink(controller.start(), port)  # the adapter is plugged in
+        t0 = asyncio.get_running_loop().time()
+        while (await control.request(sock, {"cmd": "status"}))["status"]["state"] != "idle":
+            assert asyncio.get_running_loop().time() - t0 < 120
+            await asyncio.sleep(0.5)
+        reply = await control.request(sock, {"cmd": "capture", "plant_id": "late", "process": False})
+        await control.request(sock, {"cmd": "stop"})
+        return waiting, refused, reply
+
+    async def main():
+        c = asyncio.ensure_future(client())
+        code = await d.run()
+        return code, await c
+
+    code, (waiting, refused, reply) = run(main())
+    assert code == 0
+    assert waiting["state"] == "waiting for devices"
+    assert list(waiting["devices_waiting"]) == ["stage"] and str(port) in waiting["devices_waiting"]["stage"]
+    assert not refused["ok"] and refused["error"].startswith("waiting for devices: stage: cannot open")
+    assert reply["ok"] and reply["result"]["outcome"]["outcome"] == "completed"
+    assert d.stats.captures == 1 and not any(lamp.on for lamp in station.world.lamps.values())
+
+
+def test_plantfuse_run_without_hardware_waits_instead_of_dying(tmp_path):
+    import subprocess
+    import sys
+
+    root = Path(__file__).resolve().parents[1]
+    cmd = [sys.executable, "-m", "plantfuse_station.cli", "run", "--config",
+           str(root / "configs" / "pushbroom.real.example.yaml"), "--until", "3s", "--socket", str(tmp_path / "d.sock"),
+           "--status", str(tmp_path / "st.json"), "--out", str(tmp_path / "out")]
+    run = subprocess.run(cmd, capture_output=True, text=True, cwd=root, timeout=120,
+                         env={**__import__("os").environ, "PYTHONPATH": str(root)})
+    text = run.stdout + run.stderr
+    assert run.returncode == 0, text
+    assert "waiting for devices: stage: cannot open /dev/ttyUSB0" in text and "serial ports present" in text
+    assert "waiting for devices: halogen_west:" in text and "waiting for devices: line_camera:" in text
+    assert "NOT SAFE" not in text and "Traceback" not in text
+    assert "daemon stopped: until reached (devices still missing)" in text

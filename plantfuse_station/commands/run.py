@@ -69,7 +69,9 @@ def run_daemon(args: argparse.Namespace) -> int:
         d = Daemon(cfg, schedule, out_dir=args.out, socket=args.socket, status=args.status,
                    max_captures=args.max_captures, until_ns=until, process=not args.no_process)
         code = await d.run()
-        print(f"daemon stopped: {d.stop_reason}; {d.stats.__dict__}", file=sys.stderr)
+        from .status import _stats_line
+
+        print(f"daemon stopped: {d.stop_reason}; {_stats_line(d.stats.__dict__)}", file=sys.stderr)
         return code
 
     return run(main(), virtual=virtual)

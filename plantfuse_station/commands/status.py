@@ -84,6 +84,8 @@ def format_status(st: dict, live: bool, cfg=None, out_dir: Path | None = None) -
         rows.append(f"  config: {st['config_path']}" + (f" (user {st['user']})" if st.get("user") else ""))
     if st.get("stop_reason"):
         rows.append(f"  stop reason: {st['stop_reason']}")
+    for name, why in sorted((st.get("devices_waiting") or {}).items()):
+        rows.append(f"  waiting for device {name}: {why}")
     if st.get("current") and not stopped:
         c = st["current"]
         rows.append(f"  capturing: {c['plant_id']} ({c['source']} {c['entry']})")
