@@ -8,6 +8,8 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import os
+import signal
 import sys
 
 COMMAND_MODULES = [
@@ -38,6 +40,26 @@ def _global_options(parser: argparse.ArgumentParser, suppress: bool) -> None:
                         help="log line format of --log-file (json: one object a line, for journald / shippers)")
 
 
+def _with_global_options(sub: argparse._SubParsersAction) -> None:
+    """Every (sub-)subcommand made through ``sub`` takes the global options too."""
+    real_add = sub.add_parser
+
+    def add_parser(*a, **kw):
+        p = real_add(*a, **kw)
+        _global_options(p, suppress=True)
+        real_subparsers = p.add_subparsers
+
+        def add_subparsers(*sa, **skw):
+            nested = real_subparsers(*sa, **skw)
+            _with_global_options(nested)
+            return nested
+
+        p.add_subparsers = add_subparsers  # type: ignore[method-assign]
+        return p
+
+    sub.add_parser = add_parser  # type: ignore[method-assign]
+
+
 def build_parser() -> argparse.ArgumentParser:
     from . import __version__
 
@@ -45,21 +67,13 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"plantfuse {__version__}")
     _global_options(parser, suppress=False)
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    real_add = sub.add_parser
-
-    def add_parser(*a, **kw):  # every subcommand takes the global options too
-        p = real_add(*a, **kw)
-        _global_options(p, suppress=True)
-        return p
-
-    sub.add_parser = add_parser  # type: ignore[method-assign]
+    _with_global_options(sub)
     for name in COMMAND_MODULES:
         importlib.import_module(name).register(sub)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    from .exit_codes import Exit
     from .logs import setup_logging
     from .signals import SignalExit, install_early
 
@@ -79,15 +93,27 @@ def main(argv: list[str] | None = None) -> int:
     except BrokenPipeError:  # `plantfuse status | head`: the reader left; not an error of ours
         _quiet_stdout()
         return 0
-    except Exception as e:  # noqa: BLE001 - one line for the operator, the traceback in the log / with -v
-        logging.getLogger("plantfuse").error("unexpected error", exc_info=True, extra={"console": False})
-        _say(f"plantfuse: error: {type(e).__name__}: {e}" + ("" if args is not None and args.verbose
-                                                              else " (run with -v for the traceback)"))
-        if args is not None and args.verbose:
-            import traceback
+    except OSError as e:
+        import errno
 
-            traceback.print_exc()
-        return Exit.ERROR
+        if e.errno != errno.EIO or not any(os.isatty(fd) for fd in (0, 1, 2)):
+            return _unexpected(e, args)
+        return 128 + int(signal.SIGHUP)  # EIO on our terminal: it was closed (SIGHUP follows)
+    except Exception as e:  # noqa: BLE001 - one line for the operator, the traceback in the log / with -v
+        return _unexpected(e, args)
+
+
+def _unexpected(e: BaseException, args) -> int:
+    from .exit_codes import Exit
+
+    logging.getLogger("plantfuse").error("unexpected error", exc_info=e, extra={"console": False})
+    verbose = args is not None and getattr(args, "verbose", 0)
+    _say(f"plantfuse: error: {type(e).__name__}: {e}" + ("" if verbose else " (run with -v for the traceback)"))
+    if verbose:
+        import traceback
+
+        traceback.print_exception(e)
+    return Exit.ERROR
 
 
 def _say(line: str) -> None:

@@ -313,7 +313,8 @@ class CaptureSequence:
 
     def _event(self, event: str, **fields: Any) -> None:
         t = now_ns()
-        log.info("capture %s: %s %s", self.outcome.capture_id, event, fields or "")
+        log.info("capture %s: %s %s", self.outcome.capture_id, event, fields or "",
+                 extra={"station": self.cfg.station_id, "capture_id": self.outcome.capture_id, "phase": self.phase})
         if self.rec is not None and self.rec.is_open:
             self.rec.json(schemas.TOPIC_EVENTS, {"event": event, "time_ns": t, **fields}, t)
 

@@ -145,4 +145,4 @@ def test_pipeline_reports_missing_clouds(trained, tmp_path):
     cfg, _ = trained
     inputs = CaptureInputs("c2", cfg, None, "snapshot")
     products = run_pipeline(inputs, tmp_path / "o", ["correction"])
-    assert "no clouds to correct" in products.errors["correction"]
+    assert "no point cloud to correct" in products.errors["correction"]

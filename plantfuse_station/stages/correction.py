@@ -87,8 +87,8 @@ def _integration_ms(inputs: CaptureInputs, cloud: SpectralCloud) -> float:
 def correction_stage(inputs: CaptureInputs, products: Products) -> None:
     clouds: list[SpectralCloud] | None = products.data.get("clouds")
     if not clouds:
-        raise ValueError("no clouds to correct: the correction stage runs after fusion/registration, "
-                         "which put products.data['clouds']")
+        raise ValueError("no point cloud to correct: the fusion (or registration) stage must run before "
+                         "correction and succeed")
     cfg = inputs.station
     model = _model(inputs)
     gpath = geometry_path(cfg)

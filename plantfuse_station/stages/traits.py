@@ -25,8 +25,8 @@ from .fusion import StageInputError
 def traits_stage(inputs: CaptureInputs, products: Products) -> None:
     clouds = products.data.get("clouds")
     if not clouds:
-        raise StageInputError(f"capture {inputs.capture_id}: no clouds to measure (products.data['clouds'] is "
-                              f"empty: did the fusion or registration stage run and succeed?)")
+        raise StageInputError(f"capture {inputs.capture_id}: no point cloud to measure: the fusion (or "
+                              f"registration) stage must run before traits and succeed")
     ex = inputs.extra
     results = []
     for k, cloud in enumerate(clouds):
