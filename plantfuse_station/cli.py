@@ -105,6 +105,17 @@ def main(argv: list[str] | None = None) -> int:
 
 def _unexpected(e: BaseException, args) -> int:
     from .exit_codes import Exit
+    from .signals import RECEIVED, SignalExit
+
+    if RECEIVED:  # the signal's exception was turned into another on its way (an import's "initialization failed")
+        _say(f"plantfuse: stopped by {RECEIVED[0]}")
+        return SignalExit(RECEIVED[0]).exit_code
+    cause: BaseException | None = e
+    while cause is not None:  # a signal that came during an import surfaces as ImportError
+        if isinstance(cause, SignalExit):
+            _say(f"plantfuse: stopped by {cause.name}")
+            return cause.exit_code
+        cause = cause.__cause__ or cause.__context__
 
     logging.getLogger("plantfuse").error("unexpected error", exc_info=e, extra={"console": False})
     verbose = args is not None and getattr(args, "verbose", 0)

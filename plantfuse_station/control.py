@@ -51,7 +51,15 @@ def runtime_status_path(cfg: StationConfig) -> Path:
 
 
 def socket_path(cfg: StationConfig, override: str | Path | None = None) -> Path:
-    return Path(override) if override else runtime_dir() / f"{cfg.station_id}.sock"
+    """The station's control socket: this user's runtime dir, unless the service's daemon
+    already has one in ``/run/plantfuse`` (one owner per station: clients find it there)."""
+    if override:
+        return Path(override)
+    mine = runtime_dir() / f"{cfg.station_id}.sock"
+    service = SERVICE_RUNTIME_DIR / f"{cfg.station_id}.sock"
+    if not mine.exists() and service != mine and service.exists():
+        return service
+    return mine
 
 
 def output_dir(cfg: StationConfig, override: str | Path | None = None) -> Path:
@@ -85,6 +93,28 @@ async def request(path: Path, obj: dict[str, Any], timeout: float | None = None)
         if not line:
             raise ConnectionError(f"{path}: daemon closed the connection without a reply")
         return json.loads(line)
+    finally:
+        writer.close()
+
+
+async def request_streaming(path: Path, obj: dict[str, Any], on_progress, timeout: float | None = None
+                            ) -> dict[str, Any]:
+    """``request`` with ``stream: true``: the daemon's ``{"progress": [phase, fraction, detail]}``
+    lines go to ``on_progress`` until the reply line."""
+    reader, writer = await wait_for(asyncio.open_unix_connection(str(path), limit=1 << 24), 5.0)
+    try:
+        writer.write(json.dumps({**obj, "stream": True}).encode() + b"\n")
+        await writer.drain()
+        while True:
+            line = await wait_for(reader.readline(), timeout)
+            if not line:
+                raise ConnectionError(f"{path}: daemon closed the connection without a reply")
+            msg = json.loads(line)
+            if isinstance(msg, dict) and "progress" in msg and "ok" not in msg:
+                if on_progress is not None:
+                    on_progress(*msg["progress"])
+                continue
+            return msg
     finally:
         writer.close()
 

@@ -44,6 +44,21 @@ from .station import Station, StationConnectError, build_station
 log = logging.getLogger(__name__)
 
 
+def _progress_streamer(writer: asyncio.StreamWriter):
+    """A progress callback that sends ``{"progress": [phase, fraction, detail]}`` lines to the
+    client ahead of its reply; a client that went away is ignored (the capture goes on)."""
+
+    def send(phase: str, fraction: float, detail: str = "") -> None:
+        if writer.is_closing():
+            return
+        try:
+            writer.write(json.dumps({"progress": [phase, fraction, detail]}).encode() + b"\n")
+        except (ConnectionError, RuntimeError):
+            pass
+
+    return send
+
+
 def _user() -> str:
     import getpass
 
@@ -68,6 +83,7 @@ class Job:
     reply: asyncio.Future | None = None
     enqueued_ns: int = 0
     position: str | None = None  # positioner position to capture at (devices.positions)
+    progress: Any = None  # (phase, fraction, detail) callback: streams to the requesting client
 
     def describe(self) -> dict[str, Any]:
         return {"plant_id": self.plant_id, "source": self.source, "entry": self.entry, "attempt": self.attempt,
@@ -216,7 +232,7 @@ class Daemon:
             self._capture_task = asyncio.ensure_future(run_capture(
                 self.station, job.plant_id, job.out_dir, process=job.process and self.process, queue=self.queue,
                 hardware_lock=self.lock, wait_processing=False, started=lambda s: holder.update(seq=s),
-                position=job.position))
+                position=job.position, progress=job.progress))
             try:
                 result, proc_fut = await self._capture_task
             except asyncio.CancelledError:
@@ -338,7 +354,7 @@ class Daemon:
                 req = json.loads(line)
                 if not isinstance(req, dict):
                     raise ValueError("request must be a JSON object")
-                reply = await self._dispatch(req)
+                reply = await self._dispatch(req, writer)
             except (ValueError, KeyError, TypeError) as e:
                 reply = {"ok": False, "error": f"bad request: {e}"}
             writer.write(json.dumps(reply, default=str).encode() + b"\n")
@@ -348,7 +364,7 @@ class Daemon:
         finally:
             writer.close()
 
-    async def _dispatch(self, req: dict[str, Any]) -> dict[str, Any]:
+    async def _dispatch(self, req: dict[str, Any], writer: asyncio.StreamWriter | None = None) -> dict[str, Any]:
         cmd = req.get("cmd")
         if cmd == "status":
             return {"ok": True, "status": self.status()}
@@ -389,8 +405,9 @@ class Daemon:
                     f"{n}: {why}" for n, why in sorted(self.device_problems.items()))}
             out = Path(req["out_dir"]) if req.get("out_dir") else self.out_dir
             fut = asyncio.get_running_loop().create_future()
+            progress = _progress_streamer(writer) if req.get("stream") and writer is not None else None
             self.submit(Job(plant, "manual", now_ns(), out, bool(req.get("process", True)), "manual", reply=fut,
-                            position=position), PRIORITY_MANUAL)
+                            position=position, progress=progress), PRIORITY_MANUAL)
             return await fut
         raise ValueError(f"unknown cmd {cmd!r} (status, capture, cancel, queue, stop)")
 

@@ -26,8 +26,13 @@ class SignalExit(BaseException):
         return 128 + int(getattr(signal, self.name))
 
 
+RECEIVED: list[str] = []  # every stop signal _raise saw (a C extension's import may swallow the exception)
+
+
 def _raise(signum: int, _frame) -> None:
-    raise SignalExit(signal.Signals(signum).name)
+    name = signal.Signals(signum).name
+    RECEIVED.append(name)
+    raise SignalExit(name)
 
 
 def install_early() -> None:

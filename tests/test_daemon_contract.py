@@ -81,6 +81,15 @@ def test_a_client_with_another_config_is_refused_then_stop_and_status(tmp_path, 
         out = capsys.readouterr().out
         assert "acquisition completed" in out and "MCAP:" in out
 
+        # the client can follow the daemon's progress, as a local capture's bar does
+        phases: list[str] = []
+        reply = asyncio.run(control.request_streaming(
+            control.socket_path(dt.cfg), {"cmd": "capture", "plant_id": "q", "process": False,
+                                          "config_digest": control.config_digest(dt.cfg)},
+            lambda phase, fraction, detail: phases.append(phase)))
+        assert reply["ok"] and reply["result"]["outcome"]["outcome"] == "completed"
+        assert {"preflight", "warm-up", "depth", "scan", "return", "done"} <= set(phases)
+
         assert main(["stop", "--config", str(mine)]) == 0
         assert "stopping" in capsys.readouterr().out
         dt.thread.join(30)
@@ -91,7 +100,7 @@ def test_a_client_with_another_config_is_refused_then_stop_and_status(tmp_path, 
     out = capsys.readouterr().out
     assert "station daemon-pb: stopped since" in out
     assert "next slots" not in out and "processing queued" not in out
-    assert "stats: 1 capture(s): 1 completed" in out
+    assert "stats: 2 capture(s): 2 completed" in out
     assert "more capture(s) fit" in out and "GB free" in out
     assert f"config: {mine}" in out
 

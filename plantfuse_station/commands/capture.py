@@ -111,11 +111,17 @@ def run_capture_command(args: argparse.Namespace) -> int:
     sock = socket_path(cfg, args.socket)
     if daemon_listening(sock):
         print(f"daemon running on {sock}: queueing the capture there", file=sys.stderr)
-        from ..control import config_digest
+        from ..control import config_digest, request_streaming
 
-        reply = asyncio.run(request(sock, {"cmd": "capture", "plant_id": plant, "position": args.position,
-                                           "out_dir": str(out.resolve()), "process": not args.no_process,
-                                           "config_digest": config_digest(cfg), "config_path": cfg.source_path}))
+        req = {"cmd": "capture", "plant_id": plant, "position": args.position, "out_dir": str(out.resolve()),
+               "process": not args.no_process, "config_digest": config_digest(cfg), "config_path": cfg.source_path}
+        if args.no_progress or args.json:
+            reply = asyncio.run(request(sock, req))
+        else:
+            from ..progress import CaptureProgress
+
+            with CaptureProgress(f"{cfg.station_id} / {plant} (daemon)") as bar:
+                reply = asyncio.run(request_streaming(sock, req, bar.update))
         if not reply.get("ok"):
             print(f"daemon refused the capture: {reply.get('error')}", file=sys.stderr)
             return Exit.DAEMON
