@@ -481,7 +481,7 @@ class Daemon:
         if self.schedule is not None:
             prev = self._previous_last_seen()
             self._planner = SlotPlanner(self.schedule, prev if prev and prev < now_ns() else now_ns())
-        for sig in (signal.SIGTERM, signal.SIGINT):
+        for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):  # HUP: its terminal closed
             try:
                 loop.add_signal_handler(sig, self._request_stop, sig.name)
             except (NotImplementedError, RuntimeError, ValueError):
@@ -542,7 +542,7 @@ class Daemon:
                 log.error("make_safe on stop: %s", errors)
             await self.station.close()
             await self.queue.aclose()
-            for sig in (signal.SIGTERM, signal.SIGINT):
+            for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):  # HUP: its terminal closed
                 try:
                     loop.remove_signal_handler(sig)
                 except (NotImplementedError, RuntimeError, ValueError):
