@@ -7,6 +7,7 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
+import sys
 import time
 from pathlib import Path
 from typing import Iterator
@@ -33,20 +34,40 @@ class JsonFormatter(logging.Formatter):
 def setup_logging(verbose: int, log_file: str | None = None, log_format: str = "text") -> None:
     root = logging.getLogger()
     console_level = logging.WARNING - 10 * min(int(verbose or 0), 2)
-    console = logging.StreamHandler()
+    console = _Console()
     console.setLevel(console_level)
     # tracebacks only with -v; the one line says what went wrong (the log file has them)
     console.setFormatter(logging.Formatter(TEXT_FORMAT) if verbose else _OneLine(TEXT_FORMAT))
     console.addFilter(lambda record: getattr(record, "console", True))  # extra={"console": False}: log file only
-    root.handlers[:] = [console]
+    for h in [h for h in root.handlers if getattr(h, "_plantfuse", False)]:  # ours from an earlier call
+        root.removeHandler(h)
+        h.close()
+    console._plantfuse = True  # type: ignore[attr-defined]
+    root.addHandler(console)
     level = console_level
     if log_file:
         handler = logging.FileHandler(log_file)
         handler.setLevel(logging.INFO if console_level > logging.DEBUG else logging.DEBUG)
         handler.setFormatter(JsonFormatter() if log_format == "json" else logging.Formatter(TEXT_FORMAT))
+        handler._plantfuse = True  # type: ignore[attr-defined]
         root.addHandler(handler)
         level = min(level, handler.level)
     root.setLevel(min(level, logging.INFO))  # INFO reaches the capture logs (capture_log)
+
+
+class _Console(logging.StreamHandler):
+    """stderr as it is when a record comes (not when the handler was made: tests swap it)."""
+
+    def __init__(self) -> None:
+        super().__init__(sys.stderr)
+
+    @property  # type: ignore[override]
+    def stream(self):
+        return sys.stderr
+
+    @stream.setter
+    def stream(self, _value) -> None:
+        pass
 
 
 class _OneLine(logging.Formatter):

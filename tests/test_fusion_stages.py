@@ -40,7 +40,7 @@ def test_fusion_refuses_a_missing_or_foreign_calibration(tmp_path) -> None:
     cap = cached_capture("fusion_small.yaml")
     products = run_pipeline(dataclasses.replace(cap.inputs, calibration=None), tmp_path, ["fusion", "traits"])
     assert "no calibration" in products.errors["fusion"]
-    assert "no clouds" in products.errors["traits"]
+    assert "no point cloud to measure" in products.errors["traits"]
     foreign = dict(cap.inputs.calibration, station_id="another-station")
     products = run_pipeline(dataclasses.replace(cap.inputs, calibration=foreign), tmp_path, ["fusion"])
     assert "'another-station'" in products.errors["fusion"] and "refusing" in products.errors["fusion"]

@@ -278,3 +278,41 @@ def test_signal_to_the_process_group_mid_scan(tmp_path, sig):
     assert b"Traceback" not in text
     if sig != "SIGHUP":
         assert f"acquisition aborted in phase {outcome['phase']} ({sig})".encode() in text
+
+
+def test_cancel_with_a_backlogged_line_reader_in_real_time(tmp_path, monkeypatch):
+    """Finding 1 end to end: real time, a line reader slower than the camera (lines queue up,
+    as under a busy live display), cancelled mid-scan. On main (aefcc3c) this capture went on
+    scanning with the lamps on (3 of 3 runs: the wait_for race); here it ends safe at once."""
+    import plantfuse_station.recorder as recorder
+
+    cfg = _small()
+    station = build_station(cfg)
+    image = recorder.Recorder.image
+
+    def slow_image(self, *a, **k):
+        time.sleep(0.03)  # 30 ms a line against the camera's 16.7 ms
+        return image(self, *a, **k)
+
+    monkeypatch.setattr(recorder.Recorder, "image", slow_image)
+
+    async def main():
+        task = asyncio.ensure_future(capture_async(cfg, "backlog", tmp_path, process=False, station=station))
+        while station.line_camera._task is None:
+            await asyncio.sleep(0.02)
+        await asyncio.sleep(1.0)
+        t0 = time.monotonic()
+        task.cancel("SIGINT")
+        done, _ = await asyncio.wait({task}, timeout=10.0)
+        took = time.monotonic() - t0
+        lamps = _lamps_off(station)
+        streaming = station.line_camera._task is not None
+        if not done:
+            task.cancel()
+            await asyncio.gather(task, return_exceptions=True)
+        return done, took, lamps, streaming, (task.result() if done else None)
+
+    done, took, lamps_off, streaming, res = run(main(), virtual=False)
+    assert done, "the capture went on after its cancel (lamps on, camera streaming)"
+    assert took < 2.0 and lamps_off and not streaming
+    assert res.outcome.outcome == "aborted" and res.outcome.signal == "SIGINT" and res.outcome.phase in ("run-up", "scan")
