@@ -14,18 +14,52 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
+from drivers.aio import wait_for
+
 from .config import StationConfig
 
 
+SERVICE_RUNTIME_DIR = Path("/run/plantfuse")  # the systemd service's RuntimeDirectory=plantfuse
+
+
 def runtime_dir() -> Path:
+    """Per user: ``$XDG_RUNTIME_DIR/plantfuse``; else the service's ``/run/plantfuse`` when this
+    user may write there; else ``/tmp/plantfuse-<uid>`` (mode 0700)."""
     base = os.environ.get("XDG_RUNTIME_DIR")
-    d = Path(base) / "plantfuse" if base else Path(tempfile.gettempdir()) / f"plantfuse-{os.getuid()}"
+    if base:
+        d = Path(base) / "plantfuse"
+    elif SERVICE_RUNTIME_DIR.is_dir() and os.access(SERVICE_RUNTIME_DIR, os.W_OK | os.X_OK):
+        d = SERVICE_RUNTIME_DIR
+    else:
+        d = Path(tempfile.gettempdir()) / f"plantfuse-{os.getuid()}"
     d.mkdir(mode=0o700, parents=True, exist_ok=True)
     return d
 
 
+def config_digest(cfg: StationConfig) -> str:
+    """What a station file says (not where it is): a request carries it, and a daemon that runs
+    a different configuration of the same station refuses the request."""
+    import hashlib
+
+    return hashlib.sha256(cfg.model_dump_json().encode()).hexdigest()[:16]
+
+
+def runtime_status_path(cfg: StationConfig) -> Path:
+    """A copy of the daemon's status in the runtime dir: ``status`` finds it from the config
+    alone, whatever ``--out`` the daemon was given."""
+    return runtime_dir() / f"{cfg.station_id}.status.json"
+
+
 def socket_path(cfg: StationConfig, override: str | Path | None = None) -> Path:
-    return Path(override) if override else runtime_dir() / f"{cfg.station_id}.sock"
+    """The station's control socket: this user's runtime dir, unless the service's daemon
+    already has one in ``/run/plantfuse`` (one owner per station: clients find it there)."""
+    if override:
+        return Path(override)
+    mine = runtime_dir() / f"{cfg.station_id}.sock"
+    service = SERVICE_RUNTIME_DIR / f"{cfg.station_id}.sock"
+    if not mine.exists() and service != mine and service.exists():
+        return service
+    return mine
 
 
 def output_dir(cfg: StationConfig, override: str | Path | None = None) -> Path:
@@ -51,14 +85,36 @@ def write_json_atomic(path: Path, obj: Any) -> None:
 
 async def request(path: Path, obj: dict[str, Any], timeout: float | None = None) -> dict[str, Any]:
     """One JSON request line to the daemon, one JSON reply line back."""
-    reader, writer = await asyncio.wait_for(asyncio.open_unix_connection(str(path), limit=1 << 24), 5.0)
+    reader, writer = await wait_for(asyncio.open_unix_connection(str(path), limit=1 << 24), 5.0)
     try:
         writer.write(json.dumps(obj).encode() + b"\n")
         await writer.drain()
-        line = await asyncio.wait_for(reader.readline(), timeout)
+        line = await wait_for(reader.readline(), timeout)
         if not line:
             raise ConnectionError(f"{path}: daemon closed the connection without a reply")
         return json.loads(line)
+    finally:
+        writer.close()
+
+
+async def request_streaming(path: Path, obj: dict[str, Any], on_progress, timeout: float | None = None
+                            ) -> dict[str, Any]:
+    """``request`` with ``stream: true``: the daemon's ``{"progress": [phase, fraction, detail]}``
+    lines go to ``on_progress`` until the reply line."""
+    reader, writer = await wait_for(asyncio.open_unix_connection(str(path), limit=1 << 24), 5.0)
+    try:
+        writer.write(json.dumps({**obj, "stream": True}).encode() + b"\n")
+        await writer.drain()
+        while True:
+            line = await wait_for(reader.readline(), timeout)
+            if not line:
+                raise ConnectionError(f"{path}: daemon closed the connection without a reply")
+            msg = json.loads(line)
+            if isinstance(msg, dict) and "progress" in msg and "ok" not in msg:
+                if on_progress is not None:
+                    on_progress(*msg["progress"])
+                continue
+            return msg
     finally:
         writer.close()
 

@@ -30,6 +30,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from drivers.aio import wait_for
 from drivers.clock import now_ns
 
 from . import control
@@ -38,11 +39,36 @@ from .config import StationConfig
 from .processing_queue import ProcessingQueue
 from .scheduler import Schedule, SlotPlanner, _iso
 from .sequence import CaptureOutcome
-from .station import Station, build_station
+from .station import Station, StationConnectError, build_station
 
 log = logging.getLogger(__name__)
 
+
+def _progress_streamer(writer: asyncio.StreamWriter):
+    """A progress callback that sends ``{"progress": [phase, fraction, detail]}`` lines to the
+    client ahead of its reply; a client that went away is ignored (the capture goes on)."""
+
+    def send(phase: str, fraction: float, detail: str = "") -> None:
+        if writer.is_closing():
+            return
+        try:
+            writer.write(json.dumps({"progress": [phase, fraction, detail]}).encode() + b"\n")
+        except (ConnectionError, RuntimeError):
+            pass
+
+    return send
+
+
+def _user() -> str:
+    import getpass
+
+    try:
+        return getpass.getuser()
+    except Exception:  # noqa: BLE001
+        return str(os.getuid())
+
 PRIORITY_MANUAL, PRIORITY_RETRY, PRIORITY_SCHEDULE = 0, 1, 2
+CONNECT_FIRST_RETRY_S, CONNECT_MAX_RETRY_S = 1.0, 60.0  # back-off while devices are missing
 
 
 @dataclass
@@ -57,6 +83,7 @@ class Job:
     reply: asyncio.Future | None = None
     enqueued_ns: int = 0
     position: str | None = None  # positioner position to capture at (devices.positions)
+    progress: Any = None  # (phase, fraction, detail) callback: streams to the requesting client
 
     def describe(self) -> dict[str, Any]:
         return {"plant_id": self.plant_id, "source": self.source, "entry": self.entry, "attempt": self.attempt,
@@ -103,6 +130,8 @@ class Daemon:
         self._seq = itertools.count()
         self._stop: asyncio.Event | None = None
         self._capture_task: asyncio.Task | None = None
+        self._cancel_requested = False
+        self.device_problems: dict[str, str] = {}
         self._background: set[asyncio.Task] = set()
         self._planner: SlotPlanner | None = None
         self._server: asyncio.AbstractServer | None = None
@@ -121,13 +150,30 @@ class Daemon:
                 "last": list(self.history)[-10:], "next": nxt, "skipped": list(self.skipped)[-20:],
                 "stats": self.stats.__dict__.copy(),
                 "schedule_last_seen_ns": self._planner.last_seen_ns if self._planner else None,
-                "schedule": self.schedule.source_path if self.schedule else None, "stop_reason": self.stop_reason}
+                "schedule": self.schedule.source_path if self.schedule else None, "stop_reason": self.stop_reason,
+                "config_path": self.cfg.source_path or "", "config_digest": control.config_digest(self.cfg),
+                "user": _user(), "stopped_utc": _iso(now_ns()) if self.state == "stopped" else None,
+                "simulated_time": self._simulated_time(), "devices_waiting": dict(self.device_problems)}
+
+    def _simulated_time(self) -> bool:
+        from drivers.sim.timeloop import VirtualTimeLoop
+
+        try:
+            loop = asyncio.get_running_loop()
+        except RuntimeError:
+            return False
+        return isinstance(loop, VirtualTimeLoop) and not loop.realtime
 
     def _write_status(self) -> None:
+        st = self.status()
         try:
-            control.write_json_atomic(self.status_path, self.status())
+            control.write_json_atomic(self.status_path, st)
         except OSError as e:
             log.error("cannot write status %s: %s", self.status_path, e)
+        try:
+            control.write_json_atomic(control.runtime_status_path(self.cfg), {**st, "status_file": str(self.status_path)})
+        except OSError as e:
+            log.warning("cannot write the runtime status copy: %s", e)
 
     def _previous_last_seen(self) -> int | None:
         try:
@@ -186,16 +232,25 @@ class Daemon:
             self._capture_task = asyncio.ensure_future(run_capture(
                 self.station, job.plant_id, job.out_dir, process=job.process and self.process, queue=self.queue,
                 hardware_lock=self.lock, wait_processing=False, started=lambda s: holder.update(seq=s),
-                position=job.position))
+                position=job.position, progress=job.progress))
             try:
                 result, proc_fut = await self._capture_task
             except asyncio.CancelledError:
                 seq = holder.get("seq")
                 if seq is not None:
-                    self._record(job, CaptureResult(seq.mcap_path, seq.outcome))
+                    aborted = CaptureResult(seq.mcap_path, seq.outcome)
+                    self._record(job, aborted)
+                    if job.reply is not None and not job.reply.done():  # the client prints the outcome
+                        job.reply.set_result({"ok": True, "result": aborted.to_dict()})
                 if job.reply is not None and not job.reply.done():
                     job.reply.set_result({"ok": False, "error": f"capture aborted: {self.stop_reason or 'cancelled'}"})
-                raise
+                if not self._cancel_requested or (self._stop is not None and self._stop.is_set()):
+                    raise
+                self._cancel_requested = False
+                # plantfuse cancel: the capture ended safely (the sequence made the station safe);
+                # the daemon goes on serving
+                asyncio.current_task().uncancel()  # type: ignore[union-attr]
+                continue
             finally:
                 self._capture_task = None
                 self.current = None
@@ -299,7 +354,7 @@ class Daemon:
                 req = json.loads(line)
                 if not isinstance(req, dict):
                     raise ValueError("request must be a JSON object")
-                reply = await self._dispatch(req)
+                reply = await self._dispatch(req, writer)
             except (ValueError, KeyError, TypeError) as e:
                 reply = {"ok": False, "error": f"bad request: {e}"}
             writer.write(json.dumps(reply, default=str).encode() + b"\n")
@@ -309,14 +364,34 @@ class Daemon:
         finally:
             writer.close()
 
-    async def _dispatch(self, req: dict[str, Any]) -> dict[str, Any]:
+    async def _dispatch(self, req: dict[str, Any], writer: asyncio.StreamWriter | None = None) -> dict[str, Any]:
         cmd = req.get("cmd")
         if cmd == "status":
             return {"ok": True, "status": self.status()}
         if cmd == "stop":
             self._request_stop(str(req.get("reason", "stop requested on the control socket")), graceful=True)
             return {"ok": True}
+        if cmd == "cancel":
+            if self._capture_task is None or self.current is None:
+                return {"ok": True, "cancelled": None}
+            job = self.current
+            self._cancel_requested = True
+            self._capture_task.cancel(str(req.get("reason", "cancelled on the control socket (plantfuse cancel)")))
+            return {"ok": True, "cancelled": job.describe()}
+        if cmd == "queue":
+            pending = sorted(list(self._jobs._queue)) if self._jobs is not None else []  # type: ignore[attr-defined]
+            return {"ok": True, "current": self.current.describe() if self.current else None,
+                    "pending": [job.describe() for _, _, job in pending],
+                    "next": self._planner.upcoming(now_ns(), 10) if self._planner is not None else []}
         if cmd == "capture":
+            theirs = req.get("config_digest")
+            mine = control.config_digest(self.cfg)
+            if theirs is not None and theirs != mine:
+                return {"ok": False, "code": "config_mismatch",
+                        "error": f"this daemon runs {self.cfg.source_path or '(no file)'}, the request comes with "
+                                 f"{req.get('config_path') or 'another file'}: a different configuration of station "
+                                 f"{self.cfg.station_id} (digest {mine} here, {theirs} there); capture with "
+                                 f"--config {self.cfg.source_path}, or stop the daemon first (plantfuse stop)"}
             plant = req.get("plant_id")
             if not isinstance(plant, str) or not plant:
                 raise ValueError("capture needs a non-empty 'plant_id'")
@@ -325,12 +400,16 @@ class Daemon:
                 raise ValueError(f"capture 'position' must be a non-empty string, got {position!r}")
             if self._stop is not None and self._stop.is_set():
                 return {"ok": False, "error": "daemon is stopping"}
+            if self.device_problems:
+                return {"ok": False, "code": "waiting_for_devices", "error": "waiting for devices: " + "; ".join(
+                    f"{n}: {why}" for n, why in sorted(self.device_problems.items()))}
             out = Path(req["out_dir"]) if req.get("out_dir") else self.out_dir
             fut = asyncio.get_running_loop().create_future()
+            progress = _progress_streamer(writer) if req.get("stream") and writer is not None else None
             self.submit(Job(plant, "manual", now_ns(), out, bool(req.get("process", True)), "manual", reply=fut,
-                            position=position), PRIORITY_MANUAL)
+                            position=position, progress=progress), PRIORITY_MANUAL)
             return await fut
-        raise ValueError(f"unknown cmd {cmd!r} (status, capture, stop)")
+        raise ValueError(f"unknown cmd {cmd!r} (status, capture, cancel, queue, stop)")
 
     async def _serve(self) -> None:
         path = self.socket_path
@@ -346,12 +425,46 @@ class Daemon:
             os.umask(old)
         os.chmod(path, 0o600)
 
+    # ------------------------------------------------------------------ devices
+    async def _connect_devices(self) -> bool:
+        """Connect the station; while devices are missing, say ``waiting for devices`` (status
+        and log, the reason per device) and retry with back-off. False if stopped meanwhile."""
+        assert self._stop is not None and self.station is not None
+        delay = CONNECT_FIRST_RETRY_S
+        while True:
+            try:
+                await self.station.connect()
+            except StationConnectError as e:
+                self.state = "waiting for devices"
+                self.device_problems = dict(e.problems)
+                for name, why in e.problems.items():
+                    log.warning("waiting for devices: %s: %s (retry in %.0f s)", name, why, delay,
+                                extra={"station": self.cfg.station_id})
+                self._write_status()
+                wait_s = delay
+                if self.until_ns is not None:
+                    wait_s = min(wait_s, max(0.0, (self.until_ns - now_ns()) / 1e9))
+                try:
+                    await wait_for(self._stop.wait(), wait_s)
+                except TimeoutError:
+                    pass
+                if self.until_ns is not None and now_ns() >= self.until_ns:
+                    self._request_stop("until reached (devices still missing)", graceful=True)
+                if self._stop.is_set():
+                    return False
+                delay = min(delay * 2, CONNECT_MAX_RETRY_S)
+                continue
+            if self.device_problems:
+                log.info("devices connected: %s", ", ".join(sorted(self.device_problems)))
+            self.device_problems = {}
+            return True
+
     # ------------------------------------------------------------------ run
     def _request_stop(self, reason: str, graceful: bool = False) -> None:
         if self._stop is None or self._stop.is_set():
             return
         self.stop_reason = reason
-        log.warning("daemon stopping: %s", reason)
+        log.info("daemon stopping: %s", reason)
         self._graceful = graceful
         if not graceful and self._capture_task is not None:
             self._capture_task.cancel(reason)
@@ -368,7 +481,7 @@ class Daemon:
         if self.schedule is not None:
             prev = self._previous_last_seen()
             self._planner = SlotPlanner(self.schedule, prev if prev and prev < now_ns() else now_ns())
-        for sig in (signal.SIGTERM, signal.SIGINT):
+        for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):  # HUP: its terminal closed
             try:
                 loop.add_signal_handler(sig, self._request_stop, sig.name)
             except (NotImplementedError, RuntimeError, ValueError):
@@ -376,8 +489,9 @@ class Daemon:
         tasks: list[asyncio.Task] = []
         code = 0
         try:
-            await self.station.connect()
-            await self._serve()
+            await self._serve()  # first: status answers while the devices are awaited
+            if not await self._connect_devices():
+                return code
             self.state = "idle"
             self._write_status()
             log.info("daemon for %s listening on %s", self.cfg.station_id, self.socket_path)
@@ -428,7 +542,7 @@ class Daemon:
                 log.error("make_safe on stop: %s", errors)
             await self.station.close()
             await self.queue.aclose()
-            for sig in (signal.SIGTERM, signal.SIGINT):
+            for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):  # HUP: its terminal closed
                 try:
                     loop.remove_signal_handler(sig)
                 except (NotImplementedError, RuntimeError, ValueError):
