@@ -188,7 +188,58 @@ class GenicamLineCameraConfig(LineCameraCommon):
     serial_number: str | None = None
 
 
-LineCameraConfig = Annotated[Union[SimLineCameraConfig, GenicamLineCameraConfig], Field(discriminator="kind")]
+PYLON_PIXEL_BITS = {"Mono8": 8, "Mono10": 10, "Mono12": 12, "Mono16": 16}
+
+
+class PylonCommon(Strict):
+    """A Basler (or other GenICam) camera through the pylon SDK (pypylon, extra ``pylon``).
+
+    Opened by ``serial_number`` or ``user_id`` (the DeviceUserID an operator writes into the
+    camera), else the first camera found. ``trigger``: ``free_run`` at the configured frame
+    rate, ``line`` for a hardware trigger on ``trigger_line`` (e.g. the stage controller's
+    position-compare output wired to Line1), ``software`` for host-timed triggers.
+    ``test_image``: the camera's built-in test pattern (pylon's camera emulation has
+    Testimage1/2), for bring-up and the emulated stations."""
+
+    serial_number: str | None = None
+    user_id: str | None = None
+    pixel_format: Literal["Mono8", "Mono10", "Mono12", "Mono16"] = "Mono12"
+    offset_x: int = Field(default=0, ge=0)
+    offset_y: int = Field(default=0, ge=0)
+    trigger: Literal["free_run", "line", "software"] = "free_run"
+    trigger_line: str = Field(default="Line1", pattern=r"^Line[0-9]$")
+    trigger_activation: Literal["RisingEdge", "FallingEdge"] = "RisingEdge"
+    test_image: Literal["Off", "Testimage1", "Testimage2"] | None = None
+    timestamp_tick_hz: float | None = Field(
+        default=None, gt=0, description="device timestamp tick rate (default: GevTimestampTickFrequency, "
+                                        "else 1 GHz as USB3 Vision)")
+    device_buffers: int = Field(default=16, ge=2, le=1024, description="SDK grab buffers (MaxNumBuffer)")
+    emulation: bool = Field(default=False, description="use pylon's camera emulation (PYLON_CAMEMU): emulated "
+                                                       "cameras are ignored unless this is set")
+
+    @model_validator(mode="after")
+    def _one_identity(self) -> PylonCommon:
+        if self.serial_number and self.user_id:
+            raise ValueError("give serial_number or user_id, not both")
+        bits = PYLON_PIXEL_BITS[self.pixel_format]
+        depth = getattr(self, "bit_depth", bits)
+        if depth != bits:
+            raise ValueError(f"bit_depth ({depth}) does not match pixel_format {self.pixel_format} ({bits} bits)")
+        return self
+
+
+class PylonLineCameraConfig(LineCameraCommon, PylonCommon):
+    """A pushbroom spectral camera on pylon: a GenICam area sensor whose frame is bands rows x
+    pixels columns (the ROI). The band wavelengths come from ``wavelengths_file`` (the
+    camera's calibration: one wavelength in nm per band, a text column or a JSON list) when
+    given, else from ``bands``."""
+
+    kind: Literal["pylon"]
+    wavelengths_file: str | None = None
+
+
+LineCameraConfig = Annotated[Union[SimLineCameraConfig, GenicamLineCameraConfig, PylonLineCameraConfig],
+                             Field(discriminator="kind")]
 
 
 class SnapshotCommon(Strict):
@@ -211,7 +262,23 @@ class XimeaSnapshotConfig(SnapshotCommon):
     serial_number: str | None = None
 
 
-SnapshotConfig = Annotated[Union[SimSnapshotConfig, XimeaSnapshotConfig], Field(discriminator="kind")]
+class PylonSnapshotConfig(SnapshotCommon, PylonCommon):
+    """A snapshot mosaic camera on pylon: the sensor image (``mosaic`` x ``mosaic`` filter tiles)
+    is unpacked into a (rows, cols, mosaic^2) cube; the ROI is ``intrinsics`` times ``mosaic``."""
+
+    kind: Literal["pylon"]
+    mosaic: int = Field(default=5, ge=1, le=8)
+
+    @model_validator(mode="after")
+    def _mosaic_bands(self) -> PylonSnapshotConfig:
+        if self.mosaic * self.mosaic != self.bands.count:
+            raise ValueError(f"a {self.mosaic}x{self.mosaic} mosaic gives {self.mosaic ** 2} bands, "
+                             f"bands.count is {self.bands.count}")
+        return self
+
+
+SnapshotConfig = Annotated[Union[SimSnapshotConfig, XimeaSnapshotConfig, PylonSnapshotConfig],
+                           Field(discriminator="kind")]
 
 
 class DepthCommon(Strict):
@@ -252,7 +319,23 @@ class AzureKinectConfig(DepthCommon):
     device_index: int = 0
 
 
-DepthConfig = Annotated[Union[SimTofConfig, SimRgbdConfig, KinectV2Config, AzureKinectConfig],
+class RealSenseConfig(DepthCommon):
+    """An Intel RealSense RGB-D camera through librealsense (pyrealsense2, extra ``realsense``):
+    colour ``intrinsics.width`` x ``height`` with depth aligned to it. ``serial_number`` picks
+    the device; ``bag_file`` plays a recording instead (bring-up, tests). ``emitter``: the IR
+    projector on or off during the captures."""
+
+    kind: Literal["realsense"]
+    serial_number: str | None = None
+    bag_file: str | None = None
+    depth_width: int = Field(default=848, ge=2)
+    depth_height: int = Field(default=480, ge=2)
+    emitter: bool = True
+    frames_averaged: int = Field(default=1, ge=1, le=64,
+                                 description="depth frames averaged (valid pixels only) per capture")
+
+
+DepthConfig = Annotated[Union[SimTofConfig, SimRgbdConfig, KinectV2Config, AzureKinectConfig, RealSenseConfig],
                         Field(discriminator="kind")]
 
 

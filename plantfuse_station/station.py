@@ -136,6 +136,10 @@ def _build_line_camera(c, world) -> LineScanCamera:
         from drivers.sim.devices import SimLineCamera
 
         return SimLineCamera("line_camera", c, world)
+    if c.kind == "pylon":
+        from drivers.pylon import PylonLineCamera
+
+        return PylonLineCamera("line_camera", c)
     from drivers.vendor import GenicamLineCamera
 
     return GenicamLineCamera("line_camera", c)
@@ -146,6 +150,10 @@ def _build_snapshot(c, world) -> SnapshotCamera:
         from drivers.sim.devices import SimSnapshotCamera
 
         return SimSnapshotCamera("snapshot_camera", c, world)
+    if c.kind == "pylon":
+        from drivers.pylon import PylonSnapshotCamera
+
+        return PylonSnapshotCamera("snapshot_camera", c)
     from drivers.vendor import XimeaSnapshotCamera
 
     return XimeaSnapshotCamera("snapshot_camera", c)
@@ -156,6 +164,10 @@ def _build_depth(c, world) -> DepthSensor:
         from drivers.sim.devices import SimDepthSensor
 
         return SimDepthSensor("depth", c, world)
+    if c.kind == "realsense":
+        from drivers.realsense import RealSenseSensor
+
+        return RealSenseSensor("depth", c)
     from drivers.vendor import AzureKinectSensor, KinectV2Sensor
 
     return KinectV2Sensor("depth", c) if c.kind == "kinect_v2" else AzureKinectSensor("depth", c)
