@@ -114,7 +114,7 @@ def test_failed_buffers_and_overruns_are_counted():
     idx, failed, overruns, sdk_failed, dropped = asyncio.run(main())
     assert failed == 3 and sdk_failed == 3
     assert overruns >= 20
-    gap = sum(b - a - 1 for a, b in zip(idx, idx[1:]))
+    gap = idx[0] + sum(b - a - 1 for a, b in zip(idx, idx[1:]))  # block ids count from 0 at start
     assert gap == sdk_failed + overruns  # every gap in the block ids is a counted loss
     assert dropped >= gap
 
