@@ -75,6 +75,7 @@ class GrabbedFrame:
     device_ticks: int
     host_mono_s: float  # time.monotonic() at arrival (the default event loop's clock)
     image: NDArray
+    trigger_mono_s: float | None = None  # when the host fired its software trigger
 
 
 class PylonGrabber:
@@ -100,6 +101,9 @@ class PylonGrabber:
         self._error: DeviceError | None = None
         self._waiter: tuple[asyncio.AbstractEventLoop, asyncio.Event] | None = None
         self.overruns = 0  # frames dropped because the host buffer was full
+        self.missed_triggers = 0  # software trigger slots the camera was not ready for (or the host late)
+        self._trigger_thread: threading.Thread | None = None
+        self._triggers: collections.deque[float] = collections.deque()
         self.incomplete = 0  # frames the SDK delivered incomplete (failed buffers)
         self.sdk_failed = 0
         self.sdk_underruns = 0
@@ -204,12 +208,15 @@ class PylonGrabber:
         if cfg.test_image is not None and self._read(cam, "TestImageSelector") is not None:
             cam.TestImageSelector.Value = cfg.test_image
         self._set_exposure(cam, self.exposure_ms)
-        if self.frame_rate_hz is not None:
+        if cfg.trigger == "free_run" and self.frame_rate_hz is not None:
             self._set_rate(cam, self.frame_rate_hz)
         cam.TriggerSelector.Value = "FrameStart"
         if cfg.trigger == "free_run":
             cam.TriggerMode.Value = "Off"
-        else:
+        else:  # the trigger sets the rate; the camera's own rate limit must not hold it back
+            enable = cam.GetNodeMap().GetNode("AcquisitionFrameRateEnable")
+            if enable is not None and self._genicam.IsWritable(enable):
+                enable.SetValue(False)
             cam.TriggerMode.Value = "On"
             cam.TriggerSource.Value = cfg.trigger_line if cfg.trigger == "line" else "Software"
             if cfg.trigger == "line":
@@ -242,7 +249,7 @@ class PylonGrabber:
 
         def set_() -> None:
             self._set_exposure(cam, exposure_ms)
-            if frame_rate_hz is not None:
+            if frame_rate_hz is not None and self.cfg.trigger == "free_run":
                 self._set_rate(cam, frame_rate_hz)
 
         await self.worker.call(set_, DEFAULT_TIMEOUT_S, "configuring the pylon camera", self._map_error)
@@ -302,6 +309,41 @@ class PylonGrabber:
         await self.worker.call(start_, DEFAULT_TIMEOUT_S, "starting acquisition", self._map_error)
         self._thread = threading.Thread(target=self._grab_loop, name=f"grab-{self.name}", daemon=True)
         self._thread.start()
+        if self.cfg.trigger == "software" and self.frame_rate_hz:
+            self._triggers.clear()
+            self._trigger_thread = threading.Thread(target=self._trigger_loop, name=f"trigger-{self.name}",
+                                                    daemon=True)
+            self._trigger_thread.start()
+
+    def _trigger_loop(self) -> None:
+        """Host-timed software triggers at ``frame_rate_hz`` on an absolute schedule (a late
+        wake-up does not shift the later triggers); a slot the camera is not ready for, or that
+        the host overslept by a whole period, is a missed line and counted."""
+        pylon, cam = self._pylon, self.cam
+        period = 1.0 / float(self.frame_rate_hz)  # type: ignore[arg-type]
+        t0, k = time.monotonic(), 0
+        while not self._stop.is_set():
+            delay = t0 + k * period - time.monotonic()
+            if delay > 0 and self._stop.wait(delay):
+                break
+            late = int(-delay // period) if delay < 0 else 0
+            if late:
+                self.missed_triggers += late
+                k += late
+            k += 1
+            try:
+                # ready before the next slot: a trigger fired late in its slot is a line stamped late
+                # (positions come from the stamp), a slot with no trigger is a line lost
+                wait_ms = max(1, int((t0 + k * period - time.monotonic()) * 1000))
+                if not cam.WaitForFrameTriggerReady(wait_ms, pylon.TimeoutHandling_Return):
+                    self.missed_triggers += 1
+                    continue
+                t = time.monotonic()
+                with self._lock:
+                    self._triggers.append(t)
+                cam.ExecuteSoftwareTrigger()
+            except Exception:  # noqa: BLE001 - stopped or removed: the grab loop reports it
+                break
 
     def _notify(self) -> None:
         w = self._waiter
@@ -328,11 +370,13 @@ class PylonGrabber:
                 if not cam.IsGrabbing():
                     break
                 continue
+            with self._lock:
+                trig = self._triggers.popleft() if self._triggers else None
             try:
                 if not res.GrabSucceeded():
                     self.incomplete += 1
                     continue
-                frame = GrabbedFrame(int(res.BlockID), int(res.TimeStamp), time.monotonic(), res.GetArray())
+                frame = GrabbedFrame(int(res.BlockID), int(res.TimeStamp), time.monotonic(), res.GetArray(), trig)
             except genicam.GenericException as e:
                 self._error = self._map_error(e, "reading a frame")  # type: ignore[assignment]
                 break
@@ -376,6 +420,9 @@ class PylonGrabber:
         else arrival minus the exposure (declared in ``timestamp_source``)."""
         loop = asyncio.get_running_loop()
         arrival = now_ns() - int((loop.time() - frame.host_mono_s) * 1e9)
+        if frame.trigger_mono_s is not None and frame.device_ticks <= 0:
+            self.timestamp_source = "host_software_trigger"
+            return arrival - int((frame.host_mono_s - frame.trigger_mono_s) * 1e9)
         if frame.device_ticks > 0:
             self.timestamp_source = "device"
             dev_ns = int(frame.device_ticks * (1e9 / self.tick_hz))
@@ -385,7 +432,10 @@ class PylonGrabber:
 
     async def stop(self) -> None:
         thread, self._thread = self._thread, None
+        trigger, self._trigger_thread = self._trigger_thread, None
         self._stop.set()
+        if trigger is not None:
+            await asyncio.get_running_loop().run_in_executor(None, trigger.join, 5.0)
         cam = self.cam
         if cam is not None:
             def stop_() -> None:
@@ -401,7 +451,7 @@ class PylonGrabber:
     @property
     def lost(self) -> int:
         """Frames produced but not delivered: SDK failed buffers and underruns, host overruns."""
-        return max(self.sdk_failed, self.incomplete) + self.sdk_underruns + self.overruns
+        return max(self.sdk_failed, self.incomplete) + self.sdk_underruns + self.overruns + self.missed_triggers
 
     async def grab_one(self, timeout: float) -> GrabbedFrame:
         """One frame outside a running acquisition (software trigger when so configured)."""
@@ -486,7 +536,20 @@ class PylonGrabber:
         return {**self.identity, "pixel_format": self.cfg.pixel_format, "roi": [self.cfg.offset_x, self.cfg.offset_y,
                                                                               self.width, self.height],
                 "trigger": self.cfg.trigger, "timestamp_source": self.timestamp_source,
-                "timestamp_tick_hz": self.tick_hz, "test_image": self.cfg.test_image}
+                "losses": {"sdk_failed_buffers": self.sdk_failed, "incomplete": self.incomplete,
+                           "sdk_underruns": self.sdk_underruns, "host_overruns": self.overruns,
+                           "missed_triggers": self.missed_triggers},
+                "timestamp_tick_hz": self.tick_hz, "test_image": self.cfg.test_image,
+                **({"not_the_scene": self.not_the_scene} if self.not_the_scene else {})}
+
+    @property
+    def not_the_scene(self) -> str:
+        """Why the frames do not show the scene ('' when they do)."""
+        if self.cfg.emulation:
+            return f"pylon camera emulation ({self.cfg.test_image or 'its default test image'}), not a camera"
+        if self.cfg.test_image not in (None, "Off"):
+            return f"the camera's test image {self.cfg.test_image}"
+        return ""
 
 
 def _as_uint16(image: NDArray) -> NDArray[np.uint16]:
@@ -509,7 +572,7 @@ class PylonLineCamera(LineScanCamera):
         self.max_dn = (1 << cfg.bit_depth) - 1
         self.frame_rate_hz = cfg.frame_rate_hz
         self.integration_ms = cfg.integration_ms
-        rate = cfg.frame_rate_hz if cfg.trigger == "free_run" else None
+        rate = cfg.frame_rate_hz if cfg.trigger != "line" else None  # a line trigger: the stage sets the rate
         self.grabber = PylonGrabber(name, cfg, cfg.pixels, bands, rate, cfg.integration_ms, cfg.buffer_lines)
         self._lost0 = 0
 
@@ -533,7 +596,7 @@ class PylonLineCamera(LineScanCamera):
     async def configure(self, frame_rate_hz: float, integration_ms: float) -> None:
         if integration_ms > 1000.0 / frame_rate_hz:
             raise DeviceFault(self.name, f"integration {integration_ms} ms exceeds the frame period at {frame_rate_hz} Hz")
-        await self.grabber.reconfigure(frame_rate_hz if self.cfg.trigger == "free_run" else None, integration_ms)
+        await self.grabber.reconfigure(frame_rate_hz if self.cfg.trigger != "line" else None, integration_ms)
         self.frame_rate_hz, self.integration_ms = frame_rate_hz, integration_ms
 
     async def start(self) -> None:

@@ -506,6 +506,9 @@ class CaptureSequence:
         except Exception as e:  # noqa: BLE001
             devices = {"error": repr(e)}
         self.rec.metadata("devices", {"json": schemas.json_bytes(devices).decode()})
+        for name, desc in devices.items():  # e.g. a camera emulation's test pattern
+            if isinstance(desc, dict) and desc.get("not_the_scene"):
+                o.warnings.append(f"{name}: {desc['not_the_scene']}; the products are not of a plant")
 
     # ------------------------------------------------------------------ depth
     async def _depth_frames(self, n: int, view: int, phase: str, base: float, span: float) -> list[DepthFrame]:

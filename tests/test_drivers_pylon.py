@@ -82,6 +82,32 @@ def test_free_run_at_the_configured_rate_with_no_loss():
     assert abs(np.median(gaps) - 1 / 60) < 0.004
 
 
+def test_software_trigger_keeps_the_rate_and_stamps_the_trigger():
+    async def main():
+        cam = PylonLineCamera("line_camera", line_cfg(trigger="software"))
+        await cam.connect()
+        try:
+            await cam.start()
+            got = []
+            t0 = time.monotonic()
+            async for line in cam.lines(timeout=2.0):
+                got.append(line)
+                if time.monotonic() - t0 > 2.0:
+                    break
+            await cam.stop()
+            return got, cam.grabber.missed_triggers, cam.dropped_lines, await cam.describe()
+        finally:
+            await cam.close()
+
+    lines, missed, dropped, desc = asyncio.run(main())
+    assert desc["timestamp_source"] == "host_software_trigger"
+    span = (lines[-1].timestamp_ns - lines[0].timestamp_ns) / 1e9
+    assert abs((len(lines) - 1 + missed) / span - 60.0) < 1.0  # the schedule holds 60 Hz
+    assert dropped == missed
+    gaps = np.diff([ln.timestamp_ns for ln in lines]) / 1e9
+    assert abs(np.median(gaps) - 1 / 60) < 0.002
+
+
 def test_failed_buffers_and_overruns_are_counted():
     """Incomplete frames (the emulator's ForceFailedBuffer) come from the SDK statistics; a
     host that does not read fast enough overruns the bounded buffer; both show as index gaps."""

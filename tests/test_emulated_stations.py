@@ -1,0 +1,45 @@
+"""The emulated stations: ``plantfuse capture`` with the line camera on the real pylon SDK
+(pylon's camera emulation), in real time, the rest of the station simulated."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from plantfuse_station import schemas
+from plantfuse_station.capture import capture_once
+from plantfuse_station.config import load_yaml, parse_station
+from plantfuse_station.replay import iter_messages
+
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+
+
+def short_pushbroom(tmp_path: Path):
+    """configs/pushbroom.emulated.yaml with a 40 mm scan and two depth frames (test time)."""
+    path = CONFIGS / "pushbroom.emulated.yaml"
+    data = load_yaml(path)
+    data["capture"].update(scan_start_mm=20.32, scan_end_mm=60.32, depth_frames=2)
+    data["storage"]["output_dir"] = str(tmp_path)
+    for light in data["devices"]["lights"]:
+        light["warmup_s"] = 0.2
+    return parse_station(data, str(path))
+
+
+def test_pushbroom_emulated_capture_records_every_line_with_positions(tmp_path):
+    cfg = short_pushbroom(tmp_path)
+    assert not cfg.is_simulated  # real time: the SDK's threads do not run on virtual time
+    res = capture_once(cfg, "emu", tmp_path, process=True, virtual=True)
+    o = res.outcome
+    assert o.outcome == "completed", o.reason
+    assert o.lines_lost == 0 and o.device_dropped_lines == 0 and o.index_gap_lines == 0, o.warnings
+    assert o.lines_in_scan >= o.lines_expected - 1
+    assert any("pylon camera emulation" in w and "not of a plant" in w for w in o.warnings), o.warnings
+    metas = [json.loads(m.data) for _, m in iter_messages(res.mcap_path, {schemas.TOPIC_LINE_META})]
+    assert len(metas) == o.lines_recorded
+    x = np.array([m["stage_position_mm"] for m in metas])
+    assert np.all(np.diff(x) > 0)  # every line has its measured position, along the scan
+    step = np.median(np.diff(x))
+    assert abs(step - cfg.capture.scan_speed_mm_s / 60.0) < 0.02
+    assert "preview_rgb" in res.product_files and not res.processing_errors
