@@ -27,7 +27,10 @@ devices:
     pixels: 782               # ROI width: spatial pixels
     bands: {start_nm: 400.0, stop_nm: 1000.0, count: 582}   # ROI height: bands
     frame_rate_hz: 60.0
-    integration_ms: 12.0
+    # the emulation integrates no light, and after a trigger it is busy for the exposure plus ~4 ms
+    # (p95 ~9 ms on the loaded 2-core build machine): with the paper's 12 ms it misses triggers at
+    # 60 Hz, with 4 ms it keeps up
+    integration_ms: 4.0
     bit_depth: 12
     pose: {position_mm: [153.0, -6.06, 755.0], rotation_deg: [179.6, 0.35, -0.5]}
     optics: {focal_length_px: 2710.0, principal_point_px: 388.4}
