@@ -101,6 +101,7 @@ class PylonGrabber:
         self._error: DeviceError | None = None
         self._waiter: tuple[asyncio.AbstractEventLoop, asyncio.Event] | None = None
         self.overruns = 0  # frames dropped because the host buffer was full
+        self.late_triggers = 0  # of which the host overslept its slot
         self.missed_triggers = 0  # software trigger slots the camera was not ready for (or the host late)
         self._trigger_thread: threading.Thread | None = None
         self._triggers: collections.deque[float] = collections.deque()
@@ -329,6 +330,7 @@ class PylonGrabber:
             late = int(-delay // period) if delay < 0 else 0
             if late:
                 self.missed_triggers += late
+                self.late_triggers += late
                 k += late
             k += 1
             try:
