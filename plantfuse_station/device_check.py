@@ -1,0 +1,192 @@
+"""``plantfuse devices check``: exercise every device of a station once, the day it is wired up.
+
+Connect each device and show its identity and health; jog the stage 1 mm and back (measured);
+switch each lamp on and off and read it back; grab a frame per camera with its timing and
+saturation; a depth frame with its valid fraction. Whatever happens, the station is left safe
+(``Station.make_safe``: lamps off, stage stopped) and that is checked and reported too.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from dataclasses import asdict, dataclass
+from typing import Any, Awaitable, Callable
+
+import numpy as np
+
+from .config import StationConfig
+from .station import Station, build_station
+
+JOG_MM = 1.0
+JOG_TOLERANCE_MM = 0.05
+IDENTITY_KEYS = ("model", "vendor", "serial_number", "user_id", "name", "firmware", "firmware_version",
+                 "board_serial", "port", "device_class", "source")
+
+
+@dataclass
+class CheckResult:
+    device: str
+    check: str
+    ok: bool
+    detail: str = ""
+    seconds: float = 0.0
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def _identity(desc: dict[str, Any]) -> str:
+    parts = [f"{k} {desc[k]}" for k in IDENTITY_KEYS if desc.get(k) not in (None, "")]
+    return ", ".join(parts) or "(no identity reported)"
+
+
+class DeviceCheck:
+    def __init__(self, station: Station, timeout_s: float = 10.0) -> None:
+        self.station = station
+        self.cfg: StationConfig = station.config
+        self.timeout_s = timeout_s
+        self.results: list[CheckResult] = []
+        self.connected: set[str] = set()
+
+    async def _step(self, device: str, check: str, fn: Callable[[], Awaitable[str]]) -> bool:
+        t0 = time.monotonic()
+        try:
+            detail = await asyncio.wait_for(fn(), self.timeout_s + 30.0)
+            self.results.append(CheckResult(device, check, True, detail, time.monotonic() - t0))
+            return True
+        except Exception as e:  # noqa: BLE001 - every failure is a row of the table
+            self.results.append(CheckResult(device, check, False, f"{type(e).__name__}: {e}", time.monotonic() - t0))
+            return False
+
+    async def run(self) -> list[CheckResult]:
+        st = self.station
+        try:
+            for name, dev in st.devices().items():
+                async def connect(dev=dev) -> str:
+                    await dev.connect(self.timeout_s)
+                    return _identity(await dev.describe())
+
+                if await self._step(name, "connect", connect):
+                    self.connected.add(name)
+
+                    async def health(dev=dev) -> str:
+                        h = await dev.health()
+                        if not h.ok:
+                            raise RuntimeError(h.detail or "unhealthy")
+                        return ", ".join(f"{k} {v}" for k, v in h.values.items()) or "ok"
+
+                    await self._step(name, "health", health)
+            if st.stage is not None and st.stage.name in self.connected:
+                await self._step(st.stage.name, f"jog {JOG_MM:g} mm and back", self._jog)
+            for light in st.lights:
+                if light.name in self.connected:
+                    await self._step(light.name, "switch on, read back", lambda light=light: self._lamp(light, True))
+                    await self._step(light.name, "switch off, read back", lambda light=light: self._lamp(light, False))
+            if st.line_camera is not None and st.line_camera.name in self.connected:
+                await self._step(st.line_camera.name, "grab lines", self._lines)
+            if st.snapshot_camera is not None and st.snapshot_camera.name in self.connected:
+                await self._step(st.snapshot_camera.name, "grab a frame", self._snapshot)
+            if st.depth.name in self.connected:
+                await self._step(st.depth.name, "grab a frame", self._depth)
+        finally:
+            await self._leave_safe()
+        return self.results
+
+    async def _jog(self) -> str:
+        stage = self.station.stage
+        assert stage is not None
+        lo, hi = stage.travel_mm
+        x0, _ = await stage.position()
+        target = x0 + JOG_MM if x0 + JOG_MM <= hi else x0 - JOG_MM
+        speed = min(5.0, getattr(self.cfg.devices.stage, "max_speed_mm_s", 5.0))
+        await stage.move_to(target, speed_mm_s=speed, wait=True, timeout=self.timeout_s)
+        x1, _ = await stage.position()
+        await stage.move_to(x0, speed_mm_s=speed, wait=True, timeout=self.timeout_s)
+        x2, _ = await stage.position()
+        moved, back = x1 - x0, x2 - x0
+        if abs(abs(moved) - JOG_MM) > JOG_TOLERANCE_MM or abs(back) > JOG_TOLERANCE_MM:
+            raise RuntimeError(f"commanded {target - x0:+.3f} mm, moved {moved:+.3f} mm; back at {back:+.3f} mm")
+        return f"from {x0:.3f} mm: moved {moved:+.3f} mm, back within {abs(back):.3f} mm (travel {lo:g}..{hi:g})"
+
+    async def _lamp(self, light, on: bool) -> str:
+        await light.set_on(on)
+        state = await light.is_on()
+        if state != on:
+            raise RuntimeError(f"switched {'on' if on else 'off'}, reads back {'on' if state else 'off'}")
+        return f"reads back {'on' if on else 'off'} (the board's relay state, not the light: docs/hardware.md)"
+
+    async def _lines(self) -> str:
+        cam = self.station.line_camera
+        lc = self.cfg.devices.line_camera
+        assert cam is not None and lc is not None
+        await cam.configure(lc.frame_rate_hz, lc.integration_ms)
+        t0 = time.monotonic()
+        await cam.start()
+        stamps, first, sat, peak = [], None, 0.0, 0
+        try:
+            async for line in cam.lines(timeout=max(2.0, 20.0 / lc.frame_rate_hz)):
+                first = first if first is not None else time.monotonic() - t0
+                stamps.append(line.timestamp_ns)
+                sat = max(sat, line.saturated_fraction)
+                peak = max(peak, int(line.data.max()))
+                if len(stamps) >= 30:
+                    break
+        finally:
+            await cam.stop()
+        rate = (len(stamps) - 1) / ((stamps[-1] - stamps[0]) / 1e9) if len(stamps) > 1 else 0.0
+        return (f"first line after {first * 1000:.0f} ms, {rate:.1f} lines/s over {len(stamps)} (configured "
+                f"{lc.frame_rate_hz:g}), lost {cam.dropped_lines}, peak {peak} of {cam.max_dn} DN, "
+                f"saturated {sat:.1%}")
+
+    async def _snapshot(self) -> str:
+        cam = self.station.snapshot_camera
+        sc = self.cfg.devices.snapshot_camera
+        assert cam is not None and sc is not None
+        t0 = time.monotonic()
+        frame = await cam.capture(sc.integration_ms, timeout=self.timeout_s)
+        dt = time.monotonic() - t0
+        max_dn = (1 << sc.bit_depth) - 1
+        sat = float(np.count_nonzero(frame.cube >= max_dn)) / frame.cube.size
+        return (f"{frame.cube.shape[1]} x {frame.cube.shape[0]} x {frame.cube.shape[2]} bands in {dt * 1000:.0f} ms, "
+                f"peak {int(frame.cube.max())} of {max_dn} DN, saturated {sat:.1%}")
+
+    async def _depth(self) -> str:
+        t0 = time.monotonic()
+        frame = await self.station.depth.capture(timeout=self.timeout_s)
+        dt = time.monotonic() - t0
+        z = frame.depth_mm[np.isfinite(frame.depth_mm)]
+        rng = f", {np.percentile(z, 5):.0f}..{np.percentile(z, 95):.0f} mm" if z.size else ""
+        return (f"{frame.depth_mm.shape[1]} x {frame.depth_mm.shape[0]} in {dt * 1000:.0f} ms, "
+                f"valid {frame.valid_fraction:.1%}{rng}" + (", with colour" if frame.color is not None else ""))
+
+    async def _leave_safe(self) -> None:
+        st = self.station
+        t0 = time.monotonic()
+        problems = await st.make_safe()
+        lamps_on = []
+        for light in st.lights:
+            if light.name in self.connected:
+                try:
+                    if await light.is_on():
+                        lamps_on.append(light.name)
+                except Exception as e:  # noqa: BLE001
+                    problems.append(f"{light.name}: {e}")
+        moving = False
+        if st.stage is not None and st.stage.name in self.connected:
+            try:
+                moving = await st.stage.is_moving()
+            except Exception as e:  # noqa: BLE001
+                problems.append(f"{st.stage.name}: {e}")
+        problems += [f"lamp {n} still on" for n in lamps_on] + (["stage still moving"] if moving else [])
+        self.results.append(CheckResult("station", "left safe (lamps off, stage stopped)", not problems,
+                                        "; ".join(problems) or "all lamps read off, stage stopped",
+                                        time.monotonic() - t0))
+
+
+async def check_station(cfg: StationConfig, timeout_s: float = 10.0) -> list[CheckResult]:
+    station = build_station(cfg)
+    try:
+        return await DeviceCheck(station, timeout_s).run()
+    finally:
+        await station.close()
