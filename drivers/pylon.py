@@ -22,6 +22,7 @@ import collections
 import json
 import math
 import os
+import re
 import threading
 import time
 from dataclasses import dataclass
@@ -118,8 +119,11 @@ class PylonGrabber:
         """The device to open: by serial number, or by DeviceUserID (as enumerated, else read
         from each candidate's node map: some transports do not enumerate it), else the first.
         Emulated cameras (device class BaslerCamEmu) only when the config asks for emulation."""
-        if self.cfg.emulation and int(os.environ.get("PYLON_CAMEMU", "0") or 0) < 1:
-            os.environ["PYLON_CAMEMU"] = "1"
+        if self.cfg.emulation:  # emulated cameras are numbered 0815-0000, 0815-0001, ...
+            m = re.fullmatch(r"0815-(\d{4})", self.cfg.serial_number or "")
+            need = int(m.group(1)) + 1 if m else 1
+            if int(os.environ.get("PYLON_CAMEMU", "0") or 0) < need:
+                os.environ["PYLON_CAMEMU"] = str(need)
         tlf = pylon.TlFactory.GetInstance()
         found = list(tlf.EnumerateDevices())
         devices = [d for d in found if (d.GetDeviceClass() == EMULATOR_CLASS) == bool(self.cfg.emulation)]

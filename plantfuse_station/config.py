@@ -333,6 +333,15 @@ class RealSenseConfig(DepthCommon):
     emitter: bool = True
     frames_averaged: int = Field(default=1, ge=1, le=64,
                                  description="depth frames averaged (valid pixels only) per capture")
+    software_device_from_sim: bool = Field(
+        default=False, description="a RealSense software device fed from the simulated world stands in for the "
+                                   "camera (the emulated stations): the SDK path runs, the scene is simulated")
+
+    @model_validator(mode="after")
+    def _one_source(self) -> RealSenseConfig:
+        if sum(bool(x) for x in (self.serial_number, self.bag_file, self.software_device_from_sim)) > 1:
+            raise ValueError("give one of serial_number, bag_file, software_device_from_sim")
+        return self
 
 
 DepthConfig = Annotated[Union[SimTofConfig, SimRgbdConfig, KinectV2Config, AzureKinectConfig, RealSenseConfig],

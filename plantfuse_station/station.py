@@ -167,7 +167,12 @@ def _build_depth(c, world) -> DepthSensor:
     if c.kind == "realsense":
         from drivers.realsense import RealSenseSensor
 
-        return RealSenseSensor("depth", c)
+        source = None
+        if c.software_device_from_sim:
+            from drivers.sim.realsense_feed import SimRealSenseFeed
+
+            source = SimRealSenseFeed(c, world)
+        return RealSenseSensor("depth", c, source=source)
     from drivers.vendor import AzureKinectSensor, KinectV2Sensor
 
     return KinectV2Sensor("depth", c) if c.kind == "kinect_v2" else AzureKinectSensor("depth", c)

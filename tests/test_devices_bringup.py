@@ -61,3 +61,14 @@ def test_devices_check_reports_a_missing_camera_and_still_leaves_safe(tmp_path, 
     assert "FAIL" in out and "no emulated pylon camera with serial number 4242-0000" in out
     assert "all lamps read off, stage stopped" in out
     assert main(["devices", "check", "--config", str(tmp_path / "nope.yaml")]) == 2
+
+
+def test_devices_check_snapshot_emulated(capsys):
+    rc = main(["devices", "check", "--config", str(CONFIGS / "snapshot.emulated.yaml"), "--json"])
+    results = json.loads(capsys.readouterr().out)
+    by = {(r["device"], r["check"]): r for r in results}
+    assert rc == 0, [r for r in results if not r["ok"]]
+    assert "serial_number 0815-0001" in by[("snapshot_camera", "connect")]["detail"]
+    assert "204 x 208 x 25 bands" in by[("snapshot_camera", "grab a frame")]["detail"]
+    assert "SIM-RS-0001" in by[("depth", "connect")]["detail"]
+    assert "640 x 360" in by[("depth", "grab a frame")]["detail"] and "with colour" in by[("depth", "grab a frame")]["detail"]

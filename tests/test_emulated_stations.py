@@ -49,3 +49,25 @@ def test_pushbroom_emulated_capture_records_every_line_with_positions(tmp_path):
     step = np.median(np.diff(x))
     assert abs(step - cfg.capture.scan_speed_mm_s / 60.0) < 0.02
     assert "preview_rgb" in res.product_files and not res.processing_errors
+
+
+def test_snapshot_emulated_capture_through_pylon_and_realsense(tmp_path):
+    path = CONFIGS / "snapshot.emulated.yaml"
+    data = load_yaml(path)
+    data["capture"].update(views=2, depth_frames=2)
+    data["storage"]["output_dir"] = str(tmp_path)
+    for light in data["devices"]["lights"]:
+        light["warmup_s"] = 0.2
+    cfg = parse_station(data, str(path))
+    res = capture_once(cfg, "emu", tmp_path, process=True, virtual=True)
+    o = res.outcome
+    assert o.outcome == "completed", o.reason
+    assert o.views_recorded == 2 and o.depth_frames == 4
+    warned = " ".join(o.warnings)
+    assert "snapshot_camera: pylon camera emulation" in warned and "depth: RealSense software device" in warned
+    snaps = list(iter_messages(res.mcap_path, {schemas.TOPIC_SNAPSHOT_META}))
+    metas = [json.loads(m.data) for _, m in snaps]
+    assert [m["bands"] for m in metas] == [25, 25] and metas[0]["rows"] == 208 and metas[0]["cols"] == 204
+    colors = list(iter_messages(res.mcap_path, {schemas.TOPIC_COLOR}))
+    assert len(colors) == 4
+    assert "preview_view01_rgb" in res.product_files and not res.processing_errors

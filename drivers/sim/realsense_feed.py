@@ -42,6 +42,8 @@ class SoftwareRealSense:
         self.fps = fps
         self.depth_units_m = depth_units_m
         dev = rs.software_device()
+        if not dev.supports(rs.camera_info.name):
+            dev.register_info(rs.camera_info.name, "RealSense software device")
         dev.register_info(rs.camera_info.serial_number, serial)
         dev.register_info(rs.camera_info.firmware_version, "software")
         self.depth_sensor = dev.add_sensor("Stereo Module")
