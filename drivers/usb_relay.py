@@ -9,8 +9,10 @@ The board is a HID device with one 8-byte feature report (report id 0):
 
 Control transfers go through pyusb (imported on :meth:`UsbRelayLight.connect`, not before).
 Blocking USB calls run on a one-thread executor per board, each with a timeout. Every switch
-is read back: a relay that does not follow (a welded contact, a board that lost power) is a
-:class:`drivers.errors.DeviceFault`, not a silently dark scan.
+is read back: a board whose state byte does not follow (it lost power, ignored the report) is a
+:class:`drivers.errors.DeviceFault`, not a silently dark scan. The state byte is the coil the board
+drives, not the contact or the lamp: a welded contact or a blown lamp reads as commanded
+(docs/hardware.md, "Lamps").
 """
 
 from __future__ import annotations
