@@ -39,6 +39,11 @@ devices:
     bit_depth: 12
     pose: {position_mm: [153.0, -6.06, 755.0], rotation_deg: [180.0, 0.0, 0.0]}
     optics: {focal_length_px: 2710.0, principal_point_px: 390.5}
+    # the camera's dark level (DN, lens capped): each capture checks the lamps really are dark first
+    # (a welded relay contact reads back "off"; docs/hardware.md, "Lamps"). Measure it, then uncomment:
+    # dark_level_dn: 64.0
+    # A Basler camera on pylon instead (pip install '.[pylon]'): kind: pylon, serial_number: "...",
+    # pixel_format: Mono12, trigger: line (the stage's position output on Line1), no cti_file.
   depth:
     kind: kinect_v2           # intrinsics are replaced by the sensor's factory values on connect
     serial_number: null

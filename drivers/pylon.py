@@ -552,9 +552,10 @@ class PylonGrabber:
     def not_the_scene(self) -> str:
         """Why the frames do not show the scene ('' when they do)."""
         if self.cfg.emulation:
-            return f"pylon camera emulation ({self.cfg.test_image or 'its default test image'}), not a camera"
+            return (f"pylon camera emulation ({self.cfg.test_image or 'its default test image'}), not a camera: "
+                    f"the products are not of a plant")
         if self.cfg.test_image not in (None, "Off"):
-            return f"the camera's test image {self.cfg.test_image}"
+            return f"the camera's test image {self.cfg.test_image}: the products are not of a plant"
         return ""
 
 

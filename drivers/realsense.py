@@ -205,8 +205,7 @@ class RealSenseSensor(DepthSensor):
                            f"recording {self.cfg.bag_file}" if self.cfg.bag_file else "device"),
                 "intrinsics": self.color_model or self.intrinsics.to_dict(), "depth_intrinsics": self.depth_model,
                 "depth_scale_m": self.depth_scale_m, "emitter_enabled": self.emitter,
-                "frames_averaged": self.cfg.frames_averaged, "timestamp_domain": self.timestamp_domain,
-                **({"not_the_scene": "RealSense software device fed by the simulator"} if self.source else {})}
+                "frames_averaged": self.cfg.frames_averaged, "timestamp_domain": self.timestamp_domain}
 
     async def health(self) -> DeviceHealth:
         if self._dev is None:

@@ -11,8 +11,8 @@ Control transfers go through pyusb (imported on :meth:`UsbRelayLight.connect`, n
 Blocking USB calls run on a one-thread executor per board, each with a timeout. Every switch
 is read back: a board whose state byte does not follow (it lost power, ignored the report) is a
 :class:`drivers.errors.DeviceFault`, not a silently dark scan. The state byte is the coil the board
-drives, not the contact or the lamp: a welded contact or a blown lamp reads as commanded
-(docs/hardware.md, "Lamps").
+drives, not the contact or the lamp: a welded contact reads as commanded; the capture senses it
+with the camera (``dark_level_dn``, docs/hardware.md, "Lamps").
 """
 
 from __future__ import annotations

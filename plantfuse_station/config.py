@@ -165,6 +165,12 @@ class LineCameraCommon(Strict):
     pose: PoseConfig
     optics: LineOptics
     buffer_lines: int = Field(default=256, ge=1)
+    dark_level_dn: float | None = Field(
+        default=None, ge=0, description="the camera's dark level (DN; lens capped, or the datasheet): when given, "
+                                        "every capture first takes dark lines with the lamps switched off and "
+                                        "fails on the lamps if they are brighter (a welded relay contact, a lamp "
+                                        "on another circuit, room light)")
+    dark_tolerance_dn: float = Field(default=20.0, gt=0, description="dark lines may exceed dark_level_dn by this")
 
     @model_validator(mode="after")
     def _integration_fits(self) -> LineCameraCommon:

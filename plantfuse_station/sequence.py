@@ -49,6 +49,11 @@ log = logging.getLogger(__name__)
 SATURATED_LINE_FRACTION = 0.01  # a line with more samples than this at full scale counts as saturated
 LATE_LINE_S = 0.25  # a line delivered later than this after its exposure ended counts as late
 POSITION_TOLERANCE_MM = 0.5  # a positioner that stops farther from its target failed the move
+DARK_LINES = 10  # lines averaged for the lamps-off dark check
+
+
+class LampsNotDark(DeviceFault):
+    """The lamps read back off, but the camera sees light (docs/hardware.md, "Lamps")."""
 
 Progress = Callable[[str, float, str], None]
 
@@ -508,7 +513,7 @@ class CaptureSequence:
         self.rec.metadata("devices", {"json": schemas.json_bytes(devices).decode()})
         for name, desc in devices.items():  # e.g. a camera emulation's test pattern
             if isinstance(desc, dict) and desc.get("not_the_scene"):
-                o.warnings.append(f"{name}: {desc['not_the_scene']}; the products are not of a plant")
+                o.warnings.append(f"{name}: {desc['not_the_scene']}")
 
     # ------------------------------------------------------------------ depth
     async def _depth_frames(self, n: int, view: int, phase: str, base: float, span: float) -> list[DepthFrame]:
@@ -557,6 +562,8 @@ class CaptureSequence:
         pre = max(lo, plan.scan_start_mm - run)
         post = min(hi, plan.scan_end_mm + run)
         warmup = max((lc.warmup_s for lc in self.cfg.devices.lights), default=0.0)
+        if lcfg.dark_level_dn is not None:
+            await self._check_dark(lcfg)
         # lamps warm up while the stage runs to its start position
         self._progress("warm-up", 0.02, f"lamps on, {warmup:.1f} s")
         await self._lights(True)
@@ -584,6 +591,31 @@ class CaptureSequence:
         await self._lights(False)
         self._event("lights_off")
         self._event("done")
+
+    async def _check_dark(self, lcfg) -> None:
+        """The relay read-back is the board's coil state, not the light: with the lamps switched
+        off, the line camera must see its dark level, or the capture fails on the lamps."""
+        cam = self.station.line_camera
+        assert cam is not None
+        await self._lights(False)
+        await cam.configure(lcfg.frame_rate_hz, lcfg.integration_ms)
+        await cam.start()
+        means: list[float] = []
+        try:
+            async for line in cam.lines(timeout=max(1.0, 20.0 / lcfg.frame_rate_hz)):
+                means.append(float(line.data.mean()))
+                if len(means) >= DARK_LINES:
+                    break
+        finally:
+            await cam.stop()
+        level = float(np.median(means))
+        limit = lcfg.dark_level_dn + lcfg.dark_tolerance_dn
+        self._event("dark_check", mean_dn=level, dark_level_dn=lcfg.dark_level_dn, limit_dn=limit, lines=len(means))
+        if level > limit:
+            names = ", ".join(light.name for light in self.station.lights)
+            raise LampsNotDark(names, f"lamps read back off but {cam.name} sees light: dark lines at {level:.1f} DN, "
+                                      f"dark level {lcfg.dark_level_dn:g} + {lcfg.dark_tolerance_dn:g} DN (a welded "
+                                      f"relay contact, a lamp on another circuit, room light)")
 
     def _move_timeout(self, distance: float, speed: float) -> float:
         return 10.0 + 2.0 * distance / speed

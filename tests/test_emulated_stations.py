@@ -64,7 +64,7 @@ def test_snapshot_emulated_capture_through_pylon_and_realsense(tmp_path):
     assert o.outcome == "completed", o.reason
     assert o.views_recorded == 2 and o.depth_frames == 4
     warned = " ".join(o.warnings)
-    assert "snapshot_camera: pylon camera emulation" in warned and "depth: RealSense software device" in warned
+    assert "snapshot_camera: pylon camera emulation" in warned and "depth" not in warned  # simulated, not a pattern
     snaps = list(iter_messages(res.mcap_path, {schemas.TOPIC_SNAPSHOT_META}))
     metas = [json.loads(m.data) for _, m in snaps]
     assert [m["bands"] for m in metas] == [25, 25] and metas[0]["rows"] == 208 and metas[0]["cols"] == 204
