@@ -581,7 +581,8 @@ class PylonLineCamera(LineScanCamera):
         self.integration_ms = cfg.integration_ms
         rate = cfg.frame_rate_hz if cfg.trigger != "line" else None  # a line trigger: the stage sets the rate
         self.grabber = PylonGrabber(name, cfg, cfg.pixels, bands, rate, cfg.integration_ms, cfg.buffer_lines)
-        self._lost0 = 0
+        self._next_index = 0  # line indices keep increasing across acquisitions (block ids restart at 0)
+        self._base = 0
 
     async def connect(self, timeout: float = DEFAULT_TIMEOUT_S) -> None:
         await self.grabber.open(timeout)
@@ -607,6 +608,8 @@ class PylonLineCamera(LineScanCamera):
         self.frame_rate_hz, self.integration_ms = frame_rate_hz, integration_ms
 
     async def start(self) -> None:
+        if self.grabber._thread is None:
+            self._base = self._next_index
         await self.grabber.start()
 
     async def stop(self) -> None:
@@ -625,8 +628,9 @@ class PylonLineCamera(LineScanCamera):
                                              f"{self.pixels} pixels x {len(self.wavelengths_nm)} bands")
             data = np.ascontiguousarray(_as_uint16(frame.image).T)
             sat = float(np.count_nonzero(data >= self.max_dn)) / data.size
-            yield LineFrame(frame.block_id, g.host_stamp_ns(frame), data, self.integration_ms,
-                            saturated_fraction=sat)
+            index = self._base + frame.block_id
+            self._next_index = index + 1
+            yield LineFrame(index, g.host_stamp_ns(frame), data, self.integration_ms, saturated_fraction=sat)
 
 
 # ------------------------------------------------------------------------------ snapshot camera

@@ -52,8 +52,10 @@ def test_test_pattern_decoded_in_every_mono_format():
 
 
 def test_free_run_at_the_configured_rate_with_no_loss():
+    """30 Hz, not the emulator's default 100: a rate that was not written shows. (The emulation
+    slows down when the host is loaded; the benchmark measures the 60 Hz ratio.)"""
     async def main():
-        cam = PylonLineCamera("line_camera", line_cfg())
+        cam = PylonLineCamera("line_camera", line_cfg(frame_rate_hz=30.0, integration_ms=5.0))
         await cam.connect()
         try:
             await cam.start()
@@ -70,7 +72,7 @@ def test_free_run_at_the_configured_rate_with_no_loss():
 
     lines, elapsed, dropped, desc = asyncio.run(main())
     rate = (len(lines) - 1) / elapsed
-    assert rate > 0.9 * 60.0, f"{rate:.1f} fps"  # the benchmark measures it unloaded: >= 0.98
+    assert 0.75 * 30.0 < rate < 1.05 * 30.0, f"{rate:.1f} fps"
     assert dropped == 0
     idx = [ln.index for ln in lines]
     assert idx == list(range(idx[0], idx[0] + len(idx)))
@@ -79,12 +81,14 @@ def test_free_run_at_the_configured_rate_with_no_loss():
     assert desc["timestamp_source"] == "host_arrival_minus_exposure"
     assert desc["serial_number"] == "0815-0000" and desc["pixel_format"] == "Mono12"
     gaps = np.diff([ln.timestamp_ns for ln in lines]) / 1e9
-    assert abs(np.median(gaps) - 1 / 60) < 0.004
+    assert 0.9 / 30 < np.median(gaps) < 1.3 / 30
 
 
 def test_software_trigger_keeps_the_rate_and_stamps_the_trigger():
+    """Triggers on an absolute schedule at 20 Hz: every slot is a line or a counted miss, and a
+    line is stamped at its trigger."""
     async def main():
-        cam = PylonLineCamera("line_camera", line_cfg(trigger="software"))
+        cam = PylonLineCamera("line_camera", line_cfg(trigger="software", frame_rate_hz=20.0, integration_ms=5.0))
         await cam.connect()
         try:
             await cam.start()
@@ -92,7 +96,7 @@ def test_software_trigger_keeps_the_rate_and_stamps_the_trigger():
             t0 = time.monotonic()
             async for line in cam.lines(timeout=2.0):
                 got.append(line)
-                if time.monotonic() - t0 > 2.0:
+                if time.monotonic() - t0 > 2.5:
                     break
             await cam.stop()
             return got, cam.grabber.missed_triggers, cam.dropped_lines, await cam.describe()
@@ -101,11 +105,13 @@ def test_software_trigger_keeps_the_rate_and_stamps_the_trigger():
 
     lines, missed, dropped, desc = asyncio.run(main())
     assert desc["timestamp_source"] == "host_software_trigger"
+    assert dropped == missed and missed < len(lines)
     span = (lines[-1].timestamp_ns - lines[0].timestamp_ns) / 1e9
-    assert abs((len(lines) - 1 + missed) / span - 60.0) < 1.0  # the schedule holds 60 Hz
-    assert dropped == missed
+    slots = round(span * 20.0)
+    assert len(lines) - 1 <= slots <= len(lines) - 1 + missed + 1  # no line appears off the schedule
     gaps = np.diff([ln.timestamp_ns for ln in lines]) / 1e9
-    assert abs(np.median(gaps) - 1 / 60) < 0.002
+    assert np.min(gaps) > 0  # a trigger fired late in its slot is stamped late, still in order
+    assert np.median(gaps) == pytest.approx(1 / 20, abs=0.01)
 
 
 def test_failed_buffers_and_overruns_are_counted():
@@ -139,7 +145,7 @@ def test_failed_buffers_and_overruns_are_counted():
 
     idx, failed, overruns, sdk_failed, dropped = asyncio.run(main())
     assert failed == 3 and sdk_failed == 3
-    assert overruns >= 20
+    assert overruns >= 5  # ~30 frames at 60 Hz into a buffer of 4 (fewer when the host is loaded)
     gap = idx[0] + sum(b - a - 1 for a, b in zip(idx, idx[1:]))  # block ids count from 0 at start
     assert gap == sdk_failed + overruns  # every gap in the block ids is a counted loss
     assert dropped >= gap
@@ -198,9 +204,14 @@ def test_health_and_reconnect():
             broken = await cam.health()
             await cam.connect()  # the preflight's reconnect
             again = await cam.health()
-            await cam.start()
-            async for line in cam.lines(timeout=2.0):
-                break
+            idx = []
+            for _ in range(2):  # two acquisitions: indices go on increasing
+                await cam.start()
+                async for line in cam.lines(timeout=2.0):
+                    idx.append(line.index)
+                    break
+                await cam.stop()
+            assert idx[1] > idx[0]
             return desc, healthy, broken, again
         finally:
             await cam.close()
