@@ -53,6 +53,12 @@ LATE_LINE_S = 0.25  # a line delivered later than this after its exposure ended 
 POSITION_TOLERANCE_MM = 0.5  # a positioner that stops farther from its target failed the move
 WATCHDOG_SLACK_S = 30.0  # added to every phase's limit: longer than a device call's own timeout and its retries, so the typed device error comes first
 RUNAWAY_MARGIN = 0.05  # a scan may record 5 % more lines than its run (run-up to run-out) plans
+DARK_LINES = 10  # lines averaged for the lamps-off dark check
+
+
+class LampsNotDark(DeviceFault):
+    """The lamps read back off, but the camera sees light (docs/hardware.md, "Lamps")."""
+
 
 Progress = Callable[[str, float, str], None]
 
@@ -580,6 +586,9 @@ class CaptureSequence:
         except Exception as e:  # noqa: BLE001
             devices = {"error": repr(e)}
         self.rec.metadata("devices", {"json": schemas.json_bytes(devices).decode()})
+        for name, desc in devices.items():  # e.g. a camera emulation's test pattern
+            if isinstance(desc, dict) and desc.get("not_the_scene"):
+                o.warnings.append(f"{name}: {desc['not_the_scene']}")
 
     # ------------------------------------------------------------------ depth
     async def _depth_frames(self, n: int, view: int, phase: str, base: float, span: float) -> list[DepthFrame]:
@@ -629,6 +638,8 @@ class CaptureSequence:
         post = min(hi, plan.scan_end_mm + run)
         warmup = max((lc.warmup_s for lc in self.cfg.devices.lights), default=0.0)
         move_s = self._move_s(post - lo, scfg.max_speed_mm_s, scfg.accel_mm_s2)
+        if lcfg.dark_level_dn is not None:
+            await self._check_dark(lcfg)
         # lamps warm up while the stage runs to its start position
         async with self._phase("warm-up", max(warmup, move_s)):
             self._progress("warm-up", 0.02, f"lamps on, {warmup:.1f} s")
@@ -661,6 +672,31 @@ class CaptureSequence:
             await self._lights(False)
         self._event("lights_off")
         self._event("done")
+
+    async def _check_dark(self, lcfg) -> None:
+        """The relay read-back is the board's coil state, not the light: with the lamps switched
+        off, the line camera must see its dark level, or the capture fails on the lamps."""
+        cam = self.station.line_camera
+        assert cam is not None
+        await self._lights(False)
+        await cam.configure(lcfg.frame_rate_hz, lcfg.integration_ms)
+        await cam.start()
+        means: list[float] = []
+        try:
+            async for line in cam.lines(timeout=max(1.0, 20.0 / lcfg.frame_rate_hz)):
+                means.append(float(line.data.mean()))
+                if len(means) >= DARK_LINES:
+                    break
+        finally:
+            await cam.stop()
+        level = float(np.median(means))
+        limit = lcfg.dark_level_dn + lcfg.dark_tolerance_dn
+        self._event("dark_check", mean_dn=level, dark_level_dn=lcfg.dark_level_dn, limit_dn=limit, lines=len(means))
+        if level > limit:
+            names = ", ".join(light.name for light in self.station.lights)
+            raise LampsNotDark(names, f"lamps read back off but {cam.name} sees light: dark lines at {level:.1f} DN, "
+                                      f"dark level {lcfg.dark_level_dn:g} + {lcfg.dark_tolerance_dn:g} DN (a welded "
+                                      f"relay contact, a lamp on another circuit, room light)")
 
     def _move_timeout(self, distance: float, speed: float) -> float:
         return 10.0 + 2.0 * distance / speed

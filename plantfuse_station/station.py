@@ -253,6 +253,10 @@ def _build_line_camera(c, world) -> LineScanCamera:
         from drivers.sim.devices import SimLineCamera
 
         return SimLineCamera("line_camera", c, world)
+    if c.kind == "pylon":
+        from drivers.pylon import PylonLineCamera
+
+        return PylonLineCamera("line_camera", c)
     from drivers.vendor import GenicamLineCamera
 
     return GenicamLineCamera("line_camera", c)
@@ -263,6 +267,10 @@ def _build_snapshot(c, world) -> SnapshotCamera:
         from drivers.sim.devices import SimSnapshotCamera
 
         return SimSnapshotCamera("snapshot_camera", c, world)
+    if c.kind == "pylon":
+        from drivers.pylon import PylonSnapshotCamera
+
+        return PylonSnapshotCamera("snapshot_camera", c)
     from drivers.vendor import XimeaSnapshotCamera
 
     return XimeaSnapshotCamera("snapshot_camera", c)
@@ -273,6 +281,15 @@ def _build_depth(c, world) -> DepthSensor:
         from drivers.sim.devices import SimDepthSensor
 
         return SimDepthSensor("depth", c, world)
+    if c.kind == "realsense":
+        from drivers.realsense import RealSenseSensor
+
+        source = None
+        if c.software_device_from_sim:
+            from drivers.sim.realsense_feed import SimRealSenseFeed
+
+            source = SimRealSenseFeed(c, world)
+        return RealSenseSensor("depth", c, source=source)
     from drivers.vendor import AzureKinectSensor, KinectV2Sensor
 
     return KinectV2Sensor("depth", c) if c.kind == "kinect_v2" else AzureKinectSensor("depth", c)
