@@ -195,6 +195,18 @@ class LineScanCamera(Device):
     def dropped_lines(self) -> int:
         """Lines the device produced that were lost before delivery (buffer overrun)."""
 
+    async def set_trigger(self, trigger: str) -> None:
+        """What starts each line: ``internal`` (free-run at the configured rate, every camera)
+        or ``stage_position`` (one line per edge of the stage's position-compare output)."""
+        if trigger != "internal":
+            from .errors import DeviceFault
+
+            raise DeviceFault(self.name, f"{type(self).__name__} has no {trigger} trigger input")
+
+    def trigger_pulse(self, t_ns: int, position_mm: float) -> None:
+        """A trigger edge at host time ``t_ns``, delivered in software (the simulation's wire
+        from the stage's position-compare output); a camera wired to the stage ignores it."""
+
     async def make_safe(self) -> None:
         await self.stop()
 

@@ -171,6 +171,10 @@ class LineCameraCommon(Strict):
                                         "fails on the lamps if they are brighter (a welded relay contact, a lamp "
                                         "on another circuit, room light)")
     dark_tolerance_dn: float = Field(default=20.0, gt=0, description="dark lines may exceed dark_level_dn by this")
+    line_trigger: Literal["internal", "stage_position"] = Field(
+        default="internal", description="what starts each line: the camera's clock at frame_rate_hz, or the "
+                                        "stage's position-compare pulse every scan_speed / frame_rate mm "
+                                        "(frame_rate_hz is then the line pitch's rate at scan speed)")
 
     @model_validator(mode="after")
     def _integration_fits(self) -> LineCameraCommon:
@@ -432,6 +436,10 @@ class PushbroomPlan(Strict):
     depth_frames: int = Field(default=20, ge=1)
     position_poll_hz: float = Field(default=20.0, gt=0)
     return_speed_mm_s: float | None = Field(default=None, gt=0)
+    direction: Literal["forward", "reverse"] = Field(
+        default="forward", description="forward scans from scan_start_mm to scan_end_mm, reverse from the end to "
+                                       "the start; every line records its measured position, so the cube is "
+                                       "oriented by position whichever way the stage ran")
     watchdog_factor: float = Field(default=3.0, gt=1, description="a phase running longer than this times "
                                    "its planned duration (plus 30 s) is aborted, the station made safe")
 

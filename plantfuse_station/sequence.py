@@ -39,6 +39,7 @@ import numpy as np
 from drivers.base import DepthFrame, LineFrame
 from drivers.clock import now_ns
 from drivers.errors import DeviceFault, DeviceTimeout
+from drivers.flyscan import FlyStatus, LineCameraFlyer, ScanPlan, StageFlyer
 from drivers.aio import wait_for
 
 from . import schemas
@@ -261,6 +262,130 @@ def _interp_positions(t_ns: np.ndarray, poll_t: np.ndarray, poll_x: np.ndarray) 
         slope = (poll_x[-1] - poll_x[-2]) / (pt[-1] - pt[-2])
         x[hi] = poll_x[-1] + slope * (t[hi] - pt[-1])
     return x
+
+
+class _ScanRecord:
+    """What a capture records of its fly scan: every line with its measured position (the
+    polled stage positions interpolated to mid-exposure), and the line accounting (lost, late,
+    saturated, runaway, undelivered) in the outcome."""
+
+    def __init__(self, seq: CaptureSequence, scan: ScanPlan) -> None:
+        lcfg = seq.cfg.devices.line_camera
+        assert lcfg is not None and seq.rec is not None
+        self.seq, self.scan, self.rec, self.o = seq, scan, seq.rec, seq.outcome
+        self.frame_period = 1.0 / lcfg.frame_rate_hz
+        self.lag_s = lcfg.buffer_lines * self.frame_period + 1.0
+        self.cam_name = seq.station.line_camera.name if seq.station.line_camera is not None else "line camera"
+        # the runaway guard: the lines of the whole run (run-up to run-out) and the delivery
+        # lag, plus a margin; a stream that goes on beyond is a camera that did not stop
+        self.lines_max = int(np.ceil((scan.run_s + self.lag_s) * lcfg.frame_rate_hz * (1.0 + RUNAWAY_MARGIN)))
+        self.pending: list[tuple[LineFrame, int]] = []  # lines whose mid-exposure is after the last poll
+        self.last_index: int | None = None
+        self.last_mid_ns = -1
+        self.end_ns: int | None = None  # when a measured position was first past the region
+        self.caught_up = asyncio.Event()  # the line stream has reached that moment
+
+    async def read(self, cam_fly: LineCameraFlyer) -> None:
+        async for line in cam_fly.collect():
+            self.line(line)
+
+    def line(self, line: LineFrame) -> None:
+        o = self.o
+        t_rx = now_ns()
+        self.rec.image(schemas.TOPIC_LINE, line.data, "mono16", line.timestamp_ns, t_rx, "line_camera", line.index)
+        if self.last_index is not None and line.index > self.last_index + 1:
+            o.index_gap_lines += line.index - self.last_index - 1
+        self.last_index = line.index
+        o.lines_recorded += 1
+        if o.lines_recorded >= o.lines_max:
+            raise RunawayScan(self.cam_name, f"runaway scan: {o.lines_recorded} lines recorded, the run "
+                                             f"plans at most {o.lines_max}")
+        if line.saturated_fraction > SATURATED_LINE_FRACTION:
+            o.lines_saturated += 1
+        if (t_rx - line.timestamp_ns) / 1e9 - line.exposure_ms / 1000.0 > LATE_LINE_S:
+            o.lines_late += 1
+        mid = line.timestamp_ns + int(line.exposure_ms * 5e5)
+        self.pending.append((line, mid))
+        self.last_mid_ns = mid
+        if self.end_ns is not None and mid >= self.end_ns:
+            self.caught_up.set()
+        self.stamp(False)
+
+    def stamp(self, final: bool) -> None:
+        """Position and record the pending lines the polls bracket (all of them if ``final``)."""
+        poll_t, poll_x = self.seq._poll_t, self.seq._poll_x
+        if not self.pending or not poll_t:
+            return
+        ready = [p for p in self.pending if final or p[1] <= poll_t[-1]]
+        if not ready:
+            return
+        t_mid = np.array([p[1] for p in ready], np.int64)
+        xs = _interp_positions(t_mid, np.asarray(poll_t, np.int64), np.asarray(poll_x))
+        for (line, tm), x in zip(ready, xs):
+            line.stage_position_mm = float(x)
+            if self.scan.in_region(float(x)):
+                self.o.lines_in_scan += 1
+            self.rec.json(schemas.TOPIC_LINE_META,
+                          {"index": line.index, "timestamp_ns": line.timestamp_ns, "mid_exposure_ns": tm,
+                           "stage_position_mm": float(x), "exposure_ms": line.exposure_ms,
+                           "saturated_fraction": line.saturated_fraction}, now_ns(), line.timestamp_ns,
+                          line.index)
+        del self.pending[:len(ready)]
+
+    async def until_past_region(self, end: FlyStatus, reading: asyncio.Task[None], stage_fly: StageFlyer) -> None:
+        """Until the stage's ``complete`` is done; a device error of either side is raised."""
+        finished, _ = await asyncio.wait({end.future, reading}, return_when=asyncio.FIRST_COMPLETED)
+        for t in finished:
+            t.result()
+        if reading in finished:
+            raise DeviceFault(self.cam_name, "line stream ended during the scan")
+        self.end_ns = stage_fly.end_passed_ns
+        if self.end_ns is not None and self.last_mid_ns >= self.end_ns:
+            self.caught_up.set()
+
+    async def catch_up(self, reading: asyncio.Task[None]) -> None:
+        """Lines are delivered with some latency (device and driver buffers): the camera is
+        completed only once the stream has reached the moment the stage passed the region."""
+        o = self.o
+        caught = asyncio.get_running_loop().create_task(self.caught_up.wait())
+        await asyncio.wait({caught, reading}, timeout=self.lag_s, return_when=asyncio.FIRST_COMPLETED)
+        caught.cancel()
+        if reading.done():
+            reading.result()  # a device error while catching up
+            raise DeviceFault(self.cam_name, "line stream ended during the scan")
+        if not self.caught_up.is_set():
+            end = self.end_ns or 0
+            missing = int((end - self.last_mid_ns) / 1e9 / self.frame_period) if self.last_mid_ns > 0 else 0
+            o.undelivered_lines = max(missing, 0)
+            o.warnings.append(f"line stream still behind the scan end {self.lag_s:.1f} s after it; "
+                              f"~{o.undelivered_lines} lines exposed before the scan end were never delivered")
+
+    async def close(self, stage_fly: StageFlyer, reading: asyncio.Task[None] | None) -> None:
+        """End polling and reading, bounded: a task that ignored its cancellation must not keep
+        the hardware running (the camera is stopped and the station made safe after this,
+        whatever they do); then position the lines still pending."""
+        tasks = {t for t in (stage_fly.polling, reading) if t is not None}
+        for t in tasks:
+            t.cancel()
+        if tasks:
+            _, stuck = await asyncio.wait(tasks, timeout=0.5)
+            for t in stuck:
+                log.error("capture %s: task %s did not end when cancelled", self.o.capture_id, t.get_name())
+        self.stamp(True)
+
+    def account(self, device_dropped: int, polls: int) -> None:
+        o = self.o
+        o.device_dropped_lines = device_dropped
+        o.lines_lost = max(o.index_gap_lines, o.device_dropped_lines) + o.undelivered_lines
+        self.seq._event("scan_done", lines_recorded=o.lines_recorded, lines_lost=o.lines_lost,
+                        lines_late=o.lines_late, index_gap_lines=o.index_gap_lines,
+                        device_dropped_lines=o.device_dropped_lines, polls=polls)
+        if o.lines_lost:
+            o.warnings.append(f"{o.lines_lost} lines lost during the scan")
+        if o.lines_saturated:
+            o.warnings.append(f"{self.cam_name}: {o.lines_saturated} of {o.lines_recorded} lines saturated "
+                              f"(more than {SATURATED_LINE_FRACTION:.0%} of samples at full scale)")
+            self.seq._event("saturation", device=self.cam_name, lines=o.lines_saturated)
 
 
 class CaptureSequence:
@@ -612,17 +737,31 @@ class CaptureSequence:
         return frames
 
     # ------------------------------------------------------------------ pushbroom
-    async def _poll_stage(self) -> tuple[float, int]:
-        assert self.station.stage is not None and self.rec is not None
-        x, t = await self.station.stage.position(timeout=self._stage_timeout())
+    def _record_pose(self, x: float, t: int) -> None:
+        assert self.rec is not None
         self._poll_t.append(t)
         self._poll_x.append(x)
         self.rec.proto(schemas.TOPIC_STAGE, schemas.stage_transform(x, t), now_ns(), t)
+
+    async def _poll_stage(self) -> tuple[float, int]:
+        assert self.station.stage is not None and self.rec is not None
+        x, t = await self.station.stage.position(timeout=self._stage_timeout())
+        self._record_pose(x, t)
         return x, t
 
     def _stage_timeout(self) -> float:
         s = self.cfg.devices.stage
         return s.timeout_s if s is not None else 5.0
+
+    def _scan_plan(self, plan: PushbroomPlan, rest: float, far: float) -> ScanPlan:
+        """The fly scan of ``plan`` between the run-up/run-out bounds ``rest`` (low end, where
+        the depth frames are taken and the stage returns) and ``far``."""
+        lcfg = self.cfg.devices.line_camera
+        assert lcfg is not None
+        run_from, run_to = (rest, far) if plan.direction == "forward" else (far, rest)
+        return ScanPlan(plan.scan_start_mm, plan.scan_end_mm, plan.scan_speed_mm_s, run_from, run_to,
+                        lcfg.frame_rate_hz, lcfg.integration_ms, direction=plan.direction,
+                        trigger=lcfg.line_trigger, poll_hz=plan.position_poll_hz)
 
     async def _pushbroom(self, plan: PushbroomPlan) -> None:
         stage, cam = self.station.stage, self.station.line_camera
@@ -636,6 +775,7 @@ class CaptureSequence:
         run = plan.scan_speed_mm_s ** 2 / (2 * scfg.accel_mm_s2) + plan.scan_speed_mm_s * 0.05
         pre = max(lo, plan.scan_start_mm - run)
         post = min(hi, plan.scan_end_mm + run)
+        scan = self._scan_plan(plan, pre, post)
         warmup = max((lc.warmup_s for lc in self.cfg.devices.lights), default=0.0)
         move_s = self._move_s(post - lo, scfg.max_speed_mm_s, scfg.accel_mm_s2)
         if lcfg.dark_level_dn is not None:
@@ -660,9 +800,11 @@ class CaptureSequence:
             o.depth_stage_position_mm = float((x0 + x1) / 2)
             self._event("depth_done", stage_position_mm=o.depth_stage_position_mm, frames=plan.depth_frames)
             await self.rec.drain()  # the depth frames are on disk before the line stream starts
-        scan_s = (post - pre) / plan.scan_speed_mm_s + lcfg.buffer_lines / lcfg.frame_rate_hz + 1.0
-        async with self._phase("run-up", scan_s):  # the poller renames it "scan" at the scan start
-            await self._scan(plan, pre, post)
+        # a reverse scan first runs to its far end (a travel move, within the same phase)
+        scan_s = (scan.run_s + lcfg.buffer_lines / lcfg.frame_rate_hz + 1.0
+                  + self._move_s(abs(scan.run_from_mm - pre), scfg.max_speed_mm_s, scfg.accel_mm_s2))
+        async with self._phase("run-up", scan_s):  # renamed "scan" once the stage enters the region
+            await self._scan(scan)
         back_speed = plan.return_speed_mm_s or scfg.max_speed_mm_s
         async with self._phase("return", self._move_s(post - pre, back_speed, scfg.accel_mm_s2)):
             self._event("return_start")
@@ -701,157 +843,46 @@ class CaptureSequence:
     def _move_timeout(self, distance: float, speed: float) -> float:
         return 10.0 + 2.0 * distance / speed
 
-    async def _scan(self, plan: PushbroomPlan, pre: float, post: float) -> None:
-        stage, cam = self.station.stage, self.station.line_camera
-        assert stage is not None and cam is not None and self.rec is not None
-        lcfg = self.cfg.devices.line_camera
-        assert lcfg is not None
+    async def _scan(self, scan: ScanPlan) -> None:
+        """The scan as a fly scan (drivers.flyscan): prepare the stage and the line camera,
+        kick both off, record poses and lines until the stage is past the region, let the line
+        stream catch up with that moment, complete the camera, stop the stage."""
+        stage, cam, scfg = self.station.stage, self.station.line_camera, self.cfg.devices.stage
+        assert stage is not None and cam is not None and scfg is not None
         o = self.outcome
-        loop = asyncio.get_running_loop()
-        period = 1.0 / plan.position_poll_hz
-        frame_period = 1.0 / lcfg.frame_rate_hz
-        scan_s = (post - pre) / plan.scan_speed_mm_s
-        deadline = loop.time() + 2.0 * scan_s + 10.0
-        dropped0 = cam.dropped_lines
-        # the runaway guard: the lines of the whole run (run-up to run-out) and the delivery
-        # lag, plus a margin; a stream that goes on beyond is a camera that did not stop
-        o.lines_max = int(np.ceil((scan_s + lcfg.buffer_lines * frame_period + 1.0) * lcfg.frame_rate_hz
-                                  * (1.0 + RUNAWAY_MARGIN)))
-        pending: list[tuple[LineFrame, int]] = []  # lines whose mid-exposure is after the last poll
-        last_index: int | None = None
-        self._event("scan_start", start_mm=plan.scan_start_mm, end_mm=plan.scan_end_mm,
-                    speed_mm_s=plan.scan_speed_mm_s, run_from_mm=pre, run_to_mm=post)
+        record = _ScanRecord(self, scan)
+        stage_fly = StageFlyer(stage, on_position=self._record_pose, position_timeout_s=self._stage_timeout(),
+                               travel_speed_mm_s=scfg.max_speed_mm_s)
+        cam_fly = LineCameraFlyer(cam)
+        o.lines_max = record.lines_max
+        self._event("scan_start", start_mm=scan.start_mm, end_mm=scan.end_mm, speed_mm_s=scan.speed_mm_s,
+                    run_from_mm=scan.run_from_mm, run_to_mm=scan.run_to_mm, direction=scan.direction,
+                    trigger=scan.trigger)
         self._poll_t.clear()
         self._poll_x.clear()
-        await self._poll_stage()
-        await stage.move_to(post, speed_mm_s=plan.scan_speed_mm_s, wait=False)
-        await cam.start()
-        done = asyncio.Event()
-        caught_up = asyncio.Event()  # the line stream has reached the moment the scan end was passed
-        scan_end: dict[str, int] = {}
-        last_mid = {"ns": -1}
-
-        async def poller() -> None:
-            t_next = loop.time()
-            stalled_since: float | None = None
-            while not done.is_set():
-                t_next += period
-                await asyncio.sleep(max(0.0, t_next - loop.time()))
-                x, _ = await self._poll_stage()
-                self.phase = "run-up" if x < plan.scan_start_mm else "scan"
-                self._progress("scan", 0.15 + 0.8 * min(1.0, max(0.0, (x - pre) / (post - pre))),
-                               f"{x:.1f} mm, {o.lines_recorded} lines")
-                if x >= plan.scan_end_mm:
-                    scan_end["t_ns"] = self._poll_t[-1]
-                    if last_mid["ns"] >= scan_end["t_ns"]:
-                        caught_up.set()
-                    done.set()
-                    return
-                if len(self._poll_x) > 2 and abs(self._poll_x[-1] - self._poll_x[-2]) < 1e-6:
-                    stalled_since = stalled_since or loop.time()
-                    if loop.time() - stalled_since > 1.0 and not await stage.is_moving():
-                        raise DeviceFault(stage.name, f"stage stopped at {x:.3f} mm before the scan end "
-                                                      f"{plan.scan_end_mm} mm")
-                else:
-                    stalled_since = None
-                if loop.time() > deadline:
-                    raise DeviceTimeout(stage.name, f"scan did not reach {plan.scan_end_mm} mm in time")
-
-        def stamp_pending(final: bool) -> None:
-            if not pending:
-                return
-            last_poll = self._poll_t[-1]
-            ready = [p for p in pending if final or p[1] <= last_poll]
-            if not ready:
-                return
-            t_mid = np.array([p[1] for p in ready], np.int64)
-            xs = _interp_positions(t_mid, np.asarray(self._poll_t, np.int64), np.asarray(self._poll_x))
-            for (line, tm), x in zip(ready, xs):
-                line.stage_position_mm = float(x)
-                if plan.scan_start_mm <= x <= plan.scan_end_mm:
-                    o.lines_in_scan += 1
-                self.rec.json(schemas.TOPIC_LINE_META,  # type: ignore[union-attr]
-                              {"index": line.index, "timestamp_ns": line.timestamp_ns, "mid_exposure_ns": tm,
-                               "stage_position_mm": float(x), "exposure_ms": line.exposure_ms,
-                               "saturated_fraction": line.saturated_fraction}, now_ns(), line.timestamp_ns,
-                              line.index)
-            del pending[:len(ready)]
-
-        async def reader() -> None:
-            nonlocal last_index
-            async for line in cam.lines(timeout=max(1.0, 20 * frame_period)):
-                t_rx = now_ns()
-                self.rec.image(schemas.TOPIC_LINE, line.data, "mono16", line.timestamp_ns, t_rx,  # type: ignore[union-attr]
-                               "line_camera", line.index)
-                if last_index is not None and line.index > last_index + 1:
-                    o.index_gap_lines += line.index - last_index - 1
-                last_index = line.index
-                o.lines_recorded += 1
-                if o.lines_recorded >= o.lines_max:
-                    raise RunawayScan(cam.name, f"runaway scan: {o.lines_recorded} lines recorded, the run "
-                                                f"plans at most {o.lines_max}")
-                if line.saturated_fraction > SATURATED_LINE_FRACTION:
-                    o.lines_saturated += 1
-                if (t_rx - line.timestamp_ns) / 1e9 - line.exposure_ms / 1000.0 > LATE_LINE_S:
-                    o.lines_late += 1
-                mid = line.timestamp_ns + int(line.exposure_ms * 5e5)
-                pending.append((line, mid))
-                last_mid["ns"] = mid
-                if "t_ns" in scan_end and mid >= scan_end["t_ns"]:
-                    caught_up.set()
-                stamp_pending(False)
-
-        poll_task = loop.create_task(poller(), name="stage-poller")
-        read_task = loop.create_task(reader(), name="line-reader")
+        await stage_fly.prepare(scan)
+        await cam_fly.prepare(scan, pulses=stage_fly)
+        reading: asyncio.Task[None] | None = None
         try:
-            finished, _ = await asyncio.wait({poll_task, read_task}, return_when=asyncio.FIRST_COMPLETED)
-            for t in finished:
-                t.result()  # re-raise a device error
-            if read_task in finished:
-                raise DeviceFault(cam.name, "line stream ended during the scan")
-            # lines are delivered with some latency (device and driver buffers): stop the camera
-            # only once the stream has caught up with the moment the stage passed the scan end
-            lag_s = lcfg.buffer_lines * frame_period + 1.0
-            caught = loop.create_task(caught_up.wait())
-            await asyncio.wait({caught, read_task}, timeout=lag_s, return_when=asyncio.FIRST_COMPLETED)
-            caught.cancel()
-            if read_task.done():
-                read_task.result()  # a device error while catching up
-                raise DeviceFault(cam.name, "line stream ended during the scan")
-            if not caught_up.is_set():
-                missing = int((scan_end["t_ns"] - last_mid["ns"]) / 1e9 / frame_period) if last_mid["ns"] > 0 else 0
-                o.undelivered_lines = max(missing, 0)
-                o.warnings.append(f"line stream still behind the scan end {lag_s:.1f} s after it; "
-                                  f"~{o.undelivered_lines} lines exposed before the scan end were never delivered")
-            await cam.stop()
-            await self._poll_stage()  # brackets the last lines (the stage is in its run-out)
-            # drain what the camera delivered before it stopped
-            await asyncio.sleep(3 * frame_period)
-            read_task.cancel()
-            await asyncio.gather(read_task, return_exceptions=True)
+            await stage_fly.kickoff()
+            await cam_fly.kickoff()
+            end = stage_fly.complete()
+            end.watch(self._scan_progress)
+            reading = asyncio.get_running_loop().create_task(record.read(cam_fly), name="line-reader")
+            await record.until_past_region(end, reading, stage_fly)
+            await record.catch_up(reading)
+            await cam_fly.complete()
+            await stage_fly.end_polling()
+            await stage_fly.poll()  # brackets the last lines (the stage is in its run-out)
+            await asyncio.sleep(3 * record.frame_period)  # what the camera delivered before it stopped
         finally:
-            done.set()
-            for t in (poll_task, read_task):
-                t.cancel()
-            # bounded: a task that ignored its cancellation must not keep the hardware running
-            # (the camera is stopped and the station made safe after this, whatever they do)
-            _, stuck = await asyncio.wait({poll_task, read_task}, timeout=0.5)
-            for t in stuck:
-                log.error("capture %s: task %s did not end when cancelled", o.capture_id, t.get_name())
-            if self._poll_t:
-                stamp_pending(True)
+            await record.close(stage_fly, reading)
         await stage.stop()
-        o.device_dropped_lines = cam.dropped_lines - dropped0
-        o.lines_lost = max(o.index_gap_lines, o.device_dropped_lines) + o.undelivered_lines
-        self._event("scan_done", lines_recorded=o.lines_recorded, lines_lost=o.lines_lost,
-                    lines_late=o.lines_late, index_gap_lines=o.index_gap_lines,
-                    device_dropped_lines=o.device_dropped_lines, polls=len(self._poll_t))
-        if o.lines_lost:
-            o.warnings.append(f"{o.lines_lost} lines lost during the scan")
-        if o.lines_saturated:
-            o.warnings.append(f"{cam.name}: {o.lines_saturated} of {o.lines_recorded} lines saturated "
-                              f"(more than {SATURATED_LINE_FRACTION:.0%} of samples at full scale)")
-            self._event("saturation", device=cam.name, lines=o.lines_saturated)
+        record.account(cam_fly.dropped_lines, len(self._poll_t))
+
+    def _scan_progress(self, current: float, fraction: float, phase: str, **_: Any) -> None:
+        self.phase = phase
+        self._progress("scan", 0.15 + 0.8 * fraction, f"{current:.1f} mm, {self.outcome.lines_recorded} lines")
 
     # ------------------------------------------------------------------ snapshot
     async def _snapshot(self, plan: SnapshotPlan) -> None:

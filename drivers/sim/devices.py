@@ -15,7 +15,7 @@ import numpy as np
 
 from drivers.base import (DepthFrame, DepthSensor, DeviceHealth, Light, LinearStage, LineFrame,
                           LineScanCamera, RotationStage, SnapshotCamera, SnapshotFrame)
-from drivers.clock import now_ns
+from drivers.clock import loop_time_of_ns, now_ns
 from drivers.errors import DeviceDisconnected, DeviceFault, DeviceTimeout
 from drivers.aio import wait_for
 from drivers.geometry import LineCameraOptics, Pose
@@ -239,10 +239,23 @@ class SimLineCamera(_Threaded, LineScanCamera):
         self._task: asyncio.Task | None = None
         self._dropped = 0
         self._counter = 0
+        self._external = False  # line exposures start on trigger pulses, not the camera's clock
+        self._pulses: asyncio.Queue[int] | None = None
 
     async def close(self) -> None:
         await self.stop()
         await super().close()
+
+    async def set_trigger(self, trigger: str) -> None:
+        """``stage_position``: one line per :meth:`trigger_pulse` (the stage's position-compare)."""
+        if trigger not in ("internal", "stage_position"):
+            raise DeviceFault(self.name, f"no {trigger} trigger input")
+        self._external = trigger == "stage_position"
+
+    def trigger_pulse(self, t_ns: int, position_mm: float) -> None:
+        """A trigger edge at host time ``t_ns`` (the exposure starts then)."""
+        if self._external and self._pulses is not None:
+            self._pulses.put_nowait(t_ns)
 
     async def describe(self) -> dict[str, Any]:
         return {"model": "simulated pushbroom line camera", "pixels": self.pixels,
@@ -280,7 +293,35 @@ class SimLineCamera(_Threaded, LineScanCamera):
         if self._task is not None:
             return
         self._queue = asyncio.Queue()
-        self._task = asyncio.get_running_loop().create_task(self._run(), name=f"{self.name}-acquire")
+        self._pulses = asyncio.Queue()
+        run = self._run_triggered if self._external else self._run
+        self._task = asyncio.get_running_loop().create_task(run(), name=f"{self.name}-acquire")
+
+    def _deliver(self, frame: LineFrame) -> None:
+        assert self._queue is not None
+        if self._queue.qsize() >= self.cfg.buffer_lines:
+            self._queue.get_nowait()
+            self._dropped += 1
+        self._queue.put_nowait(frame)
+
+    async def _run_triggered(self) -> None:
+        """One line per trigger pulse, rendered at the stage position of its mid-exposure;
+        a pulse during the previous exposure is missed, as a real sensor's is (overtrigger)."""
+        loop = asyncio.get_running_loop()
+        assert self._pulses is not None
+        t_free = -float("inf")
+        while True:
+            t_ns = await self._pulses.get()
+            t_start = loop_time_of_ns(t_ns)
+            if t_start < t_free - 1e-9:
+                self._dropped += 1
+                continue
+            t_free = t_start + self.integration_ms / 1000.0
+            t_end = t_start + self.integration_ms / 1000.0
+            await asyncio.sleep(max(0.0, t_end - loop.time()))
+            data, sat = await self._render(self._produce, (t_start + t_end) / 2)
+            self._deliver(LineFrame(self._counter, t_ns, data, self.integration_ms, saturated_fraction=sat))
+            self._counter += 1
 
     async def _run(self) -> None:
         loop = asyncio.get_running_loop()
@@ -320,6 +361,7 @@ class SimLineCamera(_Threaded, LineScanCamera):
             except (asyncio.CancelledError, Exception):
                 pass
             self._task = None
+            self._pulses = None
 
     async def lines(self, timeout: float = 1.0) -> AsyncIterator[LineFrame]:  # type: ignore[override]
         if self._queue is None:
