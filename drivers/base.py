@@ -110,26 +110,24 @@ class Device(abc.ABC):
         await self.close()
 
 
-class LinearStage(Device):
-    """A linear scanning stage, positions in mm along its axis."""
+class MotionStage(Device):
+    """One motion axis, linear (mm) or rotary (degrees), with one interface for both: absolute
+    moves, the measured position with the host time it was valid, home, busy, stop."""
 
-    travel_mm: tuple[float, float]
+    units: str = ""
 
     @abc.abstractmethod
     async def home(self, timeout: float = 60.0) -> None: ...
 
     @abc.abstractmethod
-    async def move_to(self, position_mm: float, speed_mm_s: float | None = None,
+    async def move_to(self, position: float, speed: float | None = None,
                       wait: bool = True, timeout: float = 60.0) -> None:
-        """Absolute move; ``wait`` blocks until the stage is idle at the target."""
-
-    @abc.abstractmethod
-    async def move_at(self, speed_mm_s: float) -> None:
-        """Start a constant-speed move (sign gives direction) until a limit or ``stop``."""
+        """Absolute move (speed in units/s, None for the axis's own); ``wait`` blocks until the
+        axis is idle at the target."""
 
     @abc.abstractmethod
     async def position(self, timeout: float = DEFAULT_TIMEOUT_S) -> tuple[float, int]:
-        """Measured position (mm) and the host time (ns) at which it was valid."""
+        """Measured position (in ``units``) and the host time (ns) at which it was valid."""
 
     @abc.abstractmethod
     async def is_moving(self, timeout: float = DEFAULT_TIMEOUT_S) -> bool: ...
@@ -153,20 +151,33 @@ class LinearStage(Device):
         await self.stop()
 
 
-class RotationStage(Device):
-    """A rotating sample holder, angles in degrees."""
+class LinearStage(MotionStage):
+    """A linear scanning stage, positions in mm along its axis."""
+
+    units = "mm"
+    travel_mm: tuple[float, float]
 
     @abc.abstractmethod
-    async def rotate_to(self, angle_deg: float, timeout: float = 60.0) -> None: ...
+    async def move_to(self, position_mm: float, speed_mm_s: float | None = None,  # type: ignore[override]
+                      wait: bool = True, timeout: float = 60.0) -> None:
+        """Absolute move; ``wait`` blocks until the stage is idle at the target."""
 
     @abc.abstractmethod
-    async def angle(self, timeout: float = DEFAULT_TIMEOUT_S) -> float: ...
+    async def move_at(self, speed_mm_s: float) -> None:
+        """Start a constant-speed move (sign gives direction) until a limit or ``stop``."""
 
-    @abc.abstractmethod
-    async def stop(self, timeout: float = DEFAULT_TIMEOUT_S) -> None: ...
 
-    async def make_safe(self) -> None:
-        await self.stop()
+class RotationStage(MotionStage):
+    """A rotating sample holder, angles in degrees. ``rotate_to``/``angle`` are the motion
+    interface (``move_to``/``position``) in the holder's words."""
+
+    units = "deg"
+
+    async def rotate_to(self, angle_deg: float, timeout: float = 60.0) -> None:
+        await self.move_to(angle_deg, wait=True, timeout=timeout)
+
+    async def angle(self, timeout: float = DEFAULT_TIMEOUT_S) -> float:
+        return (await self.position(timeout))[0]
 
 
 class LineScanCamera(Device):

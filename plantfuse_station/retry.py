@@ -244,11 +244,18 @@ class RetryingRotationStage(_Retrying, RotationStage):
         RotationStage.__init__(self, inner.name)
         self._own(inner=inner, policy=policy, log=log_)
 
-    async def rotate_to(self, angle_deg: float, timeout: float = 60.0) -> None:
-        await self.inner.rotate_to(angle_deg, timeout)
+    async def home(self, timeout: float = 60.0) -> None:
+        await self.inner.home(timeout)
 
-    async def angle(self, timeout: float = 5.0) -> float:
-        return await self._call("angle", lambda: self.inner.angle(timeout), (DeviceDisconnected,))
+    async def move_to(self, position: float, speed: float | None = None, wait: bool = True,
+                      timeout: float = 60.0) -> None:
+        await self.inner.move_to(position, speed, wait, timeout)
+
+    async def position(self, timeout: float = 5.0) -> tuple[float, int]:
+        return await self._call("position", lambda: self.inner.position(timeout), (DeviceDisconnected,))
+
+    async def is_moving(self, timeout: float = 5.0) -> bool:
+        return await self._call("is_moving", lambda: self.inner.is_moving(timeout), (DeviceDisconnected,))
 
     async def stop(self, timeout: float = 5.0) -> None:
         await self._call("stop", lambda: self.inner.stop(timeout), _LINK)

@@ -901,7 +901,7 @@ class CaptureSequence:
             await self._lights(True)
             self._event("lights_on", warmup_s=warmup)
             t_warm = asyncio.get_running_loop().time() + warmup
-            await rot.rotate_to(plan.start_angle_deg, timeout=60.0)
+            await rot.move_to(plan.start_angle_deg, wait=True, timeout=60.0)
             await asyncio.sleep(max(0.0, t_warm - asyncio.get_running_loop().time()))
         axis = tuple(rcfg.axis_position_mm)
         view_s = (self._move_s(360.0 / plan.views, turn_speed, turn_accel) + plan.settle_s
@@ -911,9 +911,9 @@ class CaptureSequence:
                 base, span = 0.05 + 0.9 * view / plan.views, 0.9 / plan.views
                 angle = plan.start_angle_deg + 360.0 * view / plan.views
                 self._progress("views", base, f"view {view + 1}/{plan.views}: rotating to {angle:.1f} deg")
-                await rot.rotate_to(angle, timeout=60.0)
+                await rot.move_to(angle, wait=True, timeout=60.0)
                 await asyncio.sleep(plan.settle_s)
-                measured = await rot.angle()
+                measured, _ = await rot.position()
                 t = now_ns()
                 self.rec.proto(schemas.TOPIC_HOLDER, schemas.holder_transform(measured, t, axis), t, t, view)
                 self._event("view_start", view=view, angle_deg=measured, commanded_deg=angle)
@@ -935,7 +935,7 @@ class CaptureSequence:
                 o.views_recorded += 1
                 self._progress("views", base + span, f"view {view + 1}/{plan.views} done")
         async with self._phase("return", self._move_s(360.0, turn_speed, turn_accel)):
-            await rot.rotate_to(plan.start_angle_deg, timeout=60.0)
+            await rot.move_to(plan.start_angle_deg, wait=True, timeout=60.0)
             await self._lights(False)
         self._event("lights_off")
         self._event("done")

@@ -178,19 +178,43 @@ class SimRotationStage(_SimConnection, RotationStage):
     async def describe(self) -> dict[str, Any]:
         return {"model": "simulated rotating holder", "axis_position_mm": self.world.rotation_axis_mm.tolist()}
 
-    async def rotate_to(self, angle_deg: float, timeout: float = 60.0) -> None:
-        self._require_connected()
-        t = asyncio.get_running_loop().time()
-        arrival = self.axis.move_abs(t, angle_deg)
-        if arrival - t > timeout:
-            raise DeviceTimeout(self.name, f"rotation needs {arrival - t:.1f} s, timeout {timeout:.1f} s")
-        await asyncio.sleep(arrival - t)
+    def _t(self) -> float:
+        return asyncio.get_running_loop().time()
 
-    async def angle(self, timeout: float = 5.0) -> float:
-        return self.axis.position(asyncio.get_running_loop().time())
+    async def _arrive(self, arrival: float, timeout: float) -> None:
+        delay = arrival - self._t()
+        if delay > timeout:
+            raise DeviceTimeout(self.name, f"rotation needs {delay:.1f} s, timeout {timeout:.1f} s")
+        await asyncio.sleep(max(0.0, delay))
+
+    async def home(self, timeout: float = 60.0) -> None:
+        """To 0 degrees (a rotary axis has no end to home against; a Zaber rotary homes to its
+        index mark, 0)."""
+        self._require_connected()
+        await self._arrive(self.axis.home(self._t()), timeout)
+
+    async def move_to(self, position: float, speed: float | None = None, wait: bool = True,
+                      timeout: float = 60.0) -> None:
+        self._require_connected()
+        try:
+            arrival = self.axis.move_abs(self._t(), position, speed)
+        except ValueError as e:
+            raise DeviceFault(self.name, str(e)) from None
+        if wait:
+            await self._arrive(arrival, timeout)
+        elif arrival - self._t() > timeout:
+            raise DeviceTimeout(self.name, f"rotation needs {arrival - self._t():.1f} s, timeout {timeout:.1f} s")
+
+    async def position(self, timeout: float = 5.0) -> tuple[float, int]:
+        self._require_connected()
+        return self.axis.position(self._t()), now_ns()
+
+    async def is_moving(self, timeout: float = 5.0) -> bool:
+        self._require_connected()
+        return self.axis.busy(self._t())
 
     async def stop(self, timeout: float = 5.0) -> None:
-        self.axis.stop(asyncio.get_running_loop().time())
+        self.axis.stop(self._t())
 
 
 # ------------------------------------------------------------------------------ light

@@ -167,7 +167,12 @@ class AxisMechanics:
         # a velocity move is a position move to the limit at that speed, without ripple
         self.move_abs(t, limit, abs(speed), ripple=True)
 
+    @property
+    def home_position(self) -> float:
+        """A linear axis homes against its low end; an endless (rotary) one to its index at 0."""
+        return self.low if self.low > -1e6 else 0.0
+
     def home(self, t: float) -> float:
-        arrival = self.move_abs(t, self.low)
+        arrival = self.move_abs(t, self.home_position)
         self.homed = True
         return arrival

@@ -231,7 +231,7 @@ class SimZaberController:
         if verb == "home":
             self._interrupting(t)
             # homing runs at the maxspeed setting (standing in for limit.approach.maxspeed)
-            self.mech.move_abs(t, self.mech.low, self.maxspeed)
+            self.mech.move_abs(t, self.mech.home_position, self.maxspeed)
             self.mech.homed = True
             self.flags.discard("WR")
             self._event(t, "home")

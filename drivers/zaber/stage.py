@@ -366,14 +366,28 @@ class ZaberRotationStage(_ZaberDevice, RotationStage):
                 "axis": self.axis.axis, "deg_per_microstep": self.deg_per_microstep,
                 **{k: v for k, v in self.info.items() if k != "warnings"}}
 
-    async def rotate_to(self, angle_deg: float, timeout: float = 60.0) -> None:
-        await self._move_and_wait(f"move abs {int(round(angle_deg / self.deg_per_microstep))}", True, timeout,
-                                  f"rotation to {angle_deg:.3f} deg")
+    async def move_to(self, position: float, speed: float | None = None, wait: bool = True,
+                      timeout: float = 60.0) -> None:
+        """Absolute rotation (degrees); ``speed`` (deg/s) is sent with the move (firmware 7's
+        ``move abs POS SPEED ACCEL``, with the controller's own acceleration)."""
+        target = int(round(position / self.deg_per_microstep))
+        text = f"move abs {target}"
+        if speed is not None:
+            if speed <= 0:
+                raise DeviceFault(self.name, f"speed {speed} deg/s must be positive")
+            self._require()
+            accel = await self.axis.get_int("accel", self.io_timeout_s)
+            text = zp.move_abs(0, 0, target, zp.speed_to_data(speed / self.deg_per_microstep), accel).text
+        await self._move_and_wait(text, wait, timeout, f"rotation to {position:.3f} deg")
 
-    async def angle(self, timeout: float = DEFAULT_TIMEOUT_S) -> float:
+    async def position(self, timeout: float = DEFAULT_TIMEOUT_S) -> tuple[float, int]:
         self._require()
-        ustep, _ = await self.axis.position(timeout)
-        return ustep * self.deg_per_microstep
+        ustep, stamp = await self.axis.position(timeout)
+        return ustep * self.deg_per_microstep, stamp
+
+    async def is_moving(self, timeout: float = DEFAULT_TIMEOUT_S) -> bool:
+        self._require()
+        return await self.axis.busy(timeout)
 
     async def home(self, timeout: float = 60.0) -> None:
         await self._move_and_wait("home", True, timeout, "home")

@@ -316,16 +316,25 @@ class FaultyRotationStage(_Outage, RotationStage):
         self.reject_moves = 0
         self._remember_defaults()
 
-    async def rotate_to(self, angle_deg: float, timeout: float = 60.0) -> None:
+    async def home(self, timeout: float = 60.0) -> None:
+        self._link()
+        await self.inner.home(timeout)
+
+    async def move_to(self, position: float, speed: float | None = None, wait: bool = True,
+                      timeout: float = 60.0) -> None:
         self._link()
         if self.reject_moves > 0:
             self.reject_moves -= 1
-            raise DeviceFault(self.name, f"controller rejected rotation to {angle_deg:.2f} deg: RJ BUSY")
-        await self.inner.rotate_to(angle_deg, timeout)
+            raise DeviceFault(self.name, f"controller rejected rotation to {position:.2f} deg: RJ BUSY")
+        await self.inner.move_to(position, speed, wait, timeout)
 
-    async def angle(self, timeout: float = 5.0) -> float:
+    async def position(self, timeout: float = 5.0) -> tuple[float, int]:
         self._link()
-        return await self.inner.angle(timeout)
+        return await self.inner.position(timeout)
+
+    async def is_moving(self, timeout: float = 5.0) -> bool:
+        self._link()
+        return await self.inner.is_moving(timeout)
 
     async def stop(self, timeout: float = 5.0) -> None:
         self._link()
