@@ -158,7 +158,7 @@ class LinearStage(MotionStage):
     travel_mm: tuple[float, float]
 
     @abc.abstractmethod
-    async def move_to(self, position_mm: float, speed_mm_s: float | None = None,  # type: ignore[override]
+    async def move_to(self, position_mm: float, speed_mm_s: float | None = None,
                       wait: bool = True, timeout: float = 60.0) -> None:
         """Absolute move; ``wait`` blocks until the stage is idle at the target."""
 

@@ -1,9 +1,10 @@
 """The capture sequence: preflight, lights, depth first, then the spectral acquisition.
 
 Pushbroom (000_..., section 2.1): lamps on and warm-up (the stage runs to its start position
-meanwhile); ``capture.depth_frames`` depth frames while the plant is still; then the stage runs
-from ``scan_start_mm`` to ``scan_end_mm`` at ``scan_speed_mm_s`` with the line camera
-free-running, and back; lamps off. The stage starts a run-up ``v^2 / (2 a)`` (plus 50 ms at
+meanwhile); ``capture.depth_frames`` depth frames while the plant is still; then a fly scan
+(:mod:`drivers.flyscan`, docs/flyscan.md): the stage runs over ``scan_start_mm`` ..
+``scan_end_mm`` at ``scan_speed_mm_s`` (``capture.direction`` forward or reverse) with the line
+camera free-running or triggered by the stage's position, and back; lamps off. The stage starts a run-up ``v^2 / (2 a)`` (plus 50 ms at
 speed) before the scan start and is stopped a run-out after it, so the whole scan span is at cruise speed and every
 recorded line was taken with the stage moving (strictly monotonic positions).
 
@@ -38,7 +39,7 @@ import numpy as np
 
 from drivers.base import DepthFrame, LineFrame
 from drivers.clock import now_ns
-from drivers.errors import DeviceFault, DeviceTimeout
+from drivers.errors import DeviceFault
 from drivers.flyscan import FlyStatus, LineCameraFlyer, ScanPlan, StageFlyer
 from drivers.aio import wait_for
 
