@@ -31,17 +31,19 @@ from sim_truth import truth_calibration
 CONFIG = Path(__file__).resolve().parent / "configs" / "reprocess_pushbroom_tiny.yaml"
 
 
-def station(direction: str = "forward", trigger: str = "internal"):
+def station(direction: str = "forward", trigger: str = "internal", ripple: float = 0.0):
     """The tiny pushbroom station over a 200 mm scan (the plant's whole length)."""
     d = copy.deepcopy(load_yaml(CONFIG))
     d["capture"].update(scan_start_mm=40.0, scan_end_mm=240.0, scan_speed_mm_s=42.0, direction=direction)
     d["devices"]["line_camera"]["line_trigger"] = trigger
+    if ripple:
+        d["devices"]["stage"].update(speed_ripple=ripple, speed_ripple_period_s=2.0)
     return parse_station(d, str(CONFIG))
 
 
-def capture(tmp_path: Path, direction: str = "forward", trigger: str = "internal"):
-    cfg = station(direction, trigger)
-    r = capture_once(cfg, "fly", tmp_path / f"{direction}-{trigger}", process=False)
+def capture(tmp_path: Path, direction: str = "forward", trigger: str = "internal", ripple: float = 0.0):
+    cfg = station(direction, trigger, ripple)
+    r = capture_once(cfg, "fly", tmp_path / f"{direction}-{trigger}-{ripple}", process=False)
     assert r.outcome.outcome == "completed", r.outcome.reason
     inputs = load_capture(r.mcap_path)
     cal = truth_calibration(cfg)
@@ -95,24 +97,31 @@ def test_a_reverse_scan_fuses_to_the_forward_cloud(forward, tmp_path) -> None:
     assert np.corrcoef(a.mean(1), c.mean(1))[0, 1] < 0.9
 
 
+def steps_at_cruise(positions: np.ndarray) -> np.ndarray:
+    inside = (positions > 45.0) & (positions < 235.0)
+    return np.abs(np.diff(positions[inside]))
+
+
 @pytest.mark.parametrize("direction", ["forward", "reverse"])
 def test_a_line_camera_triggered_by_the_stage_position(forward, tmp_path, direction) -> None:
+    """The stage's speed ripples by +-15 %: a free-running camera's lines spread with it, a
+    camera triggered by the stage's position takes one line per pitch of travel."""
     _, _, fwd_cloud, _ = forward
-    r, inputs, cloud, _ = capture(tmp_path, direction, "stage_position")
+    r, inputs, cloud, _ = capture(tmp_path, direction, "stage_position", ripple=0.15)
     o = r.outcome
     assert o.lines_in_scan >= o.lines_expected - 1 and o.lines_lost == 0 and not o.warnings
     assert scan_event(r.mcap_path)["trigger"] == "stage_position"
     cfg = station(direction, "stage_position")
     pitch = cfg.capture.scan_speed_mm_s / cfg.devices.line_camera.frame_rate_hz
-    pos = inputs.line_positions_mm
-    inside = (pos > 45.0) & (pos < 235.0)  # at cruise speed
-    step = np.abs(np.diff(pos[inside]))
-    # one line per pitch of travel: the spacing is the pitch (a free-running camera's varies
-    # with the stage's speed ripple, a triggered one's does not)
+    step = steps_at_cruise(inputs.line_positions_mm)
     assert np.median(step) == pytest.approx(pitch, rel=0.01)
     assert np.max(np.abs(step - pitch)) < 0.05 * pitch
     a, b = common_spectra(fwd_cloud, cloud)
     assert np.corrcoef(a.mean(1), b.mean(1))[0, 1] > 0.99
+    if direction == "forward":  # the same ripple, free-running
+        _, free, _, _ = capture(tmp_path, direction, "internal", ripple=0.15)
+        spread = steps_at_cruise(free.line_positions_mm)
+        assert np.max(np.abs(spread - pitch)) > 0.1 * pitch
 
 
 def test_a_camera_without_a_trigger_input_refuses_a_triggered_scan() -> None:
