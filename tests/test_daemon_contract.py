@@ -151,7 +151,7 @@ def test_daemon_waits_for_a_missing_serial_port_and_captures_once_it_appears(tmp
     import os
 
     from drivers.sim.timeloop import run
-    from drivers.sim.zaber_controller import SimZaberController
+    from drivers.sim.zaber_controller import SimZaberController, announce_writes
     from drivers.zaber.stage import ZaberLinearStage
     from plantfuse_station.station import build_station
 
@@ -163,8 +163,8 @@ def test_daemon_waits_for_a_missing_serial_port_and_captures_once_it_appears(tmp
                                     events=station.world.events)
     station._closers.append(controller.close)
     s = cfg.devices.stage
-    station.stage = ZaberLinearStage("stage", str(port), mm_per_microstep=upm, travel_mm=s.travel_mm,
-                                     max_speed_mm_s=s.max_speed_mm_s, accel_mm_s2=s.accel_mm_s2)
+    station.stage = announce_writes(ZaberLinearStage("stage", str(port), mm_per_microstep=upm, travel_mm=s.travel_mm,
+                                                     max_speed_mm_s=s.max_speed_mm_s, accel_mm_s2=s.accel_mm_s2))
     sock = tmp_path / "d.sock"
     d = Daemon(cfg, station=station, out_dir=tmp_path / "captures", socket=sock, status=tmp_path / "st.json",
                process=False)
