@@ -411,6 +411,9 @@ class StorageConfig(Strict):
                                    "is ~2x the line rate on one core, too tight for 54.6 MB/s under load")
 
 
+from .monitor.config import AlertsConfig, FoxgloveConfig, WebConfig  # noqa: E402
+
+
 class StationConfig(Strict):
     station_id: str = Field(min_length=1, pattern=r"^[A-Za-z0-9_.-]+$")
     devices: DevicesConfig
@@ -419,6 +422,9 @@ class StationConfig(Strict):
     processing: ProcessingConfig = ProcessingConfig()
     calibration: CalibrationSettings = CalibrationSettings()
     storage: StorageConfig = StorageConfig()
+    web: WebConfig | None = None  # the status web page (plantfuse_station.monitor.web)
+    foxglove: FoxgloveConfig | None = None  # the live Foxglove stream (plantfuse_station.monitor.foxglove_bridge)
+    alerts: AlertsConfig | None = None  # webhook / e-mail alerts (plantfuse_station.monitor.alerts)
     source_path: str | None = Field(default=None, exclude=True)
 
     @property

@@ -35,6 +35,7 @@ from drivers.clock import now_ns
 from . import control
 from .capture import CaptureResult, _apply, run_capture
 from .config import StationConfig
+from .monitor.observer import DaemonObserver, RecordTap, notify
 from .processing_queue import ProcessingQueue
 from .scheduler import Schedule, SlotPlanner, _iso
 from .sequence import CaptureOutcome
@@ -79,7 +80,8 @@ class DaemonStats:
 class Daemon:
     def __init__(self, cfg: StationConfig, schedule: Schedule | None = None, *, out_dir: Path | None = None,
                  socket: Path | None = None, status: Path | None = None, max_captures: int | None = None,
-                 until_ns: int | None = None, process: bool = True, station: Station | None = None) -> None:
+                 until_ns: int | None = None, process: bool = True, station: Station | None = None,
+                 observers: list[DaemonObserver] | None = None) -> None:
         self.cfg = cfg
         self.schedule = schedule
         if schedule is not None:
@@ -109,6 +111,7 @@ class Daemon:
         self.lock = asyncio.Lock()
         self.queue = ProcessingQueue(cfg.processing.workers)
         self.started_ns = 0
+        self.observers: list[DaemonObserver] = list(observers or [])  # web page, live stream, alerts
 
     # ------------------------------------------------------------------ status
     def status(self) -> dict[str, Any]:
@@ -124,10 +127,12 @@ class Daemon:
                 "schedule": self.schedule.source_path if self.schedule else None, "stop_reason": self.stop_reason}
 
     def _write_status(self) -> None:
+        st = self.status()
         try:
-            control.write_json_atomic(self.status_path, self.status())
+            control.write_json_atomic(self.status_path, st)
         except OSError as e:
             log.error("cannot write status %s: %s", self.status_path, e)
+        notify(self.observers, "on_status", st)
 
     def _previous_last_seen(self) -> int | None:
         try:
@@ -186,7 +191,7 @@ class Daemon:
             self._capture_task = asyncio.ensure_future(run_capture(
                 self.station, job.plant_id, job.out_dir, process=job.process and self.process, queue=self.queue,
                 hardware_lock=self.lock, wait_processing=False, started=lambda s: holder.update(seq=s),
-                position=job.position))
+                position=job.position, progress=self._progress_cb(job) if self.observers else None))
             try:
                 result, proc_fut = await self._capture_task
             except asyncio.CancelledError:
@@ -222,6 +227,7 @@ class Daemon:
                "lines_recorded": o.lines_recorded, "lines_lost": o.lines_lost, "views_recorded": o.views_recorded,
                "processing": "queued" if job.process and self.process and result.mcap_path else "none"}
         self.history.append(rec)
+        notify(self.observers, "on_capture_done", rec)
         log.info("capture %s (%s %s): %s %s", o.capture_id, job.source, job.plant_id, o.outcome, o.reason)
         return rec
 
@@ -258,9 +264,15 @@ class Daemon:
             rec["products_dir"] = str(proc.products_dir)
         except Exception as e:  # noqa: BLE001
             rec["processing"] = f"failed: {e!r}"
+        notify(self.observers, "on_processing_done", rec)
         if job.reply is not None and not job.reply.done():
             job.reply.set_result({"ok": True, "result": result.to_dict()})
         self._write_status()
+
+    def _progress_cb(self, job: Job):
+        def cb(phase: str, fraction: float, detail: str = "") -> None:
+            notify(self.observers, "on_progress", job.plant_id, phase, fraction, detail)
+        return cb
 
     def _spawn(self, coro) -> asyncio.Task:
         t = asyncio.ensure_future(coro)
@@ -374,10 +386,16 @@ class Daemon:
             except (NotImplementedError, RuntimeError, ValueError):
                 pass
         tasks: list[asyncio.Task] = []
+        started_observers: list[DaemonObserver] = []
         code = 0
         try:
             await self.station.connect()
             await self._serve()
+            tap = RecordTap(self.observers)
+            self.station.record_tap = tap if tap else None  # read by the capture sequence's recorder
+            for o in self.observers:
+                await o.start(self)
+                started_observers.append(o)
             self.state = "idle"
             self._write_status()
             log.info("daemon for %s listening on %s", self.cfg.station_id, self.socket_path)
@@ -435,4 +453,9 @@ class Daemon:
                     pass
             self.state = "stopped"
             self._write_status()
+            for o in reversed(started_observers):
+                try:
+                    await o.stop()
+                except Exception:  # noqa: BLE001
+                    log.exception("observer %s failed to stop", type(o).__name__)
         return code

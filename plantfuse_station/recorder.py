@@ -96,6 +96,7 @@ class Recorder:
         self._schemas: dict[str, int] = {}
         self._file = None
         self._writer: Writer | None = None
+        self.tap: Any = None  # called with each queued item on the producer side (must not block)
 
     # ------------------------------------------------------------------ lifecycle
     def open(self) -> Recorder:
@@ -170,6 +171,11 @@ class Recorder:
                         raise RecorderError(f"{self.path}: writer stopped: {self._error!r}") from self._error
             self.stats.stall_s += time.perf_counter() - t0
         self.stats.max_queue = max(self.stats.max_queue, self._queue.qsize())
+        if self.tap is not None:
+            try:
+                self.tap(item)
+            except Exception:  # noqa: BLE001 - a live viewer never breaks a recording
+                log.exception("recorder tap failed")
 
     def image(self, topic: str, array: np.ndarray, encoding: str, timestamp_ns: int, log_time_ns: int,
               frame_id: str, sequence: int = 0) -> None:

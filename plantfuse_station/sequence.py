@@ -370,6 +370,7 @@ class CaptureSequence:
         st = self.cfg.storage
         self.rec = Recorder(self.mcap_path, compression=self.compression, flush_interval_s=st.flush_interval_s,
                             queue_messages=st.queue_messages, fsync=self.fsync).open()
+        self.rec.tap = getattr(self.station, "record_tap", None)  # live observers (monitor.observer)
         try:
             await self._write_header()
             self._event("started", plant_id=self.plant_id, family=self.cfg.family, position=self.position or "")

@@ -29,6 +29,7 @@ class Station:
     world: Any = None  # drivers.sim.world.SimWorld for a simulated station
     _closers: list[Any] = field(default_factory=list)
     retry_log: list[Any] = field(default_factory=list)  # filled by plantfuse_station.retry.with_retries
+    record_tap: Any = None  # set by the daemon: live observers of each recorded message (monitor.observer)
 
     def devices(self) -> dict[str, Device]:
         out: dict[str, Device] = {}

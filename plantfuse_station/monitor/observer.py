@@ -1,0 +1,69 @@
+"""The small interface between the daemon and whatever watches it.
+
+The daemon calls these methods on its event loop; an implementation must return at once (store
+a reference, append to a bounded deque, hand over to its own thread). An exception raised by an
+observer is logged and swallowed: watching never breaks a capture.
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:  # pragma: no cover
+    from ..daemon import Daemon
+
+log = logging.getLogger(__name__)
+
+
+class DaemonObserver:
+    """No-op base: override what you need."""
+
+    #: an observer that wants every recorder message (line images, poses, lamps, events) says so
+    wants_records: bool = False
+
+    async def start(self, daemon: Daemon) -> None:
+        """Called on the daemon's loop once the station is connected (may raise to refuse the start)."""
+
+    async def stop(self) -> None:
+        """Called on the daemon's loop when it stops; release threads and sockets."""
+
+    def on_status(self, status: dict[str, Any]) -> None:
+        """The daemon wrote its status (a fresh dict, not modified afterwards)."""
+
+    def on_progress(self, plant_id: str, phase: str, fraction: float, detail: str) -> None:
+        """The running capture's ``(phase, fraction, detail)``; called at the stage-poll rate."""
+
+    def on_capture_done(self, record: dict[str, Any]) -> None:
+        """A capture ended (any outcome); ``record`` is the daemon's history entry."""
+
+    def on_processing_done(self, record: dict[str, Any]) -> None:
+        """The processing of a capture ended; ``record`` has ``processing`` and ``products_dir``."""
+
+    def on_record(self, item: tuple) -> None:
+        """A message the recorder queued: ``(kind, topic, ...)`` as :class:`Recorder` takes it.
+        Arrays are the recorder's own (never modify them)."""
+
+    def on_products(self, products_dir: str, files: dict[str, str]) -> None:
+        """Products of a capture were written (point cloud etc.)."""
+
+
+def notify(observers: list[DaemonObserver], method: str, *args: Any) -> None:
+    for o in observers:
+        try:
+            getattr(o, method)(*args)
+        except Exception:  # noqa: BLE001 - a broken observer must not break the daemon
+            log.exception("observer %s.%s failed", type(o).__name__, method)
+
+
+class RecordTap:
+    """Callable given to the recorder: hands each queued message to the observers that want it."""
+
+    def __init__(self, observers: list[DaemonObserver]) -> None:
+        self.observers = [o for o in observers if o.wants_records]
+
+    def __bool__(self) -> bool:
+        return bool(self.observers)
+
+    def __call__(self, item: tuple) -> None:
+        notify(self.observers, "on_record", item)
