@@ -19,6 +19,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--until", default=None,
                    help="stop at this UTC time (ISO 8601) or after this duration (e.g. 2h, 1d)")
     p.add_argument("--no-process", action="store_true", help="record only")
+    p.add_argument("--web", default=None, metavar="HOST:PORT",
+                   help="serve the status web page (default 127.0.0.1; other hosts need web.token in the station file)")
+    p.add_argument("--foxglove", default=None, metavar="HOST:PORT",
+                   help="stream the capture live to Foxglove (WebSocket; rates in the station's foxglove: section)")
     p.set_defaults(func=run_daemon)
 
 
@@ -55,6 +59,13 @@ def run_daemon(args: argparse.Namespace) -> int:
     except ConfigError as e:
         print(e, file=sys.stderr)
         return 2
+    try:
+        from ..monitor.setup import build_observers
+
+        observers = build_observers(cfg, web=args.web, foxglove=args.foxglove)
+    except ValueError as e:
+        print(f"plantfuse run: {e}", file=sys.stderr)
+        return 2
     virtual = cfg.is_simulated and not args.realtime
     if virtual:
         print(f"{cfg.station_id}: simulated station on virtual time (--realtime for real time)", file=sys.stderr)
@@ -67,7 +78,8 @@ def run_daemon(args: argparse.Namespace) -> int:
             print(f"--until: {e}", file=sys.stderr)
             return 2
         d = Daemon(cfg, schedule, out_dir=args.out, socket=args.socket, status=args.status,
-                   max_captures=args.max_captures, until_ns=until, process=not args.no_process)
+                   max_captures=args.max_captures, until_ns=until, process=not args.no_process,
+                   observers=observers)
         code = await d.run()
         print(f"daemon stopped: {d.stop_reason}; {d.stats.__dict__}", file=sys.stderr)
         return code

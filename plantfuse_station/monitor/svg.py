@@ -1,0 +1,134 @@
+"""Small server-rendered SVG line charts for the pages (no JavaScript, no plotting library per request).
+
+Conventions (Matplotlib's defaults, in short): axis labels name the quantity and its unit; a
+legend only when there is more than one series; points drawn as markers so a single capture
+shows; the reference of an index under the chart.
+"""
+
+from __future__ import annotations
+
+import math
+from html import escape
+
+COLOURS = ["#1b7837", "#762a83", "#2166ac", "#b2182b", "#e08214", "#4d4d4d"]
+
+
+def _ticks(lo: float, hi: float, n: int = 5) -> list[float]:
+    if not math.isfinite(lo) or not math.isfinite(hi):
+        return []
+    if hi == lo:
+        hi, lo = hi + (abs(hi) or 1.0) * 0.05, lo - (abs(lo) or 1.0) * 0.05
+    raw = (hi - lo) / n
+    mag = 10 ** math.floor(math.log10(raw))
+    step = min((m * mag for m in (1, 2, 2.5, 5, 10) if m * mag >= raw), default=10 * mag)
+    start = math.ceil(lo / step) * step
+    out, v = [], start
+    while v <= hi + step * 1e-9:
+        out.append(round(v, 12))
+        v += step
+    return out
+
+
+def _fmt(v: float) -> str:
+    if v == 0:
+        return "0"
+    a = abs(v)
+    if a >= 1000 or a < 0.01:
+        return f"{v:.3g}"
+    return f"{v:.3g}"
+
+
+def line_chart(x: list[float], series: dict[str, list[float]], *, x_labels: list[str], y_label: str,
+               title: str, note: str = "", css_id: str = "", width: int = 560, height: int = 260) -> str:
+    """An SVG chart of ``series`` (name -> y values, NaN = missing) against ``x`` (e.g. capture times),
+    with ``x_labels`` under the first and last point."""
+    ml, mr, mt, mb = 62, 14, 30, 46
+    pw, ph = width - ml - mr, height - mt - mb
+    ys = [v for vals in series.values() for v in vals if v is not None and math.isfinite(v)]
+    parts = [f'<svg class="chart" id="{escape(css_id)}" viewBox="0 0 {width} {height}" role="img" '
+             f'aria-label="{escape(title)}" xmlns="http://www.w3.org/2000/svg">',
+             f'<text x="{ml}" y="18" class="title">{escape(title)}</text>']
+    if not ys or not x:
+        parts.append(f'<text x="{ml + 10}" y="{mt + ph / 2}" class="empty">no values yet</text></svg>')
+        return "".join(parts)
+    lo, hi = min(ys), max(ys)
+    pad = (hi - lo) * 0.08 or (abs(hi) or 1.0) * 0.05
+    lo, hi = lo - pad, hi + pad
+    x0, x1 = min(x), max(x)
+    span = (x1 - x0) or 1.0
+
+    def sx(v: float) -> float:
+        return ml + (pw * (v - x0) / span if x1 > x0 else pw / 2)
+
+    def sy(v: float) -> float:
+        return mt + ph * (1 - (v - lo) / (hi - lo))
+
+    parts.append(f'<rect x="{ml}" y="{mt}" width="{pw}" height="{ph}" class="frame"/>')
+    for t in _ticks(lo, hi):
+        y = sy(t)
+        parts.append(f'<line x1="{ml}" x2="{ml + pw}" y1="{y:.1f}" y2="{y:.1f}" class="grid"/>'
+                     f'<text x="{ml - 6}" y="{y + 4:.1f}" class="tick" text-anchor="end">{_fmt(t)}</text>')
+    parts.append(f'<text transform="translate(14 {mt + ph / 2}) rotate(-90)" class="axis" '
+                 f'text-anchor="middle">{escape(y_label)}</text>')
+    if x_labels:
+        parts.append(f'<text x="{sx(x[0]):.1f}" y="{mt + ph + 16}" class="tick" text-anchor="start">'
+                     f'{escape(x_labels[0])}</text>')
+        if len(x) > 1:
+            parts.append(f'<text x="{sx(x[-1]):.1f}" y="{mt + ph + 16}" class="tick" text-anchor="end">'
+                         f'{escape(x_labels[-1])}</text>')
+    parts.append(f'<text x="{ml + pw / 2}" y="{height - 8}" class="axis" text-anchor="middle">capture time (UTC)'
+                 f'</text>')
+    for k, (name, vals) in enumerate(series.items()):
+        c = COLOURS[k % len(COLOURS)]
+        pts = [(sx(xi), sy(v)) for xi, v in zip(x, vals) if v is not None and math.isfinite(v)]
+        if len(pts) > 1:
+            d = " ".join(f"{px:.1f},{py:.1f}" for px, py in pts)
+            parts.append(f'<polyline points="{d}" fill="none" stroke="{c}" stroke-width="2"/>')
+        for px, py in pts:
+            parts.append(f'<circle class="pt" cx="{px:.1f}" cy="{py:.1f}" r="3.5" fill="{c}"/>')
+        if len(series) > 1:
+            parts.append(f'<rect x="{ml + 8 + 110 * k}" y="{mt + 6}" width="10" height="10" fill="{c}"/>'
+                         f'<text x="{ml + 22 + 110 * k}" y="{mt + 15}" class="tick">{escape(name)}</text>')
+    parts.append("</svg>")
+    if note:
+        parts.append(f'<p class="note">{escape(note)}</p>')
+    return "".join(parts)
+
+
+def band_chart(wavelengths: list[float], median: list[float], q1: list[float], q3: list[float], *,
+               y_label: str, title: str, note: str, width: int = 560, height: int = 260) -> str:
+    """Median spectrum with its interquartile band (one series: no legend)."""
+    ml, mr, mt, mb = 62, 14, 30, 46
+    pw, ph = width - ml - mr, height - mt - mb
+    vals = [v for v in (*q1, *q3, *median) if math.isfinite(v)]
+    parts = [f'<svg class="chart" id="spectra" viewBox="0 0 {width} {height}" role="img" aria-label="{escape(title)}"'
+             f' xmlns="http://www.w3.org/2000/svg"><text x="{ml}" y="18" class="title">{escape(title)}</text>']
+    if not vals or len(wavelengths) < 2:
+        parts.append(f'<text x="{ml + 10}" y="{mt + ph / 2}" class="empty">no spectra</text></svg>')
+        return "".join(parts)
+    lo, hi = min(vals), max(vals)
+    pad = (hi - lo) * 0.08 or 0.05
+    lo, hi = lo - pad, hi + pad
+    w0, w1 = min(wavelengths), max(wavelengths)
+
+    def sx(v: float) -> float:
+        return ml + pw * (v - w0) / (w1 - w0)
+
+    def sy(v: float) -> float:
+        return mt + ph * (1 - (v - lo) / (hi - lo))
+
+    parts.append(f'<rect x="{ml}" y="{mt}" width="{pw}" height="{ph}" class="frame"/>')
+    for t in _ticks(lo, hi):
+        parts.append(f'<line x1="{ml}" x2="{ml + pw}" y1="{sy(t):.1f}" y2="{sy(t):.1f}" class="grid"/>'
+                     f'<text x="{ml - 6}" y="{sy(t) + 4:.1f}" class="tick" text-anchor="end">{_fmt(t)}</text>')
+    for t in _ticks(w0, w1):
+        parts.append(f'<text x="{sx(t):.1f}" y="{mt + ph + 16}" class="tick" text-anchor="middle">{_fmt(t)}</text>')
+    upper = " ".join(f"{sx(w):.1f},{sy(v):.1f}" for w, v in zip(wavelengths, q3))
+    lower = " ".join(f"{sx(w):.1f},{sy(v):.1f}" for w, v in reversed(list(zip(wavelengths, q1))))
+    parts.append(f'<polygon points="{upper} {lower}" fill="#1b7837" fill-opacity="0.25" stroke="none"/>')
+    med = " ".join(f"{sx(w):.1f},{sy(v):.1f}" for w, v in zip(wavelengths, median))
+    parts.append(f'<polyline points="{med}" fill="none" stroke="#1b7837" stroke-width="2"/>')
+    parts.append(f'<text transform="translate(14 {mt + ph / 2}) rotate(-90)" class="axis" text-anchor="middle">'
+                 f'{escape(y_label)}</text><text x="{ml + pw / 2}" y="{height - 8}" class="axis" '
+                 f'text-anchor="middle">wavelength (nm)</text></svg><p class="note">{escape(note)}</p>')
+    return "".join(parts)
