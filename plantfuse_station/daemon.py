@@ -225,6 +225,7 @@ class Daemon:
                "ended_utc": _iso(o.ended_ns) if o.ended_ns else None,
                "mcap": str(result.mcap_path) if result.mcap_path else None,
                "lines_recorded": o.lines_recorded, "lines_lost": o.lines_lost, "views_recorded": o.views_recorded,
+               "safe_errors": list(o.safe_errors),
                "processing": "queued" if job.process and self.process and result.mcap_path else "none"}
         self.history.append(rec)
         notify(self.observers, "on_capture_done", rec)

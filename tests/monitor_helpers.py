@@ -31,6 +31,11 @@ class DaemonThread:
         except BaseException as e:  # noqa: BLE001
             self.error = e
         finally:
+            pending = [t for t in asyncio.all_tasks(self.loop) if not t.done()]
+            for t in pending:
+                t.cancel()
+            if pending:
+                self.loop.run_until_complete(asyncio.gather(*pending, return_exceptions=True))
             self.loop.close()
 
     def __enter__(self) -> DaemonThread:
