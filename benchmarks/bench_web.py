@@ -49,6 +49,9 @@ SCAN_S = 10.0
 
 # ---------------------------------------------------------------------------- clients (another process)
 def _client_process(web_port: int, fox_port: int, pages: list[str], stop: mp.Event, out: mp.Queue) -> None:
+    # the clients stand in for browsers and Foxglove on other machines: their own CPU is not the
+    # station's, so they run at the lowest priority (the server's work stays in the daemon's process)
+    os.nice(19)
     asyncio.run(_clients(web_port, fox_port, pages, stop, out))
 
 
@@ -125,11 +128,15 @@ def _seed_captures(cfg, out: Path, n: int = 3) -> None:
         capture_once(small, "bench-plant", out, process=True, virtual=True)
 
 
-def _recorder_ratio(cfg, tmp: Path, n: int) -> float:
+def _recorder_ratio(cfg, tmp: Path, n: int, repeat: int = 3) -> float:
+    """Best recorder throughput over best bare-writer throughput, interleaved (the machine's other
+    load changes from second to second)."""
     lines = _lines(cfg)
     comp = cfg.storage.compression
-    ours = max(_recorder_mb_s(tmp / f"rec{k}.mcap", lines, n, cfg, comp) for k in range(2))
-    bare = max(_bare_mb_s(tmp / f"bare{k}.mcap", lines, n, comp) for k in range(2))
+    ours, bare = 0.0, 0.0
+    for k in range(repeat):
+        ours = max(ours, _recorder_mb_s(tmp / f"rec{k}.mcap", lines, n, cfg, comp))
+        bare = max(bare, _bare_mb_s(tmp / f"bare{k}.mcap", lines, n, comp))
     for p in list(tmp.glob("rec*.mcap")) + list(tmp.glob("bare*.mcap")):
         p.unlink()
     return ours / bare

@@ -29,13 +29,16 @@ def _ticks(lo: float, hi: float, n: int = 5) -> list[float]:
     return out
 
 
-def _fmt(v: float) -> str:
-    if v == 0:
-        return "0"
-    a = abs(v)
-    if a >= 1000 or a < 0.01:
-        return f"{v:.3g}"
-    return f"{v:.3g}"
+def _fmt(v: float, ticks: list[float] | None = None) -> str:
+    """A tick label with as many decimals as the tick step needs (0.8912, 0.8914, not 0.89, 0.89)."""
+    if ticks and len(ticks) > 1:
+        step = abs(ticks[1] - ticks[0])
+        if step > 0:
+            dec = max(0, -math.floor(math.log10(step) + 1e-9))
+            if abs(v) >= 1e5 or (abs(v) < 1e-3 and v != 0 and step < 1e-4):
+                return f"{v:.{max(2, dec - 2)}e}"
+            return f"{v:.{dec}f}"
+    return "0" if v == 0 else f"{v:.4g}"
 
 
 def line_chart(x: list[float], series: dict[str, list[float]], *, x_labels: list[str], y_label: str,
@@ -64,10 +67,11 @@ def line_chart(x: list[float], series: dict[str, list[float]], *, x_labels: list
         return mt + ph * (1 - (v - lo) / (hi - lo))
 
     parts.append(f'<rect x="{ml}" y="{mt}" width="{pw}" height="{ph}" class="frame"/>')
-    for t in _ticks(lo, hi):
+    ticks = _ticks(lo, hi)
+    for t in ticks:
         y = sy(t)
         parts.append(f'<line x1="{ml}" x2="{ml + pw}" y1="{y:.1f}" y2="{y:.1f}" class="grid"/>'
-                     f'<text x="{ml - 6}" y="{y + 4:.1f}" class="tick" text-anchor="end">{_fmt(t)}</text>')
+                     f'<text x="{ml - 6}" y="{y + 4:.1f}" class="tick" text-anchor="end">{_fmt(t, ticks)}</text>')
     parts.append(f'<text transform="translate(14 {mt + ph / 2}) rotate(-90)" class="axis" '
                  f'text-anchor="middle">{escape(y_label)}</text>')
     if x_labels:
@@ -92,7 +96,7 @@ def line_chart(x: list[float], series: dict[str, list[float]], *, x_labels: list
     parts.append("</svg>")
     if note:
         parts.append(f'<p class="note">{escape(note)}</p>')
-    return "".join(parts)
+    return '<div class="chartbox">' + "".join(parts) + "</div>"
 
 
 def band_chart(wavelengths: list[float], median: list[float], q1: list[float], q3: list[float], *,
@@ -118,11 +122,14 @@ def band_chart(wavelengths: list[float], median: list[float], q1: list[float], q
         return mt + ph * (1 - (v - lo) / (hi - lo))
 
     parts.append(f'<rect x="{ml}" y="{mt}" width="{pw}" height="{ph}" class="frame"/>')
-    for t in _ticks(lo, hi):
+    ticks = _ticks(lo, hi)
+    for t in ticks:
         parts.append(f'<line x1="{ml}" x2="{ml + pw}" y1="{sy(t):.1f}" y2="{sy(t):.1f}" class="grid"/>'
-                     f'<text x="{ml - 6}" y="{sy(t) + 4:.1f}" class="tick" text-anchor="end">{_fmt(t)}</text>')
-    for t in _ticks(w0, w1):
-        parts.append(f'<text x="{sx(t):.1f}" y="{mt + ph + 16}" class="tick" text-anchor="middle">{_fmt(t)}</text>')
+                     f'<text x="{ml - 6}" y="{sy(t) + 4:.1f}" class="tick" text-anchor="end">{_fmt(t, ticks)}</text>')
+    wticks = _ticks(w0, w1)
+    for t in wticks:
+        parts.append(f'<text x="{sx(t):.1f}" y="{mt + ph + 16}" class="tick" text-anchor="middle">{_fmt(t, wticks)}'
+                     f'</text>')
     upper = " ".join(f"{sx(w):.1f},{sy(v):.1f}" for w, v in zip(wavelengths, q3))
     lower = " ".join(f"{sx(w):.1f},{sy(v):.1f}" for w, v in reversed(list(zip(wavelengths, q1))))
     parts.append(f'<polygon points="{upper} {lower}" fill="#1b7837" fill-opacity="0.25" stroke="none"/>')

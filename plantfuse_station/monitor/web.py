@@ -53,7 +53,8 @@ log = logging.getLogger(__name__)
 COOKIE = "plantfuse_token"
 
 TRAIT_PLOTS = [  # key, title, axis label, note (reference)
-    ("leaf_area_cm2", "Leaf area", "leaf area (cm²)", "sum of the leaves' projected areas (traits stage, 000_ §2.5)"),
+    ("leaf_area_cm2", "Leaf area", "leaf area (cm²)", "sum of the leaves' surface areas (depth grid triangulated "
+                                                      "inside each leaf; processing/traits.py)"),
     ("inclination_deg", "Leaf inclination", "inclination (deg)", "area-weighted mean of the leaves' plane normals "
                                                                  "against vertical"),
     ("ndvi", "NDVI", "NDVI (1)", "(R800 − R670)/(R800 + R670); Rouse et al. 1974"),

@@ -44,24 +44,9 @@ def _reflectance_rgb(cloud: SpectralCloud) -> np.ndarray:
 
 
 def _quicklook(path: Path, wl: np.ndarray, before: list[np.ndarray], after: list[np.ndarray]) -> Path:
-    import matplotlib
+    from processing.figures import correction_figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(1, 2, figsize=(10, 3.6))
-    for k, (b, a) in enumerate(zip(before, after)):
-        if len(b):
-            ax[0].plot(wl, np.nanmedian(b, 0), lw=1, label=f"view {k}")
-            ax[1].plot(wl, np.nanmedian(a, 0), lw=1)
-    ax[0].set(title="before: signal rate (DN/ms above dark)", xlabel="wavelength (nm)")
-    ax[1].set(title="after: reflectance (unflagged points)", xlabel="wavelength (nm)", ylim=(0, 1))
-    if len(before) <= 8:
-        ax[0].legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
-    return path
+    return correction_figure(path, wl, before, after)
 
 
 def _model(inputs: CaptureInputs) -> ReferenceModel:

@@ -18,7 +18,8 @@ import numpy as np
 
 from calibration.model import CalibrationError, PushbroomCalibration
 from plantfuse_station.pipeline import CaptureInputs, Products, register_stage
-from processing.export import write_envi, write_ply, write_quicklook
+from processing.export import write_envi, write_ply
+from processing.figures import depth_figure, plant_figure
 from processing.fusion import FusionOptions, fuse_pushbroom
 from processing.segmentation import ndvi
 
@@ -69,9 +70,13 @@ def fusion_stage(inputs: CaptureInputs, products: Products) -> None:
                              extra={"plantfuse capture": inputs.capture_id})
         products.add_file("cube_hdr", hdr)
         products.add_file("cube_raw", raw)
-    products.add_file("quicklook_png", write_quicklook(
-        products.path("quicklook.png"), inputs.cube, inputs.wavelengths_nm, inputs.depth.depth_mm, cloud, vi,
-        title=f"{inputs.capture_id} {inputs.plant_id}".strip()))
+    # top views in mm (colour composite, height, NDVI) and the depth frame with its colour bar
+    products.add_file("quicklook_png", plant_figure(
+        products.path("quicklook.png"), cloud, vi, offset=offset,
+        title=f"{inputs.capture_id} · plant {inputs.plant_id} · fused cloud, {len(cloud)} points"))
+    products.add_file("depth_png", depth_figure(products.path("depth.png"), inputs.depth.depth_mm,
+                                                title=f"depth frame (mean of {inputs.depth.frames} frames)"
+                                                if getattr(inputs.depth, "frames", None) else "depth frame"))
     counts = cloud.meta["counts"]
     products.metrics.update({
         "fusion_points": counts["fused"], "fusion_seconds": seconds,

@@ -15,7 +15,9 @@ import numpy as np
 
 from plantfuse_station.pipeline import CaptureInputs, Products, register_stage
 from processing.export import write_traits
-from processing.segmentation import label_leaves, plant_mask
+from processing.figures import leaf_spectra_figure, plant_figure
+from processing.segmentation import label_leaves, ndvi, plant_mask
+from processing.tables import traits_table, write_traits_csv
 from processing.traits import leaf_traits
 
 from .fusion import StageInputError
@@ -42,6 +44,17 @@ def traits_stage(inputs: CaptureInputs, products: Products) -> None:
                 "frame": cloud.meta.get("frame"), "plant_points": int(plant.sum()), "points": len(cloud)}
         csv_path, json_path = write_traits(products.path(f"{stem}.csv"), products.path(f"{stem}.json"), traits,
                                            cloud.wavelengths_nm, meta)
+        # the CSV a scientist opens: ids, UTC time, units in the names, rounded (docs/data_dictionary.md)
+        rows = traits_table(traits, cloud.wavelengths_nm, capture_id=inputs.capture_id, plant_id=inputs.plant_id,
+                            started_ns=inputs.started_ns, view=k, quantity=cloud.quantity)
+        write_traits_csv(csv_path, rows, cloud.wavelengths_nm, cloud.quantity)
+        suffix = "" if len(clouds) == 1 else f"_view{k}"
+        vi = ndvi(cloud.spectra, cloud.wavelengths_nm, offset=offset) if len(cloud) else np.zeros(0)
+        title = f"{inputs.capture_id} · plant {inputs.plant_id}"
+        products.add_file(f"plant_figure{suffix}", plant_figure(products.path(f"plant{suffix}.png"), cloud, vi,
+                                                                offset=offset, title=title))
+        products.add_file(f"leaf_spectra{suffix}", leaf_spectra_figure(products.path(f"leaf_spectra{suffix}.png"),
+                                                                       cloud, labels, title=title))
         products.add_file(f"{stem}_csv", csv_path)
         products.add_file(f"{stem}_json", json_path)
         results.append(traits)
