@@ -115,17 +115,17 @@ def plant_figure(path: str | Path, cloud: SpectralCloud, ndvi_values: np.ndarray
     axes[0].imshow(img, extent=ext, interpolation="nearest")
     kind = "true colour" if true else "false colour"
     q = "reflectance" if cloud.quantity == "reflectance" else "DN"
-    axes[0].set_title(f"{kind} ({q}): R {nm[0]:.0f} nm, G {nm[1]:.0f} nm, B {nm[2]:.0f} nm")
+    axes[0].set_title(f"{kind} ({q}, one stretch)\nR {nm[0]:.0f} nm, G {nm[1]:.0f} nm, B {nm[2]:.0f} nm")
     z = pts[:, 2]
     zimg, _ = _top_raster(pts, z, cell_mm)
     im = axes[1].imshow(zimg, extent=ext, interpolation="nearest", cmap="viridis")
     fig.colorbar(im, ax=axes[1], label="height above the platform (mm)" if station else "z, depth frame (mm)",
                  shrink=0.85)
-    axes[1].set_title("height")
+    axes[1].set_title("height\n(highest point per cell)")
     vimg, _ = _top_raster(pts, vi, cell_mm)
     im = axes[2].imshow(vimg, extent=ext, interpolation="nearest", cmap="RdYlGn", vmin=-0.2, vmax=1.0)
     fig.colorbar(im, ax=axes[2], label="NDVI (R800, R670)", shrink=0.85)
-    axes[2].set_title("NDVI")
+    axes[2].set_title("NDVI\n(each point's spectrum)")
     for ax in axes:
         ax.set_aspect("equal")
         ax.set_facecolor("0.15")
@@ -207,7 +207,11 @@ def leaf_spectra_figure(path: str | Path, cloud: SpectralCloud, labels: np.ndarr
     labels = np.asarray(labels)
     ids = [int(i) for i in np.unique(labels) if i >= 0]
     flags = cloud.attributes.get("reflectance_flags")
-    clean = np.asarray(flags) == 0 if flags is not None else np.ones(len(labels), bool)
+    if flags is not None:  # per point, or per point and band: a point is clean with no flag in any band
+        f = np.asarray(flags)
+        clean = ~np.any(f.reshape(len(f), -1) != 0, axis=1)
+    else:
+        clean = np.ones(len(labels), bool)
     mask = ("points of each labelled leaf (traits stage)"
             + (" without correction flags" if flags is not None else ""))
     series = {f"leaf {i}": np.asarray(cloud.spectra)[(labels == i) & clean] for i in ids}

@@ -77,6 +77,17 @@ def test_spectra_median_iqr_n_mask_and_legend_only_for_several_series():
     assert ax.get_legend() is not None
 
 
+def test_leaf_spectra_leave_out_flagged_points(tmp_path):
+    from processing.figures import leaf_spectra_figure
+
+    c = _cloud(60)
+    labels = np.repeat([0, 1, -1], 20)
+    flags = np.zeros((60, len(c.wavelengths_nm)), np.uint8)  # per band, as the correction stage gives
+    flags[:5, 3] = 1
+    c.attributes["reflectance_flags"] = flags
+    assert leaf_spectra_figure(tmp_path / "l.png", c, labels).exists()
+
+
 def test_correction_figure_of_a_one_view_station_says_no_view_0(tmp_path):
     wl = np.linspace(400, 1000, 10)
     rng = np.random.default_rng(0)

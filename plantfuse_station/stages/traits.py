@@ -48,13 +48,7 @@ def traits_stage(inputs: CaptureInputs, products: Products) -> None:
         rows = traits_table(traits, cloud.wavelengths_nm, capture_id=inputs.capture_id, plant_id=inputs.plant_id,
                             started_ns=inputs.started_ns, view=k, quantity=cloud.quantity)
         write_traits_csv(csv_path, rows, cloud.wavelengths_nm, cloud.quantity)
-        suffix = "" if len(clouds) == 1 else f"_view{k}"
-        vi = ndvi(cloud.spectra, cloud.wavelengths_nm, offset=offset) if len(cloud) else np.zeros(0)
-        title = f"{inputs.capture_id} · plant {inputs.plant_id}"
-        products.add_file(f"plant_figure{suffix}", plant_figure(products.path(f"plant{suffix}.png"), cloud, vi,
-                                                                offset=offset, title=title))
-        products.add_file(f"leaf_spectra{suffix}", leaf_spectra_figure(products.path(f"leaf_spectra{suffix}.png"),
-                                                                       cloud, labels, title=title))
+        _figures(inputs, products, cloud, labels, offset, "" if len(clouds) == 1 else f"_view{k}")
         products.add_file(f"{stem}_csv", csv_path)
         products.add_file(f"{stem}_json", json_path)
         results.append(traits)
@@ -65,3 +59,17 @@ def traits_stage(inputs: CaptureInputs, products: Products) -> None:
         "leaf_area_cm2": [round(t.area_cm2, 3) for t in leaves],
         "leaf_inclination_deg": [round(t.inclination_deg, 3) for t in leaves],
         "plant_area_cm2": float(np.sum([t.area_cm2 for t in leaves])) if leaves else 0.0})
+
+
+def _figures(inputs: CaptureInputs, products: Products, cloud, labels: np.ndarray, offset: float, suffix: str) -> None:
+    """``plant.png`` (top views in mm) and ``leaf_spectra.png``; a figure that fails is a warning,
+    never a lost traits table."""
+    vi = ndvi(cloud.spectra, cloud.wavelengths_nm, offset=offset) if len(cloud) else np.zeros(0)
+    title = f"{inputs.capture_id} · plant {inputs.plant_id}"
+    try:
+        products.add_file(f"plant_figure{suffix}", plant_figure(products.path(f"plant{suffix}.png"), cloud, vi,
+                                                                offset=offset, title=title))
+        products.add_file(f"leaf_spectra{suffix}", leaf_spectra_figure(products.path(f"leaf_spectra{suffix}.png"),
+                                                                       cloud, labels, title=title))
+    except Exception as e:  # noqa: BLE001
+        products.warn("traits", f"figure not written: {type(e).__name__}: {e}")
