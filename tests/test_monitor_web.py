@@ -168,6 +168,27 @@ def test_read_only_station_refuses_control(tmp_path):
         web.stop_thread()
 
 
+def test_status_page_shows_next_slots_devices_and_warnings(tmp_path):
+    web = WebServer(WebConfig(port=0), out_dir=tmp_path)
+    web.start_thread()
+    try:
+        web.on_status({"station_id": "st-1", "state": "idle", "current": None,
+                       "next": [{"entry": "morning", "due_ns": 1, "due_utc": "2026-12-17T06:00:00Z",
+                                 "plants": ["p1", "p2"]}],
+                       "last": [{"capture_id": "c9", "outcome": "failed", "reason": "stage timeout"}],
+                       "skipped": [{"entry": "noon", "plant_id": "p3", "reason": "waited 700 s for the hardware"}]})
+        web._health = {"stage": {"ok": False, "detail": "no reply"}, "depth": {"ok": True, "detail": ""}}
+        code, body = _get(f"http://127.0.0.1:{web.port}/")
+        html = body.decode()
+        assert code == 200
+        assert "2026-12-17T06:00:00Z" in html and "morning" in html and "p1, p2" in html
+        assert "stage: no reply" in html and "c9: failed stage timeout" in html and "waited 700 s" in html
+        st = json.loads(_get(f"http://127.0.0.1:{web.port}/api/status")[1])
+        assert st["disk"]["free_gb"] > 0 and len(st["warnings"]) == 3
+    finally:
+        web.stop_thread()
+
+
 def test_downloads_refuse_path_traversal(station, tmp_path):
     d, web, out = station
     auth = {"Authorization": f"Bearer {TOKEN}"}

@@ -387,9 +387,9 @@ class WebServer(DaemonObserver):
         s = self.status_doc()
         p = s.get("progress")
         cur = s.get("current")
-        nxt = "".join(f"<tr><td>{escape(str(n.get('due_utc', n.get('utc', ''))))}</td>"
-                      f"<td>{escape(str(n.get('plant_id', n.get('plants', ''))))}</td></tr>"
-                      for n in (s.get("next") or [])[:5]) or '<tr><td colspan="2">no schedule</td></tr>'
+        nxt = "".join(f"<tr><td>{escape(str(n.get('due_utc', '')))}</td><td>{escape(str(n.get('entry', '')))}</td>"
+                      f"<td>{escape(', '.join(map(str, n.get('plants') or [])))}</td></tr>"
+                      for n in (s.get("next") or [])[:5]) or '<tr><td colspan="3">no schedule</td></tr>'
         dev = "".join(f"<tr><td>{escape(k)}</td><td>{'ok' if v.get('ok') else 'PROBLEM'}</td>"
                       f"<td>{escape(str(v.get('detail', '')))}</td></tr>" for k, v in s["devices"].items()) \
             or '<tr><td colspan="3">not checked yet</td></tr>'
