@@ -12,8 +12,9 @@ real-time loop with the web page and the Foxglove bridge as observers. Two phase
   every topic, one reading as fast as it can, one reading a message every 2 s.
 
 Figures: ``lines_lost`` (clients phase) and ``lines_lost_no_clients``;
-``recorder_ratio_to_bare_writer`` in both phases and ``recorder_ratio_change`` (clients over no
-clients, 1.0 = unchanged); ``page_latency_p50_ms``/``p95_ms``/``max_ms`` over every request of
+``recorder_ratio_to_bare_writer`` (median of 4 rounds, alternately without and with clients, so
+both see the same background load; min and max given) and ``recorder_ratio_change`` (clients
+over no clients, 1.0 = unchanged); ``page_latency_p50_ms``/``p95_ms``/``max_ms`` over every request of
 the clients phase; requests done, failed; Foxglove messages per client; the machine's load
 average at the start and the end (other work on this machine disturbs every real-time figure).
 
@@ -48,14 +49,15 @@ SCAN_S = 10.0
 
 
 # ---------------------------------------------------------------------------- clients (another process)
-def _client_process(web_port: int, fox_port: int, pages: list[str], stop: mp.Event, out: mp.Queue) -> None:
+def _client_process(web_port: int, fox_port: int, pages: list[str], stop: mp.Event, pause: mp.Event,
+                    out: mp.Queue) -> None:
     # the clients stand in for browsers and Foxglove on other machines: their own CPU is not the
     # station's, so they run at the lowest priority (the server's work stays in the daemon's process)
     os.nice(19)
-    asyncio.run(_clients(web_port, fox_port, pages, stop, out))
+    asyncio.run(_clients(web_port, fox_port, pages, stop, pause, out))
 
 
-async def _clients(web_port: int, fox_port: int, pages: list[str], stop, out) -> None:
+async def _clients(web_port: int, fox_port: int, pages: list[str], stop, pause, out) -> None:
     import aiohttp
     import websockets
 
@@ -67,6 +69,9 @@ async def _clients(web_port: int, fox_port: int, pages: list[str], stop, out) ->
         rng = random.Random(k)
         await asyncio.sleep(rng.random())  # spread the clients over the second
         while not stop.is_set():
+            if pause.is_set():  # the "no clients" rounds
+                await asyncio.sleep(0.1)
+                continue
             t0 = time.perf_counter()
             path = "/api/status" if rng.random() < 0.6 else rng.choice(pages)
             try:
@@ -210,25 +215,34 @@ def run(quick: bool = False) -> list[Figure]:
             thumb = next((c.thumbnail for c in caps if c.thumbnail), None)
             pages = ["/", "/captures", f"/captures/{cid}", "/plants/bench-plant", "/api/captures",
                      "/api/plants/bench-plant"] + ([f"/files/{thumb}"] if thumb else [])
-            results = {}
+            # one client process for the whole run, paused for the "no clients" parts, so both
+            # conditions are measured alternately under the same background load
+            ctx = mp.get_context("spawn")
+            stop, pause, q = ctx.Event(), ctx.Event(), ctx.Queue()
+            pause.set()
+            proc = ctx.Process(target=_client_process, args=(web.port, fox.port, pages, stop, pause, q), daemon=True)
+            proc.start()
+            time.sleep(3.0)  # Foxglove clients connected and subscribed
+            results: dict[str, dict] = {}
             for phase in ("no_clients", "clients"):
-                proc = None
-                if phase == "clients":  # another process: the clients do not share the daemon's GIL
-                    ctx = mp.get_context("spawn")
-                    stop, q = ctx.Event(), ctx.Queue()
-                    proc = ctx.Process(target=_client_process, args=(web.port, fox.port, pages, stop, q), daemon=True)
-                    proc.start()
-                    time.sleep(3.0)  # clients connected and polling
+                if phase == "clients":
+                    pause.clear()
+                    time.sleep(2.0)  # the 50 clients polling
                 r = d.capture(f"bench-{phase}", timeout=600)
                 o = r["result"]["outcome"]
-                ratio = _recorder_ratio(cfg, tmp, n_rec)
-                res = {"lines_lost": o["lines_lost"], "lines_recorded": o["lines_recorded"],
-                       "outcome": o["outcome"], "ratio": ratio}
-                if proc is not None:
-                    stop.set()
-                    res.update(q.get(timeout=60))
-                    proc.join(30)
-                results[phase] = res
+                results[phase] = {"lines_lost": o["lines_lost"], "lines_recorded": o["lines_recorded"],
+                                  "outcome": o["outcome"], "ratios": []}
+            for _ in range(3 if quick else 4):  # recorder over bare writer, alternately without / with clients
+                for phase in ("no_clients", "clients"):
+                    (pause.set if phase == "no_clients" else pause.clear)()
+                    time.sleep(1.5)
+                    results[phase]["ratios"].append(_recorder_ratio(cfg, tmp, n_rec, repeat=1))
+            pause.clear()
+            stop.set()
+            results["clients"].update(q.get(timeout=60))
+            proc.join(30)
+            for res in results.values():
+                res["ratio"] = statistics.median(res["ratios"])
             shots = _screens(web.port, d, "bench-plant", cid) if shutil.which("chromium") else []
         a, b = results["no_clients"], results["clients"]
         lat = sorted(1e3 * x for x in b.get("latencies", []))
@@ -241,6 +255,10 @@ def run(quick: bool = False) -> list[Figure]:
             Figure("recorder_ratio_to_bare_writer", b["ratio"], "x"),
             Figure("recorder_ratio_to_bare_writer_no_clients", a["ratio"], "x"),
             Figure("recorder_ratio_change", b["ratio"] / a["ratio"], "x"),
+            Figure("recorder_ratio_no_clients_min", min(a["ratios"]), "x"),
+            Figure("recorder_ratio_no_clients_max", max(a["ratios"]), "x"),
+            Figure("recorder_ratio_clients_min", min(b["ratios"]), "x"),
+            Figure("recorder_ratio_clients_max", max(b["ratios"]), "x"),
             Figure("http_clients", HTTP_CLIENTS, ""),
             Figure("http_requests", len(lat), ""),
             Figure("http_failed", b.get("failed", -1), ""),
