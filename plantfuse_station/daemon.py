@@ -35,7 +35,7 @@ from drivers.clock import now_ns
 from . import control
 from .capture import CaptureResult, _apply, run_capture
 from .config import StationConfig
-from .monitor.observer import DaemonObserver, RecordTap, notify
+from .monitor.observer import DaemonObserver, ObserverError, RecordTap, notify
 from .processing_queue import ProcessingQueue
 from .scheduler import Schedule, SlotPlanner, _iso
 from .sequence import CaptureOutcome
@@ -395,7 +395,10 @@ class Daemon:
             tap = RecordTap(self.observers)
             self.station.record_tap = tap if tap else None  # read by the capture sequence's recorder
             for o in self.observers:
-                await o.start(self)
+                try:
+                    await o.start(self)
+                except Exception as e:  # noqa: BLE001 - one clear line for the operator (run.py)
+                    raise ObserverError(f"{type(o).__name__} did not start: {e}") from e
                 started_observers.append(o)
             self.state = "idle"
             self._write_status()

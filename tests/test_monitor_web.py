@@ -67,6 +67,22 @@ def test_run_refuses_a_network_web_option_without_token_in_one_line(capsys):
     assert code == 2 and "not a number" in capsys.readouterr().err
 
 
+def test_run_with_a_taken_web_port_ends_safe_in_one_line(capsys, tmp_path):
+    import socket
+
+    from plantfuse_station.cli import main
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        port = s.getsockname()[1]
+        code = main(["run", "--config", str(CONFIGS / "daemon_pushbroom.yaml"), "--web", f"127.0.0.1:{port}",
+                     "--out", str(tmp_path), "--socket", str(tmp_path / "ctl.sock")])
+    err = capsys.readouterr().err
+    assert code == 2 and "WebServer did not start" in err and "Traceback" not in err
+    assert not (tmp_path / "ctl.sock").exists()  # the daemon cleaned up
+
+
 def test_parse_host_port():
     assert parse_host_port("0.0.0.0:9000", 1) == ("0.0.0.0", 9000)
     assert parse_host_port(":9000", 1) == ("127.0.0.1", 9000)

@@ -80,7 +80,13 @@ def run_daemon(args: argparse.Namespace) -> int:
         d = Daemon(cfg, schedule, out_dir=args.out, socket=args.socket, status=args.status,
                    max_captures=args.max_captures, until_ns=until, process=not args.no_process,
                    observers=observers)
-        code = await d.run()
+        from ..monitor.observer import ObserverError
+
+        try:
+            code = await d.run()
+        except ObserverError as e:
+            print(f"plantfuse run: {e}", file=sys.stderr)
+            return 2
         print(f"daemon stopped: {d.stop_reason}; {d.stats.__dict__}", file=sys.stderr)
         return code
 

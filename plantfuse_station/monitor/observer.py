@@ -16,6 +16,10 @@ if TYPE_CHECKING:  # pragma: no cover
 log = logging.getLogger(__name__)
 
 
+class ObserverError(RuntimeError):
+    """An observer could not start (its port is taken, ...): the daemon does not start either."""
+
+
 class DaemonObserver:
     """No-op base: override what you need."""
 
