@@ -14,8 +14,9 @@ real-time loop with the web page and the Foxglove bridge as observers. Two phase
 Figures: ``lines_lost`` (clients phase) and ``lines_lost_no_clients``;
 ``recorder_ratio_to_bare_writer`` (median of 4 rounds, alternately without and with clients, so
 both see the same background load; min and max given) and ``recorder_ratio_change`` (clients
-over no clients, 1.0 = unchanged); ``page_latency_p50_ms``/``p95_ms``/``max_ms`` over every request of
-the clients phase; requests done, failed; Foxglove messages per client; the machine's load
+over no clients, 1.0 = unchanged); ``page_latency_p50_ms``/``p95_ms``/``max_ms`` over the requests made during the real-time
+capture with clients (``page_latency_p95_ms_recorder_saturated``: during the recorder
+throughput rounds, which keep both cores busy on purpose); requests done, failed; Foxglove messages per client; the machine's load
 average at the start and the end (other work on this machine disturbs every real-time figure).
 
 Screenshots for review (phone 390 px and desktop 1280 px wide, headless chromium) of the status
@@ -72,6 +73,7 @@ async def _clients(web_port: int, fox_port: int, pages: list[str], stop, pause, 
             if pause.is_set():  # the "no clients" rounds
                 await asyncio.sleep(0.1)
                 continue
+            t_wall = time.time()
             t0 = time.perf_counter()
             path = "/api/status" if rng.random() < 0.6 else rng.choice(pages)
             try:
@@ -82,7 +84,7 @@ async def _clients(web_port: int, fox_port: int, pages: list[str], stop, pause, 
             except Exception:  # noqa: BLE001
                 failed[0] += 1
             dt = time.perf_counter() - t0
-            lat.append(dt)
+            lat.append((t_wall, dt))
             await asyncio.sleep(max(0.0, 1.0 - dt))
 
     async def fox_client(idx: int, delay_s: float) -> None:
@@ -228,9 +230,11 @@ def run(quick: bool = False) -> list[Figure]:
                 if phase == "clients":
                     pause.clear()
                     time.sleep(2.0)  # the 50 clients polling
+                t_start = time.time()
                 r = d.capture(f"bench-{phase}", timeout=600)
+                window = (t_start, time.time())
                 o = r["result"]["outcome"]
-                results[phase] = {"lines_lost": o["lines_lost"], "lines_recorded": o["lines_recorded"],
+                results[phase] = {"window": window, "lines_lost": o["lines_lost"], "lines_recorded": o["lines_recorded"],
                                   "outcome": o["outcome"], "ratios": []}
             for _ in range(3 if quick else 4):  # recorder over bare writer, alternately without / with clients
                 for phase in ("no_clients", "clients"):
@@ -245,7 +249,9 @@ def run(quick: bool = False) -> list[Figure]:
                 res["ratio"] = statistics.median(res["ratios"])
             shots = _screens(web.port, d, "bench-plant", cid) if shutil.which("chromium") else []
         a, b = results["no_clients"], results["clients"]
-        lat = sorted(1e3 * x for x in b.get("latencies", []))
+        w0, w1 = b["window"]
+        lat = sorted(1e3 * dt for t, dt in b.get("latencies", []) if w0 <= t <= w1)  # during the capture
+        stress = sorted(1e3 * dt for t, dt in b.get("latencies", []) if t > w1)  # during the recorder rounds
         p = (lambda q_: lat[min(len(lat) - 1, int(q_ * len(lat)))] if lat else float("nan"))
         figs += [
             Figure("lines_lost", b["lines_lost"], "lines"),
@@ -265,6 +271,8 @@ def run(quick: bool = False) -> list[Figure]:
             Figure("page_latency_p50_ms", statistics.median(lat) if lat else float("nan"), "ms"),
             Figure("page_latency_p95_ms", p(0.95), "ms"),
             Figure("page_latency_max_ms", lat[-1] if lat else float("nan"), "ms"),
+            Figure("page_latency_p95_ms_recorder_saturated",
+                   stress[min(len(stress) - 1, int(0.95 * len(stress)))] if stress else float("nan"), "ms"),
             Figure("foxglove_fast_client_messages", b.get("fox_fast", -1), ""),
             Figure("foxglove_slow_client_messages", b.get("fox_slow", -1), ""),
             Figure("foxglove_bridge_queue_dropped", fox.dropped, ""),
