@@ -22,6 +22,16 @@ from processing.indices import spectral_indices
 log = logging.getLogger(__name__)
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".svg")
+# the figures made to be read first (processing/figures.py), then the others, the bare previews last
+PICTURE_ORDER = ("plant", "leaf_spectra", "quicklook", "depth", "correction_quicklook", "preview_rgb", "preview_depth")
+
+
+def _picture_rank(rel: str) -> tuple[int, str]:
+    stem = Path(rel).stem
+    for k, name in enumerate(PICTURE_ORDER):
+        if stem == name or stem.startswith(name + "_view"):
+            return k, rel
+    return len(PICTURE_ORDER) - 2, rel
 DOWNLOAD_KINDS = {".mcap": "MCAP", ".ply": "PLY", ".hdr": "ENVI header", ".img": "ENVI data", ".raw": "ENVI data",
                   ".csv": "CSV", ".json": "JSON"}
 
@@ -105,7 +115,7 @@ class CaptureInfo:
 
     @property
     def thumbnail(self) -> str | None:
-        for name in ("quicklook.png", "preview_rgb.png", "true_colour.png"):
+        for name in ("quicklook.png", "plant.png", "preview_rgb.png"):
             for img in self.images:
                 if img.endswith("/" + name):
                     return img
@@ -253,6 +263,7 @@ class Catalog:
                     info.images.append(rel)
                 elif f.suffix.lower() in (".ply", ".hdr", ".img", ".raw", ".csv"):
                     info.downloads.append((DOWNLOAD_KINDS[f.suffix.lower()], rel))
+            info.images.sort(key=_picture_rank)
             self._load_traits(info, prod)
         return info
 
