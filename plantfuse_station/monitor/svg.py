@@ -42,7 +42,8 @@ def _fmt(v: float, ticks: list[float] | None = None) -> str:
 
 
 def line_chart(x: list[float], series: dict[str, list[float]], *, x_labels: list[str], y_label: str,
-               title: str, note: str = "", css_id: str = "", width: int = 560, height: int = 260) -> str:
+               title: str, note: str = "", css_id: str = "", width: int = 560, height: int = 260,
+               min_span: float = 0.0) -> str:
     """An SVG chart of ``series`` (name -> y values, NaN = missing) against ``x`` (e.g. capture times),
     with ``x_labels`` under the first and last point."""
     ml, mr, mt, mb = 62, 14, 30, 46
@@ -55,6 +56,11 @@ def line_chart(x: list[float], series: dict[str, list[float]], *, x_labels: list
         parts.append(f'<text x="{ml + 10}" y="{mt + ph / 2}" class="empty">no values yet</text></svg>')
         return "".join(parts)
     lo, hi = min(ys), max(ys)
+    # never magnify differences below what the quantity resolves (float noise looked like a trend)
+    need = max(min_span, 1e-3 * max(abs(lo), abs(hi)))
+    if hi - lo < need:
+        mid = (hi + lo) / 2
+        lo, hi = mid - need / 2, mid + need / 2
     pad = (hi - lo) * 0.08 or (abs(hi) or 1.0) * 0.05
     lo, hi = lo - pad, hi + pad
     x0, x1 = min(x), max(x)

@@ -52,15 +52,15 @@ log = logging.getLogger(__name__)
 
 COOKIE = "plantfuse_token"
 
-TRAIT_PLOTS = [  # key, title, axis label, note (reference)
+TRAIT_PLOTS = [  # key, title, axis label, note (reference), smallest y span shown
     ("leaf_area_cm2", "Leaf area", "leaf area (cm²)", "sum of the leaves' surface areas (depth grid triangulated "
-                                                      "inside each leaf; processing/traits.py)"),
+                                                      "inside each leaf; processing/traits.py)", 1.0),
     ("inclination_deg", "Leaf inclination", "inclination (deg)", "area-weighted mean of the leaves' plane normals "
-                                                                 "against vertical"),
-    ("ndvi", "NDVI", "NDVI (1)", "(R800 − R670)/(R800 + R670); Rouse et al. 1974"),
-    ("pri", "PRI", "PRI (1)", "(R531 − R570)/(R531 + R570); Gamon et al. 1992"),
-    ("ci_red_edge", "Chlorophyll index red-edge", "CI red-edge (1)", "R800/R710 − 1; Gitelson et al. 2003"),
-    ("rep_nm", "Red-edge position", "REP (nm)", "linear four-point method; Guyot & Baret 1988"),
+                                                                 "against vertical", 1.0),
+    ("ndvi", "NDVI", "NDVI (1)", "(R800 − R670)/(R800 + R670); Rouse et al. 1974", 0.02),
+    ("pri", "PRI", "PRI (1)", "(R531 − R570)/(R531 + R570); Gamon et al. 1992", 0.01),
+    ("ci_red_edge", "Chlorophyll index red-edge", "CI red-edge (1)", "R800/R710 − 1; Gitelson et al. 2003", 0.05),
+    ("rep_nm", "Red-edge position", "REP (nm)", "linear four-point method; Guyot & Baret 1988", 1.0),
 ]
 
 CSS = """
@@ -506,9 +506,9 @@ class WebServer(DaemonObserver):
         if rows:
             x = [r["time_ns"] / 1e9 for r in rows]
             labels = [str(r["time_utc"]).replace("T", " ").rstrip("Z") for r in rows]
-            for key, title, ylab, note in TRAIT_PLOTS:
+            for key, title, ylab, note, span in TRAIT_PLOTS:
                 charts.append(line_chart(x, {title: [r.get(key, float("nan")) for r in rows]}, x_labels=labels,
-                                         y_label=ylab, title=title, note=note, css_id=f"chart-{key}"))
+                                         y_label=ylab, title=title, note=note, css_id=f"chart-{key}", min_span=span))
         caplist = "".join(f'<li><a href="/captures/{quote(c.capture_id)}">{escape(c.capture_id)}</a> '
                           f'<span class="outcome-{escape(c.outcome)}">{escape(c.outcome)}</span></li>' for c in caps)
         nonrefl = any(r["quantity"] != "reflectance" for r in rows)
