@@ -34,7 +34,6 @@ import random
 import shutil
 import statistics
 import tempfile
-import threading
 import time
 from pathlib import Path
 
@@ -94,7 +93,7 @@ async def _clients(web_port: int, fox_port: int, pages: list[str], stop, pause, 
                 while not stop.is_set():
                     try:
                         m = await asyncio.wait_for(ws.recv(), 0.5)
-                    except asyncio.TimeoutError:
+                    except TimeoutError:
                         continue
                     if isinstance(m, str):
                         d = json.loads(m)

@@ -4,7 +4,6 @@ driven in a real headless browser (Debian's chromium + chromedriver through sele
 from __future__ import annotations
 
 import json
-import os
 import time
 import urllib.error
 import urllib.request

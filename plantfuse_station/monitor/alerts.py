@@ -165,7 +165,7 @@ class Alerts(DaemonObserver):
             try:
                 free = (await asyncio.to_thread(shutil.disk_usage, d.out_dir)).free
             except OSError as e:
-                free, per = 0, per
+                free = 0
                 log.error("alerts: cannot read free disk of %s: %s", d.out_dir, e)
             self.check_disk(free, per, reserve)
             await asyncio.sleep(self.cfg.disk_check_s)
