@@ -35,6 +35,8 @@ def _fmt(v: float, ticks: list[float] | None = None) -> str:
         step = abs(ticks[1] - ticks[0])
         if step > 0:
             dec = max(0, -math.floor(math.log10(step) + 1e-9))
+            while dec < 12 and abs(round(step, dec) - step) > step * 1e-6:  # a 0.0025 step needs 4
+                dec += 1
             if abs(v) >= 1e5 or (abs(v) < 1e-3 and v != 0 and step < 1e-4):
                 return f"{v:.{max(2, dec - 2)}e}"
             return f"{v:.{dec}f}"
