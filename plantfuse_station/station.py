@@ -67,6 +67,7 @@ class Station:
     _closers: list[Any] = field(default_factory=list)
     retry_log: list[Any] = field(default_factory=list)  # filled by plantfuse_station.retry.with_retries
     never_connected: set[str] = field(default_factory=set)  # devices whose connect failed and never succeeded
+    record_tap: Any = None  # set by the daemon: live observers of each recorded message (monitor.observer)
 
     def devices(self) -> dict[str, Device]:
         out: dict[str, Device] = {}
