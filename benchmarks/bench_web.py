@@ -251,7 +251,10 @@ def run(quick: bool = False) -> list[Figure]:
         w0, w1 = b["window"]
         lat = sorted(1e3 * dt for t, dt in b.get("latencies", []) if w0 <= t <= w1)  # during the capture
         stress = sorted(1e3 * dt for t, dt in b.get("latencies", []) if t > w1)  # during the recorder rounds
-        p = (lambda q_: lat[min(len(lat) - 1, int(q_ * len(lat)))] if lat else float("nan"))
+
+        def p(q_: float, lat=lat) -> float:
+            return lat[min(len(lat) - 1, int(q_ * len(lat)))] if lat else float("nan")
+
         figs += [
             Figure("lines_lost", b["lines_lost"], "lines"),
             Figure("lines_recorded", b["lines_recorded"], "lines"),

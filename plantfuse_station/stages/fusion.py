@@ -76,8 +76,8 @@ def fusion_stage(inputs: CaptureInputs, products: Products) -> None:
         products.path("quicklook.png"), cloud, vi, offset=offset,
         title=f"{inputs.capture_id} · plant {inputs.plant_id} · fused cloud, {len(cloud)} points"))
     products.add_file("depth_png", depth_figure(products.path("depth.png"), inputs.depth.depth_mm,
-                                                title=f"depth frame (mean of {inputs.depth.frames} frames)"
-                                                if getattr(inputs.depth, "frames", None) else "depth frame"))
+                                                title=f"depth frame (mean of {inputs.depth.frames_averaged} frames)"
+                                                if inputs.depth.frames_averaged > 1 else "depth frame"))
     counts = cloud.meta["counts"]
     products.metrics.update({
         "fusion_points": counts["fused"], "fusion_seconds": seconds,
