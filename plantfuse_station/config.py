@@ -373,6 +373,10 @@ class PlantSpec(Strict):
 class SimulationConfig(Strict):
     scene: Literal["plant", "gauge", "hemispheres", "empty"] = "plant"
     seed: int = 0
+    plants: Literal["fixed", "per_id"] = Field(
+        default="fixed", description="fixed: every capture sees the one plant of `plant` (seeded by `seed`); "
+                                     "per_id: each plant id is its own generated plant with its own noise "
+                                     "(drivers/sim/plants.py, PROSPECT-D leaf spectra)")
     plant: PlantSpec = PlantSpec()
     scene_origin_mm: Vec3 = (0.0, 0.0, 0.0)
     hemisphere_diameter_mm: float = Field(default=100.0, gt=0)

@@ -373,6 +373,8 @@ class CaptureSequence:
         try:
             await self._write_header()
             self._event("started", plant_id=self.plant_id, family=self.cfg.family, position=self.position or "")
+            if self.station.world is not None:  # a simulated station: the plant is placed in front of it
+                self.station.world.present_plant(self.plant_id)
             if self.position is not None:
                 await self._go_to_position()
             if isinstance(self.cfg.capture, PushbroomPlan):

@@ -233,7 +233,7 @@ class SimLineCamera(_Threaded, LineScanCamera):
                                                                           cfg.optics.principal_point_px))
         self.supersample = supersample
         self._response = (LINE_CAMERA_K * cfg.gain_dn_per_unit * silicon_response(self.wavelengths_nm)).astype(np.float32)
-        self._noise = NoiseBank(np.random.default_rng(world.rng.integers(1 << 31)))
+        self._noise = NoiseBank(world.device_rng())
         self._queue: asyncio.Queue[LineFrame] | None = None
         self._task: asyncio.Task | None = None
         self._dropped = 0
@@ -344,7 +344,7 @@ class SimDepthSensor(_Threaded, DepthSensor):
         self.modality = "tof" if cfg.kind == "sim_tof" else "rgbd"
         self.intrinsics = cfg.intrinsics.to_intrinsics()
         self.pose: Pose = cfg.pose.to_pose()
-        self.rng = np.random.default_rng(world.rng.integers(1 << 31))
+        self.rng = world.device_rng()
         self._cache: tuple[tuple, dict] | None = None
         self._seq = 0
 
@@ -405,7 +405,7 @@ class SimSnapshotCamera(_Threaded, SnapshotCamera):
         self.pose: Pose = cfg.pose.to_pose()
         self.max_dn = (1 << cfg.bit_depth) - 1
         self.supersample = supersample
-        self._noise = NoiseBank(np.random.default_rng(world.rng.integers(1 << 31)), size=1 << 21)
+        self._noise = NoiseBank(world.device_rng(), size=1 << 21)
         self._seq = 0
 
     async def describe(self) -> dict[str, Any]:

@@ -90,7 +90,21 @@ def platform_grey(wl_nm: np.ndarray) -> np.ndarray:
     return 0.12 + 0.0 * wl
 
 
-SPECTRA = {
+class _SpectraTable(dict):
+    """Spectrum functions by name; a ``prospect:...`` name (a leaf of given biochemistry,
+    :mod:`drivers.sim.leaf_optics`) is resolved on first use."""
+
+    def __missing__(self, name: str):
+        from .leaf_optics import PREFIX, named_reflectance
+
+        if not isinstance(name, str) or not name.startswith(PREFIX):
+            raise KeyError(name)
+        fn = named_reflectance(name)
+        self[name] = fn
+        return fn
+
+
+SPECTRA = _SpectraTable({
     "leaf": leaf_reflectance,
     "paper_white": paper_white,
     "ink_black": ink_black,
@@ -99,4 +113,4 @@ SPECTRA = {
     "soil": soil,
     "pot": pot_plastic,
     "platform": platform_grey,
-}
+})

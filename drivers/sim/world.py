@@ -47,6 +47,8 @@ class SimWorld:
         self.rotation = rotation
         self.rotation_axis_mm = np.zeros(3) if rotation_axis_mm is None else np.asarray(rotation_axis_mm, float)
         self.rng = np.random.default_rng(seed)
+        self._device_rngs: list[np.random.Generator] = []
+        self.plant_id: str | None = None
         self._raycaster: Raycaster | None = None
         self.events: list[tuple[float, str]] = []  # (time, what) physical events, for tests
 
@@ -92,6 +94,34 @@ class SimWorld:
     def set_scene(self, scene: Scene) -> None:
         self.scene = scene
         self._raycaster = None
+
+    def device_rng(self) -> np.random.Generator:
+        """A sim device's own noise generator, drawn from the world's; :meth:`present_plant`
+        reseeds it (in place) for each plant."""
+        rng = np.random.default_rng(self.rng.integers(1 << 31))
+        self._device_rngs.append(rng)
+        return rng
+
+    def present_plant(self, plant_id: str) -> None:
+        """A capture of ``plant_id`` begins: with ``simulation.plants: per_id`` the plant scene
+        becomes that plant's own generated plant (drivers/sim/plants.py) and every noise
+        generator is reseeded from its plant seed, so two plant ids are two plants with two
+        noise draws, and the same id gives the same plant again. Other scenes (gauge,
+        hemispheres) and ``plants: fixed`` are left as they are."""
+        sim = getattr(self, "sim_config", None)
+        if sim is None or sim.scene != "plant" or getattr(sim, "plants", "fixed") != "per_id":
+            return
+        from .plants import draw_plant, plant_scene, plant_seed
+
+        seed = plant_seed(sim.seed, plant_id)
+        if plant_id != self.plant_id:
+            ox, oy, oz = sim.scene_origin_mm
+            c = plant_centre(self.config.family)
+            self._previous_scene = self.scene  # kept alive: device caches key on id(scene)
+            self.set_scene(plant_scene((c[0] + ox, c[1] + oy, c[2] + oz), draw_plant(seed)))
+            self.plant_id = plant_id
+        for k, rng in enumerate([self.rng, *self._device_rngs]):
+            rng.bit_generator.state = np.random.default_rng([seed, 100 + k]).bit_generator.state
 
     def set_reference_rig_position(self, index: int) -> dict[str, float]:
         """Place the hemisphere references at rig position ``index`` (001_...: 10 heights x 7
