@@ -18,6 +18,7 @@ from scipy.spatial.transform import Rotation
 
 from benchmarks.common import Figure
 from calibration.model import PushbroomCalibration
+from drivers.sim.truth import station_truth
 from plantfuse_station.commands.calibrate import calibrate_inputs, gauge_station
 from plantfuse_station.config import load_station
 from plantfuse_station.sim_gauge import simulate_gauge_capture
@@ -36,9 +37,9 @@ def _with(cfg, bands: int | None = None, noise: float | None = None):
 
 
 def _truth(cfg):
-    cam = cfg.devices.line_camera.pose.to_pose()
-    dep = cfg.devices.depth.pose.to_pose()
-    return cam, dep, cam.inverse().compose(dep), cfg.devices.line_camera.optics.focal_length_px
+    truth = station_truth(cfg)
+    cam, dep = truth.line_camera_pose, truth.depth_pose
+    return cam, dep, cam.inverse().compose(dep), truth.line_camera_optics.focal_length_px
 
 
 def _angle(a, b) -> float:
@@ -51,7 +52,7 @@ def _volume_error(cal, cfg, true_cal) -> tuple[float, float]:
     depth sensor at the scan start: what fusion would get wrong."""
     x, y, z = np.meshgrid(np.linspace(60, 250, 9), np.linspace(20, 220, 9), np.linspace(0, 150, 6), indexing="ij")
     p = cfg.capture.scan_start_mm
-    pts = cfg.devices.depth.pose.to_pose().inverse().apply(np.column_stack([x.ravel(), y.ravel() - p, z.ravel()]))
+    pts = station_truth(cfg).depth_pose.inverse().apply(np.column_stack([x.ravel(), y.ravel() - p, z.ravel()]))
     ps, vs, _ = cal.project(pts, p)
     pt, vt, _ = true_cal.project(pts, p)
     d = np.concatenate([(ps - pt) / true_cal.scan_step_mm, vs - vt])
@@ -61,7 +62,7 @@ def _volume_error(cal, cfg, true_cal) -> tuple[float, float]:
 def _true_calibration(cfg) -> PushbroomCalibration:
     cam, dep, d2c, f = _truth(cfg)
     lc = cfg.devices.line_camera
-    return PushbroomCalibration(cfg.station_id, f, lc.optics.principal_point_px,
+    return PushbroomCalibration(cfg.station_id, f, station_truth(cfg).line_camera_optics.principal_point_px,
                                 cfg.capture.scan_speed_mm_s / lc.frame_rate_hz, d2c,
                                 cam.rotation.T @ np.array([0.0, -1.0, 0.0]), lc.pixels)
 

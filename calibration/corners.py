@@ -178,6 +178,71 @@ def lattice_vectors(rc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return g1, g2
 
 
+def _squareness(rc: np.ndarray) -> tuple[float, float, float]:
+    """(badness, col/row length ratio, support) of the lattice of points ``rc``: badness 0 for
+    a square lattice; support, the fraction of points with at least 3 of their 4 lattice
+    neighbours (a lattice of a few spurious saddles explains few points)."""
+    try:
+        g1, g2 = lattice_vectors(rc)
+    except CalibrationError:
+        return np.inf, 1.0, 0.0
+    n1, n2 = np.linalg.norm(g1), np.linalg.norm(g2)
+    cos = abs(g1 @ g2) / max(n1 * n2, 1e-9)
+    tree = cKDTree(rc)
+    count = np.zeros(len(rc))
+    for g in (g1, -g1, g2, -g2):
+        dist, _ = tree.query(rc + g)
+        count += dist < 0.2 * np.linalg.norm(g)
+    return abs(np.log(n2 / n1)) + cos, n2 / n1, float((count >= 3).mean())
+
+
+def row_aspect(image: np.ndarray, lo: float = 0.3, hi: float = 3.0) -> float:
+    """How much longer a chessboard square is across the columns than along the rows of
+    ``image``: the factor by which rows must be stretched for square squares.
+
+    A pushbroom cube's rows are scan lines: one row is the scan step along the travel, one column
+    the across-line pixel footprint, and the two differ by the frame rate, the scan speed and the
+    camera height (000_... scans at 0.234 mm per line with a ~0.28 mm footprint; a 24 Hz scan makes
+    lines 2.1x the footprint). The saddle candidates of the native image are stretched along the
+    rows by trial factors on a geometric grid over [``lo``, ``hi``]; of the factors whose
+    nearest-neighbour lattice is nearly square (equal lattice vector lengths, at right angles),
+    the one whose lattice explains the most candidates wins (a stretch can also square a lattice
+    of spurious saddles between the planes), refined by the remaining length ratio."""
+    img = normalise(image)
+    rc0 = saddle_candidates(img, sigma=1.0, min_distance=3).astype(float)
+    if len(rc0) < 9:
+        raise CalibrationError(f"only {len(rc0)} chessboard corner candidates found; need at least 9")
+    trials = [(s, *_squareness(rc0 * [s, 1.0])) for s in np.geomspace(lo, hi, 29)]
+    finite = [t for t in trials if np.isfinite(t[1])]
+    if not finite:
+        raise CalibrationError("corner candidates do not form a 2-D lattice at any line spacing between "
+                               f"{lo} and {hi} times the pixel footprint")
+    square = [t for t in finite if t[1] < 0.15] or [min(finite, key=lambda t: t[1])]
+    s = max(square, key=lambda t: (t[3], -t[1]))[0]
+    # g1 is the more row-like vector: stretching rows by s * (|g2| / |g1|) squares it
+    for _ in range(2):
+        bad, ratio, _ = _squareness(rc0 * [s, 1.0])
+        if not np.isfinite(bad):
+            break
+        s *= ratio
+    return float(s)
+
+
+def stretch(image: np.ndarray, row_factor: float, keep: tuple[float, float] = (0.7, 1.4)
+            ) -> tuple[np.ndarray, tuple[float, float]]:
+    """``image`` resampled (bicubic, never shrunk) so that rows are ``row_factor`` times as far
+    apart as columns; returns the image and the (row, col) scale from input to output pixels.
+    Within ``keep`` the image is returned as it is: the lattice search and the sub-pixel windows
+    handle that much anisotropy on the native pixels, which interpolation would only blur."""
+    h, w = image.shape
+    sr, sc = (row_factor, 1.0) if row_factor >= 1 else (1.0, 1.0 / row_factor)
+    if keep[0] <= row_factor <= keep[1]:
+        return image, (1.0, 1.0)
+    out_h, out_w = int(round(h * sr)), int(round(w * sc))
+    img = np.where(np.isfinite(image), image, np.nanmedian(image)).astype(np.float32)
+    return cv2.resize(img, (out_w, out_h), interpolation=cv2.INTER_CUBIC), (out_h / h, out_w / w)
+
+
 def _bilinear(img: np.ndarray, rc: np.ndarray) -> np.ndarray:
     return ndimage.map_coordinates(img, [rc[..., 0].ravel(), rc[..., 1].ravel()], order=1,
                                    mode="nearest").reshape(rc.shape[:-1])

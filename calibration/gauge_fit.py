@@ -38,9 +38,20 @@ class DepthCorners:
 
 def cube_corners(cube: np.ndarray, line_positions_mm: np.ndarray, gauge: Gauge) -> cr.GaugeCorners:
     """Gauge corners in the pushbroom cube; gauge +y is imaged at growing stage positions, so
-    the scan direction fixes the orientation."""
+    the scan direction fixes the orientation.
+
+    The scan step need not equal the across-line pixel footprint (0.4x to 2.5x are handled): the
+    contrast image is first stretched so the chessboard's squares are square
+    (:func:`calibration.corners.row_aspect`), and the corners found there are mapped back to
+    (line, pixel) of the cube."""
     img, _ = cr.contrast_image(cube)
-    lat = cr.find_lattice(img)
+    aspect = cr.row_aspect(img)
+    square, (sr, sc) = cr.stretch(img, aspect)
+    lat = cr.find_lattice(square)
+    if (sr, sc) != (1.0, 1.0):
+        scale = np.array([sr, sc])
+        lat.rc = (lat.rc + 0.5) / scale - 0.5
+        lat.g1, lat.g2 = lat.g1 / scale, lat.g2 / scale
     pos = np.asarray(line_positions_mm, float)
     forward = 1.0 if pos[-1] > pos[0] else -1.0
     hyps = cr.identify(lat, gauge, y_direction_rc=np.array([forward, 0.0]))

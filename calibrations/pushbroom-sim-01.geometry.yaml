@@ -1,6 +1,8 @@
 # Station geometry (plantfuse_station/geometry.py): measured mounting of cameras and lamps in
 # the station frame (mm, degrees) and the reference material's reflectance.
 station_id: pushbroom-sim-01
+survey: {source: tape-measured nominal mounting (station file), position_error_mm: 5.0, rotation_error_deg: 1.0,
+  lamp_position_error_mm: 10.0}
 depth_camera:
   pose:
     position_mm: [43.0, -41.0, 673.0]

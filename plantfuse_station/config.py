@@ -2,12 +2,15 @@
 
 A station file names its devices (each with a ``kind``: a real driver or ``sim``), their settings
 and poses in the station frame (docs/conventions.md), the capture plan and where output goes.
-For simulated devices the poses and optics are the simulation's ground truth; for real ones they
-are nominal mounting values. Processing never reads them: it uses the calibration file.
+The poses and optics in ``devices`` are what an operator knows: datasheet optics and a tape-measured
+mounting (nominal values). A simulated station's hidden truth (actual poses, optics, imperfections)
+is its ``simulation`` section, which only the simulator and the scorers read; calibration and
+processing use the calibration and geometry files.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any, Literal, Union
 
@@ -370,9 +373,57 @@ class PlantSpec(Strict):
     pot_diameter_mm: float = Field(default=90.0, gt=0)
 
 
+class MountingErrors(Strict):
+    """How far a simulated station's hidden truth lies from its station file's nominal values when
+    ``simulation.truth`` does not state it: 1-sigma spreads, drawn once per station from the seed
+    (a tape-measured mounting is good to a few mm and about a degree; a lens's focal length to
+    1-2 % of its datasheet value)."""
+
+    position_mm: float = Field(default=2.0, ge=0, description="camera and depth-sensor centres, per axis")
+    rotation_deg: float = Field(default=0.5, ge=0, description="per Euler angle")
+    focal_fraction: float = Field(default=0.01, ge=0, lt=0.2, description="line camera: relative focal length "
+                                                                         "error (the gauge fit measures it)")
+    principal_point_px: float = Field(default=1.5, ge=0, description="line camera")
+    area_focal_fraction: float = Field(
+        default=0.0, ge=0, lt=0.2, description="snapshot camera: relative focal length error. 0 by default: "
+                                               "processing takes the snapshot intrinsics its frames report, "
+                                               "and no area-camera intrinsics calibration exists yet")
+    area_principal_point_px: float = Field(default=0.0, ge=0, description="snapshot camera")
+    lamp_position_mm: float = Field(default=5.0, ge=0, description="lamp filament positions, per axis")
+
+
+class TrueLineCamera(Strict):
+    pose: PoseConfig | None = None
+    optics: LineOptics | None = None
+
+
+class TrueCamera(Strict):
+    pose: PoseConfig | None = None
+    intrinsics: IntrinsicsConfig | None = None
+
+
+class SimulationTruth(Strict):
+    """The actual poses and optics of a simulated station, where a test wants to state them; what is
+    not stated is the nominal value plus a draw of :class:`MountingErrors`."""
+
+    line_camera: TrueLineCamera = TrueLineCamera()
+    snapshot_camera: TrueCamera = TrueCamera()
+    depth: TrueCamera = TrueCamera()
+    lights: dict[str, Vec3] = Field(default_factory=dict, description="lamp name -> true position (mm)")
+
+
 class SimulationConfig(Strict):
+    """The simulated world and its hidden truth. Only ``drivers/sim`` and the scorers in ``tests/``
+    and ``benchmarks/`` read this section (tests/test_truth_apart.py enforces it)."""
+
     scene: Literal["plant", "gauge", "hemispheres", "empty"] = "plant"
     seed: int = 0
+    ideal: bool = Field(default=False, description="the sim is exactly the nominal station, with no "
+                                                   "mounting errors and no sensor imperfections")
+    mounting_error: MountingErrors = MountingErrors()
+    mounting_seed: int | None = Field(default=None, description="draw of the mounting errors (default: "
+                                                                "from station_id)")
+    truth: SimulationTruth = SimulationTruth()
     plant: PlantSpec = PlantSpec()
     scene_origin_mm: Vec3 = (0.0, 0.0, 0.0)
     hemisphere_diameter_mm: float = Field(default=100.0, gt=0)
@@ -409,6 +460,29 @@ class StorageConfig(Strict):
     compression: Literal["none", "lz4", "zstd"] = Field(
         default="lz4", description="MCAP chunk compression of capture files; zstd (level 3 in python-mcap) "
                                    "is ~2x the line rate on one core, too tight for 54.6 MB/s under load")
+
+
+# the scan step / footprint ratios the gauge calibration is tested for (tests/test_calibration_range.py)
+GAUGE_STEP_RATIO = (0.4, 2.5)
+
+
+@dataclass(frozen=True)
+class ScanSampling:
+    """A pushbroom scan's sampling of the platform plane: the scan step along the travel and
+    the across-line pixel footprint (camera height / focal length), both in mm."""
+
+    step_mm: float
+    footprint_mm: float
+    ratio: float  # step / footprint; 1 = square pixels
+    square_speed_mm_s: float  # the scan speed that would give square pixels
+
+    def warnings(self) -> list[str]:
+        lo, hi = GAUGE_STEP_RATIO
+        if lo <= self.ratio <= hi:
+            return []
+        return [f"scan step {self.step_mm:.3f} mm is {self.ratio:.2f}x the across-line pixel footprint "
+                f"{self.footprint_mm:.3f} mm, outside the {lo}-{hi}x the gauge calibration handles; "
+                f"capture.scan_speed_mm_s {self.square_speed_mm_s:.2f} gives square pixels"]
 
 
 class StationConfig(Strict):
@@ -459,6 +533,17 @@ class StationConfig(Strict):
         assert isinstance(self.capture, PushbroomPlan) and self.devices.line_camera is not None
         step = self.capture.scan_speed_mm_s / self.devices.line_camera.frame_rate_hz
         return int(np.floor((self.capture.scan_end_mm - self.capture.scan_start_mm) / step))
+
+    def scan_sampling(self) -> ScanSampling | None:
+        """How a pushbroom scan samples the platform (from the nominal optics and mounting);
+        None for a snapshot station."""
+        if not isinstance(self.capture, PushbroomPlan) or self.devices.line_camera is None:
+            return None
+        lc = self.devices.line_camera
+        height = float(lc.pose.position_mm[2])
+        footprint = height / lc.optics.focal_length_px
+        step = self.capture.scan_speed_mm_s / lc.frame_rate_hz
+        return ScanSampling(step, footprint, step / footprint, footprint * lc.frame_rate_hz)
 
     def resolve(self, path: str | None) -> Path | None:
         """A path from the config, relative to the config file's folder."""

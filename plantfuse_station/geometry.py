@@ -18,9 +18,11 @@ YAML, validated by pydantic, kept beside the station calibration as
       reflectance: 0.97         # a constant, or
       spectrum: [[650, 0.969], [700, 0.97], ...]   # (wavelength nm, reflectance) pairs
 
-All poses are in the station frame (docs/conventions.md). For a real station they are surveyed
-(tape, laser distance meter or a calibration); for a simulated one they are the sim's mounting
-(exact), written by ``python -m plantfuse_station.geometry CONFIG`` from the station file. The
+All poses are in the station frame (docs/conventions.md). They are surveyed (tape, laser distance
+meter) or calibrated, never a simulation's hidden truth: ``python -m plantfuse_station.geometry
+CONFIG`` writes the station file's nominal mounting with the survey's stated error (``survey:``,
+default a tape measure: 5 mm, 1 deg, lamps 10 mm); a simulated station's actual mounting departs
+from it by about that much (``simulation.mounting_error``). The
 pushbroom station takes its camera and depth poses from its calibration instead and needs only
 ``lamps`` and ``reference_material`` here.
 """
@@ -89,8 +91,19 @@ class ReferenceMaterial(Strict):
         return np.interp(wl, s[:, 0], s[:, 1])
 
 
+class Survey(Strict):
+    """Where the poses of a geometry file come from and how good they are (1 sigma, per axis)."""
+
+    source: str = Field(min_length=1, description="e.g. 'tape-measured nominal mounting', 'calibration'")
+    position_error_mm: float = Field(gt=0)
+    rotation_error_deg: float = Field(gt=0)
+    lamp_position_error_mm: float = Field(gt=0)
+    date: str | None = None
+
+
 class StationGeometry(Strict):
     station_id: str = Field(min_length=1)
+    survey: Survey | None = None
     spectral_camera: MountedCamera | None = None
     depth_camera: MountedCamera | None = None
     holder_axis: HolderAxis | None = None
@@ -152,10 +165,15 @@ def load_geometry(path: str | Path, station_id: str | None = None) -> StationGeo
     return geo
 
 
+TAPE_SURVEY = Survey(source="tape-measured nominal mounting (station file)", position_error_mm=5.0,
+                     rotation_error_deg=1.0, lamp_position_error_mm=10.0)
+
+
 def geometry_from_config(cfg: StationConfig, reference_spectrum: list[tuple[float, float]] | None = None,
-                         reflectance: float | None = None) -> StationGeometry:
-    """The geometry of a station as its station file mounts it (exact for a simulated station,
-    nominal for a real one). A simulated station's reference material is the sim's sintered PTFE."""
+                         reflectance: float | None = None, survey: Survey = TAPE_SURVEY) -> StationGeometry:
+    """The geometry of a station as its station file mounts it: the nominal, tape-measured values,
+    with the survey's stated error (for a simulated station too: its actual mounting is hidden).
+    A simulated station's reference material is the sim's sintered PTFE."""
     d = cfg.devices
     spec = d.snapshot_camera
     if reference_spectrum is None and reflectance is None:
@@ -170,6 +188,7 @@ def geometry_from_config(cfg: StationConfig, reference_spectrum: list[tuple[floa
         axis = HolderAxis(position_mm=tuple(d.rotation.axis_position_mm))
     return StationGeometry(
         station_id=cfg.station_id,
+        survey=survey,
         spectral_camera=MountedCamera(pose=spec.pose, intrinsics=spec.intrinsics) if spec is not None else None,
         depth_camera=MountedCamera(pose=d.depth.pose),
         holder_axis=axis,

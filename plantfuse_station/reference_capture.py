@@ -50,7 +50,7 @@ class SimReferenceRig:
 
     def __init__(self, world: Any) -> None:
         self.world = world
-        self.positions = int(world.sim_config.reference_rig_positions)
+        self.positions = world.reference_rig_positions
 
     async def move_to(self, index: int) -> dict[str, Any]:
         return self.world.set_reference_rig_position(index)

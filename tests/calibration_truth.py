@@ -6,15 +6,16 @@ from __future__ import annotations
 import numpy as np
 
 from drivers.geometry import Pose
+from drivers.sim.truth import station_truth
 
 
 def true_camera(cfg) -> tuple[Pose, float, float]:
-    lc = cfg.devices.line_camera
-    return lc.pose.to_pose(), lc.optics.focal_length_px, lc.optics.principal_point_px
+    truth = station_truth(cfg)
+    return truth.line_camera_pose, truth.line_camera_optics.focal_length_px, truth.line_camera_optics.principal_point_px
 
 
 def true_depth_pose(cfg) -> Pose:
-    return cfg.devices.depth.pose.to_pose()
+    return station_truth(cfg).depth_pose
 
 
 def true_depth_to_camera(cfg) -> Pose:
@@ -37,7 +38,7 @@ def cube_uv(cfg, points_platform: np.ndarray, line_positions_mm: np.ndarray) -> 
 def depth_rc(cfg, points_platform: np.ndarray, stage_position_mm: float) -> np.ndarray:
     """True (row, col) of platform points in the depth image."""
     pose = true_depth_pose(cfg)
-    intr = cfg.devices.depth.intrinsics.to_intrinsics()
+    intr = station_truth(cfg).depth_intrinsics
     s = points_platform - np.array([0.0, stage_position_mm, 0.0])
     x = pose.inverse().apply(s)
     cr = intr.project(x)

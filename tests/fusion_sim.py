@@ -124,7 +124,7 @@ def truly_visible(cap: SimCapture, grid_index: np.ndarray) -> np.ndarray:
     _, _, p_star = true_uv(cap, grid_index)
     r, c = grid_index.T
     q = cap.clean_depth["point_platform"][r, c]
-    centre = cap.inputs.station.devices.line_camera.pose.to_pose().translation
+    centre = cap.world.truth.line_camera_pose.translation
     cam_platform = centre[None, :] + p_star[:, None] * np.array([0.0, 1.0, 0.0])
     d = cam_platform - q
     d /= np.linalg.norm(d, axis=1, keepdims=True)
@@ -151,7 +151,7 @@ def leaf_visible_fraction(cap: SimCapture) -> dict[int, float]:
     if cap.visible_fraction is not None:
         return cap.visible_fraction
     world, full = cap.world, cap.world.scene
-    d = cap.inputs.station.devices.depth
+    truth = world.truth
     t = cap.inputs.depth.timestamp_ns / 1e9
     seen = cap.clean_depth["leaf_id"]
     out = {}
@@ -160,7 +160,7 @@ def leaf_visible_fraction(cap: SimCapture) -> dict[int, float]:
             alone = Scene()
             alone.add(leaf)
             world.set_scene(alone)
-            ids = world.depth_render(d.pose.to_pose(), d.intrinsics.to_intrinsics(), t)["leaf_id"]
+            ids = world.depth_render(truth.depth_pose, truth.depth_intrinsics, t)["leaf_id"]
             out[leaf.leaf_id] = float((seen == leaf.leaf_id).sum() / max(1, (ids == leaf.leaf_id).sum()))
     finally:
         world.set_scene(full)

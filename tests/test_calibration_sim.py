@@ -100,8 +100,9 @@ def test_calibration_follows_the_station():
                        "devices.depth.noise_mm_at_700": 0.0})
     ci = simulate_gauge_capture(cfg)
     cal = calibrate_inputs(ci, cfg).calibration
-    assert abs(cal.focal_length_px / 930.0 - 1) < 3e-3
-    np.testing.assert_allclose(cal.camera_pose_station.translation, [150.0, -3.0, 690.0], atol=2.5)
+    pose, f, _ = truth.true_camera(cfg)  # the nominal values plus the sim's mounting errors
+    assert abs(cal.focal_length_px / f - 1) < 3e-3
+    np.testing.assert_allclose(cal.camera_pose_station.translation, pose.translation, atol=2.5)
     d2c = truth.true_depth_to_camera(cfg)
     assert np.linalg.norm(cal.depth_to_camera.translation - d2c.translation) < 2.5
 

@@ -13,6 +13,7 @@ import pytest
 
 from drivers.geometry import PinholeIntrinsics
 from drivers.sim.pairs import simulate_pair
+from drivers.sim.truth import station_truth
 from drivers.sim.world import SimWorld
 from plantfuse_station.config import load_station
 from plantfuse_station.pipeline import CaptureInputs, Products, SnapshotView, run_pipeline
@@ -39,11 +40,11 @@ def pairs(cfg):
 
 def true_model(cfg, shift_mm=(0.0, 0.0, 0.0)) -> CameraModel:
     """Test-only: the simulation's camera truth as a stored model (RGB-D frame -> snapshot frame)."""
-    d, s = cfg.devices.depth, cfg.devices.snapshot_camera
-    rel = s.pose.to_pose().inverse().compose(d.pose.to_pose())
+    truth = station_truth(cfg)
+    rel = truth.snapshot_pose.inverse().compose(truth.depth_pose)
     rvec, _ = cv2.Rodrigues(rel.rotation)
-    return CameraModel(rvec.ravel(), rel.translation + np.asarray(shift_mm), d.intrinsics.to_intrinsics(),
-                       s.intrinsics.to_intrinsics(), {"views": 15, "source": "test truth"})
+    return CameraModel(rvec.ravel(), rel.translation + np.asarray(shift_mm), truth.depth_intrinsics,
+                       truth.snapshot_intrinsics, {"views": 15, "source": "test truth"})
 
 
 def _inputs(cfg, pairs, calibration):

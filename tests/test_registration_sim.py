@@ -10,6 +10,7 @@ import pytest
 
 from drivers.sim.pairs import simulate_pair
 from drivers.sim.timeloop import run
+from drivers.sim.truth import station_truth
 from drivers.sim.world import SimWorld
 from plantfuse_station.config import load_station
 from plantfuse_station.pipeline import CaptureInputs, SnapshotView, available_stages, run_pipeline
@@ -122,7 +123,7 @@ def test_stage_clouds_carry_the_true_spectra(cfg, pairs, tmp_path):
     from plantfuse_station.pipeline import Products
     from plantfuse_station.stages.registration import registration_stage
 
-    pose = cfg.devices.depth.pose.to_pose()  # test-only: stands in for a calibrated RGB-D pose
+    pose = station_truth(cfg).depth_pose  # test-only: stands in for a calibrated RGB-D pose
     inputs = _inputs(cfg, pairs, {"rgbd_to_station": pose.to_dict()})
     # by default two views keep their own fits (a joint fit over two is worse on average) ...
     default = run_pipeline(inputs, tmp_path / "default", ["registration"])

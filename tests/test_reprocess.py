@@ -207,7 +207,8 @@ def test_local_and_dask_give_identical_products_and_rerun_skips(season, tmp_path
     assert {r["station"] for r in rows} == {"reprocess-tiny"} and all(r["time"].endswith("Z") for r in rows)
     assert all(float(r["traits.band_mean_dn"]) > 0 and r["traits.lines"] for r in rows)
     assert all(int(r["leaf_count"]) >= 1 and int(r["fusion_points"]) > 0 for r in rows)  # the traits stage's
-    assert all(float(r["traits.focal_length_px"]) == 166.5 for r in rows)  # the override reached the stages
+    f_cal = json.loads(cal.read_text())["focal_length_px"]  # the sim's true focal length (issue 15)
+    assert all(float(r["traits.focal_length_px"]) == f_cal for r in rows)  # the override reached the stages
 
 
 def test_stage_warnings_reach_the_manifest(season, tmp_path):
@@ -238,7 +239,7 @@ def test_changed_calibration_reprocesses_everything_and_workers_recycle(season, 
     changed.write_text(_json.dumps(d, indent=2))
     second = run(root, out, workers=1, calibration=changed)
     assert outcomes(second) == {c.name: "done" for c in captures}
-    assert all(r.metrics["traits.focal_length_px"] == 167.0 for r in second.results)
+    assert all(r.metrics["traits.focal_length_px"] == d["focal_length_px"] for r in second.results)
     manifest = json.loads((out / f"week1/{captures[0].stem}" / rp.MANIFEST).read_text())
     assert manifest["key"]["calibration_sha256"] == rp.sha256_file(changed)
     # a file the stages read beyond the capture (--input-file) is part of the key too

@@ -7,7 +7,6 @@ import cv2
 import numpy as np
 import pytest
 
-from drivers.geometry import LineCameraOptics
 from drivers.sim.world import LineCameraTruth, SimWorld
 from sim_truth import truth_calibration, with_scene
 
@@ -39,12 +38,10 @@ def test_line_camera_corner_lands_where_the_model_predicts(gauge_world, plane, i
     cfg, world = gauge_world
     cal = truth_calibration(cfg)
     q = world.scene.gauge_corners[plane][index]  # platform frame
-    depth_pose = cfg.devices.depth.pose.to_pose()
+    depth_pose = world.truth.depth_pose
     p_depth = depth_pose.inverse().apply(q - np.array([0.0, DEPTH_STAGE_MM, 0.0]))
     p_star, v, _ = cal.project(p_depth[None], DEPTH_STAGE_MM)
-    lc = cfg.devices.line_camera
-    truth = LineCameraTruth(lc.pose.to_pose(), LineCameraOptics(lc.pixels, lc.optics.focal_length_px,
-                                                                lc.optics.principal_point_px))
+    truth = LineCameraTruth(world.truth.line_camera_pose, world.truth.line_camera_optics)
     step = cal.scan_step_mm
     half_lines = 24
     positions = p_star[0] + step * (np.arange(2 * half_lines + 1) - half_lines)
@@ -57,8 +54,7 @@ def test_line_camera_corner_lands_where_the_model_predicts(gauge_world, plane, i
 @pytest.mark.parametrize("plane,index", [("upper", 40), ("lower", 10), ("lower", 230)])
 def test_depth_sensor_corner_lands_where_the_model_predicts(gauge_world, plane, index) -> None:
     cfg, world = gauge_world
-    d = cfg.devices.depth
-    pose, intr = d.pose.to_pose(), d.intrinsics.to_intrinsics()
+    pose, intr = world.truth.depth_pose, world.truth.depth_intrinsics
     q = world.scene.gauge_corners[plane][index]
     predicted = intr.project(pose.inverse().apply(q - np.array([0.0, DEPTH_STAGE_MM, 0.0])))
     out = world.depth_render(pose, intr, 0.0)

@@ -17,7 +17,7 @@ from drivers.base import (DepthFrame, DepthSensor, DeviceHealth, Light, LinearSt
                           LineScanCamera, RotationStage, SnapshotCamera, SnapshotFrame)
 from drivers.clock import now_ns
 from drivers.errors import DeviceDisconnected, DeviceFault, DeviceTimeout
-from drivers.geometry import LineCameraOptics, Pose
+from drivers.geometry import PinholeIntrinsics, Pose
 
 from .mechanics import AxisMechanics
 from .spectra import silicon_response
@@ -200,7 +200,10 @@ class SimLight(_SimConnection, Light):
 
     async def describe(self) -> dict[str, Any]:
         lamp = self.world.lamps[self.name]
-        return {"model": "simulated halogen lamp", "position_mm": lamp.position_mm.tolist(), "power_w": lamp.power_w}
+        # what a driver knows is the station file's (nominal) position, not the hidden truth
+        nominal = {light.name: light.position_mm for light in self.world.config.devices.lights}
+        return {"model": "simulated halogen lamp", "position_mm": list(nominal.get(self.name, ())),
+                "power_w": lamp.power_w}
 
     async def set_on(self, on: bool, timeout: float = 2.0) -> None:
         if on:  # switching off is always allowed: it is the safe state
@@ -229,8 +232,8 @@ class SimLineCamera(_Threaded, LineScanCamera):
         self.max_dn = (1 << cfg.bit_depth) - 1
         self.frame_rate_hz = cfg.frame_rate_hz
         self.integration_ms = cfg.integration_ms
-        self.truth = LineCameraTruth(cfg.pose.to_pose(), LineCameraOptics(cfg.pixels, cfg.optics.focal_length_px,
-                                                                          cfg.optics.principal_point_px))
+        truth = world.truth
+        self.truth = LineCameraTruth(truth.line_camera_pose, truth.line_camera_optics)
         self.supersample = supersample
         self._response = (LINE_CAMERA_K * cfg.gain_dn_per_unit * silicon_response(self.wavelengths_nm)).astype(np.float32)
         self._noise = NoiseBank(np.random.default_rng(world.rng.integers(1 << 31)))
@@ -342,8 +345,8 @@ class SimDepthSensor(_Threaded, DepthSensor):
         self.cfg = cfg
         self.world = world
         self.modality = "tof" if cfg.kind == "sim_tof" else "rgbd"
-        self.intrinsics = cfg.intrinsics.to_intrinsics()
-        self.pose: Pose = cfg.pose.to_pose()
+        self.intrinsics = world.truth.depth_intrinsics  # its factory calibration, reported with every frame
+        self.pose: Pose = world.truth.depth_pose  # hidden truth
         self.rng = np.random.default_rng(world.rng.integers(1 << 31))
         self._cache: tuple[tuple, dict] | None = None
         self._seq = 0
@@ -401,8 +404,9 @@ class SimSnapshotCamera(_Threaded, SnapshotCamera):
         self.cfg = cfg
         self.world = world
         self.wavelengths_nm = cfg.bands.wavelengths()
-        self.intrinsics = cfg.intrinsics.to_intrinsics()
-        self.pose: Pose = cfg.pose.to_pose()
+        self.intrinsics = cfg.intrinsics.to_intrinsics()  # nominal: what the driver reports
+        self.true_intrinsics: PinholeIntrinsics = world.truth.snapshot_intrinsics  # hidden truth, renders
+        self.pose: Pose = world.truth.snapshot_pose  # hidden truth
         self.max_dn = (1 << cfg.bit_depth) - 1
         self.supersample = supersample
         self._noise = NoiseBank(np.random.default_rng(world.rng.integers(1 << 31)), size=1 << 21)
@@ -414,7 +418,8 @@ class SimSnapshotCamera(_Threaded, SnapshotCamera):
                 "bit_depth": self.cfg.bit_depth}
 
     def expected(self, t: float, integration_ms: float) -> np.ndarray:
-        rad = self.world.pinhole_radiance(self.pose, self.intrinsics, t, self.wavelengths_nm, ss=self.supersample)
+        rad = self.world.pinhole_radiance(self.pose, self.true_intrinsics, t, self.wavelengths_nm,
+                                          ss=self.supersample)
         resp = SNAPSHOT_K * self.cfg.gain_dn_per_unit * silicon_response(self.wavelengths_nm)
         return rad * resp * integration_ms
 

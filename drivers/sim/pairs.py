@@ -1,6 +1,6 @@
 """Simulated snapshot/RGB-D pairs with the true registration, for tests and benchmarks only.
 
-The simulation knows both cameras' poses and intrinsics (the station config is its truth), so
+The simulation knows both cameras' poses and intrinsics (:mod:`.truth`), so
 for every colour pixel with depth it knows where the 3-D point lands in the snapshot image: the
 true fixed -> moving mapping. A point hidden from the snapshot camera (parallax occlusion) has no
 true correspondence and is marked NaN. Product code never uses this.
@@ -32,10 +32,9 @@ class SimPair:
 def true_mapping(world: SimWorld, t: float, tol_mm: float = 1.5) -> tuple[np.ndarray, dict, np.ndarray, np.ndarray]:
     """(mapping, colour depth render, visible, projected) at time ``t`` from the config's camera
     truth; ``projected`` maps occluded points too (to where they project)."""
-    cfg = world.config
-    d, s = cfg.devices.depth, cfg.devices.snapshot_camera
-    pd, ps = d.pose.to_pose(), s.pose.to_pose()
-    intr_d, intr_s = d.intrinsics.to_intrinsics(), s.intrinsics.to_intrinsics()
+    truth = world.truth
+    pd, ps = truth.depth_pose, truth.snapshot_pose
+    intr_d, intr_s = truth.depth_intrinsics, truth.snapshot_intrinsics
     ren = world.depth_render(pd, intr_d, t)
     pts_cam = intr_d.unproject(ren["depth_mm"])  # NaN where no hit
     pts_s = ps.inverse().apply(pd.apply(pts_cam.reshape(-1, 3))).reshape(pts_cam.shape)
@@ -75,7 +74,7 @@ def simulate_pair(world: SimWorld, angle_deg: float = 0.0, noise: bool = True, s
     d, s = cfg.devices.depth, cfg.devices.snapshot_camera
     intr_d = d.intrinsics.to_intrinsics()
     mapping, ren, visible, projected = true_mapping(world, t)
-    color = world.rgb_render(d.pose.to_pose(), intr_d, t, exposure_ms=10.0)
+    color = world.rgb_render(world.truth.depth_pose, intr_d, t, exposure_ms=10.0)
     rng = np.random.default_rng(seed)
     z = ren["depth_mm"]
     if noise:

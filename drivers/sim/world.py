@@ -53,13 +53,13 @@ class SimWorld:
     # ------------------------------------------------------------------ construction
     @classmethod
     def from_config(cls, cfg) -> SimWorld:  # cfg: plantfuse_station.config.StationConfig
-        sim = cfg.simulation
-        if sim is None:
-            from plantfuse_station.config import SimulationConfig
+        from .configure import simulation_of
+        from .truth import station_truth
 
-            sim = SimulationConfig()
+        sim = simulation_of(cfg)
+        truth = station_truth(cfg)
         d = cfg.devices
-        lamps = [Lamp(light.name, np.asarray(light.position_mm, float), light.power_w, light.color_temperature_k)
+        lamps = [Lamp(light.name, truth.lamps[light.name], light.power_w, light.color_temperature_k)
                  for light in d.lights]
         stage = rotation = None
         axis = None
@@ -76,6 +76,7 @@ class SimWorld:
         world = cls(scene, lamps, seed=sim.seed, stage=stage, rotation=rotation, rotation_axis_mm=axis)
         world.config = cfg
         world.sim_config = sim
+        world.truth = truth
         # the positioner brings the station to a plant; the simulated scene does not move with it
         p = d.positioner
         world.positioner = None if p is None else AxisMechanics(p.travel_mm[0], p.travel_mm[1], p.max_speed_mm_s,
@@ -108,6 +109,11 @@ class SimWorld:
         pos = origin + [(ih - (n_h - 1) / 2) * span / (n_h - 1), 0.0, height * 0.1 * iv * (10 / max(n_v, 1))]
         self.set_scene(hemisphere_scene(tuple(pos), sim.hemisphere_count, sim.hemisphere_diameter_mm))
         return {"index": index, "x_mm": float(pos[0]), "y_mm": float(pos[1]), "z_mm": float(pos[2])}
+
+    @property
+    def reference_rig_positions(self) -> int:
+        """How many positions the simulated reference rig has."""
+        return int(self.sim_config.reference_rig_positions)
 
     def lamps_on(self) -> list[Lamp]:
         return [lamp for lamp in self.lamps.values() if lamp.on]

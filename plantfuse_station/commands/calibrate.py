@@ -104,10 +104,12 @@ def print_summary(cal: PushbroomCalibration) -> None:
 
 # ------------------------------------------------------------------------------ gauge
 def gauge_station(cfg: StationConfig) -> StationConfig:
-    """A simulated station imaging the gauge (its scene switched to ``gauge``)."""
-    if cfg.simulation is None or cfg.simulation.scene == "gauge":
+    """A simulated station imaging the gauge (its scene switched to ``gauge``); a real one as it is."""
+    if not cfg.is_simulated:
         return cfg
-    return cfg.model_copy(update={"simulation": cfg.simulation.model_copy(update={"scene": "gauge"})})
+    from drivers.sim.configure import with_scene
+
+    return with_scene(cfg, "gauge")
 
 
 def _run_maybe_async(value: Any, simulated: bool) -> Any:

@@ -72,7 +72,7 @@ def run_reference(args: argparse.Namespace) -> int:
                 return 2
         station = build_station(cfg)
         rig = SimReferenceRig(station.world) if station.world is not None else \
-            OperatorRig(cfg.simulation.reference_rig_positions if cfg.simulation else 70)
+            OperatorRig(70)
         positions = list(range(0, min(args.positions or rig.positions, rig.positions), max(1, args.stride)))
 
         async def go():

@@ -35,4 +35,11 @@ def run_check(args: argparse.Namespace) -> int:
             continue
         sim = "simulated" if cfg.is_simulated else "hardware"
         print(f"{path}: ok ({cfg.family} station {cfg.station_id!r}, {sim})")
+        sampling = cfg.scan_sampling()
+        if sampling is not None:
+            print(f"  scan step {sampling.step_mm:.3f} mm/line, across-line footprint {sampling.footprint_mm:.3f} mm "
+                  f"at the platform ({sampling.ratio:.2f}x); square pixels at "
+                  f"{sampling.square_speed_mm_s:.2f} mm/s")
+            for warning in sampling.warnings():
+                print(f"  warning: {warning}")
     return 1 if failed else 0

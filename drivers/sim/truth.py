@@ -1,0 +1,125 @@
+"""The hidden truth of a simulated station: where its cameras, depth sensor and lamps actually are
+and what their optics actually are.
+
+A station file states what an operator knows (nominal optics from datasheets, a tape-measured
+mounting). The simulated station differs from that by realistic errors: what
+``simulation.truth`` states explicitly, else the nominal value plus one draw of
+``simulation.mounting_error`` (a few mm, about half a degree per axis, 1 % focal length), seeded by
+``simulation.mounting_seed`` (default: from the station id) so a station keeps its errors from run
+to run and whatever plant it images. ``simulation.ideal: true`` makes
+the truth the nominal values exactly.
+
+Only the simulator and the scorers in tests and benchmarks may call this module; calibration and
+processing must get the same numbers from data (tests/test_truth_apart.py enforces it).
+"""
+
+from __future__ import annotations
+
+import zlib
+from dataclasses import dataclass
+
+import numpy as np
+
+from drivers.geometry import LineCameraOptics, PinholeIntrinsics, Pose
+
+from .configure import simulation_of
+
+__all__ = ["StationTruth", "station_truth"]
+
+_STREAM = 0x7E57  # the truth's own random stream: adding a draw elsewhere does not move the mounting
+
+
+@dataclass(frozen=True)
+class StationTruth:
+    """Actual geometry of a simulated station (station frame, mm)."""
+
+    line_camera_pose: Pose | None
+    line_camera_optics: LineCameraOptics | None
+    snapshot_pose: Pose | None
+    snapshot_intrinsics: PinholeIntrinsics | None
+    depth_pose: Pose
+    depth_intrinsics: PinholeIntrinsics
+    lamps: dict[str, np.ndarray]
+
+    @property
+    def depth_to_line_camera(self) -> Pose:
+        assert self.line_camera_pose is not None
+        return self.line_camera_pose.inverse().compose(self.depth_pose)
+
+
+def _perturbed_pose(nominal, rng: np.random.Generator, err, ideal: bool) -> Pose:
+    pos = np.asarray(nominal.position_mm, float)
+    rot = np.asarray(nominal.rotation_deg, float)
+    dp, dr = rng.standard_normal(3), rng.standard_normal(3)  # drawn always: streams stay aligned
+    if not ideal:
+        pos = pos + err.position_mm * dp
+        rot = rot + err.rotation_deg * dr
+    return Pose.from_euler_deg(pos, rot)
+
+
+def _perturbed_intrinsics(nominal: PinholeIntrinsics, rng: np.random.Generator, err,
+                          ideal: bool) -> PinholeIntrinsics:
+    df, dfy, dc = rng.standard_normal(), rng.standard_normal(), rng.standard_normal(2)
+    if ideal or (err.area_focal_fraction == 0 and err.area_principal_point_px == 0):
+        return nominal
+    frac = err.area_focal_fraction
+    scale = 1.0 + np.clip(frac * df, -2 * frac, 2 * frac)
+    aspect = 1.0 + 0.001 * np.clip(dfy, -2, 2)  # pixels are square to 0.1 %
+    c = err.area_principal_point_px
+    return PinholeIntrinsics(nominal.width, nominal.height, nominal.fx * scale, nominal.fy * scale * aspect,
+                             nominal.cx + c * dc[0], nominal.cy + c * dc[1])
+
+
+def station_truth(cfg) -> StationTruth:
+    """The hidden truth of simulated station ``cfg`` (a ``StationConfig``)."""
+    sim = simulation_of(cfg)
+    err, ideal, told = sim.mounting_error, sim.ideal, sim.truth
+    # one station keeps its errors whatever plant (``seed``) it images
+    mseed = sim.mounting_seed if sim.mounting_seed is not None else zlib.crc32(cfg.station_id.encode())
+    rng = np.random.default_rng([int(mseed) & 0xFFFFFFFF, _STREAM])
+    d = cfg.devices
+
+    line_pose = line_optics = None
+    if d.line_camera is not None:
+        lc = d.line_camera
+        pose = _perturbed_pose(lc.pose, rng, err, ideal)
+        df, dc = rng.standard_normal(), rng.standard_normal()
+        f = lc.optics.focal_length_px
+        c = lc.optics.principal_point_px
+        if not ideal:
+            f *= 1.0 + np.clip(err.focal_fraction * df, -2 * err.focal_fraction, 2 * err.focal_fraction)
+            c += err.principal_point_px * dc
+        if told.line_camera.pose is not None:
+            pose = told.line_camera.pose.to_pose()
+        if told.line_camera.optics is not None:
+            f, c = told.line_camera.optics.focal_length_px, told.line_camera.optics.principal_point_px
+        line_pose, line_optics = pose, LineCameraOptics(lc.pixels, float(f), float(c))
+
+    snap_pose = snap_intr = None
+    if d.snapshot_camera is not None:
+        sc = d.snapshot_camera
+        snap_pose = _perturbed_pose(sc.pose, rng, err, ideal)
+        snap_intr = _perturbed_intrinsics(sc.intrinsics.to_intrinsics(), rng, err, ideal)
+        if told.snapshot_camera.pose is not None:
+            snap_pose = told.snapshot_camera.pose.to_pose()
+        if told.snapshot_camera.intrinsics is not None:
+            snap_intr = told.snapshot_camera.intrinsics.to_intrinsics()
+
+    # the depth sensor's intrinsics are its factory calibration, which it reports with every frame
+    # (accurate): only its mounting is uncertain
+    depth_pose = _perturbed_pose(d.depth.pose, rng, err, ideal)
+    if told.depth.pose is not None:
+        depth_pose = told.depth.pose.to_pose()
+    depth_intr = (told.depth.intrinsics or d.depth.intrinsics).to_intrinsics()
+
+    lamps: dict[str, np.ndarray] = {}
+    for light in d.lights:
+        dl = rng.standard_normal(3)
+        pos = np.asarray(light.position_mm, float) + (0.0 if ideal else err.lamp_position_mm * dl)
+        if light.name in told.lights:
+            pos = np.asarray(told.lights[light.name], float)
+        lamps[light.name] = pos
+    unknown = sorted(set(told.lights) - set(lamps))
+    if unknown:
+        raise ValueError(f"simulation.truth.lights names lamps the station does not have: {unknown}")
+    return StationTruth(line_pose, line_optics, snap_pose, snap_intr, depth_pose, depth_intr, lamps)

@@ -1,0 +1,139 @@
+"""Truth apart from knowledge (issue 15, part 1; docs/conventions.md).
+
+A station file's ``devices`` say what an operator knows (nominal values); a simulated station's
+``simulation`` section holds its hidden truth. Only ``drivers/sim``, ``tests`` and ``benchmarks``
+may read that section or the truth derived from it; calibration, processing, the stages and the
+daemon get what a real station has.
+"""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from drivers.sim.configure import with_simulation
+from drivers.sim.truth import station_truth
+from plantfuse_station.config import load_station
+from plantfuse_station.geometry import geometry_from_config, load_geometry
+
+ROOT = Path(__file__).resolve().parents[1]
+PRODUCT = ("plantfuse_station", "calibration", "processing", "drivers")
+# attributes through which the hidden truth is reached
+TRUTH_ATTRIBUTES = {"simulation", "sim_config", "truth", "true_intrinsics", "mounting_error", "mounting_seed"}
+
+
+def _product_files() -> list[Path]:
+    out = []
+    for top in PRODUCT:
+        for p in sorted((ROOT / top).rglob("*.py")):
+            if (ROOT / "drivers" / "sim") in p.parents:
+                continue
+            out.append(p)
+    return out
+
+
+def truth_reads(source: str) -> list[tuple[int, str]]:
+    """(line, what) for every read of the simulation section or the sim's truth in ``source``."""
+    found = []
+    for node in ast.walk(ast.parse(source)):
+        if isinstance(node, ast.Attribute) and node.attr in TRUTH_ATTRIBUTES:
+            found.append((node.lineno, f".{node.attr}"))
+        elif isinstance(node, ast.Constant) and node.value == "simulation":
+            found.append((node.lineno, "'simulation' key"))
+        elif isinstance(node, (ast.Import, ast.ImportFrom)):
+            names = [node.module or ""] if isinstance(node, ast.ImportFrom) else []
+            names += [a.name for a in node.names]
+            if isinstance(node, ast.ImportFrom) and node.module == "drivers.sim":
+                names += [f"drivers.sim.{a.name}" for a in node.names]
+            for name in names:
+                if name.startswith("drivers.sim.truth"):
+                    found.append((node.lineno, f"import {name}"))
+    return found
+
+
+def test_the_checker_finds_the_ways_in() -> None:
+    src = ("x = cfg.simulation.seed\ny = data['simulation']\nz = world.truth.depth_pose\n"
+           "from drivers.sim.truth import station_truth\nfrom drivers.sim import truth\nok = cfg.devices\n")
+    lines = [line for line, _ in truth_reads(src)]
+    assert set(lines) == {1, 2, 3, 4, 5}
+
+
+def test_no_product_code_reads_the_simulation_truth() -> None:
+    offenders = []
+    for p in _product_files():
+        for line, what in truth_reads(p.read_text()):
+            offenders.append(f"{p.relative_to(ROOT)}:{line}: {what}")
+    assert not offenders, "product code reads the simulation's truth:\n" + "\n".join(offenders)
+
+
+def test_the_truth_defaults_to_nominal_plus_realistic_errors() -> None:
+    for name in ("pushbroom.sim.yaml", "snapshot.sim.yaml"):
+        cfg = load_station(ROOT / "configs" / name)
+        truth = station_truth(cfg)
+        d = cfg.devices
+        dp = np.linalg.norm(truth.depth_pose.translation - np.asarray(d.depth.pose.position_mm))
+        assert 0.3 < dp < 15.0, dp  # a tape-measured mounting: off by a few mm, not exact
+        rot = d.depth.pose.to_pose().rotation.T @ truth.depth_pose.rotation
+        angle = np.degrees(np.arccos(np.clip((np.trace(rot) - 1) / 2, -1, 1)))
+        assert 0.05 < angle < 3.0, angle
+        for light in d.lights:
+            off = np.linalg.norm(truth.lamps[light.name] - np.asarray(light.position_mm))
+            assert 0.5 < off < 30.0
+        if d.line_camera is not None:
+            rel = truth.line_camera_optics.focal_length_px / d.line_camera.optics.focal_length_px - 1
+            assert 0 < abs(rel) <= 0.02 + 1e-12
+        if d.snapshot_camera is not None:  # its intrinsics error is off until it can be calibrated
+            assert truth.snapshot_intrinsics == d.snapshot_camera.intrinsics.to_intrinsics()
+            moved = with_simulation(cfg, mounting_error=cfg.simulation.mounting_error.model_copy(
+                update={"area_focal_fraction": 0.015}))
+            rel = station_truth(moved).snapshot_intrinsics.fx / d.snapshot_camera.intrinsics.fx - 1
+            assert 0 < abs(rel) <= 0.03 + 1e-12
+        # stable for the station, whatever plant it images
+        again = station_truth(with_simulation(cfg, seed=cfg.simulation.seed + 1))
+        assert np.allclose(again.depth_pose.matrix(), truth.depth_pose.matrix())
+
+
+def test_ideal_truth_is_the_nominal_station_and_explicit_truth_wins() -> None:
+    cfg = load_station(ROOT / "configs" / "pushbroom.sim.yaml")
+    ideal = station_truth(with_simulation(cfg, ideal=True))
+    lc = cfg.devices.line_camera
+    assert np.allclose(ideal.line_camera_pose.matrix(), lc.pose.to_pose().matrix())
+    assert ideal.line_camera_optics.focal_length_px == lc.optics.focal_length_px
+    from plantfuse_station.config import SimulationTruth
+
+    told = SimulationTruth.model_validate({"line_camera": {"optics": {"focal_length_px": 2600.0,
+                                                                      "principal_point_px": 390.0}},
+                                           "lights": {"halogen_west": [-50.0, 0.0, 500.0]}})
+    t = station_truth(with_simulation(cfg, truth=told))
+    assert t.line_camera_optics.focal_length_px == 2600.0
+    assert np.allclose(t.lamps["halogen_west"], [-50.0, 0.0, 500.0])
+
+
+def test_the_sim_renders_with_the_truth_and_drivers_report_the_nominal(pushbroom_cfg) -> None:
+    from plantfuse_station.station import build_station
+
+    station = build_station(pushbroom_cfg)
+    truth = station_truth(pushbroom_cfg)
+    assert np.allclose(station.line_camera.truth.pose.matrix(), truth.line_camera_pose.matrix())
+    assert np.allclose(station.world.lamps["halogen_west"].position_mm, truth.lamps["halogen_west"])
+    from drivers.sim.timeloop import run
+
+    described = run(station.lights[0].describe())
+    assert described["position_mm"] == list(pushbroom_cfg.devices.lights[0].position_mm)
+
+
+@pytest.mark.parametrize("name", ["pushbroom.sim.yaml", "snapshot.sim.yaml"])
+def test_shipped_geometry_is_a_survey_not_the_truth(name) -> None:
+    """The shipped geometry files hold the nominal (surveyed) mounting with its stated error,
+    which the truth departs from by about that error."""
+    cfg = load_station(ROOT / "configs" / name)
+    geo = load_geometry(ROOT / "calibrations" / f"{cfg.station_id}.geometry.yaml", cfg.station_id)
+    assert geo.survey is not None and geo.survey.position_error_mm > 0
+    nominal = geometry_from_config(cfg)
+    assert np.allclose(geo.depth_pose().matrix(), nominal.depth_pose().matrix())
+    truth = station_truth(cfg)
+    off = np.linalg.norm(geo.depth_pose().translation - truth.depth_pose.translation)
+    assert 0 < off < 3 * np.sqrt(3) * geo.survey.position_error_mm
