@@ -412,6 +412,28 @@ class SimulationTruth(Strict):
     lights: dict[str, Vec3] = Field(default_factory=dict, description="lamp name -> true position (mm)")
 
 
+class LineCameraImperfections(Strict):
+    """A simulated pushbroom spectrograph's departures from the ideal (drivers/sim/imperfections.py);
+    0 turns an effect off."""
+
+    smile_px: float = Field(default=1.5, ge=0, le=10, description="band-centre shift at the line's ends (bands)")
+    keystone_px: float = Field(default=0.5, ge=0, le=5, description="across-track shift at the frame's corners (px)")
+    prnu: float = Field(default=0.01, ge=0, lt=0.5, description="per-pixel gain spread (relative, 1 sigma)")
+    dsnu_dn: float = Field(default=1.5, ge=0, description="per-pixel dark offset spread (DN, 1 sigma)")
+    dark_current_dn_per_ms: float = Field(default=0.2, ge=0)
+    dark_current_spread: float = Field(default=0.3, ge=0, description="per-pixel dark current spread (log, 1 sigma)")
+    dark_doubling_k: float = Field(default=7.0, gt=0, description="dark current doubles every this many kelvin")
+    warmup_k: float = Field(default=4.0, ge=0, description="sensor warm-up over a session (K)")
+    warmup_s: float = Field(default=1800.0, gt=0, description="warm-up time constant")
+    hot_pixel_fraction: float = Field(default=2e-5, ge=0, lt=0.01)
+    dead_pixel_fraction: float = Field(default=2e-5, ge=0, lt=0.01)
+    hot_dn: float = Field(default=300.0, ge=0, description="extra dark signal of a hot pixel (DN)")
+
+
+class Imperfections(Strict):
+    line_camera: LineCameraImperfections = LineCameraImperfections()
+
+
 class SimulationConfig(Strict):
     """The simulated world and its hidden truth. Only ``drivers/sim`` and the scorers in ``tests/``
     and ``benchmarks/`` read this section (tests/test_truth_apart.py enforces it)."""
@@ -424,6 +446,7 @@ class SimulationConfig(Strict):
     mounting_seed: int | None = Field(default=None, description="draw of the mounting errors (default: "
                                                                 "from station_id)")
     truth: SimulationTruth = SimulationTruth()
+    imperfections: Imperfections = Imperfections()
     plant: PlantSpec = PlantSpec()
     scene_origin_mm: Vec3 = (0.0, 0.0, 0.0)
     hemisphere_diameter_mm: float = Field(default=100.0, gt=0)

@@ -136,6 +136,11 @@ def geometry_path(cfg: StationConfig) -> Path:
     return _calibration_dir(cfg) / f"{cfg.station_id}.geometry.yaml"
 
 
+def spectral_calibration_path(cfg: StationConfig) -> Path:
+    """``<calibration folder>/<station_id>.spectral.json`` (``plantfuse calibrate spectral``)."""
+    return _calibration_dir(cfg) / f"{cfg.station_id}.spectral.json"
+
+
 def reference_model_path(cfg: StationConfig) -> Path:
     """``processing.reference_model``, else ``<calibration folder>/<station_id>.reference.json``."""
     p = cfg.resolve(cfg.processing.reference_model)

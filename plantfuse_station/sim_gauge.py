@@ -77,7 +77,8 @@ def simulate_gauge_capture(cfg: StationConfig, depth_frames: int | None = None,
     positions = np.empty(n)
     for k, tm in enumerate(t_mid):
         expected, pos = cam.render_line(float(tm))
-        cube[k], _ = sensor_dn(expected, cam._noise, cam.cfg.dark_dn, cam.cfg.read_noise_dn, cam.max_dn)
+        expected = cam.sensor.response(cam.sensor.optics(expected))  # the spectrograph's imperfections
+        cube[k], _ = sensor_dn(expected, cam._noise, cam.dark_level(float(tm)), cam.cfg.read_noise_dn, cam.max_dn)
         positions[k] = pos
     if stage_noise:
         positions = positions + world.rng.normal(0.0, stage_noise, n)

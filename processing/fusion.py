@@ -108,8 +108,10 @@ def monotonic_positions(positions_mm: np.ndarray) -> tuple[np.ndarray, bool]:
 def fuse_pushbroom(depth_mm: np.ndarray, intrinsics: PinholeIntrinsics, calibration: PushbroomCalibration,
                    depth_stage_position_mm: float, cube: np.ndarray, line_positions_mm: np.ndarray | None,
                    wavelengths_nm: np.ndarray | None = None, options: FusionOptions = FusionOptions(),
-                   ) -> SpectralCloud:
-    """Hyperspectral point cloud: one cube spectrum per visible depth point (see module doc)."""
+                   spectral=None) -> SpectralCloud:
+    """Hyperspectral point cloud: one cube spectrum per visible depth point (see module doc).
+    ``spectral`` (a :class:`calibration.spectral.SpectralCalibration`) corrects the samples for
+    the spectrograph's smile, keystone and bad pixels (:mod:`processing.spectral`)."""
     depth_mm = np.asarray(depth_mm)
     validate_inputs(depth_mm, intrinsics, cube, line_positions_mm, wavelengths_nm, calibration)
     lines, pixels, bands = cube.shape
@@ -163,7 +165,17 @@ def fuse_pushbroom(depth_mm: np.ndarray, intrinsics: PinholeIntrinsics, calibrat
         raise FusionError(f"options.occlusion is {options.occlusion!r}; expected 'raycast', 'zbuffer' or 'none'")
 
     sel = np.flatnonzero(keep)
-    spectra = sample_cube(cube, u[sel], v[sel], options.block_bytes, options.release_pages)
+    if spectral is None:
+        spectra = sample_cube(cube, u[sel], v[sel], options.block_bytes, options.release_pages)
+    else:
+        from .spectral import sample_corrected
+
+        if (spectral.pixels, spectral.bands) != (pixels, bands):
+            raise FusionError(f"the spectral calibration is for a {spectral.pixels} x {spectral.bands} frame, "
+                              f"the cube's lines are {pixels} x {bands}")
+        spectra = sample_corrected(lambda uu, vv: sample_cube(cube, uu, vv, options.block_bytes, options.release_pages),
+                                   u[sel], v[sel], pixels, bands, spectral.smile, spectral.keystone,
+                                   spectral.bad_mask())
     counts["fused"] = int(len(sel))
 
     # frames: points (rigid, as at depth time), view vectors, imaging displacement

@@ -45,7 +45,9 @@ def test_regenerated_calibration_matches_the_shipped_file():
     fewer = lc.model_copy(update={"bands": lc.bands.model_copy(update={"count": 16})})
     cfg32 = gauge_station(cfg).model_copy(update={"devices": cfg.devices.model_copy(update={"line_camera": fewer})})
     cal = calibrate_inputs(simulate_gauge_capture(cfg32), cfg32).calibration
-    assert abs(cal.focal_length_px / shipped.focal_length_px - 1) < 3e-4
+    # keystone (issue 15: 0.5 px at the frame's corners) makes the magnification band-dependent by up to
+    # +-0.13 %, and the fit uses the 12 bands of most contrast, which differ between 16 and 582 bands
+    assert abs(cal.focal_length_px / shipped.focal_length_px - 1) < 1e-3
     assert abs(cal.principal_point_px - shipped.principal_point_px) < 0.5
     assert abs(cal.scan_step_mm - shipped.scan_step_mm) < 1e-6
     assert np.linalg.norm(cal.depth_to_camera.translation - shipped.depth_to_camera.translation) < 0.3

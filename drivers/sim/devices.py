@@ -19,6 +19,7 @@ from drivers.clock import now_ns
 from drivers.errors import DeviceDisconnected, DeviceFault, DeviceTimeout
 from drivers.geometry import PinholeIntrinsics, Pose
 
+from .imperfections import LineSensorModel, source_image
 from .mechanics import AxisMechanics
 from .spectra import silicon_response
 from .timeloop import VirtualTimeLoop, hold_time
@@ -42,7 +43,7 @@ class NoiseBank:
         return self.bank[start:start + n].reshape(shape)
 
 
-def sensor_dn(expected: np.ndarray, noise: NoiseBank, dark_dn: float, read_noise_dn: float, max_dn: int
+def sensor_dn(expected: np.ndarray, noise: NoiseBank, dark_dn: float | np.ndarray, read_noise_dn: float, max_dn: int
               ) -> tuple[np.ndarray, float]:
     """Digitise expected signal (DN above dark): shot noise, read noise, dark offset, clipping.
     Works in float32 in place: this runs once per line at the camera's line rate."""
@@ -52,7 +53,7 @@ def sensor_dn(expected: np.ndarray, noise: NoiseBank, dark_dn: float, read_noise
     np.sqrt(sigma, out=sigma)
     sigma *= noise.draw(sig.shape)
     sigma += sig
-    sigma += np.float32(dark_dn + 0.5)  # + 0.5: round to nearest on the truncating cast below
+    sigma += np.asarray(dark_dn, np.float32) + np.float32(0.5)  # + 0.5: round to nearest on the truncating cast below
     saturated = float(np.count_nonzero(sigma >= max_dn + 0.5)) / sigma.size
     np.clip(sigma, 0.0, max_dn + 0.25, out=sigma)
     return sigma.astype(np.uint16), saturated
@@ -234,6 +235,9 @@ class SimLineCamera(_Threaded, LineScanCamera):
         self.integration_ms = cfg.integration_ms
         truth = world.truth
         self.truth = LineCameraTruth(truth.line_camera_pose, truth.line_camera_optics)
+        sim = world.sim_config
+        self.sensor = LineSensorModel.draw(sim.imperfections.line_camera, cfg.pixels, len(self.wavelengths_nm),
+                                           np.random.default_rng([int(sim.seed) & 0xFFFFFFFF, 0x11E]), sim.ideal)
         self.supersample = supersample
         self._response = (LINE_CAMERA_K * cfg.gain_dn_per_unit * silicon_response(self.wavelengths_nm)).astype(np.float32)
         self._noise = NoiseBank(np.random.default_rng(world.rng.integers(1 << 31)))
@@ -267,15 +271,28 @@ class SimLineCamera(_Threaded, LineScanCamera):
         # one stage position per line: the motion during a 12 ms exposure (0.17 mm at 14 mm/s) is
         # below the line pitch, and the chessboard's analytic box filter already blurs edges
         position = self.world.stage_position(t_mid)
+        source = getattr(self.world, "calibration_source", None)
+        if source is not None:  # a spectral-line lamp or a comb target fills the slit
+            return source_image(source, self.pixels, self.wavelengths_nm, 0.5 * self.max_dn), position
         speed = abs(self.world.stage.velocity(t_mid)) if self.world.stage is not None else 0.0
         dn = self.world.line_radiance(self.truth, self.wavelengths_nm, [position], ss_v=self.supersample,
                                       band_scale=self._response * self.integration_ms,
                                       scan_blur_mm=speed * self.integration_ms / 1000.0)
         return dn, position
 
+    def expected_dn(self, t_mid: float) -> np.ndarray:
+        """Noise-free DN above dark as the real sensor records it: the ideal image through the
+        spectrograph's smile and keystone and the pixels' gains."""
+        ideal, _ = self.render_line(t_mid)
+        return self.sensor.response(self.sensor.optics(ideal))
+
+    def dark_level(self, t_mid: float) -> np.ndarray | float:
+        """Expected dark level (DN): per pixel and band, at the sensor's temperature at ``t_mid``."""
+        return self.sensor.dark_dn(self.cfg.dark_dn, self.integration_ms, t_mid)
+
     def _produce(self, t_mid: float) -> tuple[np.ndarray, float]:
-        expected, _ = self.render_line(t_mid)
-        return sensor_dn(expected, self._noise, self.cfg.dark_dn, self.cfg.read_noise_dn, self.max_dn)
+        return sensor_dn(self.expected_dn(t_mid), self._noise, self.dark_level(t_mid), self.cfg.read_noise_dn,
+                         self.max_dn)
 
     async def start(self) -> None:
         self._require_connected()

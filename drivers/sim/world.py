@@ -49,6 +49,7 @@ class SimWorld:
         self.rng = np.random.default_rng(seed)
         self._raycaster: Raycaster | None = None
         self.events: list[tuple[float, str]] = []  # (time, what) physical events, for tests
+        self.calibration_source: str | None = None  # a source in front of the line camera: hg_ar, comb
 
     # ------------------------------------------------------------------ construction
     @classmethod

@@ -13,6 +13,7 @@ the NDVI of the quick look and PLY) are optional.
 from __future__ import annotations
 
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -39,6 +40,27 @@ def pushbroom_calibration(inputs: CaptureInputs) -> PushbroomCalibration:
     return cal
 
 
+def spectral_calibration(inputs: CaptureInputs):
+    """(the station's spectral calibration or None, a note saying which): from
+    ``inputs.extra["spectral_calibration"]`` (a path), else ``<calibration folder>/<station_id>.spectral.json``
+    when it exists (``plantfuse calibrate spectral``). A file that exists but is broken or made for
+    another station or frame is an error, not silently skipped."""
+    from calibration.spectral import load_spectral_calibration
+
+    cfg = inputs.station
+    path = inputs.extra.get("spectral_calibration")
+    if path is None and cfg is not None and getattr(cfg, "processing", None) is not None:
+        from plantfuse_station.geometry import spectral_calibration_path
+
+        path = spectral_calibration_path(cfg)
+    if path is None or not Path(path).exists():
+        return None, f"none (no spectral calibration at {path}; run `plantfuse calibrate spectral`)"
+    cube = inputs.cube
+    shape = {} if cube is None else {"pixels": cube.shape[1], "bands": cube.shape[2]}
+    spectral = load_spectral_calibration(path, getattr(cfg, "station_id", None), **shape)
+    return spectral, f"smile, keystone, {len(spectral.bad_pixels)} bad pixels from {path} ({spectral.created_utc})"
+
+
 def _require(inputs: CaptureInputs, *names: str) -> None:
     missing = [n for n in names if getattr(inputs, n) is None]
     if missing:
@@ -54,9 +76,10 @@ def fusion_stage(inputs: CaptureInputs, products: Products) -> None:
     cal = pushbroom_calibration(inputs)
     assert inputs.depth is not None and inputs.cube is not None and inputs.depth_stage_position_mm is not None
     options = FusionOptions(**inputs.extra.get("fusion_options", {}))
+    spectral, spectral_note = spectral_calibration(inputs)
     t0 = time.perf_counter()
     cloud = fuse_pushbroom(inputs.depth.depth_mm, inputs.depth.intrinsics, cal, inputs.depth_stage_position_mm,
-                           inputs.cube, inputs.line_positions_mm, inputs.wavelengths_nm, options)
+                           inputs.cube, inputs.line_positions_mm, inputs.wavelengths_nm, options, spectral)
     seconds = time.perf_counter() - t0
     cloud.meta.update(capture_id=inputs.capture_id, plant_id=inputs.plant_id)
     products.data["clouds"] = [cloud]
@@ -76,4 +99,5 @@ def fusion_stage(inputs: CaptureInputs, products: Products) -> None:
     products.metrics.update({
         "fusion_points": counts["fused"], "fusion_seconds": seconds,
         "fusion_dropped": {k: v for k, v in counts.items() if k not in ("fused", "depth_pixels")},
-        "fusion_frame": cloud.meta["frame"], "fusion_positions_smoothed": cloud.meta["positions_smoothed"]})
+        "fusion_frame": cloud.meta["frame"], "fusion_positions_smoothed": cloud.meta["positions_smoothed"],
+        "fusion_spectral_correction": spectral_note})

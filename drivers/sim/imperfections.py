@@ -1,0 +1,170 @@
+"""What makes a simulated pushbroom spectrograph a real one (issue 15, part 2).
+
+Each effect has its switch (a value of 0 turns it off) in ``simulation.imperfections.line_camera``
+and ``simulation.ideal: true`` turns all off. Sizes follow what the makers of imaging
+spectrographs state and what OpenHSI / Specim calibration procedures correct:
+
+* **smile**: the band centre shifts with the across-track pixel, a parabola reaching
+  ``smile_px`` bands at the line's ends (1-2 px typical);
+* **keystone**: the across-track position shifts with the band, linear in the band and in the
+  distance from the optical centre, ``keystone_px`` pixels at the corners of the frame (~0.5 px);
+* **gain non-uniformity** (PRNU): a per-pixel gain, 1 + ``prnu`` x N(0, 1) (~1 %);
+* **dark signal non-uniformity** (DSNU): a per-pixel dark offset, ``dsnu_dn`` x N(0, 1);
+* **dark current**: ``dark_current_dn_per_ms`` per ms of integration, per-pixel spread
+  ``dark_current_spread``, growing with sensor temperature (doubling every
+  ``dark_doubling_k`` kelvin) as the sensor warms by ``warmup_k`` over ``warmup_s``;
+* **hot and dead pixels**: fractions of the frame; hot ones add ``hot_dn``, dead ones give the
+  dark level only.
+
+The sim renders the spectrograph's ideal image first and then applies the optics (smile,
+keystone: resampling the image at the distorted band and pixel coordinates) and the sensor
+(gain, dark); :func:`true_smile_px` and :func:`true_keystone_px` are the truth the measurement
+in :mod:`calibration.spectral` is scored against.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+def _axes(pixels: int, bands: int) -> tuple[np.ndarray, np.ndarray]:
+    v = (np.arange(pixels) - (pixels - 1) / 2) / ((pixels - 1) / 2)  # -1 .. 1 across the line
+    b = (np.arange(bands) - (bands - 1) / 2) / max((bands - 1) / 2, 1)  # -1 .. 1 across the bands
+    return v, b
+
+
+def true_smile_px(smile_px: float, pixels: int) -> np.ndarray:
+    """Band-centre shift (bands) per across-track pixel: ``smile_px`` x v^2."""
+    v, _ = _axes(pixels, 2)
+    return smile_px * v ** 2
+
+
+def true_keystone_px(keystone_px: float, pixels: int, bands: int) -> np.ndarray:
+    """Across-track shift (pixels) per (pixel, band): ``keystone_px`` x v x b."""
+    v, b = _axes(pixels, bands)
+    return keystone_px * v[:, None] * b[None, :]
+
+
+def _bilinear_taps(shape: tuple[int, int], smile_px: float, keystone_px: float) -> tuple[np.ndarray, np.ndarray]:
+    """Flat indices (4, n) and weights (4, n) of bilinear sampling at the distorted coordinates
+    (the same for every line, so computed once: the sim keeps up with the line rate)."""
+    p, nb = shape
+    vv, bb = np.meshgrid(np.arange(p, dtype=np.float64), np.arange(nb, dtype=np.float64), indexing="ij")
+    bb = np.clip(bb + true_smile_px(smile_px, p)[:, None], 0, nb - 1)
+    vv = np.clip(vv + true_keystone_px(keystone_px, p, nb), 0, p - 1)
+    v0 = np.minimum(np.floor(vv).astype(int), p - 2) if p > 1 else np.zeros_like(vv, int)
+    b0 = np.minimum(np.floor(bb).astype(int), nb - 2) if nb > 1 else np.zeros_like(bb, int)
+    fv, fb = vv - v0, bb - b0
+    v1, b1 = np.minimum(v0 + 1, p - 1), np.minimum(b0 + 1, nb - 1)
+    idx = np.stack([v0 * nb + b0, v0 * nb + b1, v1 * nb + b0, v1 * nb + b1]).reshape(4, -1)
+    w = np.stack([(1 - fv) * (1 - fb), (1 - fv) * fb, fv * (1 - fb), fv * fb]).reshape(4, -1).astype(np.float32)
+    return idx, w
+
+
+@dataclass
+class LineSensorModel:
+    """The per-pixel state of one simulated line sensor (drawn once per camera)."""
+
+    smile_px: float
+    keystone_px: float
+    gain: np.ndarray  # (pixels, bands)
+    dsnu_dn: np.ndarray  # (pixels, bands)
+    dark_rate: np.ndarray  # (pixels, bands) DN per ms at the start temperature
+    hot: np.ndarray  # (pixels, bands) bool
+    dead: np.ndarray  # (pixels, bands) bool
+    hot_dn: float
+    warmup_k: float
+    warmup_s: float
+    dark_doubling_k: float
+    _taps: tuple[np.ndarray, np.ndarray] | None = None
+
+    @classmethod
+    def draw(cls, settings, pixels: int, bands: int, rng: np.random.Generator, ideal: bool = False) -> LineSensorModel:
+        s = settings
+        shape = (pixels, bands)
+        gain = 1.0 + s.prnu * rng.standard_normal(shape)
+        dsnu = s.dsnu_dn * rng.standard_normal(shape)
+        dark_rate = s.dark_current_dn_per_ms * np.exp(s.dark_current_spread * rng.standard_normal(shape))
+        u = rng.random(shape)
+        hot = u < s.hot_pixel_fraction
+        dead = (u >= s.hot_pixel_fraction) & (u < s.hot_pixel_fraction + s.dead_pixel_fraction)
+        if ideal:
+            return cls(0.0, 0.0, np.ones(shape), np.zeros(shape), np.zeros(shape), np.zeros(shape, bool),
+                       np.zeros(shape, bool), 0.0, 0.0, 1.0, 1.0)
+        return cls(s.smile_px, s.keystone_px, gain.astype(np.float32), dsnu.astype(np.float32),
+                   dark_rate.astype(np.float32), hot, dead, s.hot_dn, s.warmup_k, s.warmup_s, s.dark_doubling_k)
+
+    @property
+    def pixels(self) -> int:
+        return self.gain.shape[0]
+
+    @property
+    def bands(self) -> int:
+        return self.gain.shape[1]
+
+    def temperature_rise_k(self, t_s: float) -> float:
+        """Sensor temperature above its start, ``t_s`` seconds into the session (exponential warm-up)."""
+        if self.warmup_k == 0:
+            return 0.0
+        return float(self.warmup_k * (1.0 - np.exp(-max(t_s, 0.0) / self.warmup_s)))
+
+    def dark_dn(self, base_dn: float, integration_ms: float, t_s: float) -> np.ndarray:
+        """Expected dark level (pixels, bands) in DN: offset + DSNU + dark current."""
+        factor = 2.0 ** (self.temperature_rise_k(t_s) / self.dark_doubling_k)
+        dark = base_dn + self.dsnu_dn + self.dark_rate * np.float32(integration_ms * factor)
+        return np.where(self.hot, dark + self.hot_dn, dark).astype(np.float32)
+
+    def optics(self, image: np.ndarray) -> np.ndarray:
+        """Smile and keystone applied to an ideal (pixels, bands) image: pixel ``v`` in band ``b``
+        records the ideal image at band ``b + smile(v)`` and pixel ``v + keystone(v, b)``."""
+        if self.smile_px == 0 and self.keystone_px == 0:
+            return image
+        if self._taps is None:
+            self._taps = _bilinear_taps(image.shape, self.smile_px, self.keystone_px)
+        idx, w = self._taps
+        flat = image.reshape(-1)
+        return (flat[idx] * w).sum(0).reshape(image.shape).astype(np.float32)
+
+    def response(self, image: np.ndarray) -> np.ndarray:
+        """Per-pixel gain (dead pixels: none) applied to the signal above dark."""
+        out = image * self.gain
+        out[self.dead] = 0.0
+        return out
+
+
+# ------------------------------------------------------------------------------ calibration sources
+# relative intensities of the lamp's lines (a pen-ray Hg/Ar lamp seen through a diffuser)
+_LINE_STRENGTH = (0.6, 1.0, 0.9, 0.5, 0.5, 0.8, 0.9, 0.6, 0.5, 0.4)
+
+
+def source_image(name: str, pixels: int, wavelengths_nm: np.ndarray, full_scale_dn: float) -> np.ndarray:
+    """Ideal spectrograph image (pixels, bands), DN above dark, of a calibration source filling
+    the slit: ``hg_ar`` (a diffuser lit by an Hg/Ar lamp: emission lines of 2.5 nm FWHM at the
+    wavelengths of :data:`calibration.spectral.HG_AR_LINES_NM`), ``flat`` (a diffuser lit by a
+    halogen lamp) or ``comb`` (the halogen behind a comb of 1.5-px slots every 48 px)."""
+    from calibration.spectral import HG_AR_LINES_NM
+
+    from .spectra import blackbody_shape, silicon_response
+
+    wl = np.asarray(wavelengths_nm, float)
+    v = (np.arange(pixels) - (pixels - 1) / 2) / max((pixels - 1) / 2, 1)
+    vignetting = 1.0 - 0.2 * v ** 2
+    if name == "hg_ar":
+        sigma = 2.5 / 2.3548
+        spec = sum(a * np.exp(-0.5 * ((wl - line) / sigma) ** 2) for a, line in zip(_LINE_STRENGTH, HG_AR_LINES_NM))
+        spec = spec * silicon_response(wl)
+        img = vignetting[:, None] * spec[None, :]
+    elif name == "flat":
+        spec = blackbody_shape(wl, 3000.0) * silicon_response(wl)
+        img = vignetting[:, None] * spec[None, :]
+    elif name == "comb":
+        x = np.arange(pixels, dtype=float)
+        centres = np.arange(24.0, pixels - 12, 48.0)
+        comb = sum(np.exp(-0.5 * ((x - c) / 0.75) ** 2) for c in centres)
+        spec = blackbody_shape(wl, 3000.0) * silicon_response(wl)
+        img = (vignetting * (0.02 + comb))[:, None] * spec[None, :]
+    else:
+        raise ValueError(f"unknown calibration source {name!r}: hg_ar, flat or comb")
+    return (img * (full_scale_dn / max(img.max(), 1e-12))).astype(np.float32)

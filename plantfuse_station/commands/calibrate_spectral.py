@@ -1,0 +1,125 @@
+"""``plantfuse calibrate spectral --config STATION``: measure the pushbroom spectrograph's smile,
+keystone and bad pixels (:mod:`calibration.spectral`) and save them as
+``<calibration folder>/<station_id>.spectral.json``, which the fusion stage then applies.
+
+With the station lamps off, the line camera records averaged frames of: nothing (dark), a diffuser
+lit by an Hg/Ar line lamp (smile), a diffuser lit by a halogen lamp (flat: dead pixels) and the
+halogen behind a comb of narrow slots (keystone). On a simulated station the sim puts each
+source in front of the camera; on a real one the operator does and presses Enter.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import sys
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from calibration.model import CalibrationError
+
+from ..config import ConfigError, load_station
+from .calibrate import calibrate_group
+
+SOURCES = (("dark", None, "cover the lens (or close the shutter)"),
+           ("hg_ar", "hg_ar", "place the Hg/Ar lamp behind the diffuser, filling the slit"),
+           ("flat", "flat", "place the halogen lamp behind the diffuser"),
+           ("comb", "comb", "put the comb target in front of the lit diffuser"))
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = calibrate_group(sub).add_parser(
+        "spectral", help="measure the pushbroom spectrograph's smile, keystone and bad pixels",
+        description=__doc__.split("\n\n")[0] if __doc__ else None)
+    p.add_argument("--config", required=True, metavar="STATION", help="pushbroom station file")
+    p.add_argument("--out", metavar="FILE.json", help="default: <calibration folder>/<station_id>.spectral.json")
+    p.add_argument("--lines", type=int, default=32, help="lines averaged per source (default 32)")
+    p.set_defaults(func=run_spectral)
+
+
+async def record_sources(station, lines: int, prompt: Callable[[str], str] = input) -> dict[str, np.ndarray]:
+    """Averaged frames (pixels, bands) of each calibration source, lamps off."""
+    cam = station.line_camera
+    world = station.world
+    frames: dict[str, np.ndarray] = {}
+    for light in station.lights:
+        await light.set_on(False)
+    loop = asyncio.get_running_loop()
+    for name, source, instruction in SOURCES:
+        if world is not None:
+            world.calibration_source = source
+        else:
+            await loop.run_in_executor(None, prompt, f"{instruction}, then press Enter")
+        await cam.start()
+        acc, n = None, 0
+        try:
+            async for frame in cam.lines(timeout=2.0):
+                data = frame.data.astype(np.float64)
+                acc = data if acc is None else acc + data
+                n += 1
+                if n >= lines:
+                    break
+        finally:
+            await cam.stop()
+        frames[name] = (acc / n).astype(np.float32)
+    if world is not None:
+        world.calibration_source = None
+    return frames
+
+
+def measure(frames: dict[str, np.ndarray], station_id: str, wavelengths_nm: np.ndarray, source: str):
+    from calibration.spectral import SpectralCalibration, bad_pixel_map, measure_keystone, measure_smile
+
+    dark = frames["dark"]
+    smile, sm = measure_smile(frames["hg_ar"], dark, wavelengths_nm)
+    keystone, km = measure_keystone(frames["comb"], dark)
+    bad = bad_pixel_map(dark, frames["flat"])
+    pixels, bands = dark.shape
+    return SpectralCalibration(station_id, pixels, bands, smile, keystone, bad, source=source,
+                               metrics={"smile": sm, "keystone": km, "bad_pixels": int(len(bad))})
+
+
+def run_spectral(args: argparse.Namespace) -> int:
+    from drivers.sim.timeloop import run as run_loop
+
+    from ..geometry import spectral_calibration_path
+    from ..station import build_station
+
+    try:
+        cfg = load_station(args.config)
+    except ConfigError as e:
+        print(e, file=sys.stderr)
+        return 2
+    if cfg.devices.line_camera is None:
+        print(f"{args.config}: station {cfg.station_id!r} has no line camera; the spectral calibration is for "
+              "pushbroom stations", file=sys.stderr)
+        return 2
+    out = Path(args.out) if args.out else spectral_calibration_path(cfg)
+    station = build_station(cfg)
+
+    async def go():
+        await station.connect()
+        try:
+            return await record_sources(station, max(1, args.lines))
+        finally:
+            await station.make_safe()
+            await station.close()
+
+    frames = run_loop(go(), virtual=station.world is not None)
+    wl = cfg.devices.line_camera.bands.wavelengths()
+    try:
+        cal = measure(frames, cfg.station_id, wl, f"plantfuse calibrate spectral, {args.lines} lines per source")
+    except CalibrationError as e:
+        print(f"spectral calibration failed: {e}", file=sys.stderr)
+        return 1
+    s, k = cal.metrics["smile"], cal.metrics["keystone"]
+    edge = cal.smile(np.array([0, cal.pixels - 1]), np.full(2, cal.bands // 2))
+    corner = cal.keystone(np.array([0, cal.pixels - 1]), np.array([0, cal.bands - 1]))
+    print(f"smile: {len(s['lines_nm'])} lines, {edge[0]:+.2f} / {edge[1]:+.2f} bands at the line's ends "
+          f"(fit RMS {s['rms_bands']:.3f}); keystone: {k['slots']} slots, {corner[0]:+.2f} / {corner[1]:+.2f} px "
+          f"at the corners (fit RMS {k['rms_px']:.3f}); {len(cal.bad_pixels)} bad pixels")
+    cal.save(out)
+    print(f"spectral calibration saved: {out}")
+    return 0
