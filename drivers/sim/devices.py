@@ -17,8 +17,9 @@ from drivers.base import (DepthFrame, DepthSensor, DeviceHealth, Light, LinearSt
                           LineScanCamera, RotationStage, SnapshotCamera, SnapshotFrame)
 from drivers.clock import now_ns
 from drivers.errors import DeviceDisconnected, DeviceFault, DeviceTimeout
-from drivers.geometry import LineCameraOptics, Pose
+from drivers.geometry import PinholeIntrinsics, Pose
 
+from .imperfections import LineSensorModel, source_image
 from .mechanics import AxisMechanics
 from .spectra import silicon_response
 from .timeloop import VirtualTimeLoop, hold_time
@@ -42,7 +43,7 @@ class NoiseBank:
         return self.bank[start:start + n].reshape(shape)
 
 
-def sensor_dn(expected: np.ndarray, noise: NoiseBank, dark_dn: float, read_noise_dn: float, max_dn: int
+def sensor_dn(expected: np.ndarray, noise: NoiseBank, dark_dn: float | np.ndarray, read_noise_dn: float, max_dn: int
               ) -> tuple[np.ndarray, float]:
     """Digitise expected signal (DN above dark): shot noise, read noise, dark offset, clipping.
     Works in float32 in place: this runs once per line at the camera's line rate."""
@@ -52,7 +53,7 @@ def sensor_dn(expected: np.ndarray, noise: NoiseBank, dark_dn: float, read_noise
     np.sqrt(sigma, out=sigma)
     sigma *= noise.draw(sig.shape)
     sigma += sig
-    sigma += np.float32(dark_dn + 0.5)  # + 0.5: round to nearest on the truncating cast below
+    sigma += np.asarray(dark_dn, np.float32) + np.float32(0.5)  # + 0.5: round to nearest on the truncating cast below
     saturated = float(np.count_nonzero(sigma >= max_dn + 0.5)) / sigma.size
     np.clip(sigma, 0.0, max_dn + 0.25, out=sigma)
     return sigma.astype(np.uint16), saturated
@@ -200,7 +201,10 @@ class SimLight(_SimConnection, Light):
 
     async def describe(self) -> dict[str, Any]:
         lamp = self.world.lamps[self.name]
-        return {"model": "simulated halogen lamp", "position_mm": lamp.position_mm.tolist(), "power_w": lamp.power_w}
+        # what a driver knows is the station file's (nominal) position, not the hidden truth
+        nominal = {light.name: light.position_mm for light in self.world.config.devices.lights}
+        return {"model": "simulated halogen lamp", "position_mm": list(nominal.get(self.name, ())),
+                "power_w": lamp.power_w}
 
     async def set_on(self, on: bool, timeout: float = 2.0) -> None:
         if on:  # switching off is always allowed: it is the safe state
@@ -229,8 +233,11 @@ class SimLineCamera(_Threaded, LineScanCamera):
         self.max_dn = (1 << cfg.bit_depth) - 1
         self.frame_rate_hz = cfg.frame_rate_hz
         self.integration_ms = cfg.integration_ms
-        self.truth = LineCameraTruth(cfg.pose.to_pose(), LineCameraOptics(cfg.pixels, cfg.optics.focal_length_px,
-                                                                          cfg.optics.principal_point_px))
+        truth = world.truth
+        self.truth = LineCameraTruth(truth.line_camera_pose, truth.line_camera_optics)
+        sim = world.sim_config
+        self.sensor = LineSensorModel.draw(sim.imperfections.line_camera, cfg.pixels, len(self.wavelengths_nm),
+                                           np.random.default_rng([int(sim.seed) & 0xFFFFFFFF, 0x11E]), sim.ideal)
         self.supersample = supersample
         self._response = (LINE_CAMERA_K * cfg.gain_dn_per_unit * silicon_response(self.wavelengths_nm)).astype(np.float32)
         self._noise = NoiseBank(world.device_rng())
@@ -264,15 +271,28 @@ class SimLineCamera(_Threaded, LineScanCamera):
         # one stage position per line: the motion during a 12 ms exposure (0.17 mm at 14 mm/s) is
         # below the line pitch, and the chessboard's analytic box filter already blurs edges
         position = self.world.stage_position(t_mid)
+        source = getattr(self.world, "calibration_source", None)
+        if source is not None:  # a spectral-line lamp or a comb target fills the slit
+            return source_image(source, self.pixels, self.wavelengths_nm, 0.5 * self.max_dn), position
         speed = abs(self.world.stage.velocity(t_mid)) if self.world.stage is not None else 0.0
         dn = self.world.line_radiance(self.truth, self.wavelengths_nm, [position], ss_v=self.supersample,
                                       band_scale=self._response * self.integration_ms,
                                       scan_blur_mm=speed * self.integration_ms / 1000.0)
         return dn, position
 
+    def expected_dn(self, t_mid: float) -> np.ndarray:
+        """Noise-free DN above dark as the real sensor records it: the ideal image through the
+        spectrograph's smile and keystone and the pixels' gains."""
+        ideal, _ = self.render_line(t_mid)
+        return self.sensor.response(self.sensor.optics(ideal))
+
+    def dark_level(self, t_mid: float) -> np.ndarray | float:
+        """Expected dark level (DN): per pixel and band, at the sensor's temperature at ``t_mid``."""
+        return self.sensor.dark_dn(self.cfg.dark_dn, self.integration_ms, t_mid)
+
     def _produce(self, t_mid: float) -> tuple[np.ndarray, float]:
-        expected, _ = self.render_line(t_mid)
-        return sensor_dn(expected, self._noise, self.cfg.dark_dn, self.cfg.read_noise_dn, self.max_dn)
+        return sensor_dn(self.expected_dn(t_mid), self._noise, self.dark_level(t_mid), self.cfg.read_noise_dn,
+                         self.max_dn)
 
     async def start(self) -> None:
         self._require_connected()
@@ -342,8 +362,8 @@ class SimDepthSensor(_Threaded, DepthSensor):
         self.cfg = cfg
         self.world = world
         self.modality = "tof" if cfg.kind == "sim_tof" else "rgbd"
-        self.intrinsics = cfg.intrinsics.to_intrinsics()
-        self.pose: Pose = cfg.pose.to_pose()
+        self.intrinsics = world.truth.depth_intrinsics  # its factory calibration, reported with every frame
+        self.pose: Pose = world.truth.depth_pose  # hidden truth
         self.rng = world.device_rng()
         self._cache: tuple[tuple, dict] | None = None
         self._seq = 0
@@ -401,8 +421,9 @@ class SimSnapshotCamera(_Threaded, SnapshotCamera):
         self.cfg = cfg
         self.world = world
         self.wavelengths_nm = cfg.bands.wavelengths()
-        self.intrinsics = cfg.intrinsics.to_intrinsics()
-        self.pose: Pose = cfg.pose.to_pose()
+        self.intrinsics = cfg.intrinsics.to_intrinsics()  # nominal: what the driver reports
+        self.true_intrinsics: PinholeIntrinsics = world.truth.snapshot_intrinsics  # hidden truth, renders
+        self.pose: Pose = world.truth.snapshot_pose  # hidden truth
         self.max_dn = (1 << cfg.bit_depth) - 1
         self.supersample = supersample
         self._noise = NoiseBank(world.device_rng(), size=1 << 21)
@@ -414,7 +435,8 @@ class SimSnapshotCamera(_Threaded, SnapshotCamera):
                 "bit_depth": self.cfg.bit_depth}
 
     def expected(self, t: float, integration_ms: float) -> np.ndarray:
-        rad = self.world.pinhole_radiance(self.pose, self.intrinsics, t, self.wavelengths_nm, ss=self.supersample)
+        rad = self.world.pinhole_radiance(self.pose, self.true_intrinsics, t, self.wavelengths_nm,
+                                          ss=self.supersample)
         resp = SNAPSHOT_K * self.cfg.gain_dn_per_unit * silicon_response(self.wavelengths_nm)
         return rad * resp * integration_ms
 
