@@ -2,15 +2,21 @@
 
 Each ``benchmarks/bench_NAME.py`` defines ``run() -> list[Figure]``; the runner prints every
 figure as ``name: value unit`` and writes ``benchmarks/results/NAME.json`` (a flat map of figure
-name to number). With no names, every benchmark runs.
+name to number) and ``NAME.run.json`` (commit, date, machine load: where the figures came from).
+Results are committed; ``python scripts/figures_table.py`` writes README's table from them.
+With no names, every benchmark runs.
 """
 
 from __future__ import annotations
 
 import argparse
+import datetime
 import importlib
 import json
+import os
 import pkgutil
+import platform
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -22,6 +28,24 @@ HERE = Path(__file__).parent
 
 def discover() -> list[str]:
     return sorted(m.name[len("bench_"):] for m in pkgutil.iter_modules([str(HERE)]) if m.name.startswith("bench_"))
+
+
+def _git(*args: str) -> str:
+    try:
+        return subprocess.run(["git", *args], cwd=HERE.parent, capture_output=True, text=True, timeout=30).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return ""
+
+
+def run_record(name: str, quick: bool, load_start: float, seconds: float) -> dict:
+    """Where a result came from: commit (``dirty`` when tracked files differed from it), date,
+    machine and its load (1-min average at start and end; other work shares this machine)."""
+    dirty = bool(_git("status", "--porcelain", "--untracked-files=no", "--", ".", ":!benchmarks/results"))
+    return {"benchmark": name, "commit": _git("rev-parse", "HEAD") or "unknown", "dirty": dirty,
+            "date_utc": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%dT%H:%M:%S"),
+            "load_1min_start": round(load_start, 2), "load_1min_end": round(os.getloadavg()[0], 2),
+            "cpus": os.cpu_count(), "machine": f"{platform.machine()} {platform.processor() or ''}".strip(),
+            "python": platform.python_version(), "quick": bool(quick), "seconds": round(seconds, 1)}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -38,11 +62,14 @@ def main(argv: list[str] | None = None) -> int:
         mod = importlib.import_module(f"benchmarks.bench_{name}")
         print(f"== {name}", flush=True)
         t0 = time.perf_counter()
+        load0 = os.getloadavg()[0]
         figures: list[Figure] = mod.run(quick=args.quick)
         for fig in figures:
             print(f"{fig.name}: {fig.value:.6g} {fig.unit}".rstrip(), flush=True)
         out = {fig.name: fig.value for fig in figures}
         (HERE / "results" / f"{name}.json").write_text(json.dumps(out, indent=2, sort_keys=True) + "\n")
+        record = run_record(name, args.quick, load0, time.perf_counter() - t0)
+        (HERE / "results" / f"{name}.run.json").write_text(json.dumps(record, indent=2) + "\n")
         print(f"({name}: {time.perf_counter() - t0:.1f} s, written to benchmarks/results/{name}.json)", flush=True)
     return 0
 

@@ -89,3 +89,13 @@ def test_fixed_plants_leave_the_scene_alone() -> None:
     scene = world.scene
     world.present_plant("anything")
     assert world.scene is scene
+
+
+def test_a_reference_rig_in_front_of_the_station_is_not_replaced_by_a_plant() -> None:
+    cfg = load_station(CONFIGS / "pushbroom.sim.yaml")
+    cfg = cfg.model_copy(update={"simulation": cfg.simulation.model_copy(update={"plants": "per_id"})})
+    world = SimWorld.from_config(cfg)
+    world.set_reference_rig_position(0)
+    rig = world.scene
+    world.present_plant("reference-00")
+    assert world.scene is rig

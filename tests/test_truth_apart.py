@@ -137,3 +137,18 @@ def test_shipped_geometry_is_a_survey_not_the_truth(name) -> None:
     truth = station_truth(cfg)
     off = np.linalg.norm(geo.depth_pose().translation - truth.depth_pose.translation)
     assert 0 < off < 3 * np.sqrt(3) * geo.survey.position_error_mm
+
+
+def test_in_the_endtoend_benchmark_only_the_scorer_reads_the_truth() -> None:
+    """Issue 16: calibration and capture run as a user runs them; the station files are written
+    (the simulation section set, never read back) by endtoend_station; endtoend_score reads the
+    truth, and nothing else in the benchmark does."""
+    bench = ROOT / "benchmarks"
+    assert truth_reads((bench / "bench_endtoend.py").read_text()) == []
+    station_reads = truth_reads((bench / "endtoend_station.py").read_text())
+    assert {what for _, what in station_reads} <= {"'simulation' key"}, station_reads
+    src = (bench / "endtoend_station.py").read_text()
+    for node in ast.walk(ast.parse(src)):  # the simulation section is written, not read
+        if isinstance(node, ast.Attribute):
+            assert node.attr not in TRUTH_ATTRIBUTES, node.attr
+    assert truth_reads((bench / "endtoend_score.py").read_text()), "the scorer is the truth's reader"

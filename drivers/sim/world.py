@@ -79,6 +79,7 @@ class SimWorld:
         world = cls(scene, lamps, seed=sim.seed, stage=stage, rotation=rotation, rotation_axis_mm=axis)
         world.config = cfg
         world.sim_config = sim
+        world._plant_scene = scene if sim.scene == "plant" else None
         world.truth = truth
         # the positioner brings the station to a plant; the simulated scene does not move with it
         p = d.positioner
@@ -113,6 +114,8 @@ class SimWorld:
         sim = getattr(self, "sim_config", None)
         if sim is None or sim.scene != "plant" or getattr(sim, "plants", "fixed") != "per_id":
             return
+        if self.scene is not getattr(self, "_plant_scene", None):
+            return  # something else is in front of the station (the reference rig's hemispheres)
         from .plants import draw_plant, plant_scene, plant_seed
 
         seed = plant_seed(sim.seed, plant_id)
@@ -121,6 +124,7 @@ class SimWorld:
             c = plant_centre(self.config.family)
             self._previous_scene = self.scene  # kept alive: device caches key on id(scene)
             self.set_scene(plant_scene((c[0] + ox, c[1] + oy, c[2] + oz), draw_plant(seed)))
+            self._plant_scene = self.scene
             self.plant_id = plant_id
         for k, rng in enumerate([self.rng, *self._device_rngs]):
             rng.bit_generator.state = np.random.default_rng([seed, 100 + k]).bit_generator.state

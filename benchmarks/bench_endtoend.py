@@ -1,0 +1,192 @@
+"""End to end, from only what a real station knows (issue 16).
+
+For each station family, on the realistic sim defaults (hidden mounting errors and sensor
+imperfections, ``simulation`` section; drivers/sim/truth.py) and again on the ideal sim (figures
+with the ``_ideal`` suffix):
+
+1. a fresh station folder (benchmarks/endtoend_station.py) with an empty calibration folder;
+2. calibration with the commands a user runs, each in its own process, from sim captures of the
+   targets: ``plantfuse calibrate gauge`` (pushbroom, the gauge on the platform),
+   ``calibrate spectral`` where the installed CLI has it (issue 15's radiometric calibration),
+   ``calibrate registration`` (snapshot, a multi-view capture of a plant that is not one of the
+   scored plants), ``calibrate reference`` (the hemisphere rig);
+3. a white-board capture (pushbroom), the conventional flat-white reference the figures compare
+   the correction with;
+4. ``Sizes.plants`` generated plants (``simulation.plants: per_id``: each id its own shape,
+   biochemistry and noise; drivers/sim/plants.py), each captured by the daemon's capture sequence
+   (:func:`plantfuse_station.capture.run_capture`) and processed by its processing workers
+   (:class:`~plantfuse_station.processing_queue.ProcessingQueue`, worker processes), as
+   ``plantfuse run`` does;
+5. the products on disk scored against the truth by benchmarks/endtoend_score.py, the only
+   module of this benchmark that reads the truth (tests/test_truth_apart.py checks it).
+
+Timings (``calibration_seconds``, ``capture_seconds`` and ``processing_seconds`` per capture) are
+wall clock on the sim (virtual time: the stage's travel is not waited for, rendering is), on a
+machine shared with other work: the load is recorded with the run (benchmarks/results/*.run.json).
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from benchmarks.common import Figure
+from benchmarks.endtoend_station import ROOT, Sizes, StationFiles, write_station
+
+PLANT_IDS = tuple(f"e2e-plant-{k:02d}" for k in range(1, 13))
+
+
+def _cli(*args: str, log: list[str]) -> float:
+    """Run one ``plantfuse`` command (this checkout's) and return its wall time; raise on failure."""
+    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    t0 = time.perf_counter()
+    proc = subprocess.run([sys.executable, "-m", "plantfuse_station.cli", *args], cwd=ROOT, env=env,
+                          capture_output=True, text=True)
+    dt = time.perf_counter() - t0
+    log.append(f"$ plantfuse {' '.join(args)}  ({dt:.1f} s, exit {proc.returncode})\n{proc.stdout[-2000:]}"
+               f"{proc.stderr[-2000:]}")
+    if proc.returncode != 0:
+        raise RuntimeError(f"plantfuse {' '.join(args)} failed (exit {proc.returncode}):\n"
+                           f"{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}")
+    return dt
+
+
+def _has_subcommand(name: str) -> bool:
+    from plantfuse_station.cli import build_parser
+
+    parser = build_parser()
+    sub = next(a for a in parser._actions if a.__class__.__name__ == "_SubParsersAction")
+    cal = sub.choices["calibrate"]
+    csub = next(a for a in cal._actions if a.__class__.__name__ == "_SubParsersAction")
+    return name in csub.choices
+
+
+def calibrate(files: StationFiles, sizes: Sizes, log: list[str]) -> dict[str, float]:
+    """The station's calibrations, by the user's commands, into the fresh folder."""
+    out: dict[str, float] = {}
+    cal = str(files.calibration)
+    if files.family == "pushbroom":
+        out["gauge"] = _cli("calibrate", "gauge", "--config", str(files.gauge), "--out", cal, log=log)
+        if _has_subcommand("spectral"):
+            out["spectral"] = _cli("calibrate", "spectral", "--config", str(files.station), log=log)
+    else:
+        out["registration"] = _cli("calibrate", "registration", "--config", str(files.station), "--out", cal, log=log)
+    out["reference"] = _cli("calibrate", "reference", "--config", str(files.station), "--stride",
+                            str(sizes.reference_stride), "--epochs", str(sizes.reference_epochs), log=log)
+    return out
+
+
+async def _white_board(station, out_dir: Path) -> np.ndarray:
+    """The operator puts a flat white (PTFE) board on the platform at the plants' mid height and
+    captures it like a plant: the conventional flat-white reference, DN per (pixel, band)."""
+    from drivers.sim.scene import TEFLON, Scene, SceneObject, plane_mesh
+    from plantfuse_station.capture import run_capture
+    from plantfuse_station.replay import load_capture
+
+    world = station.world
+    before = world.scene
+    world.set_scene(Scene([SceneObject("white_board", *plane_mesh(-400, -400, 700, 700, 100.0), TEFLON)]))
+    try:
+        result, _ = await run_capture(station, "white-board", out_dir, process=False)
+    finally:
+        world.set_scene(before)
+    cube = np.asarray(load_capture(result.mcap_path).cube, float)
+    n = len(cube)
+    return np.median(cube[n // 4: 3 * n // 4], axis=0)
+
+
+async def capture_plants(files: StationFiles, plant_ids: list[str], out_dir: Path) -> dict:
+    """Capture and process each plant as the daemon does: one station, one processing queue."""
+    from plantfuse_station.capture import run_capture
+    from plantfuse_station.config import load_station
+    from plantfuse_station.processing_queue import ProcessingQueue
+    from plantfuse_station.station import build_station
+
+    cfg = load_station(files.station)
+    station = build_station(cfg)
+    queue = ProcessingQueue(cfg.processing.workers)
+    out: dict = {"captures": [], "white_dn": None}
+    await station.connect()
+    try:
+        if files.family == "pushbroom":
+            out["white_dn"] = await _white_board(station, out_dir)
+        for plant_id in plant_ids:
+            t0 = time.perf_counter()
+            result, fut = await run_capture(station, plant_id, out_dir, queue=queue, wait_processing=False)
+            t_capture = time.perf_counter() - t0
+            if not result.ok or fut is None:
+                raise RuntimeError(f"capture of {plant_id} {result.outcome.outcome}: {result.outcome.reason}")
+            proc = await fut
+            if proc.errors:
+                raise RuntimeError(f"processing of {plant_id} failed: {proc.errors}")
+            out["captures"].append({"plant_id": plant_id, "mcap": result.mcap_path, "products": proc.products_dir,
+                                    "capture_seconds": t_capture, "processing_seconds": proc.seconds,
+                                    "metrics": proc.metrics, "warnings": proc.warnings})
+    finally:
+        await station.make_safe()
+        await station.close()
+        await queue.aclose()
+    return out
+
+
+def run_family(family: str, ideal: bool, work: Path, sizes: Sizes, log: list[str]) -> dict[str, float]:
+    from drivers.sim.timeloop import run as run_loop
+
+    from benchmarks import endtoend_score as score
+
+    files = write_station(family, ideal, work, sizes)
+    t0 = time.perf_counter()
+    cal_times = calibrate(files, sizes, log)
+    t_cal = time.perf_counter() - t0
+    ids = list(PLANT_IDS[:sizes.plants])
+    run = run_loop(capture_plants(files, ids, files.folder / "captures"), virtual=True)
+    caps = run["captures"]
+    figs: dict[str, float] = {"calibration_seconds": t_cal,
+                              **{f"calibration_{k}_seconds": v for k, v in cal_times.items()},
+                              "capture_seconds": float(np.mean([c["capture_seconds"] for c in caps])),
+                              "processing_seconds": float(np.mean([c["processing_seconds"] for c in caps]))}
+    if family == "pushbroom":
+        from plantfuse_station.config import load_station
+
+        cfg = load_station(files.station)
+        scores = [score.score_pushbroom(files.station, c["plant_id"], Path(c["mcap"]), Path(c["products"]),
+                                        run["white_dn"], float(cfg.devices.line_camera.dark_dn))
+                  for c in caps]
+        figs.update(score.pushbroom_figures(scores))
+    else:
+        scores = [score.score_snapshot(files.station, c["plant_id"], Path(c["mcap"]), Path(c["products"]),
+                                       c["metrics"]) for c in caps]
+        figs.update(score.snapshot_figures(scores))
+    suffix = "_ideal" if ideal else ""
+    return {f"{family}_{k}{suffix}": v for k, v in figs.items()}
+
+
+def run(quick: bool = False, families: tuple[str, ...] = ("pushbroom", "snapshot")) -> list[Figure]:
+    sizes = Sizes(plants=2, reference_stride=35, reference_epochs=20) if quick else Sizes()
+    figs: dict[str, float] = {}
+    log: list[str] = []
+    keep = os.environ.get("PLANTFUSE_ENDTOEND_KEEP")
+    work = Path(keep) if keep else Path(tempfile.mkdtemp(prefix="plantfuse-endtoend-"))
+    try:
+        for family in families:
+            for ideal in (False, True):
+                t0 = time.perf_counter()
+                figs.update(run_family(family, ideal, work, sizes, log))
+                print(f"  ({family}{'_ideal' if ideal else ''}: {time.perf_counter() - t0:.0f} s)", flush=True)
+    finally:
+        (ROOT / "benchmarks" / "results").mkdir(exist_ok=True)
+        (ROOT / "benchmarks" / "results" / "endtoend.log").write_text("\n".join(log) + "\n")
+        if not keep:
+            import shutil
+
+            shutil.rmtree(work, ignore_errors=True)
+    figs["sizes_plants"] = float(sizes.plants)
+    figs["sizes_pushbroom_bands"] = float(sizes.pushbroom_bands)
+    figs["sizes_snapshot_views"] = float(sizes.snapshot_views)
+    return [Figure(k, v) for k, v in figs.items()]

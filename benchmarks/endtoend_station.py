@@ -1,0 +1,75 @@
+"""Station files for the end-to-end benchmark: what the operator writes, in a fresh folder.
+
+For each family the shipped sim station (``configs/<family>.sim.yaml``) is copied into a work
+folder with a fresh, empty calibration folder (``processing.calibration`` points there; the
+tape-measured geometry file, part of what an operator knows, is copied beside it) and two
+settings of the simulated world, which only the simulator reads: ``simulation.plants: per_id``
+(every plant id is its own generated plant with its own noise) and ``simulation.ideal`` for the
+``_ideal`` run. A second file with ``simulation.scene: gauge`` stands for the operator putting
+the reference gauge on the platform. This module writes the simulation section; it never reads
+the truth (tests/test_truth_apart.py checks it).
+"""
+
+from __future__ import annotations
+
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+
+import yaml
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@dataclass(frozen=True)
+class Sizes:
+    """What the benchmark reduces to fit its time budget (figures that do not depend on them)."""
+
+    plants: int = 5
+    pushbroom_bands: int = 60  # 10 nm over 400-1000 (582 in the paper): enough for the red edge
+    snapshot_views: int = 8
+    reference_stride: int = 10  # rig positions for `calibrate reference` (every 10th of 70: 7)
+    reference_epochs: int = 60
+
+
+@dataclass(frozen=True)
+class StationFiles:
+    family: str
+    ideal: bool
+    folder: Path
+    station: Path  # the plants
+    gauge: Path  # the same station with the gauge in front of it
+    calibration: Path  # processing.calibration (does not exist until calibrated)
+
+    @property
+    def tag(self) -> str:
+        return self.family + ("_ideal" if self.ideal else "")
+
+
+def _load(family: str) -> dict:
+    return yaml.safe_load((ROOT / "configs" / f"{family}.sim.yaml").read_text())
+
+
+def write_station(family: str, ideal: bool, work: Path, sizes: Sizes) -> StationFiles:
+    folder = Path(work) / (family + ("_ideal" if ideal else ""))
+    cal_dir = folder / "calibration"
+    cal_dir.mkdir(parents=True, exist_ok=True)
+    data = _load(family)
+    station_id = data["station_id"]
+    shutil.copy(ROOT / "calibrations" / f"{station_id}.geometry.yaml", cal_dir / f"{station_id}.geometry.yaml")
+    data["processing"]["calibration"] = f"calibration/{station_id}.json"
+    data["processing"].pop("reference_model", None)
+    data["storage"]["output_dir"] = "captures"
+    if family == "pushbroom":
+        data["devices"]["line_camera"]["bands"]["count"] = sizes.pushbroom_bands
+    else:
+        data["capture"]["views"] = sizes.snapshot_views
+    sim = data.setdefault("simulation", {})
+    sim["plants"] = "per_id"
+    sim["ideal"] = bool(ideal)
+    station = folder / "station.yaml"
+    station.write_text(yaml.safe_dump(data, sort_keys=False))
+    gauge = dict(data, simulation={**sim, "scene": "gauge"})
+    gauge_path = folder / "station.gauge.yaml"
+    gauge_path.write_text(yaml.safe_dump(gauge, sort_keys=False))
+    return StationFiles(family, ideal, folder, station, gauge_path, cal_dir / f"{station_id}.json")
