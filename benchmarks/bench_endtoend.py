@@ -147,6 +147,8 @@ def run_family(family: str, ideal: bool, work: Path, sizes: Sizes, log: list[str
     ids = list(PLANT_IDS[:sizes.plants])
     run = run_loop(capture_plants(files, ids, files.folder / "captures"), virtual=True)
     caps = run["captures"]
+    if run["white_dn"] is not None:  # kept with the captures, so the scorer can be rerun on them
+        np.save(files.folder / "white_dn.npy", run["white_dn"])
     figs: dict[str, float] = {"calibration_seconds": t_cal,
                               **{f"calibration_{k}_seconds": v for k, v in cal_times.items()},
                               "capture_seconds": float(np.mean([c["capture_seconds"] for c in caps])),
@@ -167,9 +169,29 @@ def run_family(family: str, ideal: bool, work: Path, sizes: Sizes, log: list[str
     return {f"{family}_{k}{suffix}": v for k, v in figs.items()}
 
 
-def run(quick: bool = False, families: tuple[str, ...] = ("pushbroom", "snapshot")) -> list[Figure]:
+FAMILIES = ("pushbroom", "snapshot")
+
+
+def run(quick: bool = False, families: tuple[str, ...] | None = None) -> list[Figure]:
+    """Both families; ``PLANTFUSE_ENDTOEND_FAMILIES=pushbroom`` (or snapshot) runs one and keeps
+    the other's figures from benchmarks/results/endtoend.json (each family's own run record is in
+    endtoend.families.json)."""
+    import json
+
     sizes = Sizes(plants=2, reference_stride=35, reference_epochs=20) if quick else Sizes()
+    env = os.environ.get("PLANTFUSE_ENDTOEND_FAMILIES")
+    families = families or (tuple(env.split(",")) if env else FAMILIES)
+    unknown = set(families) - set(FAMILIES)
+    if unknown:
+        raise ValueError(f"PLANTFUSE_ENDTOEND_FAMILIES: unknown families {sorted(unknown)} (known: {FAMILIES})")
+    results = ROOT / "benchmarks" / "results"
     figs: dict[str, float] = {}
+    records: dict[str, dict] = {}
+    if set(families) != set(FAMILIES) and (results / "endtoend.json").exists():
+        old = json.loads((results / "endtoend.json").read_text())
+        figs.update({k: v for k, v in old.items() if not k.startswith(tuple(f + "_" for f in families))})
+        if (results / "endtoend.families.json").exists():
+            records = json.loads((results / "endtoend.families.json").read_text())
     log: list[str] = []
     keep = os.environ.get("PLANTFUSE_ENDTOEND_KEEP")
     work = Path(keep) if keep else Path(tempfile.mkdtemp(prefix="plantfuse-endtoend-"))
@@ -177,11 +199,18 @@ def run(quick: bool = False, families: tuple[str, ...] = ("pushbroom", "snapshot
         for family in families:
             for ideal in (False, True):
                 t0 = time.perf_counter()
+                load0 = os.getloadavg()[0]
                 figs.update(run_family(family, ideal, work, sizes, log))
-                print(f"  ({family}{'_ideal' if ideal else ''}: {time.perf_counter() - t0:.0f} s)", flush=True)
+                from benchmarks.__main__ import run_record
+
+                tag = family + ("_ideal" if ideal else "")
+                records[tag] = run_record(f"endtoend {tag}", quick, load0, time.perf_counter() - t0)
+                print(f"  ({tag}: {time.perf_counter() - t0:.0f} s)", flush=True)
+        results.mkdir(exist_ok=True)
+        (results / "endtoend.families.json").write_text(json.dumps(records, indent=2) + "\n")
     finally:
-        (ROOT / "benchmarks" / "results").mkdir(exist_ok=True)
-        (ROOT / "benchmarks" / "results" / "endtoend.log").write_text("\n".join(log) + "\n")
+        results.mkdir(exist_ok=True)
+        (results / f"endtoend.{'-'.join(families)}.log").write_text("\n".join(log) + "\n")
         if not keep:
             import shutil
 

@@ -82,7 +82,7 @@ class TruthScene:
         self._rc = o3d.t.geometry.RaycastingScene()
         for o in self.objects:
             self._rc.add_triangles(o3d.core.Tensor((o.vertices + self.offset_mm).astype(np.float32)),
-                                   o3d.core.Tensor(o.triangles.astype(np.int32)))
+                                   o3d.core.Tensor(o.triangles.astype(np.uint32)))
 
     def closest(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Distance to and index of the nearest true object, per point."""

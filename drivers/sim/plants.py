@@ -49,15 +49,15 @@ class PlantDraw:
     leaves: tuple[LeafDraw, ...] = field(default_factory=tuple)
 
 
-def draw_plant(seed: int, leaves: tuple[int, int] = (3, 7)) -> PlantDraw:
+def draw_plant(seed: int, leaves: tuple[int, int] = (3, 6)) -> PlantDraw:
     """One plant's shape and biochemistry from ``seed``."""
     rng = np.random.default_rng([seed, 1])
     n = int(rng.integers(leaves[0], leaves[1] + 1))
     pot_h = float(rng.uniform(35.0, 80.0))
     pot_d = float(rng.uniform(75.0, 100.0))
     stem_top = pot_h + float(rng.uniform(30.0, 75.0))
-    # crowding: the leaves spread over this sector; under ~200 degrees neighbours overlap
-    sector = float(rng.uniform(150.0, 360.0))
+    # crowding: the leaves spread over this sector; the narrower, the more neighbours overlap
+    sector = float(rng.uniform(220.0, 360.0))
     az0 = float(rng.uniform(0.0, 360.0))
     bio = draw_biochemistry(np.random.default_rng([seed, 2]), n)
     out = []
