@@ -27,6 +27,7 @@ machine shared with other work: the load is recorded with the run (benchmarks/re
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -76,7 +77,8 @@ def calibrate(files: StationFiles, sizes: Sizes, log: list[str]) -> dict[str, fl
         if _has_subcommand("spectral"):
             out["spectral"] = _cli("calibrate", "spectral", "--config", str(files.station), log=log)
     else:
-        out["registration"] = _cli("calibrate", "registration", "--config", str(files.station), "--out", cal, log=log)
+        out["registration"] = _cli("calibrate", "registration", "--config", str(files.registration), "--out", cal,
+                                   log=log)
     out["reference"] = _cli("calibrate", "reference", "--config", str(files.station), "--stride",
                             str(sizes.reference_stride), "--epochs", str(sizes.reference_epochs), log=log)
     return out
@@ -96,7 +98,10 @@ async def _white_board(station, out_dir: Path) -> np.ndarray:
         result, _ = await run_capture(station, "white-board", out_dir, process=False)
     finally:
         world.set_scene(before)
-    cube = np.asarray(load_capture(result.mcap_path).cube, float)
+    inputs = load_capture(result.mcap_path)
+    if inputs.family == "snapshot":  # the board is uniform: one view's frame serves every view
+        return np.asarray(inputs.views[0].spectral.cube, float)
+    cube = np.asarray(inputs.cube, float)
     n = len(cube)
     return np.median(cube[n // 4: 3 * n // 4], axis=0)
 
@@ -114,8 +119,7 @@ async def capture_plants(files: StationFiles, plant_ids: list[str], out_dir: Pat
     out: dict = {"captures": [], "white_dn": None}
     await station.connect()
     try:
-        if files.family == "pushbroom":
-            out["white_dn"] = await _white_board(station, out_dir)
+        out["white_dn"] = await _white_board(station, out_dir)
         for plant_id in plant_ids:
             t0 = time.perf_counter()
             result, fut = await run_capture(station, plant_id, out_dir, queue=queue, wait_processing=False)
@@ -147,8 +151,10 @@ def run_family(family: str, ideal: bool, work: Path, sizes: Sizes, log: list[str
     ids = list(PLANT_IDS[:sizes.plants])
     run = run_loop(capture_plants(files, ids, files.folder / "captures"), virtual=True)
     caps = run["captures"]
-    if run["white_dn"] is not None:  # kept with the captures, so the scorer can be rerun on them
-        np.save(files.folder / "white_dn.npy", run["white_dn"])
+    # kept with the captures, so the scorer can be rerun on them
+    np.save(files.folder / "white_dn.npy", run["white_dn"])
+    (files.folder / "captures.json").write_text(json.dumps(
+        [{k: (str(v) if isinstance(v, Path) else v) for k, v in c.items()} for c in caps], default=str))
     figs: dict[str, float] = {"calibration_seconds": t_cal,
                               **{f"calibration_{k}_seconds": v for k, v in cal_times.items()},
                               "capture_seconds": float(np.mean([c["capture_seconds"] for c in caps])),
@@ -162,8 +168,12 @@ def run_family(family: str, ideal: bool, work: Path, sizes: Sizes, log: list[str
                   for c in caps]
         figs.update(score.pushbroom_figures(scores))
     else:
+        from plantfuse_station.config import load_station
+
+        cfg = load_station(files.station)
         scores = [score.score_snapshot(files.station, c["plant_id"], Path(c["mcap"]), Path(c["products"]),
-                                       c["metrics"]) for c in caps]
+                                       c["metrics"], run["white_dn"], float(cfg.devices.snapshot_camera.dark_dn))
+                  for c in caps]
         figs.update(score.snapshot_figures(scores))
     suffix = "_ideal" if ideal else ""
     return {f"{family}_{k}{suffix}": v for k, v in figs.items()}

@@ -74,6 +74,10 @@ class TruthScene:
     world: SimWorld
     offset_mm: np.ndarray  # platform -> station translation
     objects: list = field(default_factory=list)
+    rotation: np.ndarray | None = None  # platform -> station rotation (snapshot holder), before offset
+
+    def to_station(self, v: np.ndarray) -> np.ndarray:
+        return (v if self.rotation is None else v @ self.rotation.T) + self.offset_mm
 
     def __post_init__(self) -> None:
         import open3d as o3d
@@ -81,7 +85,7 @@ class TruthScene:
         self.objects = list(self.world.scene.objects)
         self._rc = o3d.t.geometry.RaycastingScene()
         for o in self.objects:
-            self._rc.add_triangles(o3d.core.Tensor((o.vertices + self.offset_mm).astype(np.float32)),
+            self._rc.add_triangles(o3d.core.Tensor(self.to_station(o.vertices).astype(np.float32)),
                                    o3d.core.Tensor(o.triangles.astype(np.uint32)))
 
     def closest(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -100,7 +104,7 @@ class TruthScene:
             n = o.plane_normal()
             out.append({"object": i, "leaf_id": o.leaf_id, "area_cm2": o.area_mm2() / 100.0,
                         "inclination_deg": float(np.degrees(np.arccos(np.clip(n[2], -1, 1)))),
-                        "centroid_mm": o.vertices.mean(0) + self.offset_mm,
+                        "centroid_mm": self.to_station(o.vertices).mean(0),
                         "chlorophyll": parse_name(o.material.spectrum).cab, "spectrum": o.material.spectrum})
         return out
 
@@ -124,10 +128,11 @@ class TruthScene:
         return out
 
 
-def truth_for(station_yaml: Path, plant_id: str, offset_mm: np.ndarray) -> TruthScene:
+def truth_for(station_yaml: Path, plant_id: str, offset_mm: np.ndarray, rotation: np.ndarray | None = None
+              ) -> TruthScene:
     world = SimWorld.from_config(load_station(station_yaml))
     world.present_plant(plant_id)
-    return TruthScene(world, np.asarray(offset_mm, float))
+    return TruthScene(world, np.asarray(offset_mm, float), rotation=rotation)
 
 
 def match_leaves(truth: list[dict], found: list[dict]) -> list[tuple[dict, dict | None]]:
@@ -264,4 +269,177 @@ def pushbroom_figures(scores: list[PlantScore]) -> dict[str, float]:
         "chlorophyll_index_r2_flat_white": r2_line(ci_flat, chl),
         "chlorophyll_index_r2_true_spectra": r2_line(np.array([leaf["ci_true"] for leaf in leaves]), chl),
         "leaves_with_ci": float(np.isfinite(ci).sum()),
+    }
+
+
+# ------------------------------------------------------------------------------ snapshot
+@dataclass
+class SnapshotScore:
+    plant_id: str
+    ssim: float
+    rmse: dict[str, list[float]]  # per point RMSE: corrected / flat_white, unflagged and all plant points
+    flagged: tuple[int, int]  # flagged plant points, plant points
+    leaves: list[dict]
+    multiview: dict[str, float]
+    end_point_errors_px: list[float]  # when the capture registered through the stored camera model
+
+
+def _holder(world: SimWorld, angle_deg: float) -> tuple[np.ndarray, np.ndarray]:
+    """Platform -> station (rotation, offset) with the holder at ``angle_deg`` (the sim's own
+    carrier model, :meth:`SimWorld.carrier_pose`)."""
+    a = np.radians(angle_deg)
+    rz = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1.0]])
+    axis = world.rotation_axis_mm
+    return rz, axis - rz @ axis
+
+
+def score_snapshot(station_yaml: Path, plant_id: str, mcap: Path, products: Path, metrics: dict,
+                   white_dn: np.ndarray, dark_dn: float) -> SnapshotScore:
+    """Score one snapshot capture's products: each view's corrected reflectance
+    (``reflectance_viewNN.ply``) and its flat-white reflectance (the registered DN of
+    ``cloud_viewNN.ply`` over the white board's DN at the snapshot pixel the station's stored
+    camera model maps the point to) against the true reflectance of the leaf under each point."""
+    import json
+
+    from plantfuse_station.geometry import geometry_path, load_geometry
+    from plantfuse_station.replay import load_capture
+    from processing.cloud import SpectralCloud
+    from processing.multiview import merge_views
+    from processing.registration.camera_model import KEY, CameraModel
+
+    cfg = load_station(station_yaml)
+    inputs = load_capture(mcap)
+    wl = np.asarray(inputs.views[0].spectral.wavelengths_nm, float)
+    calib = json.loads(Path(cfg.resolve(cfg.processing.calibration)).read_text())
+    model = CameraModel.from_dict(calib[KEY])
+    import cv2
+
+    world = SimWorld.from_config(cfg)
+    world.present_plant(plant_id)
+    true_spec = {o.leaf_id: reflectance(parse_name(o.material.spectrum), wl) for o in world.scene.leaves()}
+    chl = {o.leaf_id: parse_name(o.material.spectrum).cab for o in world.scene.leaves()}
+    rmse = {"corrected": [], "flat_white": [], "corrected_all": [], "flat_white_all": []}
+    per_leaf: dict[int, dict[str, list]] = {k: {"corrected": [], "flat_white": []} for k in true_spec}
+    flagged = [0, 0]
+    mv_clouds = {"corrected": [], "flat_white": []}
+    angles, uses = [], []
+    epe: list[float] = []
+    for k, view in enumerate(inputs.views):
+        refl_path, dn_path = products / f"reflectance_view{k:02d}.ply", products / f"cloud_view{k:02d}.ply"
+        if not refl_path.exists() or not dn_path.exists():
+            continue
+        rot, off = _holder(world, view.angle_deg)
+        truth = TruthScene(world, off, rotation=rot)
+        pts, refl, extra = read_ply(refl_path)
+        dpts, dn, dextra = read_ply(dn_path)
+        dn = _dn_of_points(dpts, dn, pts)
+        rows = np.asarray(dextra["row"]).astype(int)
+        cols = np.asarray(dextra["col"]).astype(int)
+        if len(dpts) != len(pts):
+            from scipy.spatial import cKDTree
+
+            _, idx = cKDTree(dpts).query(pts)
+            rows, cols = rows[idx], cols[idx]
+        # the flat white at the snapshot pixel each point maps to (the stored camera model)
+        depth = view.rgbd.depth_mm[rows, cols]
+        ray = np.column_stack([(cols - model.rgbd_intrinsics.cx) / model.rgbd_intrinsics.fx,
+                               (rows - model.rgbd_intrinsics.cy) / model.rgbd_intrinsics.fy, np.ones(len(rows))])
+        x_rgbd = ray * depth[:, None]
+        kmat = np.array([[model.snapshot_intrinsics.fx, 0, model.snapshot_intrinsics.cx],
+                         [0, model.snapshot_intrinsics.fy, model.snapshot_intrinsics.cy], [0, 0, 1.0]])
+        uv, _ = cv2.projectPoints(x_rgbd.reshape(-1, 1, 3), model.rvec, model.tvec_mm, kmat, None)
+        uv = uv.reshape(-1, 2)
+        h, w = white_dn.shape[:2]
+        px = np.clip(np.rint(np.nan_to_num(uv[:, 0])).astype(int), 0, w - 1)
+        py = np.clip(np.rint(np.nan_to_num(uv[:, 1])).astype(int), 0, h - 1)
+        flat = (dn - dark_dn) / np.maximum(white_dn[py, px] - dark_dn, 1e-6) * ptfe(wl)
+
+        dist, obj = truth.closest(pts)
+        leaf_of = np.array([o.leaf_id for o in truth.objects])[obj]
+        plant = (leaf_of >= 0) & (dist < 3.0) & np.all(np.isfinite(refl), 1)
+        epe += _end_point_errors(world, rot, off, rows[plant], cols[plant], uv[plant])
+        flags = np.asarray(extra.get("reflectance_flags", np.zeros(len(pts), int)))
+        good = plant & (flags == 0)
+        flagged[0] += int((plant & (flags != 0)).sum())
+        flagged[1] += int(plant.sum())
+        ref = np.stack([true_spec.get(int(i), np.full(len(wl), np.nan)) for i in leaf_of])
+        for name, x in (("corrected", refl), ("flat_white", flat)):
+            e = np.sqrt(np.mean((x - ref) ** 2, axis=1))
+            rmse[name] += e[good].tolist()
+            rmse[name + "_all"] += e[plant].tolist()
+            for lid in per_leaf:
+                sel = good & (leaf_of == lid)
+                if sel.any():
+                    per_leaf[lid][name].append(x[sel])
+        for name, x in (("corrected", refl), ("flat_white", flat)):
+            mv_clouds[name].append(SpectralCloud(pts, x.astype(np.float32), wl, quantity="reflectance", view_id=k))
+        angles.append(view.angle_deg)
+        uses.append(good)
+    geo = load_geometry(geometry_path(cfg), cfg.station_id)
+    axis = np.asarray(geo.holder_axis.position_mm, float)
+    direction = np.asarray(geo.holder_axis.direction, float)
+    mv = {}
+    if len(angles) >= 2:
+        for name in mv_clouds:
+            res = merge_views(mv_clouds[name], angles, axis, direction, voxel_mm=3.0, use=uses)
+            mv[name] = float(res.spread["mean_distance"])
+    leaves = []
+    for lid, d in per_leaf.items():
+        row = {"leaf_id": lid, "chlorophyll": chl[lid], "ci_true": float(red_edge_ci(true_spec[lid], wl))}
+        for name in ("corrected", "flat_white"):
+            pts_l = np.concatenate(d[name]) if d[name] else np.zeros((0, len(wl)))
+            row[f"ci_{name}"] = float(red_edge_ci(np.median(pts_l, 0), wl)) if len(pts_l) >= 20 else float("nan")
+            row["points"] = len(pts_l)
+        leaves.append(row)
+    reg = metrics.get("registration", {})
+    used = bool(reg.get("camera_model", {}).get("used"))
+    return SnapshotScore(plant_id, float(reg.get("ssim_mean", float("nan"))), rmse, tuple(flagged), leaves, mv,
+                         epe if used else [])
+
+
+def _end_point_errors(world: SimWorld, rot: np.ndarray, off: np.ndarray, rows: np.ndarray, cols: np.ndarray,
+                      uv_est: np.ndarray) -> list[float]:
+    """Distance (px) between where the stored camera model put each RGB-D pixel in the snapshot
+    image and where the true surface seen by that pixel is in the true snapshot camera."""
+    t = world.truth
+    if t.snapshot_pose is None or not len(rows):
+        return []
+    rays = t.depth_intrinsics.pixel_rays()[rows, cols]
+    dirs = rays / np.linalg.norm(rays, axis=1, keepdims=True) @ t.depth_pose.rotation.T  # station frame
+    origin_pf = rot.T @ (t.depth_pose.translation - off)
+    hits = world.raycaster.cast(origin_pf, dirs @ rot)  # platform frame (row vectors: d @ rot = rot.T d)
+    p_station = hits.point @ rot.T + off
+    p_cam = t.snapshot_pose.inverse().apply(p_station)
+    uv_true = t.snapshot_intrinsics.project(p_cam)
+    e = np.linalg.norm(uv_true - uv_est, axis=1)
+    return e[hits.hit & np.isfinite(e)].tolist()
+
+
+def snapshot_figures(scores: list[SnapshotScore]) -> dict[str, float]:
+    def mean(name: str) -> float:
+        v = [x for s in scores for x in s.rmse[name]]
+        return float(np.mean(v)) if v else float("nan")
+
+    leaves = [leaf for s in scores for leaf in s.leaves]
+    chl = np.array([leaf["chlorophyll"] for leaf in leaves])
+    mv_c = [s.multiview["corrected"] for s in scores if "corrected" in s.multiview]
+    mv_f = [s.multiview["flat_white"] for s in scores if "flat_white" in s.multiview]
+    flagged = sum(s.flagged[0] for s in scores)
+    plant = sum(s.flagged[1] for s in scores)
+    return {
+        "plants": float(len(scores)),
+        "registration_ssim": float(np.mean([s.ssim for s in scores])),
+        "registration_end_point_error_px": float(np.mean([e for s in scores for e in s.end_point_errors_px]))
+        if any(s.end_point_errors_px for s in scores) else float("nan"),
+        "reflectance_rmse_corrected": mean("corrected"), "reflectance_rmse_flat_white": mean("flat_white"),
+        "reflectance_rmse_reduction_pct": 100 * (1 - mean("corrected") / mean("flat_white")),
+        "reflectance_rmse_reduction_all_pct": 100 * (1 - mean("corrected_all") / mean("flat_white_all")),
+        "flagged_pct": 100.0 * flagged / max(1, plant), "plant_points_scored": float(plant),
+        "multiview_distance_corrected": float(np.mean(mv_c)) if mv_c else float("nan"),
+        "multiview_distance_flat_white": float(np.mean(mv_f)) if mv_f else float("nan"),
+        "multiview_distance_reduction_pct": float(100 * (1 - np.mean(mv_c) / np.mean(mv_f))) if mv_c else float("nan"),
+        "leaves_true": float(len(leaves)),
+        "chlorophyll_index_r2": r2_line(np.array([leaf["ci_corrected"] for leaf in leaves]), chl),
+        "chlorophyll_index_r2_flat_white": r2_line(np.array([leaf["ci_flat_white"] for leaf in leaves]), chl),
+        "chlorophyll_index_r2_true_spectra": r2_line(np.array([leaf["ci_true"] for leaf in leaves]), chl),
     }

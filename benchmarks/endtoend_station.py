@@ -27,7 +27,8 @@ class Sizes:
 
     plants: int = 5
     pushbroom_bands: int = 60  # 10 nm over 400-1000 (582 in the paper): enough for the red edge
-    snapshot_views: int = 8
+    snapshot_views: int = 7  # < 8: captures register through the stored camera model (calibrate registration)
+    registration_views: int = 10  # the calibration capture of `calibrate registration` (>= its 8 views)
     reference_stride: int = 10  # rig positions for `calibrate reference` (every 10th of 70: 7)
     reference_epochs: int = 60
 
@@ -39,6 +40,7 @@ class StationFiles:
     folder: Path
     station: Path  # the plants
     gauge: Path  # the same station with the gauge in front of it
+    registration: Path  # snapshot: the station file for the registration calibration's capture
     calibration: Path  # processing.calibration (does not exist until calibrated)
 
     @property
@@ -72,4 +74,8 @@ def write_station(family: str, ideal: bool, work: Path, sizes: Sizes) -> Station
     gauge = dict(data, simulation={**sim, "scene": "gauge"})
     gauge_path = folder / "station.gauge.yaml"
     gauge_path.write_text(yaml.safe_dump(gauge, sort_keys=False))
-    return StationFiles(family, ideal, folder, station, gauge_path, cal_dir / f"{station_id}.json")
+    registration = folder / "station.registration.yaml"
+    if family == "snapshot":  # calibrate registration fits over more views than a capture needs
+        reg = dict(data, capture={**data["capture"], "views": sizes.registration_views})
+        registration.write_text(yaml.safe_dump(reg, sort_keys=False))
+    return StationFiles(family, ideal, folder, station, gauge_path, registration, cal_dir / f"{station_id}.json")

@@ -118,10 +118,13 @@ ROWS: tuple[Row, ...] = (
 def load_results(results: Path = RESULTS) -> dict[str, tuple[dict, dict]]:
     out = {}
     for p in sorted(results.glob("*.json")):
-        if p.name.endswith(".run.json"):
+        if "." in p.stem:  # NAME.run.json, endtoend.families.json: run records, not figures
             continue
         run_path = p.with_name(p.stem + ".run.json")
         run = json.loads(run_path.read_text()) if run_path.exists() else {}
+        families = p.with_name(p.stem + ".families.json")
+        if families.exists():  # a benchmark run one station family at a time: each family's record
+            run = {**run, "families": json.loads(families.read_text())}
         out[p.stem] = (json.loads(p.read_text()), run)
     return out
 
@@ -157,7 +160,8 @@ def table(results: dict[str, tuple[dict, dict]] | None = None) -> str:
             where = ""
         else:
             value = " / ".join(_value(row.fmt, figs.get(k)) for k in row.keys)
-            where = run_label(run)
+            family = row.keys[0].split("_")[0]
+            where = run_label(run.get("families", {}).get(family, run))
         what = f"**ceiling** ({row.ceiling}): {row.what}" if row.ceiling else row.what
         lines.append(f"| {what} | {value} | {row.paper} | {row.goal} | {where} | `python -m benchmarks {row.bench}` |")
     return "\n".join(lines)
