@@ -139,22 +139,40 @@ async def capture_plants(files: StationFiles, plant_ids: list[str], out_dir: Pat
     return out
 
 
+def _station_id(path: Path) -> str:
+    import yaml
+
+    return yaml.safe_load(path.read_text())["station_id"]
+
+
 def run_family(family: str, ideal: bool, work: Path, sizes: Sizes, log: list[str]) -> dict[str, float]:
     from drivers.sim.timeloop import run as run_loop
 
     from benchmarks import endtoend_score as score
 
-    files = write_station(family, ideal, work, sizes)
-    t0 = time.perf_counter()
-    cal_times = calibrate(files, sizes, log)
-    t_cal = time.perf_counter() - t0
-    ids = list(PLANT_IDS[:sizes.plants])
-    run = run_loop(capture_plants(files, ids, files.folder / "captures"), virtual=True)
+    resume = os.environ.get("PLANTFUSE_ENDTOEND_RESUME") == "1"
+    folder = work / (family + ("_ideal" if ideal else ""))
+    done_cal, done_cap = folder / "calibration_seconds.json", folder / "captures.json"
+    if not (resume and done_cal.exists()):
+        files = write_station(family, ideal, work, sizes)
+        t0 = time.perf_counter()
+        cal_times = calibrate(files, sizes, log)
+        done_cal.write_text(json.dumps({"total": time.perf_counter() - t0, **cal_times}))
+    files = StationFiles(family, ideal, folder, folder / "station.yaml", folder / "station.gauge.yaml",
+                         folder / "station.registration.yaml",
+                         folder / "calibration" / f"{_station_id(folder / 'station.yaml')}.json")
+    cal_times = json.loads(done_cal.read_text())
+    t_cal = cal_times.pop("total")
+    if not (resume and done_cap.exists()):
+        ids = list(PLANT_IDS[:sizes.plants])
+        run = run_loop(capture_plants(files, ids, files.folder / "captures"), virtual=True)
+        # kept with the captures, so the scorer can be rerun on them (PLANTFUSE_ENDTOEND_RESUME=1)
+        np.save(files.folder / "white_dn.npy", run["white_dn"])
+        done_cap.write_text(json.dumps(
+            [{k: (str(v) if isinstance(v, Path) else v) for k, v in c.items()} for c in run["captures"]],
+            default=str))
+    run = {"captures": json.loads(done_cap.read_text()), "white_dn": np.load(files.folder / "white_dn.npy")}
     caps = run["captures"]
-    # kept with the captures, so the scorer can be rerun on them
-    np.save(files.folder / "white_dn.npy", run["white_dn"])
-    (files.folder / "captures.json").write_text(json.dumps(
-        [{k: (str(v) if isinstance(v, Path) else v) for k, v in c.items()} for c in caps], default=str))
     figs: dict[str, float] = {"calibration_seconds": t_cal,
                               **{f"calibration_{k}_seconds": v for k, v in cal_times.items()},
                               "capture_seconds": float(np.mean([c["capture_seconds"] for c in caps])),
@@ -197,11 +215,6 @@ def run(quick: bool = False, families: tuple[str, ...] | None = None) -> list[Fi
     results = ROOT / "benchmarks" / "results"
     figs: dict[str, float] = {}
     records: dict[str, dict] = {}
-    if set(families) != set(FAMILIES) and (results / "endtoend.json").exists():
-        old = json.loads((results / "endtoend.json").read_text())
-        figs.update({k: v for k, v in old.items() if not k.startswith(tuple(f + "_" for f in families))})
-        if (results / "endtoend.families.json").exists():
-            records = json.loads((results / "endtoend.families.json").read_text())
     log: list[str] = []
     keep = os.environ.get("PLANTFUSE_ENDTOEND_KEEP")
     work = Path(keep) if keep else Path(tempfile.mkdtemp(prefix="plantfuse-endtoend-"))
@@ -217,6 +230,14 @@ def run(quick: bool = False, families: tuple[str, ...] | None = None) -> list[Fi
                 records[tag] = run_record(f"endtoend {tag}", quick, load0, time.perf_counter() - t0)
                 print(f"  ({tag}: {time.perf_counter() - t0:.0f} s)", flush=True)
         results.mkdir(exist_ok=True)
+        if set(families) != set(FAMILIES):  # keep the other family's figures and records (read now, at the end)
+            if (results / "endtoend.json").exists():
+                old = json.loads((results / "endtoend.json").read_text())
+                figs.update({k: v for k, v in old.items()
+                             if not k.startswith(tuple(f + "_" for f in families)) and k not in figs})
+            if (results / "endtoend.families.json").exists():
+                old_records = json.loads((results / "endtoend.families.json").read_text())
+                records = {**{k: v for k, v in old_records.items() if k.split("_")[0] not in families}, **records}
         (results / "endtoend.families.json").write_text(json.dumps(records, indent=2) + "\n")
     finally:
         results.mkdir(exist_ok=True)
