@@ -37,11 +37,19 @@ def _git(*args: str) -> str:
         return ""
 
 
-def run_record(name: str, quick: bool, load_start: float, seconds: float) -> dict:
-    """Where a result came from: commit (``dirty`` when tracked files differed from it), date,
-    machine and its load (1-min average at start and end; other work shares this machine)."""
+def source_state() -> tuple[str, bool]:
+    """(commit, dirty): the checkout's HEAD and whether tracked files (results aside) differ from it."""
     dirty = bool(_git("status", "--porcelain", "--untracked-files=no", "--", ".", ":!benchmarks/results"))
-    return {"benchmark": name, "commit": _git("rev-parse", "HEAD") or "unknown", "dirty": dirty,
+    return _git("rev-parse", "HEAD") or "unknown", dirty
+
+
+def run_record(name: str, quick: bool, load_start: float, seconds: float,
+               source: tuple[str, bool] | None = None) -> dict:
+    """Where a result came from: the commit the run started from (``dirty`` when tracked files
+    differed from it), date, machine and its load (1-min average at start and end; other work
+    shares this machine)."""
+    commit, dirty = source or source_state()
+    return {"benchmark": name, "commit": commit, "dirty": dirty,
             "date_utc": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%dT%H:%M:%S"),
             "load_1min_start": round(load_start, 2), "load_1min_end": round(os.getloadavg()[0], 2),
             "cpus": os.cpu_count(), "machine": f"{platform.machine()} {platform.processor() or ''}".strip(),
@@ -63,12 +71,13 @@ def main(argv: list[str] | None = None) -> int:
         print(f"== {name}", flush=True)
         t0 = time.perf_counter()
         load0 = os.getloadavg()[0]
+        source = source_state()
         figures: list[Figure] = mod.run(quick=args.quick)
         for fig in figures:
             print(f"{fig.name}: {fig.value:.6g} {fig.unit}".rstrip(), flush=True)
         out = {fig.name: fig.value for fig in figures}
         (HERE / "results" / f"{name}.json").write_text(json.dumps(out, indent=2, sort_keys=True) + "\n")
-        record = run_record(name, args.quick, load0, time.perf_counter() - t0)
+        record = run_record(name, args.quick, load0, time.perf_counter() - t0, source)
         (HERE / "results" / f"{name}.run.json").write_text(json.dumps(record, indent=2) + "\n")
         print(f"({name}: {time.perf_counter() - t0:.1f} s, written to benchmarks/results/{name}.json)", flush=True)
     return 0

@@ -1,5 +1,9 @@
 """Light-field reflectance correction on the simulated snapshot station (001_..., issue 7).
 
+The reflectance and multiview figures are a **ceiling** (README's table says so): the clouds are
+built from the sim's true poses (no registration). ``python -m benchmarks endtoend`` measures the
+same through the station's own calibration and registration (issue 16).
+
 1. Reference model: the Teflon hemispheres captured at every rig position (the station's own
    capture code, :mod:`plantfuse_station.reference_capture`), the MLP trained with a 70/15/15 split
    by rig position -> ``reference_r2`` on held-out positions (paper: 0.962).

@@ -216,6 +216,9 @@ def run(quick: bool = False, families: tuple[str, ...] | None = None) -> list[Fi
     figs: dict[str, float] = {}
     records: dict[str, dict] = {}
     log: list[str] = []
+    from benchmarks.__main__ import run_record, source_state
+
+    source = source_state()
     keep = os.environ.get("PLANTFUSE_ENDTOEND_KEEP")
     work = Path(keep) if keep else Path(tempfile.mkdtemp(prefix="plantfuse-endtoend-"))
     try:
@@ -224,10 +227,8 @@ def run(quick: bool = False, families: tuple[str, ...] | None = None) -> list[Fi
                 t0 = time.perf_counter()
                 load0 = os.getloadavg()[0]
                 figs.update(run_family(family, ideal, work, sizes, log))
-                from benchmarks.__main__ import run_record
-
                 tag = family + ("_ideal" if ideal else "")
-                records[tag] = run_record(f"endtoend {tag}", quick, load0, time.perf_counter() - t0)
+                records[tag] = run_record(f"endtoend {tag}", quick, load0, time.perf_counter() - t0, source)
                 print(f"  ({tag}: {time.perf_counter() - t0:.0f} s)", flush=True)
         results.mkdir(exist_ok=True)
         if set(families) != set(FAMILIES):  # keep the other family's figures and records (read now, at the end)

@@ -1,5 +1,9 @@
 """Fusion: accuracy against the simulation's truth, and cost on a full-size cube.
 
+The accuracy figures are a **ceiling** (README's table says so): the fusion is given the sim's
+true calibration, so they are what the fusion reaches with perfect knowledge. What a station
+measures, calibrated by its own commands, is ``python -m benchmarks endtoend`` (issue 16).
+
 Accuracy (simulated plant, ToF-like depth noise averaged over the configured frames, exact
 calibration from the sim truth, so the errors are the fusion's and the depth sensor's own):
 ``point_error_mean_mm`` (fused points against the noise-free surface), spectra against the
