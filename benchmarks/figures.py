@@ -50,6 +50,8 @@ ROWS: tuple[Row, ...] = (
     Row(f"{E2E_PB}: point error p95, mm", "endtoend", _pair("point_error_p95_mm", "pushbroom")),
     Row(f"{E2E_PB}: leaf area error over all leaves, %", "endtoend", _pair("leaf_area_error_pct", "pushbroom"),
         "", "<= 3"),
+    Row(f"{E2E_PB}: leaf area error, leaves the depth sensor sees >= 99.5 % of, %", "endtoend",
+        _pair("leaf_area_error_pct_visible", "pushbroom")),
     Row(f"{E2E_PB}: leaf area error, leaves partly hidden from the depth sensor, %", "endtoend",
         _pair("leaf_area_error_pct_occluded", "pushbroom")),
     Row(f"{E2E_PB}: leaf inclination error, deg", "endtoend", _pair("leaf_inclination_error_deg", "pushbroom"),
@@ -60,9 +62,11 @@ ROWS: tuple[Row, ...] = (
         _pair("reflectance_rmse_reduction_pct", "pushbroom"), "78 (001, snapshot)"),
     Row(f"{E2E_PB}: chlorophyll index R2, corrected / flat white", "endtoend",
         ("pushbroom_chlorophyll_index_r2", "pushbroom_chlorophyll_index_r2_flat_white"), "", ">= 0.9"),
-    Row(f"{E2E_PB}: calibration s / capture s / processing s per capture", "endtoend",
+    Row(f"{E2E_PB}: calibration s / capture s / processing s per capture (realistic sim)", "endtoend",
         ("pushbroom_calibration_seconds", "pushbroom_capture_seconds", "pushbroom_processing_seconds"),
         fmt="{:.0f}"),
+    Row(f"{E2E_SN}: registration end-point error (stored camera model vs true cameras), px", "endtoend",
+        _pair("registration_end_point_error_px", "snapshot"), "", "<= 0.5"),
     Row(f"{E2E_SN}: registration SSIM (the stage's own)", "endtoend", _pair("registration_ssim", "snapshot"),
         "0.931", ">= 0.93"),
     Row(f"{E2E_SN}: reflectance RMSE reduction vs flat white, unflagged plant points, %", "endtoend",
@@ -75,7 +79,7 @@ ROWS: tuple[Row, ...] = (
         _pair("multiview_distance_reduction_pct", "snapshot"), "60.7", ">= 70"),
     Row(f"{E2E_SN}: chlorophyll index R2, corrected / flat white", "endtoend",
         ("snapshot_chlorophyll_index_r2", "snapshot_chlorophyll_index_r2_flat_white"), "", ">= 0.9"),
-    Row(f"{E2E_SN}: calibration s / capture s / processing s per capture", "endtoend",
+    Row(f"{E2E_SN}: calibration s / capture s / processing s per capture (realistic sim)", "endtoend",
         ("snapshot_calibration_seconds", "snapshot_capture_seconds", "snapshot_processing_seconds"), fmt="{:.0f}"),
     # ---- component benchmarks
     Row("sim line rendering vs the camera's 60 Hz (782 px x 582 bands), x", "sim", ("sim_line_rate_ratio_to_camera",), untraced="2.3-3.2"),
@@ -154,14 +158,14 @@ def table(results: dict[str, tuple[dict, dict]] | None = None) -> str:
              "|---|---|---|---|---|---|"]
     for row in ROWS:
         figs, run = results.get(row.bench, ({}, {}))
-        if not figs:
+        if not any(k in figs for k in row.keys):
             value = "not in the committed results" + (f" (earlier README, untraced: {row.untraced})"
                                                        if row.untraced else "")
             where = ""
         else:
             value = " / ".join(_value(row.fmt, figs.get(k)) for k in row.keys)
             family = row.keys[0].split("_")[0]
-            where = run_label(run.get("families", {}).get(family, run))
+            where = run_label(run["families"].get(family, {}) if "families" in run else run)
         what = f"**ceiling** ({row.ceiling}): {row.what}" if row.ceiling else row.what
         lines.append(f"| {what} | {value} | {row.paper} | {row.goal} | {where} | `python -m benchmarks {row.bench}` |")
     return "\n".join(lines)
