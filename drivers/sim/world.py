@@ -47,19 +47,22 @@ class SimWorld:
         self.rotation = rotation
         self.rotation_axis_mm = np.zeros(3) if rotation_axis_mm is None else np.asarray(rotation_axis_mm, float)
         self.rng = np.random.default_rng(seed)
+        self._device_rngs: list[np.random.Generator] = []
+        self.plant_id: str | None = None
         self._raycaster: Raycaster | None = None
         self.events: list[tuple[float, str]] = []  # (time, what) physical events, for tests
+        self.calibration_source: str | None = None  # a source in front of the line camera: hg_ar, comb
 
     # ------------------------------------------------------------------ construction
     @classmethod
     def from_config(cls, cfg) -> SimWorld:  # cfg: plantfuse_station.config.StationConfig
-        sim = cfg.simulation
-        if sim is None:
-            from plantfuse_station.config import SimulationConfig
+        from .configure import simulation_of
+        from .truth import station_truth
 
-            sim = SimulationConfig()
+        sim = simulation_of(cfg)
+        truth = station_truth(cfg)
         d = cfg.devices
-        lamps = [Lamp(light.name, np.asarray(light.position_mm, float), light.power_w, light.color_temperature_k)
+        lamps = [Lamp(light.name, truth.lamps[light.name], light.power_w, light.color_temperature_k)
                  for light in d.lights]
         stage = rotation = None
         axis = None
@@ -76,6 +79,8 @@ class SimWorld:
         world = cls(scene, lamps, seed=sim.seed, stage=stage, rotation=rotation, rotation_axis_mm=axis)
         world.config = cfg
         world.sim_config = sim
+        world._plant_scene = scene if sim.scene == "plant" else None
+        world.truth = truth
         # the positioner brings the station to a plant; the simulated scene does not move with it
         p = d.positioner
         world.positioner = None if p is None else AxisMechanics(p.travel_mm[0], p.travel_mm[1], p.max_speed_mm_s,
@@ -93,6 +98,37 @@ class SimWorld:
         self.scene = scene
         self._raycaster = None
 
+    def device_rng(self) -> np.random.Generator:
+        """A sim device's own noise generator, drawn from the world's; :meth:`present_plant`
+        reseeds it (in place) for each plant."""
+        rng = np.random.default_rng(self.rng.integers(1 << 31))
+        self._device_rngs.append(rng)
+        return rng
+
+    def present_plant(self, plant_id: str) -> None:
+        """A capture of ``plant_id`` begins: with ``simulation.plants: per_id`` the plant scene
+        becomes that plant's own generated plant (drivers/sim/plants.py) and every noise
+        generator is reseeded from its plant seed, so two plant ids are two plants with two
+        noise draws, and the same id gives the same plant again. Other scenes (gauge,
+        hemispheres) and ``plants: fixed`` are left as they are."""
+        sim = getattr(self, "sim_config", None)
+        if sim is None or sim.scene != "plant" or getattr(sim, "plants", "fixed") != "per_id":
+            return
+        if self.scene is not getattr(self, "_plant_scene", None):
+            return  # something else is in front of the station (the reference rig's hemispheres)
+        from .plants import draw_plant, plant_scene, plant_seed
+
+        seed = plant_seed(sim.seed, plant_id)
+        if plant_id != self.plant_id:
+            ox, oy, oz = sim.scene_origin_mm
+            c = plant_centre(self.config.family)
+            self._previous_scene = self.scene  # kept alive: device caches key on id(scene)
+            self.set_scene(plant_scene((c[0] + ox, c[1] + oy, c[2] + oz), draw_plant(seed)))
+            self._plant_scene = self.scene
+            self.plant_id = plant_id
+        for k, rng in enumerate([self.rng, *self._device_rngs]):
+            rng.bit_generator.state = np.random.default_rng([seed, 100 + k]).bit_generator.state
+
     def set_reference_rig_position(self, index: int) -> dict[str, float]:
         """Place the hemisphere references at rig position ``index`` (001_...: 10 heights x 7
         horizontal positions); returns the position."""
@@ -108,6 +144,11 @@ class SimWorld:
         pos = origin + [(ih - (n_h - 1) / 2) * span / (n_h - 1), 0.0, height * 0.1 * iv * (10 / max(n_v, 1))]
         self.set_scene(hemisphere_scene(tuple(pos), sim.hemisphere_count, sim.hemisphere_diameter_mm))
         return {"index": index, "x_mm": float(pos[0]), "y_mm": float(pos[1]), "z_mm": float(pos[2])}
+
+    @property
+    def reference_rig_positions(self) -> int:
+        """How many positions the simulated reference rig has."""
+        return int(self.sim_config.reference_rig_positions)
 
     def lamps_on(self) -> list[Lamp]:
         return [lamp for lamp in self.lamps.values() if lamp.on]

@@ -70,8 +70,7 @@ def run_reference(args: argparse.Namespace) -> int:
                 print(f"pushbroom reference capture needs the station calibration: {e}", file=sys.stderr)
                 return 2
         station = build_station(cfg)
-        rig = simulated_reference_rig(station) if station.world is not None else \
-            OperatorRig(cfg.simulation.reference_rig_positions if cfg.simulation else 70)
+        rig = simulated_reference_rig(station) if station.world is not None else OperatorRig(70)
         positions = list(range(0, min(args.positions or rig.positions, rig.positions), max(1, args.stride)))
 
         async def go():

@@ -46,4 +46,11 @@ def run_check(args: argparse.Namespace) -> int:
             print(f"{path}: ok ({cfg.family} station {cfg.station_id!r}, {sim})")
         for p in problems:
             print(f"  {p.line()}", file=sys.stderr if p.required else sys.stdout)
+        sampling = cfg.scan_sampling()
+        if sampling is not None:
+            print(f"  scan step {sampling.step_mm:.3f} mm/line, across-line footprint {sampling.footprint_mm:.3f} mm "
+                  f"at the platform ({sampling.ratio:.2f}x); square pixels at "
+                  f"{sampling.square_speed_mm_s:.2f} mm/s")
+            for warning in sampling.warnings():
+                print(f"  warning: {warning}")
     return 1 if failed else 0
