@@ -193,7 +193,7 @@ def _squareness(rc: np.ndarray) -> tuple[float, float, float]:
     for g in (g1, -g1, g2, -g2):
         dist, _ = tree.query(rc + g)
         count += dist < 0.2 * np.linalg.norm(g)
-    return abs(np.log(n2 / n1)) + cos, n2 / n1, float((count >= 3).mean())
+    return float(abs(np.log(n2 / n1)) + cos), float(n2 / n1), float((count >= 3).mean())
 
 
 def row_aspect(image: np.ndarray, lo: float = 0.3, hi: float = 3.0) -> float:

@@ -49,7 +49,7 @@ def test_plants_differ_between_ids_and_repeat_for_one_id() -> None:
     assert np.ptp([d.pot_height_mm for d in draws]) > 15
     cab = [leaf.biochemistry.cab for d in draws for leaf in d.leaves]
     assert np.std(cab) / np.mean(cab) > 0.15  # chlorophyll varies between leaves and plants
-    within = [np.std([l.biochemistry.cab for l in d.leaves]) for d in draws]
+    within = [np.std([leaf.biochemistry.cab for leaf in d.leaves]) for d in draws]
     assert np.mean(within) > 0  # and within a plant
     scene = plant_scene((0.0, 0.0, 0.0), a)
     truth = scene.leaf_truth()

@@ -18,7 +18,7 @@ from drivers.base import (DepthFrame, DepthSensor, DeviceHealth, Light, LinearSt
 from drivers.clock import loop_time_of_ns, now_ns
 from drivers.errors import DeviceDisconnected, DeviceFault, DeviceTimeout
 from drivers.aio import wait_for
-from drivers.geometry import LineCameraOptics, PinholeIntrinsics, Pose
+from drivers.geometry import PinholeIntrinsics, Pose
 
 from .imperfections import LineSensorModel, source_image
 from .mechanics import AxisMechanics

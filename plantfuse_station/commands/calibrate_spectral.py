@@ -63,6 +63,8 @@ async def record_sources(station, lines: int, prompt: Callable[[str], str] = inp
                     break
         finally:
             await cam.stop()
+        if acc is None:
+            raise RuntimeError(f"the line camera gave no line of the {name} source")
         frames[name] = (acc / n).astype(np.float32)
     if world is not None:
         world.calibration_source = None
