@@ -50,7 +50,8 @@ def test_regenerated_calibration_matches_the_shipped_file():
     assert abs(cal.focal_length_px / shipped.focal_length_px - 1) < 1e-3
     assert abs(cal.principal_point_px - shipped.principal_point_px) < 0.5
     assert abs(cal.scan_step_mm - shipped.scan_step_mm) < 1e-6
-    assert np.linalg.norm(cal.depth_to_camera.translation - shipped.depth_to_camera.translation) < 0.3
+    # (and the depth-to-camera distance moves with the focal length: 0.1 % of ~700 mm is 0.7 mm)
+    assert np.linalg.norm(cal.depth_to_camera.translation - shipped.depth_to_camera.translation) < 0.7
     assert _angle(cal.depth_to_camera.rotation, shipped.depth_to_camera.rotation) < 0.05
     assert abs(cal.rms_v_px - shipped.rms_v_px) < 0.05 and abs(cal.rms_u_px - shipped.rms_u_px) < 0.1
 
