@@ -416,7 +416,8 @@ class LineCameraImperfections(Strict):
     """A simulated pushbroom spectrograph's departures from the ideal (drivers/sim/imperfections.py);
     0 turns an effect off."""
 
-    smile_px: float = Field(default=1.5, ge=0, le=10, description="band-centre shift at the line's ends (bands)")
+    smile_nm: float = Field(default=1.5, ge=0, le=20, description="band-centre shift at the line's ends (nm; "
+                                                                   "1.5 bands of a 1-nm-per-band spectrograph)")
     keystone_px: float = Field(default=0.5, ge=0, le=5, description="across-track shift at the frame's corners (px)")
     prnu: float = Field(default=0.01, ge=0, lt=0.5, description="per-pixel gain spread (relative, 1 sigma)")
     dsnu_dn: float = Field(default=1.5, ge=0, description="per-pixel dark offset spread (DN, 1 sigma)")
@@ -430,8 +431,28 @@ class LineCameraImperfections(Strict):
     hot_dn: float = Field(default=300.0, ge=0, description="extra dark signal of a hot pixel (DN)")
 
 
+class DepthImperfections(Strict):
+    """A simulated depth sensor's departures from independent Gaussian noise
+    (drivers/sim/imperfections.py: DepthNoiseModel); 0 turns an effect off."""
+
+    temporal_correlation: float = Field(default=0.5, ge=0, lt=1, description="frame-to-frame noise correlation")
+    amplitude_noise: bool = Field(default=True, description="ToF: noise grows as 1/sqrt(IR amplitude)")
+    max_noise_gain: float = Field(default=4.0, ge=1)
+    wiggle_mm: float = Field(default=1.0, ge=0, description="ToF distance-dependent systematic error amplitude")
+    wiggle_period_mm: float = Field(default=900.0, gt=0)
+    multipath_gain: float = Field(default=0.2, ge=0, description="ToF: bias per mm a pixel lies behind its "
+                                                                 "neighbourhood (concave parts)")
+    multipath_max_mm: float = Field(default=5.0, ge=0)
+    flying_pixel_probability: float = Field(default=0.5, ge=0, le=1, description="ToF: at depth jumps")
+    edge_jump_mm: float = Field(default=25.0, gt=0)
+    disparity_subpixel: float = Field(default=1 / 16, ge=0, description="RGB-D disparity quantum (px)")
+    baseline_mm: float = Field(default=50.0, gt=0, description="RGB-D stereo baseline")
+    edge_hole_probability: float = Field(default=0.6, ge=0, le=1, description="RGB-D: invalid at depth jumps")
+
+
 class Imperfections(Strict):
     line_camera: LineCameraImperfections = LineCameraImperfections()
+    depth: DepthImperfections = DepthImperfections()
 
 
 class SimulationConfig(Strict):

@@ -32,7 +32,10 @@ def test_shipped_calibration_is_current_and_accurate():
     _, f, cv = truth.true_camera(cfg)
     d2c = truth.true_depth_to_camera(cfg)
     assert abs(shipped.focal_length_px / f - 1) < 1e-3
-    assert np.linalg.norm(shipped.depth_to_camera.translation - d2c.translation) < 0.5
+    # 1.4 mm with issue 15's ToF errors (1.3 mm alone from the 1 mm distance-dependent error, a depth bias
+    # the calibration absorbs and fusion, reading the same sensor, gets back; 1.0 mm from multipath at the
+    # cuboid's base), 0.1 mm without them
+    assert np.linalg.norm(shipped.depth_to_camera.translation - d2c.translation) < 2.0
     assert _angle(shipped.depth_to_camera.rotation, d2c.rotation) < 0.1
     assert shipped.rms_u_px <= 0.3 and shipped.rms_v_px <= 0.3
     assert shipped.line_pixels == cfg.devices.line_camera.pixels
@@ -68,11 +71,18 @@ def test_shipped_calibration_projects_like_the_truth_over_the_working_volume():
     p_depth = cfg.capture.scan_start_mm
     station = np.column_stack([x.ravel(), y.ravel() - p_depth, z.ravel()])
     pts = truth.true_depth_pose(cfg).inverse().apply(station)
-    ps, vs, _ = shipped.project(pts, p_depth)
+    # what the ToF sensor measures for them: z-depth with its distance-dependent systematic error
+    # (issue 15), the bias the calibration was fitted through and fusion reads again
+    w = cfg.simulation.imperfections.depth
+    z = pts[:, 2]
+    measured = pts * ((z + w.wiggle_mm * np.sin(2 * np.pi * z / w.wiggle_period_mm)) / z)[:, None]
+    ps, vs, _ = shipped.project(measured, p_depth)
     pt, vt, _ = true.project(pts, p_depth)
     du = (ps - pt) / true.scan_step_mm
     dv = vs - vt
     inside = (vt >= 0) & (vt < cfg.devices.line_camera.pixels)
     assert inside.sum() > 200
-    assert np.abs(du[inside]).max() < 0.5 and np.abs(dv[inside]).max() < 0.5
-    assert np.sqrt(np.mean(du[inside] ** 2)) < 0.25 and np.sqrt(np.mean(dv[inside] ** 2)) < 0.25
+    # 0.5 px max / 0.25 px RMS with an ideal ToF sensor; its multipath (issue 15) biases the depth of the
+    # gauge's corners near the cuboid's base, which no correction here removes yet: 0.73 px max measured
+    assert np.abs(du[inside]).max() < 1.0 and np.abs(dv[inside]).max() < 1.0
+    assert np.sqrt(np.mean(du[inside] ** 2)) < 0.5 and np.sqrt(np.mean(dv[inside] ** 2)) < 0.5

@@ -19,11 +19,11 @@ from drivers.clock import now_ns
 from drivers.errors import DeviceDisconnected, DeviceFault, DeviceTimeout
 from drivers.geometry import PinholeIntrinsics, Pose
 
-from .imperfections import LineSensorModel, source_image
+from .imperfections import DepthNoiseModel, LineSensorModel, source_image
 from .mechanics import AxisMechanics
 from .spectra import silicon_response
 from .timeloop import VirtualTimeLoop, hold_time
-from .world import LINE_CAMERA_K, SNAPSHOT_K, LineCameraTruth, SimWorld
+from .world import LINE_CAMERA_K, SNAPSHOT_K, TOF_AMPLITUDE_K, LineCameraTruth, SimWorld
 
 ELECTRONS_PER_DN = 4.0
 
@@ -236,8 +236,10 @@ class SimLineCamera(_Threaded, LineScanCamera):
         truth = world.truth
         self.truth = LineCameraTruth(truth.line_camera_pose, truth.line_camera_optics)
         sim = world.sim_config
-        self.sensor = LineSensorModel.draw(sim.imperfections.line_camera, cfg.pixels, len(self.wavelengths_nm),
-                                           np.random.default_rng([int(sim.seed) & 0xFFFFFFFF, 0x11E]), sim.ideal)
+        wl = self.wavelengths_nm
+        self.sensor = LineSensorModel.draw(sim.imperfections.line_camera, cfg.pixels, len(wl),
+                                           np.random.default_rng([int(sim.seed) & 0xFFFFFFFF, 0x11E]), sim.ideal,
+                                           float(wl[1] - wl[0]) if len(wl) > 1 else 1.0)
         self.supersample = supersample
         self._response = (LINE_CAMERA_K * cfg.gain_dn_per_unit * silicon_response(self.wavelengths_nm)).astype(np.float32)
         self._noise = NoiseBank(np.random.default_rng(world.rng.integers(1 << 31)))
@@ -365,6 +367,10 @@ class SimDepthSensor(_Threaded, DepthSensor):
         self.intrinsics = world.truth.depth_intrinsics  # its factory calibration, reported with every frame
         self.pose: Pose = world.truth.depth_pose  # hidden truth
         self.rng = np.random.default_rng(world.rng.integers(1 << 31))
+        sim = world.sim_config
+        # the IR amplitude of a 50 % surface at 0.7 m: the noise_mm_at_700 reference
+        self.errors = DepthNoiseModel(sim.imperfections.depth, self.modality, self.intrinsics.fx, self.rng,
+                                      TOF_AMPLITUDE_K * 0.5 / 0.49, sim.ideal)
         self._cache: tuple[tuple, dict] | None = None
         self._seq = 0
 
@@ -389,7 +395,9 @@ class SimDepthSensor(_Threaded, DepthSensor):
         clean = self._clean(t)
         z = clean["depth_mm"]
         sigma = self.cfg.noise_mm_at_700 * (np.nan_to_num(z, nan=700.0) / 700.0) ** 2
-        noisy = z + sigma * self.rng.standard_normal(z.shape)
+        sigma = sigma * self.errors.sigma_gain(clean.get("amplitude"))
+        noisy = z + self.errors.systematic(z) + sigma * self.errors.unit_noise(z.shape)
+        noisy = self.errors.quantise(self.errors.edges(z, noisy))
         invalid = (~np.isfinite(z) | (z < self.cfg.min_range_mm) | (z > self.cfg.max_range_mm)
                    | (clean["incidence_deg"] > self.cfg.max_incidence_deg)
                    | (self.rng.random(z.shape) < self.cfg.dropout_fraction))

@@ -5,7 +5,8 @@ and ``simulation.ideal: true`` turns all off. Sizes follow what the makers of im
 spectrographs state and what OpenHSI / Specim calibration procedures correct:
 
 * **smile**: the band centre shifts with the across-track pixel, a parabola reaching
-  ``smile_px`` bands at the line's ends (1-2 px typical);
+  ``smile_nm`` at the line's ends (1-2 bands of a 1-nm-per-band spectrograph; stated in nm so a
+  test camera with fewer, wider bands keeps a physical smile);
 * **keystone**: the across-track position shifts with the band, linear in the band and in the
   distance from the optical centre, ``keystone_px`` pixels at the corners of the frame (~0.5 px);
 * **gain non-uniformity** (PRNU): a per-pixel gain, 1 + ``prnu`` x N(0, 1) (~1 %);
@@ -81,7 +82,8 @@ class LineSensorModel:
     _taps: tuple[np.ndarray, np.ndarray] | None = None
 
     @classmethod
-    def draw(cls, settings, pixels: int, bands: int, rng: np.random.Generator, ideal: bool = False) -> LineSensorModel:
+    def draw(cls, settings, pixels: int, bands: int, rng: np.random.Generator, ideal: bool = False,
+             band_step_nm: float = 1.0) -> LineSensorModel:
         s = settings
         shape = (pixels, bands)
         gain = 1.0 + s.prnu * rng.standard_normal(shape)
@@ -93,7 +95,7 @@ class LineSensorModel:
         if ideal:
             return cls(0.0, 0.0, np.ones(shape), np.zeros(shape), np.zeros(shape), np.zeros(shape, bool),
                        np.zeros(shape, bool), 0.0, 0.0, 1.0, 1.0)
-        return cls(s.smile_px, s.keystone_px, gain.astype(np.float32), dsnu.astype(np.float32),
+        return cls(s.smile_nm / band_step_nm, s.keystone_px, gain.astype(np.float32), dsnu.astype(np.float32),
                    dark_rate.astype(np.float32), hot, dead, s.hot_dn, s.warmup_k, s.warmup_s, s.dark_doubling_k)
 
     @property
@@ -168,3 +170,104 @@ def source_image(name: str, pixels: int, wavelengths_nm: np.ndarray, full_scale_
     else:
         raise ValueError(f"unknown calibration source {name!r}: hg_ar, flat or comb")
     return (img * (full_scale_dn / max(img.max(), 1e-12))).astype(np.float32)
+
+
+# ------------------------------------------------------------------------------ depth sensors
+class DepthNoiseModel:
+    """Depth errors of a ToF or RGB-D sensor beyond independent Gaussian noise (issue 15, part 2);
+    ``settings`` is ``simulation.imperfections.depth``, every effect off at 0:
+
+    * **temporally correlated noise** (both): the per-pixel noise is an AR(1) process from frame
+      to frame with correlation ``temporal_correlation``, so averaging N frames reduces its
+      variance by less than N (by N / (1 + 2 sum_k (1 - k/N) rho^k));
+    * **amplitude-dependent noise** (ToF): sigma grows as 1 / sqrt(amplitude) below the amplitude
+      of a 50 % surface at 0.7 m (dark leaves are noisier), capped at ``max_noise_gain``;
+    * **distance-dependent systematic error** (ToF "wiggling"): ``wiggle_mm`` x sin(2 pi z /
+      ``wiggle_period_mm``);
+    * **multipath** (ToF): concave parts read farther, by ``multipath_gain`` times how far a pixel
+      lies behind its neighbourhood's mean depth (a 9 x 9 box), at most ``multipath_max_mm``;
+    * **flying pixels** (ToF): a pixel whose 3 x 3 neighbourhood spans a depth jump of more than
+      ``edge_jump_mm`` mixes fore- and background, with probability ``flying_pixel_probability``;
+    * **disparity-domain noise** (RGB-D): depth is quantised in disparity (``disparity_subpixel`` px
+      at focal length fx and baseline ``baseline_mm``), so the error grows as z^2;
+    * **holes at edges** (RGB-D): pixels at such jumps are invalid with probability
+      ``edge_hole_probability``.
+    """
+
+    def __init__(self, settings, modality: str, fx: float, rng: np.random.Generator, reference_amplitude: float,
+                 ideal: bool = False) -> None:
+        self.s = settings
+        self.modality = modality
+        self.fx = fx
+        self.rng = rng
+        self.a_ref = reference_amplitude
+        self.ideal = ideal
+        self._state: np.ndarray | None = None
+
+    def unit_noise(self, shape: tuple[int, ...]) -> np.ndarray:
+        """N(0, 1) per pixel, AR(1)-correlated from one call (frame) to the next."""
+        e = self.rng.standard_normal(shape)
+        rho = 0.0 if self.ideal else float(self.s.temporal_correlation)
+        if rho == 0 or self._state is None or self._state.shape != shape:
+            self._state = e
+        else:
+            self._state = rho * self._state + np.sqrt(1 - rho ** 2) * e
+        return self._state
+
+    def sigma_gain(self, amplitude: np.ndarray | None) -> np.ndarray | float:
+        if self.ideal or self.modality != "tof" or amplitude is None or not self.s.amplitude_noise:
+            return 1.0
+        gain = np.sqrt(self.a_ref / np.maximum(amplitude, 1e-6))
+        return np.clip(gain, 1.0, self.s.max_noise_gain)
+
+    @staticmethod
+    def _edges(z: np.ndarray, jump_mm: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        from scipy import ndimage
+
+        zf = np.where(np.isfinite(z), z, np.nan)
+        hi = ndimage.maximum_filter(np.nan_to_num(zf, nan=-np.inf), size=3)
+        lo = ndimage.minimum_filter(np.nan_to_num(zf, nan=np.inf), size=3)
+        edge = np.isfinite(z) & np.isfinite(hi) & np.isfinite(lo) & (hi - lo > jump_mm)
+        return edge, lo, hi
+
+    def systematic(self, z: np.ndarray) -> np.ndarray:
+        """Deterministic bias (mm) of the clean depth: wiggling and multipath (ToF)."""
+        if self.ideal or self.modality != "tof":
+            return np.zeros_like(z)
+        s = self.s
+        bias = s.wiggle_mm * np.sin(2 * np.pi * np.nan_to_num(z) / s.wiggle_period_mm) if s.wiggle_mm else 0.0
+        if s.multipath_gain:
+            from scipy import ndimage
+
+            finite = np.isfinite(z)
+            num = ndimage.uniform_filter(np.where(finite, z, 0.0), 9)
+            den = ndimage.uniform_filter(finite.astype(float), 9)
+            mean = num / np.maximum(den, 1e-9)
+            behind = np.clip(np.nan_to_num(z - mean), 0, None)
+            bias = bias + np.minimum(s.multipath_gain * behind, s.multipath_max_mm)
+        return np.where(np.isfinite(z), bias, 0.0)
+
+    def edges(self, z_clean: np.ndarray, z_noisy: np.ndarray) -> np.ndarray:
+        """Flying pixels (ToF) or holes (RGB-D) at depth jumps of the clean depth."""
+        if self.ideal:
+            return z_noisy
+        edge, lo, hi = self._edges(z_clean, self.s.edge_jump_mm)
+        if not edge.any():
+            return z_noisy
+        if self.modality == "tof" and self.s.flying_pixel_probability:
+            fly = edge & (self.rng.random(z_clean.shape) < self.s.flying_pixel_probability)
+            w = self.rng.random(z_clean.shape)
+            return np.where(fly, lo + w * (hi - lo), z_noisy)
+        if self.modality == "rgbd" and self.s.edge_hole_probability:
+            hole = edge & (self.rng.random(z_clean.shape) < self.s.edge_hole_probability)
+            return np.where(hole, np.nan, z_noisy)
+        return z_noisy
+
+    def quantise(self, z: np.ndarray) -> np.ndarray:
+        """RGB-D: depth from quantised disparity."""
+        if self.ideal or self.modality != "rgbd" or not self.s.disparity_subpixel:
+            return z
+        fb = self.fx * self.s.baseline_mm
+        d = fb / np.where(np.isfinite(z) & (z > 0), z, np.nan)
+        q = np.round(d / self.s.disparity_subpixel) * self.s.disparity_subpixel
+        return np.where(np.isfinite(q) & (q > 0), fb / np.where(q > 0, q, 1.0), np.nan)
