@@ -36,9 +36,15 @@ def angle_deg(a, b) -> float:
     return float(np.degrees(Rotation.from_matrix(a.T @ b).magnitude()))
 
 
+# a noise-free depth sensor: no noise and none of issue 15's depth errors (the line camera keeps its)
+CLEAN_DEPTH = {"devices.depth.noise_mm_at_700": 0.0, "simulation.imperfections": {"depth": {
+    "temporal_correlation": 0.0, "amplitude_noise": False, "wiggle_mm": 0.0, "multipath_gain": 0.0,
+    "flying_pixel_probability": 0.0, "disparity_subpixel": 0.0, "edge_hole_probability": 0.0}}}
+
+
 @pytest.fixture(scope="module")
 def clean_capture():
-    cfg = small_cfg(**{"devices.depth.noise_mm_at_700": 0.0})
+    cfg = small_cfg(**CLEAN_DEPTH)
     return cfg, simulate_gauge_capture(cfg)
 
 

@@ -88,7 +88,10 @@ def test_line_timeout_when_not_started(small) -> None:
 
 
 def test_tof_depth_noise_is_about_1_5_mm_at_0_7_m(small) -> None:
-    st = build_station(small)
+    from drivers.sim.configure import with_simulation
+
+    # the base noise model alone; issue 15's depth errors are tested in test_depth_imperfections.py
+    st = build_station(with_simulation(small, ideal=True))
 
     async def main():
         await st.connect()

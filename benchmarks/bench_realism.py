@@ -1,0 +1,155 @@
+"""Realism ablation (issue 15): what each simulated imperfection does to the figures, uncorrected
+and corrected, in one run.
+
+For the pushbroom station (configs/pushbroom.sim.yaml geometry, 16 bands for the gauge scans):
+
+* the gauge calibration with each imperfection group alone and all together: focal-length error
+  (%), depth-to-camera translation error (mm) against the truth, and the fusion-relevant
+  projection error (px RMS, u and v pooled) of a plant-sized volume of points *as the depth sensor
+  measures them* (with its distance-dependent error);
+* the spectrograph's smile and keystone on a leaf-under-halogen spectrum image (582 bands):
+  relative RMSE of sampled spectra against the ideal ones, uncorrected and corrected with the
+  spectral calibration measured by ``plantfuse calibrate spectral``'s procedure;
+* ToF frame averaging: the noise reduction of 20 averaged frames against sqrt(20), with and
+  without temporally correlated noise.
+
+Not (yet) in the table: end-to-end leaf area, registration EPE and light-field reflectance RMSE
+per imperfection (see the issue note). Figures computed against the simulator's truth are
+ceilings of what a real station could know, labelled ``truth_``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from benchmarks.common import Figure
+from drivers.sim.configure import with_simulation
+from drivers.sim.truth import station_truth
+from plantfuse_station.config import DepthImperfections, Imperfections, LineCameraImperfections, load_station
+
+ROOT = Path(__file__).resolve().parents[1]
+CONFIG = ROOT / "configs" / "pushbroom.sim.yaml"
+
+LINE_OFF = dict(smile_nm=0.0, keystone_px=0.0, prnu=0.0, dsnu_dn=0.0, dark_current_dn_per_ms=0.0,
+                hot_pixel_fraction=0.0, dead_pixel_fraction=0.0)
+DEPTH_OFF = dict(temporal_correlation=0.0, amplitude_noise=False, wiggle_mm=0.0, multipath_gain=0.0,
+                 flying_pixel_probability=0.0, disparity_subpixel=0.0, edge_hole_probability=0.0)
+GROUPS = {
+    "ideal": None,
+    "mounting_errors": (LINE_OFF, DEPTH_OFF),
+    "line_smile_keystone": ({**LINE_OFF, "smile_nm": 1.5, "keystone_px": 0.5}, DEPTH_OFF),
+    "line_gain_dark_bad_pixels": ({"smile_nm": 0.0, "keystone_px": 0.0}, DEPTH_OFF),
+    "tof_distance_error": (LINE_OFF, {**DEPTH_OFF, "wiggle_mm": 1.0}),
+    "tof_multipath": (LINE_OFF, {**DEPTH_OFF, "multipath_gain": 0.2}),
+    "tof_noise_correlated_amplitude_flying": (LINE_OFF, {**DEPTH_OFF, "temporal_correlation": 0.5,
+                                                         "amplitude_noise": True, "flying_pixel_probability": 0.5}),
+    "all": ({}, {}),
+}
+
+
+def _station(base, group):
+    if group is None:
+        return with_simulation(base, ideal=True)
+    line, depth = group
+    return with_simulation(base, imperfections=Imperfections(line_camera=LineCameraImperfections(**line),
+                                                             depth=DepthImperfections(**depth)))
+
+
+def _gauge_figures(name: str, cfg) -> list[Figure]:
+    from plantfuse_station.commands.calibrate import calibrate_inputs, gauge_station
+    from plantfuse_station.sim_gauge import simulate_gauge_capture
+
+    g = gauge_station(cfg)
+    lc = g.devices.line_camera
+    g = g.model_copy(update={"devices": g.devices.model_copy(update={"line_camera": lc.model_copy(
+        update={"bands": lc.bands.model_copy(update={"count": 16})})})})
+    cal = calibrate_inputs(simulate_gauge_capture(g), g).calibration
+    truth = station_truth(g)
+    f = truth.line_camera_optics.focal_length_px
+    d2c = truth.depth_to_line_camera
+    # the plant volume as the depth sensor measures it
+    x, y, z = np.meshgrid(np.linspace(60, 250, 9), np.linspace(20, 220, 9), np.linspace(0, 150, 6), indexing="ij")
+    p = g.capture.scan_start_mm
+    pts = truth.depth_pose.inverse().apply(np.column_stack([x.ravel(), y.ravel() - p, z.ravel()]))
+    sim = g.simulation
+    w = sim.imperfections.depth
+    wiggle = 0.0 if sim.ideal else w.wiggle_mm * np.sin(2 * np.pi * pts[:, 2] / w.wiggle_period_mm)
+    measured = pts * ((pts[:, 2] + wiggle) / pts[:, 2])[:, None]
+    from benchmarks.bench_calibration import _true_calibration
+
+    ps, vs = cal.project(measured, p)[:2]
+    pt, vt = _true_calibration(g).project(pts, p)[:2]
+    d = np.concatenate([(ps - pt) / cal.scan_step_mm, vs - vt])
+    return [Figure(f"truth_gauge_focal_error_{name}", 100 * abs(cal.focal_length_px / f - 1), "%"),
+            Figure(f"truth_gauge_depth_to_camera_error_{name}",
+                   float(np.linalg.norm(cal.depth_to_camera.translation - d2c.translation)), "mm"),
+            Figure(f"truth_fusion_projection_rms_{name}", float(np.sqrt(np.mean(d ** 2))), "px")]
+
+
+def _spectral_figures(base) -> list[Figure]:
+    from calibration.spectral import SpectralCalibration, bad_pixel_map, measure_keystone, measure_smile
+    from drivers.sim.imperfections import LineSensorModel, source_image
+    from drivers.sim.spectra import blackbody_shape, leaf_reflectance, silicon_response
+    from processing.spectral import sample_corrected
+
+    lc = base.devices.line_camera
+    wl = lc.bands.wavelengths()
+    pixels, bands = lc.pixels, len(wl)
+    settings = LineCameraImperfections(**{**LINE_OFF, "smile_nm": 1.5, "keystone_px": 0.5})
+    sensor = LineSensorModel.draw(settings, pixels, bands, np.random.default_rng(0), band_step_nm=float(wl[1] - wl[0]))
+    # calibration frames through the same spectrograph, then a leaf scene: leaf stripes across the line
+    dark = np.zeros((pixels, bands), np.float32)
+    lamp = sensor.optics(source_image("hg_ar", pixels, wl, 2000.0))
+    comb = sensor.optics(source_image("comb", pixels, wl, 2000.0))
+    flat = sensor.optics(source_image("flat", pixels, wl, 2000.0))
+    cal = SpectralCalibration(base.station_id, pixels, bands, measure_smile(lamp, dark, wl)[0],
+                              measure_keystone(comb, dark)[0], bad_pixel_map(dark, flat))
+    spec = blackbody_shape(wl, 3000.0) * silicon_response(wl)
+    v = np.arange(pixels)
+    stripe = (np.sin(v / 9.0) > 0)[:, None]
+    ideal = (2000 * spec / spec.max() * np.where(stripe, leaf_reflectance(wl)[None, :], 0.2)).astype(np.float32)
+    recorded = sensor.optics(ideal)
+
+    def sample(u, vv):
+        return recorded[np.clip(np.rint(vv).astype(int), 0, pixels - 1)]
+
+    pts = np.arange(10, pixels - 10, dtype=float)
+    u = np.zeros(len(pts))
+    want = ideal[pts.astype(int)]
+    raw = sample(u, pts)
+    fixed = sample_corrected(sample, u, pts, pixels, bands, cal.smile, cal.keystone)
+
+    def rel_rmse(a):
+        return float(100 * np.sqrt(np.mean((a - want) ** 2)) / np.mean(want))
+
+    return [Figure("truth_spectral_rel_rmse_smile_keystone_uncorrected", rel_rmse(raw), "%"),
+            Figure("truth_spectral_rel_rmse_smile_keystone_corrected", rel_rmse(fixed), "%")]
+
+
+def _tof_figures(base) -> list[Figure]:
+    from plantfuse_station.station import build_station
+
+    out = []
+    for rho in (0.0, 0.5):
+        cfg = with_simulation(base, imperfections=Imperfections(
+            depth=DepthImperfections(**{**DEPTH_OFF, "temporal_correlation": rho})))
+        d = build_station(cfg).depth
+        z = d._clean(0.0)["depth_mm"]
+        frames = np.stack([d._frame(0.0)["depth"] for _ in range(20)])
+        ok = np.isfinite(frames).all(0) & np.isfinite(z)
+        gain = np.std((frames[0] - z)[ok]) / np.std((frames.mean(0) - z)[ok])
+        out.append(Figure(f"tof_20_frame_averaging_gain_rho_{rho:g}_ratio_to_sqrt20", float(gain / np.sqrt(20))))
+    return out
+
+
+def run(quick: bool = False) -> list[Figure]:
+    base = load_station(CONFIG)
+    figures: list[Figure] = []
+    names = ["ideal", "mounting_errors", "all"] if quick else list(GROUPS)
+    for name in names:
+        figures += _gauge_figures(name, _station(base, GROUPS[name]))
+    figures += _spectral_figures(base)
+    figures += _tof_figures(base)
+    return figures
