@@ -7,7 +7,7 @@ For the pushbroom station (configs/pushbroom.sim.yaml geometry, 16 bands for the
   (%), depth-to-camera translation error (mm) against the truth, and the fusion-relevant
   projection error (px RMS, u and v pooled) of a plant-sized volume of points *as the depth sensor
   measures them* (with its distance-dependent error);
-* the spectrograph's smile and keystone on a leaf-under-halogen spectrum image (582 bands):
+* the spectrograph's smile and keystone on a leaf/soil-under-halogen line image (582 bands):
   relative RMSE of sampled spectra against the ideal ones, uncorrected and corrected with the
   spectral calibration measured by ``plantfuse calibrate spectral``'s procedure;
 * ToF frame averaging: the noise reduction of 20 averaged frames against sqrt(20), with and
@@ -108,8 +108,10 @@ def _spectral_figures(base) -> list[Figure]:
                               measure_keystone(comb, dark)[0], bad_pixel_map(dark, flat))
     spec = blackbody_shape(wl, 3000.0) * silicon_response(wl)
     v = np.arange(pixels)
-    stripe = (np.sin(v / 9.0) > 0)[:, None]
-    ideal = (2000 * spec / spec.max() * np.where(stripe, leaf_reflectance(wl)[None, :], 0.2)).astype(np.float32)
+    # leaves and soil across the line, mixing smoothly (optics blur edges over a few pixels); a sharp
+    # edge is re-interpolated by any sub-pixel correction, which this figure is not about
+    leaf = (0.5 + 0.5 * np.sin(v / 15.0))[:, None]
+    ideal = (2000 * spec / spec.max() * (leaf * leaf_reflectance(wl)[None, :] + (1 - leaf) * 0.2)).astype(np.float32)
     recorded = sensor.optics(ideal)
 
     def sample(u, vv):
