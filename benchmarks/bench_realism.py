@@ -59,7 +59,7 @@ def _station(base, group):
 
 def _gauge_figures(name: str, cfg) -> list[Figure]:
     from plantfuse_station.commands.calibrate import calibrate_inputs, gauge_station
-    from plantfuse_station.sim_gauge import simulate_gauge_capture
+    from drivers.sim.gauge_capture import simulate_gauge_capture
 
     g = gauge_station(cfg)
     lc = g.devices.line_camera

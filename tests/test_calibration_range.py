@@ -14,7 +14,7 @@ import calibration_truth as truth
 from calibration import corners as cr
 from plantfuse_station.commands.calibrate import calibrate_inputs, gauge_station
 from plantfuse_station.config import load_station
-from plantfuse_station.sim_gauge import simulate_gauge_capture
+from drivers.sim.gauge_capture import simulate_gauge_capture
 
 ROOT = Path(__file__).resolve().parents[1]
 
