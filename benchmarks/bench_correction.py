@@ -5,7 +5,7 @@ built from the sim's true poses (no registration). ``python -m benchmarks endtoe
 same through the station's own calibration and registration (issue 16).
 
 1. Reference model: the Teflon hemispheres captured at every rig position (the station's own
-   capture code, :mod:`plantfuse_station.reference_capture`), the MLP trained with a 70/15/15 split
+   capture code, :mod:`plantfuse_station.acquisition.reference_capture`), the MLP trained with a 70/15/15 split
    by rig position -> ``reference_r2`` on held-out positions (paper: 0.962).
 2. The plant from ``views`` holder angles; the DN mapped onto the depth points by the surveyed
    geometry; reflectance three ways against the sim's true reflectance (``Raycaster.albedo_at``):
@@ -54,8 +54,8 @@ from drivers.sim.timeloop import run as run_virtual
 from plantfuse_station.config import load_station
 from plantfuse_station.geometry import geometry_path, load_geometry
 from drivers.sim.reference_rig import SimReferenceRig
-from plantfuse_station.reference_capture import _depth_average, capture_snapshot_references
-from plantfuse_station.station import build_station
+from plantfuse_station.acquisition.reference_capture import _depth_average, capture_snapshot_references
+from plantfuse_station.acquisition.station import build_station
 from processing.correction import (AnnReference, CorrectionBounds, SearchReference, correct_cloud,
                                    reflectance_from_rates)
 from processing.lightfield import light_field_features, normals_cross, normals_ray, normals_svd, normals_svd_reference

@@ -23,10 +23,10 @@ from drivers.sim.devices import SimLineCamera
 from drivers.sim.scene import TEFLON, Scene, SceneObject, plane_mesh
 from drivers.sim.spectra import leaf_reflectance, ptfe
 from drivers.sim.world import SimWorld
-from plantfuse_station.capture import capture_once
+from plantfuse_station.acquisition.capture import capture_once
 from plantfuse_station.config import load_station
-from plantfuse_station.pipeline import run_pipeline
-from plantfuse_station.replay import load_capture
+from plantfuse_station.stages.pipeline import run_pipeline
+from plantfuse_station.recordings.replay import load_capture
 from processing.segmentation import plant_mask
 
 ROOT = Path(__file__).resolve().parents[1]

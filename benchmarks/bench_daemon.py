@@ -1,7 +1,7 @@
 """Acquisition daemon: recorder headroom over the camera's data rate, and a real-time scan.
 
 * ``recorder_throughput_ratio_to_line_rate``: full-size lines (782 px x 582 bands x uint16)
-  pushed through :class:`plantfuse_station.recorder.Recorder` exactly as the capture sequence
+  pushed through :class:`plantfuse_station.acquisition.recorder.Recorder` exactly as the capture sequence
   does (enqueue on the caller's thread, protobuf + MCAP + flush/fsync every
   ``storage.flush_interval_s`` on the writer thread, the station's ``storage.compression``),
   timed from the first enqueue to the closed file, over the camera's 54.6 MB/s (60 Hz).
@@ -30,9 +30,9 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.common import Figure
-from plantfuse_station import schemas
+from plantfuse_station.recordings import schemas
 from plantfuse_station.config import load_station
-from plantfuse_station.recorder import COMPRESSION, Recorder
+from plantfuse_station.acquisition.recorder import COMPRESSION, Recorder
 
 CONFIG = Path(__file__).resolve().parents[1] / "configs" / "pushbroom.sim.yaml"
 LINE_RATE_MB_S = 782 * 582 * 2 * 60 / 1e6  # 54.6 MB/s
@@ -77,8 +77,8 @@ def _bare_mb_s(path: Path, lines: list[np.ndarray], n: int, compression: str) ->
 
 def _realtime_capture(out: Path, scan_s: float, prerendered: bool = False) -> dict[str, float]:
     from drivers.sim.timeloop import run
-    from plantfuse_station.capture import capture_async
-    from plantfuse_station.station import build_station
+    from plantfuse_station.acquisition.capture import capture_async
+    from plantfuse_station.acquisition.station import build_station
 
     cfg = load_station(CONFIG)
     plan = cfg.capture.model_copy(update={"scan_end_mm": cfg.capture.scan_start_mm + scan_s * cfg.capture.scan_speed_mm_s})

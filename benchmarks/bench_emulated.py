@@ -7,7 +7,7 @@
   (``plantfuse capture`` path, software trigger, recording on), with the lines recorded and
   expected beside it.
 - ``recorder_ratio_to_bare_writer``: the time the capture recorder
-  (:class:`plantfuse_station.recorder.Recorder`: queue, writer thread, RawImage encoding, lz4,
+  (:class:`plantfuse_station.acquisition.recorder.Recorder`: queue, writer thread, RawImage encoding, lz4,
   flushes with fsync) takes to write the same emulated lines, over a bare ``mcap`` Writer
   writing their raw bytes with the same chunking and compression (best of 3 each).
 
@@ -58,7 +58,7 @@ def _free_run(seconds: float):
 
 
 def _scan(seconds: float):
-    from plantfuse_station.capture import capture_once
+    from plantfuse_station.acquisition.capture import capture_once
     from plantfuse_station.config import load_yaml, parse_station
 
     data = load_yaml(CONFIG)
@@ -75,7 +75,7 @@ def _scan(seconds: float):
 def _recorder_ratio(lines) -> float:
     from mcap.writer import CompressionType, Writer
 
-    from plantfuse_station.recorder import Recorder
+    from plantfuse_station.acquisition.recorder import Recorder
 
     def recorder():
         with tempfile.TemporaryDirectory() as tmp:

@@ -14,8 +14,8 @@ with the ``_ideal`` suffix):
    the correction with;
 4. ``Sizes.plants`` generated plants (``simulation.plants: per_id``: each id its own shape,
    biochemistry and noise; drivers/sim/plants.py), each captured by the daemon's capture sequence
-   (:func:`plantfuse_station.capture.run_capture`) and processed by its processing workers
-   (:class:`~plantfuse_station.processing_queue.ProcessingQueue`, worker processes), as
+   (:func:`plantfuse_station.acquisition.capture.run_capture`) and processed by its processing workers
+   (:class:`~plantfuse_station.operation.processing_queue.ProcessingQueue`, worker processes), as
    ``plantfuse run`` does;
 5. the products on disk scored against the truth by benchmarks/endtoend_score.py, the only
    module of this benchmark that reads the truth (tests/test_truth_apart.py checks it).
@@ -88,8 +88,8 @@ async def _white_board(station, out_dir: Path) -> np.ndarray:
     """The operator puts a flat white (PTFE) board on the platform at the plants' mid height and
     captures it like a plant: the conventional flat-white reference, DN per (pixel, band)."""
     from drivers.sim.scene import TEFLON, Scene, SceneObject, plane_mesh
-    from plantfuse_station.capture import run_capture
-    from plantfuse_station.replay import load_capture
+    from plantfuse_station.acquisition.capture import run_capture
+    from plantfuse_station.recordings.replay import load_capture
 
     world = station.world
     before = world.scene
@@ -108,10 +108,10 @@ async def _white_board(station, out_dir: Path) -> np.ndarray:
 
 async def capture_plants(files: StationFiles, plant_ids: list[str], out_dir: Path) -> dict:
     """Capture and process each plant as the daemon does: one station, one processing queue."""
-    from plantfuse_station.capture import run_capture
+    from plantfuse_station.acquisition.capture import run_capture
     from plantfuse_station.config import load_station
-    from plantfuse_station.processing_queue import ProcessingQueue
-    from plantfuse_station.station import build_station
+    from plantfuse_station.operation.processing_queue import ProcessingQueue
+    from plantfuse_station.acquisition.station import build_station
 
     cfg = load_station(files.station)
     station = build_station(cfg)

@@ -88,7 +88,7 @@ def _salvage_speed(tmp: Path, quick: bool) -> list[Figure]:
     from mcap.stream_reader import StreamReader
     from mcap.writer import CompressionType
 
-    from plantfuse_station.mcap_salvage import scan
+    from plantfuse_station.recordings.salvage import scan
     from tests.fakes.mcap_damage import write_sample
 
     intact = tmp / "big.mcap"

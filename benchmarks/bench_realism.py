@@ -131,7 +131,7 @@ def _spectral_figures(base) -> list[Figure]:
 
 
 def _tof_figures(base) -> list[Figure]:
-    from plantfuse_station.station import build_station
+    from plantfuse_station.acquisition.station import build_station
 
     out = []
     for rho in (0.0, 0.5):

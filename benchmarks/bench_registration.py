@@ -90,7 +90,7 @@ def calibration_model(cfg, views: int) -> CameraModel:
     ``views``-view capture of *another* plant (simulation seed + 1000), so the single-view figure
     does not reuse the evaluated views."""
     from plantfuse_station.commands.calibrate_registration import fit_camera_model
-    from plantfuse_station.pipeline import SnapshotView
+    from plantfuse_station.stages.pipeline import SnapshotView
 
     other = cfg.model_copy(update={"simulation": cfg.simulation.model_copy(update={"seed": cfg.simulation.seed + 1000})})
     world = SimWorld.from_config(other)

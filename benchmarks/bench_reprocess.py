@@ -30,7 +30,7 @@ STAGE_CANDIDATES = ("fusion", "correction", "traits", "preview")
 
 
 def make_season(root: Path, n: int) -> tuple[list[Path], Path]:
-    from plantfuse_station.capture import capture_once
+    from plantfuse_station.acquisition.capture import capture_once
     from tests.sim_truth import truth_calibration
 
     cfg = load_station(CONFIG)
@@ -51,7 +51,7 @@ def idle_worker_rss_mb() -> float:
     import sys
 
     code = ("from plantfuse_station import reprocess, replay; "
-            "from plantfuse_station.pipeline import available_stages; available_stages(); "
+            "from plantfuse_station.stages.pipeline import available_stages; available_stages(); "
             "print(reprocess.peak_rss_mb())")
     root = Path(__file__).resolve().parents[1]
     return float(subprocess.run([sys.executable, "-c", code], cwd=root, check=True, capture_output=True,
@@ -59,8 +59,8 @@ def idle_worker_rss_mb() -> float:
 
 
 def large_capture_memory(root: Path, stages: list[str]) -> list[Figure]:
-    from plantfuse_station.capture import capture_once
-    from plantfuse_station.reprocess import reprocess
+    from plantfuse_station.acquisition.capture import capture_once
+    from plantfuse_station.recordings.reprocess import reprocess
 
     cfg = load_station(Path(__file__).resolve().parents[1] / "configs" / "pushbroom.sim.yaml")
     plan = cfg.capture.model_copy(update={"scan_end_mm": cfg.capture.scan_start_mm + 40.0})
@@ -74,8 +74,8 @@ def large_capture_memory(root: Path, stages: list[str]) -> list[Figure]:
     r = report.results[0]
     if r.outcome != "done":
         raise RuntimeError(f"large capture not done: {r.reason}")
-    from plantfuse_station import schemas
-    from plantfuse_station.replay import scan_capture
+    from plantfuse_station.recordings import schemas
+    from plantfuse_station.recordings.replay import scan_capture
 
     lines = scan_capture(res.mcap_path).counts.get(schemas.TOPIC_LINE, 0)
     cube_mb = lines * lc.pixels * lc.bands.count * 2 / 1e6 if lines else float("nan")
@@ -89,8 +89,8 @@ def large_capture_memory(root: Path, stages: list[str]) -> list[Figure]:
 
 
 def run(quick: bool = False) -> list[Figure]:
-    from plantfuse_station.pipeline import available_stages
-    from plantfuse_station.reprocess import reprocess
+    from plantfuse_station.stages.pipeline import available_stages
+    from plantfuse_station.recordings.reprocess import reprocess
 
     n = 4 if quick else 16
     registry = available_stages()

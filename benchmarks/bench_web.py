@@ -127,7 +127,7 @@ def _station(scan_s: float):
 def _seed_captures(cfg, out: Path, n: int = 3) -> None:
     """Three processed captures of one plant (virtual time; the full pipeline with the shipped
     calibration), for the capture and plant pages."""
-    from plantfuse_station.capture import capture_once
+    from plantfuse_station.acquisition.capture import capture_once
 
     small = cfg.model_copy(update={"capture": cfg.capture.model_copy(update={"scan_end_mm": 233.68})})
     for _ in range(n):

@@ -167,7 +167,7 @@ def score_pushbroom(station_yaml: Path, plant_id: str, mcap: Path, products: Pat
     import json
 
     from calibration.model import PushbroomCalibration
-    from plantfuse_station.replay import load_capture
+    from plantfuse_station.recordings.replay import load_capture
 
     inputs = load_capture(mcap)
     p_d = float(inputs.depth_stage_position_mm)
@@ -302,7 +302,7 @@ def score_snapshot(station_yaml: Path, plant_id: str, mcap: Path, products: Path
     import json
 
     from plantfuse_station.geometry import geometry_path, load_geometry
-    from plantfuse_station.replay import load_capture
+    from plantfuse_station.recordings.replay import load_capture
     from processing.cloud import SpectralCloud
     from processing.multiview import merge_views
     from processing.registration.camera_model import KEY, CameraModel

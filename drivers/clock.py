@@ -55,6 +55,16 @@ def hold(fut: concurrent.futures.Future[T] | asyncio.Future[T]) -> asyncio.Futur
     return asyncio.wrap_future(fut) if isinstance(fut, concurrent.futures.Future) else fut
 
 
+def time_is_simulated(loop: asyncio.AbstractEventLoop | None = None) -> bool:
+    """Does the loop keep simulated time (the simulator's virtual clock, not paced like real
+    time)? Loops say so with a true ``simulates_time`` attribute; off any loop: False."""
+    try:
+        loop = loop or asyncio.get_running_loop()
+    except RuntimeError:
+        return False
+    return bool(getattr(loop, "simulates_time", False))
+
+
 def loop_time_of_ns(stamp_ns: int, loop: asyncio.AbstractEventLoop | None = None) -> float:
     """Inverse of :func:`now_ns`: the loop time of a wall-clock stamp."""
     loop = loop or asyncio.get_running_loop()

@@ -63,7 +63,7 @@ def _with_global_options(sub: argparse._SubParsersAction) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from . import __version__
+    from plantfuse_station import __version__
 
     parser = argparse.ArgumentParser(prog="plantfuse", description=__doc__.splitlines()[0])
     parser.add_argument("--version", action="version", version=f"plantfuse {__version__}")
@@ -76,8 +76,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from .logs import setup_logging
-    from .signals import SignalExit, install_early
+    from plantfuse_station.logs import setup_logging
+    from plantfuse_station.operation.signals import SignalExit, install_early
 
     install_early()
     args = None
@@ -106,8 +106,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _unexpected(e: BaseException, args) -> int:
-    from .exit_codes import Exit
-    from .signals import RECEIVED, SignalExit
+    from plantfuse_station.exit_codes import Exit
+    from plantfuse_station.operation.signals import RECEIVED, SignalExit
 
     if RECEIVED:  # the signal's exception was turned into another on its way (an import's "initialization failed")
         _say(f"plantfuse: stopped by {RECEIVED[0]}")

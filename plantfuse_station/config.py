@@ -643,7 +643,7 @@ class ScanSampling:
                 f"capture.scan_speed_mm_s {self.square_speed_mm_s:.2f} gives square pixels"]
 
 
-from .monitor.config import AlertsConfig, FoxgloveConfig, WebConfig  # noqa: E402
+from plantfuse_station.monitor.config import AlertsConfig, FoxgloveConfig, WebConfig  # noqa: E402
 
 
 class StationConfig(Strict):

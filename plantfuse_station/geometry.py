@@ -39,7 +39,7 @@ from pydantic import Field, ValidationError, model_validator
 
 from drivers.geometry import Pose
 
-from .config import (ConfigError, IntrinsicsConfig, PoseConfig, StationConfig, Strict, Vec3, _problems_of,
+from plantfuse_station.config import (ConfigError, IntrinsicsConfig, PoseConfig, StationConfig, Strict, Vec3, _problems_of,
                      load_station, load_yaml)
 
 __all__ = ["StationGeometry", "load_geometry", "geometry_path", "reference_model_path", "geometry_from_config"]
@@ -184,7 +184,7 @@ def geometry_from_config(cfg: StationConfig, reference_spectrum: list[tuple[floa
     if reference_spectrum is None and reflectance is None:
         if not cfg.is_simulated:
             raise ValueError("give the reference material's reflectance for a real station")
-        from .station import simulated_reference_reflectance
+        from plantfuse_station.acquisition.station import simulated_reference_reflectance
 
         wl = np.arange(400.0, 1001.0, 10.0)
         reference_spectrum = [(float(w), round(float(r), 5))

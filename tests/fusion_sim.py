@@ -20,7 +20,7 @@ from drivers.base import DepthFrame
 from drivers.sim.devices import SimDepthSensor, SimLineCamera, sensor_dn
 from drivers.sim.world import SimWorld
 from plantfuse_station.config import load_station
-from plantfuse_station.pipeline import CaptureInputs
+from plantfuse_station.stages.pipeline import CaptureInputs
 from sim_truth import truth_calibration
 
 CONFIGS = Path(__file__).resolve().parent / "configs"

@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 
 from drivers.sim.timeloop import VirtualTimeLoop
-from plantfuse_station.daemon import Daemon
+from plantfuse_station.operation.daemon import Daemon
 
 
 class DaemonThread:

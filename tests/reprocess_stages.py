@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from plantfuse_station.pipeline import CaptureInputs, Products, register_stage
+from plantfuse_station.stages.pipeline import CaptureInputs, Products, register_stage
 
 
 @register_stage("reprocess_summary")

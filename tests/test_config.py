@@ -24,7 +24,7 @@ def test_shipped_configs_are_valid(path: Path) -> None:
     if "devices" in data:
         assert load_station(path).station_id
     else:  # a schedule file
-        from plantfuse_station.scheduler import load_schedule
+        from plantfuse_station.operation.scheduler import load_schedule
 
         assert load_schedule(path).entries
 

@@ -13,8 +13,8 @@ from plantfuse_station.config import load_station
 from processing.lightfield import feature_names
 from plantfuse_station.geometry import geometry_from_config
 from drivers.sim.reference_rig import SimReferenceRig
-from plantfuse_station.reference_capture import capture_pushbroom_references
-from plantfuse_station.station import build_station
+from plantfuse_station.acquisition.reference_capture import capture_pushbroom_references
+from plantfuse_station.acquisition.station import build_station
 from sim_truth import truth_calibration
 
 

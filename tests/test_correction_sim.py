@@ -15,9 +15,9 @@ from drivers.sim.timeloop import run
 from plantfuse_station.config import load_station
 from plantfuse_station.geometry import (geometry_from_config, geometry_path, load_geometry, reference_model_path,
                                         write_geometry)
-from plantfuse_station.pipeline import CaptureInputs, SnapshotView, run_pipeline
-from plantfuse_station.reference_capture import _depth_average
-from plantfuse_station.station import build_station
+from plantfuse_station.stages.pipeline import CaptureInputs, SnapshotView, run_pipeline
+from plantfuse_station.acquisition.reference_capture import _depth_average
+from plantfuse_station.acquisition.station import build_station
 from processing.correction import FLAG_NAMES
 
 CONFIG = Path(__file__).parent / "configs" / "correction_snapshot.yaml"
@@ -109,7 +109,7 @@ def test_correction_and_multiview_stages(trained, tmp_path):
     # normal windows, and no normal-fit flag (a window on its curved leaves deviates from a plane by more than
     # the flag's floor; the flag is tested in test_correction_normals)
     inputs = CaptureInputs("c1", cfg, None, "snapshot", views=[v for v, _ in views], extra={"edge_radius_px": 1, "normal_window": 5, "normal_residual_factor": None})
-    from plantfuse_station.pipeline import Products, available_stages
+    from plantfuse_station.stages.pipeline import Products, available_stages
 
     assert {"correction", "multiview"} <= set(available_stages())
     clouds = [c for _, c in views]

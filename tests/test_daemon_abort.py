@@ -16,11 +16,11 @@ import pytest
 
 from drivers.errors import DeviceTimeout
 from drivers.sim.timeloop import run
-from plantfuse_station.capture import capture_async, run_capture
+from plantfuse_station.acquisition.capture import capture_async, run_capture
 from plantfuse_station.config import load_station
-from plantfuse_station.inspect import inspect_capture
-from plantfuse_station.replay import load_capture
-from plantfuse_station.station import build_station
+from plantfuse_station.recordings.inspect import inspect_capture
+from plantfuse_station.recordings.replay import load_capture
+from plantfuse_station.acquisition.station import build_station
 
 CONFIGS = Path(__file__).parent / "configs"
 

@@ -9,12 +9,12 @@ import numpy as np
 import pytest
 
 from drivers.sim.timeloop import run
-from plantfuse_station import schemas
-from plantfuse_station.capture import capture_async
+from plantfuse_station.recordings import schemas
+from plantfuse_station.acquisition.capture import capture_async
 from plantfuse_station.config import load_station
-from plantfuse_station.inspect import inspect_capture
-from plantfuse_station.replay import average_depth, iter_messages, load_capture, scan_capture
-from plantfuse_station.station import build_station
+from plantfuse_station.recordings.inspect import inspect_capture
+from plantfuse_station.recordings.replay import average_depth, iter_messages, load_capture, scan_capture
+from plantfuse_station.acquisition.station import build_station
 
 CONFIGS = Path(__file__).parent / "configs"
 

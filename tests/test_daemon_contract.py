@@ -14,10 +14,10 @@ from pathlib import Path
 
 import yaml
 
-from plantfuse_station import control
+from plantfuse_station.operation import control
 from plantfuse_station.cli import main
 from plantfuse_station.config import load_station
-from plantfuse_station.daemon import Daemon
+from plantfuse_station.operation.daemon import Daemon
 
 CONFIGS = Path(__file__).parent / "configs"
 
@@ -153,7 +153,7 @@ def test_daemon_waits_for_a_missing_serial_port_and_captures_once_it_appears(tmp
     from drivers.sim.timeloop import run
     from drivers.sim.zaber_controller import SimZaberController, announce_writes
     from drivers.zaber.stage import ZaberLinearStage
-    from plantfuse_station.station import build_station
+    from plantfuse_station.acquisition.station import build_station
 
     cfg = load_station(CONFIGS / "daemon_pushbroom.yaml")
     station = build_station(cfg)

@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 
 from drivers.geometry import PinholeIntrinsics
-from plantfuse_station import schemas
-from plantfuse_station.recorder import Recorder, capture_file_name
-from plantfuse_station.replay import CaptureFileError, iter_messages, scan_capture
+from plantfuse_station.recordings import schemas
+from plantfuse_station.acquisition.recorder import Recorder, capture_file_name
+from plantfuse_station.recordings.replay import CaptureFileError, iter_messages, scan_capture
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -81,8 +81,8 @@ def test_crashed_recording_is_readable_up_to_last_flush(tmp_path):
         import os, sys, time
         sys.path.insert(0, {str(ROOT)!r})
         import numpy as np
-        from plantfuse_station.recorder import Recorder
-        from plantfuse_station import schemas
+        from plantfuse_station.acquisition.recorder import Recorder
+        from plantfuse_station.recordings import schemas
         rec = Recorder({str(path)!r}, flush_interval_s=0.1, fsync=True).open()
         a = np.full((64, 32), 7, np.uint16)
         for k in range(40):

@@ -9,11 +9,11 @@ import cv2
 import numpy as np
 import pytest
 
-from plantfuse_station.capture import capture_once
+from plantfuse_station.acquisition.capture import capture_once
 from plantfuse_station.cli import main as cli_main
 from plantfuse_station.config import load_station
-from plantfuse_station.pipeline import register_stage
-from plantfuse_station.replay import CaptureFileError, load_capture
+from plantfuse_station.stages.pipeline import register_stage
+from plantfuse_station.recordings.replay import CaptureFileError, load_capture
 from processing.preview import colorize_depth, nearest_bands, pseudo_rgb
 
 CONFIGS = Path(__file__).parent / "configs"
@@ -66,7 +66,7 @@ def test_failing_stage_is_logged_and_capture_kept(tmp_path):
         calls.append(inputs.capture_id)
         raise RuntimeError("kaboom")
 
-    from plantfuse_station.processing_queue import process_capture
+    from plantfuse_station.operation.processing_queue import process_capture
 
     cfg = load_station(CONFIGS / "daemon_pushbroom.yaml")
     res = capture_once(cfg, "boom", tmp_path, process=False)

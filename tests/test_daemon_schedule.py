@@ -13,10 +13,10 @@ import numpy as np
 import pytest
 
 from drivers.sim.timeloop import run
-from plantfuse_station import control
+from plantfuse_station.operation import control
 from plantfuse_station.config import ConfigError, load_station
-from plantfuse_station.daemon import Daemon
-from plantfuse_station.scheduler import Schedule, SlotPlanner, load_schedule, next_slot_ns, parse_duration_s
+from plantfuse_station.operation.daemon import Daemon
+from plantfuse_station.operation.scheduler import Schedule, SlotPlanner, load_schedule, next_slot_ns, parse_duration_s
 
 CONFIGS = Path(__file__).parent / "configs"
 S = 1_000_000_000
@@ -51,7 +51,7 @@ def test_cron_and_window_in_timezone():
 
 
 def test_daylight_saving_change_cron_keeps_wall_clock_every_keeps_elapsed_time():
-    from plantfuse_station.scheduler import slots_between
+    from plantfuse_station.operation.scheduler import slots_between
 
     s = Schedule.model_validate({"timezone": "Europe/Amsterdam", "entries": [
         {"name": "c", "cron": "0 8 * * *", "plants": ["a"]},
@@ -155,7 +155,7 @@ def test_overlap_skip_and_retry_with_backoff(tmp_path):
     schedule = _schedule_file(tmp_path, textwrap_schedule(
         "skip", "retry: {attempts: 1, backoff_s: 3s}\n"))
     d = _daemon(tmp_path, schedule, until_ns=T0 + 40 * S)
-    d.station = __import__("plantfuse_station.station", fromlist=["build_station"]).build_station(d.cfg)
+    d.station = __import__("plantfuse_station.acquisition.station", fromlist=["build_station"]).build_station(d.cfg)
     orig = d.station.depth.capture
     state = {"failed": False}
 
@@ -184,7 +184,7 @@ def test_sigterm_stops_daemon_mid_scan_safely(tmp_path):
 
     schedule = _schedule_file(tmp_path, textwrap_schedule("wait"))
     d = _daemon(tmp_path, schedule)
-    from plantfuse_station.station import build_station
+    from plantfuse_station.acquisition.station import build_station
 
     d.station = build_station(d.cfg)
 
@@ -201,6 +201,6 @@ def test_sigterm_stops_daemon_mid_scan_safely(tmp_path):
     assert [h["outcome"] for h in d.history] == ["aborted"]
     st = json.loads((tmp_path / "status.json").read_text())
     assert st["state"] == "stopped" and st["last"][0]["outcome"] == "aborted"
-    from plantfuse_station.inspect import inspect_capture
+    from plantfuse_station.recordings.inspect import inspect_capture
 
     assert inspect_capture(d.history[0]["mcap"])["outcome"] == "aborted"

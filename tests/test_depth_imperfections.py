@@ -12,7 +12,7 @@ import pytest
 from drivers.sim.configure import with_simulation
 from drivers.sim.imperfections import DepthNoiseModel
 from plantfuse_station.config import DepthImperfections, Imperfections, load_station
-from plantfuse_station.station import build_station
+from plantfuse_station.acquisition.station import build_station
 
 ROOT = Path(__file__).resolve().parents[1]
 OFF = dict(temporal_correlation=0.0, amplitude_noise=False, wiggle_mm=0.0, multipath_gain=0.0,

@@ -8,9 +8,9 @@ from pathlib import Path
 
 import pytest
 
-from plantfuse_station import sequence
+from plantfuse_station.acquisition import sequence
 from plantfuse_station.config import load_station
-from plantfuse_station.sequence import check_disk, estimate_capture_bytes, estimate_processing_bytes
+from plantfuse_station.acquisition.sequence import check_disk, estimate_capture_bytes, estimate_processing_bytes
 
 CONFIGS = Path(__file__).parent / "configs"
 Usage = namedtuple("Usage", "total used free")

@@ -14,7 +14,7 @@ from drivers.errors import DeviceDisconnected, DeviceError, MissingDriverExtra
 from drivers.sim.timeloop import run
 from plantfuse_station.commands.config_check import run_check
 from plantfuse_station.config import load_station
-from plantfuse_station.station import build_station
+from plantfuse_station.acquisition.station import build_station
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "configs" / "pushbroom.real.example.yaml"
 

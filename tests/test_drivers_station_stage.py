@@ -15,7 +15,7 @@ from drivers.sim.devices import SimLinearStage
 from drivers.sim.timeloop import run
 from drivers.zaber.stage import ZaberLinearStage
 from plantfuse_station.config import load_station, parse_station
-from plantfuse_station.station import build_station
+from plantfuse_station.acquisition.station import build_station
 
 CONFIG = Path(__file__).resolve().parents[1] / "configs" / "pushbroom.sim.yaml"
 

@@ -8,10 +8,10 @@ from pathlib import Path
 
 import numpy as np
 
-from plantfuse_station import schemas
-from plantfuse_station.capture import capture_once
+from plantfuse_station.recordings import schemas
+from plantfuse_station.acquisition.capture import capture_once
 from plantfuse_station.config import load_yaml, parse_station
-from plantfuse_station.replay import iter_messages
+from plantfuse_station.recordings.replay import iter_messages
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 

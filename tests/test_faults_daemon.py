@@ -13,10 +13,10 @@ import pytest
 
 
 from drivers.sim.timeloop import run  # noqa: E402
-from plantfuse_station.capture import capture_async  # noqa: E402
+from plantfuse_station.acquisition.capture import capture_async  # noqa: E402
 from plantfuse_station.config import load_station  # noqa: E402
-from plantfuse_station.mcap_salvage import open_mcap  # noqa: E402
-from plantfuse_station.station import build_station  # noqa: E402
+from plantfuse_station.recordings.salvage import open_mcap  # noqa: E402
+from plantfuse_station.acquisition.station import build_station  # noqa: E402
 from tests.fakes.devices import wrap_station, world_is_safe  # noqa: E402
 
 CFG = load_station(Path(__file__).parent / "configs" / "faults_pushbroom.yaml")

@@ -13,8 +13,8 @@ from mcap.reader import make_reader
 from mcap.writer import CompressionType
 
 from plantfuse_station.commands import recover as recover_cmd
-from plantfuse_station.mcap_salvage import McapFormatError, is_complete, open_mcap, scan
-from plantfuse_station.recover import RECOVERY_METADATA, recover
+from plantfuse_station.recordings.salvage import McapFormatError, is_complete, open_mcap, scan
+from plantfuse_station.recordings.recover import RECOVERY_METADATA, recover
 from tests.fakes.mcap_damage import chunk_layout, flipped, topic_of, truncated, write_sample
 
 VARIANTS = {

@@ -9,12 +9,12 @@ import pytest
 
 
 from drivers.sim.timeloop import run  # noqa: E402
-from plantfuse_station import recorder as recorder_mod  # noqa: E402
-from plantfuse_station.capture import capture_async  # noqa: E402
+from plantfuse_station.acquisition import recorder as recorder_mod  # noqa: E402
+from plantfuse_station.acquisition.capture import capture_async  # noqa: E402
 from plantfuse_station.config import load_station  # noqa: E402
-from plantfuse_station.mcap_salvage import open_mcap, scan
-from plantfuse_station.recover import recover
-from plantfuse_station.station import build_station
+from plantfuse_station.recordings.salvage import open_mcap, scan
+from plantfuse_station.recordings.recover import recover
+from plantfuse_station.acquisition.station import build_station
 from tests.fakes.devices import wrap_station, world_is_safe
 from tests.fakes.disk import disk_fills_after
 from tests.fakes.flushes import FlushCounter

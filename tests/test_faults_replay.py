@@ -11,11 +11,11 @@ import pytest
 
 
 from drivers.sim.timeloop import run  # noqa: E402
-from plantfuse_station.capture import capture_async  # noqa: E402
+from plantfuse_station.acquisition.capture import capture_async  # noqa: E402
 from plantfuse_station.config import load_station  # noqa: E402
-from plantfuse_station.inspect import format_inspection, inspect_capture  # noqa: E402
-from plantfuse_station.mcap_salvage import scan  # noqa: E402
-from plantfuse_station.replay import CaptureFileError, load_capture  # noqa: E402
+from plantfuse_station.recordings.inspect import format_inspection, inspect_capture  # noqa: E402
+from plantfuse_station.recordings.salvage import scan  # noqa: E402
+from plantfuse_station.recordings.replay import CaptureFileError, load_capture  # noqa: E402
 from tests.fakes.mcap_damage import chunk_layout, flipped  # noqa: E402
 
 CFG = Path(__file__).parent / "configs" / "faults_pushbroom.yaml"

@@ -12,9 +12,9 @@ import pytest
 from drivers.errors import DeviceDisconnected, DeviceFault, DeviceTimeout
 from drivers.sim.timeloop import run
 from plantfuse_station.config import load_station
-from plantfuse_station.retry import with_retries
-from plantfuse_station.safety import make_safe_all
-from plantfuse_station.station import build_station
+from plantfuse_station.acquisition.retry import with_retries
+from plantfuse_station.acquisition.safety import make_safe_all
+from plantfuse_station.acquisition.station import build_station
 from tests.fakes.devices import wrap_station, world_is_safe
 
 CFG = Path(__file__).parent / "configs" / "faults_pushbroom.yaml"

@@ -10,7 +10,7 @@ import pytest
 
 
 from plantfuse_station.config import ConfigError  # noqa: E402
-from plantfuse_station.scheduler import load_schedule  # noqa: E402
+from plantfuse_station.operation.scheduler import load_schedule  # noqa: E402
 
 GOOD_ENTRY = "  - {name: bench, every: 15min, plants: [A-01]}\n"
 

@@ -14,8 +14,8 @@ from drivers.sim.mechanics import AxisMechanics  # noqa: E402
 from drivers.sim.timeloop import run  # noqa: E402
 from drivers.sim.zaber_controller import SimZaberController, announce_writes  # noqa: E402
 from drivers.zaber.stage import ZaberLinearStage  # noqa: E402
-from plantfuse_station.retry import RetryingLinearStage, RetryPolicy  # noqa: E402
-from plantfuse_station.safety import make_safe_all  # noqa: E402
+from plantfuse_station.acquisition.retry import RetryingLinearStage, RetryPolicy  # noqa: E402
+from plantfuse_station.acquisition.safety import make_safe_all  # noqa: E402
 from tests.fakes.serial import SerialTap  # noqa: E402
 
 UPM = 0.000047625
@@ -144,9 +144,9 @@ def _serial_capture(tmp_path, arm):
     called once the scan is under way (the stage cruising)."""
     from pathlib import Path
 
-    from plantfuse_station.capture import capture_async
+    from plantfuse_station.acquisition.capture import capture_async
     from plantfuse_station.config import load_station
-    from plantfuse_station.station import build_station
+    from plantfuse_station.acquisition.station import build_station
     from tests.fakes.devices import world_is_safe
     from tests.fakes.serial import tap_serial_stage
 

@@ -21,10 +21,10 @@ from drivers.flyscan import FlyStatus, LineCameraFlyer, ScanPlan, StageFlyer
 from drivers.sim.devices import SimLinearStage, SimRotationStage
 from drivers.sim.timeloop import run as run_virtual
 from drivers.sim.world import SimWorld
-from plantfuse_station import schemas
-from plantfuse_station.capture import capture_once
+from plantfuse_station.recordings import schemas
+from plantfuse_station.acquisition.capture import capture_once
 from plantfuse_station.config import load_yaml, parse_station
-from plantfuse_station.replay import iter_messages, load_capture
+from plantfuse_station.recordings.replay import iter_messages, load_capture
 from processing.fusion import fuse_pushbroom
 from sim_truth import truth_calibration
 

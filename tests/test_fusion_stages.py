@@ -8,7 +8,7 @@ import json
 import numpy as np
 
 from fusion_sim import cached_capture
-from plantfuse_station.pipeline import available_stages, run_pipeline
+from plantfuse_station.stages.pipeline import available_stages, run_pipeline
 
 
 def test_stages_are_registered() -> None:

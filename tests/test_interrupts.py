@@ -29,9 +29,9 @@ import pytest
 
 from drivers.aio import wait_for
 from drivers.sim.timeloop import run
-from plantfuse_station.capture import capture_async
+from plantfuse_station.acquisition.capture import capture_async
 from plantfuse_station.config import load_station
-from plantfuse_station.station import build_station
+from plantfuse_station.acquisition.station import build_station
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = Path(__file__).parent / "configs"
@@ -150,7 +150,7 @@ def test_cancel_at_any_moment_ends_safe_with_the_phase(tmp_path, moment_s):
     if o.outcome == "aborted":
         assert o.signal == "SIGTERM" and o.phase
         if res.mcap_path is not None:
-            from plantfuse_station.inspect import inspect_capture
+            from plantfuse_station.recordings.inspect import inspect_capture
 
             assert inspect_capture(res.mcap_path)["outcome"] == "aborted"
     else:
@@ -284,7 +284,7 @@ def test_cancel_with_a_backlogged_line_reader_in_real_time(tmp_path, monkeypatch
     """Finding 1 end to end: real time, a line reader slower than the camera (lines queue up,
     as under a busy live display), cancelled mid-scan. On main (aefcc3c) this capture went on
     scanning with the lamps on (3 of 3 runs: the wait_for race); here it ends safe at once."""
-    import plantfuse_station.recorder as recorder
+    import plantfuse_station.acquisition.recorder as recorder
 
     cfg = _small()
     station = build_station(cfg)

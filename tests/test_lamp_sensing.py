@@ -9,11 +9,11 @@ from pathlib import Path
 
 from drivers.base import Light
 from drivers.sim.timeloop import run
-from plantfuse_station import schemas
-from plantfuse_station.capture import capture_async
+from plantfuse_station.recordings import schemas
+from plantfuse_station.acquisition.capture import capture_async
 from plantfuse_station.config import load_yaml, parse_station
-from plantfuse_station.replay import iter_messages
-from plantfuse_station.station import build_station
+from plantfuse_station.recordings.replay import iter_messages
+from plantfuse_station.acquisition.station import build_station
 
 CFG = Path(__file__).resolve().parent / "configs" / "foundation_pushbroom_small.yaml"
 

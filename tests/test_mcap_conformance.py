@@ -14,10 +14,10 @@ import pytest
 from mcap.records import Attachment, Channel, Metadata, Schema
 from mcap.stream_reader import StreamReader
 
-from plantfuse_station.inspect import inspect_capture
-from plantfuse_station.mcap_salvage import open_mcap
-from plantfuse_station.recover import RECOVERY_METADATA, recover
-from plantfuse_station.replay import CaptureFileError, iter_messages, load_capture
+from plantfuse_station.recordings.inspect import inspect_capture
+from plantfuse_station.recordings.salvage import open_mcap
+from plantfuse_station.recordings.recover import RECOVERY_METADATA, recover
+from plantfuse_station.recordings.replay import CaptureFileError, iter_messages, load_capture
 
 DATA = Path(__file__).resolve().parent / "data" / "mcap-conformance"
 INPUTS = sorted(DATA.rglob("*.mcap"))

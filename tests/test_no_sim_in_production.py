@@ -1,6 +1,6 @@
 """Issue 19, item 5: no simulator in production paths. Nothing under plantfuse_station/,
 processing/, calibration/ or the real drivers imports drivers.sim, except the device registry
-(plantfuse_station/station.py), which maps a config ``kind`` to its class and reaches a
+(plantfuse_station/acquisition/station.py), which maps a config ``kind`` to its class and reaches a
 simulated station's world, clock, gauge capture and reference rig. An AST scan, so imports
 inside functions count too."""
 
@@ -13,7 +13,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
 PRODUCTION = ("plantfuse_station", "processing", "calibration", "drivers")
-REGISTRY = {"plantfuse_station/station.py"}
+REGISTRY = {"plantfuse_station/acquisition/station.py"}
 
 
 def sim_imports(source: str, module: str, is_package: bool = False) -> list[int]:
@@ -61,6 +61,6 @@ def test_only_the_device_registry_imports_the_simulator() -> None:
             if is_pkg:
                 module = module.rsplit(".__init__", 1)[0]
             offenders += [f"{rel}:{n}" for n in sim_imports(path.read_text(), module, is_pkg)]
-    assert offenders == []
-    registry = ROOT / "plantfuse_station" / "station.py"
-    assert sim_imports(registry.read_text(), "plantfuse_station.station")  # the registry reaches the simulator
+    assert offenders == [], offenders
+    registry = ROOT / "plantfuse_station" / "acquisition" / "station.py"
+    assert sim_imports(registry.read_text(), "plantfuse_station.acquisition.station")  # the registry reaches the simulator

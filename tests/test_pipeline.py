@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from plantfuse_station.pipeline import (CaptureInputs, Products, available_stages, register_stage, run_pipeline,
+from plantfuse_station.stages.pipeline import (CaptureInputs, Products, available_stages, register_stage, run_pipeline,
                                         stages_needing_calibration)
 
 

@@ -14,9 +14,9 @@ import yaml
 
 from drivers.sim.timeloop import run
 from plantfuse_station.config import ConfigError, load_station
-from plantfuse_station.daemon import Daemon
-from plantfuse_station.replay import scan_capture
-from plantfuse_station.scheduler import Schedule, check_positions, load_schedule
+from plantfuse_station.operation.daemon import Daemon
+from plantfuse_station.recordings.replay import scan_capture
+from plantfuse_station.operation.scheduler import Schedule, check_positions, load_schedule
 
 CONFIGS = Path(__file__).parent / "configs"
 S = 1_000_000_000
@@ -72,7 +72,7 @@ def test_schedule_entries_name_plants_or_positions(tmp_path, capsys):
 
 
 def test_scheduled_positions_move_the_positioner_before_each_capture(tmp_path):
-    from plantfuse_station.station import build_station
+    from plantfuse_station.acquisition.station import build_station
 
     cfg = load_station(station_file(tmp_path, POSITIONER, POSITIONS))
     sched = tmp_path / "s.yaml"
@@ -106,7 +106,7 @@ def test_scheduled_positions_move_the_positioner_before_each_capture(tmp_path):
 
 
 def test_manual_capture_at_a_position_and_its_refusals(tmp_path, capsys):
-    from plantfuse_station.capture import capture_once
+    from plantfuse_station.acquisition.capture import capture_once
     from plantfuse_station.cli import main
 
     path = station_file(tmp_path, POSITIONER, POSITIONS)
@@ -125,8 +125,8 @@ def test_manual_capture_at_a_position_and_its_refusals(tmp_path, capsys):
 
 
 def test_a_positioner_that_stops_short_fails_the_capture_safely(tmp_path):
-    from plantfuse_station.capture import capture_async
-    from plantfuse_station.station import build_station
+    from plantfuse_station.acquisition.capture import capture_async
+    from plantfuse_station.acquisition.station import build_station
 
     cfg = load_station(station_file(tmp_path, POSITIONER, POSITIONS))
     station = build_station(cfg)
@@ -151,8 +151,8 @@ def test_a_positioner_that_stops_short_fails_the_capture_safely(tmp_path):
 def test_abort_while_positioning_stops_the_positioner(tmp_path):
     """SIGTERM (a cancelled capture) in the middle of a positioner move: the positioner is
     stopped by the same safe-state path as the scanning stage, and the file is closed."""
-    from plantfuse_station.capture import capture_async
-    from plantfuse_station.station import build_station
+    from plantfuse_station.acquisition.capture import capture_async
+    from plantfuse_station.acquisition.station import build_station
 
     cfg = load_station(station_file(tmp_path, POSITIONER, POSITIONS))
     station = build_station(cfg)

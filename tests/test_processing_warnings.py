@@ -5,12 +5,12 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from plantfuse_station.capture import CaptureResult, _apply
+from plantfuse_station.acquisition.capture import CaptureResult, _apply
 from plantfuse_station.commands.capture import _print_result
 from plantfuse_station.commands.status import format_status
-from plantfuse_station.pipeline import Products
-from plantfuse_station.processing_queue import ProcessingResult
-from plantfuse_station.sequence import CaptureOutcome
+from plantfuse_station.stages.pipeline import Products
+from plantfuse_station.operation.processing_queue import ProcessingResult
+from plantfuse_station.acquisition.sequence import CaptureOutcome
 
 
 def test_warnings_reach_the_result_the_command_and_the_status(tmp_path: Path, capsys):

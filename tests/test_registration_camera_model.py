@@ -16,7 +16,7 @@ from drivers.sim.pairs import simulate_pair
 from drivers.sim.truth import station_truth
 from drivers.sim.world import SimWorld
 from plantfuse_station.config import load_station
-from plantfuse_station.pipeline import CaptureInputs, Products, SnapshotView, run_pipeline
+from plantfuse_station.stages.pipeline import CaptureInputs, Products, SnapshotView, run_pipeline
 from plantfuse_station.stages.registration import registration_stage
 from processing.registration import RegistrationParams
 from processing.registration.camera_model import (KEY, CameraModel, CameraModelError,
@@ -141,7 +141,7 @@ def test_stale_or_malformed_model(cfg, pairs, tmp_path):
 # ------------------------------------------------------------------------------ the command
 @pytest.fixture(scope="module")
 def recorded_capture(cfg, tmp_path_factory):
-    from plantfuse_station.capture import capture_once
+    from plantfuse_station.acquisition.capture import capture_once
 
     out = tmp_path_factory.mktemp("regcap")
     result = capture_once(cfg, "plant-a", out, process=False)
@@ -177,7 +177,7 @@ def test_calibrate_registration_from_a_recorded_capture(cfg, recorded_capture, t
 
 
 def test_preflight_names_a_malformed_stored_model(cfg, tmp_path):
-    from plantfuse_station.sequence import check_calibration
+    from plantfuse_station.acquisition.sequence import check_calibration
 
     path = tmp_path / "cal.json"
 

@@ -13,8 +13,8 @@ from drivers.sim.timeloop import run
 from drivers.sim.truth import station_truth
 from drivers.sim.world import SimWorld
 from plantfuse_station.config import load_station
-from plantfuse_station.pipeline import CaptureInputs, SnapshotView, available_stages, run_pipeline
-from plantfuse_station.station import build_station
+from plantfuse_station.stages.pipeline import CaptureInputs, SnapshotView, available_stages, run_pipeline
+from plantfuse_station.acquisition.station import build_station
 from processing.registration import RegistrationParams, baselines, register_view
 from processing.registration.metrics import end_point_error
 from processing.registration.pointcloud import bilinear
@@ -120,7 +120,7 @@ def _inputs(cfg, pairs, calibration=None, views=None):
 
 def test_stage_clouds_carry_the_true_spectra(cfg, pairs, tmp_path):
     assert "registration" in available_stages()
-    from plantfuse_station.pipeline import Products
+    from plantfuse_station.stages.pipeline import Products
     from plantfuse_station.stages.registration import registration_stage
 
     pose = station_truth(cfg).depth_pose  # test-only: stands in for a calibrated RGB-D pose

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 
-from plantfuse_station import reprocess as rp
+from plantfuse_station.recordings import reprocess as rp
 from plantfuse_station.config import load_station
 
 TESTS = Path(__file__).resolve().parent
@@ -33,7 +33,7 @@ FULL_STAGES = ["preview", "fusion", "traits", "reprocess_summary"]  # with the r
 def season(tmp_path_factory):
     """Three real captures (different plants and scene seeds) in a two-folder season, and a
     calibration file, made once for the module."""
-    from plantfuse_station.capture import capture_once
+    from plantfuse_station.acquisition.capture import capture_once
     from sim_truth import truth_calibration
 
     cfg = load_station(CONFIG)

@@ -1,13 +1,13 @@
-"""Issue 19, item 4: one retry policy (plantfuse_station.retry.RetryPolicy) behind the device
+"""Issue 19, item 4: one retry policy (plantfuse_station.acquisition.retry.RetryPolicy) behind the device
 proxies, the safe-state code and the scheduler's capture retries."""
 
 from __future__ import annotations
 
 import pytest
 
-from plantfuse_station import safety
-from plantfuse_station.retry import DEFAULT_POLICY, RetryPolicy
-from plantfuse_station.scheduler import RetryPolicy as ScheduleRetry
+from plantfuse_station.acquisition import safety
+from plantfuse_station.acquisition.retry import DEFAULT_POLICY, RetryPolicy
+from plantfuse_station.operation.scheduler import RetryPolicy as ScheduleRetry
 
 
 def test_back_off_doubles_and_is_capped() -> None:

@@ -11,7 +11,7 @@ from conftest import TEST_CONFIGS
 from drivers.errors import DeviceTimeout
 from drivers.sim.timeloop import run
 from plantfuse_station.config import load_station
-from plantfuse_station.station import build_station
+from plantfuse_station.acquisition.station import build_station
 
 
 @pytest.fixture

@@ -14,7 +14,7 @@ from drivers.sim.imperfections import LineSensorModel, source_image, true_keysto
 from drivers.sim.timeloop import run
 from plantfuse_station.commands.calibrate_spectral import measure, record_sources
 from plantfuse_station.config import LineCameraImperfections, load_station
-from plantfuse_station.station import build_station
+from plantfuse_station.acquisition.station import build_station
 from processing.spectral import sample_corrected
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -160,7 +160,7 @@ def test_fusion_applies_the_spectral_calibration(tmp_path, measured) -> None:
     import dataclasses
 
     from fusion_sim import cached_capture
-    from plantfuse_station.pipeline import run_pipeline
+    from plantfuse_station.stages.pipeline import run_pipeline
 
     cap = cached_capture("fusion_small.yaml")
     pixels, bands = cap.inputs.cube.shape[1:]

@@ -113,7 +113,7 @@ def test_ideal_truth_is_the_nominal_station_and_explicit_truth_wins() -> None:
 
 
 def test_the_sim_renders_with_the_truth_and_drivers_report_the_nominal(pushbroom_cfg) -> None:
-    from plantfuse_station.station import build_station
+    from plantfuse_station.acquisition.station import build_station
 
     station = build_station(pushbroom_cfg)
     truth = station_truth(pushbroom_cfg)

@@ -4,7 +4,7 @@ sensor of :mod:`drivers.sim` driven directly on the simulation's own time.
 Physically the same sequence as a capture (depth first with the stage still at the scan start,
 then the scan at the configured speed with the camera free-running, every line stamped with the
 stage position at mid-exposure), but synchronous and without recording, so calibration tests and
-benchmarks run in seconds. The daemon's :func:`plantfuse_station.capture.capture_once` is the
+benchmarks run in seconds. The daemon's :func:`plantfuse_station.acquisition.capture.capture_once` is the
 path a real station takes; this one exists for simulated stations and tests.
 
 It reads only what a capture would record (lines, measured positions, depth frames); the
@@ -17,7 +17,7 @@ import numpy as np
 
 from drivers.base import DepthFrame
 from plantfuse_station.config import PushbroomPlan, StationConfig
-from plantfuse_station.pipeline import CaptureInputs
+from plantfuse_station.stages.pipeline import CaptureInputs
 
 from .devices import SimDepthSensor, SimLineCamera, sensor_dn
 from .world import SimWorld

@@ -1,5 +1,5 @@
 """The simulated hemisphere reference rig (001_..., Experimental setup): the
-:class:`plantfuse_station.reference_capture.ReferenceRig` of a simulated station."""
+:class:`plantfuse_station.acquisition.reference_capture.ReferenceRig` of a simulated station."""
 
 from __future__ import annotations
 

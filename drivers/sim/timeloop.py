@@ -37,6 +37,7 @@ class VirtualTimeLoop(asyncio.SelectorEventLoop):
         self._io_grace_until = 0.0  # real monotonic time until which in-flight bytes are awaited
         self._io_grace_writer: int | None = None  # events on the writer's own fd do not end it
         self.realtime = realtime
+        self.simulates_time = not realtime  # drivers.clock.time_is_simulated
         self.wall_epoch_ns = start_wall_ns if start_wall_ns is not None else time.time_ns()
         real_select = self._selector.select
 

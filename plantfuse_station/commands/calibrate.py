@@ -26,8 +26,8 @@ import numpy as np
 
 from calibration.model import CalibrationError, PushbroomCalibration
 
-from .. import __version__
-from ..config import ConfigError, StationConfig, load_station
+from plantfuse_station import __version__
+from plantfuse_station.config import ConfigError, StationConfig, load_station
 
 EXIT_REJECTED = 2
 EXIT_ERROR = 1
@@ -106,31 +106,31 @@ def gauge_station(cfg: StationConfig) -> StationConfig:
     """A simulated station imaging the gauge (its scene switched to ``gauge``); a real one as it is."""
     if not cfg.is_simulated:
         return cfg
-    from drivers.sim.configure import with_scene
+    from plantfuse_station.acquisition.station import simulated_scene
 
-    return with_scene(cfg, "gauge")
+    return simulated_scene(cfg, "gauge")
 
 
 def _run_maybe_async(value: Any, cfg: StationConfig) -> Any:
     if inspect.iscoroutine(value):
-        from ..station import run_on_station_clock
+        from plantfuse_station.acquisition.station import run_on_station_clock
 
         return run_on_station_clock(cfg, value)
     return value
 
 
 def acquire(cfg: StationConfig, from_mcap: str | None, direct_sim: bool, work_dir: Path, plant_id: str = "gauge"):
-    """The calibration capture's :class:`~plantfuse_station.pipeline.CaptureInputs` (the gauge's,
+    """The calibration capture's :class:`~plantfuse_station.stages.pipeline.CaptureInputs` (the gauge's,
     unless ``plant_id`` says otherwise): replayed from an MCAP, captured by the daemon's capture
     sequence, or (simulated pushbroom stations) directly."""
     if from_mcap:
         try:
-            from ..replay import load_capture
+            from plantfuse_station.recordings.replay import load_capture
         except ImportError as e:
-            raise CalibrationError(f"replaying an MCAP needs plantfuse_station.replay ({e})") from None
+            raise CalibrationError(f"replaying an MCAP needs plantfuse_station.recordings.replay ({e})") from None
         return _load_recorded(load_capture, from_mcap)
     if not cfg.is_simulated:
-        from ..control import daemon_listening, socket_path
+        from plantfuse_station.operation.control import daemon_listening, socket_path
 
         sock = socket_path(cfg)
         if daemon_listening(sock):
@@ -140,7 +140,7 @@ def acquire(cfg: StationConfig, from_mcap: str | None, direct_sim: bool, work_di
     capture_once = None
     if not direct_sim:
         try:
-            from ..capture import capture_once  # type: ignore[no-redef]
+            from plantfuse_station.acquisition.capture import capture_once  # type: ignore[no-redef]
         except ImportError:
             capture_once = None
     if capture_once is not None:
@@ -155,13 +155,13 @@ def acquire(cfg: StationConfig, from_mcap: str | None, direct_sim: bool, work_di
         if mcap is None:
             outcome = getattr(result, "outcome", None)
             raise CalibrationError(f"the gauge capture produced no recording ({outcome})")
-        from ..replay import load_capture
+        from plantfuse_station.recordings.replay import load_capture
 
         return _load_recorded(load_capture, mcap)
     if not cfg.is_simulated:
         raise CalibrationError("capturing a real station needs the daemon's capture sequence "
-                               "(plantfuse_station.capture), which is not installed")
-    from ..station import simulated_gauge_capture
+                               "(plantfuse_station.acquisition.capture), which is not installed")
+    from plantfuse_station.acquisition.station import simulated_gauge_capture
 
     return simulated_gauge_capture(cfg)
 

@@ -13,13 +13,13 @@ import json
 import sys
 from pathlib import Path
 
-from ..config import ConfigError, load_station
+from plantfuse_station.config import ConfigError, load_station
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     text = "capture the hemisphere references and train the reference model"
     try:
-        from .calibrate import calibrate_group
+        from plantfuse_station.commands.calibrate import calibrate_group
     except ImportError:
         p = sub.add_parser("calibrate-reference", help=text, description=text)
     else:
@@ -46,10 +46,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run_reference(args: argparse.Namespace) -> int:
     from calibration.reference_model import ReferenceDataset, train_reference_model
 
-    from ..geometry import geometry_path, load_geometry, reference_model_path
-    from ..reference_capture import (OperatorRig, capture_pushbroom_references,
+    from plantfuse_station.geometry import geometry_path, load_geometry, reference_model_path
+    from plantfuse_station.acquisition.reference_capture import (OperatorRig, capture_pushbroom_references,
                                      capture_snapshot_references)
-    from ..station import build_station, run_on_station_clock, simulated_reference_rig
+    from plantfuse_station.acquisition.station import build_station, run_on_station_clock, simulated_reference_rig
 
     try:
         cfg = load_station(args.config)

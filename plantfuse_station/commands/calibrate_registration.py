@@ -22,14 +22,14 @@ from pathlib import Path
 
 import numpy as np
 
-from ..config import ConfigError, load_station
+from plantfuse_station.config import ConfigError, load_station
 
 EXIT_ERROR = 1
 EXIT_REJECTED = 2
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from .calibrate import calibrate_group
+    from plantfuse_station.commands.calibrate import calibrate_group
 
     text = "fit the snapshot camera's pose relative to the RGB-D camera from a multi-view capture"
     p = calibrate_group(sub).add_parser("registration", help=text, description=text)
@@ -45,7 +45,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run_registration(args: argparse.Namespace) -> int:
     from calibration.model import CalibrationError
 
-    from .calibrate import acquire
+    from plantfuse_station.commands.calibrate import acquire
 
     try:
         cfg = load_station(args.config)
@@ -91,7 +91,7 @@ def run_registration(args: argparse.Namespace) -> int:
     angle = float(np.degrees(np.linalg.norm(model.rvec)))
     print(f"snapshot camera in the RGB-D frame: centre {np.round(report['centre_mm'], 1).tolist()} mm, "
           f"rotation {angle:.2f} deg; per-view fits within {report['per_view_spread_px']:.2f} px of it (median)")
-    from .. import __version__
+    from plantfuse_station import __version__
     from processing.registration.camera_model import KEY
 
     data = dict(existing)

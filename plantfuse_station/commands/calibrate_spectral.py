@@ -20,8 +20,8 @@ import numpy as np
 
 from calibration.model import CalibrationError
 
-from ..config import ConfigError, load_station
-from .calibrate import calibrate_group
+from plantfuse_station.config import ConfigError, load_station
+from plantfuse_station.commands.calibrate import calibrate_group
 
 SOURCES = (("dark", None, "cover the lens (or close the shutter)"),
            ("hg_ar", "hg_ar", "place the Hg/Ar lamp behind the diffuser, filling the slit"),
@@ -84,10 +84,8 @@ def measure(frames: dict[str, np.ndarray], station_id: str, wavelengths_nm: np.n
 
 
 def run_spectral(args: argparse.Namespace) -> int:
-    from drivers.sim.timeloop import run as run_loop
-
-    from ..geometry import spectral_calibration_path
-    from ..station import build_station
+    from plantfuse_station.geometry import spectral_calibration_path
+    from plantfuse_station.acquisition.station import build_station, run_on_station_clock
 
     try:
         cfg = load_station(args.config)
@@ -109,7 +107,7 @@ def run_spectral(args: argparse.Namespace) -> int:
             await station.make_safe()
             await station.close()
 
-    frames = run_loop(go(), virtual=station.world is not None)
+    frames = run_on_station_clock(cfg, go())
     wl = cfg.devices.line_camera.bands.wavelengths()
     try:
         cal = measure(frames, cfg.station_id, wl, f"plantfuse calibrate spectral, {args.lines} lines per source")

@@ -12,8 +12,8 @@ import json
 import sys
 from pathlib import Path
 
-from ..config import ConfigError, load_station
-from ..exit_codes import Exit, capture_exit_code
+from plantfuse_station.config import ConfigError, load_station
+from plantfuse_station.exit_codes import Exit, capture_exit_code
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -87,7 +87,7 @@ def _one_line(text: str) -> str:
 
 
 def run_capture_command(args: argparse.Namespace) -> int:
-    from ..control import daemon_listening, output_dir, request, socket_path
+    from plantfuse_station.operation.control import daemon_listening, output_dir, request, socket_path
 
     try:
         cfg = load_station(args.config)
@@ -102,7 +102,7 @@ def run_capture_command(args: argparse.Namespace) -> int:
         print(f"{cfg.station_id}: {cfg.devices.position_problem(args.position)}", file=sys.stderr)
         return 2
     out = output_dir(cfg, args.out)
-    from ._checks import output_dir_problem
+    from plantfuse_station.commands._checks import output_dir_problem
 
     problem = output_dir_problem(out, "--out" if args.out else "storage.output_dir")
     if problem:
@@ -111,14 +111,14 @@ def run_capture_command(args: argparse.Namespace) -> int:
     sock = socket_path(cfg, args.socket)
     if daemon_listening(sock):
         print(f"daemon running on {sock}: queueing the capture there", file=sys.stderr)
-        from ..control import config_digest, request_streaming
+        from plantfuse_station.operation.control import config_digest, request_streaming
 
         req = {"cmd": "capture", "plant_id": plant, "position": args.position, "out_dir": str(out.resolve()),
                "process": not args.no_process, "config_digest": config_digest(cfg), "config_path": cfg.source_path}
         if args.no_progress or args.json:
             reply = asyncio.run(request(sock, req))
         else:
-            from ..progress import CaptureProgress
+            from plantfuse_station.progress import CaptureProgress
 
             with CaptureProgress(f"{cfg.station_id} / {plant} (daemon)") as bar:
                 reply = asyncio.run(request_streaming(sock, req, bar.update))
@@ -126,7 +126,7 @@ def run_capture_command(args: argparse.Namespace) -> int:
             print(f"daemon refused the capture: {reply.get('error')}", file=sys.stderr)
             return Exit.DAEMON
         return _print_result(reply["result"], args.json)
-    from ..capture import capture_once
+    from plantfuse_station.acquisition.capture import capture_once
 
     res = capture_once(cfg, plant, out, process=not args.no_process, virtual=not args.realtime,
                        progress=not args.no_progress and not args.json, position=args.position)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from ..config import ConfigError, load_station, load_yaml
+from plantfuse_station.config import ConfigError, load_station, load_yaml
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -23,7 +23,7 @@ def run_check(args: argparse.Namespace) -> int:
         try:
             data = load_yaml(path)
             if isinstance(data, dict) and "entries" in data and "devices" not in data:
-                from ..scheduler import load_schedule
+                from plantfuse_station.operation.scheduler import load_schedule
 
                 schedule = load_schedule(path)
                 print(f"{path}: ok (schedule, {len(schedule.entries)} entries)")
@@ -34,7 +34,7 @@ def run_check(args: argparse.Namespace) -> int:
             failed += 1
             continue
         sim = "simulated" if cfg.is_simulated else "hardware"
-        from ..stage_files import stage_file_problems
+        from plantfuse_station.stages.stage_files import stage_file_problems
 
         problems = stage_file_problems(cfg)
         missing = [p for p in problems if p.required]

@@ -29,9 +29,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _ask(args: argparse.Namespace, req: dict) -> tuple[int, dict | None, str]:
-    from ..config import ConfigError, load_station
-    from ..control import daemon_listening, request, socket_path
-    from ..exit_codes import Exit
+    from plantfuse_station.config import ConfigError, load_station
+    from plantfuse_station.operation.control import daemon_listening, request, socket_path
+    from plantfuse_station.exit_codes import Exit
 
     try:
         cfg = load_station(args.config)

@@ -7,7 +7,7 @@ import argparse
 import json
 import sys
 
-from ..config import ConfigError, load_station
+from plantfuse_station.config import ConfigError, load_station
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -52,9 +52,8 @@ def run_list(args: argparse.Namespace) -> int:
 
 
 def run_check(args: argparse.Namespace) -> int:
-    from drivers.sim.timeloop import run
-
-    from ..device_check import check_station
+    from plantfuse_station.acquisition.device_check import check_station
+    from plantfuse_station.acquisition.station import run_on_station_clock
 
     try:
         cfg = load_station(args.config)
@@ -62,7 +61,7 @@ def run_check(args: argparse.Namespace) -> int:
         print(e, file=sys.stderr)
         return 2
     # a fully simulated station runs on virtual time; anything with real (or emulated) SDKs in real time
-    results = run(check_station(cfg, args.timeout), virtual=cfg.is_simulated)
+    results = run_on_station_clock(cfg, check_station(cfg, args.timeout), virtual=cfg.is_simulated)
     failed = [r for r in results if not r.ok]
     if args.json:
         print(json.dumps([r.to_dict() for r in results], indent=2))

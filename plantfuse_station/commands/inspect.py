@@ -15,8 +15,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run_inspect(args: argparse.Namespace) -> int:
-    from ..inspect import format_inspection, inspect_capture
-    from ..replay import CaptureFileError
+    from plantfuse_station.recordings.inspect import format_inspection, inspect_capture
+    from plantfuse_station.recordings.replay import CaptureFileError
 
     try:
         d = inspect_capture(args.file)

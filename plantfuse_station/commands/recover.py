@@ -7,7 +7,7 @@ import argparse
 import json
 import sys
 
-from ..mcap_salvage import McapFormatError
+from plantfuse_station.recordings.salvage import McapFormatError
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -22,7 +22,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..recover import recover
+    from plantfuse_station.recordings.recover import recover
 
     try:
         result = recover(args.file, args.out, partial=args.partial)

@@ -20,9 +20,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run_replay(args: argparse.Namespace) -> int:
-    from ..processing_queue import process_capture
+    from plantfuse_station.operation.processing_queue import process_capture
 
-    from ._checks import mcap_input_problem, output_dir_problem
+    from plantfuse_station.commands._checks import mcap_input_problem, output_dir_problem
 
     path = Path(args.file)
     problem = mcap_input_problem(path) or output_dir_problem(Path(args.out))  # checked first: no stray output

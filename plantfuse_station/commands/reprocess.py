@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from ..reprocess import DEFAULT_TASKS_PER_CHILD, WORKER_LOG, ReprocessError, Result, RunReport, reprocess
+from plantfuse_station.recordings.reprocess import DEFAULT_TASKS_PER_CHILD, WORKER_LOG, ReprocessError, Result, RunReport, reprocess
 
 
 def register(sub: argparse._SubParsersAction) -> None:

@@ -27,7 +27,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _until_ns(value: str | None, start_ns: int) -> int | None:
-    from ..scheduler import parse_duration_s
+    from plantfuse_station.operation.scheduler import parse_duration_s
 
     if value is None:
         return None
@@ -44,22 +44,22 @@ def _until_ns(value: str | None, start_ns: int) -> int | None:
 def run_daemon(args: argparse.Namespace) -> int:
     from drivers.clock import now_ns
 
-    from ..config import ConfigError, load_station
-    from ..daemon import Daemon
-    from ..scheduler import load_schedule
+    from plantfuse_station.config import ConfigError, load_station
+    from plantfuse_station.operation.daemon import Daemon
+    from plantfuse_station.operation.scheduler import load_schedule
 
     try:
         cfg = load_station(args.config)
         schedule = load_schedule(args.schedule) if args.schedule else None
         if schedule is not None:
-            from ..scheduler import check_positions
+            from plantfuse_station.operation.scheduler import check_positions
 
             check_positions(schedule, cfg.devices)
     except ConfigError as e:
         print(e, file=sys.stderr)
         return 2
     try:
-        from ..monitor.setup import build_observers
+        from plantfuse_station.monitor.setup import build_observers
 
         observers = build_observers(cfg, web=args.web, foxglove=args.foxglove)
     except ValueError as e:
@@ -79,8 +79,8 @@ def run_daemon(args: argparse.Namespace) -> int:
         d = Daemon(cfg, schedule, out_dir=args.out, socket=args.socket, status=args.status,
                    max_captures=args.max_captures, until_ns=until, process=not args.no_process,
                    observers=observers)
-        from ..monitor.observer import ObserverError
-        from .status import _stats_line
+        from plantfuse_station.monitor.observer import ObserverError
+        from plantfuse_station.commands.status import _stats_line
 
         try:
             code = await d.run()
@@ -90,6 +90,6 @@ def run_daemon(args: argparse.Namespace) -> int:
         print(f"daemon stopped: {d.stop_reason}; {_stats_line(d.stats.__dict__)}", file=sys.stderr)
         return code
 
-    from ..station import run_on_station_clock
+    from plantfuse_station.acquisition.station import run_on_station_clock
 
     return run_on_station_clock(cfg, main(), virtual=virtual)

@@ -38,7 +38,7 @@ def processing_on_disk(rec: dict) -> str:
         return "none"
     from pathlib import Path as _P
 
-    from ..processing_queue import products_dir_for
+    from plantfuse_station.operation.processing_queue import products_dir_for
 
     manifest = products_dir_for(_P(mcap)) / "products.json"
     if manifest.exists():
@@ -54,7 +54,7 @@ def processing_on_disk(rec: dict) -> str:
 
 def disk_lines(cfg, out_dir: Path) -> list[str]:
     """Free disk where the captures go and how many captures (with their processing) still fit."""
-    from ..sequence import _free_bytes, estimate_capture_bytes, estimate_processing_bytes
+    from plantfuse_station.acquisition.sequence import _free_bytes, estimate_capture_bytes, estimate_processing_bytes
 
     try:
         probe, free = _free_bytes(out_dir)
@@ -114,9 +114,9 @@ def format_status(st: dict, live: bool, cfg=None, out_dir: Path | None = None) -
 
 
 def run_status(args: argparse.Namespace) -> int:
-    from ..config import ConfigError, load_station
-    from ..control import daemon_listening, output_dir, request, runtime_status_path, socket_path, status_path
-    from ..exit_codes import Exit
+    from plantfuse_station.config import ConfigError, load_station
+    from plantfuse_station.operation.control import daemon_listening, output_dir, request, runtime_status_path, socket_path, status_path
+    from plantfuse_station.exit_codes import Exit
 
     try:
         cfg = load_station(args.config)

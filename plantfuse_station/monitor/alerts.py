@@ -23,11 +23,11 @@ from dataclasses import asdict, dataclass, field
 from email.message import EmailMessage
 from typing import TYPE_CHECKING, Any
 
-from .config import AlertsConfig
-from .observer import DaemonObserver
+from plantfuse_station.monitor.config import AlertsConfig
+from plantfuse_station.monitor.observer import DaemonObserver
 
 if TYPE_CHECKING:  # pragma: no cover
-    from ..daemon import Daemon
+    from plantfuse_station.operation.daemon import Daemon
 
 log = logging.getLogger(__name__)
 
@@ -155,7 +155,7 @@ class Alerts(DaemonObserver):
             self.resolve(Alert("waiting", "resolved", self.station_id, "scheduled captures run again", {}))
 
     async def _watch_disk(self) -> None:
-        from ..sequence import estimate_capture_bytes
+        from plantfuse_station.acquisition.sequence import estimate_capture_bytes
 
         d = self._daemon
         assert d is not None

@@ -289,7 +289,7 @@ class Catalog:
 
 
 def capture_bytes_estimate(cfg) -> int:
-    from ..sequence import estimate_capture_bytes
+    from plantfuse_station.acquisition.sequence import estimate_capture_bytes
 
     try:
         return int(estimate_capture_bytes(cfg))

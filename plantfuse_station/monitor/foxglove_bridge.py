@@ -30,12 +30,12 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from .. import schemas
-from .config import FoxgloveConfig
-from .observer import DaemonObserver
+from plantfuse_station.recordings import schemas
+from plantfuse_station.monitor.config import FoxgloveConfig
+from plantfuse_station.monitor.observer import DaemonObserver
 
 if TYPE_CHECKING:  # pragma: no cover
-    from ..daemon import Daemon
+    from plantfuse_station.operation.daemon import Daemon
 
 log = logging.getLogger(__name__)
 

@@ -11,7 +11,7 @@ import logging
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:  # pragma: no cover
-    from ..daemon import Daemon
+    from plantfuse_station.operation.daemon import Daemon
 
 log = logging.getLogger(__name__)
 

@@ -4,14 +4,14 @@ from __future__ import annotations
 
 from typing import Any
 
-from .config import AlertsConfig, FoxgloveConfig, WebConfig
-from .observer import DaemonObserver
+from plantfuse_station.monitor.config import AlertsConfig, FoxgloveConfig, WebConfig
+from plantfuse_station.monitor.observer import DaemonObserver
 
 
 def build_observers(cfg: Any, *, web: str | None = None, foxglove: str | None = None) -> list[DaemonObserver]:
     """The web page, the Foxglove bridge and the alerts the station asks for; raises ValueError
     (one line naming the option) for a bad ``HOST:PORT`` or an unsafe web setting."""
-    from .web import WebServer, check_web_config, parse_host_port
+    from plantfuse_station.monitor.web import WebServer, check_web_config, parse_host_port
 
     out: list[DaemonObserver] = []
     wcfg: WebConfig | None = cfg.web if cfg.web is not None and cfg.web.enabled else None
@@ -26,12 +26,12 @@ def build_observers(cfg: Any, *, web: str | None = None, foxglove: str | None = 
         host, port = parse_host_port(foxglove, (fcfg or FoxgloveConfig()).port)
         fcfg = (fcfg or FoxgloveConfig()).model_copy(update={"host": host, "port": port})
     if fcfg is not None:
-        from .foxglove_bridge import FoxgloveBridge
+        from plantfuse_station.monitor.foxglove_bridge import FoxgloveBridge
 
         out.append(FoxgloveBridge(fcfg))
     acfg: AlertsConfig | None = cfg.alerts
     if acfg is not None and (acfg.webhooks or acfg.email is not None):
-        from .alerts import Alerts
+        from plantfuse_station.monitor.alerts import Alerts
 
         out.append(Alerts(acfg))
     return out

@@ -40,13 +40,13 @@ from urllib.parse import quote
 
 from aiohttp import web
 
-from .catalog import Catalog, CaptureInfo, UnsafePath, capture_bytes_estimate, safe_path
-from .config import WebConfig, is_loopback
-from .observer import DaemonObserver
-from .svg import band_chart, line_chart
+from plantfuse_station.monitor.catalog import Catalog, CaptureInfo, UnsafePath, capture_bytes_estimate, safe_path
+from plantfuse_station.monitor.config import WebConfig, is_loopback
+from plantfuse_station.monitor.observer import DaemonObserver
+from plantfuse_station.monitor.svg import band_chart, line_chart
 
 if TYPE_CHECKING:  # pragma: no cover
-    from ..daemon import Daemon
+    from plantfuse_station.operation.daemon import Daemon
 
 log = logging.getLogger(__name__)
 
@@ -289,8 +289,8 @@ class WebServer(DaemonObserver):
         await self._runner.setup()
         site = web.TCPSite(self._runner, self.cfg.host, self.cfg.port, backlog=256)
         await site.start()
-        server = site._server  # noqa: SLF001 - the bound port when asked for port 0
-        self.port = server.sockets[0].getsockname()[1] if server and server.sockets else self.cfg.port
+        addresses = self._runner.addresses  # the bound port when asked for port 0
+        self.port = int(addresses[0][1]) if addresses else self.cfg.port
 
     async def _shutdown(self) -> None:
         if self._runner is not None:

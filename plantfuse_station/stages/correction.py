@@ -27,8 +27,8 @@ from processing.correction import (AnnReference, CorrectionBounds, SearchReferen
                                   flag_summary)
 from processing.export import ply_sidecar_path, write_ply
 
-from ..geometry import geometry_path, load_geometry, reference_model_path
-from ..pipeline import CaptureInputs, Products, register_stage
+from plantfuse_station.geometry import geometry_path, load_geometry, reference_model_path
+from plantfuse_station.stages.pipeline import CaptureInputs, Products, register_stage
 
 log = logging.getLogger(__name__)
 

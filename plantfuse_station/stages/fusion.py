@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from calibration.model import CalibrationError, PushbroomCalibration
-from plantfuse_station.pipeline import CaptureInputs, Products, register_stage
+from plantfuse_station.stages.pipeline import CaptureInputs, Products, register_stage
 from processing.export import ply_sidecar_path, write_envi, write_ply
 from processing.figures import depth_figure, plant_figure
 from processing.fusion import FusionOptions, fuse_pushbroom

@@ -9,8 +9,8 @@ import numpy as np
 from processing.export import ply_sidecar_path, write_ply
 from processing.multiview import merge_views
 
-from ..geometry import geometry_path, load_geometry
-from ..pipeline import CaptureInputs, Products, register_stage
+from plantfuse_station.geometry import geometry_path, load_geometry
+from plantfuse_station.stages.pipeline import CaptureInputs, Products, register_stage
 
 
 @register_stage("multiview")

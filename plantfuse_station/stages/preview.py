@@ -13,7 +13,7 @@ import numpy as np
 
 from processing.preview import colorize_depth, pseudo_rgb
 
-from ..pipeline import CaptureInputs, Products, register_stage
+from plantfuse_station.stages.pipeline import CaptureInputs, Products, register_stage
 
 
 def _write_png(products: Products, key: str, name: str, rgb: np.ndarray) -> None:

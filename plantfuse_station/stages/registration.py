@@ -24,7 +24,7 @@ import logging
 import numpy as np
 
 from drivers.geometry import Pose
-from plantfuse_station.pipeline import CaptureInputs, Products, register_stage
+from plantfuse_station.stages.pipeline import CaptureInputs, Products, register_stage
 from processing.registration import RegistrationParams, register_view
 from processing.export import ply_sidecar_path, write_ply
 from processing.registration.pointcloud import spectral_cloud

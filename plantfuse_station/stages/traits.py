@@ -13,14 +13,14 @@ from __future__ import annotations
 
 import numpy as np
 
-from plantfuse_station.pipeline import CaptureInputs, Products, register_stage
+from plantfuse_station.stages.pipeline import CaptureInputs, Products, register_stage
 from processing.export import write_traits
 from processing.figures import leaf_spectra_figure, plant_figure
 from processing.segmentation import label_leaves, ndvi, plant_mask
 from processing.tables import traits_table, write_traits_csv
 from processing.traits import leaf_traits
 
-from .fusion import StageInputError
+from plantfuse_station.stages.fusion import StageInputError
 
 
 @register_stage("traits")

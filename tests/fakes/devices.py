@@ -344,7 +344,7 @@ class FaultyRotationStage(_Outage, RotationStage):
 def _wrap(dev: Device, cls) -> tuple[Device, Device]:
     """Insert ``cls`` right in front of the real device, behind any retrying proxy (so the
     station's retries see the faults, as they would see hardware's). Returns (slot value, fake)."""
-    from plantfuse_station.retry import _Retrying
+    from plantfuse_station.acquisition.retry import _Retrying
 
     if isinstance(dev, _Retrying):
         parent = dev

@@ -4,7 +4,7 @@ Like a real full filesystem, the write that crosses the limit writes what still 
 fails, and every later write fails too, until ``capacity`` is raised (space freed). Inject it
 wherever a file is opened for writing, e.g. into the recorder::
 
-    with disk_fills_after(monkeypatch, plantfuse_station.recorder, 200_000) as disks: ...
+    with disk_fills_after(monkeypatch, plantfuse_station.acquisition.recorder, 200_000) as disks: ...
 
 which replaces the module's ``open`` so that files it opens for writing are wrapped.
 """

@@ -1,6 +1,6 @@
 """Count what the recorder has made durable: lines handed to the MCAP writer before each
 completed ``Recorder._flush`` (chunk closed, indexes written, fsync), the recorder's own
-definition of "flushed" (plantfuse_station.recorder)."""
+definition of "flushed" (plantfuse_station.acquisition.recorder)."""
 
 from __future__ import annotations
 
@@ -23,7 +23,8 @@ class FlushCounter:
 
     def install(self, patch: Callable[[object, str, object], None]) -> FlushCounter:
         """``patch(obj, name, value)``: e.g. ``monkeypatch.setattr`` or plain ``setattr``."""
-        from plantfuse_station import recorder, schemas
+        from plantfuse_station.acquisition import recorder
+        from plantfuse_station.recordings import schemas
 
         topic = self.topic or schemas.TOPIC_LINE
         orig_handle, orig_flush = recorder.Recorder._handle, recorder.Recorder._flush

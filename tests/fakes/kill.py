@@ -1,7 +1,7 @@
 """SIGKILL a capture mid-scan and measure what survives.
 
 The child process (``python -m tests.fakes.kill CONFIG OUT_DIR FLUSH_LOG [--virtual]``) runs
-one real capture (``plantfuse_station.capture.capture_once``, no processing) with the recorder
+one real capture (``plantfuse_station.acquisition.capture.capture_once``, no processing) with the recorder
 instrumented: after every completed ``Recorder._flush`` (the open chunk finished, its message
 indexes written, the file fsynced: the recorder's own definition of "on disk") it appends the
 number of line messages the writer had handed to the MCAP writer before that flush to
@@ -35,7 +35,7 @@ class KillResult:
     flushes: int
     readable_lines: int
     readable_sequences: list[int]
-    report: object  # plantfuse_station.mcap_salvage.SalvageReport
+    report: object  # plantfuse_station.recordings.salvage.SalvageReport
     returncode: int
     child_s: float
 
@@ -59,7 +59,7 @@ def kill_mid_scan(config: Path, out_dir: Path, *, kill_after_lines: int, delay_s
                   virtual: bool = False, timeout_s: float = 60.0) -> KillResult:
     """Run the child, SIGKILL it ``delay_s`` after at least ``kill_after_lines`` lines are
     flushed (a delay that is not a multiple of the flush interval lands mid-chunk)."""
-    from plantfuse_station.mcap_salvage import open_mcap
+    from plantfuse_station.recordings.salvage import open_mcap
 
     out_dir.mkdir(parents=True, exist_ok=True)
     log_path = out_dir / "flush.log"
@@ -120,7 +120,7 @@ def main(argv: list[str]) -> int:
     args = p.parse_args(argv)
     fd = os.open(args.flush_log, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
     _instrument(fd)
-    from plantfuse_station.capture import capture_once
+    from plantfuse_station.acquisition.capture import capture_once
     from plantfuse_station.config import load_station
 
     capture_once(load_station(args.config), "killed-plant", Path(args.out_dir), process=False, virtual=args.virtual)

@@ -171,7 +171,7 @@ async def tap_serial_stage(station) -> SerialTap:
     ``station.connect()``; the station closes the tap."""
     from drivers.sim.zaber_controller import announce_writes
     from drivers.zaber.stage import ZaberLinearStage
-    from plantfuse_station.retry import _Retrying
+    from plantfuse_station.acquisition.retry import _Retrying
 
     holder = station.stage
     parent = None

@@ -1,6 +1,6 @@
 """A bounded soak of the daemon on virtual time with random faults (issue 8, "done means").
 
-:func:`run_soak` runs the real :class:`plantfuse_station.daemon.Daemon` on a schedule (one
+:func:`run_soak` runs the real :class:`plantfuse_station.operation.daemon.Daemon` on a schedule (one
 capture per slot) for ``captures`` captures, with the fault-injecting wrappers of
 :mod:`tests.fakes.devices` in front of every device. Before each capture one fault from
 :data:`FAULTS` (or none) is armed at random; after it the soak checks the *simulated world*
@@ -182,12 +182,12 @@ def run_soak(config: Path, out_dir: Path, *, captures: int = 50, seed: int = 0, 
     :class:`~tests.fakes.serial.SerialTap` goes between driver and controller and
     :data:`SERIAL_FAULTS` join the deck."""
     from drivers.sim.timeloop import run
-    from plantfuse_station import daemon as daemon_mod
-    from plantfuse_station import recorder as recorder_mod
+    from plantfuse_station.operation import daemon as daemon_mod
+    from plantfuse_station.acquisition import recorder as recorder_mod
     from plantfuse_station.config import load_station
-    from plantfuse_station.mcap_salvage import McapFormatError, open_mcap
-    from plantfuse_station.scheduler import Schedule
-    from plantfuse_station.station import build_station
+    from plantfuse_station.recordings.salvage import McapFormatError, open_mcap
+    from plantfuse_station.operation.scheduler import Schedule
+    from plantfuse_station.acquisition.station import build_station
 
     faults = dict(FAULTS if faults is None else faults)
     if serial:

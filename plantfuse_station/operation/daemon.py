@@ -1,13 +1,13 @@
 """The station daemon: schedule, manual requests, one capture at a time, processing behind.
 
 One :class:`Daemon` owns one station. Captures come from the schedule
-(:mod:`plantfuse_station.scheduler`) and from manual requests on the control socket
+(:mod:`plantfuse_station.operation.scheduler`) and from manual requests on the control socket
 (``plantfuse capture`` while the daemon runs); both go through one job queue (manual first)
 served by a single worker holding the hardware lock, so nothing ever fights for the hardware.
 Processing of a finished capture runs in worker processes while the next capture acquires.
 
 Control socket: a Unix socket, mode 0600, in the per-user runtime directory
-(:mod:`plantfuse_station.control`); newline-delimited JSON requests ``{"cmd": "status"}``,
+(:mod:`plantfuse_station.operation.control`); newline-delimited JSON requests ``{"cmd": "status"}``,
 ``{"cmd": "capture", "plant_id": ..., "out_dir": ..., "process": true}`` (the reply comes when
 the capture and its processing are done) and ``{"cmd": "stop"}``. No network listener.
 
@@ -31,16 +31,16 @@ from pathlib import Path
 from typing import Any
 
 from drivers.aio import wait_for
-from drivers.clock import now_ns
+from drivers.clock import now_ns, time_is_simulated
 
-from . import control
-from .capture import CaptureResult, _apply, run_capture
-from .config import StationConfig
-from .monitor.observer import DaemonObserver, ObserverError, RecordTap, notify
-from .processing_queue import ProcessingQueue
-from .scheduler import Schedule, SlotPlanner, _iso
-from .sequence import CaptureOutcome
-from .station import Station, StationConnectError, build_station
+from plantfuse_station.operation import control
+from plantfuse_station.acquisition.capture import CaptureResult, _apply, run_capture
+from plantfuse_station.config import StationConfig
+from plantfuse_station.monitor.observer import DaemonObserver, ObserverError, RecordTap, notify
+from plantfuse_station.operation.processing_queue import ProcessingQueue
+from plantfuse_station.operation.scheduler import Schedule, SlotPlanner, _iso
+from plantfuse_station.acquisition.sequence import CaptureOutcome
+from plantfuse_station.acquisition.station import Station, StationConnectError, build_station
 
 log = logging.getLogger(__name__)
 
@@ -112,7 +112,7 @@ class Daemon:
         self.cfg = cfg
         self.schedule = schedule
         if schedule is not None:
-            from .scheduler import check_positions
+            from plantfuse_station.operation.scheduler import check_positions
 
             check_positions(schedule, cfg.devices)  # ConfigError naming each unknown position
         self.out_dir = control.output_dir(cfg, out_dir)
@@ -159,13 +159,7 @@ class Daemon:
                 "simulated_time": self._simulated_time(), "devices_waiting": dict(self.device_problems)}
 
     def _simulated_time(self) -> bool:
-        from drivers.sim.timeloop import VirtualTimeLoop
-
-        try:
-            loop = asyncio.get_running_loop()
-        except RuntimeError:
-            return False
-        return isinstance(loop, VirtualTimeLoop) and not loop.realtime
+        return time_is_simulated()
 
     def _write_status(self) -> None:
         st = self.status()

@@ -15,8 +15,8 @@ from typing import Any, Awaitable, Callable
 
 import numpy as np
 
-from .config import StationConfig
-from .station import Station, build_station
+from plantfuse_station.config import StationConfig
+from plantfuse_station.acquisition.station import Station, build_station
 from drivers.aio import wait_for
 
 JOG_MM = 1.0

@@ -9,7 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from .config import StationConfig
+from plantfuse_station.config import StationConfig
 
 
 @dataclass(frozen=True)
@@ -26,9 +26,9 @@ class StageFileProblem:
 
 
 def stage_file_problems(cfg: StationConfig) -> list[StageFileProblem]:
-    from .geometry import geometry_path, reference_model_path
-    from .pipeline import stages_needing_calibration
-    from .sequence import check_calibration
+    from plantfuse_station.geometry import geometry_path, reference_model_path
+    from plantfuse_station.stages.pipeline import stages_needing_calibration
+    from plantfuse_station.acquisition.sequence import check_calibration
 
     stages = list(cfg.processing.stages)
     out: list[StageFileProblem] = []

@@ -40,8 +40,8 @@ T = TypeVar("T")
 @dataclass(frozen=True)
 class RetryPolicy:
     """The station's one retry policy: how many attempts, and the exponential back-off between
-    them. Used by the device proxies here, the safe-state code (:data:`plantfuse_station.safety.SAFE_POLICY`)
-    and the scheduler's capture retries (:meth:`plantfuse_station.scheduler.RetryPolicy.policy`)."""
+    them. Used by the device proxies here, the safe-state code (:data:`plantfuse_station.acquisition.safety.SAFE_POLICY`)
+    and the scheduler's capture retries (:meth:`plantfuse_station.operation.scheduler.RetryPolicy.policy`)."""
 
     attempts: int = 3  # in all, the first included
     first_backoff_s: float = 0.25
@@ -162,7 +162,7 @@ class _Retrying:
         return await self.inner.health()
 
     async def make_safe(self) -> None:
-        await self.inner.make_safe()  # plantfuse_station.safety retries and verifies it
+        await self.inner.make_safe()  # plantfuse_station.acquisition.safety retries and verifies it
 
 
 _LINK = (DeviceTimeout, DeviceDisconnected, ProtocolError)
@@ -273,7 +273,7 @@ async def reconnect(dev: Device, timeout: float = 10.0) -> None:
 def with_retries(station, policy: RetryPolicy = DEFAULT_POLICY) -> list[RetryEvent]:
     """Put retrying proxies in front of ``station``'s devices (in place, once: a device that
     already has one keeps it) and return the shared retry log, ``station.retry_log``. The capture
-    path installs them (``plantfuse_station.capture.run_capture``); ``build_station`` returns the
+    path installs them (``plantfuse_station.acquisition.capture.run_capture``); ``build_station`` returns the
     bare drivers. The line camera is left alone: its stream cannot be repeated, the capture
     sequence counts what it lost instead."""
     events = station.retry_log if isinstance(getattr(station, "retry_log", None), list) else []

@@ -43,10 +43,10 @@ from drivers.errors import DeviceFault
 from drivers.flyscan import FlyStatus, LineCameraFlyer, ScanPlan, StageFlyer
 from drivers.aio import wait_for
 
-from . import schemas
-from .config import PushbroomPlan, SnapshotPlan, StationConfig
-from .recorder import Recorder, capture_file_name, unique_path
-from .station import Station
+from plantfuse_station.recordings import schemas
+from plantfuse_station.config import PushbroomPlan, SnapshotPlan, StationConfig
+from plantfuse_station.acquisition.recorder import Recorder, capture_file_name, unique_path
+from plantfuse_station.acquisition.station import Station
 
 log = logging.getLogger(__name__)
 
@@ -109,7 +109,7 @@ class CaptureOutcome:
     calibration_problem: str = ""
     recorder: dict[str, Any] = field(default_factory=dict)
     safe_errors: list[str] = field(default_factory=list)
-    device_retries: int = 0  # device calls that failed and were repeated (plantfuse_station.retry)
+    device_retries: int = 0  # device calls that failed and were repeated (plantfuse_station.acquisition.retry)
     device_retries_recovered: int = 0  # of those, calls a later attempt completed
     fault_device: str = ""  # the device whose error ended the capture, if any
     warnings: list[str] = field(default_factory=list)
@@ -198,7 +198,7 @@ def estimate_capture_bytes(cfg: StationConfig) -> int:
 def estimate_processing_bytes(cfg: StationConfig) -> tuple[int, int]:
     """Disk the processing of one capture needs beyond the capture itself: (products beside the
     capture, scratch). Pushbroom: the replayed cube's scratch file (one cube, see
-    :mod:`plantfuse_station.replay`) and, with the ``fusion`` stage, its ENVI export (another
+    :mod:`plantfuse_station.recordings.replay`) and, with the ``fusion`` stage, its ENVI export (another
     cube); the clouds and pictures are small next to a cube, 5 % covers them. Snapshot frames
     are small: the capture size again covers the products."""
     stages = list(cfg.processing.stages)
@@ -494,7 +494,7 @@ class CaptureSequence:
             if self.cfg.processing.require_calibration:
                 problems.append(f"calibration required: {self.calibration.problem}")
             else:
-                from .pipeline import stages_needing_calibration
+                from plantfuse_station.stages.pipeline import stages_needing_calibration
 
                 needing = stages_needing_calibration(list(self.cfg.processing.stages))
                 if needing:
@@ -546,7 +546,7 @@ class CaptureSequence:
             raise
         self.mcap_path = unique_path(self.out_dir / f"{o.capture_id}.mcap")
         o.capture_id = self.mcap_path.stem
-        from .logs import capture_log
+        from plantfuse_station.logs import capture_log
 
         logs = contextlib.ExitStack()  # the capture's own log, beside its products (capture.log)
         logs.enter_context(capture_log(self.mcap_path.with_suffix("") / "capture.log"))
@@ -687,7 +687,7 @@ class CaptureSequence:
         log.info("capture %s %s%s", o.capture_id, o.outcome, f": {o.reason}" if o.reason else "")
 
     async def _write_header(self) -> None:
-        from . import __version__
+        from plantfuse_station import __version__
 
         assert self.rec is not None
         o = self.outcome

@@ -5,7 +5,7 @@ serialisation); the writer thread builds the protobuf messages (:mod:`.schemas`)
 ``mcap`` Writer and, every ``flush_interval_s`` of real time, closes the chunk in progress
 (``Writer.flush()`` finalises the open chunk and writes its message indexes) and fsyncs the
 file. A crashed process therefore loses at most the last interval: every chunk before it is
-complete on disk, and :func:`plantfuse_station.replay.iter_records` reads such a file (no
+complete on disk, and :func:`plantfuse_station.recordings.replay.iter_records` reads such a file (no
 summary, no footer) back up to its last whole record.
 
 When the queue is full the caller blocks until the writer has room: recorded data is never
@@ -30,7 +30,7 @@ import numpy as np
 from mcap.writer import CompressionType, Writer
 from mcap_protobuf.schema import register_schema
 
-from . import schemas
+from plantfuse_station.recordings import schemas
 
 log = logging.getLogger(__name__)
 
@@ -103,7 +103,7 @@ class Recorder:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._file = open(self.path, "xb")
         self._writer = Writer(self._file, chunk_size=self.chunk_size, compression=COMPRESSION[self.compression])
-        from . import __version__
+        from plantfuse_station import __version__
 
         self._writer.start(profile=PROFILE, library=f"plantfuse-station {__version__}")
         self._thread = threading.Thread(target=self._run, name=f"recorder-{self.path.stem}", daemon=True)

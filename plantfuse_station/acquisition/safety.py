@@ -20,7 +20,7 @@ from drivers.base import Device, Light, LinearStage
 from drivers.errors import DeviceDisconnected
 from drivers.aio import wait_for
 
-from .retry import RetryPolicy, reconnect
+from plantfuse_station.acquisition.retry import RetryPolicy, reconnect
 
 log = logging.getLogger(__name__)
 

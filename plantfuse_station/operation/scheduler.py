@@ -32,8 +32,8 @@ from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
 from croniter import croniter
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from .config import ConfigError, _problems_of, load_yaml
-from .retry import RetryPolicy as DeviceRetryPolicy
+from plantfuse_station.config import ConfigError, _problems_of, load_yaml
+from plantfuse_station.acquisition.retry import RetryPolicy as DeviceRetryPolicy
 
 _DURATION = re.compile(r"^\s*(\d+(?:\.\d+)?)\s*(ms|s|sec|min|m|h|d)?\s*$")
 _UNITS = {"ms": 1e-3, "s": 1.0, "sec": 1.0, None: 1.0, "min": 60.0, "m": 60.0, "h": 3600.0, "d": 86400.0}
@@ -77,7 +77,7 @@ class RetryPolicy(_Strict):
         return parse_duration_s(v)
 
     def policy(self) -> DeviceRetryPolicy:
-        """The station's one retry policy (:class:`plantfuse_station.retry.RetryPolicy`) with
+        """The station's one retry policy (:class:`plantfuse_station.acquisition.retry.RetryPolicy`) with
         these values: ``attempts`` here counts the retries, there every attempt."""
         return DeviceRetryPolicy(attempts=self.attempts + 1, first_backoff_s=self.backoff_s, factor=self.factor,
                                  max_backoff_s=self.max_backoff_s)

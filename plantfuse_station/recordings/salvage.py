@@ -31,7 +31,7 @@ or cannot be opened raises :class:`McapFormatError`, whose message names the off
 
 Typical use (``replay``/``inspect``)::
 
-    from plantfuse_station.mcap_salvage import open_mcap
+    from plantfuse_station.recordings.salvage import open_mcap
     src = open_mcap(path)                          # McapFormatError if not MCAP
     for schema, channel, message in src.iter_messages(topics={"/line"}):
         ...

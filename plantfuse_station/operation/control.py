@@ -16,7 +16,7 @@ from typing import Any
 
 from drivers.aio import wait_for
 
-from .config import StationConfig
+from plantfuse_station.config import StationConfig
 
 
 SERVICE_RUNTIME_DIR = Path("/run/plantfuse")  # the systemd service's RuntimeDirectory=plantfuse

@@ -1,6 +1,6 @@
 """Reprocessing a season of captures: replay many MCAP files through the pipeline, in parallel.
 
-One capture is one *job*: replay the MCAP (:func:`plantfuse_station.replay.load_capture`), run the
+One capture is one *job*: replay the MCAP (:func:`plantfuse_station.recordings.replay.load_capture`), run the
 pipeline stages into a private temporary directory, write a manifest, then move the directory
 into place with a rename. The shape follows make: a product records the content hash of
 everything it was made from (its *key*), and a capture whose key is unchanged is skipped.
@@ -92,8 +92,8 @@ TIMING_SUFFIX = "_seconds"  # metrics so named are run timings, kept out of the 
 INDEX_COLUMNS = ("capture", "plant", "time", "station", "outcome", "reason", "product")
 
 # files whose content shapes a product (relative to the repository/site-packages root)
-_SOFTWARE_SOURCES = ("plantfuse_station/pipeline.py", "plantfuse_station/replay.py",
-                     "plantfuse_station/schemas.py", "plantfuse_station/reprocess.py",
+_SOFTWARE_SOURCES = ("plantfuse_station/stages/pipeline.py", "plantfuse_station/recordings/replay.py",
+                     "plantfuse_station/recordings/schemas.py", "plantfuse_station/recordings/reprocess.py",
                      "plantfuse_station/stages", "processing", "calibration", "drivers/geometry.py")
 _SOFTWARE_LIBRARIES = ("numpy", "scipy", "opencv-python-headless", "open3d", "SimpleITK", "scikit-image",
                        "torch", "mcap", "mcap-protobuf-support", "protobuf")
@@ -132,7 +132,7 @@ def software_identity() -> dict[str, str]:
     """What the products depend on in the running code (see the module docstring)."""
     from importlib import metadata
 
-    from . import __version__
+    from plantfuse_station import __version__
 
     root = Path(__file__).resolve().parents[1]
     h = hashlib.sha256()
@@ -389,8 +389,8 @@ def _process(job: Job) -> Result:
                       str(info.get("plant_id", "")), str(info.get("station_id", "")),
                       int(info.get("started_ns", 0)), flatten_metrics(old.get("metrics", {})))
 
-    from .pipeline import run_pipeline
-    from .replay import load_capture
+    from plantfuse_station.stages.pipeline import run_pipeline
+    from plantfuse_station.recordings.replay import load_capture
 
     inputs = load_capture(capture, calibration_override=None if job.calibration is None else Path(job.calibration))
     if job.reference_model is not None:
@@ -416,7 +416,7 @@ def _process(job: Job) -> Result:
         metrics, timings = split_timings(json_safe(products.metrics))
         # the same products folder as a live capture's: products.mcap and products.json (no
         # timings, no absolute paths: the same inputs give the same bytes)
-        from .processing_queue import product_clouds, write_products_folder
+        from plantfuse_station.operation.processing_queue import product_clouds, write_products_folder
 
         summary = {"mcap_path": capture.name, "products_dir": str(tmp), "files": dict(products.files),
                    "metrics": metrics, "errors": {}, "warnings": dict(products.warnings),
@@ -679,7 +679,7 @@ def reprocess(specs: str | Path | Sequence[str | Path], out_dir: str | Path, *,
 
 def check_stages(stages: Sequence[str] | None, stage_modules: Sequence[str] = ()) -> None:
     """Refuse unknown stage names before any work starts (naming the known ones)."""
-    from .pipeline import available_stages
+    from plantfuse_station.stages.pipeline import available_stages
 
     if stages is not None and not stages:
         raise ReprocessError("no stages given")

@@ -1,7 +1,7 @@
 """Stop signals before a command's own handlers are in place.
 
 ``plantfuse`` installs :func:`install_early` first thing: until a command takes over (a
-capture's loop handlers, :class:`plantfuse_station.capture.SignalStop`; the daemon's), SIGINT,
+capture's loop handlers, :class:`plantfuse_station.acquisition.capture.SignalStop`; the daemon's), SIGINT,
 SIGTERM and SIGHUP raise :class:`SignalExit`, which the CLI turns into one line and the exit
 code ``128 + N``. Nothing is connected before those handlers exist, so stopping at once is
 safe, and it is immediate (a signal noted for later would wait for the station to be built).

@@ -10,8 +10,8 @@ import json
 from pathlib import Path
 from typing import Any
 
-from . import schemas
-from .replay import scan_capture
+from plantfuse_station.recordings import schemas
+from plantfuse_station.recordings.replay import scan_capture
 
 
 def inspect_capture(path: str | Path) -> dict[str, Any]:

@@ -10,7 +10,7 @@ information), and extract the samples off the event loop.
 
 Pushbroom station (:func:`capture_pushbroom_references`): every rig position is a full capture
 through the capture sequence (depth while still, then the scan), recorded to MCAP like any
-other, replayed with :func:`plantfuse_station.replay.load_capture` and turned into samples by
+other, replayed with :func:`plantfuse_station.recordings.replay.load_capture` and turned into samples by
 :func:`calibration.reference_data.pushbroom_reference_samples` with the station calibration (the
 same projection the fusion stage uses). The dark level is the median of lines taken with every
 lamp off.
@@ -33,8 +33,8 @@ from calibration.model import PushbroomCalibration
 from calibration.reference_data import pushbroom_reference_samples, snapshot_reference_samples
 from calibration.reference_model import ReferenceDataset
 
-from .geometry import StationGeometry
-from .station import Station
+from plantfuse_station.geometry import StationGeometry
+from plantfuse_station.acquisition.station import Station
 
 log = logging.getLogger(__name__)
 
@@ -176,8 +176,8 @@ async def capture_pushbroom_references(station: Station, geometry: StationGeomet
                                        ) -> tuple[ReferenceDataset, CaptureReport]:
     """Capture the references at ``positions`` with a connected pushbroom ``station``: one
     recorded scan per rig position (kept in ``work_dir`` when ``keep_captures``)."""
-    from .capture import run_capture
-    from .replay import load_capture
+    from plantfuse_station.acquisition.capture import run_capture
+    from plantfuse_station.recordings.replay import load_capture
 
     cfg = station.config
     lcfg = cfg.devices.line_camera

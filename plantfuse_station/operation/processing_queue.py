@@ -1,9 +1,9 @@
 """Processing of finished captures in worker processes, so acquisition never waits on CPU work.
 
 A worker (:func:`process_capture`) reads the capture back from its MCAP alone
-(:func:`plantfuse_station.replay.load_capture`: the same path a replay takes, so a live run and
+(:func:`plantfuse_station.recordings.replay.load_capture`: the same path a replay takes, so a live run and
 a replay give the same products), runs the station's ``processing.stages`` through
-:func:`plantfuse_station.pipeline.run_pipeline`, writes the products into a folder beside the
+:func:`plantfuse_station.stages.pipeline.run_pipeline`, writes the products into a folder beside the
 MCAP, a ``products.json`` manifest and a ``products.mcap`` (every product file as an
 attachment, PNG quick-looks also as ``foxglove.CompressedImage`` messages, the final point
 clouds as ``foxglove.PointCloud`` messages on ``/products/cloud/...``, metrics and stage errors
@@ -100,7 +100,8 @@ def write_products_mcap(path: Path, capture_id: str, summary: dict[str, Any], cl
     from mcap.writer import CompressionType, Writer
     from mcap_protobuf.schema import register_schema
 
-    from . import __version__, schemas
+    from plantfuse_station import __version__
+    from plantfuse_station.recordings import schemas
 
     t = int(stamp_ns) if stamp_ns else time.time_ns()
     tmp = path.with_suffix(".mcap.tmp")
@@ -151,7 +152,7 @@ def process_capture(mcap_path: str, out_dir: str | None, stages: list[str] | Non
                     calibration_override: str | None = None) -> dict[str, Any]:
     """Worker entry point (runs in a child process): load, run the pipeline, write products.
     Never raises: failures are in the returned summary's ``errors``."""
-    from .logs import capture_log
+    from plantfuse_station.logs import capture_log
 
     mcap = Path(mcap_path)
     out = Path(out_dir) if out_dir else products_dir_for(mcap)
@@ -162,8 +163,8 @@ def process_capture(mcap_path: str, out_dir: str | None, stages: list[str] | Non
 
 def _process_capture(mcap: Path, out: Path, stages: list[str] | None, calibration_override: str | None
                      ) -> dict[str, Any]:
-    from .pipeline import run_pipeline
-    from .replay import load_capture
+    from plantfuse_station.stages.pipeline import run_pipeline
+    from plantfuse_station.recordings.replay import load_capture
 
     t0 = time.perf_counter()
     summary: dict[str, Any] = {"mcap_path": str(mcap), "products_dir": str(out), "files": {}, "metrics": {},

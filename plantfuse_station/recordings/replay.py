@@ -30,9 +30,9 @@ from mcap.records import Attachment, Channel, Message, Metadata, Schema
 from drivers.base import DepthFrame, SnapshotFrame
 from drivers.geometry import PinholeIntrinsics
 
-from . import schemas
-from .config import ConfigError, StationConfig, parse_station
-from .pipeline import CaptureInputs, LampInfo, SnapshotView
+from plantfuse_station.recordings import schemas
+from plantfuse_station.config import ConfigError, StationConfig, parse_station
+from plantfuse_station.stages.pipeline import CaptureInputs, LampInfo, SnapshotView
 
 log = logging.getLogger(__name__)
 
@@ -71,10 +71,10 @@ def scan_capture(path: str | Path, on_message: Callable[[str, Message, CaptureLo
                  ) -> CaptureLog:
     """One pass over ``path``; ``on_message(topic, message, log)`` for every message.
 
-    Read with the salvage reader (:mod:`plantfuse_station.mcap_salvage`): a recording cut short
+    Read with the salvage reader (:mod:`plantfuse_station.recordings.salvage`): a recording cut short
     by a crash reads up to its last complete chunk; a damaged chunk (CRC mismatch) is skipped
     and reading goes on after it. ``truncated`` then says what was wrong and at which byte."""
-    from .mcap_salvage import McapFormatError, open_mcap
+    from plantfuse_station.recordings.salvage import McapFormatError, open_mcap
 
     path = Path(path)
     out = CaptureLog(path)
@@ -372,7 +372,7 @@ def _assemble_pushbroom(inputs: CaptureInputs, cfg: StationConfig, st: dict[str,
         if len(st["poll_t"]) < 2:
             raise CaptureFileError(f"{mcap_path}: {int(missing.sum())} lines have no measured position and "
                                    f"the file has too few stage poses to interpolate one")
-        from .sequence import _interp_positions
+        from plantfuse_station.acquisition.sequence import _interp_positions
 
         mid = ts[missing] + int(lcfg.integration_ms * 5e5)
         order = np.argsort(np.asarray(st["poll_t"]))

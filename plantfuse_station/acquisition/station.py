@@ -18,7 +18,7 @@ from typing import Any, Coroutine, TypeVar
 
 from drivers.base import DepthSensor, Device, Light, LinearStage, LineScanCamera, RotationStage, SnapshotCamera
 
-from .config import StationConfig
+from plantfuse_station.config import StationConfig
 
 T = TypeVar("T")
 
@@ -65,7 +65,7 @@ class Station:
     positioner: LinearStage | None = None
     world: Any = None  # drivers.sim.world.SimWorld for a simulated station
     _closers: list[Any] = field(default_factory=list)
-    retry_log: list[Any] = field(default_factory=list)  # filled by plantfuse_station.retry.with_retries
+    retry_log: list[Any] = field(default_factory=list)  # filled by plantfuse_station.acquisition.retry.with_retries
     never_connected: set[str] = field(default_factory=set)  # devices whose connect failed and never succeeded
     record_tap: Any = None  # set by the daemon: live observers of each recorded message (monitor.observer)
 
@@ -120,9 +120,9 @@ class Station:
 
     async def make_safe(self) -> list[str]:
         """Stop every motion and switch every lamp off, verified by read-back and retried with
-        back-off (:mod:`plantfuse_station.safety`); returns the problems met (never raises),
+        back-off (:mod:`plantfuse_station.acquisition.safety`); returns the problems met (never raises),
         so one failing device does not leave another unsafe."""
-        from .safety import make_safe_all
+        from plantfuse_station.acquisition.safety import make_safe_all
 
         # a device that never connected was never driven by us: "not safe" is not said of it
         devices = {n: d for n, d in self.devices().items() if n not in self.never_connected}
@@ -185,6 +185,13 @@ def simulated_gauge_capture(cfg: StationConfig, **kwargs: Any):
     from drivers.sim.gauge_capture import simulate_gauge_capture
 
     return simulate_gauge_capture(cfg, **kwargs)
+
+
+def simulated_scene(cfg: StationConfig, scene: str) -> StationConfig:
+    """``cfg`` with its simulated world showing ``scene`` (:func:`drivers.sim.configure.with_scene`)."""
+    from drivers.sim.configure import with_scene
+
+    return with_scene(cfg, scene)
 
 
 def simulated_reference_rig(station: Station):

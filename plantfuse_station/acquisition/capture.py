@@ -1,7 +1,7 @@
 """One capture end to end: the sequence on the hardware, then processing of its MCAP.
 
 :func:`capture_once` is the synchronous entry point (``plantfuse capture``, tests, other
-modules): it builds a fresh :class:`~plantfuse_station.station.Station`, runs the capture on
+modules): it builds a fresh :class:`~plantfuse_station.acquisition.station.Station`, runs the capture on
 virtual time for a simulated station (``virtual=False``: paced like the real station), and waits
 for the processing of the capture in a worker process. :func:`run_capture` is the coroutine the
 daemon uses with its own station, hardware lock and processing queue.
@@ -16,10 +16,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from .config import StationConfig
-from .processing_queue import ProcessingQueue, ProcessingResult, products_dir_for
-from .sequence import CaptureOutcome, CaptureSequence, Progress, complete_despite_cancel
-from .station import Station, StationConnectError, build_station
+from plantfuse_station.config import StationConfig
+from plantfuse_station.operation.processing_queue import ProcessingQueue, ProcessingResult, products_dir_for
+from plantfuse_station.acquisition.sequence import CaptureOutcome, CaptureSequence, Progress, complete_despite_cancel
+from plantfuse_station.acquisition.station import Station, StationConnectError, build_station
 
 log = logging.getLogger(__name__)
 
@@ -81,7 +81,7 @@ async def run_capture(station: Station, plant_id: str, out_dir: Path, *, process
     sequence first, so a caller can read it). ``position``: a named positioner position
     (``devices.positions``) to move to first.
     """
-    from .retry import with_retries
+    from plantfuse_station.acquisition.retry import with_retries
 
     with_retries(station)  # repeat the device calls that are safe to repeat (idempotent)
     seq = CaptureSequence(station, plant_id, Path(out_dir), hardware_lock=hardware_lock, progress=progress,
@@ -126,14 +126,14 @@ def _apply(result: CaptureResult, proc: ProcessingResult) -> None:
     result.metrics = dict(proc.metrics)
 
 
-from .signals import STOP_SIGNALS  # noqa: E402
+from plantfuse_station.operation.signals import STOP_SIGNALS  # noqa: E402
 
 
 class SignalStop:
     """Turn SIGINT, SIGTERM and SIGHUP into a cancellation of ``task`` named after the signal.
 
     Every signal cancels again: a capture's make-safe path is shielded
-    (:func:`plantfuse_station.sequence.complete_despite_cancel`), so a second Ctrl-C never cuts
+    (:func:`plantfuse_station.acquisition.sequence.complete_despite_cancel`), so a second Ctrl-C never cuts
     it short, while it does stop a wait on processing. ``signals`` lists what arrived."""
 
     def __init__(self) -> None:
@@ -232,15 +232,15 @@ def capture_once(cfg: StationConfig, plant_id: str, out_dir: Path, *, process: b
     hardware always runs in real time. ``progress``: True shows a rich progress bar, or pass a
     callback ``(phase, fraction, detail)``.
     """
-    from .station import run_on_station_clock
+    from plantfuse_station.acquisition.station import run_on_station_clock
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     on_virtual = virtual and cfg.is_simulated
     # until capture_async's own handlers are in place, nothing is connected: a stop signal
-    # ends the process at once (plantfuse_station.signals.install_early, if the CLI set it)
+    # ends the process at once (plantfuse_station.operation.signals.install_early, if the CLI set it)
     if progress is True:
-        from .progress import CaptureProgress
+        from plantfuse_station.progress import CaptureProgress
 
         with CaptureProgress(f"{cfg.station_id} / {plant_id}") as bar:
             return run_on_station_clock(cfg, capture_async(cfg, plant_id, out_dir, process=process,

@@ -1,6 +1,6 @@
 """Rewrite a truncated or damaged MCAP file as a complete, indexed one.
 
-Everything :mod:`plantfuse_station.mcap_salvage` reads as intact (schemas, channels, messages,
+Everything :mod:`plantfuse_station.recordings.salvage` reads as intact (schemas, channels, messages,
 metadata, attachments) is written through python-mcap's :class:`mcap.writer.Writer`, which adds
 chunk and message indexes, statistics and the summary, so any MCAP reader (and Foxglove) can
 seek in the result. Schema and channel ids are renumbered by the writer; topics, encodings,
@@ -20,7 +20,7 @@ from pathlib import Path
 from mcap.records import Attachment, Channel, Metadata, Schema
 from mcap.writer import CompressionType, IndexType, Writer
 
-from .mcap_salvage import SalvageReader, SalvageReport
+from plantfuse_station.recordings.salvage import SalvageReader, SalvageReport
 
 RECOVERY_METADATA = "plantfuse.recovery"
 
@@ -48,7 +48,7 @@ def recover(src: str | os.PathLike, dst: str | os.PathLike | None = None, *, par
     """Read ``src`` with the salvage reader and write every intact record to ``dst``
     (default ``NAME.recovered.mcap`` beside it); ``partial``: also the complete records at the
     start of a torn last chunk (unverified: no CRC covers them). Raises
-    :class:`plantfuse_station.mcap_salvage.McapFormatError` if ``src`` is not MCAP."""
+    :class:`plantfuse_station.recordings.salvage.McapFormatError` if ``src`` is not MCAP."""
     src = Path(src)
     dst = Path(dst) if dst is not None else default_output(src)
     if dst.resolve() == src.resolve():
