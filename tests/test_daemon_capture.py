@@ -57,7 +57,7 @@ def test_pushbroom_capture_completes_and_records_every_line(pushbroom_capture):
     cfg, station, produced, res, moving, events = pushbroom_capture
     o = res.outcome
     assert o.outcome == "completed", o.reason
-    assert res.mcap_path.name.startswith("daemon-pb_plant-7_") and res.mcap_path.name.endswith("Z.mcap")
+    assert res.mcap_path.name.startswith("daemon-pb_plant-7_") and res.mcap_path.name.endswith("Z-sim.mcap")  # virtual time
     assert o.lines_lost == 0 and o.lines_late == 0
     assert o.lines_recorded == len(produced)
     assert o.lines_recorded >= cfg.expected_lines()

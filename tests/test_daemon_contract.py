@@ -216,3 +216,32 @@ def test_plantfuse_run_without_hardware_waits_instead_of_dying(tmp_path):
     assert "waiting for devices: halogen_west:" in text and "waiting for devices: line_camera:" in text
     assert "NOT SAFE" not in text and "Traceback" not in text
     assert "daemon stopped: until reached (devices still missing)" in text
+
+
+def test_ctrl_c_in_a_client_leaves_the_daemons_capture_running_and_says_how_to_cancel(tmp_path, monkeypatch, capsys):
+    """Issue 14: a client's Ctrl-C stops only the waiting; the message names `plantfuse cancel`."""
+    monkeypatch.setenv("XDG_RUNTIME_DIR", str(tmp_path / "run"))
+    mine, _ = _configs(tmp_path)
+    real = control.request_streaming
+
+    async def interrupted(path, obj, on_progress, timeout=None):
+        def progress(*a) -> None:
+            raise KeyboardInterrupt  # the terminal's Ctrl-C, while the daemon streams progress
+
+        return await real(path, obj, progress, timeout)
+
+    monkeypatch.setattr(control, "request_streaming", interrupted)
+    with DaemonThread(mine) as dt:
+        rc = main(["capture", "--config", str(mine), "--plant", "k", "--out", str(tmp_path / "captures")])
+        err = capsys.readouterr().err
+        assert rc == 130 and "Traceback" not in err
+        assert f"plantfuse cancel --config {mine}" in err and "goes on with the capture" in err
+        t0 = time.monotonic()
+        while dt.daemon.current is None and time.monotonic() - t0 < 20:
+            time.sleep(0.02)
+        assert dt.daemon.current is not None and dt.daemon.current.plant_id == "k"  # still capturing
+        assert main(["cancel", "--config", str(mine)]) == 0
+        t0 = time.monotonic()
+        while dt.daemon.current is not None and time.monotonic() - t0 < 30:
+            time.sleep(0.05)
+        assert not any(lamp.on for lamp in dt.daemon.station.world.lamps.values())

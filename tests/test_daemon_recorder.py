@@ -55,6 +55,8 @@ def test_calibration_and_poses_round_trip():
 
 def test_file_name_is_station_plant_utc():
     assert capture_file_name("st-1", "bench A/03", 1_700_000_000 * 10**9) == "st-1_bench-A-03_20231114T221320Z.mcap"
+    # a stamp on the simulator's virtual clock says so (issue 14, item 6)
+    assert capture_file_name("st-1", "p", 1_700_000_000 * 10**9, simulated=True) == "st-1_p_20231114T221320Z-sim.mcap"
 
 
 def test_small_queue_blocks_but_loses_nothing(tmp_path):

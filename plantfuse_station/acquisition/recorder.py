@@ -43,11 +43,14 @@ class RecorderError(RuntimeError):
     """The recording failed (disk full, writer thread died); the message says why."""
 
 
-def capture_file_name(station_id: str, plant_id: str, started_ns: int) -> str:
-    """``<station>_<plant>_<UTC yyyymmddThhmmssZ>.mcap``; the plant id is made file-name safe."""
+def capture_file_name(station_id: str, plant_id: str, started_ns: int, simulated: bool = False) -> str:
+    """``<station>_<plant>_<UTC yyyymmddThhmmssZ>.mcap``; the plant id is made file-name safe.
+
+    ``simulated``: the stamp is on the simulator's virtual clock (it starts at the wall clock but
+    runs faster), and the name says so: ``...Z-sim.mcap``."""
     when = datetime.fromtimestamp(started_ns / 1e9, tz=timezone.utc).strftime("%Y%m%dT%H%M%S")
     plant = re.sub(r"[^A-Za-z0-9_.-]+", "-", plant_id).strip("-") or "plant"
-    return f"{station_id}_{plant}_{when}Z.mcap"
+    return f"{station_id}_{plant}_{when}Z{'-sim' if simulated else ''}.mcap"
 
 
 def unique_path(path: Path) -> Path:

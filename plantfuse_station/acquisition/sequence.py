@@ -38,7 +38,7 @@ from typing import Any, Callable
 import numpy as np
 
 from drivers.base import DepthFrame, LineFrame
-from drivers.clock import now_ns
+from drivers.clock import now_ns, time_is_simulated
 from drivers.errors import DeviceFault
 from drivers.flyscan import FlyStatus, LineCameraFlyer, ScanPlan, StageFlyer
 from drivers.aio import wait_for
@@ -531,7 +531,8 @@ class CaptureSequence:
     async def _run_locked(self) -> CaptureOutcome:
         o = self.outcome
         o.started_ns = now_ns()
-        o.capture_id = Path(capture_file_name(self.cfg.station_id, self.plant_id, o.started_ns)).stem
+        o.capture_id = Path(capture_file_name(self.cfg.station_id, self.plant_id, o.started_ns,
+                                              simulated=time_is_simulated())).stem
         self.phase = "preflight"
         self._progress("preflight", 0.0)
         try:

@@ -115,13 +115,23 @@ def run_capture_command(args: argparse.Namespace) -> int:
 
         req = {"cmd": "capture", "plant_id": plant, "position": args.position, "out_dir": str(out.resolve()),
                "process": not args.no_process, "config_digest": config_digest(cfg), "config_path": cfg.source_path}
-        if args.no_progress or args.json:
-            reply = asyncio.run(request(sock, req))
-        else:
-            from plantfuse_station.progress import CaptureProgress
+        from plantfuse_station.operation.signals import SignalExit
 
-            with CaptureProgress(f"{cfg.station_id} / {plant} (daemon)") as bar:
-                reply = asyncio.run(request_streaming(sock, req, bar.update))
+        try:
+            if args.no_progress or args.json:
+                reply = asyncio.run(request(sock, req))
+            else:
+                from plantfuse_station.progress import CaptureProgress
+
+                with CaptureProgress(f"{cfg.station_id} / {plant} (daemon)") as bar:
+                    reply = asyncio.run(request_streaming(sock, req, bar.update))
+        except (SignalExit, KeyboardInterrupt) as e:
+            # the daemon owns the hardware: leaving the client does not stop its capture
+            name = e.name if isinstance(e, SignalExit) else "SIGINT"
+            where = f" --config {cfg.source_path}" if cfg.source_path else ""
+            print(f"plantfuse capture: stopped waiting ({name}); the daemon goes on with the capture. "
+                  f"`plantfuse cancel{where}` stops it safely, `plantfuse status{where}` shows it", file=sys.stderr)
+            return SignalExit(name).exit_code
         if not reply.get("ok"):
             print(f"daemon refused the capture: {reply.get('error')}", file=sys.stderr)
             return Exit.DAEMON
