@@ -73,7 +73,9 @@ def test_config_check_warns_outside_the_range_and_prints_the_square_pixel_speed(
     from plantfuse_station.cli import main
 
     text = (ROOT / "configs" / "pushbroom.sim.yaml").read_text()
-    path = tmp_path / "slow.yaml"
+    (tmp_path / "configs").mkdir()
+    (tmp_path / "calibrations").symlink_to(ROOT / "calibrations")  # the station file's ../calibrations
+    path = tmp_path / "configs" / "slow.yaml"
     path.write_text(text.replace("frame_rate_hz: 60.0", "frame_rate_hz: 10.0"))
     assert main(["config", "check", str(path)]) == 0
     out = capsys.readouterr().out
