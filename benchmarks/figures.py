@@ -111,6 +111,14 @@ ROWS: tuple[Row, ...] = (
         ("pushbroom_reflectance_rmse_reduction_pct",), "78 (001)",
         ceiling="flat white and dark from the sim's noise-free rendering; shipped calibration",
         untraced="90.9"),
+    Row("pylon camera emulation, real time: free-run rate / configured 60 Hz; lines lost / recorded of 1199 planned "
+        "in a 20 s software-triggered scan; recorder time / bare mcap writer", "emulated",
+        ("pylon_frame_rate_ratio_to_configured", "pylon_lines_lost", "pylon_lines_recorded", "recorder_ratio_to_bare_writer"),
+        "", ">= 0.98 / 0 / 1199 /", fmt="{:.4g}", untraced="0.95 / 6 / - / 1.28 at load ~6"),
+    Row("interrupts: real-time trials with signals over all phases; lamps left on; runaway captures; outcome "
+        "recorded; slowest exit without processing, s", "interrupts",
+        ("interrupt_trials", "lamps_left_on", "runaway_captures", "outcome_recorded_fraction", "exit_seconds_max"),
+        "", ">= 30 / 0 / 0 / 1.0 / <= 2", untraced="36 / 0 / 0 / 1.0 / 1.78 at load 6.8"),
     Row("SIGKILL mid-scan: lines readable / lines flushed", "faults", ("sigkill_recovery_ratio",), untraced="1.0"),
     Row("soak: captures with random faults, lines lost / lamps left on", "faults",
         ("soak_lines_lost", "soak_lamps_left_on"), untraced="0 / 0 over 200 captures"),
