@@ -62,7 +62,9 @@ def test_hold_time_on_a_concurrent_future() -> None:
 
     value, elapsed = run(main())
     assert value == 7
-    assert 0.025 <= elapsed < 1.0
+    # virtual time moves by the real time the loop waits in select while the work is held, not
+    # by the 5 s timeout; the loop's own work before it waits (ms on a loaded host) is not counted
+    assert 0.01 <= elapsed < 1.0
 
 
 def test_wall_clock_stamps_follow_virtual_time() -> None:
