@@ -566,7 +566,22 @@ def _as_uint16(image: NDArray) -> NDArray[np.uint16]:
 
 
 # ------------------------------------------------------------------------------ line camera
-class PylonLineCamera(LineScanCamera):
+class _OnGrabber:
+    """A camera device whose connection, closing and health are its :class:`PylonGrabber`'s."""
+
+    grabber: PylonGrabber
+
+    async def connect(self, timeout: float = DEFAULT_TIMEOUT_S) -> None:
+        await self.grabber.open(timeout)
+
+    async def close(self) -> None:
+        await self.grabber.close()
+
+    async def health(self) -> DeviceHealth:
+        return await self.grabber.health()
+
+
+class PylonLineCamera(_OnGrabber, LineScanCamera):
     """A pushbroom spectral camera on pylon: each frame is bands rows x pixels columns, one
     line of the scan; free-running at ``frame_rate_hz`` or triggered by the stage (``line``)."""
 
@@ -584,15 +599,6 @@ class PylonLineCamera(LineScanCamera):
         self.grabber = PylonGrabber(name, cfg, cfg.pixels, bands, rate, cfg.integration_ms, cfg.buffer_lines)
         self._next_index = 0  # line indices keep increasing across acquisitions (block ids restart at 0)
         self._base = 0
-
-    async def connect(self, timeout: float = DEFAULT_TIMEOUT_S) -> None:
-        await self.grabber.open(timeout)
-
-    async def close(self) -> None:
-        await self.grabber.close()
-
-    async def health(self) -> DeviceHealth:
-        return await self.grabber.health()
 
     async def describe(self) -> dict[str, Any]:
         return {"model": f"pylon pushbroom camera ({self.grabber.identity.get('model', '?')})",
@@ -635,7 +641,7 @@ class PylonLineCamera(LineScanCamera):
 
 
 # ------------------------------------------------------------------------------ snapshot camera
-class PylonSnapshotCamera(SnapshotCamera):
+class PylonSnapshotCamera(_OnGrabber, SnapshotCamera):
     """A snapshot mosaic camera on pylon: one frame per capture (software trigger, or a free-run
     frame), unpacked with :func:`drivers.vendor.demosaic_snapshot`."""
 
@@ -649,15 +655,6 @@ class PylonSnapshotCamera(SnapshotCamera):
         self.grabber = PylonGrabber(name, cfg, self.intrinsics.width * self.pattern,
                                     self.intrinsics.height * self.pattern, None, cfg.integration_ms, 2)
         self._seq = 0
-
-    async def connect(self, timeout: float = DEFAULT_TIMEOUT_S) -> None:
-        await self.grabber.open(timeout)
-
-    async def close(self) -> None:
-        await self.grabber.close()
-
-    async def health(self) -> DeviceHealth:
-        return await self.grabber.health()
 
     async def describe(self) -> dict[str, Any]:
         return {"model": f"pylon snapshot mosaic camera ({self.grabber.identity.get('model', '?')})",

@@ -690,14 +690,7 @@ class SalvageReader:
         except Exception:  # noqa: BLE001 - damaged: find out what and keep what can be kept, below
             pass
         else:
-            rep.chunks_ok += 1
-            for r in recs:
-                if isinstance(r, Schema):
-                    yield from self._define(r, None, pending)
-                elif isinstance(r, Channel):
-                    yield from self._define(None, r, pending)
-                elif isinstance(r, Message):
-                    yield from self._message(r, pending)
+            yield from self._chunk_ok(recs, pending)
             return
         try:
             data = _decompress(chunk)
@@ -719,7 +712,11 @@ class SalvageReader:
             self._salvage_definitions(recs)
             rep.chunks_dropped.append(Damage(pos, "bad_record", f"chunk content: {problem}", size))
             return
-        rep.chunks_ok += 1
+        yield from self._chunk_ok(recs, pending)
+
+    def _chunk_ok(self, recs: list, pending: list[Message]):
+        """The records of a chunk that read whole, in order."""
+        self.report.chunks_ok += 1
         for r in recs:
             if isinstance(r, Schema):
                 yield from self._define(r, None, pending)
