@@ -134,7 +134,7 @@ def _plant_views(cfg, geo, angles: list[float]):
                 truth = world.depth_render(station.depth.pose, dintr, t)
                 cloud = snapshot_cloud(depth, dintr, dpose, frame.cube, spec_intr, spose, view_id=k,
                                        wavelengths_nm=frame.wavelengths_nm)
-                cloud.meta["integration_ms"] = frame.exposure_ms
+                cloud.integration_ms = frame.exposure_ms
                 r, c = cloud.grid_index.T
                 obj = truth["object"][r, c]
                 hits = Hits(obj >= 0, np.zeros(len(obj)), truth["point_platform"][r, c], np.zeros((len(obj), 3)), obj)
@@ -198,9 +198,9 @@ def run(quick: bool = False) -> list[Figure]:
     corrected, conventional, use = [], [], []
     for v in views:
         c = v["cloud"]
-        rc, info = correct_cloud(c, ann, lamps, c.meta["integration_ms"], dark, rho, max_dn, bounds, ref_max,
+        rc, info = correct_cloud(c, ann, lamps, c.integration_ms, dark, rho, max_dn, bounds, ref_max,
                                  shadow_depth=v["shadow_depth"])
-        rs, info_s = correct_cloud(c, search, lamps, c.meta["integration_ms"], dark, rho, max_dn, bounds, ref_max,
+        rs, info_s = correct_cloud(c, search, lamps, c.integration_ms, dark, rho, max_dn, bounds, ref_max,
                                    shadow_depth=v["shadow_depth"])
         conv, _ = reflectance_from_rates(info["plant_rate"], v["white_rate"], rho)
         ok = v["leaf"] & ~np.any(info["flags"] != 0, 1) & np.all(np.isfinite(conv), 1)
@@ -255,8 +255,7 @@ def run(quick: bool = False) -> list[Figure]:
     for v, ok_v in zip(views, use):
         c = v["cloud"]
         truth = v["normal_true"][ok_v]
-        for name, cc in (("ray", c), ("svd", replace(c, meta={k: x for k, x in c.meta.items()
-                                                            if k != "depth_origin_mm"}))):
+        for name, cc in (("ray", c), ("svd", replace(c, depth_origin_mm=None))):
             n = cloud_normals_for_speed(cc)[ok_v]
             errs[name].append(np.degrees(np.arccos(np.clip(np.abs(np.einsum("ij,ij->i", n, truth)), 0, 1))))
     figs += [Figure(f"leaf_normal_error_median_deg_{k}", float(np.median(np.concatenate(e))), "deg")
@@ -274,7 +273,7 @@ def run(quick: bool = False) -> list[Figure]:
     def correct_with(pred) -> None:
         lf = light_field_features(pts, nrm, c0.view_origin_mm, lamps)
         r = pred.predict(lf.features)
-        reflectance_from_rates((dn - dark) / c0.meta["integration_ms"], r, rho, bounds, ref_max)
+        reflectance_from_rates((dn - dark) / c0.integration_ms, r, rho, bounds, ref_max)
 
     figs += [Figure("ann_seconds_per_image", best_of(lambda: correct_with(ann), 2), "s"),
              Figure("search_seconds_per_image", best_of(lambda: correct_with(search), 1), "s"),

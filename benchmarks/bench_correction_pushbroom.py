@@ -56,11 +56,12 @@ def run(quick: bool = False) -> list[Figure]:
         t_pipeline = time.perf_counter() - t0
         if products_c.errors:
             raise RuntimeError(f"pipeline failed: {products_c.errors}")
-        dn_cloud = products_c.data["clouds_dn"][0]
-        refl_cloud = products_c.data["clouds"][0]
+        assert products_c.data.clouds_dn and products_c.data.clouds
+        dn_cloud = products_c.data.clouds_dn[0]
+        refl_cloud = products_c.data.clouds[0]
     wl = np.asarray(dn_cloud.wavelengths_nm, float)
     plant = plant_mask(dn_cloud, 0.5, offset=float(cfg.devices.line_camera.dark_dn))
-    flags = np.asarray(refl_cloud.attributes["reflectance_flags"])
+    flags = np.asarray(refl_cloud.reflectance_flags)
     flags_any = flags != 0 if flags.ndim == 1 else np.any(flags != 0, axis=1)
     good = plant & ~flags_any & np.all(np.isfinite(refl_cloud.spectra), axis=1)
     truth = leaf_reflectance(wl)

@@ -303,4 +303,5 @@ def snapshot_cloud(depth_mm: np.ndarray, depth_intr: PinholeIntrinsics, depth_po
                          grid_index=np.column_stack([rows[vis], cols[vis]]), grid_shape=depth_mm.shape,
                          view_origin_mm=spec_pose.translation.copy(), view_id=view_id,
                          attributes={"max_source_dn": peak, "spectral_uv": uv[vis].astype(np.float32)},
-                         meta={"mapping": "surveyed geometry", "depth_origin_mm": depth_pose.translation.tolist()})
+                         depth_origin_mm=np.asarray(depth_pose.translation, float).copy(),
+                         meta={"mapping": "surveyed geometry"})

@@ -660,7 +660,7 @@ class StationConfig(Strict):
     source_path: str | None = Field(default=None, exclude=True)
 
     @property
-    def family(self) -> str:
+    def family(self) -> Literal["pushbroom", "snapshot"]:
         return self.capture.family
 
     @property

@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
+
+from drivers.geometry import PinholeIntrinsics, Pose
 
 
 @dataclass
@@ -21,10 +23,18 @@ class SpectralCloud:
 
     Pushbroom clouds (:mod:`processing.fusion`) are rigid: ``points_mm`` is where the points
     were when the depth was taken (stage at ``meta["depth_stage_position_mm"]``); each point was
-    imaged displaced by ``attributes["imaging_shift_mm"]`` (N, 3), so its station position at
+    imaged displaced by ``imaging_shift_mm`` (N, 3), so its station position at
     imaging time (what lamp directions need) is ``points_mm + imaging_shift_mm``, and
-    ``view_origin_mm`` is the camera centre relative to that. ``meta["frame"]`` is "station" or
-    "depth" (no station pose in the calibration).
+    ``view_origin_mm`` is the camera centre relative to that.
+
+    What a later stage reads of a cloud is a typed field (issue 19: no string keys into ``meta``
+    between stages): ``frame`` (:data:`FRAMES`), the depth sensor's pose in the station frame and
+    its intrinsics (the lattice's pixel footprint), the depth camera's centre when no pose gives it,
+    whether ``view_origin_mm`` is the RGB-D camera centre standing in for the spectral camera's
+    (snapshot registration), the dark level already subtracted from ``spectra``, the spectral
+    camera's integration time, the plant mask and the correction's per-band flags. ``meta`` is
+    provenance only (fusion counts, options, the registration method): reported, never read by
+    another stage.
 
     ``rgb`` (N, 3) uint8: the colour every export shows (PLY ``red green blue``, the products
     MCAP's ``foxglove.PointCloud``); a stage sets it where it has a better colour than the
@@ -43,6 +53,18 @@ class SpectralCloud:
     attributes: dict[str, np.ndarray] = field(default_factory=dict)  # per-point extras (plant mask, leaf id, flags)
     meta: dict[str, Any] = field(default_factory=dict)
     rgb: np.ndarray | None = None  # (N, 3) uint8 display colour; None: pseudo-RGB of the spectra
+    # the frame of points_mm: "station", "depth" (the depth sensor's; no station pose known),
+    # "camera:rgbd" (the RGB-D camera's), "holder" (a merged multiview model); "" unknown
+    frame: str = ""
+    depth_pose_station: Pose | None = None  # depth sensor -> station (station-frame clouds)
+    depth_intrinsics: PinholeIntrinsics | None = None  # of the organised depth lattice (traits' pixel areas)
+    depth_origin_mm: np.ndarray | None = None  # (3,) depth camera centre in the cloud's frame, if no pose gives it
+    view_origin_stand_in: bool = False  # view_origin_mm is the RGB-D camera centre, not the spectral camera's
+    dark_subtracted_dn: float = 0.0  # DN already taken off ``spectra`` (0: raw camera DN)
+    integration_ms: float | None = None  # the spectral camera's integration time, when the cloud's source says it
+    imaging_shift_mm: np.ndarray | None = None  # (N, 3) pushbroom: platform travel from depth to imaging time
+    plant_mask: np.ndarray | None = None  # (N,) bool: the points that are plant, when a stage knows it
+    reflectance_flags: np.ndarray | None = None  # (N, B) int: processing.correction's per-point, per-band flags
 
     def __len__(self) -> int:
         return len(self.points_mm)
@@ -54,7 +76,9 @@ class SpectralCloud:
             a = np.asarray(a)
             return a[mask] if a.ndim >= 1 and len(a) == len(self.points_mm) else a
 
-        return SpectralCloud(self.points_mm[mask], self.spectra[mask], self.wavelengths_nm, sel(self.grid_index),
-                             self.grid_shape, sel(self.view_origin_mm), sel(self.normals), self.quantity,
-                             self.view_id, {k: v[mask] for k, v in self.attributes.items()}, dict(self.meta),
-                             sel(self.rgb))
+        return replace(self, points_mm=self.points_mm[mask], spectra=self.spectra[mask],
+                       grid_index=sel(self.grid_index), view_origin_mm=sel(self.view_origin_mm),
+                       normals=sel(self.normals), attributes={k: v[mask] for k, v in self.attributes.items()},
+                       meta=dict(self.meta), rgb=sel(self.rgb), plant_mask=sel(self.plant_mask),
+                       reflectance_flags=sel(self.reflectance_flags),
+                       imaging_shift_mm=sel(self.imaging_shift_mm))

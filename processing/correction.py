@@ -19,7 +19,7 @@ highlights and from reference predictions near zero): see the ``FLAG_*`` bits.
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
-from typing import Protocol
+from typing import Literal, Protocol, overload
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -159,38 +159,46 @@ def imaging_geometry(cloud: SpectralCloud) -> tuple[np.ndarray, np.ndarray, np.n
     (N, 3) in the station frame.
 
     Pushbroom clouds of :mod:`processing.fusion` are rigid at depth time and carry
-    ``attributes["imaging_shift_mm"]``: the points were imaged at ``points + shift`` and
+    ``imaging_shift_mm``: the points were imaged at ``points + shift`` and
     ``view_origin_mm`` is the camera centre *relative to* that imaging position. Their lattice
     (for normals) is the depth-time cloud, the same surface shape. Other clouds (snapshot) give
     the camera centre in ``view_origin_mm`` and may give a separate lattice in
     ``attributes["points_lattice_mm"]``.
     """
     pts = np.asarray(cloud.points_mm, float)
-    if cloud.meta.get("frame") == "depth" or str(cloud.meta.get("frame", "")).startswith("camera"):
+    if cloud.frame == "depth" or cloud.frame.startswith("camera"):
         raise ValueError("cloud is in the depth sensor's frame (the calibration has no station pose); "
                          "light-field features need station-frame points to meet the lamp positions")
     if cloud.view_origin_mm is None:
         raise ValueError("cloud has no view_origin_mm; light-field features need where the camera was")
     vo = np.broadcast_to(np.asarray(cloud.view_origin_mm, float), pts.shape)
-    if "imaging_shift_mm" in cloud.attributes:
-        at_image = pts + np.asarray(cloud.attributes["imaging_shift_mm"], float)
+    if cloud.imaging_shift_mm is not None:
+        at_image = pts + np.asarray(cloud.imaging_shift_mm, float)
         return at_image, at_image + vo, pts
     return pts, vo, np.asarray(cloud.attributes.get("points_lattice_mm", pts), float)
 
 
 def depth_origin(cloud: SpectralCloud) -> np.ndarray | None:
     """Centre (3,) of the depth camera whose image is the cloud's lattice, in the lattice's frame:
-    ``meta["depth_origin_mm"]``, else the translation of ``meta["depth_pose_station"]`` (the
-    fusion stage's clouds), else None."""
-    if cloud.meta.get("depth_origin_mm") is not None:
-        o = np.asarray(cloud.meta["depth_origin_mm"], float)
+    ``cloud.depth_origin_mm``, else the translation of ``cloud.depth_pose_station`` (the fusion
+    and registration stages' station-frame clouds), else None."""
+    if cloud.depth_origin_mm is not None:
+        o = np.asarray(cloud.depth_origin_mm, float)
         if o.shape != (3,) or not np.all(np.isfinite(o)):
-            raise ValueError(f"cloud meta depth_origin_mm must be 3 finite values, got {cloud.meta['depth_origin_mm']!r}")
+            raise ValueError(f"cloud depth_origin_mm must be 3 finite values, got {cloud.depth_origin_mm!r}")
         return o
-    pose = cloud.meta.get("depth_pose_station")
-    if isinstance(pose, dict) and "translation_mm" in pose:
-        return np.asarray(pose["translation_mm"], float).reshape(3)
+    if cloud.depth_pose_station is not None:
+        return np.asarray(cloud.depth_pose_station.translation, float).reshape(3)
     return None
+
+
+@overload
+def cloud_normals(cloud: SpectralCloud, window: int = 7, return_residual: Literal[False] = False) -> np.ndarray: ...
+
+
+@overload
+def cloud_normals(cloud: SpectralCloud, window: int = 7, *, return_residual: Literal[True]
+                  ) -> tuple[np.ndarray, np.ndarray | None]: ...
 
 
 def cloud_normals(cloud: SpectralCloud, window: int = 7, return_residual: bool = False
@@ -214,10 +222,13 @@ def cloud_normals(cloud: SpectralCloud, window: int = 7, return_residual: bool =
         on[r, c] = True
         origin = depth_origin(cloud)
         if origin is not None:
-            n, res = normals_ray(grid, origin, window, mask=on, return_residual=True)
-            n, resid = n[r, c], res[r, c]
+            ray = normals_ray(grid, origin, window, mask=on, return_residual=True)
+            assert isinstance(ray, tuple)  # return_residual=True: (normals, residuals)
+            n, resid = ray[0][r, c], ray[1][r, c]
         else:
-            n = normals_svd(grid, window, mask=on)[r, c]
+            svd = normals_svd(grid, window, mask=on)
+            assert isinstance(svd, np.ndarray)  # return_quality=False: the normals alone
+            n = svd[r, c]
     else:
         import open3d as o3d
 
@@ -255,7 +266,7 @@ def correct_cloud(cloud: SpectralCloud, predictor: ReferencePredictor, lamps_mm:
                   normal_residual_factor: float | None = 3.0, normal_residual_min_mm: float = 1.5
                   ) -> tuple[SpectralCloud, dict[str, np.ndarray]]:
     """Correct a DN cloud to reflectance. Returns the reflectance cloud (flags in
-    ``attributes["reflectance_flags"]``, the features in ``attributes["light_field"]``) and the
+    ``reflectance_flags``, the features in ``attributes["light_field"]``) and the
     intermediate arrays (``reference_rate``, ``plant_rate``, ``flags``, ``features``).
 
     Points within ``edge_radius_px`` of another surface get ``FLAG_EDGE`` (needs the organised
@@ -299,11 +310,10 @@ def correct_cloud(cloud: SpectralCloud, predictor: ReferencePredictor, lamps_mm:
             sh |= shadowed(pts, lamp, *shadow_depth)
         flags[sh] |= FLAG_SHADOW
     attrs = dict(cloud.attributes)
-    attrs["reflectance_flags"] = flags
     attrs["light_field"] = lf.features.astype(np.float32)
     meta = {**cloud.meta, "correction_method": predictor.method, "light_field_names": lf.names,
             "flags": {name: bit for bit, name in FLAG_NAMES.items()}}
     # the normals the features were computed with go with the cloud (and into its PLY)
     out = replace(cloud, spectra=refl, quantity="reflectance", attributes=attrs, meta=meta,
-                  normals=np.asarray(normals, np.float32))
+                  normals=np.asarray(normals, np.float32), reflectance_flags=flags)
     return out, {"reference_rate": ref_rate, "plant_rate": plant_rate, "flags": flags, "features": lf.features}

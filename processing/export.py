@@ -143,7 +143,7 @@ def parse_ply_wavelengths(comments: Iterable[str], bands: int | None = None) -> 
 
 def ply_header(cloud: SpectralCloud, dtype: np.dtype, comments: Iterable[str] = ()) -> bytes:
     lines = ["ply", "format binary_little_endian 1.0",
-             f"comment plantfuse-station spectral cloud: frame {cloud.meta.get('frame', '?')}, "
+             f"comment plantfuse-station spectral cloud: frame {cloud.frame or '?'}, "
              f"quantity {cloud.quantity}, view {cloud.view_id}",
              f"comment bands {cloud.spectra.shape[1]}: properties band_000 ..., wavelengths below and in the "
              "sidecar .bands.json"]
@@ -169,7 +169,7 @@ def ply_sidecar(cloud: SpectralCloud, ply_name: str, dtype: np.dtype) -> dict[st
     wl = np.asarray(cloud.wavelengths_nm, float)
     return {"ply": ply_name, "points": len(cloud), "quantity": cloud.quantity,
             "unit": "reflectance (0-1)" if cloud.quantity == "reflectance" else "DN",
-            "frame": str(cloud.meta.get("frame", "")), "position_unit": "mm",
+            "frame": cloud.frame, "position_unit": "mm",
             "properties": list(dtype.names or ()), "normals": cloud.normals is not None,
             "bands": [{"property": f"band_{k:03d}", "wavelength_nm": float(w)} for k, w in enumerate(wl)],
             "wavelength_units": "Nanometers"}

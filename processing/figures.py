@@ -108,7 +108,7 @@ def plant_figure(path: str | Path, cloud: SpectralCloud, ndvi_values: np.ndarray
     if cell_mm is None:  # about the points' own spacing
         span = max(np.ptp(pts[:, 0]), np.ptp(pts[:, 1]), 1.0)
         cell_mm = max(span / np.sqrt(len(pts)) * 1.2, 0.25)
-    station = cloud.meta.get("frame", "station") == "station"
+    station = (cloud.frame or "station") == "station"
     rgb, nm, true = composite(spectra, cloud.wavelengths_nm, offset=offset)
     img, ext = _top_raster(pts, rgb, cell_mm)
     img = np.where(np.isnan(img), 0.15, img)  # no point: dark grey
@@ -206,7 +206,7 @@ def leaf_spectra_figure(path: str | Path, cloud: SpectralCloud, labels: np.ndarr
 
     labels = np.asarray(labels)
     ids = [int(i) for i in np.unique(labels) if i >= 0]
-    flags = cloud.attributes.get("reflectance_flags")
+    flags = cloud.reflectance_flags
     if flags is not None:  # per point, or per point and band: a point is clean with no flag in any band
         f = np.asarray(flags)
         clean = ~np.any(f.reshape(len(f), -1) != 0, axis=1)

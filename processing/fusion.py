@@ -23,9 +23,9 @@ image coordinate and the corresponding pixel value was assigned to each point"),
    larger than memory is never loaded whole; the pages of each block are released after use.
 
 The points are returned in the station frame when the calibration knows the depth sensor's
-pose in it (``depth_pose_station``), else in the depth sensor's frame (``meta["frame"]``). They
+pose in it (``depth_pose_station``), else in the depth sensor's frame (``cloud.frame``). They
 are the rigid cloud as it stood when the depth was taken; a point was *imaged* displaced by
-``attributes["imaging_shift_mm"]`` (the platform's travel between the two moments), and
+``imaging_shift_mm`` (the platform's travel between the two moments), and
 ``view_origin_mm`` is the camera centre relative to the point at that moment.
 """
 
@@ -199,13 +199,13 @@ def fuse_pushbroom(depth_mm: np.ndarray, intrinsics: PinholeIntrinsics, calibrat
         points_mm=points, spectra=spectra, wavelengths_nm=wl, grid_index=np.stack([rows, cols], 1),
         grid_shape=tuple(depth_mm.shape), view_origin_mm=view, quantity="dn",
         attributes={"u": u[sel].astype(np.float32), "v": v[sel].astype(np.float32),
-                    "stage_position_mm": p_star[sel], "imaging_shift_mm": shift},
-        meta={"frame": frame, "depth_stage_position_mm": float(depth_stage_position_mm),
+                    "stage_position_mm": p_star[sel]}, imaging_shift_mm=shift,
+        frame=frame, depth_pose_station=None if frame == "depth" else calibration.depth_pose_station,
+        depth_intrinsics=intrinsics,
+        meta={"depth_stage_position_mm": float(depth_stage_position_mm),
               "platform_motion": motion.tolist(), "positions": options.positions,
               "positions_smoothed": smoothed, "occlusion": options.occlusion, "counts": counts,
               "cube_shape": [lines, pixels, bands], "calibration_station": calibration.station_id,
-              "depth_intrinsics": intrinsics.to_dict(),
-              "depth_pose_station": None if frame == "depth" else calibration.depth_pose_station.to_dict(),
               "calibration_model": calibration.model})
 
 
@@ -253,11 +253,12 @@ def ray_occluded(grid: np.ndarray, surface_mask: np.ndarray, fx: float, pts: np.
     scene = o3d.t.geometry.RaycastingScene()
     verts = np.nan_to_num(grid.reshape(-1, 3)).astype(np.float32)
     mesh = o3d.t.geometry.TriangleMesh()
-    mesh.vertex.positions = o3d.core.Tensor(verts)
-    mesh.triangle.indices = o3d.core.Tensor(tris.astype(np.int32))
+    # open3d's stubs give Tensor(np_array) no default dtype/device (the library has them)
+    mesh.vertex.positions = o3d.core.Tensor(verts)  # type: ignore[call-overload]
+    mesh.triangle.indices = o3d.core.Tensor(tris.astype(np.int32))  # type: ignore[call-overload]
     scene.add_triangles(mesh)
     rays = np.concatenate([origin, direction], 1).astype(np.float32)
-    t_hit = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
+    t_hit = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()  # type: ignore[call-overload]
     out[idx] = t_hit < (length - options.ray_clearance_mm)
     return out
 

@@ -24,7 +24,8 @@ from .cloud import SpectralCloud
 __all__ = ["holder_pose", "MultiviewResult", "merge_views", "view_spread"]
 
 
-def holder_pose(angle_deg: float, axis_point_mm: np.ndarray, axis_direction: np.ndarray = (0.0, 0.0, 1.0)) -> Pose:
+def holder_pose(angle_deg: float, axis_point_mm: np.ndarray,
+                axis_direction: np.ndarray | tuple[float, float, float] = (0.0, 0.0, 1.0)) -> Pose:
     """Holder -> station at holder angle ``angle_deg`` (rotation by the angle about the axis
     through ``axis_point_mm``, right-handed about ``axis_direction``)."""
     from scipy.spatial.transform import Rotation
@@ -105,7 +106,8 @@ def view_spread(keys_per_view: list[np.ndarray], spectra_per_view: list[np.ndarr
 
 
 def merge_views(clouds: list[SpectralCloud], angles_deg: list[float], axis_point_mm: np.ndarray,
-                axis_direction: np.ndarray = (0.0, 0.0, 1.0), voxel_mm: float = 3.0, icp: bool = True,
+                axis_direction: np.ndarray | tuple[float, float, float] = (0.0, 0.0, 1.0), voxel_mm: float = 3.0,
+                icp: bool = True,
                 icp_max_dist_mm: float = 6.0, use: list[np.ndarray] | None = None) -> MultiviewResult:
     """Merge per-view clouds (station frame) into one holder-frame model (see module doc).
     ``use`` (per view, bool (N,)) selects the points that take part (e.g. plant, unflagged)."""
@@ -167,5 +169,5 @@ def merge_views(clouds: list[SpectralCloud], angles_deg: list[float], axis_point
     ms /= np.maximum(nv, 1)[:, None]
     merged = SpectralCloud(mp, ms.astype(np.float32), clouds[0].wavelengths_nm, quantity=clouds[0].quantity,
                            view_id=-1, attributes={"views": nv.astype(np.int16)},
-                           meta={"frame": "holder", "voxel_mm": voxel_mm, "views": len(clouds)})
+                           frame="holder", meta={"voxel_mm": voxel_mm, "views": len(clouds)})
     return MultiviewResult(merged, poses, fit, rmse, spread, nv.astype(int))

@@ -22,8 +22,6 @@ from scipy import ndimage
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-from drivers.geometry import Pose
-
 from .cloud import SpectralCloud
 from .depthgrid import DEFAULT_MAX_STRETCH, edge_ok, organise
 
@@ -71,7 +69,7 @@ def label_leaves(cloud: SpectralCloud, plant: np.ndarray, fx: float | None = Non
                  min_leaf_area_mm2: float = 300.0) -> np.ndarray:
     """Leaf label per point (-1: not a leaf), parts numbered by decreasing size.
 
-    ``fx`` is the depth camera's focal length in pixels (default: the cloud's meta); it sets the
+    ``fx`` is the depth camera's focal length in pixels (default: the cloud's ``depth_intrinsics``); it sets the
     jump rule's pixel footprint, and the size filter uses each point's footprint ``(z / fx)^2``.
     """
     fx = depth_fx(cloud) if fx is None else fx
@@ -106,17 +104,15 @@ def label_leaves(cloud: SpectralCloud, plant: np.ndarray, fx: float | None = Non
 
 def depth_frame_points(cloud: SpectralCloud) -> np.ndarray:
     """Points in the depth sensor's frame (the jump rule and footprints are about its rays)."""
-    frame = str(cloud.meta.get("frame", ""))
+    frame = cloud.frame
     if frame == "depth" or frame.startswith("camera"):  # an RGB-D camera frame is its depth frame
         return cloud.points_mm
-    dps = cloud.meta.get("depth_pose_station")
-    if dps is None:
-        raise SegmentationError("the cloud is in the station frame but its meta has no 'depth_pose_station'")
-    return Pose.from_dict(dps).inverse().apply(cloud.points_mm)
+    if cloud.depth_pose_station is None:
+        raise SegmentationError("the cloud is in the station frame but has no depth_pose_station")
+    return cloud.depth_pose_station.inverse().apply(cloud.points_mm)
 
 
 def depth_fx(cloud: SpectralCloud) -> float:
-    intr = cloud.meta.get("depth_intrinsics")
-    if not intr or "fx" not in intr:
-        raise SegmentationError("the cloud's meta has no 'depth_intrinsics' (fx): cannot size its pixels")
-    return float(intr["fx"])
+    if cloud.depth_intrinsics is None:
+        raise SegmentationError("the cloud has no depth_intrinsics (fx): cannot size its pixels")
+    return float(cloud.depth_intrinsics.fx)

@@ -133,7 +133,7 @@ def leaf_traits(cloud: SpectralCloud, labels: np.ndarray, fx: float | None = Non
     depth_pts = depth_frame_points(cloud)
     grid = organise(depth_pts, cloud.grid_index, cloud.grid_shape)
     vi = ndvi(cloud.spectra, cloud.wavelengths_nm, offset=ndvi_offset)
-    vertical = cloud.meta.get("frame") == "station"
+    vertical = cloud.frame == "station"
     out: list[LeafTraits] = []
     for leaf in np.unique(labels[labels >= 0]):
         sel = labels == leaf
@@ -155,8 +155,8 @@ def leaf_traits(cloud: SpectralCloud, labels: np.ndarray, fx: float | None = Non
 
 
 def _to_cloud_frame(cloud: SpectralCloud, depth_points: np.ndarray) -> np.ndarray:
-    if cloud.meta.get("frame") == "depth":
+    if cloud.frame == "depth":
         return depth_points
-    from drivers.geometry import Pose
-
-    return Pose.from_dict(cloud.meta["depth_pose_station"]).apply(depth_points)
+    if cloud.depth_pose_station is None:
+        raise ValueError(f"the cloud is in the {cloud.frame!r} frame but has no depth_pose_station")
+    return cloud.depth_pose_station.apply(depth_points)

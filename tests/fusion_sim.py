@@ -20,7 +20,7 @@ from drivers.base import DepthFrame
 from drivers.sim.devices import SimDepthSensor, SimLineCamera, sensor_dn
 from drivers.sim.world import SimWorld
 from plantfuse_station.config import load_station
-from plantfuse_station.stages.pipeline import CaptureInputs
+from plantfuse_station.stages.pipeline import CaptureInputs, StationCalibration
 from sim_truth import truth_calibration
 
 CONFIGS = Path(__file__).resolve().parent / "configs"
@@ -83,7 +83,7 @@ def build_capture(config, position_noise_mm: float = 0.0, depth_frames: int | No
     recorded = positions + (rng.normal(0.0, position_noise_mm, len(positions)) if position_noise_mm else 0.0)
     frame = DepthFrame(depth, sensor.intrinsics, int(t * 1e9), 1, frames_averaged=n)
     inputs = CaptureInputs(
-        capture_id=f"sim-{cfg.station_id}", station=cfg, calibration=truth_calibration(cfg).to_dict(),
+        capture_id=f"sim-{cfg.station_id}", station=cfg, calibration=StationCalibration(truth_calibration(cfg).to_dict()),
         family="pushbroom", plant_id="sim-plant", depth=frame, depth_stage_position_mm=depth_position,
         cube=np.stack(noisy), wavelengths_nm=cam.wavelengths_nm, line_positions_mm=recorded,
         line_timestamps_ns=(t_mid * 1e9).astype(np.int64), line_indices=np.arange(len(t_mid)))

@@ -35,10 +35,10 @@ def summary(inputs: CaptureInputs, products: Products) -> None:
     products.path("summary.json").write_text(json.dumps({"lines": len(inputs.cube), "band_mean": mean.tolist()},
                                                         sort_keys=True) + "\n")
     products.add_file("summary", products.path("summary.json"))
-    cal = inputs.calibration or {}
     products.metrics["traits"] = {"lines": int(len(inputs.cube)), "band_mean_dn": np.float32(mean.mean()),
                                   "depth_valid_fraction": valid,
-                                  "focal_length_px": cal.get("focal_length_px"),
+                                  "focal_length_px": None if inputs.calibration is None
+                                  else inputs.calibration.pushbroom("test").focal_length_px,
                                   "bands": [{"nm": float(w), "mean_dn": float(m)}
                                             for w, m in zip(inputs.wavelengths_nm[:2], mean[:2])]}
 

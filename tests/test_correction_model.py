@@ -152,7 +152,7 @@ def test_correct_cloud_recovers_reflectance(model):
         assert interior.sum() > 200 and np.any(info["flags"] & FLAG_EDGE)  # the patch border
         err = np.abs(out.spectra[interior] - 0.4)
         assert np.median(err) < (0.02 if pred.method == "ann" else 0.06), pred.method
-        assert out.attributes["reflectance_flags"].shape == out.spectra.shape
+        assert out.reflectance_flags.shape == out.spectra.shape
 
 
 def test_correct_cloud_refuses_bad_input(model):

@@ -37,7 +37,7 @@ def test_identical_spectra_have_no_spread_and_merge_one_model():
     res = merge_views(cl, angles, np.zeros(3), icp=False)
     assert res.spread["voxels_multi_view"] > 100
     assert res.spread["mean_distance"] == pytest.approx(0.0, abs=1e-6)
-    assert res.cloud.meta["frame"] == "holder"
+    assert res.cloud.frame == "holder"
     # every merged point lies on the holder-frame surface
     assert np.abs(res.cloud.points_mm[:, 2] - 100).max() < 20
     assert np.allclose(res.cloud.spectra, [0.1, 0.2, 0.5, 0.6], atol=1e-6)

@@ -85,13 +85,13 @@ def test_cloud_normals_use_the_ray_fit_when_the_depth_camera_is_known():
                           grid_index=np.column_stack([r, c]), grid_shape=(h, w), view_origin_mm=np.zeros(3))
     assert depth_origin(cloud) is None
     n_svd = cloud_normals(cloud)
-    cloud.meta["depth_origin_mm"] = [0.0, 0.0, 0.0]
+    cloud.depth_origin_mm = np.zeros(3)
     assert np.allclose(depth_origin(cloud), 0)
     n_ray, resid = cloud_normals(cloud, return_residual=True)
     assert resid is not None and resid.shape == (h * w,)
     assert np.allclose(n_ray.reshape(h, w, 3), normals_ray(pts, np.zeros(3), 7), equal_nan=True)
     assert not np.allclose(n_ray, n_svd, equal_nan=True)
-    cloud.meta["depth_origin_mm"] = [0.0, np.nan, 1.0]
+    cloud.depth_origin_mm = np.array([0.0, np.nan, 1.0])
     with pytest.raises(ValueError, match="depth_origin_mm"):
         cloud_normals(cloud)
 
@@ -113,7 +113,7 @@ def test_correct_cloud_flags_unreliable_normals_at_a_fold():
     r, c = np.nonzero(np.ones((h, w), bool))
     cloud = SpectralCloud(pts[r, c], np.full((h * w, 2), 20.0, np.float32), np.array([700.0, 800.0]),
                           grid_index=np.column_stack([r, c]), grid_shape=(h, w), view_origin_mm=np.zeros(3),
-                          meta={"depth_origin_mm": [0.0, 0.0, 0.0]})
+                          depth_origin_mm=np.zeros(3))
     lamp = np.array([0.0, 0.0, -100.0])
     _, info = correct_cloud(cloud, _Flat(), lamp, 1.0, np.zeros(2), np.ones(2), edge_radius_px=0)
     bad = np.any(info["flags"] & FLAG_NORMAL, 1).reshape(h, w)

@@ -42,7 +42,7 @@ def test_features_with_per_point_view_origins():
     # centre relative to the point at imaging time
     cloud = SpectralCloud(at_depth, np.zeros((len(pts), 2), np.float32), np.array([500.0, 600.0]),
                           grid_index=np.column_stack([rows.ravel(), cols.ravel()]), grid_shape=(30, 40),
-                          view_origin_mm=cam - pts, attributes={"imaging_shift_mm": pts - at_depth})
+                          view_origin_mm=cam - pts, imaging_shift_mm=pts - at_depth)
     lf = cloud_features(cloud, np.array([[-60.0, -6.0, 520.0], [366.0, -6.0, 520.0]]), window=3)
     f = dict(zip(lf.names, lf.features[lf.valid].T))
     assert lf.names[:2] == ["d_p[0]", "d_p[1]"] and len(lf.names) == 11
@@ -53,7 +53,7 @@ def test_features_with_per_point_view_origins():
 
 def test_depth_frame_cloud_refused():
     cloud = SpectralCloud(np.zeros((3, 3)), np.zeros((3, 1), np.float32), np.array([500.0]),
-                          view_origin_mm=np.zeros(3), meta={"frame": "depth"})
+                          view_origin_mm=np.zeros(3), frame="depth")
     with pytest.raises(ValueError, match="station-frame"):
         cloud_features(cloud, np.array([[0.0, 0, 500]]))
 

@@ -15,7 +15,7 @@ from drivers.sim.timeloop import run
 from plantfuse_station.config import load_station
 from plantfuse_station.geometry import (geometry_from_config, geometry_path, load_geometry, reference_model_path,
                                         write_geometry)
-from plantfuse_station.stages.pipeline import CaptureInputs, SnapshotView, run_pipeline
+from plantfuse_station.stages.pipeline import CaptureInputs, SnapshotView, StageOptions, run_pipeline
 from plantfuse_station.acquisition.reference_capture import _depth_average
 from plantfuse_station.acquisition.station import build_station
 from processing.correction import FLAG_NAMES
@@ -89,9 +89,9 @@ def capture_views(cfg, angles):
                 r, cc = c.grid_index.T
                 obj = truth["object"][r, cc]
                 hits = Hits(obj >= 0, np.zeros(len(obj)), truth["point_platform"][r, cc], np.zeros((len(obj), 3)), obj)
-                c.attributes["plant_mask"] = truth["plant_mask"][r, cc]
+                c.plant_mask = truth["plant_mask"][r, cc]
                 c.attributes["truth"] = world.raycaster.albedo_at(hits, frame.wavelengths_nm)
-                c.meta["integration_ms"] = frame.exposure_ms
+                c.integration_ms = frame.exposure_ms
                 from drivers.base import DepthFrame
 
                 out.append((SnapshotView(a, DepthFrame(depth, dintr, 0), frame), c))
@@ -108,25 +108,25 @@ def test_correction_and_multiview_stages(trained, tmp_path):
     # this small test station's depth lattice is coarse (4 mm pixels): one pixel of edge margin, not two, 5 x 5
     # normal windows, and no normal-fit flag (a window on its curved leaves deviates from a plane by more than
     # the flag's floor; the flag is tested in test_correction_normals)
-    inputs = CaptureInputs("c1", cfg, None, "snapshot", views=[v for v, _ in views], extra={"edge_radius_px": 1, "normal_window": 5, "normal_residual_factor": None})
+    inputs = CaptureInputs("c1", cfg, None, "snapshot", views=[v for v, _ in views], options=StageOptions(edge_radius_px=1, normal_window=5, normal_residual_factor=None))
     from plantfuse_station.stages.pipeline import Products, available_stages
 
     assert {"correction", "multiview"} <= set(available_stages())
     clouds = [c for _, c in views]
     products = Products(tmp_path / "out")
-    products.data["clouds"] = clouds
+    products.data.clouds = clouds
     registry = available_stages()
     registry["correction"](inputs, products)
     registry["multiview"](inputs, products)
-    out = products.data["clouds"]
+    out = products.data.clouds
     assert all(c.quantity == "reflectance" for c in out)
-    assert products.data["clouds_dn"] is clouds
+    assert products.data.clouds_dn is clouds
     errs = []
     for c in out:
-        flags = c.attributes["reflectance_flags"]
+        flags = c.reflectance_flags
         assert flags.shape == c.spectra.shape
-        leaf = c.attributes["plant_mask"] & ~np.any(flags != 0, 1)
-        plant = c.attributes["plant_mask"]
+        leaf = c.plant_mask & ~np.any(flags != 0, 1)
+        plant = c.plant_mask
         assert leaf.sum() > 30, str({n: int(np.any(flags[plant] & b, 1).sum()) for b, n in FLAG_NAMES.items()}) + f" of {plant.sum()}"
         errs.append(np.abs(c.spectra[leaf] - c.attributes["truth"][leaf]))
     assert np.median(np.concatenate(errs)) < 0.08
@@ -145,4 +145,5 @@ def test_pipeline_reports_missing_clouds(trained, tmp_path):
     cfg, _ = trained
     inputs = CaptureInputs("c2", cfg, None, "snapshot")
     products = run_pipeline(inputs, tmp_path / "o", ["correction"])
-    assert "no point cloud to correct" in products.errors["correction"]
+    assert products.errors["correction"] == ("stage 'correction' needs 'clouds' (point clouds; given by fusion or "
+                                             "registration, which must run before it)")

@@ -99,7 +99,7 @@ def test_recorded_cube_is_lossless_with_measured_positions(pushbroom_capture):
     np.testing.assert_allclose(inputs.depth.depth_mm[valid], mean[valid], rtol=1e-5)
     assert inputs.depth.amplitude is not None
     assert abs(inputs.depth_stage_position_mm - inputs.line_positions_mm[0]) < 2.0
-    assert inputs.calibration is None and "no calibration" in inputs.extra["calibration_problem"]
+    assert inputs.calibration is None and "no calibration" in inputs.recording.calibration_problem
     assert inputs.station.station_id == "daemon-pb"
 
 

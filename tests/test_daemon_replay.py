@@ -55,7 +55,7 @@ def test_calibration_override_is_validated(tmp_path):
     good = tmp_path / "good.json"
     good.write_text(bad.read_text().replace("other-station", "daemon-pb"))
     inputs = load_capture(res.mcap_path, calibration_override=good)
-    assert inputs.calibration["station_id"] == "daemon-pb" and inputs.extra["calibration_source"] == str(good)
+    assert inputs.calibration.station_id == "daemon-pb" and inputs.recording.calibration_source == str(good)
 
 
 def test_failing_stage_is_logged_and_capture_kept(tmp_path):

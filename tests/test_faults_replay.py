@@ -44,7 +44,7 @@ def test_truncated_capture_replays_and_says_so(capture_file, tmp_path):
     p.write_bytes(capture_file[: (cut_chunk.offset + cut_chunk.end) // 2])
     truth = scan(p)
     inputs = load_capture(p, cache_dir=tmp_path / "cache")
-    assert f"truncated at byte {cut_chunk.offset}" in inputs.extra["truncated"]
+    assert f"truncated at byte {cut_chunk.offset}" in inputs.recording.truncated
     assert inputs.cube is not None and inputs.cube.shape[0] == truth.messages[LINE] > 0
     d = inspect_capture(p)
     assert not d["complete"] and f"truncated at byte {cut_chunk.offset}" in d["truncated"]
@@ -58,7 +58,7 @@ def test_flipped_byte_skips_one_chunk_and_reads_on(capture_file, tmp_path):
     p = tmp_path / "flip.mcap"
     p.write_bytes(flipped(capture_file, (victim.offset + victim.end) // 2, 0x40))
     inputs = load_capture(p, cache_dir=tmp_path / "cache")
-    assert f"skipped at byte(s) {victim.offset}" in inputs.extra["truncated"]
+    assert f"skipped at byte(s) {victim.offset}" in inputs.recording.truncated
     total = sum(1 for s in chunk_layout(capture_file) for c, _ in s.messages if c == _line_channel(capture_file))
     lost = sum(1 for c, _ in victim.messages if c == _line_channel(capture_file))
     assert inputs.cube.shape[0] == total - lost  # the chunks after the damage are read too

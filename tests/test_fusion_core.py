@@ -148,8 +148,7 @@ def tilted_disc_cloud(incl_deg=40.0, radius=40.0, z0=600.0, n=240):
     pose = Pose.from_euler_deg((0.0, 0.0, 700.0), (180.0, 0.0, 0.0))
     spectra = np.tile([0.05, 0.5], (len(p), 1)).astype(np.float32)
     cloud = SpectralCloud(pose.apply(p), spectra, np.array([670.0, 800.0]), np.stack([rows, cols], 1), (n, n),
-                          meta={"frame": "station", "depth_pose_station": pose.to_dict(),
-                                "depth_intrinsics": intr.to_dict()})
+                          frame="station", depth_pose_station=pose, depth_intrinsics=intr)
     return cloud
 
 
@@ -175,7 +174,7 @@ def test_depth_jumps_split_leaves_and_cut_triangles() -> None:
     pts = np.vstack([a.points_mm[keep_a], b.points_mm])
     gi = np.vstack([a.grid_index[keep_a], b.grid_index])
     both = SpectralCloud(pts, np.vstack([a.spectra[keep_a], b.spectra]), a.wavelengths_nm, gi, a.grid_shape,
-                         meta=a.meta)
+                         frame=a.frame, depth_pose_station=a.depth_pose_station, depth_intrinsics=a.depth_intrinsics)
     labels = label_leaves(both, np.ones(len(both), bool))
     assert len(set(labels[labels >= 0])) == 2
     assert len(set(labels[len(pts) - len(b.points_mm):])) == 1
@@ -267,7 +266,7 @@ def test_without_station_pose_the_cloud_stays_in_the_depth_frame() -> None:
     positions = np.linspace(-25.0, 25.0, 50)
     cube = np.ones((50, 40, 2), np.float32)
     cloud = fuse_pushbroom(depth, intr, cal, 0.0, cube, positions, np.array([670.0, 800.0]))
-    assert cloud.meta["frame"] == "depth" and cloud.meta["depth_pose_station"] is None
+    assert cloud.frame == "depth" and cloud.depth_pose_station is None
     np.testing.assert_allclose(cloud.points_mm[:, 2], 500.0)
     labels = label_leaves(cloud, np.ones(len(cloud), bool), min_leaf_area_mm2=1.0)
     (t,) = leaf_traits(cloud, labels)

@@ -22,7 +22,7 @@ def small_cloud(n=500, bands=7, normals=False):
     nrm = rng.normal(size=(n, 3)) if normals else None
     if nrm is not None:
         nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
-    return SpectralCloud(pts, spectra, np.linspace(450, 950, bands), normals=nrm, meta={"frame": "station"})
+    return SpectralCloud(pts, spectra, np.linspace(450, 950, bands), normals=nrm, frame="station")
 
 
 def test_ply_reads_back_in_open3d_and_plyfile(tmp_path) -> None:

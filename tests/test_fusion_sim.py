@@ -11,7 +11,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from calibration.model import PushbroomCalibration
 from fusion_sim import (cached_capture, expected_spectra, leaf_visible_fraction, true_station_points, true_uv,
                         truly_visible)
 from processing.fusion import FusionOptions, fuse_pushbroom
@@ -21,7 +20,7 @@ from processing.traits import leaf_traits
 
 def fuse(cap, **opts):
     i = cap.inputs
-    cal = PushbroomCalibration.from_dict(i.calibration)
+    cal = i.calibration.pushbroom("test")
     return fuse_pushbroom(i.depth.depth_mm, i.depth.intrinsics, cal, i.depth_stage_position_mm, i.cube,
                           i.line_positions_mm, i.wavelengths_nm, FusionOptions(**opts))
 
@@ -77,7 +76,7 @@ def ripple():
 
 def test_points_are_on_the_true_surface(small) -> None:
     cloud = fuse(small)
-    assert cloud.meta["frame"] == "station"
+    assert cloud.frame == "station"
     assert len(cloud) > 3000
     err = np.linalg.norm(cloud.points_mm - true_station_points(small, cloud.grid_index), axis=1)
     assert err.mean() <= 1.0, f"mean point error {err.mean():.3f} mm"

@@ -8,7 +8,8 @@ import json
 import numpy as np
 
 from fusion_sim import cached_capture
-from plantfuse_station.stages.pipeline import available_stages, run_pipeline
+from plantfuse_station.stages.pipeline import StageOptions, StationCalibration, available_stages, run_pipeline
+from processing.fusion import FusionOptions
 
 
 def test_stages_are_registered() -> None:
@@ -26,7 +27,7 @@ def test_fusion_and_traits_write_their_products(tmp_path) -> None:
     assert products.stages_run == ["fusion", "traits"]
     for key in ("cloud_ply", "cube_hdr", "cube_raw", "quicklook_png", "traits_csv", "traits_json"):
         assert products.files[key].exists(), key
-    (cloud,) = products.data["clouds"]
+    (cloud,) = products.data.clouds
     assert products.metrics["fusion_points"] == len(cloud) > 3000
     assert products.metrics["leaf_count"] == len(cap.leaf_truth)
     doc = json.loads(products.files["traits_json"].read_text())
@@ -39,12 +40,15 @@ def test_fusion_and_traits_write_their_products(tmp_path) -> None:
 def test_fusion_refuses_a_missing_or_foreign_calibration(tmp_path) -> None:
     cap = cached_capture("fusion_small.yaml")
     products = run_pipeline(dataclasses.replace(cap.inputs, calibration=None), tmp_path, ["fusion", "traits"])
+    # checked before the stage runs: the stage and the missing input named
+    assert products.errors["fusion"].startswith("stage 'fusion' needs 'calibration'")
     assert "no calibration" in products.errors["fusion"]
-    assert "no point cloud to measure" in products.errors["traits"]
-    foreign = dict(cap.inputs.calibration, station_id="another-station")
+    assert products.errors["traits"].startswith("stage 'traits' needs 'clouds'") and "fusion failed" in products.errors["traits"]
+    doc = cap.inputs.calibration.document
+    foreign = StationCalibration({**doc, "station_id": "another-station"})
     products = run_pipeline(dataclasses.replace(cap.inputs, calibration=foreign), tmp_path, ["fusion"])
     assert "'another-station'" in products.errors["fusion"] and "refusing" in products.errors["fusion"]
-    broken = {k: v for k, v in cap.inputs.calibration.items() if k != "focal_length_px"}
+    broken = StationCalibration({k: v for k, v in doc.items() if k != "focal_length_px"})
     products = run_pipeline(dataclasses.replace(cap.inputs, calibration=broken), tmp_path, ["fusion"])
     assert "focal_length_px" in products.errors["fusion"]
 
@@ -52,16 +56,17 @@ def test_fusion_refuses_a_missing_or_foreign_calibration(tmp_path) -> None:
 def test_fusion_refuses_a_capture_without_positions(tmp_path) -> None:
     cap = cached_capture("fusion_small.yaml")
     products = run_pipeline(dataclasses.replace(cap.inputs, line_positions_mm=None), tmp_path, ["fusion"])
-    assert "line_positions_mm" in products.errors["fusion"]
+    assert products.errors["fusion"] == ("stage 'fusion' needs 'line_positions_mm' (per-line stage positions; "
+                                         "not in this capture)")
 
 
 def test_fusion_options_and_cube_export_switch(tmp_path) -> None:
     cap = cached_capture("fusion_small.yaml")
-    extra = {"export_cube": False, "fusion_options": {"occlusion": "zbuffer"}}
-    products = run_pipeline(dataclasses.replace(cap.inputs, extra=extra), tmp_path, ["fusion"])
+    options = StageOptions(export_cube=False, fusion=FusionOptions(occlusion="zbuffer"))
+    products = run_pipeline(dataclasses.replace(cap.inputs, options=options), tmp_path, ["fusion"])
     assert products.errors == {}
     assert "cube_hdr" not in products.files and not (tmp_path / "cube.raw").exists()
-    assert products.data["clouds"][0].meta["occlusion"] == "zbuffer"
-    bad = dataclasses.replace(cap.inputs, extra={"fusion_options": {"occlusion": "magic"}})
+    assert products.data.clouds[0].meta["occlusion"] == "zbuffer"
+    bad = dataclasses.replace(cap.inputs, options=StageOptions(fusion=FusionOptions(occlusion="magic")))  # type: ignore[arg-type]
     products = run_pipeline(bad, tmp_path, ["fusion"])
     assert "occlusion" in products.errors["fusion"] and "'magic'" in products.errors["fusion"]

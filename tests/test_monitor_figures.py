@@ -49,7 +49,7 @@ def _cloud(n=400, quantity="reflectance"):
     wl = np.linspace(400, 1000, 61)
     pts = np.c_[rng.uniform(0, 100, n), rng.uniform(0, 60, n), rng.uniform(0, 40, n)]
     spec = 0.05 + 0.45 / (1 + np.exp(-(wl - 715) / 12)) + rng.normal(0, 0.01, (n, len(wl)))
-    return SpectralCloud(pts, spec.astype(np.float32), wl, quantity=quantity, meta={"frame": "station"})
+    return SpectralCloud(pts, spec.astype(np.float32), wl, quantity=quantity, frame="station")
 
 
 def test_plant_and_depth_figures_are_written(tmp_path):
@@ -84,7 +84,7 @@ def test_leaf_spectra_leave_out_flagged_points(tmp_path):
     labels = np.repeat([0, 1, -1], 20)
     flags = np.zeros((60, len(c.wavelengths_nm)), np.uint8)  # per band, as the correction stage gives
     flags[:5, 3] = 1
-    c.attributes["reflectance_flags"] = flags
+    c.reflectance_flags = flags
     assert leaf_spectra_figure(tmp_path / "l.png", c, labels).exists()
 
 

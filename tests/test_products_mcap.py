@@ -9,22 +9,22 @@ from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
 from mcap.reader import make_reader
 
 from plantfuse_station.operation.processing_queue import product_clouds, write_products_mcap
+from plantfuse_station.stages.pipeline import StageData
 from processing.cloud import SpectralCloud
+from processing.multiview import MultiviewResult
 
 
 def _cloud(n: int, view_id: int, frame: str = "station") -> SpectralCloud:
     rng = np.random.default_rng(view_id)
     return SpectralCloud(rng.uniform(-100, 100, (n, 3)), rng.uniform(0, 1, (n, 5)).astype(np.float32),
-                         np.linspace(650, 950, 5), quantity="reflectance", view_id=view_id, meta={"frame": frame})
+                         np.linspace(650, 950, 5), quantity="reflectance", view_id=view_id, frame=frame)
 
 
 def test_clouds_are_written_as_foxglove_pointclouds(tmp_path: Path):
     clouds = [_cloud(300, 0), _cloud(200, 1)]
 
-    class Merged:
-        cloud = _cloud(150, 0, frame="holder")
-
-    found = product_clouds({"clouds": clouds, "multiview": Merged()})
+    merged = MultiviewResult(_cloud(150, 0, frame="holder"), [], [], [])
+    found = product_clouds(StageData(clouds=clouds, multiview=merged))
     assert sorted(found) == ["multiview", "view00", "view01"]
     png = tmp_path / "q.png"
     png.write_bytes(b"\x89PNG fake")
@@ -59,7 +59,7 @@ def test_stamps_are_the_given_capture_time(tmp_path: Path):
 
 def test_no_clouds_no_cloud_channels(tmp_path: Path):
     summary = {"stages_run": [], "errors": {}, "metrics": {}, "files": {}}
-    path = write_products_mcap(tmp_path / "products.mcap", "cap-2", summary, product_clouds({}))
+    path = write_products_mcap(tmp_path / "products.mcap", "cap-2", summary, product_clouds(StageData()))
     with open(path, "rb") as f:
         topics = {c.topic for c in make_reader(f).get_summary().channels.values()}
     assert not any(t.startswith("/products/cloud") for t in topics)

@@ -27,7 +27,7 @@ def quickstart_cloud() -> SpectralCloud:
     nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
     spectra = rng.uniform(0, 4095, (POINTS, BANDS)).astype(np.float32)
     wl = np.linspace(400.0, 1000.0, BANDS)
-    return SpectralCloud(pts, spectra, wl, normals=nrm, meta={"frame": "station"})
+    return SpectralCloud(pts, spectra, wl, normals=nrm, frame="station")
 
 
 O3D_READER = textwrap.dedent("""

@@ -16,7 +16,7 @@ from drivers.sim.pairs import simulate_pair
 from drivers.sim.truth import station_truth
 from drivers.sim.world import SimWorld
 from plantfuse_station.config import load_station
-from plantfuse_station.stages.pipeline import CaptureInputs, Products, SnapshotView, run_pipeline
+from plantfuse_station.stages.pipeline import CaptureInputs, Products, SnapshotView, StationCalibration, run_pipeline
 from plantfuse_station.stages.registration import registration_stage
 from processing.registration import RegistrationParams
 from processing.registration.camera_model import (KEY, CameraModel, CameraModelError,
@@ -48,7 +48,7 @@ def true_model(cfg, shift_mm=(0.0, 0.0, 0.0)) -> CameraModel:
 
 
 def _inputs(cfg, pairs, calibration):
-    return CaptureInputs("cap-test", cfg, calibration, "snapshot",
+    return CaptureInputs("cap-test", cfg, None if calibration is None else StationCalibration(calibration), "snapshot",
                          views=[SnapshotView(p.angle_deg, p.rgbd, p.spectral) for p in pairs])
 
 
@@ -101,7 +101,7 @@ def test_single_view_capture_uses_the_stored_model(cfg, pairs, tmp_path):
     assert rep["camera_model"]["stored"] and rep["camera_model"]["used"]
     assert rep["views"][0]["method"] == "sift-demons-depth-calibrated"
     assert "stored_model_below_views" in rep["joint"]["reason"]
-    reg = products.data["registrations"][0]
+    reg = products.data.registrations[0]
     e = end_point_error(reg.mapping(), pairs[0].true_mapping, pairs[0].plant_mask)
     assert e.mean() < 0.15, e.mean()  # the truth through noisy depth; the per-view fit leaves more
     # without the stored model the same view gets its own fit

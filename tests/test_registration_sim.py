@@ -13,7 +13,8 @@ from drivers.sim.timeloop import run
 from drivers.sim.truth import station_truth
 from drivers.sim.world import SimWorld
 from plantfuse_station.config import load_station
-from plantfuse_station.stages.pipeline import CaptureInputs, SnapshotView, available_stages, run_pipeline
+from plantfuse_station.stages.pipeline import (CaptureInputs, SnapshotView, StationCalibration, available_stages,
+                                               run_pipeline)
 from plantfuse_station.acquisition.station import build_station
 from processing.registration import RegistrationParams, baselines, register_view
 from processing.registration.metrics import end_point_error
@@ -115,7 +116,8 @@ def test_camera_model_in_the_adaptive_search(pairs):
 
 def _inputs(cfg, pairs, calibration=None, views=None):
     views = views or [SnapshotView(p.angle_deg, p.rgbd, p.spectral) for p in pairs]
-    return CaptureInputs("cap-test", cfg, calibration, "snapshot", views=views)
+    return CaptureInputs("cap-test", cfg, None if calibration is None else StationCalibration(calibration), "snapshot",
+                         views=views)
 
 
 def test_stage_clouds_carry_the_true_spectra(cfg, pairs, tmp_path):
@@ -133,19 +135,19 @@ def test_stage_clouds_carry_the_true_spectra(cfg, pairs, tmp_path):
     # ... the joint fit, asked for, over these two
     products = Products(tmp_path)
     registration_stage(inputs, products, RegistrationParams(joint_min_views=2))
-    clouds = products.data["clouds"]
+    clouds = products.data.clouds
     assert [c.view_id for c in clouds] == [0, 1]
     rep = products.metrics["registration"]
     assert rep["registered"] == 2 and rep["failed"] == 0 and np.isfinite(rep["ssim_mean"])
     # one camera model for both views (the cameras are rigidly mounted together)
     assert rep["joint"]["joint"] and rep["joint"]["views"] == 2
     assert all(v["method"] == "sift-demons-depth-joint" for v in rep["views"])
-    for cloud, p, reg in zip(clouds, pairs, products.data["registrations"]):
+    for cloud, p, reg in zip(clouds, pairs, products.data.registrations):
         e = end_point_error(reg.mapping(), p.true_mapping, p.plant_mask)
         assert e.mean() < 0.3, e.mean()
     assert np.isfinite(rep["joint"]["ecc"]) and min(rep["joint"]["covisible_px"]) > 100
     for cloud, p in zip(clouds, pairs):
-        assert cloud.meta["frame"] == "station" and cloud.meta["angle_deg"] == p.angle_deg
+        assert cloud.frame == "station" and cloud.meta["angle_deg"] == p.angle_deg
         assert cloud.spectra.shape == (len(cloud), 25) and len(cloud) > 500
         rows, cols = cloud.grid_index.T
         truth = p.true_mapping[rows, cols]
@@ -179,7 +181,7 @@ def test_stage_reports_bad_views_and_fails_when_none_registers(cfg, pairs, tmp_p
     assert rep["registered"] == 1 and rep["failed"] == 2
     assert "no plant pixels in the RGB-D frame" in rep["views"][0]["error"]
     assert "no colour" in rep["views"][2]["error"]
-    assert [c.view_id for c in products.data["clouds"]] == [1]
+    assert [c.view_id for c in products.data.clouds] == [1]
     assert rep["joint"]["joint"] is False  # one view left: nothing to share
     products = run_pipeline(_inputs(cfg, pairs, views=[dark]), tmp_path, ["registration"])
     assert "no view registered" in products.errors["registration"]
@@ -206,8 +208,8 @@ def test_stage_on_frames_from_the_simulated_devices(cfg, tmp_path):
     view = run(capture())
     products = run_pipeline(_inputs(cfg, [], views=[view]), tmp_path, ["registration"])
     assert products.errors == {}, products.errors
-    cloud = products.data["clouds"][0]
-    assert cloud.meta["frame"] == "camera:rgbd" and len(cloud) > 500
+    cloud = products.data.clouds[0]
+    assert cloud.frame == "camera:rgbd" and len(cloud) > 500
     entry = products.metrics["registration"]["views"][0]
     assert entry["method"] == "sift-demons-depth" and np.isfinite(entry["ssim"]) and entry["ssim_demons"] > 0.85
 

@@ -212,14 +212,14 @@ def test_spectral_cloud():
     pose = Pose.from_euler_deg((0, -750, 780), (-130, 0, 0))
     cloud = spectral_cloud(reg, cube, WL, depth, fixed, mask, pose, view_id=3, meta={"angle_deg": 24.0})
     assert len(cloud) == (mask & np.isfinite(depth)).sum()
-    assert cloud.meta["frame"] == "station" and cloud.view_id == 3 and cloud.meta["angle_deg"] == 24.0
+    assert cloud.frame == "station" and cloud.view_id == 3 and cloud.meta["angle_deg"] == 24.0
     r, c = cloud.grid_index[0]
     q = h @ [c, r, 1.0]
     assert np.allclose(cloud.spectra[0], bilinear(cube.astype(np.float32), q[None, :2])[0])
     cam = pose.inverse().apply(cloud.points_mm[0])
     assert cam[2] == pytest.approx(depth[r, c], rel=1e-5)
     cam_cloud = spectral_cloud(reg, cube, WL, depth, fixed, mask, None)
-    assert cam_cloud.meta["frame"] == "camera:rgbd"
+    assert cam_cloud.frame == "camera:rgbd"
     with pytest.raises(ValueError, match="depth_mm is"):
         spectral_cloud(reg, cube, WL, depth[:50], fixed, mask[:50])
 

@@ -169,10 +169,10 @@ def test_fusion_applies_the_spectral_calibration(tmp_path, measured) -> None:
     path = cal.save(tmp_path / "s.json")
     plain = run_pipeline(cap.inputs, tmp_path / "a", ["fusion"])
     assert plain.metrics["fusion_spectral_correction"].startswith("none")
-    inputs = dataclasses.replace(cap.inputs, extra={**cap.inputs.extra, "spectral_calibration": str(path),
-                                                    "export_cube": False})
+    inputs = dataclasses.replace(cap.inputs, options=dataclasses.replace(cap.inputs.options, spectral_calibration=path,
+                                                                         export_cube=False))
     fixed = run_pipeline(inputs, tmp_path / "b", ["fusion"])
     assert fixed.errors == {} and str(path) in fixed.metrics["fusion_spectral_correction"]
     # zero displacements: the same spectra
-    a, b = plain.data["clouds"][0].spectra, fixed.data["clouds"][0].spectra
+    a, b = plain.data.clouds[0].spectra, fixed.data.clouds[0].spectra
     assert np.allclose(a, b, atol=1e-3)

@@ -146,12 +146,13 @@ def fit_camera_model(views):
     if not joint.get("joint"):
         return None, {**report, "reason": joint.get("reason", "joint camera fit failed")}
     pose = (np.asarray(joint["moving_pose"]["rvec"], float), np.asarray(joint["moving_pose"]["tvec_mm"], float))
-    spread = [mapping_drift_px(v.geometry, (np.asarray(v.registration.info["moving_pose"]["rvec"]),
-                                            np.asarray(v.registration.info["moving_pose"]["tvec_mm"])),
+    spread = [mapping_drift_px(geo, (np.asarray(v.registration.info["moving_pose"]["rvec"]),
+                                     np.asarray(v.registration.info["moving_pose"]["tvec_mm"])),
                                pose, v.prepared.fixed_mask)
-              for v in done if "moving_pose" in v.registration.info]
+              for v in done if (geo := v.geometry) is not None and "moving_pose" in v.registration.info]
     r, _ = cv2.Rodrigues(pose[0])
     g = done[0].geometry
+    assert g is not None  # done keeps the views with depth geometry
     model = CameraModel(pose[0], pose[1], g.fixed, g.moving)
     return model, {**report, "inliers": joint.get("inliers"), "ecc": joint.get("ecc"),
                    "per_view_spread_px": float(np.median(spread)) if spread else float("nan"),

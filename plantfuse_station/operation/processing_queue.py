@@ -25,7 +25,11 @@ import time
 import traceback
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from plantfuse_station.stages.contracts import StageData
+    from processing.cloud import SpectralCloud
 
 log = logging.getLogger(__name__)
 
@@ -75,24 +79,24 @@ def _jsonable(o: Any) -> Any:
     return repr(o)
 
 
-def product_clouds(data: dict[str, Any]) -> dict[str, Any]:
+def product_clouds(data: StageData) -> dict[str, SpectralCloud]:
     """The point clouds a pipeline left in ``products.data``, by topic suffix: the final
     per-view clouds (reflectance after the correction stage, DN otherwise) and the merged
     multiview model."""
-    out: dict[str, Any] = {}
-    for cloud in data.get("clouds") or []:
+    out: dict[str, SpectralCloud] = {}
+    for cloud in data.clouds or []:
         out[f"view{cloud.view_id:02d}"] = cloud
-    merged = data.get("multiview")
-    if merged is not None and getattr(merged, "cloud", None) is not None:
-        out["multiview"] = merged.cloud
+    if data.multiview is not None:
+        out["multiview"] = data.multiview.cloud
     return out
 
 
-def write_products_mcap(path: Path, capture_id: str, summary: dict[str, Any], clouds: dict[str, Any] | None = None,
+def write_products_mcap(path: Path, capture_id: str, summary: dict[str, Any],
+                        clouds: dict[str, SpectralCloud] | None = None,
                         stamp_ns: int | None = None) -> Path:
     """Record the products of one capture into ``path`` (an MCAP of its own); ``clouds``
     (topic suffix -> :class:`processing.cloud.SpectralCloud`) become ``foxglove.PointCloud``
-    messages on ``/products/cloud/<suffix>``, in the frame the cloud names (``meta["frame"]``).
+    messages on ``/products/cloud/<suffix>``, in the frame the cloud names (``cloud.frame``).
 
     ``stamp_ns``: the time every message and attachment carries, the capture's start (on the
     capture file's own clock), so that the products open on the capture's timeline next to it
@@ -138,7 +142,7 @@ def write_products_mcap(path: Path, capture_id: str, summary: dict[str, Any], cl
             for suffix, cloud in sorted(clouds.items()):
                 if len(cloud) == 0:
                     continue
-                msg = pointcloud_message(cloud, t, frame_id=str(cloud.meta.get("frame", "station")))
+                msg = pointcloud_message(cloud, t, frame_id=cloud.frame or "station")
                 if cloud_schema is None:
                     cloud_schema = register_schema(w, type(msg))
                 ch = w.register_channel(f"/products/cloud/{suffix}", "protobuf", cloud_schema)
@@ -171,13 +175,13 @@ def _process_capture(mcap: Path, out: Path, stages: list[str] | None, calibratio
                                "errors": {}, "warnings": {}, "stages_run": [], "products_mcap": None, "manifest": None}
     capture_id = mcap.stem
     started_ns = 0
-    clouds: dict[str, Any] = {}
+    clouds: dict[str, SpectralCloud] = {}
     try:
         inputs = load_capture(mcap, Path(calibration_override) if calibration_override else None)
         capture_id, started_ns = inputs.capture_id, inputs.started_ns
         names = list(stages) if stages is not None else list(inputs.station.processing.stages)
-        if inputs.calibration is None:
-            inputs.extra.setdefault("calibration_problem", "no calibration")
+        if inputs.calibration is None and not inputs.recording.calibration_problem:
+            inputs.recording.calibration_problem = "no calibration"
         products = run_pipeline(inputs, out, names)
         clouds = product_clouds(products.data)
         summary["files"] = {k: str(v) for k, v in products.files.items()}
@@ -187,10 +191,10 @@ def _process_capture(mcap: Path, out: Path, stages: list[str] | None, calibratio
         summary["stages_run"] = list(products.stages_run)
         if inputs.calibration is None:
             for name, err in summary["errors"].items():
-                summary["errors"][name] = f"{err} (no calibration: {inputs.extra['calibration_problem']})"
-        summary["inputs"] = {"truncated": inputs.extra.get("truncated", ""),
-                             "outcome": (inputs.extra.get("outcome") or {}).get("outcome", "incomplete"),
-                             "calibration_source": inputs.extra.get("calibration_source", "")}
+                summary["errors"][name] = f"{err} (no calibration: {inputs.recording.calibration_problem})"
+        summary["inputs"] = {"truncated": inputs.recording.truncated,
+                             "outcome": inputs.recording.outcome_name,
+                             "calibration_source": inputs.recording.calibration_source}
         del inputs, products
     except Exception as e:  # noqa: BLE001 - the capture file stays; the error is reported
         summary["errors"]["load"] = f"{type(e).__name__}: {e}"
@@ -202,7 +206,7 @@ def _process_capture(mcap: Path, out: Path, stages: list[str] | None, calibratio
 
 
 def write_products_folder(out: Path, capture_id: str, started_ns: int, summary: dict[str, Any],
-                          clouds: dict[str, Any]) -> dict[str, Any]:
+                          clouds: dict[str, SpectralCloud]) -> dict[str, Any]:
     """The two files every products folder has, live or reprocessed: ``products.mcap``
     (:func:`write_products_mcap`) and ``products.json`` (the summary, with the paths of the
     files in the folder relative to it, so the folder can be moved). Fills ``summary``'s

@@ -2,7 +2,7 @@
 
 The file is read in one sequential pass (:func:`scan_capture`), so a recording cut short by a
 crash (no summary, no footer, a torn last chunk) reads up to its last complete record; the
-reason and byte offset of the cut are reported in ``inputs.extra["truncated"]``.
+reason and byte offset of the cut are reported in ``inputs.recording.truncated``.
 
 Streaming: hyperspectral lines go straight from the file into a scratch file that is then
 memory-mapped as the cube ``(lines, pixels, bands)`` (a full cube is ~830 MB; it never sits in
@@ -32,7 +32,7 @@ from drivers.geometry import PinholeIntrinsics
 
 from plantfuse_station.recordings import schemas
 from plantfuse_station.config import ConfigError, StationConfig, parse_station
-from plantfuse_station.stages.pipeline import CaptureInputs, LampInfo, SnapshotView
+from plantfuse_station.stages.pipeline import CaptureInputs, LampInfo, RecordingInfo, SnapshotView, StationCalibration
 
 log = logging.getLogger(__name__)
 
@@ -311,24 +311,24 @@ def _assemble(mcap_path: Path, lg: CaptureLog, st: dict[str, Any], scratch: Path
     cfg = station_of(lg)
     cap = lg.metadata.get("capture", {})
     outcome = lg.meta_json("outcome")
+    calibration: StationCalibration | None = None
     if calibration_override is not None:
-        calibration = _load_override(Path(calibration_override), cfg)
-        cal_source = str(calibration_override)
+        calibration = StationCalibration(_load_override(Path(calibration_override), cfg), str(calibration_override))
     elif "calibration.json" in lg.attachments:
-        calibration = json.loads(lg.attachments["calibration.json"])
-        cal_source = "recorded"
-    else:
-        calibration, cal_source = None, ""
+        doc = json.loads(lg.attachments["calibration.json"])
+        if not isinstance(doc, dict):
+            raise CaptureFileError(f"{mcap_path}: attachment calibration.json is not a JSON object")
+        calibration = StationCalibration(doc, "recorded")
     lamps = [LampInfo(lc.name, np.asarray(lc.position_mm, float), lc.power_w) for lc in cfg.devices.lights]
+    cal_meta = lg.metadata.get("calibration", {})
+    recording = RecordingInfo(mcap_path=str(mcap_path), outcome=outcome, truncated=lg.truncated,
+                              calibration_source="" if calibration is None else calibration.source,
+                              calibration_problem="" if calibration is not None else
+                              (cal_meta.get("problem") or "no calibration recorded or given"),
+                              events=list(st["events"]))
     inputs = CaptureInputs(capture_id=cap.get("capture_id", mcap_path.stem), station=cfg, calibration=calibration,
                            family=cfg.family, plant_id=cap.get("plant_id", ""),
-                           started_ns=int(cap.get("started_ns", 0) or 0), lamps=lamps)
-    cal_meta = lg.metadata.get("calibration", {})
-    inputs.extra.update({"mcap_path": str(mcap_path), "outcome": outcome, "truncated": lg.truncated,
-                         "calibration_source": cal_source,
-                         "calibration_problem": "" if calibration is not None else
-                         (cal_meta.get("problem") or "no calibration recorded or given"),
-                         "events": st["events"]})
+                           started_ns=int(cap.get("started_ns", 0) or 0), lamps=lamps, recording=recording)
     if cfg.family == "pushbroom":
         _assemble_pushbroom(inputs, cfg, st, scratch, mcap_path)
     else:
@@ -378,10 +378,10 @@ def _assemble_pushbroom(inputs: CaptureInputs, cfg: StationConfig, st: dict[str,
         order = np.argsort(np.asarray(st["poll_t"]))
         pos[missing] = _interp_positions(mid, np.asarray(st["poll_t"], np.int64)[order],
                                          np.asarray(st["poll_x"])[order])
-        inputs.extra["positions_interpolated_from_poses"] = int(missing.sum())
+        inputs.recording.positions_interpolated_from_poses = int(missing.sum())
     inputs.line_positions_mm = pos
-    inputs.extra["line_received_ns"] = np.asarray(st["line_rx"], np.int64)
-    inputs.extra["stage_poses"] = (np.asarray(st["poll_t"], np.int64), np.asarray(st["poll_x"]))
+    inputs.recording.line_received_ns = np.asarray(st["line_rx"], np.int64)
+    inputs.recording.stage_poses = (np.asarray(st["poll_t"], np.int64), np.asarray(st["poll_x"], float))
 
 
 def _assemble_snapshot(inputs: CaptureInputs, cfg: StationConfig, st: dict[str, Any], mcap_path: Path) -> None:

@@ -71,7 +71,10 @@ from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from functools import lru_cache
 from pathlib import Path
-from typing import Any, Callable, Iterable, Iterator, Sequence
+from typing import TYPE_CHECKING, Any, Callable, Iterable, Iterator, Sequence, cast
+
+if TYPE_CHECKING:
+    from plantfuse_station.stages.contracts import RecordingInfo
 
 log = logging.getLogger(__name__)
 
@@ -394,10 +397,10 @@ def _process(job: Job) -> Result:
 
     inputs = load_capture(capture, calibration_override=None if job.calibration is None else Path(job.calibration))
     if job.reference_model is not None:
-        inputs.reference_model = job.reference_model
-    warnings = capture_warnings(inputs.extra)
+        inputs.reference_model = Path(job.reference_model)
+    warnings = capture_warnings(inputs.recording)
     info = {"capture_id": str(inputs.capture_id), "plant_id": str(inputs.plant_id),
-            "station_id": str(getattr(inputs.station, "station_id", "")), "family": str(inputs.family),
+            "station_id": str(inputs.station.station_id), "family": str(inputs.family),
             "started_ns": int(inputs.started_ns), "file": capture.name}
 
     partial_root = out / PARTIAL
@@ -407,7 +410,7 @@ def _process(job: Job) -> Result:
     try:
         stages = list(job.stages) if job.stages is not None else list(inputs.station.processing.stages)
         products = run_pipeline(inputs, tmp, stages)
-        inputs_extra = {k: inputs.extra.get(k) for k in ("truncated", "outcome", "calibration_source")}
+        recording = inputs.recording
         del inputs  # the cube (memmap) goes before the next job arrives
         warnings += [f"stage {k}: {m}" for k, msgs in products.warnings.items() for m in msgs]
         if products.errors:
@@ -421,9 +424,8 @@ def _process(job: Job) -> Result:
         summary = {"mcap_path": capture.name, "products_dir": str(tmp), "files": dict(products.files),
                    "metrics": metrics, "errors": {}, "warnings": dict(products.warnings),
                    "stages_run": list(products.stages_run), "products_mcap": None, "manifest": None,
-                   "inputs": {"truncated": inputs_extra.get("truncated", ""),
-                              "outcome": (inputs_extra.get("outcome") or {}).get("outcome", "incomplete"),
-                              "calibration_source": Path(str(inputs_extra.get("calibration_source", ""))).name}}
+                   "inputs": {"truncated": recording.truncated, "outcome": recording.outcome_name,
+                              "calibration_source": Path(recording.calibration_source).name}}
         write_products_folder(tmp, info["capture_id"], info["started_ns"], summary, product_clouds(products.data))
         if summary["errors"]:
             return Result.failed(job, f"products: {summary['errors']}", **_info_kw(info))
@@ -448,17 +450,17 @@ def _process(job: Job) -> Result:
                   metrics={**flatten_metrics(metrics), **flatten_metrics(timings)})
 
 
-def capture_warnings(extra: dict[str, Any]) -> list[str]:
+def capture_warnings(recording: RecordingInfo) -> list[str]:
     """What replay noticed about a capture that a user should see: a file cut short, or a
     capture that did not complete (its recorded outcome)."""
     out = []
-    if extra.get("truncated"):
-        out.append(f"capture file truncated: {extra['truncated']}")
-    outcome = extra.get("outcome")
-    if isinstance(outcome, dict) and outcome.get("outcome") not in (None, "completed"):
+    if recording.truncated:
+        out.append(f"capture file truncated: {recording.truncated}")
+    outcome = recording.outcome
+    if outcome is not None and outcome.get("outcome") not in (None, "completed"):
         reason = outcome.get("reason") or ""
         out.append(f"capture outcome {outcome.get('outcome')}" + (f": {reason}" if reason else ""))
-    elif outcome is None and "outcome" in extra:
+    elif outcome is None and recording.mcap_path:
         out.append("capture outcome not recorded (recording did not finish)")
     return out
 
@@ -716,8 +718,10 @@ def run_local(jobs: Sequence[Job], workers: int, tasks_per_child: int, on_result
         if lost:
             log.warning("a worker process died; rerunning %d capture(s) one at a time to find which", len(lost))
         for job in lost:
-            again, _ = _run_pool([job], 1, tasks_per_child,
-                                 lambda res, job=job: on_result(_made_in_this_run(res, job, started_ns)), log_path)
+            def again_result(res: Result, job: Job = job) -> None:
+                on_result(_made_in_this_run(res, job, started_ns))
+
+            again, _ = _run_pool([job], 1, tasks_per_child, again_result, log_path)
             if again:
                 on_result(Result.failed(job, "worker process died while processing this capture "
                                              "(crashed, killed, or out of memory)"))
@@ -784,9 +788,9 @@ def run_dask(jobs: Sequence[Job], scheduler: str | Any, on_result: OnResult) -> 
     """Run ``jobs`` on a Dask distributed cluster; returns a description of it."""
     from dask.distributed import Client, as_completed
 
-    own = not hasattr(scheduler, "submit")
+    own = not hasattr(scheduler, "submit")  # an address (or a cluster object): our own client
     try:
-        client = Client(scheduler) if own else scheduler
+        client: Client = Client(scheduler) if own else cast(Client, scheduler)
     except (OSError, TimeoutError, ValueError) as e:
         raise ReprocessError(f"--scheduler {scheduler}: cannot connect to the Dask scheduler: {e}") from None
     try:
@@ -806,7 +810,8 @@ def run_dask(jobs: Sequence[Job], scheduler: str | Any, on_result: OnResult) -> 
             fut.release()
             on_result(res)
         n = len(client.scheduler_info().get("workers", {}))
-        return f"dask {client.scheduler.address} ({n} workers)"
+        rpc = client.scheduler
+        return f"dask {'?' if rpc is None else rpc.address} ({n} workers)"
     finally:
         if own:
             client.close()

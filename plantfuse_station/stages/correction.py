@@ -1,14 +1,14 @@
 """The ``correction`` stage: light-field reflectance correction of the fused / registered DN clouds
 (001_..., Fig. 3B), for both stations.
 
-Reads ``products.data["clouds"]`` (:class:`processing.cloud.SpectralCloud`, DN), the station's
+Needs ``products.data.clouds`` (:class:`processing.cloud.SpectralCloud`, DN); reads the station's
 reference model (``inputs.reference_model``, a path or a loaded model; default
 :func:`plantfuse_station.geometry.reference_model_path`) and lamp positions (the geometry file,
 else the capture's lamps), replaces the clouds with reflectance clouds (per point and band flags
-in ``attributes["reflectance_flags"]``; the DN clouds stay in ``products.data["clouds_dn"]``),
+in ``SpectralCloud.reflectance_flags``; the DN clouds stay in ``products.data.clouds_dn``),
 writes one PLY per view and a quick-look PNG of the plant's mean spectrum before and after.
-``inputs.extra["correction_method"]`` = ``"ann"`` (default) or ``"search"``;
-``inputs.extra["edge_radius_px"]`` (default 2) sets how close to another surface a point is
+``inputs.options.correction_method`` = ``"ann"`` (default) or ``"search"``;
+``inputs.options.edge_radius_px`` (default 2) sets how close to another surface a point is
 flagged as an edge. For the snapshot station the views' depth images give the cast-shadow test.
 """
 
@@ -27,6 +27,7 @@ from processing.correction import (AnnReference, CorrectionBounds, SearchReferen
                                   flag_summary)
 from processing.export import ply_sidecar_path, write_ply
 
+from plantfuse_station.config import LineCameraConfig, SnapshotConfig
 from plantfuse_station.geometry import geometry_path, load_geometry, reference_model_path
 from plantfuse_station.stages.pipeline import CaptureInputs, Products, register_stage
 
@@ -47,20 +48,27 @@ def _model(inputs: CaptureInputs) -> ReferenceModel:
     return load_reference_model(path, inputs.station.station_id)
 
 
-def _integration_ms(inputs: CaptureInputs, cloud: SpectralCloud) -> float:
-    for key in ("integration_ms", "exposure_ms"):
-        if key in cloud.meta:
-            return float(cloud.meta[key])
-    if inputs.views and 0 <= cloud.view_id < len(inputs.views):
-        return float(inputs.views[cloud.view_id].spectral.exposure_ms)
+def _camera(inputs: CaptureInputs) -> LineCameraConfig | SnapshotConfig:
     d = inputs.station.devices
     cam = d.line_camera if inputs.family == "pushbroom" else d.snapshot_camera
-    return float(cam.integration_ms)
+    if cam is None:
+        raise ValueError(f"station {inputs.station.station_id!r} has no "
+                         f"{'line_camera' if inputs.family == 'pushbroom' else 'snapshot_camera'} in its devices")
+    return cam
 
 
-@register_stage("correction")
+def _integration_ms(inputs: CaptureInputs, cloud: SpectralCloud) -> float:
+    if cloud.integration_ms is not None:
+        return float(cloud.integration_ms)
+    if inputs.views and 0 <= cloud.view_id < len(inputs.views):
+        return float(inputs.views[cloud.view_id].spectral.exposure_ms)
+    return float(_camera(inputs).integration_ms)
+
+
+@register_stage("correction", needs=("clouds",), uses=("reference_model", "lamps", "views"),
+                gives=("clouds", "clouds_dn"))
 def correction_stage(inputs: CaptureInputs, products: Products) -> None:
-    clouds: list[SpectralCloud] | None = products.data.get("clouds")
+    clouds = products.data.clouds
     if not clouds:
         raise ValueError("no point cloud to correct: the fusion (or registration) stage must run before "
                          "correction and succeed")
@@ -75,29 +83,29 @@ def correction_stage(inputs: CaptureInputs, products: Products) -> None:
         raise ValueError(f"no lamp positions: neither {gpath} nor the capture's lamps give them")
     if model.dark_dn is None or model.reference_reflectance is None:
         raise ValueError("the reference model lacks dark_dn or reference_reflectance; retrain it")
-    method = str(inputs.extra.get("correction_method", "ann"))
-    predictor = AnnReference(model) if method == "ann" else SearchReference(model) if method == "search" else None
-    if predictor is None:
-        raise ValueError(f"correction_method must be 'ann' or 'search', got {method!r}")
-    cam = cfg.devices.line_camera if inputs.family == "pushbroom" else cfg.devices.snapshot_camera
-    max_dn = (1 << cam.bit_depth) - 1
-    out, before, after = [], [], []
-    flags_all = []
+    opt = inputs.options
+    method = opt.correction_method
+    predictor: AnnReference | SearchReference = AnnReference(model) if method == "ann" else SearchReference(model)
+    max_dn = (1 << _camera(inputs).bit_depth) - 1
+    out: list[SpectralCloud] = []
+    before: list[np.ndarray] = []
+    after: list[np.ndarray] = []
+    flags_all: list[np.ndarray] = []
     for c in clouds:
         if len(c.wavelengths_nm) != len(model.wavelengths_nm) or not np.allclose(c.wavelengths_nm, model.wavelengths_nm,
                                                                                atol=0.5):
             raise ValueError(f"view {c.view_id}: cloud bands do not match the reference model's "
                              f"({len(c.wavelengths_nm)} vs {len(model.wavelengths_nm)})")
-        stand_in = c.view_origin_mm is None or c.meta.get("view_origin_is") == "rgbd camera centre"
+        stand_in = c.view_origin_mm is None or c.view_origin_stand_in
         if stand_in and inputs.family == "snapshot" and gpath.exists():
             # the registration stage records the RGB-D centre (the snapshot camera's is poorly
             # determined by its fit); the reference model was trained with the surveyed one
             geo = load_geometry(gpath, cfg.station_id)
             if geo.spectral_camera is not None:
-                c = dataclasses.replace(c, view_origin_mm=geo.spectral_pose().translation.copy())
-        # the registration stage may have subtracted a dark level already (inputs.extra["dark_dn"])
-        dark = np.asarray(model.dark_dn, float) - float(c.meta.get("dark_subtracted_dn",
-                                                                   inputs.extra.get("dark_dn", 0.0)))
+                c = dataclasses.replace(c, view_origin_mm=geo.spectral_pose().translation.copy(),
+                                        view_origin_stand_in=False)
+        # the registration stage may have taken a dark level off the spectra already
+        dark = np.asarray(model.dark_dn, float) - float(c.dark_subtracted_dn)
         t_ms = _integration_ms(inputs, c)
         shadow = None
         if inputs.family == "snapshot" and gpath.exists() and 0 <= c.view_id < len(inputs.views):
@@ -106,19 +114,18 @@ def correction_stage(inputs: CaptureInputs, products: Products) -> None:
         if inputs.family == "snapshot" and gpath.exists() and depth_origin(c) is None:
             # the normals' ray fit needs the RGB-D centre; registered clouds are in the station
             # frame by the surveyed mounting (or a fit close to it)
-            c = dataclasses.replace(c, meta={**c.meta, "depth_origin_mm":
-                                             load_geometry(gpath, cfg.station_id).depth_pose().translation.tolist()})
+            c = dataclasses.replace(c, depth_origin_mm=np.asarray(
+                load_geometry(gpath, cfg.station_id).depth_pose().translation, float).copy())
         rc, info = correct_cloud(c, predictor, lamps, t_ms, dark, model.reference_reflectance, max_dn,
                                  CorrectionBounds(), model.y_max, shadow_depth=shadow,
-                                 edge_radius_px=int(inputs.extra.get("edge_radius_px", 2)),
-                                 window=int(inputs.extra.get("normal_window", 7)),
-                                 normal_residual_factor=inputs.extra.get("normal_residual_factor", 3.0))
+                                 edge_radius_px=int(opt.edge_radius_px), window=int(opt.normal_window),
+                                 normal_residual_factor=opt.normal_residual_factor)
         flags = info["flags"]
         flags_all.append(flags)
-        if "plant_mask" in c.attributes:
-            plant = np.asarray(c.attributes["plant_mask"], bool)
+        if c.plant_mask is not None:
+            plant = np.asarray(c.plant_mask, bool)
         else:  # a fused pushbroom cloud covers the whole scan: the plant is what NDVI says
-            plant = plant_mask(c, float(inputs.extra.get("ndvi_threshold", 0.5)), offset=float(np.mean(dark)))
+            plant = plant_mask(c, float(opt.ndvi_threshold), offset=float(np.mean(dark)))
         good = plant & ~np.any(flags != 0, 1)
         before.append(info["plant_rate"][plant])
         after.append(rc.spectra[good])
@@ -130,8 +137,8 @@ def correction_stage(inputs: CaptureInputs, products: Products) -> None:
         products.add_file(f"reflectance_ply_view{c.view_id}", ply)
         products.add_file(f"reflectance_ply_view{c.view_id}_bands", ply_sidecar_path(ply))
         out.append(rc)
-    products.data["clouds_dn"] = clouds
-    products.data["clouds"] = out
+    products.data.clouds_dn = clouds
+    products.data.clouds = out
     png = _quicklook(products.path("correction_quicklook.png"), np.asarray(model.wavelengths_nm), before, after)
     products.add_file("correction_quicklook", png)
     summary = flag_summary(np.concatenate(flags_all)) if flags_all else {}

@@ -1,6 +1,6 @@
 """The ``multiview`` stage (snapshot station): the per-view (reflectance) clouds merged into one
 plant model in the holder frame (:func:`processing.multiview.merge_views`), with the spread between
-views reported; writes ``multiview.ply`` and ``products.data["multiview"]``."""
+views reported; writes ``multiview.ply`` and gives ``products.data.multiview``."""
 
 from __future__ import annotations
 
@@ -13,20 +13,23 @@ from plantfuse_station.geometry import geometry_path, load_geometry
 from plantfuse_station.stages.pipeline import CaptureInputs, Products, register_stage
 
 
-@register_stage("multiview")
+@register_stage("multiview", families=("snapshot",), needs=("clouds", "views"), gives=("multiview",))
 def multiview_stage(inputs: CaptureInputs, products: Products) -> None:
     if inputs.family != "snapshot":
         raise ValueError("the multiview stage is for the snapshot station (rotating holder)")
-    clouds = products.data.get("clouds")
+    clouds = products.data.clouds
     if not clouds:
         raise ValueError("no clouds to merge: multiview runs after registration/correction")
     cfg = inputs.station
     gpath = geometry_path(cfg)
-    if gpath.exists() and load_geometry(gpath, cfg.station_id).holder_axis is not None:
-        ax = load_geometry(gpath, cfg.station_id).holder_axis
+    ax = load_geometry(gpath, cfg.station_id).holder_axis if gpath.exists() else None
+    if ax is not None:
         point, direction = np.asarray(ax.position_mm, float), np.asarray(ax.direction, float)
-    else:
+    elif cfg.devices.rotation is not None:
         point, direction = np.asarray(cfg.devices.rotation.axis_position_mm, float), np.array([0.0, 0.0, 1.0])
+    else:
+        raise ValueError(f"station {cfg.station_id!r}: no holder axis (neither the geometry file {gpath} "
+                         "nor devices.rotation gives one)")
     angles = []
     for c in clouds:
         if not 0 <= c.view_id < len(inputs.views):
@@ -34,14 +37,15 @@ def multiview_stage(inputs: CaptureInputs, products: Products) -> None:
         angles.append(inputs.views[c.view_id].angle_deg)
     use = []
     for c in clouds:
-        u = np.asarray(c.attributes.get("plant_mask", np.ones(len(c), bool)), bool)
-        if "reflectance_flags" in c.attributes:
-            u = u & ~np.any(c.attributes["reflectance_flags"] != 0, 1)
+        u = np.ones(len(c), bool) if c.plant_mask is None else np.asarray(c.plant_mask, bool)
+        if c.reflectance_flags is not None:
+            u = u & ~np.any(np.asarray(c.reflectance_flags) != 0, 1)
         use.append(u)
     res = merge_views(clouds, angles, point, direction, use=use)
-    products.data["multiview"] = res
+    products.data.multiview = res
+    views = np.zeros(len(res.cloud), int) if res.voxel_views is None else res.voxel_views
     ply = products.add_file("multiview_ply", write_ply(products.path("multiview.ply"), res.cloud,
-                                                       {"views": res.voxel_views.astype(np.int32)}))
+                                                       {"views": views.astype(np.int32)}))
     products.add_file("multiview_ply_bands", ply_sidecar_path(ply))
     products.metrics["multiview"] = {**res.spread, "views": len(clouds),
                                      "icp_rmse_mm": [float(x) for x in res.icp_rmse_mm]}

@@ -23,7 +23,7 @@ def _write_png(products: Products, key: str, name: str, rgb: np.ndarray) -> None
     products.add_file(key, path)
 
 
-@register_stage("preview")
+@register_stage("preview", uses=("cube", "wavelengths_nm", "depth", "views"))
 def preview(inputs: CaptureInputs, products: Products) -> None:
     if inputs.family == "pushbroom":
         if inputs.cube is None or inputs.wavelengths_nm is None or len(inputs.cube) == 0:

@@ -4,49 +4,46 @@ For every view: register the snapshot cube to the RGB-D frame (preprocessing, ad
 coarse registration, Demons, depth-aware camera model); then, the two cameras being rigidly
 mounted together, fit one camera model to all views (``RegistrationParams.joint_views``), or,
 for a capture of fewer than ``RegistrationParams.stored_model_below_views`` views, use the
-station's stored camera model when the calibration has one (``calibration["snapshot_registration"]``,
+station's stored camera model when the calibration has one (:meth:`StationCalibration.camera_model`,
 written by ``plantfuse calibrate registration``; :mod:`processing.registration.camera_model`);
-map all bands onto the plant's RGB-D points, hand the clouds to the later stages in
-``products.data["clouds"]`` (one :class:`processing.cloud.SpectralCloud` per view, in view
-order) and write one PLY per view. A view that cannot be registered is reported in
+map all bands onto the plant's RGB-D points, give the clouds to the later stages in
+``products.data.clouds`` (one :class:`processing.cloud.SpectralCloud` per view, in view
+order) and the registrations in ``products.data.registrations``, and write one PLY per view. A view that cannot be registered is reported in
 ``products.metrics["registration"]`` and skipped; the stage fails only if no view registers.
 
 Points are in the station frame when the calibration gives the RGB-D camera's pose
-(``calibration["rgbd_to_station"]`` or ``["depth_to_station"]``, a :meth:`Pose.to_dict`), else
-in the RGB-D camera frame; ``cloud.meta["frame"]`` says which. ``inputs.extra["dark_dn"]`` (DN
-offset) only affects the NDVI written to the PLY; the spectra are the camera's DN.
+(:meth:`StationCalibration.rgbd_pose`) or the station geometry file its surveyed mounting,
+else in the RGB-D camera frame; ``cloud.frame`` says which. ``inputs.options.dark_dn`` (DN
+offset of the camera's dark level) is taken off the spectra and recorded on each cloud
+(``dark_subtracted_dn``), so the correction stage removes only the rest of the reference
+model's dark level.
 """
 
 from __future__ import annotations
 
 import logging
+from typing import Any, Sequence
 
 import numpy as np
 
 from drivers.geometry import Pose
-from plantfuse_station.stages.pipeline import CaptureInputs, Products, register_stage
+from plantfuse_station.config import StationConfig
+from plantfuse_station.stages.pipeline import CaptureInputs, Products, SnapshotView, StationCalibration, register_stage
 from processing.registration import RegistrationParams, register_view
 from processing.export import ply_sidecar_path, write_ply
 from processing.registration.pointcloud import spectral_cloud
 from processing.segmentation import ndvi
-from processing.registration.camera_model import CameraModelError, camera_model_from_calibration, mapping_drift_px
-from processing.registration.register import RegistrationError, apply_camera_model, consolidate_views
+from processing.registration.camera_model import CameraModel, CameraModelError, mapping_drift_px
+from processing.registration.register import RegistrationError, ViewRegistration, apply_camera_model, consolidate_views
 
 log = logging.getLogger(__name__)
-POSE_KEYS = ("rgbd_to_station", "depth_to_station")
 
 
-def rgbd_pose(calibration: dict | None) -> Pose | None:
-    for key in POSE_KEYS:
-        if calibration and calibration.get(key) is not None:
-            try:
-                return Pose.from_dict(calibration[key])
-            except (KeyError, ValueError, TypeError) as e:
-                raise ValueError(f"calibration[{key!r}] is not a pose: {e}") from None
-    return None
+def rgbd_pose(calibration: StationCalibration | None) -> Pose | None:
+    return None if calibration is None else calibration.rgbd_pose()
 
 
-def surveyed_rgbd_pose(cfg) -> Pose | None:
+def surveyed_rgbd_pose(cfg: StationConfig) -> Pose | None:
     """The RGB-D sensor's mounting from the station geometry file (the surveyed poses the
     correction stage uses too), when the calibration gives none; None without the file."""
     from plantfuse_station.geometry import geometry_path, load_geometry
@@ -58,14 +55,16 @@ def surveyed_rgbd_pose(cfg) -> Pose | None:
     return geo.depth_pose() if geo.depth_camera is not None else None
 
 
-def register_views(views, params: RegistrationParams, capture_id: str = "") -> tuple[list[dict], list]:
+def register_views(views: Sequence[SnapshotView], params: RegistrationParams, capture_id: str = ""
+                   ) -> tuple[list[dict[str, object]], list[tuple[int, SnapshotView, ViewRegistration]]]:
     """Steps 1-3 for every view: a report entry per view (``error`` where it failed: no colour
     image, no plant, no transform) and ``(view index, view, ViewRegistration)`` for those that
     registered."""
-    report, done = [], []
+    report: list[dict[str, object]] = []
+    done: list[tuple[int, SnapshotView, ViewRegistration]] = []
     for i, view in enumerate(views):
         rgbd, spec = view.rgbd, view.spectral
-        entry = {"view": i, "angle_deg": float(view.angle_deg)}
+        entry: dict[str, object] = {"view": i, "angle_deg": float(view.angle_deg)}
         report.append(entry)
         if rgbd.color is None:
             entry["error"] = "RGB-D frame has no colour image"
@@ -81,7 +80,8 @@ def register_views(views, params: RegistrationParams, capture_id: str = "") -> t
     return report, done
 
 
-@register_stage("registration")
+@register_stage("registration", families=("snapshot",), needs=("views",), uses=("calibration",),
+                gives=("clouds", "registrations"))
 def registration_stage(inputs: CaptureInputs, products: Products, params: RegistrationParams | None = None) -> None:
     if inputs.family != "snapshot":
         raise ValueError(f"registration is the snapshot station's fusion; capture family is {inputs.family!r}")
@@ -90,11 +90,11 @@ def registration_stage(inputs: CaptureInputs, products: Products, params: Regist
     params = params or RegistrationParams()
     pose = rgbd_pose(inputs.calibration) or surveyed_rgbd_pose(inputs.station)
     try:
-        model = camera_model_from_calibration(inputs.calibration)
+        model = None if inputs.calibration is None else inputs.calibration.camera_model()
     except CameraModelError as e:
         raise ValueError(f"calibration: {e}") from None
     report, done = register_views(inputs.views, params, inputs.capture_id)
-    joint: dict = {"joint": False, "reason": "disabled"}
+    joint: dict[str, Any] = {"joint": False, "reason": "disabled"}  # consolidate_views' report
     regs = [vr.registration for _, _, vr in done]
     vrs = [vr for _, _, vr in done]
     stored = _stored_model_report(model)
@@ -119,15 +119,19 @@ def registration_stage(inputs: CaptureInputs, products: Products, params: Regist
         if key in stored:
             products.warn("registration", f"stored camera model: {stored[key]}")
     clouds = []
+    dark = float(inputs.options.dark_dn)
     for (i, view, vr), reg in zip(done, regs):
         rgbd, spec = view.rgbd, view.spectral
+        assert rgbd.color is not None  # register_views skipped the views without one
         cloud = spectral_cloud(reg, spec.cube, spec.wavelengths_nm, rgbd.depth_mm, rgbd.intrinsics,
-                               vr.prepared.fixed_mask, pose, view_id=i,
+                               vr.prepared.fixed_mask, pose, view_id=i, dark_dn=dark,
                                meta={"angle_deg": float(view.angle_deg), "capture_id": inputs.capture_id,
                                      "moving_band_nm": float(spec.wavelengths_nm[vr.prepared.moving_band])})
+        cloud.integration_ms = float(spec.exposure_ms)
+        assert cloud.grid_index is not None
         rows, cols = cloud.grid_index.T
-        dark = float(inputs.extra.get("dark_dn", 0.0))
-        scalars = {"ndvi": ndvi(cloud.spectra, cloud.wavelengths_nm, offset=dark).astype(np.float32),
+        # the spectra have the dark level taken off already (cloud.dark_subtracted_dn)
+        scalars = {"ndvi": ndvi(cloud.spectra, cloud.wavelengths_nm, offset=0.0).astype(np.float32),
                    "row": rows.astype(np.int32), "col": cols.astype(np.int32)}
         # true colour from the RGB-D frame (the snapshot bands start at 650 nm: no pseudo-RGB);
         # on the cloud, so the corrected cloud, its PLY and the products MCAP show it too
@@ -139,7 +143,7 @@ def registration_stage(inputs: CaptureInputs, products: Products, params: Regist
         report[i].update({"method": reg.method, "ssim": reg.ssim, "ssim_coarse": reg.ssim_coarse,
                           "ssim_demons": reg.info.get("ssim_demons", reg.ssim), "seconds": reg.seconds,
                           "coarse_model": reg.info.get("coarse_model"), "inliers": reg.info.get("inliers"),
-                          "points": len(cloud), "frame": cloud.meta["frame"]})
+                          "points": len(cloud), "frame": cloud.frame})
     ok = [e for e in report if "error" not in e]
     products.metrics["registration"] = {
         "views": report, "registered": len(ok), "failed": len(report) - len(ok),
@@ -148,31 +152,32 @@ def registration_stage(inputs: CaptureInputs, products: Products, params: Regist
         "joint": joint, "camera_model": stored}
     if not ok:
         raise RegistrationError(f"no view registered: {[e['error'] for e in report]}")
-    products.data["clouds"] = clouds
-    products.data["registrations"] = regs
+    products.data.clouds = clouds
+    products.data.registrations = regs
 
 
-def _stored_model_report(model) -> dict:
+def _stored_model_report(model: CameraModel | None) -> dict[str, object]:
     if model is None:
         return {"stored": False, "used": False}
     return {"stored": True, "used": False, "views": model.info.get("views"), "source": model.info.get("source"),
             "created": model.info.get("created")}
 
 
-def _report_drift(stored: dict, model, joint: dict, vrs, params: RegistrationParams, capture_id: str) -> None:
+def _report_drift(stored: dict[str, object], model: CameraModel, joint: dict[str, Any], vrs: list[ViewRegistration],
+                  params: RegistrationParams, capture_id: str) -> None:
     """How far this capture's own joint camera model maps the plant from the stored model's
     mapping (mean over views, snapshot pixels); a warning above
     ``params.camera_model_drift_warn_px``: a camera may have moved on its adapter."""
     pose = (np.asarray(joint["moving_pose"]["rvec"]), np.asarray(joint["moving_pose"]["tvec_mm"]))
-    vrs = [vr for vr in vrs if vr.geometry is not None]
+    with_depth = [(vr, vr.geometry) for vr in vrs if vr.geometry is not None]
     try:
-        for vr in vrs:
-            model.check_cameras(vr.geometry.fixed, vr.geometry.moving)
+        for _, geo in with_depth:
+            model.check_cameras(geo.fixed, geo.moving)
     except CameraModelError as e:
         stored["problem"] = str(e)
         return
-    drift = float(np.nanmean([mapping_drift_px(vr.geometry, pose, model.pose, vr.prepared.fixed_mask)
-                              for vr in vrs]))
+    drift = float(np.nanmean([mapping_drift_px(geo, pose, model.pose, vr.prepared.fixed_mask)
+                              for vr, geo in with_depth]))
     stored["drift_px"] = drift
     if drift > params.camera_model_drift_warn_px:
         stored["warning"] = (f"this capture's camera model maps the plant {drift:.2f} px from the stored one "

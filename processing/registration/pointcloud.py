@@ -18,9 +18,12 @@ from .result import Registration
 
 def spectral_cloud(reg: Registration, cube: NDArray, wavelengths_nm: NDArray, depth_mm: NDArray,
                    intrinsics: PinholeIntrinsics, mask: NDArray[np.bool_], pose: Pose | None = None,
-                   view_id: int = 0, dark_dn: float = 0.0, meta: dict | None = None) -> SpectralCloud:
+                   view_id: int = 0, dark_dn: float = 0.0, meta: dict[str, object] | None = None) -> SpectralCloud:
     """One view's cloud. ``pose`` (RGB-D camera -> station) puts the points in the station frame;
-    without it they stay in the camera frame (``meta["frame"]`` says which)."""
+    without it they stay in the camera frame (``cloud.frame`` says which: "station" or
+    "camera:rgbd"). ``view_origin_mm`` is the RGB-D camera's centre standing in for the snapshot
+    camera's (``view_origin_stand_in``); ``dark_dn`` is subtracted from the spectra and recorded
+    (``dark_subtracted_dn``)."""
     depth = np.asarray(depth_mm, np.float32)
     if depth.shape != (intrinsics.height, intrinsics.width):
         raise ValueError(f"depth_mm is {depth.shape}, intrinsics say {(intrinsics.height, intrinsics.width)}")
@@ -29,7 +32,7 @@ def spectral_cloud(reg: Registration, cube: NDArray, wavelengths_nm: NDArray, de
     mapping = reg.mapping()
     sel = np.asarray(mask, bool) & np.isfinite(depth) & np.isfinite(mapping[..., 0])
     rows, cols = np.nonzero(sel)
-    pts = intrinsics.unproject(depth)[rows, cols]
+    pts = intrinsics.unproject(depth.astype(np.float64))[rows, cols]
     # sample only the selected pixels: bilinear, per band, vectorised
     q = mapping[rows, cols].astype(np.float64)
     spectra = bilinear(np.asarray(cube, np.float32), q) - np.float32(dark_dn)
@@ -38,7 +41,7 @@ def spectral_cloud(reg: Registration, cube: NDArray, wavelengths_nm: NDArray, de
     # for a small plant its translation is poorly determined (traded against rotation along a
     # nearly flat direction; ~5 cm off on the simulated station), so it is recorded, not used.
     origin = np.zeros(3)
-    m = {"method": reg.method, "ssim": reg.ssim, "view_origin_is": "rgbd camera centre"}
+    m: dict[str, object] = {"method": reg.method, "ssim": reg.ssim}
     mp = reg.info.get("moving_pose")
     if mp is not None:
         r, _ = cv2.Rodrigues(np.asarray(mp["rvec"], float))
@@ -48,12 +51,13 @@ def spectral_cloud(reg: Registration, cube: NDArray, wavelengths_nm: NDArray, de
         pts = pose.apply(pts)
         origin = pose.apply(origin)
         frame = "station"
-        m["depth_pose_station"] = pose.to_dict()
-    m["frame"] = frame
-    m["depth_intrinsics"] = intrinsics.to_dict()  # the lattice's pixel footprint, for traits
     m.update(meta or {})
     return SpectralCloud(pts.astype(np.float64), spectra.astype(np.float32), np.asarray(wavelengths_nm, float),
-                         np.stack([rows, cols], 1), depth.shape, origin, None, "dn", view_id, {}, m)
+                         np.stack([rows, cols], 1), (int(depth.shape[0]), int(depth.shape[1])), origin, None, "dn",
+                         view_id, {}, m, frame=frame, depth_pose_station=pose,
+                         # the lattice's pixel footprint, for traits
+                         depth_intrinsics=intrinsics, view_origin_stand_in=True,
+                         dark_subtracted_dn=float(dark_dn))
 
 
 def bilinear(cube: NDArray[np.float32], q: NDArray) -> NDArray[np.float32]:
