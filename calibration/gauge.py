@@ -41,7 +41,8 @@ class Gauge:
     @classmethod
     def from_settings(cls, settings) -> Gauge:
         """From a :class:`plantfuse_station.config.CalibrationSettings`."""
-        return cls(tuple(float(x) for x in settings.gauge_origin_mm), float(settings.gauge_board_mm))
+        x, y, z = (float(v) for v in settings.gauge_origin_mm)
+        return cls((x, y, z), float(settings.gauge_board_mm))
 
     # ------------------------------------------------------------------ lattice
     @property

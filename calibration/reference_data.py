@@ -125,6 +125,7 @@ def reference_normals(points: np.ndarray, mask: np.ndarray, window: int = 7, min
     gives the normals of its points (outward); points farther than ``outlier_mm`` from it
     (flying pixels, the board's edge) are dropped. Other blobs keep :func:`normals_svd`."""
     normals = normals_svd(points, window, mask=mask)
+    assert isinstance(normals, np.ndarray)  # return_quality=False: the normals alone
     keep = mask.copy()
     n_lab, labels = cv2.connectedComponents(mask.astype(np.uint8), connectivity=8)
     for lab in range(1, n_lab):

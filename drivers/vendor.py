@@ -168,7 +168,7 @@ class GenicamLineCamera(LineScanCamera):
     def dropped_lines(self) -> int:
         return self._dropped
 
-    async def lines(self, timeout: float = 1.0) -> AsyncIterator[LineFrame]:  # type: ignore[override]
+    async def lines(self, timeout: float = 1.0) -> AsyncIterator[LineFrame]:
         ia = self._require()
 
         def fetch():

@@ -665,7 +665,7 @@ class StationConfig(Strict):
 
     @property
     def is_simulated(self) -> bool:
-        kinds = [d.kind for d in (self.devices.stage, self.devices.rotation, self.devices.line_camera,
+        kinds: list[str] = [d.kind for d in (self.devices.stage, self.devices.rotation, self.devices.line_camera,
                                   self.devices.snapshot_camera, self.devices.depth) if d is not None]
         kinds += [light.kind for light in self.devices.lights]
         return all(k.startswith("sim") for k in kinds)

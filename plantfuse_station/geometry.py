@@ -191,7 +191,8 @@ def geometry_from_config(cfg: StationConfig, reference_spectrum: list[tuple[floa
                               for w, r in zip(wl, simulated_reference_reflectance(wl))]
     axis = None
     if d.rotation is not None:
-        axis = HolderAxis(position_mm=tuple(d.rotation.axis_position_mm))
+        x, y, z = d.rotation.axis_position_mm
+        axis = HolderAxis(position_mm=(float(x), float(y), float(z)))
     return StationGeometry(
         station_id=cfg.station_id,
         survey=survey,

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+from types import TracebackType
+
 from rich.console import Console
-from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.progress import BarColumn, Progress, TaskID, TextColumn, TimeElapsedColumn
 
 
 class CaptureProgress:
@@ -13,16 +15,17 @@ class CaptureProgress:
                                   TextColumn("{task.percentage:>3.0f}%"), TextColumn("{task.fields[detail]}"),
                                   TimeElapsedColumn(), console=self.console, transient=False)
         self.title = title
-        self._task = None
+        self._task: TaskID | None = None
 
     def __enter__(self) -> CaptureProgress:
         self._progress.__enter__()
         self._task = self._progress.add_task(self.title, total=1.0, phase="start", detail=self.title)
         return self
 
-    def __exit__(self, *exc) -> None:
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
         try:
-            self._progress.__exit__(*exc)
+            self._progress.__exit__(exc_type, exc, tb)
         except OSError:  # the terminal went away (SIGHUP): nothing left to draw on
             pass
 

@@ -107,7 +107,7 @@ async def capture_snapshot_references(station: Station, geometry: StationGeometr
     scfg = cfg.devices.snapshot_camera
     max_dn = (1 << scfg.bit_depth) - 1
     spec_pose, depth_pose = geometry.spectral_pose(), geometry.depth_pose()
-    spec_intr = (geometry.spectral_camera.intrinsics.to_intrinsics()  # type: ignore[union-attr]
+    spec_intr = (geometry.spectral_camera.intrinsics.to_intrinsics()
                  if geometry.spectral_camera and geometry.spectral_camera.intrinsics else None)
     _, lamps_mm = geometry.lamp_positions(cfg)
     positions = list(range(rig.positions)) if positions is None else list(positions)
@@ -206,7 +206,8 @@ async def capture_pushbroom_references(station: Station, geometry: StationGeomet
 
             def samples(mcap: Path = mcap):
                 inputs = load_capture(mcap)
-                assert inputs.depth is not None and inputs.cube is not None
+                if inputs.depth is None or inputs.cube is None or inputs.line_positions_mm is None:
+                    raise RuntimeError(f"{mcap}: reference capture has no depth frame, lines or line positions")
                 s = pushbroom_reference_samples(inputs.depth.depth_mm, calibration, float(inputs.depth_stage_position_mm or 0.0),
                                                 inputs.cube, inputs.line_positions_mm, lamps_mm,
                                                 float(lcfg.integration_ms), dark, max_dn)

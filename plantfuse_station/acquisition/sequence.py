@@ -907,7 +907,8 @@ class CaptureSequence:
             t_warm = asyncio.get_running_loop().time() + warmup
             await rot.move_to(plan.start_angle_deg, wait=True, timeout=60.0)
             await asyncio.sleep(max(0.0, t_warm - asyncio.get_running_loop().time()))
-        axis = tuple(rcfg.axis_position_mm)
+        ax, ay, az = rcfg.axis_position_mm
+        axis = (float(ax), float(ay), float(az))
         view_s = (self._move_s(360.0 / plan.views, turn_speed, turn_accel) + plan.settle_s
                   + plan.depth_frames / self.cfg.devices.depth.frame_rate_hz + scfg.integration_ms / 1000.0 + 1.0)
         for view in range(plan.views):

@@ -20,7 +20,7 @@ import inspect
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
@@ -39,9 +39,9 @@ def calibrate_group(sub: argparse._SubParsersAction) -> argparse._SubParsersActi
     if parser is None:
         parser = sub.add_parser("calibrate", help="calibrate the station (gauge, hand-measured points, ...)",
                                 description="Calibrate the station: reference gauge, hand-measured points, ...")
-        parser._calibrate_actions = parser.add_subparsers(dest="calibrate_command", required=True,  # type: ignore[attr-defined]
+        parser._calibrate_actions = parser.add_subparsers(dest="calibrate_command", required=True,
                                                           metavar="WHAT")
-    return parser._calibrate_actions  # type: ignore[attr-defined]
+    return parser._calibrate_actions
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -137,10 +137,12 @@ def acquire(cfg: StationConfig, from_mcap: str | None, direct_sim: bool, work_di
             raise CalibrationError(f"the daemon is running this station ({sock}) and owns its hardware: capture "
                                    f"through it (plantfuse capture --config STATION --plant {plant_id}) and pass "
                                    "the recording with --from")
-    capture_once = None
+    capture_once: Callable[..., Any] | None = None
     if not direct_sim:
         try:
-            from plantfuse_station.acquisition.capture import capture_once  # type: ignore[no-redef]
+            from plantfuse_station.acquisition import capture as capture_module
+
+            capture_once = capture_module.capture_once
         except ImportError:
             capture_once = None
     if capture_once is not None:

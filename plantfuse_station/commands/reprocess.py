@@ -77,7 +77,8 @@ def run(args: argparse.Namespace) -> int:
 
     def on_result(res: Result) -> None:
         tally[res.outcome] = tally.get(res.outcome, 0) + 1
-        progress.update(task, advance=1, tally=" ".join(f"{k} {v}" for k, v in tally.items()))
+        if task is not None:  # on_start comes first and makes the bar
+            progress.update(task, advance=1, tally=" ".join(f"{k} {v}" for k, v in tally.items()))
         if res.outcome == "failed" and progress.disable:
             console.print(f"failed: {res.capture}: {res.reason}", markup=False, highlight=False)
 

@@ -202,7 +202,8 @@ class Daemon:
             job.reply.set_result({"ok": False, "error": reason})
 
     async def _worker(self) -> None:
-        assert self._jobs is not None and self._stop is not None
+        # run() builds the station before it starts this loop
+        assert self._jobs is not None and self._stop is not None and self.station is not None
         while not self._stop.is_set():
             get = asyncio.ensure_future(self._jobs.get())
             stopping = asyncio.ensure_future(self._stop.wait())

@@ -258,7 +258,7 @@ class SlotPlanner:
 
     def upcoming(self, now_ns: int, n: int = 5) -> list[dict[str, Any]]:
         tz = self.schedule.tz
-        out = []
+        out: list[dict[str, Any]] = []
         for e in self.schedule.entries:
             t = now_ns
             for _ in range(n):

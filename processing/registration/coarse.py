@@ -87,7 +87,7 @@ def to_u8(image: NDArray) -> NDArray[np.uint8]:
 
 def sift_features(image: NDArray, mask: NDArray[np.bool_] | None, p: CoarseParams = CoarseParams()) -> Features:
     """SIFT keypoints and descriptors of a [0, 1] image inside a (dilated) mask."""
-    sift = cv2.SIFT_create(nfeatures=p.max_features, contrastThreshold=p.contrast_threshold)
+    sift = cv2.SIFT.create(nfeatures=p.max_features, contrastThreshold=p.contrast_threshold)
     img = to_u8(image)
     m = None
     r0 = c0 = 0
@@ -312,9 +312,9 @@ class _GridSearch:
         if model == "camera":
             from .geometry import fit_camera
 
-            h, inl = fit_camera(self.geometry, self.grid.to_fixed(src), dst, p.ransac_px, p.seed) \
+            pose, inl = fit_camera(self.geometry, self.grid.to_fixed(src), dst, p.ransac_px, p.seed) \
                 if len(src) >= MIN_MATCHES["camera"] else (None, 0)
-            return (self.score.camera(h) if h is not None else -np.inf), h, inl
+            return (self.score.camera(pose) if pose is not None else -np.inf), pose, inl
         h, inl = fit_model(model, src, dst, p.ransac_px, p.seed)
         return (self.score(h) if h is not None and plausible(h) else -np.inf), h, inl
 

@@ -51,17 +51,20 @@ def warp_by_field(moving: NDArray, disp: NDArray, interpolation: int = cv2.INTER
     """``moving(x + d(x))`` on the field's grid."""
     h, w = disp.shape[:2]
     cols, rows = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
-    return cv2.remap(np.asarray(moving, np.float32), cols + disp[..., 0], rows + disp[..., 1], interpolation,
-                     borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    return np.asarray(cv2.remap(np.asarray(moving, np.float32), cols + disp[..., 0], rows + disp[..., 1], interpolation,
+                                borderMode=cv2.BORDER_CONSTANT, borderValue=0), np.float32)
 
 
-def _filter(p: FineParams):
+def _filter(p: FineParams) -> sitk.FastSymmetricForcesDemonsRegistrationFilter | sitk.DemonsRegistrationFilter:
+    f: sitk.FastSymmetricForcesDemonsRegistrationFilter | sitk.DemonsRegistrationFilter
     if p.variant == "symmetric":
-        f = sitk.FastSymmetricForcesDemonsRegistrationFilter()
-        f.SetMaximumUpdateStepLength(p.max_step_px)
+        sym = sitk.FastSymmetricForcesDemonsRegistrationFilter()
+        sym.SetMaximumUpdateStepLength(p.max_step_px)
+        f = sym
     elif p.variant == "thirion":
-        f = sitk.DemonsRegistrationFilter()
-        f.SetUseMovingImageGradient(True)
+        thirion = sitk.DemonsRegistrationFilter()
+        thirion.SetUseMovingImageGradient(True)
+        f = thirion
     else:
         raise ValueError(f"unknown Demons variant {p.variant!r}; choose 'symmetric' or 'thirion'")
     f.SetNumberOfIterations(p.iterations)

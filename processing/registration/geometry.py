@@ -111,7 +111,7 @@ def _fit_pnp(obj: NDArray, img: NDArray, k: NDArray, ransac_px: float, seed: int
             break
         except cv2.error:
             continue
-    if not good or inl is None or len(inl) < 6:
+    if not good or inl is None or len(inl) < 6 or rvec is None or tvec is None:
         return None, 0
     inl = inl.ravel()
     rvec, tvec = cv2.solvePnPRefineLM(obj[inl], img[inl], k, None, rvec, tvec)
@@ -192,7 +192,7 @@ def covisible_region(geom: DepthGeometry, pose: tuple[NDArray, NDArray], mask: N
         m &= cv2.erode(m.astype(np.uint8), k).astype(bool)
     z = np.where(geom.valid, geom.depth_mm, np.nan).astype(np.float32)
     zmax = cv2.dilate(np.nan_to_num(z, nan=0.0), np.ones((3, 3), np.uint8))
-    zmin = cv2.erode(np.nan_to_num(z, nan=np.float32(1e9)), np.ones((3, 3), np.uint8))
+    zmin = cv2.erode(np.nan_to_num(z, nan=1e9), np.ones((3, 3), np.uint8))
     jump = (zmax - zmin) > jump_mm  # also true next to invalid depth
     if jump_margin_px > 0:
         jump = cv2.dilate(jump.astype(np.uint8), np.ones((2 * jump_margin_px + 1,) * 2, np.uint8)).astype(bool)
@@ -220,7 +220,7 @@ def covisible_region(geom: DepthGeometry, pose: tuple[NDArray, NDArray], mask: N
     inside = np.isfinite(u) & np.isfinite(v) & (pm[:, 2] > 0) & (u >= 0) & (u < mv.width) & (v >= 0) & (v < mv.height)
     flat = np.full(len(rows), -1, np.int64)
     flat[inside] = v[inside].astype(np.int64) * mv.width + u[inside].astype(np.int64)
-    zbuf = np.full(mv.height * mv.width, np.float32(1e9), np.float32)
+    zbuf: NDArray = np.full(mv.height * mv.width, np.float32(1e9), np.float32)
     sel = np.nonzero(inside)[0]
     order = sel[np.lexsort((pm[sel, 2], flat[sel]))]  # by moving pixel, nearest first
     first = np.ones(len(order), bool)
@@ -268,7 +268,7 @@ class _EccTerm:
         self.pts = v.geometry.points(np.stack([cols, rows], 1).astype(float), filled=True)
         t = f[rows, cols].astype(np.float64)
         t -= t.mean()
-        self.tmpl = t / max(np.linalg.norm(t), 1e-12)  # unit norm: every view weighs the same
+        self.tmpl = t / max(float(np.linalg.norm(t)), 1e-12)  # unit norm: every view weighs the same
 
     def evaluate(self, p: NDArray, with_jacobian: bool):
         """ECC of the pose ``p`` = (rvec, t) and, if asked, the Jacobian of the normalised warped
@@ -284,7 +284,7 @@ class _EccTerm:
             return -np.inf, None, None
         w = _sample(self.m, q)
         w -= w.mean()
-        wn = max(np.linalg.norm(w), 1e-12)
+        wn = max(float(np.linalg.norm(w)), 1e-12)
         rho = float(self.tmpl @ w / wn)
         if not with_jacobian:
             return rho, None, None

@@ -63,9 +63,11 @@ def clean_mask(mask: NDArray[np.bool_], open_px: int = 1, close_px: int = 2, min
     """Morphological clean-up: opening (specks), closing (holes, gaps), small components removed."""
     m = np.asarray(mask, bool).astype(np.uint8)
     if open_px > 0:
-        m = cv2.morphologyEx(m, cv2.MORPH_OPEN, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * open_px + 1,) * 2))
+        m = np.asarray(cv2.morphologyEx(m, cv2.MORPH_OPEN,
+                                        cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * open_px + 1,) * 2)), np.uint8)
     if close_px > 0:
-        m = cv2.morphologyEx(m, cv2.MORPH_CLOSE, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * close_px + 1,) * 2))
+        m = np.asarray(cv2.morphologyEx(m, cv2.MORPH_CLOSE,
+                                        cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * close_px + 1,) * 2)), np.uint8)
     out = m.astype(bool)
     if min_area_px > 1:
         out = remove_small_objects(out, max_size=min_area_px - 1)

@@ -155,7 +155,8 @@ def register_pair(fixed: NDArray, moving: NDArray, fixed_mask: NDArray[np.bool_]
         raise RegistrationError(f"coarse registration found no transform ({coarse.evaluations} candidates fitted)")
     t_coarse = time.perf_counter() - t0
     hm, wm = moving.shape
-    coarse_map = geometry.full_map(*coarse.pose) if coarse.pose is not None else None
+    # a camera pose comes only from the depth-aware model, i.e. with a geometry
+    coarse_map = geometry.full_map(*coarse.pose) if coarse.pose is not None and geometry is not None else None
     whole = Registration(method, coarse.transform, WorkGrid(scale, (0, 0), fw.shape), fixed.shape, moving.shape,
                          coarse_map=coarse_map)
     q = np.nan_to_num(whole.working_mapping(), nan=-10.0)
@@ -297,7 +298,8 @@ def consolidate_views(views: list[ViewRegistration], params: RegistrationParams 
     use = [v for v in views if v.geometry is not None]
     if len(use) < 2:
         return [v.registration for v in views], {"joint": False, "reason": "fewer than 2 views with depth"}
-    pose, inliers = fit_camera_joint([v.geometry for v in use], [v.registration.map_points for v in use],
+    pose, inliers = fit_camera_joint([g for v in use if (g := v.geometry) is not None],
+                                     [v.registration.map_points for v in use],
                                      [v.prepared.fixed_mask for v in use], params.depth_ransac_px)
     if pose is None:
         return [v.registration for v in views], {"joint": False, "reason": "joint camera fit failed"}
@@ -330,6 +332,8 @@ def _with_camera_pose(v: ViewRegistration, pose: tuple[NDArray, NDArray], kind: 
                       info: dict | None = None) -> Registration:
     """:func:`camera_registration` of one view (method ``...-depth-<kind>``)."""
     reg, pr = v.registration, v.prepared
+    if v.geometry is None:
+        raise RegistrationError(f"{reg.method}: a camera model needs the view's depth geometry")
     return camera_registration(reg, v.geometry, pose, reg.method.removesuffix("-depth") + f"-depth-{kind}",
                                pr.fixed, pr.moving, pr.fixed_mask, pr.moving_mask, extra_seconds, info)
 
@@ -349,6 +353,8 @@ def _refine_joint_ecc(views: list[ViewRegistration], pose: tuple[NDArray, NDArra
 
     ecc_views = []
     for v in views:
+        if v.geometry is None:
+            raise RegistrationError("ECC refinement needs every view's depth geometry")
         region = covisible_region(v.geometry, pose, v.prepared.fixed_mask, jump_mm=params.covisible_jump_mm,
                                   occlusion_tol_mm=params.covisible_occlusion_tol_mm)
         pr = v.prepared

@@ -145,7 +145,7 @@ def _remap(img: NDArray[np.float32], mx: NDArray, my: NDArray, interpolation: in
     mx = mx.astype(np.float32)
     my = my.astype(np.float32)
     if img.ndim == 2:
-        return cv2.remap(img, mx, my, interpolation, borderMode=cv2.BORDER_REPLICATE)
+        return np.asarray(cv2.remap(img, mx, my, interpolation, borderMode=cv2.BORDER_REPLICATE), np.float32)
     parts = [cv2.remap(np.ascontiguousarray(img[..., i:i + 4]), mx, my, interpolation, borderMode=cv2.BORDER_REPLICATE)
              for i in range(0, img.shape[2], 4)]
     parts = [p[..., None] if p.ndim == 2 else p for p in parts]
@@ -156,5 +156,6 @@ def warp_to_grid(moving: NDArray, transform: NDArray, shape: tuple[int, int], in
                  ) -> NDArray[np.float32]:
     """Moving image resampled on a (rows, cols) grid through ``transform`` (grid px -> moving px),
     bicubic as the paper (step 2); zero outside the moving frame."""
-    return cv2.warpPerspective(np.asarray(moving, np.float32), np.asarray(transform, np.float64), (shape[1], shape[0]),
-                               flags=interpolation | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    return np.asarray(cv2.warpPerspective(np.asarray(moving, np.float32), np.asarray(transform, np.float64),
+                                          (shape[1], shape[0]), flags=interpolation | cv2.WARP_INVERSE_MAP,
+                                          borderMode=cv2.BORDER_CONSTANT, borderValue=0), np.float32)
