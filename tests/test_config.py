@@ -130,6 +130,23 @@ def test_config_check_command(tmp_path: Path) -> None:
     assert "capture.pushbroom.scan_speed_mm_s: Input should be greater than 0 (got -1)" in run.stderr
 
 
+def test_config_check_refuses_a_stage_list_that_cannot_run(tmp_path: Path, capsys) -> None:
+    import argparse
+
+    from plantfuse_station.commands.config_check import run_check
+
+    d = yaml.safe_load((ROOT / "configs" / "pushbroom.sim.yaml").read_text())
+    d["processing"]["stages"] = ["traits", "fusion", "multiview"]
+    d["processing"]["calibration"] = str(ROOT / "calibrations" / "pushbroom-sim-01.json")
+    bad = tmp_path / "order.yaml"
+    bad.write_text(yaml.safe_dump(d))
+    assert run_check(argparse.Namespace(files=[str(bad)])) == 1
+    err = capsys.readouterr().err
+    assert "processing.stages ['traits', 'fusion', 'multiview'] cannot run as listed" in err
+    assert "stage 'traits' needs 'clouds' (point clouds), which no stage before it gives" in err
+    assert "stage 'multiview' is for the snapshot station, not 'pushbroom'" in err
+
+
 def test_config_check_validates_schedules_too(tmp_path: Path) -> None:
     bad = tmp_path / "schedule.yaml"
     bad.write_text("entries:\n  - {name: x, every: -5s, plants: [A]}\n")

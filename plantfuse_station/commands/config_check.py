@@ -36,14 +36,23 @@ def run_check(args: argparse.Namespace) -> int:
         sim = "simulated" if cfg.is_simulated else "hardware"
         from plantfuse_station.stages.stage_files import stage_file_problems
 
+        from plantfuse_station.stages.pipeline import plan_problems
+
+        # the stages' declarations: known names, this family's, every need given by an earlier stage
+        plan = plan_problems(cfg.processing.stages, cfg.family)
         problems = stage_file_problems(cfg)
         missing = [p for p in problems if p.required]
-        if missing:
+        if plan:
+            print(f"{path}: processing.stages {list(cfg.processing.stages)} cannot run as listed", file=sys.stderr)
+            failed += 1
+        elif missing:
             print(f"{path}: {len(missing)} missing file(s) for the configured stages "
                   f"({', '.join(cfg.processing.stages)})", file=sys.stderr)
             failed += 1
         else:
             print(f"{path}: ok ({cfg.family} station {cfg.station_id!r}, {sim})")
+        for line in plan:
+            print(f"  {line}", file=sys.stderr)
         for p in problems:
             print(f"  {p.line()}", file=sys.stderr if p.required else sys.stdout)
         sampling = cfg.scan_sampling()
