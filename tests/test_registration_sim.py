@@ -13,8 +13,8 @@ from drivers.sim.timeloop import run
 from drivers.sim.truth import station_truth
 from drivers.sim.world import SimWorld
 from plantfuse_station.config import load_station
-from plantfuse_station.stages.pipeline import (CaptureInputs, SnapshotView, StationCalibration, available_stages,
-                                               run_pipeline)
+from plantfuse_station.stages.pipeline import (CaptureInputs, SnapshotView, StageOptions, StationCalibration,
+                                               available_stages, run_pipeline)
 from plantfuse_station.acquisition.station import build_station
 from processing.registration import RegistrationParams, baselines, register_view
 from processing.registration.metrics import end_point_error
@@ -122,9 +122,6 @@ def _inputs(cfg, pairs, calibration=None, views=None):
 
 def test_stage_clouds_carry_the_true_spectra(cfg, pairs, tmp_path):
     assert "registration" in available_stages()
-    from plantfuse_station.stages.pipeline import Products
-    from plantfuse_station.stages.registration import registration_stage
-
     pose = station_truth(cfg).depth_pose  # test-only: stands in for a calibrated RGB-D pose
     inputs = _inputs(cfg, pairs, {"rgbd_to_station": pose.to_dict()})
     # by default two views keep their own fits (a joint fit over two is worse on average) ...
@@ -132,10 +129,14 @@ def test_stage_clouds_carry_the_true_spectra(cfg, pairs, tmp_path):
     assert default.errors == {}, default.errors
     assert "joint_min_views 4" in default.metrics["registration"]["joint"]["reason"]
     assert all(v["method"] == "sift-demons-depth" for v in default.metrics["registration"]["views"])
-    # ... the joint fit, asked for, over these two
-    products = Products(tmp_path)
-    registration_stage(inputs, products, RegistrationParams(joint_min_views=2))
+    # ... the joint fit, asked for (the stage options), over these two
+    import dataclasses
+
+    products = run_pipeline(dataclasses.replace(inputs, options=StageOptions(registration=RegistrationParams(
+        joint_min_views=2))), tmp_path, ["registration"])
+    assert products.errors == {}, products.errors
     clouds = products.data.clouds
+    assert all(c.view_origin_stand_in and c.dark_subtracted_dn == 0.0 for c in clouds)
     assert [c.view_id for c in clouds] == [0, 1]
     rep = products.metrics["registration"]
     assert rep["registered"] == 2 and rep["failed"] == 0 and np.isfinite(rep["ssim_mean"])

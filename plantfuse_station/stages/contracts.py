@@ -30,6 +30,7 @@ if TYPE_CHECKING:  # heavy imports (torch, SimpleITK), only for the annotations
     from calibration.model import PushbroomCalibration
     from calibration.reference_model import ReferenceModel
     from processing.multiview import MultiviewResult
+    from processing.registration import RegistrationParams
     from processing.registration.camera_model import CameraModel
     from processing.registration.result import Registration
     from processing.traits import LeafTraits
@@ -114,6 +115,8 @@ class StageOptions:
     dark_dn: float = 0.0
     # the pushbroom camera's smile/keystone/bad-pixel file; None: <calibration folder>/<station>.spectral.json
     spectral_calibration: Path | None = None
+    # snapshot registration (001_..., "Multimodal image registration"); None: RegistrationParams()
+    registration: RegistrationParams | None = None
     # correction (001_..., Fig. 3B)
     correction_method: Literal["ann", "search"] = "ann"
     edge_radius_px: int = 2

@@ -87,7 +87,7 @@ def registration_stage(inputs: CaptureInputs, products: Products, params: Regist
         raise ValueError(f"registration is the snapshot station's fusion; capture family is {inputs.family!r}")
     if not inputs.views:
         raise ValueError("capture has no snapshot views")
-    params = params or RegistrationParams()
+    params = params or inputs.options.registration or RegistrationParams()
     pose = rgbd_pose(inputs.calibration) or surveyed_rgbd_pose(inputs.station)
     try:
         model = None if inputs.calibration is None else inputs.calibration.camera_model()
