@@ -75,6 +75,8 @@ def test_failing_stage_is_logged_and_capture_kept(tmp_path):
     assert "unknown stage 'nope'" in summary["errors"]["nope"]
     assert "preview_rgb" in summary["files"] and res.mcap_path.exists()
     assert (tmp_path / "p" / "products.mcap").exists()
+    log_text = (tmp_path / "p" / "capture.log").read_text()  # the traceback goes to the capture's log
+    assert "Traceback" in log_text and "RuntimeError: kaboom" in log_text
 
 
 def test_load_capture_rejects_garbage(tmp_path):

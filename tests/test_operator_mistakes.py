@@ -103,7 +103,9 @@ def test_every_missing_device_in_one_run():
 
 def test_failed_stages_are_not_completed_exit_0(tmp_path):
     """Finding 2: a missing calibration; fusion fails. Acquisition and processing are reported
-    apart, the exit code is 6, one line per failing stage, the traceback in capture.log."""
+    apart, the exit code is 6, one line per failing stage, the reason in capture.log (the pipeline
+    refuses the stage before it runs, naming the missing input: no exception, so no traceback; a
+    stage that raises leaves its traceback there, test_daemon_replay)."""
     data = yaml.safe_load(SMALL.read_text())
     data["processing"] = {"stages": ["fusion", "traits"], "calibration": str(tmp_path / "missing.json")}
     cfg = tmp_path / "station.yaml"
@@ -121,4 +123,5 @@ def test_failed_stages_are_not_completed_exit_0(tmp_path):
     logs = list((tmp_path / "out").glob("*/capture.log"))
     assert len(logs) == 1
     log_text = logs[0].read_text()
-    assert "Traceback" in log_text and "stage fusion failed" in log_text and "lights_on" in log_text
+    assert "stage 'fusion' needs 'calibration'" in log_text and "lights_on" in log_text
+    assert "stage 'traits' needs 'clouds' (point clouds; fusion failed)" in log_text
