@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import asyncio
 import concurrent.futures
+import selectors
 import time
 from typing import Any, Callable, Coroutine, TypeVar
 
@@ -29,6 +30,8 @@ T = TypeVar("T")
 
 class VirtualTimeLoop(asyncio.SelectorEventLoop):
     """Selector event loop whose clock jumps over idle waits (see module docstring)."""
+
+    _selector: selectors.BaseSelector  # asyncio's selector loop sets it (not declared in its stubs)
 
     def __init__(self, start_wall_ns: int | None = None, realtime: bool = False) -> None:
         super().__init__()
