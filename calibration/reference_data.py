@@ -125,6 +125,7 @@ def reference_normals(points: np.ndarray, mask: np.ndarray, window: int = 7, min
     gives the normals of its points (outward); points farther than ``outlier_mm`` from it
     (flying pixels, the board's edge) are dropped. Other blobs keep :func:`normals_svd`."""
     normals = normals_svd(points, window, mask=mask)
+    assert isinstance(normals, np.ndarray)  # return_quality=False: the normals alone
     keep = mask.copy()
     n_lab, labels = cv2.connectedComponents(mask.astype(np.uint8), connectivity=8)
     for lab in range(1, n_lab):
@@ -303,4 +304,5 @@ def snapshot_cloud(depth_mm: np.ndarray, depth_intr: PinholeIntrinsics, depth_po
                          grid_index=np.column_stack([rows[vis], cols[vis]]), grid_shape=depth_mm.shape,
                          view_origin_mm=spec_pose.translation.copy(), view_id=view_id,
                          attributes={"max_source_dn": peak, "spectral_uv": uv[vis].astype(np.float32)},
-                         meta={"mapping": "surveyed geometry", "depth_origin_mm": depth_pose.translation.tolist()})
+                         depth_origin_mm=np.asarray(depth_pose.translation, float).copy(),
+                         meta={"mapping": "surveyed geometry"})

@@ -660,12 +660,12 @@ class StationConfig(Strict):
     source_path: str | None = Field(default=None, exclude=True)
 
     @property
-    def family(self) -> str:
+    def family(self) -> Literal["pushbroom", "snapshot"]:
         return self.capture.family
 
     @property
     def is_simulated(self) -> bool:
-        kinds = [d.kind for d in (self.devices.stage, self.devices.rotation, self.devices.line_camera,
+        kinds: list[str] = [d.kind for d in (self.devices.stage, self.devices.rotation, self.devices.line_camera,
                                   self.devices.snapshot_camera, self.devices.depth) if d is not None]
         kinds += [light.kind for light in self.devices.lights]
         return all(k.startswith("sim") for k in kinds)
