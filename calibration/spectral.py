@@ -66,6 +66,7 @@ class SpectralCalibration:
     created_utc: str = field(default_factory=lambda: datetime.now(timezone.utc).isoformat(timespec="seconds"))
     source: str = ""
     metrics: dict[str, Any] = field(default_factory=dict)
+    provenance: dict[str, Any] = field(default_factory=dict)  # calibration.provenance.make_provenance
 
     def smile(self, v: np.ndarray, b: np.ndarray) -> np.ndarray:
         """Band displacement at pixel ``v``, band ``b`` (broadcast arrays, in pixels / bands)."""
@@ -89,7 +90,8 @@ class SpectralCalibration:
         return {"format": FORMAT, "kind": "spectral", "station_id": self.station_id, "pixels": self.pixels,
                 "bands": self.bands, "smile_coef": self.smile_coef.tolist(),
                 "keystone_coef": self.keystone_coef.tolist(), "bad_pixels": self.bad_pixels.tolist(),
-                "created_utc": self.created_utc, "source": self.source, "metrics": self.metrics}
+                "created_utc": self.created_utc, "source": self.source, "metrics": self.metrics,
+                "provenance": self.provenance}
 
     @classmethod
     def from_dict(cls, d: Any, source: str = "<spectral calibration>") -> SpectralCalibration:
@@ -107,7 +109,7 @@ class SpectralCalibration:
         if len(bad) and ((bad < 0).any() or (bad[:, 0] >= pixels).any() or (bad[:, 1] >= bands).any()):
             raise CalibrationError(f"{source}: bad_pixels outside the {pixels} x {bands} frame")
         return cls(str(d.get("station_id", "")), pixels, bands, smile, key, bad, str(d.get("created_utc", "")),
-                   str(d.get("source", "")), dict(d.get("metrics", {})))
+                   str(d.get("source", "")), dict(d.get("metrics", {})), dict(d.get("provenance", {})))
 
     def save(self, path: str | Path) -> Path:
         path = Path(path)
@@ -116,12 +118,9 @@ class SpectralCalibration:
         return path
 
     def age_days(self, now: datetime | None = None) -> float:
-        now = now or datetime.now(timezone.utc)
-        try:
-            made = datetime.fromisoformat(self.created_utc)
-        except ValueError:
-            return float("inf")
-        return (now - made).total_seconds() / 86400.0
+        from .provenance import age_days
+
+        return age_days(self.created_utc, now)
 
 
 def load_spectral_calibration(path: str | Path, station_id: str | None = None, pixels: int | None = None,

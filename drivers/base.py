@@ -218,6 +218,13 @@ class LineScanCamera(Device):
         """A trigger edge at host time ``t_ns``, delivered in software (the simulation's wire
         from the stage's position-compare output); a camera wired to the stage ignores it."""
 
+    async def set_shutter(self, closed: bool) -> None:
+        """Close (dark reference with the lamps on) or open the camera's shutter; a camera
+        without one raises :class:`DeviceFault` (the capture then switches the lamps off)."""
+        from .errors import DeviceFault
+
+        raise DeviceFault(self.name, f"{type(self).__name__} has no shutter")
+
     async def make_safe(self) -> None:
         await self.stop()
 

@@ -27,6 +27,7 @@ COMMAND_MODULES = [
     "plantfuse_station.commands.calibrate_registration",
     "plantfuse_station.commands.devices",
     "plantfuse_station.commands.calibrate_spectral",
+    "plantfuse_station.commands.calibrate_white",
 ]
 
 

@@ -174,6 +174,9 @@ class LineCameraCommon(Strict):
                                         "fails on the lamps if they are brighter (a welded relay contact, a lamp "
                                         "on another circuit, room light)")
     dark_tolerance_dn: float = Field(default=20.0, gt=0, description="dark lines may exceed dark_level_dn by this")
+    shutter: bool = Field(default=False, description="the camera has a shutter the software can close: the "
+                                                     "capture's dark lines are then taken with it closed "
+                                                     "instead of switching the lamps off")
     line_trigger: Literal["internal", "stage_position"] = Field(
         default="internal", description="what starts each line: the camera's clock at frame_rate_hz, or the "
                                         "stage's position-compare pulse every scan_speed / frame_rate mm "
@@ -439,6 +442,10 @@ class PushbroomPlan(Strict):
     depth_frames: int = Field(default=20, ge=1)
     position_poll_hz: float = Field(default=20.0, gt=0)
     return_speed_mm_s: float | None = Field(default=None, gt=0)
+    dark_lines: int = Field(default=32, ge=0, le=4096, description="lines recorded after every scan with the lamps "
+                            "off (or the shutter closed): the capture's own dark reference, which fusion "
+                            "subtracts per pixel and band (0: none; processing then falls back to the "
+                            "reference model's dark level)")
     direction: Literal["forward", "reverse"] = Field(
         default="forward", description="forward scans from scan_start_mm to scan_end_mm, reverse from the end to "
                                        "the start; every line records its measured position, so the cube is "
@@ -569,7 +576,7 @@ class SimulationConfig(Strict):
     """The simulated world and its hidden truth. Only ``drivers/sim`` and the scorers in ``tests/``
     and ``benchmarks/`` read this section (tests/test_truth_apart.py enforces it)."""
 
-    scene: Literal["plant", "gauge", "hemispheres", "empty"] = "plant"
+    scene: Literal["plant", "gauge", "hemispheres", "white_panel", "empty"] = "plant"
     seed: int = 0
     plants: Literal["fixed", "per_id"] = Field(
         default="fixed", description="fixed: every capture sees the one plant of `plant` (seeded by `seed`); "
@@ -608,6 +615,23 @@ class CalibrationSettings(Strict):
     gauge_board_mm: float = Field(default=3.0, ge=0, description="lower plane height above the platform")
     max_rms_px: float = Field(default=1.0, gt=0, description="a fit with a larger RMS is not saved as current")
     depth_frames: int = Field(default=20, ge=1)
+    max_age_days: dict[str, float] = Field(
+        default_factory=lambda: {"spectral": 365.0, "white": 7.0},
+        description="a capture's preflight warns when a calibration of this kind (spectral: smile, keystone "
+                    "and bad pixels; white: the flat-field) is older than this many days")
+    white_lines: int = Field(default=64, ge=1, description="lines averaged per frame of `calibrate white`")
+
+    @field_validator("max_age_days")
+    @classmethod
+    def _known_kinds(cls, v: dict[str, float]) -> dict[str, float]:
+        known = {"spectral", "white"}
+        bad = sorted(set(v) - known)
+        if bad:
+            raise ValueError(f"unknown calibration kind(s) {bad}; known: {sorted(known)}")
+        for k, days in v.items():
+            if not days > 0:
+                raise ValueError(f"max_age_days.{k} must be > 0, got {days}")
+        return v
 
 
 class StorageConfig(Strict):

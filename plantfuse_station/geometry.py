@@ -141,6 +141,11 @@ def spectral_calibration_path(cfg: StationConfig) -> Path:
     return _calibration_dir(cfg) / f"{cfg.station_id}.spectral.json"
 
 
+def white_reference_path(cfg: StationConfig) -> Path:
+    """``<calibration folder>/<station_id>.white.npz`` (``plantfuse calibrate white``)."""
+    return _calibration_dir(cfg) / f"{cfg.station_id}.white.npz"
+
+
 def reference_model_path(cfg: StationConfig) -> Path:
     """``processing.reference_model``, else ``<calibration folder>/<station_id>.reference.json``."""
     p = cfg.resolve(cfg.processing.reference_model)

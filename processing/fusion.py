@@ -108,10 +108,13 @@ def monotonic_positions(positions_mm: np.ndarray) -> tuple[np.ndarray, bool]:
 def fuse_pushbroom(depth_mm: np.ndarray, intrinsics: PinholeIntrinsics, calibration: PushbroomCalibration,
                    depth_stage_position_mm: float, cube: np.ndarray, line_positions_mm: np.ndarray | None,
                    wavelengths_nm: np.ndarray | None = None, options: FusionOptions = FusionOptions(),
-                   spectral=None) -> SpectralCloud:
+                   spectral=None, radiometry=None, bad_mask: np.ndarray | None = None) -> SpectralCloud:
     """Hyperspectral point cloud: one cube spectrum per visible depth point (see module doc).
-    ``spectral`` (a :class:`calibration.spectral.SpectralCalibration`) corrects the samples for
-    the spectrograph's smile, keystone and bad pixels (:mod:`processing.spectral`)."""
+    ``radiometry`` (a :class:`processing.radiometry.Radiometry`: the capture's dark frame and the
+    white reference's flat field) turns the recorded DN into dark-subtracted, flat-fielded signal
+    at the recorded pixels; ``spectral`` (a :class:`calibration.spectral.SpectralCalibration`)
+    then corrects the samples for the spectrograph's smile, keystone and bad pixels (its own and
+    ``bad_mask``'s, e.g. the white reference's dead pixels) (:mod:`processing.spectral`)."""
     depth_mm = np.asarray(depth_mm)
     validate_inputs(depth_mm, intrinsics, cube, line_positions_mm, wavelengths_nm, calibration)
     lines, pixels, bands = cube.shape
@@ -165,17 +168,25 @@ def fuse_pushbroom(depth_mm: np.ndarray, intrinsics: PinholeIntrinsics, calibrat
         raise FusionError(f"options.occlusion is {options.occlusion!r}; expected 'raycast', 'zbuffer' or 'none'")
 
     sel = np.flatnonzero(keep)
+
+    def recorded(uu: np.ndarray, vv: np.ndarray) -> np.ndarray:
+        return sample_cube(cube, uu, vv, options.block_bytes, options.release_pages)
+
+    if radiometry is not None:
+        if radiometry.shape not in (None, (pixels, bands)):
+            raise FusionError(f"the dark / flat-field frames are {radiometry.shape[0]} x {radiometry.shape[1]}, "
+                              f"the cube's lines are {pixels} x {bands}")
+        recorded = radiometry.wrap(recorded)
     if spectral is None:
-        spectra = sample_cube(cube, u[sel], v[sel], options.block_bytes, options.release_pages)
+        spectra = recorded(u[sel], v[sel])
     else:
         from .spectral import sample_corrected
 
         if (spectral.pixels, spectral.bands) != (pixels, bands):
             raise FusionError(f"the spectral calibration is for a {spectral.pixels} x {spectral.bands} frame, "
                               f"the cube's lines are {pixels} x {bands}")
-        spectra = sample_corrected(lambda uu, vv: sample_cube(cube, uu, vv, options.block_bytes, options.release_pages),
-                                   u[sel], v[sel], pixels, bands, spectral.smile, spectral.keystone,
-                                   spectral.bad_mask())
+        bad = spectral.bad_mask() if bad_mask is None else spectral.bad_mask() | np.asarray(bad_mask, bool)
+        spectra = sample_corrected(recorded, u[sel], v[sel], pixels, bands, spectral.smile, spectral.keystone, bad)
     counts["fused"] = int(len(sel))
 
     # frames: points (rigid, as at depth time), view vectors, imaging displacement
@@ -206,7 +217,9 @@ def fuse_pushbroom(depth_mm: np.ndarray, intrinsics: PinholeIntrinsics, calibrat
               "cube_shape": [lines, pixels, bands], "calibration_station": calibration.station_id,
               "depth_intrinsics": intrinsics.to_dict(),
               "depth_pose_station": None if frame == "depth" else calibration.depth_pose_station.to_dict(),
-              "calibration_model": calibration.model})
+              "calibration_model": calibration.model,
+              "dark_subtracted": bool(radiometry is not None and radiometry.dark is not None),
+              "flat_fielded": bool(radiometry is not None and radiometry.gain is not None)})
 
 
 # ------------------------------------------------------------------------------ visibility

@@ -21,14 +21,16 @@ CONFIGS = Path(__file__).parent / "configs"
 
 def _record_lines(station):
     """Wrap the sim line camera so the test sees every line it produced, with the true stage
-    position at mid-exposure (ground truth for the measured positions)."""
+    position at mid-exposure (ground truth for the measured positions); the dark lines taken
+    with the lamps off after the scan (their own topic) are not scan lines."""
     cam, world = station.line_camera, station.world
     produced: list[tuple[np.ndarray, float]] = []
     orig = cam._produce
 
     def produce(t_mid):
         data, sat = orig(t_mid)
-        produced.append((data, world.stage_position(t_mid)))
+        if any(lamp.on for lamp in world.lamps.values()):
+            produced.append((data, world.stage_position(t_mid)))
         return data, sat
 
     cam._produce = produce

@@ -274,6 +274,12 @@ class SimLineCamera(_Threaded, LineScanCamera):
         self._counter = 0
         self._external = False  # line exposures start on trigger pulses, not the camera's clock
         self._pulses: asyncio.Queue[int] | None = None
+        self.shutter_closed = False
+
+    async def set_shutter(self, closed: bool) -> None:
+        if not getattr(self.cfg, "shutter", False):
+            raise DeviceFault(self.name, "this simulated camera has no shutter (line_camera.shutter)")
+        self.shutter_closed = bool(closed)
 
     async def close(self) -> None:
         await self.stop()
@@ -311,6 +317,8 @@ class SimLineCamera(_Threaded, LineScanCamera):
         # one stage position per line: the motion during a 12 ms exposure (0.17 mm at 14 mm/s) is
         # below the line pitch, and the chessboard's analytic box filter already blurs edges
         position = self.world.stage_position(t_mid)
+        if self.shutter_closed:  # no light reaches the sensor: its dark level only
+            return np.zeros((self.pixels, len(self.wavelengths_nm)), np.float32), position
         source = getattr(self.world, "calibration_source", None)
         if source is not None:  # a spectral-line lamp or a comb target fills the slit
             return source_image(source, self.pixels, self.wavelengths_nm, 0.5 * self.max_dn), position

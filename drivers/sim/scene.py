@@ -280,6 +280,18 @@ def hemisphere_scene(rig_origin_mm: tuple[float, float, float], count: int = 4, 
     return scene
 
 
+def white_panel_scene(centre_mm: tuple[float, float, float], size_mm: float = 900.0, thickness_mm: float = 5.0
+                      ) -> Scene:
+    """A flat sintered-PTFE white reference panel (the white reference of ``calibrate white``) lying
+    on the platform, large enough to fill the line camera's view at every stage position."""
+    c = np.asarray(centre_mm, float)
+    h = size_mm / 2
+    scene = Scene()
+    scene.add(SceneObject("white_panel", *plane_mesh(c[0] - h, c[1] - h, c[0] + h, c[1] + h, c[2] + thickness_mm),
+                          TEFLON))
+    return scene
+
+
 def merge(*scenes: Scene) -> Scene:
     out = Scene()
     for s in scenes:

@@ -20,7 +20,7 @@ from drivers.geometry import LineCameraOptics, PinholeIntrinsics, Pose
 
 from .mechanics import AxisMechanics
 from .render import Hits, Lamp, Raycaster, radiance
-from .scene import Scene, gauge_scene, hemisphere_scene, merge, plant_scene
+from .scene import Scene, gauge_scene, hemisphere_scene, merge, plant_scene, white_panel_scene
 from .spectra import rgb_response, silicon_response
 
 LINE_CAMERA_K = 220.0  # DN per (W sr^-1 m^-2 ms) at peak response, before gain
@@ -316,6 +316,9 @@ def build_scene(sim, family: str, gauge_origin_mm=(53.0, 20.0, 0.0), gauge_board
         return gauge_scene((g[0] + ox, g[1] + oy, g[2] + oz), board_mm=gauge_board_mm)
     if sim.scene == "hemispheres":
         return hemisphere_scene(reference_rig_origin(family, sim), sim.hemisphere_count, sim.hemisphere_diameter_mm)
+    if sim.scene == "white_panel":
+        c = plant_centre(family)
+        return white_panel_scene((c[0] + ox, c[1] + oy, c[2] + oz))
     if sim.scene == "empty":
         c = plant_centre(family)
         return plant_scene(c, leaves=1, seed=sim.seed).__class__()

@@ -56,6 +56,7 @@ POSITION_TOLERANCE_MM = 0.5  # a positioner that stops farther from its target f
 WATCHDOG_SLACK_S = 30.0  # added to every phase's limit: longer than a device call's own timeout and its retries, so the typed device error comes first
 RUNAWAY_MARGIN = 0.05  # a scan may record 5 % more lines than its run (run-up to run-out) plans
 DARK_LINES = 10  # lines averaged for the lamps-off dark check
+LAMP_OFF_SETTLE_S = 0.3  # a halogen filament's glow after switching off (~0.1-0.3 s)
 
 
 class LampsNotDark(DeviceFault):
@@ -175,6 +176,46 @@ def check_calibration(cfg: StationConfig) -> CalibrationCheck:
     return CalibrationCheck(path, data)
 
 
+def calibration_age_warnings(cfg: StationConfig) -> list[str]:
+    """A warning for each radiometric / spectral calibration of a pushbroom station older than
+    ``calibration.max_age_days`` of its kind (spectral: smile, keystone, bad pixels; white: the
+    flat field). A missing or unreadable file is not warned about here: the fusion stage says
+    what it applied."""
+    if cfg.family != "pushbroom":
+        return []
+    from calibration.provenance import age_days
+    from plantfuse_station.geometry import spectral_calibration_path, white_reference_path
+
+    out = []
+    commands = {"spectral": "plantfuse calibrate spectral", "white": "plantfuse calibrate white"}
+    for kind, path in (("spectral", spectral_calibration_path(cfg)), ("white", white_reference_path(cfg))):
+        limit = cfg.calibration.max_age_days.get(kind)
+        if limit is None or not path.exists():
+            continue
+        try:
+            created = _created_utc(path)
+        except (OSError, ValueError, KeyError) as e:
+            out.append(f"{kind} calibration {path} cannot be read for its date: {e}")
+            continue
+        age = age_days(created)
+        if age > limit:
+            when = f"{age:.0f} days old (made {created})" if np.isfinite(age) else "undated"
+            out.append(f"{kind} calibration {path} is {when}, older than calibration.max_age_days.{kind} "
+                       f"({limit:g}); run `{commands[kind]} --config ...`")
+    return out
+
+
+def _created_utc(path: Path) -> str:
+    if path.suffix == ".npz":
+        with np.load(path, allow_pickle=False) as z:
+            meta = json.loads(str(z["meta"]))
+    else:
+        meta = json.loads(path.read_text())
+    if not isinstance(meta, dict):
+        raise ValueError("not a JSON object")
+    return str(meta.get("provenance", {}).get("created_utc") or meta.get("created_utc", ""))
+
+
 def _line_cube_bytes(cfg: StationConfig, extra_lines: int = 0) -> int:
     """Bytes of a pushbroom cube of the expected lines plus 15 % (run-up/out) and ``extra_lines``."""
     lc = cfg.devices.line_camera
@@ -188,7 +229,8 @@ def estimate_capture_bytes(cfg: StationConfig) -> int:
     di = d.depth.intrinsics.to_intrinsics()
     depth_frame = di.width * di.height * (4 + (4 if d.depth.kind.endswith("tof") else 3))
     if isinstance(cfg.capture, PushbroomPlan):
-        return _line_cube_bytes(cfg, extra_lines=64) + cfg.capture.depth_frames * depth_frame  # 64: slack
+        return (_line_cube_bytes(cfg, extra_lines=64 + cfg.capture.dark_lines)  # 64: slack
+                + cfg.capture.depth_frames * depth_frame)
     assert d.snapshot_camera is not None
     si = d.snapshot_camera.intrinsics.to_intrinsics()
     view = si.width * si.height * d.snapshot_camera.bands.count * 2 + cfg.capture.depth_frames * depth_frame
@@ -502,6 +544,7 @@ class CaptureSequence:
                                                  f"{self.calibration.problem}")
         else:
             self.outcome.calibration = str(self.calibration.path)
+        self.outcome.warnings += calibration_age_warnings(self.cfg)
         if problems:
             raise PreflightError("; ".join(problems))
 
@@ -817,7 +860,60 @@ class CaptureSequence:
                                 timeout=self._move_timeout(post - pre, back_speed))
             await self._lights(False)
         self._event("lights_off")
+        if plan.dark_lines:
+            async with self._phase("dark", LAMP_OFF_SETTLE_S + 3 * plan.dark_lines / lcfg.frame_rate_hz + 1.0):
+                await self._dark_reference(lcfg, plan.dark_lines)
         self._event("done")
+
+    async def _dark_reference(self, lcfg, n: int) -> None:
+        """The capture's own dark reference (OpenHSI / Specim practice: a dark frame with every
+        capture): ``n`` lines at the scan's rate and integration with no light on the sensor --
+        the shutter closed where the camera has one (``line_camera.shutter``), else the lamps off
+        (they are, after the scan) -- recorded on ``TOPIC_DARK_LINE``. The dark level depends on
+        the integration time and the sensor temperature, so it is taken at the scan's settings,
+        seconds after it. Lines at full scale (light on the sensor) are left out and said; a
+        camera error here costs the dark reference, not the scan already recorded: processing
+        then falls back to the reference model's dark level, with a warning."""
+        cam = self.station.line_camera
+        assert cam is not None and self.rec is not None
+        o = self.outcome
+        how = "shutter closed" if lcfg.shutter else "lamps off"
+        self._progress("dark", 0.97, f"{n} dark lines, {how}")
+        recorded = saturated = 0
+        level: list[float] = []
+        try:
+            await cam.set_trigger("internal")
+            await cam.configure(lcfg.frame_rate_hz, lcfg.integration_ms)
+            if lcfg.shutter:
+                await cam.set_shutter(True)
+            await asyncio.sleep(LAMP_OFF_SETTLE_S)
+            await cam.start()
+            try:
+                async for line in cam.lines(timeout=max(1.0, 20.0 / lcfg.frame_rate_hz)):
+                    if line.saturated_fraction > SATURATED_LINE_FRACTION:
+                        saturated += 1
+                    else:
+                        self.rec.image(schemas.TOPIC_DARK_LINE, line.data, "mono16", line.timestamp_ns, now_ns(),
+                                       "line_camera", recorded)
+                        level.append(float(line.data.mean()))
+                        recorded += 1
+                    if recorded + saturated >= n:
+                        break
+            finally:
+                await cam.stop()
+                if lcfg.shutter:
+                    await cam.set_shutter(False)
+        except asyncio.CancelledError:
+            raise
+        except Exception as e:  # noqa: BLE001 - the scan is recorded; only its dark reference is lost
+            o.warnings.append(f"{cam.name}: dark lines failed after {recorded} of {n} ({e}); processing falls "
+                              f"back to the reference model's dark level")
+            log.warning("capture %s: dark lines failed: %s", o.capture_id, e)
+        if saturated:
+            o.warnings.append(f"{cam.name}: {saturated} of {recorded + saturated} dark lines ({how}) at full scale "
+                              f"were left out: is light reaching the sensor?")
+        self._event("dark_lines", lines=recorded, saturated=saturated, how=how,
+                    mean_dn=float(np.median(level)) if level else None, integration_ms=lcfg.integration_ms)
 
     async def _check_dark(self, lcfg) -> None:
         """The relay read-back is the board's coil state, not the light: with the lamps switched

@@ -111,6 +111,11 @@ def run_spectral(args: argparse.Namespace) -> int:
     wl = cfg.devices.line_camera.bands.wavelengths()
     try:
         cal = measure(frames, cfg.station_id, wl, f"plantfuse calibrate spectral, {args.lines} lines per source")
+        from calibration.provenance import make_provenance
+        from plantfuse_station import __version__
+
+        cal.provenance = make_provenance(f"plantfuse calibrate spectral --config {args.config} --lines {args.lines}",
+                                         cfg.model_dump_json(), __version__, created_utc=cal.created_utc)
     except CalibrationError as e:
         print(f"spectral calibration failed: {e}", file=sys.stderr)
         return 1

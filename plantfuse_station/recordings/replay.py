@@ -244,7 +244,8 @@ def load_capture(mcap_path: str | Path, calibration_override: Path | None = None
     scratch = os.fdopen(fd, "wb")
     st: dict[str, Any] = {"line_shape": None, "line_seq": [], "line_ts": [], "line_rx": [],
                           "meta": {}, "poll_t": [], "poll_x": [], "events": [], "depth": {},
-                          "depth_cal": None, "snap_cal": None, "snap_img": {}, "snap_meta": {}, "holder": {}}
+                          "depth_cal": None, "snap_cal": None, "snap_img": {}, "snap_meta": {}, "holder": {},
+                          "dark_sum": None, "dark_n": 0}
 
     def averager(view: int) -> DepthAverager:
         return st["depth"].setdefault(view, DepthAverager())
@@ -264,6 +265,15 @@ def load_capture(mcap_path: str | Path, calibration_override: Path | None = None
             st["line_seq"].append(m.sequence)
             st["line_ts"].append(schemas.stamp_ns(img.timestamp))
             st["line_rx"].append(m.log_time)
+        elif topic == schemas.TOPIC_DARK_LINE:
+            dark = schemas.decode_raw_image(schemas.RawImage.FromString(m.data), where).astype(np.float64)
+            if st["dark_sum"] is None:
+                st["dark_sum"] = dark
+            elif st["dark_sum"].shape != dark.shape:
+                raise CaptureFileError(f"{where}: dark line shape {dark.shape} differs from {st['dark_sum'].shape}")
+            else:
+                st["dark_sum"] += dark
+            st["dark_n"] += 1
         elif topic == schemas.TOPIC_LINE_META:
             d = json.loads(m.data)
             st["meta"][int(d["index"])] = d
@@ -349,6 +359,12 @@ def _assemble_pushbroom(inputs: CaptureInputs, cfg: StationConfig, st: dict[str,
             inputs.depth_stage_position_mm = float(ev["stage_position_mm"])
     n = len(st["line_seq"])
     inputs.wavelengths_nm = lcfg.bands.wavelengths()
+    if st["dark_n"]:
+        dark = (st["dark_sum"] / st["dark_n"]).astype(np.float32)
+        if dark.shape != (lcfg.pixels, lcfg.bands.count):
+            raise CaptureFileError(f"{mcap_path}: dark lines are {dark.shape[0]} x {dark.shape[1]}, the recorded "
+                                   f"config says {lcfg.pixels} pixels x {lcfg.bands.count} bands")
+        inputs.dark_frame, inputs.dark_lines = dark, int(st["dark_n"])
     if n == 0:
         return
     pixels, bands = st["line_shape"]

@@ -50,6 +50,7 @@ TOPIC_COLOR = "/depth/color"
 TOPIC_DEPTH_CAL = "/depth/calibration"
 TOPIC_LINE = "/line_camera/line"
 TOPIC_LINE_META = "/line_camera/line_meta"
+TOPIC_DARK_LINE = "/line_camera/dark"  # lines with the lamps off (or the shutter closed): the capture's dark
 TOPIC_STAGE = "/stage/pose"
 TOPIC_HOLDER = "/holder/pose"
 TOPIC_SNAPSHOT = "/snapshot/cube"

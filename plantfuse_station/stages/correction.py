@@ -95,9 +95,14 @@ def correction_stage(inputs: CaptureInputs, products: Products) -> None:
             geo = load_geometry(gpath, cfg.station_id)
             if geo.spectral_camera is not None:
                 c = dataclasses.replace(c, view_origin_mm=geo.spectral_pose().translation.copy())
-        # the registration stage may have subtracted a dark level already (inputs.extra["dark_dn"])
-        dark = np.asarray(model.dark_dn, float) - float(c.meta.get("dark_subtracted_dn",
-                                                                   inputs.extra.get("dark_dn", 0.0)))
+        if c.meta.get("dark_subtracted"):
+            # fusion subtracted the capture's own dark frame, per pixel and band (issue 15)
+            dark = np.zeros(len(c.wavelengths_nm))
+        else:
+            # a capture without dark lines (or a registered snapshot cloud): the reference model's
+            # dark level, less what the registration stage may have subtracted (inputs.extra["dark_dn"])
+            dark = np.asarray(model.dark_dn, float) - float(c.meta.get("dark_subtracted_dn",
+                                                                       inputs.extra.get("dark_dn", 0.0)))
         t_ms = _integration_ms(inputs, c)
         shadow = None
         if inputs.family == "snapshot" and gpath.exists() and 0 <= c.view_id < len(inputs.views):

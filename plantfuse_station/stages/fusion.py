@@ -7,7 +7,12 @@ one cloud per view: the pushbroom has one) for correction and traits, and writes
 ``inputs.extra["export_cube"] = False``, since it doubles the capture's size) and
 ``quicklook.png``. ``inputs.extra["fusion_options"]`` (a dict of
 :class:`processing.fusion.FusionOptions` fields) and ``inputs.extra["dark_dn"]`` (DN offset for
-the NDVI of the quick look and PLY) are optional.
+the NDVI of the quick look and PLY, for a capture without dark lines) are optional.
+
+Radiometry (issue 15): the capture's own dark frame (``inputs.dark_frame``, from its dark lines) is
+subtracted per pixel and band and the white reference's flat field divides it out
+(:mod:`processing.radiometry`); the cloud's ``meta["dark_subtracted"]`` says whether the spectra
+are DN above dark. ``inputs.extra["white_reference"]`` overrides the white reference's path.
 """
 
 from __future__ import annotations
@@ -62,6 +67,47 @@ def spectral_calibration(inputs: CaptureInputs):
     return spectral, f"smile, keystone, {len(spectral.bad_pixels)} bad pixels from {path} ({spectral.created_utc})"
 
 
+def white_reference(inputs: CaptureInputs):
+    """(the station's white reference or None, a note): ``inputs.extra["white_reference"]`` (a path),
+    else ``<calibration folder>/<station_id>.white.npz`` when it exists (``plantfuse calibrate white``);
+    a broken one, or one of another station or frame, is an error."""
+    from calibration.white import load_white_reference
+
+    cfg = inputs.station
+    path = inputs.extra.get("white_reference")
+    if path is None and cfg is not None and getattr(cfg, "processing", None) is not None:
+        from plantfuse_station.geometry import white_reference_path
+
+        path = white_reference_path(cfg)
+    if path is None or not Path(path).exists():
+        return None, f"none (no white reference at {path}; run `plantfuse calibrate white`)"
+    cube = inputs.cube
+    shape = {} if cube is None else {"pixels": cube.shape[1], "bands": cube.shape[2]}
+    ref = load_white_reference(path, getattr(cfg, "station_id", None), **shape)
+    return ref, f"{path} ({ref.created_utc}, {len(ref.dead)} dead pixels)"
+
+
+def radiometry(inputs: CaptureInputs, products: Products):
+    """(:class:`processing.radiometry.Radiometry`, white reference or None): the capture's own dark
+    frame (its dark lines) and the white reference's flat field. A recording without dark lines
+    (made before captures took them) keeps its DN; the correction stage then subtracts the
+    reference model's dark level, and the products say so."""
+    from processing.radiometry import Radiometry
+
+    white, white_note = white_reference(inputs)
+    if inputs.dark_frame is not None:
+        dark_note = f"capture's own: mean of {inputs.dark_lines} dark lines"
+    else:
+        dark_note = "none in this capture: the correction stage uses the reference model's dark level"
+        products.warn("fusion", f"capture {inputs.capture_id} has no dark lines (recorded before captures took "
+                                f"them, or capture.dark_lines: 0): spectra keep the sensor's dark level; the "
+                                f"correction stage subtracts the reference model's, which misses this capture's "
+                                f"dark current and per-pixel offsets")
+    rad = Radiometry(inputs.dark_frame, None if white is None else white.gain,
+                     f"dark: {dark_note}; flat field: {white_note}")
+    return rad, white
+
+
 def _require(inputs: CaptureInputs, *names: str) -> None:
     missing = [n for n in names if getattr(inputs, n) is None]
     if missing:
@@ -78,14 +124,17 @@ def fusion_stage(inputs: CaptureInputs, products: Products) -> None:
     assert inputs.depth is not None and inputs.cube is not None and inputs.depth_stage_position_mm is not None
     options = FusionOptions(**inputs.extra.get("fusion_options", {}))
     spectral, spectral_note = spectral_calibration(inputs)
+    rad, white = radiometry(inputs, products)
     t0 = time.perf_counter()
     cloud = fuse_pushbroom(inputs.depth.depth_mm, inputs.depth.intrinsics, cal, inputs.depth_stage_position_mm,
-                           inputs.cube, inputs.line_positions_mm, inputs.wavelengths_nm, options, spectral)
+                           inputs.cube, inputs.line_positions_mm, inputs.wavelengths_nm, options, spectral,
+                           rad, None if white is None else white.dead_mask())
     seconds = time.perf_counter() - t0
     cloud.meta.update(capture_id=inputs.capture_id, plant_id=inputs.plant_id)
     products.data["clouds"] = [cloud]
 
-    offset = float(inputs.extra.get("dark_dn", 0.0))
+    offset = 0.0 if cloud.meta["dark_subtracted"] else float(inputs.extra.get("dark_dn", 0.0))
+    cloud.meta["radiometry"] = rad.note
     vi = ndvi(cloud.spectra, cloud.wavelengths_nm, offset=offset) if len(cloud) else np.zeros(0)
     ply = products.add_file("cloud_ply", write_ply(products.path("cloud.ply"), cloud, {"ndvi": vi.astype(np.float32)}))
     products.add_file("cloud_ply_bands", ply_sidecar_path(ply))
@@ -106,4 +155,4 @@ def fusion_stage(inputs: CaptureInputs, products: Products) -> None:
         "fusion_points": counts["fused"], "fusion_seconds": seconds,
         "fusion_dropped": {k: v for k, v in counts.items() if k not in ("fused", "depth_pixels")},
         "fusion_frame": cloud.meta["frame"], "fusion_positions_smoothed": cloud.meta["positions_smoothed"],
-        "fusion_spectral_correction": spectral_note})
+        "fusion_spectral_correction": spectral_note, "fusion_radiometry": rad.note})

@@ -66,6 +66,10 @@ class CaptureInputs:
     line_positions_mm: np.ndarray | None = None
     line_timestamps_ns: np.ndarray | None = None
     line_indices: np.ndarray | None = None
+    # the capture's own dark reference: mean DN (pixels, bands) of the lines recorded with no light
+    # on the sensor (TOPIC_DARK_LINE); None for recordings made before captures took one
+    dark_frame: np.ndarray | None = None
+    dark_lines: int = 0
     # snapshot
     views: list[SnapshotView] = field(default_factory=list)
     reference_model: Any = None  # path or loaded model, for the correction stage

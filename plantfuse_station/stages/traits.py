@@ -32,7 +32,7 @@ def traits_stage(inputs: CaptureInputs, products: Products) -> None:
     ex = inputs.extra
     results = []
     for k, cloud in enumerate(clouds):
-        offset = float(ex.get("dark_dn", 0.0)) if cloud.quantity == "dn" else 0.0
+        offset = float(ex.get("dark_dn", 0.0)) if cloud.quantity == "dn" and not cloud.meta.get("dark_subtracted") else 0.0
         plant = plant_mask(cloud, float(ex.get("ndvi_threshold", 0.5)), ex.get("box_mm"),
                            bool(ex.get("use_ndvi", True)), offset)
         labels = label_leaves(cloud, plant, min_leaf_area_mm2=float(ex.get("min_leaf_area_mm2", 300.0)))

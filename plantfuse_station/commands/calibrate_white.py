@@ -1,0 +1,160 @@
+"""``plantfuse calibrate white --config STATION``: record the pushbroom camera's white reference
+(a flat PTFE panel under the line, lamps on and warmed up) and its dark frame, and save the
+per-pixel, per-band flat field (:mod:`calibration.white`) as
+``<calibration folder>/<station_id>.white.npz``, which the fusion stage then applies.
+
+Per session or on a schedule (OpenHSI / Specim practice); a capture's preflight warns when it is
+older than ``calibration.max_age_days.white``. On a simulated station the sim lays its PTFE panel
+on the platform; on a real one the operator does and presses Enter. The integration time is the
+capture's, shortened if the panel would saturate (the flat field is relative, so the signal per
+ms is what is kept).
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import sys
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from calibration.model import CalibrationError
+
+from plantfuse_station import __version__
+from plantfuse_station.config import ConfigError, StationConfig, load_station
+from plantfuse_station.commands.calibrate import calibrate_group
+
+SETTLE_S = 0.3  # lamp filament glow after switching off
+PEAK_FRACTION = 0.85  # the panel's brightest sample may reach this fraction of full scale
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = calibrate_group(sub).add_parser(
+        "white", help="record the pushbroom camera's white reference (flat field) from a PTFE panel",
+        description=__doc__.split("\n\n")[0] if __doc__ else None)
+    p.add_argument("--config", required=True, metavar="STATION", help="pushbroom station file")
+    p.add_argument("--out", metavar="FILE.npz", help="default: <calibration folder>/<station_id>.white.npz")
+    p.add_argument("--lines", type=int, help="lines averaged per frame (default calibration.white_lines)")
+    p.add_argument("--panel-reflectance", type=float, default=0.99,
+                   help="the panel's reflectance (sintered PTFE: 0.99; default)")
+    p.set_defaults(func=run_white)
+
+
+async def _average(cam, lines: int) -> tuple[np.ndarray, float]:
+    """Mean frame (pixels, bands) of ``lines`` lines and the largest saturated fraction seen."""
+    await cam.start()
+    acc, n, sat = None, 0, 0.0
+    try:
+        async for frame in cam.lines(timeout=2.0):
+            data = frame.data.astype(np.float64)
+            acc = data if acc is None else acc + data
+            sat = max(sat, float(frame.saturated_fraction))
+            n += 1
+            if n >= lines:
+                break
+    finally:
+        await cam.stop()
+    if acc is None:
+        raise RuntimeError(f"{cam.name} gave no line")
+    return (acc / n).astype(np.float32), sat
+
+
+async def record_white(station, cfg: StationConfig, lines: int, prompt: Callable[[str], str] = input
+                       ) -> tuple[np.ndarray, np.ndarray, float]:
+    """(white, dark, integration_ms): averaged frames of the lit panel and of no light."""
+    from plantfuse_station.config import PushbroomPlan
+
+    cam, lcfg, plan = station.line_camera, cfg.devices.line_camera, cfg.capture
+    assert lcfg is not None and isinstance(plan, PushbroomPlan)
+    loop = asyncio.get_running_loop()
+    for light in station.lights:
+        await light.set_on(False)
+    if station.stage is not None:
+        await station.stage.move_to((plan.scan_start_mm + plan.scan_end_mm) / 2, wait=True, timeout=60.0)
+    if station.world is None:
+        await loop.run_in_executor(None, prompt, "lay the PTFE white panel flat on the platform under the line "
+                                                 "camera, then press Enter")
+    for light in station.lights:
+        await light.set_on(True)
+    await asyncio.sleep(max((lc.warmup_s for lc in cfg.devices.lights), default=0.0))
+    await cam.set_trigger("internal")
+    t_ms = float(lcfg.integration_ms)
+    for _ in range(4):
+        await cam.configure(lcfg.frame_rate_hz, t_ms)
+        white, sat = await _average(cam, lines)
+        peak = float(white.max())
+        if sat == 0.0 and peak <= PEAK_FRACTION * cam.max_dn:
+            break
+        t_ms *= 0.8 * PEAK_FRACTION * cam.max_dn / max(peak, 1.0)
+    else:
+        raise CalibrationError(f"the white panel saturates {cam.name} even at {t_ms:.3f} ms")
+    if lcfg.shutter:
+        await cam.set_shutter(True)
+    else:
+        for light in station.lights:
+            await light.set_on(False)
+    await asyncio.sleep(SETTLE_S)
+    try:
+        dark, _ = await _average(cam, lines)
+    finally:
+        if lcfg.shutter:
+            await cam.set_shutter(False)
+    for light in station.lights:
+        await light.set_on(False)
+    return white, dark, t_ms
+
+
+def white_reference(cfg: StationConfig, white: np.ndarray, dark: np.ndarray, integration_ms: float,
+                    panel_reflectance: float, command: str):
+    from calibration.provenance import make_provenance
+    from calibration.white import WhiteReference, measure_white
+
+    rate, gain, dead, metrics = measure_white(white, dark, integration_ms)
+    return WhiteReference(cfg.station_id, rate, gain, dead, integration_ms, panel_reflectance,
+                          make_provenance(command, cfg.model_dump_json(), __version__), metrics)
+
+
+def run_white(args: argparse.Namespace) -> int:
+    from plantfuse_station.geometry import white_reference_path
+    from plantfuse_station.acquisition.station import build_station, is_simulated, run_on_station_clock, simulated_scene
+
+    try:
+        cfg = load_station(args.config)
+    except ConfigError as e:
+        print(e, file=sys.stderr)
+        return 2
+    if cfg.devices.line_camera is None or cfg.family != "pushbroom":
+        print(f"{args.config}: station {cfg.station_id!r} is not a pushbroom station; the white reference is "
+              "for its line camera", file=sys.stderr)
+        return 2
+    if not 0 < args.panel_reflectance <= 1:
+        print(f"--panel-reflectance must be in (0, 1], got {args.panel_reflectance}", file=sys.stderr)
+        return 2
+    lines = max(1, args.lines or cfg.calibration.white_lines)
+    out = Path(args.out) if args.out else white_reference_path(cfg)
+    station = build_station(simulated_scene(cfg, "white_panel") if is_simulated(cfg) else cfg)
+
+    async def go():
+        await station.connect()
+        try:
+            return await record_white(station, cfg, lines)
+        finally:
+            await station.make_safe()
+            await station.close()
+
+    try:
+        white, dark, t_ms = run_on_station_clock(cfg, go())
+        ref = white_reference(cfg, white, dark, t_ms, args.panel_reflectance,
+                              f"plantfuse calibrate white --config {args.config}, {lines} lines per frame")
+    except (CalibrationError, RuntimeError) as e:
+        print(f"white reference failed: {e}", file=sys.stderr)
+        return 1
+    m = ref.metrics
+    print(f"white reference: {lines} lines at {t_ms:.2f} ms, panel peak {m['panel_peak_dn']:.0f} DN; pixel response "
+          f"spread {100 * m['prnu_rms']:.2f} % RMS, {m['dead_pixels']} dead pixels, {m['weak_bands']} bands too "
+          f"weak for a per-pixel gain")
+    ref.save(out)
+    print(f"white reference saved: {out}")
+    return 0
