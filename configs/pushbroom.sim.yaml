@@ -27,8 +27,8 @@ devices:
     pose: {position_mm: [43.0, -41.0, 673.0], rotation_deg: [181.2, -0.8, 0.6]}
     noise_mm_at_700: 1.5
   lights:
-    - {kind: sim, name: halogen_west, position_mm: [-60.0, -6.0, 520.0], power_w: 50.0, warmup_s: 5.0}
-    - {kind: sim, name: halogen_east, position_mm: [366.0, -6.0, 520.0], power_w: 50.0, warmup_s: 5.0}
+    - {kind: sim, name: halogen_west, position_mm: [-60.0, -6.0, 520.0], power_w: 50.0, warmup_s: 5.0, flicker_hz: 100.0}
+    - {kind: sim, name: halogen_east, position_mm: [366.0, -6.0, 520.0], power_w: 50.0, warmup_s: 5.0, flicker_hz: 100.0}
 
 capture:
   family: pushbroom
@@ -41,6 +41,12 @@ simulation:
   scene: plant
   seed: 7
   plant: {leaves: 3, height_mm: 120.0}
+  # the spectrograph's and depth sensor's imperfections are on by their defaults; the lamps' and the
+  # stage's are stated here (their defaults are 0, so the focused test stations keep their budgets)
+  imperfections:
+    lamps: {warmup_fraction: 0.25, warmup_tau_s: 0.4, drift_fraction: 0.02, drift_tau_s: 150.0,
+            flicker_depth: 0.03, mains_hz: 50.0, ageing_per_100h: 0.005}
+    stage: {backlash_mm: 0.03, encoder_mm: 0.005}
 
 processing:
   stages: [preview, fusion, correction, traits]

@@ -25,7 +25,7 @@ devices:
     max_range_mm: 3000.0
     noise_mm_at_700: 1.0
   lights:
-    - {kind: sim, name: halogen, position_mm: [350.0, -550.0, 700.0], power_w: 60.0, warmup_s: 5.0}
+    - {kind: sim, name: halogen, position_mm: [350.0, -550.0, 700.0], power_w: 60.0, warmup_s: 5.0, flicker_hz: 100.0}
 
 capture:
   family: snapshot
@@ -39,6 +39,9 @@ simulation:
   seed: 11
   plant: {leaves: 6, height_mm: 220.0, leaf_length_mm: [90.0, 130.0], leaf_width_mm: [45.0, 65.0], inclination_deg: [10.0, 45.0], pot_diameter_mm: 120.0}
   reference_rig_positions: 70
+  imperfections:  # the lamp's (defaults 0); the depth sensor's are on by their defaults
+    lamps: {warmup_fraction: 0.25, warmup_tau_s: 0.4, drift_fraction: 0.02, drift_tau_s: 150.0,
+            flicker_depth: 0.03, mains_hz: 50.0, ageing_per_100h: 0.005}
 
 processing:
   stages: [preview, registration, correction, multiview, traits]

@@ -89,6 +89,9 @@ class StageCommon(Strict):
     max_speed_mm_s: float = Field(default=50.0, gt=0)
     accel_mm_s2: float = Field(default=200.0, gt=0)
     timeout_s: float = Field(default=5.0, gt=0)
+    backlash_mm: float = Field(default=0.0, ge=0, le=1, description="the stage's measured backlash (dial gauge, "
+                               "or a forward and a reverse scan of the gauge): fusion shifts the positions of a "
+                               "reverse scan by it, since the carriage trails the motor the other way")
 
     @field_validator("travel_mm")
     @classmethod
@@ -371,6 +374,9 @@ class LightCommon(Strict):
     color_temperature_k: float = Field(default=3000.0, gt=500, lt=10000)
     warmup_s: float = Field(default=2.0, ge=0)
     timeout_s: float = Field(default=2.0, gt=0)
+    flicker_hz: float | None = Field(default=None, gt=0, description="the lamp's flicker (an AC-fed halogen: "
+                                     "twice the mains frequency, 100 or 120 Hz); config check warns when an "
+                                     "integration time is not a whole number of its periods")
 
 
 class SimLightConfig(LightCommon):
@@ -567,9 +573,40 @@ class DepthImperfections(Strict):
     edge_hole_probability: float = Field(default=0.6, ge=0, le=1, description="RGB-D: invalid at depth jumps")
 
 
+class LampImperfections(Strict):
+    """A simulated halogen lamp's departures from a constant source (drivers/sim/imperfections.py:
+    LampBehaviour); 0 turns an effect off (the defaults: the shipped sim configs turn them on)."""
+
+    warmup_fraction: float = Field(default=0.0, ge=0, lt=1, description="output missing at switch-on "
+                                                                        "(the filament heating), recovering "
+                                                                        "with warmup_tau_s")
+    warmup_tau_s: float = Field(default=0.4, gt=0)
+    drift_fraction: float = Field(default=0.0, ge=0, lt=0.5, description="slow warm-up drift over minutes "
+                                                                         "(bulb wall, reflector, housing)")
+    drift_tau_s: float = Field(default=150.0, gt=0)
+    flicker_depth: float = Field(default=0.0, ge=0, lt=0.5, description="relative output modulation at twice "
+                                                                        "the mains frequency")
+    mains_hz: float = Field(default=50.0, gt=0)
+    ageing_per_100h: float = Field(default=0.0, ge=0, lt=0.5, description="relative output lost per 100 h on")
+    hours: float = Field(default=0.0, ge=0, description="the lamps' hours on when the simulation starts")
+
+
+class StageImperfections(Strict):
+    """A simulated linear stage's departures from an ideal axis (drivers/sim/mechanics.py); 0 turns an
+    effect off (the defaults: the shipped sim configs turn them on). The speed ripple is the stage's
+    own ``speed_ripple``."""
+
+    backlash_mm: float = Field(default=0.0, ge=0, le=1, description="lost motion on reversal: the carriage "
+                                                                     "stays put for this much motor travel")
+    encoder_mm: float = Field(default=0.0, ge=0, le=0.1, description="resolution of the reported position "
+                                                                     "(an encoder's count)")
+
+
 class Imperfections(Strict):
     line_camera: LineCameraImperfections = LineCameraImperfections()
     depth: DepthImperfections = DepthImperfections()
+    lamps: LampImperfections = LampImperfections()
+    stage: StageImperfections = StageImperfections()
 
 
 class SimulationConfig(Strict):
@@ -732,6 +769,28 @@ class StationConfig(Strict):
         footprint = height / lc.optics.focal_length_px
         step = self.capture.scan_speed_mm_s / lc.frame_rate_hz
         return ScanSampling(step, footprint, step / footprint, footprint * lc.frame_rate_hz)
+
+    def flicker_warnings(self, max_residual: float = 0.05) -> list[str]:
+        """A warning per camera integration that sees the lamps' flicker: the part of a flicker of
+        period P that an integration T does not average out is |sin(pi T / P)| / (pi T / P);
+        warned above ``max_residual``, with the nearest integration of whole periods."""
+        out = []
+        d = self.devices
+        cams = [(n, c) for n, c in (("line_camera", d.line_camera), ("snapshot_camera", d.snapshot_camera))
+                if c is not None]
+        for light in d.lights:
+            if light.flicker_hz is None:
+                continue
+            period_ms = 1000.0 / light.flicker_hz
+            for name, cam in cams:
+                x = cam.integration_ms / period_ms
+                residual = abs(np.sin(np.pi * x)) / (np.pi * x)
+                if residual > max_residual:
+                    whole = max(1, round(x)) * period_ms
+                    out.append(f"{name}.integration_ms {cam.integration_ms:g} sees {100 * residual:.0f} % of lamp "
+                               f"{light.name}'s {light.flicker_hz:g} Hz flicker from one exposure to the next; {whole:g} ms (whole "
+                               f"periods) sees none")
+        return out
 
     def resolve(self, path: str | None) -> Path | None:
         """A path from the config, relative to the config file's folder."""

@@ -73,11 +73,15 @@ def test_config_check_warns_outside_the_range_and_prints_the_square_pixel_speed(
     from plantfuse_station.cli import main
 
     text = (ROOT / "configs" / "pushbroom.sim.yaml").read_text()
-    path = tmp_path / "slow.yaml"
+    (tmp_path / "configs").mkdir()
+    (tmp_path / "calibrations").symlink_to(ROOT / "calibrations")  # the station file's relative paths
+    path = tmp_path / "configs" / "slow.yaml"
     path.write_text(text.replace("frame_rate_hz: 60.0", "frame_rate_hz: 10.0"))
     assert main(["config", "check", str(path)]) == 0
     out = capsys.readouterr().out
     assert "5.04x the across-line pixel footprint" in out and "capture.scan_speed_mm_s 2.79 gives square pixels" in out
     assert main(["config", "check", str(ROOT / "configs" / "pushbroom.sim.yaml")]) == 0
     out = capsys.readouterr().out
-    assert "square pixels at 16.72 mm/s" in out and "warning" not in out
+    assert "square pixels at 16.72 mm/s" in out and "the gauge calibration handles" not in out
+    # the shipped 12 ms integration sees the lamps' 100 Hz flicker (issue 15): config check says so
+    assert "sees 16 % of lamp halogen_west's 100 Hz flicker" in out

@@ -155,7 +155,7 @@ class SimLinearStage(_SimConnection, LinearStage):
 
     async def position(self, timeout: float = 5.0) -> tuple[float, int]:
         self._require_connected()
-        x = self.axis.position(self._t())
+        x = self.axis.reported(self._t())
         if self.position_noise_mm:
             x += float(self.world.rng.normal(0, self.position_noise_mm))
         return x, now_ns()
@@ -234,14 +234,14 @@ class SimLight(_SimConnection, Light):
     async def set_on(self, on: bool, timeout: float = 2.0) -> None:
         if on:  # switching off is always allowed: it is the safe state
             self._require_connected()
-        self.world.lamps[self.name].on = bool(on)
+        self.world.lamps[self.name].switch(bool(on), asyncio.get_running_loop().time())
         self.world.events.append((asyncio.get_running_loop().time(), f"{self.name} {'on' if on else 'off'}"))
 
     async def is_on(self, timeout: float = 2.0) -> bool:
         return self.world.lamps[self.name].on
 
     async def make_safe(self) -> None:
-        self.world.lamps[self.name].on = False
+        self.world.lamps[self.name].switch(False, asyncio.get_running_loop().time())
 
 
 # ------------------------------------------------------------------------------ line camera
@@ -323,9 +323,11 @@ class SimLineCamera(_Threaded, LineScanCamera):
         if source is not None:  # a spectral-line lamp or a comb target fills the slit
             return source_image(source, self.pixels, self.wavelengths_nm, 0.5 * self.max_dn), position
         speed = abs(self.world.stage.velocity(t_mid)) if self.world.stage is not None else 0.0
+        half = self.integration_ms / 2000.0
         dn = self.world.line_radiance(self.truth, self.wavelengths_nm, [position], ss_v=self.supersample,
                                       band_scale=self._response * self.integration_ms,
-                                      scan_blur_mm=speed * self.integration_ms / 1000.0)
+                                      scan_blur_mm=speed * self.integration_ms / 1000.0,
+                                      exposure_s=(t_mid - half, t_mid + half))
         return dn, position
 
     def expected_dn(self, t_mid: float) -> np.ndarray:
@@ -519,7 +521,7 @@ class SimSnapshotCamera(_Threaded, SnapshotCamera):
 
     def expected(self, t: float, integration_ms: float) -> np.ndarray:
         rad = self.world.pinhole_radiance(self.pose, self.true_intrinsics, t, self.wavelengths_nm,
-                                          ss=self.supersample)
+                                          ss=self.supersample, exposure_ms=integration_ms)
         resp = SNAPSHOT_K * self.cfg.gain_dn_per_unit * silicon_response(self.wavelengths_nm)
         return rad * resp * integration_ms
 

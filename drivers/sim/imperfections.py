@@ -271,3 +271,58 @@ class DepthNoiseModel:
         d = fb / np.where(np.isfinite(z) & (z > 0), z, np.nan)
         q = np.round(d / self.s.disparity_subpixel) * self.s.disparity_subpixel
         return np.where(np.isfinite(q) & (q > 0), fb / np.where(q > 0, q, 1.0), np.nan)
+
+
+# ------------------------------------------------------------------------------ lamps
+@dataclass(frozen=True)
+class LampBehaviour:
+    """A halogen lamp's output relative to its steady, new-lamp value (issue 15, part 2);
+    ``settings`` is ``simulation.imperfections.lamps``:
+
+    * **warm-up**: ``1 - warmup_fraction e^(-tau / warmup_tau_s) - drift_fraction e^(-tau / drift_tau_s)``,
+      ``tau`` the time since switch-on (the filament in a fraction of a second, the bulb wall,
+      reflector and housing over minutes);
+    * **mains flicker**: ``1 + flicker_depth cos(2 pi (2 mains_hz) t)``, averaged over the exposure
+      (an integration of a whole number of half mains periods sees none of it);
+    * **ageing**: ``1 - ageing_per_100h (hours on) / 100``.
+    """
+
+    warmup_fraction: float = 0.0
+    warmup_tau_s: float = 0.4
+    drift_fraction: float = 0.0
+    drift_tau_s: float = 150.0
+    flicker_depth: float = 0.0
+    mains_hz: float = 50.0
+    ageing_per_100h: float = 0.0
+    hours: float = 0.0
+
+    @classmethod
+    def from_settings(cls, s, ideal: bool = False) -> LampBehaviour:
+        if ideal or s is None:
+            return cls()
+        return cls(s.warmup_fraction, s.warmup_tau_s, s.drift_fraction, s.drift_tau_s, s.flicker_depth, s.mains_hz,
+                   s.ageing_per_100h, s.hours)
+
+    def warmup(self, since_on_s: float | None) -> float:
+        if since_on_s is None:  # switched on long ago (or set on directly by a test helper)
+            return 1.0
+        tau = max(since_on_s, 0.0)
+        return float(1.0 - self.warmup_fraction * np.exp(-tau / self.warmup_tau_s)
+                     - self.drift_fraction * np.exp(-tau / self.drift_tau_s))
+
+    def flicker(self, t0: float, t1: float) -> float:
+        """Mean of ``1 + depth cos(w t)`` over [t0, t1] (the instantaneous value when t1 == t0)."""
+        if not self.flicker_depth:
+            return 1.0
+        w = 2 * np.pi * 2 * self.mains_hz
+        if t1 - t0 < 1e-9:
+            return float(1.0 + self.flicker_depth * np.cos(w * t0))
+        return float(1.0 + self.flicker_depth * (np.sin(w * t1) - np.sin(w * t0)) / (w * (t1 - t0)))
+
+    def ageing(self, hours_on: float) -> float:
+        return float(max(0.0, 1.0 - self.ageing_per_100h * (self.hours + hours_on) / 100.0))
+
+    def output(self, t0: float, t1: float, on_since: float | None, hours_on: float = 0.0) -> float:
+        mid = 0.5 * (t0 + t1)
+        return (self.warmup(None if on_since is None else mid - on_since) * self.flicker(t0, t1)
+                * self.ageing(hours_on))

@@ -4,6 +4,14 @@ Moves follow trapezoidal velocity profiles with finite acceleration; a constant-
 carry a slow speed ripple (``ripple``: relative amplitude), the non-uniform motion that 000_...
 assumed away and that fusion must survive by using recorded positions. Everything is a pure
 function of the time you ask about, so the axis works on real and virtual time alike.
+
+Two imperfections of a real leadscrew stage (issue 15, part 2; 0 turns each off):
+
+* **backlash** (``backlash``): after a reversal the motor turns through the play before the
+  carriage follows, so the carriage (:meth:`AxisMechanics.carriage`, what the scene moves with)
+  trails the motor position by half the play in the direction of the last motion;
+* **encoder quantisation** (``encoder``): the controller reports the motor position in whole
+  counts (:meth:`AxisMechanics.reported`).
 """
 
 from __future__ import annotations
@@ -56,6 +64,8 @@ class AxisMechanics:
     segments: list[Segment] = field(default_factory=list)
     homed: bool = False
     limit_hit: bool = False
+    backlash: float = 0.0
+    encoder: float = 0.0
 
     def __post_init__(self) -> None:
         if not self.segments:
@@ -70,6 +80,45 @@ class AxisMechanics:
 
     def position(self, t: float) -> float:
         return self._segment(t).position(t)
+
+    def reported(self, t: float) -> float:
+        """The motor position as the controller reports it: in whole encoder counts."""
+        x = self.position(t)
+        return round(x / self.encoder) * self.encoder if self.encoder else x
+
+    def carriage(self, t: float) -> float:
+        """Where the carriage is at ``t``: the motor position less half the backlash in the
+        direction of the last motion; within the play after a reversal it stays where the
+        reversal left it. At power-on the play is taken up in the + direction."""
+        x = self.position(t)
+        b = self.backlash
+        if not b:
+            return x
+        direction, x_rev = self._last_reversal(t)
+        if direction * (x - x_rev) < b:
+            return x_rev + direction * b / 2
+        return x - direction * b / 2
+
+    def _last_reversal(self, t: float) -> tuple[float, float]:
+        """(direction of the last motion before ``t``, motor position where that run of motion
+        began after the previous opposite one); (+1, -inf) when every motion so far went +
+        (the play taken up at power-on)."""
+        direction = 0.0
+        x_rev = -math.inf
+        reversed_ = False
+        for seg in reversed([s for s in self.segments if s.t0 <= t]):
+            d = math.copysign(1.0, seg.v0) if seg.v0 else (math.copysign(1.0, seg.a) if seg.a else 0.0)
+            if d == 0.0:
+                continue
+            if direction == 0.0:
+                direction = d
+            elif d != direction:
+                reversed_ = True
+                break
+            x_rev = seg.x0
+        if direction == 0.0 or (direction > 0 and not reversed_):
+            return 1.0, -math.inf
+        return direction, x_rev
 
     def velocity(self, t: float) -> float:
         seg = self._segment(t)

@@ -12,6 +12,7 @@ coefficients, so edges (chessboard corners, leaf margins) are anti-aliased at al
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import open3d as o3d
@@ -32,6 +33,26 @@ class Lamp:
     power_w: float
     temperature_k: float = 3000.0
     on: bool = False
+    on_since: float | None = None  # sim time of the last switch-on (None: warmed up long ago)
+    hours_on: float = 0.0  # on-time accumulated in this simulation (h), before the current switch-on
+    behaviour: Any = None  # drivers.sim.imperfections.LampBehaviour (None: a constant source)
+
+    def switch(self, on: bool, t: float) -> None:
+        """Switch at sim time ``t``, keeping the warm-up and on-time bookkeeping."""
+        if on and not self.on:
+            self.on_since = t
+        elif not on and self.on and self.on_since is not None:
+            self.hours_on += max(0.0, t - self.on_since) / 3600.0
+        self.on = bool(on)
+
+    def output(self, t0: float | None = None, t1: float | None = None) -> float:
+        """Output relative to a steady new lamp over the exposure [t0, t1] (1 without a behaviour
+        or a time)."""
+        if self.behaviour is None or t0 is None:
+            return 1.0
+        t1 = t0 if t1 is None else t1
+        hours = self.hours_on + (max(0.0, t0 - self.on_since) / 3600.0 if self.on_since is not None else 0.0)
+        return self.behaviour.output(t0, t1, self.on_since, hours)
 
     @property
     def intensity_w_sr(self) -> float:

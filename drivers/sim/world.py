@@ -69,13 +69,21 @@ class SimWorld:
         if d.stage is not None:
             s = d.stage
             ripple = getattr(s, "speed_ripple", 0.0)
+            si = sim.imperfections.stage
             stage = AxisMechanics(s.travel_mm[0], s.travel_mm[1], s.max_speed_mm_s, s.accel_mm_s2, ripple=ripple,
-                                  ripple_period=getattr(s, "speed_ripple_period_s", 3.0), position0=s.travel_mm[0])
+                                  ripple_period=getattr(s, "speed_ripple_period_s", 3.0), position0=s.travel_mm[0],
+                                  backlash=0.0 if sim.ideal else si.backlash_mm,
+                                  encoder=0.0 if sim.ideal else si.encoder_mm)
         if d.rotation is not None:
             r = d.rotation
             rotation = AxisMechanics(-1e9, 1e9, getattr(r, "max_speed_deg_s", 60.0), getattr(r, "accel_deg_s2", 120.0))
             axis = np.asarray(r.axis_position_mm, float)
         scene = build_scene(sim, cfg.family, cfg.calibration.gauge_origin_mm, cfg.calibration.gauge_board_mm)
+        from .imperfections import LampBehaviour
+
+        behaviour = LampBehaviour.from_settings(sim.imperfections.lamps, sim.ideal)
+        for lamp in lamps:
+            lamp.behaviour = behaviour
         world = cls(scene, lamps, seed=sim.seed, stage=stage, rotation=rotation, rotation_axis_mm=axis)
         world.config = cfg
         world.sim_config = sim
@@ -155,7 +163,8 @@ class SimWorld:
 
     # ------------------------------------------------------------------ carrier
     def stage_position(self, t: float) -> float:
-        return self.stage.position(t) if self.stage is not None else 0.0
+        """Where the scanning stage's carriage (and the scene on it) is at ``t`` (backlash included)."""
+        return self.stage.carriage(t) if self.stage is not None else 0.0
 
     def holder_angle(self, t: float) -> float:
         return self.rotation.position(t) if self.rotation is not None else 0.0
@@ -184,8 +193,8 @@ class SimWorld:
         return [(inv.apply(lamp.position_mm), lamp.intensity_w_sr) for lamp in on], on
 
     def line_radiance(self, truth: LineCameraTruth, wl_nm: np.ndarray, stage_positions_mm: np.ndarray,
-                      ss_v: int = 3, band_scale: np.ndarray | None = None, scan_blur_mm: float = 0.0
-                      ) -> np.ndarray:
+                      ss_v: int = 3, band_scale: np.ndarray | None = None, scan_blur_mm: float = 0.0,
+                      exposure_s: tuple[float, float] | None = None) -> np.ndarray:
         """Spectral radiance (pixels, bands) seen by a line camera whose exposure sweeps the
         given stage positions (one sub-sample per position, equally weighted), multiplied by
         ``band_scale`` (bands,) if given (a sensor response folded into the spectral basis).
@@ -193,7 +202,9 @@ class SimWorld:
         Each pixel integrates a footprint of one pixel pitch across the line and, along the scan,
         one pitch (the slit) plus ``scan_blur_mm`` (the platform's travel during the exposure);
         the chessboard's analytic box filter uses that footprint, so edges along the scan are
-        integrated as a real exposure integrates them rather than point-sampled."""
+        integrated as a real exposure integrates them rather than point-sampled. ``exposure_s``
+        (start, end in sim time) scales each lamp by its output then (warm-up, flicker, ageing:
+        :class:`drivers.sim.imperfections.LampBehaviour`)."""
         optics = truth.optics
         f = optics.focal_length_px
         v = np.arange(optics.pixels, dtype=float)
@@ -221,7 +232,8 @@ class SimWorld:
             coef = self.raycaster.shade(hits, origin, lamps_pf, footprint)
             acc += coef.reshape(len(on), optics.pixels, ss_v, -1).mean(axis=2)
         acc /= ss_u
-        spectra = np.stack([lamp.spectrum(wl_nm) for lamp in on])
+        t0, t1 = exposure_s if exposure_s is not None else (None, None)
+        spectra = np.stack([lamp.spectrum(wl_nm) * lamp.output(t0, t1) for lamp in on])
         if band_scale is not None:
             spectra = spectra * band_scale
         return radiance(acc, spectra, basis)
@@ -235,9 +247,10 @@ class SimWorld:
         return hits, carrier
 
     def pinhole_radiance(self, pose: Pose, intr: PinholeIntrinsics, t: float, wl_nm: np.ndarray,
-                         ss: int = 2) -> np.ndarray:
+                         ss: int = 2, exposure_ms: float | None = None) -> np.ndarray:
         """Spectral radiance (H, W, bands) of a pinhole camera at time ``t``, ``ss`` x ``ss``
-        supersampled."""
+        supersampled; with ``exposure_ms`` the lamps' output is that of an exposure of that
+        length centred on ``t``."""
         carrier = self.carrier_pose(t)
         cols, rows = np.meshgrid(np.arange(intr.width), np.arange(intr.height))
         sub = (np.arange(ss) + 0.5) / ss - 0.5
@@ -257,7 +270,9 @@ class SimWorld:
                 footprint = np.where(hits.hit, hits.t, 0.0) / intr.fx / ss
                 acc += self.raycaster.shade(hits, origin, lamps_pf, footprint)
         acc /= ss * ss
-        spectra = np.stack([lamp.spectrum(wl_nm) for lamp in on]) if on else np.zeros((0, len(wl_nm)))
+        half = (exposure_ms or 0.0) / 2000.0
+        spectra = (np.stack([lamp.spectrum(wl_nm) * lamp.output(t - half, t + half) for lamp in on]) if on
+                   else np.zeros((0, len(wl_nm))))
         return radiance(acc, spectra, basis).reshape(intr.height, intr.width, -1)
 
     def depth_render(self, pose: Pose, intr: PinholeIntrinsics, t: float, ir_wavelength_nm: float = 850.0

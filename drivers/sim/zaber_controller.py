@@ -331,7 +331,7 @@ class SimZaberController:
             raise _Reject("BADCOMMAND")
         key = args[0]
         if key == "pos":
-            x = self.mech.position(t)
+            x = self.mech.reported(t)  # the encoder's count (drivers/sim/mechanics.py)
             if self.position_noise:
                 x += float(self.rng.normal(0.0, self.position_noise))
             return int(round(x / self.upm))

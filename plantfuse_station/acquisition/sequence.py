@@ -56,6 +56,7 @@ POSITION_TOLERANCE_MM = 0.5  # a positioner that stops farther from its target f
 WATCHDOG_SLACK_S = 30.0  # added to every phase's limit: longer than a device call's own timeout and its retries, so the typed device error comes first
 RUNAWAY_MARGIN = 0.05  # a scan may record 5 % more lines than its run (run-up to run-out) plans
 DARK_LINES = 10  # lines averaged for the lamps-off dark check
+BACKLASH_APPROACH_MM = 1.0  # the depth / scan-start position is approached from this far below it
 LAMP_OFF_SETTLE_S = 0.3  # a halogen filament's glow after switching off (~0.1-0.3 s)
 
 
@@ -833,7 +834,7 @@ class CaptureSequence:
             await self._lights(True)
             self._event("lights_on", warmup_s=warmup)
             t_warm = asyncio.get_running_loop().time() + warmup
-            await stage.move_to(pre, wait=True, timeout=self._move_timeout(abs(post - lo), scfg.max_speed_mm_s))
+            await self._approach_from_below(pre, lo, post)
             await asyncio.sleep(max(0.0, t_warm - asyncio.get_running_loop().time()))
             await cam.configure(lcfg.frame_rate_hz, lcfg.integration_ms)
         # depth first, while the plant is still (the stage must not move meanwhile)
@@ -864,6 +865,19 @@ class CaptureSequence:
             async with self._phase("dark", LAMP_OFF_SETTLE_S + 3 * plan.dark_lines / lcfg.frame_rate_hz + 1.0):
                 await self._dark_reference(lcfg, plan.dark_lines)
         self._event("done")
+
+    async def _approach_from_below(self, pre: float, lo: float, post: float) -> None:
+        """To the depth / scan-start position ``pre``, arriving in the + direction: a leadscrew's
+        backlash then has its play taken up the way a forward scan takes it up, whatever the
+        stage did before (the previous capture's return arrives from above), so the depth frame
+        and the lines see the carriage offset from the motor position the same way."""
+        stage, scfg = self.station.stage, self.cfg.devices.stage
+        assert stage is not None and scfg is not None
+        timeout = self._move_timeout(abs(post - lo), scfg.max_speed_mm_s)
+        here, _ = await stage.position(timeout=self._stage_timeout())
+        if here > pre - BACKLASH_APPROACH_MM / 2 and pre - BACKLASH_APPROACH_MM >= lo:
+            await stage.move_to(pre - BACKLASH_APPROACH_MM, wait=True, timeout=timeout)
+        await stage.move_to(pre, wait=True, timeout=timeout)
 
     async def _dark_reference(self, lcfg, n: int) -> None:
         """The capture's own dark reference (OpenHSI / Specim practice: a dark frame with every

@@ -151,10 +151,34 @@ def run_white(args: argparse.Namespace) -> int:
     except (CalibrationError, RuntimeError) as e:
         print(f"white reference failed: {e}", file=sys.stderr)
         return 1
+    previous_note = compare_with_previous(ref, out)
     m = ref.metrics
     print(f"white reference: {lines} lines at {t_ms:.2f} ms, panel peak {m['panel_peak_dn']:.0f} DN; pixel response "
           f"spread {100 * m['prnu_rms']:.2f} % RMS, {m['dead_pixels']} dead pixels, {m['weak_bands']} bands too "
           f"weak for a per-pixel gain")
+    if previous_note:
+        print(previous_note)
     ref.save(out)
     print(f"white reference saved: {out}")
     return 0
+
+
+def compare_with_previous(ref, path: Path) -> str:
+    """The lamps' output against the white reference ``path`` holds (the one being replaced): the
+    panel's median signal per ms, ratio new / old (halogen lamps age: a few % per few hundred
+    hours; the reference model was trained with the lamps as they were then). '' without one;
+    the ratio also goes into ``ref.metrics``."""
+    from calibration.white import load_white_reference
+
+    if not path.exists():
+        return ""
+    try:
+        old = load_white_reference(path, ref.station_id, ref.pixels, ref.bands)
+    except CalibrationError as e:
+        return f"previous white reference not compared: {e}"
+    live = ~(ref.dead_mask() | old.dead_mask()) & (old.rate > 0)
+    ratio = float(np.median(ref.rate[live] / old.rate[live])) if live.any() else float("nan")
+    ref.metrics["output_vs_previous"] = ratio
+    ref.metrics["previous_created_utc"] = old.created_utc
+    return (f"lamp output {100 * (ratio - 1):+.1f} % against the previous white reference ({old.created_utc}); "
+            f"past a few %, retrain the reference model (`plantfuse calibrate reference`)")

@@ -53,4 +53,6 @@ def run_check(args: argparse.Namespace) -> int:
                   f"{sampling.square_speed_mm_s:.2f} mm/s")
             for warning in sampling.warnings():
                 print(f"  warning: {warning}")
+        for warning in cfg.flicker_warnings():
+            print(f"  warning: {warning}")
     return 1 if failed else 0

@@ -108,6 +108,21 @@ def radiometry(inputs: CaptureInputs, products: Products):
     return rad, white
 
 
+def backlash_corrected(inputs: CaptureInputs) -> tuple[np.ndarray | None, str]:
+    """The line positions, those of a reverse scan shifted by the stage's ``backlash_mm``: the
+    depth frame and a forward scan are taken with the play taken up in the + direction (the
+    stage arrives at the scan start moving +), a reverse scan with it taken up the other way, so
+    its carriage is ``backlash_mm`` ahead of where the motor position says, relative to them."""
+    pos = inputs.line_positions_mm
+    cfg = inputs.station
+    stage = getattr(getattr(cfg, "devices", None), "stage", None)
+    plan = getattr(cfg, "capture", None)
+    b = float(getattr(stage, "backlash_mm", 0.0) or 0.0)
+    if pos is None or not b or getattr(plan, "direction", "forward") != "reverse":
+        return pos, "none" if not b else "none (a forward scan)"
+    return np.asarray(pos, float) + b, f"reverse scan: positions + {b:g} mm (devices.stage.backlash_mm)"
+
+
 def _require(inputs: CaptureInputs, *names: str) -> None:
     missing = [n for n in names if getattr(inputs, n) is None]
     if missing:
@@ -125,9 +140,10 @@ def fusion_stage(inputs: CaptureInputs, products: Products) -> None:
     options = FusionOptions(**inputs.extra.get("fusion_options", {}))
     spectral, spectral_note = spectral_calibration(inputs)
     rad, white = radiometry(inputs, products)
+    positions, backlash_note = backlash_corrected(inputs)
     t0 = time.perf_counter()
     cloud = fuse_pushbroom(inputs.depth.depth_mm, inputs.depth.intrinsics, cal, inputs.depth_stage_position_mm,
-                           inputs.cube, inputs.line_positions_mm, inputs.wavelengths_nm, options, spectral,
+                           inputs.cube, positions, inputs.wavelengths_nm, options, spectral,
                            rad, None if white is None else white.dead_mask())
     seconds = time.perf_counter() - t0
     cloud.meta.update(capture_id=inputs.capture_id, plant_id=inputs.plant_id)
@@ -155,4 +171,5 @@ def fusion_stage(inputs: CaptureInputs, products: Products) -> None:
         "fusion_points": counts["fused"], "fusion_seconds": seconds,
         "fusion_dropped": {k: v for k, v in counts.items() if k not in ("fused", "depth_pixels")},
         "fusion_frame": cloud.meta["frame"], "fusion_positions_smoothed": cloud.meta["positions_smoothed"],
-        "fusion_spectral_correction": spectral_note, "fusion_radiometry": rad.note})
+        "fusion_spectral_correction": spectral_note, "fusion_radiometry": rad.note,
+        "fusion_backlash": backlash_note})
