@@ -13,9 +13,15 @@ For the pushbroom station (configs/pushbroom.sim.yaml geometry, 16 bands for the
 * ToF frame averaging: the noise reduction of 20 averaged frames against sqrt(20), with and
   without temporally correlated noise.
 
-Not (yet) in the table: end-to-end leaf area, registration EPE and light-field reflectance RMSE
-per imperfection (see the issue note). Figures computed against the simulator's truth are
-ceilings of what a real station could know, labelled ``truth_``.
+* end to end, per imperfection alone and all together, uncorrected (processing as before issue
+  15) and corrected (:mod:`benchmarks.realism_pipeline`): fused point error, leaf area error and
+  white-referenced reflectance RMSE of a small pushbroom station's plant, including the lamps'
+  (warm-up, flicker, ageing) and the stage's (backlash, encoder) imperfections; the table is
+  printed and its figures are ``truth_realism_<imperfection>_<score>_<uncorrected|corrected>``.
+
+Not in the table: registration EPE (the snapshot station) and the light-field-corrected
+reflectance per imperfection (a reference model per row). Figures computed against the
+simulator's truth are ceilings of what a real station could know, labelled ``truth_``.
 """
 
 from __future__ import annotations
@@ -154,4 +160,17 @@ def run(quick: bool = False) -> list[Figure]:
         figures += _gauge_figures(name, _station(base, GROUPS[name]))
     figures += _spectral_figures(base)
     figures += _tof_figures(base)
+    from benchmarks.realism_pipeline import run as pipeline_rows
+
+    rows, table = pipeline_rows(quick)
+    figures += rows
+    _print_table(table)
     return figures
+
+
+def _print_table(table: dict) -> None:
+    scores = ("point_error_mm", "leaf_area_error_pct", "reflectance_rmse_pct")
+    print(f"  {'imperfection':40s} " + " ".join(f"{s + ' u / c':>28s}" for s in scores) + "  correction")
+    for name, e in table.items():
+        cells = " ".join(f"{e['uncorrected'][s]:>13.3f} / {e['corrected'][s]:<12.3f}" for s in scores)
+        print(f"  {name:40s} {cells}  {e['correction']}", flush=True)
