@@ -10,7 +10,8 @@ in is what the row's correction changes:
 * processing: the capture's own dark lines (else a per-band dark measured once, the reference
   model's form), the white reference's flat field, the spectral calibration (smile, keystone, bad
   pixels);
-* acquisition: the lamps' warm-up wait (0 s uncorrected, the station's 5 s corrected), an
+* acquisition: the lamps' warm-up wait (0 s uncorrected, 450 s -- three time constants of the
+  slow drift -- corrected; the other rows wait the station's 5 s), an
   integration of whole flicker periods (12 -> 10 ms), the approach to the scan start from below
   (the previous capture's return arrived from above);
 * lamp ageing (1000 h since the reference): the signal rescaled by the white reference's lamp
@@ -71,7 +72,8 @@ ROWS = [
     Row("gain_prnu_dead", line=dict(prnu=0.01, dead_pixel_fraction=2e-3), correction="white reference flat field"),
     Row("dark_dsnu_current_hot", line=dict(dsnu_dn=1.5, dark_current_dn_per_ms=0.2, hot_pixel_fraction=2e-3,
                                            warmup_k=4.0), correction="the capture's dark lines"),
-    Row("lamp_warmup", lamps=dict(warmup_fraction=0.25, drift_fraction=0.02), correction="warm-up wait 5 s"),
+    Row("lamp_warmup", lamps=dict(warmup_fraction=0.25, drift_fraction=0.02),
+        correction="warm-up wait 450 s (3 drift time constants; uncorrected: none)"),
     Row("lamp_flicker", lamps=dict(flicker_depth=0.03), correction="integration of whole flicker periods"),
     Row("lamp_ageing_1000h", lamps=dict(ageing_per_100h=0.005, hours=1000.0),
         correction="rescale by the white reference's lamp output change"),
@@ -169,17 +171,15 @@ def _ideal_white_rate(cfg) -> np.ndarray:
 def _spectral_calibration(cfg, cam):
     """The spectral calibration of ``cam``'s spectrograph from its calibration sources (noise-free
     frames through its optics; ``plantfuse calibrate spectral`` records them)."""
-    from calibration.spectral import SpectralCalibration, bad_pixel_map, measure_keystone, measure_smile
     from drivers.sim.imperfections import source_image
+    from plantfuse_station.commands.calibrate_spectral import measure
 
     wl = cam.wavelengths_nm
     s = cam.sensor
     dark = s.dark_dn(cam.cfg.dark_dn, cam.integration_ms, 0.0)
     frames = {n: s.response(s.optics(source_image(n, cam.pixels, wl, 0.5 * cam.max_dn))) + dark
               for n in ("hg_ar", "comb", "flat")}
-    return SpectralCalibration(cfg.station_id, cam.pixels, len(wl), measure_smile(frames["hg_ar"], dark, wl)[0],
-                               measure_keystone(frames["comb"], dark)[0], bad_pixel_map(dark, frames["flat"]),
-                               source="bench_realism")
+    return measure({**frames, "dark": dark}, cfg.station_id, wl, "bench_realism")
 
 
 @dataclass
@@ -216,7 +216,11 @@ def scan(cfg, corrected: bool, row: Row) -> Scan:
         t = stage.move_abs(t, pre)
     for lamp in world.lamps.values():
         lamp.switch(True, t)
-    warmup = 0.0 if (row.name in ("lamp_warmup", "all") and not corrected) else 5.0
+    # the station's warm-up wait (5 s) waits out the filament; the correction for the slow drift is
+    # to wait three of its time constants (or keep the lamps on between captures)
+    warmup = 5.0
+    if row.name in ("lamp_warmup", "all"):
+        warmup = 3 * float(row.lamps.get("drift_tau_s", 150.0)) if corrected else 0.0
     t += warmup
     frames = np.stack([depth_sensor._frame(t + k / 30.0)["depth"] for k in range(plan.depth_frames)])
     valid = np.isfinite(frames)

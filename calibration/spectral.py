@@ -216,7 +216,11 @@ def measure_keystone(comb_frame: np.ndarray, dark: np.ndarray, group_bands: int 
     # slot peaks in the centre band group
     from scipy.signal import find_peaks
 
-    peaks, _ = find_peaks(prof_c, height=prof_c.min() + min_snr * noise, distance=8)
+    # a slot is bright against the comb's dark bars: at least a quarter of the way up (pixel gain
+    # non-uniformity makes ripples on the bars that a noise-based threshold alone lets through)
+    floor = prof_c.min()
+    peaks, _ = find_peaks(prof_c, height=max(floor + min_snr * noise, floor + 0.25 * (prof_c.max() - floor)),
+                          distance=8)
     peaks = peaks[(peaks > 5) & (peaks < pixels - 6)]
     if len(peaks) < 3:
         raise CalibrationError(f"found {len(peaks)} comb slots across the line; need at least 3 (is the comb target "
@@ -237,6 +241,29 @@ def measure_keystone(comb_frame: np.ndarray, dark: np.ndarray, group_bands: int 
     res = d - t @ coef
     return coef, {"slots": int(len(peaks)), "samples": int(keep.sum()),
                   "rms_px": float(np.sqrt(np.mean(res[keep] ** 2)))}
+
+
+def fill_bad_pixels(frame: np.ndarray, bad: np.ndarray) -> np.ndarray:
+    """``frame`` (pixels, bands) with each bad pixel (``bad``: (k, 2) (pixel, band) or a boolean
+    mask) replaced by the mean of its good neighbours across the line in the same band, so a dead
+    or hot pixel does not pull a line's or a slot's centroid."""
+    out = np.array(frame, float)
+    mask = np.zeros(out.shape, bool)
+    if isinstance(bad, np.ndarray) and bad.dtype == bool:
+        mask = bad.copy()
+    elif len(bad):
+        b = np.asarray(bad, int).reshape(-1, 2)
+        mask[b[:, 0], b[:, 1]] = True
+    if not mask.any():
+        return out
+    pixels = out.shape[0]
+    vals = np.where(mask, np.nan, out)
+    left = np.vstack([vals[:1], vals[:-1]])
+    right = np.vstack([vals[1:], vals[-1:]])
+    with np.errstate(invalid="ignore"):
+        fill = np.nanmean(np.stack([left, right]), 0) if pixels > 1 else vals
+    out[mask] = np.nan_to_num(fill[mask], nan=float(np.nanmedian(vals)) if np.isfinite(vals).any() else 0.0)
+    return out
 
 
 def bad_pixel_map(dark: np.ndarray, lit: np.ndarray, hot_sigma: float = 8.0, dead_fraction: float = 0.3

@@ -177,8 +177,15 @@ def fuse_pushbroom(depth_mm: np.ndarray, intrinsics: PinholeIntrinsics, calibrat
             raise FusionError(f"the dark / flat-field frames are {radiometry.shape[0]} x {radiometry.shape[1]}, "
                               f"the cube's lines are {pixels} x {bands}")
         recorded = radiometry.wrap(recorded)
-    if spectral is None:
+    if spectral is None and (bad_mask is None or not np.any(bad_mask)):
         spectra = recorded(u[sel], v[sel])
+    elif spectral is None:  # bad pixels (the white reference's dead ones) only: their neighbours stand in
+        from .spectral import sample_corrected
+
+        def none(vv: np.ndarray, bb: np.ndarray) -> np.ndarray:
+            return np.zeros(np.broadcast(vv, bb).shape)
+
+        spectra = sample_corrected(recorded, u[sel], v[sel], pixels, bands, none, none, np.asarray(bad_mask, bool))
     else:
         from .spectral import sample_corrected
 

@@ -207,3 +207,48 @@ def test_preflight_warns_about_old_calibrations(tmp_path) -> None:
         parse_station(data, str(TINY))
     res = run(capture_async(cfg, "p", tmp_path, process=False))
     assert any("older than calibration.max_age_days.white" in x for x in res.outcome.warnings)
+
+
+def test_keystone_and_smile_hold_with_gain_ripples_and_many_dead_pixels() -> None:
+    """1 % pixel gains make ripples on the comb's dark bars and dead pixels dent its slots: the
+    slot finder keeps only bright slots and bad pixels are filled from their neighbours first."""
+    from drivers.sim.imperfections import LineSensorModel, source_image, true_keystone_px, true_smile_px
+    from plantfuse_station.commands.calibrate_spectral import measure
+    from plantfuse_station.config import LineCameraImperfections
+
+    pixels, wl = 160, np.linspace(500.0, 900.0, 401)
+    settings = LineCameraImperfections(smile_nm=1.5, keystone_px=0.5, prnu=0.01, dead_pixel_fraction=2e-3,
+                                       hot_pixel_fraction=0.0, dsnu_dn=0.0, dark_current_dn_per_ms=0.0)
+    s = LineSensorModel.draw(settings, pixels, len(wl), np.random.default_rng(3), band_step_nm=1.0)
+    dark = np.full((pixels, len(wl)), 32.0)
+    frames = {n: s.response(s.optics(source_image(n, pixels, wl, 2000.0))) + dark for n in ("hg_ar", "comb", "flat")}
+    cal = measure({**frames, "dark": dark}, "x", wl, "test")
+    vv, bb = np.meshgrid(np.arange(pixels), np.arange(len(wl)), indexing="ij")
+    assert s.dead.sum() > 50 and set(map(tuple, cal.bad_pixels)) == set(map(tuple, np.argwhere(s.dead)))
+    assert np.abs(cal.keystone(vv, bb) + true_keystone_px(s.keystone_px, pixels, len(wl))).max() < 0.05
+    v = np.arange(pixels)
+    assert np.abs(cal.smile(v, np.full(pixels, 200)) + true_smile_px(s.smile_px, pixels)).max() < 0.1
+
+
+def test_fusion_replaces_the_white_references_dead_pixels_without_a_spectral_calibration(tmp_path) -> None:
+    from fusion_sim import cached_capture
+    from plantfuse_station.stages.pipeline import run_pipeline
+
+    cap = cached_capture("fusion_small.yaml")
+    pixels, bands = cap.inputs.cube.shape[1:]
+    cube = np.array(cap.inputs.cube)
+    cube[:, 80, 5] = 0  # a dead pixel
+    dead = np.array([[80, 5]])
+    path = WhiteReference(cap.inputs.station.station_id, np.ones((pixels, bands)), np.ones((pixels, bands)), dead,
+                          12.0, 0.99).save(tmp_path / "w.npz")
+    base = {"export_cube": False, "spectral_calibration": str(tmp_path / "none.json")}
+    plain = run_pipeline(dataclasses.replace(cap.inputs, cube=cube, extra=base), tmp_path / "a", ["fusion"])
+    fixed = run_pipeline(dataclasses.replace(cap.inputs, cube=cube, extra={**base, "white_reference": str(path)}),
+                         tmp_path / "b", ["fusion"])
+    a, b = plain.data["clouds"][0], fixed.data["clouds"][0]
+    near = np.abs(a.attributes["v"] - 80) < 1
+    assert near.sum() > 10 and "1 dead pixels" in fixed.metrics["fusion_radiometry"]
+    ref = run_pipeline(dataclasses.replace(cap.inputs, extra=base), tmp_path / "c", ["fusion"]).data["clouds"][0]
+    err_plain = np.abs(a.spectra[near, 5] - ref.spectra[near, 5]).mean()
+    err_fixed = np.abs(b.spectra[near, 5] - ref.spectra[near, 5]).mean()
+    assert err_fixed < 0.3 * err_plain, (err_plain, err_fixed)

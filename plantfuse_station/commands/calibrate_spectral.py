@@ -72,12 +72,14 @@ async def record_sources(station, lines: int, prompt: Callable[[str], str] = inp
 
 
 def measure(frames: dict[str, np.ndarray], station_id: str, wavelengths_nm: np.ndarray, source: str):
-    from calibration.spectral import SpectralCalibration, bad_pixel_map, measure_keystone, measure_smile
+    from calibration.spectral import (SpectralCalibration, bad_pixel_map, fill_bad_pixels, measure_keystone,
+                                      measure_smile)
 
-    dark = frames["dark"]
-    smile, sm = measure_smile(frames["hg_ar"], dark, wavelengths_nm)
-    keystone, km = measure_keystone(frames["comb"], dark)
-    bad = bad_pixel_map(dark, frames["flat"])
+    bad = bad_pixel_map(frames["dark"], frames["flat"])
+    # dead and hot pixels would pull the lines' and the slots' centroids: their neighbours stand in
+    dark = fill_bad_pixels(frames["dark"], bad)
+    smile, sm = measure_smile(fill_bad_pixels(frames["hg_ar"], bad), dark, wavelengths_nm)
+    keystone, km = measure_keystone(fill_bad_pixels(frames["comb"], bad), dark)
     pixels, bands = dark.shape
     return SpectralCalibration(station_id, pixels, bands, smile, keystone, bad, source=source,
                                metrics={"smile": sm, "keystone": km, "bad_pixels": int(len(bad))})
