@@ -66,6 +66,7 @@ class SpectralCalibration:
     created_utc: str = field(default_factory=lambda: datetime.now(timezone.utc).isoformat(timespec="seconds"))
     source: str = ""
     metrics: dict[str, Any] = field(default_factory=dict)
+    provenance: dict[str, Any] = field(default_factory=dict)  # calibration.provenance.make_provenance
 
     def smile(self, v: np.ndarray, b: np.ndarray) -> np.ndarray:
         """Band displacement at pixel ``v``, band ``b`` (broadcast arrays, in pixels / bands)."""
@@ -89,7 +90,8 @@ class SpectralCalibration:
         return {"format": FORMAT, "kind": "spectral", "station_id": self.station_id, "pixels": self.pixels,
                 "bands": self.bands, "smile_coef": self.smile_coef.tolist(),
                 "keystone_coef": self.keystone_coef.tolist(), "bad_pixels": self.bad_pixels.tolist(),
-                "created_utc": self.created_utc, "source": self.source, "metrics": self.metrics}
+                "created_utc": self.created_utc, "source": self.source, "metrics": self.metrics,
+                "provenance": self.provenance}
 
     @classmethod
     def from_dict(cls, d: Any, source: str = "<spectral calibration>") -> SpectralCalibration:
@@ -107,7 +109,7 @@ class SpectralCalibration:
         if len(bad) and ((bad < 0).any() or (bad[:, 0] >= pixels).any() or (bad[:, 1] >= bands).any()):
             raise CalibrationError(f"{source}: bad_pixels outside the {pixels} x {bands} frame")
         return cls(str(d.get("station_id", "")), pixels, bands, smile, key, bad, str(d.get("created_utc", "")),
-                   str(d.get("source", "")), dict(d.get("metrics", {})))
+                   str(d.get("source", "")), dict(d.get("metrics", {})), dict(d.get("provenance", {})))
 
     def save(self, path: str | Path) -> Path:
         path = Path(path)
@@ -116,12 +118,9 @@ class SpectralCalibration:
         return path
 
     def age_days(self, now: datetime | None = None) -> float:
-        now = now or datetime.now(timezone.utc)
-        try:
-            made = datetime.fromisoformat(self.created_utc)
-        except ValueError:
-            return float("inf")
-        return (now - made).total_seconds() / 86400.0
+        from .provenance import age_days
+
+        return age_days(self.created_utc, now)
 
 
 def load_spectral_calibration(path: str | Path, station_id: str | None = None, pixels: int | None = None,
@@ -217,7 +216,11 @@ def measure_keystone(comb_frame: np.ndarray, dark: np.ndarray, group_bands: int 
     # slot peaks in the centre band group
     from scipy.signal import find_peaks
 
-    peaks, _ = find_peaks(prof_c, height=prof_c.min() + min_snr * noise, distance=8)
+    # a slot is bright against the comb's dark bars: at least a quarter of the way up (pixel gain
+    # non-uniformity makes ripples on the bars that a noise-based threshold alone lets through)
+    floor = prof_c.min()
+    peaks, _ = find_peaks(prof_c, height=max(floor + min_snr * noise, floor + 0.25 * (prof_c.max() - floor)),
+                          distance=8)
     peaks = peaks[(peaks > 5) & (peaks < pixels - 6)]
     if len(peaks) < 3:
         raise CalibrationError(f"found {len(peaks)} comb slots across the line; need at least 3 (is the comb target "
@@ -238,6 +241,29 @@ def measure_keystone(comb_frame: np.ndarray, dark: np.ndarray, group_bands: int 
     res = d - t @ coef
     return coef, {"slots": int(len(peaks)), "samples": int(keep.sum()),
                   "rms_px": float(np.sqrt(np.mean(res[keep] ** 2)))}
+
+
+def fill_bad_pixels(frame: np.ndarray, bad: np.ndarray) -> np.ndarray:
+    """``frame`` (pixels, bands) with each bad pixel (``bad``: (k, 2) (pixel, band) or a boolean
+    mask) replaced by the mean of its good neighbours across the line in the same band, so a dead
+    or hot pixel does not pull a line's or a slot's centroid."""
+    out = np.array(frame, float)
+    mask = np.zeros(out.shape, bool)
+    if isinstance(bad, np.ndarray) and bad.dtype == bool:
+        mask = bad.copy()
+    elif len(bad):
+        b = np.asarray(bad, int).reshape(-1, 2)
+        mask[b[:, 0], b[:, 1]] = True
+    if not mask.any():
+        return out
+    pixels = out.shape[0]
+    vals = np.where(mask, np.nan, out)
+    left = np.vstack([vals[:1], vals[:-1]])
+    right = np.vstack([vals[1:], vals[-1:]])
+    with np.errstate(invalid="ignore"):
+        fill = np.nanmean(np.stack([left, right]), 0) if pixels > 1 else vals
+    out[mask] = np.nan_to_num(fill[mask], nan=float(np.nanmedian(vals)) if np.isfinite(vals).any() else 0.0)
+    return out
 
 
 def bad_pixel_map(dark: np.ndarray, lit: np.ndarray, hot_sigma: float = 8.0, dead_fraction: float = 0.3

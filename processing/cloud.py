@@ -61,6 +61,10 @@ class SpectralCloud:
     depth_origin_mm: np.ndarray | None = None  # (3,) depth camera centre in the cloud's frame, if no pose gives it
     view_origin_stand_in: bool = False  # view_origin_mm is the RGB-D camera centre, not the spectral camera's
     dark_subtracted_dn: float = 0.0  # DN already taken off ``spectra`` (0: raw camera DN)
+    # the capture's own dark frame was taken off ``spectra`` per pixel and band (processing.radiometry;
+    # then dark_subtracted_dn is moot), and the white reference's flat field divided out
+    dark_frame_subtracted: bool = False
+    flat_fielded: bool = False
     integration_ms: float | None = None  # the spectral camera's integration time, when the cloud's source says it
     imaging_shift_mm: np.ndarray | None = None  # (N, 3) pushbroom: platform travel from depth to imaging time
     plant_mask: np.ndarray | None = None  # (N,) bool: the points that are plant, when a stage knows it

@@ -115,6 +115,8 @@ class StageOptions:
     dark_dn: float = 0.0
     # the pushbroom camera's smile/keystone/bad-pixel file; None: <calibration folder>/<station>.spectral.json
     spectral_calibration: Path | None = None
+    # the pushbroom white reference (plantfuse calibrate white); None: <calibration folder>/<station>.white.npz
+    white_reference: Path | None = None
     # snapshot registration (001_..., "Multimodal image registration"); None: RegistrationParams()
     registration: RegistrationParams | None = None
     # correction (001_..., Fig. 3B)
@@ -182,6 +184,10 @@ class CaptureInputs:
     line_positions_mm: np.ndarray | None = None
     line_timestamps_ns: np.ndarray | None = None
     line_indices: np.ndarray | None = None
+    # the capture's own dark reference: mean DN (pixels, bands) of the lines recorded with no light
+    # on the sensor (TOPIC_DARK_LINE); None for recordings made before captures took one
+    dark_frame: np.ndarray | None = None
+    dark_lines: int = 0
     # snapshot
     views: list[SnapshotView] = field(default_factory=list)
     # the correction stage's reference model: a loaded one or its path; None: the station's default path

@@ -104,8 +104,13 @@ def correction_stage(inputs: CaptureInputs, products: Products) -> None:
             if geo.spectral_camera is not None:
                 c = dataclasses.replace(c, view_origin_mm=geo.spectral_pose().translation.copy(),
                                         view_origin_stand_in=False)
-        # the registration stage may have taken a dark level off the spectra already
-        dark = np.asarray(model.dark_dn, float) - float(c.dark_subtracted_dn)
+        if c.dark_frame_subtracted:
+            # fusion subtracted the capture's own dark frame, per pixel and band (issue 15)
+            dark = np.zeros(len(c.wavelengths_nm))
+        else:
+            # a capture without dark lines (or a registered snapshot cloud): the reference model's
+            # dark level, less what the registration stage may have taken off the spectra already
+            dark = np.asarray(model.dark_dn, float) - float(c.dark_subtracted_dn)
         t_ms = _integration_ms(inputs, c)
         shadow = None
         if inputs.family == "snapshot" and gpath.exists() and 0 <= c.view_id < len(inputs.views):

@@ -34,7 +34,8 @@ def traits_stage(inputs: CaptureInputs, products: Products) -> None:
     opt = inputs.options
     results: list[list[LeafTraits]] = []
     for k, cloud in enumerate(clouds):
-        offset = float(opt.dark_dn) - float(cloud.dark_subtracted_dn) if cloud.quantity == "dn" else 0.0
+        offset = (float(opt.dark_dn) - float(cloud.dark_subtracted_dn)
+                  if cloud.quantity == "dn" and not cloud.dark_frame_subtracted else 0.0)
         box = None if opt.box_mm is None else np.asarray(opt.box_mm, float)
         plant = plant_mask(cloud, float(opt.ndvi_threshold), box, bool(opt.use_ndvi), offset)
         labels = label_leaves(cloud, plant, min_leaf_area_mm2=float(opt.min_leaf_area_mm2))
