@@ -82,4 +82,4 @@ def test_config_check_warns_outside_the_range_and_prints_the_square_pixel_speed(
     assert "5.04x the across-line pixel footprint" in out and "capture.scan_speed_mm_s 2.79 gives square pixels" in out
     assert main(["config", "check", str(ROOT / "configs" / "pushbroom.sim.yaml")]) == 0
     out = capsys.readouterr().out
-    assert "square pixels at 16.72 mm/s" in out and "warning" not in out
+    assert "square pixels at 16.72 mm/s" in out and "warning: scan step" not in out  # (other checks may warn)

@@ -18,6 +18,15 @@ from processing.cloud import SpectralCloud
 CFG = load_station(Path(__file__).parent / "configs" / "daemon_pushbroom.yaml")
 
 
+@pytest.fixture(autouse=True)
+def _own_stage_registry(monkeypatch):
+    """The stages these tests register stay in these tests (other files list the registry's
+    stages in their messages, e.g. which stage gives clouds)."""
+    import plantfuse_station.stages.pipeline as pipeline
+
+    monkeypatch.setattr(pipeline, "_STAGES", dict(pipeline._STAGES))
+
+
 def _inputs(**kw: object) -> CaptureInputs:
     return CaptureInputs("cap-1", station=CFG, calibration=None, family="pushbroom", **kw)  # type: ignore[arg-type]
 

@@ -23,10 +23,12 @@ import numpy as np
 
 from calibration.model import CalibrationError, PushbroomCalibration
 from calibration.spectral import SpectralCalibration
+from calibration.white import WhiteReference
 from plantfuse_station.stages.pipeline import CaptureInputs, Products, register_stage
 from processing.export import ply_sidecar_path, write_envi, write_ply
 from processing.figures import depth_figure, plant_figure
 from processing.fusion import fuse_pushbroom
+from processing.radiometry import Radiometry
 from processing.segmentation import ndvi
 
 
@@ -68,7 +70,7 @@ def spectral_calibration(inputs: CaptureInputs) -> tuple[SpectralCalibration | N
     return spectral, f"smile, keystone, {len(spectral.bad_pixels)} bad pixels from {path} ({spectral.created_utc})"
 
 
-def white_reference(inputs: CaptureInputs):
+def white_reference(inputs: CaptureInputs) -> tuple[WhiteReference | None, str]:
     """(the station's white reference or None, a note): ``inputs.options.white_reference`` (a path),
     else ``<calibration folder>/<station_id>.white.npz`` when it exists (``plantfuse calibrate white``);
     a broken one, or one of another station or frame, is an error."""
@@ -88,13 +90,11 @@ def white_reference(inputs: CaptureInputs):
     return ref, f"{path} ({ref.created_utc}, {len(ref.dead)} dead pixels)"
 
 
-def radiometry(inputs: CaptureInputs, products: Products):
+def radiometry(inputs: CaptureInputs, products: Products) -> tuple[Radiometry, WhiteReference | None]:
     """(:class:`processing.radiometry.Radiometry`, white reference or None): the capture's own dark
     frame (its dark lines) and the white reference's flat field. A recording without dark lines
     (made before captures took them) keeps its DN; the correction stage then subtracts the
     reference model's dark level, and the products say so."""
-    from processing.radiometry import Radiometry
-
     white, white_note = white_reference(inputs)
     if inputs.dark_frame is not None:
         dark_note = f"capture's own: mean of {inputs.dark_lines} dark lines"
@@ -117,7 +117,7 @@ def backlash_corrected(inputs: CaptureInputs) -> tuple[np.ndarray | None, str]:
     pos = inputs.line_positions_mm
     cfg = inputs.station
     b = float(getattr(cfg.devices.stage, "backlash_mm", 0.0) or 0.0) if cfg.devices.stage is not None else 0.0
-    if pos is None or not b or cfg.capture.direction != "reverse":
+    if pos is None or not b or getattr(cfg.capture, "direction", "forward") != "reverse":
         return pos, "none" if not b else "none (a forward scan)"
     return np.asarray(pos, float) + b, f"reverse scan: positions + {b:g} mm (devices.stage.backlash_mm)"
 
