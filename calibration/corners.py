@@ -553,6 +553,9 @@ def depth_points_at(depth_mm: np.ndarray, intrinsics, rc: np.ndarray, radius_px:
         if coef is None or coef[0] <= 0:
             continue
         zc = 1.0 / coef[0]
-        out[k] = [(col - cx) / fx * zc, (row - cy) / fy * zc, zc]
+        if getattr(intrinsics, "has_distortion", False):  # the ray through the corner, undistorted
+            out[k] = intrinsics.rays_at(np.array(col), np.array(row)) * zc
+        else:
+            out[k] = [(col - cx) / fx * zc, (row - cy) / fy * zc, zc]
         ok[k] = True
     return out, ok

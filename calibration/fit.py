@@ -146,6 +146,7 @@ class LineCameraFit:
     residual_v: np.ndarray  # pixels
     inlier: np.ndarray
     model: str = "full"
+    k1: float = 0.0  # across-track radial distortion: v = f x (1 + k1 x^2) + c_v
 
 
 def stage_position_of_u(u: np.ndarray, line_positions_mm: np.ndarray) -> np.ndarray:
@@ -176,8 +177,10 @@ def u_of_stage_position(p: np.ndarray, line_positions_mm: np.ndarray) -> np.ndar
     return np.interp(p, pos[keep], idx[keep], left=np.nan, right=np.nan)
 
 
-def _project(params: np.ndarray, g: np.ndarray, rot_fixed: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
-    """Stage position at imaging and v of platform points g for camera params."""
+def _project(params: np.ndarray, g: np.ndarray, rot_fixed: np.ndarray | None, k1: bool = False
+             ) -> tuple[np.ndarray, np.ndarray]:
+    """Stage position at imaging and v of platform points g for camera params (with ``k1``:
+    the last parameter is the across-track radial distortion)."""
     if rot_fixed is None:
         r = Rotation.from_rotvec(params[:3]).as_matrix()
         c, f, cv = params[3:6], params[6], params[7]
@@ -187,7 +190,10 @@ def _project(params: np.ndarray, g: np.ndarray, rot_fixed: np.ndarray | None) ->
     r2 = r[:, 1]
     p = (g - c) @ r2 / r2[1]
     x = (g - p[:, None] * EY - c) @ r
-    return p, f * x[:, 0] / x[:, 2] + cv
+    xn = x[:, 0] / x[:, 2]
+    if k1:
+        xn = xn * (1.0 + params[-1] * xn * xn)
+    return p, f * xn + cv
 
 
 def _init_line_camera(p_obs: np.ndarray, v: np.ndarray, g: np.ndarray) -> np.ndarray:
@@ -263,9 +269,16 @@ def axis_aligned(r: np.ndarray) -> np.ndarray:
 
 
 def fit_line_camera(u: np.ndarray, v: np.ndarray, gauge_points: np.ndarray, line_positions_mm: np.ndarray,
-                    model: str = "full", outlier_sigma: float = 4.0) -> LineCameraFit:
+                    model: str = "full", outlier_sigma: float = 4.0, distortion: bool = True) -> LineCameraFit:
     """Fit f, c_v and the camera pose (station frame) to corners ``(u, v)`` of platform-frame
-    gauge points ``gauge_points`` (n, 3), using the recorded per-line stage positions."""
+    gauge points ``gauge_points`` (n, 3), using the recorded per-line stage positions.
+
+    With ``distortion`` the lens's across-track radial distortion k1 (``v = f x (1 + k1 x^2) +
+    c_v``, Brown-Conrady on the slit's line) is fitted too, from the pinhole solution with
+    k1 = 0: the gauge's corners span most of the line, where a ~1 px distortion at the ends is
+    otherwise absorbed into f and c_v (a focal-length error of ~0.1-0.3 %). k1 is fitted only
+    when the corners reach |x| >= 0.02 off the axis (the pushbroom line's ends are at ~0.14),
+    below which it cannot be told from f."""
     if model not in ("full", "axis_aligned"):
         raise CalibrationError(f"model must be 'full' or 'axis_aligned', not {model!r}")
     u, v, g = _image_correspondences(u, v, gauge_points, "gauge points")
@@ -295,15 +308,46 @@ def fit_line_camera(u: np.ndarray, v: np.ndarray, gauge_points: np.ndarray, line
             break
         sel = new
         sol = least_squares(resid, sol.x, args=(sel,), method="lm", x_scale="jac")
-    p, vp = _project(sol.x, g, rot_fixed)
+    x_fit, with_k1 = sol.x, False
+    if distortion:
+        x_fit, sel, with_k1 = _refine_k1(sol.x, g, p_obs, v, step_at, sel, rot_fixed, outlier_sigma)
+    p, vp = _project(x_fit, g, rot_fixed, with_k1)
     u_pred = u_of_stage_position(p, pos)
     if rot_fixed is None:
-        rot, c, f, cv = Rotation.from_rotvec(sol.x[:3]).as_matrix(), sol.x[3:6], sol.x[6], sol.x[7]
+        rot, c, f, cv = Rotation.from_rotvec(x_fit[:3]).as_matrix(), x_fit[3:6], x_fit[6], x_fit[7]
     else:
-        rot, c, f, cv = rot_fixed, sol.x[:3], sol.x[3], sol.x[4]
+        rot, c, f, cv = rot_fixed, x_fit[:3], x_fit[3], x_fit[4]
     if f <= 0:
         raise CalibrationError(f"the fit gives a non-positive focal length ({f:.3g} px)")
-    return LineCameraFit(Pose(rot, c), float(f), float(cv), u - u_pred, v - vp, sel, model)
+    k1 = float(x_fit[-1]) if with_k1 else 0.0
+    return LineCameraFit(Pose(rot, c), float(f), float(cv), u - u_pred, v - vp, sel, model, k1)
+
+
+def _refine_k1(x0: np.ndarray, g: np.ndarray, p_obs: np.ndarray, v: np.ndarray, step_at: np.ndarray,
+               sel: np.ndarray, rot_fixed: np.ndarray | None, outlier_sigma: float
+               ) -> tuple[np.ndarray, np.ndarray, bool]:
+    """The pinhole solution ``x0`` refined with the across-track distortion k1 (appended, from 0),
+    with the same outlier cut; returns (params, inliers, whether k1 is in the params)."""
+    f = x0[3] if rot_fixed is not None else x0[6]
+    cv = x0[4] if rot_fixed is not None else x0[7]
+    half_field = max(abs(v.min() - cv), abs(v.max() - cv)) / f
+    if half_field < 0.02:  # the corners sit near the centre: k1 cannot be told from f
+        return x0, sel, False
+
+    def resid(x: np.ndarray, s: np.ndarray) -> np.ndarray:
+        p, vp = _project(x, g[s], rot_fixed, True)
+        return np.concatenate([(p_obs[s] - p) / step_at[s], v[s] - vp])
+
+    x = np.concatenate([x0, [0.0]])
+    sol = least_squares(resid, x, args=(sel,), method="lm", x_scale="jac")
+    for _ in range(3):
+        r = resid(sol.x, np.ones(len(g), bool)).reshape(2, -1)
+        new = robust_inliers(r[0], r[1], outlier_sigma)
+        if new.sum() < 7 or (new == sel).all():
+            break
+        sel = new
+        sol = least_squares(resid, sol.x, args=(sel,), method="lm", x_scale="jac")
+    return sol.x, sel, True
 
 
 # ------------------------------------------------------------------------------ (c) compose
@@ -334,7 +378,7 @@ def compose(camera: LineCameraFit, depth: RigidFit, line_pixels: int, scan_step_
         station_id=station_id, focal_length_px=camera.focal_length_px, principal_point_px=camera.principal_point_px,
         scan_step_mm=float(scan_step_mm), depth_to_camera=d2c, platform_motion_camera=platform_motion_camera(camera.pose),
         line_pixels=int(line_pixels), camera_pose_station=camera.pose, depth_pose_station=depth.pose,
-        depth_intrinsics=depth_intrinsics, model=camera.model)
+        depth_intrinsics=depth_intrinsics, model=camera.model, across_track_distortion=(camera.k1, 0.0))
 
 
 def scan_step(line_positions_mm: np.ndarray) -> float:

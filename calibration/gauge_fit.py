@@ -142,8 +142,9 @@ def depth_corners(depth_mm: np.ndarray, amplitude: np.ndarray, intrinsics: Pinho
 
 def calibrate_gauge(cube: np.ndarray, line_positions_mm: np.ndarray, depth_mm: np.ndarray,
                     amplitude: np.ndarray, depth_intrinsics: PinholeIntrinsics, depth_stage_position_mm: float,
-                    gauge: Gauge, station_id: str, model: str = "full") -> GaugeFit:
-    """The whole gauge calibration (000_..., section 2.3 and 3.1): corners, fits, residuals."""
+                    gauge: Gauge, station_id: str, model: str = "full", distortion: bool = True) -> GaugeFit:
+    """The whole gauge calibration (000_..., section 2.3 and 3.1): corners, fits, residuals;
+    ``distortion`` fits the lens's across-track distortion too (:func:`fit_line_camera`)."""
     pos = np.asarray(line_positions_mm, float)
     if cube.shape[0] != len(pos):
         raise CalibrationError(f"the cube has {cube.shape[0]} lines but {len(pos)} recorded line positions")
@@ -151,7 +152,7 @@ def calibrate_gauge(cube: np.ndarray, line_positions_mm: np.ndarray, depth_mm: n
         raise CalibrationError(f"depth {depth_mm.shape} and amplitude {amplitude.shape} images differ in shape")
     cc = cube_corners(cube, pos, gauge)
     g = gauge.points_mm(cc.ij, cc.plane)
-    cam = fit_line_camera(cc.rc[:, 0], cc.rc[:, 1], g, pos, model=model)
+    cam = fit_line_camera(cc.rc[:, 0], cc.rc[:, 1], g, pos, model=model, distortion=distortion)
     dc, rig = depth_corners(depth_mm, amplitude, depth_intrinsics, gauge, depth_stage_position_mm,
                             camera_rotation=cam.pose.rotation, rotation_fixed=(model == "axis_aligned"))
     cal = compose(cam, rig, cube.shape[1], scan_step(pos), station_id, depth_intrinsics)

@@ -51,6 +51,8 @@ class PushbroomCalibration:
     depth_pose_station: Pose | None = None  # depth sensor -> station
     depth_intrinsics: PinholeIntrinsics | None = None
     model: str = "full"  # "full" (6-DoF) or "axis_aligned" (000_...'s constrained model)
+    # the lens's across-track radial distortion (k1, k2): v = f x (1 + k1 x^2 + k2 x^4) + c_v
+    across_track_distortion: tuple[float, float] = (0.0, 0.0)
     created_utc: str = field(default_factory=lambda: datetime.now(timezone.utc).isoformat(timespec="seconds"))
     source: str = ""
     software_version: str = ""
@@ -65,8 +67,12 @@ class PushbroomCalibration:
         q = self.depth_to_camera.apply(np.asarray(points_depth, float))
         dp = -q[:, 1] / m[1]
         x = q + dp[:, None] * m
-        with np.errstate(divide="ignore", invalid="ignore"):
-            v = self.focal_length_px * x[:, 0] / x[:, 2] + self.principal_point_px
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            xn = x[:, 0] / x[:, 2]
+            k1, k2 = self.across_track_distortion
+            if k1 or k2:
+                xn = xn * (1.0 + xn * xn * (k1 + k2 * xn * xn))
+            v = self.focal_length_px * xn + self.principal_point_px
         return depth_stage_position_mm + dp, v, x
 
     def u_from_positions(self, p_star_mm: np.ndarray, line_positions_mm: np.ndarray | None,
@@ -110,6 +116,8 @@ class PushbroomCalibration:
             "source": self.source,
             "software_version": self.software_version,
         }
+        if any(self.across_track_distortion):  # files of pinhole fits stay as they were
+            d["across_track_distortion"] = [float(k) for k in self.across_track_distortion]
         if self.camera_pose_station is not None:
             d["camera_pose_station"] = self.camera_pose_station.to_dict()
         if self.depth_pose_station is not None:
@@ -155,6 +163,10 @@ class PushbroomCalibration:
         cam = parsed("camera_pose_station", Pose.from_dict)
         dep = parsed("depth_pose_station", Pose.from_dict)
         intr = parsed("depth_intrinsics", PinholeIntrinsics.from_dict)
+        dist = d.get("across_track_distortion", [0.0, 0.0])
+        if (not isinstance(dist, list) or len(dist) != 2
+                or not all(isinstance(k, (int, float)) and np.isfinite(k) for k in dist)):
+            raise CalibrationError(f"{source}: field 'across_track_distortion' must be [k1, k2] (got {dist!r})")
         return cls(
             station_id=str(need("station_id", str)), focal_length_px=f,
             principal_point_px=float(need("principal_point_px")), scan_step_mm=step,
@@ -163,7 +175,8 @@ class PushbroomCalibration:
             rms_v_px=float(d.get("rms_v_px", float("nan"))), residuals=list(d.get("residuals", [])),
             per_plane=dict(d.get("per_plane", {})), camera_pose_station=cam, depth_pose_station=dep,
             depth_intrinsics=intr, model=str(d.get("model", "full")), created_utc=str(d.get("created_utc", "")),
-            source=str(d.get("source", "")), software_version=str(d.get("software_version", "")))
+            source=str(d.get("source", "")), software_version=str(d.get("software_version", "")),
+            across_track_distortion=(float(dist[0]), float(dist[1])))
 
     def save(self, path: str | Path) -> Path:
         path = Path(path)

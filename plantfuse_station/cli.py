@@ -25,6 +25,7 @@ COMMAND_MODULES = [
     "plantfuse_station.commands.recover",
     "plantfuse_station.commands.calibrate_reference",
     "plantfuse_station.commands.calibrate_registration",
+    "plantfuse_station.commands.calibrate_intrinsics",
     "plantfuse_station.commands.devices",
     "plantfuse_station.commands.calibrate_spectral",
 ]

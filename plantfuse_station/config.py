@@ -505,11 +505,14 @@ class MountingErrors(Strict):
 class TrueLineCamera(Strict):
     pose: PoseConfig | None = None
     optics: LineOptics | None = None
+    distortion: tuple[float, float] | None = Field(default=None, description="across-track (k1, k2)")
 
 
 class TrueCamera(Strict):
     pose: PoseConfig | None = None
     intrinsics: IntrinsicsConfig | None = None
+    distortion: tuple[float, float, float, float, float] | None = Field(
+        default=None, description="Brown-Conrady (k1, k2, p1, p2, k3), OpenCV order")
 
 
 class SimulationTruth(Strict):
@@ -560,9 +563,23 @@ class DepthImperfections(Strict):
     edge_hole_probability: float = Field(default=0.6, ge=0, le=1, description="RGB-D: invalid at depth jumps")
 
 
+class LensImperfections(Strict):
+    """Lens distortion of the simulated cameras (Brown-Conrady, drivers/geometry.py), one switch per
+    camera; the coefficients (drivers/sim/truth.py) are a typical lens of each kind, varied per
+    station, times ``scale``. ``depth`` is the ToF's IR lens or the RGB-D's colour lens (its depth
+    is registered to colour); both report it with their factory calibration, as their SDKs do.
+    The snapshot and line cameras know nothing of their lenses: calibration measures them."""
+
+    depth: bool = True
+    snapshot: bool = True
+    line_camera: bool = Field(default=True, description="across-track distortion of the pushbroom lens")
+    scale: float = Field(default=1.0, ge=0, le=3)
+
+
 class Imperfections(Strict):
     line_camera: LineCameraImperfections = LineCameraImperfections()
     depth: DepthImperfections = DepthImperfections()
+    lens: LensImperfections = LensImperfections()
 
 
 class SimulationConfig(Strict):
@@ -608,6 +625,18 @@ class CalibrationSettings(Strict):
     gauge_board_mm: float = Field(default=3.0, ge=0, description="lower plane height above the platform")
     max_rms_px: float = Field(default=1.0, gt=0, description="a fit with a larger RMS is not saved as current")
     depth_frames: int = Field(default=20, ge=1)
+    target_squares: tuple[int, int] = Field(
+        default=(9, 7), description="the area-camera target (`plantfuse calibrate intrinsics`): a chessboard of "
+                                    "this many squares across and down (inner corners: one fewer each)")
+    target_square_mm: float = Field(default=30.0, gt=0, description="the target's square side")
+    target_views: int = Field(default=16, ge=4, le=200, description="target poses per intrinsics calibration")
+
+    @field_validator("target_squares")
+    @classmethod
+    def _squares(cls, v: tuple[int, int]) -> tuple[int, int]:
+        if min(v) < 3 or v[0] == v[1]:
+            raise ValueError(f"target_squares {list(v)}: at least 3 x 3, and unequal (an unambiguous orientation)")
+        return v
 
 
 class StorageConfig(Strict):

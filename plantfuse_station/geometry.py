@@ -141,6 +141,11 @@ def spectral_calibration_path(cfg: StationConfig) -> Path:
     return _calibration_dir(cfg) / f"{cfg.station_id}.spectral.json"
 
 
+def intrinsics_path(cfg: StationConfig) -> Path:
+    """``<calibration folder>/<station_id>.intrinsics.json`` (``plantfuse calibrate intrinsics``)."""
+    return _calibration_dir(cfg) / f"{cfg.station_id}.intrinsics.json"
+
+
 def reference_model_path(cfg: StationConfig) -> Path:
     """``processing.reference_model``, else ``<calibration folder>/<station_id>.reference.json``."""
     p = cfg.resolve(cfg.processing.reference_model)

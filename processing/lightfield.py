@@ -393,8 +393,8 @@ def shadowed(points_mm: np.ndarray, lamp_mm: np.ndarray, depth_mm: np.ndarray, i
         samples = q[:, None, :] + d[:, None, :] * t[..., None]
         cam = inv.apply(samples)
         with np.errstate(divide="ignore", invalid="ignore"):
-            col = np.rint(intrinsics.fx * cam[..., 0] / cam[..., 2] + intrinsics.cx)
-            row = np.rint(intrinsics.fy * cam[..., 1] / cam[..., 2] + intrinsics.cy)
+            px = intrinsics.project(cam)  # through the lens distortion, if any
+            col, row = np.rint(px[..., 0]), np.rint(px[..., 1])
         inside = (cam[..., 2] > 0) & (col >= 0) & (col < z.shape[1]) & (row >= 0) & (row < z.shape[0])
         zi = np.full(cam.shape[:2], np.nan)
         zi[inside] = z[row[inside].astype(np.int64), col[inside].astype(np.int64)]

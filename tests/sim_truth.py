@@ -23,7 +23,7 @@ def truth_calibration(cfg) -> PushbroomCalibration:
     return PushbroomCalibration(cfg.station_id, optics.focal_length_px, optics.principal_point_px, step, d2c, m,
                                 lc.pixels, camera_pose_station=cam, depth_pose_station=depth,
                                 depth_intrinsics=truth.depth_intrinsics, model="truth",
-                                source="sim truth")
+                                source="sim truth", across_track_distortion=(optics.k1, optics.k2))
 
 
 def with_scene(cfg, scene: str, **sim_updates):

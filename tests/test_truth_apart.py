@@ -86,7 +86,7 @@ def test_the_truth_defaults_to_nominal_plus_realistic_errors() -> None:
             rel = truth.line_camera_optics.focal_length_px / d.line_camera.optics.focal_length_px - 1
             assert 0 < abs(rel) <= 0.02 + 1e-12
         if d.snapshot_camera is not None:  # its intrinsics error is off until it can be calibrated
-            assert truth.snapshot_intrinsics == d.snapshot_camera.intrinsics.to_intrinsics()
+            assert truth.snapshot_intrinsics.undistorted() == d.snapshot_camera.intrinsics.to_intrinsics()
             moved = with_simulation(cfg, mounting_error=cfg.simulation.mounting_error.model_copy(
                 update={"area_focal_fraction": 0.015}))
             rel = station_truth(moved).snapshot_intrinsics.fx / d.snapshot_camera.intrinsics.fx - 1

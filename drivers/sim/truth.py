@@ -27,6 +27,22 @@ from .configure import simulation_of
 __all__ = ["StationTruth", "station_truth"]
 
 _STREAM = 0x7E57  # the truth's own random stream: adding a draw elsewhere does not move the mounting
+_LENS_STREAM = 0x1E45  # the lenses' own stream: switching a lens on or off moves nothing else
+
+# Typical Brown-Conrady coefficients (k1, k2, p1, p2, k3) of each lens kind, which each station
+# varies by ~10 % (radial) and a few 1e-4 (tangential, decentring):
+# * ToF IR lens, 70 x 60 deg (Kinect V2's factory values as libfreenect2 reads them: ~0.09, -0.27,
+#   0.09; the terms cancel in the middle, ~10 px at the corners);
+# * RGB-D colour lens, 90 x 59 deg (a wide M12 lens: ~10 px of barrel half-way out);
+# * snapshot camera, a 16 mm C-mount lens on a 2/3" sensor, ~40 deg: ~4 px pincushion-free barrel at
+#   the corners;
+# * pushbroom lens across the slit (Specim-like objective, +-8 deg): ~1 px at the line's ends.
+TYPICAL_LENS = {
+    "tof": (0.09, -0.27, 0.0, 0.0, 0.09),
+    "rgbd": (0.08, -0.06, 0.0, 0.0, 0.0),
+    "snapshot": (-0.12, 0.15, 0.0, 0.0, 0.0),
+}
+TYPICAL_LINE_LENS = (-0.12, 0.0)  # across-track (k1, k2)
 
 
 @dataclass(frozen=True)
@@ -40,6 +56,8 @@ class StationTruth:
     depth_pose: Pose
     depth_intrinsics: PinholeIntrinsics
     lamps: dict[str, np.ndarray]
+
+    line_camera_distortion: tuple[float, float] = (0.0, 0.0)  # across-track (k1, k2), also in the optics
 
     @property
     def depth_to_line_camera(self) -> Pose:
@@ -70,6 +88,16 @@ def _perturbed_intrinsics(nominal: PinholeIntrinsics, rng: np.random.Generator, 
                              nominal.cx + c * dc[0], nominal.cy + c * dc[1])
 
 
+def _lens(kind: str, rng: np.random.Generator, on: bool, scale: float) -> tuple[float, float, float, float, float]:
+    typical = np.asarray(TYPICAL_LENS[kind], float)
+    radial, tangential = rng.standard_normal(5), rng.standard_normal(2)  # drawn always: streams stay aligned
+    if not on:
+        return (0.0, 0.0, 0.0, 0.0, 0.0)
+    d = typical * (1.0 + 0.1 * np.clip(radial, -2, 2))
+    d[2:4] = 3e-4 * np.clip(tangential, -2, 2)
+    return tuple(float(x) for x in d * scale)  # type: ignore[return-value]
+
+
 def station_truth(cfg) -> StationTruth:
     """The hidden truth of simulated station ``cfg`` (a ``StationConfig``)."""
     sim = simulation_of(cfg)
@@ -77,9 +105,12 @@ def station_truth(cfg) -> StationTruth:
     # one station keeps its errors whatever plant (``seed``) it images
     mseed = sim.mounting_seed if sim.mounting_seed is not None else zlib.crc32(cfg.station_id.encode())
     rng = np.random.default_rng([int(mseed) & 0xFFFFFFFF, _STREAM])
+    lens_rng = np.random.default_rng([int(mseed) & 0xFFFFFFFF, _LENS_STREAM])
+    lens = sim.imperfections.lens
     d = cfg.devices
 
     line_pose = line_optics = None
+    line_k = (0.0, 0.0)
     if d.line_camera is not None:
         lc = d.line_camera
         pose = _perturbed_pose(lc.pose, rng, err, ideal)
@@ -93,7 +124,15 @@ def station_truth(cfg) -> StationTruth:
             pose = told.line_camera.pose.to_pose()
         if told.line_camera.optics is not None:
             f, c = told.line_camera.optics.focal_length_px, told.line_camera.optics.principal_point_px
-        line_pose, line_optics = pose, LineCameraOptics(lc.pixels, float(f), float(c))
+        dk = lens_rng.standard_normal(2)
+        lk = (0.0, 0.0)
+        if lens.line_camera and not ideal:
+            lk = (float(TYPICAL_LINE_LENS[0] * (1 + 0.1 * np.clip(dk[0], -2, 2)) * lens.scale),
+                  float(TYPICAL_LINE_LENS[1] * lens.scale))
+        if told.line_camera.distortion is not None:
+            lk = tuple(float(x) for x in told.line_camera.distortion)  # type: ignore[assignment]
+        line_pose, line_optics = pose, LineCameraOptics(lc.pixels, float(f), float(c), lk[0], lk[1])
+        line_k = lk
 
     snap_pose = snap_intr = None
     if d.snapshot_camera is not None:
@@ -104,6 +143,10 @@ def station_truth(cfg) -> StationTruth:
             snap_pose = told.snapshot_camera.pose.to_pose()
         if told.snapshot_camera.intrinsics is not None:
             snap_intr = told.snapshot_camera.intrinsics.to_intrinsics()
+        dist = _lens("snapshot", lens_rng, lens.snapshot and not ideal, lens.scale)
+        if told.snapshot_camera.distortion is not None:
+            dist = told.snapshot_camera.distortion
+        snap_intr = snap_intr.with_distortion(dist)
 
     # the depth sensor's intrinsics are its factory calibration, which it reports with every frame
     # (accurate): only its mounting is uncertain
@@ -111,6 +154,11 @@ def station_truth(cfg) -> StationTruth:
     if told.depth.pose is not None:
         depth_pose = told.depth.pose.to_pose()
     depth_intr = (told.depth.intrinsics or d.depth.intrinsics).to_intrinsics()
+    kind = "tof" if d.depth.kind in ("sim_tof", "kinect_v2") else "rgbd"
+    dist = _lens(kind, lens_rng, lens.depth and not ideal, lens.scale)
+    if told.depth.distortion is not None:
+        dist = told.depth.distortion
+    depth_intr = depth_intr.with_distortion(dist)
 
     lamps: dict[str, np.ndarray] = {}
     for light in d.lights:
@@ -122,4 +170,4 @@ def station_truth(cfg) -> StationTruth:
     unknown = sorted(set(told.lights) - set(lamps))
     if unknown:
         raise ValueError(f"simulation.truth.lights names lamps the station does not have: {unknown}")
-    return StationTruth(line_pose, line_optics, snap_pose, snap_intr, depth_pose, depth_intr, lamps)
+    return StationTruth(line_pose, line_optics, snap_pose, snap_intr, depth_pose, depth_intr, lamps, line_k)

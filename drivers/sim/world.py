@@ -13,6 +13,7 @@ never reads them.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
@@ -203,7 +204,8 @@ class SimWorld:
         sub_u = (np.arange(ss_u) + 0.5) / ss_u - 0.5
         vv = (v[:, None, None] + sub_v[None, :, None] + 0 * sub_u[None, None, :])
         uu = (0 * v[:, None, None] + 0 * sub_v[None, :, None] + sub_u[None, None, :])
-        dc = np.stack([(vv - optics.principal_point_px) / f, uu / f, np.ones_like(vv)], -1)
+        # across the line through the lens's across-track distortion (LineCameraOptics)
+        dc = np.stack([optics.undistort((vv - optics.principal_point_px) / f), uu / f, np.ones_like(vv)], -1)
         dc /= np.linalg.norm(dc, axis=-1, keepdims=True)
         dirs = dc @ truth.pose.rotation.T  # (pixels, ss_v, ss_u, 3)
         basis = self.raycaster.spectral_basis(wl_nm)
@@ -239,7 +241,6 @@ class SimWorld:
         """Spectral radiance (H, W, bands) of a pinhole camera at time ``t``, ``ss`` x ``ss``
         supersampled."""
         carrier = self.carrier_pose(t)
-        cols, rows = np.meshgrid(np.arange(intr.width), np.arange(intr.height))
         sub = (np.arange(ss) + 0.5) / ss - 0.5
         basis = self.raycaster.spectral_basis(wl_nm)
         on = self.lamps_on()
@@ -250,9 +251,7 @@ class SimWorld:
         origin = carrier.inverse().apply(pose.translation)
         for dy in sub:
             for dx in sub:
-                rays = np.stack([(cols + dx - intr.cx) / intr.fx, (rows + dy - intr.cy) / intr.fy,
-                                 np.ones_like(cols, dtype=float)], -1).reshape(-1, 3)
-                dirs = rays / np.linalg.norm(rays, axis=1, keepdims=True)
+                dirs = _subpixel_dirs(intr, float(dx), float(dy))
                 hits, _ = self._trace(carrier, pose.translation, dirs @ pose.rotation.T)
                 footprint = np.where(hits.hit, hits.t, 0.0) / intr.fx / ss
                 acc += self.raycaster.shade(hits, origin, lamps_pf, footprint)
@@ -293,6 +292,17 @@ class SimWorld:
         lin = RGB_K * exposure_ms * (rad @ resp) / resp.sum(0)
         srgb = np.where(lin <= 0.0031308, 12.92 * lin, 1.055 * np.power(np.clip(lin, 0, None), 1 / 2.4) - 0.055)
         return np.clip(srgb * 255 + 0.5, 0, 255).astype(np.uint8)
+
+
+@lru_cache(maxsize=8)
+def _subpixel_dirs(intr: PinholeIntrinsics, dx: float, dy: float) -> np.ndarray:
+    """Unit ray directions (H*W, 3), camera frame, through the sub-pixel offsets (dx, dy) of
+    every pixel, undistorted through the lens (computed once per camera and offset)."""
+    cols, rows = np.meshgrid(np.arange(intr.width) + dx, np.arange(intr.height) + dy)
+    rays = intr.rays_at(cols, rows).reshape(-1, 3)
+    dirs = rays / np.linalg.norm(rays, axis=1, keepdims=True)
+    dirs.setflags(write=False)
+    return dirs
 
 
 # ------------------------------------------------------------------------------ scene choice

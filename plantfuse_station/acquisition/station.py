@@ -203,6 +203,16 @@ def simulated_reference_rig(station: Station):
     return SimReferenceRig(station.world)
 
 
+def simulated_target_holder(station: Station, camera: str, positions: int | None = None):
+    """The calibration target held in front of ``camera`` of a simulated station
+    (:class:`drivers.sim.target.SimTargetHolder`)."""
+    if station.world is None:
+        raise ValueError(f"station {station.config.station_id!r} is not simulated: the operator holds the target")
+    from drivers.sim.target import SimTargetHolder
+
+    return SimTargetHolder(station.world, camera, positions)
+
+
 def simulated_reference_reflectance(wavelengths_nm):
     """The reflectance of the simulator's reference material (sintered PTFE) at ``wavelengths_nm``."""
     from drivers.sim.spectra import ptfe

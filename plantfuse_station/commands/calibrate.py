@@ -88,7 +88,8 @@ def save_or_reject(cal: PushbroomCalibration, out: Path, max_rms_px: float) -> i
 
 def print_summary(cal: PushbroomCalibration) -> None:
     print(f"station {cal.station_id}  model {cal.model}  f {cal.focal_length_px:.2f} px  "
-          f"c_v {cal.principal_point_px:.2f} px  scan step {cal.scan_step_mm:.4f} mm/line")
+          f"c_v {cal.principal_point_px:.2f} px  k1 {cal.across_track_distortion[0]:.4f}  "
+          f"scan step {cal.scan_step_mm:.4f} mm/line")
     t = cal.depth_to_camera.translation
     print(f"depth -> camera: t [{t[0]:.2f}, {t[1]:.2f}, {t[2]:.2f}] mm, "
           f"rotation {np.degrees(np.linalg.norm(cal.depth_to_camera.as_rotvec())):.3f} deg")
@@ -175,7 +176,7 @@ def _load_recorded(load_capture, path):
         raise CalibrationError(f"cannot read the capture: {e}") from None
 
 
-def calibrate_inputs(inputs, cfg: StationConfig, model: str = "full"):
+def calibrate_inputs(inputs, cfg: StationConfig, model: str = "full", distortion: bool = True):
     """Fit a gauge capture; returns the :class:`calibration.fit.GaugeFit`."""
     from calibration.gauge import Gauge
     from calibration.gauge_fit import calibrate_gauge
@@ -187,7 +188,7 @@ def calibrate_inputs(inputs, cfg: StationConfig, model: str = "full"):
     d = inputs.depth
     fit = calibrate_gauge(inputs.cube, inputs.line_positions_mm, d.depth_mm, d.amplitude, d.intrinsics,
                           float(inputs.depth_stage_position_mm), Gauge.from_settings(cfg.calibration),
-                          cfg.station_id, model=model)
+                          cfg.station_id, model=model, distortion=distortion)
     fit.calibration.software_version = __version__
     return fit
 

@@ -9,7 +9,7 @@ topic                          schema                     content
 ``/depth/image``               foxglove.RawImage 32FC1    one raw depth frame, z in mm, NaN invalid
 ``/depth/amplitude``           foxglove.RawImage 32FC1    ToF IR amplitude of the same frame
 ``/depth/color``               foxglove.RawImage rgb8     RGB-D colour (depth registered to it)
-``/depth/calibration``         foxglove.CameraCalibration depth intrinsics (K, P), no distortion
+``/depth/calibration``         foxglove.CameraCalibration depth intrinsics (K, P) and lens distortion D (plumb_bob)
 ``/line_camera/line``          foxglove.RawImage mono16   one pushbroom line: ``height`` = pixels,
                                                           ``width`` = bands (the (pixels, bands)
                                                           array as delivered, row-major, LE)
@@ -133,7 +133,7 @@ def camera_calibration(intr: PinholeIntrinsics, timestamp_ns: int, frame_id: str
     k = [intr.fx, 0.0, intr.cx, 0.0, intr.fy, intr.cy, 0.0, 0.0, 1.0]
     p = [intr.fx, 0.0, intr.cx, 0.0, 0.0, intr.fy, intr.cy, 0.0, 0.0, 0.0, 1.0, 0.0]
     return CameraCalibration(timestamp=stamp(timestamp_ns), frame_id=frame_id, width=intr.width,
-                             height=intr.height, distortion_model="plumb_bob", D=[0.0] * 5, K=k,
+                             height=intr.height, distortion_model="plumb_bob", D=list(intr.distortion), K=k,
                              R=[1.0, 0, 0, 0, 1.0, 0, 0, 0, 1.0], P=p)
 
 
@@ -141,7 +141,12 @@ def decode_camera_calibration(msg: CameraCalibration, where: str = "") -> Pinhol
     if len(msg.K) != 9:
         raise SchemaError(f"{where}: CameraCalibration K has {len(msg.K)} values, expected 9")
     k = list(msg.K)
-    return PinholeIntrinsics(int(msg.width), int(msg.height), k[0], k[4], k[2], k[5])
+    d = [float(x) for x in msg.D]
+    if d and (msg.distortion_model not in ("plumb_bob", "") or len(d) != 5):
+        raise SchemaError(f"{where}: CameraCalibration distortion {msg.distortion_model!r} with {len(d)} "
+                          "coefficients; expected plumb_bob (k1, k2, p1, p2, k3)")
+    return PinholeIntrinsics(int(msg.width), int(msg.height), k[0], k[4], k[2], k[5],
+                             tuple(d) if d else (0.0,) * 5)  # type: ignore[arg-type]
 
 
 def stage_transform(position_mm: float, timestamp_ns: int) -> FrameTransform:

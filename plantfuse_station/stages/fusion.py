@@ -79,7 +79,12 @@ def fusion_stage(inputs: CaptureInputs, products: Products) -> None:
     options = FusionOptions(**inputs.extra.get("fusion_options", {}))
     spectral, spectral_note = spectral_calibration(inputs)
     t0 = time.perf_counter()
-    cloud = fuse_pushbroom(inputs.depth.depth_mm, inputs.depth.intrinsics, cal, inputs.depth_stage_position_mm,
+    # the depth camera's lens: the station's calibrated intrinsics (plantfuse calibrate intrinsics
+    # --camera depth) where it has them, else the factory calibration the sensor reports
+    from plantfuse_station.stages.stage_files import area_intrinsics
+
+    depth_intr = area_intrinsics(inputs.station).get("depth", inputs.depth.intrinsics)
+    cloud = fuse_pushbroom(inputs.depth.depth_mm, depth_intr, cal, inputs.depth_stage_position_mm,
                            inputs.cube, inputs.line_positions_mm, inputs.wavelengths_nm, options, spectral)
     seconds = time.perf_counter() - t0
     cloud.meta.update(capture_id=inputs.capture_id, plant_id=inputs.plant_id)

@@ -15,16 +15,26 @@ Points are in the station frame when the calibration gives the RGB-D camera's po
 (``calibration["rgbd_to_station"]`` or ``["depth_to_station"]``, a :meth:`Pose.to_dict`), else
 in the RGB-D camera frame; ``cloud.meta["frame"]`` says which. ``inputs.extra["dark_dn"]`` (DN
 offset) only affects the NDVI written to the PLY; the spectra are the camera's DN.
+
+Lenses: registration works on pinhole images. Each view is first undistorted
+(:mod:`processing.undistort`): the RGB-D frame through the distortion it reports (its factory
+calibration) or the station's intrinsics file's ``depth`` entry, the snapshot cube through the
+file's ``snapshot`` entry (``plantfuse calibrate intrinsics``; a snapshot camera does not know
+its lens). The undistorted views replace ``inputs.views`` for the later stages (correction's
+shadows, multiview), with the pinhole intrinsics they now have; ``products.metrics
+["registration"]["undistorted"]`` says which cameras were undistorted and from where.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 
 import numpy as np
 
 from drivers.geometry import Pose
 from plantfuse_station.stages.pipeline import CaptureInputs, Products, register_stage
+from plantfuse_station.stages.stage_files import area_intrinsics
 from processing.registration import RegistrationParams, register_view
 from processing.export import ply_sidecar_path, write_ply
 from processing.registration.pointcloud import spectral_cloud
@@ -58,6 +68,36 @@ def surveyed_rgbd_pose(cfg) -> Pose | None:
     return geo.depth_pose() if geo.depth_camera is not None else None
 
 
+def undistort_views(views, calibrated: dict) -> tuple[list, dict]:
+    """Pinhole versions of the views (see the module docstring) and what was done."""
+    from processing.undistort import undistort_image
+
+    done: dict = {}
+    out = []
+    for view in views:
+        rgbd, spec = view.rgbd, view.spectral
+        ri = calibrated.get("depth") or rgbd.intrinsics
+        if (ri.width, ri.height) != (rgbd.intrinsics.width, rgbd.intrinsics.height):
+            raise ValueError(f"calibrated depth intrinsics are {ri.width} x {ri.height}, the frames "
+                             f"{rgbd.intrinsics.width} x {rgbd.intrinsics.height}")
+        if ri.has_distortion:
+            rgbd = dataclasses.replace(
+                rgbd, depth_mm=undistort_image(rgbd.depth_mm, ri, nearest=True),
+                color=None if rgbd.color is None else undistort_image(rgbd.color, ri),
+                amplitude=None if rgbd.amplitude is None else undistort_image(rgbd.amplitude, ri),
+                intrinsics=ri.undistorted())
+            done["depth"] = "intrinsics file" if "depth" in calibrated else "reported by the sensor"
+        si = calibrated.get("snapshot") or spec.intrinsics
+        if (si.width, si.height) != (spec.intrinsics.width, spec.intrinsics.height):
+            raise ValueError(f"calibrated snapshot intrinsics are {si.width} x {si.height}, the frames "
+                             f"{spec.intrinsics.width} x {spec.intrinsics.height}")
+        if si.has_distortion or "snapshot" in calibrated:
+            spec = dataclasses.replace(spec, cube=undistort_image(spec.cube, si), intrinsics=si.undistorted())
+            done["snapshot"] = "intrinsics file" if "snapshot" in calibrated else "reported by the camera"
+        out.append(dataclasses.replace(view, rgbd=rgbd, spectral=spec))
+    return out, done
+
+
 def register_views(views, params: RegistrationParams, capture_id: str = "") -> tuple[list[dict], list]:
     """Steps 1-3 for every view: a report entry per view (``error`` where it failed: no colour
     image, no plant, no transform) and ``(view index, view, ViewRegistration)`` for those that
@@ -88,6 +128,7 @@ def registration_stage(inputs: CaptureInputs, products: Products, params: Regist
     if not inputs.views:
         raise ValueError("capture has no snapshot views")
     params = params or RegistrationParams()
+    inputs.views, undistorted = undistort_views(inputs.views, area_intrinsics(inputs.station))
     pose = rgbd_pose(inputs.calibration) or surveyed_rgbd_pose(inputs.station)
     try:
         model = camera_model_from_calibration(inputs.calibration)
@@ -145,7 +186,7 @@ def registration_stage(inputs: CaptureInputs, products: Products, params: Regist
         "views": report, "registered": len(ok), "failed": len(report) - len(ok),
         "ssim_mean": float(np.mean([e["ssim"] for e in ok])) if ok else float("nan"),
         "seconds_per_view": float(np.mean([e["seconds"] for e in ok])) if ok else float("nan"),
-        "joint": joint, "camera_model": stored}
+        "joint": joint, "camera_model": stored, "undistorted": undistorted}
     if not ok:
         raise RegistrationError(f"no view registered: {[e['error'] for e in report]}")
     products.data["clouds"] = clouds

@@ -25,6 +25,17 @@ class StageFileProblem:
         return f"{head} {self.stage} needs the {self.what}: {self.problem}"
 
 
+def area_intrinsics(cfg) -> dict:
+    """The station's calibrated area-camera intrinsics (``<station_id>.intrinsics.json``, written by
+    ``plantfuse calibrate intrinsics``): camera name -> PinholeIntrinsics; {} without the file."""
+    if cfg is None or not hasattr(cfg, "station_id") or not hasattr(cfg, "processing"):
+        return {}
+    from calibration.intrinsics import load_area_intrinsics
+    from plantfuse_station.geometry import intrinsics_path
+
+    return load_area_intrinsics(intrinsics_path(cfg), cfg.station_id)
+
+
 def stage_file_problems(cfg: StationConfig) -> list[StageFileProblem]:
     from plantfuse_station.geometry import geometry_path, reference_model_path
     from plantfuse_station.stages.pipeline import stages_needing_calibration
@@ -38,6 +49,21 @@ def stage_file_problems(cfg: StationConfig) -> list[StageFileProblem]:
         if cal.problem:
             for stage in needing:
                 out.append(StageFileProblem(stage, "calibration", cal.path, cal.problem))
+    if "registration" in stages and cfg.devices.snapshot_camera is not None:
+        from plantfuse_station.geometry import intrinsics_path
+
+        ip = intrinsics_path(cfg)
+        try:
+            have = area_intrinsics(cfg)
+            problem = "" if "snapshot" in have else f"{ip} has no snapshot camera"
+        except ValueError as e:
+            problem = str(e)
+        if not ip.exists():
+            problem = f"{ip} does not exist"
+        if problem:
+            out.append(StageFileProblem("registration", "snapshot camera intrinsics", ip,
+                                        f"{problem}; the snapshot images are registered without undistortion "
+                                        "(`plantfuse calibrate intrinsics --camera snapshot`)", required=False))
     if "correction" in stages:
         ref = reference_model_path(cfg)
         if not ref.exists():

@@ -1,0 +1,86 @@
+"""Images of the area-camera calibration target in several poses (issue 15, part 4; OpenCV's
+camera calibration: a chessboard seen in 10-20 poses).
+
+For each pose the holder moves the target (the sim places it; on a real station the operator
+holds it and presses Enter), and the camera takes one image: the snapshot camera's band-mean
+image, the RGB-D's colour image (grey) or the ToF's IR amplitude image, lamps on. The images go
+to :mod:`calibration.intrinsics`; nothing here knows where the target is.
+"""
+
+from __future__ import annotations
+
+import asyncio
+from typing import Any, Callable, Protocol
+
+import numpy as np
+
+from drivers.geometry import PinholeIntrinsics
+from plantfuse_station.acquisition.station import Station
+
+
+class TargetHolder(Protocol):
+    positions: int
+
+    async def move_to(self, index: int) -> dict[str, Any]: ...
+
+
+class OperatorHolder:
+    """The operator holds the target in pose ``index`` and presses Enter (read off the loop)."""
+
+    def __init__(self, positions: int, prompt: Callable[[str], str] = input) -> None:
+        self.positions = positions
+        self.prompt = prompt
+
+    async def move_to(self, index: int) -> dict[str, Any]:
+        loop = asyncio.get_running_loop()
+        await loop.run_in_executor(None, self.prompt, f"hold the target in pose {index + 1} of {self.positions} "
+                                                      "(tilted, reaching another part of the image) and press Enter")
+        return {"index": index}
+
+
+def grey(image: np.ndarray) -> np.ndarray:
+    """An 8-bit grey image (percentile-stretched) of a camera image: (H, W), (H, W, 3) colour or
+    (H, W, bands) cube."""
+    a = np.asarray(image, float)
+    if a.ndim == 3:
+        a = a.mean(axis=2)
+    a = np.nan_to_num(a, nan=0.0)
+    lo, hi = np.percentile(a, 0.5), np.percentile(a, 99.5)
+    return np.clip((a - lo) / max(hi - lo, 1e-9) * 255.0, 0, 255).astype(np.uint8)
+
+
+async def capture_target_views(station: Station, holder: TargetHolder, camera: str,
+                               positions: list[int] | None = None) -> tuple[list[np.ndarray], PinholeIntrinsics]:
+    """One grey image of the target per pose of ``holder`` in ``camera`` (``snapshot`` or
+    ``depth``) of a connected station; returns the images and the intrinsics the camera reports."""
+    cfg = station.config
+    positions = list(range(holder.positions)) if positions is None else list(positions)
+    images: list[np.ndarray] = []
+    reported: PinholeIntrinsics | None = None
+    for light in station.lights:
+        await light.set_on(True)
+    if cfg.devices.lights:
+        await asyncio.sleep(max(lc.warmup_s for lc in cfg.devices.lights))
+    try:
+        for k in positions:
+            await holder.move_to(k)
+            if camera == "snapshot":
+                if station.snapshot_camera is None or cfg.devices.snapshot_camera is None:
+                    raise ValueError(f"station {cfg.station_id!r} has no snapshot camera")
+                frame = await station.snapshot_camera.capture(cfg.devices.snapshot_camera.integration_ms)
+                images.append(grey(frame.cube))
+                reported = frame.intrinsics
+            elif camera == "depth":
+                f = await station.depth.capture()
+                img = f.color if f.color is not None else f.amplitude
+                if img is None:
+                    raise ValueError("the depth sensor gives neither a colour nor an IR amplitude image")
+                images.append(grey(img))
+                reported = f.intrinsics
+            else:
+                raise ValueError(f"no camera {camera!r}: snapshot or depth")
+    finally:
+        for light in station.lights:
+            await light.set_on(False)
+    assert reported is not None
+    return images, reported
