@@ -26,6 +26,7 @@ COMMAND_MODULES = [
     "plantfuse_station.commands.calibrate_reference",
     "plantfuse_station.commands.calibrate_registration",
     "plantfuse_station.commands.calibrate_intrinsics",
+    "plantfuse_station.commands.calibrate_lamps",
     "plantfuse_station.commands.devices",
     "plantfuse_station.commands.calibrate_spectral",
 ]

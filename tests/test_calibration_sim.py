@@ -110,7 +110,10 @@ def test_calibration_follows_the_station():
     assert abs(cal.focal_length_px / f - 1) < 3e-3
     np.testing.assert_allclose(cal.camera_pose_station.translation, pose.translation, atol=2.5)
     d2c = truth.true_depth_to_camera(cfg)
-    assert np.linalg.norm(cal.depth_to_camera.translation - d2c.translation) < 2.5
+    # 2.5 mm before the lens distortion (issue 15): at this short lens the across-track k1 the fit
+    # now takes (-0.135, recovered to 1e-4) trades with f and the camera's height; measured 3.0 mm
+    # along z, 2.5 mm with the lens off and k1 still fitted, 1.3 mm for a pinhole fit of a pinhole lens
+    assert np.linalg.norm(cal.depth_to_camera.translation - d2c.translation) < 3.5
 
 
 def _cli(argv):
@@ -194,6 +197,7 @@ def test_no_gauge_in_view_is_a_clear_error():
 def test_points_command(tmp_path, capsys):
     cfg = small_cfg()
     tc = __import__("sim_truth").truth_calibration(cfg)
+    tc.across_track_distortion = (0.0, 0.0)  # the hand-points command fits 000_...'s pinhole model
     g = Gauge.from_settings(cfg.calibration)
     pts = np.vstack([g.corners("lower")[::20], g.corners("upper")[::9]])
     xyz = tc.depth_pose_station.inverse().apply(pts)

@@ -75,7 +75,14 @@ def run_registration(args: argparse.Namespace) -> int:
     if not inputs.views:
         print("calibration failed: the capture has no snapshot views", file=sys.stderr)
         return EXIT_ERROR
-    model, report = fit_camera_model(inputs.views)
+    from plantfuse_station.stages.registration import undistort_views
+    from plantfuse_station.stages.stage_files import area_intrinsics
+
+    # the lenses out first, as the registration stage does (its camera model is of pinhole images)
+    views, undistorted = undistort_views(inputs.views, area_intrinsics(cfg))
+    if undistorted:
+        print(f"undistorted: {', '.join(f'{k} ({v})' for k, v in sorted(undistorted.items()))}")
+    model, report = fit_camera_model(views)
     source = f"capture {args.from_mcap}" if args.from_mcap else f"capture of {cfg.station_id}"
     where = f" (recorded under {work.resolve()})" if not args.from_mcap else ""
     print(f"{report['registered']} of {len(inputs.views)} views registered ({time.perf_counter() - t0:.1f} s){where}")

@@ -1,0 +1,103 @@
+"""``plantfuse calibrate lamps --config STATION``: the lamp positions from the reference
+hemispheres' shading (:mod:`calibration.lamps`), written into the station geometry file.
+
+Snapshot stations: the hemispheres at ``--positions`` rig positions, each lamp alone; the
+snapshot camera's pose in the RGB-D frame is the registration camera model of the calibration
+(``plantfuse calibrate registration``) and its lens the intrinsics file's (``plantfuse calibrate
+intrinsics --camera snapshot``), so the lamps are measured in the RGB-D frame from data, and
+placed in the station frame through the geometry file's RGB-D pose.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+import numpy as np
+
+from plantfuse_station.config import ConfigError, load_station
+
+EXIT_ERROR = 1
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    from plantfuse_station.commands.calibrate import calibrate_group
+
+    text = "measure the lamp positions from the shading of the reference hemispheres"
+    p = calibrate_group(sub).add_parser("lamps", help=text, description=text)
+    p.add_argument("--config", required=True, help="snapshot station file")
+    p.add_argument("--positions", default="3,24,45,66", help="rig positions (comma-separated)")
+    p.add_argument("--hemisphere-diameter-mm", type=float, default=100.0, help="the references' diameter")
+    p.add_argument("--geometry", help="geometry file to update (default: beside the calibration)")
+    p.add_argument("--dry-run", action="store_true", help="print the positions, change no file")
+    p.set_defaults(func=run_lamps)
+
+
+def run_lamps(args: argparse.Namespace) -> int:
+    from calibration.intrinsics import load_area_intrinsics
+    from calibration.lamps import fit_lamp
+    from calibration.model import CalibrationError
+    from drivers.geometry import Pose
+    from plantfuse_station.acquisition.lamp_capture import capture_lamp_samples
+    from plantfuse_station.acquisition.reference_capture import OperatorRig
+    from plantfuse_station.acquisition.station import build_station, run_on_station_clock, simulated_reference_rig
+    from plantfuse_station.geometry import LampPosition, geometry_path, intrinsics_path, load_geometry, write_geometry
+    from processing.registration.camera_model import CameraModelError, camera_model_from_calibration
+
+    try:
+        cfg = load_station(args.config)
+        gpath = args.geometry or geometry_path(cfg)
+        geo = load_geometry(gpath, cfg.station_id)
+    except ConfigError as e:
+        print(e, file=sys.stderr)
+        return EXIT_ERROR
+    if cfg.family != "snapshot":
+        print(f"calibrate lamps is for snapshot stations; {cfg.station_id} is {cfg.family!r}", file=sys.stderr)
+        return EXIT_ERROR
+    try:
+        cal_path = cfg.resolve(cfg.processing.calibration)
+        calibration = json.loads(cal_path.read_text()) if cal_path is not None and cal_path.exists() else None
+        model = camera_model_from_calibration(calibration)
+        intr = load_area_intrinsics(intrinsics_path(cfg), cfg.station_id).get("snapshot")
+    except (CameraModelError, CalibrationError, OSError, ValueError) as e:
+        print(f"calibrate lamps: {e}", file=sys.stderr)
+        return EXIT_ERROR
+    if model is None:
+        print("calibrate lamps needs the registration camera model (plantfuse calibrate registration)", file=sys.stderr)
+        return EXIT_ERROR
+    rvec, tvec = model.pose
+    cam_pose = Pose.from_rotvec(np.asarray(rvec, float), np.asarray(tvec, float)).inverse()  # snapshot -> RGB-D
+    positions = [int(x) for x in str(args.positions).split(",") if x.strip()]
+    station = build_station(cfg)
+    rig = simulated_reference_rig(station) if station.world is not None else OperatorRig(max(positions) + 1)
+
+    async def go():
+        await station.connect()
+        try:
+            return await capture_lamp_samples(station, rig, positions, args.hemisphere_diameter_mm / 2, cam_pose, intr)
+        finally:
+            await station.make_safe()
+            await station.close()
+
+    samples, report = run_on_station_clock(cfg, go())
+    depth_pose = geo.depth_pose()
+    names, nominal = geo.lamp_positions(cfg)
+    lamps = []
+    result = {}
+    for name, start in zip(names, nominal):
+        try:
+            fit = fit_lamp(samples[name], depth_pose.inverse().apply(start))
+        except CalibrationError as e:
+            print(f"lamp {name}: {e}", file=sys.stderr)
+            return EXIT_ERROR
+        pos = depth_pose.apply(fit.position)
+        lamps.append(LampPosition(name=name, position_mm=(float(pos[0]), float(pos[1]), float(pos[2]))))
+        result[name] = {"position_mm": [round(float(x), 2) for x in pos], "moved_mm": round(float(np.linalg.norm(pos - start)), 2),
+                        "depth_frame_mm": [round(float(x), 2) for x in fit.position], "pixels": fit.samples,
+                        "rms_relative": round(fit.rms_relative, 4)}
+    print(json.dumps({"lamps": result, "positions": report}))
+    if not args.dry_run:
+        write_geometry(geo.model_copy(update={"lamps": lamps}), gpath)
+        print(f"lamp positions written to {gpath}")
+    return 0

@@ -1,0 +1,82 @@
+"""Lamp positions from the reference hemispheres' shading (issue 15, part 4): within 10 mm of the
+sim's truth, from the shipped registration camera model and snapshot intrinsics (both fitted
+from data), never from the station file's or the sim's poses."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from calibration.intrinsics import load_area_intrinsics
+from calibration.lamps import Sphere, find_spheres, fit_lamp, sphere_samples
+from calibration.model import CalibrationError
+from drivers.geometry import PinholeIntrinsics, Pose
+from drivers.sim.truth import station_truth
+from plantfuse_station.acquisition.lamp_capture import capture_lamp_samples
+from plantfuse_station.acquisition.station import build_station, run_on_station_clock, simulated_reference_rig
+from plantfuse_station.config import load_station
+from plantfuse_station.geometry import intrinsics_path
+from processing.registration.camera_model import camera_model_from_calibration
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_lamp_from_hemispheres_within_10_mm() -> None:
+    cfg = load_station(ROOT / "configs" / "snapshot.sim.yaml")
+    cal = json.loads(cfg.resolve(cfg.processing.calibration).read_text())
+    rvec, tvec = camera_model_from_calibration(cal).pose
+    cam_pose = Pose.from_rotvec(np.asarray(rvec), np.asarray(tvec)).inverse()
+    intr = load_area_intrinsics(intrinsics_path(cfg), cfg.station_id)["snapshot"]
+    station = build_station(cfg)
+    rig = simulated_reference_rig(station)
+
+    async def go():
+        await station.connect()
+        try:
+            return await capture_lamp_samples(station, rig, [3, 38, 66], 50.0, cam_pose, intr, depth_frames=3)
+        finally:
+            await station.make_safe()
+            await station.close()
+
+    samples, report = run_on_station_clock(cfg, go())
+    assert all(r["spheres"] == 4 for r in report), report
+    truth = station_truth(cfg)  # the scorer's truth
+    light = cfg.devices.lights[0]
+    true_depth = truth.depth_pose.inverse().apply(truth.lamps[light.name])
+    nominal_depth = truth.depth_pose.inverse().apply(np.asarray(light.position_mm, float))
+    fit = fit_lamp(samples[light.name], nominal_depth)
+    err = float(np.linalg.norm(fit.position - true_depth))
+    assert err < 10.0, (err, fit.position - true_depth)
+    assert fit.rms_relative < 0.05
+
+
+def test_sphere_and_lamp_on_synthetic_shading() -> None:
+    """Noise-free check of the geometry: a sphere in a synthetic depth image is found to 0.1 mm,
+    and a lamp shading it (Lambertian, inverse square) is found from a camera beside the depth
+    sensor; too few pixels is an error naming the count."""
+    intr = PinholeIntrinsics(320, 240, 300.0, 300.0, 159.5, 119.5)
+    centre = np.array([20.0, -10.0, 700.0])
+    r = 50.0
+    rays = intr.pixel_rays()
+    d = rays / np.linalg.norm(rays, axis=-1, keepdims=True)
+    b = d @ centre
+    disc = b ** 2 - (centre @ centre - r ** 2)
+    t = b - np.sqrt(np.where(disc > 0, disc, np.nan))
+    board_z = centre[2] + 0.0  # the board through the centre (a hemisphere on it)
+    z_board = board_z * np.ones(d.shape[:2])
+    z_sphere = t * d[..., 2]
+    depth = np.where(np.isfinite(z_sphere) & (z_sphere < z_board), z_sphere, z_board)
+    spheres = find_spheres(depth, intr, r)
+    assert len(spheres) == 1 and np.linalg.norm(spheres[0].centre - centre) < 0.1
+    lamp = np.array([300.0, -250.0, 300.0])
+    cam = Pose.from_euler_deg((60.0, 0.0, 0.0), (0.0, -4.0, 0.0))
+    s0 = sphere_samples(np.ones((240, 320)), intr, cam, spheres, 0)
+    v = lamp - s0.points
+    s0.intensity = 5.0 * np.clip(np.einsum("ij,ij->i", s0.normals, v), 0, None) / np.linalg.norm(v, axis=1) ** 3
+    fit = fit_lamp([s0], lamp + [30.0, -20.0, 25.0])
+    assert np.linalg.norm(fit.position - lamp) < 1.0
+    with pytest.raises(CalibrationError, match="hemisphere pixels"):
+        fit_lamp([sphere_samples(np.ones((240, 320)), intr, cam, [Sphere(centre * 9, r, 0.0, 0)], 0)], lamp)
