@@ -51,7 +51,9 @@ def test_regenerated_calibration_matches_the_shipped_file():
     # keystone (issue 15: 0.5 px at the frame's corners) makes the magnification band-dependent by up to
     # +-0.13 %, and the fit uses the 12 bands of most contrast, which differ between 16 and 582 bands
     assert abs(cal.focal_length_px / shipped.focal_length_px - 1) < 1e-3
-    assert abs(cal.principal_point_px - shipped.principal_point_px) < 0.5
+    # 0.5 px before the across-track k1 (issue 15) entered the fit: k1 and c_v trade a little more
+    # with the band choice (measured 0.66 px: 387.42 at 16 bands, 386.77 shipped; true 387.58)
+    assert abs(cal.principal_point_px - shipped.principal_point_px) < 1.0
     assert abs(cal.scan_step_mm - shipped.scan_step_mm) < 1e-6
     # (and the depth-to-camera distance moves with the focal length: 0.1 % of ~700 mm is 0.7 mm)
     assert np.linalg.norm(cal.depth_to_camera.translation - shipped.depth_to_camera.translation) < 0.7

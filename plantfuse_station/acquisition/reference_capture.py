@@ -32,6 +32,7 @@ from pathlib import Path
 from calibration.model import PushbroomCalibration
 from calibration.reference_data import pushbroom_reference_samples, snapshot_reference_samples
 from calibration.reference_model import ReferenceDataset
+from drivers.geometry import PinholeIntrinsics, Pose
 
 from plantfuse_station.geometry import StationGeometry
 from plantfuse_station.acquisition.station import Station
@@ -97,9 +98,15 @@ async def _auto_exposure(station: Station, integration_ms: float, max_dn: int, t
 
 async def capture_snapshot_references(station: Station, geometry: StationGeometry, rig: ReferenceRig,
                                       positions: list[int] | None = None, target_fraction: float = 0.8,
+                                      spectral_in_depth: Pose | None = None,
+                                      spectral_intrinsics: PinholeIntrinsics | None = None,
                                       ) -> tuple[ReferenceDataset, CaptureReport]:
     """Capture the references at ``positions`` (default: every rig position) with a connected
-    snapshot ``station``; returns the training set and a per-position report."""
+    snapshot ``station``; returns the training set and a per-position report.
+
+    ``spectral_in_depth`` (snapshot camera -> RGB-D frame: the registration camera model, fitted
+    from data) and ``spectral_intrinsics`` (its calibrated lens) replace the geometry file's
+    surveyed snapshot pose and nominal intrinsics when given."""
     cfg = station.config
     cam = station.snapshot_camera
     if cam is None or cfg.devices.snapshot_camera is None:
@@ -107,8 +114,12 @@ async def capture_snapshot_references(station: Station, geometry: StationGeometr
     scfg = cfg.devices.snapshot_camera
     max_dn = (1 << scfg.bit_depth) - 1
     spec_pose, depth_pose = geometry.spectral_pose(), geometry.depth_pose()
+    if spectral_in_depth is not None:
+        spec_pose = depth_pose.compose(spectral_in_depth)
     spec_intr = (geometry.spectral_camera.intrinsics.to_intrinsics()  # type: ignore[union-attr]
                  if geometry.spectral_camera and geometry.spectral_camera.intrinsics else None)
+    if spectral_intrinsics is not None:
+        spec_intr = spectral_intrinsics
     _, lamps_mm = geometry.lamp_positions(cfg)
     positions = list(range(rig.positions)) if positions is None else list(positions)
     loop = asyncio.get_running_loop()

@@ -43,6 +43,26 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0)
 
 
+def _snapshot_camera_from_data(cfg):
+    """The snapshot camera's pose in the RGB-D frame (the registration camera model of the
+    calibration) and its calibrated lens (the intrinsics file), each None where not calibrated
+    (the geometry file's surveyed values are used then)."""
+    from calibration.intrinsics import load_area_intrinsics
+    from drivers.geometry import Pose
+    from plantfuse_station.geometry import intrinsics_path
+    from processing.registration.camera_model import camera_model_from_calibration
+
+    pose = None
+    path = cfg.resolve(cfg.processing.calibration)
+    if path is not None and path.exists():
+        model = camera_model_from_calibration(json.loads(path.read_text()))
+        if model is not None:
+            rvec, tvec = model.pose
+            pose = Pose.from_rotvec(rvec, tvec).inverse()  # snapshot -> RGB-D
+    intr = load_area_intrinsics(intrinsics_path(cfg), cfg.station_id).get("snapshot")
+    return pose, intr
+
+
 def run_reference(args: argparse.Namespace) -> int:
     from calibration.reference_model import ReferenceDataset, train_reference_model
 
@@ -78,7 +98,8 @@ def run_reference(args: argparse.Namespace) -> int:
             try:
                 if calibration is not None:
                     return await capture_pushbroom_references(station, geo, rig, calibration, positions)
-                return await capture_snapshot_references(station, geo, rig, positions)
+                return await capture_snapshot_references(station, geo, rig, positions,
+                                                         *_snapshot_camera_from_data(cfg))
             finally:
                 await station.make_safe()
                 await station.close()
