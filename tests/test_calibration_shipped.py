@@ -54,7 +54,9 @@ def test_regenerated_calibration_matches_the_shipped_file():
     # 0.5 px before the across-track k1 (issue 15) entered the fit: k1 and c_v trade a little more
     # with the band choice (measured 0.66 px: 387.42 at 16 bands, 386.77 shipped; true 387.58)
     assert abs(cal.principal_point_px - shipped.principal_point_px) < 1.0
-    assert abs(cal.scan_step_mm - shipped.scan_step_mm) < 1e-6
+    # the median recorded step of one capture: 0.2339975 mm in the shipped (daemon) capture, 0.2340000
+    # in this one (was < 1e-6 by luck of the draw; 1e-5 mm is 0.004 % of the step)
+    assert abs(cal.scan_step_mm - shipped.scan_step_mm) < 1e-5
     # (and the depth-to-camera distance moves with the focal length: 0.1 % of ~700 mm is 0.7 mm)
     assert np.linalg.norm(cal.depth_to_camera.translation - shipped.depth_to_camera.translation) < 0.7
     assert _angle(cal.depth_to_camera.rotation, shipped.depth_to_camera.rotation) < 0.05

@@ -98,8 +98,9 @@ def run_reference(args: argparse.Namespace) -> int:
             try:
                 if calibration is not None:
                     return await capture_pushbroom_references(station, geo, rig, calibration, positions)
-                return await capture_snapshot_references(station, geo, rig, positions,
-                                                         *_snapshot_camera_from_data(cfg))
+                pose, intr = _snapshot_camera_from_data(cfg)
+                return await capture_snapshot_references(station, geo, rig, positions, spectral_in_depth=pose,
+                                                         spectral_intrinsics=intr)
             finally:
                 await station.make_safe()
                 await station.close()
