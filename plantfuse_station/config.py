@@ -518,11 +518,14 @@ class MountingErrors(Strict):
 class TrueLineCamera(Strict):
     pose: PoseConfig | None = None
     optics: LineOptics | None = None
+    distortion: tuple[float, float] | None = Field(default=None, description="across-track (k1, k2)")
 
 
 class TrueCamera(Strict):
     pose: PoseConfig | None = None
     intrinsics: IntrinsicsConfig | None = None
+    distortion: tuple[float, float, float, float, float] | None = Field(
+        default=None, description="Brown-Conrady (k1, k2, p1, p2, k3), OpenCV order")
 
 
 class SimulationTruth(Strict):
@@ -602,11 +605,25 @@ class StageImperfections(Strict):
                                                                      "(an encoder's count)")
 
 
+class LensImperfections(Strict):
+    """Lens distortion of the simulated cameras (Brown-Conrady, drivers/geometry.py), one switch per
+    camera; the coefficients (drivers/sim/truth.py) are a typical lens of each kind, varied per
+    station, times ``scale``. ``depth`` is the ToF's IR lens or the RGB-D's colour lens (its depth
+    is registered to colour); both report it with their factory calibration, as their SDKs do.
+    The snapshot and line cameras know nothing of their lenses: calibration measures them."""
+
+    depth: bool = True
+    snapshot: bool = True
+    line_camera: bool = Field(default=True, description="across-track distortion of the pushbroom lens")
+    scale: float = Field(default=1.0, ge=0, le=3)
+
+
 class Imperfections(Strict):
     line_camera: LineCameraImperfections = LineCameraImperfections()
     depth: DepthImperfections = DepthImperfections()
     lamps: LampImperfections = LampImperfections()
     stage: StageImperfections = StageImperfections()
+    lens: LensImperfections = LensImperfections()
 
 
 class SimulationConfig(Strict):
@@ -668,6 +685,19 @@ class CalibrationSettings(Strict):
         for k, days in v.items():
             if not days > 0:
                 raise ValueError(f"max_age_days.{k} must be > 0, got {days}")
+        return v
+
+    target_squares: tuple[int, int] = Field(
+        default=(9, 7), description="the area-camera target (`plantfuse calibrate intrinsics`): a chessboard of "
+                                    "this many squares across and down (inner corners: one fewer each)")
+    target_square_mm: float = Field(default=30.0, gt=0, description="the target's square side")
+    target_views: int = Field(default=16, ge=4, le=200, description="target poses per intrinsics calibration")
+
+    @field_validator("target_squares")
+    @classmethod
+    def _squares(cls, v: tuple[int, int]) -> tuple[int, int]:
+        if min(v) < 3 or v[0] == v[1]:
+            raise ValueError(f"target_squares {list(v)}: at least 3 x 3, and unequal (an unambiguous orientation)")
         return v
 
 

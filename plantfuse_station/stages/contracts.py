@@ -206,6 +206,8 @@ class StageData:
     clouds: list[SpectralCloud] | None = None
     clouds_dn: list[SpectralCloud] | None = None  # the DN clouds, kept when correction replaced them
     registrations: list[Registration] | None = None  # snapshot: each registered view's mapping
+    # snapshot: the views as registration used them, lenses undistorted (pinhole intrinsics)
+    pinhole_views: list[SnapshotView] | None = None
     multiview: MultiviewResult | None = None  # snapshot: the merged plant model
     traits: list[list[LeafTraits]] | None = None  # per cloud: its leaves
 

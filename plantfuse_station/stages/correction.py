@@ -65,7 +65,7 @@ def _integration_ms(inputs: CaptureInputs, cloud: SpectralCloud) -> float:
     return float(_camera(inputs).integration_ms)
 
 
-@register_stage("correction", needs=("clouds",), uses=("reference_model", "lamps", "views"),
+@register_stage("correction", needs=("clouds",), uses=("reference_model", "lamps", "views", "pinhole_views"),
                 gives=("clouds", "clouds_dn"))
 def correction_stage(inputs: CaptureInputs, products: Products) -> None:
     clouds = products.data.clouds
@@ -113,8 +113,9 @@ def correction_stage(inputs: CaptureInputs, products: Products) -> None:
             dark = np.asarray(model.dark_dn, float) - float(c.dark_subtracted_dn)
         t_ms = _integration_ms(inputs, c)
         shadow = None
-        if inputs.family == "snapshot" and gpath.exists() and 0 <= c.view_id < len(inputs.views):
-            frame = inputs.views[c.view_id].rgbd
+        views = products.data.pinhole_views or inputs.views  # the grid the cloud indexes: undistorted
+        if inputs.family == "snapshot" and gpath.exists() and 0 <= c.view_id < len(views):
+            frame = views[c.view_id].rgbd
             shadow = (frame.depth_mm, frame.intrinsics, load_geometry(gpath, cfg.station_id).depth_pose())
         if inputs.family == "snapshot" and gpath.exists() and depth_origin(c) is None:
             # the normals' ray fit needs the RGB-D centre; registered clouds are in the station

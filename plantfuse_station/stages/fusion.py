@@ -134,7 +134,12 @@ def fusion_stage(inputs: CaptureInputs, products: Products) -> None:
     rad, white = radiometry(inputs, products)
     positions, backlash_note = backlash_corrected(inputs)
     t0 = time.perf_counter()
-    cloud = fuse_pushbroom(depth.depth_mm, depth.intrinsics, cal, depth_x, cube, positions,
+    # the depth camera's lens: the station's calibrated intrinsics (plantfuse calibrate intrinsics
+    # --camera depth) where it has them, else the factory calibration the sensor reports
+    from plantfuse_station.stages.stage_files import area_intrinsics
+
+    depth_intr = area_intrinsics(inputs.station).get("depth", depth.intrinsics)
+    cloud = fuse_pushbroom(depth.depth_mm, depth_intr, cal, depth_x, cube, positions,
                            inputs.wavelengths_nm, inputs.options.fusion, spectral,
                            rad, None if white is None else white.dead_mask())
     seconds = time.perf_counter() - t0

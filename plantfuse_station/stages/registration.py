@@ -17,18 +17,28 @@ else in the RGB-D camera frame; ``cloud.frame`` says which. ``inputs.options.dar
 offset of the camera's dark level) is taken off the spectra and recorded on each cloud
 (``dark_subtracted_dn``), so the correction stage removes only the rest of the reference
 model's dark level.
+
+Lenses: registration works on pinhole images. Each view is first undistorted
+(:mod:`processing.undistort`): the RGB-D frame through the distortion it reports (its factory
+calibration) or the station's intrinsics file's ``depth`` entry, the snapshot cube through the
+file's ``snapshot`` entry (``plantfuse calibrate intrinsics``; a snapshot camera does not know
+its lens). The undistorted views go to the later stages as ``products.data.pinhole_views``
+(correction's shadows), with the pinhole intrinsics they now have; ``products.metrics
+["registration"]["undistorted"]`` says which cameras were undistorted and from where.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import logging
-from typing import Any, Sequence
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from drivers.geometry import Pose
+from drivers.geometry import PinholeIntrinsics, Pose
 from plantfuse_station.config import StationConfig
 from plantfuse_station.stages.pipeline import CaptureInputs, Products, SnapshotView, StationCalibration, register_stage
+from plantfuse_station.stages.stage_files import area_intrinsics
 from processing.registration import RegistrationParams, register_view
 from processing.export import ply_sidecar_path, write_ply
 from processing.registration.pointcloud import spectral_cloud
@@ -53,6 +63,37 @@ def surveyed_rgbd_pose(cfg: StationConfig) -> Pose | None:
         return None
     geo = load_geometry(path, cfg.station_id)
     return geo.depth_pose() if geo.depth_camera is not None else None
+
+
+def undistort_views(views: Sequence[SnapshotView], calibrated: Mapping[str, PinholeIntrinsics]
+                    ) -> tuple[list[SnapshotView], dict[str, str]]:
+    """Pinhole versions of the views (see the module docstring) and what was done."""
+    from processing.undistort import undistort_image
+
+    done: dict[str, str] = {}
+    out: list[SnapshotView] = []
+    for view in views:
+        rgbd, spec = view.rgbd, view.spectral
+        ri = calibrated.get("depth") or rgbd.intrinsics
+        if (ri.width, ri.height) != (rgbd.intrinsics.width, rgbd.intrinsics.height):
+            raise ValueError(f"calibrated depth intrinsics are {ri.width} x {ri.height}, the frames "
+                             f"{rgbd.intrinsics.width} x {rgbd.intrinsics.height}")
+        if ri.has_distortion:
+            rgbd = dataclasses.replace(
+                rgbd, depth_mm=undistort_image(rgbd.depth_mm, ri, nearest=True),
+                color=None if rgbd.color is None else undistort_image(rgbd.color, ri),
+                amplitude=None if rgbd.amplitude is None else undistort_image(rgbd.amplitude, ri),
+                intrinsics=ri.undistorted())
+            done["depth"] = "intrinsics file" if "depth" in calibrated else "reported by the sensor"
+        si = calibrated.get("snapshot") or spec.intrinsics
+        if (si.width, si.height) != (spec.intrinsics.width, spec.intrinsics.height):
+            raise ValueError(f"calibrated snapshot intrinsics are {si.width} x {si.height}, the frames "
+                             f"{spec.intrinsics.width} x {spec.intrinsics.height}")
+        if si.has_distortion or "snapshot" in calibrated:
+            spec = dataclasses.replace(spec, cube=undistort_image(spec.cube, si), intrinsics=si.undistorted())
+            done["snapshot"] = "intrinsics file" if "snapshot" in calibrated else "reported by the camera"
+        out.append(dataclasses.replace(view, rgbd=rgbd, spectral=spec))
+    return out, done
 
 
 def register_views(views: Sequence[SnapshotView], params: RegistrationParams, capture_id: str = ""
@@ -81,19 +122,20 @@ def register_views(views: Sequence[SnapshotView], params: RegistrationParams, ca
 
 
 @register_stage("registration", families=("snapshot",), needs=("views",), uses=("calibration",),
-                gives=("clouds", "registrations"))
+                gives=("clouds", "registrations", "pinhole_views"))
 def registration_stage(inputs: CaptureInputs, products: Products, params: RegistrationParams | None = None) -> None:
     if inputs.family != "snapshot":
         raise ValueError(f"registration is the snapshot station's fusion; capture family is {inputs.family!r}")
     if not inputs.views:
         raise ValueError("capture has no snapshot views")
     params = params or inputs.options.registration or RegistrationParams()
+    views, undistorted = undistort_views(inputs.views, area_intrinsics(inputs.station))
     pose = rgbd_pose(inputs.calibration) or surveyed_rgbd_pose(inputs.station)
     try:
         model = None if inputs.calibration is None else inputs.calibration.camera_model()
     except CameraModelError as e:
         raise ValueError(f"calibration: {e}") from None
-    report, done = register_views(inputs.views, params, inputs.capture_id)
+    report, done = register_views(views, params, inputs.capture_id)
     joint: dict[str, Any] = {"joint": False, "reason": "disabled"}  # consolidate_views' report
     regs = [vr.registration for _, _, vr in done]
     vrs = [vr for _, _, vr in done]
@@ -149,11 +191,12 @@ def registration_stage(inputs: CaptureInputs, products: Products, params: Regist
         "views": report, "registered": len(ok), "failed": len(report) - len(ok),
         "ssim_mean": float(np.mean([e["ssim"] for e in ok])) if ok else float("nan"),
         "seconds_per_view": float(np.mean([e["seconds"] for e in ok])) if ok else float("nan"),
-        "joint": joint, "camera_model": stored}
+        "joint": joint, "camera_model": stored, "undistorted": undistorted}
     if not ok:
         raise RegistrationError(f"no view registered: {[e['error'] for e in report]}")
     products.data.clouds = clouds
     products.data.registrations = regs
+    products.data.pinhole_views = views
 
 
 def _stored_model_report(model: CameraModel | None) -> dict[str, object]:
