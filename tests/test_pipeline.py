@@ -46,7 +46,7 @@ def test_every_declaration_names_real_fields() -> None:
     specs = stage_specs()
     assert specs["fusion"].gives == ("clouds",) and specs["fusion"].families == ("pushbroom",)
     assert "clouds" in specs["traits"].needs and "clouds" in specs["correction"].needs
-    assert set(specs["registration"].gives) == {"clouds", "registrations"}
+    assert set(specs["registration"].gives) == {"clouds", "registrations", "pinhole_views"}
 
 
 def test_a_declaration_with_an_unknown_field_fails_at_registration() -> None:

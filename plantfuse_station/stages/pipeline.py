@@ -56,6 +56,7 @@ _WHAT = {
     "views": "snapshot views",
     "clouds": "point clouds",
     "registrations": "view registrations",
+    "pinhole_views": "the undistorted snapshot views",
     "multiview": "the merged multiview model",
     "traits": "leaf traits",
 }

@@ -9,6 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
+from drivers.geometry import PinholeIntrinsics
 from plantfuse_station.config import StationConfig
 
 
@@ -25,11 +26,9 @@ class StageFileProblem:
         return f"{head} {self.stage} needs the {self.what}: {self.problem}"
 
 
-def area_intrinsics(cfg) -> dict:
+def area_intrinsics(cfg: StationConfig) -> dict[str, PinholeIntrinsics]:
     """The station's calibrated area-camera intrinsics (``<station_id>.intrinsics.json``, written by
     ``plantfuse calibrate intrinsics``): camera name -> PinholeIntrinsics; {} without the file."""
-    if cfg is None or not hasattr(cfg, "station_id") or not hasattr(cfg, "processing"):
-        return {}
     from calibration.intrinsics import load_area_intrinsics
     from plantfuse_station.geometry import intrinsics_path
 
