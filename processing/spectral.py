@@ -11,6 +11,7 @@ pixels are replaced by the mean of their neighbours across the line in the same 
 
 from __future__ import annotations
 
+import warnings
 from typing import Callable
 
 import numpy as np
@@ -44,7 +45,10 @@ def sample_corrected(sample: Callable[[np.ndarray, np.ndarray], np.ndarray], u: 
         # a bad pixel: the mean of its neighbours across the line (same band)
         left = np.concatenate([stack[:, :1], stack[:, :-1]], 1)
         right = np.concatenate([stack[:, 1:], stack[:, -1:]], 1)
-        fill = np.nanmean(np.stack([left, right]), 0)
+        with warnings.catch_warnings():  # both neighbours bad: the other good columns stand in
+            warnings.simplefilter("ignore", RuntimeWarning)
+            fill = np.nanmean(np.stack([left, right]), 0)
+            fill = np.where(np.isnan(fill), np.nanmean(stack, 1, keepdims=True), fill)
         stack = np.where(np.isnan(stack), fill, stack)
     pos = np.clip(v_rec - base[:, None], 0, 3)
     i = np.minimum(np.floor(pos).astype(int), 2)
