@@ -57,6 +57,10 @@ def test_every_capture_records_its_dark_lines_and_replay_averages_them(captured)
     assert [e for e in events if e["event"] == "dark_lines"][0]["how"] == "lamps off"
     inputs = load_capture(res.mcap_path)
     assert inputs.dark_lines == cfg.capture.dark_lines and inputs.dark_frame.shape == (48, 6)
+    from plantfuse_station.recordings.inspect import format_inspection, inspect_capture
+
+    d = inspect_capture(res.mcap_path)
+    assert d["lines"]["dark"] == cfg.capture.dark_lines and "32 dark lines" in format_inspection(d)
     # the per-pixel dark the sim's sensor has (offset, DSNU, dark current at 12 ms, hot pixels)
     cam = station.line_camera
     truth = cam.sensor.dark_dn(cam.cfg.dark_dn, cfg.devices.line_camera.integration_ms, 0.0)

@@ -54,7 +54,8 @@ def inspect_capture(path: str | Path) -> dict[str, Any]:
                         "recorded": lg.counts.get(schemas.TOPIC_LINE, 0),
                         "with_position": lines_meta["positions"],
                         "lost": (outcome or {}).get("lines_lost"), "late": (outcome or {}).get("lines_late"),
-                        "position_range_mm": [lines_meta["min_mm"], lines_meta["max_mm"]]}
+                        "position_range_mm": [lines_meta["min_mm"], lines_meta["max_mm"]],
+                        "dark": lg.counts.get(schemas.TOPIC_DARK_LINE, 0)}
     elif cap.get("family") == "snapshot":
         out["views"] = {"expected": int(cap.get("views_expected", 0) or 0),
                         "recorded": lg.counts.get(schemas.TOPIC_SNAPSHOT, 0)}
@@ -70,7 +71,9 @@ def format_inspection(d: dict[str, Any]) -> str:
     if "lines" in d:
         ln = d["lines"]
         rows.append(f"  lines     expected {ln['expected']}, recorded {ln['recorded']} "
-                    f"({ln['with_position']} with measured position), lost {ln['lost']}, late {ln['late']}")
+                    f"({ln['with_position']} with measured position), lost {ln['lost']}, late {ln['late']}; "
+                    f"{ln.get('dark', 0)} dark lines" + ("" if ln.get("dark") else " (processing falls back to the "
+                                                           "reference model's dark level)"))
     if "views" in d:
         rows.append(f"  views     expected {d['views']['expected']}, recorded {d['views']['recorded']}")
     rows.append(f"  calibration {d['calibration']};  attachments {', '.join(d['attachments'])}")
