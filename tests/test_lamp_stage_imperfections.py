@@ -217,3 +217,16 @@ def test_encoder_quantises_the_reported_positions(tmp_path) -> None:
     ideal = tiny(tmp_path)
     (_, ideal_err, _), = _carriage_offsets(ideal, tmp_path)
     assert np.median(np.abs(ideal_err)) < 0.1 * err
+
+
+def test_ideal_turns_the_lamps_and_the_stage_off(tmp_path) -> None:
+    cfg = tiny(tmp_path, lamps=LAMPS, stage={"backlash_mm": 0.1, "encoder_mm": 0.05}, ideal=True)
+    world = SimWorld.from_config(cfg)
+    lamp = next(iter(world.lamps.values()))
+    lamp.switch(True, 0.0)
+    assert lamp.output(0.01, 0.012) == 1.0
+    assert world.stage.backlash == 0.0 and world.stage.encoder == 0.0
+    real = SimWorld.from_config(tiny(tmp_path, lamps=LAMPS, stage={"backlash_mm": 0.1, "encoder_mm": 0.05}))
+    lamp = next(iter(real.lamps.values()))
+    lamp.switch(True, 0.0)
+    assert lamp.output(0.01, 0.012) < 0.8 and real.stage.backlash == 0.1 and real.stage.encoder == 0.05
