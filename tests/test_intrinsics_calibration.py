@@ -90,3 +90,40 @@ def test_undistorted_image_is_a_pinhole_image(snapshot_views) -> None:
     # the raw image's corners fit the pinhole (pose only) several times worse (a board covering a
     # part of the image sees the barrel mostly as a scale, which the pose takes up)
     assert view_rms(pin, raw, target) > 3 * view_rms(pin, und, target)
+
+
+def test_calibrate_intrinsics_command_writes_the_file_and_registration_undistorts(tmp_path, snapshot_views) -> None:
+    """``plantfuse calibrate intrinsics`` on a copy of the shipped snapshot station (6 views) writes
+    the station's intrinsics file; the registration stage's undistortion then turns a distorted
+    snapshot view into one with the calibrated pinhole intrinsics and the RGB-D view through the
+    lens it reports."""
+    import yaml
+
+    from drivers.base import DepthFrame, SnapshotFrame
+    from plantfuse_station.cli import main
+    from plantfuse_station.stages.pipeline import SnapshotView
+    from plantfuse_station.stages.registration import undistort_views
+    from plantfuse_station.stages.stage_files import area_intrinsics
+
+    data = yaml.safe_load((ROOT / "configs" / "snapshot.sim.yaml").read_text())
+    data["processing"]["calibration"] = str(tmp_path / "cal" / "snapshot-sim-01.json")
+    cfg_path = tmp_path / "station.yaml"
+    cfg_path.write_text(yaml.safe_dump(data))
+    assert main(["calibrate", "intrinsics", "--config", str(cfg_path), "--camera", "snapshot",
+                 "--views", "6", "--held-out", "1"]) == 0
+    cfg = load_station(cfg_path)
+    have = area_intrinsics(cfg)
+    assert set(have) == {"snapshot"} and have["snapshot"].has_distortion
+
+    _, images, reported, _ = snapshot_views
+    rgbd_intr = station_truth(cfg).depth_intrinsics  # what the sim's RGB-D reports with its frames
+    depth = np.full((rgbd_intr.height, rgbd_intr.width), 800.0, np.float32)
+    color = np.zeros(depth.shape + (3,), np.uint8)
+    view = SnapshotView(0.0, DepthFrame(depth, rgbd_intr, 0, color=color),
+                        SnapshotFrame(np.repeat(images[0][..., None], 3, axis=2).astype(np.uint16),
+                                      np.array([700.0, 800.0, 900.0]), reported, 0, 25.0))
+    (out,), done = undistort_views([view], have)
+    assert done == {"depth": "reported by the sensor", "snapshot": "intrinsics file"}
+    assert out.spectral.intrinsics == have["snapshot"].undistorted()
+    assert not out.rgbd.intrinsics.has_distortion and out.rgbd.depth_mm.shape == depth.shape
+    assert out.spectral.cube.dtype == np.uint16 and out.spectral.cube.shape == view.spectral.cube.shape
