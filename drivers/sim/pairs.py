@@ -72,7 +72,7 @@ def simulate_pair(world: SimWorld, angle_deg: float = 0.0, noise: bool = True, s
     else:
         t = 0.0
     d, s = cfg.devices.depth, cfg.devices.snapshot_camera
-    intr_d = d.intrinsics.to_intrinsics()
+    intr_d = world.truth.depth_intrinsics  # the RGB-D's lens: renders the colour, reported with the frame
     mapping, ren, visible, projected = true_mapping(world, t)
     color = world.rgb_render(world.truth.depth_pose, intr_d, t, exposure_ms=10.0)
     rng = np.random.default_rng(seed)
