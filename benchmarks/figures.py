@@ -136,6 +136,17 @@ ROWS: tuple[Row, ...] = (
         ceiling="against the ideal line image"),
     Row("realism: 20-frame ToF averaging gain / sqrt(20), independent / correlated (rho 0.5) noise", "realism",
         ("tof_20_frame_averaging_gain_rho_0_ratio_to_sqrt20", "tof_20_frame_averaging_gain_rho_0.5_ratio_to_sqrt20")),
+    # ---- lens distortion and lamps from data (issue 15, geometric)
+    Row("pushbroom gauge fit with the lens's k1: focal length error %, k1 fitted fit / pinhole fit focal error %",
+        "lens", ("pushbroom_lens_x1_k1_fit_focal_error", "pushbroom_lens_x1_pinhole_fit_focal_error"), "", "<= 0.1 / -"),
+    Row("snapshot intrinsics (calibrate intrinsics, 16 target views): held-out reprojection px; ray map error px "
+        "up to a turn, fitted / nominal pinhole", "lens",
+        ("snapshot_held_out_rms", "snapshot_ray_map_error_up_to_turn", "snapshot_nominal_pinhole_ray_map_error"),
+        "", "<= 0.3 / - / -"),
+    Row("snapshot lamp position from the reference hemispheres' shading, mm: from calibration / tape-measured "
+        "nominal", "lens", ("lamp_from_data_error", "lamp_nominal_error"), "", "<= 10"),
+    Row("lamp position from the hemispheres with the true snapshot camera, mm", "lens",
+        ("lamp_ceiling_true_camera_error",), "", "", ceiling="the sim's true snapshot camera pose and lens"),
     Row("SIGKILL mid-scan: lines readable / lines flushed", "faults", ("sigkill_recovery_ratio",), untraced="1.0"),
     Row("soak: captures with random faults, lines lost / lamps left on", "faults",
         ("soak_lines_lost", "soak_lamps_left_on"), untraced="0 / 0 over 200 captures"),
