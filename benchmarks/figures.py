@@ -137,7 +137,7 @@ ROWS: tuple[Row, ...] = (
     Row("realism: 20-frame ToF averaging gain / sqrt(20), independent / correlated (rho 0.5) noise", "realism",
         ("tof_20_frame_averaging_gain_rho_0_ratio_to_sqrt20", "tof_20_frame_averaging_gain_rho_0.5_ratio_to_sqrt20")),
     # ---- lens distortion and lamps from data (issue 15, geometric)
-    Row("pushbroom gauge fit with the lens's k1: focal length error %, k1 fitted fit / pinhole fit focal error %",
+    Row("pushbroom gauge fit, focal length error %: fitting the lens k1 / a plain pinhole fit",
         "lens", ("pushbroom_lens_x1_k1_fit_focal_error", "pushbroom_lens_x1_pinhole_fit_focal_error"), "", "<= 0.1 / -"),
     Row("snapshot intrinsics (calibrate intrinsics, 16 target views): held-out reprojection px; ray map error px "
         "up to a turn, fitted / nominal pinhole", "lens",
