@@ -23,6 +23,20 @@ with the ``_ideal`` suffix):
 Timings (``calibration_seconds``, ``capture_seconds`` and ``processing_seconds`` per capture) are
 wall clock on the sim (virtual time: the stage's travel is not waited for, rendering is), on a
 machine shared with other work: the load is recorded with the run (benchmarks/results/*.run.json).
+
+Running it: ``python -m benchmarks endtoend`` (both families, each in its own process, realistic
+then ideal; ``PLANTFUSE_ENDTOEND_PARALLEL=0`` runs them one after the other). One family:
+``PLANTFUSE_ENDTOEND_FAMILIES=snapshot python -m benchmarks endtoend`` keeps the other family's
+committed figures. ``PLANTFUSE_ENDTOEND_KEEP=/some/dir`` keeps the work folder (stations,
+calibrations, captures, products); with ``PLANTFUSE_ENDTOEND_RESUME=1`` as well, a rerun reuses
+the calibrations and captures found there and only scores again (after a scorer change).
+
+Sizes (:class:`benchmarks.endtoend_station.Sizes`), reduced to fit 30 minutes on two shared cores
+where the figures do not depend on them: 60 bands (10 nm, the red edge and NDVI bands are
+there), 4 snapshot views per capture (the multiview figure is a mean over view pairs), 9 views
+for ``calibrate registration``, every 14th of the 70 reference-rig positions and 40 epochs for
+``calibrate reference`` (the correction figures do depend on the reference model: a fuller
+calibration may do better). ``--quick``: 2 plants, every 35th rig position, 20 epochs.
 """
 
 from __future__ import annotations
@@ -200,6 +214,30 @@ def run_family(family: str, ideal: bool, work: Path, sizes: Sizes, log: list[str
 FAMILIES = ("pushbroom", "snapshot")
 
 
+def _family_job(family: str, work: Path, sizes: Sizes, quick: bool, source: tuple[str, bool]) -> None:
+    """One family, realistic then ideal, with a run record each; writes
+    ``work/<family>.part.json`` (figures, records, log) even when it fails part way."""
+    from benchmarks.__main__ import run_record
+
+    figs: dict[str, float] = {}
+    records: dict[str, dict] = {}
+    log: list[str] = []
+    try:
+        for ideal in (False, True):
+            t0 = time.perf_counter()
+            load0 = os.getloadavg()[0]
+            figs.update(run_family(family, ideal, work, sizes, log))
+            tag = family + ("_ideal" if ideal else "")
+            records[tag] = run_record(f"endtoend {tag}", quick, load0, time.perf_counter() - t0, source)
+            print(f"  ({tag}: {time.perf_counter() - t0:.0f} s, load {load0:.1f} at its start)", flush=True)
+    except Exception as e:
+        log.append(f"{family} failed: {type(e).__name__}: {e}")
+        raise
+    finally:
+        (Path(work) / f"{family}.part.json").write_text(json.dumps(
+            {"figures": figs, "records": records, "log": log}, default=float))
+
+
 def run(quick: bool = False, families: tuple[str, ...] | None = None) -> list[Figure]:
     """Both families; ``PLANTFUSE_ENDTOEND_FAMILIES=pushbroom`` (or snapshot) runs one and keeps
     the other's figures from benchmarks/results/endtoend.json (each family's own run record is in
@@ -216,20 +254,41 @@ def run(quick: bool = False, families: tuple[str, ...] | None = None) -> list[Fi
     figs: dict[str, float] = {}
     records: dict[str, dict] = {}
     log: list[str] = []
-    from benchmarks.__main__ import run_record, source_state
+    from benchmarks.__main__ import source_state
 
     source = source_state()
     keep = os.environ.get("PLANTFUSE_ENDTOEND_KEEP")
     work = Path(keep) if keep else Path(tempfile.mkdtemp(prefix="plantfuse-endtoend-"))
+    parallel = len(families) > 1 and os.environ.get("PLANTFUSE_ENDTOEND_PARALLEL", "1") == "1"
     try:
+        if parallel:  # one process per family (the machine has two cores); each writes its part
+            import multiprocessing
+
+            ctx = multiprocessing.get_context("spawn")
+            procs = [ctx.Process(target=_family_job, args=(f, work, sizes, quick, source), name=f"endtoend-{f}")
+                     for f in families]
+            for proc in procs:
+                proc.start()
+            for proc in procs:
+                proc.join()
+            failed = [f for f, proc in zip(families, procs) if proc.exitcode != 0]
+        else:
+            failed = []
+            for family in families:
+                try:
+                    _family_job(family, work, sizes, quick, source)
+                except Exception:  # noqa: BLE001 - the other family still runs; reported below
+                    failed.append(family)
         for family in families:
-            for ideal in (False, True):
-                t0 = time.perf_counter()
-                load0 = os.getloadavg()[0]
-                figs.update(run_family(family, ideal, work, sizes, log))
-                tag = family + ("_ideal" if ideal else "")
-                records[tag] = run_record(f"endtoend {tag}", quick, load0, time.perf_counter() - t0, source)
-                print(f"  ({tag}: {time.perf_counter() - t0:.0f} s)", flush=True)
+            part = work / f"{family}.part.json"
+            if part.exists():
+                doc = json.loads(part.read_text())
+                figs.update(doc["figures"])
+                records.update(doc["records"])
+                log += doc["log"]
+        if failed:
+            raise RuntimeError(f"endtoend: the {', '.join(failed)} family failed; see "
+                               f"benchmarks/results/endtoend.{'-'.join(families)}.log and the traceback above")
         results.mkdir(exist_ok=True)
         if set(families) != set(FAMILIES):  # keep the other family's figures and records (read now, at the end)
             if (results / "endtoend.json").exists():

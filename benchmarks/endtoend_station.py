@@ -25,12 +25,14 @@ ROOT = Path(__file__).resolve().parents[1]
 class Sizes:
     """What the benchmark reduces to fit its time budget (figures that do not depend on them)."""
 
-    plants: int = 5
+    plants: int = 5  # the issue's "at least five" per station
     pushbroom_bands: int = 60  # 10 nm over 400-1000 (582 in the paper): enough for the red edge
-    snapshot_views: int = 7  # < 8: captures register through the stored camera model (calibrate registration)
-    registration_views: int = 10  # the calibration capture of `calibrate registration` (>= its 8 views)
-    reference_stride: int = 10  # rig positions for `calibrate reference` (every 10th of 70: 7)
-    reference_epochs: int = 60
+    # 4 of the holder's 15 views: the multiview figure is a mean over view pairs, and < 8 views make
+    # the captures register through the stored camera model (calibrate registration), as a station does
+    snapshot_views: int = 4
+    registration_views: int = 9  # the calibration capture of `calibrate registration` (>= its 8 views, one spare)
+    reference_stride: int = 14  # rig positions for `calibrate reference` (every 14th of 70: 5)
+    reference_epochs: int = 40
 
 
 @dataclass(frozen=True)

@@ -76,3 +76,49 @@ def organise(values: np.ndarray, grid_index: np.ndarray, grid_shape: tuple[int, 
     out = np.full(tuple(grid_shape) + values.shape[1:], fill, dtype=np.result_type(values.dtype, np.asarray(fill)))
     out[grid_index[:, 0], grid_index[:, 1]] = values
     return out
+
+
+
+DEFAULT_MAX_KINK = 0.8
+
+
+def smooth_continuation(points: np.ndarray, horiz: np.ndarray, vert: np.ndarray, fx: float,
+                        max_kink: float = DEFAULT_MAX_KINK) -> tuple[np.ndarray, np.ndarray]:
+    """Drop the lattice edges where the surface does not continue smoothly: a *step* smaller than
+    the jump rule's (one leaf lying a few millimetres over another, two leaves meeting near the
+    stem at nearly the same height).
+
+    Along a row (or column), the edge ``i -> i+1`` has the step vector ``d_i = p_{i+1} - p_i``.
+    On a smooth surface it changes little from its neighbours ``d_{i-1}`` and ``d_{i+1}`` (by the
+    curvature times the pixel spacing squared: 0.1 mm for a blade cupped 8 mm over 25 mm at
+    1.6 mm pixels); at a step it differs from both by about the step's height. An edge is cut
+    when ``|d_i - d_{i-1}|`` or ``|d_i - d_{i+1}|`` exceeds ``max_kink`` pixel footprints, so the
+    edges on either side of a step go too (each side's rim pixels stay joined to their own leaf
+    across the other axis); a boundary that runs obliquely through the lattice then leaks far
+    less than with the step's own edge cut alone (on issue 16's generated plants, ideal sim,
+    three plants: 25 % mean leaf-area error at 0.8, 34 % with only the step's edge cut, 101 %
+    with neither; leaves that touch, within a millimetre, stay one part). This
+    is the second-difference (curvature) test of smoothness-constrained region growing
+    (Rabbani et al. 2006, ISPRS Archives XXXVI-5) on the organised grid. ``horiz``/``vert`` are
+    :func:`edge_ok`'s edges; returns the edges kept.
+    """
+    fp = _footprint(points, fx)
+
+    def along(ok: np.ndarray, axis: int) -> np.ndarray:
+        d = np.diff(points, axis=axis)  # d[i] = p[i+1] - p[i], the shape of ok (+3)
+        n = d.shape[axis]
+
+        def sl(a: int | None, b: int | None) -> tuple[slice, ...]:
+            return tuple(slice(a, b) if ax == axis else slice(None) for ax in range(2))
+
+        with np.errstate(invalid="ignore"):
+            change = np.linalg.norm(d[sl(1, None)] - d[sl(0, n - 1)], axis=-1)  # |d_i - d_{i-1}|, i >= 1
+        change = np.where(ok[sl(1, None)] & ok[sl(0, n - 1)], change, 0.0)
+        most = np.zeros(ok.shape)
+        most[sl(1, None)] = change
+        most[sl(0, n - 1)] = np.maximum(most[sl(0, n - 1)], change)
+        spacing = 0.5 * (fp[sl(0, -1)] + fp[sl(1, None)])
+        with np.errstate(invalid="ignore"):
+            return ok & ~(most > max_kink * spacing)
+
+    return along(horiz, 1), along(vert, 0)

@@ -8,7 +8,11 @@ soybean leaf with -90 < X < 20, 35 < Y < 121.9, 590 < Z < 630 mm, set by hand; k
 
 Leaves: connected components of the plant mask on the organised depth grid (4-neighbours),
 with the edges cut where the depth jumps (:func:`processing.depthgrid.edge_ok`), so that a leaf
-over another leaf or over the soil, touching it only in the image, is its own part. This was
+over another leaf or over the soil, touching it only in the image, is its own part, and where
+the surface steps by less than a jump but does not continue smoothly
+(:func:`processing.depthgrid.smooth_continuation`: a leaf lying a few millimetres over another,
+two leaves meeting near the stem); the rim pixels that second cut isolates go back to their
+nearest leaf. This was
 chosen over Open3D's DBSCAN: the grid already gives each point its true neighbours, so there is
 no radius to tune against the point spacing (which grows with depth), it is linear in the
 number of points, and it is deterministic. Parts smaller than ``min_leaf_area_mm2`` (the stem
@@ -25,7 +29,7 @@ from scipy.sparse.csgraph import connected_components
 from drivers.geometry import Pose
 
 from .cloud import SpectralCloud
-from .depthgrid import DEFAULT_MAX_STRETCH, edge_ok, organise
+from .depthgrid import DEFAULT_MAX_KINK, DEFAULT_MAX_STRETCH, edge_ok, organise, smooth_continuation
 
 
 class SegmentationError(ValueError):
@@ -68,11 +72,15 @@ def plant_mask(cloud: SpectralCloud, ndvi_threshold: float = 0.5, box_mm: np.nda
 
 
 def label_leaves(cloud: SpectralCloud, plant: np.ndarray, fx: float | None = None, max_stretch: float = DEFAULT_MAX_STRETCH,
-                 min_leaf_area_mm2: float = 300.0) -> np.ndarray:
+                 min_leaf_area_mm2: float = 300.0, max_kink: float | None = DEFAULT_MAX_KINK) -> np.ndarray:
     """Leaf label per point (-1: not a leaf), parts numbered by decreasing size.
 
     ``fx`` is the depth camera's focal length in pixels (default: the cloud's meta); it sets the
     jump rule's pixel footprint, and the size filter uses each point's footprint ``(z / fx)^2``.
+    ``max_kink`` (pixel footprints; None: off) also cuts where the surface steps without a jump
+    (:func:`processing.depthgrid.smooth_continuation`): leaves lying a few millimetres over one
+    another, or meeting at the stem, are otherwise one part (issue 16: on crowded generated
+    plants four leaves came out as one).
     """
     fx = depth_fx(cloud) if fx is None else fx
     if cloud.grid_index is None or cloud.grid_shape is None:
@@ -84,6 +92,9 @@ def label_leaves(cloud: SpectralCloud, plant: np.ndarray, fx: float | None = Non
     mask = np.zeros((h, w), bool)
     mask[gi[plant, 0], gi[plant, 1]] = True
     horiz, vert, _ = edge_ok(grid, mask, fx, max_stretch)
+    jump_free = (horiz, vert)
+    if max_kink is not None:
+        horiz, vert = smooth_continuation(grid, horiz, vert, fx, max_kink)
     node = np.full((h, w), -1, np.int64)
     node[gi[:, 0], gi[:, 1]] = np.arange(len(cloud))
     r, c = np.nonzero(horiz)
@@ -101,7 +112,41 @@ def label_leaves(cloud: SpectralCloud, plant: np.ndarray, fx: float | None = Non
     big = [(a, k) for a, k in zip(areas, ids) if a >= min_leaf_area_mm2]
     for new, (_, k) in enumerate(sorted(big, key=lambda t: -t[0])):
         labels[comp == k] = new
+    if max_kink is not None:  # the pixels the step cut left alone go back to their nearest leaf
+        labels = _reattach(labels, plant, grid, gi, jump_free)
     return labels
+
+
+def _reattach(labels: np.ndarray, plant: np.ndarray, grid: np.ndarray, gi: np.ndarray,
+              edges: tuple[np.ndarray, np.ndarray], rounds: int = 3) -> np.ndarray:
+    """Give each plant pixel left without a leaf (a rim pixel next to a step loses its edges on
+    both sides along a row or column, and a corner pixel can be cut off whole) the label of the
+    nearest (3-D) labelled 4-neighbour that a jump-free edge joins it to; ``rounds`` times, so
+    fragments a few pixels wide are absorbed from their rim inward."""
+    h, w = grid.shape[:2]
+    lab = np.full((h, w), -1, np.int64)
+    lab[gi[:, 0], gi[:, 1]] = labels
+    want = np.zeros((h, w), bool)
+    want[gi[plant, 0], gi[plant, 1]] = True
+    horiz, vert = edges
+    for _ in range(rounds):
+        free = want & (lab < 0)
+        if not free.any():
+            break
+        best = np.full((h, w), np.inf)
+        new = lab.copy()
+        # (edge image, slice of this pixel, slice of its neighbour) for the four neighbours
+        s, e, a = slice(None), slice(None, -1), slice(1, None)
+        for ok, me, nb in ((horiz, (s, e), (s, a)), (horiz, (s, a), (s, e)),
+                           (vert, (e, s), (a, s)), (vert, (a, s), (e, s))):
+            d = np.linalg.norm(grid[me] - grid[nb], axis=-1)
+            take = ok & free[me] & (lab[nb] >= 0) & (d < best[me])
+            best[me] = np.where(take, d, best[me])
+            new[me] = np.where(take, lab[nb], new[me])
+        if (new == lab).all():
+            break
+        lab = new
+    return lab[gi[:, 0], gi[:, 1]]
 
 
 def depth_frame_points(cloud: SpectralCloud) -> np.ndarray:

@@ -179,8 +179,56 @@ def test_depth_jumps_split_leaves_and_cut_triangles() -> None:
     labels = label_leaves(both, np.ones(len(both), bool))
     assert len(set(labels[labels >= 0])) == 2
     assert len(set(labels[len(pts) - len(b.points_mm):])) == 1
-    # without the jump cut they would be one part
-    assert len(set(label_leaves(both, np.ones(len(both), bool), max_stretch=1e6).tolist()) - {-1}) == 1
+    # without the jump cut (and the smaller-step cut) they would be one part
+    assert len(set(label_leaves(both, np.ones(len(both), bool), max_stretch=1e6, max_kink=None).tolist()) - {-1}) == 1
+
+
+def _two_discs(gap_mm: float, noise_mm: float = 0.0) -> SpectralCloud:
+    """A flat disc with a smaller one ``gap_mm`` above it, overlapping it in the image."""
+    a = tilted_disc_cloud(0.0, radius=20.0, z0=600.0)
+    b = tilted_disc_cloud(0.0, radius=12.0, z0=600.0 - gap_mm)
+    shift = np.array([5, 5])  # b off the centre of a (10 px radius), over its rim
+    b_gi = b.grid_index + shift
+    in_b = {tuple(x) for x in b_gi}
+    keep_a = np.array([tuple(g) not in in_b for g in a.grid_index])
+    pose = Pose.from_dict(a.meta["depth_pose_station"])
+    intr = PinholeIntrinsics.from_dict(a.meta["depth_intrinsics"])
+    depth = np.full(a.grid_shape, np.nan)
+    depth[a.grid_index[keep_a, 0], a.grid_index[keep_a, 1]] = pose.inverse().apply(a.points_mm[keep_a])[:, 2]
+    ok = (b_gi[:, 0] < a.grid_shape[0]) & (b_gi[:, 1] < a.grid_shape[1])
+    depth[b_gi[ok, 0], b_gi[ok, 1]] = pose.inverse().apply(b.points_mm[ok])[:, 2]
+    depth += np.random.default_rng(3).normal(0.0, noise_mm, depth.shape)
+    rows, cols = np.nonzero(np.isfinite(depth))
+    pts = intr.unproject(depth)[rows, cols]
+    spectra = np.tile([0.05, 0.5], (len(pts), 1)).astype(np.float32)
+    return SpectralCloud(pose.apply(pts), spectra, a.wavelengths_nm, np.stack([rows, cols], 1), a.grid_shape,
+                         meta=a.meta)
+
+
+@pytest.mark.parametrize("gap_mm", [3.0, 6.0])
+def test_a_leaf_lying_a_few_mm_over_another_is_its_own_leaf(gap_mm) -> None:
+    """Issue 16: steps smaller than the jump rule's (10 mm at these 2.5 mm pixels) joined leaves
+    lying on one another; the smooth-continuation cut splits them, and only them."""
+    both = _two_discs(gap_mm)
+    plant = np.ones(len(both), bool)
+    assert len(set(label_leaves(both, plant, max_kink=None).tolist()) - {-1}) == 1
+    labels = label_leaves(both, plant)
+    assert len(set(labels.tolist()) - {-1}) == 2
+    (big, small) = leaf_traits(both, labels)
+    assert abs(small.area_cm2 - np.pi * 12.0**2 / 100) / (np.pi * 12.0**2 / 100) < 0.1
+
+
+@pytest.mark.parametrize("incl", [0.0, 35.0, 63.1])
+def test_a_noisy_tilted_leaf_stays_one_leaf(incl) -> None:
+    cloud = tilted_disc_cloud(incl)
+    pose = Pose.from_dict(cloud.meta["depth_pose_station"])
+    local = pose.inverse().apply(cloud.points_mm)
+    rng = np.random.default_rng(1)
+    local *= (1.0 + rng.normal(0.0, 0.3, len(local)) / local[:, 2])[:, None]  # 0.3 mm along the rays
+    noisy = SpectralCloud(pose.apply(local), cloud.spectra, cloud.wavelengths_nm, cloud.grid_index,
+                          cloud.grid_shape, meta=cloud.meta)
+    labels = label_leaves(noisy, np.ones(len(noisy), bool))
+    assert (labels == 0).mean() > 0.98, np.unique(labels, return_counts=True)
 
 
 def test_grid_triangles_of_a_plane_and_a_step() -> None:

@@ -99,3 +99,31 @@ def test_a_reference_rig_in_front_of_the_station_is_not_replaced_by_a_plant() ->
     rig = world.scene
     world.present_plant("reference-00")
     assert world.scene is rig
+
+
+def test_generated_leaves_never_pass_through_each_other() -> None:
+    """Issue 16: about one leaf pair in three interpenetrated before the generator checked it, and
+    the depth surface ran from one leaf into the other without a step."""
+    from drivers.sim.plants import LEAF_CLEARANCE_MM, blades_collide, leaf_mesh
+
+    for seed in (0, 7):
+        for k in range(1, 9):
+            draw = draw_plant(plant_seed(seed, f"e2e-plant-{k:02d}"))
+            assert len(draw.leaves) >= 3
+            meshes = [leaf_mesh((0.0, 0.0, 0.0), leaf) for leaf in draw.leaves]
+            for i in range(len(meshes)):
+                for j in range(i + 1, len(meshes)):
+                    assert not blades_collide(meshes[i], meshes[j], 0.9 * LEAF_CLEARANCE_MM), (seed, k, i, j)
+
+
+def test_blade_collision_sees_crossing_and_near_blades() -> None:
+    from drivers.sim.plants import blades_collide
+    from drivers.sim.scene import plane_mesh
+
+    flat = plane_mesh(-20, -20, 20, 20, 0.0)
+    assert not blades_collide(flat, plane_mesh(-20, -20, 20, 20, 5.0), 1.0)
+    assert blades_collide(flat, plane_mesh(-20, -20, 20, 20, 0.5), 1.0)
+    v, t = plane_mesh(-20, -20, 20, 20, 0.0)
+    upright = (v[:, [0, 2, 1]] + np.array([0.0, 0.0, -10.0]), t)  # a vertical blade through the flat one
+    assert blades_collide(flat, upright, 0.0)
+    assert not blades_collide(flat, (upright[0] + np.array([100.0, 0.0, 0.0]), t), 1.0)

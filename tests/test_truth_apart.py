@@ -142,9 +142,20 @@ def test_shipped_geometry_is_a_survey_not_the_truth(name) -> None:
 def test_in_the_endtoend_benchmark_only_the_scorer_reads_the_truth() -> None:
     """Issue 16: calibration and capture run as a user runs them; the station files are written
     (the simulation section set, never read back) by endtoend_station; endtoend_score reads the
-    truth, and nothing else in the benchmark does."""
+    truth, and nothing else in the benchmark does (every endtoend module, present or future)."""
     bench = ROOT / "benchmarks"
-    assert truth_reads((bench / "bench_endtoend.py").read_text()) == []
+    modules = sorted({*bench.glob("endtoend*.py"), *bench.glob("bench_endtoend*.py")})
+    assert {p.name for p in modules} >= {"bench_endtoend.py", "endtoend_station.py", "endtoend_score.py"}
+    for p in modules:
+        if p.name in ("endtoend_score.py", "endtoend_station.py"):
+            continue
+        assert truth_reads(p.read_text()) == [], p.name
+    # the runner hands the scorer only what is on disk: paths, the plant id and the station's own
+    # white-board capture; it never builds a SimWorld or reads a scene's objects
+    runner = (bench / "bench_endtoend.py").read_text()
+    for node in ast.walk(ast.parse(runner)):
+        if isinstance(node, ast.Attribute):
+            assert node.attr not in {"objects", "leaves", "leaf_truth", "from_config", "present_plant"}, node.attr
     station_reads = truth_reads((bench / "endtoend_station.py").read_text())
     assert {what for _, what in station_reads} <= {"'simulation' key"}, station_reads
     src = (bench / "endtoend_station.py").read_text()
@@ -152,3 +163,48 @@ def test_in_the_endtoend_benchmark_only_the_scorer_reads_the_truth() -> None:
         if isinstance(node, ast.Attribute):
             assert node.attr not in TRUTH_ATTRIBUTES, node.attr
     assert truth_reads((bench / "endtoend_score.py").read_text()), "the scorer is the truth's reader"
+
+
+class _Poison:
+    """Stands for the simulation section: any use of it fails the test."""
+
+    def __getattr__(self, name):
+        raise AssertionError(f"processing read the simulation section (.{name})")
+
+    def __bool__(self):
+        raise AssertionError("processing tested the simulation section")
+
+    def __eq__(self, other):
+        raise AssertionError("processing compared the simulation section")
+
+    __hash__ = None  # type: ignore[assignment]
+
+
+def test_processing_runs_with_the_truth_poisoned(monkeypatch) -> None:
+    """The dynamic side of the static check: a recorded sim capture is processed with its station
+    file's ``simulation`` section replaced by an object that fails on any use and the sim's truth
+    functions raising; the pipeline gives the same products as with them."""
+    import dataclasses
+
+    import drivers.sim.truth as truth_mod
+    from drivers.sim.world import SimWorld
+    from fusion_sim import cached_capture
+    from plantfuse_station.stages.pipeline import run_pipeline
+
+    cap = cached_capture("fusion_small.yaml")
+    clean = run_pipeline(cap.inputs, Path(__import__("tempfile").mkdtemp()), ["fusion", "traits"])
+    assert clean.errors == {}
+
+    def refuse(*a, **k):
+        raise AssertionError("processing asked the simulator for its truth")
+
+    monkeypatch.setattr(truth_mod, "station_truth", refuse)
+    monkeypatch.setattr(SimWorld, "from_config", classmethod(lambda cls, *a, **k: refuse()))
+    station = cap.inputs.station.model_copy(update={"simulation": _Poison()})
+    poisoned = dataclasses.replace(cap.inputs, station=station)
+    out = run_pipeline(poisoned, Path(__import__("tempfile").mkdtemp()), ["fusion", "traits"])
+    assert out.errors == {}, out.errors
+    assert out.metrics["leaf_count"] == clean.metrics["leaf_count"]
+    np.testing.assert_allclose(out.metrics["leaf_area_cm2"], clean.metrics["leaf_area_cm2"])
+    (a,), (b,) = clean.data["clouds"], out.data["clouds"]
+    np.testing.assert_array_equal(a.points_mm, b.points_mm)
