@@ -122,3 +122,39 @@ def smooth_continuation(points: np.ndarray, horiz: np.ndarray, vert: np.ndarray,
             return ok & ~(most > max_kink * spacing)
 
     return along(horiz, 1), along(vert, 0)
+
+
+def flying_pixels(depth_mm: np.ndarray, fx: float, max_stretch: float = DEFAULT_MAX_STRETCH) -> np.ndarray:
+    """Depth pixels that lie between two surfaces: a ToF pixel over a depth jump mixes the near
+    and the far return (a "flying pixel", and averaging frames does not remove it: the average
+    of mixed returns is mixed too). A pixel is flagged when its 3 x 3 neighbourhood spans more
+    than two jumps and its depth is more than one jump (the jump rule's limit for a diagonal
+    neighbour, ``max_stretch * sqrt(2)`` pixel footprints) from both the nearest and the farthest
+    depth around it, and fewer than four of its eight neighbours lie within a jump of it. A
+    genuine rim pixel is near one end of the range (its own surface's neighbours are within a
+    jump); a pixel of a middle surface where three meet has four or more neighbours on its own
+    surface; a run of mixed pixels along an edge has mostly two or three (the run's own). On
+    issue 16's realistic sim (ToF flying pixels at half the edge pixels of each frame, 20 frames
+    averaged) this takes the plant points' mean error from 1.4-1.7 mm to 0.5-0.6 mm; on the
+    ideal sim's default plant it drops 9 of some 8000 pixels and no leaf area changes. Boolean
+    image, False where the depth is invalid."""
+    from scipy import ndimage
+
+    z = np.asarray(depth_mm, float)
+    valid = np.isfinite(z) & (z > 0)
+    lo = ndimage.minimum_filter(np.where(valid, z, np.inf), size=3, mode="nearest")
+    hi = ndimage.maximum_filter(np.where(valid, z, -np.inf), size=3, mode="nearest")
+    jump = max_stretch * np.sqrt(2.0) * np.where(valid, z, 0.0) / fx
+    with np.errstate(invalid="ignore"):
+        between = valid & (hi - lo > 2 * jump) & (z - lo > jump) & (hi - z > jump)
+        if not between.any():
+            return between
+        padded = np.pad(np.where(valid, z, np.nan), 1, constant_values=np.nan)
+        h, w = z.shape
+        near = np.zeros(z.shape, int)
+        for dr in (-1, 0, 1):
+            for dc in (-1, 0, 1):
+                if dr or dc:
+                    nb = padded[1 + dr:1 + dr + h, 1 + dc:1 + dc + w]
+                    near += np.abs(nb - z) <= jump
+        return between & (near < 4)

@@ -18,6 +18,8 @@ image coordinate and the corresponding pixel value was assigned to each point"),
    rarely shares a cube pixel with what it hides, each point is also tested by a ray toward the
    camera's centre *at its own imaging time* against the triangulated depth surface
    (``occlusion="raycast"``, Open3D);
+   before all this, depth pixels that lie between two surfaces (ToF flying pixels,
+   :func:`processing.depthgrid.flying_pixels`) are dropped (``drop_flying_pixels``);
 5. the cube is sampled bilinearly in (u, v), streamed in blocks of lines (points sorted by
    ``u``; only the lines some point needs are read), so a cube that is a ``numpy.memmap``
    larger than memory is never loaded whole; the pages of each block are released after use.
@@ -42,7 +44,7 @@ from calibration.model import PushbroomCalibration
 from drivers.geometry import PinholeIntrinsics
 
 from .cloud import SpectralCloud
-from .depthgrid import DEFAULT_MAX_STRETCH, grid_triangles
+from .depthgrid import DEFAULT_MAX_STRETCH, flying_pixels, grid_triangles
 
 
 class FusionError(ValueError):
@@ -58,6 +60,7 @@ class FusionOptions:
     max_stretch: float = DEFAULT_MAX_STRETCH  # depth-jump rule of the surface used for ray tests
     block_bytes: int = 32 << 20  # cube bytes per block of lines
     release_pages: bool = True  # madvise(DONTNEED) each block of a memmap after use
+    drop_flying_pixels: bool = True  # depth pixels between two surfaces (processing.depthgrid.flying_pixels)
 
 
 def validate_inputs(depth_mm: np.ndarray, intrinsics: PinholeIntrinsics, cube: np.ndarray,
@@ -120,6 +123,10 @@ def fuse_pushbroom(depth_mm: np.ndarray, intrinsics: PinholeIntrinsics, calibrat
     grid = intrinsics.unproject(depth_mm)  # (H, W, 3) depth frame
     valid = np.isfinite(depth_mm) & (depth_mm > 0)
     counts["invalid_depth"] = int((~valid).sum())
+    if options.drop_flying_pixels:  # a mixed ToF return is no surface point (issue 16: 1.4 -> 0.5 mm)
+        fly = flying_pixels(depth_mm, intrinsics.fx, options.max_stretch)
+        counts["flying_pixels"] = int(fly.sum())
+        valid &= ~fly
     flat = np.flatnonzero(valid)
     pts = grid.reshape(-1, 3)[flat]
     p_star, v, x_cam = calibration.project(pts, depth_stage_position_mm)

@@ -122,7 +122,7 @@ def test_fusion_of_a_flat_scene_samples_the_line_the_point_crossed() -> None:
     c = cloud.meta["counts"]
     assert c["invalid_depth"] == 5
     assert c["invalid_depth"] + c["outside_scan"] + c["outside_line"] + c["behind_camera"] + c["fused"] \
-        + c.get("occluded_zbuffer", 0) + c.get("occluded_raycast", 0) == 24 * 32
+        + c.get("occluded_zbuffer", 0) + c.get("flying_pixels", 0) + c.get("occluded_raycast", 0) == 24 * 32
     # station-frame points lie on the plane z = 0; the view vector reaches the camera height
     np.testing.assert_allclose(cloud.points_mm[:, 2], 0.0, atol=1e-6)
     np.testing.assert_allclose(cloud.view_origin_mm[:, 2], 500.0, atol=1e-6)
@@ -321,3 +321,20 @@ def test_without_station_pose_the_cloud_stays_in_the_depth_frame() -> None:
     (t,) = leaf_traits(cloud, labels)
     assert np.isnan(t.inclination_deg)  # no vertical in the depth sensor's frame
     assert t.area_cm2 > 0
+
+
+def test_flying_pixels_between_two_surfaces_are_found_and_rims_kept() -> None:
+    from processing.depthgrid import flying_pixels
+
+    depth = np.full((20, 20), 700.0)
+    depth[5:15, 5:15] = 560.0  # a leaf 140 mm over the floor, 2.3 mm pixels at fx 300
+    depth[5:15, 15] = 630.0  # a run of mixed returns down its right edge
+    depth[4, 4] = 640.0  # and one alone off its corner
+    fly = flying_pixels(depth, 300.0)
+    assert fly[5:15, 15].all() and fly[4, 4]
+    assert fly.sum() == 11  # the leaf (its rim too) and the floor stay
+    # where three surfaces meet, the middle one keeps its pixels but for its one corner pixel
+    three = np.full((20, 20), 700.0)
+    three[:, :10] = 560.0
+    three[10:, 10:] = 630.0
+    assert flying_pixels(three, 300.0).sum() <= 1
