@@ -83,7 +83,8 @@ DEFAULT_MAX_KINK = 0.8
 
 
 def smooth_continuation(points: np.ndarray, horiz: np.ndarray, vert: np.ndarray, fx: float,
-                        max_kink: float = DEFAULT_MAX_KINK) -> tuple[np.ndarray, np.ndarray]:
+                        max_kink: float = DEFAULT_MAX_KINK, noise_sigmas: float = 1.5
+                        ) -> tuple[np.ndarray, np.ndarray]:
     """Drop the lattice edges where the surface does not continue smoothly: a *step* smaller than
     the jump rule's (one leaf lying a few millimetres over another, two leaves meeting near the
     stem at nearly the same height).
@@ -99,8 +100,13 @@ def smooth_continuation(points: np.ndarray, horiz: np.ndarray, vert: np.ndarray,
     three plants: 25 % mean leaf-area error at 0.8, 34 % with only the step's edge cut, 101 %
     with neither; leaves that touch, within a millimetre, stay one part). This
     is the second-difference (curvature) test of smoothness-constrained region growing
-    (Rabbani et al. 2006, ISPRS Archives XXXVI-5) on the organised grid. ``horiz``/``vert`` are
-    :func:`edge_ok`'s edges; returns the edges kept.
+    (Rabbani et al. 2006, ISPRS Archives XXXVI-5) on the organised grid. The limit is never
+    below ``noise_sigmas`` times the depth noise seen in those differences (robustly: their
+    median over the surface, which is mostly smooth, over 0.6745; 1.5 of them by default: 0.9 mm
+    on the ideal sim's 20-frame average, 1.4 mm on the realistic one's, under the 0.8-footprint
+    limit of 1.2 mm or near it), so a noisy depth image (one ToF frame, 1.4 mm on 2 mm pixels) is
+    not shattered into pixels: there the cut is weaker, and only larger steps are found. ``horiz``/``vert`` are :func:`edge_ok`'s edges; returns the
+    edges kept.
     """
     fp = _footprint(points, fx)
 
@@ -118,8 +124,14 @@ def smooth_continuation(points: np.ndarray, horiz: np.ndarray, vert: np.ndarray,
         most[sl(1, None)] = change
         most[sl(0, n - 1)] = np.maximum(most[sl(0, n - 1)], change)
         spacing = 0.5 * (fp[sl(0, -1)] + fp[sl(1, None)])
+        limit = max_kink * spacing
+        if noise_sigmas:  # never below the depth noise's own second differences
+            measured = change[ok[sl(1, None)] & ok[sl(0, n - 1)]]
+            if len(measured) >= 20:
+                sigma = float(np.median(measured)) / 0.6745  # |N(0, s)| has median 0.6745 s
+                limit = np.maximum(limit, noise_sigmas * sigma)
         with np.errstate(invalid="ignore"):
-            return ok & ~(most > max_kink * spacing)
+            return ok & ~(most > limit)
 
     return along(horiz, 1), along(vert, 0)
 
