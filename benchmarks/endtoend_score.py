@@ -7,6 +7,10 @@ imaged: drivers/sim/plants.py is deterministic in the plant id) and compares:
 * points: every fused point's distance to the nearest true surface (cloud-to-mesh, as
   CloudCompare's C2M; a shift along the surface is not seen), over the points whose nearest true
   surface is the plant;
+* snapshot spectra: the leaf under a point is the one its RGB-D pixel's true ray hits, the point
+  kept when the measured depth is within 3 mm of that hit's (not the nearest true surface within
+  3 mm: the realistic station's cloud sits 3-4 mm off the truth, its mounting being tape-measured,
+  and that gate kept only a fifth of the plant points);
 * leaves: the traits product's leaves matched one-to-one to the true leaves by centroid (nearest
   first, within 40 mm); a true leaf with no match counts as 100 % area error. ``occluded`` leaves
   are those the depth sensor sees less than 99.5 % of (rays from its true pose, leaf alone vs
@@ -329,7 +333,6 @@ def score_snapshot(station_yaml: Path, plant_id: str, mcap: Path, products: Path
         if not refl_path.exists() or not dn_path.exists():
             continue
         rot, off = _holder(world, view.angle_deg)
-        truth = TruthScene(world, off, rotation=rot)
         pts, refl, extra = read_ply(refl_path)
         dpts, dn, dextra = read_ply(dn_path)
         dn = _dn_of_points(dpts, dn, pts)
@@ -354,9 +357,11 @@ def score_snapshot(station_yaml: Path, plant_id: str, mcap: Path, products: Path
         py = np.clip(np.rint(np.nan_to_num(uv[:, 1])).astype(int), 0, h - 1)
         flat = (dn - dark_dn) / np.maximum(white_dn[py, px] - dark_dn, 1e-6) * ptfe(wl)
 
-        dist, obj = truth.closest(pts)
-        leaf_of = np.array([o.leaf_id for o in truth.objects])[obj]
-        plant = (leaf_of >= 0) & (dist < 3.0) & np.all(np.isfinite(refl), 1)
+        # the leaf under each point: what its RGB-D pixel's true ray hits (not the nearest true
+        # surface: the station places the cloud with its tape-measured mounting, a few mm off the
+        # truth, and a 3-D gate would score only the points that error happens to spare)
+        leaf_of, z_true = _pixel_truth(world, rot, off, rows, cols)
+        plant = (leaf_of >= 0) & (np.abs(depth - z_true) < 3.0) & np.all(np.isfinite(refl), 1)
         epe += _end_point_errors(world, rot, off, rows[plant], cols[plant], uv[plant])
         flags = np.asarray(extra.get("reflectance_flags", np.zeros(len(pts), int)))
         good = plant & (flags == 0)
@@ -395,6 +400,20 @@ def score_snapshot(station_yaml: Path, plant_id: str, mcap: Path, products: Path
     used = bool(reg.get("camera_model", {}).get("used"))
     return SnapshotScore(plant_id, float(reg.get("ssim_mean", float("nan"))), rmse, tuple(flagged), leaves, mv,
                          epe if used else [])
+
+
+def _pixel_truth(world: SimWorld, rot: np.ndarray, off: np.ndarray, rows: np.ndarray, cols: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """Per RGB-D pixel, the leaf id (-1: no leaf) its true ray hits with the holder at (rot,
+    off), and the true depth (mm along the sensor's axis) of that hit."""
+    t = world.truth
+    rays = t.depth_intrinsics.pixel_rays()[rows, cols]
+    dirs = rays / np.linalg.norm(rays, axis=1, keepdims=True) @ t.depth_pose.rotation.T  # station frame
+    origin_pf = rot.T @ (t.depth_pose.translation - off)
+    hits = world.raycaster.cast(origin_pf, dirs @ rot)
+    leaf = np.where(hits.hit, world.raycaster.leaf_id[np.clip(hits.obj, 0, None)], -1)
+    z = t.depth_pose.inverse().apply(hits.point @ rot.T + off)[:, 2]
+    return leaf, np.where(hits.hit, z, np.nan)
 
 
 def _end_point_errors(world: SimWorld, rot: np.ndarray, off: np.ndarray, rows: np.ndarray, cols: np.ndarray,
