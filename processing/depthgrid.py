@@ -76,3 +76,97 @@ def organise(values: np.ndarray, grid_index: np.ndarray, grid_shape: tuple[int, 
     out = np.full(tuple(grid_shape) + values.shape[1:], fill, dtype=np.result_type(values.dtype, np.asarray(fill)))
     out[grid_index[:, 0], grid_index[:, 1]] = values
     return out
+
+
+
+DEFAULT_MAX_KINK = 0.8
+
+
+def smooth_continuation(points: np.ndarray, horiz: np.ndarray, vert: np.ndarray, fx: float,
+                        max_kink: float = DEFAULT_MAX_KINK, noise_sigmas: float = 1.5
+                        ) -> tuple[np.ndarray, np.ndarray]:
+    """Drop the lattice edges where the surface does not continue smoothly: a *step* smaller than
+    the jump rule's (one leaf lying a few millimetres over another, two leaves meeting near the
+    stem at nearly the same height).
+
+    Along a row (or column), the edge ``i -> i+1`` has the step vector ``d_i = p_{i+1} - p_i``.
+    On a smooth surface it changes little from its neighbours ``d_{i-1}`` and ``d_{i+1}`` (by the
+    curvature times the pixel spacing squared: 0.1 mm for a blade cupped 8 mm over 25 mm at
+    1.6 mm pixels); at a step it differs from both by about the step's height. An edge is cut
+    when ``|d_i - d_{i-1}|`` or ``|d_i - d_{i+1}|`` exceeds ``max_kink`` pixel footprints, so the
+    edges on either side of a step go too (each side's rim pixels stay joined to their own leaf
+    across the other axis); a boundary that runs obliquely through the lattice then leaks far
+    less than with the step's own edge cut alone (on issue 16's generated plants, ideal sim,
+    three plants: 25 % mean leaf-area error at 0.8, 34 % with only the step's edge cut, 101 %
+    with neither; leaves that touch, within a millimetre, stay one part). This
+    is the second-difference (curvature) test of smoothness-constrained region growing
+    (Rabbani et al. 2006, ISPRS Archives XXXVI-5) on the organised grid. The limit is never
+    below ``noise_sigmas`` times the depth noise seen in those differences (robustly: their
+    median over the surface, which is mostly smooth, over 0.6745; 1.5 of them by default: 0.9 mm
+    on the ideal sim's 20-frame average, 1.4 mm on the realistic one's, under the 0.8-footprint
+    limit of 1.2 mm or near it), so a noisy depth image (one ToF frame, 1.4 mm on 2 mm pixels) is
+    not shattered into pixels: there the cut is weaker, and only larger steps are found. ``horiz``/``vert`` are :func:`edge_ok`'s edges; returns the
+    edges kept.
+    """
+    fp = _footprint(points, fx)
+
+    def along(ok: np.ndarray, axis: int) -> np.ndarray:
+        d = np.diff(points, axis=axis)  # d[i] = p[i+1] - p[i], the shape of ok (+3)
+        n = d.shape[axis]
+
+        def sl(a: int | None, b: int | None) -> tuple[slice, ...]:
+            return tuple(slice(a, b) if ax == axis else slice(None) for ax in range(2))
+
+        with np.errstate(invalid="ignore"):
+            change = np.linalg.norm(d[sl(1, None)] - d[sl(0, n - 1)], axis=-1)  # |d_i - d_{i-1}|, i >= 1
+        change = np.where(ok[sl(1, None)] & ok[sl(0, n - 1)], change, 0.0)
+        most = np.zeros(ok.shape)
+        most[sl(1, None)] = change
+        most[sl(0, n - 1)] = np.maximum(most[sl(0, n - 1)], change)
+        spacing = 0.5 * (fp[sl(0, -1)] + fp[sl(1, None)])
+        limit = max_kink * spacing
+        if noise_sigmas:  # never below the depth noise's own second differences
+            measured = change[ok[sl(1, None)] & ok[sl(0, n - 1)]]
+            if len(measured) >= 20:
+                sigma = float(np.median(measured)) / 0.6745  # |N(0, s)| has median 0.6745 s
+                limit = np.maximum(limit, noise_sigmas * sigma)
+        with np.errstate(invalid="ignore"):
+            return ok & ~(most > limit)
+
+    return along(horiz, 1), along(vert, 0)
+
+
+def flying_pixels(depth_mm: np.ndarray, fx: float, max_stretch: float = DEFAULT_MAX_STRETCH) -> np.ndarray:
+    """Depth pixels that lie between two surfaces: a ToF pixel over a depth jump mixes the near
+    and the far return (a "flying pixel", and averaging frames does not remove it: the average
+    of mixed returns is mixed too). A pixel is flagged when its 3 x 3 neighbourhood spans more
+    than two jumps and its depth is more than one jump (the jump rule's limit for a diagonal
+    neighbour, ``max_stretch * sqrt(2)`` pixel footprints) from both the nearest and the farthest
+    depth around it, and fewer than four of its eight neighbours lie within a jump of it. A
+    genuine rim pixel is near one end of the range (its own surface's neighbours are within a
+    jump); a pixel of a middle surface where three meet has four or more neighbours on its own
+    surface; a run of mixed pixels along an edge has mostly two or three (the run's own). On
+    issue 16's realistic sim (ToF flying pixels at half the edge pixels of each frame, 20 frames
+    averaged) this takes the plant points' mean error from 1.4-1.7 mm to 0.5-0.6 mm; on the
+    ideal sim's default plant it drops 9 of some 8000 pixels and no leaf area changes. Boolean
+    image, False where the depth is invalid."""
+    from scipy import ndimage
+
+    z = np.asarray(depth_mm, float)
+    valid = np.isfinite(z) & (z > 0)
+    lo = ndimage.minimum_filter(np.where(valid, z, np.inf), size=3, mode="nearest")
+    hi = ndimage.maximum_filter(np.where(valid, z, -np.inf), size=3, mode="nearest")
+    jump = max_stretch * np.sqrt(2.0) * np.where(valid, z, 0.0) / fx
+    with np.errstate(invalid="ignore"):
+        between = valid & (hi - lo > 2 * jump) & (z - lo > jump) & (hi - z > jump)
+        if not between.any():
+            return between
+        padded = np.pad(np.where(valid, z, np.nan), 1, constant_values=np.nan)
+        h, w = z.shape
+        near = np.zeros(z.shape, int)
+        for dr in (-1, 0, 1):
+            for dc in (-1, 0, 1):
+                if dr or dc:
+                    nb = padded[1 + dr:1 + dr + h, 1 + dc:1 + dc + w]
+                    near += np.abs(nb - z) <= jump
+        return between & (near < 4)

@@ -122,7 +122,7 @@ def test_fusion_of_a_flat_scene_samples_the_line_the_point_crossed() -> None:
     c = cloud.meta["counts"]
     assert c["invalid_depth"] == 5
     assert c["invalid_depth"] + c["outside_scan"] + c["outside_line"] + c["behind_camera"] + c["fused"] \
-        + c.get("occluded_zbuffer", 0) + c.get("occluded_raycast", 0) == 24 * 32
+        + c.get("occluded_zbuffer", 0) + c.get("flying_pixels", 0) + c.get("occluded_raycast", 0) == 24 * 32
     # station-frame points lie on the plane z = 0; the view vector reaches the camera height
     np.testing.assert_allclose(cloud.points_mm[:, 2], 0.0, atol=1e-6)
     np.testing.assert_allclose(cloud.view_origin_mm[:, 2], 500.0, atol=1e-6)
@@ -178,8 +178,56 @@ def test_depth_jumps_split_leaves_and_cut_triangles() -> None:
     labels = label_leaves(both, np.ones(len(both), bool))
     assert len(set(labels[labels >= 0])) == 2
     assert len(set(labels[len(pts) - len(b.points_mm):])) == 1
-    # without the jump cut they would be one part
-    assert len(set(label_leaves(both, np.ones(len(both), bool), max_stretch=1e6).tolist()) - {-1}) == 1
+    # without the jump cut (and the smaller-step cut) they would be one part
+    assert len(set(label_leaves(both, np.ones(len(both), bool), max_stretch=1e6, max_kink=None).tolist()) - {-1}) == 1
+
+
+def _two_discs(gap_mm: float, noise_mm: float = 0.0) -> SpectralCloud:
+    """A flat disc with a smaller one ``gap_mm`` above it, overlapping it in the image."""
+    a = tilted_disc_cloud(0.0, radius=20.0, z0=600.0)
+    b = tilted_disc_cloud(0.0, radius=12.0, z0=600.0 - gap_mm)
+    shift = np.array([5, 5])  # b off the centre of a (10 px radius), over its rim
+    b_gi = b.grid_index + shift
+    in_b = {tuple(x) for x in b_gi}
+    keep_a = np.array([tuple(g) not in in_b for g in a.grid_index])
+    pose = Pose.from_dict(a.meta["depth_pose_station"])
+    intr = PinholeIntrinsics.from_dict(a.meta["depth_intrinsics"])
+    depth = np.full(a.grid_shape, np.nan)
+    depth[a.grid_index[keep_a, 0], a.grid_index[keep_a, 1]] = pose.inverse().apply(a.points_mm[keep_a])[:, 2]
+    ok = (b_gi[:, 0] < a.grid_shape[0]) & (b_gi[:, 1] < a.grid_shape[1])
+    depth[b_gi[ok, 0], b_gi[ok, 1]] = pose.inverse().apply(b.points_mm[ok])[:, 2]
+    depth += np.random.default_rng(3).normal(0.0, noise_mm, depth.shape)
+    rows, cols = np.nonzero(np.isfinite(depth))
+    pts = intr.unproject(depth)[rows, cols]
+    spectra = np.tile([0.05, 0.5], (len(pts), 1)).astype(np.float32)
+    return SpectralCloud(pose.apply(pts), spectra, a.wavelengths_nm, np.stack([rows, cols], 1), a.grid_shape,
+                         meta=a.meta)
+
+
+@pytest.mark.parametrize("gap_mm", [3.0, 6.0])
+def test_a_leaf_lying_a_few_mm_over_another_is_its_own_leaf(gap_mm) -> None:
+    """Issue 16: steps smaller than the jump rule's (10 mm at these 2.5 mm pixels) joined leaves
+    lying on one another; the smooth-continuation cut splits them, and only them."""
+    both = _two_discs(gap_mm)
+    plant = np.ones(len(both), bool)
+    assert len(set(label_leaves(both, plant, max_kink=None).tolist()) - {-1}) == 1
+    labels = label_leaves(both, plant)
+    assert len(set(labels.tolist()) - {-1}) == 2
+    (big, small) = leaf_traits(both, labels)
+    assert abs(small.area_cm2 - np.pi * 12.0**2 / 100) / (np.pi * 12.0**2 / 100) < 0.1
+
+
+@pytest.mark.parametrize("incl", [0.0, 35.0, 63.1])
+def test_a_noisy_tilted_leaf_stays_one_leaf(incl) -> None:
+    cloud = tilted_disc_cloud(incl)
+    pose = Pose.from_dict(cloud.meta["depth_pose_station"])
+    local = pose.inverse().apply(cloud.points_mm)
+    rng = np.random.default_rng(1)
+    local *= (1.0 + rng.normal(0.0, 0.3, len(local)) / local[:, 2])[:, None]  # 0.3 mm along the rays
+    noisy = SpectralCloud(pose.apply(local), cloud.spectra, cloud.wavelengths_nm, cloud.grid_index,
+                          cloud.grid_shape, meta=cloud.meta)
+    labels = label_leaves(noisy, np.ones(len(noisy), bool))
+    assert (labels == 0).mean() > 0.98, np.unique(labels, return_counts=True)
 
 
 def test_grid_triangles_of_a_plane_and_a_step() -> None:
@@ -272,3 +320,20 @@ def test_without_station_pose_the_cloud_stays_in_the_depth_frame() -> None:
     (t,) = leaf_traits(cloud, labels)
     assert np.isnan(t.inclination_deg)  # no vertical in the depth sensor's frame
     assert t.area_cm2 > 0
+
+
+def test_flying_pixels_between_two_surfaces_are_found_and_rims_kept() -> None:
+    from processing.depthgrid import flying_pixels
+
+    depth = np.full((20, 20), 700.0)
+    depth[5:15, 5:15] = 560.0  # a leaf 140 mm over the floor, 2.3 mm pixels at fx 300
+    depth[5:15, 15] = 630.0  # a run of mixed returns down its right edge
+    depth[4, 4] = 640.0  # and one alone off its corner
+    fly = flying_pixels(depth, 300.0)
+    assert fly[5:15, 15].all() and fly[4, 4]
+    assert fly.sum() == 11  # the leaf (its rim too) and the floor stay
+    # where three surfaces meet, the middle one keeps its pixels but for its one corner pixel
+    three = np.full((20, 20), 700.0)
+    three[:, :10] = 560.0
+    three[10:, 10:] = 630.0
+    assert flying_pixels(three, 300.0).sum() <= 1
