@@ -99,7 +99,8 @@ def test_intensity_baseline_is_reproducible(photo):
     moving, _ = _known_warp(photo, (190, 200), affine, bump_px=0.0)
     start = np.linalg.inv(np.vstack([_affine(-1.0, 1.0, 0.0, 75.0, 37.0), [0, 0, 1]]))
     a, b = (baselines.intensity(photo, moving, initial=start, iterations=40) for _ in range(2))
-    np.testing.assert_allclose(a.transform, b.transform, rtol=0, atol=1e-6)  # threads sum in any order
+    # threads sum in any order: ~1e-4 px apart under load (the wall-clock seed moved it by whole px)
+    np.testing.assert_allclose(a.transform, b.transform, rtol=0, atol=1e-3)
     with pytest.raises(ValueError, match="sitkWallClock"):
         baselines.intensity(photo, moving, seed=0)
 
