@@ -34,6 +34,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+from numpy.typing import ArrayLike
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
@@ -366,8 +367,8 @@ def platform_motion_camera(camera_pose: Pose) -> np.ndarray:
     return camera_pose.rotation.T @ np.array([0.0, -1.0, 0.0])
 
 
-def _rms(a: np.ndarray) -> float:
-    a = np.asarray(a, float)
+def _rms(values: ArrayLike) -> float:
+    a = np.asarray(values, float)
     return float(np.sqrt(np.mean(a ** 2))) if a.size else float("nan")
 
 
@@ -491,7 +492,7 @@ def fit_from_points(u: np.ndarray, v: np.ndarray, xyz_depth: np.ndarray, station
         cv = row0[:3] @ r3
         w = row0 - cv * p2 / lam
         w3 = w[:3] - (w[:3] @ rr2) * rr2
-        f = np.linalg.norm(w3)
+        f = float(np.linalg.norm(w3))
         r1 = w3 / f
         kx = -(w[:3] @ rr2) / f
         rot = np.vstack([r1, rr2, r3])  # rows: camera axes in the depth frame
