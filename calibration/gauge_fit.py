@@ -19,7 +19,7 @@ from scipy.spatial.transform import Rotation
 from drivers.geometry import PinholeIntrinsics
 
 from . import corners as cr
-from .fit import (GaugeFit, axis_aligned, compose, fit_line_camera, fit_rigid, robust_inliers, scan_step,
+from .fit import (GaugeFit, RigidFit, axis_aligned, compose, fit_line_camera, fit_rigid, robust_inliers, scan_step,
                   summarise, u_of_stage_position)
 from .gauge import PLANES, Gauge
 from .model import CalibrationError
@@ -86,7 +86,7 @@ def _complete(lat: cr.Lattice, gc: cr.GaugeCorners, predicted: np.ndarray, ij: n
 
 def depth_corners(depth_mm: np.ndarray, amplitude: np.ndarray, intrinsics: PinholeIntrinsics, gauge: Gauge,
                   stage_position_mm: float, camera_rotation: np.ndarray | None = None,
-                  rotation_fixed: bool = False) -> tuple[DepthCorners, object]:
+                  rotation_fixed: bool = False) -> tuple[DepthCorners, RigidFit]:
     """Gauge corners in the ToF IR image with their 3-D points, and the depth pose.
 
     The gauge looks the same after a half turn; a pinhole view cannot tell the two apart. Of
@@ -100,11 +100,11 @@ def depth_corners(depth_mm: np.ndarray, amplitude: np.ndarray, intrinsics: Pinho
     radius = max(2.0, 0.45 * lat.spacing_px)
     all_ij = np.concatenate([gauge.lattice_ids(p) for p in PLANES])
     all_plane = np.concatenate([np.full(len(gauge.lattice_ids(p)), k) for k, p in enumerate(PLANES)])
-    candidates = []
+    candidates: list[tuple[float, DepthCorners, RigidFit]] = []
     for h in hyps:
         rc, ij, plane = h.rc, h.ij, h.plane
         notes = list(h.notes)
-        rig = None
+        rig: RigidFit | None = None
         for _ in range(2):
             xyz, ok = cr.depth_points_at(depth_mm, intrinsics, rc, radius)
             if ok.sum() < 6:
@@ -119,6 +119,7 @@ def depth_corners(depth_mm: np.ndarray, amplitude: np.ndarray, intrinsics: Pinho
             front = pts[:, 2] > 0
             pred = intrinsics.project(pts[front])[:, ::-1]
             rc, ij, plane = _complete(lat, h, pred, all_ij[front], all_plane[front])
+        assert rig is not None  # the loop above runs twice and fits it each time
         if len(rc) < 0.5 * len(h.rc):
             notes.append(f"orientation {h.orientation.tolist()} rejected: its pose predicts only {len(rc)} corners")
             continue

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import lru_cache
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -23,6 +24,11 @@ from .mechanics import AxisMechanics
 from .render import Hits, Lamp, Raycaster, radiance
 from .scene import Scene, gauge_scene, hemisphere_scene, merge, plant_scene, white_panel_scene
 from .spectra import rgb_response, silicon_response
+
+if TYPE_CHECKING:
+    from plantfuse_station.config import SimulationConfig, StationConfig
+
+    from .truth import StationTruth
 
 LINE_CAMERA_K = 220.0  # DN per (W sr^-1 m^-2 ms) at peak response, before gain
 SNAPSHOT_K = 160.0
@@ -38,6 +44,15 @@ class LineCameraTruth:
 
 class SimWorld:
     """Everything the simulated devices share. Build with :meth:`from_config`."""
+
+    # Set by :meth:`from_config` only (a world built from a bare scene has none of them, and
+    # reading one raises AttributeError, as ``getattr(world, "sim_config", None)`` relies on).
+    config: StationConfig
+    sim_config: SimulationConfig
+    truth: StationTruth
+    positioner: AxisMechanics | None
+    _plant_scene: Scene | None
+    _previous_scene: Scene
 
     def __init__(self, scene: Scene, lamps: list[Lamp], seed: int = 0,
                  stage: AxisMechanics | None = None, rotation: AxisMechanics | None = None,

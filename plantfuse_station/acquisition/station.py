@@ -153,7 +153,7 @@ def build_station(cfg: StationConfig) -> Station:
     d = cfg.devices
     closers: list[Any] = []
     stage = _build_stage(d.stage, world, closers) if d.stage is not None else None
-    positioner = (_build_stage(d.positioner, world, closers, "positioner", # SimWorld.from_config sets its positioner (not declared on the class)
+    positioner = (_build_stage(d.positioner, world, closers, "positioner", # only SimWorld.from_config sets a positioner
                                   getattr(world, "positioner", None) if world else None)
                   if d.positioner is not None else None)
     rotation = _build_rotation(d.rotation, world, closers) if d.rotation is not None else None
