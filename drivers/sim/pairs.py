@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from drivers.base import DepthFrame, SnapshotFrame
+from plantfuse_station.config import SimRgbdConfig, SimSnapshotConfig, SimTofConfig
 
 from .devices import NoiseBank, sensor_dn
 from .world import SimWorld
@@ -35,6 +36,8 @@ def true_mapping(world: SimWorld, t: float, tol_mm: float = 1.5) -> tuple[np.nda
     truth = world.truth
     pd, ps = truth.depth_pose, truth.snapshot_pose
     intr_d, intr_s = truth.depth_intrinsics, truth.snapshot_intrinsics
+    if ps is None or intr_s is None:
+        raise ValueError("true_mapping: the station has no snapshot camera (devices.snapshot_camera is not set)")
     ren = world.depth_render(pd, intr_d, t)
     pts_cam = intr_d.unproject(ren["depth_mm"])  # NaN where no hit
     pts_s = ps.inverse().apply(pd.apply(pts_cam.reshape(-1, 3))).reshape(pts_cam.shape)
@@ -72,12 +75,17 @@ def simulate_pair(world: SimWorld, angle_deg: float = 0.0, noise: bool = True, s
     else:
         t = 0.0
     d, s = cfg.devices.depth, cfg.devices.snapshot_camera
+    if not isinstance(s, SimSnapshotConfig):
+        raise ValueError(f"simulate_pair: devices.snapshot_camera must be a simulated camera, not {type(s).__name__}")
     intr_d = world.truth.depth_intrinsics  # the RGB-D's lens: renders the colour, reported with the frame
     mapping, ren, visible, projected = true_mapping(world, t)
     color = world.rgb_render(world.truth.depth_pose, intr_d, t, exposure_ms=10.0)
     rng = np.random.default_rng(seed)
     z = ren["depth_mm"]
     if noise:
+        if not isinstance(d, (SimTofConfig, SimRgbdConfig)):
+            raise ValueError(f"simulate_pair: devices.depth has no noise model (a simulated sensor's "
+                             f"noise_mm_at_700), it is {type(d).__name__}")
         sigma = d.noise_mm_at_700 * (np.nan_to_num(z, nan=700.0) / 700.0) ** 2
         z = z + sigma * rng.standard_normal(z.shape)
     z = np.where((z >= d.min_range_mm) & (z <= d.max_range_mm), z, np.nan).astype(np.float32)
