@@ -89,7 +89,7 @@ class _Threaded(_SimConnection):
 
     def _executor(self) -> concurrent.futures.ThreadPoolExecutor:
         if self._pool is None:
-            self._pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix=f"sim-{self.name}")  # type: ignore[attr-defined]
+            self._pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix=f"sim-{self.name}")
         return self._pool
 
     async def _render(self, fn, *args):
@@ -115,8 +115,9 @@ class SimLinearStage(_SimConnection, LinearStage):
                  axis: AxisMechanics | None = None) -> None:
         super().__init__(name)
         self.world = world
-        self.axis: AxisMechanics = axis if axis is not None else world.stage  # default: the scanning stage
-        assert self.axis is not None
+        resolved = axis if axis is not None else world.stage  # default: the scanning stage
+        assert resolved is not None
+        self.axis: AxisMechanics = resolved
         self.travel_mm = (self.axis.low, self.axis.high)
         self.position_noise_mm = position_noise_mm
 
@@ -259,6 +260,8 @@ class SimLineCamera(_Threaded, LineScanCamera):
         self.frame_rate_hz = cfg.frame_rate_hz
         self.integration_ms = cfg.integration_ms
         truth = world.truth
+        if truth.line_camera_pose is None or truth.line_camera_optics is None:
+            raise ValueError(f"{name}: the simulated station has no line camera (devices.line_camera is not set)")
         self.truth = LineCameraTruth(truth.line_camera_pose, truth.line_camera_optics)
         sim = world.sim_config
         wl = self.wavelengths_nm
@@ -419,7 +422,7 @@ class SimLineCamera(_Threaded, LineScanCamera):
             self._task = None
             self._pulses = None
 
-    async def lines(self, timeout: float = 1.0) -> AsyncIterator[LineFrame]:  # type: ignore[override]
+    async def lines(self, timeout: float = 1.0) -> AsyncIterator[LineFrame]:
         if self._queue is None:
             raise DeviceFault(self.name, "acquisition not started")
         while True:
@@ -507,8 +510,11 @@ class SimSnapshotCamera(_Threaded, SnapshotCamera):
         self.world = world
         self.wavelengths_nm = cfg.bands.wavelengths()
         self.intrinsics = cfg.intrinsics.to_intrinsics()  # nominal: what the driver reports
-        self.true_intrinsics: PinholeIntrinsics = world.truth.snapshot_intrinsics  # hidden truth, renders
-        self.pose: Pose = world.truth.snapshot_pose  # hidden truth
+        truth = world.truth
+        if truth.snapshot_intrinsics is None or truth.snapshot_pose is None:
+            raise ValueError(f"{name}: the simulated station has no snapshot camera (devices.snapshot_camera is not set)")
+        self.true_intrinsics: PinholeIntrinsics = truth.snapshot_intrinsics  # hidden truth, renders
+        self.pose: Pose = truth.snapshot_pose  # hidden truth
         self.max_dn = (1 << cfg.bit_depth) - 1
         self.supersample = supersample
         self._noise = NoiseBank(world.device_rng(), size=1 << 21)

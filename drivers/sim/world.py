@@ -17,6 +17,7 @@ from functools import lru_cache
 from typing import TYPE_CHECKING
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from drivers.geometry import LineCameraOptics, PinholeIntrinsics, Pose
 
@@ -208,7 +209,7 @@ class SimWorld:
         on = self.lamps_on()
         return [(inv.apply(lamp.position_mm), lamp.intensity_w_sr) for lamp in on], on
 
-    def line_radiance(self, truth: LineCameraTruth, wl_nm: np.ndarray, stage_positions_mm: np.ndarray,
+    def line_radiance(self, truth: LineCameraTruth, wl_nm: np.ndarray, stage_positions_mm: ArrayLike,
                       ss_v: int = 3, band_scale: np.ndarray | None = None, scan_blur_mm: float = 0.0,
                       exposure_s: tuple[float, float] | None = None) -> np.ndarray:
         """Spectral radiance (pixels, bands) seen by a line camera whose exposure sweeps the
