@@ -12,7 +12,7 @@ coefficients, so edges (chessboard corners, leaf margins) are anti-aliased at al
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import open3d as o3d
@@ -22,6 +22,9 @@ from drivers.geometry import Pose
 from .brdf import cook_torrance_factors
 from .scene import Scene
 from .spectra import SPECTRA, blackbody_shape
+
+if TYPE_CHECKING:
+    from threadpoolctl import ThreadpoolController
 
 RADIANT_EFFICIENCY = 0.15  # fraction of electrical power radiated in 400-1000 nm by a halogen lamp
 
@@ -91,11 +94,11 @@ class Raycaster:
         self._rc = o3d.t.geometry.RaycastingScene()
         self.basis = scene.spectra_names() + ["flat"]
         self._basis_index = {n: i for i, n in enumerate(self.basis)}
-        self._tri_offset = []
+        self._tri_offset: list[int] = []
         for obj in scene.objects:
             mesh = o3d.t.geometry.TriangleMesh()
-            mesh.vertex.positions = o3d.core.Tensor(obj.vertices.astype(np.float32))
-            mesh.triangle.indices = o3d.core.Tensor(obj.triangles.astype(np.int32))
+            mesh.vertex.positions = o3d.core.Tensor(obj.vertices.astype(np.float32))  # type: ignore[call-overload]  # open3d's stub wrongly requires dtype and device
+            mesh.triangle.indices = o3d.core.Tensor(obj.triangles.astype(np.int32))  # type: ignore[call-overload]  # open3d's stub wrongly requires dtype and device
             self._rc.add_triangles(mesh)
         n = len(scene.objects)
         mats = [o.material for o in scene.objects]
@@ -115,7 +118,7 @@ class Raycaster:
         """Cast rays (platform frame; ``dirs`` unit) and return the hits."""
         origins = np.broadcast_to(origins, dirs.shape)
         rays = np.concatenate([origins, dirs], axis=-1).astype(np.float32).reshape(-1, 6)
-        ans = self._rc.cast_rays(o3d.core.Tensor(rays))
+        ans = self._rc.cast_rays(o3d.core.Tensor(rays))  # type: ignore[call-overload]  # open3d's stub wrongly requires dtype and device
         t = ans["t_hit"].numpy().astype(float)
         hit = np.isfinite(t)
         gid = ans["geometry_ids"].numpy().astype(np.int64)
@@ -134,7 +137,8 @@ class Raycaster:
                 if sel.any():
                     ob = self.scene.objects[i]
                     tri = ob.triangles[prim[sel]]
-                    vn = ob.vertex_normals  # type: ignore[assignment]
+                    vn = ob.vertex_normals
+                    assert vn is not None  # ``smooth`` holds only objects with vertex normals
                     u, v = uv[sel, 0], uv[sel, 1]
                     n = (1 - u - v)[:, None] * vn[tri[:, 0]] + u[:, None] * vn[tri[:, 1]] + v[:, None] * vn[tri[:, 2]]
                     normal[sel] = n / np.linalg.norm(n, axis=1, keepdims=True)
@@ -150,7 +154,7 @@ class Raycaster:
         dist = np.linalg.norm(vec, axis=1)
         d = vec / dist[:, None]
         rays = np.concatenate([start, d], axis=1).astype(np.float32)
-        t = self._rc.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
+        t = self._rc.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()  # type: ignore[call-overload]  # open3d's stub wrongly requires dtype and device
         return t < dist * 0.999
 
     # ------------------------------------------------------------------ appearance
@@ -238,7 +242,7 @@ def dirs_to_platform(carrier: Pose, dirs_station: np.ndarray) -> np.ndarray:
     return np.asarray(dirs_station) @ carrier.rotation  # R^T applied to row vectors
 
 
-_blas: object | None = None
+_blas: ThreadpoolController | None = None
 
 
 def _single_threaded_blas():
@@ -250,7 +254,7 @@ def _single_threaded_blas():
         from threadpoolctl import ThreadpoolController
 
         _blas = ThreadpoolController()
-    return _blas.limit(limits=1, user_api="blas")  # type: ignore[attr-defined]
+    return _blas.limit(limits=1, user_api="blas")
 
 
 def radiance(coef: np.ndarray, lamp_spectra: np.ndarray, basis: np.ndarray) -> np.ndarray:
