@@ -14,8 +14,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import lru_cache
+from typing import TYPE_CHECKING
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from drivers.geometry import LineCameraOptics, PinholeIntrinsics, Pose
 
@@ -23,6 +25,11 @@ from .mechanics import AxisMechanics
 from .render import Hits, Lamp, Raycaster, radiance
 from .scene import Scene, gauge_scene, hemisphere_scene, merge, plant_scene, white_panel_scene
 from .spectra import rgb_response, silicon_response
+
+if TYPE_CHECKING:
+    from plantfuse_station.config import SimulationConfig, StationConfig
+
+    from .truth import StationTruth
 
 LINE_CAMERA_K = 220.0  # DN per (W sr^-1 m^-2 ms) at peak response, before gain
 SNAPSHOT_K = 160.0
@@ -38,6 +45,15 @@ class LineCameraTruth:
 
 class SimWorld:
     """Everything the simulated devices share. Build with :meth:`from_config`."""
+
+    # Set by :meth:`from_config` only (a world built from a bare scene has none of them, and
+    # reading one raises AttributeError, as ``getattr(world, "sim_config", None)`` relies on).
+    config: StationConfig
+    sim_config: SimulationConfig
+    truth: StationTruth
+    positioner: AxisMechanics | None
+    _plant_scene: Scene | None
+    _previous_scene: Scene
 
     def __init__(self, scene: Scene, lamps: list[Lamp], seed: int = 0,
                  stage: AxisMechanics | None = None, rotation: AxisMechanics | None = None,
@@ -193,7 +209,7 @@ class SimWorld:
         on = self.lamps_on()
         return [(inv.apply(lamp.position_mm), lamp.intensity_w_sr) for lamp in on], on
 
-    def line_radiance(self, truth: LineCameraTruth, wl_nm: np.ndarray, stage_positions_mm: np.ndarray,
+    def line_radiance(self, truth: LineCameraTruth, wl_nm: np.ndarray, stage_positions_mm: ArrayLike,
                       ss_v: int = 3, band_scale: np.ndarray | None = None, scan_blur_mm: float = 0.0,
                       exposure_s: tuple[float, float] | None = None) -> np.ndarray:
         """Spectral radiance (pixels, bands) seen by a line camera whose exposure sweeps the
