@@ -486,7 +486,6 @@ class Daemon:
 
     async def run(self) -> int:
         """Serve until SIGTERM, ``stop``, ``max_captures`` or ``until``; returns an exit code."""
-        loop = asyncio.get_running_loop()
         self._stop = asyncio.Event()
         self._graceful = False
         self._jobs = asyncio.PriorityQueue()
@@ -495,11 +494,7 @@ class Daemon:
         if self.schedule is not None:
             prev = self._previous_last_seen()
             self._planner = SlotPlanner(self.schedule, prev if prev and prev < now_ns() else now_ns())
-        for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):  # HUP: its terminal closed
-            try:
-                loop.add_signal_handler(sig, self._request_stop, sig.name)
-            except (NotImplementedError, RuntimeError, ValueError):
-                pass
+        self._signal_handlers(install=True)
         tasks: list[asyncio.Task] = []
         started_observers: list[DaemonObserver] = []
         code = 0
@@ -507,74 +502,107 @@ class Daemon:
             await self._serve()  # first: status answers while the devices are awaited
             if not await self._connect_devices():
                 return code
-            tap = RecordTap(self.observers)
-            self.station.record_tap = tap if tap else None  # read by the capture sequence's recorder
-            for o in self.observers:
-                try:
-                    await o.start(self)
-                except Exception as e:  # noqa: BLE001 - one clear line for the operator (run.py)
-                    raise ObserverError(f"{type(o).__name__} did not start: {e}") from e
-                started_observers.append(o)
+            await self._start_observers(started_observers)
             self.state = "idle"
             self._write_status()
             log.info("daemon for %s listening on %s", self.cfg.station_id, self.socket_path)
-            worker = asyncio.ensure_future(self._worker())
-            tasks.append(worker)
-            if self.schedule is not None:
-                tasks.append(asyncio.ensure_future(self._scheduler()))
-            if self.until_ns is not None:
-                async def until() -> None:
-                    await asyncio.sleep(max(0.0, (self.until_ns - now_ns()) / 1e9))  # type: ignore[operator]
-                    self._request_stop("until reached", graceful=True)
-
-                tasks.append(asyncio.ensure_future(until()))
-            stop_wait = asyncio.ensure_future(self._stop.wait())
-            done, _ = await asyncio.wait({stop_wait, *tasks}, return_when=asyncio.FIRST_COMPLETED)
-            for t in done:
-                if t is not stop_wait and not t.cancelled() and t.exception() is not None:
-                    log.error("daemon task failed: %r", t.exception())
-                    self.stop_reason = f"internal error: {t.exception()!r}"
-                    code = 1
-            stop_wait.cancel()
-            if self._graceful and self._capture_task is not None:
-                # let the running capture finish, but take no new job
-                await asyncio.gather(asyncio.shield(self._capture_task), return_exceptions=True)
+            tasks = self._service_tasks()
+            code = await self._until_stopped(tasks)
         finally:
-            self.state = "stopping"
-            for t in tasks:
-                t.cancel()
-            await asyncio.gather(*tasks, return_exceptions=True)
-            if self._jobs is not None:
-                while not self._jobs.empty():
-                    _, _, job = self._jobs.get_nowait()
-                    if job.reply is not None and not job.reply.done():
-                        job.reply.set_result({"ok": False, "error": f"daemon stopped: {self.stop_reason}"})
-            if self._graceful and self._background:
-                await asyncio.gather(*list(self._background), return_exceptions=True)
-            for t in list(self._background):
-                t.cancel()
-            await asyncio.gather(*list(self._background), return_exceptions=True)
-            if self._server is not None:
-                self._server.close()
-                try:
-                    self.socket_path.unlink()
-                except OSError:
-                    pass
-            errors = await self.station.make_safe()
-            if errors:
-                log.error("make_safe on stop: %s", errors)
-            await self.station.close()
-            await self.queue.aclose()
-            for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):  # HUP: its terminal closed
-                try:
-                    loop.remove_signal_handler(sig)
-                except (NotImplementedError, RuntimeError, ValueError):
-                    pass
-            self.state = "stopped"
-            self._write_status()
-            for o in reversed(started_observers):
-                try:
-                    await o.stop()
-                except Exception:  # noqa: BLE001
-                    log.exception("observer %s failed to stop", type(o).__name__)
+            await self._shut_down(tasks, started_observers)
         return code
+
+    def _signal_handlers(self, install: bool) -> None:
+        """SIGTERM, SIGINT and SIGHUP (its terminal closed) stop the daemon safely."""
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):
+            try:
+                if install:
+                    loop.add_signal_handler(sig, self._request_stop, sig.name)
+                else:
+                    loop.remove_signal_handler(sig)
+            except (NotImplementedError, RuntimeError, ValueError):
+                pass
+
+    async def _start_observers(self, started: list[DaemonObserver]) -> None:
+        """The recorder tap and each observer (web page, Foxglove, alerts); ``started`` collects
+        those that started, to be stopped in reverse."""
+        assert self.station is not None  # built by run()
+        tap = RecordTap(self.observers)
+        self.station.record_tap = tap if tap else None  # read by the capture sequence's recorder
+        for o in self.observers:
+            try:
+                await o.start(self)
+            except Exception as e:  # noqa: BLE001 - one clear line for the operator (run.py)
+                raise ObserverError(f"{type(o).__name__} did not start: {e}") from e
+            started.append(o)
+
+    def _service_tasks(self) -> list[asyncio.Task]:
+        """The worker, the scheduler (with a schedule) and the ``until`` timer."""
+        tasks = [asyncio.ensure_future(self._worker())]
+        if self.schedule is not None:
+            tasks.append(asyncio.ensure_future(self._scheduler()))
+        if self.until_ns is not None:
+            until_ns = self.until_ns
+
+            async def until() -> None:
+                await asyncio.sleep(max(0.0, (until_ns - now_ns()) / 1e9))
+                self._request_stop("until reached", graceful=True)
+
+            tasks.append(asyncio.ensure_future(until()))
+        return tasks
+
+    async def _until_stopped(self, tasks: list[asyncio.Task]) -> int:
+        """Wait for a stop request or a task that ended; a failed task is exit code 1. A graceful
+        stop lets the running capture finish (no new job is taken)."""
+        code = 0
+        assert self._stop is not None  # made by run()
+        stop_wait = asyncio.ensure_future(self._stop.wait())
+        done, _ = await asyncio.wait({stop_wait, *tasks}, return_when=asyncio.FIRST_COMPLETED)
+        for t in done:
+            if t is not stop_wait and not t.cancelled() and t.exception() is not None:
+                log.error("daemon task failed: %r", t.exception())
+                self.stop_reason = f"internal error: {t.exception()!r}"
+                code = 1
+        stop_wait.cancel()
+        if self._graceful and self._capture_task is not None:
+            await asyncio.gather(asyncio.shield(self._capture_task), return_exceptions=True)
+        return code
+
+    async def _shut_down(self, tasks: list[asyncio.Task], started_observers: list[DaemonObserver]) -> None:
+        """Tasks cancelled, queued requests answered, the socket removed, the hardware made safe
+        and closed, then the observers stopped (they report the stop)."""
+        self.state = "stopping"
+        for t in tasks:
+            t.cancel()
+        await asyncio.gather(*tasks, return_exceptions=True)
+        if self._jobs is not None:
+            while not self._jobs.empty():
+                _, _, job = self._jobs.get_nowait()
+                if job.reply is not None and not job.reply.done():
+                    job.reply.set_result({"ok": False, "error": f"daemon stopped: {self.stop_reason}"})
+        if self._graceful and self._background:
+            await asyncio.gather(*list(self._background), return_exceptions=True)
+        for t in list(self._background):
+            t.cancel()
+        await asyncio.gather(*list(self._background), return_exceptions=True)
+        if self._server is not None:
+            self._server.close()
+            try:
+                self.socket_path.unlink()
+            except OSError:
+                pass
+        assert self.station is not None  # built by run()
+        errors = await self.station.make_safe()
+        if errors:
+            log.error("make_safe on stop: %s", errors)
+        await self.station.close()
+        await self.queue.aclose()
+        self._signal_handlers(install=False)
+        self.state = "stopped"
+        self._write_status()
+        for o in reversed(started_observers):
+            try:
+                await o.stop()
+            except Exception:  # noqa: BLE001
+                log.exception("observer %s failed to stop", type(o).__name__)

@@ -45,6 +45,8 @@ from processing.registration.pointcloud import spectral_cloud
 from processing.segmentation import ndvi
 from processing.registration.camera_model import CameraModel, CameraModelError, mapping_drift_px
 from processing.registration.register import RegistrationError, ViewRegistration, apply_camera_model, consolidate_views
+from processing.registration.result import Registration
+from processing.cloud import SpectralCloud
 
 log = logging.getLogger(__name__)
 
@@ -136,51 +138,14 @@ def registration_stage(inputs: CaptureInputs, products: Products, params: Regist
     except CameraModelError as e:
         raise ValueError(f"calibration: {e}") from None
     report, done = register_views(views, params, inputs.capture_id)
-    joint: dict[str, Any] = {"joint": False, "reason": "disabled"}  # consolidate_views' report
-    regs = [vr.registration for _, _, vr in done]
     vrs = [vr for _, _, vr in done]
-    stored = _stored_model_report(model)
-    if model is not None and len(done) < params.stored_model_below_views:
-        try:
-            regs = apply_camera_model(vrs, model)
-            stored["used"] = True
-            joint = {"joint": False, "reason": f"{len(done)} views (< stored_model_below_views "
-                                              f"{params.stored_model_below_views}): the stored camera model"}
-        except CameraModelError as e:
-            stored["problem"] = str(e)
-            log.warning("capture %s: stored registration camera model not used: %s", inputs.capture_id, e)
-    if not stored["used"] and params.joint_views:
-        if len(done) >= max(2, params.joint_min_views):
-            regs, joint = consolidate_views(vrs, params)
-            if model is not None and joint.get("joint") and "problem" not in stored:
-                _report_drift(stored, model, joint, vrs, params, inputs.capture_id)
-        else:
-            joint = {"joint": False, "reason": f"{len(done)} views (< joint_min_views {params.joint_min_views}): "
-                                              "each view's own fit"}
+    regs, joint, stored = _views_mapping(vrs, model, params, inputs.capture_id)
     for key in ("warning", "problem"):
         if key in stored:
             products.warn("registration", f"stored camera model: {stored[key]}")
     clouds = []
-    dark = float(inputs.options.dark_dn)
     for (i, view, vr), reg in zip(done, regs):
-        rgbd, spec = view.rgbd, view.spectral
-        assert rgbd.color is not None  # register_views skipped the views without one
-        cloud = spectral_cloud(reg, spec.cube, spec.wavelengths_nm, rgbd.depth_mm, rgbd.intrinsics,
-                               vr.prepared.fixed_mask, pose, view_id=i, dark_dn=dark,
-                               meta={"angle_deg": float(view.angle_deg), "capture_id": inputs.capture_id,
-                                     "moving_band_nm": float(spec.wavelengths_nm[vr.prepared.moving_band])})
-        cloud.integration_ms = float(spec.exposure_ms)
-        assert cloud.grid_index is not None
-        rows, cols = cloud.grid_index.T
-        # the spectra have the dark level taken off already (cloud.dark_subtracted_dn)
-        scalars = {"ndvi": ndvi(cloud.spectra, cloud.wavelengths_nm, offset=0.0).astype(np.float32),
-                   "row": rows.astype(np.int32), "col": cols.astype(np.int32)}
-        # true colour from the RGB-D frame (the snapshot bands start at 650 nm: no pseudo-RGB);
-        # on the cloud, so the corrected cloud, its PLY and the products MCAP show it too
-        cloud.rgb = np.ascontiguousarray(rgbd.color[rows, cols], np.uint8)
-        path = write_ply(products.path(f"cloud_view{i:02d}.ply"), cloud, scalars)
-        products.add_file(f"cloud_ply_view{i:02d}", path)
-        products.add_file(f"cloud_ply_view{i:02d}_bands", ply_sidecar_path(path))
+        cloud = _view_cloud(i, view, vr, reg, pose, inputs, products)
         clouds.append(cloud)
         report[i].update({"method": reg.method, "ssim": reg.ssim, "ssim_coarse": reg.ssim_coarse,
                           "ssim_demons": reg.info.get("ssim_demons", reg.ssim), "seconds": reg.seconds,
@@ -197,6 +162,59 @@ def registration_stage(inputs: CaptureInputs, products: Products, params: Regist
     products.data.clouds = clouds
     products.data.registrations = regs
     products.data.pinhole_views = views
+
+
+def _views_mapping(vrs: list[ViewRegistration], model: CameraModel | None, params: RegistrationParams,
+                   capture_id: str) -> tuple[list[Registration], dict[str, Any], dict[str, object]]:
+    """Each view's mapping: the stored camera model for a capture of few views, else the views'
+    joint camera model (001_..., "Multimodal image registration": one rig, one mapping), else each
+    view's own fit. Returns (registrations, the joint fit's report, the stored model's report)."""
+    joint: dict[str, Any] = {"joint": False, "reason": "disabled"}  # consolidate_views' report
+    regs = [vr.registration for vr in vrs]
+    stored = _stored_model_report(model)
+    if model is not None and len(vrs) < params.stored_model_below_views:
+        try:
+            regs = apply_camera_model(vrs, model)
+            stored["used"] = True
+            joint = {"joint": False, "reason": f"{len(vrs)} views (< stored_model_below_views "
+                                              f"{params.stored_model_below_views}): the stored camera model"}
+        except CameraModelError as e:
+            stored["problem"] = str(e)
+            log.warning("capture %s: stored registration camera model not used: %s", capture_id, e)
+    if not stored["used"] and params.joint_views:
+        if len(vrs) >= max(2, params.joint_min_views):
+            regs, joint = consolidate_views(vrs, params)
+            if model is not None and joint.get("joint") and "problem" not in stored:
+                _report_drift(stored, model, joint, vrs, params, capture_id)
+        else:
+            joint = {"joint": False, "reason": f"{len(vrs)} views (< joint_min_views {params.joint_min_views}): "
+                                              "each view's own fit"}
+    return regs, joint, stored
+
+
+def _view_cloud(i: int, view: SnapshotView, vr: ViewRegistration, reg: Registration, pose: Pose | None,
+                inputs: CaptureInputs, products: Products) -> SpectralCloud:
+    """One registered view's spectral cloud (dark level off, true colour from the RGB-D frame),
+    written as ``cloud_view<i>.ply``."""
+    rgbd, spec = view.rgbd, view.spectral
+    assert rgbd.color is not None  # register_views skipped the views without one
+    cloud = spectral_cloud(reg, spec.cube, spec.wavelengths_nm, rgbd.depth_mm, rgbd.intrinsics,
+                           vr.prepared.fixed_mask, pose, view_id=i, dark_dn=float(inputs.options.dark_dn),
+                           meta={"angle_deg": float(view.angle_deg), "capture_id": inputs.capture_id,
+                                 "moving_band_nm": float(spec.wavelengths_nm[vr.prepared.moving_band])})
+    cloud.integration_ms = float(spec.exposure_ms)
+    assert cloud.grid_index is not None
+    rows, cols = cloud.grid_index.T
+    # the spectra have the dark level taken off already (cloud.dark_subtracted_dn)
+    scalars = {"ndvi": ndvi(cloud.spectra, cloud.wavelengths_nm, offset=0.0).astype(np.float32),
+               "row": rows.astype(np.int32), "col": cols.astype(np.int32)}
+    # true colour from the RGB-D frame (the snapshot bands start at 650 nm: no pseudo-RGB);
+    # on the cloud, so the corrected cloud, its PLY and the products MCAP show it too
+    cloud.rgb = np.ascontiguousarray(rgbd.color[rows, cols], np.uint8)
+    path = write_ply(products.path(f"cloud_view{i:02d}.ply"), cloud, scalars)
+    products.add_file(f"cloud_ply_view{i:02d}", path)
+    products.add_file(f"cloud_ply_view{i:02d}_bands", ply_sidecar_path(path))
+    return cloud
 
 
 def _stored_model_report(model: CameraModel | None) -> dict[str, object]:
