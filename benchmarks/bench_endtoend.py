@@ -7,7 +7,8 @@ with the ``_ideal`` suffix):
 1. a fresh station folder (benchmarks/endtoend_station.py) with an empty calibration folder;
 2. calibration with the commands a user runs, each in its own process, from sim captures of the
    targets: ``plantfuse calibrate gauge`` (pushbroom, the gauge on the platform),
-   ``calibrate spectral`` where the installed CLI has it (issue 15's radiometric calibration),
+   ``calibrate spectral`` and ``calibrate white`` where the installed CLI has them (issue 15's
+   radiometric calibrations),
    ``calibrate registration`` (snapshot, a multi-view capture of a plant that is not one of the
    scored plants), ``calibrate reference`` (the hemisphere rig);
 3. a white-board capture (pushbroom), the conventional flat-white reference the figures compare
@@ -90,6 +91,8 @@ def calibrate(files: StationFiles, sizes: Sizes, log: list[str]) -> dict[str, fl
         out["gauge"] = _cli("calibrate", "gauge", "--config", str(files.gauge), "--out", cal, log=log)
         if _has_subcommand("spectral"):
             out["spectral"] = _cli("calibrate", "spectral", "--config", str(files.station), log=log)
+        if _has_subcommand("white"):  # the flat field (white PTFE panel), after the spectral calibration
+            out["white"] = _cli("calibrate", "white", "--config", str(files.station), log=log)
     else:
         out["registration"] = _cli("calibrate", "registration", "--config", str(files.registration), "--out", cal,
                                    log=log)
