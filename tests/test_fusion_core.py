@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -190,8 +192,8 @@ def _two_discs(gap_mm: float, noise_mm: float = 0.0) -> SpectralCloud:
     b_gi = b.grid_index + shift
     in_b = {tuple(x) for x in b_gi}
     keep_a = np.array([tuple(g) not in in_b for g in a.grid_index])
-    pose = Pose.from_dict(a.meta["depth_pose_station"])
-    intr = PinholeIntrinsics.from_dict(a.meta["depth_intrinsics"])
+    pose, intr = a.depth_pose_station, a.depth_intrinsics
+    assert pose is not None and intr is not None
     depth = np.full(a.grid_shape, np.nan)
     depth[a.grid_index[keep_a, 0], a.grid_index[keep_a, 1]] = pose.inverse().apply(a.points_mm[keep_a])[:, 2]
     ok = (b_gi[:, 0] < a.grid_shape[0]) & (b_gi[:, 1] < a.grid_shape[1])
@@ -201,7 +203,7 @@ def _two_discs(gap_mm: float, noise_mm: float = 0.0) -> SpectralCloud:
     pts = intr.unproject(depth)[rows, cols]
     spectra = np.tile([0.05, 0.5], (len(pts), 1)).astype(np.float32)
     return SpectralCloud(pose.apply(pts), spectra, a.wavelengths_nm, np.stack([rows, cols], 1), a.grid_shape,
-                         meta=a.meta)
+                         meta=a.meta, frame=a.frame, depth_pose_station=pose, depth_intrinsics=intr)
 
 
 @pytest.mark.parametrize("gap_mm", [3.0, 6.0])
@@ -220,12 +222,12 @@ def test_a_leaf_lying_a_few_mm_over_another_is_its_own_leaf(gap_mm) -> None:
 @pytest.mark.parametrize("incl", [0.0, 35.0, 63.1])
 def test_a_noisy_tilted_leaf_stays_one_leaf(incl) -> None:
     cloud = tilted_disc_cloud(incl)
-    pose = Pose.from_dict(cloud.meta["depth_pose_station"])
+    pose = cloud.depth_pose_station
+    assert pose is not None
     local = pose.inverse().apply(cloud.points_mm)
     rng = np.random.default_rng(1)
     local *= (1.0 + rng.normal(0.0, 0.3, len(local)) / local[:, 2])[:, None]  # 0.3 mm along the rays
-    noisy = SpectralCloud(pose.apply(local), cloud.spectra, cloud.wavelengths_nm, cloud.grid_index,
-                          cloud.grid_shape, meta=cloud.meta)
+    noisy = dataclasses.replace(cloud, points_mm=pose.apply(local))
     labels = label_leaves(noisy, np.ones(len(noisy), bool))
     assert (labels == 0).mean() > 0.98, np.unique(labels, return_counts=True)
 
