@@ -206,5 +206,5 @@ def test_processing_runs_with_the_truth_poisoned(monkeypatch) -> None:
     assert out.errors == {}, out.errors
     assert out.metrics["leaf_count"] == clean.metrics["leaf_count"]
     np.testing.assert_allclose(out.metrics["leaf_area_cm2"], clean.metrics["leaf_area_cm2"])
-    (a,), (b,) = clean.data["clouds"], out.data["clouds"]
+    (a,), (b,) = clean.data.clouds or [], out.data.clouds or []
     np.testing.assert_array_equal(a.points_mm, b.points_mm)
