@@ -150,6 +150,9 @@ ROWS: tuple[Row, ...] = (
         "nominal", "lens", ("lamp_from_data_error", "lamp_nominal_error"), "", "<= 10"),
     Row("lamp position from the hemispheres with the true snapshot camera, mm", "lens",
         ("lamp_ceiling_true_camera_error",), "", "", ceiling="the sim's true snapshot camera pose and lens"),
+    Row("web page + Foxglove under load (50 HTTP, 2 Foxglove clients, one slow, real-time capture): lines lost; "
+        "recorder time with / without clients; page latency p95 ms", "web",
+        ("lines_lost", "recorder_ratio_change", "page_latency_p95_ms"), "", "0 / <= 1.1 / <= 200"),
     Row("SIGKILL mid-scan: lines readable / lines flushed", "faults", ("sigkill_recovery_ratio",), untraced="1.0"),
     Row("soak: captures with random faults, lines lost / lamps left on", "faults",
         ("soak_lines_lost", "soak_lamps_left_on"), untraced="0 / 0 over 200 captures"),
