@@ -673,13 +673,7 @@ class SalvageReader:
             return
         recs, _ = _chunk_records(data)  # stops at the first record the cut left incomplete
         before = rep.total_messages
-        for r in recs:
-            if isinstance(r, Schema):
-                yield from self._define(r, None, pending)
-            elif isinstance(r, Channel):
-                yield from self._define(None, r, pending)
-            elif isinstance(r, Message):
-                yield from self._message(r, pending)
+        yield from self._records(recs, pending)
         rep.unverified_messages += rep.total_messages - before
 
     def _chunk(self, pos: int, size: int, chunk: Chunk, pending: list[Message]):
@@ -717,6 +711,10 @@ class SalvageReader:
     def _chunk_ok(self, recs: list, pending: list[Message]):
         """The records of a chunk that read whole, in order."""
         self.report.chunks_ok += 1
+        yield from self._records(recs, pending)
+
+    def _records(self, recs: list, pending: list[Message]):
+        """Schema, channel and message records of a chunk, in order (others are skipped)."""
         for r in recs:
             if isinstance(r, Schema):
                 yield from self._define(r, None, pending)
