@@ -29,7 +29,8 @@ import logging
 from dataclasses import dataclass
 from typing import Any, Awaitable, Callable, Iterator, TypeVar
 
-from drivers.base import (DepthFrame, DepthSensor, Device, DeviceHealth, Light, LinearStage, RotationStage,
+from drivers.base import (DepthFrame, DepthSensor, Device, DeviceHealth, Light, LinearStage, MotionStage,
+                          RotationStage,
                           SnapshotCamera, SnapshotFrame)
 from drivers.errors import DeviceDisconnected, DeviceError, DeviceFault, DeviceTimeout, ProtocolError
 
@@ -209,7 +210,23 @@ class RetryingLight(_Retrying, Light):
         return await self._call("is_on", lambda: self.inner.is_on(timeout), (DeviceError,))
 
 
-class RetryingLinearStage(_Retrying, LinearStage):
+class _RetryingMotion(_Retrying):
+    """The reads and the stop of the one motion interface (drivers.base.MotionStage), shared by the
+    linear and rotary proxies; the moves are never retried (a repeated move is not the same move)."""
+
+    inner: MotionStage
+
+    async def position(self, timeout: float = 5.0) -> tuple[float, int]:
+        return await self._call("position", lambda: self.inner.position(timeout), (DeviceDisconnected,))
+
+    async def is_moving(self, timeout: float = 5.0) -> bool:
+        return await self._call("is_moving", lambda: self.inner.is_moving(timeout), (DeviceDisconnected,))
+
+    async def stop(self, timeout: float = 5.0) -> None:
+        await self._call("stop", lambda: self.inner.stop(timeout), _LINK)
+
+
+class RetryingLinearStage(_RetryingMotion, LinearStage):
     inner: LinearStage  # the wrapped driver, with its own interface
 
     def __init__(self, inner: LinearStage, policy: RetryPolicy, log_: list[RetryEvent]) -> None:
@@ -227,17 +244,8 @@ class RetryingLinearStage(_Retrying, LinearStage):
     async def move_at(self, speed_mm_s: float) -> None:
         await self.inner.move_at(speed_mm_s)
 
-    async def position(self, timeout: float = 5.0) -> tuple[float, int]:
-        return await self._call("position", lambda: self.inner.position(timeout), (DeviceDisconnected,))
 
-    async def is_moving(self, timeout: float = 5.0) -> bool:
-        return await self._call("is_moving", lambda: self.inner.is_moving(timeout), (DeviceDisconnected,))
-
-    async def stop(self, timeout: float = 5.0) -> None:
-        await self._call("stop", lambda: self.inner.stop(timeout), _LINK)
-
-
-class RetryingRotationStage(_Retrying, RotationStage):
+class RetryingRotationStage(_RetryingMotion, RotationStage):
     inner: RotationStage  # the wrapped driver, with its own interface
 
     def __init__(self, inner: RotationStage, policy: RetryPolicy, log_: list[RetryEvent]) -> None:
@@ -250,15 +258,6 @@ class RetryingRotationStage(_Retrying, RotationStage):
     async def move_to(self, position: float, speed: float | None = None, wait: bool = True,
                       timeout: float = 60.0) -> None:
         await self.inner.move_to(position, speed, wait, timeout)
-
-    async def position(self, timeout: float = 5.0) -> tuple[float, int]:
-        return await self._call("position", lambda: self.inner.position(timeout), (DeviceDisconnected,))
-
-    async def is_moving(self, timeout: float = 5.0) -> bool:
-        return await self._call("is_moving", lambda: self.inner.is_moving(timeout), (DeviceDisconnected,))
-
-    async def stop(self, timeout: float = 5.0) -> None:
-        await self._call("stop", lambda: self.inner.stop(timeout), _LINK)
 
 
 async def reconnect(dev: Device, timeout: float = 10.0) -> None:
