@@ -13,6 +13,8 @@ extra to install, and a sim station needs none of them.
 from __future__ import annotations
 
 import asyncio
+import contextlib
+from collections.abc import AsyncIterator
 from dataclasses import dataclass, field
 from typing import Any, Coroutine, TypeVar
 
@@ -127,6 +129,17 @@ class Station:
         # a device that never connected was never driven by us: "not safe" is not said of it
         devices = {n: d for n, d in self.devices().items() if n not in self.never_connected}
         return (await make_safe_all(devices)).messages()
+
+    @contextlib.asynccontextmanager
+    async def connected(self) -> AsyncIterator[Station]:
+        """The station connected for one piece of work (a calibration's captures), then made safe
+        and closed however the work ends."""
+        await self.connect()
+        try:
+            yield self
+        finally:
+            await self.make_safe()
+            await self.close()
 
     async def close(self) -> None:
         for dev in self.devices().values():

@@ -61,12 +61,8 @@ def run_intrinsics(args: argparse.Namespace) -> int:
     holder = simulated_target_holder(station, args.camera, views) if station.world is not None else OperatorHolder(views)
 
     async def go():
-        await station.connect()
-        try:
+        async with station.connected():
             return await capture_target_views(station, holder, args.camera)
-        finally:
-            await station.make_safe()
-            await station.close()
 
     images, reported = run_on_station_clock(cfg, go())
     try:

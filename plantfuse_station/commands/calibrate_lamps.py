@@ -73,12 +73,8 @@ def run_lamps(args: argparse.Namespace) -> int:
     rig = simulated_reference_rig(station) if station.world is not None else OperatorRig(max(positions) + 1)
 
     async def go():
-        await station.connect()
-        try:
+        async with station.connected():
             return await capture_lamp_samples(station, rig, positions, args.hemisphere_diameter_mm / 2, cam_pose, intr)
-        finally:
-            await station.make_safe()
-            await station.close()
 
     samples, report = run_on_station_clock(cfg, go())
     depth_pose = geo.depth_pose()

@@ -94,16 +94,12 @@ def run_reference(args: argparse.Namespace) -> int:
         positions = list(range(0, min(args.positions or rig.positions, rig.positions), max(1, args.stride)))
 
         async def go():
-            await station.connect()
-            try:
+            async with station.connected():
                 if calibration is not None:
                     return await capture_pushbroom_references(station, geo, rig, calibration, positions)
                 pose, intr = _snapshot_camera_from_data(cfg)
                 return await capture_snapshot_references(station, geo, rig, positions, spectral_in_depth=pose,
                                                          spectral_intrinsics=intr)
-            finally:
-                await station.make_safe()
-                await station.close()
 
         ds, report = run_on_station_clock(cfg, go())
         print(f"captured {len(ds)} reference samples at {len(positions)} rig positions")

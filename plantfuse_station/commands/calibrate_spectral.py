@@ -102,12 +102,8 @@ def run_spectral(args: argparse.Namespace) -> int:
     station = build_station(cfg)
 
     async def go():
-        await station.connect()
-        try:
+        async with station.connected():
             return await record_sources(station, max(1, args.lines))
-        finally:
-            await station.make_safe()
-            await station.close()
 
     frames = run_on_station_clock(cfg, go())
     wl = cfg.devices.line_camera.bands.wavelengths()

@@ -137,12 +137,8 @@ def run_white(args: argparse.Namespace) -> int:
     station = build_station(simulated_scene(cfg, "white_panel") if is_simulated(cfg) else cfg)
 
     async def go():
-        await station.connect()
-        try:
+        async with station.connected():
             return await record_white(station, cfg, lines)
-        finally:
-            await station.make_safe()
-            await station.close()
 
     try:
         white, dark, t_ms = run_on_station_clock(cfg, go())
