@@ -35,9 +35,11 @@ the calibrations and captures found there and only scores again (after a scorer 
 Sizes (:class:`benchmarks.endtoend_station.Sizes`), reduced to fit 30 minutes on two shared cores
 where the figures do not depend on them: 60 bands (10 nm, the red edge and NDVI bands are
 there), 4 snapshot views per capture (the multiview figure is a mean over view pairs), 9 views
-for ``calibrate registration``, every 14th of the 70 reference-rig positions and 40 epochs for
-``calibrate reference`` (the correction figures do depend on the reference model: a fuller
-calibration may do better). ``--quick``: 2 plants, every 35th rig position, 20 epochs.
+for ``calibrate registration``; for ``calibrate reference`` every 14th of the 70 reference-rig
+positions and 40 epochs on the pushbroom (each position is a scan), every 2nd and 80 epochs on the
+snapshot (the correction figures do depend on the reference model: on the same captures, 5
+positions / 40 epochs gave 71.0 % RMSE reduction, 35 / 80 gave 79.1 %). ``--quick``: 2 plants,
+every 35th rig position, 20 epochs.
 """
 
 from __future__ import annotations
@@ -96,8 +98,9 @@ def calibrate(files: StationFiles, sizes: Sizes, log: list[str]) -> dict[str, fl
     else:
         out["registration"] = _cli("calibrate", "registration", "--config", str(files.registration), "--out", cal,
                                    log=log)
-    out["reference"] = _cli("calibrate", "reference", "--config", str(files.station), "--stride",
-                            str(sizes.reference_stride), "--epochs", str(sizes.reference_epochs), log=log)
+    stride, epochs = sizes.reference(files.family)
+    out["reference"] = _cli("calibrate", "reference", "--config", str(files.station), "--stride", str(stride),
+                            "--epochs", str(epochs), log=log)
     return out
 
 
@@ -247,7 +250,8 @@ def run(quick: bool = False, families: tuple[str, ...] | None = None) -> list[Fi
     endtoend.families.json)."""
     import json
 
-    sizes = Sizes(plants=2, reference_stride=35, reference_epochs=20) if quick else Sizes()
+    sizes = Sizes(plants=2, reference_stride=35, reference_epochs=20, snapshot_reference_stride=35,
+                  snapshot_reference_epochs=20) if quick else Sizes()
     env = os.environ.get("PLANTFUSE_ENDTOEND_FAMILIES")
     families = families or (tuple(env.split(",")) if env else FAMILIES)
     unknown = set(families) - set(FAMILIES)

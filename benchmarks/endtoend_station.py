@@ -31,8 +31,20 @@ class Sizes:
     # the captures register through the stored camera model (calibrate registration), as a station does
     snapshot_views: int = 4
     registration_views: int = 9  # the calibration capture of `calibrate registration` (>= its 8 views, one spare)
-    reference_stride: int = 14  # rig positions for `calibrate reference` (every 14th of 70: 5)
+    # rig positions for `calibrate reference`: the pushbroom's every 14th of 70 (5; each position is
+    # a scan of ~15 s), the snapshot's every 2nd (35; one frame each). The snapshot correction
+    # depends on it: the same five plants' captures corrected with 5 positions / 40 epochs gave
+    # 71.0 % RMSE reduction (unflagged) and with 35 / 80 gave 79.1 % (issue 16 note)
+    reference_stride: int = 14
     reference_epochs: int = 40
+    snapshot_reference_stride: int = 2
+    snapshot_reference_epochs: int = 80
+
+    def reference(self, family: str) -> tuple[int, int]:
+        """(stride, epochs) of ``calibrate reference`` for ``family``."""
+        if family == "snapshot":
+            return self.snapshot_reference_stride, self.snapshot_reference_epochs
+        return self.reference_stride, self.reference_epochs
 
 
 @dataclass(frozen=True)
