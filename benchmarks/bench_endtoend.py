@@ -9,8 +9,9 @@ with the ``_ideal`` suffix):
    targets: ``plantfuse calibrate gauge`` (pushbroom, the gauge on the platform),
    ``calibrate spectral`` and ``calibrate white`` where the installed CLI has them (issue 15's
    radiometric calibrations),
-   ``calibrate registration`` (snapshot, a multi-view capture of a plant that is not one of the
-   scored plants), ``calibrate reference`` (the hemisphere rig);
+   ``calibrate intrinsics --camera snapshot`` and ``calibrate registration --target`` (snapshot:
+   the snapshot lens, then the camera pair's pose from the chessboard seen by both cameras),
+   ``calibrate reference`` (the hemisphere rig);
 3. a white-board capture (pushbroom), the conventional flat-white reference the figures compare
    the correction with;
 4. ``Sizes.plants`` generated plants (``simulation.plants: per_id``: each id its own shape,
@@ -34,8 +35,8 @@ the calibrations and captures found there and only scores again (after a scorer 
 
 Sizes (:class:`benchmarks.endtoend_station.Sizes`), reduced to fit 30 minutes on two shared cores
 where the figures do not depend on them: 60 bands (10 nm, the red edge and NDVI bands are
-there), 4 snapshot views per capture (the multiview figure is a mean over view pairs), 9 views
-for ``calibrate registration``, every 14th of the 70 reference-rig positions and 40 epochs for
+there), 4 snapshot views per capture (the multiview figure is a mean over view pairs), 16 target
+poses for the snapshot lens and 10 for ``calibrate registration --target``, every 14th of the 70 reference-rig positions and 40 epochs for
 ``calibrate reference`` (the correction figures do depend on the reference model: a fuller
 calibration may do better). ``--quick``: 2 plants, every 35th rig position, 20 epochs.
 """
@@ -94,8 +95,12 @@ def calibrate(files: StationFiles, sizes: Sizes, log: list[str]) -> dict[str, fl
         if _has_subcommand("white"):  # the flat field (white PTFE panel), after the spectral calibration
             out["white"] = _cli("calibrate", "white", "--config", str(files.station), log=log)
     else:
-        out["registration"] = _cli("calibrate", "registration", "--config", str(files.registration), "--out", cal,
-                                   log=log)
+        # the snapshot lens first (the registration target's corners are undistorted with it), then
+        # the camera pair's pose from the same chessboard seen by both cameras
+        out["snapshot_intrinsics"] = _cli("calibrate", "intrinsics", "--config", str(files.station), "--camera",
+                                          "snapshot", "--views", str(sizes.intrinsics_views), log=log)
+        out["registration"] = _cli("calibrate", "registration", "--config", str(files.station), "--target",
+                                   "--views", str(sizes.registration_target_poses), "--out", cal, log=log)
     out["reference"] = _cli("calibrate", "reference", "--config", str(files.station), "--stride",
                             str(sizes.reference_stride), "--epochs", str(sizes.reference_epochs), log=log)
     return out

@@ -311,8 +311,17 @@ def score_snapshot(station_yaml: Path, plant_id: str, mcap: Path, products: Path
     from processing.multiview import merge_views
     from processing.registration.camera_model import KEY, CameraModel
 
+    from plantfuse_station.stages.registration import undistort_views
+    from plantfuse_station.stages.stage_files import area_intrinsics
+
     cfg = load_station(station_yaml)
     inputs = load_capture(mcap)
+    # the products' (row, col) index the stage's pinhole views (undistort_views); the snapshot
+    # pixel a point maps to is in the pinhole snapshot image when the stage undistorted the cube
+    # with the calibrated lens (the white board's DN and the truth are in the raw image)
+    calibrated_lenses = area_intrinsics(cfg)
+    snapshot_lens = calibrated_lenses.get("snapshot")
+    pinhole_views, undistorted = undistort_views(inputs.views, calibrated_lenses)
     wl = np.asarray(inputs.views[0].spectral.wavelengths_nm, float)
     calib = json.loads(Path(cfg.resolve(cfg.processing.calibration)).read_text())
     model = CameraModel.from_dict(calib[KEY])
@@ -333,6 +342,7 @@ def score_snapshot(station_yaml: Path, plant_id: str, mcap: Path, products: Path
         if not refl_path.exists() or not dn_path.exists():
             continue
         rot, off = _holder(world, view.angle_deg)
+        pin = pinhole_views[k].rgbd
         pts, refl, extra = read_ply(refl_path)
         dpts, dn, dextra = read_ply(dn_path)
         dn = _dn_of_points(dpts, dn, pts)
@@ -344,7 +354,7 @@ def score_snapshot(station_yaml: Path, plant_id: str, mcap: Path, products: Path
             _, idx = cKDTree(dpts).query(pts)
             rows, cols = rows[idx], cols[idx]
         # the flat white at the snapshot pixel each point maps to (the stored camera model)
-        depth = view.rgbd.depth_mm[rows, cols]
+        depth = pin.depth_mm[rows, cols]
         ray = np.column_stack([(cols - model.rgbd_intrinsics.cx) / model.rgbd_intrinsics.fx,
                                (rows - model.rgbd_intrinsics.cy) / model.rgbd_intrinsics.fy, np.ones(len(rows))])
         x_rgbd = ray * depth[:, None]
@@ -352,6 +362,10 @@ def score_snapshot(station_yaml: Path, plant_id: str, mcap: Path, products: Path
                          [0, model.snapshot_intrinsics.fy, model.snapshot_intrinsics.cy], [0, 0, 1.0]])
         uv, _ = cv2.projectPoints(x_rgbd.reshape(-1, 1, 3), model.rvec, model.tvec_mm, kmat, None)
         uv = uv.reshape(-1, 2)
+        if snapshot_lens is not None and snapshot_lens.has_distortion:  # pinhole -> raw snapshot pixels
+            k_s = model.snapshot_intrinsics
+            uv = snapshot_lens.project(np.column_stack([(uv[:, 0] - k_s.cx) / k_s.fx, (uv[:, 1] - k_s.cy) / k_s.fy,
+                                                        np.ones(len(uv))]))
         h, w = white_dn.shape[:2]
         px = np.clip(np.rint(np.nan_to_num(uv[:, 0])).astype(int), 0, w - 1)
         py = np.clip(np.rint(np.nan_to_num(uv[:, 1])).astype(int), 0, h - 1)
@@ -360,9 +374,10 @@ def score_snapshot(station_yaml: Path, plant_id: str, mcap: Path, products: Path
         # the leaf under each point: what its RGB-D pixel's true ray hits (not the nearest true
         # surface: the station places the cloud with its tape-measured mounting, a few mm off the
         # truth, and a 3-D gate would score only the points that error happens to spare)
-        leaf_of, z_true = _pixel_truth(world, rot, off, rows, cols)
+        pinhole_depth = "depth" in undistorted
+        leaf_of, z_true = _pixel_truth(world, rot, off, rows, cols, pinhole_depth)
         plant = (leaf_of >= 0) & (np.abs(depth - z_true) < 3.0) & np.all(np.isfinite(refl), 1)
-        epe += _end_point_errors(world, rot, off, rows[plant], cols[plant], uv[plant])
+        epe += _end_point_errors(world, rot, off, rows[plant], cols[plant], uv[plant], pinhole_depth)
         flags = np.asarray(extra.get("reflectance_flags", np.zeros(len(pts), int)))
         good = plant & (flags == 0)
         flagged[0] += int((plant & (flags != 0)).sum())
@@ -402,12 +417,20 @@ def score_snapshot(station_yaml: Path, plant_id: str, mcap: Path, products: Path
                          epe if used else [])
 
 
-def _pixel_truth(world: SimWorld, rot: np.ndarray, off: np.ndarray, rows: np.ndarray, cols: np.ndarray
-                 ) -> tuple[np.ndarray, np.ndarray]:
+def _true_rays(world: SimWorld, rows: np.ndarray, cols: np.ndarray, pinhole: bool) -> np.ndarray:
+    """The true rays of RGB-D pixels (row, col) of the raw image, or (``pinhole``) of the image the
+    stage undistorted with the lens the sensor reports (which is the true lens: the sim's sensor
+    reports its factory calibration)."""
+    intr = world.truth.depth_intrinsics
+    return (intr.undistorted() if pinhole else intr).pixel_rays()[rows, cols]
+
+
+def _pixel_truth(world: SimWorld, rot: np.ndarray, off: np.ndarray, rows: np.ndarray, cols: np.ndarray,
+                 pinhole: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """Per RGB-D pixel, the leaf id (-1: no leaf) its true ray hits with the holder at (rot,
     off), and the true depth (mm along the sensor's axis) of that hit."""
     t = world.truth
-    rays = t.depth_intrinsics.pixel_rays()[rows, cols]
+    rays = _true_rays(world, rows, cols, pinhole)
     dirs = rays / np.linalg.norm(rays, axis=1, keepdims=True) @ t.depth_pose.rotation.T  # station frame
     origin_pf = rot.T @ (t.depth_pose.translation - off)
     hits = world.raycaster.cast(origin_pf, dirs @ rot)
@@ -417,13 +440,14 @@ def _pixel_truth(world: SimWorld, rot: np.ndarray, off: np.ndarray, rows: np.nda
 
 
 def _end_point_errors(world: SimWorld, rot: np.ndarray, off: np.ndarray, rows: np.ndarray, cols: np.ndarray,
-                      uv_est: np.ndarray) -> list[float]:
-    """Distance (px) between where the stored camera model put each RGB-D pixel in the snapshot
-    image and where the true surface seen by that pixel is in the true snapshot camera."""
+                      uv_est: np.ndarray, pinhole: bool = False) -> list[float]:
+    """Distance (px, raw snapshot image) between where the stored camera model put each RGB-D
+    pixel in the snapshot image and where the true surface seen by that pixel is in the true
+    snapshot camera."""
     t = world.truth
     if t.snapshot_pose is None or not len(rows):
         return []
-    rays = t.depth_intrinsics.pixel_rays()[rows, cols]
+    rays = _true_rays(world, rows, cols, pinhole)
     dirs = rays / np.linalg.norm(rays, axis=1, keepdims=True) @ t.depth_pose.rotation.T  # station frame
     origin_pf = rot.T @ (t.depth_pose.translation - off)
     hits = world.raycaster.cast(origin_pf, dirs @ rot)  # platform frame (row vectors: d @ rot = rot.T d)

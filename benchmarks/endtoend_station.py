@@ -30,7 +30,9 @@ class Sizes:
     # 4 of the holder's 15 views: the multiview figure is a mean over view pairs, and < 8 views make
     # the captures register through the stored camera model (calibrate registration), as a station does
     snapshot_views: int = 4
-    registration_views: int = 9  # the calibration capture of `calibrate registration` (>= its 8 views, one spare)
+    registration_views: int = 9  # a plant-fitted `calibrate registration` (>= its 8 views, one spare; not run)
+    intrinsics_views: int = 16  # `calibrate intrinsics --camera snapshot` (calibration.target_views)
+    registration_target_poses: int = 10  # `calibrate registration --target` (7 fitted, 3 held out)
     reference_stride: int = 14  # rig positions for `calibrate reference` (every 14th of 70: 5)
     reference_epochs: int = 40
 

@@ -125,6 +125,20 @@ def test_many_views_fit_their_own_model_and_report_drift(cfg, pairs, tmp_path):
     assert near.warnings == {} and "recalibrate" in moved.warnings["registration"][0]
 
 
+def test_a_target_model_is_used_for_every_capture_and_still_reports_drift(cfg, pairs, tmp_path):
+    """A model from ``calibrate registration --target`` is better constrained than a capture's
+    own joint fit: used however many views the capture has; the joint fit only reports drift."""
+    params = RegistrationParams(stored_model_below_views=2, joint_min_views=2)
+    target = CameraModel(*true_model(cfg, (6.0, 0.0, 0.0)).pose, *(true_model(cfg).rgbd_intrinsics,
+                         true_model(cfg).snapshot_intrinsics), {"source": "target", "poses": 7})
+    products = Products(tmp_path / "t")
+    registration_stage(_inputs(cfg, pairs, {KEY: target.to_dict()}), products, params)
+    rep = products.metrics["registration"]
+    assert rep["camera_model"]["used"] and not rep["joint"]["joint"]
+    assert {v["method"] for v in rep["views"]} == {"sift-demons-depth-calibrated"}
+    assert rep["camera_model"]["drift_px"] > 1.0 and "recalibrate" in rep["camera_model"]["warning"]
+
+
 def test_stale_or_malformed_model(cfg, pairs, tmp_path):
     d = true_model(cfg).to_dict()
     stale = {**d, "snapshot_intrinsics": {**d["snapshot_intrinsics"], "width": 409, "height": 216}}

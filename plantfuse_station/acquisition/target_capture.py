@@ -84,3 +84,40 @@ async def capture_target_views(station: Station, holder: TargetHolder, camera: s
             await light.set_on(False)
     assert reported is not None
     return images, reported
+
+
+async def capture_target_pairs(station: Station, holder: TargetHolder, positions: list[int] | None = None
+                               ) -> tuple[list[np.ndarray], list[np.ndarray], PinholeIntrinsics, PinholeIntrinsics]:
+    """For each pose of ``holder``, one grey image of the target from the RGB-D's colour camera and
+    one from the snapshot camera, taken without moving the target (the registration calibration,
+    :mod:`calibration.camera_pair`). Returns the colour images, the snapshot images and the
+    intrinsics each camera reports."""
+    cfg = station.config
+    if station.snapshot_camera is None or cfg.devices.snapshot_camera is None:
+        raise ValueError(f"station {cfg.station_id!r} has no snapshot camera")
+    positions = list(range(holder.positions)) if positions is None else list(positions)
+    colour: list[np.ndarray] = []
+    snapshot: list[np.ndarray] = []
+    rep_c: PinholeIntrinsics | None = None
+    rep_s: PinholeIntrinsics | None = None
+    for light in station.lights:
+        await light.set_on(True)
+    if cfg.devices.lights:
+        await asyncio.sleep(max(lc.warmup_s for lc in cfg.devices.lights))
+    try:
+        for k in positions:
+            await holder.move_to(k)
+            f = await station.depth.capture()
+            if f.color is None:
+                raise ValueError("the RGB-D sensor gives no colour image: the registration target needs one")
+            colour.append(grey(f.color))
+            rep_c = f.intrinsics
+            frame = await station.snapshot_camera.capture(cfg.devices.snapshot_camera.integration_ms)
+            snapshot.append(grey(frame.cube))
+            rep_s = frame.intrinsics
+    finally:
+        for light in station.lights:
+            await light.set_on(False)
+    if rep_c is None or rep_s is None:
+        raise ValueError("no target pose to capture")
+    return colour, snapshot, rep_c, rep_s

@@ -1,12 +1,24 @@
-"""``plantfuse calibrate registration --config STATION [--from CAPTURE.mcap] [--out CALIB.json]``:
-the snapshot station's registration camera model (:mod:`processing.registration.camera_model`).
+"""``plantfuse calibrate registration --config STATION [--target [--views N]] [--from CAPTURE.mcap]
+[--out CALIB.json]``: the snapshot station's registration camera model
+(:mod:`processing.registration.camera_model`).
 
-Captures (or replays) a multi-view capture of any plant on the holder, registers every view
-(001_..., "Multimodal image registration") and fits one camera model to all of them
-(:func:`processing.registration.register.consolidate_views`); the plant is the target, so no
-calibration object is needed. The model is written under ``snapshot_registration`` into the
-station's calibration JSON (``processing.calibration``, or ``--out``), keeping the file's other
-keys. A fit from fewer than ``--min-views`` registered views is not saved as current: it goes to
+Two ways to fit it:
+
+* ``--target`` (recommended): the chessboard target of ``calibrate intrinsics`` held in ``--views``
+  poses in front of the snapshot camera, seen at the same time by the RGB-D's colour camera; the
+  pose comes from both cameras' corners (:mod:`calibration.camera_pair`, ``stereoCalibrate`` with
+  each camera's intrinsics fixed: the calibrated ones from ``<station_id>.intrinsics.json`` where
+  ``calibrate intrinsics`` wrote them, else what the cameras report). A fit whose held-out
+  transfer RMS exceeds ``calibration.max_rms_px`` is rejected.
+* without it: a multi-view capture of any plant on the holder (or ``--from`` a recorded one);
+  every view is registered (001_..., "Multimodal image registration") and one camera model is
+  fitted to all of them (:func:`processing.registration.register.consolidate_views`). No object
+  is needed, but the fit is poorly constrained for a small, distant plant (rotation trades
+  against translation: ~40 mm off on the end-to-end sim). A fit from fewer than ``--min-views``
+  registered views is rejected.
+
+The model is written under ``snapshot_registration`` into the station's calibration JSON
+(``processing.calibration``, or ``--out``), keeping the file's other keys. A rejected fit goes to
 ``*.rejected.json`` beside it and the command exits with status 2.
 """
 
@@ -34,6 +46,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     text = "fit the snapshot camera's pose relative to the RGB-D camera from a multi-view capture"
     p = calibrate_group(sub).add_parser("registration", help=text, description=text)
     p.add_argument("--config", required=True, help="snapshot station file")
+    p.add_argument("--target", action="store_true",
+                   help="fit from the chessboard target seen by both cameras (default: a multi-view plant capture)")
+    p.add_argument("--views", type=int, help="--target: target poses (default: calibration.target_views)")
+    p.add_argument("--held-out", type=int, default=3, help="--target: poses kept out of the fit to check it")
     p.add_argument("--from", dest="from_mcap", help="use this recorded capture instead of capturing")
     p.add_argument("--out", help="calibration JSON to update (default: the station's processing.calibration)")
     p.add_argument("--min-views", type=int, default=8,
@@ -65,6 +81,11 @@ def run_registration(args: argparse.Namespace) -> int:
     except ValueError as e:
         print(e, file=sys.stderr)
         return EXIT_ERROR
+    if args.target:
+        if args.from_mcap:
+            print("--target captures the target; it does not take --from", file=sys.stderr)
+            return EXIT_ERROR
+        return _run_target(cfg, args, out, existing)
     work = Path(args.work_dir) if args.work_dir else out.parent / f"{out.stem}-registration-capture"
     t0 = time.perf_counter()
     try:
@@ -109,10 +130,81 @@ def run_registration(args: argparse.Namespace) -> int:
         print(f"calibration REJECTED: {report['registered']} registered views < --min-views {args.min_views}; "
               f"written to {rejected}, {out} left as it was", file=sys.stderr)
         return EXIT_REJECTED
+    _save(out, data)
+    print(f"calibration saved: {out.resolve()} ({KEY})")
+    return 0
+
+
+def _save(out: Path, data: dict) -> None:
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(out.name + ".tmp")
     tmp.write_text(json.dumps(data, indent=2) + "\n")
     tmp.replace(out)
+
+
+def _run_target(cfg, args: argparse.Namespace, out: Path, existing: dict) -> int:
+    """``--target``: the pose from the chessboard seen by both cameras (:mod:`calibration.camera_pair`)."""
+    from calibration.camera_pair import fit_camera_pair
+    from calibration.intrinsics import TargetSpec
+    from calibration.model import CalibrationError
+
+    from plantfuse_station import __version__
+    from plantfuse_station.acquisition.station import build_station, run_on_station_clock, simulated_target_holder
+    from plantfuse_station.acquisition.target_capture import OperatorHolder, capture_target_pairs
+    from plantfuse_station.stages.stage_files import area_intrinsics
+    from processing.registration.camera_model import KEY, CameraModel
+
+    views = int(args.views or cfg.calibration.target_views)
+    target = TargetSpec(tuple(cfg.calibration.target_squares), float(cfg.calibration.target_square_mm))
+    try:
+        calibrated = area_intrinsics(cfg)
+    except (ValueError, CalibrationError) as e:
+        print(f"calibration failed: {e}", file=sys.stderr)
+        return EXIT_ERROR
+    t0 = time.perf_counter()
+    station = build_station(cfg)
+    # the snapshot camera sees less: the board is held where it fills its view
+    holder = simulated_target_holder(station, "snapshot", views) if station.world is not None else OperatorHolder(views)
+
+    async def go():
+        async with station.connected():
+            return await capture_target_pairs(station, holder)
+
+    colour, snapshot, rep_c, rep_s = run_on_station_clock(cfg, go())
+    # the lenses as the registration stage knows them (undistort_views): calibrated, else reported
+    ci, si = calibrated.get("depth") or rep_c, calibrated.get("snapshot") or rep_s
+    d = cfg.devices
+    assert d.snapshot_camera is not None  # checked by the caller (snapshot family)
+    nominal = d.snapshot_camera.pose.to_pose().inverse().compose(d.depth.pose.to_pose()).rotation
+    try:
+        fit = fit_camera_pair(colour, snapshot, target, ci, si, nominal, held_out=max(0, args.held_out))
+    except CalibrationError as e:
+        print(f"calibration failed: {e}", file=sys.stderr)
+        return EXIT_ERROR
+    held = fit.held_out_transfer_rms_px if fit.held_out_transfer_rms_px is not None else fit.transfer_rms_px
+    info = {"source": "target", "poses": len(fit.poses), "held_out_poses": len(fit.held_out_poses),
+            "missed_poses": fit.missed, "rms_px": fit.rms_px, "transfer_rms_px": fit.transfer_rms_px,
+            "held_out_transfer_rms_px": fit.held_out_transfer_rms_px,
+            "intrinsics": {"rgbd": "intrinsics file" if "depth" in calibrated else "reported by the sensor",
+                           "snapshot": "intrinsics file" if "snapshot" in calibrated else "reported by the camera"},
+            "target": {"squares": list(target.squares), "square_mm": target.square_mm},
+            "created": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds")}
+    model = CameraModel(fit.rvec, fit.tvec_mm, ci.undistorted(), si.undistorted(), info)
+    angle = float(np.degrees(np.linalg.norm(fit.rvec)))
+    print(f"target seen by both cameras in {len(fit.poses) + len(fit.held_out_poses)} of {len(colour)} poses "
+          f"({time.perf_counter() - t0:.1f} s); RMS {fit.rms_px:.3f} px, transfer colour -> snapshot "
+          f"{fit.transfer_rms_px:.3f} px fitted, {held:.3f} px held out")
+    print(f"snapshot camera in the RGB-D frame: centre {np.round(fit.centre_mm, 1).tolist()} mm, "
+          f"rotation {angle:.2f} deg")
+    data = dict(existing)
+    data.update({"station_id": cfg.station_id, KEY: model.to_dict(), "software_version": __version__})
+    if held > cfg.calibration.max_rms_px:
+        rejected = out.with_name(out.stem + ".rejected.json")
+        rejected.write_text(json.dumps(data, indent=2) + "\n")
+        print(f"calibration REJECTED: held-out transfer RMS {held:.3f} px exceeds calibration.max_rms_px "
+              f"{cfg.calibration.max_rms_px}; written to {rejected}, {out} left as it was", file=sys.stderr)
+        return EXIT_REJECTED
+    _save(out, data)
     print(f"calibration saved: {out.resolve()} ({KEY})")
     return 0
 

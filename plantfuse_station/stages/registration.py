@@ -172,15 +172,24 @@ def _views_mapping(vrs: list[ViewRegistration], model: CameraModel | None, param
     joint: dict[str, Any] = {"joint": False, "reason": "disabled"}  # consolidate_views' report
     regs = [vr.registration for vr in vrs]
     stored = _stored_model_report(model)
-    if model is not None and len(vrs) < params.stored_model_below_views:
+    # a model from the target (calibrate registration --target) is better constrained than any
+    # plant capture's own joint fit: used for every capture; the capture's own fit, where it has
+    # enough views for one, only reports the drift
+    from_target = model is not None and model.info.get("source") == "target"
+    if model is not None and (len(vrs) < params.stored_model_below_views or from_target):
         try:
             regs = apply_camera_model(vrs, model)
             stored["used"] = True
-            joint = {"joint": False, "reason": f"{len(vrs)} views (< stored_model_below_views "
-                                              f"{params.stored_model_below_views}): the stored camera model"}
+            joint = {"joint": False, "reason": "the stored camera model, fitted to the target" if from_target else
+                     f"{len(vrs)} views (< stored_model_below_views {params.stored_model_below_views}): "
+                     "the stored camera model"}
         except CameraModelError as e:
             stored["problem"] = str(e)
             log.warning("capture %s: stored registration camera model not used: %s", capture_id, e)
+    if stored["used"] and from_target and params.joint_views and len(vrs) >= params.stored_model_below_views:
+        _, own = consolidate_views(vrs, params)
+        if own.get("joint"):
+            _report_drift(stored, model, own, vrs, params, capture_id)  # type: ignore[arg-type]
     if not stored["used"] and params.joint_views:
         if len(vrs) >= max(2, params.joint_min_views):
             regs, joint = consolidate_views(vrs, params)
