@@ -8,7 +8,10 @@ few views cannot determine that pose well itself (for a small, distant plant the
 rotation trades against its translation): on the simulated station the per-view fit leaves
 0.41 px mean end-point error and a joint fit over 2-5 views 0.25-0.88 px (over 8: 0.23-0.27 px),
 where a pose stored from a 15-view capture of another plant gives 0.25 px
-(``python -m benchmarks registration``, ``end_point_error_px_single_view_calibrated``). ``plantfuse calibrate registration`` writes it;
+(``python -m benchmarks registration``, ``end_point_error_px_single_view_calibrated``); a model fitted to
+one plant's views can still be far off along that rotation/translation valley (end-to-end sim:
+40-57 mm, 1.0-1.3 px on other plants), one from a chessboard seen by both cameras is not
+(``--target``, :mod:`calibration.camera_pair`). ``plantfuse calibrate registration`` writes it;
 the registration stage uses it for captures with fewer views than
 ``RegistrationParams.stored_model_below_views`` and, for the others, reports how far the capture's own
 joint model has moved from it (:func:`mapping_drift_px`).
