@@ -186,10 +186,11 @@ def _views_mapping(vrs: list[ViewRegistration], model: CameraModel | None, param
         except CameraModelError as e:
             stored["problem"] = str(e)
             log.warning("capture %s: stored registration camera model not used: %s", capture_id, e)
-    if stored["used"] and from_target and params.joint_views and len(vrs) >= params.stored_model_below_views:
+    if model is not None and stored["used"] and from_target and params.joint_views \
+            and len(vrs) >= params.stored_model_below_views:
         _, own = consolidate_views(vrs, params)
         if own.get("joint"):
-            _report_drift(stored, model, own, vrs, params, capture_id)  # type: ignore[arg-type]
+            _report_drift(stored, model, own, vrs, params, capture_id)
     if not stored["used"] and params.joint_views:
         if len(vrs) >= max(2, params.joint_min_views):
             regs, joint = consolidate_views(vrs, params)

@@ -92,7 +92,8 @@ class RegistrationParams:
     # with a stored camera model (camera_model.py): captures of fewer registered views use it
     # (joint fits over 2-5 views: 0.25-0.88 px on the simulated station, over 8: 0.23-0.27 px,
     # the stored model 0.25 px); the others fit their own and report its distance from the
-    # stored one, warning above camera_model_drift_warn_px
+    # stored one, warning above camera_model_drift_warn_px. A model fitted to the chessboard target
+    # (calibrate registration --target) is used for every capture (the stage, _views_mapping)
     stored_model_below_views: int = 8
     camera_model_drift_warn_px: float = 1.0
 
