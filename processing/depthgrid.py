@@ -136,6 +136,30 @@ def smooth_continuation(points: np.ndarray, horiz: np.ndarray, vert: np.ndarray,
     return along(horiz, 1), along(vert, 0)
 
 
+def drop_lone_crossings(jump_free: tuple[np.ndarray, np.ndarray], kept: tuple[np.ndarray, np.ndarray]
+                        ) -> tuple[np.ndarray, np.ndarray]:
+    """Cut a kept lattice edge whose two parallel neighbours (the same edge one row over, for a
+    horizontal edge; one column over, for a vertical one) were both cut by the step rule
+    (:func:`smooth_continuation`: jump-free, not smooth). Such an edge lies alone across a
+    step line: on one realistic ToF frame the step's noise-floor limit (1.5 sigma of the second
+    differences, 1.6 mm) is near the height of a step between leaves lying 1-2 mm apart, so now
+    and then one edge of a boundary passes the test by chance, and one edge is enough to make
+    two leaves one part (issue 16: e2e-plant-01's leaves 2 and 4, 1 of 7 boundary edges
+    kept; three leaves measured as one, two lost). Inside a leaf the step rule cuts edges only
+    where the noise happens to exceed its limit (8-20 % of them), so both parallel neighbours
+    are cut for ~1-4 % of edges, far too few to break a leaf apart; a leaf's own edges along
+    its rim, where the neighbour is missing (not jump-free), are never cut by this. ``jump_free``
+    and ``kept`` are (horizontal, vertical) edge images as :func:`edge_ok` gives them; returns
+    the edges kept."""
+    (jh, jv), (kh, kv) = jump_free, kept
+    sh, sv = jh & ~kh, jv & ~kv  # stepped: cut by the step rule only
+    lone_h = np.zeros_like(kh)
+    lone_h[1:-1, :] = sh[:-2, :] & sh[2:, :]
+    lone_v = np.zeros_like(kv)
+    lone_v[:, 1:-1] = sv[:, :-2] & sv[:, 2:]
+    return kh & ~lone_h, kv & ~lone_v
+
+
 def flying_pixels(depth_mm: np.ndarray, fx: float, max_stretch: float = DEFAULT_MAX_STRETCH) -> np.ndarray:
     """Depth pixels that lie between two surfaces: a ToF pixel over a depth jump mixes the near
     and the far return (a "flying pixel", and averaging frames does not remove it: the average
@@ -170,3 +194,80 @@ def flying_pixels(depth_mm: np.ndarray, fx: float, max_stretch: float = DEFAULT_
                     nb = padded[1 + dr:1 + dr + h, 1 + dc:1 + dc + w]
                     near += np.abs(nb - z) <= jump
         return between & (near < 4)
+
+
+def repair_flying_pixels(depth_mm: np.ndarray, fly: np.ndarray, fx: float, max_stretch: float = DEFAULT_MAX_STRETCH,
+                         window: int = 5) -> np.ndarray:
+    """Give each flying pixel (:func:`flying_pixels`) back to the surface it mostly sees, at that
+    surface's depth; NaN where that cannot be told.
+
+    A ToF pixel over a depth edge integrates both surfaces, so its depth lies between them, and
+    nearer the one that fills more of its footprint: the one its centre ray meets. Dropping it
+    (what a mixed return is for point accuracy) takes the leaf's outermost row of pixels with
+    it, and the leaf-area rule counts each pixel of the outline in full
+    (:func:`processing.traits.pixel_surface_areas`): on issue 16's realistic sim (half the edge
+    pixels of every frame mixed, 20 frames averaged) 9-13 % of every leaf's pixels were dropped,
+    and every leaf seen whole came out 9-17 % small. The surfaces around a flying pixel are
+    read from the pixels of its ``window`` x ``window`` neighbourhood that are not flagged and
+    lie within a jump of the nearest or the farthest depth of their own 3 x 3 (a pixel along an
+    edge can be mixed without being flagged, when its neighbours are mixed alike). Its side is the nearer of the nearest and
+    the farthest of those depths (NaN when it lies exactly midway, or no such pixel is there),
+    and its depth is that side's surface evaluated at the pixel: a least-squares plane
+    ``z = a + b dc + c dr`` through those pixels within one jump (the jump rule's diagonal
+    limit, as :func:`flying_pixels`) of the side's depth; their median where they are fewer than
+    three or collinear. Returns the depth image with the flying pixels repaired or NaN (the
+    other pixels unchanged)."""
+    from scipy import ndimage
+
+    z = np.asarray(depth_mm, float)
+    out = z.copy()
+    rows, cols = np.nonzero(fly)
+    if not len(rows):
+        return out
+    h, w = z.shape
+    valid = np.isfinite(z) & (z > 0)
+    # the surfaces are read from pixels that lie on one: within a jump of the nearest or the
+    # farthest depth around them (one between both can be mixed without being flagged, when
+    # its neighbours along the edge are mixed alike)
+    lo3 = ndimage.minimum_filter(np.where(valid, z, np.inf), size=3, mode="nearest")
+    hi3 = ndimage.maximum_filter(np.where(valid, z, -np.inf), size=3, mode="nearest")
+    jump_px = max_stretch * np.sqrt(2.0) * np.where(valid, z, 0.0) / fx
+    with np.errstate(invalid="ignore"):
+        between = (z - lo3 > jump_px) & (hi3 - z > jump_px)
+    good = valid & ~fly & ~between
+    r = window // 2
+    dr, dc = np.mgrid[-r:r + 1, -r:r + 1]
+    dr, dc = dr.ravel(), dc.ravel()
+    rr, cc = rows[:, None] + dr[None, :], cols[:, None] + dc[None, :]
+    inside = (rr >= 0) & (rr < h) & (cc >= 0) & (cc < w)
+    rr, cc = np.clip(rr, 0, h - 1), np.clip(cc, 0, w - 1)
+    nz = np.where(inside & good[rr, cc], z[rr, cc], np.nan)  # (n, window^2) the surfaces around
+    with np.errstate(invalid="ignore"):
+        lo = np.nanmin(np.where(np.isfinite(nz), nz, np.inf), axis=1)
+        hi = np.nanmax(np.where(np.isfinite(nz), nz, -np.inf), axis=1)
+    zp = z[rows, cols]
+    jump = max_stretch * np.sqrt(2.0) * zp / fx
+    ok = np.isfinite(lo) & np.isfinite(hi)
+    with np.errstate(invalid="ignore"):
+        side = np.where(zp - lo < hi - zp, lo, np.where(zp - lo > hi - zp, hi, np.nan))
+        member = np.isfinite(nz) & (np.abs(nz - side[:, None]) <= jump[:, None])
+    ok &= np.isfinite(side) & member.any(axis=1)
+    # weighted least-squares plane over the members (weights 0/1): normal equations per pixel
+    m = member.astype(float)
+    basis = np.stack([np.ones_like(dc), dc, dr], 1).astype(float)  # (window^2, 3)
+    a = np.einsum("nk,ki,kj->nij", m, basis, basis)
+    b = np.einsum("nk,ki,nk->ni", m, basis, np.nan_to_num(nz))
+    solvable = ok & (np.abs(np.linalg.det(a)) > 1e-6)
+    est = np.full(len(rows), np.nan)
+    if solvable.any():
+        est[solvable] = np.linalg.solve(a[solvable], b[solvable][..., None])[:, 0, 0]
+    few = ok & ~solvable
+    if few.any():
+        est[few] = np.nanmedian(np.where(member[few], nz[few], np.nan), axis=1)
+    # a plane fit far outside its members' depths (an extrapolation gone wrong) is not trusted
+    with np.errstate(invalid="ignore"):
+        span_lo = np.nanmin(np.where(member, nz, np.inf), axis=1) - jump
+        span_hi = np.nanmax(np.where(member, nz, -np.inf), axis=1) + jump
+        est = np.where((est >= span_lo) & (est <= span_hi), est, np.nan)
+    out[rows, cols] = est
+    return out

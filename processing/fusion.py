@@ -19,7 +19,9 @@ image coordinate and the corresponding pixel value was assigned to each point"),
    camera's centre *at its own imaging time* against the triangulated depth surface
    (``occlusion="raycast"``, Open3D);
    before all this, depth pixels that lie between two surfaces (ToF flying pixels,
-   :func:`processing.depthgrid.flying_pixels`) are dropped (``drop_flying_pixels``);
+   :func:`processing.depthgrid.flying_pixels`) are given the depth of the surface they mostly
+   see (:func:`processing.depthgrid.repair_flying_pixels`; ``flying_pixels="drop"`` drops
+   them, which loses the rim of every leaf);
 5. the cube is sampled bilinearly in (u, v), streamed in blocks of lines (points sorted by
    ``u``; only the lines some point needs are read), so a cube that is a ``numpy.memmap``
    larger than memory is never loaded whole; the pages of each block are released after use.
@@ -44,7 +46,7 @@ from calibration.model import PushbroomCalibration
 from drivers.geometry import PinholeIntrinsics
 
 from .cloud import SpectralCloud
-from .depthgrid import DEFAULT_MAX_STRETCH, flying_pixels, grid_triangles
+from .depthgrid import DEFAULT_MAX_STRETCH, flying_pixels, grid_triangles, repair_flying_pixels
 
 
 class FusionError(ValueError):
@@ -60,7 +62,9 @@ class FusionOptions:
     max_stretch: float = DEFAULT_MAX_STRETCH  # depth-jump rule of the surface used for ray tests
     block_bytes: int = 32 << 20  # cube bytes per block of lines
     release_pages: bool = True  # madvise(DONTNEED) each block of a memmap after use
-    drop_flying_pixels: bool = True  # depth pixels between two surfaces (processing.depthgrid.flying_pixels)
+    # depth pixels between two surfaces (processing.depthgrid.flying_pixels): given back to the surface
+    # they mostly see (repair_flying_pixels), dropped, or kept as measured
+    flying_pixels: Literal["repair", "drop", "keep"] = "repair"
 
 
 def validate_inputs(depth_mm: np.ndarray, intrinsics: PinholeIntrinsics, cube: np.ndarray,
@@ -123,13 +127,20 @@ def fuse_pushbroom(depth_mm: np.ndarray, intrinsics: PinholeIntrinsics, calibrat
     lines, pixels, bands = cube.shape
     counts: dict[str, int] = {"depth_pixels": int(depth_mm.size)}
 
-    grid = intrinsics.unproject(depth_mm)  # (H, W, 3) depth frame
     valid = np.isfinite(depth_mm) & (depth_mm > 0)
     counts["invalid_depth"] = int((~valid).sum())
-    if options.drop_flying_pixels:  # a mixed ToF return is no surface point (issue 16: 1.4 -> 0.5 mm)
+    if options.flying_pixels in ("repair", "drop"):  # a mixed ToF return is no surface point (issue 16: 1.4 -> 0.5 mm)
         fly = flying_pixels(depth_mm, intrinsics.fx, options.max_stretch)
+        if options.flying_pixels == "repair":  # ... but its pixel is: back to the surface it mostly sees
+            depth_mm = repair_flying_pixels(depth_mm, fly, intrinsics.fx, options.max_stretch)
+            lost = fly & ~np.isfinite(depth_mm)
+            counts["flying_pixels_repaired"] = int((fly & ~lost).sum())
+            fly = lost
         counts["flying_pixels"] = int(fly.sum())
         valid &= ~fly
+    elif options.flying_pixels != "keep":
+        raise FusionError(f"options.flying_pixels is {options.flying_pixels!r}; expected 'repair', 'drop' or 'keep'")
+    grid = intrinsics.unproject(depth_mm)  # (H, W, 3) depth frame
     flat = np.flatnonzero(valid)
     pts = grid.reshape(-1, 3)[flat]
     p_star, v, x_cam = calibration.project(pts, depth_stage_position_mm)

@@ -11,8 +11,10 @@ with the edges cut where the depth jumps (:func:`processing.depthgrid.edge_ok`),
 over another leaf or over the soil, touching it only in the image, is its own part, and where
 the surface steps by less than a jump but does not continue smoothly
 (:func:`processing.depthgrid.smooth_continuation`: a leaf lying a few millimetres over another,
-two leaves meeting near the stem); the rim pixels that second cut isolates go back to their
-nearest leaf. This was
+two leaves meeting near the stem), and where an edge crosses such a step line alone, its two
+parallel neighbours cut (:func:`processing.depthgrid.drop_lone_crossings`: one edge that
+passes the step test by chance would join two leaves); the rim pixels those cuts isolate go
+back to their nearest leaf. This was
 chosen over Open3D's DBSCAN: the grid already gives each point its true neighbours, so there is
 no radius to tune against the point spacing (which grows with depth), it is linear in the
 number of points, and it is deterministic. Parts smaller than ``min_leaf_area_mm2`` (the stem
@@ -27,7 +29,8 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
 from .cloud import SpectralCloud
-from .depthgrid import DEFAULT_MAX_KINK, DEFAULT_MAX_STRETCH, edge_ok, organise, smooth_continuation
+from .depthgrid import (DEFAULT_MAX_KINK, DEFAULT_MAX_STRETCH, drop_lone_crossings, edge_ok, organise,
+                        smooth_continuation)
 
 
 class SegmentationError(ValueError):
@@ -93,6 +96,7 @@ def label_leaves(cloud: SpectralCloud, plant: np.ndarray, fx: float | None = Non
     jump_free = (horiz, vert)
     if max_kink is not None:
         horiz, vert = smooth_continuation(grid, horiz, vert, fx, max_kink)
+        horiz, vert = drop_lone_crossings(jump_free, (horiz, vert))
     node = np.full((h, w), -1, np.int64)
     node[gi[:, 0], gi[:, 1]] = np.arange(len(cloud))
     r, c = np.nonzero(horiz)

@@ -339,3 +339,128 @@ def test_flying_pixels_between_two_surfaces_are_found_and_rims_kept() -> None:
     three[:, :10] = 560.0
     three[10:, 10:] = 630.0
     assert flying_pixels(three, 300.0).sum() <= 1
+
+
+def _disc_over_floor(incl_deg: float = 35.0, radius: float = 40.0, z0: float = 600.0, floor: float = 700.0,
+                     n: int = 120) -> tuple[np.ndarray, np.ndarray, PinholeIntrinsics]:
+    """Depth image of a tilted disc over a floor, as a ToF that mixes the returns across the
+    disc's outline gives it: each pixel whose 3 x 3 neighbourhood holds both surfaces reads
+    15-40 % of the way toward the other one (its footprint is mostly on its own surface; how
+    much, pixel by pixel, as an average of frames each mixed or not). Returns (mixed depth,
+    clean depth, intrinsics)."""
+    intr = PinholeIntrinsics(n, n, 300.0, 300.0, (n - 1) / 2, (n - 1) / 2)  # 2 mm pixels at 600 mm
+    rays = intr.pixel_rays()
+    t = np.radians(incl_deg)
+    nrm = np.array([0.0, np.sin(t), np.cos(t)])
+    s = (z0 * nrm[2]) / (rays @ nrm)
+    pts = rays * s[..., None]
+    local = pts - np.array([0, 0, z0])
+    e2 = np.cross(nrm, [1.0, 0, 0])
+    inside = (local[..., 0] ** 2 + (local @ e2) ** 2) <= radius ** 2
+    clean = np.where(inside, pts[..., 2], floor)
+    from scipy import ndimage
+
+    near_floor = ndimage.binary_dilation(~inside, np.ones((3, 3), bool))
+    near_disc = ndimage.binary_dilation(inside, np.ones((3, 3), bool))
+    mixed = clean.copy()
+    rim = inside & near_floor
+    ring = ~inside & near_disc
+    w = np.random.default_rng(5).uniform(0.15, 0.4, clean.shape)
+    mixed[rim] = clean[rim] + w[rim] * (floor - clean[rim])
+    mixed[ring] = floor - w[ring] * (floor - ndimage.grey_erosion(clean, size=3)[ring])
+    return mixed, clean, intr
+
+
+def _disc_area_cm2(depth: np.ndarray, intr: PinholeIntrinsics) -> float:
+    rows, cols = np.nonzero(np.isfinite(depth) & (depth < 660.0))  # the disc, not the floor
+    pts = intr.unproject(depth)[rows, cols]
+    cloud = SpectralCloud(pts, np.tile([0.05, 0.5], (len(pts), 1)).astype(np.float32), np.array([670.0, 800.0]),
+                          np.stack([rows, cols], 1), depth.shape, frame="depth", depth_intrinsics=intr)
+    labels = label_leaves(cloud, np.ones(len(cloud), bool))
+    return max(t.area_cm2 for t in leaf_traits(cloud, labels))
+
+
+def test_flying_pixels_on_a_leaf_rim_are_given_back_to_the_leaf() -> None:
+    """Issue 16: dropping the mixed ToF pixels along a leaf's outline took the leaf's outermost
+    pixel row with it (a realistic-sim leaf seen whole came out 9-17 % small); each goes back
+    to the surface its depth is nearer, at that surface's depth."""
+    from processing.depthgrid import flying_pixels, repair_flying_pixels
+
+    mixed, clean, intr = _disc_over_floor()
+    fly = flying_pixels(mixed, intr.fx)
+    changed = mixed != clean
+    assert fly.sum() > 0.5 * changed.sum() and not (fly & ~changed).any()
+    fixed = repair_flying_pixels(mixed, fly, intr.fx)
+    rim = fly & (clean < 660.0)
+    np.testing.assert_allclose(fixed[rim], clean[rim], atol=0.05)  # the disc's own, on the disc
+    assert (np.abs(fixed[fly] - clean[fly]) < 0.05).mean() > 0.9  # the floor's nearly all on the floor
+    np.testing.assert_array_equal(fixed[~fly], mixed[~fly])
+    true_cm2 = np.pi * 40.0**2 / 100.0
+    dropped = np.where(fly, np.nan, mixed)
+    assert _disc_area_cm2(dropped, intr) < 0.93 * true_cm2  # the rim row lost: the old rule
+    assert abs(_disc_area_cm2(fixed, intr) - true_cm2) / true_cm2 < 0.03
+    # a pixel midway between its two surfaces cannot be told: dropped
+    mid = np.full((9, 9), 700.0)
+    mid[:, :4] = 560.0
+    mid[:, 4] = 630.0
+    f = flying_pixels(mid, 300.0)
+    assert f[:, 4].all() and np.isnan(repair_flying_pixels(mid, f, 300.0)[f]).all()
+
+
+def test_fusion_repairs_flying_pixels_by_default() -> None:
+    cal, intr = _flat_setup()
+    depth = np.full((24, 32), 500.0, np.float32)
+    depth[8:16, 10:20] = 200.0  # a block 300 mm over the plane (pixels of 5-12 mm)
+    depth[8:16, 19] = 275.0  # its right rim read a quarter of the way down
+    positions = -25.0 + np.cumsum(np.r_[0, np.linspace(0.5, 1.5, 49)])
+    cube = np.ones((50, 40, 2), np.float32)
+    cloud = fuse_pushbroom(depth, intr, cal, 0.0, cube, positions)
+    dropped = fuse_pushbroom(depth, intr, cal, 0.0, cube, positions, options=FusionOptions(flying_pixels="drop"))
+    c, d = cloud.meta["counts"], dropped.meta["counts"]
+    assert d["flying_pixels"] > 0 and c["flying_pixels"] == 0
+    assert c["flying_pixels_repaired"] == d["flying_pixels"]
+    rim = (cloud.grid_index[:, 1] == 19) & (cloud.grid_index[:, 0] >= 8) & (cloud.grid_index[:, 0] < 16)
+    assert rim.sum() >= 4  # fused, on the block's top (the plane is z = 0)
+    np.testing.assert_allclose(cloud.points_mm[rim, 2], 300.0, atol=0.5)
+    with pytest.raises(FusionError, match="flying_pixels"):
+        fuse_pushbroom(depth, intr, cal, 0.0, cube, positions, options=FusionOptions(flying_pixels="x"))  # type: ignore[arg-type]
+
+
+def test_one_edge_across_a_step_line_does_not_join_two_leaves() -> None:
+    """Issue 16: two leaves 2 mm apart in depth, their boundary cut by the step rule but for one
+    edge (here a one-pixel ramp; on the realistic sim, noise), were one part; an edge whose
+    parallel neighbours are both step-cut is cut too."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    from processing.depthgrid import drop_lone_crossings, edge_ok, smooth_continuation
+
+    n = 40
+    intr = PinholeIntrinsics(n, n, 300.0, 300.0, (n - 1) / 2, (n - 1) / 2)  # 2 mm pixels at 600 mm
+    depth = np.full((n, n), 600.0)
+    depth[:, 20:] = 602.0
+    depth[20, 19:21] = [600.67, 601.33]  # the bridge
+    grid = intr.unproject(depth)
+    mask = np.ones((n, n), bool)
+    h, v, _ = edge_ok(grid, mask, intr.fx)
+    sh, sv = smooth_continuation(grid, h, v, intr.fx)
+    kh, kv = drop_lone_crossings((h, v), (sh, sv))
+
+    def parts(eh: np.ndarray, ev: np.ndarray) -> int:
+        idx = np.arange(n * n).reshape(n, n)
+        src = np.r_[idx[:, :-1][eh], idx[:-1, :][ev]]
+        dst = np.r_[idx[:, 1:][eh], idx[1:, :][ev]]
+        comp = connected_components(coo_matrix((np.ones(len(src)), (src, dst)), shape=(n * n, n * n)),
+                                    directed=False)[1]
+        return int((np.bincount(comp) > 50).sum())
+
+    assert parts(sh, sv) == 1  # the step rule alone: the bridge joins them
+    assert parts(kh, kv) == 2
+    assert kh.sum() > 0.95 * sh.sum() - 2 * n  # only edges along the step line go
+    rows, cols = np.nonzero(mask)
+    cloud = SpectralCloud(grid[rows, cols], np.tile([0.05, 0.5], (n * n, 1)).astype(np.float32),
+                          np.array([670.0, 800.0]), np.stack([rows, cols], 1), (n, n), frame="depth",
+                          depth_intrinsics=intr)
+    labels = label_leaves(cloud, np.ones(n * n, bool))
+    assert len(set(labels.tolist()) - {-1}) == 2
+    assert len(set(labels[cols < 19].tolist())) == 1 and len(set(labels[cols > 20].tolist())) == 1
