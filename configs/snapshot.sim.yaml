@@ -39,9 +39,13 @@ simulation:
   seed: 11
   plant: {leaves: 6, height_mm: 220.0, leaf_length_mm: [90.0, 130.0], leaf_width_mm: [45.0, 65.0], inclination_deg: [10.0, 45.0], pot_diameter_mm: 120.0}
   reference_rig_positions: 70
-  imperfections:  # the lamp's (defaults 0); the depth sensor's are on by their defaults
+  imperfections:  # the lamp's and the snapshot camera's (defaults 0); the depth sensor's are on by their defaults
     lamps: {warmup_fraction: 0.25, warmup_tau_s: 0.4, drift_fraction: 0.02, drift_tau_s: 150.0,
             flicker_depth: 0.03, mains_hz: 50.0, ageing_per_100h: 0.005}
+    # dark signal per pixel and band: offset non-uniformity, dark current warming with the sensor,
+    # hot pixels (the capture's own dark frames remove it; a per-band dark level does not)
+    snapshot_camera: {dsnu_dn: 2.0, dark_current_dn_per_ms: 0.1, warmup_k: 4.0, warmup_s: 1800.0,
+                      hot_pixel_fraction: 2.0e-5}
 
 processing:
   stages: [preview, registration, correction, multiview, traits]

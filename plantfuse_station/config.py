@@ -267,6 +267,11 @@ class SnapshotCommon(Strict):
     integration_ms: float = Field(gt=0)
     bit_depth: int = Field(default=10, ge=8, le=16)
     pose: PoseConfig
+    dark_level_dn: float | None = Field(
+        default=None, ge=0, description="the camera's dark level (DN; lens capped, or the datasheet): a capture's "
+                                        "dark frames (lamps off) brighter than this plus dark_tolerance_dn fail it "
+                                        "on the lamps; without it the limit is 10 % of full scale")
+    dark_tolerance_dn: float = Field(default=20.0, gt=0, description="dark frames may exceed dark_level_dn by this")
 
 
 class SimSnapshotConfig(SnapshotCommon):
@@ -477,6 +482,10 @@ class SnapshotPlan(Strict):
     start_angle_deg: float = 0.0
     depth_frames: int = Field(default=5, ge=1)
     settle_s: float = Field(default=0.2, ge=0)
+    dark_frames: int = Field(default=8, ge=0, le=256, description="spectral frames taken before the lamps go on, "
+                             "with the lamps off (a snapshot camera has no shutter): the capture's own dark, "
+                             "which the registration stage subtracts per pixel and band (0: none; processing "
+                             "then falls back to the reference model's per-band dark level)")
     watchdog_factor: float = Field(default=3.0, gt=1, description="a phase running longer than this times "
                                    "its planned duration (plus 30 s) is aborted, the station made safe")
 
@@ -557,6 +566,22 @@ class LineCameraImperfections(Strict):
     hot_dn: float = Field(default=300.0, ge=0, description="extra dark signal of a hot pixel (DN)")
 
 
+class SnapshotCameraImperfections(Strict):
+    """A simulated snapshot (mosaic) camera's dark signal (drivers/sim/imperfections.py:
+    AreaDarkModel); 0 turns an effect off (the defaults: the shipped snapshot sim config turns
+    them on). Every band of a mosaic sensor is its own set of pixels, so each effect is per pixel
+    and band."""
+
+    dsnu_dn: float = Field(default=0.0, ge=0, description="per-pixel dark offset spread (DN, 1 sigma)")
+    dark_current_dn_per_ms: float = Field(default=0.0, ge=0)
+    dark_current_spread: float = Field(default=0.3, ge=0, description="per-pixel dark current spread (log, 1 sigma)")
+    dark_doubling_k: float = Field(default=7.0, gt=0, description="dark current doubles every this many kelvin")
+    warmup_k: float = Field(default=0.0, ge=0, description="sensor warm-up over a session (K)")
+    warmup_s: float = Field(default=1800.0, gt=0, description="warm-up time constant")
+    hot_pixel_fraction: float = Field(default=0.0, ge=0, lt=0.01)
+    hot_dn: float = Field(default=150.0, ge=0, description="extra dark signal of a hot pixel (DN)")
+
+
 class DepthImperfections(Strict):
     """A simulated depth sensor's departures from independent Gaussian noise
     (drivers/sim/imperfections.py: DepthNoiseModel); 0 turns an effect off."""
@@ -620,6 +645,7 @@ class LensImperfections(Strict):
 
 class Imperfections(Strict):
     line_camera: LineCameraImperfections = LineCameraImperfections()
+    snapshot_camera: SnapshotCameraImperfections = SnapshotCameraImperfections()
     depth: DepthImperfections = DepthImperfections()
     lamps: LampImperfections = LampImperfections()
     stage: StageImperfections = StageImperfections()

@@ -157,6 +157,74 @@ def test_cancel_at_any_moment_ends_safe_with_the_phase(tmp_path, moment_s):
         assert o.outcome == "completed"  # the cancel came after the acquisition
 
 
+def _holder_still(station) -> bool:
+    return not station.world.rotation.busy(asyncio.get_event_loop().time())
+
+
+@pytest.mark.parametrize("frames_done", [0, 1, 4, 7])
+def test_cancel_during_the_snapshot_dark_frames_ends_safe(tmp_path, frames_done):
+    """The snapshot capture's dark phase (lamps off, before the views), cancelled after
+    ``frames_done`` of its 8 frames: aborted in phase dark, lamps off, holder still, the file closed
+    with the frames it had."""
+    from plantfuse_station.recordings import schemas
+    from plantfuse_station.recordings.inspect import inspect_capture
+    from plantfuse_station.recordings.replay import iter_messages
+
+    cfg = load_station(CONFIGS / "faults_snapshot.yaml")
+    assert cfg.capture.dark_frames == 8
+    station = build_station(cfg)
+    cam = station.snapshot_camera
+    real_capture = cam.capture
+    reached = asyncio.Event()
+    calls = 0
+
+    async def counted(integration_ms, timeout=5.0):
+        nonlocal calls
+        if calls == frames_done:
+            reached.set()
+        calls += 1
+        return await real_capture(integration_ms, timeout)
+
+    cam.capture = counted  # type: ignore[method-assign]
+
+    async def main():
+        task = asyncio.ensure_future(capture_async(cfg, "dark", tmp_path, process=False, station=station))
+        await reached.wait()
+        await asyncio.sleep(0.01)  # inside the frame's exposure
+        task.cancel("SIGINT")
+        res = await asyncio.wait_for(task, 30.0)
+        return res, _holder_still(station)
+
+    res, still = run(main())
+    o = res.outcome
+    assert o.outcome == "aborted" and o.signal == "SIGINT" and o.phase == "dark", (o.outcome, o.phase)
+    assert _lamps_off(station) and still
+    assert o.views_recorded == 0 and o.dark_frames == frames_done
+    assert inspect_capture(res.mcap_path)["outcome"] == "aborted"
+    assert len(list(iter_messages(res.mcap_path, {schemas.TOPIC_SNAPSHOT_DARK}))) == frames_done
+
+
+@pytest.mark.parametrize("moment_s", [0.0, 0.1, 0.35, 0.45, 0.6, 1.5, 3.0])
+def test_cancel_a_snapshot_capture_at_any_moment_ends_safe(tmp_path, moment_s):
+    cfg = load_station(CONFIGS / "faults_snapshot.yaml")
+    station = build_station(cfg)
+
+    async def main():
+        task = asyncio.ensure_future(capture_async(cfg, "any", tmp_path, process=False, station=station))
+        await asyncio.sleep(moment_s)
+        task.cancel("SIGTERM")
+        res = await asyncio.wait_for(task, 30.0)
+        return res, _holder_still(station)
+
+    res, still = run(main())
+    o = res.outcome
+    assert _lamps_off(station) and still
+    if o.outcome == "aborted":
+        assert o.signal == "SIGTERM" and o.phase
+    else:
+        assert o.outcome == "completed"
+
+
 def test_runaway_guard_stops_a_stream_beyond_the_plan(tmp_path):
     cfg = _small()
     station = build_station(cfg)

@@ -20,7 +20,7 @@ from drivers.errors import DeviceDisconnected, DeviceFault, DeviceTimeout
 from drivers.aio import wait_for
 from drivers.geometry import PinholeIntrinsics, Pose
 
-from .imperfections import DepthNoiseModel, LineSensorModel, source_image
+from .imperfections import AreaDarkModel, DepthNoiseModel, LineSensorModel, source_image
 from .mechanics import AxisMechanics
 from .spectra import silicon_response
 from .timeloop import VirtualTimeLoop, hold_time
@@ -518,6 +518,11 @@ class SimSnapshotCamera(_Threaded, SnapshotCamera):
         self.max_dn = (1 << cfg.bit_depth) - 1
         self.supersample = supersample
         self._noise = NoiseBank(world.device_rng(), size=1 << 21)
+        sim = world.sim_config
+        shape = (self.true_intrinsics.height, self.true_intrinsics.width, len(self.wavelengths_nm))
+        # its own generator (as the line camera's): drawing it leaves the other devices' noise as it was
+        self.sensor = AreaDarkModel.draw(sim.imperfections.snapshot_camera, shape,
+                                         np.random.default_rng([int(sim.seed) & 0xFFFFFFFF, 0x5AD]), sim.ideal)
         self._seq = 0
 
     async def describe(self) -> dict[str, Any]:
@@ -531,9 +536,13 @@ class SimSnapshotCamera(_Threaded, SnapshotCamera):
         resp = SNAPSHOT_K * self.cfg.gain_dn_per_unit * silicon_response(self.wavelengths_nm)
         return rad * resp * integration_ms
 
+    def dark_dn(self, t: float, integration_ms: float) -> np.ndarray:
+        """The sensor's expected dark level (rows, cols, bands) at loop time ``t`` (hidden truth)."""
+        return self.sensor.dark_dn(self.cfg.dark_dn, integration_ms, t)
+
     def _shoot(self, t: float, integration_ms: float) -> np.ndarray:
-        dn, _ = sensor_dn(self.expected(t, integration_ms), self._noise, self.cfg.dark_dn, self.cfg.read_noise_dn,
-                          self.max_dn)
+        dn, _ = sensor_dn(self.expected(t, integration_ms), self._noise, self.dark_dn(t, integration_ms),
+                          self.cfg.read_noise_dn, self.max_dn)
         return dn
 
     async def capture(self, integration_ms: float, timeout: float = 5.0) -> SnapshotFrame:

@@ -136,6 +136,47 @@ class LineSensorModel:
         return out
 
 
+@dataclass
+class AreaDarkModel:
+    """The dark signal of a simulated snapshot (mosaic) sensor, per pixel and band (drawn once per
+    camera; ``settings`` is ``simulation.imperfections.snapshot_camera``, every effect off at 0):
+    the offset's non-uniformity (DSNU, ``dsnu_dn`` x N(0, 1)), dark current (``dark_current_dn_per_ms``
+    per ms of integration with a log-normal per-pixel spread, doubling every ``dark_doubling_k``
+    kelvin as the sensor warms by ``warmup_k`` over ``warmup_s``) and hot pixels (``hot_dn`` more).
+    This is what a capture's own dark frames measure and a per-band dark level cannot."""
+
+    dsnu_dn: np.ndarray  # (rows, cols, bands)
+    dark_rate: np.ndarray  # (rows, cols, bands) DN per ms at the start temperature
+    hot: np.ndarray  # (rows, cols, bands) bool
+    hot_dn: float
+    warmup_k: float
+    warmup_s: float
+    dark_doubling_k: float
+
+    @classmethod
+    def draw(cls, settings, shape: tuple[int, int, int], rng: np.random.Generator, ideal: bool = False
+             ) -> AreaDarkModel:
+        s = settings
+        if ideal or s is None:
+            z = np.zeros(shape, np.float32)
+            return cls(z, z, np.zeros(shape, bool), 0.0, 0.0, 1.0, 1.0)
+        dsnu = (s.dsnu_dn * rng.standard_normal(shape)).astype(np.float32)
+        rate = (s.dark_current_dn_per_ms * np.exp(s.dark_current_spread * rng.standard_normal(shape))).astype(np.float32)
+        hot = rng.random(shape) < s.hot_pixel_fraction
+        return cls(dsnu, rate, hot, float(s.hot_dn), float(s.warmup_k), float(s.warmup_s), float(s.dark_doubling_k))
+
+    def temperature_rise_k(self, t_s: float) -> float:
+        if self.warmup_k == 0:
+            return 0.0
+        return float(self.warmup_k * (1.0 - np.exp(-max(t_s, 0.0) / self.warmup_s)))
+
+    def dark_dn(self, base_dn: float, integration_ms: float, t_s: float) -> np.ndarray:
+        """Expected dark level (rows, cols, bands) in DN at session time ``t_s``."""
+        factor = 2.0 ** (self.temperature_rise_k(t_s) / self.dark_doubling_k)
+        dark = np.float32(base_dn) + self.dsnu_dn + self.dark_rate * np.float32(integration_ms * factor)
+        return np.where(self.hot, dark + np.float32(self.hot_dn), dark).astype(np.float32)
+
+
 # ------------------------------------------------------------------------------ calibration sources
 # relative intensities of the lamp's lines (a pen-ray Hg/Ar lamp seen through a diffuser)
 _LINE_STRENGTH = (0.6, 1.0, 0.9, 0.5, 0.5, 0.8, 0.9, 0.6, 0.5, 0.4)

@@ -15,8 +15,10 @@ last two polls at the ends). Fusion uses these, not the nominal constant speed. 
 (camera frame-counter gaps, and the camera's own dropped-line count) and lines delivered late
 are counted and recorded in the outcome.
 
-Snapshot (001_..., section 2.1): for each of ``capture.views`` holder angles: rotate, settle,
-RGB-D frames (``depth_frames``, averaged on read-back), one spectral frame.
+Snapshot (001_..., section 2.1): first ``capture.dark_frames`` spectral frames with the lamps off
+(the capture's own dark; light in them fails the capture with :class:`LampsNotDark` before a
+lamp is switched on), then lamps on and warm-up, then for each of ``capture.views`` holder
+angles: rotate, settle, RGB-D frames (``depth_frames``, averaged on read-back), one spectral frame.
 
 Any error, cancellation or SIGTERM: the line camera is stopped, every device made safe
 (``Station.make_safe``: stage stopped, lamps off), the recording closed cleanly with the outcome
@@ -56,6 +58,8 @@ POSITION_TOLERANCE_MM = 0.5  # a positioner that stops farther from its target f
 WATCHDOG_SLACK_S = 30.0  # added to every phase's limit: longer than a device call's own timeout and its retries, so the typed device error comes first
 RUNAWAY_MARGIN = 0.05  # a scan may record 5 % more lines than its run (run-up to run-out) plans
 DARK_LINES = 10  # lines averaged for the lamps-off dark check
+SNAPSHOT_DARK_PERCENTILE = 99.0  # the snapshot dark check judges this percentile of the dark frames' mean
+SNAPSHOT_DARK_FULL_SCALE = 0.10  # its limit without a configured dark level: this fraction of full scale
 BACKLASH_APPROACH_MM = 1.0  # the depth / scan-start position is approached from this far below it
 LAMP_OFF_SETTLE_S = 0.3  # a halogen filament's glow after switching off (~0.1-0.3 s)
 
@@ -105,6 +109,7 @@ class CaptureOutcome:
     undelivered_lines: int = 0  # exposed before the scan end, still undelivered when it had to stop
     views_expected: int = 0
     views_recorded: int = 0
+    dark_frames: int = 0  # snapshot: spectral frames recorded with the lamps off (the capture's dark)
     depth_frames: int = 0
     depth_stage_position_mm: float | None = None
     calibration: str = ""  # path used, or ""
@@ -234,8 +239,9 @@ def estimate_capture_bytes(cfg: StationConfig) -> int:
                 + cfg.capture.depth_frames * depth_frame)
     assert d.snapshot_camera is not None
     si = d.snapshot_camera.intrinsics.to_intrinsics()
-    view = si.width * si.height * d.snapshot_camera.bands.count * 2 + cfg.capture.depth_frames * depth_frame
-    return cfg.capture.views * view
+    spectral = si.width * si.height * d.snapshot_camera.bands.count * 2
+    view = spectral + cfg.capture.depth_frames * depth_frame
+    return cfg.capture.views * view + cfg.capture.dark_frames * spectral
 
 
 def estimate_processing_bytes(cfg: StationConfig) -> tuple[int, int]:
@@ -696,11 +702,13 @@ class CaptureSequence:
         # lamps off and stage stopped do not wait for the camera (nor the camera for them)
         cam_errors, safe_errors = await asyncio.gather(stop_camera(), self.station.make_safe())
         o.safe_errors += cam_errors + safe_errors
-        if self.station.stage is not None:
+        for axis in (self.station.stage, self.station.rotation):  # the scanning stage, the snapshot holder
+            if axis is None:
+                continue
             try:  # stopped means at rest, not decelerating
-                await self.station.stage.wait_idle(timeout=10.0, poll_s=0.01)
+                await axis.wait_idle(timeout=10.0, poll_s=0.01)
             except BaseException as e:  # noqa: BLE001
-                o.safe_errors.append(f"{self.station.stage.name}: not idle after stop: {e!r}")
+                o.safe_errors.append(f"{axis.name}: not idle after stop: {e!r}")
         self._record_retries()
         if o.safe_errors:
             self._event_quiet("safe_state", problems=o.safe_errors)
@@ -958,6 +966,48 @@ class CaptureSequence:
     def _move_timeout(self, distance: float, speed: float) -> float:
         return 10.0 + 2.0 * distance / speed
 
+    async def _snapshot_dark(self, scfg, n: int) -> None:
+        """The snapshot capture's own dark (OpenHSI / Specim practice: a dark reference with every
+        capture; the "baseline" of 001_..., "Experimental setup"): ``n`` frames at the views'
+        integration with every lamp off (a mosaic snapshot camera has no shutter), recorded on
+        ``TOPIC_SNAPSHOT_DARK`` before any lamp is switched on. The dark level is per pixel and band
+        (offset non-uniformity, dark current, hot pixels) and drifts with the sensor's temperature,
+        which a per-band level measured once (the reference model's) cannot follow.
+
+        The relay read-back is the board's coil state, not the light: when the frames' mean, at its
+        ``SNAPSHOT_DARK_PERCENTILE``-th percentile (a lit plant fills a small part of the image),
+        exceeds ``dark_level_dn + dark_tolerance_dn`` (without a configured dark level:
+        ``SNAPSHOT_DARK_FULL_SCALE`` of full scale), the capture fails with :class:`LampsNotDark`
+        and no lamp is switched on."""
+        cam = self.station.snapshot_camera
+        assert cam is not None and self.rec is not None
+        o = self.outcome
+        self._progress("dark", 0.01, f"{n} dark frames, lamps off")
+        await self._lights(False)
+        await asyncio.sleep(LAMP_OFF_SETTLE_S)  # a lamp of the previous capture still glowing
+        acc: np.ndarray | None = None
+        for k in range(n):
+            frame = await cam.capture(scfg.integration_ms)
+            self.rec.snapshot(schemas.TOPIC_SNAPSHOT_DARK, frame.cube, frame.timestamp_ns, now_ns(), sequence=k)
+            acc = frame.cube.astype(np.float64) if acc is None else acc + frame.cube
+            o.dark_frames += 1
+        assert acc is not None
+        mean = acc / n
+        level = float(np.percentile(mean, SNAPSHOT_DARK_PERCENTILE))
+        max_dn = (1 << scfg.bit_depth) - 1
+        if scfg.dark_level_dn is not None:
+            limit, basis = scfg.dark_level_dn + scfg.dark_tolerance_dn, (f"dark level {scfg.dark_level_dn:g} + "
+                                                                          f"{scfg.dark_tolerance_dn:g} DN")
+        else:
+            limit, basis = SNAPSHOT_DARK_FULL_SCALE * max_dn, f"{SNAPSHOT_DARK_FULL_SCALE:.0%} of full scale"
+        self._event("dark_frames", frames=n, how="lamps off", integration_ms=scfg.integration_ms,
+                    median_dn=float(np.median(mean)), p99_dn=level, limit_dn=limit)
+        if level > limit:
+            names = ", ".join(light.name for light in self.station.lights)
+            raise LampsNotDark(names, f"lamps read back off but {cam.name} sees light: dark frames at {level:.1f} DN "
+                                      f"(99th percentile), limit {limit:.1f} DN ({basis}; a welded relay contact, a "
+                                      f"lamp on another circuit, room light)")
+
     async def _scan(self, scan: ScanPlan) -> None:
         """The scan as a fly scan (drivers.flyscan): prepare the stage and the line camera,
         kick both off, record poses and lines until the stage is past the region, let the line
@@ -1011,6 +1061,10 @@ class CaptureSequence:
         warmup = max((lc.warmup_s for lc in self.cfg.devices.lights), default=0.0)
         turn_speed = getattr(rcfg, "max_speed_deg_s", 10.0)  # a Zaber holder: assume a slow one
         turn_accel = getattr(rcfg, "accel_deg_s2", 20.0)
+        if plan.dark_frames:
+            async with self._phase("dark", LAMP_OFF_SETTLE_S + plan.dark_frames * (scfg.integration_ms / 1000.0 + 0.1)
+                                   + 1.0):
+                await self._snapshot_dark(scfg, plan.dark_frames)
         async with self._phase("warm-up", max(warmup, self._move_s(360.0, turn_speed, turn_accel))):
             self._progress("warm-up", 0.02, f"lamps on, {warmup:.1f} s")
             await self._lights(True)

@@ -58,7 +58,8 @@ def inspect_capture(path: str | Path) -> dict[str, Any]:
                         "dark": lg.counts.get(schemas.TOPIC_DARK_LINE, 0)}
     elif cap.get("family") == "snapshot":
         out["views"] = {"expected": int(cap.get("views_expected", 0) or 0),
-                        "recorded": lg.counts.get(schemas.TOPIC_SNAPSHOT, 0)}
+                        "recorded": lg.counts.get(schemas.TOPIC_SNAPSHOT, 0),
+                        "dark": lg.counts.get(schemas.TOPIC_SNAPSHOT_DARK, 0)}
     return out
 
 
@@ -75,7 +76,9 @@ def format_inspection(d: dict[str, Any]) -> str:
                     f"{ln.get('dark', 0)} dark lines" + ("" if ln.get("dark") else " (processing falls back to the "
                                                            "reference model's dark level)"))
     if "views" in d:
-        rows.append(f"  views     expected {d['views']['expected']}, recorded {d['views']['recorded']}")
+        vw = d["views"]
+        rows.append(f"  views     expected {vw['expected']}, recorded {vw['recorded']}; {vw.get('dark', 0)} dark frames"
+                    + ("" if vw.get("dark") else " (processing falls back to the reference model's dark level)"))
     rows.append(f"  calibration {d['calibration']};  attachments {', '.join(d['attachments'])}")
     rows.append("  channels")
     width = max((len(c["topic"]) for c in d["channels"]), default=10)

@@ -245,7 +245,7 @@ def load_capture(mcap_path: str | Path, calibration_override: Path | None = None
     st: dict[str, Any] = {"line_shape": None, "line_seq": [], "line_ts": [], "line_rx": [],
                           "meta": {}, "poll_t": [], "poll_x": [], "events": [], "depth": {},
                           "depth_cal": None, "snap_cal": None, "snap_img": {}, "snap_meta": {}, "holder": {},
-                          "dark_sum": None, "dark_n": 0}
+                          "dark_sum": None, "dark_n": 0, "snap_dark": []}
 
     def averager(view: int) -> DepthAverager:
         return st["depth"].setdefault(view, DepthAverager())
@@ -294,6 +294,8 @@ def load_capture(mcap_path: str | Path, calibration_override: Path | None = None
             st["snap_cal"] = schemas.decode_camera_calibration(schemas.CameraCalibration.FromString(m.data), where)
         elif topic == schemas.TOPIC_SNAPSHOT:
             st["snap_img"][m.sequence] = (schemas.RawImage.FromString(m.data), where)
+        elif topic == schemas.TOPIC_SNAPSHOT_DARK:
+            st["snap_dark"].append((schemas.RawImage.FromString(m.data), where))
         elif topic == schemas.TOPIC_SNAPSHOT_META:
             d = json.loads(m.data)
             st["snap_meta"][int(d["view"])] = d
@@ -417,3 +419,24 @@ def _assemble_snapshot(inputs: CaptureInputs, cfg: StationConfig, st: dict[str, 
                                  float(meta.get("exposure_ms", scfg.integration_ms)), int(meta.get("sequence", view)))
         angle = float(meta.get("angle_deg", st["holder"].get(view, 0.0)))
         inputs.views.append(SnapshotView(angle, st["depth"][view].frame(st["depth_cal"], view), spectral))
+    _assemble_snapshot_dark(inputs, scfg, st["snap_dark"], mcap_path)
+
+
+def _assemble_snapshot_dark(inputs: CaptureInputs, scfg: Any, frames: list[tuple[Any, str]], mcap_path: Path) -> None:
+    """The capture's own dark: the mean (rows, cols, bands) of its ``TOPIC_SNAPSHOT_DARK`` frames
+    (none in recordings made before captures took them: ``inputs.dark_frame`` stays None)."""
+    if not frames:
+        return
+    bands = scfg.bands.count
+    acc: np.ndarray | None = None
+    for img, where in frames:
+        cube = schemas.decode_snapshot(img, bands, where)
+        if acc is not None and cube.shape != acc.shape:
+            raise CaptureFileError(f"{where}: dark frame shape {cube.shape} differs from {acc.shape}")
+        acc = cube.astype(np.float64) if acc is None else acc + cube
+    assert acc is not None
+    if inputs.views and acc.shape != inputs.views[0].spectral.cube.shape:
+        raise CaptureFileError(f"{mcap_path}: dark frames are {acc.shape}, the snapshot views "
+                               f"{inputs.views[0].spectral.cube.shape}")
+    inputs.dark_frame = (acc / len(frames)).astype(np.float32)
+    inputs.dark_frames = len(frames)

@@ -15,12 +15,17 @@ topic                          schema                     content
                                                           array as delivered, row-major, LE)
 ``/line_camera/line_meta``     JSON                       index, device stamp, measured stage
                                                           position at mid-exposure, exposure
+``/line_camera/dark``          foxglove.RawImage mono16   a line with no light on the sensor (lamps
+                                                          off or shutter closed): the capture's dark
 ``/stage/pose``                foxglove.FrameTransform    measured stage position (platform frame
                                                           in station frame: translation -p Y)
 ``/holder/pose``               foxglove.FrameTransform    holder angle (rotation about Z)
 ``/snapshot/cube``             foxglove.RawImage mono16   a (rows, cols, bands) snapshot cube stored
                                                           band-sequential: ``height`` = bands*rows,
                                                           band b in rows [b*rows, (b+1)*rows)
+``/snapshot/dark``             foxglove.RawImage mono16   a snapshot frame with the lamps off, before
+                                                          the views (the capture's dark), laid out as
+                                                          ``/snapshot/cube``; ``sequence`` = frame
 ``/snapshot/calibration``      foxglove.CameraCalibration snapshot intrinsics
 ``/snapshot/meta``             JSON                       view, angle, wavelengths, exposure, bands
 ``/lights``                    JSON                       lamp name, on/off
@@ -54,6 +59,7 @@ TOPIC_DARK_LINE = "/line_camera/dark"  # lines with the lamps off (or the shutte
 TOPIC_STAGE = "/stage/pose"
 TOPIC_HOLDER = "/holder/pose"
 TOPIC_SNAPSHOT = "/snapshot/cube"
+TOPIC_SNAPSHOT_DARK = "/snapshot/dark"  # frames with the lamps off before the views: the capture's dark
 TOPIC_SNAPSHOT_CAL = "/snapshot/calibration"
 TOPIC_SNAPSHOT_META = "/snapshot/meta"
 TOPIC_LIGHTS = "/lights"

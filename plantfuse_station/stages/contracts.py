@@ -184,10 +184,12 @@ class CaptureInputs:
     line_positions_mm: np.ndarray | None = None
     line_timestamps_ns: np.ndarray | None = None
     line_indices: np.ndarray | None = None
-    # the capture's own dark reference: mean DN (pixels, bands) of the lines recorded with no light
-    # on the sensor (TOPIC_DARK_LINE); None for recordings made before captures took one
+    # the capture's own dark reference: mean DN of what it recorded with no light on the sensor;
+    # pushbroom (pixels, bands) from its dark lines (TOPIC_DARK_LINE), snapshot (rows, cols, bands)
+    # from its dark frames (TOPIC_SNAPSHOT_DARK); None for recordings made before captures took one
     dark_frame: np.ndarray | None = None
     dark_lines: int = 0
+    dark_frames: int = 0  # snapshot: frames averaged into dark_frame
     # snapshot
     views: list[SnapshotView] = field(default_factory=list)
     # the correction stage's reference model: a loaded one or its path; None: the station's default path

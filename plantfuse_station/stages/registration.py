@@ -13,10 +13,16 @@ order) and the registrations in ``products.data.registrations``, and write one P
 
 Points are in the station frame when the calibration gives the RGB-D camera's pose
 (:meth:`StationCalibration.rgbd_pose`) or the station geometry file its surveyed mounting,
-else in the RGB-D camera frame; ``cloud.frame`` says which. ``inputs.options.dark_dn`` (DN
-offset of the camera's dark level) is taken off the spectra and recorded on each cloud
-(``dark_subtracted_dn``), so the correction stage removes only the rest of the reference
-model's dark level.
+else in the RGB-D camera frame; ``cloud.frame`` says which.
+
+Dark (issue 15, part 3): the capture's own dark frames (``inputs.dark_frame``, their mean per
+pixel and band, recorded with the lamps off before the views) are taken off the spectra at each
+point's snapshot pixel (undistorted as the cube is), and the clouds say so
+(``dark_frame_subtracted``: the correction stage then subtracts nothing more). A recording without
+dark frames (made before captures took them, or ``capture.dark_frames: 0``) gets a warning;
+``inputs.options.dark_dn`` (DN offset of the camera's dark level) is then taken off the spectra and
+recorded on each cloud (``dark_subtracted_dn``), and the correction stage removes the rest of the
+reference model's per-band dark level. ``products.metrics["registration"]["dark"]`` says which.
 
 Lenses: registration works on pinhole images. Each view is first undistorted
 (:mod:`processing.undistort`): the RGB-D frame through the distortion it reports (its factory
@@ -87,15 +93,41 @@ def undistort_views(views: Sequence[SnapshotView], calibrated: Mapping[str, Pinh
                 amplitude=None if rgbd.amplitude is None else undistort_image(rgbd.amplitude, ri),
                 intrinsics=ri.undistorted())
             done["depth"] = "intrinsics file" if "depth" in calibrated else "reported by the sensor"
-        si = calibrated.get("snapshot") or spec.intrinsics
-        if (si.width, si.height) != (spec.intrinsics.width, spec.intrinsics.height):
-            raise ValueError(f"calibrated snapshot intrinsics are {si.width} x {si.height}, the frames "
-                             f"{spec.intrinsics.width} x {spec.intrinsics.height}")
-        if si.has_distortion or "snapshot" in calibrated:
+        si = snapshot_lens(calibrated, spec.intrinsics)
+        if si is not None:
             spec = dataclasses.replace(spec, cube=undistort_image(spec.cube, si), intrinsics=si.undistorted())
             done["snapshot"] = "intrinsics file" if "snapshot" in calibrated else "reported by the camera"
         out.append(dataclasses.replace(view, rgbd=rgbd, spectral=spec))
     return out, done
+
+
+def snapshot_lens(calibrated: Mapping[str, PinholeIntrinsics], reported: PinholeIntrinsics) -> PinholeIntrinsics | None:
+    """The snapshot lens its frames are undistorted through (the intrinsics file's ``snapshot``
+    entry, else the distortion the camera reports), None when they stay as recorded."""
+    si = calibrated.get("snapshot") or reported
+    if (si.width, si.height) != (reported.width, reported.height):
+        raise ValueError(f"calibrated snapshot intrinsics are {si.width} x {si.height}, the frames "
+                         f"{reported.width} x {reported.height}")
+    return si if si.has_distortion or "snapshot" in calibrated else None
+
+
+def capture_dark(inputs: CaptureInputs, calibrated: Mapping[str, PinholeIntrinsics], products: Products
+                 ) -> np.ndarray | None:
+    """The capture's own dark (rows, cols, bands) on the grid of the undistorted cubes, or None
+    (with the warning) for a recording without dark frames."""
+    from processing.undistort import undistort_image
+
+    dark = inputs.dark_frame
+    if dark is None:
+        products.warn("registration", f"capture {inputs.capture_id} has no dark frames (recorded before captures took "
+                                      "them, or capture.dark_frames: 0): the spectra keep the sensor's per-pixel "
+                                      "dark; the correction stage subtracts the reference model's per-band dark level")
+        return None
+    spec = inputs.views[0].spectral
+    if dark.shape != spec.cube.shape:
+        raise ValueError(f"the capture's dark frames are {dark.shape}, its snapshot cubes {spec.cube.shape}")
+    si = snapshot_lens(calibrated, spec.intrinsics)
+    return np.asarray(dark if si is None else undistort_image(np.asarray(dark, np.float32), si), np.float32)
 
 
 def register_views(views: Sequence[SnapshotView], params: RegistrationParams, capture_id: str = ""
@@ -131,7 +163,9 @@ def registration_stage(inputs: CaptureInputs, products: Products, params: Regist
     if not inputs.views:
         raise ValueError("capture has no snapshot views")
     params = params or inputs.options.registration or RegistrationParams()
-    views, undistorted = undistort_views(inputs.views, area_intrinsics(inputs.station))
+    calibrated = area_intrinsics(inputs.station)
+    views, undistorted = undistort_views(inputs.views, calibrated)
+    dark = capture_dark(inputs, calibrated, products)
     pose = rgbd_pose(inputs.calibration) or surveyed_rgbd_pose(inputs.station)
     try:
         model = None if inputs.calibration is None else inputs.calibration.camera_model()
@@ -145,7 +179,7 @@ def registration_stage(inputs: CaptureInputs, products: Products, params: Regist
             products.warn("registration", f"stored camera model: {stored[key]}")
     clouds = []
     for (i, view, vr), reg in zip(done, regs):
-        cloud = _view_cloud(i, view, vr, reg, pose, inputs, products)
+        cloud = _view_cloud(i, view, vr, reg, pose, inputs, products, dark)
         clouds.append(cloud)
         report[i].update({"method": reg.method, "ssim": reg.ssim, "ssim_coarse": reg.ssim_coarse,
                           "ssim_demons": reg.info.get("ssim_demons", reg.ssim), "seconds": reg.seconds,
@@ -156,7 +190,10 @@ def registration_stage(inputs: CaptureInputs, products: Products, params: Regist
         "views": report, "registered": len(ok), "failed": len(report) - len(ok),
         "ssim_mean": float(np.mean([e["ssim"] for e in ok])) if ok else float("nan"),
         "seconds_per_view": float(np.mean([e["seconds"] for e in ok])) if ok else float("nan"),
-        "joint": joint, "camera_model": stored, "undistorted": undistorted}
+        "joint": joint, "camera_model": stored, "undistorted": undistorted,
+        "dark": (f"capture's own: mean of {inputs.dark_frames} dark frames, per pixel and band" if dark is not None
+                 else f"none in this capture: options.dark_dn {float(inputs.options.dark_dn):g} DN, then the "
+                      "reference model's per-band dark level")}
     if not ok:
         raise RegistrationError(f"no view registered: {[e['error'] for e in report]}")
     products.data.clouds = clouds
@@ -193,13 +230,14 @@ def _views_mapping(vrs: list[ViewRegistration], model: CameraModel | None, param
 
 
 def _view_cloud(i: int, view: SnapshotView, vr: ViewRegistration, reg: Registration, pose: Pose | None,
-                inputs: CaptureInputs, products: Products) -> SpectralCloud:
-    """One registered view's spectral cloud (dark level off, true colour from the RGB-D frame),
-    written as ``cloud_view<i>.ply``."""
+                inputs: CaptureInputs, products: Products, dark: np.ndarray | None = None) -> SpectralCloud:
+    """One registered view's spectral cloud (the capture's dark, else ``options.dark_dn``, off;
+    true colour from the RGB-D frame), written as ``cloud_view<i>.ply``."""
     rgbd, spec = view.rgbd, view.spectral
     assert rgbd.color is not None  # register_views skipped the views without one
     cloud = spectral_cloud(reg, spec.cube, spec.wavelengths_nm, rgbd.depth_mm, rgbd.intrinsics,
-                           vr.prepared.fixed_mask, pose, view_id=i, dark_dn=float(inputs.options.dark_dn),
+                           vr.prepared.fixed_mask, pose, view_id=i,
+                           dark_dn=float(inputs.options.dark_dn) if dark is None else dark,
                            meta={"angle_deg": float(view.angle_deg), "capture_id": inputs.capture_id,
                                  "moving_band_nm": float(spec.wavelengths_nm[vr.prepared.moving_band])})
     cloud.integration_ms = float(spec.exposure_ms)

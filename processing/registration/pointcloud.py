@@ -18,12 +18,14 @@ from .result import Registration
 
 def spectral_cloud(reg: Registration, cube: NDArray, wavelengths_nm: NDArray, depth_mm: NDArray,
                    intrinsics: PinholeIntrinsics, mask: NDArray[np.bool_], pose: Pose | None = None,
-                   view_id: int = 0, dark_dn: float = 0.0, meta: dict[str, object] | None = None) -> SpectralCloud:
+                   view_id: int = 0, dark_dn: float | NDArray = 0.0, meta: dict[str, object] | None = None
+                   ) -> SpectralCloud:
     """One view's cloud. ``pose`` (RGB-D camera -> station) puts the points in the station frame;
     without it they stay in the camera frame (``cloud.frame`` says which: "station" or
     "camera:rgbd"). ``view_origin_mm`` is the RGB-D camera's centre standing in for the snapshot
-    camera's (``view_origin_stand_in``); ``dark_dn`` is subtracted from the spectra and recorded
-    (``dark_subtracted_dn``)."""
+    camera's (``view_origin_stand_in``); ``dark_dn`` is subtracted from the spectra: a DN offset
+    (recorded as ``dark_subtracted_dn``), or the capture's dark frame, (rows, cols, bands) on the
+    cube's grid, sampled at each point's snapshot pixel as the cube is (``dark_frame_subtracted``)."""
     depth = np.asarray(depth_mm, np.float32)
     if depth.shape != (intrinsics.height, intrinsics.width):
         raise ValueError(f"depth_mm is {depth.shape}, intrinsics say {(intrinsics.height, intrinsics.width)}")
@@ -35,7 +37,11 @@ def spectral_cloud(reg: Registration, cube: NDArray, wavelengths_nm: NDArray, de
     pts = intrinsics.unproject(depth.astype(np.float64))[rows, cols]
     # sample only the selected pixels: bilinear, per band, vectorised
     q = mapping[rows, cols].astype(np.float64)
-    spectra = bilinear(np.asarray(cube, np.float32), q) - np.float32(dark_dn)
+    frame_dark = np.ndim(dark_dn) > 0
+    if frame_dark and np.shape(dark_dn) != np.shape(cube):
+        raise ValueError(f"dark frame is {np.shape(dark_dn)}, the cube {np.shape(cube)}")
+    spectra = bilinear(np.asarray(cube, np.float32), q)
+    spectra -= bilinear(np.asarray(dark_dn, np.float32), q) if frame_dark else np.float32(dark_dn)
     # view origin: the RGB-D camera's centre, known exactly; the snapshot camera sits a few cm
     # beside it. The registration's camera model does estimate the snapshot camera's pose, but
     # for a small plant its translation is poorly determined (traded against rotation along a
@@ -57,7 +63,8 @@ def spectral_cloud(reg: Registration, cube: NDArray, wavelengths_nm: NDArray, de
                          view_id, {}, m, frame=frame, depth_pose_station=pose,
                          # the lattice's pixel footprint, for traits
                          depth_intrinsics=intrinsics, view_origin_stand_in=True,
-                         dark_subtracted_dn=float(dark_dn))
+                         dark_subtracted_dn=0.0 if frame_dark else float(dark_dn),
+                         dark_frame_subtracted=bool(frame_dark))
 
 
 def bilinear(cube: NDArray[np.float32], q: NDArray) -> NDArray[np.float32]:
