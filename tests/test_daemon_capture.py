@@ -176,7 +176,8 @@ def test_snapshot_capture_all_views(tmp_path):
     assert len(inputs.views) == 15
     angles = [v.angle_deg for v in inputs.views]
     np.testing.assert_allclose(angles, np.arange(15) * 24.0, atol=1e-6)
-    for v, shot in zip(inputs.views, shots):
+    assert len(shots) == cfg.capture.dark_frames + 15  # the capture's dark frames come first
+    for v, shot in zip(inputs.views, shots[cfg.capture.dark_frames:]):
         np.testing.assert_array_equal(v.spectral.cube, shot)  # band-sequential layout is lossless
         assert v.spectral.cube.shape == (26, 48, 25) and v.spectral.wavelengths_nm.shape == (25,)
         assert v.rgbd.color is not None and v.rgbd.color.shape == (36, 64, 3)
@@ -184,7 +185,7 @@ def test_snapshot_capture_all_views(tmp_path):
     assert res.processing_errors == {}
     assert len([k for k in res.product_files if k.startswith("preview_view")]) == 30
     d = inspect_capture(res.mcap_path)
-    assert d["views"] == {"expected": 15, "recorded": 15}
+    assert d["views"] == {"expected": 15, "recorded": 15, "dark": cfg.capture.dark_frames}
 
 
 def test_snapshot_capture_turns_the_holder_through_the_zaber_driver(tmp_path):

@@ -463,6 +463,7 @@ class CaptureSequence:
         self.rec: Recorder | None = None
         self._poll_t: list[int] = []
         self._poll_x: list[float] = []
+        self._not_the_scene: dict[str, str] = {}  # device -> why its images are not of the scene (describe)
         self.phase = "start"
 
     # ------------------------------------------------------------------ helpers
@@ -771,6 +772,7 @@ class CaptureSequence:
         for name, desc in devices.items():  # e.g. a camera emulation's test pattern
             if isinstance(desc, dict) and desc.get("not_the_scene"):
                 o.warnings.append(f"{name}: {desc['not_the_scene']}")
+                self._not_the_scene[name] = str(desc["not_the_scene"])
 
     # ------------------------------------------------------------------ depth
     async def _depth_frames(self, n: int, view: int, phase: str, base: float, span: float) -> list[DepthFrame]:
@@ -982,6 +984,11 @@ class CaptureSequence:
         cam = self.station.snapshot_camera
         assert cam is not None and self.rec is not None
         o = self.outcome
+        pattern = self._not_the_scene.get(cam.name, "")
+        if pattern:  # a camera emulation's test image: no light to measure, nothing to subtract
+            o.warnings.append(f"{cam.name}: no dark frames taken ({pattern})")
+            self._event("dark_frames", frames=0, how="skipped: the camera does not image the scene")
+            return
         self._progress("dark", 0.01, f"{n} dark frames, lamps off")
         await self._lights(False)
         await asyncio.sleep(LAMP_OFF_SETTLE_S)  # a lamp of the previous capture still glowing

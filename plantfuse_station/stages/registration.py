@@ -19,7 +19,8 @@ Dark (issue 15, part 3): the capture's own dark frames (``inputs.dark_frame``, t
 pixel and band, recorded with the lamps off before the views) are taken off the spectra at each
 point's snapshot pixel (undistorted as the cube is), and the clouds say so
 (``dark_frame_subtracted``: the correction stage then subtracts nothing more). A recording without
-dark frames (made before captures took them, or ``capture.dark_frames: 0``) gets a warning;
+dark frames (made before captures took them, or ``capture.dark_frames: 0``) gets a warning (views
+assembled in memory, with no recording, do not);
 ``inputs.options.dark_dn`` (DN offset of the camera's dark level) is then taken off the spectra and
 recorded on each cloud (``dark_subtracted_dn``), and the correction stage removes the rest of the
 reference model's per-band dark level. ``products.metrics["registration"]["dark"]`` says which.
@@ -119,9 +120,11 @@ def capture_dark(inputs: CaptureInputs, calibrated: Mapping[str, PinholeIntrinsi
 
     dark = inputs.dark_frame
     if dark is None:
-        products.warn("registration", f"capture {inputs.capture_id} has no dark frames (recorded before captures took "
-                                      "them, or capture.dark_frames: 0): the spectra keep the sensor's per-pixel "
-                                      "dark; the correction stage subtracts the reference model's per-band dark level")
+        if inputs.recording.mcap_path:  # a recording (not views assembled in memory) without them
+            products.warn("registration", f"capture {inputs.capture_id} has no dark frames (recorded before captures "
+                                          "took them, or capture.dark_frames: 0): the spectra keep the sensor's "
+                                          "per-pixel dark; the correction stage subtracts the reference model's "
+                                          "per-band dark level")
         return None
     spec = inputs.views[0].spectral
     if dark.shape != spec.cube.shape:
