@@ -53,6 +53,7 @@ class DepthFrame:
     amplitude: NDArray[np.float32] | None = None
     color: NDArray[np.uint8] | None = None
     frames_averaged: int = 1
+    color_exposure_ms: float | None = None  # the colour image's exposure, when the sensor says it
 
     @property
     def valid_fraction(self) -> float:
@@ -245,6 +246,14 @@ class DepthSensor(Device):
 
     @abc.abstractmethod
     async def capture(self, timeout: float = DEFAULT_TIMEOUT_S) -> DepthFrame: ...
+
+    async def set_color_exposure(self, exposure_ms: float | None) -> float | None:
+        """Set the RGB-D colour camera's exposure (ms), or None for its auto-exposure; returns the
+        previous setting (None: it was auto). A sensor without that control raises
+        :class:`DeviceFault` (its colour keeps the exposure it has)."""
+        from .errors import DeviceFault
+
+        raise DeviceFault(self.name, f"{type(self).__name__} has no colour exposure control")
 
 
 class Light(Device):

@@ -331,6 +331,11 @@ class SimRgbdConfig(DepthCommon):
     noise_mm_at_700: float = Field(default=1.0, ge=0)
     dropout_fraction: float = Field(default=0.002, ge=0, le=1)
     max_incidence_deg: float = Field(default=82.0, gt=0, le=90)
+    color_exposure_ms: float = Field(default=10.0, ge=0.01, le=200.0, description="the colour camera's exposure "
+                                     "during captures (the target views of `plantfuse calibrate intrinsics "
+                                     "--camera color` use its auto-exposure)")
+    color_auto_exposure: bool = Field(default=False, description="auto-exposure for the colour camera during "
+                                      "captures too (highlights at 85 % of full scale, converging over frames)")
 
 
 class KinectV2Config(DepthCommon):

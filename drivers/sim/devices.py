@@ -24,7 +24,7 @@ from .imperfections import AreaDarkModel, DepthNoiseModel, LineSensorModel, sour
 from .mechanics import AxisMechanics
 from .spectra import silicon_response
 from .timeloop import VirtualTimeLoop, hold_time
-from .world import LINE_CAMERA_K, SNAPSHOT_K, TOF_AMPLITUDE_K, LineCameraTruth, SimWorld
+from .world import LINE_CAMERA_K, SNAPSHOT_K, TOF_AMPLITUDE_K, LineCameraTruth, SimWorld, srgb8
 
 ELECTRONS_PER_DN = 4.0
 
@@ -435,6 +435,25 @@ class SimLineCamera(_Threaded, LineScanCamera):
 
 
 # ------------------------------------------------------------------------------ depth
+COLOR_EXPOSURE_MS = (0.01, 200.0)  # the colour camera's exposure range
+AE_TARGET = 0.85  # auto-exposure: the image's highlights (AE_PERCENTILE) at this fraction of full scale
+AE_PERCENTILE = 99.5
+AE_MAX_STEP = 4.0  # at most this factor from one frame's exposure to the next
+
+
+def auto_exposure_step(linear: np.ndarray, exposure_ms: float) -> float:
+    """The next frame's exposure (ms) of the sim colour camera's auto-exposure, from this frame's
+    linear image per ms (full scale 1): highlight metering -- the brightest pixels' brightest
+    channel (its ``AE_PERCENTILE``-th percentile) is brought to ``AE_TARGET`` of full scale, by at most a
+    factor ``AE_MAX_STEP`` a frame (a RealSense RGB sensor's auto-exposure also converges over a
+    few frames; it meters the mean of a region of interest instead, which a bright target on a
+    dark background would still clip). A black image opens the exposure by ``AE_MAX_STEP``."""
+    peak = np.asarray(linear, float).max(axis=2)
+    metered = float(np.percentile(peak, AE_PERCENTILE)) * exposure_ms  # clipping is 1.0: this is unclipped
+    factor = AE_MAX_STEP if metered <= 0 else float(np.clip(AE_TARGET / metered, 1 / AE_MAX_STEP, AE_MAX_STEP))
+    return float(np.clip(exposure_ms * factor, *COLOR_EXPOSURE_MS))
+
+
 class SimDepthSensor(_Threaded, DepthSensor):
     """ToF (``sim_tof``: depth + IR amplitude) or RGB-D (``sim_rgbd``: colour + registered
     depth). Depth noise grows with the square of range: sigma = noise_mm_at_700 * (z / 700)^2."""
@@ -453,11 +472,43 @@ class SimDepthSensor(_Threaded, DepthSensor):
                                       TOF_AMPLITUDE_K * 0.5 / 0.49, sim.ideal)
         self._cache: tuple[tuple, dict] | None = None
         self._seq = 0
+        # the colour camera's exposure (RGB-D): fixed, or auto (None) as a RealSense's RGB sensor
+        self.color_exposure_ms = float(getattr(cfg, "color_exposure_ms", 10.0))
+        self.color_auto_exposure = bool(getattr(cfg, "color_auto_exposure", False))
 
     async def describe(self) -> dict[str, Any]:
-        return {"model": f"simulated {'ToF' if self.modality == 'tof' else 'RGB-D'} depth sensor",
-                "modality": self.modality, "intrinsics": self.intrinsics.to_dict(),
-                "range_mm": [self.cfg.min_range_mm, self.cfg.max_range_mm]}
+        out: dict[str, Any] = {"model": f"simulated {'ToF' if self.modality == 'tof' else 'RGB-D'} depth sensor",
+               "modality": self.modality, "intrinsics": self.intrinsics.to_dict(),
+               "range_mm": [self.cfg.min_range_mm, self.cfg.max_range_mm]}
+        if self.modality == "rgbd":
+            out.update(color_exposure_ms=self.color_exposure_ms, color_auto_exposure=self.color_auto_exposure)
+        return out
+
+    async def set_color_exposure(self, exposure_ms: float | None) -> float | None:
+        """The colour camera's exposure: ``exposure_ms``, or None for auto-exposure
+        (:func:`auto_exposure_step`); returns the previous setting (None: it was auto)."""
+        if self.modality != "rgbd":
+            raise DeviceFault(self.name, "a ToF sensor has no colour camera")
+        if exposure_ms is not None and not COLOR_EXPOSURE_MS[0] <= exposure_ms <= COLOR_EXPOSURE_MS[1]:
+            raise DeviceFault(self.name, f"colour exposure {exposure_ms} ms outside {COLOR_EXPOSURE_MS[0]}.."
+                                         f"{COLOR_EXPOSURE_MS[1]} ms")
+        previous = None if self.color_auto_exposure else self.color_exposure_ms
+        self.color_auto_exposure = exposure_ms is None
+        if exposure_ms is not None:
+            self.color_exposure_ms = float(exposure_ms)
+        return previous
+
+    def _color(self, clean: dict) -> tuple[np.ndarray, float]:
+        """This frame's sRGB colour at the current exposure (encoded once per scene and
+        exposure), and that exposure; auto-exposure then sets the next frame's."""
+        exposure = self.color_exposure_ms
+        linear = clean["color_linear"]
+        if self.color_auto_exposure:
+            self.color_exposure_ms = auto_exposure_step(linear, exposure)
+        cached = clean.get("color_srgb")
+        if cached is None or cached[0] != exposure:
+            cached = clean["color_srgb"] = (exposure, srgb8(linear * exposure))
+        return cached[1], exposure
 
     def _clean(self, t: float) -> dict:
         carrier = self.world.carrier_pose(t)
@@ -467,7 +518,7 @@ class SimDepthSensor(_Threaded, DepthSensor):
             return self._cache[1]
         out = self.world.depth_render(self.pose, self.intrinsics, t)
         if self.modality == "rgbd":
-            out["color"] = self.world.rgb_render(self.pose, self.intrinsics, t, exposure_ms=10.0)
+            out["color_linear"] = self.world.rgb_linear(self.pose, self.intrinsics, t)
         self._cache = (key, out)
         return out
 
@@ -486,7 +537,8 @@ class SimDepthSensor(_Threaded, DepthSensor):
         if self.modality == "tof":
             a = clean["amplitude"]
             amp = (a + np.sqrt(np.clip(a, 0, None)) * self.rng.standard_normal(a.shape) + 5.0).astype(np.float32)
-        return {"depth": noisy, "amplitude": amp, "color": clean.get("color")}
+        color, exposure = self._color(clean) if self.modality == "rgbd" else (None, None)
+        return {"depth": noisy, "amplitude": amp, "color": color, "color_exposure_ms": exposure}
 
     async def capture(self, timeout: float = 5.0) -> DepthFrame:
         self._require_connected()
@@ -496,7 +548,7 @@ class SimDepthSensor(_Threaded, DepthSensor):
         out = await self._render(self._frame, t)
         self._seq += 1
         return DepthFrame(out["depth"], self.intrinsics, now_ns(), self._seq, amplitude=out["amplitude"],
-                          color=out["color"])
+                          color=out["color"], color_exposure_ms=out["color_exposure_ms"])
 
     async def health(self) -> DeviceHealth:
         return DeviceHealth(self.connected, "" if self.connected else "not connected")

@@ -317,12 +317,22 @@ class SimWorld:
 
     def rgb_render(self, pose: Pose, intr: PinholeIntrinsics, t: float, exposure_ms: float, ss: int = 2) -> np.ndarray:
         """sRGB-encoded colour image (H, W, 3) uint8."""
+        return srgb8(self.rgb_linear(pose, intr, t, ss) * exposure_ms)
+
+    def rgb_linear(self, pose: Pose, intr: PinholeIntrinsics, t: float, ss: int = 2) -> np.ndarray:
+        """Linear colour image (H, W, 3) per ms of exposure, in units of full scale (what
+        a colour sensor integrates before its exposure, clipping and sRGB encoding)."""
         wl = np.linspace(400, 700, 31)
         rad = self.pinhole_radiance(pose, intr, t, wl, ss=ss)
         resp = rgb_response(wl)  # (31, 3)
-        lin = RGB_K * exposure_ms * (rad @ resp) / resp.sum(0)
-        srgb = np.where(lin <= 0.0031308, 12.92 * lin, 1.055 * np.power(np.clip(lin, 0, None), 1 / 2.4) - 0.055)
-        return np.clip(srgb * 255 + 0.5, 0, 255).astype(np.uint8)
+        return RGB_K * (rad @ resp) / resp.sum(0)
+
+
+def srgb8(linear: np.ndarray) -> np.ndarray:
+    """Linear colour (full scale 1) -> sRGB-encoded uint8, clipped at full scale."""
+    lin = np.clip(linear, 0, None)
+    srgb = np.where(lin <= 0.0031308, 12.92 * lin, 1.055 * np.power(lin, 1 / 2.4) - 0.055)
+    return np.clip(srgb * 255 + 0.5, 0, 255).astype(np.uint8)
 
 
 @lru_cache(maxsize=8)

@@ -183,6 +183,9 @@ class RetryingDepthSensor(_Retrying, DepthSensor):
 
         return await self._call("capture", lambda: self.inner.capture(timeout), _LINK, no_pixels)
 
+    async def set_color_exposure(self, exposure_ms: float | None) -> float | None:
+        return await self.inner.set_color_exposure(exposure_ms)
+
 
 class RetryingSnapshotCamera(_Retrying, SnapshotCamera):
     inner: SnapshotCamera  # the wrapped driver, with its own interface

@@ -5,6 +5,13 @@ For each pose the holder moves the target (the sim places it; on a real station 
 holds it and presses Enter), and the camera takes one image: the snapshot camera's band-mean
 image, the RGB-D's colour image (grey) or the ToF's IR amplitude image, lamps on. The images go
 to :mod:`calibration.intrinsics`; nothing here knows where the target is.
+
+The RGB-D colour camera (``camera`` ``color``, or ``depth`` on an RGB-D station) takes its target
+views with its auto-exposure (:meth:`drivers.base.DepthSensor.set_color_exposure`; the fixed
+exposure of a capture clips a white board lit from close by): each pose's image is the first whose
+exposure has settled (within ``AE_SETTLED`` of the frame before, at most ``AE_FRAMES`` frames),
+and the exposure it had before is set again afterwards. A sensor without that control keeps its
+own exposure.
 """
 
 from __future__ import annotations
@@ -14,8 +21,13 @@ from typing import Any, Callable, Protocol
 
 import numpy as np
 
+from drivers.base import DepthFrame
+from drivers.errors import DeviceFault
 from drivers.geometry import PinholeIntrinsics
 from plantfuse_station.acquisition.station import Station
+
+AE_FRAMES = 8  # colour frames a pose may take for the auto-exposure to settle
+AE_SETTLED = 0.05  # relative change of exposure from one frame to the next that counts as settled
 
 
 class TargetHolder(Protocol):
@@ -49,14 +61,40 @@ def grey(image: np.ndarray) -> np.ndarray:
     return np.clip((a - lo) / max(hi - lo, 1e-9) * 255.0, 0, 255).astype(np.uint8)
 
 
+async def settled_color_frame(station: Station) -> DepthFrame:
+    """An RGB-D frame whose colour auto-exposure has settled (see the module docstring); a frame
+    that does not report its exposure is taken as it is."""
+    f = await station.depth.capture()
+    for _ in range(AE_FRAMES - 1):
+        previous = f.color_exposure_ms
+        f = await station.depth.capture()
+        if previous is None or f.color_exposure_ms is None:
+            break
+        if abs(f.color_exposure_ms - previous) <= AE_SETTLED * previous:
+            break
+    return f
+
+
 async def capture_target_views(station: Station, holder: TargetHolder, camera: str,
                                positions: list[int] | None = None) -> tuple[list[np.ndarray], PinholeIntrinsics]:
-    """One grey image of the target per pose of ``holder`` in ``camera`` (``snapshot`` or
-    ``depth``) of a connected station; returns the images and the intrinsics the camera reports."""
+    """One grey image of the target per pose of ``holder`` in ``camera`` (``snapshot``,
+    ``depth``, or ``color``: the RGB-D's colour camera) of a connected station; returns the images
+    and the intrinsics the camera reports."""
     cfg = station.config
+    if camera == "color" and station.depth.modality != "rgbd":
+        raise ValueError(f"station {cfg.station_id!r} has a ToF depth sensor: no colour camera (use --camera depth "
+                         "for its IR image)")
     positions = list(range(holder.positions)) if positions is None else list(positions)
     images: list[np.ndarray] = []
     reported: PinholeIntrinsics | None = None
+    auto = False
+    previous_exposure: float | None = None
+    if camera in ("depth", "color") and station.depth.modality == "rgbd":
+        try:
+            previous_exposure = await station.depth.set_color_exposure(None)
+            auto = True
+        except DeviceFault:
+            pass  # no exposure control: the sensor's own
     for light in station.lights:
         await light.set_on(True)
     if cfg.devices.lights:
@@ -70,17 +108,19 @@ async def capture_target_views(station: Station, holder: TargetHolder, camera: s
                 frame = await station.snapshot_camera.capture(cfg.devices.snapshot_camera.integration_ms)
                 images.append(grey(frame.cube))
                 reported = frame.intrinsics
-            elif camera == "depth":
-                f = await station.depth.capture()
+            elif camera in ("depth", "color"):
+                f = await (settled_color_frame(station) if auto else station.depth.capture())
                 img = f.color if f.color is not None else f.amplitude
                 if img is None:
                     raise ValueError("the depth sensor gives neither a colour nor an IR amplitude image")
                 images.append(grey(img))
                 reported = f.intrinsics
             else:
-                raise ValueError(f"no camera {camera!r}: snapshot or depth")
+                raise ValueError(f"no camera {camera!r}: snapshot, depth or color")
     finally:
         for light in station.lights:
             await light.set_on(False)
+        if auto:
+            await station.depth.set_color_exposure(previous_exposure)
     assert reported is not None
     return images, reported

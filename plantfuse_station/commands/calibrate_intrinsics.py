@@ -1,6 +1,12 @@
-"""``plantfuse calibrate intrinsics --config STATION --camera snapshot|depth [--views N]``: an
+"""``plantfuse calibrate intrinsics --config STATION --camera snapshot|depth|color [--views N]``: an
 area camera's intrinsics with lens distortion from a chessboard held in several poses
 (:mod:`calibration.intrinsics`, OpenCV's ``calibrateCamera``).
+
+``color`` is an RGB-D sensor's colour camera (``depth`` on an RGB-D station is the same camera:
+its depth is registered to colour); its target views are taken with the colour auto-exposure
+(:mod:`plantfuse_station.acquisition.target_capture`). Its fit is stored as the file's ``depth``
+entry, the one the snapshot registration undistorts the RGB-D frames through (without it: the
+factory calibration the sensor reports with every frame).
 
 The target is ``calibration.target_squares`` x ``target_square_mm``. A simulated station places
 it itself; on a real station the operator holds it in each pose and presses Enter. The last
@@ -30,8 +36,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     text = "fit an area camera's intrinsics and lens distortion from a chessboard in several poses"
     p = calibrate_group(sub).add_parser("intrinsics", help=text, description=text)
     p.add_argument("--config", required=True, help="station file")
-    p.add_argument("--camera", required=True, choices=["snapshot", "depth"],
-                   help="snapshot: the snapshot camera; depth: the ToF's IR image or the RGB-D's colour image")
+    p.add_argument("--camera", required=True, choices=["snapshot", "depth", "color"],
+                   help="snapshot: the snapshot camera; depth: the ToF's IR image or the RGB-D's colour image; "
+                        "color: the RGB-D's colour camera (stored as the depth entry)")
     p.add_argument("--views", type=int, help="target poses (default: calibration.target_views)")
     p.add_argument("--held-out", type=int, default=4, help="views kept out of the fit to check it")
     p.add_argument("--out", help="intrinsics file (default: <calibration folder>/<station_id>.intrinsics.json)")
@@ -55,6 +62,11 @@ def run_intrinsics(args: argparse.Namespace) -> int:
     if args.camera == "snapshot" and cfg.devices.snapshot_camera is None:
         print(f"station {cfg.station_id} has no snapshot camera", file=sys.stderr)
         return EXIT_ERROR
+    if args.camera == "color" and cfg.devices.depth.kind in ("sim_tof", "kinect_v2"):
+        print(f"station {cfg.station_id} has a ToF depth sensor ({cfg.devices.depth.kind}): no colour camera; "
+              "use --camera depth for its IR image", file=sys.stderr)
+        return EXIT_ERROR
+    entry = "depth" if args.camera == "color" else args.camera  # the RGB-D's depth is registered to colour
     views = int(args.views or cfg.calibration.target_views)
     target = TargetSpec(tuple(cfg.calibration.target_squares), float(cfg.calibration.target_square_mm))  # type: ignore[arg-type]
     station = build_station(cfg)
@@ -75,9 +87,10 @@ def run_intrinsics(args: argparse.Namespace) -> int:
     rejected = held > cfg.calibration.max_rms_px
     if rejected:
         out = out.with_name(out.stem + ".rejected.json")
-    save_area_intrinsics(out, cfg.station_id, args.camera, fit, target, __version__)
+    save_area_intrinsics(out, cfg.station_id, entry, fit, target, __version__)
     i = fit.intrinsics
-    print(json.dumps({"camera": args.camera, "file": str(out), "views": len(fit.views), "missed": fit.missed,
+    print(json.dumps({"camera": args.camera, "entry": entry, "file": str(out), "views": len(fit.views),
+                      "missed": fit.missed,
                       "rms_px": round(fit.rms_px, 4),
                       "held_out_rms_px": None if fit.held_out_rms_px is None else round(fit.held_out_rms_px, 4),
                       "fx": round(i.fx, 3), "fy": round(i.fy, 3), "cx": round(i.cx, 3), "cy": round(i.cy, 3),
