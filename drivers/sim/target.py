@@ -111,6 +111,8 @@ class SimTargetHolder:
         self.square_mm = float(c.target_square_mm)
         self.positions = int(positions or c.target_views)
         self._intr = intr
+        # a ToF's IR image is lit by its own illuminator; every other camera by the station's lamps
+        self._lamp_lit = not (camera == "depth" and "tof" in str(cfg.devices.depth.kind))
         self._poses = target_poses_camera(intr, self.squares, self.square_mm, self.positions,
                                           seed=int(world.sim_config.seed), accept=self._sensible)
         self._saved = world.scene
@@ -131,6 +133,8 @@ class SimTargetHolder:
         if np.any((uv[:, 0] < margin_px) | (uv[:, 0] > w - 1 - margin_px) | (uv[:, 1] < margin_px)
                   | (uv[:, 1] > h - 1 - margin_px)):
             return False
+        if not self._lamp_lit:
+            return True
         board = self._cam_pose.compose(board_camera)  # board -> station
         normal = board.rotation[:, 2]
         centre = board.apply(np.array([nx * m / 2, ny * m / 2, 0.0]))
