@@ -123,7 +123,7 @@ def test_calibrate_intrinsics_color_writes_the_depth_entry(tmp_path, capsys) -> 
     """The command's path (few views: this checks the file, the fit is checked above)."""
     from plantfuse_station.commands.calibrate_intrinsics import run_intrinsics
 
-    data = small_rgbd(320)
+    data = small_rgbd(480)
     path = tmp_path / "station.yaml"
     path.write_text(yaml.safe_dump(data))
     out = tmp_path / "intrinsics.json"

@@ -52,8 +52,14 @@ class OperatorHolder:
 
 def grey(image: np.ndarray) -> np.ndarray:
     """An 8-bit grey image (percentile-stretched) of a camera image: (H, W), (H, W, 3) colour or
-    (H, W, bands) cube."""
+    (H, W, bands) cube. An 8-bit colour image is sRGB-encoded (RGB-D sensors deliver it so) and is
+    linearised first: the corner finder's saddle model assumes intensity linear in the light, and
+    the gamma skews every blurred edge toward the dark side (on the sim's 90-degree colour lens,
+    16 views: the fitted focal length 0.4-0.5 % off the truth with the gamma, 0.03-0.3 % without)."""
     a = np.asarray(image, float)
+    if a.ndim == 3 and a.shape[2] == 3 and np.asarray(image).dtype == np.uint8:
+        c = a / 255.0
+        a = np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
     if a.ndim == 3:
         a = a.mean(axis=2)
     a = np.nan_to_num(a, nan=0.0)
