@@ -84,6 +84,16 @@ def test_every_snapshot_capture_records_its_dark_frames_before_the_lamps_go_on(t
     assert names.index("dark_frames") < names.index("lights_on") < names.index("view_start")
     ev = events[names.index("dark_frames")]
     assert ev["how"] == "lamps off" and ev["p99_dn"] < ev["limit_dn"]
+    # a Foxglove RawImage channel like /snapshot/cube (the schema a viewer decodes it with)
+    from mcap.reader import make_reader
+
+    with open(res.mcap_path, "rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None
+    chans = {c.topic: c for c in summary.channels.values()}
+    for topic in (schemas.TOPIC_SNAPSHOT_DARK, schemas.TOPIC_SNAPSHOT):
+        assert chans[topic].message_encoding == "protobuf"
+        assert summary.schemas[chans[topic].schema_id].name == "foxglove.RawImage"
     # the file says how many; replay averages them, per pixel and band
     from plantfuse_station.recordings.inspect import format_inspection, inspect_capture
 
