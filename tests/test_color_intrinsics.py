@@ -58,7 +58,7 @@ def test_color_lens_from_auto_exposed_target_views(color_views) -> None:
     true = station_truth(cfg).depth_intrinsics  # the scorer's truth (the sensor reports it as its factory lens)
     pinhole = pixel_map_difference_px(true, reported.undistorted(), up_to_rotation=True)
     fitted = pixel_map_difference_px(true, fit.intrinsics, up_to_rotation=True)
-    assert pinhole > 3.0 and fitted < 0.25 * pinhole, (fitted, pinhole)
+    assert pinhole > 3.0 and fitted < 0.2 * pinhole, (fitted, pinhole)
     assert abs(fit.intrinsics.fx / true.fx - 1) < 0.01
     # the capture's exposure is set again afterwards
     assert station.depth.color_exposure_ms == cfg.devices.depth.color_exposure_ms
