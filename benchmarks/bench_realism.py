@@ -164,7 +164,12 @@ def run(quick: bool = False) -> list[Figure]:
 
     rows, table = pipeline_rows(quick)
     figures += rows
+    from benchmarks.realism_snapshot import run as snapshot_rows
+
+    snap, snap_table = snapshot_rows(quick)
+    figures += snap
     _print_table(table)
+    _print_snapshot_table(snap_table)
     return figures
 
 
@@ -174,3 +179,10 @@ def _print_table(table: dict) -> None:
     for name, e in table.items():
         cells = " ".join(f"{e['uncorrected'][s]:>13.3f} / {e['corrected'][s]:<12.3f}" for s in scores)
         print(f"  {name:40s} {cells}  {e['correction']}", flush=True)
+
+
+def _print_snapshot_table(table: dict) -> None:
+    print(f"  {'snapshot imperfection':40s} {'registration EPE px u / c':>28s}  correction")
+    for name, e in table.items():
+        u, c = e["uncorrected"]["registration_epe_px"], e["corrected"]["registration_epe_px"]
+        print(f"  {name:40s} {u:>13.3f} / {c:<12.3f}  {e['correction']}", flush=True)
