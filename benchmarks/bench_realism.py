@@ -182,7 +182,9 @@ def _print_table(table: dict) -> None:
 
 
 def _print_snapshot_table(table: dict) -> None:
-    print(f"  {'snapshot imperfection':40s} {'registration EPE px u / c':>28s}  correction")
+    scores = ("registration_epe_px", "reflectance_rmse_lightfield_pct", "reflectance_rmse_flat_white_pct")
+    print(f"  {'snapshot imperfection':40s} " + " ".join(f"{s + ' u / c':>34s}" for s in scores) + "  correction")
+    nan = float("nan")
     for name, e in table.items():
-        u, c = e["uncorrected"]["registration_epe_px"], e["corrected"]["registration_epe_px"]
-        print(f"  {name:40s} {u:>13.3f} / {c:<12.3f}  {e['correction']}", flush=True)
+        cells = " ".join(f"{e['uncorrected'].get(s, nan):>16.3f} / {e['corrected'].get(s, nan):<15.3f}" for s in scores)
+        print(f"  {name:40s} {cells}  {e['correction']}", flush=True)

@@ -226,15 +226,28 @@ def epe_summary(errors: list[float]) -> float:
     return float(e.mean()) if e.size else float("nan")
 
 
+def row_figures(name: str, entry: dict[str, Any]) -> list:
+    """``truth_realism_snapshot_<name>_<score>_<mode>`` of one table entry ({mode: {score: value}})."""
+    from benchmarks.common import Figure
+
+    out = []
+    for mode in ("uncorrected", "corrected"):
+        for score, value in entry.get(mode, {}).items():
+            unit = "px" if score.endswith("_px") else "%"
+            out.append(Figure(f"truth_realism_snapshot_{name}_{score}_{mode}", float(value), unit))
+    return out
+
+
 def run(quick: bool = False) -> tuple[list, dict[str, Any]]:
-    """(figures, table): ``truth_realism_snapshot_<row>_registration_epe_px_<uncorrected|corrected>``."""
+    """(figures, table): :func:`row_figures` of every row; the registration EPE for every group,
+    the light-field rows (:mod:`benchmarks.realism_lightfield`) for its groups."""
     import json
     import time
 
-    from benchmarks.common import Figure
+    from benchmarks import realism_lightfield
 
     rows = [r for r in SNAP_ROWS if r.name in ("ideal", "all")] if quick else SNAP_ROWS
-    figures: list[Figure] = []
+    figures: list = []
     table: dict[str, Any] = {}
     for row in rows:
         t0 = time.perf_counter()
@@ -242,9 +255,12 @@ def run(quick: bool = False) -> tuple[list, dict[str, Any]]:
         cap = capture(cfg)
         intr, model = corrected_model(cfg, cap.views)
         epe = score_row(cfg, cap, intr, model)
-        entry = {"correction": row.correction, **{m: {"registration_epe_px": v} for m, v in epe.items()}}
+        entry: dict[str, Any] = {"correction": row.correction,
+                                 **{m: {"registration_epe_px": v} for m, v in epe.items()}}
+        if row.name in realism_lightfield.LIGHTFIELD_ROWS:
+            for mode, scores in realism_lightfield.score_row(cfg, cap, intr, model).items():
+                entry[mode].update(scores)
         table[row.name] = entry
-        for mode, v in epe.items():
-            figures.append(Figure(f"truth_realism_snapshot_{row.name}_registration_epe_px_{mode}", v, "px"))
+        figures += row_figures(row.name, entry)
         print(f"  snapshot {row.name}: {json.dumps(entry)} ({time.perf_counter() - t0:.0f} s)", flush=True)
     return figures, table
