@@ -19,9 +19,18 @@ For the pushbroom station (configs/pushbroom.sim.yaml geometry, 16 bands for the
   (warm-up, flicker, ageing) and the stage's (backlash, encoder) imperfections; the table is
   printed and its figures are ``truth_realism_<imperfection>_<score>_<uncorrected|corrected>``.
 
-Not in the table: registration EPE (the snapshot station) and the light-field-corrected
-reflectance per imperfection (a reference model per row). Figures computed against the
-simulator's truth are ceilings of what a real station could know, labelled ``truth_``.
+* the snapshot station (configs/snapshot.sim.yaml, full size; :mod:`benchmarks.realism_snapshot`),
+  per imperfection group alone (lens distortion of the snapshot and RGB-D cameras, RGB-D
+  disparity noise and edge holes, mounting errors, lamps) and all together: the registration
+  end-point error (px) of 4 views, uncorrected (nominal pinholes, surveyed mounting) and corrected
+  (``calibrate intrinsics``' and ``calibrate registration``'s procedures); for the groups
+  ideal, lens, lamps and all also the plant reflectance RMSE after the light-field correction and
+  by a flat white (:mod:`benchmarks.realism_lightfield`; its reference model is trained *small*:
+  5 rig positions of 70, at most 40 epochs, one per row and mode), figures
+  ``truth_realism_snapshot_<group>_<score>_<uncorrected|corrected>``.
+
+Figures computed against the simulator's truth are ceilings of what a real station could know,
+labelled ``truth_``.
 """
 
 from __future__ import annotations

@@ -6,7 +6,7 @@ captures).
 Per row and mode, a reference model is trained as ``plantfuse calibrate reference`` does
 (:func:`~plantfuse_station.acquisition.reference_capture.capture_snapshot_references` on the
 simulated rig, :func:`calibration.reference_model.train_reference_model`) but **small**:
-:data:`REF_POSITIONS` rig positions (of 70) and at most :data:`REF_EPOCHS` epochs, so its
+:data:`REF_POSITIONS` (5 of the rig's 70 positions) and at most :data:`REF_EPOCHS` epochs, so its
 figures are worse than the full model's (``python -m benchmarks endtoend``); compare rows, not
 the number itself. The two modes differ in the snapshot camera the reference capture and the
 plant clouds use:
@@ -30,7 +30,8 @@ PROSPECT-D reflectance of the leaf its RGB-D pixel's true ray hits (points whose
 is within 3 mm of that hit's, unflagged by the correction: the end-to-end scorer's choice,
 :func:`benchmarks.endtoend_score._pixel_truth`), averaged over points, in reflectance percentage
 points; ``flat_white``: (DN - dark) over a white PTFE board's (DN - dark) at the same snapshot
-pixel, times the board's reflectance, for the same points.
+pixel, times the board's reflectance, for the same points (those where the board neither
+saturated nor stayed near dark: :func:`flat_white`).
 """
 
 from __future__ import annotations
@@ -39,7 +40,7 @@ from typing import Any
 
 import numpy as np
 
-REF_POSITIONS = list(range(0, 70, 10))  # 7 rig positions: the 70/15/15 split by position needs a few
+REF_POSITIONS = list(range(0, 70, 14))  # 5 rig positions: the 70/15/15 split by position needs a few
 REF_EPOCHS = 40
 LIGHTFIELD_ROWS = ("ideal", "lens_snapshot_rgbd", "lamps", "all")
 
@@ -67,17 +68,28 @@ def reference_model(cfg, spectral_in_depth=None, spectral_intrinsics=None):
 
 
 def white_board_dn(cfg) -> np.ndarray:
-    """(H, W, bands) mean DN of a white PTFE board filling the snapshot camera's view, lamps on."""
-    from drivers.sim.configure import with_scene
+    """(H, W, bands) mean DN of a flat white PTFE board on the platform at the plants' mid height,
+    lamps on (the end-to-end benchmark's board, ``bench_endtoend._white_board``)."""
     from drivers.sim.devices import SimSnapshotCamera
+    from drivers.sim.scene import TEFLON, Scene, SceneObject, plane_mesh
     from drivers.sim.world import SimWorld
 
-    world = SimWorld.from_config(with_scene(cfg, "white_panel"))
+    world = SimWorld.from_config(cfg)
+    world.set_scene(Scene([SceneObject("white_board", *plane_mesh(-400, -400, 700, 700, 100.0), TEFLON)]))
     cam = SimSnapshotCamera("snapshot_camera", cfg.devices.snapshot_camera, world)
     for lamp in world.lamps.values():
         lamp.switch(True, 0.0)
     t = float(cfg.devices.snapshot_camera.integration_ms)
     return np.mean([cam._shoot(5.0 + 0.1 * k, t) for k in range(4)], 0)
+
+
+def flat_white(dn: np.ndarray, white: np.ndarray, dark: np.ndarray, reflectance: np.ndarray, max_dn: int
+               ) -> np.ndarray:
+    """(N, bands) flat-white reflectance: (DN - dark) / (white - dark) x the board's reflectance;
+    NaN where the board saturated or gave less than 5 % of the camera's range above dark."""
+    signal = np.asarray(white, float) - dark
+    ok = (np.asarray(white) < max_dn) & (signal > 0.05 * max_dn)
+    return np.where(ok, (np.asarray(dn, float) - dark) / np.where(ok, signal, 1.0) * reflectance, np.nan)
 
 
 def view_geometry(cfg, corrected: bool, view, snapshot_intrinsics=None, model=None):
@@ -129,15 +141,15 @@ def score_mode(cfg, cap, corrected: bool, white: np.ndarray, snapshot_intrinsics
         rot, off = _holder(cap.world, view.angle_deg)
         leaf, z_true = _pixel_truth(cap.world, rot, off, rows, cols)
         refl = np.asarray(rc.spectra, float)
-        good = ((leaf >= 0) & (np.abs(z[rows, cols] - z_true) < 3.0) & ~np.any(info["flags"] != 0, 1)
-                & np.all(np.isfinite(refl), 1))
-        truth = np.stack([true_spec.get(int(i), np.full(len(wl), np.nan)) for i in leaf[good]])
-        uv = cloud.attributes["spectral_uv"][good]
+        uv = cloud.attributes["spectral_uv"]
         px = np.clip(np.rint(uv[:, 0]).astype(int), 0, white.shape[1] - 1)
         py = np.clip(np.rint(uv[:, 1]).astype(int), 0, white.shape[0] - 1)
-        flat = (np.asarray(cloud.spectra, float)[good] - dark) / np.maximum(white[py, px] - dark, 1e-6) * ptfe(wl)
+        flat = flat_white(cloud.spectra, white[py, px], dark, ptfe(wl), max_dn)
+        good = ((leaf >= 0) & (np.abs(z[rows, cols] - z_true) < 3.0) & ~np.any(info["flags"] != 0, 1)
+                & np.all(np.isfinite(refl), 1) & np.all(np.isfinite(flat), 1))
+        truth = np.stack([true_spec.get(int(i), np.full(len(wl), np.nan)) for i in leaf[good]])
         errs["lightfield"].append(point_rmse(refl[good], truth))
-        errs["flat_white"].append(point_rmse(flat, truth))
+        errs["flat_white"].append(point_rmse(flat[good], truth))
     return {f"reflectance_rmse_{name}_pct": 100 * mean_or_nan(e) for name, e in errs.items()}
 
 

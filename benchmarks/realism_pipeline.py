@@ -27,9 +27,8 @@ calibration, so geometry calibration errors are not in them -- that is the gauge
 * ``reflectance_rmse_pct``: white-referenced reflectance of the fused plant spectra (signal per ms
   over an ideal white panel's at the same pixel) against the same of the noise-free ideal image
   (no sensor, steady lamps) at the same cube coordinates, RMSE in reflectance percentage points.
-  Not the light-field-corrected reflectance (that needs a reference model per row).
-
-Registration EPE (the snapshot station) is not in these rows.
+  The light-field-corrected reflectance and the registration EPE are the snapshot station's rows
+  (:mod:`benchmarks.realism_snapshot`, :mod:`benchmarks.realism_lightfield`).
 """
 
 from __future__ import annotations

@@ -8,7 +8,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from benchmarks.realism_lightfield import mean_or_nan, point_rmse
+from benchmarks.realism_lightfield import flat_white, mean_or_nan, point_rmse
 from benchmarks.realism_snapshot import (SNAP_ROWS, epe_summary, map_corrected, map_uncorrected, row_figures,
                                          snapshot_station)
 from drivers.sim.truth import station_truth
@@ -89,3 +89,11 @@ def test_row_figures_and_summaries():
 def test_every_row_builds_a_station(name):
     cfg = snapshot_station(_row(name))
     assert cfg.family == "snapshot" and dataclasses.is_dataclass(_row(name))
+
+
+def test_flat_white_refuses_saturated_and_dark_board_pixels():
+    dn = np.array([[516.0, 266.0, 100.0]])
+    white = np.array([[1016.0, 1023.0, 30.0]])  # fine, saturated, near dark
+    out = flat_white(dn, white, np.full(3, 16.0), np.full(3, 0.99), 1023)
+    np.testing.assert_allclose(out[0, 0], 0.5 * 0.99)
+    assert np.isnan(out[0, 1]) and np.isnan(out[0, 2])
