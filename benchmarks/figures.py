@@ -137,6 +137,20 @@ ROWS: tuple[Row, ...] = (
     Row("realism: smile + keystone, relative spectral RMSE %, uncorrected / corrected", "realism",
         ("truth_spectral_rel_rmse_smile_keystone_uncorrected", "truth_spectral_rel_rmse_smile_keystone_corrected"),
         ceiling="against the ideal line image"),
+    Row("realism, snapshot station, all imperfections on: registration end-point error px, uncorrected "
+        "(nominal pinholes, surveyed mounting) / corrected (calibrated intrinsics + camera model) / ideal sim "
+        "corrected", "realism",
+        ("truth_realism_snapshot_all_registration_epe_px_uncorrected",
+         "truth_realism_snapshot_all_registration_epe_px_corrected",
+         "truth_realism_snapshot_ideal_registration_epe_px_corrected"),
+        ceiling="4 views, the camera model fitted on the same views"),
+    Row("realism, snapshot station, all imperfections on: light-field-corrected reflectance RMSE, pct points, "
+        "uncorrected / corrected; flat white uncorrected / corrected", "realism",
+        ("truth_realism_snapshot_all_reflectance_rmse_lightfield_pct_uncorrected",
+         "truth_realism_snapshot_all_reflectance_rmse_lightfield_pct_corrected",
+         "truth_realism_snapshot_all_reflectance_rmse_flat_white_pct_uncorrected",
+         "truth_realism_snapshot_all_reflectance_rmse_flat_white_pct_corrected"),
+        ceiling="against the sim's leaf albedo; small reference model: 5 rig positions, <= 40 epochs"),
     Row("realism: 20-frame ToF averaging gain / sqrt(20), independent / correlated (rho 0.5) noise", "realism",
         ("tof_20_frame_averaging_gain_rho_0_ratio_to_sqrt20", "tof_20_frame_averaging_gain_rho_0.5_ratio_to_sqrt20")),
     # ---- lens distortion and lamps from data (issue 15, geometric)
