@@ -197,6 +197,7 @@ def scan(cfg, corrected: bool, row: Row) -> Scan:
     from drivers.base import DepthFrame
     from drivers.sim.devices import SimDepthSensor, SimLineCamera, sensor_dn
     from drivers.sim.world import SimWorld
+    from plantfuse_station.stages.contracts import StationCalibration
     from plantfuse_station.stages.pipeline import CaptureInputs
 
     world = SimWorld.from_config(cfg)
@@ -249,7 +250,7 @@ def scan(cfg, corrected: bool, row: Row) -> Scan:
     for lamp in world.lamps.values():
         lamp.switch(False, t_end)
     dark = np.mean([cam._produce(t_end + 0.3 + k * period)[0] for k in range(32)], 0).astype(np.float32)
-    inputs = CaptureInputs(capture_id=f"realism-{row.name}", station=cfg, calibration=true_calibration(cfg).to_dict(),
+    inputs = CaptureInputs(capture_id=f"realism-{row.name}", station=cfg, calibration=StationCalibration(true_calibration(cfg).to_dict(), "sim truth"),
                            family="pushbroom", plant_id="realism",
                            depth=DepthFrame(depth, depth_sensor.intrinsics, int(t * 1e9), 1,
                                             frames_averaged=plan.depth_frames),
