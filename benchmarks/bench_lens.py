@@ -6,8 +6,10 @@
   camera and of the ToF's IR image: held-out reprojection RMS and how far the fitted camera images
   the true camera's rays (``pixel_map_difference_px``, raw and up to a turn of the camera), with the
   nominal pinhole for comparison;
-* lamps (snapshot station): the lamp from the hemispheres' shading at 4 rig positions, with the
-  snapshot camera from data (registration model + intrinsics file) and, as a ceiling, from the truth.
+* lamps (snapshot station): the lamp from the hemispheres' images at ``calibrate lamps``' 12 rig
+  positions (20 depth frames each), fitted with the snapshot camera's pose (``calibrate lamps``:
+  from the registration model and the intrinsics file); for comparison the same data with the pose
+  held at the registration model's and, as a ceiling, at the sim's true pose and lens.
 """
 
 from __future__ import annotations
@@ -24,11 +26,13 @@ from drivers.geometry import Pose
 from drivers.sim.configure import with_simulation
 from drivers.sim.gauge_capture import simulate_gauge_capture
 from drivers.sim.truth import station_truth
-from plantfuse_station.acquisition.lamp_capture import capture_lamp_samples
+from calibration.lamp_pose import fit_lamp_and_pose
+from plantfuse_station.acquisition.lamp_capture import capture_hemisphere_views, shading_samples
 from plantfuse_station.acquisition.station import (build_station, run_on_station_clock, simulated_reference_rig,
                                                    simulated_target_holder)
 from plantfuse_station.acquisition.target_capture import capture_target_views
 from plantfuse_station.commands.calibrate import calibrate_inputs, gauge_station
+from plantfuse_station.commands.calibrate_lamps import DEFAULT_POSITIONS
 from plantfuse_station.config import LensImperfections, load_station
 from plantfuse_station.geometry import intrinsics_path
 from processing.registration.camera_model import camera_model_from_calibration
@@ -90,28 +94,34 @@ def _lamps(figs: list[Figure]) -> None:
     truth = station_truth(cfg)
     cal = json.loads(cfg.resolve(cfg.processing.calibration).read_text())
     rvec, tvec = camera_model_from_calibration(cal).pose  # type: ignore[union-attr]
-    data = (Pose.from_rotvec(np.asarray(rvec), np.asarray(tvec)).inverse(),
-            load_area_intrinsics(intrinsics_path(cfg), cfg.station_id)["snapshot"])
-    ceiling = (truth.depth_pose.inverse().compose(truth.snapshot_pose), truth.snapshot_intrinsics)
+    reg_pose = Pose.from_rotvec(np.asarray(rvec), np.asarray(tvec)).inverse()
+    lens = load_area_intrinsics(intrinsics_path(cfg), cfg.station_id)["snapshot"]
     light = cfg.devices.lights[0]
     true_depth = truth.depth_pose.inverse().apply(truth.lamps[light.name])
     nominal = truth.depth_pose.inverse().apply(np.asarray(light.position_mm, float))
     figs.append(Figure("lamp_nominal_error", float(np.linalg.norm(nominal - true_depth)), "mm"))
-    for name, (pose, intr) in (("from_data", data), ("ceiling_true_camera", ceiling)):
-        station = build_station(cfg)
-        rig = simulated_reference_rig(station)
+    positions = [int(x) for x in DEFAULT_POSITIONS.split(",")]
+    station = build_station(cfg)
+    rig = simulated_reference_rig(station)
 
-        async def go(station=station, rig=rig, pose=pose, intr=intr):
-            await station.connect()
-            try:
-                return await capture_lamp_samples(station, rig, [3, 24, 45, 66], 50.0, pose, intr, depth_frames=5)
-            finally:
-                await station.make_safe()
-                await station.close()
+    async def go():
+        async with station.connected():
+            return await capture_hemisphere_views(station, rig, positions, 50.0, depth_frames=20)
 
-        samples, _ = run_on_station_clock(cfg, go())
-        fit = fit_lamp(samples[light.name], nominal)
-        figs.append(Figure(f"lamp_{name}_error", float(np.linalg.norm(fit.position - true_depth)), "mm"))
+    views, _ = run_on_station_clock(cfg, go())
+    v = views[light.name]
+    # what calibrate lamps does: lamp and snapshot pose fitted together from the registration model
+    joint = fit_lamp_and_pose(v, lens, reg_pose, nominal)
+    figs.append(Figure("lamp_from_data_error", float(np.linalg.norm(joint.position - true_depth)), "mm"))
+    true_pose = truth.depth_pose.inverse().compose(truth.snapshot_pose)
+    figs.append(Figure("lamp_from_data_camera_error", float(np.linalg.norm(joint.camera_pose.translation
+                                                                           - true_pose.translation)), "mm"))
+    # the same data with the camera pose held at the registration model's (the fit before the joint one)
+    fixed = fit_lamp(shading_samples(v, reg_pose, lens), nominal)
+    figs.append(Figure("lamp_registration_pose_error", float(np.linalg.norm(fixed.position - true_depth)), "mm"))
+    # ceiling: the sim's true snapshot camera pose and lens, held
+    ceiling = fit_lamp(shading_samples(v, true_pose, truth.snapshot_intrinsics), nominal)  # type: ignore[arg-type]
+    figs.append(Figure("lamp_ceiling_true_camera_error", float(np.linalg.norm(ceiling.position - true_depth)), "mm"))
 
 
 def run(quick: bool = False) -> list[Figure]:

@@ -40,6 +40,7 @@ class Sphere:
     radius: float
     rms_mm: float
     pixels: int
+    board_normal: np.ndarray | None = None  # unit normal of the board it stands on, toward the camera
 
 
 def find_spheres(depth_mm: np.ndarray, intr: PinholeIntrinsics, radius_mm: float, min_pixels: int = 150
@@ -80,7 +81,7 @@ def find_spheres(depth_mm: np.ndarray, intr: PinholeIntrinsics, radius_mm: float
 
         sol = least_squares(resid, start, loss="soft_l1", f_scale=1.0)
         res = resid(sol.x)
-        out.append(Sphere(sol.x, radius_mm, float(np.sqrt(np.mean(res ** 2))), int(m.sum())))
+        out.append(Sphere(sol.x, radius_mm, float(np.sqrt(np.mean(res ** 2))), int(m.sum()), n.copy()))
     return out
 
 

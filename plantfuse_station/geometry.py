@@ -32,6 +32,7 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import yaml
@@ -58,6 +59,9 @@ class HolderAxis(Strict):
 class LampPosition(Strict):
     name: str = Field(min_length=1)
     position_mm: Vec3
+    # where a calibrated position comes from (calibration.provenance.make_provenance, plus the
+    # fit's figures); None for a surveyed one
+    provenance: dict[str, Any] | None = None
 
 
 class ReferenceMaterial(Strict):

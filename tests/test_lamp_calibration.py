@@ -1,8 +1,9 @@
-"""Lamp positions from the reference hemispheres' shading (issue 15, part 4), from the shipped
+"""Lamp positions from the reference hemispheres' images (issue 15, part 4), from the shipped
 registration camera model and snapshot intrinsics (both fitted from data), never from the station
-file's or the sim's poses. The issue's bar is 10 mm; this measures 12.4 mm (the registration
-model's snapshot pose is ~2.5 mm off, which the lamp fit inherits): the test holds 15 mm and the
-ceiling (the sim's true snapshot pose and lens, labelled so) holds the 10 mm."""
+file's or the sim's poses. The issue's bar is 10 mm: with the snapshot pose held at the
+registration model's (~2.6 mm off) the lamp lands 11-14 mm off; ``calibrate lamps`` fits the pose
+with the lamp (:mod:`calibration.lamp_pose`) over 12 rig positions and lands 5.4 mm off
+(``python -m benchmarks lens``)."""
 
 from __future__ import annotations
 
@@ -13,12 +14,16 @@ import numpy as np
 import pytest
 
 from calibration.intrinsics import load_area_intrinsics
+from calibration.lamp_pose import HemisphereView, fit_lamp_and_pose
 from calibration.lamps import Sphere, find_spheres, fit_lamp, sphere_samples
 from calibration.model import CalibrationError
 from drivers.geometry import PinholeIntrinsics, Pose
+from drivers.sim.configure import with_simulation
+from drivers.sim.scene import white_panel_scene
 from drivers.sim.truth import station_truth
-from plantfuse_station.acquisition.lamp_capture import capture_lamp_samples
+from plantfuse_station.acquisition.lamp_capture import capture_hemisphere_views
 from plantfuse_station.acquisition.station import build_station, run_on_station_clock, simulated_reference_rig
+from plantfuse_station.commands.calibrate_lamps import DEFAULT_POSITIONS
 from plantfuse_station.config import load_station
 from plantfuse_station.geometry import intrinsics_path
 from processing.registration.camera_model import camera_model_from_calibration
@@ -26,58 +31,78 @@ from processing.registration.camera_model import camera_model_from_calibration
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def test_lamp_from_hemispheres_within_10_mm() -> None:
-    cfg = load_station(ROOT / "configs" / "snapshot.sim.yaml")
-    cal = json.loads(cfg.resolve(cfg.processing.calibration).read_text())
-    rvec, tvec = camera_model_from_calibration(cal).pose
-    cam_pose = Pose.from_rotvec(np.asarray(rvec), np.asarray(tvec)).inverse()
-    intr = load_area_intrinsics(intrinsics_path(cfg), cfg.station_id)["snapshot"]
+def _views(cfg, positions: list[int], depth_frames: int) -> tuple[list[HemisphereView], list[dict]]:
     station = build_station(cfg)
     rig = simulated_reference_rig(station)
 
     async def go():
-        await station.connect()
-        try:
-            return await capture_lamp_samples(station, rig, [3, 24, 45, 66], 50.0, cam_pose, intr, depth_frames=5)
-        finally:
-            await station.make_safe()
-            await station.close()
+        async with station.connected():
+            return await capture_hemisphere_views(station, rig, positions, 50.0, depth_frames)
 
-    samples, report = run_on_station_clock(cfg, go())
+    views, report = run_on_station_clock(cfg, go())
+    return views[cfg.devices.lights[0].name], report
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(900)
+def test_lamp_and_snapshot_pose_from_hemispheres_within_10_mm() -> None:
+    """What ``calibrate lamps`` does on the realistic sim (12 rig positions, 20 depth frames;
+    ~3-6 min on a loaded 2-core machine): measured 5.4 mm; the registration pose held: 13.8 mm."""
+    cfg = load_station(ROOT / "configs" / "snapshot.sim.yaml")
+    cal = json.loads(cfg.resolve(cfg.processing.calibration).read_text())
+    rvec, tvec = camera_model_from_calibration(cal).pose
+    reg_pose = Pose.from_rotvec(np.asarray(rvec), np.asarray(tvec)).inverse()
+    intr = load_area_intrinsics(intrinsics_path(cfg), cfg.station_id)["snapshot"]
+    views, report = _views(cfg, [int(x) for x in DEFAULT_POSITIONS.split(",")], 20)
     assert all(r["spheres"] == 4 for r in report), report
     truth = station_truth(cfg)  # the scorer's truth
     light = cfg.devices.lights[0]
     true_depth = truth.depth_pose.inverse().apply(truth.lamps[light.name])
     nominal_depth = truth.depth_pose.inverse().apply(np.asarray(light.position_mm, float))
-    fit = fit_lamp(samples[light.name], nominal_depth)
+    fit = fit_lamp_and_pose(views, intr, reg_pose, nominal_depth)
     err = float(np.linalg.norm(fit.position - true_depth))
-    assert err < 15.0, (err, fit.position - true_depth)  # measured 12.4 mm (the bar is 10: not met)
-    assert err < float(np.linalg.norm(nominal_depth - true_depth)) + 5.0
+    assert err < 10.0, (err, fit.position - true_depth)
+    assert err < float(np.linalg.norm(nominal_depth - true_depth))  # better than the tape (8.4 mm)
     assert fit.rms_relative < 0.05
 
 
 def test_lamp_ceiling_with_the_true_snapshot_camera() -> None:
-    """Ceiling (the sim's true snapshot pose and lens as inputs): the method itself, 4.4 mm."""
+    """Ceiling (the sim's true snapshot pose and lens as inputs, held): the method itself, 2.1 mm
+    at these 4 rig positions with 20 depth frames (3.5-4.4 mm with 5)."""
     cfg = load_station(ROOT / "configs" / "snapshot.sim.yaml")
     truth = station_truth(cfg)
     cam_pose = truth.depth_pose.inverse().compose(truth.snapshot_pose)
-    station = build_station(cfg)
-    rig = simulated_reference_rig(station)
-
-    async def go():
-        await station.connect()
-        try:
-            return await capture_lamp_samples(station, rig, [3, 24, 45, 66], 50.0, cam_pose,
-                                              truth.snapshot_intrinsics, depth_frames=5)
-        finally:
-            await station.make_safe()
-            await station.close()
-
-    samples, _ = run_on_station_clock(cfg, go())
+    views, _ = _views(cfg, [3, 24, 45, 66], 20)
+    samples = [sphere_samples(v.image, truth.snapshot_intrinsics, cam_pose, v.spheres, v.group) for v in views]
     light = cfg.devices.lights[0]
     true_depth = truth.depth_pose.inverse().apply(truth.lamps[light.name])
-    fit = fit_lamp(samples[light.name], truth.depth_pose.inverse().apply(np.asarray(light.position_mm, float)))
-    assert float(np.linalg.norm(fit.position - true_depth)) < 10.0
+    fit = fit_lamp(samples, truth.depth_pose.inverse().apply(np.asarray(light.position_mm, float)))
+    assert float(np.linalg.norm(fit.position - true_depth)) < 5.0
+
+
+def test_no_hemisphere_is_a_clear_error() -> None:
+    """A rig with no references on it (a flat board): the depth shows no hemisphere, the capture
+    reports none, and the fit says so."""
+    cfg = with_simulation(load_station(ROOT / "configs" / "snapshot.sim.yaml"), ideal=True)
+    station = build_station(cfg)
+
+    class EmptyRig:
+        positions = 1
+
+        async def move_to(self, index: int) -> dict:
+            station.world.set_scene(white_panel_scene((0.0, 0.0, 0.0), size_mm=300.0))
+            return {"index": index}
+
+    async def go():
+        async with station.connected():
+            return await capture_hemisphere_views(station, EmptyRig(), [0], 50.0, 1)
+
+    views, report = run_on_station_clock(cfg, go())
+    assert report[0]["spheres"] == 0
+    truth = station_truth(cfg)
+    with pytest.raises(CalibrationError, match="no hemisphere was found"):
+        fit_lamp_and_pose(views[cfg.devices.lights[0].name], truth.snapshot_intrinsics,
+                          truth.depth_pose.inverse().compose(truth.snapshot_pose), np.zeros(3))
 
 
 def test_sphere_and_lamp_on_synthetic_shading() -> None:
