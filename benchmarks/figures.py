@@ -146,8 +146,9 @@ ROWS: tuple[Row, ...] = (
         "up to a turn, fitted / nominal pinhole", "lens",
         ("snapshot_held_out_rms", "snapshot_ray_map_error_up_to_turn", "snapshot_nominal_pinhole_ray_map_error"),
         "", "<= 0.3 / - / -"),
-    Row("snapshot lamp position from the reference hemispheres' shading, mm: from calibration / tape-measured "
-        "nominal", "lens", ("lamp_from_data_error", "lamp_nominal_error"), "", "<= 10"),
+    Row("snapshot lamp position from the reference hemispheres' images (12 rig positions), mm: calibrate lamps "
+        "(lamp and snapshot pose fitted) / snapshot pose held at the registration model's / tape-measured nominal",
+        "lens", ("lamp_from_data_error", "lamp_registration_pose_error", "lamp_nominal_error"), "", "<= 10 / - / -"),
     Row("lamp position from the hemispheres with the true snapshot camera, mm", "lens",
         ("lamp_ceiling_true_camera_error",), "", "", ceiling="the sim's true snapshot camera pose and lens"),
     Row("web page + Foxglove under load (50 HTTP, 2 Foxglove clients, one slow, real-time capture): lines lost; "

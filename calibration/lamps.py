@@ -17,8 +17,11 @@ least squares (soft-L1 loss: a shadow cast by a neighbouring hemisphere does not
 specular highlight the issue names is too weak on PTFE to locate (a broad lobe of a few per
 cent); the diffuse shading is the stronger signal of the same geometry.
 
-Frames: everything is in the depth sensor's frame; the spectral camera's pose in it comes from
-the registration camera model (snapshot station, fitted from data), so no surveyed pose enters.
+Frames: everything is in the depth sensor's frame; the spectral camera's pose in it is given
+(:func:`fit_lamp` holds it). The lamp is very sensitive to it (a camera 0.1 mm off moves the lamp
+~2 mm), so ``calibrate lamps`` fits the pose with the lamp (:mod:`calibration.lamp_pose`), starting
+from the registration camera model; :func:`fit_lamp` stays for a known pose (the ceiling of the
+benchmark) and for the synthetic checks.
 """
 
 from __future__ import annotations
