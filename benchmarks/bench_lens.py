@@ -6,8 +6,8 @@
   camera and of the ToF's IR image: held-out reprojection RMS and how far the fitted camera images
   the true camera's rays (``pixel_map_difference_px``, raw and up to a turn of the camera), with the
   nominal pinhole for comparison;
-* lamps (snapshot station): the lamp from the hemispheres' images at ``calibrate lamps``' 12 rig
-  positions (20 depth frames each), fitted with the snapshot camera's pose (``calibrate lamps``:
+* lamps (snapshot station): the lamp from the hemispheres' images at ``calibrate lamps``' rig
+  positions and depth frames, fitted with the snapshot camera's pose (``calibrate lamps``:
   from the registration model and the intrinsics file); for comparison the same data with the pose
   held at the registration model's and, as a ceiling, at the sim's true pose and lens.
 """
@@ -32,7 +32,7 @@ from plantfuse_station.acquisition.station import (build_station, run_on_station
                                                    simulated_target_holder)
 from plantfuse_station.acquisition.target_capture import capture_target_views
 from plantfuse_station.commands.calibrate import calibrate_inputs, gauge_station
-from plantfuse_station.commands.calibrate_lamps import DEFAULT_POSITIONS
+from plantfuse_station.commands.calibrate_lamps import DEFAULT_DEPTH_FRAMES, DEFAULT_POSITIONS
 from plantfuse_station.config import LensImperfections, load_station
 from plantfuse_station.geometry import intrinsics_path
 from processing.registration.camera_model import camera_model_from_calibration
@@ -106,7 +106,7 @@ def _lamps(figs: list[Figure]) -> None:
 
     async def go():
         async with station.connected():
-            return await capture_hemisphere_views(station, rig, positions, 50.0, depth_frames=20)
+            return await capture_hemisphere_views(station, rig, positions, 50.0, DEFAULT_DEPTH_FRAMES)
 
     views, _ = run_on_station_clock(cfg, go())
     v = views[light.name]

@@ -146,7 +146,7 @@ ROWS: tuple[Row, ...] = (
         "up to a turn, fitted / nominal pinhole", "lens",
         ("snapshot_held_out_rms", "snapshot_ray_map_error_up_to_turn", "snapshot_nominal_pinhole_ray_map_error"),
         "", "<= 0.3 / - / -"),
-    Row("snapshot lamp position from the reference hemispheres' images (12 rig positions), mm: calibrate lamps "
+    Row("snapshot lamp position from the reference hemispheres' images (4 rig positions), mm: calibrate lamps "
         "(lamp and snapshot pose fitted) / snapshot pose held at the registration model's / tape-measured nominal",
         "lens", ("lamp_from_data_error", "lamp_registration_pose_error", "lamp_nominal_error"), "", "<= 10 / - / -"),
     Row("lamp position from the hemispheres with the true snapshot camera, mm", "lens",

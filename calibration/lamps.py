@@ -83,8 +83,27 @@ def find_spheres(depth_mm: np.ndarray, intr: PinholeIntrinsics, radius_mm: float
             return np.linalg.norm(q - x, axis=1) - radius_mm
 
         sol = least_squares(resid, start, loss="soft_l1", f_scale=1.0)
-        res = resid(sol.x)
-        out.append(Sphere(sol.x, radius_mm, float(np.sqrt(np.mean(res ** 2))), int(m.sum()), n.copy()))
+        # refit on every valid point of this hemisphere down to a tenth of a radius off the board
+        # (the blob's third-of-a-radius cut keeps only the cap: lateral centre scatter 0.059 ->
+        # 0.032 mm on the realistic sim, 20 frames; the concave foot, where flying pixels and
+        # multipath sit, stays out)
+        near = (np.linalg.norm(p - sol.x, axis=1) < radius_mm + 10.0) & ((p - sol.x) @ n > 0.1 * radius_mm)
+        if near.sum() >= min_pixels:
+            q = p[near]
+            sol = least_squares(resid, sol.x, args=(q,), loss="soft_l1", f_scale=1.0)
+        res = resid(sol.x, q)
+        out.append(Sphere(sol.x, radius_mm, float(np.sqrt(np.mean(res ** 2))), int(len(q)), n.copy()))
+    if len(out) >= 3:
+        # the hemispheres stand on the board, so their centres lie in its plane: the plane through
+        # them is the better board normal (the depth's plane fit of the black board came out 1-1.4 deg
+        # off on the realistic sim; through the centres ~0.1 deg), which the joint fit's equator
+        # outline needs (calibration.lamp_pose)
+        cen = np.stack([s.centre for s in out])
+        nc = np.linalg.svd(cen - cen.mean(0), full_matrices=False)[2][-1]
+        nc = nc if nc @ n > 0 else -nc
+        if nc @ n > np.cos(np.radians(10.0)):  # not a row of spheres (a degenerate plane)
+            for sph in out:
+                sph.board_normal = nc.copy()
     return out
 
 

@@ -1,9 +1,9 @@
 """Lamp positions from the reference hemispheres' images (issue 15, part 4), from the shipped
 registration camera model and snapshot intrinsics (both fitted from data), never from the station
 file's or the sim's poses. The issue's bar is 10 mm: with the snapshot pose held at the
-registration model's (~2.6 mm off) the lamp lands 11-14 mm off; ``calibrate lamps`` fits the pose
-with the lamp (:mod:`calibration.lamp_pose`) over 12 rig positions and lands 5.4 mm off
-(``python -m benchmarks lens``)."""
+registration model's (~2.6 mm off) the lamp lands 11-12 mm off; ``calibrate lamps`` fits the pose
+with the lamp (:mod:`calibration.lamp_pose`) and lands 0.7 mm off at 4 rig positions x 5 depth
+frames (``python -m benchmarks lens``)."""
 
 from __future__ import annotations
 
@@ -23,7 +23,7 @@ from drivers.sim.scene import white_panel_scene
 from drivers.sim.truth import station_truth
 from plantfuse_station.acquisition.lamp_capture import capture_hemisphere_views
 from plantfuse_station.acquisition.station import build_station, run_on_station_clock, simulated_reference_rig
-from plantfuse_station.commands.calibrate_lamps import DEFAULT_POSITIONS
+from plantfuse_station.commands.calibrate_lamps import DEFAULT_DEPTH_FRAMES, DEFAULT_POSITIONS
 from plantfuse_station.config import load_station
 from plantfuse_station.geometry import intrinsics_path
 from processing.registration.camera_model import camera_model_from_calibration
@@ -43,17 +43,15 @@ def _views(cfg, positions: list[int], depth_frames: int) -> tuple[list[Hemispher
     return views[cfg.devices.lights[0].name], report
 
 
-@pytest.mark.slow
-@pytest.mark.timeout(900)
 def test_lamp_and_snapshot_pose_from_hemispheres_within_10_mm() -> None:
-    """What ``calibrate lamps`` does on the realistic sim (12 rig positions, 20 depth frames;
-    ~3-6 min on a loaded 2-core machine): measured 5.4 mm; the registration pose held: 13.8 mm."""
+    """What ``calibrate lamps`` does on the realistic sim (its default 4 rig positions, 5 depth
+    frames): measured 0.7 mm; the registration pose held: 11.6 mm."""
     cfg = load_station(ROOT / "configs" / "snapshot.sim.yaml")
     cal = json.loads(cfg.resolve(cfg.processing.calibration).read_text())
     rvec, tvec = camera_model_from_calibration(cal).pose
     reg_pose = Pose.from_rotvec(np.asarray(rvec), np.asarray(tvec)).inverse()
     intr = load_area_intrinsics(intrinsics_path(cfg), cfg.station_id)["snapshot"]
-    views, report = _views(cfg, [int(x) for x in DEFAULT_POSITIONS.split(",")], 20)
+    views, report = _views(cfg, [int(x) for x in DEFAULT_POSITIONS.split(",")], DEFAULT_DEPTH_FRAMES)
     assert all(r["spheres"] == 4 for r in report), report
     truth = station_truth(cfg)  # the scorer's truth
     light = cfg.devices.lights[0]
@@ -61,8 +59,9 @@ def test_lamp_and_snapshot_pose_from_hemispheres_within_10_mm() -> None:
     nominal_depth = truth.depth_pose.inverse().apply(np.asarray(light.position_mm, float))
     fit = fit_lamp_and_pose(views, intr, reg_pose, nominal_depth)
     err = float(np.linalg.norm(fit.position - true_depth))
-    assert err < 10.0, (err, fit.position - true_depth)
+    assert err < 5.0, (err, fit.position - true_depth)  # the bar is 10 mm
     assert err < float(np.linalg.norm(nominal_depth - true_depth))  # better than the tape (8.4 mm)
+    assert fit.pose_shift_mm < 10.0 and fit.pose_turn_deg < 1.0
     assert fit.rms_relative < 0.05
 
 

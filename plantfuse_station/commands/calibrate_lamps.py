@@ -2,7 +2,7 @@
 hemispheres' images (:mod:`calibration.lamp_pose`), written into the station geometry file with
 their provenance.
 
-Snapshot stations: the hemispheres at ``--positions`` rig positions (12 by default, spread over
+Snapshot stations: the hemispheres at ``--positions`` rig positions (4 by default, spread over
 the rig's heights and across it), each lamp alone, depth averaged over ``--depth-frames``. The
 snapshot camera's lens is the intrinsics file's (``plantfuse calibrate intrinsics --camera
 snapshot``); its pose in the RGB-D frame starts from the registration camera model (``plantfuse
@@ -22,7 +22,8 @@ import numpy as np
 from plantfuse_station.config import ConfigError, load_station
 
 EXIT_ERROR = 1
-DEFAULT_POSITIONS = "0,3,6,21,24,27,42,45,48,63,66,69"
+DEFAULT_POSITIONS = "3,24,45,66"
+DEFAULT_DEPTH_FRAMES = 5
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -32,7 +33,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = calibrate_group(sub).add_parser("lamps", help=text, description=text)
     p.add_argument("--config", required=True, help="snapshot station file")
     p.add_argument("--positions", default=DEFAULT_POSITIONS, help="rig positions (comma-separated)")
-    p.add_argument("--depth-frames", type=int, default=20, help="depth frames averaged per rig position")
+    p.add_argument("--depth-frames", type=int, default=DEFAULT_DEPTH_FRAMES, help="depth frames averaged per rig position")
     p.add_argument("--hemisphere-diameter-mm", type=float, default=100.0, help="the references' diameter")
     p.add_argument("--geometry", help="geometry file to update (default: beside the calibration)")
     p.add_argument("--dry-run", action="store_true", help="print the positions, change no file")
