@@ -20,6 +20,13 @@ registration camera model as the start), ``L`` (3) are fitted by least squares w
 and the outliers (a shadow cast by a neighbouring hemisphere, the board's edge, the specular
 lobe) cut at 4 robust sigmas; ``a_g`` and ``b_g`` are solved in closed form at every step
 (variable projection).
+
+The board's normal (the equator's plane) is the plane through the hemispheres' centres
+(:func:`calibration.lamps.find_spheres`): the depth's own plane fit of the black board came out
+1-1.4 deg off on the realistic sim, and that tilt of the equator outline alone biased the lamp by
+~10 mm. On the realistic sim (4 rig positions, 5 depth frames) the lamp lands 0.6-0.7 mm from the
+truth, against 11-12 mm with the pose held at the registration model's (``python -m benchmarks
+lens``).
 """
 
 from __future__ import annotations
