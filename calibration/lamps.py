@@ -17,8 +17,11 @@ least squares (soft-L1 loss: a shadow cast by a neighbouring hemisphere does not
 specular highlight the issue names is too weak on PTFE to locate (a broad lobe of a few per
 cent); the diffuse shading is the stronger signal of the same geometry.
 
-Frames: everything is in the depth sensor's frame; the spectral camera's pose in it comes from
-the registration camera model (snapshot station, fitted from data), so no surveyed pose enters.
+Frames: everything is in the depth sensor's frame; the spectral camera's pose in it is given
+(:func:`fit_lamp` holds it). The lamp is very sensitive to it (a camera 0.1 mm off moves the lamp
+~2 mm), so ``calibrate lamps`` fits the pose with the lamp (:mod:`calibration.lamp_pose`), starting
+from the registration camera model; :func:`fit_lamp` stays for a known pose (the ceiling of the
+benchmark) and for the synthetic checks.
 """
 
 from __future__ import annotations
@@ -40,6 +43,7 @@ class Sphere:
     radius: float
     rms_mm: float
     pixels: int
+    board_normal: np.ndarray | None = None  # unit normal of the board it stands on, toward the camera
 
 
 def find_spheres(depth_mm: np.ndarray, intr: PinholeIntrinsics, radius_mm: float, min_pixels: int = 150
@@ -79,8 +83,27 @@ def find_spheres(depth_mm: np.ndarray, intr: PinholeIntrinsics, radius_mm: float
             return np.linalg.norm(q - x, axis=1) - radius_mm
 
         sol = least_squares(resid, start, loss="soft_l1", f_scale=1.0)
-        res = resid(sol.x)
-        out.append(Sphere(sol.x, radius_mm, float(np.sqrt(np.mean(res ** 2))), int(m.sum())))
+        # refit on every valid point of this hemisphere down to a tenth of a radius off the board
+        # (the blob's third-of-a-radius cut keeps only the cap: lateral centre scatter 0.059 ->
+        # 0.032 mm on the realistic sim, 20 frames; the concave foot, where flying pixels and
+        # multipath sit, stays out)
+        near = (np.linalg.norm(p - sol.x, axis=1) < radius_mm + 10.0) & ((p - sol.x) @ n > 0.1 * radius_mm)
+        if near.sum() >= min_pixels:
+            q = p[near]
+            sol = least_squares(resid, sol.x, args=(q,), loss="soft_l1", f_scale=1.0)
+        res = resid(sol.x, q)
+        out.append(Sphere(sol.x, radius_mm, float(np.sqrt(np.mean(res ** 2))), int(len(q)), n.copy()))
+    if len(out) >= 3:
+        # the hemispheres stand on the board, so their centres lie in its plane: the plane through
+        # them is the better board normal (the depth's plane fit of the black board came out 1-1.4 deg
+        # off on the realistic sim; through the centres ~0.1 deg), which the joint fit's equator
+        # outline needs (calibration.lamp_pose)
+        cen = np.stack([s.centre for s in out])
+        nc = np.linalg.svd(cen - cen.mean(0), full_matrices=False)[2][-1]
+        nc = nc if nc @ n > 0 else -nc
+        if nc @ n > np.cos(np.radians(10.0)):  # not a row of spheres (a degenerate plane)
+            for sph in out:
+                sph.board_normal = nc.copy()
     return out
 
 
