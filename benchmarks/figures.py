@@ -145,7 +145,9 @@ ROWS: tuple[Row, ...] = (
          "truth_realism_snapshot_ideal_registration_epe_px_corrected"),
         ceiling="4 views, the camera model fitted on the same views"),
     Row("realism, snapshot station, all imperfections on: light-field-corrected reflectance RMSE, pct points, "
-        "uncorrected / corrected; flat white uncorrected / corrected", "realism",
+        "uncorrected / corrected; flat white uncorrected / corrected (a PTFE board at 100 mm, the leaves at "
+        "190-260 mm, nearer the lamp and facing it: its ~33 is not cross-checked against the end-to-end "
+        "benchmark's ~10)", "realism",
         ("truth_realism_snapshot_all_reflectance_rmse_lightfield_pct_uncorrected",
          "truth_realism_snapshot_all_reflectance_rmse_lightfield_pct_corrected",
          "truth_realism_snapshot_all_reflectance_rmse_flat_white_pct_uncorrected",
