@@ -6,12 +6,18 @@ others'."""
 from __future__ import annotations
 
 import asyncio
+import dataclasses
+import shutil
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from calibration.lamp_pose import HemisphereView
-from calibration.lamps import ShadingSamples, find_spheres, sphere_samples
+from calibration.lamps import ShadingSamples, Sphere, find_spheres, sphere_samples
+from calibration.model import PushbroomCalibration
 from drivers.geometry import PinholeIntrinsics, Pose
 from plantfuse_station.acquisition.reference_capture import ReferenceRig, _auto_exposure, _depth_average
 from plantfuse_station.acquisition.station import Station
@@ -75,4 +81,83 @@ async def capture_lamp_samples(station: Station, rig: ReferenceRig, positions: l
     for entry, g in zip(report, range(len(report))):
         for name in out:
             entry[f"{name}_pixels"] = len(out[name][g].intensity)
+    return out, report
+
+
+@dataclass
+class PushbroomScan:
+    """One lamp's scan of the hemispheres at one rig position (:mod:`calibration.pushbroom_lamps`)."""
+
+    image: np.ndarray  # (lines, pixels): mean over the bands of DN above dark per ms; NaN where saturated
+    line_positions_mm: np.ndarray  # the recorded stage position of each line
+    depth_stage_position_mm: float
+    spheres: list[Sphere]  # depth frame, from the rig position's averaged depth
+    group: int
+
+
+def _scan_image(mcap: Path, max_dn: int, integration_ms: float) -> tuple[np.ndarray, np.ndarray, float, np.ndarray]:
+    """The linear band-mean image, line positions, depth stage position and depth of a recorded scan."""
+    from plantfuse_station.recordings.replay import load_capture
+
+    inputs = load_capture(mcap)
+    if inputs.depth is None or inputs.cube is None or inputs.line_positions_mm is None:
+        raise RuntimeError(f"{mcap}: the hemisphere scan has no depth frame, lines or line positions")
+    cube = np.asarray(inputs.cube)
+    dark = inputs.dark_frame if inputs.dark_frame is not None else np.zeros(cube.shape[1:], np.float32)
+    img = (cube.astype(np.float32) - dark[None]).mean(axis=2) / float(integration_ms)
+    img[cube.max(axis=2) >= max_dn - 2] = np.nan
+    return (img, np.asarray(inputs.line_positions_mm, float), float(inputs.depth_stage_position_mm or 0.0),
+            np.asarray(inputs.depth.depth_mm, float))
+
+
+async def capture_pushbroom_hemisphere_scans(station: Station, rig: ReferenceRig, calibration: PushbroomCalibration,
+                                             positions: list[int], radius_mm: float, work_dir: Path | None = None
+                                             ) -> tuple[dict[str, list[PushbroomScan]], list[dict[str, Any]]]:
+    """Per lamp name, a recorded scan of the hemispheres at every rig position with that lamp
+    alone (the capture sequence, ``station.config.capture.depth_frames`` depth frames each; the
+    hemispheres from the mean of the position's depth frames, with the calibration's depth
+    intrinsics); and a report per position."""
+    from plantfuse_station.acquisition.capture import run_capture
+
+    cfg = station.config
+    lcfg = cfg.devices.line_camera
+    if station.line_camera is None or lcfg is None:
+        raise ValueError(f"station {cfg.station_id!r} has no line camera")
+    if calibration.depth_intrinsics is None:
+        raise ValueError("the pushbroom calibration lacks depth_intrinsics (plantfuse calibrate gauge writes them)")
+    max_dn = (1 << lcfg.bit_depth) - 1
+    loop = asyncio.get_running_loop()
+    own_dir = work_dir is None
+    out_dir = Path(tempfile.mkdtemp(prefix="plantfuse-lamps-")) if own_dir else Path(work_dir)  # type: ignore[arg-type]
+    out: dict[str, list[PushbroomScan]] = {light.name: [] for light in station.lights}
+    report: list[dict[str, Any]] = []
+    try:
+        for g, k in enumerate(positions):
+            await rig.move_to(k)
+            got = []
+            for light in station.lights:
+                for other in station.lights:
+                    await other.set_on(False)
+                alone = dataclasses.replace(station, lights=[light])  # the sequence switches only this lamp
+                result, _ = await run_capture(alone, f"lamps-{k:02d}-{light.name}", out_dir, process=False)
+                if not result.ok or result.mcap_path is None:
+                    raise RuntimeError(f"rig position {k}, lamp {light.name}: hemisphere scan "
+                                       f"{result.outcome.outcome}: {result.outcome.reason}")
+                mcap = result.mcap_path
+                got.append(await loop.run_in_executor(None, _scan_image, mcap, max_dn, float(lcfg.integration_ms)))
+                if own_dir:
+                    mcap.unlink(missing_ok=True)
+            depths = np.stack([d for *_, d in got])
+            with np.errstate(invalid="ignore"):
+                depth = np.where(np.isfinite(depths).all(0), depths.mean(0), np.nan)
+            spheres = find_spheres(depth, calibration.depth_intrinsics, radius_mm)
+            report.append({"rig_position": k, "spheres": len(spheres),
+                           "sphere_rms_mm": [round(s.rms_mm, 3) for s in spheres]})
+            for light, (img, pos, pd, _) in zip(station.lights, got):
+                out[light.name].append(PushbroomScan(img, pos, pd, spheres, g))
+    finally:
+        for light in station.lights:
+            await light.set_on(False)
+        if own_dir:
+            shutil.rmtree(out_dir, ignore_errors=True)
     return out, report

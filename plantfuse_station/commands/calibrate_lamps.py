@@ -9,6 +9,14 @@ snapshot``); its pose in the RGB-D frame starts from the registration camera mod
 calibrate registration``) and is refined with the lamp, from the hemispheres' outlines in the
 snapshot image (their centres are known in the depth frame), so the lamps are measured in the
 RGB-D frame from data and placed in the station frame through the geometry file's RGB-D pose.
+
+Pushbroom stations: at each rig position, one recorded scan per lamp alone (the capture sequence,
+``--bands`` bands, ``--depth-frames`` depth frames); the hemispheres from the mean of the
+position's depth frames, each hemisphere point read in the scan through the gauge calibration's
+pushbroom projection (:mod:`calibration.pushbroom_lamps`), and the lamp fitted to the diffuse
+shading (:func:`calibration.lamps.fit_lamp`) in the calibration's station frame, with the
+calibration's camera and depth poses held (their error is ~1 mm: it moves the lamp by about as
+much, unlike the snapshot camera's pose, whose error the image outline magnifies).
 """
 
 from __future__ import annotations
@@ -24,6 +32,7 @@ from plantfuse_station.config import ConfigError, load_station
 EXIT_ERROR = 1
 DEFAULT_POSITIONS = "3,24,45,66"
 DEFAULT_DEPTH_FRAMES = 5
+DEFAULT_PUSHBROOM_BANDS = 8
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -31,9 +40,11 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     text = "measure the lamp positions from the shading of the reference hemispheres"
     p = calibrate_group(sub).add_parser("lamps", help=text, description=text)
-    p.add_argument("--config", required=True, help="snapshot station file")
+    p.add_argument("--config", required=True, help="snapshot or pushbroom station file")
     p.add_argument("--positions", default=DEFAULT_POSITIONS, help="rig positions (comma-separated)")
     p.add_argument("--depth-frames", type=int, default=DEFAULT_DEPTH_FRAMES, help="depth frames averaged per rig position")
+    p.add_argument("--bands", type=int, default=DEFAULT_PUSHBROOM_BANDS,
+                   help="pushbroom: spectral bands read per scan (over the camera's range; their mean is fitted)")
     p.add_argument("--hemisphere-diameter-mm", type=float, default=100.0, help="the references' diameter")
     p.add_argument("--geometry", help="geometry file to update (default: beside the calibration)")
     p.add_argument("--dry-run", action="store_true", help="print the positions, change no file")
@@ -60,9 +71,6 @@ def run_lamps(args: argparse.Namespace) -> int:
     except ConfigError as e:
         print(e, file=sys.stderr)
         return EXIT_ERROR
-    if cfg.family != "snapshot":
-        print(f"calibrate lamps is for snapshot stations; {cfg.station_id} is {cfg.family!r}", file=sys.stderr)
-        return EXIT_ERROR
     try:
         positions = [int(x) for x in str(args.positions).split(",") if x.strip()]
     except ValueError:
@@ -70,6 +78,12 @@ def run_lamps(args: argparse.Namespace) -> int:
         return EXIT_ERROR
     if not positions or args.depth_frames < 1:
         print("calibrate lamps: give at least one rig position and one depth frame", file=sys.stderr)
+        return EXIT_ERROR
+    if cfg.family == "pushbroom":
+        return _run_pushbroom(args, cfg, geo, gpath, positions)
+    if cfg.family != "snapshot":
+        print(f"calibrate lamps is for snapshot and pushbroom stations; {cfg.station_id} is {cfg.family!r}",
+              file=sys.stderr)
         return EXIT_ERROR
     try:
         cal_path = cfg.resolve(cfg.processing.calibration)
@@ -105,7 +119,7 @@ def run_lamps(args: argparse.Namespace) -> int:
     names, nominal = geo.lamp_positions(cfg)
     lamps = []
     result = {}
-    command = "plantfuse calibrate lamps " + " ".join(sys.argv[3:] if sys.argv[1:3] == ["calibrate", "lamps"] else [])
+    command = _command_line()
     for name, start in zip(names, nominal):
         try:
             fit = fit_lamp_and_pose(views[name], lens, cam_pose, depth_pose.inverse().apply(start))
@@ -120,6 +134,94 @@ def run_lamps(args: argparse.Namespace) -> int:
                    "depth_frames": args.depth_frames}
         prov = make_provenance(command.strip(), cfg.model_dump_json(), __version__) | {"method": "hemisphere images, "
                                "lamp and snapshot pose fitted together (calibration.lamp_pose)", "fit": figures}
+        lamps.append(LampPosition(name=name, position_mm=(float(pos[0]), float(pos[1]), float(pos[2])), provenance=prov))
+        result[name] = {"position_mm": [round(float(x), 2) for x in pos]} | figures
+    print(json.dumps({"lamps": result, "positions": report}))
+    if not args.dry_run:
+        write_geometry(geo.model_copy(update={"lamps": lamps}), gpath)
+        print(f"lamp positions written to {gpath}")
+    return 0
+
+
+def _command_line() -> str:
+    return "plantfuse calibrate lamps " + " ".join(sys.argv[3:] if sys.argv[1:3] == ["calibrate", "lamps"] else [])
+
+
+def _run_pushbroom(args: argparse.Namespace, cfg, geo, gpath, positions: list[int]) -> int:
+    """The pushbroom path (see the module docstring)."""
+    from calibration.lamps import fit_lamp
+    from calibration.model import CalibrationError, load_calibration
+    from calibration.provenance import make_provenance
+    from calibration.pushbroom_lamps import pushbroom_sphere_samples
+    from plantfuse_station import __version__
+    from plantfuse_station.acquisition.lamp_capture import capture_pushbroom_hemisphere_scans
+    from plantfuse_station.acquisition.reference_capture import OperatorRig
+    from plantfuse_station.acquisition.station import build_station, run_on_station_clock, simulated_reference_rig
+    from plantfuse_station.geometry import LampPosition, write_geometry
+
+    lcfg = cfg.devices.line_camera
+    if lcfg is None:
+        print(f"calibrate lamps: station {cfg.station_id} has no line camera", file=sys.stderr)
+        return EXIT_ERROR
+    if args.bands < 1:
+        print(f"calibrate lamps: --bands {args.bands} must be at least 1", file=sys.stderr)
+        return EXIT_ERROR
+    try:
+        cal_path = cfg.resolve(cfg.processing.calibration)
+        if cal_path is None:
+            raise CalibrationError("processing.calibration is not set (plantfuse calibrate gauge)")
+        calibration = load_calibration(cal_path, cfg.station_id)
+    except CalibrationError as e:
+        print(f"calibrate lamps needs the station's gauge calibration: {e}", file=sys.stderr)
+        return EXIT_ERROR
+    if calibration.depth_pose_station is None or calibration.camera_pose_station is None \
+            or calibration.depth_intrinsics is None:
+        print(f"calibrate lamps: {cal_path} lacks the station poses or depth intrinsics "
+              "(re-run plantfuse calibrate gauge)", file=sys.stderr)
+        return EXIT_ERROR
+    # few bands and the requested depth frames: each lamp's scan only needs the shading
+    bands = lcfg.bands.model_copy(update={"count": min(args.bands, lcfg.bands.count)})
+    scan_cfg = cfg.model_copy(update={
+        "devices": cfg.devices.model_copy(update={"line_camera": lcfg.model_copy(update={"bands": bands})}),
+        "capture": cfg.capture.model_copy(update={"depth_frames": args.depth_frames})})
+    station = build_station(scan_cfg)
+    rig = simulated_reference_rig(station) if station.world is not None else OperatorRig(max(positions) + 1)
+
+    async def go():
+        async with station.connected():
+            return await capture_pushbroom_hemisphere_scans(station, rig, calibration, positions,
+                                                            args.hemisphere_diameter_mm / 2)
+
+    try:
+        scans, report = run_on_station_clock(scan_cfg, go())
+    except (RuntimeError, ValueError, CalibrationError) as e:
+        print(f"calibrate lamps: {e}", file=sys.stderr)
+        return EXIT_ERROR
+    empty = [r["rig_position"] for r in report if r["spheres"] == 0]
+    if len(empty) == len(report):
+        print(f"calibrate lamps: no hemisphere of {args.hemisphere_diameter_mm:g} mm found in the depth image at any "
+              f"rig position ({args.positions}); are the references on the rig?", file=sys.stderr)
+        return EXIT_ERROR
+    if empty:
+        print(f"calibrate lamps: no hemisphere at rig positions {empty}; fitting the others", file=sys.stderr)
+    names, nominal = geo.lamp_positions(cfg)
+    lamps, result = [], {}
+    for name, start in zip(names, nominal):
+        try:
+            samples = [pushbroom_sphere_samples(s.image, s.line_positions_mm, calibration, s.depth_stage_position_mm,
+                                                s.spheres, s.group) for s in scans[name]]
+            fit = fit_lamp(samples, start)
+        except (CalibrationError, KeyError) as e:
+            print(f"lamp {name}: {e}", file=sys.stderr)
+            return EXIT_ERROR
+        pos = fit.position
+        figures = {"moved_mm": round(float(np.linalg.norm(pos - start)), 2), "samples": fit.samples,
+                   "rms_relative": round(fit.rms_relative, 4), "rig_positions": positions,
+                   "depth_frames": args.depth_frames, "bands": bands.count}
+        prov = make_provenance(_command_line().strip(), cfg.model_dump_json(), __version__) | {
+            "method": "pushbroom hemisphere scans, each lamp alone, read through the gauge calibration "
+                      "(calibration.pushbroom_lamps, calibration.lamps.fit_lamp)",
+            "calibration": str(cal_path), "fit": figures}
         lamps.append(LampPosition(name=name, position_mm=(float(pos[0]), float(pos[1]), float(pos[2])), provenance=prov))
         result[name] = {"position_mm": [round(float(x), 2) for x in pos]} | figures
     print(json.dumps({"lamps": result, "positions": report}))
