@@ -26,8 +26,8 @@ from plantfuse_station.acquisition.station import Station
 async def capture_hemisphere_views(station: Station, rig: ReferenceRig, positions: list[int], radius_mm: float,
                                    depth_frames: int = 5) -> tuple[dict[str, list[HemisphereView]], list[dict[str, Any]]]:
     """Per lamp name, the snapshot camera's view of the hemispheres at every rig position (linear
-    signal above dark per ms, NaN where saturated; hemispheres from the averaged depth); and a
-    report per position."""
+    signal above the dark taken right after it at the same exposure, per ms, NaN where saturated;
+    hemispheres from the averaged depth); and a report per position."""
     cfg = station.config
     cam = station.snapshot_camera
     if cam is None or cfg.devices.snapshot_camera is None:
@@ -53,7 +53,11 @@ async def capture_hemisphere_views(station: Station, rig: ReferenceRig, position
                     await other.set_on(other is light)
                 await asyncio.sleep(lcfg.warmup_s)
                 frame = await _auto_exposure(station, scfg.integration_ms, max_dn, 0.8, np.array([dark]))
-                img = (frame.cube.astype(float).mean(axis=2) - dark) / frame.exposure_ms
+                # the dark at this exposure, per pixel: the sensor's dark signal varies across pixels
+                # and grows with the exposure the auto-exposure chose
+                await light.set_on(False)
+                dark_now = await cam.capture(frame.exposure_ms)
+                img = (frame.cube.astype(float).mean(axis=2) - dark_now.cube.astype(float).mean(axis=2)) / frame.exposure_ms
                 img[frame.cube.max(axis=2) >= max_dn - 2] = np.nan  # saturated
                 out[light.name].append(HemisphereView(img, spheres, board, g))
             report.append(entry)

@@ -17,7 +17,8 @@ own exposure.
 from __future__ import annotations
 
 import asyncio
-from typing import Any, Callable, Protocol
+from contextlib import asynccontextmanager
+from typing import Any, AsyncIterator, Callable, Protocol
 
 import numpy as np
 
@@ -81,6 +82,20 @@ async def settled_color_frame(station: Station) -> DepthFrame:
     return f
 
 
+@asynccontextmanager
+async def lamps_lit(station: Station) -> AsyncIterator[None]:
+    """The station's lamps on and warmed up (``warmup_s``) for the body, off however it ends."""
+    try:
+        for light in station.lights:
+            await light.set_on(True)
+        if station.config.devices.lights:
+            await asyncio.sleep(max(lc.warmup_s for lc in station.config.devices.lights))
+        yield
+    finally:
+        for light in station.lights:
+            await light.set_on(False)
+
+
 async def capture_target_views(station: Station, holder: TargetHolder, camera: str,
                                positions: list[int] | None = None) -> tuple[list[np.ndarray], PinholeIntrinsics]:
     """One grey image of the target per pose of ``holder`` in ``camera`` (``snapshot``,
@@ -101,31 +116,26 @@ async def capture_target_views(station: Station, holder: TargetHolder, camera: s
             auto = True
         except DeviceFault:
             pass  # no exposure control: the sensor's own
-    for light in station.lights:
-        await light.set_on(True)
-    if cfg.devices.lights:
-        await asyncio.sleep(max(lc.warmup_s for lc in cfg.devices.lights))
     try:
-        for k in positions:
-            await holder.move_to(k)
-            if camera == "snapshot":
-                if station.snapshot_camera is None or cfg.devices.snapshot_camera is None:
-                    raise ValueError(f"station {cfg.station_id!r} has no snapshot camera")
-                frame = await station.snapshot_camera.capture(cfg.devices.snapshot_camera.integration_ms)
-                images.append(grey(frame.cube))
-                reported = frame.intrinsics
-            elif camera in ("depth", "color"):
-                f = await (settled_color_frame(station) if auto else station.depth.capture())
-                img = f.color if f.color is not None else f.amplitude
-                if img is None:
-                    raise ValueError("the depth sensor gives neither a colour nor an IR amplitude image")
-                images.append(grey(img))
-                reported = f.intrinsics
-            else:
-                raise ValueError(f"no camera {camera!r}: snapshot, depth or color")
+        async with lamps_lit(station):
+            for k in positions:
+                await holder.move_to(k)
+                if camera == "snapshot":
+                    if station.snapshot_camera is None or cfg.devices.snapshot_camera is None:
+                        raise ValueError(f"station {cfg.station_id!r} has no snapshot camera")
+                    frame = await station.snapshot_camera.capture(cfg.devices.snapshot_camera.integration_ms)
+                    images.append(grey(frame.cube))
+                    reported = frame.intrinsics
+                elif camera in ("depth", "color"):
+                    f = await (settled_color_frame(station) if auto else station.depth.capture())
+                    img = f.color if f.color is not None else f.amplitude
+                    if img is None:
+                        raise ValueError("the depth sensor gives neither a colour nor an IR amplitude image")
+                    images.append(grey(img))
+                    reported = f.intrinsics
+                else:
+                    raise ValueError(f"no camera {camera!r}: snapshot, depth or color")
     finally:
-        for light in station.lights:
-            await light.set_on(False)
         if auto:
             await station.depth.set_color_exposure(previous_exposure)
     assert reported is not None
@@ -146,11 +156,7 @@ async def capture_target_pairs(station: Station, holder: TargetHolder, positions
     snapshot: list[np.ndarray] = []
     rep_c: PinholeIntrinsics | None = None
     rep_s: PinholeIntrinsics | None = None
-    for light in station.lights:
-        await light.set_on(True)
-    if cfg.devices.lights:
-        await asyncio.sleep(max(lc.warmup_s for lc in cfg.devices.lights))
-    try:
+    async with lamps_lit(station):
         for k in positions:
             await holder.move_to(k)
             f = await station.depth.capture()
@@ -161,9 +167,6 @@ async def capture_target_pairs(station: Station, holder: TargetHolder, positions
             frame = await station.snapshot_camera.capture(cfg.devices.snapshot_camera.integration_ms)
             snapshot.append(grey(frame.cube))
             rep_s = frame.intrinsics
-    finally:
-        for light in station.lights:
-            await light.set_on(False)
     if rep_c is None or rep_s is None:
         raise ValueError("no target pose to capture")
     return colour, snapshot, rep_c, rep_s

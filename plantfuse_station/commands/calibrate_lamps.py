@@ -51,6 +51,19 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run_lamps)
 
 
+def _any_hemisphere(report: list[dict], args: argparse.Namespace) -> bool:
+    """False (with the error printed) when no rig position showed a hemisphere; names the
+    positions that showed none."""
+    empty = [r["rig_position"] for r in report if r["spheres"] == 0]
+    if len(empty) == len(report):
+        print(f"calibrate lamps: no hemisphere of {args.hemisphere_diameter_mm:g} mm found in the depth image at any "
+              f"rig position ({args.positions}); are the references on the rig?", file=sys.stderr)
+        return False
+    if empty:
+        print(f"calibrate lamps: no hemisphere at rig positions {empty}; fitting the others", file=sys.stderr)
+    return True
+
+
 def run_lamps(args: argparse.Namespace) -> int:
     from calibration.intrinsics import load_area_intrinsics
     from calibration.lamp_pose import fit_lamp_and_pose
@@ -107,13 +120,8 @@ def run_lamps(args: argparse.Namespace) -> int:
                                                   args.depth_frames)
 
     views, report = run_on_station_clock(cfg, go())
-    empty = [r["rig_position"] for r in report if r["spheres"] == 0]
-    if len(empty) == len(report):
-        print(f"calibrate lamps: no hemisphere of {args.hemisphere_diameter_mm:g} mm found in the depth image at any "
-              f"rig position ({args.positions}); are the references on the rig?", file=sys.stderr)
+    if not _any_hemisphere(report, args):
         return EXIT_ERROR
-    if empty:
-        print(f"calibrate lamps: no hemisphere at rig positions {empty}; fitting the others", file=sys.stderr)
     lens = intr or station.snapshot_camera.intrinsics  # type: ignore[union-attr]
     depth_pose = geo.depth_pose()
     names, nominal = geo.lamp_positions(cfg)
@@ -197,13 +205,8 @@ def _run_pushbroom(args: argparse.Namespace, cfg, geo, gpath, positions: list[in
     except (RuntimeError, ValueError, CalibrationError) as e:
         print(f"calibrate lamps: {e}", file=sys.stderr)
         return EXIT_ERROR
-    empty = [r["rig_position"] for r in report if r["spheres"] == 0]
-    if len(empty) == len(report):
-        print(f"calibrate lamps: no hemisphere of {args.hemisphere_diameter_mm:g} mm found in the depth image at any "
-              f"rig position ({args.positions}); are the references on the rig?", file=sys.stderr)
+    if not _any_hemisphere(report, args):
         return EXIT_ERROR
-    if empty:
-        print(f"calibrate lamps: no hemisphere at rig positions {empty}; fitting the others", file=sys.stderr)
     names, nominal = geo.lamp_positions(cfg)
     lamps, result = [], {}
     for name, start in zip(names, nominal):
