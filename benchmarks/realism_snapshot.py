@@ -137,12 +137,8 @@ def calibrated_snapshot_intrinsics(cfg):
     holder = simulated_target_holder(station, "snapshot", cfg.calibration.target_views)
 
     async def go():
-        await station.connect()
-        try:
+        async with station.connected():
             return await capture_target_views(station, holder, "snapshot")
-        finally:
-            await station.make_safe()
-            await station.close()
 
     images, reported = run_on_station_clock(cfg, go())
     target = TargetSpec(tuple(cfg.calibration.target_squares), cfg.calibration.target_square_mm)  # type: ignore[arg-type]

@@ -29,12 +29,8 @@ def snapshot_views():
     holder = simulated_target_holder(station, "snapshot", VIEWS)
 
     async def go():
-        await station.connect()
-        try:
+        async with station.connected():
             return await capture_target_views(station, holder, "snapshot")
-        finally:
-            await station.make_safe()
-            await station.close()
 
     images, reported = run_on_station_clock(cfg, go())
     target = TargetSpec(tuple(cfg.calibration.target_squares), cfg.calibration.target_square_mm)

@@ -64,8 +64,34 @@ def _bilinear_taps(shape: tuple[int, int], smile_px: float, keystone_px: float) 
     return idx, w
 
 
+class _DarkSignal:
+    """The dark level of a simulated sensor, shared by the line and area models (their dataclass
+    fields): offset + DSNU + dark current growing with the integration and doubling every
+    ``dark_doubling_k`` kelvin of the sensor's warm-up, hot pixels ``hot_dn`` above."""
+
+    dsnu_dn: np.ndarray
+    dark_rate: np.ndarray  # DN per ms at the start temperature
+    hot: np.ndarray
+    hot_dn: float
+    warmup_k: float
+    warmup_s: float
+    dark_doubling_k: float
+
+    def temperature_rise_k(self, t_s: float) -> float:
+        """Sensor temperature above its start, ``t_s`` seconds into the session (exponential warm-up)."""
+        if self.warmup_k == 0:
+            return 0.0
+        return float(self.warmup_k * (1.0 - np.exp(-max(t_s, 0.0) / self.warmup_s)))
+
+    def dark_dn(self, base_dn: float, integration_ms: float, t_s: float) -> np.ndarray:
+        """Expected dark level in DN (the sensor's shape) at session time ``t_s``."""
+        factor = 2.0 ** (self.temperature_rise_k(t_s) / self.dark_doubling_k)
+        dark = np.float32(base_dn) + self.dsnu_dn + self.dark_rate * np.float32(integration_ms * factor)
+        return np.where(self.hot, dark + np.float32(self.hot_dn), dark).astype(np.float32)
+
+
 @dataclass
-class LineSensorModel:
+class LineSensorModel(_DarkSignal):
     """The per-pixel state of one simulated line sensor (drawn once per camera)."""
 
     smile_px: float
@@ -106,18 +132,6 @@ class LineSensorModel:
     def bands(self) -> int:
         return self.gain.shape[1]
 
-    def temperature_rise_k(self, t_s: float) -> float:
-        """Sensor temperature above its start, ``t_s`` seconds into the session (exponential warm-up)."""
-        if self.warmup_k == 0:
-            return 0.0
-        return float(self.warmup_k * (1.0 - np.exp(-max(t_s, 0.0) / self.warmup_s)))
-
-    def dark_dn(self, base_dn: float, integration_ms: float, t_s: float) -> np.ndarray:
-        """Expected dark level (pixels, bands) in DN: offset + DSNU + dark current."""
-        factor = 2.0 ** (self.temperature_rise_k(t_s) / self.dark_doubling_k)
-        dark = base_dn + self.dsnu_dn + self.dark_rate * np.float32(integration_ms * factor)
-        return np.where(self.hot, dark + self.hot_dn, dark).astype(np.float32)
-
     def optics(self, image: np.ndarray) -> np.ndarray:
         """Smile and keystone applied to an ideal (pixels, bands) image: pixel ``v`` in band ``b``
         records the ideal image at band ``b + smile(v)`` and pixel ``v + keystone(v, b)``."""
@@ -137,7 +151,7 @@ class LineSensorModel:
 
 
 @dataclass
-class AreaDarkModel:
+class AreaDarkModel(_DarkSignal):
     """The dark signal of a simulated snapshot (mosaic) sensor, per pixel and band (drawn once per
     camera; ``settings`` is ``simulation.imperfections.snapshot_camera``, every effect off at 0):
     the offset's non-uniformity (DSNU, ``dsnu_dn`` x N(0, 1)), dark current (``dark_current_dn_per_ms``
@@ -164,17 +178,6 @@ class AreaDarkModel:
         rate = (s.dark_current_dn_per_ms * np.exp(s.dark_current_spread * rng.standard_normal(shape))).astype(np.float32)
         hot = rng.random(shape) < s.hot_pixel_fraction
         return cls(dsnu, rate, hot, float(s.hot_dn), float(s.warmup_k), float(s.warmup_s), float(s.dark_doubling_k))
-
-    def temperature_rise_k(self, t_s: float) -> float:
-        if self.warmup_k == 0:
-            return 0.0
-        return float(self.warmup_k * (1.0 - np.exp(-max(t_s, 0.0) / self.warmup_s)))
-
-    def dark_dn(self, base_dn: float, integration_ms: float, t_s: float) -> np.ndarray:
-        """Expected dark level (rows, cols, bands) in DN at session time ``t_s``."""
-        factor = 2.0 ** (self.temperature_rise_k(t_s) / self.dark_doubling_k)
-        dark = np.float32(base_dn) + self.dsnu_dn + self.dark_rate * np.float32(integration_ms * factor)
-        return np.where(self.hot, dark + np.float32(self.hot_dn), dark).astype(np.float32)
 
 
 # ------------------------------------------------------------------------------ calibration sources
