@@ -4,6 +4,7 @@ simulated controller on a pseudo-terminal."""
 from __future__ import annotations
 
 import asyncio
+import gc
 import os
 from pathlib import Path
 
@@ -22,6 +23,7 @@ CONFIG = Path(__file__).resolve().parents[1] / "configs" / "pushbroom.sim.yaml"
 
 def test_sim_station_stage_is_zaber_driven():
     cfg = load_station(CONFIG)
+    gc.collect()  # a file an earlier test left to the collector must not close during this one
     before = len(os.listdir("/proc/self/fd"))
 
     async def main():
@@ -53,7 +55,8 @@ def test_sim_station_stage_is_zaber_driven():
             await station.close()
 
     run(main())
-    assert len(os.listdir("/proc/self/fd")) == before
+    gc.collect()
+    assert len(os.listdir("/proc/self/fd")) <= before  # the pty and the controller's files are closed
 
 
 def test_serial_false_keeps_the_in_process_stage():
