@@ -7,45 +7,15 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from drivers.base import Light
 from drivers.sim.timeloop import run
 from plantfuse_station.recordings import schemas
 from plantfuse_station.acquisition.capture import capture_async
 from plantfuse_station.config import load_yaml, parse_station
 from plantfuse_station.recordings.replay import iter_messages
 from plantfuse_station.acquisition.station import build_station
+from welded_light import WeldedLight
 
 CFG = Path(__file__).resolve().parent / "configs" / "foundation_pushbroom_small.yaml"
-
-
-class WeldedLight(Light):
-    """A relay board whose state byte follows the commands while the contact stays closed."""
-
-    def __init__(self, inner) -> None:
-        super().__init__(inner.name)
-        self.inner = inner
-        self.commanded = False
-
-    async def connect(self, timeout: float = 5.0) -> None:
-        await self.inner.connect(timeout)
-        self.inner.world.lamps[self.name].on = True  # welded during the last capture
-
-    async def close(self) -> None:
-        await self.inner.close()
-
-    async def describe(self):
-        return await self.inner.describe()
-
-    async def set_on(self, on: bool, timeout: float = 2.0) -> None:
-        self.commanded = on
-        if on:
-            await self.inner.set_on(True)
-
-    async def is_on(self, timeout: float = 2.0) -> bool:
-        return self.commanded
-
-    async def make_safe(self) -> None:
-        self.commanded = False
 
 
 def cfg_with_dark(tmp_path):

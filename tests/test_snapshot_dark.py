@@ -13,7 +13,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from drivers.base import Light
 from drivers.sim.timeloop import run
 from plantfuse_station.acquisition.capture import capture_async
 from plantfuse_station.acquisition.station import build_station
@@ -22,6 +21,7 @@ from plantfuse_station.recordings import schemas
 from plantfuse_station.recordings.replay import iter_messages, load_capture
 from plantfuse_station.stages.pipeline import run_pipeline
 from processing.registration.pointcloud import bilinear
+from welded_light import WeldedLight
 
 CONFIGS = Path(__file__).resolve().parent / "configs"
 TINY = CONFIGS / "faults_snapshot.yaml"  # 40 x 24 x 5 bands, 3 views
@@ -36,34 +36,6 @@ def station(path: Path, tmp_path: Path, dark=DARK, ideal: bool = False, **captur
     data["capture"].update(capture)
     data["storage"] = {"output_dir": str(tmp_path), "min_free_mb": 1}
     return parse_station(data, str(path))
-
-
-class WeldedLight(Light):
-    """A relay board whose state byte follows the commands while the contact stays closed."""
-
-    def __init__(self, inner) -> None:
-        super().__init__(inner.name)
-        self.inner = inner
-        self.commanded = False
-
-    async def connect(self, timeout: float = 5.0) -> None:
-        await self.inner.connect(timeout)
-        self.inner.world.lamps[self.name].on = True  # welded during the last capture
-
-    async def close(self) -> None:
-        await self.inner.close()
-
-    async def describe(self):
-        return await self.inner.describe()
-
-    async def set_on(self, on: bool, timeout: float = 2.0) -> None:
-        self.commanded = on
-
-    async def is_on(self, timeout: float = 2.0) -> bool:
-        return self.commanded
-
-    async def make_safe(self) -> None:
-        self.commanded = False
 
 
 def test_every_snapshot_capture_records_its_dark_frames_before_the_lamps_go_on(tmp_path) -> None:

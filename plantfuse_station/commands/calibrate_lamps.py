@@ -64,6 +64,18 @@ def _any_hemisphere(report: list[dict], args: argparse.Namespace) -> bool:
     return True
 
 
+def _report_and_write(lamps: list, result: dict, report: list[dict], geo, gpath, dry_run: bool) -> int:
+    """Print the fitted lamps and the per-position report (one JSON line); write the lamps into the
+    geometry file unless ``dry_run``."""
+    from plantfuse_station.geometry import write_geometry
+
+    print(json.dumps({"lamps": result, "positions": report}))
+    if not dry_run:
+        write_geometry(geo.model_copy(update={"lamps": lamps}), gpath)
+        print(f"lamp positions written to {gpath}")
+    return 0
+
+
 def run_lamps(args: argparse.Namespace) -> int:
     from calibration.intrinsics import load_area_intrinsics
     from calibration.lamp_pose import fit_lamp_and_pose
@@ -74,7 +86,7 @@ def run_lamps(args: argparse.Namespace) -> int:
     from plantfuse_station.acquisition.lamp_capture import capture_hemisphere_views
     from plantfuse_station.acquisition.reference_capture import OperatorRig
     from plantfuse_station.acquisition.station import build_station, run_on_station_clock, simulated_reference_rig
-    from plantfuse_station.geometry import LampPosition, geometry_path, intrinsics_path, load_geometry, write_geometry
+    from plantfuse_station.geometry import LampPosition, geometry_path, intrinsics_path, load_geometry
     from processing.registration.camera_model import CameraModelError, camera_model_from_calibration
 
     try:
@@ -144,11 +156,7 @@ def run_lamps(args: argparse.Namespace) -> int:
                                "lamp and snapshot pose fitted together (calibration.lamp_pose)", "fit": figures}
         lamps.append(LampPosition(name=name, position_mm=(float(pos[0]), float(pos[1]), float(pos[2])), provenance=prov))
         result[name] = {"position_mm": [round(float(x), 2) for x in pos]} | figures
-    print(json.dumps({"lamps": result, "positions": report}))
-    if not args.dry_run:
-        write_geometry(geo.model_copy(update={"lamps": lamps}), gpath)
-        print(f"lamp positions written to {gpath}")
-    return 0
+    return _report_and_write(lamps, result, report, geo, gpath, args.dry_run)
 
 
 def _command_line() -> str:
@@ -165,7 +173,7 @@ def _run_pushbroom(args: argparse.Namespace, cfg, geo, gpath, positions: list[in
     from plantfuse_station.acquisition.lamp_capture import capture_pushbroom_hemisphere_scans
     from plantfuse_station.acquisition.reference_capture import OperatorRig
     from plantfuse_station.acquisition.station import build_station, run_on_station_clock, simulated_reference_rig
-    from plantfuse_station.geometry import LampPosition, write_geometry
+    from plantfuse_station.geometry import LampPosition
 
     lcfg = cfg.devices.line_camera
     if lcfg is None:
@@ -227,8 +235,4 @@ def _run_pushbroom(args: argparse.Namespace, cfg, geo, gpath, positions: list[in
             "calibration": str(cal_path), "fit": figures}
         lamps.append(LampPosition(name=name, position_mm=(float(pos[0]), float(pos[1]), float(pos[2])), provenance=prov))
         result[name] = {"position_mm": [round(float(x), 2) for x in pos]} | figures
-    print(json.dumps({"lamps": result, "positions": report}))
-    if not args.dry_run:
-        write_geometry(geo.model_copy(update={"lamps": lamps}), gpath)
-        print(f"lamp positions written to {gpath}")
-    return 0
+    return _report_and_write(lamps, result, report, geo, gpath, args.dry_run)
