@@ -39,7 +39,7 @@ from numpy.typing import NDArray
 
 from drivers.geometry import PinholeIntrinsics
 
-from .intrinsics import TargetSpec, find_corners
+from .intrinsics import TargetSpec, find_corners, split_held_out
 from .model import CalibrationError
 
 
@@ -136,8 +136,7 @@ def fit_camera_pair(colour_images: list[NDArray], snapshot_images: list[NDArray]
         raise CalibrationError(f"the target was found by both cameras in {len(found)} of {len(colour_images)} poses "
                                f"({held_out} held out); at least 3 fitted poses are needed: hold the whole board "
                                f"in the snapshot camera's view ({target.pattern[0]} x {target.pattern[1]} inner corners)")
-    fit_set = found[:len(found) - held_out] if held_out else found
-    test_set = found[len(found) - held_out:] if held_out else []
+    fit_set, test_set = split_held_out(found, held_out)
     objs = [obj.astype(np.float32)] * len(fit_set)
     crit = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 200, 1e-12)
     zero = np.zeros(5)

@@ -118,6 +118,11 @@ def view_rms(intr: PinholeIntrinsics, corners: np.ndarray, target: TargetSpec) -
     return float(np.sqrt(((proj[:, 0] - corners) ** 2).sum(1).mean()))
 
 
+def split_held_out(found: list, held_out: int) -> tuple[list, list]:
+    """(fitted, held out): the last ``held_out`` of the views found are kept out of the fit."""
+    return (found[:len(found) - held_out], found[len(found) - held_out:]) if held_out else (found, [])
+
+
 def calibrate_intrinsics(images: list[np.ndarray], target: TargetSpec, nominal: PinholeIntrinsics | None = None,
                          held_out: int = 0, distortion: bool = True) -> IntrinsicsFit:
     """Corners in every image, intrinsics from all but the last ``held_out`` views that show the
@@ -137,8 +142,7 @@ def calibrate_intrinsics(images: list[np.ndarray], target: TargetSpec, nominal: 
         raise CalibrationError(f"the target was found in {len(found)} of {len(images)} images ({held_out} held out); "
                                f"at least 4 fitted views are needed: hold the whole board in view "
                                f"({target.pattern[0]} x {target.pattern[1]} inner corners)")
-    fit_set = found[:len(found) - held_out] if held_out else found
-    test_set = found[len(found) - held_out:] if held_out else []
+    fit_set, test_set = split_held_out(found, held_out)
     intr, rms, per = calibrate_views([c for _, c in fit_set], target, (w, h), nominal, distortion)
     out = IntrinsicsFit(intr, rms, per, [k for k, _ in fit_set], missed)
     if test_set:

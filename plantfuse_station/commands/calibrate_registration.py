@@ -119,16 +119,25 @@ def run_registration(args: argparse.Namespace) -> int:
     angle = float(np.degrees(np.linalg.norm(model.rvec)))
     print(f"snapshot camera in the RGB-D frame: centre {np.round(report['centre_mm'], 1).tolist()} mm, "
           f"rotation {angle:.2f} deg; per-view fits within {report['per_view_spread_px']:.2f} px of it (median)")
+
+    rejection = (f"{report['registered']} registered views < --min-views {args.min_views}"
+                 if report["registered"] < args.min_views else None)
+    return _save_model(out, existing, cfg.station_id, model, rejection)
+
+
+def _save_model(out: Path, existing: dict, station_id: str, model, rejection: str | None) -> int:
+    """Write the camera model into the calibration ``out`` (beside what it already holds); when
+    ``rejection`` says why the fit is not good enough, into ``<out>.rejected.json`` instead,
+    leaving ``out`` as it was."""
     from plantfuse_station import __version__
     from processing.registration.camera_model import KEY
 
     data = dict(existing)
-    data.update({"station_id": cfg.station_id, KEY: model.to_dict(), "software_version": __version__})
-    if report["registered"] < args.min_views:
+    data.update({"station_id": station_id, KEY: model.to_dict(), "software_version": __version__})
+    if rejection is not None:
         rejected = out.with_name(out.stem + ".rejected.json")
         rejected.write_text(json.dumps(data, indent=2) + "\n")
-        print(f"calibration REJECTED: {report['registered']} registered views < --min-views {args.min_views}; "
-              f"written to {rejected}, {out} left as it was", file=sys.stderr)
+        print(f"calibration REJECTED: {rejection}; written to {rejected}, {out} left as it was", file=sys.stderr)
         return EXIT_REJECTED
     _save(out, data)
     print(f"calibration saved: {out.resolve()} ({KEY})")
@@ -148,11 +157,10 @@ def _run_target(cfg, args: argparse.Namespace, out: Path, existing: dict) -> int
     from calibration.intrinsics import TargetSpec
     from calibration.model import CalibrationError
 
-    from plantfuse_station import __version__
     from plantfuse_station.acquisition.station import build_station, run_on_station_clock, simulated_target_holder
     from plantfuse_station.acquisition.target_capture import OperatorHolder, capture_target_pairs
     from plantfuse_station.stages.stage_files import area_intrinsics
-    from processing.registration.camera_model import KEY, CameraModel
+    from processing.registration.camera_model import CameraModel
 
     views = int(args.views or cfg.calibration.target_views)
     target = TargetSpec(tuple(cfg.calibration.target_squares), float(cfg.calibration.target_square_mm))
@@ -196,17 +204,9 @@ def _run_target(cfg, args: argparse.Namespace, out: Path, existing: dict) -> int
           f"{fit.transfer_rms_px:.3f} px fitted, {held:.3f} px held out")
     print(f"snapshot camera in the RGB-D frame: centre {np.round(fit.centre_mm, 1).tolist()} mm, "
           f"rotation {angle:.2f} deg")
-    data = dict(existing)
-    data.update({"station_id": cfg.station_id, KEY: model.to_dict(), "software_version": __version__})
-    if held > cfg.calibration.max_rms_px:
-        rejected = out.with_name(out.stem + ".rejected.json")
-        rejected.write_text(json.dumps(data, indent=2) + "\n")
-        print(f"calibration REJECTED: held-out transfer RMS {held:.3f} px exceeds calibration.max_rms_px "
-              f"{cfg.calibration.max_rms_px}; written to {rejected}, {out} left as it was", file=sys.stderr)
-        return EXIT_REJECTED
-    _save(out, data)
-    print(f"calibration saved: {out.resolve()} ({KEY})")
-    return 0
+    rejection = (f"held-out transfer RMS {held:.3f} px exceeds calibration.max_rms_px {cfg.calibration.max_rms_px}"
+                 if held > cfg.calibration.max_rms_px else None)
+    return _save_model(out, existing, cfg.station_id, model, rejection)
 
 
 def _read_existing(path: Path, station_id: str) -> dict:
