@@ -125,3 +125,16 @@ def test_failed_stages_are_not_completed_exit_0(tmp_path):
     log_text = logs[0].read_text()
     assert "stage 'fusion' needs 'calibration'" in log_text and "lights_on" in log_text
     assert "stage 'traits' needs 'clouds' (point clouds; fusion failed)" in log_text
+
+
+def test_every_calibrate_command_names_a_missing_station_file_with_exit_2(tmp_path):
+    """A station file that does not exist is a usage mistake (exit 2) for every calibration, not an
+    unexpected error (exit 1: some of them said 1, others 2)."""
+    missing = str(tmp_path / "no-such-station.yaml")
+    out = str(tmp_path / "calib.json")
+    for args in (("gauge", "--out", out), ("spectral",), ("white",), ("reference",), ("registration",),
+                 ("intrinsics", "--camera", "snapshot"), ("lamps",)):
+        run = plantfuse("calibrate", *args, "--config", missing)
+        assert run.returncode == 2, (args, run.returncode, run.stderr)
+        assert "Traceback" not in run.stdout + run.stderr
+        assert "no-such-station.yaml" in run.stderr, (args, run.stderr)

@@ -27,6 +27,7 @@ import numpy as np
 from calibration.model import CalibrationError, PushbroomCalibration
 
 from plantfuse_station import __version__
+from plantfuse_station.exit_codes import Exit
 from plantfuse_station.config import ConfigError, StationConfig, load_station
 
 EXIT_REJECTED = 2
@@ -200,7 +201,7 @@ def run_gauge(args: argparse.Namespace) -> int:
         cfg = gauge_station(load_station(args.config))
     except ConfigError as e:
         print(e, file=sys.stderr)
-        return EXIT_ERROR
+        return Exit.USAGE  # a mistake in the station file or a file it names
     out = Path(args.out)
     work = Path(args.work_dir) if args.work_dir else out.parent / f"{out.stem}-capture"
     t0 = time.perf_counter()
@@ -261,7 +262,7 @@ def run_points(args: argparse.Namespace) -> int:
             cfg = load_station(args.config)
         except ConfigError as e:
             print(e, file=sys.stderr)
-            return EXIT_ERROR
+            return Exit.USAGE  # a mistake in the station file or a file it names
         station_id = station_id or cfg.station_id
         bound = cfg.calibration.max_rms_px
     if args.max_rms is not None:

@@ -24,6 +24,7 @@ import json
 import sys
 from pathlib import Path
 
+from plantfuse_station.exit_codes import Exit
 from plantfuse_station.config import ConfigError, load_station
 
 EXIT_ERROR = 1
@@ -58,7 +59,7 @@ def run_intrinsics(args: argparse.Namespace) -> int:
         cfg = load_station(args.config)
     except ConfigError as e:
         print(e, file=sys.stderr)
-        return EXIT_ERROR
+        return Exit.USAGE  # a mistake in the station file or a file it names
     if args.camera == "snapshot" and cfg.devices.snapshot_camera is None:
         print(f"station {cfg.station_id} has no snapshot camera", file=sys.stderr)
         return EXIT_ERROR

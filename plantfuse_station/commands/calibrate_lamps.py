@@ -27,6 +27,7 @@ import sys
 
 import numpy as np
 
+from plantfuse_station.exit_codes import Exit
 from plantfuse_station.config import ConfigError, load_station
 
 EXIT_ERROR = 1
@@ -95,7 +96,7 @@ def run_lamps(args: argparse.Namespace) -> int:
         geo = load_geometry(gpath, cfg.station_id)
     except ConfigError as e:
         print(e, file=sys.stderr)
-        return EXIT_ERROR
+        return Exit.USAGE  # a mistake in the station file or a file it names
     try:
         positions = [int(x) for x in str(args.positions).split(",") if x.strip()]
     except ValueError:

@@ -34,6 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
+from plantfuse_station.exit_codes import Exit
 from plantfuse_station.config import ConfigError, load_station
 
 EXIT_ERROR = 1
@@ -67,7 +68,7 @@ def run_registration(args: argparse.Namespace) -> int:
         cfg = load_station(args.config)
     except ConfigError as e:
         print(e, file=sys.stderr)
-        return EXIT_ERROR
+        return Exit.USAGE  # a mistake in the station file or a file it names
     if cfg.family != "snapshot":
         print(f"calibrate registration is for snapshot stations; {cfg.station_id} is {cfg.family!r}", file=sys.stderr)
         return EXIT_ERROR
