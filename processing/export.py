@@ -1,4 +1,5 @@
-"""Exports of the fused products: PLY cloud with spectra, ENVI cube, traits, quick look, Foxglove.
+"""Exports of the fused products: PLY cloud with spectra, ENVI cube, quick look, Foxglove (the
+trait tables: :mod:`processing.trait_products`).
 
 These write files (the one exception to processing/ being pure): each takes a path and writes
 it atomically (a ``.tmp`` file renamed into place), streaming what is large. The byte layouts
@@ -22,7 +23,6 @@ are built by pure functions (:func:`ply_header`, :func:`envi_header`, :func:`clo
 
 from __future__ import annotations
 
-import csv
 import json
 import os
 from pathlib import Path
@@ -316,50 +316,6 @@ def read_envi(hdr_path: str | Path) -> tuple[np.ndarray, np.ndarray | None]:
     if "wavelength" in h:
         wl = np.array([float(x) for x in h["wavelength"].strip("{} ").split(",") if x.strip()])
     return cube, wl
-
-
-# ------------------------------------------------------------------------------ traits
-def traits_rows(traits: list, wavelengths_nm: np.ndarray) -> list[dict[str, Any]]:
-    rows = []
-    for t in traits:
-        d = t.to_dict() if hasattr(t, "to_dict") else dict(t)
-        row = {k: d[k] for k in ("leaf_id", "points", "area_cm2", "area_mesh_cm2", "inclination_deg", "ndvi_mean")}
-        for axis, val in zip("xyz", d["centroid_mm"]):
-            row[f"centroid_{axis}_mm"] = val
-        for axis, val in zip("xyz", d["normal"]):
-            row[f"normal_{axis}"] = val
-        for w, val in zip(np.asarray(wavelengths_nm, float), d["mean_spectrum"]):
-            row[f"mean_{w:.1f}nm"] = val
-        rows.append(row)
-    return rows
-
-
-def write_traits(csv_path: str | Path, json_path: str | Path, traits: list, wavelengths_nm: np.ndarray,
-                 meta: dict[str, Any]) -> tuple[Path, Path]:
-    rows = traits_rows(traits, wavelengths_nm)
-    csv_path, json_path = Path(csv_path), Path(json_path)
-    tmp = _atomic(csv_path)
-    with open(tmp, "w", newline="") as f:
-        fields = list(rows[0]) if rows else ["leaf_id", "points", "area_cm2", "area_mesh_cm2", "inclination_deg",
-                                             "ndvi_mean"]
-        w = csv.DictWriter(f, fieldnames=fields)
-        w.writeheader()
-        w.writerows(rows)
-    os.replace(tmp, csv_path)
-    doc = {"meta": meta, "wavelengths_nm": np.asarray(wavelengths_nm, float).tolist(),
-           "leaves": [t.to_dict() if hasattr(t, "to_dict") else dict(t) for t in traits]}
-    tmp = _atomic(json_path)
-    tmp.write_text(json.dumps(doc, indent=2, default=_json_default) + "\n")
-    os.replace(tmp, json_path)
-    return csv_path, json_path
-
-
-def _json_default(o: Any) -> Any:
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
 
 
 # ------------------------------------------------------------------------------ quick look

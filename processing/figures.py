@@ -155,9 +155,11 @@ def depth_figure(path: str | Path, depth_mm: np.ndarray, title: str = "depth fra
     return _save(fig, Path(path))
 
 
-def spectra_panel(ax, wavelengths_nm: np.ndarray, series: dict[str, np.ndarray], ylabel: str, mask: str) -> None:
-    """Median and interquartile band of each series of spectra (n, B); the title says n and the mask,
-    a legend only when there is more than one series."""
+def spectra_panel(ax, wavelengths_nm: np.ndarray, series: dict[str, np.ndarray], ylabel: str, mask: str,
+                  centres: dict[str, np.ndarray] | None = None) -> None:
+    """Median (or the given ``centres``, e.g. the traits' mean spectra) and interquartile band of
+    each series of spectra (n, B); the title says which, n and the mask, a legend only when there
+    is more than one series."""
     w = np.asarray(wavelengths_nm, float)
     ns = []
     for k, (name, s) in enumerate(series.items()):
@@ -166,13 +168,15 @@ def spectra_panel(ax, wavelengths_nm: np.ndarray, series: dict[str, np.ndarray],
         if len(s) == 0:
             continue
         q1, med, q3 = np.nanpercentile(s, (25, 50, 75), axis=0)
+        line = med if centres is None else np.asarray(centres[name], float)
         c = f"C{k}"
         ax.fill_between(w, q1, q3, color=c, alpha=0.25, linewidth=0)
-        ax.plot(w, med, color=c, lw=1.3, label=f"{name} (n = {len(s)})")
+        ax.plot(w, line, color=c, lw=1.3, label=f"{name} (n = {len(s)})")
     if len(series) > 1:
         ax.legend(fontsize=8)
     n_txt = f"n = {ns[0]} points" if len(ns) == 1 else f"n = {', '.join(str(n) for n in ns)} points"
-    ax.set_title(f"median and interquartile range; {n_txt}\nmask: {mask}", fontsize=9)
+    what = "median" if centres is None else "mean (as in traits.csv)"
+    ax.set_title(f"{what} and interquartile range; {n_txt}\nmask: {mask}", fontsize=9)
     ax.set(xlabel="wavelength (nm)", ylabel=ylabel)
 
 
@@ -198,27 +202,36 @@ def correction_figure(path: str | Path, wavelengths_nm: np.ndarray, before: list
 
 
 def leaf_spectra_figure(path: str | Path, cloud: SpectralCloud, labels: np.ndarray, title: str = "") -> Path:
-    """Each leaf's spectra (median and interquartile range over its points)."""
+    """Each leaf's spectrum as the traits give it (the mean over the leaf's points without
+    correction flags, :func:`processing.leaf_spectra.leaf_spectrum`) with the interquartile range
+    of the same points."""
     import matplotlib
 
     matplotlib.use("Agg")
     from matplotlib.figure import Figure
 
+    from .leaf_spectra import clean_points, leaf_spectrum
+
     labels = np.asarray(labels)
     ids = [int(i) for i in np.unique(labels) if i >= 0]
+    clean = clean_points(cloud)
     flags = cloud.reflectance_flags
-    if flags is not None:  # per point, or per point and band: a point is clean with no flag in any band
-        f = np.asarray(flags)
-        clean = ~np.any(f.reshape(len(f), -1) != 0, axis=1)
-    else:
-        clean = np.ones(len(labels), bool)
     mask = ("points of each labelled leaf (traits stage)"
             + (" without correction flags" if flags is not None else ""))
-    series = {f"leaf {i}": np.asarray(cloud.spectra)[(labels == i) & clean] for i in ids}
+    spectra = np.asarray(cloud.spectra)
+    series: dict[str, np.ndarray] = {}
+    centres: dict[str, np.ndarray] = {}
+    for i in ids:
+        spec = leaf_spectrum(cloud, labels == i, clean)
+        series[f"leaf {i}"] = spectra[spec.points]
+        centres[f"leaf {i}"] = spec.mean
     fig = Figure(figsize=(7, 4.2), dpi=95, layout="constrained")
     ax = fig.subplots()
     q = "reflectance (1)" if cloud.quantity == "reflectance" else "DN"
-    spectra_panel(ax, cloud.wavelengths_nm, series or {"plant": np.zeros((0, len(cloud.wavelengths_nm)))}, q, mask)
+    if series:
+        spectra_panel(ax, cloud.wavelengths_nm, series, q, mask, centres)
+    else:
+        spectra_panel(ax, cloud.wavelengths_nm, {"plant": np.zeros((0, len(cloud.wavelengths_nm)))}, q, mask)
     if title:
         fig.suptitle(title)
     return _save(fig, Path(path))

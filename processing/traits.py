@@ -20,7 +20,9 @@ Here:
 * **Noise**: before both, the leaf's depth is denoised along the rays by a first-order
   normalized convolution inside the leaf mask (:func:`smooth_leaf_depth`, sigma 1 pixel):
   triangulating raw ToF noise measures the noise's wrinkles, not the leaf.
-* **Mean spectrum** is the mean of the leaf points' spectra (DN or reflectance, as the cloud).
+* **Mean spectrum** is the mean of the spectra of the leaf's points without correction flags
+  (DN or reflectance, as the cloud; :mod:`processing.leaf_spectra`), and ``ndvi_mean`` the mean
+  NDVI over the same points.
 """
 
 from __future__ import annotations
@@ -32,6 +34,7 @@ from scipy import ndimage
 
 from .cloud import SpectralCloud
 from .depthgrid import DEFAULT_MAX_STRETCH, grid_triangles, organise, triangle_areas
+from .leaf_spectra import clean_points, leaf_spectrum
 from .segmentation import depth_frame_points, depth_fx, ndvi
 
 
@@ -46,6 +49,24 @@ class LeafTraits:
     centroid_mm: list[float]
     ndvi_mean: float
     mean_spectrum: list[float]
+    # -- whole-leaf estimate, occlusion, shape and quality -------------------------------------
+    # Placeholders until the occlusion estimate and the leaf-shape fit fill them: the measured
+    # area is the area, nothing is completed (no hidden part estimated), shape unknown.
+    area_measured_cm2: float = float("nan")
+    area_cm2_low: float = float("nan")
+    area_cm2_high: float = float("nan")
+    visible_fraction: float = float("nan")
+    azimuth_deg: float = float("nan")
+    length_mm: float = float("nan")
+    width_mm: float = float("nan")
+    quality: str = "ok"
+    # -- spectrum provenance (processing.leaf_spectra) -----------------------------------------
+    clean_points: int = -1  # leaf points without correction flags that mean_spectrum averages; -1: unknown
+
+    def __post_init__(self) -> None:
+        if self.area_measured_cm2 != self.area_measured_cm2:  # NaN: nothing completed yet
+            self.area_measured_cm2 = self.area_cm2
+            self.area_cm2_low = self.area_cm2
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -134,6 +155,7 @@ def leaf_traits(cloud: SpectralCloud, labels: np.ndarray, fx: float | None = Non
     grid = organise(depth_pts, cloud.grid_index, cloud.grid_shape)
     vi = ndvi(cloud.spectra, cloud.wavelengths_nm, offset=ndvi_offset)
     vertical = cloud.frame == "station"
+    clean = clean_points(cloud)
     out: list[LeafTraits] = []
     for leaf in np.unique(labels[labels >= 0]):
         sel = labels == leaf
@@ -148,9 +170,10 @@ def leaf_traits(cloud: SpectralCloud, labels: np.ndarray, fx: float | None = Non
         pts = _to_cloud_frame(cloud, depth_pts[sel] * scale[:, None])
         centroid, normal = plane_fit(pts, np.maximum(weights, 1e-9))
         incl = float(np.degrees(np.arccos(np.clip(abs(normal[2]), 0.0, 1.0)))) if vertical else float("nan")
+        spec = leaf_spectrum(cloud, sel, clean)
         out.append(LeafTraits(int(leaf), int(sel.sum()), float(per.sum() / 100.0), mesh_mm2 / 100.0, incl,
-                              normal.tolist(), centroid.tolist(), float(vi[sel].mean()),
-                              cloud.spectra[sel].mean(0).astype(float).tolist()))
+                              normal.tolist(), centroid.tolist(), float(vi[spec.points].mean()),
+                              spec.mean.tolist(), clean_points=spec.clean_points))
     return out
 
 

@@ -65,8 +65,8 @@ class DaemonThread:
 
 def add_traits(products_dir: Path, plant_id: str, capture_id: str, scale: float, quantity: str = "reflectance") -> None:
     """Give a real capture's products folder a traits.json as the traits stage writes it
-    (processing/export.write_traits's layout), with leaf spectra of a green leaf."""
-    from processing.export import write_traits
+    (processing/trait_products's layout), with leaf spectra of a green leaf."""
+    from processing.trait_products import write_leaf_traits
     from processing.traits import LeafTraits
 
     wl = np.linspace(400, 1000, 61)
@@ -77,8 +77,8 @@ def add_traits(products_dir: Path, plant_id: str, capture_id: str, scale: float,
         leaves.append(LeafTraits(k + 1, 400 + 10 * k, 10.0 * scale + k, 10.5 * scale + k, 30.0 + 5 * k + scale,
                                  [0.0, 0.0, 1.0], [0.0, 0.0, 0.0], 0.7, spec.tolist()))
     products_dir.mkdir(parents=True, exist_ok=True)
-    write_traits(products_dir / "traits.csv", products_dir / "traits.json", leaves, wl,
-                 {"capture_id": capture_id, "plant_id": plant_id, "view": 0, "quantity": quantity})
+    write_leaf_traits(products_dir, "traits", leaves, wl, capture_id=capture_id, plant_id=plant_id, view=0,
+                      quantity=quantity)
     pj = products_dir / "products.json"
     doc = json.loads(pj.read_text()) if pj.exists() else {}
     doc.setdefault("files", {})["traits_json"] = str(products_dir / "traits.json")

@@ -11,7 +11,8 @@ import pytest
 
 from processing.cloud import SpectralCloud
 from processing.export import (envi_header, parse_ply_wavelengths, ply_sidecar_path, pointcloud_message, read_envi,
-                               write_envi, write_ply, write_quicklook, write_traits)
+                               write_envi, write_ply, write_quicklook)
+from processing.trait_products import write_leaf_traits
 from processing.traits import LeafTraits
 
 
@@ -82,10 +83,10 @@ def test_envi_header_names_its_fields() -> None:
 
 def test_traits_csv_and_json(tmp_path) -> None:
     t = LeafTraits(0, 100, 32.2, 30.1, 63.1, [0.0, 0.8, 0.6], [1.0, 2.0, 3.0], 0.8, [10.0, 20.0])
-    c, j = write_traits(tmp_path / "t.csv", tmp_path / "t.json", [t], np.array([670.0, 800.0]), {"capture_id": "x"})
-    rows = list(csv.DictReader(open(c)))
-    assert float(rows[0]["area_cm2"]) == 32.2 and float(rows[0]["mean_800.0nm"]) == 20.0
-    doc = json.loads(j.read_text())
+    _, files = write_leaf_traits(tmp_path, "t", [t], np.array([670.0, 800.0]), capture_id="x", plant_id="p")
+    rows = list(csv.DictReader(open(files["csv"])))
+    assert float(rows[0]["area_cm2"]) == 32.2 and float(rows[0]["mean_spectrum_800.0nm"]) == 20.0
+    doc = json.loads(files["json"].read_text())
     assert doc["leaves"][0]["inclination_deg"] == 63.1 and doc["meta"]["capture_id"] == "x"
 
 

@@ -15,7 +15,7 @@ from matplotlib.figure import Figure
 from processing.cloud import SpectralCloud
 from processing.figures import (_top_raster, composite, composite_bands, correction_figure, depth_figure,
                                 plant_figure, spectra_panel)
-from processing.tables import traits_table, write_traits_csv
+from processing.trait_products import write_leaf_traits
 from processing.traits import LeafTraits
 
 
@@ -100,18 +100,18 @@ def test_traits_table_has_ids_time_units_and_rounding(tmp_path):
     spec = (0.05 + 0.45 / (1 + np.exp(-(wl - 715) / 12))).tolist()
     t = LeafTraits(3, 1158, 32.372577465, 30.0912814, 23.708209007, [0.30630801, 0.26046668, 0.91560499],
                    [119.81780760, 72.8148721, 132.1754238], 0.887531609, spec)
-    rows = traits_table([t], wl, capture_id="pb_p7_x", plant_id="p7", started_ns=1_797_459_793_781_489_193,
-                        quantity="reflectance")
-    path = write_traits_csv(tmp_path / "traits.csv", rows, wl, "reflectance")
-    got = list(csv.DictReader(open(path)))[0]
+    _, files = write_leaf_traits(tmp_path, "traits", [t], wl, capture_id="pb_p7_x", plant_id="p7",
+                                 started_ns=1_797_459_793_781_489_193, quantity="reflectance")
+    got = list(csv.DictReader(open(files["csv"])))[0]
     assert got["capture_id"] == "pb_p7_x" and got["plant_id"] == "p7" and got["time_utc"] == "2026-12-16T22:23:13Z"
-    assert got["leaf_area_cm2"] == "32.37" and got["leaf_mesh_area_cm2"] == "30.09"
+    assert got["area_cm2"] == "32.37" and got["area_mesh_cm2"] == "30.09"
     assert got["inclination_deg"] == "23.7" and got["centroid_x_mm"] == "119.8" and got["normal_z"] == "0.916"
     assert 0.7 < float(got["ndvi"]) < 0.95 and 700 < float(got["red_edge_position_nm"]) < 730
-    spectral = [k for k in got if k.startswith("mean_reflectance_")]
-    assert len(spectral) == 61 and spectral[0] == "mean_reflectance_400.0nm"
+    spectral = [k for k in got if k.startswith("mean_spectrum_")]
+    assert len(spectral) == 61 and spectral[0] == "mean_spectrum_400.0nm"
     assert all(len(got[k].replace(".", "").replace("-", "").lstrip("0")) <= 4 for k in spectral)
-    for k in got:  # every measured column names its unit, or is dimensionless by name
+    for k in got:  # every measured column names its unit, or is dimensionless (or an id or flag) by name
         assert k in ("capture_id", "plant_id", "time_utc", "view", "spectra_quantity", "leaf_id", "points",
+                     "partial", "clean_points", "visible_fraction", "quality", "index_notes", "water_index",
                      "ndvi", "ndvi_points_mean", "pri", "ci_red_edge", "normal_x", "normal_y", "normal_z") \
-            or k.endswith(("_cm2", "_deg", "_mm", "nm")), k
+            or k.endswith(("_cm2", "_deg", "_mm", "nm", "_cm2_low", "_cm2_high")), k

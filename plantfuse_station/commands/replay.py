@@ -20,6 +20,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run_replay(args: argparse.Namespace) -> int:
+    from plantfuse_station.exit_codes import Exit
     from plantfuse_station.operation.processing_queue import process_capture
 
     from plantfuse_station.commands._checks import mcap_input_problem, output_dir_problem
@@ -41,4 +42,8 @@ def run_replay(args: argparse.Namespace) -> int:
             print(f"  products MCAP: {summary['products_mcap']}")
         for stage, err in sorted(summary["errors"].items()):
             print(f"  stage {stage} failed: {err}")
-    return 1 if "load" in summary["errors"] else 0
+        if summary.get("partial"):
+            print(f"  partial: {summary['completeness']['reason']}; products marked partial, no plant totals")
+    if "load" in summary["errors"]:
+        return Exit.ERROR
+    return Exit.PARTIAL if summary.get("partial") else Exit.OK

@@ -167,6 +167,7 @@ def process_capture(mcap_path: str, out_dir: str | None, stages: list[str] | Non
 
 def _process_capture(mcap: Path, out: Path, stages: list[str] | None, calibration_override: str | None
                      ) -> dict[str, Any]:
+    from plantfuse_station.stages.completeness import capture_completeness
     from plantfuse_station.stages.pipeline import run_pipeline
     from plantfuse_station.recordings.replay import load_capture
 
@@ -195,6 +196,9 @@ def _process_capture(mcap: Path, out: Path, stages: list[str] | None, calibratio
         summary["inputs"] = {"truncated": inputs.recording.truncated,
                              "outcome": inputs.recording.outcome_name,
                              "calibration_source": inputs.recording.calibration_source}
+        # lines or views missing mark every product partial (stages/completeness.py)
+        summary["completeness"] = capture_completeness(inputs).model_dump()
+        summary["partial"] = bool(summary["completeness"]["partial"])
         del inputs, products
     except Exception as e:  # noqa: BLE001 - the capture file stays; the error is reported
         summary["errors"]["load"] = f"{type(e).__name__}: {e}"

@@ -337,7 +337,9 @@ def _assemble(mcap_path: Path, lg: CaptureLog, st: dict[str, Any], scratch: Path
                               calibration_source="" if calibration is None else calibration.source,
                               calibration_problem="" if calibration is not None else
                               (cal_meta.get("problem") or "no calibration recorded or given"),
-                              events=list(st["events"]))
+                              events=list(st["events"]),
+                              lines_planned=_header_count(cap, "lines_expected", mcap_path),
+                              views_planned=_header_count(cap, "views_expected", mcap_path))
     inputs = CaptureInputs(capture_id=cap.get("capture_id", mcap_path.stem), station=cfg, calibration=calibration,
                            family=cfg.family, plant_id=cap.get("plant_id", ""),
                            started_ns=int(cap.get("started_ns", 0) or 0), lamps=lamps, recording=recording)
@@ -346,6 +348,18 @@ def _assemble(mcap_path: Path, lg: CaptureLog, st: dict[str, Any], scratch: Path
     else:
         _assemble_snapshot(inputs, cfg, st, mcap_path)
     return inputs
+
+
+def _header_count(cap: dict[str, str], key: str, mcap_path: Path) -> int:
+    """A count the capture's header planned (``capture`` metadata); 0 when it does not say."""
+    raw = cap.get(key, "") or "0"
+    try:
+        value = int(raw)
+    except ValueError:
+        raise CaptureFileError(f"{mcap_path}: capture metadata {key} = {raw!r} is not a count") from None
+    if value < 0:
+        raise CaptureFileError(f"{mcap_path}: capture metadata {key} = {value} is negative")
+    return value
 
 
 def _assemble_pushbroom(inputs: CaptureInputs, cfg: StationConfig, st: dict[str, Any], scratch: Path,

@@ -152,6 +152,9 @@ class RecordingInfo:
     line_received_ns: np.ndarray | None = None  # pushbroom: host time each line arrived
     stage_poses: tuple[np.ndarray, np.ndarray] | None = None  # (times ns, positions mm) of the stage polls
     positions_interpolated_from_poses: int = 0  # lines whose position came from the stage polls
+    # what the capture's header says it planned (0: not recorded); stages.completeness judges
+    lines_planned: int = 0
+    views_planned: int = 0
 
     @property
     def outcome_name(self) -> str:

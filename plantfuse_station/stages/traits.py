@@ -1,9 +1,12 @@
 """The ``traits`` stage: plant segmentation, leaves and their traits from the fused clouds.
 
 Needs ``products.data.clouds`` (after the correction stage, when it ran, the corrected clouds
-with ``quantity == "reflectance"``); gives ``products.data.traits``. Writes ``traits.csv`` and
-``traits.json`` (``traits_view<k>.*`` when there are several clouds) and puts the leaf count,
-areas and inclinations in ``products.metrics``. Options (``inputs.options``): ``ndvi_threshold``
+with ``quantity == "reflectance"``); gives ``products.data.traits``. Writes the trait products of
+:mod:`processing.trait_products` (``traits.json``, ``traits.csv``, ``traits_plant.csv``,
+``traits.schema.json``; ``traits_view<k>.*`` when there are several clouds) and puts the leaf
+count, areas and inclinations in ``products.metrics``; from a partial recording
+(:mod:`plantfuse_station.stages.completeness`) every row is marked ``partial`` and there is no
+plant total (``plant_area_cm2`` is None). Options (``inputs.options``): ``ndvi_threshold``
 (default 0.5), ``box_mm`` (000_...'s box threshold, ((xmin, xmax), (ymin, ymax), (zmin, zmax))
 in the cloud's frame), ``use_ndvi`` (default True), ``dark_dn`` (DN offset removed before NDVI,
 less what the cloud's source took off already, ``SpectralCloud.dark_subtracted_dn``),
@@ -16,12 +19,12 @@ import numpy as np
 
 from plantfuse_station.stages.pipeline import CaptureInputs, Products, register_stage
 from processing.cloud import SpectralCloud
-from processing.export import write_traits
 from processing.figures import leaf_spectra_figure, plant_figure
 from processing.segmentation import label_leaves, ndvi, plant_mask
-from processing.tables import traits_table, write_traits_csv
+from processing.trait_products import write_leaf_traits
 from processing.traits import LeafTraits, leaf_traits
 
+from plantfuse_station.stages.completeness import capture_completeness
 from plantfuse_station.stages.fusion import StageInputError
 
 
@@ -32,6 +35,7 @@ def traits_stage(inputs: CaptureInputs, products: Products) -> None:
         raise StageInputError(f"capture {inputs.capture_id}: no point cloud to measure: the fusion (or "
                               f"registration) stage must run before traits and succeed")
     opt = inputs.options
+    completeness = capture_completeness(inputs)
     results: list[list[LeafTraits]] = []
     for k, cloud in enumerate(clouds):
         offset = (float(opt.dark_dn) - float(cloud.dark_subtracted_dn)
@@ -43,17 +47,16 @@ def traits_stage(inputs: CaptureInputs, products: Products) -> None:
         cloud.attributes["leaf_id"] = labels
         traits = leaf_traits(cloud, labels, ndvi_offset=offset)
         stem = "traits" if len(clouds) == 1 else f"traits_view{k}"
-        meta = {"capture_id": inputs.capture_id, "plant_id": inputs.plant_id, "view": k, "quantity": cloud.quantity,
-                "frame": cloud.frame or None, "plant_points": int(plant.sum()), "points": len(cloud)}
-        csv_path, json_path = write_traits(products.path(f"{stem}.csv"), products.path(f"{stem}.json"), traits,
-                                           cloud.wavelengths_nm, meta)
-        # the CSV a scientist opens: ids, UTC time, units in the names, rounded (docs/data_dictionary.md)
-        rows = traits_table(traits, cloud.wavelengths_nm, capture_id=inputs.capture_id, plant_id=inputs.plant_id,
-                            started_ns=inputs.started_ns, view=k, quantity=cloud.quantity)
-        write_traits_csv(csv_path, rows, cloud.wavelengths_nm, cloud.quantity)
+        # the tables a scientist opens (docs/data_dictionary.md, generated from processing/trait_schema.py)
+        _, files = write_leaf_traits(products.out_dir, stem, traits, cloud.wavelengths_nm, capture_id=inputs.capture_id,
+                                     plant_id=inputs.plant_id, started_ns=inputs.started_ns, view=k,
+                                     quantity=cloud.quantity, completeness=completeness, frame=cloud.frame or None,
+                                     plant_points=int(plant.sum()), points=len(cloud))
         _figures(inputs, products, cloud, labels, offset, "" if len(clouds) == 1 else f"_view{k}")
-        products.add_file(f"{stem}_csv", csv_path)
-        products.add_file(f"{stem}_json", json_path)
+        products.add_file(f"{stem}_csv", files["csv"])
+        products.add_file(f"{stem}_json", files["json"])
+        products.add_file(f"{stem}_plant_csv", files["plant_csv"])
+        products.add_file("traits_schema", files["schema"])
         results.append(traits)
     products.data.traits = results
     leaves = [t for view in results for t in view]
@@ -61,7 +64,12 @@ def traits_stage(inputs: CaptureInputs, products: Products) -> None:
         "leaf_count": len(leaves),
         "leaf_area_cm2": [round(t.area_cm2, 3) for t in leaves],
         "leaf_inclination_deg": [round(t.inclination_deg, 3) for t in leaves],
-        "plant_area_cm2": float(np.sum([t.area_cm2 for t in leaves])) if leaves else 0.0})
+        # no plant total from a partial scan: the leaves seen are not the plant
+        "plant_area_cm2": None if completeness.partial else (float(np.sum([t.area_cm2 for t in leaves]))
+                                                             if leaves else 0.0)})
+    if completeness.partial:
+        products.metrics["partial"] = completeness.reason
+        products.warn("traits", f"partial data, no plant totals: {completeness.reason}")
 
 
 def _figures(inputs: CaptureInputs, products: Products, cloud: SpectralCloud, labels: np.ndarray, offset: float, suffix: str) -> None:
