@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any, Iterable
 
 import numpy as np
+from pydantic import ValidationError
 
 from .indices import INDICES, index_gaps, spectral_indices
 from .trait_schema import (Completeness, LeafRow, PlantRow, TraitsDocument, TraitsMeta, field_decimals,
@@ -213,8 +214,10 @@ def write_leaf_traits(folder: Path, stem: str, traits: list, wavelengths_nm: np.
     return doc, write_trait_products(folder, stem, doc)
 
 
-def _cells(row: dict[str, str]) -> dict[str, Any]:
-    return {k: (None if v == "" else v) for k, v in row.items()}
+def _cells(row: dict[str, str], model: type[LeafRow] | type[PlantRow]) -> dict[str, Any]:
+    """A CSV row's cells for ``model``: an empty cell is null, except in a text field (empty text)."""
+    fields = model.model_fields
+    return {k: (v if k in fields and fields[k].annotation is str else None if v == "" else v) for k, v in row.items()}
 
 
 def read_traits_csv(path: str | Path) -> tuple[list[float], list[LeafRow]]:
@@ -231,14 +234,12 @@ def read_traits_csv(path: str | Path) -> tuple[list[float], list[LeafRow]]:
             raise ValueError(f"{path}: spectrum column names must be {SPECTRUM_PREFIX}<nm>nm: {spec[:3]}") from None
         rows = []
         for line, raw in enumerate(reader, start=2):
-            cells = _cells(raw)
-            cells["mean_spectrum"] = [None if cells.get(c) is None else float(cells.pop(c)) for c in spec]
-            for c in spec:
-                cells.pop(c, None)
+            cells = _cells(raw, LeafRow)
+            cells["mean_spectrum"] = [cells.pop(c, None) for c in spec]  # the schema parses the numbers
             try:
                 rows.append(LeafRow.model_validate(cells))
-            except Exception as e:  # pydantic's ValidationError names the field
-                raise ValueError(f"{path}: line {line}: {e}") from None
+            except ValidationError as e:
+                raise ValueError(f"{path}: line {line}: {_one_line(e)}") from None
     return wl, rows
 
 
@@ -249,17 +250,23 @@ def read_plant_csv(path: str | Path) -> PlantRow:
     if len(rows) != 1:
         raise ValueError(f"{path}: a plant table has one row, not {len(rows)}")
     try:
-        return PlantRow.model_validate(_cells(rows[0]))
-    except Exception as e:
-        raise ValueError(f"{path}: line 2: {e}") from None
+        return PlantRow.model_validate(_cells(rows[0], PlantRow))
+    except ValidationError as e:
+        raise ValueError(f"{path}: line 2: {_one_line(e)}") from None
 
 
 def read_traits_json(path: str | Path) -> TraitsDocument:
     path = Path(path)
     try:
         return TraitsDocument.model_validate_json(path.read_text())
-    except Exception as e:
-        raise ValueError(f"{path}: not a traits document of this schema: {e}") from None
+    except ValidationError as e:
+        raise ValueError(f"{path}: not a traits document of this schema: {_one_line(e)}") from None
+
+
+def _one_line(e: ValidationError) -> str:
+    """Each error as ``field: message (got value)``, joined on one line."""
+    return "; ".join(f"{'.'.join(str(x) for x in err['loc'])}: {err['msg']} (got {err.get('input')!r})"
+                     for err in e.errors())
 
 
 # ------------------------------------------------------------------------------ data dictionary

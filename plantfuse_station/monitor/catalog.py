@@ -104,6 +104,7 @@ class CaptureInfo:
     metrics: dict[str, Any] = field(default_factory=dict)
     wavelengths_nm: list[float] = field(default_factory=list)
     leaf_spectra: list[list[float]] = field(default_factory=list)  # per-leaf mean spectrum (traits.json)
+    partial: str = ""  # why the products are partial (products.json completeness); "" when whole
 
     @property
     def started_utc(self) -> str | None:
@@ -122,11 +123,14 @@ class CaptureInfo:
         return self.images[0] if self.images else None
 
     def plant_traits(self) -> dict[str, float]:
-        """Plant-level figures: total leaf area, area-weighted means of the per-leaf ones."""
+        """Plant-level figures: total leaf area, area-weighted means of the per-leaf ones; no count
+        or total from partial products (lines or views missing)."""
         if not self.leaves:
             return {}
         area = sum(r.area_cm2 for r in self.leaves)
         out: dict[str, float] = {"leaf_count": float(len(self.leaves)), "leaf_area_cm2": area}
+        if self.partial:
+            out = {"leaf_count": float("nan"), "leaf_area_cm2": float("nan")}
         for key in ("inclination_deg", "ndvi", "pri", "ci_red_edge", "rep_nm"):
             vals = [(getattr(r, key), r.area_cm2) for r in self.leaves if math.isfinite(getattr(r, key))]
             w = sum(a for _, a in vals)
@@ -253,6 +257,8 @@ class Catalog:
                 info.processing_errors = dict(doc.get("errors", {}))
                 info.processing_warnings = {k: list(v) for k, v in doc.get("warnings", {}).items()}
                 info.metrics = dict(doc.get("metrics", {}))
+                done = doc.get("completeness") or {}
+                info.partial = str(done.get("reason") or "partial") if done.get("partial") else ""
             except (OSError, ValueError):
                 pass
             for f in sorted(prod.iterdir()):
@@ -268,7 +274,12 @@ class Catalog:
         return info
 
     def _load_traits(self, info: CaptureInfo, prod: Path) -> None:
+        def num(v: Any) -> float:
+            return float("nan") if v is None else float(v)
+
         for tj in sorted(prod.glob("traits*.json")):
+            if tj.name.endswith(".schema.json"):
+                continue
             try:
                 doc = json.loads(tj.read_text())
             except (OSError, ValueError):
@@ -278,13 +289,15 @@ class Catalog:
             info.quantity = str(doc.get("meta", {}).get("quantity", ""))
             info.plant_id = info.plant_id or str(doc.get("meta", {}).get("plant_id", ""))
             for leaf in doc.get("leaves", []):
-                if len(leaf.get("mean_spectrum", [])) == len(wl):
-                    info.leaf_spectra.append([float(v) for v in leaf["mean_spectrum"]])
-                idx = spectral_indices(wl, leaf.get("mean_spectrum", [])) if wl else {}
-                info.leaves.append(LeafRow(int(leaf.get("leaf_id", 0)), float(leaf.get("area_cm2", float("nan"))),
-                                           float(leaf.get("inclination_deg", float("nan"))),
-                                           idx.get("ndvi", float("nan")), idx.get("pri", float("nan")),
-                                           idx.get("ci_red_edge", float("nan")), idx.get("rep_nm", float("nan"))))
+                spectrum = [num(v) for v in leaf.get("mean_spectrum", [])]
+                if len(spectrum) == len(wl):
+                    info.leaf_spectra.append(spectrum)
+                idx = spectral_indices(wl, spectrum) if wl and len(spectrum) == len(wl) else {}
+                rep = leaf.get("red_edge_position_nm", idx.get("rep_nm"))
+                info.leaves.append(LeafRow(int(leaf.get("leaf_id", 0)), num(leaf.get("area_cm2")),
+                                           num(leaf.get("inclination_deg")),
+                                           *(num(leaf.get(k, idx.get(k))) for k in ("ndvi", "pri", "ci_red_edge")),
+                                           num(rep)))
             break  # one view's table (multiview stations: traits.json of the fused cloud)
 
 

@@ -444,7 +444,7 @@ class WebServer(DaemonObserver):
                        f'<figcaption>{escape(Path(i).name)}</figcaption></figure>' for i in c.images) \
             or "<p>no pictures (no processing products)</p>"
         warn = "".join(f'<div class="warn">{escape(w)}</div>' for w in
-                       [*c.warnings, *c.safe_errors, *(f"{k}: {v}" for k, v in c.processing_errors.items()),
+                       [*([f"partial: {c.partial}; no plant totals"] if c.partial else []), *c.warnings, *c.safe_errors, *(f"{k}: {v}" for k, v in c.processing_errors.items()),
                         *(f"{k}: {w}" for k, ws in c.processing_warnings.items() for w in ws)])
         q = c.quantity or "?"
         trows = "".join(f'<tr><td>{r.leaf_id}</td><td class="num">{_num(r.area_cm2)}</td>'
