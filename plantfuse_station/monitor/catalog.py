@@ -17,6 +17,8 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from processing.indices import spectral_indices
 
 log = logging.getLogger(__name__)
@@ -292,12 +294,12 @@ class Catalog:
                 spectrum = [num(v) for v in leaf.get("mean_spectrum", [])]
                 if len(spectrum) == len(wl):
                     info.leaf_spectra.append(spectrum)
-                idx = spectral_indices(wl, spectrum) if wl and len(spectrum) == len(wl) else {}
-                rep = leaf.get("red_edge_position_nm", idx.get("rep_nm"))
+                idx = spectral_indices(np.asarray(wl, float), np.asarray(spectrum, float)) \
+                    if wl and len(spectrum) == len(wl) else {}
+                ndvi, pri, ci = (num(leaf.get(k, idx.get(k))) for k in ("ndvi", "pri", "ci_red_edge"))
                 info.leaves.append(LeafRow(int(leaf.get("leaf_id", 0)), num(leaf.get("area_cm2")),
-                                           num(leaf.get("inclination_deg")),
-                                           *(num(leaf.get(k, idx.get(k))) for k in ("ndvi", "pri", "ci_red_edge")),
-                                           num(rep)))
+                                           num(leaf.get("inclination_deg")), ndvi, pri, ci,
+                                           num(leaf.get("red_edge_position_nm", idx.get("rep_nm")))))
             break  # one view's table (multiview stations: traits.json of the fused cloud)
 
 

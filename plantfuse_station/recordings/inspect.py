@@ -10,18 +10,23 @@ import json
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
+from plantfuse_station.config import PushbroomPlan
 from plantfuse_station.recordings import schemas
-from plantfuse_station.recordings.replay import scan_capture
+from plantfuse_station.recordings.replay import CaptureFileError, CaptureLog, scan_capture, station_of
+from plantfuse_station.stages.completeness import judge, lines_in_span
 
 
 def inspect_capture(path: str | Path) -> dict[str, Any]:
-    lines_meta: dict[str, Any] = {"positions": 0, "min_mm": None, "max_mm": None}
+    lines_meta: dict[str, Any] = {"positions": 0, "min_mm": None, "max_mm": None, "all_mm": []}
     events: list[dict[str, Any]] = []
 
     def on_message(topic: str, m, _lg) -> None:
         if topic == schemas.TOPIC_LINE_META:
             x = json.loads(m.data)["stage_position_mm"]
             lines_meta["positions"] += 1
+            lines_meta["all_mm"].append(float(x))
             lines_meta["min_mm"] = x if lines_meta["min_mm"] is None else min(lines_meta["min_mm"], x)
             lines_meta["max_mm"] = x if lines_meta["max_mm"] is None else max(lines_meta["max_mm"], x)
         elif topic == schemas.TOPIC_EVENTS:
@@ -60,7 +65,29 @@ def inspect_capture(path: str | Path) -> dict[str, Any]:
         out["views"] = {"expected": int(cap.get("views_expected", 0) or 0),
                         "recorded": lg.counts.get(schemas.TOPIC_SNAPSHOT, 0),
                         "dark": lg.counts.get(schemas.TOPIC_SNAPSHOT_DARK, 0)}
+    out["completeness"] = _completeness(lg, out, lines_meta["all_mm"])
     return out
+
+
+def _completeness(lg: CaptureLog, d: dict[str, Any], positions_mm: list[float]) -> dict[str, Any]:
+    """Whether the products of this recording will be ``partial`` (the same judgement as
+    processing's, :mod:`plantfuse_station.stages.completeness`)."""
+    outcome = lg.meta_json("outcome") or {}
+    name, reason = str(outcome.get("outcome", "")), str(outcome.get("reason", ""))
+    if "lines" in d:
+        try:
+            plan = station_of(lg).capture
+        except CaptureFileError:
+            plan = None
+        if isinstance(plan, PushbroomPlan):
+            recorded = lines_in_span(np.asarray(positions_mm), plan.scan_start_mm, plan.scan_end_mm)
+        else:
+            recorded = d["lines"]["recorded"]  # no readable plan: every recorded line counts
+        d["lines"]["in_scan"] = recorded
+        return judge("lines", d["lines"]["expected"], recorded, name, reason, lg.truncated).model_dump()
+    if "views" in d:
+        return judge("views", d["views"]["expected"], d["views"]["recorded"], name, reason, lg.truncated).model_dump()
+    return {"partial": False, "unit": "", "planned": None, "recorded": None, "reason": ""}
 
 
 def format_inspection(d: dict[str, Any]) -> str:
@@ -79,6 +106,9 @@ def format_inspection(d: dict[str, Any]) -> str:
         vw = d["views"]
         rows.append(f"  views     expected {vw['expected']}, recorded {vw['recorded']}; {vw.get('dark', 0)} dark frames"
                     + ("" if vw.get("dark") else " (processing falls back to the reference model's dark level)"))
+    done = d.get("completeness") or {}
+    if done.get("partial"):
+        rows.append(f"  partial   {done['reason']}: its products will be marked partial, with no plant totals")
     rows.append(f"  calibration {d['calibration']};  attachments {', '.join(d['attachments'])}")
     rows.append("  channels")
     width = max((len(c["topic"]) for c in d["channels"]), default=10)

@@ -21,6 +21,7 @@ from typing import Literal
 
 import numpy as np
 
+from plantfuse_station.config import PushbroomPlan
 from plantfuse_station.stages.contracts import CaptureInputs
 from processing.trait_schema import Completeness
 
@@ -63,10 +64,9 @@ def capture_completeness(inputs: CaptureInputs) -> Completeness:
     reason = str(outcome.get("reason", ""))
     if inputs.family == "pushbroom":
         plan = inputs.station.capture
-        start, end = getattr(plan, "scan_start_mm", None), getattr(plan, "scan_end_mm", None)
-        if start is None or end is None:
+        if isinstance(plan, PushbroomPlan):
+            recorded = lines_in_span(inputs.line_positions_mm, plan.scan_start_mm, plan.scan_end_mm)
+        else:  # no scan span to judge by: every recorded line counts
             recorded = 0 if inputs.cube is None else int(inputs.cube.shape[0])
-        else:
-            recorded = lines_in_span(inputs.line_positions_mm, float(start), float(end))
         return judge("lines", rec.lines_planned, recorded, name, reason, rec.truncated)
     return judge("views", rec.views_planned, len(inputs.views), name, reason, rec.truncated)
