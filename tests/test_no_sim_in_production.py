@@ -14,6 +14,9 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 PRODUCTION = ("plantfuse_station", "processing", "calibration", "drivers")
 REGISTRY = {"plantfuse_station/acquisition/station.py"}
+# the simulator's own tool, `plantfuse sim truth`: it writes a simulated capture's truth for scorers
+# (drivers/sim/truth_file.py) and is no part of capture or processing
+SIM_TOOLS = {"plantfuse_station/commands/sim.py"}
 
 
 def sim_imports(source: str, module: str, is_package: bool = False) -> list[int]:
@@ -54,7 +57,7 @@ def test_only_the_device_registry_imports_the_simulator() -> None:
     for top in PRODUCTION:
         for path in sorted((ROOT / top).rglob("*.py")):
             rel = path.relative_to(ROOT)
-            if rel.as_posix().startswith("drivers/sim/") or rel.as_posix() in REGISTRY:
+            if rel.as_posix().startswith("drivers/sim/") or rel.as_posix() in REGISTRY | SIM_TOOLS:
                 continue
             module = ".".join(rel.with_suffix("").parts)
             is_pkg = path.name == "__init__.py"
@@ -64,3 +67,5 @@ def test_only_the_device_registry_imports_the_simulator() -> None:
     assert offenders == [], offenders
     registry = ROOT / "plantfuse_station" / "acquisition" / "station.py"
     assert sim_imports(registry.read_text(), "plantfuse_station.acquisition.station")  # the registry reaches the simulator
+    tool = ROOT / "plantfuse_station" / "commands" / "sim.py"
+    assert sim_imports(tool.read_text(), "plantfuse_station.commands.sim")  # the truth command does too

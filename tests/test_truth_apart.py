@@ -25,11 +25,16 @@ PRODUCT = ("plantfuse_station", "calibration", "processing", "drivers")
 TRUTH_ATTRIBUTES = {"simulation", "sim_config", "truth", "true_intrinsics", "mounting_error", "mounting_seed"}
 
 
+# `plantfuse sim truth` (drivers/sim/truth_file.py through its command module) is the simulator's
+# tool for outside scorers: the one module above drivers/sim that may ask for the truth
+TRUTH_TOOLS = {"plantfuse_station/commands/sim.py"}
+
+
 def _product_files() -> list[Path]:
     out = []
     for top in PRODUCT:
         for p in sorted((ROOT / top).rglob("*.py")):
-            if (ROOT / "drivers" / "sim") in p.parents:
+            if (ROOT / "drivers" / "sim") in p.parents or p.relative_to(ROOT).as_posix() in TRUTH_TOOLS:
                 continue
             out.append(p)
     return out
@@ -67,6 +72,20 @@ def test_no_product_code_reads_the_simulation_truth() -> None:
         for line, what in truth_reads(p.read_text()):
             offenders.append(f"{p.relative_to(ROOT)}:{line}: {what}")
     assert not offenders, "product code reads the simulation's truth:\n" + "\n".join(offenders)
+
+
+def test_the_truth_command_is_the_only_way_in_and_nothing_reads_its_files() -> None:
+    """The sim truth command reaches the truth only through drivers.sim.truth_file (its reads
+    are that import and nothing else), nothing else imports the command or the module, and no
+    product code names the truth file's format or file name (so none reads a truth folder)."""
+    tool = ROOT / "plantfuse_station" / "commands" / "sim.py"
+    reads = truth_reads(tool.read_text())
+    assert reads and {what for _, what in reads} == {"import drivers.sim.truth_file"}, reads
+    for p in _product_files():
+        src = p.read_text()
+        assert "truth_file" not in src and "plantfuse.sim_truth" not in src and "truth.json" not in src, p
+        if p.name != "cli.py":
+            assert "commands.sim" not in src and "commands import sim" not in src, p
 
 
 def test_the_truth_defaults_to_nominal_plus_realistic_errors() -> None:
@@ -199,6 +218,10 @@ def test_processing_runs_with_the_truth_poisoned(monkeypatch) -> None:
         raise AssertionError("processing asked the simulator for its truth")
 
     monkeypatch.setattr(truth_mod, "station_truth", refuse)
+    import drivers.sim.truth_file as truth_file
+
+    for name in ("read_truth", "write_truth", "station_record", "plant_scene_of"):
+        monkeypatch.setattr(truth_file, name, refuse)
     monkeypatch.setattr(SimWorld, "from_config", classmethod(lambda cls, *a, **k: refuse()))
     station = cap.inputs.station.model_copy(update={"simulation": _Poison()})
     poisoned = dataclasses.replace(cap.inputs, station=station)

@@ -1,0 +1,99 @@
+"""Partial data is never silent: a recording with lines missing (cut short by a crash) replays to
+products marked ``partial`` (products.json, every trait row, no plant total), ``inspect`` says
+so, and ``plantfuse replay`` exits with its own code; the whole recording replays with exit 0 and
+its plant totals. How "missing" is judged: the header's planned count against the lines in the
+scan span, or the views recorded (plantfuse_station/stages/completeness.py)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from plantfuse_station.cli import main as cli_main
+from plantfuse_station.config import load_station
+from plantfuse_station.exit_codes import Exit
+from plantfuse_station.stages.completeness import judge, lines_in_span
+from tests.fakes.mcap_damage import chunk_layout
+
+CONFIGS = Path(__file__).parent / "configs"
+STAGES = "fusion,traits"
+
+
+def test_the_judgement_follows_the_acquisitions_rule() -> None:
+    assert not judge("lines", 911, 911).partial
+    assert not judge("lines", 911, 902).partial  # 9 missing: within 1 %
+    got = judge("lines", 911, 377, truncated="truncated at byte 5 of 9")
+    assert got.partial and got.planned == 911 and got.recorded == 377
+    assert got.reason.startswith("377 of 911 planned lines in the scan span (534 missing)") and "byte 5" in got.reason
+    assert judge("lines", 100, 99).partial is False and judge("lines", 100, 98).partial  # at least 2 missing
+    assert judge("views", 15, 14).partial and not judge("views", 15, 15).partial
+    # no plan in the header: the recorded outcome decides
+    assert not judge("lines", 0, 300).partial
+    assert judge("lines", 0, 300, "incomplete", "line_camera: 300 of 911").partial
+    assert lines_in_span(None, 0, 1) == 0
+    assert lines_in_span([5.0, 10.0, 15.0, float("nan"), 20.0], 20.0, 10.0) == 3  # a reverse scan
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory):
+    """A simulated capture of the small fusion station (no processing) and its calibration."""
+    from plantfuse_station.acquisition.capture import capture_once
+    from sim_truth import truth_calibration
+
+    cfg = load_station(CONFIGS / "fusion_small.yaml")
+    root = tmp_path_factory.mktemp("partial")
+    res = capture_once(cfg, "partial-1", root, process=False, virtual=True)
+    assert res.outcome.outcome == "completed"
+    cal = root / "calibration.json"
+    truth_calibration(cfg).save(cal)
+    return Path(res.mcap_path), cal
+
+
+def _replay(mcap: Path, cal: Path, out: Path) -> tuple[int, dict, dict]:
+    code = cli_main(["replay", str(mcap), "--out", str(out), "--calibration", str(cal), "--stages", STAGES])
+    return code, json.loads((out / "products.json").read_text()), json.loads((out / "traits.json").read_text())
+
+
+def test_a_whole_recording_is_not_partial(recorded, tmp_path, capsys) -> None:
+    mcap, cal = recorded
+    code, manifest, traits = _replay(mcap, cal, tmp_path / "whole")
+    assert code == Exit.OK, capsys.readouterr()
+    assert manifest["partial"] is False and manifest["completeness"]["planned"] > 100
+    assert manifest["errors"] == {}
+    assert manifest["metrics"]["plant_area_cm2"] > 0 and traits["plant"]["area_cm2"] > 0
+    assert traits["plant"]["leaf_count"] == len(traits["leaves"]) > 0
+    assert not any(r["partial"] for r in traits["leaves"])
+
+
+def test_a_truncated_recording_replays_partial_with_its_own_exit_code(recorded, tmp_path, capsys) -> None:
+    mcap, cal = recorded
+    data = mcap.read_bytes()
+    chunks = [c for c in chunk_layout(data) if len(c.messages) > 5]  # the line chunks
+    cut = chunks[len(chunks) // 2]
+    short = tmp_path / "cut.mcap"
+    short.write_bytes(data[: (cut.offset + cut.end) // 2])
+
+    code, manifest, traits = _replay(short, cal, tmp_path / "cut")
+    out = capsys.readouterr().out
+    assert code == Exit.PARTIAL == 10
+    assert "partial:" in out and "no plant totals" in out
+    done = manifest["completeness"]
+    assert manifest["partial"] is True and done["partial"] and done["unit"] == "lines"
+    assert 0 < done["recorded"] < done["planned"] and f"{done['recorded']} of {done['planned']}" in done["reason"]
+    assert "truncated at byte" in done["reason"]
+    assert manifest["errors"] == {}  # the stages ran: the leaves that were scanned are measured
+    assert manifest["metrics"]["plant_area_cm2"] is None and "partial" in manifest["metrics"]
+    assert any("partial data" in w for w in manifest["warnings"]["traits"])
+    assert traits["meta"]["completeness"] == done
+    assert traits["leaves"] and all(r["partial"] and "partial_scan" in r["quality"] for r in traits["leaves"])
+    plant = traits["plant"]
+    assert plant["partial"] and plant["area_cm2"] is None and plant["leaf_count"] is None
+    assert plant["leaves_found"] == len(traits["leaves"]) and "partial scan" in plant["totals_note"]
+    # inspect says so before any processing
+    assert cli_main(["inspect", str(short), "--json"]) == 0
+    d = json.loads(capsys.readouterr().out)
+    assert d["completeness"]["partial"] and d["completeness"]["planned"] == done["planned"]
+    assert cli_main(["inspect", str(short)]) == 0
+    assert "partial " in capsys.readouterr().out
