@@ -139,12 +139,19 @@ def truth_for(station_yaml: Path, plant_id: str, offset_mm: np.ndarray, rotation
     return TruthScene(world, np.asarray(offset_mm, float), rotation=rotation)
 
 
+def leaf_centroid(leaf: dict) -> np.ndarray:
+    """A traits.json leaf's centroid (mm): the schema's ``centroid_{x,y,z}_mm`` fields."""
+    if "centroid_mm" in leaf:
+        return np.asarray(leaf["centroid_mm"], float)
+    return np.array([np.nan if leaf[f"centroid_{a}_mm"] is None else float(leaf[f"centroid_{a}_mm"]) for a in "xyz"])
+
+
 def match_leaves(truth: list[dict], found: list[dict]) -> list[tuple[dict, dict | None]]:
     """One-to-one, nearest centroids first, within :data:`MATCH_MM`."""
     pairs = []
     for t in truth:
         for j, f in enumerate(found):
-            d = float(np.linalg.norm(np.asarray(f["centroid_mm"], float) - t["centroid_mm"]))
+            d = float(np.linalg.norm(leaf_centroid(f) - t["centroid_mm"]))
             pairs.append((d, t["leaf_id"], j))
     used_t, used_f, match = set(), set(), {}
     for d, ti, j in sorted(pairs):
@@ -212,8 +219,8 @@ def score_pushbroom(station_yaml: Path, plant_id: str, mcap: Path, products: Pat
         sel = good & (leaf_of == t["leaf_id"])
         leaves.append({
             "leaf_id": t["leaf_id"], "area_true_cm2": t["area_cm2"], "inclination_true_deg": t["inclination_deg"],
-            "area_cm2": None if f is None else float(f["area_cm2"]),
-            "inclination_deg": None if f is None else float(f["inclination_deg"]),
+            "area_cm2": None if f is None or f["area_cm2"] is None else float(f["area_cm2"]),
+            "inclination_deg": None if f is None or f["inclination_deg"] is None else float(f["inclination_deg"]),
             "visible_fraction": visible.get(t["leaf_id"], 0.0), "chlorophyll": t["chlorophyll"],
             "points": int(sel.sum()),
             "ci_corrected": float(red_edge_ci(np.median(refl[sel], 0), wl)) if sel.sum() >= 20 else float("nan"),

@@ -43,6 +43,7 @@ def recorded(tmp_path_factory):
     from sim_truth import truth_calibration
 
     cfg = load_station(CONFIGS / "fusion_small.yaml")
+    cfg = cfg.model_copy(update={"capture": cfg.capture.model_copy(update={"depth_frames": 3})})  # fewer renders
     root = tmp_path_factory.mktemp("partial")
     res = capture_once(cfg, "partial-1", root, process=False, virtual=True)
     assert res.outcome.outcome == "completed"

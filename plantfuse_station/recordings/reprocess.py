@@ -392,6 +392,7 @@ def _process(job: Job) -> Result:
                       str(info.get("plant_id", "")), str(info.get("station_id", "")),
                       int(info.get("started_ns", 0)), flatten_metrics(old.get("metrics", {})))
 
+    from plantfuse_station.stages.completeness import capture_completeness
     from plantfuse_station.stages.pipeline import run_pipeline
     from plantfuse_station.recordings.replay import load_capture
 
@@ -399,6 +400,9 @@ def _process(job: Job) -> Result:
     if job.reference_model is not None:
         inputs.reference_model = Path(job.reference_model)
     warnings = capture_warnings(inputs.recording)
+    done = capture_completeness(inputs)  # lines or views missing: every product says partial
+    if done.partial:
+        warnings.append(f"partial: {done.reason}; products marked partial, no plant totals")
     info = {"capture_id": str(inputs.capture_id), "plant_id": str(inputs.plant_id),
             "station_id": str(inputs.station.station_id), "family": str(inputs.family),
             "started_ns": int(inputs.started_ns), "file": capture.name}
@@ -425,7 +429,8 @@ def _process(job: Job) -> Result:
                    "metrics": metrics, "errors": {}, "warnings": dict(products.warnings),
                    "stages_run": list(products.stages_run), "products_mcap": None, "manifest": None,
                    "inputs": {"truncated": recording.truncated, "outcome": recording.outcome_name,
-                              "calibration_source": Path(recording.calibration_source).name}}
+                              "calibration_source": Path(recording.calibration_source).name},
+                   "completeness": done.model_dump(), "partial": done.partial}
         write_products_folder(tmp, info["capture_id"], info["started_ns"], summary, product_clouds(products.data))
         if summary["errors"]:
             return Result.failed(job, f"products: {summary['errors']}", **_info_kw(info))
@@ -437,6 +442,7 @@ def _process(job: Job) -> Result:
             "capture": info,
             "warnings": warnings,
             "stages_run": list(products.stages_run),
+            "partial": done.partial,
             "files": _file_table(tmp),
             "metrics": metrics,
         }
