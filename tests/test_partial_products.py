@@ -98,3 +98,34 @@ def test_a_truncated_recording_replays_partial_with_its_own_exit_code(recorded, 
     assert d["completeness"]["partial"] and d["completeness"]["planned"] == done["planned"]
     assert cli_main(["inspect", str(short)]) == 0
     assert "partial " in capsys.readouterr().out
+
+
+def test_the_web_catalog_says_partial_and_sums_nothing(tmp_path) -> None:
+    """The status page's capture view reads products.json's completeness: the capture is shown
+    partial and its plant row (the plant-over-time charts) has no leaf count or total area."""
+    import math
+
+    import numpy as np
+
+    from plantfuse_station.monitor.catalog import Catalog
+    from processing.trait_products import write_leaf_traits
+    from processing.trait_schema import Completeness
+    from processing.traits import LeafTraits
+
+    (tmp_path / "cap.mcap").write_bytes(b"\x89MCAP0\r\n")  # no summary: a capture cut short
+    prod = tmp_path / "cap"
+    wl = np.linspace(400, 1000, 31)
+    spec = (0.05 + 0.45 / (1 + np.exp(-(wl - 715) / 12))).tolist()
+    leaves = [LeafTraits(k, 300, 10.0 + k, 9.5 + k, 30.0, [0, 0, 1], [0, 0, 0], 0.8, spec) for k in range(2)]
+    done = Completeness(partial=True, unit="lines", planned=911, recorded=377, reason="377 of 911 planned lines")
+    write_leaf_traits(prod, "traits", leaves, wl, capture_id="cap", plant_id="p", quantity="reflectance",
+                      completeness=done)
+    (prod / "products.json").write_text(json.dumps({"completeness": done.model_dump(), "partial": True}))
+    info = Catalog(tmp_path).capture("cap")
+    assert info is not None and info.partial == "377 of 911 planned lines" and len(info.leaves) == 2
+    plant = info.plant_traits()
+    assert math.isnan(plant["leaf_area_cm2"]) and math.isnan(plant["leaf_count"])
+    assert 0.7 < plant["ndvi"] < 0.95  # the means of the leaves seen are still given
+    (prod / "products.json").write_text(json.dumps({"completeness": {**done.model_dump(), "partial": False}}))
+    whole = Catalog(tmp_path).capture("cap")
+    assert whole.partial == "" and whole.plant_traits()["leaf_area_cm2"] == 21.0
