@@ -296,7 +296,8 @@ def data_dictionary_markdown() -> str:
         "(`traits_view<k>.*` when a station gives several):",
         "",
         "- `traits.json`: `schema`, `schema_version`, `meta` (capture, plant, view, spectra quantity, frame, "
-        "`completeness`), `wavelengths_nm`, `plant` (one plant row) and `leaves` (one leaf row each);",
+        "`completeness`), `units` (the unit of every field below), `wavelengths_nm`, `plant` (one plant row) "
+        "and `leaves` (one leaf row each);",
         "- `traits.csv`: the leaf rows, the same fields under the same names and rounded the same way, "
         "`mean_spectrum` spread over one `mean_spectrum_<λ>nm` column per band;",
         "- `traits_plant.csv`: the plant row;",

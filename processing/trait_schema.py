@@ -161,6 +161,8 @@ class TraitsDocument(BaseModel):
     schema_id: Literal["plantfuse.traits"] = Field(SCHEMA_ID, alias="schema")
     schema_version: str = SCHEMA_VERSION
     meta: TraitsMeta
+    units: dict[str, dict[str, str]] = Field(default_factory=lambda: field_units(),
+                                             description="the unit of every field of `plant` and `leaves`")
     wavelengths_nm: list[float]
     plant: PlantRow
     leaves: list[LeafRow]
@@ -169,6 +171,12 @@ class TraitsDocument(BaseModel):
 def field_unit(model: type[BaseModel], name: str) -> str:
     extra = model.model_fields[name].json_schema_extra
     return str(extra.get("unit", "")) if isinstance(extra, dict) else ""
+
+
+def field_units() -> dict[str, dict[str, str]]:
+    """``{"leaf": {field: unit}, "plant": {field: unit}}`` (``traits.json`` ``units``)."""
+    return {"leaf": {n: field_unit(LeafRow, n) for n in LeafRow.model_fields},
+            "plant": {n: field_unit(PlantRow, n) for n in PlantRow.model_fields}}
 
 
 def field_decimals(model: type[BaseModel], name: str) -> int | None:

@@ -49,6 +49,8 @@ def test_json_and_csv_say_the_same_and_the_schema_validates_both(tmp_path, bands
     jsonschema.Draft202012Validator.check_schema(schema)
     jsonschema.validate(raw, schema)  # a ruler we did not make
     assert raw["schema"] == "plantfuse.traits" and raw["schema_version"] == SCHEMA_VERSION
+    assert raw["units"]["leaf"]["area_cm2"] == "cm²" and raw["units"]["plant"]["inclination_deg"] == "deg"
+    assert set(raw["units"]["leaf"]) == set(raw["leaves"][0]) and set(raw["units"]["plant"]) == set(raw["plant"])
 
     # CSV: the leaf fields under the same names, the spectrum spread over one column per band
     with open(files["csv"], newline="") as f:
