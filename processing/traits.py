@@ -27,6 +27,7 @@ Here:
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -64,7 +65,7 @@ class LeafTraits:
     clean_points: int = -1  # leaf points without correction flags that mean_spectrum averages; -1: unknown
 
     def __post_init__(self) -> None:
-        if self.area_measured_cm2 != self.area_measured_cm2:  # NaN: nothing completed yet
+        if math.isnan(self.area_measured_cm2):  # not given: nothing completed yet
             self.area_measured_cm2 = self.area_cm2
             self.area_cm2_low = self.area_cm2
 
