@@ -105,3 +105,31 @@ def _events(mcap: Path):
     from plantfuse_station.recordings.replay import iter_messages
 
     return list(iter_messages(mcap, {schemas.TOPIC_EVENTS}))
+
+
+def test_the_truth_file_of_a_snapshot_capture(tmp_path, capsys) -> None:
+    """A snapshot capture (fixed default plant): one carrier pose per view from the recorded holder
+    angles, the snapshot camera's true pose, and the leaves at view 0."""
+    from plantfuse_station.acquisition.capture import capture_once
+
+    cfg = load_station(CONFIGS / "faults_snapshot.yaml")
+    res = capture_once(cfg, "snap-truth", tmp_path / "cap", process=False, virtual=True)
+    assert res.outcome.outcome == "completed"
+    out = tmp_path / "truth"
+    assert cli_main(["sim", "truth", str(res.mcap_path), "--out", str(out), "--json"]) == Exit.OK
+    summary = json.loads(capsys.readouterr().out)
+    truth = read_truth(out)
+    assert summary["leaf_count"] == len(truth.leaves) == cfg.simulation.plant.leaves
+    assert [v["view"] for v in truth.carrier] == list(range(cfg.capture.views))
+    angles = [v["holder_angle_deg"] for v in truth.carrier]
+    assert angles == sorted(angles) and len(set(angles)) == cfg.capture.views
+    st = station_truth(cfg)
+    np.testing.assert_allclose(truth.station["snapshot_camera"]["pose_station"]["matrix"], st.snapshot_pose.matrix())
+    assert truth.station["line_camera"] is None and truth.station["holder_axis_mm"] == [0.0, 0.0, 0.0]
+    view0 = np.asarray(truth.carrier[0]["platform_to_station"])
+    for leaf in truth.leaves:
+        expect = view0[:3, :3] @ leaf.centroid_platform_mm + view0[:3, 3]
+        np.testing.assert_allclose(leaf.centroid_station_mm, expect, atol=1e-9)
+        assert leaf.biochemistry is None and leaf.reflectance is None  # the default plant's fixed material
+        assert leaf.drawn is None
+    assert len(truth.wavelengths_nm) == cfg.devices.snapshot_camera.bands.count
