@@ -129,3 +129,13 @@ def test_the_web_catalog_says_partial_and_sums_nothing(tmp_path) -> None:
     (prod / "products.json").write_text(json.dumps({"completeness": {**done.model_dump(), "partial": False}}))
     whole = Catalog(tmp_path).capture("cap")
     assert whole.partial == "" and whole.plant_traits()["leaf_area_cm2"] == 21.0
+
+
+def test_every_exit_code_is_in_the_readme_table() -> None:
+    import re
+
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    documented = {int(m) for m in re.findall(r"^\| (\d+) \|", readme, flags=re.M)}
+    codes = {int(e) for e in Exit if e is not Exit.SIGNAL_BASE}
+    assert codes <= documented, sorted(codes - documented)
+    assert len(Exit.__members__) == len(list(Exit)), "two exit codes share a number (an Enum alias)"
