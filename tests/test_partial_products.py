@@ -139,3 +139,31 @@ def test_every_exit_code_is_in_the_readme_table() -> None:
     codes = {int(e) for e in Exit if e is not Exit.SIGNAL_BASE}
     assert codes <= documented, sorted(codes - documented)
     assert len(Exit.__members__) == len(list(Exit)), "two exit codes share a number (an Enum alias)"
+
+
+def test_a_snapshot_recording_missing_views_replays_partial(tmp_path, capsys) -> None:
+    """Views planned by the header but not in the file: the products say so and replay exits 10."""
+    import io
+
+    from mcap.records import Channel
+    from mcap.stream_reader import StreamReader
+
+    from plantfuse_station.acquisition.capture import capture_once
+    from plantfuse_station.recordings import schemas
+
+    cfg = load_station(CONFIGS / "faults_snapshot.yaml")
+    res = capture_once(cfg, "snap-partial", tmp_path / "cap", process=False, virtual=True)
+    data = Path(res.mcap_path).read_bytes()
+    channel = next(r.id for r in StreamReader(io.BytesIO(data)).records
+                   if isinstance(r, Channel) and r.topic == schemas.TOPIC_SNAPSHOT)
+    holding = [c for c in chunk_layout(data) if any(ch == channel for ch, _ in c.messages)]
+    short = tmp_path / "short.mcap"
+    short.write_bytes(data[: holding[-1].offset])  # cut before the chunk of the last view's frame
+    code = cli_main(["replay", str(short), "--out", str(tmp_path / "out"), "--stages", "preview"])
+    assert code == Exit.PARTIAL
+    done = json.loads((tmp_path / "out" / "products.json").read_text())["completeness"]
+    assert done["partial"] and done["unit"] == "views" and done["planned"] == cfg.capture.views
+    assert done["recorded"] < cfg.capture.views and f"of {cfg.capture.views} planned views recorded" in done["reason"]
+    capsys.readouterr()
+    assert cli_main(["inspect", str(short), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["completeness"] == done
