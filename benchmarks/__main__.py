@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import datetime
 import importlib
+import inspect
 import json
 import os
 import pkgutil
@@ -44,22 +45,38 @@ def source_state() -> tuple[str, bool]:
 
 
 def run_record(name: str, quick: bool, load_start: float, seconds: float,
-               source: tuple[str, bool] | None = None) -> dict:
+               source: tuple[str, bool] | None = None, cpu_seconds: float | None = None,
+               load_processes: int = 0) -> dict:
     """Where a result came from: the commit the run started from (``dirty`` when tracked files
     differed from it), date, machine and its load (1-min average at start and end; other work
-    shares this machine)."""
+    shares this machine), wall time and the CPU time of this process and its children beside it
+    (``cpu_seconds``: a loaded machine stretches the wall time, not the CPU time; it includes
+    the CPU-bound load processes, ``load_processes``, a benchmark ran beside its work with
+    ``--load``)."""
     commit, dirty = source or source_state()
-    return {"benchmark": name, "commit": commit, "dirty": dirty,
+    extra = {} if cpu_seconds is None else {"cpu_seconds": round(cpu_seconds, 1)}
+    if load_processes:
+        extra["load_processes"] = load_processes
+    return {**extra, "benchmark": name, "commit": commit, "dirty": dirty,
             "date_utc": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%dT%H:%M:%S"),
             "load_1min_start": round(load_start, 2), "load_1min_end": round(os.getloadavg()[0], 2),
             "cpus": os.cpu_count(), "machine": f"{platform.machine()} {platform.processor() or ''}".strip(),
             "python": platform.python_version(), "quick": bool(quick), "seconds": round(seconds, 1)}
 
 
+def _cpu_seconds() -> float:
+    """User + system CPU time of this process and its waited-for children."""
+    t = os.times()
+    return t.user + t.system + t.children_user + t.children_system
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m benchmarks", description=__doc__.splitlines()[0])
     parser.add_argument("names", nargs="*", help=f"benchmarks to run (default: all of {discover()})")
     parser.add_argument("--quick", action="store_true", help="smaller sizes, for a smoke run")
+    parser.add_argument("--load", type=int, default=None, metavar="N",
+                        help="CPU-bound load processes a benchmark that takes them (daemon) runs beside its "
+                             "real-time part (default: the benchmark's own)")
     args = parser.parse_args(argv)
     names = args.names or discover()
     unknown = [n for n in names if n not in discover()]
@@ -70,14 +87,20 @@ def main(argv: list[str] | None = None) -> int:
         mod = importlib.import_module(f"benchmarks.bench_{name}")
         print(f"== {name}", flush=True)
         t0 = time.perf_counter()
+        cpu0 = _cpu_seconds()
         load0 = os.getloadavg()[0]
         source = source_state()
-        figures: list[Figure] = mod.run(quick=args.quick)
+        kwargs = {} if args.load is None else {"load": args.load}
+        if kwargs and "load" not in inspect.signature(mod.run).parameters:
+            parser.error(f"benchmark {name!r} takes no --load")
+        figures: list[Figure] = mod.run(quick=args.quick, **kwargs)
         for fig in figures:
             print(f"{fig.name}: {fig.value:.6g} {fig.unit}".rstrip(), flush=True)
         out = {fig.name: fig.value for fig in figures}
         (HERE / "results" / f"{name}.json").write_text(json.dumps(out, indent=2, sort_keys=True) + "\n")
-        record = run_record(name, args.quick, load0, time.perf_counter() - t0, source)
+        load_n = int(next((f.value for f in figures if f.name == "load_processes"), 0))
+        record = run_record(name, args.quick, load0, time.perf_counter() - t0, source,
+                            cpu_seconds=_cpu_seconds() - cpu0, load_processes=load_n)
         (HERE / "results" / f"{name}.run.json").write_text(json.dumps(record, indent=2) + "\n")
         print(f"({name}: {time.perf_counter() - t0:.1f} s, written to benchmarks/results/{name}.json)", flush=True)
     return 0

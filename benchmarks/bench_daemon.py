@@ -5,9 +5,14 @@
   does (enqueue on the caller's thread, protobuf + MCAP + flush/fsync every
   ``storage.flush_interval_s`` on the writer thread, the station's ``storage.compression``),
   timed from the first enqueue to the closed file, over the camera's 54.6 MB/s (60 Hz).
-* ``recorder_ratio_to_bare_writer``: our throughput over the same lines written by a bare
-  ``mcap.writer.Writer`` (same RawImage serialisation and compression, one thread, no queue,
-  no flush/fsync) in the same run: < 1 is our overhead, > 1 the gain from the writer thread.
+* ``recorder_ratio_to_bare_writer``: our throughput over the same lines written by the same
+  MCAP writer bare (:class:`plantfuse_station.acquisition.mcap_writer.ChunkedWriter`, same
+  RawImage serialisation and compression, one thread, no queue, no flush/fsync) in the same
+  run: < 1 is our overhead, > 1 the gain from the writer thread.
+* ``python_mcap_bare_mb_s`` / ``foxglove_sdk_bare_mb_s``: the same lines through python-mcap's
+  pure-Python ``Writer`` (the recorder's writer before) and through foxglove-sdk's Rust MCAP
+  writer (which numbers messages itself, so it cannot keep a line's index: a reference, not a
+  candidate), bare as above, in the same run; ``recorder_ratio_to_python_mcap`` is the gain.
 * ``lines_lost`` / ``lines_late``: a full-size simulated capture on a real-time loop
   (``VirtualTimeLoop(realtime=True)``), with the scan shortened to a 10 s segment
   (140.4 mm at 14.04 mm/s, ~600 lines) so the run stays under a minute; rendering, recording
@@ -18,11 +23,16 @@
 * ``prerendered_lines_lost``: the same real-time capture with the sim camera's lines rendered
   beforehand (its pacing, buffer and overrun accounting unchanged): a camera exactly as fast as
   the real one, so any line lost is lost by the daemon's path (reader, poller, recorder).
+* ``lines_lost_under_load``: that prerendered capture again with ``load`` CPU-bound processes
+  (``python -m benchmarks daemon --load N``, default 2: both cores of this machine busy) running
+  beside it for its whole length, as when reprocessing or the page share the station computer.
 """
 
 from __future__ import annotations
 
 import shutil
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -32,7 +42,7 @@ import numpy as np
 from benchmarks.common import Figure
 from plantfuse_station.recordings import schemas
 from plantfuse_station.config import load_station
-from plantfuse_station.acquisition.recorder import COMPRESSION, Recorder
+from plantfuse_station.acquisition.recorder import Recorder
 
 CONFIG = Path(__file__).resolve().parents[1] / "configs" / "pushbroom.sim.yaml"
 LINE_RATE_MB_S = 782 * 582 * 2 * 60 / 1e6  # 54.6 MB/s
@@ -59,12 +69,51 @@ def _recorder_mb_s(path: Path, lines: list[np.ndarray], n: int, cfg, compression
 
 
 def _bare_mb_s(path: Path, lines: list[np.ndarray], n: int, compression: str) -> float:
-    from mcap.writer import Writer
-    from mcap_protobuf.schema import register_schema
+    """The recorder's own writer, bare: same serialisation, one thread, no queue, no flush."""
+    from mcap_protobuf.schema import build_file_descriptor_set
+
+    from plantfuse_station.acquisition.mcap_writer import ChunkedWriter
 
     t0 = time.perf_counter()
+    with open(path, "wb", buffering=0) as f:
+        w = ChunkedWriter(f, chunk_size=4 << 20, compression=compression)
+        w.start()
+        sid = w.register_schema("foxglove.RawImage", "protobuf", build_file_descriptor_set(schemas.RawImage).SerializeToString())
+        ch = w.register_channel(schemas.TOPIC_LINE, "protobuf", sid)
+        for k in range(n):
+            w.add_message(ch, k, schemas.raw_image_parts(lines[k % len(lines)], "mono16", k, "line_camera"), k, k)
+        w.finish()
+    dt = time.perf_counter() - t0
+    return n * lines[0].nbytes / 1e6 / dt
+
+
+def _foxglove_mb_s(path: Path, lines: list[np.ndarray], n: int, compression: str) -> float:
+    """foxglove-sdk's Rust MCAP writer, bare (a reference: it sets sequence and publish time itself)."""
+    import foxglove
+    from foxglove.mcap import MCAPCompression, MCAPWriteOptions
+
+    comp = {"lz4": MCAPCompression.Lz4, "zstd": MCAPCompression.Zstd, "none": None}[compression]
+    ctx = foxglove.Context()
+    t0 = time.perf_counter()
+    w = foxglove.open_mcap(str(path), context=ctx, allow_overwrite=True,
+                           writer_options=MCAPWriteOptions(compression=comp, chunk_size=4 << 20))
+    ch = foxglove.Channel(schemas.TOPIC_LINE, message_encoding="protobuf", context=ctx,
+                          schema=foxglove.Schema(name="foxglove.RawImage", encoding="protobuf", data=b""))
+    for k in range(n):
+        ch.log(schemas.raw_image(lines[k % len(lines)], "mono16", k, "line_camera").SerializeToString(), log_time=k)
+    w.close()
+    dt = time.perf_counter() - t0
+    return n * lines[0].nbytes / 1e6 / dt
+
+
+def _python_mcap_mb_s(path: Path, lines: list[np.ndarray], n: int, compression: str) -> float:
+    from mcap.writer import CompressionType, Writer
+    from mcap_protobuf.schema import register_schema
+
+    kind = {"lz4": CompressionType.LZ4, "zstd": CompressionType.ZSTD, "none": CompressionType.NONE}[compression]
+    t0 = time.perf_counter()
     with open(path, "wb") as f:
-        w = Writer(f, chunk_size=4 << 20, compression=COMPRESSION[compression])
+        w = Writer(f, chunk_size=4 << 20, compression=kind)
         w.start()
         ch = w.register_channel(schemas.TOPIC_LINE, "protobuf", register_schema(w, schemas.RawImage))
         for k in range(n):
@@ -127,7 +176,19 @@ def _realtime_capture(out: Path, scan_s: float, prerendered: bool = False) -> di
             "recorder_stalls": float(o.recorder.get("stalls", 0))}
 
 
-def run(quick: bool = False) -> list[Figure]:
+def _burners(n: int) -> list[subprocess.Popen]:
+    """``n`` CPU-bound processes (a busy loop each), to be ended with :func:`_stop`."""
+    return [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(n)]
+
+
+def _stop(procs: list[subprocess.Popen]) -> None:
+    for p in procs:
+        p.kill()
+    for p in procs:
+        p.wait()
+
+
+def run(quick: bool = False, load: int = 2) -> list[Figure]:
     cfg = load_station(CONFIG)
     comp = cfg.storage.compression
     n = 180 if quick else 600  # 3 s / 10 s of camera data
@@ -136,10 +197,14 @@ def run(quick: bool = False) -> list[Figure]:
         lines = _lines(cfg)
         ours = max(_recorder_mb_s(tmp / f"rec{k}.mcap", lines, n, cfg, comp) for k in range(2))
         bare = max(_bare_mb_s(tmp / f"bare{k}.mcap", lines, n, comp) for k in range(2))
+        py = max(_python_mcap_mb_s(tmp / f"py{k}.mcap", lines, n, comp) for k in range(2))
+        fox = max(_foxglove_mb_s(tmp / f"fox{k}.mcap", lines, n, comp) for k in range(2))
         figs = [Figure("recorder_mb_s", ours, "MB/s"), Figure("bare_writer_mb_s", bare, "MB/s"),
+                Figure("python_mcap_bare_mb_s", py, "MB/s"), Figure("foxglove_sdk_bare_mb_s", fox, "MB/s"),
                 Figure("camera_line_rate_mb_s", LINE_RATE_MB_S, "MB/s"),
                 Figure("recorder_throughput_ratio_to_line_rate", ours / LINE_RATE_MB_S, "x"),
-                Figure("recorder_ratio_to_bare_writer", ours / bare, "x")]
+                Figure("recorder_ratio_to_bare_writer", ours / bare, "x"),
+                Figure("recorder_ratio_to_python_mcap", ours / py, "x")]
         if not quick:
             z = _recorder_mb_s(tmp / "zstd.mcap", lines, n, cfg, "zstd")
             figs.append(Figure("recorder_zstd_ratio_to_line_rate", z / LINE_RATE_MB_S, "x"))
@@ -149,6 +214,13 @@ def run(quick: bool = False) -> list[Figure]:
         for p in tmp.glob("*.mcap"):
             p.unlink()
         pre = _realtime_capture(tmp, 3.0 if quick else 10.0, prerendered=True)
+        for p in tmp.glob("*.mcap"):
+            p.unlink()
+        burners = _burners(load)
+        try:
+            loaded = _realtime_capture(tmp, 3.0 if quick else 10.0, prerendered=True)
+        finally:
+            _stop(burners)
         figs += [Figure("realtime_scan_s", 3.0 if quick else 10.0, "s"),
                  Figure("lines_expected", rt["lines_expected"], "lines"),
                  Figure("lines_recorded", rt["lines_recorded"], "lines"),
@@ -162,7 +234,12 @@ def run(quick: bool = False) -> list[Figure]:
                  Figure("capture_completed", rt["outcome_ok"], ""),
                  Figure("prerendered_lines_recorded", pre["lines_recorded"], "lines"),
                  Figure("prerendered_lines_lost", pre["lines_lost"], "lines"),
-                 Figure("prerendered_capture_overhead_ratio", pre["capture_overhead_ratio"], "x")]
+                 Figure("prerendered_capture_overhead_ratio", pre["capture_overhead_ratio"], "x"),
+                 Figure("load_processes", float(load), ""),
+                 Figure("lines_expected_under_load", loaded["lines_expected"], "lines"),
+                 Figure("lines_lost_under_load", loaded["lines_lost"], "lines"),
+                 Figure("lines_late_under_load", loaded["lines_late"], "lines"),
+                 Figure("capture_overhead_ratio_under_load", loaded["capture_overhead_ratio"], "x")]
         return figs
     finally:
         shutil.rmtree(tmp, ignore_errors=True)

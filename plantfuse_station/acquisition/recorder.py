@@ -1,12 +1,19 @@
 """MCAP recorder: one file per capture, written by a thread fed through a bounded queue.
 
 The event loop only enqueues references to the arrays it already has (no copies, no
-serialisation); the writer thread builds the protobuf messages (:mod:`.schemas`), feeds the
-``mcap`` Writer and, every ``flush_interval_s`` of real time, closes the chunk in progress
-(``Writer.flush()`` finalises the open chunk and writes its message indexes) and fsyncs the
-file. A crashed process therefore loses at most the last interval: every chunk before it is
-complete on disk, and :func:`plantfuse_station.recordings.replay.iter_records` reads such a file (no
+serialisation); the writer thread builds the protobuf messages (:mod:`.schemas`; an image is
+a small protobuf head plus the array's own bytes, :func:`~plantfuse_station.recordings.schemas.raw_image_parts`),
+feeds the :class:`~plantfuse_station.acquisition.mcap_writer.ChunkedWriter` (CRC, compression
+and writes in native code, over the arrays without copying them) and, every
+``flush_interval_s`` of real time, closes the chunk in progress (``flush()`` writes the open
+chunk and its message indexes) and has the file fsynced. A crashed process therefore loses at
+most the last interval: every chunk before it is complete in the file, and :func:`plantfuse_station.recordings.replay.iter_records` reads such a file (no
 summary, no footer) back up to its last whole record.
+
+The fsync runs on a third thread (``recorder-sync``) so the writer keeps taking lines while the
+disk catches up: a process that dies loses nothing written before the last flush (the chunks
+are in the page cache), and a power cut loses at most the writes since the last fsync that
+completed, which the syncer starts as soon as a flush is done (about two intervals at worst).
 
 When the queue is full the caller blocks until the writer has room: recorded data is never
 dropped. The time lost shows up in ``stats.stalls``/``stall_s`` (and, on a real camera, as
@@ -27,14 +34,14 @@ from pathlib import Path
 from typing import Any, BinaryIO
 
 import numpy as np
-from mcap.writer import CompressionType, Writer
-from mcap_protobuf.schema import register_schema
+from mcap_protobuf.schema import build_file_descriptor_set
 
+from plantfuse_station.acquisition.mcap_writer import COMPRESSIONS, ChunkedWriter
 from plantfuse_station.recordings import schemas
 
 log = logging.getLogger(__name__)
 
-COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
+COMPRESSION = COMPRESSIONS
 PROFILE = "plantfuse"
 _STOP = object()
 
@@ -72,6 +79,8 @@ class RecorderStats:
     stall_s: float = 0.0
     max_queue: int = 0
     write_s: float = 0.0  # time the writer thread spent serialising and writing
+    syncs: int = 0  # fsyncs completed by the sync thread
+    sync_s: float = 0.0  # time spent in them (beside the writer, not in its way)
 
 
 class Recorder:
@@ -98,18 +107,25 @@ class Recorder:
         self._channels: dict[str, int] = {}
         self._schemas: dict[str, int] = {}
         self._file: BinaryIO | None = None
-        self._writer: Writer | None = None
+        self._writer: ChunkedWriter | None = None
         self.tap: Any = None  # called with each queued item on the producer side (must not block)
+        self._sync_wanted = threading.Event()
+        self._sync_stop = False
+        self._syncer: threading.Thread | None = None
 
     # ------------------------------------------------------------------ lifecycle
     def open(self) -> Recorder:
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._file = open(self.path, "xb")
-        self._writer = Writer(self._file, chunk_size=self.chunk_size, compression=COMPRESSION[self.compression])
+        self._file = open(self.path, "xb", buffering=0)
+        self._writer = ChunkedWriter(self._file, chunk_size=self.chunk_size, compression=self.compression)
         from plantfuse_station import __version__
 
         self._writer.start(profile=PROFILE, library=f"plantfuse-station {__version__}")
         self._thread = threading.Thread(target=self._run, name=f"recorder-{self.path.stem}", daemon=True)
+        if self.fsync:
+            self._syncer = threading.Thread(target=self._sync_loop, name=f"recorder-sync-{self.path.stem}",
+                                            daemon=True)
+            self._syncer.start()
         self._thread.start()
         return self
 
@@ -211,7 +227,8 @@ class Recorder:
         assert self._writer is not None
         if schema_key not in self._schemas:
             if proto_cls is not None:
-                self._schemas[schema_key] = register_schema(self._writer, proto_cls)
+                self._schemas[schema_key] = self._writer.register_schema(
+                    proto_cls.DESCRIPTOR.full_name, "protobuf", build_file_descriptor_set(proto_cls).SerializeToString())
             else:
                 self._schemas[schema_key] = self._writer.register_schema(topic.strip("/").replace("/", "."),
                                                                          "jsonschema", schemas.JSON_SCHEMA)
@@ -230,15 +247,23 @@ class Recorder:
         self.stats.messages += 1
         self.stats.bytes += len(data)
 
+    def _write_image(self, topic: str, parts: tuple[bytes, memoryview], log_time: int, publish_time: int,
+                     seq: int) -> None:
+        assert self._writer is not None
+        ch = self._channel(topic, schemas.RawImage.DESCRIPTOR.full_name, schemas.RawImage)
+        self._writer.add_message(ch, log_time, parts, publish_time, seq)
+        self.stats.messages += 1
+        self.stats.bytes += len(parts[0]) + parts[1].nbytes
+
     def _handle(self, item: tuple) -> None:
         assert self._writer is not None
         kind = item[0]
         if kind == "image":
             _, topic, array, encoding, ts, log_time, frame_id, seq = item
-            self._write_proto(topic, schemas.raw_image(array, encoding, ts, frame_id), log_time, ts, seq)
+            self._write_image(topic, schemas.raw_image_parts(array, encoding, ts, frame_id), log_time, ts, seq)
         elif kind == "snapshot":
             _, topic, cube, ts, log_time, frame_id, seq = item
-            self._write_proto(topic, schemas.snapshot_image(cube, ts, frame_id), log_time, ts, seq)
+            self._write_image(topic, schemas.snapshot_image_parts(cube, ts, frame_id), log_time, ts, seq)
         elif kind == "proto":
             _, topic, msg, log_time, pub, seq = item
             self._write_proto(topic, msg, log_time, pub, seq)
@@ -260,9 +285,33 @@ class Recorder:
     def _flush(self) -> None:
         assert self._writer is not None and self._file is not None
         self._writer.flush()
-        if self.fsync:
-            os.fsync(self._file.fileno())
+        self._sync_wanted.set()
         self.stats.flushes += 1
+
+    def _sync_loop(self) -> None:
+        """fsync the file each time a flush asks for it, until the writer is done."""
+        assert self._file is not None
+        fd = self._file.fileno()
+        while True:
+            self._sync_wanted.wait()
+            self._sync_wanted.clear()
+            if self._sync_stop:
+                return
+            t0 = time.perf_counter()
+            try:
+                os.fsync(fd)
+            except OSError as e:  # reported by the writer's own fsync at close
+                log.warning("recorder %s: fsync failed: %r", self.path, e)
+                return
+            self.stats.syncs += 1
+            self.stats.sync_s += time.perf_counter() - t0
+
+    def _stop_syncer(self) -> None:
+        if self._syncer is not None:
+            self._sync_stop = True
+            self._sync_wanted.set()
+            self._syncer.join()
+            self._syncer = None
 
     def _run(self) -> None:
         assert self._writer is not None and self._file is not None
@@ -289,6 +338,7 @@ class Recorder:
                     next_flush = time.monotonic() + self.flush_interval_s
             self._writer.finish()
             self._file.flush()
+            self._stop_syncer()
             if self.fsync:
                 os.fsync(self._file.fileno())
         except BaseException as e:  # noqa: BLE001 - reported to the producer and on close
@@ -309,6 +359,7 @@ class Recorder:
                     if self._closed:
                         break
         finally:
+            self._stop_syncer()
             try:
                 self._file.close()
             except Exception:  # noqa: BLE001

@@ -102,6 +102,46 @@ def raw_image(array: np.ndarray, encoding: str, timestamp_ns: int, frame_id: str
                     step=w * channels * a.dtype.itemsize, data=a.tobytes())
 
 
+def _varint(n: int) -> bytes:
+    out = bytearray()
+    while True:
+        b, n = n & 0x7F, n >> 7
+        out.append(b | (0x80 if n else 0))
+        if not n:
+            return bytes(out)
+
+
+_RAW_IMAGE_DATA_TAG = bytes([(RawImage.DESCRIPTOR.fields_by_name["data"].number << 3) | 2])  # length-delimited
+
+
+def raw_image_parts(array: np.ndarray, encoding: str, timestamp_ns: int, frame_id: str) -> tuple[bytes, memoryview]:
+    """The serialised :func:`raw_image` message as two buffers, its head and the array's own
+    bytes (no copy of a contiguous little-endian array): the head is the message without
+    ``data``, then ``data``'s tag and length. Protobuf parsers read fields in any order, so
+    ``head + bytes(view)`` parses to the same RawImage as ``raw_image(...)``."""
+    dtype, channels = _ENCODINGS[encoding]
+    a = np.ascontiguousarray(array, dtype=np.dtype(dtype))
+    if (channels == 1 and a.ndim != 2) or (channels > 1 and (a.ndim != 3 or a.shape[2] != channels)):
+        raise SchemaError(f"{encoding} image needs shape (H, W{', %d' % channels if channels > 1 else ''}), "
+                          f"got {a.shape}")
+    h, w = a.shape[:2]
+    head = RawImage(timestamp=stamp(timestamp_ns), frame_id=frame_id, width=w, height=h, encoding=encoding,
+                    step=w * channels * a.dtype.itemsize).SerializeToString()
+    view = a.reshape(-1).view(np.uint8).data
+    return head + _RAW_IMAGE_DATA_TAG + _varint(view.nbytes), view
+
+
+def snapshot_image_parts(cube: np.ndarray, timestamp_ns: int,
+                         frame_id: str = "snapshot_camera") -> tuple[bytes, memoryview]:
+    """:func:`snapshot_image` as :func:`raw_image_parts` gives it (the band-sequential copy is
+    the only one)."""
+    if cube.ndim != 3:
+        raise SchemaError(f"snapshot cube must be (rows, cols, bands), got shape {cube.shape}")
+    rows, cols, bands = cube.shape
+    planar = np.ascontiguousarray(np.moveaxis(cube, 2, 0)).reshape(bands * rows, cols)
+    return raw_image_parts(planar, "mono16", timestamp_ns, frame_id)
+
+
 def decode_raw_image(msg: RawImage, where: str = "") -> np.ndarray:
     """The array a RawImage holds (a copy-free view of its bytes where possible)."""
     if msg.encoding not in _ENCODINGS:
