@@ -109,19 +109,25 @@ def undistort_normalized(xd: FloatArray, yd: FloatArray, d: Distortion5, iterati
         return xd.copy(), yd.copy()
     x, y = xd.copy(), yd.copy()
     for _ in range(iterations):
-        r2 = x * x + y * y
+        xx, yy, xy = x * x, y * y, x * y
+        r2 = xx + yy
         rad = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
         drad = k1 + r2 * (2 * k2 + 3 * k3 * r2)  # d rad / d r^2
-        fx_, fy_ = distort_normalized(x, y, d)
-        ex, ey = xd - fx_, yd - fy_
-        a = rad + 2 * x * x * drad + 2 * p1 * y + 6 * p2 * x
-        b = 2 * x * y * drad + 2 * p1 * x + 2 * p2 * y
-        c = 2 * x * y * drad + 2 * p1 * x + 2 * p2 * y
-        e = rad + 2 * y * y * drad + 6 * p1 * y + 2 * p2 * x
-        det = a * e - b * c
+        # residual of distort_normalized(x, y) against (xd, yd)
+        ex = xd - (x * rad + 2 * p1 * xy + p2 * (r2 + 2 * xx))
+        ey = yd - (y * rad + p1 * (r2 + 2 * yy) + 2 * p2 * xy)
+        a = rad + 2 * xx * drad + 2 * p1 * y + 6 * p2 * x
+        b = 2 * xy * drad + 2 * p1 * x + 2 * p2 * y  # the Jacobian is symmetric: c == b
+        e = rad + 2 * yy * drad + 6 * p1 * y + 2 * p2 * x
+        det = a * e - b * b
         det = np.where(np.abs(det) < 1e-12, 1e-12, det)
-        x = x + (e * ex - b * ey) / det
-        y = y + (a * ey - c * ex) / det
+        dx = (e * ex - b * ey) / det
+        dy = (a * ey - b * ex) / det
+        x += dx
+        y += dy
+        # Newton converges quadratically: stop once no point moves (NaN inputs never do)
+        if not (np.nanmax(np.abs(dx), initial=0.0) > 1e-15 or np.nanmax(np.abs(dy), initial=0.0) > 1e-15):
+            break
     return x, y
 
 

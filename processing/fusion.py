@@ -26,6 +26,11 @@ image coordinate and the corresponding pixel value was assigned to each point"),
    ``u``; only the lines some point needs are read), so a cube that is a ``numpy.memmap``
    larger than memory is never loaded whole; the pages of each block are released after use.
 
+The depth image is first cut to the window around the scan's footprint
+(:func:`scan_footprint`, from rays interpolated on a coarse grid), where every step above then
+runs: the depth sensor sees far more than the scan (on the paper's station some 9 % of the ToF
+image can reach the cube), and the cloud is the one the whole image gives.
+
 The points are returned in the station frame when the calibration knows the depth sensor's
 pose in it (``depth_pose_station``), else in the depth sensor's frame (``cloud.frame``). They
 are the rigid cloud as it stood when the depth was taken; a point was *imaged* displaced by
@@ -65,6 +70,122 @@ class FusionOptions:
     # depth pixels between two surfaces (processing.depthgrid.flying_pixels): given back to the surface
     # they mostly see (repair_flying_pixels), dropped, or kept as measured
     flying_pixels: Literal["repair", "drop", "keep"] = "repair"
+    # work only on the depth image's window around the scan's footprint (scan_footprint); the
+    # cloud is the same as from the whole image
+    footprint_crop: bool = True
+
+
+FOOTPRINT_STEP = 4  # px between the exact rays of the coarse grid scan_footprint interpolates
+# px around the footprint: more than every neighbourhood a footprint pixel's result depends on
+# (flying-pixel repair: 3, the ray test's swath: 2 + its flying pixels' 1)
+FOOTPRINT_MARGIN = 8
+
+
+@dataclass(frozen=True)
+class Footprint:
+    """The depth image's window (``rows``, ``cols``) holding every pixel whose point can land in
+    the scan and on the line, and what the pixels outside it are (``counts``)."""
+
+    rows: slice
+    cols: slice
+    counts: dict[str, int]
+
+
+def scan_footprint(depth_mm: np.ndarray, valid: np.ndarray, intrinsics: PinholeIntrinsics,
+                   calibration: PushbroomCalibration, depth_stage_position_mm: float, u_of, lines: int,
+                   pixels: int) -> Footprint | None:
+    """Where in the depth image the scan is, found cheaply: the undistorted pixel rays are
+    computed exactly on a grid every ``FOOTPRINT_STEP`` pixels and interpolated bilinearly in
+    between (the lens's undistortion is smooth), the points projected (``u_of``: stage position
+    -> line) and the pixels within one line / one pixel of the scan and the line boxed, with
+    ``FOOTPRINT_MARGIN`` around. The interpolation's largest error, measured at the cells'
+    centres, must move no point by more than half a line's step or half a line pixel's
+    footprint at the nearest depth (so a pixel whose point is in the scan is always within
+    the one-line / one-pixel slack), else None; None too when the box is most of the image."""
+    h, w = depth_mm.shape
+    step = FOOTPRINT_STEP
+    rk = np.unique(np.r_[np.arange(0, h, step), h - 1]).astype(float)
+    ck = np.unique(np.r_[np.arange(0, w, step), w - 1]).astype(float)
+    if len(rk) < 2 or len(ck) < 2:
+        return None
+
+    def interp(knots: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+        x = np.arange(n, dtype=float)
+        i = np.clip(np.searchsorted(knots, x, side="right") - 1, 0, len(knots) - 2)
+        return i, (x - knots[i]) / (knots[i + 1] - knots[i])
+
+    cg, rg = np.meshgrid(ck, rk)
+    coarse = intrinsics.rays_at(cg, rg)[..., :2]  # (len(rk), len(ck), 2)
+    ri, rt = interp(rk, h)
+    ci, ct = interp(ck, w)
+    top = coarse[ri][:, ci] * (1 - ct)[None, :, None] + coarse[ri][:, ci + 1] * ct[None, :, None]
+    bottom = coarse[ri + 1][:, ci] * (1 - ct)[None, :, None] + coarse[ri + 1][:, ci + 1] * ct[None, :, None]
+    rays = top * (1 - rt)[:, None, None] + bottom * rt[:, None, None]
+    # the interpolation's error where it is largest, the cells' centres
+    mr = np.minimum(rk[:-1] + step / 2, h - 1).astype(int)
+    mc = np.minimum(ck[:-1] + step / 2, w - 1).astype(int)
+    mcg, mrg = np.meshgrid(mc.astype(float), mr.astype(float))
+    err = np.abs(intrinsics.rays_at(mcg, mrg)[..., :2] - rays[mr][:, mc]).max()
+    if not valid.any():
+        return None
+    z = np.where(valid, depth_mm, np.nan)
+    z_min, z_max = float(np.nanmin(z)), float(np.nanmax(z))
+    tolerance_mm = 0.5 * min(abs(calibration.scan_step_mm), z_min / abs(calibration.focal_length_px))
+    if not err * z_max <= tolerance_mm:
+        return None
+    flat = np.flatnonzero(valid)
+    pts = np.empty((len(flat), 3))
+    pts[:, 0] = rays[..., 0].reshape(-1)[flat]
+    pts[:, 1] = rays[..., 1].reshape(-1)[flat]
+    pts[:, 2] = 1.0
+    pts *= z.reshape(-1)[flat][:, None]
+    p_star, v, x_cam = calibration.project(pts, depth_stage_position_mm)
+    u = u_of(p_star)
+    with np.errstate(invalid="ignore"):
+        behind = ~(x_cam[:, 2] > 0)
+        in_scan = np.isfinite(u) & (u >= -1) & (u <= lines)
+        in_line = np.isfinite(v) & (v >= -1) & (v <= pixels)
+    with np.errstate(invalid="ignore"):  # what a pixel outside the box is, for the counts
+        out_scan = ~(np.isfinite(u) & (u >= 0) & (u <= lines - 1))
+        out_line = ~(np.isfinite(v) & (v >= 0) & (v <= pixels - 1))
+    near = np.zeros(h * w, bool)
+    near[flat[in_scan & in_line]] = True  # behind-camera points too: the box decides nothing about them
+    near = near.reshape(h, w)
+    rows, cols = np.flatnonzero(near.any(1)), np.flatnonzero(near.any(0))
+    if len(rows) == 0:
+        r0 = r1 = c0 = c1 = 0
+    else:
+        r0, r1 = max(0, rows[0] - FOOTPRINT_MARGIN), min(h, rows[-1] + 1 + FOOTPRINT_MARGIN)
+        c0, c1 = max(0, cols[0] - FOOTPRINT_MARGIN), min(w, cols[-1] + 1 + FOOTPRINT_MARGIN)
+    if (r1 - r0) * (c1 - c0) > 0.8 * h * w or (r1 - r0) < 2 or (c1 - c0) < 2:
+        return None
+    inside = np.zeros((h, w), bool)
+    inside[r0:r1, c0:c1] = True
+    out = ~inside.reshape(-1)[flat]  # valid pixels outside the box: none is near the scan or line
+    counts = {"invalid_depth": int((~valid & ~inside).sum()),
+              "behind_camera": int((out & behind).sum()),
+              "outside_scan": int((out & ~behind & out_scan).sum()),
+              "outside_line": int((out & ~behind & ~out_scan & out_line).sum())}
+    return Footprint(slice(int(r0), int(r1)), slice(int(c0), int(c1)), counts)
+
+
+def _fuse_footprint(fp: Footprint, depth_mm: np.ndarray, intrinsics: PinholeIntrinsics, args: tuple,
+                    kwargs: dict) -> SpectralCloud:
+    """Fuse the footprint's window and give the cloud the whole image's pixel indices and counts."""
+    r0, c0 = fp.rows.start, fp.cols.start
+    window = PinholeIntrinsics(fp.cols.stop - c0, fp.rows.stop - r0, intrinsics.fx, intrinsics.fy,
+                               intrinsics.cx - c0, intrinsics.cy - r0, intrinsics.distortion)
+    cloud = fuse_pushbroom(depth_mm[fp.rows, fp.cols], window, *args, **kwargs)
+    counts = cloud.meta["counts"]
+    for k, n in fp.counts.items():
+        counts[k] = counts.get(k, 0) + n
+    counts["depth_pixels"] = int(depth_mm.size)
+    assert cloud.grid_index is not None
+    cloud.grid_index = cloud.grid_index + np.array([r0, c0])
+    cloud.grid_shape = tuple(depth_mm.shape)
+    cloud.depth_intrinsics = intrinsics
+    cloud.meta["footprint"] = [int(r0), int(fp.rows.stop), int(c0), int(fp.cols.stop)]
+    return cloud
 
 
 def validate_inputs(depth_mm: np.ndarray, intrinsics: PinholeIntrinsics, cube: np.ndarray,
@@ -128,6 +249,24 @@ def fuse_pushbroom(depth_mm: np.ndarray, intrinsics: PinholeIntrinsics, calibrat
     counts: dict[str, int] = {"depth_pixels": int(depth_mm.size)}
 
     valid = np.isfinite(depth_mm) & (depth_mm > 0)
+    if options.footprint_crop and line_positions_mm is not None and options.positions in ("recorded",
+                                                                                         "constant_speed"):
+        if options.positions == "recorded":
+            pos_fp = monotonic_positions(line_positions_mm)[0]
+
+            def u_of(p):
+                return calibration.u_from_positions(p, pos_fp)
+        else:
+            def u_of(p):
+                return calibration.u_from_positions(p, None, first_line_position_mm=float(line_positions_mm[0]))
+        fp = scan_footprint(depth_mm, valid, intrinsics, calibration, depth_stage_position_mm, u_of, lines, pixels)
+        if fp is not None:
+            from dataclasses import replace
+
+            return _fuse_footprint(fp, depth_mm, intrinsics,
+                                   (calibration, depth_stage_position_mm, cube, line_positions_mm, wavelengths_nm),
+                                   {"options": replace(options, footprint_crop=False), "spectral": spectral,
+                                    "radiometry": radiometry, "bad_mask": bad_mask})
     counts["invalid_depth"] = int((~valid).sum())
     if options.flying_pixels in ("repair", "drop"):  # a mixed ToF return is no surface point (issue 16: 1.4 -> 0.5 mm)
         fly = flying_pixels(depth_mm, intrinsics.fx, options.max_stretch)
@@ -315,10 +454,12 @@ def sample_cube(cube: np.ndarray, u: np.ndarray, v: np.ndarray, block_bytes: int
     out = np.empty((n, bands), np.float32)
     if n == 0:
         return out
+    # a plain array over the same buffer: the gathers skip numpy.memmap's per-index bookkeeping
+    samples = np.asarray(cube).reshape(lines * pixels, bands)
     u0 = np.clip(np.floor(u).astype(np.int64), 0, lines - 2)
     v0 = np.clip(np.floor(v).astype(np.int64), 0, pixels - 2)
-    fu = (u - u0).astype(np.float32)[:, None]
-    fv = (v - v0).astype(np.float32)[:, None]
+    fu = (u - u0).astype(np.float32)
+    fv = (v - v0).astype(np.float32)
     order = np.argsort(u0, kind="stable")
     line_bytes = pixels * bands * cube.dtype.itemsize
     per_block = max(1, int(block_bytes // line_bytes) - 1)
@@ -328,16 +469,17 @@ def sample_cube(cube: np.ndarray, u: np.ndarray, v: np.ndarray, block_bytes: int
         a = int(su[start])
         b = a + per_block  # point lines a .. b-1, reading a .. b
         stop = int(np.searchsorted(su, b, side="left"))
-        block = cube[a:min(b + 1, lines)]  # a view: the gathers below touch only this block's pages
         sel = order[start:stop]
-        lu, lv = u0[sel] - a, v0[sel]
-        c00 = block[lu, lv].astype(np.float32)
-        c01 = block[lu, lv + 1].astype(np.float32)
-        c10 = block[lu + 1, lv].astype(np.float32)
-        c11 = block[lu + 1, lv + 1].astype(np.float32)
-        wu, wv = fu[sel], fv[sel]
-        out[sel] = (c00 * (1 - wv) + c01 * wv) * (1 - wu) + (c10 * (1 - wv) + c11 * wv) * wu
-        del block, c00, c01, c10, c11
+        at = u0[sel] * pixels + v0[sel]  # the (u0, v0) sample; the others are +1, +pixels, +pixels+1
+        wu, wv = fu[sel, None], fv[sel, None]
+        acc = samples[at].astype(np.float32)
+        acc *= (1 - wu) * (1 - wv)
+        for step, weight in ((1, (1 - wu) * wv), (pixels, wu * (1 - wv)), (pixels + 1, wu * wv)):
+            corner = samples[at + step].astype(np.float32)
+            corner *= weight
+            acc += corner
+        out[sel] = acc
+        del acc, corner
         if release_pages:
             release_memmap_pages(cube, a, min(b + 1, lines))
         start = stop
