@@ -271,9 +271,11 @@ def run(quick: bool = False) -> list[Figure]:
     dn = c0.spectra[idx]
 
     def correct_with(pred) -> None:
+        # as processing.correction.correct_cloud: float32 rates
         lf = light_field_features(pts, nrm, c0.view_origin_mm, lamps)
         r = pred.predict(lf.features)
-        reflectance_from_rates((dn - dark) / c0.integration_ms, r, rho, bounds, ref_max)
+        plant = (np.asarray(dn, np.float32) - np.asarray(dark, np.float32)) / np.float32(c0.integration_ms)
+        reflectance_from_rates(plant, r, rho, bounds, ref_max)
 
     figs += [Figure("ann_seconds_per_image", best_of(lambda: correct_with(ann), 2), "s"),
              Figure("search_seconds_per_image", best_of(lambda: correct_with(search), 1), "s"),

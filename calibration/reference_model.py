@@ -124,6 +124,9 @@ def r2_rmse(y_true: np.ndarray, y_pred: np.ndarray) -> tuple[np.ndarray, np.ndar
     return r2, np.sqrt(res / len(y_true))
 
 
+INFERENCE_THREADS = 1  # torch threads of ReferenceModel.predict
+
+
 class _MLP(nn.Module):
     def __init__(self, n_in: int, n_hidden: int, n_out: int) -> None:
         super().__init__()
@@ -156,6 +159,8 @@ class ReferenceModel:
     database_rate: np.ndarray | None = None  # (M, B)
     meta: dict[str, Any] = field(default_factory=dict)
     _net: _MLP | None = field(default=None, repr=False)
+    _folded_layers: tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor] | None = field(
+        default=None, repr=False)
 
     @property
     def net(self) -> _MLP:
@@ -173,31 +178,49 @@ class ReferenceModel:
         span = np.where(self.x_max > self.x_min, self.x_max - self.x_min, 1.0)
         return (f - self.x_min) / span
 
-    def predict(self, features: np.ndarray, chunk: int = 1 << 16) -> np.ndarray:
-        """Reference rate (N, B), DN per ms above dark; NaN rows where a feature is NaN. In
-        blocks of ``chunk`` rows (normalised, run and de-normalised while in the CPU cache)."""
+    def predict(self, features: np.ndarray, chunk: int = 1 << 16, threads: int = INFERENCE_THREADS) -> np.ndarray:
+        """Reference rate (N, B), DN per ms above dark; NaN rows where a feature is NaN or
+        infinite. The min-max scalings of the features and of the rates are folded into the two
+        layers (``W1 diag(1/span)`` on the features less ``x_min``; ``diag(span_y) W2``,
+        ``span_y b2 + y_min``), so each block of ``chunk`` rows is one subtraction, two
+        ``addmm`` and an in-place ``tanh``, written straight into the output; on ``threads``
+        torch threads (one by default: a net this small gains little from a second core, and
+        the station computer's other core is acquiring)."""
         f = np.asarray(features)
         if f.ndim != 2 or f.shape[1] != len(self.names):
             raise ValueError(f"features must be (N, {len(self.names)}) with columns {self.names}, got {f.shape}")
         out = np.empty((len(f), len(self.wavelengths_nm)), np.float32)
-        x0 = self.x_min.astype(np.float32)
-        inv = (1.0 / np.where(self.x_max > self.x_min, self.x_max - self.x_min, 1.0)).astype(np.float32)
-        span = (self.y_max - self.y_min).astype(np.float32)
-        y0 = self.y_min.astype(np.float32)
-        net = self.net
-        with torch.inference_mode():
-            for s in range(0, len(f), chunk):
-                x = f[s:s + chunk].astype(np.float32)
-                x -= x0
-                x *= inv
-                bad = ~np.isfinite(x).all(1)
-                x[bad] = 0.0
-                y = net(torch.from_numpy(x)).numpy()
-                y *= span
-                y += y0
-                y[bad] = np.nan
-                out[s:s + chunk] = y
+        w1t, b1, w2t, b2, x0 = self._folded()
+        prev = torch.get_num_threads()
+        torch.set_num_threads(max(1, threads))
+        try:
+            with torch.inference_mode():
+                for s in range(0, len(f), chunk):
+                    x = torch.from_numpy(np.ascontiguousarray(f[s:s + chunk], np.float32))
+                    x -= x0
+                    h = torch.addmm(b1, x, w1t)
+                    h.tanh_()
+                    torch.addmm(b2, h, w2t, out=torch.from_numpy(out[s:s + chunk]))
+        finally:
+            torch.set_num_threads(prev)
+        bad = ~np.isfinite(f).all(1)
+        out[bad] = np.nan
         return out
+
+    def _folded(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The net's layers with the feature and rate scalings folded in (float32)."""
+        if self._folded_layers is None:
+            net = self.net
+            inv = torch.from_numpy((1.0 / np.where(self.x_max > self.x_min, self.x_max - self.x_min, 1.0))
+                                   .astype(np.float32))
+            span = torch.from_numpy((self.y_max - self.y_min).astype(np.float32))
+            with torch.inference_mode():
+                w1t = (net.hidden.weight * inv[None, :]).t().contiguous()
+                b1 = net.hidden.bias.clone()
+                w2t = (net.out.weight * span[:, None]).t().contiguous()
+                b2 = net.out.bias * span + torch.from_numpy(self.y_min.astype(np.float32))
+            self._folded_layers = (w1t, b1, w2t, b2, torch.from_numpy(self.x_min.astype(np.float32)))
+        return self._folded_layers
 
     @property
     def r2(self) -> float:
