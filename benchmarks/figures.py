@@ -87,8 +87,11 @@ ROWS: tuple[Row, ...] = (
     # ---- component benchmarks
     Row("sim line rendering vs the camera's 60 Hz (782 px x 582 bands), x", "sim", ("sim_line_rate_ratio_to_camera",), untraced="2.3-3.2"),
     Row("recorder throughput vs 54.6 MB/s line rate / vs the bare MCAP writer, x", "daemon",
-        ("recorder_throughput_ratio_to_line_rate", "recorder_ratio_to_bare_writer"), untraced="6.7 / 1.06"),
-    Row("lines lost, full-size real-time sim scan (10 s segment)", "daemon", ("lines_lost",), untraced="0"),
+        ("recorder_throughput_ratio_to_line_rate", "recorder_ratio_to_bare_writer"), "", ">= 8 / >= 0.8",
+        untraced="6.7 / 1.06"),
+    Row("lines lost of ~600, full-size real-time sim scan (10 s segment): sim camera / prerendered lines / "
+        "prerendered with --load CPU-bound processes beside it", "daemon",
+        ("lines_lost", "prerendered_lines_lost", "lines_lost_under_load"), "", "0 / 0 / 0", untraced="0"),
     Row("capture overhead (real-time wall less warm-up, over stage travel), x", "daemon", ("capture_overhead_ratio",), untraced="1.15"),
     Row("gauge calibration (1.5 mm depth noise): focal length error %, reprojection RMS u, v px", "calibration",
         ("focal_error_pct_noise1.5mm", "reprojection_rms_u_px_noise1.5mm", "reprojection_rms_v_px_noise1.5mm"),
@@ -98,7 +101,7 @@ ROWS: tuple[Row, ...] = (
         ceiling="fused with the sim's true calibration (truth_calibration), leaves >= 99.5 % visible only",
         untraced="0.24 / 1.5 / 0.03"),
     Row("fusion of a full 830 MB cube: time / peak memory, vs reading it once, x", "fusion",
-        ("fusion_time_ratio_to_read", "fusion_peak_memory_ratio_to_cube"), untraced="0.95 / 0.12"),
+        ("fusion_time_ratio_to_read", "fusion_peak_memory_ratio_to_cube"), "", "<= 1.2 / <= 0.2", untraced="0.95 / 0.12"),
     Row("registration: end-point error px / SSIM / s per pair", "registration",
         ("end_point_error_px", "ssim_mean", "seconds_per_pair"), "- / 0.931 / 1.93 s", untraced="0.27 / 0.942 / 0.28"),
     Row("reference model R2 on held-out rig positions", "correction", ("reference_r2",), "0.962", untraced="0.997 snapshot"),
@@ -206,9 +209,13 @@ def run_label(run: dict) -> str:
     load = run.get("load_1min_start"), run.get("load_1min_end")
     quick = " quick" if run.get("quick") else ""
     dirty = "+" if run.get("dirty") else ""
+    # CPU time beside the wall time: a loaded machine stretches the one, not the other
+    times = (f", {run['cpu_seconds']:.0f} s cpu / {run['seconds']:.0f} s wall"
+             if run.get("cpu_seconds") is not None and run.get("seconds") is not None else "")
+    extra = f", {run['load_processes']} load processes beside it" if run.get("load_processes") else ""
     return (f"{run.get('commit', '?')[:8]}{dirty} {run.get('date_utc', '?')[:16]}Z, load "
-            f"{load[0]:.1f}-{load[1]:.1f}/{run.get('cpus', '?')} cpu{quick}" if None not in load else
-            f"{run.get('commit', '?')[:8]}{dirty} {run.get('date_utc', '?')[:16]}Z{quick}")
+            f"{load[0]:.1f}-{load[1]:.1f}/{run.get('cpus', '?')} cpu{quick}{times}{extra}" if None not in load else
+            f"{run.get('commit', '?')[:8]}{dirty} {run.get('date_utc', '?')[:16]}Z{quick}{times}{extra}")
 
 
 def table(results: dict[str, tuple[dict, dict]] | None = None) -> str:
