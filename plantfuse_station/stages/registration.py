@@ -191,8 +191,8 @@ def registration_stage(inputs: CaptureInputs, products: Products, params: Regist
     ok = [e for e in report if "error" not in e]
     products.metrics["registration"] = {
         "views": report, "registered": len(ok), "failed": len(report) - len(ok),
-        "ssim_mean": float(np.mean([e["ssim"] for e in ok])) if ok else float("nan"),
-        "seconds_per_view": float(np.mean([e["seconds"] for e in ok])) if ok else float("nan"),
+        "ssim_mean": float(np.mean(np.asarray([e["ssim"] for e in ok], float))) if ok else float("nan"),
+        "seconds_per_view": float(np.mean(np.asarray([e["seconds"] for e in ok], float))) if ok else float("nan"),
         "joint": joint, "camera_model": stored, "undistorted": undistorted,
         "dark": (f"capture's own: mean of {inputs.dark_frames} dark frames, per pixel and band" if dark is not None
                  else f"none in this capture: options.dark_dn {float(inputs.options.dark_dn):g} DN, then the "

@@ -113,7 +113,7 @@ def _fit_pnp(obj: NDArray, img: NDArray, k: NDArray, ransac_px: float, seed: int
             continue
     if not good or inl is None or len(inl) < 6 or rvec is None or tvec is None:
         return None, 0
-    inl = inl.ravel()
+    inl = np.asarray(inl).ravel().astype(np.intp)
     rvec, tvec = cv2.solvePnPRefineLM(obj[inl], img[inl], k, None, rvec, tvec)
     # the plant must be in front of the moving camera
     r, _ = cv2.Rodrigues(rvec)
