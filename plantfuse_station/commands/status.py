@@ -53,19 +53,17 @@ def processing_on_disk(rec: dict) -> str:
 
 
 def disk_lines(cfg, out_dir: Path) -> list[str]:
-    """Free disk where the captures go and how many captures (with their processing) still fit."""
-    from plantfuse_station.acquisition.sequence import _free_bytes, estimate_capture_bytes, estimate_processing_bytes
+    """Free disk where the captures go and how many captures (with their processing) still fit
+    (:func:`~plantfuse_station.acquisition.capacity.disk_capacity`, the page's figure too)."""
+    from plantfuse_station.acquisition.capacity import disk_capacity
 
     try:
-        probe, free = _free_bytes(out_dir)
+        cap = disk_capacity(cfg, out_dir)
     except OSError as e:
         return [f"  disk: cannot read free space of {out_dir}: {e.strerror}"]
-    products, scratch = estimate_processing_bytes(cfg)
-    per_capture = estimate_capture_bytes(cfg) + products
-    reserve = int(cfg.storage.min_free_mb * 1e6)
-    fits = max(0, (free - reserve - scratch) // per_capture) if per_capture else 0
-    rows = [f"  disk: {free / 1e9:.1f} GB free in {probe}; {fits} more capture(s) fit "
-            f"({per_capture / 1e6:.0f} MB each with processing, keeping storage.min_free_mb {cfg.storage.min_free_mb:.0f} MB)"]
+    fits = cap.captures_fit
+    rows = [f"  disk: {cap.free_bytes / 1e9:.1f} GB free in {cap.probe}; {fits} more capture(s) fit "
+            f"({cap.capture_bytes / 1e6:.0f} MB each with processing, keeping storage.min_free_mb {cfg.storage.min_free_mb:.0f} MB)"]
     if fits < DISK_WARN_CAPTURES:
         rows.append(f"  WARNING: disk space for only {fits} more capture(s)")
     return rows

@@ -14,12 +14,12 @@ import asyncio
 import json
 import logging
 import queue
-import shutil
 import smtplib
 import threading
 import time
 import urllib.request
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 from email.message import EmailMessage
 from typing import TYPE_CHECKING, Any
 
@@ -155,19 +155,18 @@ class Alerts(DaemonObserver):
             self.resolve(Alert("waiting", "resolved", self.station_id, "scheduled captures run again", {}))
 
     async def _watch_disk(self) -> None:
-        from plantfuse_station.acquisition.sequence import estimate_capture_bytes
+        from plantfuse_station.acquisition.capacity import disk_capacity
 
         d = self._daemon
         assert d is not None
-        per = max(1, int(estimate_capture_bytes(d.cfg)))
-        reserve = d.cfg.storage.min_free_mb * 1e6
         while True:
             try:
-                free = (await asyncio.to_thread(shutil.disk_usage, d.out_dir)).free
+                cap = await asyncio.to_thread(disk_capacity, d.cfg, Path(d.out_dir), process=bool(d.process))
+                # the same count as `plantfuse status` and the page: the scratch is held back like the reserve
+                self.check_disk(cap.free_bytes, max(1, cap.capture_bytes), cap.reserve_bytes + cap.scratch_bytes)
             except OSError as e:
-                free = 0
                 log.error("alerts: cannot read free disk of %s: %s", d.out_dir, e)
-            self.check_disk(free, per, reserve)
+                self.check_disk(0, 1, 0)
             await asyncio.sleep(self.cfg.disk_check_s)
 
     def check_disk(self, free_bytes: int, capture_bytes: int, reserve_bytes: float) -> None:

@@ -1,10 +1,12 @@
 """The status web page: an aiohttp server on its own thread and event loop.
 
-Pages (server-rendered HTML, one small inline script on the status page that refreshes the
+Pages (server-rendered HTML from the Jinja2 templates in ``monitor/templates``, see
+:mod:`plantfuse_station.monitor.pages`; one small inline script on the status page refreshes the
 live figures from the JSON API; no build chain):
 
-- ``/``: station state, the running capture's phase and progress, next slots, device health,
-  free disk and how many captures still fit, warnings;
+- ``/``: station state, the running capture's phase and progress, the lamps (on/off), next slots,
+  device health with controller flags in words, free disk and how many captures still fit (the
+  count of ``plantfuse status``), warnings; a "simulated time" marker on a simulated clock;
 - ``/captures``: the last captures with thumbnail, outcome, duration, warnings;
 - ``/captures/{id}``: every picture, the traits table, the spectra, downloads (MCAP, PLY, ENVI);
 - ``/plants`` and ``/plants/{id}``: a plant's traits over time (plots) and ``traits.csv``;
@@ -33,17 +35,22 @@ import shutil
 import statistics
 import threading
 import time
-from html import escape
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 from urllib.parse import quote
 
 from aiohttp import web
+from markupsafe import Markup
 
-from plantfuse_station.monitor.catalog import Catalog, CaptureInfo, UnsafePath, capture_bytes_estimate, safe_path
+from drivers.base import Light
+from plantfuse_station.acquisition.capacity import disk_capacity, existing_parent
+from plantfuse_station.monitor.catalog import Catalog, CaptureInfo, UnsafePath, safe_path
 from plantfuse_station.monitor.config import WebConfig, is_loopback
 from plantfuse_station.monitor.observer import DaemonObserver
+from plantfuse_station.monitor.health_words import explain_health
+from plantfuse_station.monitor.pages import render
 from plantfuse_station.monitor.svg import band_chart, line_chart
+from plantfuse_station.recordings.schemas import TOPIC_LIGHTS
 
 if TYPE_CHECKING:  # pragma: no cover
     from plantfuse_station.operation.daemon import Daemon
@@ -62,65 +69,6 @@ TRAIT_PLOTS = [  # key, title, axis label, note (reference), smallest y span sho
     ("ci_red_edge", "Chlorophyll index red-edge", "CI red-edge (1)", "R800/R710 − 1; Gitelson et al. 2003", 0.05),
     ("rep_nm", "Red-edge position", "REP (nm)", "linear four-point method; Guyot & Baret 1988", 1.0),
 ]
-
-CSS = """
-body{font-family:system-ui,-apple-system,Segoe UI,Roboto,sans-serif;margin:0;color:#222;background:#fafafa}
-header{background:#1b4d2e;color:#fff;padding:.6rem 1rem;display:flex;gap:1rem;flex-wrap:wrap;align-items:baseline}
-header a{color:#fff;text-decoration:none;margin-right:.8rem}header h1{font-size:1.1rem;margin:0}
-main{padding:1rem;max-width:1100px;margin:auto}
-.cards{display:grid;grid-template-columns:repeat(auto-fit,minmax(240px,1fr));gap:.8rem}
-.card{background:#fff;border:1px solid #ddd;border-radius:6px;padding:.7rem}
-.card h2{font-size:1rem;margin:.1rem 0 .5rem}
-table{border-collapse:collapse;width:100%;font-size:.9rem}th,td{text-align:left;padding:.25rem .4rem;border-bottom:1px solid #eee}
-td.num,th.num{text-align:right;font-variant-numeric:tabular-nums}
-.tablewrap{overflow-x:auto}
-progress{width:100%;height:1.2rem}
-.state{font-weight:bold;text-transform:uppercase}
-.outcome-completed{color:#1b7837}.outcome-failed,.outcome-aborted,.outcome-refused{color:#b2182b}
-.outcome-incomplete{color:#e08214}
-.warn{color:#8a4b00;background:#fff4e0;border-left:3px solid #e08214;padding:.3rem .5rem;margin:.3rem 0}
-.thumb{width:96px;height:64px;object-fit:contain;background:#eee}
-.pictures{display:grid;grid-template-columns:repeat(auto-fit,minmax(280px,1fr));gap:.8rem}
-.pictures figure{margin:0;background:#fff;border:1px solid #ddd;padding:.4rem}
-.pictures img{width:100%;height:auto}
-.charts{display:grid;grid-template-columns:repeat(auto-fit,minmax(320px,1fr));gap:.8rem}
-svg.chart{width:100%;height:auto;background:#fff;border:1px solid #ddd}
-svg .frame{fill:none;stroke:#999}svg .grid{stroke:#eee}svg .tick{font-size:11px;fill:#444}
-svg .axis{font-size:12px;fill:#222}svg .title{font-size:13px;font-weight:bold}svg .empty{fill:#888}
-.note{font-size:.8rem;color:#555;margin:.2rem 0 .6rem}
-"""
-
-STATUS_JS = """
-(function(){
-  const every = %(refresh_ms)d;
-  const url = "api/status";
-  function txt(id, v){ const e = document.getElementById(id); if (e) e.textContent = v; }
-  async function tick(){
-    try {
-      const r = await fetch(url, {credentials: "same-origin", cache: "no-store"});
-      if (r.ok) {
-        const s = await r.json();
-        txt("state", s.state);
-        const p = s.progress;
-        const bar = document.getElementById("progress");
-        if (p && s.current) {
-          bar.value = p.fraction; bar.hidden = false;
-          txt("phase", p.phase); txt("percent", Math.round(100 * p.fraction) + " %%");
-          txt("detail", p.detail); txt("current", s.current.plant_id + " (" + s.current.source + ")");
-        } else {
-          bar.hidden = true; txt("phase", "-"); txt("percent", ""); txt("detail", ""); txt("current", "none");
-        }
-        txt("disk", s.disk.free_gb.toFixed(1) + " GB free");
-        txt("fit", s.disk.captures_fit === null ? "?" : String(s.disk.captures_fit));
-        txt("updated", s.updated_utc || "");
-      }
-    } catch (e) { txt("updated", "no answer from the station"); }
-    setTimeout(tick, every);
-  }
-  setTimeout(tick, every);
-})();
-"""
-
 
 class WebRefused(ValueError):
     """The web section asks for something unsafe (non-loopback without a token, ...)."""
@@ -155,16 +103,10 @@ def parse_host_port(value: str, default_port: int) -> tuple[str, int]:
     return host, port
 
 
-def _num(v: Any, digits: int = 3) -> str:
-    if v is None or (isinstance(v, float) and not math.isfinite(v)):
-        return "–"
-    if isinstance(v, float):
-        return f"{v:.{digits}g}" if abs(v) < 1e4 else f"{v:.0f}"
-    return str(v)
-
-
 class WebServer(DaemonObserver):
     """The page as a daemon observer; ``start`` binds (``port`` 0: any free one, see ``.port``)."""
+
+    wants_records = True  # the lamp switchings a capture records, for the lamp card
 
     def __init__(self, cfg: WebConfig, out_dir: Path | None = None, station_cfg: Any = None) -> None:
         check_web_config(cfg)
@@ -182,7 +124,7 @@ class WebServer(DaemonObserver):
         self._loop: asyncio.AbstractEventLoop | None = None
         self._runner: web.AppRunner | None = None
         self._health_task: asyncio.Task | None = None
-        self._capture_bytes = 0
+        self._lamps: dict[str, dict[str, Any]] = {}
 
     # ------------------------------------------------------------------ observer side (daemon loop)
     async def start(self, daemon: Daemon) -> None:
@@ -199,8 +141,6 @@ class WebServer(DaemonObserver):
         assert self.out_dir is not None
         self.out_dir.mkdir(parents=True, exist_ok=True)
         self.catalog = Catalog(self.out_dir)
-        if self.station_cfg is not None:
-            self._capture_bytes = capture_bytes_estimate(self.station_cfg)
         ready = threading.Event()
         err: list[BaseException] = []
         self._thread = threading.Thread(target=self._thread_main, args=(ready, err), name="web", daemon=True)
@@ -235,8 +175,18 @@ class WebServer(DaemonObserver):
         self._progress = {"plant_id": plant_id, "phase": phase, "fraction": round(float(fraction), 4),
                           "detail": detail, "wall_ns": time.time_ns()}
 
+    def on_record(self, item: tuple) -> None:
+        """A lamp switched during a capture (``("json", "/lights", payload, time_ns)``)."""
+        if item[0] == "json" and item[1] == TOPIC_LIGHTS and isinstance(item[2], dict) and "name" in item[2]:
+            self._set_lamp(str(item[2]["name"]), bool(item[2].get("on")), "as the capture recorded it")
+
+    def _set_lamp(self, name: str, on: bool | None, source: str) -> None:
+        state = "unknown" if on is None else ("on" if on else "off")
+        self._lamps = {**self._lamps, name: {"on": on, "state": state, "source": source, "wall_ns": time.time_ns()}}
+
     async def _poll_health(self) -> None:
-        """Device health every 30 s while no capture holds the hardware (never during one)."""
+        """Device health and lamp states every 30 s while no capture holds the hardware (never
+        during one: then the lamps come from the capture's own records)."""
         assert self._daemon is not None
         while True:
             d = self._daemon
@@ -245,9 +195,14 @@ class WebServer(DaemonObserver):
                 for name, dev in d.station.devices().items():
                     try:
                         h = await asyncio.wait_for(dev.health(), 5.0)
-                        out[name] = {"ok": bool(h.ok), "detail": h.detail}
+                        out[name] = {"ok": bool(h.ok), "detail": h.detail, "values": _plain(h.values)}
                     except Exception as e:  # noqa: BLE001
                         out[name] = {"ok": False, "detail": f"{type(e).__name__}: {e}"}
+                    if isinstance(dev, Light):
+                        try:
+                            self._set_lamp(name, await asyncio.wait_for(dev.is_on(), 5.0), "read from the relay")
+                        except Exception:  # noqa: BLE001
+                            self._set_lamp(name, None, "the relay did not answer")
                 self._health = out
             await asyncio.sleep(30.0)
 
@@ -331,24 +286,29 @@ class WebServer(DaemonObserver):
 
     # ------------------------------------------------------------------ data
     def disk(self) -> dict[str, Any]:
+        """Free disk and the captures that still fit, counted as ``plantfuse status`` counts them."""
         assert self.out_dir is not None
+        if self.station_cfg is None:
+            try:
+                u = shutil.disk_usage(existing_parent(self.out_dir))
+            except OSError:
+                return {"free_gb": None, "total_gb": None, "captures_fit": None}
+            return {"free_gb": round(u.free / 1e9, 2), "total_gb": round(u.total / 1e9, 2), "captures_fit": None}
+        process = bool(getattr(self._daemon, "process", True))
         try:
-            u = shutil.disk_usage(self.out_dir)
+            return disk_capacity(self.station_cfg, self.out_dir, process=process).to_dict()
         except OSError:
-            return {"free_gb": float("nan"), "total_gb": float("nan"), "captures_fit": None}
-        fit = None
-        if self._capture_bytes > 0 and self.station_cfg is not None:
-            reserve = self.station_cfg.storage.min_free_mb * 1e6
-            fit = max(0, int((u.free - reserve) // self._capture_bytes))
-        return {"free_gb": round(u.free / 1e9, 2), "total_gb": round(u.total / 1e9, 2), "captures_fit": fit,
-                "capture_mb": round(self._capture_bytes / 1e6, 1)}
+            return {"free_gb": None, "total_gb": None, "captures_fit": None}
 
     def status_doc(self) -> dict[str, Any]:
         st = dict(self._status)
         prog = self._progress
         st["progress"] = prog if st.get("current") else None
         st["disk"] = self.disk()
-        st["devices"] = dict(self._health)
+        st["devices"] = {name: {**h, **explain_health(bool(h.get("ok")), str(h.get("detail") or ""),
+                                                      h.get("values")).to_dict()}
+                         for name, h in self._health.items()}
+        st["lamps"] = dict(self._lamps)
         warnings: list[str] = []
         fit = st["disk"]["captures_fit"]
         if fit is not None and fit < 3:
@@ -356,6 +316,8 @@ class WebServer(DaemonObserver):
         for name, h in st["devices"].items():
             if not h.get("ok"):
                 warnings.append(f"{name}: {h.get('detail') or 'not healthy'}")
+            elif h["level"] == "warning":
+                warnings.append(f"{name}: {'; '.join(h['explained'])}")
         for rec in (st.get("last") or [])[-3:]:
             if rec.get("outcome") not in ("completed", None):
                 warnings.append(f"capture {rec.get('capture_id')}: {rec.get('outcome')} {rec.get('reason') or ''}".strip())
@@ -367,96 +329,38 @@ class WebServer(DaemonObserver):
     async def _catalog(self, fn, *args):
         return await asyncio.to_thread(fn, *args)
 
-    # ------------------------------------------------------------------ html helpers
-    def _page(self, title: str, body: str, script: str = "") -> web.Response:
-        sid = escape(str(self._status.get("station_id", "")))
-        html = (f'<!doctype html><html lang="en"><head><meta charset="utf-8">'
-                f'<meta name="viewport" content="width=device-width, initial-scale=1">'
-                f'<title>{escape(title)} · {sid}</title><style>{CSS}</style></head><body>'
-                f'<header><h1>{sid}</h1><nav><a href="/">status</a><a href="/captures">captures</a>'
-                f'<a href="/plants">plants</a></nav></header><main>{body}</main>'
-                + (f"<script>{script}</script>" if script else "") + "</body></html>")
+    # ------------------------------------------------------------------ html
+    def _page(self, template: str, title: str, **context: Any) -> web.Response:
+        html = render(template, title=title, station_id=str(self._status.get("station_id", "")),
+                      simulated_time=bool(self._status.get("simulated_time")), **context)
         return web.Response(text=html, content_type="text/html")
-
-    @staticmethod
-    def _file_url(rel: str) -> str:
-        return "/files/" + quote(rel)
 
     # ------------------------------------------------------------------ pages
     async def page_status(self, request: web.Request) -> web.Response:
         s = self.status_doc()
-        p = s.get("progress")
-        cur = s.get("current")
-        nxt = "".join(f"<tr><td>{escape(str(n.get('due_utc', '')))}</td><td>{escape(str(n.get('entry', '')))}</td>"
-                      f"<td>{escape(', '.join(map(str, n.get('plants') or [])))}</td></tr>"
-                      for n in (s.get("next") or [])[:5]) or '<tr><td colspan="3">no schedule</td></tr>'
-        dev = "".join(f"<tr><td>{escape(k)}</td><td>{'ok' if v.get('ok') else 'PROBLEM'}</td>"
-                      f"<td>{escape(str(v.get('detail', '')))}</td></tr>" for k, v in s["devices"].items()) \
-            or '<tr><td colspan="3">not checked yet</td></tr>'
-        warn = "".join(f'<div class="warn">{escape(w)}</div>' for w in s["warnings"]) or "<p>none</p>"
-        last = "".join(f'<tr><td><a href="/captures/{quote(str(r.get("capture_id", "")))}">'
-                       f'{escape(str(r.get("capture_id", "")))}</a></td>'
-                       f'<td class="outcome-{escape(str(r.get("outcome")))}">{escape(str(r.get("outcome")))}</td></tr>'
-                       for r in reversed((s.get("last") or [])[-5:])) or '<tr><td colspan="2">none yet</td></tr>'
-        d = s["disk"]
-        body = f"""
-<div class="cards">
-<section class="card"><h2>Station</h2><p>state: <span id="state" class="state">{escape(str(s.get('state')))}</span></p>
-<p>capture: <span id="current">{escape(f"{cur['plant_id']} ({cur['source']})") if cur else 'none'}</span></p>
-<progress id="progress" max="1" value="{p['fraction'] if p else 0}" {'' if p and cur else 'hidden'}></progress>
-<p><span id="phase">{escape(p['phase']) if p and cur else '-'}</span> <span id="percent">{f"{100 * p['fraction']:.0f} %" if p and cur else ''}</span>
-<span id="detail">{escape(p['detail']) if p and cur else ''}</span></p>
-<p class="note">updated <span id="updated">{escape(str(s.get('updated_utc', '')))}</span></p></section>
-<section class="card"><h2>Disk</h2><p id="disk">{d['free_gb']:.1f} GB free</p>
-<p>captures that still fit: <b id="fit">{d['captures_fit'] if d['captures_fit'] is not None else '?'}</b>
-<span class="note">({d.get('capture_mb', '?')} MB each, keeping the reserve)</span></p></section>
-<section class="card"><h2>Next slots</h2><table>{nxt}</table></section>
-<section class="card"><h2>Devices</h2><table>{dev}</table></section>
-<section class="card"><h2>Warnings</h2>{warn}</section>
-<section class="card"><h2>Last captures</h2><table>{last}</table></section>
-</div>"""
-        return self._page("status", body, STATUS_JS % {"refresh_ms": int(self.cfg.refresh_s * 1000)})
+        p, cur = s.get("progress"), s.get("current")
+        return self._page("status.html", "status", s=s, p=p, cur=cur, running=bool(p and cur),
+                          next=(s.get("next") or [])[:5], devices=s["devices"], lamps=s["lamps"], d=s["disk"],
+                          last=list(reversed((s.get("last") or [])[-5:])),
+                          refresh_ms=int(self.cfg.refresh_s * 1000))
 
     async def page_captures(self, request: web.Request) -> web.Response:
         assert self.catalog is not None
         caps = await self._catalog(self.catalog.captures, self.cfg.captures_listed)
-        rows = []
-        for c in caps:
-            thumb = (f'<img class="thumb" loading="lazy" alt="preview of {escape(c.capture_id)}" '
-                     f'src="{self._file_url(c.thumbnail)}">' if c.thumbnail else "")
-            nwarn = len(c.warnings) + sum(len(v) for v in c.processing_warnings.values()) + len(c.processing_errors)
-            rows.append(f'<tr><td>{thumb}</td><td><a href="/captures/{quote(c.capture_id)}">{escape(c.capture_id)}</a>'
-                        f'<br><a href="/plants/{quote(c.plant_id)}">{escape(c.plant_id)}</a></td>'
-                        f'<td>{escape(c.started_utc or "")}</td>'
-                        f'<td class="outcome-{escape(c.outcome)}">{escape(c.outcome)}</td>'
-                        f'<td class="num">{_num(c.duration_s)}</td><td class="num">{nwarn}</td></tr>')
-        body = ('<h2>Captures</h2><div class="tablewrap"><table id="captures"><tr><th></th><th>capture / plant</th>'
-                '<th>started (UTC)</th><th>outcome</th><th class="num">duration (s)</th><th class="num">warnings</th>'
-                '</tr>' + "".join(rows) + "</table></div>")
-        return self._page("captures", body)
+        rows = [{"capture_id": c.capture_id, "plant_id": c.plant_id, "thumbnail": c.thumbnail,
+                 "started_utc": c.started_utc, "outcome": c.outcome, "duration_s": c.duration_s,
+                 "n_warnings": len(c.warnings) + sum(len(v) for v in c.processing_warnings.values())
+                 + len(c.processing_errors)} for c in caps]
+        return self._page("captures.html", "captures", caps=rows)
 
     async def page_capture(self, request: web.Request) -> web.Response:
         assert self.catalog is not None
         c = await self._catalog(self.catalog.capture, request.match_info["cid"])
         if c is None:
             raise web.HTTPNotFound(text="no such capture")
-        pics = "".join(f'<figure><img alt="{escape(Path(i).name)}" src="{self._file_url(i)}">'
-                       f'<figcaption>{escape(Path(i).name)}</figcaption></figure>' for i in c.images) \
-            or "<p>no pictures (no processing products)</p>"
-        warn = "".join(f'<div class="warn">{escape(w)}</div>' for w in
-                       [*c.warnings, *c.safe_errors, *(f"{k}: {v}" for k, v in c.processing_errors.items()),
-                        *(f"{k}: {w}" for k, ws in c.processing_warnings.items() for w in ws)])
+        warnings = [*c.warnings, *c.safe_errors, *(f"{k}: {v}" for k, v in c.processing_errors.items()),
+                    *(f"{k}: {w}" for k, ws in c.processing_warnings.items() for w in ws)]
         q = c.quantity or "?"
-        trows = "".join(f'<tr><td>{r.leaf_id}</td><td class="num">{_num(r.area_cm2)}</td>'
-                        f'<td class="num">{_num(r.inclination_deg)}</td><td class="num">{_num(r.ndvi)}</td>'
-                        f'<td class="num">{_num(r.pri)}</td><td class="num">{_num(r.ci_red_edge)}</td>'
-                        f'<td class="num">{_num(r.rep_nm, 4)}</td></tr>' for r in c.leaves)
-        traits = ('<div class="tablewrap"><table id="traits"><tr><th>leaf</th><th class="num">area (cm²)</th>'
-                  '<th class="num">inclination (deg)</th><th class="num">NDVI</th><th class="num">PRI</th>'
-                  '<th class="num">CI red-edge</th><th class="num">REP (nm)</th></tr>' + trows + "</table></div>"
-                  f'<p class="note">indices from each leaf\'s mean spectrum ({escape(q)})'
-                  + ("; not corrected reflectance: compare between captures with care" if q != "reflectance" else "")
-                  + "</p>") if c.leaves else "<p>no traits (the traits stage did not run or found no leaves)</p>"
         spectra = ""
         if c.leaf_spectra and c.wavelengths_nm:
             cols = list(zip(*c.leaf_spectra))
@@ -467,23 +371,13 @@ class WebServer(DaemonObserver):
                                  title="Leaf spectra: median and interquartile range",
                                  note=f"n = {len(c.leaf_spectra)} leaves (mask: leaf points of the traits stage); "
                                       f"each leaf's mean spectrum")
-        dl = "".join(f'<li><a href="{self._file_url(rel)}" download>{escape(kind)}: {escape(Path(rel).name)}</a></li>'
-                     for kind, rel in c.downloads)
-        dur = f"{c.duration_s:.1f} s" if c.duration_s else "?"
-        body = (f'<h2>{escape(c.capture_id)}</h2><p>plant <a href="/plants/{quote(c.plant_id)}">{escape(c.plant_id)}'
-                f'</a> · started {escape(c.started_utc or "?")} · <span class="outcome-{escape(c.outcome)}">'
-                f'{escape(c.outcome)}</span> {escape(c.reason)} · {dur} · {c.lines_recorded} lines, '
-                f'{c.lines_lost} lost</p>{warn}<h3>Pictures</h3><div class="pictures">{pics}</div>'
-                f'<h3>Traits</h3>{traits}{spectra}<h3>Downloads</h3><ul id="downloads">{dl}</ul>')
-        return self._page(c.capture_id, body)
+        return self._page("capture.html", c.capture_id, c=c, warnings=warnings, quantity=q, spectra=Markup(spectra),
+                          duration=f"{c.duration_s:.1f} s" if c.duration_s else "?")
 
     async def page_plants(self, request: web.Request) -> web.Response:
         assert self.catalog is not None
         plants = await self._catalog(self.catalog.plants)
-        rows = "".join(f'<tr><td><a href="/plants/{quote(p)}">{escape(p)}</a></td><td class="num">{n}</td></tr>'
-                       for p, n in sorted(plants.items()))
-        return self._page("plants", f'<h2>Plants</h2><table><tr><th>plant</th><th class="num">captures</th></tr>'
-                                    f'{rows}</table>')
+        return self._page("plants.html", "plants", plants=sorted(plants.items()))
 
     def _plant_series(self, caps: list[CaptureInfo]) -> list[dict[str, Any]]:
         out = []
@@ -507,18 +401,10 @@ class WebServer(DaemonObserver):
             x = [r["time_ns"] / 1e9 for r in rows]
             labels = [str(r["time_utc"]).replace("T", " ").rstrip("Z") for r in rows]
             for key, title, ylab, note, span in TRAIT_PLOTS:
-                charts.append(line_chart(x, {title: [r.get(key, float("nan")) for r in rows]}, x_labels=labels,
-                                         y_label=ylab, title=title, note=note, css_id=f"chart-{key}", min_span=span))
-        caplist = "".join(f'<li><a href="/captures/{quote(c.capture_id)}">{escape(c.capture_id)}</a> '
-                          f'<span class="outcome-{escape(c.outcome)}">{escape(c.outcome)}</span></li>' for c in caps)
-        nonrefl = any(r["quantity"] != "reflectance" for r in rows)
-        body = (f'<h2>Plant {escape(pid)}</h2><p>{len(caps)} captures, {len(rows)} with traits · '
-                f'<a href="/plants/{quote(pid)}/traits.csv" download>traits over time (CSV)</a></p>'
-                + ('<div class="warn">some spectra are not corrected reflectance: their indices are indicative only'
-                   '</div>' if nonrefl else "")
-                + f'<div class="charts">{"".join(charts) or "<p>no traits yet</p>"}</div>'
-                f'<h3>Captures</h3><ul>{caplist}</ul>')
-        return self._page(f"plant {pid}", body)
+                charts.append(Markup(line_chart(x, {title: [r.get(key, float("nan")) for r in rows]}, x_labels=labels,
+                                         y_label=ylab, title=title, note=note, css_id=f"chart-{key}", min_span=span)))
+        return self._page("plant.html", f"plant {pid}", pid=pid, caps=caps, n_traits=len(rows), charts=charts,
+                          not_reflectance=any(r["quantity"] != "reflectance" for r in rows))
 
     async def plant_csv(self, request: web.Request) -> web.Response:
         assert self.catalog is not None
@@ -600,6 +486,19 @@ class WebServer(DaemonObserver):
             return web.json_response({"ok": False, "error": "this daemon cannot cancel a single capture"}, status=501)
         self._daemon_loop.call_soon_threadsafe(cancel, "cancelled on the web page")
         return web.json_response({"ok": True}, status=202)
+
+
+def _plain(values: dict[str, Any]) -> dict[str, Any]:
+    """Health values the JSON API can carry (numbers, text, lists of them)."""
+    out: dict[str, Any] = {}
+    for k, v in (values or {}).items():
+        if isinstance(v, (str, int, float, bool)) or v is None:
+            out[k] = v
+        elif isinstance(v, (list, tuple)):
+            out[k] = [x if isinstance(x, (str, int, float, bool)) else str(x) for x in v]
+        else:
+            out[k] = str(v)
+    return out
 
 
 def _quantile(vals, q: float) -> float:
