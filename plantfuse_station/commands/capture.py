@@ -1,4 +1,5 @@
-"""``plantfuse capture``: capture one plant now, wait for its processing, print the paths.
+"""``plantfuse capture``: capture one plant now, wait for its processing, print a summary
+(``--list-products``: every product file).
 
 If the station's daemon is running, the request is queued through its control socket (the
 daemon owns the hardware; this command never fights it), else the capture runs here.
@@ -10,8 +11,8 @@ import argparse
 import asyncio
 import json
 import sys
-from pathlib import Path
 
+from plantfuse_station.commands.capture_summary import format_capture_result
 from plantfuse_station.config import ConfigError, load_station
 from plantfuse_station.exit_codes import Exit, capture_exit_code
 
@@ -27,63 +28,25 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--realtime", action="store_true", help="sim stations: pace like the real station")
     p.add_argument("--socket", default=None, help="daemon control socket (default: per-user runtime dir)")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
+    p.add_argument("--list-products", action="store_true",
+                   help="list every product file (default: a summary with the main files and pictures)")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=run_capture_command)
 
 
-def _print_result(res: dict, as_json: bool) -> int:
-    """Print a capture result (paths, acquisition and processing outcomes apart); the exit code
-    (:mod:`plantfuse_station.exit_codes`), also when the terminal is gone (SIGHUP)."""
+def _print_result(res: dict, as_json: bool, list_products: bool = False) -> int:
+    """Print a capture result (:mod:`plantfuse_station.commands.capture_summary`: a summary, or
+    every product with ``list_products``); the exit code (:mod:`plantfuse_station.exit_codes`),
+    also when the terminal is gone (SIGHUP)."""
     code = capture_exit_code(res)
     try:
-        _print(res, as_json, code)
+        if as_json:
+            print(json.dumps({**res, "exit_code": int(code)}, indent=2))
+        else:
+            print("\n".join(format_capture_result(res, list_products)))
     except OSError:  # a closed terminal: the outcome is in the MCAP and the exit code
         pass
     return code
-
-
-def _print(res: dict, as_json: bool, code: int) -> None:
-    if as_json:
-        print(json.dumps({**res, "exit_code": int(code)}, indent=2))
-        return
-    o = res["outcome"]
-    where = f" in phase {o['phase']}" if o.get("phase") and o["outcome"] in ("aborted", "failed") else ""
-    print(f"capture {o['capture_id'] or '-'}: acquisition {o['outcome']}{where}"
-          + (f" ({o['reason']})" if o["reason"] else ""))
-    if o.get("family") == "pushbroom" and o["outcome"] != "refused" and o.get("lines_recorded") is not None:
-        print(f"  lines: {o['lines_recorded']} recorded ({o['lines_expected']} expected), "
-              f"{o['lines_lost']} lost, {o['lines_late']} late")
-    for name, why in sorted(o.get("devices_unavailable", {}).items()):
-        print(f"  device {name}: {why}")
-    for w in o.get("warnings", []):
-        print(f"  warning: {w}")
-    for problem in o.get("safe_errors", []):
-        print(f"  SAFETY: {problem}")
-    processing = res.get("processing_outcome", "")
-    if processing and processing != "not requested":
-        failed = sorted(res.get("processing_errors", {}))
-        print(f"  processing: {processing}" + (f" ({', '.join(failed)} failed)" if failed else "")
-              + (f" ({res['processing_aborted']})" if res.get("processing_aborted") else ""))
-    if res.get("mcap_path"):
-        print(f"  MCAP:      {res['mcap_path']}")
-    if res.get("products_dir"):
-        print(f"  products:  {res['products_dir']}")
-    for key, path in sorted(res.get("product_files", {}).items()):
-        print(f"    {key}: {path}")
-    if res.get("products_mcap"):
-        print(f"    products MCAP: {res['products_mcap']}")
-    for stage, err in sorted(res.get("processing_errors", {}).items()):
-        print(f"  stage {stage} failed: {_one_line(err)}")
-    for stage, msgs in sorted(res.get("processing_warnings", {}).items()):
-        for msg in msgs:
-            print(f"  stage {stage} warning: {msg}")
-    if res.get("products_dir") and res.get("processing_errors"):
-        print(f"  (stage tracebacks: {Path(res['products_dir']) / 'capture.log'})")
-
-
-def _one_line(text: str) -> str:
-    line = str(text).strip().splitlines()[0] if str(text).strip() else ""
-    return line if len(line) <= 300 else line[:297] + "..."
 
 
 def run_capture_command(args: argparse.Namespace) -> int:
@@ -135,9 +98,9 @@ def run_capture_command(args: argparse.Namespace) -> int:
         if not reply.get("ok"):
             print(f"daemon refused the capture: {reply.get('error')}", file=sys.stderr)
             return Exit.DAEMON
-        return _print_result(reply["result"], args.json)
+        return _print_result(reply["result"], args.json, args.list_products)
     from plantfuse_station.acquisition.capture import capture_once
 
     res = capture_once(cfg, plant, out, process=not args.no_process, virtual=not args.realtime,
                        progress=not args.no_progress and not args.json, position=args.position)
-    return _print_result(res.to_dict(), args.json)
+    return _print_result(res.to_dict(), args.json, args.list_products)

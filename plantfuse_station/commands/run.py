@@ -65,6 +65,9 @@ def run_daemon(args: argparse.Namespace) -> int:
     except ValueError as e:
         print(f"plantfuse run: {e}", file=sys.stderr)
         return 2
+    from plantfuse_station.commands.daemon_terminal import TerminalReport
+
+    observers.append(TerminalReport(observers))  # last: the others' ports are bound when it prints
     virtual = cfg.is_simulated and not args.realtime
     if virtual:
         print(f"{cfg.station_id}: simulated station on virtual time (--realtime for real time)", file=sys.stderr)

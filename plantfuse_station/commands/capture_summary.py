@@ -1,0 +1,124 @@
+"""What ``plantfuse capture`` prints: a short summary by default, every product with
+``--list-products``.
+
+The summary says the outcome, the counts (lines or views recorded, products, warnings), where
+the MCAP and the products are, the main data files and the three pictures worth opening first;
+problems (failed stages, safety, lost lines) are always printed in full.
+"""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+from typing import Any
+
+#: pictures to open first, best first (a key's stem; per-view variants rank with their kind)
+PICTURE_RANK = ("plant", "leaf_spectra", "correction_quicklook", "quicklook", "depth", "preview_rgb", "preview_depth")
+#: the data files a person opens next, by product key (per-view variants are not listed here)
+DATA_KEYS = (("multiview_ply", "point cloud (all views)"), ("cloud_ply", "point cloud"),
+             ("traits_csv", "traits"), ("cube_hdr", "cube (ENVI)"))
+SUMMARY_PICTURES = 3
+
+
+def _kind(stem: str) -> tuple[int, str, int]:
+    """(rank of the picture's kind, the kind, 1 for a per-view variant): ``preview_view03_rgb`` is
+    a ``preview_rgb``, ``plant_view2`` a ``plant``; unknown kinds rank last, each its own."""
+    base = re.sub(r"_view\d+", "", stem)
+    rank = PICTURE_RANK.index(base) if base in PICTURE_RANK else len(PICTURE_RANK)
+    return rank, base, int(base != stem)
+
+
+def pictures_worth_opening(product_files: dict[str, Any], n: int = SUMMARY_PICTURES) -> list[Path]:
+    """At most ``n`` PNGs, one per kind: the plant figure, the leaf spectra, the correction or
+    fusion quick look, ... (a whole-plant picture before a single view's)."""
+    pngs = sorted((Path(p) for p in product_files.values() if str(p).lower().endswith(".png")),
+                  key=lambda p: (_kind(p.stem), p.name))
+    out: list[Path] = []
+    kinds: set[str] = set()
+    for p in pngs:
+        kind = _kind(p.stem)[1]
+        if kind in kinds:
+            continue
+        kinds.add(kind)
+        out.append(p)
+        if len(out) == n:
+            break
+    return out
+
+
+def _counts(o: dict[str, Any]) -> str:
+    if o.get("family") == "pushbroom" and o.get("lines_recorded") is not None:
+        return (f"lines: {o['lines_recorded']} recorded ({o.get('lines_expected')} expected), "
+                f"{o.get('lines_lost', 0)} lost, {o.get('lines_late', 0)} late")
+    if o.get("views_expected"):
+        return f"views: {o.get('views_recorded', 0)} of {o['views_expected']} recorded"
+    return ""
+
+
+def _rel(path: Any, base: Path | None) -> str:
+    p = Path(path)
+    if base is not None:
+        try:
+            return str(p.relative_to(base))
+        except ValueError:
+            pass
+    return str(p)
+
+
+def format_capture_result(res: dict[str, Any], list_products: bool = False) -> list[str]:
+    """The lines ``plantfuse capture`` prints for a result (:meth:`CaptureResult.to_dict`)."""
+    o = res["outcome"]
+    rows: list[str] = []
+    where = f" in phase {o['phase']}" if o.get("phase") and o["outcome"] in ("aborted", "failed") else ""
+    counts = _counts(o) if o["outcome"] != "refused" else ""
+    head = f"capture {o['capture_id'] or '-'}: acquisition {o['outcome']}{where}" + (
+        f" ({o['reason']})" if o["reason"] else "")
+    if counts and o["outcome"] in ("aborted", "failed", "incomplete") and o.get("views_expected"):
+        head += f"; {counts.removeprefix('views: ')}"  # an aborted snapshot capture says what it kept
+    rows.append(head)
+    if counts:
+        rows.append(f"  {counts}")
+    for name, why in sorted(o.get("devices_unavailable", {}).items()):
+        rows.append(f"  device {name}: {why}")
+    for w in o.get("warnings", []):
+        rows.append(f"  warning: {w}")
+    for problem in o.get("safe_errors", []):
+        rows.append(f"  SAFETY: {problem}")
+    files: dict[str, Any] = res.get("product_files", {}) or {}
+    processing = res.get("processing_outcome", "")
+    if processing and processing != "not requested":
+        failed = sorted(res.get("processing_errors", {}))
+        nwarn = sum(len(v) for v in (res.get("processing_warnings") or {}).values())
+        rows.append(f"  processing: {processing}" + (f" ({', '.join(failed)} failed)" if failed else "")
+                    + (f" ({res['processing_aborted']})" if res.get("processing_aborted") else "")
+                    + f"; {len(files)} product files" + (f", {nwarn} stage warning(s)" if nwarn else ""))
+    if res.get("mcap_path"):
+        rows.append(f"  MCAP:      {res['mcap_path']}")
+    base = Path(res["products_dir"]) if res.get("products_dir") else None
+    if base is not None:
+        rows.append(f"  products:  {base}")
+    if list_products:
+        rows.extend(f"    {key}: {path}" for key, path in sorted(files.items()))
+        if res.get("products_mcap"):
+            rows.append(f"    products MCAP: {res['products_mcap']}")
+    elif files:
+        for key, what in DATA_KEYS:
+            if key in files:
+                rows.append(f"    {what}: {_rel(files[key], base)}")
+        pictures = pictures_worth_opening(files)
+        if pictures:
+            rows.append("  open first:")
+            rows.extend(f"    {_rel(p, base)}" for p in pictures)
+        rows.append(f"  (all {len(files)} product files: --list-products)")
+    for stage, err in sorted(res.get("processing_errors", {}).items()):
+        rows.append(f"  stage {stage} failed: {_one_line(err)}")
+    for stage, msgs in sorted((res.get("processing_warnings") or {}).items()):
+        rows.extend(f"  stage {stage} warning: {msg}" for msg in msgs)
+    if base is not None and res.get("processing_errors"):
+        rows.append(f"  (stage tracebacks: {base / 'capture.log'})")
+    return rows
+
+
+def _one_line(text: str) -> str:
+    line = str(text).strip().splitlines()[0] if str(text).strip() else ""
+    return line if len(line) <= 300 else line[:297] + "..."
