@@ -11,14 +11,86 @@ than one series.
 from __future__ import annotations
 
 import os
+from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from .cloud import SpectralCloud
 
+if TYPE_CHECKING:  # pragma: no cover
+    from matplotlib.figure import Figure
+
 TRUE_COLOUR_NM = (640.0, 550.0, 460.0)  # red, green, blue
 MAX_BAND_OFFSET_NM = 25.0  # a "true" colour band must lie this close to its target
+ROBUST_PERCENTILES = (1.0, 99.0)  # colour ranges: a few stray points must not set the scale
+
+
+@dataclass(frozen=True)
+class Caption:
+    """Which capture a picture shows: its id, the plant, the view (None: the whole capture) and the
+    station family (``pushbroom``: one linear scan; ``snapshot``: views around a rotary holder)."""
+
+    capture_id: str = ""
+    plant_id: str = ""
+    view: int | None = None
+    views: int = 1
+    family: str = "pushbroom"
+
+    def line(self) -> str:
+        """``capture C · plant P · view 3 of 15`` (``one scan`` on a pushbroom station, ``all 15
+        views`` for a merged picture)."""
+        if self.family == "pushbroom":
+            where = "one scan"
+        elif self.view is None:
+            where = f"all {self.views} views" if self.views > 1 else "one view"
+        else:
+            where = f"view {self.view} of {self.views}"
+        return f"capture {self.capture_id or '?'} · plant {self.plant_id or '?'} · {where}"
+
+    def for_view(self, view: int) -> Caption:
+        return Caption(self.capture_id, self.plant_id, view, self.views, self.family)
+
+
+def robust_range(values: np.ndarray, percentiles: tuple[float, float] = ROBUST_PERCENTILES) -> tuple[float, float]:
+    """The colour range of ``values``: their 1st and 99th percentile (finite values only), widened to
+    a non-empty span."""
+    v = np.asarray(values, float)
+    v = v[np.isfinite(v)]
+    if v.size == 0:
+        return 0.0, 1.0
+    lo, hi = (float(x) for x in np.percentile(v, percentiles))
+    return (lo, hi) if hi > lo else (lo - 0.5, hi + 0.5)
+
+
+def _suptitle(fig: Figure, what: str, caption: Caption | None, title: str = "") -> None:
+    """Two lines on top of every picture: what it shows, and which capture, plant and view."""
+    head = title or what
+    fig.suptitle(head + (f"\n{caption.line()}" if caption is not None else ""), fontsize=11)
+
+
+def _new_figure(figsize: tuple[float, float], dpi: int = 100) -> Figure:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from matplotlib.figure import Figure
+
+    return Figure(figsize=figsize, dpi=dpi, layout="constrained")
+
+
+def _axis_labels(frame: str, family: str) -> tuple[str, str, str]:
+    """x label, y label and the height colour bar's label of a top view in ``frame``: on a pushbroom
+    station y runs along the stage travel; on a rotary (snapshot) station the station's y is just
+    its horizontal axis; a camera frame says so."""
+    if frame in ("", "station"):
+        y = "y (mm), along the stage travel" if family == "pushbroom" else "y (mm), station frame"
+        x = "x (mm), across the stage travel" if family == "pushbroom" else "x (mm), station frame"
+        return x, y, "height above the platform (mm)"
+    if frame == "holder":
+        return "x (mm), holder frame", "y (mm), holder frame", "height above the holder (mm)"
+    name = {"depth": "depth sensor", "camera:rgbd": "RGB-D camera"}.get(frame, frame)
+    return f"x (mm), {name} frame", f"y (mm), {name} frame", f"z (mm), {name} frame (distance)"
 
 
 def composite_bands(wavelengths_nm: np.ndarray) -> tuple[list[int], list[float], bool]:
@@ -85,30 +157,29 @@ def _save(fig, path: Path) -> Path:
     return path
 
 
-def plant_figure(path: str | Path, cloud: SpectralCloud, ndvi_values: np.ndarray, *, depth_mm: np.ndarray | None = None,
-                 offset: float = 0.0, cell_mm: float | None = None, title: str = "") -> Path:
-    """Three panels of the fused cloud seen from above, in station millimetres with equal aspect
-    and a scale bar: the colour composite (bands named, one stretch), the height above the
-    platform (colour bar in mm; from the raw depth frame's distance when the cloud has no
-    station frame) and NDVI (colour bar)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    from matplotlib.figure import Figure
-
+def make_plant_figure(cloud: SpectralCloud, ndvi_values: np.ndarray, *, offset: float = 0.0,
+                      cell_mm: float | None = None, title: str = "", caption: Caption | None = None) -> Figure:
+    """Three panels of the cloud seen from above, in millimetres with equal aspect and a scale bar:
+    the colour composite (bands named, one stretch), the height (colour bar in mm, range the 1st-99th
+    percentile so a stray point does not set the scale) and NDVI (colour bar). Axis names follow the
+    cloud's frame and the station family (:func:`_axis_labels`)."""
     pts = np.asarray(cloud.points_mm, float)
     ok = np.all(np.isfinite(pts), 1)
     pts, spectra, vi = pts[ok], np.asarray(cloud.spectra)[ok], np.asarray(ndvi_values, float)[ok]
-    fig = Figure(figsize=(15, 5.4), dpi=100, layout="constrained")
+    fig = _new_figure((15, 5.6))
+    _suptitle(fig, f"top view of the cloud, {len(pts)} points", caption, title)
     axes = fig.subplots(1, 3, sharex=True, sharey=True)
+    family = caption.family if caption is not None else "pushbroom"
+    xlab, ylab, zlab = _axis_labels(cloud.frame or "station", family)
     if len(pts) == 0:
         for ax in axes:
             ax.text(0.5, 0.5, "no points", ha="center", transform=ax.transAxes)
-        return _save(fig, Path(path))
+            ax.set_xlabel(xlab)
+        axes[0].set_ylabel(ylab)
+        return fig
     if cell_mm is None:  # about the points' own spacing
         span = max(np.ptp(pts[:, 0]), np.ptp(pts[:, 1]), 1.0)
         cell_mm = max(span / np.sqrt(len(pts)) * 1.2, 0.25)
-    station = (cloud.frame or "station") == "station"
     rgb, nm, true = composite(spectra, cloud.wavelengths_nm, offset=offset)
     img, ext = _top_raster(pts, rgb, cell_mm)
     img = np.where(np.isnan(img), 0.15, img)  # no point: dark grey
@@ -118,10 +189,10 @@ def plant_figure(path: str | Path, cloud: SpectralCloud, ndvi_values: np.ndarray
     axes[0].set_title(f"{kind} ({q}, one stretch)\nR {nm[0]:.0f} nm, G {nm[1]:.0f} nm, B {nm[2]:.0f} nm")
     z = pts[:, 2]
     zimg, _ = _top_raster(pts, z, cell_mm)
-    im = axes[1].imshow(zimg, extent=ext, interpolation="nearest", cmap="viridis")
-    fig.colorbar(im, ax=axes[1], label="height above the platform (mm)" if station else "z, depth frame (mm)",
-                 shrink=0.85)
-    axes[1].set_title("height\n(highest point per cell)")
+    zlo, zhi = robust_range(z)
+    im = axes[1].imshow(zimg, extent=ext, interpolation="nearest", cmap="viridis", vmin=zlo, vmax=zhi)
+    fig.colorbar(im, ax=axes[1], label=zlab, shrink=0.85, extend="both")
+    axes[1].set_title("height (highest point per cell)\ncolour range: 1st-99th percentile")
     vimg, _ = _top_raster(pts, vi, cell_mm)
     im = axes[2].imshow(vimg, extent=ext, interpolation="nearest", cmap="RdYlGn", vmin=-0.2, vmax=1.0)
     fig.colorbar(im, ax=axes[2], label="NDVI (R800, R670)", shrink=0.85)
@@ -129,30 +200,42 @@ def plant_figure(path: str | Path, cloud: SpectralCloud, ndvi_values: np.ndarray
     for ax in axes:
         ax.set_aspect("equal")
         ax.set_facecolor("0.15")
-        ax.set_xlabel("x (mm)" + ("" if station else ", depth frame"))
+        ax.set_xlabel(xlab)
         _scale_bar(ax, ext)
-    axes[0].set_ylabel("y (mm), along the stage travel" if station else "y (mm), depth frame")
-    if title:
-        fig.suptitle(title)
-    return _save(fig, Path(path))
+    axes[0].set_ylabel(ylab)
+    return fig
 
 
-def depth_figure(path: str | Path, depth_mm: np.ndarray, title: str = "depth frame") -> Path:
-    """A depth frame with its colour bar in mm (pixel axes: the sensor's own image)."""
-    import matplotlib
+def plant_figure(path: str | Path, cloud: SpectralCloud, ndvi_values: np.ndarray, *, depth_mm: np.ndarray | None = None,
+                 offset: float = 0.0, cell_mm: float | None = None, title: str = "",
+                 caption: Caption | None = None) -> Path:
+    """:func:`make_plant_figure` written to ``path`` (PNG)."""
+    return _save(make_plant_figure(cloud, ndvi_values, offset=offset, cell_mm=cell_mm, title=title, caption=caption),
+                 Path(path))
 
-    matplotlib.use("Agg")
-    from matplotlib.figure import Figure
 
+def make_depth_figure(depth_mm: np.ndarray, title: str = "depth frame", caption: Caption | None = None,
+                      sensor: str = "depth sensor") -> Figure:
+    """A depth frame with its colour bar in mm (pixel axes: the sensor's own image; range the
+    1st-99th percentile of the valid depths)."""
     z = np.asarray(depth_mm, float)
-    fig = Figure(figsize=(6, 4.8), dpi=100, layout="constrained")
+    fig = _new_figure((6.4, 5.4))
+    _suptitle(fig, title, caption)
     ax = fig.subplots()
-    finite = z[np.isfinite(z) & (z > 0)]
-    lo, hi = (np.percentile(finite, (1, 99)) if finite.size else (0, 1))
+    lo, hi = robust_range(z[np.isfinite(z) & (z > 0)])
     im = ax.imshow(np.where(z > 0, z, np.nan), cmap="turbo_r", vmin=lo, vmax=hi, interpolation="nearest")
-    fig.colorbar(im, ax=ax, label="distance from the sensor (mm)")
-    ax.set(title=title, xlabel="column (px)", ylabel="row (px)")
-    return _save(fig, Path(path))
+    fig.colorbar(im, ax=ax, label=f"distance from the {sensor} (mm)", extend="both")
+    ax.set(title="near: red, far: blue; black: no depth; range 1st-99th percentile", xlabel="column (px)",
+           ylabel="row (px)")
+    ax.title.set_fontsize(9)
+    ax.set_facecolor("black")
+    return fig
+
+
+def depth_figure(path: str | Path, depth_mm: np.ndarray, title: str = "depth frame",
+                 caption: Caption | None = None) -> Path:
+    """:func:`make_depth_figure` written to ``path`` (PNG)."""
+    return _save(make_depth_figure(depth_mm, title, caption), Path(path))
 
 
 def spectra_panel(ax, wavelengths_nm: np.ndarray, series: dict[str, np.ndarray], ylabel: str, mask: str) -> None:
@@ -169,35 +252,150 @@ def spectra_panel(ax, wavelengths_nm: np.ndarray, series: dict[str, np.ndarray],
         c = f"C{k}"
         ax.fill_between(w, q1, q3, color=c, alpha=0.25, linewidth=0)
         ax.plot(w, med, color=c, lw=1.3, label=f"{name} (n = {len(s)})")
-    if len(series) > 1:
+    if len(series) > 3:  # beside the panel: a legend inside would cover the curves
+        ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
+    elif len(series) > 1:
         ax.legend(fontsize=8)
     n_txt = f"n = {ns[0]} points" if len(ns) == 1 else f"n = {', '.join(str(n) for n in ns)} points"
     ax.set_title(f"median and interquartile range; {n_txt}\nmask: {mask}", fontsize=9)
     ax.set(xlabel="wavelength (nm)", ylabel=ylabel)
 
 
-def correction_figure(path: str | Path, wavelengths_nm: np.ndarray, before: list[np.ndarray], after: list[np.ndarray],
-                      view_names: list[str] | None = None) -> Path:
-    """Before (signal rate) and after (reflectance) the light-field correction, per view; a
-    one-view station has no "view 0" label."""
-    import matplotlib
+def composite_note(nm: list[float], true: bool) -> str:
+    """``false colour: R 950 nm, G 800 nm, B 650 nm`` (the bands of a composite, named)."""
+    kind = "true colour" if true else "false colour (near-infrared bands shown as red, green, blue)"
+    return f"{kind}: R {nm[0]:.0f} nm, G {nm[1]:.0f} nm, B {nm[2]:.0f} nm"
 
-    matplotlib.use("Agg")
-    from matplotlib.figure import Figure
 
-    names = view_names or ([f"view {k}" for k in range(len(before))] if len(before) > 1 else ["plant"])
-    fig = Figure(figsize=(11, 4.0), dpi=95, layout="constrained")
-    ax = fig.subplots(1, 2)
-    spectra_panel(ax[0], wavelengths_nm, dict(zip(names, before)), "signal rate (DN/ms above dark)",
-                  "plant points (NDVI mask)")
-    spectra_panel(ax[1], wavelengths_nm, dict(zip(names, after)), "reflectance (1)",
-                  "plant points without correction flags")
-    ax[1].set_ylim(0, 1)
-    fig.suptitle("light-field reflectance correction")
+def make_scan_preview(rgb: np.ndarray, nm: list[float], true: bool, caption: Caption | None = None) -> Figure:
+    """A pushbroom scan's composite (lines down, pixels across), its bands named and its axes in
+    the camera's own units (line spacing is the stage's step, not the pixel pitch: no scale bar)."""
+    img = np.asarray(rgb)
+    fig = _new_figure((7.5, 6.2), dpi=90)
+    _suptitle(fig, "scan preview", caption)
+    ax = fig.subplots()
+    ax.imshow(img, aspect="auto", interpolation="nearest")
+    ax.set_title(composite_note(nm, true) + "\neach channel stretched to its 1st-99th percentile", fontsize=9)
+    ax.set(xlabel="pixel along the slit (across the stage travel)", ylabel="line (scan order, along the stage travel)")
+    return fig
+
+
+def _sheet_grid(n: int) -> tuple[int, int]:
+    cols = min(n, 5)
+    return int(np.ceil(n / cols)), cols
+
+
+def make_view_sheet(images: list[np.ndarray], nm: list[float], true: bool, caption: Caption | None = None) -> Figure:
+    """Every view's composite on one sheet (view number over each), bands named once."""
+    rows, cols = _sheet_grid(len(images))
+    h, w = np.asarray(images[0]).shape[:2] if images else (1, 1)
+    fig = _new_figure((3.0 * cols, 3.0 * rows * h / w + 1.2), dpi=80)
+    _suptitle(fig, "snapshot preview, " + composite_note(nm, true) + "; each channel stretched to its 1st-99th "
+              "percentile", caption)
+    axes = np.atleast_1d(fig.subplots(rows, cols, squeeze=False)).ravel()
+    for k, ax in enumerate(axes):
+        if k >= len(images):
+            ax.set_axis_off()
+            continue
+        ax.imshow(images[k], interpolation="nearest")
+        ax.set_title(f"view {k}", fontsize=9)
+        ax.set_xticks([])
+        ax.set_yticks([])
+    axes[(rows - 1) * cols].set(xlabel="column (px)", ylabel="row (px)")
+    return fig
+
+
+def make_depth_sheet(depths: list[np.ndarray], caption: Caption | None = None, sensor: str = "RGB-D camera") -> Figure:
+    """Every view's depth frame on one sheet with one colour range (1st-99th percentile of all
+    views' valid depths) and one colour bar in mm."""
+    rows, cols = _sheet_grid(len(depths))
+    h, w = np.asarray(depths[0]).shape[:2] if depths else (1, 1)
+    fig = _new_figure((3.0 * cols + 1.0, 3.0 * rows * h / w + 1.2), dpi=80)
+    _suptitle(fig, "depth of each view (black: no depth)", caption)
+    valid = [np.asarray(d, float)[np.isfinite(d) & (np.asarray(d, float) > 0)] for d in depths]
+    lo, hi = robust_range(np.concatenate(valid) if valid else np.zeros(0))
+    axes = np.atleast_1d(fig.subplots(rows, cols, squeeze=False))
+    im = None
+    for k, ax in enumerate(axes.ravel()):
+        if k >= len(depths):
+            ax.set_axis_off()
+            continue
+        z = np.asarray(depths[k], float)
+        im = ax.imshow(np.where(z > 0, z, np.nan), cmap="turbo_r", vmin=lo, vmax=hi, interpolation="nearest")
+        ax.set_facecolor("black")
+        ax.set_title(f"view {k}", fontsize=9)
+        ax.set_xticks([])
+        ax.set_yticks([])
+    if im is not None:
+        fig.colorbar(im, ax=axes, label=f"distance from the {sensor} (mm)", shrink=0.8, extend="both")
+    axes.ravel()[(rows - 1) * cols].set(xlabel="column (px)", ylabel="row (px)")
+    return fig
+
+
+def save_figure(fig: Figure, path: str | Path) -> Path:
+    """Write ``fig`` as PNG (atomically: a reader never sees half a file)."""
     return _save(fig, Path(path))
 
 
-def leaf_spectra_figure(path: str | Path, cloud: SpectralCloud, labels: np.ndarray, title: str = "") -> Path:
+MANY_VIEWS = 4  # more series than this: one colour scale for the views, no legend
+
+
+def _views_panel(fig: Figure, ax, wavelengths_nm: np.ndarray, series: list[np.ndarray], names: list[str], ylabel: str,
+                 mask: str, label: str) -> None:
+    """Many views' spectra in one panel that stays readable: the pooled interquartile band in grey,
+    each view's median a thin line coloured by its view number (one colour bar, no legend)."""
+    import matplotlib
+
+    w = np.asarray(wavelengths_nm, float)
+    pooled = [np.asarray(x, float) for x in series if len(x)]
+    if pooled:
+        q1, q3 = np.nanpercentile(np.concatenate(pooled), (25, 75), axis=0)
+        ax.fill_between(w, q1, q3, color="0.6", alpha=0.35, linewidth=0, label="all views: interquartile range")
+    cmap = matplotlib.colormaps["viridis"]
+    norm = matplotlib.colors.Normalize(0, max(len(series) - 1, 1))
+    for k, x in enumerate(series):
+        if len(x):
+            ax.plot(w, np.nanmedian(np.asarray(x, float), axis=0), color=cmap(norm(k)), lw=0.9)
+    sm = matplotlib.cm.ScalarMappable(norm=norm, cmap=cmap)
+    fig.colorbar(sm, ax=ax, label="view (median of each)", ticks=range(0, len(series), max(1, len(series) // 5)))
+    n = sum(len(x) for x in series)
+    ax.set_title(f"{label}\nmedian per view, grey: all views' IQR; n = {n} points\nmask: {mask}", fontsize=9)
+    ax.set(xlabel="wavelength (nm)", ylabel=ylabel)
+
+
+def make_correction_figure(wavelengths_nm: np.ndarray, before: list[np.ndarray], after: list[np.ndarray],
+                           view_names: list[str] | None = None, caption: Caption | None = None) -> Figure:
+    """Before (signal rate) and after (reflectance) the light-field correction, labelled so; a
+    one-view station has no "view 0" label; many views share one colour scale instead of a legend
+    that would cover the curves."""
+    names = view_names or ([f"view {k}" for k in range(len(before))] if len(before) > 1 else ["plant"])
+    fig = _new_figure((12, 4.8), dpi=95)
+    _suptitle(fig, "light-field reflectance correction", caption)
+    ax = fig.subplots(1, 2)
+    panels = [(ax[0], before, "signal rate (DN/ms above dark)", "plant points (NDVI mask)",
+               "BEFORE the correction: signal rate"),
+              (ax[1], after, "reflectance (1)", "plant points without correction flags",
+               "AFTER the correction: reflectance")]
+    for a, series, ylab, mask, label in panels:
+        if len(series) > MANY_VIEWS:
+            _views_panel(fig, a, wavelengths_nm, series, names, ylab, mask, label)
+        else:
+            spectra_panel(a, wavelengths_nm, dict(zip(names, series)), ylab, mask)
+            a.set_title(f"{label}\n{a.get_title()}", fontsize=9)
+    finite = [np.asarray(x, float) for x in after if len(x)]
+    hi = float(np.nanpercentile(np.concatenate(finite), 99.5)) if finite else 1.0
+    ax[1].set_ylim(0, max(1.0, hi * 1.05) if np.isfinite(hi) else 1.0)
+    return fig
+
+
+def correction_figure(path: str | Path, wavelengths_nm: np.ndarray, before: list[np.ndarray], after: list[np.ndarray],
+                      view_names: list[str] | None = None, caption: Caption | None = None) -> Path:
+    """:func:`make_correction_figure` written to ``path`` (PNG)."""
+    return _save(make_correction_figure(wavelengths_nm, before, after, view_names, caption), Path(path))
+
+
+def leaf_spectra_figure(path: str | Path, cloud: SpectralCloud, labels: np.ndarray, title: str = "",
+                        caption: Caption | None = None) -> Path:
     """Each leaf's spectra (median and interquartile range over its points)."""
     import matplotlib
 
@@ -219,6 +417,5 @@ def leaf_spectra_figure(path: str | Path, cloud: SpectralCloud, labels: np.ndarr
     ax = fig.subplots()
     q = "reflectance (1)" if cloud.quantity == "reflectance" else "DN"
     spectra_panel(ax, cloud.wavelengths_nm, series or {"plant": np.zeros((0, len(cloud.wavelengths_nm)))}, q, mask)
-    if title:
-        fig.suptitle(title)
+    _suptitle(fig, f"spectra of each leaf ({len(ids)} leaves)", caption, title)
     return _save(fig, Path(path))

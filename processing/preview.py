@@ -1,4 +1,5 @@
-"""Quick-look images of a capture: pseudo-RGB of a hyperspectral cube and colourised depth.
+"""Quick-look images of a capture: a three-band composite of a hyperspectral cube and colourised
+depth (the arrays; :mod:`processing.figures` titles and labels them).
 
 Pure functions on arrays. :func:`pseudo_rgb` streams over the cube in blocks of lines, so a
 memory-mapped 830 MB cube is never read whole; only the three chosen bands are touched.
@@ -20,15 +21,18 @@ def nearest_bands(wavelengths_nm: np.ndarray, targets_nm: tuple[float, ...] = RG
 
 
 def pseudo_rgb(cube: np.ndarray, wavelengths_nm: np.ndarray, *, chunk_lines: int = 128,
-               percentiles: tuple[float, float] = (1.0, 99.0)) -> np.ndarray:
-    """uint8 (lines, pixels, 3) image from the bands nearest 640/550/460 nm of ``cube``
-    (lines, pixels, bands). Each channel is stretched linearly between its own low and high
+               percentiles: tuple[float, float] = (1.0, 99.0), bands: list[int] | None = None) -> np.ndarray:
+    """uint8 (lines, pixels, 3) image from three bands of ``cube`` (lines, pixels, bands): ``bands``
+    (red, green, blue indices, e.g. :func:`processing.figures.composite_bands`), by default those
+    nearest 640/550/460 nm. Each channel is stretched linearly between its own low and high
     percentile (robust to a few saturated or dead pixels); a flat channel maps to 0."""
     if cube.ndim != 3:
         raise ValueError(f"cube must be (lines, pixels, bands), got shape {cube.shape}")
     if len(wavelengths_nm) != cube.shape[2]:
         raise ValueError(f"{len(wavelengths_nm)} wavelengths for a cube of {cube.shape[2]} bands")
-    idx = nearest_bands(wavelengths_nm)
+    idx = list(bands) if bands is not None else nearest_bands(wavelengths_nm)
+    if len(idx) != 3 or not all(0 <= i < cube.shape[2] for i in idx):
+        raise ValueError(f"bands must be three band indices below {cube.shape[2]}, got {idx}")
     lines, pixels, _ = cube.shape
     rgb = np.empty((lines, pixels, 3), np.float32)
     for a in range(0, lines, chunk_lines):

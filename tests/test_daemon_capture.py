@@ -143,8 +143,8 @@ def test_processing_wrote_preview_and_products_mcap(pushbroom_capture):
     assert res.product_files["preview_rgb"].exists() and res.product_files["preview_depth"].exists()
     import cv2
 
-    rgb = cv2.imread(str(res.product_files["preview_rgb"]))
-    assert rgb.shape == (res.outcome.lines_recorded, 64, 3) and rgb.std() > 5
+    rgb = cv2.imread(str(res.product_files["preview_rgb"]))  # a titled figure of the scan's composite
+    assert rgb.shape[0] > 400 and rgb.shape[1] > 500 and rgb.std() > 5
     lg = scan_capture(res.products_mcap)
     assert "preview_rgb.png" in lg.attachments and lg.counts.get("/products/preview_rgb") == 1
     # the products sit on the capture's timeline (its start, on the capture file's clock)
@@ -183,7 +183,8 @@ def test_snapshot_capture_all_views(tmp_path):
         assert v.rgbd.color is not None and v.rgbd.color.shape == (36, 64, 3)
         assert v.rgbd.frames_averaged == 3
     assert res.processing_errors == {}
-    assert len([k for k in res.product_files if k.startswith("preview_view")]) == 30
+    # one preview sheet of all views each (composite, depth), not a file per view
+    assert {k for k in res.product_files if k.startswith("preview")} == {"preview_rgb", "preview_depth"}
     d = inspect_capture(res.mcap_path)
     assert d["views"] == {"expected": 15, "recorded": 15, "dark": cfg.capture.dark_frames}
 

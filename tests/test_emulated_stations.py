@@ -72,4 +72,4 @@ def test_snapshot_emulated_capture_through_pylon_and_realsense(tmp_path):
     assert [m["bands"] for m in metas] == [25, 25] and metas[0]["rows"] == 208 and metas[0]["cols"] == 204
     colors = list(iter_messages(res.mcap_path, {schemas.TOPIC_COLOR}))
     assert len(colors) == 4
-    assert "preview_view01_rgb" in res.product_files and not res.processing_errors
+    assert "preview_rgb" in res.product_files and not res.processing_errors  # the sheet of both views

@@ -34,10 +34,12 @@ from plantfuse_station.stages.pipeline import CaptureInputs, Products, register_
 log = logging.getLogger(__name__)
 
 
-def _quicklook(path: Path, wl: np.ndarray, before: list[np.ndarray], after: list[np.ndarray]) -> Path:
-    from processing.figures import correction_figure
+def _quicklook(path: Path, wl: np.ndarray, before: list[np.ndarray], after: list[np.ndarray],
+               inputs: CaptureInputs) -> Path:
+    from processing.figures import Caption, correction_figure
 
-    return correction_figure(path, wl, before, after)
+    caption = Caption(inputs.capture_id, inputs.plant_id, None, len(before), inputs.family)
+    return correction_figure(path, wl, before, after, caption=caption)
 
 
 def _model(inputs: CaptureInputs) -> ReferenceModel:
@@ -145,7 +147,7 @@ def correction_stage(inputs: CaptureInputs, products: Products) -> None:
         out.append(rc)
     products.data.clouds_dn = clouds
     products.data.clouds = out
-    png = _quicklook(products.path("correction_quicklook.png"), np.asarray(model.wavelengths_nm), before, after)
+    png = _quicklook(products.path("correction_quicklook.png"), np.asarray(model.wavelengths_nm), before, after, inputs)
     products.add_file("correction_quicklook", png)
     summary = flag_summary(np.concatenate(flags_all)) if flags_all else {}
     products.metrics["correction"] = {"method": method, "reference_model": model.meta.get("source", ""),

@@ -26,7 +26,7 @@ from calibration.spectral import SpectralCalibration
 from calibration.white import WhiteReference
 from plantfuse_station.stages.pipeline import CaptureInputs, Products, register_stage
 from processing.export import ply_sidecar_path, write_envi, write_ply
-from processing.figures import depth_figure, plant_figure
+from processing.figures import Caption, depth_figure, plant_figure
 from processing.fusion import fuse_pushbroom
 from processing.radiometry import Radiometry
 from processing.segmentation import ndvi
@@ -157,12 +157,13 @@ def fusion_stage(inputs: CaptureInputs, products: Products) -> None:
         products.add_file("cube_hdr", hdr)
         products.add_file("cube_raw", raw)
     # top views in mm (colour composite, height, NDVI) and the depth frame with its colour bar
+    caption = Caption(inputs.capture_id, inputs.plant_id, family="pushbroom")
     products.add_file("quicklook_png", plant_figure(
-        products.path("quicklook.png"), cloud, vi, offset=offset,
-        title=f"{inputs.capture_id} · plant {inputs.plant_id} · fused cloud, {len(cloud)} points"))
+        products.path("quicklook.png"), cloud, vi, offset=offset, caption=caption,
+        title=f"fused cloud seen from above, {len(cloud)} points"))
     products.add_file("depth_png", depth_figure(products.path("depth.png"), depth.depth_mm,
                                                 title=f"depth frame (mean of {depth.frames_averaged} frames)"
-                                                if depth.frames_averaged > 1 else "depth frame"))
+                                                if depth.frames_averaged > 1 else "depth frame", caption=caption))
     counts = cloud.meta["counts"]
     products.metrics.update({
         "fusion_points": counts["fused"], "fusion_seconds": seconds,

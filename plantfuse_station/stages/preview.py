@@ -1,26 +1,20 @@
-"""``preview`` stage: quick-look PNGs of a capture (pseudo-RGB cube, colourised depth).
+"""``preview`` stage: quick-look PNGs of a capture (three-band composite, colourised depth).
 
 Needs no calibration, so it runs on every capture; the other stages may fail for lack of one.
+Every picture is titled with the capture, the plant and the view, names its bands (true colour
+when the camera has bands near 640/550/460 nm, else a named false-colour composite) and gives
+depth a colour bar in mm (:mod:`processing.figures`).
 Pushbroom: ``preview_rgb.png`` (lines down, pixels across) and ``preview_depth.png``.
-Snapshot: per view ``preview_view{NN}_rgb.png`` (bands nearest 640/550/460 nm of the 650-950 nm
-camera, i.e. its first bands) and ``preview_view{NN}_depth.png``.
+Snapshot: one sheet of all views each, ``preview_rgb.png`` and ``preview_depth.png``.
 """
 
 from __future__ import annotations
 
-import cv2
-import numpy as np
-
-from processing.preview import colorize_depth, pseudo_rgb
+from processing.figures import (Caption, composite_bands, make_depth_figure, make_depth_sheet, make_scan_preview,
+                                make_view_sheet, save_figure)
+from processing.preview import pseudo_rgb
 
 from plantfuse_station.stages.pipeline import CaptureInputs, Products, register_stage
-
-
-def _write_png(products: Products, key: str, name: str, rgb: np.ndarray) -> None:
-    path = products.path(name)
-    if not cv2.imwrite(str(path), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)):
-        raise OSError(f"cannot write {path}")
-    products.add_file(key, path)
 
 
 @register_stage("preview", uses=("cube", "wavelengths_nm", "depth", "views"))
@@ -28,17 +22,27 @@ def preview(inputs: CaptureInputs, products: Products) -> None:
     if inputs.family == "pushbroom":
         if inputs.cube is None or inputs.wavelengths_nm is None or len(inputs.cube) == 0:
             raise ValueError("capture has no hyperspectral lines to preview")
-        _write_png(products, "preview_rgb", "preview_rgb.png", pseudo_rgb(inputs.cube, inputs.wavelengths_nm))
+        caption = Caption(inputs.capture_id, inputs.plant_id, family="pushbroom")
+        idx, nm, true = composite_bands(inputs.wavelengths_nm)
+        rgb = pseudo_rgb(inputs.cube, inputs.wavelengths_nm, bands=idx)
+        products.add_file("preview_rgb", save_figure(make_scan_preview(rgb, nm, true, caption),
+                                                     products.path("preview_rgb.png")))
         if inputs.depth is not None:
-            _write_png(products, "preview_depth", "preview_depth.png", colorize_depth(inputs.depth.depth_mm))
+            frames = inputs.depth.frames_averaged
+            what = f"depth frame (mean of {frames} frames)" if frames > 1 else "depth frame"
+            products.add_file("preview_depth", save_figure(make_depth_figure(inputs.depth.depth_mm, what, caption,
+                                                                             "ToF camera"),
+                                                           products.path("preview_depth.png")))
         products.metrics["preview_lines"] = int(len(inputs.cube))
         return
     if not inputs.views:
         raise ValueError("capture has no snapshot views to preview")
-    for k, view in enumerate(inputs.views):
-        cube = view.spectral.cube
-        _write_png(products, f"preview_view{k:02d}_rgb", f"preview_view{k:02d}_rgb.png",
-                   pseudo_rgb(cube, view.spectral.wavelengths_nm))
-        _write_png(products, f"preview_view{k:02d}_depth", f"preview_view{k:02d}_depth.png",
-                   colorize_depth(view.rgbd.depth_mm))
+    caption = Caption(inputs.capture_id, inputs.plant_id, None, len(inputs.views), family="snapshot")
+    wl = inputs.views[0].spectral.wavelengths_nm
+    idx, nm, true = composite_bands(wl)
+    images = [pseudo_rgb(v.spectral.cube, v.spectral.wavelengths_nm, bands=idx) for v in inputs.views]
+    products.add_file("preview_rgb", save_figure(make_view_sheet(images, nm, true, caption),
+                                                 products.path("preview_rgb.png")))
+    products.add_file("preview_depth", save_figure(make_depth_sheet([v.rgbd.depth_mm for v in inputs.views], caption),
+                                                   products.path("preview_depth.png")))
     products.metrics["preview_views"] = len(inputs.views)

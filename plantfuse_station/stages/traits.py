@@ -17,7 +17,7 @@ import numpy as np
 from plantfuse_station.stages.pipeline import CaptureInputs, Products, register_stage
 from processing.cloud import SpectralCloud
 from processing.export import write_traits
-from processing.figures import leaf_spectra_figure, plant_figure
+from processing.figures import Caption, leaf_spectra_figure, plant_figure
 from processing.segmentation import label_leaves, ndvi, plant_mask
 from processing.tables import traits_table, write_traits_csv
 from processing.traits import LeafTraits, leaf_traits
@@ -51,7 +51,8 @@ def traits_stage(inputs: CaptureInputs, products: Products) -> None:
         rows = traits_table(traits, cloud.wavelengths_nm, capture_id=inputs.capture_id, plant_id=inputs.plant_id,
                             started_ns=inputs.started_ns, view=k, quantity=cloud.quantity)
         write_traits_csv(csv_path, rows, cloud.wavelengths_nm, cloud.quantity)
-        _figures(inputs, products, cloud, labels, offset, "" if len(clouds) == 1 else f"_view{k}")
+        _figures(inputs, products, cloud, labels, offset, "" if len(clouds) == 1 else f"_view{k}",
+                 _caption(inputs, k, len(clouds)))
         products.add_file(f"{stem}_csv", csv_path)
         products.add_file(f"{stem}_json", json_path)
         results.append(traits)
@@ -64,15 +65,23 @@ def traits_stage(inputs: CaptureInputs, products: Products) -> None:
         "plant_area_cm2": float(np.sum([t.area_cm2 for t in leaves])) if leaves else 0.0})
 
 
-def _figures(inputs: CaptureInputs, products: Products, cloud: SpectralCloud, labels: np.ndarray, offset: float, suffix: str) -> None:
+def _caption(inputs: CaptureInputs, k: int, clouds: int) -> Caption:
+    """Which capture, plant and view a traits picture shows (one cloud of a snapshot capture: the
+    merged views)."""
+    views = max(len(inputs.views), clouds)
+    return Caption(inputs.capture_id, inputs.plant_id, None if clouds == 1 else k, views, inputs.family)
+
+
+def _figures(inputs: CaptureInputs, products: Products, cloud: SpectralCloud, labels: np.ndarray, offset: float,
+             suffix: str, caption: Caption) -> None:
     """``plant.png`` (top views in mm) and ``leaf_spectra.png``; a figure that fails is a warning,
     never a lost traits table."""
     vi = ndvi(cloud.spectra, cloud.wavelengths_nm, offset=offset) if len(cloud) else np.zeros(0)
-    title = f"{inputs.capture_id} · plant {inputs.plant_id}"
+    title = "plant seen from above: colour, height, NDVI"
     try:
         products.add_file(f"plant_figure{suffix}", plant_figure(products.path(f"plant{suffix}.png"), cloud, vi,
-                                                                offset=offset, title=title))
+                                                                offset=offset, title=title, caption=caption))
         products.add_file(f"leaf_spectra{suffix}", leaf_spectra_figure(products.path(f"leaf_spectra{suffix}.png"),
-                                                                       cloud, labels, title=title))
+                                                                       cloud, labels, caption=caption))
     except Exception as e:  # noqa: BLE001
         products.warn("traits", f"figure not written: {type(e).__name__}: {e}")
