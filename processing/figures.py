@@ -64,10 +64,28 @@ def robust_range(values: np.ndarray, percentiles: tuple[float, float] = ROBUST_P
     return (lo, hi) if hi > lo else (lo - 0.5, hi + 0.5)
 
 
+SUPTITLE_PT = 11.0
+
+
+def _fit_lines(parts: list[str], width_chars: int, sep: str) -> list[str]:
+    """``parts`` joined by ``sep`` into lines of at most ``width_chars`` (a part longer stays whole)."""
+    lines: list[str] = []
+    for part in parts:
+        if lines and len(lines[-1]) + len(sep) + len(part) <= width_chars:
+            lines[-1] += sep + part
+        else:
+            lines.append(part)
+    return lines
+
+
 def _suptitle(fig: Figure, what: str, caption: Caption | None, title: str = "") -> None:
-    """Two lines on top of every picture: what it shows, and which capture, plant and view."""
-    head = title or what
-    fig.suptitle(head + (f"\n{caption.line()}" if caption is not None else ""), fontsize=11)
+    """On top of every picture: what it shows, and which capture, plant and view, wrapped to the
+    figure's width (about 0.55 em a character)."""
+    width_chars = max(20, int(fig.get_figwidth() * 72 / (0.55 * SUPTITLE_PT)))
+    lines = _fit_lines([p.strip() for p in (title or what).split(";")], width_chars, "; ")
+    if caption is not None:
+        lines += _fit_lines(caption.line().split(" · "), width_chars, " · ")
+    fig.suptitle("\n".join(lines), fontsize=SUPTITLE_PT)
 
 
 def _new_figure(figsize: tuple[float, float], dpi: int = 100) -> Figure:
@@ -285,8 +303,13 @@ def _sheet_grid(n: int) -> tuple[int, int]:
     return int(np.ceil(n / cols)), cols
 
 
-def make_view_sheet(images: list[np.ndarray], nm: list[float], true: bool, caption: Caption | None = None) -> Figure:
-    """Every view's composite on one sheet (view number over each), bands named once."""
+def _view_title(k: int, angles_deg: list[float] | None) -> str:
+    return f"view {k}" + (f" ({angles_deg[k]:.0f}°)" if angles_deg is not None and k < len(angles_deg) else "")
+
+
+def make_view_sheet(images: list[np.ndarray], nm: list[float], true: bool, caption: Caption | None = None,
+                    angles_deg: list[float] | None = None) -> Figure:
+    """Every view's composite on one sheet (view number and holder angle over each), bands named once."""
     rows, cols = _sheet_grid(len(images))
     h, w = np.asarray(images[0]).shape[:2] if images else (1, 1)
     fig = _new_figure((3.0 * cols, 3.0 * rows * h / w + 1.2), dpi=80)
@@ -298,14 +321,15 @@ def make_view_sheet(images: list[np.ndarray], nm: list[float], true: bool, capti
             ax.set_axis_off()
             continue
         ax.imshow(images[k], interpolation="nearest")
-        ax.set_title(f"view {k}", fontsize=9)
+        ax.set_title(_view_title(k, angles_deg), fontsize=9)
         ax.set_xticks([])
         ax.set_yticks([])
     axes[(rows - 1) * cols].set(xlabel="column (px)", ylabel="row (px)")
     return fig
 
 
-def make_depth_sheet(depths: list[np.ndarray], caption: Caption | None = None, sensor: str = "RGB-D camera") -> Figure:
+def make_depth_sheet(depths: list[np.ndarray], caption: Caption | None = None, sensor: str = "RGB-D camera",
+                     angles_deg: list[float] | None = None) -> Figure:
     """Every view's depth frame on one sheet with one colour range (1st-99th percentile of all
     views' valid depths) and one colour bar in mm."""
     rows, cols = _sheet_grid(len(depths))
@@ -323,7 +347,7 @@ def make_depth_sheet(depths: list[np.ndarray], caption: Caption | None = None, s
         z = np.asarray(depths[k], float)
         im = ax.imshow(np.where(z > 0, z, np.nan), cmap="turbo_r", vmin=lo, vmax=hi, interpolation="nearest")
         ax.set_facecolor("black")
-        ax.set_title(f"view {k}", fontsize=9)
+        ax.set_title(_view_title(k, angles_deg), fontsize=9)
         ax.set_xticks([])
         ax.set_yticks([])
     if im is not None:

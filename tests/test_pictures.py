@@ -25,6 +25,7 @@ from plantfuse_station.stages.pipeline import CaptureInputs, SnapshotView, avail
 from plantfuse_station.stages.preview import preview
 
 CONFIGS = Path(__file__).parent / "configs"
+SN_ID = "snapshot-sim-01_snap-demo_20261222T010615Z-sim"  # as long as a real one: titles must wrap, not be cut
 
 
 @pytest.fixture()
@@ -66,9 +67,13 @@ def _renderer(fig):
 
 
 def _no_overlapping_titles(fig) -> None:
+    """Titles apart from each other and inside the picture (none cut at its edges)."""
     r = _renderer(fig)
     boxes = [ax.title.get_window_extent(r) for ax in fig.axes if ax.get_title() and not _is_colorbar(ax)]
     boxes.append(fig._suptitle.get_window_extent(r))
+    page = fig.bbox
+    for b in boxes:
+        assert b.x0 >= page.x0 - 1 and b.x1 <= page.x1 + 1 and b.y1 <= page.y1 + 1, (b, page)
     for i, a in enumerate(boxes):
         for b in boxes[i + 1:]:
             assert not a.overlaps(b), (a, b)
@@ -131,7 +136,7 @@ def _snapshot_views(cfg, n: int = 15) -> list[SnapshotView]:
 def test_snapshot_pictures_hold_for_15_views_and_name_false_colour(rendered, tmp_path):
     cfg = load_station(CONFIGS / "daemon_snapshot.yaml")
     views = _snapshot_views(cfg)
-    inputs = CaptureInputs("sn-cap-1", cfg, None, "snapshot", plant_id="sn-plant", views=views)
+    inputs = CaptureInputs(SN_ID, cfg, None, "snapshot", plant_id="sn-plant", views=views)
     from plantfuse_station.stages.pipeline import Products
 
     products = Products(tmp_path / "out")
@@ -141,7 +146,7 @@ def test_snapshot_pictures_hold_for_15_views_and_name_false_colour(rendered, tmp
     rng = np.random.default_rng(1)
     before = [rng.uniform(0, 50, (200, len(wl))) for _ in views]
     after = [np.clip(rng.normal(0.4, 0.1, (150, len(wl))), 0, 1) for _ in views]
-    cap = Caption("sn-cap-1", "sn-plant", None, 15, "snapshot")
+    cap = Caption(SN_ID, "sn-plant", None, 15, "snapshot")
     figures.correction_figure(tmp_path / "out" / "correction_quicklook.png", wl, before, after, caption=cap)
     pts = np.c_[rng.uniform(-60, 60, 2000), rng.uniform(-60, 60, 2000), rng.uniform(0, 120, 2000)]
     cloud = SpectralCloud(pts, rng.uniform(0.1, 0.5, (2000, len(wl))).astype(np.float32), wl,
@@ -154,13 +159,13 @@ def test_snapshot_pictures_hold_for_15_views_and_name_false_colour(rendered, tmp
     figures.leaf_spectra_figure(tmp_path / "out" / "leaf_spectra.png", cloud, labels, caption=cap)
     names = {p.name: fig for p, fig in rendered}
     for path, fig in rendered:
-        _check_common(fig, path, "sn-cap-1", "sn-plant", "view 3 of 15" if "view3" in path.name else "all 15 views")
+        _check_common(fig, path, SN_ID, "sn-plant", "view 3 of 15" if "view3" in path.name else "all 15 views")
         for ax in fig.axes:  # a rotary station has no stage travel
             assert "stage travel" not in ax.get_xlabel() + ax.get_ylabel(), path.name
         _no_overlapping_titles(fig)
     sheet = names["preview_rgb.png"]
     assert "false colour" in sheet.get_suptitle() and "R 950 nm" in sheet.get_suptitle()
-    assert [ax.get_title() for ax in sheet.axes if ax.images] == [f"view {k}" for k in range(15)]
+    assert [ax.get_title() for ax in sheet.axes if ax.images] == [f"view {k} ({24 * k}°)" for k in range(15)]
     dsheet = names["preview_depth.png"]
     assert [ax.get_ylabel() for ax in dsheet.axes if _is_colorbar(ax)] == ["distance from the RGB-D camera (mm)"]
     assert len({tuple(ax.images[0].get_clim()) for ax in dsheet.axes if ax.images}) == 1  # one range for all

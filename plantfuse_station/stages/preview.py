@@ -41,8 +41,10 @@ def preview(inputs: CaptureInputs, products: Products) -> None:
     wl = inputs.views[0].spectral.wavelengths_nm
     idx, nm, true = composite_bands(wl)
     images = [pseudo_rgb(v.spectral.cube, v.spectral.wavelengths_nm, bands=idx) for v in inputs.views]
-    products.add_file("preview_rgb", save_figure(make_view_sheet(images, nm, true, caption),
+    angles = [float(v.angle_deg) for v in inputs.views]
+    products.add_file("preview_rgb", save_figure(make_view_sheet(images, nm, true, caption, angles),
                                                  products.path("preview_rgb.png")))
-    products.add_file("preview_depth", save_figure(make_depth_sheet([v.rgbd.depth_mm for v in inputs.views], caption),
+    products.add_file("preview_depth", save_figure(make_depth_sheet([v.rgbd.depth_mm for v in inputs.views], caption,
+                                                                    angles_deg=angles),
                                                    products.path("preview_depth.png")))
     products.metrics["preview_views"] = len(inputs.views)
