@@ -32,7 +32,7 @@ def _get(url: str) -> tuple[int, str]:
 def test_zaber_flags_become_sentences_and_a_level():
     notes = explain_health(True, "WR (no reference position), NI (command interrupted)", {"warnings": ["WR", "NI"]})
     assert notes.level == "warning" and notes.summary == "WARNING"  # W*: a warning in Zaber's manual
-    assert notes.explained[0].startswith("no reference position: the stage has no reference position since")
+    assert notes.explained[0].startswith("no reference position: the stage lost its reference position")
     assert "(Zaber flag WR)" in notes.explained[0] and "interrupted by a newer command" in notes.explained[1]
     stall = explain_health(False, "FS (stalled and stopped)", {"warnings": ["FS", "NI"]})
     assert stall.level == "problem" and stall.summary == "PROBLEM" and "obstacle" in stall.explained[0]
@@ -80,7 +80,7 @@ def test_status_page_shows_lamps_simulated_time_and_flags_in_words(page):
     assert re.search(r'id="lamp-lamp_w" class="lamp-on">on<', html)
     assert re.search(r'id="lamp-lamp_e" class="lamp-off">off<', html)
     devices = html.split('id="devices"')[1].split("</table>")[0]
-    assert '<td class="level-warning">WARNING</td>' in devices and "no reference position: the stage has" in devices
+    assert '<td class="level-warning">WARNING</td>' in devices and "no reference position: the stage lost its reference" in devices
     assert "(Zaber flag NI)" in devices
     warnings = html.split('id="card-warnings"')[1].split("</section>")[0]
     assert "stage: no reference position" in warnings
