@@ -184,3 +184,29 @@ def test_snapshot_pictures_hold_for_15_views_and_name_false_colour(rendered, tmp
 
 def test_the_preview_stage_is_registered_with_its_inputs():
     assert "preview" in available_stages()
+
+
+def test_a_one_scan_correction_figure_labels_before_and_after(rendered, tmp_path):
+    wl = np.linspace(400, 1000, 40)
+    rng = np.random.default_rng(2)
+    figures.correction_figure(tmp_path / "c.png", wl, [rng.uniform(0, 100, (50, 40))],
+                              [rng.uniform(0.1, 0.6, (40, 40))], caption=Caption("pb-1", "p9"))
+    (path, fig), = rendered
+    _check_common(fig, path, "pb-1", "p9", "one scan")
+    before, after = (ax for ax in fig.axes if not _is_colorbar(ax))
+    assert before.get_title().startswith("BEFORE the correction: signal rate")
+    assert after.get_title().startswith("AFTER the correction: reflectance")
+    assert before.get_ylabel() == "signal rate (DN/ms above dark)" and after.get_ylabel() == "reflectance (1)"
+    assert before.get_legend() is None and after.get_legend() is None  # one series: no legend
+    _no_overlapping_titles(fig)
+
+
+def test_traits_pictures_name_their_view():
+    from plantfuse_station.stages.traits import _caption
+
+    cfg = load_station(CONFIGS / "daemon_snapshot.yaml")
+    inputs = CaptureInputs("c", cfg, None, "snapshot", plant_id="p", views=_snapshot_views(cfg, 15))
+    assert _caption(inputs, 4, 15).line() == "capture c · plant p · view 4 of 15"
+    assert _caption(inputs, 0, 1).line() == "capture c · plant p · all 15 views"
+    pb = CaptureInputs("c", load_station(CONFIGS / "daemon_pushbroom.yaml"), None, "pushbroom", plant_id="p")
+    assert _caption(pb, 0, 1).line() == "capture c · plant p · one scan"
