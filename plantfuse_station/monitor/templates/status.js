@@ -17,7 +17,7 @@
         } else {
           bar.hidden = true; txt("phase", "-"); txt("percent", ""); txt("detail", ""); txt("current", "none");
         }
-        txt("disk", s.disk.free_gb.toFixed(1) + " GB free");
+        txt("disk", s.disk.free_gb === null ? "cannot read the free space" : s.disk.free_gb.toFixed(1) + " GB free");
         txt("fit", s.disk.captures_fit === null ? "?" : String(s.disk.captures_fit));
         txt("updated", s.updated_utc || "");
         for (const [name, l] of Object.entries(s.lamps || {})) {
