@@ -286,12 +286,3 @@ class Catalog:
                                            idx.get("ndvi", float("nan")), idx.get("pri", float("nan")),
                                            idx.get("ci_red_edge", float("nan")), idx.get("rep_nm", float("nan"))))
             break  # one view's table (multiview stations: traits.json of the fused cloud)
-
-
-def capture_bytes_estimate(cfg) -> int:
-    from plantfuse_station.acquisition.sequence import estimate_capture_bytes
-
-    try:
-        return int(estimate_capture_bytes(cfg))
-    except Exception:  # noqa: BLE001
-        return 0
