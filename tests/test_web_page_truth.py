@@ -46,7 +46,7 @@ def test_zaber_flags_become_sentences_and_a_level():
 @pytest.fixture()
 def page(tmp_path):
     cfg = load_station(CONFIGS / "daemon_pushbroom.yaml")
-    web = WebServer(WebConfig(port=0, refresh_s=60), out_dir=tmp_path, station_cfg=cfg)
+    web = WebServer(WebConfig(port=0, refresh_s=0.3), out_dir=tmp_path, station_cfg=cfg)
     web.start_thread()
     try:
         yield web, cfg, tmp_path
@@ -171,3 +171,17 @@ def test_status_page_does_not_overflow(page, browser, width):
     assert m["bad"] == [], m["bad"][:10]
     assert browser.find_element("id", "simtime").is_displayed()
     assert browser.find_element("id", "lamp-lamp_w").text == "on"
+
+
+def test_the_lamp_card_follows_a_switching_without_a_reload(page, browser):
+    web, cfg, out = page
+    _truthful_status(web)
+    browser.set_window_size(1280, 900)
+    browser.get(f"http://127.0.0.1:{web.port}/")
+    lamp = browser.find_element("id", "lamp-lamp_w")
+    assert lamp.text == "on" and lamp.get_attribute("class") == "lamp-on"
+    web.on_record(("json", "/lights", {"name": "lamp_w", "on": False, "safe": True}, 3))  # the capture's lamps-off
+    deadline = time.monotonic() + 10
+    while lamp.text != "off" and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert lamp.text == "off" and lamp.get_attribute("class") == "lamp-off"
