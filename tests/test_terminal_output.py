@@ -114,3 +114,14 @@ def test_the_daemon_prints_what_it_serves_and_one_line_per_capture(tmp_path):
     assert len(after) == 1, after
     assert f"capture {r['result']['outcome']['capture_id']} (manual" in after[0] and "plant plant-x): completed" in after[0]
     assert after[0].endswith(r["result"]["mcap_path"])
+
+
+def test_plantfuse_run_prints_the_page_address_it_serves(tmp_path, capsys):
+    rc = main(["run", "--config", str(CONFIGS / "daemon_pushbroom.yaml"), "--web", "127.0.0.1:0",
+               "--out", str(tmp_path), "--socket", str(tmp_path / "ctl.sock"), "--until", "3s"])
+    err = capsys.readouterr().err.splitlines()
+    assert rc == 0, err
+    assert f"  control socket: {tmp_path / 'ctl.sock'}" in err
+    page = [ln for ln in err if ln.startswith("  status page:    http://127.0.0.1:")]
+    assert len(page) == 1 and not page[0].endswith(":0/")  # the bound port, not the asked-for 0
+    assert f"  captures to:    {tmp_path}" in err and any(ln.startswith("daemon stopped:") for ln in err)
