@@ -301,12 +301,3 @@ class Catalog:
                                            num(leaf.get("inclination_deg")), ndvi, pri, ci,
                                            num(leaf.get("red_edge_position_nm", idx.get("rep_nm")))))
             break  # one view's table (multiview stations: traits.json of the fused cloud)
-
-
-def capture_bytes_estimate(cfg) -> int:
-    from plantfuse_station.acquisition.sequence import estimate_capture_bytes
-
-    try:
-        return int(estimate_capture_bytes(cfg))
-    except Exception:  # noqa: BLE001
-        return 0

@@ -19,7 +19,7 @@ import numpy as np
 
 from plantfuse_station.stages.pipeline import CaptureInputs, Products, register_stage
 from processing.cloud import SpectralCloud
-from processing.figures import leaf_spectra_figure, plant_figure
+from processing.figures import Caption, leaf_spectra_figure, plant_figure
 from processing.segmentation import label_leaves, ndvi, plant_mask
 from processing.trait_products import write_leaf_traits
 from processing.traits import LeafTraits, leaf_traits
@@ -52,7 +52,8 @@ def traits_stage(inputs: CaptureInputs, products: Products) -> None:
                                      plant_id=inputs.plant_id, started_ns=inputs.started_ns, view=k,
                                      quantity=cloud.quantity, completeness=completeness, frame=cloud.frame or None,
                                      plant_points=int(plant.sum()), points=len(cloud))
-        _figures(inputs, products, cloud, labels, offset, "" if len(clouds) == 1 else f"_view{k}")
+        _figures(inputs, products, cloud, labels, offset, "" if len(clouds) == 1 else f"_view{k}",
+                 _caption(inputs, k, len(clouds)))
         products.add_file(f"{stem}_csv", files["csv"])
         products.add_file(f"{stem}_json", files["json"])
         products.add_file(f"{stem}_plant_csv", files["plant_csv"])
@@ -72,15 +73,23 @@ def traits_stage(inputs: CaptureInputs, products: Products) -> None:
         products.warn("traits", f"partial data, no plant totals: {completeness.reason}")
 
 
-def _figures(inputs: CaptureInputs, products: Products, cloud: SpectralCloud, labels: np.ndarray, offset: float, suffix: str) -> None:
+def _caption(inputs: CaptureInputs, k: int, clouds: int) -> Caption:
+    """Which capture, plant and view a traits picture shows (one cloud of a snapshot capture: the
+    merged views)."""
+    views = max(len(inputs.views), clouds)
+    return Caption(inputs.capture_id, inputs.plant_id, None if clouds == 1 else k, views, inputs.family)
+
+
+def _figures(inputs: CaptureInputs, products: Products, cloud: SpectralCloud, labels: np.ndarray, offset: float,
+             suffix: str, caption: Caption) -> None:
     """``plant.png`` (top views in mm) and ``leaf_spectra.png``; a figure that fails is a warning,
     never a lost traits table."""
     vi = ndvi(cloud.spectra, cloud.wavelengths_nm, offset=offset) if len(cloud) else np.zeros(0)
-    title = f"{inputs.capture_id} · plant {inputs.plant_id}"
+    title = "plant seen from above: colour, height, NDVI"
     try:
         products.add_file(f"plant_figure{suffix}", plant_figure(products.path(f"plant{suffix}.png"), cloud, vi,
-                                                                offset=offset, title=title))
+                                                                offset=offset, title=title, caption=caption))
         products.add_file(f"leaf_spectra{suffix}", leaf_spectra_figure(products.path(f"leaf_spectra{suffix}.png"),
-                                                                       cloud, labels, title=title))
+                                                                       cloud, labels, caption=caption))
     except Exception as e:  # noqa: BLE001
         products.warn("traits", f"figure not written: {type(e).__name__}: {e}")
