@@ -268,7 +268,7 @@ def test_browser_status_page_shows_a_running_capture_progress_changing(station, 
     values = [float(v) for _, v in seen]
     assert len(set(values)) >= 3, seen
     assert any(p == "scan" for p, _ in seen), seen
-    assert browser.find_element("id", "current").text.startswith("plant-b")
+    assert browser.find_element("id", "current").text.startswith("plant-b"), (browser.find_element("id", "current").text, browser.find_element("id", "state").text, seen[-3:])
     while d.daemon.current is not None and time.monotonic() < deadline + 30:
         time.sleep(0.1)
     time.sleep(0.6)
