@@ -80,6 +80,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     from plantfuse_station.logs import setup_logging
+    from plantfuse_station.acquisition.station_lock import StationBusy
     from plantfuse_station.operation.signals import SignalExit, install_early
 
     install_early()
@@ -92,6 +93,11 @@ def main(argv: list[str] | None = None) -> int:
     except SignalExit as e:
         _say(f"plantfuse: stopped by {e.name}")
         return e.exit_code
+    except StationBusy as e:  # another owner: one line, no device touched
+        from plantfuse_station.exit_codes import Exit
+
+        _say(f"plantfuse: {e}")
+        return Exit.STATION_BUSY
     except KeyboardInterrupt:
         _say("plantfuse: interrupted")
         return 130

@@ -23,6 +23,7 @@ class Exit(IntEnum):
     PROCESSING_FAILED = 6  # acquisition completed, one or more processing stages failed
     DAEMON = 7  # the station's daemon refused the request (other config, unknown position) or is not running
     ABORTED = 8  # the capture was cancelled (plantfuse cancel) and the station made safe
+    STATION_BUSY = 9  # another process (daemon, capture, calibration) owns the station; no device was touched
     SIGNAL_BASE = 128  # aborted by a signal N: 128 + N (130 Ctrl-C, 143 SIGTERM, 129 SIGHUP)
 
 

@@ -2,9 +2,15 @@
 
 from __future__ import annotations
 
+import os
+import tempfile
 from pathlib import Path
 
 import pytest
+
+# station locks, sockets and status copies go to this session's own runtime folder: a test run
+# never meets (nor blocks) a daemon or another test run on the same machine
+os.environ["XDG_RUNTIME_DIR"] = tempfile.mkdtemp(prefix="pf-run-")
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = ROOT / "configs"

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from plantfuse_station.acquisition import sequence
+from plantfuse_station.acquisition import preflight
 from plantfuse_station.config import load_station
 from plantfuse_station.acquisition.sequence import check_disk, estimate_capture_bytes, estimate_processing_bytes
 
@@ -54,7 +54,7 @@ def test_scratch_on_another_disk_is_checked_there(monkeypatch, tmp_path):
     cache = tmp_path / "cache"
     cache.mkdir()
     monkeypatch.setenv("PLANTFUSE_CACHE_DIR", str(cache))
-    monkeypatch.setattr(sequence, "_same_disk", lambda a, b: False)
+    monkeypatch.setattr(preflight, "_same_disk", lambda a, b: False)
     free = {"cache": scratch - 1, "out": capture + products + reserve + 1}
     monkeypatch.setattr(shutil, "disk_usage",
                         lambda p: Usage(0, 0, free["cache"] if Path(p) == cache else free["out"]))

@@ -85,7 +85,7 @@ async def run_capture(station: Station, plant_id: str, out_dir: Path, *, process
 
     with_retries(station)  # repeat the device calls that are safe to repeat (idempotent)
     seq = CaptureSequence(station, plant_id, Path(out_dir), hardware_lock=hardware_lock, progress=progress,
-                          compression=compression, position=position)
+                          compression=compression, position=position, process=process)
     if started is not None:
         started(seq)
     outcome = await seq.run()
@@ -232,9 +232,17 @@ def capture_once(cfg: StationConfig, plant_id: str, out_dir: Path, *, process: b
     hardware always runs in real time. ``progress``: True shows a rich progress bar, or pass a
     callback ``(phase, fraction, detail)``.
     """
+    from plantfuse_station.acquisition.station_lock import station_lock
+
+    with station_lock(cfg.station_id):  # StationBusy before a progress bar or a folder appears
+        return _capture_owned(cfg, plant_id, Path(out_dir), process=process, virtual=virtual, progress=progress,
+                              position=position)
+
+
+def _capture_owned(cfg: StationConfig, plant_id: str, out_dir: Path, *, process: bool, virtual: bool,
+                   progress: bool | Progress, position: str | None) -> CaptureResult:
     from plantfuse_station.acquisition.station import run_on_station_clock
 
-    out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     on_virtual = virtual and cfg.is_simulated
     # until capture_async's own handlers are in place, nothing is connected: a stop signal

@@ -186,12 +186,24 @@ def run_on_station_clock(cfg: StationConfig, main: Coroutine[Any, Any, T], *, vi
                          start_wall_ns: int | None = None) -> T:
     """Run ``main`` on the clock the station lives on: a simulated station on the simulator's
     virtual-time loop (``virtual=False``: paced like real time), hardware on asyncio's own loop.
-    Code that waits for real work off the loop holds that clock through :func:`drivers.clock.hold`."""
-    if is_simulated(cfg):
-        from drivers.sim.timeloop import run
+    Code that waits for real work off the loop holds that clock through :func:`drivers.clock.hold`.
 
-        return run(main, virtual=virtual, start_wall_ns=start_wall_ns)
-    return asyncio.run(main)
+    The station is owned (:func:`~plantfuse_station.acquisition.station_lock.station_lock`) while
+    ``main`` runs: another owner (a daemon, a capture, a calibration) makes this raise
+    :class:`~plantfuse_station.acquisition.station_lock.StationBusy` before any device is opened."""
+    from plantfuse_station.acquisition.station_lock import StationBusy, station_lock
+
+    with contextlib.ExitStack() as owned:
+        try:
+            owned.enter_context(station_lock(cfg.station_id))
+        except StationBusy:
+            main.close()  # never awaited: no "coroutine was never awaited" warning
+            raise
+        if is_simulated(cfg):
+            from drivers.sim.timeloop import run
+
+            return run(main, virtual=virtual, start_wall_ns=start_wall_ns)
+        return asyncio.run(main)
 
 
 def simulated_gauge_capture(cfg: StationConfig, **kwargs: Any):

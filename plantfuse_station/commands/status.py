@@ -54,10 +54,10 @@ def processing_on_disk(rec: dict) -> str:
 
 def disk_lines(cfg, out_dir: Path) -> list[str]:
     """Free disk where the captures go and how many captures (with their processing) still fit."""
-    from plantfuse_station.acquisition.sequence import _free_bytes, estimate_capture_bytes, estimate_processing_bytes
+    from plantfuse_station.acquisition.preflight import estimate_capture_bytes, estimate_processing_bytes, free_bytes
 
     try:
-        probe, free = _free_bytes(out_dir)
+        probe, free = free_bytes(out_dir)
     except OSError as e:
         return [f"  disk: cannot read free space of {out_dir}: {e.strerror}"]
     products, scratch = estimate_processing_bytes(cfg)

@@ -17,23 +17,9 @@ from typing import Any
 from drivers.aio import wait_for
 
 from plantfuse_station.config import StationConfig
+from plantfuse_station.runtime import SERVICE_RUNTIME_DIR, runtime_dir
 
-
-SERVICE_RUNTIME_DIR = Path("/run/plantfuse")  # the systemd service's RuntimeDirectory=plantfuse
-
-
-def runtime_dir() -> Path:
-    """Per user: ``$XDG_RUNTIME_DIR/plantfuse``; else the service's ``/run/plantfuse`` when this
-    user may write there; else ``/tmp/plantfuse-<uid>`` (mode 0700)."""
-    base = os.environ.get("XDG_RUNTIME_DIR")
-    if base:
-        d = Path(base) / "plantfuse"
-    elif SERVICE_RUNTIME_DIR.is_dir() and os.access(SERVICE_RUNTIME_DIR, os.W_OK | os.X_OK):
-        d = SERVICE_RUNTIME_DIR
-    else:
-        d = Path(tempfile.gettempdir()) / f"plantfuse-{os.getuid()}"
-    d.mkdir(mode=0o700, parents=True, exist_ok=True)
-    return d
+__all__ = ["SERVICE_RUNTIME_DIR", "runtime_dir"]
 
 
 def config_digest(cfg: StationConfig) -> str:

@@ -41,6 +41,7 @@ from plantfuse_station.operation.processing_queue import ProcessingQueue
 from plantfuse_station.operation.scheduler import Schedule, SlotPlanner, _iso
 from plantfuse_station.acquisition.sequence import CaptureOutcome
 from plantfuse_station.acquisition.station import Station, StationConnectError, build_station
+from plantfuse_station.acquisition.station_lock import station_lock
 
 log = logging.getLogger(__name__)
 
@@ -202,67 +203,93 @@ class Daemon:
             job.reply.set_result({"ok": False, "error": reason})
 
     async def _worker(self) -> None:
+        """One job at a time, manual first, until stopped."""
         # run() builds the station before it starts this loop
         assert self._jobs is not None and self._stop is not None and self.station is not None
         while not self._stop.is_set():
-            get = asyncio.ensure_future(self._jobs.get())
-            stopping = asyncio.ensure_future(self._stop.wait())
-            await asyncio.wait({get, stopping}, return_when=asyncio.FIRST_COMPLETED)
-            stopping.cancel()
-            if not get.done():
-                get.cancel()
-                await asyncio.gather(get, return_exceptions=True)
-            if get.cancelled():
+            job = await self._next_job()
+            if job is None:
                 break
-            _, _, job = get.result()
-            if self._stop.is_set():  # stopping: no new capture; answered in run()
-                self._jobs.put_nowait((PRIORITY_MANUAL, next(self._seq), job))
-                break
-            if job.source == "schedule" and self.schedule is not None:
-                waited = (now_ns() - job.due_ns) / 1e9
-                if waited > self.schedule.max_wait_s:
-                    self._skip(job, f"waited {waited:.0f} s for the hardware (max_wait_s "
-                                    f"{self.schedule.max_wait_s:.0f})")
-                    continue
-            self.current = job
-            self.state = "capturing"
-            self._write_status()
-            holder: dict[str, Any] = {}
-            self._capture_task = asyncio.ensure_future(run_capture(
-                self.station, job.plant_id, job.out_dir, process=job.process and self.process, queue=self.queue,
-                hardware_lock=self.lock, wait_processing=False, started=lambda s: holder.update(seq=s),
-                position=job.position, progress=self._progress_cb(job)))
-            try:
-                result, proc_fut = await self._capture_task
-            except asyncio.CancelledError:
-                seq = holder.get("seq")
-                if seq is not None:
-                    aborted = CaptureResult(seq.mcap_path, seq.outcome)
-                    self._record(job, aborted)
-                    if job.reply is not None and not job.reply.done():  # the client prints the outcome
-                        job.reply.set_result({"ok": True, "result": aborted.to_dict()})
-                if job.reply is not None and not job.reply.done():
-                    job.reply.set_result({"ok": False, "error": f"capture aborted: {self.stop_reason or 'cancelled'}"})
-                if not self._cancel_requested or (self._stop is not None and self._stop.is_set()):
-                    raise
-                self._cancel_requested = False
-                # plantfuse cancel: the capture ended safely (the sequence made the station safe);
-                # the daemon goes on serving
-                asyncio.current_task().uncancel()  # type: ignore[union-attr]
+            if self._waited_too_long(job):
                 continue
-            finally:
-                self._capture_task = None
-                self.current = None
-                self.state = "idle"
-            rec = self._record(job, result)
-            self._maybe_retry(job, result.outcome)
-            if proc_fut is not None:
-                self._spawn(self._await_processing(job, result, rec, proc_fut))
-            elif job.reply is not None and not job.reply.done():
-                job.reply.set_result({"ok": True, "result": result.to_dict()})
-            self._write_status()
-            if self.max_captures is not None and self.stats.captures >= self.max_captures:
-                self._request_stop(f"max captures ({self.max_captures}) reached", graceful=True)
+            await self._run_job(job)
+
+    async def _next_job(self) -> Job | None:
+        """The next job, or None once stopping (a job taken meanwhile goes back, answered in run())."""
+        assert self._jobs is not None and self._stop is not None
+        get = asyncio.ensure_future(self._jobs.get())
+        stopping = asyncio.ensure_future(self._stop.wait())
+        await asyncio.wait({get, stopping}, return_when=asyncio.FIRST_COMPLETED)
+        stopping.cancel()
+        if not get.done():
+            get.cancel()
+            await asyncio.gather(get, return_exceptions=True)
+        if get.cancelled():
+            return None
+        _, _, job = get.result()
+        if self._stop.is_set():  # stopping: no new capture
+            self._jobs.put_nowait((PRIORITY_MANUAL, next(self._seq), job))
+            return None
+        return job
+
+    def _waited_too_long(self, job: Job) -> bool:
+        """A scheduled slot that waited longer than ``max_wait_s`` for the hardware is skipped."""
+        if job.source != "schedule" or self.schedule is None:
+            return False
+        waited = (now_ns() - job.due_ns) / 1e9
+        if waited <= self.schedule.max_wait_s:
+            return False
+        self._skip(job, f"waited {waited:.0f} s for the hardware (max_wait_s {self.schedule.max_wait_s:.0f})")
+        return True
+
+    async def _run_job(self, job: Job) -> None:
+        """Capture ``job``, record it, queue its processing and its retry; a cancelled capture
+        (``plantfuse cancel``) is answered and the daemon goes on, a stop re-raises."""
+        assert self.station is not None
+        self.current = job
+        self.state = "capturing"
+        self._write_status()
+        holder: dict[str, Any] = {}
+        self._capture_task = asyncio.ensure_future(run_capture(
+            self.station, job.plant_id, job.out_dir, process=job.process and self.process, queue=self.queue,
+            hardware_lock=self.lock, wait_processing=False, started=lambda s: holder.update(seq=s),
+            position=job.position, progress=self._progress_cb(job)))
+        try:
+            result, proc_fut = await self._capture_task
+        except asyncio.CancelledError:
+            self._answer_aborted(job, holder.get("seq"))
+            if not self._cancel_requested or (self._stop is not None and self._stop.is_set()):
+                raise
+            self._cancel_requested = False
+            # plantfuse cancel: the capture ended safely (the sequence made the station safe)
+            asyncio.current_task().uncancel()  # type: ignore[union-attr]
+            return
+        finally:
+            self._capture_task = None
+            self.current = None
+            self.state = "idle"
+        self._after_capture(job, result, proc_fut)
+
+    def _answer_aborted(self, job: Job, seq: Any) -> None:
+        """Record an aborted capture and answer its client (who prints the outcome)."""
+        if seq is not None:
+            aborted = CaptureResult(seq.mcap_path, seq.outcome)
+            self._record(job, aborted)
+            if job.reply is not None and not job.reply.done():
+                job.reply.set_result({"ok": True, "result": aborted.to_dict()})
+        if job.reply is not None and not job.reply.done():
+            job.reply.set_result({"ok": False, "error": f"capture aborted: {self.stop_reason or 'cancelled'}"})
+
+    def _after_capture(self, job: Job, result: CaptureResult, proc_fut: asyncio.Future | None) -> None:
+        rec = self._record(job, result)
+        self._maybe_retry(job, result.outcome)
+        if proc_fut is not None:
+            self._spawn(self._await_processing(job, result, rec, proc_fut))
+        elif job.reply is not None and not job.reply.done():
+            job.reply.set_result({"ok": True, "result": result.to_dict()})
+        self._write_status()
+        if self.max_captures is not None and self.stats.captures >= self.max_captures:
+            self._request_stop(f"max captures ({self.max_captures}) reached", graceful=True)
 
     def _record(self, job: Job, result: CaptureResult) -> dict[str, Any]:
         o: CaptureOutcome = result.outcome
@@ -379,51 +406,80 @@ class Daemon:
             writer.close()
 
     async def _dispatch(self, req: dict[str, Any], writer: asyncio.StreamWriter | None = None) -> dict[str, Any]:
+        """One control request, by its ``cmd``: :attr:`COMMANDS` names the handler."""
         cmd = req.get("cmd")
-        if cmd == "status":
-            return {"ok": True, "status": self.status()}
-        if cmd == "stop":
-            self._request_stop(str(req.get("reason", "stop requested on the control socket")), graceful=True)
-            return {"ok": True}
-        if cmd == "cancel":
-            if self._capture_task is None or self.current is None:
-                return {"ok": True, "cancelled": None}
-            job = self.current
-            self._cancel_requested = True
-            self._capture_task.cancel(str(req.get("reason", "cancelled on the control socket (plantfuse cancel)")))
-            return {"ok": True, "cancelled": job.describe()}
-        if cmd == "queue":
-            pending = sorted(list(self._jobs._queue)) if self._jobs is not None else []  # type: ignore[attr-defined]
-            return {"ok": True, "current": self.current.describe() if self.current else None,
-                    "pending": [job.describe() for _, _, job in pending],
-                    "next": self._planner.upcoming(now_ns(), 10) if self._planner is not None else []}
-        if cmd == "capture":
-            theirs = req.get("config_digest")
-            mine = control.config_digest(self.cfg)
-            if theirs is not None and theirs != mine:
-                return {"ok": False, "code": "config_mismatch",
-                        "error": f"this daemon runs {self.cfg.source_path or '(no file)'}, the request comes with "
-                                 f"{req.get('config_path') or 'another file'}: a different configuration of station "
-                                 f"{self.cfg.station_id} (digest {mine} here, {theirs} there); capture with "
-                                 f"--config {self.cfg.source_path}, or stop the daemon first (plantfuse stop)"}
-            plant = req.get("plant_id")
-            if not isinstance(plant, str) or not plant:
-                raise ValueError("capture needs a non-empty 'plant_id'")
-            position = req.get("position")
-            if position is not None and (not isinstance(position, str) or not position):
-                raise ValueError(f"capture 'position' must be a non-empty string, got {position!r}")
-            if self._stop is not None and self._stop.is_set():
-                return {"ok": False, "error": "daemon is stopping"}
-            if self.device_problems:
-                return {"ok": False, "code": "waiting_for_devices", "error": "waiting for devices: " + "; ".join(
-                    f"{n}: {why}" for n, why in sorted(self.device_problems.items()))}
-            out = Path(req["out_dir"]) if req.get("out_dir") else self.out_dir
-            fut = asyncio.get_running_loop().create_future()
-            progress = _progress_streamer(writer) if req.get("stream") and writer is not None else None
-            self.submit(Job(plant, "manual", now_ns(), out, bool(req.get("process", True)), "manual", reply=fut,
-                            position=position, progress=progress), PRIORITY_MANUAL)
-            return await fut
-        raise ValueError(f"unknown cmd {cmd!r} (status, capture, cancel, queue, stop)")
+        name = self.COMMANDS.get(cmd) if isinstance(cmd, str) else None
+        if name is None:
+            raise ValueError(f"unknown cmd {cmd!r} ({', '.join(self.COMMANDS)})")
+        handler = getattr(self, name)
+        return await handler(req, writer)
+
+    COMMANDS = {"status": "_cmd_status", "capture": "_cmd_capture", "cancel": "_cmd_cancel", "queue": "_cmd_queue",
+                "stop": "_cmd_stop"}
+
+    async def _cmd_status(self, req: dict[str, Any], writer: asyncio.StreamWriter | None) -> dict[str, Any]:
+        return {"ok": True, "status": self.status()}
+
+    async def _cmd_stop(self, req: dict[str, Any], writer: asyncio.StreamWriter | None) -> dict[str, Any]:
+        self._request_stop(str(req.get("reason", "stop requested on the control socket")), graceful=True)
+        return {"ok": True}
+
+    async def _cmd_cancel(self, req: dict[str, Any], writer: asyncio.StreamWriter | None) -> dict[str, Any]:
+        if self._capture_task is None or self.current is None:
+            return {"ok": True, "cancelled": None}
+        job = self.current
+        self._cancel_requested = True
+        self._capture_task.cancel(str(req.get("reason", "cancelled on the control socket (plantfuse cancel)")))
+        return {"ok": True, "cancelled": job.describe()}
+
+    async def _cmd_queue(self, req: dict[str, Any], writer: asyncio.StreamWriter | None) -> dict[str, Any]:
+        pending = sorted(list(self._jobs._queue)) if self._jobs is not None else []  # type: ignore[attr-defined]
+        return {"ok": True, "current": self.current.describe() if self.current else None,
+                "pending": [job.describe() for _, _, job in pending],
+                "next": self._planner.upcoming(now_ns(), 10) if self._planner is not None else []}
+
+    def _config_mismatch(self, req: dict[str, Any]) -> dict[str, Any] | None:
+        """The refusal of a request that comes with another configuration of this station."""
+        theirs = req.get("config_digest")
+        mine = control.config_digest(self.cfg)
+        if theirs is None or theirs == mine:
+            return None
+        return {"ok": False, "code": "config_mismatch",
+                "error": f"this daemon runs {self.cfg.source_path or '(no file)'}, the request comes with "
+                         f"{req.get('config_path') or 'another file'}: a different configuration of station "
+                         f"{self.cfg.station_id} (digest {mine} here, {theirs} there); capture with "
+                         f"--config {self.cfg.source_path}, or stop the daemon first (plantfuse stop)"}
+
+    def _not_accepting(self) -> dict[str, Any] | None:
+        """Why no capture can be queued now (stopping, devices missing), or None."""
+        if self._stop is not None and self._stop.is_set():
+            return {"ok": False, "error": "daemon is stopping"}
+        if self.device_problems:
+            return {"ok": False, "code": "waiting_for_devices", "error": "waiting for devices: " + "; ".join(
+                f"{n}: {why}" for n, why in sorted(self.device_problems.items()))}
+        return None
+
+    async def _cmd_capture(self, req: dict[str, Any], writer: asyncio.StreamWriter | None) -> dict[str, Any]:
+        """Queue a manual capture (first in the queue); the reply comes when it and its
+        processing are done. ``stream``: progress lines go to the client meanwhile."""
+        mismatch = self._config_mismatch(req)
+        if mismatch is not None:
+            return mismatch
+        plant = req.get("plant_id")
+        if not isinstance(plant, str) or not plant:
+            raise ValueError("capture needs a non-empty 'plant_id'")
+        position = req.get("position")
+        if position is not None and (not isinstance(position, str) or not position):
+            raise ValueError(f"capture 'position' must be a non-empty string, got {position!r}")
+        refusal = self._not_accepting()
+        if refusal is not None:
+            return refusal
+        out = Path(req["out_dir"]) if req.get("out_dir") else self.out_dir
+        fut = asyncio.get_running_loop().create_future()
+        progress = _progress_streamer(writer) if req.get("stream") and writer is not None else None
+        self.submit(Job(plant, "manual", now_ns(), out, bool(req.get("process", True)), "manual", reply=fut,
+                        position=position, progress=progress), PRIORITY_MANUAL)
+        return await fut
 
     async def _serve(self) -> None:
         path = self.socket_path
@@ -485,7 +541,13 @@ class Daemon:
         self._stop.set()
 
     async def run(self) -> int:
-        """Serve until SIGTERM, ``stop``, ``max_captures`` or ``until``; returns an exit code."""
+        """Serve until SIGTERM, ``stop``, ``max_captures`` or ``until``; returns an exit code.
+        The station is owned (:func:`station_lock`) from before its devices are opened until
+        they are closed: a second daemon or capture raises :class:`StationBusy` at once."""
+        with station_lock(self.cfg.station_id):
+            return await self._run_owned()
+
+    async def _run_owned(self) -> int:
         self._stop = asyncio.Event()
         self._graceful = False
         self._jobs = asyncio.PriorityQueue()

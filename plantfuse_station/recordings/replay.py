@@ -390,12 +390,12 @@ def _assemble_pushbroom(inputs: CaptureInputs, cfg: StationConfig, st: dict[str,
         if len(st["poll_t"]) < 2:
             raise CaptureFileError(f"{mcap_path}: {int(missing.sum())} lines have no measured position and "
                                    f"the file has too few stage poses to interpolate one")
-        from plantfuse_station.acquisition.sequence import _interp_positions
+        from plantfuse_station.acquisition.phases.flyscan import interp_positions
 
         mid = ts[missing] + int(lcfg.integration_ms * 5e5)
         order = np.argsort(np.asarray(st["poll_t"]))
-        pos[missing] = _interp_positions(mid, np.asarray(st["poll_t"], np.int64)[order],
-                                         np.asarray(st["poll_x"])[order])
+        pos[missing] = interp_positions(mid, np.asarray(st["poll_t"], np.int64)[order],
+                                        np.asarray(st["poll_x"])[order])
         inputs.recording.positions_interpolated_from_poses = int(missing.sum())
     inputs.line_positions_mm = pos
     inputs.recording.line_received_ns = np.asarray(st["line_rx"], np.int64)

@@ -1,0 +1,116 @@
+"""The outcome: judge the data against the plan, make the station safe, record the lamps off,
+the retries and the outcome, close the file -- also when cancelled again meanwhile."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+from dataclasses import asdict
+
+from drivers.aio import wait_for
+from drivers.clock import now_ns
+
+from plantfuse_station.acquisition.capture_context import CaptureContext, log
+from plantfuse_station.recordings import schemas
+
+INCOMPLETE_FRACTION = 0.01  # a scan with more of its expected lines missing than this is incomplete
+
+
+def judge(ctx: CaptureContext) -> tuple[str, str]:
+    """``completed``, or ``incomplete`` with the counts when the data do not cover the plan:
+    a pushbroom scan with more than 1 % (at least 2) of its expected lines missing from the
+    scan span (a camera that stalled, lines lost in transport), a snapshot run short of views."""
+    o = ctx.outcome
+    if ctx.cfg.family == "pushbroom":
+        missing = o.lines_expected - o.lines_in_scan
+        if missing > max(1, INCOMPLETE_FRACTION * o.lines_expected):
+            cam = ctx.station.line_camera.name if ctx.station.line_camera is not None else "line_camera"
+            return "incomplete", (f"{cam}: {o.lines_in_scan} of {o.lines_expected} expected lines cover the scan "
+                                  f"({missing} missing; {o.lines_lost} lost in transport, "
+                                  f"{o.lines_recorded} recorded in all)")
+    elif o.views_recorded < o.views_expected:
+        return "incomplete", f"{o.views_recorded} of {o.views_expected} views recorded"
+    return "completed", ""
+
+
+def record_retries(ctx: CaptureContext) -> None:
+    """Every device call the retry layer repeated during this capture, as events."""
+    retry_log = getattr(ctx.station, "retry_log", None)
+    if not retry_log:
+        return
+    loop = asyncio.get_running_loop()
+    o = ctx.outcome
+    t0 = loop.time() - (now_ns() - o.started_ns) / 1e9
+    mine = [ev for ev in retry_log if ev.time_s >= t0]
+    o.device_retries = sum(1 for ev in mine if ev.recovered is None)
+    o.device_retries_recovered = sum(1 for ev in mine if ev.recovered is True)
+    for ev in mine:
+        t_ns = now_ns() - int((loop.time() - ev.time_s) * 1e9)
+        ctx.event_quiet("device_retry", device=ev.device, call=ev.call, attempt=ev.attempt, error=ev.error,
+                        recovered=ev.recovered, at_ns=t_ns)
+
+
+async def _stop_camera(ctx: CaptureContext) -> list[str]:
+    cam = ctx.station.line_camera
+    if cam is None:
+        return []
+    try:
+        await wait_for(cam.stop(), 5.0)
+    except Exception as e:  # noqa: BLE001
+        return [f"{cam.name}: stop failed: {e!r}"]
+    return []
+
+
+async def make_safe(ctx: CaptureContext) -> list[str]:
+    """Camera stopped, and (not waiting for it, nor it for them) lamps off and axes stopped;
+    then every axis at rest, not decelerating. Returns the problems."""
+    cam_errors, safe_errors = await asyncio.gather(_stop_camera(ctx), ctx.station.make_safe())
+    errors = list(cam_errors) + list(safe_errors)
+    for axis in (ctx.station.stage, ctx.station.rotation):  # the scanning stage, the snapshot holder
+        if axis is None:
+            continue
+        try:
+            await axis.wait_idle(timeout=10.0, poll_s=0.01)
+        except BaseException as e:  # noqa: BLE001
+            errors.append(f"{axis.name}: not idle after stop: {e!r}")
+    return errors
+
+
+def _record_end(ctx: CaptureContext) -> str:
+    """The lamps-off (safe) records, the outcome event and metadata; '' or the recording error."""
+    o, rec = ctx.outcome, ctx.rec
+    if rec is None:
+        return ""
+    try:  # a failed recorder must not stop the outcome from being returned
+        for light in ctx.station.lights:
+            if rec.is_open:
+                rec.json(schemas.TOPIC_LIGHTS, {"name": light.name, "on": False, "safe": True}, now_ns())
+        o.ended_ns = now_ns()
+        o.recorder = asdict(rec.stats)
+        ctx.event("outcome", outcome=o.outcome, reason=o.reason)
+        rec.metadata("outcome", {"json": json.dumps(o.to_dict()), "outcome": o.outcome, "reason": o.reason})
+    except Exception as e:  # noqa: BLE001
+        return str(e)
+    return ""
+
+
+async def finish(ctx: CaptureContext) -> None:
+    """Safe hardware, outcome recorded, file closed."""
+    o = ctx.outcome
+    o.safe_errors += await make_safe(ctx)
+    record_retries(ctx)
+    if o.safe_errors:
+        ctx.event_quiet("safe_state", problems=o.safe_errors)
+    recording_error = _record_end(ctx)
+    o.ended_ns = now_ns()
+    if ctx.rec is not None:
+        o.recorder = asdict(ctx.rec.stats)
+        try:
+            await ctx.rec.aclose()
+        except Exception as e:  # noqa: BLE001
+            recording_error = recording_error or str(e)
+        if recording_error:
+            o.outcome = "failed"
+            o.reason = (o.reason + "; " if o.reason else "") + f"recording: {recording_error}"
+    ctx.progress("done", 1.0, o.outcome)
+    log.info("capture %s %s%s", o.capture_id, o.outcome, f": {o.reason}" if o.reason else "")
