@@ -36,6 +36,7 @@ from plantfuse_station.acquisition.preflight import (CalibrationCheck, calibrati
 from plantfuse_station.acquisition.recorder import Recorder, capture_file_name, unique_path
 from plantfuse_station.acquisition.station import Station
 from plantfuse_station.config import PushbroomPlan, StationConfig
+from plantfuse_station.plant_ids import check_plant_id
 
 __all__ = ["CaptureOutcome", "CaptureSequence", "CalibrationCheck", "LampsNotDark", "PreflightError", "Progress",
            "RunawayScan", "WatchdogAbort", "calibration_age_warnings", "check_calibration", "check_disk",
@@ -56,6 +57,7 @@ class CaptureSequence:
                  hardware_lock: asyncio.Lock | None = None, progress: Progress | None = None,
                  compression: str | None = None, fsync: bool = True, position: str | None = None,
                  process: bool = True) -> None:
+        check_plant_id(plant_id)  # never rewritten into a file name: refused
         self.station = station
         self.cfg: StationConfig = station.config
         self.out_dir = Path(out_dir)

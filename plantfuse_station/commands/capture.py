@@ -16,10 +16,18 @@ from plantfuse_station.config import ConfigError, load_station
 from plantfuse_station.exit_codes import Exit, capture_exit_code
 
 
+def _plant_id(text: str) -> str:
+    from plantfuse_station.plant_ids import plant_id_problem
+
+    if plant_id_problem(text):
+        raise argparse.ArgumentTypeError(plant_id_problem(text))
+    return text
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("capture", help="capture one plant now (through the daemon if it runs)")
     p.add_argument("--config", required=True, metavar="STATION", help="station file (YAML)")
-    p.add_argument("--plant", metavar="PLANT_ID", help="plant id (default: the --position name)")
+    p.add_argument("--plant", metavar="PLANT_ID", type=_plant_id, help="plant id (default: the --position name)")
     p.add_argument("--position", metavar="NAME", help="move the positioner to this named position first "
                                                       "(devices.positions)")
     p.add_argument("--out", default=None, metavar="DIR", help="output folder (default: storage.output_dir)")
@@ -113,7 +121,8 @@ def run_capture_command(args: argparse.Namespace) -> int:
         print(f"daemon running on {sock}: queueing the capture there", file=sys.stderr)
         from plantfuse_station.operation.control import config_digest, request_streaming
 
-        req = {"cmd": "capture", "plant_id": plant, "position": args.position, "out_dir": str(out.resolve()),
+        req = {"cmd": "capture", "plant_id": plant, "position": args.position,  # the daemon's root unless --out
+               "out_dir": str(out.resolve()) if args.out else None,
                "process": not args.no_process, "config_digest": config_digest(cfg), "config_path": cfg.source_path}
         from plantfuse_station.operation.signals import SignalExit
 

@@ -36,6 +36,7 @@ from drivers.clock import now_ns, time_is_simulated
 from plantfuse_station.operation import control
 from plantfuse_station.acquisition.capture import CaptureResult, _apply, run_capture
 from plantfuse_station.config import StationConfig
+from plantfuse_station.plant_ids import check_plant_id
 from plantfuse_station.monitor.observer import DaemonObserver, ObserverError, RecordTap, notify
 from plantfuse_station.operation.processing_queue import ProcessingQueue
 from plantfuse_station.operation.scheduler import Schedule, SlotPlanner, _iso
@@ -468,16 +469,21 @@ class Daemon:
         plant = req.get("plant_id")
         if not isinstance(plant, str) or not plant:
             raise ValueError("capture needs a non-empty 'plant_id'")
+        check_plant_id(plant)
         position = req.get("position")
         if position is not None and (not isinstance(position, str) or not position):
             raise ValueError(f"capture 'position' must be a non-empty string, got {position!r}")
         refusal = self._not_accepting()
         if refusal is not None:
             return refusal
-        out = Path(req["out_dir"]) if req.get("out_dir") else self.out_dir
+        if req.get("out_dir") and Path(req["out_dir"]).resolve() != self.out_dir.resolve():
+            return {"ok": False, "code": "out_mismatch",
+                    "error": f"this daemon writes every capture to {self.out_dir} (its output root, where its page "
+                             f"and status look), not {req['out_dir']}: capture without --out, or stop the daemon "
+                             f"and start it with --out {req['out_dir']}"}
         fut = asyncio.get_running_loop().create_future()
         progress = _progress_streamer(writer) if req.get("stream") and writer is not None else None
-        self.submit(Job(plant, "manual", now_ns(), out, bool(req.get("process", True)), "manual", reply=fut,
+        self.submit(Job(plant, "manual", now_ns(), self.out_dir, bool(req.get("process", True)), "manual", reply=fut,
                         position=position, progress=progress), PRIORITY_MANUAL)
         return await fut
 

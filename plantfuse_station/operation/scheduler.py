@@ -33,6 +33,7 @@ from croniter import croniter
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from plantfuse_station.config import ConfigError, _problems_of, load_yaml
+from plantfuse_station.plant_ids import check_plant_id
 from plantfuse_station.acquisition.retry import RetryPolicy as DeviceRetryPolicy
 
 _DURATION = re.compile(r"^\s*(\d+(?:\.\d+)?)\s*(ms|s|sec|min|m|h|d)?\s*$")
@@ -102,6 +103,13 @@ class Entry(_Strict):
     @classmethod
     def _every(cls, v: Any) -> Any:
         return None if v is None else parse_duration_s(v)
+
+    @field_validator("plants", "positions")
+    @classmethod
+    def _plant_ids(cls, v: list[str]) -> list[str]:
+        for plant in v:  # a position's name stands for the plant there
+            check_plant_id(plant)
+        return v
 
     @field_validator("cron")
     @classmethod
