@@ -5,6 +5,7 @@ phase when a record carries them), and a per-capture ``capture.log`` (:func:`cap
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
 import logging
 import sys
@@ -31,6 +32,60 @@ class JsonFormatter(logging.Formatter):
         return json.dumps(out)
 
 
+class DiskSafeFileHandler(logging.FileHandler):
+    """A log file that survives its disk filling up: a record that cannot be written (ENOSPC,
+    EDQUOT) is dropped and counted (``dropped``), without the "--- Logging error ---" traceback
+    of :meth:`logging.Handler.handleError`; once the disk has room again the next record says
+    how many were dropped. Other errors are handled as logging does."""
+
+    def __init__(self, filename: str | Path, mode: str = "a") -> None:
+        super().__init__(filename, mode)
+        self.dropped = 0
+
+    def emit(self, record: logging.LogRecord) -> None:
+        if self.dropped:
+            note = logging.makeLogRecord({"name": "plantfuse_station.logs", "levelno": logging.WARNING,
+                                          "levelname": "WARNING", "msg": "%d log records dropped: disk full",
+                                          "args": (self.dropped,)})
+            self.dropped = 0
+            super().emit(note)
+        super().emit(record)
+
+    def handleError(self, record: logging.LogRecord) -> None:
+        e = sys.exc_info()[1]
+        if isinstance(e, OSError) and e.errno in (errno.ENOSPC, errno.EDQUOT):
+            self.dropped += 1
+            self._discard_buffer()
+            return
+        super().handleError(record)
+
+    def _discard_buffer(self) -> None:
+        """What the failed write left buffered goes, so a later flush or close does not fail too."""
+        stream = self.stream
+        self.stream = None  # type: ignore[assignment]
+        if stream is not None:
+            try:
+                stream.close()
+            except OSError:
+                pass
+
+    def flush(self) -> None:
+        try:
+            super().flush()
+        except OSError as e:
+            if e.errno not in (errno.ENOSPC, errno.EDQUOT):
+                raise
+            self.dropped += 1  # the record being emitted
+            self._discard_buffer()
+
+    def close(self) -> None:
+        try:
+            super().close()
+        except OSError as e:
+            if e.errno not in (errno.ENOSPC, errno.EDQUOT):
+                raise
+
+
 def setup_logging(verbose: int, log_file: str | None = None, log_format: str = "text") -> None:
     root = logging.getLogger()
     console_level = logging.WARNING - 10 * min(int(verbose or 0), 2)
@@ -46,7 +101,7 @@ def setup_logging(verbose: int, log_file: str | None = None, log_format: str = "
     root.addHandler(console)
     level = console_level
     if log_file:
-        handler = logging.FileHandler(log_file)
+        handler = DiskSafeFileHandler(log_file)
         handler.setLevel(logging.INFO if console_level > logging.DEBUG else logging.DEBUG)
         handler.setFormatter(JsonFormatter() if log_format == "json" else logging.Formatter(TEXT_FORMAT))
         handler._plantfuse = True  # type: ignore[attr-defined]
@@ -85,7 +140,7 @@ def capture_log(path: Path) -> Iterator[logging.Handler | None]:
     """Append INFO and up (tracebacks included) to ``path`` while the block runs."""
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        handler: logging.Handler | None = logging.FileHandler(path)
+        handler: logging.Handler | None = DiskSafeFileHandler(path)
     except OSError:
         handler = None
     if handler is None:

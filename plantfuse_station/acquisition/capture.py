@@ -90,7 +90,7 @@ async def run_capture(station: Station, plant_id: str, out_dir: Path, *, process
         started(seq)
     outcome = await seq.run()
     result = CaptureResult(seq.mcap_path, outcome)
-    if not process or seq.mcap_path is None or outcome.outcome == "refused":
+    if not process or seq.mcap_path is None or outcome.outcome == "refused" or outcome.disk_full:
         return result, None
     result.processing_requested = True
     own_queue = queue is None

@@ -30,6 +30,7 @@ import numpy as np
 from mcap.writer import CompressionType, Writer
 from mcap_protobuf.schema import register_schema
 
+from plantfuse_station.acquisition.disk_reserve import BULK_KINDS, DiskFull, DiskReserve, ReservedFile, reserve_bytes
 from plantfuse_station.recordings import schemas
 
 log = logging.getLogger(__name__)
@@ -82,7 +83,8 @@ class Recorder:
     """
 
     def __init__(self, path: str | Path, *, compression: str = "zstd", chunk_size: int = 4 << 20,
-                 flush_interval_s: float = 0.5, queue_messages: int = 512, fsync: bool = True) -> None:
+                 flush_interval_s: float = 0.5, queue_messages: int = 512, fsync: bool = True,
+                 disk_reserve: bool = False) -> None:
         if compression not in COMPRESSION:
             raise ValueError(f"compression {compression!r} not one of {sorted(COMPRESSION)}")
         self.path = Path(path)
@@ -100,11 +102,13 @@ class Recorder:
         self._file: BinaryIO | None = None
         self._writer: Writer | None = None
         self.tap: Any = None  # called with each queued item on the producer side (must not block)
+        # disk full at any moment: room held back for the end of the file (disk_reserve.py)
+        self.disk: DiskReserve | None = DiskReserve(self.path.parent, reserve_bytes(chunk_size)) if disk_reserve else None
 
     # ------------------------------------------------------------------ lifecycle
     def open(self) -> Recorder:
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._file = open(self.path, "xb")
+        self._file = open(self.path, "xb") if self.disk is None else ReservedFile(self.path, self.disk.hold())
         self._writer = Writer(self._file, chunk_size=self.chunk_size, compression=COMPRESSION[self.compression])
         from plantfuse_station import __version__
 
@@ -156,6 +160,8 @@ class Recorder:
 
     # ------------------------------------------------------------------ producer side (event loop)
     def _put(self, item: tuple) -> None:
+        if self.disk is not None and self.disk.full.is_set() and item[0] in BULK_KINDS:
+            raise DiskFull(f"disk full: {self.path.parent} has no room left for {item[1]}")
         if self._error is not None:
             raise RecorderError(f"{self.path}: writer failed: {self._error!r}") from self._error
         if self._closed or self._thread is None:
@@ -233,6 +239,9 @@ class Recorder:
     def _handle(self, item: tuple) -> None:
         assert self._writer is not None
         kind = item[0]
+        if self.disk is not None and self.disk.full.is_set() and kind in BULK_KINDS:
+            self.disk.drop(item[1])  # queued before the disk filled: counted, not written
+            return
         if kind == "image":
             _, topic, array, encoding, ts, log_time, frame_id, seq = item
             self._write_proto(topic, schemas.raw_image(array, encoding, ts, frame_id), log_time, ts, seq)
@@ -313,3 +322,5 @@ class Recorder:
                 self._file.close()
             except Exception:  # noqa: BLE001
                 pass
+            if self.disk is not None:
+                self.disk.close()

@@ -26,6 +26,7 @@ from drivers.clock import now_ns, time_is_simulated
 from plantfuse_station.acquisition import plans
 from plantfuse_station.acquisition.capture_context import (CaptureContext, LampsNotDark, PreflightError, Progress,
                                                            RunawayScan, WatchdogAbort, complete_despite_cancel)
+from plantfuse_station.acquisition.disk_reserve import DiskFull
 from plantfuse_station.acquisition.outcome import CaptureOutcome
 from plantfuse_station.acquisition.phases.finish import finish, judge
 from plantfuse_station.acquisition.phases.header import write_header
@@ -98,12 +99,16 @@ class CaptureSequence:
             self._aborted(e)
             o.ended_ns = now_ns()
             raise
-        with self._open_recording():
-            try:
-                await self._acquire(calibration)
-            finally:
-                # the hardware is made safe and the file closed even if cancelled again meanwhile
-                await complete_despite_cancel(finish(ctx))
+        try:
+            with self._open_recording():
+                try:
+                    await self._acquire(calibration)
+                finally:
+                    # the hardware is made safe and the file closed even if cancelled again meanwhile
+                    await complete_despite_cancel(finish(ctx))
+        except DiskFull as e:  # no room even for the recording's reserve: nothing moved
+            o.outcome, o.reason, o.ended_ns, o.disk_full = "refused", str(e), now_ns(), True
+            log.error("capture %s refused: %s", o.capture_id, e)
         return o
 
     @contextlib.contextmanager
@@ -117,7 +122,7 @@ class CaptureSequence:
         with capture_log(self.mcap_path.with_suffix("") / "capture.log"):
             st = self.cfg.storage
             self.ctx.rec = Recorder(self.mcap_path, compression=self.compression, flush_interval_s=st.flush_interval_s,
-                                    queue_messages=st.queue_messages, fsync=self.fsync).open()
+                                    queue_messages=st.queue_messages, fsync=self.fsync, disk_reserve=True).open()
             self.ctx.rec.tap = getattr(self.station, "record_tap", None)  # live observers (monitor.observer)
             yield
 
@@ -144,6 +149,9 @@ class CaptureSequence:
             o.outcome, o.reason, o.phase = "aborted", str(e), e.phase
             log.error("capture %s: %s", o.capture_id, e)
             ctx.event_quiet("watchdog", phase=e.phase, message=str(e))
+        except DiskFull as e:  # the reserve keeps the file whole; finish() says what it holds
+            o.outcome, o.reason, o.phase = "failed", str(e), ctx.phase
+            log.error("capture %s: %s (phase %s)", o.capture_id, e, ctx.phase)
         except Exception as e:  # noqa: BLE001 - every failure ends in a safe station and a closed file
             o.outcome, o.reason, o.phase = "failed", f"{type(e).__name__}: {e}", ctx.phase
             o.fault_device = getattr(e, "device", "")

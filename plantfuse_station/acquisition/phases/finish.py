@@ -76,6 +76,31 @@ async def make_safe(ctx: CaptureContext) -> list[str]:
     return errors
 
 
+async def account_disk_full(ctx: CaptureContext) -> None:
+    """When the disk filled during the recording (:mod:`~plantfuse_station.acquisition.disk_reserve`):
+    the outcome counts what the file holds (bulk data queued when it filled was not written) and
+    says ``disk full``. A recording whose every frame and line was written keeps its outcome."""
+    rec, o = ctx.rec, ctx.outcome
+    disk = rec.disk if rec is not None else None
+    if rec is None or disk is None or not disk.full.is_set():
+        return
+    await rec.drain()  # the writer has seen everything queued: the dropped counts are final
+    o.disk_full = True
+    lines, views = disk.dropped[schemas.TOPIC_LINE], disk.dropped[schemas.TOPIC_SNAPSHOT]
+    o.lines_recorded = max(0, o.lines_recorded - lines)
+    o.lines_in_scan = max(0, o.lines_in_scan - lines)  # the last lines of the scan
+    o.views_recorded = max(0, o.views_recorded - views)
+    dropped = sum(disk.dropped.values())
+    if o.outcome == "completed" and not dropped:
+        o.warnings.append(f"disk full at the end of the recording: {rec.path.parent} has no room left")
+        return
+    kept = (f"{o.views_recorded} of {o.views_expected} views kept" if ctx.cfg.family == "snapshot"
+            else f"{o.lines_recorded} lines kept")
+    o.outcome = "failed"
+    o.reason = (f"disk full in phase {o.phase or ctx.phase}: {rec.path.parent} has no room left; the capture "
+                f"stopped safe, {kept}" + (f" ({dropped} queued frames/lines were not written)" if dropped else ""))
+
+
 def _record_end(ctx: CaptureContext) -> str:
     """The lamps-off (safe) records, the outcome event and metadata; '' or the recording error."""
     o, rec = ctx.outcome, ctx.rec
@@ -101,6 +126,7 @@ async def finish(ctx: CaptureContext) -> None:
     record_retries(ctx)
     if o.safe_errors:
         ctx.event_quiet("safe_state", problems=o.safe_errors)
+    await account_disk_full(ctx)
     recording_error = _record_end(ctx)
     o.ended_ns = now_ns()
     if ctx.rec is not None:

@@ -1,0 +1,161 @@
+"""Disk full at any moment, on a real small file system (a tmpfs this test mounts): the capture
+stops safe, the MCAP stays complete and readable and says ``disk full`` with the lines it
+holds, the lamps-off record and the outcome are written, no logging traceback, exit code 4."""
+
+from __future__ import annotations
+
+import errno
+import json
+import os
+import subprocess
+import time
+from pathlib import Path
+
+import pytest
+import yaml
+from mcap.reader import make_reader
+
+from plantfuse_station.acquisition.capture import capture_once
+from plantfuse_station.acquisition.disk_reserve import DiskFull, DiskReserve, ReservedFile
+from plantfuse_station.config import load_station
+from plantfuse_station.exit_codes import Exit, capture_exit_code
+from plantfuse_station.logs import DiskSafeFileHandler
+from plantfuse_station.recordings import schemas
+
+CONFIGS = Path(__file__).parent / "configs"
+
+
+def _mount(path: Path, size_mb: int) -> None:
+    path.mkdir(parents=True, exist_ok=True)
+    if os.geteuid() != 0:
+        pytest.skip("mounting a tmpfs needs root")
+    r = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size_mb}m", "tmpfs", str(path)], capture_output=True,
+                       text=True)
+    if r.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here: {r.stderr.strip()}")
+
+
+@pytest.fixture
+def small_disk(tmp_path):
+    disk = tmp_path / "disk"
+    _mount(disk, 48)
+    try:
+        yield disk
+    finally:
+        subprocess.run(["umount", "-l", str(disk)], capture_output=True)
+
+
+def fill(folder: Path) -> Path:
+    """Fill the file system of ``folder`` to the last byte, as a `dd` beside the capture would."""
+    filler = folder / "filler.bin"
+    fd = os.open(filler, os.O_WRONLY | os.O_CREAT, 0o600)
+    block = bytes(1 << 20)
+    try:
+        while True:
+            try:
+                os.write(fd, block)
+            except OSError as e:
+                if e.errno != errno.ENOSPC:
+                    raise
+                if len(block) == 1:
+                    break
+                block = block[: len(block) // 16]
+    finally:
+        os.close(fd)
+    return filler
+
+
+def _station(tmp_path: Path):
+    data = yaml.safe_load((CONFIGS / "daemon_pushbroom.yaml").read_text())
+    data["storage"] = {"min_free_mb": 0, "flush_interval_s": 0.05}
+    data["processing"]["stages"] = []
+    path = tmp_path / "station.yaml"
+    path.write_text(yaml.safe_dump(data))
+    return load_station(path)
+
+
+def _messages(mcap: Path) -> dict[str, list]:
+    out: dict[str, list] = {}
+    with open(mcap, "rb") as f:
+        reader = make_reader(f)
+        assert reader.get_summary() is not None  # a complete file: summary and footer written
+        for _, channel, message in reader.iter_messages():
+            out.setdefault(channel.topic, []).append(message)
+        meta = {m.name: m.metadata for m in reader.iter_metadata()}
+    out["__meta__"] = [meta]
+    return out
+
+
+def test_reserve_rewinds_a_partial_write_and_retries(small_disk):
+    reserve = DiskReserve(small_disk, 8 << 20).hold()
+    f = ReservedFile(small_disk / "x.bin", reserve)
+    f.write(b"head")
+    filler = fill(small_disk)
+    record = bytes(4 << 20)  # larger than what is left: fails half-way, then fits in the reserve
+    assert f.write(record) == len(record)
+    assert reserve.full.is_set() and not reserve.path.exists()
+    assert f.tell() == 4 + len(record) == os.fstat(f.fileno()).st_size
+    f.close()
+    filler.unlink()
+
+
+def test_no_room_for_the_reserve_refuses(small_disk):
+    fill(small_disk)
+    with pytest.raises(DiskFull, match="no room for the recording's reserve"):
+        DiskReserve(small_disk, 8 << 20).hold()
+
+
+def test_log_file_survives_enospc(small_disk, capsys):
+    import logging
+
+    h = DiskSafeFileHandler(small_disk / "capture.log")
+    log = logging.getLogger("test_disk_full.handler")
+    log.addHandler(h)
+    log.propagate = False
+    try:
+        filler = fill(small_disk)
+        for k in range(200):
+            log.error("record %d %s", k, "x" * 4000)
+        assert h.dropped > 0
+        filler.unlink()
+        log.error("after")
+    finally:
+        log.removeHandler(h)
+        h.close()
+    text = (small_disk / "capture.log").read_text()
+    assert "log records dropped: disk full" in text and "after" in text
+    assert "Logging error" not in capsys.readouterr().err
+
+
+def test_disk_filling_mid_scan_ends_safe_and_explained(small_disk, tmp_path, capsys):
+    cfg = _station(tmp_path)
+    state: dict[str, object] = {}
+
+    def progress(phase: str, fraction: float, detail: str = "") -> None:
+        if phase == "scan" and fraction > 0.5 and "filler" not in state:
+            state["filler"] = fill(small_disk)
+            time.sleep(0.3)  # the writer's next flush (every 0.05 s) meets the full disk meanwhile
+
+    res = capture_once(cfg, "D-01", small_disk, process=False, progress=progress)
+    o = res.outcome
+    assert "filler" in state
+    assert o.outcome == "failed" and o.disk_full, (o.outcome, o.reason)
+    assert "disk full in phase scan" in o.reason and "lines kept" in o.reason and "stopped safe" in o.reason, o.reason
+    assert 0 < o.lines_recorded < o.lines_expected  # stopped during the scan
+    assert capture_exit_code(res.to_dict()) == Exit.ACQUISITION_FAILED
+    assert res.processing_outcome == "not requested"
+    assert res.mcap_path is not None
+    msgs = _messages(res.mcap_path)
+    assert len(msgs[schemas.TOPIC_LINE]) == o.lines_recorded > 0  # every line the outcome counts is there
+    outcome = json.loads(msgs["__meta__"][0]["outcome"]["json"])
+    assert outcome["disk_full"] is True and outcome["lines_recorded"] == o.lines_recorded
+    lamps = [json.loads(m.data) for m in msgs[schemas.TOPIC_LIGHTS]]
+    assert {lp["name"] for lp in lamps if lp.get("safe") and lp["on"] is False} == {"lamp_w", "lamp_e"}
+    err = capsys.readouterr().err
+    assert "Logging error" not in err and "Traceback" not in err
+
+    # space back: the next capture runs
+    Path(str(state["filler"])).unlink()
+    again = capture_once(cfg, "D-02", small_disk, process=False)
+    assert again.outcome.outcome == "completed" and not again.outcome.disk_full, again.outcome.reason
+    assert not list(small_disk.glob(".plantfuse-reserve-*"))  # every reserve given back
