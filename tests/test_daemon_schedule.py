@@ -119,7 +119,9 @@ def test_schedule_with_overlap_wait_manual_request_and_downtime(tmp_path):
 
     assert run(main(), start_wall_ns=T0 + S // 2) == 0
     hist = list(d.history)
-    assert [h["outcome"] for h in hist] == ["completed"] * 5
+    # max_captures counts the 5 scheduled captures; the manual one comes on top
+    assert [h["outcome"] for h in hist] == ["completed"] * 6
+    assert [h["source"] for h in hist].count("manual") == 1
     # one hardware owner: capture intervals never overlap
     spans = sorted((h["started_utc"], h["ended_utc"]) for h in hist)
     assert all(a[1] <= b[0] for a, b in zip(spans, spans[1:]))

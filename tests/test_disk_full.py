@@ -159,3 +159,45 @@ def test_disk_filling_mid_scan_ends_safe_and_explained(small_disk, tmp_path, cap
     again = capture_once(cfg, "D-02", small_disk, process=False)
     assert again.outcome.outcome == "completed" and not again.outcome.disk_full, again.outcome.reason
     assert not list(small_disk.glob(".plantfuse-reserve-*"))  # every reserve given back
+
+
+def test_daemon_pauses_its_schedule_on_a_full_disk_and_resumes(small_disk, tmp_path, monkeypatch):
+    from datetime import datetime, timezone
+
+    from drivers.sim.timeloop import run
+    from plantfuse_station.monitor.observer import DaemonObserver
+    from plantfuse_station.operation import daemon as daemon_module
+    from plantfuse_station.operation.daemon import Daemon
+    from plantfuse_station.operation.scheduler import Schedule
+
+    monkeypatch.setattr(daemon_module, "DISK_RECHECK_S", 15.0)
+    cfg = _station(tmp_path)
+    schedule = Schedule.model_validate({"timezone": "UTC", "max_wait_s": 60, "entries": [
+        {"name": "night", "every": "10s", "plants": ["N-01"]}], "retry": {"attempts": 0}})
+    state: dict[str, object] = {"statuses": []}
+
+    class Night(DaemonObserver):
+        def on_progress(self, plant_id, phase, fraction, detail):
+            if phase == "scan" and fraction > 0.5 and "filler" not in state:
+                state["filler"] = fill(small_disk)
+                time.sleep(0.3)
+
+        def on_status(self, status):
+            if status.get("paused"):
+                state["paused"] = status["paused"]
+                state["state"] = status["state"]
+            if d.stats.skipped and "filler" in state and "freed" not in state:
+                Path(str(state["filler"])).unlink()  # the operator makes room
+                state["freed"] = True
+
+    d = Daemon(cfg, schedule, out_dir=small_disk, socket=tmp_path / "d.sock", status=tmp_path / "st.json",
+               process=False, max_captures=3, observers=[Night()])
+    t0 = int(datetime(2026, 6, 1, 22, 0, 0, tzinfo=timezone.utc).timestamp()) * 10**9
+    assert run(d.run(), start_wall_ns=t0) == 0
+    hist = list(d.history)
+    assert hist[0]["outcome"] == "failed" and "disk full" in hist[0]["reason"]
+    assert "disk full" in str(state["paused"]) and state["state"] == "paused"
+    assert any("schedule paused: disk full" in s["reason"] for s in d.skipped)  # slots skipped, said why
+    assert [h["outcome"] for h in hist[1:]] == ["completed", "completed"]  # resumed once room came back
+    assert not d.paused
+    assert not any(lamp.on for lamp in d.station.world.lamps.values())

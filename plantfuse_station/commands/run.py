@@ -14,8 +14,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", default=None, metavar="DIR", help="output folder (default: storage.output_dir)")
     p.add_argument("--socket", default=None, help="control socket path (default: per-user runtime dir)")
     p.add_argument("--status", default=None, help="status JSON path (default: beside the captures)")
-    p.add_argument("--realtime", action="store_true", help="sim stations: real time instead of virtual time")
-    p.add_argument("--max-captures", type=int, default=None, help="stop after this many captures")
+    p.add_argument("--realtime", action="store_true",
+                   help="sim stations: paced like hardware, stamped with the wall clock (the default)")
+    p.add_argument("--virtual-time", action="store_true",
+                   help="sim stations: run on the simulator's virtual clock, which jumps over idle waits (a night "
+                        "of schedule in minutes; captures stamped ahead of the wall clock, named ...Z-sim.mcap)")
+    p.add_argument("--max-captures", type=int, default=None,
+                   help="stop after this many scheduled captures (retries count; manual captures do not)")
     p.add_argument("--until", default=None,
                    help="stop at this UTC time (ISO 8601) or after this duration (e.g. 2h, 1d)")
     p.add_argument("--no-process", action="store_true", help="record only")
@@ -65,9 +70,10 @@ def run_daemon(args: argparse.Namespace) -> int:
     except ValueError as e:
         print(f"plantfuse run: {e}", file=sys.stderr)
         return 2
-    virtual = cfg.is_simulated and not args.realtime
+    virtual = cfg.is_simulated and args.virtual_time and not args.realtime
     if virtual:
-        print(f"{cfg.station_id}: simulated station on virtual time (--realtime for real time)", file=sys.stderr)
+        print(f"{cfg.station_id}: simulated station on virtual time: its clock runs ahead of the wall clock "
+              f"(without --virtual-time: paced in real time)", file=sys.stderr)
 
     async def main() -> int:
         until = None

@@ -80,6 +80,11 @@ def format_status(st: dict, live: bool, cfg=None, out_dir: Path | None = None) -
         head = (f"station {st['station_id']}: {st['state']}" + ("" if live else " (from the status file; daemon not "
                 "reachable)") + f", updated {st.get('updated_utc')}{simulated}")
     rows = [head]
+    if st.get("clock"):
+        rows.append("  clock: simulated (the simulator's virtual time, ahead of the wall clock)"
+                    if st["clock"] == "simulated" else "  clock: wall clock")
+    if st.get("paused"):
+        rows.append(f"  schedule paused: {st['paused']}")
     if st.get("config_path"):
         rows.append(f"  config: {st['config_path']}" + (f" (user {st['user']})" if st.get("user") else ""))
     if st.get("stop_reason"):

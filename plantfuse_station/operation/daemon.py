@@ -71,6 +71,7 @@ def _user() -> str:
         return str(os.getuid())
 
 PRIORITY_MANUAL, PRIORITY_RETRY, PRIORITY_SCHEDULE = 0, 1, 2
+DISK_RECHECK_S = 30.0  # while paused on a full disk, free space is looked at this often
 CONNECT_FIRST_RETRY_S, CONNECT_MAX_RETRY_S = 1.0, 60.0  # back-off while devices are missing
 
 
@@ -104,6 +105,7 @@ class DaemonStats:
     skipped: int = 0
     missed: int = 0
     retries: int = 0
+    scheduled: int = 0  # captures of schedule slots and their retries (what --max-captures counts)
 
 
 class Daemon:
@@ -143,11 +145,13 @@ class Daemon:
         self.queue = ProcessingQueue(cfg.processing.workers)
         self.started_ns = 0
         self.observers: list[DaemonObserver] = list(observers or [])  # web page, live stream, alerts
+        self.paused = ""  # why the schedule is paused (a full disk), or ""
 
     # ------------------------------------------------------------------ status
     def status(self) -> dict[str, Any]:
         nxt = self._planner.upcoming(now_ns(), 5) if self._planner is not None else []
-        return {"station_id": self.cfg.station_id, "pid": os.getpid(), "state": self.state,
+        state = "paused" if self.paused and self.state == "idle" else self.state
+        return {"station_id": self.cfg.station_id, "pid": os.getpid(), "state": state,
                 "updated_ns": now_ns(), "updated_utc": _iso(now_ns()), "started_utc": _iso(self.started_ns),
                 "socket": str(self.socket_path), "output_dir": str(self.out_dir),
                 "current": self.current.describe() if self.current else None,
@@ -158,7 +162,9 @@ class Daemon:
                 "schedule": self.schedule.source_path if self.schedule else None, "stop_reason": self.stop_reason,
                 "config_path": self.cfg.source_path or "", "config_digest": control.config_digest(self.cfg),
                 "user": _user(), "stopped_utc": _iso(now_ns()) if self.state == "stopped" else None,
-                "simulated_time": self._simulated_time(), "devices_waiting": dict(self.device_problems)}
+                "simulated_time": self._simulated_time(), "devices_waiting": dict(self.device_problems),
+                "clock": "simulated" if self._simulated_time() else "wall",
+                "paused": self.paused or None}
 
     def _simulated_time(self) -> bool:
         return time_is_simulated()
@@ -234,7 +240,11 @@ class Daemon:
         return job
 
     def _waited_too_long(self, job: Job) -> bool:
-        """A scheduled slot that waited longer than ``max_wait_s`` for the hardware is skipped."""
+        """A scheduled slot that waited longer than ``max_wait_s`` for the hardware is skipped;
+        so is every scheduled or retried one while the schedule is paused (a full disk)."""
+        if self.paused and job.source != "manual":
+            self._skip(job, f"schedule paused: {self.paused}")
+            return True
         if job.source != "schedule" or self.schedule is None:
             return False
         waited = (now_ns() - job.due_ns) / 1e9
@@ -283,14 +293,39 @@ class Daemon:
 
     def _after_capture(self, job: Job, result: CaptureResult, proc_fut: asyncio.Future | None) -> None:
         rec = self._record(job, result)
+        if result.outcome.disk_full and not self.paused:
+            self._pause_for_disk(result.outcome.reason)
         self._maybe_retry(job, result.outcome)
         if proc_fut is not None:
             self._spawn(self._await_processing(job, result, rec, proc_fut))
         elif job.reply is not None and not job.reply.done():
             job.reply.set_result({"ok": True, "result": result.to_dict()})
+        if job.source != "manual":
+            self.stats.scheduled += 1
         self._write_status()
-        if self.max_captures is not None and self.stats.captures >= self.max_captures:
-            self._request_stop(f"max captures ({self.max_captures}) reached", graceful=True)
+        if self.max_captures is not None and self.stats.scheduled >= self.max_captures:
+            self._request_stop(f"max captures ({self.max_captures} scheduled) reached", graceful=True)
+
+    def _pause_for_disk(self, reason: str) -> None:
+        """The disk filled: scheduled captures are skipped (said in status) until
+        :meth:`_resume_when_room` sees room for a capture again."""
+        self.paused = f"disk full in {self.out_dir} (resumes when a capture fits again)"
+        log.error("schedule paused: %s; %s", self.paused, reason)
+        self._spawn(self._resume_when_room())
+
+    async def _resume_when_room(self) -> None:
+        from plantfuse_station.acquisition.preflight import check_disk
+
+        while self.paused:
+            await asyncio.sleep(DISK_RECHECK_S)
+            try:
+                problem = check_disk(self.cfg, self.out_dir, process=self.process)
+            except OSError as e:
+                problem = str(e)
+            if not problem:
+                log.warning("disk has room again in %s: schedule resumed", self.out_dir)
+                self.paused = ""
+                self._write_status()
 
     def _record(self, job: Job, result: CaptureResult) -> dict[str, Any]:
         o: CaptureOutcome = result.outcome
