@@ -62,7 +62,7 @@ class DiskSafeFileHandler(logging.FileHandler):
     def _discard_buffer(self) -> None:
         """What the failed write left buffered goes, so a later flush or close does not fail too."""
         stream = self.stream
-        self.stream = None  # type: ignore[assignment]
+        self.stream = None
         if stream is not None:
             try:
                 stream.close()

@@ -88,7 +88,7 @@ def _messages(mcap: Path) -> dict[str, list]:
 
 def test_reserve_rewinds_a_partial_write_and_retries(small_disk):
     reserve = DiskReserve(small_disk, 8 << 20).hold()
-    f = ReservedFile(small_disk / "x.bin", reserve)
+    f = ReservedFile(open(small_disk / "x.bin", "xb", buffering=0), reserve)
     f.write(b"head")
     filler = fill(small_disk)
     record = bytes(4 << 20)  # larger than what is left: fails half-way, then fits in the reserve

@@ -22,6 +22,7 @@ import itertools
 import os
 import threading
 from pathlib import Path
+from typing import Any
 
 RESERVE_SLACK_BYTES = 16 << 20  # the tail beyond the chunk in progress: events, lamps, outcome, summary, footer
 BULK_KINDS = frozenset({"image", "snapshot"})  # queue items refused and dropped once the disk is full
@@ -101,12 +102,14 @@ def _write_zeros(fd: int, size: int) -> None:
 class ReservedFile:
     """A binary file for the MCAP writer whose writes survive one ``ENOSPC`` (see the module).
 
-    Not an ``io.RawIOBase``: the writer uses it as it is, so every ``write`` is one of its
-    whole records and the file can be put back to the end of the last one."""
+    ``raw`` is an unbuffered binary file (``open(path, "xb", buffering=0)``). This is not an
+    ``io.RawIOBase``: the writer uses it as it is, so every ``write`` is one of its whole records
+    and the file can be put back to the end of the last one."""
 
-    def __init__(self, path: Path, reserve: DiskReserve) -> None:
+    def __init__(self, raw: Any, reserve: DiskReserve) -> None:
         self.reserve = reserve
-        self._fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_CLOEXEC, 0o644)
+        self._raw = raw
+        self._fd = raw.fileno()
         self._offset = 0
         self.closed = False
 
@@ -126,7 +129,8 @@ class ReservedFile:
     def _write_all(self, data: bytes | bytearray | memoryview) -> None:
         view = memoryview(data).cast("B")
         while view:
-            n = os.pwrite(self._fd, view, self._offset)
+            n = self._raw.write(view)
+            n = len(view) if n is None else n
             self._offset += n
             view = view[n:]
 
@@ -134,6 +138,7 @@ class ReservedFile:
         self._offset = offset
         try:
             os.ftruncate(self._fd, offset)
+            os.lseek(self._fd, offset, os.SEEK_SET)
         except OSError:
             pass
 
@@ -149,4 +154,4 @@ class ReservedFile:
     def close(self) -> None:
         if not self.closed:
             self.closed = True
-            os.close(self._fd)
+            self._raw.close()

@@ -24,7 +24,7 @@ import time
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any, BinaryIO
+from typing import Any, BinaryIO, cast
 
 import numpy as np
 from mcap.writer import CompressionType, Writer
@@ -108,7 +108,11 @@ class Recorder:
     # ------------------------------------------------------------------ lifecycle
     def open(self) -> Recorder:
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._file = open(self.path, "xb") if self.disk is None else ReservedFile(self.path, self.disk.hold())
+        if self.disk is None:
+            self._file = open(self.path, "xb")
+        else:  # the reserve first: no file when there is no room for it
+            reserve = self.disk.hold()
+            self._file = cast(BinaryIO, ReservedFile(open(self.path, "xb", buffering=0), reserve))
         self._writer = Writer(self._file, chunk_size=self.chunk_size, compression=COMPRESSION[self.compression])
         from plantfuse_station import __version__
 
