@@ -96,6 +96,19 @@ async def _auto_exposure(station: Station, integration_ms: float, max_dn: int, t
     return frame
 
 
+def _dataset(cfg, geometry: StationGeometry, samples: tuple[list, list[str], list, list], wl: np.ndarray | None,
+             dark: np.ndarray, n_positions: int, hint: str) -> ReferenceDataset:
+    """The training set of the samples gathered per rig position (features, their names, rates,
+    position of each sample); ValueError with ``hint`` when there is none."""
+    feats, names, rates, groups = samples
+    if not feats or sum(len(f) for f in feats) == 0 or wl is None:
+        raise ValueError(f"no reference samples were captured: {hint}")
+    refl = geometry.reference_material.at(wl)
+    return ReferenceDataset(np.concatenate(feats), names, np.concatenate(rates), wl, np.concatenate(groups), dark,
+                            refl, {"station_id": cfg.station_id, "family": cfg.family, "positions": n_positions,
+                                   "reference_material": geometry.reference_material.name})
+
+
 async def capture_snapshot_references(station: Station, geometry: StationGeometry, rig: ReferenceRig,
                                       positions: list[int] | None = None, target_fraction: float = 0.8,
                                       spectral_in_depth: Pose | None = None,
@@ -107,8 +120,7 @@ async def capture_snapshot_references(station: Station, geometry: StationGeometr
     ``spectral_in_depth`` (snapshot camera -> RGB-D frame: the registration camera model, fitted
     from data) and ``spectral_intrinsics`` (its calibrated lens) replace the geometry file's
     surveyed snapshot pose and nominal intrinsics when given."""
-    cfg = station.config
-    cam = station.snapshot_camera
+    cfg, cam = station.config, station.snapshot_camera
     if cam is None or cfg.devices.snapshot_camera is None:
         raise ValueError(f"station {cfg.station_id!r} has no snapshot camera; reference capture needs one")
     scfg = cfg.devices.snapshot_camera
@@ -154,12 +166,8 @@ async def capture_snapshot_references(station: Station, geometry: StationGeometr
     finally:
         for light in station.lights:
             await light.set_on(False)
-    if not feats or sum(len(f) for f in feats) == 0:
-        raise ValueError("no reference samples were captured: are the hemispheres in view of both cameras?")
-    refl = geometry.reference_material.at(wl)
-    ds = ReferenceDataset(np.concatenate(feats), names, np.concatenate(rates), wl, np.concatenate(groups), dark, refl,
-                          {"station_id": cfg.station_id, "family": cfg.family, "positions": len(positions),
-                           "reference_material": geometry.reference_material.name})
+    ds = _dataset(cfg, geometry, (feats, names, rates, groups), wl, dark, len(positions),
+                  "are the hemispheres in view of both cameras?")
     return ds, report
 
 
@@ -238,10 +246,6 @@ async def capture_pushbroom_references(station: Station, geometry: StationGeomet
             await light.set_on(False)
         if own_dir and not keep_captures:
             shutil.rmtree(out_dir, ignore_errors=True)
-    if not feats or sum(len(f) for f in feats) == 0 or wl is None:
-        raise ValueError("no reference samples were captured: are the hemispheres in the scanned area?")
-    refl = geometry.reference_material.at(wl)
-    ds = ReferenceDataset(np.concatenate(feats), names, np.concatenate(rates), wl, np.concatenate(groups), dark, refl,
-                          {"station_id": cfg.station_id, "family": cfg.family, "positions": len(positions),
-                           "reference_material": geometry.reference_material.name})
+    ds = _dataset(cfg, geometry, (feats, names, rates, groups), wl, dark, len(positions),
+                  "are the hemispheres in the scanned area?")
     return ds, report
