@@ -201,3 +201,14 @@ def test_daemon_pauses_its_schedule_on_a_full_disk_and_resumes(small_disk, tmp_p
     assert [h["outcome"] for h in hist[1:]] == ["completed", "completed"]  # resumed once room came back
     assert not d.paused
     assert not any(lamp.on for lamp in d.station.world.lamps.values())
+
+
+def test_no_room_for_the_reserve_refuses_the_capture_before_anything_moves(small_disk, tmp_path):
+    cfg = _station(tmp_path)
+    filler = fill(small_disk)
+    os.truncate(filler, filler.stat().st_size - (4 << 20))  # room for the capture, not for its reserve
+    res = capture_once(cfg, "D-03", small_disk, process=False)
+    o = res.outcome
+    assert o.outcome == "refused" and o.disk_full and "no room for the recording's reserve" in o.reason, o.reason
+    assert res.mcap_path is None and not list(small_disk.glob("*.mcap"))
+    assert capture_exit_code(res.to_dict()) == Exit.REFUSED

@@ -108,6 +108,7 @@ class CaptureSequence:
                     await complete_despite_cancel(finish(ctx))
         except DiskFull as e:  # no room even for the recording's reserve: nothing moved
             o.outcome, o.reason, o.ended_ns, o.disk_full = "refused", str(e), now_ns(), True
+            self.mcap_path = None  # not created
             log.error("capture %s refused: %s", o.capture_id, e)
         return o
 
