@@ -209,6 +209,6 @@ def test_no_room_for_the_reserve_refuses_the_capture_before_anything_moves(small
     os.truncate(filler, filler.stat().st_size - (4 << 20))  # room for the capture, not for its reserve
     res = capture_once(cfg, "D-03", small_disk, process=False)
     o = res.outcome
-    assert o.outcome == "refused" and o.disk_full and "no room for the recording's reserve" in o.reason, o.reason
+    assert o.outcome == "refused" and "the recording's reserve" in o.reason, o.reason  # preflight counts it
     assert res.mcap_path is None and not list(small_disk.glob("*.mcap"))
     assert capture_exit_code(res.to_dict()) == Exit.REFUSED

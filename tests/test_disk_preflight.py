@@ -10,6 +10,7 @@ import pytest
 
 from plantfuse_station.acquisition import preflight
 from plantfuse_station.config import load_station
+from plantfuse_station.acquisition.disk_reserve import reserve_bytes
 from plantfuse_station.acquisition.sequence import check_disk, estimate_capture_bytes, estimate_processing_bytes
 
 CONFIGS = Path(__file__).parent / "configs"
@@ -33,7 +34,7 @@ def test_processing_scratch_and_envi_export_are_counted(monkeypatch, tmp_path):
     lc = cfg.devices.line_camera
     cube = int(cfg.expected_lines() * 1.15) * lc.pixels * lc.bands.count * 2
     assert scratch == cube and products == cube + cube // 20  # cube scratch; ENVI export + small products
-    reserve = int(cfg.storage.min_free_mb * 1e6)
+    reserve = int(cfg.storage.min_free_mb * 1e6) + reserve_bytes()  # min_free_mb + the recording's reserve
     _free(monkeypatch, capture + reserve + 1)  # room for the capture alone
     msg = check_disk(cfg, tmp_path / "captures")
     assert "its processing" in msg and "fusion" in msg
@@ -50,7 +51,7 @@ def test_scratch_on_another_disk_is_checked_there(monkeypatch, tmp_path):
     cfg = _cfg(["fusion"])
     capture = estimate_capture_bytes(cfg)
     products, scratch = estimate_processing_bytes(cfg)
-    reserve = int(cfg.storage.min_free_mb * 1e6)
+    reserve = int(cfg.storage.min_free_mb * 1e6) + reserve_bytes()  # min_free_mb + the recording's reserve
     cache = tmp_path / "cache"
     cache.mkdir()
     monkeypatch.setenv("PLANTFUSE_CACHE_DIR", str(cache))

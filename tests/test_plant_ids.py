@@ -13,6 +13,7 @@ from pathlib import Path
 import pytest
 import yaml
 
+from plantfuse_station.acquisition.disk_reserve import reserve_bytes
 from plantfuse_station.acquisition.preflight import check_disk, estimate_capture_bytes, estimate_processing_bytes
 from plantfuse_station.config import ConfigError, load_station
 from plantfuse_station.plant_ids import PLANT_ID_PATTERN, check_plant_id, plant_id_problem
@@ -75,7 +76,7 @@ def test_no_process_reserves_only_the_acquisition(tmp_path, monkeypatch):
     cfg = _with_stages(["fusion"])
     capture = estimate_capture_bytes(cfg)
     products, scratch = estimate_processing_bytes(cfg)
-    reserve = int(cfg.storage.min_free_mb * 1e6)
+    reserve = int(cfg.storage.min_free_mb * 1e6) + reserve_bytes()
     assert products + scratch > 0
     monkeypatch.setattr(shutil, "disk_usage", lambda p: Usage(0, 0, capture + reserve + 1))
     assert check_disk(cfg, tmp_path, process=False) == ""

@@ -24,6 +24,7 @@ import threading
 from pathlib import Path
 from typing import Any
 
+RECORDER_CHUNK_BYTES = 4 << 20  # the recorder's MCAP chunk (Recorder's default chunk_size)
 RESERVE_SLACK_BYTES = 16 << 20  # the tail beyond the chunk in progress: events, lamps, outcome, summary, footer
 BULK_KINDS = frozenset({"image", "snapshot"})  # queue items refused and dropped once the disk is full
 
@@ -40,7 +41,7 @@ class DiskFull(OSError):
         return str(self.strerror)
 
 
-def reserve_bytes(chunk_size: int) -> int:
+def reserve_bytes(chunk_size: int = RECORDER_CHUNK_BYTES) -> int:
     """What the end of a recording may still need: two chunks (the one in progress and the next
     whole record handed over) plus ``RESERVE_SLACK_BYTES``."""
     return 2 * chunk_size + RESERVE_SLACK_BYTES

@@ -19,6 +19,7 @@ import numpy as np
 from drivers.aio import wait_for
 
 from plantfuse_station.acquisition.capture_context import CaptureContext, PreflightError
+from plantfuse_station.acquisition.disk_reserve import reserve_bytes
 from plantfuse_station.config import PushbroomPlan, StationConfig
 
 
@@ -156,12 +157,14 @@ def _same_disk(a: Path, b: Path) -> bool:
 def check_disk(cfg: StationConfig, out_dir: Path, *, process: bool = True) -> str:
     """'' if there is room for a full capture, its processing (products and scratch, see
     :func:`estimate_processing_bytes`; not counted with ``process=False``, a capture that will
-    not be processed) plus ``storage.min_free_mb``, else the refusal. The scratch is counted on
+    not be processed), the recording's reserve (:func:`~.disk_reserve.reserve_bytes`) plus
+    ``storage.min_free_mb``, else the refusal. The scratch is counted on
     its own disk when ``$PLANTFUSE_CACHE_DIR`` puts it elsewhere."""
     probe, free = free_bytes(out_dir)
     capture = estimate_capture_bytes(cfg)
     products, scratch = estimate_processing_bytes(cfg) if process else (0, 0)
     reserve = int(cfg.storage.min_free_mb * 1e6)
+    held = reserve_bytes()  # the recording's reserve for a disk that fills (disk_reserve.py)
     env = os.environ.get("PLANTFUSE_CACHE_DIR")
     if env and scratch:
         sprobe, sfree = free_bytes(Path(env))
@@ -170,13 +173,13 @@ def check_disk(cfg: StationConfig, out_dir: Path, *, process: bool = True) -> st
                 return (f"not enough free disk in PLANTFUSE_CACHE_DIR={env}: {sfree / 1e6:.0f} MB free, processing "
                         f"needs {scratch / 1e6:.0f} MB of scratch")
             scratch = 0
-    need = capture + products + scratch + reserve
+    need = capture + products + scratch + reserve + held
     if free < need:
         what = (f"its processing {(products + scratch) / 1e6:.0f} MB (stages {', '.join(cfg.processing.stages)})"
                 if process else "no processing (--no-process)")
         return (f"not enough free disk in {out_dir}: {free / 1e6:.0f} MB free, a capture needs "
-                f"{capture / 1e6:.0f} MB, {what}, plus storage.min_free_mb "
-                f"({cfg.storage.min_free_mb:.0f} MB)")
+                f"{capture / 1e6:.0f} MB, {what}, the recording's reserve {held / 1e6:.0f} MB, plus "
+                f"storage.min_free_mb ({cfg.storage.min_free_mb:.0f} MB)")
     return ""
 
 

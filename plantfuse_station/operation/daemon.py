@@ -72,7 +72,6 @@ def _user() -> str:
 
 PRIORITY_MANUAL, PRIORITY_RETRY, PRIORITY_SCHEDULE = 0, 1, 2
 DISK_RECHECK_S = 30.0  # while paused on a full disk, free space is looked at this often
-RECORDER_CHUNK_BYTES = 4 << 20  # the recorder's MCAP chunk (Recorder's default), for the reserve it holds
 CONNECT_FIRST_RETRY_S, CONNECT_MAX_RETRY_S = 1.0, 60.0  # back-off while devices are missing
 
 
@@ -315,19 +314,14 @@ class Daemon:
         self._spawn(self._resume_when_room())
 
     def _disk_problem(self) -> str:
-        """'' once a capture fits again: the preflight's disk check, and room for the recording's
-        reserve beside the capture (:mod:`plantfuse_station.acquisition.disk_reserve`)."""
-        from plantfuse_station.acquisition.disk_reserve import reserve_bytes
-        from plantfuse_station.acquisition.preflight import check_disk, estimate_capture_bytes, free_bytes
+        """'' once a capture fits again (the preflight's disk check: the capture, its processing,
+        the recording's reserve, ``storage.min_free_mb``)."""
+        from plantfuse_station.acquisition.preflight import check_disk
 
         try:
-            problem = check_disk(self.cfg, self.out_dir, process=self.process)
-            _, free = free_bytes(self.out_dir)
+            return check_disk(self.cfg, self.out_dir, process=self.process)
         except OSError as e:
             return str(e)
-        need = estimate_capture_bytes(self.cfg) + reserve_bytes(RECORDER_CHUNK_BYTES)
-        return problem or ("" if free >= need else f"{free / 1e6:.0f} MB free, a capture and its reserve need "
-                                                     f"{need / 1e6:.0f} MB")
 
     async def _resume_when_room(self) -> None:
         while self.paused:
