@@ -14,7 +14,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-from plantfuse_station.acquisition.sequence import estimate_capture_bytes, estimate_processing_bytes
+from plantfuse_station.acquisition.preflight import estimate_capture_bytes, estimate_processing_bytes
 from plantfuse_station.config import StationConfig
 
 

@@ -103,6 +103,11 @@ class ChunkedWriter:
             for p in pieces:
                 self._data_crc = zlib.crc32(p, self._data_crc)
         if self._fd is None:
+            write_record = getattr(self._stream, "write_record", None)
+            if write_record is not None:  # a stream that keeps whole records (disk_reserve.ReservedFile)
+                write_record(pieces)
+                self._pos += sum(memoryview(p).nbytes for p in pieces)
+                return
             for p in pieces:
                 self._stream.write(p)
                 self._pos += memoryview(p).nbytes
