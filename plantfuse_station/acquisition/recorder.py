@@ -213,8 +213,8 @@ class Recorder:
             if proto_cls is not None:
                 self._schemas[schema_key] = register_schema(self._writer, proto_cls)
             else:
-                self._schemas[schema_key] = self._writer.register_schema(topic.strip("/").replace("/", "."),
-                                                                         "jsonschema", schemas.JSON_SCHEMA)
+                name, schema = schemas.json_schema_for(topic)
+                self._schemas[schema_key] = self._writer.register_schema(name, "jsonschema", schema)
         encoding = "protobuf" if proto_cls is not None else "json"
         ch = self._writer.register_channel(topic, encoding, self._schemas[schema_key])
         self._channels[topic] = ch

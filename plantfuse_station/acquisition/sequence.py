@@ -49,6 +49,7 @@ from plantfuse_station.recordings import schemas
 from plantfuse_station.config import PushbroomPlan, SnapshotPlan, StationConfig
 from plantfuse_station.acquisition.recorder import Recorder, capture_file_name, unique_path
 from plantfuse_station.acquisition.station import Station
+from plantfuse_station.acquisition.viewer_records import record_event, record_frame_tree
 
 log = logging.getLogger(__name__)
 
@@ -498,7 +499,7 @@ class CaptureSequence:
         log.info("capture %s: %s %s", self.outcome.capture_id, event, fields or "",
                  extra={"station": self.cfg.station_id, "capture_id": self.outcome.capture_id, "phase": self.phase})
         if self.rec is not None and self.rec.is_open:
-            self.rec.json(schemas.TOPIC_EVENTS, {"event": event, "time_ns": t, **fields}, t)
+            record_event(self.rec, self.outcome.capture_id, {"event": event, "time_ns": t, **fields}, t)
 
     async def _lights(self, on: bool) -> None:
         for light in self.station.lights:
@@ -747,6 +748,7 @@ class CaptureSequence:
         o = self.outcome
         t = now_ns()
         cfg_json = self.cfg.model_dump_json(indent=2)
+        record_frame_tree(self.rec, self.cfg, t)
         self.rec.metadata("capture", {"capture_id": o.capture_id, "station_id": self.cfg.station_id,
                                       "plant_id": self.plant_id, "family": self.cfg.family,
                                       "started_ns": o.started_ns, "position": self.position or "",

@@ -30,7 +30,17 @@ topic                          schema                     content
 ``/snapshot/meta``             JSON                       view, angle, wavelengths, exposure, bands
 ``/lights``                    JSON                       lamp name, on/off
 ``/capture/events``            JSON                       capture sequence events (phase, outcome)
+``/capture/log``               foxglove.Log               the same events as log lines (Foxglove's
+                                                          Log panel), level by what happened
+``/station/frames``            foxglove.FrameTransforms   the fixed frame tree, once at the start:
+                                                          every sensor and lamp in the station frame
 =============================  =========================  ============================================
+
+Every JSON channel carries the JSON Schema of its pydantic model (``recordings/messages.py``).
+Frames: ``station`` is the root; ``platform`` (stage) and ``holder`` (rotation) move with their
+pose topics; ``line_camera``, ``depth``, ``snapshot_camera`` (the ``frame_id`` of their images and
+calibrations) and ``lamp/<name>`` hang from ``station`` at the mounting the station file states
+(``recordings/frames.py``).
 
 Every RawImage is lossless: the decoders below give back the exact arrays.
 """
@@ -44,10 +54,14 @@ import numpy as np
 from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
 from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
+from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
+from foxglove_schemas_protobuf.Log_pb2 import Log
 from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
 from google.protobuf.timestamp_pb2 import Timestamp
+from pydantic import BaseModel
 
 from drivers.geometry import PinholeIntrinsics
+from plantfuse_station.recordings import messages
 
 TOPIC_DEPTH = "/depth/image"
 TOPIC_AMPLITUDE = "/depth/amplitude"
@@ -64,15 +78,32 @@ TOPIC_SNAPSHOT_CAL = "/snapshot/calibration"
 TOPIC_SNAPSHOT_META = "/snapshot/meta"
 TOPIC_LIGHTS = "/lights"
 TOPIC_EVENTS = "/capture/events"
+TOPIC_LOG = "/capture/log"
+TOPIC_FRAMES = "/station/frames"
 
 PROTO_TYPES = {"RawImage": RawImage, "CameraCalibration": CameraCalibration,
-               "FrameTransform": FrameTransform, "CompressedImage": CompressedImage}
+               "FrameTransform": FrameTransform, "CompressedImage": CompressedImage,
+               "FrameTransforms": FrameTransforms, "Log": Log}
+
+# the model of every JSON channel: its schema record is the model's JSON Schema
+JSON_MODELS: dict[str, type[BaseModel]] = {
+    TOPIC_LINE_META: messages.LineMeta, TOPIC_SNAPSHOT_META: messages.SnapshotMeta,
+    TOPIC_LIGHTS: messages.LampState, TOPIC_EVENTS: messages.CaptureEvent,
+}
 
 # encodings: numpy dtype and channels of each RawImage encoding used here (little-endian)
 _ENCODINGS: dict[str, tuple[str, int]] = {"mono16": ("<u2", 1), "32FC1": ("<f4", 1), "rgb8": ("u1", 3),
                                           "mono8": ("u1", 1)}
 
-JSON_SCHEMA = json.dumps({"type": "object"}).encode()
+JSON_SCHEMA = json.dumps({"type": "object"}).encode()  # a JSON topic with no model (none in a capture)
+
+
+def json_schema_for(topic: str) -> tuple[str, bytes]:
+    """Name and JSON Schema bytes of the schema record a JSON topic's channel refers to."""
+    model = JSON_MODELS.get(topic)
+    if model is None:
+        return topic.strip("/").replace("/", "."), JSON_SCHEMA
+    return str(model.model_config.get("title") or model.__name__), messages.json_schema_bytes(model)
 
 
 class SchemaError(ValueError):
@@ -183,6 +214,35 @@ def holder_transform(angle_deg: float, timestamp_ns: int, axis_mm: tuple[float, 
 
 def holder_angle_of(msg: FrameTransform) -> float:
     return float(np.degrees(2 * np.arctan2(msg.rotation.z, msg.rotation.w)))
+
+
+# ------------------------------------------------------------------------------ log
+_WARNING_EVENTS = {"saturation", "safe_state", "device_retry", "dark_check"}
+_ERROR_EVENTS = {"fault", "watchdog"}
+
+
+def event_log(event: dict[str, Any], timestamp_ns: int, capture_id: str) -> Log:
+    """A capture event as a ``foxglove.Log`` line: ``event: key=value ...``; an outcome other than
+    completed, a device fault or a watchdog is an error or warning, a safe-state problem, a retry or
+    saturation a warning, the rest info."""
+    name = str(event.get("event", ""))
+    rest = {k: v for k, v in event.items() if k not in ("event", "time_ns")}
+    text = name + (": " + ", ".join(f"{k}={_short(v)}" for k, v in rest.items()) if rest else "")
+    level = Log.Level.INFO
+    if name == "outcome" and event.get("outcome") not in (None, "completed"):
+        level = Log.Level.ERROR if event.get("outcome") == "failed" else Log.Level.WARNING
+    elif name in _ERROR_EVENTS:
+        level = Log.Level.ERROR
+    elif name in _WARNING_EVENTS:
+        level = Log.Level.WARNING
+    return Log(timestamp=stamp(timestamp_ns), level=level, message=text, name=f"capture {capture_id}")
+
+
+def _short(v: Any) -> str:
+    if isinstance(v, float):
+        return f"{v:.6g}"
+    text = str(v)
+    return text if len(text) <= 120 else text[:117] + "..."
 
 
 def json_bytes(obj: Any) -> bytes:
