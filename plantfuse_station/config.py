@@ -233,6 +233,9 @@ class PylonCommon(Strict):
         default=None, gt=0, description="device timestamp tick rate (default: GevTimestampTickFrequency, "
                                         "else 1 GHz as USB3 Vision)")
     device_buffers: int = Field(default=16, ge=2, le=1024, description="SDK grab buffers (MaxNumBuffer)")
+    temperature_range_c: tuple[float, float] | None = Field(
+        default=None, description="the camera's operating temperature range from its datasheet (device "
+                                  "temperature, C): `devices check` fails a reading outside it")
     emulation: bool = Field(default=False, description="use pylon's camera emulation (PYLON_CAMEMU): emulated "
                                                        "cameras are ignored unless this is set")
 
@@ -360,6 +363,9 @@ class RealSenseConfig(DepthCommon):
     depth_width: int = Field(default=848, ge=2)
     depth_height: int = Field(default=480, ge=2)
     emitter: bool = True
+    temperature_range_c: tuple[float, float] | None = Field(
+        default=None, description="the sensor's operating temperature range from its datasheet (ASIC and "
+                                  "projector temperature, C): `devices check` fails a reading outside it")
     frames_averaged: int = Field(default=1, ge=1, le=64,
                                  description="depth frames averaged (valid pixels only) per capture")
     software_device_from_sim: bool = Field(

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 from pathlib import Path
 
 from plantfuse_station.cli import main
@@ -37,7 +38,15 @@ def test_devices_check_pushbroom_emulated(capsys):
     rc = main(["devices", "check", "--config", str(CONFIGS / "pushbroom.emulated.yaml"), "--json"])
     results = json.loads(capsys.readouterr().out)
     by = {(r["device"], r["check"]): r for r in results}
-    assert rc == 0, [r for r in results if not r["ok"]]
+    grab = by[("line_camera", "grab lines")]
+    # pylon's emulation generates the 782 x 582 frames in software: on a loaded machine it falls behind
+    # 60 Hz and the check must say so (FAIL naming the rate or the lost lines, exit 3), not pass it
+    others = [r for r in results if r is not grab]
+    assert all(r["status"] == "ok" for r in others), [r for r in others if r["status"] != "ok"]
+    lost = int(re.search(r"lost (\d+)", grab["detail"]).group(1))
+    rate = float(re.search(r"([\d.]+) lines/s", grab["detail"]).group(1))
+    assert (grab["status"] == "fail") == (lost > 0 or rate < 0.98 * 60), grab
+    assert rc == (3 if grab["status"] == "fail" else 0)
     assert "0815-0000" in by[("line_camera", "connect")]["detail"]
     assert "port /dev/pts/" in by[("stage", "connect")]["detail"]  # the real Zaber driver on a pty
     assert "moved +1.000 mm" in by[("stage", "jog 1 mm and back")]["detail"]
@@ -57,7 +66,7 @@ def test_devices_check_reports_a_missing_camera_and_still_leaves_safe(tmp_path, 
     path.write_text(yaml.safe_dump(data))
     rc = main(["devices", "check", "--config", str(path)])
     out, err = capsys.readouterr()
-    assert rc == 1 and "Traceback" not in out + err
+    assert rc == 3 and "Traceback" not in out + err
     assert "FAIL" in out and "no emulated pylon camera with serial number 4242-0000" in out
     assert "all lamps read off, stage stopped" in out
     assert main(["devices", "check", "--config", str(tmp_path / "nope.yaml")]) == 2
@@ -68,6 +77,7 @@ def test_devices_check_snapshot_emulated(capsys):
     results = json.loads(capsys.readouterr().out)
     by = {(r["device"], r["check"]): r for r in results}
     assert rc == 0, [r for r in results if not r["ok"]]
+    assert all("None" not in r["detail"] for r in results)
     assert "serial_number 0815-0001" in by[("snapshot_camera", "connect")]["detail"]
     assert "204 x 208 x 25 bands" in by[("snapshot_camera", "grab a frame")]["detail"]
     assert "SIM-RS-0001" in by[("depth", "connect")]["detail"]

@@ -3,7 +3,8 @@
 Connect each device and show its identity and health; jog the stage 1 mm and back (measured);
 switch each lamp on and off and read it back; grab a frame per camera with its timing and
 saturation; a depth frame with its valid fraction. Whatever happens, the station is left safe
-(``Station.make_safe``: lamps off, stage stopped) and that is checked and reported too.
+(``Station.make_safe``: lamps off, stage stopped) and that is checked and reported too. What the
+figures mean (ok, WARN or FAIL, and why) is ``device_verdicts``.
 """
 
 from __future__ import annotations
@@ -16,6 +17,8 @@ from typing import Any, Awaitable, Callable
 import numpy as np
 
 from plantfuse_station.config import StationConfig
+from plantfuse_station.acquisition.device_verdicts import (Status, Verdict, format_values, judge_line_rate,
+                                                           judge_temperatures, judge_timestamp_source)
 from plantfuse_station.acquisition.station import Station, build_station
 from drivers.aio import wait_for
 
@@ -27,11 +30,18 @@ IDENTITY_KEYS = ("model", "vendor", "serial_number", "user_id", "name", "firmwar
 
 @dataclass
 class CheckResult:
+    """One row of the check: ``ok`` is false only on FAIL; ``status`` is ok, warn or fail."""
+
     device: str
     check: str
     ok: bool
     detail: str = ""
     seconds: float = 0.0
+    status: Status | None = None
+
+    def __post_init__(self) -> None:
+        if self.status is None:
+            self.status = "ok" if self.ok else "fail"
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -50,12 +60,14 @@ class DeviceCheck:
         self.results: list[CheckResult] = []
         self.connected: set[str] = set()
 
-    async def _step(self, device: str, check: str, fn: Callable[[], Awaitable[str]]) -> bool:
+    async def _step(self, device: str, check: str, fn: Callable[[], Awaitable[str | Verdict]]) -> bool:
         t0 = time.monotonic()
         try:
-            detail = await wait_for(fn(), self.timeout_s + 30.0)
-            self.results.append(CheckResult(device, check, True, detail, time.monotonic() - t0))
-            return True
+            got = await wait_for(fn(), self.timeout_s + 30.0)
+            v = got if isinstance(got, Verdict) else Verdict(got)
+            self.results.append(CheckResult(device, check, v.status != "fail", v.text(), time.monotonic() - t0,
+                                            v.status))
+            return v.status != "fail"
         except Exception as e:  # noqa: BLE001 - every failure is a row of the table
             self.results.append(CheckResult(device, check, False, f"{type(e).__name__}: {e}", time.monotonic() - t0))
             return False
@@ -71,11 +83,13 @@ class DeviceCheck:
                 if await self._step(name, "connect", connect):
                     self.connected.add(name)
 
-                    async def health(dev=dev) -> str:
+                    async def health(dev=dev, name=name) -> Verdict:
                         h = await dev.health()
                         if not h.ok:
                             raise RuntimeError(h.detail or "unhealthy")
-                        return ", ".join(f"{k} {v}" for k, v in h.values.items()) or "ok"
+                        shown = ", ".join(x for x in (h.detail, format_values(h.values)) if x) or "ok"
+                        limits = getattr(getattr(self.cfg.devices, name, None), "temperature_range_c", None)
+                        return Verdict(shown).add(judge_temperatures(h.values, limits))
 
                     await self._step(name, "health", health)
             if st.stage is not None and st.stage.name in self.connected:
@@ -124,23 +138,38 @@ class DeviceCheck:
         await cam.configure(lc.frame_rate_hz, lc.integration_ms)
         t0 = time.monotonic()
         await cam.start()
-        stamps, first, sat, peak = [], None, 0.0, 0
+        stamps, indices, first, sat, peak = [], [], None, 0.0, 0
+        dropped0 = cam.dropped_lines
         try:
             async for line in cam.lines(timeout=max(2.0, 20.0 / lc.frame_rate_hz)):
                 first = first if first is not None else time.monotonic() - t0
                 stamps.append(line.timestamp_ns)
+                indices.append(line.index)
                 sat = max(sat, line.saturated_fraction)
                 peak = max(peak, int(line.data.max()))
                 if len(stamps) >= 30:
                     break
         finally:
             await cam.stop()
-        rate = (len(stamps) - 1) / ((stamps[-1] - stamps[0]) / 1e9) if len(stamps) > 1 else 0.0
+        span_ns = stamps[-1] - stamps[0] if len(stamps) > 1 else 0
+        rate = (len(stamps) - 1) / (span_ns / 1e9) if span_ns > 0 else 0.0
         if first is None:
             raise RuntimeError("no line arrived")
-        return (f"first line after {first * 1000:.0f} ms, {rate:.1f} lines/s over {len(stamps)} (configured "
-                f"{lc.frame_rate_hz:g}), lost {cam.dropped_lines}, peak {peak} of {cam.max_dn} DN, "
-                f"saturated {sat:.1%}")
+        gaps = int(np.sum(np.maximum(np.diff(np.asarray(indices, np.int64)) - 1, 0))) if len(indices) > 1 else 0
+        lost = max(cam.dropped_lines - dropped0, gaps)
+        v = Verdict(f"first line after {first * 1000:.0f} ms, {rate:.1f} lines/s over {len(stamps)} (configured "
+                    f"{lc.frame_rate_hz:g}), lost {lost}, peak {peak} of {cam.max_dn} DN, saturated {sat:.1%}")
+        v.add(judge_line_rate(rate, lc.frame_rate_hz, lost, len(stamps)))
+        return v.add(await self._timestamps(cam))
+
+    async def _timestamps(self, dev) -> Verdict:
+        """Where the device's timestamps come from (reported by the driver once it has grabbed)."""
+        try:
+            desc = await dev.describe()
+        except Exception as e:  # noqa: BLE001 - a description is a courtesy; the grab itself passed
+            return Verdict("", warnings=[f"timestamps: could not read the source ({type(e).__name__}: {e})"])
+        source = desc.get("timestamp_source") or desc.get("timestamp_domain")
+        return judge_timestamp_source(str(source) if source else None)
 
     async def _snapshot(self) -> str:
         cam = self.station.snapshot_camera
@@ -151,8 +180,9 @@ class DeviceCheck:
         dt = time.monotonic() - t0
         max_dn = (1 << sc.bit_depth) - 1
         sat = float(np.count_nonzero(frame.cube >= max_dn)) / frame.cube.size
-        return (f"{frame.cube.shape[1]} x {frame.cube.shape[0]} x {frame.cube.shape[2]} bands in {dt * 1000:.0f} ms, "
-                f"peak {int(frame.cube.max())} of {max_dn} DN, saturated {sat:.1%}")
+        v = Verdict(f"{frame.cube.shape[1]} x {frame.cube.shape[0]} x {frame.cube.shape[2]} bands in "
+                    f"{dt * 1000:.0f} ms, peak {int(frame.cube.max())} of {max_dn} DN, saturated {sat:.1%}")
+        return v.add(await self._timestamps(cam))
 
     async def _depth(self) -> str:
         t0 = time.monotonic()
@@ -160,8 +190,9 @@ class DeviceCheck:
         dt = time.monotonic() - t0
         z = frame.depth_mm[np.isfinite(frame.depth_mm)]
         rng = f", {np.percentile(z, 5):.0f}..{np.percentile(z, 95):.0f} mm" if z.size else ""
-        return (f"{frame.depth_mm.shape[1]} x {frame.depth_mm.shape[0]} in {dt * 1000:.0f} ms, "
-                f"valid {frame.valid_fraction:.1%}{rng}" + (", with colour" if frame.color is not None else ""))
+        v = Verdict(f"{frame.depth_mm.shape[1]} x {frame.depth_mm.shape[0]} in {dt * 1000:.0f} ms, "
+                    f"valid {frame.valid_fraction:.1%}{rng}" + (", with colour" if frame.color is not None else ""))
+        return v.add(await self._timestamps(self.station.depth))
 
     async def _leave_safe(self) -> None:
         st = self.station

@@ -8,6 +8,7 @@ import json
 import sys
 
 from plantfuse_station.config import ConfigError, load_station
+from plantfuse_station.exit_codes import Exit
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -62,11 +63,14 @@ def run_check(args: argparse.Namespace) -> int:
         return 2
     # a fully simulated station runs on virtual time; anything with real (or emulated) SDKs in real time
     results = run_on_station_clock(cfg, check_station(cfg, args.timeout), virtual=cfg.is_simulated)
-    failed = [r for r in results if not r.ok]
+    failed = [r for r in results if r.status == "fail"]
+    warned = [r for r in results if r.status == "warn"]
     if args.json:
         print(json.dumps([r.to_dict() for r in results], indent=2))
     else:
-        rows = [[r.device, r.check, "ok" if r.ok else "FAIL", f"{r.seconds:.2f}", r.detail] for r in results]
+        label = {"ok": "ok", "warn": "WARN", "fail": "FAIL"}
+        rows = [[r.device, r.check, label[r.status or "fail"], f"{r.seconds:.2f}", r.detail] for r in results]
         _table(f"devices check: {cfg.station_id}", ["device", "check", "result", "s", "detail"], rows)
-        print(f"{len(results) - len(failed)} of {len(results)} checks passed")
-    return 1 if failed else 0
+        print(f"{len(results) - len(failed) - len(warned)} of {len(results)} checks ok, {len(warned)} WARN, "
+              f"{len(failed)} FAIL" + (": the station is not fit to capture" if failed else ""))
+    return int(Exit.REFUSED) if failed else int(Exit.OK)
