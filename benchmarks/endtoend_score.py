@@ -61,12 +61,15 @@ def read_ply(path: Path) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]
     """(points, spectra, scalars) of a product PLY, read with plyfile (not our reader)."""
     from plyfile import PlyData
 
+    from processing.export import ply_band_properties, ply_scalar_properties
+
     v = PlyData.read(str(path))["vertex"].data
     names = v.dtype.names
-    bands = sorted(n for n in names if n.startswith("band_"))
+    bands = ply_band_properties(names)
     pts = np.column_stack([v["x"], v["y"], v["z"]]).astype(float)
     spec = np.column_stack([v[b] for b in bands]).astype(float) if bands else np.zeros((len(v), 0))
-    other = {n: np.asarray(v[n]) for n in names if not n.startswith("band_") and n not in ("x", "y", "z")}
+    other = {name: np.asarray(v[prop]) for name, prop in ply_scalar_properties(names).items()}
+    other.update({n: np.asarray(v[n]) for n in ("nx", "ny", "nz", "red", "green", "blue") if n in names})
     return pts, spec, other
 
 

@@ -7,8 +7,12 @@ are built by pure functions (:func:`ply_header`, :func:`envi_header`, :func:`clo
 
 * PLY (binary little-endian): ``x y z`` float32, ``nx ny nz`` when the cloud has normals,
   ``red green blue`` uchar (:func:`cloud_rgb`: the cloud's own colour, else pseudo-RGB from the
-  bands nearest 640/550/460 nm), then per-point scalars (``ndvi``, ``leaf_id``, ...) and one
-  float32 property per band, ``band_000`` .... The wavelengths are in short header comments,
+  bands nearest 640/550/460 nm), then per-point scalars (``scalar_ndvi``, ``scalar_leaf_id``, ...)
+  and one float32 property per band, ``scalar_band_000`` .... Every property past the colours
+  carries CloudCompare's ``scalar_`` prefix: its PLY reader loads only XYZ, colours, normals and
+  ``scalar_*`` properties, as scalar fields named without the prefix (``ndvi``, ``band_000``);
+  :func:`ply_band_properties` and :func:`ply_scalar_properties` find them again by band and by
+  name (and read files of the former, unprefixed naming). The wavelengths are in short header comments,
   ``comment wavelengths_nm 000 400.000 401.031 ...`` (the first band's index, then up to
   :data:`PLY_WAVELENGTHS_PER_COMMENT` values; RPly, the parser of Open3D and CloudCompare,
   aborts on a header line over ~1,024 characters), and in a sidecar JSON beside the PLY
@@ -33,6 +37,8 @@ import numpy as np
 from .cloud import SpectralCloud
 
 RGB_NM = (640.0, 550.0, 460.0)
+PLY_SCALAR_PREFIX = "scalar_"  # CloudCompare loads a PLY property as a scalar field only with this prefix
+PLY_GEOMETRY = ("x", "y", "z", "nx", "ny", "nz", "red", "green", "blue", "alpha")
 PLY_WAVELENGTHS_PER_COMMENT = 16  # ~150 characters a comment line: far under RPly's ~1,024
 PLY_MAX_HEADER_LINE = 1000
 ENVI_DTYPES: dict[np.dtype, int] = {np.dtype("uint8"): 1, np.dtype("int16"): 2, np.dtype("int32"): 3, np.dtype("float32"): 4,
@@ -100,6 +106,44 @@ def _ply_type(dt: np.dtype) -> str:
             "u4": "uint", "i4": "int"}[dt.str.lstrip("<>|=")]
 
 
+def band_property(k: int) -> str:
+    """The PLY property of band ``k`` (``scalar_band_000``; CloudCompare's scalar field ``band_000``)."""
+    return f"{PLY_SCALAR_PREFIX}band_{k:03d}"
+
+
+def scalar_property(name: str) -> str:
+    """The PLY property of a per-point scalar (``ndvi`` -> ``scalar_ndvi``)."""
+    return PLY_SCALAR_PREFIX + name
+
+
+def _band_index(prop: str) -> int | None:
+    name = prop[len(PLY_SCALAR_PREFIX):] if prop.startswith(PLY_SCALAR_PREFIX) else prop
+    if name.startswith("band_") and name[5:].isdigit():
+        return int(name[5:])
+    return None
+
+
+def ply_band_properties(names: Iterable[str]) -> list[str]:
+    """The band properties of a PLY's vertex element in band order (``scalar_band_NNN``, or the
+    unprefixed ``band_NNN`` of older files)."""
+    found = {k: n for n in names if (k := _band_index(n)) is not None}
+    missing = [k for k in range(len(found)) if k not in found]
+    if missing:
+        raise ExportError(f"PLY band properties are not numbered 0..{len(found) - 1}: band(s) {missing[:5]} missing")
+    return [found[k] for k in range(len(found))]
+
+
+def ply_scalar_properties(names: Iterable[str]) -> dict[str, str]:
+    """Per-point scalars of a PLY's vertex element by name (``ndvi`` -> ``scalar_ndvi``; an
+    unprefixed property of an older file by its own name), neither geometry nor band."""
+    out = {}
+    for n in names:
+        if n in PLY_GEOMETRY or _band_index(n) is not None:
+            continue
+        out[n[len(PLY_SCALAR_PREFIX):] if n.startswith(PLY_SCALAR_PREFIX) else n] = n
+    return out
+
+
 def cloud_vertex_dtype(cloud: SpectralCloud, scalars: dict[str, np.ndarray]) -> np.dtype:
     fields: list[tuple[str, str]] = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
     if cloud.normals is not None:
@@ -107,8 +151,8 @@ def cloud_vertex_dtype(cloud: SpectralCloud, scalars: dict[str, np.ndarray]) -> 
     fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
     for name, arr in scalars.items():
         a = np.asarray(arr)
-        fields.append((name, "<i4" if a.dtype.kind in "iub" else "<f4"))
-    fields += [(f"band_{k:03d}", "<f4") for k in range(cloud.spectra.shape[1])]
+        fields.append((scalar_property(name), "<i4" if a.dtype.kind in "iub" else "<f4"))
+    fields += [(band_property(k), "<f4") for k in range(cloud.spectra.shape[1])]
     return np.dtype(fields)
 
 
@@ -145,8 +189,8 @@ def ply_header(cloud: SpectralCloud, dtype: np.dtype, comments: Iterable[str] = 
     lines = ["ply", "format binary_little_endian 1.0",
              f"comment plantfuse-station spectral cloud: frame {cloud.frame or '?'}, "
              f"quantity {cloud.quantity}, view {cloud.view_id}",
-             f"comment bands {cloud.spectra.shape[1]}: properties band_000 ..., wavelengths below and in the "
-             "sidecar .bands.json"]
+             f"comment bands {cloud.spectra.shape[1]}: properties {band_property(0)} ..., wavelengths below and in "
+             "the sidecar .bands.json; scalar_ prefix: CloudCompare scalar fields"]
     lines += [f"comment {c}" for c in ply_wavelength_comments(cloud.wavelengths_nm)]
     lines += [f"comment {c}" for c in comments]
     lines.append(f"element vertex {len(cloud)}")
@@ -171,7 +215,8 @@ def ply_sidecar(cloud: SpectralCloud, ply_name: str, dtype: np.dtype) -> dict[st
             "unit": "reflectance (0-1)" if cloud.quantity == "reflectance" else "DN",
             "frame": cloud.frame, "position_unit": "mm",
             "properties": list(dtype.names or ()), "normals": cloud.normals is not None,
-            "bands": [{"property": f"band_{k:03d}", "wavelength_nm": float(w)} for k, w in enumerate(wl)],
+            "bands": [{"property": band_property(k), "wavelength_nm": float(w)} for k, w in enumerate(wl)],
+            "scalars": ply_scalar_properties(dtype.names or ()),
             "wavelength_units": "Nanometers"}
 
 
@@ -186,10 +231,10 @@ def cloud_vertex_array(cloud: SpectralCloud, scalars: dict[str, np.ndarray], sl:
         out["nx"], out["ny"], out["nz"] = n[:, 0], n[:, 1], n[:, 2]
     out["red"], out["green"], out["blue"] = rgb[sl, 0], rgb[sl, 1], rgb[sl, 2]
     for name, arr in scalars.items():
-        out[name] = np.asarray(arr)[sl]
+        out[scalar_property(name)] = np.asarray(arr)[sl]
     spec = cloud.spectra[sl]
     for k in range(spec.shape[1]):
-        out[f"band_{k:03d}"] = spec[:, k]
+        out[band_property(k)] = spec[:, k]
     return out
 
 
@@ -202,7 +247,7 @@ def write_ply(path: str | Path, cloud: SpectralCloud, scalars: dict[str, np.ndar
     for name, arr in scalars.items():
         if len(arr) != len(cloud):
             raise ExportError(f"PLY scalar {name!r} has {len(arr)} values for {len(cloud)} points")
-        if not name.isidentifier() or name in ("x", "y", "z", "nx", "ny", "nz", "red", "green", "blue"):
+        if not name.isidentifier() or name in PLY_GEOMETRY or _band_index(name) is not None:
             raise ExportError(f"PLY scalar name {name!r} is not usable")
     rgb = cloud_rgb(cloud) if rgb is None else np.asarray(rgb, np.uint8)
     dt = cloud_vertex_dtype(cloud, scalars)

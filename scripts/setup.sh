@@ -3,11 +3,13 @@
 # and pyusb load (libusb), then the package with its test extras. Idempotent.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-# libusb (Open3D, pyusb); chromium + chromedriver: the page tests drive a real headless browser
+# libusb (Open3D, pyusb); chromium + chromedriver: the page tests drive a real headless browser;
+# cloudcompare: the PLY test loads the products with CloudCompare's command line (offscreen)
 APT_PKGS=()
 ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0' || APT_PKGS+=(libusb-1.0-0)
 command -v chromium >/dev/null 2>&1 || APT_PKGS+=(chromium)
 command -v chromedriver >/dev/null 2>&1 || APT_PKGS+=(chromium-driver)
+command -v CloudCompare >/dev/null 2>&1 || APT_PKGS+=(cloudcompare)
 if [ "${#APT_PKGS[@]}" -gt 0 ]; then
   if command -v apt-get >/dev/null 2>&1; then
     SUDO=""; [ "$(id -u)" -ne 0 ] && SUDO="sudo"

@@ -5,13 +5,15 @@ from __future__ import annotations
 
 import csv
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from processing.cloud import SpectralCloud
-from processing.export import (envi_header, parse_ply_wavelengths, ply_sidecar_path, pointcloud_message, read_envi,
-                               write_envi, write_ply, write_quicklook, write_traits)
+from processing.export import (envi_header, parse_ply_wavelengths, ply_band_properties, ply_scalar_properties,
+                               ply_sidecar_path, pointcloud_message, read_envi, write_envi, write_ply, write_quicklook,
+                               write_traits)
 from processing.traits import LeafTraits
 
 
@@ -39,14 +41,28 @@ def test_ply_reads_back_in_open3d_and_plyfile(tmp_path) -> None:
     np.testing.assert_allclose(np.asarray(pc.points), cloud.points_mm, atol=1e-4)
     ply = plyfile.PlyData.read(str(path))
     v = ply["vertex"].data
-    np.testing.assert_allclose(v["ndvi"], ndvi)
-    assert np.array_equal(v["leaf_id"], leaf)
-    got = np.stack([v[f"band_{k:03d}"] for k in range(7)], 1)
+    np.testing.assert_allclose(v["scalar_ndvi"], ndvi)  # CloudCompare's scalar field convention
+    assert np.array_equal(v["scalar_leaf_id"], leaf)
+    got = np.stack([v[f"scalar_band_{k:03d}"] for k in range(7)], 1)
     np.testing.assert_allclose(got, cloud.spectra)
     np.testing.assert_allclose(parse_ply_wavelengths(ply.comments, 7), cloud.wavelengths_nm, atol=1e-3)
     side = json.loads(ply_sidecar_path(path).read_text())
-    assert [b["property"] for b in side["bands"]] == [f"band_{k:03d}" for k in range(7)]
+    assert [b["property"] for b in side["bands"]] == [f"scalar_band_{k:03d}" for k in range(7)]
+    assert side["scalars"] == {"ndvi": "scalar_ndvi", "leaf_id": "scalar_leaf_id"}
+    names = v.dtype.names
+    assert ply_band_properties(names) == [b["property"] for b in side["bands"]]
+    assert ply_scalar_properties(names) == side["scalars"]
     np.testing.assert_allclose([b["wavelength_nm"] for b in side["bands"]], cloud.wavelengths_nm)
+
+
+def test_ply_property_lookup_reads_the_older_unprefixed_naming() -> None:
+    old = ["x", "y", "z", "red", "green", "blue", "ndvi", "band_001", "band_000"]
+    assert ply_band_properties(old) == ["band_000", "band_001"]
+    assert ply_scalar_properties(old) == {"ndvi": "ndvi"}
+    with pytest.raises(ValueError, match="band\\(s\\) \\[1\\] missing"):
+        ply_band_properties(["scalar_band_000", "scalar_band_002"])
+    with pytest.raises(ValueError, match="not usable"):
+        write_ply(Path("/nonexistent/c.ply"), small_cloud(), {"band_003": np.zeros(len(small_cloud()))})
 
 
 def test_ply_refuses_a_scalar_of_the_wrong_length(tmp_path) -> None:

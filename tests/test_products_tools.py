@@ -5,11 +5,14 @@ test instead of killing pytest), plyfile, and Spectral Python for the ENVI cube.
 from __future__ import annotations
 
 import json
+import os
+import shutil
 import subprocess
 import sys
 import textwrap
 
 import numpy as np
+import pytest
 
 from processing.cloud import SpectralCloud
 from processing.export import (PLY_MAX_HEADER_LINE, cloud_rgb, parse_ply_wavelengths, ply_sidecar_path,
@@ -37,7 +40,7 @@ O3D_READER = textwrap.dedent("""
     path, pick = sys.argv[1], json.loads(sys.argv[2])
     pc = o3d.io.read_point_cloud(path)
     t = o3d.t.io.read_point_cloud(path)
-    bands = sorted(k for k in t.point if k.startswith("band_"))
+    bands = sorted(k for k in t.point if k.startswith("scalar_band_"))
     out = {"legacy_points": len(pc.points), "legacy_normals": pc.has_normals(), "legacy_colors": pc.has_colors(),
            "xyz": np.asarray(pc.points)[pick].tolist(), "normals": np.asarray(pc.normals)[pick].tolist(),
            "colors": np.asarray(pc.colors)[pick].tolist(),
@@ -65,21 +68,55 @@ def test_582_band_ply_reads_in_open3d_legacy_and_tensor_and_plyfile(tmp_path) ->
     np.testing.assert_allclose(got["xyz"], cloud.points_mm[PICK], atol=1e-4)
     np.testing.assert_allclose(got["normals"], cloud.normals[PICK], atol=1e-6)
     np.testing.assert_allclose(np.asarray(got["colors"]) * 255, cloud_rgb(cloud)[PICK], atol=0.01)
-    assert got["tensor_bands"] == [f"band_{k:03d}" for k in range(BANDS)]
+    assert got["tensor_bands"] == [f"scalar_band_{k:03d}" for k in range(BANDS)]
     np.testing.assert_array_equal(np.asarray(got["tensor_spectra"], np.float32), cloud.spectra[PICK])
 
     ply = plyfile.PlyData.read(str(path))
     v = ply["vertex"].data
     assert len(v) == POINTS
-    spectra = np.stack([v[f"band_{k:03d}"][PICK] for k in range(BANDS)], 1)
+    spectra = np.stack([v[b["property"]][PICK] for b in json.loads(ply_sidecar_path(path).read_text())["bands"]], 1)
     np.testing.assert_array_equal(spectra, cloud.spectra[PICK])
     np.testing.assert_allclose(np.stack([v["nx"], v["ny"], v["nz"]], 1)[PICK], cloud.normals[PICK], atol=1e-6)
-    np.testing.assert_allclose(v["ndvi"], ndvi)
+    np.testing.assert_allclose(v["scalar_ndvi"], ndvi)
     wl = parse_ply_wavelengths(ply.comments, BANDS)
     np.testing.assert_allclose(wl, cloud.wavelengths_nm, atol=5e-4)
     side = json.loads(ply_sidecar_path(path).read_text())
     assert side["ply"] == "cloud.ply" and side["points"] == POINTS and side["normals"] is True
     np.testing.assert_allclose([b["wavelength_nm"] for b in side["bands"]], cloud.wavelengths_nm)
+
+
+CLOUDCOMPARE = shutil.which("CloudCompare")
+
+
+@pytest.mark.skipif(CLOUDCOMPARE is None, reason="CloudCompare is not installed (Debian package cloudcompare; "
+                                                  "scripts/setup.sh installs it)")
+def test_every_band_and_scalar_survives_cloudcompare_ascii_export(tmp_path) -> None:
+    """CloudCompare's command line (offscreen) loads the PLY and writes it as ASCII: every band and
+    per-point scalar must come out as a scalar field with its values, besides XYZ, RGB, normals."""
+    rng = np.random.default_rng(5)
+    cloud = quickstart_cloud().subset(np.arange(POINTS) < 300)
+    ndvi = rng.uniform(-1, 1, len(cloud)).astype(np.float32)
+    leaf = (np.arange(len(cloud)) % 5 - 1).astype(np.int32)
+    path = write_ply(tmp_path / "cloud.ply", cloud, {"ndvi": ndvi, "leaf_id": leaf})
+    out = tmp_path / "cloud.asc"
+    env = {**os.environ, "QT_QPA_PLATFORM": "offscreen", "HOME": str(tmp_path)}
+    proc = subprocess.run([CLOUDCOMPARE, "-SILENT", "-AUTO_SAVE", "OFF", "-O", str(path), "-C_EXPORT_FMT", "ASC",
+                           "-PREC", "8", "-ADD_HEADER", "-SAVE_CLOUDS", "FILE", str(out)],
+                          capture_output=True, text=True, timeout=300, env=env, cwd=tmp_path)
+    assert proc.returncode == 0 and out.exists(), f"CloudCompare exited {proc.returncode}: {proc.stdout[-2000:]}"
+    lines = out.read_text().splitlines()
+    header = lines[0].lstrip("/").split()
+    table = np.array([[float(x) for x in ln.split()] for ln in lines[1:]])
+    assert table.shape == (len(cloud), len(header))
+    col = {name: table[:, i] for i, name in enumerate(header)}
+    assert {"X", "Y", "Z", "R", "G", "B", "Nx", "Ny", "Nz", "ndvi", "leaf_id"} <= set(col)
+    bands = [f"band_{k:03d}" for k in range(BANDS)]
+    assert [h for h in header if h.startswith("band_")] == bands  # all 582, in band order
+    np.testing.assert_allclose(np.stack([col["X"], col["Y"], col["Z"]], 1), cloud.points_mm, atol=1e-3)
+    np.testing.assert_allclose(np.stack([col[b] for b in bands], 1), cloud.spectra, rtol=1e-6, atol=1e-3)
+    np.testing.assert_allclose(col["ndvi"], ndvi, atol=1e-6)
+    np.testing.assert_array_equal(col["leaf_id"], leaf)
+    np.testing.assert_array_equal(np.stack([col["R"], col["G"], col["B"]], 1), cloud_rgb(cloud))
 
 
 def test_pointcloud_message_colours_are_the_ply_colours(tmp_path) -> None:

@@ -163,8 +163,8 @@ def test_stage_clouds_carry_the_true_spectra(cfg, pairs, tmp_path):
         assert np.allclose(cloud.view_origin_mm, pose.translation)  # the RGB-D centre (see pointcloud.py)
         ply = products.files[f"cloud_ply_view{cloud.view_id:02d}"]
         head, body = ply.read_bytes().split(b"end_header\n", 1)
-        assert b"element vertex %d" % len(cloud) in head and b"property float band_024" in head
-        assert b"property int row" in head and b"property float ndvi" in head
+        assert b"element vertex %d" % len(cloud) in head and b"property float scalar_band_024" in head
+        assert b"property int scalar_row" in head and b"property float scalar_ndvi" in head
         import open3d as o3d
 
         pc = o3d.io.read_point_cloud(str(ply))
