@@ -23,3 +23,67 @@ def snapshot_cfg():
     from plantfuse_station.config import load_station
 
     return load_station(CONFIGS / "snapshot.sim.yaml")
+
+
+# ------------------------------------------------------------------------------ the quick subset
+# `bash scripts/test.sh --quick` runs `-m "not slow"`. A module (or one test, "module::test") is slow
+# when it needs a capture (live, through the daemon or the CLI), a full-size sim station's frames,
+# a calibration or model fit, real time (vendor SDK emulation, signals) or a browser. The full suite
+# runs them all as before. tests/test_slow_marks.py fails when a module that captures is not listed.
+SLOW: dict[str, str] = {
+    "test_calibration_range.py": "gauge scans of the full-size pushbroom station and model fits",
+    "test_calibration_shipped.py": "regenerates the shipped calibration from a full-size gauge scan",
+    "test_calibration_sim.py": "gauge captures and model fits",
+    "test_color_intrinsics.py": "chessboard views and intrinsics fits",
+    "test_correction_model.py": "trains the reference model",
+    "test_correction_pushbroom_reference.py": "hemisphere captures and reference training",
+    "test_correction_sim.py": "calibration, reference training and captures",
+    "test_daemon_abort.py": "captures aborted in every phase",
+    "test_daemon_capture.py": "full captures of both families, processed",
+    "test_daemon_contract.py": "a daemon in a subprocess taking captures",
+    "test_daemon_replay.py": "captures replayed through the CLI",
+    "test_daemon_schedule.py": "a daemon running scheduled captures",
+    "test_devices_bringup.py": "vendor SDK emulation in real time",
+    "test_emulated_stations.py": "real-time captures through the vendor SDK emulation",
+    "test_faults_daemon.py": "captures with device faults through the daemon",
+    "test_faults_mcap.py": "a capture per damage variant",
+    "test_faults_recording.py": "captures with recording faults",
+    "test_faults_replay.py": "a capture, damaged and replayed",
+    "test_faults_serial.py": "captures over a faulty serial line",
+    "test_faults_soak.py": "many captures with random faults",
+    "test_flyscan.py": "captures in both directions and triggers",
+    "test_fusion_sim.py": "full-size captures fused",
+    "test_inspect_summary.py": "a processed capture and its products file",
+    "test_interrupts.py": "real-time captures interrupted by signals",
+    "test_intrinsics_calibration.py": "chessboard views and intrinsics fits",
+    "test_lamp_calibration.py": "hemisphere images of the full-size snapshot station",
+    "test_lamp_calibration_pushbroom.py": "one scan per lamp",
+    "test_lamp_sensing.py": "captures with a welded relay",
+    "test_lamp_stage_imperfections.py": "captures with lamp and stage imperfections",
+    "test_lens_distortion.py": "full-size gauge renders and fits",
+    "test_mcap_viewers.py": "captures of both families read as Foxglove reads them",
+    "test_monitor_foxglove.py": "a capture streamed to a websocket client",
+    "test_monitor_web.py": "a real browser (chromium) on the status page",
+    "test_operator_mistakes.py": "the CLI in subprocesses, captures included",
+    "test_positions.py": "captures at positioner positions",
+    "test_radiometry.py": "captures with dark lines and white references",
+    "test_registration_camera_model.py": "snapshot captures and camera model fits",
+    "test_registration_sim.py": "snapshot views registered",
+    "test_registration_target.py": "chessboard views of both cameras",
+    "test_reprocess.py": "captures reprocessed by worker pools and Dask",
+    "test_sim_geometry.py": "full-size gauge renders",
+    "test_snapshot_dark.py": "snapshot captures",
+    "test_spectral_imperfections.py": "full-size pushbroom frames and the spectral calibration",
+    "test_mcap_conformance.py::test_salvage_reader_reads_every_record_exactly": "all 416 conformance inputs",
+    "test_mcap_conformance.py::test_inspect_and_replay_read_every_input_exactly": "all 416 conformance inputs",
+    "test_mcap_conformance.py::test_recover_copies_every_input_exactly": "all 416 conformance inputs",
+    "test_monitor_alerts.py::test_daemon_failed_capture_raises_an_alert": "a daemon capture that fails",
+}
+
+
+def pytest_collection_modifyitems(config, items):  # noqa: ARG001 - pytest's hook signature
+    for item in items:
+        name = Path(str(item.fspath)).name
+        test = getattr(item, "originalname", item.name)
+        if name in SLOW or f"{name}::{test}" in SLOW:
+            item.add_marker(pytest.mark.slow)
