@@ -131,7 +131,7 @@ class DeviceCheck:
             raise RuntimeError(f"switched {'on' if on else 'off'}, reads back {'on' if state else 'off'}")
         return f"reads back {'on' if on else 'off'} (the board's relay state, not the light: docs/hardware.md)"
 
-    async def _lines(self) -> str:
+    async def _lines(self) -> Verdict:
         cam = self.station.line_camera
         lc = self.cfg.devices.line_camera
         assert cam is not None and lc is not None
@@ -171,7 +171,7 @@ class DeviceCheck:
         source = desc.get("timestamp_source") or desc.get("timestamp_domain")
         return judge_timestamp_source(str(source) if source else None)
 
-    async def _snapshot(self) -> str:
+    async def _snapshot(self) -> Verdict:
         cam = self.station.snapshot_camera
         sc = self.cfg.devices.snapshot_camera
         assert cam is not None and sc is not None
@@ -184,7 +184,7 @@ class DeviceCheck:
                     f"{dt * 1000:.0f} ms, peak {int(frame.cube.max())} of {max_dn} DN, saturated {sat:.1%}")
         return v.add(await self._timestamps(cam))
 
-    async def _depth(self) -> str:
+    async def _depth(self) -> Verdict:
         t0 = time.monotonic()
         frame = await self.station.depth.capture(timeout=self.timeout_s)
         dt = time.monotonic() - t0
