@@ -87,7 +87,8 @@ class DeviceCheck:
                         h = await dev.health()
                         if not h.ok:
                             raise RuntimeError(h.detail or "unhealthy")
-                        shown = ", ".join(x for x in (h.detail, format_values(h.values)) if x) or "ok"
+                        values = {k: v for k, v in h.values.items() if not (h.detail and k == "warnings")}
+                        shown = ", ".join(x for x in (h.detail, format_values(values)) if x) or "ok"
                         limits = getattr(getattr(self.cfg.devices, name, None), "temperature_range_c", None)
                         return Verdict(shown).add(judge_temperatures(h.values, limits))
 

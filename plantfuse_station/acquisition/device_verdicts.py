@@ -25,8 +25,9 @@ MIN_RATE_FRACTION = 0.98
 # timestamp sources (driver ``describe()``: pylon ``timestamp_source``, RealSense ``timestamp_domain``)
 TRUSTED_TIMESTAMPS = {"device", "host_software_trigger", "hardware_clock", "global_time"}
 UNTRUSTED_TIMESTAMPS = {
-    "host_arrival_minus_exposure": "the camera has no device clock: lines are stamped on arrival minus the "
-                                   "exposure, so transfer latency and its jitter shift every measured position",
+    "host_arrival_minus_exposure": "the camera has no device clock: frames are stamped on arrival minus the "
+                                   "exposure, so transfer latency and its jitter shift every stamp (and the stage "
+                                   "position matched to it)",
     "system_time": "frames are stamped with the host's arrival time, not the sensor's clock (transfer latency "
                    "and jitter in every stamp)",
 }
