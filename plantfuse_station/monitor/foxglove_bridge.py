@@ -30,7 +30,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from plantfuse_station.recordings import schemas
+from plantfuse_station.recordings import messages, schemas
+from plantfuse_station.recordings.messages import json_schema_of
 from plantfuse_station.monitor.config import FoxgloveConfig
 from plantfuse_station.monitor.observer import DaemonObserver
 
@@ -39,8 +40,9 @@ if TYPE_CHECKING:  # pragma: no cover
 
 log = logging.getLogger(__name__)
 
-JSON_SCHEMA_LIGHTS = {"type": "object", "properties": {"name": {"type": "string"}, "on": {"type": "boolean"}}}
-JSON_SCHEMA_EVENT = {"type": "object", "properties": {"event": {"type": "string"}, "time_ns": {"type": "integer"}}}
+# the live lamp and event channels carry the same schemas as the capture file's /lights and /capture/events
+JSON_SCHEMA_LIGHTS = json_schema_of(messages.LampState)
+JSON_SCHEMA_EVENT = json_schema_of(messages.CaptureEvent)
 
 
 class _Rate:
