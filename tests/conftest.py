@@ -74,6 +74,8 @@ SLOW: dict[str, str] = {
     "test_sim_geometry.py": "full-size gauge renders",
     "test_snapshot_dark.py": "snapshot captures",
     "test_spectral_imperfections.py": "full-size pushbroom frames and the spectral calibration",
+    "test_fusion_stages.py": "a simulated capture (fusion_sim.cached_capture) fused and measured",
+    "test_truth_apart.py::test_processing_runs_with_the_truth_poisoned": "a simulated capture processed twice",
     "test_mcap_conformance.py::test_salvage_reader_reads_every_record_exactly": "all 416 conformance inputs",
     "test_mcap_conformance.py::test_inspect_and_replay_read_every_input_exactly": "all 416 conformance inputs",
     "test_mcap_conformance.py::test_recover_copies_every_input_exactly": "all 416 conformance inputs",

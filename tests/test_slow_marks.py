@@ -10,7 +10,8 @@ from pathlib import Path
 from tests.conftest import SLOW
 
 TESTS = Path(__file__).resolve().parent
-HEAVY_NAMES = {"capture_async", "run_capture", "Daemon", "webdriver", "DeviceCheck"}
+HEAVY_NAMES = {"capture_async", "run_capture", "Daemon", "DaemonThread", "webdriver", "DeviceCheck",
+               "cached_capture", "build_capture"}
 HEAVY_STRINGS = (".emulated.yaml", "chromium")
 
 
@@ -34,6 +35,7 @@ def test_every_module_that_captures_is_slow() -> None:
 QUICK_WITH_SMALL_STATIONS = {
     "test_devices_verdicts.py": "device checks of the 64-pixel daemon station (~5 s each)",
     "test_monitor_alerts.py": "its one daemon capture is marked slow by name",
+    "test_truth_apart.py": "its one processed capture is marked slow by name",
     "test_slow_marks.py": "names the heavy calls, calls none",
 }
 
