@@ -171,6 +171,9 @@ class LineCameraCommon(Strict):
     pose: PoseConfig
     optics: LineOptics
     buffer_lines: int = Field(default=256, ge=1)
+    temperature_range_c: tuple[float, float] | None = Field(
+        default=None, description="operating temperature range from the datasheet (C; the device's own "
+                                  "temperature readings): `devices check` fails a reading outside it")
     dark_level_dn: float | None = Field(
         default=None, ge=0, description="the camera's dark level (DN; lens capped, or the datasheet): when given, "
                                         "every capture first takes dark lines with the lamps switched off and "
@@ -233,9 +236,6 @@ class PylonCommon(Strict):
         default=None, gt=0, description="device timestamp tick rate (default: GevTimestampTickFrequency, "
                                         "else 1 GHz as USB3 Vision)")
     device_buffers: int = Field(default=16, ge=2, le=1024, description="SDK grab buffers (MaxNumBuffer)")
-    temperature_range_c: tuple[float, float] | None = Field(
-        default=None, description="the camera's operating temperature range from its datasheet (device "
-                                  "temperature, C): `devices check` fails a reading outside it")
     emulation: bool = Field(default=False, description="use pylon's camera emulation (PYLON_CAMEMU): emulated "
                                                        "cameras are ignored unless this is set")
 
@@ -270,6 +270,9 @@ class SnapshotCommon(Strict):
     integration_ms: float = Field(gt=0)
     bit_depth: int = Field(default=10, ge=8, le=16)
     pose: PoseConfig
+    temperature_range_c: tuple[float, float] | None = Field(
+        default=None, description="operating temperature range from the datasheet (C; the device's own "
+                                  "temperature readings): `devices check` fails a reading outside it")
     dark_level_dn: float | None = Field(
         default=None, ge=0, description="the camera's dark level (DN; lens capped, or the datasheet): a capture's "
                                         "dark frames (lamps off) brighter than this plus dark_tolerance_dn fail it "
@@ -314,6 +317,9 @@ class DepthCommon(Strict):
     min_range_mm: float = Field(default=500.0, gt=0)
     max_range_mm: float = Field(default=4500.0, gt=0)
     frame_rate_hz: float = Field(default=30.0, gt=0)
+    temperature_range_c: tuple[float, float] | None = Field(
+        default=None, description="operating temperature range from the datasheet (C; the device's own "
+                                  "temperature readings): `devices check` fails a reading outside it")
 
     @model_validator(mode="after")
     def _range(self) -> DepthCommon:
@@ -363,9 +369,6 @@ class RealSenseConfig(DepthCommon):
     depth_width: int = Field(default=848, ge=2)
     depth_height: int = Field(default=480, ge=2)
     emitter: bool = True
-    temperature_range_c: tuple[float, float] | None = Field(
-        default=None, description="the sensor's operating temperature range from its datasheet (ASIC and "
-                                  "projector temperature, C): `devices check` fails a reading outside it")
     frames_averaged: int = Field(default=1, ge=1, le=64,
                                  description="depth frames averaged (valid pixels only) per capture")
     software_device_from_sim: bool = Field(

@@ -95,6 +95,26 @@ def test_a_camera_that_loses_lines_fails_the_check(sim_cfg) -> None:
     assert by[("station", "left safe (lamps off, stage stopped)")].ok
 
 
+def test_a_sensor_hotter_than_its_datasheet_fails_its_health_row(sim_cfg) -> None:
+    from drivers.base import DeviceHealth
+
+    cfg = sim_cfg.model_copy(update={"devices": sim_cfg.devices.model_copy(update={
+        "depth": sim_cfg.devices.depth.model_copy(update={"temperature_range_c": (0.0, 45.0)})})})
+
+    def arm(fakes):
+        async def hot():
+            return DeviceHealth(True, "", {"temperature_c": 63.46, "round_trip_s": 0.0054244509999534785})
+
+        fakes["depth"].inner.health = hot
+
+    row = _check(cfg, arm)[("depth", "health")]
+    assert row.status == "fail"
+    assert row.detail == ("temperature 63.5 °C, round trip 5.4 ms; "
+                          "FAIL: temperature 63.5 °C outside the datasheet range 0..45 °C")
+    assert judge_temperatures({"temperature_c": 20.0}, (50.0, 10.0)).failures == [
+        "temperature_range_c [50.0, 10.0] is empty: give [low, high] from the datasheet"]
+
+
 def test_the_cli_exits_zero_when_all_pass_and_refused_on_fail(tmp_path, capsys) -> None:
     assert main(["devices", "check", "--config", str(CONFIGS / "daemon_pushbroom.yaml"), "--json"]) == 0
     rows = json.loads(capsys.readouterr().out)

@@ -86,6 +86,9 @@ def judge_timestamp_source(source: str | None) -> Verdict:
 def judge_temperatures(values: dict[str, Any], range_c: tuple[float, float] | None) -> Verdict:
     """Every ``*temperature_c`` health value against the datasheet range."""
     v = Verdict("")
+    if range_c is not None and not range_c[0] < range_c[1]:
+        v.failures.append(f"temperature_range_c {list(range_c)} is empty: give [low, high] from the datasheet")
+        return v
     for key, value in values.items():
         if not key.endswith("temperature_c"):
             continue
