@@ -26,7 +26,6 @@ from plantfuse_station.config import StationConfig
 from plantfuse_station.recordings.schemas import stamp
 
 ROOT_FRAME = "station"
-MOVING_FRAMES = ("platform", "holder")  # children of the root on /stage/pose and /holder/pose
 
 
 def lamp_frame(name: str) -> str:
