@@ -171,6 +171,9 @@ class LineCameraCommon(Strict):
     pose: PoseConfig
     optics: LineOptics
     buffer_lines: int = Field(default=256, ge=1)
+    temperature_range_c: tuple[float, float] | None = Field(
+        default=None, description="operating temperature range from the datasheet (C; the device's own "
+                                  "temperature readings): `devices check` fails a reading outside it")
     dark_level_dn: float | None = Field(
         default=None, ge=0, description="the camera's dark level (DN; lens capped, or the datasheet): when given, "
                                         "every capture first takes dark lines with the lamps switched off and "
@@ -267,6 +270,9 @@ class SnapshotCommon(Strict):
     integration_ms: float = Field(gt=0)
     bit_depth: int = Field(default=10, ge=8, le=16)
     pose: PoseConfig
+    temperature_range_c: tuple[float, float] | None = Field(
+        default=None, description="operating temperature range from the datasheet (C; the device's own "
+                                  "temperature readings): `devices check` fails a reading outside it")
     dark_level_dn: float | None = Field(
         default=None, ge=0, description="the camera's dark level (DN; lens capped, or the datasheet): a capture's "
                                         "dark frames (lamps off) brighter than this plus dark_tolerance_dn fail it "
@@ -311,6 +317,9 @@ class DepthCommon(Strict):
     min_range_mm: float = Field(default=500.0, gt=0)
     max_range_mm: float = Field(default=4500.0, gt=0)
     frame_rate_hz: float = Field(default=30.0, gt=0)
+    temperature_range_c: tuple[float, float] | None = Field(
+        default=None, description="operating temperature range from the datasheet (C; the device's own "
+                                  "temperature readings): `devices check` fails a reading outside it")
 
     @model_validator(mode="after")
     def _range(self) -> DepthCommon:

@@ -21,6 +21,7 @@ from drivers.errors import DeviceFault
 from plantfuse_station.acquisition.outcome import CaptureOutcome
 from plantfuse_station.acquisition.recorder import Recorder
 from plantfuse_station.acquisition.station import Station
+from plantfuse_station.acquisition.viewer_records import record_event
 from plantfuse_station.config import StationConfig
 from plantfuse_station.recordings import schemas
 
@@ -120,12 +121,12 @@ class CaptureContext:
                 log.exception("progress callback failed")
 
     def event(self, event: str, **fields: Any) -> None:
-        """Log the event and record it on ``TOPIC_EVENTS``."""
+        """Log the event and record it on ``TOPIC_EVENTS`` and as a ``foxglove.Log`` line."""
         t = now_ns()
         log.info("capture %s: %s %s", self.outcome.capture_id, event, fields or "",
                  extra={"station": self.cfg.station_id, "capture_id": self.outcome.capture_id, "phase": self.phase})
         if self.rec is not None and self.rec.is_open:
-            self.rec.json(schemas.TOPIC_EVENTS, {"event": event, "time_ns": t, **fields}, t)
+            record_event(self.rec, self.outcome.capture_id, {"event": event, "time_ns": t, **fields}, t)
 
     def event_quiet(self, event: str, **fields: Any) -> None:
         """``event`` for the failure path: a failed recorder must not hide the first error."""

@@ -240,8 +240,8 @@ class Recorder:
                 self._schemas[schema_key] = self._writer.register_schema(
                     proto_cls.DESCRIPTOR.full_name, "protobuf", build_file_descriptor_set(proto_cls).SerializeToString())
             else:
-                self._schemas[schema_key] = self._writer.register_schema(topic.strip("/").replace("/", "."),
-                                                                         "jsonschema", schemas.JSON_SCHEMA)
+                name, schema = schemas.json_schema_for(topic)
+                self._schemas[schema_key] = self._writer.register_schema(name, "jsonschema", schema)
         encoding = "protobuf" if proto_cls is not None else "json"
         ch = self._writer.register_channel(topic, encoding, self._schemas[schema_key])
         self._channels[topic] = ch

@@ -10,6 +10,7 @@ from drivers.clock import now_ns
 
 from plantfuse_station.acquisition.capture_context import CaptureContext
 from plantfuse_station.acquisition.preflight import CalibrationCheck
+from plantfuse_station.acquisition.viewer_records import record_frame_tree
 from plantfuse_station.recordings import schemas
 
 
@@ -45,6 +46,7 @@ async def write_header(ctx: CaptureContext, calibration: CalibrationCheck) -> No
     """Metadata ``capture``, ``software``, ``station_config``, ``calibration`` and ``devices``;
     a device that says its images are not of the scene (a camera emulation's test pattern) is
     warned about and remembered in ``ctx.not_the_scene``."""
+    record_frame_tree(ctx.recorder, ctx.cfg, now_ns())
     ctx.recorder.metadata("capture", _capture_metadata(ctx))
     _write_files(ctx, calibration)
     try:
