@@ -431,14 +431,70 @@ def _place(gauge: Gauge, T: np.ndarray, ab: np.ndarray, pol: np.ndarray, only_pl
     return best[0], best[1], runner
 
 
-def identify(lat: Lattice, gauge: Gauge, y_direction_rc: np.ndarray | None = None,
-             proper: bool | None = None, min_component: int = 6) -> list[GaugeCorners]:
-    """Place the lattice components in the gauge. ``y_direction_rc``: the image direction in
-    which gauge +y appears (pushbroom: growing line index when the stage moves forward), which
-    removes the half-turn ambiguity; ``proper``: True if the image is a proper (non-mirrored)
-    view of the gauge's top (a pinhole camera looking down; its (col, row) frame is left-handed
-    against the gauge's (x, y)). Returns the hypotheses that explain the corners best (one, or
-    two related by a half turn), best first."""
+SYMMETRY_NAMES: dict[tuple[tuple[int, ...], ...], str] = {
+    ((-1, 0), (0, -1)): "a half turn about the gauge's centre",
+    ((0, 1), (1, 0)): "a mirror about the gauge's x = y diagonal",
+    ((0, -1), (-1, 0)): "a mirror about the gauge's x = -y diagonal",
+    ((-1, 0), (0, 1)): "a mirror across the gauge's x axis",
+    ((1, 0), (0, -1)): "a mirror across the gauge's y axis",
+    ((0, -1), (1, 0)): "a quarter turn",
+    ((0, 1), (-1, 0)): "a quarter turn",
+}
+
+# what tells each symmetry's two identifications apart, for the error message
+SEPARATED_BY = {
+    "a half turn about the gauge's centre": "the stage direction (gauge +y is imaged at growing stage positions)",
+    "a mirror about the gauge's x = y diagonal": "the stage travel per gauge square (one square along gauge y)",
+    "a mirror about the gauge's x = -y diagonal": "the stage travel per gauge square (one square along gauge y)",
+    "a mirror across the gauge's x axis": "the chessboard's colour phase against the cuboid (the upper board's edge rows)",
+    "a mirror across the gauge's y axis": "the chessboard's colour phase against the cuboid (the upper board's edge rows)",
+    "a quarter turn": "the square colours at the corners (a quarter turn swaps black and white)",
+}
+
+
+def symmetry_between(t1: np.ndarray, t2: np.ndarray) -> str:
+    """Name of the gauge symmetry that maps identification ``t1`` onto ``t2`` (both (i, j) = T (a, b))."""
+    s = np.rint(t2 @ np.linalg.inv(t1)).astype(int)
+    return SYMMETRY_NAMES.get(tuple(map(tuple, s.tolist())), "the identity")
+
+
+def lattice_travel(lat: Lattice, positions_mm: np.ndarray) -> np.ndarray:
+    """Stage travel (mm) per unit step of the lattice indices ``a`` and ``b``: the stage
+    positions at which the corners were imaged (``positions_mm``, one per corner of ``lat``),
+    fitted by ``p = alpha a + beta b + c_k`` with one offset per component. For any camera pose,
+    a point at platform ``(x, y, z)`` is imaged when it crosses the fixed view plane, at
+    ``p = y + (n_x x + n_z z - d) / n_y``: one gauge square along gauge y is exactly one square of
+    travel, one along gauge x only ``n_x / n_y`` of one (``tan`` of the camera's yaw)."""
+    p = np.asarray(positions_mm, float)
+    comps = [c for c in np.unique(lat.component) if c >= 0 and (lat.component == c).sum() >= 3]
+    sel = np.isin(lat.component, comps) & np.isfinite(p)
+    if sel.sum() < 3 + len(comps):
+        raise CalibrationError(f"only {int(sel.sum())} linked corners: too few to measure the stage travel "
+                               "per gauge square")
+    onehot = (lat.component[sel][:, None] == np.array(comps)[None, :]).astype(float)
+    a = np.column_stack([lat.ab[sel].astype(float), onehot])
+    coef, *_ = np.linalg.lstsq(a, p[sel], rcond=None)
+    return coef[:2]
+
+
+def identify(lat: Lattice, gauge: Gauge, travel_per_step: np.ndarray | None = None,
+             proper: bool | None = None, min_component: int = 6, travel_tolerance: float = 0.15
+             ) -> list[GaugeCorners]:
+    """Place the lattice components in the gauge.
+
+    ``travel_per_step``: the stage travel (mm) per unit lattice step a and b
+    (:func:`lattice_travel`; pushbroom cubes). An orientation is kept only if one gauge square
+    along gauge +y is one square of travel, forward, within ``travel_tolerance``: this removes
+    the half turn (the travel would be backwards) and the diagonal mirrors (the travel along
+    gauge x is ``tan(yaw)`` of a square) at any camera yaw under ~40 deg, whatever the line rate,
+    scan direction or camera height. The mirrors across an axis are told apart by the colour
+    phase of the chessboard against the cuboid (a mirrored chessboard fits only one square off,
+    where the upper board no longer fits the cuboid's top), scored below.
+
+    ``proper``: True if the image is a proper (non-mirrored) view of the gauge's top (a pinhole
+    camera looking down; its (col, row) frame is left-handed against the gauge's (x, y)).
+    Returns the hypotheses that explain the corners best (one, or several related by a gauge
+    symmetry), best first."""
     comps = [c for c in np.unique(lat.component) if c >= 0]
     comps = [c for c in comps if (lat.component == c).sum() >= min_component]
     if not comps:
@@ -450,8 +506,10 @@ def identify(lat: Lattice, gauge: Gauge, y_direction_rc: np.ndarray | None = Non
         # image direction of gauge +x and +y: (a, b) = T^-1 (i, j)
         Ti = np.linalg.inv(T)
         ex, ey = G @ Ti[:, 0], G @ Ti[:, 1]
-        if y_direction_rc is not None and ey @ np.asarray(y_direction_rc, float) <= 0:
-            continue
+        if travel_per_step is not None:
+            along_y = float(np.asarray(travel_per_step, float) @ Ti[:, 1])
+            if abs(along_y / gauge.square_mm - 1.0) > travel_tolerance:
+                continue
         if proper is not None:
             det = ex[1] * ey[0] - ex[0] * ey[1]  # (col, row) determinant
             if (det < 0) != proper:
@@ -487,6 +545,13 @@ def identify(lat: Lattice, gauge: Gauge, y_direction_rc: np.ndarray | None = Non
         results.append(GaugeCorners(np.concatenate(rcs), np.concatenate(ijs), np.concatenate(planes), T,
                                     float(total), lat.spacing_px, notes))
     if not results:
+        if travel_per_step is not None:
+            a, b = (float(t) for t in travel_per_step)
+            raise CalibrationError(
+                "the chessboard corners could not be matched to the gauge in any orientation whose gauge y "
+                f"is the stage travel: one lattice step is {a:.2f} mm and {b:.2f} mm of travel along the two "
+                f"lattice directions, and neither is one {gauge.square_mm:g} mm square (is the gauge's square "
+                "size right, and the camera turned less than ~40 deg about the vertical?)")
         raise CalibrationError("the chessboard corners could not be matched to the gauge in any orientation")
     results.sort(key=lambda r: -r.score)
     top = results[0].score

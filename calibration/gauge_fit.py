@@ -20,7 +20,7 @@ from drivers.geometry import PinholeIntrinsics
 
 from . import corners as cr
 from .fit import (GaugeFit, RigidFit, axis_aligned, compose, fit_line_camera, fit_rigid, robust_inliers, scan_step,
-                  summarise, u_of_stage_position)
+                  stage_position_of_u, summarise, u_of_stage_position)
 from .gauge import PLANES, Gauge
 from .model import CalibrationError
 
@@ -37,8 +37,9 @@ class DepthCorners:
 
 
 def cube_corners(cube: np.ndarray, line_positions_mm: np.ndarray, gauge: Gauge) -> cr.GaugeCorners:
-    """Gauge corners in the pushbroom cube; gauge +y is imaged at growing stage positions, so
-    the scan direction fixes the orientation.
+    """Gauge corners in the pushbroom cube. The stage's recorded travel fixes the orientation:
+    gauge +y is imaged at growing stage positions, one square of travel per gauge square, while a
+    square along gauge x is only ``tan(yaw)`` of one (:func:`calibration.corners.identify`).
 
     The scan step need not equal the across-line pixel footprint (0.4x to 2.5x are handled): the
     contrast image is first stretched so the chessboard's squares are square
@@ -53,12 +54,22 @@ def cube_corners(cube: np.ndarray, line_positions_mm: np.ndarray, gauge: Gauge) 
         lat.rc = (lat.rc + 0.5) / scale - 0.5
         lat.g1, lat.g2 = lat.g1 / scale, lat.g2 / scale
     pos = np.asarray(line_positions_mm, float)
-    forward = 1.0 if pos[-1] > pos[0] else -1.0
-    hyps = cr.identify(lat, gauge, y_direction_rc=np.array([forward, 0.0]))
+    travel = cr.lattice_travel(lat, stage_position_of_u(lat.rc[:, 0], pos))
+    hyps = cr.identify(lat, gauge, travel_per_step=travel)
     if len(hyps) != 1:
-        raise CalibrationError(f"the gauge's orientation in the cube is ambiguous ({len(hyps)} equally good "
-                               "identifications)")
+        raise CalibrationError(ambiguity_message(hyps))
     return hyps[0]
+
+
+def ambiguity_message(hyps: list[cr.GaugeCorners]) -> str:
+    """Why equally good identifications remain, and what would separate them."""
+    parts = []
+    for h in hyps[1:]:
+        sym = cr.symmetry_between(hyps[0].orientation, h.orientation)
+        parts.append(f"{sym} (score {h.score:g}; separated by {cr.SEPARATED_BY.get(sym, 'no feature of the gauge')})")
+    return (f"the gauge's orientation in the cube is ambiguous ({len(hyps)} equally good identifications, "
+            f"score {hyps[0].score:g}, related by " + "; ".join(parts) + "): the corners seen do not show "
+            "what separates them; make sure the whole gauge, both boards, is in the scan")
 
 
 def _depth_hypotheses(depth_mm: np.ndarray, amplitude: np.ndarray, gauge: Gauge) -> tuple[cr.Lattice, list]:
