@@ -176,9 +176,9 @@ def measure_smile(line_frame: np.ndarray, dark: np.ndarray, wavelengths_nm: np.n
     pixels, bands = img.shape
     wl = np.asarray(wavelengths_nm, float)
     band_of = np.interp(lines_nm, wl, np.arange(bands), left=np.nan, right=np.nan)
-    vs, bs, ds = [], [], []
+    vs, bs, ds, groups = [], [], [], []
     noise = np.median(np.abs(np.diff(img, axis=1))) * 1.4826 + 1e-9
-    used = []
+    used: list[float] = []
     for line_nm, b_nom in zip(lines_nm, band_of):
         if not np.isfinite(b_nom) or b_nom < 5 or b_nom > bands - 6:
             continue
@@ -189,6 +189,7 @@ def measure_smile(line_frame: np.ndarray, dark: np.ndarray, wavelengths_nm: np.n
             continue
         used.append(float(line_nm))
         v = np.arange(pixels)[ok]
+        groups.append(np.full(ok.sum(), len(used) - 1))
         vs.append(v)
         bs.append(np.full(ok.sum(), b_nom))
         ds.append(pos[ok] - b_nom)
@@ -199,7 +200,9 @@ def measure_smile(line_frame: np.ndarray, dark: np.ndarray, wavelengths_nm: np.n
     t = _smile_terms(_norm(v, pixels), _norm(b, bands))
     coef, keep = _robust_lstsq(t, d)
     res = d - t @ coef
-    return coef, {"lines_nm": used, "samples": int(keep.sum()), "rms_bands": float(np.sqrt(np.mean(res[keep] ** 2)))}
+    cov = coefficient_covariance(t, d, coef, keep, np.concatenate(groups))
+    return coef, {"lines_nm": used, "samples": int(keep.sum()), "rms_bands": float(np.sqrt(np.mean(res[keep] ** 2))),
+                  **effect(coef, cov, _smile_terms, pixels, bands, "bands")}
 
 
 def measure_keystone(comb_frame: np.ndarray, dark: np.ndarray, group_bands: int = 8, min_snr: float = 20.0
@@ -226,21 +229,23 @@ def measure_keystone(comb_frame: np.ndarray, dark: np.ndarray, group_bands: int 
         raise CalibrationError(f"found {len(peaks)} comb slots across the line; need at least 3 (is the comb target "
                                "lit and in view?)")
     ref = _centroids(prof_c[None, :].repeat(len(peaks), 0), peaks.astype(float))
-    vs, bs, ds = [], [], []
+    vs, bs, ds, slot = [], [], [], []
     for g in range(groups):
         lo, hi = edges[g], edges[g + 1]
         prof = img[:, lo:hi].mean(1)
         pos = _centroids(prof[None, :].repeat(len(peaks), 0), ref)
         ok = np.isfinite(pos) & np.isfinite(ref) & (np.abs(pos - ref) < 3)
         vs.append(ref[ok])
+        slot.append(np.flatnonzero(ok))
         bs.append(np.full(ok.sum(), (lo + hi - 1) / 2))
         ds.append(pos[ok] - ref[ok])
     v, b, d = np.concatenate(vs), np.concatenate(bs), np.concatenate(ds)
     t = _keystone_terms(_norm(v, pixels), _norm(b, bands))
     coef, keep = _robust_lstsq(t, d)
     res = d - t @ coef
+    cov = coefficient_covariance(t, d, coef, keep, np.concatenate(slot))
     return coef, {"slots": int(len(peaks)), "samples": int(keep.sum()),
-                  "rms_px": float(np.sqrt(np.mean(res[keep] ** 2)))}
+                  "rms_px": float(np.sqrt(np.mean(res[keep] ** 2))), **effect(coef, cov, _keystone_terms, pixels, bands, "px")}
 
 
 def fill_bad_pixels(frame: np.ndarray, bad: np.ndarray) -> np.ndarray:
@@ -277,6 +282,67 @@ def bad_pixel_map(dark: np.ndarray, lit: np.ndarray, hot_sigma: float = 8.0, dea
     signal = np.asarray(lit, float) - dark
     dead = signal < dead_fraction * np.median(signal, axis=0)
     return np.argwhere(hot | dead)
+
+
+def coefficient_covariance(a: np.ndarray, y: np.ndarray, coef: np.ndarray, keep: np.ndarray, groups: np.ndarray
+                           ) -> np.ndarray:
+    """Covariance of least-squares coefficients ``coef`` of ``y ~ a coef`` (samples ``keep``).
+
+    The samples of one emission line (or one comb slot) share its centroid's bias -- a line
+    narrower than a band is centred on the band grid, a blended neighbour pulls it -- so they are
+    not independent, and the textbook ``inv(A^T A) s^2`` would shrink with the pixel count while
+    the error does not. The covariance is the larger (in trace) of that and the delete-one-group
+    jackknife over the lines (slots): ``(G - 1) / G sum (c_g - c_mean)(c_g - c_mean)^T``. Infinite
+    where fewer than 3 groups are left or a group's removal leaves the fit undetermined."""
+    k = a.shape[1]
+    inf = np.full((k, k), np.inf)
+    sel = keep & np.isfinite(y)
+    if sel.sum() <= k:
+        return inf
+    r = y[sel] - a[sel] @ coef
+    ata = a[sel].T @ a[sel]
+    if np.linalg.matrix_rank(ata) < k:
+        return inf
+    cov = np.linalg.inv(ata) * float(r @ r) / (sel.sum() - k)
+    ids = np.unique(groups[sel])
+    if len(ids) < 3:
+        return inf
+    jack = []
+    for g in ids:
+        part = sel & (groups != g)
+        if part.sum() <= k or np.linalg.matrix_rank(a[part]) < k:
+            return inf
+        jack.append(np.linalg.lstsq(a[part], y[part], rcond=None)[0])
+    jk = np.array(jack)
+    dev = jk - jk.mean(0)
+    cov_j = (len(ids) - 1) / len(ids) * dev.T @ dev
+    return cov_j if np.trace(cov_j) > np.trace(cov) else cov
+
+
+def effect(coef: np.ndarray, cov: np.ndarray, terms, pixels: int, bands: int, unit: str,
+           n_sigma: float = 2.0) -> dict[str, Any]:
+    """The displacement's largest size over the frame (pixel ends and centre, first, middle and
+    last band) with its standard uncertainty there, and whether it is significant: larger than
+    ``n_sigma`` uncertainties (~95 %). The coefficients' standard deviations come along; an
+    uncertainty that cannot be estimated is ``None`` (and the displacement not significant)."""
+    v = np.array([0.0, (pixels - 1) / 2, pixels - 1.0])
+    b = np.array([0.0, (bands - 1) / 2, bands - 1.0])
+    vv, bb = (g.ravel() for g in np.meshgrid(v, b, indexing="ij"))
+    t = terms(_norm(vv, pixels), _norm(bb, bands))
+    d = t @ coef
+    with np.errstate(invalid="ignore"):
+        sd = np.sqrt(np.maximum(np.einsum("ij,jk,ik->i", t, cov, t), 0.0)) if np.isfinite(cov).all() \
+            else np.full(len(d), np.inf)
+    k = int(np.argmax(np.abs(d)))
+    coef_sd = np.sqrt(np.maximum(np.diag(cov), 0.0)) if np.isfinite(cov).all() else np.full(len(coef), np.inf)
+    sig = bool(np.isfinite(sd[k]) and abs(d[k]) > n_sigma * sd[k])
+
+    def finite(x: float) -> float | None:  # JSON has no infinity: an unknown uncertainty is null
+        return float(x) if np.isfinite(x) else None
+
+    return {f"effect_{unit}": float(d[k]), f"effect_sigma_{unit}": finite(sd[k]),
+            "effect_at": {"pixel": float(vv[k]), "band": float(bb[k])},
+            "coef_sigma": [finite(x) for x in coef_sd], "significant": sig}
 
 
 def _robust_lstsq(a: np.ndarray, y: np.ndarray, iterations: int = 4) -> tuple[np.ndarray, np.ndarray]:

@@ -90,6 +90,11 @@ def test_smile_keystone_and_bad_pixels_are_measured(cfg, frames, measured) -> No
     vv, bb = np.meshgrid(v, np.arange(bands), indexing="ij")
     err = measured.keystone(vv, bb) + true_keystone_px(sensor.keystone_px, pixels, bands)
     assert np.abs(err).max() < 0.05
+    # 582 bands resolve both: significant, applied, and the uncertainty covers the error
+    for name, unit, true in (("smile", "bands", -sensor.smile_px), ("keystone", "px", -sensor.keystone_px)):
+        m = measured.metrics[name]
+        assert m["significant"] and m["applied"], m
+        assert abs(m[f"effect_{unit}"] - true) < max(3 * m[f"effect_sigma_{unit}"], 0.02), (name, m)
     truth = set(map(tuple, np.argwhere(sensor.hot | sensor.dead)))
     assert set(map(tuple, measured.bad_pixels)) == truth
 

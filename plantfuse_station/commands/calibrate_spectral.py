@@ -72,6 +72,10 @@ async def record_sources(station, lines: int, prompt: Callable[[str], str] = inp
 
 
 def measure(frames: dict[str, np.ndarray], station_id: str, wavelengths_nm: np.ndarray, source: str):
+    """Smile, keystone and bad pixels from the recorded sources. A displacement whose largest
+    size over the frame is not above two of its standard uncertainties (the delete-one-line
+    jackknife: :func:`calibration.spectral.coefficient_covariance`) is not significant: it is
+    kept in the metrics as measured, and not applied (its coefficients are zero)."""
     from calibration.spectral import (SpectralCalibration, bad_pixel_map, fill_bad_pixels, measure_keystone,
                                       measure_smile)
 
@@ -80,9 +84,29 @@ def measure(frames: dict[str, np.ndarray], station_id: str, wavelengths_nm: np.n
     dark = fill_bad_pixels(frames["dark"], bad)
     smile, sm = measure_smile(fill_bad_pixels(frames["hg_ar"], bad), dark, wavelengths_nm)
     keystone, km = measure_keystone(fill_bad_pixels(frames["comb"], bad), dark)
+    for coef, m in ((smile, sm), (keystone, km)):
+        m["measured_coef"] = [float(c) for c in coef]
+        m["applied"] = bool(m["significant"])
+        if not m["applied"]:
+            coef[:] = 0.0
     pixels, bands = dark.shape
     return SpectralCalibration(station_id, pixels, bands, smile, keystone, bad, source=source,
                                metrics={"smile": sm, "keystone": km, "bad_pixels": int(len(bad))})
+
+
+def describe(cal) -> list[str]:
+    """One line per displacement: its size with its uncertainty, the fit RMS, applied or not."""
+    out = []
+    for name, unit, what in (("smile", "bands", "lines"), ("keystone", "px", "slots")):
+        m = cal.metrics[name]
+        n = len(m["lines_nm"]) if name == "smile" else m["slots"]
+        at = m["effect_at"]
+        verdict = "applied" if m["applied"] else "NOT significant (below 2 uncertainties): not applied"
+        sd = m[f"effect_sigma_{unit}"]
+        sd_text = f"{sd:.3f}" if sd is not None else "? (too few lines to estimate it)"
+        out.append(f"{name}: {m[f'effect_{unit}']:+.3f} +- {sd_text} {unit} at pixel "
+                   f"{at['pixel']:.0f}, band {at['band']:.0f} ({n} {what}, fit RMS {m[f'rms_{unit}']:.3f}): {verdict}")
+    return out
 
 
 def run_spectral(args: argparse.Namespace) -> int:
@@ -117,12 +141,12 @@ def run_spectral(args: argparse.Namespace) -> int:
     except CalibrationError as e:
         print(f"spectral calibration failed: {e}", file=sys.stderr)
         return 1
-    s, k = cal.metrics["smile"], cal.metrics["keystone"]
-    edge = cal.smile(np.array([0, cal.pixels - 1]), np.full(2, cal.bands // 2))
-    corner = cal.keystone(np.array([0, cal.pixels - 1]), np.array([0, cal.bands - 1]))
-    print(f"smile: {len(s['lines_nm'])} lines, {edge[0]:+.2f} / {edge[1]:+.2f} bands at the line's ends "
-          f"(fit RMS {s['rms_bands']:.3f}); keystone: {k['slots']} slots, {corner[0]:+.2f} / {corner[1]:+.2f} px "
-          f"at the corners (fit RMS {k['rms_px']:.3f}); {len(cal.bad_pixels)} bad pixels")
+    for line in describe(cal):
+        print(line)
+    print(f"{len(cal.bad_pixels)} bad pixels")
+    for name in ("smile", "keystone"):
+        if not cal.metrics[name]["applied"]:
+            print(f"warning: the {name} is below its uncertainty; the fusion will not correct it", file=sys.stderr)
     cal.save(out)
     print(f"spectral calibration saved: {out}")
     return 0
