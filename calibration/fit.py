@@ -148,6 +148,8 @@ class LineCameraFit:
     inlier: np.ndarray
     model: str = "full"
     k1: float = 0.0  # across-track radial distortion: v = f x (1 + k1 x^2) + c_v
+    params: np.ndarray | None = None  # the fitted parameter vector (see _project)
+    covariance: np.ndarray | None = None  # its covariance, inv(J^T J) s^2 at the solution
 
 
 def stage_position_of_u(u: np.ndarray, line_positions_mm: np.ndarray) -> np.ndarray:
@@ -312,6 +314,12 @@ def fit_line_camera(u: np.ndarray, v: np.ndarray, gauge_points: np.ndarray, line
     x_fit, with_k1 = sol.x, False
     if distortion:
         x_fit, sel, with_k1 = _refine_k1(sol.x, g, p_obs, v, step_at, sel, rot_fixed, outlier_sigma)
+
+    def resid_final(x: np.ndarray) -> np.ndarray:
+        p, vp = _project(x, g[sel], rot_fixed, with_k1)
+        return np.concatenate([(p_obs[sel] - p) / step_at[sel], v[sel] - vp])
+
+    cov = covariance_at(resid_final, x_fit)
     p, vp = _project(x_fit, g, rot_fixed, with_k1)
     u_pred = u_of_stage_position(p, pos)
     if rot_fixed is None:
@@ -321,7 +329,22 @@ def fit_line_camera(u: np.ndarray, v: np.ndarray, gauge_points: np.ndarray, line
     if f <= 0:
         raise CalibrationError(f"the fit gives a non-positive focal length ({f:.3g} px)")
     k1 = float(x_fit[-1]) if with_k1 else 0.0
-    return LineCameraFit(Pose(rot, c), float(f), float(cv), u - u_pred, v - vp, sel, model, k1)
+    return LineCameraFit(Pose(rot, c), float(f), float(cv), u - u_pred, v - vp, sel, model, k1, x_fit, cov)
+
+
+def covariance_at(resid, x: np.ndarray) -> np.ndarray:
+    """Covariance of least-squares parameters ``x`` of the residual function ``resid``:
+    ``inv(J^T J) s^2`` with the Jacobian at ``x`` (one Levenberg-Marquardt evaluation from
+    ``x``) and ``s^2`` the residual variance per degree of freedom. It assumes independent
+    residuals and a correct model: a systematic error (a biased depth, a lens term not in the
+    model) is not in it."""
+    sol = least_squares(resid, x, method="trf", max_nfev=1, x_scale="jac")
+    jac, r = sol.jac, resid(x)
+    dof = max(len(r) - len(x), 1)
+    try:
+        return np.linalg.inv(jac.T @ jac) * float(r @ r) / dof
+    except np.linalg.LinAlgError:
+        return np.full((len(x), len(x)), np.inf)
 
 
 def _refine_k1(x0: np.ndarray, g: np.ndarray, p_obs: np.ndarray, v: np.ndarray, step_at: np.ndarray,

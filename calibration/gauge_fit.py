@@ -195,5 +195,10 @@ def calibrate_gauge(cube: np.ndarray, line_positions_mm: np.ndarray, depth_mm: n
     for row, ok in zip(fused, agree):
         row["inlier"] = bool(row["camera_inlier"] and row["depth_inlier"] and ok)
     summarise(cal, rows)
+    from .uncertainty import gauge_uncertainty
+
+    src = dc.xyz[rig.inlier]
+    dst = gauge.points_mm(dc.ij[rig.inlier], dc.plane[rig.inlier]) - depth_stage_position_mm * EY
+    cal.uncertainty = gauge_uncertainty(cam, src, dst, rig.pose)
     cal.source = "gauge"
     return GaugeFit(cal, cam, rig, np.array(fu), np.array(fv), cc.notes + dc.notes)

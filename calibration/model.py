@@ -53,6 +53,8 @@ class PushbroomCalibration:
     model: str = "full"  # "full" (6-DoF) or "axis_aligned" (000_...'s constrained model)
     # the lens's across-track radial distortion (k1, k2): v = f x (1 + k1 x^2 + k2 x^4) + c_v
     across_track_distortion: tuple[float, float] = (0.0, 0.0)
+    # standard uncertainties of the fitted quantities (calibration.uncertainty.gauge_uncertainty)
+    uncertainty: dict[str, Any] = field(default_factory=dict)
     created_utc: str = field(default_factory=lambda: datetime.now(timezone.utc).isoformat(timespec="seconds"))
     source: str = ""
     software_version: str = ""
@@ -118,6 +120,8 @@ class PushbroomCalibration:
         }
         if any(self.across_track_distortion):  # files of pinhole fits stay as they were
             d["across_track_distortion"] = [float(k) for k in self.across_track_distortion]
+        if self.uncertainty:
+            d["uncertainty"] = self.uncertainty
         if self.camera_pose_station is not None:
             d["camera_pose_station"] = self.camera_pose_station.to_dict()
         if self.depth_pose_station is not None:
@@ -176,7 +180,8 @@ class PushbroomCalibration:
             per_plane=dict(d.get("per_plane", {})), camera_pose_station=cam, depth_pose_station=dep,
             depth_intrinsics=intr, model=str(d.get("model", "full")), created_utc=str(d.get("created_utc", "")),
             source=str(d.get("source", "")), software_version=str(d.get("software_version", "")),
-            across_track_distortion=(float(dist[0]), float(dist[1])))
+            across_track_distortion=(float(dist[0]), float(dist[1])),
+            uncertainty=dict(d.get("uncertainty") or {}))
 
     def save(self, path: str | Path) -> Path:
         path = Path(path)

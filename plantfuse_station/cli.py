@@ -30,6 +30,7 @@ COMMAND_MODULES = [
     "plantfuse_station.commands.devices",
     "plantfuse_station.commands.calibrate_spectral",
     "plantfuse_station.commands.calibrate_white",
+    "plantfuse_station.commands.calibrate_all",
 ]
 
 

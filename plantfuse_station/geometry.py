@@ -40,8 +40,8 @@ from pydantic import Field, ValidationError, model_validator
 
 from drivers.geometry import Pose
 
-from plantfuse_station.config import (ConfigError, IntrinsicsConfig, PoseConfig, StationConfig, Strict, Vec3, _problems_of,
-                     load_station, load_yaml)
+from plantfuse_station.config import (_NO_VALUE, ConfigError, IntrinsicsConfig, PoseConfig, StationConfig, Strict, Vec3,
+                                      _problems_of, load_station, load_yaml)
 
 __all__ = ["StationGeometry", "load_geometry", "geometry_path", "reference_model_path", "geometry_from_config"]
 
@@ -170,7 +170,13 @@ def _calibration_dir(cfg: StationConfig) -> Path:
 
 
 def load_geometry(path: str | Path, station_id: str | None = None) -> StationGeometry:
-    """Load and validate a geometry file; refuses one of another station."""
+    """Load and validate a geometry file; refuses one of another station. A missing file names
+    the command that makes it."""
+    if not Path(path).exists():
+        raise ConfigError(str(path), [("(file)", "no such geometry file; make it from the station file's mounting "
+                                       "with `python -m plantfuse_station.geometry STATION --out "
+                                       f"{path}` (or run every calibration: `plantfuse calibrate all --config "
+                                       "STATION`)", _NO_VALUE)])
     data = load_yaml(path)
     if not isinstance(data, dict):
         raise ConfigError(str(path), [("(top level)", "expected a mapping of settings", data)])

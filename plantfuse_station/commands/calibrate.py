@@ -95,6 +95,12 @@ def print_summary(cal: PushbroomCalibration) -> None:
     print(f"depth -> camera: t [{t[0]:.2f}, {t[1]:.2f}, {t[2]:.2f}] mm, "
           f"rotation {np.degrees(np.linalg.norm(cal.depth_to_camera.as_rotvec())):.3f} deg")
     print(f"reprojection RMS u {cal.rms_u_px:.3f} px, v {cal.rms_v_px:.3f} px")
+    if cal.uncertainty:
+        from calibration.uncertainty import describe
+
+        print("standard uncertainties (statistical; a systematic error is not in them):")
+        for line in describe(cal.uncertainty):
+            print(line)
     for plane, s in cal.per_plane.items():
         extra = ""
         if "fusion_rms_u_px" in s:

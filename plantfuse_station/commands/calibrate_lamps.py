@@ -48,7 +48,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="pushbroom: spectral bands read per scan (over the camera's range; their mean is fitted)")
     p.add_argument("--hemisphere-diameter-mm", type=float, default=100.0, help="the references' diameter")
     p.add_argument("--geometry", help="geometry file to update (default: beside the calibration)")
-    p.add_argument("--dry-run", action="store_true", help="print the positions, change no file")
+    p.add_argument("--dry-run", action="store_true",
+                   help="print what would be measured and written; measure nothing, change no file")
     p.set_defaults(func=run_lamps)
 
 
@@ -105,6 +106,8 @@ def run_lamps(args: argparse.Namespace) -> int:
     if not positions or args.depth_frames < 1:
         print("calibrate lamps: give at least one rig position and one depth frame", file=sys.stderr)
         return EXIT_ERROR
+    if args.dry_run:
+        return _plan(cfg, geo, gpath, positions, args)
     if cfg.family == "pushbroom":
         return _run_pushbroom(args, cfg, geo, gpath, positions)
     if cfg.family != "snapshot":
@@ -158,6 +161,19 @@ def run_lamps(args: argparse.Namespace) -> int:
         lamps.append(LampPosition(name=name, position_mm=(float(pos[0]), float(pos[1]), float(pos[2])), provenance=prov))
         result[name] = {"position_mm": [round(float(x), 2) for x in pos]} | figures
     return _report_and_write(lamps, result, report, geo, gpath, args.dry_run)
+
+
+def _plan(cfg, geo, gpath, positions: list[int], args: argparse.Namespace) -> int:
+    """The dry run: what the measurement would do, from the files alone."""
+    names, nominal = geo.lamp_positions(cfg)
+    scans = f"{len(positions) * len(names)} scans ({len(positions)} rig positions x {len(names)} lamps, " \
+            f"{args.bands} bands)" if cfg.family == "pushbroom" else f"{len(positions)} rig positions, each lamp alone"
+    print(f"calibrate lamps (dry run, nothing measured): {cfg.station_id}, {cfg.family}; {scans}, "
+          f"{args.depth_frames} depth frames per position, hemispheres {args.hemisphere_diameter_mm:g} mm")
+    for name, start in zip(names, nominal):
+        print(f"  {name}: now at [{', '.join(f'{x:.1f}' for x in start)}] mm")
+    print(f"would write the lamp positions into {gpath}")
+    return 0
 
 
 def _command_line() -> str:
