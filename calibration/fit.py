@@ -332,13 +332,14 @@ def fit_line_camera(u: np.ndarray, v: np.ndarray, gauge_points: np.ndarray, line
     return LineCameraFit(Pose(rot, c), float(f), float(cv), u - u_pred, v - vp, sel, model, k1, x_fit, cov)
 
 
-def covariance_at(resid, x: np.ndarray) -> np.ndarray:
+def covariance_at(resid, x: np.ndarray, **least_squares_options: Any) -> np.ndarray:
     """Covariance of least-squares parameters ``x`` of the residual function ``resid``:
     ``inv(J^T J) s^2`` with the Jacobian at ``x`` (one Levenberg-Marquardt evaluation from
     ``x``) and ``s^2`` the residual variance per degree of freedom. It assumes independent
     residuals and a correct model: a systematic error (a biased depth, a lens term not in the
     model) is not in it."""
-    sol = least_squares(resid, x, method="trf", max_nfev=1, x_scale="jac")
+    opts = {"x_scale": "jac"} | least_squares_options
+    sol = least_squares(resid, x, method="trf", max_nfev=1, **opts)
     jac, r = sol.jac, resid(x)
     dof = max(len(r) - len(x), 1)
     try:

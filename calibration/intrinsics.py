@@ -76,14 +76,18 @@ class IntrinsicsFit:
     missed: list[int] = field(default_factory=list)  # images where the board was not found
     held_out_rms_px: float | None = None
     held_out_views: list[int] = field(default_factory=list)
+    # standard uncertainties (px; distortion unitless) from OpenCV's covariance of the fit
+    uncertainty: dict[str, Any] = field(default_factory=dict)
 
 
 def calibrate_views(corners: list[np.ndarray], target: TargetSpec, size: tuple[int, int],
-                    nominal: PinholeIntrinsics | None = None, distortion: bool = True
-                    ) -> tuple[PinholeIntrinsics, float, list[float]]:
+                    nominal: PinholeIntrinsics | None = None, distortion: bool = True,
+                    uncertainty: dict[str, Any] | None = None) -> tuple[PinholeIntrinsics, float, list[float]]:
     """``calibrateCamera`` on per-view corners (each (n, 2)); ``size`` is (width, height).
     Returns the intrinsics with distortion (all zero without ``distortion``: a pinhole fit), the
-    RMS and the per-view RMS (px)."""
+    RMS and the per-view RMS (px). ``uncertainty``, if given, is filled with the standard
+    deviations of fx, fy, cx, cy and the distortion (``calibrateCameraExtended``: the
+    Levenberg-Marquardt covariance scaled by the reprojection variance)."""
     if len(corners) < 4:
         raise CalibrationError(f"{len(corners)} views of the target; at least 4 are needed (10-20 is usual)")
     obj = target.object_points()
@@ -95,8 +99,13 @@ def calibrate_views(corners: list[np.ndarray], target: TargetSpec, size: tuple[i
         k0 = nominal.matrix()
         flags |= cv2.CALIB_USE_INTRINSIC_GUESS
     crit = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 200, 1e-12)
-    rms, k, d, rvecs, tvecs = cv2.calibrateCamera([obj] * len(corners), [c.astype(np.float32) for c in corners],
-                                                  (w, h), k0, None, flags=flags, criteria=crit)
+    rms, k, d, rvecs, tvecs, sd_intr, _, _ = cv2.calibrateCameraExtended(
+        [obj] * len(corners), [c.astype(np.float32) for c in corners], (w, h), k0, None, flags=flags, criteria=crit)
+    if uncertainty is not None:
+        sd = np.ravel(sd_intr).astype(float)
+        uncertainty.update({"fx_px": float(sd[0]), "fy_px": float(sd[1]), "cx_px": float(sd[2]), "cy_px": float(sd[3]),
+                            "distortion": [float(x) for x in sd[4:9]],
+                            "method": "OpenCV calibrateCameraExtended standard deviations"})
     intr = PinholeIntrinsics(w, h, float(k[0, 0]), float(k[1, 1]), float(k[0, 2]), float(k[1, 2]),
                              tuple(float(x) for x in np.ravel(d)[:5]))  # type: ignore[arg-type]
     per = []
@@ -143,8 +152,9 @@ def calibrate_intrinsics(images: list[np.ndarray], target: TargetSpec, nominal: 
                                f"at least 4 fitted views are needed: hold the whole board in view "
                                f"({target.pattern[0]} x {target.pattern[1]} inner corners)")
     fit_set, test_set = split_held_out(found, held_out)
-    intr, rms, per = calibrate_views([c for _, c in fit_set], target, (w, h), nominal, distortion)
-    out = IntrinsicsFit(intr, rms, per, [k for k, _ in fit_set], missed)
+    sd: dict[str, Any] = {}
+    intr, rms, per = calibrate_views([c for _, c in fit_set], target, (w, h), nominal, distortion, sd)
+    out = IntrinsicsFit(intr, rms, per, [k for k, _ in fit_set], missed, uncertainty=sd)
     if test_set:
         errs = np.array([view_rms(intr, c, target) for _, c in test_set])
         out.held_out_rms_px = float(np.sqrt(np.mean(errs ** 2)))
@@ -186,7 +196,8 @@ def save_area_intrinsics(path: str | Path, station_id: str, camera: str, fit: In
         doc = _read(path, station_id)
     doc["cameras"][camera] = {
         "intrinsics": {**fit.intrinsics.to_dict(), "distortion": list(fit.intrinsics.distortion)},
-        "rms_px": fit.rms_px, "held_out_rms_px": fit.held_out_rms_px, "views": len(fit.views),
+        "rms_px": fit.rms_px, "held_out_rms_px": fit.held_out_rms_px, "uncertainty": fit.uncertainty,
+        "views": len(fit.views),
         "held_out_views": len(fit.held_out_views), "missed_views": fit.missed,
         "target": {"squares": list(target.squares), "square_mm": target.square_mm},
         "source": "target", "created_utc": datetime.now(timezone.utc).isoformat(timespec="seconds"),

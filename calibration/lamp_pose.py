@@ -74,6 +74,9 @@ class JointLampFit:
     pose_turn_deg: float  # how far it turned
     rms_relative: float  # residual RMS / mean hemisphere signal
     pixels: int
+    # the lamp's standard uncertainty (mm, depth-frame axes) from the fit's covariance: a lower
+    # bound (neighbouring pixels' residuals are correlated)
+    position_sigma_mm: np.ndarray | None = None
 
 
 def _select(views: list[HemisphereView], intr: PinholeIntrinsics, pose0: Pose, margin_px: float) -> _Pixels:
@@ -212,13 +215,18 @@ def fit_lamp_and_pose(views: list[HemisphereView], intr: PinholeIntrinsics, pose
             break
         keep = new
     res = full_residual(x, keep)[keep]
+    from .fit import covariance_at
+
+    cov = covariance_at(lambda z: full_residual(z, keep)[keep], x,
+                        x_scale=np.array([1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 20.0, 20.0, 20.0]), diff_step=1e-4)
+    lamp_sd = np.sqrt(np.maximum(np.diag(cov)[6:9], 0.0)) if np.isfinite(cov).all() else None
     pose = pose_of(x)
     cover, _, _ = _render(px, pose, x[6:9], f)
     inside = keep & (cover > 0.99)
     mean_sphere = float(np.mean(y[inside])) if inside.any() else 1.0
     turn = float(np.degrees(np.linalg.norm(Rotation.from_matrix(pose.rotation @ r0.T).as_rotvec())))
     return JointLampFit(x[6:9].copy(), pose, float(np.linalg.norm(x[3:6])), turn,
-                        float(np.sqrt(np.mean(res ** 2)) / max(mean_sphere, 1e-12)), int(keep.sum()))
+                        float(np.sqrt(np.mean(res ** 2)) / max(mean_sphere, 1e-12)), int(keep.sum()), lamp_sd)
 
 
 def _scales(cover: np.ndarray, shade: np.ndarray, lit: np.ndarray, y: np.ndarray, gi: np.ndarray, keep: np.ndarray,

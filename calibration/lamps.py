@@ -161,6 +161,9 @@ class LampFit:
     scales: np.ndarray  # per group
     rms_relative: float  # residual RMS / mean signal
     samples: int
+    # standard uncertainty (mm, per axis) from the fit's covariance; neighbouring pixels' residuals
+    # are correlated (one hemisphere's shading error spans many), so it is a lower bound
+    position_sigma_mm: np.ndarray | None = None
 
 
 def fit_lamp(samples: list[ShadingSamples], start: np.ndarray) -> LampFit:
@@ -196,5 +199,9 @@ def fit_lamp(samples: list[ShadingSamples], start: np.ndarray) -> LampFit:
             break
         keep = new
     r = resid(x, keep)
+    from .fit import covariance_at
+
+    cov = covariance_at(lambda z: resid(z, keep), x, x_scale=100.0)
+    sd = np.sqrt(np.maximum(np.diag(cov), 0.0)) if np.isfinite(cov).all() else None
     return LampFit(x, scales_for(x, keep) * norm, float(np.sqrt(np.mean(r ** 2)) / max(np.mean(y[keep]), 1e-12)),
-                   int(keep.sum()))
+                   int(keep.sum()), sd)

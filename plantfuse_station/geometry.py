@@ -161,6 +161,43 @@ def reference_model_path(cfg: StationConfig) -> Path:
     return p if p is not None else _calibration_dir(cfg) / f"{cfg.station_id}.reference.json"
 
 
+def source_checkout() -> Path:
+    """The folder this software runs from (its repository, when installed editable)."""
+    return Path(__file__).resolve().parents[1]
+
+
+def user_calibration_dir(cfg: StationConfig) -> Path:
+    """``$XDG_DATA_HOME/plantfuse/calibrations/<station_id>`` (``~/.local/share/...``)."""
+    import os
+
+    base = Path(os.environ.get("XDG_DATA_HOME") or Path.home() / ".local" / "share")
+    return base / "plantfuse" / "calibrations" / cfg.station_id
+
+
+def default_output(cfg: StationConfig, path: Path) -> tuple[Path, str]:
+    """Where a calibration command writes by default: ``path`` (the station's calibration folder),
+    unless that is inside this software's checkout (the shipped calibrations), then the same name
+    in :func:`user_calibration_dir`. Returns the path and a note for the operator ('' if unchanged)."""
+    if not path.resolve().is_relative_to(source_checkout()):
+        return path, ""
+    new = user_calibration_dir(cfg) / path.name
+    return new, (f"note: the station's calibration folder {path.parent} is this software's checkout; writing "
+                 f"{new} instead (pass --out to choose; point processing.calibration's folder there to use it)")
+
+
+def keep_previous(path: Path) -> Path | None:
+    """Copy an existing ``path`` into ``<its folder>/previous/<UTC time>/`` before it is replaced."""
+    import shutil
+    from datetime import datetime, timezone
+
+    if not path.exists():
+        return None
+    dest = path.parent / "previous" / datetime.now(timezone.utc).strftime("%Y%m%dT%H%M%SZ") / path.name
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    shutil.copy2(path, dest)
+    return dest
+
+
 def _calibration_dir(cfg: StationConfig) -> Path:
     cal = cfg.resolve(cfg.processing.calibration)
     if cal is not None:

@@ -27,7 +27,6 @@ import argparse
 import contextlib
 import io
 import json
-import os
 import shutil
 import sys
 import time
@@ -113,20 +112,12 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 # ------------------------------------------------------------------------------ folders
-def source_checkout() -> Path:
-    """The folder this software runs from (its repository, when installed editable)."""
-    return Path(__file__).resolve().parents[2]
-
-
 def default_out_dir(cfg: StationConfig) -> Path:
     """The station's calibration folder, unless that is inside the software's checkout."""
-    from plantfuse_station.geometry import _calibration_dir
+    from plantfuse_station.geometry import _calibration_dir, source_checkout, user_calibration_dir
 
     folder = _calibration_dir(cfg).resolve()
-    if folder.is_relative_to(source_checkout()):
-        base = Path(os.environ.get("XDG_DATA_HOME") or Path.home() / ".local" / "share")
-        return base / "plantfuse" / "calibrations" / cfg.station_id
-    return folder
+    return user_calibration_dir(cfg) if folder.is_relative_to(source_checkout()) else folder
 
 
 def station_for(cfg: StationConfig, out: Path) -> str:
@@ -227,7 +218,18 @@ def _geometry_figures(out: Path, sid: str) -> dict[str, Any]:
 def _intrinsics_figures(out: Path, sid: str) -> dict[str, Any]:
     d = json.loads((out / f"{sid}.intrinsics.json").read_text())
     cam = (d.get("cameras") or d).get("snapshot", {})
-    return {k: v for k, v in cam.items() if isinstance(v, (int, float)) or k in ("uncertainty",)}
+    i, u = cam.get("intrinsics", {}), cam.get("uncertainty", {})
+    out: dict[str, Any] = {k: cam[k] for k in ("rms_px", "held_out_rms_px") if k in cam}
+    for k in ("fx", "fy", "cx", "cy"):
+        if k in i:
+            out[f"{k}_px"] = i[k]
+            if f"{k}_px" in u:
+                out[f"sigma_{k}_px"] = u[f"{k}_px"]
+    if "distortion" in i:
+        out["distortion"] = i["distortion"]
+        if "distortion" in u:
+            out["sigma_distortion"] = u["distortion"]
+    return out
 
 
 def _reference_figures(out: Path, sid: str) -> dict[str, Any]:
@@ -353,7 +355,9 @@ def run_all(args: argparse.Namespace) -> int:
             continue
         outputs = step.outputs(out, sid)
         res.previous = figures(step.name, out, sid) if all(p.exists() for p in outputs[:1]) else {}
-        res.kept = [str(c) for _, c in keep_previous(outputs, out, stamp)]
+        # white, spectral and reference keep their previous files themselves (see their logs)
+        if step.name not in ("white", "spectral", "reference"):
+            res.kept = [str(c) for _, c in keep_previous(outputs, out, stamp)]
         say(f"[{k}/{len(steps)}] {step.name}: {step.what}")
         if step.place != "nothing":
             if simulated:
@@ -380,6 +384,9 @@ def run_all(args: argparse.Namespace) -> int:
             continue
         res.status = "ok"
         res.figures = figures(step.name, out, sid)
+        if res.log and Path(res.log).exists():
+            res.kept += [line.split(": ", 1)[1] for line in Path(res.log).read_text().splitlines()
+                         if line.startswith("previous kept: ")]
         res.changed = changes(res.figures, res.previous)
         say(f"      done ({res.seconds:.0f} s)" + (f"; previous kept in {Path(res.kept[0]).parent}" if res.kept else ""))
     report: dict[str, Any] = {"station_id": sid, "family": cfg.family, "out_dir": str(out), "station_file": station_file,

@@ -95,7 +95,7 @@ def run_intrinsics(args: argparse.Namespace) -> int:
                       "rms_px": round(fit.rms_px, 4),
                       "held_out_rms_px": None if fit.held_out_rms_px is None else round(fit.held_out_rms_px, 4),
                       "fx": round(i.fx, 3), "fy": round(i.fy, 3), "cx": round(i.cx, 3), "cy": round(i.cy, 3),
-                      "distortion": [round(x, 6) for x in i.distortion]}))
+                      "distortion": [round(x, 6) for x in i.distortion], "uncertainty": fit.uncertainty}))
     if rejected:
         print(f"held-out RMS {held:.3f} px exceeds calibration.max_rms_px {cfg.calibration.max_rms_px}: "
               f"not saved as current ({out})", file=sys.stderr)

@@ -155,7 +155,7 @@ def run_lamps(args: argparse.Namespace) -> int:
                    "depth_frame_mm": [round(float(x), 2) for x in fit.position], "pixels": fit.pixels,
                    "rms_relative": round(fit.rms_relative, 4), "camera_shift_mm": round(fit.pose_shift_mm, 2),
                    "camera_turn_deg": round(fit.pose_turn_deg, 3), "rig_positions": positions,
-                   "depth_frames": args.depth_frames}
+                   "depth_frames": args.depth_frames, "position_sigma_depth_frame_mm": _sigma(fit.position_sigma_mm)}
         prov = make_provenance(command.strip(), cfg.model_dump_json(), __version__) | {"method": "hemisphere images, "
                                "lamp and snapshot pose fitted together (calibration.lamp_pose)", "fit": figures}
         lamps.append(LampPosition(name=name, position_mm=(float(pos[0]), float(pos[1]), float(pos[2])), provenance=prov))
@@ -174,6 +174,11 @@ def _plan(cfg, geo, gpath, positions: list[int], args: argparse.Namespace) -> in
         print(f"  {name}: now at [{', '.join(f'{x:.1f}' for x in start)}] mm")
     print(f"would write the lamp positions into {gpath}")
     return 0
+
+
+def _sigma(sd) -> list[float] | None:
+    """A lamp's standard uncertainty per axis (mm), rounded; None where the fit could not give it."""
+    return None if sd is None else [round(float(x), 3) for x in sd]
 
 
 def _command_line() -> str:
@@ -244,6 +249,7 @@ def _run_pushbroom(args: argparse.Namespace, cfg, geo, gpath, positions: list[in
             return EXIT_ERROR
         pos = fit.position
         figures = {"moved_mm": round(float(np.linalg.norm(pos - start)), 2), "samples": fit.samples,
+                   "position_sigma_mm": _sigma(fit.position_sigma_mm),
                    "rms_relative": round(fit.rms_relative, 4), "rig_positions": positions,
                    "depth_frames": args.depth_frames, "bands": bands.count}
         prov = make_provenance(_command_line().strip(), cfg.model_dump_json(), __version__) | {

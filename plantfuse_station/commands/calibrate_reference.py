@@ -66,7 +66,8 @@ def _snapshot_camera_from_data(cfg):
 def run_reference(args: argparse.Namespace) -> int:
     from calibration.reference_model import ReferenceDataset, train_reference_model
 
-    from plantfuse_station.geometry import geometry_path, load_geometry, reference_model_path
+    from plantfuse_station.geometry import (default_output, geometry_path, keep_previous, load_geometry,
+                                            reference_model_path)
     from plantfuse_station.acquisition.reference_capture import (OperatorRig, capture_pushbroom_references,
                                      capture_snapshot_references)
     from plantfuse_station.acquisition.station import build_station, run_on_station_clock, simulated_reference_rig
@@ -108,6 +109,14 @@ def run_reference(args: argparse.Namespace) -> int:
     model = train_reference_model(ds, station_id=cfg.station_id, max_epochs=args.epochs, seed=args.seed, lr=1e-2,
                                   max_train_samples=300_000, database_samples=args.database_samples)
     out = Path(args.out) if args.out else reference_model_path(cfg)
+    if not args.out:
+        out, note = default_output(cfg, out)
+        if note:
+            print(note)
+    for part in (out, out.with_suffix(".npz"), out.with_suffix(".pt")):
+        kept = keep_previous(part)
+        if kept:
+            print(f"previous kept: {kept}")
     model.save(out)
     t = model.metrics["test"]
     print(json.dumps({"model": str(out), "test_r2_mean": t["r2_mean"], "test_rmse_norm_mean": t["rmse_norm_mean"],

@@ -110,7 +110,7 @@ def describe(cal) -> list[str]:
 
 
 def run_spectral(args: argparse.Namespace) -> int:
-    from plantfuse_station.geometry import spectral_calibration_path
+    from plantfuse_station.geometry import default_output, keep_previous, spectral_calibration_path
     from plantfuse_station.acquisition.station import build_station, run_on_station_clock
 
     try:
@@ -123,6 +123,10 @@ def run_spectral(args: argparse.Namespace) -> int:
               "pushbroom stations", file=sys.stderr)
         return 2
     out = Path(args.out) if args.out else spectral_calibration_path(cfg)
+    if not args.out:
+        out, note = default_output(cfg, out)
+        if note:
+            print(note)
     station = build_station(cfg)
 
     async def go():
@@ -147,6 +151,9 @@ def run_spectral(args: argparse.Namespace) -> int:
     for name in ("smile", "keystone"):
         if not cal.metrics[name]["applied"]:
             print(f"warning: the {name} is below its uncertainty; the fusion will not correct it", file=sys.stderr)
+    kept = keep_previous(out)
+    if kept:
+        print(f"previous kept: {kept}")
     cal.save(out)
     print(f"spectral calibration saved: {out}")
     return 0

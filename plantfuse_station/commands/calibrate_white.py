@@ -117,7 +117,7 @@ def white_reference(cfg: StationConfig, white: np.ndarray, dark: np.ndarray, int
 
 
 def run_white(args: argparse.Namespace) -> int:
-    from plantfuse_station.geometry import white_reference_path
+    from plantfuse_station.geometry import default_output, keep_previous, white_reference_path
     from plantfuse_station.acquisition.station import build_station, is_simulated, run_on_station_clock, simulated_scene
 
     try:
@@ -134,6 +134,10 @@ def run_white(args: argparse.Namespace) -> int:
         return 2
     lines = max(1, args.lines or cfg.calibration.white_lines)
     out = Path(args.out) if args.out else white_reference_path(cfg)
+    if not args.out:
+        out, note = default_output(cfg, out)
+        if note:
+            print(note)
     station = build_station(simulated_scene(cfg, "white_panel") if is_simulated(cfg) else cfg)
 
     async def go():
@@ -154,6 +158,9 @@ def run_white(args: argparse.Namespace) -> int:
           f"weak for a per-pixel gain")
     if previous_note:
         print(previous_note)
+    kept = keep_previous(out)
+    if kept:
+        print(f"previous kept: {kept}")
     ref.save(out)
     print(f"white reference saved: {out}")
     return 0
