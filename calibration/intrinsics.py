@@ -100,7 +100,8 @@ def calibrate_views(corners: list[np.ndarray], target: TargetSpec, size: tuple[i
         flags |= cv2.CALIB_USE_INTRINSIC_GUESS
     crit = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 200, 1e-12)
     rms, k, d, rvecs, tvecs, sd_intr, _, _ = cv2.calibrateCameraExtended(
-        [obj] * len(corners), [c.astype(np.float32) for c in corners], (w, h), k0, None, flags=flags, criteria=crit)
+        [obj] * len(corners), [c.astype(np.float32) for c in corners], (w, h), k0, None,  # type: ignore[call-overload]
+        flags=flags, criteria=crit)
     if uncertainty is not None:
         sd = np.ravel(sd_intr).astype(float)
         uncertainty.update({"fx_px": float(sd[0]), "fy_px": float(sd[1]), "cx_px": float(sd[2]), "cy_px": float(sd[3]),

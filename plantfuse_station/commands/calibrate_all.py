@@ -219,17 +219,17 @@ def _intrinsics_figures(out: Path, sid: str) -> dict[str, Any]:
     d = json.loads((out / f"{sid}.intrinsics.json").read_text())
     cam = (d.get("cameras") or d).get("snapshot", {})
     i, u = cam.get("intrinsics", {}), cam.get("uncertainty", {})
-    out: dict[str, Any] = {k: cam[k] for k in ("rms_px", "held_out_rms_px") if k in cam}
+    figs: dict[str, Any] = {k: cam[k] for k in ("rms_px", "held_out_rms_px") if k in cam}
     for k in ("fx", "fy", "cx", "cy"):
         if k in i:
-            out[f"{k}_px"] = i[k]
+            figs[f"{k}_px"] = i[k]
             if f"{k}_px" in u:
-                out[f"sigma_{k}_px"] = u[f"{k}_px"]
+                figs[f"sigma_{k}_px"] = u[f"{k}_px"]
     if "distortion" in i:
-        out["distortion"] = i["distortion"]
+        figs["distortion"] = i["distortion"]
         if "distortion" in u:
-            out["sigma_distortion"] = u["distortion"]
-    return out
+            figs["sigma_distortion"] = u["distortion"]
+    return figs
 
 
 def _reference_figures(out: Path, sid: str) -> dict[str, Any]:
