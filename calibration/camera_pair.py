@@ -32,6 +32,7 @@ pixel with its depth, mapped into the snapshot image.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import cv2
 import numpy as np
@@ -54,6 +55,8 @@ class PairFit:
     held_out_transfer_rms_px: float | None = None
     held_out_poses: list[int] = field(default_factory=list)
     flipped: list[int] = field(default_factory=list)  # pairs whose snapshot corners were turned 180 deg
+    # standard uncertainties: bootstrap over the fitted poses (intrinsics held: their error is not in it)
+    uncertainty: dict[str, Any] = field(default_factory=dict)
 
     @property
     def centre_mm(self) -> NDArray[np.float64]:
@@ -105,6 +108,24 @@ def transfer_rms_px(obj: NDArray, colour_px: NDArray, snapshot_px: NDArray, k_co
     return float(np.sqrt(((q - snapshot_px) ** 2).sum(1).mean()))
 
 
+def _bootstrap(stereo, fit_set: list, rvec: NDArray, centre: NDArray, n: int = 50, seed: int = 0) -> dict[str, Any]:
+    """Spread of the pose over ``n`` resamplings (with replacement) of the fitted board poses."""
+    if len(fit_set) < 4:
+        return {}
+    rng = np.random.default_rng(seed)
+    centres, turns = [], []
+    r0 = cv2.Rodrigues(rvec)[0]
+    for _ in range(n):
+        pick = [fit_set[k] for k in rng.integers(0, len(fit_set), len(fit_set))]
+        _, rv, tv = stereo(pick)
+        r = cv2.Rodrigues(rv)[0]
+        centres.append(-r.T @ tv)
+        turns.append(np.degrees(cv2.Rodrigues(r @ r0.T)[0].ravel()))
+    return {"centre_mm": [float(x) for x in np.std(centres, axis=0)],
+            "rotation_deg": [float(x) for x in np.std(turns, axis=0)],
+            "method": f"bootstrap over the {len(fit_set)} fitted board poses ({n} resamplings); intrinsics held"}
+
+
 def fit_camera_pair(colour_images: list[NDArray], snapshot_images: list[NDArray], target: TargetSpec,
                     colour: PinholeIntrinsics, snapshot: PinholeIntrinsics, nominal_rotation: NDArray,
                     held_out: int = 0) -> PairFit:
@@ -137,18 +158,21 @@ def fit_camera_pair(colour_images: list[NDArray], snapshot_images: list[NDArray]
                                f"({held_out} held out); at least 3 fitted poses are needed: hold the whole board "
                                f"in the snapshot camera's view ({target.pattern[0]} x {target.pattern[1]} inner corners)")
     fit_set, test_set = split_held_out(found, held_out)
-    objs = [obj.astype(np.float32)] * len(fit_set)
     crit = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 200, 1e-12)
     zero = np.zeros(5)
-    rms, *_, r, t, _, _ = cv2.stereoCalibrate(
-        objs, [c.astype(np.float32).reshape(-1, 1, 2) for _, c, _ in fit_set],
-        [s.astype(np.float32).reshape(-1, 1, 2) for _, _, s in fit_set], kc, zero, ks, zero,
-        (colour.width, colour.height), flags=cv2.CALIB_FIX_INTRINSIC, criteria=crit)
-    rvec = np.asarray(cv2.Rodrigues(r)[0], np.float64).ravel()
-    tvec = np.asarray(t, float).ravel()
+
+    def stereo(poses: list) -> tuple[float, NDArray, NDArray]:
+        rms, *_, r, t, _, _ = cv2.stereoCalibrate(
+            [obj.astype(np.float32)] * len(poses), [c.astype(np.float32).reshape(-1, 1, 2) for _, c, _ in poses],
+            [s.astype(np.float32).reshape(-1, 1, 2) for _, _, s in poses], kc, zero, ks, zero,
+            (colour.width, colour.height), flags=cv2.CALIB_FIX_INTRINSIC, criteria=crit)
+        return float(rms), np.asarray(cv2.Rodrigues(r)[0], np.float64).ravel(), np.asarray(t, float).ravel()
+
+    rms, rvec, tvec = stereo(fit_set)
     transfer = [transfer_rms_px(obj, c, s, kc, ks, rvec, tvec) for _, c, s in fit_set]
     out = PairFit(rvec, tvec, float(rms), float(np.sqrt(np.mean(np.square(transfer)))),
                   [k for k, _, _ in fit_set], missed, flipped=flipped)
+    out.uncertainty = _bootstrap(stereo, fit_set, rvec, out.centre_mm)
     if test_set:
         errs = [transfer_rms_px(obj, c, s, kc, ks, rvec, tvec) for _, c, s in test_set]
         out.held_out_transfer_rms_px = float(np.sqrt(np.mean(np.square(errs))))

@@ -99,6 +99,27 @@ def test_gauge_calibration_recovers_the_station(clean_capture, clean_fit):
     assert cal.per_plane["upper"]["fusion_rms_v_px"] < 0.5
 
 
+def test_gauge_calibration_reports_its_uncertainty(clean_capture, clean_fit):
+    """Every fitted quantity carries a standard uncertainty, in the file too; the focal length,
+    principal point and (with an ideal depth sensor) the depth pose are within 3 of them."""
+    from calibration.model import PushbroomCalibration
+
+    cfg, _ = clean_capture
+    cal = clean_fit.calibration
+    u = cal.uncertainty
+    for key in ("focal_length_px", "principal_point_px", "across_track_k1", "camera_centre_mm", "camera_rotation_deg",
+                "depth_translation_mm", "depth_rotation_deg", "depth_to_camera_translation_mm",
+                "depth_to_camera_rotation_deg"):
+        assert np.all(np.asarray(u[key]) > 0), key
+    _, f, cv = truth.true_camera(cfg)
+    assert abs(cal.focal_length_px - f) < 3 * u["focal_length_px"]
+    assert abs(cal.principal_point_px - cv) < 3 * u["principal_point_px"]
+    dp = truth.true_depth_pose(cfg)
+    assert np.all(np.abs(cal.depth_pose_station.translation - dp.translation) < 3 * np.asarray(u["depth_translation_mm"]))
+    back = PushbroomCalibration.from_dict(cal.to_dict())
+    assert back.uncertainty == u
+
+
 def test_calibration_follows_the_station():
     """A lower camera with a shorter lens: the fit must find it (no constant in the code path)."""
     cfg = small_cfg(**{"devices.line_camera.pose.position_mm": [150.0, -3.0, 690.0],

@@ -107,6 +107,10 @@ def test_calibrate_registration_from_the_target_is_near_the_truth(station, capsy
     true = truth.snapshot_intrinsics.project(rel.apply(pts))
     assert np.linalg.norm(est.reshape(-1, 2) - true, axis=1).max() < 0.3
     assert model["held_out_transfer_rms_px"] < 0.3
+    # the pose's standard uncertainty (bootstrap over the 5 fitted poses) is in the file
+    u = model["uncertainty"]
+    assert len(u["centre_mm"]) == 3 and all(0 < x < 3.0 for x in u["centre_mm"]) and len(u["rotation_deg"]) == 3
+    print("camera pair error", (centre - (-rel.rotation.T @ rel.translation)).tolist(), "sigma", u["centre_mm"])
 
 
 def test_target_refuses_a_recording(station, tmp_path, capsys):

@@ -193,7 +193,7 @@ def _run_target(cfg, args: argparse.Namespace, out: Path, existing: dict) -> int
     held = fit.held_out_transfer_rms_px if fit.held_out_transfer_rms_px is not None else fit.transfer_rms_px
     info = {"source": "target", "poses": len(fit.poses), "held_out_poses": len(fit.held_out_poses),
             "missed_poses": fit.missed, "rms_px": fit.rms_px, "transfer_rms_px": fit.transfer_rms_px,
-            "held_out_transfer_rms_px": fit.held_out_transfer_rms_px,
+            "held_out_transfer_rms_px": fit.held_out_transfer_rms_px, "uncertainty": fit.uncertainty,
             "intrinsics": {"rgbd": "intrinsics file" if "depth" in calibrated else "reported by the sensor",
                            "snapshot": "intrinsics file" if "snapshot" in calibrated else "reported by the camera"},
             "target": {"squares": list(target.squares), "square_mm": target.square_mm},
@@ -205,6 +205,10 @@ def _run_target(cfg, args: argparse.Namespace, out: Path, existing: dict) -> int
           f"{fit.transfer_rms_px:.3f} px fitted, {held:.3f} px held out")
     print(f"snapshot camera in the RGB-D frame: centre {np.round(fit.centre_mm, 1).tolist()} mm, "
           f"rotation {angle:.2f} deg")
+    if fit.uncertainty:
+        u = fit.uncertainty
+        print(f"  +- centre {np.round(u['centre_mm'], 3).tolist()} mm, rotation {np.round(u['rotation_deg'], 4).tolist()} "
+              f"deg (standard uncertainty, {u['method']})")
     rejection = (f"held-out transfer RMS {held:.3f} px exceeds calibration.max_rms_px {cfg.calibration.max_rms_px}"
                  if held > cfg.calibration.max_rms_px else None)
     return _save_model(out, existing, cfg.station_id, model, rejection)
