@@ -1,7 +1,7 @@
 """Gauge calibration over station variants a lab could build (a small form: a few variants).
 
-Each variant is the small test station (tests/configs/calibration_small.yaml: 300 pixels, 8 bands,
-the realistic ToF) with the line camera turned within +-5 deg per axis, raised or lowered within
+Each variant is the small test station (tests/configs/calibration_small.yaml, 8 bands, the
+realistic ToF; 400 pixels instead of 300, so the gauge stays in view) with the line camera turned within +-5 deg per axis, raised or lowered within
 +-150 mm, a lens within +-10 % of the nominal focal length and a line rate in 20-100 Hz, drawn with
 a fixed seed; the gauge is simulated and calibrated (``calibrate_inputs``, what ``calibrate gauge``
 runs) and compared with the simulator's truth (a scorer: the calibration never reads it).
@@ -41,6 +41,10 @@ def variant(rng: np.random.Generator) -> tuple[dict, dict]:
     lc["pose"] = {"position_mm": [x, y, z + lift], "rotation_deg": [rx + turn[0], ry + turn[1], rz + turn[2]]}
     lc["optics"]["focal_length_px"] = lc["optics"]["focal_length_px"] * lens
     lc["frame_rate_hz"] = rate
+    # 400 pixels (not the small station's 300): the 240 px gauge stays in view with the camera turned
+    # 5 deg across the line (~60 mm at 750 mm) and the shortest lens
+    lc["pixels"] = 400
+    lc["optics"]["principal_point_px"] = lc["optics"]["principal_point_px"] + 50.0
     lc["integration_ms"] = min(float(lc["integration_ms"]), 900.0 / rate)
     return data, {"turn_deg": turn.round(2).tolist(), "lift_mm": round(lift, 1), "lens": round(lens, 3),
                   "rate_hz": round(rate, 1)}

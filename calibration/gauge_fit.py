@@ -58,6 +58,21 @@ def cube_corners(cube: np.ndarray, line_positions_mm: np.ndarray, gauge: Gauge) 
     hyps = cr.identify(lat, gauge, travel_per_step=travel)
     if len(hyps) != 1:
         raise CalibrationError(ambiguity_message(hyps))
+    found = np.bincount(hyps[0].plane, minlength=2)
+    if found.min() == 0:
+        lines, pixels = img.shape
+        lo, hi = lat.rc.min(0), lat.rc.max(0)
+        edge = []
+        if lo[1] < 0.5 * lat.spacing_px or hi[1] > pixels - 1 - 0.5 * lat.spacing_px:
+            edge.append("the corners reach the line's end")
+        if lo[0] < 0.5 * lat.spacing_px or hi[0] > lines - 1 - 0.5 * lat.spacing_px:
+            edge.append("the corners reach the scan's start or end")
+        raise CalibrationError(
+            f"only the {PLANES[int(np.argmax(found))]} plane's corners were identified ({found.max()}; "
+            f"{'; '.join(hyps[0].notes) or 'none on the other plane'}); the corners found span pixels "
+            f"{lo[1]:.0f}-{hi[1]:.0f} of {pixels} and lines {lo[0]:.0f}-{hi[0]:.0f} of {lines}"
+            + (f" ({', '.join(edge)})" if edge else "") + ": the whole gauge, both boards, must be in the camera's "
+            "view and the scan")
     return hyps[0]
 
 
