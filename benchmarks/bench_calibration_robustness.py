@@ -44,6 +44,9 @@ def variant(rng: np.random.Generator) -> tuple[dict, dict]:
     # 400 pixels (not the small station's 300): the 240 px gauge stays in view with the camera turned
     # 5 deg across the line (~60 mm at 750 mm) and the shortest lens
     lc["pixels"] = 400
+    # a camera pitched 5 deg images the gauge ~65 mm earlier or later along the travel: the scan covers it
+    data["devices"]["stage"]["travel_mm"] = [-100.0, 400.0]
+    data["capture"]["scan_start_mm"], data["capture"]["scan_end_mm"] = -60.0, 320.0
     lc["optics"]["principal_point_px"] = lc["optics"]["principal_point_px"] + 50.0
     lc["integration_ms"] = min(float(lc["integration_ms"]), 900.0 / rate)
     return data, {"turn_deg": turn.round(2).tolist(), "lift_mm": round(lift, 1), "lens": round(lens, 3),

@@ -185,10 +185,21 @@ def _gauge_figures(out: Path, sid: str) -> dict[str, Any]:
 
 
 def _registration_figures(out: Path, sid: str) -> dict[str, Any]:
+    import numpy as np
+
     d = json.loads((out / f"{sid}.json").read_text())
-    model = d.get("camera_model") or {}
-    keep = {k: v for k, v in model.items() if isinstance(v, (int, float, str)) or k in ("pose", "uncertainty")}
-    return {"camera_model": keep} if keep else {}
+    m = d.get("snapshot_registration") or {}
+    figs: dict[str, Any] = {k: m[k] for k in ("poses", "rms_px", "transfer_rms_px", "held_out_transfer_rms_px")
+                            if k in m}
+    if "rvec" in m and "tvec_mm" in m:
+        from scipy.spatial.transform import Rotation
+
+        r = Rotation.from_rotvec(np.asarray(m["rvec"], float)).as_matrix()
+        figs["snapshot_centre_mm"] = [round(float(x), 3) for x in -r.T @ np.asarray(m["tvec_mm"], float)]
+        u = m.get("uncertainty") or {}
+        if "centre_mm" in u:
+            figs["sigma_snapshot_centre_mm"] = u["centre_mm"]
+    return figs
 
 
 def _spectral_figures(out: Path, sid: str) -> dict[str, Any]:
