@@ -522,8 +522,16 @@ def identify(lat: Lattice, gauge: Gauge, travel_per_step: np.ndarray | None = No
             # the orientation is judged by how well every component fits, placed or not
             total += max(score, 0)
             if score <= 0 or runner >= score:
-                notes.append(f"component of {sel.sum()} corners could not be placed unambiguously")
-                continue
+                trimmed = _trim_and_place(gauge, T, ab, pol)
+                if trimmed is None:
+                    notes.append(f"component of {sel.sum()} corners could not be placed unambiguously")
+                    continue
+                keep, score, off = trimmed
+                notes.append(f"component of {sel.sum()} corners placed without its {int((~keep).sum())} outermost "
+                             "corners (linked across the cuboid's edge)")
+                sel = sel.copy()
+                sel[np.flatnonzero(sel)[~keep]] = False
+                ab, pol = lat.ab[sel], lat.polarity[sel]
             ij = ab @ T.T + off
             plane = gauge.plane_of(ij)
             # a component that spans both planes was linked across the cuboid's edge, where
@@ -559,6 +567,30 @@ def identify(lat: Lattice, gauge: Gauge, travel_per_step: np.ndarray | None = No
     for r in best:
         _dedupe(r)
     return best
+
+
+def _trim_and_place(gauge: Gauge, T: np.ndarray, ab: np.ndarray, pol: np.ndarray, min_left: int = 6
+                    ) -> tuple[np.ndarray, int, np.ndarray] | None:
+    """A component that fits no offset unambiguously, because it was linked across the cuboid's
+    edge into a row or column of the other plane (parallax puts one plane's corners a lattice step
+    from the other's), placed without its outermost rows or columns: each side, and each pair of
+    sides, trimmed by one; the trim that places the rest with the widest margin over the
+    runner-up wins. Returns (kept mask, score, offset) or None."""
+    lo, hi = ab.min(0), ab.max(0)
+    sides = [ab[:, 0] == lo[0], ab[:, 0] == hi[0], ab[:, 1] == lo[1], ab[:, 1] == hi[1]]
+    trims = [s for s in sides] + [sides[i] | sides[j] for i in range(4) for j in range(i + 1, 4)]
+    best: tuple[int, int, np.ndarray, int, np.ndarray] | None = None
+    for t in trims:
+        keep = ~t
+        if keep.sum() < min_left:
+            continue
+        score, off, runner = _place(gauge, T, ab[keep], pol[keep])
+        if score <= 0 or runner >= score:
+            continue
+        key = (score - runner, int(keep.sum()))
+        if best is None or key > best[:2]:
+            best = (key[0], key[1], keep, score, off)
+    return None if best is None else (best[2], best[3], best[4])
 
 
 def _dedupe(gc: GaugeCorners) -> None:
