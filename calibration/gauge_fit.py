@@ -20,7 +20,7 @@ from drivers.geometry import PinholeIntrinsics
 
 from . import corners as cr
 from .fit import (GaugeFit, RigidFit, axis_aligned, compose, fit_line_camera, fit_rigid, robust_inliers, scan_step,
-                  summarise, u_of_stage_position)
+                  stage_position_of_u, summarise, u_of_stage_position)
 from .gauge import PLANES, Gauge
 from .model import CalibrationError
 
@@ -37,8 +37,9 @@ class DepthCorners:
 
 
 def cube_corners(cube: np.ndarray, line_positions_mm: np.ndarray, gauge: Gauge) -> cr.GaugeCorners:
-    """Gauge corners in the pushbroom cube; gauge +y is imaged at growing stage positions, so
-    the scan direction fixes the orientation.
+    """Gauge corners in the pushbroom cube. The stage's recorded travel fixes the orientation:
+    gauge +y is imaged at growing stage positions, one square of travel per gauge square, while a
+    square along gauge x is only ``tan(yaw)`` of one (:func:`calibration.corners.identify`).
 
     The scan step need not equal the across-line pixel footprint (0.4x to 2.5x are handled): the
     contrast image is first stretched so the chessboard's squares are square
@@ -53,12 +54,37 @@ def cube_corners(cube: np.ndarray, line_positions_mm: np.ndarray, gauge: Gauge) 
         lat.rc = (lat.rc + 0.5) / scale - 0.5
         lat.g1, lat.g2 = lat.g1 / scale, lat.g2 / scale
     pos = np.asarray(line_positions_mm, float)
-    forward = 1.0 if pos[-1] > pos[0] else -1.0
-    hyps = cr.identify(lat, gauge, y_direction_rc=np.array([forward, 0.0]))
+    travel = cr.lattice_travel(lat, stage_position_of_u(lat.rc[:, 0], pos))
+    hyps = cr.identify(lat, gauge, travel_per_step=travel)
     if len(hyps) != 1:
-        raise CalibrationError(f"the gauge's orientation in the cube is ambiguous ({len(hyps)} equally good "
-                               "identifications)")
+        raise CalibrationError(ambiguity_message(hyps))
+    found = np.bincount(hyps[0].plane, minlength=2)
+    if found.min() == 0:
+        lines, pixels = img.shape
+        lo, hi = lat.rc.min(0), lat.rc.max(0)
+        edge = []
+        if lo[1] < 0.5 * lat.spacing_px or hi[1] > pixels - 1 - 0.5 * lat.spacing_px:
+            edge.append("the corners reach the line's end")
+        if lo[0] < 0.5 * lat.spacing_px or hi[0] > lines - 1 - 0.5 * lat.spacing_px:
+            edge.append("the corners reach the scan's start or end")
+        raise CalibrationError(
+            f"only the {PLANES[int(np.argmax(found))]} plane's corners were identified ({found.max()}; "
+            f"{'; '.join(hyps[0].notes) or 'none on the other plane'}); the corners found span pixels "
+            f"{lo[1]:.0f}-{hi[1]:.0f} of {pixels} and lines {lo[0]:.0f}-{hi[0]:.0f} of {lines}"
+            + (f" ({', '.join(edge)})" if edge else "") + ": the whole gauge, both boards, must be in the camera's "
+            "view and the scan")
     return hyps[0]
+
+
+def ambiguity_message(hyps: list[cr.GaugeCorners]) -> str:
+    """Why equally good identifications remain, and what would separate them."""
+    parts = []
+    for h in hyps[1:]:
+        sym = cr.symmetry_between(hyps[0].orientation, h.orientation)
+        parts.append(f"{sym} (score {h.score:g}; separated by {cr.SEPARATED_BY.get(sym, 'no feature of the gauge')})")
+    return (f"the gauge's orientation in the cube is ambiguous ({len(hyps)} equally good identifications, "
+            f"score {hyps[0].score:g}, related by " + "; ".join(parts) + "): the corners seen do not show "
+            "what separates them; make sure the whole gauge, both boards, is in the scan")
 
 
 def _depth_hypotheses(depth_mm: np.ndarray, amplitude: np.ndarray, gauge: Gauge) -> tuple[cr.Lattice, list]:
@@ -184,5 +210,10 @@ def calibrate_gauge(cube: np.ndarray, line_positions_mm: np.ndarray, depth_mm: n
     for row, ok in zip(fused, agree):
         row["inlier"] = bool(row["camera_inlier"] and row["depth_inlier"] and ok)
     summarise(cal, rows)
+    from .uncertainty import gauge_uncertainty
+
+    src = dc.xyz[rig.inlier]
+    dst = gauge.points_mm(dc.ij[rig.inlier], dc.plane[rig.inlier]) - depth_stage_position_mm * EY
+    cal.uncertainty = gauge_uncertainty(cam, src, dst, rig.pose)
     cal.source = "gauge"
     return GaugeFit(cal, cam, rig, np.array(fu), np.array(fv), cc.notes + dc.notes)

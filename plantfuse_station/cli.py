@@ -31,6 +31,7 @@ COMMAND_MODULES = [
     "plantfuse_station.commands.calibrate_spectral",
     "plantfuse_station.commands.calibrate_white",
     "plantfuse_station.commands.sim",
+    "plantfuse_station.commands.calibrate_all",
 ]
 
 

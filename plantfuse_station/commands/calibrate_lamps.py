@@ -48,7 +48,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="pushbroom: spectral bands read per scan (over the camera's range; their mean is fitted)")
     p.add_argument("--hemisphere-diameter-mm", type=float, default=100.0, help="the references' diameter")
     p.add_argument("--geometry", help="geometry file to update (default: beside the calibration)")
-    p.add_argument("--dry-run", action="store_true", help="print the positions, change no file")
+    p.add_argument("--dry-run", action="store_true",
+                   help="print what would be measured and written; measure nothing, change no file")
     p.set_defaults(func=run_lamps)
 
 
@@ -105,6 +106,8 @@ def run_lamps(args: argparse.Namespace) -> int:
     if not positions or args.depth_frames < 1:
         print("calibrate lamps: give at least one rig position and one depth frame", file=sys.stderr)
         return EXIT_ERROR
+    if args.dry_run:
+        return _plan(cfg, geo, gpath, positions, args)
     if cfg.family == "pushbroom":
         return _run_pushbroom(args, cfg, geo, gpath, positions)
     if cfg.family != "snapshot":
@@ -152,12 +155,30 @@ def run_lamps(args: argparse.Namespace) -> int:
                    "depth_frame_mm": [round(float(x), 2) for x in fit.position], "pixels": fit.pixels,
                    "rms_relative": round(fit.rms_relative, 4), "camera_shift_mm": round(fit.pose_shift_mm, 2),
                    "camera_turn_deg": round(fit.pose_turn_deg, 3), "rig_positions": positions,
-                   "depth_frames": args.depth_frames}
+                   "depth_frames": args.depth_frames, "position_sigma_depth_frame_mm": _sigma(fit.position_sigma_mm)}
         prov = make_provenance(command.strip(), cfg.model_dump_json(), __version__) | {"method": "hemisphere images, "
                                "lamp and snapshot pose fitted together (calibration.lamp_pose)", "fit": figures}
         lamps.append(LampPosition(name=name, position_mm=(float(pos[0]), float(pos[1]), float(pos[2])), provenance=prov))
         result[name] = {"position_mm": [round(float(x), 2) for x in pos]} | figures
     return _report_and_write(lamps, result, report, geo, gpath, args.dry_run)
+
+
+def _plan(cfg, geo, gpath, positions: list[int], args: argparse.Namespace) -> int:
+    """The dry run: what the measurement would do, from the files alone."""
+    names, nominal = geo.lamp_positions(cfg)
+    scans = f"{len(positions) * len(names)} scans ({len(positions)} rig positions x {len(names)} lamps, " \
+            f"{args.bands} bands)" if cfg.family == "pushbroom" else f"{len(positions)} rig positions, each lamp alone"
+    print(f"calibrate lamps (dry run, nothing measured): {cfg.station_id}, {cfg.family}; {scans}, "
+          f"{args.depth_frames} depth frames per position, hemispheres {args.hemisphere_diameter_mm:g} mm")
+    for name, start in zip(names, nominal):
+        print(f"  {name}: now at [{', '.join(f'{x:.1f}' for x in start)}] mm")
+    print(f"would write the lamp positions into {gpath}")
+    return 0
+
+
+def _sigma(sd) -> list[float] | None:
+    """A lamp's standard uncertainty per axis (mm), rounded; None where the fit could not give it."""
+    return None if sd is None else [round(float(x), 3) for x in sd]
 
 
 def _command_line() -> str:
@@ -228,6 +249,7 @@ def _run_pushbroom(args: argparse.Namespace, cfg, geo, gpath, positions: list[in
             return EXIT_ERROR
         pos = fit.position
         figures = {"moved_mm": round(float(np.linalg.norm(pos - start)), 2), "samples": fit.samples,
+                   "position_sigma_mm": _sigma(fit.position_sigma_mm),
                    "rms_relative": round(fit.rms_relative, 4), "rig_positions": positions,
                    "depth_frames": args.depth_frames, "bands": bands.count}
         prov = make_provenance(_command_line().strip(), cfg.model_dump_json(), __version__) | {
