@@ -39,14 +39,19 @@ class SimCapture:
 
 
 def build_capture(config, position_noise_mm: float = 0.0, depth_frames: int | None = None,
-                  seed: int = 1) -> SimCapture:
-    """``config``: a StationConfig, or a path (relative ones are in tests/configs)."""
+                  seed: int = 1, plant_id: str | None = None) -> SimCapture:
+    """``config``: a StationConfig, or a path (relative ones are in tests/configs). ``plant_id``:
+    that generated plant in front of the station (``simulation.plants`` is set to ``per_id``)."""
     if isinstance(config, (str, Path)):
         path = Path(config)
         cfg = load_station(path if path.is_absolute() else CONFIGS / path)
     else:
         cfg = config
+    if plant_id is not None:
+        cfg = cfg.model_copy(update={"simulation": cfg.simulation.model_copy(update={"plants": "per_id"})})
     world = SimWorld.from_config(cfg)
+    if plant_id is not None:
+        world.present_plant(plant_id)
     for lamp in world.lamps.values():
         lamp.on = True
     rng = np.random.default_rng(seed)
@@ -84,7 +89,7 @@ def build_capture(config, position_noise_mm: float = 0.0, depth_frames: int | No
     frame = DepthFrame(depth, sensor.intrinsics, int(t * 1e9), 1, frames_averaged=n)
     inputs = CaptureInputs(
         capture_id=f"sim-{cfg.station_id}", station=cfg, calibration=StationCalibration(truth_calibration(cfg).to_dict()),
-        family="pushbroom", plant_id="sim-plant", depth=frame, depth_stage_position_mm=depth_position,
+        family="pushbroom", plant_id=plant_id or "sim-plant", depth=frame, depth_stage_position_mm=depth_position,
         cube=np.stack(noisy), wavelengths_nm=cam.wavelengths_nm, line_positions_mm=recorded,
         line_timestamps_ns=(t_mid * 1e9).astype(np.int64), line_indices=np.arange(len(t_mid)))
     return SimCapture(inputs, world, clean, np.stack(expected), float(cam.cfg.dark_dn), positions,
