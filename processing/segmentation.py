@@ -73,15 +73,24 @@ def plant_mask(cloud: SpectralCloud, ndvi_threshold: float = 0.5, box_mm: np.nda
 
 
 def label_leaves(cloud: SpectralCloud, plant: np.ndarray, fx: float | None = None, max_stretch: float = DEFAULT_MAX_STRETCH,
-                 min_leaf_area_mm2: float = 300.0, max_kink: float | None = DEFAULT_MAX_KINK) -> np.ndarray:
+                 min_leaf_area_mm2: float = 300.0, max_kink: float | None = DEFAULT_MAX_KINK,
+                 rim_px: int = 2) -> np.ndarray:
     """Leaf label per point (-1: not a leaf), parts numbered by decreasing size.
 
     ``fx`` is the depth camera's focal length in pixels (default: the cloud's ``depth_intrinsics``); it sets the
     jump rule's pixel footprint, and the size filter uses each point's footprint ``(z / fx)^2``.
     ``max_kink`` (pixel footprints; None: off) also cuts where the surface steps without a jump
     (:func:`processing.depthgrid.smooth_continuation`): leaves lying a few millimetres over one
-    another, or meeting at the stem, are otherwise one part (issue 16: on crowded generated
-    plants four leaves came out as one).
+    another, or meeting at the stem, are otherwise one part.
+
+    ``rim_px``: points off the plant mask that continue a leaf's surface smoothly (joined to it
+    by an edge that is jump-free and, with ``max_kink``, smooth) join that leaf, up to ``rim_px``
+    pixels deep. They are the leaf's own margin whose fused spectra are not the leaf's (the
+    spectral pixel there is mixed with, or registered onto, the background, so its NDVI falls
+    under the threshold: on generated plants on the realistic sim, 1-2 % of every leaf's points,
+    all of them on the rim); the depth says they are leaf. A few pixels deep at most, so a leaf
+    tip resting on the soil does not grow into it. Their spectra stay unused for the leaf's mean
+    spectrum (:func:`processing.traits.leaf_traits` ``plant``).
     """
     fx = depth_fx(cloud) if fx is None else fx
     if cloud.grid_index is None or cloud.grid_shape is None:
@@ -116,6 +125,14 @@ def label_leaves(cloud: SpectralCloud, plant: np.ndarray, fx: float | None = Non
         labels[comp == k] = new
     if max_kink is not None:  # the pixels the step cut left alone go back to their nearest leaf
         labels = _reattach(labels, plant, grid, gi, jump_free)
+    if rim_px > 0:  # the leaf's outermost pixels whose spectra missed the leaf
+        valid = np.isfinite(depth_pts).all(1)
+        every = np.zeros((h, w), bool)
+        every[gi[valid, 0], gi[valid, 1]] = True
+        ah, av, _ = edge_ok(grid, every, fx, max_stretch)
+        if max_kink is not None:
+            ah, av = drop_lone_crossings((ah, av), smooth_continuation(grid, ah, av, fx, max_kink))
+        labels = _reattach(labels, valid, grid, gi, (ah, av), rounds=rim_px)
     return labels
 
 

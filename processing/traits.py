@@ -32,6 +32,8 @@ from scipy import ndimage
 
 from .cloud import SpectralCloud
 from .depthgrid import DEFAULT_MAX_STRETCH, grid_triangles, organise, triangle_areas
+from .leaf_surface import LeafSurfaceError, leaf_surface
+from .occlusion import Completion, classify_boundary, complete_leaf
 from .segmentation import depth_frame_points, depth_fx, ndvi
 
 
@@ -39,13 +41,21 @@ from .segmentation import depth_frame_points, depth_fx, ndvi
 class LeafTraits:
     leaf_id: int
     points: int
-    area_cm2: float
-    area_mesh_cm2: float
+    area_cm2: float  # best estimate of the whole leaf (measured + the completed hidden part)
+    area_mesh_cm2: float  # the fitted surface's mesh through the points (no rim), processing.leaf_surface
     inclination_deg: float
     normal: list[float]
     centroid_mm: list[float]
     ndvi_mean: float
     mean_spectrum: list[float]
+    area_measured_cm2: float = float("nan")  # the visible part, measured
+    area_cm2_low: float = float("nan")
+    area_cm2_high: float = float("nan")
+    visible_fraction: float = float("nan")  # area_measured_cm2 / area_cm2
+    azimuth_deg: float = float("nan")  # of the normal's horizontal part, CCW from station +X, [0, 360)
+    length_mm: float = float("nan")  # along the fitted surface, major axis of the (completed) leaf
+    width_mm: float = float("nan")  # along the fitted surface, minor axis
+    quality: str = "ok"  # "ok", "partly_hidden", "at_image_edge", "small"
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -122,14 +132,37 @@ def pixel_surface_areas(grid: np.ndarray, mask: np.ndarray, fx: float, max_stret
     return np.where(np.isfinite(per), per, 0.0), float(areas.sum()), filled
 
 
+def fitted_pixel_areas(leaf_grid: np.ndarray, mask: np.ndarray, normals: np.ndarray, fx: float, fy: float,
+                       max_incidence_deg: float = 80.0) -> np.ndarray:
+    """Surface area (mm2) of each masked pixel's footprint on the leaf: a pixel of the pinhole
+    lattice spans ``1 / (fx fy)`` of the normalised image plane, and a surface point ``p = z q``
+    (``q = (x/z, y/z, 1)``) with unit normal ``n`` takes ``z^2 / (fx fy |n . q|)`` of surface per
+    pixel (the Jacobian of the ray map; ``z^2 / (fx fy)`` on a fronto-parallel plane). ``normals``
+    (H, W, 3) are the fitted surface's, not the noisy lattice's, so the rule has no bias with
+    inclination or curvature; incidences beyond ``max_incidence_deg`` are clipped there (a
+    grazing pixel's footprint is unbounded and its depth unreliable)."""
+    z = leaf_grid[..., 2]
+    q = leaf_grid / np.where(mask, z, 1.0)[..., None]
+    cos = np.abs((normals * q).sum(-1)) / np.linalg.norm(q, axis=-1)
+    cos = np.maximum(cos, np.cos(np.radians(max_incidence_deg)))
+    per = z**2 / (fx * fy * cos * np.linalg.norm(q, axis=-1))
+    return np.where(mask & np.isfinite(per), per, 0.0)
+
+
 def leaf_traits(cloud: SpectralCloud, labels: np.ndarray, fx: float | None = None,
                 max_stretch: float = DEFAULT_MAX_STRETCH, ndvi_offset: float = 0.0,
-                fill_holes_px: int = 4, smooth_sigma_px: float = 1.0) -> list[LeafTraits]:
+                fill_holes_px: int = 4, smooth_sigma_px: float = 1.0, small_points: int = 30,
+                plant: np.ndarray | None = None) -> list[LeafTraits]:
     """Traits of every leaf (label >= 0) of ``cloud``; the leaf's depth is first denoised by
-    :func:`smooth_leaf_depth` (``smooth_sigma_px = 0`` to measure the raw points)."""
+    :func:`smooth_leaf_depth` (``smooth_sigma_px = 0`` to measure the raw points). The measured
+    area is :func:`fitted_pixel_areas` over the leaf's pixels (small holes filled at the leaf's
+    median pixel area); the hidden part and the bounds are :mod:`processing.occlusion`'s.
+    ``plant``: the plant mask; a leaf's mean spectrum and NDVI use only its points on it (its
+    rim points off the mask carry background spectra)."""
     if cloud.grid_index is None or cloud.grid_shape is None:
         raise ValueError("the cloud has no grid_index/grid_shape: leaf area needs the organised depth grid")
     fx = depth_fx(cloud) if fx is None else fx
+    fy = float(cloud.depth_intrinsics.fy) if cloud.depth_intrinsics is not None else fx
     depth_pts = depth_frame_points(cloud)
     grid = organise(depth_pts, cloud.grid_index, cloud.grid_shape)
     vi = ndvi(cloud.spectra, cloud.wavelengths_nm, offset=ndvi_offset)
@@ -141,17 +174,77 @@ def leaf_traits(cloud: SpectralCloud, labels: np.ndarray, fx: float | None = Non
         mask = np.zeros(cloud.grid_shape, bool)
         mask[gi[:, 0], gi[:, 1]] = True
         leaf_grid = smooth_leaf_depth(np.where(mask[..., None], grid, np.nan), mask, smooth_sigma_px)
-        per, mesh_mm2, _ = pixel_surface_areas(leaf_grid, mask, fx, max_stretch, fill_holes_px)
+        _, mesh_grid_mm2, _ = pixel_surface_areas(leaf_grid, mask, fx, max_stretch, 0)
+        own = leaf_grid[gi[:, 0], gi[:, 1]]
+        try:
+            surface = leaf_surface(own)
+        except LeafSurfaceError:
+            surface = None
+        normals = np.zeros(grid.shape)
+        if surface is not None:
+            normals[gi[:, 0], gi[:, 1]] = surface.normals_at(own)
+        else:
+            normals[..., 2] = 1.0
+        per = fitted_pixel_areas(leaf_grid, mask, normals, fx, fy)
+        measured = float(per.sum()) + _filled_holes(mask, per, fill_holes_px)
         weights = per[gi[:, 0], gi[:, 1]]
         # the plane fit uses the same (denoised) surface, in the cloud's frame
         scale = leaf_grid[gi[:, 0], gi[:, 1], 2] / depth_pts[sel, 2]
         pts = _to_cloud_frame(cloud, depth_pts[sel] * scale[:, None])
         centroid, normal = plane_fit(pts, np.maximum(weights, 1e-9))
         incl = float(np.degrees(np.arccos(np.clip(abs(normal[2]), 0.0, 1.0)))) if vertical else float("nan")
-        out.append(LeafTraits(int(leaf), int(sel.sum()), float(per.sum() / 100.0), mesh_mm2 / 100.0, incl,
-                              normal.tolist(), centroid.tolist(), float(vi[sel].mean()),
-                              cloud.spectra[sel].mean(0).astype(float).tolist()))
+        azimuth = (float(np.degrees(np.arctan2(normal[1], normal[0])) % 360.0)
+                   if vertical and np.hypot(normal[0], normal[1]) > 1e-6 else float("nan"))
+        classes = classify_boundary(grid, mask, fx)
+        spacing = float(np.median(own[:, 2])) / fx
+        if surface is not None:
+            free = leaf_grid[classes.free]
+            hidden_by = leaf_grid[classes.occluded | classes.image_edge]
+            done = complete_leaf(surface, own, free, hidden_by, measured, classes.occluded_share, spacing)
+            s_lo, s_hi, t_lo, t_hi = done.extent_st_mm
+            length = surface.arc_length(0, s_lo, s_hi) + spacing
+            width = surface.arc_length(1, t_lo, t_hi) + spacing
+            mesh_mm2 = surface.mesh_area_mm2
+        else:
+            done = complete_leaf_none(measured)
+            length = width = float("nan")
+            mesh_mm2 = mesh_grid_mm2
+        visible = measured / done.estimate_mm2 if done.estimate_mm2 > 0 else float("nan")
+        if int(sel.sum()) < small_points:
+            quality = "small"
+        elif classes.image_edge.any():
+            quality = "at_image_edge"
+        elif visible < 0.95 or (not done.completed and classes.occluded_share > 0.25):
+            quality = "partly_hidden"
+        else:
+            quality = "ok"
+        spec = sel & plant if plant is not None and (sel & plant).any() else sel
+        out.append(LeafTraits(int(leaf), int(sel.sum()), done.estimate_mm2 / 100.0, mesh_mm2 / 100.0, incl,
+                              normal.tolist(), centroid.tolist(), float(vi[spec].mean()),
+                              cloud.spectra[spec].mean(0).astype(float).tolist(),
+                              area_measured_cm2=measured / 100.0, area_cm2_low=done.low_mm2 / 100.0,
+                              area_cm2_high=done.high_mm2 / 100.0, visible_fraction=float(visible),
+                              azimuth_deg=azimuth, length_mm=float(length), width_mm=float(width), quality=quality))
     return out
+
+
+def complete_leaf_none(measured_mm2: float) -> Completion:
+    """No surface could be fitted (too few points): the measured area, bounds unknown above."""
+    return Completion(measured_mm2, measured_mm2, measured_mm2, float("nan"), False, (0.0, 0.0, 0.0, 0.0))
+
+
+def _filled_holes(mask: np.ndarray, per: np.ndarray, fill_holes_px: int) -> float:
+    """Area of the leaf's holes of at most ``fill_holes_px`` pixels (ToF dropouts inside a leaf),
+    at the leaf's median pixel area."""
+    if fill_holes_px <= 0 or not mask.any():
+        return 0.0
+    holes = ndimage.binary_fill_holes(mask) & ~mask
+    lab, n = ndimage.label(holes)
+    if not n:
+        return 0.0
+    sizes = ndimage.sum_labels(np.ones_like(lab), lab, np.arange(1, n + 1))
+    small = int(sizes[sizes <= fill_holes_px].sum())
+    return small * float(np.median(per[mask]))
 
 
 def _to_cloud_frame(cloud: SpectralCloud, depth_points: np.ndarray) -> np.ndarray:

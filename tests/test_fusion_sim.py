@@ -169,9 +169,13 @@ def test_noisy_position_readings_are_tolerated() -> None:
 
 def test_leaf_area_from_a_single_noisy_depth_frame() -> None:
     """One ToF frame (1.4 mm noise on 2 mm pixels) instead of the station's 20-frame average:
-    the raw triangulated surface is wrinkled by the noise (tens of % too much area); the
-    in-leaf plane-fit denoising (processing.traits.smooth_leaf_depth) brings it back."""
+    the raw triangulated lattice is wrinkled by the noise (tens of % too much area); the area
+    from the fitted leaf surface's normals (processing.traits.fitted_pixel_areas) is not, with
+    or without the in-leaf denoising of the depth (processing.traits.smooth_leaf_depth)."""
     from fusion_sim import build_capture
+    from processing.depthgrid import organise
+    from processing.segmentation import depth_frame_points
+    from processing.traits import pixel_surface_areas
 
     cap = build_capture("fusion_small.yaml", depth_frames=1)
     cloud = fuse(cap)
@@ -180,5 +184,11 @@ def test_leaf_area_from_a_single_noisy_depth_frame() -> None:
     for truth, got in match_traits(cap, traits):
         assert abs(got.area_cm2 - truth["area_cm2"]) / truth["area_cm2"] < 0.03
         assert abs(got.inclination_deg - truth["inclination_deg"]) < 1.5
+    grid = organise(depth_frame_points(cloud), cloud.grid_index, cloud.grid_shape)
     for truth, got in match_traits(cap, raw):
-        assert got.area_cm2 > 1.1 * truth["area_cm2"]
+        assert abs(got.area_measured_cm2 - truth["area_cm2"]) / truth["area_cm2"] < 0.03
+        sel = labels == got.leaf_id
+        mask = np.zeros(cloud.grid_shape, bool)
+        mask[cloud.grid_index[sel, 0], cloud.grid_index[sel, 1]] = True
+        per, _, _ = pixel_surface_areas(np.where(mask[..., None], grid, np.nan), mask, cloud.depth_intrinsics.fx)
+        assert per.sum() / 100.0 > 1.1 * truth["area_cm2"]  # the lattice's own triangles: wrinkled

@@ -39,9 +39,9 @@ def traits_stage(inputs: CaptureInputs, products: Products) -> None:
         box = None if opt.box_mm is None else np.asarray(opt.box_mm, float)
         plant = plant_mask(cloud, float(opt.ndvi_threshold), box, bool(opt.use_ndvi), offset)
         labels = label_leaves(cloud, plant, min_leaf_area_mm2=float(opt.min_leaf_area_mm2))
-        cloud.attributes["plant"] = plant
+        traits = leaf_traits(cloud, labels, ndvi_offset=offset, plant=plant)
+        cloud.attributes["plant"] = plant | (labels >= 0)  # a leaf's rim is plant, whatever its spectrum
         cloud.attributes["leaf_id"] = labels
-        traits = leaf_traits(cloud, labels, ndvi_offset=offset)
         stem = "traits" if len(clouds) == 1 else f"traits_view{k}"
         meta = {"capture_id": inputs.capture_id, "plant_id": inputs.plant_id, "view": k, "quantity": cloud.quantity,
                 "frame": cloud.frame or None, "plant_points": int(plant.sum()), "points": len(cloud)}
@@ -60,8 +60,14 @@ def traits_stage(inputs: CaptureInputs, products: Products) -> None:
     products.metrics.update({
         "leaf_count": len(leaves),
         "leaf_area_cm2": [round(t.area_cm2, 3) for t in leaves],
+        "leaf_area_measured_cm2": [round(t.area_measured_cm2, 3) for t in leaves],
+        "leaf_visible_fraction": [round(t.visible_fraction, 4) for t in leaves],
+        "leaf_quality": [t.quality for t in leaves],
         "leaf_inclination_deg": [round(t.inclination_deg, 3) for t in leaves],
-        "plant_area_cm2": float(np.sum([t.area_cm2 for t in leaves])) if leaves else 0.0})
+        # the plant total uses each leaf's estimate; how much of it the outline model added:
+        "plant_area_cm2": float(np.sum([t.area_cm2 for t in leaves])) if leaves else 0.0,
+        "plant_area_measured_cm2": float(np.sum([t.area_measured_cm2 for t in leaves])) if leaves else 0.0,
+        "plant_area_estimated_cm2": float(np.sum([t.area_cm2 - t.area_measured_cm2 for t in leaves])) if leaves else 0.0})
 
 
 def _figures(inputs: CaptureInputs, products: Products, cloud: SpectralCloud, labels: np.ndarray, offset: float, suffix: str) -> None:

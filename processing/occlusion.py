@@ -1,0 +1,199 @@
+"""How much of a leaf was hidden, and the whole leaf's area, from one organised depth view.
+
+**The leaf's boundary against occluders.** Each pixel on a leaf's outline (a leaf pixel with a
+4-neighbour off the leaf) is classified by what lies beyond it: a *free margin* when every such
+neighbour is a farther surface (the soil, a lower leaf) or a surface at the leaf's own depth
+that is not on the plant; *occluded* when one of them is a nearer surface (beyond a tolerance of
+half a pixel footprint) or a depth dropout (no return, a removed mixed pixel, a point outside the
+spectral scan): the leaf may go on under it; *at the image edge* when it is on the image border.
+
+**The hidden part.** A leaf blade's outline is modelled, in the leaf's own plane (the fitted
+:class:`processing.leaf_surface.LeafSurface`), as an ellipse: symmetric about its midrib,
+widest in the middle; no generator's outline is assumed beyond that. The ellipse is fitted to
+the free-margin pixels only (Fitzgibbon's direct least-squares ellipse, OpenCV
+``fitEllipseDirect``), so the occluded stretches do not pull it in; the hidden area is the part
+of the ellipse the visible leaf does not cover, carried onto the surface by the visible part's
+surface-per-plane ratio. The fit is trusted only when the free margin is at least five pixels,
+the ellipse covers the visible leaf (>= 90 % of it within one spacing) and it does not claim a
+leaf more than ``max_completion`` times the visible one; otherwise nothing is completed and the
+bounds say how little is known (upper bound: the visible area scaled up by the whole outline
+over its free part). The bounds of a completion are the 10th and 90th percentiles over fits to
+bootstrap resamples of the free margin.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from scipy import ndimage
+
+from .leaf_surface import LeafSurface
+
+
+@dataclass
+class BoundaryClasses:
+    boundary: np.ndarray  # (H, W) bool: the leaf's outline pixels
+    occluded: np.ndarray  # (H, W) bool: outline pixels against a nearer surface or a dropout
+    image_edge: np.ndarray  # (H, W) bool: outline pixels on the image border
+
+    @property
+    def free(self) -> np.ndarray:
+        return self.boundary & ~self.occluded & ~self.image_edge
+
+    @property
+    def occluded_share(self) -> float:
+        n = int(self.boundary.sum())
+        return float((self.occluded | self.image_edge).sum() / n) if n else 0.0
+
+
+def classify_boundary(grid: np.ndarray, leaf: np.ndarray, fx: float, tolerance_px: float = 0.5) -> BoundaryClasses:
+    """Outline pixels of ``leaf`` (H, W bool) on the organised depth grid (H, W, 3; depth frame,
+    NaN where no depth), classified as in the module docstring. ``tolerance_px``: how much
+    nearer (in pixel footprints at the leaf's depth) a neighbour must be to hide the leaf."""
+    h, w = leaf.shape
+    z = grid[..., 2]
+    valid = np.isfinite(z)
+    boundary = np.zeros_like(leaf)
+    occluded = np.zeros_like(leaf)
+    edge = np.zeros_like(leaf)
+    edge[0, :], edge[-1, :], edge[:, 0], edge[:, -1] = True, True, True, True
+    edge &= leaf
+    zp = np.pad(np.where(valid, z, np.nan), 1, constant_values=np.nan)
+    inside = np.pad(np.ones_like(leaf), 1, constant_values=False)
+    lp = np.pad(leaf, 1, constant_values=False)
+    tol = tolerance_px * np.where(valid, z, 0.0) / fx
+    for dr, dc in ((-1, 0), (1, 0), (0, -1), (0, 1)):
+        nb_leaf = lp[1 + dr:1 + dr + h, 1 + dc:1 + dc + w]
+        nb_in = inside[1 + dr:1 + dr + h, 1 + dc:1 + dc + w]
+        nb_z = zp[1 + dr:1 + dr + h, 1 + dc:1 + dc + w]
+        off = leaf & ~nb_leaf
+        boundary |= off
+        with np.errstate(invalid="ignore"):
+            nearer = nb_z < z - tol
+        occluded |= off & nb_in & (~np.isfinite(nb_z) | nearer)
+    return BoundaryClasses(boundary, occluded & ~edge, edge & boundary)
+
+
+@dataclass
+class Completion:
+    measured_mm2: float
+    estimate_mm2: float
+    low_mm2: float
+    high_mm2: float
+    completed: bool  # whether the outline model was fitted and used
+    extent_st_mm: tuple[float, float, float, float]  # s_lo, s_hi, t_lo, t_hi of the (completed) leaf in its plane
+
+
+def _raster(st: np.ndarray, spacing: float, margin: float) -> tuple[np.ndarray, float, np.ndarray]:
+    cell = spacing / 4.0
+    lo = st.min(0) - margin
+    hi = st.max(0) + margin
+    shape = np.ceil((hi - lo) / cell).astype(int) + 1
+    img = np.zeros((int(shape[1]), int(shape[0])), np.uint8)  # rows: t, cols: s
+    ij = np.round((st - lo) / cell).astype(int)
+    img[ij[:, 1], ij[:, 0]] = 1
+    return img, cell, lo
+
+
+def _visible_region(st: np.ndarray, spacing: float) -> tuple[np.ndarray, float, np.ndarray]:
+    img, cell, lo = _raster(st, spacing, 6 * spacing + 1.0)
+    r = int(np.ceil(0.75 * spacing / cell))
+    disk = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+    img = cv2.dilate(img, disk)
+    img = ndimage.binary_fill_holes(img).astype(np.uint8)
+    e = int(round(0.25 * spacing / cell))
+    if e:
+        img = cv2.erode(img, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * e + 1, 2 * e + 1)))
+    return img, cell, lo
+
+
+def complete_leaf(surface: LeafSurface, leaf_points_mm: np.ndarray, free_points_mm: np.ndarray,
+                  occluded_points_mm: np.ndarray, measured_mm2: float, occluded_share: float, spacing_mm: float,
+                  max_completion: float = 4.0, bootstrap: int = 24, seed: int = 0) -> Completion:
+    """The whole leaf's area from its visible points (N, 3) and its free-margin points (the
+    same frame as ``surface``), as the module docstring says. ``measured_mm2``: the visible
+    area; ``occluded_share``: the share of the outline against occluders or the image edge."""
+    st = surface.plane_coords(leaf_points_mm)[:, :2]
+    vis_img, cell, lo = _visible_region(st, spacing_mm)
+    vis_plane = float(vis_img.sum()) * cell**2
+    ratio = measured_mm2 / vis_plane if vis_plane > 0 else 1.0
+    s_idx = np.flatnonzero(vis_img.any(0))
+    t_idx = np.flatnonzero(vis_img.any(1))
+    extent = (float(lo[0] + s_idx[0] * cell), float(lo[0] + s_idx[-1] * cell),
+              float(lo[1] + t_idx[0] * cell), float(lo[1] + t_idx[-1] * cell)) if len(s_idx) else (0.0, 0.0, 0.0, 0.0)
+    if occluded_share <= 0.0:
+        return Completion(measured_mm2, measured_mm2, measured_mm2, measured_mm2, False, extent)
+    free = surface.plane_coords(free_points_mm)[:, :2] if len(free_points_mm) else np.zeros((0, 2))
+    hid = surface.plane_coords(occluded_points_mm)[:, :2] if len(occluded_points_mm) else np.zeros((0, 2))
+    fallback_high = measured_mm2 / max(1.0 - occluded_share, 1.0 / max_completion)
+    fallback = Completion(measured_mm2, measured_mm2, measured_mm2, fallback_high, False, extent)
+    if len(free) < 5:
+        return fallback
+
+    def hidden(points: np.ndarray) -> tuple[float, np.ndarray] | None:
+        try:
+            (cx, cy), (a, b), ang = cv2.fitEllipseDirect(points.astype(np.float32))
+        except cv2.error:
+            return None
+        if not (np.isfinite([cx, cy, a, b, ang]).all() and a > 0 and b > 0):
+            return None
+        if np.pi * a * b / 4.0 > max_completion * vis_plane:
+            return None
+        # the ellipse's outline passes through the free margin's pixel centres, half a spacing in
+        # from the leaf's edge (the visible region's convention, module docstring of leaf_surface)
+        a2, b2 = a + spacing_mm, b + spacing_mm
+        ell = np.zeros_like(vis_img)
+        centre = ((cx - lo[0]) / cell, (cy - lo[1]) / cell)
+        axes_px = (0.5 * a2 / cell, 0.5 * b2 / cell)
+        if max(axes_px) > 4 * max(vis_img.shape):
+            return None
+        # the raster may be too small for the ellipse: grow it first
+        pad = int(np.ceil(max(axes_px))) + 2
+        big = np.zeros((vis_img.shape[0] + 2 * pad, vis_img.shape[1] + 2 * pad), np.uint8)
+        big[pad:-pad, pad:-pad] = vis_img
+        ell = np.zeros_like(big)
+        cv2.ellipse(ell, ((centre[0] + pad, centre[1] + pad), (2 * axes_px[0], 2 * axes_px[1]), ang), 1, -1)
+        near = cv2.dilate(ell, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (9, 9)))
+        if (big & near).sum() < 0.9 * big.sum():
+            return None  # the ellipse does not cover the visible leaf: not its outline
+        # only what lies behind the occluded stretches of the outline is hidden; where the
+        # ellipse passes a free margin by a little, that is the model's misfit, not leaf
+        seeds = np.zeros_like(big)
+        ij = np.round((hid - lo) / cell).astype(int) + pad
+        okij = (ij[:, 0] >= 0) & (ij[:, 0] < big.shape[1]) & (ij[:, 1] >= 0) & (ij[:, 1] < big.shape[0])
+        seeds[ij[okij, 1], ij[okij, 0]] = 1
+        r = int(np.ceil(1.5 * spacing_mm / cell))
+        seeds = cv2.dilate(seeds, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1)))
+        lab, n = ndimage.label(ell & (1 - big))
+        if n:
+            keep = np.unique(lab[(seeds > 0) & (lab > 0)])
+            extra = np.isin(lab, keep[keep > 0])
+        else:
+            extra = np.zeros(big.shape, bool)
+        union = big | extra.astype(np.uint8)
+        return float(extra.sum() * cell**2), union
+
+    first = hidden(free)
+    if first is None:
+        return fallback
+    h0, union = first
+    s_idx = np.flatnonzero(union.any(0))
+    t_idx = np.flatnonzero(union.any(1))
+    pad = (union.shape[1] - vis_img.shape[1]) // 2
+    extent = (float(lo[0] + (s_idx[0] - pad) * cell), float(lo[0] + (s_idx[-1] - pad) * cell),
+              float(lo[1] + (t_idx[0] - pad) * cell), float(lo[1] + (t_idx[-1] - pad) * cell))
+    rng = np.random.default_rng(seed)
+    draws = []
+    for _ in range(bootstrap):
+        got = hidden(free[rng.integers(0, len(free), len(free))])
+        if got is not None:
+            draws.append(got[0])
+    if len(draws) < bootstrap // 2:
+        lo_h, hi_h = 0.0, max(h0 * 2.0, fallback_high / ratio - measured_mm2 / ratio)
+    else:
+        lo_h, hi_h = float(np.percentile(draws, 10)), float(np.percentile(draws, 90))
+    lo_h, hi_h = min(lo_h, h0), max(hi_h, h0)
+    return Completion(measured_mm2, measured_mm2 + h0 * ratio, measured_mm2 + lo_h * ratio,
+                      measured_mm2 + hi_h * ratio, True, extent)
