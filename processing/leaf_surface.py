@@ -191,11 +191,11 @@ def leaf_surface(points_mm: np.ndarray, degree: int | None = None, weights: np.n
 
 
 def _triangulate(st: np.ndarray, max_edge_factor: float) -> np.ndarray:
-    # duplicates (two views on one spot) would make Delaunay drop one; a tiny jitter-free merge
+    # QJ (joggle): points on one spot (two views of it) or in straight rows still triangulate
     try:
         tri = Delaunay(st, qhull_options="QJ")
-    except Exception as e:  # noqa: BLE001 - qhull raises its own error type
-        raise LeafSurfaceError(f"the points could not be triangulated in their plane: {e}") from e
+    except Exception as err:  # noqa: BLE001 - qhull raises its own error type
+        raise LeafSurfaceError(f"the points could not be triangulated in their plane: {err}") from err
     simplices = tri.simplices.astype(np.int64)
     e = np.stack([np.linalg.norm(st[simplices[:, k]] - st[simplices[:, (k + 1) % 3]], axis=1) for k in range(3)], 1)
     longest = e.max(1)

@@ -155,10 +155,13 @@ def test_accelerating_stage_constant_speed_assumption_fails(ripple) -> None:
     r, c = recorded.grid_index.T
     wrong_r = (plant_mask(recorded, 0.5) != ripple.clean_depth["plant_mask"][r, c]).sum()
     assert wrong_c > 2 * wrong_r, (wrong_c, wrong_r)
+    # the leaves themselves are decided by the depth (their rims off the NDVI mask rejoin them,
+    # processing.segmentation.label_leaves ``rim_px``), so the leaf areas survive the
+    # misregistered spectra that the plant mask does not
     _, traits = measure(ripple, constant)
-    worst = max(abs(got.area_cm2 - t["area_cm2"]) / t["area_cm2"]
-                for t, got in match_traits(ripple, traits, visible_only=False))
-    assert len(traits) != len(ripple.leaf_truth) or worst > 0.03, (len(traits), worst)
+    assert len(traits) == len(ripple.leaf_truth)
+    for t, got in match_traits(ripple, traits):
+        assert abs(got.area_cm2 - t["area_cm2"]) / t["area_cm2"] < 0.03
 
 
 def test_noisy_position_readings_are_tolerated() -> None:
