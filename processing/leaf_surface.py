@@ -228,3 +228,30 @@ def point_areas(tris: np.ndarray, tri_areas: np.ndarray, rim: np.ndarray, n_poin
         np.add.at(cell, tris[:, k], tri_areas / 3.0)
         np.add.at(cell, tris[rim, k], tri_areas[rim] / 3.0)
     return cell
+
+
+def leaf_normals(points_mm: np.ndarray, labels: np.ndarray, toward_mm: np.ndarray | None = None,
+                 min_points: int = 6) -> np.ndarray:
+    """Unit normals (N, 3) of each labelled point from its own leaf's fitted surface
+    (:func:`leaf_surface` per label >= 0), NaN for unlabelled points and leaves too small to fit.
+    A leaf's margin gets the blade's normal, not a window straddling the margin (a local plane
+    fit there mixes the leaf with whatever lies beyond it). ``toward_mm`` (3,) or (N, 3): turn
+    each normal to face it (the viewer); else the plane normal's side (+Z of the frame)."""
+    p = np.asarray(points_mm, float)
+    lab = np.asarray(labels)
+    if lab.shape != (len(p),):
+        raise LeafSurfaceError(f"labels must be ({len(p)},); got shape {lab.shape}")
+    out = np.full(p.shape, np.nan)
+    for leaf in np.unique(lab[lab >= 0]):
+        sel = lab == leaf
+        if sel.sum() < min_points:
+            continue
+        try:
+            out[sel] = leaf_surface(p[sel]).normals_at(p[sel])
+        except LeafSurfaceError:
+            continue
+    if toward_mm is not None:
+        to = np.broadcast_to(np.asarray(toward_mm, float), p.shape) - p
+        flip = (out * to).sum(1) < 0
+        out[flip] *= -1.0
+    return out

@@ -151,3 +151,22 @@ def test_geometry_fields_of_a_tilted_leaf() -> None:
     assert abs(leaf.length_mm - 80.0) < 4.0 and abs(leaf.width_mm - 40.0) < 4.0
     assert leaf.quality == "ok" and leaf.visible_fraction == pytest.approx(1.0)
     assert leaf.area_cm2_low <= leaf.area_cm2 <= leaf.area_cm2_high
+
+
+def test_leaf_normals_at_the_margin_are_the_blades() -> None:
+    """Per-leaf fitted normals (for the light-field correction's geometry): a tilted flat blade's
+    margin points get the blade's normal, facing the camera; unlabelled points get NaN."""
+    from processing.leaf_surface import leaf_normals
+
+    v, t = blade(80.0, 40.0, 0.0, 0.0, 40.0, 0.0)
+    pts, ids = render([(v, t), GROUND], fx=FX)
+    ok = ids >= 0
+    p, lab = pts[ok], np.where(ids[ok] == 0, 0, -1)
+    n = leaf_normals(p, lab, toward_mm=np.zeros(3))
+    true_n = np.cross(v[t[0, 1]] - v[t[0, 0]], v[t[0, 2]] - v[t[0, 0]])
+    true_n /= np.linalg.norm(true_n)
+    leaf = lab == 0
+    assert np.all(np.isnan(n[~leaf]))
+    cos = np.abs(n[leaf] @ true_n)
+    assert cos.min() > np.cos(np.radians(0.5))
+    assert np.all((n[leaf] * -p[leaf]).sum(1) > 0)  # facing the camera at the origin
