@@ -132,20 +132,36 @@ def pixel_surface_areas(grid: np.ndarray, mask: np.ndarray, fx: float, max_stret
     return np.where(np.isfinite(per), per, 0.0), float(areas.sum()), filled
 
 
+def normalised_pixel_areas(rays: np.ndarray) -> np.ndarray:
+    """Area (H, W) of each pixel on the normalised image plane ``z = 1``, from the lattice's
+    unit-z rays (H, W, 3; :meth:`PinholeIntrinsics.pixel_rays`, through the lens distortion):
+    ``|dq/dc x dq/dr|`` by central differences. ``1 / (fx fy)`` for a lens without distortion;
+    with one, a pixel near the image's corner sees more or less of the plane (the realistic
+    ToF's k1 = 0.09 changes it by ~2 % a third of the way out)."""
+    dx_c = np.gradient(rays[..., 0], axis=1)
+    dy_c = np.gradient(rays[..., 1], axis=1)
+    dx_r = np.gradient(rays[..., 0], axis=0)
+    dy_r = np.gradient(rays[..., 1], axis=0)
+    return np.abs(dx_c * dy_r - dy_c * dx_r)
+
+
 def fitted_pixel_areas(leaf_grid: np.ndarray, mask: np.ndarray, normals: np.ndarray, fx: float, fy: float,
-                       max_incidence_deg: float = 80.0) -> np.ndarray:
+                       max_incidence_deg: float = 80.0, pixel_area: np.ndarray | None = None) -> np.ndarray:
     """Surface area (mm2) of each masked pixel's footprint on the leaf: a pixel of the pinhole
     lattice spans ``1 / (fx fy)`` of the normalised image plane, and a surface point ``p = z q``
     (``q = (x/z, y/z, 1)``) with unit normal ``n`` takes ``z^2 / (fx fy |n . q|)`` of surface per
     pixel (the Jacobian of the ray map; ``z^2 / (fx fy)`` on a fronto-parallel plane). ``normals``
     (H, W, 3) are the fitted surface's, not the noisy lattice's, so the rule has no bias with
     inclination or curvature; incidences beyond ``max_incidence_deg`` are clipped there (a
-    grazing pixel's footprint is unbounded and its depth unreliable)."""
+    grazing pixel's footprint is unbounded and its depth unreliable). ``pixel_area`` (H, W): each
+    pixel's area on the normalised image plane (:func:`normalised_pixel_areas`) in place of
+    ``1 / (fx fy)``, for a lens with distortion."""
     z = leaf_grid[..., 2]
     q = leaf_grid / np.where(mask, z, 1.0)[..., None]
     cos = np.abs((normals * q).sum(-1)) / np.linalg.norm(q, axis=-1)
     cos = np.maximum(cos, np.cos(np.radians(max_incidence_deg)))
-    per = z**2 / (fx * fy * cos * np.linalg.norm(q, axis=-1))
+    unit = 1.0 / (fx * fy) if pixel_area is None else pixel_area
+    per = z**2 * unit / (cos * np.linalg.norm(q, axis=-1))
     return np.where(mask & np.isfinite(per), per, 0.0)
 
 
@@ -163,6 +179,10 @@ def leaf_traits(cloud: SpectralCloud, labels: np.ndarray, fx: float | None = Non
         raise ValueError("the cloud has no grid_index/grid_shape: leaf area needs the organised depth grid")
     fx = depth_fx(cloud) if fx is None else fx
     fy = float(cloud.depth_intrinsics.fy) if cloud.depth_intrinsics is not None else fx
+    intr = cloud.depth_intrinsics
+    pixel_area = (normalised_pixel_areas(intr.pixel_rays())
+                  if intr is not None and intr.has_distortion and (intr.height, intr.width) == tuple(cloud.grid_shape)
+                  else None)
     depth_pts = depth_frame_points(cloud)
     grid = organise(depth_pts, cloud.grid_index, cloud.grid_shape)
     vi = ndvi(cloud.spectra, cloud.wavelengths_nm, offset=ndvi_offset)
@@ -185,7 +205,7 @@ def leaf_traits(cloud: SpectralCloud, labels: np.ndarray, fx: float | None = Non
             normals[gi[:, 0], gi[:, 1]] = surface.normals_at(own)
         else:
             normals[..., 2] = 1.0
-        per = fitted_pixel_areas(leaf_grid, mask, normals, fx, fy)
+        per = fitted_pixel_areas(leaf_grid, mask, normals, fx, fy, pixel_area=pixel_area)
         measured = float(per.sum()) + _filled_holes(mask, per, fill_holes_px)
         weights = per[gi[:, 0], gi[:, 1]]
         # the plane fit uses the same (denoised) surface, in the cloud's frame
