@@ -4,16 +4,24 @@
 gives (32.2 cm2 and 63.1 deg on its soybean leaf; it does not say how they were computed).
 Here:
 
-* **Area** is the area of the leaf's surface, from the organised depth grid triangulated inside
-  the leaf mask without jump triangles (:func:`processing.depthgrid.grid_triangles`), not a
-  projected footprint. The raw mesh through the pixel centres stops half a pixel short of the
-  leaf's outline all round (Pick: a region of ``n`` lattice points encloses ``n - B/2 - 1``
-  pixel areas, ``B`` on its border), a 5-8 % loss on a 25 cm2 leaf at 2 mm pixels. So each
-  pixel is given the surface area per lattice area of the triangles around it (the mean of
-  ``2 * triangle area``), and the leaf area is the sum over its pixels: equal to the mesh area
-  in the interior, while the border pixels count in full, as they do in the image (a pixel
-  belongs to the leaf when its centre ray hits the leaf, an unbiased measure of the outline).
-  ``area_mesh_cm2`` keeps the raw mesh area.
+* **Area** (``area_measured_cm2``) is the one-sided area of the leaf's visible surface: each of
+  its depth pixels stands for its footprint on a smooth surface fitted to the leaf's own points
+  (:mod:`processing.leaf_surface`: plane + low-order height field), ``z^2 A / |n . q|`` (``A``
+  the pixel's area on the normalised image plane, ``q`` its ray, ``n`` the fitted surface's
+  normal; :func:`fitted_pixel_areas`), summed over the leaf's pixels. A pixel belongs to the
+  leaf when its centre ray hits it, so the outline is measured without bias, and the fitted
+  normals (not the noisy lattice's, nor triangles cut at jumps) keep steep and cupped leaves
+  from reading low. The earlier rule (the lattice's own triangles around each pixel,
+  :func:`pixel_surface_areas`) read 2-15 % low on leaves at 40-70 deg and on cupped blades.
+  ``area_mesh_cm2`` is the fitted surface's mesh through the points, without the rim.
+* **Hidden part** (:mod:`processing.occlusion`): the outline's pixels against a nearer surface
+  or a dropout show where the leaf goes on out of sight; an ellipse fitted to the free margin
+  completes it. ``area_cm2`` is the estimate of the whole leaf, ``area_cm2_low``/``_high`` its
+  bounds, ``visible_fraction = area_measured_cm2 / area_cm2``, ``quality`` a flag ("ok",
+  "partly_hidden", "at_image_edge", "small").
+* **Azimuth** (``azimuth_deg``) of the leaf's normal's horizontal part, counter-clockwise from
+  the station's +X, [0, 360); ``length_mm``/``width_mm`` along the fitted surface over the
+  (completed) leaf's extent along its plane's major and minor axes.
 * **Inclination** is the angle between the normal of the leaf's least-squares plane (SVD of the
   area-weighted, centred points) and the vertical (the station's +Z); NaN for a cloud in the
   depth sensor's frame, which has no vertical.
