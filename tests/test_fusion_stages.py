@@ -6,6 +6,7 @@ import dataclasses
 import json
 
 import numpy as np
+import pytest
 
 from fusion_sim import cached_capture
 from plantfuse_station.stages.pipeline import StageOptions, StationCalibration, available_stages, run_pipeline
@@ -35,6 +36,11 @@ def test_fusion_and_traits_write_their_products(tmp_path) -> None:
     got = sorted(leaf["area_cm2"] for leaf in doc["leaves"])
     np.testing.assert_allclose(got, truth, rtol=0.03)
     assert "leaf_id" in cloud.attributes
+    # the plant total is of the estimates, and says how much of it the outline model added
+    m = products.metrics
+    assert m["plant_area_cm2"] == pytest.approx(m["plant_area_measured_cm2"] + m["plant_area_estimated_cm2"])
+    assert m["plant_area_estimated_cm2"] >= 0.0 and len(m["leaf_quality"]) == m["leaf_count"]
+    assert all(0.0 < f <= 1.0 for f in m["leaf_visible_fraction"])
 
 
 def test_fusion_refuses_a_missing_or_foreign_calibration(tmp_path) -> None:
