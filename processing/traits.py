@@ -154,7 +154,7 @@ def normalised_pixel_areas(rays: np.ndarray) -> np.ndarray:
 
 
 def fitted_pixel_areas(leaf_grid: np.ndarray, mask: np.ndarray, normals: np.ndarray, fx: float, fy: float,
-                       max_incidence_deg: float = 80.0, pixel_area: np.ndarray | None = None) -> np.ndarray:
+                       max_incidence_deg: float = 85.0, pixel_area: np.ndarray | None = None) -> np.ndarray:
     """Surface area (mm2) of each masked pixel's footprint on the leaf: a pixel of the pinhole
     lattice spans ``1 / (fx fy)`` of the normalised image plane, and a surface point ``p = z q``
     (``q = (x/z, y/z, 1)``) with unit normal ``n`` takes ``z^2 / (fx fy |n . q|)`` of surface per
