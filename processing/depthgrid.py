@@ -79,9 +79,10 @@ def organise(values: np.ndarray, grid_index: np.ndarray, grid_shape: tuple[int, 
 
 
 
-# 0.6 footprints: on 36 generated plants (small test station: ideal, realistic, realistic with the
-# shipped 512 x 424 ToF) 0.8 left 4 of 71 leaves seen >= 80 % merged with a neighbour lying 1-2 mm
-# over or under it, 0.6 one; the leaves' labelled share fell by 0.1 % (benchmarks/bench_leaf_geometry.py)
+# 0.6 footprints: on 20 captures of 8 generated plants (small test station: ideal and realistic,
+# plants 1-6; realistic with the shipped 512 x 424 ToF, plants 1-8) 0.8 left 4 of 71 leaves seen
+# >= 80 % merged with a neighbour lying 1-2 mm over or under it, 0.6 one; the leaves' mean labelled
+# share fell by 0.2 % (the scorer of benchmarks/bench_leaf_geometry.py)
 DEFAULT_MAX_KINK = 0.6
 
 
