@@ -4,16 +4,24 @@
 gives (32.2 cm2 and 63.1 deg on its soybean leaf; it does not say how they were computed).
 Here:
 
-* **Area** is the area of the leaf's surface, from the organised depth grid triangulated inside
-  the leaf mask without jump triangles (:func:`processing.depthgrid.grid_triangles`), not a
-  projected footprint. The raw mesh through the pixel centres stops half a pixel short of the
-  leaf's outline all round (Pick: a region of ``n`` lattice points encloses ``n - B/2 - 1``
-  pixel areas, ``B`` on its border), a 5-8 % loss on a 25 cm2 leaf at 2 mm pixels. So each
-  pixel is given the surface area per lattice area of the triangles around it (the mean of
-  ``2 * triangle area``), and the leaf area is the sum over its pixels: equal to the mesh area
-  in the interior, while the border pixels count in full, as they do in the image (a pixel
-  belongs to the leaf when its centre ray hits the leaf, an unbiased measure of the outline).
-  ``area_mesh_cm2`` keeps the raw mesh area.
+* **Area** (``area_measured_cm2``) is the one-sided area of the leaf's visible surface: each of
+  its depth pixels stands for its footprint on a smooth surface fitted to the leaf's own points
+  (:mod:`processing.leaf_surface`: plane + low-order height field), ``z^2 A / |n . q|`` (``A``
+  the pixel's area on the normalised image plane, ``q`` its ray, ``n`` the fitted surface's
+  normal; :func:`fitted_pixel_areas`), summed over the leaf's pixels. A pixel belongs to the
+  leaf when its centre ray hits it, so the outline is measured without bias, and the fitted
+  normals (not the noisy lattice's, nor triangles cut at jumps) keep steep and cupped leaves
+  from reading low. The earlier rule (the lattice's own triangles around each pixel,
+  :func:`pixel_surface_areas`) read 2-15 % low on leaves at 40-70 deg and on cupped blades.
+  ``area_mesh_cm2`` is the fitted surface's mesh through the points, without the rim.
+* **Hidden part** (:mod:`processing.occlusion`): the outline's pixels against a nearer surface
+  or a dropout show where the leaf goes on out of sight; an ellipse fitted to the free margin
+  completes it. ``area_cm2`` is the estimate of the whole leaf, ``area_cm2_low``/``_high`` its
+  bounds, ``visible_fraction = area_measured_cm2 / area_cm2``, ``quality`` a flag ("ok",
+  "partly_hidden", "at_image_edge", "small").
+* **Azimuth** (``azimuth_deg``) of the leaf's normal's horizontal part, counter-clockwise from
+  the station's +X, [0, 360); ``length_mm``/``width_mm`` along the fitted surface over the
+  (completed) leaf's extent along its plane's major and minor axes.
 * **Inclination** is the angle between the normal of the leaf's least-squares plane (SVD of the
   area-weighted, centred points) and the vertical (the station's +Z); NaN for a cloud in the
   depth sensor's frame, which has no vertical.
@@ -36,6 +44,8 @@ from scipy import ndimage
 from .cloud import SpectralCloud
 from .depthgrid import DEFAULT_MAX_STRETCH, grid_triangles, organise, triangle_areas
 from .leaf_spectra import clean_points, leaf_spectrum
+from .leaf_surface import LeafSurfaceError, leaf_surface
+from .occlusion import Completion, classify_boundary, complete_leaf
 from .segmentation import depth_frame_points, depth_fx, ndvi
 
 
@@ -43,29 +53,25 @@ from .segmentation import depth_frame_points, depth_fx, ndvi
 class LeafTraits:
     leaf_id: int
     points: int
-    area_cm2: float
-    area_mesh_cm2: float
+    area_cm2: float  # best estimate of the whole leaf (measured + the completed hidden part)
+    area_mesh_cm2: float  # the fitted surface's mesh through the points (no rim), processing.leaf_surface
     inclination_deg: float
     normal: list[float]
     centroid_mm: list[float]
     ndvi_mean: float
     mean_spectrum: list[float]
-    # -- whole-leaf estimate, occlusion, shape and quality -------------------------------------
-    # Placeholders until the occlusion estimate and the leaf-shape fit fill them: the measured
-    # area is the area, nothing is completed (no hidden part estimated), shape unknown.
-    area_measured_cm2: float = float("nan")
+    area_measured_cm2: float = float("nan")  # the visible part, measured
     area_cm2_low: float = float("nan")
     area_cm2_high: float = float("nan")
-    visible_fraction: float = float("nan")
-    azimuth_deg: float = float("nan")
-    length_mm: float = float("nan")
-    width_mm: float = float("nan")
-    quality: str = "ok"
-    # -- spectrum provenance (processing.leaf_spectra) -----------------------------------------
+    visible_fraction: float = float("nan")  # area_measured_cm2 / area_cm2
+    azimuth_deg: float = float("nan")  # of the normal's horizontal part, CCW from station +X, [0, 360)
+    length_mm: float = float("nan")  # along the fitted surface, major axis of the (completed) leaf
+    width_mm: float = float("nan")  # along the fitted surface, minor axis
+    quality: str = "ok"  # "ok", "partly_hidden", "at_image_edge", "small"
     clean_points: int = -1  # leaf points without correction flags that mean_spectrum averages; -1: unknown
 
     def __post_init__(self) -> None:
-        if math.isnan(self.area_measured_cm2):  # not given: nothing completed yet
+        if math.isnan(self.area_measured_cm2):  # not given: the area is all measured, nothing completed
             self.area_measured_cm2 = self.area_cm2
             self.area_cm2_low = self.area_cm2
 
@@ -144,14 +150,57 @@ def pixel_surface_areas(grid: np.ndarray, mask: np.ndarray, fx: float, max_stret
     return np.where(np.isfinite(per), per, 0.0), float(areas.sum()), filled
 
 
+def normalised_pixel_areas(rays: np.ndarray) -> np.ndarray:
+    """Area (H, W) of each pixel on the normalised image plane ``z = 1``, from the lattice's
+    unit-z rays (H, W, 3; :meth:`PinholeIntrinsics.pixel_rays`, through the lens distortion):
+    ``|dq/dc x dq/dr|`` by central differences. ``1 / (fx fy)`` for a lens without distortion;
+    with one, a pixel near the image's corner sees more or less of the plane (the realistic
+    ToF's k1 = 0.09 changes it by ~2 % a third of the way out)."""
+    dx_c = np.gradient(rays[..., 0], axis=1)
+    dy_c = np.gradient(rays[..., 1], axis=1)
+    dx_r = np.gradient(rays[..., 0], axis=0)
+    dy_r = np.gradient(rays[..., 1], axis=0)
+    return np.abs(dx_c * dy_r - dy_c * dx_r)
+
+
+def fitted_pixel_areas(leaf_grid: np.ndarray, mask: np.ndarray, normals: np.ndarray, fx: float, fy: float,
+                       max_incidence_deg: float = 85.0, pixel_area: np.ndarray | None = None) -> np.ndarray:
+    """Surface area (mm2) of each masked pixel's footprint on the leaf: a pixel of the pinhole
+    lattice spans ``1 / (fx fy)`` of the normalised image plane, and a surface point ``p = z q``
+    (``q = (x/z, y/z, 1)``) with unit normal ``n`` takes ``z^2 / (fx fy |n . q|)`` of surface per
+    pixel (the Jacobian of the ray map; ``z^2 / (fx fy)`` on a fronto-parallel plane). ``normals``
+    (H, W, 3) are the fitted surface's, not the noisy lattice's, so the rule has no bias with
+    inclination or curvature; incidences beyond ``max_incidence_deg`` are clipped there (a
+    grazing pixel's footprint is unbounded and its depth unreliable). ``pixel_area`` (H, W): each
+    pixel's area on the normalised image plane (:func:`normalised_pixel_areas`) in place of
+    ``1 / (fx fy)``, for a lens with distortion."""
+    z = leaf_grid[..., 2]
+    q = leaf_grid / np.where(mask, z, 1.0)[..., None]
+    cos = np.abs((normals * q).sum(-1)) / np.linalg.norm(q, axis=-1)
+    cos = np.maximum(cos, np.cos(np.radians(max_incidence_deg)))
+    unit = 1.0 / (fx * fy) if pixel_area is None else pixel_area
+    per = z**2 * unit / (cos * np.linalg.norm(q, axis=-1))
+    return np.where(mask & np.isfinite(per), per, 0.0)
+
+
 def leaf_traits(cloud: SpectralCloud, labels: np.ndarray, fx: float | None = None,
                 max_stretch: float = DEFAULT_MAX_STRETCH, ndvi_offset: float = 0.0,
-                fill_holes_px: int = 4, smooth_sigma_px: float = 1.0) -> list[LeafTraits]:
+                fill_holes_px: int = 4, smooth_sigma_px: float = 1.0, small_points: int = 30,
+                plant: np.ndarray | None = None) -> list[LeafTraits]:
     """Traits of every leaf (label >= 0) of ``cloud``; the leaf's depth is first denoised by
-    :func:`smooth_leaf_depth` (``smooth_sigma_px = 0`` to measure the raw points)."""
+    :func:`smooth_leaf_depth` (``smooth_sigma_px = 0`` to measure the raw points). The measured
+    area is :func:`fitted_pixel_areas` over the leaf's pixels (small holes filled at the leaf's
+    median pixel area); the hidden part and the bounds are :mod:`processing.occlusion`'s.
+    ``plant``: the plant mask; a leaf's mean spectrum and NDVI use only its points on it (its
+    rim points off the mask carry background spectra)."""
     if cloud.grid_index is None or cloud.grid_shape is None:
         raise ValueError("the cloud has no grid_index/grid_shape: leaf area needs the organised depth grid")
     fx = depth_fx(cloud) if fx is None else fx
+    fy = float(cloud.depth_intrinsics.fy) if cloud.depth_intrinsics is not None else fx
+    intr = cloud.depth_intrinsics
+    pixel_area = (normalised_pixel_areas(intr.pixel_rays())
+                  if intr is not None and intr.has_distortion and (intr.height, intr.width) == tuple(cloud.grid_shape)
+                  else None)
     depth_pts = depth_frame_points(cloud)
     grid = organise(depth_pts, cloud.grid_index, cloud.grid_shape)
     vi = ndvi(cloud.spectra, cloud.wavelengths_nm, offset=ndvi_offset)
@@ -164,18 +213,79 @@ def leaf_traits(cloud: SpectralCloud, labels: np.ndarray, fx: float | None = Non
         mask = np.zeros(cloud.grid_shape, bool)
         mask[gi[:, 0], gi[:, 1]] = True
         leaf_grid = smooth_leaf_depth(np.where(mask[..., None], grid, np.nan), mask, smooth_sigma_px)
-        per, mesh_mm2, _ = pixel_surface_areas(leaf_grid, mask, fx, max_stretch, fill_holes_px)
+        _, mesh_grid_mm2, _ = pixel_surface_areas(leaf_grid, mask, fx, max_stretch, 0)
+        own = leaf_grid[gi[:, 0], gi[:, 1]]
+        try:
+            surface = leaf_surface(own)
+        except LeafSurfaceError:
+            surface = None
+        normals = np.zeros(grid.shape)
+        if surface is not None:
+            normals[gi[:, 0], gi[:, 1]] = surface.normals_at(own)
+        else:
+            normals[..., 2] = 1.0
+        per = fitted_pixel_areas(leaf_grid, mask, normals, fx, fy, pixel_area=pixel_area)
+        measured = float(per.sum()) + _filled_holes(mask, per, fill_holes_px)
         weights = per[gi[:, 0], gi[:, 1]]
         # the plane fit uses the same (denoised) surface, in the cloud's frame
         scale = leaf_grid[gi[:, 0], gi[:, 1], 2] / depth_pts[sel, 2]
         pts = _to_cloud_frame(cloud, depth_pts[sel] * scale[:, None])
         centroid, normal = plane_fit(pts, np.maximum(weights, 1e-9))
         incl = float(np.degrees(np.arccos(np.clip(abs(normal[2]), 0.0, 1.0)))) if vertical else float("nan")
-        spec = leaf_spectrum(cloud, sel, clean)
-        out.append(LeafTraits(int(leaf), int(sel.sum()), float(per.sum() / 100.0), mesh_mm2 / 100.0, incl,
+        azimuth = (float(np.degrees(np.arctan2(normal[1], normal[0])) % 360.0)
+                   if vertical and np.hypot(normal[0], normal[1]) > 1e-6 else float("nan"))
+        classes = classify_boundary(grid, mask, fx)
+        spacing = float(np.median(own[:, 2])) / fx
+        if surface is not None:
+            free = leaf_grid[classes.free]
+            hidden_by = leaf_grid[classes.occluded | classes.image_edge]
+            done = complete_leaf(surface, own, free, hidden_by, measured, classes.occluded_share, spacing)
+            s_lo, s_hi, t_lo, t_hi = done.extent_st_mm
+            length = surface.arc_length(0, s_lo, s_hi) + spacing
+            width = surface.arc_length(1, t_lo, t_hi) + spacing
+            mesh_mm2 = surface.mesh_area_mm2
+        else:
+            done = complete_leaf_none(measured)
+            length = width = float("nan")
+            mesh_mm2 = mesh_grid_mm2
+        visible = measured / done.estimate_mm2 if done.estimate_mm2 > 0 else float("nan")
+        if int(sel.sum()) < small_points:
+            quality = "small"
+        elif classes.image_edge.any():
+            quality = "at_image_edge"
+        elif visible < 0.95 or (not done.completed and classes.occluded_share > 0.25):
+            quality = "partly_hidden"
+        else:
+            quality = "ok"
+        # the leaf's spectrum: its points on the plant mask (not the rim rejoined by depth) without
+        # correction flags (processing.leaf_spectra), as every picture and table shows it
+        spec = leaf_spectrum(cloud, sel & plant if plant is not None and (sel & plant).any() else sel, clean)
+        out.append(LeafTraits(int(leaf), int(sel.sum()), done.estimate_mm2 / 100.0, mesh_mm2 / 100.0, incl,
                               normal.tolist(), centroid.tolist(), float(vi[spec.points].mean()),
-                              spec.mean.tolist(), clean_points=spec.clean_points))
+                              spec.mean.tolist(), clean_points=spec.clean_points,
+                              area_measured_cm2=measured / 100.0, area_cm2_low=done.low_mm2 / 100.0,
+                              area_cm2_high=done.high_mm2 / 100.0, visible_fraction=float(visible),
+                              azimuth_deg=azimuth, length_mm=float(length), width_mm=float(width), quality=quality))
     return out
+
+
+def complete_leaf_none(measured_mm2: float) -> Completion:
+    """No surface could be fitted (too few points): the measured area, bounds unknown above."""
+    return Completion(measured_mm2, measured_mm2, measured_mm2, float("nan"), False, (0.0, 0.0, 0.0, 0.0))
+
+
+def _filled_holes(mask: np.ndarray, per: np.ndarray, fill_holes_px: int) -> float:
+    """Area of the leaf's holes of at most ``fill_holes_px`` pixels (ToF dropouts inside a leaf),
+    at the leaf's median pixel area."""
+    if fill_holes_px <= 0 or not mask.any():
+        return 0.0
+    holes = ndimage.binary_fill_holes(mask) & ~mask
+    lab, n = ndimage.label(holes)
+    if not n:
+        return 0.0
+    sizes = ndimage.sum_labels(np.ones_like(lab), lab, np.arange(1, n + 1))
+    small = int(sizes[sizes <= fill_holes_px].sum())
+    return small * float(np.median(per[mask]))
 
 
 def _to_cloud_frame(cloud: SpectralCloud, depth_points: np.ndarray) -> np.ndarray:

@@ -43,16 +43,17 @@ def traits_stage(inputs: CaptureInputs, products: Products) -> None:
         box = None if opt.box_mm is None else np.asarray(opt.box_mm, float)
         plant = plant_mask(cloud, float(opt.ndvi_threshold), box, bool(opt.use_ndvi), offset)
         labels = label_leaves(cloud, plant, min_leaf_area_mm2=float(opt.min_leaf_area_mm2))
-        cloud.attributes["plant"] = plant
+        traits = leaf_traits(cloud, labels, ndvi_offset=offset, plant=plant)
+        cloud.attributes["plant"] = plant | (labels >= 0)  # a leaf's rim is plant, whatever its spectrum
         cloud.attributes["leaf_id"] = labels
-        traits = leaf_traits(cloud, labels, ndvi_offset=offset)
         stem = "traits" if len(clouds) == 1 else f"traits_view{k}"
         # the tables a scientist opens (docs/data_dictionary.md, generated from processing/trait_schema.py)
         _, files = write_leaf_traits(products.out_dir, stem, traits, cloud.wavelengths_nm, capture_id=inputs.capture_id,
                                      plant_id=inputs.plant_id, started_ns=inputs.started_ns, view=k,
                                      quantity=cloud.quantity, completeness=completeness, frame=cloud.frame or None,
                                      plant_points=int(plant.sum()), points=len(cloud))
-        _figures(inputs, products, cloud, labels, offset, "" if len(clouds) == 1 else f"_view{k}",
+        # the figure's leaf spectra from the same points as the traits' (the leaf on the plant mask)
+        _figures(inputs, products, cloud, np.where(plant, labels, -1), offset, "" if len(clouds) == 1 else f"_view{k}",
                  _caption(inputs, k, len(clouds)))
         products.add_file(f"{stem}_csv", files["csv"])
         products.add_file(f"{stem}_json", files["json"])
@@ -64,10 +65,18 @@ def traits_stage(inputs: CaptureInputs, products: Products) -> None:
     products.metrics.update({
         "leaf_count": len(leaves),
         "leaf_area_cm2": [round(t.area_cm2, 3) for t in leaves],
+        "leaf_area_measured_cm2": [round(t.area_measured_cm2, 3) for t in leaves],
+        "leaf_visible_fraction": [round(t.visible_fraction, 4) for t in leaves],
+        "leaf_quality": [t.quality for t in leaves],
         "leaf_inclination_deg": [round(t.inclination_deg, 3) for t in leaves],
-        # no plant total from a partial scan: the leaves seen are not the plant
+        # no plant total from a partial scan (the leaves seen are not the plant); a whole one sums each
+        # leaf's estimate and says how much of it the outline model added
         "plant_area_cm2": None if completeness.partial else (float(np.sum([t.area_cm2 for t in leaves]))
-                                                             if leaves else 0.0)})
+                                                             if leaves else 0.0),
+        "plant_area_measured_cm2": None if completeness.partial else (
+            float(np.sum([t.area_measured_cm2 for t in leaves])) if leaves else 0.0),
+        "plant_area_estimated_cm2": None if completeness.partial else (
+            float(np.sum([t.area_cm2 - t.area_measured_cm2 for t in leaves])) if leaves else 0.0)})
     if completeness.partial:
         products.metrics["partial"] = completeness.reason
         products.warn("traits", f"partial data, no plant totals: {completeness.reason}")
