@@ -9,8 +9,8 @@ import numpy as np
 from processing.export import ply_sidecar_path, write_ply
 from processing.multiview import merge_views
 
-from plantfuse_station.geometry import geometry_path, load_geometry
 from plantfuse_station.stages.pipeline import CaptureInputs, Products, register_stage
+from plantfuse_station.stages.plant_views import holder_axis
 
 
 @register_stage("multiview", families=("snapshot",), needs=("clouds", "views"), gives=("multiview",))
@@ -20,16 +20,7 @@ def multiview_stage(inputs: CaptureInputs, products: Products) -> None:
     clouds = products.data.clouds
     if not clouds:
         raise ValueError("no clouds to merge: multiview runs after registration/correction")
-    cfg = inputs.station
-    gpath = geometry_path(cfg)
-    ax = load_geometry(gpath, cfg.station_id).holder_axis if gpath.exists() else None
-    if ax is not None:
-        point, direction = np.asarray(ax.position_mm, float), np.asarray(ax.direction, float)
-    elif cfg.devices.rotation is not None:
-        point, direction = np.asarray(cfg.devices.rotation.axis_position_mm, float), np.array([0.0, 0.0, 1.0])
-    else:
-        raise ValueError(f"station {cfg.station_id!r}: no holder axis (neither the geometry file {gpath} "
-                         "nor devices.rotation gives one)")
+    point, direction = holder_axis(inputs)
     angles = []
     for c in clouds:
         if not 0 <= c.view_id < len(inputs.views):

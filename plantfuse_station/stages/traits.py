@@ -2,8 +2,14 @@
 
 Needs ``products.data.clouds`` (after the correction stage, when it ran, the corrected clouds
 with ``quantity == "reflectance"``); gives ``products.data.traits``. Writes ``traits.csv`` and
-``traits.json`` (``traits_view<k>.*`` when there are several clouds) and puts the leaf count,
-areas and inclinations in ``products.metrics``. Options (``inputs.options``): ``ndvi_threshold``
+``traits.json`` and puts the leaf count, areas and inclinations in ``products.metrics``.
+
+Several views of one plant (the snapshot station's holder turns it) are one plant: each view is
+segmented on its own depth grid, its leaves get their physical leaf ids across views and the
+views' measurements are merged into one record per leaf (:mod:`plantfuse_station.stages.plant_views`);
+``traits.*`` then hold the physical leaves (``view`` -1: all views, centroids in the holder frame)
+and ``products.metrics["plant"]`` the plant's figures. Each view's own table stays as a diagnostic,
+``diagnostics/traits_view<k>.*``, with that view's segmentation. Options (``inputs.options``): ``ndvi_threshold``
 (default 0.5), ``box_mm`` (000_...'s box threshold, ((xmin, xmax), (ymin, ymax), (zmin, zmax))
 in the cloud's frame), ``use_ndvi`` (default True), ``dark_dn`` (DN offset removed before NDVI,
 less what the cloud's source took off already, ``SpectralCloud.dark_subtracted_dn``),
@@ -20,9 +26,11 @@ from processing.export import write_traits
 from processing.figures import leaf_spectra_figure, plant_figure
 from processing.segmentation import label_leaves, ndvi, plant_mask
 from processing.tables import traits_table, write_traits_csv
+from processing.plant_traits import plant_summary
 from processing.traits import LeafTraits, leaf_traits
 
 from plantfuse_station.stages.fusion import StageInputError
+from plantfuse_station.stages.plant_views import plant_of_views
 
 
 @register_stage("traits", needs=("clouds",), gives=("traits",))
@@ -33,6 +41,8 @@ def traits_stage(inputs: CaptureInputs, products: Products) -> None:
                               f"registration) stage must run before traits and succeed")
     opt = inputs.options
     results: list[list[LeafTraits]] = []
+    merge = inputs.family == "snapshot" and len(clouds) > 1
+    offsets: list[float] = []
     for k, cloud in enumerate(clouds):
         offset = (float(opt.dark_dn) - float(cloud.dark_subtracted_dn)
                   if cloud.quantity == "dn" and not cloud.dark_frame_subtracted else 0.0)
@@ -42,7 +52,11 @@ def traits_stage(inputs: CaptureInputs, products: Products) -> None:
         cloud.attributes["plant"] = plant
         cloud.attributes["leaf_id"] = labels
         traits = leaf_traits(cloud, labels, ndvi_offset=offset)
+        offsets.append(offset)
         stem = "traits" if len(clouds) == 1 else f"traits_view{k}"
+        if merge:  # the plant's table is the merged one; each view's is a diagnostic
+            products.path("diagnostics").mkdir(exist_ok=True)
+            stem = f"diagnostics/{stem}"
         meta = {"capture_id": inputs.capture_id, "plant_id": inputs.plant_id, "view": k, "quantity": cloud.quantity,
                 "frame": cloud.frame or None, "plant_points": int(plant.sum()), "points": len(cloud)}
         csv_path, json_path = write_traits(products.path(f"{stem}.csv"), products.path(f"{stem}.json"), traits,
@@ -52,9 +66,11 @@ def traits_stage(inputs: CaptureInputs, products: Products) -> None:
                             started_ns=inputs.started_ns, view=k, quantity=cloud.quantity)
         write_traits_csv(csv_path, rows, cloud.wavelengths_nm, cloud.quantity)
         _figures(inputs, products, cloud, labels, offset, "" if len(clouds) == 1 else f"_view{k}")
-        products.add_file(f"{stem}_csv", csv_path)
-        products.add_file(f"{stem}_json", json_path)
+        products.add_file(f"{stem.removeprefix('diagnostics/')}_csv", csv_path)
+        products.add_file(f"{stem.removeprefix('diagnostics/')}_json", json_path)
         results.append(traits)
+    if merge:
+        results = [_merged_plant(inputs, products, clouds, offsets)]
     products.data.traits = results
     leaves = [t for view in results for t in view]
     products.metrics.update({
@@ -62,6 +78,32 @@ def traits_stage(inputs: CaptureInputs, products: Products) -> None:
         "leaf_area_cm2": [round(t.area_cm2, 3) for t in leaves],
         "leaf_inclination_deg": [round(t.inclination_deg, 3) for t in leaves],
         "plant_area_cm2": float(np.sum([t.area_cm2 for t in leaves])) if leaves else 0.0})
+
+
+def _merged_plant(inputs: CaptureInputs, products: Products, clouds: list[SpectralCloud],
+                  offsets: list[float]) -> list[LeafTraits]:
+    """The views as one plant: ``traits.csv``/``traits.json`` of its physical leaves and
+    ``products.metrics["plant"]``."""
+    plant = plant_of_views(inputs, products, clouds, [c.attributes["leaf_id"] for c in clouds], offsets)
+    leaves = [m.traits for m in plant.leaves]
+    wl = clouds[0].wavelengths_nm
+    meta = {"capture_id": inputs.capture_id, "plant_id": inputs.plant_id, "view": -1, "views": len(clouds),
+            "quantity": clouds[0].quantity, "frame": "holder",
+            "plant_points": int(sum(int(np.sum(c.attributes["plant"])) for c in clouds)),
+            "points": int(sum(len(c) for c in clouds)),
+            "leaf_views": [{"leaf_id": m.traits.leaf_id, "views": [clouds[k].view_id for k in m.views],
+                            "area_by_view_cm2": [round(a, 3) for a in m.area_by_view_cm2],
+                            "area_view": clouds[m.area_view].view_id} for m in plant.leaves]}
+    csv_path, json_path = write_traits(products.path("traits.csv"), products.path("traits.json"), leaves, wl, meta)
+    rows = traits_table(leaves, wl, capture_id=inputs.capture_id, plant_id=inputs.plant_id,
+                        started_ns=inputs.started_ns, view=-1, quantity=clouds[0].quantity)
+    write_traits_csv(csv_path, rows, wl, clouds[0].quantity)
+    products.add_file("traits_csv", csv_path)
+    products.add_file("traits_json", json_path)
+    products.metrics["plant"] = {**plant_summary(leaves, wl), "views": len(clouds),
+                                 "view_leaf_counts": [int(len(np.unique(lab[lab >= 0])))
+                                                      for lab in (c.attributes["view_leaf_id"] for c in clouds)]}
+    return leaves
 
 
 def _figures(inputs: CaptureInputs, products: Products, cloud: SpectralCloud, labels: np.ndarray, offset: float, suffix: str) -> None:

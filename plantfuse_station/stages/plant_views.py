@@ -1,0 +1,75 @@
+"""The snapshot station's views as one plant, for the traits stage: each view's leaves given
+their physical leaf ids (:func:`processing.leaf_identity.identify_leaves`) in the holder frame, and
+the per-view measurements merged into one record per leaf (:mod:`processing.plant_traits`).
+
+The holder frame is the multiview stage's (its ICP-refined per-view poses) when it ran on these
+clouds, else the holder axis's nominal rotation by each view's angle (the station geometry file's
+surveyed axis, or ``devices.rotation``)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from drivers.geometry import Pose
+from processing.cloud import SpectralCloud
+from processing.leaf_identity import LeafIdentity, identify_leaves
+from processing.multiview import holder_pose
+from processing.plant_traits import MergedLeaf, merge_view_leaves
+from processing.traits import LeafTraits, leaf_traits
+
+from plantfuse_station.geometry import geometry_path, load_geometry
+from plantfuse_station.stages.pipeline import CaptureInputs, Products
+
+__all__ = ["holder_axis", "view_poses", "PlantOfViews", "plant_of_views"]
+
+
+def holder_axis(inputs: CaptureInputs) -> tuple[np.ndarray, np.ndarray]:
+    """(point, direction) of the holder's rotation axis in the station frame."""
+    cfg = inputs.station
+    gpath = geometry_path(cfg)
+    ax = load_geometry(gpath, cfg.station_id).holder_axis if gpath.exists() else None
+    if ax is not None:
+        return np.asarray(ax.position_mm, float), np.asarray(ax.direction, float)
+    if cfg.devices.rotation is not None:
+        return np.asarray(cfg.devices.rotation.axis_position_mm, float), np.array([0.0, 0.0, 1.0])
+    raise ValueError(f"station {cfg.station_id!r}: no holder axis (neither the geometry file {gpath} "
+                     "nor devices.rotation gives one)")
+
+
+def view_poses(inputs: CaptureInputs, products: Products, clouds: list[SpectralCloud]) -> list[Pose]:
+    """Per cloud: its frame -> the holder frame (see the module docstring)."""
+    mv = products.data.multiview
+    if mv is not None and len(mv.view_poses) == len(clouds):
+        return list(mv.view_poses)
+    point, direction = holder_axis(inputs)
+    out = []
+    for c in clouds:
+        if not 0 <= c.view_id < len(inputs.views):
+            raise ValueError(f"cloud view_id {c.view_id} has no holder angle ({len(inputs.views)} views captured)")
+        out.append(holder_pose(inputs.views[c.view_id].angle_deg, point, direction).inverse())
+    return out
+
+
+@dataclass
+class PlantOfViews:
+    leaves: list[MergedLeaf]
+    identity: LeafIdentity
+    per_view: list[list[LeafTraits]]  # each view's measurement of the physical leaves it saw
+
+
+def plant_of_views(inputs: CaptureInputs, products: Products, clouds: list[SpectralCloud],
+                   view_labels: list[np.ndarray], ndvi_offsets: list[float]) -> PlantOfViews:
+    """Physical leaves of the views' segmentations (``view_labels[k]``: cloud ``k``'s own leaf
+    labels) and their merged traits; sets each cloud's ``leaf_id`` attribute to the physical id
+    (``view_leaf_id`` keeps the view's own)."""
+    poses = view_poses(inputs, products, clouds)
+    identity = identify_leaves([p.apply(c.points_mm) for p, c in zip(poses, clouds)], view_labels)
+    per_view = []
+    for c, lab, off in zip(clouds, identity.labels, ndvi_offsets):
+        c.attributes["view_leaf_id"] = c.attributes.get("leaf_id", lab)
+        c.attributes["leaf_id"] = lab
+        per_view.append(leaf_traits(c, lab, ndvi_offset=off))
+    leaves = merge_view_leaves(per_view, [p.rotation for p in poses], identity)
+    return PlantOfViews(leaves, identity, per_view)
