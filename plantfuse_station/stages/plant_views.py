@@ -60,16 +60,25 @@ class PlantOfViews:
 
 
 def plant_of_views(inputs: CaptureInputs, products: Products, clouds: list[SpectralCloud],
-                   view_labels: list[np.ndarray], ndvi_offsets: list[float]) -> PlantOfViews:
+                   view_labels: list[np.ndarray], ndvi_offsets: list[float], min_leaf_area_mm2: float = 300.0
+                   ) -> PlantOfViews:
     """Physical leaves of the views' segmentations (``view_labels[k]``: cloud ``k``'s own leaf
-    labels) and their merged traits; sets each cloud's ``leaf_id`` attribute to the physical id
+    labels) and their merged traits (leaves whose merged area is below ``min_leaf_area_mm2``
+    dropped, the others numbered 0...); sets each cloud's ``leaf_id`` attribute to the physical id
     (``view_leaf_id`` keeps the view's own)."""
     poses = view_poses(inputs, products, clouds)
     identity = identify_leaves([p.apply(c.points_mm) for p, c in zip(poses, clouds)], view_labels)
-    per_view = []
-    for c, lab, off in zip(clouds, identity.labels, ndvi_offsets):
-        c.attributes["view_leaf_id"] = c.attributes.get("leaf_id", lab)
-        c.attributes["leaf_id"] = lab
-        per_view.append(leaf_traits(c, lab, ndvi_offset=off))
+    per_view = [leaf_traits(c, lab, ndvi_offset=off) for c, lab, off in zip(clouds, identity.labels, ndvi_offsets)]
     leaves = merge_view_leaves(per_view, [p.rotation for p in poses], identity)
-    return PlantOfViews(leaves, identity, per_view)
+    # a physical leaf no view measured a leaf's area of (slivers the vote left) is not a leaf
+    keep = [m for m in leaves if m.traits.area_cm2 * 100.0 >= min_leaf_area_mm2]
+    new_id = np.full(identity.count + 1, -1, np.int64)
+    for k, m in enumerate(keep):
+        new_id[m.traits.leaf_id] = k
+        m.traits.leaf_id = k
+    for c, lab, traits in zip(clouds, identity.labels, per_view):
+        c.attributes["view_leaf_id"] = c.attributes.get("leaf_id", lab)
+        c.attributes["leaf_id"] = new_id[lab]  # -1 stays -1 (the last entry)
+        for t in traits:
+            t.leaf_id = int(new_id[t.leaf_id])
+    return PlantOfViews(keep, identity, per_view)

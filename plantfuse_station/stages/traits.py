@@ -84,7 +84,8 @@ def _merged_plant(inputs: CaptureInputs, products: Products, clouds: list[Spectr
                   offsets: list[float]) -> list[LeafTraits]:
     """The views as one plant: ``traits.csv``/``traits.json`` of its physical leaves and
     ``products.metrics["plant"]``."""
-    plant = plant_of_views(inputs, products, clouds, [c.attributes["leaf_id"] for c in clouds], offsets)
+    plant = plant_of_views(inputs, products, clouds, [c.attributes["leaf_id"] for c in clouds], offsets,
+                           float(inputs.options.min_leaf_area_mm2))
     leaves = [m.traits for m in plant.leaves]
     wl = clouds[0].wavelengths_nm
     meta = {"capture_id": inputs.capture_id, "plant_id": inputs.plant_id, "view": -1, "views": len(clouds),
