@@ -7,6 +7,13 @@ with ``quantity == "reflectance"``); gives ``products.data.traits``. Writes the 
 count, areas and inclinations in ``products.metrics``; from a partial recording
 (:mod:`plantfuse_station.stages.completeness`) every row is marked ``partial`` and there is no
 plant total (``plant_area_cm2`` is None). Options (``inputs.options``): ``ndvi_threshold``
+
+Several views of one plant (the snapshot station's holder turns it) are one plant: each view is
+segmented on its own depth grid, its leaves get their physical leaf ids across views and the
+views' measurements are merged into one record per leaf (:mod:`plantfuse_station.stages.plant_views`);
+``traits.*`` then hold the physical leaves (``view`` -1: all views, centroids in the holder frame)
+and ``products.metrics["plant"]`` the plant's figures. Each view's own table stays as a diagnostic,
+``diagnostics/traits_view<k>.*``, with that view's segmentation. Options (``inputs.options``): ``ndvi_threshold``
 (default 0.5), ``box_mm`` (000_...'s box threshold, ((xmin, xmax), (ymin, ymax), (zmin, zmax))
 in the cloud's frame), ``use_ndvi`` (default True), ``dark_dn`` (DN offset removed before NDVI,
 less what the cloud's source took off already, ``SpectralCloud.dark_subtracted_dn``),
@@ -15,6 +22,8 @@ less what the cloud's source took off already, ``SpectralCloud.dark_subtracted_d
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
 from plantfuse_station.stages.pipeline import CaptureInputs, Products, register_stage
@@ -22,10 +31,13 @@ from processing.cloud import SpectralCloud
 from processing.figures import Caption, leaf_spectra_figure, plant_figure
 from processing.segmentation import label_leaves, ndvi, plant_mask
 from processing.trait_products import write_leaf_traits
+from processing.trait_schema import Completeness
+from processing.plant_traits import plant_summary
 from processing.traits import LeafTraits, leaf_traits
 
 from plantfuse_station.stages.completeness import capture_completeness
 from plantfuse_station.stages.fusion import StageInputError
+from plantfuse_station.stages.plant_views import plant_of_views
 
 
 @register_stage("traits", needs=("clouds",), gives=("traits",))
@@ -37,6 +49,9 @@ def traits_stage(inputs: CaptureInputs, products: Products) -> None:
     opt = inputs.options
     completeness = capture_completeness(inputs)
     results: list[list[LeafTraits]] = []
+    merge = inputs.family == "snapshot" and len(clouds) > 1
+    offsets: list[float] = []
+    plants: list[np.ndarray] = []
     for k, cloud in enumerate(clouds):
         offset = (float(opt.dark_dn) - float(cloud.dark_subtracted_dn)
                   if cloud.quantity == "dn" and not cloud.dark_frame_subtracted else 0.0)
@@ -46,7 +61,12 @@ def traits_stage(inputs: CaptureInputs, products: Products) -> None:
         traits = leaf_traits(cloud, labels, ndvi_offset=offset, plant=plant)
         cloud.attributes["plant"] = plant | (labels >= 0)  # a leaf's rim is plant, whatever its spectrum
         cloud.attributes["leaf_id"] = labels
+        offsets.append(offset)
+        plants.append(plant)
         stem = "traits" if len(clouds) == 1 else f"traits_view{k}"
+        if merge:  # the plant's table is the merged one; each view's is a diagnostic
+            products.path("diagnostics").mkdir(exist_ok=True)
+            stem = f"diagnostics/{stem}"
         # the tables a scientist opens (docs/data_dictionary.md, generated from processing/trait_schema.py)
         _, files = write_leaf_traits(products.out_dir, stem, traits, cloud.wavelengths_nm, capture_id=inputs.capture_id,
                                      plant_id=inputs.plant_id, started_ns=inputs.started_ns, view=k,
@@ -55,11 +75,14 @@ def traits_stage(inputs: CaptureInputs, products: Products) -> None:
         # the figure's leaf spectra from the same points as the traits' (the leaf on the plant mask)
         _figures(inputs, products, cloud, np.where(plant, labels, -1), offset, "" if len(clouds) == 1 else f"_view{k}",
                  _caption(inputs, k, len(clouds)))
-        products.add_file(f"{stem}_csv", files["csv"])
-        products.add_file(f"{stem}_json", files["json"])
-        products.add_file(f"{stem}_plant_csv", files["plant_csv"])
+        key = stem.removeprefix("diagnostics/")
+        products.add_file(f"{key}_csv", files["csv"])
+        products.add_file(f"{key}_json", files["json"])
+        products.add_file(f"{key}_plant_csv", files["plant_csv"])
         products.add_file("traits_schema", files["schema"])
         results.append(traits)
+    if merge:
+        results = [_merged_plant(inputs, products, clouds, offsets, plants, completeness)]
     products.data.traits = results
     leaves = [t for view in results for t in view]
     products.metrics.update({
@@ -80,6 +103,35 @@ def traits_stage(inputs: CaptureInputs, products: Products) -> None:
     if completeness.partial:
         products.metrics["partial"] = completeness.reason
         products.warn("traits", f"partial data, no plant totals: {completeness.reason}")
+
+
+def _merged_plant(inputs: CaptureInputs, products: Products, clouds: list[SpectralCloud],
+                  offsets: list[float], plants: list[np.ndarray], completeness: Completeness) -> list[LeafTraits]:
+    """The views as one plant: ``traits.csv``/``traits.json`` of its physical leaves and
+    ``products.metrics["plant"]``."""
+    plant = plant_of_views(inputs, products, clouds, [c.attributes["leaf_id"] for c in clouds], offsets,
+                           float(inputs.options.min_leaf_area_mm2), plants)
+    leaves = [m.traits for m in plant.leaves]
+    wl = clouds[0].wavelengths_nm
+    _, files = write_leaf_traits(
+        products.out_dir, "traits", leaves, wl, capture_id=inputs.capture_id, plant_id=inputs.plant_id,
+        started_ns=inputs.started_ns, view=-1, quantity=clouds[0].quantity, completeness=completeness,
+        frame="holder", views=len(clouds), plant_points=int(sum(int(np.sum(c.attributes["plant"])) for c in clouds)),
+        points=int(sum(len(c) for c in clouds)),
+        leaf_views=[{"leaf_id": m.traits.leaf_id, "views": [clouds[k].view_id for k in m.views],
+                     "area_by_view_cm2": [round(a, 3) for a in m.area_by_view_cm2],
+                     "area_view": clouds[m.area_view].view_id} for m in plant.leaves])
+    products.add_file("traits_csv", files["csv"])
+    products.add_file("traits_json", files["json"])
+    products.add_file("traits_plant_csv", files["plant_csv"])
+    products.add_file("traits_schema", files["schema"])
+    summary: dict[str, Any] = {**plant_summary(leaves, wl), "views": len(clouds),
+                               "view_leaf_counts": [int(len(np.unique(lab[lab >= 0])))
+                                                    for lab in (c.attributes["view_leaf_id"] for c in clouds)]}
+    if completeness.partial:  # no plant total from a partial capture
+        summary["plant_area_cm2"] = None
+    products.metrics["plant"] = summary
+    return leaves
 
 
 def _caption(inputs: CaptureInputs, k: int, clouds: int) -> Caption:
