@@ -65,7 +65,8 @@ def test_snapshot_capture_gives_one_plant(tmp_path):
     assert doc["meta"]["frame"] == "holder" and doc["meta"]["views"] == 3
     # every true leaf is one physical leaf: its centroid (holder frame = the platform at angle 0)
     for t in truth:
-        d = [np.linalg.norm(np.asarray(f["centroid_mm"]) - t["centroid_mm"]) for f in doc["leaves"]]
+        d = [np.linalg.norm(np.asarray([f["centroid_x_mm"], f["centroid_y_mm"], f["centroid_z_mm"]]) - t["centroid_mm"])
+             for f in doc["leaves"]]
         assert min(d) < 15.0, (t, d)
         f = doc["leaves"][int(np.argmin(d))]
         assert f["area_cm2"] == pytest.approx(t["area_cm2"], rel=0.2)
