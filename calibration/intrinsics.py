@@ -1,5 +1,5 @@
 """Area-camera intrinsics with lens distortion from a chessboard seen in several poses
-(Zhang's method as OpenCV's ``calibrateCamera`` implements it; issue 15, part 4).
+(Zhang's method as OpenCV's ``calibrateCamera`` implements it).
 
 * corners: ``findChessboardCornersSB`` (the sector-based detector, sub-pixel by itself; the
   classic detector with ``cornerSubPix`` as fallback), in OpenCV's row-major order of the inner

@@ -1,5 +1,5 @@
-"""Lamp position and spectral-camera pose fitted together to the hemispheres' images (issue 15,
-part 4; 001_..., "Experimental setup": PTFE hemispheres of known diameter on the reference rig).
+"""Lamp position and spectral-camera pose fitted together to the hemispheres' images
+(001_..., "Experimental setup": PTFE hemispheres of known diameter on the reference rig).
 
 :func:`calibration.lamps.fit_lamp` takes the camera's pose as given, and the lamp it finds is as
 good as that pose: a ray that lands ``delta`` mm off on a hemisphere of radius ``r`` turns the

@@ -1,4 +1,4 @@
-"""Lamp positions from the reference hemispheres' shading (issue 15, part 4; 001_...'s
+"""Lamp positions from the reference hemispheres' shading (001_...'s
 "Experimental setup": PTFE hemispheres of known diameter on the reference rig).
 
 A station that knows its hemispheres' geometry can measure where its lamps are instead of taping

@@ -1,5 +1,5 @@
 """Provenance of a stored calibration: which command made it, from which station file (its
-digest), when, with which software version and from which recording (issue 15, part 3).
+digest), when, with which software version and from which recording.
 
 A calibration without it (files made before) reads with ``created_utc`` only; its age is still
 known where that is.

@@ -1,5 +1,5 @@
 """Shading samples of the reference hemispheres in a pushbroom scan, for the lamp fit of
-:func:`calibration.lamps.fit_lamp` (issue 15, part 4).
+:func:`calibration.lamps.fit_lamp`.
 
 The hemispheres are found in the scan's depth frame (:func:`calibration.lamps.find_spheres`:
 centre ``c`` and the board normal in the depth sensor's frame). Points ``P = c + r N`` on each

@@ -1,5 +1,5 @@
 """Spectrograph calibration of a pushbroom camera: smile, keystone and the bad-pixel map, measured
-from calibration frames (issue 15, part 3).
+from calibration frames.
 
 Smile (the band centre moving along the slit) and keystone (the across-track position moving
 with the band) are what OpenHSI's and the Specim/Resonon acquisition software calibrate from a

@@ -1,5 +1,5 @@
 """The white reference of a pushbroom camera: a flat PTFE panel seen by every pixel of the line,
-its dark frame, and what follows from them (issue 15, part 3).
+its dark frame, and what follows from them.
 
 OpenHSI, Specim and Resonon record a white (and a dark) reference per session and compute
 reflectance as ``(DN - dark) / (white - dark) x rho_panel``. Here the station's light field is

@@ -5,7 +5,7 @@ awaited future has already completed but the waiting task has not yet resumed: i
 result instead of raising ``CancelledError`` (CPython gh-86296, fixed in 3.12 by rewriting it
 over :func:`asyncio.timeout`). A reader that loops ``await wait_for(queue.get(), t)`` over a
 queue with lines waiting in it hits that window almost every time, so a cancelled line reader
-kept reading: that was the Ctrl-C that left a station scanning (issue 14, finding 1). This
+kept reading: that was the Ctrl-C that left a station scanning. This
 version awaits in the calling task under :func:`asyncio.timeout`, so a cancellation always
 raises.
 """

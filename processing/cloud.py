@@ -27,7 +27,7 @@ class SpectralCloud:
     imaging time (what lamp directions need) is ``points_mm + imaging_shift_mm``, and
     ``view_origin_mm`` is the camera centre relative to that.
 
-    What a later stage reads of a cloud is a typed field (issue 19: no string keys into ``meta``
+    What a later stage reads of a cloud is a typed field (no string keys into ``meta``
     between stages): ``frame`` (:data:`FRAMES`), the depth sensor's pose in the station frame and
     its intrinsics (the lattice's pixel footprint), the depth camera's centre when no pose gives it,
     whether ``view_origin_mm`` is the RGB-D camera centre standing in for the spectral camera's

@@ -100,7 +100,7 @@ def smooth_continuation(points: np.ndarray, horiz: np.ndarray, vert: np.ndarray,
     when ``|d_i - d_{i-1}|`` or ``|d_i - d_{i+1}|`` exceeds ``max_kink`` pixel footprints, so the
     edges on either side of a step go too (each side's rim pixels stay joined to their own leaf
     across the other axis); a boundary that runs obliquely through the lattice then leaks far
-    less than with the step's own edge cut alone (on issue 16's generated plants, ideal sim,
+    less than with the step's own edge cut alone (on the generated plants, ideal sim,
     three plants: 25 % mean leaf-area error at 0.8, 34 % with only the step's edge cut, 101 %
     with neither; leaves that touch, within a millimetre, stay one part). This
     is the second-difference (curvature) test of smoothness-constrained region growing
@@ -148,7 +148,7 @@ def drop_lone_crossings(jump_free: tuple[np.ndarray, np.ndarray], kept: tuple[np
     step line: on one realistic ToF frame the step's noise-floor limit (1.5 sigma of the second
     differences, 1.6 mm) is near the height of a step between leaves lying 1-2 mm apart, so now
     and then one edge of a boundary passes the test by chance, and one edge is enough to make
-    two leaves one part (issue 16: e2e-plant-01's leaves 2 and 4, 1 of 7 boundary edges
+    two leaves one part (e2e-plant-01's leaves 2 and 4, 1 of 7 boundary edges
     kept; three leaves measured as one, two lost). Inside a leaf the step rule cuts edges only
     where the noise happens to exceed its limit (8-20 % of them), so both parallel neighbours
     are cut for ~1-4 % of edges, far too few to break a leaf apart; a leaf's own edges along
@@ -174,7 +174,7 @@ def flying_pixels(depth_mm: np.ndarray, fx: float, max_stretch: float = DEFAULT_
     genuine rim pixel is near one end of the range (its own surface's neighbours are within a
     jump); a pixel of a middle surface where three meet has four or more neighbours on its own
     surface; a run of mixed pixels along an edge has mostly two or three (the run's own). On
-    issue 16's realistic sim (ToF flying pixels at half the edge pixels of each frame, 20 frames
+    the realistic sim (ToF flying pixels at half the edge pixels of each frame, 20 frames
     averaged) this takes the plant points' mean error from 1.4-1.7 mm to 0.5-0.6 mm; on the
     ideal sim's default plant it drops 9 of some 8000 pixels and no leaf area changes. Boolean
     image, False where the depth is invalid."""
@@ -209,7 +209,7 @@ def repair_flying_pixels(depth_mm: np.ndarray, fly: np.ndarray, fx: float, max_s
     nearer the one that fills more of its footprint: the one its centre ray meets. Dropping it
     (what a mixed return is for point accuracy) takes the leaf's outermost row of pixels with
     it, and the leaf-area rule counts each pixel of the outline in full
-    (:func:`processing.traits.pixel_surface_areas`): on issue 16's realistic sim (half the edge
+    (:func:`processing.traits.pixel_surface_areas`): on the realistic sim (half the edge
     pixels of every frame mixed, 20 frames averaged) 9-13 % of every leaf's pixels were dropped,
     and every leaf seen whole came out 9-17 % small. The surfaces around a flying pixel are
     read from the pixels of its ``window`` x ``window`` neighbourhood that are not flagged and

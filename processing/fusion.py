@@ -268,7 +268,7 @@ def fuse_pushbroom(depth_mm: np.ndarray, intrinsics: PinholeIntrinsics, calibrat
                                    {"options": replace(options, footprint_crop=False), "spectral": spectral,
                                     "radiometry": radiometry, "bad_mask": bad_mask})
     counts["invalid_depth"] = int((~valid).sum())
-    if options.flying_pixels in ("repair", "drop"):  # a mixed ToF return is no surface point (issue 16: 1.4 -> 0.5 mm)
+    if options.flying_pixels in ("repair", "drop"):  # a mixed ToF return is no surface point (1.4 -> 0.5 mm)
         fly = flying_pixels(depth_mm, intrinsics.fx, options.max_stretch)
         if options.flying_pixels == "repair":  # ... but its pixel is: back to the surface it mostly sees
             depth_mm = repair_flying_pixels(depth_mm, fly, intrinsics.fx, options.max_stretch)

@@ -1,5 +1,5 @@
 """Radiometric correction of pushbroom samples: the capture's own dark and the white-reference
-flat field (issue 15, part 3).
+flat field.
 
 What OpenHSI and the Specim / Resonon acquisition software do with every scan: subtract a dark
 frame taken with no light on the sensor (it holds the per-pixel offset, DSNU, and the dark

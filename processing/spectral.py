@@ -1,4 +1,4 @@
-"""Smile, keystone and bad-pixel correction of pushbroom samples (issue 15, part 3).
+"""Smile, keystone and bad-pixel correction of pushbroom samples.
 
 A spectrograph with smile and keystone records the ideal (pixel ``v``, band ``b``) at
 ``(v + keystone(v, b), b + smile(v, b))`` (the displacements measured by

@@ -1,4 +1,4 @@
-"""What makes a simulated pushbroom spectrograph a real one (issue 15, part 2).
+"""What makes a simulated pushbroom spectrograph a real one.
 
 Each effect has its switch (a value of 0 turns it off) in ``simulation.imperfections.line_camera``
 and ``simulation.ideal: true`` turns all off. Sizes follow what the makers of imaging
@@ -218,7 +218,7 @@ def source_image(name: str, pixels: int, wavelengths_nm: np.ndarray, full_scale_
 
 # ------------------------------------------------------------------------------ depth sensors
 class DepthNoiseModel:
-    """Depth errors of a ToF or RGB-D sensor beyond independent Gaussian noise (issue 15, part 2);
+    """Depth errors of a ToF or RGB-D sensor beyond independent Gaussian noise;
     ``settings`` is ``simulation.imperfections.depth``, every effect off at 0:
 
     * **temporally correlated noise** (both): the per-pixel noise is an AR(1) process from frame
@@ -320,7 +320,7 @@ class DepthNoiseModel:
 # ------------------------------------------------------------------------------ lamps
 @dataclass(frozen=True)
 class LampBehaviour:
-    """A halogen lamp's output relative to its steady, new-lamp value (issue 15, part 2);
+    """A halogen lamp's output relative to its steady, new-lamp value;
     ``settings`` is ``simulation.imperfections.lamps``:
 
     * **warm-up**: ``1 - warmup_fraction e^(-tau / warmup_tau_s) - drift_fraction e^(-tau / drift_tau_s)``,

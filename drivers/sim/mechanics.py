@@ -5,7 +5,7 @@ carry a slow speed ripple (``ripple``: relative amplitude), the non-uniform moti
 assumed away and that fusion must survive by using recorded positions. Everything is a pure
 function of the time you ask about, so the axis works on real and virtual time alike.
 
-Two imperfections of a real leadscrew stage (issue 15, part 2; 0 turns each off):
+Two imperfections of a real leadscrew stage (0 turns each off):
 
 * **backlash** (``backlash``): after a reversal the motor turns through the play before the
   carriage follows, so the carriage (:meth:`AxisMechanics.carriage`, what the scene moves with)

@@ -13,7 +13,7 @@ Leaves do not pass through each other: a drawn leaf whose blade crosses, or come
 jitter, base height and arch; up to :data:`REDRAWS` times, then it is left out). Without this,
 about one leaf pair in three interpenetrated on the crowded plants, and the visible surface ran
 on without a step from one leaf into the other, which no real plant shows and no depth-based
-segmentation can split (issue 16's leaf-area figure measured that, not the station).
+segmentation can split (the leaf-area figure measured that, not the station).
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Images of the area-camera calibration target in several poses (issue 15, part 4; OpenCV's
+"""Images of the area-camera calibration target in several poses (OpenCV's
 camera calibration: a chessboard seen in 10-20 poses).
 
 For each pose the holder moves the target (the sim places it; on a real station the operator

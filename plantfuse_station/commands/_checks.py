@@ -1,5 +1,5 @@
-"""Checks of the paths an operator gives on the command line: one line naming what is wrong
-(issue 14: these were tracebacks), for the caller to print with exit code 2."""
+"""Checks of the paths an operator gives on the command line: one line naming what is wrong,
+for the caller to print with exit code 2 (never a traceback)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The typed data the processing stages exchange (issue 19 item 3; DESIGN.md "Stages exchange typed data").
+"""The typed data the processing stages exchange (DESIGN.md "Stages exchange typed data").
 
 :class:`CaptureInputs` is one capture as the stages see it, the same whether it comes from a
 live run or from replaying its MCAP file (:func:`plantfuse_station.recordings.replay.load_capture`):

@@ -107,7 +107,7 @@ def correction_stage(inputs: CaptureInputs, products: Products) -> None:
                 c = dataclasses.replace(c, view_origin_mm=geo.spectral_pose().translation.copy(),
                                         view_origin_stand_in=False)
         if c.dark_frame_subtracted:
-            # fusion subtracted the capture's own dark frame, per pixel and band (issue 15)
+            # fusion subtracted the capture's own dark frame, per pixel and band
             dark = np.zeros(len(c.wavelengths_nm))
         else:
             # a capture without dark lines (or a registered snapshot cloud): the reference model's

@@ -8,7 +8,7 @@ skipped with ``inputs.options.export_cube = False``, since it doubles the captur
 ``inputs.options.dark_dn`` (DN offset for the NDVI of the quick look and PLY, for a capture without
 dark lines) set the rest.
 
-Radiometry (issue 15): the capture's own dark frame (``inputs.dark_frame``, from its dark lines) is
+Radiometry: the capture's own dark frame (``inputs.dark_frame``, from its dark lines) is
 subtracted per pixel and band and the white reference's flat field divides it out
 (:mod:`processing.radiometry`); the cloud's ``dark_frame_subtracted`` says whether the spectra are
 DN above dark. ``inputs.options.white_reference`` overrides the white reference's path.

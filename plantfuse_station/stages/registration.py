@@ -15,7 +15,7 @@ Points are in the station frame when the calibration gives the RGB-D camera's po
 (:meth:`StationCalibration.rgbd_pose`) or the station geometry file its surveyed mounting,
 else in the RGB-D camera frame; ``cloud.frame`` says which.
 
-Dark (issue 15, part 3): the capture's own dark frames (``inputs.dark_frame``, their mean per
+Dark: the capture's own dark frames (``inputs.dark_frame``, their mean per
 pixel and band, recorded with the lamps off before the views) are taken off the spectra at each
 point's snapshot pixel (undistorted as the cube is), and the clouds say so
 (``dark_frame_subtracted``: the correction stage then subtracts nothing more). A recording without
