@@ -5,6 +5,11 @@ figure as ``name: value unit`` and writes ``benchmarks/results/NAME.json`` (a fl
 name to number) and ``NAME.run.json`` (commit, date, machine load: where the figures came from).
 Results are committed; ``python scripts/figures_table.py`` writes README's table from them.
 With no names, every benchmark runs.
+
+``--smoke`` runs each benchmark's smoke form, ``run(smoke=True)``: sizes, counts and durations
+shrunk to seconds so that a broken benchmark shows in CI (tests/test_benchmarks_smoke.py); its
+figures say only that the benchmark runs, so they go to a temporary folder (``--out``), never
+over ``benchmarks/results``.
 """
 
 from __future__ import annotations
@@ -19,6 +24,7 @@ import pkgutil
 import platform
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -73,7 +79,12 @@ def _cpu_seconds() -> float:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m benchmarks", description=__doc__.splitlines()[0])
     parser.add_argument("names", nargs="*", help=f"benchmarks to run (default: all of {discover()})")
-    parser.add_argument("--quick", action="store_true", help="smaller sizes, for a smoke run")
+    parser.add_argument("--quick", action="store_true", help="smaller sizes, figures still meaningful")
+    parser.add_argument("--smoke", action="store_true",
+                        help="each benchmark's smoke form (seconds; figures not meaningful), results to --out")
+    parser.add_argument("--out", type=Path, default=None, metavar="DIR",
+                        help="where NAME.json and NAME.run.json go (default: benchmarks/results; with --smoke "
+                             "a new temporary folder)")
     parser.add_argument("--load", type=int, default=None, metavar="N",
                         help="CPU-bound load processes a benchmark that takes them (daemon) runs beside its "
                              "real-time part (default: the benchmark's own)")
@@ -82,7 +93,10 @@ def main(argv: list[str] | None = None) -> int:
     unknown = [n for n in names if n not in discover()]
     if unknown:
         parser.error(f"unknown benchmark(s) {unknown}; known: {discover()}")
-    (HERE / "results").mkdir(exist_ok=True)
+    out_dir = args.out or (Path(tempfile.mkdtemp(prefix="bench-smoke-")) if args.smoke else HERE / "results")
+    if args.smoke and out_dir.resolve() == (HERE / "results").resolve():
+        parser.error("--smoke figures are not results: give --out a folder other than benchmarks/results")
+    out_dir.mkdir(parents=True, exist_ok=True)
     for name in names:
         mod = importlib.import_module(f"benchmarks.bench_{name}")
         print(f"== {name}", flush=True)
@@ -90,19 +104,26 @@ def main(argv: list[str] | None = None) -> int:
         cpu0 = _cpu_seconds()
         load0 = os.getloadavg()[0]
         source = source_state()
-        kwargs = {} if args.load is None else {"load": args.load}
-        if kwargs and "load" not in inspect.signature(mod.run).parameters:
+        params = inspect.signature(mod.run).parameters
+        kwargs: dict[str, object] = {} if args.load is None else {"load": args.load}
+        if kwargs and "load" not in params:
             parser.error(f"benchmark {name!r} takes no --load")
+        if args.smoke:
+            if "smoke" not in params:
+                parser.error(f"benchmark {name!r} has no smoke form (run(smoke=True))")
+            kwargs["smoke"] = True
         figures: list[Figure] = mod.run(quick=args.quick, **kwargs)
         for fig in figures:
             print(f"{fig.name}: {fig.value:.6g} {fig.unit}".rstrip(), flush=True)
         out = {fig.name: fig.value for fig in figures}
-        (HERE / "results" / f"{name}.json").write_text(json.dumps(out, indent=2, sort_keys=True) + "\n")
+        (out_dir / f"{name}.json").write_text(json.dumps(out, indent=2, sort_keys=True) + "\n")
         load_n = int(next((f.value for f in figures if f.name == "load_processes"), 0))
         record = run_record(name, args.quick, load0, time.perf_counter() - t0, source,
                             cpu_seconds=_cpu_seconds() - cpu0, load_processes=load_n)
-        (HERE / "results" / f"{name}.run.json").write_text(json.dumps(record, indent=2) + "\n")
-        print(f"({name}: {time.perf_counter() - t0:.1f} s, written to benchmarks/results/{name}.json)", flush=True)
+        if args.smoke:
+            record["smoke"] = True
+        (out_dir / f"{name}.run.json").write_text(json.dumps(record, indent=2) + "\n")
+        print(f"({name}: {time.perf_counter() - t0:.1f} s, written to {out_dir / name}.json)", flush=True)
     return 0
 
 

@@ -67,9 +67,11 @@ def _true_calibration(cfg) -> PushbroomCalibration:
                                 cam.rotation.T @ np.array([0.0, -1.0, 0.0]), lc.pixels)
 
 
-def run(quick: bool = False) -> list[Figure]:
+def run(quick: bool = False, smoke: bool = False) -> list[Figure]:
+    """``smoke``: the quick form's two noise levels on 4 bands."""
     base = gauge_station(load_station(CONFIG))
-    bands = 32 if quick else base.devices.line_camera.bands.count
+    bands = 4 if smoke else 32 if quick else base.devices.line_camera.bands.count
+    quick = quick or smoke
     # (noise sigma at 0.7 m, depth frames averaged): the capture averages 20; one frame shows
     # what the averaging buys
     noises = [(0.0, 20), (1.5, 20)] if quick else [(0.0, 20), (0.75, 20), (1.5, 20), (3.0, 20), (1.5, 1), (6.0, 1)]

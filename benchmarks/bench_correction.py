@@ -33,6 +33,9 @@ samples' nearest-sample distance); ``leaf_points_outside_support_pct`` says how 
 
 The reference data set is cached in ``benchmarks/results/correction_reference_<key>.npz``
 (keyed by the station and geometry files and the sample-extraction code); delete it to recapture.
+
+``smoke``: 8 rig positions (not cached), 5 epochs, 2 views, 20,000-point image, 180 x 320 depth
+image for the normal estimators: the code path, in seconds, not the figures.
 """
 
 from __future__ import annotations
@@ -76,9 +79,9 @@ def reference_cache(cfg, positions: list[int]) -> Path:
     return ROOT / "benchmarks" / "results" / f"correction_reference_{key}.npz"
 
 
-def _reference_dataset(cfg, geo, positions: list[int]) -> ReferenceDataset:
+def _reference_dataset(cfg, geo, positions: list[int], cache_it: bool = True) -> ReferenceDataset:
     cache = reference_cache(cfg, positions)
-    if cache.exists():
+    if cache_it and cache.exists():
         return ReferenceDataset.load_npz(cache)
     station = build_station(cfg)
 
@@ -90,7 +93,8 @@ def _reference_dataset(cfg, geo, positions: list[int]) -> ReferenceDataset:
             await station.close()
 
     ds, _ = run_virtual(go())
-    ds.save_npz(cache)
+    if cache_it:
+        ds.save_npz(cache)
     return ds
 
 
@@ -164,16 +168,19 @@ def _rmse_per_point(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.sqrt(np.mean((a - b) ** 2, axis=1))  # Eq. 4 inner term
 
 
-def run(quick: bool = False) -> list[Figure]:
+def run(quick: bool = False, smoke: bool = False) -> list[Figure]:
     cfg = load_station(CONFIG)
     geo = load_geometry(geometry_path(cfg), cfg.station_id)
     n_pos = cfg.simulation.reference_rig_positions
-    positions = list(range(0, n_pos, 5)) if quick else list(range(n_pos))
+    if smoke:
+        positions = [int(p) for p in np.linspace(0, n_pos - 1, 8)]
+    else:
+        positions = list(range(0, n_pos, 5)) if quick else list(range(n_pos))
     t0 = time.perf_counter()
-    ds = _reference_dataset(cfg, geo, positions)
+    ds = _reference_dataset(cfg, geo, positions, cache_it=not smoke)
     t_capture = time.perf_counter() - t0
     t0 = time.perf_counter()
-    model = train_reference_model(ds, station_id=cfg.station_id, max_epochs=60 if quick else 150, lr=1e-2,
+    model = train_reference_model(ds, station_id=cfg.station_id, max_epochs=5 if smoke else 60 if quick else 150, lr=1e-2,
                                   batch_size=2048, patience=20, max_train_samples=120_000, threads=2)
     t_train = time.perf_counter() - t0
     figs = [Figure("reference_r2", model.r2),
@@ -184,7 +191,7 @@ def run(quick: bool = False) -> list[Figure]:
             Figure("reference_train_seconds", t_train, "s"),
             Figure("reference_capture_seconds", t_capture, "s")]
 
-    n_views = 5 if quick else 15
+    n_views = 2 if smoke else 5 if quick else 15
     angles = [360.0 * k / n_views for k in range(n_views)]
     views, dark = _plant_views(cfg, geo, angles)
     _, lamps = geo.lamp_positions(cfg)
@@ -265,8 +272,9 @@ def run(quick: bool = False) -> list[Figure]:
     rng = np.random.default_rng(0)
     c0 = views[0]["cloud"]
     n0 = cloud_normals_for_speed(c0)
-    idx = rng.integers(0, len(c0), PAPER_IMAGE_POINTS)
-    pts = c0.points_mm[idx] + rng.normal(0, 0.5, (PAPER_IMAGE_POINTS, 3))
+    image_points = 20_000 if smoke else PAPER_IMAGE_POINTS
+    idx = rng.integers(0, len(c0), image_points)
+    pts = c0.points_mm[idx] + rng.normal(0, 0.5, (image_points, 3))
     nrm = n0[idx]
     dn = c0.spectra[idx]
 
@@ -277,19 +285,20 @@ def run(quick: bool = False) -> list[Figure]:
         plant = (np.asarray(dn, np.float32) - np.asarray(dark, np.float32)) / np.float32(c0.integration_ms)
         reflectance_from_rates(plant, r, rho, bounds, ref_max)
 
-    figs += [Figure("ann_seconds_per_image", best_of(lambda: correct_with(ann), 2), "s"),
+    figs += [Figure("ann_seconds_per_image", best_of(lambda: correct_with(ann), 1 if smoke else 2), "s"),
              Figure("search_seconds_per_image", best_of(lambda: correct_with(search), 1), "s"),
-             Figure("image_points", float(PAPER_IMAGE_POINTS))]
-    cols, rows_ = np.meshgrid(np.arange(1280.0), np.arange(720.0))
-    grid = np.dstack([rows_, cols, np.zeros((720, 1280))])
-    grid[..., 2] = 800 + 20 * np.sin(grid[..., 0] / 40) + rng.normal(0, 0.5, (720, 1280))
-    figs += [Figure("normals_ray7_seconds_720x1280", best_of(lambda: normals_ray(grid, np.array([360.0, 640, 0]), 7), 1),
+             Figure("image_points", float(image_points))]
+    h, w = (180, 320) if smoke else (720, 1280)  # the figures' names keep the full size's
+    cols, rows_ = np.meshgrid(np.arange(float(w)), np.arange(float(h)))
+    grid = np.dstack([rows_, cols, np.zeros((h, w))])
+    grid[..., 2] = 800 + 20 * np.sin(grid[..., 0] / 40) + rng.normal(0, 0.5, (h, w))
+    figs += [Figure("normals_ray7_seconds_720x1280", best_of(lambda: normals_ray(grid, np.array([h / 2, w / 2, 0]), 7), 1),
                     "s"),
              Figure("normals_svd3_seconds_720x1280", best_of(lambda: normals_svd(grid, 3), 1), "s"),
              Figure("normals_svd7_seconds_720x1280", best_of(lambda: normals_svd(grid, 7), 1), "s"),
              Figure("normals_cross_seconds_720x1280", best_of(lambda: normals_cross(grid), 1), "s"),
              Figure("normals_literal_svd3_seconds_720x1280",
-                    best_of(lambda: normals_svd_reference(grid[:180]), 1) * 4, "s")]
+                    best_of(lambda: normals_svd_reference(grid[: h // 4]), 1) * 4, "s")]
     return figs
 
 

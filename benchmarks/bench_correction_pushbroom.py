@@ -46,8 +46,14 @@ def flat_white_line(cfg, height_mm: float) -> np.ndarray:
     return np.asarray(dn, float)
 
 
-def run(quick: bool = False) -> list[Figure]:
+def run(quick: bool = False, smoke: bool = False) -> list[Figure]:
+    """``smoke``: the middle third of the scan only (the plant's centre)."""
     cfg = load_station(CONFIG)
+    if smoke:
+        c = cfg.capture
+        third = (c.scan_end_mm - c.scan_start_mm) / 3
+        cfg = cfg.model_copy(update={"capture": c.model_copy(update={"scan_start_mm": c.scan_start_mm + third,
+                                                                     "scan_end_mm": c.scan_end_mm - third})})
     with tempfile.TemporaryDirectory() as tmp:
         result = capture_once(cfg, "bench-correction", Path(tmp), process=False)
         inputs = load_capture(result.mcap_path)

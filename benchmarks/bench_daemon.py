@@ -188,10 +188,15 @@ def _stop(procs: list[subprocess.Popen]) -> None:
         p.wait()
 
 
-def run(quick: bool = False, load: int = 2) -> list[Figure]:
+def run(quick: bool = False, load: int = 2, smoke: bool = False) -> list[Figure]:
+    """``smoke``: 30 lines per writer, 1 s real-time segments, one load process."""
     cfg = load_station(CONFIG)
     comp = cfg.storage.compression
-    n = 180 if quick else 600  # 3 s / 10 s of camera data
+    n = 30 if smoke else 180 if quick else 600  # 0.5 s / 3 s / 10 s of camera data
+    if smoke:
+        load = min(load, 1)
+    quick = quick or smoke
+    scan_s = 1.0 if smoke else 3.0 if quick else 10.0
     tmp = Path(tempfile.mkdtemp(prefix="bench-daemon-"))
     try:
         lines = _lines(cfg)
@@ -210,18 +215,18 @@ def run(quick: bool = False, load: int = 2) -> list[Figure]:
             figs.append(Figure("recorder_zstd_ratio_to_line_rate", z / LINE_RATE_MB_S, "x"))
         for p in tmp.glob("*.mcap"):
             p.unlink()
-        rt = _realtime_capture(tmp, 3.0 if quick else 10.0)
+        rt = _realtime_capture(tmp, scan_s)
         for p in tmp.glob("*.mcap"):
             p.unlink()
-        pre = _realtime_capture(tmp, 3.0 if quick else 10.0, prerendered=True)
+        pre = _realtime_capture(tmp, scan_s, prerendered=True)
         for p in tmp.glob("*.mcap"):
             p.unlink()
         burners = _burners(load)
         try:
-            loaded = _realtime_capture(tmp, 3.0 if quick else 10.0, prerendered=True)
+            loaded = _realtime_capture(tmp, scan_s, prerendered=True)
         finally:
             _stop(burners)
-        figs += [Figure("realtime_scan_s", 3.0 if quick else 10.0, "s"),
+        figs += [Figure("realtime_scan_s", scan_s, "s"),
                  Figure("lines_expected", rt["lines_expected"], "lines"),
                  Figure("lines_recorded", rt["lines_recorded"], "lines"),
                  Figure("lines_lost", rt["lines_lost"], "lines"),

@@ -101,11 +101,12 @@ def _recorder_ratio(lines) -> float:
     return best_of(recorder) / best_of(bare)
 
 
-def run(quick: bool = False) -> list[Figure]:
+def run(quick: bool = False, smoke: bool = False) -> list[Figure]:
+    """``smoke``: 1 s free run, 2 s scan."""
     load0 = os.getloadavg()[0]
-    lines, elapsed, dropped = _free_run(2.0 if quick else 5.0)
+    lines, elapsed, dropped = _free_run(1.0 if smoke else 2.0 if quick else 5.0)
     rate = (len(lines) - 1) / elapsed
-    scan_s = 5.0 if quick else 20.0
+    scan_s = 2.0 if smoke else 5.0 if quick else 20.0
     o = _scan(scan_s)
     ratio = _recorder_ratio(lines[:300])
     return [Figure("pylon_frame_rate_ratio_to_configured", rate / 60.0),

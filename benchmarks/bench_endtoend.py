@@ -40,7 +40,9 @@ poses for the snapshot lens and 10 for ``calibrate registration --target``; for 
 reference`` every 14th of the 70 reference-rig positions and 40 epochs on the pushbroom (each
 position is a scan), every 2nd and 80 epochs on the snapshot (the correction figures do depend on
 the reference model: on the same captures, 5 positions / 40 epochs gave 71.0 % RMSE reduction,
-35 / 80 gave 79.1 %). ``--quick``: 2 plants, every 35th rig position, 20 epochs.
+35 / 80 gave 79.1 %). ``--quick``: 2 plants, every 35th rig position, 20 epochs. ``smoke``: the
+realistic stations only, 1 plant, 20 bands, 2 views, 8 target views, 6 target poses, every 35th rig
+position, 3 epochs; its log and run records stay in the work folder.
 """
 
 from __future__ import annotations
@@ -57,6 +59,7 @@ import numpy as np
 
 from benchmarks.common import Figure
 from benchmarks.endtoend_station import ROOT, Sizes, StationFiles, write_station
+from benchmarks.figures import ROWS
 
 PLANT_IDS = tuple(f"e2e-plant-{k:02d}" for k in range(1, 13))
 
@@ -223,9 +226,12 @@ def run_family(family: str, ideal: bool, work: Path, sizes: Sizes, log: list[str
 
 
 FAMILIES = ("pushbroom", "snapshot")
+# the smoke form runs the realistic stations only: README's ideal-sim figures are not in it
+SMOKE_OMITS = tuple(k for row in ROWS if row.bench == "endtoend" for k in row.keys if k.endswith("_ideal"))
 
 
-def _family_job(family: str, work: Path, sizes: Sizes, quick: bool, source: tuple[str, bool]) -> None:
+def _family_job(family: str, work: Path, sizes: Sizes, quick: bool, source: tuple[str, bool],
+                smoke: bool = False) -> None:
     """One family, realistic then ideal, with a run record each; writes
     ``work/<family>.part.json`` (figures, records, log) even when it fails part way."""
     from benchmarks.__main__ import run_record
@@ -234,7 +240,7 @@ def _family_job(family: str, work: Path, sizes: Sizes, quick: bool, source: tupl
     records: dict[str, dict] = {}
     log: list[str] = []
     try:
-        for ideal in (False, True):
+        for ideal in (False,) if smoke else (False, True):
             t0 = time.perf_counter()
             load0 = os.getloadavg()[0]
             figs.update(run_family(family, ideal, work, sizes, log))
@@ -249,20 +255,25 @@ def _family_job(family: str, work: Path, sizes: Sizes, quick: bool, source: tupl
             {"figures": figs, "records": records, "log": log}, default=float))
 
 
-def run(quick: bool = False, families: tuple[str, ...] | None = None) -> list[Figure]:
+def run(quick: bool = False, families: tuple[str, ...] | None = None, smoke: bool = False) -> list[Figure]:
     """Both families; ``PLANTFUSE_ENDTOEND_FAMILIES=pushbroom`` (or snapshot) runs one and keeps
     the other's figures from benchmarks/results/endtoend.json (each family's own run record is in
     endtoend.families.json)."""
     import json
 
-    sizes = Sizes(plants=2, reference_stride=35, reference_epochs=20, snapshot_reference_stride=35,
-                  snapshot_reference_epochs=20) if quick else Sizes()
+    if smoke:
+        sizes = Sizes(plants=1, pushbroom_bands=20, snapshot_views=2, intrinsics_views=8, registration_target_poses=6,
+                      reference_stride=35, reference_epochs=3, snapshot_reference_stride=35, snapshot_reference_epochs=3)
+    elif quick:
+        sizes = Sizes(plants=2, reference_stride=35, reference_epochs=20, snapshot_reference_stride=35,
+                      snapshot_reference_epochs=20)
+    else:
+        sizes = Sizes()
     env = os.environ.get("PLANTFUSE_ENDTOEND_FAMILIES")
     families = families or (tuple(env.split(",")) if env else FAMILIES)
     unknown = set(families) - set(FAMILIES)
     if unknown:
         raise ValueError(f"PLANTFUSE_ENDTOEND_FAMILIES: unknown families {sorted(unknown)} (known: {FAMILIES})")
-    results = ROOT / "benchmarks" / "results"
     figs: dict[str, float] = {}
     records: dict[str, dict] = {}
     log: list[str] = []
@@ -271,13 +282,15 @@ def run(quick: bool = False, families: tuple[str, ...] | None = None) -> list[Fi
     source = source_state()
     keep = os.environ.get("PLANTFUSE_ENDTOEND_KEEP")
     work = Path(keep) if keep else Path(tempfile.mkdtemp(prefix="plantfuse-endtoend-"))
+    results = work if smoke else ROOT / "benchmarks" / "results"  # a smoke run's log is no result
     parallel = len(families) > 1 and os.environ.get("PLANTFUSE_ENDTOEND_PARALLEL", "1") == "1"
     try:
         if parallel:  # one process per family (the machine has two cores); each writes its part
             import multiprocessing
 
             ctx = multiprocessing.get_context("spawn")
-            procs = [ctx.Process(target=_family_job, args=(f, work, sizes, quick, source), name=f"endtoend-{f}")
+            procs = [ctx.Process(target=_family_job, args=(f, work, sizes, quick, source, smoke),
+                                 name=f"endtoend-{f}")
                      for f in families]
             for proc in procs:
                 proc.start()
@@ -288,7 +301,7 @@ def run(quick: bool = False, families: tuple[str, ...] | None = None) -> list[Fi
             failed = []
             for family in families:
                 try:
-                    _family_job(family, work, sizes, quick, source)
+                    _family_job(family, work, sizes, quick, source, smoke)
                 except Exception:  # noqa: BLE001 - the other family still runs; reported below
                     failed.append(family)
         for family in families:
@@ -302,7 +315,7 @@ def run(quick: bool = False, families: tuple[str, ...] | None = None) -> list[Fi
             raise RuntimeError(f"endtoend: the {', '.join(failed)} family failed; see "
                                f"benchmarks/results/endtoend.{'-'.join(families)}.log and the traceback above")
         results.mkdir(exist_ok=True)
-        if set(families) != set(FAMILIES):  # keep the other family's figures and records (read now, at the end)
+        if set(families) != set(FAMILIES) and not smoke:  # keep the other family's figures and records (read now, at the end)
             if (results / "endtoend.json").exists():
                 old = json.loads((results / "endtoend.json").read_text())
                 figs.update({k: v for k, v in old.items()

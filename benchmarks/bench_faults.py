@@ -84,7 +84,7 @@ def _kills(n: int, tmp: Path) -> list[Figure]:
     ]
 
 
-def _salvage_speed(tmp: Path, quick: bool) -> list[Figure]:
+def _salvage_speed(tmp: Path, quick: bool, lines: int | None = None) -> list[Figure]:
     from mcap.stream_reader import StreamReader
     from mcap.writer import CompressionType
 
@@ -92,7 +92,7 @@ def _salvage_speed(tmp: Path, quick: bool) -> list[Figure]:
     from tests.fakes.mcap_damage import write_sample
 
     intact = tmp / "big.mcap"
-    write_sample(intact, lines=3000 if quick else 20000, compression=CompressionType.LZ4, chunk_size=1 << 20,
+    write_sample(intact, lines=lines or (3000 if quick else 20000), compression=CompressionType.LZ4, chunk_size=1 << 20,
                  flush_every=200)
     data = intact.read_bytes()
     cut = tmp / "cut.mcap"
@@ -111,13 +111,14 @@ def _salvage_speed(tmp: Path, quick: bool) -> list[Figure]:
             Figure("salvage_speed_ratio", (0.9 * mb / t_salvage) / (mb / t_stock), "x")]
 
 
-def run(quick: bool = False) -> list[Figure]:
+def run(quick: bool = False, smoke: bool = False) -> list[Figure]:
+    """``smoke``: 6 + 4 soak captures, one kill, a 500-line file to salvage."""
     tmp = Path(tempfile.mkdtemp(prefix="bench_faults_"))
     try:
-        figs = _soak(50 if quick else 200, tmp)
-        figs += _soak(19 if quick else 76, tmp, serial=True)
-        figs += _kills(2 if quick else 5, tmp)
-        figs += _salvage_speed(tmp, quick)
+        figs = _soak(6 if smoke else 50 if quick else 200, tmp)
+        figs += _soak(4 if smoke else 19 if quick else 76, tmp, serial=True)
+        figs += _kills(1 if smoke else 2 if quick else 5, tmp)
+        figs += _salvage_speed(tmp, quick, 500 if smoke else None)
         return figs
     finally:
         shutil.rmtree(tmp, ignore_errors=True)

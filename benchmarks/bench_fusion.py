@@ -143,7 +143,7 @@ print(json.dumps({"t_read": t_read, "t_fuse": t_fuse, "peak_increase": peak - ba
 '''
 
 
-def _cost(quick: bool) -> dict[str, float]:
+def _cost(quick: bool, lines: int = 911) -> dict[str, float]:
     from drivers.sim.devices import SimDepthSensor
     from drivers.sim.world import SimWorld
     from sim_truth import truth_calibration
@@ -154,7 +154,7 @@ def _cost(quick: bool) -> dict[str, float]:
     p_d = cfg.capture.scan_start_mm
     t = world.stage.move_abs(0.0, p_d) + 0.1
     depth = np.mean([sensor._frame(t)["depth"] for _ in range(cfg.capture.depth_frames)], axis=0)
-    shape = (911, 782, 582)
+    shape = (lines, 782, 582)
     cal = truth_calibration(cfg)
     cal.line_pixels = shape[1]
     with tempfile.TemporaryDirectory(prefix="bench_fusion_") as tmp:
@@ -182,11 +182,13 @@ def _cost(quick: bool) -> dict[str, float]:
 UNITS = {"mm": "mm", "pct": "%", "deg": "deg", "lines": "lines", "seconds": "s", "mb": "MB", "ratio": "x"}
 
 
-def run(quick: bool = False) -> list[Figure]:
+def run(quick: bool = False, smoke: bool = False) -> list[Figure]:
+    """``smoke``: the quick form's 160-px test station, and a 48-line cube for the cost."""
+    quick = quick or smoke
     figures: dict[str, float] = {}
     figures.update(_accuracy(quick, ripple=False))
     figures.update({f"ripple_{k}": v for k, v in _accuracy(quick, ripple=True).items()})
-    figures.update(_cost(quick))
+    figures.update(_cost(quick, 48 if smoke else 911))
     out = []
     for name, value in figures.items():
         unit = next((u for k, u in UNITS.items() if f"_{k}" in name), "")

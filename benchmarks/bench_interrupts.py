@@ -54,11 +54,11 @@ SIGNALS = ("SIGINT", "SIGTERM", "SIGHUP")
 processing_stages = ["preview"]
 
 
-def _config(tmp: Path) -> Path:
+def _config(tmp: Path, scan_mm: float = 60.0) -> Path:
     """The stock simulated pushbroom station (full-size camera: 782 px x 582 bands, 60 Hz),
     with a shorter scan (60 mm, 4.3 s) and warm-up (1 s) so that 30+ trials fit in minutes."""
     data = yaml.safe_load(BASE_CFG.read_text())
-    data["capture"].update(scan_start_mm=100.0, scan_end_mm=160.0, depth_frames=5)
+    data["capture"].update(scan_start_mm=100.0, scan_end_mm=100.0 + scan_mm, depth_frames=5)
     for lamp in data["devices"]["lights"]:
         lamp["warmup_s"] = 1.0
     data["processing"]["stages"] = processing_stages
@@ -201,7 +201,8 @@ def _duration(cfg: Path, tmp: Path, env: dict, process: bool) -> float:
     return time.monotonic() - t0
 
 
-def run(quick: bool = False, trials: int | None = None) -> list[Figure]:
+def run(quick: bool = False, trials: int | None = None, smoke: bool = False) -> list[Figure]:
+    """``smoke``: a 20 mm scan, two trials: the first signal with processing off and on."""
     code = Path(os.environ.get("PLANTFUSE_BENCH_CODE", ROOT)).resolve()
     env = {**os.environ, "PYTHONPATH": str(code), "TERM": "xterm-256color", "COLUMNS": "120"}
     n = trials or (8 if quick else 36)
@@ -209,12 +210,12 @@ def run(quick: bool = False, trials: int | None = None) -> list[Figure]:
     load0 = os.getloadavg()[0]
     with tempfile.TemporaryDirectory(prefix="bench-interrupts-") as d:
         tmp = Path(d)
-        cfg = _config(tmp)
+        cfg = _config(tmp, 20.0 if smoke else 60.0)
         span = {False: _duration(cfg, tmp, env, False), True: _duration(cfg, tmp, env, True)}
         print(f"uninterrupted capture: {span[False]:.1f} s without processing, {span[True]:.1f} s with "
               f"(stages {processing_stages}); code from {code}")
         results: list[Trial] = []
-        for k in range(n):
+        for k in ([0, len(SIGNALS)] if smoke else range(n)):
             sig = SIGNALS[k % len(SIGNALS)]
             process = (k // len(SIGNALS)) % 2 == 1
             delay = rng.uniform(0.2, span[process] * 0.95)

@@ -40,12 +40,12 @@ from processing.registration.camera_model import camera_model_from_calibration
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _pushbroom(figs: list[Figure]) -> None:
+def _pushbroom(figs: list[Figure], scales: tuple[float, ...] = (1.0, 2.0)) -> None:
     base = gauge_station(load_station(ROOT / "configs" / "pushbroom.sim.yaml"))
     lc = base.devices.line_camera
     lc = lc.model_copy(update={"bands": lc.bands.model_copy(update={"count": 4})})
     base = base.model_copy(update={"devices": base.devices.model_copy(update={"line_camera": lc})})
-    for scale in (1.0, 2.0):
+    for scale in scales:
         imp = base.simulation.imperfections.model_copy(update={"lens": LensImperfections(scale=scale)})
         cfg = with_simulation(base, imperfections=imp)
         inputs = simulate_gauge_capture(cfg)
@@ -61,10 +61,10 @@ def _pushbroom(figs: list[Figure]) -> None:
                 figs.append(Figure(f"{name}_k1", cal.across_track_distortion[0]))
 
 
-def _area(figs: list[Figure], config: str, camera: str) -> None:
+def _area(figs: list[Figure], config: str, camera: str, views: int = 20) -> None:
     cfg = load_station(ROOT / "configs" / config)
     station = build_station(cfg)
-    holder = simulated_target_holder(station, camera, 20)
+    holder = simulated_target_holder(station, camera, views)
 
     async def go():
         await station.connect()
@@ -76,7 +76,7 @@ def _area(figs: list[Figure], config: str, camera: str) -> None:
 
     images, reported = run_on_station_clock(cfg, go())
     target = TargetSpec(tuple(cfg.calibration.target_squares), cfg.calibration.target_square_mm)  # type: ignore[arg-type]
-    fit = calibrate_intrinsics(images, target, reported.undistorted(), held_out=4)
+    fit = calibrate_intrinsics(images, target, reported.undistorted(), held_out=max(2, views // 5))
     t = station_truth(cfg)
     true = t.snapshot_intrinsics if camera == "snapshot" else t.depth_intrinsics
     name = "snapshot" if camera == "snapshot" else "tof_ir"
@@ -89,7 +89,7 @@ def _area(figs: list[Figure], config: str, camera: str) -> None:
              Figure(f"{name}_focal_error", 100 * (fit.intrinsics.fx / true.fx - 1), "%")]
 
 
-def _lamps(figs: list[Figure]) -> None:
+def _lamps(figs: list[Figure], positions_csv: str = DEFAULT_POSITIONS, depth_frames: int = DEFAULT_DEPTH_FRAMES) -> None:
     cfg = load_station(ROOT / "configs" / "snapshot.sim.yaml")
     truth = station_truth(cfg)
     cal = json.loads(cfg.resolve(cfg.processing.calibration).read_text())
@@ -100,13 +100,13 @@ def _lamps(figs: list[Figure]) -> None:
     true_depth = truth.depth_pose.inverse().apply(truth.lamps[light.name])
     nominal = truth.depth_pose.inverse().apply(np.asarray(light.position_mm, float))
     figs.append(Figure("lamp_nominal_error", float(np.linalg.norm(nominal - true_depth)), "mm"))
-    positions = [int(x) for x in DEFAULT_POSITIONS.split(",")]
+    positions = [int(x) for x in positions_csv.split(",")]
     station = build_station(cfg)
     rig = simulated_reference_rig(station)
 
     async def go():
         async with station.connected():
-            return await capture_hemisphere_views(station, rig, positions, 50.0, DEFAULT_DEPTH_FRAMES)
+            return await capture_hemisphere_views(station, rig, positions, 50.0, depth_frames)
 
     views, _ = run_on_station_clock(cfg, go())
     v = views[light.name]
@@ -124,8 +124,15 @@ def _lamps(figs: list[Figure]) -> None:
     figs.append(Figure("lamp_ceiling_true_camera_error", float(np.linalg.norm(ceiling.position - true_depth)), "mm"))
 
 
-def run(quick: bool = False) -> list[Figure]:
+def run(quick: bool = False, smoke: bool = False) -> list[Figure]:
+    """``smoke``: one lens scale, 10 target views of the snapshot camera only, the lamp from 2 rig
+    positions and 2 depth frames."""
     figs: list[Figure] = []
+    if smoke:
+        _pushbroom(figs, (1.0,))
+        _area(figs, "snapshot.sim.yaml", "snapshot", views=10)
+        _lamps(figs, "3,45", 2)
+        return figs
     _pushbroom(figs)
     _area(figs, "snapshot.sim.yaml", "snapshot")
     _area(figs, "pushbroom.sim.yaml", "depth")

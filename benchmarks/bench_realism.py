@@ -31,6 +31,8 @@ For the pushbroom station (configs/pushbroom.sim.yaml geometry, 16 bands for the
 
 Figures computed against the simulator's truth are ceilings of what a real station could know,
 labelled ``truth_``.
+
+``smoke``: the gauge and snapshot rows for "all" only, the pipeline rows "ideal" and "all".
 """
 
 from __future__ import annotations
@@ -161,21 +163,24 @@ def _tof_figures(base) -> list[Figure]:
     return out
 
 
-def run(quick: bool = False) -> list[Figure]:
+SMOKE_OMITS = ("truth_realism_snapshot_ideal_registration_epe_px_corrected",)
+
+
+def run(quick: bool = False, smoke: bool = False) -> list[Figure]:
     base = load_station(CONFIG)
     figures: list[Figure] = []
-    names = ["ideal", "mounting_errors", "all"] if quick else list(GROUPS)
+    names = ["all"] if smoke else ["ideal", "mounting_errors", "all"] if quick else list(GROUPS)
     for name in names:
         figures += _gauge_figures(name, _station(base, GROUPS[name]))
     figures += _spectral_figures(base)
     figures += _tof_figures(base)
     from benchmarks.realism_pipeline import run as pipeline_rows
 
-    rows, table = pipeline_rows(quick)
+    rows, table = pipeline_rows(quick, smoke)
     figures += rows
     from benchmarks.realism_snapshot import run as snapshot_rows
 
-    snap, snap_table = snapshot_rows(quick)
+    snap, snap_table = snapshot_rows(quick, smoke)
     figures += snap
     _print_table(table)
     _print_snapshot_table(snap_table)

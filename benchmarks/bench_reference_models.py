@@ -23,7 +23,7 @@ from processing.lightfield import feature_subset
 SMALL = 3000
 
 
-def _dataset(quick: bool):
+def _dataset(quick: bool, smoke: bool = False):
     from benchmarks import bench_correction as bc
     from plantfuse_station.config import load_station
     from plantfuse_station.geometry import geometry_path, load_geometry
@@ -32,12 +32,15 @@ def _dataset(quick: bool):
     geo = load_geometry(geometry_path(cfg), cfg.station_id)
     n = cfg.simulation.reference_rig_positions
     full = list(range(n))
+    if smoke:  # a small capture, not cached
+        return bc._reference_dataset(cfg, geo, [int(p) for p in np.linspace(0, n - 1, 8)], cache_it=False)
     if not quick or bc.reference_cache(cfg, full).exists():  # --quick reuses a full capture if there is one
         return bc._reference_dataset(cfg, geo, full)
     return bc._reference_dataset(cfg, geo, list(range(0, n, 5)))
 
 
-def run(quick: bool = False) -> list[Figure]:
+def run(quick: bool = False, smoke: bool = False) -> list[Figure]:
+    """``smoke``: 8 rig positions (not cached), 300 / 200 training samples, 3 epochs."""
     from sklearn.ensemble import RandomForestRegressor
     from sklearn.gaussian_process import GaussianProcessRegressor
     from sklearn.gaussian_process.kernels import RBF, WhiteKernel
@@ -46,14 +49,15 @@ def run(quick: bool = False) -> list[Figure]:
     from sklearn.svm import SVR
     from sklearn.tree import DecisionTreeRegressor
 
-    ds = _dataset(quick)
+    ds = _dataset(quick, smoke)
+    quick = quick or smoke
     keep = np.all(np.isfinite(ds.features), 1)
     f, y, g = ds.features[keep], ds.rate[keep], ds.groups[keep]
     tr, va, te = split_indices(len(f), g, seed=0)
     rng = np.random.default_rng(0)
-    cap = 60_000 if quick else 120_000
+    cap = 300 if smoke else 60_000 if quick else 120_000
     big = tr if len(tr) <= cap else rng.choice(tr, cap, replace=False)
-    small = rng.choice(tr, min(SMALL, len(tr)), replace=False)
+    small = rng.choice(tr, min(200 if smoke else SMALL, len(tr)), replace=False)
     y_min, y_max = y[tr].min(0), y[tr].max(0)
     yn = (y - y_min) / np.where(y_max > y_min, y_max - y_min, 1)
     figs: list[Figure] = []
@@ -79,8 +83,8 @@ def run(quick: bool = False) -> list[Figure]:
                      Figure(f"{name}_{inputs}in_rmse_norm", float(np.mean(rmse))),
                      Figure(f"{name}_{inputs}in_fit_seconds", time.perf_counter() - t0, "s")]
         t0 = time.perf_counter()
-        ann = train_reference_model(ds, columns=cols, max_epochs=40 if quick else 150, lr=1e-2, patience=20,
-                                    max_train_samples=60_000 if quick else 120_000, threads=2)
+        ann = train_reference_model(ds, columns=cols, max_epochs=3 if smoke else 40 if quick else 150, lr=1e-2, patience=20,
+                                    max_train_samples=2000 if smoke else 60_000 if quick else 120_000, threads=2)
         figs += [Figure(f"ann_{inputs}in_r2", ann.r2),
                  Figure(f"ann_{inputs}in_rmse_norm", float(ann.metrics["test"]["rmse_norm_mean"])),
                  Figure(f"ann_{inputs}in_fit_seconds", time.perf_counter() - t0, "s")]

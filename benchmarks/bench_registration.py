@@ -101,10 +101,11 @@ def calibration_model(cfg, views: int) -> CameraModel:
     return dataclasses.replace(model, info={"views": report["registered"]})
 
 
-def run(quick: bool = False) -> list[Figure]:
+def run(quick: bool = False, smoke: bool = False) -> list[Figure]:
+    """``smoke``: 2 views (the fewest the joint camera model takes)."""
     cfg = load_station(CONFIG)
     world = SimWorld.from_config(cfg)
-    n = 3 if quick else cfg.capture.views
+    n = 2 if smoke else 3 if quick else cfg.capture.views
     angles = np.arange(n) * 360.0 / n
     names = [*METHODS, JOINT, CALIBRATED, "truth"]
     rows: dict[str, dict[str, list[float]]] = {m: {"ssim": [], "ssim_own": [], "epe": [], "p90": [], "s": []}

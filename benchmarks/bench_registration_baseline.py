@@ -50,13 +50,14 @@ def station_with_baseline(cfg, baseline_mm: float):
     return cfg.model_copy(update={"devices": d.model_copy(update={"snapshot_camera": snap})})
 
 
-def run(quick: bool = False) -> list[Figure]:
+def run(quick: bool = False, smoke: bool = False) -> list[Figure]:
+    """``smoke``: 2 views at each of 2 baselines."""
     cfg = load_station(CONFIG)
-    n = 3 if quick else 8
+    n = 2 if smoke else 3 if quick else 8
     angles = np.arange(n) * 360.0 / n
     figs = []
     print(f"{'baseline mm':>11s} {'SSIM truth':>10s} {'SSIM default':>12s} {'EPE px':>7s}")
-    for b in BASELINES_MM:
+    for b in BASELINES_MM[:2] if smoke else BASELINES_MM:
         world = SimWorld.from_config(station_with_baseline(cfg, b))
         pairs, views, truth = [], [], []
         for k, a in enumerate(angles):

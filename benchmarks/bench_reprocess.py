@@ -88,11 +88,13 @@ def large_capture_memory(root: Path, stages: list[str]) -> list[Figure]:
             Figure("reprocess_large_extra_rss_ratio_to_cube", (r.peak_rss_mb - idle) / cube_mb, "x")]
 
 
-def run(quick: bool = False) -> list[Figure]:
+def run(quick: bool = False, smoke: bool = False) -> list[Figure]:
+    """``smoke``: 2 captures, no memory run."""
     from plantfuse_station.stages.pipeline import available_stages
     from plantfuse_station.recordings.reprocess import reprocess
 
-    n = 4 if quick else 16
+    n = 2 if smoke else 4 if quick else 16
+    quick = quick or smoke
     registry = available_stages()
     stages = [s for s in STAGE_CANDIDATES if s in registry]
     root = Path(tempfile.mkdtemp(prefix="bench-reprocess-"))

@@ -42,11 +42,11 @@ async def _queries(n: int) -> tuple[float, float]:
         ctl.close()
 
 
-def run(quick: bool = False) -> list[Figure]:
+def run(quick: bool = False, smoke: bool = False) -> list[Figure]:
     poll_hz = load_station(CONFIG).capture.position_poll_hz
-    n = 300 if quick else 2000
+    n = 50 if smoke else 300 if quick else 2000
     wall_v, loop_v = run_loop(_queries(n), virtual=True)
-    n_rt = 100 if quick else 400
+    n_rt = 20 if smoke else 100 if quick else 400
     wall_r, _ = run_loop(_queries(n_rt), virtual=False)
     virtual_rate = n / wall_v
     real_rate = n_rt / wall_r

@@ -18,7 +18,7 @@ from plantfuse_station.config import load_station
 CONFIG = Path(__file__).resolve().parents[1] / "configs" / "pushbroom.sim.yaml"
 
 
-def run(quick: bool = False) -> list[Figure]:
+def run(quick: bool = False, smoke: bool = False) -> list[Figure]:
     cfg = load_station(CONFIG)
     world = SimWorld.from_config(cfg)
     for lamp in world.lamps.values():
@@ -28,14 +28,14 @@ def run(quick: bool = False) -> list[Figure]:
     plan = cfg.capture
     t_start = world.stage.move_abs(0.0, plan.scan_start_mm)
     t_end = world.stage.move_abs(t_start, plan.scan_end_mm, plan.scan_speed_mm_s, ripple=True)
-    n = 30 if quick else 120
+    n = 4 if smoke else 30 if quick else 120
     times = np.linspace(t_start, t_end, n)  # lines spread over the whole scan
 
     def many() -> None:
         for t in times:
             cam._produce(float(t))
 
-    seconds = best_of(many, repeat=2) / n
+    seconds = best_of(many, repeat=1 if smoke else 2) / n
     rate = 1.0 / seconds
     camera_rate = cfg.devices.line_camera.frame_rate_hz
     mb = cfg.devices.line_camera.pixels * cfg.devices.line_camera.bands.count * 2 / 1e6

@@ -184,7 +184,9 @@ def _screens(web_port: int, d, plant: str, capture_id: str) -> list[str]:
     return written
 
 
-def run(quick: bool = False) -> list[Figure]:
+def run(quick: bool = False, smoke: bool = False) -> list[Figure]:
+    """``smoke``: 2 s captures, one seeded capture, 30-line recorder rounds, one round each way, no
+    screenshots (they go to benchmarks/results)."""
     import sys
 
     sys.path.insert(0, str(ROOT / "tests"))
@@ -194,8 +196,8 @@ def run(quick: bool = False) -> list[Figure]:
     from plantfuse_station.monitor.web import WebServer
 
     load0 = os.getloadavg()
-    scan_s = 3.0 if quick else SCAN_S
-    n_rec = 180 if quick else 600
+    scan_s = 2.0 if smoke else 3.0 if quick else SCAN_S
+    n_rec = 30 if smoke else 180 if quick else 600
     cfg = _station(scan_s)
     tmp = Path(tempfile.mkdtemp(prefix="bench-web-"))
     out = tmp / "captures"
@@ -203,7 +205,7 @@ def run(quick: bool = False) -> list[Figure]:
     figs: list[Figure] = []
     try:
         t0 = time.perf_counter()
-        _seed_captures(cfg, out, 3)
+        _seed_captures(cfg, out, 1 if smoke else 3)
         seed_s = time.perf_counter() - t0
         web = WebServer(WebConfig(port=0, refresh_s=1.0))
         fox = FoxgloveBridge(FoxgloveConfig(port=0))
@@ -235,7 +237,7 @@ def run(quick: bool = False) -> list[Figure]:
                 o = r["result"]["outcome"]
                 results[phase] = {"window": window, "lines_lost": o["lines_lost"], "lines_recorded": o["lines_recorded"],
                                   "outcome": o["outcome"], "ratios": []}
-            for _ in range(3 if quick else 4):  # recorder over bare writer, alternately without / with clients
+            for _ in range(1 if smoke else 3 if quick else 4):  # recorder over bare writer, alternately without / with clients
                 for phase in ("no_clients", "clients"):
                     (pause.set if phase == "no_clients" else pause.clear)()
                     time.sleep(1.5)
@@ -246,7 +248,7 @@ def run(quick: bool = False) -> list[Figure]:
             proc.join(30)
             for res in results.values():
                 res["ratio"] = statistics.median(res["ratios"])
-            shots = _screens(web.port, d, "bench-plant", cid) if shutil.which("chromium") else []
+            shots = _screens(web.port, d, "bench-plant", cid) if shutil.which("chromium") and not smoke else []
         a, b = results["no_clients"], results["clients"]
         w0, w1 = b["window"]
         lat = sorted(1e3 * dt for t, dt in b.get("latencies", []) if w0 <= t <= w1)  # during the capture

@@ -312,9 +312,11 @@ def process_and_score(cfg, row: Row, corrected: bool, work: Path, white_rate_ide
             "reflectance_rmse_pct": rmse}
 
 
-def run(quick: bool = False) -> tuple[list[Figure], dict[str, Any]]:
-    """(figures, table): ``truth_realism_<row>_<score>_<uncorrected|corrected>`` and the table rows."""
-    rows = [r for r in ROWS if r.name in ("ideal", "gain_prnu_dead", "all")] if quick else ROWS
+def run(quick: bool = False, smoke: bool = False) -> tuple[list[Figure], dict[str, Any]]:
+    """(figures, table): ``truth_realism_<row>_<score>_<uncorrected|corrected>`` and the table rows
+    (``smoke``: "ideal" and "all" only)."""
+    names = ("ideal", "all") if smoke else ("ideal", "gain_prnu_dead", "all") if quick else None
+    rows = [r for r in ROWS if r.name in names] if names else ROWS
     white_rate = _ideal_white_rate(small_station(None))
     figures: list[Figure] = []
     table: dict[str, Any] = {}

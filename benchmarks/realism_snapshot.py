@@ -234,15 +234,17 @@ def row_figures(name: str, entry: dict[str, Any]) -> list:
     return out
 
 
-def run(quick: bool = False) -> tuple[list, dict[str, Any]]:
+def run(quick: bool = False, smoke: bool = False) -> tuple[list, dict[str, Any]]:
     """(figures, table): :func:`row_figures` of every row; the registration EPE for every group,
-    the light-field rows (:mod:`benchmarks.realism_lightfield`) for its groups."""
+    the light-field rows (:mod:`benchmarks.realism_lightfield`) for its groups (``smoke``: the
+    "all" row only)."""
     import json
     import time
 
     from benchmarks import realism_lightfield
 
-    rows = [r for r in SNAP_ROWS if r.name in ("ideal", "all")] if quick else SNAP_ROWS
+    names = ("all",) if smoke else ("ideal", "all") if quick else None
+    rows = [r for r in SNAP_ROWS if r.name in names] if names else SNAP_ROWS
     figures: list = []
     table: dict[str, Any] = {}
     for row in rows:

@@ -1,0 +1,66 @@
+"""Every registered benchmark runs in its smoke form (``python -m benchmarks NAME --smoke``), so a
+benchmark broken by a change to the station fails CI instead of failing on its next full run.
+
+A smoke run shrinks sizes, counts and durations to seconds; it asserts that the benchmark ends,
+writes its figures where it was told (never over ``benchmarks/results``), that every figure is a
+finite number, and that it still produces the keys README's figures table reads from it (less
+those its module names in ``SMOKE_OMITS``: figures only a full-size run measures). It does not
+check the figures' values: those are the full runs' business.
+"""
+
+from __future__ import annotations
+
+import importlib
+import inspect
+import json
+import math
+from pathlib import Path
+
+import pytest
+
+from benchmarks.__main__ import discover, main
+from benchmarks.figures import RESULTS, ROWS
+
+SLOW = {"endtoend", "correction", "realism"}  # a smoke run still over ~30 s on a quiet 2-core machine
+
+
+def _results_state() -> dict[str, tuple[int, int]]:
+    return {str(p.relative_to(RESULTS)): (p.stat().st_mtime_ns, p.stat().st_size)
+            for p in RESULTS.rglob("*") if p.is_file()}
+
+
+def _params() -> list:
+    return [pytest.param(n, marks=pytest.mark.slow) if n in SLOW else n for n in discover()]
+
+
+@pytest.mark.parametrize("name", _params())
+def test_benchmark_smoke_form_runs(name: str, tmp_path: Path) -> None:
+    mod = importlib.import_module(f"benchmarks.bench_{name}")
+    assert "smoke" in inspect.signature(mod.run).parameters, (
+        f"benchmarks/bench_{name}.py: run() has no smoke form (a `smoke: bool = False` parameter "
+        "that shrinks the run to seconds)")
+    before = _results_state()
+    assert main([name, "--smoke", "--out", str(tmp_path)]) == 0
+    assert _results_state() == before, "a smoke run wrote into benchmarks/results"
+    figures = json.loads((tmp_path / f"{name}.json").read_text())
+    record = json.loads((tmp_path / f"{name}.run.json").read_text())
+    assert record["benchmark"] == name and record["smoke"] is True
+    assert figures, f"{name}: no figures"
+    bad = {k: v for k, v in figures.items() if not isinstance(v, (int, float)) or not math.isfinite(v)}
+    assert not bad, f"{name}: figures that are not finite numbers: {bad}"
+    omitted = set(getattr(mod, "SMOKE_OMITS", ()))
+    wanted = {k for row in ROWS if row.bench == name for k in row.keys} - omitted
+    missing = sorted(wanted - figures.keys())
+    assert not missing, f"{name}: README's figures table reads keys the run did not produce: {missing}"
+
+
+def test_smoke_refuses_to_write_over_the_results() -> None:
+    with pytest.raises(SystemExit):
+        main(["sim", "--smoke", "--out", str(RESULTS)])
+
+
+def test_a_benchmark_without_a_smoke_form_is_refused(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    mod = importlib.import_module("benchmarks.bench_sim")
+    monkeypatch.setattr(mod, "run", lambda quick=False: [])
+    with pytest.raises(SystemExit):
+        main(["sim", "--smoke", "--out", str(tmp_path)])
