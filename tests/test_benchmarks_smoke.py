@@ -14,12 +14,15 @@ import importlib
 import inspect
 import json
 import math
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
 
 from benchmarks.__main__ import discover, main
-from benchmarks.figures import RESULTS, ROWS
+from benchmarks.figures import RESULTS, ROOT, ROWS
 
 SLOW = {"endtoend", "correction", "realism"}  # a smoke run still over ~30 s on a quiet 2-core machine
 
@@ -40,7 +43,11 @@ def test_benchmark_smoke_form_runs(name: str, tmp_path: Path) -> None:
         f"benchmarks/bench_{name}.py: run() has no smoke form (a `smoke: bool = False` parameter "
         "that shrinks the run to seconds)")
     before = _results_state()
-    assert main([name, "--smoke", "--out", str(tmp_path)]) == 0
+    # a process of its own, as a user runs it: a benchmark's environment and imports stay its own
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    proc = subprocess.run([sys.executable, "-m", "benchmarks", name, "--smoke", "--out", str(tmp_path)], cwd=ROOT,
+                          env=env, capture_output=True, text=True, timeout=1800)
+    assert proc.returncode == 0, f"python -m benchmarks {name} --smoke failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}"
     assert _results_state() == before, "a smoke run wrote into benchmarks/results"
     figures = json.loads((tmp_path / f"{name}.json").read_text())
     record = json.loads((tmp_path / f"{name}.run.json").read_text())
