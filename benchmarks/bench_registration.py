@@ -102,12 +102,14 @@ def calibration_model(cfg, views: int) -> CameraModel:
 
 
 def run(quick: bool = False, smoke: bool = False) -> list[Figure]:
-    """``smoke``: 2 views (the fewest the joint camera model takes)."""
+    """``smoke``: 2 views (the fewest the joint camera model takes), the default method and the
+    intensity baseline only."""
+    methods = {m: kw for m, kw in METHODS.items() if not smoke or m in ("sift-demons-depth", "intensity")}
     cfg = load_station(CONFIG)
     world = SimWorld.from_config(cfg)
     n = 2 if smoke else 3 if quick else cfg.capture.views
     angles = np.arange(n) * 360.0 / n
-    names = [*METHODS, JOINT, CALIBRATED, "truth"]
+    names = [*methods, JOINT, CALIBRATED, "truth"]
     rows: dict[str, dict[str, list[float]]] = {m: {"ssim": [], "ssim_own": [], "epe": [], "p90": [], "s": []}
                                                for m in names}
     def score(name: str, reg, prep) -> None:
@@ -123,7 +125,7 @@ def run(quick: bool = False, smoke: bool = False) -> list[Figure]:
         render_s.append(time.perf_counter() - t0)
         rgbd, spec = pair.rgbd, pair.spectral
         prep = None
-        for name, kw in METHODS.items():
+        for name, kw in methods.items():
             try:
                 vr = register_view(rgbd.color, rgbd.depth_mm, spec.cube, spec.wavelengths_nm, rgbd.intrinsics,
                                    spec.intrinsics, **kw)
@@ -143,7 +145,7 @@ def run(quick: bool = False, smoke: bool = False) -> list[Figure]:
         if prep is not None:
             score("truth", truth_registration(pair), prep)
         print(f"view {k:2d} {angle:5.1f} deg: " + "  ".join(
-            f"{m} ssim {rows[m]['ssim'][-1]:.3f} epe {rows[m]['epe'][-1]:.3f}" for m in METHODS), flush=True)
+            f"{m} ssim {rows[m]['ssim'][-1]:.3f} epe {rows[m]['epe'][-1]:.3f}" for m in methods), flush=True)
 
     def record(name: str, regs) -> None:
         for (pair, vr), reg in zip(kept, regs):
@@ -176,7 +178,7 @@ def run(quick: bool = False, smoke: bool = False) -> list[Figure]:
         return float(np.nanmedian(v)) if v.size else float("nan")
 
     print(f"\n{'method':28s} {'SSIM':>7s} {'SSIM own':>8s} {'EPE px':>8s} {'EPE p90':>8s} {'s/pair':>8s} {'failed':>6s}")
-    for m in [*METHODS, JOINT, CALIBRATED]:
+    for m in [*methods, JOINT, CALIBRATED]:
         failed = int(np.sum(~np.isfinite(np.asarray(rows[m]["epe"], float))))
         print(f"{m:28s} {mean(m, 'ssim'):7.3f} {mean(m, 'ssim_own'):8.3f} {mean(m, 'epe'):8.3f} {mean(m, 'p90'):8.3f} "
               f"{med(m, 's'):8.3f} {failed:6d}")
@@ -196,7 +198,7 @@ def run(quick: bool = False, smoke: bool = False) -> list[Figure]:
         Figure("end_point_error_px_single_view_calibrated", mean(CALIBRATED, "epe"), "px"),
         Figure("ssim_truth_mean_same_viewpoint", truth_ssim_same_viewpoint(cfg, angles[:: max(1, n // 3)][:3])),
     ]
-    for m in METHODS:
+    for m in methods:
         if m == main:
             continue
         key = m.replace("-", "_")
