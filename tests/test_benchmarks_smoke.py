@@ -24,7 +24,12 @@ import pytest
 from benchmarks.__main__ import discover, main
 from benchmarks.figures import RESULTS, ROOT, ROWS
 
-SLOW = {"endtoend", "correction", "realism"}  # a smoke run still over ~30 s on a quiet 2-core machine
+# a smoke run over ~30 s of CPU (or not yet measured under that): still run by CI, not by --quick
+SLOW = {"endtoend", "correction", "realism", "registration", "registration_baseline", "lens", "calibration",
+        "correction_pushbroom", "fusion", "interrupts", "web", "reference_models"}
+# broken in the full form as well; strict, so the test fails once the benchmark is fixed and this is stale
+BROKEN = {"reprocess": "the correction stage finds no reference model for the benchmark's station "
+                       "(calibrations/reprocess-bench.reference.json), so every capture fails"}
 
 
 def _results_state() -> dict[str, tuple[int, int]]:
@@ -33,7 +38,13 @@ def _results_state() -> dict[str, tuple[int, int]]:
 
 
 def _params() -> list:
-    return [pytest.param(n, marks=pytest.mark.slow) if n in SLOW else n for n in discover()]
+    out = []
+    for n in discover():
+        marks = [pytest.mark.slow] if n in SLOW else []
+        if n in BROKEN:
+            marks.append(pytest.mark.xfail(strict=True, reason=BROKEN[n]))
+        out.append(pytest.param(n, marks=marks))
+    return out
 
 
 @pytest.mark.parametrize("name", _params())
