@@ -97,6 +97,13 @@ def run(quick: bool = False, smoke: bool = False) -> list[Figure]:
     quick = quick or smoke
     registry = available_stages()
     stages = [s for s in STAGE_CANDIDATES if s in registry]
+    if "correction" in stages:  # fail before the season is made, not after each capture's stages
+        from plantfuse_station.geometry import reference_model_path
+
+        ref = reference_model_path(load_station(CONFIG))
+        if not ref.exists():
+            raise RuntimeError(f"{CONFIG.name}: the correction stage needs the station's reference model, "
+                               f"{ref}: no such file (plantfuse calibrate reference)")
     root = Path(tempfile.mkdtemp(prefix="bench-reprocess-"))
     try:
         captures, cal = make_season(root, n)
