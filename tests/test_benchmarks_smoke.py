@@ -24,7 +24,10 @@ import pytest
 from benchmarks.__main__ import discover, main
 from benchmarks.figures import RESULTS, ROOT, ROWS
 
-# a smoke run over ~30 s of CPU (or not yet measured under that): still run by CI, not by --quick
+# smoke runs measured at over ~30 s of CPU (process and children), or not yet measured: CI still
+# runs them, `scripts/test.sh --quick` does not. Measured (CPU s, load 8-17): sim + serial + lens
+# ~60 together, emulated 9, daemon 13, faults 20, registration_baseline 35, interrupts 40,
+# calibration 48, registration 66 (4 methods; 2 since), web 74, correction 154
 SLOW = {"endtoend", "correction", "realism", "registration", "registration_baseline", "lens", "calibration",
         "correction_pushbroom", "fusion", "interrupts", "web", "reference_models"}
 # broken in the full form as well; strict, so the test fails once the benchmark is fixed and this is stale
