@@ -25,7 +25,7 @@ from benchmarks.__main__ import discover, main
 from benchmarks.figures import RESULTS, ROOT, ROWS
 
 # smoke runs measured at over ~30 s of CPU (process and children), or not yet measured: CI still
-# runs them, `scripts/test.sh --quick` does not. Measured (CPU s, load 8-17): sim + serial + lens
+# runs them, `-m "not slow"` leaves them out. Measured (CPU s, load 8-17): sim + serial + lens
 # ~60 together, emulated 9, daemon 13, faults 20, registration_baseline 35, interrupts 40,
 # calibration 48, registration 66 (4 methods; 2 since), web 74, correction 154
 SLOW = {"endtoend", "correction", "realism", "registration", "registration_baseline", "lens", "calibration",
