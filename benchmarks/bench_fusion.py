@@ -107,7 +107,7 @@ import numpy as np
 from calibration.model import PushbroomCalibration
 from processing.fusion import fuse_pushbroom, FusionOptions
 path, depth_path, cal_path = sys.argv[2], sys.argv[3], sys.argv[4]
-shape = (911, 782, 582)
+shape = (int(sys.argv[5]), 782, 582)
 d = np.load(depth_path)
 from drivers.geometry import PinholeIntrinsics
 intr = PinholeIntrinsics.from_dict(json.loads(str(d["intr"])))
@@ -170,7 +170,7 @@ def _cost(quick: bool, lines: int = 911) -> dict[str, float]:
                  intr=json.dumps(sensor.intrinsics.to_dict()))
         cal.save(Path(tmp) / "cal.json")
         res = subprocess.run([sys.executable, "-c", COST_SCRIPT, str(ROOT), str(cube_path), str(Path(tmp) / "depth.npz"),
-                              str(Path(tmp) / "cal.json")], capture_output=True, text=True, timeout=1200)
+                              str(Path(tmp) / "cal.json"), str(shape[0])], capture_output=True, text=True, timeout=1200)
         if res.returncode != 0:
             raise RuntimeError(f"cost subprocess failed:\n{res.stderr}")
         r = json.loads(res.stdout.strip().splitlines()[-1])
