@@ -27,9 +27,10 @@ from benchmarks.figures import RESULTS, ROOT, ROWS
 # smoke runs measured at over ~30 s of CPU (process and children), or not yet measured: CI still
 # runs them, `-m "not slow"` leaves them out. Measured (CPU s, load 8-17): sim + serial + lens
 # ~60 together, emulated 9, daemon 13, faults 20, registration_baseline 35, interrupts 40,
-# correction_pushbroom 26, calibration 48, registration 66 (4 methods; 2 since), web 74, correction 154
+# fusion 22, correction_pushbroom 26, calibration 48, registration 66 (4 methods; 2 since), web 74,
+# correction 154, reference_models > 140
 SLOW = {"endtoend", "correction", "realism", "registration", "registration_baseline", "lens", "calibration",
-        "fusion", "interrupts", "web", "reference_models"}
+        "interrupts", "web", "reference_models"}
 # broken in the full form as well; strict, so the test fails once the benchmark is fixed and this is stale
 BROKEN = {"reprocess": "the correction stage finds no reference model for the benchmark's station "
                        "(calibrations/reprocess-bench.reference.json), so every capture fails"}
