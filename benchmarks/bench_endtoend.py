@@ -41,7 +41,7 @@ reference`` every 14th of the 70 reference-rig positions and 40 epochs on the pu
 position is a scan), every 2nd and 80 epochs on the snapshot (the correction figures do depend on
 the reference model: on the same captures, 5 positions / 40 epochs gave 71.0 % RMSE reduction,
 35 / 80 gave 79.1 %). ``--quick``: 2 plants, every 35th rig position, 20 epochs. ``smoke``: the
-realistic stations only, 1 plant, 20 bands, 2 views, 8 target views, 6 target poses, every 35th rig
+realistic stations only, 2 plants (an R2 across plants needs two), 2 views, 8 target views, 6 target poses, every 35th rig
 position, 3 epochs; its log and run records stay in the work folder.
 """
 
@@ -262,7 +262,7 @@ def run(quick: bool = False, families: tuple[str, ...] | None = None, smoke: boo
     import json
 
     if smoke:
-        sizes = Sizes(plants=1, pushbroom_bands=20, snapshot_views=2, intrinsics_views=8, registration_target_poses=6,
+        sizes = Sizes(plants=2, snapshot_views=2, intrinsics_views=8, registration_target_poses=6,
                       reference_stride=35, reference_epochs=3, snapshot_reference_stride=35, snapshot_reference_epochs=3)
     elif quick:
         sizes = Sizes(plants=2, reference_stride=35, reference_epochs=20, snapshot_reference_stride=35,
