@@ -88,13 +88,22 @@ def large_capture_memory(root: Path, stages: list[str]) -> list[Figure]:
             Figure("reprocess_large_extra_rss_ratio_to_cube", (r.peak_rss_mb - idle) / cube_mb, "x")]
 
 
-def run(quick: bool = False) -> list[Figure]:
+def run(quick: bool = False, smoke: bool = False) -> list[Figure]:
+    """``smoke``: 2 captures, no memory run."""
     from plantfuse_station.stages.pipeline import available_stages
     from plantfuse_station.recordings.reprocess import reprocess
 
-    n = 4 if quick else 16
+    n = 2 if smoke else 4 if quick else 16
+    quick = quick or smoke
     registry = available_stages()
     stages = [s for s in STAGE_CANDIDATES if s in registry]
+    if "correction" in stages:  # fail before the season is made, not after each capture's stages
+        from plantfuse_station.geometry import reference_model_path
+
+        ref = reference_model_path(load_station(CONFIG))
+        if not ref.exists():
+            raise RuntimeError(f"{CONFIG.name}: the correction stage needs the station's reference model, "
+                               f"{ref}: no such file (plantfuse calibrate reference)")
     root = Path(tempfile.mkdtemp(prefix="bench-reprocess-"))
     try:
         captures, cal = make_season(root, n)
