@@ -53,10 +53,11 @@ def variant(rng: np.random.Generator) -> tuple[dict, dict]:
                   "rate_hz": round(rate, 1)}
 
 
-def run(quick: bool = False) -> list[Figure]:
+def run(quick: bool = False, smoke: bool = False) -> list[Figure]:
+    """``smoke``: 2 variants (the form CI can run), ``quick``: 3."""
     rng = np.random.default_rng(24)
     ok, f_err, depth_err, d2c_err, inside, total = 0, [], [], [], 0, 0
-    n = 3 if quick else VARIANTS
+    n = 2 if smoke else 3 if quick else VARIANTS
     for k in range(n):
         data, desc = variant(rng)
         cfg = parse_station(data, str(SMALL))

@@ -117,10 +117,12 @@ def figures(rows: list[dict], prefix: str) -> list[Figure]:
     ]
 
 
-def run(quick: bool = False) -> list[Figure]:
+def run(quick: bool = False, smoke: bool = False) -> list[Figure]:
+    """``smoke``: one plant per station variant, ``quick``: two."""
     out: list[Figure] = []
     for variant in ("ideal", "real", "ship"):
         cfg = station(variant)
-        rows = [row for pid in PLANTS[:2 if quick else len(PLANTS)] for row in score_plant(cfg, pid)]
+        count = 1 if smoke else 2 if quick else len(PLANTS)
+        rows = [row for pid in PLANTS[:count] for row in score_plant(cfg, pid)]
         out += figures(rows, variant)
     return out

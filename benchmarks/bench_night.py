@@ -198,7 +198,9 @@ def _events(night: _Night, env: dict[str, str]) -> list[tuple[str, int, int, str
     return out
 
 
-def run(quick: bool = False) -> list[Figure]:
+def run(quick: bool = False, smoke: bool = False) -> list[Figure]:
+    """One night (its schedule is already minutes of wall clock: ``quick`` and ``smoke`` run the
+    same night)."""
     work = Path(tempfile.mkdtemp(prefix="night-"))
     disk = work / "disk"
     full_disk = _mount(disk)

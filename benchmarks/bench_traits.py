@@ -152,8 +152,8 @@ def _family_job(family: str, work: Path, sizes: TraitsSizes, part: Path) -> None
         part.write_text(json.dumps(doc, default=float))
 
 
-def run(quick: bool = False, results_dir: Path | None = None, families: tuple[str, ...] = ("pushbroom", "snapshot")
-        ) -> list[Figure]:
+def run(quick: bool = False, results_dir: Path | None = None, families: tuple[str, ...] = ("pushbroom", "snapshot"),
+        smoke: bool = False) -> list[Figure]:
     """The families, each in its own process (two cores), figures returned; ``traits.leaves.json``
     (every scored leaf and plant), ``traits.log`` (the CLI calibrations' output) and the two PNGs
     in ``results_dir`` (default benchmarks/results). ``PLANTFUSE_TRAITS_PLANTS`` sets the plant
@@ -162,7 +162,9 @@ def run(quick: bool = False, results_dir: Path | None = None, families: tuple[st
 
     from benchmarks import traits_score as score
 
-    sizes = QUICK if quick else TraitsSizes()
+    sizes = QUICK if quick or smoke else TraitsSizes()
+    if smoke and results_dir is None:  # never over the committed results
+        results_dir = Path(tempfile.mkdtemp(prefix="traits-smoke-"))
     if os.environ.get("PLANTFUSE_TRAITS_PLANTS"):
         sizes = replace(sizes, plants=int(os.environ["PLANTFUSE_TRAITS_PLANTS"]))
     results = Path(results_dir) if results_dir is not None else RESULTS

@@ -41,10 +41,28 @@ def _results_state() -> dict[str, tuple[int, int]]:
             for p in RESULTS.rglob("*") if p.is_file()}
 
 
+# smoke forms too heavy for CI's budget on this 2-core machine (minutes of CPU each, or minutes of
+# wall clock by design: the night runs a schedule on the wall clock): run them with
+# PLANTFUSE_BENCH_SMOKE=all; every benchmark's smoke form is still checked to exist, in CI too
+HEAVY = SLOW | {"traits", "night", "leaf_geometry", "calibration_robustness"}
+RUN_HEAVY = os.environ.get("PLANTFUSE_BENCH_SMOKE", "") == "all"
+
+
+@pytest.mark.parametrize("name", discover())
+def test_every_benchmark_has_a_smoke_form(name: str) -> None:
+    mod = importlib.import_module(f"benchmarks.bench_{name}")
+    assert "smoke" in inspect.signature(mod.run).parameters, (
+        f"benchmarks/bench_{name}.py: run() has no smoke form (a `smoke: bool = False` parameter "
+        "that shrinks the run to seconds)")
+
+
 def _params() -> list:
     out = []
     for n in discover():
         marks = [pytest.mark.slow] if n in SLOW else []
+        if n in HEAVY and not RUN_HEAVY:
+            marks.append(pytest.mark.skip(reason=f"the {n} smoke form is over CI's budget here; "
+                                                 "PLANTFUSE_BENCH_SMOKE=all runs it"))
         if n in BROKEN:
             marks.append(pytest.mark.xfail(strict=True, reason=BROKEN[n]))
         out.append(pytest.param(n, marks=marks))
