@@ -38,10 +38,7 @@ def variant(rng: np.random.Generator) -> tuple[dict, dict]:
     lens = float(rng.uniform(0.9, 1.1))
     rate = float(rng.uniform(20.0, 100.0))
     x, y, z = lc["pose"]["position_mm"]
-    lc["pose"] = {
-        "position_mm": [x, y, z + lift],
-        "rotation_deg": [rx + turn[0], ry + turn[1], rz + turn[2]],
-    }
+    lc["pose"] = {"position_mm": [x, y, z + lift], "rotation_deg": [rx + turn[0], ry + turn[1], rz + turn[2]]}
     lc["optics"]["focal_length_px"] = lc["optics"]["focal_length_px"] * lens
     lc["frame_rate_hz"] = rate
     # 400 pixels (not the small station's 300): the 240 px gauge stays in view with the camera turned
@@ -52,12 +49,8 @@ def variant(rng: np.random.Generator) -> tuple[dict, dict]:
     data["capture"]["scan_start_mm"], data["capture"]["scan_end_mm"] = -60.0, 320.0
     lc["optics"]["principal_point_px"] = lc["optics"]["principal_point_px"] + 50.0
     lc["integration_ms"] = min(float(lc["integration_ms"]), 900.0 / rate)
-    return data, {
-        "turn_deg": turn.round(2).tolist(),
-        "lift_mm": round(lift, 1),
-        "lens": round(lens, 3),
-        "rate_hz": round(rate, 1),
-    }
+    return data, {"turn_deg": turn.round(2).tolist(), "lift_mm": round(lift, 1), "lens": round(lens, 3),
+                  "rate_hz": round(rate, 1)}
 
 
 def run(quick: bool = False, smoke: bool = False) -> list[Figure]:
@@ -75,46 +68,28 @@ def run(quick: bool = False, smoke: bool = False) -> list[Figure]:
             continue
         ok += 1
         t = station_truth(cfg)
-        f_true, cv_true = (
-            t.line_camera_optics.focal_length_px,
-            t.line_camera_optics.principal_point_px,
-        )
+        f_true, cv_true = t.line_camera_optics.focal_length_px, t.line_camera_optics.principal_point_px
         d2c = t.line_camera_pose.inverse().compose(t.depth_pose)
         f_err.append(abs(cal.focal_length_px / f_true - 1) * 100)
-        depth_err.append(
-            float(np.linalg.norm(cal.depth_pose_station.translation - t.depth_pose.translation))
-        )
+        depth_err.append(float(np.linalg.norm(cal.depth_pose_station.translation - t.depth_pose.translation)))
         d2c_err.append(float(np.linalg.norm(cal.depth_to_camera.translation - d2c.translation)))
         u = cal.uncertainty
-        errs = np.concatenate(
-            [
-                [cal.focal_length_px - f_true, cal.principal_point_px - cv_true],
-                cal.camera_pose_station.translation - t.line_camera_pose.translation,
-                cal.depth_pose_station.translation - t.depth_pose.translation,
-            ]
-        )
-        sds = np.concatenate(
-            [
-                [u["focal_length_px"], u["principal_point_px"]],
-                u["camera_centre_mm"],
-                u["depth_translation_mm"],
-            ]
-        )
+        errs = np.concatenate([[cal.focal_length_px - f_true, cal.principal_point_px - cv_true],
+                               cal.camera_pose_station.translation - t.line_camera_pose.translation,
+                               cal.depth_pose_station.translation - t.depth_pose.translation])
+        sds = np.concatenate([[u["focal_length_px"], u["principal_point_px"]], u["camera_centre_mm"],
+                              u["depth_translation_mm"]])
         inside += int((np.abs(errs) <= 1.96 * sds).sum())
         total += len(errs)
-        print(
-            f"variant {k} {desc}: f {f_err[-1]:.3f} %, depth pose {depth_err[-1]:.2f} mm, "
-            f"depth->camera {d2c_err[-1]:.2f} mm, |err|/sigma {np.round(np.abs(errs) / sds, 1).tolist()}"
-        )
+        print(f"variant {k} {desc}: f {f_err[-1]:.3f} %, depth pose {depth_err[-1]:.2f} mm, "
+              f"depth->camera {d2c_err[-1]:.2f} mm, |err|/sigma {np.round(np.abs(errs) / sds, 1).tolist()}")
 
     def p95(a: list[float]) -> float:
         return float(np.percentile(a, 95)) if a else float("nan")
 
-    return [
-        Figure("variants", float(n)),
-        Figure("pushbroom_success_fraction", ok / max(n, 1)),
-        Figure("focal_length_error_pct_p95", p95(f_err), "%"),
-        Figure("depth_pose_error_mm_p95", p95(depth_err), "mm"),
-        Figure("depth_to_camera_error_mm_p95", p95(d2c_err), "mm"),
-        Figure("coverage_95pct_interval", inside / max(total, 1)),
-    ]
+    return [Figure("variants", float(n)),
+            Figure("pushbroom_success_fraction", ok / max(n, 1)),
+            Figure("focal_length_error_pct_p95", p95(f_err), "%"),
+            Figure("depth_pose_error_mm_p95", p95(depth_err), "mm"),
+            Figure("depth_to_camera_error_mm_p95", p95(d2c_err), "mm"),
+            Figure("coverage_95pct_interval", inside / max(total, 1))]

@@ -76,9 +76,7 @@ def _mount(path: Path) -> bool:
     path.mkdir(parents=True, exist_ok=True)
     if os.geteuid() != 0:
         return False
-    r = subprocess.run(
-        ["mount", "-t", "tmpfs", "-o", f"size={DISK_MB}m", "tmpfs", str(path)], capture_output=True
-    )
+    r = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={DISK_MB}m", "tmpfs", str(path)], capture_output=True)
     return r.returncode == 0
 
 
@@ -92,14 +90,8 @@ def _station_file(work: Path) -> Path:
 
 
 def _cli(args: list[str], env: dict[str, str]) -> tuple[int, str]:
-    r = subprocess.run(
-        [sys.executable, "-m", "plantfuse_station.cli", *args],
-        capture_output=True,
-        text=True,
-        env=env,
-        timeout=300,
-        cwd=ROOT,
-    )
+    r = subprocess.run([sys.executable, "-m", "plantfuse_station.cli", *args], capture_output=True, text=True,
+                       env=env, timeout=300, cwd=ROOT)
     return r.returncode, r.stdout + r.stderr
 
 
@@ -112,9 +104,7 @@ def _file_counts(mcap: Path) -> tuple[int, int, dict[str, bool]]:
     lines, lamps, outcome = 0, {}, {}
     with open(mcap, "rb") as f:
         reader = make_reader(f)
-        for _, channel, message in reader.iter_messages(
-            topics=[schemas.TOPIC_LINE, schemas.TOPIC_LIGHTS]
-        ):
+        for _, channel, message in reader.iter_messages(topics=[schemas.TOPIC_LINE, schemas.TOPIC_LIGHTS]):
             if channel.topic == schemas.TOPIC_LINE:
                 lines += 1
             else:
@@ -144,33 +134,16 @@ class _Night:
 
         class Filler(DaemonObserver):
             def on_progress(self, plant_id, phase, fraction, detail):
-                if (
-                    night.full_disk
-                    and night.filler is None
-                    and phase == "scan"
-                    and fraction > 0.5
-                    and night.daemon.stats.scheduled >= 1
-                    and plant_id.startswith("N-")
-                ):
+                if night.full_disk and night.filler is None and phase == "scan" and fraction > 0.5 \
+                        and night.daemon.stats.scheduled >= 1 and plant_id.startswith("N-"):
                     night.filler = _fill_disk(night.disk)
                     time.sleep(0.3)  # the recorder's next flush meets the full disk
 
-        schedule = Schedule.model_validate(
-            {
-                "timezone": "UTC",
-                "max_wait_s": SLOT_S,
-                "overlap": "skip",
-                "entries": [{"name": "night", "every": SLOT_S, "plants": ["N-01"]}],
-                "retry": {"attempts": 1},
-            }
-        )
-        self.daemon = Daemon(
-            load_station(self.station_file),
-            schedule,
-            out_dir=disk,
-            until_ns=time.time_ns() + int(NIGHT_S * 1e9),
-            observers=[Filler()],
-        )
+        schedule = Schedule.model_validate({"timezone": "UTC", "max_wait_s": SLOT_S, "overlap": "skip",
+                                            "entries": [{"name": "night", "every": SLOT_S,
+                                                         "plants": ["N-01"]}], "retry": {"attempts": 1}})
+        self.daemon = Daemon(load_station(self.station_file), schedule, out_dir=disk,
+                             until_ns=time.time_ns() + int(NIGHT_S * 1e9), observers=[Filler()])
         self.code: int | None = None
         self.thread = threading.Thread(target=self._main, daemon=True)
 
@@ -216,33 +189,11 @@ def _events(night: _Night, env: dict[str, str]) -> list[tuple[str, int, int, str
     out = []
     code, text = _cli(["run", "--config", str(night.station_file), "--out", str(night.disk)], env)
     out.append(("second daemon", code, 9, text))
-    code, text = _cli(
-        [
-            "capture",
-            "--config",
-            str(night.station_file),
-            "--plant",
-            "M-01",
-            "--no-process",
-            "--no-progress",
-        ],
-        env,
-    )
+    code, text = _cli(["capture", "--config", str(night.station_file), "--plant", "M-01", "--no-process",
+                       "--no-progress"], env)
     out.append(("capture through the daemon", code, 0, text))
-    code, text = _cli(
-        [
-            "capture",
-            "--config",
-            str(night.station_file),
-            "--plant",
-            "M-02",
-            "--no-process",
-            "--no-progress",
-            "--socket",
-            str(night.disk / "not-the-daemon.sock"),
-        ],
-        env,
-    )
+    code, text = _cli(["capture", "--config", str(night.station_file), "--plant", "M-02", "--no-process",
+                       "--no-progress", "--socket", str(night.disk / "not-the-daemon.sock")], env)
     out.append(("capture beside the daemon", code, 9, text))
     return out
 
@@ -263,9 +214,7 @@ def run(quick: bool = False, smoke: bool = False) -> list[Figure]:
         night.thread.start()
         commands = _events(night, env)
         if full_disk:  # room again once the paused daemon has skipped a slot
-            night.wait_for(
-                lambda: night.filler is not None and night.daemon.stats.skipped > 0, NIGHT_S
-            )
+            night.wait_for(lambda: night.filler is not None and night.daemon.stats.skipped > 0, NIGHT_S)
             if night.filler is not None:
                 night.filler.unlink()
         night.thread.join(NIGHT_S + 300)
@@ -277,21 +226,14 @@ def run(quick: bool = False, smoke: bool = False) -> list[Figure]:
             subprocess.run(["umount", "-l", str(disk)], capture_output=True)
 
 
-def _score(
-    night: _Night, commands, tee: _Tee, tracebacks: _Tracebacks, full_disk: bool
-) -> list[Figure]:
+def _score(night: _Night, commands, tee: _Tee, tracebacks: _Tracebacks, full_disk: bool) -> list[Figure]:
     d = night.daemon
     hist = list(d.history)
     scheduled = sum(1 for h in hist if h["source"] != "manual") + len(d.skipped) + d.stats.missed
     failed = [h for h in hist if h["outcome"] != "completed"]
-    explained = sum(1 for h in failed if h.get("reason")) + sum(
-        1 for s in d.skipped if s.get("reason")
-    )
-    explained += sum(
-        1
-        for _, code, want, text in commands
-        if want != 0 and code == want and len([ln for ln in text.splitlines() if ln.strip()]) == 1
-    )
+    explained = sum(1 for h in failed if h.get("reason")) + sum(1 for s in d.skipped if s.get("reason"))
+    explained += sum(1 for _, code, want, text in commands
+                     if want != 0 and code == want and len([ln for ln in text.splitlines() if ln.strip()]) == 1)
     failures = len(failed) + len(d.skipped) + sum(1 for _, _, want, _ in commands if want != 0)
     lost = lamps_on = 0
     for mcap in sorted(night.disk.glob("*.mcap")):
@@ -303,22 +245,12 @@ def _score(
     n_tb = sum(text.count("Traceback") for _, _, _, text in commands)
     n_tb += "".join(tee.text).count("--- Logging error ---") + tracebacks.count
     for what, code, want, text in commands:
-        print(
-            f"  {what}: exit {code} (want {want}): {text.strip().splitlines()[-1] if text.strip() else ''}"
-        )
+        print(f"  {what}: exit {code} (want {want}): {text.strip().splitlines()[-1] if text.strip() else ''}")
     for h in failed:
         print(f"  {h['plant_id']} {h['source']}: {h['outcome']}: {h['reason']}")
-    return [
-        Figure("captures_scheduled", scheduled),
-        Figure("captures_completed", d.stats.completed),
-        Figure("failures", failures),
-        Figure("failures_explained", explained),
-        Figure("tracebacks", n_tb),
-        Figure("lamps_left_on", lamps_on),
-        Figure("lines_lost_recorded", lost),
-        Figure(
-            "disk_full_tested",
-            int(full_disk and any(h.get("reason", "").startswith("disk full") for h in hist)),
-        ),
-        Figure("daemon_exit_code", night.code if night.code is not None else -1),
-    ]
+    return [Figure("captures_scheduled", scheduled), Figure("captures_completed", d.stats.completed),
+            Figure("failures", failures), Figure("failures_explained", explained), Figure("tracebacks", n_tb),
+            Figure("lamps_left_on", lamps_on), Figure("lines_lost_recorded", lost),
+            Figure("disk_full_tested", int(full_disk and any(h.get("reason", "").startswith("disk full")
+                                                             for h in hist))),
+            Figure("daemon_exit_code", night.code if night.code is not None else -1)]

@@ -19,19 +19,8 @@ from scipy.spatial.transform import Rotation
 from drivers.geometry import PinholeIntrinsics
 
 from . import corners as cr
-from .fit import (
-    GaugeFit,
-    RigidFit,
-    axis_aligned,
-    compose,
-    fit_line_camera,
-    fit_rigid,
-    robust_inliers,
-    scan_step,
-    stage_position_of_u,
-    summarise,
-    u_of_stage_position,
-)
+from .fit import (GaugeFit, RigidFit, axis_aligned, compose, fit_line_camera, fit_rigid, robust_inliers, scan_step,
+                  stage_position_of_u, summarise, u_of_stage_position)
 from .gauge import PLANES, Gauge
 from .model import CalibrationError
 
@@ -82,10 +71,8 @@ def cube_corners(cube: np.ndarray, line_positions_mm: np.ndarray, gauge: Gauge) 
             f"only the {PLANES[int(np.argmax(found))]} plane's corners were identified ({found.max()}; "
             f"{'; '.join(hyps[0].notes) or 'none on the other plane'}); the corners found span pixels "
             f"{lo[1]:.0f}-{hi[1]:.0f} of {pixels} and lines {lo[0]:.0f}-{hi[0]:.0f} of {lines}"
-            + (f" ({', '.join(edge)})" if edge else "")
-            + ": the whole gauge, both boards, must be in the camera's "
-            "view and the scan"
-        )
+            + (f" ({', '.join(edge)})" if edge else "") + ": the whole gauge, both boards, must be in the camera's "
+            "view and the scan")
     return hyps[0]
 
 
@@ -94,40 +81,24 @@ def ambiguity_message(hyps: list[cr.GaugeCorners]) -> str:
     parts = []
     for h in hyps[1:]:
         sym = cr.symmetry_between(hyps[0].orientation, h.orientation)
-        parts.append(
-            f"{sym} (score {h.score:g}; separated by {cr.SEPARATED_BY.get(sym, 'no feature of the gauge')})"
-        )
-    return (
-        f"the gauge's orientation in the cube is ambiguous ({len(hyps)} equally good identifications, "
-        f"score {hyps[0].score:g}, related by "
-        + "; ".join(parts)
-        + "): the corners seen do not show "
-        "what separates them; make sure the whole gauge, both boards, is in the scan"
-    )
+        parts.append(f"{sym} (score {h.score:g}; separated by {cr.SEPARATED_BY.get(sym, 'no feature of the gauge')})")
+    return (f"the gauge's orientation in the cube is ambiguous ({len(hyps)} equally good identifications, "
+            f"score {hyps[0].score:g}, related by " + "; ".join(parts) + "): the corners seen do not show "
+            "what separates them; make sure the whole gauge, both boards, is in the scan")
 
 
-def _depth_hypotheses(
-    depth_mm: np.ndarray, amplitude: np.ndarray, gauge: Gauge
-) -> tuple[cr.Lattice, list]:
+def _depth_hypotheses(depth_mm: np.ndarray, amplitude: np.ndarray, gauge: Gauge) -> tuple[cr.Lattice, list]:
     lat = cr.find_lattice(amplitude, depth_mm=depth_mm)
     return lat, cr.identify(lat, gauge, proper=True)
 
 
-def _complete(
-    lat: cr.Lattice,
-    gc: cr.GaugeCorners,
-    predicted: np.ndarray,
-    ij: np.ndarray,
-    plane: np.ndarray,
-    tol: float = 0.3,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _complete(lat: cr.Lattice, gc: cr.GaugeCorners, predicted: np.ndarray, ij: np.ndarray, plane: np.ndarray,
+              tol: float = 0.3) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """All lattice corners within ``tol`` squares of a predicted gauge corner (nearest, one to
     one) whose polarity is the one the gauge corner must show (its square colours)."""
     tree = cKDTree(lat.rc)
     dist, idx = tree.query(predicted, k=1)
-    ok = (dist < tol * lat.spacing_px) & (
-        lat.polarity[idx] == cr._expected_polarity(gc.orientation, ij)
-    )
+    ok = (dist < tol * lat.spacing_px) & (lat.polarity[idx] == cr._expected_polarity(gc.orientation, ij))
     # one image corner per gauge corner and vice versa
     order = np.argsort(dist)
     used: set[int] = set()
@@ -139,15 +110,9 @@ def _complete(
     return lat.rc[idx[keep]], ij[keep], plane[keep]
 
 
-def depth_corners(
-    depth_mm: np.ndarray,
-    amplitude: np.ndarray,
-    intrinsics: PinholeIntrinsics,
-    gauge: Gauge,
-    stage_position_mm: float,
-    camera_rotation: np.ndarray | None = None,
-    rotation_fixed: bool = False,
-) -> tuple[DepthCorners, RigidFit]:
+def depth_corners(depth_mm: np.ndarray, amplitude: np.ndarray, intrinsics: PinholeIntrinsics, gauge: Gauge,
+                  stage_position_mm: float, camera_rotation: np.ndarray | None = None,
+                  rotation_fixed: bool = False) -> tuple[DepthCorners, RigidFit]:
     """Gauge corners in the ToF IR image with their 3-D points, and the depth pose.
 
     The gauge looks the same after a half turn; a pinhole view cannot tell the two apart. Of
@@ -156,15 +121,11 @@ def depth_corners(
     predicting every gauge corner from its pose and matching the lattice (this also finds
     corners whose component was too small or ambiguous to place on its own)."""
     if amplitude is None:
-        raise CalibrationError(
-            "the depth frame has no IR amplitude image; the gauge corners cannot be found"
-        )
+        raise CalibrationError("the depth frame has no IR amplitude image; the gauge corners cannot be found")
     lat, hyps = _depth_hypotheses(depth_mm, amplitude, gauge)
     radius = max(2.0, 0.45 * lat.spacing_px)
     all_ij = np.concatenate([gauge.lattice_ids(p) for p in PLANES])
-    all_plane = np.concatenate(
-        [np.full(len(gauge.lattice_ids(p)), k) for k, p in enumerate(PLANES)]
-    )
+    all_plane = np.concatenate([np.full(len(gauge.lattice_ids(p)), k) for k, p in enumerate(PLANES)])
     candidates: list[tuple[float, DepthCorners, RigidFit]] = []
     for h in hyps:
         rc, ij, plane = h.rc, h.ij, h.plane
@@ -173,26 +134,20 @@ def depth_corners(
         for _ in range(2):
             xyz, ok = cr.depth_points_at(depth_mm, intrinsics, rc, radius)
             if ok.sum() < 6:
-                raise CalibrationError(
-                    f"only {ok.sum()} gauge corners have valid depth around them"
-                )
+                raise CalibrationError(f"only {ok.sum()} gauge corners have valid depth around them")
             g_station = gauge.points_mm(ij[ok], plane[ok]) - stage_position_mm * EY
             rot = None
             if rotation_fixed and rig is not None:
                 rot = axis_aligned(rig.pose.rotation)
             rig = fit_rigid(xyz[ok], g_station, rotation=rot)
             # predict every gauge corner and take what the lattice offers
-            pts = rig.pose.inverse().apply(
-                gauge.points_mm(all_ij, all_plane) - stage_position_mm * EY
-            )
+            pts = rig.pose.inverse().apply(gauge.points_mm(all_ij, all_plane) - stage_position_mm * EY)
             front = pts[:, 2] > 0
             pred = intrinsics.project(pts[front])[:, ::-1]
             rc, ij, plane = _complete(lat, h, pred, all_ij[front], all_plane[front])
         assert rig is not None  # the loop above runs twice and fits it each time
         if len(rc) < 0.5 * len(h.rc):
-            notes.append(
-                f"orientation {h.orientation.tolist()} rejected: its pose predicts only {len(rc)} corners"
-            )
+            notes.append(f"orientation {h.orientation.tolist()} rejected: its pose predicts only {len(rc)} corners")
             continue
         xyz, ok = cr.depth_points_at(depth_mm, intrinsics, rc, radius)
         g_station = gauge.points_mm(ij[ok], plane[ok]) - stage_position_mm * EY
@@ -200,9 +155,7 @@ def depth_corners(
         rig = fit_rigid(xyz[ok], g_station, rotation=rot)
         angle = np.nan
         if camera_rotation is not None:
-            angle = float(
-                np.degrees(Rotation.from_matrix(camera_rotation.T @ rig.pose.rotation).magnitude())
-            )
+            angle = float(np.degrees(Rotation.from_matrix(camera_rotation.T @ rig.pose.rotation).magnitude()))
         candidates.append((angle, DepthCorners(rc[ok], ij[ok], plane[ok], xyz[ok], notes), rig))
     if not candidates:
         raise CalibrationError("the gauge could not be identified in the depth sensor's IR image")
@@ -210,46 +163,25 @@ def depth_corners(
     if len(candidates) > 1:
         candidates[0][1].notes.append(
             f"half-turn ambiguity resolved by sensor alignment: {candidates[0][0]:.1f} deg from the line camera "
-            f"against {candidates[1][0]:.1f} deg"
-        )
+            f"against {candidates[1][0]:.1f} deg")
     return candidates[0][1], candidates[0][2]
 
 
-def calibrate_gauge(
-    cube: np.ndarray,
-    line_positions_mm: np.ndarray,
-    depth_mm: np.ndarray,
-    amplitude: np.ndarray,
-    depth_intrinsics: PinholeIntrinsics,
-    depth_stage_position_mm: float,
-    gauge: Gauge,
-    station_id: str,
-    model: str = "full",
-    distortion: bool = True,
-) -> GaugeFit:
+def calibrate_gauge(cube: np.ndarray, line_positions_mm: np.ndarray, depth_mm: np.ndarray,
+                    amplitude: np.ndarray, depth_intrinsics: PinholeIntrinsics, depth_stage_position_mm: float,
+                    gauge: Gauge, station_id: str, model: str = "full", distortion: bool = True) -> GaugeFit:
     """The whole gauge calibration (000_..., section 2.3 and 3.1): corners, fits, residuals;
     ``distortion`` fits the lens's across-track distortion too (:func:`fit_line_camera`)."""
     pos = np.asarray(line_positions_mm, float)
     if cube.shape[0] != len(pos):
-        raise CalibrationError(
-            f"the cube has {cube.shape[0]} lines but {len(pos)} recorded line positions"
-        )
+        raise CalibrationError(f"the cube has {cube.shape[0]} lines but {len(pos)} recorded line positions")
     if depth_mm.shape != amplitude.shape:
-        raise CalibrationError(
-            f"depth {depth_mm.shape} and amplitude {amplitude.shape} images differ in shape"
-        )
+        raise CalibrationError(f"depth {depth_mm.shape} and amplitude {amplitude.shape} images differ in shape")
     cc = cube_corners(cube, pos, gauge)
     g = gauge.points_mm(cc.ij, cc.plane)
     cam = fit_line_camera(cc.rc[:, 0], cc.rc[:, 1], g, pos, model=model, distortion=distortion)
-    dc, rig = depth_corners(
-        depth_mm,
-        amplitude,
-        depth_intrinsics,
-        gauge,
-        depth_stage_position_mm,
-        camera_rotation=cam.pose.rotation,
-        rotation_fixed=(model == "axis_aligned"),
-    )
+    dc, rig = depth_corners(depth_mm, amplitude, depth_intrinsics, gauge, depth_stage_position_mm,
+                            camera_rotation=cam.pose.rotation, rotation_fixed=(model == "axis_aligned"))
     cal = compose(cam, rig, cube.shape[1], scan_step(pos), station_id, depth_intrinsics)
     # fusion residuals: depth-measured corners through the calibrated model into the cube
     key_c = {(int(i), int(j), int(p)): k for k, ((i, j), p) in enumerate(zip(cc.ij, cc.plane))}
@@ -260,39 +192,19 @@ def calibrate_gauge(
     rows = []
     fu, fv = [], []
     for key, k in sorted(key_c.items()):
-        row = {
-            "plane": PLANES[key[2]],
-            "i": key[0],
-            "j": key[1],
-            "u": float(cc.rc[k, 0]),
-            "v": float(cc.rc[k, 1]),
-            "camera_du": float(cam.residual_u[k]),
-            "camera_dv": float(cam.residual_v[k]),
-            "camera_inlier": bool(cam.inlier[k]),
-            "du": None,
-            "dv": None,
-            "inlier": False,
-        }
+        row = {"plane": PLANES[key[2]], "i": key[0], "j": key[1], "u": float(cc.rc[k, 0]), "v": float(cc.rc[k, 1]),
+               "camera_du": float(cam.residual_u[k]), "camera_dv": float(cam.residual_v[k]),
+               "camera_inlier": bool(cam.inlier[k]), "du": None, "dv": None, "inlier": False}
         d = key_d.get(key)
         if d is not None and np.isfinite(u_pred[d]):
-            row.update(
-                {
-                    "x_mm": float(dc.xyz[d, 0]),
-                    "y_mm": float(dc.xyz[d, 1]),
-                    "z_mm": float(dc.xyz[d, 2]),
-                    "du": float(cc.rc[k, 0] - u_pred[d]),
-                    "dv": float(cc.rc[k, 1] - v_pred[d]),
-                    "ddepth_mm": float(rig_res[d]),
-                    "depth_inlier": bool(rig.inlier[d]),
-                }
-            )
+            row.update({"x_mm": float(dc.xyz[d, 0]), "y_mm": float(dc.xyz[d, 1]), "z_mm": float(dc.xyz[d, 2]),
+                        "du": float(cc.rc[k, 0] - u_pred[d]), "dv": float(cc.rc[k, 1] - v_pred[d]),
+                        "ddepth_mm": float(rig_res[d]), "depth_inlier": bool(rig.inlier[d])})
             fu.append(row["du"])
             fv.append(row["dv"])
         rows.append(row)
     if len(fu) < 6:
-        raise CalibrationError(
-            f"only {len(fu)} gauge corners were found in both the cube and the depth image"
-        )
+        raise CalibrationError(f"only {len(fu)} gauge corners were found in both the cube and the depth image")
     fused = [row for row in rows if row["du"] is not None]
     agree = robust_inliers(np.array(fu), np.array(fv))
     for row, ok in zip(fused, agree):

@@ -50,22 +50,14 @@ def _rot_sd_deg(poses: list[Pose], ref: Pose) -> list[float]:
     return [float(x) for x in np.degrees(rv.std(0))]
 
 
-def gauge_uncertainty(
-    cam: LineCameraFit,
-    depth_src: np.ndarray,
-    depth_dst: np.ndarray,
-    depth_pose: Pose,
-    samples: int = 200,
-    seed: int = 0,
-) -> dict[str, Any]:
+def gauge_uncertainty(cam: LineCameraFit, depth_src: np.ndarray, depth_dst: np.ndarray, depth_pose: Pose,
+                      samples: int = 200, seed: int = 0) -> dict[str, Any]:
     """Standard uncertainties (1 sigma) of the gauge calibration's quantities, in the units of the
     calibration file (px, mm, degrees; rotations as the spread of small rotation vectors)."""
-    out: dict[str, Any] = {
-        "method": "camera: least-squares covariance inv(J^T J) s^2; depth pose: bootstrap of "
-        f"the rigid fit over {len(depth_src)} corners ({samples} resamplings); "
-        "depth_to_camera: Monte Carlo of the two",
-        "samples": samples,
-    }
+    out: dict[str, Any] = {"method": "camera: least-squares covariance inv(J^T J) s^2; depth pose: bootstrap of "
+                                     f"the rigid fit over {len(depth_src)} corners ({samples} resamplings); "
+                                     "depth_to_camera: Monte Carlo of the two",
+                           "samples": samples}
     idx = _index(cam)
     cov = cam.covariance
     cam_ok = cov is not None and cam.params is not None and np.isfinite(cov).all()
@@ -88,28 +80,19 @@ def gauge_uncertainty(
         draws = rng.multivariate_normal(cam.params, cov, size=samples, method="eigh")
         ref = cam.pose.inverse().compose(depth_pose)
         d2c = [_camera_pose(x, cam).inverse().compose(b) for x, b in zip(draws, boots)]
-        out["depth_to_camera_translation_mm"] = [
-            float(x) for x in np.std([p.translation for p in d2c], axis=0)
-        ]
+        out["depth_to_camera_translation_mm"] = [float(x) for x in np.std([p.translation for p in d2c], axis=0)]
         out["depth_to_camera_rotation_deg"] = _rot_sd_deg(d2c, ref)
     return out
 
 
 def describe(u: dict[str, Any]) -> list[str]:
     """Printable lines of :func:`gauge_uncertainty`'s figures."""
-
     def v(x: Any) -> str:
         return "[" + ", ".join(f"{a:.3g}" for a in x) + "]" if isinstance(x, list) else f"{x:.3g}"
 
-    names = {
-        "focal_length_px": "focal length (px)",
-        "principal_point_px": "principal point (px)",
-        "across_track_k1": "distortion k1",
-        "camera_centre_mm": "camera centre (mm)",
-        "camera_rotation_deg": "camera rotation (deg)",
-        "depth_translation_mm": "depth position (mm)",
-        "depth_rotation_deg": "depth rotation (deg)",
-        "depth_to_camera_translation_mm": "depth->camera t (mm)",
-        "depth_to_camera_rotation_deg": "depth->camera rotation (deg)",
-    }
+    names = {"focal_length_px": "focal length (px)", "principal_point_px": "principal point (px)",
+             "across_track_k1": "distortion k1", "camera_centre_mm": "camera centre (mm)",
+             "camera_rotation_deg": "camera rotation (deg)", "depth_translation_mm": "depth position (mm)",
+             "depth_rotation_deg": "depth rotation (deg)", "depth_to_camera_translation_mm": "depth->camera t (mm)",
+             "depth_to_camera_rotation_deg": "depth->camera rotation (deg)"}
     return [f"  +- {label}: {v(u[k])}" for k, label in names.items() if k in u]

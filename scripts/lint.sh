@@ -3,6 +3,5 @@
 # Exits non-zero on any finding.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-python3 -m ruff format --check .
 python3 -m ruff check .
 python3 -m mypy

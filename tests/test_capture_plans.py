@@ -25,17 +25,9 @@ def _imports(path: Path) -> set[str]:
 def test_phases_import_the_context_not_the_plans():
     assert len(PHASES) >= 8
     for path in PHASES:
-        bad = {
-            m
-            for m in _imports(path)
-            if m.startswith(
-                (
-                    "plantfuse_station.acquisition.plans",
-                    "plantfuse_station.acquisition.sequence",
-                    "plantfuse_station.operation",
-                )
-            )
-        }
+        bad = {m for m in _imports(path) if m.startswith(("plantfuse_station.acquisition.plans",
+                                                           "plantfuse_station.acquisition.sequence",
+                                                           "plantfuse_station.operation"))}
         assert not bad, f"{path.name} imports {bad}"
 
 
@@ -53,7 +45,5 @@ def test_no_function_outgrows_a_page():
                 if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
                     n = (node.end_lineno or node.lineno) - node.lineno + 1
                     if n > MAX_LINES:
-                        long.append(
-                            f"{path.relative_to(PKG)}:{node.lineno} {node.name} ({n} lines)"
-                        )
+                        long.append(f"{path.relative_to(PKG)}:{node.lineno} {node.name} ({n} lines)")
     assert not long, long

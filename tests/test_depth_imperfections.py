@@ -15,22 +15,13 @@ from plantfuse_station.config import DepthImperfections, Imperfections, load_sta
 from plantfuse_station.acquisition.station import build_station
 
 ROOT = Path(__file__).resolve().parents[1]
-OFF = dict(
-    temporal_correlation=0.0,
-    amplitude_noise=False,
-    wiggle_mm=0.0,
-    multipath_gain=0.0,
-    flying_pixel_probability=0.0,
-    disparity_subpixel=0.0,
-    edge_hole_probability=0.0,
-)
+OFF = dict(temporal_correlation=0.0, amplitude_noise=False, wiggle_mm=0.0, multipath_gain=0.0,
+           flying_pixel_probability=0.0, disparity_subpixel=0.0, edge_hole_probability=0.0)
 
 
 def depth_sensor(name: str, **depth):
     cfg = load_station(ROOT / "configs" / name)
-    cfg = with_simulation(
-        cfg, imperfections=Imperfections(depth=DepthImperfections(**{**OFF, **depth}))
-    )
+    cfg = with_simulation(cfg, imperfections=Imperfections(depth=DepthImperfections(**{**OFF, **depth})))
     station = build_station(cfg)
     for lamp in station.world.lamps.values():
         lamp.on = True
@@ -39,7 +30,7 @@ def depth_sensor(name: str, **depth):
 
 def averaged_gain(rho: float, n: int) -> float:
     """sqrt of the variance reduction of the mean of n AR(1) samples with correlation rho."""
-    factor = (1 + 2 * sum((1 - k / n) * rho**k for k in range(1, n))) / n
+    factor = (1 + 2 * sum((1 - k / n) * rho ** k for k in range(1, n))) / n
     return float(np.sqrt(1 / factor))
 
 
@@ -65,7 +56,6 @@ def test_tof_noise_grows_where_the_ir_amplitude_is_low() -> None:
     err = np.stack([d._frame(0.0)["depth"] - z for _ in range(6)])
     ok = np.isfinite(err).all(0)
     lo, hi = np.percentile(amp[ok], [10, 90])
-
     def robust_sd(e):
         return 1.4826 * np.median(np.abs(e - np.median(e)))
 
@@ -75,13 +65,8 @@ def test_tof_noise_grows_where_the_ir_amplitude_is_low() -> None:
 
 
 def test_distance_dependent_error_and_multipath_bias_the_depth() -> None:
-    model = DepthNoiseModel(
-        DepthImperfections(**{**OFF, "wiggle_mm": 1.0, "multipath_gain": 0.2}),
-        "tof",
-        365.0,
-        np.random.default_rng(0),
-        1.0,
-    )
+    model = DepthNoiseModel(DepthImperfections(**{**OFF, "wiggle_mm": 1.0, "multipath_gain": 0.2}), "tof", 365.0,
+                            np.random.default_rng(0), 1.0)
     # a V-shaped trough (concave toward the camera) in a plane at 700 mm
     x = np.abs(np.arange(101) - 50.0)
     z = np.tile(700.0 + np.clip(400 - 10 * x, 0, None), (60, 1))
@@ -100,9 +85,7 @@ def test_flying_pixels_on_depth_edges_and_rgbd_holes() -> None:
     tof = DepthNoiseModel(s, "tof", 365.0, np.random.default_rng(1), 1.0)
     out = tof.edges(z, z.copy())
     between = (out > 705) & (out < 795)
-    assert (
-        between[:, 19:21].mean() > 0.8 and not between[:, :18].any() and not between[:, 22:].any()
-    )
+    assert between[:, 19:21].mean() > 0.8 and not between[:, :18].any() and not between[:, 22:].any()
     rgbd = DepthNoiseModel(s, "rgbd", 640.0, np.random.default_rng(1), 1.0)
     holes = np.isnan(rgbd.edges(z, z.copy()))
     assert holes[:, 19:21].all() and not holes[:, :17].any()
@@ -117,7 +100,7 @@ def test_rgbd_depth_is_quantised_in_disparity_so_its_step_grows_with_z_squared()
         q = np.unique(np.round(m.quantise(z), 6))
         steps.append(np.median(np.diff(q)))
     assert steps[1] / steps[0] == pytest.approx(4.0, rel=0.15)
-    assert steps[0] == pytest.approx(500.0**2 / (640 * 50) / 16, rel=0.1)
+    assert steps[0] == pytest.approx(500.0 ** 2 / (640 * 50) / 16, rel=0.1)
 
 
 def test_ideal_depth_is_the_old_gaussian_sensor() -> None:

@@ -37,20 +37,17 @@ def sim_imports(source: str, module: str, is_package: bool = False) -> list[int]
     return found
 
 
-@pytest.mark.parametrize(
-    "code, module, hits",
-    [
-        ("import drivers.sim.world", "plantfuse_station.x", 1),
-        ("from drivers.sim.timeloop import run", "plantfuse_station.x", 1),
-        ("from drivers import sim", "plantfuse_station.x", 1),
-        ("def f():\n    from drivers.sim import devices", "processing.x", 1),
-        ("from ..sim import devices", "drivers.zaber.stage", 1),
-        ("from .sim import world", "drivers", 1),
-        ("from . import clock", "drivers.zaber.stage", 0),
-        ("from drivers import clock", "plantfuse_station.x", 0),
-        ("import drivers.simple", "plantfuse_station.x", 0),
-    ],
-)
+@pytest.mark.parametrize("code, module, hits", [
+    ("import drivers.sim.world", "plantfuse_station.x", 1),
+    ("from drivers.sim.timeloop import run", "plantfuse_station.x", 1),
+    ("from drivers import sim", "plantfuse_station.x", 1),
+    ("def f():\n    from drivers.sim import devices", "processing.x", 1),
+    ("from ..sim import devices", "drivers.zaber.stage", 1),
+    ("from .sim import world", "drivers", 1),
+    ("from . import clock", "drivers.zaber.stage", 0),
+    ("from drivers import clock", "plantfuse_station.x", 0),
+    ("import drivers.simple", "plantfuse_station.x", 0),
+])
 def test_the_scan_sees_every_form_of_import(code, module, hits) -> None:
     assert len(sim_imports(code, module, is_package=module == "drivers")) == hits
 
@@ -69,10 +66,6 @@ def test_only_the_device_registry_imports_the_simulator() -> None:
             offenders += [f"{rel}:{n}" for n in sim_imports(path.read_text(), module, is_pkg)]
     assert offenders == [], offenders
     registry = ROOT / "plantfuse_station" / "acquisition" / "station.py"
-    assert sim_imports(
-        registry.read_text(), "plantfuse_station.acquisition.station"
-    )  # the registry reaches the simulator
+    assert sim_imports(registry.read_text(), "plantfuse_station.acquisition.station")  # the registry reaches the simulator
     tool = ROOT / "plantfuse_station" / "commands" / "sim.py"
-    assert sim_imports(
-        tool.read_text(), "plantfuse_station.commands.sim"
-    )  # the truth command does too
+    assert sim_imports(tool.read_text(), "plantfuse_station.commands.sim")  # the truth command does too

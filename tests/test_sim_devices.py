@@ -51,15 +51,8 @@ def test_line_camera_streams_at_its_frame_rate_while_the_stage_moves(small) -> N
 
 
 def test_a_slow_reader_overruns_the_buffer_and_the_loss_is_counted(small) -> None:
-    cfg = small.model_copy(
-        update={
-            "devices": small.devices.model_copy(
-                update={
-                    "line_camera": small.devices.line_camera.model_copy(update={"buffer_lines": 4})
-                }
-            )
-        }
-    )
+    cfg = small.model_copy(update={"devices": small.devices.model_copy(
+        update={"line_camera": small.devices.line_camera.model_copy(update={"buffer_lines": 4})})})
     st = build_station(cfg)
 
     async def main():

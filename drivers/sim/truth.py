@@ -26,9 +26,7 @@ from .configure import simulation_of
 
 __all__ = ["StationTruth", "station_truth"]
 
-_STREAM = (
-    0x7E57  # the truth's own random stream: adding a draw elsewhere does not move the mounting
-)
+_STREAM = 0x7E57  # the truth's own random stream: adding a draw elsewhere does not move the mounting
 _LENS_STREAM = 0x1E45  # the lenses' own stream: switching a lens on or off moves nothing else
 
 # Typical Brown-Conrady coefficients (k1, k2, p1, p2, k3) of each lens kind, which each station
@@ -59,10 +57,7 @@ class StationTruth:
     depth_intrinsics: PinholeIntrinsics
     lamps: dict[str, np.ndarray]
 
-    line_camera_distortion: tuple[float, float] = (
-        0.0,
-        0.0,
-    )  # across-track (k1, k2), also in the optics
+    line_camera_distortion: tuple[float, float] = (0.0, 0.0)  # across-track (k1, k2), also in the optics
 
     @property
     def depth_to_line_camera(self) -> Pose:
@@ -80,9 +75,8 @@ def _perturbed_pose(nominal, rng: np.random.Generator, err, ideal: bool) -> Pose
     return Pose.from_euler_deg(pos, rot)
 
 
-def _perturbed_intrinsics(
-    nominal: PinholeIntrinsics, rng: np.random.Generator, err, ideal: bool
-) -> PinholeIntrinsics:
+def _perturbed_intrinsics(nominal: PinholeIntrinsics, rng: np.random.Generator, err,
+                          ideal: bool) -> PinholeIntrinsics:
     df, dfy, dc = rng.standard_normal(), rng.standard_normal(), rng.standard_normal(2)
     if ideal or (err.area_focal_fraction == 0 and err.area_principal_point_px == 0):
         return nominal
@@ -90,24 +84,13 @@ def _perturbed_intrinsics(
     scale = 1.0 + np.clip(frac * df, -2 * frac, 2 * frac)
     aspect = 1.0 + 0.001 * np.clip(dfy, -2, 2)  # pixels are square to 0.1 %
     c = err.area_principal_point_px
-    return PinholeIntrinsics(
-        nominal.width,
-        nominal.height,
-        nominal.fx * scale,
-        nominal.fy * scale * aspect,
-        nominal.cx + c * dc[0],
-        nominal.cy + c * dc[1],
-    )
+    return PinholeIntrinsics(nominal.width, nominal.height, nominal.fx * scale, nominal.fy * scale * aspect,
+                             nominal.cx + c * dc[0], nominal.cy + c * dc[1])
 
 
-def _lens(
-    kind: str, rng: np.random.Generator, on: bool, scale: float
-) -> tuple[float, float, float, float, float]:
+def _lens(kind: str, rng: np.random.Generator, on: bool, scale: float) -> tuple[float, float, float, float, float]:
     typical = np.asarray(TYPICAL_LENS[kind], float)
-    radial, tangential = (
-        rng.standard_normal(5),
-        rng.standard_normal(2),
-    )  # drawn always: streams stay aligned
+    radial, tangential = rng.standard_normal(5), rng.standard_normal(2)  # drawn always: streams stay aligned
     if not on:
         return (0.0, 0.0, 0.0, 0.0, 0.0)
     d = typical * (1.0 + 0.1 * np.clip(radial, -2, 2))
@@ -120,9 +103,7 @@ def station_truth(cfg) -> StationTruth:
     sim = simulation_of(cfg)
     err, ideal, told = sim.mounting_error, sim.ideal, sim.truth
     # one station keeps its errors whatever plant (``seed``) it images
-    mseed = (
-        sim.mounting_seed if sim.mounting_seed is not None else zlib.crc32(cfg.station_id.encode())
-    )
+    mseed = sim.mounting_seed if sim.mounting_seed is not None else zlib.crc32(cfg.station_id.encode())
     rng = np.random.default_rng([int(mseed) & 0xFFFFFFFF, _STREAM])
     lens_rng = np.random.default_rng([int(mseed) & 0xFFFFFFFF, _LENS_STREAM])
     lens = sim.imperfections.lens
@@ -137,24 +118,17 @@ def station_truth(cfg) -> StationTruth:
         f = lc.optics.focal_length_px
         c = lc.optics.principal_point_px
         if not ideal:
-            f *= 1.0 + np.clip(
-                err.focal_fraction * df, -2 * err.focal_fraction, 2 * err.focal_fraction
-            )
+            f *= 1.0 + np.clip(err.focal_fraction * df, -2 * err.focal_fraction, 2 * err.focal_fraction)
             c += err.principal_point_px * dc
         if told.line_camera.pose is not None:
             pose = told.line_camera.pose.to_pose()
         if told.line_camera.optics is not None:
-            f, c = (
-                told.line_camera.optics.focal_length_px,
-                told.line_camera.optics.principal_point_px,
-            )
+            f, c = told.line_camera.optics.focal_length_px, told.line_camera.optics.principal_point_px
         dk = lens_rng.standard_normal(2)
         lk = (0.0, 0.0)
         if lens.line_camera and not ideal:
-            lk = (
-                float(TYPICAL_LINE_LENS[0] * (1 + 0.1 * np.clip(dk[0], -2, 2)) * lens.scale),
-                float(TYPICAL_LINE_LENS[1] * lens.scale),
-            )
+            lk = (float(TYPICAL_LINE_LENS[0] * (1 + 0.1 * np.clip(dk[0], -2, 2)) * lens.scale),
+                  float(TYPICAL_LINE_LENS[1] * lens.scale))
         if told.line_camera.distortion is not None:
             lk = tuple(float(x) for x in told.line_camera.distortion)  # type: ignore[assignment]
         line_pose, line_optics = pose, LineCameraOptics(lc.pixels, float(f), float(c), lk[0], lk[1])
@@ -195,9 +169,5 @@ def station_truth(cfg) -> StationTruth:
         lamps[light.name] = pos
     unknown = sorted(set(told.lights) - set(lamps))
     if unknown:
-        raise ValueError(
-            f"simulation.truth.lights names lamps the station does not have: {unknown}"
-        )
-    return StationTruth(
-        line_pose, line_optics, snap_pose, snap_intr, depth_pose, depth_intr, lamps, line_k
-    )
+        raise ValueError(f"simulation.truth.lights names lamps the station does not have: {unknown}")
+    return StationTruth(line_pose, line_optics, snap_pose, snap_intr, depth_pose, depth_intr, lamps, line_k)

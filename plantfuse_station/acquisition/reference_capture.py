@@ -55,9 +55,7 @@ class OperatorRig:
 
     async def move_to(self, index: int) -> dict[str, Any]:
         loop = asyncio.get_running_loop()
-        await loop.run_in_executor(
-            None, self.prompt, f"place the references at rig position {index} and press Enter"
-        )
+        await loop.run_in_executor(None, self.prompt, f"place the references at rig position {index} and press Enter")
         return {"index": index}
 
 
@@ -84,14 +82,8 @@ async def _depth_average(station: Station, frames: int):
     return mean, last.intrinsics
 
 
-async def _auto_exposure(
-    station: Station,
-    integration_ms: float,
-    max_dn: int,
-    target_fraction: float,
-    dark: np.ndarray,
-    tries: int = 4,
-):
+async def _auto_exposure(station: Station, integration_ms: float, max_dn: int, target_fraction: float,
+                         dark: np.ndarray, tries: int = 4):
     cam = station.snapshot_camera
     assert cam is not None
     for _ in range(tries):
@@ -104,47 +96,24 @@ async def _auto_exposure(
     return frame
 
 
-def _dataset(
-    cfg,
-    geometry: StationGeometry,
-    samples: tuple[list, list[str], list, list],
-    wl: np.ndarray | None,
-    dark: np.ndarray,
-    n_positions: int,
-    hint: str,
-) -> ReferenceDataset:
+def _dataset(cfg, geometry: StationGeometry, samples: tuple[list, list[str], list, list], wl: np.ndarray | None,
+             dark: np.ndarray, n_positions: int, hint: str) -> ReferenceDataset:
     """The training set of the samples gathered per rig position (features, their names, rates,
     position of each sample); ValueError with ``hint`` when there is none."""
     feats, names, rates, groups = samples
     if not feats or sum(len(f) for f in feats) == 0 or wl is None:
         raise ValueError(f"no reference samples were captured: {hint}")
     refl = geometry.reference_material.at(wl)
-    return ReferenceDataset(
-        np.concatenate(feats),
-        names,
-        np.concatenate(rates),
-        wl,
-        np.concatenate(groups),
-        dark,
-        refl,
-        {
-            "station_id": cfg.station_id,
-            "family": cfg.family,
-            "positions": n_positions,
-            "reference_material": geometry.reference_material.name,
-        },
-    )
+    return ReferenceDataset(np.concatenate(feats), names, np.concatenate(rates), wl, np.concatenate(groups), dark,
+                            refl, {"station_id": cfg.station_id, "family": cfg.family, "positions": n_positions,
+                                   "reference_material": geometry.reference_material.name})
 
 
-async def capture_snapshot_references(
-    station: Station,
-    geometry: StationGeometry,
-    rig: ReferenceRig,
-    positions: list[int] | None = None,
-    target_fraction: float = 0.8,
-    spectral_in_depth: Pose | None = None,
-    spectral_intrinsics: PinholeIntrinsics | None = None,
-) -> tuple[ReferenceDataset, CaptureReport]:
+async def capture_snapshot_references(station: Station, geometry: StationGeometry, rig: ReferenceRig,
+                                      positions: list[int] | None = None, target_fraction: float = 0.8,
+                                      spectral_in_depth: Pose | None = None,
+                                      spectral_intrinsics: PinholeIntrinsics | None = None,
+                                      ) -> tuple[ReferenceDataset, CaptureReport]:
     """Capture the references at ``positions`` (default: every rig position) with a connected
     snapshot ``station``; returns the training set and a per-position report.
 
@@ -153,19 +122,14 @@ async def capture_snapshot_references(
     surveyed snapshot pose and nominal intrinsics when given."""
     cfg, cam = station.config, station.snapshot_camera
     if cam is None or cfg.devices.snapshot_camera is None:
-        raise ValueError(
-            f"station {cfg.station_id!r} has no snapshot camera; reference capture needs one"
-        )
+        raise ValueError(f"station {cfg.station_id!r} has no snapshot camera; reference capture needs one")
     scfg = cfg.devices.snapshot_camera
     max_dn = (1 << scfg.bit_depth) - 1
     spec_pose, depth_pose = geometry.spectral_pose(), geometry.depth_pose()
     if spectral_in_depth is not None:
         spec_pose = depth_pose.compose(spectral_in_depth)
-    spec_intr = (
-        geometry.spectral_camera.intrinsics.to_intrinsics()
-        if geometry.spectral_camera and geometry.spectral_camera.intrinsics
-        else None
-    )
+    spec_intr = (geometry.spectral_camera.intrinsics.to_intrinsics()
+                 if geometry.spectral_camera and geometry.spectral_camera.intrinsics else None)
     if spectral_intrinsics is not None:
         spec_intr = spectral_intrinsics
     _, lamps_mm = geometry.lamp_positions(cfg)
@@ -189,45 +153,21 @@ async def capture_snapshot_references(
         for k in positions:
             where = await rig.move_to(k)
             depth, dintr = await _depth_average(station, cfg.capture.depth_frames)
-            frame = await _auto_exposure(
-                station, scfg.integration_ms, max_dn, target_fraction, dark
-            )
+            frame = await _auto_exposure(station, scfg.integration_ms, max_dn, target_fraction, dark)
             intr = spec_intr or frame.intrinsics
-            s = await loop.run_in_executor(
-                None,
-                lambda: snapshot_reference_samples(
-                    depth,
-                    dintr,
-                    depth_pose,
-                    frame.cube,
-                    intr,
-                    spec_pose,
-                    lamps_mm,
-                    frame.exposure_ms,
-                    dark,
-                    max_dn,
-                ),
-            )
+            s = await loop.run_in_executor(None, lambda: snapshot_reference_samples(
+                depth, dintr, depth_pose, frame.cube, intr, spec_pose, lamps_mm, frame.exposure_ms, dark, max_dn))
             names = s.light_field.names
             feats.append(s.light_field.features)
             rates.append(s.rate)
             groups.append(np.full(len(s.rate), k))
             report.positions.append({**where, "integration_ms": frame.exposure_ms, **s.counts})
-            log.info(
-                "rig position %d: %d samples at %.2f ms", k, s.counts["samples"], frame.exposure_ms
-            )
+            log.info("rig position %d: %d samples at %.2f ms", k, s.counts["samples"], frame.exposure_ms)
     finally:
         for light in station.lights:
             await light.set_on(False)
-    ds = _dataset(
-        cfg,
-        geometry,
-        (feats, names, rates, groups),
-        wl,
-        dark,
-        len(positions),
-        "are the hemispheres in view of both cameras?",
-    )
+    ds = _dataset(cfg, geometry, (feats, names, rates, groups), wl, dark, len(positions),
+                  "are the hemispheres in view of both cameras?")
     return ds, report
 
 
@@ -249,15 +189,10 @@ async def _dark_lines(station: Station, lines: int = 24) -> np.ndarray:
     return np.median(np.stack(got).reshape(-1, got[0].shape[-1]), axis=0).astype(float)
 
 
-async def capture_pushbroom_references(
-    station: Station,
-    geometry: StationGeometry,
-    rig: ReferenceRig,
-    calibration: PushbroomCalibration,
-    positions: list[int] | None = None,
-    work_dir: Path | None = None,
-    keep_captures: bool = False,
-) -> tuple[ReferenceDataset, CaptureReport]:
+async def capture_pushbroom_references(station: Station, geometry: StationGeometry, rig: ReferenceRig,
+                                       calibration: PushbroomCalibration, positions: list[int] | None = None,
+                                       work_dir: Path | None = None, keep_captures: bool = False
+                                       ) -> tuple[ReferenceDataset, CaptureReport]:
     """Capture the references at ``positions`` with a connected pushbroom ``station``: one
     recorded scan per rig position (kept in ``work_dir`` when ``keep_captures``)."""
     from plantfuse_station.acquisition.capture import run_capture
@@ -266,9 +201,7 @@ async def capture_pushbroom_references(
     cfg = station.config
     lcfg = cfg.devices.line_camera
     if station.line_camera is None or lcfg is None:
-        raise ValueError(
-            f"station {cfg.station_id!r} has no line camera; pushbroom reference capture needs one"
-        )
+        raise ValueError(f"station {cfg.station_id!r} has no line camera; pushbroom reference capture needs one")
     max_dn = (1 << lcfg.bit_depth) - 1
     _, lamps_mm = geometry.lamp_positions(cfg)
     positions = list(range(rig.positions)) if positions is None else list(positions)
@@ -286,29 +219,17 @@ async def capture_pushbroom_references(
             where = await rig.move_to(k)
             result, _ = await run_capture(station, f"reference-{k:02d}", out_dir, process=False)
             if not result.ok or result.mcap_path is None:
-                raise RuntimeError(
-                    f"rig position {k}: reference capture {result.outcome.outcome}: "
-                    f"{result.outcome.reason}"
-                )
+                raise RuntimeError(f"rig position {k}: reference capture {result.outcome.outcome}: "
+                                   f"{result.outcome.reason}")
             mcap = result.mcap_path
 
             def samples(mcap: Path = mcap):
                 inputs = load_capture(mcap)
                 if inputs.depth is None or inputs.cube is None or inputs.line_positions_mm is None:
-                    raise RuntimeError(
-                        f"{mcap}: reference capture has no depth frame, lines or line positions"
-                    )
-                s = pushbroom_reference_samples(
-                    inputs.depth.depth_mm,
-                    calibration,
-                    float(inputs.depth_stage_position_mm or 0.0),
-                    inputs.cube,
-                    inputs.line_positions_mm,
-                    lamps_mm,
-                    float(lcfg.integration_ms),
-                    dark,
-                    max_dn,
-                )
+                    raise RuntimeError(f"{mcap}: reference capture has no depth frame, lines or line positions")
+                s = pushbroom_reference_samples(inputs.depth.depth_mm, calibration, float(inputs.depth_stage_position_mm or 0.0),
+                                                inputs.cube, inputs.line_positions_mm, lamps_mm,
+                                                float(lcfg.integration_ms), dark, max_dn)
                 return s, np.asarray(inputs.wavelengths_nm, float)
 
             s, wl = await loop.run_in_executor(None, samples)
@@ -318,22 +239,13 @@ async def capture_pushbroom_references(
             feats.append(s.light_field.features)
             rates.append(s.rate)
             groups.append(np.full(len(s.rate), k))
-            report.positions.append(
-                {**where, "integration_ms": float(lcfg.integration_ms), **s.counts}
-            )
+            report.positions.append({**where, "integration_ms": float(lcfg.integration_ms), **s.counts})
             log.info("rig position %d: %d samples", k, s.counts["samples"])
     finally:
         for light in station.lights:
             await light.set_on(False)
         if own_dir and not keep_captures:
             shutil.rmtree(out_dir, ignore_errors=True)
-    ds = _dataset(
-        cfg,
-        geometry,
-        (feats, names, rates, groups),
-        wl,
-        dark,
-        len(positions),
-        "are the hemispheres in the scanned area?",
-    )
+    ds = _dataset(cfg, geometry, (feats, names, rates, groups), wl, dark, len(positions),
+                  "are the hemispheres in the scanned area?")
     return ds, report

@@ -28,35 +28,16 @@ def _plant_id(text: str) -> str:
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("capture", help="capture one plant now (through the daemon if it runs)")
     p.add_argument("--config", required=True, metavar="STATION", help="station file (YAML)")
-    p.add_argument(
-        "--plant",
-        metavar="PLANT_ID",
-        type=_plant_id,
-        help="plant id (default: the --position name)",
-    )
-    p.add_argument(
-        "--position",
-        metavar="NAME",
-        help="move the positioner to this named position first (devices.positions)",
-    )
-    p.add_argument(
-        "--out", default=None, metavar="DIR", help="output folder (default: storage.output_dir)"
-    )
-    p.add_argument(
-        "--no-process", action="store_true", help="record only; skip the processing pipeline"
-    )
-    p.add_argument(
-        "--realtime", action="store_true", help="sim stations: pace like the real station"
-    )
-    p.add_argument(
-        "--socket", default=None, help="daemon control socket (default: per-user runtime dir)"
-    )
+    p.add_argument("--plant", metavar="PLANT_ID", type=_plant_id, help="plant id (default: the --position name)")
+    p.add_argument("--position", metavar="NAME", help="move the positioner to this named position first "
+                                                      "(devices.positions)")
+    p.add_argument("--out", default=None, metavar="DIR", help="output folder (default: storage.output_dir)")
+    p.add_argument("--no-process", action="store_true", help="record only; skip the processing pipeline")
+    p.add_argument("--realtime", action="store_true", help="sim stations: pace like the real station")
+    p.add_argument("--socket", default=None, help="daemon control socket (default: per-user runtime dir)")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
-    p.add_argument(
-        "--list-products",
-        action="store_true",
-        help="list every product file (default: a summary with the main files and pictures)",
-    )
+    p.add_argument("--list-products", action="store_true",
+                   help="list every product file (default: a summary with the main files and pictures)")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=run_capture_command)
 
@@ -77,12 +58,7 @@ def _print_result(res: dict, as_json: bool, list_products: bool = False) -> int:
 
 
 def run_capture_command(args: argparse.Namespace) -> int:
-    from plantfuse_station.operation.control import (
-        daemon_listening,
-        output_dir,
-        request,
-        socket_path,
-    )
+    from plantfuse_station.operation.control import daemon_listening, output_dir, request, socket_path
 
     try:
         cfg = load_station(args.config)
@@ -91,10 +67,7 @@ def run_capture_command(args: argparse.Namespace) -> int:
         return 2
     plant = args.plant or args.position
     if not plant:
-        print(
-            "give --plant PLANT_ID (or --position NAME, whose name then stands for the plant)",
-            file=sys.stderr,
-        )
+        print("give --plant PLANT_ID (or --position NAME, whose name then stands for the plant)", file=sys.stderr)
         return 2
     if args.position is not None and cfg.devices.position_problem(args.position):
         print(f"{cfg.station_id}: {cfg.devices.position_problem(args.position)}", file=sys.stderr)
@@ -111,15 +84,9 @@ def run_capture_command(args: argparse.Namespace) -> int:
         print(f"daemon running on {sock}: queueing the capture there", file=sys.stderr)
         from plantfuse_station.operation.control import config_digest, request_streaming
 
-        req = {
-            "cmd": "capture",
-            "plant_id": plant,
-            "position": args.position,  # the daemon's root unless --out
-            "out_dir": str(out.resolve()) if args.out else None,
-            "process": not args.no_process,
-            "config_digest": config_digest(cfg),
-            "config_path": cfg.source_path,
-        }
+        req = {"cmd": "capture", "plant_id": plant, "position": args.position,  # the daemon's root unless --out
+               "out_dir": str(out.resolve()) if args.out else None,
+               "process": not args.no_process, "config_digest": config_digest(cfg), "config_path": cfg.source_path}
         from plantfuse_station.operation.signals import SignalExit
 
         try:
@@ -134,11 +101,8 @@ def run_capture_command(args: argparse.Namespace) -> int:
             # the daemon owns the hardware: leaving the client does not stop its capture
             name = e.name if isinstance(e, SignalExit) else "SIGINT"
             where = f" --config {cfg.source_path}" if cfg.source_path else ""
-            print(
-                f"plantfuse capture: stopped waiting ({name}); the daemon goes on with the capture. "
-                f"`plantfuse cancel{where}` stops it safely, `plantfuse status{where}` shows it",
-                file=sys.stderr,
-            )
+            print(f"plantfuse capture: stopped waiting ({name}); the daemon goes on with the capture. "
+                  f"`plantfuse cancel{where}` stops it safely, `plantfuse status{where}` shows it", file=sys.stderr)
             return SignalExit(name).exit_code
         if not reply.get("ok"):
             print(f"daemon refused the capture: {reply.get('error')}", file=sys.stderr)
@@ -146,13 +110,6 @@ def run_capture_command(args: argparse.Namespace) -> int:
         return _print_result(reply["result"], args.json, args.list_products)
     from plantfuse_station.acquisition.capture import capture_once
 
-    res = capture_once(
-        cfg,
-        plant,
-        out,
-        process=not args.no_process,
-        virtual=not args.realtime,
-        progress=not args.no_progress and not args.json,
-        position=args.position,
-    )
+    res = capture_once(cfg, plant, out, process=not args.no_process, virtual=not args.realtime,
+                       progress=not args.no_progress and not args.json, position=args.position)
     return _print_result(res.to_dict(), args.json, args.list_products)

@@ -13,22 +13,10 @@ from pathlib import Path
 from typing import Any
 
 #: pictures to open first, best first (a key's stem; per-view variants rank with their kind)
-PICTURE_RANK = (
-    "plant",
-    "leaf_spectra",
-    "correction_quicklook",
-    "quicklook",
-    "depth",
-    "preview_rgb",
-    "preview_depth",
-)
+PICTURE_RANK = ("plant", "leaf_spectra", "correction_quicklook", "quicklook", "depth", "preview_rgb", "preview_depth")
 #: the data files a person opens next, by product key (per-view variants are not listed here)
-DATA_KEYS = (
-    ("multiview_ply", "point cloud (all views)"),
-    ("cloud_ply", "point cloud"),
-    ("traits_csv", "traits"),
-    ("cube_hdr", "cube (ENVI)"),
-)
+DATA_KEYS = (("multiview_ply", "point cloud (all views)"), ("cloud_ply", "point cloud"),
+             ("traits_csv", "traits"), ("cube_hdr", "cube (ENVI)"))
 SUMMARY_PICTURES = 3
 
 
@@ -43,10 +31,8 @@ def _kind(stem: str) -> tuple[int, str, int]:
 def pictures_worth_opening(product_files: dict[str, Any], n: int = SUMMARY_PICTURES) -> list[Path]:
     """At most ``n`` PNGs, one per kind: the plant figure, the leaf spectra, the correction or
     fusion quick look, ... (a whole-plant picture before a single view's)."""
-    pngs = sorted(
-        (Path(p) for p in product_files.values() if str(p).lower().endswith(".png")),
-        key=lambda p: (_kind(p.stem), p.name),
-    )
+    pngs = sorted((Path(p) for p in product_files.values() if str(p).lower().endswith(".png")),
+                  key=lambda p: (_kind(p.stem), p.name))
     out: list[Path] = []
     kinds: set[str] = set()
     for p in pngs:
@@ -62,10 +48,8 @@ def pictures_worth_opening(product_files: dict[str, Any], n: int = SUMMARY_PICTU
 
 def _counts(o: dict[str, Any]) -> str:
     if o.get("family") == "pushbroom" and o.get("lines_recorded") is not None:
-        return (
-            f"lines: {o['lines_recorded']} recorded ({o.get('lines_expected')} expected), "
-            f"{o.get('lines_lost', 0)} lost, {o.get('lines_late', 0)} late"
-        )
+        return (f"lines: {o['lines_recorded']} recorded ({o.get('lines_expected')} expected), "
+                f"{o.get('lines_lost', 0)} lost, {o.get('lines_late', 0)} late")
     if o.get("views_expected"):
         return f"views: {o.get('views_recorded', 0)} of {o['views_expected']} recorded"
     return ""
@@ -85,19 +69,12 @@ def format_capture_result(res: dict[str, Any], list_products: bool = False) -> l
     """The lines ``plantfuse capture`` prints for a result (:meth:`CaptureResult.to_dict`)."""
     o = res["outcome"]
     rows: list[str] = []
-    where = (
-        f" in phase {o['phase']}"
-        if o.get("phase") and o["outcome"] in ("aborted", "failed")
-        else ""
-    )
+    where = f" in phase {o['phase']}" if o.get("phase") and o["outcome"] in ("aborted", "failed") else ""
     counts = _counts(o) if o["outcome"] != "refused" else ""
     head = f"capture {o['capture_id'] or '-'}: acquisition {o['outcome']}{where}" + (
-        f" ({o['reason']})" if o["reason"] else ""
-    )
+        f" ({o['reason']})" if o["reason"] else "")
     if counts and o["outcome"] in ("aborted", "failed", "incomplete") and o.get("views_expected"):
-        head += (
-            f"; {counts.removeprefix('views: ')}"  # an aborted snapshot capture says what it kept
-        )
+        head += f"; {counts.removeprefix('views: ')}"  # an aborted snapshot capture says what it kept
     rows.append(head)
     if counts:
         rows.append(f"  {counts}")
@@ -112,13 +89,9 @@ def format_capture_result(res: dict[str, Any], list_products: bool = False) -> l
     if processing and processing != "not requested":
         failed = sorted(res.get("processing_errors", {}))
         nwarn = sum(len(v) for v in (res.get("processing_warnings") or {}).values())
-        rows.append(
-            f"  processing: {processing}"
-            + (f" ({', '.join(failed)} failed)" if failed else "")
-            + (f" ({res['processing_aborted']})" if res.get("processing_aborted") else "")
-            + f"; {len(files)} product files"
-            + (f", {nwarn} stage warning(s)" if nwarn else "")
-        )
+        rows.append(f"  processing: {processing}" + (f" ({', '.join(failed)} failed)" if failed else "")
+                    + (f" ({res['processing_aborted']})" if res.get("processing_aborted") else "")
+                    + f"; {len(files)} product files" + (f", {nwarn} stage warning(s)" if nwarn else ""))
     if res.get("mcap_path"):
         rows.append(f"  MCAP:      {res['mcap_path']}")
     base = Path(res["products_dir"]) if res.get("products_dir") else None

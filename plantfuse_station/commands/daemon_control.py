@@ -17,16 +17,13 @@ import sys
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    for name, helptext, fn in (
-        ("stop", "stop the station's daemon (after its running capture)", run_stop),
-        ("cancel", "abort the daemon's running capture, safely", run_cancel),
-        ("queue", "show the daemon's running capture, pending requests and next slots", run_queue),
-    ):
+    for name, helptext, fn in (("stop", "stop the station's daemon (after its running capture)", run_stop),
+                               ("cancel", "abort the daemon's running capture, safely", run_cancel),
+                               ("queue", "show the daemon's running capture, pending requests and next slots",
+                                run_queue)):
         p = sub.add_parser(name, help=helptext)
         p.add_argument("--config", required=True, metavar="STATION")
-        p.add_argument(
-            "--socket", default=None, help="control socket (default: per-user runtime dir)"
-        )
+        p.add_argument("--socket", default=None, help="control socket (default: per-user runtime dir)")
         p.add_argument("--json", action="store_true")
         p.set_defaults(func=fn)
 
@@ -43,10 +40,7 @@ def _ask(args: argparse.Namespace, req: dict) -> tuple[int, dict | None, str]:
         return Exit.USAGE, None, ""
     sock = socket_path(cfg, args.socket)
     if not daemon_listening(sock):
-        print(
-            f"no daemon runs for station {cfg.station_id} (nothing listens on {sock})",
-            file=sys.stderr,
-        )
+        print(f"no daemon runs for station {cfg.station_id} (nothing listens on {sock})", file=sys.stderr)
         return Exit.DAEMON, None, cfg.station_id
     try:
         reply = asyncio.run(request(sock, req, timeout=30.0))
@@ -62,11 +56,7 @@ def _ask(args: argparse.Namespace, req: dict) -> tuple[int, dict | None, str]:
 def run_stop(args: argparse.Namespace) -> int:
     code, reply, station = _ask(args, {"cmd": "stop", "reason": "plantfuse stop"})
     if reply is not None:
-        print(
-            json.dumps(reply)
-            if args.json
-            else f"daemon for {station}: stopping (after its running capture)"
-        )
+        print(json.dumps(reply) if args.json else f"daemon for {station}: stopping (after its running capture)")
     return code
 
 
@@ -77,10 +67,8 @@ def run_cancel(args: argparse.Namespace) -> int:
         if args.json:
             print(json.dumps(reply))
         elif job:
-            print(
-                f"daemon for {station}: cancelling the capture of {job['plant_id']} ({job['source']}); "
-                "the station is made safe and the file closed as aborted"
-            )
+            print(f"daemon for {station}: cancelling the capture of {job['plant_id']} ({job['source']}); "
+                  "the station is made safe and the file closed as aborted")
         else:
             print(f"daemon for {station}: no capture running, nothing cancelled")
     return code
@@ -94,20 +82,12 @@ def run_queue(args: argparse.Namespace) -> int:
         print(json.dumps(reply, indent=2))
         return code
     cur = reply.get("current")
-    print(
-        f"station {station}: "
-        + (
-            f"capturing {cur['plant_id']} ({cur['source']} {cur['entry']})".rstrip()
-            if cur
-            else "idle"
-        )
-    )
+    print(f"station {station}: " + (f"capturing {cur['plant_id']} ({cur['source']} {cur['entry']})".rstrip()
+                                    if cur else "idle"))
     pending = reply.get("pending", [])
     print(f"  pending requests: {len(pending)}")
     for job in pending:
-        print(
-            f"    {job['due_utc']}  {job['plant_id']:<12} {job['source']} {job['entry']}".rstrip()
-        )
+        print(f"    {job['due_utc']}  {job['plant_id']:<12} {job['source']} {job['entry']}".rstrip())
     nxt = reply.get("next", [])
     print("  next slots:" + ("" if nxt else " none scheduled"))
     for n in nxt:

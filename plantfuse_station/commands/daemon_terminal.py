@@ -28,10 +28,7 @@ class TerminalReport(DaemonObserver):
     def _say(self, line: str) -> None:
         try:
             print(line, file=self.stream or sys.stderr, flush=True)
-        except (
-            OSError,
-            ValueError,
-        ):  # the terminal is gone: the log and the status file have it all
+        except (OSError, ValueError):  # the terminal is gone: the log and the status file have it all
             pass
 
     def serving_lines(self, daemon: Daemon) -> list[str]:
@@ -41,36 +38,22 @@ class TerminalReport(DaemonObserver):
 
         st = daemon.status()
         clock = " on simulated time" if st.get("simulated_time") else ""
-        rows = [
-            f"{daemon.cfg.station_id}: daemon {st.get('pid')} serving{clock}",
-            f"  control socket: {daemon.socket_path}",
-        ]
+        rows = [f"{daemon.cfg.station_id}: daemon {st.get('pid')} serving{clock}",
+                f"  control socket: {daemon.socket_path}"]
         for o in self.others:
             if isinstance(o, WebServer):
-                rows.append(
-                    f"  status page:    http://{_url_host(o.cfg.host)}:{o.port}/"
-                    + (" (needs web.token)" if o.cfg.token else "")
-                )
+                rows.append(f"  status page:    http://{_url_host(o.cfg.host)}:{o.port}/"
+                            + (" (needs web.token)" if o.cfg.token else ""))
             elif isinstance(o, FoxgloveBridge):
-                rows.append(
-                    f"  Foxglove:       ws://{_url_host(o.cfg.host)}:{o.port} "
-                    f"(Foxglove: Open connection, Foxglove WebSocket)"
-                )
+                rows.append(f"  Foxglove:       ws://{_url_host(o.cfg.host)}:{o.port} "
+                            f"(Foxglove: Open connection, Foxglove WebSocket)")
         rows.append(f"  captures to:    {daemon.out_dir}")
         nxt = st.get("next") or []
         if daemon.schedule is not None:
-            rows.append(
-                f"  schedule:       {daemon.schedule.source_path or 'given'}"
-                + (
-                    f"; next slot {nxt[0]['due_utc']} {nxt[0]['entry']}"
-                    if nxt
-                    else "; no slot ahead"
-                )
-            )
+            rows.append(f"  schedule:       {daemon.schedule.source_path or 'given'}"
+                        + (f"; next slot {nxt[0]['due_utc']} {nxt[0]['entry']}" if nxt else "; no slot ahead"))
         else:
-            rows.append(
-                "  schedule:       none (captures on request: plantfuse capture --config ...)"
-            )
+            rows.append("  schedule:       none (captures on request: plantfuse capture --config ...)")
         return rows
 
     async def start(self, daemon: Daemon) -> None:
@@ -82,29 +65,19 @@ class TerminalReport(DaemonObserver):
 
     def on_processing_done(self, record: dict[str, Any]) -> None:
         if record.get("processing") not in ("ok", None):
-            failed = ", ".join(sorted(record.get("processing_errors") or {})) or str(
-                record.get("processing")
-            )
-            self._say(
-                f"{record.get('capture_id')}: processing {record.get('processing')} ({failed})"
-            )
+            failed = ", ".join(sorted(record.get("processing_errors") or {})) or str(record.get("processing"))
+            self._say(f"{record.get('capture_id')}: processing {record.get('processing')} ({failed})")
 
 
 def capture_line(rec: dict[str, Any]) -> str:
     """``2026-12-22T01:02:03Z capture ID (scheduled morning, plant p): completed, 911 lines, 0 lost: MCAP``."""
     when = rec.get("ended_utc") or rec.get("started_utc") or ""
     who = " ".join(str(x) for x in (rec.get("source"), rec.get("entry")) if x)
-    counts = (
-        f", {rec['views_recorded']} views"
-        if rec.get("views_recorded")
-        else f", {rec.get('lines_recorded') or 0} lines, {rec.get('lines_lost') or 0} lost"
-        if rec.get("lines_recorded")
-        else ""
-    )
+    counts = (f", {rec['views_recorded']} views" if rec.get("views_recorded")
+              else f", {rec.get('lines_recorded') or 0} lines, {rec.get('lines_lost') or 0} lost"
+              if rec.get("lines_recorded") else "")
     why = f" ({rec['reason']})" if rec.get("reason") else ""
     safe = f"; SAFETY: {'; '.join(rec['safe_errors'])}" if rec.get("safe_errors") else ""
     where = f": {rec['mcap']}" if rec.get("mcap") else ""
-    return (
-        f"{when} capture {rec.get('capture_id') or '-'} ({who + ', ' if who else ''}plant {rec.get('plant_id')}): "
-        f"{rec.get('outcome')}{why}{counts}{safe}{where}"
-    ).strip()
+    return (f"{when} capture {rec.get('capture_id') or '-'} ({who + ', ' if who else ''}plant {rec.get('plant_id')}): "
+            f"{rec.get('outcome')}{why}{counts}{safe}{where}").strip()

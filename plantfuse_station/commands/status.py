@@ -26,20 +26,8 @@ def _stats_line(stats: dict | None) -> str:
     if not stats:
         return "no captures yet"
     n = stats.get("captures", 0)
-    parts = [
-        f"{stats[k]} {k}"
-        for k in (
-            "completed",
-            "incomplete",
-            "failed",
-            "refused",
-            "aborted",
-            "skipped",
-            "missed",
-            "retries",
-        )
-        if stats.get(k)
-    ]
+    parts = [f"{stats[k]} {k}" for k in ("completed", "incomplete", "failed", "refused", "aborted", "skipped",
+                                         "missed", "retries") if stats.get(k)]
     return f"{n} capture(s)" + (f": {', '.join(parts)}" if parts else "")
 
 
@@ -74,10 +62,8 @@ def disk_lines(cfg, out_dir: Path) -> list[str]:
     except OSError as e:
         return [f"  disk: cannot read free space of {out_dir}: {e.strerror}"]
     fits = cap.captures_fit
-    rows = [
-        f"  disk: {cap.free_bytes / 1e9:.1f} GB free in {cap.probe}; {fits} more capture(s) fit "
-        f"({cap.capture_bytes / 1e6:.0f} MB each with processing, keeping storage.min_free_mb {cfg.storage.min_free_mb:.0f} MB)"
-    ]
+    rows = [f"  disk: {cap.free_bytes / 1e9:.1f} GB free in {cap.probe}; {fits} more capture(s) fit "
+            f"({cap.capture_bytes / 1e6:.0f} MB each with processing, keeping storage.min_free_mb {cfg.storage.min_free_mb:.0f} MB)"]
     if fits < DISK_WARN_CAPTURES:
         rows.append(f"  WARNING: disk space for only {fits} more capture(s)")
     return rows
@@ -89,24 +75,16 @@ def format_status(st: dict, live: bool, cfg=None, out_dir: Path | None = None) -
     if stopped:
         head = f"station {st['station_id']}: stopped since {st.get('stopped_utc') or st.get('updated_utc')}{simulated}"
     else:
-        head = (
-            f"station {st['station_id']}: {st['state']}"
-            + ("" if live else " (from the status file; daemon not reachable)")
-            + f", updated {st.get('updated_utc')}{simulated}"
-        )
+        head = (f"station {st['station_id']}: {st['state']}" + ("" if live else " (from the status file; daemon not "
+                "reachable)") + f", updated {st.get('updated_utc')}{simulated}")
     rows = [head]
     if st.get("clock"):
-        rows.append(
-            "  clock: simulated (the simulator's virtual time, ahead of the wall clock)"
-            if st["clock"] == "simulated"
-            else "  clock: wall clock"
-        )
+        rows.append("  clock: simulated (the simulator's virtual time, ahead of the wall clock)"
+                    if st["clock"] == "simulated" else "  clock: wall clock")
     if st.get("paused"):
         rows.append(f"  schedule paused: {st['paused']}")
     if st.get("config_path"):
-        rows.append(
-            f"  config: {st['config_path']}" + (f" (user {st['user']})" if st.get("user") else "")
-        )
+        rows.append(f"  config: {st['config_path']}" + (f" (user {st['user']})" if st.get("user") else ""))
     if st.get("stop_reason"):
         rows.append(f"  stop reason: {st['stop_reason']}")
     for name, why in sorted((st.get("devices_waiting") or {}).items()):
@@ -115,20 +93,16 @@ def format_status(st: dict, live: bool, cfg=None, out_dir: Path | None = None) -
         c = st["current"]
         rows.append(f"  capturing: {c['plant_id']} ({c['source']} {c['entry']})")
     if not stopped:
-        rows.append(
-            f"  queued: {st.get('queued', 0)}, processing: {st.get('processing_pending', 0)}"
-        )
+        rows.append(f"  queued: {st.get('queued', 0)}, processing: {st.get('processing_pending', 0)}")
     rows.append(f"  stats: {_stats_line(st.get('stats'))}")
     if cfg is not None and out_dir is not None:
         rows.extend(disk_lines(cfg, out_dir))
     rows.append("  last captures:")
     for r in reversed(st.get("last", [])[-5:]):
         processing = r.get("processing") if live else processing_on_disk(r)
-        rows.append(
-            f"    {r.get('started_utc')}  {r['plant_id']:<12} {r['outcome']:<9} {r.get('source', '')}"
-            f" {r.get('entry', '')}  processing {processing}  {r.get('mcap') or ''}"
-            + (f"  ({r['reason']})" if r.get("reason") else "")
-        )
+        rows.append(f"    {r.get('started_utc')}  {r['plant_id']:<12} {r['outcome']:<9} {r.get('source', '')}"
+                    f" {r.get('entry', '')}  processing {processing}  {r.get('mcap') or ''}"
+                    + (f"  ({r['reason']})" if r.get("reason") else ""))
         for stage, msgs in sorted((r.get("processing_warnings") or {}).items()):
             rows.extend(f"      {stage} warning: {m}" for m in msgs)
     if not st.get("last"):
@@ -144,14 +118,7 @@ def format_status(st: dict, live: bool, cfg=None, out_dir: Path | None = None) -
 
 def run_status(args: argparse.Namespace) -> int:
     from plantfuse_station.config import ConfigError, load_station
-    from plantfuse_station.operation.control import (
-        daemon_listening,
-        output_dir,
-        request,
-        runtime_status_path,
-        socket_path,
-        status_path,
-    )
+    from plantfuse_station.operation.control import daemon_listening, output_dir, request, runtime_status_path, socket_path, status_path
     from plantfuse_station.exit_codes import Exit
 
     try:
@@ -168,15 +135,8 @@ def run_status(args: argparse.Namespace) -> int:
         except (OSError, ValueError, asyncio.TimeoutError) as e:
             print(f"{sock}: {e}", file=sys.stderr)
     if st is None:
-        candidates = (
-            [Path(args.status)]
-            if args.status
-            else (
-                [status_path(cfg, args.out)]
-                if args.out
-                else [runtime_status_path(cfg), status_path(cfg)]
-            )
-        )
+        candidates = [Path(args.status)] if args.status else (
+            [status_path(cfg, args.out)] if args.out else [runtime_status_path(cfg), status_path(cfg)])
         for path in candidates:
             try:
                 st = json.loads(path.read_text())
@@ -184,11 +144,9 @@ def run_status(args: argparse.Namespace) -> int:
             except (OSError, ValueError):
                 continue
         if st is None:
-            print(
-                f"station {cfg.station_id}: no daemon on {sock} and no status file "
-                f"({', '.join(str(p) for p in candidates)}); has the daemon run? (plantfuse run --config ...)",
-                file=sys.stderr,
-            )
+            print(f"station {cfg.station_id}: no daemon on {sock} and no status file "
+                  f"({', '.join(str(p) for p in candidates)}); has the daemon run? (plantfuse run --config ...)",
+                  file=sys.stderr)
             return Exit.DAEMON
         if st.get("state") not in ("stopped",) and not live:
             st = {**st, "state": f"{st.get('state')} (daemon gone without stopping)"}

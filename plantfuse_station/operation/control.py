@@ -83,9 +83,8 @@ async def request(path: Path, obj: dict[str, Any], timeout: float | None = None)
         writer.close()
 
 
-async def request_streaming(
-    path: Path, obj: dict[str, Any], on_progress, timeout: float | None = None
-) -> dict[str, Any]:
+async def request_streaming(path: Path, obj: dict[str, Any], on_progress, timeout: float | None = None
+                            ) -> dict[str, Any]:
     """``request`` with ``stream: true``: the daemon's ``{"progress": [phase, fraction, detail]}``
     lines go to ``on_progress`` until the reply line."""
     reader, writer = await wait_for(asyncio.open_unix_connection(str(path), limit=1 << 24), 5.0)

@@ -70,7 +70,6 @@ def _user() -> str:
     except Exception:  # noqa: BLE001
         return str(os.getuid())
 
-
 PRIORITY_MANUAL, PRIORITY_RETRY, PRIORITY_SCHEDULE = 0, 1, 2
 DISK_RECHECK_S = 30.0  # while paused on a full disk, free space is looked at this often
 CONNECT_FIRST_RETRY_S, CONNECT_MAX_RETRY_S = 1.0, 60.0  # back-off while devices are missing
@@ -91,15 +90,8 @@ class Job:
     progress: Any = None  # (phase, fraction, detail) callback: streams to the requesting client
 
     def describe(self) -> dict[str, Any]:
-        return {
-            "plant_id": self.plant_id,
-            "source": self.source,
-            "entry": self.entry,
-            "attempt": self.attempt,
-            "due_utc": _iso(self.due_ns),
-            "due_ns": self.due_ns,
-            "position": self.position or "",
-        }
+        return {"plant_id": self.plant_id, "source": self.source, "entry": self.entry, "attempt": self.attempt,
+                "due_utc": _iso(self.due_ns), "due_ns": self.due_ns, "position": self.position or ""}
 
 
 @dataclass
@@ -117,20 +109,10 @@ class DaemonStats:
 
 
 class Daemon:
-    def __init__(
-        self,
-        cfg: StationConfig,
-        schedule: Schedule | None = None,
-        *,
-        out_dir: Path | None = None,
-        socket: Path | None = None,
-        status: Path | None = None,
-        max_captures: int | None = None,
-        until_ns: int | None = None,
-        process: bool = True,
-        station: Station | None = None,
-        observers: list[DaemonObserver] | None = None,
-    ) -> None:
+    def __init__(self, cfg: StationConfig, schedule: Schedule | None = None, *, out_dir: Path | None = None,
+                 socket: Path | None = None, status: Path | None = None, max_captures: int | None = None,
+                 until_ns: int | None = None, process: bool = True, station: Station | None = None,
+                 observers: list[DaemonObserver] | None = None) -> None:
         self.cfg = cfg
         self.schedule = schedule
         if schedule is not None:
@@ -162,43 +144,27 @@ class Daemon:
         self.lock = asyncio.Lock()
         self.queue = ProcessingQueue(cfg.processing.workers)
         self.started_ns = 0
-        self.observers: list[DaemonObserver] = list(
-            observers or []
-        )  # web page, live stream, alerts
+        self.observers: list[DaemonObserver] = list(observers or [])  # web page, live stream, alerts
         self.paused = ""  # why the schedule is paused (a full disk), or ""
 
     # ------------------------------------------------------------------ status
     def status(self) -> dict[str, Any]:
         nxt = self._planner.upcoming(now_ns(), 5) if self._planner is not None else []
         state = "paused" if self.paused and self.state == "idle" else self.state
-        return {
-            "station_id": self.cfg.station_id,
-            "pid": os.getpid(),
-            "state": state,
-            "updated_ns": now_ns(),
-            "updated_utc": _iso(now_ns()),
-            "started_utc": _iso(self.started_ns),
-            "socket": str(self.socket_path),
-            "output_dir": str(self.out_dir),
-            "current": self.current.describe() if self.current else None,
-            "queued": self._jobs.qsize() if self._jobs else 0,
-            "processing_pending": self.queue.pending,
-            "last": list(self.history)[-10:],
-            "next": nxt,
-            "skipped": list(self.skipped)[-20:],
-            "stats": self.stats.__dict__.copy(),
-            "schedule_last_seen_ns": self._planner.last_seen_ns if self._planner else None,
-            "schedule": self.schedule.source_path if self.schedule else None,
-            "stop_reason": self.stop_reason,
-            "config_path": self.cfg.source_path or "",
-            "config_digest": control.config_digest(self.cfg),
-            "user": _user(),
-            "stopped_utc": _iso(now_ns()) if self.state == "stopped" else None,
-            "simulated_time": self._simulated_time(),
-            "devices_waiting": dict(self.device_problems),
-            "clock": "simulated" if self._simulated_time() else "wall",
-            "paused": self.paused or None,
-        }
+        return {"station_id": self.cfg.station_id, "pid": os.getpid(), "state": state,
+                "updated_ns": now_ns(), "updated_utc": _iso(now_ns()), "started_utc": _iso(self.started_ns),
+                "socket": str(self.socket_path), "output_dir": str(self.out_dir),
+                "current": self.current.describe() if self.current else None,
+                "queued": self._jobs.qsize() if self._jobs else 0, "processing_pending": self.queue.pending,
+                "last": list(self.history)[-10:], "next": nxt, "skipped": list(self.skipped)[-20:],
+                "stats": self.stats.__dict__.copy(),
+                "schedule_last_seen_ns": self._planner.last_seen_ns if self._planner else None,
+                "schedule": self.schedule.source_path if self.schedule else None, "stop_reason": self.stop_reason,
+                "config_path": self.cfg.source_path or "", "config_digest": control.config_digest(self.cfg),
+                "user": _user(), "stopped_utc": _iso(now_ns()) if self.state == "stopped" else None,
+                "simulated_time": self._simulated_time(), "devices_waiting": dict(self.device_problems),
+                "clock": "simulated" if self._simulated_time() else "wall",
+                "paused": self.paused or None}
 
     def _simulated_time(self) -> bool:
         return time_is_simulated()
@@ -210,9 +176,7 @@ class Daemon:
         except OSError as e:
             log.error("cannot write status %s: %s", self.status_path, e)
         try:
-            control.write_json_atomic(
-                control.runtime_status_path(self.cfg), {**st, "status_file": str(self.status_path)}
-            )
+            control.write_json_atomic(control.runtime_status_path(self.cfg), {**st, "status_file": str(self.status_path)})
         except OSError as e:
             log.warning("cannot write the runtime status copy: %s", e)
         notify(self.observers, "on_status", st)
@@ -286,10 +250,7 @@ class Daemon:
         waited = (now_ns() - job.due_ns) / 1e9
         if waited <= self.schedule.max_wait_s:
             return False
-        self._skip(
-            job,
-            f"waited {waited:.0f} s for the hardware (max_wait_s {self.schedule.max_wait_s:.0f})",
-        )
+        self._skip(job, f"waited {waited:.0f} s for the hardware (max_wait_s {self.schedule.max_wait_s:.0f})")
         return True
 
     async def _run_job(self, job: Job) -> None:
@@ -300,20 +261,10 @@ class Daemon:
         self.state = "capturing"
         self._write_status()
         holder: dict[str, Any] = {}
-        self._capture_task = asyncio.ensure_future(
-            run_capture(
-                self.station,
-                job.plant_id,
-                job.out_dir,
-                process=job.process and self.process,
-                queue=self.queue,
-                hardware_lock=self.lock,
-                wait_processing=False,
-                started=lambda s: holder.update(seq=s),
-                position=job.position,
-                progress=self._progress_cb(job),
-            )
-        )
+        self._capture_task = asyncio.ensure_future(run_capture(
+            self.station, job.plant_id, job.out_dir, process=job.process and self.process, queue=self.queue,
+            hardware_lock=self.lock, wait_processing=False, started=lambda s: holder.update(seq=s),
+            position=job.position, progress=self._progress_cb(job)))
         try:
             result, proc_fut = await self._capture_task
         except asyncio.CancelledError:
@@ -338,13 +289,9 @@ class Daemon:
             if job.reply is not None and not job.reply.done():
                 job.reply.set_result({"ok": True, "result": aborted.to_dict()})
         if job.reply is not None and not job.reply.done():
-            job.reply.set_result(
-                {"ok": False, "error": f"capture aborted: {self.stop_reason or 'cancelled'}"}
-            )
+            job.reply.set_result({"ok": False, "error": f"capture aborted: {self.stop_reason or 'cancelled'}"})
 
-    def _after_capture(
-        self, job: Job, result: CaptureResult, proc_fut: asyncio.Future | None
-    ) -> None:
+    def _after_capture(self, job: Job, result: CaptureResult, proc_fut: asyncio.Future | None) -> None:
         rec = self._record(job, result)
         if result.outcome.disk_full and not self.paused:
             self._pause_for_disk(result.outcome.reason)
@@ -357,9 +304,7 @@ class Daemon:
             self.stats.scheduled += 1
         self._write_status()
         if self.max_captures is not None and self.stats.scheduled >= self.max_captures:
-            self._request_stop(
-                f"max captures ({self.max_captures} scheduled) reached", graceful=True
-            )
+            self._request_stop(f"max captures ({self.max_captures} scheduled) reached", graceful=True)
 
     def _pause_for_disk(self, reason: str) -> None:
         """The disk filled: scheduled captures are skipped (said in status) until
@@ -392,63 +337,32 @@ class Daemon:
         self.stats.captures += 1
         if o.outcome in ("completed", "incomplete", "failed", "refused", "aborted"):
             setattr(self.stats, o.outcome, getattr(self.stats, o.outcome) + 1)
-        rec = {
-            **job.describe(),
-            "capture_id": o.capture_id,
-            "outcome": o.outcome,
-            "reason": o.reason,
-            "started_utc": _iso(o.started_ns) if o.started_ns else None,
-            "ended_utc": _iso(o.ended_ns) if o.ended_ns else None,
-            "mcap": str(result.mcap_path) if result.mcap_path else None,
-            "lines_recorded": o.lines_recorded,
-            "lines_lost": o.lines_lost,
-            "views_recorded": o.views_recorded,
-            "safe_errors": list(o.safe_errors),
-            "processing": "queued" if job.process and self.process and result.mcap_path else "none",
-        }
+        rec = {**job.describe(), "capture_id": o.capture_id, "outcome": o.outcome, "reason": o.reason,
+               "started_utc": _iso(o.started_ns) if o.started_ns else None,
+               "ended_utc": _iso(o.ended_ns) if o.ended_ns else None,
+               "mcap": str(result.mcap_path) if result.mcap_path else None,
+               "lines_recorded": o.lines_recorded, "lines_lost": o.lines_lost, "views_recorded": o.views_recorded,
+               "safe_errors": list(o.safe_errors),
+               "processing": "queued" if job.process and self.process and result.mcap_path else "none"}
         self.history.append(rec)
         notify(self.observers, "on_capture_done", rec)
-        log.info(
-            "capture %s (%s %s): %s %s", o.capture_id, job.source, job.plant_id, o.outcome, o.reason
-        )
+        log.info("capture %s (%s %s): %s %s", o.capture_id, job.source, job.plant_id, o.outcome, o.reason)
         return rec
 
     def _maybe_retry(self, job: Job, outcome: CaptureOutcome) -> None:
-        if (
-            outcome.outcome not in ("failed", "refused", "incomplete")
-            or job.source == "manual"
-            or self.schedule is None
-        ):
+        if outcome.outcome not in ("failed", "refused", "incomplete") or job.source == "manual" or self.schedule is None:
             return
         policy = self.schedule.retry
         if job.attempt >= policy.attempts:
-            log.error(
-                "capture of %s (%s) failed after %d retries; giving up on this slot",
-                job.plant_id,
-                job.entry,
-                job.attempt,
-            )
+            log.error("capture of %s (%s) failed after %d retries; giving up on this slot",
+                      job.plant_id, job.entry, job.attempt)
             return
         delay = policy.delay_s(job.attempt + 1)
         self.stats.retries += 1
-        retry = Job(
-            job.plant_id,
-            "retry",
-            now_ns() + int(delay * 1e9),
-            job.out_dir,
-            job.process,
-            job.entry,
-            job.attempt + 1,
-            position=job.position,
-        )
-        log.warning(
-            "retrying %s (%s) in %.0f s (retry %d of %d)",
-            job.plant_id,
-            job.entry,
-            delay,
-            retry.attempt,
-            policy.attempts,
-        )
+        retry = Job(job.plant_id, "retry", now_ns() + int(delay * 1e9), job.out_dir, job.process, job.entry,
+                    job.attempt + 1, position=job.position)
+        log.warning("retrying %s (%s) in %.0f s (retry %d of %d)", job.plant_id, job.entry, delay,
+                    retry.attempt, policy.attempts)
 
         async def later() -> None:
             await asyncio.sleep(delay)
@@ -456,9 +370,8 @@ class Daemon:
 
         self._spawn(later())
 
-    async def _await_processing(
-        self, job: Job, result: CaptureResult, rec: dict[str, Any], fut: asyncio.Future
-    ) -> None:
+    async def _await_processing(self, job: Job, result: CaptureResult, rec: dict[str, Any],
+                                fut: asyncio.Future) -> None:
         try:
             proc = await fut
             _apply(result, proc)
@@ -484,7 +397,6 @@ class Daemon:
             if client is not None:
                 client(phase, fraction, detail)
             notify(self.observers, "on_progress", job.plant_id, phase, fraction, detail)
-
         return cb
 
     def _spawn(self, coro) -> asyncio.Task:
@@ -507,15 +419,7 @@ class Daemon:
             for slot in slots:
                 busy = self._busy()  # the plants of one slot belong together
                 for plant, position in slot.targets:
-                    job = Job(
-                        plant,
-                        "schedule",
-                        slot.due_ns,
-                        self.out_dir,
-                        True,
-                        slot.entry,
-                        position=position,
-                    )
+                    job = Job(plant, "schedule", slot.due_ns, self.out_dir, True, slot.entry, position=position)
                     if busy and self.schedule.overlap == "skip":
                         self._skip(job, "a capture was running (overlap: skip)")
                         continue
@@ -542,9 +446,7 @@ class Daemon:
         finally:
             writer.close()
 
-    async def _dispatch(
-        self, req: dict[str, Any], writer: asyncio.StreamWriter | None = None
-    ) -> dict[str, Any]:
+    async def _dispatch(self, req: dict[str, Any], writer: asyncio.StreamWriter | None = None) -> dict[str, Any]:
         """One control request, by its ``cmd``: :attr:`COMMANDS` names the handler."""
         cmd = req.get("cmd")
         name = self.COMMANDS.get(cmd) if isinstance(cmd, str) else None
@@ -553,49 +455,29 @@ class Daemon:
         handler = getattr(self, name)
         return await handler(req, writer)
 
-    COMMANDS = {
-        "status": "_cmd_status",
-        "capture": "_cmd_capture",
-        "cancel": "_cmd_cancel",
-        "queue": "_cmd_queue",
-        "stop": "_cmd_stop",
-    }
+    COMMANDS = {"status": "_cmd_status", "capture": "_cmd_capture", "cancel": "_cmd_cancel", "queue": "_cmd_queue",
+                "stop": "_cmd_stop"}
 
-    async def _cmd_status(
-        self, req: dict[str, Any], writer: asyncio.StreamWriter | None
-    ) -> dict[str, Any]:
+    async def _cmd_status(self, req: dict[str, Any], writer: asyncio.StreamWriter | None) -> dict[str, Any]:
         return {"ok": True, "status": self.status()}
 
-    async def _cmd_stop(
-        self, req: dict[str, Any], writer: asyncio.StreamWriter | None
-    ) -> dict[str, Any]:
-        self._request_stop(
-            str(req.get("reason", "stop requested on the control socket")), graceful=True
-        )
+    async def _cmd_stop(self, req: dict[str, Any], writer: asyncio.StreamWriter | None) -> dict[str, Any]:
+        self._request_stop(str(req.get("reason", "stop requested on the control socket")), graceful=True)
         return {"ok": True}
 
-    async def _cmd_cancel(
-        self, req: dict[str, Any], writer: asyncio.StreamWriter | None
-    ) -> dict[str, Any]:
+    async def _cmd_cancel(self, req: dict[str, Any], writer: asyncio.StreamWriter | None) -> dict[str, Any]:
         if self._capture_task is None or self.current is None:
             return {"ok": True, "cancelled": None}
         job = self.current
         self._cancel_requested = True
-        self._capture_task.cancel(
-            str(req.get("reason", "cancelled on the control socket (plantfuse cancel)"))
-        )
+        self._capture_task.cancel(str(req.get("reason", "cancelled on the control socket (plantfuse cancel)")))
         return {"ok": True, "cancelled": job.describe()}
 
-    async def _cmd_queue(
-        self, req: dict[str, Any], writer: asyncio.StreamWriter | None
-    ) -> dict[str, Any]:
+    async def _cmd_queue(self, req: dict[str, Any], writer: asyncio.StreamWriter | None) -> dict[str, Any]:
         pending = sorted(list(self._jobs._queue)) if self._jobs is not None else []  # type: ignore[attr-defined]
-        return {
-            "ok": True,
-            "current": self.current.describe() if self.current else None,
-            "pending": [job.describe() for _, _, job in pending],
-            "next": self._planner.upcoming(now_ns(), 10) if self._planner is not None else [],
-        }
+        return {"ok": True, "current": self.current.describe() if self.current else None,
+                "pending": [job.describe() for _, _, job in pending],
+                "next": self._planner.upcoming(now_ns(), 10) if self._planner is not None else []}
 
     def _config_mismatch(self, req: dict[str, Any]) -> dict[str, Any] | None:
         """The refusal of a request that comes with another configuration of this station."""
@@ -603,31 +485,22 @@ class Daemon:
         mine = control.config_digest(self.cfg)
         if theirs is None or theirs == mine:
             return None
-        return {
-            "ok": False,
-            "code": "config_mismatch",
-            "error": f"this daemon runs {self.cfg.source_path or '(no file)'}, the request comes with "
-            f"{req.get('config_path') or 'another file'}: a different configuration of station "
-            f"{self.cfg.station_id} (digest {mine} here, {theirs} there); capture with "
-            f"--config {self.cfg.source_path}, or stop the daemon first (plantfuse stop)",
-        }
+        return {"ok": False, "code": "config_mismatch",
+                "error": f"this daemon runs {self.cfg.source_path or '(no file)'}, the request comes with "
+                         f"{req.get('config_path') or 'another file'}: a different configuration of station "
+                         f"{self.cfg.station_id} (digest {mine} here, {theirs} there); capture with "
+                         f"--config {self.cfg.source_path}, or stop the daemon first (plantfuse stop)"}
 
     def _not_accepting(self) -> dict[str, Any] | None:
         """Why no capture can be queued now (stopping, devices missing), or None."""
         if self._stop is not None and self._stop.is_set():
             return {"ok": False, "error": "daemon is stopping"}
         if self.device_problems:
-            return {
-                "ok": False,
-                "code": "waiting_for_devices",
-                "error": "waiting for devices: "
-                + "; ".join(f"{n}: {why}" for n, why in sorted(self.device_problems.items())),
-            }
+            return {"ok": False, "code": "waiting_for_devices", "error": "waiting for devices: " + "; ".join(
+                f"{n}: {why}" for n, why in sorted(self.device_problems.items()))}
         return None
 
-    async def _cmd_capture(
-        self, req: dict[str, Any], writer: asyncio.StreamWriter | None
-    ) -> dict[str, Any]:
+    async def _cmd_capture(self, req: dict[str, Any], writer: asyncio.StreamWriter | None) -> dict[str, Any]:
         """Queue a manual capture (first in the queue); the reply comes when it and its
         processing are done. ``stream``: progress lines go to the client meanwhile."""
         mismatch = self._config_mismatch(req)
@@ -644,29 +517,14 @@ class Daemon:
         if refusal is not None:
             return refusal
         if req.get("out_dir") and Path(req["out_dir"]).resolve() != self.out_dir.resolve():
-            return {
-                "ok": False,
-                "code": "out_mismatch",
-                "error": f"this daemon writes every capture to {self.out_dir} (its output root, where its page "
-                f"and status look), not {req['out_dir']}: capture without --out, or stop the daemon "
-                f"and start it with --out {req['out_dir']}",
-            }
+            return {"ok": False, "code": "out_mismatch",
+                    "error": f"this daemon writes every capture to {self.out_dir} (its output root, where its page "
+                             f"and status look), not {req['out_dir']}: capture without --out, or stop the daemon "
+                             f"and start it with --out {req['out_dir']}"}
         fut = asyncio.get_running_loop().create_future()
         progress = _progress_streamer(writer) if req.get("stream") and writer is not None else None
-        self.submit(
-            Job(
-                plant,
-                "manual",
-                now_ns(),
-                self.out_dir,
-                bool(req.get("process", True)),
-                "manual",
-                reply=fut,
-                position=position,
-                progress=progress,
-            ),
-            PRIORITY_MANUAL,
-        )
+        self.submit(Job(plant, "manual", now_ns(), self.out_dir, bool(req.get("process", True)), "manual", reply=fut,
+                        position=position, progress=progress), PRIORITY_MANUAL)
         return await fut
 
     async def _serve(self) -> None:
@@ -696,13 +554,8 @@ class Daemon:
                 self.state = "waiting for devices"
                 self.device_problems = dict(e.problems)
                 for name, why in e.problems.items():
-                    log.warning(
-                        "waiting for devices: %s: %s (retry in %.0f s)",
-                        name,
-                        why,
-                        delay,
-                        extra={"station": self.cfg.station_id},
-                    )
+                    log.warning("waiting for devices: %s: %s (retry in %.0f s)", name, why, delay,
+                                extra={"station": self.cfg.station_id})
                 self._write_status()
                 wait_s = delay
                 if self.until_ns is not None:
@@ -748,9 +601,7 @@ class Daemon:
         self.station = self.station or build_station(self.cfg)
         if self.schedule is not None:
             prev = self._previous_last_seen()
-            self._planner = SlotPlanner(
-                self.schedule, prev if prev and prev < now_ns() else now_ns()
-            )
+            self._planner = SlotPlanner(self.schedule, prev if prev and prev < now_ns() else now_ns())
         self._signal_handlers(install=True)
         tasks: list[asyncio.Task] = []
         started_observers: list[DaemonObserver] = []
@@ -826,9 +677,7 @@ class Daemon:
             await asyncio.gather(asyncio.shield(self._capture_task), return_exceptions=True)
         return code
 
-    async def _shut_down(
-        self, tasks: list[asyncio.Task], started_observers: list[DaemonObserver]
-    ) -> None:
+    async def _shut_down(self, tasks: list[asyncio.Task], started_observers: list[DaemonObserver]) -> None:
         """Tasks cancelled, queued requests answered, the socket removed, the hardware made safe
         and closed, then the observers stopped (they report the stop)."""
         self.state = "stopping"
@@ -839,9 +688,7 @@ class Daemon:
             while not self._jobs.empty():
                 _, _, job = self._jobs.get_nowait()
                 if job.reply is not None and not job.reply.done():
-                    job.reply.set_result(
-                        {"ok": False, "error": f"daemon stopped: {self.stop_reason}"}
-                    )
+                    job.reply.set_result({"ok": False, "error": f"daemon stopped: {self.stop_reason}"})
         if self._graceful and self._background:
             await asyncio.gather(*list(self._background), return_exceptions=True)
         for t in list(self._background):

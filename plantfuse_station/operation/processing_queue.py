@@ -55,18 +55,11 @@ class ProcessingResult:
 
     @classmethod
     def from_summary(cls, d: dict[str, Any]) -> ProcessingResult:
-        return cls(
-            Path(d["mcap_path"]),
-            Path(d["products_dir"]),
-            {k: Path(v) for k, v in d["files"].items()},
-            d.get("metrics", {}),
-            d.get("errors", {}),
-            d.get("stages_run", []),
-            Path(d["products_mcap"]) if d.get("products_mcap") else None,
-            Path(d["manifest"]) if d.get("manifest") else None,
-            float(d.get("seconds", 0.0)),
-            {k: list(v) for k, v in d.get("warnings", {}).items()},
-        )
+        return cls(Path(d["mcap_path"]), Path(d["products_dir"]), {k: Path(v) for k, v in d["files"].items()},
+                   d.get("metrics", {}), d.get("errors", {}), d.get("stages_run", []),
+                   Path(d["products_mcap"]) if d.get("products_mcap") else None,
+                   Path(d["manifest"]) if d.get("manifest") else None, float(d.get("seconds", 0.0)),
+                   {k: list(v) for k, v in d.get("warnings", {}).items()})
 
 
 def products_dir_for(mcap_path: Path) -> Path:
@@ -98,13 +91,9 @@ def product_clouds(data: StageData) -> dict[str, SpectralCloud]:
     return out
 
 
-def write_products_mcap(
-    path: Path,
-    capture_id: str,
-    summary: dict[str, Any],
-    clouds: dict[str, SpectralCloud] | None = None,
-    stamp_ns: int | None = None,
-) -> Path:
+def write_products_mcap(path: Path, capture_id: str, summary: dict[str, Any],
+                        clouds: dict[str, SpectralCloud] | None = None,
+                        stamp_ns: int | None = None) -> Path:
     """Record the products of one capture into ``path`` (an MCAP of its own); ``clouds``
     (topic suffix -> :class:`processing.cloud.SpectralCloud`) become ``foxglove.PointCloud``
     messages on ``/products/cloud/<suffix>``, in the frame the cloud names (``cloud.frame``).
@@ -123,30 +112,19 @@ def write_products_mcap(
     with open(tmp, "wb") as f:
         w = Writer(f, compression=CompressionType.ZSTD)
         w.start(profile="plantfuse-products", library=f"plantfuse-station {__version__}")
-        w.add_metadata(
-            "products",
-            {
-                "capture_id": capture_id,
-                "stages_run": json.dumps(summary["stages_run"]),
-                "errors": json.dumps(summary["errors"]),
-                "warnings": json.dumps(summary.get("warnings", {})),
-                "metrics": json.dumps(summary["metrics"], default=_jsonable),
-                "software_version": __version__,
-            },
-        )
+        w.add_metadata("products", {"capture_id": capture_id, "stages_run": json.dumps(summary["stages_run"]),
+                                    "errors": json.dumps(summary["errors"]),
+                                    "warnings": json.dumps(summary.get("warnings", {})),
+                                    "metrics": json.dumps(summary["metrics"], default=_jsonable),
+                                    "software_version": __version__})
         image_channel = None
         for key, p in sorted(summary["files"].items()):
             p = Path(p)
             if not p.exists() or p.stat().st_size > MAX_ATTACHMENT_BYTES:
                 continue
             data = p.read_bytes()
-            media = {
-                ".png": "image/png",
-                ".json": "application/json",
-                ".ply": "application/ply",
-                ".csv": "text/csv",
-                ".npy": "application/x-npy",
-            }.get(p.suffix, "application/octet-stream")
+            media = {".png": "image/png", ".json": "application/json", ".ply": "application/ply",
+                     ".csv": "text/csv", ".npy": "application/x-npy"}.get(p.suffix, "application/octet-stream")
             w.add_attachment(t, t, p.name, media, data)
             if p.suffix == ".png":
                 if image_channel is None:
@@ -154,12 +132,8 @@ def write_products_mcap(
                     image_channel = {}
                     image_channel["schema"] = sid
                 if key not in image_channel:
-                    image_channel[key] = w.register_channel(
-                        f"/products/{key}", "protobuf", image_channel["schema"]
-                    )
-                msg = schemas.CompressedImage(
-                    timestamp=schemas.stamp(t), frame_id=key, data=data, format="png"
-                )
+                    image_channel[key] = w.register_channel(f"/products/{key}", "protobuf", image_channel["schema"])
+                msg = schemas.CompressedImage(timestamp=schemas.stamp(t), frame_id=key, data=data, format="png")
                 w.add_message(image_channel[key], t, msg.SerializeToString(), t)
         if clouds:
             from processing.export import pointcloud_message
@@ -178,12 +152,8 @@ def write_products_mcap(
     return path
 
 
-def process_capture(
-    mcap_path: str,
-    out_dir: str | None,
-    stages: list[str] | None = None,
-    calibration_override: str | None = None,
-) -> dict[str, Any]:
+def process_capture(mcap_path: str, out_dir: str | None, stages: list[str] | None = None,
+                    calibration_override: str | None = None) -> dict[str, Any]:
     """Worker entry point (runs in a child process): load, run the pipeline, write products.
     Never raises: failures are in the returned summary's ``errors``."""
     from plantfuse_station.logs import capture_log
@@ -195,25 +165,15 @@ def process_capture(
         return _process_capture(mcap, out, stages, calibration_override)
 
 
-def _process_capture(
-    mcap: Path, out: Path, stages: list[str] | None, calibration_override: str | None
-) -> dict[str, Any]:
+def _process_capture(mcap: Path, out: Path, stages: list[str] | None, calibration_override: str | None
+                     ) -> dict[str, Any]:
     from plantfuse_station.stages.completeness import capture_completeness
     from plantfuse_station.stages.pipeline import run_pipeline
     from plantfuse_station.recordings.replay import load_capture
 
     t0 = time.perf_counter()
-    summary: dict[str, Any] = {
-        "mcap_path": str(mcap),
-        "products_dir": str(out),
-        "files": {},
-        "metrics": {},
-        "errors": {},
-        "warnings": {},
-        "stages_run": [],
-        "products_mcap": None,
-        "manifest": None,
-    }
+    summary: dict[str, Any] = {"mcap_path": str(mcap), "products_dir": str(out), "files": {}, "metrics": {},
+                               "errors": {}, "warnings": {}, "stages_run": [], "products_mcap": None, "manifest": None}
     capture_id = mcap.stem
     started_ns = 0
     clouds: dict[str, SpectralCloud] = {}
@@ -232,14 +192,10 @@ def _process_capture(
         summary["stages_run"] = list(products.stages_run)
         if inputs.calibration is None:
             for name, err in summary["errors"].items():
-                summary["errors"][name] = (
-                    f"{err} (no calibration: {inputs.recording.calibration_problem})"
-                )
-        summary["inputs"] = {
-            "truncated": inputs.recording.truncated,
-            "outcome": inputs.recording.outcome_name,
-            "calibration_source": inputs.recording.calibration_source,
-        }
+                summary["errors"][name] = f"{err} (no calibration: {inputs.recording.calibration_problem})"
+        summary["inputs"] = {"truncated": inputs.recording.truncated,
+                             "outcome": inputs.recording.outcome_name,
+                             "calibration_source": inputs.recording.calibration_source}
         # lines or views missing mark every product partial (stages/completeness.py)
         summary["completeness"] = capture_completeness(inputs).model_dump()
         summary["partial"] = bool(summary["completeness"]["partial"])
@@ -253,21 +209,15 @@ def _process_capture(
     return summary
 
 
-def write_products_folder(
-    out: Path,
-    capture_id: str,
-    started_ns: int,
-    summary: dict[str, Any],
-    clouds: dict[str, SpectralCloud],
-) -> dict[str, Any]:
+def write_products_folder(out: Path, capture_id: str, started_ns: int, summary: dict[str, Any],
+                          clouds: dict[str, SpectralCloud]) -> dict[str, Any]:
     """The two files every products folder has, live or reprocessed: ``products.mcap``
     (:func:`write_products_mcap`) and ``products.json`` (the summary, with the paths of the
     files in the folder relative to it, so the folder can be moved). Fills ``summary``'s
     ``products_mcap`` and ``manifest`` (absolute paths) and returns it."""
     try:
-        summary["products_mcap"] = str(
-            write_products_mcap(out / "products.mcap", capture_id, summary, clouds, started_ns)
-        )
+        summary["products_mcap"] = str(write_products_mcap(out / "products.mcap", capture_id, summary, clouds,
+                                                           started_ns))
     except Exception as e:  # noqa: BLE001 - the capture and the other products stay
         summary["errors"]["products_mcap"] = f"{type(e).__name__}: {e}"
     manifest = out / "products.json"
@@ -278,7 +228,6 @@ def write_products_folder(
 
 def manifest_doc(summary: dict[str, Any], folder: Path) -> dict[str, Any]:
     """``products.json``'s content: ``summary`` with paths inside ``folder`` made relative."""
-
     def rel(v: Any) -> Any:
         if v is None:
             return None
@@ -322,41 +271,24 @@ class ProcessingQueue:
     def _executor(self) -> concurrent.futures.ProcessPoolExecutor:
         if self._pool is None:
             self._pool = concurrent.futures.ProcessPoolExecutor(
-                self.workers,
-                mp_context=multiprocessing.get_context(self.mp_context),
-                initializer=_worker_init,
-            )
+                self.workers, mp_context=multiprocessing.get_context(self.mp_context), initializer=_worker_init)
         return self._pool
 
-    async def process(
-        self,
-        mcap_path: Path,
-        out_dir: Path | None = None,
-        stages: list[str] | None = None,
-        calibration_override: Path | None = None,
-    ) -> ProcessingResult:
+    async def process(self, mcap_path: Path, out_dir: Path | None = None, stages: list[str] | None = None,
+                      calibration_override: Path | None = None) -> ProcessingResult:
         from drivers.clock import hold
 
         self.pending += 1
         try:
-            fut = self._executor().submit(
-                process_capture,
-                str(mcap_path),
-                str(out_dir) if out_dir else None,
-                stages,
-                str(calibration_override) if calibration_override else None,
-            )
+            fut = self._executor().submit(process_capture, str(mcap_path), str(out_dir) if out_dir else None,
+                                          stages, str(calibration_override) if calibration_override else None)
             try:
                 summary = await hold(fut)
             except concurrent.futures.process.BrokenProcessPool as e:
                 self._pool = None
                 out = out_dir or products_dir_for(Path(mcap_path))
-                summary = {
-                    "mcap_path": str(mcap_path),
-                    "products_dir": str(out),
-                    "files": {},
-                    "errors": {"worker": f"processing worker died: {e}"},
-                }
+                summary = {"mcap_path": str(mcap_path), "products_dir": str(out), "files": {},
+                           "errors": {"worker": f"processing worker died: {e}"}}
             result = ProcessingResult.from_summary(summary)
             self.done.append(result)
             return result

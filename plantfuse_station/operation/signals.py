@@ -11,11 +11,7 @@ from __future__ import annotations
 
 import signal
 
-STOP_SIGNALS = (
-    signal.SIGINT,
-    signal.SIGTERM,
-    signal.SIGHUP,
-)  # Ctrl-C, kill / systemd, a closed terminal
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)  # Ctrl-C, kill / systemd, a closed terminal
 
 
 class SignalExit(BaseException):
@@ -30,9 +26,7 @@ class SignalExit(BaseException):
         return 128 + int(getattr(signal, self.name))
 
 
-RECEIVED: list[
-    str
-] = []  # every stop signal _raise saw (a C extension's import may swallow the exception)
+RECEIVED: list[str] = []  # every stop signal _raise saw (a C extension's import may swallow the exception)
 
 
 def _raise(signum: int, _frame) -> None:
