@@ -136,7 +136,7 @@ class _Night:
             def on_progress(self, plant_id, phase, fraction, detail):
                 if night.full_disk and night.filler is None and phase == "scan" and fraction > 0.5 \
                         and night.daemon.stats.scheduled >= 1 and plant_id.startswith("N-"):
-                    night.filler = _fill_disk(night.disk)
+                    night.filler = fill_disk(night.disk)
                     time.sleep(0.3)  # the recorder's next flush meets the full disk
 
         schedule = Schedule.model_validate({"timezone": "UTC", "max_wait_s": SLOT_S, "overlap": "skip",
@@ -161,7 +161,9 @@ class _Night:
         return True
 
 
-def _fill_disk(folder: Path) -> Path:
+def fill_disk(folder: Path) -> Path:
+    """Fill the file system of ``folder`` to the last byte, as a `dd` beside a capture would (the
+    disk-full tests use it too); returns the filler file, whose removal frees the room."""
     import errno
 
     filler = folder / "filler.bin"

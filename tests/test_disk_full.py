@@ -4,7 +4,6 @@ holds, the lamps-off record and the outcome are written, no logging traceback, e
 
 from __future__ import annotations
 
-import errno
 import json
 import os
 import subprocess
@@ -15,6 +14,7 @@ import pytest
 import yaml
 from mcap.reader import make_reader
 
+from benchmarks.bench_night import fill_disk as fill
 from plantfuse_station.acquisition.capture import capture_once
 from plantfuse_station.acquisition.disk_reserve import DiskFull, DiskReserve, ReservedFile
 from plantfuse_station.config import load_station
@@ -43,26 +43,6 @@ def small_disk(tmp_path):
         yield disk
     finally:
         subprocess.run(["umount", "-l", str(disk)], capture_output=True)
-
-
-def fill(folder: Path) -> Path:
-    """Fill the file system of ``folder`` to the last byte, as a `dd` beside the capture would."""
-    filler = folder / "filler.bin"
-    fd = os.open(filler, os.O_WRONLY | os.O_CREAT, 0o600)
-    block = bytes(1 << 20)
-    try:
-        while True:
-            try:
-                os.write(fd, block)
-            except OSError as e:
-                if e.errno != errno.ENOSPC:
-                    raise
-                if len(block) == 1:
-                    break
-                block = block[: len(block) // 16]
-    finally:
-        os.close(fd)
-    return filler
 
 
 def _station(tmp_path: Path):
