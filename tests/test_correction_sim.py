@@ -64,7 +64,9 @@ def test_missing_geometry_file_is_a_clear_error(station_file, tmp_path, capsys):
     args = build_parser().parse_args(["calibrate", "reference", "--config", str(station_file),
                                       "--geometry", str(tmp_path / "no.yaml")])
     assert args.func(args) == 2
-    assert "cannot read" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "no such geometry file" in err and "no.yaml" in err
+    assert "python -m plantfuse_station.geometry" in err  # the command that makes it
 
 
 def capture_views(cfg, angles):

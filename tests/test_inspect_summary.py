@@ -7,6 +7,7 @@ import json
 from pathlib import Path
 
 import pytest
+from mcap.reader import make_reader
 
 from drivers.sim.timeloop import run
 from plantfuse_station.acquisition.capture import capture_async
@@ -47,7 +48,12 @@ def test_a_completed_capture_shows_its_lamps_and_that_it_was_left_safe(processed
 def test_a_truncated_capture_says_partial_in_words(processed, tmp_path) -> None:
     _, res = processed
     data = res.mcap_path.read_bytes()
-    spans = [s for s in chunk_layout(data) if len(s.messages) > 5]
+    with open(res.mcap_path, "rb") as f:
+        channels = make_reader(f).get_summary().channels
+    line_channels = {c.id for c in channels.values() if c.topic == schemas.TOPIC_LINE}
+    # a chunk in the middle of the scan's lines: the scan's end event is recorded after its last
+    # line, so it is in that chunk or a later one, and cut away with it (however the chunks fell)
+    spans = [s for s in chunk_layout(data) if any(ch in line_channels for ch, _ in s.messages)]
     cut = spans[len(spans) // 2]
     p = tmp_path / "cut.mcap"
     p.write_bytes(data[: (cut.offset + cut.end) // 2])
