@@ -86,7 +86,11 @@ def measure(frames: dict[str, np.ndarray], station_id: str, wavelengths_nm: np.n
     keystone, km = measure_keystone(fill_bad_pixels(frames["comb"], bad), dark)
     for coef, m in ((smile, sm), (keystone, km)):
         m["measured_coef"] = [float(c) for c in coef]
-        m["applied"] = bool(m["significant"])
+        # below its uncertainty: not applied; an uncertainty that cannot be estimated (too few
+        # lines or slots) says nothing against the measurement: applied, with a warning
+        unknown = m.get("effect_sigma_bands", m.get("effect_sigma_px")) is None
+        m["applied"] = bool(m["significant"]) or unknown
+        m["uncertainty_unknown"] = unknown
         if not m["applied"]:
             coef[:] = 0.0
     pixels, bands = dark.shape
@@ -101,7 +105,8 @@ def describe(cal) -> list[str]:
         m = cal.metrics[name]
         n = len(m["lines_nm"]) if name == "smile" else m["slots"]
         at = m["effect_at"]
-        verdict = "applied" if m["applied"] else "NOT significant (below 2 uncertainties): not applied"
+        verdict = ("applied (WARNING: its uncertainty could not be estimated)" if m.get("uncertainty_unknown")
+                   else "applied" if m["applied"] else "NOT significant (below 2 uncertainties): not applied")
         sd = m[f"effect_sigma_{unit}"]
         sd_text = f"{sd:.3f}" if sd is not None else "? (too few lines to estimate it)"
         out.append(f"{name}: {m[f'effect_{unit}']:+.3f} +- {sd_text} {unit} at pixel "
