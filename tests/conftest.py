@@ -37,6 +37,14 @@ def snapshot_cfg():
 # a calibration or model fit, real time (vendor SDK emulation, signals) or a browser. The full suite
 # runs them all as before. tests/test_slow_marks.py fails when a module that captures is not listed.
 SLOW: dict[str, str] = {
+    "test_daemon_clock.py": "runs the daemon on the simulated station",
+    "test_disk_full.py": "captures onto a small tmpfs that fills, and the daemon pausing",
+    "test_fusion_footprint.py": "fuses a full-size capture with and without the scan footprint",
+    "test_pictures.py": "renders every picture of processed captures of both families",
+    "test_plant_ids.py": "runs the daemon and captures with checked plant ids",
+    "test_station_lock.py": "daemons and captures contending for the station lock",
+    "test_terminal_output.py": "captures and a daemon thread, their terminal output",
+    "test_web_page_truth.py": "a daemon and the page in chromium",
     "test_calibration_range.py": "gauge scans of the full-size pushbroom station and model fits",
     "test_calibration_shipped.py": "regenerates the shipped calibration from a full-size gauge scan",
     "test_calibration_sim.py": "gauge captures and model fits",
