@@ -49,11 +49,15 @@ def test_a_truncated_capture_says_partial_in_words(processed, tmp_path) -> None:
     _, res = processed
     data = res.mcap_path.read_bytes()
     with open(res.mcap_path, "rb") as f:
-        channels = make_reader(f).get_summary().channels
-    line_channels = {c.id for c in channels.values() if c.topic == schemas.TOPIC_LINE}
-    # a chunk in the middle of the scan's lines: the scan's end event is recorded after its last
-    # line, so it is in that chunk or a later one, and cut away with it (however the chunks fell)
-    spans = [s for s in chunk_layout(data) if any(ch in line_channels for ch, _ in s.messages)]
+        summary = make_reader(f).get_summary()
+    line_channels = {c.id for c in summary.channels.values() if c.topic == schemas.TOPIC_LINE}
+    outcome_at = min(m.offset for m in summary.metadata_indexes if m.name == "outcome")
+    # a chunk in the middle of the scan's lines, written before the outcome record (the chunk in
+    # progress at the end is written after it): the scan's end event comes after the last line,
+    # so it is in that chunk or a later one and is cut away with the outcome, however chunks fell
+    spans = [s for s in chunk_layout(data)
+             if any(ch in line_channels for ch, _ in s.messages) and s.end <= outcome_at]
+    assert spans, "no chunk of lines before the outcome record: nothing to cut"
     cut = spans[len(spans) // 2]
     p = tmp_path / "cut.mcap"
     p.write_bytes(data[: (cut.offset + cut.end) // 2])
