@@ -110,3 +110,19 @@ def pytest_collection_modifyitems(config, items):  # noqa: ARG001 - pytest's hoo
         test = getattr(item, "originalname", item.name)
         if name in SLOW or f"{name}::{test}" in SLOW:
             item.add_marker(pytest.mark.slow)
+
+
+@pytest.fixture(scope="module")
+def browser():
+    """Headless Debian chromium through chromedriver, one per test module (the page tests)."""
+    from selenium import webdriver
+    from selenium.webdriver.chrome.service import Service
+
+    opts = webdriver.ChromeOptions()
+    opts.binary_location = "/usr/bin/chromium"
+    for a in ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage", "--window-size=1280,900"):
+        opts.add_argument(a)
+    drv = webdriver.Chrome(service=Service("/usr/bin/chromedriver"), options=opts)
+    drv.set_page_load_timeout(30)
+    yield drv
+    drv.quit()

@@ -121,13 +121,20 @@ def stamp_ns(ts: Timestamp) -> int:
 
 
 # ------------------------------------------------------------------------------ RawImage
-def raw_image(array: np.ndarray, encoding: str, timestamp_ns: int, frame_id: str) -> RawImage:
-    """A RawImage of a 2-D (or H x W x 3 for rgb8) array, stored little-endian, row-major."""
+def _image_array(array: np.ndarray, encoding: str) -> tuple[np.ndarray, int]:
+    """``array`` as the contiguous little-endian array of ``encoding``, and its channel count;
+    :class:`SchemaError` for a shape the encoding does not take."""
     dtype, channels = _ENCODINGS[encoding]
     a = np.ascontiguousarray(array, dtype=np.dtype(dtype))
     if (channels == 1 and a.ndim != 2) or (channels > 1 and (a.ndim != 3 or a.shape[2] != channels)):
         raise SchemaError(f"{encoding} image needs shape (H, W{', %d' % channels if channels > 1 else ''}), "
                           f"got {a.shape}")
+    return a, channels
+
+
+def raw_image(array: np.ndarray, encoding: str, timestamp_ns: int, frame_id: str) -> RawImage:
+    """A RawImage of a 2-D (or H x W x 3 for rgb8) array, stored little-endian, row-major."""
+    a, channels = _image_array(array, encoding)
     h, w = a.shape[:2]
     return RawImage(timestamp=stamp(timestamp_ns), frame_id=frame_id, width=w, height=h, encoding=encoding,
                     step=w * channels * a.dtype.itemsize, data=a.tobytes())
@@ -150,11 +157,7 @@ def raw_image_parts(array: np.ndarray, encoding: str, timestamp_ns: int, frame_i
     bytes (no copy of a contiguous little-endian array): the head is the message without
     ``data``, then ``data``'s tag and length. Protobuf parsers read fields in any order, so
     ``head + bytes(view)`` parses to the same RawImage as ``raw_image(...)``."""
-    dtype, channels = _ENCODINGS[encoding]
-    a = np.ascontiguousarray(array, dtype=np.dtype(dtype))
-    if (channels == 1 and a.ndim != 2) or (channels > 1 and (a.ndim != 3 or a.shape[2] != channels)):
-        raise SchemaError(f"{encoding} image needs shape (H, W{', %d' % channels if channels > 1 else ''}), "
-                          f"got {a.shape}")
+    a, channels = _image_array(array, encoding)
     h, w = a.shape[:2]
     head = RawImage(timestamp=stamp(timestamp_ns), frame_id=frame_id, width=w, height=h, encoding=encoding,
                     step=w * channels * a.dtype.itemsize).SerializeToString()
