@@ -13,7 +13,13 @@ benchmark mounts (root only; without it the disk-full part is left out and
   exit 9 and one line);
 * ``plantfuse capture`` is started by hand twice: once as an operator would (it finds the
   daemon's socket and is queued there, exit 0), once with a ``--socket`` that is not the
-  daemon's, so it tries to take the station itself (exit 9, one line).
+  daemon's, so it tries to take the station itself (exit 9, one line);
+* in the morning (the last slot done, the daemon still serving) the status page and
+  ``plantfuse status`` are read side by side: the captures that still fit, the lamps, the last
+  captures and their outcomes, the counts (``morning_mismatches``: what the two disagree on);
+* one of the night's recordings is cut short inside its scan, as a crash would leave it, and
+  replayed (``plantfuse replay``): it must exit 10 (partial) with its products marked partial
+  (``truncated_replay_partial``).
 
 Figures (``benchmarks/results/night.json``): ``captures_scheduled`` (slots that came due:
 captured, retried or skipped), ``captures_completed``, ``failures`` (failed captures, skipped
@@ -22,7 +28,8 @@ for the commands one line with the documented exit code), ``tracebacks`` (``Trac
 commands' output, ``--- Logging error ---`` in this process's stderr, error records with a
 traceback in the daemon's log), ``lamps_left_on`` (lamps whose last record in any capture file
 is on, plus the simulated lamps on at the end), ``lines_lost_recorded`` (lines an outcome
-counts that its file does not hold).
+counts that its file does not hold), ``morning_mismatches`` (0: the page and ``status`` agree)
+and ``truncated_replay_partial`` (1: the cut recording replayed with exit 10, marked partial).
 """
 
 from __future__ import annotations
@@ -31,11 +38,14 @@ import io
 import json
 import logging
 import os
+import re
+import shutil
 import subprocess
 import sys
 import tempfile
 import threading
 import time
+import urllib.request
 from pathlib import Path
 
 import yaml
@@ -121,7 +131,9 @@ class _Night:
 
     def __init__(self, work: Path, disk: Path, full_disk: bool) -> None:
         from plantfuse_station.config import load_station
+        from plantfuse_station.monitor.config import WebConfig
         from plantfuse_station.monitor.observer import DaemonObserver
+        from plantfuse_station.monitor.web import WebServer
         from plantfuse_station.operation import daemon as daemon_module
         from plantfuse_station.operation.daemon import Daemon
         from plantfuse_station.operation.scheduler import Schedule
@@ -142,8 +154,10 @@ class _Night:
         schedule = Schedule.model_validate({"timezone": "UTC", "max_wait_s": SLOT_S, "overlap": "skip",
                                             "entries": [{"name": "night", "every": SLOT_S,
                                                          "plants": ["N-01"]}], "retry": {"attempts": 1}})
+        self.web = WebServer(WebConfig(host="127.0.0.1", port=0))
+        self.started = time.monotonic()
         self.daemon = Daemon(load_station(self.station_file), schedule, out_dir=disk,
-                             until_ns=time.time_ns() + int(NIGHT_S * 1e9), observers=[Filler()])
+                             until_ns=time.time_ns() + int(NIGHT_S * 1e9), observers=[Filler(), self.web])
         self.code: int | None = None
         self.thread = threading.Thread(target=self._main, daemon=True)
 
@@ -217,10 +231,15 @@ def run(quick: bool = False, smoke: bool = False) -> list[Figure]:
         commands = _events(night, env)
         if full_disk:  # room again once the paused daemon has skipped a slot
             night.wait_for(lambda: night.filler is not None and night.daemon.stats.skipped > 0, NIGHT_S)
+            print(f"  disk: {'filled during a scan' if night.filler else 'never filled (no scan seen past half)'}")
             if night.filler is not None:
                 night.filler.unlink()
+        else:
+            print("  disk: not filled (a tmpfs mount needs root)")
+        morning = _morning(night, env)
         night.thread.join(NIGHT_S + 300)
-        return _score(night, commands, tee, tracebacks, full_disk)
+        replay = _truncated_replay(night, work, env)
+        return _score(night, commands, tee, tracebacks, full_disk, morning, replay)
     finally:
         sys.stderr = tee.inner
         logging.getLogger().removeHandler(tracebacks)
@@ -228,7 +247,116 @@ def run(quick: bool = False, smoke: bool = False) -> list[Figure]:
             subprocess.run(["umount", "-l", str(disk)], capture_output=True)
 
 
-def _score(night: _Night, commands, tee: _Tee, tracebacks: _Tracebacks, full_disk: bool) -> list[Figure]:
+def _get(port: int, path: str) -> str:
+    with urllib.request.urlopen(f"http://127.0.0.1:{port}{path}", timeout=30) as r:
+        return r.read().decode()
+
+
+def _page_view(port: int) -> dict:
+    """What the status page shows: captures that still fit, each lamp's state, the last
+    captures and their outcomes (the ids and classes its template gives them)."""
+    html = _get(port, "/")
+    fit = re.search(r'id="fit">([^<]*)<', html)
+    lamps = dict(re.findall(r'id="lamp-([^"]+)" class="lamp-[^"]*">([^<]*)<', html))
+    last = re.findall(r'<a href="/captures/[^"]*">([^<]+)</a></td>\s*<td class="outcome-[^"]*">([^<]+)<', html)
+    return {"fit": fit.group(1).strip() if fit else None, "lamps": lamps, "last": last}
+
+
+def _status_view(night: _Night, env: dict[str, str]) -> tuple[dict, dict]:
+    """What ``plantfuse status`` says, as text (the disk line) and as JSON."""
+    args = ["status", "--config", str(night.station_file), "--out", str(night.disk)]
+    _, text = _cli(args, env)
+    _, js = _cli([*args, "--json"], env)
+    fit = re.search(r"(\d+) more capture\(s\) fit", text)
+    st = json.loads(js[js.index("{"):]) if "{" in js else {}
+    return {"fit": fit.group(1) if fit else None, "text": text}, st
+
+
+def _morning(night: _Night, env: dict[str, str]) -> dict:
+    """The page and ``status`` read side by side right after a capture of the night's last slots
+    ends, while the daemon still serves: the mismatches between them (empty when they agree). The
+    page is read before and after ``status``; when a capture ran in between (the page changed),
+    the reading is taken again after the next capture."""
+    d = night.daemon
+    night.wait_for(lambda: time.monotonic() - night.started > NIGHT_S - SLOT_S * 4.75, NIGHT_S + 60)
+    for _ in range(3):
+        n = len(d.history)
+        if not night.wait_for(lambda n=n: len(d.history) > n and d.state == "idle" and d.current is None,
+                              SLOT_S * 1.5):
+            break
+        port = night.web.port
+        if port is None or not night.thread.is_alive():
+            break
+        page = _page_view(port)
+        status_text, st = _status_view(night, env)
+        if _page_view(port) == page:
+            return {"mismatches": _compare(night, page, status_text, st)}
+    return {"mismatches": ["the page and status could not be read between two captures"]}
+
+
+def _compare(night: _Night, page: dict, status_text: dict, st: dict) -> list[str]:
+    d = night.daemon
+    mismatches = []
+    if page["fit"] != status_text["fit"]:
+        mismatches.append(f"captures that still fit: page {page['fit']}, status {status_text['fit']}")
+    status_last = [(r.get("capture_id") or "", r.get("outcome") or "") for r in st.get("last", [])]
+    page_last = [(cid.strip(), outcome.strip()) for cid, outcome in page["last"]]
+    if not page_last or sorted(page_last) != sorted(status_last[-len(page_last):]):
+        mismatches.append(f"last captures: page {page_last}, status {status_last}")
+    lamps_page = {k: v.strip() for k, v in page["lamps"].items()}
+    if d.station is not None and d.station.world is not None:
+        lamps_sim = {k: "on" if lamp.on else "off" for k, lamp in d.station.world.lamps.items()}
+        if any(lamps_page.get(k) != v for k, v in lamps_sim.items()):
+            mismatches.append(f"lamps: page {lamps_page}, station {lamps_sim}")
+    stats = st.get("stats") or {}
+    if stats.get("completed") != d.stats.completed:
+        mismatches.append(f"completed: status {stats.get('completed')}, daemon {d.stats.completed}")
+    print(f"  morning: page fit {page['fit']}, status fit {status_text['fit']}, lamps {lamps_page}, "
+          f"{len(page_last)} last captures on the page, {len(status_last)} in status")
+    return mismatches
+
+
+def _cut_inside_scan(src: Path, dst: Path) -> None:
+    """Copy ``src`` cut in the middle of a chunk of line messages written before the outcome
+    (the file a crash mid-scan leaves: no summary, no outcome)."""
+    from mcap.reader import make_reader
+
+    from plantfuse_station.recordings import schemas
+
+    with open(src, "rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None
+    line_channels = {cid for cid, ch in summary.channels.items() if ch.topic == schemas.TOPIC_LINE}
+    chunks = sorted((c for c in summary.chunk_indexes if set(c.message_index_offsets) & line_channels),
+                    key=lambda c: c.chunk_start_offset)
+    cut = chunks[len(chunks) // 2]
+    with open(src, "rb") as f:
+        data = f.read(cut.chunk_start_offset + cut.chunk_length // 2)
+    dst.write_bytes(data)
+
+
+def _truncated_replay(night: _Night, work: Path, env: dict[str, str]) -> dict:
+    """Replay a night recording cut short inside its scan: exit 10 and products marked partial."""
+    done = [h for h in night.daemon.history if h["outcome"] == "completed" and h.get("mcap")]
+    if not done:
+        return {"partial": 0, "detail": "no completed capture to cut"}
+    cut = work / "cut.mcap"
+    _cut_inside_scan(Path(done[0]["mcap"]), cut)
+    out = work / "cut-products"
+    code, text = _cli(["replay", str(cut), "--out", str(out), "--stages", "preview"], env)
+    try:
+        manifest = json.loads((out / "products.json").read_text())
+    except (OSError, ValueError):
+        manifest = {}
+    shutil.rmtree(out, ignore_errors=True)
+    ok = code == 10 and manifest.get("partial") is True
+    last = text.strip().splitlines()[-1] if text.strip() else ""
+    print(f"  truncated replay: exit {code} (want 10), partial {manifest.get('partial')}: {last}")
+    return {"partial": int(ok), "tracebacks": text.count("Traceback")}
+
+
+def _score(night: _Night, commands, tee: _Tee, tracebacks: _Tracebacks, full_disk: bool, morning: dict,
+           replay: dict) -> list[Figure]:
     d = night.daemon
     hist = list(d.history)
     scheduled = sum(1 for h in hist if h["source"] != "manual") + len(d.skipped) + d.stats.missed
@@ -245,14 +373,18 @@ def _score(night: _Night, commands, tee: _Tee, tracebacks: _Tracebacks, full_dis
     if d.station is not None and d.station.world is not None:
         lamps_on += sum(1 for lamp in d.station.world.lamps.values() if lamp.on)
     n_tb = sum(text.count("Traceback") for _, _, _, text in commands)
-    n_tb += "".join(tee.text).count("--- Logging error ---") + tracebacks.count
+    n_tb += "".join(tee.text).count("--- Logging error ---") + tracebacks.count + replay.get("tracebacks", 0)
     for what, code, want, text in commands:
         print(f"  {what}: exit {code} (want {want}): {text.strip().splitlines()[-1] if text.strip() else ''}")
     for h in failed:
         print(f"  {h['plant_id']} {h['source']}: {h['outcome']}: {h['reason']}")
+    for m in morning["mismatches"]:
+        print(f"  morning mismatch: {m}")
     return [Figure("captures_scheduled", scheduled), Figure("captures_completed", d.stats.completed),
             Figure("failures", failures), Figure("failures_explained", explained), Figure("tracebacks", n_tb),
             Figure("lamps_left_on", lamps_on), Figure("lines_lost_recorded", lost),
             Figure("disk_full_tested", int(full_disk and any(h.get("reason", "").startswith("disk full")
                                                              for h in hist))),
+            Figure("morning_mismatches", len(morning["mismatches"])),
+            Figure("truncated_replay_partial", replay["partial"]),
             Figure("daemon_exit_code", night.code if night.code is not None else -1)]

@@ -176,6 +176,13 @@ ROWS: tuple[Row, ...] = (
     Row("SIGKILL mid-scan: lines readable / lines flushed", "faults", ("sigkill_recovery_ratio",), untraced="1.0"),
     Row("soak: captures with random faults, lines lost / lamps left on", "faults",
         ("soak_lines_lost", "soak_lamps_left_on"), untraced="0 / 0 over 200 captures"),
+    Row("a night unattended (schedule, disk filled and freed, second daemon, hand captures, truncated "
+        "replay): captures scheduled / completed; failures / explained", "night",
+        ("captures_scheduled", "captures_completed", "failures", "failures_explained"), "", "- / - / - / all"),
+    Row("a night unattended: tracebacks / lamps left on / recorded lines lost / page-status mismatches; "
+        "disk full met, truncated replay marked partial (1 = yes)", "night",
+        ("tracebacks", "lamps_left_on", "lines_lost_recorded", "morning_mismatches", "disk_full_tested",
+         "truncated_replay_partial"), "", "0 / 0 / 0 / 0; 1 / 1"),
     Row("reprocessing: captures per minute, 1 and 2 workers", "reprocess",
         ("reprocess_captures_per_min_1_workers", "reprocess_captures_per_min_2_workers"), untraced="58 / 63"),
 )
