@@ -7,7 +7,7 @@ one capture every ``SLOT_S`` for ``NIGHT_S``, its output root on a tmpfs of ``DI
 benchmark mounts (root only; without it the disk-full part is left out and
 ``disk_full_tested`` is 0). During the night:
 
-* the disk is filled to the last byte in the middle of the second capture's scan, as a ``dd``
+* the disk is filled to the last byte early in the second capture's scan, as a ``dd``
   beside it would, and freed again once the daemon has skipped a slot (it pauses its schedule);
 * ``plantfuse run`` is started on the same station file (a second daemon: it must refuse with
   exit 9 and one line);
@@ -146,7 +146,7 @@ class _Night:
 
         class Filler(DaemonObserver):
             def on_progress(self, plant_id, phase, fraction, detail):
-                if night.full_disk and night.filler is None and phase == "scan" and fraction > 0.5 \
+                if night.full_disk and night.filler is None and phase == "scan" and fraction > 0.3 \
                         and night.daemon.stats.scheduled >= 1 and plant_id.startswith("N-"):
                     night.filler = fill_disk(night.disk)
                     time.sleep(0.3)  # the recorder's next flush meets the full disk
@@ -378,6 +378,8 @@ def _score(night: _Night, commands, tee: _Tee, tracebacks: _Tracebacks, full_dis
         print(f"  {what}: exit {code} (want {want}): {text.strip().splitlines()[-1] if text.strip() else ''}")
     for h in failed:
         print(f"  {h['plant_id']} {h['source']}: {h['outcome']}: {h['reason']}")
+    for sk in d.skipped:
+        print(f"  {sk.get('plant_id')} slot skipped: {sk.get('reason')}")
     for m in morning["mismatches"]:
         print(f"  morning mismatch: {m}")
     return [Figure("captures_scheduled", scheduled), Figure("captures_completed", d.stats.completed),
