@@ -8,7 +8,9 @@ benchmark mounts (root only; without it the disk-full part is left out and
 ``disk_full_tested`` is 0). During the night:
 
 * the disk is filled to the last byte early in the second capture's scan, as a ``dd``
-  beside it would, and freed again once the daemon has skipped a slot (it pauses its schedule);
+  beside it would, and freed again once the daemon has skipped a slot because it paused its
+  schedule (``disk_full_tested``: 1 when a capture stopped with ``disk full`` and a slot was
+  then skipped as paused);
 * ``plantfuse run`` is started on the same station file (a second daemon: it must refuse with
   exit 9 and one line);
 * ``plantfuse capture`` is started by hand twice: once as an operator would (it finds the
@@ -230,7 +232,8 @@ def run(quick: bool = False, smoke: bool = False) -> list[Figure]:
         night.thread.start()
         commands = _events(night, env)
         if full_disk:  # room again once the paused daemon has skipped a slot
-            night.wait_for(lambda: night.filler is not None and night.daemon.stats.skipped > 0, NIGHT_S)
+            night.wait_for(lambda: night.filler is not None and any(
+                "schedule paused" in str(sk.get("reason")) for sk in night.daemon.skipped), NIGHT_S)
             print(f"  disk: {'filled during a scan' if night.filler else 'never filled (no scan seen past half)'}")
             if night.filler is not None:
                 night.filler.unlink()
@@ -386,7 +389,8 @@ def _score(night: _Night, commands, tee: _Tee, tracebacks: _Tracebacks, full_dis
             Figure("failures", failures), Figure("failures_explained", explained), Figure("tracebacks", n_tb),
             Figure("lamps_left_on", lamps_on), Figure("lines_lost_recorded", lost),
             Figure("disk_full_tested", int(full_disk and any(h.get("reason", "").startswith("disk full")
-                                                             for h in hist))),
+                                                             for h in hist)
+                                          and any("schedule paused" in str(sk.get("reason")) for sk in d.skipped))),
             Figure("morning_mismatches", len(morning["mismatches"])),
             Figure("truncated_replay_partial", replay["partial"]),
             Figure("daemon_exit_code", night.code if night.code is not None else -1)]
