@@ -58,7 +58,7 @@ def _print_result(res: dict, as_json: bool, list_products: bool = False) -> int:
 
 
 def run_capture_command(args: argparse.Namespace) -> int:
-    from plantfuse_station.operation.control import daemon_listening, output_dir, request, socket_path
+    from plantfuse_station.operation.control import daemon_listening, output_dir, socket_path
 
     try:
         cfg = load_station(args.config)
@@ -82,21 +82,28 @@ def run_capture_command(args: argparse.Namespace) -> int:
     sock = socket_path(cfg, args.socket)
     if daemon_listening(sock):
         print(f"daemon running on {sock}: queueing the capture there", file=sys.stderr)
-        from plantfuse_station.operation.control import config_digest, request_streaming
+        from plantfuse_station.messages import BadRequest, CaptureReply, CaptureRequest, parse_request
+        from plantfuse_station.operation.control import ask, config_digest
 
-        req = {"cmd": "capture", "plant_id": plant, "position": args.position,  # the daemon's root unless --out
-               "out_dir": str(out.resolve()) if args.out else None,
-               "process": not args.no_process, "config_digest": config_digest(cfg), "config_path": cfg.source_path}
+        try:
+            req = parse_request({"cmd": "capture", "plant_id": plant, "position": args.position,
+                                 "out_dir": str(out.resolve()) if args.out else None,  # the daemon's root unless --out
+                                 "process": not args.no_process, "config_digest": config_digest(cfg),
+                                 "config_path": cfg.source_path})
+        except BadRequest as e:
+            print(f"plantfuse capture: {e}", file=sys.stderr)
+            return Exit.USAGE
+        assert isinstance(req, CaptureRequest)
         from plantfuse_station.operation.signals import SignalExit
 
         try:
             if args.no_progress or args.json:
-                reply = asyncio.run(request(sock, req))
+                reply = asyncio.run(ask(sock, req))
             else:
                 from plantfuse_station.progress import CaptureProgress
 
                 with CaptureProgress(f"{cfg.station_id} / {plant} (daemon)") as bar:
-                    reply = asyncio.run(request_streaming(sock, req, bar.update))
+                    reply = asyncio.run(ask(sock, req, on_progress=bar.update))
         except (SignalExit, KeyboardInterrupt) as e:
             # the daemon owns the hardware: leaving the client does not stop its capture
             name = e.name if isinstance(e, SignalExit) else "SIGINT"
@@ -104,10 +111,10 @@ def run_capture_command(args: argparse.Namespace) -> int:
             print(f"plantfuse capture: stopped waiting ({name}); the daemon goes on with the capture. "
                   f"`plantfuse cancel{where}` stops it safely, `plantfuse status{where}` shows it", file=sys.stderr)
             return SignalExit(name).exit_code
-        if not reply.get("ok"):
-            print(f"daemon refused the capture: {reply.get('error')}", file=sys.stderr)
+        if not isinstance(reply, CaptureReply):
+            print(f"daemon refused the capture: {getattr(reply, 'error', reply)}", file=sys.stderr)
             return Exit.DAEMON
-        return _print_result(reply["result"], args.json, args.list_products)
+        return _print_result(reply.result.to_wire(), args.json, args.list_products)
     from plantfuse_station.acquisition.capture import capture_once
 
     res = capture_once(cfg, plant, out, process=not args.no_process, virtual=not args.realtime,

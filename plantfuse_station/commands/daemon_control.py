@@ -15,6 +15,9 @@ import asyncio
 import json
 import sys
 
+from plantfuse_station.messages import (CancelReply, CancelRequest, ErrorReply, Message, QueueReply, QueueRequest,
+                                        StopRequest)
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     for name, helptext, fn in (("stop", "stop the station's daemon (after its running capture)", run_stop),
@@ -28,10 +31,11 @@ def register(sub: argparse._SubParsersAction) -> None:
         p.set_defaults(func=fn)
 
 
-def _ask(args: argparse.Namespace, req: dict) -> tuple[int, dict | None, str]:
+def _ask(args: argparse.Namespace, req: StopRequest | CancelRequest | QueueRequest) -> tuple[int, Message | None, str]:
+    """Send ``req`` to the station's daemon: (exit code, its reply model or None, station id)."""
     from plantfuse_station.config import ConfigError, load_station
-    from plantfuse_station.operation.control import daemon_listening, request, socket_path
     from plantfuse_station.exit_codes import Exit
+    from plantfuse_station.operation.control import ask, daemon_listening, socket_path
 
     try:
         cfg = load_station(args.config)
@@ -43,31 +47,31 @@ def _ask(args: argparse.Namespace, req: dict) -> tuple[int, dict | None, str]:
         print(f"no daemon runs for station {cfg.station_id} (nothing listens on {sock})", file=sys.stderr)
         return Exit.DAEMON, None, cfg.station_id
     try:
-        reply = asyncio.run(request(sock, req, timeout=30.0))
+        reply = asyncio.run(ask(sock, req, timeout=30.0))
     except (OSError, ValueError, TimeoutError) as e:
         print(f"daemon on {sock} did not answer: {e}", file=sys.stderr)
         return Exit.DAEMON, None, cfg.station_id
-    if not reply.get("ok"):
-        print(f"daemon: {reply.get('error')}", file=sys.stderr)
+    if isinstance(reply, ErrorReply):
+        print(f"daemon: {reply.error}", file=sys.stderr)
         return Exit.DAEMON, None, cfg.station_id
     return Exit.OK, reply, cfg.station_id
 
 
 def run_stop(args: argparse.Namespace) -> int:
-    code, reply, station = _ask(args, {"cmd": "stop", "reason": "plantfuse stop"})
+    code, reply, station = _ask(args, StopRequest(cmd="stop", reason="plantfuse stop"))
     if reply is not None:
-        print(json.dumps(reply) if args.json else f"daemon for {station}: stopping (after its running capture)")
+        print(json.dumps(reply.to_wire()) if args.json else f"daemon for {station}: stopping (after its running capture)")
     return code
 
 
 def run_cancel(args: argparse.Namespace) -> int:
-    code, reply, station = _ask(args, {"cmd": "cancel"})
-    if reply is not None:
-        job = reply.get("cancelled")
+    code, reply, station = _ask(args, CancelRequest(cmd="cancel"))
+    if isinstance(reply, CancelReply):
+        job = reply.cancelled
         if args.json:
-            print(json.dumps(reply))
+            print(json.dumps(reply.to_wire()))
         elif job:
-            print(f"daemon for {station}: cancelling the capture of {job['plant_id']} ({job['source']}); "
+            print(f"daemon for {station}: cancelling the capture of {job.plant_id} ({job.source}); "
                   "the station is made safe and the file closed as aborted")
         else:
             print(f"daemon for {station}: no capture running, nothing cancelled")
@@ -75,21 +79,19 @@ def run_cancel(args: argparse.Namespace) -> int:
 
 
 def run_queue(args: argparse.Namespace) -> int:
-    code, reply, station = _ask(args, {"cmd": "queue"})
-    if reply is None:
+    code, reply, station = _ask(args, QueueRequest(cmd="queue"))
+    if not isinstance(reply, QueueReply):
         return code
     if args.json:
-        print(json.dumps(reply, indent=2))
+        print(json.dumps(reply.to_wire(), indent=2))
         return code
-    cur = reply.get("current")
-    print(f"station {station}: " + (f"capturing {cur['plant_id']} ({cur['source']} {cur['entry']})".rstrip()
+    cur = reply.current
+    print(f"station {station}: " + (f"capturing {cur.plant_id} ({cur.source} {cur.entry})".rstrip()
                                     if cur else "idle"))
-    pending = reply.get("pending", [])
-    print(f"  pending requests: {len(pending)}")
-    for job in pending:
-        print(f"    {job['due_utc']}  {job['plant_id']:<12} {job['source']} {job['entry']}".rstrip())
-    nxt = reply.get("next", [])
-    print("  next slots:" + ("" if nxt else " none scheduled"))
-    for n in nxt:
-        print(f"    {n['due_utc']}  {n['entry']}: {', '.join(n['plants'])}")
+    print(f"  pending requests: {len(reply.pending)}")
+    for job in reply.pending:
+        print(f"    {job.due_utc}  {job.plant_id:<12} {job.source} {job.entry}".rstrip())
+    print("  next slots:" + ("" if reply.next else " none scheduled"))
+    for n in reply.next:
+        print(f"    {n.due_utc}  {n.entry}: {', '.join(n.plants)}")
     return code

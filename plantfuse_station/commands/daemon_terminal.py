@@ -7,6 +7,7 @@ from __future__ import annotations
 import sys
 from typing import TYPE_CHECKING, Any, TextIO
 
+from plantfuse_station.messages import CaptureRecord
 from plantfuse_station.monitor.observer import DaemonObserver
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -37,8 +38,8 @@ class TerminalReport(DaemonObserver):
         from plantfuse_station.monitor.web import WebServer
 
         st = daemon.status()
-        clock = " on simulated time" if st.get("simulated_time") else ""
-        rows = [f"{daemon.cfg.station_id}: daemon {st.get('pid')} serving{clock}",
+        clock = " on simulated time" if st.simulated_time else ""
+        rows = [f"{daemon.cfg.station_id}: daemon {st.pid} serving{clock}",
                 f"  control socket: {daemon.socket_path}"]
         for o in self.others:
             if isinstance(o, WebServer):
@@ -48,10 +49,10 @@ class TerminalReport(DaemonObserver):
                 rows.append(f"  Foxglove:       ws://{_url_host(o.cfg.host)}:{o.port} "
                             f"(Foxglove: Open connection, Foxglove WebSocket)")
         rows.append(f"  captures to:    {daemon.out_dir}")
-        nxt = st.get("next") or []
+        nxt = st.next
         if daemon.schedule is not None:
             rows.append(f"  schedule:       {daemon.schedule.source_path or 'given'}"
-                        + (f"; next slot {nxt[0]['due_utc']} {nxt[0]['entry']}" if nxt else "; no slot ahead"))
+                        + (f"; next slot {nxt[0].due_utc} {nxt[0].entry}" if nxt else "; no slot ahead"))
         else:
             rows.append("  schedule:       none (captures on request: plantfuse capture --config ...)")
         return rows
@@ -64,20 +65,21 @@ class TerminalReport(DaemonObserver):
         self._say(capture_line(record))
 
     def on_processing_done(self, record: dict[str, Any]) -> None:
-        if record.get("processing") not in ("ok", None):
-            failed = ", ".join(sorted(record.get("processing_errors") or {})) or str(record.get("processing"))
-            self._say(f"{record.get('capture_id')}: processing {record.get('processing')} ({failed})")
+        rec = CaptureRecord.model_validate(record)
+        if rec.processing != "ok":
+            failed = ", ".join(sorted(rec.processing_errors)) or rec.processing
+            self._say(f"{rec.capture_id}: processing {rec.processing} ({failed})")
 
 
-def capture_line(rec: dict[str, Any]) -> str:
+def capture_line(record: dict[str, Any] | CaptureRecord) -> str:
     """``2026-12-22T01:02:03Z capture ID (scheduled morning, plant p): completed, 911 lines, 0 lost: MCAP``."""
-    when = rec.get("ended_utc") or rec.get("started_utc") or ""
-    who = " ".join(str(x) for x in (rec.get("source"), rec.get("entry")) if x)
-    counts = (f", {rec['views_recorded']} views" if rec.get("views_recorded")
-              else f", {rec.get('lines_recorded') or 0} lines, {rec.get('lines_lost') or 0} lost"
-              if rec.get("lines_recorded") else "")
-    why = f" ({rec['reason']})" if rec.get("reason") else ""
-    safe = f"; SAFETY: {'; '.join(rec['safe_errors'])}" if rec.get("safe_errors") else ""
-    where = f": {rec['mcap']}" if rec.get("mcap") else ""
-    return (f"{when} capture {rec.get('capture_id') or '-'} ({who + ', ' if who else ''}plant {rec.get('plant_id')}): "
-            f"{rec.get('outcome')}{why}{counts}{safe}{where}").strip()
+    rec = record if isinstance(record, CaptureRecord) else CaptureRecord.model_validate(record)
+    when = rec.ended_utc or rec.started_utc or ""
+    who = " ".join(x for x in (rec.source, rec.entry) if x)
+    counts = (f", {rec.views_recorded} views" if rec.views_recorded
+              else f", {rec.lines_recorded} lines, {rec.lines_lost} lost" if rec.lines_recorded else "")
+    why = f" ({rec.reason})" if rec.reason else ""
+    safe = f"; SAFETY: {'; '.join(rec.safe_errors)}" if rec.safe_errors else ""
+    where = f": {rec.mcap}" if rec.mcap else ""
+    return (f"{when} capture {rec.capture_id or '-'} ({who + ', ' if who else ''}plant {rec.plant_id}): "
+            f"{rec.outcome}{why}{counts}{safe}{where}").strip()

@@ -8,6 +8,8 @@ import json
 import sys
 from pathlib import Path
 
+from plantfuse_station.messages import CaptureRecord, DaemonStats, DaemonStatus, ErrorReply, StatusReply, StatusRequest
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("status", help="show the daemon's state, last and next captures")
@@ -22,34 +24,31 @@ def register(sub: argparse._SubParsersAction) -> None:
 DISK_WARN_CAPTURES = 10  # fewer captures than this still fit: a warning
 
 
-def _stats_line(stats: dict | None) -> str:
-    if not stats:
+def _stats_line(stats: DaemonStats | dict | None) -> str:
+    st = stats if isinstance(stats, DaemonStats) else DaemonStats.model_validate(stats or {})
+    if not st.captures and not st.skipped and not st.missed:
         return "no captures yet"
-    n = stats.get("captures", 0)
-    parts = [f"{stats[k]} {k}" for k in ("completed", "incomplete", "failed", "refused", "aborted", "skipped",
-                                         "missed", "retries") if stats.get(k)]
-    return f"{n} capture(s)" + (f": {', '.join(parts)}" if parts else "")
+    parts = [f"{getattr(st, k)} {k}" for k in ("completed", "incomplete", "failed", "refused", "aborted", "skipped",
+                                              "missed", "retries") if getattr(st, k)]
+    return f"{st.captures} capture(s)" + (f": {', '.join(parts)}" if parts else "")
 
 
-def processing_on_disk(rec: dict) -> str:
+def processing_on_disk(rec: CaptureRecord) -> str:
     """A capture's processing as its files say (not as a stopped daemon last knew it)."""
-    mcap = rec.get("mcap")
-    if not mcap:
+    if not rec.mcap:
         return "none"
-    from pathlib import Path as _P
-
     from plantfuse_station.operation.processing_queue import products_dir_for
 
-    manifest = products_dir_for(_P(mcap)) / "products.json"
+    manifest = products_dir_for(Path(rec.mcap)) / "products.json"
     if manifest.exists():
         try:
             errors = json.loads(manifest.read_text()).get("errors") or {}
         except (OSError, ValueError):
             return "products.json unreadable"
         return "done" if not errors else f"done with failed stages: {', '.join(sorted(errors))}"
-    if not _P(mcap).exists():
+    if not Path(rec.mcap).exists():
         return "capture file missing"
-    return str(rec.get("processing") or "not processed")
+    return rec.processing or "not processed"
 
 
 def disk_lines(cfg, out_dir: Path) -> list[str]:
@@ -69,56 +68,72 @@ def disk_lines(cfg, out_dir: Path) -> list[str]:
     return rows
 
 
-def format_status(st: dict, live: bool, cfg=None, out_dir: Path | None = None) -> str:
-    simulated = " (simulated time)" if st.get("simulated_time") else ""
-    stopped = st.get("state") == "stopped"
+def format_status(status: DaemonStatus | dict, live: bool, cfg=None, out_dir: Path | None = None) -> str:
+    """The status as ``plantfuse status`` prints it (a dict is read as a :class:`DaemonStatus`)."""
+    st = status if isinstance(status, DaemonStatus) else DaemonStatus.model_validate(status)
+    simulated = " (simulated time)" if st.simulated_time else ""
+    stopped = st.state == "stopped"
     if stopped:
-        head = f"station {st['station_id']}: stopped since {st.get('stopped_utc') or st.get('updated_utc')}{simulated}"
+        head = f"station {st.station_id}: stopped since {st.stopped_utc or st.updated_utc}{simulated}"
     else:
-        head = (f"station {st['station_id']}: {st['state']}" + ("" if live else " (from the status file; daemon not "
-                "reachable)") + f", updated {st.get('updated_utc')}{simulated}")
+        head = (f"station {st.station_id}: {st.state}" + ("" if live else " (from the status file; daemon not "
+                "reachable)") + f", updated {st.updated_utc}{simulated}")
     rows = [head]
-    if st.get("clock"):
+    if st.clock:
         rows.append("  clock: simulated (the simulator's virtual time, ahead of the wall clock)"
-                    if st["clock"] == "simulated" else "  clock: wall clock")
-    if st.get("paused"):
-        rows.append(f"  schedule paused: {st['paused']}")
-    if st.get("config_path"):
-        rows.append(f"  config: {st['config_path']}" + (f" (user {st['user']})" if st.get("user") else ""))
-    if st.get("stop_reason"):
-        rows.append(f"  stop reason: {st['stop_reason']}")
-    for name, why in sorted((st.get("devices_waiting") or {}).items()):
+                    if st.clock == "simulated" else "  clock: wall clock")
+    if st.paused:
+        rows.append(f"  schedule paused: {st.paused}")
+    if st.config_path:
+        rows.append(f"  config: {st.config_path}" + (f" (user {st.user})" if st.user else ""))
+    if st.stop_reason:
+        rows.append(f"  stop reason: {st.stop_reason}")
+    for name, why in sorted(st.devices_waiting.items()):
         rows.append(f"  waiting for device {name}: {why}")
-    if st.get("current") and not stopped:
-        c = st["current"]
-        rows.append(f"  capturing: {c['plant_id']} ({c['source']} {c['entry']})")
+    if st.current and not stopped:
+        c = st.current
+        rows.append(f"  capturing: {c.plant_id} ({c.source} {c.entry})")
     if not stopped:
-        rows.append(f"  queued: {st.get('queued', 0)}, processing: {st.get('processing_pending', 0)}")
-    rows.append(f"  stats: {_stats_line(st.get('stats'))}")
+        rows.append(f"  queued: {st.queued}, processing: {st.processing_pending}")
+    rows.append(f"  stats: {_stats_line(st.stats)}")
     if cfg is not None and out_dir is not None:
         rows.extend(disk_lines(cfg, out_dir))
     rows.append("  last captures:")
-    for r in reversed(st.get("last", [])[-5:]):
-        processing = r.get("processing") if live else processing_on_disk(r)
-        rows.append(f"    {r.get('started_utc')}  {r['plant_id']:<12} {r['outcome']:<9} {r.get('source', '')}"
-                    f" {r.get('entry', '')}  processing {processing}  {r.get('mcap') or ''}"
-                    + (f"  ({r['reason']})" if r.get("reason") else ""))
-        for stage, msgs in sorted((r.get("processing_warnings") or {}).items()):
+    for r in reversed(st.last[-5:]):
+        processing = r.processing if live else processing_on_disk(r)
+        rows.append(f"    {r.started_utc}  {r.plant_id:<12} {r.outcome:<9} {r.source}"
+                    f" {r.entry}  processing {processing}  {r.mcap or ''}"
+                    + (f"  ({r.reason})" if r.reason else ""))
+        for stage, msgs in sorted(r.processing_warnings.items()):
             rows.extend(f"      {stage} warning: {m}" for m in msgs)
-    if not st.get("last"):
+    if not st.last:
         rows.append("    none")
     if not stopped:
         rows.append("  next slots:")
-        for n in st.get("next", []):
-            rows.append(f"    {n['due_utc']}  {n['entry']}: {', '.join(n['plants'])}")
-        if not st.get("next"):
+        for n in st.next:
+            rows.append(f"    {n.due_utc}  {n.entry}: {', '.join(n.plants)}")
+        if not st.next:
             rows.append("    none scheduled")
     return "\n".join(rows)
 
 
+def _read_status_file(path: Path) -> DaemonStatus | None:
+    """The status file at ``path``; None when there is none, a line on stderr when it is not one."""
+    try:
+        text = path.read_text()
+    except OSError:
+        return None
+    try:
+        return DaemonStatus.model_validate_json(text)
+    except ValueError as e:
+        print(f"{path}: not a daemon status file: {e}".splitlines()[0], file=sys.stderr)
+        return None
+
+
 def run_status(args: argparse.Namespace) -> int:
     from plantfuse_station.config import ConfigError, load_station
-    from plantfuse_station.operation.control import daemon_listening, output_dir, request, runtime_status_path, socket_path, status_path
+    from plantfuse_station.operation.control import (ask, daemon_listening, output_dir, runtime_status_path,
+                                                     socket_path, status_path)
     from plantfuse_station.exit_codes import Exit
 
     try:
@@ -127,36 +142,38 @@ def run_status(args: argparse.Namespace) -> int:
         print(e, file=sys.stderr)
         return Exit.USAGE
     sock = socket_path(cfg, args.socket)
-    st, live = None, False
+    st: DaemonStatus | None = None
+    live = False
     if daemon_listening(sock):
         try:
-            reply = asyncio.run(request(sock, {"cmd": "status"}, timeout=10.0))
-            st, live = reply.get("status"), True
+            reply = asyncio.run(ask(sock, StatusRequest(cmd="status"), timeout=10.0))
+            if isinstance(reply, StatusReply):
+                st, live = reply.status, True
+            elif isinstance(reply, ErrorReply):
+                print(f"{sock}: {reply.error}", file=sys.stderr)
         except (OSError, ValueError, asyncio.TimeoutError) as e:
             print(f"{sock}: {e}", file=sys.stderr)
     if st is None:
         candidates = [Path(args.status)] if args.status else (
             [status_path(cfg, args.out)] if args.out else [runtime_status_path(cfg), status_path(cfg)])
         for path in candidates:
-            try:
-                st = json.loads(path.read_text())
+            st = _read_status_file(path)
+            if st is not None:
                 break
-            except (OSError, ValueError):
-                continue
         if st is None:
             print(f"station {cfg.station_id}: no daemon on {sock} and no status file "
                   f"({', '.join(str(p) for p in candidates)}); has the daemon run? (plantfuse run --config ...)",
                   file=sys.stderr)
             return Exit.DAEMON
-        if st.get("state") not in ("stopped",) and not live:
-            st = {**st, "state": f"{st.get('state')} (daemon gone without stopping)"}
+        if st.state != "stopped":
+            st.state = f"{st.state} (daemon gone without stopping)"
     if not live:
-        for r in st.get("last", []):
-            r["processing"] = processing_on_disk(r)
-        st["next"] = []
-    out = Path(st.get("output_dir") or output_dir(cfg, args.out))
+        for r in st.last:
+            r.processing = processing_on_disk(r)
+        st.next = []
+    out = Path(st.output_dir or output_dir(cfg, args.out))
     if args.json:
-        print(json.dumps({"live": live, **st}, indent=2))
+        print(json.dumps({"live": live, **st.to_wire()}, indent=2))
     else:
         print(format_status(st, live, cfg, out))
     return Exit.OK

@@ -30,6 +30,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from plantfuse_station.messages import CaptureRecord
 from plantfuse_station.recordings import messages, schemas
 from plantfuse_station.recordings.messages import json_schema_of
 from plantfuse_station.monitor.config import FoxgloveConfig
@@ -135,8 +136,9 @@ class FoxgloveBridge(DaemonObserver):
             self._put(("event", item[2], item[3]))
 
     def on_processing_done(self, record: dict[str, Any]) -> None:
-        if record.get("products_dir"):
-            self._put(("cloud", record["products_dir"]))
+        rec = CaptureRecord.model_validate(record)
+        if rec.products_dir:
+            self._put(("cloud", rec.products_dir))
 
     def _put(self, msg: tuple) -> None:
         if len(self._q) == self._q.maxlen:
@@ -185,14 +187,16 @@ class FoxgloveBridge(DaemonObserver):
             self.counts["stage"] += 1
         elif kind == "lights":
             _, obj, ts = msg
+            messages.LampState.model_validate(obj)  # what the channel's schema promises (else logged)
             self._ch["lights"].log(json.dumps(obj, default=str).encode(), log_time=int(ts))
             self.counts["lights"] += 1
         elif kind == "event":
             _, obj, ts = msg
+            event = messages.CaptureEvent.model_validate(obj)
             self._ch["events"].log(json.dumps(obj, default=str).encode(), log_time=int(ts))
-            fields = {k: v for k, v in obj.items() if k not in ("event", "time_ns")}
+            fields = {k: v for k, v in event.model_dump(exclude_none=True).items() if k not in ("event", "time_ns")}
             self._ch["log"].log(Log(timestamp=_ts(int(ts)), level=LogLevel.Info, name="capture",
-                                    message=f"{obj.get('event')} {json.dumps(fields, default=str)}"))
+                                    message=f"{event.event} {json.dumps(fields, default=str)}"))
             self.counts["events"] += 1
         elif kind == "cloud":
             self._cloud(Path(msg[1]))

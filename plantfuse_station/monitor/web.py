@@ -10,7 +10,10 @@ live figures from the JSON API; no build chain):
 - ``/captures``: the last captures with thumbnail, outcome, duration, warnings;
 - ``/captures/{id}``: every picture, the traits table, the spectra, downloads (MCAP, PLY, ENVI);
 - ``/plants`` and ``/plants/{id}``: a plant's traits over time (plots) and ``traits.csv``;
-- ``/api/...``: the same as JSON; ``/files/<path>``: files under the output folder only.
+- ``/api/...``: the same as JSON (``/api/status`` a :class:`~plantfuse_station.messages.PageStatus`);
+  ``/api/schema``: the JSON Schema of every message model (control requests and replies, status,
+  progress, products, and the capture MCAP's JSON channels), one document keyed by model name;
+  ``/files/<path>``: files under the output folder only.
 
 Security: read-only by default. Binding to anything but loopback needs ``web.token`` (refused at
 start otherwise); with a token every request needs it (``Authorization: Bearer``, or once as
@@ -36,13 +39,14 @@ import statistics
 import threading
 import time
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Literal
 from urllib.parse import quote
 
 from aiohttp import web
 from markupsafe import Markup
 
 from drivers.base import Light
+from plantfuse_station import messages as msg
 from plantfuse_station.acquisition.capacity import disk_capacity, existing_parent
 from plantfuse_station.monitor.catalog import Catalog, CaptureInfo, UnsafePath, safe_path
 from plantfuse_station.monitor.config import WebConfig, is_loopback
@@ -50,6 +54,7 @@ from plantfuse_station.monitor.observer import DaemonObserver
 from plantfuse_station.monitor.health_words import explain_health
 from plantfuse_station.monitor.pages import render
 from plantfuse_station.monitor.svg import band_chart, line_chart
+from plantfuse_station.recordings import messages as mcap_messages
 from plantfuse_station.recordings.schemas import TOPIC_LIGHTS
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -115,8 +120,8 @@ class WebServer(DaemonObserver):
         self.station_cfg = station_cfg
         self.port: int | None = None
         self.catalog: Catalog | None = None
-        self._status: dict[str, Any] = {"state": "starting", "current": None}
-        self._progress: dict[str, Any] | None = None
+        self._status = msg.DaemonStatus()
+        self._progress: msg.ProgressEvent | None = None
         self._health: dict[str, dict[str, Any]] = {}
         self._daemon: Daemon | None = None
         self._daemon_loop: asyncio.AbstractEventLoop | None = None
@@ -124,7 +129,7 @@ class WebServer(DaemonObserver):
         self._loop: asyncio.AbstractEventLoop | None = None
         self._runner: web.AppRunner | None = None
         self._health_task: asyncio.Task | None = None
-        self._lamps: dict[str, dict[str, Any]] = {}
+        self._lamps: dict[str, msg.LampCard] = {}
 
     # ------------------------------------------------------------------ observer side (daemon loop)
     async def start(self, daemon: Daemon) -> None:
@@ -166,23 +171,31 @@ class WebServer(DaemonObserver):
             self._loop.call_soon_threadsafe(self._loop.stop)
             self._thread.join(10.0)
 
-    def on_status(self, status: dict[str, Any]) -> None:
-        self._status = status
-        if status.get("current") is None:
+    def on_status(self, status: dict[str, Any] | msg.DaemonStatus) -> None:
+        st = status if isinstance(status, msg.DaemonStatus) else msg.DaemonStatus.model_validate(status)
+        self._status = st
+        if st.current is None:
             self._progress = None
 
     def on_progress(self, plant_id: str, phase: str, fraction: float, detail: str) -> None:
-        self._progress = {"plant_id": plant_id, "phase": phase, "fraction": round(float(fraction), 4),
-                          "detail": detail, "wall_ns": time.time_ns()}
+        self._progress = msg.ProgressEvent(plant_id=plant_id, phase=phase,
+                                           fraction=min(max(round(float(fraction), 4), 0.0), 1.0),
+                                           detail=detail, wall_ns=time.time_ns())
 
     def on_record(self, item: tuple) -> None:
-        """A lamp switched during a capture (``("json", "/lights", payload, time_ns)``)."""
-        if item[0] == "json" and item[1] == TOPIC_LIGHTS and isinstance(item[2], dict) and "name" in item[2]:
-            self._set_lamp(str(item[2]["name"]), bool(item[2].get("on")), "as the capture recorded it")
+        """A lamp switched during a capture (``("json", "/lights", payload, time_ns)``, a
+        :class:`~plantfuse_station.recordings.messages.LampState`)."""
+        if item[0] == "json" and item[1] == TOPIC_LIGHTS and isinstance(item[2], dict):
+            try:
+                lamp = mcap_messages.LampState.model_validate(item[2])
+            except ValueError:
+                log.warning("lamp record that is not a LampState: %r", item[2])
+                return
+            self._set_lamp(lamp.name, lamp.on, "as the capture recorded it")
 
     def _set_lamp(self, name: str, on: bool | None, source: str) -> None:
-        state = "unknown" if on is None else ("on" if on else "off")
-        self._lamps = {**self._lamps, name: {"on": on, "state": state, "source": source, "wall_ns": time.time_ns()}}
+        state: Literal["on", "off", "unknown"] = "unknown" if on is None else ("on" if on else "off")
+        self._lamps = {**self._lamps, name: msg.LampCard(on=on, state=state, source=source, wall_ns=time.time_ns())}
 
     async def _poll_health(self) -> None:
         """Device health and lamp states every 30 s while no capture holds the hardware (never
@@ -235,6 +248,7 @@ class WebServer(DaemonObserver):
         r.add_get("/plants/{pid}/traits.csv", self.plant_csv)
         r.add_get("/files/{path:.+}", self.file)
         r.add_get("/api/status", self.api_status)
+        r.add_get("/api/schema", self.api_schema)
         r.add_get("/api/captures", self.api_captures)
         r.add_get("/api/captures/{cid}", self.api_capture)
         r.add_get("/api/plants/{pid}", self.api_plant)
@@ -285,64 +299,68 @@ class WebServer(DaemonObserver):
         return None
 
     # ------------------------------------------------------------------ data
-    def disk(self) -> dict[str, Any]:
+    def disk(self) -> msg.DiskInfo:
         """Free disk and the captures that still fit, counted as ``plantfuse status`` counts them."""
         assert self.out_dir is not None
         if self.station_cfg is None:
             try:
                 u = shutil.disk_usage(existing_parent(self.out_dir))
             except OSError:
-                return {"free_gb": None, "total_gb": None, "captures_fit": None}
-            return {"free_gb": round(u.free / 1e9, 2), "total_gb": round(u.total / 1e9, 2), "captures_fit": None}
+                return msg.DiskInfo()
+            return msg.DiskInfo(free_gb=round(u.free / 1e9, 2), total_gb=round(u.total / 1e9, 2))
         process = bool(getattr(self._daemon, "process", True))
         try:
-            return disk_capacity(self.station_cfg, self.out_dir, process=process).to_dict()
+            return msg.DiskInfo.model_validate(disk_capacity(self.station_cfg, self.out_dir, process=process).to_dict())
         except OSError:
-            return {"free_gb": None, "total_gb": None, "captures_fit": None}
+            return msg.DiskInfo()
 
-    def status_doc(self) -> dict[str, Any]:
-        st = dict(self._status)
-        prog = self._progress
-        st["progress"] = prog if st.get("current") else None
-        st["disk"] = self.disk()
-        st["devices"] = {name: {**h, **explain_health(bool(h.get("ok")), str(h.get("detail") or ""),
-                                                      h.get("values")).to_dict()}
-                         for name, h in self._health.items()}
-        st["lamps"] = dict(self._lamps)
+    def _devices(self) -> dict[str, msg.DeviceHealth]:
+        out = {}
+        for name, h in self._health.items():
+            words = explain_health(bool(h.get("ok")), str(h.get("detail") or ""), h.get("values"))
+            out[name] = msg.DeviceHealth(ok=bool(h.get("ok")), detail=str(h.get("detail") or ""),
+                                         values=_plain(h.get("values") or {}), level=words.level,
+                                         summary=words.summary, explained=list(words.explained))
+        return out
+
+    def status_doc(self) -> msg.PageStatus:
+        """The daemon's last status with the page's figures: progress, disk, devices, lamps, warnings."""
+        st = self._status
+        disk = self.disk()
+        devices = self._devices()
         warnings: list[str] = []
-        fit = st["disk"]["captures_fit"]
+        fit = disk.captures_fit
         if fit is not None and fit < 3:
             warnings.append(f"disk: only {fit} more capture(s) fit")
-        for name, h in st["devices"].items():
-            if not h.get("ok"):
-                warnings.append(f"{name}: {h.get('detail') or 'not healthy'}")
-            elif h["level"] == "warning":
-                warnings.append(f"{name}: {'; '.join(h['explained'])}")
-        for rec in (st.get("last") or [])[-3:]:
-            if rec.get("outcome") not in ("completed", None):
-                warnings.append(f"capture {rec.get('capture_id')}: {rec.get('outcome')} {rec.get('reason') or ''}".strip())
-        for s in (st.get("skipped") or [])[-3:]:
-            warnings.append(f"slot {s.get('entry', '')} for {s.get('plant_id', '')} skipped: {s.get('reason', '')}")
-        st["warnings"] = warnings
-        return st
+        for name, h in devices.items():
+            if not h.ok:
+                warnings.append(f"{name}: {h.detail or 'not healthy'}")
+            elif h.level == "warning":
+                warnings.append(f"{name}: {'; '.join(h.explained)}")
+        for rec in st.last[-3:]:
+            if rec.outcome not in ("completed", ""):
+                warnings.append(f"capture {rec.capture_id}: {rec.outcome} {rec.reason}".strip())
+        for s in st.skipped[-3:]:
+            warnings.append(f"slot {s.entry} for {s.plant_id} skipped: {s.reason}")
+        return msg.PageStatus(**dict(st), progress=self._progress if st.current else None, disk=disk,
+                              devices=devices, lamps=dict(self._lamps), warnings=warnings)
 
     async def _catalog(self, fn, *args):
         return await asyncio.to_thread(fn, *args)
 
     # ------------------------------------------------------------------ html
     def _page(self, template: str, title: str, **context: Any) -> web.Response:
-        html = render(template, title=title, station_id=str(self._status.get("station_id", "")),
-                      simulated_time=bool(self._status.get("simulated_time")), **context)
+        html = render(template, title=title, station_id=self._status.station_id,
+                      simulated_time=self._status.simulated_time, **context)
         return web.Response(text=html, content_type="text/html")
 
     # ------------------------------------------------------------------ pages
     async def page_status(self, request: web.Request) -> web.Response:
         s = self.status_doc()
-        p, cur = s.get("progress"), s.get("current")
+        p, cur = s.progress, s.current
         return self._page("status.html", "status", s=s, p=p, cur=cur, running=bool(p and cur),
-                          next=(s.get("next") or [])[:5], devices=s["devices"], lamps=s["lamps"], d=s["disk"],
-                          last=list(reversed((s.get("last") or [])[-5:])),
-                          refresh_ms=int(self.cfg.refresh_s * 1000))
+                          next=s.next[:5], devices=s.devices, lamps=s.lamps, d=s.disk,
+                          last=list(reversed(s.last[-5:])), refresh_ms=int(self.cfg.refresh_s * 1000))
 
     async def page_captures(self, request: web.Request) -> web.Response:
         assert self.catalog is not None
@@ -431,7 +449,10 @@ class WebServer(DaemonObserver):
 
     # ------------------------------------------------------------------ api
     async def api_status(self, request: web.Request) -> web.Response:
-        return web.json_response(self.status_doc(), dumps=_dumps)
+        return web.json_response(self.status_doc().to_wire(), dumps=_dumps)
+
+    async def api_schema(self, request: web.Request) -> web.Response:
+        return web.json_response(schema_document(), dumps=_dumps)
 
     async def api_captures(self, request: web.Request) -> web.Response:
         assert self.catalog is not None
@@ -463,30 +484,52 @@ class WebServer(DaemonObserver):
         if refused is not None:
             return refused
         try:
-            req = await request.json()
+            body = await request.json()
         except ValueError:
-            return web.json_response({"ok": False, "error": "body must be JSON"}, status=400)
-        plant = req.get("plant_id") if isinstance(req, dict) else None
-        if not isinstance(plant, str) or not plant:
-            return web.json_response({"ok": False, "error": "capture needs a non-empty 'plant_id'"}, status=400)
-        d = self._daemon
-        assert d is not None and self._daemon_loop is not None
+            return _error(400, "body must be JSON")
+        if not isinstance(body, dict):
+            return _error(400, f"body must be a JSON object with a 'plant_id', got {type(body).__name__}")
+        try:  # the page may ask for a plant (and a position), nothing else
+            req = msg.CaptureRequest(cmd="capture", **body)
+        except (ValueError, TypeError) as e:
+            return _error(400, f"bad request: {msg.validation_text(e)}")
         # the reply of a capture request comes when it is done: queue it and answer now
-        asyncio.run_coroutine_threadsafe(d._dispatch({"cmd": "capture", "plant_id": plant}),  # noqa: SLF001
-                                         self._daemon_loop)
-        return web.json_response({"ok": True, "queued": plant}, status=202)
+        self._to_daemon(req)
+        return web.json_response(msg.CaptureQueued(queued=req.plant_id).to_wire(), status=202)
 
     async def control_cancel(self, request: web.Request) -> web.Response:
         refused = self._control_allowed(request)
         if refused is not None:
             return refused
+        self._to_daemon(msg.CancelRequest(cmd="cancel", reason="cancelled on the web page"))
+        return web.json_response(msg.OkReply().to_wire(), status=202)
+
+    def _to_daemon(self, req: msg.CaptureRequest | msg.CancelRequest) -> None:
+        """Hand a control request to the daemon's loop (its reply goes to the log)."""
         d = self._daemon
         assert d is not None and self._daemon_loop is not None
-        cancel = getattr(d, "cancel_current", None)
-        if cancel is None:
-            return web.json_response({"ok": False, "error": "this daemon cannot cancel a single capture"}, status=501)
-        self._daemon_loop.call_soon_threadsafe(cancel, "cancelled on the web page")
-        return web.json_response({"ok": True}, status=202)
+        fut = asyncio.run_coroutine_threadsafe(d.handle_request(req), self._daemon_loop)
+
+        def done(f: Any) -> None:
+            try:
+                reply = f.result()
+            except Exception:  # noqa: BLE001
+                log.exception("page control request %s failed", req.cmd)
+                return
+            if isinstance(reply, msg.ErrorReply):
+                log.warning("page control request %s refused: %s", req.cmd, reply.error)
+
+        fut.add_done_callback(done)
+
+
+def schema_document() -> dict[str, Any]:
+    """``/api/schema``: the JSON Schema of every message model, keyed by model name (those of
+    :mod:`plantfuse_station.messages` and the capture MCAP's JSON channels)."""
+    return msg.schema_document([*msg.MODELS, *mcap_messages.MODELS])
+
+
+def _error(status: int, error: str) -> web.Response:
+    return web.json_response(msg.ErrorReply(error=error).to_wire(), status=status)
 
 
 def _plain(values: dict[str, Any]) -> dict[str, Any]:

@@ -12,10 +12,11 @@ import json
 import os
 import tempfile
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 from drivers.aio import wait_for
 
+from plantfuse_station import messages as msg
 from plantfuse_station.config import StationConfig
 from plantfuse_station.runtime import SERVICE_RUNTIME_DIR, runtime_dir
 
@@ -69,11 +70,16 @@ def write_json_atomic(path: Path, obj: Any) -> None:
     os.replace(tmp, path)
 
 
-async def request(path: Path, obj: dict[str, Any], timeout: float | None = None) -> dict[str, Any]:
-    """One JSON request line to the daemon, one JSON reply line back."""
+def _line(obj: dict[str, Any] | msg.Message, **extra: Any) -> bytes:
+    wire = obj.to_wire() if isinstance(obj, msg.Message) else dict(obj)
+    return json.dumps({**wire, **extra}, default=str).encode() + b"\n"
+
+
+async def request(path: Path, obj: dict[str, Any] | msg.Message, timeout: float | None = None) -> dict[str, Any]:
+    """One JSON request line to the daemon, one JSON reply line back (as its JSON object)."""
     reader, writer = await wait_for(asyncio.open_unix_connection(str(path), limit=1 << 24), 5.0)
     try:
-        writer.write(json.dumps(obj).encode() + b"\n")
+        writer.write(_line(obj))
         await writer.drain()
         line = await wait_for(reader.readline(), timeout)
         if not line:
@@ -83,26 +89,41 @@ async def request(path: Path, obj: dict[str, Any], timeout: float | None = None)
         writer.close()
 
 
-async def request_streaming(path: Path, obj: dict[str, Any], on_progress, timeout: float | None = None
-                            ) -> dict[str, Any]:
-    """``request`` with ``stream: true``: the daemon's ``{"progress": [phase, fraction, detail]}``
-    lines go to ``on_progress`` until the reply line."""
+async def request_streaming(path: Path, obj: dict[str, Any] | msg.Message,
+                            on_progress: Callable[[str, float, str], None] | None,
+                            timeout: float | None = None) -> dict[str, Any]:
+    """``request`` with ``stream: true``: the daemon's
+    :class:`~plantfuse_station.messages.ProgressLine` lines go to ``on_progress`` until the
+    reply line."""
     reader, writer = await wait_for(asyncio.open_unix_connection(str(path), limit=1 << 24), 5.0)
     try:
-        writer.write(json.dumps({**obj, "stream": True}).encode() + b"\n")
+        writer.write(_line(obj, stream=True))
         await writer.drain()
         while True:
             line = await wait_for(reader.readline(), timeout)
             if not line:
                 raise ConnectionError(f"{path}: daemon closed the connection without a reply")
-            msg = json.loads(line)
-            if isinstance(msg, dict) and "progress" in msg and "ok" not in msg:
+            reply = json.loads(line)
+            if isinstance(reply, dict) and "progress" in reply and "ok" not in reply:
                 if on_progress is not None:
-                    on_progress(*msg["progress"])
+                    on_progress(*msg.ProgressLine.model_validate(reply).progress)
                 continue
-            return msg
+            return reply
     finally:
         writer.close()
+
+
+async def ask(path: Path, req: msg.StatusRequest | msg.StopRequest | msg.CancelRequest | msg.QueueRequest |
+              msg.CaptureRequest, timeout: float | None = None,
+              on_progress: Callable[[str, float, str], None] | None = None) -> msg.Message:
+    """Send a request model, read its reply model (:func:`plantfuse_station.messages.parse_reply`:
+    the command's reply or an :class:`~plantfuse_station.messages.ErrorReply`); with
+    ``on_progress`` a capture streams its progress there. ValueError when the reply does not fit."""
+    if on_progress is not None:
+        obj = await request_streaming(path, req, on_progress, timeout)
+    else:
+        obj = await request(path, req, timeout)
+    return msg.parse_reply(req.cmd, obj)
 
 
 def daemon_listening(path: Path) -> bool:

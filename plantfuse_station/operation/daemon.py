@@ -7,13 +7,16 @@ served by a single worker holding the hardware lock, so nothing ever fights for 
 Processing of a finished capture runs in worker processes while the next capture acquires.
 
 Control socket: a Unix socket, mode 0600, in the per-user runtime directory
-(:mod:`plantfuse_station.operation.control`); newline-delimited JSON requests ``{"cmd": "status"}``,
-``{"cmd": "capture", "plant_id": ..., "out_dir": ..., "process": true}`` (the reply comes when
-the capture and its processing are done) and ``{"cmd": "stop"}``. No network listener.
+(:mod:`plantfuse_station.operation.control`); newline-delimited JSON, one request line
+(:data:`plantfuse_station.messages.ControlRequest`: ``status``, ``capture``, ``cancel``,
+``queue``, ``stop``), parsed once into its model and dispatched on its type; one reply line (the
+command's reply model, or an :class:`~plantfuse_station.messages.ErrorReply` naming the field and
+value of a bad request: the daemon goes on). A ``capture`` is answered when it and its processing
+are done. No network listener.
 
-Status: a JSON file (atomically replaced) with the state, the current capture, the last
-captures, the next slots and missed/skipped slots; ``plantfuse status`` reads it (or asks the
-socket). SIGTERM/SIGINT: the running capture is aborted safely (stage stopped, lamps off,
+Status: a JSON file (atomically replaced), a :class:`~plantfuse_station.messages.DaemonStatus`:
+the state, the current capture, the last captures, the next slots and missed/skipped slots;
+``plantfuse status`` reads it (or asks the socket). SIGTERM/SIGINT: the running capture is aborted safely (stage stopped, lamps off,
 file closed with outcome ``aborted``), the socket removed, the status written.
 """
 
@@ -22,7 +25,6 @@ from __future__ import annotations
 import asyncio
 import collections
 import itertools
-import json
 import logging
 import os
 import signal
@@ -33,10 +35,10 @@ from typing import Any
 from drivers.aio import wait_for
 from drivers.clock import now_ns, time_is_simulated
 
+from plantfuse_station import messages as msg
 from plantfuse_station.operation import control
 from plantfuse_station.acquisition.capture import CaptureResult, _apply, run_capture
 from plantfuse_station.config import StationConfig
-from plantfuse_station.plant_ids import check_plant_id
 from plantfuse_station.monitor.observer import DaemonObserver, ObserverError, RecordTap, notify
 from plantfuse_station.operation.processing_queue import ProcessingQueue
 from plantfuse_station.operation.scheduler import Schedule, SlotPlanner, _iso
@@ -48,14 +50,14 @@ log = logging.getLogger(__name__)
 
 
 def _progress_streamer(writer: asyncio.StreamWriter):
-    """A progress callback that sends ``{"progress": [phase, fraction, detail]}`` lines to the
-    client ahead of its reply; a client that went away is ignored (the capture goes on)."""
+    """A progress callback that sends :class:`~plantfuse_station.messages.ProgressLine` lines to
+    the client ahead of its reply; a client that went away is ignored (the capture goes on)."""
 
     def send(phase: str, fraction: float, detail: str = "") -> None:
         if writer.is_closing():
             return
         try:
-            writer.write(json.dumps({"progress": [phase, fraction, detail]}).encode() + b"\n")
+            writer.write(msg.ProgressLine(progress=(phase, float(fraction), str(detail))).to_line())
         except (ConnectionError, RuntimeError):
             pass
 
@@ -84,28 +86,24 @@ class Job:
     process: bool = True
     entry: str = ""
     attempt: int = 0
-    reply: asyncio.Future | None = None
+    reply: asyncio.Future[msg.Message] | None = None
     enqueued_ns: int = 0
     position: str | None = None  # positioner position to capture at (devices.positions)
     progress: Any = None  # (phase, fraction, detail) callback: streams to the requesting client
 
-    def describe(self) -> dict[str, Any]:
-        return {"plant_id": self.plant_id, "source": self.source, "entry": self.entry, "attempt": self.attempt,
-                "due_utc": _iso(self.due_ns), "due_ns": self.due_ns, "position": self.position or ""}
+    def describe(self) -> msg.JobInfo:
+        return msg.JobInfo(plant_id=self.plant_id, source=self.source, entry=self.entry, attempt=self.attempt,
+                           due_utc=_iso(self.due_ns), due_ns=self.due_ns, position=self.position or "")
+
+    def answer(self, reply: msg.Message) -> None:
+        """Answer the client that asked for this job (once; later answers are dropped)."""
+        if self.reply is not None and not self.reply.done():
+            self.reply.set_result(reply)
 
 
-@dataclass
-class DaemonStats:
-    captures: int = 0
-    completed: int = 0
-    incomplete: int = 0
-    failed: int = 0
-    refused: int = 0
-    aborted: int = 0
-    skipped: int = 0
-    missed: int = 0
-    retries: int = 0
-    scheduled: int = 0  # captures of schedule slots and their retries (what --max-captures counts)
+# counts since the start (scheduled: captures of schedule slots and their retries, what
+# --max-captures counts)
+DaemonStats = msg.DaemonStats
 
 
 class Daemon:
@@ -129,8 +127,8 @@ class Daemon:
         self.stats = DaemonStats()
         self.state = "starting"
         self.current: Job | None = None
-        self.history: collections.deque[dict[str, Any]] = collections.deque(maxlen=50)
-        self.skipped: collections.deque[dict[str, Any]] = collections.deque(maxlen=100)
+        self.history: collections.deque[msg.CaptureRecord] = collections.deque(maxlen=50)
+        self.skipped: collections.deque[msg.SkippedSlot] = collections.deque(maxlen=100)
         self.stop_reason = ""
         self._jobs: asyncio.PriorityQueue[tuple[int, int, Job]] | None = None
         self._seq = itertools.count()
@@ -148,47 +146,51 @@ class Daemon:
         self.paused = ""  # why the schedule is paused (a full disk), or ""
 
     # ------------------------------------------------------------------ status
-    def status(self) -> dict[str, Any]:
-        nxt = self._planner.upcoming(now_ns(), 5) if self._planner is not None else []
+    def status(self) -> msg.DaemonStatus:
         state = "paused" if self.paused and self.state == "idle" else self.state
-        return {"station_id": self.cfg.station_id, "pid": os.getpid(), "state": state,
-                "updated_ns": now_ns(), "updated_utc": _iso(now_ns()), "started_utc": _iso(self.started_ns),
-                "socket": str(self.socket_path), "output_dir": str(self.out_dir),
-                "current": self.current.describe() if self.current else None,
-                "queued": self._jobs.qsize() if self._jobs else 0, "processing_pending": self.queue.pending,
-                "last": list(self.history)[-10:], "next": nxt, "skipped": list(self.skipped)[-20:],
-                "stats": self.stats.__dict__.copy(),
-                "schedule_last_seen_ns": self._planner.last_seen_ns if self._planner else None,
-                "schedule": self.schedule.source_path if self.schedule else None, "stop_reason": self.stop_reason,
-                "config_path": self.cfg.source_path or "", "config_digest": control.config_digest(self.cfg),
-                "user": _user(), "stopped_utc": _iso(now_ns()) if self.state == "stopped" else None,
-                "simulated_time": self._simulated_time(), "devices_waiting": dict(self.device_problems),
-                "clock": "simulated" if self._simulated_time() else "wall",
-                "paused": self.paused or None}
+        t = now_ns()
+        return msg.DaemonStatus(
+            station_id=self.cfg.station_id, pid=os.getpid(), state=state, updated_ns=t, updated_utc=_iso(t),
+            started_utc=_iso(self.started_ns), socket=str(self.socket_path), output_dir=str(self.out_dir),
+            current=self.current.describe() if self.current else None,
+            queued=self._jobs.qsize() if self._jobs else 0, processing_pending=self.queue.pending,
+            last=[r.model_copy(deep=True) for r in list(self.history)[-10:]], next=self._upcoming(5),
+            skipped=list(self.skipped)[-20:], stats=self.stats.model_copy(),
+            schedule_last_seen_ns=self._planner.last_seen_ns if self._planner else None,
+            schedule=self.schedule.source_path if self.schedule else None, stop_reason=self.stop_reason,
+            config_path=self.cfg.source_path or "", config_digest=control.config_digest(self.cfg), user=_user(),
+            stopped_utc=_iso(t) if self.state == "stopped" else None, simulated_time=self._simulated_time(),
+            devices_waiting=dict(self.device_problems), clock="simulated" if self._simulated_time() else "wall",
+            paused=self.paused or None)
+
+    def _upcoming(self, n: int) -> list[msg.SlotInfo]:
+        if self._planner is None:
+            return []
+        return [msg.SlotInfo.model_validate(s) for s in self._planner.upcoming(now_ns(), n)]
 
     def _simulated_time(self) -> bool:
         return time_is_simulated()
 
     def _write_status(self) -> None:
         st = self.status()
+        wire = st.to_wire()
         try:
-            control.write_json_atomic(self.status_path, st)
+            control.write_json_atomic(self.status_path, wire)
         except OSError as e:
             log.error("cannot write status %s: %s", self.status_path, e)
         try:
-            control.write_json_atomic(control.runtime_status_path(self.cfg), {**st, "status_file": str(self.status_path)})
+            control.write_json_atomic(control.runtime_status_path(self.cfg), {**wire, "status_file": str(self.status_path)})
         except OSError as e:
             log.warning("cannot write the runtime status copy: %s", e)
-        notify(self.observers, "on_status", st)
+        notify(self.observers, "on_status", wire)
 
     def _previous_last_seen(self) -> int | None:
         try:
-            d = json.loads(self.status_path.read_text())
+            d = msg.DaemonStatus.model_validate_json(self.status_path.read_text())
         except (OSError, ValueError):
             return None
-        if self.schedule is not None and d.get("schedule") == self.schedule.source_path:
-            v = d.get("schedule_last_seen_ns")
-            return int(v) if v else None
+        if self.schedule is not None and d.schedule == self.schedule.source_path:
+            return d.schedule_last_seen_ns or None
         return None
 
     # ------------------------------------------------------------------ jobs
@@ -203,11 +205,10 @@ class Daemon:
 
     def _skip(self, job: Job, reason: str) -> None:
         self.stats.skipped += 1
-        rec = {**job.describe(), "reason": reason, "at_utc": _iso(now_ns())}
+        rec = msg.SkippedSlot(**job.describe().model_dump(), reason=reason, at_utc=_iso(now_ns()))
         self.skipped.append(rec)
         log.warning("slot %s for %s skipped: %s", job.entry, job.plant_id, reason)
-        if job.reply is not None and not job.reply.done():
-            job.reply.set_result({"ok": False, "error": reason})
+        job.answer(msg.ErrorReply(error=reason))
 
     async def _worker(self) -> None:
         """One job at a time, manual first, until stopped."""
@@ -286,10 +287,8 @@ class Daemon:
         if seq is not None:
             aborted = CaptureResult(seq.mcap_path, seq.outcome)
             self._record(job, aborted)
-            if job.reply is not None and not job.reply.done():
-                job.reply.set_result({"ok": True, "result": aborted.to_dict()})
-        if job.reply is not None and not job.reply.done():
-            job.reply.set_result({"ok": False, "error": f"capture aborted: {self.stop_reason or 'cancelled'}"})
+            job.answer(_capture_reply(aborted))
+        job.answer(msg.ErrorReply(error=f"capture aborted: {self.stop_reason or 'cancelled'}"))
 
     def _after_capture(self, job: Job, result: CaptureResult, proc_fut: asyncio.Future | None) -> None:
         rec = self._record(job, result)
@@ -298,8 +297,8 @@ class Daemon:
         self._maybe_retry(job, result.outcome)
         if proc_fut is not None:
             self._spawn(self._await_processing(job, result, rec, proc_fut))
-        elif job.reply is not None and not job.reply.done():
-            job.reply.set_result({"ok": True, "result": result.to_dict()})
+        else:
+            job.answer(_capture_reply(result))
         if job.source != "manual":
             self.stats.scheduled += 1
         self._write_status()
@@ -332,20 +331,20 @@ class Daemon:
                 self.paused = ""
                 self._write_status()
 
-    def _record(self, job: Job, result: CaptureResult) -> dict[str, Any]:
+    def _record(self, job: Job, result: CaptureResult) -> msg.CaptureRecord:
         o: CaptureOutcome = result.outcome
         self.stats.captures += 1
         if o.outcome in ("completed", "incomplete", "failed", "refused", "aborted"):
             setattr(self.stats, o.outcome, getattr(self.stats, o.outcome) + 1)
-        rec = {**job.describe(), "capture_id": o.capture_id, "outcome": o.outcome, "reason": o.reason,
-               "started_utc": _iso(o.started_ns) if o.started_ns else None,
-               "ended_utc": _iso(o.ended_ns) if o.ended_ns else None,
-               "mcap": str(result.mcap_path) if result.mcap_path else None,
-               "lines_recorded": o.lines_recorded, "lines_lost": o.lines_lost, "views_recorded": o.views_recorded,
-               "safe_errors": list(o.safe_errors),
-               "processing": "queued" if job.process and self.process and result.mcap_path else "none"}
+        rec = msg.CaptureRecord(
+            **job.describe().model_dump(), capture_id=o.capture_id, outcome=o.outcome, reason=o.reason,
+            started_utc=_iso(o.started_ns) if o.started_ns else None,
+            ended_utc=_iso(o.ended_ns) if o.ended_ns else None,
+            mcap=str(result.mcap_path) if result.mcap_path else None, lines_recorded=o.lines_recorded,
+            lines_lost=o.lines_lost, views_recorded=o.views_recorded, safe_errors=list(o.safe_errors),
+            processing="queued" if job.process and self.process and result.mcap_path else "none")
         self.history.append(rec)
-        notify(self.observers, "on_capture_done", rec)
+        notify(self.observers, "on_capture_done", rec.to_wire())
         log.info("capture %s (%s %s): %s %s", o.capture_id, job.source, job.plant_id, o.outcome, o.reason)
         return rec
 
@@ -370,21 +369,19 @@ class Daemon:
 
         self._spawn(later())
 
-    async def _await_processing(self, job: Job, result: CaptureResult, rec: dict[str, Any],
+    async def _await_processing(self, job: Job, result: CaptureResult, rec: msg.CaptureRecord,
                                 fut: asyncio.Future) -> None:
         try:
             proc = await fut
             _apply(result, proc)
-            rec["processing"] = "ok" if proc.ok else "errors"
-            rec["processing_errors"] = proc.errors
-            if proc.warnings:
-                rec["processing_warnings"] = proc.warnings
-            rec["products_dir"] = str(proc.products_dir)
+            rec.processing = "ok" if proc.ok else "errors"
+            rec.processing_errors = dict(proc.errors)
+            rec.processing_warnings = {k: list(v) for k, v in proc.warnings.items()}
+            rec.products_dir = str(proc.products_dir)
         except Exception as e:  # noqa: BLE001
-            rec["processing"] = f"failed: {e!r}"
-        notify(self.observers, "on_processing_done", rec)
-        if job.reply is not None and not job.reply.done():
-            job.reply.set_result({"ok": True, "result": result.to_dict()})
+            rec.processing = f"failed: {e!r}"
+        notify(self.observers, "on_processing_done", rec.to_wire())
+        job.answer(_capture_reply(result))
         self._write_status()
 
     def _progress_cb(self, job: Job):
@@ -415,7 +412,7 @@ class Daemon:
             slots = self._planner.due(now_ns())
             for m in self._planner.missed[n_missed:]:
                 self.stats.missed += 1
-                self.skipped.append(m)
+                self.skipped.append(msg.SkippedSlot.model_validate(m))
             for slot in slots:
                 busy = self._busy()  # the plants of one slot belong together
                 for plant, position in slot.targets:
@@ -428,18 +425,18 @@ class Daemon:
 
     # ------------------------------------------------------------------ socket
     async def _handle(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        """One request line, parsed once into its model; one reply line. A bad request gets an
+        :class:`~plantfuse_station.messages.ErrorReply` naming the field and value, and the
+        daemon goes on."""
         try:
             line = await reader.readline()
             if not line:
                 return
             try:
-                req = json.loads(line)
-                if not isinstance(req, dict):
-                    raise ValueError("request must be a JSON object")
-                reply = await self._dispatch(req, writer)
-            except (ValueError, KeyError, TypeError) as e:
-                reply = {"ok": False, "error": f"bad request: {e}"}
-            writer.write(json.dumps(reply, default=str).encode() + b"\n")
+                reply = await self.handle_request(msg.parse_request(line), writer)
+            except msg.BadRequest as e:
+                reply = msg.ErrorReply(error=f"bad request: {e}", code="bad_request")
+            writer.write(reply.to_line())
             await writer.drain()
         except (ConnectionError, asyncio.IncompleteReadError):
             pass
@@ -447,84 +444,87 @@ class Daemon:
             writer.close()
 
     async def _dispatch(self, req: dict[str, Any], writer: asyncio.StreamWriter | None = None) -> dict[str, Any]:
-        """One control request, by its ``cmd``: :attr:`COMMANDS` names the handler."""
-        cmd = req.get("cmd")
-        name = self.COMMANDS.get(cmd) if isinstance(cmd, str) else None
-        if name is None:
-            raise ValueError(f"unknown cmd {cmd!r} ({', '.join(self.COMMANDS)})")
-        handler = getattr(self, name)
-        return await handler(req, writer)
+        """A request given as its JSON object (tests, in-process callers): its reply's JSON
+        object; :class:`~plantfuse_station.messages.BadRequest` for a bad request."""
+        reply = await self.handle_request(msg.parse_request(req), writer)
+        return reply.to_wire()
 
-    COMMANDS = {"status": "_cmd_status", "capture": "_cmd_capture", "cancel": "_cmd_cancel", "queue": "_cmd_queue",
-                "stop": "_cmd_stop"}
+    async def handle_request(self, req: msg.StatusRequest | msg.StopRequest | msg.CancelRequest |
+                             msg.QueueRequest | msg.CaptureRequest,
+                             writer: asyncio.StreamWriter | None = None) -> msg.Message:
+        """Answer one parsed control request, by its type. A handler's own failure is an
+        :class:`~plantfuse_station.messages.ErrorReply` (logged), never the daemon's end."""
+        try:
+            match req:
+                case msg.StatusRequest():
+                    return msg.StatusReply(status=self.status())
+                case msg.CaptureRequest():
+                    return await self._cmd_capture(req, writer)
+                case msg.CancelRequest():
+                    return self._cmd_cancel(req)
+                case msg.QueueRequest():
+                    return self._cmd_queue()
+                case msg.StopRequest():
+                    self._request_stop(req.reason, graceful=True)
+                    return msg.OkReply()
+        except (ValueError, OSError) as e:
+            return msg.ErrorReply(error=f"{req.cmd}: {e}")
+        except Exception as e:  # noqa: BLE001 - a request never takes the daemon down
+            log.exception("control request %s failed", req.cmd)
+            return msg.ErrorReply(error=f"{req.cmd}: internal error {type(e).__name__}: {e}", code="internal")
+        raise AssertionError(f"no handler for {type(req).__name__}")  # pragma: no cover - the union is closed
 
-    async def _cmd_status(self, req: dict[str, Any], writer: asyncio.StreamWriter | None) -> dict[str, Any]:
-        return {"ok": True, "status": self.status()}
-
-    async def _cmd_stop(self, req: dict[str, Any], writer: asyncio.StreamWriter | None) -> dict[str, Any]:
-        self._request_stop(str(req.get("reason", "stop requested on the control socket")), graceful=True)
-        return {"ok": True}
-
-    async def _cmd_cancel(self, req: dict[str, Any], writer: asyncio.StreamWriter | None) -> dict[str, Any]:
+    def _cmd_cancel(self, req: msg.CancelRequest) -> msg.CancelReply:
         if self._capture_task is None or self.current is None:
-            return {"ok": True, "cancelled": None}
+            return msg.CancelReply(cancelled=None)
         job = self.current
         self._cancel_requested = True
-        self._capture_task.cancel(str(req.get("reason", "cancelled on the control socket (plantfuse cancel)")))
-        return {"ok": True, "cancelled": job.describe()}
+        self._capture_task.cancel(req.reason)
+        return msg.CancelReply(cancelled=job.describe())
 
-    async def _cmd_queue(self, req: dict[str, Any], writer: asyncio.StreamWriter | None) -> dict[str, Any]:
+    def _cmd_queue(self) -> msg.QueueReply:
         pending = sorted(list(self._jobs._queue)) if self._jobs is not None else []  # type: ignore[attr-defined]
-        return {"ok": True, "current": self.current.describe() if self.current else None,
-                "pending": [job.describe() for _, _, job in pending],
-                "next": self._planner.upcoming(now_ns(), 10) if self._planner is not None else []}
+        return msg.QueueReply(current=self.current.describe() if self.current else None,
+                              pending=[job.describe() for _, _, job in pending], next=self._upcoming(10))
 
-    def _config_mismatch(self, req: dict[str, Any]) -> dict[str, Any] | None:
+    def _config_mismatch(self, req: msg.CaptureRequest) -> msg.ErrorReply | None:
         """The refusal of a request that comes with another configuration of this station."""
-        theirs = req.get("config_digest")
+        theirs = req.config_digest
         mine = control.config_digest(self.cfg)
         if theirs is None or theirs == mine:
             return None
-        return {"ok": False, "code": "config_mismatch",
-                "error": f"this daemon runs {self.cfg.source_path or '(no file)'}, the request comes with "
-                         f"{req.get('config_path') or 'another file'}: a different configuration of station "
-                         f"{self.cfg.station_id} (digest {mine} here, {theirs} there); capture with "
-                         f"--config {self.cfg.source_path}, or stop the daemon first (plantfuse stop)"}
+        return msg.ErrorReply(
+            code="config_mismatch",
+            error=f"this daemon runs {self.cfg.source_path or '(no file)'}, the request comes with "
+                  f"{req.config_path or 'another file'}: a different configuration of station "
+                  f"{self.cfg.station_id} (digest {mine} here, {theirs} there); capture with "
+                  f"--config {self.cfg.source_path}, or stop the daemon first (plantfuse stop)")
 
-    def _not_accepting(self) -> dict[str, Any] | None:
+    def _not_accepting(self) -> msg.ErrorReply | None:
         """Why no capture can be queued now (stopping, devices missing), or None."""
         if self._stop is not None and self._stop.is_set():
-            return {"ok": False, "error": "daemon is stopping"}
+            return msg.ErrorReply(error="daemon is stopping")
         if self.device_problems:
-            return {"ok": False, "code": "waiting_for_devices", "error": "waiting for devices: " + "; ".join(
-                f"{n}: {why}" for n, why in sorted(self.device_problems.items()))}
+            return msg.ErrorReply(code="waiting_for_devices", error="waiting for devices: " + "; ".join(
+                f"{n}: {why}" for n, why in sorted(self.device_problems.items())))
         return None
 
-    async def _cmd_capture(self, req: dict[str, Any], writer: asyncio.StreamWriter | None) -> dict[str, Any]:
+    async def _cmd_capture(self, req: msg.CaptureRequest, writer: asyncio.StreamWriter | None) -> msg.Message:
         """Queue a manual capture (first in the queue); the reply comes when it and its
         processing are done. ``stream``: progress lines go to the client meanwhile."""
-        mismatch = self._config_mismatch(req)
-        if mismatch is not None:
-            return mismatch
-        plant = req.get("plant_id")
-        if not isinstance(plant, str) or not plant:
-            raise ValueError("capture needs a non-empty 'plant_id'")
-        check_plant_id(plant)
-        position = req.get("position")
-        if position is not None and (not isinstance(position, str) or not position):
-            raise ValueError(f"capture 'position' must be a non-empty string, got {position!r}")
-        refusal = self._not_accepting()
+        refusal = self._config_mismatch(req) or self._not_accepting()
         if refusal is not None:
             return refusal
-        if req.get("out_dir") and Path(req["out_dir"]).resolve() != self.out_dir.resolve():
-            return {"ok": False, "code": "out_mismatch",
-                    "error": f"this daemon writes every capture to {self.out_dir} (its output root, where its page "
-                             f"and status look), not {req['out_dir']}: capture without --out, or stop the daemon "
-                             f"and start it with --out {req['out_dir']}"}
-        fut = asyncio.get_running_loop().create_future()
-        progress = _progress_streamer(writer) if req.get("stream") and writer is not None else None
-        self.submit(Job(plant, "manual", now_ns(), self.out_dir, bool(req.get("process", True)), "manual", reply=fut,
-                        position=position, progress=progress), PRIORITY_MANUAL)
+        if req.out_dir and Path(req.out_dir).resolve() != self.out_dir.resolve():
+            return msg.ErrorReply(
+                code="out_mismatch",
+                error=f"this daemon writes every capture to {self.out_dir} (its output root, where its page "
+                      f"and status look), not {req.out_dir}: capture without --out, or stop the daemon "
+                      f"and start it with --out {req.out_dir}")
+        fut: asyncio.Future[msg.Message] = asyncio.get_running_loop().create_future()
+        progress = _progress_streamer(writer) if req.stream and writer is not None else None
+        self.submit(Job(req.plant_id, "manual", now_ns(), self.out_dir, req.process, "manual", reply=fut,
+                        position=req.position, progress=progress), PRIORITY_MANUAL)
         return await fut
 
     async def _serve(self) -> None:
@@ -687,8 +687,7 @@ class Daemon:
         if self._jobs is not None:
             while not self._jobs.empty():
                 _, _, job = self._jobs.get_nowait()
-                if job.reply is not None and not job.reply.done():
-                    job.reply.set_result({"ok": False, "error": f"daemon stopped: {self.stop_reason}"})
+                job.answer(msg.ErrorReply(error=f"daemon stopped: {self.stop_reason}"))
         if self._graceful and self._background:
             await asyncio.gather(*list(self._background), return_exceptions=True)
         for t in list(self._background):
@@ -714,3 +713,8 @@ class Daemon:
                 await o.stop()
             except Exception:  # noqa: BLE001
                 log.exception("observer %s failed to stop", type(o).__name__)
+
+
+def _capture_reply(result: CaptureResult) -> msg.CaptureReply:
+    """A capture's reply: its result as :class:`~plantfuse_station.messages.CaptureResultInfo`."""
+    return msg.CaptureReply(result=msg.CaptureResultInfo.model_validate(result.to_dict()))

@@ -71,6 +71,10 @@ class CaptureEvent(_Message):
     reason: str | None = Field(default=None, description="on the outcome event: why it was not completed")
 
 
+#: every JSON channel model of a capture file
+MODELS: tuple[type[BaseModel], ...] = (LineMeta, SnapshotMeta, LampState, CaptureEvent)
+
+
 def json_schema_of(model: type[BaseModel]) -> dict[str, Any]:
     """The JSON Schema (draft 2020-12) of a message model."""
     return model.model_json_schema()
