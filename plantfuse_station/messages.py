@@ -13,7 +13,8 @@ The daemon builds these models, the CLI (``plantfuse status``, ``queue``, ``canc
 their JSON Schema at ``/api/schema``. The JSON keys are those of the wire format, so a client in
 another language needs nothing but that schema.
 
-This module imports nothing from the package: every room may use it.
+This module imports only the plant-id rule and the trait products' completeness model (both
+leaves of the import graph): every room may use it.
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ from typing import Annotated, Any, Literal, TypeAlias, Union
 from pydantic import BaseModel, ConfigDict, Field, JsonValue, TypeAdapter, ValidationError, field_validator
 
 from plantfuse_station.plant_ids import plant_id_problem
+from processing.trait_schema import Completeness
 
 
 
@@ -338,9 +340,17 @@ class CaptureResultInfo(Message):
 
 
 # ------------------------------------------------------------------------------ products
+class InputsInfo(Message):
+    """What replay noticed about the capture file the products were made from."""
+
+    truncated: str = Field(default="", description="where and why the file was cut short; '' when whole")
+    outcome: str = Field(default="", description="the recorded acquisition outcome")
+    calibration_source: str = Field(default="", description="'recorded', an override's path, or ''")
+
+
 class ProcessingSummary(Message):
     """A processing worker's result, handed to the daemon across the process boundary; also the
-    ``products.json`` manifest."""
+    ``products.json`` manifest (there with the paths inside the folder relative to it)."""
 
     mcap_path: str
     products_dir: str
@@ -352,6 +362,9 @@ class ProcessingSummary(Message):
     products_mcap: str | None = None
     manifest: str | None = None
     seconds: float = 0.0
+    inputs: InputsInfo | None = None
+    completeness: Completeness | None = Field(default=None, description="lines or views planned against recorded")
+    partial: bool = Field(default=False, description="lines or views missing: every product is partial")
 
 
 # ------------------------------------------------------------------------------ replies
@@ -469,7 +482,7 @@ MODELS: tuple[type[BaseModel], ...] = (
     StatusRequest, StopRequest, CancelRequest, QueueRequest, CaptureRequest,
     ErrorReply, OkReply, StatusReply, CancelReply, QueueReply, CaptureReply, CaptureQueued, ProgressLine,
     JobInfo, SlotInfo, SkippedSlot, CaptureRecord, DaemonStats, DaemonStatus,
-    ProgressEvent, OutcomeInfo, CaptureResultInfo, ProcessingSummary,
+    ProgressEvent, OutcomeInfo, CaptureResultInfo, InputsInfo, ProcessingSummary,
     DiskInfo, DeviceHealth, LampCard, PageStatus)
 
 

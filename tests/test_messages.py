@@ -55,7 +55,11 @@ EXAMPLES: list[msg.Message | msg.BaseModel] = [
     STATUS, PROGRESS, OUTCOME, RESULT,
     msg.ProcessingSummary(mcap_path="/d/c.mcap", products_dir="/d/c", files={"cloud": "/d/c/cloud.ply"},
                           metrics={"plant": {"leaf_count": 4, "area_cm2": 12.5}, "partial": None},
-                          errors={"traits": "x"}, warnings={"fusion": ["w"]}, stages_run=["fusion"], seconds=3.5),
+                          errors={"traits": "x"}, warnings={"fusion": ["w"]}, stages_run=["fusion"], seconds=3.5,
+                          inputs=msg.InputsInfo(truncated="at byte 1234", outcome="incomplete"),
+                          completeness={"partial": True, "unit": "lines", "planned": 911, "recorded": 600},
+                          partial=True),
+    msg.InputsInfo(calibration_source="recorded"),
     msg.DiskInfo(free_gb=1.5, captures_fit=3),
     msg.DeviceHealth(ok=False, detail="no reply", values={"warnings": ["WR"]}, level="problem", summary="PROBLEM"),
     msg.LampCard(on=None, state="unknown", source="the relay did not answer", wall_ns=1),
@@ -256,3 +260,20 @@ def test_the_page_serves_every_schema_and_a_valid_status(tmp_path):
         assert any("noon" in w for w in page.warnings)
     finally:
         web.stop_thread()
+
+
+def test_a_worker_s_summary_and_products_json_are_processing_summaries(tmp_path):
+    """What a processing worker hands back (here for a capture file that cannot be read) and the
+    products.json it writes are ProcessingSummary documents; the daemon reads them as such."""
+    from plantfuse_station.operation.processing_queue import ProcessingResult, process_capture
+
+    (tmp_path / "c.mcap").write_bytes(b"not an mcap")
+    summary = process_capture(str(tmp_path / "c.mcap"), str(tmp_path / "c"), [], None)
+    typed = msg.ProcessingSummary.model_validate(summary)
+    assert "load" in typed.errors and typed.products_dir == str(tmp_path / "c")
+    manifest = msg.ProcessingSummary.model_validate_json((tmp_path / "c" / "products.json").read_text())
+    assert manifest.errors == typed.errors and manifest.products_dir == "."
+    result = ProcessingResult.from_summary(summary)
+    assert not result.ok and result.products_dir == tmp_path / "c"
+    with pytest.raises(ValueError, match="errors"):
+        ProcessingResult.from_summary({**summary, "errors": ["not", "a", "table"]})

@@ -27,6 +27,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from plantfuse_station.messages import ProcessingSummary
+
 if TYPE_CHECKING:
     from plantfuse_station.stages.contracts import StageData
     from processing.cloud import SpectralCloud
@@ -54,12 +56,14 @@ class ProcessingResult:
         return not self.errors
 
     @classmethod
-    def from_summary(cls, d: dict[str, Any]) -> ProcessingResult:
-        return cls(Path(d["mcap_path"]), Path(d["products_dir"]), {k: Path(v) for k, v in d["files"].items()},
-                   d.get("metrics", {}), d.get("errors", {}), d.get("stages_run", []),
-                   Path(d["products_mcap"]) if d.get("products_mcap") else None,
-                   Path(d["manifest"]) if d.get("manifest") else None, float(d.get("seconds", 0.0)),
-                   {k: list(v) for k, v in d.get("warnings", {}).items()})
+    def from_summary(cls, d: dict[str, Any] | ProcessingSummary) -> ProcessingResult:
+        """The worker's summary (a :class:`~plantfuse_station.messages.ProcessingSummary`, or its
+        JSON object) as the daemon keeps it."""
+        s = d if isinstance(d, ProcessingSummary) else ProcessingSummary.model_validate(d)
+        return cls(Path(s.mcap_path), Path(s.products_dir), {k: Path(v) for k, v in s.files.items()},
+                   dict(s.metrics), dict(s.errors), list(s.stages_run),
+                   Path(s.products_mcap) if s.products_mcap else None, Path(s.manifest) if s.manifest else None,
+                   s.seconds, {k: list(v) for k, v in s.warnings.items()})
 
 
 def products_dir_for(mcap_path: Path) -> Path:
