@@ -118,7 +118,7 @@ def test_schedule_with_overlap_wait_manual_request_and_downtime(tmp_path):
         return code
 
     assert run(main(), start_wall_ns=T0 + S // 2) == 0
-    hist = list(d.history)
+    hist = [h.to_wire() for h in d.history]  # the daemon keeps messages.CaptureRecord
     # max_captures counts the 5 scheduled captures; the manual one comes on top
     assert [h["outcome"] for h in hist] == ["completed"] * 6
     assert [h["source"] for h in hist].count("manual") == 1
@@ -144,7 +144,7 @@ def test_schedule_with_overlap_wait_manual_request_and_downtime(tmp_path):
     restart = T0 + 3600 * S + 3 * S
     assert run(d2.run(), start_wall_ns=restart) == 0
     assert d2.stats.missed >= 300
-    first = d2.history[0]
+    first = d2.history[0].to_wire()
     assert first["source"] == "schedule" and first["due_ns"] == T0 + 3600 * S
 
 
@@ -171,12 +171,12 @@ def test_overlap_skip_and_retry_with_backoff(tmp_path):
 
     d.station.depth.capture = first_fails
     assert run(d.run(), start_wall_ns=T0 + S // 2) == 0
-    hist = list(d.history)
+    hist = [h.to_wire() for h in d.history]  # the daemon keeps messages.CaptureRecord
     assert hist[0]["outcome"] == "failed" and "simulated sensor fault" in hist[0]["reason"]
     retry = [h for h in hist if h["source"] == "retry"]
     assert retry and retry[0]["plant_id"] == hist[0]["plant_id"] and retry[0]["outcome"] == "completed"
     assert d.stats.skipped >= 1  # slots arriving while busy were skipped, not queued
-    assert any("overlap: skip" in s["reason"] for s in d.skipped)
+    assert any("overlap: skip" in s.reason for s in d.skipped)
     assert "until" in d.stop_reason
 
 
@@ -200,9 +200,9 @@ def test_sigterm_stops_daemon_mid_scan_safely(tmp_path):
     code, lamp_on, moving = run(main(), start_wall_ns=T0 + S // 2)
     assert code == 0 and not lamp_on and not moving
     assert d.stop_reason == "SIGTERM"
-    assert [h["outcome"] for h in d.history] == ["aborted"]
+    assert [h.outcome for h in d.history] == ["aborted"]
     st = json.loads((tmp_path / "status.json").read_text())
     assert st["state"] == "stopped" and st["last"][0]["outcome"] == "aborted"
     from plantfuse_station.recordings.inspect import inspect_capture
 
-    assert inspect_capture(d.history[0]["mcap"])["outcome"] == "aborted"
+    assert inspect_capture(d.history[0].mcap)["outcome"] == "aborted"

@@ -174,10 +174,10 @@ def test_daemon_pauses_its_schedule_on_a_full_disk_and_resumes(small_disk, tmp_p
                process=False, max_captures=3, observers=[Night()])
     t0 = int(datetime(2026, 6, 1, 22, 0, 0, tzinfo=timezone.utc).timestamp()) * 10**9
     assert run(d.run(), start_wall_ns=t0) == 0
-    hist = list(d.history)
+    hist = [h.to_wire() for h in d.history]  # the daemon keeps messages.CaptureRecord
     assert hist[0]["outcome"] == "failed" and "disk full" in hist[0]["reason"]
     assert "disk full" in str(state["paused"]) and state["state"] == "paused"
-    assert any("schedule paused: disk full" in s["reason"] for s in d.skipped)  # slots skipped, said why
+    assert any("schedule paused: disk full" in s.reason for s in d.skipped)  # slots skipped, said why
     assert [h["outcome"] for h in hist[1:]] == ["completed", "completed"]  # resumed once room came back
     assert not d.paused
     assert not any(lamp.on for lamp in d.station.world.lamps.values())

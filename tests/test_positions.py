@@ -88,7 +88,7 @@ def test_scheduled_positions_move_the_positioner_before_each_capture(tmp_path):
 
     code, final_mm, moving = run(main(), start_wall_ns=T0 + S // 2)
     assert code == 0 and not moving
-    hist = list(d.history)
+    hist = [h.to_wire() for h in d.history]  # the daemon keeps messages.CaptureRecord
     assert [(h["plant_id"], h["outcome"]) for h in hist] == [("bench-1", "completed"), ("bench-2", "completed")]
     assert final_mm == pytest.approx(POSITIONS["bench-2"], abs=0.01)
     for h in hist:
