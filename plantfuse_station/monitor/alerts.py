@@ -23,6 +23,7 @@ from pathlib import Path
 from email.message import EmailMessage
 from typing import TYPE_CHECKING, Any
 
+from plantfuse_station.messages import CaptureRecord, DaemonStatus
 from plantfuse_station.monitor.config import AlertsConfig
 from plantfuse_station.monitor.observer import DaemonObserver
 
@@ -118,17 +119,16 @@ class Alerts(DaemonObserver):
             self._thread.join(timeout)
 
     def on_capture_done(self, record: dict[str, Any]) -> None:
-        outcome = record.get("outcome", "")
-        cid = record.get("capture_id", "")
-        detail = {k: record.get(k) for k in ("capture_id", "plant_id", "outcome", "reason", "source", "entry",
-                                            "mcap", "lines_lost")}
+        rec = CaptureRecord.model_validate(record)
+        outcome, cid = rec.outcome, rec.capture_id
+        detail = rec.model_dump(include={"capture_id", "plant_id", "outcome", "reason", "source", "entry", "mcap",
+                                         "lines_lost"})
         if outcome in self.cfg.on and outcome != "completed":
             self.raise_(Alert("capture", "alert", self.station_id,
-                              f"capture {cid} of {record.get('plant_id')}: {outcome}: {record.get('reason', '')}",
-                              detail))
+                              f"capture {cid} of {rec.plant_id}: {outcome}: {rec.reason}", detail))
         elif outcome == "completed":
             self.resolve(Alert("capture", "resolved", self.station_id, f"capture {cid} completed again", detail))
-        safe = self._safe_errors(record)
+        safe = list(rec.safe_errors)
         if safe and "unsafe" in self.cfg.on:
             self.raise_(Alert("unsafe", "alert", self.station_id,
                               f"capture {cid}: the station may not be safe: {'; '.join(safe)}", {**detail,
@@ -136,22 +136,19 @@ class Alerts(DaemonObserver):
         elif not safe and outcome:
             self.resolve(Alert("unsafe", "resolved", self.station_id, f"capture {cid} ended safe", detail))
 
-    @staticmethod
-    def _safe_errors(record: dict[str, Any]) -> list[str]:
-        return [str(e) for e in record.get("safe_errors") or []]
-
     def on_status(self, status: dict[str, Any]) -> None:
         if "waiting" not in self.cfg.on or self._daemon is None:
             return
+        st = DaemonStatus.model_validate(status)
         n = self._daemon.stats.skipped
         if n > self._skipped_seen:
-            new = [s for s in status.get("skipped", []) if "waited" in str(s.get("reason", ""))]
+            new = [s for s in st.skipped if "waited" in s.reason]
             self._skipped_seen = n
             if new:
                 s = new[-1]
                 self.raise_(Alert("waiting", "alert", self.station_id,
-                                  f"slot {s.get('entry')} for {s.get('plant_id')} skipped: {s.get('reason')}", s))
-        elif status.get("state") == "capturing" and self.policy.is_raised("waiting"):
+                                  f"slot {s.entry} for {s.plant_id} skipped: {s.reason}", s.to_wire()))
+        elif st.state == "capturing" and self.policy.is_raised("waiting"):
             self.resolve(Alert("waiting", "resolved", self.station_id, "scheduled captures run again", {}))
 
     async def _watch_disk(self) -> None:

@@ -33,16 +33,21 @@ class DaemonObserver:
         """Called on the daemon's loop when it stops; release threads and sockets."""
 
     def on_status(self, status: dict[str, Any]) -> None:
-        """The daemon wrote its status (a fresh dict, not modified afterwards)."""
+        """The daemon wrote its status: the JSON object of a
+        :class:`~plantfuse_station.messages.DaemonStatus` (fresh, not modified afterwards; read
+        it with ``DaemonStatus.model_validate``)."""
 
     def on_progress(self, plant_id: str, phase: str, fraction: float, detail: str) -> None:
         """The running capture's ``(phase, fraction, detail)``; called at the stage-poll rate."""
 
     def on_capture_done(self, record: dict[str, Any]) -> None:
-        """A capture ended (any outcome); ``record`` is the daemon's history entry."""
+        """A capture ended (any outcome); ``record`` is the daemon's history entry, the JSON
+        object of a :class:`~plantfuse_station.messages.CaptureRecord`."""
 
     def on_processing_done(self, record: dict[str, Any]) -> None:
-        """The processing of a capture ended; ``record`` has ``processing`` and ``products_dir``."""
+        """The processing of a capture ended; ``record`` (a
+        :class:`~plantfuse_station.messages.CaptureRecord`'s JSON object) has ``processing`` and
+        ``products_dir``."""
 
     def on_record(self, item: tuple) -> None:
         """A message the recorder queued: ``(kind, topic, ...)`` as :class:`Recorder` takes it.
