@@ -12,6 +12,8 @@ import re
 from pathlib import Path
 from typing import Any
 
+from plantfuse_station.messages import CaptureResultInfo, OutcomeInfo
+
 #: pictures to open first, best first (a key's stem; per-view variants rank with their kind)
 PICTURE_RANK = ("plant", "leaf_spectra", "correction_quicklook", "quicklook", "depth", "preview_rgb", "preview_depth")
 #: the data files a person opens next, by product key (per-view variants are not listed here)
@@ -46,12 +48,11 @@ def pictures_worth_opening(product_files: dict[str, Any], n: int = SUMMARY_PICTU
     return out
 
 
-def _counts(o: dict[str, Any]) -> str:
-    if o.get("family") == "pushbroom" and o.get("lines_recorded") is not None:
-        return (f"lines: {o['lines_recorded']} recorded ({o.get('lines_expected')} expected), "
-                f"{o.get('lines_lost', 0)} lost, {o.get('lines_late', 0)} late")
-    if o.get("views_expected"):
-        return f"views: {o.get('views_recorded', 0)} of {o['views_expected']} recorded"
+def _counts(o: OutcomeInfo) -> str:
+    if o.family == "pushbroom":
+        return f"lines: {o.lines_recorded} recorded ({o.lines_expected} expected), {o.lines_lost} lost, {o.lines_late} late"
+    if o.views_expected:
+        return f"views: {o.views_recorded} of {o.views_expected} recorded"
     return ""
 
 
@@ -65,42 +66,44 @@ def _rel(path: Any, base: Path | None) -> str:
     return str(p)
 
 
-def format_capture_result(res: dict[str, Any], list_products: bool = False) -> list[str]:
-    """The lines ``plantfuse capture`` prints for a result (:meth:`CaptureResult.to_dict`)."""
-    o = res["outcome"]
+def format_capture_result(result: CaptureResultInfo | dict[str, Any], list_products: bool = False) -> list[str]:
+    """The lines ``plantfuse capture`` prints for a result (a
+    :class:`~plantfuse_station.messages.CaptureResultInfo`, or its JSON object:
+    :meth:`CaptureResult.to_dict`, a daemon's capture reply)."""
+    res = result if isinstance(result, CaptureResultInfo) else CaptureResultInfo.model_validate(result)
+    o = res.outcome
     rows: list[str] = []
-    where = f" in phase {o['phase']}" if o.get("phase") and o["outcome"] in ("aborted", "failed") else ""
-    counts = _counts(o) if o["outcome"] != "refused" else ""
-    head = f"capture {o['capture_id'] or '-'}: acquisition {o['outcome']}{where}" + (
-        f" ({o['reason']})" if o["reason"] else "")
-    if counts and o["outcome"] in ("aborted", "failed", "incomplete") and o.get("views_expected"):
+    where = f" in phase {o.phase}" if o.phase and o.outcome in ("aborted", "failed") else ""
+    counts = _counts(o) if o.outcome != "refused" else ""
+    head = f"capture {o.capture_id or '-'}: acquisition {o.outcome}{where}" + (f" ({o.reason})" if o.reason else "")
+    if counts and o.outcome in ("aborted", "failed", "incomplete") and o.views_expected:
         head += f"; {counts.removeprefix('views: ')}"  # an aborted snapshot capture says what it kept
     rows.append(head)
     if counts:
         rows.append(f"  {counts}")
-    for name, why in sorted(o.get("devices_unavailable", {}).items()):
+    for name, why in sorted(o.devices_unavailable.items()):
         rows.append(f"  device {name}: {why}")
-    for w in o.get("warnings", []):
+    for w in o.warnings:
         rows.append(f"  warning: {w}")
-    for problem in o.get("safe_errors", []):
+    for problem in o.safe_errors:
         rows.append(f"  SAFETY: {problem}")
-    files: dict[str, Any] = res.get("product_files", {}) or {}
-    processing = res.get("processing_outcome", "")
+    files = res.product_files
+    processing = res.processing_outcome
     if processing and processing != "not requested":
-        failed = sorted(res.get("processing_errors", {}))
-        nwarn = sum(len(v) for v in (res.get("processing_warnings") or {}).values())
+        failed = sorted(res.processing_errors)
+        nwarn = sum(len(v) for v in res.processing_warnings.values())
         rows.append(f"  processing: {processing}" + (f" ({', '.join(failed)} failed)" if failed else "")
-                    + (f" ({res['processing_aborted']})" if res.get("processing_aborted") else "")
+                    + (f" ({res.processing_aborted})" if res.processing_aborted else "")
                     + f"; {len(files)} product files" + (f", {nwarn} stage warning(s)" if nwarn else ""))
-    if res.get("mcap_path"):
-        rows.append(f"  MCAP:      {res['mcap_path']}")
-    base = Path(res["products_dir"]) if res.get("products_dir") else None
+    if res.mcap_path:
+        rows.append(f"  MCAP:      {res.mcap_path}")
+    base = Path(res.products_dir) if res.products_dir else None
     if base is not None:
         rows.append(f"  products:  {base}")
     if list_products:
         rows.extend(f"    {key}: {path}" for key, path in sorted(files.items()))
-        if res.get("products_mcap"):
-            rows.append(f"    products MCAP: {res['products_mcap']}")
+        if res.products_mcap:
+            rows.append(f"    products MCAP: {res.products_mcap}")
     elif files:
         for key, what in DATA_KEYS:
             if key in files:
@@ -110,11 +113,11 @@ def format_capture_result(res: dict[str, Any], list_products: bool = False) -> l
             rows.append("  open first:")
             rows.extend(f"    {_rel(p, base)}" for p in pictures)
         rows.append(f"  (all {len(files)} product files: --list-products)")
-    for stage, err in sorted(res.get("processing_errors", {}).items()):
+    for stage, err in sorted(res.processing_errors.items()):
         rows.append(f"  stage {stage} failed: {_one_line(err)}")
-    for stage, msgs in sorted((res.get("processing_warnings") or {}).items()):
+    for stage, msgs in sorted(res.processing_warnings.items()):
         rows.extend(f"  stage {stage} warning: {msg}" for msg in msgs)
-    if base is not None and res.get("processing_errors"):
+    if base is not None and res.processing_errors:
         rows.append(f"  (stage tracebacks: {base / 'capture.log'})")
     return rows
 
