@@ -172,9 +172,9 @@ class JobInfo(Message):
 class SlotInfo(Message):
     """A schedule slot to come."""
 
-    entry: str
-    due_ns: int
-    due_utc: str
+    entry: str = ""
+    due_ns: int = 0
+    due_utc: str = ""
     plants: list[str] = Field(default_factory=list)
 
 
