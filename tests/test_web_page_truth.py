@@ -95,7 +95,7 @@ def test_page_and_status_command_count_the_same_captures(page):
     cap = disk_capacity(cfg, out)
     line = disk_lines(cfg, out)[0]
     fit_cli = int(re.search(r"; (\d+) more capture\(s\) fit", line).group(1))
-    assert disk["captures_fit"] == cap.captures_fit == fit_cli
+    assert disk.captures_fit == cap.captures_fit == fit_cli  # the page's messages.DiskInfo
     # a processed capture needs its products and scratch too: more than the recording alone
     assert cap.capture_bytes > estimate_capture_bytes(cfg) and cap.with_processing
     alone = disk_capacity(cfg, out, process=False)

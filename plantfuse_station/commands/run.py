@@ -96,7 +96,7 @@ def run_daemon(args: argparse.Namespace) -> int:
         except ObserverError as e:
             print(f"plantfuse run: {e}", file=sys.stderr)
             return 2
-        print(f"daemon stopped: {d.stop_reason}; {_stats_line(d.stats.__dict__)}", file=sys.stderr)
+        print(f"daemon stopped: {d.stop_reason}; {_stats_line(d.stats)}", file=sys.stderr)
         return code
 
     from plantfuse_station.acquisition.station import run_on_station_clock
