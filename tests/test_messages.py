@@ -10,6 +10,7 @@ import asyncio
 import dataclasses
 import json
 import threading
+import urllib.error
 import urllib.request
 from pathlib import Path
 
@@ -277,3 +278,40 @@ def test_a_worker_s_summary_and_products_json_are_processing_summaries(tmp_path)
     assert not result.ok and result.products_dir == tmp_path / "c"
     with pytest.raises(ValueError, match="errors"):
         ProcessingResult.from_summary({**summary, "errors": ["not", "a", "table"]})
+
+
+def _post_json(url: str, body: object, headers: dict[str, str]) -> tuple[int, dict]:
+    req = urllib.request.Request(url, data=json.dumps(body).encode(), method="POST",
+                                 headers={"Content-Type": "application/json", **headers})
+    try:
+        with urllib.request.urlopen(req, timeout=10) as r:
+            return r.status, json.loads(r.read())
+    except urllib.error.HTTPError as e:
+        return e.code, json.loads(e.read())
+
+
+def test_the_page_s_control_requests_are_the_socket_s_models(tmp_path, monkeypatch):
+    """A capture the page asks for is a CaptureRequest (a bad one a 400 naming the field); a
+    cancel goes to the daemon as a CancelRequest."""
+    from plantfuse_station.monitor.config import WebConfig
+    from plantfuse_station.monitor.web import WebServer
+
+    monkeypatch.setenv("XDG_RUNTIME_DIR", str(tmp_path / "run"))
+    control_token = "control-token-0123456789"
+    with _Serving(tmp_path) as s:
+        web = WebServer(WebConfig(port=0, control_token=control_token), out_dir=tmp_path / "out")
+        web._daemon, web._daemon_loop = s.daemon, s.loop
+        web.start_thread()
+        try:
+            url = f"http://127.0.0.1:{web.port}/api/control"
+            auth = {"X-Control-Token": control_token}
+            for body, says in [({"plant_id": "P-1", "process": "often"}, "process: Input should be a valid boolean"),
+                               ({"plant_id": "P-1", "bogus": 1}, "bogus: Extra inputs are not permitted"),
+                               ({"plant_id": "bad plant"}, "' ' at offset 3"), (["P-1"], "got list")]:
+                code, reply = _post_json(f"{url}/capture", body, auth)
+                assert code == 400 and says in msg.ErrorReply.model_validate(reply).error, (body, reply)
+            code, reply = _post_json(f"{url}/cancel", {}, auth)
+            assert code == 202 and msg.OkReply.model_validate(reply).ok
+            assert s.daemon.stats.captures == 0 and s.daemon.current is None
+        finally:
+            web.stop_thread()
