@@ -16,8 +16,9 @@ are done. No network listener.
 
 Status: a JSON file (atomically replaced), a :class:`~plantfuse_station.messages.DaemonStatus`:
 the state, the current capture, the last captures, the next slots and missed/skipped slots;
-``plantfuse status`` reads it (or asks the socket). SIGTERM/SIGINT: the running capture is aborted safely (stage stopped, lamps off,
-file closed with outcome ``aborted``), the socket removed, the status written.
+``plantfuse status`` reads it (or asks the socket). SIGTERM/SIGINT: the running capture is
+aborted safely (stage stopped, lamps off, file closed with outcome ``aborted``), the socket
+removed, the status written.
 """
 
 from __future__ import annotations
