@@ -180,7 +180,8 @@ class Daemon:
         except OSError as e:
             log.error("cannot write status %s: %s", self.status_path, e)
         try:
-            control.write_json_atomic(control.runtime_status_path(self.cfg), {**wire, "status_file": str(self.status_path)})
+            control.write_json_atomic(control.runtime_status_path(self.cfg),
+                                      {**wire, "status_file": str(self.status_path)})
         except OSError as e:
             log.warning("cannot write the runtime status copy: %s", e)
         notify(self.observers, "on_status", wire)
