@@ -37,6 +37,7 @@ QUICK_WITH_SMALL_STATIONS = {
     "test_monitor_alerts.py": "its one daemon capture is marked slow by name",
     "test_truth_apart.py": "its one processed capture is marked slow by name",
     "test_slow_marks.py": "names the heavy calls, calls none",
+    "test_messages.py": "serves a Daemon's control socket only (no devices, no capture; ~1 s a test)",
 }
 
 
