@@ -178,6 +178,10 @@ def test_the_socket_answers_bad_requests_and_goes_on(tmp_path):
             reply = asyncio.run(_raw(s.sock, line))
             err = msg.ErrorReply.model_validate(reply)  # an error reply, nothing else
             assert err.code == "bad_request" and says in err.error, (line, err)
+        from plantfuse_station.operation.daemon import REQUEST_LIMIT
+
+        reply = asyncio.run(_raw(s.sock, b'{"cmd": "status", "pad": "' + b"x" * REQUEST_LIMIT + b'"}\n'))
+        assert f"at most {REQUEST_LIMIT} bytes" in msg.ErrorReply.model_validate(reply).error
         # ... and the daemon still serves: its status validates against the model and its schema
         reply = asyncio.run(control.request(s.sock, msg.StatusRequest(cmd="status")))
         Draft202012Validator(msg.StatusReply.model_json_schema()).validate(reply)

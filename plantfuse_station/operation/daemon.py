@@ -76,6 +76,7 @@ def _user() -> str:
 PRIORITY_MANUAL, PRIORITY_RETRY, PRIORITY_SCHEDULE = 0, 1, 2
 DISK_RECHECK_S = 30.0  # while paused on a full disk, free space is looked at this often
 CONNECT_FIRST_RETRY_S, CONNECT_MAX_RETRY_S = 1.0, 60.0  # back-off while devices are missing
+REQUEST_LIMIT = 1 << 20  # bytes of one control request line
 
 
 @dataclass
@@ -431,13 +432,18 @@ class Daemon:
         :class:`~plantfuse_station.messages.ErrorReply` naming the field and value, and the
         daemon goes on."""
         try:
-            line = await reader.readline()
-            if not line:
-                return
             try:
-                reply = await self.handle_request(msg.parse_request(line), writer)
-            except msg.BadRequest as e:
-                reply = msg.ErrorReply(error=f"bad request: {e}", code="bad_request")
+                line = await reader.readline()
+            except ValueError:  # no newline within the limit
+                reply: msg.Message = msg.ErrorReply(error=f"bad request: a request line is at most {REQUEST_LIMIT} "
+                                                          "bytes", code="bad_request")
+            else:
+                if not line:
+                    return
+                try:
+                    reply = await self.handle_request(msg.parse_request(line), writer)
+                except msg.BadRequest as e:
+                    reply = msg.ErrorReply(error=f"bad request: {e}", code="bad_request")
             writer.write(reply.to_line())
             await writer.drain()
         except (ConnectionError, asyncio.IncompleteReadError):
@@ -538,7 +544,7 @@ class Daemon:
         path.parent.mkdir(mode=0o700, parents=True, exist_ok=True)
         old = os.umask(0o177)  # the socket is created 0600: no window with wider permissions
         try:
-            self._server = await asyncio.start_unix_server(self._handle, str(path), limit=1 << 20)
+            self._server = await asyncio.start_unix_server(self._handle, str(path), limit=REQUEST_LIMIT)
         finally:
             os.umask(old)
         os.chmod(path, 0o600)
