@@ -64,7 +64,8 @@ RECHECK_S = 5.0  # the daemon's free-space recheck while paused (30 s in service
 
 class _Tee(io.TextIOBase):
     def __init__(self, inner) -> None:
-        self.inner, self.text = inner, []
+        self.inner = inner
+        self.text: list[str] = []
 
     def write(self, s: str) -> int:
         self.text.append(s)
@@ -233,7 +234,7 @@ def run(quick: bool = False, smoke: bool = False) -> list[Figure]:
         commands = _events(night, env)
         if full_disk:  # room again once the paused daemon has skipped a slot
             night.wait_for(lambda: night.filler is not None and any(
-                "schedule paused" in str(sk.get("reason")) for sk in night.daemon.skipped), NIGHT_S)
+                "schedule paused" in sk.reason for sk in night.daemon.skipped), NIGHT_S)
             print(f"  disk: {'filled during a scan' if night.filler else 'never filled (no scan seen past half)'}")
             if night.filler is not None:
                 night.filler.unlink()
@@ -340,11 +341,11 @@ def _cut_inside_scan(src: Path, dst: Path) -> None:
 
 def _truncated_replay(night: _Night, work: Path, env: dict[str, str]) -> dict:
     """Replay a night recording cut short inside its scan: exit 10 and products marked partial."""
-    done = [h for h in night.daemon.history if h["outcome"] == "completed" and h.get("mcap")]
+    done = [h for h in night.daemon.history if h.outcome == "completed" and h.mcap]
     if not done:
         return {"partial": 0, "detail": "no completed capture to cut"}
     cut = work / "cut.mcap"
-    _cut_inside_scan(Path(done[0]["mcap"]), cut)
+    _cut_inside_scan(Path(str(done[0].mcap)), cut)
     out = work / "cut-products"
     code, text = _cli(["replay", str(cut), "--out", str(out), "--stages", "preview"], env)
     try:
@@ -362,9 +363,9 @@ def _score(night: _Night, commands, tee: _Tee, tracebacks: _Tracebacks, full_dis
            replay: dict) -> list[Figure]:
     d = night.daemon
     hist = list(d.history)
-    scheduled = sum(1 for h in hist if h["source"] != "manual") + len(d.skipped) + d.stats.missed
-    failed = [h for h in hist if h["outcome"] != "completed"]
-    explained = sum(1 for h in failed if h.get("reason")) + sum(1 for s in d.skipped if s.get("reason"))
+    scheduled = sum(1 for h in hist if h.source != "manual") + len(d.skipped) + d.stats.missed
+    failed = [h for h in hist if h.outcome != "completed"]
+    explained = sum(1 for h in failed if h.reason) + sum(1 for s in d.skipped if s.reason)
     explained += sum(1 for _, code, want, text in commands
                      if want != 0 and code == want and len([ln for ln in text.splitlines() if ln.strip()]) == 1)
     failures = len(failed) + len(d.skipped) + sum(1 for _, _, want, _ in commands if want != 0)
@@ -380,17 +381,17 @@ def _score(night: _Night, commands, tee: _Tee, tracebacks: _Tracebacks, full_dis
     for what, code, want, text in commands:
         print(f"  {what}: exit {code} (want {want}): {text.strip().splitlines()[-1] if text.strip() else ''}")
     for h in failed:
-        print(f"  {h['plant_id']} {h['source']}: {h['outcome']}: {h['reason']}")
+        print(f"  {h.plant_id} {h.source}: {h.outcome}: {h.reason}")
     for sk in d.skipped:
-        print(f"  {sk.get('plant_id')} slot skipped: {sk.get('reason')}")
+        print(f"  {sk.plant_id} slot skipped: {sk.reason}")
     for m in morning["mismatches"]:
         print(f"  morning mismatch: {m}")
     return [Figure("captures_scheduled", scheduled), Figure("captures_completed", d.stats.completed),
             Figure("failures", failures), Figure("failures_explained", explained), Figure("tracebacks", n_tb),
             Figure("lamps_left_on", lamps_on), Figure("lines_lost_recorded", lost),
-            Figure("disk_full_tested", int(full_disk and any(h.get("reason", "").startswith("disk full")
+            Figure("disk_full_tested", int(full_disk and any(h.reason.startswith("disk full")
                                                              for h in hist)
-                                          and any("schedule paused" in str(sk.get("reason")) for sk in d.skipped))),
+                                          and any("schedule paused" in sk.reason for sk in d.skipped))),
             Figure("morning_mismatches", len(morning["mismatches"])),
             Figure("truncated_replay_partial", replay["partial"]),
             Figure("daemon_exit_code", night.code if night.code is not None else -1)]
