@@ -57,7 +57,7 @@ from drivers.sim.timeloop import run as run_virtual
 from plantfuse_station.config import load_station
 from plantfuse_station.geometry import geometry_path, load_geometry
 from drivers.sim.reference_rig import SimReferenceRig
-from plantfuse_station.acquisition.reference_capture import _depth_average, capture_snapshot_references
+from plantfuse_station.acquisition.reference_capture import depth_average, capture_snapshot_references
 from plantfuse_station.acquisition.station import build_station
 from processing.correction import (AnnReference, CorrectionBounds, SearchReference, correct_cloud,
                                    reflectance_from_rates)
@@ -132,7 +132,7 @@ def _plant_views(cfg, geo, angles: list[float]):
             world.set_scene(plant_scene)
             for k, a in enumerate(angles):
                 await station.rotation.rotate_to(a)
-                depth, dintr = await _depth_average(station, cfg.capture.depth_frames)
+                depth, dintr = await depth_average(station, cfg.capture.depth_frames)
                 frame = await cam.capture(scfg.integration_ms)
                 t = asyncio.get_running_loop().time()
                 truth = world.depth_render(station.depth.pose, dintr, t)

@@ -48,7 +48,7 @@ def find_usb_relays() -> list[Found]:
     try:
         import usb.core
 
-        from .usb_relay import REPORT_LEN, _GET_REPORT, parse_state_report
+        from .usb_relay import REPORT_LEN, GET_REPORT, parse_state_report
     except ImportError:
         return [Found("usb_relay", "-", problem="pyusb not installed")]
     out = []
@@ -60,7 +60,7 @@ def find_usb_relays() -> list[Found]:
         for d in devices:
             ids = {"vid": f"{vid:04x}", "pid": f"{pid:04x}", "bus": d.bus, "address": d.address}
             try:
-                serial, state = parse_state_report(d.ctrl_transfer(*_GET_REPORT, REPORT_LEN, 500))
+                serial, state = parse_state_report(d.ctrl_transfer(*GET_REPORT, REPORT_LEN, 500))
                 out.append(Found("usb_relay", f"relay board {serial}", f"relay state bits {state:08b}",
                                  {**ids, "serial": serial}))
             except Exception as e:  # noqa: BLE001 - permissions: see deploy/99-plantfuse.rules

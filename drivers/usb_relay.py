@@ -30,7 +30,7 @@ CMD_ON, CMD_OFF, CMD_ALL_ON, CMD_ALL_OFF = 0xFF, 0xFD, 0xFE, 0xFC
 REPORT_LEN = 8
 # HID class requests on interface 0, feature report id 0 (HID 1.11, section 7.2)
 _SET_REPORT = (0x21, 0x09, 0x0300, 0)
-_GET_REPORT = (0xA1, 0x01, 0x0300, 0)
+GET_REPORT = (0xA1, 0x01, 0x0300, 0)
 
 
 def switch_report(channel: int, on: bool) -> list[int]:
@@ -95,7 +95,7 @@ class UsbRelayLight(Light):
         return max(1, int(self.timeout_s * 1000))
 
     def _read_report(self, dev: Any) -> tuple[str, int]:
-        report = dev.ctrl_transfer(*_GET_REPORT, REPORT_LEN, self._usb_timeout_ms())
+        report = dev.ctrl_transfer(*GET_REPORT, REPORT_LEN, self._usb_timeout_ms())
         try:
             return parse_state_report(report)
         except ValueError as e:

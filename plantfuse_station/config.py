@@ -881,23 +881,24 @@ class ConfigError(Exception):
         self.problems = problems
         lines = [f"{source}: {len(problems)} error(s)"]
         for loc, msg, value in problems:
-            lines.append(f"  {loc}: {msg}" + ("" if value is _NO_VALUE else f" (got {value!r})"))
+            lines.append(f"  {loc}: {msg}" + ("" if value is NO_VALUE else f" (got {value!r})"))
         super().__init__("\n".join(lines))
 
 
-_NO_VALUE = object()
+NO_VALUE = object()  # a problem's value when there is none worth quoting (a whole section, a file)
 
 
-def _problems_of(err: ValidationError) -> list[tuple[str, str, Any]]:
+def problems_of(err: ValidationError) -> list[tuple[str, str, Any]]:
+    """A pydantic error as (field path, message, offending value or NO_VALUE) triples for ConfigError."""
     out = []
     for e in err.errors(include_url=False):
         loc = ".".join(str(p) for p in e["loc"]) or "(top level)"
         msg = e["msg"]
         if msg.startswith("Value error, "):
             msg = msg[len("Value error, "):]
-        value = e.get("input", _NO_VALUE)
+        value = e.get("input", NO_VALUE)
         if isinstance(value, dict):
-            value = _NO_VALUE  # a whole section: the path says enough
+            value = NO_VALUE  # a whole section: the path says enough
         out.append((loc, msg, value))
     return out
 
@@ -907,15 +908,15 @@ def load_yaml(path: str | Path) -> Any:
     try:
         text = path.read_text()
     except OSError as e:
-        raise ConfigError(str(path), [("(file)", f"cannot read: {e.strerror}", _NO_VALUE)]) from e
+        raise ConfigError(str(path), [("(file)", f"cannot read: {e.strerror}", NO_VALUE)]) from e
     except UnicodeDecodeError as e:
-        raise ConfigError(str(path), [(f"byte {e.start}", "not a text file (not UTF-8)", _NO_VALUE)]) from None
+        raise ConfigError(str(path), [(f"byte {e.start}", "not a text file (not UTF-8)", NO_VALUE)]) from None
     try:
         return yaml.safe_load(text)
     except yaml.YAMLError as e:
         mark = getattr(e, "problem_mark", None)
         where = f"line {mark.line + 1}, column {mark.column + 1}" if mark else "(file)"
-        raise ConfigError(str(path), [(where, f"not valid YAML: {getattr(e, 'problem', e)}", _NO_VALUE)]) from e
+        raise ConfigError(str(path), [(where, f"not valid YAML: {getattr(e, 'problem', e)}", NO_VALUE)]) from e
 
 
 def parse_station(data: Any, source: str = "<config>") -> StationConfig:
@@ -924,7 +925,7 @@ def parse_station(data: Any, source: str = "<config>") -> StationConfig:
     try:
         cfg = StationConfig.model_validate({**data, "source_path": source})
     except ValidationError as e:
-        raise ConfigError(source, _problems_of(e)) from None
+        raise ConfigError(source, problems_of(e)) from None
     return cfg
 
 

@@ -40,8 +40,8 @@ from pydantic import Field, ValidationError, model_validator
 
 from drivers.geometry import Pose
 
-from plantfuse_station.config import (_NO_VALUE, ConfigError, IntrinsicsConfig, PoseConfig, StationConfig, Strict, Vec3,
-                                      _problems_of, load_station, load_yaml)
+from plantfuse_station.config import (NO_VALUE, ConfigError, IntrinsicsConfig, PoseConfig, StationConfig, Strict, Vec3,
+                                      problems_of, load_station, load_yaml)
 
 __all__ = ["StationGeometry", "load_geometry", "geometry_path", "reference_model_path", "geometry_from_config"]
 
@@ -137,28 +137,28 @@ class StationGeometry(Strict):
 def geometry_path(cfg: StationConfig) -> Path:
     """``<calibration folder>/<station_id>.geometry.yaml`` (calibration folder: that of
     ``processing.calibration``, else ``calibrations/`` beside the station file's folder)."""
-    return _calibration_dir(cfg) / f"{cfg.station_id}.geometry.yaml"
+    return calibration_dir(cfg) / f"{cfg.station_id}.geometry.yaml"
 
 
 def spectral_calibration_path(cfg: StationConfig) -> Path:
     """``<calibration folder>/<station_id>.spectral.json`` (``plantfuse calibrate spectral``)."""
-    return _calibration_dir(cfg) / f"{cfg.station_id}.spectral.json"
+    return calibration_dir(cfg) / f"{cfg.station_id}.spectral.json"
 
 
 def white_reference_path(cfg: StationConfig) -> Path:
     """``<calibration folder>/<station_id>.white.npz`` (``plantfuse calibrate white``)."""
-    return _calibration_dir(cfg) / f"{cfg.station_id}.white.npz"
+    return calibration_dir(cfg) / f"{cfg.station_id}.white.npz"
 
 
 def intrinsics_path(cfg: StationConfig) -> Path:
     """``<calibration folder>/<station_id>.intrinsics.json`` (``plantfuse calibrate intrinsics``)."""
-    return _calibration_dir(cfg) / f"{cfg.station_id}.intrinsics.json"
+    return calibration_dir(cfg) / f"{cfg.station_id}.intrinsics.json"
 
 
 def reference_model_path(cfg: StationConfig) -> Path:
     """``processing.reference_model``, else ``<calibration folder>/<station_id>.reference.json``."""
     p = cfg.resolve(cfg.processing.reference_model)
-    return p if p is not None else _calibration_dir(cfg) / f"{cfg.station_id}.reference.json"
+    return p if p is not None else calibration_dir(cfg) / f"{cfg.station_id}.reference.json"
 
 
 def source_checkout() -> Path:
@@ -198,7 +198,9 @@ def keep_previous(path: Path) -> Path | None:
     return dest
 
 
-def _calibration_dir(cfg: StationConfig) -> Path:
+def calibration_dir(cfg: StationConfig) -> Path:
+    """The folder a station's calibration files live in: beside its calibration file, else the
+    station file's ``calibrations/`` folder."""
     cal = cfg.resolve(cfg.processing.calibration)
     if cal is not None:
         return cal.parent
@@ -213,14 +215,14 @@ def load_geometry(path: str | Path, station_id: str | None = None) -> StationGeo
         raise ConfigError(str(path), [("(file)", "no such geometry file; make it from the station file's mounting "
                                        "with `python -m plantfuse_station.geometry STATION --out "
                                        f"{path}` (or run every calibration: `plantfuse calibrate all --config "
-                                       "STATION`)", _NO_VALUE)])
+                                       "STATION`)", NO_VALUE)])
     data = load_yaml(path)
     if not isinstance(data, dict):
         raise ConfigError(str(path), [("(top level)", "expected a mapping of settings", data)])
     try:
         geo = StationGeometry.model_validate(data)
     except ValidationError as e:
-        raise ConfigError(str(path), _problems_of(e)) from None
+        raise ConfigError(str(path), problems_of(e)) from None
     if station_id is not None and geo.station_id != station_id:
         raise ConfigError(str(path), [("station_id", f"geometry is for another station, not {station_id!r}",
                                        geo.station_id)])

@@ -16,7 +16,7 @@ from plantfuse_station.config import load_station
 from plantfuse_station.geometry import (geometry_from_config, geometry_path, load_geometry, reference_model_path,
                                         write_geometry)
 from plantfuse_station.stages.pipeline import CaptureInputs, SnapshotView, StageOptions, run_pipeline
-from plantfuse_station.acquisition.reference_capture import _depth_average
+from plantfuse_station.acquisition.reference_capture import depth_average
 from plantfuse_station.acquisition.station import build_station
 from processing.correction import FLAG_NAMES
 
@@ -82,7 +82,7 @@ def capture_views(cfg, angles):
                 await light.set_on(True)
             for k, a in enumerate(angles):
                 await station.rotation.rotate_to(a)
-                depth, dintr = await _depth_average(station, 1)
+                depth, dintr = await depth_average(station, 1)
                 frame = await station.snapshot_camera.capture(cfg.devices.snapshot_camera.integration_ms)
                 t = asyncio.get_running_loop().time()
                 truth = world.depth_render(station.depth.pose, dintr, t)

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from plantfuse_station.acquisition.capture import CaptureResult, _apply
+from plantfuse_station.acquisition.capture import CaptureResult, apply_processing_result
 from plantfuse_station.commands.capture import _print_result
 from plantfuse_station.commands.status import format_status
 from plantfuse_station.stages.pipeline import Products
@@ -22,7 +22,7 @@ def test_warnings_reach_the_result_the_command_and_the_status(tmp_path: Path, ca
     proc = ProcessingResult.from_summary(summary)
     assert proc.ok and proc.warnings == {"registration": ["stored camera model: has a camera moved?", "second"]}
     result = CaptureResult(tmp_path / "c.mcap", CaptureOutcome("cap", "p", "snapshot", outcome="completed"))
-    _apply(result, proc)
+    apply_processing_result(result, proc)
     d = result.to_dict()
     assert d["processing_warnings"] == proc.warnings
     assert _print_result(d, as_json=False) == 0  # a warning does not fail the capture

@@ -110,13 +110,14 @@ async def run_capture(station: Station, plant_id: str, out_dir: Path, *, process
     finally:
         if own_queue:
             await q.aclose()
-    _apply(result, proc)
+    apply_processing_result(result, proc)
     if progress is not None:
         progress("processing", 1.0, "done" if proc.ok else f"{len(proc.errors)} stage error(s)")
     return result, None
 
 
-def _apply(result: CaptureResult, proc: ProcessingResult) -> None:
+def apply_processing_result(result: CaptureResult, proc: ProcessingResult) -> None:
+    """Copy a finished processing job's products, errors and warnings onto the capture's result."""
     result.processing = proc
     result.products_dir = proc.products_dir
     result.product_files = dict(proc.files)

@@ -19,7 +19,7 @@ from calibration.lamp_pose import HemisphereView
 from calibration.lamps import ShadingSamples, Sphere, find_spheres, sphere_samples
 from calibration.model import PushbroomCalibration
 from drivers.geometry import PinholeIntrinsics, Pose
-from plantfuse_station.acquisition.reference_capture import ReferenceRig, _auto_exposure, _depth_average
+from plantfuse_station.acquisition.reference_capture import ReferenceRig, auto_exposure, depth_average
 from plantfuse_station.acquisition.station import Station
 
 
@@ -43,7 +43,7 @@ async def capture_hemisphere_views(station: Station, rig: ReferenceRig, position
     try:
         for g, k in enumerate(positions):
             await rig.move_to(k)
-            depth, dintr = await _depth_average(station, depth_frames)
+            depth, dintr = await depth_average(station, depth_frames)
             spheres = find_spheres(depth, dintr, radius_mm)
             entry: dict[str, Any] = {"rig_position": k, "spheres": len(spheres),
                                      "sphere_rms_mm": [round(s.rms_mm, 3) for s in spheres]}
@@ -52,7 +52,7 @@ async def capture_hemisphere_views(station: Station, rig: ReferenceRig, position
                 for other in station.lights:
                     await other.set_on(other is light)
                 await asyncio.sleep(lcfg.warmup_s)
-                frame = await _auto_exposure(station, scfg.integration_ms, max_dn, 0.8, np.array([dark]))
+                frame = await auto_exposure(station, scfg.integration_ms, max_dn, 0.8, np.array([dark]))
                 # the dark at this exposure, per pixel: the sensor's dark signal varies across pixels
                 # and grows with the exposure the auto-exposure chose
                 await light.set_on(False)

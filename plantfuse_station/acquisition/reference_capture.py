@@ -65,7 +65,9 @@ class CaptureReport:
     dark_dn: np.ndarray | None = None
 
 
-async def _depth_average(station: Station, frames: int):
+async def depth_average(station: Station, frames: int):
+    """The per-pixel mean of ``frames`` depth frames (NaN where half of them or fewer saw the pixel)
+    and the last frame's intrinsics."""
     acc = None
     cnt = None
     last = None
@@ -82,8 +84,10 @@ async def _depth_average(station: Station, frames: int):
     return mean, last.intrinsics
 
 
-async def _auto_exposure(station: Station, integration_ms: float, max_dn: int, target_fraction: float,
+async def auto_exposure(station: Station, integration_ms: float, max_dn: int, target_fraction: float,
                          dark: np.ndarray, tries: int = 4):
+    """A snapshot frame whose brightest pixels stay below ``target_fraction`` of ``max_dn``: the
+    integration time is shortened up to ``tries`` times while the 99.99th percentile is above it."""
     cam = station.snapshot_camera
     assert cam is not None
     for _ in range(tries):
@@ -152,8 +156,8 @@ async def capture_snapshot_references(station: Station, geometry: StationGeometr
     try:
         for k in positions:
             where = await rig.move_to(k)
-            depth, dintr = await _depth_average(station, cfg.capture.depth_frames)
-            frame = await _auto_exposure(station, scfg.integration_ms, max_dn, target_fraction, dark)
+            depth, dintr = await depth_average(station, cfg.capture.depth_frames)
+            frame = await auto_exposure(station, scfg.integration_ms, max_dn, target_fraction, dark)
             intr = spec_intr or frame.intrinsics
             s = await loop.run_in_executor(None, lambda: snapshot_reference_samples(
                 depth, dintr, depth_pose, frame.cube, intr, spec_pose, lamps_mm, frame.exposure_ms, dark, max_dn))

@@ -114,18 +114,18 @@ def register(sub: argparse._SubParsersAction) -> None:
 # ------------------------------------------------------------------------------ folders
 def default_out_dir(cfg: StationConfig) -> Path:
     """The station's calibration folder, unless that is inside the software's checkout."""
-    from plantfuse_station.geometry import _calibration_dir, source_checkout, user_calibration_dir
+    from plantfuse_station.geometry import calibration_dir, source_checkout, user_calibration_dir
 
-    folder = _calibration_dir(cfg).resolve()
+    folder = calibration_dir(cfg).resolve()
     return user_calibration_dir(cfg) if folder.is_relative_to(source_checkout()) else folder
 
 
 def station_for(cfg: StationConfig, out: Path) -> str:
     """The station file the steps run on: the station's own if ``out`` is its calibration folder,
     else a copy whose calibration paths point into ``out`` (its other paths made absolute)."""
-    from plantfuse_station.geometry import _calibration_dir
+    from plantfuse_station.geometry import calibration_dir
 
-    if cfg.source_path and _calibration_dir(cfg).resolve() == out.resolve():
+    if cfg.source_path and calibration_dir(cfg).resolve() == out.resolve():
         return str(cfg.source_path)
     data = load_yaml(cfg.source_path) if cfg.source_path else json.loads(cfg.model_dump_json())
     proc = data.setdefault("processing", {}) or {}

@@ -89,14 +89,14 @@ def run_daemon(args: argparse.Namespace) -> int:
                    max_captures=args.max_captures, until_ns=until, process=not args.no_process,
                    observers=observers)
         from plantfuse_station.monitor.observer import ObserverError
-        from plantfuse_station.commands.status import _stats_line
+        from plantfuse_station.commands.status import stats_line
 
         try:
             code = await d.run()
         except ObserverError as e:
             print(f"plantfuse run: {e}", file=sys.stderr)
             return 2
-        print(f"daemon stopped: {d.stop_reason}; {_stats_line(d.stats.__dict__)}", file=sys.stderr)
+        print(f"daemon stopped: {d.stop_reason}; {stats_line(d.stats.__dict__)}", file=sys.stderr)
         return code
 
     from plantfuse_station.acquisition.station import run_on_station_clock

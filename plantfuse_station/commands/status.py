@@ -22,7 +22,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 DISK_WARN_CAPTURES = 10  # fewer captures than this still fit: a warning
 
 
-def _stats_line(stats: dict | None) -> str:
+def stats_line(stats: dict | None) -> str:
     if not stats:
         return "no captures yet"
     n = stats.get("captures", 0)
@@ -94,7 +94,7 @@ def format_status(st: dict, live: bool, cfg=None, out_dir: Path | None = None) -
         rows.append(f"  capturing: {c['plant_id']} ({c['source']} {c['entry']})")
     if not stopped:
         rows.append(f"  queued: {st.get('queued', 0)}, processing: {st.get('processing_pending', 0)}")
-    rows.append(f"  stats: {_stats_line(st.get('stats'))}")
+    rows.append(f"  stats: {stats_line(st.get('stats'))}")
     if cfg is not None and out_dir is not None:
         rows.extend(disk_lines(cfg, out_dir))
     rows.append("  last captures:")

@@ -34,12 +34,14 @@ from drivers.aio import wait_for
 from drivers.clock import now_ns, time_is_simulated
 
 from plantfuse_station.operation import control
-from plantfuse_station.acquisition.capture import CaptureResult, _apply, run_capture
+from plantfuse_station.acquisition.capture import CaptureResult, run_capture
+from plantfuse_station.acquisition.capture import apply_processing_result as _apply
 from plantfuse_station.config import StationConfig
 from plantfuse_station.plant_ids import check_plant_id
 from plantfuse_station.monitor.observer import DaemonObserver, ObserverError, RecordTap, notify
 from plantfuse_station.operation.processing_queue import ProcessingQueue
-from plantfuse_station.operation.scheduler import Schedule, SlotPlanner, _iso
+from plantfuse_station.operation.scheduler import Schedule, SlotPlanner
+from plantfuse_station.operation.scheduler import iso_utc as _iso
 from plantfuse_station.acquisition.sequence import CaptureOutcome
 from plantfuse_station.acquisition.station import Station, StationConnectError, build_station
 from plantfuse_station.acquisition.station_lock import station_lock

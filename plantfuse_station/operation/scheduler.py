@@ -32,7 +32,7 @@ from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
 from croniter import croniter
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from plantfuse_station.config import ConfigError, _problems_of, load_yaml
+from plantfuse_station.config import ConfigError, problems_of, load_yaml
 from plantfuse_station.plant_ids import check_plant_id
 from plantfuse_station.acquisition.retry import RetryPolicy as DeviceRetryPolicy
 
@@ -187,7 +187,7 @@ def load_schedule(path: str | Path) -> Schedule:
     try:
         return Schedule.model_validate({**data, "source_path": src})
     except ValidationError as e:
-        raise ConfigError(src, _problems_of(e)) from None
+        raise ConfigError(src, problems_of(e)) from None
 
 
 # ------------------------------------------------------------------------------ slot arithmetic
@@ -271,7 +271,7 @@ class SlotPlanner:
             t = now_ns
             for _ in range(n):
                 t = next_slot_ns(e, t, tz)
-                out.append({"entry": e.name, "due_ns": t, "due_utc": _iso(t), "plants": [p for p, _ in e.targets]})
+                out.append({"entry": e.name, "due_ns": t, "due_utc": iso_utc(t), "plants": [p for p, _ in e.targets]})
         return sorted(out, key=lambda d: d["due_ns"])[:n]
 
     def due(self, now_ns: int, count_limit: int = 1000) -> list[Slot]:
@@ -288,9 +288,9 @@ class SlotPlanner:
             older = slots_between(e, self.last_seen_ns, latest - 1, tz, limit=count_limit)
             missed = older if keep else older + [latest]
             for s in missed:
-                self.missed.append({"entry": e.name, "due_ns": s, "due_utc": _iso(s), "reason": "missed (downtime)"})
+                self.missed.append({"entry": e.name, "due_ns": s, "due_utc": iso_utc(s), "reason": "missed (downtime)"})
             if len(older) >= count_limit:
-                self.missed.append({"entry": e.name, "due_ns": latest, "due_utc": _iso(latest),
+                self.missed.append({"entry": e.name, "due_ns": latest, "due_utc": iso_utc(latest),
                                     "reason": f"more than {count_limit} slots missed; not all listed"})
             if keep:
                 fire.append(Slot(e.name, latest, e.targets))
@@ -323,5 +323,6 @@ def prev_slot_ns(entry: Entry, at_or_before_ns: int, tz: ZoneInfo, floor_ns: int
     return None
 
 
-def _iso(ns: int) -> str:
+def iso_utc(ns: int) -> str:
+    """A nanosecond timestamp as an ISO 8601 UTC string (seconds)."""
     return datetime.fromtimestamp(ns / 1e9, tz=timezone.utc).isoformat(timespec="seconds")

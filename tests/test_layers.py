@@ -1,0 +1,184 @@
+"""The rooms keep their order: every production module imports only from its own room or the rooms
+below it, and no module reaches for another module's private name.
+
+The order, bottom up (DESIGN.md, "Layers and plans"):
+
+    drivers (drivers/sim included) < processing < calibration < station basics < stages
+    < recordings < acquisition < operation < monitor < commands
+
+"Station basics" are the top-level modules of ``plantfuse_station``: the station file model
+(``config.py``), the measured geometry file (``geometry.py``) and the small helpers every room uses
+(``runtime``, ``exit_codes``, ``logs``, ``progress``, ``plant_ids``); among themselves only
+``geometry`` imports ``config``. ``cli.py`` dispatches to the commands and sits with them.
+
+Every import counts: module level, inside functions and under ``TYPE_CHECKING``, since a deferred
+or type-only import is still an arrow a reader has to follow.
+"""
+
+from __future__ import annotations
+
+import ast
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+PACKAGES = ("drivers", "processing", "calibration", "plantfuse_station")
+
+# bottom up; a module belongs to the room of its longest matching prefix
+LAYERS: list[tuple[str, tuple[str, ...]]] = [
+    ("drivers", ("drivers",)),
+    ("processing", ("processing",)),
+    ("calibration", ("calibration",)),
+    ("helpers", ("plantfuse_station", "plantfuse_station.runtime", "plantfuse_station.exit_codes",
+                 "plantfuse_station.logs", "plantfuse_station.progress", "plantfuse_station.plant_ids")),
+    ("config", ("plantfuse_station.config",)),
+    ("geometry", ("plantfuse_station.geometry",)),
+    ("stages", ("plantfuse_station.stages",)),
+    ("recordings", ("plantfuse_station.recordings",)),
+    ("acquisition", ("plantfuse_station.acquisition",)),
+    ("operation", ("plantfuse_station.operation",)),
+    ("monitor", ("plantfuse_station.monitor",)),
+    ("commands", ("plantfuse_station.commands", "plantfuse_station.cli")),
+]
+RANK = {name: i for i, (name, _) in enumerate(LAYERS)}
+
+
+def room_of(module: str) -> str | None:
+    """The room a dotted module name belongs to (None: not one of ours)."""
+    best: tuple[int, str] | None = None
+    for name, prefixes in LAYERS:
+        for p in prefixes:
+            if (module == p or module.startswith(p + ".")) and (best is None or len(p) > best[0]):
+                best = (len(p), name)
+    return best[1] if best else None
+
+
+def production_modules() -> dict[str, Path]:
+    out: dict[str, Path] = {}
+    for pkg in PACKAGES:
+        for path in sorted((ROOT / pkg).rglob("*.py")):
+            parts = list(path.relative_to(ROOT).with_suffix("").parts)
+            if parts[-1] == "__init__":
+                parts = parts[:-1]
+            out[".".join(parts)] = path
+    return out
+
+
+MODULES = production_modules()
+
+
+@dataclass(frozen=True)
+class Arrow:
+    source: str  # importing module
+    line: int
+    target: str  # imported module (a submodule when ``from pkg import sub`` names one)
+    name: str | None  # the name imported from it (None for ``import x``)
+
+    def __str__(self) -> str:
+        what = f"{self.target}.{self.name}" if self.name else self.target
+        return f"{self.source}:{self.line} -> {what}"
+
+
+def _absolute(source: str, node: ast.ImportFrom) -> str:
+    if not node.level:
+        return node.module or ""
+    is_pkg = MODULES[source].name == "__init__.py"
+    base = source.split(".")
+    base = base if is_pkg else base[:-1]
+    base = base[: len(base) - (node.level - 1)]
+    return ".".join(base + ([node.module] if node.module else []))
+
+
+def arrows_of(source: str) -> list[Arrow]:
+    """Every import of one module, wherever it stands in the file."""
+    out: list[Arrow] = []
+    for node in ast.walk(ast.parse(MODULES[source].read_text(), str(MODULES[source]))):
+        if isinstance(node, ast.Import):
+            out.extend(Arrow(source, node.lineno, a.name, None) for a in node.names)
+        elif isinstance(node, ast.ImportFrom):
+            mod = _absolute(source, node)
+            for a in node.names:
+                sub = f"{mod}.{a.name}"
+                if sub in MODULES:
+                    out.append(Arrow(source, node.lineno, sub, None))
+                else:
+                    out.append(Arrow(source, node.lineno, mod, a.name))
+    return out
+
+
+ALL_ARROWS = [a for m in MODULES for a in arrows_of(m)]
+
+
+def upward_arrows() -> list[str]:
+    bad = []
+    for a in ALL_ARROWS:
+        src, dst = room_of(a.source), room_of(a.target)
+        if src is None or dst is None:
+            continue
+        if RANK[dst] > RANK[src]:
+            bad.append(f"{a}  ({src} imports {dst})")
+    return bad
+
+
+def private_imports() -> list[str]:
+    bad = []
+    for a in ALL_ARROWS:
+        if room_of(a.target) is None or a.target == a.source:
+            continue
+        if a.name is not None and a.name.startswith("_") and not a.name.startswith("__"):
+            bad.append(str(a))
+        elif a.name is None and any(p.startswith("_") and not p.startswith("__") for p in a.target.split(".")):
+            bad.append(str(a))
+    return bad
+
+
+def test_every_module_has_a_room():
+    assert len(MODULES) > 150
+    assert [m for m in MODULES if room_of(m) is None] == []
+
+
+def test_the_walk_sees_every_kind_of_import(tmp_path):
+    """The walk counts module-level, function-level and TYPE_CHECKING imports alike (a deferred
+    import is still an arrow)."""
+    src = ("from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    from plantfuse_station.monitor import web\n"
+           "def f():\n    from ..operation.daemon import Daemon\n    import plantfuse_station.commands.run\n")
+    path = ROOT / "plantfuse_station" / "acquisition" / "capture.py"
+    tree = [n for n in ast.walk(ast.parse(src)) if isinstance(n, (ast.Import, ast.ImportFrom))]
+    assert len(tree) == 4
+    MODULES["plantfuse_station.acquisition._probe"] = tmp_path / "probe.py"
+    try:
+        (tmp_path / "probe.py").write_text(src)
+        got = {a.target for a in arrows_of("plantfuse_station.acquisition._probe")}
+    finally:
+        del MODULES["plantfuse_station.acquisition._probe"]
+    assert {"plantfuse_station.monitor.web", "plantfuse_station.operation.daemon",
+            "plantfuse_station.commands.run"} <= got
+    assert path.exists()
+    assert RANK[room_of("plantfuse_station.operation.daemon")] > RANK[room_of("plantfuse_station.acquisition.x")]
+
+
+@pytest.mark.parametrize("module, room", [
+    ("drivers.sim.world", "drivers"), ("plantfuse_station.config", "config"),
+    ("plantfuse_station.stages.fusion", "stages"), ("plantfuse_station.cli", "commands"),
+    ("plantfuse_station", "helpers"), ("numpy", None),
+])
+def test_rooms(module, room):
+    assert room_of(module) == room
+
+
+def test_no_upward_import():
+    bad = upward_arrows()
+    assert not bad, f"{len(bad)} imports from a higher room:\n" + "\n".join(bad)
+
+
+def test_no_private_name_across_modules():
+    bad = private_imports()
+    assert not bad, f"{len(bad)} private names imported from another module:\n" + "\n".join(bad)
+
+
+def test_simulator_imports_nothing_from_the_application():
+    bad = [str(a) for a in ALL_ARROWS
+           if a.source.startswith("drivers.sim") and a.target.startswith("plantfuse_station")]
+    assert not bad, bad
