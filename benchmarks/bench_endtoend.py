@@ -17,7 +17,7 @@ with the ``_ideal`` suffix):
 4. ``Sizes.plants`` generated plants (``simulation.plants: per_id``: each id its own shape,
    biochemistry and noise; drivers/sim/plants.py), each captured by the daemon's capture sequence
    (:func:`plantfuse_station.acquisition.capture.run_capture`) and processed by its processing workers
-   (:class:`~plantfuse_station.operation.processing_queue.ProcessingQueue`, worker processes), as
+   (:class:`~plantfuse_station.recordings.processing_queue.ProcessingQueue`, worker processes), as
    ``plantfuse run`` does;
 5. the products on disk scored against the truth by benchmarks/endtoend_score.py, the only
    module of this benchmark that reads the truth (tests/test_truth_apart.py checks it).
@@ -138,7 +138,7 @@ async def capture_plants(files: StationFiles, plant_ids: list[str], out_dir: Pat
     """Capture and process each plant as the daemon does: one station, one processing queue."""
     from plantfuse_station.acquisition.capture import run_capture
     from plantfuse_station.config import load_station
-    from plantfuse_station.operation.processing_queue import ProcessingQueue
+    from plantfuse_station.recordings.processing_queue import ProcessingQueue
     from plantfuse_station.acquisition.station import build_station
 
     cfg = load_station(files.station)

@@ -24,7 +24,7 @@ from calibration.intrinsics import TargetSpec, calibrate_intrinsics, load_area_i
 from calibration.lamps import fit_lamp
 from drivers.geometry import Pose
 from drivers.sim.configure import with_simulation
-from drivers.sim.gauge_capture import simulate_gauge_capture
+from plantfuse_station.acquisition.station import simulated_gauge_capture
 from drivers.sim.truth import station_truth
 from calibration.lamp_pose import fit_lamp_and_pose
 from plantfuse_station.acquisition.lamp_capture import capture_hemisphere_views, shading_samples
@@ -33,7 +33,8 @@ from plantfuse_station.acquisition.station import (build_station, run_on_station
 from plantfuse_station.acquisition.target_capture import capture_target_views
 from plantfuse_station.commands.calibrate import calibrate_inputs, gauge_station
 from plantfuse_station.commands.calibrate_lamps import DEFAULT_DEPTH_FRAMES, DEFAULT_POSITIONS
-from plantfuse_station.config import LensImperfections, load_station
+from drivers.sim.settings import LensImperfections
+from plantfuse_station.config import load_station
 from plantfuse_station.geometry import intrinsics_path
 from processing.registration.camera_model import camera_model_from_calibration
 
@@ -48,7 +49,7 @@ def _pushbroom(figs: list[Figure], scales: tuple[float, ...] = (1.0, 2.0)) -> No
     for scale in scales:
         imp = base.simulation.imperfections.model_copy(update={"lens": LensImperfections(scale=scale)})
         cfg = with_simulation(base, imperfections=imp)
-        inputs = simulate_gauge_capture(cfg)
+        inputs = simulated_gauge_capture(cfg)
         optics = station_truth(cfg).line_camera_optics
         tag = f"lens_x{scale:g}"
         figs.append(Figure(f"pushbroom_{tag}_true_k1", optics.k1))

@@ -121,7 +121,7 @@ class _Night:
 
     def __init__(self, work: Path, disk: Path, full_disk: bool) -> None:
         from plantfuse_station.config import load_station
-        from plantfuse_station.monitor.observer import DaemonObserver
+        from plantfuse_station.operation.observer import DaemonObserver
         from plantfuse_station.operation import daemon as daemon_module
         from plantfuse_station.operation.daemon import Daemon
         from plantfuse_station.operation.scheduler import Schedule

@@ -91,7 +91,7 @@ async def capture_plants(files: StationFiles, plant_ids: list[str], out_dir: Pat
     from plantfuse_station.acquisition.capture import run_capture
     from plantfuse_station.acquisition.station import build_station
     from plantfuse_station.config import load_station
-    from plantfuse_station.operation.processing_queue import ProcessingQueue
+    from plantfuse_station.recordings.processing_queue import ProcessingQueue
 
     cfg = load_station(files.station)
     station = build_station(cfg)

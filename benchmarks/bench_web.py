@@ -191,7 +191,7 @@ def run(quick: bool = False, smoke: bool = False) -> list[Figure]:
 
     sys.path.insert(0, str(ROOT / "tests"))
     from monitor_helpers import DaemonThread
-    from plantfuse_station.monitor.config import FoxgloveConfig, WebConfig
+    from plantfuse_station.monitor_config import FoxgloveConfig, WebConfig
     from plantfuse_station.monitor.foxglove_bridge import FoxgloveBridge
     from plantfuse_station.monitor.web import WebServer
 

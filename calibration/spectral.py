@@ -32,11 +32,9 @@ from typing import Any
 
 import numpy as np
 
-from .model import CalibrationError
+from drivers.reference_materials import HG_AR_LINES_NM
 
-# Hg and Ar emission lines (nm, in air) with neighbours far enough apart for a 1-nm-per-band
-# spectrograph (NIST Atomic Spectra Database)
-HG_AR_LINES_NM = (404.656, 435.833, 546.074, 696.543, 738.398, 763.511, 811.531, 852.144, 912.297, 965.779)
+from .model import CalibrationError
 
 FORMAT = "plantfuse-spectral-calibration/1"
 

@@ -27,6 +27,8 @@ import logging
 from dataclasses import dataclass
 from typing import Any, AsyncIterator, Awaitable, Callable, Literal, Protocol, runtime_checkable
 
+import numpy as np
+
 from .base import LinearStage, LineFrame, LineScanCamera
 from .errors import DeviceFault, DeviceTimeout
 
@@ -34,6 +36,25 @@ log = logging.getLogger(__name__)
 
 Trigger = Literal["internal", "stage_position"]
 Direction = Literal["forward", "reverse"]
+
+
+# --------------------------------------------------------------------------- positions
+def interp_positions(t_ns: np.ndarray, poll_t: np.ndarray, poll_x: np.ndarray) -> np.ndarray:
+    """Linear interpolation of polled positions at times ``t_ns``; linear extrapolation from
+    the two nearest polls outside the polled span."""
+    t = t_ns.astype(np.float64)
+    pt = poll_t.astype(np.float64)
+    if len(pt) == 1:
+        return np.full(len(t), poll_x[0])
+    x = np.interp(t, pt, poll_x)
+    lo, hi = t < pt[0], t > pt[-1]
+    if lo.any():
+        slope = (poll_x[1] - poll_x[0]) / (pt[1] - pt[0])
+        x[lo] = poll_x[0] + slope * (t[lo] - pt[0])
+    if hi.any():
+        slope = (poll_x[-1] - poll_x[-2]) / (pt[-1] - pt[-2])
+        x[hi] = poll_x[-1] + slope * (t[hi] - pt[-1])
+    return x
 
 
 # --------------------------------------------------------------------------- status

@@ -16,29 +16,15 @@ from typing import Annotated, Any, Literal, Union
 
 import numpy as np
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import Field, ValidationError, field_validator, model_validator
 
-from drivers.geometry import PinholeIntrinsics, Pose, wavelengths_nm
+from drivers.geometry import wavelengths_nm
+from drivers.settings import IntrinsicsConfig, LineOptics, PoseConfig, Strict, Vec3
+from drivers.sim.settings import SimulationConfig  # the simulator owns its section's model
+
+from plantfuse_station.monitor_config import AlertsConfig, FoxgloveConfig, WebConfig
 
 INCH_MM = 25.4
-
-
-class Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
-
-Vec3 = tuple[float, float, float]
-
-
-class PoseConfig(Strict):
-    """Position of the device's optical centre (mm) and extrinsic xyz Euler angles (degrees)
-    of its frame (OpenCV camera axes) in the station frame."""
-
-    position_mm: Vec3
-    rotation_deg: Vec3 = (0.0, 0.0, 0.0)
-
-    def to_pose(self) -> Pose:
-        return Pose.from_euler_deg(self.position_mm, self.rotation_deg)
 
 
 class BandsConfig(Strict):
@@ -54,33 +40,6 @@ class BandsConfig(Strict):
 
     def wavelengths(self) -> np.ndarray:
         return wavelengths_nm(self.start_nm, self.stop_nm, self.count)
-
-
-class IntrinsicsConfig(Strict):
-    width: int = Field(ge=2)
-    height: int = Field(ge=2)
-    hfov_deg: float | None = Field(default=None, gt=0, lt=180)
-    vfov_deg: float | None = Field(default=None, gt=0, lt=180)
-    fx: float | None = Field(default=None, gt=0)
-    fy: float | None = Field(default=None, gt=0)
-    cx: float | None = None
-    cy: float | None = None
-
-    @model_validator(mode="after")
-    def _complete(self) -> IntrinsicsConfig:
-        if (self.fx is None or self.fy is None) and (self.hfov_deg is None or self.vfov_deg is None):
-            raise ValueError("give either fx and fy, or hfov_deg and vfov_deg")
-        return self
-
-    def to_intrinsics(self) -> PinholeIntrinsics:
-        if self.fx is not None and self.fy is not None:
-            cx = self.cx if self.cx is not None else (self.width - 1) / 2
-            cy = self.cy if self.cy is not None else (self.height - 1) / 2
-            return PinholeIntrinsics(self.width, self.height, self.fx, self.fy, cx, cy)
-        base = PinholeIntrinsics.from_fov(self.width, self.height, self.hfov_deg, self.vfov_deg)  # type: ignore[arg-type]
-        return PinholeIntrinsics(base.width, base.height, base.fx, base.fy,
-                                 self.cx if self.cx is not None else base.cx,
-                                 self.cy if self.cy is not None else base.cy)
 
 
 # ------------------------------------------------------------------------------ stages
@@ -157,11 +116,6 @@ RotationConfig = Annotated[Union[SimRotationConfig, ZaberRotationConfig], Field(
 
 
 # ------------------------------------------------------------------------------ cameras
-class LineOptics(Strict):
-    focal_length_px: float = Field(gt=0)
-    principal_point_px: float
-
-
 class LineCameraCommon(Strict):
     pixels: int = Field(ge=8)
     bands: BandsConfig
@@ -507,189 +461,6 @@ class SnapshotPlan(Strict):
 CapturePlan = Annotated[Union[PushbroomPlan, SnapshotPlan], Field(discriminator="family")]
 
 
-class PlantSpec(Strict):
-    """A simulated plant: leaves as elliptic, gently curved blades on a stem."""
-
-    leaves: int = Field(default=3, ge=1, le=20)
-    leaf_length_mm: tuple[float, float] = (60.0, 90.0)
-    leaf_width_mm: tuple[float, float] = (35.0, 50.0)
-    inclination_deg: tuple[float, float] = (15.0, 55.0)
-    curvature_mm: float = Field(default=4.0, ge=0, description="sag of the blade across its width")
-    height_mm: float = Field(default=120.0, gt=0)
-    pot_diameter_mm: float = Field(default=90.0, gt=0)
-
-
-class MountingErrors(Strict):
-    """How far a simulated station's hidden truth lies from its station file's nominal values when
-    ``simulation.truth`` does not state it: 1-sigma spreads, drawn once per station from the seed
-    (a tape-measured mounting is good to a few mm and about a degree; a lens's focal length to
-    1-2 % of its datasheet value)."""
-
-    position_mm: float = Field(default=2.0, ge=0, description="camera and depth-sensor centres, per axis")
-    rotation_deg: float = Field(default=0.5, ge=0, description="per Euler angle")
-    focal_fraction: float = Field(default=0.01, ge=0, lt=0.2, description="line camera: relative focal length "
-                                                                         "error (the gauge fit measures it)")
-    principal_point_px: float = Field(default=1.5, ge=0, description="line camera")
-    area_focal_fraction: float = Field(
-        default=0.0, ge=0, lt=0.2, description="snapshot camera: relative focal length error. 0 by default: "
-                                               "processing takes the snapshot intrinsics its frames report, "
-                                               "and no area-camera intrinsics calibration exists yet")
-    area_principal_point_px: float = Field(default=0.0, ge=0, description="snapshot camera")
-    lamp_position_mm: float = Field(default=5.0, ge=0, description="lamp filament positions, per axis")
-
-
-class TrueLineCamera(Strict):
-    pose: PoseConfig | None = None
-    optics: LineOptics | None = None
-    distortion: tuple[float, float] | None = Field(default=None, description="across-track (k1, k2)")
-
-
-class TrueCamera(Strict):
-    pose: PoseConfig | None = None
-    intrinsics: IntrinsicsConfig | None = None
-    distortion: tuple[float, float, float, float, float] | None = Field(
-        default=None, description="Brown-Conrady (k1, k2, p1, p2, k3), OpenCV order")
-
-
-class SimulationTruth(Strict):
-    """The actual poses and optics of a simulated station, where a test wants to state them; what is
-    not stated is the nominal value plus a draw of :class:`MountingErrors`."""
-
-    line_camera: TrueLineCamera = TrueLineCamera()
-    snapshot_camera: TrueCamera = TrueCamera()
-    depth: TrueCamera = TrueCamera()
-    lights: dict[str, Vec3] = Field(default_factory=dict, description="lamp name -> true position (mm)")
-
-
-class LineCameraImperfections(Strict):
-    """A simulated pushbroom spectrograph's departures from the ideal (drivers/sim/imperfections.py);
-    0 turns an effect off."""
-
-    smile_nm: float = Field(default=1.5, ge=0, le=20, description="band-centre shift at the line's ends (nm; "
-                                                                   "1.5 bands of a 1-nm-per-band spectrograph)")
-    keystone_px: float = Field(default=0.5, ge=0, le=5, description="across-track shift at the frame's corners (px)")
-    prnu: float = Field(default=0.01, ge=0, lt=0.5, description="per-pixel gain spread (relative, 1 sigma)")
-    dsnu_dn: float = Field(default=1.5, ge=0, description="per-pixel dark offset spread (DN, 1 sigma)")
-    dark_current_dn_per_ms: float = Field(default=0.2, ge=0)
-    dark_current_spread: float = Field(default=0.3, ge=0, description="per-pixel dark current spread (log, 1 sigma)")
-    dark_doubling_k: float = Field(default=7.0, gt=0, description="dark current doubles every this many kelvin")
-    warmup_k: float = Field(default=4.0, ge=0, description="sensor warm-up over a session (K)")
-    warmup_s: float = Field(default=1800.0, gt=0, description="warm-up time constant")
-    hot_pixel_fraction: float = Field(default=2e-5, ge=0, lt=0.01)
-    dead_pixel_fraction: float = Field(default=2e-5, ge=0, lt=0.01)
-    hot_dn: float = Field(default=300.0, ge=0, description="extra dark signal of a hot pixel (DN)")
-
-
-class SnapshotCameraImperfections(Strict):
-    """A simulated snapshot (mosaic) camera's dark signal (drivers/sim/imperfections.py:
-    AreaDarkModel); 0 turns an effect off (the defaults: the shipped snapshot sim config turns
-    them on). Every band of a mosaic sensor is its own set of pixels, so each effect is per pixel
-    and band."""
-
-    dsnu_dn: float = Field(default=0.0, ge=0, description="per-pixel dark offset spread (DN, 1 sigma)")
-    dark_current_dn_per_ms: float = Field(default=0.0, ge=0)
-    dark_current_spread: float = Field(default=0.3, ge=0, description="per-pixel dark current spread (log, 1 sigma)")
-    dark_doubling_k: float = Field(default=7.0, gt=0, description="dark current doubles every this many kelvin")
-    warmup_k: float = Field(default=0.0, ge=0, description="sensor warm-up over a session (K)")
-    warmup_s: float = Field(default=1800.0, gt=0, description="warm-up time constant")
-    hot_pixel_fraction: float = Field(default=0.0, ge=0, lt=0.01)
-    hot_dn: float = Field(default=150.0, ge=0, description="extra dark signal of a hot pixel (DN)")
-
-
-class DepthImperfections(Strict):
-    """A simulated depth sensor's departures from independent Gaussian noise
-    (drivers/sim/imperfections.py: DepthNoiseModel); 0 turns an effect off."""
-
-    temporal_correlation: float = Field(default=0.5, ge=0, lt=1, description="frame-to-frame noise correlation")
-    amplitude_noise: bool = Field(default=True, description="ToF: noise grows as 1/sqrt(IR amplitude)")
-    max_noise_gain: float = Field(default=4.0, ge=1)
-    wiggle_mm: float = Field(default=1.0, ge=0, description="ToF distance-dependent systematic error amplitude")
-    wiggle_period_mm: float = Field(default=900.0, gt=0)
-    multipath_gain: float = Field(default=0.2, ge=0, description="ToF: bias per mm a pixel lies behind its "
-                                                                 "neighbourhood (concave parts)")
-    multipath_max_mm: float = Field(default=5.0, ge=0)
-    flying_pixel_probability: float = Field(default=0.5, ge=0, le=1, description="ToF: at depth jumps")
-    edge_jump_mm: float = Field(default=25.0, gt=0)
-    disparity_subpixel: float = Field(default=1 / 16, ge=0, description="RGB-D disparity quantum (px)")
-    baseline_mm: float = Field(default=50.0, gt=0, description="RGB-D stereo baseline")
-    edge_hole_probability: float = Field(default=0.6, ge=0, le=1, description="RGB-D: invalid at depth jumps")
-
-
-class LampImperfections(Strict):
-    """A simulated halogen lamp's departures from a constant source (drivers/sim/imperfections.py:
-    LampBehaviour); 0 turns an effect off (the defaults: the shipped sim configs turn them on)."""
-
-    warmup_fraction: float = Field(default=0.0, ge=0, lt=1, description="output missing at switch-on "
-                                                                        "(the filament heating), recovering "
-                                                                        "with warmup_tau_s")
-    warmup_tau_s: float = Field(default=0.4, gt=0)
-    drift_fraction: float = Field(default=0.0, ge=0, lt=0.5, description="slow warm-up drift over minutes "
-                                                                         "(bulb wall, reflector, housing)")
-    drift_tau_s: float = Field(default=150.0, gt=0)
-    flicker_depth: float = Field(default=0.0, ge=0, lt=0.5, description="relative output modulation at twice "
-                                                                        "the mains frequency")
-    mains_hz: float = Field(default=50.0, gt=0)
-    ageing_per_100h: float = Field(default=0.0, ge=0, lt=0.5, description="relative output lost per 100 h on")
-    hours: float = Field(default=0.0, ge=0, description="the lamps' hours on when the simulation starts")
-
-
-class StageImperfections(Strict):
-    """A simulated linear stage's departures from an ideal axis (drivers/sim/mechanics.py); 0 turns an
-    effect off (the defaults: the shipped sim configs turn them on). The speed ripple is the stage's
-    own ``speed_ripple``."""
-
-    backlash_mm: float = Field(default=0.0, ge=0, le=1, description="lost motion on reversal: the carriage "
-                                                                     "stays put for this much motor travel")
-    encoder_mm: float = Field(default=0.0, ge=0, le=0.1, description="resolution of the reported position "
-                                                                     "(an encoder's count)")
-
-
-class LensImperfections(Strict):
-    """Lens distortion of the simulated cameras (Brown-Conrady, drivers/geometry.py), one switch per
-    camera; the coefficients (drivers/sim/truth.py) are a typical lens of each kind, varied per
-    station, times ``scale``. ``depth`` is the ToF's IR lens or the RGB-D's colour lens (its depth
-    is registered to colour); both report it with their factory calibration, as their SDKs do.
-    The snapshot and line cameras know nothing of their lenses: calibration measures them."""
-
-    depth: bool = True
-    snapshot: bool = True
-    line_camera: bool = Field(default=True, description="across-track distortion of the pushbroom lens")
-    scale: float = Field(default=1.0, ge=0, le=3)
-
-
-class Imperfections(Strict):
-    line_camera: LineCameraImperfections = LineCameraImperfections()
-    snapshot_camera: SnapshotCameraImperfections = SnapshotCameraImperfections()
-    depth: DepthImperfections = DepthImperfections()
-    lamps: LampImperfections = LampImperfections()
-    stage: StageImperfections = StageImperfections()
-    lens: LensImperfections = LensImperfections()
-
-
-class SimulationConfig(Strict):
-    """The simulated world and its hidden truth. Only ``drivers/sim`` and the scorers in ``tests/``
-    and ``benchmarks/`` read this section (tests/test_truth_apart.py enforces it)."""
-
-    scene: Literal["plant", "gauge", "hemispheres", "white_panel", "empty"] = "plant"
-    seed: int = 0
-    plants: Literal["fixed", "per_id"] = Field(
-        default="fixed", description="fixed: every capture sees the one plant of `plant` (seeded by `seed`); "
-                                     "per_id: each plant id is its own generated plant with its own noise "
-                                     "(drivers/sim/plants.py, PROSPECT-D leaf spectra)")
-    ideal: bool = Field(default=False, description="the sim is exactly the nominal station, with no "
-                                                   "mounting errors and no sensor imperfections")
-    mounting_error: MountingErrors = MountingErrors()
-    mounting_seed: int | None = Field(default=None, description="draw of the mounting errors (default: "
-                                                                "from station_id)")
-    truth: SimulationTruth = SimulationTruth()
-    imperfections: Imperfections = Imperfections()
-    plant: PlantSpec = PlantSpec()
-    scene_origin_mm: Vec3 = (0.0, 0.0, 0.0)
-    hemisphere_diameter_mm: float = Field(default=100.0, gt=0)
-    hemisphere_count: int = Field(default=4, ge=1, le=16)
-    reference_rig_positions: int = Field(default=70, ge=1)
-
-
 class ProcessingConfig(Strict):
     stages: list[str] = ["fusion", "correction", "traits"]
     workers: int = Field(default=1, ge=1, le=64)
@@ -772,9 +543,6 @@ class ScanSampling:
         return [f"scan step {self.step_mm:.3f} mm is {self.ratio:.2f}x the across-line pixel footprint "
                 f"{self.footprint_mm:.3f} mm, outside the {lo}-{hi}x the gauge calibration handles; "
                 f"capture.scan_speed_mm_s {self.square_speed_mm_s:.2f} gives square pixels"]
-
-
-from plantfuse_station.monitor.config import AlertsConfig, FoxgloveConfig, WebConfig  # noqa: E402
 
 
 class StationConfig(Strict):

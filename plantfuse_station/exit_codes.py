@@ -12,6 +12,9 @@ import signal
 from enum import IntEnum
 from typing import Any
 
+# the signals that stop a command safely (each exits 128 + N): Ctrl-C, kill / systemd, a closed terminal
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+
 
 class Exit(IntEnum):
     OK = 0  # done: acquisition completed and every configured stage succeeded (or --no-process)

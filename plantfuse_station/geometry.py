@@ -39,9 +39,10 @@ import yaml
 from pydantic import Field, ValidationError, model_validator
 
 from drivers.geometry import Pose
+from drivers.reference_materials import sintered_ptfe
+from drivers.settings import IntrinsicsConfig, PoseConfig, Strict, Vec3
 
-from plantfuse_station.config import (NO_VALUE, ConfigError, IntrinsicsConfig, PoseConfig, StationConfig, Strict, Vec3,
-                                      problems_of, load_station, load_yaml)
+from plantfuse_station.config import NO_VALUE, ConfigError, StationConfig, load_station, load_yaml, problems_of
 
 __all__ = ["StationGeometry", "load_geometry", "geometry_path", "reference_model_path", "geometry_from_config"]
 
@@ -237,17 +238,15 @@ def geometry_from_config(cfg: StationConfig, reference_spectrum: list[tuple[floa
                          reflectance: float | None = None, survey: Survey = TAPE_SURVEY) -> StationGeometry:
     """The geometry of a station as its station file mounts it: the nominal, tape-measured values,
     with the survey's stated error (for a simulated station too: its actual mounting is hidden).
-    A simulated station's reference material is the sim's sintered PTFE."""
+    A simulated station's reference material is sintered PTFE at its certificate's curve."""
     d = cfg.devices
     spec = d.snapshot_camera
     if reference_spectrum is None and reflectance is None:
         if not cfg.is_simulated:
             raise ValueError("give the reference material's reflectance for a real station")
-        from plantfuse_station.acquisition.station import simulated_reference_reflectance
-
         wl = np.arange(400.0, 1001.0, 10.0)
         reference_spectrum = [(float(w), round(float(r), 5))
-                              for w, r in zip(wl, simulated_reference_reflectance(wl))]
+                              for w, r in zip(wl, sintered_ptfe(wl))]
     axis = None
     if d.rotation is not None:
         x, y, z = d.rotation.axis_position_mm

@@ -47,7 +47,7 @@ from typing import Literal
 import numpy as np
 from scipy import ndimage
 
-from calibration.model import PushbroomCalibration
+from .pushbroom_model import PushbroomModel
 from drivers.geometry import PinholeIntrinsics
 
 from .cloud import SpectralCloud
@@ -92,7 +92,7 @@ class Footprint:
 
 
 def scan_footprint(depth_mm: np.ndarray, valid: np.ndarray, intrinsics: PinholeIntrinsics,
-                   calibration: PushbroomCalibration, depth_stage_position_mm: float, u_of, lines: int,
+                   calibration: PushbroomModel, depth_stage_position_mm: float, u_of, lines: int,
                    pixels: int) -> Footprint | None:
     """Where in the depth image the scan is, found cheaply: the undistorted pixel rays are
     computed exactly on a grid every ``FOOTPRINT_STEP`` pixels and interpolated bilinearly in
@@ -190,7 +190,7 @@ def _fuse_footprint(fp: Footprint, depth_mm: np.ndarray, intrinsics: PinholeIntr
 
 def validate_inputs(depth_mm: np.ndarray, intrinsics: PinholeIntrinsics, cube: np.ndarray,
                     line_positions_mm: np.ndarray | None, wavelengths_nm: np.ndarray | None,
-                    calibration: PushbroomCalibration) -> None:
+                    calibration: PushbroomModel) -> None:
     if depth_mm.ndim != 2 or depth_mm.shape != (intrinsics.height, intrinsics.width):
         raise FusionError(f"depth_mm has shape {depth_mm.shape}, intrinsics say "
                           f"({intrinsics.height}, {intrinsics.width})")
@@ -233,7 +233,7 @@ def monotonic_positions(positions_mm: np.ndarray) -> tuple[np.ndarray, bool]:
                       f"at {pos[k]:.4f} mm (did the stage stop or reverse during the scan?)")
 
 
-def fuse_pushbroom(depth_mm: np.ndarray, intrinsics: PinholeIntrinsics, calibration: PushbroomCalibration,
+def fuse_pushbroom(depth_mm: np.ndarray, intrinsics: PinholeIntrinsics, calibration: PushbroomModel,
                    depth_stage_position_mm: float, cube: np.ndarray, line_positions_mm: np.ndarray | None,
                    wavelengths_nm: np.ndarray | None = None, options: FusionOptions = FusionOptions(),
                    spectral=None, radiometry=None, bad_mask: np.ndarray | None = None) -> SpectralCloud:
@@ -406,7 +406,7 @@ def zbuffer_occluded(u: np.ndarray, v: np.ndarray, dist: np.ndarray, keep: np.nd
 
 
 def ray_occluded(grid: np.ndarray, surface_mask: np.ndarray, fx: float, pts: np.ndarray, x_cam: np.ndarray,
-                 calibration: PushbroomCalibration, keep: np.ndarray, options: FusionOptions) -> np.ndarray:
+                 calibration: PushbroomModel, keep: np.ndarray, options: FusionOptions) -> np.ndarray:
     """Points whose ray to the camera centre at their imaging time meets the depth surface.
 
     In the camera frame at depth time the point is ``Q`` and, at its imaging time, the camera

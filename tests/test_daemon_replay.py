@@ -66,7 +66,7 @@ def test_failing_stage_is_logged_and_capture_kept(tmp_path):
         calls.append(inputs.capture_id)
         raise RuntimeError("kaboom")
 
-    from plantfuse_station.operation.processing_queue import process_capture
+    from plantfuse_station.recordings.processing_queue import process_capture
 
     cfg = load_station(CONFIGS / "daemon_pushbroom.yaml")
     res = capture_once(cfg, "boom", tmp_path, process=False)

@@ -11,7 +11,8 @@ import pytest
 
 from drivers.sim.configure import with_simulation
 from drivers.sim.imperfections import DepthNoiseModel
-from plantfuse_station.config import DepthImperfections, Imperfections, load_station
+from drivers.sim.settings import DepthImperfections, Imperfections
+from plantfuse_station.config import load_station
 from plantfuse_station.acquisition.station import build_station
 
 ROOT = Path(__file__).resolve().parents[1]

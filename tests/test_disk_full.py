@@ -145,7 +145,7 @@ def test_daemon_pauses_its_schedule_on_a_full_disk_and_resumes(small_disk, tmp_p
     from datetime import datetime, timezone
 
     from drivers.sim.timeloop import run
-    from plantfuse_station.monitor.observer import DaemonObserver
+    from plantfuse_station.operation.observer import DaemonObserver
     from plantfuse_station.operation import daemon as daemon_module
     from plantfuse_station.operation.daemon import Daemon
     from plantfuse_station.operation.scheduler import Schedule

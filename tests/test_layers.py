@@ -33,7 +33,7 @@ LAYERS: list[tuple[str, tuple[str, ...]]] = [
     ("calibration", ("calibration",)),
     ("helpers", ("plantfuse_station", "plantfuse_station.runtime", "plantfuse_station.exit_codes",
                  "plantfuse_station.logs", "plantfuse_station.progress", "plantfuse_station.plant_ids")),
-    ("config", ("plantfuse_station.config",)),
+    ("config", ("plantfuse_station.config", "plantfuse_station.monitor_config")),
     ("geometry", ("plantfuse_station.geometry",)),
     ("stages", ("plantfuse_station.stages",)),
     ("recordings", ("plantfuse_station.recordings",)),

@@ -13,11 +13,12 @@ import pytest
 import calibration_truth as truth
 from drivers.geometry import LineCameraOptics, PinholeIntrinsics
 from drivers.sim.configure import with_simulation
-from drivers.sim.gauge_capture import simulate_gauge_capture
+from plantfuse_station.acquisition.station import simulated_gauge_capture
 from drivers.sim.truth import station_truth
 from drivers.sim.world import SimWorld
 from plantfuse_station.commands.calibrate import calibrate_inputs, gauge_station
-from plantfuse_station.config import LensImperfections, load_station
+from drivers.sim.settings import LensImperfections
+from plantfuse_station.config import load_station
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -94,7 +95,7 @@ def test_gauge_fit_recovers_the_across_track_distortion() -> None:
     cfg = base.model_copy(update={"devices": base.devices.model_copy(update={"line_camera": lc})})
     imp = cfg.simulation.imperfections.model_copy(update={"lens": LensImperfections(scale=2.0)})
     cfg = with_simulation(cfg, imperfections=imp)
-    inputs = simulate_gauge_capture(cfg)
+    inputs = simulated_gauge_capture(cfg)
     _, f, _ = truth.true_camera(cfg)
     k1 = station_truth(cfg).line_camera_optics.k1
     with_k = calibrate_inputs(inputs, cfg).calibration

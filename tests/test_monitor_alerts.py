@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 from plantfuse_station.monitor.alerts import Alert, AlertPolicy, Alerts
-from plantfuse_station.monitor.config import AlertsConfig
+from plantfuse_station.monitor_config import AlertsConfig
 
 CONFIGS = Path(__file__).parent / "configs"
 

@@ -12,7 +12,7 @@ from pathlib import Path
 
 from monitor_helpers import DaemonThread
 from plantfuse_station.config import load_station
-from plantfuse_station.monitor.config import FoxgloveConfig
+from plantfuse_station.monitor_config import FoxgloveConfig
 from plantfuse_station.monitor.foxglove_bridge import FoxgloveBridge
 
 CONFIGS = Path(__file__).parent / "configs"

@@ -14,7 +14,7 @@ import pytest
 from monitor_helpers import DaemonThread, add_traits
 from plantfuse_station.config import load_station
 from plantfuse_station.monitor.catalog import UnsafePath, safe_path
-from plantfuse_station.monitor.config import WebConfig
+from plantfuse_station.monitor_config import WebConfig
 from plantfuse_station.monitor.setup import build_observers
 from plantfuse_station.monitor.web import WebRefused, WebServer, check_web_config, parse_host_port
 from processing.indices import spectral_indices

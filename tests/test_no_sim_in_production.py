@@ -17,11 +17,16 @@ REGISTRY = {"plantfuse_station/acquisition/station.py"}
 # the simulator's own tool, `plantfuse sim truth`: it writes a simulated capture's truth for scorers
 # (drivers/sim/truth_file.py) and is no part of capture or processing
 SIM_TOOLS = {"plantfuse_station/commands/sim.py"}
+# the station file model takes its `simulation:` section's model from the simulator, which owns it
+# (drivers/sim/settings.py: pydantic models only, no simulator)
+SETTINGS = "drivers.sim.settings"
+SETTINGS_USERS = {"plantfuse_station/config.py"}
 
 
-def sim_imports(source: str, module: str, is_package: bool = False) -> list[int]:
+def sim_imports(source: str, module: str, is_package: bool = False, allow: str | None = None) -> list[int]:
     """Line numbers of ``drivers.sim`` imports in ``source`` (the code of ``module``): absolute,
-    ``from drivers import sim``, and relative ones resolved against the module's package."""
+    ``from drivers import sim``, and relative ones resolved against the module's package;
+    ``allow``: a drivers.sim module whose imports are not counted."""
     package = module.split(".") if is_package else module.split(".")[:-1]
     found = []
     for node in ast.walk(ast.parse(source)):
@@ -32,7 +37,10 @@ def sim_imports(source: str, module: str, is_package: bool = False) -> list[int]
             base = package[: len(package) - node.level + 1] if node.level else []
             head = ".".join(base + ([node.module] if node.module else []))
             names = [head] + [f"{head}.{a.name}" for a in node.names]
-        if any(n == "drivers.sim" or n.startswith("drivers.sim.") for n in names):
+        sim = [n for n in names if n == "drivers.sim" or n.startswith("drivers.sim.")]
+        if allow is not None:
+            sim = [n for n in sim if n != allow and not n.startswith(allow + ".")]
+        if sim:
             found.append(node.lineno)
     return found
 
@@ -47,6 +55,7 @@ def sim_imports(source: str, module: str, is_package: bool = False) -> list[int]
     ("from . import clock", "drivers.zaber.stage", 0),
     ("from drivers import clock", "plantfuse_station.x", 0),
     ("import drivers.simple", "plantfuse_station.x", 0),
+    ("from drivers.sim.settings import SimulationConfig", "plantfuse_station.x", 1),
 ])
 def test_the_scan_sees_every_form_of_import(code, module, hits) -> None:
     assert len(sim_imports(code, module, is_package=module == "drivers")) == hits
@@ -63,9 +72,13 @@ def test_only_the_device_registry_imports_the_simulator() -> None:
             is_pkg = path.name == "__init__.py"
             if is_pkg:
                 module = module.rsplit(".__init__", 1)[0]
-            offenders += [f"{rel}:{n}" for n in sim_imports(path.read_text(), module, is_pkg)]
+            allow = SETTINGS if rel.as_posix() in SETTINGS_USERS else None
+            offenders += [f"{rel}:{n}" for n in sim_imports(path.read_text(), module, is_pkg, allow)]
     assert offenders == [], offenders
     registry = ROOT / "plantfuse_station" / "acquisition" / "station.py"
     assert sim_imports(registry.read_text(), "plantfuse_station.acquisition.station")  # the registry reaches the simulator
     tool = ROOT / "plantfuse_station" / "commands" / "sim.py"
     assert sim_imports(tool.read_text(), "plantfuse_station.commands.sim")  # the truth command does too
+    config = (ROOT / "plantfuse_station" / "config.py").read_text()
+    assert sim_imports(config, "plantfuse_station.config")  # the settings model, allowed above
+    assert not sim_imports(config, "plantfuse_station.config", allow=SETTINGS)  # and nothing else

@@ -9,7 +9,7 @@ from plantfuse_station.acquisition.capture import CaptureResult, apply_processin
 from plantfuse_station.commands.capture import _print_result
 from plantfuse_station.commands.status import format_status
 from plantfuse_station.stages.pipeline import Products
-from plantfuse_station.operation.processing_queue import ProcessingResult
+from plantfuse_station.recordings.processing_queue import ProcessingResult
 from plantfuse_station.acquisition.sequence import CaptureOutcome
 
 

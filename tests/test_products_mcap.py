@@ -8,7 +8,7 @@ import numpy as np
 from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
 from mcap.reader import make_reader
 
-from plantfuse_station.operation.processing_queue import product_clouds, write_products_mcap
+from plantfuse_station.recordings.processing_queue import product_clouds, write_products_mcap
 from plantfuse_station.stages.pipeline import StageData
 from processing.cloud import SpectralCloud
 from processing.multiview import MultiviewResult

@@ -218,7 +218,7 @@ def test_keystone_and_smile_hold_with_gain_ripples_and_many_dead_pixels() -> Non
     slot finder keeps only bright slots and bad pixels are filled from their neighbours first."""
     from drivers.sim.imperfections import LineSensorModel, source_image, true_keystone_px, true_smile_px
     from plantfuse_station.commands.calibrate_spectral import measure
-    from plantfuse_station.config import LineCameraImperfections
+    from drivers.sim.settings import LineCameraImperfections
 
     pixels, wl = 160, np.linspace(500.0, 900.0, 401)
     settings = LineCameraImperfections(smile_nm=1.5, keystone_px=0.5, prnu=0.01, dead_pixel_fraction=2e-3,

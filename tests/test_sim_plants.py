@@ -67,7 +67,7 @@ def _depth_of(world: SimWorld, plant_id: str) -> np.ndarray:
 
 def test_world_presents_each_plant_id_and_reseeds_noise() -> None:
     cfg = load_station(CONFIGS / "pushbroom.sim.yaml")
-    sim = (cfg.simulation or __import__("plantfuse_station.config", fromlist=["x"]).SimulationConfig())
+    sim = (cfg.simulation or __import__("drivers.sim.settings", fromlist=["x"]).SimulationConfig())
     cfg = cfg.model_copy(update={"simulation": sim.model_copy(update={"plants": "per_id"})})
     world = SimWorld.from_config(cfg)
     extra = world.device_rng()

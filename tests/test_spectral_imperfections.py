@@ -13,7 +13,8 @@ from drivers.sim.configure import with_simulation
 from drivers.sim.imperfections import LineSensorModel, source_image, true_keystone_px, true_smile_px
 from drivers.sim.timeloop import run
 from plantfuse_station.commands.calibrate_spectral import measure, record_sources
-from plantfuse_station.config import LineCameraImperfections, load_station
+from drivers.sim.settings import LineCameraImperfections
+from plantfuse_station.config import load_station
 from plantfuse_station.acquisition.station import build_station
 from processing.spectral import sample_corrected
 

@@ -16,7 +16,7 @@ from plantfuse_station.cli import main
 from plantfuse_station.commands.capture_summary import format_capture_result, pictures_worth_opening
 from plantfuse_station.commands.daemon_terminal import TerminalReport
 from plantfuse_station.config import load_station
-from plantfuse_station.monitor.config import WebConfig
+from plantfuse_station.monitor_config import WebConfig
 from plantfuse_station.monitor.web import WebServer
 
 CONFIGS = Path(__file__).parent / "configs"

@@ -121,7 +121,7 @@ def test_ideal_truth_is_the_nominal_station_and_explicit_truth_wins() -> None:
     lc = cfg.devices.line_camera
     assert np.allclose(ideal.line_camera_pose.matrix(), lc.pose.to_pose().matrix())
     assert ideal.line_camera_optics.focal_length_px == lc.optics.focal_length_px
-    from plantfuse_station.config import SimulationTruth
+    from drivers.sim.settings import SimulationTruth
 
     told = SimulationTruth.model_validate({"line_camera": {"optics": {"focal_length_px": 2600.0,
                                                                       "principal_point_px": 390.0}},

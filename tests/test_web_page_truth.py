@@ -17,7 +17,7 @@ from plantfuse_station.acquisition.capacity import disk_capacity
 from plantfuse_station.acquisition.sequence import estimate_capture_bytes
 from plantfuse_station.commands.status import disk_lines
 from plantfuse_station.config import load_station
-from plantfuse_station.monitor.config import WebConfig
+from plantfuse_station.monitor_config import WebConfig
 from plantfuse_station.monitor.health_words import explain_health
 from plantfuse_station.monitor.web import WebServer
 

@@ -5,6 +5,8 @@ gauge calibration swaps the scene to the gauge) goes through here rather than re
 
 from __future__ import annotations
 
+from .settings import SimulationConfig
+
 __all__ = ["simulation_of", "with_scene", "with_simulation"]
 
 
@@ -12,8 +14,6 @@ def simulation_of(cfg):
     """``cfg.simulation``, or the defaults of a station file without the section."""
     if cfg.simulation is not None:
         return cfg.simulation
-    from plantfuse_station.config import SimulationConfig
-
     return SimulationConfig()
 
 

@@ -13,22 +13,37 @@ simulated devices use their configured truth to render, as they must.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from drivers.base import DepthFrame
-from plantfuse_station.config import PushbroomPlan, StationConfig
-from plantfuse_station.stages.pipeline import CaptureInputs
 
 from .devices import SimDepthSensor, SimLineCamera, sensor_dn
+from .settings import SimulatedStation
 from .world import SimWorld
 
 
-def simulate_gauge_capture(cfg: StationConfig, depth_frames: int | None = None,
-                           cube_out: np.ndarray | None = None, seed: int | None = None) -> CaptureInputs:
+@dataclass
+class GaugeScan:
+    """What a gauge capture records: the averaged depth frame taken before the scan (and the
+    stage position then), the cube and every line's measured position, time and index."""
+
+    depth: DepthFrame
+    depth_stage_position_mm: float
+    cube: np.ndarray  # (lines, pixels, bands) DN
+    wavelengths_nm: np.ndarray
+    line_positions_mm: np.ndarray
+    line_timestamps_ns: np.ndarray
+    line_indices: np.ndarray
+
+
+def simulate_gauge_capture(cfg: SimulatedStation, depth_frames: int | None = None,
+                           cube_out: np.ndarray | None = None, seed: int | None = None) -> GaugeScan:
     """Scan the scene of ``cfg`` (normally ``simulation.scene: gauge``) and take the averaged
     depth frame before it. ``cube_out`` may be a preallocated (e.g. memmap) array of at least
     the scan's lines; the returned cube is a view of it."""
-    if not isinstance(cfg.capture, PushbroomPlan) or cfg.devices.line_camera is None or cfg.devices.stage is None:
+    if cfg.family != "pushbroom" or cfg.devices.line_camera is None or cfg.devices.stage is None:
         raise ValueError(f"station {cfg.station_id!r} is not a pushbroom station")
     if not cfg.is_simulated:
         raise ValueError(f"station {cfg.station_id!r} is not simulated; capture it with the daemon")
@@ -82,9 +97,7 @@ def simulate_gauge_capture(cfg: StationConfig, depth_frames: int | None = None,
         positions[k] = pos
     if stage_noise:
         positions = positions + world.rng.normal(0.0, stage_noise, n)
-    return CaptureInputs(
-        capture_id=f"{cfg.station_id}-gauge-sim", station=cfg, calibration=None, family="pushbroom",
-        plant_id="gauge", depth=dframe, depth_stage_position_mm=float(depth_pos), cube=cube,
-        wavelengths_nm=cam.wavelengths_nm, line_positions_mm=positions,
-        line_timestamps_ns=np.round(t_mid * 1e9).astype(np.int64), line_indices=np.arange(n))
+    return GaugeScan(depth=dframe, depth_stage_position_mm=float(depth_pos), cube=cube,
+                     wavelengths_nm=cam.wavelengths_nm, line_positions_mm=positions,
+                     line_timestamps_ns=np.round(t_mid * 1e9).astype(np.int64), line_indices=np.arange(n))
 

@@ -188,9 +188,9 @@ _LINE_STRENGTH = (0.6, 1.0, 0.9, 0.5, 0.5, 0.8, 0.9, 0.6, 0.5, 0.4)
 def source_image(name: str, pixels: int, wavelengths_nm: np.ndarray, full_scale_dn: float) -> np.ndarray:
     """Ideal spectrograph image (pixels, bands), DN above dark, of a calibration source filling
     the slit: ``hg_ar`` (a diffuser lit by an Hg/Ar lamp: emission lines of 2.5 nm FWHM at the
-    wavelengths of :data:`calibration.spectral.HG_AR_LINES_NM`), ``flat`` (a diffuser lit by a
+    wavelengths of :data:`drivers.reference_materials.HG_AR_LINES_NM`), ``flat`` (a diffuser lit by a
     halogen lamp) or ``comb`` (the halogen behind a comb of 1.5-px slots every 48 px)."""
-    from calibration.spectral import HG_AR_LINES_NM
+    from drivers.reference_materials import HG_AR_LINES_NM
 
     from .spectra import blackbody_shape, silicon_response
 

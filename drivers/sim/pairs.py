@@ -13,7 +13,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from drivers.base import DepthFrame, SnapshotFrame
-from plantfuse_station.config import SimRgbdConfig, SimSnapshotConfig, SimTofConfig
 
 from .devices import NoiseBank, sensor_dn
 from .world import SimWorld
@@ -75,17 +74,18 @@ def simulate_pair(world: SimWorld, angle_deg: float = 0.0, noise: bool = True, s
     else:
         t = 0.0
     d, s = cfg.devices.depth, cfg.devices.snapshot_camera
-    if not isinstance(s, SimSnapshotConfig):
-        raise ValueError(f"simulate_pair: devices.snapshot_camera must be a simulated camera, not {type(s).__name__}")
+    if getattr(s, "kind", None) != "sim":
+        raise ValueError(f"simulate_pair: devices.snapshot_camera must be a simulated camera (kind: sim), "
+                         f"not {getattr(s, 'kind', type(s).__name__)!r}")
     intr_d = world.truth.depth_intrinsics  # the RGB-D's lens: renders the colour, reported with the frame
     mapping, ren, visible, projected = true_mapping(world, t)
     color = world.rgb_render(world.truth.depth_pose, intr_d, t, exposure_ms=10.0)
     rng = np.random.default_rng(seed)
     z = ren["depth_mm"]
     if noise:
-        if not isinstance(d, (SimTofConfig, SimRgbdConfig)):
+        if getattr(d, "kind", None) not in ("sim_tof", "sim_rgbd"):
             raise ValueError(f"simulate_pair: devices.depth has no noise model (a simulated sensor's "
-                             f"noise_mm_at_700), it is {type(d).__name__}")
+                             f"noise_mm_at_700), it is {getattr(d, 'kind', type(d).__name__)!r}")
         sigma = d.noise_mm_at_700 * (np.nan_to_num(z, nan=700.0) / 700.0) ** 2
         z = z + sigma * rng.standard_normal(z.shape)
     z = np.where((z >= d.min_range_mm) & (z <= d.max_range_mm), z, np.nan).astype(np.float32)

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from drivers.reference_materials import sintered_ptfe
+
 H = 6.62607015e-34
 C = 2.99792458e8
 KB = 1.380649e-23
@@ -70,9 +72,8 @@ def black_cloth(wl_nm: np.ndarray) -> np.ndarray:
 
 
 def ptfe(wl_nm: np.ndarray) -> np.ndarray:
-    """Sintered PTFE (Teflon): near-flat, very high reflectance."""
-    wl = np.asarray(wl_nm, float)
-    return 0.97 - 0.02 * np.exp(-(wl - 400.0) / 80.0)
+    """Sintered PTFE (Teflon), as its certificate gives it (:mod:`drivers.reference_materials`)."""
+    return sintered_ptfe(wl_nm)
 
 
 def soil(wl_nm: np.ndarray) -> np.ndarray:

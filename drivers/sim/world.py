@@ -27,8 +27,7 @@ from .scene import Scene, gauge_scene, hemisphere_scene, merge, plant_scene, whi
 from .spectra import rgb_response, silicon_response
 
 if TYPE_CHECKING:
-    from plantfuse_station.config import SimulationConfig, StationConfig
-
+    from .settings import SimulatedStation, SimulationConfig
     from .truth import StationTruth
 
 LINE_CAMERA_K = 220.0  # DN per (W sr^-1 m^-2 ms) at peak response, before gain
@@ -48,7 +47,7 @@ class SimWorld:
 
     # Set by :meth:`from_config` only (a world built from a bare scene has none of them, and
     # reading one raises AttributeError, as ``getattr(world, "sim_config", None)`` relies on).
-    config: StationConfig
+    config: SimulatedStation
     sim_config: SimulationConfig
     truth: StationTruth
     positioner: AxisMechanics | None
@@ -72,7 +71,7 @@ class SimWorld:
 
     # ------------------------------------------------------------------ construction
     @classmethod
-    def from_config(cls, cfg) -> SimWorld:  # cfg: plantfuse_station.config.StationConfig
+    def from_config(cls, cfg: SimulatedStation) -> SimWorld:
         from .configure import simulation_of
         from .truth import station_truth
 

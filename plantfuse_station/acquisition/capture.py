@@ -17,7 +17,8 @@ from pathlib import Path
 from typing import Any
 
 from plantfuse_station.config import StationConfig
-from plantfuse_station.operation.processing_queue import ProcessingQueue, ProcessingResult, products_dir_for
+from plantfuse_station.exit_codes import STOP_SIGNALS
+from plantfuse_station.recordings.processing_queue import ProcessingQueue, ProcessingResult, products_dir_for
 from plantfuse_station.acquisition.sequence import CaptureOutcome, CaptureSequence, Progress, complete_despite_cancel
 from plantfuse_station.acquisition.station import Station, StationConnectError, build_station
 
@@ -95,25 +96,37 @@ async def run_capture(station: Station, plant_id: str, out_dir: Path, *, process
     result.processing_requested = True
     own_queue = queue is None
     q = queue or ProcessingQueue(station.config.processing.workers)
-    if progress is not None:
-        progress("processing", 0.0, ", ".join(station.config.processing.stages))
-    fut = asyncio.ensure_future(q.process(seq.mcap_path, products_dir_for(seq.mcap_path),
-                                          list(station.config.processing.stages)))
+    fut = _queue_processing(station, seq.mcap_path, q, progress)
     if not wait_processing and not own_queue:
         return result, fut
-    try:
-        proc = await fut
-    except asyncio.CancelledError:
-        if own_queue:  # a stop signal: the workers are ours, end them now rather than wait
-            q.terminate()
-        raise
-    finally:
-        if own_queue:
-            await q.aclose()
+    proc = await _wait_processing(fut, q, own_queue)
     apply_processing_result(result, proc)
     if progress is not None:
         progress("processing", 1.0, "done" if proc.ok else f"{len(proc.errors)} stage error(s)")
     return result, None
+
+
+def _queue_processing(station: Station, mcap_path: Path, queue: ProcessingQueue, progress: Progress | None
+                      ) -> asyncio.Future:
+    """Hand a recorded capture to the processing queue; the future of its :class:`ProcessingResult`."""
+    stages = list(station.config.processing.stages)
+    if progress is not None:
+        progress("processing", 0.0, ", ".join(stages))
+    return asyncio.ensure_future(queue.process(mcap_path, products_dir_for(mcap_path), stages))
+
+
+async def _wait_processing(fut: asyncio.Future, queue: ProcessingQueue, own_queue: bool) -> ProcessingResult:
+    """Wait for a capture's processing; a queue of our own is closed after it, and ended at once
+    when the wait is cancelled (a stop signal: rather than wait for the workers)."""
+    try:
+        return await fut
+    except asyncio.CancelledError:
+        if own_queue:
+            queue.terminate()
+        raise
+    finally:
+        if own_queue:
+            await queue.aclose()
 
 
 def apply_processing_result(result: CaptureResult, proc: ProcessingResult) -> None:
@@ -126,8 +139,6 @@ def apply_processing_result(result: CaptureResult, proc: ProcessingResult) -> No
     result.processing_warnings = {k: list(v) for k, v in proc.warnings.items()}
     result.metrics = dict(proc.metrics)
 
-
-from plantfuse_station.operation.signals import STOP_SIGNALS  # noqa: E402
 
 
 class SignalStop:
@@ -195,28 +206,38 @@ async def capture_async(cfg: StationConfig, plant_id: str, out_dir: Path, *, pro
     try:
         try:
             return await task
-        except StationConnectError as e:  # nothing moved: refused, every missing device named
-            o = CaptureOutcome("", plant_id, cfg.family, outcome="refused", phase="connect",
-                               reason=f"{len(e.problems)} device(s) not available", devices_unavailable=e.problems)
-            log.error("capture refused: devices not available: %s", e, extra={"console": False})
-            return CaptureResult(None, o)
+        except StationConnectError as e:
+            return _refused_at_connect(cfg, plant_id, e)
         except asyncio.CancelledError as e:
             why = str(e.args[0]) if e.args and e.args[0] else (stop.signals[0] if stop.signals else "cancelled")
-            seq = holder.get("seq")
-            if seq is None:  # stopped while connecting: nothing was recorded
-                o = CaptureOutcome("", plant_id, cfg.family, outcome="aborted", reason=why, phase="connect",
-                                   signal=why if why.startswith("SIG") else "")
-                return CaptureResult(None, o)
-            if seq.outcome.outcome in ("running", "completed", "incomplete"):  # cancelled while processing
-                seq.outcome.warnings.append(f"processing aborted ({why})")
-                result = CaptureResult(seq.mcap_path, seq.outcome, processing_aborted=why)
-                return result
-            return CaptureResult(seq.mcap_path, seq.outcome)
+            return _stopped_result(cfg, plant_id, holder.get("seq"), why)
     finally:
         try:
             await complete_despite_cancel(_close_station(station))
         finally:
             stop.remove()
+
+
+def _refused_at_connect(cfg: StationConfig, plant_id: str, e: StationConnectError) -> CaptureResult:
+    """Devices missing at connect: nothing moved, the capture is refused with every device named."""
+    o = CaptureOutcome("", plant_id, cfg.family, outcome="refused", phase="connect",
+                       reason=f"{len(e.problems)} device(s) not available", devices_unavailable=e.problems)
+    log.error("capture refused: devices not available: %s", e, extra={"console": False})
+    return CaptureResult(None, o)
+
+
+def _stopped_result(cfg: StationConfig, plant_id: str, seq: CaptureSequence | None, why: str) -> CaptureResult:
+    """The result of a capture stopped by ``why`` (a signal's name or a cancel reason): while
+    connecting (nothing recorded), during processing (the acquisition's outcome kept, the
+    processing aborted), or during the acquisition (its outcome says so)."""
+    if seq is None:
+        o = CaptureOutcome("", plant_id, cfg.family, outcome="aborted", reason=why, phase="connect",
+                           signal=why if why.startswith("SIG") else "")
+        return CaptureResult(None, o)
+    if seq.outcome.outcome in ("running", "completed", "incomplete"):
+        seq.outcome.warnings.append(f"processing aborted ({why})")
+        return CaptureResult(seq.mcap_path, seq.outcome, processing_aborted=why)
+    return CaptureResult(seq.mcap_path, seq.outcome)
 
 
 async def _close_station(station: Station) -> None:

@@ -121,16 +121,12 @@ async def capture_pushbroom_hemisphere_scans(station: Station, rig: ReferenceRig
     alone (the capture sequence, ``station.config.capture.depth_frames`` depth frames each; the
     hemispheres from the mean of the position's depth frames, with the calibration's depth
     intrinsics); and a report per position."""
-    from plantfuse_station.acquisition.capture import run_capture
-
     cfg = station.config
     lcfg = cfg.devices.line_camera
     if station.line_camera is None or lcfg is None:
         raise ValueError(f"station {cfg.station_id!r} has no line camera")
     if calibration.depth_intrinsics is None:
         raise ValueError("the pushbroom calibration lacks depth_intrinsics (plantfuse calibrate gauge writes them)")
-    max_dn = (1 << lcfg.bit_depth) - 1
-    loop = asyncio.get_running_loop()
     own_dir = work_dir is None
     out_dir = Path(tempfile.mkdtemp(prefix="plantfuse-lamps-")) if own_dir else Path(work_dir)  # type: ignore[arg-type]
     out: dict[str, list[PushbroomScan]] = {light.name: [] for light in station.lights}
@@ -138,23 +134,8 @@ async def capture_pushbroom_hemisphere_scans(station: Station, rig: ReferenceRig
     try:
         for g, k in enumerate(positions):
             await rig.move_to(k)
-            got = []
-            for light in station.lights:
-                for other in station.lights:
-                    await other.set_on(False)
-                alone = dataclasses.replace(station, lights=[light])  # the sequence switches only this lamp
-                result, _ = await run_capture(alone, f"lamps-{k:02d}-{light.name}", out_dir, process=False)
-                if not result.ok or result.mcap_path is None:
-                    raise RuntimeError(f"rig position {k}, lamp {light.name}: hemisphere scan "
-                                       f"{result.outcome.outcome}: {result.outcome.reason}")
-                mcap = result.mcap_path
-                got.append(await loop.run_in_executor(None, _scan_image, mcap, max_dn, float(lcfg.integration_ms)))
-                if own_dir:
-                    mcap.unlink(missing_ok=True)
-            depths = np.stack([d for *_, d in got])
-            with np.errstate(invalid="ignore"):
-                depth = np.where(np.isfinite(depths).all(0), depths.mean(0), np.nan)
-            spheres = find_spheres(depth, calibration.depth_intrinsics, radius_mm)
+            got = await _scan_each_lamp(station, k, out_dir, keep=not own_dir)
+            spheres = _spheres_of_position([d for *_, d in got], calibration.depth_intrinsics, radius_mm)
             report.append({"rig_position": k, "spheres": len(spheres),
                            "sphere_rms_mm": [round(s.rms_mm, 3) for s in spheres]})
             for light, (img, pos, pd, _) in zip(station.lights, got):
@@ -165,3 +146,39 @@ async def capture_pushbroom_hemisphere_scans(station: Station, rig: ReferenceRig
         if own_dir:
             shutil.rmtree(out_dir, ignore_errors=True)
     return out, report
+
+
+async def _scan_each_lamp(station: Station, k: int, out_dir: Path, keep: bool
+                          ) -> list[tuple[np.ndarray, np.ndarray, float, np.ndarray]]:
+    """At rig position ``k``: one recorded scan per lamp with that lamp alone (the capture
+    sequence switches only the lamps it is given), read back as :func:`_scan_image` does; the
+    MCAP files are deleted unless ``keep``."""
+    from plantfuse_station.acquisition.capture import run_capture
+
+    lcfg = station.config.devices.line_camera
+    assert lcfg is not None
+    max_dn = (1 << lcfg.bit_depth) - 1
+    loop = asyncio.get_running_loop()
+    got = []
+    for light in station.lights:
+        for other in station.lights:
+            await other.set_on(False)
+        alone = dataclasses.replace(station, lights=[light])
+        result, _ = await run_capture(alone, f"lamps-{k:02d}-{light.name}", out_dir, process=False)
+        if not result.ok or result.mcap_path is None:
+            raise RuntimeError(f"rig position {k}, lamp {light.name}: hemisphere scan "
+                               f"{result.outcome.outcome}: {result.outcome.reason}")
+        mcap = result.mcap_path
+        got.append(await loop.run_in_executor(None, _scan_image, mcap, max_dn, float(lcfg.integration_ms)))
+        if not keep:
+            mcap.unlink(missing_ok=True)
+    return got
+
+
+def _spheres_of_position(depth_frames: list[np.ndarray], intrinsics: PinholeIntrinsics, radius_mm: float) -> list[Sphere]:
+    """The hemispheres found in the mean of a rig position's depth frames (a pixel missing from
+    any frame is left out)."""
+    depths = np.stack(depth_frames)
+    with np.errstate(invalid="ignore"):
+        depth = np.where(np.isfinite(depths).all(0), depths.mean(0), np.nan)
+    return find_spheres(depth, intrinsics, radius_mm)

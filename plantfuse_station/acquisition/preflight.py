@@ -10,9 +10,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
@@ -21,48 +19,7 @@ from drivers.aio import wait_for
 from plantfuse_station.acquisition.capture_context import CaptureContext, PreflightError
 from plantfuse_station.acquisition.disk_reserve import reserve_bytes
 from plantfuse_station.config import PushbroomPlan, StationConfig
-
-
-@dataclass
-class CalibrationCheck:
-    path: Path | None
-    data: dict[str, Any] | None
-    problem: str = ""
-
-
-def check_calibration(cfg: StationConfig) -> CalibrationCheck:
-    """Load the station's calibration (``processing.calibration``) if it can be used.
-
-    Pushbroom files go through :func:`calibration.model.load_calibration` (schema and station
-    id checked). Other families: a JSON object whose ``station_id``, if present, must match;
-    a snapshot station's registration camera model, if present, must parse.
-    """
-    path = cfg.resolve(cfg.processing.calibration)
-    if path is None:
-        return CalibrationCheck(None, None, "no calibration configured (processing.calibration)")
-    if not path.exists():
-        return CalibrationCheck(path, None, f"calibration file {path} does not exist")
-    try:
-        if cfg.family == "pushbroom":
-            from calibration.model import load_calibration, station_optics
-
-            load_calibration(path, cfg.station_id, **station_optics(cfg))
-        data = json.loads(path.read_text())
-        if not isinstance(data, dict):
-            raise ValueError(f"{path}: expected a JSON object")
-        if data.get("station_id", cfg.station_id) != cfg.station_id:
-            raise ValueError(f"{path}: calibration is for station {data.get('station_id')!r}, "
-                             f"not {cfg.station_id!r}")
-        if cfg.family == "snapshot":
-            from processing.registration.camera_model import camera_model_from_calibration
-
-            try:
-                camera_model_from_calibration(data)
-            except ValueError as e:
-                raise ValueError(f"{path}: {e}") from None
-    except (ValueError, OSError) as e:
-        return CalibrationCheck(path, None, str(e))
-    return CalibrationCheck(path, data)
+from plantfuse_station.stages.stage_files import CalibrationCheck, check_calibration
 
 
 def calibration_age_warnings(cfg: StationConfig) -> list[str]:

@@ -100,17 +100,89 @@ async def auto_exposure(station: Station, integration_ms: float, max_dn: int, ta
     return frame
 
 
-def _dataset(cfg, geometry: StationGeometry, samples: tuple[list, list[str], list, list], wl: np.ndarray | None,
+@dataclass
+class _Samples:
+    """The samples gathered per rig position: light-field features (and their names), rates and
+    the position each sample came from."""
+
+    feats: list[np.ndarray] = field(default_factory=list)
+    rates: list[np.ndarray] = field(default_factory=list)
+    groups: list[np.ndarray] = field(default_factory=list)
+    names: list[str] = field(default_factory=list)
+
+    def add(self, s: Any, position: int) -> None:
+        self.names = s.light_field.names
+        self.feats.append(s.light_field.features)
+        self.rates.append(s.rate)
+        self.groups.append(np.full(len(s.rate), position))
+
+
+def _dataset(cfg, geometry: StationGeometry, samples: _Samples, wl: np.ndarray | None,
              dark: np.ndarray, n_positions: int, hint: str) -> ReferenceDataset:
-    """The training set of the samples gathered per rig position (features, their names, rates,
-    position of each sample); ValueError with ``hint`` when there is none."""
-    feats, names, rates, groups = samples
-    if not feats or sum(len(f) for f in feats) == 0 or wl is None:
+    """The training set of the samples gathered per rig position; ValueError with ``hint`` when
+    there is none."""
+    if not samples.feats or sum(len(f) for f in samples.feats) == 0 or wl is None:
         raise ValueError(f"no reference samples were captured: {hint}")
     refl = geometry.reference_material.at(wl)
-    return ReferenceDataset(np.concatenate(feats), names, np.concatenate(rates), wl, np.concatenate(groups), dark,
-                            refl, {"station_id": cfg.station_id, "family": cfg.family, "positions": n_positions,
-                                   "reference_material": geometry.reference_material.name})
+    return ReferenceDataset(np.concatenate(samples.feats), samples.names, np.concatenate(samples.rates), wl,
+                            np.concatenate(samples.groups), dark, refl,
+                            {"station_id": cfg.station_id, "family": cfg.family, "positions": n_positions,
+                             "reference_material": geometry.reference_material.name})
+
+
+def _snapshot_views(geometry: StationGeometry, spectral_in_depth: Pose | None,
+                    spectral_intrinsics: PinholeIntrinsics | None) -> tuple[Pose, Pose, PinholeIntrinsics | None]:
+    """(snapshot camera pose, depth pose, snapshot intrinsics or None: the frames' own): the
+    geometry file's, or the fitted registration model and calibrated lens where given."""
+    spec_pose, depth_pose = geometry.spectral_pose(), geometry.depth_pose()
+    if spectral_in_depth is not None:
+        spec_pose = depth_pose.compose(spectral_in_depth)
+    spec_intr = (geometry.spectral_camera.intrinsics.to_intrinsics()
+                 if geometry.spectral_camera and geometry.spectral_camera.intrinsics else None)
+    if spectral_intrinsics is not None:
+        spec_intr = spectral_intrinsics
+    return spec_pose, depth_pose, spec_intr
+
+
+async def _snapshot_dark_then_lamps(station: Station, integration_ms: float) -> tuple[np.ndarray, np.ndarray]:
+    """The snapshot camera's dark level (median DN per band, every lamp off) and its wavelengths;
+    then every lamp on and warmed up."""
+    cam = station.snapshot_camera
+    assert cam is not None
+    for light in station.lights:
+        await light.set_on(False)
+    dark_frame = await cam.capture(integration_ms)
+    dark = np.median(dark_frame.cube.reshape(-1, dark_frame.cube.shape[2]), axis=0).astype(float)
+    for light, _ in zip(station.lights, station.config.devices.lights):
+        await light.set_on(True)
+    await asyncio.sleep(max(lcfg.warmup_s for lcfg in station.config.devices.lights))
+    return dark, np.asarray(dark_frame.wavelengths_nm, float)
+
+
+@dataclass(frozen=True)
+class _SnapshotSetup:
+    """What every rig position of a snapshot reference capture uses."""
+
+    spectral_pose: Pose
+    depth_pose: Pose
+    spectral_intrinsics: PinholeIntrinsics | None  # None: each frame's own
+    lamps_mm: Any
+    integration_ms: float
+    max_dn: int
+    target_fraction: float
+    dark: np.ndarray
+
+
+async def _snapshot_position(station: Station, setup: _SnapshotSetup) -> tuple[Any, float]:
+    """The reference samples at the rig's current position: the mean depth frame, one snapshot
+    exposed to ``target_fraction`` of full scale; and the exposure used (ms)."""
+    depth, dintr = await depth_average(station, station.config.capture.depth_frames)
+    frame = await auto_exposure(station, setup.integration_ms, setup.max_dn, setup.target_fraction, setup.dark)
+    intr = setup.spectral_intrinsics or frame.intrinsics
+    s = await asyncio.get_running_loop().run_in_executor(None, lambda: snapshot_reference_samples(
+        depth, dintr, setup.depth_pose, frame.cube, intr, setup.spectral_pose, setup.lamps_mm, frame.exposure_ms,
+        setup.dark, setup.max_dn))
+    return s, frame.exposure_ms
 
 
 async def capture_snapshot_references(station: Station, geometry: StationGeometry, rig: ReferenceRig,
@@ -128,50 +200,25 @@ async def capture_snapshot_references(station: Station, geometry: StationGeometr
     if cam is None or cfg.devices.snapshot_camera is None:
         raise ValueError(f"station {cfg.station_id!r} has no snapshot camera; reference capture needs one")
     scfg = cfg.devices.snapshot_camera
-    max_dn = (1 << scfg.bit_depth) - 1
-    spec_pose, depth_pose = geometry.spectral_pose(), geometry.depth_pose()
-    if spectral_in_depth is not None:
-        spec_pose = depth_pose.compose(spectral_in_depth)
-    spec_intr = (geometry.spectral_camera.intrinsics.to_intrinsics()
-                 if geometry.spectral_camera and geometry.spectral_camera.intrinsics else None)
-    if spectral_intrinsics is not None:
-        spec_intr = spectral_intrinsics
-    _, lamps_mm = geometry.lamp_positions(cfg)
+    spec_pose, depth_pose, spec_intr = _snapshot_views(geometry, spectral_in_depth, spectral_intrinsics)
     positions = list(range(rig.positions)) if positions is None else list(positions)
-    loop = asyncio.get_running_loop()
     report = CaptureReport()
-
-    for light in station.lights:
-        await light.set_on(False)
-    dark_frame = await cam.capture(scfg.integration_ms)
-    dark = np.median(dark_frame.cube.reshape(-1, dark_frame.cube.shape[2]), axis=0).astype(float)
+    dark, wl = await _snapshot_dark_then_lamps(station, scfg.integration_ms)
     report.dark_dn = dark
-    wl = np.asarray(dark_frame.wavelengths_nm, float)
-    for light, lcfg in zip(station.lights, cfg.devices.lights):
-        await light.set_on(True)
-    await asyncio.sleep(max(lcfg.warmup_s for lcfg in cfg.devices.lights))
-
-    feats, rates, groups = [], [], []
-    names: list[str] = []
+    setup = _SnapshotSetup(spec_pose, depth_pose, spec_intr, geometry.lamp_positions(cfg)[1], scfg.integration_ms,
+                           (1 << scfg.bit_depth) - 1, target_fraction, dark)
+    samples = _Samples()
     try:
         for k in positions:
             where = await rig.move_to(k)
-            depth, dintr = await depth_average(station, cfg.capture.depth_frames)
-            frame = await auto_exposure(station, scfg.integration_ms, max_dn, target_fraction, dark)
-            intr = spec_intr or frame.intrinsics
-            s = await loop.run_in_executor(None, lambda: snapshot_reference_samples(
-                depth, dintr, depth_pose, frame.cube, intr, spec_pose, lamps_mm, frame.exposure_ms, dark, max_dn))
-            names = s.light_field.names
-            feats.append(s.light_field.features)
-            rates.append(s.rate)
-            groups.append(np.full(len(s.rate), k))
-            report.positions.append({**where, "integration_ms": frame.exposure_ms, **s.counts})
-            log.info("rig position %d: %d samples at %.2f ms", k, s.counts["samples"], frame.exposure_ms)
+            s, exposure_ms = await _snapshot_position(station, setup)
+            samples.add(s, k)
+            report.positions.append({**where, "integration_ms": exposure_ms, **s.counts})
+            log.info("rig position %d: %d samples at %.2f ms", k, s.counts["samples"], exposure_ms)
     finally:
         for light in station.lights:
             await light.set_on(False)
-    ds = _dataset(cfg, geometry, (feats, names, rates, groups), wl, dark, len(positions),
-                  "are the hemispheres in view of both cameras?")
+    ds = _dataset(cfg, geometry, samples, wl, dark, len(positions), "are the hemispheres in view of both cameras?")
     return ds, report
 
 
@@ -193,20 +240,41 @@ async def _dark_lines(station: Station, lines: int = 24) -> np.ndarray:
     return np.median(np.stack(got).reshape(-1, got[0].shape[-1]), axis=0).astype(float)
 
 
+def _pushbroom_samples(mcap: Path, calibration: PushbroomCalibration, lamps_mm: Any, integration_ms: float,
+                       dark: np.ndarray, max_dn: int) -> tuple[Any, np.ndarray]:
+    """The reference samples of one recorded scan (read back from its MCAP) and its wavelengths."""
+    from plantfuse_station.recordings.replay import load_capture
+
+    inputs = load_capture(mcap)
+    if inputs.depth is None or inputs.cube is None or inputs.line_positions_mm is None:
+        raise RuntimeError(f"{mcap}: reference capture has no depth frame, lines or line positions")
+    s = pushbroom_reference_samples(inputs.depth.depth_mm, calibration, float(inputs.depth_stage_position_mm or 0.0),
+                                    inputs.cube, inputs.line_positions_mm, lamps_mm, integration_ms, dark, max_dn)
+    return s, np.asarray(inputs.wavelengths_nm, float)
+
+
+async def _record_reference_scan(station: Station, k: int, out_dir: Path) -> Path:
+    """One recorded capture of the references at rig position ``k`` (no processing); its MCAP."""
+    from plantfuse_station.acquisition.capture import run_capture
+
+    result, _ = await run_capture(station, f"reference-{k:02d}", out_dir, process=False)
+    if not result.ok or result.mcap_path is None:
+        raise RuntimeError(f"rig position {k}: reference capture {result.outcome.outcome}: {result.outcome.reason}")
+    return result.mcap_path
+
+
 async def capture_pushbroom_references(station: Station, geometry: StationGeometry, rig: ReferenceRig,
                                        calibration: PushbroomCalibration, positions: list[int] | None = None,
                                        work_dir: Path | None = None, keep_captures: bool = False
                                        ) -> tuple[ReferenceDataset, CaptureReport]:
     """Capture the references at ``positions`` with a connected pushbroom ``station``: one
     recorded scan per rig position (kept in ``work_dir`` when ``keep_captures``)."""
-    from plantfuse_station.acquisition.capture import run_capture
-    from plantfuse_station.recordings.replay import load_capture
-
     cfg = station.config
     lcfg = cfg.devices.line_camera
     if station.line_camera is None or lcfg is None:
         raise ValueError(f"station {cfg.station_id!r} has no line camera; pushbroom reference capture needs one")
     max_dn = (1 << lcfg.bit_depth) - 1
+    integration_ms = float(lcfg.integration_ms)
     _, lamps_mm = geometry.lamp_positions(cfg)
     positions = list(range(rig.positions)) if positions is None else list(positions)
     loop = asyncio.get_running_loop()
@@ -215,41 +283,23 @@ async def capture_pushbroom_references(station: Station, geometry: StationGeomet
     report.dark_dn = dark
     own_dir = work_dir is None
     out_dir = Path(tempfile.mkdtemp(prefix="plantfuse-reference-")) if own_dir else Path(work_dir)  # type: ignore[arg-type]
-    feats, rates, groups = [], [], []
-    names: list[str] = []
+    samples = _Samples()
     wl: np.ndarray | None = None
     try:
         for k in positions:
             where = await rig.move_to(k)
-            result, _ = await run_capture(station, f"reference-{k:02d}", out_dir, process=False)
-            if not result.ok or result.mcap_path is None:
-                raise RuntimeError(f"rig position {k}: reference capture {result.outcome.outcome}: "
-                                   f"{result.outcome.reason}")
-            mcap = result.mcap_path
-
-            def samples(mcap: Path = mcap):
-                inputs = load_capture(mcap)
-                if inputs.depth is None or inputs.cube is None or inputs.line_positions_mm is None:
-                    raise RuntimeError(f"{mcap}: reference capture has no depth frame, lines or line positions")
-                s = pushbroom_reference_samples(inputs.depth.depth_mm, calibration, float(inputs.depth_stage_position_mm or 0.0),
-                                                inputs.cube, inputs.line_positions_mm, lamps_mm,
-                                                float(lcfg.integration_ms), dark, max_dn)
-                return s, np.asarray(inputs.wavelengths_nm, float)
-
-            s, wl = await loop.run_in_executor(None, samples)
+            mcap = await _record_reference_scan(station, k, out_dir)
+            s, wl = await loop.run_in_executor(None, _pushbroom_samples, mcap, calibration, lamps_mm,
+                                               integration_ms, dark, max_dn)
             if not keep_captures:
                 mcap.unlink(missing_ok=True)
-            names = s.light_field.names
-            feats.append(s.light_field.features)
-            rates.append(s.rate)
-            groups.append(np.full(len(s.rate), k))
-            report.positions.append({**where, "integration_ms": float(lcfg.integration_ms), **s.counts})
+            samples.add(s, k)
+            report.positions.append({**where, "integration_ms": integration_ms, **s.counts})
             log.info("rig position %d: %d samples", k, s.counts["samples"])
     finally:
         for light in station.lights:
             await light.set_on(False)
         if own_dir and not keep_captures:
             shutil.rmtree(out_dir, ignore_errors=True)
-    ds = _dataset(cfg, geometry, (feats, names, rates, groups), wl, dark, len(positions),
-                  "are the hemispheres in the scanned area?")
+    ds = _dataset(cfg, geometry, samples, wl, dark, len(positions), "are the hemispheres in the scanned area?")
     return ds, report

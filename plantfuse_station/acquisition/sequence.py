@@ -124,7 +124,7 @@ class CaptureSequence:
             st = self.cfg.storage
             self.ctx.rec = Recorder(self.mcap_path, compression=self.compression, flush_interval_s=st.flush_interval_s,
                                     queue_messages=st.queue_messages, fsync=self.fsync, disk_reserve=True).open()
-            self.ctx.rec.tap = getattr(self.station, "record_tap", None)  # live observers (monitor.observer)
+            self.ctx.rec.tap = getattr(self.station, "record_tap", None)  # live observers (operation.observer)
             yield
 
     async def _acquire(self, calibration: CalibrationCheck) -> None:

@@ -21,6 +21,7 @@ from typing import Any, Coroutine, TypeVar
 from drivers.base import DepthSensor, Device, Light, LinearStage, LineScanCamera, RotationStage, SnapshotCamera
 
 from plantfuse_station.config import StationConfig
+from plantfuse_station.stages.contracts import CaptureInputs
 
 T = TypeVar("T")
 
@@ -69,7 +70,7 @@ class Station:
     _closers: list[Any] = field(default_factory=list)
     retry_log: list[Any] = field(default_factory=list)  # filled by plantfuse_station.acquisition.retry.with_retries
     never_connected: set[str] = field(default_factory=set)  # devices whose connect failed and never succeeded
-    record_tap: Any = None  # set by the daemon: live observers of each recorded message (monitor.observer)
+    record_tap: Any = None  # set by the daemon: live observers of each recorded message (operation.observer)
 
     def devices(self) -> dict[str, Device]:
         out: dict[str, Device] = {}
@@ -206,11 +207,17 @@ def run_on_station_clock(cfg: StationConfig, main: Coroutine[Any, Any, T], *, vi
         return asyncio.run(main)
 
 
-def simulated_gauge_capture(cfg: StationConfig, **kwargs: Any):
-    """The simulator's gauge scan without the daemon (:func:`drivers.sim.gauge_capture.simulate_gauge_capture`)."""
+def simulated_gauge_capture(cfg: StationConfig, **kwargs: Any) -> CaptureInputs:
+    """The simulator's gauge scan without the daemon (:func:`drivers.sim.gauge_capture.simulate_gauge_capture`),
+    as the capture inputs a gauge calibration takes."""
     from drivers.sim.gauge_capture import simulate_gauge_capture
 
-    return simulate_gauge_capture(cfg, **kwargs)
+    scan = simulate_gauge_capture(cfg, **kwargs)
+    return CaptureInputs(
+        capture_id=f"{cfg.station_id}-gauge-sim", station=cfg, calibration=None, family="pushbroom",
+        plant_id="gauge", depth=scan.depth, depth_stage_position_mm=scan.depth_stage_position_mm, cube=scan.cube,
+        wavelengths_nm=scan.wavelengths_nm, line_positions_mm=scan.line_positions_mm,
+        line_timestamps_ns=scan.line_timestamps_ns, line_indices=scan.line_indices)
 
 
 def simulated_scene(cfg: StationConfig, scene: str) -> StationConfig:
@@ -237,13 +244,6 @@ def simulated_target_holder(station: Station, camera: str, positions: int | None
     from drivers.sim.target import SimTargetHolder
 
     return SimTargetHolder(station.world, camera, positions)
-
-
-def simulated_reference_reflectance(wavelengths_nm):
-    """The reflectance of the simulator's reference material (sintered PTFE) at ``wavelengths_nm``."""
-    from drivers.sim.spectra import ptfe
-
-    return ptfe(wavelengths_nm)
 
 
 def _kinds(cfg: StationConfig) -> list[str]:

@@ -7,7 +7,7 @@ from __future__ import annotations
 import sys
 from typing import TYPE_CHECKING, Any, TextIO
 
-from plantfuse_station.monitor.observer import DaemonObserver
+from plantfuse_station.operation.observer import DaemonObserver
 
 if TYPE_CHECKING:  # pragma: no cover
     from plantfuse_station.operation.daemon import Daemon

@@ -21,7 +21,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run_replay(args: argparse.Namespace) -> int:
     from plantfuse_station.exit_codes import Exit
-    from plantfuse_station.operation.processing_queue import process_capture
+    from plantfuse_station.recordings.processing_queue import process_capture
 
     from plantfuse_station.commands._checks import mcap_input_problem, output_dir_problem
 

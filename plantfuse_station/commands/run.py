@@ -88,7 +88,7 @@ def run_daemon(args: argparse.Namespace) -> int:
         d = Daemon(cfg, schedule, out_dir=args.out, socket=args.socket, status=args.status,
                    max_captures=args.max_captures, until_ns=until, process=not args.no_process,
                    observers=observers)
-        from plantfuse_station.monitor.observer import ObserverError
+        from plantfuse_station.operation.observer import ObserverError
         from plantfuse_station.commands.status import stats_line
 
         try:

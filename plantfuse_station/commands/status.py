@@ -38,7 +38,7 @@ def processing_on_disk(rec: dict) -> str:
         return "none"
     from pathlib import Path as _P
 
-    from plantfuse_station.operation.processing_queue import products_dir_for
+    from plantfuse_station.recordings.processing_queue import products_dir_for
 
     manifest = products_dir_for(_P(mcap)) / "products.json"
     if manifest.exists():

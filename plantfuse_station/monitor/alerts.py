@@ -23,8 +23,8 @@ from pathlib import Path
 from email.message import EmailMessage
 from typing import TYPE_CHECKING, Any
 
-from plantfuse_station.monitor.config import AlertsConfig
-from plantfuse_station.monitor.observer import DaemonObserver
+from plantfuse_station.monitor_config import AlertsConfig
+from plantfuse_station.operation.observer import DaemonObserver
 
 if TYPE_CHECKING:  # pragma: no cover
     from plantfuse_station.operation.daemon import Daemon

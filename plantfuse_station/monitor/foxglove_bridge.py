@@ -32,8 +32,8 @@ import numpy as np
 
 from plantfuse_station.recordings import messages, schemas
 from plantfuse_station.recordings.messages import json_schema_of
-from plantfuse_station.monitor.config import FoxgloveConfig
-from plantfuse_station.monitor.observer import DaemonObserver
+from plantfuse_station.monitor_config import FoxgloveConfig
+from plantfuse_station.operation.observer import DaemonObserver
 
 if TYPE_CHECKING:  # pragma: no cover
     from plantfuse_station.operation.daemon import Daemon

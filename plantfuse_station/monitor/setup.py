@@ -4,8 +4,8 @@ from __future__ import annotations
 
 from typing import Any
 
-from plantfuse_station.monitor.config import AlertsConfig, FoxgloveConfig, WebConfig
-from plantfuse_station.monitor.observer import DaemonObserver
+from plantfuse_station.monitor_config import AlertsConfig, FoxgloveConfig, WebConfig
+from plantfuse_station.operation.observer import DaemonObserver
 
 
 def build_observers(cfg: Any, *, web: str | None = None, foxglove: str | None = None) -> list[DaemonObserver]:

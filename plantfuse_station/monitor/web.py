@@ -45,8 +45,8 @@ from markupsafe import Markup
 from drivers.base import Light
 from plantfuse_station.acquisition.capacity import disk_capacity, existing_parent
 from plantfuse_station.monitor.catalog import Catalog, CaptureInfo, UnsafePath, safe_path
-from plantfuse_station.monitor.config import WebConfig, is_loopback
-from plantfuse_station.monitor.observer import DaemonObserver
+from plantfuse_station.monitor_config import WebConfig, is_loopback
+from plantfuse_station.operation.observer import DaemonObserver
 from plantfuse_station.monitor.health_words import explain_health
 from plantfuse_station.monitor.pages import render
 from plantfuse_station.monitor.svg import band_chart, line_chart

@@ -38,8 +38,8 @@ from plantfuse_station.acquisition.capture import CaptureResult, run_capture
 from plantfuse_station.acquisition.capture import apply_processing_result as _apply
 from plantfuse_station.config import StationConfig
 from plantfuse_station.plant_ids import check_plant_id
-from plantfuse_station.monitor.observer import DaemonObserver, ObserverError, RecordTap, notify
-from plantfuse_station.operation.processing_queue import ProcessingQueue
+from plantfuse_station.operation.observer import DaemonObserver, ObserverError, RecordTap, notify
+from plantfuse_station.recordings.processing_queue import ProcessingQueue
 from plantfuse_station.operation.scheduler import Schedule, SlotPlanner
 from plantfuse_station.operation.scheduler import iso_utc as _iso
 from plantfuse_station.acquisition.sequence import CaptureOutcome

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import signal
 
-STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)  # Ctrl-C, kill / systemd, a closed terminal
+from plantfuse_station.exit_codes import STOP_SIGNALS
 
 
 class SignalExit(BaseException):

@@ -29,6 +29,7 @@ from mcap.records import Attachment, Channel, Message, Metadata, Schema
 
 from drivers.base import DepthFrame, SnapshotFrame
 from drivers.geometry import PinholeIntrinsics
+from drivers.flyscan import interp_positions
 
 from plantfuse_station.recordings import schemas
 from plantfuse_station.config import ConfigError, StationConfig, parse_station
@@ -404,8 +405,6 @@ def _assemble_pushbroom(inputs: CaptureInputs, cfg: StationConfig, st: dict[str,
         if len(st["poll_t"]) < 2:
             raise CaptureFileError(f"{mcap_path}: {int(missing.sum())} lines have no measured position and "
                                    f"the file has too few stage poses to interpolate one")
-        from plantfuse_station.acquisition.phases.flyscan import interp_positions
-
         mid = ts[missing] + int(lcfg.integration_ms * 5e5)
         order = np.argsort(np.asarray(st["poll_t"]))
         pos[missing] = interp_positions(mid, np.asarray(st["poll_t"], np.int64)[order],

@@ -73,6 +73,8 @@ from functools import lru_cache
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Callable, Iterable, Iterator, Sequence, cast
 
+from plantfuse_station.recordings.processing_queue import product_clouds, write_products_folder
+
 if TYPE_CHECKING:
     from plantfuse_station.stages.contracts import RecordingInfo
 
@@ -423,8 +425,6 @@ def _process(job: Job) -> Result:
         metrics, timings = split_timings(json_safe(products.metrics))
         # the same products folder as a live capture's: products.mcap and products.json (no
         # timings, no absolute paths: the same inputs give the same bytes)
-        from plantfuse_station.operation.processing_queue import product_clouds, write_products_folder
-
         summary = {"mcap_path": capture.name, "products_dir": str(tmp), "files": dict(products.files),
                    "metrics": metrics, "errors": {}, "warnings": dict(products.warnings),
                    "stages_run": list(products.stages_run), "products_mcap": None, "manifest": None,

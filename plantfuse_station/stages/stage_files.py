@@ -6,11 +6,55 @@ reference model is found before a capture, not as a failed stage after it.
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from drivers.geometry import PinholeIntrinsics
 from plantfuse_station.config import StationConfig
+
+
+@dataclass
+class CalibrationCheck:
+    path: Path | None
+    data: dict[str, Any] | None
+    problem: str = ""
+
+
+def check_calibration(cfg: StationConfig) -> CalibrationCheck:
+    """Load the station's calibration (``processing.calibration``) if it can be used.
+
+    Pushbroom files go through :func:`calibration.model.load_calibration` (schema and station
+    id checked). Other families: a JSON object whose ``station_id``, if present, must match;
+    a snapshot station's registration camera model, if present, must parse.
+    """
+    path = cfg.resolve(cfg.processing.calibration)
+    if path is None:
+        return CalibrationCheck(None, None, "no calibration configured (processing.calibration)")
+    if not path.exists():
+        return CalibrationCheck(path, None, f"calibration file {path} does not exist")
+    try:
+        if cfg.family == "pushbroom":
+            from calibration.model import load_calibration, station_optics
+
+            load_calibration(path, cfg.station_id, **station_optics(cfg))
+        data = json.loads(path.read_text())
+        if not isinstance(data, dict):
+            raise ValueError(f"{path}: expected a JSON object")
+        if data.get("station_id", cfg.station_id) != cfg.station_id:
+            raise ValueError(f"{path}: calibration is for station {data.get('station_id')!r}, "
+                             f"not {cfg.station_id!r}")
+        if cfg.family == "snapshot":
+            from processing.registration.camera_model import camera_model_from_calibration
+
+            try:
+                camera_model_from_calibration(data)
+            except ValueError as e:
+                raise ValueError(f"{path}: {e}") from None
+    except (ValueError, OSError) as e:
+        return CalibrationCheck(path, None, str(e))
+    return CalibrationCheck(path, data)
 
 
 @dataclass(frozen=True)
@@ -38,7 +82,6 @@ def area_intrinsics(cfg: StationConfig) -> dict[str, PinholeIntrinsics]:
 def stage_file_problems(cfg: StationConfig) -> list[StageFileProblem]:
     from plantfuse_station.geometry import geometry_path, reference_model_path
     from plantfuse_station.stages.pipeline import stages_needing_calibration
-    from plantfuse_station.acquisition.sequence import check_calibration
 
     stages = list(cfg.processing.stages)
     out: list[StageFileProblem] = []

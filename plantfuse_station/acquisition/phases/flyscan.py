@@ -22,7 +22,7 @@ import numpy as np
 from drivers.base import LineFrame
 from drivers.clock import now_ns
 from drivers.errors import DeviceFault
-from drivers.flyscan import FlyStatus, LineCameraFlyer, ScanPlan, StageFlyer
+from drivers.flyscan import FlyStatus, LineCameraFlyer, ScanPlan, StageFlyer, interp_positions
 
 from plantfuse_station.acquisition.capture_context import (BACKLASH_APPROACH_MM, LATE_LINE_S, RUNAWAY_MARGIN,
                                                            SATURATED_LINE_FRACTION, CaptureContext, RunawayScan,
@@ -94,24 +94,6 @@ async def return_stage(ctx: CaptureContext, plan: PushbroomPlan, geo: ScanGeomet
         await stage.move_to(geo.rest_mm, speed_mm_s=back_speed, wait=True, timeout=move_timeout(span, back_speed))
         await ctx.lights(False)
     ctx.event("lights_off")
-
-
-def interp_positions(t_ns: np.ndarray, poll_t: np.ndarray, poll_x: np.ndarray) -> np.ndarray:
-    """Linear interpolation of polled positions at times ``t_ns``; linear extrapolation from
-    the two nearest polls outside the polled span."""
-    t = t_ns.astype(np.float64)
-    pt = poll_t.astype(np.float64)
-    if len(pt) == 1:
-        return np.full(len(t), poll_x[0])
-    x = np.interp(t, pt, poll_x)
-    lo, hi = t < pt[0], t > pt[-1]
-    if lo.any():
-        slope = (poll_x[1] - poll_x[0]) / (pt[1] - pt[0])
-        x[lo] = poll_x[0] + slope * (t[lo] - pt[0])
-    if hi.any():
-        slope = (poll_x[-1] - poll_x[-2]) / (pt[-1] - pt[-2])
-        x[hi] = poll_x[-1] + slope * (t[hi] - pt[-1])
-    return x
 
 
 class ScanRecord:

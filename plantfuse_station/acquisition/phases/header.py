@@ -9,7 +9,7 @@ from pathlib import Path
 from drivers.clock import now_ns
 
 from plantfuse_station.acquisition.capture_context import CaptureContext
-from plantfuse_station.acquisition.preflight import CalibrationCheck
+from plantfuse_station.stages.stage_files import CalibrationCheck
 from plantfuse_station.acquisition.viewer_records import record_frame_tree
 from plantfuse_station.recordings import schemas
 

@@ -1,4 +1,6 @@
-"""The ``web:``, ``foxglove:`` and ``alerts:`` sections of a station file (all optional)."""
+"""The ``web:``, ``foxglove:`` and ``alerts:`` sections of a station file (all optional): part of
+the station file model (:mod:`plantfuse_station.config`), read by the monitor
+(:mod:`plantfuse_station.monitor`)."""
 
 from __future__ import annotations
 
