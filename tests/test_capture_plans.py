@@ -4,6 +4,8 @@ or the sequence that compose them, and no function in acquisition/ or operation/
 from __future__ import annotations
 
 import ast
+import shutil
+import subprocess
 from pathlib import Path
 
 PKG = Path(__file__).resolve().parents[1] / "plantfuse_station"
@@ -37,13 +39,45 @@ def test_plans_compose_phases_only():
     assert "plantfuse_station.acquisition.phases" in mods
 
 
-def test_no_function_outgrows_a_page():
+def _formatted_copy(paths: list[Path], dest: Path) -> list[Path]:
+    """``paths`` copied under ``dest`` and formatted at the project's line length (100), as the
+    formatter will leave them; as written when ruff is not installed."""
+    out = []
+    for p in paths:
+        q = dest / p.relative_to(PKG)
+        q.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(p, q)
+        out.append(q)
+    ruff = shutil.which("ruff")
+    if ruff:
+        subprocess.run([ruff, "format", "-q", "--isolated", "--line-length", "100", str(dest)], check=True)
+    return out
+
+
+def long_functions(paths: list[Path], root: Path) -> list[str]:
     long = []
-    for room in ("acquisition", "operation"):
-        for path in sorted((PKG / room).rglob("*.py")):
-            for node in ast.walk(ast.parse(path.read_text())):
-                if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
-                    n = (node.end_lineno or node.lineno) - node.lineno + 1
-                    if n > MAX_LINES:
-                        long.append(f"{path.relative_to(PKG)}:{node.lineno} {node.name} ({n} lines)")
-    assert not long, long
+    for path in paths:
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                n = (node.end_lineno or node.lineno) - node.lineno + 1
+                if n > MAX_LINES:
+                    long.append(f"{path.relative_to(root)}:{node.lineno} {node.name} ({n} lines)")
+    return long
+
+
+# every module of the two rooms, and the processing queue the capture and the daemon hand work to
+PAGE_MODULES = sorted([*(PKG / "acquisition").rglob("*.py"), *(PKG / "operation").rglob("*.py"),
+                       PKG / "recordings" / "processing_queue.py"])
+
+
+def test_no_function_outgrows_a_page(tmp_path):
+    assert len(PAGE_MODULES) > 25
+    assert long_functions(PAGE_MODULES, PKG) == []
+    formatted = _formatted_copy(PAGE_MODULES, tmp_path)
+    assert long_functions(formatted, tmp_path) == []
+
+
+def test_the_page_count_sees_a_long_function(tmp_path):
+    path = tmp_path / "long.py"
+    path.write_text("async def f():\n" + "    x = 1\n" * MAX_LINES + "\n\ndef g():\n    return 1\n")
+    assert long_functions([path], tmp_path) == [f"long.py:1 f ({MAX_LINES + 1} lines)"]

@@ -102,10 +102,8 @@ def write_products_mcap(path: Path, capture_id: str, summary: dict[str, Any],
     capture file's own clock), so that the products open on the capture's timeline next to it
     (e.g. both files in Foxglove); the wall clock when it is unknown (0 or None)."""
     from mcap.writer import CompressionType, Writer
-    from mcap_protobuf.schema import register_schema
 
     from plantfuse_station import __version__
-    from plantfuse_station.recordings import schemas
 
     t = int(stamp_ns) if stamp_ns else time.time_ns()
     tmp = path.with_suffix(".mcap.tmp")
@@ -117,39 +115,59 @@ def write_products_mcap(path: Path, capture_id: str, summary: dict[str, Any],
                                     "warnings": json.dumps(summary.get("warnings", {})),
                                     "metrics": json.dumps(summary["metrics"], default=_jsonable),
                                     "software_version": __version__})
-        image_channel = None
-        for key, p in sorted(summary["files"].items()):
-            p = Path(p)
-            if not p.exists() or p.stat().st_size > MAX_ATTACHMENT_BYTES:
-                continue
-            data = p.read_bytes()
-            media = {".png": "image/png", ".json": "application/json", ".ply": "application/ply",
-                     ".csv": "text/csv", ".npy": "application/x-npy"}.get(p.suffix, "application/octet-stream")
-            w.add_attachment(t, t, p.name, media, data)
-            if p.suffix == ".png":
-                if image_channel is None:
-                    sid = register_schema(w, schemas.CompressedImage)
-                    image_channel = {}
-                    image_channel["schema"] = sid
-                if key not in image_channel:
-                    image_channel[key] = w.register_channel(f"/products/{key}", "protobuf", image_channel["schema"])
-                msg = schemas.CompressedImage(timestamp=schemas.stamp(t), frame_id=key, data=data, format="png")
-                w.add_message(image_channel[key], t, msg.SerializeToString(), t)
+        _write_product_files(w, summary["files"], t)
         if clouds:
-            from processing.export import pointcloud_message
-
-            cloud_schema = None
-            for suffix, cloud in sorted(clouds.items()):
-                if len(cloud) == 0:
-                    continue
-                msg = pointcloud_message(cloud, t, frame_id=cloud.frame or "station")
-                if cloud_schema is None:
-                    cloud_schema = register_schema(w, type(msg))
-                ch = w.register_channel(f"/products/cloud/{suffix}", "protobuf", cloud_schema)
-                w.add_message(ch, t, msg.SerializeToString(), t)
+            _write_product_clouds(w, clouds, t)
         w.finish()
     tmp.replace(path)
     return path
+
+
+MEDIA_TYPES = {".png": "image/png", ".json": "application/json", ".ply": "application/ply", ".csv": "text/csv",
+               ".npy": "application/x-npy"}
+
+
+def _write_product_files(w: Any, files: dict[str, Any], t: int) -> None:
+    """Every product file up to :data:`MAX_ATTACHMENT_BYTES` as an attachment; a PNG also as a
+    ``foxglove.CompressedImage`` message on ``/products/<key>``."""
+    from mcap_protobuf.schema import register_schema
+
+    from plantfuse_station.recordings import schemas
+
+    image_schema: int | None = None
+    image_channels: dict[str, int] = {}
+    for key, name in sorted(files.items()):
+        p = Path(name)
+        if not p.exists() or p.stat().st_size > MAX_ATTACHMENT_BYTES:
+            continue
+        data = p.read_bytes()
+        w.add_attachment(t, t, p.name, MEDIA_TYPES.get(p.suffix, "application/octet-stream"), data)
+        if p.suffix != ".png":
+            continue
+        if image_schema is None:
+            image_schema = register_schema(w, schemas.CompressedImage)
+        if key not in image_channels:
+            image_channels[key] = w.register_channel(f"/products/{key}", "protobuf", image_schema)
+        msg = schemas.CompressedImage(timestamp=schemas.stamp(t), frame_id=key, data=data, format="png")
+        w.add_message(image_channels[key], t, msg.SerializeToString(), t)
+
+
+def _write_product_clouds(w: Any, clouds: dict[str, SpectralCloud], t: int) -> None:
+    """Each non-empty cloud as a ``foxglove.PointCloud`` message on ``/products/cloud/<suffix>``,
+    in the frame it names (``station`` when it names none)."""
+    from mcap_protobuf.schema import register_schema
+
+    from processing.export import pointcloud_message
+
+    cloud_schema = None
+    for suffix, cloud in sorted(clouds.items()):
+        if len(cloud) == 0:
+            continue
+        msg = pointcloud_message(cloud, t, frame_id=cloud.frame or "station")
+        if cloud_schema is None:
+            cloud_schema = register_schema(w, type(msg))
+        ch = w.register_channel(f"/products/cloud/{suffix}", "protobuf", cloud_schema)
+        w.add_message(ch, t, msg.SerializeToString(), t)
 
 
 def process_capture(mcap_path: str, out_dir: str | None, stages: list[str] | None = None,
