@@ -80,6 +80,21 @@ class GrabbedFrame:
     trigger_mono_s: float | None = None  # when the host fired its software trigger
 
 
+def _read_user_id(pylon: Any, tlf: Any, d: Any) -> str | None:
+    """A camera's DeviceUserID read from its node map (opened and closed again); None when it
+    cannot be opened (in use by another process) or has no such node."""
+    probe = pylon.InstantCamera(tlf.CreateDevice(d))
+    try:
+        probe.Open()
+        return probe.DeviceUserID.Value
+    except Exception:  # noqa: BLE001 - in use by another process, or no such node
+        return None
+    finally:
+        if probe.IsOpen():
+            probe.Close()
+        probe.DestroyDevice()
+
+
 class PylonGrabber:
     """One pylon camera: open, configure, grab on a thread into a bounded buffer, statistics."""
 
@@ -120,11 +135,8 @@ class PylonGrabber:
         """The device to open: by serial number, or by DeviceUserID (as enumerated, else read
         from each candidate's node map: some transports do not enumerate it), else the first.
         Emulated cameras (device class BaslerCamEmu) only when the config asks for emulation."""
-        if self.cfg.emulation:  # emulated cameras are numbered 0815-0000, 0815-0001, ...
-            m = re.fullmatch(r"0815-(\d{4})", self.cfg.serial_number or "")
-            need = int(m.group(1)) + 1 if m else 1
-            if int(os.environ.get("PYLON_CAMEMU", "0") or 0) < need:
-                os.environ["PYLON_CAMEMU"] = str(need)
+        if self.cfg.emulation:
+            self._enable_emulation()
         tlf = pylon.TlFactory.GetInstance()
         found = list(tlf.EnumerateDevices())
         devices = [d for d in found if (d.GetDeviceClass() == EMULATOR_CLASS) == bool(self.cfg.emulation)]
@@ -137,23 +149,21 @@ class PylonGrabber:
             return tlf.CreateDevice(d)
         if want_uid:
             for d in devices:
-                probe = pylon.InstantCamera(tlf.CreateDevice(d))
-                try:
-                    probe.Open()
-                    uid = probe.DeviceUserID.Value
-                except Exception:  # noqa: BLE001 - in use by another process, or no such node
-                    continue
-                finally:
-                    if probe.IsOpen():
-                        probe.Close()
-                    probe.DestroyDevice()
-                if uid == want_uid:
+                if _read_user_id(pylon, tlf, d) == want_uid:
                     return tlf.CreateDevice(d)
         seen = ", ".join(f"{d.GetModelName()} sn {d.GetSerialNumber()}"
                          + (f" id {d.GetUserDefinedName()!r}" if d.GetUserDefinedName() else "") for d in found)
         what = f"serial number {want_sn}" if want_sn else f"user id {want_uid!r}" if want_uid else "any camera"
         kind = "emulated " if self.cfg.emulation else ""
         raise DeviceDisconnected(self.name, f"no {kind}pylon camera with {what} (found: {seen or 'none'})")
+
+    def _enable_emulation(self) -> None:
+        """Ask pylon for enough emulated cameras (numbered 0815-0000, 0815-0001, ...) to include the
+        configured serial number."""
+        m = re.fullmatch(r"0815-(\d{4})", self.cfg.serial_number or "")
+        need = int(m.group(1)) + 1 if m else 1
+        if int(os.environ.get("PYLON_CAMEMU", "0") or 0) < need:
+            os.environ["PYLON_CAMEMU"] = str(need)
 
     def open_blocking(self) -> None:
         pylon = self._pylon

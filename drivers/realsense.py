@@ -59,6 +59,16 @@ def intrinsics_of(profile) -> tuple[PinholeIntrinsics, dict[str, Any]]:
              "cx": float(i.ppx), "cy": float(i.ppy), "distortion": model, "coeffs": [float(c) for c in i.coeffs]})
 
 
+def _identity(rs: Any, dev: Any) -> dict[str, str]:
+    """What the device says it is: name, serial number, firmware, product line, USB type."""
+    info = {}
+    for key in ("name", "serial_number", "firmware_version", "product_line", "usb_type_descriptor"):
+        field = getattr(rs.camera_info, key, None)
+        if field is not None and dev.supports(field):
+            info[key] = dev.get_info(field)
+    return info
+
+
 class RealSenseSensor(DepthSensor):
     """RGB-D: colour ``intrinsics.width`` x ``height`` (rgb8) and z16 depth aligned to it."""
 
@@ -108,6 +118,28 @@ class RealSenseSensor(DepthSensor):
     def _open_blocking(self) -> None:
         rs = self._rs
         dev = self._device(rs)
+        depth_sensor, dprof, color_sensor, cprof = self._find_streams(rs, dev)
+        self._set_depth_options(rs, depth_sensor)
+        self.color_model = intrinsics_of(cprof)[1]
+        self.depth_model = intrinsics_of(dprof)[1]
+        self.intrinsics = intrinsics_of(cprof)[0]  # the device's calibration replaces the nominal config
+        self.identity = _identity(rs, dev)
+        self._start_streams(rs, depth_sensor, dprof, color_sensor, cprof)
+        self._align = rs.align(rs.stream.color)
+
+        pair = self._pair
+
+        def compose(_frame, src) -> None:
+            src.frame_ready(src.allocate_composite_frame([pair["depth"], pair["color"]]))
+
+        self._compose = rs.processing_block(compose)
+        self._composed = rs.frame_queue(2, True)
+        self._compose.start(self._composed)
+        self._dev = dev
+
+    def _find_streams(self, rs: Any, dev: Any) -> tuple[Any, Any, Any, Any]:
+        """(depth sensor, its z16 profile, colour sensor, its rgb8 profile) at the configured sizes and
+        rate; DeviceFault naming the stream the device does not offer."""
         depth_sensor = color_sensor = None
         dprof = cprof = None
         c = self.cfg
@@ -120,28 +152,29 @@ class RealSenseSensor(DepthSensor):
             if p is not None and color_sensor is None:
                 color_sensor, cprof = s, p
         if dprof is None or cprof is None:
-            raise DeviceFault(self.name, f"the device offers no {'z16 depth ' + str(c.depth_width) + 'x' + str(c.depth_height) if dprof is None else ''}"
-                                         f"{' and no ' if dprof is None and cprof is None else ''}"
-                                         f"{'rgb8 colour ' + str(self.intrinsics.width) + 'x' + str(self.intrinsics.height) if cprof is None else ''}"
-                                         f" stream")
+            missing = []
+            if dprof is None:
+                missing.append(f"z16 depth {c.depth_width}x{c.depth_height}")
+            if cprof is None:
+                missing.append(f"rgb8 colour {self.intrinsics.width}x{self.intrinsics.height}")
+            raise DeviceFault(self.name, f"the device offers no {' and no '.join(missing)} stream")
         assert depth_sensor is not None and color_sensor is not None  # each was found with its profile
+        return depth_sensor, dprof, color_sensor, cprof
+
+    def _set_depth_options(self, rs: Any, depth_sensor: Any) -> None:
+        """Read the depth units and set (where writable) and read back the IR emitter."""
         if depth_sensor.supports(rs.option.depth_units):
             self.depth_scale_m = float(depth_sensor.get_option(rs.option.depth_units))
         if depth_sensor.supports(rs.option.emitter_enabled):
             if not depth_sensor.is_option_read_only(rs.option.emitter_enabled):
-                depth_sensor.set_option(rs.option.emitter_enabled, 1.0 if c.emitter else 0.0)
+                depth_sensor.set_option(rs.option.emitter_enabled, 1.0 if self.cfg.emitter else 0.0)
             self.emitter = float(depth_sensor.get_option(rs.option.emitter_enabled))
-        self.color_model = intrinsics_of(cprof)[1]
-        self.depth_model = intrinsics_of(dprof)[1]
-        self.intrinsics = intrinsics_of(cprof)[0]  # the device's calibration replaces the nominal config
-        info = {}
-        for key in ("name", "serial_number", "firmware_version", "product_line", "usb_type_descriptor"):
-            field = getattr(rs.camera_info, key, None)
-            if field is not None and dev.supports(field):
-                info[key] = dev.get_info(field)
-        self.identity = info
+
+    def _start_streams(self, rs: Any, depth_sensor: Any, dprof: Any, color_sensor: Any, cprof: Any) -> None:
+        """Open and start both streams into their frame queues (one sensor with two streams on
+        some models and in recordings)."""
         qd, qc = rs.frame_queue(QUEUE_FRAMES, True), rs.frame_queue(QUEUE_FRAMES, True)
-        if depth_sensor == color_sensor:  # one sensor, two streams (some models, recordings)
+        if depth_sensor == color_sensor:
             depth_sensor.open([dprof, cprof])
             depth_sensor.start(lambda f: (qd if f.profile.stream_type() == rs.stream.depth else qc).enqueue(f))
             self._sensors = [depth_sensor]
@@ -152,17 +185,6 @@ class RealSenseSensor(DepthSensor):
             color_sensor.start(qc)
             self._sensors = [depth_sensor, color_sensor]
         self._qd, self._qc = qd, qc
-        self._align = rs.align(rs.stream.color)
-
-        pair = self._pair
-
-        def compose(_frame, src) -> None:
-            src.frame_ready(src.allocate_composite_frame([pair["depth"], pair["color"]]))
-
-        self._compose = rs.processing_block(compose)
-        self._composed = rs.frame_queue(2, True)
-        self._compose.start(self._composed)
-        self._dev = dev
 
     async def connect(self, timeout: float = DEFAULT_TIMEOUT_S) -> None:
         self._rs = require_module(self.name, "pyrealsense2", "realsense")

@@ -17,12 +17,14 @@ from __future__ import annotations
 
 import zlib
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
 from drivers.geometry import LineCameraOptics, PinholeIntrinsics, Pose
 
 from .configure import simulation_of
+from .settings import SimulatedStation
 
 __all__ = ["StationTruth", "station_truth"]
 
@@ -98,76 +100,105 @@ def _lens(kind: str, rng: np.random.Generator, on: bool, scale: float) -> tuple[
     return tuple(float(x) for x in d * scale)  # type: ignore[return-value]
 
 
-def station_truth(cfg) -> StationTruth:
-    """The hidden truth of simulated station ``cfg`` (a ``StationConfig``)."""
+def station_truth(cfg: SimulatedStation) -> StationTruth:
+    """The hidden truth of simulated station ``cfg``: every device's nominal pose and optics plus a
+    draw of the mounting errors (one per station, whatever plant it images), where
+    ``simulation.truth`` does not state it. The draws come in a fixed order (line camera, snapshot
+    camera, depth sensor, lamps), each whether or not the truth overrides it."""
     sim = simulation_of(cfg)
-    err, ideal, told = sim.mounting_error, sim.ideal, sim.truth
     # one station keeps its errors whatever plant (``seed``) it images
     mseed = sim.mounting_seed if sim.mounting_seed is not None else zlib.crc32(cfg.station_id.encode())
-    rng = np.random.default_rng([int(mseed) & 0xFFFFFFFF, _STREAM])
-    lens_rng = np.random.default_rng([int(mseed) & 0xFFFFFFFF, _LENS_STREAM])
-    lens = sim.imperfections.lens
+    draws = _Draws(np.random.default_rng([int(mseed) & 0xFFFFFFFF, _STREAM]),
+                   np.random.default_rng([int(mseed) & 0xFFFFFFFF, _LENS_STREAM]), sim.mounting_error, sim.ideal,
+                   sim.imperfections.lens)
+    told = sim.truth
     d = cfg.devices
-
     line_pose = line_optics = None
     line_k = (0.0, 0.0)
     if d.line_camera is not None:
-        lc = d.line_camera
-        pose = _perturbed_pose(lc.pose, rng, err, ideal)
-        df, dc = rng.standard_normal(), rng.standard_normal()
-        f = lc.optics.focal_length_px
-        c = lc.optics.principal_point_px
-        if not ideal:
-            f *= 1.0 + np.clip(err.focal_fraction * df, -2 * err.focal_fraction, 2 * err.focal_fraction)
-            c += err.principal_point_px * dc
-        if told.line_camera.pose is not None:
-            pose = told.line_camera.pose.to_pose()
-        if told.line_camera.optics is not None:
-            f, c = told.line_camera.optics.focal_length_px, told.line_camera.optics.principal_point_px
-        dk = lens_rng.standard_normal(2)
-        lk = (0.0, 0.0)
-        if lens.line_camera and not ideal:
-            lk = (float(TYPICAL_LINE_LENS[0] * (1 + 0.1 * np.clip(dk[0], -2, 2)) * lens.scale),
-                  float(TYPICAL_LINE_LENS[1] * lens.scale))
-        if told.line_camera.distortion is not None:
-            lk = tuple(float(x) for x in told.line_camera.distortion)  # type: ignore[assignment]
-        line_pose, line_optics = pose, LineCameraOptics(lc.pixels, float(f), float(c), lk[0], lk[1])
-        line_k = lk
-
+        line_pose, line_optics = _true_line_camera(d.line_camera, told.line_camera, draws)
+        line_k = (line_optics.k1, line_optics.k2)
     snap_pose = snap_intr = None
     if d.snapshot_camera is not None:
-        sc = d.snapshot_camera
-        snap_pose = _perturbed_pose(sc.pose, rng, err, ideal)
-        snap_intr = _perturbed_intrinsics(sc.intrinsics.to_intrinsics(), rng, err, ideal)
-        if told.snapshot_camera.pose is not None:
-            snap_pose = told.snapshot_camera.pose.to_pose()
-        if told.snapshot_camera.intrinsics is not None:
-            snap_intr = told.snapshot_camera.intrinsics.to_intrinsics()
-        dist = _lens("snapshot", lens_rng, lens.snapshot and not ideal, lens.scale)
-        if told.snapshot_camera.distortion is not None:
-            dist = told.snapshot_camera.distortion
-        snap_intr = snap_intr.with_distortion(dist)
+        snap_pose, snap_intr = _true_snapshot_camera(d.snapshot_camera, told.snapshot_camera, draws)
+    depth_pose, depth_intr = _true_depth(d.depth, told.depth, draws)
+    lamps = _true_lamps(d.lights, told.lights, draws)
+    return StationTruth(line_pose, line_optics, snap_pose, snap_intr, depth_pose, depth_intr, lamps, line_k)
 
-    # the depth sensor's intrinsics are its factory calibration, which it reports with every frame
-    # (accurate): only its mounting is uncertain
-    depth_pose = _perturbed_pose(d.depth.pose, rng, err, ideal)
-    if told.depth.pose is not None:
-        depth_pose = told.depth.pose.to_pose()
-    depth_intr = (told.depth.intrinsics or d.depth.intrinsics).to_intrinsics()
-    kind = "tof" if d.depth.kind in ("sim_tof", "kinect_v2") else "rgbd"
-    dist = _lens(kind, lens_rng, lens.depth and not ideal, lens.scale)
-    if told.depth.distortion is not None:
-        dist = told.depth.distortion
-    depth_intr = depth_intr.with_distortion(dist)
 
+@dataclass
+class _Draws:
+    """The random streams of a station's truth (mounting, lenses) and what they are drawn for."""
+
+    rng: np.random.Generator
+    lens_rng: np.random.Generator
+    err: Any  # MountingErrors
+    ideal: bool
+    lens: Any  # LensImperfections
+
+
+def _true_line_camera(lc: Any, told: Any, dr: _Draws) -> tuple[Pose, LineCameraOptics]:
+    """The line camera's true pose and optics (focal length, principal point, across-track lens)."""
+    err = dr.err
+    pose = _perturbed_pose(lc.pose, dr.rng, err, dr.ideal)
+    df, dc = dr.rng.standard_normal(), dr.rng.standard_normal()
+    f = lc.optics.focal_length_px
+    c = lc.optics.principal_point_px
+    if not dr.ideal:
+        f *= 1.0 + np.clip(err.focal_fraction * df, -2 * err.focal_fraction, 2 * err.focal_fraction)
+        c += err.principal_point_px * dc
+    if told.pose is not None:
+        pose = told.pose.to_pose()
+    if told.optics is not None:
+        f, c = told.optics.focal_length_px, told.optics.principal_point_px
+    dk = dr.lens_rng.standard_normal(2)
+    lk = (0.0, 0.0)
+    if dr.lens.line_camera and not dr.ideal:
+        lk = (float(TYPICAL_LINE_LENS[0] * (1 + 0.1 * np.clip(dk[0], -2, 2)) * dr.lens.scale),
+              float(TYPICAL_LINE_LENS[1] * dr.lens.scale))
+    if told.distortion is not None:
+        lk = tuple(float(x) for x in told.distortion)  # type: ignore[assignment]
+    return pose, LineCameraOptics(lc.pixels, float(f), float(c), lk[0], lk[1])
+
+
+def _true_snapshot_camera(sc: Any, told: Any, dr: _Draws) -> tuple[Pose, PinholeIntrinsics]:
+    """The snapshot camera's true pose and intrinsics, with its lens distortion."""
+    pose = _perturbed_pose(sc.pose, dr.rng, dr.err, dr.ideal)
+    intr = _perturbed_intrinsics(sc.intrinsics.to_intrinsics(), dr.rng, dr.err, dr.ideal)
+    if told.pose is not None:
+        pose = told.pose.to_pose()
+    if told.intrinsics is not None:
+        intr = told.intrinsics.to_intrinsics()
+    dist = _lens("snapshot", dr.lens_rng, dr.lens.snapshot and not dr.ideal, dr.lens.scale)
+    if told.distortion is not None:
+        dist = told.distortion
+    return pose, intr.with_distortion(dist)
+
+
+def _true_depth(dc: Any, told: Any, dr: _Draws) -> tuple[Pose, PinholeIntrinsics]:
+    """The depth sensor's true pose and intrinsics. Its intrinsics are its factory calibration,
+    which it reports with every frame (accurate): only its mounting is uncertain."""
+    pose = _perturbed_pose(dc.pose, dr.rng, dr.err, dr.ideal)
+    if told.pose is not None:
+        pose = told.pose.to_pose()
+    intr = (told.intrinsics or dc.intrinsics).to_intrinsics()
+    kind = "tof" if dc.kind in ("sim_tof", "kinect_v2") else "rgbd"
+    dist = _lens(kind, dr.lens_rng, dr.lens.depth and not dr.ideal, dr.lens.scale)
+    if told.distortion is not None:
+        dist = told.distortion
+    return pose, intr.with_distortion(dist)
+
+
+def _true_lamps(lights: Any, told: dict[str, Any], dr: _Draws) -> dict[str, np.ndarray]:
+    """Each lamp's true filament position; a lamp the truth names but the station lacks is an error."""
     lamps: dict[str, np.ndarray] = {}
-    for light in d.lights:
-        dl = rng.standard_normal(3)
-        pos = np.asarray(light.position_mm, float) + (0.0 if ideal else err.lamp_position_mm * dl)
-        if light.name in told.lights:
-            pos = np.asarray(told.lights[light.name], float)
+    for light in lights:
+        dl = dr.rng.standard_normal(3)
+        pos = np.asarray(light.position_mm, float) + (0.0 if dr.ideal else dr.err.lamp_position_mm * dl)
+        if light.name in told:
+            pos = np.asarray(told[light.name], float)
         lamps[light.name] = pos
-    unknown = sorted(set(told.lights) - set(lamps))
+    unknown = sorted(set(told) - set(lamps))
     if unknown:
         raise ValueError(f"simulation.truth.lights names lamps the station does not have: {unknown}")
-    return StationTruth(line_pose, line_optics, snap_pose, snap_intr, depth_pose, depth_intr, lamps, line_k)
+    return lamps

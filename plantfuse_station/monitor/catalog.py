@@ -166,6 +166,37 @@ def _read_mcap_meta(path: Path) -> dict[str, dict[str, str]]:
     return out
 
 
+def _read_outcome(info: CaptureInfo, record: dict[str, Any]) -> None:
+    """A capture file's outcome metadata (its ``json`` document, else its ``outcome`` field)."""
+    try:
+        o = json.loads(record.get("json", "{}"))
+    except ValueError:
+        o = {}
+    info.outcome = str(o.get("outcome", record.get("outcome", "unknown")))
+    info.reason = str(o.get("reason", ""))
+    info.ended_ns = int(o.get("ended_ns") or 0)
+    info.started_ns = int(o.get("started_ns") or info.started_ns)
+    info.warnings = [str(w) for w in o.get("warnings", [])]
+    info.safe_errors = [str(w) for w in o.get("safe_errors", [])]
+    info.lines_recorded = int(o.get("lines_recorded", 0))
+    info.lines_lost = int(o.get("lines_lost", 0))
+    info.plant_id = info.plant_id or str(o.get("plant_id", ""))
+
+
+def _read_manifest(info: CaptureInfo, path: Path) -> None:
+    """``products.json``: the stages' errors and warnings, the metrics, whether the products are
+    partial; nothing when it is missing or unreadable."""
+    try:
+        doc = json.loads(path.read_text())
+        info.processing_errors = dict(doc.get("errors", {}))
+        info.processing_warnings = {k: list(v) for k, v in doc.get("warnings", {}).items()}
+        info.metrics = dict(doc.get("metrics", {}))
+        done = doc.get("completeness") or {}
+        info.partial = str(done.get("reason") or "partial") if done.get("partial") else ""
+    except (OSError, ValueError):
+        pass
+
+
 class Catalog:
     """The captures in ``root`` (newest first), re-read only when their files change."""
 
@@ -235,45 +266,29 @@ class Catalog:
         info = CaptureInfo(capture_id=mcap.stem, plant_id=cap.get("plant_id", ""), mcap=self.rel(mcap))
         info.started_ns = int(cap.get("started_ns") or 0)
         if "outcome" in meta:
-            try:
-                o = json.loads(meta["outcome"].get("json", "{}"))
-            except ValueError:
-                o = {}
-            info.outcome = str(o.get("outcome", meta["outcome"].get("outcome", "unknown")))
-            info.reason = str(o.get("reason", ""))
-            info.ended_ns = int(o.get("ended_ns") or 0)
-            info.started_ns = int(o.get("started_ns") or info.started_ns)
-            info.warnings = [str(w) for w in o.get("warnings", [])]
-            info.safe_errors = [str(w) for w in o.get("safe_errors", [])]
-            info.lines_recorded = int(o.get("lines_recorded", 0))
-            info.lines_lost = int(o.get("lines_lost", 0))
-            info.plant_id = info.plant_id or str(o.get("plant_id", ""))
+            _read_outcome(info, meta["outcome"])
         elif not info.started_ns:
             info.outcome = "recording"
         info.downloads.append(("MCAP", info.mcap))
         if prod.is_dir() and not prod.is_symlink():
-            info.products = self.rel(prod)
-            pj = prod / "products.json"
-            try:
-                doc = json.loads(pj.read_text())
-                info.processing_errors = dict(doc.get("errors", {}))
-                info.processing_warnings = {k: list(v) for k, v in doc.get("warnings", {}).items()}
-                info.metrics = dict(doc.get("metrics", {}))
-                done = doc.get("completeness") or {}
-                info.partial = str(done.get("reason") or "partial") if done.get("partial") else ""
-            except (OSError, ValueError):
-                pass
-            for f in sorted(prod.iterdir()):
-                if f.is_symlink() or not f.is_file():
-                    continue
-                rel = self.rel(f)
-                if f.suffix.lower() in IMAGE_SUFFIXES:
-                    info.images.append(rel)
-                elif f.suffix.lower() in (".ply", ".hdr", ".img", ".raw", ".csv"):
-                    info.downloads.append((DOWNLOAD_KINDS[f.suffix.lower()], rel))
-            info.images.sort(key=_picture_rank)
-            self._load_traits(info, prod)
+            self._load_products(info, prod)
         return info
+
+    def _load_products(self, info: CaptureInfo, prod: Path) -> None:
+        """The products folder: its manifest (errors, warnings, metrics, completeness), its
+        pictures and downloads, and its traits."""
+        info.products = self.rel(prod)
+        _read_manifest(info, prod / "products.json")
+        for f in sorted(prod.iterdir()):
+            if f.is_symlink() or not f.is_file():
+                continue
+            rel = self.rel(f)
+            if f.suffix.lower() in IMAGE_SUFFIXES:
+                info.images.append(rel)
+            elif f.suffix.lower() in (".ply", ".hdr", ".img", ".raw", ".csv"):
+                info.downloads.append((DOWNLOAD_KINDS[f.suffix.lower()], rel))
+        info.images.sort(key=_picture_rank)
+        self._load_traits(info, prod)
 
     def _load_traits(self, info: CaptureInfo, prod: Path) -> None:
         def num(v: Any) -> float:
