@@ -503,70 +503,96 @@ def identify(lat: Lattice, gauge: Gauge, travel_per_step: np.ndarray | None = No
     results = []
     G = np.column_stack([lat.g1, lat.g2])  # (row, col) of a unit step in a and b
     for T in D4:
-        # image direction of gauge +x and +y: (a, b) = T^-1 (i, j)
-        Ti = np.linalg.inv(T)
-        ex, ey = G @ Ti[:, 0], G @ Ti[:, 1]
-        if travel_per_step is not None:
-            along_y = float(np.asarray(travel_per_step, float) @ Ti[:, 1])
-            if abs(along_y / gauge.square_mm - 1.0) > travel_tolerance:
-                continue
-        if proper is not None:
-            det = ex[1] * ey[0] - ex[0] * ey[1]  # (col, row) determinant
-            if (det < 0) != proper:
-                continue
+        if not _orientation_allowed(T, G, gauge, travel_per_step, travel_tolerance, proper):
+            continue
         rcs, ijs, planes, total, notes = [], [], [], 0, []
         for c in comps:
-            sel = lat.component == c
-            ab, pol = lat.ab[sel], lat.polarity[sel]
-            score, off, runner = _place(gauge, T, ab, pol)
+            placed = _place_component(lat, gauge, T, lat.component == c, min_component, notes)
             # the orientation is judged by how well every component fits, placed or not
-            total += max(score, 0)
-            if score <= 0 or runner >= score:
-                trimmed = _trim_and_place(gauge, T, ab, pol)
-                if trimmed is None:
-                    notes.append(f"component of {sel.sum()} corners could not be placed unambiguously")
-                    continue
-                keep, score, off = trimmed
-                notes.append(f"component of {sel.sum()} corners placed without its {int((~keep).sum())} outermost "
-                             "corners (linked across the cuboid's edge)")
-                sel = sel.copy()
-                sel[np.flatnonzero(sel)[~keep]] = False
-                ab, pol = lat.ab[sel], lat.polarity[sel]
-            ij = ab @ T.T + off
-            plane = gauge.plane_of(ij)
-            # a component that spans both planes was linked across the cuboid's edge, where
-            # parallax may shift one plane by a square: place each plane's part on its own
-            for p in (0, 1):
-                part = plane == p
-                if part.sum() >= min_component:
-                    s_p, off_p, run_p = _place(gauge, T, ab[part], pol[part], only_plane=p)
-                    if s_p > run_p and (off_p != off).any():
-                        ij[part] = ab[part] @ T.T + off_p
-                        notes.append(f"{part.sum()} corners of plane {p} re-placed by {(off_p - off).tolist()}")
-            plane = gauge.plane_of(ij)
-            good = (plane >= 0) & (_expected_polarity(T, ij) == pol)
-            rcs.append(lat.rc[sel][good])
-            ijs.append(ij[good])
-            planes.append(plane[good])
+            total += max(placed[0], 0)
+            if placed[1] is None:
+                continue
+            _, rc, ij, plane = placed
+            rcs.append(rc)
+            ijs.append(ij)
+            planes.append(plane)
         if not rcs:
             continue
         results.append(GaugeCorners(np.concatenate(rcs), np.concatenate(ijs), np.concatenate(planes), T,
                                     float(total), lat.spacing_px, notes))
     if not results:
-        if travel_per_step is not None:
-            a, b = (float(t) for t in travel_per_step)
-            raise CalibrationError(
-                "the chessboard corners could not be matched to the gauge in any orientation whose gauge y "
-                f"is the stage travel: one lattice step is {a:.2f} mm and {b:.2f} mm of travel along the two "
-                f"lattice directions, and neither is one {gauge.square_mm:g} mm square (is the gauge's square "
-                "size right, and the camera turned less than ~40 deg about the vertical?)")
-        raise CalibrationError("the chessboard corners could not be matched to the gauge in any orientation")
+        raise _no_orientation(gauge, travel_per_step)
     results.sort(key=lambda r: -r.score)
     top = results[0].score
     best = [r for r in results if r.score >= top - 1e-9]
     for r in best:
         _dedupe(r)
     return best
+
+
+def _orientation_allowed(T: np.ndarray, G: np.ndarray, gauge: Gauge, travel_per_step: np.ndarray | None,
+                         travel_tolerance: float, proper: bool | None) -> bool:
+    """Whether gauge orientation ``T`` agrees with the stage travel (one gauge square along +y is
+    one square of travel, forward) and with the view's handedness, where those are known."""
+    # image direction of gauge +x and +y: (a, b) = T^-1 (i, j)
+    Ti = np.linalg.inv(T)
+    ex, ey = G @ Ti[:, 0], G @ Ti[:, 1]
+    if travel_per_step is not None:
+        along_y = float(np.asarray(travel_per_step, float) @ Ti[:, 1])
+        if abs(along_y / gauge.square_mm - 1.0) > travel_tolerance:
+            return False
+    if proper is not None:
+        det = ex[1] * ey[0] - ex[0] * ey[1]  # (col, row) determinant
+        if (det < 0) != proper:
+            return False
+    return True
+
+
+def _place_component(lat: Lattice, gauge: Gauge, T: np.ndarray, sel: np.ndarray, min_component: int,
+                     notes: list[str]) -> tuple[float, np.ndarray | None, np.ndarray | None, np.ndarray | None]:
+    """One lattice component (``sel``) placed in the gauge in orientation ``T``: (its placement
+    score, and the image (row, col), gauge (i, j) and plane of its corners that fit, or Nones when
+    it cannot be placed unambiguously). What was trimmed or re-placed is added to ``notes``."""
+    ab, pol = lat.ab[sel], lat.polarity[sel]
+    score, off, runner = _place(gauge, T, ab, pol)
+    first_score = score
+    if score <= 0 or runner >= score:
+        trimmed = _trim_and_place(gauge, T, ab, pol)
+        if trimmed is None:
+            notes.append(f"component of {sel.sum()} corners could not be placed unambiguously")
+            return first_score, None, None, None
+        keep, score, off = trimmed
+        notes.append(f"component of {sel.sum()} corners placed without its {int((~keep).sum())} outermost "
+                     "corners (linked across the cuboid's edge)")
+        sel = sel.copy()
+        sel[np.flatnonzero(sel)[~keep]] = False
+        ab, pol = lat.ab[sel], lat.polarity[sel]
+    ij = ab @ T.T + off
+    plane = gauge.plane_of(ij)
+    # a component that spans both planes was linked across the cuboid's edge, where
+    # parallax may shift one plane by a square: place each plane's part on its own
+    for p in (0, 1):
+        part = plane == p
+        if part.sum() >= min_component:
+            s_p, off_p, run_p = _place(gauge, T, ab[part], pol[part], only_plane=p)
+            if s_p > run_p and (off_p != off).any():
+                ij[part] = ab[part] @ T.T + off_p
+                notes.append(f"{part.sum()} corners of plane {p} re-placed by {(off_p - off).tolist()}")
+    plane = gauge.plane_of(ij)
+    good = (plane >= 0) & (_expected_polarity(T, ij) == pol)
+    return first_score, lat.rc[sel][good], ij[good], plane[good]
+
+
+def _no_orientation(gauge: Gauge, travel_per_step: np.ndarray | None) -> CalibrationError:
+    """The error when no orientation explains the corners (with the travel it was held to)."""
+    if travel_per_step is not None:
+        a, b = (float(t) for t in travel_per_step)
+        return CalibrationError(
+            "the chessboard corners could not be matched to the gauge in any orientation whose gauge y "
+            f"is the stage travel: one lattice step is {a:.2f} mm and {b:.2f} mm of travel along the two "
+            f"lattice directions, and neither is one {gauge.square_mm:g} mm square (is the gauge's square "
+            "size right, and the camera turned less than ~40 deg about the vertical?)")
+    return CalibrationError("the chessboard corners could not be matched to the gauge in any orientation")
 
 
 def _trim_and_place(gauge: Gauge, T: np.ndarray, ab: np.ndarray, pol: np.ndarray, min_left: int = 6

@@ -318,6 +318,75 @@ def _minmax(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return a.min(0), a.max(0)
 
 
+def _fit(net: nn.Module, train: tuple[np.ndarray, np.ndarray], val: tuple[np.ndarray, np.ndarray], seed: int,
+         max_epochs: int, patience: int, batch_size: int, lr: float) -> tuple[float, int, int]:
+    """Adam on the mean squared error in mini-batches (learning rate halved on a validation
+    plateau), stopped ``patience`` epochs after the validation MSE last improved; ``net`` is left
+    with its best epoch's weights. Returns (best validation MSE, best epoch, epochs run)."""
+    gen = torch.Generator().manual_seed(seed)
+    opt = torch.optim.Adam(net.parameters(), lr=lr)
+    sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, factor=0.5, patience=max(2, patience // 3))
+    xt, yt = torch.from_numpy(train[0]), torch.from_numpy(train[1])
+    xv, yv = torch.from_numpy(val[0]), torch.from_numpy(val[1])
+    best, best_state, best_epoch, since = np.inf, None, 0, 0
+    epochs = 0
+    for epoch in range(max_epochs):
+        epochs += 1
+        net.train()
+        perm = torch.randperm(len(xt), generator=gen)
+        for s in range(0, len(perm), batch_size):
+            b = perm[s:s + batch_size]
+            opt.zero_grad(set_to_none=True)
+            loss = torch.mean((net(xt[b]) - yt[b]) ** 2)
+            loss.backward()
+            opt.step()
+        net.eval()
+        with torch.inference_mode():
+            v = float(torch.mean((net(xv) - yv) ** 2))
+        sched.step(v)
+        if v < best * (1 - 1e-4):
+            best, best_epoch, since = v, epoch, 0
+            best_state = {k: t.detach().clone() for k, t in net.state_dict().items()}
+        else:
+            since += 1
+            if since >= patience:
+                break
+    assert best_state is not None
+    net.load_state_dict(best_state)
+    net.eval()
+    return float(best), best_epoch, epochs
+
+
+def _predict(net: nn.Module, xn: np.ndarray) -> np.ndarray:
+    with torch.inference_mode():
+        return net(torch.from_numpy(xn)).numpy().astype(float)
+
+
+def _split_metrics(net: nn.Module, xn: np.ndarray, yn: np.ndarray, rate: np.ndarray, ys: np.ndarray,
+                   y_min: np.ndarray) -> dict[str, Any]:
+    """R^2 and RMSE per band on one split, normalised and in DN/ms."""
+    p_n = _predict(net, xn)
+    r2, rmse_n = r2_rmse(yn.astype(float), p_n)
+    _, rmse = r2_rmse(rate, p_n * ys + y_min)
+    return {"r2_per_band": r2.tolist(), "rmse_per_band": rmse.tolist(), "rmse_norm_per_band": rmse_n.tolist(),
+            "r2_mean": float(np.nanmean(r2)), "rmse_norm_mean": float(np.mean(rmse_n)), "rmse_unit": "DN/ms"}
+
+
+def _permutation_importance(net: nn.Module, xva: np.ndarray, yva: np.ndarray, rng: np.random.Generator
+                            ) -> np.ndarray:
+    """Per feature, how much the validation MSE grows when that feature's column is shuffled (>= 0)."""
+    base = float(np.mean((_predict(net, xva) - yva) ** 2))
+    imp = np.zeros(xva.shape[1])
+    xva = xva.copy()
+    for j in range(xva.shape[1]):
+        col = xva[:, j].copy()
+        xva[:, j] = col[rng.permutation(len(col))]
+        with torch.inference_mode():
+            imp[j] = float(torch.mean((net(torch.from_numpy(xva)) - torch.from_numpy(yva)) ** 2)) - base
+        xva[:, j] = col
+    return np.clip(imp, 0.0, None)
+
+
 def train_reference_model(ds: ReferenceDataset, station_id: str = "", hidden: int = 20, seed: int = 0,
                           max_epochs: int = 300, patience: int = 20, batch_size: int = 2048, lr: float = 3e-3,
                           columns: list[int] | None = None, max_train_samples: int | None = None,
@@ -352,67 +421,19 @@ def train_reference_model(ds: ReferenceDataset, station_id: str = "", hidden: in
     torch.set_num_threads(max(1, threads))
     try:
         torch.manual_seed(seed)
-        gen = torch.Generator().manual_seed(seed)
         net = _MLP(len(names), hidden, rate.shape[1])
-        opt = torch.optim.Adam(net.parameters(), lr=lr)
-        sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, factor=0.5, patience=max(2, patience // 3))
-        xt, yt = torch.from_numpy(xn[tr]), torch.from_numpy(yn[tr])
-        xv, yv = torch.from_numpy(xn[va]), torch.from_numpy(yn[va])
-        best, best_state, best_epoch, since = np.inf, None, 0, 0
-        history = []
-        for epoch in range(max_epochs):
-            net.train()
-            perm = torch.randperm(len(xt), generator=gen)
-            for s in range(0, len(perm), batch_size):
-                b = perm[s:s + batch_size]
-                opt.zero_grad(set_to_none=True)
-                loss = torch.mean((net(xt[b]) - yt[b]) ** 2)
-                loss.backward()
-                opt.step()
-            net.eval()
-            with torch.inference_mode():
-                v = float(torch.mean((net(xv) - yv) ** 2))
-            history.append(v)
-            sched.step(v)
-            if v < best * (1 - 1e-4):
-                best, best_epoch, since = v, epoch, 0
-                best_state = {k: t.detach().clone() for k, t in net.state_dict().items()}
-            else:
-                since += 1
-                if since >= patience:
-                    break
-        assert best_state is not None
-        net.load_state_dict(best_state)
-        net.eval()
-
-        def pred(idx: np.ndarray) -> np.ndarray:
-            with torch.inference_mode():
-                return net(torch.from_numpy(xn[idx])).numpy().astype(float)
-
-        metrics: dict[str, Any] = {"epochs": len(history), "best_epoch": best_epoch, "best_val_mse_norm": best,
+        best, best_epoch, epochs = _fit(net, (xn[tr], yn[tr]), (xn[va], yn[va]), seed, max_epochs, patience,
+                                        batch_size, lr)
+        metrics: dict[str, Any] = {"epochs": epochs, "best_epoch": best_epoch, "best_val_mse_norm": best,
                                    "split": "rig position" if groups is not None and len(np.unique(groups)) >= 3
                                    else "sample",
                                    "samples": {"train": int(len(tr)), "validation": int(len(va)), "test": int(len(te))}}
         for name, idx in (("validation", va), ("test", te)):
-            p_n = pred(idx)
-            r2, rmse_n = r2_rmse(yn[idx].astype(float), p_n)
-            _, rmse = r2_rmse(rate[idx], p_n * ys + y_min)
-            metrics[name] = {"r2_per_band": r2.tolist(), "rmse_per_band": rmse.tolist(),
-                             "rmse_norm_per_band": rmse_n.tolist(), "r2_mean": float(np.nanmean(r2)),
-                             "rmse_norm_mean": float(np.mean(rmse_n)), "rmse_unit": "DN/ms"}
+            metrics[name] = _split_metrics(net, xn[idx], yn[idx], rate[idx], ys, y_min)
         if groups is not None:
             metrics["test_positions"] = sorted(int(g) for g in np.unique(groups[te]))
         # permutation importance on the validation set: weights for the search-based method
-        base = float(np.mean((pred(va) - yn[va]) ** 2))
-        imp = np.zeros(len(names))
-        xva = xn[va].copy()
-        for j in range(len(names)):
-            col = xva[:, j].copy()
-            xva[:, j] = col[rng.permutation(len(col))]
-            with torch.inference_mode():
-                imp[j] = float(torch.mean((net(torch.from_numpy(xva)) - torch.from_numpy(yn[va])) ** 2)) - base
-            xva[:, j] = col
-        imp = np.clip(imp, 0.0, None)
+        imp = _permutation_importance(net, xn[va], yn[va], rng)
         weights = imp / imp.max() if imp.max() > 0 else np.ones(len(names))
         metrics["permutation_importance"] = dict(zip(names, imp.tolist()))
         state = {k: t.detach().clone() for k, t in net.state_dict().items()}
