@@ -67,74 +67,51 @@ def _rel(path: Any, base: Path | None) -> str:
 
 def format_capture_result(res: dict[str, Any], list_products: bool = False) -> list[str]:
     """The lines ``plantfuse capture`` prints for a result (:meth:`CaptureResult.to_dict`)."""
-    files: dict[str, Any] = res.get("product_files", {}) or {}
-    base = Path(res["products_dir"]) if res.get("products_dir") else None
-    rows = _acquisition_rows(res["outcome"])
-    rows += _processing_rows(res, len(files))
-    if res.get("mcap_path"):
-        rows.append(f"  MCAP:      {res['mcap_path']}")
-    if base is not None:
-        rows.append(f"  products:  {base}")
-    rows += _product_list_rows(res, files) if list_products else _products_to_open_rows(files, base)
-    rows += _stage_problem_rows(res, base)
-    return rows
-
-
-def _acquisition_rows(o: dict[str, Any]) -> list[str]:
-    """The acquisition's outcome (phase and reason when it stopped), its counts, the devices that
-    were missing, its warnings and any safety problem."""
+    o = res["outcome"]
+    rows: list[str] = []
     where = f" in phase {o['phase']}" if o.get("phase") and o["outcome"] in ("aborted", "failed") else ""
     counts = _counts(o) if o["outcome"] != "refused" else ""
     head = f"capture {o['capture_id'] or '-'}: acquisition {o['outcome']}{where}" + (
         f" ({o['reason']})" if o["reason"] else "")
     if counts and o["outcome"] in ("aborted", "failed", "incomplete") and o.get("views_expected"):
         head += f"; {counts.removeprefix('views: ')}"  # an aborted snapshot capture says what it kept
-    rows = [head]
+    rows.append(head)
     if counts:
         rows.append(f"  {counts}")
-    rows += [f"  device {name}: {why}" for name, why in sorted(o.get("devices_unavailable", {}).items())]
-    rows += [f"  warning: {w}" for w in o.get("warnings", [])]
-    rows += [f"  SAFETY: {problem}" for problem in o.get("safe_errors", [])]
-    return rows
-
-
-def _processing_rows(res: dict[str, Any], n_files: int) -> list[str]:
-    """One line on the processing (unless none was requested): its outcome, failed stages, what
-    aborted it, the number of product files and stage warnings."""
+    for name, why in sorted(o.get("devices_unavailable", {}).items()):
+        rows.append(f"  device {name}: {why}")
+    for w in o.get("warnings", []):
+        rows.append(f"  warning: {w}")
+    for problem in o.get("safe_errors", []):
+        rows.append(f"  SAFETY: {problem}")
+    files: dict[str, Any] = res.get("product_files", {}) or {}
     processing = res.get("processing_outcome", "")
-    if not processing or processing == "not requested":
-        return []
-    failed = sorted(res.get("processing_errors", {}))
-    nwarn = sum(len(v) for v in (res.get("processing_warnings") or {}).values())
-    return [f"  processing: {processing}" + (f" ({', '.join(failed)} failed)" if failed else "")
-            + (f" ({res['processing_aborted']})" if res.get("processing_aborted") else "")
-            + f"; {n_files} product files" + (f", {nwarn} stage warning(s)" if nwarn else "")]
-
-
-def _product_list_rows(res: dict[str, Any], files: dict[str, Any]) -> list[str]:
-    """``--list-products``: every product file by key, and the products MCAP."""
-    rows = [f"    {key}: {path}" for key, path in sorted(files.items())]
-    if res.get("products_mcap"):
-        rows.append(f"    products MCAP: {res['products_mcap']}")
-    return rows
-
-
-def _products_to_open_rows(files: dict[str, Any], base: Path | None) -> list[str]:
-    """The main data files and the pictures worth opening first (relative to the products folder)."""
-    if not files:
-        return []
-    rows = [f"    {what}: {_rel(files[key], base)}" for key, what in DATA_KEYS if key in files]
-    pictures = pictures_worth_opening(files)
-    if pictures:
-        rows.append("  open first:")
-        rows.extend(f"    {_rel(p, base)}" for p in pictures)
-    rows.append(f"  (all {len(files)} product files: --list-products)")
-    return rows
-
-
-def _stage_problem_rows(res: dict[str, Any], base: Path | None) -> list[str]:
-    """Every failed stage (first line of its error), every stage warning, and where the tracebacks are."""
-    rows = [f"  stage {stage} failed: {_one_line(err)}" for stage, err in sorted(res.get("processing_errors", {}).items())]
+    if processing and processing != "not requested":
+        failed = sorted(res.get("processing_errors", {}))
+        nwarn = sum(len(v) for v in (res.get("processing_warnings") or {}).values())
+        rows.append(f"  processing: {processing}" + (f" ({', '.join(failed)} failed)" if failed else "")
+                    + (f" ({res['processing_aborted']})" if res.get("processing_aborted") else "")
+                    + f"; {len(files)} product files" + (f", {nwarn} stage warning(s)" if nwarn else ""))
+    if res.get("mcap_path"):
+        rows.append(f"  MCAP:      {res['mcap_path']}")
+    base = Path(res["products_dir"]) if res.get("products_dir") else None
+    if base is not None:
+        rows.append(f"  products:  {base}")
+    if list_products:
+        rows.extend(f"    {key}: {path}" for key, path in sorted(files.items()))
+        if res.get("products_mcap"):
+            rows.append(f"    products MCAP: {res['products_mcap']}")
+    elif files:
+        for key, what in DATA_KEYS:
+            if key in files:
+                rows.append(f"    {what}: {_rel(files[key], base)}")
+        pictures = pictures_worth_opening(files)
+        if pictures:
+            rows.append("  open first:")
+            rows.extend(f"    {_rel(p, base)}" for p in pictures)
+        rows.append(f"  (all {len(files)} product files: --list-products)")
+    for stage, err in sorted(res.get("processing_errors", {}).items()):
+        rows.append(f"  stage {stage} failed: {_one_line(err)}")
     for stage, msgs in sorted((res.get("processing_warnings") or {}).items()):
         rows.extend(f"  stage {stage} warning: {msg}" for msg in msgs)
     if base is not None and res.get("processing_errors"):
