@@ -21,7 +21,7 @@ from calibration.model import PushbroomCalibration
 from drivers.sim.truth import station_truth
 from plantfuse_station.commands.calibrate import calibrate_inputs, gauge_station
 from plantfuse_station.config import load_station
-from plantfuse_station.acquisition.station import simulated_gauge_capture
+from plantfuse_station.acquisition.station import simulated_gauge_capture as simulate_gauge_capture
 
 CONFIG = Path(__file__).resolve().parents[1] / "configs" / "pushbroom.sim.yaml"
 
@@ -76,14 +76,14 @@ def run(quick: bool = False, smoke: bool = False) -> list[Figure]:
     # what the averaging buys
     noises = [(0.0, 20), (1.5, 20)] if quick else [(0.0, 20), (0.75, 20), (1.5, 20), (3.0, 20), (1.5, 1), (6.0, 1)]
     t0 = time.perf_counter()
-    scan = simulated_gauge_capture(_with(base, bands=bands, noise=0.0))
+    scan = simulate_gauge_capture(_with(base, bands=bands, noise=0.0))
     figs = [Figure("sim_gauge_capture_seconds", time.perf_counter() - t0, "s"),
             Figure("cube_bands", float(bands))]
     cam_t, dep_t, d2c_t, f_t = _truth(base)
     true_cal = _true_calibration(base)
     for noise, frames in noises:
         cfg = _with(base, bands=bands, noise=noise)
-        depth_only = simulated_gauge_capture(_with(base, bands=4, noise=noise), depth_frames=frames)
+        depth_only = simulate_gauge_capture(_with(base, bands=4, noise=noise), depth_frames=frames)
         scan.depth = depth_only.depth
         tag = f"noise{noise:g}mm" + ("" if frames == 20 else f"_{frames}frame")
         t1 = time.perf_counter()

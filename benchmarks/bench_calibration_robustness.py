@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.common import Figure
-from plantfuse_station.acquisition.station import simulated_gauge_capture
+from plantfuse_station.acquisition.station import simulated_gauge_capture as simulate_gauge_capture
 from drivers.sim.truth import station_truth
 from plantfuse_station.commands.calibrate import calibrate_inputs
 from plantfuse_station.config import load_yaml, parse_station
@@ -62,7 +62,7 @@ def run(quick: bool = False, smoke: bool = False) -> list[Figure]:
         data, desc = variant(rng)
         cfg = parse_station(data, str(SMALL))
         try:
-            cal = calibrate_inputs(simulated_gauge_capture(cfg), cfg).calibration
+            cal = calibrate_inputs(simulate_gauge_capture(cfg), cfg).calibration
         except Exception as e:  # a failed variant is a figure, not a crash
             print(f"variant {k} {desc}: FAILED: {e}")
             continue

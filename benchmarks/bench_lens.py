@@ -24,7 +24,7 @@ from calibration.intrinsics import TargetSpec, calibrate_intrinsics, load_area_i
 from calibration.lamps import fit_lamp
 from drivers.geometry import Pose
 from drivers.sim.configure import with_simulation
-from plantfuse_station.acquisition.station import simulated_gauge_capture
+from plantfuse_station.acquisition.station import simulated_gauge_capture as simulate_gauge_capture
 from drivers.sim.truth import station_truth
 from calibration.lamp_pose import fit_lamp_and_pose
 from plantfuse_station.acquisition.lamp_capture import capture_hemisphere_views, shading_samples
@@ -49,7 +49,7 @@ def _pushbroom(figs: list[Figure], scales: tuple[float, ...] = (1.0, 2.0)) -> No
     for scale in scales:
         imp = base.simulation.imperfections.model_copy(update={"lens": LensImperfections(scale=scale)})
         cfg = with_simulation(base, imperfections=imp)
-        inputs = simulated_gauge_capture(cfg)
+        inputs = simulate_gauge_capture(cfg)
         optics = station_truth(cfg).line_camera_optics
         tag = f"lens_x{scale:g}"
         figs.append(Figure(f"pushbroom_{tag}_true_k1", optics.k1))

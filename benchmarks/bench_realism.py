@@ -77,13 +77,13 @@ def _station(base, group):
 
 def _gauge_figures(name: str, cfg) -> list[Figure]:
     from plantfuse_station.commands.calibrate import calibrate_inputs, gauge_station
-    from plantfuse_station.acquisition.station import simulated_gauge_capture
+    from plantfuse_station.acquisition.station import simulated_gauge_capture as simulate_gauge_capture
 
     g = gauge_station(cfg)
     lc = g.devices.line_camera
     g = g.model_copy(update={"devices": g.devices.model_copy(update={"line_camera": lc.model_copy(
         update={"bands": lc.bands.model_copy(update={"count": 16})})})})
-    cal = calibrate_inputs(simulated_gauge_capture(g), g).calibration
+    cal = calibrate_inputs(simulate_gauge_capture(g), g).calibration
     truth = station_truth(g)
     f = truth.line_camera_optics.focal_length_px
     d2c = truth.depth_to_line_camera

@@ -13,7 +13,7 @@ from calibration import corners as cr
 from calibration.gauge import Gauge
 from calibration.gauge_fit import ambiguity_message
 from calibration.model import CalibrationError
-from plantfuse_station.acquisition.station import simulated_gauge_capture
+from plantfuse_station.acquisition.station import simulated_gauge_capture as simulate_gauge_capture
 from plantfuse_station.commands.calibrate import calibrate_inputs
 from test_calibration_sim import small_cfg
 
@@ -28,7 +28,7 @@ def test_a_yawed_camera_calibrates_at_slow_and_fast_line_rates(yaw_deg, frame_ra
     cfg = small_cfg(**{"devices.line_camera.pose.rotation_deg": [rx, ry, rz + yaw_deg],
                        "devices.line_camera.frame_rate_hz": frame_rate_hz,
                        "devices.line_camera.integration_ms": min(12.0, 900.0 / frame_rate_hz)})
-    cal = calibrate_inputs(simulated_gauge_capture(cfg), cfg).calibration
+    cal = calibrate_inputs(simulate_gauge_capture(cfg), cfg).calibration
     pose, f, _ = truth.true_camera(cfg)
     assert abs(cal.focal_length_px / f - 1) < 3e-3
     err_deg = np.degrees(Rotation.from_matrix(cal.camera_pose_station.rotation.T @ pose.rotation).magnitude())

@@ -14,7 +14,7 @@ import calibration_truth as truth
 from calibration import corners as cr
 from plantfuse_station.commands.calibrate import calibrate_inputs, gauge_station
 from plantfuse_station.config import load_station
-from plantfuse_station.acquisition.station import simulated_gauge_capture
+from plantfuse_station.acquisition.station import simulated_gauge_capture as simulate_gauge_capture
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -37,7 +37,7 @@ def test_gauge_calibration_over_scan_steps_and_heights(frame_rate_hz, height_cha
     cfg = station(frame_rate_hz, height_change_mm, focal_length_px)
     ratio = cfg.scan_sampling().ratio
     assert 0.4 <= ratio <= 2.5 and cfg.scan_sampling().warnings() == []
-    cal = calibrate_inputs(simulated_gauge_capture(cfg), cfg).calibration
+    cal = calibrate_inputs(simulate_gauge_capture(cfg), cfg).calibration
     pose, f, _ = truth.true_camera(cfg)
     # the bar is 0.1 % at the shipped lens; the failing example (f 2500 px at 45 Hz)
     # fits to 0.13 %: the line camera's 1 % pixel gain non-uniformity, uncorrected in the gauge fit

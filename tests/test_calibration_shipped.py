@@ -15,7 +15,7 @@ import calibration_truth as truth
 from calibration.model import load_calibration
 from plantfuse_station.commands.calibrate import calibrate_inputs, gauge_station
 from plantfuse_station.config import load_station
-from plantfuse_station.acquisition.station import simulated_gauge_capture
+from plantfuse_station.acquisition.station import simulated_gauge_capture as simulate_gauge_capture
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / "configs" / "pushbroom.sim.yaml"
@@ -47,7 +47,7 @@ def test_regenerated_calibration_matches_the_shipped_file():
     lc = cfg.devices.line_camera
     fewer = lc.model_copy(update={"bands": lc.bands.model_copy(update={"count": 16})})
     cfg32 = gauge_station(cfg).model_copy(update={"devices": cfg.devices.model_copy(update={"line_camera": fewer})})
-    cal = calibrate_inputs(simulated_gauge_capture(cfg32), cfg32).calibration
+    cal = calibrate_inputs(simulate_gauge_capture(cfg32), cfg32).calibration
     # keystone (issue 15: 0.5 px at the frame's corners) makes the magnification band-dependent by up to
     # +-0.13 %, and the fit uses the 12 bands of most contrast, which differ between 16 and 582 bands
     assert abs(cal.focal_length_px / shipped.focal_length_px - 1) < 1e-3

@@ -15,7 +15,7 @@ from calibration.gauge_fit import cube_corners, depth_corners
 from calibration.model import load_calibration
 from plantfuse_station.commands.calibrate import calibrate_inputs, register
 from plantfuse_station.config import load_yaml, parse_station
-from plantfuse_station.acquisition.station import simulated_gauge_capture
+from plantfuse_station.acquisition.station import simulated_gauge_capture as simulate_gauge_capture
 
 HERE = Path(__file__).resolve().parent
 SMALL = HERE / "configs" / "calibration_small.yaml"
@@ -45,7 +45,7 @@ CLEAN_DEPTH = {"devices.depth.noise_mm_at_700": 0.0, "simulation.imperfections":
 @pytest.fixture(scope="module")
 def clean_capture():
     cfg = small_cfg(**CLEAN_DEPTH)
-    return cfg, simulated_gauge_capture(cfg)
+    return cfg, simulate_gauge_capture(cfg)
 
 
 @pytest.fixture(scope="module")
@@ -125,7 +125,7 @@ def test_calibration_follows_the_station():
     cfg = small_cfg(**{"devices.line_camera.pose.position_mm": [150.0, -3.0, 690.0],
                        "devices.line_camera.optics.focal_length_px": 930.0,
                        "devices.depth.noise_mm_at_700": 0.0})
-    ci = simulated_gauge_capture(cfg)
+    ci = simulate_gauge_capture(cfg)
     cal = calibrate_inputs(ci, cfg).calibration
     pose, f, _ = truth.true_camera(cfg)  # the nominal values plus the sim's mounting errors
     assert abs(cal.focal_length_px / f - 1) < 3e-3
@@ -182,7 +182,7 @@ def test_gauge_misplaced_on_the_platform(clean_capture):
     """A gauge 4 mm off its nominal place moves the fitted camera and depth poses alike; the
     depth-to-camera transform (what fusion uses) does not depend on it."""
     cfg = small_cfg(**{"devices.depth.noise_mm_at_700": 0.0, "simulation.scene_origin_mm": [4.0, -3.0, 0.0]})
-    ci = simulated_gauge_capture(cfg)
+    ci = simulate_gauge_capture(cfg)
     cal = calibrate_inputs(ci, cfg).calibration
     d2c = truth.true_depth_to_camera(cfg)
     assert np.linalg.norm(cal.depth_to_camera.translation - d2c.translation) < 2.5
@@ -205,7 +205,7 @@ def test_no_gauge_in_view_is_a_clear_error():
     from calibration.model import CalibrationError
 
     cfg = small_cfg(**{"simulation.scene": "empty"})
-    ci = simulated_gauge_capture(cfg)
+    ci = simulate_gauge_capture(cfg)
     with pytest.raises(CalibrationError, match="chessboard"):
         calibrate_inputs(ci, cfg)
     with pytest.raises(CalibrationError, match="lines but"):
@@ -239,7 +239,7 @@ def test_points_command(tmp_path, capsys):
 def test_uneven_stage_motion_is_absorbed_by_the_recorded_positions():
     cfg = small_cfg(**{"devices.depth.noise_mm_at_700": 0.0, "devices.stage.speed_ripple": 0.08,
                        "devices.stage.speed_ripple_period_s": 1.0})
-    ci = simulated_gauge_capture(cfg)
+    ci = simulate_gauge_capture(cfg)
     steps = np.diff(ci.line_positions_mm)
     assert steps.max() / steps.min() > 1.1  # the motion really is uneven
     cal = calibrate_inputs(ci, cfg).calibration

@@ -15,7 +15,7 @@ from calibration.lamps import Sphere
 from calibration.pushbroom_lamps import cap_points, pushbroom_sphere_samples
 from conftest import TEST_CONFIGS
 from drivers.sim.configure import with_simulation
-from plantfuse_station.acquisition.station import simulated_gauge_capture
+from plantfuse_station.acquisition.station import simulated_gauge_capture as simulate_gauge_capture
 from drivers.sim.scene import white_panel_scene
 from drivers.sim.truth import station_truth
 from plantfuse_station.cli import main
@@ -36,7 +36,7 @@ def station_dir(tmp_path_factory) -> Path:
     d = tmp_path_factory.mktemp("lamps-pushbroom")
     cfg = load_station(CONFIG)
     gcfg = with_simulation(cfg, scene="gauge")
-    gauge_fit = calibrate_inputs(simulated_gauge_capture(gcfg), gcfg)
+    gauge_fit = calibrate_inputs(simulate_gauge_capture(gcfg), gcfg)
     gauge_fit.calibration.save(d / "calibration.json")
     data = load_yaml(CONFIG)
     data["processing"]["calibration"] = str(d / "calibration.json")

@@ -13,7 +13,7 @@ import pytest
 import calibration_truth as truth
 from drivers.geometry import LineCameraOptics, PinholeIntrinsics
 from drivers.sim.configure import with_simulation
-from plantfuse_station.acquisition.station import simulated_gauge_capture
+from plantfuse_station.acquisition.station import simulated_gauge_capture as simulate_gauge_capture
 from drivers.sim.truth import station_truth
 from drivers.sim.world import SimWorld
 from plantfuse_station.commands.calibrate import calibrate_inputs, gauge_station
@@ -95,7 +95,7 @@ def test_gauge_fit_recovers_the_across_track_distortion() -> None:
     cfg = base.model_copy(update={"devices": base.devices.model_copy(update={"line_camera": lc})})
     imp = cfg.simulation.imperfections.model_copy(update={"lens": LensImperfections(scale=2.0)})
     cfg = with_simulation(cfg, imperfections=imp)
-    inputs = simulated_gauge_capture(cfg)
+    inputs = simulate_gauge_capture(cfg)
     _, f, _ = truth.true_camera(cfg)
     k1 = station_truth(cfg).line_camera_optics.k1
     with_k = calibrate_inputs(inputs, cfg).calibration
