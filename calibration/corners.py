@@ -505,17 +505,19 @@ def identify(lat: Lattice, gauge: Gauge, travel_per_step: np.ndarray | None = No
     for T in D4:
         if not _orientation_allowed(T, G, gauge, travel_per_step, travel_tolerance, proper):
             continue
-        rcs, ijs, planes, total, notes = [], [], [], 0, []
+        rcs: list[np.ndarray] = []
+        ijs: list[np.ndarray] = []
+        planes: list[np.ndarray] = []
+        notes: list[str] = []
+        total = 0.0
         for c in comps:
-            placed = _place_component(lat, gauge, T, lat.component == c, min_component, notes)
+            score, placed = _place_component(lat, gauge, T, lat.component == c, min_component, notes)
             # the orientation is judged by how well every component fits, placed or not
-            total += max(placed[0], 0)
-            if placed[1] is None:
-                continue
-            _, rc, ij, plane = placed
-            rcs.append(rc)
-            ijs.append(ij)
-            planes.append(plane)
+            total += max(score, 0)
+            if placed is not None:
+                rcs.append(placed[0])
+                ijs.append(placed[1])
+                planes.append(placed[2])
         if not rcs:
             continue
         results.append(GaugeCorners(np.concatenate(rcs), np.concatenate(ijs), np.concatenate(planes), T,
@@ -549,9 +551,9 @@ def _orientation_allowed(T: np.ndarray, G: np.ndarray, gauge: Gauge, travel_per_
 
 
 def _place_component(lat: Lattice, gauge: Gauge, T: np.ndarray, sel: np.ndarray, min_component: int,
-                     notes: list[str]) -> tuple[float, np.ndarray | None, np.ndarray | None, np.ndarray | None]:
+                     notes: list[str]) -> tuple[float, tuple[np.ndarray, np.ndarray, np.ndarray] | None]:
     """One lattice component (``sel``) placed in the gauge in orientation ``T``: (its placement
-    score, and the image (row, col), gauge (i, j) and plane of its corners that fit, or Nones when
+    score, and the image (row, col), gauge (i, j) and plane of its corners that fit, or None when
     it cannot be placed unambiguously). What was trimmed or re-placed is added to ``notes``."""
     ab, pol = lat.ab[sel], lat.polarity[sel]
     score, off, runner = _place(gauge, T, ab, pol)
@@ -560,7 +562,7 @@ def _place_component(lat: Lattice, gauge: Gauge, T: np.ndarray, sel: np.ndarray,
         trimmed = _trim_and_place(gauge, T, ab, pol)
         if trimmed is None:
             notes.append(f"component of {sel.sum()} corners could not be placed unambiguously")
-            return first_score, None, None, None
+            return first_score, None
         keep, score, off = trimmed
         notes.append(f"component of {sel.sum()} corners placed without its {int((~keep).sum())} outermost "
                      "corners (linked across the cuboid's edge)")
@@ -580,7 +582,7 @@ def _place_component(lat: Lattice, gauge: Gauge, T: np.ndarray, sel: np.ndarray,
                 notes.append(f"{part.sum()} corners of plane {p} re-placed by {(off_p - off).tolist()}")
     plane = gauge.plane_of(ij)
     good = (plane >= 0) & (_expected_polarity(T, ij) == pol)
-    return first_score, lat.rc[sel][good], ij[good], plane[good]
+    return first_score, (lat.rc[sel][good], ij[good], plane[good])
 
 
 def _no_orientation(gauge: Gauge, travel_per_step: np.ndarray | None) -> CalibrationError:
