@@ -6,10 +6,11 @@ The order, bottom up (DESIGN.md, "Layers and plans"):
     drivers (drivers/sim included) < processing < calibration < station basics < stages
     < recordings < acquisition < operation < monitor < commands
 
-"Station basics" are the top-level modules of ``plantfuse_station``: the station file model
-(``config.py``), the measured geometry file (``geometry.py``) and the small helpers every room uses
-(``runtime``, ``exit_codes``, ``logs``, ``progress``, ``plant_ids``); among themselves only
-``geometry`` imports ``config``. ``cli.py`` dispatches to the commands and sits with them.
+"Station basics" are the top-level modules of ``plantfuse_station``, bottom up: the small helpers
+every room uses (``runtime``, ``exit_codes``, ``logs``, ``progress``, ``plant_ids``, and any new
+top-level module until it is placed here), the station file model (``config.py`` with
+``monitor_config.py``), the measured geometry file (``geometry.py``). ``cli.py`` dispatches to the
+commands and sits with them.
 
 Every import counts: module level, inside functions and under ``TYPE_CHECKING``, since a deferred
 or type-only import is still an arrow a reader has to follow.
@@ -26,7 +27,8 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("drivers", "processing", "calibration", "plantfuse_station")
 
-# bottom up; a module belongs to the room of its longest matching prefix
+# bottom up; a module belongs to the room of its longest matching prefix (so a new top-level module
+# of plantfuse_station starts in the lowest of its rooms, the helpers)
 LAYERS: list[tuple[str, tuple[str, ...]]] = [
     ("drivers", ("drivers",)),
     ("processing", ("processing",)),
@@ -81,24 +83,29 @@ class Arrow:
         return f"{self.source}:{self.line} -> {what}"
 
 
-def _absolute(source: str, node: ast.ImportFrom) -> str:
+def _absolute(source: str, is_pkg: bool, node: ast.ImportFrom) -> str:
     if not node.level:
         return node.module or ""
-    is_pkg = MODULES[source].name == "__init__.py"
     base = source.split(".")
     base = base if is_pkg else base[:-1]
     base = base[: len(base) - (node.level - 1)]
     return ".".join(base + ([node.module] if node.module else []))
 
 
-def arrows_of(source: str) -> list[Arrow]:
-    """Every import of one module, wherever it stands in the file."""
+def arrows_of(source: str, text: str | None = None, is_pkg: bool | None = None) -> list[Arrow]:
+    """Every import of module ``source`` (its file, or ``text``), wherever it stands in the file."""
+    path = MODULES.get(source)
+    if text is None:
+        assert path is not None
+        text = path.read_text()
+    if is_pkg is None:
+        is_pkg = path is not None and path.name == "__init__.py"
     out: list[Arrow] = []
-    for node in ast.walk(ast.parse(MODULES[source].read_text(), str(MODULES[source]))):
+    for node in ast.walk(ast.parse(text, str(path or source))):
         if isinstance(node, ast.Import):
             out.extend(Arrow(source, node.lineno, a.name, None) for a in node.names)
         elif isinstance(node, ast.ImportFrom):
-            mod = _absolute(source, node)
+            mod = _absolute(source, is_pkg, node)
             for a in node.names:
                 sub = f"{mod}.{a.name}"
                 if sub in MODULES:
@@ -111,9 +118,9 @@ def arrows_of(source: str) -> list[Arrow]:
 ALL_ARROWS = [a for m in MODULES for a in arrows_of(m)]
 
 
-def upward_arrows() -> list[str]:
+def upward_arrows(arrows: list[Arrow]) -> list[str]:
     bad = []
-    for a in ALL_ARROWS:
+    for a in arrows:
         src, dst = room_of(a.source), room_of(a.target)
         if src is None or dst is None:
             continue
@@ -122,9 +129,9 @@ def upward_arrows() -> list[str]:
     return bad
 
 
-def private_imports() -> list[str]:
+def private_imports(arrows: list[Arrow]) -> list[str]:
     bad = []
-    for a in ALL_ARROWS:
+    for a in arrows:
         if room_of(a.target) is None or a.target == a.source:
             continue
         if a.name is not None and a.name.startswith("_") and not a.name.startswith("__"):
@@ -139,24 +146,29 @@ def test_every_module_has_a_room():
     assert [m for m in MODULES if room_of(m) is None] == []
 
 
-def test_the_walk_sees_every_kind_of_import(tmp_path):
-    """The walk counts module-level, function-level and TYPE_CHECKING imports alike (a deferred
-    import is still an arrow)."""
-    src = ("from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    from plantfuse_station.monitor import web\n"
-           "def f():\n    from ..operation.daemon import Daemon\n    import plantfuse_station.commands.run\n")
-    path = ROOT / "plantfuse_station" / "acquisition" / "capture.py"
-    tree = [n for n in ast.walk(ast.parse(src)) if isinstance(n, (ast.Import, ast.ImportFrom))]
-    assert len(tree) == 4
-    MODULES["plantfuse_station.acquisition._probe"] = tmp_path / "probe.py"
-    try:
-        (tmp_path / "probe.py").write_text(src)
-        got = {a.target for a in arrows_of("plantfuse_station.acquisition._probe")}
-    finally:
-        del MODULES["plantfuse_station.acquisition._probe"]
-    assert {"plantfuse_station.monitor.web", "plantfuse_station.operation.daemon",
-            "plantfuse_station.commands.run"} <= got
-    assert path.exists()
-    assert RANK[room_of("plantfuse_station.operation.daemon")] > RANK[room_of("plantfuse_station.acquisition.x")]
+PROBE = """
+from typing import TYPE_CHECKING
+from plantfuse_station.stages.contracts import CaptureInputs
+from . import phases
+if TYPE_CHECKING:
+    from plantfuse_station.monitor import web
+def f():
+    from ..operation.daemon import Daemon
+    import plantfuse_station.commands.run
+    from .station import _kinds
+"""
+
+
+def test_the_walk_sees_every_kind_of_import():
+    """Module level, relative, in a function and under TYPE_CHECKING: each is an arrow, and the
+    upward and private ones are reported."""
+    arrows = arrows_of("plantfuse_station.acquisition.probe", PROBE, is_pkg=False)
+    assert {a.target for a in arrows} >= {"plantfuse_station.stages.contracts", "plantfuse_station.acquisition.phases",
+                                          "plantfuse_station.monitor.web", "plantfuse_station.operation.daemon",
+                                          "plantfuse_station.commands.run", "plantfuse_station.acquisition.station"}
+    up = upward_arrows(arrows)
+    assert len(up) == 3 and all(("monitor" in u or "operation" in u or "commands" in u) for u in up), up
+    assert private_imports(arrows) == ["plantfuse_station.acquisition.probe:10 -> plantfuse_station.acquisition.station._kinds"]
 
 
 @pytest.mark.parametrize("module, room", [
@@ -169,12 +181,12 @@ def test_rooms(module, room):
 
 
 def test_no_upward_import():
-    bad = upward_arrows()
+    bad = upward_arrows(ALL_ARROWS)
     assert not bad, f"{len(bad)} imports from a higher room:\n" + "\n".join(bad)
 
 
 def test_no_private_name_across_modules():
-    bad = private_imports()
+    bad = private_imports(ALL_ARROWS)
     assert not bad, f"{len(bad)} private names imported from another module:\n" + "\n".join(bad)
 
 
