@@ -194,3 +194,62 @@ def test_simulator_imports_nothing_from_the_application():
     bad = [str(a) for a in ALL_ARROWS
            if a.source.startswith("drivers.sim") and a.target.startswith("plantfuse_station")]
     assert not bad, bad
+
+
+def import_circles(arrows: list[Arrow]) -> list[list[str]]:
+    """The module circles of ``arrows`` (every import counted): strongly connected components of
+    more than one module (Tarjan's algorithm, iterative)."""
+    graph: dict[str, set[str]] = {}
+    for a in arrows:
+        if a.target in MODULES and a.target != a.source:
+            graph.setdefault(a.source, set()).add(a.target)
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on_stack: set[str] = set()
+    circles: list[list[str]] = []
+    for root in sorted(graph):
+        if root in index:
+            continue
+        work = [(root, iter(sorted(graph.get(root, ()))))]
+        index[root] = low[root] = len(index)
+        stack.append(root)
+        on_stack.add(root)
+        while work:
+            node, children = work[-1]
+            child = next(children, None)
+            if child is not None:
+                if child not in index:
+                    index[child] = low[child] = len(index)
+                    stack.append(child)
+                    on_stack.add(child)
+                    work.append((child, iter(sorted(graph.get(child, ())))))
+                elif child in on_stack:
+                    low[node] = min(low[node], index[child])
+                continue
+            work.pop()
+            if work:
+                low[work[-1][0]] = min(low[work[-1][0]], low[node])
+            if low[node] == index[node]:
+                comp = []
+                while True:
+                    m = stack.pop()
+                    on_stack.discard(m)
+                    comp.append(m)
+                    if m == node:
+                        break
+                if len(comp) > 1:
+                    circles.append(sorted(comp))
+    return circles
+
+
+def test_the_circle_finder_finds_a_type_only_circle():
+    arrows = [Arrow("plantfuse_station.operation.daemon", 1, "plantfuse_station.operation.observer", None),
+              Arrow("plantfuse_station.operation.observer", 5, "plantfuse_station.operation.daemon", "Daemon"),
+              Arrow("plantfuse_station.operation.daemon", 2, "plantfuse_station.config", None)]
+    assert import_circles(arrows) == [["plantfuse_station.operation.daemon", "plantfuse_station.operation.observer"]]
+
+
+def test_no_import_circle():
+    """No module reaches itself through imports, type-only and deferred ones included."""
+    assert import_circles(ALL_ARROWS) == []

@@ -8,10 +8,7 @@ observer is logged and swallowed: watching never breaks a capture.
 from __future__ import annotations
 
 import logging
-from typing import TYPE_CHECKING, Any
-
-if TYPE_CHECKING:  # pragma: no cover
-    from plantfuse_station.operation.daemon import Daemon
+from typing import Any
 
 log = logging.getLogger(__name__)
 
@@ -26,8 +23,10 @@ class DaemonObserver:
     #: an observer that wants every recorder message (line images, poses, lamps, events) says so
     wants_records: bool = False
 
-    async def start(self, daemon: Daemon) -> None:
-        """Called on the daemon's loop once the station is connected (may raise to refuse the start)."""
+    async def start(self, daemon: Any) -> None:
+        """Called on the daemon's loop once the station is connected (may raise to refuse the start);
+        ``daemon`` is the running :class:`~plantfuse_station.operation.daemon.Daemon` (an
+        implementation annotates it so: the interface stays free of the daemon it serves)."""
 
     async def stop(self) -> None:
         """Called on the daemon's loop when it stops; release threads and sockets."""
