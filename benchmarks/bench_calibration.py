@@ -21,7 +21,7 @@ from calibration.model import PushbroomCalibration
 from drivers.sim.truth import station_truth
 from plantfuse_station.commands.calibrate import calibrate_inputs, gauge_station
 from plantfuse_station.config import load_station
-from drivers.sim.gauge_capture import simulate_gauge_capture
+from plantfuse_station.acquisition.station import simulated_gauge_capture as simulate_gauge_capture
 
 CONFIG = Path(__file__).resolve().parents[1] / "configs" / "pushbroom.sim.yaml"
 

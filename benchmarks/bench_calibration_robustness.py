@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.common import Figure
-from drivers.sim.gauge_capture import simulate_gauge_capture
+from plantfuse_station.acquisition.station import simulated_gauge_capture as simulate_gauge_capture
 from drivers.sim.truth import station_truth
 from plantfuse_station.commands.calibrate import calibrate_inputs
 from plantfuse_station.config import load_yaml, parse_station

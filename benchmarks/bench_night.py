@@ -134,8 +134,8 @@ class _Night:
 
     def __init__(self, work: Path, disk: Path, full_disk: bool) -> None:
         from plantfuse_station.config import load_station
-        from plantfuse_station.monitor.config import WebConfig
-        from plantfuse_station.monitor.observer import DaemonObserver
+        from plantfuse_station.monitor_config import WebConfig
+        from plantfuse_station.operation.observer import DaemonObserver
         from plantfuse_station.monitor.web import WebServer
         from plantfuse_station.operation import daemon as daemon_module
         from plantfuse_station.operation.daemon import Daemon

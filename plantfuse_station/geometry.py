@@ -39,9 +39,10 @@ import yaml
 from pydantic import Field, ValidationError, model_validator
 
 from drivers.geometry import Pose
+from drivers.reference_materials import sintered_ptfe
+from drivers.settings import IntrinsicsConfig, PoseConfig, Strict, Vec3
 
-from plantfuse_station.config import (_NO_VALUE, ConfigError, IntrinsicsConfig, PoseConfig, StationConfig, Strict, Vec3,
-                                      _problems_of, load_station, load_yaml)
+from plantfuse_station.config import NO_VALUE, ConfigError, StationConfig, load_station, load_yaml, problems_of
 
 __all__ = ["StationGeometry", "load_geometry", "geometry_path", "reference_model_path", "geometry_from_config"]
 
@@ -137,28 +138,28 @@ class StationGeometry(Strict):
 def geometry_path(cfg: StationConfig) -> Path:
     """``<calibration folder>/<station_id>.geometry.yaml`` (calibration folder: that of
     ``processing.calibration``, else ``calibrations/`` beside the station file's folder)."""
-    return _calibration_dir(cfg) / f"{cfg.station_id}.geometry.yaml"
+    return calibration_dir(cfg) / f"{cfg.station_id}.geometry.yaml"
 
 
 def spectral_calibration_path(cfg: StationConfig) -> Path:
     """``<calibration folder>/<station_id>.spectral.json`` (``plantfuse calibrate spectral``)."""
-    return _calibration_dir(cfg) / f"{cfg.station_id}.spectral.json"
+    return calibration_dir(cfg) / f"{cfg.station_id}.spectral.json"
 
 
 def white_reference_path(cfg: StationConfig) -> Path:
     """``<calibration folder>/<station_id>.white.npz`` (``plantfuse calibrate white``)."""
-    return _calibration_dir(cfg) / f"{cfg.station_id}.white.npz"
+    return calibration_dir(cfg) / f"{cfg.station_id}.white.npz"
 
 
 def intrinsics_path(cfg: StationConfig) -> Path:
     """``<calibration folder>/<station_id>.intrinsics.json`` (``plantfuse calibrate intrinsics``)."""
-    return _calibration_dir(cfg) / f"{cfg.station_id}.intrinsics.json"
+    return calibration_dir(cfg) / f"{cfg.station_id}.intrinsics.json"
 
 
 def reference_model_path(cfg: StationConfig) -> Path:
     """``processing.reference_model``, else ``<calibration folder>/<station_id>.reference.json``."""
     p = cfg.resolve(cfg.processing.reference_model)
-    return p if p is not None else _calibration_dir(cfg) / f"{cfg.station_id}.reference.json"
+    return p if p is not None else calibration_dir(cfg) / f"{cfg.station_id}.reference.json"
 
 
 def source_checkout() -> Path:
@@ -198,7 +199,9 @@ def keep_previous(path: Path) -> Path | None:
     return dest
 
 
-def _calibration_dir(cfg: StationConfig) -> Path:
+def calibration_dir(cfg: StationConfig) -> Path:
+    """The folder a station's calibration files live in: beside its calibration file, else the
+    station file's ``calibrations/`` folder."""
     cal = cfg.resolve(cfg.processing.calibration)
     if cal is not None:
         return cal.parent
@@ -213,14 +216,14 @@ def load_geometry(path: str | Path, station_id: str | None = None) -> StationGeo
         raise ConfigError(str(path), [("(file)", "no such geometry file; make it from the station file's mounting "
                                        "with `python -m plantfuse_station.geometry STATION --out "
                                        f"{path}` (or run every calibration: `plantfuse calibrate all --config "
-                                       "STATION`)", _NO_VALUE)])
+                                       "STATION`)", NO_VALUE)])
     data = load_yaml(path)
     if not isinstance(data, dict):
         raise ConfigError(str(path), [("(top level)", "expected a mapping of settings", data)])
     try:
         geo = StationGeometry.model_validate(data)
     except ValidationError as e:
-        raise ConfigError(str(path), _problems_of(e)) from None
+        raise ConfigError(str(path), problems_of(e)) from None
     if station_id is not None and geo.station_id != station_id:
         raise ConfigError(str(path), [("station_id", f"geometry is for another station, not {station_id!r}",
                                        geo.station_id)])
@@ -235,17 +238,15 @@ def geometry_from_config(cfg: StationConfig, reference_spectrum: list[tuple[floa
                          reflectance: float | None = None, survey: Survey = TAPE_SURVEY) -> StationGeometry:
     """The geometry of a station as its station file mounts it: the nominal, tape-measured values,
     with the survey's stated error (for a simulated station too: its actual mounting is hidden).
-    A simulated station's reference material is the sim's sintered PTFE."""
+    A simulated station's reference material is sintered PTFE at its certificate's curve."""
     d = cfg.devices
     spec = d.snapshot_camera
     if reference_spectrum is None and reflectance is None:
         if not cfg.is_simulated:
             raise ValueError("give the reference material's reflectance for a real station")
-        from plantfuse_station.acquisition.station import simulated_reference_reflectance
-
         wl = np.arange(400.0, 1001.0, 10.0)
         reference_spectrum = [(float(w), round(float(r), 5))
-                              for w, r in zip(wl, simulated_reference_reflectance(wl))]
+                              for w, r in zip(wl, sintered_ptfe(wl))]
     axis = None
     if d.rotation is not None:
         x, y, z = d.rotation.axis_position_mm

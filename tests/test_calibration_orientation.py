@@ -13,7 +13,7 @@ from calibration import corners as cr
 from calibration.gauge import Gauge
 from calibration.gauge_fit import ambiguity_message
 from calibration.model import CalibrationError
-from drivers.sim.gauge_capture import simulate_gauge_capture
+from plantfuse_station.acquisition.station import simulated_gauge_capture as simulate_gauge_capture
 from plantfuse_station.commands.calibrate import calibrate_inputs
 from test_calibration_sim import small_cfg
 

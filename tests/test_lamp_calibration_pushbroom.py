@@ -15,7 +15,7 @@ from calibration.lamps import Sphere
 from calibration.pushbroom_lamps import cap_points, pushbroom_sphere_samples
 from conftest import TEST_CONFIGS
 from drivers.sim.configure import with_simulation
-from drivers.sim.gauge_capture import simulate_gauge_capture
+from plantfuse_station.acquisition.station import simulated_gauge_capture as simulate_gauge_capture
 from drivers.sim.scene import white_panel_scene
 from drivers.sim.truth import station_truth
 from plantfuse_station.cli import main

@@ -13,11 +13,12 @@ import pytest
 import calibration_truth as truth
 from drivers.geometry import LineCameraOptics, PinholeIntrinsics
 from drivers.sim.configure import with_simulation
-from drivers.sim.gauge_capture import simulate_gauge_capture
+from plantfuse_station.acquisition.station import simulated_gauge_capture as simulate_gauge_capture
 from drivers.sim.truth import station_truth
 from drivers.sim.world import SimWorld
 from plantfuse_station.commands.calibrate import calibrate_inputs, gauge_station
-from plantfuse_station.config import LensImperfections, load_station
+from drivers.sim.settings import LensImperfections
+from plantfuse_station.config import load_station
 
 ROOT = Path(__file__).resolve().parents[1]
 

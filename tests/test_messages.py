@@ -235,7 +235,7 @@ def _get_json(url: str):
 
 
 def test_the_page_serves_every_schema_and_a_valid_status(tmp_path):
-    from plantfuse_station.monitor.config import WebConfig
+    from plantfuse_station.monitor_config import WebConfig
     from plantfuse_station.monitor.web import WebServer
     from plantfuse_station.recordings import messages as mcap_messages
     from plantfuse_station.recordings.schemas import JSON_MODELS, json_schema_for
@@ -270,7 +270,7 @@ def test_the_page_serves_every_schema_and_a_valid_status(tmp_path):
 def test_a_worker_s_summary_and_products_json_are_processing_summaries(tmp_path):
     """What a processing worker hands back (here for a capture file that cannot be read) and the
     products.json it writes are ProcessingSummary documents; the daemon reads them as such."""
-    from plantfuse_station.operation.processing_queue import ProcessingResult, process_capture
+    from plantfuse_station.recordings.processing_queue import ProcessingResult, process_capture
 
     (tmp_path / "c.mcap").write_bytes(b"not an mcap")
     summary = process_capture(str(tmp_path / "c.mcap"), str(tmp_path / "c"), [], None)
@@ -297,7 +297,7 @@ def _post_json(url: str, body: object, headers: dict[str, str]) -> tuple[int, di
 def test_the_page_s_control_requests_are_the_socket_s_models(tmp_path, monkeypatch):
     """A capture the page asks for is a CaptureRequest (a bad one a 400 naming the field); a
     cancel goes to the daemon as a CancelRequest."""
-    from plantfuse_station.monitor.config import WebConfig
+    from plantfuse_station.monitor_config import WebConfig
     from plantfuse_station.monitor.web import WebServer
 
     monkeypatch.setenv("XDG_RUNTIME_DIR", str(tmp_path / "run"))

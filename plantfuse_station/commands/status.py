@@ -24,7 +24,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 DISK_WARN_CAPTURES = 10  # fewer captures than this still fit: a warning
 
 
-def _stats_line(stats: DaemonStats | dict | None) -> str:
+def stats_line(stats: DaemonStats | dict | None) -> str:
     st = stats if isinstance(stats, DaemonStats) else DaemonStats.model_validate(stats or {})
     if not st.captures and not st.skipped and not st.missed:
         return "no captures yet"
@@ -37,7 +37,7 @@ def processing_on_disk(rec: CaptureRecord) -> str:
     """A capture's processing as its files say (not as a stopped daemon last knew it)."""
     if not rec.mcap:
         return "none"
-    from plantfuse_station.operation.processing_queue import products_dir_for
+    from plantfuse_station.recordings.processing_queue import products_dir_for
 
     manifest = products_dir_for(Path(rec.mcap)) / "products.json"
     if manifest.exists():
@@ -95,7 +95,7 @@ def format_status(status: DaemonStatus | dict, live: bool, cfg=None, out_dir: Pa
         rows.append(f"  capturing: {c.plant_id} ({c.source} {c.entry})")
     if not stopped:
         rows.append(f"  queued: {st.queued}, processing: {st.processing_pending}")
-    rows.append(f"  stats: {_stats_line(st.stats)}")
+    rows.append(f"  stats: {stats_line(st.stats)}")
     if cfg is not None and out_dir is not None:
         rows.extend(disk_lines(cfg, out_dir))
     rows.append("  last captures:")
