@@ -66,59 +66,74 @@ def _rel(path: Any, base: Path | None) -> str:
     return str(p)
 
 
-def format_capture_result(result: CaptureResultInfo | dict[str, Any], list_products: bool = False) -> list[str]:
-    """The lines ``plantfuse capture`` prints for a result (a
-    :class:`~plantfuse_station.messages.CaptureResultInfo`, or its JSON object:
-    :meth:`CaptureResult.to_dict`, a daemon's capture reply)."""
-    res = result if isinstance(result, CaptureResultInfo) else CaptureResultInfo.model_validate(result)
-    o = res.outcome
-    rows: list[str] = []
+def _acquisition_lines(o: OutcomeInfo) -> list[str]:
+    """The outcome (with the phase it stopped in), the counts, devices, warnings, safety."""
     where = f" in phase {o.phase}" if o.phase and o.outcome in ("aborted", "failed") else ""
     counts = _counts(o) if o.outcome != "refused" else ""
     head = f"capture {o.capture_id or '-'}: acquisition {o.outcome}{where}" + (f" ({o.reason})" if o.reason else "")
     if counts and o.outcome in ("aborted", "failed", "incomplete") and o.views_expected:
         head += f"; {counts.removeprefix('views: ')}"  # an aborted snapshot capture says what it kept
-    rows.append(head)
+    rows = [head]
     if counts:
         rows.append(f"  {counts}")
-    for name, why in sorted(o.devices_unavailable.items()):
-        rows.append(f"  device {name}: {why}")
-    for w in o.warnings:
-        rows.append(f"  warning: {w}")
-    for problem in o.safe_errors:
-        rows.append(f"  SAFETY: {problem}")
-    files = res.product_files
+    rows.extend(f"  device {name}: {why}" for name, why in sorted(o.devices_unavailable.items()))
+    rows.extend(f"  warning: {w}" for w in o.warnings)
+    rows.extend(f"  SAFETY: {problem}" for problem in o.safe_errors)
+    return rows
+
+
+def _processing_line(res: CaptureResultInfo) -> list[str]:
     processing = res.processing_outcome
-    if processing and processing != "not requested":
-        failed = sorted(res.processing_errors)
-        nwarn = sum(len(v) for v in res.processing_warnings.values())
-        rows.append(f"  processing: {processing}" + (f" ({', '.join(failed)} failed)" if failed else "")
-                    + (f" ({res.processing_aborted})" if res.processing_aborted else "")
-                    + f"; {len(files)} product files" + (f", {nwarn} stage warning(s)" if nwarn else ""))
+    if not processing or processing == "not requested":
+        return []
+    failed = sorted(res.processing_errors)
+    nwarn = sum(len(v) for v in res.processing_warnings.values())
+    return [f"  processing: {processing}" + (f" ({', '.join(failed)} failed)" if failed else "")
+            + (f" ({res.processing_aborted})" if res.processing_aborted else "")
+            + f"; {len(res.product_files)} product files" + (f", {nwarn} stage warning(s)" if nwarn else "")]
+
+
+def _product_lines(res: CaptureResultInfo, base: Path | None, list_products: bool) -> list[str]:
+    """Every product (``--list-products``), or the main data files and the pictures to open."""
+    files = res.product_files
+    if list_products:
+        rows = [f"    {key}: {path}" for key, path in sorted(files.items())]
+        if res.products_mcap:
+            rows.append(f"    products MCAP: {res.products_mcap}")
+        return rows
+    if not files:
+        return []
+    rows = [f"    {what}: {_rel(files[key], base)}" for key, what in DATA_KEYS if key in files]
+    pictures = pictures_worth_opening(files)
+    if pictures:
+        rows.append("  open first:")
+        rows.extend(f"    {_rel(p, base)}" for p in pictures)
+    rows.append(f"  (all {len(files)} product files: --list-products)")
+    return rows
+
+
+def _stage_problem_lines(res: CaptureResultInfo, base: Path | None) -> list[str]:
+    rows = [f"  stage {stage} failed: {_one_line(err)}" for stage, err in sorted(res.processing_errors.items())]
+    for stage, msgs in sorted(res.processing_warnings.items()):
+        rows.extend(f"  stage {stage} warning: {msg}" for msg in msgs)
+    if base is not None and res.processing_errors:
+        rows.append(f"  (stage tracebacks: {base / 'capture.log'})")
+    return rows
+
+
+def format_capture_result(result: CaptureResultInfo | dict[str, Any], list_products: bool = False) -> list[str]:
+    """The lines ``plantfuse capture`` prints for a result (a
+    :class:`~plantfuse_station.messages.CaptureResultInfo`, or its JSON object:
+    :meth:`CaptureResult.to_dict`, a daemon's capture reply)."""
+    res = result if isinstance(result, CaptureResultInfo) else CaptureResultInfo.model_validate(result)
+    rows = [*_acquisition_lines(res.outcome), *_processing_line(res)]
     if res.mcap_path:
         rows.append(f"  MCAP:      {res.mcap_path}")
     base = Path(res.products_dir) if res.products_dir else None
     if base is not None:
         rows.append(f"  products:  {base}")
-    if list_products:
-        rows.extend(f"    {key}: {path}" for key, path in sorted(files.items()))
-        if res.products_mcap:
-            rows.append(f"    products MCAP: {res.products_mcap}")
-    elif files:
-        for key, what in DATA_KEYS:
-            if key in files:
-                rows.append(f"    {what}: {_rel(files[key], base)}")
-        pictures = pictures_worth_opening(files)
-        if pictures:
-            rows.append("  open first:")
-            rows.extend(f"    {_rel(p, base)}" for p in pictures)
-        rows.append(f"  (all {len(files)} product files: --list-products)")
-    for stage, err in sorted(res.processing_errors.items()):
-        rows.append(f"  stage {stage} failed: {_one_line(err)}")
-    for stage, msgs in sorted(res.processing_warnings.items()):
-        rows.extend(f"  stage {stage} warning: {msg}" for msg in msgs)
-    if base is not None and res.processing_errors:
-        rows.append(f"  (stage tracebacks: {base / 'capture.log'})")
+    rows.extend(_product_lines(res, base, list_products))
+    rows.extend(_stage_problem_lines(res, base))
     return rows
 
 

@@ -68,17 +68,17 @@ def disk_lines(cfg, out_dir: Path) -> list[str]:
     return rows
 
 
-def format_status(status: DaemonStatus | dict, live: bool, cfg=None, out_dir: Path | None = None) -> str:
-    """The status as ``plantfuse status`` prints it (a dict is read as a :class:`DaemonStatus`)."""
-    st = status if isinstance(status, DaemonStatus) else DaemonStatus.model_validate(status)
+def _head_line(st: DaemonStatus, live: bool) -> str:
     simulated = " (simulated time)" if st.simulated_time else ""
-    stopped = st.state == "stopped"
-    if stopped:
-        head = f"station {st.station_id}: stopped since {st.stopped_utc or st.updated_utc}{simulated}"
-    else:
-        head = (f"station {st.station_id}: {st.state}" + ("" if live else " (from the status file; daemon not "
-                "reachable)") + f", updated {st.updated_utc}{simulated}")
-    rows = [head]
+    if st.state == "stopped":
+        return f"station {st.station_id}: stopped since {st.stopped_utc or st.updated_utc}{simulated}"
+    where = "" if live else " (from the status file; daemon not reachable)"
+    return f"station {st.station_id}: {st.state}{where}, updated {st.updated_utc}{simulated}"
+
+
+def _state_lines(st: DaemonStatus) -> list[str]:
+    """Clock, pause, config, stop reason, devices waited for, the capture running, the queue."""
+    rows = []
     if st.clock:
         rows.append("  clock: simulated (the simulator's virtual time, ahead of the wall clock)"
                     if st.clock == "simulated" else "  clock: wall clock")
@@ -88,32 +88,48 @@ def format_status(status: DaemonStatus | dict, live: bool, cfg=None, out_dir: Pa
         rows.append(f"  config: {st.config_path}" + (f" (user {st.user})" if st.user else ""))
     if st.stop_reason:
         rows.append(f"  stop reason: {st.stop_reason}")
-    for name, why in sorted(st.devices_waiting.items()):
-        rows.append(f"  waiting for device {name}: {why}")
-    if st.current and not stopped:
-        c = st.current
-        rows.append(f"  capturing: {c.plant_id} ({c.source} {c.entry})")
-    if not stopped:
+    rows.extend(f"  waiting for device {name}: {why}" for name, why in sorted(st.devices_waiting.items()))
+    if st.state != "stopped":
+        if st.current:
+            c = st.current
+            rows.append(f"  capturing: {c.plant_id} ({c.source} {c.entry})")
         rows.append(f"  queued: {st.queued}, processing: {st.processing_pending}")
-    rows.append(f"  stats: {stats_line(st.stats)}")
-    if cfg is not None and out_dir is not None:
-        rows.extend(disk_lines(cfg, out_dir))
-    rows.append("  last captures:")
+    return rows
+
+
+def _last_capture_lines(st: DaemonStatus, live: bool) -> list[str]:
+    """The last five captures, newest first, with their processing (as the files say when the
+    daemon is not reachable) and its warnings."""
+    rows = ["  last captures:"]
     for r in reversed(st.last[-5:]):
         processing = r.processing if live else processing_on_disk(r)
+        reason = f"  ({r.reason})" if r.reason else ""
         rows.append(f"    {r.started_utc}  {r.plant_id:<12} {r.outcome:<9} {r.source}"
-                    f" {r.entry}  processing {processing}  {r.mcap or ''}"
-                    + (f"  ({r.reason})" if r.reason else ""))
+                    f" {r.entry}  processing {processing}  {r.mcap or ''}{reason}")
         for stage, msgs in sorted(r.processing_warnings.items()):
             rows.extend(f"      {stage} warning: {m}" for m in msgs)
     if not st.last:
         rows.append("    none")
-    if not stopped:
-        rows.append("  next slots:")
-        for n in st.next:
-            rows.append(f"    {n.due_utc}  {n.entry}: {', '.join(n.plants)}")
-        if not st.next:
-            rows.append("    none scheduled")
+    return rows
+
+
+def _next_slot_lines(st: DaemonStatus) -> list[str]:
+    rows = ["  next slots:"]
+    rows.extend(f"    {n.due_utc}  {n.entry}: {', '.join(n.plants)}" for n in st.next)
+    if not st.next:
+        rows.append("    none scheduled")
+    return rows
+
+
+def format_status(status: DaemonStatus | dict, live: bool, cfg=None, out_dir: Path | None = None) -> str:
+    """The status as ``plantfuse status`` prints it (a dict is read as a :class:`DaemonStatus`)."""
+    st = status if isinstance(status, DaemonStatus) else DaemonStatus.model_validate(status)
+    rows = [_head_line(st, live), *_state_lines(st), f"  stats: {stats_line(st.stats)}"]
+    if cfg is not None and out_dir is not None:
+        rows.extend(disk_lines(cfg, out_dir))
+    rows.extend(_last_capture_lines(st, live))
+    if st.state != "stopped":
+        rows.extend(_next_slot_lines(st))
     return "\n".join(rows)
 
 
