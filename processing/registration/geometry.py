@@ -249,8 +249,9 @@ class EccView:
 
 
 def _sample(img: NDArray, q: NDArray) -> NDArray[np.float64]:
+    """Bilinear samples of ``img`` (H, W) or (H, W, C) at the points ``q`` (N, 2), flattened."""
     qq = q.astype(np.float32).reshape(-1, 1, 2)
-    return cv2.remap(img, qq[..., 0], qq[..., 1], cv2.INTER_LINEAR, borderValue=0).ravel().astype(np.float64)
+    return cv2.remap(img, qq, None, cv2.INTER_LINEAR, borderValue=0).ravel().astype(np.float64)
 
 
 class _EccTerm:
@@ -261,8 +262,10 @@ class _EccTerm:
     def __init__(self, v: EccView, smooth_px: float) -> None:
         f = cv2.GaussianBlur(np.asarray(v.fixed, np.float32), (0, 0), smooth_px)
         self.m = cv2.GaussianBlur(np.asarray(v.moving, np.float32), (0, 0), smooth_px)
-        self.gx = cv2.Sobel(self.m, cv2.CV_32F, 1, 0, ksize=3) / 8.0
-        self.gy = cv2.Sobel(self.m, cv2.CV_32F, 0, 1, ksize=3) / 8.0
+        gx = cv2.Sobel(self.m, cv2.CV_32F, 1, 0, ksize=3) / 8.0
+        gy = cv2.Sobel(self.m, cv2.CV_32F, 0, 1, ksize=3) / 8.0
+        # intensity and both gradients in one 3-channel image: one bilinear lookup per iterate
+        self.mgg = cv2.merge([self.m, gx, gy])
         rows, cols = np.nonzero(v.region)
         self.geom = v.geometry
         self.pts = v.geometry.points(np.stack([cols, rows], 1).astype(float), filled=True)
@@ -282,19 +285,26 @@ class _EccTerm:
         q = np.stack([m.fx * y[:, 0] * iz + m.cx, m.fy * y[:, 1] * iz + m.cy], -1)
         if not np.isfinite(q).all():
             return -np.inf, None, None
-        w = _sample(self.m, q)
+        if with_jacobian:
+            wgg = _sample(self.mgg, q).reshape(-1, 3)
+            w, gx, gy = wgg[:, 0].copy(), wgg[:, 1], wgg[:, 2]
+        else:
+            w = _sample(self.m, q)
         w -= w.mean()
         wn = max(float(np.linalg.norm(w)), 1e-12)
         rho = float(self.tmpl @ w / wn)
         if not with_jacobian:
             return rho, None, None
-        gx, gy = _sample(self.gx, q), _sample(self.gy, q)
         # d(intensity)/dY = grad . dq/dY, with dq/dY of the pinhole projection
+        jac = np.empty((len(w), 6))
         a = gx * m.fx * iz
         b = gy * m.fy * iz
-        dy = np.stack([a, b, -(a * y[:, 0] + b * y[:, 1]) * iz], 1)  # (N, 3)
+        c = -(a * y[:, 0] + b * y[:, 1]) * iz
+        jac[:, 3], jac[:, 4], jac[:, 5] = a, b, c  # dI/dY (N, 3)
         # dY/domega = -[R X]x  ->  dI/domega = (R X) x dI/dY
-        jac = np.concatenate([np.cross(rx, dy), dy], 1)
+        jac[:, 0] = rx[:, 1] * c - rx[:, 2] * b
+        jac[:, 1] = rx[:, 2] * a - rx[:, 0] * c
+        jac[:, 2] = rx[:, 0] * b - rx[:, 1] * a
         jac -= jac.mean(0)
         return rho, w / wn, jac / wn
 

@@ -51,6 +51,7 @@ from .geometry import DepthGeometry
 from .metrics import masked_ssim
 from .preprocessing import PAPER_MOVING_NM, MaskParams, Prepared, match_to, prepare_pair
 from .result import Registration, WorkGrid
+from .threads import blas_single_thread
 
 
 class RegistrationError(RuntimeError):
@@ -133,6 +134,7 @@ def _roi(fixed_mask: NDArray[np.bool_], warped_mask: NDArray[np.bool_], footprin
     return int(r0), int(r1), int(c0), int(c1)
 
 
+@blas_single_thread
 def register_pair(fixed: NDArray, moving: NDArray, fixed_mask: NDArray[np.bool_] | None = None,
                   moving_mask: NDArray[np.bool_] | None = None, scale: tuple[float, float] = (1.0, 1.0),
                   params: RegistrationParams = RegistrationParams(), method: str = "sift-demons",
@@ -288,6 +290,7 @@ class ViewRegistration:
     extra: dict = field(default_factory=dict)
 
 
+@blas_single_thread
 def consolidate_views(views: list[ViewRegistration], params: RegistrationParams = RegistrationParams()
                       ) -> tuple[list[Registration], dict]:
     """One camera model for all views of a capture (:func:`.geometry.fit_camera_joint`), fitted
@@ -314,6 +317,7 @@ def consolidate_views(views: list[ViewRegistration], params: RegistrationParams 
                  "moving_pose": {"rvec": np.asarray(pose[0]).tolist(), "tvec_mm": np.asarray(pose[1]).tolist()}}
 
 
+@blas_single_thread
 def apply_camera_model(views: list[ViewRegistration], model) -> list[Registration]:
     """Every view's registration replaced by the stored camera model's mapping
     (:class:`.camera_model.CameraModel`, method ``...-depth-calibrated``); views without depth
@@ -369,6 +373,7 @@ def _refine_joint_ecc(views: list[ViewRegistration], pose: tuple[NDArray, NDArra
     return pose, {"ecc": rho, "ecc_iterations": its, "covisible_px": [int(e.region.sum()) for e in ecc_views]}
 
 
+@blas_single_thread
 def register_view(color: NDArray[np.uint8], depth_mm: NDArray | None, cube: NDArray, wavelengths_nm: NDArray,
                   fixed_intrinsics: PinholeIntrinsics | None = None, moving_intrinsics: PinholeIntrinsics | None = None,
                   params: RegistrationParams = RegistrationParams(), method=None) -> ViewRegistration:
