@@ -111,3 +111,43 @@ def test_ideal_depth_is_the_old_gaussian_sensor() -> None:
     ok = np.isfinite(a) & np.isfinite(b)
     assert abs(np.corrcoef((a - z)[ok], (b - z)[ok])[0, 1]) < 0.02  # independent frames
     assert np.all(d.errors.systematic(z) == 0)
+
+
+def _rng_state(d):
+    return (d.rng.bit_generator.state, d.errors.rng.bit_generator.state,
+            None if d.errors._state is None else d.errors._state.copy())
+
+
+def _set_rng_state(d, state) -> None:
+    d.rng.bit_generator.state, d.errors.rng.bit_generator.state = state[0], state[1]
+    d.errors._state = None if state[2] is None else state[2].copy()
+
+
+@pytest.mark.parametrize("name, depth", [
+    ("pushbroom.sim.yaml", dict(temporal_correlation=0.5, amplitude_noise=True, wiggle_mm=2.0, multipath_gain=0.2,
+                                flying_pixel_probability=0.5)),
+    ("snapshot.sim.yaml", dict(temporal_correlation=0.3, disparity_subpixel=0.125, edge_hole_probability=0.5)),
+])
+def test_frames_of_a_still_scene_share_their_noise_free_part_without_changing_a_value(name, depth) -> None:
+    """The sigma, bias, depth jumps and out-of-range mask of one clean render are computed once
+    for all its frames (the reference rig averages 20 frames per position): every frame equals
+    the one computed from scratch with the same random state."""
+    d = depth_sensor(name, **depth)
+    d._frame(0.0)  # computes and keeps the still part
+    assert "still" in d._clean(0.0)
+    for _ in range(3):
+        state = _rng_state(d)
+        kept = d._frame(0.0)
+        _set_rng_state(d, state)
+        np.testing.assert_array_equal(kept["depth"], _frame_from_scratch(d, d._clean(0.0)))
+
+
+def _frame_from_scratch(d, clean) -> np.ndarray:
+    """One noisy depth frame with every step computed from the clean render (the sensor's
+    frame before it kept the still part)."""
+    z, cfg, e = clean["depth_mm"], d.cfg, d.errors
+    sigma = cfg.noise_mm_at_700 * (np.nan_to_num(z, nan=700.0) / 700.0) ** 2 * e.sigma_gain(clean.get("amplitude"))
+    noisy = e.quantise(e.edges(z, z + e.systematic(z) + sigma * e.unit_noise(z.shape)))
+    invalid = (~np.isfinite(z) | (z < cfg.min_range_mm) | (z > cfg.max_range_mm)
+               | (clean["incidence_deg"] > cfg.max_incidence_deg) | (d.rng.random(z.shape) < cfg.dropout_fraction))
+    return np.where(invalid, np.nan, noisy).astype(np.float32)

@@ -522,16 +522,29 @@ class SimDepthSensor(_Threaded, DepthSensor):
         self._cache = (key, out)
         return out
 
+    def _still(self, clean: dict) -> dict:
+        """What every frame of one clean render shares (noise sigma, systematic bias, depth
+        jumps, out-of-range pixels): functions of the clean render alone, computed once per
+        render and kept beside it, so frames of a still scene pay only for their random draws."""
+        still = clean.get("still")
+        if still is None:
+            z = clean["depth_mm"]
+            sigma = self.cfg.noise_mm_at_700 * (np.nan_to_num(z, nan=700.0) / 700.0) ** 2
+            still = clean["still"] = {
+                "sigma": sigma * self.errors.sigma_gain(clean.get("amplitude")),
+                "biased": z + self.errors.systematic(z),
+                "edges": self.errors.edge_map(z),
+                "invalid": (~np.isfinite(z) | (z < self.cfg.min_range_mm) | (z > self.cfg.max_range_mm)
+                            | (clean["incidence_deg"] > self.cfg.max_incidence_deg))}
+        return still
+
     def _frame(self, t: float) -> dict:
         clean = self._clean(t)
         z = clean["depth_mm"]
-        sigma = self.cfg.noise_mm_at_700 * (np.nan_to_num(z, nan=700.0) / 700.0) ** 2
-        sigma = sigma * self.errors.sigma_gain(clean.get("amplitude"))
-        noisy = z + self.errors.systematic(z) + sigma * self.errors.unit_noise(z.shape)
-        noisy = self.errors.quantise(self.errors.edges(z, noisy))
-        invalid = (~np.isfinite(z) | (z < self.cfg.min_range_mm) | (z > self.cfg.max_range_mm)
-                   | (clean["incidence_deg"] > self.cfg.max_incidence_deg)
-                   | (self.rng.random(z.shape) < self.cfg.dropout_fraction))
+        still = self._still(clean)
+        noisy = still["biased"] + still["sigma"] * self.errors.unit_noise(z.shape)
+        noisy = self.errors.quantise(self.errors.apply_edges(still["edges"], noisy))
+        invalid = still["invalid"] | (self.rng.random(z.shape) < self.cfg.dropout_fraction)
         noisy = np.where(invalid, np.nan, noisy).astype(np.float32)
         amp = None
         if self.modality == "tof":

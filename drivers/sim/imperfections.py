@@ -291,19 +291,31 @@ class DepthNoiseModel:
             bias = bias + np.minimum(s.multipath_gain * behind, s.multipath_max_mm)
         return np.where(np.isfinite(z), bias, 0.0)
 
+    def edge_map(self, z_clean: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """The depth jumps of the clean depth that :meth:`edges` acts on (edge mask, 3 x 3
+        minimum and maximum), or None when none can act; a function of the clean depth
+        alone, so a sensor looking at a still scene computes it once for all its frames."""
+        if self.ideal:
+            return None
+        edge, lo, hi = self._edges(z_clean, self.s.edge_jump_mm)
+        return (edge, lo, hi) if edge.any() else None
+
     def edges(self, z_clean: np.ndarray, z_noisy: np.ndarray) -> np.ndarray:
         """Flying pixels (ToF) or holes (RGB-D) at depth jumps of the clean depth."""
-        if self.ideal:
+        return self.apply_edges(self.edge_map(z_clean), z_noisy)
+
+    def apply_edges(self, edge_map: tuple[np.ndarray, np.ndarray, np.ndarray] | None, z_noisy: np.ndarray
+                    ) -> np.ndarray:
+        """:meth:`edges` with the clean depth's :meth:`edge_map` already computed."""
+        if self.ideal or edge_map is None:
             return z_noisy
-        edge, lo, hi = self._edges(z_clean, self.s.edge_jump_mm)
-        if not edge.any():
-            return z_noisy
+        edge, lo, hi = edge_map
         if self.modality == "tof" and self.s.flying_pixel_probability:
-            fly = edge & (self.rng.random(z_clean.shape) < self.s.flying_pixel_probability)
-            w = self.rng.random(z_clean.shape)
+            fly = edge & (self.rng.random(edge.shape) < self.s.flying_pixel_probability)
+            w = self.rng.random(edge.shape)
             return np.where(fly, lo + w * (hi - lo), z_noisy)
         if self.modality == "rgbd" and self.s.edge_hole_probability:
-            hole = edge & (self.rng.random(z_clean.shape) < self.s.edge_hole_probability)
+            hole = edge & (self.rng.random(edge.shape) < self.s.edge_hole_probability)
             return np.where(hole, np.nan, z_noisy)
         return z_noisy
 

@@ -262,10 +262,10 @@ class _EccTerm:
     def __init__(self, v: EccView, smooth_px: float) -> None:
         f = cv2.GaussianBlur(np.asarray(v.fixed, np.float32), (0, 0), smooth_px)
         self.m = cv2.GaussianBlur(np.asarray(v.moving, np.float32), (0, 0), smooth_px)
-        gx = cv2.Sobel(self.m, cv2.CV_32F, 1, 0, ksize=3) / 8.0
-        gy = cv2.Sobel(self.m, cv2.CV_32F, 0, 1, ksize=3) / 8.0
+        gx = np.asarray(cv2.Sobel(self.m, cv2.CV_32F, 1, 0, ksize=3) / 8.0, np.float32)
+        gy = np.asarray(cv2.Sobel(self.m, cv2.CV_32F, 0, 1, ksize=3) / 8.0, np.float32)
         # intensity and both gradients in one 3-channel image: one bilinear lookup per iterate
-        self.mgg = cv2.merge([self.m, gx, gy])
+        self.mgg = np.ascontiguousarray(np.stack([self.m, gx, gy], -1))
         rows, cols = np.nonzero(v.region)
         self.geom = v.geometry
         self.pts = v.geometry.points(np.stack([cols, rows], 1).astype(float), filled=True)
