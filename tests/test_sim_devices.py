@@ -9,7 +9,9 @@ import pytest
 
 from conftest import TEST_CONFIGS
 from drivers.errors import DeviceTimeout
+from drivers.sim.spectra import silicon_response
 from drivers.sim.timeloop import run
+from drivers.sim.world import SNAPSHOT_K
 from plantfuse_station.config import load_station
 from plantfuse_station.acquisition.station import build_station
 
@@ -109,3 +111,28 @@ def test_tof_depth_noise_is_about_1_5_mm_at_0_7_m(small) -> None:
     assert np.median(sd[platform]) == pytest.approx(np.median(expected), rel=0.15)
     assert frames[0].amplitude is not None and frames[0].intrinsics.width == 128
     assert 0.5 < frames[0].valid_fraction < 1.0
+
+
+def test_snapshot_retakes_of_a_still_scene_reuse_its_shading_without_changing_a_value() -> None:
+    """Auto-exposure retakes the same still scene at other integrations: the camera keeps the
+    scene's shading coefficients between them and only applies the lamps' output anew; the
+    expected image equals the one rendered from scratch, and a turned holder renders anew."""
+    st = build_station(load_station(TEST_CONFIGS / "daemon_snapshot.yaml"))
+    cam, world = st.snapshot_camera, st.world
+    for lamp in world.lamps.values():
+        lamp.on = True
+    resp = SNAPSHOT_K * cam.cfg.gain_dn_per_unit * silicon_response(cam.wavelengths_nm)
+
+    def scratch(t: float, ms: float) -> np.ndarray:
+        return world.pinhole_radiance(cam.pose, cam.true_intrinsics, t, cam.wavelengths_nm, ss=cam.supersample,
+                                      exposure_ms=ms) * resp * ms
+
+    first = cam.expected(1.0, 5.0)
+    kept = cam._shading_cache[2]
+    for t, ms in ((1.5, 2.5), (2.0, 7.5)):  # the holder stands still
+        np.testing.assert_array_equal(cam.expected(t, ms), scratch(t, ms))
+        assert cam._shading_cache[2] is kept
+    np.testing.assert_array_equal(first, scratch(1.0, 5.0))
+    world.set_scene(world.scene)  # a new raycaster: rendered anew
+    cam.expected(1.0, 5.0)
+    assert cam._shading_cache[2] is not kept

@@ -589,15 +589,31 @@ class SimSnapshotCamera(_Threaded, SnapshotCamera):
         self.sensor = AreaDarkModel.draw(sim.imperfections.snapshot_camera, shape,
                                          np.random.default_rng([int(sim.seed) & 0xFFFFFFFF, 0x5AD]), sim.ideal)
         self._seq = 0
+        self._shading_cache: tuple[tuple, tuple, np.ndarray] | None = None
 
     async def describe(self) -> dict[str, Any]:
         return {"model": "simulated snapshot multispectral camera", "bands": len(self.wavelengths_nm),
                 "wavelengths_nm": self.wavelengths_nm.tolist(), "intrinsics": self.intrinsics.to_dict(),
                 "bit_depth": self.cfg.bit_depth}
 
+    def _shading(self, t: float) -> np.ndarray | None:
+        """The scene's shading coefficients (:meth:`SimWorld.pinhole_shading`), kept while the
+        carrier, the scene and the set of lamps on stay the same (auto-exposure retakes the
+        same still scene at other integrations); None with every lamp off."""
+        w = self.world
+        if not w.lamps_on():
+            return None
+        key = (tuple(np.round(w.carrier_pose(t).matrix().ravel(), 6)), id(w.scene), id(w.raycaster),
+               tuple((lamp.on, *np.asarray(lamp.position_mm, float).tolist()) for lamp in w.lamps.values()))
+        if self._shading_cache is None or self._shading_cache[0] != key:
+            # the scene and raycaster are held with it, so their ids cannot be reused by others
+            shading = w.pinhole_shading(self.pose, self.true_intrinsics, t, self.supersample)
+            self._shading_cache = (key, (w.scene, w.raycaster), shading)
+        return self._shading_cache[2]
+
     def expected(self, t: float, integration_ms: float) -> np.ndarray:
         rad = self.world.pinhole_radiance(self.pose, self.true_intrinsics, t, self.wavelengths_nm,
-                                          ss=self.supersample, exposure_ms=integration_ms)
+                                          ss=self.supersample, exposure_ms=integration_ms, shading=self._shading(t))
         resp = SNAPSHOT_K * self.cfg.gain_dn_per_unit * silicon_response(self.wavelengths_nm)
         return rad * resp * integration_ms
 

@@ -265,16 +265,30 @@ class SimWorld:
         return hits, carrier
 
     def pinhole_radiance(self, pose: Pose, intr: PinholeIntrinsics, t: float, wl_nm: np.ndarray,
-                         ss: int = 2, exposure_ms: float | None = None) -> np.ndarray:
+                         ss: int = 2, exposure_ms: float | None = None,
+                         shading: np.ndarray | None = None) -> np.ndarray:
         """Spectral radiance (H, W, bands) of a pinhole camera at time ``t``, ``ss`` x ``ss``
         supersampled; with ``exposure_ms`` the lamps' output is that of an exposure of that
-        length centred on ``t``."""
-        carrier = self.carrier_pose(t)
-        sub = (np.arange(ss) + 0.5) / ss - 0.5
-        basis = self.raycaster.spectral_basis(wl_nm)
+        length centred on ``t``. ``shading``: :meth:`pinhole_shading` of the same camera,
+        scene and lamps, when already computed (the lamps' output at ``t`` is applied here)."""
         on = self.lamps_on()
         if not on:
             return np.zeros((intr.height, intr.width, len(wl_nm)), np.float32)
+        acc = self.pinhole_shading(pose, intr, t, ss) if shading is None else shading
+        basis = self.raycaster.spectral_basis(wl_nm)
+        half = (exposure_ms or 0.0) / 2000.0
+        spectra = (np.stack([lamp.spectrum(wl_nm) * lamp.output(t - half, t + half) for lamp in on]) if on
+                   else np.zeros((0, len(wl_nm))))
+        return radiance(acc, spectra, basis).reshape(intr.height, intr.width, -1)
+
+    def pinhole_shading(self, pose: Pose, intr: PinholeIntrinsics, t: float, ss: int = 2) -> np.ndarray:
+        """The geometric part of :meth:`pinhole_radiance`: shading coefficients (lamps on,
+        H*W, basis) of the spectral basis per lamp, ``ss`` x ``ss`` supersampled. A function of
+        the camera, the scene, the carrier's pose at ``t`` and which lamps are on, not of the
+        lamps' output, so a camera looking at a still scene can keep it between frames."""
+        carrier = self.carrier_pose(t)
+        sub = (np.arange(ss) + 0.5) / ss - 0.5
+        on = self.lamps_on()
         lamps_pf, _ = self._lamps_platform(carrier)
         acc = np.zeros((len(on), intr.height * intr.width, len(self.raycaster.basis)))
         origin = carrier.inverse().apply(pose.translation)
@@ -285,10 +299,7 @@ class SimWorld:
                 footprint = np.where(hits.hit, hits.t, 0.0) / intr.fx / ss
                 acc += self.raycaster.shade(hits, origin, lamps_pf, footprint)
         acc /= ss * ss
-        half = (exposure_ms or 0.0) / 2000.0
-        spectra = (np.stack([lamp.spectrum(wl_nm) * lamp.output(t - half, t + half) for lamp in on]) if on
-                   else np.zeros((0, len(wl_nm))))
-        return radiance(acc, spectra, basis).reshape(intr.height, intr.width, -1)
+        return acc
 
     def depth_render(self, pose: Pose, intr: PinholeIntrinsics, t: float, ir_wavelength_nm: float = 850.0
                      ) -> dict[str, np.ndarray]:
