@@ -20,6 +20,10 @@
   being slower than the camera it replaces (``sim_line_render_ms`` says how close it is).
 * ``capture_overhead_ratio``: that capture's wall time less the lamp warm-up, over the
   physical stage travel time (scan span at scan speed plus the return at return speed).
+* ``phase_<name>_s`` / ``phase_<name>_cpu_s``: that capture's wall time and the process's CPU
+  time (all threads) per phase (preflight, header, positioning, lamps: warm-up while the stage
+  runs to its start, depth, scan, return, dark_lines, finish), timed around the phase
+  functions (:mod:`benchmarks.phase_timing`); what the overhead ratio is made of.
 * ``prerendered_lines_lost``: the same real-time capture with the sim camera's lines rendered
   beforehand (its pacing, buffer and overrun accounting unchanged): a camera exactly as fast as
   the real one, so any line lost is lost by the daemon's path (reader, poller, recorder).
@@ -40,6 +44,7 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.common import Figure
+from benchmarks.phase_timing import timed_phases
 from plantfuse_station.recordings import schemas
 from plantfuse_station.config import load_station
 from plantfuse_station.acquisition.recorder import Recorder
@@ -162,7 +167,8 @@ def _realtime_capture(out: Path, scan_s: float, prerendered: bool = False) -> di
         wall["s"] = time.perf_counter() - t0
         return res
 
-    res = run(main(), virtual=False)
+    with timed_phases() as phases:
+        res = run(main(), virtual=False)
     o = res.outcome
     warmup = max(lc.warmup_s for lc in cfg.devices.lights)
     span = plan.scan_end_mm - plan.scan_start_mm
@@ -173,7 +179,9 @@ def _realtime_capture(out: Path, scan_s: float, prerendered: bool = False) -> di
             "lines_late": float(o.lines_late), "capture_wall_s": capture_s,
             "capture_overhead_ratio": (capture_s - warmup) / travel_s, "stage_travel_s": travel_s,
             "sim_line_render_ms": 1e3 * float(np.median(render_s)) if render_s else float("nan"),
-            "recorder_stalls": float(o.recorder.get("stalls", 0))}
+            "recorder_stalls": float(o.recorder.get("stalls", 0)),
+            **{f"phase_{k}_s": v for k, v in phases.wall_s.items()},
+            **{f"phase_{k}_cpu_s": v for k, v in phases.cpu_s.items()}}
 
 
 def _burners(n: int) -> list[subprocess.Popen]:
@@ -237,6 +245,7 @@ def run(quick: bool = False, load: int = 2, smoke: bool = False) -> list[Figure]
                  Figure("stage_travel_s", rt["stage_travel_s"], "s"),
                  Figure("capture_overhead_ratio", rt["capture_overhead_ratio"], "x"),
                  Figure("capture_completed", rt["outcome_ok"], ""),
+                 *[Figure(k, v, "s") for k, v in rt.items() if k.startswith("phase_")],
                  Figure("prerendered_lines_recorded", pre["lines_recorded"], "lines"),
                  Figure("prerendered_lines_lost", pre["lines_lost"], "lines"),
                  Figure("prerendered_capture_overhead_ratio", pre["capture_overhead_ratio"], "x"),
