@@ -20,6 +20,8 @@ scorer for every method; ``*_own_masks``: the moving image keeps its own NDVI ma
 ``end_point_error_px_single_view_calibrated`` (the stored-model row),
 ``end_point_error_px`` (mean over plant pixels visible to both cameras, snapshot pixels),
 ``seconds_per_pair`` (median wall time of one registration incl. preprocessing; paper 1.93 s),
+``cpu_seconds_per_pair`` (its process CPU time, all threads: what a loaded machine does not
+stretch; the joint row adds the consolidation's CPU time over the views),
 ``speedup_vs_intensity_baseline`` (intensity seconds / proposed seconds, same run),
 ``ssim_truth_mean_same_viewpoint`` (the truth's SSIM with both cameras at one viewpoint, 3 views:
 the wavelengths' share of the SSIM ceiling; see :func:`truth_ssim_same_viewpoint`), per-method
@@ -110,8 +112,8 @@ def run(quick: bool = False, smoke: bool = False) -> list[Figure]:
     n = 2 if smoke else 3 if quick else cfg.capture.views
     angles = np.arange(n) * 360.0 / n
     names = [*methods, JOINT, CALIBRATED, "truth"]
-    rows: dict[str, dict[str, list[float]]] = {m: {"ssim": [], "ssim_own": [], "epe": [], "p90": [], "s": []}
-                                               for m in names}
+    rows: dict[str, dict[str, list[float]]] = {m: {"ssim": [], "ssim_own": [], "epe": [], "p90": [], "s": [],
+                                                   "cpu": []} for m in names}
     def score(name: str, reg, prep) -> None:
         for key, masks in (("ssim", "fixed"), ("ssim_own", "own")):
             rows[name][key].append(registered_ssim(reg, prep.fixed, prep.moving, prep.fixed_mask, prep.moving_mask,
@@ -119,6 +121,7 @@ def run(quick: bool = False, smoke: bool = False) -> list[Figure]:
 
     render_s = []
     kept = []  # (pair, ViewRegistration of the default method) for the joint consolidation
+    kept_cpu: list[float] = []  # its CPU seconds (process time, all threads) per view
     for k, angle in enumerate(angles):
         t0 = time.perf_counter()
         pair = simulate_pair(world, float(angle), seed=k)
@@ -126,6 +129,7 @@ def run(quick: bool = False, smoke: bool = False) -> list[Figure]:
         rgbd, spec = pair.rgbd, pair.spectral
         prep = None
         for name, kw in methods.items():
+            c0 = time.process_time()
             try:
                 vr = register_view(rgbd.color, rgbd.depth_mm, spec.cube, spec.wavelengths_nm, rgbd.intrinsics,
                                    spec.intrinsics, **kw)
@@ -134,31 +138,36 @@ def run(quick: bool = False, smoke: bool = False) -> list[Figure]:
                 for key in ("ssim", "ssim_own", "epe"):
                     rows[name][key].append(np.nan)
                 continue
+            cpu = time.process_time() - c0
             reg, prep = vr.registration, vr.prepared
             if name == "sift-demons-depth":
                 kept.append((pair, vr))
+                kept_cpu.append(cpu)
             e = end_point_error(reg.mapping(), pair.true_mapping, pair.plant_mask)
             score(name, reg, prep)
             rows[name]["epe"].append(float(np.mean(e)))
             rows[name]["p90"].append(float(np.percentile(e, 90)))
             rows[name]["s"].append(reg.seconds)
+            rows[name]["cpu"].append(cpu)
         if prep is not None:
             score("truth", truth_registration(pair), prep)
         print(f"view {k:2d} {angle:5.1f} deg: " + "  ".join(
             f"{m} ssim {rows[m]['ssim'][-1]:.3f} epe {rows[m]['epe'][-1]:.3f}" for m in methods), flush=True)
 
-    def record(name: str, regs) -> None:
-        for (pair, vr), reg in zip(kept, regs):
+    def record(name: str, regs, extra_cpu: float = 0.0) -> None:
+        for (pair, vr), reg, cpu in zip(kept, regs, kept_cpu):
             e = end_point_error(reg.mapping(), pair.true_mapping, pair.plant_mask)
             score(name, reg, vr.prepared)
             rows[name]["epe"].append(float(np.mean(e)))
             rows[name]["p90"].append(float(np.percentile(e, 90)))
             rows[name]["s"].append(reg.seconds)
+            rows[name]["cpu"].append(cpu + extra_cpu)
 
     # the stage's default: one camera model for all views of the capture
     if len(kept) >= 2:
+        c0 = time.process_time()
         joint_regs, summary = consolidate_views([vr for _, vr in kept])
-        record(JOINT, joint_regs)
+        record(JOINT, joint_regs, (time.process_time() - c0) / len(kept))
         print(f"joint camera model over {summary.get('views')} views: tvec_mm "
               f"{np.round(summary.get('moving_pose', {}).get('tvec_mm', []), 1)}")
         # captures of one view: the station's stored camera model, calibrated on another plant
@@ -191,6 +200,7 @@ def run(quick: bool = False, smoke: bool = False) -> list[Figure]:
         Figure("end_point_error_px", mean(main, "epe"), "px"),
         Figure("end_point_error_p90_px", mean(main, "p90"), "px"),
         Figure("seconds_per_pair", med(main, "s"), "s"),
+        Figure("cpu_seconds_per_pair", med(main, "cpu"), "s"),
         Figure("speedup_vs_intensity_baseline", med("intensity", "s") / med(main, "s"), "x"),
         Figure("ssim_truth_mean", mean("truth", "ssim")),
         Figure("ssim_mean_own_masks", mean(main, "ssim_own")),
@@ -204,7 +214,8 @@ def run(quick: bool = False, smoke: bool = False) -> list[Figure]:
         key = m.replace("-", "_")
         figs += [Figure(f"ssim_mean_{key}", mean(m, "ssim")), Figure(f"ssim_mean_own_masks_{key}", mean(m, "ssim_own")),
                  Figure(f"end_point_error_px_{key}", mean(m, "epe"), "px"),
-                 Figure(f"seconds_per_pair_{key}", med(m, "s"), "s")]
+                 Figure(f"seconds_per_pair_{key}", med(m, "s"), "s"),
+                 Figure(f"cpu_seconds_per_pair_{key}", med(m, "cpu"), "s")]
     figs += [Figure("pairs", float(n)), Figure("sim_render_seconds_per_pair", float(np.median(render_s)), "s"),
              Figure("load_average_1min", os.getloadavg()[0])]
     return figs
