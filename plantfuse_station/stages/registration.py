@@ -170,13 +170,9 @@ def registration_stage(inputs: CaptureInputs, products: Products, params: Regist
     views, undistorted = undistort_views(inputs.views, calibrated)
     dark = capture_dark(inputs, calibrated, products)
     pose = rgbd_pose(inputs.calibration) or surveyed_rgbd_pose(inputs.station)
-    try:
-        model = None if inputs.calibration is None else inputs.calibration.camera_model()
-    except CameraModelError as e:
-        raise ValueError(f"calibration: {e}") from None
+    model = _stored_camera_model(inputs)
     report, done = register_views(views, params, inputs.capture_id)
-    vrs = [vr for _, _, vr in done]
-    regs, joint, stored = _views_mapping(vrs, model, params, inputs.capture_id)
+    regs, joint, stored = _views_mapping([vr for _, _, vr in done], model, params, inputs.capture_id)
     for key in ("warning", "problem"):
         if key in stored:
             products.warn("registration", f"stored camera model: {stored[key]}")
@@ -184,16 +180,10 @@ def registration_stage(inputs: CaptureInputs, products: Products, params: Regist
     for (i, view, vr), reg in zip(done, regs):
         cloud = _view_cloud(i, view, vr, reg, pose, inputs, products, dark)
         clouds.append(cloud)
-        report[i].update({"method": reg.method, "ssim": reg.ssim, "ssim_coarse": reg.ssim_coarse,
-                          "ssim_demons": reg.info.get("ssim_demons", reg.ssim), "seconds": reg.seconds,
-                          "coarse_model": reg.info.get("coarse_model"), "inliers": reg.info.get("inliers"),
-                          "points": len(cloud), "frame": cloud.frame})
+        report[i].update(_view_report(reg, cloud))
     ok = [e for e in report if "error" not in e]
     products.metrics["registration"] = {
-        "views": report, "registered": len(ok), "failed": len(report) - len(ok),
-        "ssim_mean": float(np.mean(np.asarray([e["ssim"] for e in ok], float))) if ok else float("nan"),
-        "seconds_per_view": float(np.mean(np.asarray([e["seconds"] for e in ok], float))) if ok else float("nan"),
-        "joint": joint, "camera_model": stored, "undistorted": undistorted,
+        **_summary(report, ok), "joint": joint, "camera_model": stored, "undistorted": undistorted,
         "dark": (f"capture's own: mean of {inputs.dark_frames} dark frames, per pixel and band" if dark is not None
                  else f"none in this capture: options.dark_dn {float(inputs.options.dark_dn):g} DN, then the "
                       "reference model's per-band dark level")}
@@ -202,6 +192,31 @@ def registration_stage(inputs: CaptureInputs, products: Products, params: Regist
     products.data.clouds = clouds
     products.data.registrations = regs
     products.data.pinhole_views = views
+
+
+def _stored_camera_model(inputs: CaptureInputs) -> CameraModel | None:
+    """The calibration's camera model of the snapshot pair (None without a calibration)."""
+    try:
+        return None if inputs.calibration is None else inputs.calibration.camera_model()
+    except CameraModelError as e:
+        raise ValueError(f"calibration: {e}") from None
+
+
+def _view_report(reg: Registration, cloud: SpectralCloud) -> dict[str, Any]:
+    """One registered view's entry of the stage's metrics."""
+    return {"method": reg.method, "ssim": reg.ssim, "ssim_coarse": reg.ssim_coarse,
+            "ssim_demons": reg.info.get("ssim_demons", reg.ssim), "seconds": reg.seconds,
+            "coarse_model": reg.info.get("coarse_model"), "inliers": reg.info.get("inliers"),
+            "points": len(cloud), "frame": cloud.frame}
+
+
+def _summary(report: list[dict[str, Any]], ok: list[dict[str, Any]]) -> dict[str, Any]:
+    """Views registered and failed, mean SSIM and seconds per view over the registered ones."""
+    def mean(key: str) -> float:
+        return float(np.mean(np.asarray([e[key] for e in ok], float))) if ok else float("nan")
+
+    return {"views": report, "registered": len(ok), "failed": len(report) - len(ok),
+            "ssim_mean": mean("ssim"), "seconds_per_view": mean("seconds")}
 
 
 def _views_mapping(vrs: list[ViewRegistration], model: CameraModel | None, params: RegistrationParams,
