@@ -16,11 +16,12 @@ import numpy as np
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from drivers.geometry import PinholeIntrinsics
+from drivers.geometry import PinholeIntrinsics, Pose
 
 from . import corners as cr
 from .fit import (GaugeFit, RigidFit, axis_aligned, compose, fit_line_camera, fit_rigid, robust_inliers, scan_step,
                   stage_position_of_u, summarise, u_of_stage_position)
+from .depth_range import SIGNIFICANCE, RangeFit, bootstrap_range, correct_range, fit_range_offset
 from .gauge import PLANES, Gauge
 from .model import CalibrationError
 
@@ -182,11 +183,20 @@ def calibrate_gauge(cube: np.ndarray, line_positions_mm: np.ndarray, depth_mm: n
     cam = fit_line_camera(cc.rc[:, 0], cc.rc[:, 1], g, pos, model=model, distortion=distortion)
     dc, rig = depth_corners(depth_mm, amplitude, depth_intrinsics, gauge, depth_stage_position_mm,
                             camera_rotation=cam.pose.rotation, rotation_fixed=(model == "axis_aligned"))
+    src = dc.xyz[rig.inlier]
+    dst = gauge.points_mm(dc.ij[rig.inlier], dc.plane[rig.inlier]) - depth_stage_position_mm * EY
+    rng = range_offset(src, dst, rig, dc.ij[rig.inlier], dc.plane[rig.inlier], model == "axis_aligned")
+    if rng.applied:
+        xyz = correct_range(dc.xyz, rng.fit.offset_mm)
+        g_all = gauge.points_mm(dc.ij, dc.plane) - depth_stage_position_mm * EY
+        res = g_all - rng.fit.pose.apply(xyz)
+        rig = RigidFit(rng.fit.pose, res, rig.inlier, float(np.sqrt((res[rig.inlier] ** 2).sum(1).mean())))
     cal = compose(cam, rig, cube.shape[1], scan_step(pos), station_id, depth_intrinsics)
+    cal.depth_range_offset_mm = rng.fit.offset_mm if rng.applied else 0.0
     # fusion residuals: depth-measured corners through the calibrated model into the cube
     key_c = {(int(i), int(j), int(p)): k for k, ((i, j), p) in enumerate(zip(cc.ij, cc.plane))}
     key_d = {(int(i), int(j), int(p)): k for k, ((i, j), p) in enumerate(zip(dc.ij, dc.plane))}
-    p_star, v_pred, _ = cal.project(dc.xyz, depth_stage_position_mm)
+    p_star, v_pred, _ = cal.project(cal.depth_points(dc.xyz), depth_stage_position_mm)
     u_pred = u_of_stage_position(p_star, pos)
     rig_res = np.linalg.norm(rig.residuals_mm, axis=1)
     rows = []
@@ -212,8 +222,38 @@ def calibrate_gauge(cube: np.ndarray, line_positions_mm: np.ndarray, depth_mm: n
     summarise(cal, rows)
     from .uncertainty import gauge_uncertainty
 
-    src = dc.xyz[rig.inlier]
-    dst = gauge.points_mm(dc.ij[rig.inlier], dc.plane[rig.inlier]) - depth_stage_position_mm * EY
-    cal.uncertainty = gauge_uncertainty(cam, src, dst, rig.pose)
+    cal.uncertainty = gauge_uncertainty(cam, rig.pose, rng)
     cal.source = "gauge"
-    return GaugeFit(cal, cam, rig, np.array(fu), np.array(fv), cc.notes + dc.notes)
+    notes = cc.notes + dc.notes + [rng.note]
+    return GaugeFit(cal, cam, rig, np.array(fu), np.array(fv), notes)
+
+
+@dataclass
+class RangeOffset:
+    """The depth pose refitted with the sensor's range offset (:mod:`calibration.depth_range`)."""
+
+    fit: RangeFit
+    offset_sd_mm: float  # the larger of the covariance's and the cluster bootstrap's
+    poses: list  # bootstrap poses of the range-corrected fit
+    rigid_pose: Pose  # the rigid fit's pose (the offset absorbed)
+    applied: bool
+
+    @property
+    def note(self) -> str:
+        o, sd = self.fit.offset_mm, self.offset_sd_mm
+        if self.applied:
+            return (f"depth range offset {o:+.2f} +- {sd:.2f} mm measured from the gauge's size and corrected "
+                    f"(the rigid fit's pose moves {np.linalg.norm(self.rigid_pose.translation - self.fit.pose.translation):.2f} mm)")
+        return f"depth range offset {o:+.2f} +- {sd:.2f} mm: NOT significant, not applied"
+
+
+def range_offset(src: np.ndarray, dst: np.ndarray, rig: RigidFit, ij: np.ndarray, plane: np.ndarray,
+                 hold_rotation: bool, samples: int = 200, seed: int = 0) -> RangeOffset:
+    """The depth pose with the sensor's range offset fitted (inlier corners ``src`` -> ``dst``);
+    its uncertainty from a bootstrap over blocks of 2 x 2 neighbouring corners per plane."""
+    fit = fit_range_offset(src, dst, rig.pose, hold_rotation=hold_rotation)
+    clusters = plane * 1_000_000 + (ij[:, 0] // 2) * 1000 + ij[:, 1] // 2
+    poses, offsets = bootstrap_range(src, dst, fit, clusters, samples, seed, hold_rotation=hold_rotation)
+    sd = max(fit.offset_sd_mm, float(offsets.std()))
+    applied = bool(np.isfinite(sd) and abs(fit.offset_mm) > SIGNIFICANCE * sd)
+    return RangeOffset(fit, sd, poses, rig.pose, applied)

@@ -55,11 +55,21 @@ class PushbroomCalibration:
     across_track_distortion: tuple[float, float] = (0.0, 0.0)
     # standard uncertainties of the fitted quantities (calibration.uncertainty.gauge_uncertainty)
     uncertainty: dict[str, Any] = field(default_factory=dict)
+    # the depth sensor's z-depth offset measured on the gauge (calibration.depth_range): depth-frame
+    # points are corrected by it (depth_points) before the depth pose and depth_to_camera apply
+    depth_range_offset_mm: float = 0.0
     created_utc: str = field(default_factory=lambda: datetime.now(timezone.utc).isoformat(timespec="seconds"))
     source: str = ""
     software_version: str = ""
 
     # ---------------------------------------------------------------- projection
+    def depth_points(self, points_depth: np.ndarray) -> np.ndarray:
+        """Depth-frame points (..., 3) as measured, with the calibrated range offset removed: the
+        points the depth pose and ``depth_to_camera`` were fitted for."""
+        from .depth_range import correct_range
+
+        return correct_range(points_depth, self.depth_range_offset_mm)
+
     def project(self, points_depth: np.ndarray, depth_stage_position_mm: float
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Project depth-sensor points (N, 3) to the stage position ``p*`` at which each is
@@ -122,6 +132,8 @@ class PushbroomCalibration:
             d["across_track_distortion"] = [float(k) for k in self.across_track_distortion]
         if self.uncertainty:
             d["uncertainty"] = self.uncertainty
+        if self.depth_range_offset_mm:  # files without a measured offset stay as they were
+            d["depth_range_offset_mm"] = float(self.depth_range_offset_mm)
         if self.camera_pose_station is not None:
             d["camera_pose_station"] = self.camera_pose_station.to_dict()
         if self.depth_pose_station is not None:
@@ -168,6 +180,9 @@ class PushbroomCalibration:
         dep = parsed("depth_pose_station", Pose.from_dict)
         intr = parsed("depth_intrinsics", PinholeIntrinsics.from_dict)
         dist = d.get("across_track_distortion", [0.0, 0.0])
+        offset = d.get("depth_range_offset_mm", 0.0)
+        if isinstance(offset, bool) or not isinstance(offset, (int, float)) or not np.isfinite(offset):
+            raise CalibrationError(f"{source}: field 'depth_range_offset_mm' must be a finite number (got {offset!r})")
         if (not isinstance(dist, list) or len(dist) != 2
                 or not all(isinstance(k, (int, float)) and np.isfinite(k) for k in dist)):
             raise CalibrationError(f"{source}: field 'across_track_distortion' must be [k1, k2] (got {dist!r})")
@@ -181,7 +196,7 @@ class PushbroomCalibration:
             depth_intrinsics=intr, model=str(d.get("model", "full")), created_utc=str(d.get("created_utc", "")),
             source=str(d.get("source", "")), software_version=str(d.get("software_version", "")),
             across_track_distortion=(float(dist[0]), float(dist[1])),
-            uncertainty=dict(d.get("uncertainty") or {}))
+            uncertainty=dict(d.get("uncertainty") or {}), depth_range_offset_mm=float(offset))
 
     def save(self, path: str | Path) -> Path:
         path = Path(path)

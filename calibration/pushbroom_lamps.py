@@ -74,7 +74,7 @@ def pushbroom_sphere_samples(image: np.ndarray, line_positions_mm: np.ndarray, c
     cam = np.asarray(cal.camera_pose_station.translation, float)
     caps = [cap_points(s, step_mm, min_elevation_deg) for s in spheres]
     owner = np.concatenate([np.full(len(p), k) for k, (p, _) in enumerate(caps)])
-    p_depth = np.concatenate([p for p, _ in caps])
+    p_depth = cal.depth_points(np.concatenate([p for p, _ in caps]))
     n_depth = np.concatenate([n for _, n in caps])
     p_star, v, _ = cal.project(p_depth, depth_stage_position_mm)
     u = cal.u_from_positions(p_star, line_positions_mm)

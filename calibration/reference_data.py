@@ -239,7 +239,7 @@ def pushbroom_points(depth_mm: np.ndarray, cal: PushbroomCalibration, depth_stag
                          "camera_pose_station, which light-field features need")
     intr = cal.depth_intrinsics
     local = intr.unproject(depth_mm)
-    flat = local.reshape(-1, 3)
+    flat = cal.depth_points(local.reshape(-1, 3))
     p_star, v, _ = cal.project(flat, depth_stage_position_mm)
     u = cal.u_from_positions(p_star, line_positions_mm)
     at_depth = cal.depth_pose_station.apply(flat)

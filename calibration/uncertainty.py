@@ -2,13 +2,16 @@
 
 * the line camera (focal length, principal point, across-track distortion k1, centre, rotation):
   the least-squares covariance ``inv(J^T J) s^2`` at the solution (:func:`calibration.fit.covariance_at`);
-* the depth sensor's pose: a bootstrap of the rigid fit over the depth corners (resampled with
-  replacement, refitted by Kabsch);
+* the depth sensor's pose and range offset (:mod:`calibration.depth_range`): a bootstrap of
+  their joint fit over blocks of neighbouring depth corners (neighbours share errors); where the
+  offset is not significant and so not applied, the pose it would have moved by is added in
+  quadrature (a systematic term measured on the same data);
 * the depth-to-camera transform, composed of the two: Monte Carlo, camera parameters drawn from
   their covariance and depth poses from the bootstrap.
 
-These are the statistical uncertainties of the data the fit saw; a systematic error common to
-every corner (a biased depth scale, a depth offset) does not show in them.
+Apart from the range offset, which is fitted, these are the statistical uncertainties of the
+data the fit saw: a systematic error common to every corner that the model lacks (a biased depth
+scale, i.e. wrong depth intrinsics) does not show in them.
 """
 
 from __future__ import annotations
@@ -20,7 +23,7 @@ from scipy.spatial.transform import Rotation
 
 from drivers.geometry import Pose
 
-from .fit import LineCameraFit, kabsch
+from .fit import LineCameraFit
 
 
 def _camera_pose(params: np.ndarray, cam: LineCameraFit) -> Pose:
@@ -35,29 +38,28 @@ def _index(cam: LineCameraFit) -> dict[str, Any]:
     return {"centre": slice(3, 6), "rotation": slice(0, 3), "f": 6, "cv": 7, "k1": 8}
 
 
-def bootstrap_rigid(src: np.ndarray, dst: np.ndarray, n: int = 200, seed: int = 0) -> list[Pose]:
-    """Rigid fits ``dst ~ R src + t`` to ``n`` resamplings (with replacement) of the pairs."""
-    rng = np.random.default_rng(seed)
-    out = []
-    for _ in range(n):
-        k = rng.integers(0, len(src), len(src))
-        out.append(kabsch(src[k], dst[k]))
-    return out
-
-
 def _rot_sd_deg(poses: list[Pose], ref: Pose) -> list[float]:
     rv = np.array([Rotation.from_matrix(ref.rotation.T @ p.rotation).as_rotvec() for p in poses])
     return [float(x) for x in np.degrees(rv.std(0))]
 
 
-def gauge_uncertainty(cam: LineCameraFit, depth_src: np.ndarray, depth_dst: np.ndarray, depth_pose: Pose,
-                      samples: int = 200, seed: int = 0) -> dict[str, Any]:
+def gauge_uncertainty(cam: LineCameraFit, depth_pose: Pose, depth: Any, samples: int = 200,
+                      seed: int = 0) -> dict[str, Any]:
     """Standard uncertainties (1 sigma) of the gauge calibration's quantities, in the units of the
-    calibration file (px, mm, degrees; rotations as the spread of small rotation vectors)."""
-    out: dict[str, Any] = {"method": "camera: least-squares covariance inv(J^T J) s^2; depth pose: bootstrap of "
-                                     f"the rigid fit over {len(depth_src)} corners ({samples} resamplings); "
+    calibration file (px, mm, degrees; rotations as the spread of small rotation vectors).
+
+    ``depth`` is the depth pose refitted with the range offset
+    (:class:`calibration.gauge_fit.RangeOffset`): its cluster bootstrap gives the depth pose's
+    spread, and where the offset was not applied (not significant) the distance between the
+    applied rigid pose and the range-corrected one is added in quadrature, as a measured
+    systematic term."""
+    boots: list[Pose] = depth.poses
+    bias = np.asarray(depth_pose.translation, float) - np.asarray(depth.fit.pose.translation, float)
+    out: dict[str, Any] = {"method": "camera: least-squares covariance inv(J^T J) s^2; depth pose and range "
+                                     f"offset: bootstrap of their joint fit over blocks of 2 x 2 corners "
+                                     f"({len(boots)} resamplings), the unapplied range offset's effect added; "
                                      "depth_to_camera: Monte Carlo of the two",
-                           "samples": samples}
+                           "samples": len(boots)}
     idx = _index(cam)
     cov = cam.covariance
     cam_ok = cov is not None and cam.params is not None and np.isfinite(cov).all()
@@ -71,16 +73,19 @@ def gauge_uncertainty(cam: LineCameraFit, depth_src: np.ndarray, depth_dst: np.n
         out["camera_centre_mm"] = [float(x) for x in sd[idx["centre"]]]
         if idx["rotation"] is not None:
             out["camera_rotation_deg"] = [float(x) for x in np.degrees(sd[idx["rotation"]])]
-    boots = bootstrap_rigid(depth_src, depth_dst, samples, seed)
-    out["depth_translation_mm"] = [float(x) for x in np.std([p.translation for p in boots], axis=0)]
-    out["depth_rotation_deg"] = _rot_sd_deg(boots, depth_pose)
+    spread = np.std([p.translation for p in boots], axis=0)
+    out["depth_translation_mm"] = [float(x) for x in np.hypot(spread, bias)]
+    out["depth_rotation_deg"] = _rot_sd_deg(boots, depth.fit.pose)
+    out["depth_range_offset_mm"] = float(depth.offset_sd_mm)
     if cam_ok:
         assert cov is not None and cam.params is not None
         rng = np.random.default_rng(seed + 1)
-        draws = rng.multivariate_normal(cam.params, cov, size=samples, method="eigh")
-        ref = cam.pose.inverse().compose(depth_pose)
+        draws = rng.multivariate_normal(cam.params, cov, size=len(boots), method="eigh")
+        ref = cam.pose.inverse().compose(depth.fit.pose)
         d2c = [_camera_pose(x, cam).inverse().compose(b) for x, b in zip(draws, boots)]
-        out["depth_to_camera_translation_mm"] = [float(x) for x in np.std([p.translation for p in d2c], axis=0)]
+        bias_cam = cam.pose.rotation.T @ bias
+        out["depth_to_camera_translation_mm"] = [
+            float(x) for x in np.hypot(np.std([p.translation for p in d2c], axis=0), bias_cam)]
         out["depth_to_camera_rotation_deg"] = _rot_sd_deg(d2c, ref)
     return out
 
@@ -93,6 +98,7 @@ def describe(u: dict[str, Any]) -> list[str]:
     names = {"focal_length_px": "focal length (px)", "principal_point_px": "principal point (px)",
              "across_track_k1": "distortion k1", "camera_centre_mm": "camera centre (mm)",
              "camera_rotation_deg": "camera rotation (deg)", "depth_translation_mm": "depth position (mm)",
-             "depth_rotation_deg": "depth rotation (deg)", "depth_to_camera_translation_mm": "depth->camera t (mm)",
+             "depth_rotation_deg": "depth rotation (deg)", "depth_range_offset_mm": "depth range offset (mm)",
+             "depth_to_camera_translation_mm": "depth->camera t (mm)",
              "depth_to_camera_rotation_deg": "depth->camera rotation (deg)"}
     return [f"  +- {label}: {v(u[k])}" for k, label in names.items() if k in u]

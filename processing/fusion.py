@@ -139,6 +139,7 @@ def scan_footprint(depth_mm: np.ndarray, valid: np.ndarray, intrinsics: PinholeI
     pts[:, 1] = rays[..., 1].reshape(-1)[flat]
     pts[:, 2] = 1.0
     pts *= z.reshape(-1)[flat][:, None]
+    pts = calibration.depth_points(pts)  # the calibrated range offset removed
     p_star, v, x_cam = calibration.project(pts, depth_stage_position_mm)
     u = u_of(p_star)
     with np.errstate(invalid="ignore"):
@@ -279,7 +280,7 @@ def fuse_pushbroom(depth_mm: np.ndarray, intrinsics: PinholeIntrinsics, calibrat
         valid &= ~fly
     elif options.flying_pixels != "keep":
         raise FusionError(f"options.flying_pixels is {options.flying_pixels!r}; expected 'repair', 'drop' or 'keep'")
-    grid = intrinsics.unproject(depth_mm)  # (H, W, 3) depth frame
+    grid = calibration.depth_points(intrinsics.unproject(depth_mm))  # (H, W, 3) depth frame, range offset removed
     flat = np.flatnonzero(valid)
     pts = grid.reshape(-1, 3)[flat]
     p_star, v, x_cam = calibration.project(pts, depth_stage_position_mm)

@@ -266,3 +266,17 @@ def test_other_modules_can_add_calibrate_subcommands():
         args = parser.parse_args(["calibrate", "reference"])
         assert args.func(args) == 7
         assert parser.parse_args(["calibrate", "points", "x.csv", "--out", "y.json"]).calibrate_command == "points"
+
+
+def test_the_tof_range_offset_is_measured_and_removed_from_the_depth_pose():
+    """The realistic ToF reads the gauge ~0.9 mm too near (its distance error at 0.65 m); a rigid
+    fit put that into the depth pose's z (1.04 mm off). The joint fit measures the offset from the
+    gauge's size and the pose comes within 0.4 mm along z, the truth inside 3 reported sigmas."""
+    cfg = small_cfg()
+    cal = calibrate_inputs(simulate_gauge_capture(cfg), cfg).calibration
+    u = cal.uncertainty
+    assert cal.depth_range_offset_mm < -0.4 and u["depth_range_offset_mm"] > 0
+    err = cal.depth_pose_station.translation - truth.true_depth_pose(cfg).translation
+    assert abs(err[2]) < 0.4, err
+    assert np.all(np.abs(err) < 3 * np.asarray(u["depth_translation_mm"])), (err, u["depth_translation_mm"])
+    assert "depth_range_offset_mm" in cal.to_dict()
