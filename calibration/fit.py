@@ -319,7 +319,11 @@ def fit_line_camera(u: np.ndarray, v: np.ndarray, gauge_points: np.ndarray, line
         p, vp = _project(x, g[sel], rot_fixed, with_k1)
         return np.concatenate([(p_obs[sel] - p) / step_at[sel], v[sel] - vp])
 
-    cov = covariance_at(resid_final, x_fit)
+    # neighbouring corners share errors (the cube's smile and keystone, a band's blur): blocks of
+    # 2 x 2 gauge squares per plane are the clusters of the covariance
+    block = np.column_stack([np.floor(g[sel, :2] / 20.0), g[sel, 2] > 0.5 * g[:, 2].max()]).astype(np.int64)
+    block_id = np.unique(block, axis=0, return_inverse=True)[1].ravel()
+    cov = covariance_at(resid_final, x_fit, clusters=np.concatenate([block_id, block_id]))
     p, vp = _project(x_fit, g, rot_fixed, with_k1)
     u_pred = u_of_stage_position(p, pos)
     if rot_fixed is None:
@@ -332,20 +336,35 @@ def fit_line_camera(u: np.ndarray, v: np.ndarray, gauge_points: np.ndarray, line
     return LineCameraFit(Pose(rot, c), float(f), float(cv), u - u_pred, v - vp, sel, model, k1, x_fit, cov)
 
 
-def covariance_at(resid, x: np.ndarray, **least_squares_options: Any) -> np.ndarray:
+def covariance_at(resid, x: np.ndarray, clusters: np.ndarray | None = None, **least_squares_options: Any
+                  ) -> np.ndarray:
     """Covariance of least-squares parameters ``x`` of the residual function ``resid``:
     ``inv(J^T J) s^2`` with the Jacobian at ``x`` (one Levenberg-Marquardt evaluation from
-    ``x``) and ``s^2`` the residual variance per degree of freedom. It assumes independent
-    residuals and a correct model: a systematic error (a biased depth, a lens term not in the
-    model) is not in it."""
+    ``x``) and ``s^2`` the residual variance per degree of freedom. That assumes independent
+    residuals; with ``clusters`` (a label per residual: residuals that share a label may share
+    errors, as neighbouring corners do) each parameter's variance is raised to the cluster-robust
+    (sandwich) one, ``A^-1 (sum_c J_c^T r_c r_c^T J_c) A^-1`` with ``A = J^T J``, where that is
+    larger, the correlations kept. An error common to every residual (a lens term not in the
+    model) is in neither."""
     opts = {"x_scale": "jac"} | least_squares_options
     sol = least_squares(resid, x, method="trf", max_nfev=1, **opts)
     jac, r = sol.jac, resid(x)
     dof = max(len(r) - len(x), 1)
     try:
-        return np.linalg.inv(jac.T @ jac) * float(r @ r) / dof
+        a_inv = np.linalg.inv(jac.T @ jac)
     except np.linalg.LinAlgError:
         return np.full((len(x), len(x)), np.inf)
+    cov = a_inv * float(r @ r) / dof
+    if clusters is None:
+        return cov
+    labels, inverse = np.unique(np.asarray(clusters), return_inverse=True)
+    score = np.zeros((len(labels), len(x)))
+    np.add.at(score, inverse, jac * r[:, None])  # J_c^T r_c per cluster
+    g = len(labels)
+    sandwich = a_inv @ (score.T @ score) @ a_inv * (g / max(g - 1, 1)) * (len(r) - 1) / dof
+    d = np.diag(cov)
+    scale = np.sqrt(np.maximum(np.diag(sandwich) / np.where(d > 0, d, np.inf), 1.0))
+    return cov * np.outer(scale, scale)
 
 
 def _refine_k1(x0: np.ndarray, g: np.ndarray, p_obs: np.ndarray, v: np.ndarray, step_at: np.ndarray,

@@ -32,10 +32,11 @@ def test_shipped_calibration_is_current_and_accurate():
     _, f, cv = truth.true_camera(cfg)
     d2c = truth.true_depth_to_camera(cfg)
     assert abs(shipped.focal_length_px / f - 1) < 1e-3
-    # 1.4 mm with issue 15's ToF errors (1.3 mm alone from the 1 mm distance-dependent error, a depth bias
-    # the calibration absorbs and fusion, reading the same sensor, gets back; 1.0 mm from multipath at the
-    # cuboid's base), 0.1 mm without them
-    assert np.linalg.norm(shipped.depth_to_camera.translation - d2c.translation) < 2.0
+    # 1.4 mm when the rigid depth fit absorbed the ToF's distance error (1.3 mm of it); with the range
+    # offset fitted beside the pose (calibration/depth_range.py) 0.53 mm, mostly the camera centre's z
+    assert np.linalg.norm(shipped.depth_to_camera.translation - d2c.translation) < 1.0
+    assert np.linalg.norm(shipped.depth_pose_station.translation - truth.true_depth_pose(cfg).translation) < 0.6
+    assert shipped.depth_range_offset_mm < 0 and shipped.uncertainty["depth_range_offset_mm"] > 0
     assert _angle(shipped.depth_to_camera.rotation, d2c.rotation) < 0.1
     assert shipped.rms_u_px <= 0.3 and shipped.rms_v_px <= 0.3
     assert shipped.line_pixels == cfg.devices.line_camera.pixels
@@ -76,11 +77,11 @@ def test_shipped_calibration_projects_like_the_truth_over_the_working_volume():
     station = np.column_stack([x.ravel(), y.ravel() - p_depth, z.ravel()])
     pts = truth.true_depth_pose(cfg).inverse().apply(station)
     # what the ToF sensor measures for them: z-depth with its distance-dependent systematic error
-    # (issue 15), the bias the calibration was fitted through and fusion reads again
+    # (issue 15), corrected by the range offset the calibration measured, as fusion does (depth_points)
     w = cfg.simulation.imperfections.depth
     z = pts[:, 2]
     measured = pts * ((z + w.wiggle_mm * np.sin(2 * np.pi * z / w.wiggle_period_mm)) / z)[:, None]
-    ps, vs, _ = shipped.project(measured, p_depth)
+    ps, vs, _ = shipped.project(shipped.depth_points(measured), p_depth)
     pt, vt, _ = true.project(pts, p_depth)
     du = (ps - pt) / true.scan_step_mm
     dv = vs - vt

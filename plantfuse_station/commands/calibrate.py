@@ -98,7 +98,8 @@ def print_summary(cal: PushbroomCalibration) -> None:
     if cal.uncertainty:
         from calibration.uncertainty import describe
 
-        print("standard uncertainties (statistical; a systematic error is not in them):")
+        print("standard uncertainties (neighbouring corners' shared errors and the depth range offset included; "
+              "an error the model lacks is not):")
         for line in describe(cal.uncertainty):
             print(line)
     for plane, s in cal.per_plane.items():
