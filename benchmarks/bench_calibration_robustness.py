@@ -199,11 +199,11 @@ def run(quick: bool = False, smoke: bool = False) -> list[Figure]:
     n = 1 if smoke else 5 if quick else VARIANTS
     views = 5 if smoke else 6
     scores: dict[str, list[Score]] = {"pushbroom": [], "snapshot": []}
+    rngs = {"pushbroom": np.random.default_rng(24), "snapshot": np.random.default_rng(25)}
     with tempfile.TemporaryDirectory(prefix="robustness-") as tmp:
-        for family, draw in (("pushbroom", pushbroom_variant), ("snapshot", snapshot_variant)):
-            rng = np.random.default_rng(24 if family == "pushbroom" else 25)
-            for k in range(n):
-                data, desc = draw(rng, k, smoke)
+        for k in range(n):  # the families in turn: a run cut short has figures of both
+            for family, draw in (("pushbroom", pushbroom_variant), ("snapshot", snapshot_variant)):
+                data, desc = draw(rngs[family], k, smoke)
                 folder = Path(tmp) / f"{family}-{k:02d}"
                 folder.mkdir()
                 try:
