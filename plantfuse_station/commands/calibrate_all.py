@@ -173,6 +173,7 @@ def _gauge_figures(out: Path, sid: str) -> dict[str, Any]:
          "rms_u_px": d.get("rms_u_px"), "rms_v_px": d.get("rms_v_px")}
     if t is not None:
         f["depth_to_camera_mm"] = [round(float(x), 3) for x in t]
+    f["depth_range_offset_mm"] = d.get("depth_range_offset_mm", 0.0)  # 0: none measured above its uncertainty
     u = d.get("uncertainty") or {}
     for k, v in u.items():
         if k not in ("method", "samples"):
