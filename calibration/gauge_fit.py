@@ -185,9 +185,10 @@ def calibrate_gauge(cube: np.ndarray, line_positions_mm: np.ndarray, depth_mm: n
                             camera_rotation=cam.pose.rotation, rotation_fixed=(model == "axis_aligned"))
     src = dc.xyz[rig.inlier]
     dst = gauge.points_mm(dc.ij[rig.inlier], dc.plane[rig.inlier]) - depth_stage_position_mm * EY
-    rng = range_offset(src, dst, rig, dc.ij[rig.inlier], dc.plane[rig.inlier], model == "axis_aligned")
+    rng = range_offset(src, dst, rig, dc.ij[rig.inlier], dc.plane[rig.inlier], model == "axis_aligned",
+                       concave_rings(gauge, dc.ij[rig.inlier], dc.plane[rig.inlier]) == 0)
     if rng.applied:
-        xyz = correct_range(dc.xyz, rng.fit.offset_mm)
+        xyz = correct_range(dc.xyz, rng.fit.offset_mm)  # the sensor's offset (the rings' own are the gauge's)
         g_all = gauge.points_mm(dc.ij, dc.plane) - depth_stage_position_mm * EY
         res = g_all - rng.fit.pose.apply(xyz)
         rig = RigidFit(rng.fit.pose, res, rig.inlier, float(np.sqrt((res[rig.inlier] ** 2).sum(1).mean())))
@@ -247,10 +248,28 @@ class RangeOffset:
         return f"depth range offset {o:+.2f} +- {sd:.2f} mm: NOT significant, not applied"
 
 
+CONCAVE_RINGS = 2  # lower-board corners within this many squares of the cuboid's base: not in the depth pose fit
+
+
+def concave_rings(gauge: Gauge, ij: np.ndarray, plane: np.ndarray, rings: int = CONCAVE_RINGS) -> np.ndarray:
+    """Per corner, how many squares a lower-board corner lies from the cuboid's base (1, 2, ...,
+    up to ``rings``), 0 for the rest: where the board meets the cuboid's side the ToF sensor reads
+    farther (multipath), by an amount that falls off away from the edge."""
+    lo, hi = gauge.hole
+    i, j = np.asarray(ij, int).T
+    d = np.maximum.reduce([lo - i, i - hi, lo - j, j - hi])
+    return np.where((np.asarray(plane) == 0) & (d >= 1) & (d <= rings), d, 0)
+
+
 def range_offset(src: np.ndarray, dst: np.ndarray, rig: RigidFit, ij: np.ndarray, plane: np.ndarray,
-                 hold_rotation: bool, samples: int = 200, seed: int = 0) -> RangeOffset:
+                 hold_rotation: bool, use: np.ndarray | None = None, samples: int = 200,
+                 seed: int = 0) -> RangeOffset:
     """The depth pose with the sensor's range offset fitted (inlier corners ``src`` -> ``dst``);
-    its uncertainty from a bootstrap over blocks of 2 x 2 neighbouring corners per plane."""
+    its uncertainty from a bootstrap over blocks of 2 x 2 neighbouring corners per plane. ``use``
+    leaves corners out (those next to the cuboid's base, :func:`concave_rings`: their multipath
+    depends on the side the sensor sees them from, so it tilts the pose) when enough remain."""
+    if use is not None and use.sum() >= max(12, len(use) // 3):
+        src, dst, ij, plane = src[use], dst[use], ij[use], plane[use]
     fit = fit_range_offset(src, dst, rig.pose, hold_rotation=hold_rotation)
     clusters = plane * 1_000_000 + (ij[:, 0] // 2) * 1000 + ij[:, 1] // 2
     poses, offsets = bootstrap_range(src, dst, fit, clusters, samples, seed, hold_rotation=hold_rotation)
