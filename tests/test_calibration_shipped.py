@@ -33,9 +33,10 @@ def test_shipped_calibration_is_current_and_accurate():
     d2c = truth.true_depth_to_camera(cfg)
     assert abs(shipped.focal_length_px / f - 1) < 1e-3
     # 1.4 mm when the rigid depth fit absorbed the ToF's distance error (1.3 mm of it); with the range
-    # offset fitted beside the pose (calibration/depth_range.py) 0.53 mm, mostly the camera centre's z
-    assert np.linalg.norm(shipped.depth_to_camera.translation - d2c.translation) < 1.0
-    assert np.linalg.norm(shipped.depth_pose_station.translation - truth.true_depth_pose(cfg).translation) < 0.6
+    # offset fitted beside the pose (calibration/depth_range.py) and the corners at the cuboid's base
+    # left out 0.35 mm, mostly the camera centre's z (0.33 mm); the depth pose 1.10 -> 0.17 mm
+    assert np.linalg.norm(shipped.depth_to_camera.translation - d2c.translation) < 0.6
+    assert np.linalg.norm(shipped.depth_pose_station.translation - truth.true_depth_pose(cfg).translation) < 0.3
     assert shipped.depth_range_offset_mm < 0 and shipped.uncertainty["depth_range_offset_mm"] > 0
     assert _angle(shipped.depth_to_camera.rotation, d2c.rotation) < 0.1
     assert shipped.rms_u_px <= 0.3 and shipped.rms_v_px <= 0.3
