@@ -46,6 +46,10 @@ class PushbroomModel(Protocol):
     @property
     def depth_pose_station(self) -> Pose | None: ...
 
+    def depth_points(self, points_depth: np.ndarray) -> np.ndarray:
+        """Depth-frame points (..., 3) as measured, with the calibrated range offset of the depth
+        sensor removed: the points the depth pose and ``depth_to_camera`` hold for."""
+
     def project(self, points_depth: np.ndarray, depth_stage_position_mm: float
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Depth-sensor points (N, 3) -> ``(p_star_mm, v_px, x_cam)``: the stage position at which
