@@ -42,7 +42,7 @@ from __future__ import annotations
 
 import mmap
 from dataclasses import dataclass
-from typing import Literal
+from typing import Literal, NamedTuple
 
 import numpy as np
 from scipy import ndimage
@@ -234,6 +234,32 @@ def monotonic_positions(positions_mm: np.ndarray) -> tuple[np.ndarray, bool]:
                       f"at {pos[k]:.4f} mm (did the stage stop or reverse during the scan?)")
 
 
+class _Scan(NamedTuple):
+    """The scan half of a fusion's inputs (the positional arguments after the depth image's)."""
+
+    calibration: PushbroomModel
+    depth_stage_position_mm: float
+    cube: np.ndarray
+    line_positions_mm: np.ndarray | None
+    wavelengths_nm: np.ndarray | None
+
+
+@dataclass
+class _Projected:
+    """The valid depth points of one fusion (``flat``: their indices in the depth image), in the
+    depth frame (``pts``; ``grid`` the whole organised grid), with their imaging stage position
+    ``p_star``, cube coordinates (``u``, ``v``) and position in the camera frame ``x_cam``."""
+
+    grid: np.ndarray
+    flat: np.ndarray
+    pts: np.ndarray
+    p_star: np.ndarray
+    u: np.ndarray
+    v: np.ndarray
+    x_cam: np.ndarray
+    smoothed: bool  # the recorded line positions were smoothed to make them monotonic
+
+
 def fuse_pushbroom(depth_mm: np.ndarray, intrinsics: PinholeIntrinsics, calibration: PushbroomModel,
                    depth_stage_position_mm: float, cube: np.ndarray, line_positions_mm: np.ndarray | None,
                    wavelengths_nm: np.ndarray | None = None, options: FusionOptions = FusionOptions(),
@@ -246,86 +272,140 @@ def fuse_pushbroom(depth_mm: np.ndarray, intrinsics: PinholeIntrinsics, calibrat
     ``bad_mask``'s, e.g. the white reference's dead pixels) (:mod:`processing.spectral`)."""
     depth_mm = np.asarray(depth_mm)
     validate_inputs(depth_mm, intrinsics, cube, line_positions_mm, wavelengths_nm, calibration)
-    lines, pixels, bands = cube.shape
     counts: dict[str, int] = {"depth_pixels": int(depth_mm.size)}
-
     valid = np.isfinite(depth_mm) & (depth_mm > 0)
-    if options.footprint_crop and line_positions_mm is not None and options.positions in ("recorded",
-                                                                                         "constant_speed"):
-        if options.positions == "recorded":
-            pos_fp = monotonic_positions(line_positions_mm)[0]
+    scan = _Scan(calibration, depth_stage_position_mm, cube, line_positions_mm, wavelengths_nm)
+    fp = _footprint_of(depth_mm, valid, intrinsics, scan, options)
+    if fp is not None:
+        from dataclasses import replace
 
-            def u_of(p):
-                return calibration.u_from_positions(p, pos_fp)
-        else:
-            def u_of(p):
-                return calibration.u_from_positions(p, None, first_line_position_mm=float(line_positions_mm[0]))
-        fp = scan_footprint(depth_mm, valid, intrinsics, calibration, depth_stage_position_mm, u_of, lines, pixels)
-        if fp is not None:
-            from dataclasses import replace
-
-            return _fuse_footprint(fp, depth_mm, intrinsics,
-                                   (calibration, depth_stage_position_mm, cube, line_positions_mm, wavelengths_nm),
-                                   {"options": replace(options, footprint_crop=False), "spectral": spectral,
-                                    "radiometry": radiometry, "bad_mask": bad_mask})
+        rest = {"options": replace(options, footprint_crop=False), "spectral": spectral,
+                "radiometry": radiometry, "bad_mask": bad_mask}
+        return _fuse_footprint(fp, depth_mm, intrinsics, scan, rest)
     counts["invalid_depth"] = int((~valid).sum())
-    if options.flying_pixels in ("repair", "drop"):  # a mixed ToF return is no surface point (1.4 -> 0.5 mm)
-        fly = flying_pixels(depth_mm, intrinsics.fx, options.max_stretch)
-        if options.flying_pixels == "repair":  # ... but its pixel is: back to the surface it mostly sees
-            depth_mm = repair_flying_pixels(depth_mm, fly, intrinsics.fx, options.max_stretch)
-            lost = fly & ~np.isfinite(depth_mm)
-            counts["flying_pixels_repaired"] = int((fly & ~lost).sum())
-            fly = lost
-        counts["flying_pixels"] = int(fly.sum())
-        valid &= ~fly
-    elif options.flying_pixels != "keep":
+    depth_mm, valid = _without_flying_pixels(depth_mm, valid, intrinsics, options, counts)
+    prj = _project(depth_mm, valid, intrinsics, scan, options)
+    keep = _in_view(prj, cube.shape, counts)
+    keep = _unoccluded(keep, prj, valid, intrinsics, calibration, options, counts)
+    sel = np.flatnonzero(keep)
+    spectra = _sample_spectra(cube, prj.u[sel], prj.v[sel], options, spectral, radiometry, bad_mask)
+    counts["fused"] = int(len(sel))
+    cloud = _spectral_cloud(prj, sel, spectra, scan, depth_mm.shape, intrinsics, options, counts)
+    cloud.dark_frame_subtracted = bool(radiometry is not None and radiometry.dark is not None)
+    cloud.flat_fielded = bool(radiometry is not None and radiometry.gain is not None)
+    return cloud
+
+
+def _footprint_of(depth_mm: np.ndarray, valid: np.ndarray, intrinsics: PinholeIntrinsics, scan: _Scan,
+                  options: FusionOptions) -> Footprint | None:
+    """The window of the depth image around the scan's footprint, when ``options`` crop to it
+    (None: fuse the whole image)."""
+    calibration, positions = scan.calibration, scan.line_positions_mm
+    if not options.footprint_crop or positions is None or options.positions not in ("recorded", "constant_speed"):
+        return None
+    first = float(positions[0])
+    if options.positions == "recorded":
+        pos_fp = monotonic_positions(positions)[0]
+
+        def u_of(p):
+            return calibration.u_from_positions(p, pos_fp)
+    else:
+        def u_of(p):
+            return calibration.u_from_positions(p, None, first_line_position_mm=first)
+    lines, pixels = scan.cube.shape[:2]
+    return scan_footprint(depth_mm, valid, intrinsics, calibration, scan.depth_stage_position_mm, u_of, lines,
+                          pixels)
+
+
+def _without_flying_pixels(depth_mm: np.ndarray, valid: np.ndarray, intrinsics: PinholeIntrinsics,
+                           options: FusionOptions, counts: dict[str, int]) -> tuple[np.ndarray, np.ndarray]:
+    """The depth image with its flying pixels repaired (or dropped from ``valid``, or kept), as
+    ``options.flying_pixels`` says; their numbers go into ``counts``."""
+    if options.flying_pixels == "keep":
+        return depth_mm, valid
+    if options.flying_pixels not in ("repair", "drop"):
         raise FusionError(f"options.flying_pixels is {options.flying_pixels!r}; expected 'repair', 'drop' or 'keep'")
-    grid = calibration.depth_points(intrinsics.unproject(depth_mm))  # (H, W, 3) depth frame, range offset removed
+    fly = flying_pixels(depth_mm, intrinsics.fx, options.max_stretch)  # a mixed ToF return is no surface point
+    if options.flying_pixels == "repair":  # ... but its pixel is: back to the surface it mostly sees
+        depth_mm = repair_flying_pixels(depth_mm, fly, intrinsics.fx, options.max_stretch)
+        lost = fly & ~np.isfinite(depth_mm)
+        counts["flying_pixels_repaired"] = int((fly & ~lost).sum())
+        fly = lost
+    counts["flying_pixels"] = int(fly.sum())
+    return depth_mm, valid & ~fly
+
+
+def _project(depth_mm: np.ndarray, valid: np.ndarray, intrinsics: PinholeIntrinsics, scan: _Scan,
+             options: FusionOptions) -> _Projected:
+    """The valid depth pixels unprojected (range offset removed) and projected into the cube
+    (Eq. 1-8)."""
+    calibration = scan.calibration
+    grid = calibration.depth_points(intrinsics.unproject(depth_mm))  # (H, W, 3) depth frame
     flat = np.flatnonzero(valid)
     pts = grid.reshape(-1, 3)[flat]
-    p_star, v, x_cam = calibration.project(pts, depth_stage_position_mm)
+    p_star, v, x_cam = calibration.project(pts, scan.depth_stage_position_mm)
+    u, smoothed = _line_coordinate(p_star, scan.line_positions_mm, calibration, options)
+    return _Projected(grid, flat, pts, p_star, u, v, x_cam, smoothed)
 
-    smoothed = False
+
+def _line_coordinate(p_star: np.ndarray, line_positions_mm: np.ndarray | None, calibration: PushbroomModel,
+                     options: FusionOptions) -> tuple[np.ndarray, bool]:
+    """The cube line coordinate ``u`` of each point's imaging stage position, from the recorded line
+    positions or the constant-speed model; and whether the recorded positions were smoothed."""
     if options.positions == "recorded":
         if line_positions_mm is None:
             raise FusionError("line_positions_mm is missing; fusion with options.positions='recorded' needs "
                               "the recorded stage position of every line")
         pos, smoothed = monotonic_positions(line_positions_mm)
-        u = calibration.u_from_positions(p_star, pos)
-    elif options.positions == "constant_speed":
+        return calibration.u_from_positions(p_star, pos), smoothed
+    if options.positions == "constant_speed":
         if line_positions_mm is None:
             raise FusionError("line_positions_mm is missing: the constant-speed model needs the first line's position")
-        u = calibration.u_from_positions(p_star, None, first_line_position_mm=float(line_positions_mm[0]))
-    else:
-        raise FusionError(f"options.positions is {options.positions!r}; expected 'recorded' or 'constant_speed'")
+        return calibration.u_from_positions(p_star, None, first_line_position_mm=float(line_positions_mm[0])), False
+    raise FusionError(f"options.positions is {options.positions!r}; expected 'recorded' or 'constant_speed'")
 
+
+def _in_view(prj: _Projected, cube_shape: tuple[int, ...], counts: dict[str, int]) -> np.ndarray:
+    """Points in front of the camera, inside the scan and inside the line; the others counted."""
+    lines, pixels = cube_shape[:2]
+    u, v = prj.u, prj.v
     with np.errstate(invalid="ignore"):
-        behind = ~(x_cam[:, 2] > 0)
+        behind = ~(prj.x_cam[:, 2] > 0)
         in_scan = np.isfinite(u) & (u >= 0) & (u <= lines - 1)
         in_line = np.isfinite(v) & (v >= 0) & (v <= pixels - 1)
     counts["behind_camera"] = int(behind.sum())
     counts["outside_scan"] = int((~behind & ~in_scan).sum())
     counts["outside_line"] = int((~behind & in_scan & ~in_line).sum())
-    keep = ~behind & in_scan & in_line
+    return ~behind & in_scan & in_line
 
-    dist = np.linalg.norm(x_cam, axis=1)
+
+def _unoccluded(keep: np.ndarray, prj: _Projected, valid: np.ndarray, intrinsics: PinholeIntrinsics,
+                calibration: PushbroomModel, options: FusionOptions, counts: dict[str, int]) -> np.ndarray:
+    """``keep`` without the points ``options.occlusion`` finds hidden (z-buffer, then ray cast)."""
     if options.occlusion in ("zbuffer", "raycast"):
-        occ = zbuffer_occluded(u, v, dist, keep, pixels, options.zbuffer_tolerance_mm)
+        dist = np.linalg.norm(prj.x_cam, axis=1)
+        occ = zbuffer_occluded(prj.u, prj.v, dist, keep, calibration.line_pixels, options.zbuffer_tolerance_mm)
         counts["occluded_zbuffer"] = int(occ.sum())
-        keep &= ~occ
+        keep = keep & ~occ
     if options.occlusion == "raycast":
         # an occluder lies on the ray to the camera at the point's imaging time, so it is itself in
         # the view plane then, at the same (u, v): only the surface inside the scan can occlude
-        swath = np.zeros(depth_mm.size, bool)
-        swath[flat[keep]] = True
-        swath = ndimage.binary_dilation(swath.reshape(depth_mm.shape), iterations=2) & valid
-        occ = ray_occluded(grid, swath, intrinsics.fx, pts, x_cam, calibration, keep, options)
+        swath = np.zeros(valid.size, bool)
+        swath[prj.flat[keep]] = True
+        swath = ndimage.binary_dilation(swath.reshape(valid.shape), iterations=2) & valid
+        occ = ray_occluded(prj.grid, swath, intrinsics.fx, prj.pts, prj.x_cam, calibration, keep, options)
         counts["occluded_raycast"] = int(occ.sum())
-        keep &= ~occ
+        keep = keep & ~occ
     elif options.occlusion not in ("zbuffer", "none"):
         raise FusionError(f"options.occlusion is {options.occlusion!r}; expected 'raycast', 'zbuffer' or 'none'")
+    return keep
 
-    sel = np.flatnonzero(keep)
+
+def _sample_spectra(cube: np.ndarray, u: np.ndarray, v: np.ndarray, options: FusionOptions, spectral,
+                    radiometry, bad_mask: np.ndarray | None) -> np.ndarray:
+    """The cube's spectra at (u, v): dark-subtracted and flat-fielded with ``radiometry``, corrected
+    for smile, keystone and bad pixels with ``spectral`` and ``bad_mask``."""
+    _, pixels, bands = cube.shape
 
     def recorded(uu: np.ndarray, vv: np.ndarray) -> np.ndarray:
         return sample_cube(cube, uu, vv, options.block_bytes, options.release_pages)
@@ -336,55 +416,47 @@ def fuse_pushbroom(depth_mm: np.ndarray, intrinsics: PinholeIntrinsics, calibrat
                               f"the cube's lines are {pixels} x {bands}")
         recorded = radiometry.wrap(recorded)
     if spectral is None and (bad_mask is None or not np.any(bad_mask)):
-        spectra = recorded(u[sel], v[sel])
-    elif spectral is None:  # bad pixels (the white reference's dead ones) only: their neighbours stand in
-        from .spectral import sample_corrected
+        return recorded(u, v)
+    from .spectral import sample_corrected
 
+    if spectral is None:  # bad pixels (the white reference's dead ones) only: their neighbours stand in
         def none(vv: np.ndarray, bb: np.ndarray) -> np.ndarray:
             return np.zeros(np.broadcast(vv, bb).shape)
 
-        spectra = sample_corrected(recorded, u[sel], v[sel], pixels, bands, none, none, np.asarray(bad_mask, bool))
-    else:
-        from .spectral import sample_corrected
+        return sample_corrected(recorded, u, v, pixels, bands, none, none, np.asarray(bad_mask, bool))
+    if (spectral.pixels, spectral.bands) != (pixels, bands):
+        raise FusionError(f"the spectral calibration is for a {spectral.pixels} x {spectral.bands} frame, "
+                          f"the cube's lines are {pixels} x {bands}")
+    bad = spectral.bad_mask() if bad_mask is None else spectral.bad_mask() | np.asarray(bad_mask, bool)
+    return sample_corrected(recorded, u, v, pixels, bands, spectral.smile, spectral.keystone, bad)
 
-        if (spectral.pixels, spectral.bands) != (pixels, bands):
-            raise FusionError(f"the spectral calibration is for a {spectral.pixels} x {spectral.bands} frame, "
-                              f"the cube's lines are {pixels} x {bands}")
-        bad = spectral.bad_mask() if bad_mask is None else spectral.bad_mask() | np.asarray(bad_mask, bool)
-        spectra = sample_corrected(recorded, u[sel], v[sel], pixels, bands, spectral.smile, spectral.keystone, bad)
-    counts["fused"] = int(len(sel))
 
-    # frames: points (rigid, as at depth time), view vectors, imaging displacement
+def _spectral_cloud(prj: _Projected, sel: np.ndarray, spectra: np.ndarray, scan: _Scan, shape: tuple[int, ...],
+                    intrinsics: PinholeIntrinsics, options: FusionOptions, counts: dict[str, int]) -> SpectralCloud:
+    """The points ``sel`` as a cloud in its frame (station when the calibration knows the depth
+    pose, else the depth sensor's): rigid as at depth time, with their view vectors (camera centre
+    minus point, at imaging time) and imaging displacements."""
+    calibration, dsp = scan.calibration, scan.depth_stage_position_mm
+    lines, pixels, bands = scan.cube.shape
     d2c = calibration.depth_to_camera
-    m = np.asarray(calibration.platform_motion_camera, float)
-    if calibration.depth_pose_station is not None:
-        frame = "station"
-        to_frame = calibration.depth_pose_station
-        r_cam = to_frame.rotation @ d2c.rotation.T  # camera -> station rotation, consistent with the points
-        points = to_frame.apply(pts[sel])
-    else:
-        frame = "depth"
-        r_cam = d2c.rotation.T
-        points = pts[sel]
-    view = -(x_cam[sel] @ r_cam.T)  # camera centre minus the point, at imaging time (camera frame: -x_cam)
-    motion = r_cam @ m
-    shift = (p_star[sel] - depth_stage_position_mm)[:, None] * motion[None, :]
-    rows, cols = np.divmod(flat[sel], depth_mm.shape[1])
-    wl = np.asarray(wavelengths_nm if wavelengths_nm is not None else np.arange(bands), float)
+    pose = calibration.depth_pose_station
+    r_cam = d2c.rotation.T if pose is None else pose.rotation @ d2c.rotation.T  # camera -> cloud frame
+    points = prj.pts[sel] if pose is None else pose.apply(prj.pts[sel])
+    motion = r_cam @ np.asarray(calibration.platform_motion_camera, float)
+    rows, cols = np.divmod(prj.flat[sel], shape[1])
+    wl = scan.wavelengths_nm if scan.wavelengths_nm is not None else np.arange(bands)
     return SpectralCloud(
-        points_mm=points, spectra=spectra, wavelengths_nm=wl, grid_index=np.stack([rows, cols], 1),
-        grid_shape=tuple(depth_mm.shape), view_origin_mm=view, quantity="dn",
-        attributes={"u": u[sel].astype(np.float32), "v": v[sel].astype(np.float32),
-                    "stage_position_mm": p_star[sel]}, imaging_shift_mm=shift,
-        frame=frame, depth_pose_station=None if frame == "depth" else calibration.depth_pose_station,
-        depth_intrinsics=intrinsics,
-        meta={"depth_stage_position_mm": float(depth_stage_position_mm),
-              "platform_motion": motion.tolist(), "positions": options.positions,
-              "positions_smoothed": smoothed, "occlusion": options.occlusion, "counts": counts,
-              "cube_shape": [lines, pixels, bands], "calibration_station": calibration.station_id,
-              "calibration_model": calibration.model},
-        dark_frame_subtracted=bool(radiometry is not None and radiometry.dark is not None),
-        flat_fielded=bool(radiometry is not None and radiometry.gain is not None))
+        points_mm=points, spectra=spectra, wavelengths_nm=np.asarray(wl, float),
+        grid_index=np.stack([rows, cols], 1), grid_shape=(shape[0], shape[1]),
+        view_origin_mm=-(prj.x_cam[sel] @ r_cam.T), quantity="dn",
+        attributes={"u": prj.u[sel].astype(np.float32), "v": prj.v[sel].astype(np.float32),
+                    "stage_position_mm": prj.p_star[sel]},
+        imaging_shift_mm=(prj.p_star[sel] - dsp)[:, None] * motion[None, :],
+        frame="depth" if pose is None else "station", depth_pose_station=pose, depth_intrinsics=intrinsics,
+        meta={"depth_stage_position_mm": float(dsp), "platform_motion": motion.tolist(),
+              "positions": options.positions, "positions_smoothed": prj.smoothed, "occlusion": options.occlusion,
+              "counts": counts, "cube_shape": [lines, pixels, bands], "calibration_station": calibration.station_id,
+              "calibration_model": calibration.model})
 
 
 # ------------------------------------------------------------------------------ visibility
