@@ -79,17 +79,7 @@ def _report_and_write(lamps: list, result: dict, report: list[dict], geo, gpath,
 
 
 def run_lamps(args: argparse.Namespace) -> int:
-    from calibration.intrinsics import load_area_intrinsics
-    from calibration.lamp_pose import fit_lamp_and_pose
-    from calibration.model import CalibrationError
-    from calibration.provenance import make_provenance
-    from drivers.geometry import Pose
-    from plantfuse_station import __version__
-    from plantfuse_station.acquisition.lamp_capture import capture_hemisphere_views
-    from plantfuse_station.acquisition.reference_capture import OperatorRig
-    from plantfuse_station.acquisition.station import build_station, run_on_station_clock, simulated_reference_rig
-    from plantfuse_station.geometry import LampPosition, geometry_path, intrinsics_path, load_geometry
-    from processing.registration.camera_model import CameraModelError, camera_model_from_calibration
+    from plantfuse_station.geometry import geometry_path, load_geometry
 
     try:
         cfg = load_station(args.config)
@@ -98,13 +88,8 @@ def run_lamps(args: argparse.Namespace) -> int:
     except ConfigError as e:
         print(e, file=sys.stderr)
         return Exit.USAGE  # a mistake in the station file or a file it names
-    try:
-        positions = [int(x) for x in str(args.positions).split(",") if x.strip()]
-    except ValueError:
-        print(f"calibrate lamps: --positions {args.positions!r} is not a comma-separated list of integers", file=sys.stderr)
-        return EXIT_ERROR
-    if not positions or args.depth_frames < 1:
-        print("calibrate lamps: give at least one rig position and one depth frame", file=sys.stderr)
+    positions = _rig_positions(args)
+    if positions is None:
         return EXIT_ERROR
     if args.dry_run:
         return _plan(cfg, geo, gpath, positions, args)
@@ -114,6 +99,33 @@ def run_lamps(args: argparse.Namespace) -> int:
         print(f"calibrate lamps is for snapshot and pushbroom stations; {cfg.station_id} is {cfg.family!r}",
               file=sys.stderr)
         return EXIT_ERROR
+    return _run_snapshot(args, cfg, geo, gpath, positions)
+
+
+def _rig_positions(args: argparse.Namespace) -> list[int] | None:
+    """The rig positions of ``--positions`` (None, with the error printed, when they or
+    ``--depth-frames`` are unusable)."""
+    try:
+        positions = [int(x) for x in str(args.positions).split(",") if x.strip()]
+    except ValueError:
+        print(f"calibrate lamps: --positions {args.positions!r} is not a comma-separated list of integers", file=sys.stderr)
+        return None
+    if not positions or args.depth_frames < 1:
+        print("calibrate lamps: give at least one rig position and one depth frame", file=sys.stderr)
+        return None
+    return positions
+
+
+def _snapshot_camera(cfg):
+    """The snapshot camera's pose in the RGB-D frame (from the registration camera model) and its
+    lens (the intrinsics file's, None if it has none); None, with the error printed, when the
+    calibration files do not give them."""
+    from calibration.intrinsics import load_area_intrinsics
+    from calibration.model import CalibrationError
+    from drivers.geometry import Pose
+    from plantfuse_station.geometry import intrinsics_path
+    from processing.registration.camera_model import CameraModelError, camera_model_from_calibration
+
     try:
         cal_path = cfg.resolve(cfg.processing.calibration)
         calibration = json.loads(cal_path.read_text()) if cal_path is not None and cal_path.exists() else None
@@ -121,12 +133,25 @@ def run_lamps(args: argparse.Namespace) -> int:
         intr = load_area_intrinsics(intrinsics_path(cfg), cfg.station_id).get("snapshot")
     except (CameraModelError, CalibrationError, OSError, ValueError) as e:
         print(f"calibrate lamps: {e}", file=sys.stderr)
-        return EXIT_ERROR
+        return None
     if model is None:
         print("calibrate lamps needs the registration camera model (plantfuse calibrate registration)", file=sys.stderr)
-        return EXIT_ERROR
+        return None
     rvec, tvec = model.pose
     cam_pose = Pose.from_rotvec(np.asarray(rvec, float), np.asarray(tvec, float)).inverse()  # snapshot -> RGB-D
+    return cam_pose, intr
+
+
+def _run_snapshot(args: argparse.Namespace, cfg, geo, gpath, positions: list[int]) -> int:
+    """The snapshot path (see the module docstring)."""
+    from plantfuse_station.acquisition.lamp_capture import capture_hemisphere_views
+    from plantfuse_station.acquisition.reference_capture import OperatorRig
+    from plantfuse_station.acquisition.station import build_station, run_on_station_clock, simulated_reference_rig
+
+    camera = _snapshot_camera(cfg)
+    if camera is None:
+        return EXIT_ERROR
+    cam_pose, intr = camera
     station = build_station(cfg)
     rig = simulated_reference_rig(station) if station.world is not None else OperatorRig(max(positions) + 1)
 
@@ -139,6 +164,23 @@ def run_lamps(args: argparse.Namespace) -> int:
     if not _any_hemisphere(report, args):
         return EXIT_ERROR
     lens = intr or station.snapshot_camera.intrinsics  # type: ignore[union-attr]
+    fitted = _fit_snapshot_lamps(views, lens, cam_pose, cfg, geo, positions, args)
+    if fitted is None:
+        return EXIT_ERROR
+    return _report_and_write(*fitted, report, geo, gpath, args.dry_run)
+
+
+def _fit_snapshot_lamps(views, lens, cam_pose, cfg, geo, positions: list[int],
+                        args: argparse.Namespace) -> tuple[list, dict] | None:
+    """Each lamp fitted with the snapshot camera's pose (:func:`calibration.lamp_pose.fit_lamp_and_pose`)
+    from its hemisphere views, in the station frame, with its provenance; None (the error printed)
+    when a lamp's fit fails."""
+    from calibration.lamp_pose import fit_lamp_and_pose
+    from calibration.model import CalibrationError
+    from calibration.provenance import make_provenance
+    from plantfuse_station import __version__
+    from plantfuse_station.geometry import LampPosition
+
     depth_pose = geo.depth_pose()
     names, nominal = geo.lamp_positions(cfg)
     lamps = []
@@ -149,7 +191,7 @@ def run_lamps(args: argparse.Namespace) -> int:
             fit = fit_lamp_and_pose(views[name], lens, cam_pose, depth_pose.inverse().apply(start))
         except (CalibrationError, KeyError) as e:
             print(f"lamp {name}: {e}", file=sys.stderr)
-            return EXIT_ERROR
+            return None
         pos = depth_pose.apply(fit.position)
         figures = {"moved_mm": round(float(np.linalg.norm(pos - start)), 2),
                    "depth_frame_mm": [round(float(x), 2) for x in fit.position], "pixels": fit.pixels,
@@ -160,7 +202,7 @@ def run_lamps(args: argparse.Namespace) -> int:
                                "lamp and snapshot pose fitted together (calibration.lamp_pose)", "fit": figures}
         lamps.append(LampPosition(name=name, position_mm=(float(pos[0]), float(pos[1]), float(pos[2])), provenance=prov))
         result[name] = {"position_mm": [round(float(x), 2) for x in pos]} | figures
-    return _report_and_write(lamps, result, report, geo, gpath, args.dry_run)
+    return lamps, result
 
 
 def _plan(cfg, geo, gpath, positions: list[int], args: argparse.Namespace) -> int:
@@ -187,15 +229,10 @@ def _command_line() -> str:
 
 def _run_pushbroom(args: argparse.Namespace, cfg, geo, gpath, positions: list[int]) -> int:
     """The pushbroom path (see the module docstring)."""
-    from calibration.lamps import fit_lamp
-    from calibration.model import CalibrationError, load_calibration
-    from calibration.provenance import make_provenance
-    from calibration.pushbroom_lamps import pushbroom_sphere_samples
-    from plantfuse_station import __version__
+    from calibration.model import CalibrationError
     from plantfuse_station.acquisition.lamp_capture import capture_pushbroom_hemisphere_scans
     from plantfuse_station.acquisition.reference_capture import OperatorRig
     from plantfuse_station.acquisition.station import build_station, run_on_station_clock, simulated_reference_rig
-    from plantfuse_station.geometry import LampPosition
 
     lcfg = cfg.devices.line_camera
     if lcfg is None:
@@ -204,19 +241,10 @@ def _run_pushbroom(args: argparse.Namespace, cfg, geo, gpath, positions: list[in
     if args.bands < 1:
         print(f"calibrate lamps: --bands {args.bands} must be at least 1", file=sys.stderr)
         return EXIT_ERROR
-    try:
-        cal_path = cfg.resolve(cfg.processing.calibration)
-        if cal_path is None:
-            raise CalibrationError("processing.calibration is not set (plantfuse calibrate gauge)")
-        calibration = load_calibration(cal_path, cfg.station_id)
-    except CalibrationError as e:
-        print(f"calibrate lamps needs the station's gauge calibration: {e}", file=sys.stderr)
+    loaded = _gauge_calibration(cfg)
+    if loaded is None:
         return EXIT_ERROR
-    if calibration.depth_pose_station is None or calibration.camera_pose_station is None \
-            or calibration.depth_intrinsics is None:
-        print(f"calibrate lamps: {cal_path} lacks the station poses or depth intrinsics "
-              "(re-run plantfuse calibrate gauge)", file=sys.stderr)
-        return EXIT_ERROR
+    calibration, cal_path = loaded
     # few bands and the requested depth frames: each lamp's scan only needs the shading
     bands = lcfg.bands.model_copy(update={"count": min(args.bands, lcfg.bands.count)})
     scan_cfg = cfg.model_copy(update={
@@ -237,6 +265,45 @@ def _run_pushbroom(args: argparse.Namespace, cfg, geo, gpath, positions: list[in
         return EXIT_ERROR
     if not _any_hemisphere(report, args):
         return EXIT_ERROR
+    fitted = _fit_pushbroom_lamps(scans, calibration, str(cal_path), cfg, geo, positions, args, bands.count)
+    if fitted is None:
+        return EXIT_ERROR
+    return _report_and_write(*fitted, report, geo, gpath, args.dry_run)
+
+
+def _gauge_calibration(cfg):
+    """The station's gauge calibration and its path; None (the error printed) when it is missing or
+    lacks the station poses or the depth intrinsics."""
+    from calibration.model import CalibrationError, load_calibration
+
+    try:
+        cal_path = cfg.resolve(cfg.processing.calibration)
+        if cal_path is None:
+            raise CalibrationError("processing.calibration is not set (plantfuse calibrate gauge)")
+        calibration = load_calibration(cal_path, cfg.station_id)
+    except CalibrationError as e:
+        print(f"calibrate lamps needs the station's gauge calibration: {e}", file=sys.stderr)
+        return None
+    if calibration.depth_pose_station is None or calibration.camera_pose_station is None \
+            or calibration.depth_intrinsics is None:
+        print(f"calibrate lamps: {cal_path} lacks the station poses or depth intrinsics "
+              "(re-run plantfuse calibrate gauge)", file=sys.stderr)
+        return None
+    return calibration, cal_path
+
+
+def _fit_pushbroom_lamps(scans, calibration, cal_path: str, cfg, geo, positions: list[int],
+                         args: argparse.Namespace, bands: int) -> tuple[list, dict] | None:
+    """Each lamp fitted to the shading its scans show on the hemispheres
+    (:func:`calibration.lamps.fit_lamp`), with its provenance; None (the error printed) when a
+    lamp's fit fails."""
+    from calibration.lamps import fit_lamp
+    from calibration.model import CalibrationError
+    from calibration.provenance import make_provenance
+    from calibration.pushbroom_lamps import pushbroom_sphere_samples
+    from plantfuse_station import __version__
+    from plantfuse_station.geometry import LampPosition
+
     names, nominal = geo.lamp_positions(cfg)
     lamps, result = [], {}
     for name, start in zip(names, nominal):
@@ -246,16 +313,21 @@ def _run_pushbroom(args: argparse.Namespace, cfg, geo, gpath, positions: list[in
             fit = fit_lamp(samples, start)
         except (CalibrationError, KeyError) as e:
             print(f"lamp {name}: {e}", file=sys.stderr)
-            return EXIT_ERROR
+            return None
         pos = fit.position
-        figures = {"moved_mm": round(float(np.linalg.norm(pos - start)), 2), "samples": fit.samples,
-                   "position_sigma_mm": _sigma(fit.position_sigma_mm),
-                   "rms_relative": round(fit.rms_relative, 4), "rig_positions": positions,
-                   "depth_frames": args.depth_frames, "bands": bands.count}
+        figures = _pushbroom_figures(fit, start, positions, args.depth_frames, bands)
         prov = make_provenance(_command_line().strip(), cfg.model_dump_json(), __version__) | {
             "method": "pushbroom hemisphere scans, each lamp alone, read through the gauge calibration "
                       "(calibration.pushbroom_lamps, calibration.lamps.fit_lamp)",
-            "calibration": str(cal_path), "fit": figures}
+            "calibration": cal_path, "fit": figures}
         lamps.append(LampPosition(name=name, position_mm=(float(pos[0]), float(pos[1]), float(pos[2])), provenance=prov))
         result[name] = {"position_mm": [round(float(x), 2) for x in pos]} | figures
-    return _report_and_write(lamps, result, report, geo, gpath, args.dry_run)
+    return lamps, result
+
+
+def _pushbroom_figures(fit, start, positions: list[int], depth_frames: int, bands: int) -> dict:
+    """The figures of one pushbroom lamp fit, as the geometry file's provenance and the report keep them."""
+    return {"moved_mm": round(float(np.linalg.norm(fit.position - start)), 2), "samples": fit.samples,
+            "position_sigma_mm": _sigma(fit.position_sigma_mm),
+            "rms_relative": round(fit.rms_relative, 4), "rig_positions": positions,
+            "depth_frames": depth_frames, "bands": bands}
