@@ -325,7 +325,50 @@ def _with_progress(label: str, work: Callable[[], int], quiet: bool) -> int:
         return work()
 
 
+@dataclass(frozen=True)
+class _Run:
+    """What every step of one run shares."""
+
+    cfg: StationConfig
+    out: Path
+    station_file: str
+    stamp: str  # UTC time of the run: the folder of the files it replaces
+    quiet: bool  # --json: nothing on the terminal but the report
+    wait: bool  # hardware, without --yes: wait for Enter before each step
+    say: Callable[..., None]
+
+    @property
+    def sid(self) -> str:
+        return self.cfg.station_id
+
+
 def run_all(args: argparse.Namespace) -> int:
+    plan = _plan_of(args)
+    if isinstance(plan, int):
+        return plan
+    cfg, steps, out = plan
+    if args.dry_run:
+        return _dry_run(cfg, steps, out, args)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "logs").mkdir(exist_ok=True)
+    run = _Run(cfg, out, station_for(cfg, out), datetime.now(timezone.utc).strftime("%Y%m%dT%H%M%SZ"),
+               quiet=args.json, wait=not cfg.is_simulated and not args.yes,
+               say=(lambda *a, **k: None) if args.json else print)
+    run.say(f"calibrating {run.sid} ({cfg.family}, {'simulated' if cfg.is_simulated else 'hardware'}) into {out}")
+    results: list[StepResult] = []
+    failed = 0
+    for k, step in enumerate(steps, 1):
+        res = StepResult(step.name, "skipped")
+        results.append(res)
+        rc = _step(step, res, results[:-1], f"[{k}/{len(steps)}] {step.name}", run)
+        failed = rc or failed
+    _report(results, run, as_json=args.json)
+    return failed  # the failed step's exit status (its command's), else 0
+
+
+def _plan_of(args: argparse.Namespace) -> tuple[StationConfig, tuple[Step, ...], Path] | int:
+    """The station, the steps to run (the family's, or those of ``--steps``) and the folder to write;
+    an exit status (the mistake printed) when the station file or ``--steps`` is wrong."""
     try:
         cfg = load_station(args.config)
     except ConfigError as e:
@@ -344,77 +387,83 @@ def run_all(args: argparse.Namespace) -> int:
             return Exit.USAGE
         steps = tuple(s for s in steps if s.name in wanted)
     out = Path(args.out_dir).expanduser().resolve() if args.out_dir else default_out_dir(cfg)
-    sid = cfg.station_id
-    quiet = args.json
-    say = (lambda *a, **k: None) if quiet else print
-    simulated = cfg.is_simulated
-    if args.dry_run:
-        return _dry_run(cfg, steps, out, args)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "logs").mkdir(exist_ok=True)
-    station_file = station_for(cfg, out)
-    stamp = datetime.now(timezone.utc).strftime("%Y%m%dT%H%M%SZ")
-    say(f"calibrating {sid} ({cfg.family}, {'simulated' if simulated else 'hardware'}) into {out}")
-    results: list[StepResult] = []
-    failed = 0
-    for k, step in enumerate(steps, 1):
-        res = StepResult(step.name, "skipped")
-        results.append(res)
-        missing = [r.name for r in results[:-1] if r.name in step.needs and r.status != "ok"]
-        if missing:
-            res.error = f"needs {', '.join(missing)}, which did not succeed"
-            say(f"[{k}/{len(steps)}] {step.name}: skipped ({res.error})")
-            continue
-        outputs = step.outputs(out, sid)
-        res.previous = figures(step.name, out, sid) if all(p.exists() for p in outputs[:1]) else {}
-        # white, spectral and reference keep their previous files themselves (see their logs)
-        if step.name not in ("white", "spectral", "reference"):
-            res.kept = [str(c) for _, c in keep_previous(outputs, out, stamp)]
-        say(f"[{k}/{len(steps)}] {step.name}: {step.what}")
-        if step.place != "nothing":
-            if simulated:
-                say(f"      on the stage: {step.place} (the simulator places it)")
-            elif not args.yes:
-                input(f"      place {step.place} on the stage, then press Enter ")
-        t0 = time.perf_counter()
-        if step.name == "geometry":
-            rc = _geometry_step(cfg, out, res)
-        else:
-            argv = step.argv(station_file, out, sid, simulated)
-            res.command = "plantfuse " + " ".join(argv)
-            log = out / "logs" / f"{step.name}.log"
-            res.log = str(log)
-            rc = _with_progress(f"{step.name} ...", _step_runner(argv, log, simulated or quiet), quiet)
-            if rc != 0:
-                tail = log.read_text().strip().splitlines()[-3:] if log.exists() else []
-                res.error = f"exit {rc}: " + " | ".join(tail)
-        res.seconds = round(time.perf_counter() - t0, 1)
-        if rc != 0:
-            res.status = "failed"
-            failed = rc
-            say(f"      FAILED ({res.seconds:.0f} s): {res.error}")
-            continue
-        res.status = "ok"
-        res.figures = figures(step.name, out, sid)
-        if res.log and Path(res.log).exists():
-            res.kept += [line.split(": ", 1)[1] for line in Path(res.log).read_text().splitlines()
-                         if line.startswith("previous kept: ")]
-        res.changed = changes(res.figures, res.previous)
-        say(f"      done ({res.seconds:.0f} s)" + (f"; previous kept in {Path(res.kept[0]).parent}" if res.kept else ""))
+    return cfg, steps, out
+
+
+def _step(step: Step, res: StepResult, before: list[StepResult], label: str, run: _Run) -> int:
+    """One step: skipped if a step it needs did not succeed; else its files kept, the operator told
+    what to place, the measurement, and its figures against the previous ones. Its exit status."""
+    missing = [r.name for r in before if r.name in step.needs and r.status != "ok"]
+    if missing:
+        res.error = f"needs {', '.join(missing)}, which did not succeed"
+        run.say(f"{label}: skipped ({res.error})")
+        return 0
+    _before(step, res, label, run)
+    t0 = time.perf_counter()
+    rc = _geometry_step(run.cfg, run.out, res) if step.name == "geometry" else _command_step(step, res, run)
+    res.seconds = round(time.perf_counter() - t0, 1)
+    if rc != 0:
+        res.status = "failed"
+        run.say(f"      FAILED ({res.seconds:.0f} s): {res.error}")
+        return rc
+    res.status = "ok"
+    res.figures = figures(step.name, run.out, run.sid)
+    if res.log and Path(res.log).exists():
+        res.kept += [line.split(": ", 1)[1] for line in Path(res.log).read_text().splitlines()
+                     if line.startswith("previous kept: ")]
+    res.changed = changes(res.figures, res.previous)
+    run.say(f"      done ({res.seconds:.0f} s)" + (f"; previous kept in {Path(res.kept[0]).parent}" if res.kept else ""))
+    return 0
+
+
+def _before(step: Step, res: StepResult, label: str, run: _Run) -> None:
+    """Before a step measures: the figures of the files it will replace, those files kept, and the
+    operator told what it measures and what to place on the stage."""
+    outputs = step.outputs(run.out, run.sid)
+    res.previous = figures(step.name, run.out, run.sid) if all(p.exists() for p in outputs[:1]) else {}
+    # white, spectral and reference keep their previous files themselves (see their logs)
+    if step.name not in ("white", "spectral", "reference"):
+        res.kept = [str(c) for _, c in keep_previous(outputs, run.out, run.stamp)]
+    run.say(f"{label}: {step.what}")
+    if step.place != "nothing":
+        if run.cfg.is_simulated:
+            run.say(f"      on the stage: {step.place} (the simulator places it)")
+        elif run.wait:
+            input(f"      place {step.place} on the stage, then press Enter ")
+
+
+def _command_step(step: Step, res: StepResult, run: _Run) -> int:
+    """The step's ``plantfuse calibrate ...`` command, its output in ``<out>/logs/<step>.log``
+    (on hardware without ``--json``, on the terminal); a failure's last lines go into ``res.error``."""
+    simulated = run.cfg.is_simulated
+    argv = step.argv(run.station_file, run.out, run.sid, simulated)
+    res.command = "plantfuse " + " ".join(argv)
+    log = run.out / "logs" / f"{step.name}.log"
+    res.log = str(log)
+    rc = _with_progress(f"{step.name} ...", _step_runner(argv, log, simulated or run.quiet), run.quiet)
+    if rc != 0:
+        tail = log.read_text().strip().splitlines()[-3:] if log.exists() else []
+        res.error = f"exit {rc}: " + " | ".join(tail)
+    return rc
+
+
+def _report(results: list[StepResult], run: _Run, as_json: bool) -> None:
+    """``report.json`` and ``report.png`` in the folder; the report as JSON, or the table and where
+    the files are, on the terminal."""
+    cfg, out, sid, station_file = run.cfg, run.out, run.sid, run.station_file
     report: dict[str, Any] = {"station_id": sid, "family": cfg.family, "out_dir": str(out), "station_file": station_file,
-              "created_utc": stamp, "steps": [r.as_dict() for r in results]}
+              "created_utc": run.stamp, "steps": [r.as_dict() for r in results]}
     (out / "report.json").write_text(json.dumps(report, indent=1, default=str))
     png = _report_png(results, out / "report.png", sid)
     report["report_png"] = str(png) if png else None
-    if args.json:
+    if as_json:
         print(json.dumps(report, default=str))
-    else:
-        _print_table(results)
-        say(f"report: {out / 'report.json'}" + (f", {png}" if png else ""))
-        if station_file != str(cfg.source_path):
-            say(f"to capture with this calibration: --config {station_file} (or point processing.calibration of "
+        return
+    _print_table(results)
+    run.say(f"report: {out / 'report.json'}" + (f", {png}" if png else ""))
+    if station_file != str(cfg.source_path):
+        run.say(f"to capture with this calibration: --config {station_file} (or point processing.calibration of "
                 f"{cfg.source_path} at {out / (sid + '.json')})")
-    return failed  # the failed step's exit status (its command's), else 0
 
 
 def _geometry_step(cfg: StationConfig, out: Path, res: StepResult) -> int:
