@@ -104,12 +104,40 @@ SLOW: dict[str, str] = {
 }
 
 
+# ------------------------------------------------------------------------ the real-time modules
+# `bash scripts/test.sh` runs the suite in two parts: everything else on every core (pytest-xdist,
+# one worker per core, a module's tests on one worker), then these modules alone, one test at a
+# time. They judge what happens on the wall clock (frame rates of the vendors' SDK emulation, lines
+# lost in real time, signals, page latency, a browser), which a test beside them on the other core
+# would distort.
+REALTIME: dict[str, str] = {
+    "test_drivers_pylon.py": "pylon camera emulation at its frame rate",
+    "test_drivers_realsense.py": "RealSense software devices and .bag playback in real time",
+    "test_drivers_zaber_stage.py": "the stage's serial protocol on the wall clock",
+    "test_emulated_stations.py": "both stations through the vendors' emulators, every line and its position",
+    "test_faults_recording.py": "lines lost, killed processes and a recorder on the wall clock",
+    "test_faults_soak.py": "captures with random faults in real time",
+    "test_interrupts.py": "signals to the process group in every phase, within 0.5 s",
+    "test_monitor_web.py": "the page under load beside a real-time capture",
+    "test_monitor_foxglove.py": "Foxglove clients beside a real-time capture",
+    "test_web_page_truth.py": "chromium measuring the page",
+    "test_timeloop.py": "virtual against wall time",
+    "test_daemon_clock.py": "the daemon on the wall clock",
+    "test_flyscan.py": "fly scans timed on the wall clock",
+    "test_station_lock.py": "a second owner refused at once",
+    "test_disk_full.py": "a tmpfs filled during a real-time scan",
+    "test_terminal_output.py": "the daemon's terminal while it serves",
+}
+
+
 def pytest_collection_modifyitems(config, items):  # noqa: ARG001 - pytest's hook signature
     for item in items:
         name = Path(str(item.fspath)).name
         test = getattr(item, "originalname", item.name)
         if name in SLOW or f"{name}::{test}" in SLOW:
             item.add_marker(pytest.mark.slow)
+        if name in REALTIME:
+            item.add_marker(pytest.mark.realtime)
 
 
 @pytest.fixture(scope="module")

@@ -5,6 +5,7 @@ into its own output root."""
 from __future__ import annotations
 
 import shutil
+import os
 import subprocess
 import sys
 from collections import namedtuple
@@ -46,7 +47,8 @@ def test_invalid_ids_are_refused_with_the_pattern(bad, why):
 def test_cli_refuses_a_bad_plant_id_before_anything(tmp_path):
     r = subprocess.run([sys.executable, "-m", "plantfuse_station.cli", "capture", "--config",
                         str(ROOT / "configs" / "pushbroom.sim.yaml"), "--plant", "bad plant/01", "--out",
-                        str(tmp_path)], capture_output=True, text=True, timeout=60, cwd=tmp_path)
+                        str(tmp_path)], capture_output=True, text=True, timeout=60, cwd=tmp_path,
+                       env={**os.environ, "PYTHONPATH": str(ROOT)})  # this checkout, wherever it is installed
     assert r.returncode == 2 and "' ' at offset 3" in r.stderr and PLANT_ID_PATTERN in r.stderr, r.stderr
     assert "Traceback" not in r.stderr and not list(tmp_path.iterdir())
 
