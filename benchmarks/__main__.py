@@ -34,25 +34,39 @@ HERE = Path(__file__).parent
 
 
 def discover() -> list[str]:
-    return sorted(m.name[len("bench_"):] for m in pkgutil.iter_modules([str(HERE)]) if m.name.startswith("bench_"))
+    return sorted(
+        m.name[len("bench_") :]
+        for m in pkgutil.iter_modules([str(HERE)])
+        if m.name.startswith("bench_")
+    )
 
 
 def _git(*args: str) -> str:
     try:
-        return subprocess.run(["git", *args], cwd=HERE.parent, capture_output=True, text=True, timeout=30).stdout.strip()
+        return subprocess.run(
+            ["git", *args], cwd=HERE.parent, capture_output=True, text=True, timeout=30
+        ).stdout.strip()
     except (OSError, subprocess.SubprocessError):
         return ""
 
 
 def source_state() -> tuple[str, bool]:
     """(commit, dirty): the checkout's HEAD and whether tracked files (results aside) differ from it."""
-    dirty = bool(_git("status", "--porcelain", "--untracked-files=no", "--", ".", ":!benchmarks/results"))
+    dirty = bool(
+        _git("status", "--porcelain", "--untracked-files=no", "--", ".", ":!benchmarks/results")
+    )
     return _git("rev-parse", "HEAD") or "unknown", dirty
 
 
-def run_record(name: str, quick: bool, load_start: float, seconds: float,
-               source: tuple[str, bool] | None = None, cpu_seconds: float | None = None,
-               load_processes: int = 0) -> dict:
+def run_record(
+    name: str,
+    quick: bool,
+    load_start: float,
+    seconds: float,
+    source: tuple[str, bool] | None = None,
+    cpu_seconds: float | None = None,
+    load_processes: int = 0,
+) -> dict:
     """Where a result came from: the commit the run started from (``dirty`` when tracked files
     differed from it), date, machine and its load (1-min average at start and end; other work
     shares this machine), wall time and the CPU time of this process and its children beside it
@@ -63,11 +77,20 @@ def run_record(name: str, quick: bool, load_start: float, seconds: float,
     extra = {} if cpu_seconds is None else {"cpu_seconds": round(cpu_seconds, 1)}
     if load_processes:
         extra["load_processes"] = load_processes
-    return {**extra, "benchmark": name, "commit": commit, "dirty": dirty,
-            "date_utc": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%dT%H:%M:%S"),
-            "load_1min_start": round(load_start, 2), "load_1min_end": round(os.getloadavg()[0], 2),
-            "cpus": os.cpu_count(), "machine": f"{platform.machine()} {platform.processor() or ''}".strip(),
-            "python": platform.python_version(), "quick": bool(quick), "seconds": round(seconds, 1)}
+    return {
+        **extra,
+        "benchmark": name,
+        "commit": commit,
+        "dirty": dirty,
+        "date_utc": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%dT%H:%M:%S"),
+        "load_1min_start": round(load_start, 2),
+        "load_1min_end": round(os.getloadavg()[0], 2),
+        "cpus": os.cpu_count(),
+        "machine": f"{platform.machine()} {platform.processor() or ''}".strip(),
+        "python": platform.python_version(),
+        "quick": bool(quick),
+        "seconds": round(seconds, 1),
+    }
 
 
 def _cpu_seconds() -> float:
@@ -77,25 +100,48 @@ def _cpu_seconds() -> float:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m benchmarks", description=__doc__.splitlines()[0])
-    parser.add_argument("names", nargs="*", help=f"benchmarks to run (default: all of {discover()})")
-    parser.add_argument("--quick", action="store_true", help="smaller sizes, figures still meaningful")
-    parser.add_argument("--smoke", action="store_true",
-                        help="each benchmark's smoke form (seconds; figures not meaningful), results to --out")
-    parser.add_argument("--out", type=Path, default=None, metavar="DIR",
-                        help="where NAME.json and NAME.run.json go (default: benchmarks/results; with --smoke "
-                             "a new temporary folder)")
-    parser.add_argument("--load", type=int, default=None, metavar="N",
-                        help="CPU-bound load processes a benchmark that takes them (daemon) runs beside its "
-                             "real-time part (default: the benchmark's own)")
+    parser = argparse.ArgumentParser(
+        prog="python -m benchmarks", description=__doc__.splitlines()[0]
+    )
+    parser.add_argument(
+        "names", nargs="*", help=f"benchmarks to run (default: all of {discover()})"
+    )
+    parser.add_argument(
+        "--quick", action="store_true", help="smaller sizes, figures still meaningful"
+    )
+    parser.add_argument(
+        "--smoke",
+        action="store_true",
+        help="each benchmark's smoke form (seconds; figures not meaningful), results to --out",
+    )
+    parser.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="where NAME.json and NAME.run.json go (default: benchmarks/results; with --smoke "
+        "a new temporary folder)",
+    )
+    parser.add_argument(
+        "--load",
+        type=int,
+        default=None,
+        metavar="N",
+        help="CPU-bound load processes a benchmark that takes them (daemon) runs beside its "
+        "real-time part (default: the benchmark's own)",
+    )
     args = parser.parse_args(argv)
     names = args.names or discover()
     unknown = [n for n in names if n not in discover()]
     if unknown:
         parser.error(f"unknown benchmark(s) {unknown}; known: {discover()}")
-    out_dir = args.out or (Path(tempfile.mkdtemp(prefix="bench-smoke-")) if args.smoke else HERE / "results")
+    out_dir = args.out or (
+        Path(tempfile.mkdtemp(prefix="bench-smoke-")) if args.smoke else HERE / "results"
+    )
     if args.smoke and out_dir.resolve() == (HERE / "results").resolve():
-        parser.error("--smoke figures are not results: give --out a folder other than benchmarks/results")
+        parser.error(
+            "--smoke figures are not results: give --out a folder other than benchmarks/results"
+        )
     out_dir.mkdir(parents=True, exist_ok=True)
     for name in names:
         mod = importlib.import_module(f"benchmarks.bench_{name}")
@@ -118,12 +164,22 @@ def main(argv: list[str] | None = None) -> int:
         out = {fig.name: fig.value for fig in figures}
         (out_dir / f"{name}.json").write_text(json.dumps(out, indent=2, sort_keys=True) + "\n")
         load_n = int(next((f.value for f in figures if f.name == "load_processes"), 0))
-        record = run_record(name, args.quick, load0, time.perf_counter() - t0, source,
-                            cpu_seconds=_cpu_seconds() - cpu0, load_processes=load_n)
+        record = run_record(
+            name,
+            args.quick,
+            load0,
+            time.perf_counter() - t0,
+            source,
+            cpu_seconds=_cpu_seconds() - cpu0,
+            load_processes=load_n,
+        )
         if args.smoke:
             record["smoke"] = True
         (out_dir / f"{name}.run.json").write_text(json.dumps(record, indent=2) + "\n")
-        print(f"({name}: {time.perf_counter() - t0:.1f} s, written to {out_dir / name}.json)", flush=True)
+        print(
+            f"({name}: {time.perf_counter() - t0:.1f} s, written to {out_dir / name}.json)",
+            flush=True,
+        )
     return 0
 
 

@@ -33,7 +33,9 @@ def _with(cfg, bands: int | None = None, noise: float | None = None):
         lc = lc.model_copy(update={"bands": lc.bands.model_copy(update={"count": bands})})
     if noise is not None:
         dep = dep.model_copy(update={"noise_mm_at_700": noise})
-    return cfg.model_copy(update={"devices": d.model_copy(update={"line_camera": lc, "depth": dep})})
+    return cfg.model_copy(
+        update={"devices": d.model_copy(update={"line_camera": lc, "depth": dep})}
+    )
 
 
 def _truth(cfg):
@@ -50,21 +52,33 @@ def _volume_error(cal, cfg, true_cal) -> tuple[float, float]:
     """Max and RMS (px, u and v pooled) difference between the calibration's and the truth's
     projection of a plant-sized volume (platform x 60..250, y 20..220, z 0..150 mm) seen by the
     depth sensor at the scan start: what fusion would get wrong."""
-    x, y, z = np.meshgrid(np.linspace(60, 250, 9), np.linspace(20, 220, 9), np.linspace(0, 150, 6), indexing="ij")
+    x, y, z = np.meshgrid(
+        np.linspace(60, 250, 9), np.linspace(20, 220, 9), np.linspace(0, 150, 6), indexing="ij"
+    )
     p = cfg.capture.scan_start_mm
-    pts = station_truth(cfg).depth_pose.inverse().apply(np.column_stack([x.ravel(), y.ravel() - p, z.ravel()]))
+    pts = (
+        station_truth(cfg)
+        .depth_pose.inverse()
+        .apply(np.column_stack([x.ravel(), y.ravel() - p, z.ravel()]))
+    )
     ps, vs, _ = cal.project(pts, p)
     pt, vt, _ = true_cal.project(pts, p)
     d = np.concatenate([(ps - pt) / true_cal.scan_step_mm, vs - vt])
-    return float(np.abs(d).max()), float(np.sqrt(np.mean(d ** 2)))
+    return float(np.abs(d).max()), float(np.sqrt(np.mean(d**2)))
 
 
 def _true_calibration(cfg) -> PushbroomCalibration:
     cam, dep, d2c, f = _truth(cfg)
     lc = cfg.devices.line_camera
-    return PushbroomCalibration(cfg.station_id, f, station_truth(cfg).line_camera_optics.principal_point_px,
-                                cfg.capture.scan_speed_mm_s / lc.frame_rate_hz, d2c,
-                                cam.rotation.T @ np.array([0.0, -1.0, 0.0]), lc.pixels)
+    return PushbroomCalibration(
+        cfg.station_id,
+        f,
+        station_truth(cfg).line_camera_optics.principal_point_px,
+        cfg.capture.scan_speed_mm_s / lc.frame_rate_hz,
+        d2c,
+        cam.rotation.T @ np.array([0.0, -1.0, 0.0]),
+        lc.pixels,
+    )
 
 
 def run(quick: bool = False, smoke: bool = False) -> list[Figure]:
@@ -74,11 +88,17 @@ def run(quick: bool = False, smoke: bool = False) -> list[Figure]:
     quick = quick or smoke
     # (noise sigma at 0.7 m, depth frames averaged): the capture averages 20; one frame shows
     # what the averaging buys
-    noises = [(0.0, 20), (1.5, 20)] if quick else [(0.0, 20), (0.75, 20), (1.5, 20), (3.0, 20), (1.5, 1), (6.0, 1)]
+    noises = (
+        [(0.0, 20), (1.5, 20)]
+        if quick
+        else [(0.0, 20), (0.75, 20), (1.5, 20), (3.0, 20), (1.5, 1), (6.0, 1)]
+    )
     t0 = time.perf_counter()
     scan = simulate_gauge_capture(_with(base, bands=bands, noise=0.0))
-    figs = [Figure("sim_gauge_capture_seconds", time.perf_counter() - t0, "s"),
-            Figure("cube_bands", float(bands))]
+    figs = [
+        Figure("sim_gauge_capture_seconds", time.perf_counter() - t0, "s"),
+        Figure("cube_bands", float(bands)),
+    ]
     cam_t, dep_t, d2c_t, f_t = _truth(base)
     true_cal = _true_calibration(base)
     for noise, frames in noises:
@@ -97,32 +117,73 @@ def run(quick: bool = False, smoke: bool = False) -> list[Figure]:
             Figure(f"volume_projection_error_rms_px_{tag}", vrms, "px"),
             Figure(f"calibration_seconds_{tag}", seconds, "s"),
             Figure(f"focal_error_pct_{tag}", 100 * abs(cal.focal_length_px / f_t - 1), "%"),
-            Figure(f"d2c_translation_error_mm_{tag}", float(np.linalg.norm(cal.depth_to_camera.translation
-                                                                           - d2c_t.translation)), "mm"),
-            Figure(f"d2c_rotation_error_deg_{tag}", _angle(cal.depth_to_camera.rotation, d2c_t.rotation), "deg"),
-            Figure(f"depth_pose_error_mm_{tag}", float(np.linalg.norm(cal.depth_pose_station.translation
-                                                                      - dep_t.translation)), "mm"),
+            Figure(
+                f"d2c_translation_error_mm_{tag}",
+                float(np.linalg.norm(cal.depth_to_camera.translation - d2c_t.translation)),
+                "mm",
+            ),
+            Figure(
+                f"d2c_rotation_error_deg_{tag}",
+                _angle(cal.depth_to_camera.rotation, d2c_t.rotation),
+                "deg",
+            ),
+            Figure(
+                f"depth_pose_error_mm_{tag}",
+                float(np.linalg.norm(cal.depth_pose_station.translation - dep_t.translation)),
+                "mm",
+            ),
             Figure(f"reprojection_rms_u_px_{tag}", cal.rms_u_px, "px"),
             Figure(f"reprojection_rms_v_px_{tag}", cal.rms_v_px, "px"),
-            Figure(f"fusion_rms_lower_px_{tag}", float(np.hypot(pp["lower"]["fusion_rms_u_px"],
-                                                                pp["lower"]["fusion_rms_v_px"])), "px"),
-            Figure(f"fusion_rms_upper_px_{tag}", float(np.hypot(pp["upper"]["fusion_rms_u_px"],
-                                                                pp["upper"]["fusion_rms_v_px"])), "px"),
+            Figure(
+                f"fusion_rms_lower_px_{tag}",
+                float(np.hypot(pp["lower"]["fusion_rms_u_px"], pp["lower"]["fusion_rms_v_px"])),
+                "px",
+            ),
+            Figure(
+                f"fusion_rms_upper_px_{tag}",
+                float(np.hypot(pp["upper"]["fusion_rms_u_px"], pp["upper"]["fusion_rms_v_px"])),
+                "px",
+            ),
         ]
         if noise == 1.5 and frames == 20:
             aa = calibrate_inputs(scan, cfg, model="axis_aligned").calibration
-            figs.append(Figure("axis_aligned_volume_projection_error_max_px_noise1.5mm",
-                               _volume_error(aa, base, true_cal)[0], "px"))
+            figs.append(
+                Figure(
+                    "axis_aligned_volume_projection_error_max_px_noise1.5mm",
+                    _volume_error(aa, base, true_cal)[0],
+                    "px",
+                )
+            )
             err_full = np.linalg.norm(cal.depth_to_camera.translation - d2c_t.translation)
             err_aa = np.linalg.norm(aa.depth_to_camera.translation - d2c_t.translation)
             figs += [
                 Figure("axis_aligned_d2c_translation_error_mm_noise1.5mm", float(err_aa), "mm"),
-                Figure("axis_aligned_fusion_rms_lower_px_noise1.5mm", float(np.hypot(
-                    aa.per_plane["lower"]["fusion_rms_u_px"], aa.per_plane["lower"]["fusion_rms_v_px"])), "px"),
+                Figure(
+                    "axis_aligned_fusion_rms_lower_px_noise1.5mm",
+                    float(
+                        np.hypot(
+                            aa.per_plane["lower"]["fusion_rms_u_px"],
+                            aa.per_plane["lower"]["fusion_rms_v_px"],
+                        )
+                    ),
+                    "px",
+                ),
                 Figure("full_over_axis_aligned_d2c_error_ratio", float(err_full / err_aa), "x"),
-                Figure("fusion_rms_lower_ratio_to_paper_0.99px", float(np.hypot(
-                    pp["lower"]["fusion_rms_u_px"], pp["lower"]["fusion_rms_v_px"]) / 0.99), "x"),
-                Figure("fusion_rms_upper_ratio_to_paper_0.77px", float(np.hypot(
-                    pp["upper"]["fusion_rms_u_px"], pp["upper"]["fusion_rms_v_px"]) / 0.77), "x"),
+                Figure(
+                    "fusion_rms_lower_ratio_to_paper_0.99px",
+                    float(
+                        np.hypot(pp["lower"]["fusion_rms_u_px"], pp["lower"]["fusion_rms_v_px"])
+                        / 0.99
+                    ),
+                    "x",
+                ),
+                Figure(
+                    "fusion_rms_upper_ratio_to_paper_0.77px",
+                    float(
+                        np.hypot(pp["upper"]["fusion_rms_u_px"], pp["upper"]["fusion_rms_v_px"])
+                        / 0.77
+                    ),
+                    "x",
+                ),
             ]
     return figs

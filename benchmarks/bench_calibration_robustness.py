@@ -72,7 +72,10 @@ def pushbroom_variant(rng: np.random.Generator, k: int, smoke: bool = False) -> 
     speed = float(rng.uniform(25.0, 45.0))
     d_move, d_turn = rng.uniform(-20.0, 20.0, 3), rng.uniform(-2.0, 2.0, 3)
     x, y, z = lc["pose"]["position_mm"]
-    lc["pose"] = {"position_mm": [x, y, z + lift], "rotation_deg": [rx + turn[0], ry + turn[1], rz + turn[2]]}
+    lc["pose"] = {
+        "position_mm": [x, y, z + lift],
+        "rotation_deg": [rx + turn[0], ry + turn[1], rz + turn[2]],
+    }
     lc["optics"]["focal_length_px"] = lc["optics"]["focal_length_px"] * lens
     lc["frame_rate_hz"] = rate
     # 400 pixels (not the small station's 300): the 240 px gauge stays in view with the camera turned
@@ -90,9 +93,15 @@ def pushbroom_variant(rng: np.random.Generator, k: int, smoke: bool = False) -> 
     data["simulation"]["mounting_seed"] = 1000 + k
     if smoke:
         data["capture"]["depth_frames"] = 5
-    return data, {"turn_deg": turn.round(2).tolist(), "lift_mm": round(lift, 1), "lens": round(lens, 3),
-                  "rate_hz": round(rate, 1), "speed_mm_s": round(speed, 1),
-                  "depth_move_mm": d_move.round(1).tolist(), "depth_turn_deg": d_turn.round(2).tolist()}
+    return data, {
+        "turn_deg": turn.round(2).tolist(),
+        "lift_mm": round(lift, 1),
+        "lens": round(lens, 3),
+        "rate_hz": round(rate, 1),
+        "speed_mm_s": round(speed, 1),
+        "depth_move_mm": d_move.round(1).tolist(),
+        "depth_turn_deg": d_turn.round(2).tolist(),
+    }
 
 
 def snapshot_variant(rng: np.random.Generator, k: int, smoke: bool = False) -> tuple[dict, dict]:
@@ -114,8 +123,13 @@ def snapshot_variant(rng: np.random.Generator, k: int, smoke: bool = False) -> t
     sp["rotation_deg"] = (np.asarray(sp["rotation_deg"], float) + turn).round(3).tolist()
     intr = dev["snapshot_camera"]["intrinsics"]
     intr["fx"], intr["fy"] = round(intr["fx"] * lens, 2), round(intr["fy"] * lens, 2)
-    return data, {"lift_mm": round(lift, 1), "pitch_deg": round(pitch, 2), "snapshot_move_mm": move.round(1).tolist(),
-                  "snapshot_turn_deg": turn.round(2).tolist(), "lens": round(lens, 3)}
+    return data, {
+        "lift_mm": round(lift, 1),
+        "pitch_deg": round(pitch, 2),
+        "snapshot_move_mm": move.round(1).tolist(),
+        "snapshot_turn_deg": turn.round(2).tolist(),
+        "lens": round(lens, 3),
+    }
 
 
 def _run_cli(argv: list[str]) -> tuple[int, str]:
@@ -130,7 +144,9 @@ def _run_cli(argv: list[str]) -> tuple[int, str]:
 
 def _write_station(data: dict, folder: Path) -> Path:
     station = folder / "station.yaml"
-    station.write_text(yaml.safe_dump(json.loads(json.dumps(data, default=float))))  # numpy scalars as floats
+    station.write_text(
+        yaml.safe_dump(json.loads(json.dumps(data, default=float)))
+    )  # numpy scalars as floats
     return station
 
 
@@ -142,7 +158,9 @@ def _last_line(text: str) -> str:
 def score_pushbroom(data: dict, desc: dict, folder: Path) -> Score:
     station = _write_station(data, folder)
     out = folder / "cal.json"
-    rc, text = _run_cli(["calibrate", "gauge", "--config", str(station), "--out", str(out), "--direct-sim"])
+    rc, text = _run_cli(
+        ["calibrate", "gauge", "--config", str(station), "--out", str(out), "--direct-sim"]
+    )
     if rc != 0 or not out.exists():
         return Score(False, desc, reason=f"exit {rc}: {_last_line(text)}")
     from calibration.model import load_calibration
@@ -153,25 +171,54 @@ def score_pushbroom(data: dict, desc: dict, folder: Path) -> Score:
     f_true, cv_true = t.line_camera_optics.focal_length_px, t.line_camera_optics.principal_point_px
     assert cal.camera_pose_station is not None and cal.depth_pose_station is not None
     u = cal.uncertainty
-    errs = np.concatenate([[cal.focal_length_px - f_true, cal.principal_point_px - cv_true],
-                           cal.camera_pose_station.translation - t.line_camera_pose.translation,
-                           cal.depth_pose_station.translation - t.depth_pose.translation])
-    sds = np.concatenate([[u["focal_length_px"], u["principal_point_px"]], u["camera_centre_mm"],
-                          u["depth_translation_mm"]])
+    errs = np.concatenate(
+        [
+            [cal.focal_length_px - f_true, cal.principal_point_px - cv_true],
+            cal.camera_pose_station.translation - t.line_camera_pose.translation,
+            cal.depth_pose_station.translation - t.depth_pose.translation,
+        ]
+    )
+    sds = np.concatenate(
+        [
+            [u["focal_length_px"], u["principal_point_px"]],
+            u["camera_centre_mm"],
+            u["depth_translation_mm"],
+        ]
+    )
     ok = np.abs(errs) <= Z95 * sds
-    return Score(True, desc, {"focal_pct": abs(cal.focal_length_px / f_true - 1) * 100,
-                              "depth_mm": float(np.linalg.norm(errs[5:8])),
-                              "depth_z_mm": float(errs[7]),
-                              "range_offset_mm": float(cal.depth_range_offset_mm),
-                              "z_over_sigma": np.round(np.abs(errs) / sds, 1).tolist()},
-                 int(ok.sum()), len(errs))
+    return Score(
+        True,
+        desc,
+        {
+            "focal_pct": abs(cal.focal_length_px / f_true - 1) * 100,
+            "depth_mm": float(np.linalg.norm(errs[5:8])),
+            "depth_z_mm": float(errs[7]),
+            "range_offset_mm": float(cal.depth_range_offset_mm),
+            "z_over_sigma": np.round(np.abs(errs) / sds, 1).tolist(),
+        },
+        int(ok.sum()),
+        len(errs),
+    )
 
 
 def score_snapshot(data: dict, desc: dict, folder: Path, views: int) -> Score:
     station = _write_station(data, folder)
     out = folder / "cal.json"
-    rc, text = _run_cli(["calibrate", "registration", "--config", str(station), "--target", "--views", str(views),
-                         "--held-out", "1", "--out", str(out)])
+    rc, text = _run_cli(
+        [
+            "calibrate",
+            "registration",
+            "--config",
+            str(station),
+            "--target",
+            "--views",
+            str(views),
+            "--held-out",
+            "1",
+            "--out",
+            str(out),
+        ]
+    )
     if rc != 0 or not out.exists():
         return Score(False, desc, reason=f"exit {rc}: {_last_line(text)}")
     model = json.loads(out.read_text())["snapshot_registration"]
@@ -184,9 +231,16 @@ def score_snapshot(data: dict, desc: dict, folder: Path, views: int) -> Score:
     # no reported uncertainty (fewer than 4 fitted poses) counts as an interval that misses
     sd = np.asarray(model.get("uncertainty", {}).get("centre_mm", [np.nan] * 3), float)
     ok = np.abs(err) <= Z95 * sd
-    return Score(True, desc, {"pair_mm": float(np.linalg.norm(err)),
-                              "z_over_sigma": np.round(np.abs(err) / sd, 1).tolist()},
-                 int(ok.sum()), len(err))
+    return Score(
+        True,
+        desc,
+        {
+            "pair_mm": float(np.linalg.norm(err)),
+            "z_over_sigma": np.round(np.abs(err) / sd, 1).tolist(),
+        },
+        int(ok.sum()),
+        len(err),
+    )
 
 
 def p95(a: list[float]) -> float:
@@ -207,12 +261,18 @@ def run(quick: bool = False, smoke: bool = False) -> list[Figure]:
                 folder = Path(tmp) / f"{family}-{k:02d}"
                 folder.mkdir()
                 try:
-                    s = (score_pushbroom(data, desc, folder) if family == "pushbroom"
-                         else score_snapshot(data, desc, folder, views))
+                    s = (
+                        score_pushbroom(data, desc, folder)
+                        if family == "pushbroom"
+                        else score_snapshot(data, desc, folder, views)
+                    )
                 except Exception as e:  # a crash is a failed variant, with its reason
                     s = Score(False, desc, reason=f"{type(e).__name__}: {e}")
                 scores[family].append(s)
-                print(f"{family} {k} {desc}: " + (f"{s.errors}" if s.ok else f"FAILED: {s.reason}"), flush=True)
+                print(
+                    f"{family} {k} {desc}: " + (f"{s.errors}" if s.ok else f"FAILED: {s.reason}"),
+                    flush=True,
+                )
     pb, sn = scores["pushbroom"], scores["snapshot"]
     ok_pb, ok_sn = [s for s in pb if s.ok], [s for s in sn if s.ok]
     inside = sum(s.inside for s in ok_pb + ok_sn)
@@ -222,13 +282,17 @@ def run(quick: bool = False, smoke: bool = False) -> list[Figure]:
         c = sum(s.checked for s in ss)
         return sum(s.inside for s in ss) / c if c else float("nan")
 
-    return [Figure("variants_per_family", float(n)),
-            Figure("pushbroom_success_fraction", len(ok_pb) / max(len(pb), 1)),
-            Figure("snapshot_success_fraction", len(ok_sn) / max(len(sn), 1)),
-            Figure("focal_length_error_pct_p95", p95([s.errors["focal_pct"] for s in ok_pb]), "%"),
-            Figure("depth_pose_error_mm_p95", p95([s.errors["depth_mm"] for s in ok_pb]), "mm"),
-            Figure("depth_pose_z_error_mm_p95", p95([abs(s.errors["depth_z_mm"]) for s in ok_pb]), "mm"),
-            Figure("camera_pair_error_mm_p95", p95([s.errors["pair_mm"] for s in ok_sn]), "mm"),
-            Figure("coverage_95pct_interval", inside / max(checked, 1)),
-            Figure("coverage_95pct_interval_pushbroom", share(ok_pb)),
-            Figure("coverage_95pct_interval_snapshot", share(ok_sn))]
+    return [
+        Figure("variants_per_family", float(n)),
+        Figure("pushbroom_success_fraction", len(ok_pb) / max(len(pb), 1)),
+        Figure("snapshot_success_fraction", len(ok_sn) / max(len(sn), 1)),
+        Figure("focal_length_error_pct_p95", p95([s.errors["focal_pct"] for s in ok_pb]), "%"),
+        Figure("depth_pose_error_mm_p95", p95([s.errors["depth_mm"] for s in ok_pb]), "mm"),
+        Figure(
+            "depth_pose_z_error_mm_p95", p95([abs(s.errors["depth_z_mm"]) for s in ok_pb]), "mm"
+        ),
+        Figure("camera_pair_error_mm_p95", p95([s.errors["pair_mm"] for s in ok_sn]), "mm"),
+        Figure("coverage_95pct_interval", inside / max(checked, 1)),
+        Figure("coverage_95pct_interval_pushbroom", share(ok_pb)),
+        Figure("coverage_95pct_interval_snapshot", share(ok_sn)),
+    ]

@@ -57,11 +57,25 @@ from drivers.sim.timeloop import run as run_virtual
 from plantfuse_station.config import load_station
 from plantfuse_station.geometry import geometry_path, load_geometry
 from drivers.sim.reference_rig import SimReferenceRig
-from plantfuse_station.acquisition.reference_capture import depth_average, capture_snapshot_references
+from plantfuse_station.acquisition.reference_capture import (
+    depth_average,
+    capture_snapshot_references,
+)
 from plantfuse_station.acquisition.station import build_station
-from processing.correction import (AnnReference, CorrectionBounds, SearchReference, correct_cloud,
-                                   reflectance_from_rates)
-from processing.lightfield import light_field_features, normals_cross, normals_ray, normals_svd, normals_svd_reference
+from processing.correction import (
+    AnnReference,
+    CorrectionBounds,
+    SearchReference,
+    correct_cloud,
+    reflectance_from_rates,
+)
+from processing.lightfield import (
+    light_field_features,
+    normals_cross,
+    normals_ray,
+    normals_svd,
+    normals_svd_reference,
+)
 from processing.multiview import merge_views
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -74,8 +88,12 @@ def reference_cache(cfg, positions: list[int]) -> Path:
     (:mod:`calibration.reference_data`: its masks and normals decide the samples)."""
     import calibration.reference_data as extraction
 
-    key = hashlib.sha256(CONFIG.read_bytes() + repr(positions).encode() + geometry_path(cfg).read_bytes()
-                         + Path(extraction.__file__).read_bytes()).hexdigest()[:16]
+    key = hashlib.sha256(
+        CONFIG.read_bytes()
+        + repr(positions).encode()
+        + geometry_path(cfg).read_bytes()
+        + Path(extraction.__file__).read_bytes()
+    ).hexdigest()[:16]
     return ROOT / "benchmarks" / "results" / f"correction_reference_{key}.npz"
 
 
@@ -88,7 +106,9 @@ def _reference_dataset(cfg, geo, positions: list[int], cache_it: bool = True) ->
     async def go():
         await station.connect()
         try:
-            return await capture_snapshot_references(station, geo, SimReferenceRig(station.world), positions)
+            return await capture_snapshot_references(
+                station, geo, SimReferenceRig(station.world), positions
+            )
         finally:
             await station.close()
 
@@ -107,8 +127,20 @@ def _plant_views(cfg, geo, angles: list[float]):
     spose, dpose = geo.spectral_pose(), geo.depth_pose()
     plant_scene = world.scene
     canopy_z = float(np.mean([leaf["centroid_mm"][2] for leaf in plant_scene.leaf_truth()]))
-    ptfe_plant = Scene([SceneObject(o.name, o.vertices, o.triangles, TEFLON if o.is_plant else o.material, o.leaf_id,
-                                    o.is_plant, o.vertex_normals) for o in plant_scene.objects])
+    ptfe_plant = Scene(
+        [
+            SceneObject(
+                o.name,
+                o.vertices,
+                o.triangles,
+                TEFLON if o.is_plant else o.material,
+                o.leaf_id,
+                o.is_plant,
+                o.vertex_normals,
+            )
+            for o in plant_scene.objects
+        ]
+    )
     white = Scene()
     white.add(SceneObject("white", *plane_mesh(-400, -400, 400, 400, canopy_z), TEFLON))
 
@@ -136,16 +168,32 @@ def _plant_views(cfg, geo, angles: list[float]):
                 frame = await cam.capture(scfg.integration_ms)
                 t = asyncio.get_running_loop().time()
                 truth = world.depth_render(station.depth.pose, dintr, t)
-                cloud = snapshot_cloud(depth, dintr, dpose, frame.cube, spec_intr, spose, view_id=k,
-                                       wavelengths_nm=frame.wavelengths_nm)
+                cloud = snapshot_cloud(
+                    depth,
+                    dintr,
+                    dpose,
+                    frame.cube,
+                    spec_intr,
+                    spose,
+                    view_id=k,
+                    wavelengths_nm=frame.wavelengths_nm,
+                )
                 cloud.integration_ms = frame.exposure_ms
                 r, c = cloud.grid_index.T
                 obj = truth["object"][r, c]
-                hits = Hits(obj >= 0, np.zeros(len(obj)), truth["point_platform"][r, c], np.zeros((len(obj), 3)), obj)
+                hits = Hits(
+                    obj >= 0,
+                    np.zeros(len(obj)),
+                    truth["point_platform"][r, c],
+                    np.zeros((len(obj), 3)),
+                    obj,
+                )
                 albedo = world.raycaster.albedo_at(hits, frame.wavelengths_nm)
                 leaf = truth["leaf_id"][r, c] >= 0
                 th, carrier = world.pinhole_trace(station.depth.pose, dintr, t)
-                n_true = (th.normal.reshape(dintr.height, dintr.width, 3)[r, c]) @ carrier.rotation.T
+                n_true = (
+                    (th.normal.reshape(dintr.height, dintr.width, 3)[r, c]) @ carrier.rotation.T
+                )
                 uv = cloud.attributes["spectral_uv"]
                 from calibration.reference_data import sample_bilinear
 
@@ -155,8 +203,18 @@ def _plant_views(cfg, geo, angles: list[float]):
                 ideal = cam.expected(t, frame.exposure_ms) / frame.exposure_ms
                 world.set_scene(plant_scene)
                 ideal_rate, _ = sample_bilinear(ideal, uv[:, 0], uv[:, 1])
-                out.append({"cloud": cloud, "albedo": albedo, "leaf": leaf, "white_rate": wr, "ideal_rate": ideal_rate, "angle": a, "shadow_depth": (depth, dintr, dpose),
-                            "normal_true": n_true})
+                out.append(
+                    {
+                        "cloud": cloud,
+                        "albedo": albedo,
+                        "leaf": leaf,
+                        "white_rate": wr,
+                        "ideal_rate": ideal_rate,
+                        "angle": a,
+                        "shadow_depth": (depth, dintr, dpose),
+                        "normal_true": n_true,
+                    }
+                )
         finally:
             await station.close()
         return out, dark
@@ -180,16 +238,26 @@ def run(quick: bool = False, smoke: bool = False) -> list[Figure]:
     ds = _reference_dataset(cfg, geo, positions, cache_it=not smoke)
     t_capture = time.perf_counter() - t0
     t0 = time.perf_counter()
-    model = train_reference_model(ds, station_id=cfg.station_id, max_epochs=5 if smoke else 60 if quick else 150, lr=1e-2,
-                                  batch_size=2048, patience=20, max_train_samples=120_000, threads=2)
+    model = train_reference_model(
+        ds,
+        station_id=cfg.station_id,
+        max_epochs=5 if smoke else 60 if quick else 150,
+        lr=1e-2,
+        batch_size=2048,
+        patience=20,
+        max_train_samples=120_000,
+        threads=2,
+    )
     t_train = time.perf_counter() - t0
-    figs = [Figure("reference_r2", model.r2),
-            Figure("reference_rmse_norm", float(model.metrics["test"]["rmse_norm_mean"])),
-            Figure("reference_samples", float(len(ds))),
-            Figure("reference_positions", float(len(positions))),
-            Figure("reference_train_epochs", float(model.metrics["epochs"])),
-            Figure("reference_train_seconds", t_train, "s"),
-            Figure("reference_capture_seconds", t_capture, "s")]
+    figs = [
+        Figure("reference_r2", model.r2),
+        Figure("reference_rmse_norm", float(model.metrics["test"]["rmse_norm_mean"])),
+        Figure("reference_samples", float(len(ds))),
+        Figure("reference_positions", float(len(positions))),
+        Figure("reference_train_epochs", float(model.metrics["epochs"])),
+        Figure("reference_train_seconds", t_train, "s"),
+        Figure("reference_capture_seconds", t_capture, "s"),
+    ]
 
     n_views = 2 if smoke else 5 if quick else 15
     angles = [360.0 * k / n_views for k in range(n_views)]
@@ -201,14 +269,43 @@ def run(quick: bool = False, smoke: bool = False) -> list[Figure]:
     bounds = CorrectionBounds()
     ann = AnnReference(model)
     search = SearchReference(model)
-    rows = {"conv": [], "ann": [], "search": [], "ideal": [], "truth": [], "ok": [], "leaf": [], "features": []}
+    rows = {
+        "conv": [],
+        "ann": [],
+        "search": [],
+        "ideal": [],
+        "truth": [],
+        "ok": [],
+        "leaf": [],
+        "features": [],
+    }
     corrected, conventional, use = [], [], []
     for v in views:
         c = v["cloud"]
-        rc, info = correct_cloud(c, ann, lamps, c.integration_ms, dark, rho, max_dn, bounds, ref_max,
-                                 shadow_depth=v["shadow_depth"])
-        rs, info_s = correct_cloud(c, search, lamps, c.integration_ms, dark, rho, max_dn, bounds, ref_max,
-                                   shadow_depth=v["shadow_depth"])
+        rc, info = correct_cloud(
+            c,
+            ann,
+            lamps,
+            c.integration_ms,
+            dark,
+            rho,
+            max_dn,
+            bounds,
+            ref_max,
+            shadow_depth=v["shadow_depth"],
+        )
+        rs, info_s = correct_cloud(
+            c,
+            search,
+            lamps,
+            c.integration_ms,
+            dark,
+            rho,
+            max_dn,
+            bounds,
+            ref_max,
+            shadow_depth=v["shadow_depth"],
+        )
         conv, _ = reflectance_from_rates(info["plant_rate"], v["white_rate"], rho)
         ok = v["leaf"] & ~np.any(info["flags"] != 0, 1) & np.all(np.isfinite(conv), 1)
         ideal, _ = reflectance_from_rates(info["plant_rate"], v["ideal_rate"], rho)
@@ -219,43 +316,71 @@ def run(quick: bool = False, smoke: bool = False) -> list[Figure]:
         rows["truth"].append(v["albedo"])
         rows["ok"].append(ok)
         rows["features"].append(info["features"])
-        rows["leaf"].append(v["leaf"] & np.all(np.isfinite(conv), 1) & np.all(np.isfinite(rc.spectra), 1))
+        rows["leaf"].append(
+            v["leaf"] & np.all(np.isfinite(conv), 1) & np.all(np.isfinite(rc.spectra), 1)
+        )
         corrected.append(rc)
         conventional.append(type(rc)(**{**rc.__dict__, "spectra": conv}))
         use.append(ok)
     cat = {k: np.concatenate(v) for k, v in rows.items()}
     ok, leaf = cat["ok"], cat["leaf"]
     ok &= np.all(np.isfinite(cat["ideal"]), 1) & np.all(np.isfinite(cat["search"]), 1)
-    e = {m: _rmse_per_point(cat[m][ok], cat["truth"][ok]).mean() for m in ("conv", "ann", "search", "ideal")}
+    e = {
+        m: _rmse_per_point(cat[m][ok], cat["truth"][ok]).mean()
+        for m in ("conv", "ann", "search", "ideal")
+    }
     supported = _supported(model, ds, cat["features"][ok])
-    e_sup = {m: _rmse_per_point(cat[m][ok][supported], cat["truth"][ok][supported]).mean() for m in ("conv", "ann")}
+    e_sup = {
+        m: _rmse_per_point(cat[m][ok][supported], cat["truth"][ok][supported]).mean()
+        for m in ("conv", "ann")
+    }
     ref_err = np.abs(cat["ideal"][ok] / cat["ann"][ok] - 1.0)  # |predicted / ideal reference - 1|
-    e_all = {m: _rmse_per_point(cat[m][leaf], cat["truth"][leaf]).mean() for m in ("conv", "ann", "search")}
-    figs += [Figure("leaf_points_evaluated", float(ok.sum())),
-             Figure("leaf_points_flagged_pct", 100.0 * (1 - ok.sum() / max(leaf.sum(), 1)), "%"),
-             Figure("reflectance_rmse_uncorrected", float(e["conv"])),
-             Figure("reflectance_rmse_ann", float(e["ann"])),
-             Figure("reflectance_rmse_search", float(e["search"])),
-             Figure("reflectance_rmse_ideal_reference", float(e["ideal"])),
-             Figure("reference_prediction_error_on_leaves_median_pct", 100.0 * float(np.median(ref_err)), "%"),
-             Figure("reflectance_rmse_reduction_pct", 100.0 * (1 - e["ann"] / e["conv"]), "%"),
-             Figure("reflectance_rmse_reduction_search_pct", 100.0 * (1 - e["search"] / e["conv"]), "%"),
-             Figure("reflectance_rmse_all_leaf_uncorrected", float(e_all["conv"])),
-             Figure("reflectance_rmse_all_leaf_ann", float(e_all["ann"])),
-             Figure("reflectance_rmse_all_leaf_reduction_pct", 100.0 * (1 - e_all["ann"] / e_all["conv"]), "%"),
-             Figure("leaf_points_outside_support_pct", 100.0 * float(1 - supported.mean()), "%"),
-             Figure("reflectance_rmse_supported_ann", float(e_sup["ann"])),
-             Figure("reflectance_rmse_supported_reduction_pct", 100.0 * (1 - e_sup["ann"] / e_sup["conv"]), "%")]
+    e_all = {
+        m: _rmse_per_point(cat[m][leaf], cat["truth"][leaf]).mean()
+        for m in ("conv", "ann", "search")
+    }
+    figs += [
+        Figure("leaf_points_evaluated", float(ok.sum())),
+        Figure("leaf_points_flagged_pct", 100.0 * (1 - ok.sum() / max(leaf.sum(), 1)), "%"),
+        Figure("reflectance_rmse_uncorrected", float(e["conv"])),
+        Figure("reflectance_rmse_ann", float(e["ann"])),
+        Figure("reflectance_rmse_search", float(e["search"])),
+        Figure("reflectance_rmse_ideal_reference", float(e["ideal"])),
+        Figure(
+            "reference_prediction_error_on_leaves_median_pct",
+            100.0 * float(np.median(ref_err)),
+            "%",
+        ),
+        Figure("reflectance_rmse_reduction_pct", 100.0 * (1 - e["ann"] / e["conv"]), "%"),
+        Figure("reflectance_rmse_reduction_search_pct", 100.0 * (1 - e["search"] / e["conv"]), "%"),
+        Figure("reflectance_rmse_all_leaf_uncorrected", float(e_all["conv"])),
+        Figure("reflectance_rmse_all_leaf_ann", float(e_all["ann"])),
+        Figure(
+            "reflectance_rmse_all_leaf_reduction_pct",
+            100.0 * (1 - e_all["ann"] / e_all["conv"]),
+            "%",
+        ),
+        Figure("leaf_points_outside_support_pct", 100.0 * float(1 - supported.mean()), "%"),
+        Figure("reflectance_rmse_supported_ann", float(e_sup["ann"])),
+        Figure(
+            "reflectance_rmse_supported_reduction_pct",
+            100.0 * (1 - e_sup["ann"] / e_sup["conv"]),
+            "%",
+        ),
+    ]
 
     axis = np.asarray(geo.holder_axis.position_mm, float)
     direction = np.asarray(geo.holder_axis.direction, float)
     mv_c = merge_views(corrected, angles, axis, direction, voxel_mm=3.0, use=use)
     mv_u = merge_views(conventional, angles, axis, direction, voxel_mm=3.0, use=use)
     du, dc = mv_u.spread["mean_distance"], mv_c.spread["mean_distance"]
-    figs += [Figure("multiview_voxels", float(mv_c.spread["voxels_multi_view"])),
-             Figure("multiview_distance_uncorrected", du), Figure("multiview_distance_corrected", dc),
-             Figure("multiview_distance_reduction_pct", 100.0 * (1 - dc / du), "%"),
-             Figure("multiview_icp_rmse_mm", float(np.nanmean(mv_c.icp_rmse_mm)), "mm")]
+    figs += [
+        Figure("multiview_voxels", float(mv_c.spread["voxels_multi_view"])),
+        Figure("multiview_distance_uncorrected", du),
+        Figure("multiview_distance_corrected", dc),
+        Figure("multiview_distance_reduction_pct", 100.0 * (1 - dc / du), "%"),
+        Figure("multiview_icp_rmse_mm", float(np.nanmean(mv_c.icp_rmse_mm)), "mm"),
+    ]
 
     # normals of the evaluated leaf points against the sim's true normals: ray fit (used) and SVD
     errs = {"ray": [], "svd": []}
@@ -264,9 +389,13 @@ def run(quick: bool = False, smoke: bool = False) -> list[Figure]:
         truth = v["normal_true"][ok_v]
         for name, cc in (("ray", c), ("svd", replace(c, depth_origin_mm=None))):
             n = cloud_normals_for_speed(cc)[ok_v]
-            errs[name].append(np.degrees(np.arccos(np.clip(np.abs(np.einsum("ij,ij->i", n, truth)), 0, 1))))
-    figs += [Figure(f"leaf_normal_error_median_deg_{k}", float(np.median(np.concatenate(e))), "deg")
-             for k, e in errs.items()]
+            errs[name].append(
+                np.degrees(np.arccos(np.clip(np.abs(np.einsum("ij,ij->i", n, truth)), 0, 1)))
+            )
+    figs += [
+        Figure(f"leaf_normal_error_median_deg_{k}", float(np.median(np.concatenate(e))), "deg")
+        for k, e in errs.items()
+    ]
 
     # speed on a 911,120-point image: features + prediction + reflectance and flags
     rng = np.random.default_rng(0)
@@ -282,23 +411,35 @@ def run(quick: bool = False, smoke: bool = False) -> list[Figure]:
         # as processing.correction.correct_cloud: float32 rates
         lf = light_field_features(pts, nrm, c0.view_origin_mm, lamps)
         r = pred.predict(lf.features)
-        plant = (np.asarray(dn, np.float32) - np.asarray(dark, np.float32)) / np.float32(c0.integration_ms)
+        plant = (np.asarray(dn, np.float32) - np.asarray(dark, np.float32)) / np.float32(
+            c0.integration_ms
+        )
         reflectance_from_rates(plant, r, rho, bounds, ref_max)
 
-    figs += [Figure("ann_seconds_per_image", best_of(lambda: correct_with(ann), 1 if smoke else 2), "s"),
-             Figure("search_seconds_per_image", best_of(lambda: correct_with(search), 1), "s"),
-             Figure("image_points", float(image_points))]
+    figs += [
+        Figure("ann_seconds_per_image", best_of(lambda: correct_with(ann), 1 if smoke else 2), "s"),
+        Figure("search_seconds_per_image", best_of(lambda: correct_with(search), 1), "s"),
+        Figure("image_points", float(image_points)),
+    ]
     h, w = (180, 320) if smoke else (720, 1280)  # the figures' names keep the full size's
     cols, rows_ = np.meshgrid(np.arange(float(w)), np.arange(float(h)))
     grid = np.dstack([rows_, cols, np.zeros((h, w))])
     grid[..., 2] = 800 + 20 * np.sin(grid[..., 0] / 40) + rng.normal(0, 0.5, (h, w))
-    figs += [Figure("normals_ray7_seconds_720x1280", best_of(lambda: normals_ray(grid, np.array([h / 2, w / 2, 0]), 7), 1),
-                    "s"),
-             Figure("normals_svd3_seconds_720x1280", best_of(lambda: normals_svd(grid, 3), 1), "s"),
-             Figure("normals_svd7_seconds_720x1280", best_of(lambda: normals_svd(grid, 7), 1), "s"),
-             Figure("normals_cross_seconds_720x1280", best_of(lambda: normals_cross(grid), 1), "s"),
-             Figure("normals_literal_svd3_seconds_720x1280",
-                    best_of(lambda: normals_svd_reference(grid[: h // 4]), 1) * 4, "s")]
+    figs += [
+        Figure(
+            "normals_ray7_seconds_720x1280",
+            best_of(lambda: normals_ray(grid, np.array([h / 2, w / 2, 0]), 7), 1),
+            "s",
+        ),
+        Figure("normals_svd3_seconds_720x1280", best_of(lambda: normals_svd(grid, 3), 1), "s"),
+        Figure("normals_svd7_seconds_720x1280", best_of(lambda: normals_svd(grid, 7), 1), "s"),
+        Figure("normals_cross_seconds_720x1280", best_of(lambda: normals_cross(grid), 1), "s"),
+        Figure(
+            "normals_literal_svd3_seconds_720x1280",
+            best_of(lambda: normals_svd_reference(grid[: h // 4]), 1) * 4,
+            "s",
+        ),
+    ]
     return figs
 
 

@@ -37,7 +37,9 @@ def flat_white_line(cfg, height_mm: float) -> np.ndarray:
     """Expected DN above dark (pixels, bands) of a flat Teflon board at ``height_mm`` under the
     station's lamps (the conventional white reference; the board is uniform, so one line serves)."""
     world = SimWorld.from_config(cfg)
-    board = Scene([SceneObject("white_board", *plane_mesh(-400, -400, 700, 700, height_mm), TEFLON)])
+    board = Scene(
+        [SceneObject("white_board", *plane_mesh(-400, -400, 700, 700, height_mm), TEFLON)]
+    )
     world.set_scene(board)
     for lamp in world.lamps.values():
         lamp.on = True
@@ -52,8 +54,16 @@ def run(quick: bool = False, smoke: bool = False) -> list[Figure]:
     if smoke:
         c = cfg.capture
         third = (c.scan_end_mm - c.scan_start_mm) / 3
-        cfg = cfg.model_copy(update={"capture": c.model_copy(update={"scan_start_mm": c.scan_start_mm + third,
-                                                                     "scan_end_mm": c.scan_end_mm - third})})
+        cfg = cfg.model_copy(
+            update={
+                "capture": c.model_copy(
+                    update={
+                        "scan_start_mm": c.scan_start_mm + third,
+                        "scan_end_mm": c.scan_end_mm - third,
+                    }
+                )
+            }
+        )
     with tempfile.TemporaryDirectory() as tmp:
         result = capture_once(cfg, "bench-correction", Path(tmp), process=False)
         inputs = load_capture(result.mcap_path)
@@ -85,7 +95,10 @@ def run(quick: bool = False, smoke: bool = False) -> list[Figure]:
     return [
         Figure("pushbroom_plant_points", float(plant.sum()), "points"),
         Figure("pushbroom_evaluated_points", float(good.sum()), "points"),
-        Figure("pushbroom_flagged_plant_fraction", float((plant & flags_any).sum() / max(1, plant.sum()))),
+        Figure(
+            "pushbroom_flagged_plant_fraction",
+            float((plant & flags_any).sum() / max(1, plant.sum())),
+        ),
         Figure("pushbroom_reflectance_rmse_flat_white", r_flat),
         Figure("pushbroom_reflectance_rmse_corrected", r_corr),
         Figure("pushbroom_reflectance_rmse_reduction_pct", 100.0 * (1.0 - r_corr / r_flat), "%"),

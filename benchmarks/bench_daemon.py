@@ -58,13 +58,21 @@ def _lines(cfg, n_distinct: int = 8) -> list[np.ndarray]:
     rng = np.random.default_rng(0)
     # 12-bit sensor data: dark offset + signal + noise, the statistics compression sees
     base = rng.uniform(100, 3000, (lc.pixels, lc.bands.count)).astype(np.float32)
-    return [np.clip(base + rng.normal(0, 30, base.shape), 0, 4095).astype(np.uint16) for _ in range(n_distinct)]
+    return [
+        np.clip(base + rng.normal(0, 30, base.shape), 0, 4095).astype(np.uint16)
+        for _ in range(n_distinct)
+    ]
 
 
 def _recorder_mb_s(path: Path, lines: list[np.ndarray], n: int, cfg, compression: str) -> float:
     st = cfg.storage
-    rec = Recorder(path, compression=compression, flush_interval_s=st.flush_interval_s,
-                   queue_messages=st.queue_messages, fsync=True).open()
+    rec = Recorder(
+        path,
+        compression=compression,
+        flush_interval_s=st.flush_interval_s,
+        queue_messages=st.queue_messages,
+        fsync=True,
+    ).open()
     t0 = time.perf_counter()
     for k in range(n):
         rec.image(schemas.TOPIC_LINE, lines[k % len(lines)], "mono16", k, k, "line_camera", k)
@@ -83,10 +91,20 @@ def _bare_mb_s(path: Path, lines: list[np.ndarray], n: int, compression: str) ->
     with open(path, "wb", buffering=0) as f:
         w = ChunkedWriter(f, chunk_size=4 << 20, compression=compression)
         w.start()
-        sid = w.register_schema("foxglove.RawImage", "protobuf", build_file_descriptor_set(schemas.RawImage).SerializeToString())
+        sid = w.register_schema(
+            "foxglove.RawImage",
+            "protobuf",
+            build_file_descriptor_set(schemas.RawImage).SerializeToString(),
+        )
         ch = w.register_channel(schemas.TOPIC_LINE, "protobuf", sid)
         for k in range(n):
-            w.add_message(ch, k, schemas.raw_image_parts(lines[k % len(lines)], "mono16", k, "line_camera"), k, k)
+            w.add_message(
+                ch,
+                k,
+                schemas.raw_image_parts(lines[k % len(lines)], "mono16", k, "line_camera"),
+                k,
+                k,
+            )
         w.finish()
     dt = time.perf_counter() - t0
     return n * lines[0].nbytes / 1e6 / dt
@@ -100,12 +118,25 @@ def _foxglove_mb_s(path: Path, lines: list[np.ndarray], n: int, compression: str
     comp = {"lz4": MCAPCompression.Lz4, "zstd": MCAPCompression.Zstd, "none": None}[compression]
     ctx = foxglove.Context()
     t0 = time.perf_counter()
-    w = foxglove.open_mcap(str(path), context=ctx, allow_overwrite=True,
-                           writer_options=MCAPWriteOptions(compression=comp, chunk_size=4 << 20))
-    ch = foxglove.Channel(schemas.TOPIC_LINE, message_encoding="protobuf", context=ctx,
-                          schema=foxglove.Schema(name="foxglove.RawImage", encoding="protobuf", data=b""))
+    w = foxglove.open_mcap(
+        str(path),
+        context=ctx,
+        allow_overwrite=True,
+        writer_options=MCAPWriteOptions(compression=comp, chunk_size=4 << 20),
+    )
+    ch = foxglove.Channel(
+        schemas.TOPIC_LINE,
+        message_encoding="protobuf",
+        context=ctx,
+        schema=foxglove.Schema(name="foxglove.RawImage", encoding="protobuf", data=b""),
+    )
     for k in range(n):
-        ch.log(schemas.raw_image(lines[k % len(lines)], "mono16", k, "line_camera").SerializeToString(), log_time=k)
+        ch.log(
+            schemas.raw_image(
+                lines[k % len(lines)], "mono16", k, "line_camera"
+            ).SerializeToString(),
+            log_time=k,
+        )
     w.close()
     dt = time.perf_counter() - t0
     return n * lines[0].nbytes / 1e6 / dt
@@ -115,12 +146,16 @@ def _python_mcap_mb_s(path: Path, lines: list[np.ndarray], n: int, compression: 
     from mcap.writer import CompressionType, Writer
     from mcap_protobuf.schema import register_schema
 
-    kind = {"lz4": CompressionType.LZ4, "zstd": CompressionType.ZSTD, "none": CompressionType.NONE}[compression]
+    kind = {"lz4": CompressionType.LZ4, "zstd": CompressionType.ZSTD, "none": CompressionType.NONE}[
+        compression
+    ]
     t0 = time.perf_counter()
     with open(path, "wb") as f:
         w = Writer(f, chunk_size=4 << 20, compression=kind)
         w.start()
-        ch = w.register_channel(schemas.TOPIC_LINE, "protobuf", register_schema(w, schemas.RawImage))
+        ch = w.register_channel(
+            schemas.TOPIC_LINE, "protobuf", register_schema(w, schemas.RawImage)
+        )
         for k in range(n):
             msg = schemas.raw_image(lines[k % len(lines)], "mono16", k, "line_camera")
             w.add_message(ch, k, msg.SerializeToString(), k, k)
@@ -135,7 +170,9 @@ def _realtime_capture(out: Path, scan_s: float, prerendered: bool = False) -> di
     from plantfuse_station.acquisition.station import build_station
 
     cfg = load_station(CONFIG)
-    plan = cfg.capture.model_copy(update={"scan_end_mm": cfg.capture.scan_start_mm + scan_s * cfg.capture.scan_speed_mm_s})
+    plan = cfg.capture.model_copy(
+        update={"scan_end_mm": cfg.capture.scan_start_mm + scan_s * cfg.capture.scan_speed_mm_s}
+    )
     cfg = cfg.model_copy(update={"capture": plan})
     station = build_station(cfg)
     cam = station.line_camera
@@ -172,16 +209,24 @@ def _realtime_capture(out: Path, scan_s: float, prerendered: bool = False) -> di
     o = res.outcome
     warmup = max(lc.warmup_s for lc in cfg.devices.lights)
     span = plan.scan_end_mm - plan.scan_start_mm
-    travel_s = span / plan.scan_speed_mm_s + span / (plan.return_speed_mm_s or cfg.devices.stage.max_speed_mm_s)
+    travel_s = span / plan.scan_speed_mm_s + span / (
+        plan.return_speed_mm_s or cfg.devices.stage.max_speed_mm_s
+    )
     capture_s = (o.ended_ns - o.started_ns) / 1e9
-    return {"outcome_ok": float(o.outcome == "completed"), "lines_expected": float(o.lines_expected),
-            "lines_recorded": float(o.lines_recorded), "lines_lost": float(o.lines_lost),
-            "lines_late": float(o.lines_late), "capture_wall_s": capture_s,
-            "capture_overhead_ratio": (capture_s - warmup) / travel_s, "stage_travel_s": travel_s,
-            "sim_line_render_ms": 1e3 * float(np.median(render_s)) if render_s else float("nan"),
-            "recorder_stalls": float(o.recorder.get("stalls", 0)),
-            **{f"phase_{k}_s": v for k, v in phases.wall_s.items()},
-            **{f"phase_{k}_cpu_s": v for k, v in phases.cpu_s.items()}}
+    return {
+        "outcome_ok": float(o.outcome == "completed"),
+        "lines_expected": float(o.lines_expected),
+        "lines_recorded": float(o.lines_recorded),
+        "lines_lost": float(o.lines_lost),
+        "lines_late": float(o.lines_late),
+        "capture_wall_s": capture_s,
+        "capture_overhead_ratio": (capture_s - warmup) / travel_s,
+        "stage_travel_s": travel_s,
+        "sim_line_render_ms": 1e3 * float(np.median(render_s)) if render_s else float("nan"),
+        "recorder_stalls": float(o.recorder.get("stalls", 0)),
+        **{f"phase_{k}_s": v for k, v in phases.wall_s.items()},
+        **{f"phase_{k}_cpu_s": v for k, v in phases.cpu_s.items()},
+    }
 
 
 def _burners(n: int) -> list[subprocess.Popen]:
@@ -212,12 +257,16 @@ def run(quick: bool = False, load: int = 2, smoke: bool = False) -> list[Figure]
         bare = max(_bare_mb_s(tmp / f"bare{k}.mcap", lines, n, comp) for k in range(2))
         py = max(_python_mcap_mb_s(tmp / f"py{k}.mcap", lines, n, comp) for k in range(2))
         fox = max(_foxglove_mb_s(tmp / f"fox{k}.mcap", lines, n, comp) for k in range(2))
-        figs = [Figure("recorder_mb_s", ours, "MB/s"), Figure("bare_writer_mb_s", bare, "MB/s"),
-                Figure("python_mcap_bare_mb_s", py, "MB/s"), Figure("foxglove_sdk_bare_mb_s", fox, "MB/s"),
-                Figure("camera_line_rate_mb_s", LINE_RATE_MB_S, "MB/s"),
-                Figure("recorder_throughput_ratio_to_line_rate", ours / LINE_RATE_MB_S, "x"),
-                Figure("recorder_ratio_to_bare_writer", ours / bare, "x"),
-                Figure("recorder_ratio_to_python_mcap", ours / py, "x")]
+        figs = [
+            Figure("recorder_mb_s", ours, "MB/s"),
+            Figure("bare_writer_mb_s", bare, "MB/s"),
+            Figure("python_mcap_bare_mb_s", py, "MB/s"),
+            Figure("foxglove_sdk_bare_mb_s", fox, "MB/s"),
+            Figure("camera_line_rate_mb_s", LINE_RATE_MB_S, "MB/s"),
+            Figure("recorder_throughput_ratio_to_line_rate", ours / LINE_RATE_MB_S, "x"),
+            Figure("recorder_ratio_to_bare_writer", ours / bare, "x"),
+            Figure("recorder_ratio_to_python_mcap", ours / py, "x"),
+        ]
         if not quick:
             z = _recorder_mb_s(tmp / "zstd.mcap", lines, n, cfg, "zstd")
             figs.append(Figure("recorder_zstd_ratio_to_line_rate", z / LINE_RATE_MB_S, "x"))
@@ -234,26 +283,28 @@ def run(quick: bool = False, load: int = 2, smoke: bool = False) -> list[Figure]
             loaded = _realtime_capture(tmp, scan_s, prerendered=True)
         finally:
             _stop(burners)
-        figs += [Figure("realtime_scan_s", scan_s, "s"),
-                 Figure("lines_expected", rt["lines_expected"], "lines"),
-                 Figure("lines_recorded", rt["lines_recorded"], "lines"),
-                 Figure("lines_lost", rt["lines_lost"], "lines"),
-                 Figure("lines_late", rt["lines_late"], "lines"),
-                 Figure("recorder_stalls", rt["recorder_stalls"], ""),
-                 Figure("sim_line_render_ms", rt["sim_line_render_ms"], "ms"),
-                 Figure("capture_wall_s", rt["capture_wall_s"], "s"),
-                 Figure("stage_travel_s", rt["stage_travel_s"], "s"),
-                 Figure("capture_overhead_ratio", rt["capture_overhead_ratio"], "x"),
-                 Figure("capture_completed", rt["outcome_ok"], ""),
-                 *[Figure(k, v, "s") for k, v in rt.items() if k.startswith("phase_")],
-                 Figure("prerendered_lines_recorded", pre["lines_recorded"], "lines"),
-                 Figure("prerendered_lines_lost", pre["lines_lost"], "lines"),
-                 Figure("prerendered_capture_overhead_ratio", pre["capture_overhead_ratio"], "x"),
-                 Figure("load_processes", float(load), ""),
-                 Figure("lines_expected_under_load", loaded["lines_expected"], "lines"),
-                 Figure("lines_lost_under_load", loaded["lines_lost"], "lines"),
-                 Figure("lines_late_under_load", loaded["lines_late"], "lines"),
-                 Figure("capture_overhead_ratio_under_load", loaded["capture_overhead_ratio"], "x")]
+        figs += [
+            Figure("realtime_scan_s", scan_s, "s"),
+            Figure("lines_expected", rt["lines_expected"], "lines"),
+            Figure("lines_recorded", rt["lines_recorded"], "lines"),
+            Figure("lines_lost", rt["lines_lost"], "lines"),
+            Figure("lines_late", rt["lines_late"], "lines"),
+            Figure("recorder_stalls", rt["recorder_stalls"], ""),
+            Figure("sim_line_render_ms", rt["sim_line_render_ms"], "ms"),
+            Figure("capture_wall_s", rt["capture_wall_s"], "s"),
+            Figure("stage_travel_s", rt["stage_travel_s"], "s"),
+            Figure("capture_overhead_ratio", rt["capture_overhead_ratio"], "x"),
+            Figure("capture_completed", rt["outcome_ok"], ""),
+            *[Figure(k, v, "s") for k, v in rt.items() if k.startswith("phase_")],
+            Figure("prerendered_lines_recorded", pre["lines_recorded"], "lines"),
+            Figure("prerendered_lines_lost", pre["lines_lost"], "lines"),
+            Figure("prerendered_capture_overhead_ratio", pre["capture_overhead_ratio"], "x"),
+            Figure("load_processes", float(load), ""),
+            Figure("lines_expected_under_load", loaded["lines_expected"], "lines"),
+            Figure("lines_lost_under_load", loaded["lines_lost"], "lines"),
+            Figure("lines_late_under_load", loaded["lines_late"], "lines"),
+            Figure("capture_overhead_ratio_under_load", loaded["capture_overhead_ratio"], "x"),
+        ]
         return figs
     finally:
         shutil.rmtree(tmp, ignore_errors=True)

@@ -81,8 +81,15 @@ def _recorder_ratio(lines) -> float:
         with tempfile.TemporaryDirectory() as tmp:
             rec = Recorder(Path(tmp) / "r.mcap", compression="lz4").open()
             for ln in lines:
-                rec.image("/line_camera/line", ln.data, "mono16", ln.timestamp_ns, ln.timestamp_ns, "line_camera",
-                          ln.index)
+                rec.image(
+                    "/line_camera/line",
+                    ln.data,
+                    "mono16",
+                    ln.timestamp_ns,
+                    ln.timestamp_ns,
+                    "line_camera",
+                    ln.index,
+                )
             rec.close()
 
     def bare():
@@ -109,14 +116,16 @@ def run(quick: bool = False, smoke: bool = False) -> list[Figure]:
     scan_s = 2.0 if smoke else 5.0 if quick else 20.0
     o = _scan(scan_s)
     ratio = _recorder_ratio(lines[:300])
-    return [Figure("pylon_frame_rate_ratio_to_configured", rate / 60.0),
-            Figure("pylon_free_run_lines_lost", float(dropped), "lines"),
-            Figure("pylon_scan_seconds", scan_s, "s"),
-            Figure("pylon_lines_lost", float(o.lines_lost), "lines"),
-            Figure("pylon_lines_recorded", float(o.lines_recorded), "lines"),
-            Figure("pylon_lines_expected", float(o.lines_expected), "lines"),
-            Figure("pylon_lines_late", float(o.lines_late), "lines"),
-            Figure("pylon_scan_completed", 1.0 if o.outcome == "completed" else 0.0),
-            Figure("recorder_ratio_to_bare_writer", ratio, "x time"),
-            Figure("load_average_1min_start", load0),
-            Figure("load_average_1min_end", os.getloadavg()[0])]
+    return [
+        Figure("pylon_frame_rate_ratio_to_configured", rate / 60.0),
+        Figure("pylon_free_run_lines_lost", float(dropped), "lines"),
+        Figure("pylon_scan_seconds", scan_s, "s"),
+        Figure("pylon_lines_lost", float(o.lines_lost), "lines"),
+        Figure("pylon_lines_recorded", float(o.lines_recorded), "lines"),
+        Figure("pylon_lines_expected", float(o.lines_expected), "lines"),
+        Figure("pylon_lines_late", float(o.lines_late), "lines"),
+        Figure("pylon_scan_completed", 1.0 if o.outcome == "completed" else 0.0),
+        Figure("recorder_ratio_to_bare_writer", ratio, "x time"),
+        Figure("load_average_1min_start", load0),
+        Figure("load_average_1min_end", os.getloadavg()[0]),
+    ]

@@ -68,14 +68,23 @@ def _cli(*args: str, log: list[str]) -> float:
     """Run one ``plantfuse`` command (this checkout's) and return its wall time; raise on failure."""
     env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
     t0 = time.perf_counter()
-    proc = subprocess.run([sys.executable, "-m", "plantfuse_station.cli", *args], cwd=ROOT, env=env,
-                          capture_output=True, text=True)
+    proc = subprocess.run(
+        [sys.executable, "-m", "plantfuse_station.cli", *args],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+    )
     dt = time.perf_counter() - t0
-    log.append(f"$ plantfuse {' '.join(args)}  ({dt:.1f} s, exit {proc.returncode})\n{proc.stdout[-2000:]}"
-               f"{proc.stderr[-2000:]}")
+    log.append(
+        f"$ plantfuse {' '.join(args)}  ({dt:.1f} s, exit {proc.returncode})\n{proc.stdout[-2000:]}"
+        f"{proc.stderr[-2000:]}"
+    )
     if proc.returncode != 0:
-        raise RuntimeError(f"plantfuse {' '.join(args)} failed (exit {proc.returncode}):\n"
-                           f"{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}")
+        raise RuntimeError(
+            f"plantfuse {' '.join(args)} failed (exit {proc.returncode}):\n"
+            f"{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}"
+        )
     return dt
 
 
@@ -94,21 +103,53 @@ def calibrate(files: StationFiles, sizes: Sizes, log: list[str]) -> dict[str, fl
     out: dict[str, float] = {}
     cal = str(files.calibration)
     if files.family == "pushbroom":
-        out["gauge"] = _cli("calibrate", "gauge", "--config", str(files.gauge), "--out", cal, log=log)
+        out["gauge"] = _cli(
+            "calibrate", "gauge", "--config", str(files.gauge), "--out", cal, log=log
+        )
         if _has_subcommand("spectral"):
             out["spectral"] = _cli("calibrate", "spectral", "--config", str(files.station), log=log)
-        if _has_subcommand("white"):  # the flat field (white PTFE panel), after the spectral calibration
+        if _has_subcommand(
+            "white"
+        ):  # the flat field (white PTFE panel), after the spectral calibration
             out["white"] = _cli("calibrate", "white", "--config", str(files.station), log=log)
     else:
         # the snapshot lens first (the registration target's corners are undistorted with it), then
         # the camera pair's pose from the same chessboard seen by both cameras
-        out["snapshot_intrinsics"] = _cli("calibrate", "intrinsics", "--config", str(files.station), "--camera",
-                                          "snapshot", "--views", str(sizes.intrinsics_views), log=log)
-        out["registration"] = _cli("calibrate", "registration", "--config", str(files.station), "--target",
-                                   "--views", str(sizes.registration_target_poses), "--out", cal, log=log)
+        out["snapshot_intrinsics"] = _cli(
+            "calibrate",
+            "intrinsics",
+            "--config",
+            str(files.station),
+            "--camera",
+            "snapshot",
+            "--views",
+            str(sizes.intrinsics_views),
+            log=log,
+        )
+        out["registration"] = _cli(
+            "calibrate",
+            "registration",
+            "--config",
+            str(files.station),
+            "--target",
+            "--views",
+            str(sizes.registration_target_poses),
+            "--out",
+            cal,
+            log=log,
+        )
     stride, epochs = sizes.reference(files.family)
-    out["reference"] = _cli("calibrate", "reference", "--config", str(files.station), "--stride", str(stride),
-                            "--epochs", str(epochs), log=log)
+    out["reference"] = _cli(
+        "calibrate",
+        "reference",
+        "--config",
+        str(files.station),
+        "--stride",
+        str(stride),
+        "--epochs",
+        str(epochs),
+        log=log,
+    )
     return out
 
 
@@ -121,7 +162,9 @@ async def _white_board(station, out_dir: Path) -> np.ndarray:
 
     world = station.world
     before = world.scene
-    world.set_scene(Scene([SceneObject("white_board", *plane_mesh(-400, -400, 700, 700, 100.0), TEFLON)]))
+    world.set_scene(
+        Scene([SceneObject("white_board", *plane_mesh(-400, -400, 700, 700, 100.0), TEFLON)])
+    )
     try:
         result, _ = await run_capture(station, "white-board", out_dir, process=False)
     finally:
@@ -131,7 +174,7 @@ async def _white_board(station, out_dir: Path) -> np.ndarray:
         return np.asarray(inputs.views[0].spectral.cube, float)
     cube = np.asarray(inputs.cube, float)
     n = len(cube)
-    return np.median(cube[n // 4: 3 * n // 4], axis=0)
+    return np.median(cube[n // 4 : 3 * n // 4], axis=0)
 
 
 async def capture_plants(files: StationFiles, plant_ids: list[str], out_dir: Path) -> dict:
@@ -150,16 +193,28 @@ async def capture_plants(files: StationFiles, plant_ids: list[str], out_dir: Pat
         out["white_dn"] = await _white_board(station, out_dir)
         for plant_id in plant_ids:
             t0 = time.perf_counter()
-            result, fut = await run_capture(station, plant_id, out_dir, queue=queue, wait_processing=False)
+            result, fut = await run_capture(
+                station, plant_id, out_dir, queue=queue, wait_processing=False
+            )
             t_capture = time.perf_counter() - t0
             if not result.ok or fut is None:
-                raise RuntimeError(f"capture of {plant_id} {result.outcome.outcome}: {result.outcome.reason}")
+                raise RuntimeError(
+                    f"capture of {plant_id} {result.outcome.outcome}: {result.outcome.reason}"
+                )
             proc = await fut
             if proc.errors:
                 raise RuntimeError(f"processing of {plant_id} failed: {proc.errors}")
-            out["captures"].append({"plant_id": plant_id, "mcap": result.mcap_path, "products": proc.products_dir,
-                                    "capture_seconds": t_capture, "processing_seconds": proc.seconds,
-                                    "metrics": proc.metrics, "warnings": proc.warnings})
+            out["captures"].append(
+                {
+                    "plant_id": plant_id,
+                    "mcap": result.mcap_path,
+                    "products": proc.products_dir,
+                    "capture_seconds": t_capture,
+                    "processing_seconds": proc.seconds,
+                    "metrics": proc.metrics,
+                    "warnings": proc.warnings,
+                }
+            )
     finally:
         await station.make_safe()
         await station.close()
@@ -173,7 +228,9 @@ def _station_id(path: Path) -> str:
     return yaml.safe_load(path.read_text())["station_id"]
 
 
-def run_family(family: str, ideal: bool, work: Path, sizes: Sizes, log: list[str]) -> dict[str, float]:
+def run_family(
+    family: str, ideal: bool, work: Path, sizes: Sizes, log: list[str]
+) -> dict[str, float]:
     from drivers.sim.timeloop import run as run_loop
 
     from benchmarks import endtoend_score as score
@@ -186,40 +243,74 @@ def run_family(family: str, ideal: bool, work: Path, sizes: Sizes, log: list[str
         t0 = time.perf_counter()
         cal_times = calibrate(files, sizes, log)
         done_cal.write_text(json.dumps({"total": time.perf_counter() - t0, **cal_times}))
-    files = StationFiles(family, ideal, folder, folder / "station.yaml", folder / "station.gauge.yaml",
-                         folder / "station.registration.yaml",
-                         folder / "calibration" / f"{_station_id(folder / 'station.yaml')}.json")
+    files = StationFiles(
+        family,
+        ideal,
+        folder,
+        folder / "station.yaml",
+        folder / "station.gauge.yaml",
+        folder / "station.registration.yaml",
+        folder / "calibration" / f"{_station_id(folder / 'station.yaml')}.json",
+    )
     cal_times = json.loads(done_cal.read_text())
     t_cal = cal_times.pop("total")
     if not (resume and done_cap.exists()):
-        ids = list(PLANT_IDS[:sizes.plants])
+        ids = list(PLANT_IDS[: sizes.plants])
         run = run_loop(capture_plants(files, ids, files.folder / "captures"), virtual=True)
         # kept with the captures, so the scorer can be rerun on them (PLANTFUSE_ENDTOEND_RESUME=1)
         np.save(files.folder / "white_dn.npy", run["white_dn"])
-        done_cap.write_text(json.dumps(
-            [{k: (str(v) if isinstance(v, Path) else v) for k, v in c.items()} for c in run["captures"]],
-            default=str))
-    run = {"captures": json.loads(done_cap.read_text()), "white_dn": np.load(files.folder / "white_dn.npy")}
+        done_cap.write_text(
+            json.dumps(
+                [
+                    {k: (str(v) if isinstance(v, Path) else v) for k, v in c.items()}
+                    for c in run["captures"]
+                ],
+                default=str,
+            )
+        )
+    run = {
+        "captures": json.loads(done_cap.read_text()),
+        "white_dn": np.load(files.folder / "white_dn.npy"),
+    }
     caps = run["captures"]
-    figs: dict[str, float] = {"calibration_seconds": t_cal,
-                              **{f"calibration_{k}_seconds": v for k, v in cal_times.items()},
-                              "capture_seconds": float(np.mean([c["capture_seconds"] for c in caps])),
-                              "processing_seconds": float(np.mean([c["processing_seconds"] for c in caps]))}
+    figs: dict[str, float] = {
+        "calibration_seconds": t_cal,
+        **{f"calibration_{k}_seconds": v for k, v in cal_times.items()},
+        "capture_seconds": float(np.mean([c["capture_seconds"] for c in caps])),
+        "processing_seconds": float(np.mean([c["processing_seconds"] for c in caps])),
+    }
     if family == "pushbroom":
         from plantfuse_station.config import load_station
 
         cfg = load_station(files.station)
-        scores = [score.score_pushbroom(files.station, c["plant_id"], Path(c["mcap"]), Path(c["products"]),
-                                        run["white_dn"], float(cfg.devices.line_camera.dark_dn))
-                  for c in caps]
+        scores = [
+            score.score_pushbroom(
+                files.station,
+                c["plant_id"],
+                Path(c["mcap"]),
+                Path(c["products"]),
+                run["white_dn"],
+                float(cfg.devices.line_camera.dark_dn),
+            )
+            for c in caps
+        ]
         figs.update(score.pushbroom_figures(scores))
     else:
         from plantfuse_station.config import load_station
 
         cfg = load_station(files.station)
-        scores = [score.score_snapshot(files.station, c["plant_id"], Path(c["mcap"]), Path(c["products"]),
-                                       c["metrics"], run["white_dn"], float(cfg.devices.snapshot_camera.dark_dn))
-                  for c in caps]
+        scores = [
+            score.score_snapshot(
+                files.station,
+                c["plant_id"],
+                Path(c["mcap"]),
+                Path(c["products"]),
+                c["metrics"],
+                run["white_dn"],
+                float(cfg.devices.snapshot_camera.dark_dn),
+            )
+            for c in caps
+        ]
         figs.update(score.snapshot_figures(scores))
     suffix = "_ideal" if ideal else ""
     return {f"{family}_{k}{suffix}": v for k, v in figs.items()}
@@ -227,11 +318,19 @@ def run_family(family: str, ideal: bool, work: Path, sizes: Sizes, log: list[str
 
 FAMILIES = ("pushbroom", "snapshot")
 # the smoke form runs the realistic stations only: README's ideal-sim figures are not in it
-SMOKE_OMITS = tuple(k for row in ROWS if row.bench == "endtoend" for k in row.keys if k.endswith("_ideal"))
+SMOKE_OMITS = tuple(
+    k for row in ROWS if row.bench == "endtoend" for k in row.keys if k.endswith("_ideal")
+)
 
 
-def _family_job(family: str, work: Path, sizes: Sizes, quick: bool, source: tuple[str, bool],
-                smoke: bool = False) -> None:
+def _family_job(
+    family: str,
+    work: Path,
+    sizes: Sizes,
+    quick: bool,
+    source: tuple[str, bool],
+    smoke: bool = False,
+) -> None:
     """One family, realistic then ideal, with a run record each; writes
     ``work/<family>.part.json`` (figures, records, log) even when it fails part way."""
     from benchmarks.__main__ import run_record
@@ -245,35 +344,58 @@ def _family_job(family: str, work: Path, sizes: Sizes, quick: bool, source: tupl
             load0 = os.getloadavg()[0]
             figs.update(run_family(family, ideal, work, sizes, log))
             tag = family + ("_ideal" if ideal else "")
-            records[tag] = run_record(f"endtoend {tag}", quick, load0, time.perf_counter() - t0, source)
-            print(f"  ({tag}: {time.perf_counter() - t0:.0f} s, load {load0:.1f} at its start)", flush=True)
+            records[tag] = run_record(
+                f"endtoend {tag}", quick, load0, time.perf_counter() - t0, source
+            )
+            print(
+                f"  ({tag}: {time.perf_counter() - t0:.0f} s, load {load0:.1f} at its start)",
+                flush=True,
+            )
     except Exception as e:
         log.append(f"{family} failed: {type(e).__name__}: {e}")
         raise
     finally:
-        (Path(work) / f"{family}.part.json").write_text(json.dumps(
-            {"figures": figs, "records": records, "log": log}, default=float))
+        (Path(work) / f"{family}.part.json").write_text(
+            json.dumps({"figures": figs, "records": records, "log": log}, default=float)
+        )
 
 
-def run(quick: bool = False, families: tuple[str, ...] | None = None, smoke: bool = False) -> list[Figure]:
+def run(
+    quick: bool = False, families: tuple[str, ...] | None = None, smoke: bool = False
+) -> list[Figure]:
     """Both families; ``PLANTFUSE_ENDTOEND_FAMILIES=pushbroom`` (or snapshot) runs one and keeps
     the other's figures from benchmarks/results/endtoend.json (each family's own run record is in
     endtoend.families.json)."""
     import json
 
     if smoke:
-        sizes = Sizes(plants=2, snapshot_views=2, intrinsics_views=8, registration_target_poses=6,
-                      reference_stride=35, reference_epochs=3, snapshot_reference_stride=35, snapshot_reference_epochs=3)
+        sizes = Sizes(
+            plants=2,
+            snapshot_views=2,
+            intrinsics_views=8,
+            registration_target_poses=6,
+            reference_stride=35,
+            reference_epochs=3,
+            snapshot_reference_stride=35,
+            snapshot_reference_epochs=3,
+        )
     elif quick:
-        sizes = Sizes(plants=2, reference_stride=35, reference_epochs=20, snapshot_reference_stride=35,
-                      snapshot_reference_epochs=20)
+        sizes = Sizes(
+            plants=2,
+            reference_stride=35,
+            reference_epochs=20,
+            snapshot_reference_stride=35,
+            snapshot_reference_epochs=20,
+        )
     else:
         sizes = Sizes()
     env = os.environ.get("PLANTFUSE_ENDTOEND_FAMILIES")
     families = families or (tuple(env.split(",")) if env else FAMILIES)
     unknown = set(families) - set(FAMILIES)
     if unknown:
-        raise ValueError(f"PLANTFUSE_ENDTOEND_FAMILIES: unknown families {sorted(unknown)} (known: {FAMILIES})")
+        raise ValueError(
+            f"PLANTFUSE_ENDTOEND_FAMILIES: unknown families {sorted(unknown)} (known: {FAMILIES})"
+        )
     figs: dict[str, float] = {}
     records: dict[str, dict] = {}
     log: list[str] = []
@@ -289,9 +411,14 @@ def run(quick: bool = False, families: tuple[str, ...] | None = None, smoke: boo
             import multiprocessing
 
             ctx = multiprocessing.get_context("spawn")
-            procs = [ctx.Process(target=_family_job, args=(f, work, sizes, quick, source, smoke),
-                                 name=f"endtoend-{f}")
-                     for f in families]
+            procs = [
+                ctx.Process(
+                    target=_family_job,
+                    args=(f, work, sizes, quick, source, smoke),
+                    name=f"endtoend-{f}",
+                )
+                for f in families
+            ]
             for proc in procs:
                 proc.start()
             for proc in procs:
@@ -312,17 +439,29 @@ def run(quick: bool = False, families: tuple[str, ...] | None = None, smoke: boo
                 records.update(doc["records"])
                 log += doc["log"]
         if failed:
-            raise RuntimeError(f"endtoend: the {', '.join(failed)} family failed; see "
-                               f"benchmarks/results/endtoend.{'-'.join(families)}.log and the traceback above")
+            raise RuntimeError(
+                f"endtoend: the {', '.join(failed)} family failed; see "
+                f"benchmarks/results/endtoend.{'-'.join(families)}.log and the traceback above"
+            )
         results.mkdir(exist_ok=True)
-        if set(families) != set(FAMILIES) and not smoke:  # keep the other family's figures and records (read now, at the end)
+        if (
+            set(families) != set(FAMILIES) and not smoke
+        ):  # keep the other family's figures and records (read now, at the end)
             if (results / "endtoend.json").exists():
                 old = json.loads((results / "endtoend.json").read_text())
-                figs.update({k: v for k, v in old.items()
-                             if not k.startswith(tuple(f + "_" for f in families)) and k not in figs})
+                figs.update(
+                    {
+                        k: v
+                        for k, v in old.items()
+                        if not k.startswith(tuple(f + "_" for f in families)) and k not in figs
+                    }
+                )
             if (results / "endtoend.families.json").exists():
                 old_records = json.loads((results / "endtoend.families.json").read_text())
-                records = {**{k: v for k, v in old_records.items() if k.split("_")[0] not in families}, **records}
+                records = {
+                    **{k: v for k, v in old_records.items() if k.split("_")[0] not in families},
+                    **records,
+                }
         (results / "endtoend.families.json").write_text(json.dumps(records, indent=2) + "\n")
     finally:
         results.mkdir(exist_ok=True)

@@ -37,20 +37,29 @@ def _soak(captures: int, tmp: Path, serial: bool = False) -> list[Figure]:
     quiet.setLevel(logging.CRITICAL)  # every injected fault logs its traceback
     t0 = time.perf_counter()
     try:
-        s = run_soak(SERIAL_CFG if serial else CFG, tmp / ("soak_serial" if serial else "soak"), captures=captures,
-                     seed=2026, serial=serial)
+        s = run_soak(
+            SERIAL_CFG if serial else CFG,
+            tmp / ("soak_serial" if serial else "soak"),
+            captures=captures,
+            seed=2026,
+            serial=serial,
+        )
     finally:
         quiet.setLevel(level)
     wall = time.perf_counter() - t0
     print(s.summary())
     disk = [c for c in s.captures if c.fault == "disk fills up"]
     if serial:
-        return [Figure("soak_serial_captures", len(s.captures)), Figure("soak_serial_completed", s.completed),
-                Figure("soak_serial_faulted", s.faulted), Figure("soak_serial_recovered", s.recovered),
-                Figure("soak_serial_lines_lost", s.lines_lost, "lines"),
-                Figure("soak_serial_lamps_left_on", s.lamps_left_on),
-                Figure("soak_serial_stage_left_moving", s.stage_left_moving),
-                Figure("soak_serial_wall_s_per_capture", wall / max(1, len(s.captures)), "s")]
+        return [
+            Figure("soak_serial_captures", len(s.captures)),
+            Figure("soak_serial_completed", s.completed),
+            Figure("soak_serial_faulted", s.faulted),
+            Figure("soak_serial_recovered", s.recovered),
+            Figure("soak_serial_lines_lost", s.lines_lost, "lines"),
+            Figure("soak_serial_lamps_left_on", s.lamps_left_on),
+            Figure("soak_serial_stage_left_moving", s.stage_left_moving),
+            Figure("soak_serial_wall_s_per_capture", wall / max(1, len(s.captures)), "s"),
+        ]
     return [
         Figure("soak_captures", len(s.captures)),
         Figure("soak_completed", s.completed),
@@ -59,7 +68,11 @@ def _soak(captures: int, tmp: Path, serial: bool = False) -> list[Figure]:
         Figure("soak_lines_lost", s.lines_lost, "lines"),
         Figure("soak_lamps_left_on", s.lamps_left_on),
         Figure("soak_stage_left_moving", s.stage_left_moving),
-        Figure("soak_disk_full_lines_flushed_mean", sum(c.lines_flushed for c in disk) / max(1, len(disk)), "lines"),
+        Figure(
+            "soak_disk_full_lines_flushed_mean",
+            sum(c.lines_flushed for c in disk) / max(1, len(disk)),
+            "lines",
+        ),
         Figure("soak_virtual_hours", s.virtual_s / 3600, "h"),
         Figure("soak_wall_s_per_capture", wall / max(1, len(s.captures)), "s"),
     ]
@@ -70,9 +83,13 @@ def _kills(n: int, tmp: Path) -> list[Figure]:
 
     ratios, flushed, extra = [], [], []
     for k in range(n):
-        r = kill_mid_scan(KILL_CFG, tmp / f"kill{k}", kill_after_lines=5 + 12 * k, delay_s=0.007 * (k + 1))
-        print(f"kill {k}: flushed {r.flushed_lines} lines in {r.flushes} flushes, readable {r.readable_lines}, "
-              f"file {'complete' if r.report.complete else 'truncated at ' + str(r.report.truncated_at)}")
+        r = kill_mid_scan(
+            KILL_CFG, tmp / f"kill{k}", kill_after_lines=5 + 12 * k, delay_s=0.007 * (k + 1)
+        )
+        print(
+            f"kill {k}: flushed {r.flushed_lines} lines in {r.flushes} flushes, readable {r.readable_lines}, "
+            f"file {'complete' if r.report.complete else 'truncated at ' + str(r.report.truncated_at)}"
+        )
         ratios.append(r.ratio)
         flushed.append(r.flushed_lines)
         extra.append(r.readable_lines - r.flushed_lines)
@@ -92,8 +109,13 @@ def _salvage_speed(tmp: Path, quick: bool, lines: int | None = None) -> list[Fig
     from tests.fakes.mcap_damage import write_sample
 
     intact = tmp / "big.mcap"
-    write_sample(intact, lines=lines or (3000 if quick else 20000), compression=CompressionType.LZ4, chunk_size=1 << 20,
-                 flush_every=200)
+    write_sample(
+        intact,
+        lines=lines or (3000 if quick else 20000),
+        compression=CompressionType.LZ4,
+        chunk_size=1 << 20,
+        flush_every=200,
+    )
     data = intact.read_bytes()
     cut = tmp / "cut.mcap"
     cut.write_bytes(data[: int(len(data) * 0.9)])
@@ -106,9 +128,11 @@ def _salvage_speed(tmp: Path, quick: bool, lines: int | None = None) -> list[Fig
 
     t_stock = best_of(stock, 2)
     t_salvage = best_of(lambda: scan(cut), 2)
-    return [Figure("stock_stream_reader_mb_s", mb / t_stock, "MB/s"),
-            Figure("salvage_truncated_mb_s", 0.9 * mb / t_salvage, "MB/s"),
-            Figure("salvage_speed_ratio", (0.9 * mb / t_salvage) / (mb / t_stock), "x")]
+    return [
+        Figure("stock_stream_reader_mb_s", mb / t_stock, "MB/s"),
+        Figure("salvage_truncated_mb_s", 0.9 * mb / t_salvage, "MB/s"),
+        Figure("salvage_speed_ratio", (0.9 * mb / t_salvage) / (mb / t_stock), "x"),
+    ]
 
 
 def run(quick: bool = False, smoke: bool = False) -> list[Figure]:

@@ -43,7 +43,9 @@ def _station(quick: bool, ripple: bool):
     from plantfuse_station.config import load_yaml, parse_station
 
     if quick:
-        path = ROOT / "tests" / "configs" / ("fusion_ripple.yaml" if ripple else "fusion_small.yaml")
+        path = (
+            ROOT / "tests" / "configs" / ("fusion_ripple.yaml" if ripple else "fusion_small.yaml")
+        )
         return parse_station(load_yaml(path), str(path))
     path = ROOT / "configs" / "pushbroom.sim.yaml"
     data = load_yaml(path)
@@ -56,12 +58,18 @@ def _station(quick: bool, ripple: bool):
 
 
 def _accuracy(quick: bool, ripple: bool) -> dict[str, float]:
-    from fusion_sim import build_capture, expected_spectra, true_station_points, true_uv, truly_visible
+    from fusion_sim import (
+        build_capture,
+        expected_spectra,
+        true_station_points,
+        true_uv,
+        truly_visible,
+    )
     from test_fusion_sim import fuse, match_traits, measure
 
     cap = build_capture(_station(quick, ripple))
     out: dict[str, float] = {}
-    for mode in (("recorded", "constant_speed") if ripple else ("recorded",)):
+    for mode in ("recorded", "constant_speed") if ripple else ("recorded",):
         cloud = fuse(cap, positions=mode)
         tag = "" if mode == "recorded" else "_constant_speed"
         err = np.linalg.norm(cloud.points_mm - true_station_points(cap, cloud.grid_index), axis=1)
@@ -70,37 +78,54 @@ def _accuracy(quick: bool, ripple: bool) -> dict[str, float]:
         truth, ok = expected_spectra(cap, cloud.grid_index)
         r, c = cloud.grid_index.T
         ok &= truly_visible(cap, cloud.grid_index) & (cap.clean_depth["leaf_id"][r, c] >= 0)
-        rel = np.sqrt(np.mean(((cloud.spectra[ok] - truth[ok]) / np.maximum(truth[ok], 1)) ** 2, axis=1))
+        rel = np.sqrt(
+            np.mean(((cloud.spectra[ok] - truth[ok]) / np.maximum(truth[ok], 1)) ** 2, axis=1)
+        )
         _, traits = measure(cap, cloud)
         pairs = match_traits(cap, traits)
-        out.update({
-            f"point_error_mean_mm{tag}": float(err.mean()), f"point_error_max_mm{tag}": float(err.max()),
-            f"u_error_median_lines{tag}": float(np.nanmedian(du)),
-            f"spectral_rel_error_median{tag}": float(np.median(rel)),
-            f"spectral_rel_error_p90{tag}": float(np.percentile(rel, 90)),
-            f"leaves_found{tag}": float(len(traits)), f"leaves_true{tag}": float(len(cap.leaf_truth)),
-            f"leaves_compared{tag}": float(len(pairs)),
-            f"leaf_area_error_pct{tag}": float(max(100 * abs(g.area_cm2 - t["area_cm2"]) / t["area_cm2"]
-                                                   for t, g in pairs)),
-            f"leaf_inclination_error_deg{tag}": float(max(abs(g.inclination_deg - t["inclination_deg"])
-                                                          for t, g in pairs)),
-            f"fused_points{tag}": float(len(cloud))})
+        out.update(
+            {
+                f"point_error_mean_mm{tag}": float(err.mean()),
+                f"point_error_max_mm{tag}": float(err.max()),
+                f"u_error_median_lines{tag}": float(np.nanmedian(du)),
+                f"spectral_rel_error_median{tag}": float(np.median(rel)),
+                f"spectral_rel_error_p90{tag}": float(np.percentile(rel, 90)),
+                f"leaves_found{tag}": float(len(traits)),
+                f"leaves_true{tag}": float(len(cap.leaf_truth)),
+                f"leaves_compared{tag}": float(len(pairs)),
+                f"leaf_area_error_pct{tag}": float(
+                    max(100 * abs(g.area_cm2 - t["area_cm2"]) / t["area_cm2"] for t, g in pairs)
+                ),
+                f"leaf_inclination_error_deg{tag}": float(
+                    max(abs(g.inclination_deg - t["inclination_deg"]) for t, g in pairs)
+                ),
+                f"fused_points{tag}": float(len(cloud)),
+            }
+        )
     if not ripple:
         # one ToF frame instead of the station's average: what the depth noise alone costs
         single = build_capture(_station(quick, ripple), depth_frames=1)
         cloud = fuse(single)
-        err = np.linalg.norm(cloud.points_mm - true_station_points(single, cloud.grid_index), axis=1)
+        err = np.linalg.norm(
+            cloud.points_mm - true_station_points(single, cloud.grid_index), axis=1
+        )
         _, traits = measure(single, cloud)
         pairs = match_traits(single, traits)
-        out.update({"single_frame_point_error_mean_mm": float(err.mean()),
-                    "single_frame_leaf_area_error_pct": float(max(100 * abs(g.area_cm2 - t["area_cm2"])
-                                                                  / t["area_cm2"] for t, g in pairs)),
-                    "single_frame_leaf_inclination_error_deg": float(max(abs(g.inclination_deg - t["inclination_deg"])
-                                                                         for t, g in pairs))})
+        out.update(
+            {
+                "single_frame_point_error_mean_mm": float(err.mean()),
+                "single_frame_leaf_area_error_pct": float(
+                    max(100 * abs(g.area_cm2 - t["area_cm2"]) / t["area_cm2"] for t, g in pairs)
+                ),
+                "single_frame_leaf_inclination_error_deg": float(
+                    max(abs(g.inclination_deg - t["inclination_deg"]) for t, g in pairs)
+                ),
+            }
+        )
     return out
 
 
-COST_SCRIPT = r'''
+COST_SCRIPT = r"""
 import json, sys, time
 sys.path[:0] = [sys.argv[1], sys.argv[1] + "/tests"]
 import numpy as np
@@ -140,7 +165,7 @@ t_fuse = time.perf_counter() - t
 _, peak = rss()
 print(json.dumps({"t_read": t_read, "t_fuse": t_fuse, "peak_increase": peak - base, "points": len(cloud),
                   "cube_bytes": int(np.prod(shape)) * 2, "counts": cloud.meta["counts"]}))
-'''
+"""
 
 
 def _cost(quick: bool, lines: int = 911) -> dict[str, float]:
@@ -162,24 +187,56 @@ def _cost(quick: bool, lines: int = 911) -> dict[str, float]:
         mm = np.memmap(cube_path, np.uint16, "w+", shape=shape)
         rng = np.random.default_rng(0)
         for a in range(0, shape[0], 32):
-            mm[a:a + 32] = rng.integers(0, 4096, (min(32, shape[0] - a),) + shape[1:], dtype=np.uint16)
+            mm[a : a + 32] = rng.integers(
+                0, 4096, (min(32, shape[0] - a),) + shape[1:], dtype=np.uint16
+            )
         mm.flush()
         del mm
-        np.savez(Path(tmp) / "depth.npz", depth=depth.astype(np.float32), p_d=p_d,
-                 step=cfg.capture.scan_speed_mm_s / cfg.devices.line_camera.frame_rate_hz,
-                 intr=json.dumps(sensor.intrinsics.to_dict()))
+        np.savez(
+            Path(tmp) / "depth.npz",
+            depth=depth.astype(np.float32),
+            p_d=p_d,
+            step=cfg.capture.scan_speed_mm_s / cfg.devices.line_camera.frame_rate_hz,
+            intr=json.dumps(sensor.intrinsics.to_dict()),
+        )
         cal.save(Path(tmp) / "cal.json")
-        res = subprocess.run([sys.executable, "-c", COST_SCRIPT, str(ROOT), str(cube_path), str(Path(tmp) / "depth.npz"),
-                              str(Path(tmp) / "cal.json"), str(shape[0])], capture_output=True, text=True, timeout=1200)
+        res = subprocess.run(
+            [
+                sys.executable,
+                "-c",
+                COST_SCRIPT,
+                str(ROOT),
+                str(cube_path),
+                str(Path(tmp) / "depth.npz"),
+                str(Path(tmp) / "cal.json"),
+                str(shape[0]),
+            ],
+            capture_output=True,
+            text=True,
+            timeout=1200,
+        )
         if res.returncode != 0:
             raise RuntimeError(f"cost subprocess failed:\n{res.stderr}")
         r = json.loads(res.stdout.strip().splitlines()[-1])
-    return {"fusion_time_ratio_to_read": r["t_fuse"] / r["t_read"], "fusion_seconds_full_cube": r["t_fuse"],
-            "cube_read_seconds": r["t_read"], "fusion_peak_memory_ratio_to_cube": r["peak_increase"] / r["cube_bytes"],
-            "fusion_peak_memory_increase_mb": r["peak_increase"] / 1e6, "fused_points_full_cube": float(r["points"])}
+    return {
+        "fusion_time_ratio_to_read": r["t_fuse"] / r["t_read"],
+        "fusion_seconds_full_cube": r["t_fuse"],
+        "cube_read_seconds": r["t_read"],
+        "fusion_peak_memory_ratio_to_cube": r["peak_increase"] / r["cube_bytes"],
+        "fusion_peak_memory_increase_mb": r["peak_increase"] / 1e6,
+        "fused_points_full_cube": float(r["points"]),
+    }
 
 
-UNITS = {"mm": "mm", "pct": "%", "deg": "deg", "lines": "lines", "seconds": "s", "mb": "MB", "ratio": "x"}
+UNITS = {
+    "mm": "mm",
+    "pct": "%",
+    "deg": "deg",
+    "lines": "lines",
+    "seconds": "s",
+    "mb": "MB",
+    "ratio": "x",
+}
 
 
 def run(quick: bool = False, smoke: bool = False) -> list[Figure]:

@@ -62,7 +62,9 @@ def _config(tmp: Path, scan_mm: float = 60.0) -> Path:
     for lamp in data["devices"]["lights"]:
         lamp["warmup_s"] = 1.0
     data["processing"]["stages"] = processing_stages
-    data["processing"]["calibration"] = str((BASE_CFG.parent / data["processing"]["calibration"]).resolve())
+    data["processing"]["calibration"] = str(
+        (BASE_CFG.parent / data["processing"]["calibration"]).resolve()
+    )
     data["storage"]["output_dir"] = str(tmp / "captures")
     data["storage"]["min_free_mb"] = 1
     path = tmp / "interrupts.yaml"
@@ -108,8 +110,16 @@ def _spawn(cmd: list[str], env: dict) -> tuple[subprocess.Popen, int]:
     def _ctty() -> None:  # runs after setsid (start_new_session): the pty becomes the terminal
         fcntl.ioctl(slave, termios.TIOCSCTTY, 0)
 
-    child = subprocess.Popen(cmd, stdin=slave, stdout=slave, stderr=slave, env=env, cwd=ROOT,
-                             start_new_session=True, preexec_fn=_ctty)
+    child = subprocess.Popen(
+        cmd,
+        stdin=slave,
+        stdout=slave,
+        stderr=slave,
+        env=env,
+        cwd=ROOT,
+        start_new_session=True,
+        preexec_fn=_ctty,
+    )
     os.close(slave)
     return child, master
 
@@ -148,7 +158,9 @@ def _read_back(trial: Trial, out: Path) -> None:
             for meta in reader.iter_metadata():
                 if meta.name == "outcome":
                     trial.outcome = json.loads(meta.metadata["json"])
-            for _, channel, message in reader.iter_messages(topics=["/lights", "/line_camera/line"]):
+            for _, channel, message in reader.iter_messages(
+                topics=["/lights", "/line_camera/line"]
+            ):
                 if channel.topic == "/lights":
                     d = json.loads(message.data)
                     lamps[d["name"]] = bool(d["on"])
@@ -156,13 +168,28 @@ def _read_back(trial: Trial, out: Path) -> None:
                     trial.lines += 1
     except Exception as e:  # noqa: BLE001 - an unreadable file is a finding, not a crash
         trial.output += f"\n[read-back failed: {e!r}]"
-    trial.lamps_on = [n for n, on in lamps.items() if on] if trial.outcome else (list(lamps) or ["?"])
+    trial.lamps_on = (
+        [n for n, on in lamps.items() if on] if trial.outcome else (list(lamps) or ["?"])
+    )
 
 
-def _trial(cfg: Path, tmp: Path, k: int, sig: str, process: bool, delay_s: float, env: dict) -> Trial:
+def _trial(
+    cfg: Path, tmp: Path, k: int, sig: str, process: bool, delay_s: float, env: dict
+) -> Trial:
     out = tmp / f"t{k:03d}"
-    cmd = [sys.executable, "-m", "plantfuse_station.cli", "capture", "--config", str(cfg), "--plant", f"IRQ-{k:03d}",
-           "--out", str(out), "--realtime"] + ([] if process else ["--no-process"])
+    cmd = [
+        sys.executable,
+        "-m",
+        "plantfuse_station.cli",
+        "capture",
+        "--config",
+        str(cfg),
+        "--plant",
+        f"IRQ-{k:03d}",
+        "--out",
+        str(out),
+        "--realtime",
+    ] + ([] if process else ["--no-process"])
     trial = Trial(sig, process, delay_s)
     child, master = _spawn(cmd, env)
     buf: list[bytes] = []
@@ -195,9 +222,23 @@ def _trial(cfg: Path, tmp: Path, k: int, sig: str, process: bool, delay_s: float
 def _duration(cfg: Path, tmp: Path, env: dict, process: bool) -> float:
     t0 = time.monotonic()
     out = tmp / ("full_p" if process else "full")
-    cmd = [sys.executable, "-m", "plantfuse_station.cli", "capture", "--config", str(cfg), "--plant", "IRQ-full",
-           "--out", str(out), "--realtime", "--no-progress"] + ([] if process else ["--no-process"])
-    subprocess.run(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, timeout=600)
+    cmd = [
+        sys.executable,
+        "-m",
+        "plantfuse_station.cli",
+        "capture",
+        "--config",
+        str(cfg),
+        "--plant",
+        "IRQ-full",
+        "--out",
+        str(out),
+        "--realtime",
+        "--no-progress",
+    ] + ([] if process else ["--no-process"])
+    subprocess.run(
+        cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, timeout=600
+    )
     return time.monotonic() - t0
 
 
@@ -212,21 +253,26 @@ def run(quick: bool = False, trials: int | None = None, smoke: bool = False) -> 
         tmp = Path(d)
         cfg = _config(tmp, 20.0 if smoke else 60.0)
         span = {False: _duration(cfg, tmp, env, False), True: _duration(cfg, tmp, env, True)}
-        print(f"uninterrupted capture: {span[False]:.1f} s without processing, {span[True]:.1f} s with "
-              f"(stages {processing_stages}); code from {code}")
+        print(
+            f"uninterrupted capture: {span[False]:.1f} s without processing, {span[True]:.1f} s with "
+            f"(stages {processing_stages}); code from {code}"
+        )
         results: list[Trial] = []
-        for k in ([0, len(SIGNALS)] if smoke else range(n)):
+        for k in [0, len(SIGNALS)] if smoke else range(n):
             sig = SIGNALS[k % len(SIGNALS)]
             process = (k // len(SIGNALS)) % 2 == 1
             delay = rng.uniform(0.2, span[process] * 0.95)
             t = _trial(cfg, tmp, k, sig, process, delay, env)
             results.append(t)
             o = t.outcome
-            print(f"  trial {k:2d}: {sig:7s} at {delay:5.1f} s, processing {'on ' if process else 'off'} -> "
-                  f"exit {t.exit_code} after {t.exit_s:.2f} s, outcome {o.get('outcome', '-')} phase "
-                  f"{o.get('phase', '-') or '-'} signal {o.get('signal', '-') or '-'}, lines {t.lines}"
-                  f"/{o.get('lines_max', '-')}, lamps on {t.lamps_on or 'none'}" + (" HUNG" if t.hung else ""),
-                  flush=True)
+            print(
+                f"  trial {k:2d}: {sig:7s} at {delay:5.1f} s, processing {'on ' if process else 'off'} -> "
+                f"exit {t.exit_code} after {t.exit_s:.2f} s, outcome {o.get('outcome', '-')} phase "
+                f"{o.get('phase', '-') or '-'} signal {o.get('signal', '-') or '-'}, lines {t.lines}"
+                f"/{o.get('lines_max', '-')}, lamps on {t.lamps_on or 'none'}"
+                + (" HUNG" if t.hung else ""),
+                flush=True,
+            )
             if t.hung or t.lamps_on or t.runaway or not t.outcome_recorded:
                 print("    output tail: " + t.output[-600:].replace("\n", "\n    "))
     load1 = os.getloadavg()[0]
@@ -236,16 +282,27 @@ def run(quick: bool = False, trials: int | None = None, smoke: bool = False) -> 
     def worst(ts: list[Trial]) -> float:
         return max((float("inf") if t.hung else t.exit_s) for t in ts) if ts else float("nan")
 
-    phases = sorted({t.outcome.get("phase", "") or ("before-file" if t.mcap is None else "after-acquisition")
-                     for t in results})
+    phases = sorted(
+        {
+            t.outcome.get("phase", "") or ("before-file" if t.mcap is None else "after-acquisition")
+            for t in results
+        }
+    )
     print(f"phases hit: {phases}")
-    print(f"machine load average: {load0:.2f} at start, {load1:.2f} at end ({os.cpu_count()} cores)")
-    return [Figure("interrupt_trials", len(results)),
-            Figure("hung_trials", sum(t.hung for t in results)),
-            Figure("lamps_left_on", sum(bool(t.lamps_on) for t in results)),
-            Figure("runaway_captures", sum(t.runaway for t in results)),
-            Figure("outcome_recorded_fraction", sum(t.outcome_recorded for t in results) / max(len(results), 1)),
-            Figure("exit_seconds_max", worst(off), "s"),
-            Figure("exit_seconds_max_processing", worst(on), "s"),
-            Figure("phases_hit", len(phases)),
-            Figure("load_average", (load0 + load1) / 2)]
+    print(
+        f"machine load average: {load0:.2f} at start, {load1:.2f} at end ({os.cpu_count()} cores)"
+    )
+    return [
+        Figure("interrupt_trials", len(results)),
+        Figure("hung_trials", sum(t.hung for t in results)),
+        Figure("lamps_left_on", sum(bool(t.lamps_on) for t in results)),
+        Figure("runaway_captures", sum(t.runaway for t in results)),
+        Figure(
+            "outcome_recorded_fraction",
+            sum(t.outcome_recorded for t in results) / max(len(results), 1),
+        ),
+        Figure("exit_seconds_max", worst(off), "s"),
+        Figure("exit_seconds_max_processing", worst(on), "s"),
+        Figure("phases_hit", len(phases)),
+        Figure("load_average", (load0 + load1) / 2),
+    ]

@@ -41,7 +41,9 @@ def station(variant: str):
 
     cfg = load_station(CONFIGS / "fusion_small.yaml")
     if variant != "ideal":
-        cfg = cfg.model_copy(update={"simulation": cfg.simulation.model_copy(update={"ideal": False})})
+        cfg = cfg.model_copy(
+            update={"simulation": cfg.simulation.model_copy(update={"ideal": False})}
+        )
     if variant == "ship":
         ship = load_station(ROOT / "configs" / "pushbroom.sim.yaml")
         depth = cfg.devices.depth.model_copy(update={"intrinsics": ship.devices.depth.intrinsics})
@@ -57,8 +59,16 @@ def score_plant(cfg, plant_id: str) -> list[dict]:
 
     cap = build_capture(cfg, plant_id=plant_id)
     i = cap.inputs
-    cloud = fuse_pushbroom(i.depth.depth_mm, i.depth.intrinsics, i.calibration.pushbroom("bench"),
-                           i.depth_stage_position_mm, i.cube, i.line_positions_mm, i.wavelengths_nm, FusionOptions())
+    cloud = fuse_pushbroom(
+        i.depth.depth_mm,
+        i.depth.intrinsics,
+        i.calibration.pushbroom("bench"),
+        i.depth_stage_position_mm,
+        i.cube,
+        i.line_positions_mm,
+        i.wavelengths_nm,
+        FusionOptions(),
+    )
     visible = leaf_visible_fraction(cap)
     r, c = cloud.grid_index.T
     true_leaf = cap.clean_depth["leaf_id"][r, c]
@@ -73,15 +83,28 @@ def score_plant(cfg, plant_id: str) -> list[dict]:
             continue
         ids, counts = np.unique(labels[sel], return_counts=True)
         ok = ids >= 0
-        row = {"plant": plant_id, "leaf": leaf, "visible": visible[leaf], "true_cm2": truth["area_cm2"],
-               "inclination_deg": truth["inclination_deg"], "labelled": 0.0, "purity": 0.0}
+        row = {
+            "plant": plant_id,
+            "leaf": leaf,
+            "visible": visible[leaf],
+            "true_cm2": truth["area_cm2"],
+            "inclination_deg": truth["inclination_deg"],
+            "labelled": 0.0,
+            "purity": 0.0,
+        }
         if ok.any():
             best = int(ids[ok][np.argmax(counts[ok])])
             t = by_id[best]
-            row.update(labelled=float(counts[ids == best][0] / sel.sum()),
-                       purity=float((true_leaf[labels == best] == leaf).mean()),
-                       measured_cm2=t.area_measured_cm2, estimate_cm2=t.area_cm2, low_cm2=t.area_cm2_low,
-                       high_cm2=t.area_cm2_high, visible_est=t.visible_fraction, quality=t.quality)
+            row.update(
+                labelled=float(counts[ids == best][0] / sel.sum()),
+                purity=float((true_leaf[labels == best] == leaf).mean()),
+                measured_cm2=t.area_measured_cm2,
+                estimate_cm2=t.area_cm2,
+                low_cm2=t.area_cm2_low,
+                high_cm2=t.area_cm2_high,
+                visible_est=t.visible_fraction,
+                quality=t.quality,
+            )
         rows.append(row)
     return rows
 
@@ -98,13 +121,23 @@ def figures(rows: list[dict], prefix: str) -> list[Figure]:
     w = np.array([err(r, "measured_cm2") for r in whole]) if whole else np.full(1, np.nan)
     hm = np.array([err(r, "measured_cm2") for r in hidden]) if hidden else np.full(1, np.nan)
     he = np.array([err(r, "estimate_cm2") for r in hidden]) if hidden else np.full(1, np.nan)
-    hv = np.array([r["visible_est"] - r["visible"] for r in hidden]) if hidden else np.full(1, np.nan)
+    hv = (
+        np.array([r["visible_est"] - r["visible"] for r in hidden])
+        if hidden
+        else np.full(1, np.nan)
+    )
     inside = [r["low_cm2"] <= r["true_cm2"] <= r["high_cm2"] for r in hidden]
     return [
         Figure(f"{prefix}_leaves_80pct_visible", float(len(seen)), "leaves"),
         Figure(f"{prefix}_leaves_found_fraction", len(found) / max(1, len(seen))),
-        Figure(f"{prefix}_leaves_labelled_98pct_fraction", sum(r["labelled"] >= 0.98 for r in found) / max(1, len(seen))),
-        Figure(f"{prefix}_leaf_points_labelled_mean", float(np.mean([r["labelled"] for r in found])) if found else float("nan")),
+        Figure(
+            f"{prefix}_leaves_labelled_98pct_fraction",
+            sum(r["labelled"] >= 0.98 for r in found) / max(1, len(seen)),
+        ),
+        Figure(
+            f"{prefix}_leaf_points_labelled_mean",
+            float(np.mean([r["labelled"] for r in found])) if found else float("nan"),
+        ),
         Figure(f"{prefix}_whole_leaves", float(len(whole)), "leaves"),
         Figure(f"{prefix}_whole_leaf_area_error_mean_abs_pct", float(np.mean(np.abs(w))), "%"),
         Figure(f"{prefix}_whole_leaf_area_error_max_abs_pct", float(np.max(np.abs(w))), "%"),
@@ -113,7 +146,10 @@ def figures(rows: list[dict], prefix: str) -> list[Figure]:
         Figure(f"{prefix}_hidden_measured_error_mean_abs_pct", float(np.mean(np.abs(hm))), "%"),
         Figure(f"{prefix}_hidden_estimate_error_mean_abs_pct", float(np.mean(np.abs(he))), "%"),
         Figure(f"{prefix}_hidden_visible_fraction_error_mean_abs", float(np.mean(np.abs(hv)))),
-        Figure(f"{prefix}_hidden_truth_within_bounds_fraction", float(np.mean(inside)) if inside else float("nan")),
+        Figure(
+            f"{prefix}_hidden_truth_within_bounds_fraction",
+            float(np.mean(inside)) if inside else float("nan"),
+        ),
     ]
 
 

@@ -20,7 +20,12 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.common import Figure
-from calibration.intrinsics import TargetSpec, calibrate_intrinsics, load_area_intrinsics, pixel_map_difference_px
+from calibration.intrinsics import (
+    TargetSpec,
+    calibrate_intrinsics,
+    load_area_intrinsics,
+    pixel_map_difference_px,
+)
 from calibration.lamps import fit_lamp
 from drivers.geometry import Pose
 from drivers.sim.configure import with_simulation
@@ -28,8 +33,12 @@ from plantfuse_station.acquisition.station import simulated_gauge_capture as sim
 from drivers.sim.truth import station_truth
 from calibration.lamp_pose import fit_lamp_and_pose
 from plantfuse_station.acquisition.lamp_capture import capture_hemisphere_views, shading_samples
-from plantfuse_station.acquisition.station import (build_station, run_on_station_clock, simulated_reference_rig,
-                                                   simulated_target_holder)
+from plantfuse_station.acquisition.station import (
+    build_station,
+    run_on_station_clock,
+    simulated_reference_rig,
+    simulated_target_holder,
+)
 from plantfuse_station.acquisition.target_capture import capture_target_views
 from plantfuse_station.commands.calibrate import calibrate_inputs, gauge_station
 from plantfuse_station.commands.calibrate_lamps import DEFAULT_DEPTH_FRAMES, DEFAULT_POSITIONS
@@ -47,7 +56,9 @@ def _pushbroom(figs: list[Figure], scales: tuple[float, ...] = (1.0, 2.0)) -> No
     lc = lc.model_copy(update={"bands": lc.bands.model_copy(update={"count": 4})})
     base = base.model_copy(update={"devices": base.devices.model_copy(update={"line_camera": lc})})
     for scale in scales:
-        imp = base.simulation.imperfections.model_copy(update={"lens": LensImperfections(scale=scale)})
+        imp = base.simulation.imperfections.model_copy(
+            update={"lens": LensImperfections(scale=scale)}
+        )
         cfg = with_simulation(base, imperfections=imp)
         inputs = simulate_gauge_capture(cfg)
         optics = station_truth(cfg).line_camera_optics
@@ -56,7 +67,13 @@ def _pushbroom(figs: list[Figure], scales: tuple[float, ...] = (1.0, 2.0)) -> No
         for fit_k1 in (True, False):
             cal = calibrate_inputs(inputs, cfg, distortion=fit_k1).calibration
             name = f"pushbroom_{tag}_{'k1_fit' if fit_k1 else 'pinhole_fit'}"
-            figs.append(Figure(f"{name}_focal_error", 100 * (cal.focal_length_px / optics.focal_length_px - 1), "%"))
+            figs.append(
+                Figure(
+                    f"{name}_focal_error",
+                    100 * (cal.focal_length_px / optics.focal_length_px - 1),
+                    "%",
+                )
+            )
             figs.append(Figure(f"{name}_rms_v", cal.rms_v_px, "px"))
             if fit_k1:
                 figs.append(Figure(f"{name}_k1", cal.across_track_distortion[0]))
@@ -81,16 +98,30 @@ def _area(figs: list[Figure], config: str, camera: str, views: int = 20) -> None
     t = station_truth(cfg)
     true = t.snapshot_intrinsics if camera == "snapshot" else t.depth_intrinsics
     name = "snapshot" if camera == "snapshot" else "tof_ir"
-    figs += [Figure(f"{name}_views_missed", float(len(fit.missed))),
-             Figure(f"{name}_fit_rms", fit.rms_px, "px"),
-             Figure(f"{name}_held_out_rms", float(fit.held_out_rms_px or np.nan), "px"),
-             Figure(f"{name}_ray_map_error", pixel_map_difference_px(true, fit.intrinsics), "px"),
-             Figure(f"{name}_ray_map_error_up_to_turn", pixel_map_difference_px(true, fit.intrinsics, up_to_rotation=True), "px"),
-             Figure(f"{name}_nominal_pinhole_ray_map_error", pixel_map_difference_px(true, reported.undistorted(), up_to_rotation=True), "px"),
-             Figure(f"{name}_focal_error", 100 * (fit.intrinsics.fx / true.fx - 1), "%")]
+    figs += [
+        Figure(f"{name}_views_missed", float(len(fit.missed))),
+        Figure(f"{name}_fit_rms", fit.rms_px, "px"),
+        Figure(f"{name}_held_out_rms", float(fit.held_out_rms_px or np.nan), "px"),
+        Figure(f"{name}_ray_map_error", pixel_map_difference_px(true, fit.intrinsics), "px"),
+        Figure(
+            f"{name}_ray_map_error_up_to_turn",
+            pixel_map_difference_px(true, fit.intrinsics, up_to_rotation=True),
+            "px",
+        ),
+        Figure(
+            f"{name}_nominal_pinhole_ray_map_error",
+            pixel_map_difference_px(true, reported.undistorted(), up_to_rotation=True),
+            "px",
+        ),
+        Figure(f"{name}_focal_error", 100 * (fit.intrinsics.fx / true.fx - 1), "%"),
+    ]
 
 
-def _lamps(figs: list[Figure], positions_csv: str = DEFAULT_POSITIONS, depth_frames: int = DEFAULT_DEPTH_FRAMES) -> None:
+def _lamps(
+    figs: list[Figure],
+    positions_csv: str = DEFAULT_POSITIONS,
+    depth_frames: int = DEFAULT_DEPTH_FRAMES,
+) -> None:
     cfg = load_station(ROOT / "configs" / "snapshot.sim.yaml")
     truth = station_truth(cfg)
     cal = json.loads(cfg.resolve(cfg.processing.calibration).read_text())
@@ -113,16 +144,33 @@ def _lamps(figs: list[Figure], positions_csv: str = DEFAULT_POSITIONS, depth_fra
     v = views[light.name]
     # what calibrate lamps does: lamp and snapshot pose fitted together from the registration model
     joint = fit_lamp_and_pose(v, lens, reg_pose, nominal)
-    figs.append(Figure("lamp_from_data_error", float(np.linalg.norm(joint.position - true_depth)), "mm"))
+    figs.append(
+        Figure("lamp_from_data_error", float(np.linalg.norm(joint.position - true_depth)), "mm")
+    )
     true_pose = truth.depth_pose.inverse().compose(truth.snapshot_pose)
-    figs.append(Figure("lamp_from_data_camera_error", float(np.linalg.norm(joint.camera_pose.translation
-                                                                           - true_pose.translation)), "mm"))
+    figs.append(
+        Figure(
+            "lamp_from_data_camera_error",
+            float(np.linalg.norm(joint.camera_pose.translation - true_pose.translation)),
+            "mm",
+        )
+    )
     # the same data with the camera pose held at the registration model's (the fit before the joint one)
     fixed = fit_lamp(shading_samples(v, reg_pose, lens), nominal)
-    figs.append(Figure("lamp_registration_pose_error", float(np.linalg.norm(fixed.position - true_depth)), "mm"))
+    figs.append(
+        Figure(
+            "lamp_registration_pose_error", float(np.linalg.norm(fixed.position - true_depth)), "mm"
+        )
+    )
     # ceiling: the sim's true snapshot camera pose and lens, held
     ceiling = fit_lamp(shading_samples(v, true_pose, truth.snapshot_intrinsics), nominal)  # type: ignore[arg-type]
-    figs.append(Figure("lamp_ceiling_true_camera_error", float(np.linalg.norm(ceiling.position - true_depth)), "mm"))
+    figs.append(
+        Figure(
+            "lamp_ceiling_true_camera_error",
+            float(np.linalg.norm(ceiling.position - true_depth)),
+            "mm",
+        )
+    )
 
 
 def run(quick: bool = False, smoke: bool = False) -> list[Figure]:

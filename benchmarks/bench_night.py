@@ -89,7 +89,9 @@ def _mount(path: Path) -> bool:
     path.mkdir(parents=True, exist_ok=True)
     if os.geteuid() != 0:
         return False
-    r = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={DISK_MB}m", "tmpfs", str(path)], capture_output=True)
+    r = subprocess.run(
+        ["mount", "-t", "tmpfs", "-o", f"size={DISK_MB}m", "tmpfs", str(path)], capture_output=True
+    )
     return r.returncode == 0
 
 
@@ -103,8 +105,14 @@ def _station_file(work: Path) -> Path:
 
 
 def _cli(args: list[str], env: dict[str, str]) -> tuple[int, str]:
-    r = subprocess.run([sys.executable, "-m", "plantfuse_station.cli", *args], capture_output=True, text=True,
-                       env=env, timeout=300, cwd=ROOT)
+    r = subprocess.run(
+        [sys.executable, "-m", "plantfuse_station.cli", *args],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=300,
+        cwd=ROOT,
+    )
     return r.returncode, r.stdout + r.stderr
 
 
@@ -117,7 +125,9 @@ def _file_counts(mcap: Path) -> tuple[int, int, dict[str, bool]]:
     lines, lamps, outcome = 0, {}, {}
     with open(mcap, "rb") as f:
         reader = make_reader(f)
-        for _, channel, message in reader.iter_messages(topics=[schemas.TOPIC_LINE, schemas.TOPIC_LIGHTS]):
+        for _, channel, message in reader.iter_messages(
+            topics=[schemas.TOPIC_LINE, schemas.TOPIC_LIGHTS]
+        ):
             if channel.topic == schemas.TOPIC_LINE:
                 lines += 1
             else:
@@ -149,18 +159,35 @@ class _Night:
 
         class Filler(DaemonObserver):
             def on_progress(self, plant_id, phase, fraction, detail):
-                if night.full_disk and night.filler is None and phase == "scan" and fraction > 0.3 \
-                        and night.daemon.stats.scheduled >= 1 and plant_id.startswith("N-"):
+                if (
+                    night.full_disk
+                    and night.filler is None
+                    and phase == "scan"
+                    and fraction > 0.3
+                    and night.daemon.stats.scheduled >= 1
+                    and plant_id.startswith("N-")
+                ):
                     night.filler = fill_disk(night.disk)
                     time.sleep(0.3)  # the recorder's next flush meets the full disk
 
-        schedule = Schedule.model_validate({"timezone": "UTC", "max_wait_s": SLOT_S, "overlap": "skip",
-                                            "entries": [{"name": "night", "every": SLOT_S,
-                                                         "plants": ["N-01"]}], "retry": {"attempts": 1}})
+        schedule = Schedule.model_validate(
+            {
+                "timezone": "UTC",
+                "max_wait_s": SLOT_S,
+                "overlap": "skip",
+                "entries": [{"name": "night", "every": SLOT_S, "plants": ["N-01"]}],
+                "retry": {"attempts": 1},
+            }
+        )
         self.web = WebServer(WebConfig(host="127.0.0.1", port=0))
         self.started = time.monotonic()
-        self.daemon = Daemon(load_station(self.station_file), schedule, out_dir=disk,
-                             until_ns=time.time_ns() + int(NIGHT_S * 1e9), observers=[Filler(), self.web])
+        self.daemon = Daemon(
+            load_station(self.station_file),
+            schedule,
+            out_dir=disk,
+            until_ns=time.time_ns() + int(NIGHT_S * 1e9),
+            observers=[Filler(), self.web],
+        )
         self.code: int | None = None
         self.thread = threading.Thread(target=self._main, daemon=True)
 
@@ -208,11 +235,33 @@ def _events(night: _Night, env: dict[str, str]) -> list[tuple[str, int, int, str
     out = []
     code, text = _cli(["run", "--config", str(night.station_file), "--out", str(night.disk)], env)
     out.append(("second daemon", code, 9, text))
-    code, text = _cli(["capture", "--config", str(night.station_file), "--plant", "M-01", "--no-process",
-                       "--no-progress"], env)
+    code, text = _cli(
+        [
+            "capture",
+            "--config",
+            str(night.station_file),
+            "--plant",
+            "M-01",
+            "--no-process",
+            "--no-progress",
+        ],
+        env,
+    )
     out.append(("capture through the daemon", code, 0, text))
-    code, text = _cli(["capture", "--config", str(night.station_file), "--plant", "M-02", "--no-process",
-                       "--no-progress", "--socket", str(night.disk / "not-the-daemon.sock")], env)
+    code, text = _cli(
+        [
+            "capture",
+            "--config",
+            str(night.station_file),
+            "--plant",
+            "M-02",
+            "--no-process",
+            "--no-progress",
+            "--socket",
+            str(night.disk / "not-the-daemon.sock"),
+        ],
+        env,
+    )
     out.append(("capture beside the daemon", code, 9, text))
     return out
 
@@ -233,9 +282,16 @@ def run(quick: bool = False, smoke: bool = False) -> list[Figure]:
         night.thread.start()
         commands = _events(night, env)
         if full_disk:  # room again once the paused daemon has skipped a slot
-            night.wait_for(lambda: night.filler is not None and any(
-                "schedule paused" in sk.reason for sk in night.daemon.skipped), NIGHT_S)
-            print(f"  disk: {'filled during a scan' if night.filler else 'never filled (no scan seen past half)'}")
+            night.wait_for(
+                lambda: (
+                    night.filler is not None
+                    and any("schedule paused" in sk.reason for sk in night.daemon.skipped)
+                ),
+                NIGHT_S,
+            )
+            print(
+                f"  disk: {'filled during a scan' if night.filler else 'never filled (no scan seen past half)'}"
+            )
             if night.filler is not None:
                 night.filler.unlink()
         else:
@@ -262,7 +318,9 @@ def _page_view(port: int) -> dict:
     html = _get(port, "/")
     fit = re.search(r'id="fit">([^<]*)<', html)
     lamps = dict(re.findall(r'id="lamp-([^"]+)" class="lamp-[^"]*">([^<]*)<', html))
-    last = re.findall(r'<a href="/captures/[^"]*">([^<]+)</a></td>\s*<td class="outcome-[^"]*">([^<]+)<', html)
+    last = re.findall(
+        r'<a href="/captures/[^"]*">([^<]+)</a></td>\s*<td class="outcome-[^"]*">([^<]+)<', html
+    )
     return {"fit": fit.group(1).strip() if fit else None, "lamps": lamps, "last": last}
 
 
@@ -272,7 +330,7 @@ def _status_view(night: _Night, env: dict[str, str]) -> tuple[dict, dict]:
     _, text = _cli(args, env)
     _, js = _cli([*args, "--json"], env)
     fit = re.search(r"(\d+) more capture\(s\) fit", text)
-    st = json.loads(js[js.index("{"):]) if "{" in js else {}
+    st = json.loads(js[js.index("{") :]) if "{" in js else {}
     return {"fit": fit.group(1) if fit else None, "text": text}, st
 
 
@@ -285,8 +343,9 @@ def _morning(night: _Night, env: dict[str, str]) -> dict:
     night.wait_for(lambda: time.monotonic() - night.started > NIGHT_S - SLOT_S * 4.75, NIGHT_S + 60)
     for _ in range(3):
         n = len(d.history)
-        if not night.wait_for(lambda n=n: len(d.history) > n and d.state == "idle" and d.current is None,
-                              SLOT_S * 1.5):
+        if not night.wait_for(
+            lambda n=n: len(d.history) > n and d.state == "idle" and d.current is None, SLOT_S * 1.5
+        ):
             break
         port = night.web.port
         if port is None or not night.thread.is_alive():
@@ -302,10 +361,12 @@ def _compare(night: _Night, page: dict, status_text: dict, st: dict) -> list[str
     d = night.daemon
     mismatches = []
     if page["fit"] != status_text["fit"]:
-        mismatches.append(f"captures that still fit: page {page['fit']}, status {status_text['fit']}")
+        mismatches.append(
+            f"captures that still fit: page {page['fit']}, status {status_text['fit']}"
+        )
     status_last = [(r.get("capture_id") or "", r.get("outcome") or "") for r in st.get("last", [])]
     page_last = [(cid.strip(), outcome.strip()) for cid, outcome in page["last"]]
-    if not page_last or sorted(page_last) != sorted(status_last[-len(page_last):]):
+    if not page_last or sorted(page_last) != sorted(status_last[-len(page_last) :]):
         mismatches.append(f"last captures: page {page_last}, status {status_last}")
     lamps_page = {k: v.strip() for k, v in page["lamps"].items()}
     if d.station is not None and d.station.world is not None:
@@ -315,8 +376,10 @@ def _compare(night: _Night, page: dict, status_text: dict, st: dict) -> list[str
     stats = st.get("stats") or {}
     if stats.get("completed") != d.stats.completed:
         mismatches.append(f"completed: status {stats.get('completed')}, daemon {d.stats.completed}")
-    print(f"  morning: page fit {page['fit']}, status fit {status_text['fit']}, lamps {lamps_page}, "
-          f"{len(page_last)} last captures on the page, {len(status_last)} in status")
+    print(
+        f"  morning: page fit {page['fit']}, status fit {status_text['fit']}, lamps {lamps_page}, "
+        f"{len(page_last)} last captures on the page, {len(status_last)} in status"
+    )
     return mismatches
 
 
@@ -331,8 +394,10 @@ def _cut_inside_scan(src: Path, dst: Path) -> None:
         summary = make_reader(f).get_summary()
     assert summary is not None
     line_channels = {cid for cid, ch in summary.channels.items() if ch.topic == schemas.TOPIC_LINE}
-    chunks = sorted((c for c in summary.chunk_indexes if set(c.message_index_offsets) & line_channels),
-                    key=lambda c: c.chunk_start_offset)
+    chunks = sorted(
+        (c for c in summary.chunk_indexes if set(c.message_index_offsets) & line_channels),
+        key=lambda c: c.chunk_start_offset,
+    )
     cut = chunks[len(chunks) // 2]
     with open(src, "rb") as f:
         data = f.read(cut.chunk_start_offset + cut.chunk_length // 2)
@@ -359,15 +424,25 @@ def _truncated_replay(night: _Night, work: Path, env: dict[str, str]) -> dict:
     return {"partial": int(ok), "tracebacks": text.count("Traceback")}
 
 
-def _score(night: _Night, commands, tee: _Tee, tracebacks: _Tracebacks, full_disk: bool, morning: dict,
-           replay: dict) -> list[Figure]:
+def _score(
+    night: _Night,
+    commands,
+    tee: _Tee,
+    tracebacks: _Tracebacks,
+    full_disk: bool,
+    morning: dict,
+    replay: dict,
+) -> list[Figure]:
     d = night.daemon
     hist = list(d.history)
     scheduled = sum(1 for h in hist if h.source != "manual") + len(d.skipped) + d.stats.missed
     failed = [h for h in hist if h.outcome != "completed"]
     explained = sum(1 for h in failed if h.reason) + sum(1 for s in d.skipped if s.reason)
-    explained += sum(1 for _, code, want, text in commands
-                     if want != 0 and code == want and len([ln for ln in text.splitlines() if ln.strip()]) == 1)
+    explained += sum(
+        1
+        for _, code, want, text in commands
+        if want != 0 and code == want and len([ln for ln in text.splitlines() if ln.strip()]) == 1
+    )
     failures = len(failed) + len(d.skipped) + sum(1 for _, _, want, _ in commands if want != 0)
     lost = lamps_on = 0
     for mcap in sorted(night.disk.glob("*.mcap")):
@@ -377,21 +452,38 @@ def _score(night: _Night, commands, tee: _Tee, tracebacks: _Tracebacks, full_dis
     if d.station is not None and d.station.world is not None:
         lamps_on += sum(1 for lamp in d.station.world.lamps.values() if lamp.on)
     n_tb = sum(text.count("Traceback") for _, _, _, text in commands)
-    n_tb += "".join(tee.text).count("--- Logging error ---") + tracebacks.count + replay.get("tracebacks", 0)
+    n_tb += (
+        "".join(tee.text).count("--- Logging error ---")
+        + tracebacks.count
+        + replay.get("tracebacks", 0)
+    )
     for what, code, want, text in commands:
-        print(f"  {what}: exit {code} (want {want}): {text.strip().splitlines()[-1] if text.strip() else ''}")
+        print(
+            f"  {what}: exit {code} (want {want}): {text.strip().splitlines()[-1] if text.strip() else ''}"
+        )
     for h in failed:
         print(f"  {h.plant_id} {h.source}: {h.outcome}: {h.reason}")
     for sk in d.skipped:
         print(f"  {sk.plant_id} slot skipped: {sk.reason}")
     for m in morning["mismatches"]:
         print(f"  morning mismatch: {m}")
-    return [Figure("captures_scheduled", scheduled), Figure("captures_completed", d.stats.completed),
-            Figure("failures", failures), Figure("failures_explained", explained), Figure("tracebacks", n_tb),
-            Figure("lamps_left_on", lamps_on), Figure("lines_lost_recorded", lost),
-            Figure("disk_full_tested", int(full_disk and any(h.reason.startswith("disk full")
-                                                             for h in hist)
-                                          and any("schedule paused" in sk.reason for sk in d.skipped))),
-            Figure("morning_mismatches", len(morning["mismatches"])),
-            Figure("truncated_replay_partial", replay["partial"]),
-            Figure("daemon_exit_code", night.code if night.code is not None else -1)]
+    return [
+        Figure("captures_scheduled", scheduled),
+        Figure("captures_completed", d.stats.completed),
+        Figure("failures", failures),
+        Figure("failures_explained", explained),
+        Figure("tracebacks", n_tb),
+        Figure("lamps_left_on", lamps_on),
+        Figure("lines_lost_recorded", lost),
+        Figure(
+            "disk_full_tested",
+            int(
+                full_disk
+                and any(h.reason.startswith("disk full") for h in hist)
+                and any("schedule paused" in sk.reason for sk in d.skipped)
+            ),
+        ),
+        Figure("morning_mismatches", len(morning["mismatches"])),
+        Figure("truncated_replay_partial", replay["partial"]),
+        Figure("daemon_exit_code", night.code if night.code is not None else -1),
+    ]

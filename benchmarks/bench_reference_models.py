@@ -33,8 +33,12 @@ def _dataset(quick: bool, smoke: bool = False):
     n = cfg.simulation.reference_rig_positions
     full = list(range(n))
     if smoke:  # a small capture, not cached
-        return bc._reference_dataset(cfg, geo, [int(p) for p in np.linspace(0, n - 1, 8)], cache_it=False)
-    if not quick or bc.reference_cache(cfg, full).exists():  # --quick reuses a full capture if there is one
+        return bc._reference_dataset(
+            cfg, geo, [int(p) for p in np.linspace(0, n - 1, 8)], cache_it=False
+        )
+    if (
+        not quick or bc.reference_cache(cfg, full).exists()
+    ):  # --quick reuses a full capture if there is one
         return bc._reference_dataset(cfg, geo, full)
     return bc._reference_dataset(cfg, geo, list(range(0, n, 5)))
 
@@ -64,11 +68,20 @@ def run(quick: bool = False, smoke: bool = False) -> list[Figure]:
     models = {
         "lr": (lambda: LinearRegression(), big),
         "dt": (lambda: DecisionTreeRegressor(min_samples_leaf=20, random_state=0), big),
-        "rf": (lambda: RandomForestRegressor(60, min_samples_leaf=10, n_jobs=2, random_state=0),
-               big[:50_000] if quick else big[:100_000]),
-        "svm": (lambda: MultiOutputRegressor(SVR(C=3.0, epsilon=0.01)), small[:1000] if quick else small),
-        "gpr": (lambda: GaussianProcessRegressor(RBF(np.ones(1)) + WhiteKernel(1e-3), normalize_y=True,
-                                                 random_state=0), small[:1000] if quick else small[:2000]),
+        "rf": (
+            lambda: RandomForestRegressor(60, min_samples_leaf=10, n_jobs=2, random_state=0),
+            big[:50_000] if quick else big[:100_000],
+        ),
+        "svm": (
+            lambda: MultiOutputRegressor(SVR(C=3.0, epsilon=0.01)),
+            small[:1000] if quick else small,
+        ),
+        "gpr": (
+            lambda: GaussianProcessRegressor(
+                RBF(np.ones(1)) + WhiteKernel(1e-3), normalize_y=True, random_state=0
+            ),
+            small[:1000] if quick else small[:2000],
+        ),
     }
     for inputs in ("3", "5", "8"):
         cols = feature_subset(ds.names, inputs)
@@ -79,14 +92,25 @@ def run(quick: bool = False, smoke: bool = False) -> list[Figure]:
             t0 = time.perf_counter()
             m = make().fit(xn[idx], yn[idx])
             r2, rmse = r2_rmse(yn[te], m.predict(xn[te]))
-            figs += [Figure(f"{name}_{inputs}in_r2", float(np.mean(r2))),
-                     Figure(f"{name}_{inputs}in_rmse_norm", float(np.mean(rmse))),
-                     Figure(f"{name}_{inputs}in_fit_seconds", time.perf_counter() - t0, "s")]
+            figs += [
+                Figure(f"{name}_{inputs}in_r2", float(np.mean(r2))),
+                Figure(f"{name}_{inputs}in_rmse_norm", float(np.mean(rmse))),
+                Figure(f"{name}_{inputs}in_fit_seconds", time.perf_counter() - t0, "s"),
+            ]
         t0 = time.perf_counter()
-        ann = train_reference_model(ds, columns=cols, max_epochs=3 if smoke else 40 if quick else 150, lr=1e-2, patience=20,
-                                    max_train_samples=2000 if smoke else 60_000 if quick else 120_000, threads=2)
-        figs += [Figure(f"ann_{inputs}in_r2", ann.r2),
-                 Figure(f"ann_{inputs}in_rmse_norm", float(ann.metrics["test"]["rmse_norm_mean"])),
-                 Figure(f"ann_{inputs}in_fit_seconds", time.perf_counter() - t0, "s")]
+        ann = train_reference_model(
+            ds,
+            columns=cols,
+            max_epochs=3 if smoke else 40 if quick else 150,
+            lr=1e-2,
+            patience=20,
+            max_train_samples=2000 if smoke else 60_000 if quick else 120_000,
+            threads=2,
+        )
+        figs += [
+            Figure(f"ann_{inputs}in_r2", ann.r2),
+            Figure(f"ann_{inputs}in_rmse_norm", float(ann.metrics["test"]["rmse_norm_mean"])),
+            Figure(f"ann_{inputs}in_fit_seconds", time.perf_counter() - t0, "s"),
+        ]
     figs.append(Figure("test_samples", float(len(te))))
     return figs

@@ -62,8 +62,14 @@ METHODS = {
 
 def truth_registration(pair) -> Registration:
     h, w = pair.rgbd.depth_mm.shape
-    return Registration("truth", np.eye(3), WorkGrid((1.0, 1.0), (0, 0), (h, w)), (h, w),
-                        pair.spectral.cube.shape[:2], coarse_map=pair.projected_mapping)
+    return Registration(
+        "truth",
+        np.eye(3),
+        WorkGrid((1.0, 1.0), (0, 0), (h, w)),
+        (h, w),
+        pair.spectral.cube.shape[:2],
+        coarse_map=pair.projected_mapping,
+    )
 
 
 def truth_ssim_same_viewpoint(cfg, angles) -> float:
@@ -80,10 +86,19 @@ def truth_ssim_same_viewpoint(cfg, angles) -> float:
     scores = []
     for k, angle in enumerate(angles):
         pair = simulate_pair(world, float(angle), seed=k)
-        prep = prepare_pair(pair.rgbd.color, pair.rgbd.depth_mm, pair.spectral.cube, pair.spectral.wavelengths_nm,
-                            RegistrationParams().moving_nm, RegistrationParams().masks)
-        scores.append(registered_ssim(truth_registration(pair), prep.fixed, prep.moving, prep.fixed_mask,
-                                      prep.moving_mask))
+        prep = prepare_pair(
+            pair.rgbd.color,
+            pair.rgbd.depth_mm,
+            pair.spectral.cube,
+            pair.spectral.wavelengths_nm,
+            RegistrationParams().moving_nm,
+            RegistrationParams().masks,
+        )
+        scores.append(
+            registered_ssim(
+                truth_registration(pair), prep.fixed, prep.moving, prep.fixed_mask, prep.moving_mask
+            )
+        )
     return float(np.mean(scores))
 
 
@@ -94,9 +109,16 @@ def calibration_model(cfg, views: int) -> CameraModel:
     from plantfuse_station.commands.calibrate_registration import fit_camera_model
     from plantfuse_station.stages.pipeline import SnapshotView
 
-    other = cfg.model_copy(update={"simulation": cfg.simulation.model_copy(update={"seed": cfg.simulation.seed + 1000})})
+    other = cfg.model_copy(
+        update={
+            "simulation": cfg.simulation.model_copy(update={"seed": cfg.simulation.seed + 1000})
+        }
+    )
     world = SimWorld.from_config(other)
-    pairs = [simulate_pair(world, float(a), seed=100 + k) for k, a in enumerate(np.arange(views) * 360.0 / views)]
+    pairs = [
+        simulate_pair(world, float(a), seed=100 + k)
+        for k, a in enumerate(np.arange(views) * 360.0 / views)
+    ]
     model, report = fit_camera_model([SnapshotView(p.angle_deg, p.rgbd, p.spectral) for p in pairs])
     if model is None:
         raise RuntimeError(f"calibration capture: {report['reason']}")
@@ -106,18 +128,25 @@ def calibration_model(cfg, views: int) -> CameraModel:
 def run(quick: bool = False, smoke: bool = False) -> list[Figure]:
     """``smoke``: 2 views (the fewest the joint camera model takes), the default method and the
     intensity baseline only."""
-    methods = {m: kw for m, kw in METHODS.items() if not smoke or m in ("sift-demons-depth", "intensity")}
+    methods = {
+        m: kw for m, kw in METHODS.items() if not smoke or m in ("sift-demons-depth", "intensity")
+    }
     cfg = load_station(CONFIG)
     world = SimWorld.from_config(cfg)
     n = 2 if smoke else 3 if quick else cfg.capture.views
     angles = np.arange(n) * 360.0 / n
     names = [*methods, JOINT, CALIBRATED, "truth"]
-    rows: dict[str, dict[str, list[float]]] = {m: {"ssim": [], "ssim_own": [], "epe": [], "p90": [], "s": [],
-                                                   "cpu": []} for m in names}
+    rows: dict[str, dict[str, list[float]]] = {
+        m: {"ssim": [], "ssim_own": [], "epe": [], "p90": [], "s": [], "cpu": []} for m in names
+    }
+
     def score(name: str, reg, prep) -> None:
         for key, masks in (("ssim", "fixed"), ("ssim_own", "own")):
-            rows[name][key].append(registered_ssim(reg, prep.fixed, prep.moving, prep.fixed_mask, prep.moving_mask,
-                                                   masks=masks))
+            rows[name][key].append(
+                registered_ssim(
+                    reg, prep.fixed, prep.moving, prep.fixed_mask, prep.moving_mask, masks=masks
+                )
+            )
 
     render_s = []
     kept = []  # (pair, ViewRegistration of the default method) for the joint consolidation
@@ -131,8 +160,15 @@ def run(quick: bool = False, smoke: bool = False) -> list[Figure]:
         for name, kw in methods.items():
             c0 = time.process_time()
             try:
-                vr = register_view(rgbd.color, rgbd.depth_mm, spec.cube, spec.wavelengths_nm, rgbd.intrinsics,
-                                   spec.intrinsics, **kw)
+                vr = register_view(
+                    rgbd.color,
+                    rgbd.depth_mm,
+                    spec.cube,
+                    spec.wavelengths_nm,
+                    rgbd.intrinsics,
+                    spec.intrinsics,
+                    **kw,
+                )
             except Exception as e:  # noqa: BLE001 - a failed pair counts as a failure, not a crash
                 print(f"view {k} ({angle:.0f} deg) {name}: failed: {e}")
                 for key in ("ssim", "ssim_own", "epe"):
@@ -151,8 +187,13 @@ def run(quick: bool = False, smoke: bool = False) -> list[Figure]:
             rows[name]["cpu"].append(cpu)
         if prep is not None:
             score("truth", truth_registration(pair), prep)
-        print(f"view {k:2d} {angle:5.1f} deg: " + "  ".join(
-            f"{m} ssim {rows[m]['ssim'][-1]:.3f} epe {rows[m]['epe'][-1]:.3f}" for m in methods), flush=True)
+        print(
+            f"view {k:2d} {angle:5.1f} deg: "
+            + "  ".join(
+                f"{m} ssim {rows[m]['ssim'][-1]:.3f} epe {rows[m]['epe'][-1]:.3f}" for m in methods
+            ),
+            flush=True,
+        )
 
     def record(name: str, regs, extra_cpu: float = 0.0) -> None:
         for (pair, vr), reg, cpu in zip(kept, regs, kept_cpu):
@@ -168,15 +209,19 @@ def run(quick: bool = False, smoke: bool = False) -> list[Figure]:
         c0 = time.process_time()
         joint_regs, summary = consolidate_views([vr for _, vr in kept])
         record(JOINT, joint_regs, (time.process_time() - c0) / len(kept))
-        print(f"joint camera model over {summary.get('views')} views: tvec_mm "
-              f"{np.round(summary.get('moving_pose', {}).get('tvec_mm', []), 1)}")
+        print(
+            f"joint camera model over {summary.get('views')} views: tvec_mm "
+            f"{np.round(summary.get('moving_pose', {}).get('tvec_mm', []), 1)}"
+        )
         # captures of one view: the station's stored camera model, calibrated on another plant
         t0 = time.perf_counter()
         model = calibration_model(cfg, n)
         cal_s = time.perf_counter() - t0
         record(CALIBRATED, apply_camera_model([vr for _, vr in kept], model))
-        print(f"stored camera model from {model.info['views']} views of another plant ({cal_s:.0f} s): tvec_mm "
-              f"{np.round(model.tvec_mm, 1)}")
+        print(
+            f"stored camera model from {model.info['views']} views of another plant ({cal_s:.0f} s): tvec_mm "
+            f"{np.round(model.tvec_mm, 1)}"
+        )
 
     def mean(m: str, key: str) -> float:
         v = np.asarray(rows[m][key], float)
@@ -186,14 +231,22 @@ def run(quick: bool = False, smoke: bool = False) -> list[Figure]:
         v = np.asarray(rows[m][key], float)
         return float(np.nanmedian(v)) if v.size else float("nan")
 
-    print(f"\n{'method':28s} {'SSIM':>7s} {'SSIM own':>8s} {'EPE px':>8s} {'EPE p90':>8s} {'s/pair':>8s} {'failed':>6s}")
+    print(
+        f"\n{'method':28s} {'SSIM':>7s} {'SSIM own':>8s} {'EPE px':>8s} {'EPE p90':>8s} {'s/pair':>8s} {'failed':>6s}"
+    )
     for m in [*methods, JOINT, CALIBRATED]:
         failed = int(np.sum(~np.isfinite(np.asarray(rows[m]["epe"], float))))
-        print(f"{m:28s} {mean(m, 'ssim'):7.3f} {mean(m, 'ssim_own'):8.3f} {mean(m, 'epe'):8.3f} {mean(m, 'p90'):8.3f} "
-              f"{med(m, 's'):8.3f} {failed:6d}")
-    print(f"{'truth':28s} {mean('truth', 'ssim'):7.3f} {mean('truth', 'ssim_own'):8.3f} {0.0:8.3f}\n")
-    print("SSIM: both images inside the fixed plant mask; SSIM own: the moving image with its own (NDVI) mask "
-          "(processing/registration/register.py, registered_ssim)\n")
+        print(
+            f"{m:28s} {mean(m, 'ssim'):7.3f} {mean(m, 'ssim_own'):8.3f} {mean(m, 'epe'):8.3f} {mean(m, 'p90'):8.3f} "
+            f"{med(m, 's'):8.3f} {failed:6d}"
+        )
+    print(
+        f"{'truth':28s} {mean('truth', 'ssim'):7.3f} {mean('truth', 'ssim_own'):8.3f} {0.0:8.3f}\n"
+    )
+    print(
+        "SSIM: both images inside the fixed plant mask; SSIM own: the moving image with its own (NDVI) mask "
+        "(processing/registration/register.py, registered_ssim)\n"
+    )
     main = JOINT
     figs = [
         Figure("ssim_mean", mean(main, "ssim")),
@@ -206,16 +259,25 @@ def run(quick: bool = False, smoke: bool = False) -> list[Figure]:
         Figure("ssim_mean_own_masks", mean(main, "ssim_own")),
         Figure("ssim_truth_mean_own_masks", mean("truth", "ssim_own")),
         Figure("end_point_error_px_single_view_calibrated", mean(CALIBRATED, "epe"), "px"),
-        Figure("ssim_truth_mean_same_viewpoint", truth_ssim_same_viewpoint(cfg, angles[:: max(1, n // 3)][:3])),
+        Figure(
+            "ssim_truth_mean_same_viewpoint",
+            truth_ssim_same_viewpoint(cfg, angles[:: max(1, n // 3)][:3]),
+        ),
     ]
     for m in methods:
         if m == main:
             continue
         key = m.replace("-", "_")
-        figs += [Figure(f"ssim_mean_{key}", mean(m, "ssim")), Figure(f"ssim_mean_own_masks_{key}", mean(m, "ssim_own")),
-                 Figure(f"end_point_error_px_{key}", mean(m, "epe"), "px"),
-                 Figure(f"seconds_per_pair_{key}", med(m, "s"), "s"),
-                 Figure(f"cpu_seconds_per_pair_{key}", med(m, "cpu"), "s")]
-    figs += [Figure("pairs", float(n)), Figure("sim_render_seconds_per_pair", float(np.median(render_s)), "s"),
-             Figure("load_average_1min", os.getloadavg()[0])]
+        figs += [
+            Figure(f"ssim_mean_{key}", mean(m, "ssim")),
+            Figure(f"ssim_mean_own_masks_{key}", mean(m, "ssim_own")),
+            Figure(f"end_point_error_px_{key}", mean(m, "epe"), "px"),
+            Figure(f"seconds_per_pair_{key}", med(m, "s"), "s"),
+            Figure(f"cpu_seconds_per_pair_{key}", med(m, "cpu"), "s"),
+        ]
+    figs += [
+        Figure("pairs", float(n)),
+        Figure("sim_render_seconds_per_pair", float(np.median(render_s)), "s"),
+        Figure("load_average_1min", os.getloadavg()[0]),
+    ]
     return figs

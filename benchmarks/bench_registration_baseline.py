@@ -62,18 +62,40 @@ def run(quick: bool = False, smoke: bool = False) -> list[Figure]:
         pairs, views, truth = [], [], []
         for k, a in enumerate(angles):
             p = simulate_pair(world, float(a), seed=k)
-            vr = register_view(p.rgbd.color, p.rgbd.depth_mm, p.spectral.cube, p.spectral.wavelengths_nm,
-                               p.rgbd.intrinsics, p.spectral.intrinsics)
+            vr = register_view(
+                p.rgbd.color,
+                p.rgbd.depth_mm,
+                p.spectral.cube,
+                p.spectral.wavelengths_nm,
+                p.rgbd.intrinsics,
+                p.spectral.intrinsics,
+            )
             pr = vr.prepared
-            truth.append(registered_ssim(truth_registration(p), pr.fixed, pr.moving, pr.fixed_mask, pr.moving_mask))
+            truth.append(
+                registered_ssim(
+                    truth_registration(p), pr.fixed, pr.moving, pr.fixed_mask, pr.moving_mask
+                )
+            )
             pairs.append(p)
             views.append(vr)
         regs, _ = consolidate_views(views)
         ssim = [r.ssim for r in regs]
-        epe = [float(np.mean(end_point_error(r.mapping(), p.true_mapping, p.plant_mask))) for r, p in zip(regs, pairs)]
+        epe = [
+            float(np.mean(end_point_error(r.mapping(), p.true_mapping, p.plant_mask)))
+            for r, p in zip(regs, pairs)
+        ]
         key = f"{b:.0f}mm"
-        print(f"{b:11.0f} {np.mean(truth):10.3f} {np.mean(ssim):12.3f} {np.mean(epe):7.3f}", flush=True)
-        figs += [Figure(f"ssim_truth_mean_{key}", float(np.mean(truth))), Figure(f"ssim_mean_{key}", float(np.mean(ssim))),
-                 Figure(f"end_point_error_px_{key}", float(np.mean(epe)), "px")]
-    figs += [Figure("views_per_baseline", float(n)), Figure("load_average_1min", os.getloadavg()[0])]
+        print(
+            f"{b:11.0f} {np.mean(truth):10.3f} {np.mean(ssim):12.3f} {np.mean(epe):7.3f}",
+            flush=True,
+        )
+        figs += [
+            Figure(f"ssim_truth_mean_{key}", float(np.mean(truth))),
+            Figure(f"ssim_mean_{key}", float(np.mean(ssim))),
+            Figure(f"end_point_error_px_{key}", float(np.mean(epe)), "px"),
+        ]
+    figs += [
+        Figure("views_per_baseline", float(n)),
+        Figure("load_average_1min", os.getloadavg()[0]),
+    ]
     return figs

@@ -39,9 +39,14 @@ from pathlib import Path
 from benchmarks.common import Figure
 
 ROOT = Path(__file__).resolve().parents[1]
-FULL = {"pushbroom": ROOT / "configs" / "pushbroom.sim.yaml", "snapshot": ROOT / "configs" / "snapshot.sim.yaml"}
-SMALL = {"pushbroom": ROOT / "tests" / "configs" / "daemon_pushbroom.yaml",
-         "snapshot": ROOT / "tests" / "configs" / "daemon_snapshot.yaml"}
+FULL = {
+    "pushbroom": ROOT / "configs" / "pushbroom.sim.yaml",
+    "snapshot": ROOT / "configs" / "snapshot.sim.yaml",
+}
+SMALL = {
+    "pushbroom": ROOT / "tests" / "configs" / "daemon_pushbroom.yaml",
+    "snapshot": ROOT / "tests" / "configs" / "daemon_snapshot.yaml",
+}
 DURATION_S = 600.0
 QUICK_S = 120.0
 SMOKE_S = 40.0
@@ -61,13 +66,25 @@ def run_station(config: Path, duration_s: float, out: Path) -> dict[str, float]:
     from plantfuse_station.operation.scheduler import Schedule
 
     cfg = load_station(config)
-    schedule = Schedule.model_validate({"timezone": "UTC", "overlap": "wait", "max_wait_s": duration_s + 60.0,
-                                        "entries": [{"name": "throughput", "every": 1.0, "plants": ["T-01"]}],
-                                        "retry": {"attempts": 1}})
+    schedule = Schedule.model_validate(
+        {
+            "timezone": "UTC",
+            "overlap": "wait",
+            "max_wait_s": duration_s + 60.0,
+            "entries": [{"name": "throughput", "every": 1.0, "plants": ["T-01"]}],
+            "retry": {"attempts": 1},
+        }
+    )
     start_ns = time.time_ns()
     until_ns = start_ns + int(duration_s * 1e9)
-    daemon = Daemon(cfg, schedule, out_dir=out, socket=out / "daemon.sock", status=out / "status.json",
-                    until_ns=until_ns)
+    daemon = Daemon(
+        cfg,
+        schedule,
+        out_dir=out,
+        socket=out / "daemon.sock",
+        status=out / "status.json",
+        until_ns=until_ns,
+    )
     # the outcomes' own nanosecond times (the history's ISO times are whole seconds)
     spans: list[tuple[int, int, str]] = []
     record = daemon._record
@@ -80,7 +97,9 @@ def run_station(config: Path, duration_s: float, out: Path) -> dict[str, float]:
 
     daemon._record = keep  # type: ignore[method-assign]
     code: list[int] = []
-    thread = threading.Thread(target=lambda: code.append(run(daemon.run(), virtual=False)), daemon=True)
+    thread = threading.Thread(
+        target=lambda: code.append(run(daemon.run(), virtual=False)), daemon=True
+    )
     cpu0 = _cpu_seconds()
     thread.start()
     backlog = None
@@ -91,11 +110,15 @@ def run_station(config: Path, duration_s: float, out: Path) -> dict[str, float]:
     thread.join()
     drain_s = (time.time_ns() - until_ns) / 1e9
     if not code or code[0] != 0:
-        raise RuntimeError(f"{config.name}: daemon exited with {code[0] if code else 'no code'} "
-                           f"({daemon.stop_reason})")
+        raise RuntimeError(
+            f"{config.name}: daemon exited with {code[0] if code else 'no code'} "
+            f"({daemon.stop_reason})"
+        )
     if not spans:
-        raise RuntimeError(f"{config.name}: no capture started in {duration_s:.0f} s (daemon start-up: "
-                           f"{daemon.stop_reason or 'no reason given'})")
+        raise RuntimeError(
+            f"{config.name}: no capture started in {duration_s:.0f} s (daemon start-up: "
+            f"{daemon.stop_reason or 'no reason given'})"
+        )
     # the window opens with the first capture (the daemon's start-up is not the steady state)
     window = (min(s for s, _, _ in spans), until_ns)
     busy_ns, done, capture_s = 0, 0, []
@@ -106,15 +129,22 @@ def run_station(config: Path, duration_s: float, out: Path) -> dict[str, float]:
             done += 1
     results = daemon.queue.done
     window_s = (window[1] - window[0]) / 1e9
-    return {"plants_per_hour": done / (window_s / 3600.0), "captures_completed": float(done),
-            "captures": float(len(capture_s)),
-            "capture_s_mean": sum(capture_s) / len(capture_s) if capture_s else float("nan"),
-            "processing_backlog_at_end": float(backlog if backlog is not None else daemon.queue.pending),
-            "processing_drain_s": max(drain_s, 0.0),
-            "processing_done": float(len(results)),
-            "processing_failed": float(sum(1 for r in results if not r.ok)),
-            "device_idle_share": 1.0 - busy_ns / (window[1] - window[0]),
-            "cpu_seconds": _cpu_seconds() - cpu0, "window_s": window_s, "startup_s": (window[0] - start_ns) / 1e9}
+    return {
+        "plants_per_hour": done / (window_s / 3600.0),
+        "captures_completed": float(done),
+        "captures": float(len(capture_s)),
+        "capture_s_mean": sum(capture_s) / len(capture_s) if capture_s else float("nan"),
+        "processing_backlog_at_end": float(
+            backlog if backlog is not None else daemon.queue.pending
+        ),
+        "processing_drain_s": max(drain_s, 0.0),
+        "processing_done": float(len(results)),
+        "processing_failed": float(sum(1 for r in results if not r.ok)),
+        "device_idle_share": 1.0 - busy_ns / (window[1] - window[0]),
+        "cpu_seconds": _cpu_seconds() - cpu0,
+        "window_s": window_s,
+        "startup_s": (window[0] - start_ns) / 1e9,
+    }
 
 
 def run(quick: bool = False, smoke: bool = False) -> list[Figure]:
@@ -123,17 +153,26 @@ def run(quick: bool = False, smoke: bool = False) -> list[Figure]:
     configs = SMALL if smoke else FULL
     duration = SMOKE_S if smoke else QUICK_S if quick else DURATION_S
     figs: list[Figure] = []
-    units = {"plants_per_hour": "1/h", "capture_s_mean": "s", "processing_drain_s": "s", "cpu_seconds": "s",
-             "window_s": "s", "startup_s": "s"}
+    units = {
+        "plants_per_hour": "1/h",
+        "capture_s_mean": "s",
+        "processing_drain_s": "s",
+        "cpu_seconds": "s",
+        "window_s": "s",
+        "startup_s": "s",
+    }
     for family, config in configs.items():
         out = Path(tempfile.mkdtemp(prefix=f"bench-throughput-{family}-"))
         try:
             got = run_station(config, duration, out)
         finally:
             shutil.rmtree(out, ignore_errors=True)
-        print(f"{family}: {got['captures_completed']:.0f} captures in {duration:.0f} s, "
-              f"{got['plants_per_hour']:.1f} plants/h, backlog {got['processing_backlog_at_end']:.0f}, "
-              f"idle {100 * got['device_idle_share']:.1f} %", flush=True)
+        print(
+            f"{family}: {got['captures_completed']:.0f} captures in {duration:.0f} s, "
+            f"{got['plants_per_hour']:.1f} plants/h, backlog {got['processing_backlog_at_end']:.0f}, "
+            f"idle {100 * got['device_idle_share']:.1f} %",
+            flush=True,
+        )
         figs += [Figure(f"{family}_{k}", v, units.get(k, "")) for k, v in got.items()]
     figs.append(Figure("load_average_1min", os.getloadavg()[0]))
     return figs

@@ -57,10 +57,14 @@ class TraitsSizes:
     cli_calibration: bool = True  # False: the shipped calibrations (the smoke form)
 
 
-QUICK = TraitsSizes(plants=2, station=replace(Sizes(), pushbroom_bands=20, snapshot_views=2), cli_calibration=False)
+QUICK = TraitsSizes(
+    plants=2, station=replace(Sizes(), pushbroom_bands=20, snapshot_views=2), cli_calibration=False
+)
 
 
-def prepare_station(family: str, work: Path, sizes: TraitsSizes, log: list[str]) -> tuple[StationFiles, float]:
+def prepare_station(
+    family: str, work: Path, sizes: TraitsSizes, log: list[str]
+) -> tuple[StationFiles, float]:
     """The fresh station folder, its processing set to the geometry stages, calibrated."""
     from benchmarks.bench_endtoend import _cli
 
@@ -77,12 +81,39 @@ def prepare_station(family: str, work: Path, sizes: TraitsSizes, log: list[str])
         if intr.exists():
             shutil.copy(intr, files.calibration.parent / intr.name)
     elif family == "pushbroom":
-        _cli("calibrate", "gauge", "--config", str(files.gauge), "--out", str(files.calibration), log=log)
+        _cli(
+            "calibrate",
+            "gauge",
+            "--config",
+            str(files.gauge),
+            "--out",
+            str(files.calibration),
+            log=log,
+        )
     else:
-        _cli("calibrate", "intrinsics", "--config", str(files.station), "--camera", "snapshot", "--views",
-             str(sizes.station.intrinsics_views), log=log)
-        _cli("calibrate", "registration", "--config", str(files.station), "--target", "--views",
-             str(sizes.station.registration_target_poses), "--out", str(files.calibration), log=log)
+        _cli(
+            "calibrate",
+            "intrinsics",
+            "--config",
+            str(files.station),
+            "--camera",
+            "snapshot",
+            "--views",
+            str(sizes.station.intrinsics_views),
+            log=log,
+        )
+        _cli(
+            "calibrate",
+            "registration",
+            "--config",
+            str(files.station),
+            "--target",
+            "--views",
+            str(sizes.station.registration_target_poses),
+            "--out",
+            str(files.calibration),
+            log=log,
+        )
     return files, time.perf_counter() - t0
 
 
@@ -102,16 +133,27 @@ async def capture_plants(files: StationFiles, plant_ids: list[str], out_dir: Pat
     try:
         for plant_id in plant_ids:  # the next plant is captured while the workers process the last
             t0 = time.perf_counter()
-            result, fut = await run_capture(station, plant_id, out_dir, queue=queue, wait_processing=False)
+            result, fut = await run_capture(
+                station, plant_id, out_dir, queue=queue, wait_processing=False
+            )
             if not result.ok or fut is None:
-                raise RuntimeError(f"capture of {plant_id} {result.outcome.outcome}: {result.outcome.reason}")
+                raise RuntimeError(
+                    f"capture of {plant_id} {result.outcome.outcome}: {result.outcome.reason}"
+                )
             pending.append((plant_id, result, fut, time.perf_counter() - t0))
         for plant_id, result, fut, t_capture in pending:
             proc = await fut
             if proc.errors:
                 raise RuntimeError(f"processing of {plant_id} failed: {proc.errors}")
-            out.append({"plant_id": plant_id, "mcap": str(result.mcap_path), "products": str(proc.products_dir),
-                        "capture_seconds": t_capture, "processing_seconds": proc.seconds})
+            out.append(
+                {
+                    "plant_id": plant_id,
+                    "mcap": str(result.mcap_path),
+                    "products": str(proc.products_dir),
+                    "capture_seconds": t_capture,
+                    "processing_seconds": proc.seconds,
+                }
+            )
     finally:
         await station.make_safe()
         await station.close()
@@ -119,19 +161,32 @@ async def capture_plants(files: StationFiles, plant_ids: list[str], out_dir: Pat
     return out
 
 
-def run_family(family: str, work: Path, sizes: TraitsSizes, log: list[str]) -> tuple[dict[str, float], list]:
+def run_family(
+    family: str, work: Path, sizes: TraitsSizes, log: list[str]
+) -> tuple[dict[str, float], list]:
     from drivers.sim.timeloop import run as run_loop
 
     from benchmarks import traits_score as score
 
     files, t_cal = prepare_station(family, work, sizes, log)
-    caps = run_loop(capture_plants(files, list(PLANT_IDS[:sizes.plants]), files.folder / "captures"), virtual=True)
-    plants = [score.score_capture(family, files.station, c["plant_id"], Path(c["mcap"]), Path(c["products"]))
-              for c in caps]
+    caps = run_loop(
+        capture_plants(files, list(PLANT_IDS[: sizes.plants]), files.folder / "captures"),
+        virtual=True,
+    )
+    plants = [
+        score.score_capture(
+            family, files.station, c["plant_id"], Path(c["mcap"]), Path(c["products"])
+        )
+        for c in caps
+    ]
     figs = score.family_figures(family, plants)
-    figs.update({f"{family}_calibration_seconds": t_cal,
-                 f"{family}_capture_seconds": float(np.mean([c["capture_seconds"] for c in caps])),
-                 f"{family}_processing_seconds": float(np.mean([c["processing_seconds"] for c in caps]))})
+    figs.update(
+        {
+            f"{family}_calibration_seconds": t_cal,
+            f"{family}_capture_seconds": float(np.mean([c["capture_seconds"] for c in caps])),
+            f"{family}_processing_seconds": float(np.mean([c["processing_seconds"] for c in caps])),
+        }
+    )
     return figs, plants
 
 
@@ -152,8 +207,12 @@ def _family_job(family: str, work: Path, sizes: TraitsSizes, part: Path) -> None
         part.write_text(json.dumps(doc, default=float))
 
 
-def run(quick: bool = False, results_dir: Path | None = None, families: tuple[str, ...] = ("pushbroom", "snapshot"),
-        smoke: bool = False) -> list[Figure]:
+def run(
+    quick: bool = False,
+    results_dir: Path | None = None,
+    families: tuple[str, ...] = ("pushbroom", "snapshot"),
+    smoke: bool = False,
+) -> list[Figure]:
     """The families, each in its own process (two cores), figures returned; ``traits.leaves.json``
     (every scored leaf and plant), ``traits.log`` (the CLI calibrations' output) and the two PNGs
     in ``results_dir`` (default benchmarks/results). ``PLANTFUSE_TRAITS_PLANTS`` sets the plant
@@ -176,8 +235,14 @@ def run(quick: bool = False, results_dir: Path | None = None, families: tuple[st
     log: list[str] = []
     try:
         ctx = multiprocessing.get_context("spawn")
-        procs = [ctx.Process(target=_family_job, args=(f, work, sizes, work / f"{f}.part.json"), name=f"traits-{f}")
-                 for f in families]
+        procs = [
+            ctx.Process(
+                target=_family_job,
+                args=(f, work, sizes, work / f"{f}.part.json"),
+                name=f"traits-{f}",
+            )
+            for f in families
+        ]
         for proc in procs:
             proc.start()
         for proc in procs:
@@ -192,7 +257,9 @@ def run(quick: bool = False, results_dir: Path | None = None, families: tuple[st
         (results / "traits.log").write_text("\n".join(log) + "\n")
         failed = [f for f, proc in zip(families, procs) if proc.exitcode != 0]
         if failed:
-            raise RuntimeError(f"traits: the {', '.join(failed)} family failed; see {results / 'traits.log'}")
+            raise RuntimeError(
+                f"traits: the {', '.join(failed)} family failed; see {results / 'traits.log'}"
+            )
     finally:
         if not keep:
             shutil.rmtree(work, ignore_errors=True)
@@ -200,8 +267,14 @@ def run(quick: bool = False, results_dir: Path | None = None, families: tuple[st
     figs["sizes_plants"] = float(sizes.plants)
     figs["sizes_pushbroom_bands"] = float(sizes.station.pushbroom_bands)
     figs["sizes_snapshot_views"] = float(sizes.station.snapshot_views)
-    (results / "traits.leaves.json").write_text(json.dumps(
-        {fam: [p.to_dict() for p in plants] for fam, plants in scored.items()}, indent=1, default=float) + "\n")
+    (results / "traits.leaves.json").write_text(
+        json.dumps(
+            {fam: [p.to_dict() for p in plants] for fam, plants in scored.items()},
+            indent=1,
+            default=float,
+        )
+        + "\n"
+    )
     score.bland_altman_png(scored, results / "traits_bland_altman.png")
     score.measured_vs_true_png(scored, results / "traits_measured_vs_true.png")
     return [Figure(k, float(v)) for k, v in sorted(figs.items())]

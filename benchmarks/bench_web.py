@@ -49,8 +49,9 @@ SCAN_S = 10.0
 
 
 # ---------------------------------------------------------------------------- clients (another process)
-def _client_process(web_port: int, fox_port: int, pages: list[str], stop: mp.Event, pause: mp.Event,
-                    out: mp.Queue) -> None:
+def _client_process(
+    web_port: int, fox_port: int, pages: list[str], stop: mp.Event, pause: mp.Event, out: mp.Queue
+) -> None:
     # the clients stand in for browsers and Foxglove on other machines: their own CPU is not the
     # station's, so they run at the lowest priority (the server's work stays in the daemon's process)
     os.nice(19)
@@ -88,8 +89,9 @@ async def _clients(web_port: int, fox_port: int, pages: list[str], stop, pause, 
 
     async def fox_client(idx: int, delay_s: float) -> None:
         try:
-            async with websockets.connect(f"ws://127.0.0.1:{fox_port}", subprotocols=["foxglove.sdk.v1"],
-                                          max_size=64 << 20) as ws:
+            async with websockets.connect(
+                f"ws://127.0.0.1:{fox_port}", subprotocols=["foxglove.sdk.v1"], max_size=64 << 20
+            ) as ws:
                 while not stop.is_set():
                     try:
                         m = await asyncio.wait_for(ws.recv(), 0.5)
@@ -98,8 +100,17 @@ async def _clients(web_port: int, fox_port: int, pages: list[str], stop, pause, 
                     if isinstance(m, str):
                         d = json.loads(m)
                         if d.get("op") == "advertise":
-                            await ws.send(json.dumps({"op": "subscribe", "subscriptions": [
-                                {"id": ch["id"], "channelId": ch["id"]} for ch in d["channels"]]}))
+                            await ws.send(
+                                json.dumps(
+                                    {
+                                        "op": "subscribe",
+                                        "subscriptions": [
+                                            {"id": ch["id"], "channelId": ch["id"]}
+                                            for ch in d["channels"]
+                                        ],
+                                    }
+                                )
+                            )
                     else:
                         fox[idx] += 1
                     if delay_s:
@@ -110,7 +121,10 @@ async def _clients(web_port: int, fox_port: int, pages: list[str], stop, pause, 
     conn = aiohttp.TCPConnector(limit=HTTP_CLIENTS + 5)
     async with aiohttp.ClientSession(connector=conn) as session:
         tasks = [asyncio.ensure_future(http_client(session, k)) for k in range(HTTP_CLIENTS)]
-        tasks += [asyncio.ensure_future(fox_client(0, 0.0)), asyncio.ensure_future(fox_client(1, 2.0))]
+        tasks += [
+            asyncio.ensure_future(fox_client(0, 0.0)),
+            asyncio.ensure_future(fox_client(1, 2.0)),
+        ]
         while not stop.is_set():
             await asyncio.sleep(0.1)
         await asyncio.gather(*tasks, return_exceptions=True)
@@ -120,7 +134,9 @@ async def _clients(web_port: int, fox_port: int, pages: list[str], stop, pause, 
 # ---------------------------------------------------------------------------- the daemon side
 def _station(scan_s: float):
     cfg = load_station(CONFIG)
-    plan = cfg.capture.model_copy(update={"scan_end_mm": cfg.capture.scan_start_mm + scan_s * cfg.capture.scan_speed_mm_s})
+    plan = cfg.capture.model_copy(
+        update={"scan_end_mm": cfg.capture.scan_start_mm + scan_s * cfg.capture.scan_speed_mm_s}
+    )
     return cfg.model_copy(update={"capture": plan})
 
 
@@ -129,7 +145,9 @@ def _seed_captures(cfg, out: Path, n: int = 3) -> None:
     calibration), for the capture and plant pages."""
     from plantfuse_station.acquisition.capture import capture_once
 
-    small = cfg.model_copy(update={"capture": cfg.capture.model_copy(update={"scan_end_mm": 233.68})})
+    small = cfg.model_copy(
+        update={"capture": cfg.capture.model_copy(update={"scan_end_mm": 233.68})}
+    )
     for _ in range(n):
         capture_once(small, "bench-plant", out, process=True, virtual=True)
 
@@ -155,17 +173,29 @@ def _screens(web_port: int, d, plant: str, capture_id: str) -> list[str]:
     SCREENS.mkdir(parents=True, exist_ok=True)
     opts = webdriver.ChromeOptions()
     opts.binary_location = "/usr/bin/chromium"
-    for a in ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage", "--hide-scrollbars"):
+    for a in (
+        "--headless=new",
+        "--no-sandbox",
+        "--disable-gpu",
+        "--disable-dev-shm-usage",
+        "--hide-scrollbars",
+    ):
         opts.add_argument(a)
     drv = webdriver.Chrome(service=Service("/usr/bin/chromedriver"), options=opts)
     written = []
     try:
         d.capture("bench-live", wait=False)
         t_end = time.monotonic() + 60
-        while time.monotonic() < t_end and not (d.daemon.current and (d.web._progress or {}).get("phase") == "scan"):
+        while time.monotonic() < t_end and not (
+            d.daemon.current and (d.web._progress or {}).get("phase") == "scan"
+        ):
             time.sleep(0.1)
-        pages = [("status", "/"), ("captures", "/captures"), ("capture", f"/captures/{capture_id}"),
-                 ("plant", f"/plants/{plant}")]
+        pages = [
+            ("status", "/"),
+            ("captures", "/captures"),
+            ("capture", f"/captures/{capture_id}"),
+            ("plant", f"/plants/{plant}"),
+        ]
         for width, height, tag in ((390, 844, "phone"), (1280, 900, "desktop")):
             drv.set_window_size(width, height)
             for name, path in pages:
@@ -214,16 +244,28 @@ def run(quick: bool = False, smoke: bool = False) -> list[Figure]:
         d.web = web
         with d:
             caps = web.catalog.captures()
-            cid = next((c.capture_id for c in caps if c.plant_id == "bench-plant"), caps[0].capture_id)
+            cid = next(
+                (c.capture_id for c in caps if c.plant_id == "bench-plant"), caps[0].capture_id
+            )
             thumb = next((c.thumbnail for c in caps if c.thumbnail), None)
-            pages = ["/", "/captures", f"/captures/{cid}", "/plants/bench-plant", "/api/captures",
-                     "/api/plants/bench-plant"] + ([f"/files/{thumb}"] if thumb else [])
+            pages = [
+                "/",
+                "/captures",
+                f"/captures/{cid}",
+                "/plants/bench-plant",
+                "/api/captures",
+                "/api/plants/bench-plant",
+            ] + ([f"/files/{thumb}"] if thumb else [])
             # one client process for the whole run, paused for the "no clients" parts, so both
             # conditions are measured alternately under the same background load
             ctx = mp.get_context("spawn")
             stop, pause, q = ctx.Event(), ctx.Event(), ctx.Queue()
             pause.set()
-            proc = ctx.Process(target=_client_process, args=(web.port, fox.port, pages, stop, pause, q), daemon=True)
+            proc = ctx.Process(
+                target=_client_process,
+                args=(web.port, fox.port, pages, stop, pause, q),
+                daemon=True,
+            )
             proc.start()
             time.sleep(3.0)  # Foxglove clients connected and subscribed
             results: dict[str, dict] = {}
@@ -235,9 +277,16 @@ def run(quick: bool = False, smoke: bool = False) -> list[Figure]:
                 r = d.capture(f"bench-{phase}", timeout=600)
                 window = (t_start, time.time())
                 o = r["result"]["outcome"]
-                results[phase] = {"window": window, "lines_lost": o["lines_lost"], "lines_recorded": o["lines_recorded"],
-                                  "outcome": o["outcome"], "ratios": []}
-            for _ in range(1 if smoke else 3 if quick else 4):  # recorder over bare writer, alternately without / with clients
+                results[phase] = {
+                    "window": window,
+                    "lines_lost": o["lines_lost"],
+                    "lines_recorded": o["lines_recorded"],
+                    "outcome": o["outcome"],
+                    "ratios": [],
+                }
+            for _ in range(
+                1 if smoke else 3 if quick else 4
+            ):  # recorder over bare writer, alternately without / with clients
                 for phase in ("no_clients", "clients"):
                     (pause.set if phase == "no_clients" else pause.clear)()
                     time.sleep(1.5)
@@ -248,11 +297,19 @@ def run(quick: bool = False, smoke: bool = False) -> list[Figure]:
             proc.join(30)
             for res in results.values():
                 res["ratio"] = statistics.median(res["ratios"])
-            shots = _screens(web.port, d, "bench-plant", cid) if shutil.which("chromium") and not smoke else []
+            shots = (
+                _screens(web.port, d, "bench-plant", cid)
+                if shutil.which("chromium") and not smoke
+                else []
+            )
         a, b = results["no_clients"], results["clients"]
         w0, w1 = b["window"]
-        lat = sorted(1e3 * dt for t, dt in b.get("latencies", []) if w0 <= t <= w1)  # during the capture
-        stress = sorted(1e3 * dt for t, dt in b.get("latencies", []) if t > w1)  # during the recorder rounds
+        lat = sorted(
+            1e3 * dt for t, dt in b.get("latencies", []) if w0 <= t <= w1
+        )  # during the capture
+        stress = sorted(
+            1e3 * dt for t, dt in b.get("latencies", []) if t > w1
+        )  # during the recorder rounds
 
         def p(q_: float, lat=lat) -> float:
             return lat[min(len(lat) - 1, int(q_ * len(lat)))] if lat else float("nan")
@@ -261,7 +318,11 @@ def run(quick: bool = False, smoke: bool = False) -> list[Figure]:
             Figure("lines_lost", b["lines_lost"], "lines"),
             Figure("lines_recorded", b["lines_recorded"], "lines"),
             Figure("lines_lost_no_clients", a["lines_lost"], "lines"),
-            Figure("capture_completed", float(a["outcome"] == "completed" and b["outcome"] == "completed"), ""),
+            Figure(
+                "capture_completed",
+                float(a["outcome"] == "completed" and b["outcome"] == "completed"),
+                "",
+            ),
             Figure("recorder_ratio_to_bare_writer", b["ratio"], "x"),
             Figure("recorder_ratio_to_bare_writer_no_clients", a["ratio"], "x"),
             Figure("recorder_ratio_change", b["ratio"] / a["ratio"], "x"),
@@ -275,8 +336,11 @@ def run(quick: bool = False, smoke: bool = False) -> list[Figure]:
             Figure("page_latency_p50_ms", statistics.median(lat) if lat else float("nan"), "ms"),
             Figure("page_latency_p95_ms", p(0.95), "ms"),
             Figure("page_latency_max_ms", lat[-1] if lat else float("nan"), "ms"),
-            Figure("page_latency_p95_ms_recorder_saturated",
-                   stress[min(len(stress) - 1, int(0.95 * len(stress)))] if stress else float("nan"), "ms"),
+            Figure(
+                "page_latency_p95_ms_recorder_saturated",
+                stress[min(len(stress) - 1, int(0.95 * len(stress)))] if stress else float("nan"),
+                "ms",
+            ),
             Figure("foxglove_fast_client_messages", b.get("fox_fast", -1), ""),
             Figure("foxglove_slow_client_messages", b.get("fox_slow", -1), ""),
             Figure("foxglove_bridge_queue_dropped", fox.dropped, ""),

@@ -46,7 +46,10 @@ def red_edge_ci(spectra: np.ndarray, wl_nm: np.ndarray) -> np.ndarray:
     edge = (wl >= 695) & (wl <= 740)
     if not nir.any() or not edge.any():
         raise ValueError(f"bands {wl.min():.0f}-{wl.max():.0f} nm do not cover 695-800 nm")
-    return np.nanmean(spectra[..., nir], -1) / np.maximum(np.nanmean(spectra[..., edge], -1), 1e-6) - 1.0
+    return (
+        np.nanmean(spectra[..., nir], -1) / np.maximum(np.nanmean(spectra[..., edge], -1), 1e-6)
+        - 1.0
+    )
 
 
 def r2_line(x: np.ndarray, y: np.ndarray) -> float:
@@ -69,7 +72,9 @@ def read_ply(path: Path) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]
     pts = np.column_stack([v["x"], v["y"], v["z"]]).astype(float)
     spec = np.column_stack([v[b] for b in bands]).astype(float) if bands else np.zeros((len(v), 0))
     other = {name: np.asarray(v[prop]) for name, prop in ply_scalar_properties(names).items()}
-    other.update({n: np.asarray(v[n]) for n in ("nx", "ny", "nz", "red", "green", "blue") if n in names})
+    other.update(
+        {n: np.asarray(v[n]) for n in ("nx", "ny", "nz", "red", "green", "blue") if n in names}
+    )
     return pts, spec, other
 
 
@@ -81,7 +86,9 @@ class TruthScene:
     world: SimWorld
     offset_mm: np.ndarray  # platform -> station translation
     objects: list = field(default_factory=list)
-    rotation: np.ndarray | None = None  # platform -> station rotation (snapshot holder), before offset
+    rotation: np.ndarray | None = (
+        None  # platform -> station rotation (snapshot holder), before offset
+    )
 
     def to_station(self, v: np.ndarray) -> np.ndarray:
         return (v if self.rotation is None else v @ self.rotation.T) + self.offset_mm
@@ -92,8 +99,10 @@ class TruthScene:
         self.objects = list(self.world.scene.objects)
         self._rc = o3d.t.geometry.RaycastingScene()
         for o in self.objects:
-            self._rc.add_triangles(o3d.core.Tensor(self.to_station(o.vertices).astype(np.float32)),
-                                   o3d.core.Tensor(o.triangles.astype(np.uint32)))
+            self._rc.add_triangles(
+                o3d.core.Tensor(self.to_station(o.vertices).astype(np.float32)),
+                o3d.core.Tensor(o.triangles.astype(np.uint32)),
+            )
 
     def closest(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Distance to and index of the nearest true object, per point."""
@@ -109,10 +118,17 @@ class TruthScene:
             if o.leaf_id < 0:
                 continue
             n = o.plane_normal()
-            out.append({"object": i, "leaf_id": o.leaf_id, "area_cm2": o.area_mm2() / 100.0,
-                        "inclination_deg": float(np.degrees(np.arccos(np.clip(n[2], -1, 1)))),
-                        "centroid_mm": self.to_station(o.vertices).mean(0),
-                        "chlorophyll": parse_name(o.material.spectrum).cab, "spectrum": o.material.spectrum})
+            out.append(
+                {
+                    "object": i,
+                    "leaf_id": o.leaf_id,
+                    "area_cm2": o.area_mm2() / 100.0,
+                    "inclination_deg": float(np.degrees(np.arccos(np.clip(n[2], -1, 1)))),
+                    "centroid_mm": self.to_station(o.vertices).mean(0),
+                    "chlorophyll": parse_name(o.material.spectrum).cab,
+                    "spectrum": o.material.spectrum,
+                }
+            )
         return out
 
     def visible_fraction(self, depth_pose, intrinsics) -> dict[int, float]:
@@ -123,7 +139,9 @@ class TruthScene:
         rays = intrinsics.pixel_rays().reshape(-1, 3)
         dirs = rays / np.linalg.norm(rays, axis=1, keepdims=True) @ depth_pose.rotation.T
         origin = depth_pose.translation - self.offset_mm
-        seen = self.world.raycaster.leaf_id[np.clip(self.world.raycaster.cast(origin, dirs).obj, 0, None)]
+        seen = self.world.raycaster.leaf_id[
+            np.clip(self.world.raycaster.cast(origin, dirs).obj, 0, None)
+        ]
         seen = np.where(self.world.raycaster.cast(origin, dirs).hit, seen, -1)
         out = {}
         for o in self.objects:
@@ -135,8 +153,9 @@ class TruthScene:
         return out
 
 
-def truth_for(station_yaml: Path, plant_id: str, offset_mm: np.ndarray, rotation: np.ndarray | None = None
-              ) -> TruthScene:
+def truth_for(
+    station_yaml: Path, plant_id: str, offset_mm: np.ndarray, rotation: np.ndarray | None = None
+) -> TruthScene:
     world = SimWorld.from_config(load_station(station_yaml))
     world.present_plant(plant_id)
     return TruthScene(world, np.asarray(offset_mm, float), rotation=rotation)
@@ -146,7 +165,12 @@ def leaf_centroid(leaf: dict) -> np.ndarray:
     """A traits.json leaf's centroid (mm): the schema's ``centroid_{x,y,z}_mm`` fields."""
     if "centroid_mm" in leaf:
         return np.asarray(leaf["centroid_mm"], float)
-    return np.array([np.nan if leaf[f"centroid_{a}_mm"] is None else float(leaf[f"centroid_{a}_mm"]) for a in "xyz"])
+    return np.array(
+        [
+            np.nan if leaf[f"centroid_{a}_mm"] is None else float(leaf[f"centroid_{a}_mm"])
+            for a in "xyz"
+        ]
+    )
 
 
 def match_leaves(truth: list[dict], found: list[dict]) -> list[tuple[dict, dict | None]]:
@@ -170,12 +194,20 @@ def match_leaves(truth: list[dict], found: list[dict]) -> list[tuple[dict, dict 
 class PlantScore:
     plant_id: str
     point_errors_mm: np.ndarray
-    leaves: list[dict]  # per true leaf: area/inclination truth and estimate, occluded, chlorophyll, CIs
+    leaves: list[
+        dict
+    ]  # per true leaf: area/inclination truth and estimate, occluded, chlorophyll, CIs
     spectral_rel_errors: np.ndarray
 
 
-def score_pushbroom(station_yaml: Path, plant_id: str, mcap: Path, products: Path,
-                    white_dn: np.ndarray, dark_dn: float) -> PlantScore:
+def score_pushbroom(
+    station_yaml: Path,
+    plant_id: str,
+    mcap: Path,
+    products: Path,
+    white_dn: np.ndarray,
+    dark_dn: float,
+) -> PlantScore:
     """Score one pushbroom capture's products. ``white_dn`` (pixels, bands): the station's own
     capture of a white PTFE board (its reflectance: :func:`drivers.sim.spectra.ptfe`)."""
     import json
@@ -187,7 +219,9 @@ def score_pushbroom(station_yaml: Path, plant_id: str, mcap: Path, products: Pat
     p_d = float(inputs.depth_stage_position_mm)
     truth = truth_for(station_yaml, plant_id, np.array([0.0, -p_d, 0.0]))
     cfg = load_station(station_yaml)
-    cal = PushbroomCalibration.from_dict(json.loads(Path(cfg.resolve(cfg.processing.calibration)).read_text()))
+    cal = PushbroomCalibration.from_dict(
+        json.loads(Path(cfg.resolve(cfg.processing.calibration)).read_text())
+    )
 
     pts, dn, _ = read_ply(products / "cloud.ply")
     refl_pts, refl, extra = read_ply(products / "reflectance_view00.ply")
@@ -203,7 +237,11 @@ def score_pushbroom(station_yaml: Path, plant_id: str, mcap: Path, products: Pat
     on_leaf = (leaf_of >= 0) & (r_dist < 3.0)
     good = on_leaf & (flags == 0) & np.all(np.isfinite(refl), 1)
     # flat white: project the points with the station's calibration to their pixel v
-    depth_pts = cal.depth_pose_station.inverse().apply(refl_pts) if cal.depth_pose_station is not None else refl_pts
+    depth_pts = (
+        cal.depth_pose_station.inverse().apply(refl_pts)
+        if cal.depth_pose_station is not None
+        else refl_pts
+    )
     _, v, _ = cal.project(depth_pts, p_d)
     v = np.clip(np.rint(np.nan_to_num(v)).astype(int), 0, white_dn.shape[0] - 1)
     dn_at = _dn_of_points(pts, dn, refl_pts)
@@ -216,22 +254,39 @@ def score_pushbroom(station_yaml: Path, plant_id: str, mcap: Path, products: Pat
     rel = np.sqrt(np.nanmean(((refl - ref) / ref) ** 2, axis=1))[good]
 
     found = json.loads((products / "traits.json").read_text())["leaves"]
-    visible = truth.visible_fraction(truth.world.truth.depth_pose, truth.world.truth.depth_intrinsics)
+    visible = truth.visible_fraction(
+        truth.world.truth.depth_pose, truth.world.truth.depth_intrinsics
+    )
     leaves = []
     for t, f in match_leaves(truth.leaves(), found):
         sel = good & (leaf_of == t["leaf_id"])
-        leaves.append({
-            "leaf_id": t["leaf_id"], "area_true_cm2": t["area_cm2"], "inclination_true_deg": t["inclination_deg"],
-            "area_cm2": None if f is None or f["area_cm2"] is None else float(f["area_cm2"]),
-            "inclination_deg": None if f is None or f["inclination_deg"] is None else float(f["inclination_deg"]),
-            "visible_fraction": visible.get(t["leaf_id"], 0.0), "chlorophyll": t["chlorophyll"],
-            "points": int(sel.sum()),
-            "ci_corrected": float(red_edge_ci(np.median(refl[sel], 0), wl)) if sel.sum() >= 20 else float("nan"),
-            "ci_flat_white": float(red_edge_ci(np.median(flat[sel], 0), wl)) if sel.sum() >= 20 else float("nan"),
-            "ci_true": float(red_edge_ci(true_spec[t["leaf_id"]], wl)),
-            "rmse_corrected": float(np.mean(np.sqrt(np.mean((refl[sel] - ref[sel]) ** 2, 1)))) if sel.any() else float("nan"),
-            "rmse_flat_white": float(np.mean(np.sqrt(np.mean((flat[sel] - ref[sel]) ** 2, 1)))) if sel.any() else float("nan"),
-        })
+        leaves.append(
+            {
+                "leaf_id": t["leaf_id"],
+                "area_true_cm2": t["area_cm2"],
+                "inclination_true_deg": t["inclination_deg"],
+                "area_cm2": None if f is None or f["area_cm2"] is None else float(f["area_cm2"]),
+                "inclination_deg": None
+                if f is None or f["inclination_deg"] is None
+                else float(f["inclination_deg"]),
+                "visible_fraction": visible.get(t["leaf_id"], 0.0),
+                "chlorophyll": t["chlorophyll"],
+                "points": int(sel.sum()),
+                "ci_corrected": float(red_edge_ci(np.median(refl[sel], 0), wl))
+                if sel.sum() >= 20
+                else float("nan"),
+                "ci_flat_white": float(red_edge_ci(np.median(flat[sel], 0), wl))
+                if sel.sum() >= 20
+                else float("nan"),
+                "ci_true": float(red_edge_ci(true_spec[t["leaf_id"]], wl)),
+                "rmse_corrected": float(np.mean(np.sqrt(np.mean((refl[sel] - ref[sel]) ** 2, 1))))
+                if sel.any()
+                else float("nan"),
+                "rmse_flat_white": float(np.mean(np.sqrt(np.mean((flat[sel] - ref[sel]) ** 2, 1))))
+                if sel.any()
+                else float("nan"),
+            }
+        )
     return PlantScore(plant_id, point_errors, leaves, rel)
 
 
@@ -265,23 +320,42 @@ def pushbroom_figures(scores: list[PlantScore]) -> dict[str, float]:
     ok = np.isfinite(rm_c) & np.isfinite(rm_f)
     return {
         "plants": float(len(scores)),
-        "point_error_mean_mm": float(errs.mean()), "point_error_p95_mm": float(np.percentile(errs, 95)),
-        "point_error_max_mm": float(errs.max()), "points_scored": float(len(errs)),
-        "leaves_true": float(len(leaves)), "leaves_matched": float(len(matched)),
+        "point_error_mean_mm": float(errs.mean()),
+        "point_error_p95_mm": float(np.percentile(errs, 95)),
+        "point_error_max_mm": float(errs.max()),
+        "points_scored": float(len(errs)),
+        "leaves_true": float(len(leaves)),
+        "leaves_matched": float(len(matched)),
         "leaves_occluded": float(len(occluded)),
         "leaf_area_error_pct": float(np.mean([area_err(leaf) for leaf in leaves])),
-        "leaf_area_error_pct_visible": float(np.mean([area_err(leaf) for leaf in leaves
-                                                      if leaf["visible_fraction"] >= VISIBLE_WHOLE] or [np.nan])),
-        "leaf_area_error_pct_occluded": float(np.mean([area_err(leaf) for leaf in occluded] or [np.nan])),
-        "leaf_inclination_error_deg": float(np.mean([abs(leaf["inclination_deg"] - leaf["inclination_true_deg"])
-                                                     for leaf in matched] or [np.nan])),
-        "spectral_rel_error_median": float(np.median(np.concatenate([s.spectral_rel_errors for s in scores]))),
+        "leaf_area_error_pct_visible": float(
+            np.mean(
+                [area_err(leaf) for leaf in leaves if leaf["visible_fraction"] >= VISIBLE_WHOLE]
+                or [np.nan]
+            )
+        ),
+        "leaf_area_error_pct_occluded": float(
+            np.mean([area_err(leaf) for leaf in occluded] or [np.nan])
+        ),
+        "leaf_inclination_error_deg": float(
+            np.mean(
+                [abs(leaf["inclination_deg"] - leaf["inclination_true_deg"]) for leaf in matched]
+                or [np.nan]
+            )
+        ),
+        "spectral_rel_error_median": float(
+            np.median(np.concatenate([s.spectral_rel_errors for s in scores]))
+        ),
         "reflectance_rmse_corrected": float(np.mean(rm_c[ok])) if ok.any() else float("nan"),
         "reflectance_rmse_flat_white": float(np.mean(rm_f[ok])) if ok.any() else float("nan"),
-        "reflectance_rmse_reduction_pct": float(100 * (1 - np.mean(rm_c[ok]) / np.mean(rm_f[ok]))) if ok.any() else float("nan"),
+        "reflectance_rmse_reduction_pct": float(100 * (1 - np.mean(rm_c[ok]) / np.mean(rm_f[ok])))
+        if ok.any()
+        else float("nan"),
         "chlorophyll_index_r2": r2_line(ci, chl),
         "chlorophyll_index_r2_flat_white": r2_line(ci_flat, chl),
-        "chlorophyll_index_r2_true_spectra": r2_line(np.array([leaf["ci_true"] for leaf in leaves]), chl),
+        "chlorophyll_index_r2_true_spectra": r2_line(
+            np.array([leaf["ci_true"] for leaf in leaves]), chl
+        ),
         "leaves_with_ci": float(np.isfinite(ci).sum()),
     }
 
@@ -291,7 +365,9 @@ def pushbroom_figures(scores: list[PlantScore]) -> dict[str, float]:
 class SnapshotScore:
     plant_id: str
     ssim: float
-    rmse: dict[str, list[float]]  # per point RMSE: corrected / flat_white, unflagged and all plant points
+    rmse: dict[
+        str, list[float]
+    ]  # per point RMSE: corrected / flat_white, unflagged and all plant points
     flagged: tuple[int, int]  # flagged plant points, plant points
     leaves: list[dict]
     multiview: dict[str, float]
@@ -307,8 +383,15 @@ def _holder(world: SimWorld, angle_deg: float) -> tuple[np.ndarray, np.ndarray]:
     return rz, axis - rz @ axis
 
 
-def score_snapshot(station_yaml: Path, plant_id: str, mcap: Path, products: Path, metrics: dict,
-                   white_dn: np.ndarray, dark_dn: float) -> SnapshotScore:
+def score_snapshot(
+    station_yaml: Path,
+    plant_id: str,
+    mcap: Path,
+    products: Path,
+    metrics: dict,
+    white_dn: np.ndarray,
+    dark_dn: float,
+) -> SnapshotScore:
     """Score one snapshot capture's products: each view's corrected reflectance
     (``reflectance_viewNN.ply``) and its flat-white reflectance (the registered DN of
     ``cloud_viewNN.ply`` over the white board's DN at the snapshot pixel the station's stored
@@ -339,16 +422,23 @@ def score_snapshot(station_yaml: Path, plant_id: str, mcap: Path, products: Path
 
     world = SimWorld.from_config(cfg)
     world.present_plant(plant_id)
-    true_spec = {o.leaf_id: reflectance(parse_name(o.material.spectrum), wl) for o in world.scene.leaves()}
+    true_spec = {
+        o.leaf_id: reflectance(parse_name(o.material.spectrum), wl) for o in world.scene.leaves()
+    }
     chl = {o.leaf_id: parse_name(o.material.spectrum).cab for o in world.scene.leaves()}
     rmse = {"corrected": [], "flat_white": [], "corrected_all": [], "flat_white_all": []}
-    per_leaf: dict[int, dict[str, list]] = {k: {"corrected": [], "flat_white": []} for k in true_spec}
+    per_leaf: dict[int, dict[str, list]] = {
+        k: {"corrected": [], "flat_white": []} for k in true_spec
+    }
     flagged = [0, 0]
     mv_clouds = {"corrected": [], "flat_white": []}
     angles, uses = [], []
     epe: list[float] = []
     for k, view in enumerate(inputs.views):
-        refl_path, dn_path = products / f"reflectance_view{k:02d}.ply", products / f"cloud_view{k:02d}.ply"
+        refl_path, dn_path = (
+            products / f"reflectance_view{k:02d}.ply",
+            products / f"cloud_view{k:02d}.ply",
+        )
         if not refl_path.exists() or not dn_path.exists():
             continue
         rot, off = _holder(world, view.angle_deg)
@@ -365,17 +455,32 @@ def score_snapshot(station_yaml: Path, plant_id: str, mcap: Path, products: Path
             rows, cols = rows[idx], cols[idx]
         # the flat white at the snapshot pixel each point maps to (the stored camera model)
         depth = pin.depth_mm[rows, cols]
-        ray = np.column_stack([(cols - model.rgbd_intrinsics.cx) / model.rgbd_intrinsics.fx,
-                               (rows - model.rgbd_intrinsics.cy) / model.rgbd_intrinsics.fy, np.ones(len(rows))])
+        ray = np.column_stack(
+            [
+                (cols - model.rgbd_intrinsics.cx) / model.rgbd_intrinsics.fx,
+                (rows - model.rgbd_intrinsics.cy) / model.rgbd_intrinsics.fy,
+                np.ones(len(rows)),
+            ]
+        )
         x_rgbd = ray * depth[:, None]
-        kmat = np.array([[model.snapshot_intrinsics.fx, 0, model.snapshot_intrinsics.cx],
-                         [0, model.snapshot_intrinsics.fy, model.snapshot_intrinsics.cy], [0, 0, 1.0]])
+        kmat = np.array(
+            [
+                [model.snapshot_intrinsics.fx, 0, model.snapshot_intrinsics.cx],
+                [0, model.snapshot_intrinsics.fy, model.snapshot_intrinsics.cy],
+                [0, 0, 1.0],
+            ]
+        )
         uv, _ = cv2.projectPoints(x_rgbd.reshape(-1, 1, 3), model.rvec, model.tvec_mm, kmat, None)
         uv = uv.reshape(-1, 2)
-        if snapshot_lens is not None and snapshot_lens.has_distortion:  # pinhole -> raw snapshot pixels
+        if (
+            snapshot_lens is not None and snapshot_lens.has_distortion
+        ):  # pinhole -> raw snapshot pixels
             k_s = model.snapshot_intrinsics
-            uv = snapshot_lens.project(np.column_stack([(uv[:, 0] - k_s.cx) / k_s.fx, (uv[:, 1] - k_s.cy) / k_s.fy,
-                                                        np.ones(len(uv))]))
+            uv = snapshot_lens.project(
+                np.column_stack(
+                    [(uv[:, 0] - k_s.cx) / k_s.fx, (uv[:, 1] - k_s.cy) / k_s.fy, np.ones(len(uv))]
+                )
+            )
         h, w = white_dn.shape[:2]
         px = np.clip(np.rint(np.nan_to_num(uv[:, 0])).astype(int), 0, w - 1)
         py = np.clip(np.rint(np.nan_to_num(uv[:, 1])).astype(int), 0, h - 1)
@@ -387,7 +492,9 @@ def score_snapshot(station_yaml: Path, plant_id: str, mcap: Path, products: Path
         pinhole_depth = "depth" in undistorted
         leaf_of, z_true = _pixel_truth(world, rot, off, rows, cols, pinhole_depth)
         plant = (leaf_of >= 0) & (np.abs(depth - z_true) < 3.0) & np.all(np.isfinite(refl), 1)
-        epe += _end_point_errors(world, rot, off, rows[plant], cols[plant], uv[plant], pinhole_depth)
+        epe += _end_point_errors(
+            world, rot, off, rows[plant], cols[plant], uv[plant], pinhole_depth
+        )
         flags = np.asarray(extra.get("reflectance_flags", np.zeros(len(pts), int)))
         good = plant & (flags == 0)
         flagged[0] += int((plant & (flags != 0)).sum())
@@ -402,7 +509,9 @@ def score_snapshot(station_yaml: Path, plant_id: str, mcap: Path, products: Path
                 if sel.any():
                     per_leaf[lid][name].append(x[sel])
         for name, x in (("corrected", refl), ("flat_white", flat)):
-            mv_clouds[name].append(SpectralCloud(pts, x.astype(np.float32), wl, quantity="reflectance", view_id=k))
+            mv_clouds[name].append(
+                SpectralCloud(pts, x.astype(np.float32), wl, quantity="reflectance", view_id=k)
+            )
         angles.append(view.angle_deg)
         uses.append(good)
     geo = load_geometry(geometry_path(cfg), cfg.station_id)
@@ -415,16 +524,29 @@ def score_snapshot(station_yaml: Path, plant_id: str, mcap: Path, products: Path
             mv[name] = float(res.spread["mean_distance"])
     leaves = []
     for lid, d in per_leaf.items():
-        row = {"leaf_id": lid, "chlorophyll": chl[lid], "ci_true": float(red_edge_ci(true_spec[lid], wl))}
+        row = {
+            "leaf_id": lid,
+            "chlorophyll": chl[lid],
+            "ci_true": float(red_edge_ci(true_spec[lid], wl)),
+        }
         for name in ("corrected", "flat_white"):
             pts_l = np.concatenate(d[name]) if d[name] else np.zeros((0, len(wl)))
-            row[f"ci_{name}"] = float(red_edge_ci(np.median(pts_l, 0), wl)) if len(pts_l) >= 20 else float("nan")
+            row[f"ci_{name}"] = (
+                float(red_edge_ci(np.median(pts_l, 0), wl)) if len(pts_l) >= 20 else float("nan")
+            )
             row["points"] = len(pts_l)
         leaves.append(row)
     reg = metrics.get("registration", {})
     used = bool(reg.get("camera_model", {}).get("used"))
-    return SnapshotScore(plant_id, float(reg.get("ssim_mean", float("nan"))), rmse, tuple(flagged), leaves, mv,
-                         epe if used else [])
+    return SnapshotScore(
+        plant_id,
+        float(reg.get("ssim_mean", float("nan"))),
+        rmse,
+        tuple(flagged),
+        leaves,
+        mv,
+        epe if used else [],
+    )
 
 
 def _true_rays(world: SimWorld, rows: np.ndarray, cols: np.ndarray, pinhole: bool) -> np.ndarray:
@@ -435,13 +557,21 @@ def _true_rays(world: SimWorld, rows: np.ndarray, cols: np.ndarray, pinhole: boo
     return (intr.undistorted() if pinhole else intr).pixel_rays()[rows, cols]
 
 
-def _pixel_truth(world: SimWorld, rot: np.ndarray, off: np.ndarray, rows: np.ndarray, cols: np.ndarray,
-                 pinhole: bool = False) -> tuple[np.ndarray, np.ndarray]:
+def _pixel_truth(
+    world: SimWorld,
+    rot: np.ndarray,
+    off: np.ndarray,
+    rows: np.ndarray,
+    cols: np.ndarray,
+    pinhole: bool = False,
+) -> tuple[np.ndarray, np.ndarray]:
     """Per RGB-D pixel, the leaf id (-1: no leaf) its true ray hits with the holder at (rot,
     off), and the true depth (mm along the sensor's axis) of that hit."""
     t = world.truth
     rays = _true_rays(world, rows, cols, pinhole)
-    dirs = rays / np.linalg.norm(rays, axis=1, keepdims=True) @ t.depth_pose.rotation.T  # station frame
+    dirs = (
+        rays / np.linalg.norm(rays, axis=1, keepdims=True) @ t.depth_pose.rotation.T
+    )  # station frame
     origin_pf = rot.T @ (t.depth_pose.translation - off)
     hits = world.raycaster.cast(origin_pf, dirs @ rot)
     leaf = np.where(hits.hit, world.raycaster.leaf_id[np.clip(hits.obj, 0, None)], -1)
@@ -449,8 +579,15 @@ def _pixel_truth(world: SimWorld, rot: np.ndarray, off: np.ndarray, rows: np.nda
     return leaf, np.where(hits.hit, z, np.nan)
 
 
-def _end_point_errors(world: SimWorld, rot: np.ndarray, off: np.ndarray, rows: np.ndarray, cols: np.ndarray,
-                      uv_est: np.ndarray, pinhole: bool = False) -> list[float]:
+def _end_point_errors(
+    world: SimWorld,
+    rot: np.ndarray,
+    off: np.ndarray,
+    rows: np.ndarray,
+    cols: np.ndarray,
+    uv_est: np.ndarray,
+    pinhole: bool = False,
+) -> list[float]:
     """Distance (px, raw snapshot image) between where the stored camera model put each RGB-D
     pixel in the snapshot image and where the true surface seen by that pixel is in the true
     snapshot camera."""
@@ -458,9 +595,13 @@ def _end_point_errors(world: SimWorld, rot: np.ndarray, off: np.ndarray, rows: n
     if t.snapshot_pose is None or not len(rows):
         return []
     rays = _true_rays(world, rows, cols, pinhole)
-    dirs = rays / np.linalg.norm(rays, axis=1, keepdims=True) @ t.depth_pose.rotation.T  # station frame
+    dirs = (
+        rays / np.linalg.norm(rays, axis=1, keepdims=True) @ t.depth_pose.rotation.T
+    )  # station frame
     origin_pf = rot.T @ (t.depth_pose.translation - off)
-    hits = world.raycaster.cast(origin_pf, dirs @ rot)  # platform frame (row vectors: d @ rot = rot.T d)
+    hits = world.raycaster.cast(
+        origin_pf, dirs @ rot
+    )  # platform frame (row vectors: d @ rot = rot.T d)
     p_station = hits.point @ rot.T + off
     p_cam = t.snapshot_pose.inverse().apply(p_station)
     uv_true = t.snapshot_intrinsics.project(p_cam)
@@ -482,17 +623,29 @@ def snapshot_figures(scores: list[SnapshotScore]) -> dict[str, float]:
     return {
         "plants": float(len(scores)),
         "registration_ssim": float(np.mean([s.ssim for s in scores])),
-        "registration_end_point_error_px": float(np.mean([e for s in scores for e in s.end_point_errors_px]))
-        if any(s.end_point_errors_px for s in scores) else float("nan"),
-        "reflectance_rmse_corrected": mean("corrected"), "reflectance_rmse_flat_white": mean("flat_white"),
+        "registration_end_point_error_px": float(
+            np.mean([e for s in scores for e in s.end_point_errors_px])
+        )
+        if any(s.end_point_errors_px for s in scores)
+        else float("nan"),
+        "reflectance_rmse_corrected": mean("corrected"),
+        "reflectance_rmse_flat_white": mean("flat_white"),
         "reflectance_rmse_reduction_pct": 100 * (1 - mean("corrected") / mean("flat_white")),
-        "reflectance_rmse_reduction_all_pct": 100 * (1 - mean("corrected_all") / mean("flat_white_all")),
-        "flagged_pct": 100.0 * flagged / max(1, plant), "plant_points_scored": float(plant),
+        "reflectance_rmse_reduction_all_pct": 100
+        * (1 - mean("corrected_all") / mean("flat_white_all")),
+        "flagged_pct": 100.0 * flagged / max(1, plant),
+        "plant_points_scored": float(plant),
         "multiview_distance_corrected": float(np.mean(mv_c)) if mv_c else float("nan"),
         "multiview_distance_flat_white": float(np.mean(mv_f)) if mv_f else float("nan"),
-        "multiview_distance_reduction_pct": float(100 * (1 - np.mean(mv_c) / np.mean(mv_f))) if mv_c else float("nan"),
+        "multiview_distance_reduction_pct": float(100 * (1 - np.mean(mv_c) / np.mean(mv_f)))
+        if mv_c
+        else float("nan"),
         "leaves_true": float(len(leaves)),
         "chlorophyll_index_r2": r2_line(np.array([leaf["ci_corrected"] for leaf in leaves]), chl),
-        "chlorophyll_index_r2_flat_white": r2_line(np.array([leaf["ci_flat_white"] for leaf in leaves]), chl),
-        "chlorophyll_index_r2_true_spectra": r2_line(np.array([leaf["ci_true"] for leaf in leaves]), chl),
+        "chlorophyll_index_r2_flat_white": r2_line(
+            np.array([leaf["ci_flat_white"] for leaf in leaves]), chl
+        ),
+        "chlorophyll_index_r2_true_spectra": r2_line(
+            np.array([leaf["ci_true"] for leaf in leaves]), chl
+        ),
     }

@@ -30,8 +30,12 @@ class Sizes:
     # 4 of the holder's 15 views: the multiview figure is a mean over view pairs, and < 8 views make
     # the captures register through the stored camera model (calibrate registration), as a station does
     snapshot_views: int = 4
-    registration_views: int = 9  # a plant-fitted `calibrate registration` (>= its 8 views, one spare; not run)
-    intrinsics_views: int = 16  # `calibrate intrinsics --camera snapshot` (calibration.target_views)
+    registration_views: int = (
+        9  # a plant-fitted `calibrate registration` (>= its 8 views, one spare; not run)
+    )
+    intrinsics_views: int = (
+        16  # `calibrate intrinsics --camera snapshot` (calibration.target_views)
+    )
     registration_target_poses: int = 10  # `calibrate registration --target` (7 fitted, 3 held out)
     # rig positions for `calibrate reference`: the pushbroom's every 14th of 70 (5; each position is
     # a scan of ~15 s), the snapshot's every 2nd (35; one frame each). The snapshot correction
@@ -74,7 +78,10 @@ def write_station(family: str, ideal: bool, work: Path, sizes: Sizes) -> Station
     cal_dir.mkdir(parents=True, exist_ok=True)
     data = _load(family)
     station_id = data["station_id"]
-    shutil.copy(ROOT / "calibrations" / f"{station_id}.geometry.yaml", cal_dir / f"{station_id}.geometry.yaml")
+    shutil.copy(
+        ROOT / "calibrations" / f"{station_id}.geometry.yaml",
+        cal_dir / f"{station_id}.geometry.yaml",
+    )
     data["processing"]["calibration"] = f"calibration/{station_id}.json"
     data["processing"].pop("reference_model", None)
     data["storage"]["output_dir"] = "captures"
@@ -94,4 +101,6 @@ def write_station(family: str, ideal: bool, work: Path, sizes: Sizes) -> Station
     if family == "snapshot":  # calibrate registration fits over more views than a capture needs
         reg = dict(data, capture={**data["capture"], "views": sizes.registration_views})
         registration.write_text(yaml.safe_dump(reg, sort_keys=False))
-    return StationFiles(family, ideal, folder, station, gauge_path, registration, cal_dir / f"{station_id}.json")
+    return StationFiles(
+        family, ideal, folder, station, gauge_path, registration, cal_dir / f"{station_id}.json"
+    )

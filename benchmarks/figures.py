@@ -47,144 +47,421 @@ def _pair(key: str, family: str) -> tuple[str, str]:
 
 ROWS: tuple[Row, ...] = (
     # ---- end to end (issue 16): calibrated by the user's commands, live pipeline, scored on truth
-    Row(f"{E2E_PB}: point error mean, mm", "endtoend", _pair("point_error_mean_mm", "pushbroom"),
-        "2.2 (max 3.3)", "<= 1.5"),
-    Row(f"{E2E_PB}: point error p95, mm", "endtoend", _pair("point_error_p95_mm", "pushbroom"), "- (max 3.3)"),
-    Row(f"{E2E_PB}: leaf area error over all leaves, %", "endtoend", _pair("leaf_area_error_pct", "pushbroom"),
-        NOT_GIVEN_LEAF, "<= 3"),
-    Row(f"{E2E_PB}: leaf area error, leaves the depth sensor sees >= 99.5 % of, %", "endtoend",
-        _pair("leaf_area_error_pct_visible", "pushbroom"), NOT_GIVEN),
-    Row(f"{E2E_PB}: leaf area error, leaves partly hidden from the depth sensor, %", "endtoend",
-        _pair("leaf_area_error_pct_occluded", "pushbroom"), NOT_GIVEN),
-    Row(f"{E2E_PB}: leaf inclination error, deg", "endtoend", _pair("leaf_inclination_error_deg", "pushbroom"),
-        "not given (one leaf: 63.1 deg)", "<= 2"),
-    Row(f"{E2E_PB}: spectral relative error (corrected vs true reflectance), median", "endtoend",
-        _pair("spectral_rel_error_median", "pushbroom"), NOT_GIVEN),
-    Row(f"{E2E_PB}: reflectance RMSE reduction vs flat white, %", "endtoend",
-        _pair("reflectance_rmse_reduction_pct", "pushbroom"), "78 (001, snapshot)"),
-    Row(f"{E2E_PB}: chlorophyll index R2, corrected / flat white", "endtoend",
-        ("pushbroom_chlorophyll_index_r2", "pushbroom_chlorophyll_index_r2_flat_white"), NOT_GIVEN, ">= 0.9"),
-    Row(f"{E2E_PB}: calibration s / capture s / processing s per capture (realistic sim)", "endtoend",
-        ("pushbroom_calibration_seconds", "pushbroom_capture_seconds", "pushbroom_processing_seconds"),
-        NOT_GIVEN, fmt="{:.0f}"),
-    Row(f"{E2E_SN}: registration end-point error (stored camera model vs true cameras), px", "endtoend",
-        _pair("registration_end_point_error_px", "snapshot"), NOT_GIVEN, "<= 0.5"),
-    Row(f"{E2E_SN}: registration SSIM (the stage's own)", "endtoend", _pair("registration_ssim", "snapshot"),
-        "0.931", ">= 0.93"),
-    Row(f"{E2E_SN}: reflectance RMSE reduction vs flat white, unflagged plant points, %", "endtoend",
-        _pair("reflectance_rmse_reduction_pct", "snapshot"), "78", ">= 85"),
-    Row(f"{E2E_SN}: points flagged by the correction, %", "endtoend", _pair("flagged_pct", "snapshot"),
-        "none flagged", "<= 25"),
-    Row(f"{E2E_SN}: reflectance RMSE reduction, all plant points, %", "endtoend",
-        _pair("reflectance_rmse_reduction_all_pct", "snapshot"), "78 (no points left out)"),
-    Row(f"{E2E_SN}: multiview spectral distance reduction, %", "endtoend",
-        _pair("multiview_distance_reduction_pct", "snapshot"), "60.7", ">= 70"),
-    Row(f"{E2E_SN}: chlorophyll index R2, corrected / flat white", "endtoend",
-        ("snapshot_chlorophyll_index_r2", "snapshot_chlorophyll_index_r2_flat_white"), NOT_GIVEN, ">= 0.9"),
-    Row(f"{E2E_SN}: calibration s / capture s / processing s per capture (realistic sim)", "endtoend",
-        ("snapshot_calibration_seconds", "snapshot_capture_seconds", "snapshot_processing_seconds"), NOT_GIVEN,
-        fmt="{:.0f}"),
+    Row(
+        f"{E2E_PB}: point error mean, mm",
+        "endtoend",
+        _pair("point_error_mean_mm", "pushbroom"),
+        "2.2 (max 3.3)",
+        "<= 1.5",
+    ),
+    Row(
+        f"{E2E_PB}: point error p95, mm",
+        "endtoend",
+        _pair("point_error_p95_mm", "pushbroom"),
+        "- (max 3.3)",
+    ),
+    Row(
+        f"{E2E_PB}: leaf area error over all leaves, %",
+        "endtoend",
+        _pair("leaf_area_error_pct", "pushbroom"),
+        NOT_GIVEN_LEAF,
+        "<= 3",
+    ),
+    Row(
+        f"{E2E_PB}: leaf area error, leaves the depth sensor sees >= 99.5 % of, %",
+        "endtoend",
+        _pair("leaf_area_error_pct_visible", "pushbroom"),
+        NOT_GIVEN,
+    ),
+    Row(
+        f"{E2E_PB}: leaf area error, leaves partly hidden from the depth sensor, %",
+        "endtoend",
+        _pair("leaf_area_error_pct_occluded", "pushbroom"),
+        NOT_GIVEN,
+    ),
+    Row(
+        f"{E2E_PB}: leaf inclination error, deg",
+        "endtoend",
+        _pair("leaf_inclination_error_deg", "pushbroom"),
+        "not given (one leaf: 63.1 deg)",
+        "<= 2",
+    ),
+    Row(
+        f"{E2E_PB}: spectral relative error (corrected vs true reflectance), median",
+        "endtoend",
+        _pair("spectral_rel_error_median", "pushbroom"),
+        NOT_GIVEN,
+    ),
+    Row(
+        f"{E2E_PB}: reflectance RMSE reduction vs flat white, %",
+        "endtoend",
+        _pair("reflectance_rmse_reduction_pct", "pushbroom"),
+        "78 (001, snapshot)",
+    ),
+    Row(
+        f"{E2E_PB}: chlorophyll index R2, corrected / flat white",
+        "endtoend",
+        ("pushbroom_chlorophyll_index_r2", "pushbroom_chlorophyll_index_r2_flat_white"),
+        NOT_GIVEN,
+        ">= 0.9",
+    ),
+    Row(
+        f"{E2E_PB}: calibration s / capture s / processing s per capture (realistic sim)",
+        "endtoend",
+        (
+            "pushbroom_calibration_seconds",
+            "pushbroom_capture_seconds",
+            "pushbroom_processing_seconds",
+        ),
+        NOT_GIVEN,
+        fmt="{:.0f}",
+    ),
+    Row(
+        f"{E2E_SN}: registration end-point error (stored camera model vs true cameras), px",
+        "endtoend",
+        _pair("registration_end_point_error_px", "snapshot"),
+        NOT_GIVEN,
+        "<= 0.5",
+    ),
+    Row(
+        f"{E2E_SN}: registration SSIM (the stage's own)",
+        "endtoend",
+        _pair("registration_ssim", "snapshot"),
+        "0.931",
+        ">= 0.93",
+    ),
+    Row(
+        f"{E2E_SN}: reflectance RMSE reduction vs flat white, unflagged plant points, %",
+        "endtoend",
+        _pair("reflectance_rmse_reduction_pct", "snapshot"),
+        "78",
+        ">= 85",
+    ),
+    Row(
+        f"{E2E_SN}: points flagged by the correction, %",
+        "endtoend",
+        _pair("flagged_pct", "snapshot"),
+        "none flagged",
+        "<= 25",
+    ),
+    Row(
+        f"{E2E_SN}: reflectance RMSE reduction, all plant points, %",
+        "endtoend",
+        _pair("reflectance_rmse_reduction_all_pct", "snapshot"),
+        "78 (no points left out)",
+    ),
+    Row(
+        f"{E2E_SN}: multiview spectral distance reduction, %",
+        "endtoend",
+        _pair("multiview_distance_reduction_pct", "snapshot"),
+        "60.7",
+        ">= 70",
+    ),
+    Row(
+        f"{E2E_SN}: chlorophyll index R2, corrected / flat white",
+        "endtoend",
+        ("snapshot_chlorophyll_index_r2", "snapshot_chlorophyll_index_r2_flat_white"),
+        NOT_GIVEN,
+        ">= 0.9",
+    ),
+    Row(
+        f"{E2E_SN}: calibration s / capture s / processing s per capture (realistic sim)",
+        "endtoend",
+        ("snapshot_calibration_seconds", "snapshot_capture_seconds", "snapshot_processing_seconds"),
+        NOT_GIVEN,
+        fmt="{:.0f}",
+    ),
     # ---- component benchmarks
-    Row("sim line rendering vs the camera's 60 Hz (782 px x 582 bands), x", "sim", ("sim_line_rate_ratio_to_camera",), untraced="2.3-3.2"),
-    Row("recorder throughput vs 54.6 MB/s line rate / vs the bare MCAP writer, x", "daemon",
-        ("recorder_throughput_ratio_to_line_rate", "recorder_ratio_to_bare_writer"), "", ">= 8 / >= 0.8",
-        untraced="6.7 / 1.06"),
-    Row("lines lost of ~600, full-size real-time sim scan (10 s segment): sim camera / prerendered lines / "
-        "prerendered with --load CPU-bound processes beside it", "daemon",
-        ("lines_lost", "prerendered_lines_lost", "lines_lost_under_load"), "", "0 / 0 / 0", untraced="0"),
-    Row("capture overhead (real-time wall less warm-up, over stage travel), x", "daemon", ("capture_overhead_ratio",), untraced="1.15"),
-    Row("gauge calibration (1.5 mm depth noise): focal length error %, reprojection RMS u, v px", "calibration",
-        ("focal_error_pct_noise1.5mm", "reprojection_rms_u_px_noise1.5mm", "reprojection_rms_v_px_noise1.5mm"),
-        untraced="0.012 % / 0.02, 0.01 px (noise not stated)"),
-    Row("fusion: point error mean mm / leaf area error % (worst whole leaf) / inclination error deg", "fusion",
-        ("point_error_mean_mm", "leaf_area_error_pct", "leaf_inclination_error_deg"), "2.2 mm",
+    Row(
+        "sim line rendering vs the camera's 60 Hz (782 px x 582 bands), x",
+        "sim",
+        ("sim_line_rate_ratio_to_camera",),
+        untraced="2.3-3.2",
+    ),
+    Row(
+        "recorder throughput vs 54.6 MB/s line rate / vs the bare MCAP writer, x",
+        "daemon",
+        ("recorder_throughput_ratio_to_line_rate", "recorder_ratio_to_bare_writer"),
+        "",
+        ">= 8 / >= 0.8",
+        untraced="6.7 / 1.06",
+    ),
+    Row(
+        "lines lost of ~600, full-size real-time sim scan (10 s segment): sim camera / prerendered lines / "
+        "prerendered with --load CPU-bound processes beside it",
+        "daemon",
+        ("lines_lost", "prerendered_lines_lost", "lines_lost_under_load"),
+        "",
+        "0 / 0 / 0",
+        untraced="0",
+    ),
+    Row(
+        "capture overhead (real-time wall less warm-up, over stage travel), x",
+        "daemon",
+        ("capture_overhead_ratio",),
+        untraced="1.15",
+    ),
+    Row(
+        "gauge calibration (1.5 mm depth noise): focal length error %, reprojection RMS u, v px",
+        "calibration",
+        (
+            "focal_error_pct_noise1.5mm",
+            "reprojection_rms_u_px_noise1.5mm",
+            "reprojection_rms_v_px_noise1.5mm",
+        ),
+        untraced="0.012 % / 0.02, 0.01 px (noise not stated)",
+    ),
+    Row(
+        "fusion: point error mean mm / leaf area error % (worst whole leaf) / inclination error deg",
+        "fusion",
+        ("point_error_mean_mm", "leaf_area_error_pct", "leaf_inclination_error_deg"),
+        "2.2 mm",
         ceiling="fused with the sim's true calibration (truth_calibration), leaves >= 99.5 % visible only",
-        untraced="0.24 / 1.5 / 0.03"),
-    Row("fusion of a full 830 MB cube: time / peak memory, vs reading it once, x", "fusion",
-        ("fusion_time_ratio_to_read", "fusion_peak_memory_ratio_to_cube"), "", "<= 1.2 / <= 0.2", untraced="0.95 / 0.12"),
-    Row("registration: end-point error px / SSIM / s per pair", "registration",
-        ("end_point_error_px", "ssim_mean", "seconds_per_pair"), "- / 0.931 / 1.93 s", untraced="0.27 / 0.942 / 0.28"),
-    Row("reference model R2 on held-out rig positions", "correction", ("reference_r2",), "0.962", untraced="0.997 snapshot"),
-    Row("snapshot reflectance RMSE reduction vs flat white, unflagged / all leaf points, %", "correction",
-        ("reflectance_rmse_reduction_pct", "reflectance_rmse_all_leaf_reduction_pct"), "78",
+        untraced="0.24 / 1.5 / 0.03",
+    ),
+    Row(
+        "fusion of a full 830 MB cube: time / peak memory, vs reading it once, x",
+        "fusion",
+        ("fusion_time_ratio_to_read", "fusion_peak_memory_ratio_to_cube"),
+        "",
+        "<= 1.2 / <= 0.2",
+        untraced="0.95 / 0.12",
+    ),
+    Row(
+        "registration: end-point error px / SSIM / s per pair",
+        "registration",
+        ("end_point_error_px", "ssim_mean", "seconds_per_pair"),
+        "- / 0.931 / 1.93 s",
+        untraced="0.27 / 0.942 / 0.28",
+    ),
+    Row(
+        "reference model R2 on held-out rig positions",
+        "correction",
+        ("reference_r2",),
+        "0.962",
+        untraced="0.997 snapshot",
+    ),
+    Row(
+        "snapshot reflectance RMSE reduction vs flat white, unflagged / all leaf points, %",
+        "correction",
+        ("reflectance_rmse_reduction_pct", "reflectance_rmse_all_leaf_reduction_pct"),
+        "78",
         ceiling="clouds built from the sim's true poses (no registration), true leaf masks",
-        untraced="90.6 / -10 (issue 16)"),
-    Row("snapshot multiview: view-to-view spectral distance reduction, %", "correction",
-        ("multiview_distance_reduction_pct",), "60.7", ceiling="clouds built from the sim's true poses", untraced="87.3"),
-    Row("correction of a 911,120-point image, ANN / search, s", "correction",
-        ("ann_seconds_per_image", "search_seconds_per_image"), "144 / 744", untraced="0.51 / 4.2"),
-    Row("pushbroom reflectance RMSE reduction vs flat white, %", "correction_pushbroom",
-        ("pushbroom_reflectance_rmse_reduction_pct",), "78 (001)",
+        untraced="90.6 / -10 (issue 16)",
+    ),
+    Row(
+        "snapshot multiview: view-to-view spectral distance reduction, %",
+        "correction",
+        ("multiview_distance_reduction_pct",),
+        "60.7",
+        ceiling="clouds built from the sim's true poses",
+        untraced="87.3",
+    ),
+    Row(
+        "correction of a 911,120-point image, ANN / search, s",
+        "correction",
+        ("ann_seconds_per_image", "search_seconds_per_image"),
+        "144 / 744",
+        untraced="0.51 / 4.2",
+    ),
+    Row(
+        "pushbroom reflectance RMSE reduction vs flat white, %",
+        "correction_pushbroom",
+        ("pushbroom_reflectance_rmse_reduction_pct",),
+        "78 (001)",
         ceiling="flat white and dark from the sim's noise-free rendering; shipped calibration",
-        untraced="90.9"),
-    Row("pylon camera emulation, real time: free-run rate / configured 60 Hz; lines lost / recorded of 1199 planned "
-        "in a 20 s software-triggered scan; recorder time / bare mcap writer", "emulated",
-        ("pylon_frame_rate_ratio_to_configured", "pylon_lines_lost", "pylon_lines_recorded", "recorder_ratio_to_bare_writer"),
-        "", ">= 0.98 / 0 / 1199 /", fmt="{:.4g}", untraced="0.95 / 6 / - / 1.28 at load ~6"),
-    Row("interrupts: real-time trials with signals over all phases; lamps left on; runaway captures; outcome "
-        "recorded; slowest exit without processing, s", "interrupts",
-        ("interrupt_trials", "lamps_left_on", "runaway_captures", "outcome_recorded_fraction", "exit_seconds_max"),
-        "", ">= 30 / 0 / 0 / 1.0 / <= 2", untraced="36 / 0 / 0 / 1.0 / 1.78 at load 6.8"),
+        untraced="90.9",
+    ),
+    Row(
+        "pylon camera emulation, real time: free-run rate / configured 60 Hz; lines lost / recorded of 1199 planned "
+        "in a 20 s software-triggered scan; recorder time / bare mcap writer",
+        "emulated",
+        (
+            "pylon_frame_rate_ratio_to_configured",
+            "pylon_lines_lost",
+            "pylon_lines_recorded",
+            "recorder_ratio_to_bare_writer",
+        ),
+        "",
+        ">= 0.98 / 0 / 1199 /",
+        fmt="{:.4g}",
+        untraced="0.95 / 6 / - / 1.28 at load ~6",
+    ),
+    Row(
+        "interrupts: real-time trials with signals over all phases; lamps left on; runaway captures; outcome "
+        "recorded; slowest exit without processing, s",
+        "interrupts",
+        (
+            "interrupt_trials",
+            "lamps_left_on",
+            "runaway_captures",
+            "outcome_recorded_fraction",
+            "exit_seconds_max",
+        ),
+        "",
+        ">= 30 / 0 / 0 / 1.0 / <= 2",
+        untraced="36 / 0 / 0 / 1.0 / 1.78 at load 6.8",
+    ),
     # ---- realism ablation (issue 15): each imperfection's effect, uncorrected / corrected
-    Row("realism, all imperfections on (small pushbroom): white-referenced reflectance RMSE, pct points, "
-        "uncorrected / corrected / ideal sim", "realism",
-        ("truth_realism_all_reflectance_rmse_pct_uncorrected", "truth_realism_all_reflectance_rmse_pct_corrected",
-         "truth_realism_ideal_reflectance_rmse_pct_corrected"),
-        ceiling="the true pushbroom calibration; reflectance over an ideal white panel, against the ideal image"),
-    Row("realism, all imperfections on: fused point error median mm, uncorrected / corrected / ideal sim", "realism",
-        ("truth_realism_all_point_error_mm_uncorrected", "truth_realism_all_point_error_mm_corrected",
-         "truth_realism_ideal_point_error_mm_corrected"), ceiling="the true pushbroom calibration"),
-    Row("realism, all imperfections on: plant leaf area error %, uncorrected / corrected / ideal sim", "realism",
-        ("truth_realism_all_leaf_area_error_pct_uncorrected", "truth_realism_all_leaf_area_error_pct_corrected",
-         "truth_realism_ideal_leaf_area_error_pct_corrected"), ceiling="the true pushbroom calibration"),
-    Row("realism: smile + keystone, relative spectral RMSE %, uncorrected / corrected", "realism",
-        ("truth_spectral_rel_rmse_smile_keystone_uncorrected", "truth_spectral_rel_rmse_smile_keystone_corrected"),
-        ceiling="against the ideal line image"),
-    Row("realism, snapshot station, all imperfections on: registration end-point error px, uncorrected "
+    Row(
+        "realism, all imperfections on (small pushbroom): white-referenced reflectance RMSE, pct points, "
+        "uncorrected / corrected / ideal sim",
+        "realism",
+        (
+            "truth_realism_all_reflectance_rmse_pct_uncorrected",
+            "truth_realism_all_reflectance_rmse_pct_corrected",
+            "truth_realism_ideal_reflectance_rmse_pct_corrected",
+        ),
+        ceiling="the true pushbroom calibration; reflectance over an ideal white panel, against the ideal image",
+    ),
+    Row(
+        "realism, all imperfections on: fused point error median mm, uncorrected / corrected / ideal sim",
+        "realism",
+        (
+            "truth_realism_all_point_error_mm_uncorrected",
+            "truth_realism_all_point_error_mm_corrected",
+            "truth_realism_ideal_point_error_mm_corrected",
+        ),
+        ceiling="the true pushbroom calibration",
+    ),
+    Row(
+        "realism, all imperfections on: plant leaf area error %, uncorrected / corrected / ideal sim",
+        "realism",
+        (
+            "truth_realism_all_leaf_area_error_pct_uncorrected",
+            "truth_realism_all_leaf_area_error_pct_corrected",
+            "truth_realism_ideal_leaf_area_error_pct_corrected",
+        ),
+        ceiling="the true pushbroom calibration",
+    ),
+    Row(
+        "realism: smile + keystone, relative spectral RMSE %, uncorrected / corrected",
+        "realism",
+        (
+            "truth_spectral_rel_rmse_smile_keystone_uncorrected",
+            "truth_spectral_rel_rmse_smile_keystone_corrected",
+        ),
+        ceiling="against the ideal line image",
+    ),
+    Row(
+        "realism, snapshot station, all imperfections on: registration end-point error px, uncorrected "
         "(nominal pinholes, surveyed mounting) / corrected (calibrated intrinsics + camera model) / ideal sim "
-        "corrected", "realism",
-        ("truth_realism_snapshot_all_registration_epe_px_uncorrected",
-         "truth_realism_snapshot_all_registration_epe_px_corrected",
-         "truth_realism_snapshot_ideal_registration_epe_px_corrected"),
-        ceiling="4 views, the camera model fitted on the same views"),
-    Row("realism, snapshot station, all imperfections on: light-field-corrected reflectance RMSE, pct points, "
+        "corrected",
+        "realism",
+        (
+            "truth_realism_snapshot_all_registration_epe_px_uncorrected",
+            "truth_realism_snapshot_all_registration_epe_px_corrected",
+            "truth_realism_snapshot_ideal_registration_epe_px_corrected",
+        ),
+        ceiling="4 views, the camera model fitted on the same views",
+    ),
+    Row(
+        "realism, snapshot station, all imperfections on: light-field-corrected reflectance RMSE, pct points, "
         "uncorrected / corrected; flat white uncorrected / corrected (a PTFE board at 100 mm, the leaves at "
         "190-260 mm, nearer the lamp and facing it: its ~33 is not cross-checked against the end-to-end "
-        "benchmark's ~10)", "realism",
-        ("truth_realism_snapshot_all_reflectance_rmse_lightfield_pct_uncorrected",
-         "truth_realism_snapshot_all_reflectance_rmse_lightfield_pct_corrected",
-         "truth_realism_snapshot_all_reflectance_rmse_flat_white_pct_uncorrected",
-         "truth_realism_snapshot_all_reflectance_rmse_flat_white_pct_corrected"),
-        ceiling="against the sim's leaf albedo; small reference model: 5 rig positions, <= 40 epochs"),
-    Row("realism: 20-frame ToF averaging gain / sqrt(20), independent / correlated (rho 0.5) noise", "realism",
-        ("tof_20_frame_averaging_gain_rho_0_ratio_to_sqrt20", "tof_20_frame_averaging_gain_rho_0.5_ratio_to_sqrt20")),
+        "benchmark's ~10)",
+        "realism",
+        (
+            "truth_realism_snapshot_all_reflectance_rmse_lightfield_pct_uncorrected",
+            "truth_realism_snapshot_all_reflectance_rmse_lightfield_pct_corrected",
+            "truth_realism_snapshot_all_reflectance_rmse_flat_white_pct_uncorrected",
+            "truth_realism_snapshot_all_reflectance_rmse_flat_white_pct_corrected",
+        ),
+        ceiling="against the sim's leaf albedo; small reference model: 5 rig positions, <= 40 epochs",
+    ),
+    Row(
+        "realism: 20-frame ToF averaging gain / sqrt(20), independent / correlated (rho 0.5) noise",
+        "realism",
+        (
+            "tof_20_frame_averaging_gain_rho_0_ratio_to_sqrt20",
+            "tof_20_frame_averaging_gain_rho_0.5_ratio_to_sqrt20",
+        ),
+    ),
     # ---- lens distortion and lamps from data (issue 15, geometric)
-    Row("pushbroom gauge fit, focal length error %: fitting the lens k1 / a plain pinhole fit",
-        "lens", ("pushbroom_lens_x1_k1_fit_focal_error", "pushbroom_lens_x1_pinhole_fit_focal_error"), "", "<= 0.1 / -"),
-    Row("snapshot intrinsics (calibrate intrinsics, 16 target views): held-out reprojection px; ray map error px "
-        "up to a turn, fitted / nominal pinhole", "lens",
-        ("snapshot_held_out_rms", "snapshot_ray_map_error_up_to_turn", "snapshot_nominal_pinhole_ray_map_error"),
-        "", "<= 0.3 / - / -"),
-    Row("snapshot lamp position from the reference hemispheres' images (4 rig positions), mm: calibrate lamps "
+    Row(
+        "pushbroom gauge fit, focal length error %: fitting the lens k1 / a plain pinhole fit",
+        "lens",
+        ("pushbroom_lens_x1_k1_fit_focal_error", "pushbroom_lens_x1_pinhole_fit_focal_error"),
+        "",
+        "<= 0.1 / -",
+    ),
+    Row(
+        "snapshot intrinsics (calibrate intrinsics, 16 target views): held-out reprojection px; ray map error px "
+        "up to a turn, fitted / nominal pinhole",
+        "lens",
+        (
+            "snapshot_held_out_rms",
+            "snapshot_ray_map_error_up_to_turn",
+            "snapshot_nominal_pinhole_ray_map_error",
+        ),
+        "",
+        "<= 0.3 / - / -",
+    ),
+    Row(
+        "snapshot lamp position from the reference hemispheres' images (4 rig positions), mm: calibrate lamps "
         "(lamp and snapshot pose fitted) / snapshot pose held at the registration model's / tape-measured nominal",
-        "lens", ("lamp_from_data_error", "lamp_registration_pose_error", "lamp_nominal_error"), "", "<= 10 / - / -"),
-    Row("lamp position from the hemispheres with the true snapshot camera, mm", "lens",
-        ("lamp_ceiling_true_camera_error",), "", "", ceiling="the sim's true snapshot camera pose and lens"),
-    Row("web page + Foxglove under load (50 HTTP, 2 Foxglove clients, one slow, real-time capture): lines lost; "
-        "recorder time with / without clients; page latency p95 ms", "web",
-        ("lines_lost", "recorder_ratio_change", "page_latency_p95_ms"), "", "0 / <= 1.1 / <= 200"),
-    Row("SIGKILL mid-scan: lines readable / lines flushed", "faults", ("sigkill_recovery_ratio",), untraced="1.0"),
-    Row("soak: captures with random faults, lines lost / lamps left on", "faults",
-        ("soak_lines_lost", "soak_lamps_left_on"), untraced="0 / 0 over 200 captures"),
-    Row("a night unattended (schedule, disk filled and freed, second daemon, hand captures, truncated "
-        "replay): captures scheduled / completed; failures / explained", "night",
-        ("captures_scheduled", "captures_completed", "failures", "failures_explained"), "", "- / - / - / all"),
-    Row("a night unattended: tracebacks / lamps left on / recorded lines lost / page-status mismatches; "
-        "disk full met, truncated replay marked partial (1 = yes)", "night",
-        ("tracebacks", "lamps_left_on", "lines_lost_recorded", "morning_mismatches", "disk_full_tested",
-         "truncated_replay_partial"), "", "0 / 0 / 0 / 0; 1 / 1"),
-    Row("reprocessing: captures per minute, 1 and 2 workers", "reprocess",
-        ("reprocess_captures_per_min_1_workers", "reprocess_captures_per_min_2_workers"), untraced="58 / 63"),
+        "lens",
+        ("lamp_from_data_error", "lamp_registration_pose_error", "lamp_nominal_error"),
+        "",
+        "<= 10 / - / -",
+    ),
+    Row(
+        "lamp position from the hemispheres with the true snapshot camera, mm",
+        "lens",
+        ("lamp_ceiling_true_camera_error",),
+        "",
+        "",
+        ceiling="the sim's true snapshot camera pose and lens",
+    ),
+    Row(
+        "web page + Foxglove under load (50 HTTP, 2 Foxglove clients, one slow, real-time capture): lines lost; "
+        "recorder time with / without clients; page latency p95 ms",
+        "web",
+        ("lines_lost", "recorder_ratio_change", "page_latency_p95_ms"),
+        "",
+        "0 / <= 1.1 / <= 200",
+    ),
+    Row(
+        "SIGKILL mid-scan: lines readable / lines flushed",
+        "faults",
+        ("sigkill_recovery_ratio",),
+        untraced="1.0",
+    ),
+    Row(
+        "soak: captures with random faults, lines lost / lamps left on",
+        "faults",
+        ("soak_lines_lost", "soak_lamps_left_on"),
+        untraced="0 / 0 over 200 captures",
+    ),
+    Row(
+        "a night unattended (schedule, disk filled and freed, second daemon, hand captures, truncated "
+        "replay): captures scheduled / completed; failures / explained",
+        "night",
+        ("captures_scheduled", "captures_completed", "failures", "failures_explained"),
+        "",
+        "- / - / - / all",
+    ),
+    Row(
+        "a night unattended: tracebacks / lamps left on / recorded lines lost / page-status mismatches; "
+        "disk full met, truncated replay marked partial (1 = yes)",
+        "night",
+        (
+            "tracebacks",
+            "lamps_left_on",
+            "lines_lost_recorded",
+            "morning_mismatches",
+            "disk_full_tested",
+            "truncated_replay_partial",
+        ),
+        "",
+        "0 / 0 / 0 / 0; 1 / 1",
+    ),
+    Row(
+        "reprocessing: captures per minute, 1 and 2 workers",
+        "reprocess",
+        ("reprocess_captures_per_min_1_workers", "reprocess_captures_per_min_2_workers"),
+        untraced="58 / 63",
+    ),
 )
 
 
@@ -217,30 +494,43 @@ def run_label(run: dict) -> str:
     quick = " quick" if run.get("quick") else ""
     dirty = "+" if run.get("dirty") else ""
     # CPU time beside the wall time: a loaded machine stretches the one, not the other
-    times = (f", {run['cpu_seconds']:.0f} s cpu / {run['seconds']:.0f} s wall"
-             if run.get("cpu_seconds") is not None and run.get("seconds") is not None else "")
-    extra = f", {run['load_processes']} load processes beside it" if run.get("load_processes") else ""
-    return (f"{run.get('commit', '?')[:8]}{dirty} {run.get('date_utc', '?')[:16]}Z, load "
-            f"{load[0]:.1f}-{load[1]:.1f}/{run.get('cpus', '?')} cpu{quick}{times}{extra}" if None not in load else
-            f"{run.get('commit', '?')[:8]}{dirty} {run.get('date_utc', '?')[:16]}Z{quick}{times}{extra}")
+    times = (
+        f", {run['cpu_seconds']:.0f} s cpu / {run['seconds']:.0f} s wall"
+        if run.get("cpu_seconds") is not None and run.get("seconds") is not None
+        else ""
+    )
+    extra = (
+        f", {run['load_processes']} load processes beside it" if run.get("load_processes") else ""
+    )
+    return (
+        f"{run.get('commit', '?')[:8]}{dirty} {run.get('date_utc', '?')[:16]}Z, load "
+        f"{load[0]:.1f}-{load[1]:.1f}/{run.get('cpus', '?')} cpu{quick}{times}{extra}"
+        if None not in load
+        else f"{run.get('commit', '?')[:8]}{dirty} {run.get('date_utc', '?')[:16]}Z{quick}{times}{extra}"
+    )
 
 
 def table(results: dict[str, tuple[dict, dict]] | None = None) -> str:
     results = load_results() if results is None else results
-    lines = ["| what | figure | paper | goal | run (commit, date, load) | command |",
-             "|---|---|---|---|---|---|"]
+    lines = [
+        "| what | figure | paper | goal | run (commit, date, load) | command |",
+        "|---|---|---|---|---|---|",
+    ]
     for row in ROWS:
         figs, run = results.get(row.bench, ({}, {}))
         if not any(k in figs for k in row.keys):
-            value = "not in the committed results" + (f" (earlier README, untraced: {row.untraced})"
-                                                       if row.untraced else "")
+            value = "not in the committed results" + (
+                f" (earlier README, untraced: {row.untraced})" if row.untraced else ""
+            )
             where = ""
         else:
             value = " / ".join(_value(row.fmt, figs.get(k)) for k in row.keys)
             family = row.keys[0].split("_")[0]
             where = run_label(run["families"].get(family, {}) if "families" in run else run)
         what = f"**ceiling** ({row.ceiling}): {row.what}" if row.ceiling else row.what
-        lines.append(f"| {what} | {value} | {row.paper} | {row.goal} | {where} | `python -m benchmarks {row.bench}` |")
+        lines.append(
+            f"| {what} | {value} | {row.paper} | {row.goal} | {where} | `python -m benchmarks {row.bench}` |"
+        )
     return "\n".join(lines)
 
 

@@ -39,10 +39,15 @@ def main() -> None:
                 normals[mask] = s.normals_at(p)
                 area = mesh_area(v, t)
                 uo.append(100 * (s.area_mm2 / area - 1))
-                per = fitted_pixel_areas(np.where(mask[..., None], pts, np.nan), mask, normals, FX, FX)
+                per = fitted_pixel_areas(
+                    np.where(mask[..., None], pts, np.nan), mask, normals, FX, FX
+                )
                 pp.append(100 * (per.sum() / area - 1))
-            print(f"{cup:4.0f} {arch:4.0f} {incl:4.0f} | {np.mean(uo):+6.2f} {np.max(np.abs(uo)):5.2f} | "
-                  f"{np.mean(pp):+6.2f} {np.max(np.abs(pp)):5.2f}", flush=True)
+            print(
+                f"{cup:4.0f} {arch:4.0f} {incl:4.0f} | {np.mean(uo):+6.2f} {np.max(np.abs(uo)):5.2f} | "
+                f"{np.mean(pp):+6.2f} {np.max(np.abs(pp)):5.2f}",
+                flush=True,
+            )
 
 
 if __name__ == "__main__":

@@ -40,7 +40,9 @@ from typing import Any
 
 import numpy as np
 
-REF_POSITIONS = list(range(0, 70, 14))  # 5 rig positions: the 70/15/15 split by position needs a few
+REF_POSITIONS = list(
+    range(0, 70, 14)
+)  # 5 rig positions: the 70/15/15 split by position needs a few
 REF_EPOCHS = 40
 LIGHTFIELD_ROWS = ("ideal", "lens_snapshot_rgbd", "lamps", "all")
 
@@ -49,7 +51,11 @@ def reference_model(cfg, spectral_in_depth=None, spectral_intrinsics=None):
     """A small reference model of ``cfg``'s station (see module docstring)."""
     from calibration.reference_model import train_reference_model
     from plantfuse_station.acquisition.reference_capture import capture_snapshot_references
-    from plantfuse_station.acquisition.station import build_station, run_on_station_clock, simulated_reference_rig
+    from plantfuse_station.acquisition.station import (
+        build_station,
+        run_on_station_clock,
+        simulated_reference_rig,
+    )
     from plantfuse_station.geometry import geometry_from_config
 
     geo = geometry_from_config(cfg)
@@ -58,13 +64,19 @@ def reference_model(cfg, spectral_in_depth=None, spectral_intrinsics=None):
 
     async def go():
         async with station.connected():
-            return await capture_snapshot_references(station, geo, rig, REF_POSITIONS,
-                                                     spectral_in_depth=spectral_in_depth,
-                                                     spectral_intrinsics=spectral_intrinsics)
+            return await capture_snapshot_references(
+                station,
+                geo,
+                rig,
+                REF_POSITIONS,
+                spectral_in_depth=spectral_in_depth,
+                spectral_intrinsics=spectral_intrinsics,
+            )
 
     ds, _ = run_on_station_clock(cfg, go())
-    return train_reference_model(ds, station_id=cfg.station_id, max_epochs=REF_EPOCHS, lr=1e-2,
-                                 database_samples=20_000)
+    return train_reference_model(
+        ds, station_id=cfg.station_id, max_epochs=REF_EPOCHS, lr=1e-2, database_samples=20_000
+    )
 
 
 def white_board_dn(cfg) -> np.ndarray:
@@ -75,7 +87,9 @@ def white_board_dn(cfg) -> np.ndarray:
     from drivers.sim.world import SimWorld
 
     world = SimWorld.from_config(cfg)
-    world.set_scene(Scene([SceneObject("white_board", *plane_mesh(-400, -400, 700, 700, 100.0), TEFLON)]))
+    world.set_scene(
+        Scene([SceneObject("white_board", *plane_mesh(-400, -400, 700, 700, 100.0), TEFLON)])
+    )
     cam = SimSnapshotCamera("snapshot_camera", cfg.devices.snapshot_camera, world)
     for lamp in world.lamps.values():
         lamp.switch(True, 0.0)
@@ -83,13 +97,16 @@ def white_board_dn(cfg) -> np.ndarray:
     return np.mean([cam._shoot(5.0 + 0.1 * k, t) for k in range(4)], 0)
 
 
-def flat_white(dn: np.ndarray, white: np.ndarray, dark: np.ndarray, reflectance: np.ndarray, max_dn: int
-               ) -> np.ndarray:
+def flat_white(
+    dn: np.ndarray, white: np.ndarray, dark: np.ndarray, reflectance: np.ndarray, max_dn: int
+) -> np.ndarray:
     """(N, bands) flat-white reflectance: (DN - dark) / (white - dark) x the board's reflectance;
     NaN where the board saturated or gave less than 5 % of the camera's range above dark."""
     signal = np.asarray(white, float) - dark
     ok = (np.asarray(white) < max_dn) & (signal > 0.05 * max_dn)
-    return np.where(ok, (np.asarray(dn, float) - dark) / np.where(ok, signal, 1.0) * reflectance, np.nan)
+    return np.where(
+        ok, (np.asarray(dn, float) - dark) / np.where(ok, signal, 1.0) * reflectance, np.nan
+    )
 
 
 def view_geometry(cfg, corrected: bool, view, snapshot_intrinsics=None, model=None):
@@ -100,14 +117,19 @@ def view_geometry(cfg, corrected: bool, view, snapshot_intrinsics=None, model=No
     geo = geometry_from_config(cfg)
     depth_pose = geo.depth_pose()
     if not corrected:
-        return (cfg.devices.depth.intrinsics.to_intrinsics().undistorted(), depth_pose,
-                cfg.devices.snapshot_camera.intrinsics.to_intrinsics().undistorted(), geo.spectral_pose())
+        return (
+            cfg.devices.depth.intrinsics.to_intrinsics().undistorted(),
+            depth_pose,
+            cfg.devices.snapshot_camera.intrinsics.to_intrinsics().undistorted(),
+            geo.spectral_pose(),
+        )
     spec_in_depth = Pose.from_rotvec(model.rvec, model.tvec_mm).inverse()
     return view.rgbd.intrinsics, depth_pose, snapshot_intrinsics, depth_pose.compose(spec_in_depth)
 
 
-def score_mode(cfg, cap, corrected: bool, white: np.ndarray, snapshot_intrinsics=None, model=None
-               ) -> dict[str, float]:
+def score_mode(
+    cfg, cap, corrected: bool, white: np.ndarray, snapshot_intrinsics=None, model=None
+) -> dict[str, float]:
     """``reflectance_rmse_lightfield_pct`` and ``reflectance_rmse_flat_white_pct`` of one mode."""
     from benchmarks.endtoend_score import _holder, _pixel_truth
     from calibration.reference_data import snapshot_cloud
@@ -129,14 +151,34 @@ def score_mode(cfg, cap, corrected: bool, white: np.ndarray, snapshot_intrinsics
     dark = np.asarray(ref.dark_dn, float)
     errs: dict[str, list[np.ndarray]] = {"lightfield": [], "flat_white": []}
     for k, view in enumerate(cap.views):
-        d_intr, d_pose, s_intr, s_pose = view_geometry(cfg, corrected, view, snapshot_intrinsics, model)
+        d_intr, d_pose, s_intr, s_pose = view_geometry(
+            cfg, corrected, view, snapshot_intrinsics, model
+        )
         z = view.rgbd.depth_mm
         mask = rgbd_plant_mask(view.rgbd.color, z, MaskParams())
-        cloud = snapshot_cloud(z, d_intr, d_pose, view.spectral.cube.astype(np.float32), s_intr, s_pose, mask,
-                               view_id=k, wavelengths_nm=wl)
-        rc, info = correct_cloud(cloud, AnnReference(ref), lamps, float(view.spectral.exposure_ms), dark,
-                                 ref.reference_reflectance, max_dn, CorrectionBounds(), ref.y_max,
-                                 shadow_depth=(z, d_intr, d_pose))
+        cloud = snapshot_cloud(
+            z,
+            d_intr,
+            d_pose,
+            view.spectral.cube.astype(np.float32),
+            s_intr,
+            s_pose,
+            mask,
+            view_id=k,
+            wavelengths_nm=wl,
+        )
+        rc, info = correct_cloud(
+            cloud,
+            AnnReference(ref),
+            lamps,
+            float(view.spectral.exposure_ms),
+            dark,
+            ref.reference_reflectance,
+            max_dn,
+            CorrectionBounds(),
+            ref.y_max,
+            shadow_depth=(z, d_intr, d_pose),
+        )
         rows, cols = cloud.grid_index.T
         rot, off = _holder(cap.world, view.angle_deg)
         leaf, z_true = _pixel_truth(cap.world, rot, off, rows, cols)
@@ -145,8 +187,13 @@ def score_mode(cfg, cap, corrected: bool, white: np.ndarray, snapshot_intrinsics
         px = np.clip(np.rint(uv[:, 0]).astype(int), 0, white.shape[1] - 1)
         py = np.clip(np.rint(uv[:, 1]).astype(int), 0, white.shape[0] - 1)
         flat = flat_white(cloud.spectra, white[py, px], dark, ptfe(wl), max_dn)
-        good = ((leaf >= 0) & (np.abs(z[rows, cols] - z_true) < 3.0) & ~np.any(info["flags"] != 0, 1)
-                & np.all(np.isfinite(refl), 1) & np.all(np.isfinite(flat), 1))
+        good = (
+            (leaf >= 0)
+            & (np.abs(z[rows, cols] - z_true) < 3.0)
+            & ~np.any(info["flags"] != 0, 1)
+            & np.all(np.isfinite(refl), 1)
+            & np.all(np.isfinite(flat), 1)
+        )
         truth = np.stack([true_spec.get(int(i), np.full(len(wl), np.nan)) for i in leaf[good]])
         errs["lightfield"].append(point_rmse(refl[good], truth))
         errs["flat_white"].append(point_rmse(flat[good], truth))
@@ -167,5 +214,7 @@ def mean_or_nan(parts: list[np.ndarray]) -> float:
 def score_row(cfg, cap, snapshot_intrinsics, model) -> dict[str, dict[str, Any]]:
     """Both modes' reflectance scores (see module docstring)."""
     white = white_board_dn(cfg)
-    return {"uncorrected": score_mode(cfg, cap, False, white),
-            "corrected": score_mode(cfg, cap, True, white, snapshot_intrinsics, model)}
+    return {
+        "uncorrected": score_mode(cfg, cap, False, white),
+        "corrected": score_mode(cfg, cap, True, white, snapshot_intrinsics, model),
+    }

@@ -47,12 +47,34 @@ from benchmarks.common import Figure
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / "configs" / "pushbroom.sim.yaml"
 
-LINE_OFF = dict(smile_nm=0.0, keystone_px=0.0, prnu=0.0, dsnu_dn=0.0, dark_current_dn_per_ms=0.0,
-                hot_pixel_fraction=0.0, dead_pixel_fraction=0.0, warmup_k=0.0)
-DEPTH_OFF = dict(temporal_correlation=0.0, amplitude_noise=False, wiggle_mm=0.0, multipath_gain=0.0,
-                 flying_pixel_probability=0.0, disparity_subpixel=0.0, edge_hole_probability=0.0)
-LAMPS_ON = dict(warmup_fraction=0.25, warmup_tau_s=0.4, drift_fraction=0.02, drift_tau_s=150.0, flicker_depth=0.03,
-                mains_hz=50.0, ageing_per_100h=0.005)
+LINE_OFF = dict(
+    smile_nm=0.0,
+    keystone_px=0.0,
+    prnu=0.0,
+    dsnu_dn=0.0,
+    dark_current_dn_per_ms=0.0,
+    hot_pixel_fraction=0.0,
+    dead_pixel_fraction=0.0,
+    warmup_k=0.0,
+)
+DEPTH_OFF = dict(
+    temporal_correlation=0.0,
+    amplitude_noise=False,
+    wiggle_mm=0.0,
+    multipath_gain=0.0,
+    flying_pixel_probability=0.0,
+    disparity_subpixel=0.0,
+    edge_hole_probability=0.0,
+)
+LAMPS_ON = dict(
+    warmup_fraction=0.25,
+    warmup_tau_s=0.4,
+    drift_fraction=0.02,
+    drift_tau_s=150.0,
+    flicker_depth=0.03,
+    mains_hz=50.0,
+    ageing_per_100h=0.005,
+)
 STAGE_ON = dict(backlash_mm=0.03, encoder_mm=0.005)
 
 
@@ -68,26 +90,71 @@ class Row:
 
 ROWS = [
     Row("ideal", correction="-"),
-    Row("smile_keystone", line=dict(smile_nm=1.5, keystone_px=0.5), correction="spectral calibration"),
-    Row("gain_prnu_dead", line=dict(prnu=0.01, dead_pixel_fraction=2e-3), correction="white reference flat field"),
-    Row("dark_dsnu_current_hot", line=dict(dsnu_dn=1.5, dark_current_dn_per_ms=0.2, hot_pixel_fraction=2e-3,
-                                           warmup_k=4.0), correction="the capture's dark lines"),
-    Row("lamp_warmup", lamps=dict(warmup_fraction=0.25, drift_fraction=0.02),
-        correction="warm-up wait 450 s (3 drift time constants; uncorrected: none)"),
-    Row("lamp_flicker", lamps=dict(flicker_depth=0.03), correction="integration of whole flicker periods"),
-    Row("lamp_ageing_1000h", lamps=dict(ageing_per_100h=0.005, hours=1000.0),
-        correction="rescale by the white reference's lamp output change"),
-    Row("stage_backlash", stage=dict(backlash_mm=0.03), correction="approach the scan start from below"),
+    Row(
+        "smile_keystone",
+        line=dict(smile_nm=1.5, keystone_px=0.5),
+        correction="spectral calibration",
+    ),
+    Row(
+        "gain_prnu_dead",
+        line=dict(prnu=0.01, dead_pixel_fraction=2e-3),
+        correction="white reference flat field",
+    ),
+    Row(
+        "dark_dsnu_current_hot",
+        line=dict(dsnu_dn=1.5, dark_current_dn_per_ms=0.2, hot_pixel_fraction=2e-3, warmup_k=4.0),
+        correction="the capture's dark lines",
+    ),
+    Row(
+        "lamp_warmup",
+        lamps=dict(warmup_fraction=0.25, drift_fraction=0.02),
+        correction="warm-up wait 450 s (3 drift time constants; uncorrected: none)",
+    ),
+    Row(
+        "lamp_flicker",
+        lamps=dict(flicker_depth=0.03),
+        correction="integration of whole flicker periods",
+    ),
+    Row(
+        "lamp_ageing_1000h",
+        lamps=dict(ageing_per_100h=0.005, hours=1000.0),
+        correction="rescale by the white reference's lamp output change",
+    ),
+    Row(
+        "stage_backlash",
+        stage=dict(backlash_mm=0.03),
+        correction="approach the scan start from below",
+    ),
     Row("stage_encoder", stage=dict(encoder_mm=0.005)),
     Row("tof_distance_error", depth=dict(wiggle_mm=1.0)),
     Row("tof_multipath", depth=dict(multipath_gain=0.2)),
-    Row("tof_noise_correlated_amplitude_flying", depth=dict(temporal_correlation=0.5, amplitude_noise=True,
-                                                           flying_pixel_probability=0.5)),
-    Row("all", line=dict(smile_nm=1.5, keystone_px=0.5, prnu=0.01, dsnu_dn=1.5, dark_current_dn_per_ms=0.2,
-                         hot_pixel_fraction=2e-5, dead_pixel_fraction=2e-5, warmup_k=4.0),
-        depth=dict(temporal_correlation=0.5, amplitude_noise=True, wiggle_mm=1.0, multipath_gain=0.2,
-                   flying_pixel_probability=0.5),
-        lamps=dict(LAMPS_ON, hours=1000.0), stage=STAGE_ON, correction="all of the above"),
+    Row(
+        "tof_noise_correlated_amplitude_flying",
+        depth=dict(temporal_correlation=0.5, amplitude_noise=True, flying_pixel_probability=0.5),
+    ),
+    Row(
+        "all",
+        line=dict(
+            smile_nm=1.5,
+            keystone_px=0.5,
+            prnu=0.01,
+            dsnu_dn=1.5,
+            dark_current_dn_per_ms=0.2,
+            hot_pixel_fraction=2e-5,
+            dead_pixel_fraction=2e-5,
+            warmup_k=4.0,
+        ),
+        depth=dict(
+            temporal_correlation=0.5,
+            amplitude_noise=True,
+            wiggle_mm=1.0,
+            multipath_gain=0.2,
+            flying_pixel_probability=0.5,
+        ),
+        lamps=dict(LAMPS_ON, hours=1000.0),
+        stage=STAGE_ON,
+        correction="all of the above",
+    ),
 ]
 
 
@@ -99,21 +166,42 @@ def small_station(row: Row | None):
     d = load_yaml(CONFIG)
     lc = d["devices"]["line_camera"]
     scale = 160 / lc["pixels"]
-    lc.update(pixels=160, bands={"start_nm": 500.0, "stop_nm": 900.0, "count": 401}, frame_rate_hz=40.0,
-              optics={"focal_length_px": lc["optics"]["focal_length_px"] * scale,
-                      "principal_point_px": (lc["optics"]["principal_point_px"] + 0.5) * scale - 0.5})
-    d["devices"]["depth"]["intrinsics"] = {"width": 384, "height": 318, "fx": 273.9, "fy": 273.75, "cx": 192.6,
-                                           "cy": 157.0}
+    lc.update(
+        pixels=160,
+        bands={"start_nm": 500.0, "stop_nm": 900.0, "count": 401},
+        frame_rate_hz=40.0,
+        optics={
+            "focal_length_px": lc["optics"]["focal_length_px"] * scale,
+            "principal_point_px": (lc["optics"]["principal_point_px"] + 0.5) * scale - 0.5,
+        },
+    )
+    d["devices"]["depth"]["intrinsics"] = {
+        "width": 384,
+        "height": 318,
+        "fx": 273.9,
+        "fy": 273.75,
+        "cx": 192.6,
+        "cy": 157.0,
+    }
     d["capture"].update(scan_speed_mm_s=42.0, depth_frames=10)
     sim = d["simulation"]
-    sim["mounting_error"] = {"position_mm": 0.0, "rotation_deg": 0.0, "focal_fraction": 0.0,
-                             "principal_point_px": 0.0, "lamp_position_mm": 0.0}
+    sim["mounting_error"] = {
+        "position_mm": 0.0,
+        "rotation_deg": 0.0,
+        "focal_fraction": 0.0,
+        "principal_point_px": 0.0,
+        "lamp_position_mm": 0.0,
+    }
     if row is None:
         sim["ideal"] = True
         sim.pop("imperfections", None)
     else:
-        sim["imperfections"] = {"line_camera": {**LINE_OFF, **row.line}, "depth": {**DEPTH_OFF, **row.depth},
-                                "lamps": row.lamps, "stage": row.stage}
+        sim["imperfections"] = {
+            "line_camera": {**LINE_OFF, **row.line},
+            "depth": {**DEPTH_OFF, **row.depth},
+            "lamps": row.lamps,
+            "stage": row.stage,
+        }
     return parse_station(d, str(CONFIG))
 
 
@@ -124,11 +212,20 @@ def true_calibration(cfg):
     lc = cfg.devices.line_camera
     truth = station_truth(cfg)
     cam, depth, optics = truth.line_camera_pose, truth.depth_pose, truth.line_camera_optics
-    return PushbroomCalibration(cfg.station_id, optics.focal_length_px, optics.principal_point_px,
-                                cfg.capture.scan_speed_mm_s / lc.frame_rate_hz, cam.inverse().compose(depth),
-                                cam.rotation.T @ np.array([0.0, -1.0, 0.0]), lc.pixels, camera_pose_station=cam,
-                                depth_pose_station=depth, depth_intrinsics=truth.depth_intrinsics, model="truth",
-                                source="sim truth")
+    return PushbroomCalibration(
+        cfg.station_id,
+        optics.focal_length_px,
+        optics.principal_point_px,
+        cfg.capture.scan_speed_mm_s / lc.frame_rate_hz,
+        cam.inverse().compose(depth),
+        cam.rotation.T @ np.array([0.0, -1.0, 0.0]),
+        lc.pixels,
+        camera_pose_station=cam,
+        depth_pose_station=depth,
+        depth_intrinsics=truth.depth_intrinsics,
+        model="truth",
+        source="sim truth",
+    )
 
 
 def _white_frames(cfg, hours: float | None = None) -> tuple[np.ndarray, np.ndarray, float]:
@@ -177,8 +274,10 @@ def _spectral_calibration(cfg, cam):
     wl = cam.wavelengths_nm
     s = cam.sensor
     dark = s.dark_dn(cam.cfg.dark_dn, cam.integration_ms, 0.0)
-    frames = {n: s.response(s.optics(source_image(n, cam.pixels, wl, 0.5 * cam.max_dn))) + dark
-              for n in ("hg_ar", "comb", "flat")}
+    frames = {
+        n: s.response(s.optics(source_image(n, cam.pixels, wl, 0.5 * cam.max_dn))) + dark
+        for n in ("hg_ar", "comb", "flat")
+    }
     return measure({**frames, "dark": dark}, cfg.station_id, wl, "bench_realism")
 
 
@@ -186,7 +285,9 @@ def _spectral_calibration(cfg, cam):
 class Scan:
     inputs: Any  # CaptureInputs
     clean: dict  # the depth sensor's noise-free render at the depth time (truth masks)
-    truth_cube: np.ndarray  # (lines, pixels, bands) ideal image, no sensor, steady lamps (DN at the integration)
+    truth_cube: (
+        np.ndarray
+    )  # (lines, pixels, bands) ideal image, no sensor, steady lamps (DN at the integration)
     integration_ms: float
     cam: Any
     world: Any
@@ -207,7 +308,9 @@ def scan(cfg, corrected: bool, row: Row) -> Scan:
     if row.name in ("lamp_flicker", "all") and corrected:
         cam.integration_ms = 10.0  # whole periods of the 100 Hz flicker
     depth_sensor = SimDepthSensor("depth", cfg.devices.depth, world)
-    run = plan.scan_speed_mm_s ** 2 / (2 * cfg.devices.stage.accel_mm_s2) + plan.scan_speed_mm_s * 0.05
+    run = (
+        plan.scan_speed_mm_s**2 / (2 * cfg.devices.stage.accel_mm_s2) + plan.scan_speed_mm_s * 0.05
+    )
     pre = plan.scan_start_mm - run
     # the previous capture's return left the stage at the scan start, arriving from above
     t = stage.move_abs(0.0, pre + 5.0)
@@ -223,11 +326,16 @@ def scan(cfg, corrected: bool, row: Row) -> Scan:
     if row.name in ("lamp_warmup", "all"):
         warmup = 3 * float(row.lamps.get("drift_tau_s", 150.0)) if corrected else 0.0
     t += warmup
-    frames = np.stack([depth_sensor._frame(t + k / 30.0)["depth"] for k in range(plan.depth_frames)])
+    frames = np.stack(
+        [depth_sensor._frame(t + k / 30.0)["depth"] for k in range(plan.depth_frames)]
+    )
     valid = np.isfinite(frames)
     count = valid.sum(0)
-    depth = np.where(count >= max(1, plan.depth_frames // 2), np.where(valid, frames, 0).sum(0) / np.maximum(count, 1),
-                     np.nan).astype(np.float32)
+    depth = np.where(
+        count >= max(1, plan.depth_frames // 2),
+        np.where(valid, frames, 0).sum(0) / np.maximum(count, 1),
+        np.nan,
+    ).astype(np.float32)
     clean = world.depth_render(depth_sensor.pose, depth_sensor.intrinsics, t)
     depth_position = stage.reported(t)
     t0 = t + plan.depth_frames / 30.0 + 0.1
@@ -244,33 +352,50 @@ def scan(cfg, corrected: bool, row: Row) -> Scan:
         ideal, _ = cam.render_line(float(tm))
         truth.append(ideal / max(lamp0.output(tm - half, tm + half), 1e-9))
         noisy = cam.sensor.response(cam.sensor.optics(ideal))
-        lines.append(sensor_dn(noisy, cam._noise, cam.dark_level(tm), cam.cfg.read_noise_dn, cam.max_dn)[0])
+        lines.append(
+            sensor_dn(noisy, cam._noise, cam.dark_level(tm), cam.cfg.read_noise_dn, cam.max_dn)[0]
+        )
         positions.append(stage.reported(tm))
     t_end = t_mid[-1] + 1.0
     for lamp in world.lamps.values():
         lamp.switch(False, t_end)
-    dark = np.mean([cam._produce(t_end + 0.3 + k * period)[0] for k in range(32)], 0).astype(np.float32)
-    inputs = CaptureInputs(capture_id=f"realism-{row.name}", station=cfg, calibration=StationCalibration(true_calibration(cfg).to_dict(), "sim truth"),
-                           family="pushbroom", plant_id="realism",
-                           depth=DepthFrame(depth, depth_sensor.intrinsics, int(t * 1e9), 1,
-                                            frames_averaged=plan.depth_frames),
-                           depth_stage_position_mm=depth_position, cube=np.stack(lines),
-                           wavelengths_nm=cam.wavelengths_nm, line_positions_mm=np.asarray(positions),
-                           line_indices=np.arange(len(lines)))
+    dark = np.mean([cam._produce(t_end + 0.3 + k * period)[0] for k in range(32)], 0).astype(
+        np.float32
+    )
+    inputs = CaptureInputs(
+        capture_id=f"realism-{row.name}",
+        station=cfg,
+        calibration=StationCalibration(true_calibration(cfg).to_dict(), "sim truth"),
+        family="pushbroom",
+        plant_id="realism",
+        depth=DepthFrame(
+            depth, depth_sensor.intrinsics, int(t * 1e9), 1, frames_averaged=plan.depth_frames
+        ),
+        depth_stage_position_mm=depth_position,
+        cube=np.stack(lines),
+        wavelengths_nm=cam.wavelengths_nm,
+        line_positions_mm=np.asarray(positions),
+        line_indices=np.arange(len(lines)),
+    )
     if corrected:
         inputs.dark_frame, inputs.dark_lines = dark, 32
     return Scan(inputs, clean, np.stack(truth).astype(np.float32), cam.integration_ms, cam, world)
 
 
-def process_and_score(cfg, row: Row, corrected: bool, work: Path, white_rate_ideal: np.ndarray) -> dict[str, float]:
+def process_and_score(
+    cfg, row: Row, corrected: bool, work: Path, white_rate_ideal: np.ndarray
+) -> dict[str, float]:
     from calibration.white import measure_white
     from plantfuse_station.stages.pipeline import run_pipeline
     from processing.fusion import sample_cube
 
     s = scan(cfg, corrected, row)
     inputs = s.inputs
-    extra: dict[str, Any] = {"export_cube": False, "spectral_calibration": work / "none.json",
-                             "white_reference": work / "none.npz"}
+    extra: dict[str, Any] = {
+        "export_cube": False,
+        "spectral_calibration": work / "none.json",
+        "white_reference": work / "none.npz",
+    }
     rescale = 1.0
     if corrected:
         from calibration.provenance import make_provenance
@@ -280,13 +405,17 @@ def process_and_score(cfg, row: Row, corrected: bool, work: Path, white_rate_ide
         extra["spectral_calibration"] = Path(spectral.save(work / f"{row.name}.spectral.json"))
         white, wdark, t_w = _white_frames(cfg)
         rate, gain, dead, _ = measure_white(white, wdark, t_w)
-        ref = WhiteReference(cfg.station_id, rate, gain, dead, t_w, 0.99, make_provenance("bench", "{}", "bench"))
+        ref = WhiteReference(
+            cfg.station_id, rate, gain, dead, t_w, 0.99, make_provenance("bench", "{}", "bench")
+        )
         extra["white_reference"] = Path(ref.save(work / f"{row.name}.white.npz"))
         if row.lamps.get("hours"):
             then, then_dark, _ = _white_frames(cfg, hours=0.0)
             rescale = float(np.median((white - wdark) / np.maximum(then - then_dark, 1e-6)))
     inputs.options = dataclasses.replace(inputs.options, **extra)
-    products = run_pipeline(inputs, work / f"{row.name}-{'c' if corrected else 'u'}", ["fusion", "traits"])
+    products = run_pipeline(
+        inputs, work / f"{row.name}-{'c' if corrected else 'u'}", ["fusion", "traits"]
+    )
     if products.errors:
         raise RuntimeError(f"{row.name}: {products.errors}")
     clouds = products.data.clouds
@@ -294,13 +423,16 @@ def process_and_score(cfg, row: Row, corrected: bool, work: Path, white_rate_ide
     cloud = clouds[0]
     r, c = cloud.grid_index.T
     plant = s.clean["plant_mask"][r, c]
-    true_pts = s.clean["point_platform"][r, c] - np.array([0.0, s.world.stage.carriage(inputs.depth.timestamp_ns / 1e9),
-                                                           0.0])
+    true_pts = s.clean["point_platform"][r, c] - np.array(
+        [0.0, s.world.stage.carriage(inputs.depth.timestamp_ns / 1e9), 0.0]
+    )
     err = np.linalg.norm(cloud.points_mm - true_pts, axis=1)[plant]
     # white-referenced reflectance of the fused spectra and of the ideal image at the same (u, v)
     signal = np.asarray(cloud.spectra, float)
     if not cloud.dark_frame_subtracted:  # the old processing: a per-band dark measured once
-        signal = signal - np.median(s.cam.sensor.dark_dn(s.cam.cfg.dark_dn, s.integration_ms, 0.0), axis=0)
+        signal = signal - np.median(
+            s.cam.sensor.dark_dn(s.cam.cfg.dark_dn, s.integration_ms, 0.0), axis=0
+        )
     u, v = cloud.attributes["u"].astype(float), cloud.attributes["v"].astype(float)
     vi = np.clip(np.rint(v).astype(int), 0, white_rate_ideal.shape[0] - 1)
     est = signal / s.integration_ms / rescale / white_rate_ideal[vi]
@@ -308,8 +440,11 @@ def process_and_score(cfg, row: Row, corrected: bool, work: Path, white_rate_ide
     rmse = float(100 * np.sqrt(np.nanmean((est[plant] - want[plant]) ** 2)))
     true_area = sum(leaf["area_cm2"] for leaf in s.world.scene.leaf_truth())
     area = float(products.metrics.get("plant_area_cm2", 0.0))
-    return {"point_error_mm": float(np.median(err)), "leaf_area_error_pct": 100 * abs(area / true_area - 1),
-            "reflectance_rmse_pct": rmse}
+    return {
+        "point_error_mm": float(np.median(err)),
+        "leaf_area_error_pct": 100 * abs(area / true_area - 1),
+        "reflectance_rmse_pct": rmse,
+    }
 
 
 def run(quick: bool = False, smoke: bool = False) -> tuple[list[Figure], dict[str, Any]]:

@@ -37,11 +37,23 @@ CONFIG = ROOT / "configs" / "snapshot.sim.yaml"
 VIEWS = (0.0, 90.0, 180.0, 270.0)
 MAX_PIXELS = 4000  # plant pixels scored per view (a fixed random subset)
 
-DEPTH_OFF = dict(temporal_correlation=0.0, amplitude_noise=False, wiggle_mm=0.0, multipath_gain=0.0,
-                 flying_pixel_probability=0.0, disparity_subpixel=0.0, edge_hole_probability=0.0)
+DEPTH_OFF = dict(
+    temporal_correlation=0.0,
+    amplitude_noise=False,
+    wiggle_mm=0.0,
+    multipath_gain=0.0,
+    flying_pixel_probability=0.0,
+    disparity_subpixel=0.0,
+    edge_hole_probability=0.0,
+)
 LAMPS_OFF = dict(warmup_fraction=0.0, drift_fraction=0.0, flicker_depth=0.0, ageing_per_100h=0.0)
-NO_MOUNTING = {"position_mm": 0.0, "rotation_deg": 0.0, "focal_fraction": 0.0, "principal_point_px": 0.0,
-               "lamp_position_mm": 0.0}
+NO_MOUNTING = {
+    "position_mm": 0.0,
+    "rotation_deg": 0.0,
+    "focal_fraction": 0.0,
+    "principal_point_px": 0.0,
+    "lamp_position_mm": 0.0,
+}
 
 
 @dataclass(frozen=True)
@@ -54,18 +66,34 @@ class SnapRow:
     correction: str = "-"
 
 
-DEFAULT_LAMPS = dict(warmup_fraction=0.25, warmup_tau_s=0.4, drift_fraction=0.02, drift_tau_s=150.0,
-                     flicker_depth=0.03, mains_hz=50.0, ageing_per_100h=0.005)
+DEFAULT_LAMPS = dict(
+    warmup_fraction=0.25,
+    warmup_tau_s=0.4,
+    drift_fraction=0.02,
+    drift_tau_s=150.0,
+    flicker_depth=0.03,
+    mains_hz=50.0,
+    ageing_per_100h=0.005,
+)
 CORRECTED = "calibrated intrinsics + registration camera model"
 SNAP_ROWS = [
     SnapRow("ideal"),
     SnapRow("lens_snapshot_rgbd", lens=True, correction=CORRECTED),
-    SnapRow("rgbd_disparity_noise_edge_holes", depth=dict(disparity_subpixel=1 / 16, edge_hole_probability=0.6),
-            correction=CORRECTED),
+    SnapRow(
+        "rgbd_disparity_noise_edge_holes",
+        depth=dict(disparity_subpixel=1 / 16, edge_hole_probability=0.6),
+        correction=CORRECTED,
+    ),
     SnapRow("mounting_errors", mounting=True, correction=CORRECTED),
     SnapRow("lamps", lamps=DEFAULT_LAMPS, correction=CORRECTED),
-    SnapRow("all", lens=True, depth=dict(disparity_subpixel=1 / 16, edge_hole_probability=0.6), mounting=True,
-            lamps=DEFAULT_LAMPS, correction=CORRECTED),
+    SnapRow(
+        "all",
+        lens=True,
+        depth=dict(disparity_subpixel=1 / 16, edge_hole_probability=0.6),
+        mounting=True,
+        lamps=DEFAULT_LAMPS,
+        correction=CORRECTED,
+    ),
 ]
 
 
@@ -79,8 +107,11 @@ def snapshot_station(row: SnapRow):
         sim["ideal"] = True
         sim.pop("imperfections", None)
     else:
-        sim["imperfections"] = {"depth": {**DEPTH_OFF, **row.depth}, "lamps": {**LAMPS_OFF, **row.lamps},
-                                "lens": {"depth": row.lens, "snapshot": row.lens, "line_camera": False}}
+        sim["imperfections"] = {
+            "depth": {**DEPTH_OFF, **row.depth},
+            "lamps": {**LAMPS_OFF, **row.lamps},
+            "lens": {"depth": row.lens, "snapshot": row.lens, "line_camera": False},
+        }
         if not row.mounting:
             sim["mounting_error"] = NO_MOUNTING
     return parse_station(d, str(CONFIG))
@@ -116,21 +147,31 @@ def capture(cfg, angles=VIEWS) -> Capture:
         z = np.stack([f["depth"] for f in frames])
         ok = np.isfinite(z)
         count = ok.sum(0)
-        avg = np.where(count >= max(1, n // 2), np.where(ok, z, 0).sum(0) / np.maximum(count, 1), np.nan)
+        avg = np.where(
+            count >= max(1, n // 2), np.where(ok, z, 0).sum(0) / np.maximum(count, 1), np.nan
+        )
         t += n / 30.0
         integration = float(cfg.devices.snapshot_camera.integration_ms)
         cube = cam._shoot(t + integration / 2000.0, integration)
         t += integration / 1000.0 + 0.1
-        views.append(SnapshotView(float(angle), DepthFrame(avg.astype(np.float32), depth.intrinsics, 0,
-                                                           color=frames[0]["color"]),
-                                  SnapshotFrame(cube, cam.wavelengths_nm, cam.intrinsics, 0, integration)))
+        views.append(
+            SnapshotView(
+                float(angle),
+                DepthFrame(avg.astype(np.float32), depth.intrinsics, 0, color=frames[0]["color"]),
+                SnapshotFrame(cube, cam.wavelengths_nm, cam.intrinsics, 0, integration),
+            )
+        )
     return Capture(world, views)
 
 
 def calibrated_snapshot_intrinsics(cfg):
     """The snapshot camera's intrinsics as ``plantfuse calibrate intrinsics`` measures them."""
     from calibration.intrinsics import TargetSpec, calibrate_intrinsics
-    from plantfuse_station.acquisition.station import build_station, run_on_station_clock, simulated_target_holder
+    from plantfuse_station.acquisition.station import (
+        build_station,
+        run_on_station_clock,
+        simulated_target_holder,
+    )
     from plantfuse_station.acquisition.target_capture import capture_target_views
 
     station = build_station(cfg)
@@ -170,8 +211,14 @@ def map_uncorrected(cfg, rows: np.ndarray, cols: np.ndarray, depth_mm: np.ndarra
     return intr_s.project(p)
 
 
-def map_corrected(rgbd_intrinsics, snapshot_intrinsics, model, rows: np.ndarray, cols: np.ndarray,
-                  depth_mm: np.ndarray) -> np.ndarray:
+def map_corrected(
+    rgbd_intrinsics,
+    snapshot_intrinsics,
+    model,
+    rows: np.ndarray,
+    cols: np.ndarray,
+    depth_mm: np.ndarray,
+) -> np.ndarray:
     """(N, 2) raw snapshot (col, row) of raw RGB-D pixels: undistorted with the sensor's reported
     intrinsics, through the camera model's pose, distorted with the calibrated snapshot lens."""
     from drivers.geometry import Pose
@@ -182,7 +229,9 @@ def map_corrected(rgbd_intrinsics, snapshot_intrinsics, model, rows: np.ndarray,
     return cam.project(Pose.from_rotvec(model.rvec, model.tvec_mm).apply(x))
 
 
-def plant_pixels(world, view, angle_deg: float, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+def plant_pixels(
+    world, view, angle_deg: float, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
     """(rows, cols) of up to :data:`MAX_PIXELS` RGB-D pixels on a leaf, measured depth within 3 mm of
     the true hit's (the end-to-end scorer's choice of plant pixels)."""
     from benchmarks.endtoend_score import _holder, _pixel_truth
@@ -209,8 +258,13 @@ def score_row(cfg, cap: Capture, snapshot_intrinsics, model) -> dict[str, float]
         rows, cols = plant_pixels(cap.world, view, view.angle_deg, rng)
         z = view.rgbd.depth_mm[rows, cols].astype(float)
         rot, off = _holder(cap.world, view.angle_deg)
-        for mode, uv in (("uncorrected", map_uncorrected(cfg, rows, cols, z)),
-                         ("corrected", map_corrected(view.rgbd.intrinsics, snapshot_intrinsics, model, rows, cols, z))):
+        for mode, uv in (
+            ("uncorrected", map_uncorrected(cfg, rows, cols, z)),
+            (
+                "corrected",
+                map_corrected(view.rgbd.intrinsics, snapshot_intrinsics, model, rows, cols, z),
+            ),
+        ):
             errs[mode] += _end_point_errors(cap.world, rot, off, rows, cols, uv)
     return {mode: epe_summary(e) for mode, e in errs.items()}
 
@@ -253,12 +307,17 @@ def run(quick: bool = False, smoke: bool = False) -> tuple[list, dict[str, Any]]
         cap = capture(cfg)
         intr, model = corrected_model(cfg, cap.views)
         epe = score_row(cfg, cap, intr, model)
-        entry: dict[str, Any] = {"correction": row.correction,
-                                 **{m: {"registration_epe_px": v} for m, v in epe.items()}}
+        entry: dict[str, Any] = {
+            "correction": row.correction,
+            **{m: {"registration_epe_px": v} for m, v in epe.items()},
+        }
         if row.name in realism_lightfield.LIGHTFIELD_ROWS:
             for mode, scores in realism_lightfield.score_row(cfg, cap, intr, model).items():
                 entry[mode].update(scores)
         table[row.name] = entry
         figures += row_figures(row.name, entry)
-        print(f"  snapshot {row.name}: {json.dumps(entry)} ({time.perf_counter() - t0:.0f} s)", flush=True)
+        print(
+            f"  snapshot {row.name}: {json.dumps(entry)} ({time.perf_counter() - t0:.0f} s)",
+            flush=True,
+        )
     return figures, table

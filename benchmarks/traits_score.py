@@ -51,13 +51,27 @@ def agreement(measured: np.ndarray, true: np.ndarray) -> dict[str, float]:
     m, t = m[ok], t[ok]
     if not len(m):
         nan = float("nan")
-        return {"bias": nan, "sd": nan, "loa_low": nan, "loa_high": nan, "rmse": nan, "r2": nan, "n": 0.0}
+        return {
+            "bias": nan,
+            "sd": nan,
+            "loa_low": nan,
+            "loa_high": nan,
+            "rmse": nan,
+            "r2": nan,
+            "n": 0.0,
+        }
     d = m - t
     sd = float(np.std(d, ddof=1)) if len(d) > 1 else float("nan")
     ss_tot = float(np.sum((t - t.mean()) ** 2))
-    return {"bias": float(d.mean()), "sd": sd, "loa_low": float(d.mean() - 1.96 * sd),
-            "loa_high": float(d.mean() + 1.96 * sd), "rmse": float(np.sqrt(np.mean(d ** 2))),
-            "r2": float(1.0 - np.sum(d ** 2) / ss_tot) if ss_tot > 0 else float("nan"), "n": float(len(d))}
+    return {
+        "bias": float(d.mean()),
+        "sd": sd,
+        "loa_low": float(d.mean() - 1.96 * sd),
+        "loa_high": float(d.mean() + 1.96 * sd),
+        "rmse": float(np.sqrt(np.mean(d**2))),
+        "r2": float(1.0 - np.sum(d**2) / ss_tot) if ss_tot > 0 else float("nan"),
+        "n": float(len(d)),
+    }
 
 
 def _found_leaves(products: Path) -> list[dict]:
@@ -66,28 +80,46 @@ def _found_leaves(products: Path) -> list[dict]:
     return json.loads((products / "traits.json").read_text())["leaves"]
 
 
-def score_capture(family: str, station_yaml: Path, plant_id: str, mcap: Path, products: Path) -> PlantScore:
+def score_capture(
+    family: str, station_yaml: Path, plant_id: str, mcap: Path, products: Path
+) -> PlantScore:
     found = _found_leaves(products)
     if family == "pushbroom":
         from plantfuse_station.recordings.replay import load_capture
 
         inputs = load_capture(mcap)
-        truth = truth_for(station_yaml, plant_id, np.array([0.0, -float(inputs.depth_stage_position_mm), 0.0]))
+        truth = truth_for(
+            station_yaml, plant_id, np.array([0.0, -float(inputs.depth_stage_position_mm), 0.0])
+        )
         true_leaves = truth.leaves()
-        visible = truth.visible_fraction(truth.world.truth.depth_pose, truth.world.truth.depth_intrinsics)
+        visible = truth.visible_fraction(
+            truth.world.truth.depth_pose, truth.world.truth.depth_intrinsics
+        )
     else:
         truth = truth_for(station_yaml, plant_id, np.zeros(3))  # holder frame = platform at angle 0
         true_leaves = truth.leaves()
         visible = {t["leaf_id"]: float("nan") for t in true_leaves}
     rows = []
     for t, f in match_leaves(true_leaves, found):
-        rows.append({"leaf_id": t["leaf_id"], "area_true_cm2": float(t["area_cm2"]),
-                     "inclination_true_deg": float(t["inclination_deg"]),
-                     "visible_fraction": float(visible.get(t["leaf_id"], float("nan"))),
-                     "area_cm2": None if f is None else float(f["area_cm2"]),
-                     "inclination_deg": None if f is None else float(f["inclination_deg"])})
-    return PlantScore(family, plant_id, rows, float(sum(t["area_cm2"] for t in true_leaves)),
-                      float(sum(float(f["area_cm2"]) for f in found)), len(true_leaves), len(found))
+        rows.append(
+            {
+                "leaf_id": t["leaf_id"],
+                "area_true_cm2": float(t["area_cm2"]),
+                "inclination_true_deg": float(t["inclination_deg"]),
+                "visible_fraction": float(visible.get(t["leaf_id"], float("nan"))),
+                "area_cm2": None if f is None else float(f["area_cm2"]),
+                "inclination_deg": None if f is None else float(f["inclination_deg"]),
+            }
+        )
+    return PlantScore(
+        family,
+        plant_id,
+        rows,
+        float(sum(t["area_cm2"] for t in true_leaves)),
+        float(sum(float(f["area_cm2"]) for f in found)),
+        len(true_leaves),
+        len(found),
+    )
 
 
 def _area_error_pct(leaf: dict) -> float:
@@ -99,57 +131,114 @@ def _area_error_pct(leaf: dict) -> float:
 def family_figures(family: str, plants: list[PlantScore]) -> dict[str, float]:
     leaves = [leaf for p in plants for leaf in p.leaves]
     matched = [leaf for leaf in leaves if leaf["area_cm2"] is not None]
-    out: dict[str, float] = {f"{family}_plants": float(len(plants)), f"{family}_leaves_true": float(len(leaves)),
-                             f"{family}_leaves_matched": float(len(matched))}
-    la = agreement(np.array([leaf["area_cm2"] for leaf in matched]), np.array([leaf["area_true_cm2"] for leaf in matched]))
+    out: dict[str, float] = {
+        f"{family}_plants": float(len(plants)),
+        f"{family}_leaves_true": float(len(leaves)),
+        f"{family}_leaves_matched": float(len(matched)),
+    }
+    la = agreement(
+        np.array([leaf["area_cm2"] for leaf in matched]),
+        np.array([leaf["area_true_cm2"] for leaf in matched]),
+    )
     for k, v in la.items():
         out[f"{family}_leaf_area_{k}{'' if k in ('r2', 'n') else '_cm2'}"] = v
-    out[f"{family}_leaf_area_error_pct"] = float(np.mean([_area_error_pct(leaf) for leaf in leaves])) if leaves else float("nan")
-    incl = [abs(leaf["inclination_deg"] - leaf["inclination_true_deg"]) for leaf in matched
-            if leaf["inclination_deg"] is not None and np.isfinite(leaf["inclination_deg"])]
+    out[f"{family}_leaf_area_error_pct"] = (
+        float(np.mean([_area_error_pct(leaf) for leaf in leaves])) if leaves else float("nan")
+    )
+    incl = [
+        abs(leaf["inclination_deg"] - leaf["inclination_true_deg"])
+        for leaf in matched
+        if leaf["inclination_deg"] is not None and np.isfinite(leaf["inclination_deg"])
+    ]
     out[f"{family}_leaf_inclination_error_deg"] = float(np.mean(incl)) if incl else float("nan")
-    ia = agreement(np.array([leaf["inclination_deg"] for leaf in matched], float),
-                   np.array([leaf["inclination_true_deg"] for leaf in matched]))
+    ia = agreement(
+        np.array([leaf["inclination_deg"] for leaf in matched], float),
+        np.array([leaf["inclination_true_deg"] for leaf in matched]),
+    )
     out[f"{family}_leaf_inclination_bias_deg"] = ia["bias"]
-    out[f"{family}_leaf_inclination_loa_low_deg"], out[f"{family}_leaf_inclination_loa_high_deg"] = ia["loa_low"], ia["loa_high"]
+    (
+        out[f"{family}_leaf_inclination_loa_low_deg"],
+        out[f"{family}_leaf_inclination_loa_high_deg"],
+    ) = ia["loa_low"], ia["loa_high"]
     true_area = np.array([p.true_area_cm2 for p in plants])
     area = np.array([p.area_cm2 for p in plants])
     err_pct = 100.0 * (area - true_area) / true_area
     pa = agreement(area, true_area)
-    out.update({f"{family}_plant_area_error_pct_p95": float(np.percentile(np.abs(err_pct), 95)),
-                f"{family}_plant_area_error_pct_mean": float(np.mean(np.abs(err_pct))),
-                f"{family}_plant_area_bias_pct": float(np.mean(err_pct)),
-                f"{family}_plant_area_loa_low_pct": float(np.mean(err_pct) - 1.96 * np.std(err_pct, ddof=1))
-                if len(plants) > 1 else float("nan"),
-                f"{family}_plant_area_loa_high_pct": float(np.mean(err_pct) + 1.96 * np.std(err_pct, ddof=1))
-                if len(plants) > 1 else float("nan"),
-                f"{family}_plant_area_r2": pa["r2"], f"{family}_plant_area_rmse_cm2": pa["rmse"],
-                f"{family}_leaf_count_correct_fraction": float(np.mean([p.count == p.true_count for p in plants])),
-                f"{family}_leaf_count_error_mean": float(np.mean([p.count - p.true_count for p in plants]))})
+    out.update(
+        {
+            f"{family}_plant_area_error_pct_p95": float(np.percentile(np.abs(err_pct), 95)),
+            f"{family}_plant_area_error_pct_mean": float(np.mean(np.abs(err_pct))),
+            f"{family}_plant_area_bias_pct": float(np.mean(err_pct)),
+            f"{family}_plant_area_loa_low_pct": float(
+                np.mean(err_pct) - 1.96 * np.std(err_pct, ddof=1)
+            )
+            if len(plants) > 1
+            else float("nan"),
+            f"{family}_plant_area_loa_high_pct": float(
+                np.mean(err_pct) + 1.96 * np.std(err_pct, ddof=1)
+            )
+            if len(plants) > 1
+            else float("nan"),
+            f"{family}_plant_area_r2": pa["r2"],
+            f"{family}_plant_area_rmse_cm2": pa["rmse"],
+            f"{family}_leaf_count_correct_fraction": float(
+                np.mean([p.count == p.true_count for p in plants])
+            ),
+            f"{family}_leaf_count_error_mean": float(
+                np.mean([p.count - p.true_count for p in plants])
+            ),
+        }
+    )
     if family == "pushbroom":
         must = [leaf for leaf in leaves if leaf["visible_fraction"] >= FOUND_VISIBLE]
         whole = [leaf for leaf in leaves if leaf["visible_fraction"] >= VISIBLE_WHOLE]
-        out["pushbroom_leaves_found_fraction"] = (float(np.mean([leaf["area_cm2"] is not None for leaf in must]))
-                                                  if must else float("nan"))
-        out["pushbroom_leaf_area_visible_error_pct"] = (float(np.mean([_area_error_pct(leaf) for leaf in whole]))
-                                                        if whole else float("nan"))
+        out["pushbroom_leaves_found_fraction"] = (
+            float(np.mean([leaf["area_cm2"] is not None for leaf in must]))
+            if must
+            else float("nan")
+        )
+        out["pushbroom_leaf_area_visible_error_pct"] = (
+            float(np.mean([_area_error_pct(leaf) for leaf in whole])) if whole else float("nan")
+        )
         out["pushbroom_leaves_whole_visible"] = float(len(whole))
     else:
-        out["snapshot_leaves_found_fraction"] = float(len(matched) / len(leaves)) if leaves else float("nan")
+        out["snapshot_leaves_found_fraction"] = (
+            float(len(matched) / len(leaves)) if leaves else float("nan")
+        )
     return out
 
 
 def pooled_figures(scored: dict[str, list[PlantScore]]) -> dict[str, float]:
     """Figures over both families' matched leaves."""
-    matched = [leaf for plants in scored.values() for p in plants for leaf in p.leaves if leaf["area_cm2"] is not None]
-    la = agreement(np.array([leaf["area_cm2"] for leaf in matched]), np.array([leaf["area_true_cm2"] for leaf in matched]))
-    incl = [abs(leaf["inclination_deg"] - leaf["inclination_true_deg"]) for leaf in matched
-            if leaf["inclination_deg"] is not None and np.isfinite(leaf["inclination_deg"])]
-    return {"leaf_area_r2": la["r2"], "leaf_inclination_error_deg": float(np.mean(incl)) if incl else float("nan")}
+    matched = [
+        leaf
+        for plants in scored.values()
+        for p in plants
+        for leaf in p.leaves
+        if leaf["area_cm2"] is not None
+    ]
+    la = agreement(
+        np.array([leaf["area_cm2"] for leaf in matched]),
+        np.array([leaf["area_true_cm2"] for leaf in matched]),
+    )
+    incl = [
+        abs(leaf["inclination_deg"] - leaf["inclination_true_deg"])
+        for leaf in matched
+        if leaf["inclination_deg"] is not None and np.isfinite(leaf["inclination_deg"])
+    ]
+    return {
+        "leaf_area_r2": la["r2"],
+        "leaf_inclination_error_deg": float(np.mean(incl)) if incl else float("nan"),
+    }
 
 
 def _pairs(plants: list[PlantScore]) -> tuple[np.ndarray, np.ndarray]:
-    m = [(leaf["area_cm2"], leaf["area_true_cm2"]) for p in plants for leaf in p.leaves if leaf["area_cm2"] is not None]
+    m = [
+        (leaf["area_cm2"], leaf["area_true_cm2"])
+        for p in plants
+        for leaf in p.leaves
+        if leaf["area_cm2"] is not None
+    ]
     a = np.array(m, float).reshape(-1, 2)
     return a[:, 0], a[:, 1]
 
@@ -161,19 +250,26 @@ def bland_altman_png(scored: dict[str, list[PlantScore]], path: Path) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, max(1, len(scored)), figsize=(5.5 * max(1, len(scored)), 4.2), squeeze=False)
+    fig, axes = plt.subplots(
+        1, max(1, len(scored)), figsize=(5.5 * max(1, len(scored)), 4.2), squeeze=False
+    )
     for ax, (family, plants) in zip(axes[0], scored.items()):
         m, t = _pairs(plants)
         a = agreement(m, t)
         ax.scatter((m + t) / 2, m - t, s=14, alpha=0.8)
-        for y, style, label in ((a["bias"], "-", f"bias {a['bias']:+.2f}"),
-                                (a["loa_low"], "--", f"-1.96 SD {a['loa_low']:+.2f}"),
-                                (a["loa_high"], "--", f"+1.96 SD {a['loa_high']:+.2f}")):
+        for y, style, label in (
+            (a["bias"], "-", f"bias {a['bias']:+.2f}"),
+            (a["loa_low"], "--", f"-1.96 SD {a['loa_low']:+.2f}"),
+            (a["loa_high"], "--", f"+1.96 SD {a['loa_high']:+.2f}"),
+        ):
             if np.isfinite(y):
                 ax.axhline(y, ls=style, color="k", lw=1, label=label)
         ax.axhline(0, color="0.7", lw=0.8)
-        ax.set(title=f"{family}: leaf area ({len(m)} leaves, {len(plants)} plants)",
-               xlabel="mean of measured and true (cm²)", ylabel="measured - true (cm²)")
+        ax.set(
+            title=f"{family}: leaf area ({len(m)} leaves, {len(plants)} plants)",
+            xlabel="mean of measured and true (cm²)",
+            ylabel="measured - true (cm²)",
+        )
         ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
@@ -194,11 +290,26 @@ def measured_vs_true_png(scored: dict[str, list[PlantScore]], path: Path) -> Pat
         axes[0].scatter(t, m, s=14, alpha=0.8, label=f"{family} (R² {agreement(m, t)['r2']:.3f})")
         pt = np.array([p.true_area_cm2 for p in plants])
         pm = np.array([p.area_cm2 for p in plants])
-        axes[1].scatter(pt, pm, s=22, alpha=0.8, label=f"{family} (R² {agreement(pm, pt)['r2']:.3f})")
+        axes[1].scatter(
+            pt, pm, s=22, alpha=0.8, label=f"{family} (R² {agreement(pm, pt)['r2']:.3f})"
+        )
     for ax, what in zip(axes, ("leaf area", "plant area")):
-        lim = [0, max([1.0] + [float(x) for c in ax.collections for x in np.asarray(c.get_offsets()).ravel()]) * 1.05]
+        lim = [
+            0,
+            max(
+                [1.0]
+                + [float(x) for c in ax.collections for x in np.asarray(c.get_offsets()).ravel()]
+            )
+            * 1.05,
+        ]
         ax.plot(lim, lim, color="k", lw=0.8)
-        ax.set(xlim=lim, ylim=lim, xlabel=f"true {what} (cm²)", ylabel=f"measured {what} (cm²)", title=what)
+        ax.set(
+            xlim=lim,
+            ylim=lim,
+            xlabel=f"true {what} (cm²)",
+            ylabel=f"measured {what} (cm²)",
+            title=what,
+        )
         ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=110)

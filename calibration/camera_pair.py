@@ -46,7 +46,9 @@ from .model import CalibrationError
 
 @dataclass
 class PairFit:
-    rvec: NDArray[np.float64]  # colour camera frame -> snapshot camera frame (OpenCV: x_s = R x_c + t)
+    rvec: NDArray[
+        np.float64
+    ]  # colour camera frame -> snapshot camera frame (OpenCV: x_s = R x_c + t)
     tvec_mm: NDArray[np.float64]
     rms_px: float  # stereoCalibrate's RMS over both cameras' corners of the fitted poses
     transfer_rms_px: float  # colour board pose -> snapshot corners, over the fitted poses
@@ -54,7 +56,9 @@ class PairFit:
     missed: list[int] = field(default_factory=list)  # pairs where either camera missed the board
     held_out_transfer_rms_px: float | None = None
     held_out_poses: list[int] = field(default_factory=list)
-    flipped: list[int] = field(default_factory=list)  # pairs whose snapshot corners were turned 180 deg
+    flipped: list[int] = field(
+        default_factory=list
+    )  # pairs whose snapshot corners were turned 180 deg
     # standard uncertainties: bootstrap over the fitted poses (intrinsics held: their error is not in it)
     uncertainty: dict[str, Any] = field(default_factory=dict)
 
@@ -83,7 +87,9 @@ def _board_pose(obj: NDArray, img: NDArray, k: NDArray) -> tuple[NDArray, NDArra
     return rv.ravel(), tv.ravel()
 
 
-def _relative(board_c: tuple[NDArray, NDArray], board_s: tuple[NDArray, NDArray]) -> tuple[NDArray, NDArray]:
+def _relative(
+    board_c: tuple[NDArray, NDArray], board_s: tuple[NDArray, NDArray]
+) -> tuple[NDArray, NDArray]:
     """Colour -> snapshot pose from the board's pose in each camera."""
     rc, _ = cv2.Rodrigues(board_c[0])
     rs, _ = cv2.Rodrigues(board_s[0])
@@ -96,19 +102,31 @@ def _angle_deg(a: NDArray, b: NDArray) -> float:
     return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
 
 
-def transfer_rms_px(obj: NDArray, colour_px: NDArray, snapshot_px: NDArray, k_colour: NDArray, k_snapshot: NDArray,
-                    rvec: NDArray, tvec: NDArray) -> float:
+def transfer_rms_px(
+    obj: NDArray,
+    colour_px: NDArray,
+    snapshot_px: NDArray,
+    k_colour: NDArray,
+    k_snapshot: NDArray,
+    rvec: NDArray,
+    tvec: NDArray,
+) -> float:
     """RMS (px) of the snapshot corners predicted from the colour view alone: the board's pose
     from the colour corners, carried into the snapshot camera through (rvec, tvec)."""
     rv, tv = _board_pose(obj, colour_px, k_colour)
     rb, _ = cv2.Rodrigues(rv)
     r, _ = cv2.Rodrigues(np.asarray(rvec, float))
     pts = (obj @ rb.T + tv) @ r.T + np.asarray(tvec, float)
-    q = pts[:, :2] / pts[:, 2:3] * [k_snapshot[0, 0], k_snapshot[1, 1]] + [k_snapshot[0, 2], k_snapshot[1, 2]]
+    q = pts[:, :2] / pts[:, 2:3] * [k_snapshot[0, 0], k_snapshot[1, 1]] + [
+        k_snapshot[0, 2],
+        k_snapshot[1, 2],
+    ]
     return float(np.sqrt(((q - snapshot_px) ** 2).sum(1).mean()))
 
 
-def _bootstrap(stereo, fit_set: list, rvec: NDArray, centre: NDArray, n: int = 50, seed: int = 0) -> dict[str, Any]:
+def _bootstrap(
+    stereo, fit_set: list, rvec: NDArray, centre: NDArray, n: int = 50, seed: int = 0
+) -> dict[str, Any]:
     """Spread of the pose over ``n`` resamplings (with replacement) of the fitted board poses."""
     if len(fit_set) < 4:
         return {}
@@ -121,20 +139,30 @@ def _bootstrap(stereo, fit_set: list, rvec: NDArray, centre: NDArray, n: int = 5
         r = cv2.Rodrigues(rv)[0]
         centres.append(-r.T @ tv)
         turns.append(np.degrees(cv2.Rodrigues(r @ r0.T)[0].ravel()))
-    return {"centre_mm": [float(x) for x in np.std(centres, axis=0)],
-            "rotation_deg": [float(x) for x in np.std(turns, axis=0)],
-            "method": f"bootstrap over the {len(fit_set)} fitted board poses ({n} resamplings); intrinsics held"}
+    return {
+        "centre_mm": [float(x) for x in np.std(centres, axis=0)],
+        "rotation_deg": [float(x) for x in np.std(turns, axis=0)],
+        "method": f"bootstrap over the {len(fit_set)} fitted board poses ({n} resamplings); intrinsics held",
+    }
 
 
-def fit_camera_pair(colour_images: list[NDArray], snapshot_images: list[NDArray], target: TargetSpec,
-                    colour: PinholeIntrinsics, snapshot: PinholeIntrinsics, nominal_rotation: NDArray,
-                    held_out: int = 0) -> PairFit:
+def fit_camera_pair(
+    colour_images: list[NDArray],
+    snapshot_images: list[NDArray],
+    target: TargetSpec,
+    colour: PinholeIntrinsics,
+    snapshot: PinholeIntrinsics,
+    nominal_rotation: NDArray,
+    held_out: int = 0,
+) -> PairFit:
     """The colour -> snapshot pose from image pairs of the target (8-bit grey, one pair per board
     pose; see the module docstring). ``colour``/``snapshot``: each camera's intrinsics with its
     lens distortion; ``nominal_rotation`` (3 x 3): the tape-measured colour -> snapshot rotation,
     only to choose the corner order."""
     if len(colour_images) != len(snapshot_images):
-        raise CalibrationError(f"{len(colour_images)} colour images but {len(snapshot_images)} snapshot images")
+        raise CalibrationError(
+            f"{len(colour_images)} colour images but {len(snapshot_images)} snapshot images"
+        )
     obj = target.object_points().astype(np.float64)
     kc, ks = colour.matrix(), snapshot.matrix()
     found: list[tuple[int, NDArray, NDArray]] = []
@@ -154,24 +182,45 @@ def fit_camera_pair(colour_images: list[NDArray], snapshot_images: list[NDArray]
             flipped.append(k)
         found.append((k, pc, ps))
     if len(found) - held_out < 3:
-        raise CalibrationError(f"the target was found by both cameras in {len(found)} of {len(colour_images)} poses "
-                               f"({held_out} held out); at least 3 fitted poses are needed: hold the whole board "
-                               f"in the snapshot camera's view ({target.pattern[0]} x {target.pattern[1]} inner corners)")
+        raise CalibrationError(
+            f"the target was found by both cameras in {len(found)} of {len(colour_images)} poses "
+            f"({held_out} held out); at least 3 fitted poses are needed: hold the whole board "
+            f"in the snapshot camera's view ({target.pattern[0]} x {target.pattern[1]} inner corners)"
+        )
     fit_set, test_set = split_held_out(found, held_out)
     crit = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 200, 1e-12)
     zero = np.zeros(5)
 
     def stereo(poses: list) -> tuple[float, NDArray, NDArray]:
         rms, *_, r, t, _, _ = cv2.stereoCalibrate(
-            [obj.astype(np.float32)] * len(poses), [c.astype(np.float32).reshape(-1, 1, 2) for _, c, _ in poses],
-            [s.astype(np.float32).reshape(-1, 1, 2) for _, _, s in poses], kc, zero, ks, zero,
-            (colour.width, colour.height), flags=cv2.CALIB_FIX_INTRINSIC, criteria=crit)
-        return float(rms), np.asarray(cv2.Rodrigues(r)[0], np.float64).ravel(), np.asarray(t, float).ravel()
+            [obj.astype(np.float32)] * len(poses),
+            [c.astype(np.float32).reshape(-1, 1, 2) for _, c, _ in poses],
+            [s.astype(np.float32).reshape(-1, 1, 2) for _, _, s in poses],
+            kc,
+            zero,
+            ks,
+            zero,
+            (colour.width, colour.height),
+            flags=cv2.CALIB_FIX_INTRINSIC,
+            criteria=crit,
+        )
+        return (
+            float(rms),
+            np.asarray(cv2.Rodrigues(r)[0], np.float64).ravel(),
+            np.asarray(t, float).ravel(),
+        )
 
     rms, rvec, tvec = stereo(fit_set)
     transfer = [transfer_rms_px(obj, c, s, kc, ks, rvec, tvec) for _, c, s in fit_set]
-    out = PairFit(rvec, tvec, float(rms), float(np.sqrt(np.mean(np.square(transfer)))),
-                  [k for k, _, _ in fit_set], missed, flipped=flipped)
+    out = PairFit(
+        rvec,
+        tvec,
+        float(rms),
+        float(np.sqrt(np.mean(np.square(transfer)))),
+        [k for k, _, _ in fit_set],
+        missed,
+        flipped=flipped,
+    )
     out.uncertainty = _bootstrap(stereo, fit_set, rvec, out.centre_mm)
     if test_set:
         errs = [transfer_rms_px(obj, c, s, kc, ks, rvec, tvec) for _, c, s in test_set]

@@ -47,8 +47,19 @@ from .gauge import Gauge
 from .model import CalibrationError
 
 # the 8 orientations of the square lattice: (i, j) = T @ (a, b)
-D4 = [np.array(m, int) for m in ([[1, 0], [0, 1]], [[0, -1], [1, 0]], [[-1, 0], [0, -1]], [[0, 1], [-1, 0]],
-                                 [[1, 0], [0, -1]], [[-1, 0], [0, 1]], [[0, 1], [1, 0]], [[0, -1], [-1, 0]])]
+D4 = [
+    np.array(m, int)
+    for m in (
+        [[1, 0], [0, 1]],
+        [[0, -1], [1, 0]],
+        [[-1, 0], [0, -1]],
+        [[0, 1], [-1, 0]],
+        [[1, 0], [0, -1]],
+        [[-1, 0], [0, 1]],
+        [[0, 1], [1, 0]],
+        [[0, -1], [-1, 0]],
+    )
+]
 
 
 @dataclass
@@ -94,7 +105,9 @@ def normalise(image: np.ndarray) -> np.ndarray:
     return np.clip(out, -0.5, 1.5).astype(np.float32)
 
 
-def contrast_image(cube: np.ndarray, bands: int = 12, chunk_lines: int = 128) -> tuple[np.ndarray, np.ndarray]:
+def contrast_image(
+    cube: np.ndarray, bands: int = 12, chunk_lines: int = 128
+) -> tuple[np.ndarray, np.ndarray]:
     """A high-contrast 2-D image (lines, pixels) of a cube ``(lines, pixels, bands)``: the mean
     of the ``bands`` bands with the largest spatial standard deviation (chessboard contrast),
     estimated on every 8th line. Streams the cube in chunks of lines, so a memmap is never read
@@ -106,21 +119,26 @@ def contrast_image(cube: np.ndarray, bands: int = 12, chunk_lines: int = 128) ->
     sample = np.asarray(cube[::step, ::4], np.float32)  # ~64 lines, every 4th pixel
     sd = sample.reshape(-1, sample.shape[-1]).std(0)
     order = np.argsort(sd)[::-1]
-    idx = np.sort(order[:min(bands, cube.shape[2])])
+    idx = np.sort(order[: min(bands, cube.shape[2])])
     out = np.empty(cube.shape[:2], np.float32)
     for s in range(0, n_lines, chunk_lines):
-        out[s:s + chunk_lines] = np.asarray(cube[s:s + chunk_lines][:, :, idx], np.float32).mean(-1)
+        out[s : s + chunk_lines] = np.asarray(
+            cube[s : s + chunk_lines][:, :, idx], np.float32
+        ).mean(-1)
     return out, idx
 
 
 # ------------------------------------------------------------------------------ candidates
-def saddle_candidates(img: np.ndarray, sigma: float = 1.2, rel_threshold: float = 0.08,
-                      min_distance: float = 0.0) -> np.ndarray:
+def saddle_candidates(
+    img: np.ndarray, sigma: float = 1.2, rel_threshold: float = 0.08, min_distance: float = 0.0
+) -> np.ndarray:
     """(n, 2) integer (row, col) of saddle maxima of ``-det(H)`` of the smoothed image."""
     s = ndimage.gaussian_filter(img.astype(np.float64), sigma)
     iyy = ndimage.gaussian_filter1d(ndimage.gaussian_filter1d(s, 1.0, axis=0, order=2), 1.0, axis=1)
     ixx = ndimage.gaussian_filter1d(ndimage.gaussian_filter1d(s, 1.0, axis=1, order=2), 1.0, axis=0)
-    ixy = ndimage.gaussian_filter1d(ndimage.gaussian_filter1d(s, 1.0, axis=0, order=1), 1.0, axis=1, order=1)
+    ixy = ndimage.gaussian_filter1d(
+        ndimage.gaussian_filter1d(s, 1.0, axis=0, order=1), 1.0, axis=1, order=1
+    )
     resp = ixy * ixy - ixx * iyy
     size = max(3, int(round(max(3 * sigma, min_distance))) | 1)
     peak = (resp == ndimage.maximum_filter(resp, size=size)) & (resp > 0)
@@ -130,15 +148,21 @@ def saddle_candidates(img: np.ndarray, sigma: float = 1.2, rel_threshold: float 
     thr = rel_threshold * np.percentile(vals, 99.5)
     rc = np.argwhere(peak & (resp > thr))
     border = 3
-    keep = ((rc[:, 0] >= border) & (rc[:, 0] < img.shape[0] - border)
-            & (rc[:, 1] >= border) & (rc[:, 1] < img.shape[1] - border))
+    keep = (
+        (rc[:, 0] >= border)
+        & (rc[:, 0] < img.shape[0] - border)
+        & (rc[:, 1] >= border)
+        & (rc[:, 1] < img.shape[1] - border)
+    )
     return rc[keep]
 
 
 def lattice_vectors(rc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The two lattice vectors (row, col) from the dominant nearest-neighbour displacements."""
     if len(rc) < 9:
-        raise CalibrationError(f"only {len(rc)} chessboard corner candidates found; need at least 9")
+        raise CalibrationError(
+            f"only {len(rc)} chessboard corner candidates found; need at least 9"
+        )
     tree = cKDTree(rc)
     _, nn = tree.query(rc, k=5)
     d = (rc[nn[:, 1:]] - rc[:, None, :]).reshape(-1, 2).astype(float)
@@ -211,12 +235,16 @@ def row_aspect(image: np.ndarray, lo: float = 0.3, hi: float = 3.0) -> float:
     img = normalise(image)
     rc0 = saddle_candidates(img, sigma=1.0, min_distance=3).astype(float)
     if len(rc0) < 9:
-        raise CalibrationError(f"only {len(rc0)} chessboard corner candidates found; need at least 9")
+        raise CalibrationError(
+            f"only {len(rc0)} chessboard corner candidates found; need at least 9"
+        )
     trials = [(s, *_squareness(rc0 * [s, 1.0])) for s in np.geomspace(lo, hi, 29)]
     finite = [t for t in trials if np.isfinite(t[1])]
     if not finite:
-        raise CalibrationError("corner candidates do not form a 2-D lattice at any line spacing between "
-                               f"{lo} and {hi} times the pixel footprint")
+        raise CalibrationError(
+            "corner candidates do not form a 2-D lattice at any line spacing between "
+            f"{lo} and {hi} times the pixel footprint"
+        )
     square = [t for t in finite if t[1] < 0.15] or [min(finite, key=lambda t: t[1])]
     s = max(square, key=lambda t: (t[3], -t[1]))[0]
     # g1 is the more row-like vector: stretching rows by s * (|g2| / |g1|) squares it
@@ -228,8 +256,9 @@ def row_aspect(image: np.ndarray, lo: float = 0.3, hi: float = 3.0) -> float:
     return float(s)
 
 
-def stretch(image: np.ndarray, row_factor: float, keep: tuple[float, float] = (0.7, 1.4)
-            ) -> tuple[np.ndarray, tuple[float, float]]:
+def stretch(
+    image: np.ndarray, row_factor: float, keep: tuple[float, float] = (0.7, 1.4)
+) -> tuple[np.ndarray, tuple[float, float]]:
     """``image`` resampled (bicubic, never shrunk) so that rows are ``row_factor`` times as far
     apart as columns; returns the image and the (row, col) scale from input to output pixels.
     Within ``keep`` the image is returned as it is: the lattice search and the sub-pixel windows
@@ -244,12 +273,14 @@ def stretch(image: np.ndarray, row_factor: float, keep: tuple[float, float] = (0
 
 
 def _bilinear(img: np.ndarray, rc: np.ndarray) -> np.ndarray:
-    return ndimage.map_coordinates(img, [rc[..., 0].ravel(), rc[..., 1].ravel()], order=1,
-                                   mode="nearest").reshape(rc.shape[:-1])
+    return ndimage.map_coordinates(
+        img, [rc[..., 0].ravel(), rc[..., 1].ravel()], order=1, mode="nearest"
+    ).reshape(rc.shape[:-1])
 
 
-def x_junction(img_s: np.ndarray, rc: np.ndarray, g1: np.ndarray, g2: np.ndarray, contrast: float
-               ) -> tuple[np.ndarray, np.ndarray]:
+def x_junction(
+    img_s: np.ndarray, rc: np.ndarray, g1: np.ndarray, g2: np.ndarray, contrast: float
+) -> tuple[np.ndarray, np.ndarray]:
     """(is_x, polarity): opposite quadrants (sampled 0.3 of a step along the diagonals) must
     agree, bright against dark, by at least 40 % of the corner's own range (a board-edge
     T-junction has one bright and one dark quadrant against two of a third shade: rejected);
@@ -269,12 +300,21 @@ def subpixel(img: np.ndarray, rc: np.ndarray, half_window: int) -> np.ndarray:
     """OpenCV ``cornerSubPix`` refinement of (row, col) corners."""
     pts = np.ascontiguousarray(rc[:, ::-1], np.float32).reshape(-1, 1, 2)
     crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 100, 1e-4)
-    out = cv2.cornerSubPix(np.ascontiguousarray(img, np.float32), pts, (half_window, half_window), (-1, -1), crit)
+    out = cv2.cornerSubPix(
+        np.ascontiguousarray(img, np.float32), pts, (half_window, half_window), (-1, -1), crit
+    )
     return out.reshape(-1, 2)[:, ::-1].astype(float)
 
 
-def link(rc: np.ndarray, polarity: np.ndarray, g1: np.ndarray, g2: np.ndarray, tol: float = 0.3,
-         heights: np.ndarray | None = None, max_step_mm: float = 15.0) -> tuple[np.ndarray, np.ndarray]:
+def link(
+    rc: np.ndarray,
+    polarity: np.ndarray,
+    g1: np.ndarray,
+    g2: np.ndarray,
+    tol: float = 0.3,
+    heights: np.ndarray | None = None,
+    max_step_mm: float = 15.0,
+) -> tuple[np.ndarray, np.ndarray]:
     """Index corners by breadth-first search over lattice steps (mutual nearest within ``tol``
     of a step, opposite polarity; with ``heights`` (e.g. depth at each corner, mm) no step
     between corners more than ``max_step_mm`` apart, so the planes stay apart). Returns local
@@ -333,8 +373,13 @@ def link(rc: np.ndarray, polarity: np.ndarray, g1: np.ndarray, g2: np.ndarray, t
     return ab, comp
 
 
-def find_lattice(image: np.ndarray, min_spacing_px: float = 16.0, depth_mm: np.ndarray | None = None,
-                 two_pass: bool = True, agree_px: float = 0.1) -> Lattice:
+def find_lattice(
+    image: np.ndarray,
+    min_spacing_px: float = 16.0,
+    depth_mm: np.ndarray | None = None,
+    two_pass: bool = True,
+    agree_px: float = 0.1,
+) -> Lattice:
     """Saddle corners of a chessboard image (any band combination; NaN allowed), linked into
     lattice components, refined to sub-pixel accuracy (coordinates in the input image). With
     ``depth_mm`` (registered to the image) corners at different depths are not linked."""
@@ -350,10 +395,10 @@ def find_lattice(image: np.ndarray, min_spacing_px: float = 16.0, depth_mm: np.n
         margin = 2.0 * max(np.linalg.norm(g1), np.linalg.norm(g2))
         lo_rc = np.maximum(np.floor(rc0[latticed].min(0) - margin), 0).astype(int)
         hi_rc = np.minimum(np.ceil(rc0[latticed].max(0) + margin) + 1, img.shape).astype(int)
-        img = img[lo_rc[0]:hi_rc[0], lo_rc[1]:hi_rc[1]]
+        img = img[lo_rc[0] : hi_rc[0], lo_rc[1] : hi_rc[1]]
         origin = lo_rc.astype(float)
         if depth_mm is not None:
-            depth_mm = depth_mm[lo_rc[0]:hi_rc[0], lo_rc[1]:hi_rc[1]]
+            depth_mm = depth_mm[lo_rc[0] : hi_rc[0], lo_rc[1] : hi_rc[1]]
     scale = 1
     if spacing < min_spacing_px:
         scale = int(np.ceil(min_spacing_px / spacing))
@@ -372,11 +417,15 @@ def find_lattice(image: np.ndarray, min_spacing_px: float = 16.0, depth_mm: np.n
     # window (a third of a square), then a larger, smoother one that is kept only where it
     # agrees with the first (an occluding edge inside the large window pulls it away)
     s_px = spacing * scale
-    refined = subpixel(ndimage.gaussian_filter(img, max(0.5, 0.08 * s_px)), rc, max(2, int(round(s_px / 3))))
+    refined = subpixel(
+        ndimage.gaussian_filter(img, max(0.5, 0.08 * s_px)), rc, max(2, int(round(s_px / 3)))
+    )
     stay = np.linalg.norm(refined - rc, axis=1) < 0.25 * s_px
     rc, pol = refined[stay], pol[stay]
     if two_pass:
-        wide = subpixel(ndimage.gaussian_filter(img, 0.12 * s_px), rc, max(2, int(round(0.42 * s_px))))
+        wide = subpixel(
+            ndimage.gaussian_filter(img, 0.12 * s_px), rc, max(2, int(round(0.42 * s_px)))
+        )
         agree = np.linalg.norm(wide - rc, axis=1) < agree_px * scale
         rc = np.where(agree[:, None], wide, rc)
     if scale > 1:
@@ -391,7 +440,9 @@ def _median_depth(depth_mm: np.ndarray, rc: np.ndarray, r: int = 1) -> np.ndarra
     h, w = depth_mm.shape
     out = np.full(len(rc), np.nan)
     for k, (row, col) in enumerate(np.round(rc).astype(int)):
-        patch = depth_mm[max(0, row - r):min(h, row + r + 1), max(0, col - r):min(w, col + r + 1)]
+        patch = depth_mm[
+            max(0, row - r) : min(h, row + r + 1), max(0, col - r) : min(w, col + r + 1)
+        ]
         if np.isfinite(patch).any():
             out[k] = np.nanmedian(patch)
     return out
@@ -408,26 +459,29 @@ def _expected_polarity(T: np.ndarray, ij: np.ndarray) -> np.ndarray:
     return np.where(even, along_ab, -along_ab)
 
 
-def _place(gauge: Gauge, T: np.ndarray, ab: np.ndarray, pol: np.ndarray, only_plane: int | None = None
-           ) -> tuple[int, np.ndarray, int]:
+def _place(
+    gauge: Gauge, T: np.ndarray, ab: np.ndarray, pol: np.ndarray, only_plane: int | None = None
+) -> tuple[int, np.ndarray, int]:
     """Best offset of one component under orientation ``T``: (score, offset, runner-up)."""
     m = ab @ T.T
     n = gauge.lower_squares
     lo_i, hi_i = 1 - m[:, 0].max(), n - 1 - m[:, 0].min()
     lo_j, hi_j = 1 - m[:, 1].max(), n - 1 - m[:, 1].min()
-    best = (-10 ** 9, np.zeros(2, int))
+    best = (-(10**9), np.zeros(2, int))
     scores = []
     for i0 in range(lo_i - 1, hi_i + 2):
         for j0 in range(lo_j - 1, hi_j + 2):
             ij = m + (i0, j0)
             plane = gauge.plane_of(ij)
-            good = ((plane >= 0) if only_plane is None else (plane == only_plane)) & (_expected_polarity(T, ij) == pol)
+            good = ((plane >= 0) if only_plane is None else (plane == only_plane)) & (
+                _expected_polarity(T, ij) == pol
+            )
             s = int(good.sum() - 2 * (~good).sum())
             scores.append(s)
             if s > best[0]:
                 best = (s, np.array([i0, j0]))
     scores.sort()
-    runner = scores[-2] if len(scores) > 1 else -10 ** 9
+    runner = scores[-2] if len(scores) > 1 else -(10**9)
     return best[0], best[1], runner
 
 
@@ -469,17 +523,24 @@ def lattice_travel(lat: Lattice, positions_mm: np.ndarray) -> np.ndarray:
     comps = [c for c in np.unique(lat.component) if c >= 0 and (lat.component == c).sum() >= 3]
     sel = np.isin(lat.component, comps) & np.isfinite(p)
     if sel.sum() < 3 + len(comps):
-        raise CalibrationError(f"only {int(sel.sum())} linked corners: too few to measure the stage travel "
-                               "per gauge square")
+        raise CalibrationError(
+            f"only {int(sel.sum())} linked corners: too few to measure the stage travel "
+            "per gauge square"
+        )
     onehot = (lat.component[sel][:, None] == np.array(comps)[None, :]).astype(float)
     a = np.column_stack([lat.ab[sel].astype(float), onehot])
     coef, *_ = np.linalg.lstsq(a, p[sel], rcond=None)
     return coef[:2]
 
 
-def identify(lat: Lattice, gauge: Gauge, travel_per_step: np.ndarray | None = None,
-             proper: bool | None = None, min_component: int = 6, travel_tolerance: float = 0.15
-             ) -> list[GaugeCorners]:
+def identify(
+    lat: Lattice,
+    gauge: Gauge,
+    travel_per_step: np.ndarray | None = None,
+    proper: bool | None = None,
+    min_component: int = 6,
+    travel_tolerance: float = 0.15,
+) -> list[GaugeCorners]:
     """Place the lattice components in the gauge.
 
     ``travel_per_step``: the stage travel (mm) per unit lattice step a and b
@@ -498,8 +559,9 @@ def identify(lat: Lattice, gauge: Gauge, travel_per_step: np.ndarray | None = No
     comps = [c for c in np.unique(lat.component) if c >= 0]
     comps = [c for c in comps if (lat.component == c).sum() >= min_component]
     if not comps:
-        raise CalibrationError("no chessboard lattice component of at least "
-                               f"{min_component} corners was found")
+        raise CalibrationError(
+            f"no chessboard lattice component of at least {min_component} corners was found"
+        )
     results = []
     G = np.column_stack([lat.g1, lat.g2])  # (row, col) of a unit step in a and b
     for T in D4:
@@ -511,7 +573,9 @@ def identify(lat: Lattice, gauge: Gauge, travel_per_step: np.ndarray | None = No
         notes: list[str] = []
         total = 0.0
         for c in comps:
-            score, placed = _place_component(lat, gauge, T, lat.component == c, min_component, notes)
+            score, placed = _place_component(
+                lat, gauge, T, lat.component == c, min_component, notes
+            )
             # the orientation is judged by how well every component fits, placed or not
             total += max(score, 0)
             if placed is not None:
@@ -520,8 +584,17 @@ def identify(lat: Lattice, gauge: Gauge, travel_per_step: np.ndarray | None = No
                 planes.append(placed[2])
         if not rcs:
             continue
-        results.append(GaugeCorners(np.concatenate(rcs), np.concatenate(ijs), np.concatenate(planes), T,
-                                    float(total), lat.spacing_px, notes))
+        results.append(
+            GaugeCorners(
+                np.concatenate(rcs),
+                np.concatenate(ijs),
+                np.concatenate(planes),
+                T,
+                float(total),
+                lat.spacing_px,
+                notes,
+            )
+        )
     if not results:
         raise _no_orientation(gauge, travel_per_step)
     results.sort(key=lambda r: -r.score)
@@ -532,8 +605,14 @@ def identify(lat: Lattice, gauge: Gauge, travel_per_step: np.ndarray | None = No
     return best
 
 
-def _orientation_allowed(T: np.ndarray, G: np.ndarray, gauge: Gauge, travel_per_step: np.ndarray | None,
-                         travel_tolerance: float, proper: bool | None) -> bool:
+def _orientation_allowed(
+    T: np.ndarray,
+    G: np.ndarray,
+    gauge: Gauge,
+    travel_per_step: np.ndarray | None,
+    travel_tolerance: float,
+    proper: bool | None,
+) -> bool:
     """Whether gauge orientation ``T`` agrees with the stage travel (one gauge square along +y is
     one square of travel, forward) and with the view's handedness, where those are known."""
     # image direction of gauge +x and +y: (a, b) = T^-1 (i, j)
@@ -550,8 +629,9 @@ def _orientation_allowed(T: np.ndarray, G: np.ndarray, gauge: Gauge, travel_per_
     return True
 
 
-def _place_component(lat: Lattice, gauge: Gauge, T: np.ndarray, sel: np.ndarray, min_component: int,
-                     notes: list[str]) -> tuple[float, tuple[np.ndarray, np.ndarray, np.ndarray] | None]:
+def _place_component(
+    lat: Lattice, gauge: Gauge, T: np.ndarray, sel: np.ndarray, min_component: int, notes: list[str]
+) -> tuple[float, tuple[np.ndarray, np.ndarray, np.ndarray] | None]:
     """One lattice component (``sel``) placed in the gauge in orientation ``T``: (its placement
     score, and the image (row, col), gauge (i, j) and plane of its corners that fit, or None when
     it cannot be placed unambiguously). What was trimmed or re-placed is added to ``notes``."""
@@ -564,8 +644,10 @@ def _place_component(lat: Lattice, gauge: Gauge, T: np.ndarray, sel: np.ndarray,
             notes.append(f"component of {sel.sum()} corners could not be placed unambiguously")
             return first_score, None
         keep, score, off = trimmed
-        notes.append(f"component of {sel.sum()} corners placed without its {int((~keep).sum())} outermost "
-                     "corners (linked across the cuboid's edge)")
+        notes.append(
+            f"component of {sel.sum()} corners placed without its {int((~keep).sum())} outermost "
+            "corners (linked across the cuboid's edge)"
+        )
         sel = sel.copy()
         sel[np.flatnonzero(sel)[~keep]] = False
         ab, pol = lat.ab[sel], lat.polarity[sel]
@@ -579,7 +661,9 @@ def _place_component(lat: Lattice, gauge: Gauge, T: np.ndarray, sel: np.ndarray,
             s_p, off_p, run_p = _place(gauge, T, ab[part], pol[part], only_plane=p)
             if s_p > run_p and (off_p != off).any():
                 ij[part] = ab[part] @ T.T + off_p
-                notes.append(f"{part.sum()} corners of plane {p} re-placed by {(off_p - off).tolist()}")
+                notes.append(
+                    f"{part.sum()} corners of plane {p} re-placed by {(off_p - off).tolist()}"
+                )
     plane = gauge.plane_of(ij)
     good = (plane >= 0) & (_expected_polarity(T, ij) == pol)
     return first_score, (lat.rc[sel][good], ij[good], plane[good])
@@ -593,12 +677,16 @@ def _no_orientation(gauge: Gauge, travel_per_step: np.ndarray | None) -> Calibra
             "the chessboard corners could not be matched to the gauge in any orientation whose gauge y "
             f"is the stage travel: one lattice step is {a:.2f} mm and {b:.2f} mm of travel along the two "
             f"lattice directions, and neither is one {gauge.square_mm:g} mm square (is the gauge's square "
-            "size right, and the camera turned less than ~40 deg about the vertical?)")
-    return CalibrationError("the chessboard corners could not be matched to the gauge in any orientation")
+            "size right, and the camera turned less than ~40 deg about the vertical?)"
+        )
+    return CalibrationError(
+        "the chessboard corners could not be matched to the gauge in any orientation"
+    )
 
 
-def _trim_and_place(gauge: Gauge, T: np.ndarray, ab: np.ndarray, pol: np.ndarray, min_left: int = 6
-                    ) -> tuple[np.ndarray, int, np.ndarray] | None:
+def _trim_and_place(
+    gauge: Gauge, T: np.ndarray, ab: np.ndarray, pol: np.ndarray, min_left: int = 6
+) -> tuple[np.ndarray, int, np.ndarray] | None:
     """A component that fits no offset unambiguously, because it was linked across the cuboid's
     edge into a row or column of the other plane (parallax puts one plane's corners a lattice step
     from the other's), placed without its outermost rows or columns: each side, and each pair of
@@ -623,7 +711,7 @@ def _trim_and_place(gauge: Gauge, T: np.ndarray, ab: np.ndarray, pol: np.ndarray
 
 def _dedupe(gc: GaugeCorners) -> None:
     """Two image corners identified as one gauge corner (overlapping components): drop both."""
-    keys = gc.ij[:, 0] * 1000 + gc.ij[:, 1] + 10 ** 6 * gc.plane
+    keys = gc.ij[:, 0] * 1000 + gc.ij[:, 1] + 10**6 * gc.plane
     uniq, counts = np.unique(keys, return_counts=True)
     keep = ~np.isin(keys, uniq[counts > 1])
     if not keep.all():
@@ -632,8 +720,9 @@ def _dedupe(gc: GaugeCorners) -> None:
 
 
 # ------------------------------------------------------------------------------ depth
-def depth_points_at(depth_mm: np.ndarray, intrinsics, rc: np.ndarray, radius_px: float,
-                    min_pixels: int = 8) -> tuple[np.ndarray, np.ndarray]:
+def depth_points_at(
+    depth_mm: np.ndarray, intrinsics, rc: np.ndarray, radius_px: float, min_pixels: int = 8
+) -> tuple[np.ndarray, np.ndarray]:
     """3-D points (n, 3) in the depth sensor frame at sub-pixel image corners ``rc`` (row, col).
 
     Around each corner the surface is a plane, and for a plane the inverse z-depth is linear in
@@ -645,8 +734,8 @@ def depth_points_at(depth_mm: np.ndarray, intrinsics, rc: np.ndarray, radius_px:
     few valid pixels remain."""
     h, w = depth_mm.shape
     r = int(np.ceil(radius_px))
-    dy, dx = np.mgrid[-r:r + 1, -r:r + 1]
-    disk = (dy ** 2 + dx ** 2) <= radius_px ** 2
+    dy, dx = np.mgrid[-r : r + 1, -r : r + 1]
+    disk = (dy**2 + dx**2) <= radius_px**2
     dy, dx = dy[disk], dx[disk]
     out = np.full((len(rc), 3), np.nan)
     ok = np.zeros(len(rc), bool)

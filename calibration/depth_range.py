@@ -77,29 +77,42 @@ def _start(pose: Pose, offset_mm: float, hold_rotation: bool) -> tuple[np.ndarra
     return x, scale
 
 
-def fit_range_offset(src: np.ndarray, dst: np.ndarray, pose0: Pose, hold_rotation: bool = False,
-                     f_scale_mm: float = 1.0) -> RangeFit:
+def fit_range_offset(
+    src: np.ndarray,
+    dst: np.ndarray,
+    pose0: Pose,
+    hold_rotation: bool = False,
+    f_scale_mm: float = 1.0,
+) -> RangeFit:
     """Depth pose and range offset from depth-frame corner points ``src`` and their gauge points
     ``dst`` (station frame at the depth frame's stage position), started from the rigid fit
     ``pose0``; ``hold_rotation`` keeps ``pose0``'s rotation (the axis-aligned model)."""
     src, dst = np.asarray(src, float), np.asarray(dst, float)
     r0 = np.asarray(pose0.rotation, float)
     x0, scale = _start(pose0, 0.0, hold_rotation)
-    res = least_squares(_residuals, x0, args=(src, dst, r0), loss="soft_l1", f_scale=f_scale_mm, x_scale=scale)
+    res = least_squares(
+        _residuals, x0, args=(src, dst, r0), loss="soft_l1", f_scale=f_scale_mm, x_scale=scale
+    )
     jac = res.jac
-    s2 = float((res.fun ** 2).sum() / max(res.fun.size - len(x0), 1))
+    s2 = float((res.fun**2).sum() / max(res.fun.size - len(x0), 1))
     try:
         cov = np.linalg.inv(jac.T @ jac) * s2
         sd = float(np.sqrt(max(cov[-1, -1], 0.0)))
     except np.linalg.LinAlgError:
         sd = float("inf")
     r = res.fun.reshape(-1, 3)
-    return RangeFit(_pose(res.x, r0), float(res.x[-1]), sd, r,
-                    float(np.sqrt((r ** 2).sum(1).mean())))
+    return RangeFit(_pose(res.x, r0), float(res.x[-1]), sd, r, float(np.sqrt((r**2).sum(1).mean())))
 
 
-def bootstrap_range(src: np.ndarray, dst: np.ndarray, fit: RangeFit, clusters: np.ndarray, n: int = 200,
-                    seed: int = 0, hold_rotation: bool = False) -> tuple[list[Pose], np.ndarray]:
+def bootstrap_range(
+    src: np.ndarray,
+    dst: np.ndarray,
+    fit: RangeFit,
+    clusters: np.ndarray,
+    n: int = 200,
+    seed: int = 0,
+    hold_rotation: bool = False,
+) -> tuple[list[Pose], np.ndarray]:
     """Cluster bootstrap of :func:`fit_range_offset`: ``clusters`` (n,) labels neighbouring corners
     (their errors are not independent: a surface's multipath, the depth noise's spatial
     correlation), whole clusters are resampled with replacement and the parameters refitted by one
@@ -115,11 +128,15 @@ def bootstrap_range(src: np.ndarray, dst: np.ndarray, fit: RangeFit, clusters: n
     for k in range(len(x0)):  # central differences at the solution
         h = np.zeros(len(x0))
         h[k] = 1e-4 * scale[k]
-        flat_jac[:, k] = (_residuals(x0 + h, src, dst, r0) - _residuals(x0 - h, src, dst, r0)) / (2 * h[k])
+        flat_jac[:, k] = (_residuals(x0 + h, src, dst, r0) - _residuals(x0 - h, src, dst, r0)) / (
+            2 * h[k]
+        )
     jac = flat_jac.reshape(len(src), 3, len(x0))
     poses, offsets = [], []
     for _ in range(n):
-        w = np.bincount(rng.integers(0, len(labels), len(labels)), minlength=len(labels))[inverse].astype(float)
+        w = np.bincount(rng.integers(0, len(labels), len(labels)), minlength=len(labels))[
+            inverse
+        ].astype(float)
         jw = (jac * w[:, None, None]).reshape(-1, len(x0))
         step = np.linalg.lstsq(flat_jac.T @ jw, -(jw.T @ r.ravel()), rcond=None)[0]
         x = x0 + step

@@ -54,7 +54,9 @@ def check_points(name: str, points: np.ndarray, minimum: int, need_3d: bool = Tr
         raise CalibrationError(f"{name}: expected an (n, 3) array of points, got shape {p.shape}")
     bad = ~np.isfinite(p).all(1)
     if bad.any():
-        raise CalibrationError(f"{name}: point {int(np.flatnonzero(bad)[0])} is not finite ({p[bad][0].tolist()})")
+        raise CalibrationError(
+            f"{name}: point {int(np.flatnonzero(bad)[0])} is not finite ({p[bad][0].tolist()})"
+        )
     if len(p) < minimum:
         raise CalibrationError(f"{name}: {len(p)} points; at least {minimum} are needed")
     c = p - p.mean(0)
@@ -64,26 +66,33 @@ def check_points(name: str, points: np.ndarray, minimum: int, need_3d: bool = Tr
     if need_3d:
         thickness = sv[2] / np.sqrt(len(p))
         if thickness < 1e-3 * sv[0] / np.sqrt(len(p)) or thickness < 0.5:
-            raise CalibrationError(f"{name}: the points are coplanar (out-of-plane spread {thickness:.3g} mm); "
-                                   "at least 3 non-planar points are needed (use both gauge planes)")
+            raise CalibrationError(
+                f"{name}: the points are coplanar (out-of-plane spread {thickness:.3g} mm); "
+                "at least 3 non-planar points are needed (use both gauge planes)"
+            )
     return p
 
 
 def _finite_pairs(name: str, a: np.ndarray) -> np.ndarray:
     a = np.asarray(a, float)
     if not np.isfinite(a).all():
-        raise CalibrationError(f"{name}: entry {int(np.flatnonzero(~np.isfinite(a))[0])} is not finite")
+        raise CalibrationError(
+            f"{name}: entry {int(np.flatnonzero(~np.isfinite(a))[0])} is not finite"
+        )
     return a
 
 
-def _image_correspondences(u: np.ndarray, v: np.ndarray, points: np.ndarray, points_name: str
-                           ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _image_correspondences(
+    u: np.ndarray, v: np.ndarray, points: np.ndarray, points_name: str
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Checked (u, v, points): finite image coordinates, >= 6 usable 3-D points, equal counts."""
     pts = check_points(points_name, points, 6)
     u = _finite_pairs("u", u)
     v = _finite_pairs("v", v)
     if not (len(u) == len(v) == len(pts)):
-        raise CalibrationError(f"{len(u)} u, {len(v)} v and {len(pts)} {points_name}: the counts differ")
+        raise CalibrationError(
+            f"{len(u)} u, {len(v)} v and {len(pts)} {points_name}: the counts differ"
+        )
     return u, v, pts
 
 
@@ -108,8 +117,13 @@ class RigidFit:
     rms_mm: float
 
 
-def fit_rigid(src: np.ndarray, dst: np.ndarray, name: str = "depth corners", huber_mm: float = 1.0,
-              rotation: np.ndarray | None = None) -> RigidFit:
+def fit_rigid(
+    src: np.ndarray,
+    dst: np.ndarray,
+    name: str = "depth corners",
+    huber_mm: float = 1.0,
+    rotation: np.ndarray | None = None,
+) -> RigidFit:
     """Kabsch + iteratively re-weighted refinement; with ``rotation`` given, only the
     translation is fitted (the axis-aligned model)."""
     src = check_points(f"{name} (sensor frame)", src, 3, need_3d=False)
@@ -131,8 +145,11 @@ def fit_rigid(src: np.ndarray, dst: np.ndarray, name: str = "depth corners", hub
     sigma = 1.4826 * np.median(rn) + 1e-9
     inlier = rn < max(4.0 * sigma, 3 * huber_mm)
     if inlier.sum() >= 3 and not inlier.all():
-        pose = kabsch(src[inlier], dst[inlier]) if rotation is None else Pose(
-            rotation, (dst[inlier] - src[inlier] @ rotation.T).mean(0))
+        pose = (
+            kabsch(src[inlier], dst[inlier])
+            if rotation is None
+            else Pose(rotation, (dst[inlier] - src[inlier] @ rotation.T).mean(0))
+        )
         res = dst - pose.apply(src)
     return RigidFit(pose, res, inlier, float(np.sqrt((res[inlier] ** 2).sum(1).mean())))
 
@@ -158,12 +175,16 @@ def stage_position_of_u(u: np.ndarray, line_positions_mm: np.ndarray) -> np.ndar
     if pos.ndim != 1 or len(pos) < 2:
         raise CalibrationError("line_positions_mm: need the recorded position of at least 2 lines")
     if not np.isfinite(pos).all():
-        raise CalibrationError(f"line_positions_mm: entry {int(np.flatnonzero(~np.isfinite(pos))[0])} is not finite")
+        raise CalibrationError(
+            f"line_positions_mm: entry {int(np.flatnonzero(~np.isfinite(pos))[0])} is not finite"
+        )
     d = np.diff(pos)
     if (d > 0).any() and (d < 0).any():
         first = np.sign(d[np.flatnonzero(d)[0]])
-        raise CalibrationError("line_positions_mm: the recorded positions are not monotonic: the stage "
-                               f"reverses at line {int(np.flatnonzero(np.sign(d) == -first)[0]) + 1}")
+        raise CalibrationError(
+            "line_positions_mm: the recorded positions are not monotonic: the stage "
+            f"reverses at line {int(np.flatnonzero(np.sign(d) == -first)[0]) + 1}"
+        )
     if not (d != 0).any():
         raise CalibrationError("line_positions_mm: the stage did not move during the scan")
     return np.interp(u, np.arange(len(pos)), pos)
@@ -180,8 +201,9 @@ def u_of_stage_position(p: np.ndarray, line_positions_mm: np.ndarray) -> np.ndar
     return np.interp(p, pos[keep], idx[keep], left=np.nan, right=np.nan)
 
 
-def _project(params: np.ndarray, g: np.ndarray, rot_fixed: np.ndarray | None, k1: bool = False
-             ) -> tuple[np.ndarray, np.ndarray]:
+def _project(
+    params: np.ndarray, g: np.ndarray, rot_fixed: np.ndarray | None, k1: bool = False
+) -> tuple[np.ndarray, np.ndarray]:
     """Stage position at imaging and v of platform points g for camera params (with ``k1``:
     the last parameter is the across-track radial distortion)."""
     if rot_fixed is None:
@@ -225,7 +247,9 @@ def _init_line_camera(p_obs: np.ndarray, v: np.ndarray, g: np.ndarray) -> np.nda
     h = dv @ h @ nmat
     centre = np.linalg.svd(h)[2][-1]
     if abs(centre[2]) < 1e-12:
-        raise CalibrationError("the line camera's centre is at infinity in the initial fit (degenerate points)")
+        raise CalibrationError(
+            "the line camera's centre is at infinity in the initial fit (degenerate points)"
+        )
     cs, ct = centre[:2] / centre[2]
     m = h[:, :2]
     lam = np.linalg.norm(m[1])
@@ -245,7 +269,9 @@ def _init_line_camera(p_obs: np.ndarray, v: np.ndarray, g: np.ndarray) -> np.nda
     return np.concatenate([Rotation.from_matrix(rot).as_rotvec(), c, [f, cv]])
 
 
-def robust_inliers(du: np.ndarray, dv: np.ndarray, n_sigma: float = 4.0, floor_px: float = 0.05) -> np.ndarray:
+def robust_inliers(
+    du: np.ndarray, dv: np.ndarray, n_sigma: float = 4.0, floor_px: float = 0.05
+) -> np.ndarray:
     """Inliers in u and in v separately: within ``n_sigma`` robust sigmas (1.4826 MAD) of the
     median. The two directions have different noise (lines are sampled coarser than pixels),
     so one joint bound would let v outliers hide under the u noise."""
@@ -271,8 +297,15 @@ def axis_aligned(r: np.ndarray) -> np.ndarray:
     return out
 
 
-def fit_line_camera(u: np.ndarray, v: np.ndarray, gauge_points: np.ndarray, line_positions_mm: np.ndarray,
-                    model: str = "full", outlier_sigma: float = 4.0, distortion: bool = True) -> LineCameraFit:
+def fit_line_camera(
+    u: np.ndarray,
+    v: np.ndarray,
+    gauge_points: np.ndarray,
+    line_positions_mm: np.ndarray,
+    model: str = "full",
+    outlier_sigma: float = 4.0,
+    distortion: bool = True,
+) -> LineCameraFit:
     """Fit f, c_v and the camera pose (station frame) to corners ``(u, v)`` of platform-frame
     gauge points ``gauge_points`` (n, 3), using the recorded per-line stage positions.
 
@@ -301,12 +334,16 @@ def fit_line_camera(u: np.ndarray, v: np.ndarray, gauge_points: np.ndarray, line
         return np.concatenate([(p_obs[sel] - p) / step_at[sel], v[sel] - vp])
 
     sel = np.ones(len(g), bool)
-    sol = least_squares(resid, x0, args=(sel,), method="trf", loss="soft_l1", f_scale=0.5, x_scale="jac")
+    sol = least_squares(
+        resid, x0, args=(sel,), method="trf", loss="soft_l1", f_scale=0.5, x_scale="jac"
+    )
     for _ in range(3):
         r = resid(sol.x, np.ones(len(g), bool)).reshape(2, -1)
         new = robust_inliers(r[0], r[1], outlier_sigma)
         if new.sum() < 6:
-            raise CalibrationError(f"only {new.sum()} of {len(g)} corners agree with the fitted camera")
+            raise CalibrationError(
+                f"only {new.sum()} of {len(g)} corners agree with the fitted camera"
+            )
         if (new == sel).all() and _ > 0:
             break
         sel = new
@@ -321,7 +358,9 @@ def fit_line_camera(u: np.ndarray, v: np.ndarray, gauge_points: np.ndarray, line
 
     # neighbouring corners share errors (the cube's smile and keystone, a band's blur): blocks of
     # 2 x 2 gauge squares per plane are the clusters of the covariance
-    block = np.column_stack([np.floor(g[sel, :2] / 20.0), g[sel, 2] > 0.5 * g[:, 2].max()]).astype(np.int64)
+    block = np.column_stack([np.floor(g[sel, :2] / 20.0), g[sel, 2] > 0.5 * g[:, 2].max()]).astype(
+        np.int64
+    )
     block_id = np.unique(block, axis=0, return_inverse=True)[1].ravel()
     cov = covariance_at(resid_final, x_fit, clusters=np.concatenate([block_id, block_id]))
     p, vp = _project(x_fit, g, rot_fixed, with_k1)
@@ -333,11 +372,14 @@ def fit_line_camera(u: np.ndarray, v: np.ndarray, gauge_points: np.ndarray, line
     if f <= 0:
         raise CalibrationError(f"the fit gives a non-positive focal length ({f:.3g} px)")
     k1 = float(x_fit[-1]) if with_k1 else 0.0
-    return LineCameraFit(Pose(rot, c), float(f), float(cv), u - u_pred, v - vp, sel, model, k1, x_fit, cov)
+    return LineCameraFit(
+        Pose(rot, c), float(f), float(cv), u - u_pred, v - vp, sel, model, k1, x_fit, cov
+    )
 
 
-def covariance_at(resid, x: np.ndarray, clusters: np.ndarray | None = None, **least_squares_options: Any
-                  ) -> np.ndarray:
+def covariance_at(
+    resid, x: np.ndarray, clusters: np.ndarray | None = None, **least_squares_options: Any
+) -> np.ndarray:
     """Covariance of least-squares parameters ``x`` of the residual function ``resid``:
     ``inv(J^T J) s^2`` with the Jacobian at ``x`` (one Levenberg-Marquardt evaluation from
     ``x``) and ``s^2`` the residual variance per degree of freedom. That assumes independent
@@ -367,9 +409,16 @@ def covariance_at(resid, x: np.ndarray, clusters: np.ndarray | None = None, **le
     return cov * np.outer(scale, scale)
 
 
-def _refine_k1(x0: np.ndarray, g: np.ndarray, p_obs: np.ndarray, v: np.ndarray, step_at: np.ndarray,
-               sel: np.ndarray, rot_fixed: np.ndarray | None, outlier_sigma: float
-               ) -> tuple[np.ndarray, np.ndarray, bool]:
+def _refine_k1(
+    x0: np.ndarray,
+    g: np.ndarray,
+    p_obs: np.ndarray,
+    v: np.ndarray,
+    step_at: np.ndarray,
+    sel: np.ndarray,
+    rot_fixed: np.ndarray | None,
+    outlier_sigma: float,
+) -> tuple[np.ndarray, np.ndarray, bool]:
     """The pinhole solution ``x0`` refined with the across-track distortion k1 (appended, from 0),
     with the same outlier cut; returns (params, inliers, whether k1 is in the params)."""
     f = x0[3] if rot_fixed is not None else x0[6]
@@ -412,17 +461,32 @@ def platform_motion_camera(camera_pose: Pose) -> np.ndarray:
 
 def _rms(values: ArrayLike) -> float:
     a = np.asarray(values, float)
-    return float(np.sqrt(np.mean(a ** 2))) if a.size else float("nan")
+    return float(np.sqrt(np.mean(a**2))) if a.size else float("nan")
 
 
-def compose(camera: LineCameraFit, depth: RigidFit, line_pixels: int, scan_step_mm: float, station_id: str,
-            depth_intrinsics: PinholeIntrinsics | None = None) -> PushbroomCalibration:
+def compose(
+    camera: LineCameraFit,
+    depth: RigidFit,
+    line_pixels: int,
+    scan_step_mm: float,
+    station_id: str,
+    depth_intrinsics: PinholeIntrinsics | None = None,
+) -> PushbroomCalibration:
     d2c = camera.pose.inverse().compose(depth.pose)
     return PushbroomCalibration(
-        station_id=station_id, focal_length_px=camera.focal_length_px, principal_point_px=camera.principal_point_px,
-        scan_step_mm=float(scan_step_mm), depth_to_camera=d2c, platform_motion_camera=platform_motion_camera(camera.pose),
-        line_pixels=int(line_pixels), camera_pose_station=camera.pose, depth_pose_station=depth.pose,
-        depth_intrinsics=depth_intrinsics, model=camera.model, across_track_distortion=(camera.k1, 0.0))
+        station_id=station_id,
+        focal_length_px=camera.focal_length_px,
+        principal_point_px=camera.principal_point_px,
+        scan_step_mm=float(scan_step_mm),
+        depth_to_camera=d2c,
+        platform_motion_camera=platform_motion_camera(camera.pose),
+        line_pixels=int(line_pixels),
+        camera_pose_station=camera.pose,
+        depth_pose_station=depth.pose,
+        depth_intrinsics=depth_intrinsics,
+        model=camera.model,
+        across_track_distortion=(camera.k1, 0.0),
+    )
 
 
 def scan_step(line_positions_mm: np.ndarray) -> float:
@@ -454,12 +518,21 @@ def summarise(cal: PushbroomCalibration, rows: list[dict[str, Any]]) -> None:
     for name in sorted({r["plane"] for r in rows}):
         rs = [r for r in rows if r["plane"] == name]
         cam, fus = cam_rows(rs), fus_rows(rs)
-        per[name] = {"n": float(len(cam)), "n_rejected": float(sum(1 for r in rs if not r.get("camera_inlier", True))),
-                     "rms_u_px": _rms([r["camera_du"] for r in cam]), "rms_v_px": _rms([r["camera_dv"] for r in cam]),
-                     "mean_abs_u_px": float(np.mean([abs(r["camera_du"]) for r in cam])) if cam else float("nan"),
-                     "mean_abs_v_px": float(np.mean([abs(r["camera_dv"]) for r in cam])) if cam else float("nan"),
-                     "fusion_n": float(len(fus)),
-                     "fusion_rms_u_px": _rms([r["du"] for r in fus]), "fusion_rms_v_px": _rms([r["dv"] for r in fus])}
+        per[name] = {
+            "n": float(len(cam)),
+            "n_rejected": float(sum(1 for r in rs if not r.get("camera_inlier", True))),
+            "rms_u_px": _rms([r["camera_du"] for r in cam]),
+            "rms_v_px": _rms([r["camera_dv"] for r in cam]),
+            "mean_abs_u_px": float(np.mean([abs(r["camera_du"]) for r in cam]))
+            if cam
+            else float("nan"),
+            "mean_abs_v_px": float(np.mean([abs(r["camera_dv"]) for r in cam]))
+            if cam
+            else float("nan"),
+            "fusion_n": float(len(fus)),
+            "fusion_rms_u_px": _rms([r["du"] for r in fus]),
+            "fusion_rms_v_px": _rms([r["dv"] for r in fus]),
+        }
         dd = [r["ddepth_mm"] for r in fus if r.get("ddepth_mm") is not None]
         if dd:
             per[name]["depth_rms_mm"] = _rms(dd)
@@ -470,7 +543,9 @@ def summarise(cal: PushbroomCalibration, rows: list[dict[str, Any]]) -> None:
 
 
 # ------------------------------------------------------------------------------ hand points
-def _pb_params_unpack(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, float, float, float, np.ndarray]:
+def _pb_params_unpack(
+    x: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, float, float, float, np.ndarray]:
     r = Rotation.from_rotvec(x[:3]).as_matrix()
     t = x[3:6]
     f, cv, s = x[6], x[7], x[8]
@@ -487,8 +562,14 @@ def _pb_project(x: np.ndarray, pts: np.ndarray, sign_my: float) -> tuple[np.ndar
     return dp / s, f * xx[:, 0] / xx[:, 2] + cv
 
 
-def fit_from_points(u: np.ndarray, v: np.ndarray, xyz_depth: np.ndarray, station_id: str = "unknown",
-                    line_pixels: int | None = None, motion: str = "free") -> PushbroomCalibration:
+def fit_from_points(
+    u: np.ndarray,
+    v: np.ndarray,
+    xyz_depth: np.ndarray,
+    station_id: str = "unknown",
+    line_pixels: int | None = None,
+    motion: str = "free",
+) -> PushbroomCalibration:
     """Calibration from hand-measured correspondences: image ``(u, v)`` and the depth-sensor
     3-D coordinates (mm) of the same points, with the constant-speed model ``u = y / s``
     (000_..., Eq. 2): u counts lines from the line imaged at the depth frame's stage position
@@ -506,13 +587,15 @@ def fit_from_points(u: np.ndarray, v: np.ndarray, xyz_depth: np.ndarray, station
     ab, *_ = np.linalg.lstsq(a_mat, u, rcond=None)
     a, b = ab[:3], ab[3]
     if np.linalg.norm(a) < 1e-12:
-        raise CalibrationError("u does not vary with the points: cannot estimate the scan direction")
+        raise CalibrationError(
+            "u does not vary with the points: cannot estimate the scan direction"
+        )
     # v: 1-D DLT on 3-D points, v ~ P (2 x 4)
     sc = np.sqrt(3) / np.sqrt(((pts - pts.mean(0)) ** 2).sum(1).mean())
     nmat = np.eye(4)
     nmat[:3, :3] *= sc
     nmat[:3, 3] = -sc * pts.mean(0)
-    ph = (np.column_stack([pts, np.ones(len(pts))]) @ nmat.T)
+    ph = np.column_stack([pts, np.ones(len(pts))]) @ nmat.T
     mv, sv = v.mean(), 1.0 / (np.abs(v - v.mean()).mean() + 1e-9)
     vn = (v - mv) * sv
     dlt = np.column_stack([ph, -vn[:, None] * ph])
@@ -553,13 +636,17 @@ def fit_from_points(u: np.ndarray, v: np.ndarray, xyz_depth: np.ndarray, station
         t_y = -b * m_y * s
         t_z = p2[3] / lam + kz * t_y
         t_x = w[3] / f + kx * t_y
-        x0 = np.concatenate([Rotation.from_matrix(rot).as_rotvec(), [t_x, t_y, t_z], [f, cv, s, kx, kz]])
+        x0 = np.concatenate(
+            [Rotation.from_matrix(rot).as_rotvec(), [t_x, t_y, t_z], [f, cv, s, kx, kz]]
+        )
         uu, vv = _pb_project(x0, pts, sign_my)
         err = np.sum((uu - u) ** 2 + (vv - v) ** 2)
         if best is None or err < best[0]:
             best = (err, x0, sign_my)
     if best is None:
-        raise CalibrationError("the linear start failed: the points do not determine a pushbroom camera")
+        raise CalibrationError(
+            "the linear start failed: the points do not determine a pushbroom camera"
+        )
     _, x0, sign_my = best
 
     free = np.ones(len(x0), bool)
@@ -576,7 +663,9 @@ def fit_from_points(u: np.ndarray, v: np.ndarray, xyz_depth: np.ndarray, station
         uu, vv = _pb_project(full(xf), pts, sign_my)
         return np.concatenate([u - uu, v - vv])
 
-    sol = least_squares(resid, x0[free], method="lm" if len(pts) * 2 > free.sum() else "trf", x_scale="jac")
+    sol = least_squares(
+        resid, x0[free], method="lm" if len(pts) * 2 > free.sum() else "trf", x_scale="jac"
+    )
     sol.x = full(sol.x)
     r, t, f, cv, s, k = _pb_params_unpack(sol.x)
     if f <= 0 or s <= 0:
@@ -584,13 +673,35 @@ def fit_from_points(u: np.ndarray, v: np.ndarray, xyz_depth: np.ndarray, station
     m = sign_my * k / np.linalg.norm(k)
     uu, vv = _pb_project(sol.x, pts, sign_my)
     cal = PushbroomCalibration(
-        station_id=station_id, focal_length_px=float(f), principal_point_px=float(cv), scan_step_mm=float(s),
-        depth_to_camera=Pose(r, t), platform_motion_camera=m,
-        line_pixels=int(line_pixels if line_pixels is not None else max(1, int(np.ceil(v.max() + 1)))),
-        model="full", source="hand-measured points")
-    rows = [{"plane": "points", "index": k_, "u": float(u[k_]), "v": float(v[k_]), "x_mm": float(pts[k_, 0]),
-             "y_mm": float(pts[k_, 1]), "z_mm": float(pts[k_, 2]), "du": float(u[k_] - uu[k_]),
-             "dv": float(v[k_] - vv[k_]), "inlier": True, "camera_du": float(u[k_] - uu[k_]),
-             "camera_dv": float(v[k_] - vv[k_]), "camera_inlier": True} for k_ in range(len(pts))]
+        station_id=station_id,
+        focal_length_px=float(f),
+        principal_point_px=float(cv),
+        scan_step_mm=float(s),
+        depth_to_camera=Pose(r, t),
+        platform_motion_camera=m,
+        line_pixels=int(
+            line_pixels if line_pixels is not None else max(1, int(np.ceil(v.max() + 1)))
+        ),
+        model="full",
+        source="hand-measured points",
+    )
+    rows = [
+        {
+            "plane": "points",
+            "index": k_,
+            "u": float(u[k_]),
+            "v": float(v[k_]),
+            "x_mm": float(pts[k_, 0]),
+            "y_mm": float(pts[k_, 1]),
+            "z_mm": float(pts[k_, 2]),
+            "du": float(u[k_] - uu[k_]),
+            "dv": float(v[k_] - vv[k_]),
+            "inlier": True,
+            "camera_du": float(u[k_] - uu[k_]),
+            "camera_dv": float(v[k_] - vv[k_]),
+            "camera_inlier": True,
+        }
+        for k_ in range(len(pts))
+    ]
     summarise(cal, rows)
     return cal

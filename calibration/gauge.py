@@ -64,8 +64,15 @@ class Gauge:
         lo, hi = self.hole
         n = self.lower_squares
         if plane == "lower":
-            return np.array([(i, j) for i in range(1, n) for j in range(1, n)
-                             if not (lo <= i <= hi and lo <= j <= hi)], int)
+            return np.array(
+                [
+                    (i, j)
+                    for i in range(1, n)
+                    for j in range(1, n)
+                    if not (lo <= i <= hi and lo <= j <= hi)
+                ],
+                int,
+            )
         if plane == "upper":
             return np.array([(i, j) for i in range(lo + 1, hi) for j in range(lo + 1, hi)], int)
         raise ValueError(f"unknown gauge plane {plane!r}; expected one of {PLANES}")
@@ -89,7 +96,9 @@ class Gauge:
             plane = np.full(len(ij), PLANES.index(plane))
         z = np.where(np.asarray(plane) == 1, self.z_upper_mm, self.z_lower_mm)
         o = self.origin_mm
-        return np.column_stack([o[0] + self.square_mm * ij[:, 0], o[1] + self.square_mm * ij[:, 1], z])
+        return np.column_stack(
+            [o[0] + self.square_mm * ij[:, 0], o[1] + self.square_mm * ij[:, 1], z]
+        )
 
     def corners(self, plane: str) -> np.ndarray:
         """Platform-frame coordinates (n, 3) of every inner corner of ``plane``."""

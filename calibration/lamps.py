@@ -43,11 +43,14 @@ class Sphere:
     radius: float
     rms_mm: float
     pixels: int
-    board_normal: np.ndarray | None = None  # unit normal of the board it stands on, toward the camera
+    board_normal: np.ndarray | None = (
+        None  # unit normal of the board it stands on, toward the camera
+    )
 
 
-def find_spheres(depth_mm: np.ndarray, intr: PinholeIntrinsics, radius_mm: float, min_pixels: int = 150
-                 ) -> list[Sphere]:
+def find_spheres(
+    depth_mm: np.ndarray, intr: PinholeIntrinsics, radius_mm: float, min_pixels: int = 150
+) -> list[Sphere]:
     """Hemispheres of ``radius_mm`` on a flat board, in a depth image: the board plane is the
     robust plane fit of all points, the hemispheres the connected groups more than a third of a
     radius off it, each fitted with a sphere of the known radius."""
@@ -87,12 +90,14 @@ def find_spheres(depth_mm: np.ndarray, intr: PinholeIntrinsics, radius_mm: float
         # (the blob's third-of-a-radius cut keeps only the cap: lateral centre scatter 0.059 ->
         # 0.032 mm on the realistic sim, 20 frames; the concave foot, where flying pixels and
         # multipath sit, stays out)
-        near = (np.linalg.norm(p - sol.x, axis=1) < radius_mm + 10.0) & ((p - sol.x) @ n > 0.1 * radius_mm)
+        near = (np.linalg.norm(p - sol.x, axis=1) < radius_mm + 10.0) & (
+            (p - sol.x) @ n > 0.1 * radius_mm
+        )
         if near.sum() >= min_pixels:
             q = p[near]
             sol = least_squares(resid, sol.x, args=(q,), loss="soft_l1", f_scale=1.0)
         res = resid(sol.x, q)
-        out.append(Sphere(sol.x, radius_mm, float(np.sqrt(np.mean(res ** 2))), int(len(q)), n.copy()))
+        out.append(Sphere(sol.x, radius_mm, float(np.sqrt(np.mean(res**2))), int(len(q)), n.copy()))
     if len(out) >= 3:
         # the hemispheres stand on the board, so their centres lie in its plane: the plane through
         # them is the better board normal (the depth's plane fit of the black board came out 1-1.4 deg
@@ -115,8 +120,15 @@ class ShadingSamples:
     group: np.ndarray  # (n,) rig position index
 
 
-def sphere_samples(image: np.ndarray, cam_intr: PinholeIntrinsics, cam_pose: Pose, spheres: list[Sphere],
-                   group: int, max_signal: float | None = None, min_cos_view: float = 0.35) -> ShadingSamples:
+def sphere_samples(
+    image: np.ndarray,
+    cam_intr: PinholeIntrinsics,
+    cam_pose: Pose,
+    spheres: list[Sphere],
+    group: int,
+    max_signal: float | None = None,
+    min_cos_view: float = 0.35,
+) -> ShadingSamples:
     """Pixels of the linear ``image`` (camera ``cam_intr``, pose ``cam_pose``: camera -> depth
     frame) that see a sphere: ray-sphere intersection gives ``P`` and ``N``; pixels near a
     silhouette (``N . view < min_cos_view``), behind another sphere or at ``max_signal`` and
@@ -132,7 +144,7 @@ def sphere_samples(image: np.ndarray, cam_intr: PinholeIntrinsics, cam_pose: Pos
     for k, s in enumerate(spheres):
         oc = o - s.centre
         b = d @ oc
-        disc = b * b - (oc @ oc - s.radius ** 2)
+        disc = b * b - (oc @ oc - s.radius**2)
         t = -b - np.sqrt(np.where(disc > 0, disc, np.nan))
         closer = np.isfinite(t) & (t > 0) & (t < best_t)
         best_t[closer], best_k[closer] = t[closer], k
@@ -152,7 +164,7 @@ def sphere_samples(image: np.ndarray, cam_intr: PinholeIntrinsics, cam_pose: Pos
 def _model(lamp: np.ndarray, s: ShadingSamples) -> np.ndarray:
     v = lamp - s.points
     dist = np.linalg.norm(v, axis=1)
-    return np.clip(np.einsum("ij,ij->i", s.normals, v), 0, None) / dist ** 3
+    return np.clip(np.einsum("ij,ij->i", s.normals, v), 0, None) / dist**3
 
 
 @dataclass
@@ -169,8 +181,12 @@ class LampFit:
 def fit_lamp(samples: list[ShadingSamples], start: np.ndarray) -> LampFit:
     """Least-squares lamp position (depth frame) from shading samples of one lamp (see the module
     docstring); ``start`` is the nominal position in the same frame."""
-    s = ShadingSamples(np.concatenate([x.points for x in samples]), np.concatenate([x.normals for x in samples]),
-                       np.concatenate([x.intensity for x in samples]), np.concatenate([x.group for x in samples]))
+    s = ShadingSamples(
+        np.concatenate([x.points for x in samples]),
+        np.concatenate([x.normals for x in samples]),
+        np.concatenate([x.intensity for x in samples]),
+        np.concatenate([x.group for x in samples]),
+    )
     if len(s.intensity) < 50:
         raise CalibrationError(f"{len(s.intensity)} hemisphere pixels; at least 50 are needed")
     groups, gi = np.unique(s.group, return_inverse=True)
@@ -184,7 +200,9 @@ def fit_lamp(samples: list[ShadingSamples], start: np.ndarray) -> LampFit:
         den = np.bincount(gi, m * m, len(groups)) + 1e-30
         return num / den
 
-    def resid(lamp: np.ndarray, k: np.ndarray) -> np.ndarray:  # scales in closed form (variable projection)
+    def resid(
+        lamp: np.ndarray, k: np.ndarray
+    ) -> np.ndarray:  # scales in closed form (variable projection)
         return (scales_for(lamp, k)[gi] * _model(lamp, s) - y)[k]
 
     x = np.asarray(start, float)
@@ -203,5 +221,10 @@ def fit_lamp(samples: list[ShadingSamples], start: np.ndarray) -> LampFit:
 
     cov = covariance_at(lambda z: resid(z, keep), x, x_scale=100.0)
     sd = np.sqrt(np.maximum(np.diag(cov), 0.0)) if np.isfinite(cov).all() else None
-    return LampFit(x, scales_for(x, keep) * norm, float(np.sqrt(np.mean(r ** 2)) / max(np.mean(y[keep]), 1e-12)),
-                   int(keep.sum()), sd)
+    return LampFit(
+        x,
+        scales_for(x, keep) * norm,
+        float(np.sqrt(np.mean(r**2)) / max(np.mean(y[keep]), 1e-12)),
+        int(keep.sum()),
+        sd,
+    )

@@ -47,7 +47,9 @@ class PushbroomCalibration:
     rms_v_px: float = float("nan")
     residuals: list[dict[str, Any]] = field(default_factory=list)
     per_plane: dict[str, dict[str, float]] = field(default_factory=dict)
-    camera_pose_station: Pose | None = None  # camera -> station, when the fit knows the station frame
+    camera_pose_station: Pose | None = (
+        None  # camera -> station, when the fit knows the station frame
+    )
     depth_pose_station: Pose | None = None  # depth sensor -> station
     depth_intrinsics: PinholeIntrinsics | None = None
     model: str = "full"  # "full" (6-DoF) or "axis_aligned" (000_...'s constrained model)
@@ -58,7 +60,9 @@ class PushbroomCalibration:
     # the depth sensor's z-depth offset measured on the gauge (calibration.depth_range): depth-frame
     # points are corrected by it (depth_points) before the depth pose and depth_to_camera apply
     depth_range_offset_mm: float = 0.0
-    created_utc: str = field(default_factory=lambda: datetime.now(timezone.utc).isoformat(timespec="seconds"))
+    created_utc: str = field(
+        default_factory=lambda: datetime.now(timezone.utc).isoformat(timespec="seconds")
+    )
     source: str = ""
     software_version: str = ""
 
@@ -70,8 +74,9 @@ class PushbroomCalibration:
 
         return correct_range(points_depth, self.depth_range_offset_mm)
 
-    def project(self, points_depth: np.ndarray, depth_stage_position_mm: float
-                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def project(
+        self, points_depth: np.ndarray, depth_stage_position_mm: float
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Project depth-sensor points (N, 3) to the stage position ``p*`` at which each is
         imaged, and ``v`` (pixels across the line). Returns ``(p_star_mm, v_px, x_cam)``;
         ``x_cam`` (N, 3) is the point in the camera frame at imaging time."""
@@ -87,15 +92,21 @@ class PushbroomCalibration:
             v = self.focal_length_px * xn + self.principal_point_px
         return depth_stage_position_mm + dp, v, x
 
-    def u_from_positions(self, p_star_mm: np.ndarray, line_positions_mm: np.ndarray | None,
-                         first_line_position_mm: float | None = None) -> np.ndarray:
+    def u_from_positions(
+        self,
+        p_star_mm: np.ndarray,
+        line_positions_mm: np.ndarray | None,
+        first_line_position_mm: float | None = None,
+    ) -> np.ndarray:
         """Line coordinate ``u`` of stage positions: interpolated in the recorded per-line
         positions (must be monotonic), or ``(p - p_0) / scan_step`` without them. NaN outside
         the scan."""
         p = np.asarray(p_star_mm, float)
         if line_positions_mm is None:
             if first_line_position_mm is None:
-                raise CalibrationError("u needs the recorded line positions or the first line's position")
+                raise CalibrationError(
+                    "u needs the recorded line positions or the first line's position"
+                )
             return (p - first_line_position_mm) / self.scan_step_mm
         pos = np.asarray(line_positions_mm, float)
         idx = np.arange(len(pos), dtype=float)
@@ -153,7 +164,9 @@ class PushbroomCalibration:
             return value
 
         if d.get("kind", "pushbroom") != "pushbroom":
-            raise CalibrationError(f"{source}: field 'kind' is {d.get('kind')!r}, expected 'pushbroom'")
+            raise CalibrationError(
+                f"{source}: field 'kind' is {d.get('kind')!r}, expected 'pushbroom'"
+            )
         f = float(need("focal_length_px"))
         if not np.isfinite(f) or f <= 0:
             raise CalibrationError(f"{source}: field 'focal_length_px' must be positive (got {f})")
@@ -161,9 +174,17 @@ class PushbroomCalibration:
         if not np.isfinite(step) or step <= 0:
             raise CalibrationError(f"{source}: field 'scan_step_mm' must be positive (got {step})")
         m = np.asarray(need("platform_motion_camera", list), float)
-        if m.shape != (3,) or not np.all(np.isfinite(m)) or abs(np.linalg.norm(m) - 1) > 1e-3 or abs(m[1]) < 1e-3:
-            raise CalibrationError(f"{source}: field 'platform_motion_camera' must be a unit 3-vector "
-                                   f"with a non-zero y component (got {m.tolist()})")
+        if (
+            m.shape != (3,)
+            or not np.all(np.isfinite(m))
+            or abs(np.linalg.norm(m) - 1) > 1e-3
+            or abs(m[1]) < 1e-3
+        ):
+            raise CalibrationError(
+                f"{source}: field 'platform_motion_camera' must be a unit 3-vector "
+                f"with a non-zero y component (got {m.tolist()})"
+            )
+
         def parsed(key: str, parse: Any, required: bool = False) -> Any:
             if key not in d and not required:
                 return None
@@ -181,22 +202,45 @@ class PushbroomCalibration:
         intr = parsed("depth_intrinsics", PinholeIntrinsics.from_dict)
         dist = d.get("across_track_distortion", [0.0, 0.0])
         offset = d.get("depth_range_offset_mm", 0.0)
-        if isinstance(offset, bool) or not isinstance(offset, (int, float)) or not np.isfinite(offset):
-            raise CalibrationError(f"{source}: field 'depth_range_offset_mm' must be a finite number (got {offset!r})")
-        if (not isinstance(dist, list) or len(dist) != 2
-                or not all(isinstance(k, (int, float)) and np.isfinite(k) for k in dist)):
-            raise CalibrationError(f"{source}: field 'across_track_distortion' must be [k1, k2] (got {dist!r})")
+        if (
+            isinstance(offset, bool)
+            or not isinstance(offset, (int, float))
+            or not np.isfinite(offset)
+        ):
+            raise CalibrationError(
+                f"{source}: field 'depth_range_offset_mm' must be a finite number (got {offset!r})"
+            )
+        if (
+            not isinstance(dist, list)
+            or len(dist) != 2
+            or not all(isinstance(k, (int, float)) and np.isfinite(k) for k in dist)
+        ):
+            raise CalibrationError(
+                f"{source}: field 'across_track_distortion' must be [k1, k2] (got {dist!r})"
+            )
         return cls(
-            station_id=str(need("station_id", str)), focal_length_px=f,
-            principal_point_px=float(need("principal_point_px")), scan_step_mm=step,
-            depth_to_camera=d2c, platform_motion_camera=m / np.linalg.norm(m),
-            line_pixels=int(need("line_pixels", int)), rms_u_px=float(d.get("rms_u_px", float("nan"))),
-            rms_v_px=float(d.get("rms_v_px", float("nan"))), residuals=list(d.get("residuals", [])),
-            per_plane=dict(d.get("per_plane", {})), camera_pose_station=cam, depth_pose_station=dep,
-            depth_intrinsics=intr, model=str(d.get("model", "full")), created_utc=str(d.get("created_utc", "")),
-            source=str(d.get("source", "")), software_version=str(d.get("software_version", "")),
+            station_id=str(need("station_id", str)),
+            focal_length_px=f,
+            principal_point_px=float(need("principal_point_px")),
+            scan_step_mm=step,
+            depth_to_camera=d2c,
+            platform_motion_camera=m / np.linalg.norm(m),
+            line_pixels=int(need("line_pixels", int)),
+            rms_u_px=float(d.get("rms_u_px", float("nan"))),
+            rms_v_px=float(d.get("rms_v_px", float("nan"))),
+            residuals=list(d.get("residuals", [])),
+            per_plane=dict(d.get("per_plane", {})),
+            camera_pose_station=cam,
+            depth_pose_station=dep,
+            depth_intrinsics=intr,
+            model=str(d.get("model", "full")),
+            created_utc=str(d.get("created_utc", "")),
+            source=str(d.get("source", "")),
+            software_version=str(d.get("software_version", "")),
             across_track_distortion=(float(dist[0]), float(dist[1])),
-            uncertainty=dict(d.get("uncertainty") or {}), depth_range_offset_mm=float(offset))
+            uncertainty=dict(d.get("uncertainty") or {}),
+            depth_range_offset_mm=float(offset),
+        )
 
     def save(self, path: str | Path) -> Path:
         path = Path(path)
@@ -207,9 +251,15 @@ class PushbroomCalibration:
         return path
 
 
-def check_optics(cal: PushbroomCalibration, *, line_pixels: int | None = None,
-                 depth_intrinsics: PinholeIntrinsics | None = None, focal_length_px: float | None = None,
-                 rel_tol: float = 0.2, source: str = "<calibration>") -> None:
+def check_optics(
+    cal: PushbroomCalibration,
+    *,
+    line_pixels: int | None = None,
+    depth_intrinsics: PinholeIntrinsics | None = None,
+    focal_length_px: float | None = None,
+    rel_tol: float = 0.2,
+    source: str = "<calibration>",
+) -> None:
     """Refuse a calibration made for other optics than the station has now.
 
     Pixel counts and depth image size must match exactly (another sensor or sensor mode).
@@ -218,32 +268,62 @@ def check_optics(cal: PushbroomCalibration, *, line_pixels: int | None = None,
     lens or sensor model differs by far more than 20 %. Raises :class:`CalibrationError` naming
     the calibration field, both values and the config field it was checked against.
     """
+
     def bad(field_name: str, have: Any, want: Any, cfg_field: str) -> CalibrationError:
-        return CalibrationError(f"{source}: field {field_name!r} is {have!r} in the calibration but the station "
-                                f"has {want!r} ({cfg_field}); it was made for other optics")
+        return CalibrationError(
+            f"{source}: field {field_name!r} is {have!r} in the calibration but the station "
+            f"has {want!r} ({cfg_field}); it was made for other optics"
+        )
 
     if line_pixels is not None and cal.line_pixels != line_pixels:
         raise bad("line_pixels", cal.line_pixels, line_pixels, "devices.line_camera.pixels")
-    if focal_length_px is not None and abs(cal.focal_length_px - focal_length_px) > rel_tol * focal_length_px:
-        raise bad("focal_length_px", cal.focal_length_px, focal_length_px, "devices.line_camera.optics.focal_length_px")
-    if line_pixels is not None and not -0.5 * line_pixels <= cal.principal_point_px <= 1.5 * line_pixels:
-        raise CalibrationError(f"{source}: field 'principal_point_px' ({cal.principal_point_px}) is far outside "
-                               f"a {line_pixels}-pixel line")
+    if (
+        focal_length_px is not None
+        and abs(cal.focal_length_px - focal_length_px) > rel_tol * focal_length_px
+    ):
+        raise bad(
+            "focal_length_px",
+            cal.focal_length_px,
+            focal_length_px,
+            "devices.line_camera.optics.focal_length_px",
+        )
+    if (
+        line_pixels is not None
+        and not -0.5 * line_pixels <= cal.principal_point_px <= 1.5 * line_pixels
+    ):
+        raise CalibrationError(
+            f"{source}: field 'principal_point_px' ({cal.principal_point_px}) is far outside "
+            f"a {line_pixels}-pixel line"
+        )
     if depth_intrinsics is not None and cal.depth_intrinsics is not None:
         have, want = cal.depth_intrinsics, depth_intrinsics
         for name in ("width", "height"):
             if getattr(have, name) != getattr(want, name):
-                raise bad(f"depth_intrinsics.{name}", getattr(have, name), getattr(want, name),
-                          f"devices.depth.intrinsics.{name}")
-        for name, scale in (("fx", want.fx), ("fy", want.fy), ("cx", want.width), ("cy", want.height)):
+                raise bad(
+                    f"depth_intrinsics.{name}",
+                    getattr(have, name),
+                    getattr(want, name),
+                    f"devices.depth.intrinsics.{name}",
+                )
+        for name, scale in (
+            ("fx", want.fx),
+            ("fy", want.fy),
+            ("cx", want.width),
+            ("cy", want.height),
+        ):
             h, w = getattr(have, name), getattr(want, name)
             if not np.isfinite(h) or abs(h - w) > rel_tol * scale:
                 raise bad(f"depth_intrinsics.{name}", h, w, f"devices.depth.intrinsics.{name}")
 
 
-def load_calibration(path: str | Path, station_id: str | None = None, *, line_pixels: int | None = None,
-                     depth_intrinsics: PinholeIntrinsics | None = None,
-                     focal_length_px: float | None = None) -> PushbroomCalibration:
+def load_calibration(
+    path: str | Path,
+    station_id: str | None = None,
+    *,
+    line_pixels: int | None = None,
+    depth_intrinsics: PinholeIntrinsics | None = None,
+    focal_length_px: float | None = None,
+) -> PushbroomCalibration:
     """Load a pushbroom calibration; refuses a corrupt file, one from another station, and
     (when the station's optics are given, see :func:`check_optics`) one for other optics."""
     path = Path(path)
@@ -256,16 +336,24 @@ def load_calibration(path: str | Path, station_id: str | None = None, *, line_pi
     try:
         data = json.loads(text)
     except json.JSONDecodeError as e:
-        raise CalibrationError(f"{path}: not valid JSON at line {e.lineno}, column {e.colno} "
-                               f"(byte {e.pos}): {e.msg}") from None
+        raise CalibrationError(
+            f"{path}: not valid JSON at line {e.lineno}, column {e.colno} (byte {e.pos}): {e.msg}"
+        ) from None
     if not isinstance(data, dict):
         raise CalibrationError(f"{path}: expected a JSON object")
     cal = PushbroomCalibration.from_dict(data, str(path))
     if station_id is not None and cal.station_id != station_id:
-        raise CalibrationError(f"{path}: calibration is for station {cal.station_id!r}, "
-                               f"not {station_id!r}; refusing to use it")
-    check_optics(cal, line_pixels=line_pixels, depth_intrinsics=depth_intrinsics, focal_length_px=focal_length_px,
-                 source=str(path))
+        raise CalibrationError(
+            f"{path}: calibration is for station {cal.station_id!r}, "
+            f"not {station_id!r}; refusing to use it"
+        )
+    check_optics(
+        cal,
+        line_pixels=line_pixels,
+        depth_intrinsics=depth_intrinsics,
+        focal_length_px=focal_length_px,
+        source=str(path),
+    )
     return cal
 
 

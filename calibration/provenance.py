@@ -21,10 +21,20 @@ def utc_now() -> str:
     return datetime.now(timezone.utc).isoformat(timespec="seconds")
 
 
-def make_provenance(command: str, config_json: str, software: str, source_capture: str = "",
-                    created_utc: str | None = None) -> dict[str, Any]:
-    return {"command": command, "config_digest": config_digest(config_json), "created_utc": created_utc or utc_now(),
-            "software": software, "source_capture": source_capture}
+def make_provenance(
+    command: str,
+    config_json: str,
+    software: str,
+    source_capture: str = "",
+    created_utc: str | None = None,
+) -> dict[str, Any]:
+    return {
+        "command": command,
+        "config_digest": config_digest(config_json),
+        "created_utc": created_utc or utc_now(),
+        "software": software,
+        "source_capture": source_capture,
+    }
 
 
 def age_days(created_utc: str, now: datetime | None = None) -> float:

@@ -23,8 +23,9 @@ from .model import CalibrationError, PushbroomCalibration
 _Y = np.array([0.0, 1.0, 0.0])
 
 
-def cap_points(sphere: Sphere, step_mm: float = 1.5, min_elevation_deg: float = 10.0
-               ) -> tuple[np.ndarray, np.ndarray]:
+def cap_points(
+    sphere: Sphere, step_mm: float = 1.5, min_elevation_deg: float = 10.0
+) -> tuple[np.ndarray, np.ndarray]:
     """Surface points and unit normals (depth frame) on a square grid of ``step_mm`` over the
     hemisphere's cap, seen along its board normal, above ``min_elevation_deg`` from the board."""
     n = sphere.board_normal if sphere.board_normal is not None else np.array([0.0, 0.0, -1.0])
@@ -35,7 +36,7 @@ def cap_points(sphere: Sphere, step_mm: float = 1.5, min_elevation_deg: float = 
     r = sphere.radius
     a = np.arange(-r, r + step_mm / 2, step_mm)
     aa, bb = np.meshgrid(a, a)
-    rho2 = (aa ** 2 + bb ** 2).ravel() / r ** 2
+    rho2 = (aa**2 + bb**2).ravel() / r**2
     keep = rho2 < np.cos(np.radians(min_elevation_deg)) ** 2
     x, y = aa.ravel()[keep] / r, bb.ravel()[keep] / r
     z = np.sqrt(1.0 - rho2[keep])
@@ -47,27 +48,47 @@ def _sample_bilinear(image: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> n
     """Bilinear sample of a 2-D ``image`` (NaN where a neighbour is NaN or outside)."""
     h, w = image.shape
     out = np.full(len(rows), np.nan)
-    ok = np.isfinite(rows) & np.isfinite(cols) & (rows >= 0) & (rows <= h - 1) & (cols >= 0) & (cols <= w - 1)
+    ok = (
+        np.isfinite(rows)
+        & np.isfinite(cols)
+        & (rows >= 0)
+        & (rows <= h - 1)
+        & (cols >= 0)
+        & (cols <= w - 1)
+    )
     r, c = rows[ok], cols[ok]
     r0 = np.minimum(np.floor(r).astype(int), h - 2) if h > 1 else np.zeros(len(r), int)
     c0 = np.minimum(np.floor(c).astype(int), w - 2) if w > 1 else np.zeros(len(c), int)
     fr, fc = r - r0, c - c0
     r1, c1 = np.minimum(r0 + 1, h - 1), np.minimum(c0 + 1, w - 1)
-    out[ok] = ((1 - fr) * (1 - fc) * image[r0, c0] + (1 - fr) * fc * image[r0, c1]
-               + fr * (1 - fc) * image[r1, c0] + fr * fc * image[r1, c1])
+    out[ok] = (
+        (1 - fr) * (1 - fc) * image[r0, c0]
+        + (1 - fr) * fc * image[r0, c1]
+        + fr * (1 - fc) * image[r1, c0]
+        + fr * fc * image[r1, c1]
+    )
     return out
 
 
-def pushbroom_sphere_samples(image: np.ndarray, line_positions_mm: np.ndarray, cal: PushbroomCalibration,
-                             depth_stage_position_mm: float, spheres: list[Sphere], group: int,
-                             step_mm: float = 1.5, min_elevation_deg: float = 10.0, min_cos_view: float = 0.35
-                             ) -> ShadingSamples:
+def pushbroom_sphere_samples(
+    image: np.ndarray,
+    line_positions_mm: np.ndarray,
+    cal: PushbroomCalibration,
+    depth_stage_position_mm: float,
+    spheres: list[Sphere],
+    group: int,
+    step_mm: float = 1.5,
+    min_elevation_deg: float = 10.0,
+    min_cos_view: float = 0.35,
+) -> ShadingSamples:
     """Shading samples (station frame, at imaging time) of ``spheres`` (depth frame) in one
     scan: ``image`` (lines, pixels) is the linear signal (DN above dark per ms, NaN where
     saturated), ``line_positions_mm`` the recorded stage position of each line."""
     if cal.depth_pose_station is None or cal.camera_pose_station is None:
-        raise CalibrationError("the pushbroom calibration lacks depth_pose_station or camera_pose_station "
-                               "(plantfuse calibrate gauge writes both)")
+        raise CalibrationError(
+            "the pushbroom calibration lacks depth_pose_station or camera_pose_station "
+            "(plantfuse calibrate gauge writes both)"
+        )
     if not spheres:
         return ShadingSamples(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0), np.zeros(0, int))
     dps = cal.depth_pose_station
@@ -85,10 +106,12 @@ def pushbroom_sphere_samples(image: np.ndarray, line_positions_mm: np.ndarray, c
     dist = np.linalg.norm(view, axis=1)
     view /= dist[:, None]
     keep = np.einsum("ij,ij->i", n_st, view) > min_cos_view
-    for k, s in enumerate(spheres):  # the line of sight through another hemisphere (at imaging time)
+    for k, s in enumerate(
+        spheres
+    ):  # the line of sight through another hemisphere (at imaging time)
         oc = p_img - (dps.apply(s.centre[None])[0] - shift)
         b = np.einsum("ij,ij->i", view, oc)
-        disc = b * b - (np.einsum("ij,ij->i", oc, oc) - s.radius ** 2)
+        disc = b * b - (np.einsum("ij,ij->i", oc, oc) - s.radius**2)
         t = -b - np.sqrt(np.where(disc > 0, disc, np.nan))
         keep &= ~((owner != k) & np.isfinite(t) & (t > 0) & (t < dist))
     val = _sample_bilinear(np.asarray(image, float), u, v)

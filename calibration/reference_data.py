@@ -36,13 +36,26 @@ import cv2
 import numpy as np
 
 from drivers.geometry import PinholeIntrinsics, Pose
-from processing.lightfield import (LightField, light_field_features, neighbour_spread, normals_svd, shadowed,
-                                  surface_edges)
+from processing.lightfield import (
+    LightField,
+    light_field_features,
+    neighbour_spread,
+    normals_svd,
+    shadowed,
+    surface_edges,
+)
 
 from .model import PushbroomCalibration
 
-__all__ = ["sample_bilinear", "board_plane_mask", "fit_sphere", "reference_normals", "snapshot_reference_samples", "pushbroom_reference_samples",
-           "ReferenceSamples"]
+__all__ = [
+    "sample_bilinear",
+    "board_plane_mask",
+    "fit_sphere",
+    "reference_normals",
+    "snapshot_reference_samples",
+    "pushbroom_reference_samples",
+    "ReferenceSamples",
+]
 
 
 @dataclass
@@ -54,7 +67,9 @@ class ReferenceSamples:
     counts: dict[str, int]
 
 
-def sample_bilinear(image: np.ndarray, cols: np.ndarray, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def sample_bilinear(
+    image: np.ndarray, cols: np.ndarray, rows: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """Bilinear samples (N, B) of ``image`` (H, W, B) at float (col, row); also the maximum of
     the four source pixels (N, B), to detect saturation. Points must be inside
     ``[0, W-1] x [0, H-1]``."""
@@ -70,8 +85,9 @@ def sample_bilinear(image: np.ndarray, cols: np.ndarray, rows: np.ndarray) -> tu
     return val, peak
 
 
-def board_plane_mask(points: np.ndarray, toward: np.ndarray, min_height_mm: float = 3.0,
-                     seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+def board_plane_mask(
+    points: np.ndarray, toward: np.ndarray, min_height_mm: float = 3.0, seed: int = 0
+) -> tuple[np.ndarray, np.ndarray]:
     """Points (H, W, 3) standing more than ``min_height_mm`` off the dominant plane (the board
     the references sit on), on the side of ``toward`` (the camera). Returns (mask, plane abcd)."""
     import open3d as o3d
@@ -116,9 +132,15 @@ def fit_sphere(points: np.ndarray) -> tuple[np.ndarray, float, np.ndarray]:
     return c + m, r, resid
 
 
-def reference_normals(points: np.ndarray, mask: np.ndarray, window: int = 7, min_blob: int = 200,
-                      max_rms_mm: float = 1.5, outlier_mm: float = 3.0, radius_mm: tuple[float, float] = (10.0, 200.0)
-                      ) -> tuple[np.ndarray, np.ndarray]:
+def reference_normals(
+    points: np.ndarray,
+    mask: np.ndarray,
+    window: int = 7,
+    min_blob: int = 200,
+    max_rms_mm: float = 1.5,
+    outlier_mm: float = 3.0,
+    radius_mm: tuple[float, float] = (10.0, 200.0),
+) -> tuple[np.ndarray, np.ndarray]:
     """Normals (H, W, 3) of the reference points ``mask`` of an organised cloud, and the mask
     without sphere-fit outliers: per 8-connected blob of at least ``min_blob`` points, a sphere
     (:func:`fit_sphere`) with an RMS residual under ``max_rms_mm`` and a radius in ``radius_mm``
@@ -140,7 +162,10 @@ def reference_normals(points: np.ndarray, mask: np.ndarray, window: int = 7, min
         c, r, _ = fit_sphere(p[inl])  # refit without the outliers
         resid = np.linalg.norm(p - c, axis=1) - r
         inl = np.abs(resid) <= outlier_mm
-        if not (radius_mm[0] <= r <= radius_mm[1]) or np.sqrt(np.mean(resid[inl] ** 2)) > max_rms_mm:
+        if (
+            not (radius_mm[0] <= r <= radius_mm[1])
+            or np.sqrt(np.mean(resid[inl] ** 2)) > max_rms_mm
+        ):
             continue
         d = p - c
         normals[blob] = d / np.linalg.norm(d, axis=1, keepdims=True)
@@ -150,7 +175,9 @@ def reference_normals(points: np.ndarray, mask: np.ndarray, window: int = 7, min
     return normals, keep
 
 
-def _clean_mask(mask: np.ndarray, points: np.ndarray, erode_px: int, spread_factor: float = 3.0) -> np.ndarray:
+def _clean_mask(
+    mask: np.ndarray, points: np.ndarray, erode_px: int, spread_factor: float = 3.0
+) -> np.ndarray:
     if erode_px > 0:
         k = np.ones((2 * erode_px + 1, 2 * erode_px + 1), np.uint8)
         mask = cv2.erode(mask.astype(np.uint8), k).astype(bool)
@@ -161,8 +188,13 @@ def _clean_mask(mask: np.ndarray, points: np.ndarray, erode_px: int, spread_fact
     return mask
 
 
-def visible_in_camera(points: np.ndarray, occluders: np.ndarray, intr: PinholeIntrinsics, pose: Pose,
-                      zbuffer_tol_mm: float = 4.0) -> tuple[np.ndarray, np.ndarray]:
+def visible_in_camera(
+    points: np.ndarray,
+    occluders: np.ndarray,
+    intr: PinholeIntrinsics,
+    pose: Pose,
+    zbuffer_tol_mm: float = 4.0,
+) -> tuple[np.ndarray, np.ndarray]:
     """Which station-frame ``points`` (N, 3) a pinhole camera (``pose``: camera -> station) sees:
     inside the image, in front of the camera and within ``zbuffer_tol_mm`` of the nearest of
     ``occluders`` (every valid depth point, not only the selected ones: a hemisphere or leaf may
@@ -172,13 +204,27 @@ def visible_in_camera(points: np.ndarray, occluders: np.ndarray, intr: PinholeIn
     xc = inv.apply(points)
     with np.errstate(divide="ignore", invalid="ignore"):
         uv = intr.project(xc)
-    inside = (xc[:, 2] > 0) & (uv[:, 0] >= 0) & (uv[:, 0] <= intr.width - 1) & \
-             (uv[:, 1] >= 0) & (uv[:, 1] <= intr.height - 1)
+    inside = (
+        (xc[:, 2] > 0)
+        & (uv[:, 0] >= 0)
+        & (uv[:, 0] <= intr.width - 1)
+        & (uv[:, 1] >= 0)
+        & (uv[:, 1] <= intr.height - 1)
+    )
     xa = inv.apply(occluders)
     with np.errstate(divide="ignore", invalid="ignore"):
-        uva = np.rint(np.nan_to_num(intr.project(xa), nan=-1)).astype(np.int64) if len(xa) \
+        uva = (
+            np.rint(np.nan_to_num(intr.project(xa), nan=-1)).astype(np.int64)
+            if len(xa)
             else np.zeros((0, 2), np.int64)
-    ok = (xa[:, 2] > 0) & (uva[:, 0] >= 0) & (uva[:, 0] < intr.width) & (uva[:, 1] >= 0) & (uva[:, 1] < intr.height)
+        )
+    ok = (
+        (xa[:, 2] > 0)
+        & (uva[:, 0] >= 0)
+        & (uva[:, 0] < intr.width)
+        & (uva[:, 1] >= 0)
+        & (uva[:, 1] < intr.height)
+    )
     zbuf = np.full(intr.width * intr.height, np.inf)
     np.minimum.at(zbuf, uva[ok, 1] * intr.width + uva[ok, 0], xa[ok, 2])
     pix = np.rint(np.nan_to_num(uv)).astype(np.int64)
@@ -188,18 +234,31 @@ def visible_in_camera(points: np.ndarray, occluders: np.ndarray, intr: PinholeIn
     return visible, uv
 
 
-def snapshot_reference_samples(depth_mm: np.ndarray, depth_intr: PinholeIntrinsics, depth_pose: Pose,
-                               frame: np.ndarray, spec_intr: PinholeIntrinsics, spec_pose: Pose,
-                               lamps_mm: np.ndarray, integration_ms: float, dark_dn: np.ndarray, max_dn: int,
-                               min_height_mm: float = 3.0, erode_px: int = 2, zbuffer_tol_mm: float = 4.0,
-                               normal_window: int = 7) -> ReferenceSamples:
+def snapshot_reference_samples(
+    depth_mm: np.ndarray,
+    depth_intr: PinholeIntrinsics,
+    depth_pose: Pose,
+    frame: np.ndarray,
+    spec_intr: PinholeIntrinsics,
+    spec_pose: Pose,
+    lamps_mm: np.ndarray,
+    integration_ms: float,
+    dark_dn: np.ndarray,
+    max_dn: int,
+    min_height_mm: float = 3.0,
+    erode_px: int = 2,
+    zbuffer_tol_mm: float = 4.0,
+    normal_window: int = 7,
+) -> ReferenceSamples:
     """Reference samples of one snapshot-station rig position (see module doc). ``depth_pose``
     and ``spec_pose`` map sensor -> station frame."""
     if frame.ndim != 3:
         raise ValueError(f"snapshot frame must be (rows, cols, bands), got {frame.shape}")
     if depth_mm.shape != (depth_intr.height, depth_intr.width):
-        raise ValueError(f"depth image {depth_mm.shape} does not match its intrinsics "
-                         f"({depth_intr.height}, {depth_intr.width})")
+        raise ValueError(
+            f"depth image {depth_mm.shape} does not match its intrinsics "
+            f"({depth_intr.height}, {depth_intr.width})"
+        )
     pts = depth_pose.apply(depth_intr.unproject(depth_mm))
     cam_centre = spec_pose.translation
     mask, _ = board_plane_mask(pts, cam_centre, min_height_mm)
@@ -216,7 +275,9 @@ def snapshot_reference_samples(depth_mm: np.ndarray, depth_intr: PinholeIntrinsi
     mask[mask] = ~sh
     p = pts[mask]
     n = normals[mask]
-    visible, uv = visible_in_camera(p, pts[np.isfinite(pts).all(-1)], spec_intr, spec_pose, zbuffer_tol_mm)
+    visible, uv = visible_in_camera(
+        p, pts[np.isfinite(pts).all(-1)], spec_intr, spec_pose, zbuffer_tol_mm
+    )
     counts["visible_to_spectral"] = int(visible.sum())
     val, peak = sample_bilinear(frame, uv[visible, 0], uv[visible, 1])
     unsat = np.all(peak < max_dn, axis=1)
@@ -229,14 +290,24 @@ def snapshot_reference_samples(depth_mm: np.ndarray, depth_intr: PinholeIntrinsi
     return ReferenceSamples(LightField(lf.features[ok], lf.names), rate[ok].astype(float), counts)
 
 
-def pushbroom_points(depth_mm: np.ndarray, cal: PushbroomCalibration, depth_stage_position_mm: float,
-                     line_positions_mm: np.ndarray) -> dict[str, np.ndarray]:
+def pushbroom_points(
+    depth_mm: np.ndarray,
+    cal: PushbroomCalibration,
+    depth_stage_position_mm: float,
+    line_positions_mm: np.ndarray,
+) -> dict[str, np.ndarray]:
     """Organised (H, W) geometry of a pushbroom capture from its depth frame and calibration:
     station-frame points when the depth was taken, their (u, v) in the cube and their
     station-frame position at imaging time (the platform moved by ``p* - p_d`` along -Y)."""
-    if cal.depth_intrinsics is None or cal.depth_pose_station is None or cal.camera_pose_station is None:
-        raise ValueError("the pushbroom calibration lacks depth_intrinsics, depth_pose_station or "
-                         "camera_pose_station, which light-field features need")
+    if (
+        cal.depth_intrinsics is None
+        or cal.depth_pose_station is None
+        or cal.camera_pose_station is None
+    ):
+        raise ValueError(
+            "the pushbroom calibration lacks depth_intrinsics, depth_pose_station or "
+            "camera_pose_station, which light-field features need"
+        )
     intr = cal.depth_intrinsics
     local = intr.unproject(depth_mm)
     flat = cal.depth_points(local.reshape(-1, 3))
@@ -245,15 +316,28 @@ def pushbroom_points(depth_mm: np.ndarray, cal: PushbroomCalibration, depth_stag
     at_depth = cal.depth_pose_station.apply(flat)
     at_image = at_depth - (p_star - depth_stage_position_mm)[:, None] * np.array([0.0, 1.0, 0.0])
     shape = depth_mm.shape
-    return {"points_at_depth": at_depth.reshape(shape + (3,)), "points_at_imaging": at_image.reshape(shape + (3,)),
-            "u": u.reshape(shape), "v": v.reshape(shape)}
+    return {
+        "points_at_depth": at_depth.reshape(shape + (3,)),
+        "points_at_imaging": at_image.reshape(shape + (3,)),
+        "u": u.reshape(shape),
+        "v": v.reshape(shape),
+    }
 
 
-def pushbroom_reference_samples(depth_mm: np.ndarray, cal: PushbroomCalibration, depth_stage_position_mm: float,
-                                cube: np.ndarray, line_positions_mm: np.ndarray, lamps_mm: np.ndarray,
-                                integration_ms: float, dark_dn: np.ndarray, max_dn: int,
-                                min_height_mm: float = 3.0, erode_px: int = 2, normal_window: int = 7
-                                ) -> ReferenceSamples:
+def pushbroom_reference_samples(
+    depth_mm: np.ndarray,
+    cal: PushbroomCalibration,
+    depth_stage_position_mm: float,
+    cube: np.ndarray,
+    line_positions_mm: np.ndarray,
+    lamps_mm: np.ndarray,
+    integration_ms: float,
+    dark_dn: np.ndarray,
+    max_dn: int,
+    min_height_mm: float = 3.0,
+    erode_px: int = 2,
+    normal_window: int = 7,
+) -> ReferenceSamples:
     """Reference samples of one pushbroom rig position: depth (ToF) points fused with the scan
     by the calibration model, sampled bilinearly in (u, v). Normals come from the depth-time
     cloud (the platform translates rigidly, so they are the same at imaging time)."""
@@ -267,8 +351,14 @@ def pushbroom_reference_samples(depth_mm: np.ndarray, cal: PushbroomCalibration,
     normals, mask = reference_normals(pts, mask, normal_window)
     mask &= np.isfinite(normals).all(-1)
     u, v = g["u"], g["v"]
-    mask &= np.isfinite(u) & np.isfinite(v) & (v >= 0) & (v <= cube.shape[1] - 1) & (u >= 0) & \
-        (u <= cube.shape[0] - 1)
+    mask &= (
+        np.isfinite(u)
+        & np.isfinite(v)
+        & (v >= 0)
+        & (v <= cube.shape[1] - 1)
+        & (u >= 0)
+        & (u <= cube.shape[0] - 1)
+    )
     counts["in_scan"] = int(mask.sum())
     val, peak = sample_bilinear(cube, v[mask], u[mask])  # image axes: rows = u (lines), cols = v
     unsat = np.all(peak < max_dn, axis=1)
@@ -282,9 +372,18 @@ def pushbroom_reference_samples(depth_mm: np.ndarray, cal: PushbroomCalibration,
     return ReferenceSamples(LightField(lf.features[ok], lf.names), rate[ok].astype(float), counts)
 
 
-def snapshot_cloud(depth_mm: np.ndarray, depth_intr: PinholeIntrinsics, depth_pose: Pose, frame: np.ndarray,
-                   spec_intr: PinholeIntrinsics, spec_pose: Pose, select: np.ndarray | None = None, view_id: int = 0,
-                   zbuffer_tol_mm: float = 4.0, wavelengths_nm: np.ndarray | None = None):
+def snapshot_cloud(
+    depth_mm: np.ndarray,
+    depth_intr: PinholeIntrinsics,
+    depth_pose: Pose,
+    frame: np.ndarray,
+    spec_intr: PinholeIntrinsics,
+    spec_pose: Pose,
+    select: np.ndarray | None = None,
+    view_id: int = 0,
+    zbuffer_tol_mm: float = 4.0,
+    wavelengths_nm: np.ndarray | None = None,
+):
     """A DN :class:`processing.cloud.SpectralCloud` (station frame) of one snapshot view by the
     surveyed geometry alone: each selected depth pixel projected into the snapshot camera and
     sampled bilinearly, z-buffered. ``attributes["max_source_dn"]`` holds the brightest source
@@ -299,10 +398,20 @@ def snapshot_cloud(depth_mm: np.ndarray, depth_intr: PinholeIntrinsics, depth_po
     p = pts[rows, cols]
     vis, uv = visible_in_camera(p, pts[valid], spec_intr, spec_pose, zbuffer_tol_mm)
     val, peak = sample_bilinear(frame, uv[vis, 0], uv[vis, 1])
-    wl = np.arange(frame.shape[2], dtype=float) if wavelengths_nm is None else np.asarray(wavelengths_nm, float)
-    return SpectralCloud(p[vis], val, wl,
-                         grid_index=np.column_stack([rows[vis], cols[vis]]), grid_shape=depth_mm.shape,
-                         view_origin_mm=spec_pose.translation.copy(), view_id=view_id,
-                         attributes={"max_source_dn": peak, "spectral_uv": uv[vis].astype(np.float32)},
-                         depth_origin_mm=np.asarray(depth_pose.translation, float).copy(),
-                         meta={"mapping": "surveyed geometry"})
+    wl = (
+        np.arange(frame.shape[2], dtype=float)
+        if wavelengths_nm is None
+        else np.asarray(wavelengths_nm, float)
+    )
+    return SpectralCloud(
+        p[vis],
+        val,
+        wl,
+        grid_index=np.column_stack([rows[vis], cols[vis]]),
+        grid_shape=depth_mm.shape,
+        view_origin_mm=spec_pose.translation.copy(),
+        view_id=view_id,
+        attributes={"max_source_dn": peak, "spectral_uv": uv[vis].astype(np.float32)},
+        depth_origin_mm=np.asarray(depth_pose.translation, float).copy(),
+        meta={"mapping": "surveyed geometry"},
+    )

@@ -41,8 +41,14 @@ from torch import nn
 
 from .model import CalibrationError
 
-__all__ = ["ReferenceDataset", "ReferenceModel", "train_reference_model", "load_reference_model", "split_indices",
-           "r2_rmse"]
+__all__ = [
+    "ReferenceDataset",
+    "ReferenceModel",
+    "train_reference_model",
+    "load_reference_model",
+    "split_indices",
+    "r2_rmse",
+]
 
 FORMAT = "plantfuse-reference-model/1"
 
@@ -77,26 +83,45 @@ class ReferenceDataset:
     def save_npz(self, path: str | Path) -> Path:
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
-        np.savez_compressed(path, features=self.features.astype(np.float32), rate=self.rate.astype(np.float32),
-                            names=np.array(self.names), wavelengths_nm=self.wavelengths_nm,
-                            groups=self.groups if self.groups is not None else np.zeros(0, int),
-                            dark_dn=self.dark_dn if self.dark_dn is not None else np.zeros(0),
-                            reference_reflectance=(self.reference_reflectance if self.reference_reflectance is not None
-                                                   else np.zeros(0)),
-                            meta=np.array(json.dumps(self.meta)))
+        np.savez_compressed(
+            path,
+            features=self.features.astype(np.float32),
+            rate=self.rate.astype(np.float32),
+            names=np.array(self.names),
+            wavelengths_nm=self.wavelengths_nm,
+            groups=self.groups if self.groups is not None else np.zeros(0, int),
+            dark_dn=self.dark_dn if self.dark_dn is not None else np.zeros(0),
+            reference_reflectance=(
+                self.reference_reflectance
+                if self.reference_reflectance is not None
+                else np.zeros(0)
+            ),
+            meta=np.array(json.dumps(self.meta)),
+        )
         return path
 
     @classmethod
     def load_npz(cls, path: str | Path) -> ReferenceDataset:
         with np.load(path) as z:
             g, d, r = z["groups"], z["dark_dn"], z["reference_reflectance"]
-            return cls(z["features"].astype(float), [str(n) for n in z["names"]], z["rate"].astype(float),
-                       z["wavelengths_nm"], g if g.size else None, d if d.size else None, r if r.size else None,
-                       json.loads(str(z["meta"])))
+            return cls(
+                z["features"].astype(float),
+                [str(n) for n in z["names"]],
+                z["rate"].astype(float),
+                z["wavelengths_nm"],
+                g if g.size else None,
+                d if d.size else None,
+                r if r.size else None,
+                json.loads(str(z["meta"])),
+            )
 
 
-def split_indices(n: int, groups: np.ndarray | None, fractions: tuple[float, float, float] = (0.7, 0.15, 0.15),
-                  seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def split_indices(
+    n: int,
+    groups: np.ndarray | None,
+    fractions: tuple[float, float, float] = (0.7, 0.15, 0.15),
+    seed: int = 0,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Train / validation / test indices: whole groups (rig positions) when there are at least
     3 of them, else single samples, shuffled with ``seed``."""
     if abs(sum(fractions) - 1.0) > 1e-9 or min(fractions) <= 0:
@@ -106,7 +131,7 @@ def split_indices(n: int, groups: np.ndarray | None, fractions: tuple[float, flo
         ug = rng.permutation(np.unique(groups))
         n_val = max(1, int(round(fractions[1] * len(ug))))
         n_test = max(1, int(round(fractions[2] * len(ug))))
-        test_g, val_g = ug[:n_test], ug[n_test:n_test + n_val]
+        test_g, val_g = ug[:n_test], ug[n_test : n_test + n_val]
         is_test, is_val = np.isin(groups, test_g), np.isin(groups, val_g)
         idx = np.arange(n)
         return idx[~is_test & ~is_val], idx[is_val], idx[is_test]
@@ -159,8 +184,9 @@ class ReferenceModel:
     database_rate: np.ndarray | None = None  # (M, B)
     meta: dict[str, Any] = field(default_factory=dict)
     _net: _MLP | None = field(default=None, repr=False)
-    _folded_layers: tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor] | None = field(
-        default=None, repr=False)
+    _folded_layers: (
+        tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor] | None
+    ) = field(default=None, repr=False)
 
     @property
     def net(self) -> _MLP:
@@ -174,11 +200,15 @@ class ReferenceModel:
     def normalise(self, features: np.ndarray) -> np.ndarray:
         f = np.asarray(features, float)
         if f.ndim != 2 or f.shape[1] != len(self.names):
-            raise ValueError(f"features must be (N, {len(self.names)}) with columns {self.names}, got {f.shape}")
+            raise ValueError(
+                f"features must be (N, {len(self.names)}) with columns {self.names}, got {f.shape}"
+            )
         span = np.where(self.x_max > self.x_min, self.x_max - self.x_min, 1.0)
         return (f - self.x_min) / span
 
-    def predict(self, features: np.ndarray, chunk: int = 1 << 16, threads: int = INFERENCE_THREADS) -> np.ndarray:
+    def predict(
+        self, features: np.ndarray, chunk: int = 1 << 16, threads: int = INFERENCE_THREADS
+    ) -> np.ndarray:
         """Reference rate (N, B), DN per ms above dark; NaN rows where a feature is NaN or
         infinite. The min-max scalings of the features and of the rates are folded into the two
         layers (``W1 diag(1/span)`` on the features less ``x_min``; ``diag(span_y) W2``,
@@ -188,7 +218,9 @@ class ReferenceModel:
         the station computer's other core is acquiring)."""
         f = np.asarray(features)
         if f.ndim != 2 or f.shape[1] != len(self.names):
-            raise ValueError(f"features must be (N, {len(self.names)}) with columns {self.names}, got {f.shape}")
+            raise ValueError(
+                f"features must be (N, {len(self.names)}) with columns {self.names}, got {f.shape}"
+            )
         out = np.empty((len(f), len(self.wavelengths_nm)), np.float32)
         w1t, b1, w2t, b2, x0 = self._folded()
         prev = torch.get_num_threads()
@@ -196,30 +228,41 @@ class ReferenceModel:
         try:
             with torch.inference_mode():
                 for s in range(0, len(f), chunk):
-                    x = torch.from_numpy(np.ascontiguousarray(f[s:s + chunk], np.float32))
+                    x = torch.from_numpy(np.ascontiguousarray(f[s : s + chunk], np.float32))
                     x -= x0
                     h = torch.addmm(b1, x, w1t)
                     h.tanh_()
-                    torch.addmm(b2, h, w2t, out=torch.from_numpy(out[s:s + chunk]))
+                    torch.addmm(b2, h, w2t, out=torch.from_numpy(out[s : s + chunk]))
         finally:
             torch.set_num_threads(prev)
         bad = ~np.isfinite(f).all(1)
         out[bad] = np.nan
         return out
 
-    def _folded(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    def _folded(
+        self,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """The net's layers with the feature and rate scalings folded in (float32)."""
         if self._folded_layers is None:
             net = self.net
-            inv = torch.from_numpy((1.0 / np.where(self.x_max > self.x_min, self.x_max - self.x_min, 1.0))
-                                   .astype(np.float32))
+            inv = torch.from_numpy(
+                (1.0 / np.where(self.x_max > self.x_min, self.x_max - self.x_min, 1.0)).astype(
+                    np.float32
+                )
+            )
             span = torch.from_numpy((self.y_max - self.y_min).astype(np.float32))
             with torch.inference_mode():
                 w1t = (net.hidden.weight * inv[None, :]).t().contiguous()
                 b1 = net.hidden.bias.clone()
                 w2t = (net.out.weight * span[:, None]).t().contiguous()
                 b2 = net.out.bias * span + torch.from_numpy(self.y_min.astype(np.float32))
-            self._folded_layers = (w1t, b1, w2t, b2, torch.from_numpy(self.x_min.astype(np.float32)))
+            self._folded_layers = (
+                w1t,
+                b1,
+                w2t,
+                b2,
+                torch.from_numpy(self.x_min.astype(np.float32)),
+            )
         return self._folded_layers
 
     @property
@@ -235,21 +278,39 @@ class ReferenceModel:
         pt, npz = path.with_suffix(".pt"), path.with_suffix(".npz")
         torch.save(self.state, pt)
         if self.database_features is not None and self.database_rate is not None:
-            np.savez_compressed(npz, features=self.database_features.astype(np.float32),
-                                rate=self.database_rate.astype(np.float32))
+            np.savez_compressed(
+                npz,
+                features=self.database_features.astype(np.float32),
+                rate=self.database_rate.astype(np.float32),
+            )
         meta = {
-            "format": FORMAT, "kind": "reference_model", "station_id": self.station_id,
-            "created_utc": self.meta.get("created_utc") or datetime.now(timezone.utc).isoformat(timespec="seconds"),
-            "feature_names": self.names, "wavelengths_nm": np.asarray(self.wavelengths_nm, float).tolist(),
-            "hidden": self.hidden, "activation": "tanh",
-            "normalisation": {"x_min": self.x_min.tolist(), "x_max": self.x_max.tolist(),
-                              "y_min": self.y_min.tolist(), "y_max": self.y_max.tolist()},
+            "format": FORMAT,
+            "kind": "reference_model",
+            "station_id": self.station_id,
+            "created_utc": self.meta.get("created_utc")
+            or datetime.now(timezone.utc).isoformat(timespec="seconds"),
+            "feature_names": self.names,
+            "wavelengths_nm": np.asarray(self.wavelengths_nm, float).tolist(),
+            "hidden": self.hidden,
+            "activation": "tanh",
+            "normalisation": {
+                "x_min": self.x_min.tolist(),
+                "x_max": self.x_max.tolist(),
+                "y_min": self.y_min.tolist(),
+                "y_max": self.y_max.tolist(),
+            },
             "target": "DN per ms of integration above the dark level",
             "dark_dn": None if self.dark_dn is None else np.asarray(self.dark_dn, float).tolist(),
-            "reference_reflectance": (None if self.reference_reflectance is None
-                                      else np.asarray(self.reference_reflectance, float).tolist()),
-            "feature_weights": None if self.feature_weights is None else np.asarray(self.feature_weights).tolist(),
-            "metrics": self.metrics, "state_dict": pt.name,
+            "reference_reflectance": (
+                None
+                if self.reference_reflectance is None
+                else np.asarray(self.reference_reflectance, float).tolist()
+            ),
+            "feature_weights": None
+            if self.feature_weights is None
+            else np.asarray(self.feature_weights).tolist(),
+            "metrics": self.metrics,
+            "state_dict": pt.name,
             "search_database": npz.name if self.database_features is not None else None,
             "meta": {k: v for k, v in self.meta.items() if k != "created_utc"},
         }
@@ -268,13 +329,19 @@ def load_reference_model(path: str | Path, station_id: str | None = None) -> Ref
     except OSError as e:
         raise CalibrationError(f"{path}: cannot read reference model: {e.strerror}") from None
     except json.JSONDecodeError as e:
-        raise CalibrationError(f"{path}: not valid JSON at line {e.lineno}, column {e.colno}: {e.msg}") from None
+        raise CalibrationError(
+            f"{path}: not valid JSON at line {e.lineno}, column {e.colno}: {e.msg}"
+        ) from None
     if not isinstance(meta, dict) or meta.get("format") != FORMAT:
-        raise CalibrationError(f"{path}: field 'format' is {meta.get('format') if isinstance(meta, dict) else None!r}, "
-                               f"expected {FORMAT!r}")
+        raise CalibrationError(
+            f"{path}: field 'format' is {meta.get('format') if isinstance(meta, dict) else None!r}, "
+            f"expected {FORMAT!r}"
+        )
     if station_id is not None and meta.get("station_id") != station_id:
-        raise CalibrationError(f"{path}: reference model is for station {meta.get('station_id')!r}, "
-                               f"not {station_id!r}; refusing to use it")
+        raise CalibrationError(
+            f"{path}: reference model is for station {meta.get('station_id')!r}, "
+            f"not {station_id!r}; refusing to use it"
+        )
     try:
         norm = meta["normalisation"]
         names = [str(n) for n in meta["feature_names"]]
@@ -283,9 +350,16 @@ def load_reference_model(path: str | Path, station_id: str | None = None) -> Ref
         hidden = int(meta["hidden"])
     except (KeyError, TypeError, ValueError) as e:
         raise CalibrationError(f"{path}: missing or malformed field {e}") from None
-    for k, n in (("x_min", len(names)), ("x_max", len(names)), ("y_min", len(wl)), ("y_max", len(wl))):
+    for k, n in (
+        ("x_min", len(names)),
+        ("x_max", len(names)),
+        ("y_min", len(wl)),
+        ("y_max", len(wl)),
+    ):
         if arr[k].shape != (n,):
-            raise CalibrationError(f"{path}: normalisation.{k} has {arr[k].size} values, expected {n}")
+            raise CalibrationError(
+                f"{path}: normalisation.{k} has {arr[k].size} values, expected {n}"
+            )
     pt = path.parent / str(meta.get("state_dict", path.with_suffix(".pt").name))
     try:
         state = torch.load(pt, map_location="cpu", weights_only=True)
@@ -302,10 +376,24 @@ def load_reference_model(path: str | Path, station_id: str | None = None) -> Ref
         v = meta.get(key)
         return None if v is None else np.asarray(v, float)
 
-    model = ReferenceModel(str(meta["station_id"]), names, wl, arr["x_min"], arr["x_max"], arr["y_min"],
-                           arr["y_max"], hidden, state, dict(meta.get("metrics", {})), opt("dark_dn"),
-                           opt("reference_reflectance"), opt("feature_weights"), db_f, db_r,
-                           {**meta.get("meta", {}), "created_utc": meta.get("created_utc"), "source": str(path)})
+    model = ReferenceModel(
+        str(meta["station_id"]),
+        names,
+        wl,
+        arr["x_min"],
+        arr["x_max"],
+        arr["y_min"],
+        arr["y_max"],
+        hidden,
+        state,
+        dict(meta.get("metrics", {})),
+        opt("dark_dn"),
+        opt("reference_reflectance"),
+        opt("feature_weights"),
+        db_f,
+        db_r,
+        {**meta.get("meta", {}), "created_utc": meta.get("created_utc"), "source": str(path)},
+    )
     try:
         model.net  # noqa: B018 - builds the network: a mismatched state dict fails here, not at capture time
     except RuntimeError as e:
@@ -318,14 +406,24 @@ def _minmax(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return a.min(0), a.max(0)
 
 
-def _fit(net: nn.Module, train: tuple[np.ndarray, np.ndarray], val: tuple[np.ndarray, np.ndarray], seed: int,
-         max_epochs: int, patience: int, batch_size: int, lr: float) -> tuple[float, int, int]:
+def _fit(
+    net: nn.Module,
+    train: tuple[np.ndarray, np.ndarray],
+    val: tuple[np.ndarray, np.ndarray],
+    seed: int,
+    max_epochs: int,
+    patience: int,
+    batch_size: int,
+    lr: float,
+) -> tuple[float, int, int]:
     """Adam on the mean squared error in mini-batches (learning rate halved on a validation
     plateau), stopped ``patience`` epochs after the validation MSE last improved; ``net`` is left
     with its best epoch's weights. Returns (best validation MSE, best epoch, epochs run)."""
     gen = torch.Generator().manual_seed(seed)
     opt = torch.optim.Adam(net.parameters(), lr=lr)
-    sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, factor=0.5, patience=max(2, patience // 3))
+    sched = torch.optim.lr_scheduler.ReduceLROnPlateau(
+        opt, factor=0.5, patience=max(2, patience // 3)
+    )
     xt, yt = torch.from_numpy(train[0]), torch.from_numpy(train[1])
     xv, yv = torch.from_numpy(val[0]), torch.from_numpy(val[1])
     best, best_state, best_epoch, since = np.inf, None, 0, 0
@@ -335,7 +433,7 @@ def _fit(net: nn.Module, train: tuple[np.ndarray, np.ndarray], val: tuple[np.nda
         net.train()
         perm = torch.randperm(len(xt), generator=gen)
         for s in range(0, len(perm), batch_size):
-            b = perm[s:s + batch_size]
+            b = perm[s : s + batch_size]
             opt.zero_grad(set_to_none=True)
             loss = torch.mean((net(xt[b]) - yt[b]) ** 2)
             loss.backward()
@@ -362,18 +460,31 @@ def _predict(net: nn.Module, xn: np.ndarray) -> np.ndarray:
         return net(torch.from_numpy(xn)).numpy().astype(float)
 
 
-def _split_metrics(net: nn.Module, xn: np.ndarray, yn: np.ndarray, rate: np.ndarray, ys: np.ndarray,
-                   y_min: np.ndarray) -> dict[str, Any]:
+def _split_metrics(
+    net: nn.Module,
+    xn: np.ndarray,
+    yn: np.ndarray,
+    rate: np.ndarray,
+    ys: np.ndarray,
+    y_min: np.ndarray,
+) -> dict[str, Any]:
     """R^2 and RMSE per band on one split, normalised and in DN/ms."""
     p_n = _predict(net, xn)
     r2, rmse_n = r2_rmse(yn.astype(float), p_n)
     _, rmse = r2_rmse(rate, p_n * ys + y_min)
-    return {"r2_per_band": r2.tolist(), "rmse_per_band": rmse.tolist(), "rmse_norm_per_band": rmse_n.tolist(),
-            "r2_mean": float(np.nanmean(r2)), "rmse_norm_mean": float(np.mean(rmse_n)), "rmse_unit": "DN/ms"}
+    return {
+        "r2_per_band": r2.tolist(),
+        "rmse_per_band": rmse.tolist(),
+        "rmse_norm_per_band": rmse_n.tolist(),
+        "r2_mean": float(np.nanmean(r2)),
+        "rmse_norm_mean": float(np.mean(rmse_n)),
+        "rmse_unit": "DN/ms",
+    }
 
 
-def _permutation_importance(net: nn.Module, xva: np.ndarray, yva: np.ndarray, rng: np.random.Generator
-                            ) -> np.ndarray:
+def _permutation_importance(
+    net: nn.Module, xva: np.ndarray, yva: np.ndarray, rng: np.random.Generator
+) -> np.ndarray:
     """Per feature, how much the validation MSE grows when that feature's column is shuffled (>= 0)."""
     base = float(np.mean((_predict(net, xva) - yva) ** 2))
     imp = np.zeros(xva.shape[1])
@@ -382,15 +493,27 @@ def _permutation_importance(net: nn.Module, xva: np.ndarray, yva: np.ndarray, rn
         col = xva[:, j].copy()
         xva[:, j] = col[rng.permutation(len(col))]
         with torch.inference_mode():
-            imp[j] = float(torch.mean((net(torch.from_numpy(xva)) - torch.from_numpy(yva)) ** 2)) - base
+            imp[j] = (
+                float(torch.mean((net(torch.from_numpy(xva)) - torch.from_numpy(yva)) ** 2)) - base
+            )
         xva[:, j] = col
     return np.clip(imp, 0.0, None)
 
 
-def train_reference_model(ds: ReferenceDataset, station_id: str = "", hidden: int = 20, seed: int = 0,
-                          max_epochs: int = 300, patience: int = 20, batch_size: int = 2048, lr: float = 3e-3,
-                          columns: list[int] | None = None, max_train_samples: int | None = None,
-                          database_samples: int = 200_000, threads: int = 1) -> ReferenceModel:
+def train_reference_model(
+    ds: ReferenceDataset,
+    station_id: str = "",
+    hidden: int = 20,
+    seed: int = 0,
+    max_epochs: int = 300,
+    patience: int = 20,
+    batch_size: int = 2048,
+    lr: float = 3e-3,
+    columns: list[int] | None = None,
+    max_train_samples: int | None = None,
+    database_samples: int = 200_000,
+    threads: int = 1,
+) -> ReferenceModel:
     """Fit the reference MLP on ``ds`` (rows with NaN are dropped): 70/15/15 split by rig
     position, early stopping on the validation MSE (best epoch kept), metrics per band on the
     test split. Deterministic for a given ``seed`` on CPU."""
@@ -403,10 +526,14 @@ def train_reference_model(ds: ReferenceDataset, station_id: str = "", hidden: in
     groups = None if ds.groups is None else np.asarray(ds.groups)[keep]
     feats, rate = feats[keep], rate[keep]
     if len(feats) < 50:
-        raise CalibrationError(f"only {len(feats)} valid reference samples; need at least 50 to train")
+        raise CalibrationError(
+            f"only {len(feats)} valid reference samples; need at least 50 to train"
+        )
     tr, va, te = split_indices(len(feats), groups, seed=seed)
     if min(len(tr), len(va), len(te)) == 0:
-        raise CalibrationError(f"split left an empty set (train {len(tr)}, validation {len(va)}, test {len(te)})")
+        raise CalibrationError(
+            f"split left an empty set (train {len(tr)}, validation {len(va)}, test {len(te)})"
+        )
     rng = np.random.default_rng(seed)
     if max_train_samples is not None and len(tr) > max_train_samples:
         tr = np.sort(rng.choice(tr, max_train_samples, replace=False))
@@ -422,12 +549,18 @@ def train_reference_model(ds: ReferenceDataset, station_id: str = "", hidden: in
     try:
         torch.manual_seed(seed)
         net = _MLP(len(names), hidden, rate.shape[1])
-        best, best_epoch, epochs = _fit(net, (xn[tr], yn[tr]), (xn[va], yn[va]), seed, max_epochs, patience,
-                                        batch_size, lr)
-        metrics: dict[str, Any] = {"epochs": epochs, "best_epoch": best_epoch, "best_val_mse_norm": best,
-                                   "split": "rig position" if groups is not None and len(np.unique(groups)) >= 3
-                                   else "sample",
-                                   "samples": {"train": int(len(tr)), "validation": int(len(va)), "test": int(len(te))}}
+        best, best_epoch, epochs = _fit(
+            net, (xn[tr], yn[tr]), (xn[va], yn[va]), seed, max_epochs, patience, batch_size, lr
+        )
+        metrics: dict[str, Any] = {
+            "epochs": epochs,
+            "best_epoch": best_epoch,
+            "best_val_mse_norm": best,
+            "split": "rig position"
+            if groups is not None and len(np.unique(groups)) >= 3
+            else "sample",
+            "samples": {"train": int(len(tr)), "validation": int(len(va)), "test": int(len(te))},
+        }
         for name, idx in (("validation", va), ("test", te)):
             metrics[name] = _split_metrics(net, xn[idx], yn[idx], rate[idx], ys, y_min)
         if groups is not None:
@@ -440,11 +573,35 @@ def train_reference_model(ds: ReferenceDataset, station_id: str = "", hidden: in
     finally:
         torch.set_num_threads(prev_threads)
 
-    db = tr if len(tr) <= database_samples else np.sort(rng.choice(tr, database_samples, replace=False))
-    model = ReferenceModel(station_id, names, np.asarray(ds.wavelengths_nm, float), x_min, x_max, y_min, y_max,
-                           hidden, state, metrics, ds.dark_dn, ds.reference_reflectance, weights,
-                           xn[db].astype(np.float32), rate[db].astype(np.float32),
-                           {"seed": seed, "lr": lr, "batch_size": batch_size, "patience": patience,
-                            "max_epochs": max_epochs, **ds.meta})
+    db = (
+        tr
+        if len(tr) <= database_samples
+        else np.sort(rng.choice(tr, database_samples, replace=False))
+    )
+    model = ReferenceModel(
+        station_id,
+        names,
+        np.asarray(ds.wavelengths_nm, float),
+        x_min,
+        x_max,
+        y_min,
+        y_max,
+        hidden,
+        state,
+        metrics,
+        ds.dark_dn,
+        ds.reference_reflectance,
+        weights,
+        xn[db].astype(np.float32),
+        rate[db].astype(np.float32),
+        {
+            "seed": seed,
+            "lr": lr,
+            "batch_size": batch_size,
+            "patience": patience,
+            "max_epochs": max_epochs,
+            **ds.meta,
+        },
+    )
     model._net = net
     return model

@@ -44,11 +44,11 @@ def _norm(x: np.ndarray, n: int) -> np.ndarray:
 
 
 def _smile_terms(v: np.ndarray, b: np.ndarray) -> np.ndarray:
-    return np.column_stack([np.ones_like(v), v, v ** 2, b, b * v, b * v ** 2])
+    return np.column_stack([np.ones_like(v), v, v**2, b, b * v, b * v**2])
 
 
 def _keystone_terms(v: np.ndarray, b: np.ndarray) -> np.ndarray:
-    return np.column_stack([b, b * v, b * v ** 2, b ** 2, b ** 2 * v])
+    return np.column_stack([b, b * v, b * v**2, b**2, b**2 * v])
 
 
 @dataclass
@@ -61,10 +61,14 @@ class SpectralCalibration:
     smile_coef: np.ndarray  # (6,) see _smile_terms (normalised pixel v, band b in -1..1)
     keystone_coef: np.ndarray  # (5,) see _keystone_terms
     bad_pixels: np.ndarray  # (k, 2) (pixel, band)
-    created_utc: str = field(default_factory=lambda: datetime.now(timezone.utc).isoformat(timespec="seconds"))
+    created_utc: str = field(
+        default_factory=lambda: datetime.now(timezone.utc).isoformat(timespec="seconds")
+    )
     source: str = ""
     metrics: dict[str, Any] = field(default_factory=dict)
-    provenance: dict[str, Any] = field(default_factory=dict)  # calibration.provenance.make_provenance
+    provenance: dict[str, Any] = field(
+        default_factory=dict
+    )  # calibration.provenance.make_provenance
 
     def smile(self, v: np.ndarray, b: np.ndarray) -> np.ndarray:
         """Band displacement at pixel ``v``, band ``b`` (broadcast arrays, in pixels / bands)."""
@@ -85,16 +89,27 @@ class SpectralCalibration:
 
     # ---------------------------------------------------------------- files
     def to_dict(self) -> dict[str, Any]:
-        return {"format": FORMAT, "kind": "spectral", "station_id": self.station_id, "pixels": self.pixels,
-                "bands": self.bands, "smile_coef": self.smile_coef.tolist(),
-                "keystone_coef": self.keystone_coef.tolist(), "bad_pixels": self.bad_pixels.tolist(),
-                "created_utc": self.created_utc, "source": self.source, "metrics": self.metrics,
-                "provenance": self.provenance}
+        return {
+            "format": FORMAT,
+            "kind": "spectral",
+            "station_id": self.station_id,
+            "pixels": self.pixels,
+            "bands": self.bands,
+            "smile_coef": self.smile_coef.tolist(),
+            "keystone_coef": self.keystone_coef.tolist(),
+            "bad_pixels": self.bad_pixels.tolist(),
+            "created_utc": self.created_utc,
+            "source": self.source,
+            "metrics": self.metrics,
+            "provenance": self.provenance,
+        }
 
     @classmethod
     def from_dict(cls, d: Any, source: str = "<spectral calibration>") -> SpectralCalibration:
         if not isinstance(d, dict) or d.get("format") != FORMAT:
-            raise CalibrationError(f"{source}: not a spectral calibration (format {FORMAT!r} expected)")
+            raise CalibrationError(
+                f"{source}: not a spectral calibration (format {FORMAT!r} expected)"
+            )
         try:
             smile = np.asarray(d["smile_coef"], float)
             key = np.asarray(d["keystone_coef"], float)
@@ -104,10 +119,22 @@ class SpectralCalibration:
             raise CalibrationError(f"{source}: bad or missing field: {e}") from None
         if smile.shape != (6,) or key.shape != (5,):
             raise CalibrationError(f"{source}: smile_coef needs 6 and keystone_coef 5 numbers")
-        if len(bad) and ((bad < 0).any() or (bad[:, 0] >= pixels).any() or (bad[:, 1] >= bands).any()):
+        if len(bad) and (
+            (bad < 0).any() or (bad[:, 0] >= pixels).any() or (bad[:, 1] >= bands).any()
+        ):
             raise CalibrationError(f"{source}: bad_pixels outside the {pixels} x {bands} frame")
-        return cls(str(d.get("station_id", "")), pixels, bands, smile, key, bad, str(d.get("created_utc", "")),
-                   str(d.get("source", "")), dict(d.get("metrics", {})), dict(d.get("provenance", {})))
+        return cls(
+            str(d.get("station_id", "")),
+            pixels,
+            bands,
+            smile,
+            key,
+            bad,
+            str(d.get("created_utc", "")),
+            str(d.get("source", "")),
+            dict(d.get("metrics", {})),
+            dict(d.get("provenance", {})),
+        )
 
     def save(self, path: str | Path) -> Path:
         path = Path(path)
@@ -121,8 +148,12 @@ class SpectralCalibration:
         return age_days(self.created_utc, now)
 
 
-def load_spectral_calibration(path: str | Path, station_id: str | None = None, pixels: int | None = None,
-                              bands: int | None = None) -> SpectralCalibration:
+def load_spectral_calibration(
+    path: str | Path,
+    station_id: str | None = None,
+    pixels: int | None = None,
+    bands: int | None = None,
+) -> SpectralCalibration:
     path = Path(path)
     try:
         data = json.loads(path.read_text())
@@ -132,15 +163,21 @@ def load_spectral_calibration(path: str | Path, station_id: str | None = None, p
         raise CalibrationError(f"{path}: not valid JSON: {e}") from None
     cal = SpectralCalibration.from_dict(data, str(path))
     if station_id is not None and cal.station_id != station_id:
-        raise CalibrationError(f"{path}: spectral calibration is for station {cal.station_id!r}, not {station_id!r}")
+        raise CalibrationError(
+            f"{path}: spectral calibration is for station {cal.station_id!r}, not {station_id!r}"
+        )
     if (pixels is not None and cal.pixels != pixels) or (bands is not None and cal.bands != bands):
-        raise CalibrationError(f"{path}: made for a {cal.pixels} x {cal.bands} frame, the camera gives "
-                               f"{pixels} x {bands}")
+        raise CalibrationError(
+            f"{path}: made for a {cal.pixels} x {cal.bands} frame, the camera gives "
+            f"{pixels} x {bands}"
+        )
     return cal
 
 
 # ------------------------------------------------------------------------------ measurement
-def _centroids(profile: np.ndarray, start: np.ndarray, half: int = 3, iterations: int = 5) -> np.ndarray:
+def _centroids(
+    profile: np.ndarray, start: np.ndarray, half: int = 3, iterations: int = 5
+) -> np.ndarray:
     """Iterated centroids along the last axis of ``profile`` (..., n) above the window's
     baseline, starting at ``start`` (...,); the window of ``2 half + 1`` samples is centred on
     the current estimate with fractional end weights (no bias toward the sample grid). NaN where
@@ -167,8 +204,13 @@ def _centroids(profile: np.ndarray, start: np.ndarray, half: int = 3, iterations
     return np.where(valid, c, np.nan).reshape(np.shape(start))
 
 
-def measure_smile(line_frame: np.ndarray, dark: np.ndarray, wavelengths_nm: np.ndarray,
-                  lines_nm=HG_AR_LINES_NM, min_snr: float = 20.0) -> tuple[np.ndarray, dict[str, Any]]:
+def measure_smile(
+    line_frame: np.ndarray,
+    dark: np.ndarray,
+    wavelengths_nm: np.ndarray,
+    lines_nm=HG_AR_LINES_NM,
+    min_snr: float = 20.0,
+) -> tuple[np.ndarray, dict[str, Any]]:
     """Smile coefficients from an averaged line-lamp frame (pixels, bands) and its dark frame."""
     img = np.asarray(line_frame, float) - np.asarray(dark, float)
     pixels, bands = img.shape
@@ -181,7 +223,10 @@ def measure_smile(line_frame: np.ndarray, dark: np.ndarray, wavelengths_nm: np.n
         if not np.isfinite(b_nom) or b_nom < 5 or b_nom > bands - 6:
             continue
         pos = _centroids(img, np.full(pixels, b_nom))
-        peak = img[np.arange(pixels), np.clip(np.rint(np.nan_to_num(pos, nan=b_nom)).astype(int), 0, bands - 1)]
+        peak = img[
+            np.arange(pixels),
+            np.clip(np.rint(np.nan_to_num(pos, nan=b_nom)).astype(int), 0, bands - 1),
+        ]
         ok = np.isfinite(pos) & (peak > min_snr * noise) & (np.abs(pos - b_nom) < 4)
         if ok.sum() < pixels // 4:
             continue
@@ -192,19 +237,26 @@ def measure_smile(line_frame: np.ndarray, dark: np.ndarray, wavelengths_nm: np.n
         bs.append(np.full(ok.sum(), b_nom))
         ds.append(pos[ok] - b_nom)
     if len(used) < 2:
-        raise CalibrationError(f"found {len(used)} of the line lamp's emission lines in the frame; need at least 2 "
-                               "(is the lamp on and in view?)")
+        raise CalibrationError(
+            f"found {len(used)} of the line lamp's emission lines in the frame; need at least 2 "
+            "(is the lamp on and in view?)"
+        )
     v, b, d = np.concatenate(vs), np.concatenate(bs), np.concatenate(ds)
     t = _smile_terms(_norm(v, pixels), _norm(b, bands))
     coef, keep = _robust_lstsq(t, d)
     res = d - t @ coef
     cov = coefficient_covariance(t, d, coef, keep, np.concatenate(groups))
-    return coef, {"lines_nm": used, "samples": int(keep.sum()), "rms_bands": float(np.sqrt(np.mean(res[keep] ** 2))),
-                  **effect(coef, cov, _smile_terms, pixels, bands, "bands")}
+    return coef, {
+        "lines_nm": used,
+        "samples": int(keep.sum()),
+        "rms_bands": float(np.sqrt(np.mean(res[keep] ** 2))),
+        **effect(coef, cov, _smile_terms, pixels, bands, "bands"),
+    }
 
 
-def measure_keystone(comb_frame: np.ndarray, dark: np.ndarray, group_bands: int = 8, min_snr: float = 20.0
-                     ) -> tuple[np.ndarray, dict[str, Any]]:
+def measure_keystone(
+    comb_frame: np.ndarray, dark: np.ndarray, group_bands: int = 8, min_snr: float = 20.0
+) -> tuple[np.ndarray, dict[str, Any]]:
     """Keystone coefficients from an averaged frame of a broadband lamp behind a comb of narrow
     slots (pixels, bands) and its dark frame."""
     img = np.asarray(comb_frame, float) - np.asarray(dark, float)
@@ -212,7 +264,7 @@ def measure_keystone(comb_frame: np.ndarray, dark: np.ndarray, group_bands: int 
     groups = max(3, bands // group_bands)
     edges = np.linspace(0, bands, groups + 1).astype(int)
     centre = bands // 2
-    prof_c = img[:, max(0, centre - group_bands // 2):centre + group_bands // 2 + 1].mean(1)
+    prof_c = img[:, max(0, centre - group_bands // 2) : centre + group_bands // 2 + 1].mean(1)
     noise = np.median(np.abs(np.diff(prof_c))) * 1.4826 + 1e-9
     # slot peaks in the centre band group
     from scipy.signal import find_peaks
@@ -220,12 +272,17 @@ def measure_keystone(comb_frame: np.ndarray, dark: np.ndarray, group_bands: int 
     # a slot is bright against the comb's dark bars: at least a quarter of the way up (pixel gain
     # non-uniformity makes ripples on the bars that a noise-based threshold alone lets through)
     floor = prof_c.min()
-    peaks, _ = find_peaks(prof_c, height=max(floor + min_snr * noise, floor + 0.25 * (prof_c.max() - floor)),
-                          distance=8)
+    peaks, _ = find_peaks(
+        prof_c,
+        height=max(floor + min_snr * noise, floor + 0.25 * (prof_c.max() - floor)),
+        distance=8,
+    )
     peaks = peaks[(peaks > 5) & (peaks < pixels - 6)]
     if len(peaks) < 3:
-        raise CalibrationError(f"found {len(peaks)} comb slots across the line; need at least 3 (is the comb target "
-                               "lit and in view?)")
+        raise CalibrationError(
+            f"found {len(peaks)} comb slots across the line; need at least 3 (is the comb target "
+            "lit and in view?)"
+        )
     ref = _centroids(prof_c[None, :].repeat(len(peaks), 0), peaks.astype(float))
     vs, bs, ds, slot = [], [], [], []
     for g in range(groups):
@@ -242,8 +299,12 @@ def measure_keystone(comb_frame: np.ndarray, dark: np.ndarray, group_bands: int 
     coef, keep = _robust_lstsq(t, d)
     res = d - t @ coef
     cov = coefficient_covariance(t, d, coef, keep, np.concatenate(slot))
-    return coef, {"slots": int(len(peaks)), "samples": int(keep.sum()),
-                  "rms_px": float(np.sqrt(np.mean(res[keep] ** 2))), **effect(coef, cov, _keystone_terms, pixels, bands, "px")}
+    return coef, {
+        "slots": int(len(peaks)),
+        "samples": int(keep.sum()),
+        "rms_px": float(np.sqrt(np.mean(res[keep] ** 2))),
+        **effect(coef, cov, _keystone_terms, pixels, bands, "px"),
+    }
 
 
 def fill_bad_pixels(frame: np.ndarray, bad: np.ndarray) -> np.ndarray:
@@ -265,12 +326,15 @@ def fill_bad_pixels(frame: np.ndarray, bad: np.ndarray) -> np.ndarray:
     right = np.vstack([vals[1:], vals[-1:]])
     with np.errstate(invalid="ignore"):
         fill = np.nanmean(np.stack([left, right]), 0) if pixels > 1 else vals
-    out[mask] = np.nan_to_num(fill[mask], nan=float(np.nanmedian(vals)) if np.isfinite(vals).any() else 0.0)
+    out[mask] = np.nan_to_num(
+        fill[mask], nan=float(np.nanmedian(vals)) if np.isfinite(vals).any() else 0.0
+    )
     return out
 
 
-def bad_pixel_map(dark: np.ndarray, lit: np.ndarray, hot_sigma: float = 8.0, dead_fraction: float = 0.3
-                  ) -> np.ndarray:
+def bad_pixel_map(
+    dark: np.ndarray, lit: np.ndarray, hot_sigma: float = 8.0, dead_fraction: float = 0.3
+) -> np.ndarray:
     """(k, 2) (pixel, band) of hot pixels (dark frame far above its band's dark level) and dead
     ones (a lit, flat frame's response far below its band's median)."""
     dark = np.asarray(dark, float)
@@ -282,8 +346,9 @@ def bad_pixel_map(dark: np.ndarray, lit: np.ndarray, hot_sigma: float = 8.0, dea
     return np.argwhere(hot | dead)
 
 
-def coefficient_covariance(a: np.ndarray, y: np.ndarray, coef: np.ndarray, keep: np.ndarray, groups: np.ndarray
-                           ) -> np.ndarray:
+def coefficient_covariance(
+    a: np.ndarray, y: np.ndarray, coef: np.ndarray, keep: np.ndarray, groups: np.ndarray
+) -> np.ndarray:
     """Covariance of least-squares coefficients ``coef`` of ``y ~ a coef`` (samples ``keep``).
 
     The samples of one emission line (or one comb slot) share its centroid's bias -- a line
@@ -317,8 +382,15 @@ def coefficient_covariance(a: np.ndarray, y: np.ndarray, coef: np.ndarray, keep:
     return cov_j if np.trace(cov_j) > np.trace(cov) else cov
 
 
-def effect(coef: np.ndarray, cov: np.ndarray, terms, pixels: int, bands: int, unit: str,
-           n_sigma: float = 2.0) -> dict[str, Any]:
+def effect(
+    coef: np.ndarray,
+    cov: np.ndarray,
+    terms,
+    pixels: int,
+    bands: int,
+    unit: str,
+    n_sigma: float = 2.0,
+) -> dict[str, Any]:
     """The displacement's largest size over the frame (pixel ends and centre, first, middle and
     last band) with its standard uncertainty there, and whether it is significant: larger than
     ``n_sigma`` uncertainties (~95 %). The coefficients' standard deviations come along; an
@@ -329,21 +401,34 @@ def effect(coef: np.ndarray, cov: np.ndarray, terms, pixels: int, bands: int, un
     t = terms(_norm(vv, pixels), _norm(bb, bands))
     d = t @ coef
     with np.errstate(invalid="ignore"):
-        sd = np.sqrt(np.maximum(np.einsum("ij,jk,ik->i", t, cov, t), 0.0)) if np.isfinite(cov).all() \
+        sd = (
+            np.sqrt(np.maximum(np.einsum("ij,jk,ik->i", t, cov, t), 0.0))
+            if np.isfinite(cov).all()
             else np.full(len(d), np.inf)
+        )
     k = int(np.argmax(np.abs(d)))
-    coef_sd = np.sqrt(np.maximum(np.diag(cov), 0.0)) if np.isfinite(cov).all() else np.full(len(coef), np.inf)
+    coef_sd = (
+        np.sqrt(np.maximum(np.diag(cov), 0.0))
+        if np.isfinite(cov).all()
+        else np.full(len(coef), np.inf)
+    )
     sig = bool(np.isfinite(sd[k]) and abs(d[k]) > n_sigma * sd[k])
 
     def finite(x: float) -> float | None:  # JSON has no infinity: an unknown uncertainty is null
         return float(x) if np.isfinite(x) else None
 
-    return {f"effect_{unit}": float(d[k]), f"effect_sigma_{unit}": finite(sd[k]),
-            "effect_at": {"pixel": float(vv[k]), "band": float(bb[k])},
-            "coef_sigma": [finite(x) for x in coef_sd], "significant": sig}
+    return {
+        f"effect_{unit}": float(d[k]),
+        f"effect_sigma_{unit}": finite(sd[k]),
+        "effect_at": {"pixel": float(vv[k]), "band": float(bb[k])},
+        "coef_sigma": [finite(x) for x in coef_sd],
+        "significant": sig,
+    }
 
 
-def _robust_lstsq(a: np.ndarray, y: np.ndarray, iterations: int = 4) -> tuple[np.ndarray, np.ndarray]:
+def _robust_lstsq(
+    a: np.ndarray, y: np.ndarray, iterations: int = 4
+) -> tuple[np.ndarray, np.ndarray]:
     keep = np.isfinite(y)
     coef = np.zeros(a.shape[1])
     for _ in range(iterations):

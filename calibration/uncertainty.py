@@ -43,8 +43,9 @@ def _rot_sd_deg(poses: list[Pose], ref: Pose) -> list[float]:
     return [float(x) for x in np.degrees(rv.std(0))]
 
 
-def gauge_uncertainty(cam: LineCameraFit, depth_pose: Pose, depth: Any, samples: int = 200,
-                      seed: int = 0) -> dict[str, Any]:
+def gauge_uncertainty(
+    cam: LineCameraFit, depth_pose: Pose, depth: Any, samples: int = 200, seed: int = 0
+) -> dict[str, Any]:
     """Standard uncertainties (1 sigma) of the gauge calibration's quantities, in the units of the
     calibration file (px, mm, degrees; rotations as the spread of small rotation vectors).
 
@@ -55,11 +56,13 @@ def gauge_uncertainty(cam: LineCameraFit, depth_pose: Pose, depth: Any, samples:
     systematic term."""
     boots: list[Pose] = depth.poses
     bias = np.asarray(depth_pose.translation, float) - np.asarray(depth.fit.pose.translation, float)
-    out: dict[str, Any] = {"method": "camera: least-squares covariance inv(J^T J) s^2; depth pose and range "
-                                     f"offset: bootstrap of their joint fit over blocks of 2 x 2 corners "
-                                     f"({len(boots)} resamplings), the unapplied range offset's effect added; "
-                                     "depth_to_camera: Monte Carlo of the two",
-                           "samples": len(boots)}
+    out: dict[str, Any] = {
+        "method": "camera: least-squares covariance inv(J^T J) s^2; depth pose and range "
+        f"offset: bootstrap of their joint fit over blocks of 2 x 2 corners "
+        f"({len(boots)} resamplings), the unapplied range offset's effect added; "
+        "depth_to_camera: Monte Carlo of the two",
+        "samples": len(boots),
+    }
     idx = _index(cam)
     cov = cam.covariance
     cam_ok = cov is not None and cam.params is not None and np.isfinite(cov).all()
@@ -85,20 +88,28 @@ def gauge_uncertainty(cam: LineCameraFit, depth_pose: Pose, depth: Any, samples:
         d2c = [_camera_pose(x, cam).inverse().compose(b) for x, b in zip(draws, boots)]
         bias_cam = cam.pose.rotation.T @ bias
         out["depth_to_camera_translation_mm"] = [
-            float(x) for x in np.hypot(np.std([p.translation for p in d2c], axis=0), bias_cam)]
+            float(x) for x in np.hypot(np.std([p.translation for p in d2c], axis=0), bias_cam)
+        ]
         out["depth_to_camera_rotation_deg"] = _rot_sd_deg(d2c, ref)
     return out
 
 
 def describe(u: dict[str, Any]) -> list[str]:
     """Printable lines of :func:`gauge_uncertainty`'s figures."""
+
     def v(x: Any) -> str:
         return "[" + ", ".join(f"{a:.3g}" for a in x) + "]" if isinstance(x, list) else f"{x:.3g}"
 
-    names = {"focal_length_px": "focal length (px)", "principal_point_px": "principal point (px)",
-             "across_track_k1": "distortion k1", "camera_centre_mm": "camera centre (mm)",
-             "camera_rotation_deg": "camera rotation (deg)", "depth_translation_mm": "depth position (mm)",
-             "depth_rotation_deg": "depth rotation (deg)", "depth_range_offset_mm": "depth range offset (mm)",
-             "depth_to_camera_translation_mm": "depth->camera t (mm)",
-             "depth_to_camera_rotation_deg": "depth->camera rotation (deg)"}
+    names = {
+        "focal_length_px": "focal length (px)",
+        "principal_point_px": "principal point (px)",
+        "across_track_k1": "distortion k1",
+        "camera_centre_mm": "camera centre (mm)",
+        "camera_rotation_deg": "camera rotation (deg)",
+        "depth_translation_mm": "depth position (mm)",
+        "depth_rotation_deg": "depth rotation (deg)",
+        "depth_range_offset_mm": "depth range offset (mm)",
+        "depth_to_camera_translation_mm": "depth->camera t (mm)",
+        "depth_to_camera_rotation_deg": "depth->camera rotation (deg)",
+    }
     return [f"  +- {label}: {v(u[k])}" for k, label in names.items() if k in u]

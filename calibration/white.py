@@ -67,45 +67,82 @@ class WhiteReference:
     def save(self, path: str | Path) -> Path:
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
-        meta = {"format": FORMAT, "kind": "white", "station_id": self.station_id,
-                "integration_ms": self.integration_ms, "panel_reflectance": self.panel_reflectance,
-                "provenance": self.provenance, "metrics": self.metrics, "created_utc": self.created_utc}
+        meta = {
+            "format": FORMAT,
+            "kind": "white",
+            "station_id": self.station_id,
+            "integration_ms": self.integration_ms,
+            "panel_reflectance": self.panel_reflectance,
+            "provenance": self.provenance,
+            "metrics": self.metrics,
+            "created_utc": self.created_utc,
+        }
         buf = io.BytesIO()
-        np.savez_compressed(buf, rate=self.rate.astype(np.float32), gain=self.gain.astype(np.float32),
-                            dead=self.dead.astype(np.int32).reshape(-1, 2), meta=np.array(json.dumps(meta)))
+        np.savez_compressed(
+            buf,
+            rate=self.rate.astype(np.float32),
+            gain=self.gain.astype(np.float32),
+            dead=self.dead.astype(np.int32).reshape(-1, 2),
+            meta=np.array(json.dumps(meta)),
+        )
         path.write_bytes(buf.getvalue())
         return path
 
 
-def load_white_reference(path: str | Path, station_id: str | None = None, pixels: int | None = None,
-                         bands: int | None = None) -> WhiteReference:
+def load_white_reference(
+    path: str | Path,
+    station_id: str | None = None,
+    pixels: int | None = None,
+    bands: int | None = None,
+) -> WhiteReference:
     path = Path(path)
     try:
         with np.load(path, allow_pickle=False) as z:
             meta = json.loads(str(z["meta"]))
-            rate, gain, dead = z["rate"].astype(float), z["gain"].astype(float), z["dead"].astype(int)
+            rate, gain, dead = (
+                z["rate"].astype(float),
+                z["gain"].astype(float),
+                z["dead"].astype(int),
+            )
     except OSError as e:
         raise CalibrationError(f"{path}: cannot read white reference: {e}") from None
     except (KeyError, ValueError, json.JSONDecodeError) as e:
-        raise CalibrationError(f"{path}: not a white reference (rate, gain, dead, meta expected): {e}") from None
+        raise CalibrationError(
+            f"{path}: not a white reference (rate, gain, dead, meta expected): {e}"
+        ) from None
     if meta.get("format") != FORMAT:
         raise CalibrationError(f"{path}: not a white reference (format {FORMAT!r} expected)")
     if rate.shape != gain.shape or rate.ndim != 2:
-        raise CalibrationError(f"{path}: rate {rate.shape} and gain {gain.shape} must be one (pixels, bands) shape")
+        raise CalibrationError(
+            f"{path}: rate {rate.shape} and gain {gain.shape} must be one (pixels, bands) shape"
+        )
     if not np.all(np.isfinite(gain) & (gain > 0)):
         raise CalibrationError(f"{path}: gain must be finite and positive")
-    ref = WhiteReference(str(meta.get("station_id", "")), rate, gain, dead.reshape(-1, 2),
-                         float(meta.get("integration_ms", 0.0)), float(meta.get("panel_reflectance", 0.0)),
-                         dict(meta.get("provenance", {})), dict(meta.get("metrics", {})))
+    ref = WhiteReference(
+        str(meta.get("station_id", "")),
+        rate,
+        gain,
+        dead.reshape(-1, 2),
+        float(meta.get("integration_ms", 0.0)),
+        float(meta.get("panel_reflectance", 0.0)),
+        dict(meta.get("provenance", {})),
+        dict(meta.get("metrics", {})),
+    )
     if station_id is not None and ref.station_id != station_id:
-        raise CalibrationError(f"{path}: white reference is for station {ref.station_id!r}, not {station_id!r}")
+        raise CalibrationError(
+            f"{path}: white reference is for station {ref.station_id!r}, not {station_id!r}"
+        )
     if (pixels is not None and ref.pixels != pixels) or (bands is not None and ref.bands != bands):
-        raise CalibrationError(f"{path}: made for a {ref.pixels} x {ref.bands} frame, the camera gives "
-                               f"{pixels} x {bands}")
+        raise CalibrationError(
+            f"{path}: made for a {ref.pixels} x {ref.bands} frame, the camera gives "
+            f"{pixels} x {bands}"
+        )
     return ref
 
 
-def smooth_along_line(signal: np.ndarray, degree: int = 8, clip_sigma: float = 4.0, rounds: int = 3) -> np.ndarray:
+def smooth_along_line(
+    signal: np.ndarray, degree: int = 8, clip_sigma: float = 4.0, rounds: int = 3
+) -> np.ndarray:
     """Per band, a polynomial of ``degree`` (at most ``pixels // 24``) in the across-track coordinate fitted to ``signal``
     (pixels, bands), refitted ``rounds`` times without the pixels farther than ``clip_sigma`` robust
     sigmas from it (dead and hot pixels do not pull it; a running median would return one
@@ -129,9 +166,14 @@ def smooth_along_line(signal: np.ndarray, degree: int = 8, clip_sigma: float = 4
     return out
 
 
-def measure_white(white: np.ndarray, dark: np.ndarray, integration_ms: float, degree: int = 8,
-                  dead_fraction: float = 0.3, min_signal_dn: float = 20.0) -> tuple[np.ndarray, np.ndarray,
-                                                                                  np.ndarray, dict[str, Any]]:
+def measure_white(
+    white: np.ndarray,
+    dark: np.ndarray,
+    integration_ms: float,
+    degree: int = 8,
+    dead_fraction: float = 0.3,
+    min_signal_dn: float = 20.0,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
     """(rate, gain, dead (k, 2), metrics) from averaged white and dark frames (pixels, bands).
 
     Bands whose panel signal is below ``min_signal_dn`` (the silicon's blue and NIR ends under a
@@ -139,7 +181,9 @@ def measure_white(white: np.ndarray, dark: np.ndarray, integration_ms: float, de
     white = np.asarray(white, float)
     dark = np.asarray(dark, float)
     if white.shape != dark.shape or white.ndim != 2:
-        raise CalibrationError(f"white {white.shape} and dark {dark.shape} frames must be one (pixels, bands) shape")
+        raise CalibrationError(
+            f"white {white.shape} and dark {dark.shape} frames must be one (pixels, bands) shape"
+        )
     if integration_ms <= 0:
         raise CalibrationError(f"integration_ms must be > 0, got {integration_ms}")
     signal = white - dark
@@ -151,6 +195,11 @@ def measure_white(white: np.ndarray, dark: np.ndarray, integration_ms: float, de
     dead = (gain < dead_fraction) & ~weak[None, :]
     gain = np.where(dead | weak[None, :] | ~np.isfinite(gain) | (gain <= 0), 1.0, gain)
     live = ~dead & ~weak[None, :]
-    metrics = {"prnu_rms": float(np.std(gain[live])) if live.any() else 0.0, "dead_pixels": int(dead.sum()),
-               "weak_bands": int(weak.sum()), "panel_peak_dn": float(white.max()), "smooth_degree": int(degree)}
+    metrics = {
+        "prnu_rms": float(np.std(gain[live])) if live.any() else 0.0,
+        "dead_pixels": int(dead.sum()),
+        "weak_bands": int(weak.sum()),
+        "panel_peak_dn": float(white.max()),
+        "smooth_degree": int(degree),
+    }
     return rate, gain, np.argwhere(dead), metrics

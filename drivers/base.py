@@ -121,8 +121,9 @@ class MotionStage(Device):
     async def home(self, timeout: float = 60.0) -> None: ...
 
     @abc.abstractmethod
-    async def move_to(self, position: float, speed: float | None = None,
-                      wait: bool = True, timeout: float = 60.0) -> None:
+    async def move_to(
+        self, position: float, speed: float | None = None, wait: bool = True, timeout: float = 60.0
+    ) -> None:
         """Absolute move (speed in units/s, None for the axis's own); ``wait`` blocks until the
         axis is idle at the target."""
 
@@ -159,8 +160,13 @@ class LinearStage(MotionStage):
     travel_mm: tuple[float, float]
 
     @abc.abstractmethod
-    async def move_to(self, position_mm: float, speed_mm_s: float | None = None,
-                      wait: bool = True, timeout: float = 60.0) -> None:
+    async def move_to(
+        self,
+        position_mm: float,
+        speed_mm_s: float | None = None,
+        wait: bool = True,
+        timeout: float = 60.0,
+    ) -> None:
         """Absolute move; ``wait`` blocks until the stage is idle at the target."""
 
     @abc.abstractmethod
@@ -235,7 +241,9 @@ class SnapshotCamera(Device):
     intrinsics: PinholeIntrinsics
 
     @abc.abstractmethod
-    async def capture(self, integration_ms: float, timeout: float = DEFAULT_TIMEOUT_S) -> SnapshotFrame: ...
+    async def capture(
+        self, integration_ms: float, timeout: float = DEFAULT_TIMEOUT_S
+    ) -> SnapshotFrame: ...
 
 
 class DepthSensor(Device):

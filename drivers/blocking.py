@@ -32,10 +32,17 @@ class BlockingWorker:
         self.name = name
         self._pool: concurrent.futures.ThreadPoolExecutor | None = None
 
-    async def call(self, fn: Callable[[], Any], timeout: float, what: str,
-                   map_error: Callable[[Exception, str], Exception] | None = None) -> Any:
+    async def call(
+        self,
+        fn: Callable[[], Any],
+        timeout: float,
+        what: str,
+        map_error: Callable[[Exception, str], Exception] | None = None,
+    ) -> Any:
         if self._pool is None:
-            self._pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix=f"dev-{self.name}")
+            self._pool = concurrent.futures.ThreadPoolExecutor(
+                1, thread_name_prefix=f"dev-{self.name}"
+            )
         loop = asyncio.get_running_loop()
         try:
             return await wait_for(loop.run_in_executor(self._pool, fn), timeout)
@@ -44,7 +51,11 @@ class BlockingWorker:
         except DeviceError:
             raise
         except Exception as e:  # noqa: BLE001 - SDK errors become typed device errors
-            raise (map_error(e, what) if map_error else DeviceFault(self.name, f"{what}: {type(e).__name__}: {e}")) from e
+            raise (
+                map_error(e, what)
+                if map_error
+                else DeviceFault(self.name, f"{what}: {type(e).__name__}: {e}")
+            ) from e
 
     def shutdown(self) -> None:
         if self._pool is not None:

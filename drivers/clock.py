@@ -16,7 +16,9 @@ from typing import Any, Protocol, TypeVar
 
 T = TypeVar("T")
 
-_epochs: "weakref.WeakKeyDictionary[asyncio.AbstractEventLoop, tuple[float, int]]" = weakref.WeakKeyDictionary()
+_epochs: "weakref.WeakKeyDictionary[asyncio.AbstractEventLoop, tuple[float, int]]" = (
+    weakref.WeakKeyDictionary()
+)
 
 
 def monotonic() -> float:

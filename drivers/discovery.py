@@ -38,7 +38,11 @@ def find_serial_ports() -> list[Found]:
     for p in sorted(list_ports.comports(), key=lambda p: p.device):
         ids = {}
         if p.vid is not None:
-            ids = {"vid": f"{p.vid:04x}", "pid": f"{p.pid:04x}", "serial_number": p.serial_number or ""}
+            ids = {
+                "vid": f"{p.vid:04x}",
+                "pid": f"{p.pid:04x}",
+                "serial_number": p.serial_number or "",
+            }
         out.append(Found("serial", p.device, p.description if p.description != "n/a" else "", ids))
     return out
 
@@ -61,11 +65,23 @@ def find_usb_relays() -> list[Found]:
             ids = {"vid": f"{vid:04x}", "pid": f"{pid:04x}", "bus": d.bus, "address": d.address}
             try:
                 serial, state = parse_state_report(d.ctrl_transfer(*GET_REPORT, REPORT_LEN, 500))
-                out.append(Found("usb_relay", f"relay board {serial}", f"relay state bits {state:08b}",
-                                 {**ids, "serial": serial}))
+                out.append(
+                    Found(
+                        "usb_relay",
+                        f"relay board {serial}",
+                        f"relay state bits {state:08b}",
+                        {**ids, "serial": serial},
+                    )
+                )
             except Exception as e:  # noqa: BLE001 - permissions: see deploy/99-plantfuse.rules
-                out.append(Found("usb_relay", f"bus {d.bus} address {d.address}", ids=ids,
-                                 problem=f"cannot read the board ({e}); see deploy/99-plantfuse.rules"))
+                out.append(
+                    Found(
+                        "usb_relay",
+                        f"bus {d.bus} address {d.address}",
+                        ids=ids,
+                        problem=f"cannot read the board ({e}); see deploy/99-plantfuse.rules",
+                    )
+                )
     return out
 
 
@@ -74,12 +90,24 @@ def find_pylon_cameras() -> list[Found]:
     try:
         from pypylon import pylon
     except ImportError:
-        return [Found("pylon", "-", problem="pypylon not installed: pip install 'plantfuse-station[pylon]'")]
+        return [
+            Found(
+                "pylon",
+                "-",
+                problem="pypylon not installed: pip install 'plantfuse-station[pylon]'",
+            )
+        ]
     out = []
     try:
         for d in pylon.TlFactory.GetInstance().EnumerateDevices():
-            out.append(Found("pylon", f"{d.GetVendorName()} {d.GetModelName()}", d.GetDeviceClass(),
-                             {"serial_number": d.GetSerialNumber(), "user_id": d.GetUserDefinedName()}))
+            out.append(
+                Found(
+                    "pylon",
+                    f"{d.GetVendorName()} {d.GetModelName()}",
+                    d.GetDeviceClass(),
+                    {"serial_number": d.GetSerialNumber(), "user_id": d.GetUserDefinedName()},
+                )
+            )
     except Exception as e:  # noqa: BLE001
         out.append(Found("pylon", "-", problem=f"enumeration failed: {e}"))
     return out
@@ -90,15 +118,29 @@ def find_realsense() -> list[Found]:
     try:
         import pyrealsense2 as rs
     except ImportError:
-        return [Found("realsense", "-", problem="pyrealsense2 not installed: pip install 'plantfuse-station[realsense]'")]
+        return [
+            Found(
+                "realsense",
+                "-",
+                problem="pyrealsense2 not installed: pip install 'plantfuse-station[realsense]'",
+            )
+        ]
     out = []
     try:
         for d in rs.context().query_devices():
+
             def info(key: str, d=d) -> str:
                 f = getattr(rs.camera_info, key)
                 return d.get_info(f) if d.supports(f) else ""
-            out.append(Found("realsense", info("name"), f"firmware {info('firmware_version')}, USB {info('usb_type_descriptor')}",
-                             {"serial_number": info("serial_number")}))
+
+            out.append(
+                Found(
+                    "realsense",
+                    info("name"),
+                    f"firmware {info('firmware_version')}, USB {info('usb_type_descriptor')}",
+                    {"serial_number": info("serial_number")},
+                )
+            )
     except Exception as e:  # noqa: BLE001
         out.append(Found("realsense", "-", problem=f"query failed: {e}"))
     return out
@@ -119,12 +161,14 @@ def find_gentl_producers() -> list[Found]:
     return out or [Found("gentl", "-", problem=f"no .cti file on GENICAM_GENTL64_PATH ({path})")]
 
 
-SDK_MODULES = [("pyk4a", "Azure Kinect SDK (pyk4a)", "kinect-azure"),
-               ("pylibfreenect2", "Kinect V2 (libfreenect2)", "kinect-v2"),
-               ("harvesters", "GenICam (harvesters)", "genicam"),
-               ("ximea", "XIMEA API", "ximea"),
-               ("pypylon", "Basler pylon (pypylon)", "pylon"),
-               ("pyrealsense2", "Intel RealSense (pyrealsense2)", "realsense")]
+SDK_MODULES = [
+    ("pyk4a", "Azure Kinect SDK (pyk4a)", "kinect-azure"),
+    ("pylibfreenect2", "Kinect V2 (libfreenect2)", "kinect-v2"),
+    ("harvesters", "GenICam (harvesters)", "genicam"),
+    ("ximea", "XIMEA API", "ximea"),
+    ("pypylon", "Basler pylon (pypylon)", "pylon"),
+    ("pyrealsense2", "Intel RealSense (pyrealsense2)", "realsense"),
+]
 
 
 def find_sdks() -> list[Found]:
@@ -132,15 +176,27 @@ def find_sdks() -> list[Found]:
     out = []
     for module, label, extra in SDK_MODULES:
         present = importlib.util.find_spec(module) is not None
-        out.append(Found("sdk", label, "installed" if present else f"absent (extra [{extra}])",
-                         {"module": module}))
+        out.append(
+            Found(
+                "sdk",
+                label,
+                "installed" if present else f"absent (extra [{extra}])",
+                {"module": module},
+            )
+        )
     return out
 
 
 def find_all() -> list[Found]:
     out: list[Found] = []
-    for family, fn in (("serial", find_serial_ports), ("usb_relay", find_usb_relays), ("pylon", find_pylon_cameras),
-                       ("realsense", find_realsense), ("gentl", find_gentl_producers), ("sdk", find_sdks)):
+    for family, fn in (
+        ("serial", find_serial_ports),
+        ("usb_relay", find_usb_relays),
+        ("pylon", find_pylon_cameras),
+        ("realsense", find_realsense),
+        ("gentl", find_gentl_producers),
+        ("sdk", find_sdks),
+    ):
         rows = fn()
         out += rows or [Found(family, "-", problem="none found")]
     return out

@@ -72,6 +72,7 @@ class FlyStatus:
     def finished(cls, name: str = "status") -> FlyStatus:
         async def nothing() -> None:
             return None
+
         return cls(nothing(), name)
 
     def __await__(self):
@@ -202,8 +203,14 @@ class StageFlyer:
     scan's direction.
     """
 
-    def __init__(self, stage: LinearStage, *, on_position: PositionSink | None = None,
-                 position_timeout_s: float = 5.0, travel_speed_mm_s: float | None = None) -> None:
+    def __init__(
+        self,
+        stage: LinearStage,
+        *,
+        on_position: PositionSink | None = None,
+        position_timeout_s: float = 5.0,
+        travel_speed_mm_s: float | None = None,
+    ) -> None:
         self.stage = stage
         self.name = stage.name
         self.on_position = on_position
@@ -239,8 +246,13 @@ class StageFlyer:
         speed = self.travel_speed_mm_s or plan.speed_mm_s
 
         async def go() -> None:
-            await self.stage.move_to(plan.run_from_mm, speed_mm_s=self.travel_speed_mm_s, wait=True,
-                                     timeout=10.0 + 2.0 * dist / speed)
+            await self.stage.move_to(
+                plan.run_from_mm,
+                speed_mm_s=self.travel_speed_mm_s,
+                wait=True,
+                timeout=10.0 + 2.0 * dist / speed,
+            )
+
         return FlyStatus(go(), f"{self.name} prepare")
 
     def kickoff(self) -> FlyStatus:
@@ -254,6 +266,7 @@ class StageFlyer:
             passed: asyncio.Future[None] = loop.create_future()
             self._complete = FlyStatus(passed, f"{self.name} complete")
             self._poller = loop.create_task(self._run(passed), name="stage-poller")
+
         return FlyStatus(go(), f"{self.name} kickoff")
 
     def complete(self) -> FlyStatus:
@@ -317,8 +330,12 @@ class StageFlyer:
             if passed.done():
                 continue  # the run-out: positions and pulses only
             if status is not None:
-                status.update(current=x, target=plan.run_to_mm, fraction=plan.fraction(x),
-                              phase="run-up" if plan.before_region(x) else "scan")
+                status.update(
+                    current=x,
+                    target=plan.run_to_mm,
+                    fraction=plan.fraction(x),
+                    phase="run-up" if plan.before_region(x) else "scan",
+                )
             if plan.past_region(x):
                 self.end_passed_ns = t
                 passed.set_result(None)
@@ -326,8 +343,10 @@ class StageFlyer:
             if len(self.samples) > 2 and abs(self.samples[-1][1] - self.samples[-2][1]) < 1e-6:
                 stalled_since = stalled_since or loop.time()
                 if loop.time() - stalled_since > 1.0 and not await self.stage.is_moving():
-                    raise DeviceFault(self.name, f"stage stopped at {x:.3f} mm before the scan end "
-                                                 f"{plan.last_mm} mm")
+                    raise DeviceFault(
+                        self.name,
+                        f"stage stopped at {x:.3f} mm before the scan end {plan.last_mm} mm",
+                    )
             else:
                 stalled_since = None
             if loop.time() > deadline:
@@ -380,9 +399,12 @@ class LineCameraFlyer:
             await cam.set_trigger(plan.trigger)
             if plan.trigger == "stage_position":
                 if pulses is None:
-                    raise DeviceFault(self.name, "a position-triggered line camera needs the stage's pulses")
+                    raise DeviceFault(
+                        self.name, "a position-triggered line camera needs the stage's pulses"
+                    )
                 pulses.add_pulse_sink(cam.trigger_pulse)
             self.dropped0 = cam.dropped_lines
+
         return FlyStatus(go(), f"{self.name} prepare")
 
     def kickoff(self) -> FlyStatus:
@@ -413,4 +435,3 @@ async def _cancel_bounded(task: asyncio.Task[Any] | None, name: str, timeout: fl
     _, stuck = await asyncio.wait({task}, timeout=timeout)
     if stuck:
         log.error("%s: task %s did not end when cancelled", name, task.get_name())
-

@@ -42,13 +42,18 @@ class Pose:
         object.__setattr__(self, "translation", t)
 
     @classmethod
-    def from_euler_deg(cls, position_mm: tuple[float, float, float] | FloatArray,
-                       rotation_deg: tuple[float, float, float] | FloatArray,
-                       order: str = "xyz") -> Pose:
+    def from_euler_deg(
+        cls,
+        position_mm: tuple[float, float, float] | FloatArray,
+        rotation_deg: tuple[float, float, float] | FloatArray,
+        order: str = "xyz",
+    ) -> Pose:
         """Pose from a position and extrinsic Euler angles (degrees, rotations about the
         parent's axes applied in ``order``)."""
-        return cls(Rotation.from_euler(order, rotation_deg, degrees=True).as_matrix(),
-                   np.asarray(position_mm, dtype=float))
+        return cls(
+            Rotation.from_euler(order, rotation_deg, degrees=True).as_matrix(),
+            np.asarray(position_mm, dtype=float),
+        )
 
     @classmethod
     def from_rotvec(cls, rotvec: FloatArray, translation: FloatArray) -> Pose:
@@ -68,7 +73,9 @@ class Pose:
 
     def compose(self, inner: Pose) -> Pose:
         """``self ∘ inner``: first ``inner`` (local -> middle), then ``self`` (middle -> parent)."""
-        return Pose(self.rotation @ inner.rotation, self.rotation @ inner.translation + self.translation)
+        return Pose(
+            self.rotation @ inner.rotation, self.rotation @ inner.translation + self.translation
+        )
 
     def apply(self, points: FloatArray) -> FloatArray:
         """Transform points of shape (..., 3) from the local to the parent frame."""
@@ -86,19 +93,24 @@ Distortion5 = tuple[float, float, float, float, float]
 NO_DISTORTION: Distortion5 = (0.0, 0.0, 0.0, 0.0, 0.0)
 
 
-def distort_normalized(x: FloatArray, y: FloatArray, d: Distortion5) -> tuple[FloatArray, FloatArray]:
+def distort_normalized(
+    x: FloatArray, y: FloatArray, d: Distortion5
+) -> tuple[FloatArray, FloatArray]:
     """Brown-Conrady distortion of normalised image coordinates (OpenCV's model and coefficient
     order ``(k1, k2, p1, p2, k3)``): ``x_d = x (1 + k1 r^2 + k2 r^4 + k3 r^6) + 2 p1 x y +
     p2 (r^2 + 2 x^2)``, ``y_d = y (...) + p1 (r^2 + 2 y^2) + 2 p2 x y``."""
     k1, k2, p1, p2, k3 = d
     r2 = x * x + y * y
     rad = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-    return (x * rad + 2 * p1 * x * y + p2 * (r2 + 2 * x * x),
-            y * rad + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y)
+    return (
+        x * rad + 2 * p1 * x * y + p2 * (r2 + 2 * x * x),
+        y * rad + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y,
+    )
 
 
-def undistort_normalized(xd: FloatArray, yd: FloatArray, d: Distortion5, iterations: int = 12
-                         ) -> tuple[FloatArray, FloatArray]:
+def undistort_normalized(
+    xd: FloatArray, yd: FloatArray, d: Distortion5, iterations: int = 12
+) -> tuple[FloatArray, FloatArray]:
     """Inverse of :func:`distort_normalized` by Newton's method on the analytic Jacobian
     (converges to ~1e-12 in a few steps for lens distortions of real cameras; OpenCV's
     fixed-point ``undistortPoints`` needs many more iterations at the corners of wide lenses)."""
@@ -126,7 +138,9 @@ def undistort_normalized(xd: FloatArray, yd: FloatArray, d: Distortion5, iterati
         x += dx
         y += dy
         # Newton converges quadratically: stop once no point moves (NaN inputs never do)
-        if not (np.nanmax(np.abs(dx), initial=0.0) > 1e-15 or np.nanmax(np.abs(dy), initial=0.0) > 1e-15):
+        if not (
+            np.nanmax(np.abs(dx), initial=0.0) > 1e-15 or np.nanmax(np.abs(dy), initial=0.0) > 1e-15
+        ):
             break
     return x, y
 
@@ -155,7 +169,9 @@ class PinholeIntrinsics:
         object.__setattr__(self, "distortion", d)
 
     @classmethod
-    def from_fov(cls, width: int, height: int, hfov_deg: float, vfov_deg: float) -> PinholeIntrinsics:
+    def from_fov(
+        cls, width: int, height: int, hfov_deg: float, vfov_deg: float
+    ) -> PinholeIntrinsics:
         fx = (width / 2) / np.tan(np.radians(hfov_deg) / 2)
         fy = (height / 2) / np.tan(np.radians(vfov_deg) / 2)
         return cls(width, height, float(fx), float(fy), (width - 1) / 2, (height - 1) / 2)
@@ -169,8 +185,15 @@ class PinholeIntrinsics:
         return PinholeIntrinsics(self.width, self.height, self.fx, self.fy, self.cx, self.cy)
 
     def with_distortion(self, distortion: Distortion5 | FloatArray) -> PinholeIntrinsics:
-        return PinholeIntrinsics(self.width, self.height, self.fx, self.fy, self.cx, self.cy,
-                                 tuple(float(x) for x in distortion))  # type: ignore[arg-type]
+        return PinholeIntrinsics(
+            self.width,
+            self.height,
+            self.fx,
+            self.fy,
+            self.cx,
+            self.cy,
+            tuple(float(x) for x in distortion),  # type: ignore[arg-type]
+        )
 
     def matrix(self) -> FloatArray:
         return np.array([[self.fx, 0, self.cx], [0, self.fy, self.cy], [0, 0, 1.0]])
@@ -183,8 +206,14 @@ class PinholeIntrinsics:
         """Intrinsics of the image resized by ``factor`` (pixel-centre convention kept; the
         distortion of normalised coordinates does not change)."""
         return PinholeIntrinsics(
-            round(self.width * factor), round(self.height * factor), self.fx * factor, self.fy * factor,
-            (self.cx + 0.5) * factor - 0.5, (self.cy + 0.5) * factor - 0.5, self.distortion)
+            round(self.width * factor),
+            round(self.height * factor),
+            self.fx * factor,
+            self.fy * factor,
+            (self.cx + 0.5) * factor - 0.5,
+            (self.cy + 0.5) * factor - 0.5,
+            self.distortion,
+        )
 
     def rays_at(self, cols: FloatArray, rows: FloatArray) -> FloatArray:
         """Unit-z ray directions (..., 3) in the camera frame through pixel coordinates
@@ -213,8 +242,14 @@ class PinholeIntrinsics:
         return self.pixel_rays() * np.asarray(depth_mm, float)[..., None]
 
     def to_dict(self) -> dict:
-        d: dict = {"width": self.width, "height": self.height, "fx": self.fx, "fy": self.fy,
-                   "cx": self.cx, "cy": self.cy}
+        d: dict = {
+            "width": self.width,
+            "height": self.height,
+            "fx": self.fx,
+            "fy": self.fy,
+            "cx": self.cx,
+            "cy": self.cy,
+        }
         if self.has_distortion:  # files of ideal cameras stay as they were
             d["distortion"] = list(self.distortion)
         return d
@@ -223,15 +258,25 @@ class PinholeIntrinsics:
     def from_dict(cls, d: dict) -> PinholeIntrinsics:
         dist = d.get("distortion")
         if dist is not None and len(dist) != 5:
-            raise ValueError(f"intrinsics 'distortion' needs 5 values (k1, k2, p1, p2, k3), got {len(dist)}")
-        return cls(int(d["width"]), int(d["height"]), float(d["fx"]), float(d["fy"]),
-                   float(d["cx"]), float(d["cy"]),
-                   tuple(float(x) for x in dist) if dist is not None else NO_DISTORTION)  # type: ignore[arg-type]
+            raise ValueError(
+                f"intrinsics 'distortion' needs 5 values (k1, k2, p1, p2, k3), got {len(dist)}"
+            )
+        return cls(
+            int(d["width"]),
+            int(d["height"]),
+            float(d["fx"]),
+            float(d["fy"]),
+            float(d["cx"]),
+            float(d["cy"]),
+            tuple(float(x) for x in dist) if dist is not None else NO_DISTORTION,  # type: ignore[arg-type]
+        )
 
 
 @lru_cache(maxsize=16)
 def _cached_rays(intr: PinholeIntrinsics) -> FloatArray:
-    cols, rows = np.meshgrid(np.arange(intr.width, dtype=float), np.arange(intr.height, dtype=float))
+    cols, rows = np.meshgrid(
+        np.arange(intr.width, dtype=float), np.arange(intr.height, dtype=float)
+    )
     rays = intr.rays_at(cols, rows)
     rays.setflags(write=False)
     return rays

@@ -32,7 +32,14 @@ from typing import Any, AsyncIterator
 import numpy as np
 from numpy.typing import NDArray
 
-from .base import (DEFAULT_TIMEOUT_S, DeviceHealth, LineFrame, LineScanCamera, SnapshotCamera, SnapshotFrame)
+from .base import (
+    DEFAULT_TIMEOUT_S,
+    DeviceHealth,
+    LineFrame,
+    LineScanCamera,
+    SnapshotCamera,
+    SnapshotFrame,
+)
 from .blocking import BlockingWorker, require_module
 from .clock import now_ns
 from .errors import DeviceDisconnected, DeviceError, DeviceFault, DeviceTimeout
@@ -44,7 +51,9 @@ GRAB_POLL_MS = 100  # the grab thread's RetrieveResult timeout: how fast it noti
 
 
 def _pylon(device: str):
-    return require_module(device, "pypylon.pylon", "pylon"), require_module(device, "pypylon.genicam", "pylon")
+    return require_module(device, "pypylon.pylon", "pylon"), require_module(
+        device, "pypylon.genicam", "pylon"
+    )
 
 
 def load_wavelengths(path: str | Path, bands: int) -> NDArray[np.float64]:
@@ -56,9 +65,15 @@ def load_wavelengths(path: str | Path, bands: int) -> NDArray[np.float64]:
         data = json.loads(text)
         values = data["wavelengths_nm"] if isinstance(data, dict) else data
     except json.JSONDecodeError:
-        values = [line.split(",")[0] for line in text.splitlines() if line.strip() and not line.startswith("#")]
+        values = [
+            line.split(",")[0]
+            for line in text.splitlines()
+            if line.strip() and not line.startswith("#")
+        ]
     except (KeyError, TypeError):
-        raise ValueError(f"{path}: a JSON wavelength file is a list or has 'wavelengths_nm'") from None
+        raise ValueError(
+            f"{path}: a JSON wavelength file is a list or has 'wavelengths_nm'"
+        ) from None
     try:
         wl = np.asarray([float(v) for v in values], np.float64)
     except (TypeError, ValueError) as e:
@@ -67,7 +82,9 @@ def load_wavelengths(path: str | Path, bands: int) -> NDArray[np.float64]:
         raise ValueError(f"{path}: {wl.size} wavelengths for a camera of {bands} bands")
     if wl.size > 1 and not np.all(np.diff(wl) > 0):
         i = int(np.argmin(np.diff(wl)))
-        raise ValueError(f"{path}: wavelengths must increase; band {i + 2} ({wl[i + 1]} nm) follows band {i + 1} ({wl[i]} nm)")
+        raise ValueError(
+            f"{path}: wavelengths must increase; band {i + 2} ({wl[i + 1]} nm) follows band {i + 1} ({wl[i]} nm)"
+        )
     return wl
 
 
@@ -98,8 +115,16 @@ def _read_user_id(pylon: Any, tlf: Any, d: Any) -> str | None:
 class PylonGrabber:
     """One pylon camera: open, configure, grab on a thread into a bounded buffer, statistics."""
 
-    def __init__(self, name: str, cfg, width: int, height: int, frame_rate_hz: float | None,
-                 exposure_ms: float, capacity: int) -> None:
+    def __init__(
+        self,
+        name: str,
+        cfg,
+        width: int,
+        height: int,
+        frame_rate_hz: float | None,
+        exposure_ms: float,
+        capacity: int,
+    ) -> None:
         self.name = name
         self.cfg = cfg
         self.width, self.height = width, height
@@ -119,7 +144,9 @@ class PylonGrabber:
         self._waiter: tuple[asyncio.AbstractEventLoop, asyncio.Event] | None = None
         self.overruns = 0  # frames dropped because the host buffer was full
         self.late_triggers = 0  # of which the host overslept its slot
-        self.missed_triggers = 0  # software trigger slots the camera was not ready for (or the host late)
+        self.missed_triggers = (
+            0  # software trigger slots the camera was not ready for (or the host late)
+        )
         self._trigger_thread: threading.Thread | None = None
         self._triggers: collections.deque[float] = collections.deque()
         self.incomplete = 0  # frames the SDK delivered incomplete (failed buffers)
@@ -139,7 +166,9 @@ class PylonGrabber:
             self._enable_emulation()
         tlf = pylon.TlFactory.GetInstance()
         found = list(tlf.EnumerateDevices())
-        devices = [d for d in found if (d.GetDeviceClass() == EMULATOR_CLASS) == bool(self.cfg.emulation)]
+        devices = [
+            d for d in found if (d.GetDeviceClass() == EMULATOR_CLASS) == bool(self.cfg.emulation)
+        ]
         want_sn, want_uid = self.cfg.serial_number, self.cfg.user_id
         for d in devices:
             if want_sn and d.GetSerialNumber() != want_sn:
@@ -151,11 +180,22 @@ class PylonGrabber:
             for d in devices:
                 if _read_user_id(pylon, tlf, d) == want_uid:
                     return tlf.CreateDevice(d)
-        seen = ", ".join(f"{d.GetModelName()} sn {d.GetSerialNumber()}"
-                         + (f" id {d.GetUserDefinedName()!r}" if d.GetUserDefinedName() else "") for d in found)
-        what = f"serial number {want_sn}" if want_sn else f"user id {want_uid!r}" if want_uid else "any camera"
+        seen = ", ".join(
+            f"{d.GetModelName()} sn {d.GetSerialNumber()}"
+            + (f" id {d.GetUserDefinedName()!r}" if d.GetUserDefinedName() else "")
+            for d in found
+        )
+        what = (
+            f"serial number {want_sn}"
+            if want_sn
+            else f"user id {want_uid!r}"
+            if want_uid
+            else "any camera"
+        )
         kind = "emulated " if self.cfg.emulation else ""
-        raise DeviceDisconnected(self.name, f"no {kind}pylon camera with {what} (found: {seen or 'none'})")
+        raise DeviceDisconnected(
+            self.name, f"no {kind}pylon camera with {what} (found: {seen or 'none'})"
+        )
 
     def _enable_emulation(self) -> None:
         """Ask pylon for enough emulated cameras (numbered 0815-0000, 0815-0001, ...) to include the
@@ -175,10 +215,14 @@ class PylonGrabber:
             cam.Close()
             raise
         info = cam.GetDeviceInfo()
-        self.identity = {"vendor": info.GetVendorName(), "model": info.GetModelName(),
-                         "serial_number": info.GetSerialNumber(), "user_id": info.GetUserDefinedName(),
-                         "device_class": info.GetDeviceClass(),
-                         "firmware": self._read(cam, "DeviceFirmwareVersion")}
+        self.identity = {
+            "vendor": info.GetVendorName(),
+            "model": info.GetModelName(),
+            "serial_number": info.GetSerialNumber(),
+            "user_id": info.GetUserDefinedName(),
+            "device_class": info.GetDeviceClass(),
+            "firmware": self._read(cam, "DeviceFirmwareVersion"),
+        }
         tick = self._read(cam, "GevTimestampTickFrequency")
         self.tick_hz = float(self.cfg.timestamp_tick_hz or tick or 1e9)
         self.cam = cam
@@ -208,8 +252,11 @@ class PylonGrabber:
         sw = self._read(cam, "SensorWidth") or int(cam.WidthMax.Value)
         sh = self._read(cam, "SensorHeight") or int(cam.HeightMax.Value)
         if cfg.offset_x + self.width > sw or cfg.offset_y + self.height > sh:
-            raise DeviceFault(self.name, f"ROI {self.width} x {self.height} at ({cfg.offset_x}, {cfg.offset_y}) does "
-                                         f"not fit the {sw} x {sh} sensor")
+            raise DeviceFault(
+                self.name,
+                f"ROI {self.width} x {self.height} at ({cfg.offset_x}, {cfg.offset_y}) does "
+                f"not fit the {sw} x {sh} sensor",
+            )
         cam.OffsetX.Value = 0
         cam.OffsetY.Value = 0
         cam.Width.Value = self.width
@@ -218,8 +265,11 @@ class PylonGrabber:
         cam.OffsetY.Value = cfg.offset_y
         if cam.PixelFormat.Value != cfg.pixel_format:
             if cfg.pixel_format not in cam.PixelFormat.Symbolics:
-                raise DeviceFault(self.name, f"pixel format {cfg.pixel_format} not offered "
-                                             f"(camera has {', '.join(cam.PixelFormat.Symbolics)})")
+                raise DeviceFault(
+                    self.name,
+                    f"pixel format {cfg.pixel_format} not offered "
+                    f"(camera has {', '.join(cam.PixelFormat.Symbolics)})",
+                )
             cam.PixelFormat.Value = cfg.pixel_format
         if cfg.test_image is not None and self._read(cam, "TestImageSelector") is not None:
             cam.TestImageSelector.Value = cfg.test_image
@@ -241,7 +291,9 @@ class PylonGrabber:
     def _set_exposure(self, cam, exposure_ms: float) -> None:
         if self._read(cam, "ExposureAuto") is not None:
             cam.ExposureAuto.Value = "Off"
-        self._node(cam, "ExposureTime", "ExposureTimeAbs").SetValue(float(exposure_ms * 1000.0))  # microseconds
+        self._node(cam, "ExposureTime", "ExposureTimeAbs").SetValue(
+            float(exposure_ms * 1000.0)
+        )  # microseconds
 
     def _set_rate(self, cam, rate_hz: float) -> None:
         enable = cam.GetNodeMap().GetNode("AcquisitionFrameRateEnable")
@@ -250,15 +302,20 @@ class PylonGrabber:
         self._node(cam, "AcquisitionFrameRate", "AcquisitionFrameRateAbs").SetValue(float(rate_hz))
         got = self._read(cam, "ResultingFrameRate") or self._read(cam, "ResultingFrameRateAbs")
         if got is not None and got < rate_hz * 0.995:
-            raise DeviceFault(self.name, f"the camera reaches {got:.2f} fps with this exposure and ROI, "
-                                         f"not the {rate_hz} fps configured")
+            raise DeviceFault(
+                self.name,
+                f"the camera reaches {got:.2f} fps with this exposure and ROI, "
+                f"not the {rate_hz} fps configured",
+            )
 
     async def open(self, timeout: float) -> None:
         self._pylon, self._genicam = _pylon(self.name)
         if self.cam is not None:
             await self.close_camera()
         self._error = None
-        await self.worker.call(self.open_blocking, timeout, "opening the pylon camera", self._map_error)
+        await self.worker.call(
+            self.open_blocking, timeout, "opening the pylon camera", self._map_error
+        )
 
     async def reconfigure(self, frame_rate_hz: float | None, exposure_ms: float) -> None:
         cam = self.require()
@@ -268,7 +325,9 @@ class PylonGrabber:
             if frame_rate_hz is not None and self.cfg.trigger == "free_run":
                 self._set_rate(cam, frame_rate_hz)
 
-        await self.worker.call(set_, DEFAULT_TIMEOUT_S, "configuring the pylon camera", self._map_error)
+        await self.worker.call(
+            set_, DEFAULT_TIMEOUT_S, "configuring the pylon camera", self._map_error
+        )
         self.frame_rate_hz, self.exposure_ms = frame_rate_hz, exposure_ms
 
     def require(self) -> Any:
@@ -281,8 +340,12 @@ class PylonGrabber:
         if genicam is not None and isinstance(e, genicam.TimeoutException):
             return DeviceTimeout(self.name, f"{what}: {str(e).split('.')[0]}")
         if self.cam is not None and self._removed():
-            return DeviceDisconnected(self.name, f"{what}: the camera was removed ({type(e).__name__})")
-        return DeviceFault(self.name, f"{what}: {type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}")
+            return DeviceDisconnected(
+                self.name, f"{what}: the camera was removed ({type(e).__name__})"
+            )
+        return DeviceFault(
+            self.name, f"{what}: {type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}"
+        )
 
     def _removed(self) -> bool:
         try:
@@ -297,8 +360,10 @@ class PylonGrabber:
             sg = cam.GetStreamGrabberNodeMap()
             failed = sg.GetNode("Statistic_Failed_Buffer_Count")
             under = sg.GetNode("Statistic_Buffer_Underrun_Count")
-            return (int(failed.GetValue()) if failed is not None else 0,
-                    int(under.GetValue()) if under is not None else 0)
+            return (
+                int(failed.GetValue()) if failed is not None else 0,
+                int(under.GetValue()) if under is not None else 0,
+            )
         except Exception:  # noqa: BLE001 - statistics are best effort on a vanished device
             return self.sdk_failed + self._stat0[0], self.sdk_underruns + self._stat0[1]
 
@@ -323,12 +388,15 @@ class PylonGrabber:
             self._stat0 = self._statistics()
 
         await self.worker.call(start_, DEFAULT_TIMEOUT_S, "starting acquisition", self._map_error)
-        self._thread = threading.Thread(target=self._grab_loop, name=f"grab-{self.name}", daemon=True)
+        self._thread = threading.Thread(
+            target=self._grab_loop, name=f"grab-{self.name}", daemon=True
+        )
         self._thread.start()
         if self.cfg.trigger == "software" and self.frame_rate_hz:
             self._triggers.clear()
-            self._trigger_thread = threading.Thread(target=self._trigger_loop, name=f"trigger-{self.name}",
-                                                    daemon=True)
+            self._trigger_thread = threading.Thread(
+                target=self._trigger_loop, name=f"trigger-{self.name}", daemon=True
+            )
             self._trigger_thread.start()
 
     def _trigger_loop(self) -> None:
@@ -382,7 +450,9 @@ class PylonGrabber:
                 break
             if res is None or not res.IsValid():
                 if cam.IsCameraDeviceRemoved():
-                    self._error = DeviceDisconnected(self.name, "the camera was removed while grabbing")
+                    self._error = DeviceDisconnected(
+                        self.name, "the camera was removed while grabbing"
+                    )
                     break
                 if not cam.IsGrabbing():
                     break
@@ -393,7 +463,9 @@ class PylonGrabber:
                 if not res.GrabSucceeded():
                     self.incomplete += 1
                     continue
-                frame = GrabbedFrame(int(res.BlockID), int(res.TimeStamp), time.monotonic(), res.GetArray(), trig)
+                frame = GrabbedFrame(
+                    int(res.BlockID), int(res.TimeStamp), time.monotonic(), res.GetArray(), trig
+                )
             except genicam.GenericException as e:
                 self._error = self._map_error(e, "reading a frame")  # type: ignore[assignment]
                 break
@@ -425,8 +497,11 @@ class PylonGrabber:
                 raise DeviceDisconnected(self.name, "acquisition stopped")
             left = deadline - loop.time()
             if left <= 0:
-                raise DeviceTimeout(self.name, f"no frame within {timeout:.2f} s "
-                                               f"(trigger {self.cfg.trigger}{'' if self.cfg.trigger != 'line' else ' on ' + self.cfg.trigger_line})")
+                raise DeviceTimeout(
+                    self.name,
+                    f"no frame within {timeout:.2f} s "
+                    f"(trigger {self.cfg.trigger}{'' if self.cfg.trigger != 'line' else ' on ' + self.cfg.trigger_line})",
+                )
             try:
                 await wait_for(event.wait(), left)
             except asyncio.TimeoutError:
@@ -455,20 +530,28 @@ class PylonGrabber:
             await asyncio.get_running_loop().run_in_executor(None, trigger.join, 5.0)
         cam = self.cam
         if cam is not None:
+
             def stop_() -> None:
                 cam.StopGrabbing()
                 if thread is not None:
                     thread.join(5.0)
                 self._update_statistics()
 
-            await self.worker.call(stop_, DEFAULT_TIMEOUT_S + 5.0, "stopping acquisition", self._map_error)
+            await self.worker.call(
+                stop_, DEFAULT_TIMEOUT_S + 5.0, "stopping acquisition", self._map_error
+            )
         elif thread is not None:
             await asyncio.get_running_loop().run_in_executor(None, thread.join, 5.0)
 
     @property
     def lost(self) -> int:
         """Frames produced but not delivered: SDK failed buffers and underruns, host overruns."""
-        return max(self.sdk_failed, self.incomplete) + self.sdk_underruns + self.overruns + self.missed_triggers
+        return (
+            max(self.sdk_failed, self.incomplete)
+            + self.sdk_underruns
+            + self.overruns
+            + self.missed_triggers
+        )
 
     async def grab_one(self, timeout: float) -> GrabbedFrame:
         """One frame outside a running acquisition (software trigger when so configured)."""
@@ -479,16 +562,22 @@ class PylonGrabber:
             cam.StartGrabbingMax(1, pylon.GrabStrategy_OneByOne)
             try:
                 if self.cfg.trigger == "software":
-                    if not cam.WaitForFrameTriggerReady(int(timeout * 1000), pylon.TimeoutHandling_Return):
+                    if not cam.WaitForFrameTriggerReady(
+                        int(timeout * 1000), pylon.TimeoutHandling_Return
+                    ):
                         raise DeviceTimeout(self.name, "camera not ready for a software trigger")
                     cam.ExecuteSoftwareTrigger()
                 res = cam.RetrieveResult(int(timeout * 1000), pylon.TimeoutHandling_ThrowException)
                 try:
                     if not res.GrabSucceeded():
                         self.incomplete += 1
-                        raise DeviceFault(self.name, f"incomplete frame: {res.ErrorDescription} "
-                                                     f"(error 0x{res.ErrorCode:x})")
-                    return GrabbedFrame(int(res.BlockID), int(res.TimeStamp), time.monotonic(), res.GetArray())
+                        raise DeviceFault(
+                            self.name,
+                            f"incomplete frame: {res.ErrorDescription} (error 0x{res.ErrorCode:x})",
+                        )
+                    return GrabbedFrame(
+                        int(res.BlockID), int(res.TimeStamp), time.monotonic(), res.GetArray()
+                    )
                 finally:
                     res.Release()
             finally:
@@ -502,13 +591,17 @@ class PylonGrabber:
         if cam is None:
             return DeviceHealth(False, "not connected")
         if cam.IsCameraDeviceRemoved():
-            return DeviceHealth(False, "camera removed (cable, power or link lost)", {"link": "removed"})
+            return DeviceHealth(
+                False, "camera removed (cable, power or link lost)", {"link": "removed"}
+            )
         if not cam.IsOpen():
             return DeviceHealth(False, "camera not open", {"link": "closed"})
         values: dict[str, Any] = {"link": "open"}
         temp = self._read(cam, "DeviceTemperature")
         if temp is None:
-            values["temperature_c"] = None  # the node map has none (pylon's emulation has the selector only)
+            values["temperature_c"] = (
+                None  # the node map has none (pylon's emulation has the selector only)
+            )
         else:
             values["temperature_c"] = float(temp)
             state = self._read(cam, "TemperatureState")
@@ -526,7 +619,9 @@ class PylonGrabber:
         if self.cam is None:
             return DeviceHealth(False, "not connected")
         try:
-            return await self.worker.call(self.health_blocking, DEFAULT_TIMEOUT_S, "reading health", self._map_error)
+            return await self.worker.call(
+                self.health_blocking, DEFAULT_TIMEOUT_S, "reading health", self._map_error
+            )
         except DeviceError as e:
             return DeviceHealth(False, e.detail)
 
@@ -550,21 +645,32 @@ class PylonGrabber:
         self.worker.shutdown()
 
     def describe(self) -> dict[str, Any]:
-        return {**self.identity, "pixel_format": self.cfg.pixel_format, "roi": [self.cfg.offset_x, self.cfg.offset_y,
-                                                                              self.width, self.height],
-                "trigger": self.cfg.trigger, "timestamp_source": self.timestamp_source,
-                "losses": {"sdk_failed_buffers": self.sdk_failed, "incomplete": self.incomplete,
-                           "sdk_underruns": self.sdk_underruns, "host_overruns": self.overruns,
-                           "missed_triggers": self.missed_triggers},
-                "timestamp_tick_hz": self.tick_hz, "test_image": self.cfg.test_image,
-                **({"not_the_scene": self.not_the_scene} if self.not_the_scene else {})}
+        return {
+            **self.identity,
+            "pixel_format": self.cfg.pixel_format,
+            "roi": [self.cfg.offset_x, self.cfg.offset_y, self.width, self.height],
+            "trigger": self.cfg.trigger,
+            "timestamp_source": self.timestamp_source,
+            "losses": {
+                "sdk_failed_buffers": self.sdk_failed,
+                "incomplete": self.incomplete,
+                "sdk_underruns": self.sdk_underruns,
+                "host_overruns": self.overruns,
+                "missed_triggers": self.missed_triggers,
+            },
+            "timestamp_tick_hz": self.tick_hz,
+            "test_image": self.cfg.test_image,
+            **({"not_the_scene": self.not_the_scene} if self.not_the_scene else {}),
+        }
 
     @property
     def not_the_scene(self) -> str:
         """Why the frames do not show the scene ('' when they do)."""
         if self.cfg.emulation:
-            return (f"pylon camera emulation ({self.cfg.test_image or 'its default test image'}), not a camera: "
-                    f"the products are not of a plant")
+            return (
+                f"pylon camera emulation ({self.cfg.test_image or 'its default test image'}), not a camera: "
+                f"the products are not of a plant"
+            )
         if self.cfg.test_image not in (None, "Off"):
             return f"the camera's test image {self.cfg.test_image}: the products are not of a plant"
         return ""
@@ -600,28 +706,47 @@ class PylonLineCamera(_OnGrabber, LineScanCamera):
         self.cfg = cfg
         self.pixels = cfg.pixels
         bands = cfg.bands.count
-        self.wavelengths_nm = (load_wavelengths(cfg.wavelengths_file, bands) if cfg.wavelengths_file
-                               else cfg.bands.wavelengths())
+        self.wavelengths_nm = (
+            load_wavelengths(cfg.wavelengths_file, bands)
+            if cfg.wavelengths_file
+            else cfg.bands.wavelengths()
+        )
         self.max_dn = (1 << cfg.bit_depth) - 1
         self.frame_rate_hz = cfg.frame_rate_hz
         self.integration_ms = cfg.integration_ms
-        rate = cfg.frame_rate_hz if cfg.trigger != "line" else None  # a line trigger: the stage sets the rate
-        self.grabber = PylonGrabber(name, cfg, cfg.pixels, bands, rate, cfg.integration_ms, cfg.buffer_lines)
-        self._next_index = 0  # line indices keep increasing across acquisitions (block ids restart at 0)
+        rate = (
+            cfg.frame_rate_hz if cfg.trigger != "line" else None
+        )  # a line trigger: the stage sets the rate
+        self.grabber = PylonGrabber(
+            name, cfg, cfg.pixels, bands, rate, cfg.integration_ms, cfg.buffer_lines
+        )
+        self._next_index = (
+            0  # line indices keep increasing across acquisitions (block ids restart at 0)
+        )
         self._base = 0
 
     async def describe(self) -> dict[str, Any]:
-        return {"model": f"pylon pushbroom camera ({self.grabber.identity.get('model', '?')})",
-                **self.grabber.describe(), "pixels": self.pixels, "bands": len(self.wavelengths_nm),
-                "wavelengths_nm": self.wavelengths_nm.tolist(),
-                "wavelengths_source": self.cfg.wavelengths_file or "config bands",
-                "bit_depth": self.cfg.bit_depth, "frame_rate_hz": self.frame_rate_hz,
-                "integration_ms": self.integration_ms}
+        return {
+            "model": f"pylon pushbroom camera ({self.grabber.identity.get('model', '?')})",
+            **self.grabber.describe(),
+            "pixels": self.pixels,
+            "bands": len(self.wavelengths_nm),
+            "wavelengths_nm": self.wavelengths_nm.tolist(),
+            "wavelengths_source": self.cfg.wavelengths_file or "config bands",
+            "bit_depth": self.cfg.bit_depth,
+            "frame_rate_hz": self.frame_rate_hz,
+            "integration_ms": self.integration_ms,
+        }
 
     async def configure(self, frame_rate_hz: float, integration_ms: float) -> None:
         if integration_ms > 1000.0 / frame_rate_hz:
-            raise DeviceFault(self.name, f"integration {integration_ms} ms exceeds the frame period at {frame_rate_hz} Hz")
-        await self.grabber.reconfigure(frame_rate_hz if self.cfg.trigger != "line" else None, integration_ms)
+            raise DeviceFault(
+                self.name,
+                f"integration {integration_ms} ms exceeds the frame period at {frame_rate_hz} Hz",
+            )
+        await self.grabber.reconfigure(
+            frame_rate_hz if self.cfg.trigger != "line" else None, integration_ms
+        )
         self.frame_rate_hz, self.integration_ms = frame_rate_hz, integration_ms
 
     async def start(self) -> None:
@@ -641,13 +766,18 @@ class PylonLineCamera(_OnGrabber, LineScanCamera):
         while True:
             frame = await g.next_frame(timeout)
             if frame.image.shape != (len(self.wavelengths_nm), self.pixels):
-                raise DeviceFault(self.name, f"frame is {frame.image.shape[1]} x {frame.image.shape[0]}, expected "
-                                             f"{self.pixels} pixels x {len(self.wavelengths_nm)} bands")
+                raise DeviceFault(
+                    self.name,
+                    f"frame is {frame.image.shape[1]} x {frame.image.shape[0]}, expected "
+                    f"{self.pixels} pixels x {len(self.wavelengths_nm)} bands",
+                )
             data = np.ascontiguousarray(_as_uint16(frame.image).T)
             sat = float(np.count_nonzero(data >= self.max_dn)) / data.size
             index = self._base + frame.block_id
             self._next_index = index + 1
-            yield LineFrame(index, g.host_stamp_ns(frame), data, self.integration_ms, saturated_fraction=sat)
+            yield LineFrame(
+                index, g.host_stamp_ns(frame), data, self.integration_ms, saturated_fraction=sat
+            )
 
 
 # ------------------------------------------------------------------------------ snapshot camera
@@ -662,21 +792,43 @@ class PylonSnapshotCamera(_OnGrabber, SnapshotCamera):
         self.intrinsics = cfg.intrinsics.to_intrinsics()
         self.pattern = cfg.mosaic
         self.max_dn = (1 << cfg.bit_depth) - 1
-        self.grabber = PylonGrabber(name, cfg, self.intrinsics.width * self.pattern,
-                                    self.intrinsics.height * self.pattern, None, cfg.integration_ms, 2)
+        self.grabber = PylonGrabber(
+            name,
+            cfg,
+            self.intrinsics.width * self.pattern,
+            self.intrinsics.height * self.pattern,
+            None,
+            cfg.integration_ms,
+            2,
+        )
         self._seq = 0
 
     async def describe(self) -> dict[str, Any]:
-        return {"model": f"pylon snapshot mosaic camera ({self.grabber.identity.get('model', '?')})",
-                **self.grabber.describe(), "bands": len(self.wavelengths_nm), "mosaic": self.pattern,
-                "wavelengths_nm": self.wavelengths_nm.tolist(), "bit_depth": self.cfg.bit_depth}
+        return {
+            "model": f"pylon snapshot mosaic camera ({self.grabber.identity.get('model', '?')})",
+            **self.grabber.describe(),
+            "bands": len(self.wavelengths_nm),
+            "mosaic": self.pattern,
+            "wavelengths_nm": self.wavelengths_nm.tolist(),
+            "bit_depth": self.cfg.bit_depth,
+        }
 
-    async def capture(self, integration_ms: float, timeout: float = DEFAULT_TIMEOUT_S) -> SnapshotFrame:
+    async def capture(
+        self, integration_ms: float, timeout: float = DEFAULT_TIMEOUT_S
+    ) -> SnapshotFrame:
         g = self.grabber
         if not math.isclose(integration_ms, g.exposure_ms):
             await g.reconfigure(None, integration_ms)
         frame = await g.grab_one(timeout + integration_ms / 1000.0)
-        cube = demosaic_snapshot(_as_uint16(frame.image), self.pattern, self.intrinsics.height, self.intrinsics.width)
+        cube = demosaic_snapshot(
+            _as_uint16(frame.image), self.pattern, self.intrinsics.height, self.intrinsics.width
+        )
         self._seq += 1
-        return SnapshotFrame(np.ascontiguousarray(cube), self.wavelengths_nm, self.intrinsics, g.host_stamp_ns(frame),
-                             integration_ms, self._seq)
+        return SnapshotFrame(
+            np.ascontiguousarray(cube),
+            self.wavelengths_nm,
+            self.intrinsics,
+            g.host_stamp_ns(frame),
+            integration_ms,
+            self._seq,
+        )

@@ -54,9 +54,21 @@ def intrinsics_of(profile) -> tuple[PinholeIntrinsics, dict[str, Any]]:
     """Pinhole part and the full SDK model (distortion name and coefficients) of a profile."""
     i = profile.as_video_stream_profile().get_intrinsics()
     model = str(i.model).split(".")[-1]
-    return (PinholeIntrinsics(int(i.width), int(i.height), float(i.fx), float(i.fy), float(i.ppx), float(i.ppy)),
-            {"width": int(i.width), "height": int(i.height), "fx": float(i.fx), "fy": float(i.fy),
-             "cx": float(i.ppx), "cy": float(i.ppy), "distortion": model, "coeffs": [float(c) for c in i.coeffs]})
+    return (
+        PinholeIntrinsics(
+            int(i.width), int(i.height), float(i.fx), float(i.fy), float(i.ppx), float(i.ppy)
+        ),
+        {
+            "width": int(i.width),
+            "height": int(i.height),
+            "fx": float(i.fx),
+            "fy": float(i.fy),
+            "cx": float(i.ppx),
+            "cy": float(i.ppy),
+            "distortion": model,
+            "coeffs": [float(c) for c in i.coeffs],
+        },
+    )
 
 
 def _identity(rs: Any, dev: Any) -> dict[str, str]:
@@ -74,7 +86,9 @@ class RealSenseSensor(DepthSensor):
 
     modality = "rgbd"
 
-    def __init__(self, name: str, cfg, source: DeviceSource | None = None) -> None:  # cfg: RealSenseConfig
+    def __init__(
+        self, name: str, cfg, source: DeviceSource | None = None
+    ) -> None:  # cfg: RealSenseConfig
         super().__init__(name)
         self.cfg = cfg
         self.intrinsics = cfg.intrinsics.to_intrinsics()
@@ -108,12 +122,23 @@ class RealSenseSensor(DepthSensor):
             return dev
         devices = list(ctx.query_devices())
         for d in devices:
-            if self.cfg.serial_number is None or d.get_info(rs.camera_info.serial_number) == self.cfg.serial_number:
+            if (
+                self.cfg.serial_number is None
+                or d.get_info(rs.camera_info.serial_number) == self.cfg.serial_number
+            ):
                 return d
-        seen = ", ".join(f"{d.get_info(rs.camera_info.name)} sn {d.get_info(rs.camera_info.serial_number)}"
-                         for d in devices)
-        want = f"serial number {self.cfg.serial_number}" if self.cfg.serial_number else "any serial number"
-        raise DeviceDisconnected(self.name, f"no RealSense device with {want} (found: {seen or 'none'})")
+        seen = ", ".join(
+            f"{d.get_info(rs.camera_info.name)} sn {d.get_info(rs.camera_info.serial_number)}"
+            for d in devices
+        )
+        want = (
+            f"serial number {self.cfg.serial_number}"
+            if self.cfg.serial_number
+            else "any serial number"
+        )
+        raise DeviceDisconnected(
+            self.name, f"no RealSense device with {want} (found: {seen or 'none'})"
+        )
 
     def _open_blocking(self) -> None:
         rs = self._rs
@@ -122,7 +147,9 @@ class RealSenseSensor(DepthSensor):
         self._set_depth_options(rs, depth_sensor)
         self.color_model = intrinsics_of(cprof)[1]
         self.depth_model = intrinsics_of(dprof)[1]
-        self.intrinsics = intrinsics_of(cprof)[0]  # the device's calibration replaces the nominal config
+        self.intrinsics = intrinsics_of(cprof)[
+            0
+        ]  # the device's calibration replaces the nominal config
         self.identity = _identity(rs, dev)
         self._start_streams(rs, depth_sensor, dprof, color_sensor, cprof)
         self._align = rs.align(rs.stream.color)
@@ -144,11 +171,26 @@ class RealSenseSensor(DepthSensor):
         dprof = cprof = None
         c = self.cfg
         for s in dev.query_sensors():
-            p = _stream_profile(rs, s, rs.stream.depth, rs.format.z16, c.depth_width, c.depth_height, c.frame_rate_hz)
+            p = _stream_profile(
+                rs,
+                s,
+                rs.stream.depth,
+                rs.format.z16,
+                c.depth_width,
+                c.depth_height,
+                c.frame_rate_hz,
+            )
             if p is not None and depth_sensor is None:
                 depth_sensor, dprof = s, p
-            p = _stream_profile(rs, s, rs.stream.color, rs.format.rgb8, self.intrinsics.width, self.intrinsics.height,
-                                c.frame_rate_hz)
+            p = _stream_profile(
+                rs,
+                s,
+                rs.stream.color,
+                rs.format.rgb8,
+                self.intrinsics.width,
+                self.intrinsics.height,
+                c.frame_rate_hz,
+            )
             if p is not None and color_sensor is None:
                 color_sensor, cprof = s, p
         if dprof is None or cprof is None:
@@ -158,7 +200,9 @@ class RealSenseSensor(DepthSensor):
             if cprof is None:
                 missing.append(f"rgb8 colour {self.intrinsics.width}x{self.intrinsics.height}")
             raise DeviceFault(self.name, f"the device offers no {' and no '.join(missing)} stream")
-        assert depth_sensor is not None and color_sensor is not None  # each was found with its profile
+        assert (
+            depth_sensor is not None and color_sensor is not None
+        )  # each was found with its profile
         return depth_sensor, dprof, color_sensor, cprof
 
     def _set_depth_options(self, rs: Any, depth_sensor: Any) -> None:
@@ -170,13 +214,17 @@ class RealSenseSensor(DepthSensor):
                 depth_sensor.set_option(rs.option.emitter_enabled, 1.0 if self.cfg.emitter else 0.0)
             self.emitter = float(depth_sensor.get_option(rs.option.emitter_enabled))
 
-    def _start_streams(self, rs: Any, depth_sensor: Any, dprof: Any, color_sensor: Any, cprof: Any) -> None:
+    def _start_streams(
+        self, rs: Any, depth_sensor: Any, dprof: Any, color_sensor: Any, cprof: Any
+    ) -> None:
         """Open and start both streams into their frame queues (one sensor with two streams on
         some models and in recordings)."""
         qd, qc = rs.frame_queue(QUEUE_FRAMES, True), rs.frame_queue(QUEUE_FRAMES, True)
         if depth_sensor == color_sensor:
             depth_sensor.open([dprof, cprof])
-            depth_sensor.start(lambda f: (qd if f.profile.stream_type() == rs.stream.depth else qc).enqueue(f))
+            depth_sensor.start(
+                lambda f: (qd if f.profile.stream_type() == rs.stream.depth else qc).enqueue(f)
+            )
             self._sensors = [depth_sensor]
         else:
             depth_sensor.open(dprof)
@@ -190,7 +238,9 @@ class RealSenseSensor(DepthSensor):
         self._rs = require_module(self.name, "pyrealsense2", "realsense")
         if self._dev is not None:
             await self._close_device()
-        await self._worker.call(self._open_blocking, timeout, "opening the RealSense device", self._map_error)
+        await self._worker.call(
+            self._open_blocking, timeout, "opening the RealSense device", self._map_error
+        )
 
     def _map_error(self, e: Exception, what: str) -> Exception:
         text = str(e).splitlines()[0] if str(e) else type(e).__name__
@@ -223,12 +273,24 @@ class RealSenseSensor(DepthSensor):
         self._worker.shutdown()
 
     async def describe(self) -> dict[str, Any]:
-        return {"model": f"RealSense ({self.identity.get('name', '?')})", "modality": "rgbd", **self.identity,
-                "source": ("software device" if self.source is not None else
-                           f"recording {self.cfg.bag_file}" if self.cfg.bag_file else "device"),
-                "intrinsics": self.color_model or self.intrinsics.to_dict(), "depth_intrinsics": self.depth_model,
-                "depth_scale_m": self.depth_scale_m, "emitter_enabled": self.emitter,
-                "frames_averaged": self.cfg.frames_averaged, "timestamp_domain": self.timestamp_domain}
+        return {
+            "model": f"RealSense ({self.identity.get('name', '?')})",
+            "modality": "rgbd",
+            **self.identity,
+            "source": (
+                "software device"
+                if self.source is not None
+                else f"recording {self.cfg.bag_file}"
+                if self.cfg.bag_file
+                else "device"
+            ),
+            "intrinsics": self.color_model or self.intrinsics.to_dict(),
+            "depth_intrinsics": self.depth_model,
+            "depth_scale_m": self.depth_scale_m,
+            "emitter_enabled": self.emitter,
+            "frames_averaged": self.cfg.frames_averaged,
+            "timestamp_domain": self.timestamp_domain,
+        }
 
     async def health(self) -> DeviceHealth:
         if self._dev is None:
@@ -241,14 +303,18 @@ class RealSenseSensor(DepthSensor):
                 if s.supports(rs.option.asic_temperature):
                     values["asic_temperature_c"] = float(s.get_option(rs.option.asic_temperature))
                 if s.supports(rs.option.projector_temperature):
-                    values["projector_temperature_c"] = float(s.get_option(rs.option.projector_temperature))
+                    values["projector_temperature_c"] = float(
+                        s.get_option(rs.option.projector_temperature)
+                    )
             connected = getattr(self._dev, "is_connected", None)
             if callable(connected) and not connected():
                 return DeviceHealth(False, "device disconnected", values)
             return DeviceHealth(True, "", values)
 
         try:
-            return await self._worker.call(read, DEFAULT_TIMEOUT_S, "reading health", self._map_error)
+            return await self._worker.call(
+                read, DEFAULT_TIMEOUT_S, "reading health", self._map_error
+            )
         except DeviceError as e:
             return DeviceHealth(False, e.detail)
 
@@ -262,7 +328,9 @@ class RealSenseSensor(DepthSensor):
             return self._clock.to_host(stamp_ns, arrival_ns)
         return stamp_ns  # system_time / global_time: host ms since the epoch
 
-    def _pairs_blocking(self, n: int, timeout: float, wall0: int, mono0: float) -> list[tuple[Any, int]]:
+    def _pairs_blocking(
+        self, n: int, timeout: float, wall0: int, mono0: float
+    ) -> list[tuple[Any, int]]:
         """``n`` aligned (frameset, host stamp) pairs of frames that arrived after the call."""
         qd, qc = self._qd, self._qc
         for q in (qd, qc):  # drop what was queued before this capture
@@ -277,12 +345,16 @@ class RealSenseSensor(DepthSensor):
         while len(out) < n:
             left_ms = int((deadline - time.monotonic()) * 1000)
             if left_ms <= 0:
-                raise DeviceTimeout(self.name, f"{len(out)} of {n} depth+colour pairs within {timeout:.1f} s")
+                raise DeviceTimeout(
+                    self.name, f"{len(out)} of {n} depth+colour pairs within {timeout:.1f} s"
+                )
             ok, color = qc.try_wait_for_frame(min(left_ms, 1000))
             if not ok:
                 continue
             while True:  # every depth frame that has arrived so far
-                ok, d = qd.try_wait_for_frame(0 if depth_buf else min(max(left_ms, 1), int(2 * period_ms) + 50))
+                ok, d = qd.try_wait_for_frame(
+                    0 if depth_buf else min(max(left_ms, 1), int(2 * period_ms) + 50)
+                )
                 if not ok:
                     break
                 depth_buf.append(d)
@@ -312,19 +384,36 @@ class RealSenseSensor(DepthSensor):
             for fs, _ in pairs:
                 d = fs.get_depth_frame()
                 units = d.get_units() or self.depth_scale_m
-                depths.append(depth_mm_from_raw(np.asanyarray(d.get_data()).astype(np.float32) * (units * 1000.0),
-                                                self.cfg.min_range_mm, self.cfg.max_range_mm))
+                depths.append(
+                    depth_mm_from_raw(
+                        np.asanyarray(d.get_data()).astype(np.float32) * (units * 1000.0),
+                        self.cfg.min_range_mm,
+                        self.cfg.max_range_mm,
+                    )
+                )
             stack = np.stack(depths)
             valid = np.isfinite(stack)
             count = valid.sum(0)
             with np.errstate(invalid="ignore"):
-                depth = np.where(count > 0, np.nansum(stack, 0) / np.maximum(count, 1), np.nan).astype(np.float32)
-            color = np.array(np.asanyarray(pairs[-1][0].get_color_frame().get_data()), np.uint8, copy=True)
+                depth = np.where(
+                    count > 0, np.nansum(stack, 0) / np.maximum(count, 1), np.nan
+                ).astype(np.float32)
+            color = np.array(
+                np.asanyarray(pairs[-1][0].get_color_frame().get_data()), np.uint8, copy=True
+            )
             return depth, color, pairs[n // 2][1]
 
-        depth, color, stamp = await self._worker.call(grab, timeout + 2.0, "capturing RGB-D frames", self._map_error)
-        if depth.shape != (self.intrinsics.height, self.intrinsics.width) or color.shape[:2] != depth.shape:
-            raise DeviceFault(self.name, f"aligned depth {depth.shape}, colour {color.shape}; expected "
-                                         f"{(self.intrinsics.height, self.intrinsics.width)}")
+        depth, color, stamp = await self._worker.call(
+            grab, timeout + 2.0, "capturing RGB-D frames", self._map_error
+        )
+        if (
+            depth.shape != (self.intrinsics.height, self.intrinsics.width)
+            or color.shape[:2] != depth.shape
+        ):
+            raise DeviceFault(
+                self.name,
+                f"aligned depth {depth.shape}, colour {color.shape}; expected "
+                f"{(self.intrinsics.height, self.intrinsics.width)}",
+            )
         self._seq += 1
         return DepthFrame(depth, self.intrinsics, stamp, self._seq, color=color, frames_averaged=n)

@@ -15,7 +15,18 @@ __all__ = ["HG_AR_LINES_NM", "sintered_ptfe"]
 
 # Hg and Ar emission lines (nm, in air) of a pen-ray wavelength-calibration lamp, with neighbours
 # far enough apart for a 1-nm-per-band spectrograph (NIST Atomic Spectra Database)
-HG_AR_LINES_NM = (404.656, 435.833, 546.074, 696.543, 738.398, 763.511, 811.531, 852.144, 912.297, 965.779)
+HG_AR_LINES_NM = (
+    404.656,
+    435.833,
+    546.074,
+    696.543,
+    738.398,
+    763.511,
+    811.531,
+    852.144,
+    912.297,
+    965.779,
+)
 
 
 def sintered_ptfe(wl_nm: np.ndarray) -> np.ndarray:

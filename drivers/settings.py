@@ -32,7 +32,6 @@ class PoseConfig(Strict):
         return Pose.from_euler_deg(self.position_mm, self.rotation_deg)
 
 
-
 class IntrinsicsConfig(Strict):
     width: int = Field(ge=2)
     height: int = Field(ge=2)
@@ -45,7 +44,9 @@ class IntrinsicsConfig(Strict):
 
     @model_validator(mode="after")
     def _complete(self) -> IntrinsicsConfig:
-        if (self.fx is None or self.fy is None) and (self.hfov_deg is None or self.vfov_deg is None):
+        if (self.fx is None or self.fy is None) and (
+            self.hfov_deg is None or self.vfov_deg is None
+        ):
             raise ValueError("give either fx and fy, or hfov_deg and vfov_deg")
         return self
 
@@ -55,10 +56,14 @@ class IntrinsicsConfig(Strict):
             cy = self.cy if self.cy is not None else (self.height - 1) / 2
             return PinholeIntrinsics(self.width, self.height, self.fx, self.fy, cx, cy)
         base = PinholeIntrinsics.from_fov(self.width, self.height, self.hfov_deg, self.vfov_deg)  # type: ignore[arg-type]
-        return PinholeIntrinsics(base.width, base.height, base.fx, base.fy,
-                                 self.cx if self.cx is not None else base.cx,
-                                 self.cy if self.cy is not None else base.cy)
-
+        return PinholeIntrinsics(
+            base.width,
+            base.height,
+            base.fx,
+            base.fy,
+            self.cx if self.cx is not None else base.cx,
+            self.cy if self.cy is not None else base.cy,
+        )
 
 
 class LineOptics(Strict):

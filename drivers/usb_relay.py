@@ -56,9 +56,18 @@ class UsbRelayLight(Light):
     VID:PID); tests pass fakes with the same ``ctrl_transfer`` method.
     """
 
-    def __init__(self, name: str, channel: int = 1, *, serial: str | None = None, vendor_id: int = VENDOR_ID,
-                 product_id: int = PRODUCT_ID, timeout_s: float = 2.0, warmup_s: float = 0.0,
-                 find_devices: Callable[[], list[Any]] | None = None) -> None:
+    def __init__(
+        self,
+        name: str,
+        channel: int = 1,
+        *,
+        serial: str | None = None,
+        vendor_id: int = VENDOR_ID,
+        product_id: int = PRODUCT_ID,
+        timeout_s: float = 2.0,
+        warmup_s: float = 0.0,
+        find_devices: Callable[[], list[Any]] | None = None,
+    ) -> None:
         super().__init__(name)
         if not 1 <= channel <= 8:
             raise ValueError(f"{name}: relay channel {channel} outside 1..8")
@@ -76,8 +85,15 @@ class UsbRelayLight(Light):
 
     @classmethod
     def from_config(cls, name: str, cfg) -> UsbRelayLight:  # cfg: UsbRelayConfig
-        return cls(name, cfg.channel, serial=cfg.serial, vendor_id=cfg.vendor_id, product_id=cfg.product_id,
-                   timeout_s=cfg.timeout_s, warmup_s=cfg.warmup_s)
+        return cls(
+            name,
+            cfg.channel,
+            serial=cfg.serial,
+            vendor_id=cfg.vendor_id,
+            product_id=cfg.product_id,
+            timeout_s=cfg.timeout_s,
+            warmup_s=cfg.warmup_s,
+        )
 
     # ------------------------------------------------------------------ blocking calls, off the loop
     async def _call(self, fn: Callable[[], Any], timeout: float, what: str) -> Any:
@@ -86,7 +102,11 @@ class UsbRelayLight(Light):
     def _map_error(self, e: Exception, what: str) -> Exception:
         if type(e).__name__ == "USBTimeoutError" or getattr(e, "errno", None) == errno.ETIMEDOUT:
             return DeviceTimeout(self.name, f"{what}: USB timeout")
-        if getattr(e, "errno", None) in (errno.ENODEV, errno.ENXIO, errno.EPIPE) or "No such device" in str(e):
+        if getattr(e, "errno", None) in (
+            errno.ENODEV,
+            errno.ENXIO,
+            errno.EPIPE,
+        ) or "No such device" in str(e):
             self._dev = None
             return DeviceDisconnected(self.name, f"{what}: relay board gone ({e})")
         return DeviceFault(self.name, f"{what}: USB error {e}")
@@ -106,16 +126,25 @@ class UsbRelayLight(Light):
         try:
             import usb.core  # pyusb, a core dependency, imported only when a board is used
         except ImportError:
-            raise DeviceFault(self.name, "pyusb (a core dependency) is not installed: pip install pyusb") from None
+            raise DeviceFault(
+                self.name, "pyusb (a core dependency) is not installed: pip install pyusb"
+            ) from None
         try:
-            return list(usb.core.find(find_all=True, idVendor=self.vendor_id, idProduct=self.product_id) or [])
+            return list(
+                usb.core.find(find_all=True, idVendor=self.vendor_id, idProduct=self.product_id)
+                or []
+            )
         except usb.core.NoBackendError:
-            raise DeviceFault(self.name, "pyusb found no libusb backend; install libusb-1.0") from None
+            raise DeviceFault(
+                self.name, "pyusb found no libusb backend; install libusb-1.0"
+            ) from None
 
     def _open(self) -> tuple[Any, str, bool]:
         devices = (self._find or self._default_find)()
         if not devices:
-            raise DeviceDisconnected(self.name, f"no USB relay board {self.vendor_id:04x}:{self.product_id:04x} found")
+            raise DeviceDisconnected(
+                self.name, f"no USB relay board {self.vendor_id:04x}:{self.product_id:04x} found"
+            )
         found: dict[str, Any] = {}
         for dev in devices:
             detached = False
@@ -128,11 +157,17 @@ class UsbRelayLight(Light):
             elif detached:
                 dev.attach_kernel_driver(0)
         if self.serial is not None and self.serial not in found:
-            raise DeviceDisconnected(self.name, f"no relay board with serial {self.serial!r} "
-                                                f"(found {sorted(self._serials_of(devices))})")
+            raise DeviceDisconnected(
+                self.name,
+                f"no relay board with serial {self.serial!r} "
+                f"(found {sorted(self._serials_of(devices))})",
+            )
         if len(found) > 1:
-            raise DeviceFault(self.name, f"{len(found)} relay boards attached ({sorted(found)}); "
-                                         f"set 'serial' in the light's config")
+            raise DeviceFault(
+                self.name,
+                f"{len(found)} relay boards attached ({sorted(found)}); "
+                f"set 'serial' in the light's config",
+            )
         serial, (dev, detached) = next(iter(found.items()))
         return dev, serial, detached
 
@@ -148,20 +183,29 @@ class UsbRelayLight(Light):
     async def connect(self, timeout: float = DEFAULT_TIMEOUT_S) -> None:
         if self._dev is not None:
             return
-        self._dev, self.board_serial, self._detached = await self._call(self._open, timeout, "opening the relay board")
+        self._dev, self.board_serial, self._detached = await self._call(
+            self._open, timeout, "opening the relay board"
+        )
 
     async def close(self) -> None:
         dev, self._dev = self._dev, None
         if dev is not None and self._detached:
             try:
-                await self._call(lambda: dev.attach_kernel_driver(0), self.timeout_s, "re-attaching usbhid")
+                await self._call(
+                    lambda: dev.attach_kernel_driver(0), self.timeout_s, "re-attaching usbhid"
+                )
             except Exception:  # noqa: BLE001 - closing never raises
                 pass
         self._worker.shutdown()
 
     async def describe(self) -> dict[str, Any]:
-        return {"model": "USB HID relay board (DCTTECH USBRelay)", "usb_id": f"{self.vendor_id:04x}:{self.product_id:04x}",
-                "board_serial": self.board_serial, "channel": self.channel, "warmup_s": self.warmup_s}
+        return {
+            "model": "USB HID relay board (DCTTECH USBRelay)",
+            "usb_id": f"{self.vendor_id:04x}:{self.product_id:04x}",
+            "board_serial": self.board_serial,
+            "channel": self.channel,
+            "warmup_s": self.warmup_s,
+        }
 
     # ------------------------------------------------------------------ switching
     def _require(self) -> Any:
@@ -177,15 +221,22 @@ class UsbRelayLight(Light):
             dev.ctrl_transfer(*_SET_REPORT, report, self._usb_timeout_ms())
             return self._read_report(dev)[1]
 
-        state = await self._call(switch, timeout, f"switching relay {self.channel} {'on' if on else 'off'}")
+        state = await self._call(
+            switch, timeout, f"switching relay {self.channel} {'on' if on else 'off'}"
+        )
         actual = bool(state >> (self.channel - 1) & 1)
         if actual != on:
-            raise DeviceFault(self.name, f"relay {self.channel} on board {self.board_serial} was switched "
-                                         f"{'on' if on else 'off'} but reads {'on' if actual else 'off'}")
+            raise DeviceFault(
+                self.name,
+                f"relay {self.channel} on board {self.board_serial} was switched "
+                f"{'on' if on else 'off'} but reads {'on' if actual else 'off'}",
+            )
 
     async def is_on(self, timeout: float = DEFAULT_TIMEOUT_S) -> bool:
         dev = self._require()
-        _, state = await self._call(lambda: self._read_report(dev), timeout, "reading the relay state")
+        _, state = await self._call(
+            lambda: self._read_report(dev), timeout, "reading the relay state"
+        )
         return bool(state >> (self.channel - 1) & 1)
 
     async def health(self) -> DeviceHealth:
@@ -193,4 +244,6 @@ class UsbRelayLight(Light):
             on = await self.is_on(self.timeout_s)
         except Exception as e:  # noqa: BLE001 - health reports, never raises
             return DeviceHealth(False, str(e))
-        return DeviceHealth(True, "on" if on else "off", {"on": on, "board_serial": self.board_serial})
+        return DeviceHealth(
+            True, "on" if on else "off", {"on": on, "board_serial": self.board_serial}
+        )

@@ -20,8 +20,15 @@ from typing import Any, AsyncIterator
 import numpy as np
 from numpy.typing import NDArray
 
-from .base import (DEFAULT_TIMEOUT_S, DepthFrame, DepthSensor, LineFrame, LineScanCamera, SnapshotCamera,
-                   SnapshotFrame)
+from .base import (
+    DEFAULT_TIMEOUT_S,
+    DepthFrame,
+    DepthSensor,
+    LineFrame,
+    LineScanCamera,
+    SnapshotCamera,
+    SnapshotFrame,
+)
 from .blocking import BlockingWorker, require_module
 from .clock import now_ns
 from .errors import DeviceDisconnected, DeviceFault
@@ -29,7 +36,9 @@ from .geometry import PinholeIntrinsics
 
 
 # ------------------------------------------------------------------------------ pure helpers
-def demosaic_snapshot(raw: NDArray, pattern: int, rows: int | None = None, cols: int | None = None) -> NDArray:
+def demosaic_snapshot(
+    raw: NDArray, pattern: int, rows: int | None = None, cols: int | None = None
+) -> NDArray:
     """(rows, cols, pattern^2) cube from a snapshot mosaic sensor image: band ``k = pattern *
     i + j`` is the filter at offset (i, j) of each ``pattern x pattern`` tile (e.g. 5x5 for
     the 25-band sensor of 001_...). Partial tiles at the right/bottom edges are dropped; the
@@ -42,9 +51,11 @@ def demosaic_snapshot(raw: NDArray, pattern: int, rows: int | None = None, cols:
     rows = th if rows is None else rows
     cols = tw if cols is None else cols
     if rows > th or cols > tw:
-        raise ValueError(f"a {raw.shape[0]}x{raw.shape[1]} mosaic of {pattern}x{pattern} tiles gives at most "
-                         f"{th}x{tw} cube pixels, not {rows}x{cols}")
-    tiles = raw[:th * pattern, :tw * pattern].reshape(th, pattern, tw, pattern)
+        raise ValueError(
+            f"a {raw.shape[0]}x{raw.shape[1]} mosaic of {pattern}x{pattern} tiles gives at most "
+            f"{th}x{tw} cube pixels, not {rows}x{cols}"
+        )
+    tiles = raw[: th * pattern, : tw * pattern].reshape(th, pattern, tw, pattern)
     return tiles.transpose(0, 2, 1, 3).reshape(th, tw, pattern * pattern)[:rows, :cols]
 
 
@@ -101,7 +112,9 @@ class GenicamLineCamera(LineScanCamera):
             h.update()
             if not h.device_info_list:
                 h.reset()
-                raise DeviceDisconnected(self.name, f"no GenICam device found through {self.cfg.cti_file}")
+                raise DeviceDisconnected(
+                    self.name, f"no GenICam device found through {self.cfg.cti_file}"
+                )
             key = {"serial_number": self.cfg.serial_number} if self.cfg.serial_number else 0
             ia = h.create(key)
             nm = ia.remote_device.node_map
@@ -109,8 +122,11 @@ class GenicamLineCamera(LineScanCamera):
             if (width, height) != (self.pixels, len(self.wavelengths_nm)):
                 ia.destroy()
                 h.reset()
-                raise DeviceFault(self.name, f"sensor delivers {width} x {height} (pixels x bands); the config "
-                                             f"says {self.pixels} x {len(self.wavelengths_nm)}")
+                raise DeviceFault(
+                    self.name,
+                    f"sensor delivers {width} x {height} (pixels x bands); the config "
+                    f"says {self.pixels} x {len(self.wavelengths_nm)}",
+                )
             return h, ia
 
         self._h, self._ia = await self._worker.call(open_, timeout, "opening the GenICam camera")
@@ -119,12 +135,14 @@ class GenicamLineCamera(LineScanCamera):
     async def close(self) -> None:
         ia, h, self._ia, self._h = self._ia, self._h, None, None
         if ia is not None:
+
             def shut():
                 try:
                     ia.stop()
                 finally:
                     ia.destroy()
                     h.reset()
+
             try:
                 await self._worker.call(shut, DEFAULT_TIMEOUT_S, "closing the GenICam camera")
             except Exception:  # noqa: BLE001 - closing never raises
@@ -132,11 +150,17 @@ class GenicamLineCamera(LineScanCamera):
         self._worker.shutdown()
 
     async def describe(self) -> dict[str, Any]:
-        return {"model": "GenICam pushbroom camera", "cti_file": self.cfg.cti_file,
-                "serial_number": self.cfg.serial_number, "pixels": self.pixels,
-                "bands": len(self.wavelengths_nm), "wavelengths_nm": self.wavelengths_nm.tolist(),
-                "bit_depth": self.cfg.bit_depth, "frame_rate_hz": self.frame_rate_hz,
-                "integration_ms": self.integration_ms}
+        return {
+            "model": "GenICam pushbroom camera",
+            "cti_file": self.cfg.cti_file,
+            "serial_number": self.cfg.serial_number,
+            "pixels": self.pixels,
+            "bands": len(self.wavelengths_nm),
+            "wavelengths_nm": self.wavelengths_nm.tolist(),
+            "bit_depth": self.cfg.bit_depth,
+            "frame_rate_hz": self.frame_rate_hz,
+            "integration_ms": self.integration_ms,
+        }
 
     def _require(self) -> Any:
         if self._ia is None:
@@ -145,7 +169,10 @@ class GenicamLineCamera(LineScanCamera):
 
     async def configure(self, frame_rate_hz: float, integration_ms: float) -> None:
         if integration_ms > 1000.0 / frame_rate_hz:
-            raise DeviceFault(self.name, f"integration {integration_ms} ms exceeds the frame period at {frame_rate_hz} Hz")
+            raise DeviceFault(
+                self.name,
+                f"integration {integration_ms} ms exceeds the frame period at {frame_rate_hz} Hz",
+            )
         ia = self._require()
 
         def set_():
@@ -178,7 +205,9 @@ class GenicamLineCamera(LineScanCamera):
                 return data.T.copy(), int(buf.timestamp_ns), getattr(buf, "frame_id", None)
 
         while True:
-            data, dev_ns, frame_id = await self._worker.call(fetch, timeout + 0.5, "waiting for a line")
+            data, dev_ns, frame_id = await self._worker.call(
+                fetch, timeout + 0.5, "waiting for a line"
+            )
             if frame_id is not None:
                 if self._last_id is not None and frame_id > self._last_id + 1:
                     self._dropped += frame_id - self._last_id - 1
@@ -188,8 +217,13 @@ class GenicamLineCamera(LineScanCamera):
                 index = self._counter
             self._counter += 1
             sat = float((data >= self.max_dn).mean())
-            yield LineFrame(index, self._clock.to_host(dev_ns, now_ns()), data, self.integration_ms,
-                            saturated_fraction=sat)
+            yield LineFrame(
+                index,
+                self._clock.to_host(dev_ns, now_ns()),
+                data,
+                self.integration_ms,
+                saturated_fraction=sat,
+            )
 
 
 # ------------------------------------------------------------------------------ XIMEA snapshot camera
@@ -221,10 +255,16 @@ class XimeaSnapshotCamera(SnapshotCamera):
                 cam.open_device()
             cam.set_imgdataformat("XI_RAW16")
             w, h = cam.get_width(), cam.get_height()
-            if h // self.pattern < self.intrinsics.height or w // self.pattern < self.intrinsics.width:
+            if (
+                h // self.pattern < self.intrinsics.height
+                or w // self.pattern < self.intrinsics.width
+            ):
                 cam.close_device()
-                raise DeviceFault(self.name, f"a {w}x{h} sensor with a {self.pattern}x{self.pattern} mosaic cannot "
-                                             f"give {self.intrinsics.width}x{self.intrinsics.height} cube pixels")
+                raise DeviceFault(
+                    self.name,
+                    f"a {w}x{h} sensor with a {self.pattern}x{self.pattern} mosaic cannot "
+                    f"give {self.intrinsics.width}x{self.intrinsics.height} cube pixels",
+                )
             return cam
 
         self._cam = await self._worker.call(open_, timeout, "opening the XIMEA camera")
@@ -234,17 +274,26 @@ class XimeaSnapshotCamera(SnapshotCamera):
         cam, self._cam = self._cam, None
         if cam is not None:
             try:
-                await self._worker.call(cam.close_device, DEFAULT_TIMEOUT_S, "closing the XIMEA camera")
+                await self._worker.call(
+                    cam.close_device, DEFAULT_TIMEOUT_S, "closing the XIMEA camera"
+                )
             except Exception:  # noqa: BLE001 - closing never raises
                 pass
         self._worker.shutdown()
 
     async def describe(self) -> dict[str, Any]:
-        return {"model": "XIMEA snapshot mosaic camera", "serial_number": self.cfg.serial_number,
-                "bands": len(self.wavelengths_nm), "mosaic": self.pattern,
-                "wavelengths_nm": self.wavelengths_nm.tolist(), "bit_depth": self.cfg.bit_depth}
+        return {
+            "model": "XIMEA snapshot mosaic camera",
+            "serial_number": self.cfg.serial_number,
+            "bands": len(self.wavelengths_nm),
+            "mosaic": self.pattern,
+            "wavelengths_nm": self.wavelengths_nm.tolist(),
+            "bit_depth": self.cfg.bit_depth,
+        }
 
-    async def capture(self, integration_ms: float, timeout: float = DEFAULT_TIMEOUT_S) -> SnapshotFrame:
+    async def capture(
+        self, integration_ms: float, timeout: float = DEFAULT_TIMEOUT_S
+    ) -> SnapshotFrame:
         cam = self._cam
         if cam is None:
             raise DeviceDisconnected(self.name, "not connected")
@@ -260,11 +309,19 @@ class XimeaSnapshotCamera(SnapshotCamera):
             finally:
                 cam.stop_acquisition()
 
-        raw = await self._worker.call(shoot, timeout + integration_ms / 1000 + 1.0, "capturing a snapshot")
+        raw = await self._worker.call(
+            shoot, timeout + integration_ms / 1000 + 1.0, "capturing a snapshot"
+        )
         cube = demosaic_snapshot(raw, self.pattern, self.intrinsics.height, self.intrinsics.width)
         self._seq += 1
-        return SnapshotFrame(np.ascontiguousarray(cube), self.wavelengths_nm, self.intrinsics, now_ns(),
-                             integration_ms, self._seq)
+        return SnapshotFrame(
+            np.ascontiguousarray(cube),
+            self.wavelengths_nm,
+            self.intrinsics,
+            now_ns(),
+            integration_ms,
+            self._seq,
+        )
 
 
 # ------------------------------------------------------------------------------ Kinect V2
@@ -297,18 +354,27 @@ class KinectV2Sensor(DepthSensor):
             dev.setIrAndDepthFrameListener(listener)
             dev.startStreams(rgb=False, depth=True)
             p = dev.getIrCameraParams()
-            return fn, dev, listener, PinholeIntrinsics(512, 424, float(p.fx), float(p.fy), float(p.cx), float(p.cy))
+            return (
+                fn,
+                dev,
+                listener,
+                PinholeIntrinsics(512, 424, float(p.fx), float(p.fy), float(p.cx), float(p.cy)),
+            )
 
-        self._fn, self._dev, self._listener, factory = await self._worker.call(open_, timeout, "opening the Kinect V2")
+        self._fn, self._dev, self._listener, factory = await self._worker.call(
+            open_, timeout, "opening the Kinect V2"
+        )
         # the factory calibration replaces the nominal config values
         self.intrinsics = factory
 
     async def close(self) -> None:
         dev, self._dev = self._dev, None
         if dev is not None:
+
             def shut():
                 dev.stop()
                 dev.close()
+
             try:
                 await self._worker.call(shut, DEFAULT_TIMEOUT_S, "closing the Kinect V2")
             except Exception:  # noqa: BLE001 - closing never raises
@@ -317,8 +383,19 @@ class KinectV2Sensor(DepthSensor):
 
     async def describe(self) -> dict[str, Any]:
         i = self.intrinsics
-        return {"model": "Kinect V2 (libfreenect2)", "modality": "tof", "serial_number": self.cfg.serial_number,
-                "intrinsics": {"width": i.width, "height": i.height, "fx": i.fx, "fy": i.fy, "cx": i.cx, "cy": i.cy}}
+        return {
+            "model": "Kinect V2 (libfreenect2)",
+            "modality": "tof",
+            "serial_number": self.cfg.serial_number,
+            "intrinsics": {
+                "width": i.width,
+                "height": i.height,
+                "fx": i.fx,
+                "fy": i.fy,
+                "cx": i.cx,
+                "cy": i.cy,
+            },
+        }
 
     async def capture(self, timeout: float = DEFAULT_TIMEOUT_S) -> DepthFrame:
         listener = self._listener
@@ -336,13 +413,24 @@ class KinectV2Sensor(DepthSensor):
 
         depth, ir = await self._worker.call(grab, timeout, "waiting for a depth frame")
         self._seq += 1
-        return DepthFrame(depth_mm_from_raw(depth, self.cfg.min_range_mm, self.cfg.max_range_mm), self.intrinsics,
-                          now_ns(), self._seq, amplitude=ir)
+        return DepthFrame(
+            depth_mm_from_raw(depth, self.cfg.min_range_mm, self.cfg.max_range_mm),
+            self.intrinsics,
+            now_ns(),
+            self._seq,
+            amplitude=ir,
+        )
 
 
 # ------------------------------------------------------------------------------ Azure Kinect
-_AZURE_COLOR = {720: "RES_720P", 1080: "RES_1080P", 1440: "RES_1440P", 1536: "RES_1536P", 2160: "RES_2160P",
-                3072: "RES_3072P"}
+_AZURE_COLOR = {
+    720: "RES_720P",
+    1080: "RES_1080P",
+    1440: "RES_1440P",
+    1536: "RES_1536P",
+    2160: "RES_2160P",
+    3072: "RES_3072P",
+}
 _AZURE_FPS = {5: "FPS_5", 15: "FPS_15", 30: "FPS_30"}
 
 
@@ -366,15 +454,24 @@ class AzureKinectSensor(DepthSensor):
         res = _AZURE_COLOR.get(self.intrinsics.height)
         fps = _AZURE_FPS.get(int(round(self.cfg.frame_rate_hz)))
         if res is None:
-            raise DeviceFault(self.name, f"no Azure Kinect colour mode is {self.intrinsics.height} rows high "
-                                         f"(modes: {sorted(_AZURE_COLOR)})")
+            raise DeviceFault(
+                self.name,
+                f"no Azure Kinect colour mode is {self.intrinsics.height} rows high "
+                f"(modes: {sorted(_AZURE_COLOR)})",
+            )
         if fps is None:
-            raise DeviceFault(self.name, f"frame_rate_hz {self.cfg.frame_rate_hz} is not one of {sorted(_AZURE_FPS)}")
+            raise DeviceFault(
+                self.name,
+                f"frame_rate_hz {self.cfg.frame_rate_hz} is not one of {sorted(_AZURE_FPS)}",
+            )
 
         def open_():
-            config = pyk4a.Config(color_resolution=getattr(pyk4a.ColorResolution, res),
-                                  depth_mode=pyk4a.DepthMode.NFOV_UNBINNED,
-                                  camera_fps=getattr(pyk4a.FPS, fps), synchronized_images_only=True)
+            config = pyk4a.Config(
+                color_resolution=getattr(pyk4a.ColorResolution, res),
+                depth_mode=pyk4a.DepthMode.NFOV_UNBINNED,
+                camera_fps=getattr(pyk4a.FPS, fps),
+                synchronized_images_only=True,
+            )
             k4a = pyk4a.PyK4A(config, device_id=self.cfg.device_index)
             k4a.start()
             k = np.asarray(k4a.calibration.get_camera_matrix(pyk4a.CalibrationType.COLOR), float)
@@ -382,8 +479,9 @@ class AzureKinectSensor(DepthSensor):
 
         self._k4a, k = await self._worker.call(open_, timeout, "opening the Azure Kinect")
         i = self.intrinsics
-        self.intrinsics = PinholeIntrinsics(i.width, i.height, float(k[0, 0]), float(k[1, 1]), float(k[0, 2]),
-                                            float(k[1, 2]))
+        self.intrinsics = PinholeIntrinsics(
+            i.width, i.height, float(k[0, 0]), float(k[1, 1]), float(k[0, 2]), float(k[1, 2])
+        )
 
     async def close(self) -> None:
         k4a, self._k4a = self._k4a, None
@@ -396,8 +494,19 @@ class AzureKinectSensor(DepthSensor):
 
     async def describe(self) -> dict[str, Any]:
         i = self.intrinsics
-        return {"model": "Azure Kinect (pyk4a)", "modality": "rgbd", "device_index": self.cfg.device_index,
-                "intrinsics": {"width": i.width, "height": i.height, "fx": i.fx, "fy": i.fy, "cx": i.cx, "cy": i.cy}}
+        return {
+            "model": "Azure Kinect (pyk4a)",
+            "modality": "rgbd",
+            "device_index": self.cfg.device_index,
+            "intrinsics": {
+                "width": i.width,
+                "height": i.height,
+                "fx": i.fx,
+                "fy": i.fy,
+                "cx": i.cx,
+                "cy": i.cy,
+            },
+        }
 
     async def capture(self, timeout: float = DEFAULT_TIMEOUT_S) -> DepthFrame:
         k4a = self._k4a
@@ -410,10 +519,23 @@ class AzureKinectSensor(DepthSensor):
             depth = np.asarray(cap.transformed_depth)
             return color, depth, int(cap.color_timestamp_usec) * 1000
 
-        color, depth, dev_ns = await self._worker.call(grab, timeout + 0.5, "waiting for an RGB-D capture")
-        if color.shape[:2] != (self.intrinsics.height, self.intrinsics.width) or depth.shape != color.shape[:2]:
-            raise DeviceFault(self.name, f"capture is colour {color.shape[:2]}, depth {depth.shape}; expected "
-                                         f"{(self.intrinsics.height, self.intrinsics.width)}")
+        color, depth, dev_ns = await self._worker.call(
+            grab, timeout + 0.5, "waiting for an RGB-D capture"
+        )
+        if (
+            color.shape[:2] != (self.intrinsics.height, self.intrinsics.width)
+            or depth.shape != color.shape[:2]
+        ):
+            raise DeviceFault(
+                self.name,
+                f"capture is colour {color.shape[:2]}, depth {depth.shape}; expected "
+                f"{(self.intrinsics.height, self.intrinsics.width)}",
+            )
         self._seq += 1
-        return DepthFrame(depth_mm_from_raw(depth, self.cfg.min_range_mm, self.cfg.max_range_mm), self.intrinsics,
-                          self._clock.to_host(dev_ns, now_ns()), self._seq, color=color)
+        return DepthFrame(
+            depth_mm_from_raw(depth, self.cfg.min_range_mm, self.cfg.max_range_mm),
+            self.intrinsics,
+            self._clock.to_host(dev_ns, now_ns()),
+            self._seq,
+            color=color,
+        )

@@ -39,12 +39,25 @@ def _global_options(parser: argparse.ArgumentParser, suppress: bool) -> None:
     """``-v`` and ``--log-file``, accepted before and after the subcommand (the subparser's copy
     does not overwrite a value given before it: its default is SUPPRESS)."""
     default = argparse.SUPPRESS if suppress else None
-    parser.add_argument("-v", "--verbose", action="count", default=argparse.SUPPRESS if suppress else 0,
-                        help="more log output; tracebacks of errors (-vv: debug)")
-    parser.add_argument("--log-file", default=default, metavar="PATH",
-                        help="also write the log (INFO and up, tracebacks) to PATH")
-    parser.add_argument("--log-format", choices=["text", "json"], default=default,
-                        help="log line format of --log-file (json: one object a line, for journald / shippers)")
+    parser.add_argument(
+        "-v",
+        "--verbose",
+        action="count",
+        default=argparse.SUPPRESS if suppress else 0,
+        help="more log output; tracebacks of errors (-vv: debug)",
+    )
+    parser.add_argument(
+        "--log-file",
+        default=default,
+        metavar="PATH",
+        help="also write the log (INFO and up, tracebacks) to PATH",
+    )
+    parser.add_argument(
+        "--log-format",
+        choices=["text", "json"],
+        default=default,
+        help="log line format of --log-file (json: one object a line, for journald / shippers)",
+    )
 
 
 def _with_global_options(sub: argparse._SubParsersAction) -> None:
@@ -90,7 +103,11 @@ def main(argv: list[str] | None = None) -> int:
     try:
         parser = build_parser()
         args = parser.parse_args(argv)
-        setup_logging(args.verbose, getattr(args, "log_file", None), getattr(args, "log_format", None) or "text")
+        setup_logging(
+            args.verbose,
+            getattr(args, "log_file", None),
+            getattr(args, "log_format", None) or "text",
+        )
         return int(args.func(args) or 0)
     except SignalExit as e:
         _say(f"plantfuse: stopped by {e.name}")
@@ -132,7 +149,10 @@ def _unexpected(e: BaseException, args) -> int:
 
     logging.getLogger("plantfuse").error("unexpected error", exc_info=e, extra={"console": False})
     verbose = bool(args is not None and getattr(args, "verbose", 0))
-    _say(f"plantfuse: error: {type(e).__name__}: {e}" + ("" if verbose else " (run with -v for the traceback)"))
+    _say(
+        f"plantfuse: error: {type(e).__name__}: {e}"
+        + ("" if verbose else " (run with -v for the traceback)")
+    )
     if verbose:
         import traceback
 

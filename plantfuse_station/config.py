@@ -35,7 +35,9 @@ class BandsConfig(Strict):
     @model_validator(mode="after")
     def _order(self) -> BandsConfig:
         if self.count > 1 and self.stop_nm <= self.start_nm:
-            raise ValueError(f"stop_nm ({self.stop_nm}) must be greater than start_nm ({self.start_nm})")
+            raise ValueError(
+                f"stop_nm ({self.stop_nm}) must be greater than start_nm ({self.start_nm})"
+            )
         return self
 
     def wavelengths(self) -> np.ndarray:
@@ -48,9 +50,14 @@ class StageCommon(Strict):
     max_speed_mm_s: float = Field(default=50.0, gt=0)
     accel_mm_s2: float = Field(default=200.0, gt=0)
     timeout_s: float = Field(default=5.0, gt=0)
-    backlash_mm: float = Field(default=0.0, ge=0, le=1, description="the stage's measured backlash (dial gauge, "
-                               "or a forward and a reverse scan of the gauge): fusion shifts the positions of a "
-                               "reverse scan by it, since the carriage trails the motor the other way")
+    backlash_mm: float = Field(
+        default=0.0,
+        ge=0,
+        le=1,
+        description="the stage's measured backlash (dial gauge, "
+        "or a forward and a reverse scan of the gauge): fusion shifts the positions of a "
+        "reverse scan by it, since the carriage trails the motor the other way",
+    )
 
     @field_validator("travel_mm")
     @classmethod
@@ -67,8 +74,9 @@ class SimStageConfig(StageCommon):
     kind: Literal["sim"]
     serial: bool = True
     mm_per_microstep: float = Field(default=0.000047625, gt=0)
-    speed_ripple: float = Field(default=0.0, ge=0, lt=0.5,
-                                description="relative speed ripple during constant-speed moves")
+    speed_ripple: float = Field(
+        default=0.0, ge=0, lt=0.5, description="relative speed ripple during constant-speed moves"
+    )
     speed_ripple_period_s: float = Field(default=3.0, gt=0)
     position_noise_mm: float = Field(default=0.0, ge=0)
 
@@ -112,7 +120,9 @@ class ZaberRotationConfig(ZaberLink):
     timeout_s: float = Field(default=5.0, gt=0)
 
 
-RotationConfig = Annotated[Union[SimRotationConfig, ZaberRotationConfig], Field(discriminator="kind")]
+RotationConfig = Annotated[
+    Union[SimRotationConfig, ZaberRotationConfig], Field(discriminator="kind")
+]
 
 
 # ------------------------------------------------------------------------------ cameras
@@ -126,28 +136,42 @@ class LineCameraCommon(Strict):
     optics: LineOptics
     buffer_lines: int = Field(default=256, ge=1)
     temperature_range_c: tuple[float, float] | None = Field(
-        default=None, description="operating temperature range from the datasheet (C; the device's own "
-                                  "temperature readings): `devices check` fails a reading outside it")
+        default=None,
+        description="operating temperature range from the datasheet (C; the device's own "
+        "temperature readings): `devices check` fails a reading outside it",
+    )
     dark_level_dn: float | None = Field(
-        default=None, ge=0, description="the camera's dark level (DN; lens capped, or the datasheet): when given, "
-                                        "every capture first takes dark lines with the lamps switched off and "
-                                        "fails on the lamps if they are brighter (a welded relay contact, a lamp "
-                                        "on another circuit, room light)")
-    dark_tolerance_dn: float = Field(default=20.0, gt=0, description="dark lines may exceed dark_level_dn by this")
-    shutter: bool = Field(default=False, description="the camera has a shutter the software can close: the "
-                                                     "capture's dark lines are then taken with it closed "
-                                                     "instead of switching the lamps off")
+        default=None,
+        ge=0,
+        description="the camera's dark level (DN; lens capped, or the datasheet): when given, "
+        "every capture first takes dark lines with the lamps switched off and "
+        "fails on the lamps if they are brighter (a welded relay contact, a lamp "
+        "on another circuit, room light)",
+    )
+    dark_tolerance_dn: float = Field(
+        default=20.0, gt=0, description="dark lines may exceed dark_level_dn by this"
+    )
+    shutter: bool = Field(
+        default=False,
+        description="the camera has a shutter the software can close: the "
+        "capture's dark lines are then taken with it closed "
+        "instead of switching the lamps off",
+    )
     line_trigger: Literal["internal", "stage_position"] = Field(
-        default="internal", description="what starts each line: the camera's clock at frame_rate_hz, or the "
-                                        "stage's position-compare pulse every scan_speed / frame_rate mm "
-                                        "(frame_rate_hz is then the line pitch's rate at scan speed)")
+        default="internal",
+        description="what starts each line: the camera's clock at frame_rate_hz, or the "
+        "stage's position-compare pulse every scan_speed / frame_rate mm "
+        "(frame_rate_hz is then the line pitch's rate at scan speed)",
+    )
 
     @model_validator(mode="after")
     def _integration_fits(self) -> LineCameraCommon:
         period_ms = 1000.0 / self.frame_rate_hz
         if self.integration_ms > period_ms:
-            raise ValueError(f"integration_ms ({self.integration_ms}) is longer than the frame period "
-                             f"({period_ms:.3f} ms at {self.frame_rate_hz} Hz)")
+            raise ValueError(
+                f"integration_ms ({self.integration_ms}) is longer than the frame period "
+                f"({period_ms:.3f} ms at {self.frame_rate_hz} Hz)"
+            )
         return self
 
 
@@ -187,11 +211,19 @@ class PylonCommon(Strict):
     trigger_activation: Literal["RisingEdge", "FallingEdge"] = "RisingEdge"
     test_image: Literal["Off", "Testimage1", "Testimage2"] | None = None
     timestamp_tick_hz: float | None = Field(
-        default=None, gt=0, description="device timestamp tick rate (default: GevTimestampTickFrequency, "
-                                        "else 1 GHz as USB3 Vision)")
-    device_buffers: int = Field(default=16, ge=2, le=1024, description="SDK grab buffers (MaxNumBuffer)")
-    emulation: bool = Field(default=False, description="use pylon's camera emulation (PYLON_CAMEMU): emulated "
-                                                       "cameras are ignored unless this is set")
+        default=None,
+        gt=0,
+        description="device timestamp tick rate (default: GevTimestampTickFrequency, "
+        "else 1 GHz as USB3 Vision)",
+    )
+    device_buffers: int = Field(
+        default=16, ge=2, le=1024, description="SDK grab buffers (MaxNumBuffer)"
+    )
+    emulation: bool = Field(
+        default=False,
+        description="use pylon's camera emulation (PYLON_CAMEMU): emulated "
+        "cameras are ignored unless this is set",
+    )
 
     @model_validator(mode="after")
     def _one_identity(self) -> PylonCommon:
@@ -200,7 +232,9 @@ class PylonCommon(Strict):
         bits = PYLON_PIXEL_BITS[self.pixel_format]
         depth = getattr(self, "bit_depth", bits)
         if depth != bits:
-            raise ValueError(f"bit_depth ({depth}) does not match pixel_format {self.pixel_format} ({bits} bits)")
+            raise ValueError(
+                f"bit_depth ({depth}) does not match pixel_format {self.pixel_format} ({bits} bits)"
+            )
         return self
 
 
@@ -214,8 +248,10 @@ class PylonLineCameraConfig(LineCameraCommon, PylonCommon):
     wavelengths_file: str | None = None
 
 
-LineCameraConfig = Annotated[Union[SimLineCameraConfig, GenicamLineCameraConfig, PylonLineCameraConfig],
-                             Field(discriminator="kind")]
+LineCameraConfig = Annotated[
+    Union[SimLineCameraConfig, GenicamLineCameraConfig, PylonLineCameraConfig],
+    Field(discriminator="kind"),
+]
 
 
 class SnapshotCommon(Strict):
@@ -225,13 +261,20 @@ class SnapshotCommon(Strict):
     bit_depth: int = Field(default=10, ge=8, le=16)
     pose: PoseConfig
     temperature_range_c: tuple[float, float] | None = Field(
-        default=None, description="operating temperature range from the datasheet (C; the device's own "
-                                  "temperature readings): `devices check` fails a reading outside it")
+        default=None,
+        description="operating temperature range from the datasheet (C; the device's own "
+        "temperature readings): `devices check` fails a reading outside it",
+    )
     dark_level_dn: float | None = Field(
-        default=None, ge=0, description="the camera's dark level (DN; lens capped, or the datasheet): a capture's "
-                                        "dark frames (lamps off) brighter than this plus dark_tolerance_dn fail it "
-                                        "on the lamps; without it the limit is 10 % of full scale")
-    dark_tolerance_dn: float = Field(default=20.0, gt=0, description="dark frames may exceed dark_level_dn by this")
+        default=None,
+        ge=0,
+        description="the camera's dark level (DN; lens capped, or the datasheet): a capture's "
+        "dark frames (lamps off) brighter than this plus dark_tolerance_dn fail it "
+        "on the lamps; without it the limit is 10 % of full scale",
+    )
+    dark_tolerance_dn: float = Field(
+        default=20.0, gt=0, description="dark frames may exceed dark_level_dn by this"
+    )
 
 
 class SimSnapshotConfig(SnapshotCommon):
@@ -256,13 +299,16 @@ class PylonSnapshotConfig(SnapshotCommon, PylonCommon):
     @model_validator(mode="after")
     def _mosaic_bands(self) -> PylonSnapshotConfig:
         if self.mosaic * self.mosaic != self.bands.count:
-            raise ValueError(f"a {self.mosaic}x{self.mosaic} mosaic gives {self.mosaic ** 2} bands, "
-                             f"bands.count is {self.bands.count}")
+            raise ValueError(
+                f"a {self.mosaic}x{self.mosaic} mosaic gives {self.mosaic**2} bands, "
+                f"bands.count is {self.bands.count}"
+            )
         return self
 
 
-SnapshotConfig = Annotated[Union[SimSnapshotConfig, XimeaSnapshotConfig, PylonSnapshotConfig],
-                           Field(discriminator="kind")]
+SnapshotConfig = Annotated[
+    Union[SimSnapshotConfig, XimeaSnapshotConfig, PylonSnapshotConfig], Field(discriminator="kind")
+]
 
 
 class DepthCommon(Strict):
@@ -272,13 +318,17 @@ class DepthCommon(Strict):
     max_range_mm: float = Field(default=4500.0, gt=0)
     frame_rate_hz: float = Field(default=30.0, gt=0)
     temperature_range_c: tuple[float, float] | None = Field(
-        default=None, description="operating temperature range from the datasheet (C; the device's own "
-                                  "temperature readings): `devices check` fails a reading outside it")
+        default=None,
+        description="operating temperature range from the datasheet (C; the device's own "
+        "temperature readings): `devices check` fails a reading outside it",
+    )
 
     @model_validator(mode="after")
     def _range(self) -> DepthCommon:
         if self.max_range_mm <= self.min_range_mm:
-            raise ValueError(f"max_range_mm ({self.max_range_mm}) must exceed min_range_mm ({self.min_range_mm})")
+            raise ValueError(
+                f"max_range_mm ({self.max_range_mm}) must exceed min_range_mm ({self.min_range_mm})"
+            )
         return self
 
 
@@ -294,11 +344,19 @@ class SimRgbdConfig(DepthCommon):
     noise_mm_at_700: float = Field(default=1.0, ge=0)
     dropout_fraction: float = Field(default=0.002, ge=0, le=1)
     max_incidence_deg: float = Field(default=82.0, gt=0, le=90)
-    color_exposure_ms: float = Field(default=10.0, ge=0.01, le=200.0, description="the colour camera's exposure "
-                                     "during captures (the target views of `plantfuse calibrate intrinsics "
-                                     "--camera color` use its auto-exposure)")
-    color_auto_exposure: bool = Field(default=False, description="auto-exposure for the colour camera during "
-                                      "captures too (highlights at 85 % of full scale, converging over frames)")
+    color_exposure_ms: float = Field(
+        default=10.0,
+        ge=0.01,
+        le=200.0,
+        description="the colour camera's exposure "
+        "during captures (the target views of `plantfuse calibrate intrinsics "
+        "--camera color` use its auto-exposure)",
+    )
+    color_auto_exposure: bool = Field(
+        default=False,
+        description="auto-exposure for the colour camera during "
+        "captures too (highlights at 85 % of full scale, converging over frames)",
+    )
 
 
 class KinectV2Config(DepthCommon):
@@ -323,21 +381,29 @@ class RealSenseConfig(DepthCommon):
     depth_width: int = Field(default=848, ge=2)
     depth_height: int = Field(default=480, ge=2)
     emitter: bool = True
-    frames_averaged: int = Field(default=1, ge=1, le=64,
-                                 description="depth frames averaged (valid pixels only) per capture")
+    frames_averaged: int = Field(
+        default=1, ge=1, le=64, description="depth frames averaged (valid pixels only) per capture"
+    )
     software_device_from_sim: bool = Field(
-        default=False, description="a RealSense software device fed from the simulated world stands in for the "
-                                   "camera (the emulated stations): the SDK path runs, the scene is simulated")
+        default=False,
+        description="a RealSense software device fed from the simulated world stands in for the "
+        "camera (the emulated stations): the SDK path runs, the scene is simulated",
+    )
 
     @model_validator(mode="after")
     def _one_source(self) -> RealSenseConfig:
-        if sum(bool(x) for x in (self.serial_number, self.bag_file, self.software_device_from_sim)) > 1:
+        if (
+            sum(bool(x) for x in (self.serial_number, self.bag_file, self.software_device_from_sim))
+            > 1
+        ):
             raise ValueError("give one of serial_number, bag_file, software_device_from_sim")
         return self
 
 
-DepthConfig = Annotated[Union[SimTofConfig, SimRgbdConfig, KinectV2Config, AzureKinectConfig, RealSenseConfig],
-                        Field(discriminator="kind")]
+DepthConfig = Annotated[
+    Union[SimTofConfig, SimRgbdConfig, KinectV2Config, AzureKinectConfig, RealSenseConfig],
+    Field(discriminator="kind"),
+]
 
 
 class LightCommon(Strict):
@@ -347,9 +413,13 @@ class LightCommon(Strict):
     color_temperature_k: float = Field(default=3000.0, gt=500, lt=10000)
     warmup_s: float = Field(default=2.0, ge=0)
     timeout_s: float = Field(default=2.0, gt=0)
-    flicker_hz: float | None = Field(default=None, gt=0, description="the lamp's flicker (an AC-fed halogen: "
-                                     "twice the mains frequency, 100 or 120 Hz); config check warns when an "
-                                     "integration time is not a whole number of its periods")
+    flicker_hz: float | None = Field(
+        default=None,
+        gt=0,
+        description="the lamp's flicker (an AC-fed halogen: "
+        "twice the mains frequency, 100 or 120 Hz); config check warns when an "
+        "integration time is not a whole number of its periods",
+    )
 
 
 class SimLightConfig(LightCommon):
@@ -379,8 +449,9 @@ class DevicesConfig(Strict):
     # a second linear axis that brings the station to a plant (gantry over a bench, conveyor):
     # a capture with a position moves it there first; schedules can list positions
     positioner: StageConfig | None = None
-    positions: dict[str, float] = Field(default_factory=dict,
-                                        description="named positioner positions (mm), e.g. {bench-A-1: 120.0}")
+    positions: dict[str, float] = Field(
+        default_factory=dict, description="named positioner positions (mm), e.g. {bench-A-1: 120.0}"
+    )
 
     @field_validator("lights")
     @classmethod
@@ -402,13 +473,17 @@ class DevicesConfig(Strict):
     @model_validator(mode="after")
     def _positions_reachable(self) -> DevicesConfig:
         if self.positions and self.positioner is None:
-            raise ValueError(f"positions {sorted(self.positions)} need a positioner (devices.positioner)")
+            raise ValueError(
+                f"positions {sorted(self.positions)} need a positioner (devices.positioner)"
+            )
         if self.positioner is not None:
             lo, hi = self.positioner.travel_mm
             for name, mm in self.positions.items():
                 if not lo <= mm <= hi:
-                    raise ValueError(f"position {name!r} at {mm} mm is outside the positioner's travel "
-                                     f"[{lo}, {hi}] mm")
+                    raise ValueError(
+                        f"position {name!r} at {mm} mm is outside the positioner's travel "
+                        f"[{lo}, {hi}] mm"
+                    )
         return self
 
 
@@ -421,22 +496,35 @@ class PushbroomPlan(Strict):
     depth_frames: int = Field(default=20, ge=1)
     position_poll_hz: float = Field(default=20.0, gt=0)
     return_speed_mm_s: float | None = Field(default=None, gt=0)
-    dark_lines: int = Field(default=32, ge=0, le=4096, description="lines recorded after every scan with the lamps "
-                            "off (or the shutter closed): the capture's own dark reference, which fusion "
-                            "subtracts per pixel and band (0: none; processing then falls back to the "
-                            "reference model's dark level)")
+    dark_lines: int = Field(
+        default=32,
+        ge=0,
+        le=4096,
+        description="lines recorded after every scan with the lamps "
+        "off (or the shutter closed): the capture's own dark reference, which fusion "
+        "subtracts per pixel and band (0: none; processing then falls back to the "
+        "reference model's dark level)",
+    )
     direction: Literal["forward", "reverse"] = Field(
-        default="forward", description="forward scans from scan_start_mm to scan_end_mm, reverse from the end to "
-                                       "the start; every line records its measured position, so the cube is "
-                                       "oriented by position whichever way the stage ran")
-    watchdog_factor: float = Field(default=3.0, gt=1, description="a phase running longer than this times "
-                                   "its planned duration (plus 30 s) is aborted, the station made safe")
+        default="forward",
+        description="forward scans from scan_start_mm to scan_end_mm, reverse from the end to "
+        "the start; every line records its measured position, so the cube is "
+        "oriented by position whichever way the stage ran",
+    )
+    watchdog_factor: float = Field(
+        default=3.0,
+        gt=1,
+        description="a phase running longer than this times "
+        "its planned duration (plus 30 s) is aborted, the station made safe",
+    )
 
     @model_validator(mode="after")
     def _order(self) -> PushbroomPlan:
         if self.scan_end_mm <= self.scan_start_mm:
-            raise ValueError(f"scan_end_mm ({self.scan_end_mm}) must be greater than "
-                             f"scan_start_mm ({self.scan_start_mm})")
+            raise ValueError(
+                f"scan_end_mm ({self.scan_end_mm}) must be greater than "
+                f"scan_start_mm ({self.scan_start_mm})"
+            )
         return self
 
     @property
@@ -450,12 +538,21 @@ class SnapshotPlan(Strict):
     start_angle_deg: float = 0.0
     depth_frames: int = Field(default=5, ge=1)
     settle_s: float = Field(default=0.2, ge=0)
-    dark_frames: int = Field(default=8, ge=0, le=256, description="spectral frames taken before the lamps go on, "
-                             "with the lamps off (a snapshot camera has no shutter): the capture's own dark, "
-                             "which the registration stage subtracts per pixel and band (0: none; processing "
-                             "then falls back to the reference model's per-band dark level)")
-    watchdog_factor: float = Field(default=3.0, gt=1, description="a phase running longer than this times "
-                                   "its planned duration (plus 30 s) is aborted, the station made safe")
+    dark_frames: int = Field(
+        default=8,
+        ge=0,
+        le=256,
+        description="spectral frames taken before the lamps go on, "
+        "with the lamps off (a snapshot camera has no shutter): the capture's own dark, "
+        "which the registration stage subtracts per pixel and band (0: none; processing "
+        "then falls back to the reference model's per-band dark level)",
+    )
+    watchdog_factor: float = Field(
+        default=3.0,
+        gt=1,
+        description="a phase running longer than this times "
+        "its planned duration (plus 30 s) is aborted, the station made safe",
+    )
 
 
 CapturePlan = Annotated[Union[PushbroomPlan, SnapshotPlan], Field(discriminator="family")]
@@ -467,24 +564,35 @@ class ProcessingConfig(Strict):
     calibration: str | None = None
     reference_model: str | None = None
     require_calibration: bool = Field(
-        default=False, description="refuse captures without a usable calibration (default: capture anyway; "
-                                   "the stages that need one fail with the reason, the others run)")
+        default=False,
+        description="refuse captures without a usable calibration (default: capture anyway; "
+        "the stages that need one fail with the reason, the others run)",
+    )
     max_residual_px: float = Field(default=1.5, gt=0)
 
 
 class CalibrationSettings(Strict):
     """Where the reference gauge sits and what a calibration must achieve to become current."""
 
-    gauge_origin_mm: Vec3 = Field(default=(53.0, 20.0, 0.0),
-                                  description="the gauge's (x-min, y-min) platform corner, platform frame")
-    gauge_board_mm: float = Field(default=3.0, ge=0, description="lower plane height above the platform")
-    max_rms_px: float = Field(default=1.0, gt=0, description="a fit with a larger RMS is not saved as current")
+    gauge_origin_mm: Vec3 = Field(
+        default=(53.0, 20.0, 0.0),
+        description="the gauge's (x-min, y-min) platform corner, platform frame",
+    )
+    gauge_board_mm: float = Field(
+        default=3.0, ge=0, description="lower plane height above the platform"
+    )
+    max_rms_px: float = Field(
+        default=1.0, gt=0, description="a fit with a larger RMS is not saved as current"
+    )
     depth_frames: int = Field(default=20, ge=1)
     max_age_days: dict[str, float] = Field(
         default_factory=lambda: {"spectral": 365.0, "white": 7.0},
         description="a capture's preflight warns when a calibration of this kind (spectral: smile, keystone "
-                    "and bad pixels; white: the flat-field) is older than this many days")
-    white_lines: int = Field(default=64, ge=1, description="lines averaged per frame of `calibrate white`")
+        "and bad pixels; white: the flat-field) is older than this many days",
+    )
+    white_lines: int = Field(
+        default=64, ge=1, description="lines averaged per frame of `calibrate white`"
+    )
 
     @field_validator("max_age_days")
     @classmethod
@@ -499,16 +607,22 @@ class CalibrationSettings(Strict):
         return v
 
     target_squares: tuple[int, int] = Field(
-        default=(9, 7), description="the area-camera target (`plantfuse calibrate intrinsics`): a chessboard of "
-                                    "this many squares across and down (inner corners: one fewer each)")
+        default=(9, 7),
+        description="the area-camera target (`plantfuse calibrate intrinsics`): a chessboard of "
+        "this many squares across and down (inner corners: one fewer each)",
+    )
     target_square_mm: float = Field(default=30.0, gt=0, description="the target's square side")
-    target_views: int = Field(default=16, ge=4, le=200, description="target poses per intrinsics calibration")
+    target_views: int = Field(
+        default=16, ge=4, le=200, description="target poses per intrinsics calibration"
+    )
 
     @field_validator("target_squares")
     @classmethod
     def _squares(cls, v: tuple[int, int]) -> tuple[int, int]:
         if min(v) < 3 or v[0] == v[1]:
-            raise ValueError(f"target_squares {list(v)}: at least 3 x 3, and unequal (an unambiguous orientation)")
+            raise ValueError(
+                f"target_squares {list(v)}: at least 3 x 3, and unequal (an unambiguous orientation)"
+            )
         return v
 
 
@@ -518,8 +632,10 @@ class StorageConfig(Strict):
     flush_interval_s: float = Field(default=0.5, gt=0, le=1.0)
     queue_messages: int = Field(default=512, ge=8)
     compression: Literal["none", "lz4", "zstd"] = Field(
-        default="lz4", description="MCAP chunk compression of capture files; zstd (level 3 in python-mcap) "
-                                   "is ~2x the line rate on one core, too tight for 54.6 MB/s under load")
+        default="lz4",
+        description="MCAP chunk compression of capture files; zstd (level 3 in python-mcap) "
+        "is ~2x the line rate on one core, too tight for 54.6 MB/s under load",
+    )
 
 
 # the scan step / footprint ratios the gauge calibration is tested for (tests/test_calibration_range.py)
@@ -540,9 +656,11 @@ class ScanSampling:
         lo, hi = GAUGE_STEP_RATIO
         if lo <= self.ratio <= hi:
             return []
-        return [f"scan step {self.step_mm:.3f} mm is {self.ratio:.2f}x the across-line pixel footprint "
-                f"{self.footprint_mm:.3f} mm, outside the {lo}-{hi}x the gauge calibration handles; "
-                f"capture.scan_speed_mm_s {self.square_speed_mm_s:.2f} gives square pixels"]
+        return [
+            f"scan step {self.step_mm:.3f} mm is {self.ratio:.2f}x the across-line pixel footprint "
+            f"{self.footprint_mm:.3f} mm, outside the {lo}-{hi}x the gauge calibration handles; "
+            f"capture.scan_speed_mm_s {self.square_speed_mm_s:.2f} gives square pixels"
+        ]
 
 
 class StationConfig(Strict):
@@ -554,7 +672,9 @@ class StationConfig(Strict):
     calibration: CalibrationSettings = CalibrationSettings()
     storage: StorageConfig = StorageConfig()
     web: WebConfig | None = None  # the status web page (plantfuse_station.monitor.web)
-    foxglove: FoxgloveConfig | None = None  # the live Foxglove stream (plantfuse_station.monitor.foxglove_bridge)
+    foxglove: FoxgloveConfig | None = (
+        None  # the live Foxglove stream (plantfuse_station.monitor.foxglove_bridge)
+    )
     alerts: AlertsConfig | None = None  # webhook / e-mail alerts (plantfuse_station.monitor.alerts)
     source_path: str | None = Field(default=None, exclude=True)
 
@@ -564,8 +684,17 @@ class StationConfig(Strict):
 
     @property
     def is_simulated(self) -> bool:
-        kinds: list[str] = [d.kind for d in (self.devices.stage, self.devices.rotation, self.devices.line_camera,
-                                  self.devices.snapshot_camera, self.devices.depth) if d is not None]
+        kinds: list[str] = [
+            d.kind
+            for d in (
+                self.devices.stage,
+                self.devices.rotation,
+                self.devices.line_camera,
+                self.devices.snapshot_camera,
+                self.devices.depth,
+            )
+            if d is not None
+        ]
         kinds += [light.kind for light in self.devices.lights]
         return all(k.startswith("sim") for k in kinds)
 
@@ -581,10 +710,14 @@ class StationConfig(Strict):
             for name in ("scan_start_mm", "scan_end_mm"):
                 value = getattr(self.capture, name)
                 if not lo <= value <= hi:
-                    raise ValueError(f"capture.{name} ({value}) is outside the stage travel [{lo}, {hi}]")
+                    raise ValueError(
+                        f"capture.{name} ({value}) is outside the stage travel [{lo}, {hi}]"
+                    )
             if self.capture.scan_speed_mm_s > d.stage.max_speed_mm_s:
-                raise ValueError(f"capture.scan_speed_mm_s ({self.capture.scan_speed_mm_s}) exceeds "
-                                 f"devices.stage.max_speed_mm_s ({d.stage.max_speed_mm_s})")
+                raise ValueError(
+                    f"capture.scan_speed_mm_s ({self.capture.scan_speed_mm_s}) exceeds "
+                    f"devices.stage.max_speed_mm_s ({d.stage.max_speed_mm_s})"
+                )
         else:
             missing = [n for n in ("rotation", "snapshot_camera") if getattr(d, n) is None]
             if missing:
@@ -614,8 +747,11 @@ class StationConfig(Strict):
         warned above ``max_residual``, with the nearest integration of whole periods."""
         out = []
         d = self.devices
-        cams = [(n, c) for n, c in (("line_camera", d.line_camera), ("snapshot_camera", d.snapshot_camera))
-                if c is not None]
+        cams = [
+            (n, c)
+            for n, c in (("line_camera", d.line_camera), ("snapshot_camera", d.snapshot_camera))
+            if c is not None
+        ]
         for light in d.lights:
             if light.flicker_hz is None:
                 continue
@@ -625,9 +761,11 @@ class StationConfig(Strict):
                 residual = abs(np.sin(np.pi * x)) / (np.pi * x)
                 if residual > max_residual:
                     whole = max(1, round(x)) * period_ms
-                    out.append(f"{name}.integration_ms {cam.integration_ms:g} sees {100 * residual:.0f} % of lamp "
-                               f"{light.name}'s {light.flicker_hz:g} Hz flicker from one exposure to the next; {whole:g} ms (whole "
-                               f"periods) sees none")
+                    out.append(
+                        f"{name}.integration_ms {cam.integration_ms:g} sees {100 * residual:.0f} % of lamp "
+                        f"{light.name}'s {light.flicker_hz:g} Hz flicker from one exposure to the next; {whole:g} ms (whole "
+                        f"periods) sees none"
+                    )
         return out
 
     def resolve(self, path: str | None) -> Path | None:
@@ -663,7 +801,7 @@ def problems_of(err: ValidationError) -> list[tuple[str, str, Any]]:
         loc = ".".join(str(p) for p in e["loc"]) or "(top level)"
         msg = e["msg"]
         if msg.startswith("Value error, "):
-            msg = msg[len("Value error, "):]
+            msg = msg[len("Value error, ") :]
         value = e.get("input", NO_VALUE)
         if isinstance(value, dict):
             value = NO_VALUE  # a whole section: the path says enough
@@ -678,13 +816,17 @@ def load_yaml(path: str | Path) -> Any:
     except OSError as e:
         raise ConfigError(str(path), [("(file)", f"cannot read: {e.strerror}", NO_VALUE)]) from e
     except UnicodeDecodeError as e:
-        raise ConfigError(str(path), [(f"byte {e.start}", "not a text file (not UTF-8)", NO_VALUE)]) from None
+        raise ConfigError(
+            str(path), [(f"byte {e.start}", "not a text file (not UTF-8)", NO_VALUE)]
+        ) from None
     try:
         return yaml.safe_load(text)
     except yaml.YAMLError as e:
         mark = getattr(e, "problem_mark", None)
         where = f"line {mark.line + 1}, column {mark.column + 1}" if mark else "(file)"
-        raise ConfigError(str(path), [(where, f"not valid YAML: {getattr(e, 'problem', e)}", NO_VALUE)]) from e
+        raise ConfigError(
+            str(path), [(where, f"not valid YAML: {getattr(e, 'problem', e)}", NO_VALUE)]
+        ) from e
 
 
 def parse_station(data: Any, source: str = "<config>") -> StationConfig:

@@ -26,7 +26,9 @@ class Exit(IntEnum):
     PROCESSING_FAILED = 6  # acquisition completed, one or more processing stages failed
     DAEMON = 7  # the station's daemon refused the request (other config, unknown position) or is not running
     ABORTED = 8  # the capture was cancelled (plantfuse cancel) and the station made safe
-    STATION_BUSY = 9  # another process (daemon, capture, calibration) owns the station; no device was touched
+    STATION_BUSY = (
+        9  # another process (daemon, capture, calibration) owns the station; no device was touched
+    )
     PARTIAL = 10  # replay/reprocess: products made from a recording with lines or views missing (marked partial)
     SIGNAL_BASE = 128  # aborted by a signal N: 128 + N (130 Ctrl-C, 143 SIGTERM, 129 SIGHUP)
 
@@ -47,7 +49,11 @@ def capture_exit_code(result: dict[str, Any]) -> int:
     if outcome == "aborted":
         if o.get("signal"):
             return signal_exit(o["signal"])
-        return Exit.ACQUISITION_FAILED if str(o.get("reason", "")).startswith("watchdog") else Exit.ABORTED
+        return (
+            Exit.ACQUISITION_FAILED
+            if str(o.get("reason", "")).startswith("watchdog")
+            else Exit.ABORTED
+        )
     if outcome == "failed":
         return Exit.ACQUISITION_FAILED
     if result.get("processing_aborted"):

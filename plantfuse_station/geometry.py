@@ -42,9 +42,22 @@ from drivers.geometry import Pose
 from drivers.reference_materials import sintered_ptfe
 from drivers.settings import IntrinsicsConfig, PoseConfig, Strict, Vec3
 
-from plantfuse_station.config import NO_VALUE, ConfigError, StationConfig, load_station, load_yaml, problems_of
+from plantfuse_station.config import (
+    NO_VALUE,
+    ConfigError,
+    StationConfig,
+    load_station,
+    load_yaml,
+    problems_of,
+)
 
-__all__ = ["StationGeometry", "load_geometry", "geometry_path", "reference_model_path", "geometry_from_config"]
+__all__ = [
+    "StationGeometry",
+    "load_geometry",
+    "geometry_path",
+    "reference_model_path",
+    "geometry_from_config",
+]
 
 
 class MountedCamera(Strict):
@@ -73,7 +86,9 @@ class ReferenceMaterial(Strict):
     @model_validator(mode="after")
     def _one(self) -> ReferenceMaterial:
         if (self.reflectance is None) == (self.spectrum is None):
-            raise ValueError("give exactly one of reflectance (a constant) or spectrum ([[nm, reflectance], ...])")
+            raise ValueError(
+                "give exactly one of reflectance (a constant) or spectrum ([[nm, reflectance], ...])"
+            )
         if self.spectrum is not None:
             wl = [w for w, _ in self.spectrum]
             if len(wl) < 2 or any(b <= a for a, b in zip(wl, wl[1:])):
@@ -91,15 +106,19 @@ class ReferenceMaterial(Strict):
             return np.full(wl.shape, float(self.reflectance))
         s = np.asarray(self.spectrum, float)
         if wl.min() < s[0, 0] - 5 or wl.max() > s[-1, 0] + 5:
-            raise ValueError(f"reference_material.spectrum covers {s[0, 0]:.0f}-{s[-1, 0]:.0f} nm, "
-                             f"bands span {wl.min():.0f}-{wl.max():.0f} nm")
+            raise ValueError(
+                f"reference_material.spectrum covers {s[0, 0]:.0f}-{s[-1, 0]:.0f} nm, "
+                f"bands span {wl.min():.0f}-{wl.max():.0f} nm"
+            )
         return np.interp(wl, s[:, 0], s[:, 1])
 
 
 class Survey(Strict):
     """Where the poses of a geometry file come from and how good they are (1 sigma, per axis)."""
 
-    source: str = Field(min_length=1, description="e.g. 'tape-measured nominal mounting', 'calibration'")
+    source: str = Field(
+        min_length=1, description="e.g. 'tape-measured nominal mounting', 'calibration'"
+    )
     position_error_mm: float = Field(gt=0)
     rotation_error_deg: float = Field(gt=0)
     lamp_position_error_mm: float = Field(gt=0)
@@ -118,11 +137,15 @@ class StationGeometry(Strict):
     def lamp_positions(self, cfg: StationConfig | None = None) -> tuple[list[str], np.ndarray]:
         """Lamp names and station-frame positions (L, 3): this file's, else the station file's."""
         if self.lamps:
-            return [lamp.name for lamp in self.lamps], np.array([lamp.position_mm for lamp in self.lamps], float)
+            return [lamp.name for lamp in self.lamps], np.array(
+                [lamp.position_mm for lamp in self.lamps], float
+            )
         if cfg is None:
             raise ValueError("the geometry file lists no lamps and no station file was given")
         lights = cfg.devices.lights
-        return [light.name for light in lights], np.array([light.position_mm for light in lights], float)
+        return [light.name for light in lights], np.array(
+            [light.position_mm for light in lights], float
+        )
 
     def spectral_pose(self) -> Pose:
         if self.spectral_camera is None:
@@ -182,8 +205,10 @@ def default_output(cfg: StationConfig, path: Path) -> tuple[Path, str]:
     if not path.resolve().is_relative_to(source_checkout()):
         return path, ""
     new = user_calibration_dir(cfg) / path.name
-    return new, (f"note: the station's calibration folder {path.parent} is this software's checkout; writing "
-                 f"{new} instead (pass --out to choose; point processing.calibration's folder there to use it)")
+    return new, (
+        f"note: the station's calibration folder {path.parent} is this software's checkout; writing "
+        f"{new} instead (pass --out to choose; point processing.calibration's folder there to use it)"
+    )
 
 
 def keep_previous(path: Path) -> Path | None:
@@ -193,7 +218,9 @@ def keep_previous(path: Path) -> Path | None:
 
     if not path.exists():
         return None
-    dest = path.parent / "previous" / datetime.now(timezone.utc).strftime("%Y%m%dT%H%M%SZ") / path.name
+    dest = (
+        path.parent / "previous" / datetime.now(timezone.utc).strftime("%Y%m%dT%H%M%SZ") / path.name
+    )
     dest.parent.mkdir(parents=True, exist_ok=True)
     shutil.copy2(path, dest)
     return dest
@@ -213,10 +240,19 @@ def load_geometry(path: str | Path, station_id: str | None = None) -> StationGeo
     """Load and validate a geometry file; refuses one of another station. A missing file names
     the command that makes it."""
     if not Path(path).exists():
-        raise ConfigError(str(path), [("(file)", "no such geometry file; make it from the station file's mounting "
-                                       "with `python -m plantfuse_station.geometry STATION --out "
-                                       f"{path}` (or run every calibration: `plantfuse calibrate all --config "
-                                       "STATION`)", NO_VALUE)])
+        raise ConfigError(
+            str(path),
+            [
+                (
+                    "(file)",
+                    "no such geometry file; make it from the station file's mounting "
+                    "with `python -m plantfuse_station.geometry STATION --out "
+                    f"{path}` (or run every calibration: `plantfuse calibrate all --config "
+                    "STATION`)",
+                    NO_VALUE,
+                )
+            ],
+        )
     data = load_yaml(path)
     if not isinstance(data, dict):
         raise ConfigError(str(path), [("(top level)", "expected a mapping of settings", data)])
@@ -225,17 +261,33 @@ def load_geometry(path: str | Path, station_id: str | None = None) -> StationGeo
     except ValidationError as e:
         raise ConfigError(str(path), problems_of(e)) from None
     if station_id is not None and geo.station_id != station_id:
-        raise ConfigError(str(path), [("station_id", f"geometry is for another station, not {station_id!r}",
-                                       geo.station_id)])
+        raise ConfigError(
+            str(path),
+            [
+                (
+                    "station_id",
+                    f"geometry is for another station, not {station_id!r}",
+                    geo.station_id,
+                )
+            ],
+        )
     return geo
 
 
-TAPE_SURVEY = Survey(source="tape-measured nominal mounting (station file)", position_error_mm=5.0,
-                     rotation_error_deg=1.0, lamp_position_error_mm=10.0)
+TAPE_SURVEY = Survey(
+    source="tape-measured nominal mounting (station file)",
+    position_error_mm=5.0,
+    rotation_error_deg=1.0,
+    lamp_position_error_mm=10.0,
+)
 
 
-def geometry_from_config(cfg: StationConfig, reference_spectrum: list[tuple[float, float]] | None = None,
-                         reflectance: float | None = None, survey: Survey = TAPE_SURVEY) -> StationGeometry:
+def geometry_from_config(
+    cfg: StationConfig,
+    reference_spectrum: list[tuple[float, float]] | None = None,
+    reflectance: float | None = None,
+    survey: Survey = TAPE_SURVEY,
+) -> StationGeometry:
     """The geometry of a station as its station file mounts it: the nominal, tape-measured values,
     with the survey's stated error (for a simulated station too: its actual mounting is hidden).
     A simulated station's reference material is sintered PTFE at its certificate's curve."""
@@ -245,8 +297,7 @@ def geometry_from_config(cfg: StationConfig, reference_spectrum: list[tuple[floa
         if not cfg.is_simulated:
             raise ValueError("give the reference material's reflectance for a real station")
         wl = np.arange(400.0, 1001.0, 10.0)
-        reference_spectrum = [(float(w), round(float(r), 5))
-                              for w, r in zip(wl, sintered_ptfe(wl))]
+        reference_spectrum = [(float(w), round(float(r), 5)) for w, r in zip(wl, sintered_ptfe(wl))]
     axis = None
     if d.rotation is not None:
         x, y, z = d.rotation.axis_position_mm
@@ -254,12 +305,15 @@ def geometry_from_config(cfg: StationConfig, reference_spectrum: list[tuple[floa
     return StationGeometry(
         station_id=cfg.station_id,
         survey=survey,
-        spectral_camera=MountedCamera(pose=spec.pose, intrinsics=spec.intrinsics) if spec is not None else None,
+        spectral_camera=MountedCamera(pose=spec.pose, intrinsics=spec.intrinsics)
+        if spec is not None
+        else None,
         depth_camera=MountedCamera(pose=d.depth.pose),
         holder_axis=axis,
         lamps=[LampPosition(name=light.name, position_mm=light.position_mm) for light in d.lights],
-        reference_material=ReferenceMaterial(name="sintered PTFE", reflectance=reflectance,
-                                             spectrum=reference_spectrum),
+        reference_material=ReferenceMaterial(
+            name="sintered PTFE", reflectance=reflectance, spectrum=reference_spectrum
+        ),
     )
 
 
@@ -267,18 +321,26 @@ def write_geometry(geo: StationGeometry, path: str | Path) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     data = geo.model_dump(mode="json", exclude_none=True)
-    head = ("# Station geometry (plantfuse_station/geometry.py): measured mounting of cameras and lamps in\n"
-            "# the station frame (mm, degrees) and the reference material's reflectance.\n")
-    path.write_text(head + yaml.safe_dump(data, sort_keys=False, default_flow_style=None, width=110))
+    head = (
+        "# Station geometry (plantfuse_station/geometry.py): measured mounting of cameras and lamps in\n"
+        "# the station frame (mm, degrees) and the reference material's reflectance.\n"
+    )
+    path.write_text(
+        head + yaml.safe_dump(data, sort_keys=False, default_flow_style=None, width=110)
+    )
     return path
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m plantfuse_station.geometry",
-                                description="write a station geometry file from a station file's mounting")
+    p = argparse.ArgumentParser(
+        prog="python -m plantfuse_station.geometry",
+        description="write a station geometry file from a station file's mounting",
+    )
     p.add_argument("config")
     p.add_argument("--out", help="default: <calibration folder>/<station_id>.geometry.yaml")
-    p.add_argument("--reflectance", type=float, help="reference material reflectance (real stations)")
+    p.add_argument(
+        "--reflectance", type=float, help="reference material reflectance (real stations)"
+    )
     a = p.parse_args(argv)
     cfg = load_station(a.config)
     geo = geometry_from_config(cfg, reflectance=a.reflectance)

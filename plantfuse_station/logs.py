@@ -21,8 +21,13 @@ class JsonFormatter(logging.Formatter):
     the record has them (``extra=``), the traceback as ``exc``."""
 
     def format(self, record: logging.LogRecord) -> str:
-        out = {"time": time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime(record.created)) + f".{int(record.msecs):03d}Z",
-               "level": record.levelname, "logger": record.name, "message": record.getMessage()}
+        out = {
+            "time": time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime(record.created))
+            + f".{int(record.msecs):03d}Z",
+            "level": record.levelname,
+            "logger": record.name,
+            "message": record.getMessage(),
+        }
         for key in ("station", "capture_id", "phase"):
             value = getattr(record, key, None)
             if value:
@@ -44,9 +49,15 @@ class DiskSafeFileHandler(logging.FileHandler):
 
     def emit(self, record: logging.LogRecord) -> None:
         if self.dropped:
-            note = logging.makeLogRecord({"name": "plantfuse_station.logs", "levelno": logging.WARNING,
-                                          "levelname": "WARNING", "msg": "%d log records dropped: disk full",
-                                          "args": (self.dropped,)})
+            note = logging.makeLogRecord(
+                {
+                    "name": "plantfuse_station.logs",
+                    "levelno": logging.WARNING,
+                    "levelname": "WARNING",
+                    "msg": "%d log records dropped: disk full",
+                    "args": (self.dropped,),
+                }
+            )
             self.dropped = 0
             super().emit(note)
         super().emit(record)
@@ -93,8 +104,12 @@ def setup_logging(verbose: int, log_file: str | None = None, log_format: str = "
     console.setLevel(console_level)
     # tracebacks only with -v; the one line says what went wrong (the log file has them)
     console.setFormatter(logging.Formatter(TEXT_FORMAT) if verbose else _OneLine(TEXT_FORMAT))
-    console.addFilter(lambda record: getattr(record, "console", True))  # extra={"console": False}: log file only
-    for h in [h for h in root.handlers if getattr(h, "_plantfuse", False)]:  # ours from an earlier call
+    console.addFilter(
+        lambda record: getattr(record, "console", True)
+    )  # extra={"console": False}: log file only
+    for h in [
+        h for h in root.handlers if getattr(h, "_plantfuse", False)
+    ]:  # ours from an earlier call
         root.removeHandler(h)
         h.close()
     console._plantfuse = True  # type: ignore[attr-defined]
@@ -103,7 +118,9 @@ def setup_logging(verbose: int, log_file: str | None = None, log_format: str = "
     if log_file:
         handler = DiskSafeFileHandler(log_file)
         handler.setLevel(logging.INFO if console_level > logging.DEBUG else logging.DEBUG)
-        handler.setFormatter(JsonFormatter() if log_format == "json" else logging.Formatter(TEXT_FORMAT))
+        handler.setFormatter(
+            JsonFormatter() if log_format == "json" else logging.Formatter(TEXT_FORMAT)
+        )
         handler._plantfuse = True  # type: ignore[attr-defined]
         root.addHandler(handler)
         level = min(level, handler.level)

@@ -22,11 +22,18 @@ from __future__ import annotations
 import json
 from typing import Annotated, Any, Literal, TypeAlias, Union
 
-from pydantic import BaseModel, ConfigDict, Field, JsonValue, TypeAdapter, ValidationError, field_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    JsonValue,
+    TypeAdapter,
+    ValidationError,
+    field_validator,
+)
 
 from plantfuse_station.plant_ids import plant_id_problem
 from processing.trait_schema import Completeness
-
 
 
 class Message(BaseModel):
@@ -59,15 +66,19 @@ class StopRequest(_Request):
     """Stop the daemon after its running capture (reply :class:`OkReply`)."""
 
     cmd: Literal["stop"]
-    reason: str = Field(default="stop requested on the control socket", description="why, for the log and status")
+    reason: str = Field(
+        default="stop requested on the control socket", description="why, for the log and status"
+    )
 
 
 class CancelRequest(_Request):
     """Abort the running capture safely; the daemon goes on (reply :class:`CancelReply`)."""
 
     cmd: Literal["cancel"]
-    reason: str = Field(default="cancelled on the control socket (plantfuse cancel)",
-                        description="why, recorded as the capture's abort reason")
+    reason: str = Field(
+        default="cancelled on the control socket (plantfuse cancel)",
+        description="why, recorded as the capture's abort reason",
+    )
 
 
 class QueueRequest(_Request):
@@ -81,16 +92,29 @@ class CaptureRequest(_Request):
     the capture and its processing are done."""
 
     cmd: Literal["capture"]
-    plant_id: str = Field(description="the plant captured (letters, digits, '.', '_', '-'; at most 64)")
-    position: str | None = Field(default=None, min_length=1,
-                                 description="positioner position to capture at (devices.positions)")
-    out_dir: str | None = Field(default=None, description="where the client expects the capture: must be the "
-                                                          "daemon's output root when given")
+    plant_id: str = Field(
+        description="the plant captured (letters, digits, '.', '_', '-'; at most 64)"
+    )
+    position: str | None = Field(
+        default=None,
+        min_length=1,
+        description="positioner position to capture at (devices.positions)",
+    )
+    out_dir: str | None = Field(
+        default=None,
+        description="where the client expects the capture: must be the "
+        "daemon's output root when given",
+    )
     process: bool = Field(default=True, description="run the processing stages after the capture")
     stream: bool = Field(default=False, description="send ProgressLine lines ahead of the reply")
-    config_digest: str | None = Field(default=None, description="the client's station file digest: a daemon "
-                                                                "running another configuration refuses")
-    config_path: str | None = Field(default=None, description="the client's station file (for the refusal)")
+    config_digest: str | None = Field(
+        default=None,
+        description="the client's station file digest: a daemon "
+        "running another configuration refuses",
+    )
+    config_path: str | None = Field(
+        default=None, description="the client's station file (for the refusal)"
+    )
 
     @field_validator("plant_id")
     @classmethod
@@ -102,9 +126,12 @@ class CaptureRequest(_Request):
 
 
 ControlRequest: TypeAlias = Annotated[
-    Union[StatusRequest, StopRequest, CancelRequest, QueueRequest, CaptureRequest], Field(discriminator="cmd")]
-_REQUEST: TypeAdapter[StatusRequest | StopRequest | CancelRequest | QueueRequest | CaptureRequest] = \
-    TypeAdapter(ControlRequest)
+    Union[StatusRequest, StopRequest, CancelRequest, QueueRequest, CaptureRequest],
+    Field(discriminator="cmd"),
+]
+_REQUEST: TypeAdapter[
+    StatusRequest | StopRequest | CancelRequest | QueueRequest | CaptureRequest
+] = TypeAdapter(ControlRequest)
 COMMANDS: tuple[str, ...] = ("status", "capture", "cancel", "queue", "stop")
 
 
@@ -128,7 +155,9 @@ def _error_text(e: ValidationError) -> str:
         field = ".".join(loc[1:] if len(loc) > 1 else loc) or "request"
         msg = str(err.get("msg", "")).removeprefix("Value error, ")
         got = err.get("input")
-        parts.append(f"{field}: {msg}" + ("" if err.get("type") == "missing" else f" (got {got!r})"))
+        parts.append(
+            f"{field}: {msg}" + ("" if err.get("type") == "missing" else f" (got {got!r})")
+        )
     return "; ".join(parts)
 
 
@@ -137,8 +166,9 @@ def validation_text(e: Exception) -> str:
     return _error_text(e) if isinstance(e, ValidationError) else str(e)
 
 
-def parse_request(data: bytes | str | dict[str, Any]) -> StatusRequest | StopRequest | CancelRequest | \
-        QueueRequest | CaptureRequest:
+def parse_request(
+    data: bytes | str | dict[str, Any],
+) -> StatusRequest | StopRequest | CancelRequest | QueueRequest | CaptureRequest:
     """One control request from its JSON line (or the decoded object); :class:`BadRequest`
     naming the field and value when it is not one."""
     if isinstance(data, (bytes, str)):
@@ -162,7 +192,9 @@ class JobInfo(Message):
 
     plant_id: str = ""
     source: str = Field(default="", description="manual, schedule or retry")
-    entry: str = Field(default="", description="schedule entry name ('manual' for a manual request)")
+    entry: str = Field(
+        default="", description="schedule entry name ('manual' for a manual request)"
+    )
     attempt: int = Field(default=0, ge=0, description="retry number (0: first attempt)")
     due_utc: str = ""
     due_ns: int = 0
@@ -189,14 +221,18 @@ class SkippedSlot(Message):
     source: str = ""
     attempt: int = 0
     position: str = ""
-    at_utc: str | None = Field(default=None, description="when it was skipped (None for a missed slot)")
+    at_utc: str | None = Field(
+        default=None, description="when it was skipped (None for a missed slot)"
+    )
 
 
 class CaptureRecord(JobInfo):
     """A capture the daemon ran (its history entry): the job, the outcome, the processing."""
 
     capture_id: str = ""
-    outcome: str = Field(default="", description="completed, incomplete, failed, refused or aborted")
+    outcome: str = Field(
+        default="", description="completed, incomplete, failed, refused or aborted"
+    )
     reason: str = ""
     started_utc: str | None = None
     ended_utc: str | None = None
@@ -232,8 +268,10 @@ class DaemonStatus(Message):
 
     station_id: str = ""
     pid: int | None = None
-    state: str = Field(default="starting", description="starting, waiting for devices, idle, paused, capturing, "
-                                                       "stopping, stopped")
+    state: str = Field(
+        default="starting",
+        description="starting, waiting for devices, idle, paused, capturing, stopping, stopped",
+    )
     updated_ns: int = 0
     updated_utc: str | None = None
     started_utc: str | None = None
@@ -242,7 +280,9 @@ class DaemonStatus(Message):
     current: JobInfo | None = None
     queued: int = 0
     processing_pending: int = 0
-    last: list[CaptureRecord] = Field(default_factory=list, description="the last captures, oldest first")
+    last: list[CaptureRecord] = Field(
+        default_factory=list, description="the last captures, oldest first"
+    )
     next: list[SlotInfo] = Field(default_factory=list)
     skipped: list[SkippedSlot] = Field(default_factory=list)
     stats: DaemonStats = Field(default_factory=DaemonStats)
@@ -254,10 +294,14 @@ class DaemonStatus(Message):
     user: str = ""
     stopped_utc: str | None = None
     simulated_time: bool = False
-    devices_waiting: dict[str, str] = Field(default_factory=dict, description="device -> why it is awaited")
+    devices_waiting: dict[str, str] = Field(
+        default_factory=dict, description="device -> why it is awaited"
+    )
     clock: Literal["simulated", "wall"] | None = None
     paused: str | None = Field(default=None, description="why the schedule is paused (a full disk)")
-    status_file: str | None = Field(default=None, description="on the runtime copy: the status file it copies")
+    status_file: str | None = Field(
+        default=None, description="on the runtime copy: the status file it copies"
+    )
 
 
 # ------------------------------------------------------------------------------ progress
@@ -334,8 +378,9 @@ class CaptureResultInfo(Message):
     products_mcap: str | None = None
     processing_errors: dict[str, str] = Field(default_factory=dict)
     processing_warnings: dict[str, list[str]] = Field(default_factory=dict)
-    processing_outcome: str = Field(default="not requested",
-                                    description="not requested, not run, aborted, failed or completed")
+    processing_outcome: str = Field(
+        default="not requested", description="not requested, not run, aborted, failed or completed"
+    )
     processing_aborted: str = ""
 
 
@@ -343,7 +388,9 @@ class CaptureResultInfo(Message):
 class InputsInfo(Message):
     """What replay noticed about the capture file the products were made from."""
 
-    truncated: str = Field(default="", description="where and why the file was cut short; '' when whole")
+    truncated: str = Field(
+        default="", description="where and why the file was cut short; '' when whole"
+    )
     outcome: str = Field(default="", description="the recorded acquisition outcome")
     calibration_source: str = Field(default="", description="'recorded', an override's path, or ''")
 
@@ -355,7 +402,9 @@ class ProcessingSummary(Message):
     mcap_path: str
     products_dir: str
     files: dict[str, str] = Field(default_factory=dict, description="product name -> file path")
-    metrics: dict[str, JsonValue] = Field(default_factory=dict, description="the stages' figures by name")
+    metrics: dict[str, JsonValue] = Field(
+        default_factory=dict, description="the stages' figures by name"
+    )
     errors: dict[str, str] = Field(default_factory=dict, description="stage -> why it failed")
     warnings: dict[str, list[str]] = Field(default_factory=dict)
     stages_run: list[str] = Field(default_factory=list)
@@ -363,8 +412,12 @@ class ProcessingSummary(Message):
     manifest: str | None = None
     seconds: float = 0.0
     inputs: InputsInfo | None = None
-    completeness: Completeness | None = Field(default=None, description="lines or views planned against recorded")
-    partial: bool = Field(default=False, description="lines or views missing: every product is partial")
+    completeness: Completeness | None = Field(
+        default=None, description="lines or views planned against recorded"
+    )
+    partial: bool = Field(
+        default=False, description="lines or views missing: every product is partial"
+    )
 
 
 # ------------------------------------------------------------------------------ replies
@@ -414,8 +467,13 @@ class CaptureQueued(Message):
 
 Reply: TypeAlias = Union[ErrorReply, OkReply, StatusReply, CancelReply, QueueReply, CaptureReply]
 #: the reply model of each command (an ErrorReply may answer any)
-REPLIES: dict[str, type[Message]] = {"status": StatusReply, "stop": OkReply, "cancel": CancelReply,
-                                     "queue": QueueReply, "capture": CaptureReply}
+REPLIES: dict[str, type[Message]] = {
+    "status": StatusReply,
+    "stop": OkReply,
+    "cancel": CancelReply,
+    "queue": QueueReply,
+    "capture": CaptureReply,
+}
 
 
 def parse_reply(cmd: str, obj: Any) -> Message:
@@ -426,7 +484,9 @@ def parse_reply(cmd: str, obj: Any) -> Message:
     try:
         return REPLIES[cmd].model_validate(obj)
     except ValidationError as e:
-        raise ValueError(f"reply to {cmd!r} does not fit {REPLIES[cmd].__name__}: {_error_text(e)}") from None
+        raise ValueError(
+            f"reply to {cmd!r} does not fit {REPLIES[cmd].__name__}: {_error_text(e)}"
+        ) from None
 
 
 # ------------------------------------------------------------------------------ page
@@ -479,14 +539,40 @@ class PageStatus(DaemonStatus):
 
 #: every model of this module, by name (``/api/schema`` adds the MCAP channels' models)
 MODELS: tuple[type[BaseModel], ...] = (
-    StatusRequest, StopRequest, CancelRequest, QueueRequest, CaptureRequest,
-    ErrorReply, OkReply, StatusReply, CancelReply, QueueReply, CaptureReply, CaptureQueued, ProgressLine,
-    JobInfo, SlotInfo, SkippedSlot, CaptureRecord, DaemonStats, DaemonStatus,
-    ProgressEvent, OutcomeInfo, CaptureResultInfo, InputsInfo, ProcessingSummary,
-    DiskInfo, DeviceHealth, LampCard, PageStatus)
+    StatusRequest,
+    StopRequest,
+    CancelRequest,
+    QueueRequest,
+    CaptureRequest,
+    ErrorReply,
+    OkReply,
+    StatusReply,
+    CancelReply,
+    QueueReply,
+    CaptureReply,
+    CaptureQueued,
+    ProgressLine,
+    JobInfo,
+    SlotInfo,
+    SkippedSlot,
+    CaptureRecord,
+    DaemonStats,
+    DaemonStatus,
+    ProgressEvent,
+    OutcomeInfo,
+    CaptureResultInfo,
+    InputsInfo,
+    ProcessingSummary,
+    DiskInfo,
+    DeviceHealth,
+    LampCard,
+    PageStatus,
+)
 
 
-def schema_document(models: tuple[type[BaseModel], ...] | list[type[BaseModel]] = MODELS) -> dict[str, Any]:
+def schema_document(
+    models: tuple[type[BaseModel], ...] | list[type[BaseModel]] = MODELS,
+) -> dict[str, Any]:
     """One JSON document: each model's JSON Schema (draft 2020-12) keyed by its name, plus
     ``ControlRequest``, the request union discriminated on ``cmd``."""
     doc: dict[str, Any] = {m.__name__: m.model_json_schema() for m in models}

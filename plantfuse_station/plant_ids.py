@@ -11,7 +11,9 @@ from __future__ import annotations
 import re
 
 PLANT_ID_PATTERN = r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}"
-PLANT_ID_RULE = "letters, digits, '.', '_' and '-', the first a letter or digit, at most 64 characters"
+PLANT_ID_RULE = (
+    "letters, digits, '.', '_' and '-', the first a letter or digit, at most 64 characters"
+)
 _FULL = re.compile(PLANT_ID_PATTERN)
 _ALLOWED = re.compile(r"[A-Za-z0-9._-]")
 

@@ -50,25 +50,41 @@ class SpectralCloud:
     normals: np.ndarray | None = None  # (N, 3)
     quantity: str = "dn"
     view_id: int = 0
-    attributes: dict[str, np.ndarray] = field(default_factory=dict)  # per-point extras (plant mask, leaf id, flags)
+    attributes: dict[str, np.ndarray] = field(
+        default_factory=dict
+    )  # per-point extras (plant mask, leaf id, flags)
     meta: dict[str, Any] = field(default_factory=dict)
     rgb: np.ndarray | None = None  # (N, 3) uint8 display colour; None: pseudo-RGB of the spectra
     # the frame of points_mm: "station", "depth" (the depth sensor's; no station pose known),
     # "camera:rgbd" (the RGB-D camera's), "holder" (a merged multiview model); "" unknown
     frame: str = ""
     depth_pose_station: Pose | None = None  # depth sensor -> station (station-frame clouds)
-    depth_intrinsics: PinholeIntrinsics | None = None  # of the organised depth lattice (traits' pixel areas)
-    depth_origin_mm: np.ndarray | None = None  # (3,) depth camera centre in the cloud's frame, if no pose gives it
-    view_origin_stand_in: bool = False  # view_origin_mm is the RGB-D camera centre, not the spectral camera's
+    depth_intrinsics: PinholeIntrinsics | None = (
+        None  # of the organised depth lattice (traits' pixel areas)
+    )
+    depth_origin_mm: np.ndarray | None = (
+        None  # (3,) depth camera centre in the cloud's frame, if no pose gives it
+    )
+    view_origin_stand_in: bool = (
+        False  # view_origin_mm is the RGB-D camera centre, not the spectral camera's
+    )
     dark_subtracted_dn: float = 0.0  # DN already taken off ``spectra`` (0: raw camera DN)
     # the capture's own dark frame was taken off ``spectra`` per pixel and band (processing.radiometry;
     # then dark_subtracted_dn is moot), and the white reference's flat field divided out
     dark_frame_subtracted: bool = False
     flat_fielded: bool = False
-    integration_ms: float | None = None  # the spectral camera's integration time, when the cloud's source says it
-    imaging_shift_mm: np.ndarray | None = None  # (N, 3) pushbroom: platform travel from depth to imaging time
-    plant_mask: np.ndarray | None = None  # (N,) bool: the points that are plant, when a stage knows it
-    reflectance_flags: np.ndarray | None = None  # (N, B) int: processing.correction's per-point, per-band flags
+    integration_ms: float | None = (
+        None  # the spectral camera's integration time, when the cloud's source says it
+    )
+    imaging_shift_mm: np.ndarray | None = (
+        None  # (N, 3) pushbroom: platform travel from depth to imaging time
+    )
+    plant_mask: np.ndarray | None = (
+        None  # (N,) bool: the points that are plant, when a stage knows it
+    )
+    reflectance_flags: np.ndarray | None = (
+        None  # (N, B) int: processing.correction's per-point, per-band flags
+    )
 
     def __len__(self) -> int:
         return len(self.points_mm)
@@ -80,9 +96,17 @@ class SpectralCloud:
             a = np.asarray(a)
             return a[mask] if a.ndim >= 1 and len(a) == len(self.points_mm) else a
 
-        return replace(self, points_mm=self.points_mm[mask], spectra=self.spectra[mask],
-                       grid_index=sel(self.grid_index), view_origin_mm=sel(self.view_origin_mm),
-                       normals=sel(self.normals), attributes={k: v[mask] for k, v in self.attributes.items()},
-                       meta=dict(self.meta), rgb=sel(self.rgb), plant_mask=sel(self.plant_mask),
-                       reflectance_flags=sel(self.reflectance_flags),
-                       imaging_shift_mm=sel(self.imaging_shift_mm))
+        return replace(
+            self,
+            points_mm=self.points_mm[mask],
+            spectra=self.spectra[mask],
+            grid_index=sel(self.grid_index),
+            view_origin_mm=sel(self.view_origin_mm),
+            normals=sel(self.normals),
+            attributes={k: v[mask] for k, v in self.attributes.items()},
+            meta=dict(self.meta),
+            rgb=sel(self.rgb),
+            plant_mask=sel(self.plant_mask),
+            reflectance_flags=sel(self.reflectance_flags),
+            imaging_shift_mm=sel(self.imaging_shift_mm),
+        )

@@ -25,25 +25,59 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .cloud import SpectralCloud
-from .lightfield import (LightField, light_field_features, normals_ray, normals_svd, orient_normals, shadowed,
-                         surface_edges)
+from .lightfield import (
+    LightField,
+    light_field_features,
+    normals_ray,
+    normals_svd,
+    orient_normals,
+    shadowed,
+    surface_edges,
+)
 
-__all__ = ["FLAG_NEGATIVE", "FLAG_NEAR_ZERO", "FLAG_ABOVE_BOUND", "FLAG_NO_REFERENCE", "FLAG_SATURATED",
-           "FLAG_EDGE", "FLAG_SHADOW", "FLAG_NORMAL", "cloud_edges", "imaging_geometry",
-           "CorrectionBounds", "ReferencePredictor", "AnnReference", "SearchReference", "reflectance_from_rates",
-           "cloud_normals", "cloud_features", "correct_cloud", "flag_summary", "depth_origin"]
+__all__ = [
+    "FLAG_NEGATIVE",
+    "FLAG_NEAR_ZERO",
+    "FLAG_ABOVE_BOUND",
+    "FLAG_NO_REFERENCE",
+    "FLAG_SATURATED",
+    "FLAG_EDGE",
+    "FLAG_SHADOW",
+    "FLAG_NORMAL",
+    "cloud_edges",
+    "imaging_geometry",
+    "CorrectionBounds",
+    "ReferencePredictor",
+    "AnnReference",
+    "SearchReference",
+    "reflectance_from_rates",
+    "cloud_normals",
+    "cloud_features",
+    "correct_cloud",
+    "flag_summary",
+    "depth_origin",
+]
 
 FLAG_NEGATIVE = 1  # reflectance < 0 (plant signal below dark)
 FLAG_NEAR_ZERO = 2  # 0 <= reflectance < bounds.near_zero
 FLAG_ABOVE_BOUND = 4  # reflectance > bounds.upper (specular highlight, model error)
-FLAG_NO_REFERENCE = 8  # no features (no normal) or predicted reference below bounds.min_reference_fraction
+FLAG_NO_REFERENCE = (
+    8  # no features (no normal) or predicted reference below bounds.min_reference_fraction
+)
 FLAG_SATURATED = 16  # the plant DN was at full scale
 FLAG_EDGE = 32  # within two pixels of another surface: mixed spectrum, unreliable normal
 FLAG_SHADOW = 64  # a lamp is blocked by another surface (cast shadow; not correctable, see lightfield.shadowed)
 FLAG_NORMAL = 128  # the normal's plane fit does not fit its window (fold, margin, another surface): unreliable
-FLAG_NAMES = {FLAG_NEGATIVE: "negative", FLAG_NEAR_ZERO: "near_zero", FLAG_ABOVE_BOUND: "above_bound",
-              FLAG_NO_REFERENCE: "no_reference", FLAG_SATURATED: "saturated", FLAG_EDGE: "edge",
-              FLAG_SHADOW: "shadow", FLAG_NORMAL: "normal_fit"}
+FLAG_NAMES = {
+    FLAG_NEGATIVE: "negative",
+    FLAG_NEAR_ZERO: "near_zero",
+    FLAG_ABOVE_BOUND: "above_bound",
+    FLAG_NO_REFERENCE: "no_reference",
+    FLAG_SATURATED: "saturated",
+    FLAG_EDGE: "edge",
+    FLAG_SHADOW: "shadow",
+    FLAG_NORMAL: "normal_fit",
+}
 
 
 @dataclass(frozen=True)
@@ -54,9 +88,13 @@ class CorrectionBounds:
 
     def __post_init__(self) -> None:
         if not 0 <= self.near_zero < self.upper:
-            raise ValueError(f"bounds need 0 <= near_zero ({self.near_zero}) < upper ({self.upper})")
+            raise ValueError(
+                f"bounds need 0 <= near_zero ({self.near_zero}) < upper ({self.upper})"
+            )
         if not 0 <= self.min_reference_fraction < 1:
-            raise ValueError(f"min_reference_fraction must be in [0, 1), got {self.min_reference_fraction}")
+            raise ValueError(
+                f"min_reference_fraction must be in [0, 1), got {self.min_reference_fraction}"
+            )
 
 
 class ReferencePredictor(Protocol):
@@ -91,17 +129,25 @@ class SearchReference:
 
     def __init__(self, model, weights: np.ndarray | None = None, workers: int = -1) -> None:
         if model.database_features is None or model.database_rate is None:
-            raise ValueError("the reference model carries no sample database; the search method needs one")
+            raise ValueError(
+                "the reference model carries no sample database; the search method needs one"
+            )
         w = np.asarray(model.feature_weights if weights is None else weights, float)
         if w.shape != (len(model.names),) or np.any(w < 0) or not np.any(w > 0):
-            raise ValueError(f"weights must be {len(model.names)} non-negative values, not all zero; got {w.tolist()}")
+            raise ValueError(
+                f"weights must be {len(model.names)} non-negative values, not all zero; got {w.tolist()}"
+            )
         self.model = model
         self.names = list(model.names)
         self.scale = np.sqrt(w)
         self.rate = np.asarray(model.database_rate, np.float32)
         # leaves of 32 (the default 16) and plain nodes: the same exact answers, ~40 % faster in 8-D
-        self.tree = cKDTree(np.asarray(model.database_features, float) * self.scale, leafsize=32, balanced_tree=False,
-                            compact_nodes=False)
+        self.tree = cKDTree(
+            np.asarray(model.database_features, float) * self.scale,
+            leafsize=32,
+            balanced_tree=False,
+            compact_nodes=False,
+        )
         self.workers = workers
 
     def predict(self, features: np.ndarray) -> np.ndarray:
@@ -113,9 +159,14 @@ class SearchReference:
         return out
 
 
-def reflectance_from_rates(plant_rate: np.ndarray, reference_rate: np.ndarray, reference_reflectance: np.ndarray,
-                           bounds: CorrectionBounds = CorrectionBounds(), reference_max: np.ndarray | None = None,
-                           saturated: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+def reflectance_from_rates(
+    plant_rate: np.ndarray,
+    reference_rate: np.ndarray,
+    reference_reflectance: np.ndarray,
+    bounds: CorrectionBounds = CorrectionBounds(),
+    reference_max: np.ndarray | None = None,
+    saturated: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
     """Reflectance (N, B) float32 and flags (N, B) uint8 (``FLAG_*`` bits) from the plant and
     reference rates (DN/ms above dark). A point without a usable reference gets NaN."""
     pr = np.asarray(plant_rate, np.float32)
@@ -140,7 +191,9 @@ def reflectance_from_rates(plant_rate: np.ndarray, reference_rate: np.ndarray, r
         near = refl < np.float32(bounds.near_zero)
         near &= refl >= 0
         flags |= near.view(np.uint8) << np.uint8(1)  # FLAG_NEAR_ZERO == 2
-        flags |= (refl > np.float32(bounds.upper)).view(np.uint8) << np.uint8(2)  # FLAG_ABOVE_BOUND == 4
+        flags |= (refl > np.float32(bounds.upper)).view(np.uint8) << np.uint8(
+            2
+        )  # FLAG_ABOVE_BOUND == 4
     if saturated is not None:
         flags[np.asarray(saturated, bool)] |= FLAG_SATURATED
     return refl, flags
@@ -167,10 +220,14 @@ def imaging_geometry(cloud: SpectralCloud) -> tuple[np.ndarray, np.ndarray, np.n
     """
     pts = np.asarray(cloud.points_mm, float)
     if cloud.frame == "depth" or cloud.frame.startswith("camera"):
-        raise ValueError("cloud is in the depth sensor's frame (the calibration has no station pose); "
-                         "light-field features need station-frame points to meet the lamp positions")
+        raise ValueError(
+            "cloud is in the depth sensor's frame (the calibration has no station pose); "
+            "light-field features need station-frame points to meet the lamp positions"
+        )
     if cloud.view_origin_mm is None:
-        raise ValueError("cloud has no view_origin_mm; light-field features need where the camera was")
+        raise ValueError(
+            "cloud has no view_origin_mm; light-field features need where the camera was"
+        )
     vo = np.broadcast_to(np.asarray(cloud.view_origin_mm, float), pts.shape)
     if cloud.imaging_shift_mm is not None:
         at_image = pts + np.asarray(cloud.imaging_shift_mm, float)
@@ -185,7 +242,9 @@ def depth_origin(cloud: SpectralCloud) -> np.ndarray | None:
     if cloud.depth_origin_mm is not None:
         o = np.asarray(cloud.depth_origin_mm, float)
         if o.shape != (3,) or not np.all(np.isfinite(o)):
-            raise ValueError(f"cloud depth_origin_mm must be 3 finite values, got {cloud.depth_origin_mm!r}")
+            raise ValueError(
+                f"cloud depth_origin_mm must be 3 finite values, got {cloud.depth_origin_mm!r}"
+            )
         return o
     if cloud.depth_pose_station is not None:
         return np.asarray(cloud.depth_pose_station.translation, float).reshape(3)
@@ -193,16 +252,20 @@ def depth_origin(cloud: SpectralCloud) -> np.ndarray | None:
 
 
 @overload
-def cloud_normals(cloud: SpectralCloud, window: int = 7, return_residual: Literal[False] = False) -> np.ndarray: ...
+def cloud_normals(
+    cloud: SpectralCloud, window: int = 7, return_residual: Literal[False] = False
+) -> np.ndarray: ...
 
 
 @overload
-def cloud_normals(cloud: SpectralCloud, window: int = 7, *, return_residual: Literal[True]
-                  ) -> tuple[np.ndarray, np.ndarray | None]: ...
+def cloud_normals(
+    cloud: SpectralCloud, window: int = 7, *, return_residual: Literal[True]
+) -> tuple[np.ndarray, np.ndarray | None]: ...
 
 
-def cloud_normals(cloud: SpectralCloud, window: int = 7, return_residual: bool = False
-                  ) -> np.ndarray | tuple[np.ndarray, np.ndarray | None]:
+def cloud_normals(
+    cloud: SpectralCloud, window: int = 7, return_residual: bool = False
+) -> np.ndarray | tuple[np.ndarray, np.ndarray | None]:
     """Unit normals (N, 3) facing the viewer: the cloud's own, else a plane fit over the organised
     lattice (``grid_index``/``grid_shape``; see :func:`imaging_geometry`): along the depth
     camera's rays (:func:`processing.lightfield.normals_ray`, unbiased for range noise) when
@@ -239,8 +302,9 @@ def cloud_normals(cloud: SpectralCloud, window: int = 7, return_residual: bool =
     return (n, resid) if return_residual else n
 
 
-def cloud_edges(cloud: SpectralCloud, normals: np.ndarray, radius: int = 2, max_offset_mm: float = 3.0
-                ) -> np.ndarray | None:
+def cloud_edges(
+    cloud: SpectralCloud, normals: np.ndarray, radius: int = 2, max_offset_mm: float = 3.0
+) -> np.ndarray | None:
     """Per-point :func:`processing.lightfield.surface_edges` over the organised lattice (None
     without one)."""
     if cloud.grid_index is None or cloud.grid_shape is None:
@@ -259,12 +323,22 @@ def cloud_features(cloud: SpectralCloud, lamps_mm: np.ndarray, window: int = 7) 
     return light_field_features(pts, cloud_normals(cloud, window), view, lamps_mm)
 
 
-def correct_cloud(cloud: SpectralCloud, predictor: ReferencePredictor, lamps_mm: np.ndarray, integration_ms: float,
-                  dark_dn: np.ndarray, reference_reflectance: np.ndarray, max_dn: int | None = None,
-                  bounds: CorrectionBounds = CorrectionBounds(), reference_max: np.ndarray | None = None,
-                  window: int = 7, shadow_depth: tuple | None = None, edge_radius_px: int = 2,
-                  normal_residual_factor: float | None = 3.0, normal_residual_min_mm: float = 1.5
-                  ) -> tuple[SpectralCloud, dict[str, np.ndarray]]:
+def correct_cloud(
+    cloud: SpectralCloud,
+    predictor: ReferencePredictor,
+    lamps_mm: np.ndarray,
+    integration_ms: float,
+    dark_dn: np.ndarray,
+    reference_reflectance: np.ndarray,
+    max_dn: int | None = None,
+    bounds: CorrectionBounds = CorrectionBounds(),
+    reference_max: np.ndarray | None = None,
+    window: int = 7,
+    shadow_depth: tuple | None = None,
+    edge_radius_px: int = 2,
+    normal_residual_factor: float | None = 3.0,
+    normal_residual_min_mm: float = 1.5,
+) -> tuple[SpectralCloud, dict[str, np.ndarray]]:
     """Correct a DN cloud to reflectance. Returns the reflectance cloud (flags in
     ``reflectance_flags``, the features in ``attributes["light_field"]``) and the
     intermediate arrays (``reference_rate``, ``plant_rate``, ``flags``, ``features``).
@@ -288,14 +362,18 @@ def correct_cloud(cloud: SpectralCloud, predictor: ReferencePredictor, lamps_mm:
     lf = light_field_features(pts, normals, view, lamps_mm)
     missing = [n for n in predictor.names if n not in lf.names]
     if missing:
-        raise ValueError(f"the reference model was trained on features {predictor.names}, "
-                         f"this station gives {lf.names} (lamp count differs; missing {missing})")
+        raise ValueError(
+            f"the reference model was trained on features {predictor.names}, "
+            f"this station gives {lf.names} (lamp count differs; missing {missing})"
+        )
     cols = [lf.names.index(n) for n in predictor.names]
     dn = np.asarray(cloud.spectra, np.float32)
     plant_rate = (dn - np.asarray(dark_dn, np.float32)) / np.float32(integration_ms)
     ref_rate = predictor.predict(lf.features[:, cols])
     sat = None if max_dn is None else dn >= max_dn
-    refl, flags = reflectance_from_rates(plant_rate, ref_rate, reference_reflectance, bounds, reference_max, sat)
+    refl, flags = reflectance_from_rates(
+        plant_rate, ref_rate, reference_reflectance, bounds, reference_max, sat
+    )
     edges = cloud_edges(cloud, normals, edge_radius_px) if edge_radius_px > 0 else None
     if edges is not None:
         flags[edges] |= FLAG_EDGE
@@ -311,9 +389,25 @@ def correct_cloud(cloud: SpectralCloud, predictor: ReferencePredictor, lamps_mm:
         flags[sh] |= FLAG_SHADOW
     attrs = dict(cloud.attributes)
     attrs["light_field"] = lf.features.astype(np.float32)
-    meta = {**cloud.meta, "correction_method": predictor.method, "light_field_names": lf.names,
-            "flags": {name: bit for bit, name in FLAG_NAMES.items()}}
+    meta = {
+        **cloud.meta,
+        "correction_method": predictor.method,
+        "light_field_names": lf.names,
+        "flags": {name: bit for bit, name in FLAG_NAMES.items()},
+    }
     # the normals the features were computed with go with the cloud (and into its PLY)
-    out = replace(cloud, spectra=refl, quantity="reflectance", attributes=attrs, meta=meta,
-                  normals=np.asarray(normals, np.float32), reflectance_flags=flags)
-    return out, {"reference_rate": ref_rate, "plant_rate": plant_rate, "flags": flags, "features": lf.features}
+    out = replace(
+        cloud,
+        spectra=refl,
+        quantity="reflectance",
+        attributes=attrs,
+        meta=meta,
+        normals=np.asarray(normals, np.float32),
+        reflectance_flags=flags,
+    )
+    return out, {
+        "reference_rate": ref_rate,
+        "plant_rate": plant_rate,
+        "flags": flags,
+        "features": lf.features,
+    }

@@ -22,8 +22,9 @@ def _footprint(points: np.ndarray, fx: float) -> np.ndarray:
     return np.abs(points[..., 2]) / fx
 
 
-def edge_ok(points: np.ndarray, mask: np.ndarray, fx: float, max_stretch: float = DEFAULT_MAX_STRETCH
-            ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def edge_ok(
+    points: np.ndarray, mask: np.ndarray, fx: float, max_stretch: float = DEFAULT_MAX_STRETCH
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Which lattice edges join two surface points without a jump.
 
     Returns boolean images for the horizontal (r, c)-(r, c+1), vertical (r, c)-(r+1, c) and
@@ -45,8 +46,9 @@ def edge_ok(points: np.ndarray, mask: np.ndarray, fx: float, max_stretch: float 
     return horiz, vert, diag
 
 
-def grid_triangles(points: np.ndarray, mask: np.ndarray, fx: float, max_stretch: float = DEFAULT_MAX_STRETCH
-                   ) -> np.ndarray:
+def grid_triangles(
+    points: np.ndarray, mask: np.ndarray, fx: float, max_stretch: float = DEFAULT_MAX_STRETCH
+) -> np.ndarray:
     """Triangles (M, 3) of flat pixel indices over the masked grid, without jump triangles.
 
     Each 2 x 2 block (a b / c d) gives triangles (a, c, d) and (a, d, b) across the a-d diagonal;
@@ -70,13 +72,18 @@ def triangle_areas(points_flat: np.ndarray, tris: np.ndarray) -> np.ndarray:
     return 0.5 * np.linalg.norm(np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]), axis=1)
 
 
-def organise(values: np.ndarray, grid_index: np.ndarray, grid_shape: tuple[int, int], fill=np.nan) -> np.ndarray:
+def organise(
+    values: np.ndarray, grid_index: np.ndarray, grid_shape: tuple[int, int], fill=np.nan
+) -> np.ndarray:
     """Scatter per-point values (N, ...) back onto the depth grid (H, W, ...)."""
     values = np.asarray(values)
-    out = np.full(tuple(grid_shape) + values.shape[1:], fill, dtype=np.result_type(values.dtype, np.asarray(fill)))
+    out = np.full(
+        tuple(grid_shape) + values.shape[1:],
+        fill,
+        dtype=np.result_type(values.dtype, np.asarray(fill)),
+    )
     out[grid_index[:, 0], grid_index[:, 1]] = values
     return out
-
 
 
 # 0.6 footprints: on 20 captures of 8 generated plants (small test station: ideal and realistic,
@@ -86,9 +93,14 @@ def organise(values: np.ndarray, grid_index: np.ndarray, grid_shape: tuple[int, 
 DEFAULT_MAX_KINK = 0.6
 
 
-def smooth_continuation(points: np.ndarray, horiz: np.ndarray, vert: np.ndarray, fx: float,
-                        max_kink: float = DEFAULT_MAX_KINK, noise_sigmas: float = 1.5
-                        ) -> tuple[np.ndarray, np.ndarray]:
+def smooth_continuation(
+    points: np.ndarray,
+    horiz: np.ndarray,
+    vert: np.ndarray,
+    fx: float,
+    max_kink: float = DEFAULT_MAX_KINK,
+    noise_sigmas: float = 1.5,
+) -> tuple[np.ndarray, np.ndarray]:
     """Drop the lattice edges where the surface does not continue smoothly: a *step* smaller than
     the jump rule's (one leaf lying a few millimetres over another, two leaves meeting near the
     stem at nearly the same height).
@@ -122,7 +134,9 @@ def smooth_continuation(points: np.ndarray, horiz: np.ndarray, vert: np.ndarray,
             return tuple(slice(a, b) if ax == axis else slice(None) for ax in range(2))
 
         with np.errstate(invalid="ignore"):
-            change = np.linalg.norm(d[sl(1, None)] - d[sl(0, n - 1)], axis=-1)  # |d_i - d_{i-1}|, i >= 1
+            change = np.linalg.norm(
+                d[sl(1, None)] - d[sl(0, n - 1)], axis=-1
+            )  # |d_i - d_{i-1}|, i >= 1
         change = np.where(ok[sl(1, None)] & ok[sl(0, n - 1)], change, 0.0)
         most = np.zeros(ok.shape)
         most[sl(1, None)] = change
@@ -140,8 +154,9 @@ def smooth_continuation(points: np.ndarray, horiz: np.ndarray, vert: np.ndarray,
     return along(horiz, 1), along(vert, 0)
 
 
-def drop_lone_crossings(jump_free: tuple[np.ndarray, np.ndarray], kept: tuple[np.ndarray, np.ndarray]
-                        ) -> tuple[np.ndarray, np.ndarray]:
+def drop_lone_crossings(
+    jump_free: tuple[np.ndarray, np.ndarray], kept: tuple[np.ndarray, np.ndarray]
+) -> tuple[np.ndarray, np.ndarray]:
     """Cut a kept lattice edge whose two parallel neighbours (the same edge one row over, for a
     horizontal edge; one column over, for a vertical one) were both cut by the step rule
     (:func:`smooth_continuation`: jump-free, not smooth). Such an edge lies alone across a
@@ -164,7 +179,9 @@ def drop_lone_crossings(jump_free: tuple[np.ndarray, np.ndarray], kept: tuple[np
     return kh & ~lone_h, kv & ~lone_v
 
 
-def flying_pixels(depth_mm: np.ndarray, fx: float, max_stretch: float = DEFAULT_MAX_STRETCH) -> np.ndarray:
+def flying_pixels(
+    depth_mm: np.ndarray, fx: float, max_stretch: float = DEFAULT_MAX_STRETCH
+) -> np.ndarray:
     """Depth pixels that lie between two surfaces: a ToF pixel over a depth jump mixes the near
     and the far return (a "flying pixel", and averaging frames does not remove it: the average
     of mixed returns is mixed too). A pixel is flagged when its 3 x 3 neighbourhood spans more
@@ -195,13 +212,18 @@ def flying_pixels(depth_mm: np.ndarray, fx: float, max_stretch: float = DEFAULT_
         for dr in (-1, 0, 1):
             for dc in (-1, 0, 1):
                 if dr or dc:
-                    nb = padded[1 + dr:1 + dr + h, 1 + dc:1 + dc + w]
+                    nb = padded[1 + dr : 1 + dr + h, 1 + dc : 1 + dc + w]
                     near += np.abs(nb - z) <= jump
         return between & (near < 4)
 
 
-def repair_flying_pixels(depth_mm: np.ndarray, fly: np.ndarray, fx: float, max_stretch: float = DEFAULT_MAX_STRETCH,
-                         window: int = 5) -> np.ndarray:
+def repair_flying_pixels(
+    depth_mm: np.ndarray,
+    fly: np.ndarray,
+    fx: float,
+    max_stretch: float = DEFAULT_MAX_STRETCH,
+    window: int = 5,
+) -> np.ndarray:
     """Give each flying pixel (:func:`flying_pixels`) back to the surface it mostly sees, at that
     surface's depth; NaN where that cannot be told.
 
@@ -240,7 +262,7 @@ def repair_flying_pixels(depth_mm: np.ndarray, fly: np.ndarray, fx: float, max_s
         between = (z - lo3 > jump_px) & (hi3 - z > jump_px)
     good = valid & ~fly & ~between
     r = window // 2
-    dr, dc = np.mgrid[-r:r + 1, -r:r + 1]
+    dr, dc = np.mgrid[-r : r + 1, -r : r + 1]
     dr, dc = dr.ravel(), dc.ravel()
     rr, cc = rows[:, None] + dr[None, :], cols[:, None] + dc[None, :]
     inside = (rr >= 0) & (rr < h) & (cc >= 0) & (cc < w)

@@ -37,13 +37,23 @@ import numpy as np
 from .cloud import SpectralCloud
 
 RGB_NM = (640.0, 550.0, 460.0)
-PLY_SCALAR_PREFIX = "scalar_"  # CloudCompare loads a PLY property as a scalar field only with this prefix
+PLY_SCALAR_PREFIX = (
+    "scalar_"  # CloudCompare loads a PLY property as a scalar field only with this prefix
+)
 PLY_GEOMETRY = ("x", "y", "z", "nx", "ny", "nz", "red", "green", "blue", "alpha")
 PLY_WAVELENGTHS_PER_COMMENT = 16  # ~150 characters a comment line: far under RPly's ~1,024
 PLY_MAX_HEADER_LINE = 1000
-ENVI_DTYPES: dict[np.dtype, int] = {np.dtype("uint8"): 1, np.dtype("int16"): 2, np.dtype("int32"): 3, np.dtype("float32"): 4,
-               np.dtype("float64"): 5, np.dtype("uint16"): 12, np.dtype("uint32"): 13, np.dtype("int64"): 14,
-               np.dtype("uint64"): 15}
+ENVI_DTYPES: dict[np.dtype, int] = {
+    np.dtype("uint8"): 1,
+    np.dtype("int16"): 2,
+    np.dtype("int32"): 3,
+    np.dtype("float32"): 4,
+    np.dtype("float64"): 5,
+    np.dtype("uint16"): 12,
+    np.dtype("uint32"): 13,
+    np.dtype("int64"): 14,
+    np.dtype("uint64"): 15,
+}
 ENVI_CODES: dict[int, np.dtype] = {v: k for k, v in ENVI_DTYPES.items()}
 
 
@@ -57,8 +67,9 @@ def _atomic(path: Path) -> Path:
 
 
 # ------------------------------------------------------------------------------ colours
-def spectra_rgb(spectra: np.ndarray, wavelengths_nm: np.ndarray, percentiles: tuple[float, float] = (1.0, 99.0)
-                ) -> np.ndarray:
+def spectra_rgb(
+    spectra: np.ndarray, wavelengths_nm: np.ndarray, percentiles: tuple[float, float] = (1.0, 99.0)
+) -> np.ndarray:
     """uint8 (N, 3) pseudo-RGB of per-point spectra (bands nearest 640/550/460 nm, each
     stretched between its percentiles)."""
     wl = np.asarray(wavelengths_nm, float)
@@ -93,7 +104,9 @@ def cloud_rgb(cloud: SpectralCloud) -> np.ndarray:
     return out
 
 
-def scalar_rgb(values: np.ndarray, lo: float = -0.2, hi: float = 0.9, cmap: str = "RdYlGn") -> np.ndarray:
+def scalar_rgb(
+    values: np.ndarray, lo: float = -0.2, hi: float = 0.9, cmap: str = "RdYlGn"
+) -> np.ndarray:
     import matplotlib
 
     t = np.clip((np.asarray(values, float) - lo) / (hi - lo), 0, 1)
@@ -102,8 +115,16 @@ def scalar_rgb(values: np.ndarray, lo: float = -0.2, hi: float = 0.9, cmap: str 
 
 # ------------------------------------------------------------------------------ PLY
 def _ply_type(dt: np.dtype) -> str:
-    return {"f4": "float", "f8": "double", "u1": "uchar", "i1": "char", "u2": "ushort", "i2": "short",
-            "u4": "uint", "i4": "int"}[dt.str.lstrip("<>|=")]
+    return {
+        "f4": "float",
+        "f8": "double",
+        "u1": "uchar",
+        "i1": "char",
+        "u2": "ushort",
+        "i2": "short",
+        "u4": "uint",
+        "i4": "int",
+    }[dt.str.lstrip("<>|=")]
 
 
 def band_property(k: int) -> str:
@@ -117,7 +138,7 @@ def scalar_property(name: str) -> str:
 
 
 def _band_index(prop: str) -> int | None:
-    name = prop[len(PLY_SCALAR_PREFIX):] if prop.startswith(PLY_SCALAR_PREFIX) else prop
+    name = prop[len(PLY_SCALAR_PREFIX) :] if prop.startswith(PLY_SCALAR_PREFIX) else prop
     if name.startswith("band_") and name[5:].isdigit():
         return int(name[5:])
     return None
@@ -129,7 +150,9 @@ def ply_band_properties(names: Iterable[str]) -> list[str]:
     found = {k: n for n in names if (k := _band_index(n)) is not None}
     missing = [k for k in range(len(found)) if k not in found]
     if missing:
-        raise ExportError(f"PLY band properties are not numbered 0..{len(found) - 1}: band(s) {missing[:5]} missing")
+        raise ExportError(
+            f"PLY band properties are not numbered 0..{len(found) - 1}: band(s) {missing[:5]} missing"
+        )
     return [found[k] for k in range(len(found))]
 
 
@@ -140,7 +163,7 @@ def ply_scalar_properties(names: Iterable[str]) -> dict[str, str]:
     for n in names:
         if n in PLY_GEOMETRY or _band_index(n) is not None:
             continue
-        out[n[len(PLY_SCALAR_PREFIX):] if n.startswith(PLY_SCALAR_PREFIX) else n] = n
+        out[n[len(PLY_SCALAR_PREFIX) :] if n.startswith(PLY_SCALAR_PREFIX) else n] = n
     return out
 
 
@@ -160,7 +183,10 @@ def ply_wavelength_comments(wavelengths_nm: np.ndarray) -> list[str]:
     """The wavelengths as short comments: ``wavelengths_nm <first band index> <nm> <nm> ...``."""
     wl = np.asarray(wavelengths_nm, float)
     n = PLY_WAVELENGTHS_PER_COMMENT
-    return [f"wavelengths_nm {a:03d} " + " ".join(f"{w:.3f}" for w in wl[a:a + n]) for a in range(0, len(wl), n)]
+    return [
+        f"wavelengths_nm {a:03d} " + " ".join(f"{w:.3f}" for w in wl[a : a + n])
+        for a in range(0, len(wl), n)
+    ]
 
 
 def parse_ply_wavelengths(comments: Iterable[str], bands: int | None = None) -> np.ndarray:
@@ -175,22 +201,29 @@ def parse_ply_wavelengths(comments: Iterable[str], bands: int | None = None) -> 
             first = int(parts[1])
             values = [float(x) for x in parts[2:]]
         except ValueError:
-            raise ExportError(f"PLY comment {c[:60]!r}...: not 'wavelengths_nm <band> <nm> ...'") from None
+            raise ExportError(
+                f"PLY comment {c[:60]!r}...: not 'wavelengths_nm <band> <nm> ...'"
+            ) from None
         for k, w in enumerate(values):
             found[first + k] = w
     n = bands if bands is not None else len(found)
     missing = [k for k in range(n) if k not in found]
     if missing:
-        raise ExportError(f"PLY comments give no wavelength for band(s) {missing[:5]}{'...' if len(missing) > 5 else ''}")
+        raise ExportError(
+            f"PLY comments give no wavelength for band(s) {missing[:5]}{'...' if len(missing) > 5 else ''}"
+        )
     return np.array([found[k] for k in range(n)])
 
 
 def ply_header(cloud: SpectralCloud, dtype: np.dtype, comments: Iterable[str] = ()) -> bytes:
-    lines = ["ply", "format binary_little_endian 1.0",
-             f"comment plantfuse-station spectral cloud: frame {cloud.frame or '?'}, "
-             f"quantity {cloud.quantity}, view {cloud.view_id}",
-             f"comment bands {cloud.spectra.shape[1]}: properties {band_property(0)} ..., wavelengths below and in "
-             "the sidecar .bands.json; scalar_ prefix: CloudCompare scalar fields"]
+    lines = [
+        "ply",
+        "format binary_little_endian 1.0",
+        f"comment plantfuse-station spectral cloud: frame {cloud.frame or '?'}, "
+        f"quantity {cloud.quantity}, view {cloud.view_id}",
+        f"comment bands {cloud.spectra.shape[1]}: properties {band_property(0)} ..., wavelengths below and in "
+        "the sidecar .bands.json; scalar_ prefix: CloudCompare scalar fields",
+    ]
     lines += [f"comment {c}" for c in ply_wavelength_comments(cloud.wavelengths_nm)]
     lines += [f"comment {c}" for c in comments]
     lines.append(f"element vertex {len(cloud)}")
@@ -199,7 +232,9 @@ def ply_header(cloud: SpectralCloud, dtype: np.dtype, comments: Iterable[str] = 
     lines.append("end_header")
     long = [ln[:40] for ln in lines if len(ln) > PLY_MAX_HEADER_LINE]
     if long:
-        raise ExportError(f"PLY header line(s) over {PLY_MAX_HEADER_LINE} characters (RPly aborts): {long}")
+        raise ExportError(
+            f"PLY header line(s) over {PLY_MAX_HEADER_LINE} characters (RPly aborts): {long}"
+        )
     return ("\n".join(lines) + "\n").encode("ascii")
 
 
@@ -211,17 +246,26 @@ def ply_sidecar_path(ply_path: str | Path) -> Path:
 
 def ply_sidecar(cloud: SpectralCloud, ply_name: str, dtype: np.dtype) -> dict[str, Any]:
     wl = np.asarray(cloud.wavelengths_nm, float)
-    return {"ply": ply_name, "points": len(cloud), "quantity": cloud.quantity,
-            "unit": "reflectance (0-1)" if cloud.quantity == "reflectance" else "DN",
-            "frame": cloud.frame, "position_unit": "mm",
-            "properties": list(dtype.names or ()), "normals": cloud.normals is not None,
-            "bands": [{"property": band_property(k), "wavelength_nm": float(w)} for k, w in enumerate(wl)],
-            "scalars": ply_scalar_properties(dtype.names or ()),
-            "wavelength_units": "Nanometers"}
+    return {
+        "ply": ply_name,
+        "points": len(cloud),
+        "quantity": cloud.quantity,
+        "unit": "reflectance (0-1)" if cloud.quantity == "reflectance" else "DN",
+        "frame": cloud.frame,
+        "position_unit": "mm",
+        "properties": list(dtype.names or ()),
+        "normals": cloud.normals is not None,
+        "bands": [
+            {"property": band_property(k), "wavelength_nm": float(w)} for k, w in enumerate(wl)
+        ],
+        "scalars": ply_scalar_properties(dtype.names or ()),
+        "wavelength_units": "Nanometers",
+    }
 
 
-def cloud_vertex_array(cloud: SpectralCloud, scalars: dict[str, np.ndarray], sl: slice,
-                       rgb: np.ndarray) -> np.ndarray:
+def cloud_vertex_array(
+    cloud: SpectralCloud, scalars: dict[str, np.ndarray], sl: slice, rgb: np.ndarray
+) -> np.ndarray:
     dt = cloud_vertex_dtype(cloud, scalars)
     pts = cloud.points_mm[sl]
     out = np.empty(len(pts), dt)
@@ -238,8 +282,13 @@ def cloud_vertex_array(cloud: SpectralCloud, scalars: dict[str, np.ndarray], sl:
     return out
 
 
-def write_ply(path: str | Path, cloud: SpectralCloud, scalars: dict[str, np.ndarray] | None = None,
-              rgb: np.ndarray | None = None, chunk: int = 32768) -> Path:
+def write_ply(
+    path: str | Path,
+    cloud: SpectralCloud,
+    scalars: dict[str, np.ndarray] | None = None,
+    rgb: np.ndarray | None = None,
+    chunk: int = 32768,
+) -> Path:
     """Binary little-endian PLY of the cloud with every band as a vertex property, and its
     sidecar :func:`ply_sidecar_path`. ``rgb`` overrides :func:`cloud_rgb` (the cloud's colour)."""
     path = Path(path)
@@ -265,27 +314,51 @@ def write_ply(path: str | Path, cloud: SpectralCloud, scalars: dict[str, np.ndar
 
 
 # ------------------------------------------------------------------------------ ENVI
-def envi_header(shape: tuple[int, int, int], dtype: np.dtype, wavelengths_nm: np.ndarray | None,
-                interleave: str = "bil", description: str = "", extra: dict[str, Any] | None = None) -> str:
+def envi_header(
+    shape: tuple[int, int, int],
+    dtype: np.dtype,
+    wavelengths_nm: np.ndarray | None,
+    interleave: str = "bil",
+    description: str = "",
+    extra: dict[str, Any] | None = None,
+) -> str:
     lines_, samples, bands = shape
     dtype = np.dtype(dtype)
     if dtype.newbyteorder("<") not in ENVI_DTYPES:
         raise ExportError(f"ENVI has no data type for {dtype}")
-    rows = ["ENVI", f"description = {{{description}}}", f"samples = {samples}", f"lines = {lines_}",
-            f"bands = {bands}", "header offset = 0", "file type = ENVI Standard",
-            f"data type = {ENVI_DTYPES[dtype.newbyteorder('<')]}", f"interleave = {interleave}",
-            f"byte order = {0 if dtype.byteorder in '<|=' else 1}"]
+    rows = [
+        "ENVI",
+        f"description = {{{description}}}",
+        f"samples = {samples}",
+        f"lines = {lines_}",
+        f"bands = {bands}",
+        "header offset = 0",
+        "file type = ENVI Standard",
+        f"data type = {ENVI_DTYPES[dtype.newbyteorder('<')]}",
+        f"interleave = {interleave}",
+        f"byte order = {0 if dtype.byteorder in '<|=' else 1}",
+    ]
     if wavelengths_nm is not None:
         rows.append("wavelength units = Nanometers")
-        rows.append("wavelength = {" + ", ".join(f"{w:.4f}" for w in np.asarray(wavelengths_nm, float)) + "}")
+        rows.append(
+            "wavelength = {"
+            + ", ".join(f"{w:.4f}" for w in np.asarray(wavelengths_nm, float))
+            + "}"
+        )
     for k, v in (extra or {}).items():
         rows.append(f"{k} = {v}")
     return "\n".join(rows) + "\n"
 
 
-def write_envi(base: str | Path, cube: np.ndarray, wavelengths_nm: np.ndarray | None, interleave: str = "bil",
-               block_lines: int = 64, description: str = "plantfuse-station pushbroom cube",
-               extra: dict[str, Any] | None = None) -> tuple[Path, Path]:
+def write_envi(
+    base: str | Path,
+    cube: np.ndarray,
+    wavelengths_nm: np.ndarray | None,
+    interleave: str = "bil",
+    block_lines: int = 64,
+    description: str = "plantfuse-station pushbroom cube",
+    extra: dict[str, Any] | None = None,
+) -> tuple[Path, Path]:
     """``base.hdr`` + ``base.raw`` from a (lines, pixels, bands) cube, streamed in line blocks."""
     if cube.ndim != 3:
         raise ExportError(f"cube must be (lines, pixels, bands); got shape {cube.shape}")
@@ -302,17 +375,21 @@ def write_envi(base: str | Path, cube: np.ndarray, wavelengths_nm: np.ndarray | 
         if interleave == "bsq":
             for b in range(cube.shape[2]):  # one band plane at a time, still in line blocks
                 for a in range(0, lines, block_lines):
-                    f.write(np.ascontiguousarray(cube[a:a + block_lines, :, b], dtype=dt).tobytes())
+                    f.write(
+                        np.ascontiguousarray(cube[a : a + block_lines, :, b], dtype=dt).tobytes()
+                    )
         else:
             from .fusion import release_memmap_pages
 
             for a in range(0, lines, block_lines):
-                block = np.asarray(cube[a:a + block_lines], dtype=dt)
+                block = np.asarray(cube[a : a + block_lines], dtype=dt)
                 if interleave == "bil":
                     block = block.transpose(0, 2, 1)
                 f.write(np.ascontiguousarray(block).tobytes())
                 del block
-                release_memmap_pages(cube, a, min(a + block_lines, lines))  # keep a memmap's pages out of RSS
+                release_memmap_pages(
+                    cube, a, min(a + block_lines, lines)
+                )  # keep a memmap's pages out of RSS
     os.replace(tmp, raw)
     htmp = _atomic(hdr)
     htmp.write_text(envi_header(cube.shape, dt, wavelengths_nm, interleave, description, extra))
@@ -348,15 +425,25 @@ def read_envi(hdr_path: str | Path) -> tuple[np.ndarray, np.ndarray | None]:
     h = read_envi_header(hdr_path)
     try:
         lines, samples, bands = int(h["lines"]), int(h["samples"]), int(h["bands"])
-        dt = ENVI_CODES[int(h["data type"])].newbyteorder(">" if int(h.get("byte order", "0")) else "<")
+        dt = ENVI_CODES[int(h["data type"])].newbyteorder(
+            ">" if int(h.get("byte order", "0")) else "<"
+        )
         inter = h.get("interleave", "bsq").lower()
         offset = int(h.get("header offset", "0"))
     except (KeyError, ValueError) as e:
         raise ExportError(f"{hdr_path}: header field missing or malformed: {e}") from None
     raw = Path(hdr_path).with_suffix(".raw")
-    shape = {"bil": (lines, bands, samples), "bip": (lines, samples, bands), "bsq": (bands, lines, samples)}[inter]
+    shape = {
+        "bil": (lines, bands, samples),
+        "bip": (lines, samples, bands),
+        "bsq": (bands, lines, samples),
+    }[inter]
     mm = np.memmap(raw, dtype=dt, mode="r", offset=offset, shape=shape)
-    cube = {"bil": lambda a: a.transpose(0, 2, 1), "bip": lambda a: a, "bsq": lambda a: a.transpose(1, 2, 0)}[inter](mm)
+    cube = {
+        "bil": lambda a: a.transpose(0, 2, 1),
+        "bip": lambda a: a,
+        "bsq": lambda a: a.transpose(1, 2, 0),
+    }[inter](mm)
     wl = None
     if "wavelength" in h:
         wl = np.array([float(x) for x in h["wavelength"].strip("{} ").split(",") if x.strip()])
@@ -364,13 +451,16 @@ def read_envi(hdr_path: str | Path) -> tuple[np.ndarray, np.ndarray | None]:
 
 
 # ------------------------------------------------------------------------------ quick look
-def oblique_view(points: np.ndarray, elevation_deg: float = 50.0, azimuth_deg: float = -60.0
-                 ) -> tuple[np.ndarray, np.ndarray]:
+def oblique_view(
+    points: np.ndarray, elevation_deg: float = 50.0, azimuth_deg: float = -60.0
+) -> tuple[np.ndarray, np.ndarray]:
     """Orthographic view from above at an angle: 2-D image coordinates (N, 2) and depth (N,)
     along the view (larger is nearer the viewer)."""
     az, el = np.radians(azimuth_deg), np.radians(elevation_deg)
     right = np.array([np.cos(az), np.sin(az), 0.0])
-    toward = np.array([-np.sin(az) * np.cos(el), np.cos(az) * np.cos(el), np.sin(el)])  # toward the viewer
+    toward = np.array(
+        [-np.sin(az) * np.cos(el), np.cos(az) * np.cos(el), np.sin(el)]
+    )  # toward the viewer
     up = np.cross(toward, right)
     c = points - points.mean(0)
     return np.stack([c @ right, c @ up], 1), c @ toward
@@ -381,7 +471,9 @@ def _pseudo_rgb(cube: np.ndarray, wavelengths_nm: np.ndarray) -> np.ndarray:
         from .preview import pseudo_rgb
     except ImportError:  # processing.preview (daemon's branch) not merged yet: a minimal stand-in
         idx = [int(np.argmin(np.abs(np.asarray(wavelengths_nm) - t))) for t in RGB_NM]
-        rgb = np.concatenate([np.asarray(cube[a:a + 128])[:, :, idx] for a in range(0, cube.shape[0], 128)])
+        rgb = np.concatenate(
+            [np.asarray(cube[a : a + 128])[:, :, idx] for a in range(0, cube.shape[0], 128)]
+        )
         return spectra_rgb(rgb.reshape(-1, 3), np.asarray(RGB_NM)).reshape(rgb.shape)
     return pseudo_rgb(cube, wavelengths_nm)
 
@@ -400,9 +492,15 @@ def _colorize_depth(depth_mm: np.ndarray) -> np.ndarray:
     return colorize_depth(depth_mm)
 
 
-def write_quicklook(path: str | Path, cube: np.ndarray | None, wavelengths_nm: np.ndarray | None,
-                    depth_mm: np.ndarray | None, cloud: SpectralCloud | None, ndvi_values: np.ndarray | None,
-                    title: str = "") -> Path:
+def write_quicklook(
+    path: str | Path,
+    cube: np.ndarray | None,
+    wavelengths_nm: np.ndarray | None,
+    depth_mm: np.ndarray | None,
+    cloud: SpectralCloud | None,
+    ndvi_values: np.ndarray | None,
+    title: str = "",
+) -> Path:
     """PNG: pseudo-RGB of the cube, the depth image, and the fused cloud seen obliquely from
     above, coloured by NDVI (painter's algorithm: points drawn far to near)."""
     import matplotlib
@@ -422,8 +520,16 @@ def write_quicklook(path: str | Path, cube: np.ndarray | None, wavelengths_nm: n
         xy, near = oblique_view(cloud.points_mm)
         order = np.argsort(near)
         vals = ndvi_values if ndvi_values is not None else np.zeros(len(cloud))
-        sc = axes[2].scatter(xy[order, 0], xy[order, 1], c=np.asarray(vals)[order], s=1.5, cmap="RdYlGn",
-                             vmin=-0.2, vmax=0.9, linewidths=0)
+        sc = axes[2].scatter(
+            xy[order, 0],
+            xy[order, 1],
+            c=np.asarray(vals)[order],
+            s=1.5,
+            cmap="RdYlGn",
+            vmin=-0.2,
+            vmax=0.9,
+            linewidths=0,
+        )
         axes[2].set_aspect("equal")
         axes[2].set_facecolor("0.25")
         fig.colorbar(sc, ax=axes[2], label="NDVI")
@@ -441,9 +547,14 @@ def write_quicklook(path: str | Path, cube: np.ndarray | None, wavelengths_nm: n
 
 
 # ------------------------------------------------------------------------------ Foxglove
-def pointcloud_message(cloud: SpectralCloud, timestamp_ns: int, frame_id: str = "station",
-                       scalars: dict[str, np.ndarray] | None = None, rgb: np.ndarray | None = None,
-                       bands: Iterable[int] = ()):
+def pointcloud_message(
+    cloud: SpectralCloud,
+    timestamp_ns: int,
+    frame_id: str = "station",
+    scalars: dict[str, np.ndarray] | None = None,
+    rgb: np.ndarray | None = None,
+    bands: Iterable[int] = (),
+):
     """A ``foxglove.PointCloud`` protobuf of the cloud: x, y, z float32 in metres (Foxglove's
     unit: the station's millimetres / 1000) in ``frame_id``, packed colour
     ``red green blue alpha`` (uint8), the given scalars (float32) and any chosen bands."""
@@ -454,8 +565,15 @@ def pointcloud_message(cloud: SpectralCloud, timestamp_ns: int, frame_id: str = 
     scalars = dict(scalars or {})
     bands = list(bands)
     rgb = cloud_rgb(cloud) if rgb is None else np.asarray(rgb, np.uint8)
-    fields = [("x", "<f4", 7), ("y", "<f4", 7), ("z", "<f4", 7), ("red", "u1", 1), ("green", "u1", 1),
-              ("blue", "u1", 1), ("alpha", "u1", 1)]
+    fields = [
+        ("x", "<f4", 7),
+        ("y", "<f4", 7),
+        ("z", "<f4", 7),
+        ("red", "u1", 1),
+        ("green", "u1", 1),
+        ("blue", "u1", 1),
+        ("alpha", "u1", 1),
+    ]
     fields += [(name, "<f4", 7) for name in scalars]
     fields += [(f"band_{k:03d}", "<f4", 7) for k in bands]
     dt = np.dtype([(n, t) for n, t, _ in fields])

@@ -53,7 +53,9 @@ class Caption:
         return Caption(self.capture_id, self.plant_id, view, self.views, self.family)
 
 
-def robust_range(values: np.ndarray, percentiles: tuple[float, float] = ROBUST_PERCENTILES) -> tuple[float, float]:
+def robust_range(
+    values: np.ndarray, percentiles: tuple[float, float] = ROBUST_PERCENTILES
+) -> tuple[float, float]:
     """The colour range of ``values``: their 1st and 99th percentile (finite values only), widened to
     a non-empty span."""
     v = np.asarray(values, float)
@@ -126,8 +128,13 @@ def composite_bands(wavelengths_nm: np.ndarray) -> tuple[list[int], list[float],
     return idx, [float(w[i]) for i in idx], False
 
 
-def composite(spectra: np.ndarray, wavelengths_nm: np.ndarray, offset: float = 0.0,
-              percentile: float = 99.0, gamma: float = 2.2) -> tuple[np.ndarray, list[float], bool]:
+def composite(
+    spectra: np.ndarray,
+    wavelengths_nm: np.ndarray,
+    offset: float = 0.0,
+    percentile: float = 99.0,
+    gamma: float = 2.2,
+) -> tuple[np.ndarray, list[float], bool]:
     """(N, 3) float RGB in [0, 1] from spectra (N, B): one linear stretch, the same for all three
     channels (0 at ``offset``, 1 at the ``percentile`` of all three together), then the display's
     gamma (the stretch is linear in the signal; a screen is not), the same for every channel."""
@@ -139,8 +146,9 @@ def composite(spectra: np.ndarray, wavelengths_nm: np.ndarray, offset: float = 0
     return rgb, nm, true
 
 
-def _top_raster(points_mm: np.ndarray, values: np.ndarray, cell_mm: float, keep: str = "top"
-                ) -> tuple[np.ndarray, tuple[float, float, float, float]]:
+def _top_raster(
+    points_mm: np.ndarray, values: np.ndarray, cell_mm: float, keep: str = "top"
+) -> tuple[np.ndarray, tuple[float, float, float, float]]:
     """Orthographic top view (station X across, Y along): per cell the value of the highest point."""
     x, y, z = points_mm[:, 0], points_mm[:, 1], points_mm[:, 2]
     x0, y0 = float(np.min(x)), float(np.min(y))
@@ -163,8 +171,18 @@ def _scale_bar(ax, extent: tuple[float, float, float, float]) -> None:
     width = abs(extent[1] - extent[0])
     nice = [1, 2, 5, 10, 20, 50, 100, 200, 500]
     length = max([n for n in nice if n <= width / 4] or [1])
-    ax.add_artist(AnchoredSizeBar(ax.transData, length, f"{length} mm", "lower right", pad=0.4, color="white",
-                                  frameon=False, size_vertical=max(width / 150, 0.5)))
+    ax.add_artist(
+        AnchoredSizeBar(
+            ax.transData,
+            length,
+            f"{length} mm",
+            "lower right",
+            pad=0.4,
+            color="white",
+            frameon=False,
+            size_vertical=max(width / 150, 0.5),
+        )
+    )
 
 
 def _save(fig, path: Path) -> Path:
@@ -175,8 +193,15 @@ def _save(fig, path: Path) -> Path:
     return path
 
 
-def make_plant_figure(cloud: SpectralCloud, ndvi_values: np.ndarray, *, offset: float = 0.0,
-                      cell_mm: float | None = None, title: str = "", caption: Caption | None = None) -> Figure:
+def make_plant_figure(
+    cloud: SpectralCloud,
+    ndvi_values: np.ndarray,
+    *,
+    offset: float = 0.0,
+    cell_mm: float | None = None,
+    title: str = "",
+    caption: Caption | None = None,
+) -> Figure:
     """Three panels of the cloud seen from above, in millimetres with equal aspect and a scale bar:
     the colour composite (bands named, one stretch), the height (colour bar in mm, range the 1st-99th
     percentile so a stray point does not set the scale) and NDVI (colour bar). Axis names follow the
@@ -204,15 +229,21 @@ def make_plant_figure(cloud: SpectralCloud, ndvi_values: np.ndarray, *, offset: 
     axes[0].imshow(img, extent=ext, interpolation="nearest")
     kind = "true colour" if true else "false colour"
     q = "reflectance" if cloud.quantity == "reflectance" else "DN"
-    axes[0].set_title(f"{kind} ({q}, one stretch)\nR {nm[0]:.0f} nm, G {nm[1]:.0f} nm, B {nm[2]:.0f} nm")
+    axes[0].set_title(
+        f"{kind} ({q}, one stretch)\nR {nm[0]:.0f} nm, G {nm[1]:.0f} nm, B {nm[2]:.0f} nm"
+    )
     z = pts[:, 2]
     zimg, _ = _top_raster(pts, z, cell_mm)
     zlo, zhi = robust_range(z)
-    im = axes[1].imshow(zimg, extent=ext, interpolation="nearest", cmap="viridis", vmin=zlo, vmax=zhi)
+    im = axes[1].imshow(
+        zimg, extent=ext, interpolation="nearest", cmap="viridis", vmin=zlo, vmax=zhi
+    )
     fig.colorbar(im, ax=axes[1], label=zlab, shrink=0.85, extend="both")
     axes[1].set_title("height (highest point per cell)\ncolour range: 1st-99th percentile")
     vimg, _ = _top_raster(pts, vi, cell_mm)
-    im = axes[2].imshow(vimg, extent=ext, interpolation="nearest", cmap="RdYlGn", vmin=-0.2, vmax=1.0)
+    im = axes[2].imshow(
+        vimg, extent=ext, interpolation="nearest", cmap="RdYlGn", vmin=-0.2, vmax=1.0
+    )
     fig.colorbar(im, ax=axes[2], label="NDVI (R800, R670)", shrink=0.85)
     axes[2].set_title("NDVI\n(each point's spectrum)")
     for ax in axes:
@@ -224,16 +255,32 @@ def make_plant_figure(cloud: SpectralCloud, ndvi_values: np.ndarray, *, offset: 
     return fig
 
 
-def plant_figure(path: str | Path, cloud: SpectralCloud, ndvi_values: np.ndarray, *, depth_mm: np.ndarray | None = None,
-                 offset: float = 0.0, cell_mm: float | None = None, title: str = "",
-                 caption: Caption | None = None) -> Path:
+def plant_figure(
+    path: str | Path,
+    cloud: SpectralCloud,
+    ndvi_values: np.ndarray,
+    *,
+    depth_mm: np.ndarray | None = None,
+    offset: float = 0.0,
+    cell_mm: float | None = None,
+    title: str = "",
+    caption: Caption | None = None,
+) -> Path:
     """:func:`make_plant_figure` written to ``path`` (PNG)."""
-    return _save(make_plant_figure(cloud, ndvi_values, offset=offset, cell_mm=cell_mm, title=title, caption=caption),
-                 Path(path))
+    return _save(
+        make_plant_figure(
+            cloud, ndvi_values, offset=offset, cell_mm=cell_mm, title=title, caption=caption
+        ),
+        Path(path),
+    )
 
 
-def make_depth_figure(depth_mm: np.ndarray, title: str = "depth frame", caption: Caption | None = None,
-                      sensor: str = "depth sensor") -> Figure:
+def make_depth_figure(
+    depth_mm: np.ndarray,
+    title: str = "depth frame",
+    caption: Caption | None = None,
+    sensor: str = "depth sensor",
+) -> Figure:
     """A depth frame with its colour bar in mm (pixel axes: the sensor's own image; range the
     1st-99th percentile of the valid depths)."""
     z = np.asarray(depth_mm, float)
@@ -241,23 +288,38 @@ def make_depth_figure(depth_mm: np.ndarray, title: str = "depth frame", caption:
     _suptitle(fig, title, caption)
     ax = fig.subplots()
     lo, hi = robust_range(z[np.isfinite(z) & (z > 0)])
-    im = ax.imshow(np.where(z > 0, z, np.nan), cmap="turbo_r", vmin=lo, vmax=hi, interpolation="nearest")
+    im = ax.imshow(
+        np.where(z > 0, z, np.nan), cmap="turbo_r", vmin=lo, vmax=hi, interpolation="nearest"
+    )
     fig.colorbar(im, ax=ax, label=f"distance from the {sensor} (mm)", extend="both")
-    ax.set(title="near: red, far: blue; black: no depth; range 1st-99th percentile", xlabel="column (px)",
-           ylabel="row (px)")
+    ax.set(
+        title="near: red, far: blue; black: no depth; range 1st-99th percentile",
+        xlabel="column (px)",
+        ylabel="row (px)",
+    )
     ax.title.set_fontsize(9)
     ax.set_facecolor("black")
     return fig
 
 
-def depth_figure(path: str | Path, depth_mm: np.ndarray, title: str = "depth frame",
-                 caption: Caption | None = None) -> Path:
+def depth_figure(
+    path: str | Path,
+    depth_mm: np.ndarray,
+    title: str = "depth frame",
+    caption: Caption | None = None,
+) -> Path:
     """:func:`make_depth_figure` written to ``path`` (PNG)."""
     return _save(make_depth_figure(depth_mm, title, caption), Path(path))
 
 
-def spectra_panel(ax, wavelengths_nm: np.ndarray, series: dict[str, np.ndarray], ylabel: str, mask: str,
-                  centres: dict[str, np.ndarray] | None = None) -> None:
+def spectra_panel(
+    ax,
+    wavelengths_nm: np.ndarray,
+    series: dict[str, np.ndarray],
+    ylabel: str,
+    mask: str,
+    centres: dict[str, np.ndarray] | None = None,
+) -> None:
     """Median (or the given ``centres``, e.g. the traits' mean spectra) and interquartile band of
     each series of spectra (n, B); the title says which, n and the mask, a legend only when there
     is more than one series."""
@@ -289,7 +351,9 @@ def composite_note(nm: list[float], true: bool) -> str:
     return f"{kind}: R {nm[0]:.0f} nm, G {nm[1]:.0f} nm, B {nm[2]:.0f} nm"
 
 
-def make_scan_preview(rgb: np.ndarray, nm: list[float], true: bool, caption: Caption | None = None) -> Figure:
+def make_scan_preview(
+    rgb: np.ndarray, nm: list[float], true: bool, caption: Caption | None = None
+) -> Figure:
     """A pushbroom scan's composite (lines down, pixels across), its bands named and its axes in
     the camera's own units (line spacing is the stage's step, not the pixel pitch: no scale bar)."""
     img = np.asarray(rgb)
@@ -297,8 +361,13 @@ def make_scan_preview(rgb: np.ndarray, nm: list[float], true: bool, caption: Cap
     _suptitle(fig, "scan preview", caption)
     ax = fig.subplots()
     ax.imshow(img, aspect="auto", interpolation="nearest")
-    ax.set_title(composite_note(nm, true) + "\neach channel stretched to its 1st-99th percentile", fontsize=9)
-    ax.set(xlabel="pixel along the slit (across the stage travel)", ylabel="line (scan order, along the stage travel)")
+    ax.set_title(
+        composite_note(nm, true) + "\neach channel stretched to its 1st-99th percentile", fontsize=9
+    )
+    ax.set(
+        xlabel="pixel along the slit (across the stage travel)",
+        ylabel="line (scan order, along the stage travel)",
+    )
     return fig
 
 
@@ -308,17 +377,30 @@ def _sheet_grid(n: int) -> tuple[int, int]:
 
 
 def _view_title(k: int, angles_deg: list[float] | None) -> str:
-    return f"view {k}" + (f" ({angles_deg[k]:.0f}°)" if angles_deg is not None and k < len(angles_deg) else "")
+    return f"view {k}" + (
+        f" ({angles_deg[k]:.0f}°)" if angles_deg is not None and k < len(angles_deg) else ""
+    )
 
 
-def make_view_sheet(images: list[np.ndarray], nm: list[float], true: bool, caption: Caption | None = None,
-                    angles_deg: list[float] | None = None) -> Figure:
+def make_view_sheet(
+    images: list[np.ndarray],
+    nm: list[float],
+    true: bool,
+    caption: Caption | None = None,
+    angles_deg: list[float] | None = None,
+) -> Figure:
     """Every view's composite on one sheet (view number and holder angle over each), bands named once."""
     rows, cols = _sheet_grid(len(images))
     h, w = np.asarray(images[0]).shape[:2] if images else (1, 1)
     fig = _new_figure((3.0 * cols, 3.0 * rows * h / w + 1.2), dpi=80)
-    _suptitle(fig, "snapshot preview, " + composite_note(nm, true) + "; each channel stretched to its 1st-99th "
-              "percentile", caption)
+    _suptitle(
+        fig,
+        "snapshot preview, "
+        + composite_note(nm, true)
+        + "; each channel stretched to its 1st-99th "
+        "percentile",
+        caption,
+    )
     axes = np.atleast_1d(fig.subplots(rows, cols, squeeze=False)).ravel()
     for k, ax in enumerate(axes):
         if k >= len(images):
@@ -332,8 +414,12 @@ def make_view_sheet(images: list[np.ndarray], nm: list[float], true: bool, capti
     return fig
 
 
-def make_depth_sheet(depths: list[np.ndarray], caption: Caption | None = None, sensor: str = "RGB-D camera",
-                     angles_deg: list[float] | None = None) -> Figure:
+def make_depth_sheet(
+    depths: list[np.ndarray],
+    caption: Caption | None = None,
+    sensor: str = "RGB-D camera",
+    angles_deg: list[float] | None = None,
+) -> Figure:
     """Every view's depth frame on one sheet with one colour range (1st-99th percentile of all
     views' valid depths) and one colour bar in mm."""
     rows, cols = _sheet_grid(len(depths))
@@ -349,13 +435,17 @@ def make_depth_sheet(depths: list[np.ndarray], caption: Caption | None = None, s
             ax.set_axis_off()
             continue
         z = np.asarray(depths[k], float)
-        im = ax.imshow(np.where(z > 0, z, np.nan), cmap="turbo_r", vmin=lo, vmax=hi, interpolation="nearest")
+        im = ax.imshow(
+            np.where(z > 0, z, np.nan), cmap="turbo_r", vmin=lo, vmax=hi, interpolation="nearest"
+        )
         ax.set_facecolor("black")
         ax.set_title(_view_title(k, angles_deg), fontsize=9)
         ax.set_xticks([])
         ax.set_yticks([])
     if im is not None:
-        fig.colorbar(im, ax=axes, label=f"distance from the {sensor} (mm)", shrink=0.8, extend="both")
+        fig.colorbar(
+            im, ax=axes, label=f"distance from the {sensor} (mm)", shrink=0.8, extend="both"
+        )
     axes.ravel()[(rows - 1) * cols].set(xlabel="column (px)", ylabel="row (px)")
     return fig
 
@@ -368,8 +458,16 @@ def save_figure(fig: Figure, path: str | Path) -> Path:
 MANY_VIEWS = 4  # more series than this: one colour scale for the views, no legend
 
 
-def _views_panel(fig: Figure, ax, wavelengths_nm: np.ndarray, series: list[np.ndarray], names: list[str], ylabel: str,
-                 mask: str, label: str) -> None:
+def _views_panel(
+    fig: Figure,
+    ax,
+    wavelengths_nm: np.ndarray,
+    series: list[np.ndarray],
+    names: list[str],
+    ylabel: str,
+    mask: str,
+    label: str,
+) -> None:
     """Many views' spectra in one panel that stays readable: the pooled interquartile band in grey,
     each view's median a thin line coloured by its view number (one colour bar, no legend)."""
     import matplotlib
@@ -378,32 +476,60 @@ def _views_panel(fig: Figure, ax, wavelengths_nm: np.ndarray, series: list[np.nd
     pooled = [np.asarray(x, float) for x in series if len(x)]
     if pooled:
         q1, q3 = np.nanpercentile(np.concatenate(pooled), (25, 75), axis=0)
-        ax.fill_between(w, q1, q3, color="0.6", alpha=0.35, linewidth=0, label="all views: interquartile range")
+        ax.fill_between(
+            w, q1, q3, color="0.6", alpha=0.35, linewidth=0, label="all views: interquartile range"
+        )
     cmap = matplotlib.colormaps["viridis"]
     norm = matplotlib.colors.Normalize(0, max(len(series) - 1, 1))
     for k, x in enumerate(series):
         if len(x):
             ax.plot(w, np.nanmedian(np.asarray(x, float), axis=0), color=cmap(norm(k)), lw=0.9)
     sm = matplotlib.cm.ScalarMappable(norm=norm, cmap=cmap)
-    fig.colorbar(sm, ax=ax, label="view (median of each)", ticks=range(0, len(series), max(1, len(series) // 5)))
+    fig.colorbar(
+        sm,
+        ax=ax,
+        label="view (median of each)",
+        ticks=range(0, len(series), max(1, len(series) // 5)),
+    )
     n = sum(len(x) for x in series)
-    ax.set_title(f"{label}\nmedian per view, grey: all views' IQR; n = {n} points\nmask: {mask}", fontsize=9)
+    ax.set_title(
+        f"{label}\nmedian per view, grey: all views' IQR; n = {n} points\nmask: {mask}", fontsize=9
+    )
     ax.set(xlabel="wavelength (nm)", ylabel=ylabel)
 
 
-def make_correction_figure(wavelengths_nm: np.ndarray, before: list[np.ndarray], after: list[np.ndarray],
-                           view_names: list[str] | None = None, caption: Caption | None = None) -> Figure:
+def make_correction_figure(
+    wavelengths_nm: np.ndarray,
+    before: list[np.ndarray],
+    after: list[np.ndarray],
+    view_names: list[str] | None = None,
+    caption: Caption | None = None,
+) -> Figure:
     """Before (signal rate) and after (reflectance) the light-field correction, labelled so; a
     one-view station has no "view 0" label; many views share one colour scale instead of a legend
     that would cover the curves."""
-    names = view_names or ([f"view {k}" for k in range(len(before))] if len(before) > 1 else ["plant"])
+    names = view_names or (
+        [f"view {k}" for k in range(len(before))] if len(before) > 1 else ["plant"]
+    )
     fig = _new_figure((12, 4.8), dpi=95)
     _suptitle(fig, "light-field reflectance correction", caption)
     ax = fig.subplots(1, 2)
-    panels = [(ax[0], before, "signal rate (DN/ms above dark)", "plant points (NDVI mask)",
-               "BEFORE the correction: signal rate"),
-              (ax[1], after, "reflectance (1)", "plant points without correction flags",
-               "AFTER the correction: reflectance")]
+    panels = [
+        (
+            ax[0],
+            before,
+            "signal rate (DN/ms above dark)",
+            "plant points (NDVI mask)",
+            "BEFORE the correction: signal rate",
+        ),
+        (
+            ax[1],
+            after,
+            "reflectance (1)",
+            "plant points without correction flags",
+            "AFTER the correction: reflectance",
+        ),
+    ]
     for a, series, ylab, mask, label in panels:
         if len(series) > MANY_VIEWS:
             _views_panel(fig, a, wavelengths_nm, series, names, ylab, mask, label)
@@ -416,14 +542,27 @@ def make_correction_figure(wavelengths_nm: np.ndarray, before: list[np.ndarray],
     return fig
 
 
-def correction_figure(path: str | Path, wavelengths_nm: np.ndarray, before: list[np.ndarray], after: list[np.ndarray],
-                      view_names: list[str] | None = None, caption: Caption | None = None) -> Path:
+def correction_figure(
+    path: str | Path,
+    wavelengths_nm: np.ndarray,
+    before: list[np.ndarray],
+    after: list[np.ndarray],
+    view_names: list[str] | None = None,
+    caption: Caption | None = None,
+) -> Path:
     """:func:`make_correction_figure` written to ``path`` (PNG)."""
-    return _save(make_correction_figure(wavelengths_nm, before, after, view_names, caption), Path(path))
+    return _save(
+        make_correction_figure(wavelengths_nm, before, after, view_names, caption), Path(path)
+    )
 
 
-def leaf_spectra_figure(path: str | Path, cloud: SpectralCloud, labels: np.ndarray, title: str = "",
-                        caption: Caption | None = None) -> Path:
+def leaf_spectra_figure(
+    path: str | Path,
+    cloud: SpectralCloud,
+    labels: np.ndarray,
+    title: str = "",
+    caption: Caption | None = None,
+) -> Path:
     """Each leaf's spectrum as the traits give it (the mean over the leaf's points without
     correction flags, :func:`processing.leaf_spectra.leaf_spectrum`) with the interquartile range
     of the same points."""
@@ -438,8 +577,9 @@ def leaf_spectra_figure(path: str | Path, cloud: SpectralCloud, labels: np.ndarr
     ids = [int(i) for i in np.unique(labels) if i >= 0]
     clean = clean_points(cloud)
     flags = cloud.reflectance_flags
-    mask = ("points of each labelled leaf (traits stage)"
-            + (" without correction flags" if flags is not None else ""))
+    mask = "points of each labelled leaf (traits stage)" + (
+        " without correction flags" if flags is not None else ""
+    )
     spectra = np.asarray(cloud.spectra)
     series: dict[str, np.ndarray] = {}
     centres: dict[str, np.ndarray] = {}
@@ -453,6 +593,8 @@ def leaf_spectra_figure(path: str | Path, cloud: SpectralCloud, labels: np.ndarr
     if series:
         spectra_panel(ax, cloud.wavelengths_nm, series, q, mask, centres)
     else:
-        spectra_panel(ax, cloud.wavelengths_nm, {"plant": np.zeros((0, len(cloud.wavelengths_nm)))}, q, mask)
+        spectra_panel(
+            ax, cloud.wavelengths_nm, {"plant": np.zeros((0, len(cloud.wavelengths_nm)))}, q, mask
+        )
     _suptitle(fig, f"spectra of each leaf ({len(ids)} leaves)", caption, title)
     return _save(fig, Path(path))

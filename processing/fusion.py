@@ -91,9 +91,16 @@ class Footprint:
     counts: dict[str, int]
 
 
-def scan_footprint(depth_mm: np.ndarray, valid: np.ndarray, intrinsics: PinholeIntrinsics,
-                   calibration: PushbroomModel, depth_stage_position_mm: float, u_of, lines: int,
-                   pixels: int) -> Footprint | None:
+def scan_footprint(
+    depth_mm: np.ndarray,
+    valid: np.ndarray,
+    intrinsics: PinholeIntrinsics,
+    calibration: PushbroomModel,
+    depth_stage_position_mm: float,
+    u_of,
+    lines: int,
+    pixels: int,
+) -> Footprint | None:
     """Where in the depth image the scan is, found cheaply: the undistorted pixel rays are
     computed exactly on a grid every ``FOOTPRINT_STEP`` pixels and interpolated bilinearly in
     between (the lens's undistortion is smooth), the points projected (``u_of``: stage position
@@ -119,7 +126,10 @@ def scan_footprint(depth_mm: np.ndarray, valid: np.ndarray, intrinsics: PinholeI
     ri, rt = interp(rk, h)
     ci, ct = interp(ck, w)
     top = coarse[ri][:, ci] * (1 - ct)[None, :, None] + coarse[ri][:, ci + 1] * ct[None, :, None]
-    bottom = coarse[ri + 1][:, ci] * (1 - ct)[None, :, None] + coarse[ri + 1][:, ci + 1] * ct[None, :, None]
+    bottom = (
+        coarse[ri + 1][:, ci] * (1 - ct)[None, :, None]
+        + coarse[ri + 1][:, ci + 1] * ct[None, :, None]
+    )
     rays = top * (1 - rt)[:, None, None] + bottom * rt[:, None, None]
     # the interpolation's error where it is largest, the cells' centres
     mr = np.minimum(rk[:-1] + step / 2, h - 1).astype(int)
@@ -130,7 +140,9 @@ def scan_footprint(depth_mm: np.ndarray, valid: np.ndarray, intrinsics: PinholeI
         return None
     z = np.where(valid, depth_mm, np.nan)
     z_min, z_max = float(np.nanmin(z)), float(np.nanmax(z))
-    tolerance_mm = 0.5 * min(abs(calibration.scan_step_mm), z_min / abs(calibration.focal_length_px))
+    tolerance_mm = 0.5 * min(
+        abs(calibration.scan_step_mm), z_min / abs(calibration.focal_length_px)
+    )
     if not err * z_max <= tolerance_mm:
         return None
     flat = np.flatnonzero(valid)
@@ -150,7 +162,9 @@ def scan_footprint(depth_mm: np.ndarray, valid: np.ndarray, intrinsics: PinholeI
         out_scan = ~(np.isfinite(u) & (u >= 0) & (u <= lines - 1))
         out_line = ~(np.isfinite(v) & (v >= 0) & (v <= pixels - 1))
     near = np.zeros(h * w, bool)
-    near[flat[in_scan & in_line]] = True  # behind-camera points too: the box decides nothing about them
+    near[flat[in_scan & in_line]] = (
+        True  # behind-camera points too: the box decides nothing about them
+    )
     near = near.reshape(h, w)
     rows, cols = np.flatnonzero(near.any(1)), np.flatnonzero(near.any(0))
     if len(rows) == 0:
@@ -163,19 +177,29 @@ def scan_footprint(depth_mm: np.ndarray, valid: np.ndarray, intrinsics: PinholeI
     inside = np.zeros((h, w), bool)
     inside[r0:r1, c0:c1] = True
     out = ~inside.reshape(-1)[flat]  # valid pixels outside the box: none is near the scan or line
-    counts = {"invalid_depth": int((~valid & ~inside).sum()),
-              "behind_camera": int((out & behind).sum()),
-              "outside_scan": int((out & ~behind & out_scan).sum()),
-              "outside_line": int((out & ~behind & ~out_scan & out_line).sum())}
+    counts = {
+        "invalid_depth": int((~valid & ~inside).sum()),
+        "behind_camera": int((out & behind).sum()),
+        "outside_scan": int((out & ~behind & out_scan).sum()),
+        "outside_line": int((out & ~behind & ~out_scan & out_line).sum()),
+    }
     return Footprint(slice(int(r0), int(r1)), slice(int(c0), int(c1)), counts)
 
 
-def _fuse_footprint(fp: Footprint, depth_mm: np.ndarray, intrinsics: PinholeIntrinsics, args: tuple,
-                    kwargs: dict) -> SpectralCloud:
+def _fuse_footprint(
+    fp: Footprint, depth_mm: np.ndarray, intrinsics: PinholeIntrinsics, args: tuple, kwargs: dict
+) -> SpectralCloud:
     """Fuse the footprint's window and give the cloud the whole image's pixel indices and counts."""
     r0, c0 = fp.rows.start, fp.cols.start
-    window = PinholeIntrinsics(fp.cols.stop - c0, fp.rows.stop - r0, intrinsics.fx, intrinsics.fy,
-                               intrinsics.cx - c0, intrinsics.cy - r0, intrinsics.distortion)
+    window = PinholeIntrinsics(
+        fp.cols.stop - c0,
+        fp.rows.stop - r0,
+        intrinsics.fx,
+        intrinsics.fy,
+        intrinsics.cx - c0,
+        intrinsics.cy - r0,
+        intrinsics.distortion,
+    )
     cloud = fuse_pushbroom(depth_mm[fp.rows, fp.cols], window, *args, **kwargs)
     counts = cloud.meta["counts"]
     for k, n in fp.counts.items():
@@ -189,25 +213,38 @@ def _fuse_footprint(fp: Footprint, depth_mm: np.ndarray, intrinsics: PinholeIntr
     return cloud
 
 
-def validate_inputs(depth_mm: np.ndarray, intrinsics: PinholeIntrinsics, cube: np.ndarray,
-                    line_positions_mm: np.ndarray | None, wavelengths_nm: np.ndarray | None,
-                    calibration: PushbroomModel) -> None:
+def validate_inputs(
+    depth_mm: np.ndarray,
+    intrinsics: PinholeIntrinsics,
+    cube: np.ndarray,
+    line_positions_mm: np.ndarray | None,
+    wavelengths_nm: np.ndarray | None,
+    calibration: PushbroomModel,
+) -> None:
     if depth_mm.ndim != 2 or depth_mm.shape != (intrinsics.height, intrinsics.width):
-        raise FusionError(f"depth_mm has shape {depth_mm.shape}, intrinsics say "
-                          f"({intrinsics.height}, {intrinsics.width})")
+        raise FusionError(
+            f"depth_mm has shape {depth_mm.shape}, intrinsics say "
+            f"({intrinsics.height}, {intrinsics.width})"
+        )
     if cube.ndim != 3:
         raise FusionError(f"cube must be (lines, pixels, bands); got shape {cube.shape}")
     lines, pixels, bands = cube.shape
     if lines < 2:
         raise FusionError(f"cube has {lines} line(s); fusion needs at least 2")
     if pixels != calibration.line_pixels:
-        raise FusionError(f"cube has {pixels} pixels per line, the calibration is for {calibration.line_pixels}")
+        raise FusionError(
+            f"cube has {pixels} pixels per line, the calibration is for {calibration.line_pixels}"
+        )
     if wavelengths_nm is not None and len(wavelengths_nm) != bands:
-        raise FusionError(f"wavelengths_nm has {len(wavelengths_nm)} entries, the cube {bands} bands")
+        raise FusionError(
+            f"wavelengths_nm has {len(wavelengths_nm)} entries, the cube {bands} bands"
+        )
     if line_positions_mm is not None:
         pos = np.asarray(line_positions_mm, float)
         if pos.shape != (lines,):
-            raise FusionError(f"line_positions_mm has shape {pos.shape}, expected ({lines},) (one per line)")
+            raise FusionError(
+                f"line_positions_mm has shape {pos.shape}, expected ({lines},) (one per line)"
+            )
         bad = np.flatnonzero(~np.isfinite(pos))
         if len(bad):
             raise FusionError(f"line_positions_mm[{bad[0]}] is {pos[bad[0]]}")
@@ -224,20 +261,35 @@ def monotonic_positions(positions_mm: np.ndarray) -> tuple[np.ndarray, bool]:
         return pos, False
     from scipy.signal import savgol_filter
 
-    smooth = savgol_filter(pos, min(9, len(pos) - (1 - len(pos) % 2)), 1, mode="interp") if len(pos) >= 3 else pos
+    smooth = (
+        savgol_filter(pos, min(9, len(pos) - (1 - len(pos) % 2)), 1, mode="interp")
+        if len(pos) >= 3
+        else pos
+    )
     d = np.diff(smooth)
     if np.all(d > 0) or np.all(d < 0):
         return smooth, True
     sign = np.sign(np.median(d)) or 1.0
     k = int(np.flatnonzero(d * sign <= 0)[0])
-    raise FusionError(f"line_positions_mm is not monotonic: line {k + 1} at {pos[k + 1]:.4f} mm after line {k} "
-                      f"at {pos[k]:.4f} mm (did the stage stop or reverse during the scan?)")
+    raise FusionError(
+        f"line_positions_mm is not monotonic: line {k + 1} at {pos[k + 1]:.4f} mm after line {k} "
+        f"at {pos[k]:.4f} mm (did the stage stop or reverse during the scan?)"
+    )
 
 
-def fuse_pushbroom(depth_mm: np.ndarray, intrinsics: PinholeIntrinsics, calibration: PushbroomModel,
-                   depth_stage_position_mm: float, cube: np.ndarray, line_positions_mm: np.ndarray | None,
-                   wavelengths_nm: np.ndarray | None = None, options: FusionOptions = FusionOptions(),
-                   spectral=None, radiometry=None, bad_mask: np.ndarray | None = None) -> SpectralCloud:
+def fuse_pushbroom(
+    depth_mm: np.ndarray,
+    intrinsics: PinholeIntrinsics,
+    calibration: PushbroomModel,
+    depth_stage_position_mm: float,
+    cube: np.ndarray,
+    line_positions_mm: np.ndarray | None,
+    wavelengths_nm: np.ndarray | None = None,
+    options: FusionOptions = FusionOptions(),
+    spectral=None,
+    radiometry=None,
+    bad_mask: np.ndarray | None = None,
+) -> SpectralCloud:
     """Hyperspectral point cloud: one cube spectrum per visible depth point (see module doc).
     ``radiometry`` (a :class:`processing.radiometry.Radiometry`: the capture's dark frame and the
     white reference's flat field) turns the recorded DN into dark-subtracted, flat-fielded signal
@@ -250,28 +302,50 @@ def fuse_pushbroom(depth_mm: np.ndarray, intrinsics: PinholeIntrinsics, calibrat
     counts: dict[str, int] = {"depth_pixels": int(depth_mm.size)}
 
     valid = np.isfinite(depth_mm) & (depth_mm > 0)
-    if options.footprint_crop and line_positions_mm is not None and options.positions in ("recorded",
-                                                                                         "constant_speed"):
+    if (
+        options.footprint_crop
+        and line_positions_mm is not None
+        and options.positions in ("recorded", "constant_speed")
+    ):
         if options.positions == "recorded":
             pos_fp = monotonic_positions(line_positions_mm)[0]
 
             def u_of(p):
                 return calibration.u_from_positions(p, pos_fp)
         else:
+
             def u_of(p):
-                return calibration.u_from_positions(p, None, first_line_position_mm=float(line_positions_mm[0]))
-        fp = scan_footprint(depth_mm, valid, intrinsics, calibration, depth_stage_position_mm, u_of, lines, pixels)
+                return calibration.u_from_positions(
+                    p, None, first_line_position_mm=float(line_positions_mm[0])
+                )
+
+        fp = scan_footprint(
+            depth_mm, valid, intrinsics, calibration, depth_stage_position_mm, u_of, lines, pixels
+        )
         if fp is not None:
             from dataclasses import replace
 
-            return _fuse_footprint(fp, depth_mm, intrinsics,
-                                   (calibration, depth_stage_position_mm, cube, line_positions_mm, wavelengths_nm),
-                                   {"options": replace(options, footprint_crop=False), "spectral": spectral,
-                                    "radiometry": radiometry, "bad_mask": bad_mask})
+            return _fuse_footprint(
+                fp,
+                depth_mm,
+                intrinsics,
+                (calibration, depth_stage_position_mm, cube, line_positions_mm, wavelengths_nm),
+                {
+                    "options": replace(options, footprint_crop=False),
+                    "spectral": spectral,
+                    "radiometry": radiometry,
+                    "bad_mask": bad_mask,
+                },
+            )
     counts["invalid_depth"] = int((~valid).sum())
-    if options.flying_pixels in ("repair", "drop"):  # a mixed ToF return is no surface point (1.4 -> 0.5 mm)
+    if options.flying_pixels in (
+        "repair",
+        "drop",
+    ):  # a mixed ToF return is no surface point (1.4 -> 0.5 mm)
         fly = flying_pixels(depth_mm, intrinsics.fx, options.max_stretch)
-        if options.flying_pixels == "repair":  # ... but its pixel is: back to the surface it mostly sees
+        if (
+            options.flying_pixels == "repair"
+        ):  # ... but its pixel is: back to the surface it mostly sees
             depth_mm = repair_flying_pixels(depth_mm, fly, intrinsics.fx, options.max_stretch)
             lost = fly & ~np.isfinite(depth_mm)
             counts["flying_pixels_repaired"] = int((fly & ~lost).sum())
@@ -279,8 +353,12 @@ def fuse_pushbroom(depth_mm: np.ndarray, intrinsics: PinholeIntrinsics, calibrat
         counts["flying_pixels"] = int(fly.sum())
         valid &= ~fly
     elif options.flying_pixels != "keep":
-        raise FusionError(f"options.flying_pixels is {options.flying_pixels!r}; expected 'repair', 'drop' or 'keep'")
-    grid = calibration.depth_points(intrinsics.unproject(depth_mm))  # (H, W, 3) depth frame, range offset removed
+        raise FusionError(
+            f"options.flying_pixels is {options.flying_pixels!r}; expected 'repair', 'drop' or 'keep'"
+        )
+    grid = calibration.depth_points(
+        intrinsics.unproject(depth_mm)
+    )  # (H, W, 3) depth frame, range offset removed
     flat = np.flatnonzero(valid)
     pts = grid.reshape(-1, 3)[flat]
     p_star, v, x_cam = calibration.project(pts, depth_stage_position_mm)
@@ -288,16 +366,24 @@ def fuse_pushbroom(depth_mm: np.ndarray, intrinsics: PinholeIntrinsics, calibrat
     smoothed = False
     if options.positions == "recorded":
         if line_positions_mm is None:
-            raise FusionError("line_positions_mm is missing; fusion with options.positions='recorded' needs "
-                              "the recorded stage position of every line")
+            raise FusionError(
+                "line_positions_mm is missing; fusion with options.positions='recorded' needs "
+                "the recorded stage position of every line"
+            )
         pos, smoothed = monotonic_positions(line_positions_mm)
         u = calibration.u_from_positions(p_star, pos)
     elif options.positions == "constant_speed":
         if line_positions_mm is None:
-            raise FusionError("line_positions_mm is missing: the constant-speed model needs the first line's position")
-        u = calibration.u_from_positions(p_star, None, first_line_position_mm=float(line_positions_mm[0]))
+            raise FusionError(
+                "line_positions_mm is missing: the constant-speed model needs the first line's position"
+            )
+        u = calibration.u_from_positions(
+            p_star, None, first_line_position_mm=float(line_positions_mm[0])
+        )
     else:
-        raise FusionError(f"options.positions is {options.positions!r}; expected 'recorded' or 'constant_speed'")
+        raise FusionError(
+            f"options.positions is {options.positions!r}; expected 'recorded' or 'constant_speed'"
+        )
 
     with np.errstate(invalid="ignore"):
         behind = ~(x_cam[:, 2] > 0)
@@ -323,7 +409,9 @@ def fuse_pushbroom(depth_mm: np.ndarray, intrinsics: PinholeIntrinsics, calibrat
         counts["occluded_raycast"] = int(occ.sum())
         keep &= ~occ
     elif options.occlusion not in ("zbuffer", "none"):
-        raise FusionError(f"options.occlusion is {options.occlusion!r}; expected 'raycast', 'zbuffer' or 'none'")
+        raise FusionError(
+            f"options.occlusion is {options.occlusion!r}; expected 'raycast', 'zbuffer' or 'none'"
+        )
 
     sel = np.flatnonzero(keep)
 
@@ -332,26 +420,40 @@ def fuse_pushbroom(depth_mm: np.ndarray, intrinsics: PinholeIntrinsics, calibrat
 
     if radiometry is not None:
         if radiometry.shape not in (None, (pixels, bands)):
-            raise FusionError(f"the dark / flat-field frames are {radiometry.shape[0]} x {radiometry.shape[1]}, "
-                              f"the cube's lines are {pixels} x {bands}")
+            raise FusionError(
+                f"the dark / flat-field frames are {radiometry.shape[0]} x {radiometry.shape[1]}, "
+                f"the cube's lines are {pixels} x {bands}"
+            )
         recorded = radiometry.wrap(recorded)
     if spectral is None and (bad_mask is None or not np.any(bad_mask)):
         spectra = recorded(u[sel], v[sel])
-    elif spectral is None:  # bad pixels (the white reference's dead ones) only: their neighbours stand in
+    elif (
+        spectral is None
+    ):  # bad pixels (the white reference's dead ones) only: their neighbours stand in
         from .spectral import sample_corrected
 
         def none(vv: np.ndarray, bb: np.ndarray) -> np.ndarray:
             return np.zeros(np.broadcast(vv, bb).shape)
 
-        spectra = sample_corrected(recorded, u[sel], v[sel], pixels, bands, none, none, np.asarray(bad_mask, bool))
+        spectra = sample_corrected(
+            recorded, u[sel], v[sel], pixels, bands, none, none, np.asarray(bad_mask, bool)
+        )
     else:
         from .spectral import sample_corrected
 
         if (spectral.pixels, spectral.bands) != (pixels, bands):
-            raise FusionError(f"the spectral calibration is for a {spectral.pixels} x {spectral.bands} frame, "
-                              f"the cube's lines are {pixels} x {bands}")
-        bad = spectral.bad_mask() if bad_mask is None else spectral.bad_mask() | np.asarray(bad_mask, bool)
-        spectra = sample_corrected(recorded, u[sel], v[sel], pixels, bands, spectral.smile, spectral.keystone, bad)
+            raise FusionError(
+                f"the spectral calibration is for a {spectral.pixels} x {spectral.bands} frame, "
+                f"the cube's lines are {pixels} x {bands}"
+            )
+        bad = (
+            spectral.bad_mask()
+            if bad_mask is None
+            else spectral.bad_mask() | np.asarray(bad_mask, bool)
+        )
+        spectra = sample_corrected(
+            recorded, u[sel], v[sel], pixels, bands, spectral.smile, spectral.keystone, bad
+        )
     counts["fused"] = int(len(sel))
 
     # frames: points (rigid, as at depth time), view vectors, imaging displacement
@@ -360,36 +462,63 @@ def fuse_pushbroom(depth_mm: np.ndarray, intrinsics: PinholeIntrinsics, calibrat
     if calibration.depth_pose_station is not None:
         frame = "station"
         to_frame = calibration.depth_pose_station
-        r_cam = to_frame.rotation @ d2c.rotation.T  # camera -> station rotation, consistent with the points
+        r_cam = (
+            to_frame.rotation @ d2c.rotation.T
+        )  # camera -> station rotation, consistent with the points
         points = to_frame.apply(pts[sel])
     else:
         frame = "depth"
         r_cam = d2c.rotation.T
         points = pts[sel]
-    view = -(x_cam[sel] @ r_cam.T)  # camera centre minus the point, at imaging time (camera frame: -x_cam)
+    view = -(
+        x_cam[sel] @ r_cam.T
+    )  # camera centre minus the point, at imaging time (camera frame: -x_cam)
     motion = r_cam @ m
     shift = (p_star[sel] - depth_stage_position_mm)[:, None] * motion[None, :]
     rows, cols = np.divmod(flat[sel], depth_mm.shape[1])
     wl = np.asarray(wavelengths_nm if wavelengths_nm is not None else np.arange(bands), float)
     return SpectralCloud(
-        points_mm=points, spectra=spectra, wavelengths_nm=wl, grid_index=np.stack([rows, cols], 1),
-        grid_shape=tuple(depth_mm.shape), view_origin_mm=view, quantity="dn",
-        attributes={"u": u[sel].astype(np.float32), "v": v[sel].astype(np.float32),
-                    "stage_position_mm": p_star[sel]}, imaging_shift_mm=shift,
-        frame=frame, depth_pose_station=None if frame == "depth" else calibration.depth_pose_station,
+        points_mm=points,
+        spectra=spectra,
+        wavelengths_nm=wl,
+        grid_index=np.stack([rows, cols], 1),
+        grid_shape=tuple(depth_mm.shape),
+        view_origin_mm=view,
+        quantity="dn",
+        attributes={
+            "u": u[sel].astype(np.float32),
+            "v": v[sel].astype(np.float32),
+            "stage_position_mm": p_star[sel],
+        },
+        imaging_shift_mm=shift,
+        frame=frame,
+        depth_pose_station=None if frame == "depth" else calibration.depth_pose_station,
         depth_intrinsics=intrinsics,
-        meta={"depth_stage_position_mm": float(depth_stage_position_mm),
-              "platform_motion": motion.tolist(), "positions": options.positions,
-              "positions_smoothed": smoothed, "occlusion": options.occlusion, "counts": counts,
-              "cube_shape": [lines, pixels, bands], "calibration_station": calibration.station_id,
-              "calibration_model": calibration.model},
+        meta={
+            "depth_stage_position_mm": float(depth_stage_position_mm),
+            "platform_motion": motion.tolist(),
+            "positions": options.positions,
+            "positions_smoothed": smoothed,
+            "occlusion": options.occlusion,
+            "counts": counts,
+            "cube_shape": [lines, pixels, bands],
+            "calibration_station": calibration.station_id,
+            "calibration_model": calibration.model,
+        },
         dark_frame_subtracted=bool(radiometry is not None and radiometry.dark is not None),
-        flat_fielded=bool(radiometry is not None and radiometry.gain is not None))
+        flat_fielded=bool(radiometry is not None and radiometry.gain is not None),
+    )
 
 
 # ------------------------------------------------------------------------------ visibility
-def zbuffer_occluded(u: np.ndarray, v: np.ndarray, dist: np.ndarray, keep: np.ndarray, pixels: int,
-                     tolerance_mm: float) -> np.ndarray:
+def zbuffer_occluded(
+    u: np.ndarray,
+    v: np.ndarray,
+    dist: np.ndarray,
+    keep: np.ndarray,
+    pixels: int,
+    tolerance_mm: float,
+) -> np.ndarray:
     """Points farther than the nearest point on the same cube pixel by more than ``tolerance_mm``."""
     idx = np.flatnonzero(keep)
     out = np.zeros(len(u), bool)
@@ -406,8 +535,16 @@ def zbuffer_occluded(u: np.ndarray, v: np.ndarray, dist: np.ndarray, keep: np.nd
     return out
 
 
-def ray_occluded(grid: np.ndarray, surface_mask: np.ndarray, fx: float, pts: np.ndarray, x_cam: np.ndarray,
-                 calibration: PushbroomModel, keep: np.ndarray, options: FusionOptions) -> np.ndarray:
+def ray_occluded(
+    grid: np.ndarray,
+    surface_mask: np.ndarray,
+    fx: float,
+    pts: np.ndarray,
+    x_cam: np.ndarray,
+    calibration: PushbroomModel,
+    keep: np.ndarray,
+    options: FusionOptions,
+) -> np.ndarray:
     """Points whose ray to the camera centre at their imaging time meets the depth surface.
 
     In the camera frame at depth time the point is ``Q`` and, at its imaging time, the camera
@@ -442,8 +579,13 @@ def ray_occluded(grid: np.ndarray, surface_mask: np.ndarray, fx: float, pts: np.
 
 
 # ------------------------------------------------------------------------------ sampling
-def sample_cube(cube: np.ndarray, u: np.ndarray, v: np.ndarray, block_bytes: int = 32 << 20,
-                release_pages: bool = True) -> np.ndarray:
+def sample_cube(
+    cube: np.ndarray,
+    u: np.ndarray,
+    v: np.ndarray,
+    block_bytes: int = 32 << 20,
+    release_pages: bool = True,
+) -> np.ndarray:
     """Bilinear samples (N, bands) float32 of ``cube[u, v, :]`` at fractional (u, v), streamed.
 
     Points are visited in order of their line; each block of lines is gathered from directly
@@ -471,7 +613,9 @@ def sample_cube(cube: np.ndarray, u: np.ndarray, v: np.ndarray, block_bytes: int
         b = a + per_block  # point lines a .. b-1, reading a .. b
         stop = int(np.searchsorted(su, b, side="left"))
         sel = order[start:stop]
-        at = u0[sel] * pixels + v0[sel]  # the (u0, v0) sample; the others are +1, +pixels, +pixels+1
+        at = (
+            u0[sel] * pixels + v0[sel]
+        )  # the (u0, v0) sample; the others are +1, +pixels, +pixels+1
         wu, wv = fu[sel, None], fv[sel, None]
         acc = samples[at].astype(np.float32)
         acc *= (1 - wu) * (1 - wv)
@@ -493,13 +637,19 @@ def release_memmap_pages(cube: np.ndarray, line_a: int, line_b: int) -> None:
     A no-op for in-memory arrays and where the platform lacks madvise."""
     mm = getattr(cube, "base", None)
     # only the memmap that owns its mapping: a slice's page ranges are not its line ranges
-    if not isinstance(mm, mmap.mmap) or not hasattr(mmap, "MADV_DONTNEED") or not cube.flags.c_contiguous:
+    if (
+        not isinstance(mm, mmap.mmap)
+        or not hasattr(mmap, "MADV_DONTNEED")
+        or not cube.flags.c_contiguous
+    ):
         return
     line_bytes = int(np.prod(cube.shape[1:])) * cube.dtype.itemsize
     start = int(getattr(cube, "offset", 0)) + line_a * line_bytes
     stop = int(getattr(cube, "offset", 0)) + line_b * line_bytes
     # memmap maps from an allocation-granularity-aligned offset; the buffer starts there
-    map_start = int(getattr(cube, "offset", 0)) - (int(getattr(cube, "offset", 0)) % mmap.ALLOCATIONGRANULARITY)
+    map_start = int(getattr(cube, "offset", 0)) - (
+        int(getattr(cube, "offset", 0)) % mmap.ALLOCATIONGRANULARITY
+    )
     page = mmap.PAGESIZE
     lo = ((start - map_start) // page) * page
     hi = ((stop - map_start) // page) * page  # whole pages only; partial ones stay mapped

@@ -46,22 +46,51 @@ class IndexInfo:
 
 
 INDICES: dict[str, IndexInfo] = {
-    "ndvi": IndexInfo("ndvi", "NDVI", "1", "(R800 - R670) / (R800 + R670)", "Rouse et al. 1974, NASA SP-351"),
-    "pri": IndexInfo("pri", "PRI", "1", "(R531 - R570) / (R531 + R570)", "Gamon et al. 1992, Remote Sens. Environ. 41"),
-    "ci_red_edge": IndexInfo("ci_red_edge", "CI red-edge", "1", "R800 / R710 - 1",
-                             "Gitelson et al. 2003, J. Plant Physiol. 160"),
-    "rep_nm": IndexInfo("rep_nm", "Red-edge position", "nm", "700 + 40 ((R670 + R780)/2 - R700) / (R740 - R700)",
-                        "Guyot & Baret 1988, ESA SP-287"),
-    "water_index": IndexInfo("water_index", "Water index", "1", "R900 / R970",
-                             "Penuelas et al. 1993, Int. J. Remote Sens. 14"),
+    "ndvi": IndexInfo(
+        "ndvi", "NDVI", "1", "(R800 - R670) / (R800 + R670)", "Rouse et al. 1974, NASA SP-351"
+    ),
+    "pri": IndexInfo(
+        "pri",
+        "PRI",
+        "1",
+        "(R531 - R570) / (R531 + R570)",
+        "Gamon et al. 1992, Remote Sens. Environ. 41",
+    ),
+    "ci_red_edge": IndexInfo(
+        "ci_red_edge",
+        "CI red-edge",
+        "1",
+        "R800 / R710 - 1",
+        "Gitelson et al. 2003, J. Plant Physiol. 160",
+    ),
+    "rep_nm": IndexInfo(
+        "rep_nm",
+        "Red-edge position",
+        "nm",
+        "700 + 40 ((R670 + R780)/2 - R700) / (R740 - R700)",
+        "Guyot & Baret 1988, ESA SP-287",
+    ),
+    "water_index": IndexInfo(
+        "water_index",
+        "Water index",
+        "1",
+        "R900 / R970",
+        "Penuelas et al. 1993, Int. J. Remote Sens. 14",
+    ),
 }
 # the wavelengths (nm) each index reads
 INDEX_WAVELENGTHS_NM: dict[str, tuple[float, ...]] = {
-    "ndvi": (670.0, 800.0), "pri": (531.0, 570.0), "ci_red_edge": (710.0, 800.0),
-    "rep_nm": (670.0, 700.0, 740.0, 780.0), "water_index": (900.0, 970.0)}
+    "ndvi": (670.0, 800.0),
+    "pri": (531.0, 570.0),
+    "ci_red_edge": (710.0, 800.0),
+    "rep_nm": (670.0, 700.0, 740.0, 780.0),
+    "water_index": (900.0, 970.0),
+}
 
 
-def reflectance_at(wavelengths_nm: np.ndarray, spectrum: np.ndarray, nm: float, max_gap_nm: float = 30.0) -> float:
+def reflectance_at(
+    wavelengths_nm: np.ndarray, spectrum: np.ndarray, nm: float, max_gap_nm: float = 30.0
+) -> float:
     """The spectrum at ``nm`` (linear interpolation); NaN outside the bands or in a gap wider than
     ``max_gap_nm`` from the nearest band."""
     w = np.asarray(wavelengths_nm, float)
@@ -76,22 +105,40 @@ def _ratio(a: float, b: float) -> float:
     return (a - b) / (a + b) if np.isfinite(a) and np.isfinite(b) and (a + b) != 0 else float("nan")
 
 
-def spectral_indices(wavelengths_nm: np.ndarray, spectrum: np.ndarray, max_gap_nm: float = 30.0) -> dict[str, float]:
+def spectral_indices(
+    wavelengths_nm: np.ndarray, spectrum: np.ndarray, max_gap_nm: float = 30.0
+) -> dict[str, float]:
     """NDVI, PRI, CI red-edge, red-edge position (nm) and the water index of one spectrum (see the
     module references); NaN where the bands do not reach an index (:func:`index_gaps` says why)."""
+
     def R(nm: float) -> float:
         return reflectance_at(wavelengths_nm, spectrum, nm, max_gap_nm)
 
-    r531, r570, r670, r700, r710, r740, r780, r800 = (R(x) for x in (531, 570, 670, 700, 710, 740, 780, 800))
+    r531, r570, r670, r700, r710, r740, r780, r800 = (
+        R(x) for x in (531, 570, 670, 700, 710, 740, 780, 800)
+    )
     r900, r970 = R(900), R(970)
     wi = r900 / r970 if np.isfinite(r900) and np.isfinite(r970) and r970 != 0 else float("nan")
-    ci = r800 / r710 - 1.0 if np.isfinite(r800) and np.isfinite(r710) and r710 != 0 else float("nan")
+    ci = (
+        r800 / r710 - 1.0 if np.isfinite(r800) and np.isfinite(r710) and r710 != 0 else float("nan")
+    )
     denom = r740 - r700
-    rep = 700.0 + 40.0 * ((r670 + r780) / 2.0 - r700) / denom if np.isfinite(denom) and denom != 0 else float("nan")
-    if np.isfinite(rep) and not 680.0 <= rep <= 780.0:  # outside the red edge: not a red-edge spectrum
+    rep = (
+        700.0 + 40.0 * ((r670 + r780) / 2.0 - r700) / denom
+        if np.isfinite(denom) and denom != 0
+        else float("nan")
+    )
+    if (
+        np.isfinite(rep) and not 680.0 <= rep <= 780.0
+    ):  # outside the red edge: not a red-edge spectrum
         rep = float("nan")
-    return {"ndvi": _ratio(r800, r670), "pri": _ratio(r531, r570), "ci_red_edge": float(ci), "rep_nm": float(rep),
-            "water_index": float(wi)}
+    return {
+        "ndvi": _ratio(r800, r670),
+        "pri": _ratio(r531, r570),
+        "ci_red_edge": float(ci),
+        "rep_nm": float(rep),
+        "water_index": float(wi),
+    }
 
 
 def index_gaps(wavelengths_nm: np.ndarray, max_gap_nm: float = 30.0) -> dict[str, str]:
@@ -106,6 +153,8 @@ def index_gaps(wavelengths_nm: np.ndarray, max_gap_nm: float = 30.0) -> dict[str
                 out[key] = f"needs {nm:.0f} nm; the bands span {span}"
                 break
             if np.min(np.abs(w - nm)) > max_gap_nm:
-                out[key] = f"needs {nm:.0f} nm; the nearest band is {np.min(np.abs(w - nm)):.0f} nm away"
+                out[key] = (
+                    f"needs {nm:.0f} nm; the nearest band is {np.min(np.abs(w - nm)):.0f} nm away"
+                )
                 break
     return out

@@ -39,8 +39,16 @@ import numpy as np
 __all__ = ["LeafIdentity", "identify_leaves"]
 
 # the 13 offsets that list every 26-neighbour pair once
-_HALF_26 = np.array([(dx, dy, dz) for dx in (-1, 0, 1) for dy in (-1, 0, 1) for dz in (-1, 0, 1)
-                     if (dx, dy, dz) > (0, 0, 0)], np.int64)
+_HALF_26 = np.array(
+    [
+        (dx, dy, dz)
+        for dx in (-1, 0, 1)
+        for dy in (-1, 0, 1)
+        for dz in (-1, 0, 1)
+        if (dx, dy, dz) > (0, 0, 0)
+    ],
+    np.int64,
+)
 
 
 @dataclass
@@ -62,8 +70,13 @@ def _pack(q: np.ndarray) -> np.ndarray:
     return (q[:, 0] << 42) | (q[:, 1] << 21) | q[:, 2]
 
 
-def identify_leaves(points_mm: list[np.ndarray], labels: list[np.ndarray], voxel_mm: float = 3.0,
-                    min_overlap: float = 0.25, min_voxels: int = 8) -> LeafIdentity:
+def identify_leaves(
+    points_mm: list[np.ndarray],
+    labels: list[np.ndarray],
+    voxel_mm: float = 3.0,
+    min_overlap: float = 0.25,
+    min_voxels: int = 8,
+) -> LeafIdentity:
     """Physical leaf ids for every view's points (see the module docstring).
 
     ``points_mm[v]`` (N_v, 3): view ``v``'s points in the common (holder) frame; ``labels[v]`` (N_v,)
@@ -80,13 +93,27 @@ def identify_leaves(points_mm: list[np.ndarray], labels: list[np.ndarray], voxel
     n_views = len(points_mm)
     for v, (p, lab) in enumerate(zip(points_mm, labels)):
         if np.ndim(p) != 2 or np.shape(p)[1] != 3 or len(p) != len(lab):
-            raise ValueError(f"view {v}: points {np.shape(p)} and labels {np.shape(lab)} do not match (N, 3) / (N,)")
-    leaf_sel = [(np.asarray(lab) >= 0) & np.all(np.isfinite(p), 1) for p, lab in zip(points_mm, labels)]
-    q_all = np.concatenate([np.floor(np.asarray(p)[s] / voxel_mm).astype(np.int64) for p, s in zip(points_mm, leaf_sel)]
-                           ) if n_views else np.zeros((0, 3), np.int64)
+            raise ValueError(
+                f"view {v}: points {np.shape(p)} and labels {np.shape(lab)} do not match (N, 3) / (N,)"
+            )
+    leaf_sel = [
+        (np.asarray(lab) >= 0) & np.all(np.isfinite(p), 1) for p, lab in zip(points_mm, labels)
+    ]
+    q_all = (
+        np.concatenate(
+            [
+                np.floor(np.asarray(p)[s] / voxel_mm).astype(np.int64)
+                for p, s in zip(points_mm, leaf_sel)
+            ]
+        )
+        if n_views
+        else np.zeros((0, 3), np.int64)
+    )
     empty = [np.full(len(lab), -1, np.int64) for lab in labels]
     if not len(q_all):
-        return LeafIdentity(empty, 0, voxel_mm, np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros(0, int), 0)
+        return LeafIdentity(
+            empty, 0, voxel_mm, np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros(0, int), 0
+        )
     views = np.concatenate([np.full(int(s.sum()), v, np.int64) for v, s in enumerate(leaf_sel)])
     labs = np.concatenate([np.asarray(lab, np.int64)[s] for lab, s in zip(labels, leaf_sel)])
     keys = _pack(q_all)
@@ -150,11 +177,13 @@ def identify_leaves(points_mm: list[np.ndarray], labels: list[np.ndarray], voxel
     out, start = [], 0
     for s, lab in zip(leaf_sel, labels):
         res = np.full(len(lab), -1, np.int64)
-        res[s] = voxel_leaf[vox[start:start + int(s.sum())]]
+        res[s] = voxel_leaf[vox[start : start + int(s.sum())]]
         start += int(s.sum())
         out.append(res)
     seen = table >= 0
-    views_per_leaf = np.array([int(np.any(seen[voxel_leaf == k], 0).sum()) for k in range(len(ids))], int)
+    views_per_leaf = np.array(
+        [int(np.any(seen[voxel_leaf == k], 0).sum()) for k in range(len(ids))], int
+    )
     cut = int(np.sum((voxel_leaf[a] != voxel_leaf[b])))
     return LeafIdentity(out, len(ids), voxel_mm, voxel_leaf, centres, views_per_leaf, cut)
 
@@ -175,8 +204,14 @@ def _majority(votes: np.ndarray, gsize: np.ndarray) -> np.ndarray:
     return out
 
 
-def _split_spanning(comp: np.ndarray, table: np.ndarray, votes: np.ndarray, gsize: np.ndarray,
-                    centres: np.ndarray, min_share: float = 0.1) -> np.ndarray:
+def _split_spanning(
+    comp: np.ndarray,
+    table: np.ndarray,
+    votes: np.ndarray,
+    gsize: np.ndarray,
+    centres: np.ndarray,
+    min_share: float = 0.1,
+) -> np.ndarray:
     """A segment whose voxels that other views saw too fall in several groups by the vote (at
     least ``min_share`` of them in each of two) spans several leaves (its view merged them): its view's vote is dropped on its voxels, which take the other views' majority,
     or, where no other view saw them, the group of the nearest of its voxels that others decided."""

@@ -36,10 +36,14 @@ def clean_points(cloud: SpectralCloud) -> np.ndarray:
 class LeafSpectrum:
     mean: np.ndarray  # (bands,) mean spectrum
     points: np.ndarray  # indices into the cloud of the points it is the mean of
-    clean_points: int  # how many of the leaf's points carry no correction flag (0: fell back to all)
+    clean_points: (
+        int  # how many of the leaf's points carry no correction flag (0: fell back to all)
+    )
 
 
-def leaf_spectrum(cloud: SpectralCloud, leaf: np.ndarray, clean: np.ndarray | None = None) -> LeafSpectrum:
+def leaf_spectrum(
+    cloud: SpectralCloud, leaf: np.ndarray, clean: np.ndarray | None = None
+) -> LeafSpectrum:
     """The spectrum of the leaf whose points are ``leaf`` (boolean mask over the cloud): the mean
     over its unflagged points (see the module docstring); ``clean`` is :func:`clean_points`,
     computed once per cloud by the caller when it has many leaves."""

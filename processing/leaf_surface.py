@@ -95,7 +95,12 @@ class LeafSurface:
         """Points of the surface (the common frame) over plane coordinates ``st`` (N, 2)."""
         st = np.asarray(st, float)
         h = self.height(st)
-        return self.origin_mm + st[:, :1] * self.axes[0] + st[:, 1:2] * self.axes[1] + h[:, None] * self.axes[2]
+        return (
+            self.origin_mm
+            + st[:, :1] * self.axes[0]
+            + st[:, 1:2] * self.axes[1]
+            + h[:, None] * self.axes[2]
+        )
 
     def normals_at(self, points_mm: np.ndarray) -> np.ndarray:
         """Unit normals of the fitted surface under ``points_mm`` (N, 3), on the side of the
@@ -125,7 +130,9 @@ def _design(x: np.ndarray, degree: int) -> np.ndarray:
     return np.stack([x[:, 0] ** i * x[:, 1] ** j for i, j in _monomials(degree)], 1)
 
 
-def plane_axes(points: np.ndarray, weights: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+def plane_axes(
+    points: np.ndarray, weights: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """Weighted least-squares plane: (centroid, rows major axis, minor axis, normal), the normal
     turned to +Z of the frame (a right-handed set)."""
     w = np.ones(len(points)) if weights is None else np.asarray(weights, float)
@@ -137,8 +144,13 @@ def plane_axes(points: np.ndarray, weights: np.ndarray | None = None) -> tuple[n
     return c, np.stack([major, minor, n])
 
 
-def leaf_surface(points_mm: np.ndarray, degree: int | None = None, weights: np.ndarray | None = None,
-                 max_edge_factor: float = 2.0, outlier_sigmas: float = 3.5) -> LeafSurface:
+def leaf_surface(
+    points_mm: np.ndarray,
+    degree: int | None = None,
+    weights: np.ndarray | None = None,
+    max_edge_factor: float = 2.0,
+    outlier_sigmas: float = 3.5,
+) -> LeafSurface:
     """Fit a :class:`LeafSurface` to one leaf's points (N, 3), in mm in any common frame.
 
     ``degree``: of the height field (default :func:`default_degree` of the point count);
@@ -150,7 +162,9 @@ def leaf_surface(points_mm: np.ndarray, degree: int | None = None, weights: np.n
     if p.ndim != 2 or p.shape[1] != 3:
         raise LeafSurfaceError(f"points_mm must be (N, 3); got shape {p.shape}")
     if not np.isfinite(p).all():
-        raise LeafSurfaceError(f"points_mm has {int((~np.isfinite(p)).any(1).sum())} non-finite points")
+        raise LeafSurfaceError(
+            f"points_mm has {int((~np.isfinite(p)).any(1).sum())} non-finite points"
+        )
     if len(p) < 6:
         raise LeafSurfaceError(f"a leaf surface needs at least 6 points; got {len(p)}")
     origin, axes = plane_axes(p, weights)
@@ -158,7 +172,9 @@ def leaf_surface(points_mm: np.ndarray, degree: int | None = None, weights: np.n
     st, z = local[:, :2], local[:, 2]
     spread = np.ptp(st, axis=0)
     if spread.min() <= 0:
-        raise LeafSurfaceError(f"the points do not span a surface (extent {spread.tolist()} mm in the plane)")
+        raise LeafSurfaceError(
+            f"the points do not span a surface (extent {spread.tolist()} mm in the plane)"
+        )
     degree = default_degree(len(p)) if degree is None else int(degree)
     scale = float(0.5 * spread.max())
     a = _design(st / scale, degree)
@@ -175,14 +191,28 @@ def leaf_surface(points_mm: np.ndarray, degree: int | None = None, weights: np.n
         if keep.sum() < a.shape[1] + 3:
             keep[:] = True
             break
-    surface = LeafSurface(origin, axes, degree, coef, scale, np.zeros((0, 3)), np.zeros((0, 3), np.int64),
-                          np.zeros(len(p)), 0.0, 0.0, sigma, keep)
+    surface = LeafSurface(
+        origin,
+        axes,
+        degree,
+        coef,
+        scale,
+        np.zeros((0, 3)),
+        np.zeros((0, 3), np.int64),
+        np.zeros(len(p)),
+        0.0,
+        0.0,
+        sigma,
+        keep,
+    )
     surface.vertices_mm = surface.lift(st)
     tris = _triangulate(st, max_edge_factor)
     surface.triangles = tris
     if len(tris):
         v = surface.vertices_mm
-        areas = 0.5 * np.linalg.norm(np.cross(v[tris[:, 1]] - v[tris[:, 0]], v[tris[:, 2]] - v[tris[:, 0]]), axis=1)
+        areas = 0.5 * np.linalg.norm(
+            np.cross(v[tris[:, 1]] - v[tris[:, 0]], v[tris[:, 2]] - v[tris[:, 0]]), axis=1
+        )
         surface.mesh_area_mm2 = float(areas.sum())
         rim = _rim_triangles(tris)
         surface.area_mm2 = float(areas.sum() + areas[rim].sum())
@@ -195,9 +225,17 @@ def _triangulate(st: np.ndarray, max_edge_factor: float) -> np.ndarray:
     try:
         tri = Delaunay(st, qhull_options="QJ")
     except Exception as err:  # noqa: BLE001 - qhull raises its own error type
-        raise LeafSurfaceError(f"the points could not be triangulated in their plane: {err}") from err
+        raise LeafSurfaceError(
+            f"the points could not be triangulated in their plane: {err}"
+        ) from err
     simplices = tri.simplices.astype(np.int64)
-    e = np.stack([np.linalg.norm(st[simplices[:, k]] - st[simplices[:, (k + 1) % 3]], axis=1) for k in range(3)], 1)
+    e = np.stack(
+        [
+            np.linalg.norm(st[simplices[:, k]] - st[simplices[:, (k + 1) % 3]], axis=1)
+            for k in range(3)
+        ],
+        1,
+    )
     longest = e.max(1)
     limit = max_edge_factor * float(np.median(longest))
     # slivers: the joggled hull's flat triangles along a straight row of rim points (they would
@@ -219,7 +257,9 @@ def _rim_triangles(tris: np.ndarray) -> np.ndarray:
     return owner[counts[inverse.ravel()] == 1]
 
 
-def point_areas(tris: np.ndarray, tri_areas: np.ndarray, rim: np.ndarray, n_points: int) -> np.ndarray:
+def point_areas(
+    tris: np.ndarray, tri_areas: np.ndarray, rim: np.ndarray, n_points: int
+) -> np.ndarray:
     """The surface area each point stands for: a third of each triangle around it, and a third
     of each rim triangle's copy (the rim band, module docstring) again; they sum to
     ``area_mm2``. A point in no triangle stands for nothing."""
@@ -230,8 +270,12 @@ def point_areas(tris: np.ndarray, tri_areas: np.ndarray, rim: np.ndarray, n_poin
     return cell
 
 
-def leaf_normals(points_mm: np.ndarray, labels: np.ndarray, toward_mm: np.ndarray | None = None,
-                 min_points: int = 6) -> np.ndarray:
+def leaf_normals(
+    points_mm: np.ndarray,
+    labels: np.ndarray,
+    toward_mm: np.ndarray | None = None,
+    min_points: int = 6,
+) -> np.ndarray:
     """Unit normals (N, 3) of each labelled point from its own leaf's fitted surface
     (:func:`leaf_surface` per label >= 0), NaN for unlabelled points and leaves too small to fit.
     A leaf's margin gets the blade's normal, not a window straddling the margin (a local plane

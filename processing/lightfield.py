@@ -51,8 +51,20 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
 
-__all__ = ["normals_svd", "normals_ray", "normals_svd_reference", "normals_cross", "neighbour_spread", "orient_normals",
-           "feature_names", "shadowed", "surface_edges", "light_field_features", "LightField", "feature_subset"]
+__all__ = [
+    "normals_svd",
+    "normals_ray",
+    "normals_svd_reference",
+    "normals_cross",
+    "neighbour_spread",
+    "orient_normals",
+    "feature_names",
+    "shadowed",
+    "surface_edges",
+    "light_field_features",
+    "LightField",
+    "feature_subset",
+]
 
 
 # ------------------------------------------------------------------------------ normals
@@ -74,9 +86,13 @@ def _box_sum(a: np.ndarray, k: int) -> np.ndarray:
     return s[k:, k:] - s[:-k, k:] - s[k:, :-k] + s[:-k, :-k]
 
 
-def normals_svd(points: np.ndarray, window: int = 3, min_points: int = 5,
-                return_quality: bool = False, mask: np.ndarray | None = None
-                ) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
+def normals_svd(
+    points: np.ndarray,
+    window: int = 3,
+    min_points: int = 5,
+    return_quality: bool = False,
+    mask: np.ndarray | None = None,
+) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
     """Unit normals (H, W, 3) of an organised cloud (H, W, 3; NaN invalid) by a least-squares
     plane over each ``window`` x ``window`` neighbourhood (001_..., Fig. 2B), vectorised.
 
@@ -120,9 +136,14 @@ def normals_svd(points: np.ndarray, window: int = 3, min_points: int = 5,
     return normals, quality
 
 
-def normals_ray(points: np.ndarray, origin: np.ndarray, window: int = 7, min_points: int = 5,
-                mask: np.ndarray | None = None, return_residual: bool = False
-                ) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
+def normals_ray(
+    points: np.ndarray,
+    origin: np.ndarray,
+    window: int = 7,
+    min_points: int = 5,
+    mask: np.ndarray | None = None,
+    return_residual: bool = False,
+) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
     """Unit normals (H, W, 3; facing ``origin``) of an organised cloud (H, W, 3; NaN invalid)
     seen by a depth camera centred at ``origin`` (3,), by a least-squares plane along the rays
     over each ``window`` x ``window`` neighbourhood (see the module doc: unbiased for range
@@ -205,7 +226,7 @@ def neighbour_spread(points: np.ndarray, window: int = 3) -> np.ndarray:
     out = np.zeros((h, w))
     for dy in range(window):
         for dx in range(window):
-            d = np.linalg.norm(pad[dy:dy + h, dx:dx + w] - p, axis=-1)
+            d = np.linalg.norm(pad[dy : dy + h, dx : dx + w] - p, axis=-1)
             out = np.fmax(out, d)
     out[~np.isfinite(p).all(-1)] = np.nan
     return out
@@ -273,8 +294,14 @@ def feature_names(n_lamps: int = 1) -> list[str]:
     if n_lamps < 1:
         raise ValueError(f"need at least one lamp, got {n_lamps}")
     sfx = (lambda k: "") if n_lamps == 1 else (lambda k: f"[{k}]")
-    return ([f"d_p{sfx(k)}" for k in range(n_lamps)] + ["d_v"] + [f"theta_p{sfx(k)}" for k in range(n_lamps)]
-            + ["theta_v"] + [f"theta{sfx(k)}" for k in range(n_lamps)] + ["x", "y", "z"])
+    return (
+        [f"d_p{sfx(k)}" for k in range(n_lamps)]
+        + ["d_v"]
+        + [f"theta_p{sfx(k)}" for k in range(n_lamps)]
+        + ["theta_v"]
+        + [f"theta{sfx(k)}" for k in range(n_lamps)]
+        + ["x", "y", "z"]
+    )
 
 
 def feature_subset(names: list[str], kind: str) -> list[int]:
@@ -301,8 +328,13 @@ class LightField:
         return np.all(np.isfinite(self.features), axis=1)
 
 
-def light_field_features(points_mm: np.ndarray, normals: np.ndarray, view_origin_mm: np.ndarray,
-                         lamp_positions_mm: np.ndarray, chunk: int = 1 << 16) -> LightField:
+def light_field_features(
+    points_mm: np.ndarray,
+    normals: np.ndarray,
+    view_origin_mm: np.ndarray,
+    lamp_positions_mm: np.ndarray,
+    chunk: int = 1 << 16,
+) -> LightField:
     """The light-field features of 001_... (Fig. 1C) for points (N, 3) with unit normals (N, 3),
     seen from ``view_origin_mm`` ((3,) or per point (N, 3): the pushbroom camera moves relative
     to the platform) and lit by lamps at ``lamp_positions_mm`` ((L, 3) or (3,)), all in one frame.
@@ -318,7 +350,9 @@ def light_field_features(points_mm: np.ndarray, normals: np.ndarray, view_origin
         raise ValueError(f"normals shape {n.shape} does not match points {p.shape}")
     lamps = np.atleast_2d(np.asarray(lamp_positions_mm, float))
     if lamps.ndim != 2 or lamps.shape[1] != 3 or len(lamps) == 0:
-        raise ValueError(f"lamp_positions_mm must be (L, 3) with L >= 1, got {np.shape(lamp_positions_mm)}")
+        raise ValueError(
+            f"lamp_positions_mm must be (L, 3) with L >= 1, got {np.shape(lamp_positions_mm)}"
+        )
     vo = np.asarray(view_origin_mm, float)
     if vo.shape not in ((3,), p.shape):
         raise ValueError(f"view_origin_mm must be (3,) or {p.shape}, got {vo.shape}")
@@ -341,7 +375,9 @@ def _angle_unit_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.degrees(np.arccos(np.clip(np.einsum("ij,ij->i", a, b), -1.0, 1.0)))
 
 
-def _features_block(p: np.ndarray, n: np.ndarray, vo: np.ndarray, lamps: np.ndarray, out: np.ndarray) -> None:
+def _features_block(
+    p: np.ndarray, n: np.ndarray, vo: np.ndarray, lamps: np.ndarray, out: np.ndarray
+) -> None:
     n_l = len(lamps)
     v, d_v = _unit(vo - p)
     nn, _ = _unit(n)
@@ -360,13 +396,23 @@ def _features_block(p: np.ndarray, n: np.ndarray, vo: np.ndarray, lamps: np.ndar
         degenerate = (l_t_norm < 1e-9) | (v_t_norm < 1e-9)
         az = _angle_unit_deg(l_t, v_t)
         out[:, 2 * n_l + 2 + k] = np.where(degenerate & has_n, 0.0, az)
-    out[:, 3 * n_l + 2:] = p
+    out[:, 3 * n_l + 2 :] = p
     out[~has_n] = np.nan
 
 
-def shadowed(points_mm: np.ndarray, lamp_mm: np.ndarray, depth_mm: np.ndarray, intrinsics, depth_pose,
-             start_mm: float = 6.0, step_mm: float = 5.0, max_mm: float = 300.0, tol_mm: float = 3.0,
-             thickness_mm: float = 25.0, chunk: int = 20000) -> np.ndarray:
+def shadowed(
+    points_mm: np.ndarray,
+    lamp_mm: np.ndarray,
+    depth_mm: np.ndarray,
+    intrinsics,
+    depth_pose,
+    start_mm: float = 6.0,
+    step_mm: float = 5.0,
+    max_mm: float = 300.0,
+    tol_mm: float = 3.0,
+    thickness_mm: float = 25.0,
+    chunk: int = 20000,
+) -> np.ndarray:
     """Cast-shadow test in the depth image ("screen-space" shadows): True where the segment from
     a point (N, 3) toward the lamp passes behind the surface the depth camera sees, within
     ``thickness_mm`` of it, i.e. through a leaf or object that blocks the lamp.
@@ -385,7 +431,7 @@ def shadowed(points_mm: np.ndarray, lamp_mm: np.ndarray, depth_mm: np.ndarray, i
     steps = np.arange(start_mm, max_mm, step_mm)
     out = np.zeros(len(p), bool)
     for s in range(0, len(p), chunk):
-        q = p[s:s + chunk]
+        q = p[s : s + chunk]
         to_l = lamp - q
         dist = np.linalg.norm(to_l, axis=1, keepdims=True)
         d = to_l / np.maximum(dist, 1e-9)
@@ -395,18 +441,21 @@ def shadowed(points_mm: np.ndarray, lamp_mm: np.ndarray, depth_mm: np.ndarray, i
         with np.errstate(divide="ignore", invalid="ignore"):
             px = intrinsics.project(cam)  # through the lens distortion, if any
             col, row = np.rint(px[..., 0]), np.rint(px[..., 1])
-        inside = (cam[..., 2] > 0) & (col >= 0) & (col < z.shape[1]) & (row >= 0) & (row < z.shape[0])
+        inside = (
+            (cam[..., 2] > 0) & (col >= 0) & (col < z.shape[1]) & (row >= 0) & (row < z.shape[0])
+        )
         zi = np.full(cam.shape[:2], np.nan)
         zi[inside] = z[row[inside].astype(np.int64), col[inside].astype(np.int64)]
         behind = cam[..., 2] - zi
         with np.errstate(invalid="ignore"):
             hit = (behind > tol_mm) & (behind < thickness_mm)
-        out[s:s + chunk] = hit.any(axis=1)
+        out[s : s + chunk] = hit.any(axis=1)
     return out
 
 
-def surface_edges(points: np.ndarray, normals: np.ndarray, radius: int = 2, max_offset_mm: float = 3.0
-                  ) -> np.ndarray:
+def surface_edges(
+    points: np.ndarray, normals: np.ndarray, radius: int = 2, max_offset_mm: float = 3.0
+) -> np.ndarray:
     """True (H, W) for valid points of an organised cloud within ``radius`` pixels of another
     surface: a neighbour that is invalid or lies more than ``max_offset_mm`` off the point's
     tangent plane (a leaf margin over the background, a depth step). Their spectra mix two
@@ -422,7 +471,7 @@ def surface_edges(points: np.ndarray, normals: np.ndarray, radius: int = 2, max_
     edge = np.zeros((h, w), bool)
     for dy in range(2 * r + 1):
         for dx in range(2 * r + 1):
-            q = pad[dy:dy + h, dx:dx + w]
+            q = pad[dy : dy + h, dx : dx + w]
             off = np.abs(np.einsum("ijk,ijk->ij", q - p, n))
             with np.errstate(invalid="ignore"):
                 edge |= ~np.isfinite(q).all(-1) | (off > max_offset_mm)

@@ -24,8 +24,11 @@ from .cloud import SpectralCloud
 __all__ = ["holder_pose", "MultiviewResult", "merge_views", "view_spread"]
 
 
-def holder_pose(angle_deg: float, axis_point_mm: np.ndarray,
-                axis_direction: np.ndarray | tuple[float, float, float] = (0.0, 0.0, 1.0)) -> Pose:
+def holder_pose(
+    angle_deg: float,
+    axis_point_mm: np.ndarray,
+    axis_direction: np.ndarray | tuple[float, float, float] = (0.0, 0.0, 1.0),
+) -> Pose:
     """Holder -> station at holder angle ``angle_deg`` (rotation by the angle about the axis
     through ``axis_point_mm``, right-handed about ``axis_direction``)."""
     from scipy.spatial.transform import Rotation
@@ -47,16 +50,26 @@ class MultiviewResult:
     voxel_views: np.ndarray | None = None  # (V,) number of views per merged voxel
 
 
-def _icp(source: np.ndarray, target: np.ndarray, init: np.ndarray, max_dist_mm: float, normal_radius_mm: float
-         ) -> tuple[np.ndarray, float, float]:
+def _icp(
+    source: np.ndarray,
+    target: np.ndarray,
+    init: np.ndarray,
+    max_dist_mm: float,
+    normal_radius_mm: float,
+) -> tuple[np.ndarray, float, float]:
     import open3d as o3d
 
     src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(source))
     tgt = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(target))
     tgt.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=normal_radius_mm, max_nn=30))
     res = o3d.pipelines.registration.registration_icp(
-        src, tgt, max_dist_mm, init, o3d.pipelines.registration.TransformationEstimationPointToPlane(),
-        o3d.pipelines.registration.ICPConvergenceCriteria(max_iteration=40))
+        src,
+        tgt,
+        max_dist_mm,
+        init,
+        o3d.pipelines.registration.TransformationEstimationPointToPlane(),
+        o3d.pipelines.registration.ICPConvergenceCriteria(max_iteration=40),
+    )
     return np.asarray(res.transformation), float(res.fitness), float(res.inlier_rmse)
 
 
@@ -67,8 +80,9 @@ def _voxel_keys(points: np.ndarray, voxel_mm: float) -> np.ndarray:
     return (q[:, 0] * 2_000_003 + q[:, 1]) * 2_000_003 + q[:, 2]
 
 
-def view_spread(keys_per_view: list[np.ndarray], spectra_per_view: list[np.ndarray], min_views: int = 2
-                ) -> dict[str, float]:
+def view_spread(
+    keys_per_view: list[np.ndarray], spectra_per_view: list[np.ndarray], min_views: int = 2
+) -> dict[str, float]:
     """Mean and mean range of the pairwise RMS spectral distance between views of the same voxel
     (keys), over voxels seen by at least ``min_views`` views (NaN spectra ignored)."""
     per_view = []
@@ -79,7 +93,9 @@ def view_spread(keys_per_view: list[np.ndarray], spectra_per_view: list[np.ndarr
         np.add.at(s, inv, spec[ok])
         s /= np.bincount(inv, minlength=len(u))[:, None]
         per_view.append((u, s))
-    allkeys = np.unique(np.concatenate([u for u, _ in per_view])) if per_view else np.zeros(0, np.int64)
+    allkeys = (
+        np.unique(np.concatenate([u for u, _ in per_view])) if per_view else np.zeros(0, np.int64)
+    )
     nb = spectra_per_view[0].shape[1] if spectra_per_view else 0
     stack = np.full((len(per_view), len(allkeys), nb), np.nan)
     for i, (u, s) in enumerate(per_view):
@@ -99,16 +115,30 @@ def view_spread(keys_per_view: list[np.ndarray], spectra_per_view: list[np.ndarr
         with np.errstate(all="ignore"):
             dists = np.nanmean(pd, axis=0)
             ranges = np.nanmax(pd, axis=0)
-        return {"voxels_multi_view": int(multi.sum()), "mean_distance": float(np.nanmean(dists)),
-                "mean_max_distance": float(np.nanmean(ranges)), "median_distance": float(np.nanmedian(dists))}
-    return {"voxels_multi_view": 0, "mean_distance": float("nan"), "mean_max_distance": float("nan"),
-            "median_distance": float("nan")}
+        return {
+            "voxels_multi_view": int(multi.sum()),
+            "mean_distance": float(np.nanmean(dists)),
+            "mean_max_distance": float(np.nanmean(ranges)),
+            "median_distance": float(np.nanmedian(dists)),
+        }
+    return {
+        "voxels_multi_view": 0,
+        "mean_distance": float("nan"),
+        "mean_max_distance": float("nan"),
+        "median_distance": float("nan"),
+    }
 
 
-def merge_views(clouds: list[SpectralCloud], angles_deg: list[float], axis_point_mm: np.ndarray,
-                axis_direction: np.ndarray | tuple[float, float, float] = (0.0, 0.0, 1.0), voxel_mm: float = 3.0,
-                icp: bool = True,
-                icp_max_dist_mm: float = 6.0, use: list[np.ndarray] | None = None) -> MultiviewResult:
+def merge_views(
+    clouds: list[SpectralCloud],
+    angles_deg: list[float],
+    axis_point_mm: np.ndarray,
+    axis_direction: np.ndarray | tuple[float, float, float] = (0.0, 0.0, 1.0),
+    voxel_mm: float = 3.0,
+    icp: bool = True,
+    icp_max_dist_mm: float = 6.0,
+    use: list[np.ndarray] | None = None,
+) -> MultiviewResult:
     """Merge per-view clouds (station frame) into one holder-frame model (see module doc).
     ``use`` (per view, bool (N,)) selects the points that take part (e.g. plant, unflagged)."""
     if len(clouds) != len(angles_deg):
@@ -140,12 +170,16 @@ def merge_views(clouds: list[SpectralCloud], angles_deg: list[float], axis_point
         pts_h.append(p)
         model = p[sel] if model is None else np.vstack([model, p[sel]])
     keys = [_voxel_keys(p, voxel_mm) for p in pts_h]
-    specs = [np.where((np.ones(len(c), bool) if use is None else use[k])[:, None], c.spectra, np.nan)
-             for k, c in enumerate(clouds)]
+    specs = [
+        np.where((np.ones(len(c), bool) if use is None else use[k])[:, None], c.spectra, np.nan)
+        for k, c in enumerate(clouds)
+    ]
     spread = view_spread(keys, specs)
     # merged model: mean of per-view voxel means, position the mean point
     k_all = np.concatenate([kk[np.all(np.isfinite(s), 1)] for kk, s in zip(keys, specs)])
-    view_ids = np.concatenate([np.full(int(np.all(np.isfinite(s), 1).sum()), i) for i, s in enumerate(specs)])
+    view_ids = np.concatenate(
+        [np.full(int(np.all(np.isfinite(s), 1).sum()), i) for i, s in enumerate(specs)]
+    )
     p_all = np.concatenate([p[np.all(np.isfinite(s), 1)] for p, s in zip(pts_h, specs)])
     s_all = np.concatenate([s[np.all(np.isfinite(s), 1)] for s in specs])
     u, inv = np.unique(k_all, return_inverse=True)
@@ -167,7 +201,14 @@ def merge_views(clouds: list[SpectralCloud], angles_deg: list[float], axis_point
     np.add.at(ms, vox, ss)
     mp /= np.maximum(nv, 1)[:, None]
     ms /= np.maximum(nv, 1)[:, None]
-    merged = SpectralCloud(mp, ms.astype(np.float32), clouds[0].wavelengths_nm, quantity=clouds[0].quantity,
-                           view_id=-1, attributes={"views": nv.astype(np.int16)},
-                           frame="holder", meta={"voxel_mm": voxel_mm, "views": len(clouds)})
+    merged = SpectralCloud(
+        mp,
+        ms.astype(np.float32),
+        clouds[0].wavelengths_nm,
+        quantity=clouds[0].quantity,
+        view_id=-1,
+        attributes={"views": nv.astype(np.int16)},
+        frame="holder",
+        meta={"voxel_mm": voxel_mm, "views": len(clouds)},
+    )
     return MultiviewResult(merged, poses, fit, rmse, spread, nv.astype(int))

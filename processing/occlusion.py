@@ -48,7 +48,9 @@ class BoundaryClasses:
         return float((self.occluded | self.image_edge).sum() / n) if n else 0.0
 
 
-def classify_boundary(grid: np.ndarray, leaf: np.ndarray, fx: float, tolerance_px: float = 0.5) -> BoundaryClasses:
+def classify_boundary(
+    grid: np.ndarray, leaf: np.ndarray, fx: float, tolerance_px: float = 0.5
+) -> BoundaryClasses:
     """Outline pixels of ``leaf`` (H, W bool) on the organised depth grid (H, W, 3; depth frame,
     NaN where no depth), classified as in the module docstring. ``tolerance_px``: how much
     nearer (in pixel footprints at the leaf's depth) a neighbour must be to hide the leaf."""
@@ -65,9 +67,9 @@ def classify_boundary(grid: np.ndarray, leaf: np.ndarray, fx: float, tolerance_p
     lp = np.pad(leaf, 1, constant_values=False)
     tol = tolerance_px * np.where(valid, z, 0.0) / fx
     for dr, dc in ((-1, 0), (1, 0), (0, -1), (0, 1)):
-        nb_leaf = lp[1 + dr:1 + dr + h, 1 + dc:1 + dc + w]
-        nb_in = inside[1 + dr:1 + dr + h, 1 + dc:1 + dc + w]
-        nb_z = zp[1 + dr:1 + dr + h, 1 + dc:1 + dc + w]
+        nb_leaf = lp[1 + dr : 1 + dr + h, 1 + dc : 1 + dc + w]
+        nb_in = inside[1 + dr : 1 + dr + h, 1 + dc : 1 + dc + w]
+        nb_z = zp[1 + dr : 1 + dr + h, 1 + dc : 1 + dc + w]
         off = leaf & ~nb_leaf
         boundary |= off
         with np.errstate(invalid="ignore"):
@@ -83,7 +85,9 @@ class Completion:
     low_mm2: float
     high_mm2: float
     completed: bool  # whether the outline model was fitted and used
-    extent_st_mm: tuple[float, float, float, float]  # s_lo, s_hi, t_lo, t_hi of the (completed) leaf in its plane
+    extent_st_mm: tuple[
+        float, float, float, float
+    ]  # s_lo, s_hi, t_lo, t_hi of the (completed) leaf in its plane
 
 
 def _raster(st: np.ndarray, spacing: float, margin: float) -> tuple[np.ndarray, float, np.ndarray]:
@@ -109,9 +113,18 @@ def _visible_region(st: np.ndarray, spacing: float) -> tuple[np.ndarray, float, 
     return img, cell, lo
 
 
-def complete_leaf(surface: LeafSurface, leaf_points_mm: np.ndarray, free_points_mm: np.ndarray,
-                  occluded_points_mm: np.ndarray, measured_mm2: float, occluded_share: float, spacing_mm: float,
-                  max_completion: float = 4.0, bootstrap: int = 24, seed: int = 0) -> Completion:
+def complete_leaf(
+    surface: LeafSurface,
+    leaf_points_mm: np.ndarray,
+    free_points_mm: np.ndarray,
+    occluded_points_mm: np.ndarray,
+    measured_mm2: float,
+    occluded_share: float,
+    spacing_mm: float,
+    max_completion: float = 4.0,
+    bootstrap: int = 24,
+    seed: int = 0,
+) -> Completion:
     """The whole leaf's area from its visible points (N, 3) and its free-margin points (the
     same frame as ``surface``), as the module docstring says. ``measured_mm2``: the visible
     area; ``occluded_share``: the share of the outline against occluders or the image edge."""
@@ -121,12 +134,24 @@ def complete_leaf(surface: LeafSurface, leaf_points_mm: np.ndarray, free_points_
     ratio = measured_mm2 / vis_plane if vis_plane > 0 else 1.0
     s_idx = np.flatnonzero(vis_img.any(0))
     t_idx = np.flatnonzero(vis_img.any(1))
-    extent = (float(lo[0] + s_idx[0] * cell), float(lo[0] + s_idx[-1] * cell),
-              float(lo[1] + t_idx[0] * cell), float(lo[1] + t_idx[-1] * cell)) if len(s_idx) else (0.0, 0.0, 0.0, 0.0)
+    extent = (
+        (
+            float(lo[0] + s_idx[0] * cell),
+            float(lo[0] + s_idx[-1] * cell),
+            float(lo[1] + t_idx[0] * cell),
+            float(lo[1] + t_idx[-1] * cell),
+        )
+        if len(s_idx)
+        else (0.0, 0.0, 0.0, 0.0)
+    )
     if occluded_share <= 0.0:
         return Completion(measured_mm2, measured_mm2, measured_mm2, measured_mm2, False, extent)
     free = surface.plane_coords(free_points_mm)[:, :2] if len(free_points_mm) else np.zeros((0, 2))
-    hid = surface.plane_coords(occluded_points_mm)[:, :2] if len(occluded_points_mm) else np.zeros((0, 2))
+    hid = (
+        surface.plane_coords(occluded_points_mm)[:, :2]
+        if len(occluded_points_mm)
+        else np.zeros((0, 2))
+    )
     fallback_high = measured_mm2 / max(1.0 - occluded_share, 1.0 / max_completion)
     fallback = Completion(measured_mm2, measured_mm2, measured_mm2, fallback_high, False, extent)
     if len(free) < 5:
@@ -154,7 +179,9 @@ def complete_leaf(surface: LeafSurface, leaf_points_mm: np.ndarray, free_points_
         big = np.zeros((vis_img.shape[0] + 2 * pad, vis_img.shape[1] + 2 * pad), np.uint8)
         big[pad:-pad, pad:-pad] = vis_img
         ell = np.zeros_like(big)
-        cv2.ellipse(ell, ((centre[0] + pad, centre[1] + pad), (2 * axes_px[0], 2 * axes_px[1]), ang), 1, -1)
+        cv2.ellipse(
+            ell, ((centre[0] + pad, centre[1] + pad), (2 * axes_px[0], 2 * axes_px[1]), ang), 1, -1
+        )
         near = cv2.dilate(ell, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (9, 9)))
         if (big & near).sum() < 0.9 * big.sum():
             return None  # the ellipse does not cover the visible leaf: not its outline
@@ -162,10 +189,17 @@ def complete_leaf(surface: LeafSurface, leaf_points_mm: np.ndarray, free_points_
         # ellipse passes a free margin by a little, that is the model's misfit, not leaf
         seeds = np.zeros_like(big)
         ij = np.round((hid - lo) / cell).astype(int) + pad
-        okij = (ij[:, 0] >= 0) & (ij[:, 0] < big.shape[1]) & (ij[:, 1] >= 0) & (ij[:, 1] < big.shape[0])
+        okij = (
+            (ij[:, 0] >= 0)
+            & (ij[:, 0] < big.shape[1])
+            & (ij[:, 1] >= 0)
+            & (ij[:, 1] < big.shape[0])
+        )
         seeds[ij[okij, 1], ij[okij, 0]] = 1
         r = int(np.ceil(1.5 * spacing_mm / cell))
-        seeds = cv2.dilate(seeds, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1)))
+        seeds = cv2.dilate(
+            seeds, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+        )
         lab, n = ndimage.label(ell & (1 - big))
         if n:
             keep = np.unique(lab[(seeds > 0) & (lab > 0)])
@@ -182,8 +216,12 @@ def complete_leaf(surface: LeafSurface, leaf_points_mm: np.ndarray, free_points_
     s_idx = np.flatnonzero(union.any(0))
     t_idx = np.flatnonzero(union.any(1))
     pad = (union.shape[1] - vis_img.shape[1]) // 2
-    extent = (float(lo[0] + (s_idx[0] - pad) * cell), float(lo[0] + (s_idx[-1] - pad) * cell),
-              float(lo[1] + (t_idx[0] - pad) * cell), float(lo[1] + (t_idx[-1] - pad) * cell))
+    extent = (
+        float(lo[0] + (s_idx[0] - pad) * cell),
+        float(lo[0] + (s_idx[-1] - pad) * cell),
+        float(lo[1] + (t_idx[0] - pad) * cell),
+        float(lo[1] + (t_idx[-1] - pad) * cell),
+    )
     rng = np.random.default_rng(seed)
     draws = []
     for _ in range(bootstrap):
@@ -195,5 +233,11 @@ def complete_leaf(surface: LeafSurface, leaf_points_mm: np.ndarray, free_points_
     else:
         lo_h, hi_h = float(np.percentile(draws, 10)), float(np.percentile(draws, 90))
     lo_h, hi_h = min(lo_h, h0), max(hi_h, h0)
-    return Completion(measured_mm2, measured_mm2 + h0 * ratio, measured_mm2 + lo_h * ratio,
-                      measured_mm2 + hi_h * ratio, True, extent)
+    return Completion(
+        measured_mm2,
+        measured_mm2 + h0 * ratio,
+        measured_mm2 + lo_h * ratio,
+        measured_mm2 + hi_h * ratio,
+        True,
+        extent,
+    )

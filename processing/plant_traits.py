@@ -43,7 +43,9 @@ class MergedLeaf:
     area_view: int = -1  # the view whose measurement gave the area
 
 
-def union_leaf_area(areas_cm2: list[float], mesh_areas_cm2: list[float]) -> tuple[float, float, int]:
+def union_leaf_area(
+    areas_cm2: list[float], mesh_areas_cm2: list[float]
+) -> tuple[float, float, int]:
     """(area, mesh area, index of the view used) of one physical leaf from its per-view
     measurements: the view that measured most of it (see the module docstring). The one place
     to put a surface fitted to the union of the views' points."""
@@ -53,13 +55,16 @@ def union_leaf_area(areas_cm2: list[float], mesh_areas_cm2: list[float]) -> tupl
     return float(areas_cm2[k]), float(mesh_areas_cm2[k]), k
 
 
-def merge_view_leaves(per_view: list[list[LeafTraits]], view_rotations: list[np.ndarray],
-                      identity: LeafIdentity) -> list[MergedLeaf]:
+def merge_view_leaves(
+    per_view: list[list[LeafTraits]], view_rotations: list[np.ndarray], identity: LeafIdentity
+) -> list[MergedLeaf]:
     """One :class:`MergedLeaf` per physical leaf (ids of ``identity``), from each view's leaf
     traits measured with the physical ids (``per_view[k]``), ``view_rotations[k]`` (3, 3) turning
     view ``k``'s cloud frame into the holder frame."""
     if len(per_view) != len(view_rotations):
-        raise ValueError(f"{len(per_view)} views of leaf traits but {len(view_rotations)} view rotations")
+        raise ValueError(
+            f"{len(per_view)} views of leaf traits but {len(view_rotations)} view rotations"
+        )
     out = []
     for leaf in range(identity.count):
         seen = [(k, t) for k, traits in enumerate(per_view) for t in traits if t.leaf_id == leaf]
@@ -76,23 +81,42 @@ def merge_view_leaves(per_view: list[list[LeafTraits]], view_rotations: list[np.
             normals.append(n if n[2] >= 0 else -n)
         n_mean = (np.asarray(normals) * w[:, None]).sum(0)
         n_mean = n_mean / max(float(np.linalg.norm(n_mean)), 1e-12)
-        incl = (float(np.degrees(np.arccos(np.clip(n_mean[2], 0.0, 1.0))))
-                if all(np.isfinite(t.inclination_deg) for _, t in seen) else float("nan"))
+        incl = (
+            float(np.degrees(np.arccos(np.clip(n_mean[2], 0.0, 1.0))))
+            if all(np.isfinite(t.inclination_deg) for _, t in seen)
+            else float("nan")
+        )
         vox = identity.voxel_leaf == leaf
         centroid = identity.voxel_centres_mm[vox].mean(0) if vox.any() else np.full(3, np.nan)
         spectra = np.asarray([t.mean_spectrum for _, t in seen], float)
-        azimuth = (float(np.degrees(np.arctan2(n_mean[1], n_mean[0])) % 360.0)
-                   if np.hypot(n_mean[0], n_mean[1]) > 1e-6 else float("nan"))
+        azimuth = (
+            float(np.degrees(np.arctan2(n_mean[1], n_mean[0])) % 360.0)
+            if np.hypot(n_mean[0], n_mean[1]) > 1e-6
+            else float("nan")
+        )
         merged = LeafTraits(
-            leaf_id=leaf, points=int(sum(t.points for _, t in seen)), area_cm2=top.area_cm2, area_mesh_cm2=mesh,
-            inclination_deg=incl, normal=n_mean.tolist(), centroid_mm=centroid.tolist(),
+            leaf_id=leaf,
+            points=int(sum(t.points for _, t in seen)),
+            area_cm2=top.area_cm2,
+            area_mesh_cm2=mesh,
+            inclination_deg=incl,
+            normal=n_mean.tolist(),
+            centroid_mm=centroid.tolist(),
             ndvi_mean=float(np.sum(w * np.asarray([t.ndvi_mean for _, t in seen], float))),
             mean_spectrum=(spectra * w[:, None]).sum(0).tolist(),
-            area_measured_cm2=top.area_measured_cm2, area_cm2_low=top.area_cm2_low, area_cm2_high=top.area_cm2_high,
-            visible_fraction=top.visible_fraction, azimuth_deg=azimuth, length_mm=top.length_mm,
-            width_mm=top.width_mm, quality=top.quality,
-            clean_points=int(sum(max(t.clean_points, 0) for _, t in seen)))
-        out.append(MergedLeaf(merged, [k for k, _ in seen], [float(a) for a in areas], seen[best][0]))
+            area_measured_cm2=top.area_measured_cm2,
+            area_cm2_low=top.area_cm2_low,
+            area_cm2_high=top.area_cm2_high,
+            visible_fraction=top.visible_fraction,
+            azimuth_deg=azimuth,
+            length_mm=top.length_mm,
+            width_mm=top.width_mm,
+            quality=top.quality,
+            clean_points=int(sum(max(t.clean_points, 0) for _, t in seen)),
+        )
+        out.append(
+            MergedLeaf(merged, [k for k, _ in seen], [float(a) for a in areas], seen[best][0])
+        )
     return out
 
 
@@ -106,8 +130,15 @@ def plant_summary(leaves: list[LeafTraits], wavelengths_nm: np.ndarray) -> dict[
     w = area / area.sum()
     incl = np.asarray([t.inclination_deg for t in leaves], float)
     ok = np.isfinite(incl)
-    out["inclination_deg_mean"] = float(np.sum(w[ok] * incl[ok]) / w[ok].sum()) if ok.any() else float("nan")
+    out["inclination_deg_mean"] = (
+        float(np.sum(w[ok] * incl[ok]) / w[ok].sum()) if ok.any() else float("nan")
+    )
     out["ndvi_points_mean"] = float(np.sum(w * np.asarray([t.ndvi_mean for t in leaves], float)))
     spectrum = (np.asarray([t.mean_spectrum for t in leaves], float) * w[:, None]).sum(0)
-    out.update({k: float(v) for k, v in spectral_indices(np.asarray(wavelengths_nm, float), spectrum).items()})
+    out.update(
+        {
+            k: float(v)
+            for k, v in spectral_indices(np.asarray(wavelengths_nm, float), spectrum).items()
+        }
+    )
     return out

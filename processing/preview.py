@@ -20,8 +20,14 @@ def nearest_bands(wavelengths_nm: np.ndarray, targets_nm: tuple[float, ...] = RG
     return [int(np.argmin(np.abs(wl - t))) for t in targets_nm]
 
 
-def pseudo_rgb(cube: np.ndarray, wavelengths_nm: np.ndarray, *, chunk_lines: int = 128,
-               percentiles: tuple[float, float] = (1.0, 99.0), bands: list[int] | None = None) -> np.ndarray:
+def pseudo_rgb(
+    cube: np.ndarray,
+    wavelengths_nm: np.ndarray,
+    *,
+    chunk_lines: int = 128,
+    percentiles: tuple[float, float] = (1.0, 99.0),
+    bands: list[int] | None = None,
+) -> np.ndarray:
     """uint8 (lines, pixels, 3) image from three bands of ``cube`` (lines, pixels, bands): ``bands``
     (red, green, blue indices, e.g. :func:`processing.figures.composite_bands`), by default those
     nearest 640/550/460 nm. Each channel is stretched linearly between its own low and high
@@ -36,7 +42,7 @@ def pseudo_rgb(cube: np.ndarray, wavelengths_nm: np.ndarray, *, chunk_lines: int
     lines, pixels, _ = cube.shape
     rgb = np.empty((lines, pixels, 3), np.float32)
     for a in range(0, lines, chunk_lines):
-        rgb[a:a + chunk_lines] = cube[a:a + chunk_lines][:, :, idx]
+        rgb[a : a + chunk_lines] = cube[a : a + chunk_lines][:, :, idx]
     out = np.zeros((lines, pixels, 3), np.uint8)
     if lines == 0:
         return out
@@ -44,11 +50,15 @@ def pseudo_rgb(cube: np.ndarray, wavelengths_nm: np.ndarray, *, chunk_lines: int
         ch = rgb[:, :, c]
         lo, hi = np.percentile(ch, percentiles)
         if hi > lo:
-            out[:, :, c] = np.clip(np.rint((ch - lo) * (255.0 / (hi - lo))), 0, 255).astype(np.uint8)
+            out[:, :, c] = np.clip(np.rint((ch - lo) * (255.0 / (hi - lo))), 0, 255).astype(
+                np.uint8
+            )
     return out
 
 
-def colorize_depth(depth_mm: np.ndarray, *, range_mm: tuple[float, float] | None = None) -> np.ndarray:
+def colorize_depth(
+    depth_mm: np.ndarray, *, range_mm: tuple[float, float] | None = None
+) -> np.ndarray:
     """uint8 (H, W, 3) false-colour image of a depth map (near = warm, far = cool; invalid
     (NaN) pixels black). The range defaults to the 1st-99th percentile of the valid depths."""
     import matplotlib

@@ -50,11 +50,16 @@ class PushbroomModel(Protocol):
         """Depth-frame points (..., 3) as measured, with the calibrated range offset of the depth
         sensor removed: the points the depth pose and ``depth_to_camera`` hold for."""
 
-    def project(self, points_depth: np.ndarray, depth_stage_position_mm: float
-                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def project(
+        self, points_depth: np.ndarray, depth_stage_position_mm: float
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Depth-sensor points (N, 3) -> ``(p_star_mm, v_px, x_cam)``: the stage position at which
         each is imaged, its across-line pixel and the point in the camera frame then."""
 
-    def u_from_positions(self, p_star_mm: np.ndarray, line_positions_mm: np.ndarray | None,
-                         first_line_position_mm: float | None = None) -> np.ndarray:
+    def u_from_positions(
+        self,
+        p_star_mm: np.ndarray,
+        line_positions_mm: np.ndarray | None,
+        first_line_position_mm: float | None = None,
+    ) -> np.ndarray:
         """The line coordinate ``u`` of stage positions (NaN outside the scan)."""

@@ -35,10 +35,14 @@ class Radiometry:
     def __post_init__(self) -> None:
         shapes = {a.shape for a in (self.dark, self.gain) if a is not None}
         if len(shapes) > 1:
-            raise ValueError(f"dark {None if self.dark is None else self.dark.shape} and gain "
-                             f"{None if self.gain is None else self.gain.shape} frames differ in shape")
+            raise ValueError(
+                f"dark {None if self.dark is None else self.dark.shape} and gain "
+                f"{None if self.gain is None else self.gain.shape} frames differ in shape"
+            )
         if self.gain is not None and not np.all(np.isfinite(self.gain) & (self.gain > 0)):
-            raise ValueError("gain must be finite and positive everywhere (mark dead pixels bad, gain 1)")
+            raise ValueError(
+                "gain must be finite and positive everywhere (mark dead pixels bad, gain 1)"
+            )
 
     @property
     def shape(self) -> tuple[int, int] | None:

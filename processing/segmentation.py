@@ -29,8 +29,14 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
 from .cloud import SpectralCloud
-from .depthgrid import (DEFAULT_MAX_KINK, DEFAULT_MAX_STRETCH, drop_lone_crossings, edge_ok, organise,
-                        smooth_continuation)
+from .depthgrid import (
+    DEFAULT_MAX_KINK,
+    DEFAULT_MAX_STRETCH,
+    drop_lone_crossings,
+    edge_ok,
+    organise,
+    smooth_continuation,
+)
 
 
 class SegmentationError(ValueError):
@@ -41,13 +47,20 @@ def band_index(wavelengths_nm: np.ndarray, target_nm: float, max_distance_nm: fl
     wl = np.asarray(wavelengths_nm, float)
     k = int(np.argmin(np.abs(wl - target_nm)))
     if abs(wl[k] - target_nm) > max_distance_nm:
-        raise SegmentationError(f"no band within {max_distance_nm} nm of {target_nm} nm "
-                                f"(nearest is {wl[k]:.1f} nm); cannot compute the vegetation index")
+        raise SegmentationError(
+            f"no band within {max_distance_nm} nm of {target_nm} nm "
+            f"(nearest is {wl[k]:.1f} nm); cannot compute the vegetation index"
+        )
     return k
 
 
-def ndvi(spectra: np.ndarray, wavelengths_nm: np.ndarray, red_nm: float = 670.0, nir_nm: float = 800.0,
-         offset: float = 0.0) -> np.ndarray:
+def ndvi(
+    spectra: np.ndarray,
+    wavelengths_nm: np.ndarray,
+    red_nm: float = 670.0,
+    nir_nm: float = 800.0,
+    offset: float = 0.0,
+) -> np.ndarray:
     """(NIR - red) / (NIR + red) per point; ``offset`` (e.g. the dark level in DN) is removed first."""
     red = spectra[:, band_index(wavelengths_nm, red_nm)].astype(np.float64) - offset
     nir = spectra[:, band_index(wavelengths_nm, nir_nm)].astype(np.float64) - offset
@@ -56,8 +69,13 @@ def ndvi(spectra: np.ndarray, wavelengths_nm: np.ndarray, red_nm: float = 670.0,
     return np.where(np.isfinite(out), out, 0.0)
 
 
-def plant_mask(cloud: SpectralCloud, ndvi_threshold: float = 0.5, box_mm: np.ndarray | None = None,
-               use_ndvi: bool = True, offset: float = 0.0) -> np.ndarray:
+def plant_mask(
+    cloud: SpectralCloud,
+    ndvi_threshold: float = 0.5,
+    box_mm: np.ndarray | None = None,
+    use_ndvi: bool = True,
+    offset: float = 0.0,
+) -> np.ndarray:
     """Points that belong to the plant: NDVI above the threshold and (if given) inside
     ``box_mm = [[xmin, xmax], [ymin, ymax], [zmin, zmax]]``."""
     mask = np.ones(len(cloud), bool)
@@ -66,15 +84,23 @@ def plant_mask(cloud: SpectralCloud, ndvi_threshold: float = 0.5, box_mm: np.nda
     if box_mm is not None:
         box = np.asarray(box_mm, float)
         if box.shape != (3, 2) or np.any(box[:, 1] <= box[:, 0]):
-            raise SegmentationError(f"box_mm must be [[xmin, xmax], [ymin, ymax], [zmin, zmax]]; got {box.tolist()}")
+            raise SegmentationError(
+                f"box_mm must be [[xmin, xmax], [ymin, ymax], [zmin, zmax]]; got {box.tolist()}"
+            )
         p = cloud.points_mm
         mask &= np.all((p > box[:, 0]) & (p < box[:, 1]), axis=1)
     return mask
 
 
-def label_leaves(cloud: SpectralCloud, plant: np.ndarray, fx: float | None = None, max_stretch: float = DEFAULT_MAX_STRETCH,
-                 min_leaf_area_mm2: float = 300.0, max_kink: float | None = DEFAULT_MAX_KINK,
-                 rim_px: int = 2) -> np.ndarray:
+def label_leaves(
+    cloud: SpectralCloud,
+    plant: np.ndarray,
+    fx: float | None = None,
+    max_stretch: float = DEFAULT_MAX_STRETCH,
+    min_leaf_area_mm2: float = 300.0,
+    max_kink: float | None = DEFAULT_MAX_KINK,
+    rim_px: int = 2,
+) -> np.ndarray:
     """Leaf label per point (-1: not a leaf), parts numbered by decreasing size.
 
     ``fx`` is the depth camera's focal length in pixels (default: the cloud's ``depth_intrinsics``); it sets the
@@ -94,7 +120,9 @@ def label_leaves(cloud: SpectralCloud, plant: np.ndarray, fx: float | None = Non
     """
     fx = depth_fx(cloud) if fx is None else fx
     if cloud.grid_index is None or cloud.grid_shape is None:
-        raise SegmentationError("the cloud has no grid_index/grid_shape: leaves need the organised depth grid")
+        raise SegmentationError(
+            "the cloud has no grid_index/grid_shape: leaves need the organised depth grid"
+        )
     h, w = cloud.grid_shape
     gi = cloud.grid_index
     depth_pts = depth_frame_points(cloud)
@@ -136,8 +164,14 @@ def label_leaves(cloud: SpectralCloud, plant: np.ndarray, fx: float | None = Non
     return labels
 
 
-def _reattach(labels: np.ndarray, plant: np.ndarray, grid: np.ndarray, gi: np.ndarray,
-              edges: tuple[np.ndarray, np.ndarray], rounds: int = 3) -> np.ndarray:
+def _reattach(
+    labels: np.ndarray,
+    plant: np.ndarray,
+    grid: np.ndarray,
+    gi: np.ndarray,
+    edges: tuple[np.ndarray, np.ndarray],
+    rounds: int = 3,
+) -> np.ndarray:
     """Give each plant pixel left without a leaf (a rim pixel next to a step loses its edges on
     both sides along a row or column, and a corner pixel can be cut off whole) the label of the
     nearest (3-D) labelled 4-neighbour that a jump-free edge joins it to; ``rounds`` times, so
@@ -156,8 +190,12 @@ def _reattach(labels: np.ndarray, plant: np.ndarray, grid: np.ndarray, gi: np.nd
         new = lab.copy()
         # (edge image, slice of this pixel, slice of its neighbour) for the four neighbours
         s, e, a = slice(None), slice(None, -1), slice(1, None)
-        for ok, me, nb in ((horiz, (s, e), (s, a)), (horiz, (s, a), (s, e)),
-                           (vert, (e, s), (a, s)), (vert, (a, s), (e, s))):
+        for ok, me, nb in (
+            (horiz, (s, e), (s, a)),
+            (horiz, (s, a), (s, e)),
+            (vert, (e, s), (a, s)),
+            (vert, (a, s), (e, s)),
+        ):
             d = np.linalg.norm(grid[me] - grid[nb], axis=-1)
             take = ok & free[me] & (lab[nb] >= 0) & (d < best[me])
             best[me] = np.where(take, d, best[me])

@@ -17,9 +17,16 @@ from typing import Callable
 import numpy as np
 
 
-def sample_corrected(sample: Callable[[np.ndarray, np.ndarray], np.ndarray], u: np.ndarray, v: np.ndarray,
-                     pixels: int, bands: int, smile: Callable, keystone: Callable,
-                     bad_mask: np.ndarray | None = None) -> np.ndarray:
+def sample_corrected(
+    sample: Callable[[np.ndarray, np.ndarray], np.ndarray],
+    u: np.ndarray,
+    v: np.ndarray,
+    pixels: int,
+    bands: int,
+    smile: Callable,
+    keystone: Callable,
+    bad_mask: np.ndarray | None = None,
+) -> np.ndarray:
     """Corrected spectra (N, bands) of points at fractional line ``u`` and pixel ``v``.
 
     ``sample(u, v)`` returns the recorded spectra (N, bands) at integer-valued ``v`` (e.g.
@@ -57,7 +64,11 @@ def sample_corrected(sample: Callable[[np.ndarray, np.ndarray], np.ndarray], u: 
     c = np.take_along_axis(stack, (i + 1)[:, None, :], 1)[:, 0]
     spatial = a * (1 - f) + c * f  # (N, B): recorded band b at the keystone-shifted pixel
     b_rec = np.clip(b + smile(v[:, None], b), 0, bands - 1)
-    k = np.minimum(np.floor(b_rec).astype(int), bands - 2) if bands > 1 else np.zeros_like(b_rec, int)
+    k = (
+        np.minimum(np.floor(b_rec).astype(int), bands - 2)
+        if bands > 1
+        else np.zeros_like(b_rec, int)
+    )
     g = (b_rec - k).astype(np.float32)
     lo = np.take_along_axis(spatial, k, 1)
     hi = np.take_along_axis(spatial, np.minimum(k + 1, bands - 1), 1)

@@ -54,7 +54,9 @@ class LeafTraits:
     leaf_id: int
     points: int
     area_cm2: float  # best estimate of the whole leaf (measured + the completed hidden part)
-    area_mesh_cm2: float  # the fitted surface's mesh through the points (no rim), processing.leaf_surface
+    area_mesh_cm2: (
+        float  # the fitted surface's mesh through the points (no rim), processing.leaf_surface
+    )
     inclination_deg: float
     normal: list[float]
     centroid_mm: list[float]
@@ -64,14 +66,20 @@ class LeafTraits:
     area_cm2_low: float = float("nan")
     area_cm2_high: float = float("nan")
     visible_fraction: float = float("nan")  # area_measured_cm2 / area_cm2
-    azimuth_deg: float = float("nan")  # of the normal's horizontal part, CCW from station +X, [0, 360)
+    azimuth_deg: float = float(
+        "nan"
+    )  # of the normal's horizontal part, CCW from station +X, [0, 360)
     length_mm: float = float("nan")  # along the fitted surface, major axis of the (completed) leaf
     width_mm: float = float("nan")  # along the fitted surface, minor axis
     quality: str = "ok"  # "ok", "partly_hidden", "at_image_edge", "small"
-    clean_points: int = -1  # leaf points without correction flags that mean_spectrum averages; -1: unknown
+    clean_points: int = (
+        -1
+    )  # leaf points without correction flags that mean_spectrum averages; -1: unknown
 
     def __post_init__(self) -> None:
-        if math.isnan(self.area_measured_cm2):  # not given: the area is all measured, nothing completed
+        if math.isnan(
+            self.area_measured_cm2
+        ):  # not given: the area is all measured, nothing completed
             self.area_measured_cm2 = self.area_cm2
             self.area_cm2_low = self.area_cm2
 
@@ -79,7 +87,9 @@ class LeafTraits:
         return asdict(self)
 
 
-def plane_fit(points: np.ndarray, weights: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+def plane_fit(
+    points: np.ndarray, weights: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """Weighted least-squares plane: (centroid, unit normal with z >= 0)."""
     w = np.ones(len(points)) if weights is None else np.asarray(weights, float)
     c = (points * w[:, None]).sum(0) / w.sum()
@@ -101,7 +111,7 @@ def smooth_leaf_depth(grid: np.ndarray, mask: np.ndarray, sigma_px: float) -> np
     z = np.where(mask, grid[..., 2], 0.0)
     m = mask.astype(float)
     r = int(np.ceil(3 * sigma_px))
-    dr, dc = np.mgrid[-r:r + 1, -r:r + 1].astype(float)
+    dr, dc = np.mgrid[-r : r + 1, -r : r + 1].astype(float)
     g = np.exp(-(dr**2 + dc**2) / (2 * sigma_px**2))
 
     def conv(img: np.ndarray, k: np.ndarray) -> np.ndarray:
@@ -111,7 +121,9 @@ def smooth_leaf_depth(grid: np.ndarray, mask: np.ndarray, sigma_px: float) -> np
     s0, sc, sr = conv(m, g), conv(m, g * dc), conv(m, g * dr)
     scc, srr, scr = conv(m, g * dc * dc), conv(m, g * dr * dr), conv(m, g * dc * dr)
     t0, tc, tr = conv(z, g), conv(z, g * dc), conv(z, g * dr)
-    a = np.stack([np.stack([s0, sc, sr], -1), np.stack([sc, scc, scr], -1), np.stack([sr, scr, srr], -1)], -2)
+    a = np.stack(
+        [np.stack([s0, sc, sr], -1), np.stack([sc, scc, scr], -1), np.stack([sr, scr, srr], -1)], -2
+    )
     b = np.stack([t0, tc, tr], -1)
     out = grid.copy()
     sel = mask & (np.abs(np.linalg.det(a)) > 1e-9 * np.maximum(s0, 1e-12) ** 3)
@@ -121,8 +133,13 @@ def smooth_leaf_depth(grid: np.ndarray, mask: np.ndarray, sigma_px: float) -> np
     return out
 
 
-def pixel_surface_areas(grid: np.ndarray, mask: np.ndarray, fx: float, max_stretch: float = DEFAULT_MAX_STRETCH,
-                        fill_holes_px: int = 4) -> tuple[np.ndarray, float, int]:
+def pixel_surface_areas(
+    grid: np.ndarray,
+    mask: np.ndarray,
+    fx: float,
+    max_stretch: float = DEFAULT_MAX_STRETCH,
+    fill_holes_px: int = 4,
+) -> tuple[np.ndarray, float, int]:
     """Surface area (mm2) each masked pixel stands for, the raw mesh area (mm2) and the number
     of hole pixels filled (holes of at most ``fill_holes_px`` pixels: ToF dropouts inside a leaf,
     counted at the leaf's median per-pixel area)."""
@@ -137,7 +154,9 @@ def pixel_surface_areas(grid: np.ndarray, mask: np.ndarray, fx: float, max_stret
         np.add.at(count, tris[:, k], 1.0)
     per = np.where(count > 0, total / np.maximum(count, 1), np.nan).reshape(h, w)
     median = float(np.nanmedian(per[mask])) if np.any(np.isfinite(per[mask])) else float("nan")
-    per = np.where(mask & ~np.isfinite(per), median, per)  # isolated pixels: the leaf's typical area
+    per = np.where(
+        mask & ~np.isfinite(per), median, per
+    )  # isolated pixels: the leaf's typical area
     filled = 0
     if fill_holes_px > 0:
         holes = ndimage.binary_fill_holes(mask) & ~mask
@@ -163,8 +182,15 @@ def normalised_pixel_areas(rays: np.ndarray) -> np.ndarray:
     return np.abs(dx_c * dy_r - dy_c * dx_r)
 
 
-def fitted_pixel_areas(leaf_grid: np.ndarray, mask: np.ndarray, normals: np.ndarray, fx: float, fy: float,
-                       max_incidence_deg: float = 85.0, pixel_area: np.ndarray | None = None) -> np.ndarray:
+def fitted_pixel_areas(
+    leaf_grid: np.ndarray,
+    mask: np.ndarray,
+    normals: np.ndarray,
+    fx: float,
+    fy: float,
+    max_incidence_deg: float = 85.0,
+    pixel_area: np.ndarray | None = None,
+) -> np.ndarray:
     """Surface area (mm2) of each masked pixel's footprint on the leaf: a pixel of the pinhole
     lattice spans ``1 / (fx fy)`` of the normalised image plane, and a surface point ``p = z q``
     (``q = (x/z, y/z, 1)``) with unit normal ``n`` takes ``z^2 / (fx fy |n . q|)`` of surface per
@@ -183,10 +209,17 @@ def fitted_pixel_areas(leaf_grid: np.ndarray, mask: np.ndarray, normals: np.ndar
     return np.where(mask & np.isfinite(per), per, 0.0)
 
 
-def leaf_traits(cloud: SpectralCloud, labels: np.ndarray, fx: float | None = None,
-                max_stretch: float = DEFAULT_MAX_STRETCH, ndvi_offset: float = 0.0,
-                fill_holes_px: int = 4, smooth_sigma_px: float = 1.0, small_points: int = 30,
-                plant: np.ndarray | None = None) -> list[LeafTraits]:
+def leaf_traits(
+    cloud: SpectralCloud,
+    labels: np.ndarray,
+    fx: float | None = None,
+    max_stretch: float = DEFAULT_MAX_STRETCH,
+    ndvi_offset: float = 0.0,
+    fill_holes_px: int = 4,
+    smooth_sigma_px: float = 1.0,
+    small_points: int = 30,
+    plant: np.ndarray | None = None,
+) -> list[LeafTraits]:
     """Traits of every leaf (label >= 0) of ``cloud``; the leaf's depth is first denoised by
     :func:`smooth_leaf_depth` (``smooth_sigma_px = 0`` to measure the raw points). The measured
     area is :func:`fitted_pixel_areas` over the leaf's pixels (small holes filled at the leaf's
@@ -194,13 +227,19 @@ def leaf_traits(cloud: SpectralCloud, labels: np.ndarray, fx: float | None = Non
     ``plant``: the plant mask; a leaf's mean spectrum and NDVI use only its points on it (its
     rim points off the mask carry background spectra)."""
     if cloud.grid_index is None or cloud.grid_shape is None:
-        raise ValueError("the cloud has no grid_index/grid_shape: leaf area needs the organised depth grid")
+        raise ValueError(
+            "the cloud has no grid_index/grid_shape: leaf area needs the organised depth grid"
+        )
     fx = depth_fx(cloud) if fx is None else fx
     fy = float(cloud.depth_intrinsics.fy) if cloud.depth_intrinsics is not None else fx
     intr = cloud.depth_intrinsics
-    pixel_area = (normalised_pixel_areas(intr.pixel_rays())
-                  if intr is not None and intr.has_distortion and (intr.height, intr.width) == tuple(cloud.grid_shape)
-                  else None)
+    pixel_area = (
+        normalised_pixel_areas(intr.pixel_rays())
+        if intr is not None
+        and intr.has_distortion
+        and (intr.height, intr.width) == tuple(cloud.grid_shape)
+        else None
+    )
     depth_pts = depth_frame_points(cloud)
     grid = organise(depth_pts, cloud.grid_index, cloud.grid_shape)
     vi = ndvi(cloud.spectra, cloud.wavelengths_nm, offset=ndvi_offset)
@@ -212,7 +251,9 @@ def leaf_traits(cloud: SpectralCloud, labels: np.ndarray, fx: float | None = Non
         gi = cloud.grid_index[sel]
         mask = np.zeros(cloud.grid_shape, bool)
         mask[gi[:, 0], gi[:, 1]] = True
-        leaf_grid = smooth_leaf_depth(np.where(mask[..., None], grid, np.nan), mask, smooth_sigma_px)
+        leaf_grid = smooth_leaf_depth(
+            np.where(mask[..., None], grid, np.nan), mask, smooth_sigma_px
+        )
         _, mesh_grid_mm2, _ = pixel_surface_areas(leaf_grid, mask, fx, max_stretch, 0)
         own = leaf_grid[gi[:, 0], gi[:, 1]]
         try:
@@ -231,15 +272,24 @@ def leaf_traits(cloud: SpectralCloud, labels: np.ndarray, fx: float | None = Non
         scale = leaf_grid[gi[:, 0], gi[:, 1], 2] / depth_pts[sel, 2]
         pts = _to_cloud_frame(cloud, depth_pts[sel] * scale[:, None])
         centroid, normal = plane_fit(pts, np.maximum(weights, 1e-9))
-        incl = float(np.degrees(np.arccos(np.clip(abs(normal[2]), 0.0, 1.0)))) if vertical else float("nan")
-        azimuth = (float(np.degrees(np.arctan2(normal[1], normal[0])) % 360.0)
-                   if vertical and np.hypot(normal[0], normal[1]) > 1e-6 else float("nan"))
+        incl = (
+            float(np.degrees(np.arccos(np.clip(abs(normal[2]), 0.0, 1.0))))
+            if vertical
+            else float("nan")
+        )
+        azimuth = (
+            float(np.degrees(np.arctan2(normal[1], normal[0])) % 360.0)
+            if vertical and np.hypot(normal[0], normal[1]) > 1e-6
+            else float("nan")
+        )
         classes = classify_boundary(grid, mask, fx)
         spacing = float(np.median(own[:, 2])) / fx
         if surface is not None:
             free = leaf_grid[classes.free]
             hidden_by = leaf_grid[classes.occluded | classes.image_edge]
-            done = complete_leaf(surface, own, free, hidden_by, measured, classes.occluded_share, spacing)
+            done = complete_leaf(
+                surface, own, free, hidden_by, measured, classes.occluded_share, spacing
+            )
             s_lo, s_hi, t_lo, t_hi = done.extent_st_mm
             length = surface.arc_length(0, s_lo, s_hi) + spacing
             width = surface.arc_length(1, t_lo, t_hi) + spacing
@@ -259,19 +309,39 @@ def leaf_traits(cloud: SpectralCloud, labels: np.ndarray, fx: float | None = Non
             quality = "ok"
         # the leaf's spectrum: its points on the plant mask (not the rim rejoined by depth) without
         # correction flags (processing.leaf_spectra), as every picture and table shows it
-        spec = leaf_spectrum(cloud, sel & plant if plant is not None and (sel & plant).any() else sel, clean)
-        out.append(LeafTraits(int(leaf), int(sel.sum()), done.estimate_mm2 / 100.0, mesh_mm2 / 100.0, incl,
-                              normal.tolist(), centroid.tolist(), float(vi[spec.points].mean()),
-                              spec.mean.tolist(), clean_points=spec.clean_points,
-                              area_measured_cm2=measured / 100.0, area_cm2_low=done.low_mm2 / 100.0,
-                              area_cm2_high=done.high_mm2 / 100.0, visible_fraction=float(visible),
-                              azimuth_deg=azimuth, length_mm=float(length), width_mm=float(width), quality=quality))
+        spec = leaf_spectrum(
+            cloud, sel & plant if plant is not None and (sel & plant).any() else sel, clean
+        )
+        out.append(
+            LeafTraits(
+                int(leaf),
+                int(sel.sum()),
+                done.estimate_mm2 / 100.0,
+                mesh_mm2 / 100.0,
+                incl,
+                normal.tolist(),
+                centroid.tolist(),
+                float(vi[spec.points].mean()),
+                spec.mean.tolist(),
+                clean_points=spec.clean_points,
+                area_measured_cm2=measured / 100.0,
+                area_cm2_low=done.low_mm2 / 100.0,
+                area_cm2_high=done.high_mm2 / 100.0,
+                visible_fraction=float(visible),
+                azimuth_deg=azimuth,
+                length_mm=float(length),
+                width_mm=float(width),
+                quality=quality,
+            )
+        )
     return out
 
 
 def complete_leaf_none(measured_mm2: float) -> Completion:
     """No surface could be fitted (too few points): the measured area, bounds unknown above."""
-    return Completion(measured_mm2, measured_mm2, measured_mm2, float("nan"), False, (0.0, 0.0, 0.0, 0.0))
+    return Completion(
+        measured_mm2, measured_mm2, measured_mm2, float("nan"), False, (0.0, 0.0, 0.0, 0.0)
+    )
 
 
 def _filled_holes(mask: np.ndarray, per: np.ndarray, fill_holes_px: int) -> float:

@@ -18,10 +18,14 @@ from drivers.geometry import PinholeIntrinsics
 
 def _maps(intr: PinholeIntrinsics) -> tuple[np.ndarray, np.ndarray]:
     k = intr.matrix()
-    return cv2.initUndistortRectifyMap(k, intr.dist_coeffs(), None, k, (intr.width, intr.height), cv2.CV_32FC1)
+    return cv2.initUndistortRectifyMap(
+        k, intr.dist_coeffs(), None, k, (intr.width, intr.height), cv2.CV_32FC1
+    )
 
 
-def undistort_image(image: np.ndarray, intr: PinholeIntrinsics, nearest: bool = False) -> np.ndarray:
+def undistort_image(
+    image: np.ndarray, intr: PinholeIntrinsics, nearest: bool = False
+) -> np.ndarray:
     """``image`` (H, W) or (H, W, C), taken through ``intr``'s lens, as the pinhole camera
     ``intr.undistorted()`` sees it; outside the distorted image: 0 (NaN for float images)."""
     img = np.asarray(image)
@@ -40,9 +44,15 @@ def undistort_image(image: np.ndarray, intr: PinholeIntrinsics, nearest: bool = 
     else:  # a spectral cube: remap takes at most 4 channels at a time
         out = np.empty_like(work)
         for b in range(0, work.shape[2], 4):
-            part = cv2.remap(np.ascontiguousarray(work[..., b:b + 4]), mx, my, interp,
-                             borderMode=cv2.BORDER_CONSTANT, borderValue=border)
-            out[..., b:b + 4] = part.reshape(out.shape[:2] + (-1,))
+            part = cv2.remap(
+                np.ascontiguousarray(work[..., b : b + 4]),
+                mx,
+                my,
+                interp,
+                borderMode=cv2.BORDER_CONSTANT,
+                borderValue=border,
+            )
+            out[..., b : b + 4] = part.reshape(out.shape[:2] + (-1,))
     if out.dtype != img.dtype:
         out = np.clip(np.rint(out), 0, np.iinfo(img.dtype).max).astype(img.dtype)
     return out

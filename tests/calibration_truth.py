@@ -11,7 +11,11 @@ from drivers.sim.truth import station_truth
 
 def true_camera(cfg) -> tuple[Pose, float, float]:
     truth = station_truth(cfg)
-    return truth.line_camera_pose, truth.line_camera_optics.focal_length_px, truth.line_camera_optics.principal_point_px
+    return (
+        truth.line_camera_pose,
+        truth.line_camera_optics.focal_length_px,
+        truth.line_camera_optics.principal_point_px,
+    )
 
 
 def true_depth_pose(cfg) -> Pose:
@@ -30,7 +34,9 @@ def cube_uv(cfg, points_platform: np.ndarray, line_positions_mm: np.ndarray) -> 
     r2 = R[:, 1]
     p_star = (points_platform - C) @ r2 / r2[1]
     x = (points_platform - p_star[:, None] * np.array([0.0, 1.0, 0.0]) - C) @ R
-    v = station_truth(cfg).line_camera_optics.v_of(x[:, 0] / x[:, 2])  # through the lens's distortion
+    v = station_truth(cfg).line_camera_optics.v_of(
+        x[:, 0] / x[:, 2]
+    )  # through the lens's distortion
     u = np.interp(p_star, line_positions_mm, np.arange(len(line_positions_mm)))
     return np.column_stack([u, v])
 

@@ -95,8 +95,7 @@ SLOW: dict[str, str] = {
     "test_config.py::test_config_check_reports_each_missing_stage_file": "the CLI in subprocesses (~26 s loaded)",
     "test_config.py::test_config_check_command": "the CLI in subprocesses (~24 s loaded)",
     "test_sim_plants.py::test_generated_leaves_never_pass_through_each_other": "generates many plants (~24 s loaded)",
-    "test_products_tools.py::test_582_band_ply_reads_in_open3d_legacy_and_tensor_and_plyfile":
-        "20,000 points x 582 bands through Open3D in a subprocess (~18 s loaded)",
+    "test_products_tools.py::test_582_band_ply_reads_in_open3d_legacy_and_tensor_and_plyfile": "20,000 points x 582 bands through Open3D in a subprocess (~18 s loaded)",
     "test_mcap_conformance.py::test_salvage_reader_reads_every_record_exactly": "all 416 conformance inputs",
     "test_mcap_conformance.py::test_inspect_and_replay_read_every_input_exactly": "all 416 conformance inputs",
     "test_mcap_conformance.py::test_recover_copies_every_input_exactly": "all 416 conformance inputs",
@@ -148,7 +147,13 @@ def browser():
 
     opts = webdriver.ChromeOptions()
     opts.binary_location = "/usr/bin/chromium"
-    for a in ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage", "--window-size=1280,900"):
+    for a in (
+        "--headless=new",
+        "--no-sandbox",
+        "--disable-gpu",
+        "--disable-dev-shm-usage",
+        "--window-size=1280,900",
+    ):
         opts.add_argument(a)
     drv = webdriver.Chrome(service=Service("/usr/bin/chromedriver"), options=opts)
     drv.set_page_load_timeout(30)

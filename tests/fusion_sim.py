@@ -30,7 +30,9 @@ CONFIGS = Path(__file__).resolve().parent / "configs"
 class SimCapture:
     inputs: CaptureInputs
     world: SimWorld
-    clean_depth: dict  # world.depth_render(...) at the depth stage position (noise-free, truth masks)
+    clean_depth: (
+        dict  # world.depth_render(...) at the depth stage position (noise-free, truth masks)
+    )
     expected_dn: np.ndarray  # (lines, pixels, bands) noise-free DN above dark
     dark_dn: float
     true_positions_mm: np.ndarray
@@ -38,8 +40,13 @@ class SimCapture:
     visible_fraction: dict[int, float] | None = None  # filled by leaf_visible_fraction
 
 
-def build_capture(config, position_noise_mm: float = 0.0, depth_frames: int | None = None,
-                  seed: int = 1, plant_id: str | None = None) -> SimCapture:
+def build_capture(
+    config,
+    position_noise_mm: float = 0.0,
+    depth_frames: int | None = None,
+    seed: int = 1,
+    plant_id: str | None = None,
+) -> SimCapture:
     """``config``: a StationConfig, or a path (relative ones are in tests/configs). ``plant_id``:
     that generated plant in front of the station (``simulation.plants`` is set to ``per_id``)."""
     if isinstance(config, (str, Path)):
@@ -48,7 +55,9 @@ def build_capture(config, position_noise_mm: float = 0.0, depth_frames: int | No
     else:
         cfg = config
     if plant_id is not None:
-        cfg = cfg.model_copy(update={"simulation": cfg.simulation.model_copy(update={"plants": "per_id"})})
+        cfg = cfg.model_copy(
+            update={"simulation": cfg.simulation.model_copy(update={"plants": "per_id"})}
+        )
     world = SimWorld.from_config(cfg)
     if plant_id is not None:
         world.present_plant(plant_id)
@@ -67,7 +76,9 @@ def build_capture(config, position_noise_mm: float = 0.0, depth_frames: int | No
     valid = np.isfinite(frames)
     total = np.where(valid, frames, 0.0).sum(0)
     count = valid.sum(0)
-    depth = np.where(count >= max(1, n // 2), total / np.maximum(count, 1), np.nan).astype(np.float32)
+    depth = np.where(count >= max(1, n // 2), total / np.maximum(count, 1), np.nan).astype(
+        np.float32
+    )
     depth_position = stage.position(t)
     clean = world.depth_render(sensor.pose, sensor.intrinsics, t)
 
@@ -82,18 +93,38 @@ def build_capture(config, position_noise_mm: float = 0.0, depth_frames: int | No
     for tm in t_mid:
         e, p = cam.render_line(float(tm))
         expected.append(e.astype(np.float32))
-        noisy.append(sensor_dn(e, cam._noise, cam.cfg.dark_dn, cam.cfg.read_noise_dn, cam.max_dn)[0])
+        noisy.append(
+            sensor_dn(e, cam._noise, cam.cfg.dark_dn, cam.cfg.read_noise_dn, cam.max_dn)[0]
+        )
         positions.append(p)
     positions = np.asarray(positions)
-    recorded = positions + (rng.normal(0.0, position_noise_mm, len(positions)) if position_noise_mm else 0.0)
+    recorded = positions + (
+        rng.normal(0.0, position_noise_mm, len(positions)) if position_noise_mm else 0.0
+    )
     frame = DepthFrame(depth, sensor.intrinsics, int(t * 1e9), 1, frames_averaged=n)
     inputs = CaptureInputs(
-        capture_id=f"sim-{cfg.station_id}", station=cfg, calibration=StationCalibration(truth_calibration(cfg).to_dict()),
-        family="pushbroom", plant_id=plant_id or "sim-plant", depth=frame, depth_stage_position_mm=depth_position,
-        cube=np.stack(noisy), wavelengths_nm=cam.wavelengths_nm, line_positions_mm=recorded,
-        line_timestamps_ns=(t_mid * 1e9).astype(np.int64), line_indices=np.arange(len(t_mid)))
-    return SimCapture(inputs, world, clean, np.stack(expected), float(cam.cfg.dark_dn), positions,
-                      world.scene.leaf_truth())
+        capture_id=f"sim-{cfg.station_id}",
+        station=cfg,
+        calibration=StationCalibration(truth_calibration(cfg).to_dict()),
+        family="pushbroom",
+        plant_id=plant_id or "sim-plant",
+        depth=frame,
+        depth_stage_position_mm=depth_position,
+        cube=np.stack(noisy),
+        wavelengths_nm=cam.wavelengths_nm,
+        line_positions_mm=recorded,
+        line_timestamps_ns=(t_mid * 1e9).astype(np.int64),
+        line_indices=np.arange(len(t_mid)),
+    )
+    return SimCapture(
+        inputs,
+        world,
+        clean,
+        np.stack(expected),
+        float(cam.cfg.dark_dn),
+        positions,
+        world.scene.leaf_truth(),
+    )
 
 
 @lru_cache(maxsize=4)
@@ -113,14 +144,18 @@ def true_depth_points(cap: SimCapture, grid_index: np.ndarray) -> np.ndarray:
 def true_uv(cap: SimCapture, grid_index: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(u, v, p*) at which the camera really imaged each pixel's true surface point."""
     cal = truth_calibration(cap.inputs.station)
-    p_star, v, _ = cal.project(true_depth_points(cap, grid_index), cap.inputs.depth_stage_position_mm)
+    p_star, v, _ = cal.project(
+        true_depth_points(cap, grid_index), cap.inputs.depth_stage_position_mm
+    )
     return cal.u_from_positions(p_star, cap.true_positions_mm), v, p_star
 
 
 def true_station_points(cap: SimCapture, grid_index: np.ndarray) -> np.ndarray:
     """True surface points in the station frame with the stage at the depth position."""
     r, c = grid_index.T
-    return cap.clean_depth["point_platform"][r, c] - np.array([0.0, cap.inputs.depth_stage_position_mm, 0.0])
+    return cap.clean_depth["point_platform"][r, c] - np.array(
+        [0.0, cap.inputs.depth_stage_position_mm, 0.0]
+    )
 
 
 def truly_visible(cap: SimCapture, grid_index: np.ndarray) -> np.ndarray:
@@ -142,7 +177,9 @@ def expected_spectra(cap: SimCapture, grid_index: np.ndarray) -> tuple[np.ndarra
 
     u, v, _ = true_uv(cap, grid_index)
     lines, pixels, _ = cap.expected_dn.shape
-    ok = np.isfinite(u) & np.isfinite(v) & (v >= 0) & (v <= pixels - 1) & (u >= 0) & (u <= lines - 1)
+    ok = (
+        np.isfinite(u) & np.isfinite(v) & (v >= 0) & (v <= pixels - 1) & (u >= 0) & (u <= lines - 1)
+    )
     out = np.full((len(u), cap.expected_dn.shape[2]), np.nan, np.float32)
     out[ok] = sample_cube(cap.expected_dn, u[ok], v[ok]) + cap.dark_dn
     return out, ok
@@ -166,7 +203,9 @@ def leaf_visible_fraction(cap: SimCapture) -> dict[int, float]:
             alone.add(leaf)
             world.set_scene(alone)
             ids = world.depth_render(truth.depth_pose, truth.depth_intrinsics, t)["leaf_id"]
-            out[leaf.leaf_id] = float((seen == leaf.leaf_id).sum() / max(1, (ids == leaf.leaf_id).sum()))
+            out[leaf.leaf_id] = float(
+                (seen == leaf.leaf_id).sum() / max(1, (ids == leaf.leaf_id).sum())
+            )
     finally:
         world.set_scene(full)
     cap.visible_fraction = out

@@ -11,9 +11,15 @@ from drivers.geometry import Pose
 from drivers.sim.plants import blade_mesh
 
 
-def blade(length: float = 80.0, width: float = 45.0, cupping: float = 0.0, arch: float = 0.0,
-          inclination_deg: float = 0.0, azimuth_deg: float = 0.0, centre=(0.0, 0.0, 700.0)
-          ) -> tuple[np.ndarray, np.ndarray]:
+def blade(
+    length: float = 80.0,
+    width: float = 45.0,
+    cupping: float = 0.0,
+    arch: float = 0.0,
+    inclination_deg: float = 0.0,
+    azimuth_deg: float = 0.0,
+    centre=(0.0, 0.0, 700.0),
+) -> tuple[np.ndarray, np.ndarray]:
     """A blade in the depth camera's frame (camera at the origin looking along +Z, so the
     blade's face turns to -Z): midrib centred on ``centre``, tilted by ``inclination_deg``."""
     v, t = blade_mesh(length, width, cupping, arch, n_s=120, n_w=72)
@@ -23,11 +29,19 @@ def blade(length: float = 80.0, width: float = 45.0, cupping: float = 0.0, arch:
 
 
 def mesh_area(v: np.ndarray, t: np.ndarray) -> float:
-    return float(0.5 * np.linalg.norm(np.cross(v[t[:, 1]] - v[t[:, 0]], v[t[:, 2]] - v[t[:, 0]]), axis=1).sum())
+    return float(
+        0.5
+        * np.linalg.norm(np.cross(v[t[:, 1]] - v[t[:, 0]], v[t[:, 2]] - v[t[:, 0]]), axis=1).sum()
+    )
 
 
-def render(meshes: list[tuple[np.ndarray, np.ndarray]], fx: float = 274.0, size: int = 160,
-           noise_mm: float = 0.0, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+def render(
+    meshes: list[tuple[np.ndarray, np.ndarray]],
+    fx: float = 274.0,
+    size: int = 160,
+    noise_mm: float = 0.0,
+    seed: int = 0,
+) -> tuple[np.ndarray, np.ndarray]:
     """(points (H, W, 3) NaN where no hit, object id per pixel (-1: none)) for ``meshes`` seen by
     a ``size`` x ``size`` camera of focal length ``fx`` px; noise along the rays."""
     import open3d as o3d

@@ -16,8 +16,12 @@ from plantfuse_station.operation.daemon import Daemon
 
 
 class DaemonThread:
-    def __init__(self, cfg, out: Path, observers: list, *, virtual: bool = True, socket: Path | None = None) -> None:
-        self.daemon = Daemon(cfg, None, out_dir=out, socket=socket or (out / "ctl.sock"), observers=observers)
+    def __init__(
+        self, cfg, out: Path, observers: list, *, virtual: bool = True, socket: Path | None = None
+    ) -> None:
+        self.daemon = Daemon(
+            cfg, None, out_dir=out, socket=socket or (out / "ctl.sock"), observers=observers
+        )
         self.virtual = virtual
         self.loop: asyncio.AbstractEventLoop | None = None
         self.code: int | None = None
@@ -49,9 +53,13 @@ class DaemonThread:
             raise self.error
         return self
 
-    def capture(self, plant: str, wait: bool = True, timeout: float = 120.0) -> dict[str, Any] | None:
+    def capture(
+        self, plant: str, wait: bool = True, timeout: float = 120.0
+    ) -> dict[str, Any] | None:
         assert self.loop is not None
-        fut = asyncio.run_coroutine_threadsafe(self.daemon._dispatch({"cmd": "capture", "plant_id": plant}), self.loop)
+        fut = asyncio.run_coroutine_threadsafe(
+            self.daemon._dispatch({"cmd": "capture", "plant_id": plant}), self.loop
+        )
         return fut.result(timeout) if wait else None
 
     def stop(self) -> None:
@@ -63,7 +71,9 @@ class DaemonThread:
         self.stop()
 
 
-def add_traits(products_dir: Path, plant_id: str, capture_id: str, scale: float, quantity: str = "reflectance") -> None:
+def add_traits(
+    products_dir: Path, plant_id: str, capture_id: str, scale: float, quantity: str = "reflectance"
+) -> None:
     """Give a real capture's products folder a traits.json as the traits stage writes it
     (processing/trait_products's layout), with leaf spectra of a green leaf."""
     from processing.trait_products import write_leaf_traits
@@ -73,12 +83,33 @@ def add_traits(products_dir: Path, plant_id: str, capture_id: str, scale: float,
     red_edge = 1 / (1 + np.exp(-(wl - 715) / 12))
     leaves = []
     for k in range(3):
-        spec = 0.05 + (0.45 + 0.02 * k) * scale * red_edge + 0.05 * np.exp(-((wl - 550) / 30) ** 2)
-        leaves.append(LeafTraits(k + 1, 400 + 10 * k, 10.0 * scale + k, 10.5 * scale + k, 30.0 + 5 * k + scale,
-                                 [0.0, 0.0, 1.0], [0.0, 0.0, 0.0], 0.7, spec.tolist()))
+        spec = (
+            0.05 + (0.45 + 0.02 * k) * scale * red_edge + 0.05 * np.exp(-(((wl - 550) / 30) ** 2))
+        )
+        leaves.append(
+            LeafTraits(
+                k + 1,
+                400 + 10 * k,
+                10.0 * scale + k,
+                10.5 * scale + k,
+                30.0 + 5 * k + scale,
+                [0.0, 0.0, 1.0],
+                [0.0, 0.0, 0.0],
+                0.7,
+                spec.tolist(),
+            )
+        )
     products_dir.mkdir(parents=True, exist_ok=True)
-    write_leaf_traits(products_dir, "traits", leaves, wl, capture_id=capture_id, plant_id=plant_id, view=0,
-                      quantity=quantity)
+    write_leaf_traits(
+        products_dir,
+        "traits",
+        leaves,
+        wl,
+        capture_id=capture_id,
+        plant_id=plant_id,
+        view=0,
+        quantity=quantity,
+    )
     pj = products_dir / "products.json"
     doc = json.loads(pj.read_text()) if pj.exists() else {}
     doc.setdefault("files", {})["traits_json"] = str(products_dir / "traits.json")

@@ -27,20 +27,27 @@ def summary(inputs: CaptureInputs, products: Products) -> None:
         raise ValueError("capture has no hyperspectral lines")
     mean = np.zeros(inputs.cube.shape[2])
     for start in range(0, len(inputs.cube), 16):  # streamed, as a real stage must
-        mean += np.asarray(inputs.cube[start:start + 16], float).sum(axis=(0, 1))
+        mean += np.asarray(inputs.cube[start : start + 16], float).sum(axis=(0, 1))
     mean /= inputs.cube.shape[0] * inputs.cube.shape[1]
     valid = float(np.isfinite(inputs.depth.depth_mm).mean()) if inputs.depth is not None else 0.0
     np.save(products.path("band_mean.npy"), mean.astype(np.float32))
     products.add_file("band_mean", products.path("band_mean.npy"))
-    products.path("summary.json").write_text(json.dumps({"lines": len(inputs.cube), "band_mean": mean.tolist()},
-                                                        sort_keys=True) + "\n")
+    products.path("summary.json").write_text(
+        json.dumps({"lines": len(inputs.cube), "band_mean": mean.tolist()}, sort_keys=True) + "\n"
+    )
     products.add_file("summary", products.path("summary.json"))
-    products.metrics["traits"] = {"lines": int(len(inputs.cube)), "band_mean_dn": np.float32(mean.mean()),
-                                  "depth_valid_fraction": valid,
-                                  "focal_length_px": None if inputs.calibration is None
-                                  else inputs.calibration.pushbroom("test").focal_length_px,
-                                  "bands": [{"nm": float(w), "mean_dn": float(m)}
-                                            for w, m in zip(inputs.wavelengths_nm[:2], mean[:2])]}
+    products.metrics["traits"] = {
+        "lines": int(len(inputs.cube)),
+        "band_mean_dn": np.float32(mean.mean()),
+        "depth_valid_fraction": valid,
+        "focal_length_px": None
+        if inputs.calibration is None
+        else inputs.calibration.pushbroom("test").focal_length_px,
+        "bands": [
+            {"nm": float(w), "mean_dn": float(m)}
+            for w, m in zip(inputs.wavelengths_nm[:2], mean[:2])
+        ],
+    }
 
 
 @register_stage("reprocess_warn")

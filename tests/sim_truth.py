@@ -20,10 +20,21 @@ def truth_calibration(cfg) -> PushbroomCalibration:
     d2c = cam.inverse().compose(depth)
     m = cam.rotation.T @ np.array([0.0, -1.0, 0.0])
     step = cfg.capture.scan_speed_mm_s / lc.frame_rate_hz
-    return PushbroomCalibration(cfg.station_id, optics.focal_length_px, optics.principal_point_px, step, d2c, m,
-                                lc.pixels, camera_pose_station=cam, depth_pose_station=depth,
-                                depth_intrinsics=truth.depth_intrinsics, model="truth",
-                                source="sim truth", across_track_distortion=(optics.k1, optics.k2))
+    return PushbroomCalibration(
+        cfg.station_id,
+        optics.focal_length_px,
+        optics.principal_point_px,
+        step,
+        d2c,
+        m,
+        lc.pixels,
+        camera_pose_station=cam,
+        depth_pose_station=depth,
+        depth_intrinsics=truth.depth_intrinsics,
+        model="truth",
+        source="sim truth",
+        across_track_distortion=(optics.k1, optics.k2),
+    )
 
 
 def with_scene(cfg, scene: str, **sim_updates):

@@ -17,27 +17,52 @@ ROOT = Path(__file__).resolve().parents[1]
 def test_agreement_is_bland_altman_and_r2_about_identity():
     true = np.array([10.0, 20.0, 30.0, 40.0])
     a = agreement(true + np.array([1.0, 1.0, 1.0, 1.0]), true)
-    assert a["bias"] == pytest.approx(1.0) and a["sd"] == pytest.approx(0.0) and a["rmse"] == pytest.approx(1.0)
+    assert (
+        a["bias"] == pytest.approx(1.0)
+        and a["sd"] == pytest.approx(0.0)
+        and a["rmse"] == pytest.approx(1.0)
+    )
     assert a["loa_low"] == a["loa_high"] == pytest.approx(1.0)
     assert a["r2"] == pytest.approx(1 - 4 / 500)  # a perfect correlation with a bias is not R2 1
     d = np.array([1.0, -1.0, 2.0, -2.0])
     b = agreement(true + d, true)
-    assert b["bias"] == pytest.approx(0.0) and b["loa_high"] == pytest.approx(1.96 * np.std(d, ddof=1))
+    assert b["bias"] == pytest.approx(0.0) and b["loa_high"] == pytest.approx(
+        1.96 * np.std(d, ddof=1)
+    )
     assert agreement(np.array([np.nan]), np.array([1.0]))["n"] == 0
 
 
 def _leaf(area, true, vis=1.0, incl=10.0, incl_true=9.0):
-    return {"leaf_id": 0, "area_true_cm2": true, "inclination_true_deg": incl_true, "visible_fraction": vis,
-            "area_cm2": area, "inclination_deg": None if area is None else incl}
+    return {
+        "leaf_id": 0,
+        "area_true_cm2": true,
+        "inclination_true_deg": incl_true,
+        "visible_fraction": vis,
+        "area_cm2": area,
+        "inclination_deg": None if area is None else incl,
+    }
 
 
 def test_family_figures_count_missed_leaves():
-    plants = [PlantScore("pushbroom", "a", [_leaf(10.0, 10.0), _leaf(None, 5.0, vis=0.9), _leaf(4.0, 5.0, vis=0.5)],
-                         20.0, 14.0, 3, 2),
-              PlantScore("pushbroom", "b", [_leaf(21.0, 20.0)], 20.0, 21.0, 1, 1)]
+    plants = [
+        PlantScore(
+            "pushbroom",
+            "a",
+            [_leaf(10.0, 10.0), _leaf(None, 5.0, vis=0.9), _leaf(4.0, 5.0, vis=0.5)],
+            20.0,
+            14.0,
+            3,
+            2,
+        ),
+        PlantScore("pushbroom", "b", [_leaf(21.0, 20.0)], 20.0, 21.0, 1, 1),
+    ]
     f = family_figures("pushbroom", plants)
-    assert f["pushbroom_leaves_found_fraction"] == pytest.approx(2 / 3)  # of the leaves >= 80 % visible
-    assert f["pushbroom_leaf_area_visible_error_pct"] == pytest.approx(2.5)  # (0 + 5) / 2, whole-visible
+    assert f["pushbroom_leaves_found_fraction"] == pytest.approx(
+        2 / 3
+    )  # of the leaves >= 80 % visible
+    assert f["pushbroom_leaf_area_visible_error_pct"] == pytest.approx(
+        2.5
+    )  # (0 + 5) / 2, whole-visible
     assert f["pushbroom_leaf_area_error_pct"] == pytest.approx((0 + 100 + 20 + 5) / 4)
     assert f["pushbroom_leaf_count_correct_fraction"] == 0.5
     assert f["pushbroom_plant_area_error_pct_p95"] == pytest.approx(np.percentile([30.0, 5.0], 95))
@@ -66,9 +91,16 @@ def test_smoke_form_end_to_end(tmp_path):
     from benchmarks.bench_traits import run
 
     figs = {f.name: f.value for f in run(quick=True, results_dir=tmp_path, families=("pushbroom",))}
-    for key in ("pushbroom_leaf_area_visible_error_pct", "pushbroom_plant_area_error_pct_p95",
-                "pushbroom_leaves_found_fraction", "leaf_area_r2", "leaf_inclination_error_deg",
-                "pushbroom_leaf_area_bias_cm2", "pushbroom_leaf_area_loa_low_cm2", "pushbroom_leaf_area_loa_high_cm2"):
+    for key in (
+        "pushbroom_leaf_area_visible_error_pct",
+        "pushbroom_plant_area_error_pct_p95",
+        "pushbroom_leaves_found_fraction",
+        "leaf_area_r2",
+        "leaf_inclination_error_deg",
+        "pushbroom_leaf_area_bias_cm2",
+        "pushbroom_leaf_area_loa_low_cm2",
+        "pushbroom_leaf_area_loa_high_cm2",
+    ):
         assert key in figs and np.isfinite(figs[key]), key
     assert figs["pushbroom_plants"] == 2 and figs["pushbroom_leaves_true"] >= 2
     assert 0 <= figs["pushbroom_leaves_found_fraction"] <= 1

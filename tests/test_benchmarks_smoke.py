@@ -29,16 +29,31 @@ from benchmarks.figures import RESULTS, ROOT, ROWS
 # ~60 together, emulated 9, daemon 13, faults 20, registration_baseline 35, interrupts 40,
 # fusion 22, correction_pushbroom 26, calibration 48, registration 66 (4 methods; 2 since), web 74,
 # correction 154, reference_models > 140
-SLOW = {"endtoend", "correction", "realism", "registration", "registration_baseline", "lens", "calibration",
-        "interrupts", "web", "reference_models"}
+SLOW = {
+    "endtoend",
+    "correction",
+    "realism",
+    "registration",
+    "registration_baseline",
+    "lens",
+    "calibration",
+    "interrupts",
+    "web",
+    "reference_models",
+}
 # broken in the full form as well; strict, so the test fails once the benchmark is fixed and this is stale
-BROKEN = {"reprocess": "the correction stage finds no reference model for the benchmark's station "
-                       "(calibrations/reprocess-bench.reference.json), so every capture fails"}
+BROKEN = {
+    "reprocess": "the correction stage finds no reference model for the benchmark's station "
+    "(calibrations/reprocess-bench.reference.json), so every capture fails"
+}
 
 
 def _results_state() -> dict[str, tuple[int, int]]:
-    return {str(p.relative_to(RESULTS)): (p.stat().st_mtime_ns, p.stat().st_size)
-            for p in RESULTS.rglob("*") if p.is_file()}
+    return {
+        str(p.relative_to(RESULTS)): (p.stat().st_mtime_ns, p.stat().st_size)
+        for p in RESULTS.rglob("*")
+        if p.is_file()
+    }
 
 
 # smoke forms too heavy for CI's budget on this 2-core machine (minutes of CPU each, or minutes of
@@ -53,7 +68,8 @@ def test_every_benchmark_has_a_smoke_form(name: str) -> None:
     mod = importlib.import_module(f"benchmarks.bench_{name}")
     assert "smoke" in inspect.signature(mod.run).parameters, (
         f"benchmarks/bench_{name}.py: run() has no smoke form (a `smoke: bool = False` parameter "
-        "that shrinks the run to seconds)")
+        "that shrinks the run to seconds)"
+    )
 
 
 def _params() -> list:
@@ -61,8 +77,12 @@ def _params() -> list:
     for n in discover():
         marks = [pytest.mark.slow] if n in SLOW else []
         if n in HEAVY and not RUN_HEAVY:
-            marks.append(pytest.mark.skip(reason=f"the {n} smoke form is over CI's budget here; "
-                                                 "PLANTFUSE_BENCH_SMOKE=all runs it"))
+            marks.append(
+                pytest.mark.skip(
+                    reason=f"the {n} smoke form is over CI's budget here; "
+                    "PLANTFUSE_BENCH_SMOKE=all runs it"
+                )
+            )
         if n in BROKEN:
             marks.append(pytest.mark.xfail(strict=True, reason=BROKEN[n]))
         out.append(pytest.param(n, marks=marks))
@@ -74,24 +94,37 @@ def test_benchmark_smoke_form_runs(name: str, tmp_path: Path) -> None:
     mod = importlib.import_module(f"benchmarks.bench_{name}")
     assert "smoke" in inspect.signature(mod.run).parameters, (
         f"benchmarks/bench_{name}.py: run() has no smoke form (a `smoke: bool = False` parameter "
-        "that shrinks the run to seconds)")
+        "that shrinks the run to seconds)"
+    )
     before = _results_state()
     # a process of its own, as a user runs it: a benchmark's environment and imports stay its own
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    proc = subprocess.run([sys.executable, "-m", "benchmarks", name, "--smoke", "--out", str(tmp_path)], cwd=ROOT,
-                          env=env, capture_output=True, text=True, timeout=1800)
-    assert proc.returncode == 0, f"python -m benchmarks {name} --smoke failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}"
+    proc = subprocess.run(
+        [sys.executable, "-m", "benchmarks", name, "--smoke", "--out", str(tmp_path)],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=1800,
+    )
+    assert proc.returncode == 0, (
+        f"python -m benchmarks {name} --smoke failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}"
+    )
     assert _results_state() == before, "a smoke run wrote into benchmarks/results"
     figures = json.loads((tmp_path / f"{name}.json").read_text())
     record = json.loads((tmp_path / f"{name}.run.json").read_text())
     assert record["benchmark"] == name and record["smoke"] is True
     assert figures, f"{name}: no figures"
-    bad = {k: v for k, v in figures.items() if not isinstance(v, (int, float)) or not math.isfinite(v)}
+    bad = {
+        k: v for k, v in figures.items() if not isinstance(v, (int, float)) or not math.isfinite(v)
+    }
     assert not bad, f"{name}: figures that are not finite numbers: {bad}"
     omitted = set(getattr(mod, "SMOKE_OMITS", ()))
     wanted = {k for row in ROWS if row.bench == name for k in row.keys} - omitted
     missing = sorted(wanted - figures.keys())
-    assert not missing, f"{name}: README's figures table reads keys the run did not produce: {missing}"
+    assert not missing, (
+        f"{name}: README's figures table reads keys the run did not produce: {missing}"
+    )
 
 
 def test_smoke_refuses_to_write_over_the_results() -> None:
@@ -99,7 +132,9 @@ def test_smoke_refuses_to_write_over_the_results() -> None:
         main(["sim", "--smoke", "--out", str(RESULTS)])
 
 
-def test_a_benchmark_without_a_smoke_form_is_refused(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_a_benchmark_without_a_smoke_form_is_refused(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     mod = importlib.import_module("benchmarks.bench_sim")
     monkeypatch.setattr(mod, "run", lambda quick=False: [])
     with pytest.raises(SystemExit):

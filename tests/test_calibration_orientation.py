@@ -20,24 +20,37 @@ from test_calibration_sim import small_cfg
 NOMINAL_DEG = (179.6, 0.35, -0.5)  # the small station's line camera rotation
 
 
-@pytest.mark.parametrize("yaw_deg,frame_rate_hz", [
-    (0.9, 30.0), (-0.9, 90.0),  # ~17 s each on a quiet machine
-    pytest.param(2.0, 90.0, marks=pytest.mark.slow), pytest.param(-2.0, 30.0, marks=pytest.mark.slow)])
+@pytest.mark.parametrize(
+    "yaw_deg,frame_rate_hz",
+    [
+        (0.9, 30.0),
+        (-0.9, 90.0),  # ~17 s each on a quiet machine
+        pytest.param(2.0, 90.0, marks=pytest.mark.slow),
+        pytest.param(-2.0, 30.0, marks=pytest.mark.slow),
+    ],
+)
 def test_a_yawed_camera_calibrates_at_slow_and_fast_line_rates(yaw_deg, frame_rate_hz) -> None:
     rx, ry, rz = NOMINAL_DEG
-    cfg = small_cfg(**{"devices.line_camera.pose.rotation_deg": [rx, ry, rz + yaw_deg],
-                       "devices.line_camera.frame_rate_hz": frame_rate_hz,
-                       "devices.line_camera.integration_ms": min(12.0, 900.0 / frame_rate_hz)})
+    cfg = small_cfg(
+        **{
+            "devices.line_camera.pose.rotation_deg": [rx, ry, rz + yaw_deg],
+            "devices.line_camera.frame_rate_hz": frame_rate_hz,
+            "devices.line_camera.integration_ms": min(12.0, 900.0 / frame_rate_hz),
+        }
+    )
     cal = calibrate_inputs(simulate_gauge_capture(cfg), cfg).calibration
     pose, f, _ = truth.true_camera(cfg)
     assert abs(cal.focal_length_px / f - 1) < 3e-3
-    err_deg = np.degrees(Rotation.from_matrix(cal.camera_pose_station.rotation.T @ pose.rotation).magnitude())
+    err_deg = np.degrees(
+        Rotation.from_matrix(cal.camera_pose_station.rotation.T @ pose.rotation).magnitude()
+    )
     assert err_deg < 0.1, err_deg
     assert cal.rms_u_px < 0.3 and cal.rms_v_px < 0.3
 
 
-def _synthetic_lattice(yaw_deg: float, line_step_mm: float = 0.5, px_per_mm: float = 3.0,
-                       rows_forward: bool = True) -> tuple[cr.Lattice, np.ndarray, Gauge]:
+def _synthetic_lattice(
+    yaw_deg: float, line_step_mm: float = 0.5, px_per_mm: float = 3.0, rows_forward: bool = True
+) -> tuple[cr.Lattice, np.ndarray, Gauge]:
     """The gauge's corners as a pushbroom camera yawed by ``yaw_deg`` sees them: the row is the
     stage position at imaging (``y + tan(yaw) x``) over the line step, the column ``x`` in pixels;
     the lattice indexed as :func:`calibration.corners.link` would (g1 the row-like step)."""
@@ -47,7 +60,9 @@ def _synthetic_lattice(yaw_deg: float, line_step_mm: float = 0.5, px_per_mm: flo
     for k, plane in enumerate(("lower", "upper")):
         ij = g.lattice_ids(plane)
         xy = g.points_mm(ij, plane)[:, :2]
-        p = xy[:, 1] + t * xy[:, 0] + (0.0 if k == 0 else 4.0)  # the upper plane is imaged a little off
+        p = (
+            xy[:, 1] + t * xy[:, 0] + (0.0 if k == 0 else 4.0)
+        )  # the upper plane is imaged a little off
         rows.append((p if rows_forward else 400.0 - p) / line_step_mm)
         cols.append(xy[:, 0] * px_per_mm)
         ab.append(np.column_stack([ij[:, 1] if rows_forward else -ij[:, 1], ij[:, 0]]))
@@ -57,8 +72,15 @@ def _synthetic_lattice(yaw_deg: float, line_step_mm: float = 0.5, px_per_mm: flo
     rc = np.column_stack([np.concatenate(rows), np.concatenate(cols)])
     g1 = np.array([10.0 / line_step_mm, 0.0]) * (1 if rows_forward else -1)
     g2 = np.array([10.0 * t / line_step_mm, 10.0 * px_per_mm])
-    lat = cr.Lattice(rc, np.concatenate(ab), np.concatenate(comp), np.concatenate(pol),
-                     g1 * (1 if rows_forward else -1), g2, 10.0 * px_per_mm)
+    lat = cr.Lattice(
+        rc,
+        np.concatenate(ab),
+        np.concatenate(comp),
+        np.concatenate(pol),
+        g1 * (1 if rows_forward else -1),
+        g2,
+        10.0 * px_per_mm,
+    )
     positions = np.concatenate(rows) * line_step_mm
     return lat, (positions if rows_forward else 400.0 - positions), g
 

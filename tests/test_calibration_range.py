@@ -19,21 +19,45 @@ from plantfuse_station.acquisition.station import simulated_gauge_capture as sim
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def station(frame_rate_hz: float, height_change_mm: float = 0.0, focal_length_px: float | None = None):
+def station(
+    frame_rate_hz: float, height_change_mm: float = 0.0, focal_length_px: float | None = None
+):
     base = gauge_station(load_station(ROOT / "configs" / "pushbroom.sim.yaml"))
     lc = base.devices.line_camera
     x, y, z = lc.pose.position_mm
-    optics = lc.optics if focal_length_px is None else lc.optics.model_copy(update={"focal_length_px": focal_length_px})
-    lc = lc.model_copy(update={"bands": lc.bands.model_copy(update={"count": 4}), "frame_rate_hz": frame_rate_hz,
-                               "integration_ms": min(lc.integration_ms, 900.0 / frame_rate_hz), "optics": optics,
-                               "pose": lc.pose.model_copy(update={"position_mm": (x, y, z + height_change_mm)})})
+    optics = (
+        lc.optics
+        if focal_length_px is None
+        else lc.optics.model_copy(update={"focal_length_px": focal_length_px})
+    )
+    lc = lc.model_copy(
+        update={
+            "bands": lc.bands.model_copy(update={"count": 4}),
+            "frame_rate_hz": frame_rate_hz,
+            "integration_ms": min(lc.integration_ms, 900.0 / frame_rate_hz),
+            "optics": optics,
+            "pose": lc.pose.model_copy(update={"position_mm": (x, y, z + height_change_mm)}),
+        }
+    )
     return base.model_copy(update={"devices": base.devices.model_copy(update={"line_camera": lc})})
 
 
-@pytest.mark.parametrize("frame_rate_hz,height_change_mm,focal_length_px",
-                         [(24.0, 0.0, None), (30.0, 0.0, None), (45.0, 0.0, None), (60.0, 0.0, None),
-                          (90.0, 0.0, None), (60.0, -100.0, None), (60.0, 100.0, None), (45.0, 0.0, 2500.0)])
-def test_gauge_calibration_over_scan_steps_and_heights(frame_rate_hz, height_change_mm, focal_length_px) -> None:
+@pytest.mark.parametrize(
+    "frame_rate_hz,height_change_mm,focal_length_px",
+    [
+        (24.0, 0.0, None),
+        (30.0, 0.0, None),
+        (45.0, 0.0, None),
+        (60.0, 0.0, None),
+        (90.0, 0.0, None),
+        (60.0, -100.0, None),
+        (60.0, 100.0, None),
+        (45.0, 0.0, 2500.0),
+    ],
+)
+def test_gauge_calibration_over_scan_steps_and_heights(
+    frame_rate_hz, height_change_mm, focal_length_px
+) -> None:
     cfg = station(frame_rate_hz, height_change_mm, focal_length_px)
     ratio = cfg.scan_sampling().ratio
     assert 0.4 <= ratio <= 2.5 and cfg.scan_sampling().warnings() == []
@@ -69,17 +93,26 @@ def test_row_aspect_finds_the_line_spacing_of_a_stretched_chessboard() -> None:
         assert cr.row_aspect(img) == pytest.approx(aspect, rel=0.15)
 
 
-def test_config_check_warns_outside_the_range_and_prints_the_square_pixel_speed(tmp_path, capsys) -> None:
+def test_config_check_warns_outside_the_range_and_prints_the_square_pixel_speed(
+    tmp_path, capsys
+) -> None:
     from plantfuse_station.cli import main
 
     text = (ROOT / "configs" / "pushbroom.sim.yaml").read_text()
     (tmp_path / "configs").mkdir()
-    (tmp_path / "calibrations").symlink_to(ROOT / "calibrations")  # the station file's ../calibrations
+    (tmp_path / "calibrations").symlink_to(
+        ROOT / "calibrations"
+    )  # the station file's ../calibrations
     path = tmp_path / "configs" / "slow.yaml"
     path.write_text(text.replace("frame_rate_hz: 60.0", "frame_rate_hz: 10.0"))
     assert main(["config", "check", str(path)]) == 0
     out = capsys.readouterr().out
-    assert "5.04x the across-line pixel footprint" in out and "capture.scan_speed_mm_s 2.79 gives square pixels" in out
+    assert (
+        "5.04x the across-line pixel footprint" in out
+        and "capture.scan_speed_mm_s 2.79 gives square pixels" in out
+    )
     assert main(["config", "check", str(ROOT / "configs" / "pushbroom.sim.yaml")]) == 0
     out = capsys.readouterr().out
-    assert "square pixels at 16.72 mm/s" in out and "warning: scan step" not in out  # (other checks may warn)
+    assert (
+        "square pixels at 16.72 mm/s" in out and "warning: scan step" not in out
+    )  # (other checks may warn)

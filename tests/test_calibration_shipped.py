@@ -36,7 +36,12 @@ def test_shipped_calibration_is_current_and_accurate():
     # offset fitted beside the pose (calibration/depth_range.py) and the corners at the cuboid's base
     # left out 0.35 mm, mostly the camera centre's z (0.33 mm); the depth pose 1.10 -> 0.17 mm
     assert np.linalg.norm(shipped.depth_to_camera.translation - d2c.translation) < 0.6
-    assert np.linalg.norm(shipped.depth_pose_station.translation - truth.true_depth_pose(cfg).translation) < 0.3
+    assert (
+        np.linalg.norm(
+            shipped.depth_pose_station.translation - truth.true_depth_pose(cfg).translation
+        )
+        < 0.3
+    )
     assert shipped.depth_range_offset_mm < 0 and shipped.uncertainty["depth_range_offset_mm"] > 0
     assert _angle(shipped.depth_to_camera.rotation, d2c.rotation) < 0.1
     assert shipped.rms_u_px <= 0.3 and shipped.rms_v_px <= 0.3
@@ -48,7 +53,9 @@ def test_regenerated_calibration_matches_the_shipped_file():
     shipped = load_calibration(cfg.resolve(cfg.processing.calibration), cfg.station_id)
     lc = cfg.devices.line_camera
     fewer = lc.model_copy(update={"bands": lc.bands.model_copy(update={"count": 16})})
-    cfg32 = gauge_station(cfg).model_copy(update={"devices": cfg.devices.model_copy(update={"line_camera": fewer})})
+    cfg32 = gauge_station(cfg).model_copy(
+        update={"devices": cfg.devices.model_copy(update={"line_camera": fewer})}
+    )
     cal = calibrate_inputs(simulate_gauge_capture(cfg32), cfg32).calibration
     # keystone (issue 15: 0.5 px at the frame's corners) makes the magnification band-dependent by up to
     # +-0.13 %, and the fit uses the 12 bands of most contrast, which differ between 16 and 582 bands
@@ -60,9 +67,13 @@ def test_regenerated_calibration_matches_the_shipped_file():
     # in this one (was < 1e-6 by luck of the draw; 1e-5 mm is 0.004 % of the step)
     assert abs(cal.scan_step_mm - shipped.scan_step_mm) < 1e-5
     # (and the depth-to-camera distance moves with the focal length: 0.1 % of ~700 mm is 0.7 mm)
-    assert np.linalg.norm(cal.depth_to_camera.translation - shipped.depth_to_camera.translation) < 0.7
+    assert (
+        np.linalg.norm(cal.depth_to_camera.translation - shipped.depth_to_camera.translation) < 0.7
+    )
     assert _angle(cal.depth_to_camera.rotation, shipped.depth_to_camera.rotation) < 0.05
-    assert abs(cal.rms_v_px - shipped.rms_v_px) < 0.05 and abs(cal.rms_u_px - shipped.rms_u_px) < 0.1
+    assert (
+        abs(cal.rms_v_px - shipped.rms_v_px) < 0.05 and abs(cal.rms_u_px - shipped.rms_u_px) < 0.1
+    )
 
 
 def test_shipped_calibration_projects_like_the_truth_over_the_working_volume():
@@ -73,7 +84,9 @@ def test_shipped_calibration_projects_like_the_truth_over_the_working_volume():
     cfg = load_station(CONFIG)
     shipped = load_calibration(cfg.resolve(cfg.processing.calibration), cfg.station_id)
     true = truth_calibration(cfg)
-    x, y, z = np.meshgrid(np.linspace(60, 250, 9), np.linspace(20, 220, 9), np.linspace(0, 150, 6), indexing="ij")
+    x, y, z = np.meshgrid(
+        np.linspace(60, 250, 9), np.linspace(20, 220, 9), np.linspace(0, 150, 6), indexing="ij"
+    )
     p_depth = cfg.capture.scan_start_mm
     station = np.column_stack([x.ravel(), y.ravel() - p_depth, z.ravel()])
     pts = truth.true_depth_pose(cfg).inverse().apply(station)

@@ -37,9 +37,20 @@ def angle_deg(a, b) -> float:
 
 
 # a noise-free depth sensor: no noise and none of issue 15's depth errors (the line camera keeps its)
-CLEAN_DEPTH = {"devices.depth.noise_mm_at_700": 0.0, "simulation.imperfections": {"depth": {
-    "temporal_correlation": 0.0, "amplitude_noise": False, "wiggle_mm": 0.0, "multipath_gain": 0.0,
-    "flying_pixel_probability": 0.0, "disparity_subpixel": 0.0, "edge_hole_probability": 0.0}}}
+CLEAN_DEPTH = {
+    "devices.depth.noise_mm_at_700": 0.0,
+    "simulation.imperfections": {
+        "depth": {
+            "temporal_correlation": 0.0,
+            "amplitude_noise": False,
+            "wiggle_mm": 0.0,
+            "multipath_gain": 0.0,
+            "flying_pixel_probability": 0.0,
+            "disparity_subpixel": 0.0,
+            "edge_hole_probability": 0.0,
+        }
+    },
+}
 
 
 @pytest.fixture(scope="module")
@@ -71,11 +82,17 @@ def test_depth_corners_and_pose(clean_capture):
     cfg, ci = clean_capture
     g = Gauge.from_settings(cfg.calibration)
     d = ci.depth
-    dc, rig = depth_corners(d.depth_mm, d.amplitude, d.intrinsics, g, ci.depth_stage_position_mm,
-                            camera_rotation=truth.true_camera(cfg)[0].rotation)
+    dc, rig = depth_corners(
+        d.depth_mm,
+        d.amplitude,
+        d.intrinsics,
+        g,
+        ci.depth_stage_position_mm,
+        camera_rotation=truth.true_camera(cfg)[0].rotation,
+    )
     assert (dc.plane == 0).sum() > 150 and (dc.plane == 1).sum() > 60
     err = dc.rc - truth.depth_rc(cfg, g.points_mm(dc.ij, dc.plane), ci.depth_stage_position_mm)
-    assert np.abs(err).max() < 1.0 and np.sqrt(np.median(err ** 2)) < 0.1
+    assert np.abs(err).max() < 1.0 and np.sqrt(np.median(err**2)) < 0.1
     true_pose = truth.true_depth_pose(cfg)
     assert np.linalg.norm(rig.pose.translation - true_pose.translation) < 0.3
     assert angle_deg(rig.pose.rotation, true_pose.rotation) < 0.05
@@ -107,24 +124,39 @@ def test_gauge_calibration_reports_its_uncertainty(clean_capture, clean_fit):
     cfg, _ = clean_capture
     cal = clean_fit.calibration
     u = cal.uncertainty
-    for key in ("focal_length_px", "principal_point_px", "across_track_k1", "camera_centre_mm", "camera_rotation_deg",
-                "depth_translation_mm", "depth_rotation_deg", "depth_to_camera_translation_mm",
-                "depth_to_camera_rotation_deg"):
+    for key in (
+        "focal_length_px",
+        "principal_point_px",
+        "across_track_k1",
+        "camera_centre_mm",
+        "camera_rotation_deg",
+        "depth_translation_mm",
+        "depth_rotation_deg",
+        "depth_to_camera_translation_mm",
+        "depth_to_camera_rotation_deg",
+    ):
         assert np.all(np.asarray(u[key]) > 0), key
     _, f, cv = truth.true_camera(cfg)
     assert abs(cal.focal_length_px - f) < 3 * u["focal_length_px"]
     assert abs(cal.principal_point_px - cv) < 3 * u["principal_point_px"]
     dp = truth.true_depth_pose(cfg)
-    assert np.all(np.abs(cal.depth_pose_station.translation - dp.translation) < 3 * np.asarray(u["depth_translation_mm"]))
+    assert np.all(
+        np.abs(cal.depth_pose_station.translation - dp.translation)
+        < 3 * np.asarray(u["depth_translation_mm"])
+    )
     back = PushbroomCalibration.from_dict(cal.to_dict())
     assert back.uncertainty == u
 
 
 def test_calibration_follows_the_station():
     """A lower camera with a shorter lens: the fit must find it (no constant in the code path)."""
-    cfg = small_cfg(**{"devices.line_camera.pose.position_mm": [150.0, -3.0, 690.0],
-                       "devices.line_camera.optics.focal_length_px": 930.0,
-                       "devices.depth.noise_mm_at_700": 0.0})
+    cfg = small_cfg(
+        **{
+            "devices.line_camera.pose.position_mm": [150.0, -3.0, 690.0],
+            "devices.line_camera.optics.focal_length_px": 930.0,
+            "devices.depth.noise_mm_at_700": 0.0,
+        }
+    )
     ci = simulate_gauge_capture(cfg)
     cal = calibrate_inputs(ci, cfg).calibration
     pose, f, _ = truth.true_camera(cfg)  # the nominal values plus the sim's mounting errors
@@ -154,34 +186,56 @@ def test_gauge_command_saves_or_rejects(tmp_path, capsys, monkeypatch, clean_cap
     monkeypatch.setattr(cmd, "acquire", lambda *a, **k: ci)  # the capture itself is tested above
     fits: dict = {}
     fit_once = cmd.calibrate_inputs
-    monkeypatch.setattr(cmd, "calibrate_inputs", lambda i, c, m="full": fits.get(m) or fits.setdefault(m, fit_once(i, c, m)))
+    monkeypatch.setattr(
+        cmd,
+        "calibrate_inputs",
+        lambda i, c, m="full": fits.get(m) or fits.setdefault(m, fit_once(i, c, m)),
+    )
     cfg_file = tmp_path / "station.yaml"
     text = SMALL.read_text().replace("noise_mm_at_700: 1.5", "noise_mm_at_700: 0.0")
     cfg_file.write_text(text)
     out = tmp_path / "cal.json"
     assert _cli(["calibrate", "gauge", "--config", str(cfg_file), "--out", str(out)]) == 0
     d = json.loads(out.read_text())
-    for key in ("focal_length_px", "principal_point_px", "scan_step_mm", "depth_to_camera", "rms_u_px", "rms_v_px",
-                "residuals", "station_id", "created_utc", "per_plane"):
+    for key in (
+        "focal_length_px",
+        "principal_point_px",
+        "scan_step_mm",
+        "depth_to_camera",
+        "rms_u_px",
+        "rms_v_px",
+        "residuals",
+        "station_id",
+        "created_utc",
+        "per_plane",
+    ):
         assert key in d
     assert d["station_id"] == "calibration-small" and len(d["residuals"]) > 250
-    assert {"plane", "i", "j", "u", "v", "du", "dv", "camera_du", "camera_dv", "inlier"} <= set(d["residuals"][0])
+    assert {"plane", "i", "j", "u", "v", "du", "dv", "camera_du", "camera_dv", "inlier"} <= set(
+        d["residuals"][0]
+    )
     assert load_calibration(out, "calibration-small").focal_length_px == d["focal_length_px"]
     # a bound the fit cannot meet: not saved as current, written beside, non-zero exit
     out2 = tmp_path / "strict.json"
-    code = _cli(["calibrate", "gauge", "--config", str(cfg_file), "--out", str(out2), "--max-rms", "0.01"])
+    code = _cli(
+        ["calibrate", "gauge", "--config", str(cfg_file), "--out", str(out2), "--max-rms", "0.01"]
+    )
     assert code == 2 and not out2.exists() and (tmp_path / "strict.rejected.json").exists()
     assert "exceeds the bound" in capsys.readouterr().err
     # an existing current calibration is left alone by a rejected one
     out.write_text('{"sentinel": true}')
-    code = _cli(["calibrate", "gauge", "--config", str(cfg_file), "--out", str(out), "--max-rms", "0.01"])
+    code = _cli(
+        ["calibrate", "gauge", "--config", str(cfg_file), "--out", str(out), "--max-rms", "0.01"]
+    )
     assert code == 2 and json.loads(out.read_text()) == {"sentinel": True}
 
 
 def test_gauge_misplaced_on_the_platform(clean_capture):
     """A gauge 4 mm off its nominal place moves the fitted camera and depth poses alike; the
     depth-to-camera transform (what fusion uses) does not depend on it."""
-    cfg = small_cfg(**{"devices.depth.noise_mm_at_700": 0.0, "simulation.scene_origin_mm": [4.0, -3.0, 0.0]})
+    cfg = small_cfg(
+        **{"devices.depth.noise_mm_at_700": 0.0, "simulation.scene_origin_mm": [4.0, -3.0, 0.0]}
+    )
     ci = simulate_gauge_capture(cfg)
     cal = calibrate_inputs(ci, cfg).calibration
     d2c = truth.true_depth_to_camera(cfg)
@@ -211,8 +265,16 @@ def test_no_gauge_in_view_is_a_clear_error():
     with pytest.raises(CalibrationError, match="lines but"):
         from calibration.gauge_fit import calibrate_gauge
 
-        calibrate_gauge(ci.cube, ci.line_positions_mm[:-3], ci.depth.depth_mm, ci.depth.amplitude,
-                        ci.depth.intrinsics, 0.0, Gauge(), "x")
+        calibrate_gauge(
+            ci.cube,
+            ci.line_positions_mm[:-3],
+            ci.depth.depth_mm,
+            ci.depth.amplitude,
+            ci.depth.intrinsics,
+            0.0,
+            Gauge(),
+            "x",
+        )
 
 
 def test_points_command(tmp_path, capsys):
@@ -225,9 +287,24 @@ def test_points_command(tmp_path, capsys):
     p_star, v, _ = tc.project(xyz, 0.0)
     u = p_star / tc.scan_step_mm
     csv = tmp_path / "points.csv"
-    csv.write_text("u,v,x,y,z\n" + "".join(f"{a},{b},{x},{y},{z}\n" for a, b, (x, y, z) in zip(u, v, xyz)))
+    csv.write_text(
+        "u,v,x,y,z\n" + "".join(f"{a},{b},{x},{y},{z}\n" for a, b, (x, y, z) in zip(u, v, xyz))
+    )
     out = tmp_path / "p.json"
-    assert _cli(["calibrate", "points", str(csv), "--out", str(out), "--station-id", "calibration-small"]) == 0
+    assert (
+        _cli(
+            [
+                "calibrate",
+                "points",
+                str(csv),
+                "--out",
+                str(out),
+                "--station-id",
+                "calibration-small",
+            ]
+        )
+        == 0
+    )
     cal = load_calibration(out, "calibration-small")
     assert cal.focal_length_px == pytest.approx(tc.focal_length_px, rel=1e-5)
     bad = tmp_path / "bad.csv"
@@ -237,8 +314,13 @@ def test_points_command(tmp_path, capsys):
 
 
 def test_uneven_stage_motion_is_absorbed_by_the_recorded_positions():
-    cfg = small_cfg(**{"devices.depth.noise_mm_at_700": 0.0, "devices.stage.speed_ripple": 0.08,
-                       "devices.stage.speed_ripple_period_s": 1.0})
+    cfg = small_cfg(
+        **{
+            "devices.depth.noise_mm_at_700": 0.0,
+            "devices.stage.speed_ripple": 0.08,
+            "devices.stage.speed_ripple_period_s": 1.0,
+        }
+    )
     ci = simulate_gauge_capture(cfg)
     steps = np.diff(ci.line_positions_mm)
     assert steps.max() / steps.min() > 1.1  # the motion really is uneven
@@ -265,7 +347,10 @@ def test_other_modules_can_add_calibrate_subcommands():
             calibrate_group(sub).add_parser("reference").set_defaults(func=lambda a: 7)
         args = parser.parse_args(["calibrate", "reference"])
         assert args.func(args) == 7
-        assert parser.parse_args(["calibrate", "points", "x.csv", "--out", "y.json"]).calibrate_command == "points"
+        assert (
+            parser.parse_args(["calibrate", "points", "x.csv", "--out", "y.json"]).calibrate_command
+            == "points"
+        )
 
 
 def test_the_tof_range_offset_is_measured_and_removed_from_the_depth_pose():
@@ -278,5 +363,8 @@ def test_the_tof_range_offset_is_measured_and_removed_from_the_depth_pose():
     assert cal.depth_range_offset_mm < -0.4 and u["depth_range_offset_mm"] > 0
     err = cal.depth_pose_station.translation - truth.true_depth_pose(cfg).translation
     assert abs(err[2]) < 0.4, err
-    assert np.all(np.abs(err) < 3 * np.asarray(u["depth_translation_mm"])), (err, u["depth_translation_mm"])
+    assert np.all(np.abs(err) < 3 * np.asarray(u["depth_translation_mm"])), (
+        err,
+        u["depth_translation_mm"],
+    )
     assert "depth_range_offset_mm" in cal.to_dict()

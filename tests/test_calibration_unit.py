@@ -6,8 +6,15 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from calibration.fit import (axis_aligned, check_points, fit_from_points, fit_line_camera, fit_rigid,
-                             platform_motion_camera, scan_step)
+from calibration.fit import (
+    axis_aligned,
+    check_points,
+    fit_from_points,
+    fit_line_camera,
+    fit_rigid,
+    platform_motion_camera,
+    scan_step,
+)
 from calibration.gauge import Gauge
 from calibration.model import CalibrationError, PushbroomCalibration
 from drivers.geometry import Pose
@@ -24,8 +31,9 @@ def test_gauge_agrees_with_sim_scene():
     # square colours agree with the sim's printed chessboards
     low = next(o for o in scene.objects if o.name == "gauge_lower").material.checker
     assert low.frame.translation[0] == g.origin_mm[0] and g.square_is_white([[0, 0]])[0]
-    assert list(g.plane_of([[0, 3], [4, 4], [5, 7], [6, 6], [14, 14], [15, 10], [19, 19], [20, 1]])) == \
-        [-1, 0, -1, 1, 1, -1, 0, -1]
+    assert list(
+        g.plane_of([[0, 3], [4, 4], [5, 7], [6, 6], [14, 14], [15, 10], [19, 19], [20, 1]])
+    ) == [-1, 0, -1, 1, 1, -1, 0, -1]
 
 
 def _camera(height: float = 755.0, f: float = 2710.0, cv: float = 388.4):
@@ -37,7 +45,9 @@ def _observe(pose: Pose, f: float, cv: float, g: np.ndarray, positions: np.ndarr
     r = pose.rotation
     p = (g - pose.translation) @ r[:, 1] / r[1, 1]
     x = (g - p[:, None] * np.array([0.0, 1.0, 0.0]) - pose.translation) @ r
-    return np.column_stack([np.interp(p, positions, np.arange(len(positions))), f * x[:, 0] / x[:, 2] + cv])
+    return np.column_stack(
+        [np.interp(p, positions, np.arange(len(positions))), f * x[:, 0] / x[:, 2] + cv]
+    )
 
 
 def _positions(n: int = 900, ripple: float = 0.05) -> np.ndarray:
@@ -121,8 +131,12 @@ def test_fit_from_points_recovers_the_model():
     true = PushbroomCalibration("t", f, cv, 0.234, d2c, platform_motion_camera(cam), 782)
     g = Gauge()
     rng = np.random.default_rng(3)
-    pts_st = np.vstack([g.corners("lower")[rng.choice(240, 12, replace=False)],
-                        g.corners("upper")[rng.choice(81, 8, replace=False)]])
+    pts_st = np.vstack(
+        [
+            g.corners("lower")[rng.choice(240, 12, replace=False)],
+            g.corners("upper")[rng.choice(81, 8, replace=False)],
+        ]
+    )
     xyz = depth.inverse().apply(pts_st)
     p_star, v, _ = true.project(xyz, 0.0)
     u = p_star / true.scan_step_mm
@@ -175,7 +189,9 @@ def test_depth_points_at_corners_on_noisy_planes_with_a_step():
     rc = np.array([[40.3, 30.7], [60.2, 66.6], [20.9, 50.1]])  # the second is 3.4 px from the step
     pts, ok = depth_points_at(noisy, intr, rc, radius_px=3.0)
     assert ok.all()
-    ray = np.column_stack([(rc[:, 1] - intr.cx) / intr.fx, (rc[:, 0] - intr.cy) / intr.fy, np.ones(3)])
+    ray = np.column_stack(
+        [(rc[:, 1] - intr.cx) / intr.fx, (rc[:, 0] - intr.cy) / intr.fy, np.ones(3)]
+    )
     true = ray * (d / (ray @ n))[:, None]
     assert np.abs(pts - true).max() < 1.5  # 2 mm per-pixel noise, ~25 pixels
     _, ok2 = depth_points_at(np.full_like(noisy, np.nan), intr, rc, radius_px=3.0)

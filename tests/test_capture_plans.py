@@ -27,9 +27,17 @@ def _imports(path: Path) -> set[str]:
 def test_phases_import_the_context_not_the_plans():
     assert len(PHASES) >= 8
     for path in PHASES:
-        bad = {m for m in _imports(path) if m.startswith(("plantfuse_station.acquisition.plans",
-                                                           "plantfuse_station.acquisition.sequence",
-                                                           "plantfuse_station.operation"))}
+        bad = {
+            m
+            for m in _imports(path)
+            if m.startswith(
+                (
+                    "plantfuse_station.acquisition.plans",
+                    "plantfuse_station.acquisition.sequence",
+                    "plantfuse_station.operation",
+                )
+            )
+        }
         assert not bad, f"{path.name} imports {bad}"
 
 
@@ -50,7 +58,9 @@ def _formatted_copy(paths: list[Path], dest: Path) -> list[Path]:
         out.append(q)
     ruff = shutil.which("ruff")
     if ruff:
-        subprocess.run([ruff, "format", "-q", "--isolated", "--line-length", "100", str(dest)], check=True)
+        subprocess.run(
+            [ruff, "format", "-q", "--isolated", "--line-length", "100", str(dest)], check=True
+        )
     return out
 
 
@@ -66,8 +76,13 @@ def long_functions(paths: list[Path], root: Path) -> list[str]:
 
 
 # every module of the two rooms, and the processing queue the capture and the daemon hand work to
-PAGE_MODULES = sorted([*(PKG / "acquisition").rglob("*.py"), *(PKG / "operation").rglob("*.py"),
-                       PKG / "recordings" / "processing_queue.py"])
+PAGE_MODULES = sorted(
+    [
+        *(PKG / "acquisition").rglob("*.py"),
+        *(PKG / "operation").rglob("*.py"),
+        PKG / "recordings" / "processing_queue.py",
+    ]
+)
 
 
 def test_no_function_outgrows_a_page(tmp_path):

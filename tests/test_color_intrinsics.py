@@ -18,7 +18,11 @@ from calibration.intrinsics import TargetSpec, calibrate_intrinsics, pixel_map_d
 from drivers.errors import DeviceFault
 from drivers.sim.devices import AE_TARGET, auto_exposure_step
 from drivers.sim.truth import station_truth
-from plantfuse_station.acquisition.station import build_station, run_on_station_clock, simulated_target_holder
+from plantfuse_station.acquisition.station import (
+    build_station,
+    run_on_station_clock,
+    simulated_target_holder,
+)
 from plantfuse_station.acquisition.target_capture import capture_target_views, settled_color_frame
 from plantfuse_station.config import load_yaml, parse_station
 
@@ -55,7 +59,9 @@ def test_color_lens_from_auto_exposed_target_views(color_views) -> None:
     fit = calibrate_intrinsics(images, target, reported.undistorted(), held_out=HELD_OUT)
     assert fit.missed == [] and len(fit.views) == VIEWS - HELD_OUT
     assert fit.held_out_rms_px is not None and fit.held_out_rms_px <= 0.3, fit.held_out_rms_px
-    true = station_truth(cfg).depth_intrinsics  # the scorer's truth (the sensor reports it as its factory lens)
+    true = station_truth(
+        cfg
+    ).depth_intrinsics  # the scorer's truth (the sensor reports it as its factory lens)
     pinhole = pixel_map_difference_px(true, reported.undistorted(), up_to_rotation=True)
     fitted = pixel_map_difference_px(true, fit.intrinsics, up_to_rotation=True)
     assert pinhole > 3.0 and fitted < 0.2 * pinhole, (fitted, pinhole)
@@ -95,7 +101,9 @@ def test_fixed_exposure_clips_the_board_and_auto_exposure_does_not(tmp_path) -> 
 
 def test_auto_exposure_step_meters_the_highlights() -> None:
     lin = np.zeros((10, 10, 3))
-    lin[:5, :, 0] = 0.2  # per ms, red: 2.0 of full scale at 10 ms (the brightest channel is metered)
+    lin[:5, :, 0] = (
+        0.2  # per ms, red: 2.0 of full scale at 10 ms (the brightest channel is metered)
+    )
     assert auto_exposure_step(lin, 10.0) == pytest.approx(AE_TARGET / 0.2)
     assert auto_exposure_step(lin * 5, 10.0) == pytest.approx(10.0 / 4)  # at most 4x a frame
     assert auto_exposure_step(np.zeros((4, 4, 3)), 1.0) == pytest.approx(4.0)  # black: opens up
@@ -115,7 +123,9 @@ def test_exposure_bounds_and_a_tof_has_no_colour(tmp_path) -> None:
     run_on_station_clock(cfg, go())
     from plantfuse_station.commands.calibrate_intrinsics import EXIT_ERROR, run_intrinsics
 
-    args = argparse.Namespace(config=str(CONFIGS / "faults_kill.yaml"), camera="color", views=4, held_out=1, out=None)
+    args = argparse.Namespace(
+        config=str(CONFIGS / "faults_kill.yaml"), camera="color", views=4, held_out=1, out=None
+    )
     assert run_intrinsics(args) == EXIT_ERROR  # a ToF station: no colour camera
 
 
@@ -127,7 +137,9 @@ def test_calibrate_intrinsics_color_writes_the_depth_entry(tmp_path, capsys) -> 
     path = tmp_path / "station.yaml"
     path.write_text(yaml.safe_dump(data))
     out = tmp_path / "intrinsics.json"
-    code = run_intrinsics(argparse.Namespace(config=str(path), camera="color", views=6, held_out=1, out=str(out)))
+    code = run_intrinsics(
+        argparse.Namespace(config=str(path), camera="color", views=6, held_out=1, out=str(out))
+    )
     printed = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert printed["camera"] == "color" and printed["entry"] == "depth"
     written = Path(printed["file"])

@@ -6,8 +6,13 @@ import numpy as np
 import pytest
 
 from plantfuse_station.config import ConfigError, load_station
-from plantfuse_station.geometry import (ReferenceMaterial, geometry_from_config, geometry_path, load_geometry,
-                                        write_geometry)
+from plantfuse_station.geometry import (
+    ReferenceMaterial,
+    geometry_from_config,
+    geometry_path,
+    load_geometry,
+    write_geometry,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -16,12 +21,16 @@ ROOT = Path(__file__).resolve().parents[1]
 def test_shipped_geometry_matches_the_sim_mounting(name):
     cfg = load_station(ROOT / "configs" / name)
     shipped = load_geometry(geometry_path(cfg), cfg.station_id)
-    assert shipped == geometry_from_config(cfg), f"regenerate: python -m plantfuse_station.geometry configs/{name}"
+    assert shipped == geometry_from_config(cfg), (
+        f"regenerate: python -m plantfuse_station.geometry configs/{name}"
+    )
 
 
 def test_geometry_validation_names_fields(tmp_path):
     p = tmp_path / "g.yaml"
-    p.write_text("station_id: s\nreference_material: {reflectance: 0.9, spectrum: [[400, 0.9], [500, 0.9]]}\n")
+    p.write_text(
+        "station_id: s\nreference_material: {reflectance: 0.9, spectrum: [[400, 0.9], [500, 0.9]]}\n"
+    )
     with pytest.raises(ConfigError, match="reference_material"):
         load_geometry(p)
     p.write_text("station_id: s\nreference_material: {spectrum: [[500, 0.9], [400, 0.9]]}\n")

@@ -6,8 +6,16 @@ import numpy as np
 import pytest
 
 from drivers.geometry import PinholeIntrinsics
-from processing.lightfield import (feature_names, feature_subset, light_field_features, neighbour_spread, normals_cross,
-                                   normals_svd, normals_svd_reference, orient_normals)
+from processing.lightfield import (
+    feature_names,
+    feature_subset,
+    light_field_features,
+    neighbour_spread,
+    normals_cross,
+    normals_svd,
+    normals_svd_reference,
+    orient_normals,
+)
 
 
 def sphere_cloud(h=60, w=80, radius=80.0, dist=400.0, noise=0.0, seed=0):
@@ -102,7 +110,9 @@ def test_features_several_lamps_and_per_point_view():
     assert lf.features.shape == (50, 11)
     one = light_field_features(p, n, views, lamps[1:])
     # lamp 1's columns equal the single-lamp features
-    idx = {k: lf.names.index(k) for k in ("d_p[1]", "theta_p[1]", "theta[1]", "d_v", "theta_v", "x")}
+    idx = {
+        k: lf.names.index(k) for k in ("d_p[1]", "theta_p[1]", "theta[1]", "d_v", "theta_v", "x")
+    }
     assert np.allclose(lf.features[:, idx["d_p[1]"]], one.features[:, 0])
     assert np.allclose(lf.features[:, idx["theta_p[1]"]], one.features[:, 2])
     assert np.allclose(lf.features[:, idx["theta[1]"]], one.features[:, 4])
@@ -115,22 +125,30 @@ def test_features_several_lamps_and_per_point_view():
 def test_nan_normals_give_nan_rows():
     p = np.zeros((3, 3))
     n = np.array([[0, 0, 1.0], [np.nan] * 3, [0, 0, 1.0]])
-    lf = light_field_features(p + [[0, 0, 0], [1, 0, 0], [2, 0, 0]], n, np.array([0, 0, 100.0]),
-                              np.array([10.0, 0, 100]))
+    lf = light_field_features(
+        p + [[0, 0, 0], [1, 0, 0], [2, 0, 0]], n, np.array([0, 0, 100.0]), np.array([10.0, 0, 100])
+    )
     assert lf.valid.tolist() == [True, False, True]
 
 
 def test_orient_normals():
-    n = orient_normals(np.array([[0, 0, 1.0], [0, 0, -1.0]]), np.zeros((2, 3)), np.array([0, 0, -5.0]))
+    n = orient_normals(
+        np.array([[0, 0, 1.0], [0, 0, -1.0]]), np.zeros((2, 3)), np.array([0, 0, -5.0])
+    )
     assert n[:, 2].tolist() == [-1.0, -1.0]
 
 
 def test_fast_normals_faster_than_literal_svd():
     pts, _ = sphere_cloud(120, 160)
+
     def seconds(fn) -> float:
         t0 = time.perf_counter()
         fn(pts)
         return time.perf_counter() - t0
 
-    t_fast, t_ref, t_cross = seconds(normals_svd), seconds(normals_svd_reference), seconds(normals_cross)
+    t_fast, t_ref, t_cross = (
+        seconds(normals_svd),
+        seconds(normals_svd_reference),
+        seconds(normals_cross),
+    )
     assert t_fast < t_ref and t_cross < t_ref

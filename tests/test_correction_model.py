@@ -8,11 +8,26 @@ import pytest
 from scipy.spatial import cKDTree
 
 from calibration.model import CalibrationError
-from calibration.reference_model import ReferenceDataset, load_reference_model, split_indices, train_reference_model
+from calibration.reference_model import (
+    ReferenceDataset,
+    load_reference_model,
+    split_indices,
+    train_reference_model,
+)
 from processing.cloud import SpectralCloud
-from processing.correction import (FLAG_ABOVE_BOUND, FLAG_EDGE, FLAG_NEAR_ZERO, FLAG_NEGATIVE, FLAG_NO_REFERENCE,
-                                   FLAG_SATURATED, AnnReference, CorrectionBounds, SearchReference, correct_cloud,
-                                   reflectance_from_rates)
+from processing.correction import (
+    FLAG_ABOVE_BOUND,
+    FLAG_EDGE,
+    FLAG_NEAR_ZERO,
+    FLAG_NEGATIVE,
+    FLAG_NO_REFERENCE,
+    FLAG_SATURATED,
+    AnnReference,
+    CorrectionBounds,
+    SearchReference,
+    correct_cloud,
+    reflectance_from_rates,
+)
 from processing.lightfield import feature_names
 
 WL = np.array([650.0, 750.0, 850.0])
@@ -27,24 +42,50 @@ def lambert_rate(f):
 def synthetic_dataset(n_groups=12, per=300, seed=0):
     rng = np.random.default_rng(seed)
     n = n_groups * per
-    f = np.column_stack([rng.uniform(600, 900, n), rng.uniform(700, 1000, n), rng.uniform(0, 85, n),
-                         rng.uniform(0, 85, n), rng.uniform(0, 180, n), rng.uniform(-200, 200, (n, 3))])
+    f = np.column_stack(
+        [
+            rng.uniform(600, 900, n),
+            rng.uniform(700, 1000, n),
+            rng.uniform(0, 85, n),
+            rng.uniform(0, 85, n),
+            rng.uniform(0, 180, n),
+            rng.uniform(-200, 200, (n, 3)),
+        ]
+    )
     rate = lambert_rate(f) + rng.normal(0, 0.01, (n, 3))
     groups = np.repeat(np.arange(n_groups), per)
-    return ReferenceDataset(f, feature_names(1), rate, WL, groups, dark_dn=np.full(3, 16.0),
-                            reference_reflectance=np.full(3, 0.97))
+    return ReferenceDataset(
+        f,
+        feature_names(1),
+        rate,
+        WL,
+        groups,
+        dark_dn=np.full(3, 16.0),
+        reference_reflectance=np.full(3, 0.97),
+    )
 
 
 @pytest.fixture(scope="module")
 def model():
-    return train_reference_model(synthetic_dataset(), station_id="s1", max_epochs=150, lr=1e-2, batch_size=256,
-                                 patience=25, seed=1)
+    return train_reference_model(
+        synthetic_dataset(),
+        station_id="s1",
+        max_epochs=150,
+        lr=1e-2,
+        batch_size=256,
+        patience=25,
+        seed=1,
+    )
 
 
 def test_split_by_position_is_disjoint():
     g = np.repeat(np.arange(20), 5)
     tr, va, te = split_indices(len(g), g, seed=3)
-    assert set(g[tr]).isdisjoint(g[te]) and set(g[va]).isdisjoint(g[te]) and set(g[tr]).isdisjoint(g[va])
+    assert (
+        set(g[tr]).isdisjoint(g[te])
+        and set(g[va]).isdisjoint(g[te])
+        and set(g[tr]).isdisjoint(g[va])
+    )
     assert len(set(g[te])) == 3 and len(set(g[va])) == 3
     with pytest.raises(ValueError, match="sum to 1"):
         split_indices(10, None, (0.5, 0.2, 0.2))
@@ -72,7 +113,11 @@ def test_training_is_deterministic():
 def test_save_load_roundtrip_and_refusals(model, tmp_path):
     path = model.save(tmp_path / "s1.reference.json")
     meta = json.loads(path.read_text())
-    assert meta["station_id"] == "s1" and meta["normalisation"]["x_min"] and meta["metrics"]["test"]["r2_per_band"]
+    assert (
+        meta["station_id"] == "s1"
+        and meta["normalisation"]["x_min"]
+        and meta["metrics"]["test"]["r2_per_band"]
+    )
     back = load_reference_model(path, "s1")
     f = synthetic_dataset(2, 50, seed=9).features
     assert np.allclose(back.predict(f), model.predict(f), atol=1e-5)
@@ -98,8 +143,13 @@ def test_too_few_samples_refused():
 def test_reflectance_flags():
     pr = np.array([[-1.0, 0.001, 5.0, 2.0, 1.0]])
     rr = np.array([[10.0, 10.0, 4.0, 0.0, 10.0]])
-    refl, flags = reflectance_from_rates(pr, rr, np.ones(5), CorrectionBounds(near_zero=0.005, upper=1.0),
-                                         saturated=np.array([[0, 0, 0, 0, 1]], bool))
+    refl, flags = reflectance_from_rates(
+        pr,
+        rr,
+        np.ones(5),
+        CorrectionBounds(near_zero=0.005, upper=1.0),
+        saturated=np.array([[0, 0, 0, 0, 1]], bool),
+    )
     assert flags[0, 0] == FLAG_NEGATIVE and refl[0, 0] == pytest.approx(-0.1)
     assert flags[0, 1] == FLAG_NEAR_ZERO
     assert flags[0, 2] == FLAG_ABOVE_BOUND and refl[0, 2] == pytest.approx(1.25)
@@ -138,8 +188,14 @@ def plane_cloud(rho=0.4, n=24):
     lf = light_field_features(pts, np.tile([0, 0, 1.0], (len(pts), 1)), view, lamp)
     rate = lambert_rate(lf.features) * rho / 0.97
     dn = rate * 10.0 + 16.0
-    cloud = SpectralCloud(pts, dn.astype(np.float32), WL, grid_index=np.column_stack([r.ravel(), c.ravel()]),
-                          grid_shape=(n, n), view_origin_mm=view)
+    cloud = SpectralCloud(
+        pts,
+        dn.astype(np.float32),
+        WL,
+        grid_index=np.column_stack([r.ravel(), c.ravel()]),
+        grid_shape=(n, n),
+        view_origin_mm=view,
+    )
     return cloud, lamp
 
 
@@ -158,7 +214,9 @@ def test_correct_cloud_recovers_reflectance(model):
 def test_correct_cloud_refuses_bad_input(model):
     cloud, lamp = plane_cloud()
     with pytest.raises(ValueError, match="lamp count"):
-        correct_cloud(cloud, AnnReference(model), np.vstack([lamp, lamp]), 10.0, np.full(3, 16.0), np.ones(3))
+        correct_cloud(
+            cloud, AnnReference(model), np.vstack([lamp, lamp]), 10.0, np.full(3, 16.0), np.ones(3)
+        )
     with pytest.raises(ValueError, match="integration_ms"):
         correct_cloud(cloud, AnnReference(model), lamp, 0.0, np.full(3, 16.0), np.ones(3))
     cloud.view_origin_mm = None

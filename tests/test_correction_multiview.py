@@ -20,8 +20,15 @@ def views(angles, spectra_fn, shift=None):
         p = holder_pose(a, np.zeros(3)).apply(pts_h)
         if shift is not None and k == 1:
             p = p + shift
-        out.append(SpectralCloud(p, spectra_fn(k, pts_h).astype(np.float32), np.arange(4.0), view_id=k,
-                                 quantity="reflectance"))
+        out.append(
+            SpectralCloud(
+                p,
+                spectra_fn(k, pts_h).astype(np.float32),
+                np.arange(4.0),
+                view_id=k,
+                quantity="reflectance",
+            )
+        )
     return out
 
 
@@ -54,10 +61,17 @@ def test_view_dependent_spectra_spread_measured():
 
 def test_icp_refines_a_misplaced_view():
     angles = [0.0, 25.0]
-    cl = views(angles, lambda k, p: np.tile([0.1, 0.2, 0.3, 0.4], (len(p), 1)), shift=np.array([2.0, -1.5, 1.0]))
+    cl = views(
+        angles,
+        lambda k, p: np.tile([0.1, 0.2, 0.3, 0.4], (len(p), 1)),
+        shift=np.array([2.0, -1.5, 1.0]),
+    )
     res = merge_views(cl, angles, np.zeros(3), icp=True)
     # view 1's correction removes the shift (station -> holder)
-    residual = res.view_poses[1].apply(holder_pose(25.0, np.zeros(3)).apply(surface()) + [2.0, -1.5, 1.0]) - surface()
+    residual = (
+        res.view_poses[1].apply(holder_pose(25.0, np.zeros(3)).apply(surface()) + [2.0, -1.5, 1.0])
+        - surface()
+    )
     assert np.abs(residual).mean() < 0.5
     assert res.icp_rmse_mm[1] < 0.5
 

@@ -55,8 +55,12 @@ def test_reference_normals_keep_the_window_fit_for_a_non_sphere():
     pts, _ = tilted_plane(noise=0.0)
     mask = np.ones(pts.shape[:2], bool)
     n, keep = reference_normals(pts, mask, window=7)
-    assert keep.all()  # no sphere fits a plane (radius out of range): nothing dropped, SVD normals kept
-    assert np.allclose(np.abs(n[10:-10, 10:-10]), np.abs(normals_svd(pts, 7)[10:-10, 10:-10]), atol=1e-9)
+    assert (
+        keep.all()
+    )  # no sphere fits a plane (radius out of range): nothing dropped, SVD normals kept
+    assert np.allclose(
+        np.abs(n[10:-10, 10:-10]), np.abs(normals_svd(pts, 7)[10:-10, 10:-10]), atol=1e-9
+    )
 
 
 def test_ray_normals_unbiased_for_range_noise_where_svd_is_not():
@@ -81,8 +85,14 @@ def test_cloud_normals_use_the_ray_fit_when_the_depth_camera_is_known():
     pts, n_true = tilted_plane()
     h, w = pts.shape[:2]
     r, c = np.nonzero(np.ones((h, w), bool))
-    cloud = SpectralCloud(pts[r, c], np.ones((h * w, 2), np.float32), np.array([700.0, 800.0]),
-                          grid_index=np.column_stack([r, c]), grid_shape=(h, w), view_origin_mm=np.zeros(3))
+    cloud = SpectralCloud(
+        pts[r, c],
+        np.ones((h * w, 2), np.float32),
+        np.array([700.0, 800.0]),
+        grid_index=np.column_stack([r, c]),
+        grid_shape=(h, w),
+        view_origin_mm=np.zeros(3),
+    )
     assert depth_origin(cloud) is None
     n_svd = cloud_normals(cloud)
     cloud.depth_origin_mm = np.zeros(3)
@@ -99,11 +109,15 @@ def test_cloud_normals_use_the_ray_fit_when_the_depth_camera_is_known():
 class _Flat:
     """A reference predictor giving a constant rate (the geometry of the flags is under test)."""
 
-    names = light_field_features(np.zeros((1, 3)), np.array([[0, 0, 1.0]]), np.ones(3), np.ones(3)).names
+    names = light_field_features(
+        np.zeros((1, 3)), np.array([[0, 0, 1.0]]), np.ones(3), np.ones(3)
+    ).names
     method = "test"
 
     def predict(self, features):
-        return np.where(np.isfinite(features).all(1, keepdims=True), 5.0, np.nan) * np.ones((len(features), 2))
+        return np.where(np.isfinite(features).all(1, keepdims=True), 5.0, np.nan) * np.ones(
+            (len(features), 2)
+        )
 
 
 def test_correct_cloud_flags_unreliable_normals_at_a_fold():
@@ -111,15 +125,29 @@ def test_correct_cloud_flags_unreliable_normals_at_a_fold():
     pts[:, 40:] *= 1.2
     h, w = pts.shape[:2]
     r, c = np.nonzero(np.ones((h, w), bool))
-    cloud = SpectralCloud(pts[r, c], np.full((h * w, 2), 20.0, np.float32), np.array([700.0, 800.0]),
-                          grid_index=np.column_stack([r, c]), grid_shape=(h, w), view_origin_mm=np.zeros(3),
-                          depth_origin_mm=np.zeros(3))
+    cloud = SpectralCloud(
+        pts[r, c],
+        np.full((h * w, 2), 20.0, np.float32),
+        np.array([700.0, 800.0]),
+        grid_index=np.column_stack([r, c]),
+        grid_shape=(h, w),
+        view_origin_mm=np.zeros(3),
+        depth_origin_mm=np.zeros(3),
+    )
     lamp = np.array([0.0, 0.0, -100.0])
     _, info = correct_cloud(cloud, _Flat(), lamp, 1.0, np.zeros(2), np.ones(2), edge_radius_px=0)
     bad = np.any(info["flags"] & FLAG_NORMAL, 1).reshape(h, w)
     assert bad[10:-10, 38:42].all() and not bad[10:-10, 10:30].any()
-    _, info = correct_cloud(cloud, _Flat(), lamp, 1.0, np.zeros(2), np.ones(2), edge_radius_px=0,
-                            normal_residual_factor=None)
+    _, info = correct_cloud(
+        cloud,
+        _Flat(),
+        lamp,
+        1.0,
+        np.zeros(2),
+        np.ones(2),
+        edge_radius_px=0,
+        normal_residual_factor=None,
+    )
     assert not np.any(info["flags"] & FLAG_NORMAL)
 
 

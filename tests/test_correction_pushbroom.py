@@ -12,10 +12,21 @@ from processing.correction import cloud_features
 
 
 def calibration():
-    down = Pose(np.diag([1.0, -1.0, -1.0]), np.array([0.0, 0.0, 700.0]))  # looking down, station frame
-    return PushbroomCalibration("pb", 2000.0, 100.0, 0.25, Pose(), np.array([0.0, 1.0, 0.0]), 200,
-                                camera_pose_station=down, depth_pose_station=down,
-                                depth_intrinsics=PinholeIntrinsics(40, 30, 50.0, 50.0, 19.5, 14.5))
+    down = Pose(
+        np.diag([1.0, -1.0, -1.0]), np.array([0.0, 0.0, 700.0])
+    )  # looking down, station frame
+    return PushbroomCalibration(
+        "pb",
+        2000.0,
+        100.0,
+        0.25,
+        Pose(),
+        np.array([0.0, 1.0, 0.0]),
+        200,
+        camera_pose_station=down,
+        depth_pose_station=down,
+        depth_intrinsics=PinholeIntrinsics(40, 30, 50.0, 50.0, 19.5, 14.5),
+    )
 
 
 def test_points_at_imaging_lie_in_the_view_plane():
@@ -40,9 +51,15 @@ def test_features_with_per_point_view_origins():
     rows, cols = np.mgrid[0:30, 0:40]
     # processing.fusion's convention: rigid depth-time points, the imaging shift, and the camera
     # centre relative to the point at imaging time
-    cloud = SpectralCloud(at_depth, np.zeros((len(pts), 2), np.float32), np.array([500.0, 600.0]),
-                          grid_index=np.column_stack([rows.ravel(), cols.ravel()]), grid_shape=(30, 40),
-                          view_origin_mm=cam - pts, imaging_shift_mm=pts - at_depth)
+    cloud = SpectralCloud(
+        at_depth,
+        np.zeros((len(pts), 2), np.float32),
+        np.array([500.0, 600.0]),
+        grid_index=np.column_stack([rows.ravel(), cols.ravel()]),
+        grid_shape=(30, 40),
+        view_origin_mm=cam - pts,
+        imaging_shift_mm=pts - at_depth,
+    )
     lf = cloud_features(cloud, np.array([[-60.0, -6.0, 520.0], [366.0, -6.0, 520.0]]), window=3)
     f = dict(zip(lf.names, lf.features[lf.valid].T))
     assert lf.names[:2] == ["d_p[0]", "d_p[1]"] and len(lf.names) == 11
@@ -52,8 +69,13 @@ def test_features_with_per_point_view_origins():
 
 
 def test_depth_frame_cloud_refused():
-    cloud = SpectralCloud(np.zeros((3, 3)), np.zeros((3, 1), np.float32), np.array([500.0]),
-                          view_origin_mm=np.zeros(3), frame="depth")
+    cloud = SpectralCloud(
+        np.zeros((3, 3)),
+        np.zeros((3, 1), np.float32),
+        np.array([500.0]),
+        view_origin_mm=np.zeros(3),
+        frame="depth",
+    )
     with pytest.raises(ValueError, match="station-frame"):
         cloud_features(cloud, np.array([[0.0, 0, 500]]))
 

@@ -29,9 +29,15 @@ def reference_set(tmp_path_factory):
     async def go():
         await station.connect()
         try:
-            return await capture_pushbroom_references(station, geometry_from_config(cfg), SimReferenceRig(world),
-                                                      truth_calibration(cfg), positions=[0, 9, 17, 26, 34, 43, 51, 60],
-                                                      work_dir=work, keep_captures=True)
+            return await capture_pushbroom_references(
+                station,
+                geometry_from_config(cfg),
+                SimReferenceRig(world),
+                truth_calibration(cfg),
+                positions=[0, 9, 17, 26, 34, 43, 51, 60],
+                work_dir=work,
+                keep_captures=True,
+            )
         finally:
             await station.make_safe()
             await station.close()
@@ -42,12 +48,15 @@ def reference_set(tmp_path_factory):
 
 def test_every_rig_position_is_a_recorded_scan_turned_into_samples(reference_set) -> None:
     cfg, world, work, ds, report = reference_set
-    assert sorted(p.name.split("_")[1] for p in work.glob("*.mcap")) == [f"reference-{k:02d}" for k in
-                                                                          (0, 9, 17, 26, 34, 43, 51, 60)]
+    assert sorted(p.name.split("_")[1] for p in work.glob("*.mcap")) == [
+        f"reference-{k:02d}" for k in (0, 9, 17, 26, 34, 43, 51, 60)
+    ]
     assert len(report.positions) == 8
     assert all(p["samples"] > 200 for p in report.positions), report.positions
     assert ds.rate.shape == (len(ds), cfg.devices.line_camera.bands.count)
-    assert ds.names == feature_names(n_lamps=2)  # d_p, theta_p, theta per lamp with d_v, theta_v, x, y, z
+    assert ds.names == feature_names(
+        n_lamps=2
+    )  # d_p, theta_p, theta per lamp with d_v, theta_v, x, y, z
     assert np.isfinite(ds.features).all() and (ds.rate > 0).mean() > 0.99
     # the dark level is measured with the lamps off: the sim's dark offset
     assert np.allclose(ds.dark_dn, cfg.devices.line_camera.dark_dn, atol=2.0)

@@ -38,7 +38,9 @@ def _mid_scan_delay(cfg) -> float:
 
 
 def _safe(station, loop_t: float) -> bool:
-    return not any(lamp.on for lamp in station.world.lamps.values()) and not station.world.stage.busy(loop_t)
+    return not any(
+        lamp.on for lamp in station.world.lamps.values()
+    ) and not station.world.stage.busy(loop_t)
 
 
 @pytest.mark.parametrize("config", ["daemon_pushbroom.yaml", "daemon_pushbroom_serial.yaml"])
@@ -52,7 +54,11 @@ def test_sigterm_mid_scan_leaves_station_safe_and_file_readable(tmp_path, config
         res = await capture_async(cfg, "sig", tmp_path, process=False, station=station)
         safe_now = _safe(station, loop.time())
         await asyncio.sleep(1.0)  # the stage must stay stopped, not resume
-        return res, safe_now and _safe(station, loop.time()), station.world.stage.position(loop.time())
+        return (
+            res,
+            safe_now and _safe(station, loop.time()),
+            station.world.stage.position(loop.time()),
+        )
 
     res, safe, pos = run(main())
     o = res.outcome
@@ -75,8 +81,11 @@ def test_cancel_mid_scan_reraises_and_records_aborted(tmp_path):
 
     async def main():
         await station.connect()
-        task = asyncio.ensure_future(run_capture(station, "cx", tmp_path, process=False,
-                                                 started=lambda s: seen.update(seq=s)))
+        task = asyncio.ensure_future(
+            run_capture(
+                station, "cx", tmp_path, process=False, started=lambda s: seen.update(seq=s)
+            )
+        )
         await asyncio.sleep(_mid_scan_delay(cfg))
         task.cancel("operator cancel")
         with pytest.raises(asyncio.CancelledError):
@@ -125,8 +134,13 @@ def test_preflight_refuses_without_disk_space(tmp_path):
 
 def test_missing_calibration_refuses_only_when_required(tmp_path):
     cfg = load_station(CONFIGS / "daemon_pushbroom.yaml")
-    cfg = cfg.model_copy(update={"processing": cfg.processing.model_copy(
-        update={"calibration": str(tmp_path / "nope.json"), "require_calibration": True})})
+    cfg = cfg.model_copy(
+        update={
+            "processing": cfg.processing.model_copy(
+                update={"calibration": str(tmp_path / "nope.json"), "require_calibration": True}
+            )
+        }
+    )
     res = run(capture_async(cfg, "nocal", tmp_path, process=False))
     assert res.outcome.outcome == "refused" and "nope.json" in res.outcome.reason
 
@@ -142,4 +156,7 @@ def test_unhealthy_device_refused(tmp_path):
 
     station.depth.health = broken
     res = run(capture_async(cfg, "sick", tmp_path, process=False, station=station))
-    assert res.outcome.outcome == "refused" and "device depth unhealthy: lens cap on" in res.outcome.reason
+    assert (
+        res.outcome.outcome == "refused"
+        and "device depth unhealthy: lens cap on" in res.outcome.reason
+    )

@@ -13,7 +13,12 @@ from plantfuse_station.recordings import schemas
 from plantfuse_station.acquisition.capture import capture_async
 from plantfuse_station.config import load_station
 from plantfuse_station.recordings.inspect import inspect_capture
-from plantfuse_station.recordings.replay import average_depth, iter_messages, load_capture, scan_capture
+from plantfuse_station.recordings.replay import (
+    average_depth,
+    iter_messages,
+    load_capture,
+    scan_capture,
+)
 from plantfuse_station.acquisition.station import build_station
 
 CONFIGS = Path(__file__).parent / "configs"
@@ -46,8 +51,14 @@ def pushbroom_capture(tmp_path_factory):
     events: list[tuple[str, float]] = []
 
     async def main():
-        res = await capture_async(cfg, "plant-7", out, process=True, station=station,
-                                  progress=lambda p, f, d: events.append((p, f)))
+        res = await capture_async(
+            cfg,
+            "plant-7",
+            out,
+            process=True,
+            station=station,
+            progress=lambda p, f, d: events.append((p, f)),
+        )
         loop_t = __import__("asyncio").get_running_loop().time()
         return res, station.world.stage.busy(loop_t)
 
@@ -59,7 +70,9 @@ def test_pushbroom_capture_completes_and_records_every_line(pushbroom_capture):
     cfg, station, produced, res, moving, events = pushbroom_capture
     o = res.outcome
     assert o.outcome == "completed", o.reason
-    assert res.mcap_path.name.startswith("daemon-pb_plant-7_") and res.mcap_path.name.endswith("Z-sim.mcap")  # virtual time
+    assert res.mcap_path.name.startswith("daemon-pb_plant-7_") and res.mcap_path.name.endswith(
+        "Z-sim.mcap"
+    )  # virtual time
     assert o.lines_lost == 0 and o.lines_late == 0
     assert o.lines_recorded == len(produced)
     assert o.lines_recorded >= cfg.expected_lines()
@@ -90,8 +103,10 @@ def test_recorded_cube_is_lossless_with_measured_positions(pushbroom_capture):
     # depth averaged over the configured frames, taken with the stage still
     assert inputs.depth is not None and inputs.depth.frames_averaged == cfg.capture.depth_frames
     assert inputs.depth.depth_mm.shape == (53, 64) and inputs.depth.valid_fraction > 0.2
-    raw = [schemas.decode_raw_image(schemas.RawImage.FromString(m.data))
-           for _, m in iter_messages(res.mcap_path, {schemas.TOPIC_DEPTH})]
+    raw = [
+        schemas.decode_raw_image(schemas.RawImage.FromString(m.data))
+        for _, m in iter_messages(res.mcap_path, {schemas.TOPIC_DEPTH})
+    ]
     assert len(raw) == cfg.capture.depth_frames
     np.testing.assert_array_equal(inputs.depth.depth_mm, average_depth(raw))
     valid = np.isfinite(inputs.depth.depth_mm)
@@ -125,15 +140,24 @@ def test_metadata_attachments_and_inspect(pushbroom_capture):
     _, _, _, res, _, _ = pushbroom_capture
     lg = scan_capture(res.mcap_path)
     assert lg.complete and not lg.truncated
-    assert {"capture", "software", "station_config", "calibration", "devices", "outcome"} <= set(lg.metadata)
+    assert {"capture", "software", "station_config", "calibration", "devices", "outcome"} <= set(
+        lg.metadata
+    )
     assert "station_config.json" in lg.attachments
     d = inspect_capture(res.mcap_path)
     assert d["outcome"] == "completed"
     assert d["lines"]["expected"] == 120 and d["lines"]["recorded"] == res.outcome.lines_recorded
     assert d["lines"]["with_position"] == d["lines"]["recorded"]
     topics = {c["topic"] for c in d["channels"]}
-    assert {schemas.TOPIC_LINE, schemas.TOPIC_DEPTH, schemas.TOPIC_AMPLITUDE, schemas.TOPIC_STAGE,
-            schemas.TOPIC_DEPTH_CAL, schemas.TOPIC_EVENTS, schemas.TOPIC_LIGHTS} <= topics
+    assert {
+        schemas.TOPIC_LINE,
+        schemas.TOPIC_DEPTH,
+        schemas.TOPIC_AMPLITUDE,
+        schemas.TOPIC_STAGE,
+        schemas.TOPIC_DEPTH_CAL,
+        schemas.TOPIC_EVENTS,
+        schemas.TOPIC_LIGHTS,
+    } <= topics
 
 
 def test_processing_wrote_preview_and_products_mcap(pushbroom_capture):
@@ -143,7 +167,9 @@ def test_processing_wrote_preview_and_products_mcap(pushbroom_capture):
     assert res.product_files["preview_rgb"].exists() and res.product_files["preview_depth"].exists()
     import cv2
 
-    rgb = cv2.imread(str(res.product_files["preview_rgb"]))  # a titled figure of the scan's composite
+    rgb = cv2.imread(
+        str(res.product_files["preview_rgb"])
+    )  # a titled figure of the scan's composite
     assert rgb.shape[0] > 400 and rgb.shape[1] > 500 and rgb.std() > 5
     lg = scan_capture(res.products_mcap)
     assert "preview_rgb.png" in lg.attachments and lg.counts.get("/products/preview_rgb") == 1
@@ -177,14 +203,17 @@ def test_snapshot_capture_all_views(tmp_path):
     angles = [v.angle_deg for v in inputs.views]
     np.testing.assert_allclose(angles, np.arange(15) * 24.0, atol=1e-6)
     assert len(shots) == cfg.capture.dark_frames + 15  # the capture's dark frames come first
-    for v, shot in zip(inputs.views, shots[cfg.capture.dark_frames:]):
+    for v, shot in zip(inputs.views, shots[cfg.capture.dark_frames :]):
         np.testing.assert_array_equal(v.spectral.cube, shot)  # band-sequential layout is lossless
         assert v.spectral.cube.shape == (26, 48, 25) and v.spectral.wavelengths_nm.shape == (25,)
         assert v.rgbd.color is not None and v.rgbd.color.shape == (36, 64, 3)
         assert v.rgbd.frames_averaged == 3
     assert res.processing_errors == {}
     # one preview sheet of all views each (composite, depth), not a file per view
-    assert {k for k in res.product_files if k.startswith("preview")} == {"preview_rgb", "preview_depth"}
+    assert {k for k in res.product_files if k.startswith("preview")} == {
+        "preview_rgb",
+        "preview_depth",
+    }
     d = inspect_capture(res.mcap_path)
     assert d["views"] == {"expected": 15, "recorded": 15, "dark": cfg.capture.dark_frames}
 
@@ -196,8 +225,13 @@ def test_snapshot_capture_turns_the_holder_through_the_zaber_driver(tmp_path):
 
     cfg = load_station(CONFIGS / "daemon_snapshot.yaml")
     d = cfg.devices
-    cfg = cfg.model_copy(update={"devices": d.model_copy(update={"rotation": d.rotation.model_copy(
-        update={"serial": True})})})
+    cfg = cfg.model_copy(
+        update={
+            "devices": d.model_copy(
+                update={"rotation": d.rotation.model_copy(update={"serial": True})}
+            )
+        }
+    )
     station = build_station(cfg)
     assert isinstance(station.rotation, SimSerialZaberRotation)
     res = run(capture_async(cfg, "snap-serial", tmp_path, process=False, station=station))
@@ -209,5 +243,7 @@ def test_snapshot_capture_turns_the_holder_through_the_zaber_driver(tmp_path):
     np.testing.assert_allclose([v.angle_deg for v in inputs.views], np.arange(15) * 24.0, atol=step)
     moves = [line for _, line in station.rotation.controller.received if b"move abs" in line]
     assert len(moves) >= 16  # start, 15 views (the first at the start angle), back to the start
-    assert station.world.rotation.position(station.world.rotation.segments[-1].t0) == pytest.approx(0.0, abs=step)
+    assert station.world.rotation.position(station.world.rotation.segments[-1].t0) == pytest.approx(
+        0.0, abs=step
+    )
     assert not any(lamp.on for lamp in station.world.lamps.values())

@@ -20,8 +20,13 @@ CONFIGS = Path(__file__).parent / "configs"
 @pytest.mark.parametrize("virtual, clock", [(False, "wall"), (True, "simulated")])
 def test_status_names_the_clock(tmp_path, virtual, clock):
     cfg = load_station(CONFIGS / "daemon_pushbroom.yaml")
-    d = Daemon(cfg, out_dir=tmp_path, socket=tmp_path / "d.sock", status=tmp_path / "st.json",
-               until_ns=time.time_ns() + int(0.5e9))
+    d = Daemon(
+        cfg,
+        out_dir=tmp_path,
+        socket=tmp_path / "d.sock",
+        status=tmp_path / "st.json",
+        until_ns=time.time_ns() + int(0.5e9),
+    )
     t0 = time.time_ns()
     assert run(d.run(), virtual=virtual) == 0
     st = json.loads((tmp_path / "st.json").read_text())  # written as it stopped
@@ -33,7 +38,14 @@ def test_status_names_the_clock(tmp_path, virtual, clock):
 
 
 def test_status_says_the_schedule_is_paused():
-    st = {"station_id": "s", "state": "paused", "updated_utc": "now", "clock": "wall",
-          "paused": "disk full in /data (resumes when a capture fits again)", "stats": {}, "last": []}
+    st = {
+        "station_id": "s",
+        "state": "paused",
+        "updated_utc": "now",
+        "clock": "wall",
+        "paused": "disk full in /data (resumes when a capture fits again)",
+        "stats": {},
+        "last": [],
+    }
     text = format_status(st, live=True)
     assert "station s: paused" in text and "schedule paused: disk full in /data" in text

@@ -58,7 +58,9 @@ class DaemonThread:
         self.thread.join(30)
 
 
-def test_a_client_with_another_config_is_refused_then_stop_and_status(tmp_path, monkeypatch, capsys):
+def test_a_client_with_another_config_is_refused_then_stop_and_status(
+    tmp_path, monkeypatch, capsys
+):
     monkeypatch.setenv("XDG_RUNTIME_DIR", str(tmp_path / "run"))
     mine, other = _configs(tmp_path)
     with DaemonThread(mine) as dt:
@@ -83,10 +85,18 @@ def test_a_client_with_another_config_is_refused_then_stop_and_status(tmp_path, 
 
         # the client can follow the daemon's progress, as a local capture's bar does
         phases: list[str] = []
-        reply = asyncio.run(control.request_streaming(
-            control.socket_path(dt.cfg), {"cmd": "capture", "plant_id": "q", "process": False,
-                                          "config_digest": control.config_digest(dt.cfg)},
-            lambda phase, fraction, detail: phases.append(phase)))
+        reply = asyncio.run(
+            control.request_streaming(
+                control.socket_path(dt.cfg),
+                {
+                    "cmd": "capture",
+                    "plant_id": "q",
+                    "process": False,
+                    "config_digest": control.config_digest(dt.cfg),
+                },
+                lambda phase, fraction, detail: phases.append(phase),
+            )
+        )
         assert reply["ok"] and reply["result"]["outcome"]["outcome"] == "completed"
         assert {"preflight", "warm-up", "depth", "scan", "return", "done"} <= set(phases)
 
@@ -124,8 +134,9 @@ def test_cancel_aborts_the_running_capture_safely_and_the_daemon_goes_on(tmp_pat
         replies: dict = {}
 
         def client() -> None:
-            replies["capture"] = asyncio.run(control.request(sock, {"cmd": "capture", "plant_id": "c",
-                                                                    "process": False}))
+            replies["capture"] = asyncio.run(
+                control.request(sock, {"cmd": "capture", "plant_id": "c", "process": False})
+            )
 
         t = threading.Thread(target=client)
         t.start()
@@ -159,30 +170,49 @@ def test_daemon_waits_for_a_missing_serial_port_and_captures_once_it_appears(tmp
     station = build_station(cfg)
     port = tmp_path / "ttyPF0"
     upm = 0.000047625
-    controller = SimZaberController(station.world.stage, upm, rng=station.world.rng, name="stage",
-                                    events=station.world.events)
+    controller = SimZaberController(
+        station.world.stage, upm, rng=station.world.rng, name="stage", events=station.world.events
+    )
     station._closers.append(controller.close)
     s = cfg.devices.stage
-    station.stage = ZaberLinearStage("stage", str(port), mm_per_microstep=upm, travel_mm=s.travel_mm,
-                                     max_speed_mm_s=s.max_speed_mm_s, accel_mm_s2=s.accel_mm_s2)
-    announce_writes(station.stage)  # same-loop peer on virtual time: hold the clock for bytes in flight
+    station.stage = ZaberLinearStage(
+        "stage",
+        str(port),
+        mm_per_microstep=upm,
+        travel_mm=s.travel_mm,
+        max_speed_mm_s=s.max_speed_mm_s,
+        accel_mm_s2=s.accel_mm_s2,
+    )
+    announce_writes(
+        station.stage
+    )  # same-loop peer on virtual time: hold the clock for bytes in flight
     sock = tmp_path / "d.sock"
-    d = Daemon(cfg, station=station, out_dir=tmp_path / "captures", socket=sock, status=tmp_path / "st.json",
-               process=False)
+    d = Daemon(
+        cfg,
+        station=station,
+        out_dir=tmp_path / "captures",
+        socket=sock,
+        status=tmp_path / "st.json",
+        process=False,
+    )
 
     async def client():
         while not sock.exists():
             await asyncio.sleep(0.1)
         await asyncio.sleep(0.5)
         waiting = (await control.request(sock, {"cmd": "status"}))["status"]
-        refused = await control.request(sock, {"cmd": "capture", "plant_id": "early", "process": False})
+        refused = await control.request(
+            sock, {"cmd": "capture", "plant_id": "early", "process": False}
+        )
         await asyncio.sleep(3.0)
         os.symlink(controller.start(), port)  # the adapter is plugged in
         t0 = asyncio.get_running_loop().time()
         while (await control.request(sock, {"cmd": "status"}))["status"]["state"] != "idle":
             assert asyncio.get_running_loop().time() - t0 < 120
             await asyncio.sleep(0.5)
-        reply = await control.request(sock, {"cmd": "capture", "plant_id": "late", "process": False})
+        reply = await control.request(
+            sock, {"cmd": "capture", "plant_id": "late", "process": False}
+        )
         await control.request(sock, {"cmd": "stop"})
         return waiting, refused, reply
 
@@ -194,8 +224,13 @@ def test_daemon_waits_for_a_missing_serial_port_and_captures_once_it_appears(tmp
     code, (waiting, refused, reply) = run(main())
     assert code == 0
     assert waiting["state"] == "waiting for devices"
-    assert list(waiting["devices_waiting"]) == ["stage"] and str(port) in waiting["devices_waiting"]["stage"]
-    assert not refused["ok"] and refused["error"].startswith("waiting for devices: stage: cannot open")
+    assert (
+        list(waiting["devices_waiting"]) == ["stage"]
+        and str(port) in waiting["devices_waiting"]["stage"]
+    )
+    assert not refused["ok"] and refused["error"].startswith(
+        "waiting for devices: stage: cannot open"
+    )
     assert reply["ok"] and reply["result"]["outcome"]["outcome"] == "completed"
     assert d.stats.captures == 1 and not any(lamp.on for lamp in station.world.lamps.values())
 
@@ -205,20 +240,46 @@ def test_plantfuse_run_without_hardware_waits_instead_of_dying(tmp_path):
     import sys
 
     root = Path(__file__).resolve().parents[1]
-    cmd = [sys.executable, "-m", "plantfuse_station.cli", "run", "--config",
-           str(root / "configs" / "pushbroom.real.example.yaml"), "--until", "3s", "--socket", str(tmp_path / "d.sock"),
-           "--status", str(tmp_path / "st.json"), "--out", str(tmp_path / "out")]
-    run = subprocess.run(cmd, capture_output=True, text=True, cwd=root, timeout=120,
-                         env={**__import__("os").environ, "PYTHONPATH": str(root)})
+    cmd = [
+        sys.executable,
+        "-m",
+        "plantfuse_station.cli",
+        "run",
+        "--config",
+        str(root / "configs" / "pushbroom.real.example.yaml"),
+        "--until",
+        "3s",
+        "--socket",
+        str(tmp_path / "d.sock"),
+        "--status",
+        str(tmp_path / "st.json"),
+        "--out",
+        str(tmp_path / "out"),
+    ]
+    run = subprocess.run(
+        cmd,
+        capture_output=True,
+        text=True,
+        cwd=root,
+        timeout=120,
+        env={**__import__("os").environ, "PYTHONPATH": str(root)},
+    )
     text = run.stdout + run.stderr
     assert run.returncode == 0, text
-    assert "waiting for devices: stage: cannot open /dev/ttyUSB0" in text and "serial ports present" in text
-    assert "waiting for devices: halogen_west:" in text and "waiting for devices: line_camera:" in text
+    assert (
+        "waiting for devices: stage: cannot open /dev/ttyUSB0" in text
+        and "serial ports present" in text
+    )
+    assert (
+        "waiting for devices: halogen_west:" in text and "waiting for devices: line_camera:" in text
+    )
     assert "NOT SAFE" not in text and "Traceback" not in text
     assert "daemon stopped: until reached (devices still missing)" in text
 
 
-def test_ctrl_c_in_a_client_leaves_the_daemons_capture_running_and_says_how_to_cancel(tmp_path, monkeypatch, capsys):
+def test_ctrl_c_in_a_client_leaves_the_daemons_capture_running_and_says_how_to_cancel(
+    tmp_path, monkeypatch, capsys
+):
     """Issue 14: a client's Ctrl-C stops only the waiting; the message names `plantfuse cancel`."""
     monkeypatch.setenv("XDG_RUNTIME_DIR", str(tmp_path / "run"))
     mine, _ = _configs(tmp_path)
@@ -232,14 +293,18 @@ def test_ctrl_c_in_a_client_leaves_the_daemons_capture_running_and_says_how_to_c
 
     monkeypatch.setattr(control, "request_streaming", interrupted)
     with DaemonThread(mine) as dt:
-        rc = main(["capture", "--config", str(mine), "--plant", "k", "--out", str(tmp_path / "captures")])
+        rc = main(
+            ["capture", "--config", str(mine), "--plant", "k", "--out", str(tmp_path / "captures")]
+        )
         err = capsys.readouterr().err
         assert rc == 130 and "Traceback" not in err
         assert f"plantfuse cancel --config {mine}" in err and "goes on with the capture" in err
         t0 = time.monotonic()
         while dt.daemon.current is None and time.monotonic() - t0 < 20:
             time.sleep(0.02)
-        assert dt.daemon.current is not None and dt.daemon.current.plant_id == "k"  # still capturing
+        assert (
+            dt.daemon.current is not None and dt.daemon.current.plant_id == "k"
+        )  # still capturing
         assert main(["cancel", "--config", str(mine)]) == 0
         t0 = time.monotonic()
         while dt.daemon.current is not None and time.monotonic() - t0 < 30:

@@ -33,7 +33,9 @@ def test_raw_image_round_trips():
     cube = rng.integers(0, 1024, (6, 8, 25), dtype=np.uint16)
     msg = schemas.snapshot_image(cube, 5)
     assert (msg.width, msg.height) == (8, 6 * 25)
-    np.testing.assert_array_equal(schemas.decode_raw_image(msg)[6 * 3:6 * 4], cube[:, :, 3])  # band-sequential
+    np.testing.assert_array_equal(
+        schemas.decode_raw_image(msg)[6 * 3 : 6 * 4], cube[:, :, 3]
+    )  # band-sequential
     np.testing.assert_array_equal(schemas.decode_snapshot(msg, 25), cube)
     with pytest.raises(schemas.SchemaError, match="not a multiple of 7 bands"):
         schemas.decode_snapshot(msg, 7)
@@ -42,7 +44,9 @@ def test_raw_image_round_trips():
 def test_bad_raw_image_is_refused_with_its_sizes():
     msg = schemas.raw_image(np.zeros((4, 4), np.uint16), "mono16", 0, "f")
     msg.data = msg.data[:-2]
-    with pytest.raises(schemas.SchemaError, match="4x4 mono16 with step 8 does not match its 30 data bytes"):
+    with pytest.raises(
+        schemas.SchemaError, match="4x4 mono16 with step 8 does not match its 30 data bytes"
+    ):
         schemas.decode_raw_image(msg, "here")
 
 
@@ -50,13 +54,21 @@ def test_calibration_and_poses_round_trip():
     intr = PinholeIntrinsics(64, 48, 50.0, 51.0, 31.5, 23.0)
     assert schemas.decode_camera_calibration(schemas.camera_calibration(intr, 0, "d")) == intr
     assert schemas.stage_position_of(schemas.stage_transform(123.456, 0)) == pytest.approx(123.456)
-    assert schemas.holder_angle_of(schemas.holder_transform(72.0, 0, (0, 0, 0))) == pytest.approx(72.0)
+    assert schemas.holder_angle_of(schemas.holder_transform(72.0, 0, (0, 0, 0))) == pytest.approx(
+        72.0
+    )
 
 
 def test_file_name_is_station_plant_utc():
-    assert capture_file_name("st-1", "bench A/03", 1_700_000_000 * 10**9) == "st-1_bench-A-03_20231114T221320Z.mcap"
+    assert (
+        capture_file_name("st-1", "bench A/03", 1_700_000_000 * 10**9)
+        == "st-1_bench-A-03_20231114T221320Z.mcap"
+    )
     # a stamp on the simulator's virtual clock says so (issue 14, item 6)
-    assert capture_file_name("st-1", "p", 1_700_000_000 * 10**9, simulated=True) == "st-1_p_20231114T221320Z-sim.mcap"
+    assert (
+        capture_file_name("st-1", "p", 1_700_000_000 * 10**9, simulated=True)
+        == "st-1_p_20231114T221320Z-sim.mcap"
+    )
 
 
 def test_small_queue_blocks_but_loses_nothing(tmp_path):
@@ -68,8 +80,10 @@ def test_small_queue_blocks_but_loses_nothing(tmp_path):
     rec.json(schemas.TOPIC_EVENTS, {"event": "x"}, 1000)
     rec.close()
     assert rec.stats.messages == 301
-    got = [(m.sequence, schemas.decode_raw_image(schemas.RawImage.FromString(m.data)))
-           for _, m in iter_messages(tmp_path / "a.mcap", {schemas.TOPIC_LINE})]
+    got = [
+        (m.sequence, schemas.decode_raw_image(schemas.RawImage.FromString(m.data)))
+        for _, m in iter_messages(tmp_path / "a.mcap", {schemas.TOPIC_LINE})
+    ]
     assert [s for s, _ in got] == list(range(300))
     for (_, a), b in zip(got, lines):
         np.testing.assert_array_equal(a, b)

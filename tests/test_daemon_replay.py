@@ -28,12 +28,16 @@ def test_replay_equals_live_run(tmp_path, capsys):
     assert "preview_rgb" in out
     manifest_live = json.loads((live.products_dir / "products.json").read_text())
     manifest_replay = json.loads((tmp_path / "replay" / "products.json").read_text())
-    assert manifest_live["files"].keys() == manifest_replay["files"].keys() and manifest_live["files"]
+    assert (
+        manifest_live["files"].keys() == manifest_replay["files"].keys() and manifest_live["files"]
+    )
     for key, path in manifest_live["files"].items():  # paths relative to the products folder
         a, b = live.products_dir / path, tmp_path / "replay" / manifest_replay["files"][key]
         assert not Path(path).is_absolute() and a.is_file(), key
         assert a.read_bytes() == b.read_bytes(), key
-        np.testing.assert_array_equal(cv2.imread(str(a), cv2.IMREAD_UNCHANGED), cv2.imread(str(b), cv2.IMREAD_UNCHANGED))
+        np.testing.assert_array_equal(
+            cv2.imread(str(a), cv2.IMREAD_UNCHANGED), cv2.imread(str(b), cv2.IMREAD_UNCHANGED)
+        )
     assert manifest_live["metrics"] == manifest_replay["metrics"]
     assert manifest_live["stages_run"] == manifest_replay["stages_run"] == ["preview"]
     # inspect through the CLI too
@@ -46,16 +50,29 @@ def test_calibration_override_is_validated(tmp_path):
     cfg = load_station(CONFIGS / "daemon_pushbroom.yaml")
     res = capture_once(cfg, "cal", tmp_path, process=False)
     bad = tmp_path / "cal.json"
-    bad.write_text(json.dumps({"kind": "pushbroom", "station_id": "other-station", "focal_length_px": 200.0,
-                               "principal_point_px": 31.5, "scan_step_mm": 0.16, "line_pixels": 64,
-                               "platform_motion_camera": [0, -1, 0],
-                               "depth_to_camera": {"rotation": np.eye(3).tolist(), "translation_mm": [0, 0, 0]}}))
+    bad.write_text(
+        json.dumps(
+            {
+                "kind": "pushbroom",
+                "station_id": "other-station",
+                "focal_length_px": 200.0,
+                "principal_point_px": 31.5,
+                "scan_step_mm": 0.16,
+                "line_pixels": 64,
+                "platform_motion_camera": [0, -1, 0],
+                "depth_to_camera": {"rotation": np.eye(3).tolist(), "translation_mm": [0, 0, 0]},
+            }
+        )
+    )
     with pytest.raises(ValueError, match="calibration is for station 'other-station'"):
         load_capture(res.mcap_path, calibration_override=bad)
     good = tmp_path / "good.json"
     good.write_text(bad.read_text().replace("other-station", "daemon-pb"))
     inputs = load_capture(res.mcap_path, calibration_override=good)
-    assert inputs.calibration.station_id == "daemon-pb" and inputs.recording.calibration_source == str(good)
+    assert (
+        inputs.calibration.station_id == "daemon-pb"
+        and inputs.recording.calibration_source == str(good)
+    )
 
 
 def test_failing_stage_is_logged_and_capture_kept(tmp_path):
@@ -70,12 +87,16 @@ def test_failing_stage_is_logged_and_capture_kept(tmp_path):
 
     cfg = load_station(CONFIGS / "daemon_pushbroom.yaml")
     res = capture_once(cfg, "boom", tmp_path, process=False)
-    summary = process_capture(str(res.mcap_path), str(tmp_path / "p"), ["daemon_test_boom", "preview", "nope"])
+    summary = process_capture(
+        str(res.mcap_path), str(tmp_path / "p"), ["daemon_test_boom", "preview", "nope"]
+    )
     assert summary["errors"]["daemon_test_boom"].startswith("RuntimeError: kaboom")
     assert "unknown stage 'nope'" in summary["errors"]["nope"]
     assert "preview_rgb" in summary["files"] and res.mcap_path.exists()
     assert (tmp_path / "p" / "products.mcap").exists()
-    log_text = (tmp_path / "p" / "capture.log").read_text()  # the traceback goes to the capture's log
+    log_text = (
+        tmp_path / "p" / "capture.log"
+    ).read_text()  # the traceback goes to the capture's log
     assert "Traceback" in log_text and "RuntimeError: kaboom" in log_text
 
 
@@ -94,7 +115,11 @@ def test_preview_functions():
     cube[:, :, 3] = np.arange(300)[:, None]
     rgb = pseudo_rgb(cube, wl, chunk_lines=16)
     assert rgb.shape == (300, 7, 3) and rgb.dtype == np.uint8
-    assert rgb[0, 0, 0] == 0 and rgb[-1, 0, 0] == 255 and np.all(np.diff(rgb[:, 0, 0].astype(int)) >= 0)
+    assert (
+        rgb[0, 0, 0] == 0
+        and rgb[-1, 0, 0] == 255
+        and np.all(np.diff(rgb[:, 0, 0].astype(int)) >= 0)
+    )
     assert not rgb[:, :, 1].any()  # flat channel -> 0
     depth = np.full((4, 5), 700.0)
     depth[0, 0] = np.nan

@@ -16,7 +16,13 @@ from drivers.sim.timeloop import run
 from plantfuse_station.operation import control
 from plantfuse_station.config import ConfigError, load_station
 from plantfuse_station.operation.daemon import Daemon
-from plantfuse_station.operation.scheduler import Schedule, SlotPlanner, load_schedule, next_slot_ns, parse_duration_s
+from plantfuse_station.operation.scheduler import (
+    Schedule,
+    SlotPlanner,
+    load_schedule,
+    next_slot_ns,
+    parse_duration_s,
+)
 
 CONFIGS = Path(__file__).parent / "configs"
 S = 1_000_000_000
@@ -24,15 +30,23 @@ T0 = int(datetime(2026, 6, 1, 8, 0, 0, tzinfo=timezone.utc).timestamp()) * S  # 
 
 
 def sched(**kw) -> Schedule:
-    return Schedule.model_validate({"entries": [{"name": "e", "every": "10s", "plants": ["a"]}], **kw})
+    return Schedule.model_validate(
+        {"entries": [{"name": "e", "every": "10s", "plants": ["a"]}], **kw}
+    )
 
 
 # ------------------------------------------------------------------------------ unit
 def test_durations_and_validation(tmp_path):
-    assert parse_duration_s("90s") == 90 and parse_duration_s("15min") == 900 and parse_duration_s("2h") == 7200
+    assert (
+        parse_duration_s("90s") == 90
+        and parse_duration_s("15min") == 900
+        and parse_duration_s("2h") == 7200
+    )
     bad = tmp_path / "bad.yaml"
-    bad.write_text("entries:\n  - {name: x, cron: '61 * * * *', plants: [a]}\n  - {name: y, plants: [b]}\n"
-                   "overlap: maybe\n")
+    bad.write_text(
+        "entries:\n  - {name: x, cron: '61 * * * *', plants: [a]}\n  - {name: y, plants: [b]}\n"
+        "overlap: maybe\n"
+    )
     with pytest.raises(ConfigError) as e:
         load_schedule(bad)
     msg = str(e.value)
@@ -42,10 +56,23 @@ def test_durations_and_validation(tmp_path):
 
 
 def test_cron_and_window_in_timezone():
-    s = Schedule.model_validate({"timezone": "Europe/Amsterdam", "entries": [
-        {"name": "c", "cron": "0 * * * *", "window": {"start": "09:00", "end": "11:00"}, "plants": ["a"]}]})
+    s = Schedule.model_validate(
+        {
+            "timezone": "Europe/Amsterdam",
+            "entries": [
+                {
+                    "name": "c",
+                    "cron": "0 * * * *",
+                    "window": {"start": "09:00", "end": "11:00"},
+                    "plants": ["a"],
+                }
+            ],
+        }
+    )
     e = s.entries[0]
-    t = next_slot_ns(e, T0, s.tz)  # 08:00 UTC = 10:00 CEST: next is 11:00 local -> outside; then 09:00 next day
+    t = next_slot_ns(
+        e, T0, s.tz
+    )  # 08:00 UTC = 10:00 CEST: next is 11:00 local -> outside; then 09:00 next day
     assert datetime.fromtimestamp(t / S, tz=s.tz).hour == 9
     assert next_slot_ns(e, t, s.tz) - t == 3600 * S
 
@@ -53,11 +80,24 @@ def test_cron_and_window_in_timezone():
 def test_daylight_saving_change_cron_keeps_wall_clock_every_keeps_elapsed_time():
     from plantfuse_station.operation.scheduler import slots_between
 
-    s = Schedule.model_validate({"timezone": "Europe/Amsterdam", "entries": [
-        {"name": "c", "cron": "0 8 * * *", "plants": ["a"]},
-        {"name": "e", "every": "6h", "anchor": "2026-10-24T08:00:00+02:00", "plants": ["a"]}]})
+    s = Schedule.model_validate(
+        {
+            "timezone": "Europe/Amsterdam",
+            "entries": [
+                {"name": "c", "cron": "0 8 * * *", "plants": ["a"]},
+                {
+                    "name": "e",
+                    "every": "6h",
+                    "anchor": "2026-10-24T08:00:00+02:00",
+                    "plants": ["a"],
+                },
+            ],
+        }
+    )
     cron, every = s.entries
-    start = int(datetime(2026, 10, 24, 0, 0, tzinfo=timezone.utc).timestamp()) * S  # CEST -> CET on the 25th
+    start = (
+        int(datetime(2026, 10, 24, 0, 0, tzinfo=timezone.utc).timestamp()) * S
+    )  # CEST -> CET on the 25th
     end = start + 3 * 86400 * S
     days = slots_between(cron, start, end, s.tz)
     assert [datetime.fromtimestamp(t / S, tz=s.tz).hour for t in days] == [8, 8, 8]
@@ -76,8 +116,9 @@ def test_downtime_fires_only_latest_slot_within_grace():
     assert len(p.missed) == 359
     p2 = SlotPlanner(sched(missed_grace_s=2), T0)
     assert p2.due(T0 + 3600 * S + 5 * S) == [] and len(p2.missed) == 360
-    hourly = Schedule.model_validate({"catch_up": "none",
-                                      "entries": [{"name": "h", "every": "1h", "plants": ["a"]}]})
+    hourly = Schedule.model_validate(
+        {"catch_up": "none", "entries": [{"name": "h", "every": "1h", "plants": ["a"]}]}
+    )
     p3 = SlotPlanner(hourly, T0)
     assert p3.due(T0 + 3600 * S + 5 * S)  # 5 s late counts as on time (< 60 s)...
     assert p3.due(T0 + 4 * 3600 * S + 95 * S) == []  # ...95 s late after downtime does not
@@ -94,8 +135,15 @@ def _schedule_file(tmp_path: Path, body: str) -> Schedule:
 
 def _daemon(tmp_path, schedule, **kw) -> Daemon:
     cfg = load_station(CONFIGS / "daemon_pushbroom.yaml")
-    return Daemon(cfg, schedule, out_dir=tmp_path / "captures", socket=tmp_path / "d.sock",
-                  status=tmp_path / "status.json", process=False, **kw)
+    return Daemon(
+        cfg,
+        schedule,
+        out_dir=tmp_path / "captures",
+        socket=tmp_path / "d.sock",
+        status=tmp_path / "status.json",
+        process=False,
+        **kw,
+    )
 
 
 def test_schedule_with_overlap_wait_manual_request_and_downtime(tmp_path):
@@ -109,7 +157,9 @@ def test_schedule_with_overlap_wait_manual_request_and_downtime(tmp_path):
         sock = tmp_path / "d.sock"
         manual["mode"] = stat.S_IMODE(sock.stat().st_mode)
         manual["status"] = await control.request(sock, {"cmd": "status"})
-        manual["reply"] = await control.request(sock, {"cmd": "capture", "plant_id": "walk-up", "process": False})
+        manual["reply"] = await control.request(
+            sock, {"cmd": "capture", "plant_id": "walk-up", "process": False}
+        )
 
     async def main():
         c = asyncio.ensure_future(client())
@@ -149,15 +199,20 @@ def test_schedule_with_overlap_wait_manual_request_and_downtime(tmp_path):
 
 
 def textwrap_schedule(overlap: str, extra: str = "") -> str:
-    return (f"timezone: UTC\noverlap: {overlap}\nmax_wait_s: 60\nmissed_grace_s: 30\n{extra}"
-            "entries:\n  - {name: bench, every: 10s, plants: [p1, p2]}\n")
+    return (
+        f"timezone: UTC\noverlap: {overlap}\nmax_wait_s: 60\nmissed_grace_s: 30\n{extra}"
+        "entries:\n  - {name: bench, every: 10s, plants: [p1, p2]}\n"
+    )
 
 
 def test_overlap_skip_and_retry_with_backoff(tmp_path):
-    schedule = _schedule_file(tmp_path, textwrap_schedule(
-        "skip", "retry: {attempts: 1, backoff_s: 3s}\n"))
+    schedule = _schedule_file(
+        tmp_path, textwrap_schedule("skip", "retry: {attempts: 1, backoff_s: 3s}\n")
+    )
     d = _daemon(tmp_path, schedule, until_ns=T0 + 40 * S)
-    d.station = __import__("plantfuse_station.acquisition.station", fromlist=["build_station"]).build_station(d.cfg)
+    d.station = __import__(
+        "plantfuse_station.acquisition.station", fromlist=["build_station"]
+    ).build_station(d.cfg)
     orig = d.station.depth.capture
     state = {"failed": False}
 
@@ -174,7 +229,9 @@ def test_overlap_skip_and_retry_with_backoff(tmp_path):
     hist = [h.to_wire() for h in d.history]  # the daemon keeps messages.CaptureRecord
     assert hist[0]["outcome"] == "failed" and "simulated sensor fault" in hist[0]["reason"]
     retry = [h for h in hist if h["source"] == "retry"]
-    assert retry and retry[0]["plant_id"] == hist[0]["plant_id"] and retry[0]["outcome"] == "completed"
+    assert (
+        retry and retry[0]["plant_id"] == hist[0]["plant_id"] and retry[0]["outcome"] == "completed"
+    )
     assert d.stats.skipped >= 1  # slots arriving while busy were skipped, not queued
     assert any("overlap: skip" in s.reason for s in d.skipped)
     assert "until" in d.stop_reason
@@ -195,7 +252,11 @@ def test_sigterm_stops_daemon_mid_scan_safely(tmp_path):
         loop.call_later(9.5 + 3.2, os.kill, os.getpid(), signal.SIGTERM)  # slot at 10 s, mid-scan
         code = await d.run()
         t = loop.time()
-        return code, any(lamp.on for lamp in d.station.world.lamps.values()), d.station.world.stage.busy(t)
+        return (
+            code,
+            any(lamp.on for lamp in d.station.world.lamps.values()),
+            d.station.world.stage.busy(t),
+        )
 
     code, lamp_on, moving = run(main(), start_wall_ns=T0 + S // 2)
     assert code == 0 and not lamp_on and not moving

@@ -29,7 +29,10 @@ def test_every_rule_is_group_plantfuse_0660():
 
 
 def test_relay_board_ids_match_the_driver():
-    got = {(int(r["ATTRS{idVendor}"], 16), int(r["ATTRS{idProduct}"], 16)) for r in rules()
-           if "ATTRS{idProduct}" in r and r["SUBSYSTEM"] in ("usb", "hidraw")}
+    got = {
+        (int(r["ATTRS{idVendor}"], 16), int(r["ATTRS{idProduct}"], 16))
+        for r in rules()
+        if "ATTRS{idProduct}" in r and r["SUBSYSTEM"] in ("usb", "hidraw")
+    }
     assert (VENDOR_ID, PRODUCT_ID) in got
     assert set(RELAY_IDS) <= got

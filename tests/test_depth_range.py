@@ -28,7 +28,9 @@ def gauge_corners() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return np.concatenate([lower, upper]), ij, plane
 
 
-def measured(offset_mm: float, noise_mm: float, seed: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def measured(
+    offset_mm: float, noise_mm: float, seed: int = 1
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     g, ij, plane = gauge_corners()
     p = TRUE_POSE.inverse().apply(g)  # sensor frame
     p = p * ((p[:, 2] + offset_mm) / p[:, 2])[:, None]  # read along each ray, z off by the offset
@@ -69,13 +71,22 @@ def test_no_offset_is_not_significant_and_a_held_rotation_fits_too():
     assert abs(fit.offset_mm) < 3 * fit.offset_sd_mm
     src, dst, *_ = measured(-1.0, 0.1, seed=4)
     held = fit_range_offset(src, dst, TRUE_POSE, hold_rotation=True)
-    assert np.array_equal(held.pose.rotation, TRUE_POSE.rotation) and abs(held.offset_mm + 1.0) < 0.1
+    assert (
+        np.array_equal(held.pose.rotation, TRUE_POSE.rotation) and abs(held.offset_mm + 1.0) < 0.1
+    )
 
 
 def test_the_offset_is_kept_in_the_calibration_file_and_a_bad_one_is_named():
-    cal = PushbroomCalibration(station_id="s", focal_length_px=1000.0, principal_point_px=150.0, scan_step_mm=0.6,
-                               depth_to_camera=Pose(), platform_motion_camera=np.array([0.0, 1.0, 0.0]),
-                               line_pixels=300, depth_range_offset_mm=-0.84)
+    cal = PushbroomCalibration(
+        station_id="s",
+        focal_length_px=1000.0,
+        principal_point_px=150.0,
+        scan_step_mm=0.6,
+        depth_to_camera=Pose(),
+        platform_motion_camera=np.array([0.0, 1.0, 0.0]),
+        line_pixels=300,
+        depth_range_offset_mm=-0.84,
+    )
     d = cal.to_dict()
     back = PushbroomCalibration.from_dict(d)
     assert back.depth_range_offset_mm == -0.84

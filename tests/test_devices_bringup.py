@@ -51,7 +51,9 @@ def test_devices_check_pushbroom_emulated(capsys):
     assert "port /dev/pts/" in by[("stage", "connect")]["detail"]  # the real Zaber driver on a pty
     assert "moved +1.000 mm" in by[("stage", "jog 1 mm and back")]["detail"]
     for lamp in ("halogen_west", "halogen_east"):
-        assert by[(lamp, "switch on, read back")]["ok"] and by[(lamp, "switch off, read back")]["ok"]
+        assert (
+            by[(lamp, "switch on, read back")]["ok"] and by[(lamp, "switch off, read back")]["ok"]
+        )
     assert "lines/s over 30" in by[("line_camera", "grab lines")]["detail"]
     assert "valid" in by[("depth", "grab a frame")]["detail"]
     assert by[("station", "left safe (lamps off, stage stopped)")]["ok"]
@@ -81,4 +83,7 @@ def test_devices_check_snapshot_emulated(capsys):
     assert "serial_number 0815-0001" in by[("snapshot_camera", "connect")]["detail"]
     assert "204 x 208 x 25 bands" in by[("snapshot_camera", "grab a frame")]["detail"]
     assert "SIM-RS-0001" in by[("depth", "connect")]["detail"]
-    assert "640 x 360" in by[("depth", "grab a frame")]["detail"] and "with colour" in by[("depth", "grab a frame")]["detail"]
+    assert (
+        "640 x 360" in by[("depth", "grab a frame")]["detail"]
+        and "with colour" in by[("depth", "grab a frame")]["detail"]
+    )

@@ -29,8 +29,11 @@ def _mount(path: Path, size_mb: int) -> None:
     path.mkdir(parents=True, exist_ok=True)
     if os.geteuid() != 0:
         pytest.skip("mounting a tmpfs needs root")
-    r = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size_mb}m", "tmpfs", str(path)], capture_output=True,
-                       text=True)
+    r = subprocess.run(
+        ["mount", "-t", "tmpfs", "-o", f"size={size_mb}m", "tmpfs", str(path)],
+        capture_output=True,
+        text=True,
+    )
     if r.returncode != 0:
         pytest.skip(f"cannot mount a tmpfs here: {r.stderr.strip()}")
 
@@ -120,24 +123,35 @@ def test_disk_filling_mid_scan_ends_safe_and_explained(small_disk, tmp_path, cap
     o = res.outcome
     assert "filler" in state
     assert o.outcome == "failed" and o.disk_full, (o.outcome, o.reason)
-    assert "disk full in phase scan" in o.reason and "lines kept" in o.reason and "stopped safe" in o.reason, o.reason
+    assert (
+        "disk full in phase scan" in o.reason
+        and "lines kept" in o.reason
+        and "stopped safe" in o.reason
+    ), o.reason
     assert 0 < o.lines_recorded < o.lines_expected  # stopped during the scan
     assert capture_exit_code(res.to_dict()) == Exit.ACQUISITION_FAILED
     assert res.processing_outcome == "not requested"
     assert res.mcap_path is not None
     msgs = _messages(res.mcap_path)
-    assert len(msgs[schemas.TOPIC_LINE]) == o.lines_recorded > 0  # every line the outcome counts is there
+    assert (
+        len(msgs[schemas.TOPIC_LINE]) == o.lines_recorded > 0
+    )  # every line the outcome counts is there
     outcome = json.loads(msgs["__meta__"][0]["outcome"]["json"])
     assert outcome["disk_full"] is True and outcome["lines_recorded"] == o.lines_recorded
     lamps = [json.loads(m.data) for m in msgs[schemas.TOPIC_LIGHTS]]
-    assert {lp["name"] for lp in lamps if lp.get("safe") and lp["on"] is False} == {"lamp_w", "lamp_e"}
+    assert {lp["name"] for lp in lamps if lp.get("safe") and lp["on"] is False} == {
+        "lamp_w",
+        "lamp_e",
+    }
     err = capsys.readouterr().err
     assert "Logging error" not in err and "Traceback" not in err
 
     # space back: the next capture runs
     Path(str(state["filler"])).unlink()
     again = capture_once(cfg, "D-02", small_disk, process=False)
-    assert again.outcome.outcome == "completed" and not again.outcome.disk_full, again.outcome.reason
+    assert again.outcome.outcome == "completed" and not again.outcome.disk_full, (
+        again.outcome.reason
+    )
     assert not list(small_disk.glob(".plantfuse-reserve-*"))  # every reserve given back
 
 
@@ -152,8 +166,14 @@ def test_daemon_pauses_its_schedule_on_a_full_disk_and_resumes(small_disk, tmp_p
 
     monkeypatch.setattr(daemon_module, "DISK_RECHECK_S", 15.0)
     cfg = _station(tmp_path)
-    schedule = Schedule.model_validate({"timezone": "UTC", "max_wait_s": 60, "entries": [
-        {"name": "night", "every": "10s", "plants": ["N-01"]}], "retry": {"attempts": 0}})
+    schedule = Schedule.model_validate(
+        {
+            "timezone": "UTC",
+            "max_wait_s": 60,
+            "entries": [{"name": "night", "every": "10s", "plants": ["N-01"]}],
+            "retry": {"attempts": 0},
+        }
+    )
     state: dict[str, object] = {"statuses": []}
 
     class Night(DaemonObserver):
@@ -170,15 +190,28 @@ def test_daemon_pauses_its_schedule_on_a_full_disk_and_resumes(small_disk, tmp_p
                 Path(str(state["filler"])).unlink()  # the operator makes room
                 state["freed"] = True
 
-    d = Daemon(cfg, schedule, out_dir=small_disk, socket=tmp_path / "d.sock", status=tmp_path / "st.json",
-               process=False, max_captures=3, observers=[Night()])
+    d = Daemon(
+        cfg,
+        schedule,
+        out_dir=small_disk,
+        socket=tmp_path / "d.sock",
+        status=tmp_path / "st.json",
+        process=False,
+        max_captures=3,
+        observers=[Night()],
+    )
     t0 = int(datetime(2026, 6, 1, 22, 0, 0, tzinfo=timezone.utc).timestamp()) * 10**9
     assert run(d.run(), start_wall_ns=t0) == 0
     hist = [h.to_wire() for h in d.history]  # the daemon keeps messages.CaptureRecord
     assert hist[0]["outcome"] == "failed" and "disk full" in hist[0]["reason"]
     assert "disk full" in str(state["paused"]) and state["state"] == "paused"
-    assert any("schedule paused: disk full" in s.reason for s in d.skipped)  # slots skipped, said why
-    assert [h["outcome"] for h in hist[1:]] == ["completed", "completed"]  # resumed once room came back
+    assert any(
+        "schedule paused: disk full" in s.reason for s in d.skipped
+    )  # slots skipped, said why
+    assert [h["outcome"] for h in hist[1:]] == [
+        "completed",
+        "completed",
+    ]  # resumed once room came back
     assert not d.paused
     assert not any(lamp.on for lamp in d.station.world.lamps.values())
 
@@ -186,9 +219,13 @@ def test_daemon_pauses_its_schedule_on_a_full_disk_and_resumes(small_disk, tmp_p
 def test_no_room_for_the_reserve_refuses_the_capture_before_anything_moves(small_disk, tmp_path):
     cfg = _station(tmp_path)
     filler = fill(small_disk)
-    os.truncate(filler, filler.stat().st_size - (4 << 20))  # room for the capture, not for its reserve
+    os.truncate(
+        filler, filler.stat().st_size - (4 << 20)
+    )  # room for the capture, not for its reserve
     res = capture_once(cfg, "D-03", small_disk, process=False)
     o = res.outcome
-    assert o.outcome == "refused" and "the recording's reserve" in o.reason, o.reason  # preflight counts it
+    assert o.outcome == "refused" and "the recording's reserve" in o.reason, (
+        o.reason
+    )  # preflight counts it
     assert res.mcap_path is None and not list(small_disk.glob("*.mcap"))
     assert capture_exit_code(res.to_dict()) == Exit.REFUSED

@@ -11,7 +11,11 @@ import pytest
 from plantfuse_station.acquisition import preflight
 from plantfuse_station.config import load_station
 from plantfuse_station.acquisition.disk_reserve import reserve_bytes
-from plantfuse_station.acquisition.sequence import check_disk, estimate_capture_bytes, estimate_processing_bytes
+from plantfuse_station.acquisition.sequence import (
+    check_disk,
+    estimate_capture_bytes,
+    estimate_processing_bytes,
+)
 
 CONFIGS = Path(__file__).parent / "configs"
 Usage = namedtuple("Usage", "total used free")
@@ -19,7 +23,9 @@ Usage = namedtuple("Usage", "total used free")
 
 def _cfg(stages: list[str]):
     cfg = load_station(CONFIGS / "daemon_pushbroom.yaml")
-    return cfg.model_copy(update={"processing": cfg.processing.model_copy(update={"stages": stages})})
+    return cfg.model_copy(
+        update={"processing": cfg.processing.model_copy(update={"stages": stages})}
+    )
 
 
 def _free(monkeypatch, free: int) -> None:
@@ -33,8 +39,12 @@ def test_processing_scratch_and_envi_export_are_counted(monkeypatch, tmp_path):
     products, scratch = estimate_processing_bytes(cfg)
     lc = cfg.devices.line_camera
     cube = int(cfg.expected_lines() * 1.15) * lc.pixels * lc.bands.count * 2
-    assert scratch == cube and products == cube + cube // 20  # cube scratch; ENVI export + small products
-    reserve = int(cfg.storage.min_free_mb * 1e6) + reserve_bytes()  # min_free_mb + the recording's reserve
+    assert (
+        scratch == cube and products == cube + cube // 20
+    )  # cube scratch; ENVI export + small products
+    reserve = (
+        int(cfg.storage.min_free_mb * 1e6) + reserve_bytes()
+    )  # min_free_mb + the recording's reserve
     _free(monkeypatch, capture + reserve + 1)  # room for the capture alone
     msg = check_disk(cfg, tmp_path / "captures")
     assert "its processing" in msg and "fusion" in msg
@@ -51,14 +61,19 @@ def test_scratch_on_another_disk_is_checked_there(monkeypatch, tmp_path):
     cfg = _cfg(["fusion"])
     capture = estimate_capture_bytes(cfg)
     products, scratch = estimate_processing_bytes(cfg)
-    reserve = int(cfg.storage.min_free_mb * 1e6) + reserve_bytes()  # min_free_mb + the recording's reserve
+    reserve = (
+        int(cfg.storage.min_free_mb * 1e6) + reserve_bytes()
+    )  # min_free_mb + the recording's reserve
     cache = tmp_path / "cache"
     cache.mkdir()
     monkeypatch.setenv("PLANTFUSE_CACHE_DIR", str(cache))
     monkeypatch.setattr(preflight, "_same_disk", lambda a, b: False)
     free = {"cache": scratch - 1, "out": capture + products + reserve + 1}
-    monkeypatch.setattr(shutil, "disk_usage",
-                        lambda p: Usage(0, 0, free["cache"] if Path(p) == cache else free["out"]))
+    monkeypatch.setattr(
+        shutil,
+        "disk_usage",
+        lambda p: Usage(0, 0, free["cache"] if Path(p) == cache else free["out"]),
+    )
     assert "PLANTFUSE_CACHE_DIR" in check_disk(cfg, tmp_path)
     free["cache"] = scratch + 1
     assert check_disk(cfg, tmp_path) == ""  # the scratch is not counted twice on the capture disk

@@ -21,10 +21,20 @@ POSE = {"position_mm": (0.0, 0.0, 700.0), "rotation_deg": (180.0, 0.0, 0.0)}
 
 
 def line_cfg(**kw) -> PylonLineCameraConfig:
-    base = dict(kind="pylon", emulation=True, serial_number="0815-0000", pixels=782,
-                bands={"start_nm": 400, "stop_nm": 1000, "count": 582}, frame_rate_hz=60.0, integration_ms=12.0,
-                bit_depth=12, pixel_format="Mono12", test_image="Testimage1", pose=POSE,
-                optics={"focal_length_px": 2710, "principal_point_px": 388})
+    base = dict(
+        kind="pylon",
+        emulation=True,
+        serial_number="0815-0000",
+        pixels=782,
+        bands={"start_nm": 400, "stop_nm": 1000, "count": 582},
+        frame_rate_hz=60.0,
+        integration_ms=12.0,
+        bit_depth=12,
+        pixel_format="Mono12",
+        test_image="Testimage1",
+        pose=POSE,
+        optics={"focal_length_px": 2710, "principal_point_px": 388},
+    )
     base.update(kw)
     return PylonLineCameraConfig(**base)
 
@@ -32,9 +42,17 @@ def line_cfg(**kw) -> PylonLineCameraConfig:
 def test_test_pattern_decoded_in_every_mono_format():
     """Testimage1 is (row + col) mod 256 scaled to the format's depth: Mono8/12/16 decode to
     the same pattern at 8, 12 and 16 bits, and a line frame is (pixels, bands): transposed."""
+
     async def grab(fmt: str, bits: int):
-        cam = PylonLineCamera("cam", line_cfg(pixels=64, bands={"start_nm": 400, "stop_nm": 1000, "count": 48},
-                                              pixel_format=fmt, bit_depth=bits))
+        cam = PylonLineCamera(
+            "cam",
+            line_cfg(
+                pixels=64,
+                bands={"start_nm": 400, "stop_nm": 1000, "count": 48},
+                pixel_format=fmt,
+                bit_depth=bits,
+            ),
+        )
         await cam.connect()
         try:
             await cam.start()
@@ -54,6 +72,7 @@ def test_test_pattern_decoded_in_every_mono_format():
 def test_free_run_at_the_configured_rate_with_no_loss():
     """30 Hz, not the emulator's default 100: a rate that was not written shows. (The emulation
     slows down when the host is loaded; the benchmark measures the 60 Hz ratio.)"""
+
     async def main():
         cam = PylonLineCamera("line_camera", line_cfg(frame_rate_hz=30.0, integration_ms=5.0))
         await cam.connect()
@@ -87,8 +106,11 @@ def test_free_run_at_the_configured_rate_with_no_loss():
 def test_software_trigger_keeps_the_rate_and_stamps_the_trigger():
     """Triggers on an absolute schedule at 20 Hz: every slot is a line or a counted miss, and a
     line is stamped at its trigger."""
+
     async def main():
-        cam = PylonLineCamera("line_camera", line_cfg(trigger="software", frame_rate_hz=20.0, integration_ms=5.0))
+        cam = PylonLineCamera(
+            "line_camera", line_cfg(trigger="software", frame_rate_hz=20.0, integration_ms=5.0)
+        )
         await cam.connect()
         try:
             await cam.start()
@@ -108,7 +130,9 @@ def test_software_trigger_keeps_the_rate_and_stamps_the_trigger():
     assert dropped == missed and missed < len(lines)
     span = (lines[-1].timestamp_ns - lines[0].timestamp_ns) / 1e9
     slots = round(span * 20.0)
-    assert len(lines) - 1 <= slots <= len(lines) - 1 + missed + 1  # no line appears off the schedule
+    assert (
+        len(lines) - 1 <= slots <= len(lines) - 1 + missed + 1
+    )  # no line appears off the schedule
     gaps = np.diff([ln.timestamp_ns for ln in lines]) / 1e9
     assert np.min(gaps) > 0  # a trigger fired late in its slot is stamped late, still in order
     assert np.median(gaps) == pytest.approx(1 / 20, abs=0.01)
@@ -117,9 +141,14 @@ def test_software_trigger_keeps_the_rate_and_stamps_the_trigger():
 def test_failed_buffers_and_overruns_are_counted():
     """Incomplete frames (the emulator's ForceFailedBuffer) come from the SDK statistics; a
     host that does not read fast enough overruns the bounded buffer; both show as index gaps."""
+
     async def main():
-        cam = PylonLineCamera("line_camera", line_cfg(pixels=128, bands={"start_nm": 400, "stop_nm": 1000,
-                                                                         "count": 64}, buffer_lines=4))
+        cam = PylonLineCamera(
+            "line_camera",
+            line_cfg(
+                pixels=128, bands={"start_nm": 400, "stop_nm": 1000, "count": 64}, buffer_lines=4
+            ),
+        )
         await cam.connect()
         try:
             await cam.start()
@@ -153,8 +182,12 @@ def test_failed_buffers_and_overruns_are_counted():
 
 def test_no_trigger_is_a_typed_timeout():
     async def main():
-        cam = PylonLineCamera("line_camera", line_cfg(trigger="line", pixels=64,
-                                                      bands={"start_nm": 400, "stop_nm": 1000, "count": 8}))
+        cam = PylonLineCamera(
+            "line_camera",
+            line_cfg(
+                trigger="line", pixels=64, bands={"start_nm": 400, "stop_nm": 1000, "count": 8}
+            ),
+        )
         await cam.connect()
         try:
             await cam.start()
@@ -194,8 +227,14 @@ def test_closing_mid_grab_is_safe():
 
 def test_health_and_reconnect():
     async def main():
-        cam = PylonLineCamera("b", line_cfg(serial_number="0815-0002", pixels=64,
-                                            bands={"start_nm": 400, "stop_nm": 1000, "count": 8}))
+        cam = PylonLineCamera(
+            "b",
+            line_cfg(
+                serial_number="0815-0002",
+                pixels=64,
+                bands={"start_nm": 400, "stop_nm": 1000, "count": 8},
+            ),
+        )
         await cam.connect()
         try:
             desc = await cam.describe()
@@ -228,18 +267,29 @@ def test_user_id_lookup_reads_each_camera():
     closes), so the lookup falls back to opening each candidate; a miss names what was found
     and leaves the cameras free for the next open."""
     cam = PylonLineCamera("cam", line_cfg(serial_number=None, user_id="pushbroom-east"))
-    with pytest.raises(DeviceDisconnected, match="no emulated pylon camera with user id 'pushbroom-east'"):
+    with pytest.raises(
+        DeviceDisconnected, match="no emulated pylon camera with user id 'pushbroom-east'"
+    ):
         asyncio.run(cam.connect())
-    again = PylonLineCamera("cam", line_cfg(serial_number="0815-0001", pixels=64,
-                                            bands={"start_nm": 400, "stop_nm": 1000, "count": 8}))
+    again = PylonLineCamera(
+        "cam",
+        line_cfg(
+            serial_number="0815-0001",
+            pixels=64,
+            bands={"start_nm": 400, "stop_nm": 1000, "count": 8},
+        ),
+    )
     asyncio.run(again.connect())
     asyncio.run(again.close())
 
 
 def test_unknown_serial_names_what_was_found():
     cam = PylonLineCamera("cam", line_cfg(serial_number="1234"))
-    with pytest.raises(DeviceDisconnected, match=r"no emulated pylon camera with serial number 1234 "
-                                                 r"\(found: .*0815-0000"):
+    with pytest.raises(
+        DeviceDisconnected,
+        match=r"no emulated pylon camera with serial number 1234 "
+        r"\(found: .*0815-0000",
+    ):
         asyncio.run(cam.connect())
     real = PylonLineCamera("cam", line_cfg(emulation=False, serial_number="0815-0000"))
     with pytest.raises(DeviceDisconnected, match="no pylon camera with serial number 0815-0000"):
@@ -247,10 +297,20 @@ def test_unknown_serial_names_what_was_found():
 
 
 def test_snapshot_camera_software_trigger_and_mosaic():
-    cfg = PylonSnapshotConfig(kind="pylon", emulation=True, serial_number="0815-0001", trigger="software",
-                              intrinsics={"width": 40, "height": 30, "fx": 100, "fy": 100},
-                              bands={"start_nm": 650, "stop_nm": 950, "count": 25}, integration_ms=5.0,
-                              bit_depth=16, pixel_format="Mono16", test_image="Testimage1", pose=POSE, mosaic=5)
+    cfg = PylonSnapshotConfig(
+        kind="pylon",
+        emulation=True,
+        serial_number="0815-0001",
+        trigger="software",
+        intrinsics={"width": 40, "height": 30, "fx": 100, "fy": 100},
+        bands={"start_nm": 650, "stop_nm": 950, "count": 25},
+        integration_ms=5.0,
+        bit_depth=16,
+        pixel_format="Mono16",
+        test_image="Testimage1",
+        pose=POSE,
+        mosaic=5,
+    )
 
     async def main():
         cam = PylonSnapshotCamera("snapshot_camera", cfg)

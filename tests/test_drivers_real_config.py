@@ -25,7 +25,10 @@ def test_example_config_check_names_the_files_its_stages_miss(capsys):
     assert run_check(argparse.Namespace(files=[str(EXAMPLE)])) == 1
     err = capsys.readouterr().err
     assert "2 missing file(s) for the configured stages" in err
-    assert "stage fusion needs the calibration: calibration file" in err and "pushbroom-lab-01.json does not exist" in err
+    assert (
+        "stage fusion needs the calibration: calibration file" in err
+        and "pushbroom-lab-01.json does not exist" in err
+    )
     assert "stage correction needs the reference model:" in err
     assert "Traceback" not in err
 
@@ -45,8 +48,13 @@ def test_example_station_without_hardware_gives_typed_errors():
         return errors
 
     errors = run(main())
-    assert isinstance(errors["stage"], DeviceDisconnected) and "/dev/ttyUSB0" in str(errors["stage"])
-    for name, module, extra in [("line_camera", "harvesters", "genicam"), ("depth", "pylibfreenect2", "kinect-v2")]:
+    assert isinstance(errors["stage"], DeviceDisconnected) and "/dev/ttyUSB0" in str(
+        errors["stage"]
+    )
+    for name, module, extra in [
+        ("line_camera", "harvesters", "genicam"),
+        ("depth", "pylibfreenect2", "kinect-v2"),
+    ]:
         if importlib.util.find_spec(module) is None:
             assert isinstance(errors[name], MissingDriverExtra) and errors[name].extra == extra
     for name, err in errors.items():

@@ -23,9 +23,16 @@ DEPTH = PinholeIntrinsics(80, 60, 75.0, 75.0, 39.5, 29.5)
 
 
 def cfg(**kw) -> RealSenseConfig:
-    base = dict(kind="realsense", intrinsics={"width": 160, "height": 120, "fx": 140, "fy": 140},
-                pose={"position_mm": (0, -750, 780), "rotation_deg": (-130, 0, 0)}, depth_width=80, depth_height=60,
-                min_range_mm=200, max_range_mm=3000, emitter=False)
+    base = dict(
+        kind="realsense",
+        intrinsics={"width": 160, "height": 120, "fx": 140, "fy": 140},
+        pose={"position_mm": (0, -750, 780), "rotation_deg": (-130, 0, 0)},
+        depth_width=80,
+        depth_height=60,
+        min_range_mm=200,
+        max_range_mm=3000,
+        emitter=False,
+    )
     base.update(kw)
     return RealSenseConfig(**base)
 
@@ -62,7 +69,9 @@ def color_img(k: int) -> np.ndarray:
 
 
 def test_software_device_depth_aligned_to_colour_with_sdk_intrinsics():
-    dev = SoftwareRealSense(COLOR, DEPTH, color_coeffs=(0.08, -0.02, 0.001, 0.0, 0.0), depth_units_m=0.0005)
+    dev = SoftwareRealSense(
+        COLOR, DEPTH, color_coeffs=(0.08, -0.02, 0.001, 0.0, 0.0), depth_units_m=0.0005
+    )
     sensor = RealSenseSensor("depth", cfg(), source=dev)
 
     async def main():
@@ -85,7 +94,9 @@ def test_software_device_depth_aligned_to_colour_with_sdk_intrinsics():
     valid = np.isfinite(frame.depth_mm)
     assert valid.mean() > 0.9  # the SDK's alignment mapped the half-resolution depth onto colour
     np.testing.assert_allclose(frame.depth_mm[valid], 700.0, atol=0.5)
-    np.testing.assert_array_equal(frame.color[..., 0], np.broadcast_to(np.arange(160, dtype=np.uint8), (120, 160)))
+    np.testing.assert_array_equal(
+        frame.color[..., 0], np.broadcast_to(np.arange(160, dtype=np.uint8), (120, 160))
+    )
     assert health.ok
     assert abs(frame.timestamp_ns - time.time_ns()) < 5e9  # the hardware clock mapped to host time
 
@@ -113,7 +124,9 @@ def test_averaging_n_frames_valid_pixels_only():
     mid = frame.depth_mm[40:80, 60:120]
     np.testing.assert_allclose(mid, 700.0, atol=0.6)  # 2 x 690 + 2 x 710
     left = frame.depth_mm[40:80, 2:12]
-    np.testing.assert_allclose(left[np.isfinite(left)], 710.0, atol=0.6)  # only the frames that saw it
+    np.testing.assert_allclose(
+        left[np.isfinite(left)], 710.0, atol=0.6
+    )  # only the frames that saw it
 
 
 def test_recording_played_back_through_the_sdk(tmp_path):

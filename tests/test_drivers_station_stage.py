@@ -56,7 +56,9 @@ def test_sim_station_stage_is_zaber_driven():
 
     run(main())
     gc.collect()
-    assert len(os.listdir("/proc/self/fd")) <= before  # the pty and the controller's files are closed
+    assert (
+        len(os.listdir("/proc/self/fd")) <= before
+    )  # the pty and the controller's files are closed
 
 
 def test_serial_false_keeps_the_in_process_stage():

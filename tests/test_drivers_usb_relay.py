@@ -19,9 +19,9 @@ class FakeRelayBoard:
         self.serial = serial.encode()
         self.channels = channels
         self.state = 0
-        self.stuck = False      # contacts that do not follow commands
-        self.gone = False       # unplugged
-        self.delay_s = 0.0      # a hung USB stack
+        self.stuck = False  # contacts that do not follow commands
+        self.gone = False  # unplugged
+        self.delay_s = 0.0  # a hung USB stack
         self.kernel_driver = True
         self.transfers: list[tuple] = []
 
@@ -34,7 +34,9 @@ class FakeRelayBoard:
     def attach_kernel_driver(self, interface: int) -> None:
         self.kernel_driver = True
 
-    def ctrl_transfer(self, bm_request_type, b_request, w_value, w_index, data_or_length, timeout=None):
+    def ctrl_transfer(
+        self, bm_request_type, b_request, w_value, w_index, data_or_length, timeout=None
+    ):
         self.transfers.append((bm_request_type, b_request, w_value, w_index, data_or_length))
         if self.delay_s:
             time.sleep(self.delay_s)
@@ -95,7 +97,9 @@ def test_lamp_that_fails_to_switch_is_a_fault():
     async def main():
         lamp = UsbRelayLight("halogen_east", channel=1, find_devices=lambda: [board])
         await lamp.connect()
-        with pytest.raises(DeviceFault, match=r"halogen_east: relay 1 on board QAAMZ was switched on but reads off"):
+        with pytest.raises(
+            DeviceFault, match=r"halogen_east: relay 1 on board QAAMZ was switched on but reads off"
+        ):
             await lamp.set_on(True)
         await lamp.close()
 
@@ -113,9 +117,13 @@ def test_board_selection_by_serial():
         assert a.kernel_driver  # the board we did not take was handed back at once
         await lamp.close()
         with pytest.raises(DeviceFault, match=r"2 relay boards attached \(\['AAAAA', 'BBBBB'\]\)"):
-            await UsbRelayLight("lamp", find_devices=lambda: [FakeRelayBoard("AAAAA"), FakeRelayBoard("BBBBB")]).connect()
+            await UsbRelayLight(
+                "lamp", find_devices=lambda: [FakeRelayBoard("AAAAA"), FakeRelayBoard("BBBBB")]
+            ).connect()
         with pytest.raises(DeviceDisconnected, match="no relay board with serial 'CCCCC'"):
-            await UsbRelayLight("lamp", serial="CCCCC", find_devices=lambda: [FakeRelayBoard("AAAAA")]).connect()
+            await UsbRelayLight(
+                "lamp", serial="CCCCC", find_devices=lambda: [FakeRelayBoard("AAAAA")]
+            ).connect()
         with pytest.raises(DeviceDisconnected, match="no USB relay board 16c0:05df found"):
             await UsbRelayLight("lamp", find_devices=lambda: []).connect()
 
@@ -129,7 +137,9 @@ def test_unplugged_and_hung_boards():
         lamp = UsbRelayLight("lamp", find_devices=lambda: [board], timeout_s=0.5)
         await lamp.connect()
         board.delay_s = 0.2
-        with pytest.raises(DeviceTimeout, match=r"lamp: switching relay 1 on took longer than 0.05 s"):
+        with pytest.raises(
+            DeviceTimeout, match=r"lamp: switching relay 1 on took longer than 0.05 s"
+        ):
             await lamp.set_on(True, timeout=0.05)
         board.delay_s = 0.0
         board.gone = True
@@ -146,7 +156,13 @@ def test_unplugged_and_hung_boards():
 def test_from_config():
     from plantfuse_station.config import UsbRelayConfig
 
-    cfg = UsbRelayConfig(kind="usb_relay", name="lamp", position_mm=(0, 0, 500), channel=3, serial="QAAMZ",
-                         warmup_s=4.0)
+    cfg = UsbRelayConfig(
+        kind="usb_relay",
+        name="lamp",
+        position_mm=(0, 0, 500),
+        channel=3,
+        serial="QAAMZ",
+        warmup_s=4.0,
+    )
     lamp = UsbRelayLight.from_config("lamp", cfg)
     assert (lamp.channel, lamp.serial, lamp.warmup_s, lamp.vendor_id) == (3, "QAAMZ", 4.0, 0x16C0)

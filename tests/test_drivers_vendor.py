@@ -12,27 +12,70 @@ import pytest
 
 from drivers.errors import MissingDriverExtra
 from drivers.sim.timeloop import run
-from drivers.vendor import (AzureKinectSensor, DeviceClockMap, GenicamLineCamera, KinectV2Sensor,
-                            XimeaSnapshotCamera, demosaic_snapshot, depth_mm_from_raw)
-from plantfuse_station.config import (AzureKinectConfig, GenicamLineCameraConfig, KinectV2Config,
-                                      XimeaSnapshotConfig)
+from drivers.vendor import (
+    AzureKinectSensor,
+    DeviceClockMap,
+    GenicamLineCamera,
+    KinectV2Sensor,
+    XimeaSnapshotCamera,
+    demosaic_snapshot,
+    depth_mm_from_raw,
+)
+from plantfuse_station.config import (
+    AzureKinectConfig,
+    GenicamLineCameraConfig,
+    KinectV2Config,
+    XimeaSnapshotConfig,
+)
 
 POSE = {"position_mm": (0.0, 0.0, 700.0), "rotation_deg": (180.0, 0.0, 0.0)}
 
 
 def configs():
     return {
-        "genicam": (GenicamLineCamera, GenicamLineCameraConfig(
-            kind="genicam", cti_file="/opt/producer.cti", pixels=64, bands={"start_nm": 400, "stop_nm": 1000, "count": 8},
-            frame_rate_hz=60, integration_ms=10, pose=POSE,
-            optics={"focal_length_px": 2710, "principal_point_px": 32}), "harvesters.core"),
-        "ximea": (XimeaSnapshotCamera, XimeaSnapshotConfig(
-            kind="ximea", intrinsics={"width": 409, "height": 216, "hfov_deg": 30, "vfov_deg": 16},
-            bands={"start_nm": 600, "stop_nm": 975, "count": 25}, integration_ms=20, pose=POSE), "ximea.xiapi"),
-        "kinect-v2": (KinectV2Sensor, KinectV2Config(
-            kind="kinect_v2", intrinsics={"width": 512, "height": 424, "fx": 365, "fy": 365}, pose=POSE), "pylibfreenect2"),
-        "kinect-azure": (AzureKinectSensor, AzureKinectConfig(
-            kind="azure_kinect", intrinsics={"width": 1280, "height": 720, "fx": 600, "fy": 600}, pose=POSE), "pyk4a"),
+        "genicam": (
+            GenicamLineCamera,
+            GenicamLineCameraConfig(
+                kind="genicam",
+                cti_file="/opt/producer.cti",
+                pixels=64,
+                bands={"start_nm": 400, "stop_nm": 1000, "count": 8},
+                frame_rate_hz=60,
+                integration_ms=10,
+                pose=POSE,
+                optics={"focal_length_px": 2710, "principal_point_px": 32},
+            ),
+            "harvesters.core",
+        ),
+        "ximea": (
+            XimeaSnapshotCamera,
+            XimeaSnapshotConfig(
+                kind="ximea",
+                intrinsics={"width": 409, "height": 216, "hfov_deg": 30, "vfov_deg": 16},
+                bands={"start_nm": 600, "stop_nm": 975, "count": 25},
+                integration_ms=20,
+                pose=POSE,
+            ),
+            "ximea.xiapi",
+        ),
+        "kinect-v2": (
+            KinectV2Sensor,
+            KinectV2Config(
+                kind="kinect_v2",
+                intrinsics={"width": 512, "height": 424, "fx": 365, "fy": 365},
+                pose=POSE,
+            ),
+            "pylibfreenect2",
+        ),
+        "kinect-azure": (
+            AzureKinectSensor,
+            AzureKinectConfig(
+                kind="azure_kinect",
+                intrinsics={"width": 1280, "height": 720, "fx": 600, "fy": 600},
+                pose=POSE,
+            ),
+            "pyk4a",
+        ),
     }
 
 
@@ -56,8 +99,9 @@ def test_extras_are_declared_in_pyproject():
     import tomllib
     from pathlib import Path
 
-    extras = tomllib.loads((Path(__file__).resolve().parents[1] / "pyproject.toml").read_text())["project"][
-        "optional-dependencies"]
+    extras = tomllib.loads((Path(__file__).resolve().parents[1] / "pyproject.toml").read_text())[
+        "project"
+    ]["optional-dependencies"]
     for extra in configs():
         assert extra in extras
 
@@ -76,7 +120,13 @@ def test_demosaic_snapshot():
 
 def test_depth_conversion_and_clock_map():
     d = depth_mm_from_raw(np.array([[0, 400, 700], [4600, np.nan, 1000]]), 500, 4500)
-    assert np.isnan(d[0, 0]) and np.isnan(d[0, 1]) and d[0, 2] == 700 and np.isnan(d[1, 0]) and np.isnan(d[1, 1])
+    assert (
+        np.isnan(d[0, 0])
+        and np.isnan(d[0, 1])
+        and d[0, 2] == 700
+        and np.isnan(d[1, 0])
+        and np.isnan(d[1, 1])
+    )
     assert d.dtype == np.float32
     m = DeviceClockMap()
     assert m.to_host(1_000, 10_500) == 10_500

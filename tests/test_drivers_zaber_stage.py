@@ -24,13 +24,26 @@ MM_PER_USTEP = 0.000047625
 
 
 @contextlib.asynccontextmanager
-async def rig(position0: float = 50.0, noise: float = 0.0, travel=(0.0, 300.0), max_speed: float = 50.0,
-              **stage_kw):
+async def rig(
+    position0: float = 50.0,
+    noise: float = 0.0,
+    travel=(0.0, 300.0),
+    max_speed: float = 50.0,
+    **stage_kw,
+):
     mech = AxisMechanics(travel[0], travel[1], 50.0, 200.0, position0=position0)
     ctl = SimZaberController(mech, MM_PER_USTEP, position_noise=noise, rng=np.random.default_rng(1))
     port = ctl.start()
-    stage = ZaberLinearStage("stage", port, mm_per_microstep=MM_PER_USTEP, travel_mm=travel,
-                             max_speed_mm_s=max_speed, accel_mm_s2=200.0, timeout_s=1.0, **stage_kw)
+    stage = ZaberLinearStage(
+        "stage",
+        port,
+        mm_per_microstep=MM_PER_USTEP,
+        travel_mm=travel,
+        max_speed_mm_s=max_speed,
+        accel_mm_s2=200.0,
+        timeout_s=1.0,
+        **stage_kw,
+    )
     announce_writes(stage)  # same-loop peer: hold the clock for bytes in flight
     await stage.connect()
     try:
@@ -63,6 +76,7 @@ def test_connect_describe_and_home():
             assert pos == 0.0
             assert await stage.axis.warnings() == []
             assert not await stage.is_moving()
+
     run(main())
 
 
@@ -77,9 +91,12 @@ def test_move_abs_lands_on_the_microstep():
             await stage.move_to(300.0, speed_mm_s=25.0)
             assert (await stage.position())[0] == pytest.approx(300.0, abs=MM_PER_USTEP)
             sent = [line for _, line in ctl.received if b"move abs" in line]
-            assert not any(b"set maxspeed" in line for _, line in ctl.received)  # already equal: not rewritten
+            assert not any(
+                b"set maxspeed" in line for _, line in ctl.received
+            )  # already equal: not rewritten
             # per-move speed: 25 mm/s = 524934 microsteps/s = 860052 Zaber speed units
             assert b" move abs 6299212 860052 " in sent[-1]
+
     run(main())
 
 
@@ -106,6 +123,7 @@ def test_constant_speed_move_with_position_polls():
             assert 2e-3 < rtt < 8e-3  # bytes on the line at 115200 baud, both directions
             await stage.stop()
             await stage.wait_idle()
+
     run(main())
 
 
@@ -128,6 +146,7 @@ def test_stop_mid_move_decelerates_and_flags_interruption():
             assert "NI" in await stage.axis.warnings()
             await stage.axis.warnings(clear=True)
             assert "NI" not in await stage.axis.warnings()
+
     run(main())
 
 
@@ -142,6 +161,7 @@ def test_estop_halts_without_a_ramp():
             await asyncio.sleep(0.2)
             assert (await stage.position())[0] == p1
             assert "NI" in await stage.axis.warnings()
+
     run(main())
 
 
@@ -153,13 +173,16 @@ def test_rejected_moves_raise_device_fault_naming_reason():
                 await stage.move_to(301.0)
             assert len(ctl.received) == n  # refused before any byte was sent
             # the controller itself rejects a relative move past limit.max
-            with pytest.raises(DeviceFault, match=r"stage: device 1 axis 1 rejected 'move rel .*BADDATA"):
+            with pytest.raises(
+                DeviceFault, match=r"stage: device 1 axis 1 rejected 'move rel .*BADDATA"
+            ):
                 await stage.move_relative(20.0)
             with pytest.raises(DeviceFault, match=r"BADDATA"):
                 await stage.axis.ok("move abs 99999999")
             with pytest.raises(DeviceFault, match=r"BADCOMMAND"):
                 await stage.axis.ok("levitate")
             assert (await stage.position())[0] == pytest.approx(290.0, abs=MM_PER_USTEP)
+
     run(main())
 
 
@@ -172,6 +195,7 @@ def test_wrong_axis_is_rejected_by_the_controller():
         with pytest.raises(DeviceFault, match="BADAXIS"):
             await stage.connect()
         ctl.close()
+
     run(main())
 
 
@@ -190,6 +214,7 @@ def test_garbage_bytes_are_survived_by_safe_queries():
             ctl.inject(b"@02 1 OK IDLE -- 0\r\n")
             assert (await stage.position())[0] == pytest.approx(50.0, abs=MM_PER_USTEP)
             assert stage.axis.protocol_errors == 3
+
     run(main())
 
 
@@ -203,6 +228,7 @@ def test_garbage_fails_a_command_that_is_not_safe_to_repeat():
             # the line resynchronises: the late reply to the failed command is dropped
             await stage.wait_idle()
             assert (await stage.position())[0] == pytest.approx(51.0, abs=MM_PER_USTEP)
+
     run(main())
 
 
@@ -211,12 +237,16 @@ def test_reply_timeout_then_recovery():
         async with rig() as (mech, ctl, stage):
             ctl.silent = True
             t0, r0 = now(), time.monotonic()
-            with pytest.raises(DeviceTimeout, match=r"stage: no reply to 'get pos' from device 1 axis 1 within 0.300 s"):
+            with pytest.raises(
+                DeviceTimeout,
+                match=r"stage: no reply to 'get pos' from device 1 axis 1 within 0.300 s",
+            ):
                 await stage.position(timeout=0.3)
             assert now() - t0 == pytest.approx(0.3, abs=0.01)
             assert time.monotonic() - r0 < 0.25  # virtual time: the wait costs no real time
             ctl.silent = False
             assert (await stage.position())[0] == pytest.approx(50.0, abs=MM_PER_USTEP)
+
     run(main())
 
 
@@ -230,6 +260,7 @@ def test_unaddressed_device_times_out():
             await stage.connect()
         assert not stage.transport.is_open
         ctl.close()
+
     run(main())
 
 
@@ -242,6 +273,7 @@ def test_port_closed_mid_move_raises_disconnected():
             with pytest.raises(DeviceDisconnected):
                 await stage.position()
             await stage.stop()  # make_safe on a vanished port does not raise
+
     run(main())
 
 
@@ -255,6 +287,7 @@ def test_fault_flag_during_move_is_reported():
             await stage.stop()  # stopping works on a faulted axis
             await stage.axis.warnings(clear=True)
             assert (await stage.health()).ok
+
     run(main())
 
 
@@ -266,6 +299,7 @@ def test_alerts_do_not_disturb_replies():
             await asyncio.sleep(0.01)
             await stage.position()
             assert any(a.status.value == "IDLE" for a in stage.axis.alerts)
+
     run(main())
 
 
@@ -275,6 +309,7 @@ def test_reconnect_keeps_position():
             await stage.move_to(70.0)
             await stage.reconnect()
             assert (await stage.position())[0] == pytest.approx(70.0, abs=MM_PER_USTEP)
+
     run(main())
 
 
@@ -284,6 +319,7 @@ def test_position_noise_comes_from_the_controller():
             pos = np.array([(await stage.position())[0] for _ in range(200)])
             assert pos.std() == pytest.approx(0.01, rel=0.25)
             assert pos.mean() == pytest.approx(50.0, abs=0.003)
+
     run(main())
 
 
@@ -291,7 +327,9 @@ def test_rotation_stage():
     async def main():
         mech = AxisMechanics(-1e9, 1e9, 60.0, 120.0)
         ctl = SimZaberController(mech, 0.000234375)
-        rot = ZaberRotationStage("rotation", ctl.start(), deg_per_microstep=0.000234375, timeout_s=0.5)
+        rot = ZaberRotationStage(
+            "rotation", ctl.start(), deg_per_microstep=0.000234375, timeout_s=0.5
+        )
         announce_writes(rot)  # same-loop peer: hold the clock for bytes in flight
         await rot.connect()
         await rot.rotate_to(90.0)
@@ -307,6 +345,7 @@ def test_rotation_stage():
         assert (await rot.position())[0] == pytest.approx(0.0, abs=0.000234375)
         await rot.close()
         ctl.close()
+
     run(main())
 
 

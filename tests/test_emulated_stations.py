@@ -42,8 +42,13 @@ def test_pushbroom_emulated_capture_records_every_line_with_positions(tmp_path):
     if o.lines_lost == 0:
         assert o.outcome == "completed", o.reason
     else:
-        assert o.outcome in ("completed", "incomplete") and f"{o.lines_lost} lines lost" in " ".join(o.warnings)
-    assert any("pylon camera emulation" in w and "not of a plant" in w for w in o.warnings), o.warnings
+        assert o.outcome in (
+            "completed",
+            "incomplete",
+        ) and f"{o.lines_lost} lines lost" in " ".join(o.warnings)
+    assert any("pylon camera emulation" in w and "not of a plant" in w for w in o.warnings), (
+        o.warnings
+    )
     metas = [json.loads(m.data) for _, m in iter_messages(res.mcap_path, {schemas.TOPIC_LINE_META})]
     assert len(metas) == o.lines_recorded
     x = np.array([m["stage_position_mm"] for m in metas])
@@ -66,10 +71,18 @@ def test_snapshot_emulated_capture_through_pylon_and_realsense(tmp_path):
     assert o.outcome == "completed", o.reason
     assert o.views_recorded == 2 and o.depth_frames == 4
     warned = " ".join(o.warnings)
-    assert "snapshot_camera: pylon camera emulation" in warned and "depth" not in warned  # simulated, not a pattern
+    assert (
+        "snapshot_camera: pylon camera emulation" in warned and "depth" not in warned
+    )  # simulated, not a pattern
     snaps = list(iter_messages(res.mcap_path, {schemas.TOPIC_SNAPSHOT_META}))
     metas = [json.loads(m.data) for _, m in snaps]
-    assert [m["bands"] for m in metas] == [25, 25] and metas[0]["rows"] == 208 and metas[0]["cols"] == 204
+    assert (
+        [m["bands"] for m in metas] == [25, 25]
+        and metas[0]["rows"] == 208
+        and metas[0]["cols"] == 204
+    )
     colors = list(iter_messages(res.mcap_path, {schemas.TOPIC_COLOR}))
     assert len(colors) == 4
-    assert "preview_rgb" in res.product_files and not res.processing_errors  # the sheet of both views
+    assert (
+        "preview_rgb" in res.product_files and not res.processing_errors
+    )  # the sheet of both views

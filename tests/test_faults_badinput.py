@@ -13,7 +13,12 @@ import numpy as np
 import pytest
 import yaml
 
-from calibration.model import CalibrationError, PushbroomCalibration, load_calibration, station_optics
+from calibration.model import (
+    CalibrationError,
+    PushbroomCalibration,
+    load_calibration,
+    station_optics,
+)
 from drivers.geometry import Pose
 from plantfuse_station.config import ConfigError, load_station, parse_station
 
@@ -25,12 +30,15 @@ def good_calibration() -> dict:
     """A calibration of the faults test station (values near its sim truth)."""
     lc = CFG.devices.line_camera
     cal = PushbroomCalibration(
-        station_id=CFG.station_id, focal_length_px=lc.optics.focal_length_px * 1.01,
+        station_id=CFG.station_id,
+        focal_length_px=lc.optics.focal_length_px * 1.01,
         principal_point_px=lc.optics.principal_point_px + 0.3,
         scan_step_mm=CFG.capture.scan_speed_mm_s / lc.frame_rate_hz,
         depth_to_camera=Pose.from_euler_deg((110.0, 35.0, 80.0), (1.5, -1.0, 1.2)),
-        platform_motion_camera=np.array([0.0, -1.0, 0.0]), line_pixels=lc.pixels,
-        depth_intrinsics=CFG.devices.depth.intrinsics.to_intrinsics())
+        platform_motion_camera=np.array([0.0, -1.0, 0.0]),
+        line_pixels=lc.pixels,
+        depth_intrinsics=CFG.devices.depth.intrinsics.to_intrinsics(),
+    )
     return cal.to_dict()
 
 
@@ -52,7 +60,10 @@ _DELETE = object()
 # name -> (file bytes or a mutation of the good calibration, words the error must contain)
 CAL_CASES = {
     "empty file": (b"", ["not valid JSON", "line 1, column 1"]),
-    "truncated JSON": (lambda: json.dumps(good_calibration())[:150].encode(), ["not valid JSON", "byte"]),
+    "truncated JSON": (
+        lambda: json.dumps(good_calibration())[:150].encode(),
+        ["not valid JSON", "byte"],
+    ),
     "binary garbage": (bytes(range(256)) * 4, ["not a text file", "byte 128"]),
     "JSON list": (b"[1, 2, 3]", ["expected a JSON object"]),
     "missing focal length": (("focal_length_px", _DELETE), ["missing field 'focal_length_px'"]),
@@ -60,19 +71,33 @@ CAL_CASES = {
     "negative focal length": (("focal_length_px", -5.0), ["'focal_length_px'", "positive"]),
     "NaN scan step": (("scan_step_mm", float("nan")), ["'scan_step_mm'", "positive"]),
     "motion without y": (("platform_motion_camera", [0.0, 0.0, 1.0]), ["'platform_motion_camera'"]),
-    "pose not a rotation": (("depth_to_camera.rotation", [[2, 0, 0], [0, 1, 0], [0, 0, 1]]),
-                            ["'depth_to_camera' is malformed", "rotation"]),
-    "pose lacks translation": (("depth_to_camera.translation_mm", _DELETE),
-                               ["'depth_to_camera' lacks 'translation_mm'"]),
+    "pose not a rotation": (
+        ("depth_to_camera.rotation", [[2, 0, 0], [0, 1, 0], [0, 0, 1]]),
+        ["'depth_to_camera' is malformed", "rotation"],
+    ),
+    "pose lacks translation": (
+        ("depth_to_camera.translation_mm", _DELETE),
+        ["'depth_to_camera' lacks 'translation_mm'"],
+    ),
     "intrinsics lack fx": (("depth_intrinsics.fx", _DELETE), ["'depth_intrinsics' lacks 'fx'"]),
     "snapshot calibration": (("kind", "snapshot"), ["field 'kind'", "'snapshot'"]),
-    "other station": (("station_id", "pushbroom-sim-01"),
-                      ["for station 'pushbroom-sim-01'", "not 'faults-pushbroom'"]),
-    "other line camera": (("line_pixels", 782), ["'line_pixels' is 782", "has 32", "devices.line_camera.pixels"]),
+    "other station": (
+        ("station_id", "pushbroom-sim-01"),
+        ["for station 'pushbroom-sim-01'", "not 'faults-pushbroom'"],
+    ),
+    "other line camera": (
+        ("line_pixels", 782),
+        ["'line_pixels' is 782", "has 32", "devices.line_camera.pixels"],
+    ),
     "other lens": (("focal_length_px", 2710.0), ["'focal_length_px' is 2710.0", "other optics"]),
-    "principal point off the line": (("principal_point_px", 400.0), ["'principal_point_px'", "32-pixel line"]),
-    "other depth resolution": (("depth_intrinsics.width", 512),
-                               ["'depth_intrinsics.width' is 512", "has 64", "devices.depth.intrinsics.width"]),
+    "principal point off the line": (
+        ("principal_point_px", 400.0),
+        ["'principal_point_px'", "32-pixel line"],
+    ),
+    "other depth resolution": (
+        ("depth_intrinsics.width", 512),
+        ["'depth_intrinsics.width' is 512", "has 64", "devices.depth.intrinsics.width"],
+    ),
     "other depth lens": (("depth_intrinsics.fx", 91.2), ["'depth_intrinsics.fx' is 91.2"]),
 }
 
@@ -137,16 +162,37 @@ def _cfg_dict() -> dict:
 
 
 INCONSISTENT = {
-    "scan past travel": ("capture.scan_end_mm", 400.0, "capture.scan_end_mm (400.0) is outside the stage travel"),
-    "scan faster than stage": ("capture.scan_speed_mm_s", 80.0, "exceeds devices.stage.max_speed_mm_s"),
-    "integration longer than frame": ("devices.line_camera.integration_ms", 20.0, "longer than the frame period"),
+    "scan past travel": (
+        "capture.scan_end_mm",
+        400.0,
+        "capture.scan_end_mm (400.0) is outside the stage travel",
+    ),
+    "scan faster than stage": (
+        "capture.scan_speed_mm_s",
+        80.0,
+        "exceeds devices.stage.max_speed_mm_s",
+    ),
+    "integration longer than frame": (
+        "devices.line_camera.integration_ms",
+        20.0,
+        "longer than the frame period",
+    ),
     "depth range inverted": ("devices.depth.max_range_mm", 100.0, "must exceed min_range_mm"),
     "flush too rare": ("storage.flush_interval_s", 5.0, "storage.flush_interval_s"),
-    "duplicate lamps": ("devices.lights", [{"kind": "sim", "name": "a", "position_mm": [0, 0, 500]},
-                                           {"kind": "sim", "name": "a", "position_mm": [1, 0, 500]}],
-                        "light names must be unique"),
+    "duplicate lamps": (
+        "devices.lights",
+        [
+            {"kind": "sim", "name": "a", "position_mm": [0, 0, 500]},
+            {"kind": "sim", "name": "a", "position_mm": [1, 0, 500]},
+        ],
+        "light names must be unique",
+    ),
     "no lamps": ("devices.lights", [], "devices.lights"),
-    "pushbroom without camera": ("devices.line_camera", _DELETE, "a pushbroom station needs devices ['line_camera']"),
+    "pushbroom without camera": (
+        "devices.line_camera",
+        _DELETE,
+        "a pushbroom station needs devices ['line_camera']",
+    ),
 }
 
 

@@ -28,33 +28,81 @@ def _set(**attrs):
         for key, value in attrs.items():
             dev, attr = key.split("__")
             setattr(devs[dev], attr, value)
+
     return arm
 
 
 # name -> (arm, outcomes allowed, words in the reason, event that must be in the recording)
 CASES = {
     "no fault": (_set(), {"completed"}, [], "done"),
-    "camera drops lines": (_set(line_camera__drop_every=5), {"incomplete"},
-                           ["line_camera:", "lost in transport"], "scan_done"),
-    "camera stalls": (_set(line_camera__stall_after=12), {"incomplete", "failed"}, ["line_camera"], "outcome"),
+    "camera drops lines": (
+        _set(line_camera__drop_every=5),
+        {"incomplete"},
+        ["line_camera:", "lost in transport"],
+        "scan_done",
+    ),
+    "camera stalls": (
+        _set(line_camera__stall_after=12),
+        {"incomplete", "failed"},
+        ["line_camera"],
+        "outcome",
+    ),
     "camera saturates": (_set(line_camera__saturate_from=10), {"completed"}, [], "saturation"),
-    "camera vanishes": (_set(line_camera__vanish_after=10), {"failed"},
-                        ["DeviceDisconnected", "line_camera: device vanished"], "fault"),
-    "depth timeout once": (lambda d: setattr(d["depth"], "no_frame", {0}), {"completed"}, [], "device_retry"),
-    "depth gives no frame": (lambda d: setattr(d["depth"], "no_frame", set(range(50))), {"failed"},
-                             ["DeviceTimeout", "depth: no depth frame within"], "fault"),
-    "depth all invalid": (lambda d: setattr(d["depth"], "all_invalid", set(range(50))), {"failed"},
-                          ["depth: depth frame has no valid pixel"], "fault"),
+    "camera vanishes": (
+        _set(line_camera__vanish_after=10),
+        {"failed"},
+        ["DeviceDisconnected", "line_camera: device vanished"],
+        "fault",
+    ),
+    "depth timeout once": (
+        lambda d: setattr(d["depth"], "no_frame", {0}),
+        {"completed"},
+        [],
+        "device_retry",
+    ),
+    "depth gives no frame": (
+        lambda d: setattr(d["depth"], "no_frame", set(range(50))),
+        {"failed"},
+        ["DeviceTimeout", "depth: no depth frame within"],
+        "fault",
+    ),
+    "depth all invalid": (
+        lambda d: setattr(d["depth"], "all_invalid", set(range(50))),
+        {"failed"},
+        ["depth: depth frame has no valid pixel"],
+        "fault",
+    ),
     "lamp fails once": (_set(lamp_east__fail_on_attempts=1), {"completed"}, [], "device_retry"),
-    "lamp fails to switch on": (_set(lamp_east__fail_on=True), {"failed"},
-                                ["DeviceFault", "lamp_east: relay did not switch on"], "fault"),
-    "lamp relay sticks on": (_set(lamp_west__stuck_on_attempts=4), {"failed"},
-                             ["lamp_west: relay did not switch off"], "fault"),
-    "stage rejects move": (_set(stage__reject_moves=1), {"failed"}, ["stage: controller rejected move"], "fault"),
-    "stage port vanishes briefly": (_set(stage__vanish_after_polls=8, stage__vanish_s=0.5), {"completed"}, [],
-                                    "device_retry"),
-    "stage port vanishes": (_set(stage__vanish_after_polls=8, stage__vanish_s=3.0), {"failed"},
-                            ["DeviceDisconnected", "stage: device vanished"], "fault"),
+    "lamp fails to switch on": (
+        _set(lamp_east__fail_on=True),
+        {"failed"},
+        ["DeviceFault", "lamp_east: relay did not switch on"],
+        "fault",
+    ),
+    "lamp relay sticks on": (
+        _set(lamp_west__stuck_on_attempts=4),
+        {"failed"},
+        ["lamp_west: relay did not switch off"],
+        "fault",
+    ),
+    "stage rejects move": (
+        _set(stage__reject_moves=1),
+        {"failed"},
+        ["stage: controller rejected move"],
+        "fault",
+    ),
+    "stage port vanishes briefly": (
+        _set(stage__vanish_after_polls=8, stage__vanish_s=0.5),
+        {"completed"},
+        [],
+        "device_retry",
+    ),
+    "stage port vanishes": (
+        _set(stage__vanish_after_polls=8, stage__vanish_s=3.0),
+        {"failed"},
+        ["DeviceDisconnected", "stage: device vanished"],
+        "fault",
+    ),
 }
 
 
@@ -82,16 +130,36 @@ def recorded(path):
 
 SNAPSHOT_CASES = {
     "snapshot: no fault": (_set(), {"completed"}, [], "done"),
-    "snapshot: frame timeout once": (lambda d: setattr(d["snapshot_camera"], "no_frame", {1}), {"completed"}, [],
-                                     "device_retry"),
-    "snapshot: camera gives no frame": (lambda d: setattr(d["snapshot_camera"], "no_frame", set(range(50))),
-                                        {"failed"}, ["snapshot_camera: no frame within"], "fault"),
-    "snapshot: holder rejects rotation": (_set(rotation__reject_moves=1), {"failed"},
-                                          ["rotation: controller rejected rotation"], "fault"),
-    "snapshot: rgbd all invalid": (lambda d: setattr(d["depth"], "all_invalid", set(range(50))), {"failed"},
-                                   ["depth: depth frame has no valid pixel"], "fault"),
-    "snapshot: lamp fails to switch on": (_set(halogen__fail_on=True), {"failed"},
-                                          ["halogen: relay did not switch on"], "fault"),
+    "snapshot: frame timeout once": (
+        lambda d: setattr(d["snapshot_camera"], "no_frame", {1}),
+        {"completed"},
+        [],
+        "device_retry",
+    ),
+    "snapshot: camera gives no frame": (
+        lambda d: setattr(d["snapshot_camera"], "no_frame", set(range(50))),
+        {"failed"},
+        ["snapshot_camera: no frame within"],
+        "fault",
+    ),
+    "snapshot: holder rejects rotation": (
+        _set(rotation__reject_moves=1),
+        {"failed"},
+        ["rotation: controller rejected rotation"],
+        "fault",
+    ),
+    "snapshot: rgbd all invalid": (
+        lambda d: setattr(d["depth"], "all_invalid", set(range(50))),
+        {"failed"},
+        ["depth: depth frame has no valid pixel"],
+        "fault",
+    ),
+    "snapshot: lamp fails to switch on": (
+        _set(halogen__fail_on=True),
+        {"failed"},
+        ["halogen: relay did not switch on"],
+        "fault",
+    ),
 }
 ALL_CASES = {**CASES, **SNAPSHOT_CASES}
 
@@ -138,10 +206,13 @@ def test_stuck_relay_is_switched_off_by_make_safe_retries(tmp_path):
     assert any(e.startswith("lamp_west: safe after") for e in res.outcome.safe_errors)
 
 
-@pytest.mark.parametrize("field,value,words", [
-    ("line_pixels", 782, "'line_pixels' is 782"),
-    ("station_id", "pushbroom-sim-01", "for station 'pushbroom-sim-01'"),
-])
+@pytest.mark.parametrize(
+    "field,value,words",
+    [
+        ("line_pixels", 782, "'line_pixels' is 782"),
+        ("station_id", "pushbroom-sim-01", "for station 'pushbroom-sim-01'"),
+    ],
+)
 def test_calibration_for_other_optics_or_station_is_not_used(tmp_path, field, value, words):
     """The capture still runs (the raw data are worth keeping), but the calibration is not
     attached and the outcome says why; with require_calibration the capture is refused."""

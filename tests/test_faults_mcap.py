@@ -50,8 +50,9 @@ def test_intact_file_is_clean(sample, tmp_path):
     got, rep = read_back(p)
     assert got == truth
     assert rep.clean and rep.complete and rep.has_summary and is_complete(p)
-    assert rep.chunks_ok == len(spans) and rep.expected == {t: sum(k[0] == t for k in truth)
-                                                            for t in ("/line_camera/line", "/events")}
+    assert rep.chunks_ok == len(spans) and rep.expected == {
+        t: sum(k[0] == t for k in truth) for t in ("/line_camera/line", "/events")
+    }
     assert rep.metadata == 1 and rep.attachments == 1
 
 
@@ -86,8 +87,17 @@ def test_flipped_bytes_lose_at_most_the_chunk_they_hit(sample, tmp_path):
     name, data, truth, spans = sample
     offsets = set(random.Random(f"flip-{name}").sample(range(8, len(data) - 8), 60))
     for s in spans:
-        offsets |= {s.offset, s.offset + 1, s.offset + 4, s.offset + 8, s.offset + 9 + 17, s.offset + 9 + 25,
-                    s.offset + 9 + 29, (s.offset + s.end) // 2, s.end - 1}
+        offsets |= {
+            s.offset,
+            s.offset + 1,
+            s.offset + 4,
+            s.offset + 8,
+            s.offset + 9 + 17,
+            s.offset + 9 + 25,
+            s.offset + 9 + 29,
+            (s.offset + s.end) // 2,
+            s.end - 1,
+        }
     p = tmp_path / "flip.mcap"
     for off in sorted(offsets):
         for mask in (0x01, 0x80):
@@ -195,7 +205,11 @@ def test_recover_writes_complete_indexed_file(tmp_path):
     with open(res.output, "rb") as f:
         reader = make_reader(f)
         summary = reader.get_summary()
-        assert summary is not None and summary.chunk_indexes and summary.statistics.message_count == len(expected)
+        assert (
+            summary is not None
+            and summary.chunk_indexes
+            and summary.statistics.message_count == len(expected)
+        )
         got = {(ch.topic, m.sequence): m.data for _s, ch, m in reader.iter_messages()}
         meta = {m.name: m.metadata for m in reader.iter_metadata()}
     assert set(got) == expected and all(got[k] == truth[k] for k in got)
@@ -238,7 +252,10 @@ def test_recover_command(tmp_path, capsys):
     src.write_bytes(data[: len(data) * 2 // 3])
     assert _cli(["recover", str(src), "--out", str(tmp_path / "fixed.mcap"), "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
-    assert out["truncated_at"] is not None and out["messages_written"] == sum(out["messages"].values()) > 0
+    assert (
+        out["truncated_at"] is not None
+        and out["messages_written"] == sum(out["messages"].values()) > 0
+    )
     assert (tmp_path / "fixed.mcap").exists()
     assert _cli(["recover", str(src)]) == 0
     text = capsys.readouterr().out
@@ -256,7 +273,11 @@ def test_crash_tail_of_zeros_or_garbage(sample, tmp_path, tail):
     never written) or holding stale bytes: everything before is read, the tail is reported."""
     name, data, truth, spans = sample
     cut = (spans[2].offset + spans[2].end) // 2
-    extra = bytes(300_000) if tail == "zeros" else bytes(random.Random(1).randrange(256) for _ in range(30_000))
+    extra = (
+        bytes(300_000)
+        if tail == "zeros"
+        else bytes(random.Random(1).randrange(256) for _ in range(30_000))
+    )
     p = tmp_path / "tail.mcap"
     p.write_bytes(data[:cut] + extra)
     got, rep = read_back(p)
@@ -280,7 +301,7 @@ def test_partial_last_chunk_on_request(sample, tmp_path):
         rep = src.report
     extra = [k for k in got if k not in whole]
     assert whole <= set(got) and all(got[k] == truth[k] for k in got)
-    assert extra == [(topic_of(c), q) for c, q in torn.messages[:len(extra)]]
+    assert extra == [(topic_of(c), q) for c, q in torn.messages[: len(extra)]]
     assert rep.unverified_messages == len(extra)
     if name == "uncompressed":  # compressed frames of this size hold one block: nothing decodes
         assert len(extra) > 0 and "torn last chunk" in rep.describe()

@@ -71,7 +71,9 @@ def test_disk_full_while_recording(monkeypatch, tmp_path):
 def test_sigkill_mid_scan_loses_nothing_flushed(tmp_path, delay_s):
     """A real-time capture in a child process, SIGKILLed mid-scan (mid-chunk): lines readable /
     lines flushed before the kill = 1.0, and recover writes a complete file with all of them."""
-    res = kill_mid_scan(CONFIGS / "faults_kill.yaml", tmp_path, kill_after_lines=15, delay_s=delay_s)
+    res = kill_mid_scan(
+        CONFIGS / "faults_kill.yaml", tmp_path, kill_after_lines=15, delay_s=delay_s
+    )
     assert res.returncode == -9
     assert res.flushed_lines >= 15 and res.ratio == 1.0
     assert res.readable_sequences == sorted(set(res.readable_sequences))  # in order, none twice

@@ -59,7 +59,12 @@ def test_flipped_byte_skips_one_chunk_and_reads_on(capture_file, tmp_path):
     p.write_bytes(flipped(capture_file, (victim.offset + victim.end) // 2, 0x40))
     inputs = load_capture(p, cache_dir=tmp_path / "cache")
     assert f"skipped at byte(s) {victim.offset}" in inputs.recording.truncated
-    total = sum(1 for s in chunk_layout(capture_file) for c, _ in s.messages if c == _line_channel(capture_file))
+    total = sum(
+        1
+        for s in chunk_layout(capture_file)
+        for c, _ in s.messages
+        if c == _line_channel(capture_file)
+    )
     lost = sum(1 for c, _ in victim.messages if c == _line_channel(capture_file))
     assert inputs.cube.shape[0] == total - lost  # the chunks after the damage are read too
     d = inspect_capture(p)
@@ -77,8 +82,11 @@ def _line_channel(data: bytes) -> int:
     raise AssertionError("no line channel")
 
 
-@pytest.mark.parametrize("content", [b"", b"not an mcap file at all", b"\x89PNG\r\n\x1a\n" + b"\0" * 100],
-                         ids=["empty", "text", "png"])
+@pytest.mark.parametrize(
+    "content",
+    [b"", b"not an mcap file at all", b"\x89PNG\r\n\x1a\n" + b"\0" * 100],
+    ids=["empty", "text", "png"],
+)
 def test_not_mcap_is_a_clear_error(content, tmp_path):
     p = tmp_path / "bad.mcap"
     p.write_bytes(content)

@@ -56,8 +56,13 @@ def test_line_camera_drops_saturates_and_stalls():
         await cam.stop()
         idx = [g.index for g in got]
         assert idx[:3] == [0, 1, 2] and 3 not in idx and 4 not in idx and len(got) == 7
-        assert all(g.saturated_fraction == 1.0 and (g.data == cam.max_dn).all() for g in got if g.index >= 6)
+        assert all(
+            g.saturated_fraction == 1.0 and (g.data == cam.max_dn).all()
+            for g in got
+            if g.index >= 6
+        )
         assert got[0].saturated_fraction < 1.0
+
     run(main())
 
 
@@ -74,6 +79,7 @@ def test_depth_no_frame_and_all_invalid():
         assert asyncio.get_running_loop().time() - t0 == pytest.approx(2.0)
         assert (await d.capture()).valid_fraction == 0.0
         assert (await d.capture()).valid_fraction > 0.1
+
     run(main())
 
 
@@ -89,6 +95,7 @@ def test_lamp_that_fails_to_switch():
         west.fail_on, west.silent_fail_on = False, True
         await west.set_on(True)
         assert not await west.is_on()  # only a read-back shows it
+
     run(main())
 
 
@@ -104,6 +111,7 @@ def test_stage_vanishes_and_comes_back():
             await stage.position()
         await asyncio.sleep(1.0)
         await stage.position()
+
     run(main())
 
 
@@ -114,6 +122,7 @@ def test_make_safe_clean_station():
         await _lit_and_moving(st)
         msgs = await st.make_safe()
         assert msgs == [] and world_is_safe(st.world) == []
+
     run(main())
 
 
@@ -129,12 +138,14 @@ def test_stuck_relay_is_retried_until_off():
         # back-off 0.2 + 0.4 + 0.8 s before the 4th attempt
         assert asyncio.get_running_loop().time() - t0 == pytest.approx(1.4, abs=0.1)
         assert any("lamp_east: safe after 4 attempt(s)" in m for m in res.messages())
+
     run(main())
 
 
 def test_stage_port_vanished_at_abort_is_reconnected_and_stopped():
     """The serial link drops just as the abort comes: the controller keeps moving; make-safe
     reconnects when the port is back and stops it (it would otherwise run to its limit)."""
+
     async def main():
         st, dev = station()
         await _lit_and_moving(st)
@@ -142,7 +153,10 @@ def test_stage_port_vanished_at_abort_is_reconnected_and_stopped():
         res = await make_safe_all(st.devices())
         assert world_is_safe(st.world) == [] and res.unsafe == []
         assert res.attempts["stage"] > 1
-        assert st.world.stage.position(asyncio.get_running_loop().time()) < 200.0  # stopped, not at the limit
+        assert (
+            st.world.stage.position(asyncio.get_running_loop().time()) < 200.0
+        )  # stopped, not at the limit
+
     run(main())
 
 
@@ -159,6 +173,7 @@ def test_dead_relay_is_reported_and_does_not_hold_up_the_stage():
         # the stage was stopped at once, not after the lamp's back-off
         stop_t = [t for t, e in st.world.events if e == "stage stop"][0]
         assert stop_t - t0 < 0.1
+
     run(main())
 
 
@@ -176,6 +191,7 @@ def test_depth_timeout_is_retried_and_logged():
         calls = [(e.device, e.call, e.attempt, e.recovered) for e in st.retry_log]
         assert calls == [("depth", "capture", 1, None), ("depth", "capture", 2, True)]
         assert "no depth frame within 1.0 s" in st.retry_log[0].error
+
     run(main())
 
 
@@ -188,6 +204,7 @@ def test_depth_without_valid_pixels_fails_after_retries():
             await st.depth.capture()
         assert [e.recovered for e in st.retry_log] == [None, None, None, False]
         assert dev["depth"].calls == 3
+
     run(main())
 
 
@@ -199,6 +216,7 @@ def test_lamp_retried_until_relay_closes():
         await st.lights[0].set_on(True)
         assert st.world.lamps["lamp_west"].on
         assert [e.attempt for e in st.retry_log] == [1, 2, 3]
+
     run(main())
 
 
@@ -209,7 +227,11 @@ def test_stage_read_reconnects_after_the_port_comes_back():
         dev["stage"].vanish(0.5)
         x, _ = await st.stage.position()
         assert x == pytest.approx(0.0)
-        assert [(e.call, e.recovered) for e in st.retry_log if e.call == "position"][-1] == ("position", True)
+        assert [(e.call, e.recovered) for e in st.retry_log if e.call == "position"][-1] == (
+            "position",
+            True,
+        )
+
     run(main())
 
 
@@ -221,12 +243,14 @@ def test_moves_are_not_repeated():
         with pytest.raises(DeviceFault, match="stage: controller rejected move"):
             await st.stage.move_to(50.0)
         assert st.retry_log == []
+
     run(main())
 
 
 def test_hanging_relay_board_is_timed_out_and_reported():
     """A lamp whose every call hangs: make-safe gives up on it after its bounded attempts (each
     timed out), reports it, and the rest of the station is safe long before."""
+
     async def main():
         st, dev = station()
         await _lit_and_moving(st)
@@ -235,8 +259,12 @@ def test_hanging_relay_board_is_timed_out_and_reported():
         t0 = loop.time()
         res = await make_safe_all(st.devices())
         elapsed = loop.time() - t0
-        assert res.unsafe == ["lamp_east"] and "did not return within 5 s" in res.errors["lamp_east"][0]
+        assert (
+            res.unsafe == ["lamp_east"]
+            and "did not return within 5 s" in res.errors["lamp_east"][0]
+        )
         assert world_is_safe(st.world) == ["lamp lamp_east is on"]
         assert elapsed < 6 * 5.0 + 6.2 + 1.0  # six 5 s attempts and the back-off, then it returns
         assert [t for t, e in st.world.events if e == "stage stop"][0] - t0 < 0.1
+
     run(main())

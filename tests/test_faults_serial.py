@@ -42,8 +42,11 @@ def test_garbled_reply_is_retried_by_the_driver(tmp_path):
         mech, ctl, tap, stage = await rig(tmp_path)
         tap.garble(1, to="host")
         x, _ = await stage.position()
-        assert x == pytest.approx(0.0) and stage.axis.protocol_errors == 1 and tap.garbled["host"] == 1
+        assert (
+            x == pytest.approx(0.0) and stage.axis.protocol_errors == 1 and tap.garbled["host"] == 1
+        )
         await teardown(ctl, tap, stage)
+
     run(main())
 
 
@@ -55,6 +58,7 @@ def test_persistent_garbage_is_a_protocol_error_naming_the_stage(tmp_path):
             await stage.position()
         tap.clear()
         await teardown(ctl, tap, stage)
+
     run(main())
 
 
@@ -68,6 +72,7 @@ def test_dropped_reply_times_out_then_the_line_recovers(tmp_path):
         x, _ = await stage.position()
         assert x == pytest.approx(0.0)
         await teardown(ctl, tap, stage)
+
     run(main())
 
 
@@ -85,6 +90,7 @@ def test_reply_delayed_past_the_timeout_is_discarded_when_it_comes(tmp_path):
         x, _ = await stage.position()
         assert x == pytest.approx(10.0, abs=1e-3)
         await teardown(ctl, tap, stage)
+
     run(main())
 
 
@@ -97,6 +103,7 @@ def test_dropped_command_bytes_time_out(tmp_path):
         x, _ = await stage.position()
         assert x == pytest.approx(0.0)
         await teardown(ctl, tap, stage)
+
     run(main())
 
 
@@ -109,6 +116,7 @@ def test_controller_fault_reply_is_a_device_fault(tmp_path):
         with pytest.raises(DeviceFault, match="^stage: .*fault"):
             await stage.is_moving()
         await teardown(ctl, tap, stage)
+
     run(main())
 
 
@@ -116,6 +124,7 @@ def test_port_vanishes_mid_move_and_comes_back(tmp_path):
     """The USB adapter drops out while the stage moves: reads fail with DeviceDisconnected;
     the retry layer reconnects once it is back; make-safe stops the stage, checked on the
     mechanics (a real controller keeps running its move with no host)."""
+
     async def main():
         mech, ctl, tap, stage = await rig(tmp_path)
         retrying = RetryingLinearStage(stage, RetryPolicy(attempts=4), [])
@@ -135,6 +144,7 @@ def test_port_vanishes_mid_move_and_comes_back(tmp_path):
         assert res.unsafe == [] and res.attempts["stage"] > 1
         assert not mech.busy(t) and mech.position(t) < 250.0
         await teardown(ctl, tap, stage)
+
     run(main())
 
 
@@ -158,7 +168,10 @@ def _serial_capture(tmp_path, arm):
         loop = asyncio.get_running_loop()
 
         async def watch():
-            while abs(st.world.stage.velocity(loop.time())) < 10.0 or st.world.stage.position(loop.time()) < 112:
+            while (
+                abs(st.world.stage.velocity(loop.time())) < 10.0
+                or st.world.stage.position(loop.time()) < 112
+            ):
                 await asyncio.sleep(0.01)
             arm(tap)
 

@@ -35,9 +35,15 @@ def test_soak_with_the_stage_on_the_serial_line(tmp_path):
     (garbled, dropped, delayed replies; the adapter vanishing mid-scan and coming back)."""
     from tests.fakes.soak import SERIAL_FAULTS
 
-    stats = run_soak(CFG.with_name("faults_serial.yaml"), tmp_path, captures=20, seed=3, serial=True)
+    stats = run_soak(
+        CFG.with_name("faults_serial.yaml"), tmp_path, captures=20, seed=3, serial=True
+    )
     print("\n" + stats.summary())
     assert len(stats.captures) == 20
     assert set(SERIAL_FAULTS) <= {c.fault for c in stats.captures}
     assert stats.lines_lost == 0 and stats.lamps_left_on == 0 and stats.stage_left_moving == 0
-    assert all(c.outcome == "completed" for c in stats.captures if c.fault in ("none", "serial reply garbled"))
+    assert all(
+        c.outcome == "completed"
+        for c in stats.captures
+        if c.fault in ("none", "serial reply garbled")
+    )

@@ -34,21 +34,32 @@ CONFIG = Path(__file__).resolve().parent / "configs" / "reprocess_pushbroom_tiny
 def station(direction: str = "forward", trigger: str = "internal", ripple: float = 0.0):
     """The tiny pushbroom station over a 200 mm scan (the plant's whole length)."""
     d = copy.deepcopy(load_yaml(CONFIG))
-    d["capture"].update(scan_start_mm=40.0, scan_end_mm=240.0, scan_speed_mm_s=42.0, direction=direction)
+    d["capture"].update(
+        scan_start_mm=40.0, scan_end_mm=240.0, scan_speed_mm_s=42.0, direction=direction
+    )
     d["devices"]["line_camera"]["line_trigger"] = trigger
     if ripple:
         d["devices"]["stage"].update(speed_ripple=ripple, speed_ripple_period_s=2.0)
     return parse_station(d, str(CONFIG))
 
 
-def capture(tmp_path: Path, direction: str = "forward", trigger: str = "internal", ripple: float = 0.0):
+def capture(
+    tmp_path: Path, direction: str = "forward", trigger: str = "internal", ripple: float = 0.0
+):
     cfg = station(direction, trigger, ripple)
     r = capture_once(cfg, "fly", tmp_path / f"{direction}-{trigger}-{ripple}", process=False)
     assert r.outcome.outcome == "completed", r.outcome.reason
     inputs = load_capture(r.mcap_path)
     cal = truth_calibration(cfg)
-    cloud = fuse_pushbroom(inputs.depth.depth_mm, inputs.depth.intrinsics, cal, inputs.depth_stage_position_mm,
-                           np.asarray(inputs.cube), inputs.line_positions_mm, inputs.wavelengths_nm)
+    cloud = fuse_pushbroom(
+        inputs.depth.depth_mm,
+        inputs.depth.intrinsics,
+        cal,
+        inputs.depth_stage_position_mm,
+        np.asarray(inputs.cube),
+        inputs.line_positions_mm,
+        inputs.wavelengths_nm,
+    )
     return r, inputs, cloud, cal
 
 
@@ -86,13 +97,22 @@ def test_a_reverse_scan_fuses_to_the_forward_cloud(forward, tmp_path) -> None:
     assert ev["direction"] == "reverse" and ev["run_from_mm"] > ev["run_to_mm"]
     assert scan_event(fr.mcap_path)["direction"] == "forward"
     # the same depth frame position, and the same spectra on the same depth pixels
-    assert inputs.depth_stage_position_mm == pytest.approx(fwd_inputs.depth_stage_position_mm, abs=0.05)
+    assert inputs.depth_stage_position_mm == pytest.approx(
+        fwd_inputs.depth_stage_position_mm, abs=0.05
+    )
     a, b = common_spectra(fwd_cloud, cloud)
     assert np.corrcoef(a.mean(1), b.mean(1))[0, 1] > 0.99
     assert np.median(np.abs(a - b) / np.maximum(a, 1.0)) < 0.04
     # ... which the test can tell from a cube put together the wrong way round
-    flipped = fuse_pushbroom(inputs.depth.depth_mm, inputs.depth.intrinsics, cal, inputs.depth_stage_position_mm,
-                             np.asarray(inputs.cube)[::-1], pos, inputs.wavelengths_nm)
+    flipped = fuse_pushbroom(
+        inputs.depth.depth_mm,
+        inputs.depth.intrinsics,
+        cal,
+        inputs.depth_stage_position_mm,
+        np.asarray(inputs.cube)[::-1],
+        pos,
+        inputs.wavelengths_nm,
+    )
     a, c = common_spectra(fwd_cloud, flipped)
     assert np.corrcoef(a.mean(1), c.mean(1))[0, 1] < 0.9
 
@@ -132,13 +152,20 @@ def test_a_camera_without_a_trigger_input_refuses_a_triggered_scan() -> None:
 
         async def connect(self, timeout=10.0): ...
         async def close(self): ...
-        async def describe(self): return {}
-        async def configure(self, frame_rate_hz, integration_ms): self.configured = (frame_rate_hz, integration_ms)
+        async def describe(self):
+            return {}
+
+        async def configure(self, frame_rate_hz, integration_ms):
+            self.configured = (frame_rate_hz, integration_ms)
+
         async def start(self): ...
         async def stop(self): ...
-        def lines(self, timeout=1.0): raise NotImplementedError
+        def lines(self, timeout=1.0):
+            raise NotImplementedError
+
         @property
-        def dropped_lines(self): return 0
+        def dropped_lines(self):
+            return 0
 
     plan = ScanPlan(10.0, 20.0, 5.0, 0.0, 30.0, 20.0, 10.0, trigger="stage_position")
 
@@ -200,12 +227,24 @@ def test_the_stage_flyer_reports_positions_and_pulses_every_pitch_in_either_dire
     cfg = station()
     world = SimWorld.from_config(cfg)
 
-    async def fly(direction: str) -> tuple[list[tuple[int, float]], list[tuple[int, float]], FlyStatus]:
+    async def fly(
+        direction: str,
+    ) -> tuple[list[tuple[int, float]], list[tuple[int, float]], FlyStatus]:
         stage = SimLinearStage("stage", world)
         await stage.connect()
         run_from, run_to = (30.0, 60.0) if direction == "forward" else (60.0, 30.0)
-        plan = ScanPlan(35.0, 55.0, 20.0, run_from, run_to, 40.0, 10.0, direction=direction,  # type: ignore[arg-type]
-                        trigger="stage_position", poll_hz=20.0)
+        plan = ScanPlan(
+            35.0,
+            55.0,
+            20.0,
+            run_from,
+            run_to,
+            40.0,
+            10.0,
+            direction=direction,  # type: ignore[arg-type]
+            trigger="stage_position",
+            poll_hz=20.0,
+        )
         polled: list[tuple[int, float]] = []
         pulses: list[tuple[int, float]] = []
         flyer = StageFlyer(stage, on_position=lambda x, t: polled.append((t, x)))
@@ -241,8 +280,10 @@ def test_the_stage_flyer_reports_positions_and_pulses_every_pitch_in_either_dire
 
 
 def test_rotation_and_linear_stages_share_one_motion_interface() -> None:
-    cfg = parse_station(load_yaml(Path(__file__).resolve().parent / "configs" / "daemon_snapshot.yaml"),
-                        str(Path(__file__).resolve().parent / "configs" / "daemon_snapshot.yaml"))
+    cfg = parse_station(
+        load_yaml(Path(__file__).resolve().parent / "configs" / "daemon_snapshot.yaml"),
+        str(Path(__file__).resolve().parent / "configs" / "daemon_snapshot.yaml"),
+    )
     world = SimWorld.from_config(cfg)
     for cls in (LinearStage, RotationStage):
         assert issubclass(cls, MotionStage)

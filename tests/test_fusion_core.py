@@ -11,8 +11,14 @@ from calibration.model import PushbroomCalibration
 from drivers.geometry import PinholeIntrinsics, Pose
 from processing.cloud import SpectralCloud
 from processing.depthgrid import grid_triangles
-from processing.fusion import (FusionError, FusionOptions, fuse_pushbroom, monotonic_positions, sample_cube,
-                               zbuffer_occluded)
+from processing.fusion import (
+    FusionError,
+    FusionOptions,
+    fuse_pushbroom,
+    monotonic_positions,
+    sample_cube,
+    zbuffer_occluded,
+)
 from processing.segmentation import label_leaves, ndvi, SegmentationError, band_index
 from processing.traits import leaf_traits
 
@@ -33,8 +39,10 @@ def test_bilinear_sampling_is_exact_on_a_ramp_and_streaming_changes_nothing() ->
     line_bytes = 30 * 5 * 4
     np.testing.assert_allclose(sample_cube(cube, u, v, block_bytes=3 * line_bytes), got, rtol=1e-6)
     # the edges: u = last line, v = last pixel
-    np.testing.assert_allclose(sample_cube(cube, np.array([39.0]), np.array([29.0]))[0],
-                               3 * 39 + 7 * 29 + 100 * np.arange(5) + 10)
+    np.testing.assert_allclose(
+        sample_cube(cube, np.array([39.0]), np.array([29.0]))[0],
+        3 * 39 + 7 * 29 + 100 * np.arange(5) + 10,
+    )
 
 
 def test_sampling_streams_a_memmap_and_releases_its_pages(tmp_path) -> None:
@@ -59,7 +67,9 @@ def test_sampling_reads_only_the_lines_it_needs() -> None:
             return super().__getitem__(item)
 
     cube = ramp_cube(400, 8, 2).view(Spy)
-    sample_cube(cube, np.array([10.2, 11.0, 390.5]), np.array([1.0, 2.0, 3.0]), block_bytes=20 * 8 * 2 * 4)
+    sample_cube(
+        cube, np.array([10.2, 11.0, 390.5]), np.array([1.0, 2.0, 3.0]), block_bytes=20 * 8 * 2 * 4
+    )
     lines_read = sum(b - a for a, b in Spy.reads)
     assert lines_read <= 2 * 20 + 2, Spy.reads
 
@@ -69,7 +79,12 @@ def test_zbuffer_keeps_the_nearer_of_two_points_on_one_cube_pixel() -> None:
     v = np.array([3.0, 3.2, 2.9, 3.0])
     dist = np.array([700.0, 650.0, 651.0, 500.0])
     occ = zbuffer_occluded(u, v, dist, np.ones(4, bool), pixels=10, tolerance_mm=3.0)
-    assert occ.tolist() == [True, False, False, False]  # 651 is within tolerance of 650: same surface
+    assert occ.tolist() == [
+        True,
+        False,
+        False,
+        False,
+    ]  # 651 is within tolerance of 650: same surface
 
 
 def test_positions_with_small_noise_are_smoothed_and_a_reversal_is_an_error() -> None:
@@ -87,8 +102,16 @@ def _flat_setup(lines=50, pixels=40):
     """A camera looking straight down at a plane, the depth sensor beside it; platform moves -Y."""
     cam = Pose.from_euler_deg((0.0, 0.0, 500.0), (180.0, 0.0, 0.0))
     dep = Pose.from_euler_deg((20.0, 0.0, 500.0), (180.0, 0.0, 0.0))
-    cal = PushbroomCalibration("s", 100.0, (pixels - 1) / 2, 1.0, cam.inverse().compose(dep),
-                               cam.rotation.T @ np.array([0.0, -1.0, 0.0]), pixels, depth_pose_station=dep)
+    cal = PushbroomCalibration(
+        "s",
+        100.0,
+        (pixels - 1) / 2,
+        1.0,
+        cam.inverse().compose(dep),
+        cam.rotation.T @ np.array([0.0, -1.0, 0.0]),
+        pixels,
+        depth_pose_station=dep,
+    )
     intr = PinholeIntrinsics(32, 24, 40.0, 40.0, 15.5, 11.5)
     return cal, intr
 
@@ -107,7 +130,9 @@ def test_bad_inputs_name_the_field() -> None:
     with pytest.raises(FusionError, match="depth_mm has shape"):
         fuse_pushbroom(depth[:10], intr, cal, 0.0, cube, np.arange(50.0))
     with pytest.raises(FusionError, match="occlusion"):
-        fuse_pushbroom(depth, intr, cal, 0.0, cube, np.arange(50.0) - 25, options=FusionOptions(occlusion="x"))
+        fuse_pushbroom(
+            depth, intr, cal, 0.0, cube, np.arange(50.0) - 25, options=FusionOptions(occlusion="x")
+        )
 
 
 def test_fusion_of_a_flat_scene_samples_the_line_the_point_crossed() -> None:
@@ -120,11 +145,22 @@ def test_fusion_of_a_flat_scene_samples_the_line_the_point_crossed() -> None:
     positions = -25.0 + np.cumsum(np.r_[0, np.linspace(0.5, 1.5, 49)])  # accelerating stage
     cube = np.repeat(np.repeat(positions[:, None, None], 40, 1), 2, 2).astype(np.float32) + 1000
     cloud = fuse_pushbroom(depth, intr, cal, 0.0, cube, positions, np.array([670.0, 800.0]))
-    np.testing.assert_allclose(cloud.spectra[:, 0] - 1000, cloud.attributes["stage_position_mm"], atol=1e-3)
+    np.testing.assert_allclose(
+        cloud.spectra[:, 0] - 1000, cloud.attributes["stage_position_mm"], atol=1e-3
+    )
     c = cloud.meta["counts"]
     assert c["invalid_depth"] == 5
-    assert c["invalid_depth"] + c["outside_scan"] + c["outside_line"] + c["behind_camera"] + c["fused"] \
-        + c.get("occluded_zbuffer", 0) + c.get("flying_pixels", 0) + c.get("occluded_raycast", 0) == 24 * 32
+    assert (
+        c["invalid_depth"]
+        + c["outside_scan"]
+        + c["outside_line"]
+        + c["behind_camera"]
+        + c["fused"]
+        + c.get("occluded_zbuffer", 0)
+        + c.get("flying_pixels", 0)
+        + c.get("occluded_raycast", 0)
+        == 24 * 32
+    )
     # station-frame points lie on the plane z = 0; the view vector reaches the camera height
     np.testing.assert_allclose(cloud.points_mm[:, 2], 0.0, atol=1e-6)
     np.testing.assert_allclose(cloud.view_origin_mm[:, 2], 500.0, atol=1e-6)
@@ -149,8 +185,16 @@ def tilted_disc_cloud(incl_deg=40.0, radius=40.0, z0=600.0, n=240):
     # station frame: camera looking down (camera z = -Z), 700 mm up
     pose = Pose.from_euler_deg((0.0, 0.0, 700.0), (180.0, 0.0, 0.0))
     spectra = np.tile([0.05, 0.5], (len(p), 1)).astype(np.float32)
-    cloud = SpectralCloud(pose.apply(p), spectra, np.array([670.0, 800.0]), np.stack([rows, cols], 1), (n, n),
-                          frame="station", depth_pose_station=pose, depth_intrinsics=intr)
+    cloud = SpectralCloud(
+        pose.apply(p),
+        spectra,
+        np.array([670.0, 800.0]),
+        np.stack([rows, cols], 1),
+        (n, n),
+        frame="station",
+        depth_pose_station=pose,
+        depth_intrinsics=intr,
+    )
     return cloud
 
 
@@ -175,13 +219,31 @@ def test_depth_jumps_split_leaves_and_cut_triangles() -> None:
     keep_a = np.array([tuple(g) not in in_b for g in a.grid_index])
     pts = np.vstack([a.points_mm[keep_a], b.points_mm])
     gi = np.vstack([a.grid_index[keep_a], b.grid_index])
-    both = SpectralCloud(pts, np.vstack([a.spectra[keep_a], b.spectra]), a.wavelengths_nm, gi, a.grid_shape,
-                         frame=a.frame, depth_pose_station=a.depth_pose_station, depth_intrinsics=a.depth_intrinsics)
+    both = SpectralCloud(
+        pts,
+        np.vstack([a.spectra[keep_a], b.spectra]),
+        a.wavelengths_nm,
+        gi,
+        a.grid_shape,
+        frame=a.frame,
+        depth_pose_station=a.depth_pose_station,
+        depth_intrinsics=a.depth_intrinsics,
+    )
     labels = label_leaves(both, np.ones(len(both), bool))
     assert len(set(labels[labels >= 0])) == 2
-    assert len(set(labels[len(pts) - len(b.points_mm):])) == 1
+    assert len(set(labels[len(pts) - len(b.points_mm) :])) == 1
     # without the jump cut (and the smaller-step cut) they would be one part
-    assert len(set(label_leaves(both, np.ones(len(both), bool), max_stretch=1e6, max_kink=None).tolist()) - {-1}) == 1
+    assert (
+        len(
+            set(
+                label_leaves(
+                    both, np.ones(len(both), bool), max_stretch=1e6, max_kink=None
+                ).tolist()
+            )
+            - {-1}
+        )
+        == 1
+    )
 
 
 def _two_discs(gap_mm: float, noise_mm: float = 0.0) -> SpectralCloud:
@@ -195,15 +257,26 @@ def _two_discs(gap_mm: float, noise_mm: float = 0.0) -> SpectralCloud:
     pose, intr = a.depth_pose_station, a.depth_intrinsics
     assert pose is not None and intr is not None
     depth = np.full(a.grid_shape, np.nan)
-    depth[a.grid_index[keep_a, 0], a.grid_index[keep_a, 1]] = pose.inverse().apply(a.points_mm[keep_a])[:, 2]
+    depth[a.grid_index[keep_a, 0], a.grid_index[keep_a, 1]] = pose.inverse().apply(
+        a.points_mm[keep_a]
+    )[:, 2]
     ok = (b_gi[:, 0] < a.grid_shape[0]) & (b_gi[:, 1] < a.grid_shape[1])
     depth[b_gi[ok, 0], b_gi[ok, 1]] = pose.inverse().apply(b.points_mm[ok])[:, 2]
     depth += np.random.default_rng(3).normal(0.0, noise_mm, depth.shape)
     rows, cols = np.nonzero(np.isfinite(depth))
     pts = intr.unproject(depth)[rows, cols]
     spectra = np.tile([0.05, 0.5], (len(pts), 1)).astype(np.float32)
-    return SpectralCloud(pose.apply(pts), spectra, a.wavelengths_nm, np.stack([rows, cols], 1), a.grid_shape,
-                         meta=a.meta, frame=a.frame, depth_pose_station=pose, depth_intrinsics=intr)
+    return SpectralCloud(
+        pose.apply(pts),
+        spectra,
+        a.wavelengths_nm,
+        np.stack([rows, cols], 1),
+        a.grid_shape,
+        meta=a.meta,
+        frame=a.frame,
+        depth_pose_station=pose,
+        depth_intrinsics=intr,
+    )
 
 
 @pytest.mark.parametrize("gap_mm", [3.0, 6.0])
@@ -226,7 +299,9 @@ def test_a_noisy_tilted_leaf_stays_one_leaf(incl) -> None:
     assert pose is not None
     local = pose.inverse().apply(cloud.points_mm)
     rng = np.random.default_rng(1)
-    local *= (1.0 + rng.normal(0.0, 0.3, len(local)) / local[:, 2])[:, None]  # 0.3 mm along the rays
+    local *= (1.0 + rng.normal(0.0, 0.3, len(local)) / local[:, 2])[
+        :, None
+    ]  # 0.3 mm along the rays
     noisy = dataclasses.replace(cloud, points_mm=pose.apply(local))
     labels = label_leaves(noisy, np.ones(len(noisy), bool))
     assert (labels == 0).mean() > 0.98, np.unique(labels, return_counts=True)
@@ -341,8 +416,13 @@ def test_flying_pixels_between_two_surfaces_are_found_and_rims_kept() -> None:
     assert flying_pixels(three, 300.0).sum() <= 1
 
 
-def _disc_over_floor(incl_deg: float = 35.0, radius: float = 40.0, z0: float = 600.0, floor: float = 700.0,
-                     n: int = 120) -> tuple[np.ndarray, np.ndarray, PinholeIntrinsics]:
+def _disc_over_floor(
+    incl_deg: float = 35.0,
+    radius: float = 40.0,
+    z0: float = 600.0,
+    floor: float = 700.0,
+    n: int = 120,
+) -> tuple[np.ndarray, np.ndarray, PinholeIntrinsics]:
     """Depth image of a tilted disc over a floor, as a ToF that mixes the returns across the
     disc's outline gives it: each pixel whose 3 x 3 neighbourhood holds both surfaces reads
     15-40 % of the way toward the other one (its footprint is mostly on its own surface; how
@@ -356,7 +436,7 @@ def _disc_over_floor(incl_deg: float = 35.0, radius: float = 40.0, z0: float = 6
     pts = rays * s[..., None]
     local = pts - np.array([0, 0, z0])
     e2 = np.cross(nrm, [1.0, 0, 0])
-    inside = (local[..., 0] ** 2 + (local @ e2) ** 2) <= radius ** 2
+    inside = (local[..., 0] ** 2 + (local @ e2) ** 2) <= radius**2
     clean = np.where(inside, pts[..., 2], floor)
     from scipy import ndimage
 
@@ -374,8 +454,15 @@ def _disc_over_floor(incl_deg: float = 35.0, radius: float = 40.0, z0: float = 6
 def _disc_area_cm2(depth: np.ndarray, intr: PinholeIntrinsics) -> float:
     rows, cols = np.nonzero(np.isfinite(depth) & (depth < 660.0))  # the disc, not the floor
     pts = intr.unproject(depth)[rows, cols]
-    cloud = SpectralCloud(pts, np.tile([0.05, 0.5], (len(pts), 1)).astype(np.float32), np.array([670.0, 800.0]),
-                          np.stack([rows, cols], 1), depth.shape, frame="depth", depth_intrinsics=intr)
+    cloud = SpectralCloud(
+        pts,
+        np.tile([0.05, 0.5], (len(pts), 1)).astype(np.float32),
+        np.array([670.0, 800.0]),
+        np.stack([rows, cols], 1),
+        depth.shape,
+        frame="depth",
+        depth_intrinsics=intr,
+    )
     labels = label_leaves(cloud, np.ones(len(cloud), bool))
     return max(t.area_cm2 for t in leaf_traits(cloud, labels))
 
@@ -393,7 +480,9 @@ def test_flying_pixels_on_a_leaf_rim_are_given_back_to_the_leaf() -> None:
     fixed = repair_flying_pixels(mixed, fly, intr.fx)
     rim = fly & (clean < 660.0)
     np.testing.assert_allclose(fixed[rim], clean[rim], atol=0.05)  # the disc's own, on the disc
-    assert (np.abs(fixed[fly] - clean[fly]) < 0.05).mean() > 0.9  # the floor's nearly all on the floor
+    assert (
+        np.abs(fixed[fly] - clean[fly]) < 0.05
+    ).mean() > 0.9  # the floor's nearly all on the floor
     np.testing.assert_array_equal(fixed[~fly], mixed[~fly])
     true_cm2 = np.pi * 40.0**2 / 100.0
     dropped = np.where(fly, np.nan, mixed)
@@ -415,15 +504,23 @@ def test_fusion_repairs_flying_pixels_by_default() -> None:
     positions = -25.0 + np.cumsum(np.r_[0, np.linspace(0.5, 1.5, 49)])
     cube = np.ones((50, 40, 2), np.float32)
     cloud = fuse_pushbroom(depth, intr, cal, 0.0, cube, positions)
-    dropped = fuse_pushbroom(depth, intr, cal, 0.0, cube, positions, options=FusionOptions(flying_pixels="drop"))
+    dropped = fuse_pushbroom(
+        depth, intr, cal, 0.0, cube, positions, options=FusionOptions(flying_pixels="drop")
+    )
     c, d = cloud.meta["counts"], dropped.meta["counts"]
     assert d["flying_pixels"] > 0 and c["flying_pixels"] == 0
     assert c["flying_pixels_repaired"] == d["flying_pixels"]
-    rim = (cloud.grid_index[:, 1] == 19) & (cloud.grid_index[:, 0] >= 8) & (cloud.grid_index[:, 0] < 16)
+    rim = (
+        (cloud.grid_index[:, 1] == 19)
+        & (cloud.grid_index[:, 0] >= 8)
+        & (cloud.grid_index[:, 0] < 16)
+    )
     assert rim.sum() >= 4  # fused, on the block's top (the plane is z = 0)
     np.testing.assert_allclose(cloud.points_mm[rim, 2], 300.0, atol=0.5)
     with pytest.raises(FusionError, match="flying_pixels"):
-        fuse_pushbroom(depth, intr, cal, 0.0, cube, positions, options=FusionOptions(flying_pixels="x"))  # type: ignore[arg-type]
+        fuse_pushbroom(
+            depth, intr, cal, 0.0, cube, positions, options=FusionOptions(flying_pixels="x")
+        )  # type: ignore[arg-type]
 
 
 def test_one_edge_across_a_step_line_does_not_join_two_leaves() -> None:
@@ -450,17 +547,24 @@ def test_one_edge_across_a_step_line_does_not_join_two_leaves() -> None:
         idx = np.arange(n * n).reshape(n, n)
         src = np.r_[idx[:, :-1][eh], idx[:-1, :][ev]]
         dst = np.r_[idx[:, 1:][eh], idx[1:, :][ev]]
-        comp = connected_components(coo_matrix((np.ones(len(src)), (src, dst)), shape=(n * n, n * n)),
-                                    directed=False)[1]
+        comp = connected_components(
+            coo_matrix((np.ones(len(src)), (src, dst)), shape=(n * n, n * n)), directed=False
+        )[1]
         return int((np.bincount(comp) > 50).sum())
 
     assert parts(sh, sv) == 1  # the step rule alone: the bridge joins them
     assert parts(kh, kv) == 2
     assert kh.sum() > 0.95 * sh.sum() - 2 * n  # only edges along the step line go
     rows, cols = np.nonzero(mask)
-    cloud = SpectralCloud(grid[rows, cols], np.tile([0.05, 0.5], (n * n, 1)).astype(np.float32),
-                          np.array([670.0, 800.0]), np.stack([rows, cols], 1), (n, n), frame="depth",
-                          depth_intrinsics=intr)
+    cloud = SpectralCloud(
+        grid[rows, cols],
+        np.tile([0.05, 0.5], (n * n, 1)).astype(np.float32),
+        np.array([670.0, 800.0]),
+        np.stack([rows, cols], 1),
+        (n, n),
+        frame="depth",
+        depth_intrinsics=intr,
+    )
     labels = label_leaves(cloud, np.ones(n * n, bool))
     assert len(set(labels.tolist()) - {-1}) == 2
     assert len(set(labels[cols < 19].tolist())) == 1 and len(set(labels[cols > 20].tolist())) == 1

@@ -11,8 +11,18 @@ import numpy as np
 import pytest
 
 from processing.cloud import SpectralCloud
-from processing.export import (envi_header, parse_ply_wavelengths, ply_band_properties, ply_scalar_properties,
-                               ply_sidecar_path, pointcloud_message, read_envi, write_envi, write_ply, write_quicklook)
+from processing.export import (
+    envi_header,
+    parse_ply_wavelengths,
+    ply_band_properties,
+    ply_scalar_properties,
+    ply_sidecar_path,
+    pointcloud_message,
+    read_envi,
+    write_envi,
+    write_ply,
+    write_quicklook,
+)
 from processing.trait_products import write_leaf_traits
 from processing.traits import LeafTraits
 
@@ -45,7 +55,9 @@ def test_ply_reads_back_in_open3d_and_plyfile(tmp_path) -> None:
     assert np.array_equal(v["scalar_leaf_id"], leaf)
     got = np.stack([v[f"scalar_band_{k:03d}"] for k in range(7)], 1)
     np.testing.assert_allclose(got, cloud.spectra)
-    np.testing.assert_allclose(parse_ply_wavelengths(ply.comments, 7), cloud.wavelengths_nm, atol=1e-3)
+    np.testing.assert_allclose(
+        parse_ply_wavelengths(ply.comments, 7), cloud.wavelengths_nm, atol=1e-3
+    )
     side = json.loads(ply_sidecar_path(path).read_text())
     assert [b["property"] for b in side["bands"]] == [f"scalar_band_{k:03d}" for k in range(7)]
     assert side["scalars"] == {"ndvi": "scalar_ndvi", "leaf_id": "scalar_leaf_id"}
@@ -62,7 +74,9 @@ def test_ply_property_lookup_reads_the_older_unprefixed_naming() -> None:
     with pytest.raises(ValueError, match="band\\(s\\) \\[1\\] missing"):
         ply_band_properties(["scalar_band_000", "scalar_band_002"])
     with pytest.raises(ValueError, match="not usable"):
-        write_ply(Path("/nonexistent/c.ply"), small_cloud(), {"band_003": np.zeros(len(small_cloud()))})
+        write_ply(
+            Path("/nonexistent/c.ply"), small_cloud(), {"band_003": np.zeros(len(small_cloud()))}
+        )
 
 
 def test_ply_refuses_a_scalar_of_the_wrong_length(tmp_path) -> None:
@@ -92,13 +106,20 @@ def test_envi_round_trip_from_a_memmap(tmp_path, interleave) -> None:
 
 def test_envi_header_names_its_fields() -> None:
     h = envi_header((10, 20, 3), np.dtype("<u2"), [500.0, 600.0, 700.0])
-    assert "samples = 20" in h and "lines = 10" in h and "data type = 12" in h and "byte order = 0" in h
+    assert (
+        "samples = 20" in h
+        and "lines = 10" in h
+        and "data type = 12" in h
+        and "byte order = 0" in h
+    )
     assert "wavelength = {500.0000, 600.0000, 700.0000}" in h
 
 
 def test_traits_csv_and_json(tmp_path) -> None:
     t = LeafTraits(0, 100, 32.2, 30.1, 63.1, [0.0, 0.8, 0.6], [1.0, 2.0, 3.0], 0.8, [10.0, 20.0])
-    _, files = write_leaf_traits(tmp_path, "t", [t], np.array([670.0, 800.0]), capture_id="x", plant_id="p")
+    _, files = write_leaf_traits(
+        tmp_path, "t", [t], np.array([670.0, 800.0]), capture_id="x", plant_id="p"
+    )
     rows = list(csv.DictReader(open(files["csv"])))
     assert float(rows[0]["area_cm2"]) == 32.2 and float(rows[0]["mean_spectrum_800.0nm"]) == 20.0
     doc = json.loads(files["json"].read_text())
@@ -110,8 +131,14 @@ def test_quicklook_png(tmp_path) -> None:
 
     cloud = small_cloud(bands=12)
     cube = np.random.default_rng(1).integers(0, 4000, (30, 20, 12)).astype(np.uint16)
-    path = write_quicklook(tmp_path / "q.png", cube, np.linspace(450, 1000, 12),
-                           np.random.default_rng(2).uniform(500, 700, (24, 32)), cloud, np.zeros(len(cloud)))
+    path = write_quicklook(
+        tmp_path / "q.png",
+        cube,
+        np.linspace(450, 1000, 12),
+        np.random.default_rng(2).uniform(500, 700, (24, 32)),
+        cloud,
+        np.zeros(len(cloud)),
+    )
     img = mpimg.imread(path)
     assert img.ndim == 3 and img.shape[0] > 300
 
@@ -123,12 +150,22 @@ def test_foxglove_pointcloud_message_decodes() -> None:
     ndvi = np.linspace(0, 1, len(cloud))
     msg = pointcloud_message(cloud, 1_700_000_000_123_456_789, "station", {"ndvi": ndvi}, bands=[2])
     back = PointCloud.FromString(msg.SerializeToString())
-    assert back.frame_id == "station" and back.timestamp.ToNanoseconds() == 1_700_000_000_123_456_789
+    assert (
+        back.frame_id == "station" and back.timestamp.ToNanoseconds() == 1_700_000_000_123_456_789
+    )
     code = {7: "<f4", 1: "u1"}
-    dt = np.dtype({"names": [f.name for f in back.fields], "formats": [code[f.type] for f in back.fields],
-                   "offsets": [f.offset for f in back.fields], "itemsize": back.point_stride})
+    dt = np.dtype(
+        {
+            "names": [f.name for f in back.fields],
+            "formats": [code[f.type] for f in back.fields],
+            "offsets": [f.offset for f in back.fields],
+            "itemsize": back.point_stride,
+        }
+    )
     arr = np.frombuffer(back.data, dt)
     assert len(arr) == len(cloud)
-    np.testing.assert_allclose(np.stack([arr["x"], arr["y"], arr["z"]], 1), cloud.points_mm / 1000, rtol=1e-6)
+    np.testing.assert_allclose(
+        np.stack([arr["x"], arr["y"], arr["z"]], 1), cloud.points_mm / 1000, rtol=1e-6
+    )
     np.testing.assert_allclose(arr["ndvi"], ndvi, rtol=1e-6)
     np.testing.assert_allclose(arr["band_002"], cloud.spectra[:, 2])

@@ -13,8 +13,16 @@ from processing.fusion import FusionOptions, fuse_pushbroom, scan_footprint
 def _fuse(cap, lines: slice, **opts):
     i = cap.inputs
     cal = i.calibration.pushbroom("test")
-    return fuse_pushbroom(i.depth.depth_mm, i.depth.intrinsics, cal, i.depth_stage_position_mm, i.cube[lines],
-                          i.line_positions_mm[lines], i.wavelengths_nm, FusionOptions(**opts))
+    return fuse_pushbroom(
+        i.depth.depth_mm,
+        i.depth.intrinsics,
+        cal,
+        i.depth_stage_position_mm,
+        i.cube[lines],
+        i.line_positions_mm[lines],
+        i.wavelengths_nm,
+        FusionOptions(**opts),
+    )
 
 
 @pytest.mark.parametrize("positions", ["recorded", "constant_speed"])
@@ -36,7 +44,14 @@ def test_window_gives_the_whole_image_cloud(positions):
     assert cut.grid_shape == whole.grid_shape and cut.depth_intrinsics == whole.depth_intrinsics
     a, b = cut.meta["counts"], whole.meta["counts"]
     assert sum(a.values()) == sum(b.values())
-    for k in ("fused", "invalid_depth", "behind_camera", "occluded_zbuffer", "occluded_raycast", "flying_pixels"):
+    for k in (
+        "fused",
+        "invalid_depth",
+        "behind_camera",
+        "occluded_zbuffer",
+        "occluded_raycast",
+        "flying_pixels",
+    ):
         assert a.get(k, 0) == b.get(k, 0), k
     # outside the window the classification comes from the interpolated rays
     assert abs(a["outside_scan"] - b["outside_scan"]) <= 0.002 * h * w
@@ -54,13 +69,25 @@ def test_no_window_when_nothing_is_valid_or_the_rays_are_too_coarse(monkeypatch)
 
     lines, pixels = i.cube.shape[:2]
     nothing = np.zeros(depth.shape, bool)
-    assert scan_footprint(depth, nothing, i.depth.intrinsics, cal, i.depth_stage_position_mm, u_of, lines,
-                          pixels) is None
+    assert (
+        scan_footprint(
+            depth, nothing, i.depth.intrinsics, cal, i.depth_stage_position_mm, u_of, lines, pixels
+        )
+        is None
+    )
     valid = np.isfinite(depth) & (depth > 0)
     short = slice(lines // 3, lines // 3 + 20)
     lens = i.depth.intrinsics.with_distortion((-0.2, 0.05, 0.001, 0.0, 0.0))
-    args = (depth, valid, lens, cal, i.depth_stage_position_mm,
-            lambda p: cal.u_from_positions(p, pos[short]), 20, pixels)
+    args = (
+        depth,
+        valid,
+        lens,
+        cal,
+        i.depth_stage_position_mm,
+        lambda p: cal.u_from_positions(p, pos[short]),
+        20,
+        pixels,
+    )
     assert scan_footprint(*args) is not None
     # rays interpolated over 150 px miss the lens's undistortion by more than the slack: no window
     import processing.fusion as fusion

@@ -11,8 +11,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from fusion_sim import (cached_capture, expected_spectra, leaf_visible_fraction, true_station_points, true_uv,
-                        truly_visible)
+from fusion_sim import (
+    cached_capture,
+    expected_spectra,
+    leaf_visible_fraction,
+    true_station_points,
+    true_uv,
+    truly_visible,
+)
 from processing.fusion import FusionOptions, fuse_pushbroom
 from processing.segmentation import label_leaves, plant_mask
 from processing.traits import leaf_traits
@@ -21,8 +27,16 @@ from processing.traits import leaf_traits
 def fuse(cap, **opts):
     i = cap.inputs
     cal = i.calibration.pushbroom("test")
-    return fuse_pushbroom(i.depth.depth_mm, i.depth.intrinsics, cal, i.depth_stage_position_mm, i.cube,
-                          i.line_positions_mm, i.wavelengths_nm, FusionOptions(**opts))
+    return fuse_pushbroom(
+        i.depth.depth_mm,
+        i.depth.intrinsics,
+        cal,
+        i.depth_stage_position_mm,
+        i.cube,
+        i.line_positions_mm,
+        i.wavelengths_nm,
+        FusionOptions(**opts),
+    )
 
 
 def spectral_error(cap, cloud, leaf_only: bool = True) -> np.ndarray:
@@ -33,7 +47,9 @@ def spectral_error(cap, cloud, leaf_only: bool = True) -> np.ndarray:
     if leaf_only:
         r, c = cloud.grid_index.T
         ok &= cap.clean_depth["leaf_id"][r, c] >= 0
-    rel = np.sqrt(np.mean(((cloud.spectra[ok] - truth[ok]) / np.maximum(truth[ok], 1.0)) ** 2, axis=1))
+    rel = np.sqrt(
+        np.mean(((cloud.spectra[ok] - truth[ok]) / np.maximum(truth[ok], 1.0)) ** 2, axis=1)
+    )
     return rel
 
 
@@ -120,7 +136,9 @@ def test_leaf_traits_match_truth(small) -> None:
         ids, counts = np.unique(true_leaf[labels == got.leaf_id], return_counts=True)
         assert ids[np.argmax(counts)] == truth["leaf_id"] and counts.max() > 0.97 * counts.sum()
         area_err = abs(got.area_cm2 - truth["area_cm2"]) / truth["area_cm2"]
-        assert area_err < 0.03, f"leaf {truth['leaf_id']}: {got.area_cm2:.2f} vs {truth['area_cm2']:.2f} cm2"
+        assert area_err < 0.03, (
+            f"leaf {truth['leaf_id']}: {got.area_cm2:.2f} vs {truth['area_cm2']:.2f} cm2"
+        )
         assert abs(got.inclination_deg - truth["inclination_deg"]) < 1.5
         # the raw mesh through pixel centres is short by the half-pixel rim (see processing.traits)
         assert got.area_mesh_cm2 < got.area_cm2
@@ -193,5 +211,7 @@ def test_leaf_area_from_a_single_noisy_depth_frame() -> None:
         sel = labels == got.leaf_id
         mask = np.zeros(cloud.grid_shape, bool)
         mask[cloud.grid_index[sel, 0], cloud.grid_index[sel, 1]] = True
-        per, _, _ = pixel_surface_areas(np.where(mask[..., None], grid, np.nan), mask, cloud.depth_intrinsics.fx)
+        per, _, _ = pixel_surface_areas(
+            np.where(mask[..., None], grid, np.nan), mask, cloud.depth_intrinsics.fx
+        )
         assert per.sum() / 100.0 > 1.1 * truth["area_cm2"]  # the lattice's own triangles: wrinkled

@@ -9,7 +9,12 @@ import numpy as np
 import pytest
 
 from fusion_sim import cached_capture
-from plantfuse_station.stages.pipeline import StageOptions, StationCalibration, available_stages, run_pipeline
+from plantfuse_station.stages.pipeline import (
+    StageOptions,
+    StationCalibration,
+    available_stages,
+    run_pipeline,
+)
 from processing.fusion import FusionOptions
 
 
@@ -38,32 +43,48 @@ def test_fusion_and_traits_write_their_products(tmp_path) -> None:
     assert "leaf_id" in cloud.attributes
     # the plant total is of the estimates, and says how much of it the outline model added
     m = products.metrics
-    assert m["plant_area_cm2"] == pytest.approx(m["plant_area_measured_cm2"] + m["plant_area_estimated_cm2"])
+    assert m["plant_area_cm2"] == pytest.approx(
+        m["plant_area_measured_cm2"] + m["plant_area_estimated_cm2"]
+    )
     assert m["plant_area_estimated_cm2"] >= 0.0 and len(m["leaf_quality"]) == m["leaf_count"]
     assert all(0.0 < f <= 1.0 for f in m["leaf_visible_fraction"])
 
 
 def test_fusion_refuses_a_missing_or_foreign_calibration(tmp_path) -> None:
     cap = cached_capture("fusion_small.yaml")
-    products = run_pipeline(dataclasses.replace(cap.inputs, calibration=None), tmp_path, ["fusion", "traits"])
+    products = run_pipeline(
+        dataclasses.replace(cap.inputs, calibration=None), tmp_path, ["fusion", "traits"]
+    )
     # checked before the stage runs: the stage and the missing input named
     assert products.errors["fusion"].startswith("stage 'fusion' needs 'calibration'")
     assert "no calibration" in products.errors["fusion"]
-    assert products.errors["traits"].startswith("stage 'traits' needs 'clouds'") and "fusion failed" in products.errors["traits"]
+    assert (
+        products.errors["traits"].startswith("stage 'traits' needs 'clouds'")
+        and "fusion failed" in products.errors["traits"]
+    )
     doc = cap.inputs.calibration.document
     foreign = StationCalibration({**doc, "station_id": "another-station"})
-    products = run_pipeline(dataclasses.replace(cap.inputs, calibration=foreign), tmp_path, ["fusion"])
-    assert "'another-station'" in products.errors["fusion"] and "refusing" in products.errors["fusion"]
+    products = run_pipeline(
+        dataclasses.replace(cap.inputs, calibration=foreign), tmp_path, ["fusion"]
+    )
+    assert (
+        "'another-station'" in products.errors["fusion"] and "refusing" in products.errors["fusion"]
+    )
     broken = StationCalibration({k: v for k, v in doc.items() if k != "focal_length_px"})
-    products = run_pipeline(dataclasses.replace(cap.inputs, calibration=broken), tmp_path, ["fusion"])
+    products = run_pipeline(
+        dataclasses.replace(cap.inputs, calibration=broken), tmp_path, ["fusion"]
+    )
     assert "focal_length_px" in products.errors["fusion"]
 
 
 def test_fusion_refuses_a_capture_without_positions(tmp_path) -> None:
     cap = cached_capture("fusion_small.yaml")
-    products = run_pipeline(dataclasses.replace(cap.inputs, line_positions_mm=None), tmp_path, ["fusion"])
-    assert products.errors["fusion"] == ("stage 'fusion' needs 'line_positions_mm' (per-line stage positions; "
-                                         "not in this capture)")
+    products = run_pipeline(
+        dataclasses.replace(cap.inputs, line_positions_mm=None), tmp_path, ["fusion"]
+    )
+    assert products.errors["fusion"] == (
+        "stage 'fusion' needs 'line_positions_mm' (per-line stage positions; not in this capture)"
+    )
 
 
 def test_fusion_options_and_cube_export_switch(tmp_path) -> None:
@@ -73,6 +94,8 @@ def test_fusion_options_and_cube_export_switch(tmp_path) -> None:
     assert products.errors == {}
     assert "cube_hdr" not in products.files and not (tmp_path / "cube.raw").exists()
     assert products.data.clouds[0].meta["occlusion"] == "zbuffer"
-    bad = dataclasses.replace(cap.inputs, options=StageOptions(fusion=FusionOptions(occlusion="magic")))  # type: ignore[arg-type]
+    bad = dataclasses.replace(
+        cap.inputs, options=StageOptions(fusion=FusionOptions(occlusion="magic"))
+    )  # type: ignore[arg-type]
     products = run_pipeline(bad, tmp_path, ["fusion"])
     assert "occlusion" in products.errors["fusion"] and "'magic'" in products.errors["fusion"]

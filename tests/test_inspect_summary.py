@@ -55,8 +55,11 @@ def test_a_truncated_capture_says_partial_in_words(processed, tmp_path) -> None:
     # a chunk in the middle of the scan's lines, written before the outcome record (the chunk in
     # progress at the end is written after it): the scan's end event comes after the last line,
     # so it is in that chunk or a later one and is cut away with the outcome, however chunks fell
-    spans = [s for s in chunk_layout(data)
-             if any(ch in line_channels for ch, _ in s.messages) and s.end <= outcome_at]
+    spans = [
+        s
+        for s in chunk_layout(data)
+        if any(ch in line_channels for ch, _ in s.messages) and s.end <= outcome_at
+    ]
     assert spans, "no chunk of lines before the outcome record: nothing to cut"
     cut = spans[len(spans) // 2]
     p = tmp_path / "cut.mcap"
@@ -75,17 +78,39 @@ def test_a_capture_left_unsafe_says_so(tmp_path) -> None:
     """A file whose outcome lists safe-state problems and whose lamp was last recorded on."""
     p = tmp_path / "unsafe.mcap"
     rec = Recorder(p, flush_interval_s=0.1).open()
-    rec.metadata("capture", {"capture_id": "x", "station_id": "s", "plant_id": "p", "family": "snapshot",
-                             "views_expected": 2})
+    rec.metadata(
+        "capture",
+        {
+            "capture_id": "x",
+            "station_id": "s",
+            "plant_id": "p",
+            "family": "snapshot",
+            "views_expected": 2,
+        },
+    )
     rec.json(schemas.TOPIC_LIGHTS, {"name": "halogen", "on": True}, 10)
-    rec.json(schemas.TOPIC_EVENTS, {"event": "outcome", "time_ns": 20, "outcome": "failed", "reason": "relay"}, 20)
-    outcome = {"outcome": "failed", "reason": "relay", "safe_errors": ["halogen: relay did not open"]}
+    rec.json(
+        schemas.TOPIC_EVENTS,
+        {"event": "outcome", "time_ns": 20, "outcome": "failed", "reason": "relay"},
+        20,
+    )
+    outcome = {
+        "outcome": "failed",
+        "reason": "relay",
+        "safe_errors": ["halogen: relay did not open"],
+    }
     rec.metadata("outcome", {"json": json.dumps(outcome), "outcome": "failed", "reason": "relay"})
     rec.close()
     d = inspect_capture(p)
-    assert d["safe"] == {"left_safe": "no", "detail": "halogen: relay did not open; lamp halogen last recorded on"}
+    assert d["safe"] == {
+        "left_safe": "no",
+        "detail": "halogen: relay did not open; lamp halogen last recorded on",
+    }
     text = format_inspection(d)
-    assert "lamps     halogen on (switched 1x)" in text and "safe      no: halogen: relay did not open" in text
+    assert (
+        "lamps     halogen on (switched 1x)" in text
+        and "safe      no: halogen: relay did not open" in text
+    )
     assert "views     expected 2, recorded 0" in text
 
 
@@ -99,5 +124,9 @@ def test_a_products_file_is_recognised_as_such(processed, capsys) -> None:
     assert d["images"] and all(t.startswith("/products/") for t in d["images"])
     assert main(["inspect", str(products)]) == 0
     out = capsys.readouterr().out
-    assert f"products  of capture {res.mcap_path.stem}" in out and "stages    " in out and "preview" in out
+    assert (
+        f"products  of capture {res.mcap_path.stem}" in out
+        and "stages    " in out
+        and "preview" in out
+    )
     assert "no outcome" not in out and "incomplete" not in out and "None" not in out

@@ -116,7 +116,9 @@ def test_a_reader_that_ignores_cancel_does_not_keep_the_station_scanning(tmp_pat
 
     async def main():
         loop = asyncio.get_running_loop()
-        task = asyncio.ensure_future(capture_async(cfg, "stubborn", tmp_path, process=False, station=station))
+        task = asyncio.ensure_future(
+            capture_async(cfg, "stubborn", tmp_path, process=False, station=station)
+        )
         while cam._task is None:  # the scan started
             await asyncio.sleep(0.05)
         await asyncio.sleep(1.0)
@@ -139,7 +141,9 @@ def test_cancel_at_any_moment_ends_safe_with_the_phase(tmp_path, moment_s):
     station = build_station(cfg)
 
     async def main():
-        task = asyncio.ensure_future(capture_async(cfg, "any", tmp_path, process=False, station=station))
+        task = asyncio.ensure_future(
+            capture_async(cfg, "any", tmp_path, process=False, station=station)
+        )
         await asyncio.sleep(moment_s)
         task.cancel("SIGTERM")
         return await asyncio.wait_for(task, 30.0)
@@ -188,7 +192,9 @@ def test_cancel_during_the_snapshot_dark_frames_ends_safe(tmp_path, frames_done)
     cam.capture = counted  # type: ignore[method-assign]
 
     async def main():
-        task = asyncio.ensure_future(capture_async(cfg, "dark", tmp_path, process=False, station=station))
+        task = asyncio.ensure_future(
+            capture_async(cfg, "dark", tmp_path, process=False, station=station)
+        )
         await reached.wait()
         await asyncio.sleep(0.01)  # inside the frame's exposure
         task.cancel("SIGINT")
@@ -197,7 +203,10 @@ def test_cancel_during_the_snapshot_dark_frames_ends_safe(tmp_path, frames_done)
 
     res, still = run(main())
     o = res.outcome
-    assert o.outcome == "aborted" and o.signal == "SIGINT" and o.phase == "dark", (o.outcome, o.phase)
+    assert o.outcome == "aborted" and o.signal == "SIGINT" and o.phase == "dark", (
+        o.outcome,
+        o.phase,
+    )
     assert _lamps_off(station) and still
     assert o.views_recorded == 0 and o.dark_frames == frames_done
     assert inspect_capture(res.mcap_path)["outcome"] == "aborted"
@@ -210,7 +219,9 @@ def test_cancel_a_snapshot_capture_at_any_moment_ends_safe(tmp_path, moment_s):
     station = build_station(cfg)
 
     async def main():
-        task = asyncio.ensure_future(capture_async(cfg, "any", tmp_path, process=False, station=station))
+        task = asyncio.ensure_future(
+            capture_async(cfg, "any", tmp_path, process=False, station=station)
+        )
         await asyncio.sleep(moment_s)
         task.cancel("SIGTERM")
         res = await asyncio.wait_for(task, 30.0)
@@ -231,7 +242,9 @@ def test_runaway_guard_stops_a_stream_beyond_the_plan(tmp_path):
     cam = station.line_camera
     real_configure = cam.configure
 
-    async def fast(frame_rate_hz, integration_ms):  # a camera that runs at 4x the rate it was set to
+    async def fast(
+        frame_rate_hz, integration_ms
+    ):  # a camera that runs at 4x the rate it was set to
         await real_configure(frame_rate_hz, integration_ms)
         cam.frame_rate_hz = 4 * frame_rate_hz
         cam.integration_ms = integration_ms / 4
@@ -261,7 +274,11 @@ def test_watchdog_aborts_a_phase_that_overruns(tmp_path):
 
     res, took = run(main())
     o = res.outcome
-    assert o.outcome == "aborted" and o.phase == "depth" and o.reason.startswith("watchdog: phase depth")
+    assert (
+        o.outcome == "aborted"
+        and o.phase == "depth"
+        and o.reason.startswith("watchdog: phase depth")
+    )
     assert took < 0.5 + 2 / 30 * 3 + 30 + 5
     assert _lamps_off(station)
 
@@ -290,17 +307,39 @@ def test_signal_to_the_process_group_mid_scan(tmp_path, sig):
     """As a terminal does it: the child has the pty as its controlling terminal (live progress
     display on); SIGINT / SIGTERM go to its process group, SIGHUP comes from closing the pty."""
     out = tmp_path / "out"
-    cmd = [sys.executable, "-m", "plantfuse_station.cli", "capture", "--config", str(CONFIGS / "faults_kill.yaml"),
-           "--plant", "sig", "--out", str(out), "--realtime", "--no-process"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "plantfuse_station.cli",
+        "capture",
+        "--config",
+        str(CONFIGS / "faults_kill.yaml"),
+        "--plant",
+        "sig",
+        "--out",
+        str(out),
+        "--realtime",
+        "--no-process",
+    ]
     master, slave = os.openpty()
     env = {**os.environ, "PYTHONPATH": str(ROOT), "TERM": "xterm", "COLUMNS": "100"}
-    child = subprocess.Popen(cmd, stdin=slave, stdout=slave, stderr=slave, env=env, cwd=ROOT, start_new_session=True,
-                             preexec_fn=lambda: fcntl.ioctl(slave, termios.TIOCSCTTY, 0))
+    child = subprocess.Popen(
+        cmd,
+        stdin=slave,
+        stdout=slave,
+        stderr=slave,
+        env=env,
+        cwd=ROOT,
+        start_new_session=True,
+        preexec_fn=lambda: fcntl.ioctl(slave, termios.TIOCSCTTY, 0),
+    )
     os.close(slave)
     text = b""
     t0 = time.monotonic()
     try:
-        while b"scan " not in text and time.monotonic() - t0 < 60:  # the progress bar reached the scan
+        while (
+            b"scan " not in text and time.monotonic() - t0 < 60
+        ):  # the progress bar reached the scan
             r, _, _ = select.select([master], [], [], 0.2)
             if r:
                 text += os.read(master, 65536)
@@ -341,7 +380,11 @@ def test_signal_to_the_process_group_mid_scan(tmp_path, sig):
     assert code == 128 + int(getattr(signal, sig)), text[-2000:]
     assert took < 5.0  # 2 s on a quiet machine; the suite runs beside other work
     outcome, lamps = _mcap_outcome(out)
-    assert outcome["outcome"] == "aborted" and outcome["signal"] == sig and outcome["phase"] in ("run-up", "scan")
+    assert (
+        outcome["outcome"] == "aborted"
+        and outcome["signal"] == sig
+        and outcome["phase"] in ("run-up", "scan")
+    )
     assert lamps and not any(lamps.values())
     assert b"Traceback" not in text
     if sig != "SIGHUP":
@@ -365,7 +408,9 @@ def test_cancel_with_a_backlogged_line_reader_in_real_time(tmp_path, monkeypatch
     monkeypatch.setattr(recorder.Recorder, "image", slow_image)
 
     async def main():
-        task = asyncio.ensure_future(capture_async(cfg, "backlog", tmp_path, process=False, station=station))
+        task = asyncio.ensure_future(
+            capture_async(cfg, "backlog", tmp_path, process=False, station=station)
+        )
         while station.line_camera._task is None:
             await asyncio.sleep(0.02)
         await asyncio.sleep(1.0)
@@ -383,4 +428,8 @@ def test_cancel_with_a_backlogged_line_reader_in_real_time(tmp_path, monkeypatch
     done, took, lamps_off, streaming, res = run(main(), virtual=False)
     assert done, "the capture went on after its cancel (lamps on, camera streaming)"
     assert took < 2.0 and lamps_off and not streaming
-    assert res.outcome.outcome == "aborted" and res.outcome.signal == "SIGINT" and res.outcome.phase in ("run-up", "scan")
+    assert (
+        res.outcome.outcome == "aborted"
+        and res.outcome.signal == "SIGINT"
+        and res.outcome.phase in ("run-up", "scan")
+    )

@@ -9,11 +9,22 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from calibration.intrinsics import (TargetSpec, calibrate_intrinsics, find_corners, load_area_intrinsics,
-                                    pixel_map_difference_px, save_area_intrinsics, view_rms)
+from calibration.intrinsics import (
+    TargetSpec,
+    calibrate_intrinsics,
+    find_corners,
+    load_area_intrinsics,
+    pixel_map_difference_px,
+    save_area_intrinsics,
+    view_rms,
+)
 from calibration.model import CalibrationError
 from drivers.sim.truth import station_truth
-from plantfuse_station.acquisition.station import build_station, run_on_station_clock, simulated_target_holder
+from plantfuse_station.acquisition.station import (
+    build_station,
+    run_on_station_clock,
+    simulated_target_holder,
+)
 from plantfuse_station.acquisition.target_capture import capture_target_views
 from plantfuse_station.config import load_station
 from processing.undistort import undistort_image
@@ -56,7 +67,9 @@ def test_snapshot_lens_is_recovered_on_held_out_views(snapshot_views) -> None:
     assert abs(fit.intrinsics.fx / true.fx - 1) < 3e-3
 
 
-def test_intrinsics_file_keeps_each_camera_and_refuses_another_station(snapshot_views, tmp_path) -> None:
+def test_intrinsics_file_keeps_each_camera_and_refuses_another_station(
+    snapshot_views, tmp_path
+) -> None:
     cfg, images, reported, target = snapshot_views
     fit = calibrate_intrinsics(images[:8], target, reported)
     path = tmp_path / f"{cfg.station_id}.intrinsics.json"
@@ -88,7 +101,9 @@ def test_undistorted_image_is_a_pinhole_image(snapshot_views) -> None:
     assert view_rms(pin, raw, target) > 3 * view_rms(pin, und, target)
 
 
-def test_calibrate_intrinsics_command_writes_the_file_and_registration_undistorts(tmp_path, snapshot_views) -> None:
+def test_calibrate_intrinsics_command_writes_the_file_and_registration_undistorts(
+    tmp_path, snapshot_views
+) -> None:
     """``plantfuse calibrate intrinsics`` on a copy of the shipped snapshot station (6 views) writes
     the station's intrinsics file; the registration stage's undistortion then turns a distorted
     snapshot view into one with the calibrated pinhole intrinsics and the RGB-D view through the
@@ -105,8 +120,23 @@ def test_calibrate_intrinsics_command_writes_the_file_and_registration_undistort
     data["processing"]["calibration"] = str(tmp_path / "cal" / "snapshot-sim-01.json")
     cfg_path = tmp_path / "station.yaml"
     cfg_path.write_text(yaml.safe_dump(data))
-    assert main(["calibrate", "intrinsics", "--config", str(cfg_path), "--camera", "snapshot",
-                 "--views", "6", "--held-out", "1"]) == 0
+    assert (
+        main(
+            [
+                "calibrate",
+                "intrinsics",
+                "--config",
+                str(cfg_path),
+                "--camera",
+                "snapshot",
+                "--views",
+                "6",
+                "--held-out",
+                "1",
+            ]
+        )
+        == 0
+    )
     cfg = load_station(cfg_path)
     have = area_intrinsics(cfg)
     assert set(have) == {"snapshot"} and have["snapshot"].has_distortion
@@ -115,11 +145,21 @@ def test_calibrate_intrinsics_command_writes_the_file_and_registration_undistort
     rgbd_intr = station_truth(cfg).depth_intrinsics  # what the sim's RGB-D reports with its frames
     depth = np.full((rgbd_intr.height, rgbd_intr.width), 800.0, np.float32)
     color = np.zeros(depth.shape + (3,), np.uint8)
-    view = SnapshotView(0.0, DepthFrame(depth, rgbd_intr, 0, color=color),
-                        SnapshotFrame(np.repeat(images[0][..., None], 3, axis=2).astype(np.uint16),
-                                      np.array([700.0, 800.0, 900.0]), reported, 0, 25.0))
+    view = SnapshotView(
+        0.0,
+        DepthFrame(depth, rgbd_intr, 0, color=color),
+        SnapshotFrame(
+            np.repeat(images[0][..., None], 3, axis=2).astype(np.uint16),
+            np.array([700.0, 800.0, 900.0]),
+            reported,
+            0,
+            25.0,
+        ),
+    )
     (out,), done = undistort_views([view], have)
     assert done == {"depth": "reported by the sensor", "snapshot": "intrinsics file"}
     assert out.spectral.intrinsics == have["snapshot"].undistorted()
     assert not out.rgbd.intrinsics.has_distortion and out.rgbd.depth_mm.shape == depth.shape
-    assert out.spectral.cube.dtype == np.uint16 and out.spectral.cube.shape == view.spectral.cube.shape
+    assert (
+        out.spectral.cube.dtype == np.uint16 and out.spectral.cube.shape == view.spectral.cube.shape
+    )

@@ -22,7 +22,11 @@ from drivers.sim.configure import with_simulation
 from drivers.sim.scene import white_panel_scene
 from drivers.sim.truth import station_truth
 from plantfuse_station.acquisition.lamp_capture import capture_hemisphere_views
-from plantfuse_station.acquisition.station import build_station, run_on_station_clock, simulated_reference_rig
+from plantfuse_station.acquisition.station import (
+    build_station,
+    run_on_station_clock,
+    simulated_reference_rig,
+)
 from plantfuse_station.commands.calibrate_lamps import DEFAULT_DEPTH_FRAMES, DEFAULT_POSITIONS
 from plantfuse_station.config import load_station
 from plantfuse_station.geometry import intrinsics_path
@@ -51,7 +55,9 @@ def test_lamp_and_snapshot_pose_from_hemispheres_within_10_mm() -> None:
     rvec, tvec = camera_model_from_calibration(cal).pose
     reg_pose = Pose.from_rotvec(np.asarray(rvec), np.asarray(tvec)).inverse()
     intr = load_area_intrinsics(intrinsics_path(cfg), cfg.station_id)["snapshot"]
-    views, report = _views(cfg, [int(x) for x in DEFAULT_POSITIONS.split(",")], DEFAULT_DEPTH_FRAMES)
+    views, report = _views(
+        cfg, [int(x) for x in DEFAULT_POSITIONS.split(",")], DEFAULT_DEPTH_FRAMES
+    )
     assert all(r["spheres"] == 4 for r in report), report
     truth = station_truth(cfg)  # the scorer's truth
     light = cfg.devices.lights[0]
@@ -72,7 +78,10 @@ def test_lamp_ceiling_with_the_true_snapshot_camera() -> None:
     truth = station_truth(cfg)
     cam_pose = truth.depth_pose.inverse().compose(truth.snapshot_pose)
     views, _ = _views(cfg, [3, 24, 45, 66], 20)
-    samples = [sphere_samples(v.image, truth.snapshot_intrinsics, cam_pose, v.spheres, v.group) for v in views]
+    samples = [
+        sphere_samples(v.image, truth.snapshot_intrinsics, cam_pose, v.spheres, v.group)
+        for v in views
+    ]
     light = cfg.devices.lights[0]
     true_depth = truth.depth_pose.inverse().apply(truth.lamps[light.name])
     fit = fit_lamp(samples, truth.depth_pose.inverse().apply(np.asarray(light.position_mm, float)))
@@ -100,8 +109,12 @@ def test_no_hemisphere_is_a_clear_error() -> None:
     assert report[0]["spheres"] == 0
     truth = station_truth(cfg)
     with pytest.raises(CalibrationError, match="no hemisphere was found"):
-        fit_lamp_and_pose(views[cfg.devices.lights[0].name], truth.snapshot_intrinsics,
-                          truth.depth_pose.inverse().compose(truth.snapshot_pose), np.zeros(3))
+        fit_lamp_and_pose(
+            views[cfg.devices.lights[0].name],
+            truth.snapshot_intrinsics,
+            truth.depth_pose.inverse().compose(truth.snapshot_pose),
+            np.zeros(3),
+        )
 
 
 def test_sphere_and_lamp_on_synthetic_shading() -> None:
@@ -114,7 +127,7 @@ def test_sphere_and_lamp_on_synthetic_shading() -> None:
     rays = intr.pixel_rays()
     d = rays / np.linalg.norm(rays, axis=-1, keepdims=True)
     b = d @ centre
-    disc = b ** 2 - (centre @ centre - r ** 2)
+    disc = b**2 - (centre @ centre - r**2)
     t = b - np.sqrt(np.where(disc > 0, disc, np.nan))
     board_z = centre[2] + 0.0  # the board through the centre (a hemisphere on it)
     z_board = board_z * np.ones(d.shape[:2])
@@ -126,8 +139,15 @@ def test_sphere_and_lamp_on_synthetic_shading() -> None:
     cam = Pose.from_euler_deg((60.0, 0.0, 0.0), (0.0, -4.0, 0.0))
     s0 = sphere_samples(np.ones((240, 320)), intr, cam, spheres, 0)
     v = lamp - s0.points
-    s0.intensity = 5.0 * np.clip(np.einsum("ij,ij->i", s0.normals, v), 0, None) / np.linalg.norm(v, axis=1) ** 3
+    s0.intensity = (
+        5.0
+        * np.clip(np.einsum("ij,ij->i", s0.normals, v), 0, None)
+        / np.linalg.norm(v, axis=1) ** 3
+    )
     fit = fit_lamp([s0], lamp + [30.0, -20.0, 25.0])
     assert np.linalg.norm(fit.position - lamp) < 1.0
     with pytest.raises(CalibrationError, match="hemisphere pixels"):
-        fit_lamp([sphere_samples(np.ones((240, 320)), intr, cam, [Sphere(centre * 9, r, 0.0, 0)], 0)], lamp)
+        fit_lamp(
+            [sphere_samples(np.ones((240, 320)), intr, cam, [Sphere(centre * 9, r, 0.0, 0)], 0)],
+            lamp,
+        )

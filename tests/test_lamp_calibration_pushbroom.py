@@ -49,7 +49,9 @@ def station_dir(tmp_path_factory) -> Path:
 def test_pushbroom_lamps_from_hemisphere_scans_within_10_mm(station_dir, capsys) -> None:
     """Measured (4 rig positions, 3 depth frames, 4 bands): west 5.0 mm, east 1.8 mm off the
     truth; the tape is 8.9 and 7.3 mm off."""
-    rc = main(["calibrate", "lamps", "--config", str(station_dir / "station.yaml"), "--depth-frames", "3"])
+    rc = main(
+        ["calibrate", "lamps", "--config", str(station_dir / "station.yaml"), "--depth-frames", "3"]
+    )
     out = capsys.readouterr()
     assert rc == 0, out.err
     cfg = load_station(station_dir / "station.yaml")
@@ -83,10 +85,25 @@ def test_no_hemisphere_is_a_clear_error(station_dir, capsys, monkeypatch) -> Non
     monkeypatch.setattr(station_module, "simulated_reference_rig", EmptyRig)
     gpath = station_dir / "lamps-pushbroom.geometry.yaml"
     before = gpath.read_text()
-    rc = main(["calibrate", "lamps", "--config", str(station_dir / "station.yaml"), "--positions", "0",
-               "--depth-frames", "1", "--bands", "1"])
+    rc = main(
+        [
+            "calibrate",
+            "lamps",
+            "--config",
+            str(station_dir / "station.yaml"),
+            "--positions",
+            "0",
+            "--depth-frames",
+            "1",
+            "--bands",
+            "1",
+        ]
+    )
     assert rc == 1
-    assert "no hemisphere of 100 mm found in the depth image at any rig position" in capsys.readouterr().err
+    assert (
+        "no hemisphere of 100 mm found in the depth image at any rig position"
+        in capsys.readouterr().err
+    )
     assert gpath.read_text() == before
 
 
@@ -99,10 +116,22 @@ def test_samples_on_synthetic_scan_recover_the_lamp() -> None:
     cal = truth_calibration(cfg)
     dps = cal.depth_pose_station
     lamp = np.array([-40.0, 10.0, 500.0])
-    centres_platform = [np.array([95.0, 60.0, 0.0]), np.array([210.0, 60.0, 0.0]), np.array([150.0, 160.0, 20.0])]
+    centres_platform = [
+        np.array([95.0, 60.0, 0.0]),
+        np.array([210.0, 60.0, 0.0]),
+        np.array([150.0, 160.0, 20.0]),
+    ]
     pd = 126.0
-    spheres = [Sphere(dps.inverse().apply((c - [0.0, pd, 0.0])[None])[0], 50.0, 0.0, 0,
-                      dps.rotation.T @ np.array([0.0, 0.0, 1.0])) for c in centres_platform]
+    spheres = [
+        Sphere(
+            dps.inverse().apply((c - [0.0, pd, 0.0])[None])[0],
+            50.0,
+            0.0,
+            0,
+            dps.rotation.T @ np.array([0.0, 0.0, 1.0]),
+        )
+        for c in centres_platform
+    ]
     lines = np.arange(20.0, 234.0, 1.0)
     # render: dense cap points (those facing the line camera) averaged in their nearest line and pixel
     acc = np.zeros((len(lines), cfg.devices.line_camera.pixels))
@@ -115,13 +144,21 @@ def test_samples_on_synthetic_scan_recover_the_lamp() -> None:
         ns = n @ dps.rotation.T
         vec = lamp - p_img
         shade = np.clip(np.einsum("ij,ij->i", ns, vec), 0, None) / np.linalg.norm(vec, axis=1) ** 3
-        facing = np.einsum("ij,ij->i", ns, cal.camera_pose_station.translation - p_img) > 0  # the far side is hidden
+        facing = (
+            np.einsum("ij,ij->i", ns, cal.camera_pose_station.translation - p_img) > 0
+        )  # the far side is hidden
         ok = facing & np.isfinite(u) & np.isfinite(v) & (v >= 0) & (v < acc.shape[1] - 0.5)
         idx = (np.rint(u[ok]).astype(int), np.rint(v[ok]).astype(int))
         np.add.at(acc, idx, 1e6 * shade[ok])
         np.add.at(cnt, idx, 1.0)
-    img = np.where(cnt > 0, acc / np.maximum(cnt, 1.0), np.nan)  # each pixel: the mean of the points in it
-    samples = [pushbroom_sphere_samples(img, lines, cal, pd, spheres, 0, step_mm=2.0, min_elevation_deg=15.0)]
+    img = np.where(
+        cnt > 0, acc / np.maximum(cnt, 1.0), np.nan
+    )  # each pixel: the mean of the points in it
+    samples = [
+        pushbroom_sphere_samples(
+            img, lines, cal, pd, spheres, 0, step_mm=2.0, min_elevation_deg=15.0
+        )
+    ]
     assert len(samples[0].intensity) > 1000
     fit = fit_lamp(samples, lamp + [15.0, -10.0, 20.0])
     assert float(np.linalg.norm(fit.position - lamp)) < 1.0, fit.position  # measured 0.28 mm

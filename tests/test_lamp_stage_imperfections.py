@@ -22,12 +22,25 @@ from plantfuse_station.recordings import schemas
 from plantfuse_station.recordings.replay import iter_messages, load_capture
 
 TINY = Path(__file__).resolve().parent / "configs" / "reprocess_pushbroom_tiny.yaml"
-LAMPS = {"warmup_fraction": 0.25, "warmup_tau_s": 0.4, "drift_fraction": 0.02, "drift_tau_s": 150.0,
-         "flicker_depth": 0.03, "mains_hz": 50.0, "ageing_per_100h": 0.005}
+LAMPS = {
+    "warmup_fraction": 0.25,
+    "warmup_tau_s": 0.4,
+    "drift_fraction": 0.02,
+    "drift_tau_s": 150.0,
+    "flicker_depth": 0.03,
+    "mains_hz": 50.0,
+    "ageing_per_100h": 0.005,
+}
 
 
-def tiny(tmp_path: Path, lamps: dict | None = None, stage: dict | None = None, light: dict | None = None,
-         capture: dict | None = None, ideal: bool = False):
+def tiny(
+    tmp_path: Path,
+    lamps: dict | None = None,
+    stage: dict | None = None,
+    light: dict | None = None,
+    capture: dict | None = None,
+    ideal: bool = False,
+):
     data = load_yaml(TINY)
     data["storage"]["output_dir"] = str(tmp_path)
     data["simulation"]["ideal"] = ideal
@@ -45,7 +58,9 @@ def test_lamp_warm_up_drift_flicker_and_ageing_in_the_model() -> None:
     assert 0.975 < lamp.warmup(5.0) < 0.985  # the filament is done; the housing still drifts
     assert lamp.warmup(900.0) > 0.9999
     assert lamp.flicker(0.0, 0.010) == pytest.approx(1.0, abs=1e-12)  # a whole period: none
-    assert lamp.flicker(-0.001, 0.001) == pytest.approx(1.0 + 0.03 * np.sin(0.2 * np.pi) / (0.2 * np.pi))
+    assert lamp.flicker(-0.001, 0.001) == pytest.approx(
+        1.0 + 0.03 * np.sin(0.2 * np.pi) / (0.2 * np.pi)
+    )
     assert lamp.ageing(1000.0) == pytest.approx(0.95)
     assert LampBehaviour.from_settings(None).output(0, 0.002, 0.0) == 1.0
 
@@ -88,7 +103,9 @@ def test_the_sim_shows_warm_up_and_the_capture_waits_out_the_filament(tmp_path) 
 
 
 def test_flicker_is_seen_by_short_integrations_and_not_by_whole_periods(tmp_path) -> None:
-    cfg = tiny(tmp_path, lamps={"flicker_depth": 0.03, "mains_hz": 50.0}, light={"flicker_hz": 100.0})
+    cfg = tiny(
+        tmp_path, lamps={"flicker_depth": 0.03, "mains_hz": 50.0}, light={"flicker_hz": 100.0}
+    )
     world, cam = _panel(cfg)
     for lamp in world.lamps.values():
         lamp.on = True  # warmed up long ago
@@ -103,7 +120,9 @@ def test_flicker_is_seen_by_short_integrations_and_not_by_whole_periods(tmp_path
     assert 0.002 < shipped < 0.005  # 12 ms: 16 % of it
     assert whole < 1e-4
     warnings = cfg.flicker_warnings()  # config check says so, with the integration that sees none
-    assert len(warnings) == 1 and "12 ms" not in warnings[0] and "10 ms (whole periods)" in warnings[0]
+    assert (
+        len(warnings) == 1 and "12 ms" not in warnings[0] and "10 ms (whole periods)" in warnings[0]
+    )
     data = json.loads(cfg.model_dump_json())
     data["devices"]["line_camera"]["integration_ms"] = 10.0
     assert parse_station(data, str(TINY)).flicker_warnings() == []
@@ -140,7 +159,9 @@ def test_backlash_and_encoder_in_the_axis() -> None:
     assert ax.carriage(t2) == pytest.approx(50.05)
     ax2 = AxisMechanics(0.0, 300.0, 50.0, 200.0, encoder=0.01)
     ax2.move_abs(0.0, 12.3456)
-    assert ax2.reported(10.0) == pytest.approx(12.35) and ax2.position(10.0) == pytest.approx(12.3456)
+    assert ax2.reported(10.0) == pytest.approx(12.35) and ax2.position(10.0) == pytest.approx(
+        12.3456
+    )
 
 
 def _carriage_offsets(cfg, tmp_path: Path, captures: int = 1):
@@ -191,7 +212,7 @@ def test_reverse_scan_sees_the_play_the_other_way_and_fusion_shifts_it(tmp_path)
     from plantfuse_station.stages.fusion import backlash_corrected
 
     cfg = tiny(tmp_path, stage={"backlash_mm": 0.1}, capture={"direction": "reverse"})
-    (inputs, line_err, depth_off), = _carriage_offsets(cfg, tmp_path)
+    ((inputs, line_err, depth_off),) = _carriage_offsets(cfg, tmp_path)
     assert np.allclose(depth_off, 0.05, atol=1e-6)
     assert np.median(line_err) == pytest.approx(-0.05, abs=0.005)  # the lines: play taken up -
     # the operator's measured backlash in the station file: fusion shifts the reverse positions
@@ -200,22 +221,26 @@ def test_reverse_scan_sees_the_play_the_other_way_and_fusion_shifts_it(tmp_path)
     inputs.station = parse_station(data, str(TINY))
     pos, note = backlash_corrected(inputs)
     truth = inputs.line_positions_mm - line_err
-    assert np.median(pos - truth) == pytest.approx(0.05, abs=0.005) and "reverse" in note  # as the depth frame
+    assert (
+        np.median(pos - truth) == pytest.approx(0.05, abs=0.005) and "reverse" in note
+    )  # as the depth frame
 
 
 def test_encoder_quantises_the_reported_positions(tmp_path) -> None:
     q = 0.05
     cfg = tiny(tmp_path, stage={"encoder_mm": q})
-    (inputs, line_err, _), = _carriage_offsets(cfg, tmp_path)
-    poses = [schemas.stage_position_of(schemas.FrameTransform.FromString(m.data))
-             for _, m in iter_messages(inputs.recording.mcap_path, {schemas.TOPIC_STAGE})]
+    ((inputs, line_err, _),) = _carriage_offsets(cfg, tmp_path)
+    poses = [
+        schemas.stage_position_of(schemas.FrameTransform.FromString(m.data))
+        for _, m in iter_messages(inputs.recording.mcap_path, {schemas.TOPIC_STAGE})
+    ]
     assert np.allclose(np.asarray(poses) / q, np.round(np.asarray(poses) / q), atol=1e-6)
     # the lines' positions, interpolated between quantised polls, err by up to about a count (the
     # median: the first lines of the run-up err by the acceleration between polls in both)
     err = np.median(np.abs(line_err))
     assert 0.003 < err < q
     ideal = tiny(tmp_path)
-    (_, ideal_err, _), = _carriage_offsets(ideal, tmp_path)
+    ((_, ideal_err, _),) = _carriage_offsets(ideal, tmp_path)
     assert np.median(np.abs(ideal_err)) < 0.1 * err
 
 
@@ -226,7 +251,11 @@ def test_ideal_turns_the_lamps_and_the_stage_off(tmp_path) -> None:
     lamp.switch(True, 0.0)
     assert lamp.output(0.01, 0.012) == 1.0
     assert world.stage.backlash == 0.0 and world.stage.encoder == 0.0
-    real = SimWorld.from_config(tiny(tmp_path, lamps=LAMPS, stage={"backlash_mm": 0.1, "encoder_mm": 0.05}))
+    real = SimWorld.from_config(
+        tiny(tmp_path, lamps=LAMPS, stage={"backlash_mm": 0.1, "encoder_mm": 0.05})
+    )
     lamp = next(iter(real.lamps.values()))
     lamp.switch(True, 0.0)
-    assert lamp.output(0.01, 0.012) < 0.8 and real.stage.backlash == 0.1 and real.stage.encoder == 0.05
+    assert (
+        lamp.output(0.01, 0.012) < 0.8 and real.stage.backlash == 0.1 and real.stage.encoder == 0.05
+    )

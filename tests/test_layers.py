@@ -33,8 +33,17 @@ LAYERS: list[tuple[str, tuple[str, ...]]] = [
     ("drivers", ("drivers",)),
     ("processing", ("processing",)),
     ("calibration", ("calibration",)),
-    ("helpers", ("plantfuse_station", "plantfuse_station.runtime", "plantfuse_station.exit_codes",
-                 "plantfuse_station.logs", "plantfuse_station.progress", "plantfuse_station.plant_ids")),
+    (
+        "helpers",
+        (
+            "plantfuse_station",
+            "plantfuse_station.runtime",
+            "plantfuse_station.exit_codes",
+            "plantfuse_station.logs",
+            "plantfuse_station.progress",
+            "plantfuse_station.plant_ids",
+        ),
+    ),
     ("config", ("plantfuse_station.config", "plantfuse_station.monitor_config")),
     ("geometry", ("plantfuse_station.geometry",)),
     ("stages", ("plantfuse_station.stages",)),
@@ -136,7 +145,9 @@ def private_imports(arrows: list[Arrow]) -> list[str]:
             continue
         if a.name is not None and a.name.startswith("_") and not a.name.startswith("__"):
             bad.append(str(a))
-        elif a.name is None and any(p.startswith("_") and not p.startswith("__") for p in a.target.split(".")):
+        elif a.name is None and any(
+            p.startswith("_") and not p.startswith("__") for p in a.target.split(".")
+        ):
             bad.append(str(a))
     return bad
 
@@ -163,19 +174,34 @@ def test_the_walk_sees_every_kind_of_import():
     """Module level, relative, in a function and under TYPE_CHECKING: each is an arrow, and the
     upward and private ones are reported."""
     arrows = arrows_of("plantfuse_station.acquisition.probe", PROBE, is_pkg=False)
-    assert {a.target for a in arrows} >= {"plantfuse_station.stages.contracts", "plantfuse_station.acquisition.phases",
-                                          "plantfuse_station.monitor.web", "plantfuse_station.operation.daemon",
-                                          "plantfuse_station.commands.run", "plantfuse_station.acquisition.station"}
+    assert {a.target for a in arrows} >= {
+        "plantfuse_station.stages.contracts",
+        "plantfuse_station.acquisition.phases",
+        "plantfuse_station.monitor.web",
+        "plantfuse_station.operation.daemon",
+        "plantfuse_station.commands.run",
+        "plantfuse_station.acquisition.station",
+    }
     up = upward_arrows(arrows)
-    assert len(up) == 3 and all(("monitor" in u or "operation" in u or "commands" in u) for u in up), up
-    assert private_imports(arrows) == ["plantfuse_station.acquisition.probe:10 -> plantfuse_station.acquisition.station._kinds"]
+    assert len(up) == 3 and all(
+        ("monitor" in u or "operation" in u or "commands" in u) for u in up
+    ), up
+    assert private_imports(arrows) == [
+        "plantfuse_station.acquisition.probe:10 -> plantfuse_station.acquisition.station._kinds"
+    ]
 
 
-@pytest.mark.parametrize("module, room", [
-    ("drivers.sim.world", "drivers"), ("plantfuse_station.config", "config"),
-    ("plantfuse_station.stages.fusion", "stages"), ("plantfuse_station.cli", "commands"),
-    ("plantfuse_station", "helpers"), ("numpy", None),
-])
+@pytest.mark.parametrize(
+    "module, room",
+    [
+        ("drivers.sim.world", "drivers"),
+        ("plantfuse_station.config", "config"),
+        ("plantfuse_station.stages.fusion", "stages"),
+        ("plantfuse_station.cli", "commands"),
+        ("plantfuse_station", "helpers"),
+        ("numpy", None),
+    ],
+)
 def test_rooms(module, room):
     assert room_of(module) == room
 
@@ -191,8 +217,11 @@ def test_no_private_name_across_modules():
 
 
 def test_simulator_imports_nothing_from_the_application():
-    bad = [str(a) for a in ALL_ARROWS
-           if a.source.startswith("drivers.sim") and a.target.startswith("plantfuse_station")]
+    bad = [
+        str(a)
+        for a in ALL_ARROWS
+        if a.source.startswith("drivers.sim") and a.target.startswith("plantfuse_station")
+    ]
     assert not bad, bad
 
 
@@ -244,10 +273,21 @@ def import_circles(arrows: list[Arrow]) -> list[list[str]]:
 
 
 def test_the_circle_finder_finds_a_type_only_circle():
-    arrows = [Arrow("plantfuse_station.operation.daemon", 1, "plantfuse_station.operation.observer", None),
-              Arrow("plantfuse_station.operation.observer", 5, "plantfuse_station.operation.daemon", "Daemon"),
-              Arrow("plantfuse_station.operation.daemon", 2, "plantfuse_station.config", None)]
-    assert import_circles(arrows) == [["plantfuse_station.operation.daemon", "plantfuse_station.operation.observer"]]
+    arrows = [
+        Arrow(
+            "plantfuse_station.operation.daemon", 1, "plantfuse_station.operation.observer", None
+        ),
+        Arrow(
+            "plantfuse_station.operation.observer",
+            5,
+            "plantfuse_station.operation.daemon",
+            "Daemon",
+        ),
+        Arrow("plantfuse_station.operation.daemon", 2, "plantfuse_station.config", None),
+    ]
+    assert import_circles(arrows) == [
+        ["plantfuse_station.operation.daemon", "plantfuse_station.operation.observer"]
+    ]
 
 
 def test_no_import_circle():

@@ -21,8 +21,10 @@ from processing.undistort import PinholeIntrinsics
 
 FX = 274.0  # the small test station's ToF: 2.6 mm pixels at 700 mm
 CUP_MAX = 8.0  # the generator's strongest cupping (drivers/sim/plants.py draw_plant)
-GROUND = (np.array([[-400.0, -400, 760], [400, -400, 760], [400, 400, 760], [-400, 400, 760]]),
-          np.array([[0, 1, 2], [0, 2, 3]]))  # the soil, 60 mm under the blades
+GROUND = (
+    np.array([[-400.0, -400, 760], [400, -400, 760], [400, 400, 760], [-400, 400, 760]]),
+    np.array([[0, 1, 2], [0, 2, 3]]),
+)  # the soil, 60 mm under the blades
 
 
 def pixel_area(pts: np.ndarray, mask: np.ndarray) -> float:
@@ -30,7 +32,9 @@ def pixel_area(pts: np.ndarray, mask: np.ndarray) -> float:
     surface = leaf_surface(p)
     normals = np.zeros(pts.shape)
     normals[mask] = surface.normals_at(p)
-    return float(fitted_pixel_areas(np.where(mask[..., None], pts, np.nan), mask, normals, FX, FX).sum())
+    return float(
+        fitted_pixel_areas(np.where(mask[..., None], pts, np.nan), mask, normals, FX, FX).sum()
+    )
 
 
 @pytest.mark.parametrize("cupping", [0.0, CUP_MAX])
@@ -94,8 +98,16 @@ def station_cloud(pts: np.ndarray, ids: np.ndarray, leaf_ids: set[int]) -> Spect
     pose = Pose.from_euler_deg((0.0, 0.0, 800.0), (180.0, 0.0, 0.0))
     leafy = np.isin(ids[rows, cols], list(leaf_ids))
     spectra = np.where(leafy[:, None], [0.05, 0.5], [0.3, 0.33]).astype(np.float32)
-    return SpectralCloud(pose.apply(pts[rows, cols]), spectra, np.array([670.0, 800.0]), np.stack([rows, cols], 1),
-                         (n, n), frame="station", depth_pose_station=pose, depth_intrinsics=intr)
+    return SpectralCloud(
+        pose.apply(pts[rows, cols]),
+        spectra,
+        np.array([670.0, 800.0]),
+        np.stack([rows, cols], 1),
+        (n, n),
+        frame="station",
+        depth_pose_station=pose,
+        depth_intrinsics=intr,
+    )
 
 
 @pytest.mark.parametrize("upper_x", [28.0, 35.0, 45.0])
@@ -131,7 +143,9 @@ def test_a_leaf_partly_hidden_by_a_nearer_leaf_is_completed(upper_x) -> None:
     assert abs(upper.area_cm2 / truth_upper - 1.0) < 0.03
     # the occluder's boundary classes: the lower leaf's outline is partly against a nearer surface
     grid = np.full(pts.shape, np.nan)
-    grid[cloud.grid_index[:, 0], cloud.grid_index[:, 1]] = pts[cloud.grid_index[:, 0], cloud.grid_index[:, 1]]
+    grid[cloud.grid_index[:, 0], cloud.grid_index[:, 1]] = pts[
+        cloud.grid_index[:, 0], cloud.grid_index[:, 1]
+    ]
     classes = classify_boundary(grid, ids == 0, FX)
     assert 0.1 < classes.occluded_share < 0.6
     assert classify_boundary(grid, ids == 1, FX).occluded_share == 0.0

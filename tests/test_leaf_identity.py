@@ -12,8 +12,11 @@ from processing.plant_traits import merge_view_leaves, plant_summary, union_leaf
 from processing.traits import LeafTraits
 
 # three flat leaves of a synthetic plant (holder frame): centre, half-length, half-width, height, tilt
-LEAVES = [((40.0, 0.0), 35.0, 15.0, 100.0, 0.0), ((-20.0, 35.0), 30.0, 14.0, 90.0, 20.0),
-          ((-20.0, -35.0), 28.0, 12.0, 80.0, 35.0)]
+LEAVES = [
+    ((40.0, 0.0), 35.0, 15.0, 100.0, 0.0),
+    ((-20.0, 35.0), 30.0, 14.0, 90.0, 20.0),
+    ((-20.0, -35.0), 28.0, 12.0, 80.0, 35.0),
+]
 
 
 def leaf_points(k: int, spacing: float = 1.5) -> np.ndarray:
@@ -30,11 +33,17 @@ def scenario(rng: np.random.Generator):
     merged into one segment, and a view where a leaf is half hidden."""
     full = [leaf_points(k) for k in range(3)]
     a0 = full[0]
-    piece1, piece2 = a0[a0[:, 0] < 25], a0[a0[:, 0] > 50]  # leaf 0 seen on both sides of an occluder
+    piece1, piece2 = (
+        a0[a0[:, 0] < 25],
+        a0[a0[:, 0] > 50],
+    )  # leaf 0 seen on both sides of an occluder
     views = [
         (0.0, [(0, full[0]), (1, full[1]), (2, full[2])]),
         (90.0, [(0, piece1), (1, full[1]), (0, piece2), (2, full[2])]),
-        (180.0, [(0, full[0]), (1, np.vstack([full[1], full[2]]))]),  # leaves 1 and 2 as one segment
+        (
+            180.0,
+            [(0, full[0]), (1, np.vstack([full[1], full[2]]))],
+        ),  # leaves 1 and 2 as one segment
         (270.0, [(0, full[0]), (1, full[1][full[1][:, 1] > 35]), (2, full[2])]),
     ]
     out = []
@@ -48,7 +57,9 @@ def scenario(rng: np.random.Generator):
                 true.append(np.r_[np.full(len(full[1]), 1), np.full(len(full[2]), 2)])
             else:
                 true.append(np.full(len(p), k))
-        p = holder_pose(angle, np.zeros(3)).apply(np.concatenate(pts)) + rng.normal(0, 0.5, (sum(map(len, pts)), 3))
+        p = holder_pose(angle, np.zeros(3)).apply(np.concatenate(pts)) + rng.normal(
+            0, 0.5, (sum(map(len, pts)), 3)
+        )
         out.append((angle, p, np.concatenate(lab), np.concatenate(true)))
     return out
 
@@ -78,7 +89,9 @@ def test_one_id_per_physical_leaf_across_views():
 def test_leaves_seen_by_one_view_only_and_nothing_seen():
     rng = np.random.default_rng(1)
     p0, p1 = leaf_points(0), leaf_points(1)
-    ident = identify_leaves([p0 + rng.normal(0, 0.3, p0.shape), p1], [np.zeros(len(p0), int), np.zeros(len(p1), int)])
+    ident = identify_leaves(
+        [p0 + rng.normal(0, 0.3, p0.shape), p1], [np.zeros(len(p0), int), np.zeros(len(p1), int)]
+    )
     assert ident.count == 2 and ident.views_per_leaf.tolist() == [1, 1]
     empty = identify_leaves([p0], [np.full(len(p0), -1)])
     assert empty.count == 0 and (empty.labels[0] == -1).all()
@@ -92,9 +105,17 @@ def test_leaves_seen_by_one_view_only_and_nothing_seen():
 
 def _traits(leaf_id: int, area: float, normal: np.ndarray) -> LeafTraits:
     n = np.asarray(normal, float) / np.linalg.norm(normal)
-    return LeafTraits(leaf_id=leaf_id, points=100, area_cm2=area, area_mesh_cm2=area * 0.95,
-                      inclination_deg=float(np.degrees(np.arccos(abs(n[2])))), normal=n.tolist(),
-                      centroid_mm=[0.0, 0.0, 0.0], ndvi_mean=0.8, mean_spectrum=[0.1, 0.5])
+    return LeafTraits(
+        leaf_id=leaf_id,
+        points=100,
+        area_cm2=area,
+        area_mesh_cm2=area * 0.95,
+        inclination_deg=float(np.degrees(np.arccos(abs(n[2])))),
+        normal=n.tolist(),
+        centroid_mm=[0.0, 0.0, 0.0],
+        ndvi_mean=0.8,
+        mean_spectrum=[0.1, 0.5],
+    )
 
 
 def test_merged_leaf_is_not_the_sum_over_views():
@@ -108,7 +129,9 @@ def test_merged_leaf_is_not_the_sum_over_views():
     for a, *_ in views:
         r_sh = holder_pose(a, np.zeros(3)).rotation  # holder -> station
         rotations.append(r_sh.T)
-        per_view.append([_traits(k, 10.0 + k + 0.5 * (a == 0.0), r_sh @ n_holder) for k in range(ident.count)])
+        per_view.append(
+            [_traits(k, 10.0 + k + 0.5 * (a == 0.0), r_sh @ n_holder) for k in range(ident.count)]
+        )
     merged = merge_view_leaves(per_view, rotations, ident)
     assert [m.traits.leaf_id for m in merged] == list(range(ident.count))
     for m in merged:

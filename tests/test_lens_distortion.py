@@ -24,7 +24,9 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_brown_conrady_is_opencvs_model() -> None:
-    intr = PinholeIntrinsics(512, 424, 365.2, 365.0, 257.1, 209.6, (0.095, -0.27, 4e-4, -3e-4, 0.09))
+    intr = PinholeIntrinsics(
+        512, 424, 365.2, 365.0, 257.1, 209.6, (0.095, -0.27, 4e-4, -3e-4, 0.09)
+    )
     rng = np.random.default_rng(1)
     pts = rng.uniform([-700, -500, 800], [700, 500, 1200], (500, 3))
     ours = intr.project(pts)
@@ -45,18 +47,24 @@ def test_shipped_sim_stations_have_real_lenses_and_the_switches_turn_them_off() 
         cfg = load_station(ROOT / "configs" / name)
         t = station_truth(cfg)
         assert t.depth_intrinsics.has_distortion
-        corner = t.depth_intrinsics.project(t.depth_intrinsics.undistorted().rays_at(np.array([0.0]), np.array([0.0])))
+        corner = t.depth_intrinsics.project(
+            t.depth_intrinsics.undistorted().rays_at(np.array([0.0]), np.array([0.0]))
+        )
         shift = float(np.hypot(*(corner[0] - [0.0, 0.0])))
         assert 2.0 < shift < 60.0, shift  # a real lens: pixels at the corner, not a fisheye
         if cfg.devices.line_camera is not None:
             o = t.line_camera_optics
-            end = abs(o.focal_length_px * (o.distort(391 / o.focal_length_px) - 391 / o.focal_length_px))
+            end = abs(
+                o.focal_length_px * (o.distort(391 / o.focal_length_px) - 391 / o.focal_length_px)
+            )
             assert 0.3 < end < 2.5, end  # ~1 px at the line's ends
         if cfg.devices.snapshot_camera is not None:
             assert t.snapshot_intrinsics.has_distortion
         ideal = station_truth(with_simulation(cfg, ideal=True))
         assert not ideal.depth_intrinsics.has_distortion
-        off = cfg.simulation.imperfections.model_copy(update={"lens": LensImperfections(depth=False)})
+        off = cfg.simulation.imperfections.model_copy(
+            update={"lens": LensImperfections(depth=False)}
+        )
         one = station_truth(with_simulation(cfg, imperfections=off))
         assert not one.depth_intrinsics.has_distortion
         if cfg.devices.snapshot_camera is not None:  # the other lenses stay as they were
@@ -100,7 +108,10 @@ def test_gauge_fit_recovers_the_across_track_distortion() -> None:
     k1 = station_truth(cfg).line_camera_optics.k1
     with_k = calibrate_inputs(inputs, cfg).calibration
     pin = calibrate_inputs(inputs, cfg, distortion=False).calibration
-    assert abs(with_k.across_track_distortion[0] / k1 - 1) < 0.25, (with_k.across_track_distortion, k1)
+    assert abs(with_k.across_track_distortion[0] / k1 - 1) < 0.25, (
+        with_k.across_track_distortion,
+        k1,
+    )
     assert abs(with_k.focal_length_px / f - 1) <= 1e-3
     assert abs(pin.focal_length_px / f - 1) > abs(with_k.focal_length_px / f - 1)
     assert with_k.rms_v_px < pin.rms_v_px

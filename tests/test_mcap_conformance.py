@@ -39,8 +39,15 @@ def expected(path: Path) -> dict:
     """The data records of the expected stream: header, definitions (first time each), messages
     (with their topic), metadata, attachments; and the statistics' counts if there are any."""
     recs = json.loads(path.with_suffix(".json").read_text())["records"]
-    out: dict = {"header": None, "schemas": {}, "channels": {}, "messages": [], "metadata": [], "attachments": [],
-                 "counts": None}
+    out: dict = {
+        "header": None,
+        "schemas": {},
+        "channels": {},
+        "messages": [],
+        "metadata": [],
+        "attachments": [],
+        "counts": None,
+    }
     in_summary = False
     for r in recs:
         f = {k: _value(v) for k, v in r["fields"]}
@@ -52,16 +59,26 @@ def expected(path: Path) -> dict:
         elif t == "Schema" and not in_summary:
             out["schemas"].setdefault(int(f["id"]), (f["name"], f["encoding"], f["data"]))
         elif t == "Channel" and not in_summary:
-            out["channels"].setdefault(int(f["id"]), (f["topic"], f["message_encoding"], int(f["schema_id"]),
-                                                     f["metadata"]))
+            out["channels"].setdefault(
+                int(f["id"]),
+                (f["topic"], f["message_encoding"], int(f["schema_id"]), f["metadata"]),
+            )
         elif t == "Message":
-            out["messages"].append((int(f["channel_id"]), int(f["sequence"]), int(f["log_time"]),
-                                    int(f["publish_time"]), f["data"]))
+            out["messages"].append(
+                (
+                    int(f["channel_id"]),
+                    int(f["sequence"]),
+                    int(f["log_time"]),
+                    int(f["publish_time"]),
+                    f["data"],
+                )
+            )
         elif t == "Metadata":
             out["metadata"].append((f["name"], f["metadata"]))
         elif t == "Attachment":
-            out["attachments"].append((f["name"], f["media_type"], int(f["log_time"]), int(f["create_time"]),
-                                       f["data"]))
+            out["attachments"].append(
+                (f["name"], f["media_type"], int(f["log_time"]), int(f["create_time"]), f["data"])
+            )
         elif t == "Statistics":
             out["counts"] = {int(k): int(v) for k, v in f["channel_message_counts"].items()}
     return out
@@ -75,17 +92,26 @@ def test_salvage_reader_reads_every_record_exactly(path: Path) -> None:
         for rec in src.records():
             if isinstance(rec, tuple):
                 ch, m = rec
-                got["messages"].append((m.channel_id, m.sequence, m.log_time, m.publish_time, bytes(m.data)))
+                got["messages"].append(
+                    (m.channel_id, m.sequence, m.log_time, m.publish_time, bytes(m.data))
+                )
             elif isinstance(rec, Schema):
                 assert rec.id not in got["schemas"]
                 got["schemas"][rec.id] = (rec.name, rec.encoding, bytes(rec.data))
             elif isinstance(rec, Channel):
                 assert rec.id not in got["channels"]
-                got["channels"][rec.id] = (rec.topic, rec.message_encoding, rec.schema_id, dict(rec.metadata))
+                got["channels"][rec.id] = (
+                    rec.topic,
+                    rec.message_encoding,
+                    rec.schema_id,
+                    dict(rec.metadata),
+                )
             elif isinstance(rec, Metadata):
                 got["metadata"].append((rec.name, dict(rec.metadata)))
             elif isinstance(rec, Attachment):
-                got["attachments"].append((rec.name, rec.media_type, rec.log_time, rec.create_time, bytes(rec.data)))
+                got["attachments"].append(
+                    (rec.name, rec.media_type, rec.log_time, rec.create_time, bytes(rec.data))
+                )
         rep = src.report
     assert rep.clean and rep.complete, rep.describe()
     assert (rep.profile, rep.library) == exp["header"]
@@ -106,7 +132,9 @@ def test_inspect_and_replay_read_every_input_exactly(path: Path) -> None:
     assert {c["topic"]: c["messages"] for c in d["channels"]} == topics
     assert d["metadata"] == sorted(n for n, _ in exp["metadata"])
     assert d["attachments"] == sorted(a[0] for a in exp["attachments"])
-    got = [(t, m.sequence, m.log_time, m.publish_time, bytes(m.data)) for t, m in iter_messages(path)]
+    got = [
+        (t, m.sequence, m.log_time, m.publish_time, bytes(m.data)) for t, m in iter_messages(path)
+    ]
     assert got == [(exp["channels"][m[0]][0],) + m[1:] for m in exp["messages"]]
     # not a plantfuse capture: replay's loader says so in one line instead of guessing
     with pytest.raises(CaptureFileError):
@@ -124,16 +152,29 @@ def test_recover_copies_every_input_exactly(path: Path, tmp_path: Path) -> None:
             if isinstance(rec, Schema):
                 schemas[rec.id] = (rec.name, rec.encoding, bytes(rec.data))
             elif isinstance(rec, Channel):
-                channels[rec.id] = (rec.topic, rec.message_encoding,
-                                    schemas[rec.schema_id] if rec.schema_id else None, dict(rec.metadata))
+                channels[rec.id] = (
+                    rec.topic,
+                    rec.message_encoding,
+                    schemas[rec.schema_id] if rec.schema_id else None,
+                    dict(rec.metadata),
+                )
             elif type(rec).__name__ == "Message":
-                messages.append((channels[rec.channel_id], rec.sequence, rec.log_time, rec.publish_time,
-                                 bytes(rec.data)))
+                messages.append(
+                    (
+                        channels[rec.channel_id],
+                        rec.sequence,
+                        rec.log_time,
+                        rec.publish_time,
+                        bytes(rec.data),
+                    )
+                )
             elif isinstance(rec, Metadata):
                 if rec.name != RECOVERY_METADATA:
                     metadata.append((rec.name, dict(rec.metadata)))
             elif isinstance(rec, Attachment):
-                attachments.append((rec.name, rec.media_type, rec.log_time, rec.create_time, bytes(rec.data)))
+                attachments.append(
+                    (rec.name, rec.media_type, rec.log_time, rec.create_time, bytes(rec.data))
+                )
 
     def channel(cid: int) -> tuple:
         topic, enc, sid, meta = exp["channels"][cid]

@@ -20,13 +20,24 @@ from plantfuse_station.config import load_station
 from plantfuse_station.recordings import frames, schemas
 
 CONFIGS = Path(__file__).parent / "configs"
-POSED = {"foxglove.RawImage", "foxglove.CameraCalibration", "foxglove.CompressedImage", "foxglove.PointCloud"}
+POSED = {
+    "foxglove.RawImage",
+    "foxglove.CameraCalibration",
+    "foxglove.CompressedImage",
+    "foxglove.PointCloud",
+}
 
 
 def _read(path: Path) -> dict:
     """Channels, schemas and decoded messages of a capture file, as a viewer sees them."""
-    out: dict = {"json": defaultdict(list), "schemas": {}, "frame_ids": defaultdict(set), "edges": {},
-                 "logs": [], "encodings": {}}
+    out: dict = {
+        "json": defaultdict(list),
+        "schemas": {},
+        "frame_ids": defaultdict(set),
+        "edges": {},
+        "logs": [],
+        "encodings": {},
+    }
     with open(path, "rb") as f:
         reader = make_reader(f)
         summary = reader.get_summary()
@@ -71,12 +82,17 @@ def recorded(request, tmp_path_factory) -> tuple[str, dict]:
 
 def test_every_json_channel_carries_a_real_schema_that_validates_its_messages(recorded) -> None:
     config, got = recorded
-    expected = {schemas.TOPIC_EVENTS, schemas.TOPIC_LIGHTS,
-                schemas.TOPIC_LINE_META if "pushbroom" in config else schemas.TOPIC_SNAPSHOT_META}
+    expected = {
+        schemas.TOPIC_EVENTS,
+        schemas.TOPIC_LIGHTS,
+        schemas.TOPIC_LINE_META if "pushbroom" in config else schemas.TOPIC_SNAPSHOT_META,
+    }
     assert expected <= set(got["schemas"])
     for topic, schema in got["schemas"].items():
         jsonschema.Draft202012Validator.check_schema(schema)
-        assert schema.get("properties") and schema.get("required"), f"{topic}: schema names no field"
+        assert schema.get("properties") and schema.get("required"), (
+            f"{topic}: schema names no field"
+        )
         validator = jsonschema.Draft202012Validator(schema)
         assert got["json"][topic], f"{topic}: no message"
         for i, message in enumerate(got["json"][topic]):
@@ -103,8 +119,10 @@ def test_every_frame_used_by_an_image_reaches_the_station_root(recorded) -> None
     for frame in used | set(edges):
         seen, f = [], frame
         while f != frames.ROOT_FRAME:
-            assert f in edges, f"frame {frame!r} (used on {sorted(got['frame_ids'].get(frame, ()))}) stops at " \
-                               f"{f!r}, which has no parent; tree {edges}"
+            assert f in edges, (
+                f"frame {frame!r} (used on {sorted(got['frame_ids'].get(frame, ()))}) stops at "
+                f"{f!r}, which has no parent; tree {edges}"
+            )
             assert f not in seen, f"frame cycle {seen}"
             seen.append(f)
             f = edges[f]
@@ -120,14 +138,26 @@ def test_events_are_also_foxglove_log_lines(recorded) -> None:
     assert len(logs) == len(events)
     assert [lg.message.split(":")[0] for lg in logs] == [e["event"] for e in events]
     outcome = logs[-1]
-    assert outcome.message.startswith("outcome: outcome=completed") and outcome.level == outcome.INFO
+    assert (
+        outcome.message.startswith("outcome: outcome=completed") and outcome.level == outcome.INFO
+    )
     assert outcome.name.startswith("capture ")
 
 
 def test_the_log_level_follows_what_happened() -> None:
     from foxglove_schemas_protobuf.Log_pb2 import Log
 
-    assert schemas.event_log({"event": "outcome", "outcome": "failed", "reason": "x"}, 1, "c").level == Log.ERROR
-    assert schemas.event_log({"event": "outcome", "outcome": "partial"}, 1, "c").level == Log.WARNING
-    assert schemas.event_log({"event": "safe_state", "problems": ["x"]}, 1, "c").level == Log.WARNING
-    assert schemas.event_log({"event": "lights_on", "warmup_s": 2.0}, 1, "c").message == "lights_on: warmup_s=2"
+    assert (
+        schemas.event_log({"event": "outcome", "outcome": "failed", "reason": "x"}, 1, "c").level
+        == Log.ERROR
+    )
+    assert (
+        schemas.event_log({"event": "outcome", "outcome": "partial"}, 1, "c").level == Log.WARNING
+    )
+    assert (
+        schemas.event_log({"event": "safe_state", "problems": ["x"]}, 1, "c").level == Log.WARNING
+    )
+    assert (
+        schemas.event_log({"event": "lights_on", "warmup_s": 2.0}, 1, "c").message
+        == "lights_on: warmup_s=2"
+    )

@@ -23,49 +23,127 @@ from plantfuse_station.operation import control
 
 CONFIGS = Path(__file__).parent / "configs"
 
-JOB = msg.JobInfo(plant_id="P-1", source="schedule", entry="morning", attempt=1, due_utc="2026-12-22T06:00:00+00:00",
-                  due_ns=1_797_919_200_000_000_000, position="bench-2")
-SLOT = msg.SlotInfo(entry="morning", due_ns=1_797_919_200_000_000_000, due_utc="2026-12-22T06:00:00+00:00",
-                    plants=["P-1", "P-2"])
-RECORD = msg.CaptureRecord(**JOB.model_dump(), capture_id="st_P-1_20261222T060000Z", outcome="completed",
-                           started_utc="2026-12-22T06:00:00+00:00", ended_utc="2026-12-22T06:01:40+00:00",
-                           mcap="/data/st_P-1.mcap", lines_recorded=911, processing="errors",
-                           processing_errors={"traits": "no leaves"},
-                           processing_warnings={"registration": ["camera moved?"]}, products_dir="/data/st_P-1")
-STATUS = msg.DaemonStatus(station_id="st", pid=42, state="capturing", updated_ns=5, updated_utc="now",
-                          current=JOB, queued=2, last=[RECORD], next=[SLOT],
-                          skipped=[msg.SkippedSlot(entry="noon", reason="missed (downtime)")],
-                          stats=msg.DaemonStats(captures=3, completed=2, failed=1), clock="simulated",
-                          simulated_time=True, devices_waiting={"stage": "no reply"}, paused="disk full")
-OUTCOME = msg.OutcomeInfo(capture_id="c", plant_id="P-1", family="pushbroom", outcome="partial",
-                          recorder={"queue_max": 12, "dropped": [1, 2]}, depth_stage_position_mm=20.3)
-RESULT = msg.CaptureResultInfo(mcap_path="/data/c.mcap", outcome=OUTCOME, product_files={"cloud": "/data/c/cloud.ply"},
-                               processing_outcome="completed")
-PROGRESS = msg.ProgressEvent(plant_id="P-1", phase="scan", fraction=0.5, detail="455/911 lines", wall_ns=7)
+JOB = msg.JobInfo(
+    plant_id="P-1",
+    source="schedule",
+    entry="morning",
+    attempt=1,
+    due_utc="2026-12-22T06:00:00+00:00",
+    due_ns=1_797_919_200_000_000_000,
+    position="bench-2",
+)
+SLOT = msg.SlotInfo(
+    entry="morning",
+    due_ns=1_797_919_200_000_000_000,
+    due_utc="2026-12-22T06:00:00+00:00",
+    plants=["P-1", "P-2"],
+)
+RECORD = msg.CaptureRecord(
+    **JOB.model_dump(),
+    capture_id="st_P-1_20261222T060000Z",
+    outcome="completed",
+    started_utc="2026-12-22T06:00:00+00:00",
+    ended_utc="2026-12-22T06:01:40+00:00",
+    mcap="/data/st_P-1.mcap",
+    lines_recorded=911,
+    processing="errors",
+    processing_errors={"traits": "no leaves"},
+    processing_warnings={"registration": ["camera moved?"]},
+    products_dir="/data/st_P-1",
+)
+STATUS = msg.DaemonStatus(
+    station_id="st",
+    pid=42,
+    state="capturing",
+    updated_ns=5,
+    updated_utc="now",
+    current=JOB,
+    queued=2,
+    last=[RECORD],
+    next=[SLOT],
+    skipped=[msg.SkippedSlot(entry="noon", reason="missed (downtime)")],
+    stats=msg.DaemonStats(captures=3, completed=2, failed=1),
+    clock="simulated",
+    simulated_time=True,
+    devices_waiting={"stage": "no reply"},
+    paused="disk full",
+)
+OUTCOME = msg.OutcomeInfo(
+    capture_id="c",
+    plant_id="P-1",
+    family="pushbroom",
+    outcome="partial",
+    recorder={"queue_max": 12, "dropped": [1, 2]},
+    depth_stage_position_mm=20.3,
+)
+RESULT = msg.CaptureResultInfo(
+    mcap_path="/data/c.mcap",
+    outcome=OUTCOME,
+    product_files={"cloud": "/data/c/cloud.ply"},
+    processing_outcome="completed",
+)
+PROGRESS = msg.ProgressEvent(
+    plant_id="P-1", phase="scan", fraction=0.5, detail="455/911 lines", wall_ns=7
+)
 
 EXAMPLES: list[msg.Message | msg.BaseModel] = [
-    msg.StatusRequest(cmd="status"), msg.StopRequest(cmd="stop", reason="maintenance"),
-    msg.CancelRequest(cmd="cancel"), msg.QueueRequest(cmd="queue"),
-    msg.CaptureRequest(cmd="capture", plant_id="P-1", position="bench-2", process=False, stream=True,
-                       config_digest="abcd", config_path="/etc/st.yaml"),
-    msg.ErrorReply(error="daemon is stopping", code="waiting_for_devices"), msg.OkReply(),
-    msg.StatusReply(status=STATUS), msg.CancelReply(cancelled=JOB), msg.CancelReply(cancelled=None),
-    msg.QueueReply(current=JOB, pending=[JOB], next=[SLOT]), msg.CaptureReply(result=RESULT),
-    msg.CaptureQueued(queued="P-1"), msg.ProgressLine(progress=("scan", 0.25, "228 lines")),
-    JOB, SLOT, msg.SkippedSlot(**JOB.model_dump(), reason="busy", at_utc="now"), RECORD, msg.DaemonStats(captures=1),
-    STATUS, PROGRESS, OUTCOME, RESULT,
-    msg.ProcessingSummary(mcap_path="/d/c.mcap", products_dir="/d/c", files={"cloud": "/d/c/cloud.ply"},
-                          metrics={"plant": {"leaf_count": 4, "area_cm2": 12.5}, "partial": None},
-                          errors={"traits": "x"}, warnings={"fusion": ["w"]}, stages_run=["fusion"], seconds=3.5,
-                          inputs=msg.InputsInfo(truncated="at byte 1234", outcome="incomplete"),
-                          completeness={"partial": True, "unit": "lines", "planned": 911, "recorded": 600},
-                          partial=True),
+    msg.StatusRequest(cmd="status"),
+    msg.StopRequest(cmd="stop", reason="maintenance"),
+    msg.CancelRequest(cmd="cancel"),
+    msg.QueueRequest(cmd="queue"),
+    msg.CaptureRequest(
+        cmd="capture",
+        plant_id="P-1",
+        position="bench-2",
+        process=False,
+        stream=True,
+        config_digest="abcd",
+        config_path="/etc/st.yaml",
+    ),
+    msg.ErrorReply(error="daemon is stopping", code="waiting_for_devices"),
+    msg.OkReply(),
+    msg.StatusReply(status=STATUS),
+    msg.CancelReply(cancelled=JOB),
+    msg.CancelReply(cancelled=None),
+    msg.QueueReply(current=JOB, pending=[JOB], next=[SLOT]),
+    msg.CaptureReply(result=RESULT),
+    msg.CaptureQueued(queued="P-1"),
+    msg.ProgressLine(progress=("scan", 0.25, "228 lines")),
+    JOB,
+    SLOT,
+    msg.SkippedSlot(**JOB.model_dump(), reason="busy", at_utc="now"),
+    RECORD,
+    msg.DaemonStats(captures=1),
+    STATUS,
+    PROGRESS,
+    OUTCOME,
+    RESULT,
+    msg.ProcessingSummary(
+        mcap_path="/d/c.mcap",
+        products_dir="/d/c",
+        files={"cloud": "/d/c/cloud.ply"},
+        metrics={"plant": {"leaf_count": 4, "area_cm2": 12.5}, "partial": None},
+        errors={"traits": "x"},
+        warnings={"fusion": ["w"]},
+        stages_run=["fusion"],
+        seconds=3.5,
+        inputs=msg.InputsInfo(truncated="at byte 1234", outcome="incomplete"),
+        completeness={"partial": True, "unit": "lines", "planned": 911, "recorded": 600},
+        partial=True,
+    ),
     msg.InputsInfo(calibration_source="recorded"),
     msg.DiskInfo(free_gb=1.5, captures_fit=3),
-    msg.DeviceHealth(ok=False, detail="no reply", values={"warnings": ["WR"]}, level="problem", summary="PROBLEM"),
+    msg.DeviceHealth(
+        ok=False, detail="no reply", values={"warnings": ["WR"]}, level="problem", summary="PROBLEM"
+    ),
     msg.LampCard(on=None, state="unknown", source="the relay did not answer", wall_ns=1),
-    msg.PageStatus(**dict(STATUS), progress=PROGRESS, disk=msg.DiskInfo(free_gb=2.0),
-                   lamps={"left": msg.LampCard(on=True, state="on", source="relay", wall_ns=2)}, warnings=["w"]),
+    msg.PageStatus(
+        **dict(STATUS),
+        progress=PROGRESS,
+        disk=msg.DiskInfo(free_gb=2.0),
+        lamps={"left": msg.LampCard(on=True, state="on", source="relay", wall_ns=2)},
+        warnings=["w"],
+    ),
 ]
 
 
@@ -90,18 +168,24 @@ def test_requests_parse_once_into_their_type():
         assert msg.parse_request(req.to_wire()) == req
 
 
-@pytest.mark.parametrize("line, says", [
-    (b'{"cmd": "dance"}', "cmd: unknown command 'dance' (one of status, capture, cancel, queue, stop)"),
-    (b'{"plant_id": "P-1"}', "cmd: missing"),
-    (b'{"cmd": "capture", "plant_id": 7}', "plant_id: Input should be a valid string (got 7)"),
-    (b'{"cmd": "capture", "plant_id": "P-1", "process": "maybe"}', "process:"),
-    (b'{"cmd": "capture", "plant_id": "P-1", "process": "maybe"}', "(got 'maybe')"),
-    (b'{"cmd": "capture"}', "plant_id: Field required"),
-    (b'{"cmd": "capture", "plant_id": "bad plant"}', "' ' at offset 3"),
-    (b'{"cmd": "stop", "reasn": "typo"}', "reasn: Extra inputs are not permitted (got 'typo')"),
-    (b'[1, 2]', "a request is a JSON object with a 'cmd', got list"),
-    (b'{"cmd": "status"', "not JSON"),
-])
+@pytest.mark.parametrize(
+    "line, says",
+    [
+        (
+            b'{"cmd": "dance"}',
+            "cmd: unknown command 'dance' (one of status, capture, cancel, queue, stop)",
+        ),
+        (b'{"plant_id": "P-1"}', "cmd: missing"),
+        (b'{"cmd": "capture", "plant_id": 7}', "plant_id: Input should be a valid string (got 7)"),
+        (b'{"cmd": "capture", "plant_id": "P-1", "process": "maybe"}', "process:"),
+        (b'{"cmd": "capture", "plant_id": "P-1", "process": "maybe"}', "(got 'maybe')"),
+        (b'{"cmd": "capture"}', "plant_id: Field required"),
+        (b'{"cmd": "capture", "plant_id": "bad plant"}', "' ' at offset 3"),
+        (b'{"cmd": "stop", "reasn": "typo"}', "reasn: Extra inputs are not permitted (got 'typo')"),
+        (b"[1, 2]", "a request is a JSON object with a 'cmd', got list"),
+        (b'{"cmd": "status"', "not JSON"),
+    ],
+)
 def test_a_bad_request_is_named(line, says):
     with pytest.raises(msg.BadRequest) as e:
         msg.parse_request(line)
@@ -122,10 +206,14 @@ def test_the_outcome_and_result_models_follow_the_dataclasses():
     from plantfuse_station.operation.daemon import Job
 
     assert {f.name for f in dataclasses.fields(CaptureOutcome)} == set(msg.OutcomeInfo.model_fields)
-    result = CaptureResult(Path("/d/c.mcap"), CaptureOutcome("c", "p", "snapshot", outcome="completed"))
+    result = CaptureResult(
+        Path("/d/c.mcap"), CaptureOutcome("c", "p", "snapshot", outcome="completed")
+    )
     assert set(result.to_dict()) == set(msg.CaptureResultInfo.model_fields)
     assert msg.CaptureResultInfo.model_validate(result.to_dict()).outcome.outcome == "completed"
-    assert set(Job("p", "manual", 0, Path(".")).describe().model_fields_set) == set(msg.JobInfo.model_fields)
+    assert set(Job("p", "manual", 0, Path(".")).describe().model_fields_set) == set(
+        msg.JobInfo.model_fields
+    )
 
 
 class _Serving:
@@ -137,8 +225,12 @@ class _Serving:
 
         self.cfg_path = CONFIGS / "daemon_pushbroom.yaml"
         self.sock = tmp_path / "d.sock"
-        self.daemon = Daemon(load_station(self.cfg_path), out_dir=tmp_path / "out", socket=self.sock,
-                             status=tmp_path / "st.json")
+        self.daemon = Daemon(
+            load_station(self.cfg_path),
+            out_dir=tmp_path / "out",
+            socket=self.sock,
+            status=tmp_path / "st.json",
+        )
         self.loop = asyncio.new_event_loop()
         self.thread = threading.Thread(target=self.loop.run_forever, daemon=True)
 
@@ -171,27 +263,42 @@ async def _raw(sock: Path, line: bytes) -> dict:
 
 def test_the_socket_answers_bad_requests_and_goes_on(tmp_path):
     with _Serving(tmp_path) as s:
-        for line, says in [(b'{"cmd": "launch"}\n', "unknown command 'launch'"),
-                           (b'{"cmd": "capture", "plant_id": ["P-1"]}\n', "plant_id: Input should be a valid string"),
-                           (b'{"cmd": "capture", "plant_id": "P-1", "process": "often"}\n', "process:"),
-                           (b'not json\n', "not JSON"), (b'"status"\n', "got str")]:
+        for line, says in [
+            (b'{"cmd": "launch"}\n', "unknown command 'launch'"),
+            (
+                b'{"cmd": "capture", "plant_id": ["P-1"]}\n',
+                "plant_id: Input should be a valid string",
+            ),
+            (b'{"cmd": "capture", "plant_id": "P-1", "process": "often"}\n', "process:"),
+            (b"not json\n", "not JSON"),
+            (b'"status"\n', "got str"),
+        ]:
             reply = asyncio.run(_raw(s.sock, line))
             err = msg.ErrorReply.model_validate(reply)  # an error reply, nothing else
             assert err.code == "bad_request" and says in err.error, (line, err)
         from plantfuse_station.operation.daemon import REQUEST_LIMIT
 
-        reply = asyncio.run(_raw(s.sock, b'{"cmd": "status", "pad": "' + b"x" * REQUEST_LIMIT + b'"}\n'))
+        reply = asyncio.run(
+            _raw(s.sock, b'{"cmd": "status", "pad": "' + b"x" * REQUEST_LIMIT + b'"}\n')
+        )
         assert f"at most {REQUEST_LIMIT} bytes" in msg.ErrorReply.model_validate(reply).error
         # ... and the daemon still serves: its status validates against the model and its schema
         reply = asyncio.run(control.request(s.sock, msg.StatusRequest(cmd="status")))
         Draft202012Validator(msg.StatusReply.model_json_schema()).validate(reply)
         st = msg.StatusReply.model_validate(reply).status
-        assert st.station_id == s.daemon.cfg.station_id and st.state == "idle" and st.clock in ("wall", "simulated")
+        assert (
+            st.station_id == s.daemon.cfg.station_id
+            and st.state == "idle"
+            and st.clock in ("wall", "simulated")
+        )
         assert st.config_digest == control.config_digest(s.daemon.cfg)
         assert s.daemon.stats.captures == 0
         # a capture request of another configuration is refused with its code, no capture queued
-        refusal = asyncio.run(control.ask(s.sock, msg.CaptureRequest(cmd="capture", plant_id="P-1",
-                                                                     config_digest="0" * 16)))
+        refusal = asyncio.run(
+            control.ask(
+                s.sock, msg.CaptureRequest(cmd="capture", plant_id="P-1", config_digest="0" * 16)
+            )
+        )
         assert isinstance(refusal, msg.ErrorReply) and refusal.code == "config_mismatch"
         assert s.daemon._jobs is None or s.daemon._jobs.empty()
 
@@ -219,6 +326,7 @@ def test_the_cli_reads_the_daemon_s_replies(tmp_path, capsys, monkeypatch):
 
 def test_the_status_file_is_the_status_model(tmp_path, monkeypatch):
     monkeypatch.setenv("XDG_RUNTIME_DIR", str(tmp_path / "run"))  # the runtime copy goes there
+
     async def write() -> None:
         s.daemon._write_status()
 
@@ -261,7 +369,9 @@ def test_the_page_serves_every_schema_and_a_valid_status(tmp_path):
         Draft202012Validator(doc["PageStatus"]).validate(st)
         page = msg.PageStatus.model_validate(st)
         assert page.progress is not None and page.progress.phase == "scan" and page.current == JOB
-        assert "capture st_P-1_20261222T060000Z: completed" not in page.warnings  # a completed capture warns not
+        assert (
+            "capture st_P-1_20261222T060000Z: completed" not in page.warnings
+        )  # a completed capture warns not
         assert any("noon" in w for w in page.warnings)
     finally:
         web.stop_thread()
@@ -276,7 +386,9 @@ def test_a_worker_s_summary_and_products_json_are_processing_summaries(tmp_path)
     summary = process_capture(str(tmp_path / "c.mcap"), str(tmp_path / "c"), [], None)
     typed = msg.ProcessingSummary.model_validate(summary)
     assert "load" in typed.errors and typed.products_dir == str(tmp_path / "c")
-    manifest = msg.ProcessingSummary.model_validate_json((tmp_path / "c" / "products.json").read_text())
+    manifest = msg.ProcessingSummary.model_validate_json(
+        (tmp_path / "c" / "products.json").read_text()
+    )
     assert manifest.errors == typed.errors and manifest.products_dir == "."
     result = ProcessingResult.from_summary(summary)
     assert not result.ok and result.products_dir == tmp_path / "c"
@@ -285,8 +397,12 @@ def test_a_worker_s_summary_and_products_json_are_processing_summaries(tmp_path)
 
 
 def _post_json(url: str, body: object, headers: dict[str, str]) -> tuple[int, dict]:
-    req = urllib.request.Request(url, data=json.dumps(body).encode(), method="POST",
-                                 headers={"Content-Type": "application/json", **headers})
+    req = urllib.request.Request(
+        url,
+        data=json.dumps(body).encode(),
+        method="POST",
+        headers={"Content-Type": "application/json", **headers},
+    )
     try:
         with urllib.request.urlopen(req, timeout=10) as r:
             return r.status, json.loads(r.read())
@@ -309,11 +425,20 @@ def test_the_page_s_control_requests_are_the_socket_s_models(tmp_path, monkeypat
         try:
             url = f"http://127.0.0.1:{web.port}/api/control"
             auth = {"X-Control-Token": control_token}
-            for body, says in [({"plant_id": "P-1", "process": "often"}, "process: Input should be a valid boolean"),
-                               ({"plant_id": "P-1", "bogus": 1}, "bogus: Extra inputs are not permitted"),
-                               ({"plant_id": "bad plant"}, "' ' at offset 3"), (["P-1"], "got list")]:
+            for body, says in [
+                (
+                    {"plant_id": "P-1", "process": "often"},
+                    "process: Input should be a valid boolean",
+                ),
+                ({"plant_id": "P-1", "bogus": 1}, "bogus: Extra inputs are not permitted"),
+                ({"plant_id": "bad plant"}, "' ' at offset 3"),
+                (["P-1"], "got list"),
+            ]:
                 code, reply = _post_json(f"{url}/capture", body, auth)
-                assert code == 400 and says in msg.ErrorReply.model_validate(reply).error, (body, reply)
+                assert code == 400 and says in msg.ErrorReply.model_validate(reply).error, (
+                    body,
+                    reply,
+                )
             code, reply = _post_json(f"{url}/cancel", {}, auth)
             assert code == 202 and msg.OkReply.model_validate(reply).ok
             assert s.daemon.stats.captures == 0 and s.daemon.current is None

@@ -24,7 +24,9 @@ def webhook():
     class H(BaseHTTPRequestHandler):
         def do_POST(self):  # noqa: N802
             n = int(self.headers["Content-Length"])
-            got.append({"body": json.loads(self.rfile.read(n)), "type": self.headers["Content-Type"]})
+            got.append(
+                {"body": json.loads(self.rfile.read(n)), "type": self.headers["Content-Type"]}
+            )
             self.send_response(204)
             self.end_headers()
 
@@ -80,19 +82,34 @@ def test_policy_rate_limits_and_resolves_once():
     r = p.resolve(Alert("capture", "resolved", "s", "ok"))
     assert r is not None and r.state == "resolved"
     assert p.resolve(Alert("capture", "resolved", "s", "ok")) is None  # only once
-    assert p.raise_(Alert("capture", "alert", "s", "5")) is not None  # a new problem is news at once
+    assert (
+        p.raise_(Alert("capture", "alert", "s", "5")) is not None
+    )  # a new problem is news at once
 
 
 def test_webhook_and_email_get_the_alert_and_the_resolved_message(webhook, smtp):
     url, hooks = webhook
     host, port, mails = smtp
-    cfg = AlertsConfig(webhooks=[{"url": url}], email={"host": host, "port": port, "sender": "station@lab.example",
-                                                        "to": ["grower@lab.example"]}, min_interval_s=3600)
+    cfg = AlertsConfig(
+        webhooks=[{"url": url}],
+        email={
+            "host": host,
+            "port": port,
+            "sender": "station@lab.example",
+            "to": ["grower@lab.example"],
+        },
+        min_interval_s=3600,
+    )
     al = Alerts(cfg, "pb-1")
     al.start_thread()
     try:
-        rec = {"capture_id": "pb-1_p7_x", "plant_id": "p7", "outcome": "failed", "reason": "stage timeout",
-               "safe_errors": []}
+        rec = {
+            "capture_id": "pb-1_p7_x",
+            "plant_id": "p7",
+            "outcome": "failed",
+            "reason": "stage timeout",
+            "safe_errors": [],
+        }
         al.on_capture_done(rec)
         al.on_capture_done({**rec, "capture_id": "pb-1_p7_y"})  # within the interval: held back
         al.on_capture_done({**rec, "outcome": "completed", "reason": "", "capture_id": "pb-1_p7_z"})
@@ -101,7 +118,11 @@ def test_webhook_and_email_get_the_alert_and_the_resolved_message(webhook, smtp)
         al.stop_thread()
     first, resolved = hooks[0]["body"], hooks[1]["body"]
     assert hooks[0]["type"] == "application/json"
-    assert first["key"] == "capture" and first["state"] == "alert" and "stage timeout" in first["summary"]
+    assert (
+        first["key"] == "capture"
+        and first["state"] == "alert"
+        and "stage timeout" in first["summary"]
+    )
     assert first["detail"]["capture_id"] == "pb-1_p7_x"
     assert resolved["state"] == "resolved" and resolved["suppressed"] == 1
     assert mails[0].rcpt_tos == ["grower@lab.example"]
@@ -127,12 +148,24 @@ def test_low_disk_alert_and_resolved(webhook):
 
 
 def test_unreachable_endpoints_do_not_block_and_are_reported():
-    al = Alerts(AlertsConfig(webhooks=[{"url": "http://127.0.0.1:9/x", "timeout_s": 1}],
-                             email={"host": "127.0.0.1", "port": 9, "sender": "a@b.c", "to": ["d@e.f"],
-                                    "timeout_s": 1}), "s")
+    al = Alerts(
+        AlertsConfig(
+            webhooks=[{"url": "http://127.0.0.1:9/x", "timeout_s": 1}],
+            email={
+                "host": "127.0.0.1",
+                "port": 9,
+                "sender": "a@b.c",
+                "to": ["d@e.f"],
+                "timeout_s": 1,
+            },
+        ),
+        "s",
+    )
     al.start_thread()
     t0 = time.monotonic()
-    al.on_capture_done({"capture_id": "c", "plant_id": "p", "outcome": "aborted", "reason": "SIGTERM"})
+    al.on_capture_done(
+        {"capture_id": "c", "plant_id": "p", "outcome": "aborted", "reason": "SIGTERM"}
+    )
     assert time.monotonic() - t0 < 0.1  # the caller (the daemon's loop) never waits for delivery
     assert _wait(lambda: len(al.errors) == 2)
     al.stop_thread()

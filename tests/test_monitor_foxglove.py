@@ -35,8 +35,12 @@ class FoxgloveClient(threading.Thread):
         from websockets.sync.client import connect
 
         try:
-            with connect(f"ws://127.0.0.1:{self.port}", subprotocols=["foxglove.sdk.v1"],
-                         max_size=64 << 20, open_timeout=10) as ws:
+            with connect(
+                f"ws://127.0.0.1:{self.port}",
+                subprotocols=["foxglove.sdk.v1"],
+                max_size=64 << 20,
+                open_timeout=10,
+            ) as ws:
                 self.ready.set()
                 next_sub = 1
                 while not self.stop.is_set():
@@ -89,7 +93,11 @@ def test_a_websocket_client_receives_line_pose_and_lamp_messages_during_a_captur
     assert len(got.get("/live/waterfall", [])) >= 1
     assert len(got.get("/live/depth", [])) >= 1
     lamps = [json.loads(b) for b in got.get("/live/lights", [])]
-    assert {(m["name"], m["on"]) for m in lamps} >= {("lamp_w", True), ("lamp_w", False), ("lamp_e", True)}
+    assert {(m["name"], m["on"]) for m in lamps} >= {
+        ("lamp_w", True),
+        ("lamp_w", False),
+        ("lamp_e", True),
+    }
     events = [json.loads(b)["event"] for b in got.get("/live/events", [])]
     assert "started" in events and "scan_done" in events and "outcome" in events
     topics = {ch["topic"]: ch for ch in fast.channels.values()}

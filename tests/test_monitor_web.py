@@ -34,8 +34,12 @@ def _get(url: str, headers: dict | None = None) -> tuple[int, bytes]:
 
 
 def _post(url: str, body: dict, headers: dict | None = None) -> tuple[int, dict]:
-    req = urllib.request.Request(url, data=json.dumps(body).encode(), method="POST",
-                                 headers={"Content-Type": "application/json", **(headers or {})})
+    req = urllib.request.Request(
+        url,
+        data=json.dumps(body).encode(),
+        method="POST",
+        headers={"Content-Type": "application/json", **(headers or {})},
+    )
     try:
         with urllib.request.urlopen(req, timeout=10) as r:
             return r.status, json.loads(r.read())
@@ -58,11 +62,15 @@ def test_non_loopback_bind_without_token_is_refused_at_start():
 def test_run_refuses_a_network_web_option_without_token_in_one_line(capsys):
     from plantfuse_station.cli import main
 
-    code = main(["run", "--config", str(CONFIGS / "daemon_pushbroom.yaml"), "--web", "0.0.0.0:8123"])
+    code = main(
+        ["run", "--config", str(CONFIGS / "daemon_pushbroom.yaml"), "--web", "0.0.0.0:8123"]
+    )
     err = capsys.readouterr().err
     assert code == 2
     assert "web.token" in err and "Traceback" not in err
-    code = main(["run", "--config", str(CONFIGS / "daemon_pushbroom.yaml"), "--web", "127.0.0.1:port"])
+    code = main(
+        ["run", "--config", str(CONFIGS / "daemon_pushbroom.yaml"), "--web", "127.0.0.1:port"]
+    )
     assert code == 2 and "not a number" in capsys.readouterr().err
 
 
@@ -75,8 +83,19 @@ def test_run_with_a_taken_web_port_ends_safe_in_one_line(capsys, tmp_path):
         s.bind(("127.0.0.1", 0))
         s.listen()
         port = s.getsockname()[1]
-        code = main(["run", "--config", str(CONFIGS / "daemon_pushbroom.yaml"), "--web", f"127.0.0.1:{port}",
-                     "--out", str(tmp_path), "--socket", str(tmp_path / "ctl.sock")])
+        code = main(
+            [
+                "run",
+                "--config",
+                str(CONFIGS / "daemon_pushbroom.yaml"),
+                "--web",
+                f"127.0.0.1:{port}",
+                "--out",
+                str(tmp_path),
+                "--socket",
+                str(tmp_path / "ctl.sock"),
+            ]
+        )
     err = capsys.readouterr().err
     assert code == 2 and "WebServer did not start" in err and "Traceback" not in err
     assert not (tmp_path / "ctl.sock").exists()  # the daemon cleaned up
@@ -107,8 +126,18 @@ def test_safe_path_refuses_traversal_and_symlinks(tmp_path):
     (root / "cap" / "link.txt").symlink_to(secret)
     (root / "linkdir").symlink_to(tmp_path)
     assert safe_path(root, "cap/a.png") == (root / "cap" / "a.png").resolve()
-    for bad in ("../secret.txt", "cap/../../secret.txt", "/etc/passwd", "cap/link.txt", "linkdir/secret.txt",
-                "cap/./a.png", "cap//a.png", "cap\\a.png", "cap", "cap/a.png\x00"):
+    for bad in (
+        "../secret.txt",
+        "cap/../../secret.txt",
+        "/etc/passwd",
+        "cap/link.txt",
+        "linkdir/secret.txt",
+        "cap/./a.png",
+        "cap//a.png",
+        "cap\\a.png",
+        "cap",
+        "cap/a.png\x00",
+    ):
         with pytest.raises(UnsafePath):
             safe_path(root, bad)
 
@@ -122,7 +151,9 @@ def test_spectral_indices_of_a_green_leaf_and_out_of_range():
     assert 0.7 < idx["ndvi"] < 0.9
     assert 700 < idx["rep_nm"] < 730  # the sigmoid's edge at 715 nm
     assert idx["ci_red_edge"] > 1.0
-    narrow = spectral_indices(np.linspace(650, 950, 25), np.interp(np.linspace(650, 950, 25), wl, r))
+    narrow = spectral_indices(
+        np.linspace(650, 950, 25), np.interp(np.linspace(650, 950, 25), wl, r)
+    )
     assert np.isnan(narrow["pri"])  # 531 nm not sampled: NaN, not an extrapolation
     assert np.isfinite(narrow["ndvi"])
 
@@ -163,10 +194,20 @@ def test_control_without_the_control_token_is_refused(station):
     auth = {"Authorization": f"Bearer {TOKEN}"}
     n = d.daemon.stats.captures
     assert _post(_url(web, "/api/control/capture"), {"plant_id": "x"}, auth)[0] == 403
-    assert _post(_url(web, "/api/control/capture"), {"plant_id": "x"}, {**auth, "X-Control-Token": TOKEN})[0] == 403
+    assert (
+        _post(
+            _url(web, "/api/control/capture"), {"plant_id": "x"}, {**auth, "X-Control-Token": TOKEN}
+        )[0]
+        == 403
+    )
     assert _post(_url(web, "/api/control/cancel"), {}, auth)[0] == 403
-    assert _post(_url(web, "/api/control/capture"), {"plant_id": "x"}, {"X-Control-Token": CONTROL})[0] == 401
-    code, body = _post(_url(web, "/api/control/capture"), {"plant_id": ""}, {**auth, "X-Control-Token": CONTROL})
+    assert (
+        _post(_url(web, "/api/control/capture"), {"plant_id": "x"}, {"X-Control-Token": CONTROL})[0]
+        == 401
+    )
+    code, body = _post(
+        _url(web, "/api/control/capture"), {"plant_id": ""}, {**auth, "X-Control-Token": CONTROL}
+    )
     assert code == 400 and "plant_id" in body["error"]
     time.sleep(0.3)
     assert d.daemon.stats.captures == n and d.daemon.current is None  # nothing was started
@@ -176,8 +217,11 @@ def test_read_only_station_refuses_control(tmp_path):
     web = WebServer(WebConfig(port=0), out_dir=tmp_path)
     web.start_thread()
     try:
-        code, body = _post(f"http://127.0.0.1:{web.port}/api/control/capture", {"plant_id": "x"},
-                           {"X-Control-Token": CONTROL})
+        code, body = _post(
+            f"http://127.0.0.1:{web.port}/api/control/capture",
+            {"plant_id": "x"},
+            {"X-Control-Token": CONTROL},
+        )
         assert code == 403 and "read-only" in body["error"]
     finally:
         web.stop_thread()
@@ -187,17 +231,38 @@ def test_status_page_shows_next_slots_devices_and_warnings(tmp_path):
     web = WebServer(WebConfig(port=0), out_dir=tmp_path)
     web.start_thread()
     try:
-        web.on_status({"station_id": "st-1", "state": "idle", "current": None,
-                       "next": [{"entry": "morning", "due_ns": 1, "due_utc": "2026-12-17T06:00:00Z",
-                                 "plants": ["p1", "p2"]}],
-                       "last": [{"capture_id": "c9", "outcome": "failed", "reason": "stage timeout"}],
-                       "skipped": [{"entry": "noon", "plant_id": "p3", "reason": "waited 700 s for the hardware"}]})
-        web._health = {"stage": {"ok": False, "detail": "no reply"}, "depth": {"ok": True, "detail": ""}}
+        web.on_status(
+            {
+                "station_id": "st-1",
+                "state": "idle",
+                "current": None,
+                "next": [
+                    {
+                        "entry": "morning",
+                        "due_ns": 1,
+                        "due_utc": "2026-12-17T06:00:00Z",
+                        "plants": ["p1", "p2"],
+                    }
+                ],
+                "last": [{"capture_id": "c9", "outcome": "failed", "reason": "stage timeout"}],
+                "skipped": [
+                    {"entry": "noon", "plant_id": "p3", "reason": "waited 700 s for the hardware"}
+                ],
+            }
+        )
+        web._health = {
+            "stage": {"ok": False, "detail": "no reply"},
+            "depth": {"ok": True, "detail": ""},
+        }
         code, body = _get(f"http://127.0.0.1:{web.port}/")
         html = body.decode()
         assert code == 200
         assert "2026-12-17T06:00:00Z" in html and "morning" in html and "p1, p2" in html
-        assert "stage: no reply" in html and "c9: failed stage timeout" in html and "waited 700 s" in html
+        assert (
+            "stage: no reply" in html
+            and "c9: failed stage timeout" in html
+            and "waited 700 s" in html
+        )
         st = json.loads(_get(f"http://127.0.0.1:{web.port}/api/status")[1])
         assert st["disk"]["free_gb"] > 0 and len(st["warnings"]) == 3
     finally:
@@ -208,8 +273,13 @@ def test_downloads_refuse_path_traversal(station, tmp_path):
     d, web, out = station
     auth = {"Authorization": f"Bearer {TOKEN}"}
     (out / "escape.txt").symlink_to("/etc/hostname")
-    for bad in ("../../../../etc/passwd", "%2e%2e/%2e%2e/etc/passwd", "..%2fetc%2fpasswd", "escape.txt",
-                "%2Fetc%2Fpasswd"):
+    for bad in (
+        "../../../../etc/passwd",
+        "%2e%2e/%2e%2e/etc/passwd",
+        "..%2fetc%2fpasswd",
+        "escape.txt",
+        "%2Fetc%2Fpasswd",
+    ):
         code, body = _get(_url(web, "/files/" + bad), auth)
         assert code in (400, 404), (bad, code)
         assert b"root:" not in body
@@ -229,7 +299,9 @@ def test_api_gives_captures_and_plant_traits(station):
     assert len(areas) == 3 and areas == sorted(areas)  # the fixture's plant grows
     code, csv_body = _get(_url(web, "/plants/plant-a/traits.csv"), auth)
     lines = csv_body.decode().strip().splitlines()
-    assert code == 200 and lines[0].startswith("capture_id,plant_id,time_utc,leaf_count,leaf_area_cm2")
+    assert code == 200 and lines[0].startswith(
+        "capture_id,plant_id,time_utc,leaf_count,leaf_area_cm2"
+    )
     assert len(lines) == 4
     assert _get(_url(web, "/api/captures/nope"), auth)[0] == 404
 
@@ -249,13 +321,20 @@ def test_browser_status_page_shows_a_running_capture_progress_changing(station, 
         phase = browser.find_element("id", "phase").text
         if prog.is_displayed():
             seen.append((phase, prog.get_attribute("value")))
-        if len({v for _, v in seen}) >= 3 and browser.find_element("id", "state").text.lower() == "capturing":
+        if (
+            len({v for _, v in seen}) >= 3
+            and browser.find_element("id", "state").text.lower() == "capturing"
+        ):
             break
         time.sleep(0.15)
     values = [float(v) for _, v in seen]
     assert len(set(values)) >= 3, seen
     assert any(p == "scan" for p, _ in seen), seen
-    assert browser.find_element("id", "current").text.startswith("plant-b"), (browser.find_element("id", "current").text, browser.find_element("id", "state").text, seen[-3:])
+    assert browser.find_element("id", "current").text.startswith("plant-b"), (
+        browser.find_element("id", "current").text,
+        browser.find_element("id", "state").text,
+        seen[-3:],
+    )
     while d.daemon.current is not None and time.monotonic() < deadline + 30:
         time.sleep(0.1)
     time.sleep(0.6)
@@ -271,7 +350,10 @@ def test_browser_capture_page_shows_its_pictures(station, browser):
     imgs = browser.find_elements("css selector", ".pictures img")
     assert len(imgs) >= 2
     for img in imgs:  # every picture really loaded and decoded by the browser
-        assert browser.execute_script("return arguments[0].complete && arguments[0].naturalWidth", img) > 0
+        assert (
+            browser.execute_script("return arguments[0].complete && arguments[0].naturalWidth", img)
+            > 0
+        )
     rows = browser.find_elements("css selector", "#traits tr")
     assert len(rows) == 4  # header + 3 leaves
     assert browser.find_element("id", "spectra").is_displayed()
@@ -286,8 +368,12 @@ def test_browser_plant_page_plots_traits_over_three_captures(station, browser):
         chart = browser.find_element("id", f"chart-{key}")
         assert chart.is_displayed()
         assert len(chart.find_elements("css selector", "circle.pt")) == 3, key
-    ys = [float(c.get_attribute("cy")) for c in
-          browser.find_element("id", "chart-leaf_area_cm2").find_elements("css selector", "circle.pt")]
+    ys = [
+        float(c.get_attribute("cy"))
+        for c in browser.find_element("id", "chart-leaf_area_cm2").find_elements(
+            "css selector", "circle.pt"
+        )
+    ]
     assert ys[0] > ys[1] > ys[2]  # growing area: higher on the chart (smaller y) each capture
     browser.set_window_size(390, 844)  # phone width: no horizontal scrolling of the page
     browser.get(_url(web, "/plants/plant-a"))

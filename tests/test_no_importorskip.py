@@ -14,9 +14,13 @@ def test_no_test_skips_on_an_import_of_the_project() -> None:
     found = []
     for path in sorted(TESTS.rglob("*.py")):
         for node in ast.walk(ast.parse(path.read_text(), str(path))):
-            if (isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute)
-                    and node.func.attr == "importorskip" and node.args
-                    and isinstance(node.args[0], ast.Constant)
-                    and str(node.args[0].value).split(".")[0] in PROJECT):
+            if (
+                isinstance(node, ast.Call)
+                and isinstance(node.func, ast.Attribute)
+                and node.func.attr == "importorskip"
+                and node.args
+                and isinstance(node.args[0], ast.Constant)
+                and str(node.args[0].value).split(".")[0] in PROJECT
+            ):
                 found.append(f"{path.relative_to(TESTS)}:{node.lineno} {node.args[0].value}")
     assert found == []

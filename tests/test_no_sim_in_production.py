@@ -23,7 +23,9 @@ SETTINGS = "drivers.sim.settings"
 SETTINGS_USERS = {"plantfuse_station/config.py"}
 
 
-def sim_imports(source: str, module: str, is_package: bool = False, allow: str | None = None) -> list[int]:
+def sim_imports(
+    source: str, module: str, is_package: bool = False, allow: str | None = None
+) -> list[int]:
     """Line numbers of ``drivers.sim`` imports in ``source`` (the code of ``module``): absolute,
     ``from drivers import sim``, and relative ones resolved against the module's package;
     ``allow``: a drivers.sim module whose imports are not counted."""
@@ -45,18 +47,21 @@ def sim_imports(source: str, module: str, is_package: bool = False, allow: str |
     return found
 
 
-@pytest.mark.parametrize("code, module, hits", [
-    ("import drivers.sim.world", "plantfuse_station.x", 1),
-    ("from drivers.sim.timeloop import run", "plantfuse_station.x", 1),
-    ("from drivers import sim", "plantfuse_station.x", 1),
-    ("def f():\n    from drivers.sim import devices", "processing.x", 1),
-    ("from ..sim import devices", "drivers.zaber.stage", 1),
-    ("from .sim import world", "drivers", 1),
-    ("from . import clock", "drivers.zaber.stage", 0),
-    ("from drivers import clock", "plantfuse_station.x", 0),
-    ("import drivers.simple", "plantfuse_station.x", 0),
-    ("from drivers.sim.settings import SimulationConfig", "plantfuse_station.x", 1),
-])
+@pytest.mark.parametrize(
+    "code, module, hits",
+    [
+        ("import drivers.sim.world", "plantfuse_station.x", 1),
+        ("from drivers.sim.timeloop import run", "plantfuse_station.x", 1),
+        ("from drivers import sim", "plantfuse_station.x", 1),
+        ("def f():\n    from drivers.sim import devices", "processing.x", 1),
+        ("from ..sim import devices", "drivers.zaber.stage", 1),
+        ("from .sim import world", "drivers", 1),
+        ("from . import clock", "drivers.zaber.stage", 0),
+        ("from drivers import clock", "plantfuse_station.x", 0),
+        ("import drivers.simple", "plantfuse_station.x", 0),
+        ("from drivers.sim.settings import SimulationConfig", "plantfuse_station.x", 1),
+    ],
+)
 def test_the_scan_sees_every_form_of_import(code, module, hits) -> None:
     assert len(sim_imports(code, module, is_package=module == "drivers")) == hits
 
@@ -73,12 +78,18 @@ def test_only_the_device_registry_imports_the_simulator() -> None:
             if is_pkg:
                 module = module.rsplit(".__init__", 1)[0]
             allow = SETTINGS if rel.as_posix() in SETTINGS_USERS else None
-            offenders += [f"{rel}:{n}" for n in sim_imports(path.read_text(), module, is_pkg, allow)]
+            offenders += [
+                f"{rel}:{n}" for n in sim_imports(path.read_text(), module, is_pkg, allow)
+            ]
     assert offenders == [], offenders
     registry = ROOT / "plantfuse_station" / "acquisition" / "station.py"
-    assert sim_imports(registry.read_text(), "plantfuse_station.acquisition.station")  # the registry reaches the simulator
+    assert sim_imports(
+        registry.read_text(), "plantfuse_station.acquisition.station"
+    )  # the registry reaches the simulator
     tool = ROOT / "plantfuse_station" / "commands" / "sim.py"
-    assert sim_imports(tool.read_text(), "plantfuse_station.commands.sim")  # the truth command does too
+    assert sim_imports(
+        tool.read_text(), "plantfuse_station.commands.sim"
+    )  # the truth command does too
     config = (ROOT / "plantfuse_station" / "config.py").read_text()
     assert sim_imports(config, "plantfuse_station.config")  # the settings model, allowed above
     assert not sim_imports(config, "plantfuse_station.config", allow=SETTINGS)  # and nothing else

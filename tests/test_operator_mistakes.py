@@ -17,14 +17,28 @@ CONFIGS = Path(__file__).parent / "configs"
 SMALL = CONFIGS / "faults_kill.yaml"
 
 
-def plantfuse(*args: str, cwd: Path = ROOT, shell_pipe: str | None = None) -> subprocess.CompletedProcess:
+def plantfuse(
+    *args: str, cwd: Path = ROOT, shell_pipe: str | None = None
+) -> subprocess.CompletedProcess:
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     if shell_pipe:
         cmd = " ".join([sys.executable, "-m", "plantfuse_station.cli", *args]) + " | " + shell_pipe
-        return subprocess.run(["bash", "-o", "pipefail", "-c", cmd], capture_output=True, text=True, cwd=cwd, env=env,
-                              timeout=300)
-    return subprocess.run([sys.executable, "-m", "plantfuse_station.cli", *args], capture_output=True, text=True,
-                          cwd=cwd, env=env, timeout=300)
+        return subprocess.run(
+            ["bash", "-o", "pipefail", "-c", cmd],
+            capture_output=True,
+            text=True,
+            cwd=cwd,
+            env=env,
+            timeout=300,
+        )
+    return subprocess.run(
+        [sys.executable, "-m", "plantfuse_station.cli", *args],
+        capture_output=True,
+        text=True,
+        cwd=cwd,
+        env=env,
+        timeout=300,
+    )
 
 
 def one_line(run: subprocess.CompletedProcess) -> str:
@@ -37,10 +51,17 @@ def one_line(run: subprocess.CompletedProcess) -> str:
 def test_out_that_is_a_file(tmp_path):
     f = tmp_path / "afile"
     f.write_text("x")
-    run = plantfuse("capture", "--config", str(SMALL), "--plant", "p", "--out", str(f), "--no-process")
+    run = plantfuse(
+        "capture", "--config", str(SMALL), "--plant", "p", "--out", str(f), "--no-process"
+    )
     assert run.returncode == 2 and one_line(run) == f"--out {f}: exists and is not a folder"
-    run = plantfuse("capture", "--config", str(SMALL), "--plant", "p", "--out", str(f / "sub"), "--no-process")
-    assert run.returncode == 2 and one_line(run) == f"--out {f / 'sub'}: a part of the path is a file, not a folder"
+    run = plantfuse(
+        "capture", "--config", str(SMALL), "--plant", "p", "--out", str(f / "sub"), "--no-process"
+    )
+    assert (
+        run.returncode == 2
+        and one_line(run) == f"--out {f / 'sub'}: a part of the path is a file, not a folder"
+    )
 
 
 def test_replay_of_what_is_not_an_mcap_leaves_no_output(tmp_path):
@@ -50,8 +71,11 @@ def test_replay_of_what_is_not_an_mcap_leaves_no_output(tmp_path):
     empty.write_bytes(b"")
     folder = tmp_path / "folder.mcap"
     folder.mkdir()
-    for path, words in ((rand, "not an MCAP file (at byte 0:"), (empty, "is empty (0 bytes), not an MCAP file"),
-                        (folder, "is a folder, not an MCAP file")):
+    for path, words in (
+        (rand, "not an MCAP file (at byte 0:"),
+        (empty, "is empty (0 bytes), not an MCAP file"),
+        (folder, "is a folder, not an MCAP file"),
+    ):
         out = tmp_path / f"out-{path.stem}"
         run = plantfuse("replay", str(path), "--out", str(out))
         assert run.returncode == 2
@@ -62,16 +86,28 @@ def test_replay_of_what_is_not_an_mcap_leaves_no_output(tmp_path):
 def test_binary_points_csv(tmp_path):
     csv = tmp_path / "points.csv"
     csv.write_bytes(b"\xff\xfe\x00\x01" + os.urandom(256))
-    run = plantfuse("calibrate", "points", str(csv), "--out", str(tmp_path / "c.json"), "--station-id", "s")
+    run = plantfuse(
+        "calibrate", "points", str(csv), "--out", str(tmp_path / "c.json"), "--station-id", "s"
+    )
     assert run.returncode == 1
     assert one_line(run) == f"calibration failed: {csv}: not a text CSV file (byte 0 is not UTF-8)"
 
 
 def test_status_into_head_is_not_a_broken_pipe(tmp_path):
     status = tmp_path / "st.json"
-    status.write_text(json.dumps({"station_id": "faults-kill", "state": "stopped", "updated_utc": "x",
-                                  "last": [{"plant_id": f"p{i}", "outcome": "completed", "mcap": None}
-                                           for i in range(10)], "stats": {"captures": 10, "completed": 10}}))
+    status.write_text(
+        json.dumps(
+            {
+                "station_id": "faults-kill",
+                "state": "stopped",
+                "updated_utc": "x",
+                "last": [
+                    {"plant_id": f"p{i}", "outcome": "completed", "mcap": None} for i in range(10)
+                ],
+                "stats": {"captures": 10, "completed": 10},
+            }
+        )
+    )
     run = plantfuse("status", "--config", str(SMALL), "--status", str(status), shell_pipe="head -1")
     assert run.returncode == 0, run.stderr
     assert run.stdout.startswith("station faults-kill: stopped since x")
@@ -82,15 +118,31 @@ def test_global_options_after_the_subcommand_and_version(tmp_path):
     run = plantfuse("--version")
     assert run.returncode == 0 and run.stdout.startswith("plantfuse 0.")
     log = tmp_path / "x.log"
-    run = plantfuse("config", "check", str(ROOT / "configs" / "pushbroom.sim.yaml"), "-v", "--log-file", str(log))
+    run = plantfuse(
+        "config",
+        "check",
+        str(ROOT / "configs" / "pushbroom.sim.yaml"),
+        "-v",
+        "--log-file",
+        str(log),
+    )
     assert run.returncode == 0, run.stderr
     run = plantfuse("replay", str(tmp_path / "none.mcap"), "--out", str(tmp_path / "o"), "-v")
     assert run.returncode == 2 and one_line(run) == f"{tmp_path / 'none.mcap'}: no such file"
 
 
 def test_every_missing_device_in_one_run():
-    run = plantfuse("capture", "--config", str(ROOT / "configs" / "pushbroom.real.example.yaml"), "--plant", "p",
-                    "--out", "/tmp/plantfuse-test-nohw", "--no-process", "--no-progress")
+    run = plantfuse(
+        "capture",
+        "--config",
+        str(ROOT / "configs" / "pushbroom.real.example.yaml"),
+        "--plant",
+        "p",
+        "--out",
+        "/tmp/plantfuse-test-nohw",
+        "--no-process",
+        "--no-progress",
+    )
     assert run.returncode == 3, run.stdout + run.stderr
     out = run.stdout
     assert "acquisition refused (5 device(s) not available)" in out
@@ -107,12 +159,24 @@ def test_failed_stages_are_not_completed_exit_0(tmp_path):
     refuses the stage before it runs, naming the missing input: no exception, so no traceback; a
     stage that raises leaves its traceback there, test_daemon_replay)."""
     data = yaml.safe_load(SMALL.read_text())
-    data["processing"] = {"stages": ["fusion", "traits"], "calibration": str(tmp_path / "missing.json")}
+    data["processing"] = {
+        "stages": ["fusion", "traits"],
+        "calibration": str(tmp_path / "missing.json"),
+    }
     cfg = tmp_path / "station.yaml"
     cfg.write_text(yaml.safe_dump(data))
     check = plantfuse("config", "check", str(cfg))
     assert check.returncode == 1 and "stage fusion needs the calibration" in check.stderr
-    run = plantfuse("capture", "--config", str(cfg), "--plant", "p", "--out", str(tmp_path / "out"), "--no-progress")
+    run = plantfuse(
+        "capture",
+        "--config",
+        str(cfg),
+        "--plant",
+        "p",
+        "--out",
+        str(tmp_path / "out"),
+        "--no-progress",
+    )
     text = run.stdout + run.stderr
     assert run.returncode == 6, text
     assert "acquisition completed" in run.stdout
@@ -132,8 +196,15 @@ def test_every_calibrate_command_names_a_missing_station_file_with_exit_2(tmp_pa
     unexpected error (exit 1: some of them said 1, others 2)."""
     missing = str(tmp_path / "no-such-station.yaml")
     out = str(tmp_path / "calib.json")
-    for args in (("gauge", "--out", out), ("spectral",), ("white",), ("reference",), ("registration",),
-                 ("intrinsics", "--camera", "snapshot"), ("lamps",)):
+    for args in (
+        ("gauge", "--out", out),
+        ("spectral",),
+        ("white",),
+        ("reference",),
+        ("registration",),
+        ("intrinsics", "--camera", "snapshot"),
+        ("lamps",),
+    ):
         run = plantfuse("calibrate", *args, "--config", missing)
         assert run.returncode == 2, (args, run.returncode, run.stderr)
         assert "Traceback" not in run.stdout + run.stderr

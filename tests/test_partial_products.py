@@ -26,8 +26,13 @@ def test_the_judgement_follows_the_acquisitions_rule() -> None:
     assert not judge("lines", 911, 902).partial  # 9 missing: within 1 %
     got = judge("lines", 911, 377, truncated="truncated at byte 5 of 9")
     assert got.partial and got.planned == 911 and got.recorded == 377
-    assert got.reason.startswith("377 of 911 planned lines in the scan span (534 missing)") and "byte 5" in got.reason
-    assert judge("lines", 100, 99).partial is False and judge("lines", 100, 98).partial  # at least 2 missing
+    assert (
+        got.reason.startswith("377 of 911 planned lines in the scan span (534 missing)")
+        and "byte 5" in got.reason
+    )
+    assert (
+        judge("lines", 100, 99).partial is False and judge("lines", 100, 98).partial
+    )  # at least 2 missing
     assert judge("views", 15, 14).partial and not judge("views", 15, 15).partial
     # no plan in the header: the recorded outcome decides
     assert not judge("lines", 0, 300).partial
@@ -43,7 +48,9 @@ def recorded(tmp_path_factory):
     from sim_truth import truth_calibration
 
     cfg = load_station(CONFIGS / "fusion_small.yaml")
-    cfg = cfg.model_copy(update={"capture": cfg.capture.model_copy(update={"depth_frames": 3})})  # fewer renders
+    cfg = cfg.model_copy(
+        update={"capture": cfg.capture.model_copy(update={"depth_frames": 3})}
+    )  # fewer renders
     root = tmp_path_factory.mktemp("partial")
     res = capture_once(cfg, "partial-1", root, process=False, virtual=True)
     assert res.outcome.outcome == "completed"
@@ -53,8 +60,14 @@ def recorded(tmp_path_factory):
 
 
 def _replay(mcap: Path, cal: Path, out: Path) -> tuple[int, dict, dict]:
-    code = cli_main(["replay", str(mcap), "--out", str(out), "--calibration", str(cal), "--stages", STAGES])
-    return code, json.loads((out / "products.json").read_text()), json.loads((out / "traits.json").read_text())
+    code = cli_main(
+        ["replay", str(mcap), "--out", str(out), "--calibration", str(cal), "--stages", STAGES]
+    )
+    return (
+        code,
+        json.loads((out / "products.json").read_text()),
+        json.loads((out / "traits.json").read_text()),
+    )
 
 
 def test_a_whole_recording_is_not_partial(recorded, tmp_path, capsys) -> None:
@@ -68,7 +81,9 @@ def test_a_whole_recording_is_not_partial(recorded, tmp_path, capsys) -> None:
     assert not any(r["partial"] for r in traits["leaves"])
 
 
-def test_a_truncated_recording_replays_partial_with_its_own_exit_code(recorded, tmp_path, capsys) -> None:
+def test_a_truncated_recording_replays_partial_with_its_own_exit_code(
+    recorded, tmp_path, capsys
+) -> None:
     mcap, cal = recorded
     data = mcap.read_bytes()
     chunks = [c for c in chunk_layout(data) if len(c.messages) > 5]  # the line chunks
@@ -82,13 +97,18 @@ def test_a_truncated_recording_replays_partial_with_its_own_exit_code(recorded, 
     assert "partial:" in out and "no plant totals" in out
     done = manifest["completeness"]
     assert manifest["partial"] is True and done["partial"] and done["unit"] == "lines"
-    assert 0 < done["recorded"] < done["planned"] and f"{done['recorded']} of {done['planned']}" in done["reason"]
+    assert (
+        0 < done["recorded"] < done["planned"]
+        and f"{done['recorded']} of {done['planned']}" in done["reason"]
+    )
     assert "truncated at byte" in done["reason"]
     assert manifest["errors"] == {}  # the stages ran: the leaves that were scanned are measured
     assert manifest["metrics"]["plant_area_cm2"] is None and "partial" in manifest["metrics"]
     assert any("partial data" in w for w in manifest["warnings"]["traits"])
     assert traits["meta"]["completeness"] == done
-    assert traits["leaves"] and all(r["partial"] and "partial_scan" in r["quality"] for r in traits["leaves"])
+    assert traits["leaves"] and all(
+        r["partial"] and "partial_scan" in r["quality"] for r in traits["leaves"]
+    )
     plant = traits["plant"]
     assert plant["partial"] and plant["area_cm2"] is None and plant["leaf_count"] is None
     assert plant["leaves_found"] == len(traits["leaves"]) and "partial scan" in plant["totals_note"]
@@ -116,17 +136,34 @@ def test_the_web_catalog_says_partial_and_sums_nothing(tmp_path) -> None:
     prod = tmp_path / "cap"
     wl = np.linspace(400, 1000, 31)
     spec = (0.05 + 0.45 / (1 + np.exp(-(wl - 715) / 12))).tolist()
-    leaves = [LeafTraits(k, 300, 10.0 + k, 9.5 + k, 30.0, [0, 0, 1], [0, 0, 0], 0.8, spec) for k in range(2)]
-    done = Completeness(partial=True, unit="lines", planned=911, recorded=377, reason="377 of 911 planned lines")
-    write_leaf_traits(prod, "traits", leaves, wl, capture_id="cap", plant_id="p", quantity="reflectance",
-                      completeness=done)
-    (prod / "products.json").write_text(json.dumps({"completeness": done.model_dump(), "partial": True}))
+    leaves = [
+        LeafTraits(k, 300, 10.0 + k, 9.5 + k, 30.0, [0, 0, 1], [0, 0, 0], 0.8, spec)
+        for k in range(2)
+    ]
+    done = Completeness(
+        partial=True, unit="lines", planned=911, recorded=377, reason="377 of 911 planned lines"
+    )
+    write_leaf_traits(
+        prod,
+        "traits",
+        leaves,
+        wl,
+        capture_id="cap",
+        plant_id="p",
+        quantity="reflectance",
+        completeness=done,
+    )
+    (prod / "products.json").write_text(
+        json.dumps({"completeness": done.model_dump(), "partial": True})
+    )
     info = Catalog(tmp_path).capture("cap")
     assert info is not None and info.partial == "377 of 911 planned lines" and len(info.leaves) == 2
     plant = info.plant_traits()
     assert math.isnan(plant["leaf_area_cm2"]) and math.isnan(plant["leaf_count"])
     assert 0.7 < plant["ndvi"] < 0.95  # the means of the leaves seen are still given
-    (prod / "products.json").write_text(json.dumps({"completeness": {**done.model_dump(), "partial": False}}))
+    (prod / "products.json").write_text(
+        json.dumps({"completeness": {**done.model_dump(), "partial": False}})
+    )
     whole = Catalog(tmp_path).capture("cap")
     assert whole.partial == "" and whole.plant_traits()["leaf_area_cm2"] == 21.0
 
@@ -154,8 +191,11 @@ def test_a_snapshot_recording_missing_views_replays_partial(tmp_path, capsys) ->
     cfg = load_station(CONFIGS / "faults_snapshot.yaml")
     res = capture_once(cfg, "snap-partial", tmp_path / "cap", process=False, virtual=True)
     data = Path(res.mcap_path).read_bytes()
-    channel = next(r.id for r in StreamReader(io.BytesIO(data)).records
-                   if isinstance(r, Channel) and r.topic == schemas.TOPIC_SNAPSHOT)
+    channel = next(
+        r.id
+        for r in StreamReader(io.BytesIO(data)).records
+        if isinstance(r, Channel) and r.topic == schemas.TOPIC_SNAPSHOT
+    )
     holding = [c for c in chunk_layout(data) if any(ch == channel for ch, _ in c.messages)]
     short = tmp_path / "short.mcap"
     short.write_bytes(data[: holding[-1].offset])  # cut before the chunk of the last view's frame
@@ -163,7 +203,10 @@ def test_a_snapshot_recording_missing_views_replays_partial(tmp_path, capsys) ->
     assert code == Exit.PARTIAL
     done = json.loads((tmp_path / "out" / "products.json").read_text())["completeness"]
     assert done["partial"] and done["unit"] == "views" and done["planned"] == cfg.capture.views
-    assert done["recorded"] < cfg.capture.views and f"of {cfg.capture.views} planned views recorded" in done["reason"]
+    assert (
+        done["recorded"] < cfg.capture.views
+        and f"of {cfg.capture.views} planned views recorded" in done["reason"]
+    )
     capsys.readouterr()
     assert cli_main(["inspect", str(short), "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["completeness"] == done

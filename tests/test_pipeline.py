@@ -10,9 +10,19 @@ import numpy as np
 import pytest
 
 from plantfuse_station.config import load_station
-from plantfuse_station.stages.pipeline import (CaptureInputs, Products, StageContractError, StageData,
-                                               available_stages, missing_needs, plan_problems, register_stage,
-                                               run_pipeline, stage_specs, stages_needing_calibration)
+from plantfuse_station.stages.pipeline import (
+    CaptureInputs,
+    Products,
+    StageContractError,
+    StageData,
+    available_stages,
+    missing_needs,
+    plan_problems,
+    register_stage,
+    run_pipeline,
+    stage_specs,
+    stages_needing_calibration,
+)
 from processing.cloud import SpectralCloud
 
 CFG = load_station(Path(__file__).parent / "configs" / "daemon_pushbroom.yaml")
@@ -32,7 +42,9 @@ def _inputs(**kw: object) -> CaptureInputs:
 
 
 def test_product_stages_are_registered_and_fusion_needs_a_calibration() -> None:
-    assert {"preview", "fusion", "registration", "correction", "multiview", "traits"} <= set(available_stages())
+    assert {"preview", "fusion", "registration", "correction", "multiview", "traits"} <= set(
+        available_stages()
+    )
     assert stages_needing_calibration(["preview", "fusion", "correction", "traits"]) == ["fusion"]
     assert stages_needing_calibration(["preview", "registration", "correction", "multiview"]) == []
 
@@ -50,9 +62,13 @@ def test_every_declaration_names_real_fields() -> None:
 
 
 def test_a_declaration_with_an_unknown_field_fails_at_registration() -> None:
-    with pytest.raises(StageContractError, match=r"stage 'test_typo' needs \['cloudz'\]: not a field"):
+    with pytest.raises(
+        StageContractError, match=r"stage 'test_typo' needs \['cloudz'\]: not a field"
+    ):
         register_stage("test_typo", needs=("cloudz",))
-    with pytest.raises(StageContractError, match=r"stage 'test_gives' gives \['cube'\]: not a field of StageData"):
+    with pytest.raises(
+        StageContractError, match=r"stage 'test_gives' gives \['cube'\]: not a field of StageData"
+    ):
         register_stage("test_gives", gives=("cube",))  # an input is not something a stage gives
     assert "test_typo" not in stage_specs()
 
@@ -84,10 +100,14 @@ def test_missing_needs_are_named_before_the_stage_runs(tmp_path: Path) -> None:
         calls.append("needs_clouds")
         products.data.traits = [[]]
 
-    products = run_pipeline(_inputs(cube=np.zeros((0, 4, 3))), tmp_path, ["test_needs_cube", "test_needs_clouds"])
+    products = run_pipeline(
+        _inputs(cube=np.zeros((0, 4, 3))), tmp_path, ["test_needs_cube", "test_needs_clouds"]
+    )
     assert calls == []  # neither ran
-    assert products.errors["test_needs_cube"] == ("stage 'test_needs_cube' needs 'depth' (a depth frame; not in this "
-                                                  "capture); 'cube' (hyperspectral lines; not in this capture)")
+    assert products.errors["test_needs_cube"] == (
+        "stage 'test_needs_cube' needs 'depth' (a depth frame; not in this "
+        "capture); 'cube' (hyperspectral lines; not in this capture)"
+    )
     err = products.errors["test_needs_clouds"]
     assert err.startswith("stage 'test_needs_clouds' needs 'clouds' (point clouds; given by ")
     assert "fusion" in err and "registration" in err and "which must run before it" in err
@@ -96,14 +116,17 @@ def test_missing_needs_are_named_before_the_stage_runs(tmp_path: Path) -> None:
     assert "fusion failed" in products.errors["test_needs_clouds"] and calls == []
     # the check lets the stage run once an earlier stage gave its need
     products = Products(tmp_path)
-    products.data.clouds = [SpectralCloud(np.zeros((1, 3)), np.zeros((1, 2), np.float32), np.array([1.0, 2.0]))]
+    products.data.clouds = [
+        SpectralCloud(np.zeros((1, 3)), np.zeros((1, 2), np.float32), np.array([1.0, 2.0]))
+    ]
     assert missing_needs(stage_specs()["test_needs_clouds"], _inputs(), products) is None
 
 
 def test_a_stage_of_the_other_family_is_refused(tmp_path: Path) -> None:
     products = run_pipeline(_inputs(), tmp_path, ["multiview"])
-    assert products.errors["multiview"] == ("stage 'multiview' is for the snapshot station; capture cap-1 is from "
-                                            "a pushbroom station")
+    assert products.errors["multiview"] == (
+        "stage 'multiview' is for the snapshot station; capture cap-1 is from a pushbroom station"
+    )
 
 
 def test_a_stage_that_does_not_give_what_it_declares_fails(tmp_path: Path) -> None:
@@ -112,15 +135,24 @@ def test_a_stage_that_does_not_give_what_it_declares_fails(tmp_path: Path) -> No
         pass
 
     products = run_pipeline(_inputs(), tmp_path, ["test_lazy"])
-    assert products.errors["test_lazy"] == "stage 'test_lazy' declares it gives ['clouds'] but left none"
+    assert (
+        products.errors["test_lazy"]
+        == "stage 'test_lazy' declares it gives ['clouds'] but left none"
+    )
     assert products.stages_run == []
 
 
 def test_plan_problems_check_the_order_before_any_capture() -> None:
     assert plan_problems(["preview", "fusion", "correction", "traits"], "pushbroom") == []
-    assert plan_problems(["preview", "registration", "correction", "multiview", "traits"], "snapshot") == []
+    assert (
+        plan_problems(["preview", "registration", "correction", "multiview", "traits"], "snapshot")
+        == []
+    )
     (p,) = plan_problems(["traits", "fusion"], "pushbroom")
-    assert p.startswith("stage 'traits' needs 'clouds' (point clouds), which no stage before it gives (given by: ")
+    assert p.startswith(
+        "stage 'traits' needs 'clouds' (point clouds), which no stage before it gives (given by: "
+    )
     assert plan_problems(["registration"], "pushbroom") == [
-        "stage 'registration' is for the snapshot station, not 'pushbroom'"]
+        "stage 'registration' is for the snapshot station, not 'pushbroom'"
+    ]
     assert plan_problems(["fusoin"])[0].startswith("unknown stage 'fusoin'")

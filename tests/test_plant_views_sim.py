@@ -22,12 +22,25 @@ def three_leaves():
 
     scene = Scene()
     scene.add(SceneObject("platform", *plane_mesh(-700, -700, 700, 700, 0.0), CLOTH))
-    for k, (az, z, incl, length, width) in enumerate([(10.0, 95.0, 15.0, 110.0, 55.0), (130.0, 75.0, 25.0, 100.0, 50.0),
-                                                      (250.0, 110.0, 20.0, 95.0, 48.0)]):
+    for k, (az, z, incl, length, width) in enumerate(
+        [
+            (10.0, 95.0, 15.0, 110.0, 55.0),
+            (130.0, 75.0, 25.0, 100.0, 50.0),
+            (250.0, 110.0, 20.0, 95.0, 48.0),
+        ]
+    ):
         lv, lt = leaf_mesh(length, width, 3.0)
         pose = Pose.from_euler_deg((0.0, 0.0, z), (0.0, -incl, az), order="xyz")
-        scene.add(SceneObject(f"leaf{k}", pose.apply(lv + np.array([25.0, 0.0, 0.0])), lt, LEAF, leaf_id=k,
-                              is_plant=True))
+        scene.add(
+            SceneObject(
+                f"leaf{k}",
+                pose.apply(lv + np.array([25.0, 0.0, 0.0])),
+                lt,
+                LEAF,
+                leaf_id=k,
+                is_plant=True,
+            )
+        )
     return scene
 
 
@@ -38,7 +51,12 @@ def test_snapshot_capture_gives_one_plant(tmp_path):
     from drivers.sim.truth import station_truth
     from drivers.sim.world import SimWorld
     from plantfuse_station.config import load_station
-    from plantfuse_station.stages.pipeline import CaptureInputs, SnapshotView, StationCalibration, run_pipeline
+    from plantfuse_station.stages.pipeline import (
+        CaptureInputs,
+        SnapshotView,
+        StationCalibration,
+        run_pipeline,
+    )
 
     cfg = load_station(CONFIG)
     world = SimWorld.from_config(cfg)
@@ -46,17 +64,30 @@ def test_snapshot_capture_gives_one_plant(tmp_path):
     truth = world.scene.leaf_truth()
     pairs = [simulate_pair(world, a, seed=i) for i, a in enumerate(ANGLES)]
     pose = station_truth(cfg).depth_pose  # test-only: stands in for a calibrated RGB-D pose
-    inputs = CaptureInputs("cap-plant", cfg, StationCalibration({"rgbd_to_station": pose.to_dict()}), "snapshot",
-                           views=[SnapshotView(p.angle_deg, p.rgbd, p.spectral) for p in pairs], plant_id="p")
+    inputs = CaptureInputs(
+        "cap-plant",
+        cfg,
+        StationCalibration({"rgbd_to_station": pose.to_dict()}),
+        "snapshot",
+        views=[SnapshotView(p.angle_deg, p.rgbd, p.spectral) for p in pairs],
+        plant_id="p",
+    )
     products = run_pipeline(inputs, tmp_path, ["registration", "multiview", "traits"])
     assert products.errors == {}, products.errors
     plant = products.metrics["plant"]
     true_area = sum(t["area_cm2"] for t in truth)
     doc = json.loads((tmp_path / "traits.json").read_text())
-    views = [json.loads((tmp_path / "diagnostics" / f"traits_view{k}.json").read_text()) for k in range(3)]
+    views = [
+        json.loads((tmp_path / "diagnostics" / f"traits_view{k}.json").read_text())
+        for k in range(3)
+    ]
     per_view_sum = sum(leaf["area_cm2"] for v in views for leaf in v["leaves"])
-    print(plant, [round(t["area_cm2"], 1) for t in truth], [round(f["area_cm2"], 1) for f in doc["leaves"]],
-          per_view_sum)
+    print(
+        plant,
+        [round(t["area_cm2"], 1) for t in truth],
+        [round(f["area_cm2"], 1) for f in doc["leaves"]],
+        per_view_sum,
+    )
     assert products.metrics["leaf_count"] == plant["leaf_count"] == len(doc["leaves"]) == 3
     assert sum(len(v["leaves"]) for v in views) > 3  # the views' tables count leaves several times
     assert per_view_sum > 1.8 * true_area  # ... and their sum is no plant's area
@@ -65,8 +96,13 @@ def test_snapshot_capture_gives_one_plant(tmp_path):
     assert doc["meta"]["frame"] == "holder" and doc["meta"]["views"] == 3
     # every true leaf is one physical leaf: its centroid (holder frame = the platform at angle 0)
     for t in truth:
-        d = [np.linalg.norm(np.asarray([f["centroid_x_mm"], f["centroid_y_mm"], f["centroid_z_mm"]]) - t["centroid_mm"])
-             for f in doc["leaves"]]
+        d = [
+            np.linalg.norm(
+                np.asarray([f["centroid_x_mm"], f["centroid_y_mm"], f["centroid_z_mm"]])
+                - t["centroid_mm"]
+            )
+            for f in doc["leaves"]
+        ]
         assert min(d) < 15.0, (t, d)
         f = doc["leaves"][int(np.argmin(d))]
         assert f["area_cm2"] == pytest.approx(t["area_cm2"], rel=0.2)

@@ -17,19 +17,43 @@ def test_warnings_reach_the_result_the_command_and_the_status(tmp_path: Path, ca
     products = Products(tmp_path)
     products.warn("registration", "stored camera model: has a camera moved?")
     products.warn("registration", "second")
-    summary = {"mcap_path": str(tmp_path / "c.mcap"), "products_dir": str(tmp_path), "files": {}, "metrics": {},
-               "errors": {}, "warnings": products.warnings, "stages_run": ["registration"]}
+    summary = {
+        "mcap_path": str(tmp_path / "c.mcap"),
+        "products_dir": str(tmp_path),
+        "files": {},
+        "metrics": {},
+        "errors": {},
+        "warnings": products.warnings,
+        "stages_run": ["registration"],
+    }
     proc = ProcessingResult.from_summary(summary)
-    assert proc.ok and proc.warnings == {"registration": ["stored camera model: has a camera moved?", "second"]}
-    result = CaptureResult(tmp_path / "c.mcap", CaptureOutcome("cap", "p", "snapshot", outcome="completed"))
+    assert proc.ok and proc.warnings == {
+        "registration": ["stored camera model: has a camera moved?", "second"]
+    }
+    result = CaptureResult(
+        tmp_path / "c.mcap", CaptureOutcome("cap", "p", "snapshot", outcome="completed")
+    )
     apply_processing_result(result, proc)
     d = result.to_dict()
     assert d["processing_warnings"] == proc.warnings
     assert _print_result(d, as_json=False) == 0  # a warning does not fail the capture
     out = capsys.readouterr().out
-    assert "stage registration warning: stored camera model: has a camera moved?" in out and "warning: second" in out
-    st = {"station_id": "s", "state": "idle", "last": [{"plant_id": "p", "outcome": "completed", "processing": "ok",
-                                                        "processing_warnings": proc.warnings}]}
+    assert (
+        "stage registration warning: stored camera model: has a camera moved?" in out
+        and "warning: second" in out
+    )
+    st = {
+        "station_id": "s",
+        "state": "idle",
+        "last": [
+            {
+                "plant_id": "p",
+                "outcome": "completed",
+                "processing": "ok",
+                "processing_warnings": proc.warnings,
+            }
+        ],
+    }
     assert "registration warning: second" in format_status(st, live=True)
     # summaries written before warnings existed still load
     del summary["warnings"]

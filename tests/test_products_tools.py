@@ -15,8 +15,15 @@ import numpy as np
 import pytest
 
 from processing.cloud import SpectralCloud
-from processing.export import (PLY_MAX_HEADER_LINE, cloud_rgb, parse_ply_wavelengths, ply_sidecar_path,
-                               pointcloud_message, write_envi, write_ply)
+from processing.export import (
+    PLY_MAX_HEADER_LINE,
+    cloud_rgb,
+    parse_ply_wavelengths,
+    ply_sidecar_path,
+    pointcloud_message,
+    write_envi,
+    write_ply,
+)
 
 BANDS = 582  # the pushbroom's 400-1000 nm (quick start: 911 lines x 782 pixels x 582 bands)
 POINTS = 20_000
@@ -59,8 +66,12 @@ def test_582_band_ply_reads_in_open3d_legacy_and_tensor_and_plyfile(tmp_path) ->
     header = path.read_bytes()[:200_000].split(b"end_header\n")[0].decode("ascii").splitlines()
     assert max(map(len, header)) <= PLY_MAX_HEADER_LINE < 1024  # RPly's line buffer
 
-    proc = subprocess.run([sys.executable, "-c", O3D_READER, str(path), json.dumps(PICK)], capture_output=True,
-                          text=True, timeout=300)
+    proc = subprocess.run(
+        [sys.executable, "-c", O3D_READER, str(path), json.dumps(PICK)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert proc.returncode == 0, f"Open3D exited {proc.returncode}: {proc.stderr[-2000:]}"
     got = json.loads(proc.stdout.strip().splitlines()[-1])
     assert got["legacy_points"] == got["tensor_points"] == POINTS
@@ -69,14 +80,20 @@ def test_582_band_ply_reads_in_open3d_legacy_and_tensor_and_plyfile(tmp_path) ->
     np.testing.assert_allclose(got["normals"], cloud.normals[PICK], atol=1e-6)
     np.testing.assert_allclose(np.asarray(got["colors"]) * 255, cloud_rgb(cloud)[PICK], atol=0.01)
     assert got["tensor_bands"] == [f"scalar_band_{k:03d}" for k in range(BANDS)]
-    np.testing.assert_array_equal(np.asarray(got["tensor_spectra"], np.float32), cloud.spectra[PICK])
+    np.testing.assert_array_equal(
+        np.asarray(got["tensor_spectra"], np.float32), cloud.spectra[PICK]
+    )
 
     ply = plyfile.PlyData.read(str(path))
     v = ply["vertex"].data
     assert len(v) == POINTS
-    spectra = np.stack([v[b["property"]][PICK] for b in json.loads(ply_sidecar_path(path).read_text())["bands"]], 1)
+    spectra = np.stack(
+        [v[b["property"]][PICK] for b in json.loads(ply_sidecar_path(path).read_text())["bands"]], 1
+    )
     np.testing.assert_array_equal(spectra, cloud.spectra[PICK])
-    np.testing.assert_allclose(np.stack([v["nx"], v["ny"], v["nz"]], 1)[PICK], cloud.normals[PICK], atol=1e-6)
+    np.testing.assert_allclose(
+        np.stack([v["nx"], v["ny"], v["nz"]], 1)[PICK], cloud.normals[PICK], atol=1e-6
+    )
     np.testing.assert_allclose(v["scalar_ndvi"], ndvi)
     wl = parse_ply_wavelengths(ply.comments, BANDS)
     np.testing.assert_allclose(wl, cloud.wavelengths_nm, atol=5e-4)
@@ -88,8 +105,11 @@ def test_582_band_ply_reads_in_open3d_legacy_and_tensor_and_plyfile(tmp_path) ->
 CLOUDCOMPARE = shutil.which("CloudCompare")
 
 
-@pytest.mark.skipif(CLOUDCOMPARE is None, reason="CloudCompare is not installed (Debian package cloudcompare; "
-                                                  "scripts/setup.sh installs it)")
+@pytest.mark.skipif(
+    CLOUDCOMPARE is None,
+    reason="CloudCompare is not installed (Debian package cloudcompare; "
+    "scripts/setup.sh installs it)",
+)
 def test_every_band_and_scalar_survives_cloudcompare_ascii_export(tmp_path) -> None:
     """CloudCompare's command line (offscreen) loads the PLY and writes it as ASCII: every band and
     per-point scalar must come out as a scalar field with its values, besides XYZ, RGB, normals."""
@@ -100,10 +120,32 @@ def test_every_band_and_scalar_survives_cloudcompare_ascii_export(tmp_path) -> N
     path = write_ply(tmp_path / "cloud.ply", cloud, {"ndvi": ndvi, "leaf_id": leaf})
     out = tmp_path / "cloud.asc"
     env = {**os.environ, "QT_QPA_PLATFORM": "offscreen", "HOME": str(tmp_path)}
-    proc = subprocess.run([CLOUDCOMPARE, "-SILENT", "-AUTO_SAVE", "OFF", "-O", str(path), "-C_EXPORT_FMT", "ASC",
-                           "-PREC", "8", "-ADD_HEADER", "-SAVE_CLOUDS", "FILE", str(out)],
-                          capture_output=True, text=True, timeout=300, env=env, cwd=tmp_path)
-    assert proc.returncode == 0 and out.exists(), f"CloudCompare exited {proc.returncode}: {proc.stdout[-2000:]}"
+    proc = subprocess.run(
+        [
+            CLOUDCOMPARE,
+            "-SILENT",
+            "-AUTO_SAVE",
+            "OFF",
+            "-O",
+            str(path),
+            "-C_EXPORT_FMT",
+            "ASC",
+            "-PREC",
+            "8",
+            "-ADD_HEADER",
+            "-SAVE_CLOUDS",
+            "FILE",
+            str(out),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env=env,
+        cwd=tmp_path,
+    )
+    assert proc.returncode == 0 and out.exists(), (
+        f"CloudCompare exited {proc.returncode}: {proc.stdout[-2000:]}"
+    )
     lines = out.read_text().splitlines()
     header = lines[0].lstrip("/").split()
     table = np.array([[float(x) for x in ln.split()] for ln in lines[1:]])
@@ -112,8 +154,12 @@ def test_every_band_and_scalar_survives_cloudcompare_ascii_export(tmp_path) -> N
     assert {"X", "Y", "Z", "R", "G", "B", "Nx", "Ny", "Nz", "ndvi", "leaf_id"} <= set(col)
     bands = [f"band_{k:03d}" for k in range(BANDS)]
     assert [h for h in header if h.startswith("band_")] == bands  # all 582, in band order
-    np.testing.assert_allclose(np.stack([col["X"], col["Y"], col["Z"]], 1), cloud.points_mm, atol=1e-3)
-    np.testing.assert_allclose(np.stack([col[b] for b in bands], 1), cloud.spectra, rtol=1e-6, atol=1e-3)
+    np.testing.assert_allclose(
+        np.stack([col["X"], col["Y"], col["Z"]], 1), cloud.points_mm, atol=1e-3
+    )
+    np.testing.assert_allclose(
+        np.stack([col[b] for b in bands], 1), cloud.spectra, rtol=1e-6, atol=1e-3
+    )
     np.testing.assert_allclose(col["ndvi"], ndvi, atol=1e-6)
     np.testing.assert_array_equal(col["leaf_id"], leaf)
     np.testing.assert_array_equal(np.stack([col["R"], col["G"], col["B"]], 1), cloud_rgb(cloud))
@@ -138,7 +184,9 @@ def test_582_band_envi_cube_reads_in_spectral_python(tmp_path) -> None:
     import spectral
 
     rng = np.random.default_rng(5)
-    cube = rng.integers(0, 4096, (48, 782, BANDS)).astype(np.uint16)  # (lines, pixels, bands), 782 px wide
+    cube = rng.integers(0, 4096, (48, 782, BANDS)).astype(
+        np.uint16
+    )  # (lines, pixels, bands), 782 px wide
     wl = np.linspace(400.0, 1000.0, BANDS)
     hdr, raw = write_envi(tmp_path / "cube", cube, wl, extra={"plantfuse capture": "cap-19"})
     img = spectral.envi.open(str(hdr), str(raw))

@@ -33,7 +33,9 @@ def tiny(tmp_path: Path, **line_camera):
     data = load_yaml(TINY)
     data["storage"]["output_dir"] = str(tmp_path)
     data["devices"]["line_camera"].update(line_camera)
-    data["processing"]["calibration"] = str(tmp_path / "cal" / "none.json")  # the calibration folder
+    data["processing"]["calibration"] = str(
+        tmp_path / "cal" / "none.json"
+    )  # the calibration folder
     return parse_station(data, str(TINY))
 
 
@@ -66,7 +68,7 @@ def test_every_capture_records_its_dark_lines_and_replay_averages_them(captured)
     truth = cam.sensor.dark_dn(cam.cfg.dark_dn, cfg.devices.line_camera.integration_ms, 0.0)
     err = inputs.dark_frame - truth
     assert np.std(truth) > 1.0  # DSNU and dark-current spread are on
-    assert np.sqrt(np.mean(err ** 2)) < 0.5 and np.abs(err).max() < 2.0
+    assert np.sqrt(np.mean(err**2)) < 0.5 and np.abs(err).max() < 2.0
 
 
 def test_capture_without_dark_lines_is_what_old_recordings_look_like(tmp_path) -> None:
@@ -105,11 +107,13 @@ def test_the_captures_dark_removes_what_a_per_band_dark_leaves(tmp_path) -> None
     world.stage.move_abs(0.0, 115.0)
     cam = SimLineCamera("line_camera", cfg.devices.line_camera, world)
     dark = _lines(cam, world, False, 256).mean(0)
-    lit = _lines(cam, world, True, 256, t0=6.0).mean(0)  # many lines: the fixed pattern, not the shot noise
+    lit = _lines(cam, world, True, 256, t0=6.0).mean(
+        0
+    )  # many lines: the fixed pattern, not the shot noise
     signal = np.mean([cam.expected_dn(6.0 + k / cam.frame_rate_hz) for k in range(256)], 0)
     per_pixel = lit - dark - signal
     per_band = lit - np.median(dark, 0)[None, :] - signal
-    rms = lambda a: float(np.sqrt(np.mean(a ** 2)))  # noqa: E731
+    rms = lambda a: float(np.sqrt(np.mean(a**2)))  # noqa: E731
     assert rms(per_pixel) < 0.5 * rms(per_band), (rms(per_pixel), rms(per_band))
 
 
@@ -142,7 +146,9 @@ def test_fusion_uses_the_captures_dark_and_correction_then_subtracts_none(tmp_pa
     assert any("no dark lines" in w for w in plain.warnings["fusion"])  # an old recording: said
     pixels, bands = cap.inputs.cube.shape[1:]
     dark = np.full((pixels, bands), cap.dark_dn, np.float32)
-    inputs = dataclasses.replace(cap.inputs, dark_frame=dark, dark_lines=32, options=StageOptions(export_cube=False))
+    inputs = dataclasses.replace(
+        cap.inputs, dark_frame=dark, dark_lines=32, options=StageOptions(export_cube=False)
+    )
     fixed = run_pipeline(inputs, tmp_path / "b", ["fusion"])
     c = fixed.data.clouds[0]
     assert fixed.errors == {} and "fusion" not in fixed.warnings
@@ -154,19 +160,25 @@ def test_measure_white_recovers_the_pixel_gain_and_dead_pixels() -> None:
     rng = np.random.default_rng(1)
     pixels, bands = 200, 8
     v = np.linspace(-1, 1, pixels)[:, None]
-    light = 2000 * (1 - 0.3 * v ** 2) * np.linspace(0.6, 1.0, bands)[None, :]  # lamps and lens: smooth
+    light = (
+        2000 * (1 - 0.3 * v**2) * np.linspace(0.6, 1.0, bands)[None, :]
+    )  # lamps and lens: smooth
     gain = 1 + 0.01 * rng.standard_normal((pixels, bands))
     gain[17, 3] = 0.0  # dead
     dark = 32 + rng.standard_normal((pixels, bands))
     rate, g, dead, m = measure_white(light * gain + dark, dark, 10.0)
     live = gain > 0
     assert dead.tolist() == [[17, 3]] and g[17, 3] == 1.0
-    assert np.sqrt(np.mean((g[live] - gain[live]) ** 2)) < 0.003  # a tenth of the variance left (PRNU 1 %)
+    assert (
+        np.sqrt(np.mean((g[live] - gain[live]) ** 2)) < 0.003
+    )  # a tenth of the variance left (PRNU 1 %)
     assert m["prnu_rms"] == pytest.approx(0.01, abs=0.002)
     assert rate[100, 0] == pytest.approx((light * gain)[100, 0] / 10.0)
 
 
-def test_calibrate_white_on_the_sim_panel_gives_the_sensors_gain_and_fusion_applies_it(tmp_path) -> None:
+def test_calibrate_white_on_the_sim_panel_gives_the_sensors_gain_and_fusion_applies_it(
+    tmp_path,
+) -> None:
     from plantfuse_station.cli import main
 
     cfg_path = tmp_path / "station.yaml"
@@ -178,13 +190,17 @@ def test_calibrate_white_on_the_sim_panel_gives_the_sensors_gain_and_fusion_appl
     out = tmp_path / "cal" / "reprocess-tiny.white.npz"
     ref = load_white_reference(out, "reprocess-tiny", 48, 6)
     p = ref.provenance
-    assert p["command"].startswith("plantfuse calibrate white") and p["config_digest"].startswith("sha256:")
+    assert p["command"].startswith("plantfuse calibrate white") and p["config_digest"].startswith(
+        "sha256:"
+    )
     assert p["software"] and age_days(p["created_utc"]) < 1
     cfg = parse_station(data, str(cfg_path))
     truth = build_station(cfg).line_camera.sensor.gain
     err = ref.gain - truth / np.median(truth)
-    assert np.std(truth) > 0.005 and np.sqrt(np.mean(err ** 2)) < 0.35 * np.std(truth), \
-        (np.sqrt(np.mean(err ** 2)), np.std(truth))
+    assert np.std(truth) > 0.005 and np.sqrt(np.mean(err**2)) < 0.35 * np.std(truth), (
+        np.sqrt(np.mean(err**2)),
+        np.std(truth),
+    )
     with pytest.raises(Exception, match="not 'other'"):
         load_white_reference(out, "other")
 
@@ -192,12 +208,16 @@ def test_calibrate_white_on_the_sim_panel_gives_the_sensors_gain_and_fusion_appl
 def test_preflight_warns_about_old_calibrations(tmp_path) -> None:
     cfg = tiny(tmp_path)
     cal = tmp_path / "cal"
-    assert calibration_age_warnings(cfg) == []  # none there: nothing to say (fusion says what it applied)
+    assert (
+        calibration_age_warnings(cfg) == []
+    )  # none there: nothing to say (fusion says what it applied)
     old = make_provenance("test", "{}", "0", created_utc="2020-01-01T00:00:00+00:00")
-    WhiteReference(cfg.station_id, np.ones((48, 6)), np.ones((48, 6)), np.zeros((0, 2), int), 12.0, 0.99,
-                   old).save(cal / f"{cfg.station_id}.white.npz")
-    (cal / f"{cfg.station_id}.spectral.json").write_text(json.dumps({"created_utc": make_provenance(
-        "t", "{}", "0")["created_utc"]}))
+    WhiteReference(
+        cfg.station_id, np.ones((48, 6)), np.ones((48, 6)), np.zeros((0, 2), int), 12.0, 0.99, old
+    ).save(cal / f"{cfg.station_id}.white.npz")
+    (cal / f"{cfg.station_id}.spectral.json").write_text(
+        json.dumps({"created_utc": make_provenance("t", "{}", "0")["created_utc"]})
+    )
     w = calibration_age_warnings(cfg)
     assert len(w) == 1 and "white calibration" in w[0] and "max_age_days.white" in w[0]
     assert "plantfuse calibrate white" in w[0]
@@ -216,25 +236,48 @@ def test_preflight_warns_about_old_calibrations(tmp_path) -> None:
 def test_keystone_and_smile_hold_with_gain_ripples_and_many_dead_pixels() -> None:
     """1 % pixel gains make ripples on the comb's dark bars and dead pixels dent its slots: the
     slot finder keeps only bright slots and bad pixels are filled from their neighbours first."""
-    from drivers.sim.imperfections import LineSensorModel, source_image, true_keystone_px, true_smile_px
+    from drivers.sim.imperfections import (
+        LineSensorModel,
+        source_image,
+        true_keystone_px,
+        true_smile_px,
+    )
     from plantfuse_station.commands.calibrate_spectral import measure
     from drivers.sim.settings import LineCameraImperfections
 
     pixels, wl = 160, np.linspace(500.0, 900.0, 401)
-    settings = LineCameraImperfections(smile_nm=1.5, keystone_px=0.5, prnu=0.01, dead_pixel_fraction=2e-3,
-                                       hot_pixel_fraction=0.0, dsnu_dn=0.0, dark_current_dn_per_ms=0.0)
+    settings = LineCameraImperfections(
+        smile_nm=1.5,
+        keystone_px=0.5,
+        prnu=0.01,
+        dead_pixel_fraction=2e-3,
+        hot_pixel_fraction=0.0,
+        dsnu_dn=0.0,
+        dark_current_dn_per_ms=0.0,
+    )
     s = LineSensorModel.draw(settings, pixels, len(wl), np.random.default_rng(3), band_step_nm=1.0)
     dark = np.full((pixels, len(wl)), 32.0)
-    frames = {n: s.response(s.optics(source_image(n, pixels, wl, 2000.0))) + dark for n in ("hg_ar", "comb", "flat")}
+    frames = {
+        n: s.response(s.optics(source_image(n, pixels, wl, 2000.0))) + dark
+        for n in ("hg_ar", "comb", "flat")
+    }
     cal = measure({**frames, "dark": dark}, "x", wl, "test")
     vv, bb = np.meshgrid(np.arange(pixels), np.arange(len(wl)), indexing="ij")
-    assert s.dead.sum() > 50 and set(map(tuple, cal.bad_pixels)) == set(map(tuple, np.argwhere(s.dead)))
-    assert np.abs(cal.keystone(vv, bb) + true_keystone_px(s.keystone_px, pixels, len(wl))).max() < 0.05
+    assert s.dead.sum() > 50 and set(map(tuple, cal.bad_pixels)) == set(
+        map(tuple, np.argwhere(s.dead))
+    )
+    assert (
+        np.abs(cal.keystone(vv, bb) + true_keystone_px(s.keystone_px, pixels, len(wl))).max() < 0.05
+    )
     v = np.arange(pixels)
-    assert np.abs(cal.smile(v, np.full(pixels, 200)) + true_smile_px(s.smile_px, pixels)).max() < 0.1
+    assert (
+        np.abs(cal.smile(v, np.full(pixels, 200)) + true_smile_px(s.smile_px, pixels)).max() < 0.1
+    )
 
 
-def test_fusion_replaces_the_white_references_dead_pixels_without_a_spectral_calibration(tmp_path) -> None:
+def test_fusion_replaces_the_white_references_dead_pixels_without_a_spectral_calibration(
+    tmp_path,
+) -> None:
     from fusion_sim import cached_capture
     from plantfuse_station.stages.pipeline import StageOptions, run_pipeline
 
@@ -243,16 +286,31 @@ def test_fusion_replaces_the_white_references_dead_pixels_without_a_spectral_cal
     cube = np.array(cap.inputs.cube)
     cube[:, 80, 5] = 0  # a dead pixel
     dead = np.array([[80, 5]])
-    path = WhiteReference(cap.inputs.station.station_id, np.ones((pixels, bands)), np.ones((pixels, bands)), dead,
-                          12.0, 0.99).save(tmp_path / "w.npz")
+    path = WhiteReference(
+        cap.inputs.station.station_id,
+        np.ones((pixels, bands)),
+        np.ones((pixels, bands)),
+        dead,
+        12.0,
+        0.99,
+    ).save(tmp_path / "w.npz")
     base = StageOptions(export_cube=False, spectral_calibration=tmp_path / "none.json")
-    plain = run_pipeline(dataclasses.replace(cap.inputs, cube=cube, options=base), tmp_path / "a", ["fusion"])
-    fixed = run_pipeline(dataclasses.replace(cap.inputs, cube=cube, options=dataclasses.replace(base, white_reference=path)),
-                         tmp_path / "b", ["fusion"])
+    plain = run_pipeline(
+        dataclasses.replace(cap.inputs, cube=cube, options=base), tmp_path / "a", ["fusion"]
+    )
+    fixed = run_pipeline(
+        dataclasses.replace(
+            cap.inputs, cube=cube, options=dataclasses.replace(base, white_reference=path)
+        ),
+        tmp_path / "b",
+        ["fusion"],
+    )
     a, b = plain.data.clouds[0], fixed.data.clouds[0]
     near = np.abs(a.attributes["v"] - 80) < 1
     assert near.sum() > 10 and "1 dead pixels" in fixed.metrics["fusion_radiometry"]
-    ref = run_pipeline(dataclasses.replace(cap.inputs, options=base), tmp_path / "c", ["fusion"]).data.clouds[0]
+    ref = run_pipeline(
+        dataclasses.replace(cap.inputs, options=base), tmp_path / "c", ["fusion"]
+    ).data.clouds[0]
     err_plain = np.abs(a.spectra[near, 5] - ref.spectra[near, 5]).mean()
     err_fixed = np.abs(b.spectra[near, 5] - ref.spectra[near, 5]).mean()
     assert err_fixed < 0.3 * err_plain, (err_plain, err_fixed)

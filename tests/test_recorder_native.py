@@ -26,7 +26,9 @@ from plantfuse_station.recordings.salvage import scan
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _record(path: Path, compression: str, rng: np.random.Generator) -> tuple[list[np.ndarray], np.ndarray]:
+def _record(
+    path: Path, compression: str, rng: np.random.Generator
+) -> tuple[list[np.ndarray], np.ndarray]:
     """Lines with sequence = 1000 + index and a device clock 93 ns before the host's, a snapshot
     cube, JSON, metadata and an attachment between chunks (small chunks, frequent flushes)."""
     rec = Recorder(path, compression=compression, chunk_size=1 << 15, flush_interval_s=0.01).open()
@@ -52,23 +54,35 @@ def test_round_trip_through_python_mcap_with_crcs(tmp_path, compression):
     with open(path, "rb") as f:
         reader = make_reader(f, validate_crcs=True)
         assert reader.get_header().profile == "plantfuse"
-        got = [(m.sequence, m.log_time, m.publish_time, m.data)
-               for _s, _c, m in reader.iter_messages(topics=[schemas.TOPIC_LINE])]
+        got = [
+            (m.sequence, m.log_time, m.publish_time, m.data)
+            for _s, _c, m in reader.iter_messages(topics=[schemas.TOPIC_LINE])
+        ]
         assert [g[0] for g in got] == [1000 + k for k in range(60)]
         assert all(pub == log - 93 for _s, log, pub, _d in got)
         for (_s, _l, _p, data), a in zip(got, lines, strict=True):
-            np.testing.assert_array_equal(schemas.decode_raw_image(schemas.RawImage.FromString(data)), a)
+            np.testing.assert_array_equal(
+                schemas.decode_raw_image(schemas.RawImage.FromString(data)), a
+            )
         [(_s, _c, snap)] = list(reader.iter_messages(topics=[schemas.TOPIC_SNAPSHOT]))
         assert snap.sequence == 7 and snap.publish_time == 2_000
-        np.testing.assert_array_equal(schemas.decode_snapshot(schemas.RawImage.FromString(snap.data), 3), cube)
+        np.testing.assert_array_equal(
+            schemas.decode_snapshot(schemas.RawImage.FromString(snap.data), 3), cube
+        )
         summary = reader.get_summary()
         assert summary is not None and summary.statistics is not None
         st = summary.statistics
         assert st.message_count == 62 and st.metadata_count == 1 and st.attachment_count == 1
         assert st.chunk_count == len(summary.chunk_indexes) > 3  # flushed and size-closed chunks
-        assert [(m.name, m.metadata) for m in reader.iter_metadata()] == [("station", {"id": "st-1", "bands": "40"})]
+        assert [(m.name, m.metadata) for m in reader.iter_metadata()] == [
+            ("station", {"id": "st-1", "bands": "40"})
+        ]
         [att] = list(reader.iter_attachments())
-        assert (att.name, att.media_type, att.data) == ("calibration.json", "application/json", b'{"a": 1}')
+        assert (att.name, att.media_type, att.data) == (
+            "calibration.json",
+            "application/json",
+            b'{"a": 1}',
+        )
     # every record, the chunks' CRCs checked, through the stream reader too
     with open(path, "rb") as f:
         assert sum(1 for _ in StreamReader(f, validate_crcs=True).records) > 62
@@ -84,7 +98,11 @@ def test_a_flipped_byte_fails_the_chunk_crc(tmp_path):
     path = tmp_path / "a.mcap"
     _record(path, "none", np.random.default_rng(4))
     data = bytearray(path.read_bytes())
-    first = next(r for r in StreamReader(io.BytesIO(bytes(data)), emit_chunks=True).records if isinstance(r, Chunk))
+    first = next(
+        r
+        for r in StreamReader(io.BytesIO(bytes(data)), emit_chunks=True).records
+        if isinstance(r, Chunk)
+    )
     at = bytes(data).index(first.data[100:140]) + 5  # inside the first chunk's records
     data[at] ^= 0x40
     with pytest.raises(CRCValidationError):
@@ -97,6 +115,7 @@ def test_a_flipped_byte_fails_the_chunk_crc(tmp_path):
 
 def test_same_content_as_python_mcap_writer():
     """The same calls through python-mcap's Writer and ours read back as the same records."""
+
     def feed(w) -> None:
         w.start(profile="p", library="l")
         s = w.register_schema("s", "jsonschema", b"{}")
@@ -111,12 +130,24 @@ def test_same_content_as_python_mcap_writer():
 
     def read(buf: bytes) -> tuple:
         r = make_reader(io.BytesIO(buf), validate_crcs=True)
-        msgs = [(c.topic, c.metadata, m.sequence, m.log_time, m.publish_time, m.data) for _s, c, m in r.iter_messages()]
+        msgs = [
+            (c.topic, c.metadata, m.sequence, m.log_time, m.publish_time, m.data)
+            for _s, c, m in r.iter_messages()
+        ]
         st = r.get_summary().statistics
-        return (msgs, [(m.name, m.metadata) for m in r.iter_metadata()],
-                [(a.name, a.data, a.create_time, a.log_time) for a in r.iter_attachments()],
-                (st.message_count, st.channel_count, st.schema_count, dict(st.channel_message_counts),
-                 st.message_start_time, st.message_end_time))
+        return (
+            msgs,
+            [(m.name, m.metadata) for m in r.iter_metadata()],
+            [(a.name, a.data, a.create_time, a.log_time) for a in r.iter_attachments()],
+            (
+                st.message_count,
+                st.channel_count,
+                st.schema_count,
+                dict(st.channel_message_counts),
+                st.message_start_time,
+                st.message_end_time,
+            ),
+        )
 
     theirs, ours = io.BytesIO(), io.BytesIO()
     feed(Writer(theirs, chunk_size=512, compression=CompressionType.LZ4))
@@ -126,12 +157,16 @@ def test_same_content_as_python_mcap_writer():
 
 def test_raw_image_parts_parse_as_raw_image():
     rng = np.random.default_rng(5)
-    for arr, enc in ((rng.integers(0, 4096, (7, 9), dtype=np.uint16), "mono16"),
-                     (rng.normal(size=(3, 4)).astype(np.float32), "32FC1"),
-                     (rng.integers(0, 256, (2, 3, 3), dtype=np.uint8), "rgb8")):
+    for arr, enc in (
+        (rng.integers(0, 4096, (7, 9), dtype=np.uint16), "mono16"),
+        (rng.normal(size=(3, 4)).astype(np.float32), "32FC1"),
+        (rng.integers(0, 256, (2, 3, 3), dtype=np.uint8), "rgb8"),
+    ):
         head, view = schemas.raw_image_parts(arr, enc, 1_234_567_890_123, "f")
         assert view.nbytes == arr.nbytes
-        assert schemas.RawImage.FromString(head + bytes(view)) == schemas.raw_image(arr, enc, 1_234_567_890_123, "f")
+        assert schemas.RawImage.FromString(head + bytes(view)) == schemas.raw_image(
+            arr, enc, 1_234_567_890_123, "f"
+        )
     with pytest.raises(schemas.SchemaError, match="needs shape"):
         schemas.raw_image_parts(np.zeros(3, np.uint16), "mono16", 0, "f")
 
@@ -180,4 +215,6 @@ def test_killed_writer_is_recovered(tmp_path):
     first = rng.integers(0, 4096, (64, 32), dtype=np.uint16)
     with open(res.output, "rb") as f:
         _s, _c, m = next(make_reader(f).iter_messages(topics=[schemas.TOPIC_LINE]))
-    np.testing.assert_array_equal(schemas.decode_raw_image(schemas.RawImage.FromString(m.data)), first)
+    np.testing.assert_array_equal(
+        schemas.decode_raw_image(schemas.RawImage.FromString(m.data)), first
+    )

@@ -15,14 +15,25 @@ def _model(rng: np.random.Generator, n_in: int = 8, n_out: int = 25) -> Referenc
     x_min = rng.uniform(-50, 500, n_in)
     x_max = x_min + rng.uniform(1, 300, n_in)
     x_max[3] = x_min[3]  # a constant feature: span 1, as at training
-    return ReferenceModel("s", [f"f{k}" for k in range(n_in)], np.linspace(650, 950, n_out), x_min, x_max,
-                          rng.uniform(0, 5, n_out), rng.uniform(20, 60, n_out), 20, net.state_dict())
+    return ReferenceModel(
+        "s",
+        [f"f{k}" for k in range(n_in)],
+        np.linspace(650, 950, n_out),
+        x_min,
+        x_max,
+        rng.uniform(0, 5, n_out),
+        rng.uniform(20, 60, n_out),
+        20,
+        net.state_dict(),
+    )
 
 
 def test_folded_predict_matches_the_net_on_normalised_features():
     rng = np.random.default_rng(0)
     m = _model(rng)
-    f = m.x_min + rng.uniform(-0.2, 1.2, (5000, 8)) * np.where(m.x_max > m.x_min, m.x_max - m.x_min, 1.0)
+    f = m.x_min + rng.uniform(-0.2, 1.2, (5000, 8)) * np.where(
+        m.x_max > m.x_min, m.x_max - m.x_min, 1.0
+    )
     f[17, 2] = np.nan
     f[40, 5] = np.inf
     f[41, 0] = -np.inf

@@ -16,11 +16,22 @@ from drivers.sim.pairs import simulate_pair
 from drivers.sim.truth import station_truth
 from drivers.sim.world import SimWorld
 from plantfuse_station.config import load_station
-from plantfuse_station.stages.pipeline import CaptureInputs, Products, SnapshotView, StationCalibration, run_pipeline
+from plantfuse_station.stages.pipeline import (
+    CaptureInputs,
+    Products,
+    SnapshotView,
+    StationCalibration,
+    run_pipeline,
+)
 from plantfuse_station.stages.registration import registration_stage
 from processing.registration import RegistrationParams
-from processing.registration.camera_model import (KEY, CameraModel, CameraModelError,
-                                                  camera_model_from_calibration, mapping_drift_px)
+from processing.registration.camera_model import (
+    KEY,
+    CameraModel,
+    CameraModelError,
+    camera_model_from_calibration,
+    mapping_drift_px,
+)
 from processing.registration.geometry import DepthGeometry
 from processing.registration.metrics import end_point_error
 
@@ -43,13 +54,23 @@ def true_model(cfg, shift_mm=(0.0, 0.0, 0.0)) -> CameraModel:
     truth = station_truth(cfg)
     rel = truth.snapshot_pose.inverse().compose(truth.depth_pose)
     rvec, _ = cv2.Rodrigues(rel.rotation)
-    return CameraModel(rvec.ravel(), rel.translation + np.asarray(shift_mm), truth.depth_intrinsics,
-                       truth.snapshot_intrinsics, {"views": 15, "source": "test truth"})
+    return CameraModel(
+        rvec.ravel(),
+        rel.translation + np.asarray(shift_mm),
+        truth.depth_intrinsics,
+        truth.snapshot_intrinsics,
+        {"views": 15, "source": "test truth"},
+    )
 
 
 def _inputs(cfg, pairs, calibration):
-    return CaptureInputs("cap-test", cfg, None if calibration is None else StationCalibration(calibration), "snapshot",
-                         views=[SnapshotView(p.angle_deg, p.rgbd, p.spectral) for p in pairs])
+    return CaptureInputs(
+        "cap-test",
+        cfg,
+        None if calibration is None else StationCalibration(calibration),
+        "snapshot",
+        views=[SnapshotView(p.angle_deg, p.rgbd, p.spectral) for p in pairs],
+    )
 
 
 # ------------------------------------------------------------------------------ parsing
@@ -61,12 +82,17 @@ def test_round_trip_and_errors_name_the_field(cfg):
     assert camera_model_from_calibration({"rgbd_to_station": {}}) is None
     assert camera_model_from_calibration({KEY: m.to_dict()}).info["source"] == "test truth"
     good = m.to_dict()
-    for bad, words in [({**good, "tvec_mm": [1, 2]}, "snapshot_registration.tvec_mm: expected 3"),
-                       ({**good, "rvec": ["a", 0, 0]}, "snapshot_registration.rvec: not numbers"),
-                       ({**good, "rvec": [4.0, 0, 0]}, "not a rotation vector"),
-                       ({k: v for k, v in good.items() if k != "rvec"}, "snapshot_registration.rvec: missing"),
-                       ({**good, "snapshot_intrinsics": {"width": 3}}, "snapshot_registration.snapshot_intrinsics"),
-                       ([1, 2], "expected an object")]:
+    for bad, words in [
+        ({**good, "tvec_mm": [1, 2]}, "snapshot_registration.tvec_mm: expected 3"),
+        ({**good, "rvec": ["a", 0, 0]}, "snapshot_registration.rvec: not numbers"),
+        ({**good, "rvec": [4.0, 0, 0]}, "not a rotation vector"),
+        ({k: v for k, v in good.items() if k != "rvec"}, "snapshot_registration.rvec: missing"),
+        (
+            {**good, "snapshot_intrinsics": {"width": 3}},
+            "snapshot_registration.snapshot_intrinsics",
+        ),
+        ([1, 2], "expected an object"),
+    ]:
         with pytest.raises(CameraModelError, match=words.replace(".", r"\.")):
             CameraModel.from_dict(bad)
 
@@ -78,7 +104,9 @@ def test_check_cameras_refuses_other_intrinsics(cfg):
     with pytest.raises(CameraModelError, match="snapshot_intrinsics: calibrated for 204x108"):
         m.check_cameras(m.rgbd_intrinsics, PinholeIntrinsics(409, 216, s.fx, s.fy, s.cx, s.cy))
     with pytest.raises(CameraModelError, match=r"snapshot_intrinsics\.fx: calibrated 290"):
-        m.check_cameras(m.rgbd_intrinsics, PinholeIntrinsics(s.width, s.height, 300.0, s.fy, s.cx, s.cy))
+        m.check_cameras(
+            m.rgbd_intrinsics, PinholeIntrinsics(s.width, s.height, 300.0, s.fy, s.cx, s.cy)
+        )
 
 
 def test_mapping_drift_is_zero_for_the_same_pose_and_grows_with_a_shift(cfg, pairs):
@@ -95,7 +123,9 @@ def test_mapping_drift_is_zero_for_the_same_pose_and_grows_with_a_shift(cfg, pai
 # ------------------------------------------------------------------------------ the stage
 def test_single_view_capture_uses_the_stored_model(cfg, pairs, tmp_path):
     model = true_model(cfg)
-    products = run_pipeline(_inputs(cfg, pairs[:1], {KEY: model.to_dict()}), tmp_path, ["registration"])
+    products = run_pipeline(
+        _inputs(cfg, pairs[:1], {KEY: model.to_dict()}), tmp_path, ["registration"]
+    )
     assert products.errors == {}, products.errors
     rep = products.metrics["registration"]
     assert rep["camera_model"]["stored"] and rep["camera_model"]["used"]
@@ -119,7 +149,9 @@ def test_many_views_fit_their_own_model_and_report_drift(cfg, pairs, tmp_path):
     assert rep["camera_model"]["drift_px"] < 0.5 and "warning" not in rep["camera_model"]
     # the stored model 6 mm off (a camera knocked on its adapter): the capture's own fit says so
     moved = Products(tmp_path / "b")
-    registration_stage(_inputs(cfg, pairs, {KEY: true_model(cfg, (6.0, 0.0, 0.0)).to_dict()}), moved, params)
+    registration_stage(
+        _inputs(cfg, pairs, {KEY: true_model(cfg, (6.0, 0.0, 0.0)).to_dict()}), moved, params
+    )
     cm = moved.metrics["registration"]["camera_model"]
     assert cm["drift_px"] > 1.0 and "recalibrate" in cm["warning"]
     assert near.warnings == {} and "recalibrate" in moved.warnings["registration"][0]
@@ -129,8 +161,11 @@ def test_a_target_model_is_used_for_every_capture_and_still_reports_drift(cfg, p
     """A model from ``calibrate registration --target`` is better constrained than a capture's
     own joint fit: used however many views the capture has; the joint fit only reports drift."""
     params = RegistrationParams(stored_model_below_views=2, joint_min_views=2)
-    target = CameraModel(*true_model(cfg, (6.0, 0.0, 0.0)).pose, *(true_model(cfg).rgbd_intrinsics,
-                         true_model(cfg).snapshot_intrinsics), {"source": "target", "poses": 7})
+    target = CameraModel(
+        *true_model(cfg, (6.0, 0.0, 0.0)).pose,
+        *(true_model(cfg).rgbd_intrinsics, true_model(cfg).snapshot_intrinsics),
+        {"source": "target", "poses": 7},
+    )
     products = Products(tmp_path / "t")
     registration_stage(_inputs(cfg, pairs, {KEY: target.to_dict()}), products, params)
     rep = products.metrics["registration"]
@@ -148,7 +183,9 @@ def test_stale_or_malformed_model(cfg, pairs, tmp_path):
     assert not cm["used"] and "calibrated for 409x216" in cm["problem"]
     assert "calibrated for 409x216" in products.warnings["registration"][0]
     assert products.metrics["registration"]["views"][0]["method"] == "sift-demons-depth"
-    broken = run_pipeline(_inputs(cfg, pairs[:1], {KEY: {**d, "tvec_mm": "near"}}), tmp_path / "b", ["registration"])
+    broken = run_pipeline(
+        _inputs(cfg, pairs[:1], {KEY: {**d, "tvec_mm": "near"}}), tmp_path / "b", ["registration"]
+    )
     assert "snapshot_registration.tvec_mm" in broken.errors["registration"]
 
 
@@ -168,7 +205,16 @@ def test_calibrate_registration_from_a_recorded_capture(cfg, recorded_capture, t
 
     out = tmp_path / "cal.json"
     out.write_text(json.dumps({"station_id": cfg.station_id, "rgbd_to_station": {"keep": "me"}}))
-    args = ["calibrate", "registration", "--config", str(CONFIG), "--from", str(recorded_capture), "--out", str(out)]
+    args = [
+        "calibrate",
+        "registration",
+        "--config",
+        str(CONFIG),
+        "--from",
+        str(recorded_capture),
+        "--out",
+        str(out),
+    ]
     assert main([*args, "--min-views", "2"]) == 0
     data = json.loads(out.read_text())
     assert data["rgbd_to_station"] == {"keep": "me"} and data["station_id"] == cfg.station_id
@@ -197,14 +243,19 @@ def test_preflight_names_a_malformed_stored_model(cfg, tmp_path):
 
     def check(data):
         path.write_text(json.dumps(data))
-        return check_calibration(cfg.model_copy(update={"processing": cfg.processing.model_copy(
-            update={"calibration": str(path)})}))
+        return check_calibration(
+            cfg.model_copy(
+                update={"processing": cfg.processing.model_copy(update={"calibration": str(path)})}
+            )
+        )
 
     good = {"station_id": cfg.station_id, KEY: true_model(cfg).to_dict()}
     ok = check(good)
     assert ok.problem == "" and ok.data[KEY]["views"] == 15
     bad = check({**good, KEY: {**good[KEY], "rvec": [0, 0]}})
-    assert bad.data is None and "snapshot_registration.rvec: expected 3 finite numbers" in bad.problem
+    assert (
+        bad.data is None and "snapshot_registration.rvec: expected 3 finite numbers" in bad.problem
+    )
 
 
 def test_calibration_commands_name_a_bad_capture_file(tmp_path, capsys):
@@ -213,12 +264,43 @@ def test_calibration_commands_name_a_bad_capture_file(tmp_path, capsys):
     garbage = tmp_path / "garbage.mcap"
     garbage.write_bytes(bytes(range(256)) * 8)
     out = tmp_path / "cal.json"
-    assert main(["calibrate", "registration", "--config", str(CONFIG), "--from", str(garbage), "--out", str(out)]) == 1
+    assert (
+        main(
+            [
+                "calibrate",
+                "registration",
+                "--config",
+                str(CONFIG),
+                "--from",
+                str(garbage),
+                "--out",
+                str(out),
+            ]
+        )
+        == 1
+    )
     err = capsys.readouterr().err
-    assert "cannot read the capture" in err and "at byte 0: not an MCAP file" in err and not out.exists()
+    assert (
+        "cannot read the capture" in err
+        and "at byte 0: not an MCAP file" in err
+        and not out.exists()
+    )
     pushbroom = Path(__file__).parents[1] / "configs" / "pushbroom.sim.yaml"
-    assert main(["calibrate", "gauge", "--config", str(pushbroom), "--from", str(tmp_path / "missing.mcap"),
-                 "--out", str(out)]) == 1
+    assert (
+        main(
+            [
+                "calibrate",
+                "gauge",
+                "--config",
+                str(pushbroom),
+                "--from",
+                str(tmp_path / "missing.mcap"),
+                "--out",
+                str(out),
+            ]
+        )
+        == 1
+    )
     assert "missing.mcap" in capsys.readouterr().err and not out.exists()
     assert main(["calibrate", "registration", "--config", str(pushbroom), "--out", str(out)]) == 1
     assert "is for snapshot stations" in capsys.readouterr().err
@@ -238,7 +320,10 @@ def test_calibration_capture_refuses_hardware_a_running_daemon_owns(tmp_path, mo
     listener.bind(str(sock_path))
     listener.listen(1)
     try:
-        assert main(["calibrate", "gauge", "--config", str(real), "--out", str(tmp_path / "cal.json")]) == 1
+        assert (
+            main(["calibrate", "gauge", "--config", str(real), "--out", str(tmp_path / "cal.json")])
+            == 1
+        )
     finally:
         listener.close()
     err = capsys.readouterr().err

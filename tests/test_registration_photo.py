@@ -12,7 +12,9 @@ from processing.registration import RegistrationParams, baselines, register_pair
 from processing.registration.metrics import end_point_error
 
 
-def _known_warp(fixed: np.ndarray, shape: tuple[int, int], affine: np.ndarray, bump_px: float, seed: int = 0):
+def _known_warp(
+    fixed: np.ndarray, shape: tuple[int, int], affine: np.ndarray, bump_px: float, seed: int = 0
+):
     """Moving image (``shape``) with ``moving(y) = g(fixed(psi(y)))``, psi = affine + smooth bump
     (moving px -> fixed px), and the true fixed -> moving mapping phi = psi^-1 on the fixed grid."""
     h, w = shape
@@ -21,20 +23,35 @@ def _known_warp(fixed: np.ndarray, shape: tuple[int, int], affine: np.ndarray, b
     ph = rng.uniform(0, 2 * np.pi, 4)
 
     def bump(x, y):  # smooth, a few pixels, wavelength ~ image size
-        return (bump_px * np.sin(2 * np.pi * x / (0.9 * w) + ph[0]) * np.cos(2 * np.pi * y / (1.1 * h) + ph[1]),
-                bump_px * np.cos(2 * np.pi * x / (1.0 * w) + ph[2]) * np.sin(2 * np.pi * y / (0.8 * h) + ph[3]))
+        return (
+            bump_px
+            * np.sin(2 * np.pi * x / (0.9 * w) + ph[0])
+            * np.cos(2 * np.pi * y / (1.1 * h) + ph[1]),
+            bump_px
+            * np.cos(2 * np.pi * x / (1.0 * w) + ph[2])
+            * np.sin(2 * np.pi * y / (0.8 * h) + ph[3]),
+        )
 
     def psi(x, y):
         bx, by = bump(x, y)
-        return (affine[0, 0] * x + affine[0, 1] * y + affine[0, 2] + bx,
-                affine[1, 0] * x + affine[1, 1] * y + affine[1, 2] + by)
+        return (
+            affine[0, 0] * x + affine[0, 1] * y + affine[0, 2] + bx,
+            affine[1, 0] * x + affine[1, 1] * y + affine[1, 2] + by,
+        )
 
     px, py = psi(xs, ys)
-    warped = cv2.remap(fixed, px.astype(np.float32), py.astype(np.float32), cv2.INTER_CUBIC,
-                       borderMode=cv2.BORDER_REFLECT)
-    moving = np.clip(0.08 + 0.85 * np.clip(warped, 0, 1) ** 1.7, 0, 1).astype(np.float32)  # intensity remapping
+    warped = cv2.remap(
+        fixed,
+        px.astype(np.float32),
+        py.astype(np.float32),
+        cv2.INTER_CUBIC,
+        borderMode=cv2.BORDER_REFLECT,
+    )
+    moving = np.clip(0.08 + 0.85 * np.clip(warped, 0, 1) ** 1.7, 0, 1).astype(
+        np.float32
+    )  # intensity remapping
     # invert psi on the fixed grid by fixed-point iteration (the bump is a contraction)
-    fy, fx = np.mgrid[0:fixed.shape[0], 0:fixed.shape[1]].astype(np.float64)
+    fy, fx = np.mgrid[0 : fixed.shape[0], 0 : fixed.shape[1]].astype(np.float64)
     a_inv = np.linalg.inv(affine[:, :2])
     qx = a_inv[0, 0] * (fx - affine[0, 2]) + a_inv[0, 1] * (fy - affine[1, 2])
     qy = a_inv[1, 0] * (fx - affine[0, 2]) + a_inv[1, 1] * (fy - affine[1, 2])

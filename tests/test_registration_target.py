@@ -35,7 +35,9 @@ def _pair_corners(rel: Pose, count: int, noise_px: float, turned: set[int], seed
     rng = np.random.default_rng(seed)
     obj = TARGET.object_points().astype(float)
     out = []
-    for k, board in enumerate(target_poses_camera(SNAPSHOT, TARGET.squares, TARGET.square_mm, count, seed)):
+    for k, board in enumerate(
+        target_poses_camera(SNAPSHOT, TARGET.squares, TARGET.square_mm, count, seed)
+    ):
         x_s = board.apply(obj)  # snapshot camera frame
         x_c = rel.inverse().apply(x_s)  # colour camera frame
         cs = SNAPSHOT.project(x_s) + rng.normal(0, noise_px, (len(obj), 2))
@@ -63,7 +65,12 @@ def test_pair_fit_recovers_the_pose_whatever_order_each_camera_finds_the_corners
     from calibration.camera_pair import pinhole_corners
 
     cc, cs = pinhole_corners(corners[0][0], COLOUR), corners[0][1]
-    assert transfer_rms_px(obj, cc, cs, COLOUR.matrix(), SNAPSHOT.matrix(), fit.rvec, fit.tvec_mm + [3, 0, 0]) > 1.0
+    assert (
+        transfer_rms_px(
+            obj, cc, cs, COLOUR.matrix(), SNAPSHOT.matrix(), fit.rvec, fit.tvec_mm + [3, 0, 0]
+        )
+        > 1.0
+    )
 
 
 def test_pair_fit_needs_the_board_in_both_cameras(monkeypatch):
@@ -89,8 +96,24 @@ def station(tmp_path_factory):
 
 def test_calibrate_registration_from_the_target_is_near_the_truth(station, capsys):
     out = station.parent / "cal.json"
-    assert main(["calibrate", "registration", "--config", str(station), "--target", "--views", "6",
-                 "--held-out", "1", "--out", str(out)]) == 0
+    assert (
+        main(
+            [
+                "calibrate",
+                "registration",
+                "--config",
+                str(station),
+                "--target",
+                "--views",
+                "6",
+                "--held-out",
+                "1",
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
     assert "held out" in capsys.readouterr().out
     model = json.loads(out.read_text())["snapshot_registration"]
     assert model["source"] == "target" and model["poses"] >= 3
@@ -103,17 +126,42 @@ def test_calibrate_registration_from_the_target_is_near_the_truth(station, capsy
     # what registration sees: a plant point ~1 m away mapped within a fraction of a snapshot pixel
     pts = np.array([[x, y, 1000.0] for x in (-100, 0, 100) for y in (-80, 0, 80)])
     k = truth.snapshot_intrinsics.matrix()
-    est, _ = cv2.projectPoints(pts, np.asarray(model["rvec"]), np.asarray(model["tvec_mm"]), k, None)
+    est, _ = cv2.projectPoints(
+        pts, np.asarray(model["rvec"]), np.asarray(model["tvec_mm"]), k, None
+    )
     true = truth.snapshot_intrinsics.project(rel.apply(pts))
     assert np.linalg.norm(est.reshape(-1, 2) - true, axis=1).max() < 0.3
     assert model["held_out_transfer_rms_px"] < 0.3
     # the pose's standard uncertainty (bootstrap over the 5 fitted poses) is in the file
     u = model["uncertainty"]
-    assert len(u["centre_mm"]) == 3 and all(0 < x < 3.0 for x in u["centre_mm"]) and len(u["rotation_deg"]) == 3
-    print("camera pair error", (centre - (-rel.rotation.T @ rel.translation)).tolist(), "sigma", u["centre_mm"])
+    assert (
+        len(u["centre_mm"]) == 3
+        and all(0 < x < 3.0 for x in u["centre_mm"])
+        and len(u["rotation_deg"]) == 3
+    )
+    print(
+        "camera pair error",
+        (centre - (-rel.rotation.T @ rel.translation)).tolist(),
+        "sigma",
+        u["centre_mm"],
+    )
 
 
 def test_target_refuses_a_recording(station, tmp_path, capsys):
-    assert main(["calibrate", "registration", "--config", str(station), "--target", "--from", "x.mcap",
-                 "--out", str(tmp_path / "c.json")]) == 1
+    assert (
+        main(
+            [
+                "calibrate",
+                "registration",
+                "--config",
+                str(station),
+                "--target",
+                "--from",
+                "x.mcap",
+                "--out",
+                str(tmp_path / "c.json"),
+            ]
+        )
+        == 1
+    )
     assert "does not take --from" in capsys.readouterr().err

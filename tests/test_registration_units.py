@@ -13,8 +13,15 @@ from processing.registration.coarse import CoarseParams, coarse_register, fit_mo
 from processing.registration.geometry import DepthGeometry, fit_camera
 from processing.registration.metrics import end_point_error, masked_ssim, masked_ssim_fast
 from processing.registration.pointcloud import bilinear, spectral_cloud
-from processing.registration.preprocessing import (MaskParams, band_nearest, clean_mask, match_to, ndvi,
-                                                   rgbd_plant_mask, spectral_plant_mask)
+from processing.registration.preprocessing import (
+    MaskParams,
+    band_nearest,
+    clean_mask,
+    match_to,
+    ndvi,
+    rgbd_plant_mask,
+    spectral_plant_mask,
+)
 from processing.registration.result import Registration, WorkGrid
 
 WL = np.linspace(650.0, 950.0, 25)
@@ -60,7 +67,9 @@ def test_rgbd_mask_uses_hue_and_depth():
     depth = np.full((40, 50), 900.0, np.float32)
     depth[10:30, 12:20] = 2500.0  # beyond the depth window
     m = rgbd_plant_mask(color, depth, MaskParams(depth_range_mm=(250, 2000)))
-    assert m[11:29, 6:11].all() and not m[:, 30:].any() and not m[10:30, 13:20].any()  # opening rounds corners
+    assert (
+        m[11:29, 6:11].all() and not m[:, 30:].any() and not m[10:30, 13:20].any()
+    )  # opening rounds corners
     with pytest.raises(ValueError, match="does not match"):
         rgbd_plant_mask(color, depth[:10])
     with pytest.raises(ValueError, match="uint8"):
@@ -75,7 +84,9 @@ def test_rgbd_mask_drops_silhouette_pixels_whose_depth_is_the_background():
     depth[10:30, 30:50] = 1020.0  # a leaf 20 mm behind it: a real step, not a mixed pixel
     m = rgbd_plant_mask(color, depth)
     assert m[12:28, 12:48].all()  # both leaves, across their 20 mm step
-    assert not m[9, 10:50].any() and not m[10:30, 9].any() and not m[10:30, 50].any()  # the rim at 1400 mm
+    assert (
+        not m[9, 10:50].any() and not m[10:30, 9].any() and not m[10:30, 50].any()
+    )  # the rim at 1400 mm
     kept = rgbd_plant_mask(color, depth, MaskParams(edge_behind_mm=None))
     assert kept[9, 12:48].all() and kept.sum() > m.sum()
     # a two-pixel band of flying pixels needs a two-pixel neighbourhood
@@ -106,8 +117,15 @@ def test_fast_ssim_equals_scikit_image():
     b = np.clip(a * 0.9 + 0.05 * rng.random((64, 72)), 0, 1).astype(np.float32)
     mask = np.zeros(a.shape, bool)
     mask[8:50, 10:60] = True
-    _, full = structural_similarity(a, b, data_range=1.0, full=True, gaussian_weights=True, sigma=1.5,
-                                    use_sample_covariance=False)
+    _, full = structural_similarity(
+        a,
+        b,
+        data_range=1.0,
+        full=True,
+        gaussian_weights=True,
+        sigma=1.5,
+        use_sample_covariance=False,
+    )
     assert masked_ssim(a, b, mask) == pytest.approx(float(full[mask].mean()), abs=1e-6)
     assert masked_ssim_fast(a, b, mask) == pytest.approx(float(full[mask].mean()), abs=1e-5)
     assert masked_ssim(a, a, mask) == pytest.approx(1.0)
@@ -143,7 +161,9 @@ def test_adaptive_search_recovers_a_shift_and_reports_its_rounds():
     img = cv2.GaussianBlur(rng.random((160, 200)).astype(np.float32), (0, 0), 2.0)
     img = (img - img.min()) / np.ptp(img)
     m = np.float64([[1, 0, -6.5], [0, 1, 4.25]])
-    moving = cv2.warpAffine(img, m, (200, 160), flags=cv2.INTER_CUBIC | cv2.WARP_INVERSE_MAP)  # moving(y) = img(y + t)
+    moving = cv2.warpAffine(
+        img, m, (200, 160), flags=cv2.INTER_CUBIC | cv2.WARP_INVERSE_MAP
+    )  # moving(y) = img(y + t)
     full = np.ones(img.shape, bool)
     res = coarse_register(img[10:150, 10:190], moving, full[10:150, 10:190], full, CoarseParams())
     assert res.transform is not None and res.ssim > 0.9
@@ -178,7 +198,9 @@ def _two_cameras():
     fixed = PinholeIntrinsics(160, 120, 100.0, 100.0, 79.5, 59.5)
     moving = PinholeIntrinsics(100, 70, 90.0, 90.0, 49.5, 34.5)
     yy, xx = np.mgrid[0:120, 0:160]
-    depth = (900.0 + 2.0 * (xx - 80) + 150.0 * np.exp(-((xx - 80) ** 2 + (yy - 60) ** 2) / 400)).astype(np.float32)
+    depth = (
+        900.0 + 2.0 * (xx - 80) + 150.0 * np.exp(-((xx - 80) ** 2 + (yy - 60) ** 2) / 400)
+    ).astype(np.float32)
     return fixed, moving, depth
 
 
@@ -210,7 +232,9 @@ def test_spectral_cloud():
     mask = np.zeros((120, 160), bool)
     mask[:60, 20:100] = True
     pose = Pose.from_euler_deg((0, -750, 780), (-130, 0, 0))
-    cloud = spectral_cloud(reg, cube, WL, depth, fixed, mask, pose, view_id=3, meta={"angle_deg": 24.0})
+    cloud = spectral_cloud(
+        reg, cube, WL, depth, fixed, mask, pose, view_id=3, meta={"angle_deg": 24.0}
+    )
     assert len(cloud) == (mask & np.isfinite(depth)).sum()
     assert cloud.frame == "station" and cloud.view_id == 3 and cloud.meta["angle_deg"] == 24.0
     r, c = cloud.grid_index[0]
@@ -229,7 +253,10 @@ def test_joint_camera_fit_uses_every_views_depth():
 
     fixed, moving, depth = _two_cameras()
     rvec, tvec = np.array([0.002, -0.014, 0.01]), np.array([-55.0, 1.0, 2.0])
-    geoms = [DepthGeometry(depth, fixed, moving), DepthGeometry(depth[:, ::-1].copy() + 80.0, fixed, moving)]
+    geoms = [
+        DepthGeometry(depth, fixed, moving),
+        DepthGeometry(depth[:, ::-1].copy() + 80.0, fixed, moving),
+    ]
     maps = [g.full_map(rvec, tvec) for g in geoms]
     masks = [np.ones(depth.shape, bool)] * 2
     (r2, t2), inl = fit_camera_joint(geoms, maps, masks)
@@ -265,7 +292,9 @@ def test_covisible_region_drops_occluded_and_depth_edge_pixels():
     hidden = (u_moving(cols, 1000.0) > lo) & (u_moving(cols, 1000.0) < hi)
     hidden_px = np.zeros(depth.shape, bool)
     hidden_px[30:70] = hidden & ((cols < 80) | (cols >= 120))
-    assert hidden_px.sum() > 300  # the test has an occlusion to find, most of it beyond the edge margin
+    assert (
+        hidden_px.sum() > 300
+    )  # the test has an occlusion to find, most of it beyond the edge margin
     assert hidden_px[:, :77].sum() + hidden_px[:, 123:].sum() > 200
     assert not (region & hidden_px).any()
     # the square itself and the wall far from it are seen; the depth edge is not

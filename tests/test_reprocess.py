@@ -25,7 +25,12 @@ CONFIG = TESTS / "configs" / "reprocess_pushbroom_tiny.yaml"
 PLANTS = ("plant-a", "plant-b", "plant-c")
 STAGE_MODULES = ["reprocess_stages"]  # tests/reprocess_stages.py
 STAGES = ["preview", "reprocess_summary"]  # light: a real stage and a test one
-FULL_STAGES = ["preview", "fusion", "traits", "reprocess_summary"]  # with the real fusion and traits
+FULL_STAGES = [
+    "preview",
+    "fusion",
+    "traits",
+    "reprocess_summary",
+]  # with the real fusion and traits
 
 
 # ------------------------------------------------------------------------------ fixtures
@@ -41,8 +46,13 @@ def season(tmp_path_factory):
     captures = []
     for k, plant in enumerate(PLANTS):
         sim = cfg.simulation.model_copy(update={"seed": 10 + k})
-        res = capture_once(cfg.model_copy(update={"simulation": sim}), plant, root / f"week{k // 2 + 1}",
-                           process=False, virtual=True)
+        res = capture_once(
+            cfg.model_copy(update={"simulation": sim}),
+            plant,
+            root / f"week{k // 2 + 1}",
+            process=False,
+            virtual=True,
+        )
         captures.append(Path(res.mcap_path))
     cal = root / "calibration.json"
     truth_calibration(cfg).save(cal)
@@ -51,10 +61,13 @@ def season(tmp_path_factory):
 
 def tree_hashes(out: Path) -> dict[str, str]:
     """sha256 of every product file under ``out`` (the run's index and lock excluded)."""
-    return {p.relative_to(out).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in sorted(out.rglob("*"))
-            if p.is_file() and p.name not in (rp.INDEX_CSV, rp.INDEX_PARQUET, rp.LOCK, rp.WORKER_LOG)
-            and p.relative_to(out).parts[0] != rp.HASH_CACHE}
+    return {
+        p.relative_to(out).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(out.rglob("*"))
+        if p.is_file()
+        and p.name not in (rp.INDEX_CSV, rp.INDEX_PARQUET, rp.LOCK, rp.WORKER_LOG)
+        and p.relative_to(out).parts[0] != rp.HASH_CACHE
+    }
 
 
 def assert_mcap_colours_are_the_ply_colours(folder: Path) -> None:
@@ -64,8 +77,11 @@ def assert_mcap_colours_are_the_ply_colours(folder: Path) -> None:
     from mcap.reader import make_reader
 
     with open(folder / "products.mcap", "rb") as f:
-        msgs = [(c.topic, m.data) for _, c, m in make_reader(f).iter_messages()
-                if c.topic.startswith("/products/cloud/")]
+        msgs = [
+            (c.topic, m.data)
+            for _, c, m in make_reader(f).iter_messages()
+            if c.topic.startswith("/products/cloud/")
+        ]
     assert [t for t, _ in msgs] == ["/products/cloud/view00"]
     pc = PointCloud()
     pc.ParseFromString(msgs[0][1])
@@ -95,7 +111,9 @@ def test_find_captures_dirs_globs_and_exclusions(tmp_path):
     (tmp_path / "b").mkdir()
     for p in ("a/one.mcap", "a/x/two.mcap", "b/one.mcap", "b/notes.txt"):
         (tmp_path / p).write_bytes(b"whatever")
-    with open(tmp_path / "a" / "x" / "products.mcap", "wb") as f:  # what live processing writes beside a capture
+    with open(
+        tmp_path / "a" / "x" / "products.mcap", "wb"
+    ) as f:  # what live processing writes beside a capture
         w = Writer(f)
         w.start(profile="plantfuse-products", library="test")
         w.finish()
@@ -104,27 +122,57 @@ def test_find_captures_dirs_globs_and_exclusions(tmp_path):
     (out / "old.mcap").write_bytes(b"x")
 
     found = rp.find_captures([tmp_path / "a", str(tmp_path / "b" / "*.mcap")], exclude=[out])
-    assert [p.relative_to(tmp_path).as_posix() for p in found] == ["a/one.mcap", "a/x/two.mcap", "b/one.mcap"]
-    assert rp.find_captures(str(tmp_path / "**" / "two.mcap")) == [(tmp_path / "a/x/two.mcap").resolve()]
+    assert [p.relative_to(tmp_path).as_posix() for p in found] == [
+        "a/one.mcap",
+        "a/x/two.mcap",
+        "b/one.mcap",
+    ]
+    assert rp.find_captures(str(tmp_path / "**" / "two.mcap")) == [
+        (tmp_path / "a/x/two.mcap").resolve()
+    ]
     names = rp.product_names(found)
-    assert sorted(names.values()) == ["a/one", "a/x/two", "b/one"]  # same file name, two folders: no clash
+    assert sorted(names.values()) == [
+        "a/one",
+        "a/x/two",
+        "b/one",
+    ]  # same file name, two folders: no clash
     assert rp.mcap_profile(tmp_path / "a" / "one.mcap") is None
 
 
 def test_metrics_flatten_to_json_columns():
     import numpy as np
 
-    m = {"traits": {"area_cm2": np.float32(3.5), "leaves": [{"inc": 10.0}, {"inc": float("nan")}],
-                    "cube": np.zeros((100, 100))}, "n": np.int64(4), "name": "x"}
+    m = {
+        "traits": {
+            "area_cm2": np.float32(3.5),
+            "leaves": [{"inc": 10.0}, {"inc": float("nan")}],
+            "cube": np.zeros((100, 100)),
+        },
+        "n": np.int64(4),
+        "name": "x",
+    }
     flat = rp.flatten_metrics(m)
-    assert flat == {"n": 4, "name": "x", "traits.area_cm2": 3.5, "traits.leaves.0.inc": 10.0,
-                    "traits.leaves.1.inc": None, "traits.cube.array_shape.0": 100, "traits.cube.array_shape.1": 100}
+    assert flat == {
+        "n": 4,
+        "name": "x",
+        "traits.area_cm2": 3.5,
+        "traits.leaves.0.inc": 10.0,
+        "traits.leaves.1.inc": None,
+        "traits.cube.array_shape.0": 100,
+        "traits.cube.array_shape.1": 100,
+    }
     json.dumps(rp.json_safe(m), allow_nan=False)
 
 
 def test_run_timings_stay_out_of_the_manifest():
-    keep, timing = rp.split_timings({"fusion_seconds": 1.2, "fusion_points": 13,
-                                     "traits": {"area_cm2": 3.0, "fit_seconds": 0.1}, "empty": {}})
+    keep, timing = rp.split_timings(
+        {
+            "fusion_seconds": 1.2,
+            "fusion_points": 13,
+            "traits": {"area_cm2": 3.0, "fit_seconds": 0.1},
+            "empty": {},
+        }
+    )
     assert keep == {"fusion_points": 13, "traits": {"area_cm2": 3.0}, "empty": {}}
     assert timing == {"fusion_seconds": 1.2, "traits": {"fit_seconds": 0.1}}
 
@@ -140,7 +188,10 @@ def test_commit_replaces_an_old_product_whole(tmp_path):
     new.mkdir()
     (new / "f.txt").write_text("new")
     rp.commit(new, final, partial)
-    assert sorted(p.name for p in final.iterdir()) == ["f.txt"] and (final / "f.txt").read_text() == "new"
+    assert (
+        sorted(p.name for p in final.iterdir()) == ["f.txt"]
+        and (final / "f.txt").read_text() == "new"
+    )
     assert list(partial.iterdir()) == []
 
 
@@ -156,7 +207,7 @@ def test_capture_digest_is_cached_until_the_file_changes(tmp_path, monkeypatch):
     rp.capture_digest(cap, cache)
     assert len(calls) == 2  # written just now ("racy"): never cached
 
-    monkeypatch.setattr(rp, "RACY_NS", -10**12)  # as if the file were old
+    monkeypatch.setattr(rp, "RACY_NS", -(10**12))  # as if the file were old
     rp.capture_digest(cap, cache)
     assert rp.capture_digest(cap, cache) == hashlib.sha256(b"one").hexdigest()
     assert len(calls) == 3  # the fourth came from the cache
@@ -204,9 +255,14 @@ def test_local_and_dask_give_identical_products_and_rerun_skips(season, tmp_path
         name = f"{c.parent.name}/{c.stem}"
         manifest = json.loads((tmp_path / "local" / name / rp.MANIFEST).read_text())
         assert manifest["outcome"] == "done" and manifest["capture"]["file"] == c.name
-        assert {f"{name}/{k}": v["sha256"] for k, v in manifest["files"].items()} == \
-            {k: v for k, v in products.items() if k.startswith(name + "/") and not k.endswith(rp.MANIFEST)}
-        assert {"preview_rgb.png", "cloud.ply", "cube.hdr", "traits.json", "band_mean.npy"} <= set(manifest["files"])
+        assert {f"{name}/{k}": v["sha256"] for k, v in manifest["files"].items()} == {
+            k: v
+            for k, v in products.items()
+            if k.startswith(name + "/") and not k.endswith(rp.MANIFEST)
+        }
+        assert {"preview_rgb.png", "cloud.ply", "cube.hdr", "traits.json", "band_mean.npy"} <= set(
+            manifest["files"]
+        )
         # the same products folder as a live capture: products.json and products.mcap, whose
         # cloud colours are the PLY's
         assert {"products.json", "products.mcap", "cloud.bands.json"} <= set(manifest["files"])
@@ -218,9 +274,20 @@ def test_local_and_dask_give_identical_products_and_rerun_skips(season, tmp_path
     assert outcomes(again) == {c.name: "skipped" for c in captures}
     assert tree_hashes(tmp_path / "local") == products
 
-    with LocalCluster(n_workers=2, processes=True, threads_per_worker=1, memory_limit="1.5GiB",
-                      dashboard_address=None) as cluster:
-        dask = run(root, tmp_path / "dask", scheduler=cluster.scheduler_address, calibration=cal, stages=FULL_STAGES)
+    with LocalCluster(
+        n_workers=2,
+        processes=True,
+        threads_per_worker=1,
+        memory_limit="1.5GiB",
+        dashboard_address=None,
+    ) as cluster:
+        dask = run(
+            root,
+            tmp_path / "dask",
+            scheduler=cluster.scheduler_address,
+            calibration=cal,
+            stages=FULL_STAGES,
+        )
     assert dask.executor.startswith("dask")
     assert outcomes(dask) == {c.name: "done" for c in captures}, [r.reason for r in dask.results]
     assert tree_hashes(tmp_path / "dask") == products  # byte for byte, manifests included
@@ -228,11 +295,17 @@ def test_local_and_dask_give_identical_products_and_rerun_skips(season, tmp_path
     with open(tmp_path / "dask" / rp.INDEX_CSV) as f:
         rows = list(csv.DictReader(f))
     assert [r["plant"] for r in rows] == list(PLANTS)
-    assert {r["station"] for r in rows} == {"reprocess-tiny"} and all(r["time"].endswith("Z") for r in rows)
+    assert {r["station"] for r in rows} == {"reprocess-tiny"} and all(
+        r["time"].endswith("Z") for r in rows
+    )
     assert all(float(r["traits.band_mean_dn"]) > 0 and r["traits.lines"] for r in rows)
-    assert all(int(r["leaf_count"]) >= 1 and int(r["fusion_points"]) > 0 for r in rows)  # the traits stage's
+    assert all(
+        int(r["leaf_count"]) >= 1 and int(r["fusion_points"]) > 0 for r in rows
+    )  # the traits stage's
     f_cal = json.loads(cal.read_text())["focal_length_px"]  # the sim's true focal length (issue 15)
-    assert all(float(r["traits.focal_length_px"]) == f_cal for r in rows)  # the override reached the stages
+    assert all(
+        float(r["traits.focal_length_px"]) == f_cal for r in rows
+    )  # the override reached the stages
 
 
 def test_stage_warnings_reach_the_manifest(season, tmp_path):
@@ -269,12 +342,16 @@ def test_changed_calibration_reprocesses_everything_and_workers_recycle(season, 
     # a file the stages read beyond the capture (--input-file) is part of the key too
     geometry = tmp_path / "station.geometry.yaml"
     geometry.write_text("lamps: []\n")
-    assert set(outcomes(run(root, out, workers=1, calibration=changed, input_files=[geometry])).values()) == {"done"}
+    assert set(
+        outcomes(run(root, out, workers=1, calibration=changed, input_files=[geometry])).values()
+    ) == {"done"}
     manifest = json.loads((out / f"week1/{captures[0].stem}" / rp.MANIFEST).read_text())
     assert manifest["key"]["input_files"] == [["station.geometry.yaml", rp.sha256_file(geometry)]]
     # a changed stage list is a changed product too; with none, each capture's recorded station
     # config says (processing.stages: [preview])
-    assert set(outcomes(run(root, out, workers=1, calibration=changed, stages=None)).values()) == {"done"}
+    assert set(outcomes(run(root, out, workers=1, calibration=changed, stages=None)).values()) == {
+        "done"
+    }
     manifest = json.loads((out / f"week1/{captures[0].stem}" / rp.MANIFEST).read_text())
     assert manifest["key"]["stages"] == "recorded" and manifest["stages_run"] == ["preview"]
 
@@ -297,12 +374,17 @@ def test_corrupt_files_are_reported_and_the_rest_go_on(season, tmp_path):
     assert got["empty.mcap"] == "failed" and "not an MCAP file" in reasons["empty.mcap"]
     # cut in half: replay reads what precedes the cut (no lines), the stages fail, the reason says why
     assert got["truncated.mcap"] == "failed" and "truncated" in reasons["truncated.mcap"]
-    assert not (tmp_path / "out" / "garbage").exists() and not (tmp_path / "out" / "truncated").exists()
+    assert (
+        not (tmp_path / "out" / "garbage").exists()
+        and not (tmp_path / "out" / "truncated").exists()
+    )
     with open(tmp_path / "out" / rp.INDEX_CSV) as f:
         rows = {r["capture"]: r for r in csv.DictReader(f)}
     assert rows["garbage.mcap"]["outcome"] == "failed" and rows["garbage.mcap"]["reason"]
     assert rows[captures[0].name]["outcome"] == "done"
-    assert "has no hyperspectral lines" in (tmp_path / "out" / rp.WORKER_LOG).read_text()  # the tracebacks
+    assert (
+        "has no hyperspectral lines" in (tmp_path / "out" / rp.WORKER_LOG).read_text()
+    )  # the tracebacks
 
 
 def test_killed_run_leaves_no_partial_product_and_rerun_completes(season, tmp_path, capsys):
@@ -311,12 +393,34 @@ def test_killed_run_leaves_no_partial_product_and_rerun_completes(season, tmp_pa
     root, captures, cal = season
     out = tmp_path / "out"
     marker = tmp_path / "hanging"
-    args = ["reprocess", str(root), "--out", str(out), "--calibration", str(cal), "--stages",
-            "reprocess_summary,reprocess_hang", "--stage-module", "reprocess_stages", "--workers", "1"]
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), str(TESTS)]),
-           "REPROCESS_TEST_HANG_PLANT": PLANTS[1], "REPROCESS_TEST_HANG_MARKER": str(marker)}
-    proc = subprocess.Popen([sys.executable, "-m", "plantfuse_station.cli", *args, "--no-progress"], cwd=ROOT,
-                            env=env, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    args = [
+        "reprocess",
+        str(root),
+        "--out",
+        str(out),
+        "--calibration",
+        str(cal),
+        "--stages",
+        "reprocess_summary,reprocess_hang",
+        "--stage-module",
+        "reprocess_stages",
+        "--workers",
+        "1",
+    ]
+    env = {
+        **os.environ,
+        "PYTHONPATH": os.pathsep.join([str(ROOT), str(TESTS)]),
+        "REPROCESS_TEST_HANG_PLANT": PLANTS[1],
+        "REPROCESS_TEST_HANG_MARKER": str(marker),
+    }
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "plantfuse_station.cli", *args, "--no-progress"],
+        cwd=ROOT,
+        env=env,
+        start_new_session=True,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+    )
     try:
         deadline = time.monotonic() + 40
         while not marker.exists():
@@ -331,15 +435,23 @@ def test_killed_run_leaves_no_partial_product_and_rerun_completes(season, tmp_pa
     assert (first / rp.MANIFEST).exists()  # finished before the kill, whole
     assert not second.exists() and not third.exists()  # half-written: only under .partial
     leftovers = list((out / rp.PARTIAL).iterdir())
-    assert leftovers and all((p / "first_half.bin").exists() and not (p / rp.MANIFEST).exists() for p in leftovers)
+    assert leftovers and all(
+        (p / "first_half.bin").exists() and not (p / rp.MANIFEST).exists() for p in leftovers
+    )
 
     assert main([*args, "--no-progress"]) == 0
     printed = capsys.readouterr().out
     assert "skipped" in printed and "done" in printed
     for p in (first, second, third):
         manifest = json.loads((p / rp.MANIFEST).read_text())
-        assert set(manifest["files"]) == {"band_mean.npy", "summary.json", "first_half.bin", "second_half.bin",
-                                          "products.json", "products.mcap"}
+        assert set(manifest["files"]) == {
+            "band_mean.npy",
+            "summary.json",
+            "first_half.bin",
+            "second_half.bin",
+            "products.json",
+            "products.mcap",
+        }
     assert not (out / rp.PARTIAL).exists()
     with open(out / rp.INDEX_CSV) as f:
         assert [r["outcome"] for r in csv.DictReader(f)] == ["skipped", "done", "done"]
@@ -348,14 +460,24 @@ def test_killed_run_leaves_no_partial_product_and_rerun_completes(season, tmp_pa
 def test_a_dying_worker_fails_its_capture_only(season, tmp_path, monkeypatch):
     root, captures, cal = season
     monkeypatch.setenv("REPROCESS_TEST_CRASH_PLANT", PLANTS[1])  # spawned workers inherit it
-    report = run(root, tmp_path / "out", workers=2, calibration=cal, stages=["reprocess_crash", "reprocess_summary"])
+    report = run(
+        root,
+        tmp_path / "out",
+        workers=2,
+        calibration=cal,
+        stages=["reprocess_crash", "reprocess_summary"],
+    )
     got = outcomes(report)
     assert got[captures[0].name] == "done" and got[captures[1].name] == "failed"
     # the capture running beside the culprit may have committed its product just before the pool
     # broke; rerun one at a time it is then found whole, and still reported done (made in this run)
     assert got[captures[2].name] == "done", report.results[2].reason
-    manifest = json.loads((tmp_path / "out" / f"week2/{captures[2].stem}" / rp.MANIFEST).read_text())
-    assert manifest["outcome"] == "done" and {"band_mean.npy", "summary.json"} <= set(manifest["files"])
+    manifest = json.loads(
+        (tmp_path / "out" / f"week2/{captures[2].stem}" / rp.MANIFEST).read_text()
+    )
+    assert manifest["outcome"] == "done" and {"band_mean.npy", "summary.json"} <= set(
+        manifest["files"]
+    )
     assert "worker process died" in report.results[1].reason
     assert not (tmp_path / "out" / f"week1/{captures[1].stem}").exists()
 
@@ -363,8 +485,12 @@ def test_a_dying_worker_fails_its_capture_only(season, tmp_path, monkeypatch):
 def test_dask_workers_without_memory_limit_are_warned_about():
     class FakeClient:
         def scheduler_info(self):
-            return {"workers": {"tcp://a:1": {"nthreads": 1, "memory_limit": 4 << 30},
-                                "tcp://b:1": {"nthreads": 4, "memory_limit": 0}}}
+            return {
+                "workers": {
+                    "tcp://a:1": {"nthreads": 1, "memory_limit": 4 << 30},
+                    "tcp://b:1": {"nthreads": 4, "memory_limit": 0},
+                }
+            }
 
     warnings = rp.check_dask_workers(FakeClient())
     assert len(warnings) == 2 and all("tcp://b:1" in w for w in warnings)
@@ -373,7 +499,9 @@ def test_dask_workers_without_memory_limit_are_warned_about():
 
 def test_unknown_stage_is_refused_before_any_work(season, tmp_path):
     root, _, _ = season
-    with pytest.raises(rp.ReprocessError, match=r"unknown stage\(s\) \['fusoin'\]; known: \[.*'preview'"):
+    with pytest.raises(
+        rp.ReprocessError, match=r"unknown stage\(s\) \['fusoin'\]; known: \[.*'preview'"
+    ):
         run(root, tmp_path / "out", stages=["preview", "fusoin"])
     assert not (tmp_path / "out").exists()
 

@@ -53,8 +53,15 @@ def test_line_camera_streams_at_its_frame_rate_while_the_stage_moves(small) -> N
 
 
 def test_a_slow_reader_overruns_the_buffer_and_the_loss_is_counted(small) -> None:
-    cfg = small.model_copy(update={"devices": small.devices.model_copy(
-        update={"line_camera": small.devices.line_camera.model_copy(update={"buffer_lines": 4})})})
+    cfg = small.model_copy(
+        update={
+            "devices": small.devices.model_copy(
+                update={
+                    "line_camera": small.devices.line_camera.model_copy(update={"buffer_lines": 4})
+                }
+            )
+        }
+    )
     st = build_station(cfg)
 
     async def main():
@@ -124,8 +131,18 @@ def test_snapshot_retakes_of_a_still_scene_reuse_its_shading_without_changing_a_
     resp = SNAPSHOT_K * cam.cfg.gain_dn_per_unit * silicon_response(cam.wavelengths_nm)
 
     def scratch(t: float, ms: float) -> np.ndarray:
-        return world.pinhole_radiance(cam.pose, cam.true_intrinsics, t, cam.wavelengths_nm, ss=cam.supersample,
-                                      exposure_ms=ms) * resp * ms
+        return (
+            world.pinhole_radiance(
+                cam.pose,
+                cam.true_intrinsics,
+                t,
+                cam.wavelengths_nm,
+                ss=cam.supersample,
+                exposure_ms=ms,
+            )
+            * resp
+            * ms
+        )
 
     first = cam.expected(1.0, 5.0)
     kept = cam._shading_cache[2]

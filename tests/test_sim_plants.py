@@ -56,18 +56,23 @@ def test_plants_differ_between_ids_and_repeat_for_one_id() -> None:
     assert len(truth) == len(a.leaves)
     for leaf, drawn in zip(scene.leaves(), a.leaves):
         assert parse_name(leaf.material.spectrum) == drawn.biochemistry
-        assert leaf.vertices[:, 2].min() > a.pot_height_mm - 40  # leaves above the pot, not in the floor
+        assert (
+            leaf.vertices[:, 2].min() > a.pot_height_mm - 40
+        )  # leaves above the pot, not in the floor
 
 
 def _depth_of(world: SimWorld, plant_id: str) -> np.ndarray:
     world.present_plant(plant_id)
-    return world.depth_render(world.config.devices.depth.pose.to_pose(),
-                              world.config.devices.depth.intrinsics.to_intrinsics(), 0.0)["depth_mm"]
+    return world.depth_render(
+        world.config.devices.depth.pose.to_pose(),
+        world.config.devices.depth.intrinsics.to_intrinsics(),
+        0.0,
+    )["depth_mm"]
 
 
 def test_world_presents_each_plant_id_and_reseeds_noise() -> None:
     cfg = load_station(CONFIGS / "pushbroom.sim.yaml")
-    sim = (cfg.simulation or __import__("drivers.sim.settings", fromlist=["x"]).SimulationConfig())
+    sim = cfg.simulation or __import__("drivers.sim.settings", fromlist=["x"]).SimulationConfig()
     cfg = cfg.model_copy(update={"simulation": sim.model_copy(update={"plants": "per_id"})})
     world = SimWorld.from_config(cfg)
     extra = world.device_rng()
@@ -93,7 +98,9 @@ def test_fixed_plants_leave_the_scene_alone() -> None:
 
 def test_a_reference_rig_in_front_of_the_station_is_not_replaced_by_a_plant() -> None:
     cfg = load_station(CONFIGS / "pushbroom.sim.yaml")
-    cfg = cfg.model_copy(update={"simulation": cfg.simulation.model_copy(update={"plants": "per_id"})})
+    cfg = cfg.model_copy(
+        update={"simulation": cfg.simulation.model_copy(update={"plants": "per_id"})}
+    )
     world = SimWorld.from_config(cfg)
     world.set_reference_rig_position(0)
     rig = world.scene
@@ -113,7 +120,12 @@ def test_generated_leaves_never_pass_through_each_other() -> None:
             meshes = [leaf_mesh((0.0, 0.0, 0.0), leaf) for leaf in draw.leaves]
             for i in range(len(meshes)):
                 for j in range(i + 1, len(meshes)):
-                    assert not blades_collide(meshes[i], meshes[j], 0.9 * LEAF_CLEARANCE_MM), (seed, k, i, j)
+                    assert not blades_collide(meshes[i], meshes[j], 0.9 * LEAF_CLEARANCE_MM), (
+                        seed,
+                        k,
+                        i,
+                        j,
+                    )
 
 
 def test_blade_collision_sees_crossing_and_near_blades() -> None:
@@ -124,6 +136,9 @@ def test_blade_collision_sees_crossing_and_near_blades() -> None:
     assert not blades_collide(flat, plane_mesh(-20, -20, 20, 20, 5.0), 1.0)
     assert blades_collide(flat, plane_mesh(-20, -20, 20, 20, 0.5), 1.0)
     v, t = plane_mesh(-20, -20, 20, 20, 0.0)
-    upright = (v[:, [0, 2, 1]] + np.array([0.0, 0.0, -10.0]), t)  # a vertical blade through the flat one
+    upright = (
+        v[:, [0, 2, 1]] + np.array([0.0, 0.0, -10.0]),
+        t,
+    )  # a vertical blade through the flat one
     assert blades_collide(flat, upright, 0.0)
     assert not blades_collide(flat, (upright[0] + np.array([100.0, 0.0, 0.0]), t), 1.0)

@@ -54,7 +54,9 @@ def test_the_truth_file_of_a_generated_plant(capture, tmp_path, capsys) -> None:
     total = 0.0
     for leaf, d in zip(truth.leaves, drawn.leaves):
         v, t = leaf.mesh()
-        mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(v), o3d.utility.Vector3iVector(t.astype(np.int32)))
+        mesh = o3d.geometry.TriangleMesh(
+            o3d.utility.Vector3dVector(v), o3d.utility.Vector3iVector(t.astype(np.int32))
+        )
         area = mesh.get_surface_area() / 100.0
         assert abs(area - leaf.area_cm2) < 1e-4 * leaf.area_cm2  # float32 vertices
         total += leaf.area_cm2
@@ -71,23 +73,38 @@ def test_the_truth_file_of_a_generated_plant(capture, tmp_path, capsys) -> None:
         assert 0 <= leaf.inclination_deg < 90 and abs(np.linalg.norm(leaf.normal) - 1) < 1e-9
         # optics: the drawn PROSPECT-D leaf, its reflectance at the camera's bands
         bio = d.biochemistry
-        assert leaf.biochemistry == {"n": bio.n, "cab_ug_cm2": bio.cab, "car_ug_cm2": bio.car, "ant_ug_cm2": bio.ant,
-                                     "cw_cm": bio.cw, "cm_g_cm2": bio.cm}
+        assert leaf.biochemistry == {
+            "n": bio.n,
+            "cab_ug_cm2": bio.cab,
+            "car_ug_cm2": bio.car,
+            "ant_ug_cm2": bio.ant,
+            "cw_cm": bio.cw,
+            "cm_g_cm2": bio.cm,
+        }
         assert parse_name(raw["leaves"][leaf.leaf_id]["spectrum"]) == bio
-        assert leaf.reflectance is not None and len(leaf.reflectance) == cfg.devices.line_camera.bands.count
+        assert (
+            leaf.reflectance is not None
+            and len(leaf.reflectance) == cfg.devices.line_camera.bands.count
+        )
         assert np.all((leaf.reflectance > 0) & (leaf.reflectance < 1))
         assert leaf.drawn["length_mm"] == d.length_mm and leaf.drawn["cupping_mm"] == d.cupping_mm
     assert abs(truth.plant_area_cm2 - total) < 1e-9
     # the true station geometry is the simulator's
     st = station_truth(load_station(CONFIGS / "faults_pushbroom.yaml"))
-    np.testing.assert_allclose(truth.station["depth"]["pose_station"]["matrix"], st.depth_pose.matrix())
-    np.testing.assert_allclose(truth.station["line_camera"]["pose_station"]["matrix"], st.line_camera_pose.matrix())
+    np.testing.assert_allclose(
+        truth.station["depth"]["pose_station"]["matrix"], st.depth_pose.matrix()
+    )
+    np.testing.assert_allclose(
+        truth.station["line_camera"]["pose_station"]["matrix"], st.line_camera_pose.matrix()
+    )
     assert truth.station["line_camera"]["focal_length_px"] == st.line_camera_optics.focal_length_px
     assert set(truth.station["lamps_mm"]) == {lc.name for lc in cfg.devices.lights}
 
 
 def test_a_file_of_another_format_is_refused(tmp_path) -> None:
-    (tmp_path / "truth.json").write_text(json.dumps({"format": "something.else", "version": "1.0.0"}))
+    (tmp_path / "truth.json").write_text(
+        json.dumps({"format": "something.else", "version": "1.0.0"})
+    )
     with pytest.raises(ValueError, match="format 'something.else' is not 'plantfuse.sim_truth'"):
         read_truth(tmp_path)
     (tmp_path / "truth.json").write_text(json.dumps({"format": FORMAT, "version": "2.0.0"}))
@@ -96,7 +113,10 @@ def test_a_file_of_another_format_is_refused(tmp_path) -> None:
 
 
 def test_bad_paths_are_usage_mistakes(tmp_path, capsys) -> None:
-    assert cli_main(["sim", "truth", str(tmp_path / "nope.mcap"), "--out", str(tmp_path / "o")]) == Exit.USAGE
+    assert (
+        cli_main(["sim", "truth", str(tmp_path / "nope.mcap"), "--out", str(tmp_path / "o")])
+        == Exit.USAGE
+    )
     assert "no such file" in capsys.readouterr().err
 
 
@@ -124,12 +144,20 @@ def test_the_truth_file_of_a_snapshot_capture(tmp_path, capsys) -> None:
     angles = [v["holder_angle_deg"] for v in truth.carrier]
     assert angles == sorted(angles) and len(set(angles)) == cfg.capture.views
     st = station_truth(cfg)
-    np.testing.assert_allclose(truth.station["snapshot_camera"]["pose_station"]["matrix"], st.snapshot_pose.matrix())
-    assert truth.station["line_camera"] is None and truth.station["holder_axis_mm"] == [0.0, 0.0, 0.0]
+    np.testing.assert_allclose(
+        truth.station["snapshot_camera"]["pose_station"]["matrix"], st.snapshot_pose.matrix()
+    )
+    assert truth.station["line_camera"] is None and truth.station["holder_axis_mm"] == [
+        0.0,
+        0.0,
+        0.0,
+    ]
     view0 = np.asarray(truth.carrier[0]["platform_to_station"])
     for leaf in truth.leaves:
         expect = view0[:3, :3] @ leaf.centroid_platform_mm + view0[:3, 3]
         np.testing.assert_allclose(leaf.centroid_station_mm, expect, atol=1e-9)
-        assert leaf.biochemistry is None and leaf.reflectance is None  # the default plant's fixed material
+        assert (
+            leaf.biochemistry is None and leaf.reflectance is None
+        )  # the default plant's fixed material
         assert leaf.drawn is None
     assert len(truth.wavelengths_nm) == cfg.devices.snapshot_camera.bands.count

@@ -10,14 +10,24 @@ from pathlib import Path
 from tests.conftest import SLOW
 
 TESTS = Path(__file__).resolve().parent
-HEAVY_NAMES = {"capture_async", "run_capture", "Daemon", "DaemonThread", "webdriver", "DeviceCheck",
-               "cached_capture", "build_capture"}
+HEAVY_NAMES = {
+    "capture_async",
+    "run_capture",
+    "Daemon",
+    "DaemonThread",
+    "webdriver",
+    "DeviceCheck",
+    "cached_capture",
+    "build_capture",
+}
 HEAVY_STRINGS = (".emulated.yaml", "chromium")
 
 
 def _heavy(tree: ast.AST, text: str) -> list[str]:
     used = {n.id for n in ast.walk(tree) if isinstance(n, ast.Name)}
-    used |= {a.asname or a.name for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) for a in n.names}
+    used |= {
+        a.asname or a.name for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) for a in n.names
+    }
     return sorted(HEAVY_NAMES & used) + [s for s in HEAVY_STRINGS if s in text]
 
 
@@ -28,7 +38,9 @@ def test_every_module_that_captures_is_slow() -> None:
         signs = _heavy(ast.parse(text), text)
         if signs and path.name not in SLOW and path.name not in QUICK_WITH_SMALL_STATIONS:
             quick_but_heavy.append(f"{path.name}: {', '.join(signs)}")
-    assert quick_but_heavy == [], "mark these slow in tests/conftest.py SLOW (or list why they stay quick)"
+    assert quick_but_heavy == [], (
+        "mark these slow in tests/conftest.py SLOW (or list why they stay quick)"
+    )
 
 
 # modules that use those names on tiny stations for a few seconds, kept in the quick subset on purpose
@@ -47,5 +59,9 @@ def test_every_slow_entry_names_an_existing_test() -> None:
         path = TESTS / module
         assert path.exists(), f"SLOW lists {module}, which does not exist"
         if test:
-            names = {n.name for n in ast.walk(ast.parse(path.read_text())) if isinstance(n, ast.FunctionDef)}
+            names = {
+                n.name
+                for n in ast.walk(ast.parse(path.read_text()))
+                if isinstance(n, ast.FunctionDef)
+            }
             assert test in names, f"SLOW lists {entry}: no such test"

@@ -45,12 +45,21 @@ def test_every_snapshot_capture_records_its_dark_frames_before_the_lamps_go_on(t
     o = res.outcome
     assert o.outcome == "completed", o.reason
     assert o.dark_frames == cfg.capture.dark_frames == 8
-    msgs = list(iter_messages(res.mcap_path, {schemas.TOPIC_SNAPSHOT_DARK, schemas.TOPIC_EVENTS, schemas.TOPIC_LIGHTS}))
+    msgs = list(
+        iter_messages(
+            res.mcap_path, {schemas.TOPIC_SNAPSHOT_DARK, schemas.TOPIC_EVENTS, schemas.TOPIC_LIGHTS}
+        )
+    )
     assert sum(t == schemas.TOPIC_SNAPSHOT_DARK for t, _ in msgs) == 8
     # the lamps are switched on only after the last dark frame
-    order = [t if t != schemas.TOPIC_LIGHTS else ("on" if json.loads(m.data)["on"] else "off") for t, m in msgs
-             if t != schemas.TOPIC_EVENTS]
-    assert order.index("on") > max(i for i, t in enumerate(order) if t == schemas.TOPIC_SNAPSHOT_DARK)
+    order = [
+        t if t != schemas.TOPIC_LIGHTS else ("on" if json.loads(m.data)["on"] else "off")
+        for t, m in msgs
+        if t != schemas.TOPIC_EVENTS
+    ]
+    assert order.index("on") > max(
+        i for i, t in enumerate(order) if t == schemas.TOPIC_SNAPSHOT_DARK
+    )
     events = [json.loads(m.data) for t, m in msgs if t == schemas.TOPIC_EVENTS]
     names = [e["event"] for e in events]
     assert names.index("dark_frames") < names.index("lights_on") < names.index("view_start")
@@ -72,13 +81,17 @@ def test_every_snapshot_capture_records_its_dark_frames_before_the_lamps_go_on(t
     d = inspect_capture(res.mcap_path)
     assert d["views"]["dark"] == 8 and "8 dark frames" in format_inspection(d)
     inputs = load_capture(res.mcap_path)
-    assert inputs.dark_frames == 8 and inputs.dark_frame.shape == inputs.views[0].spectral.cube.shape == (24, 40, 5)
+    assert inputs.dark_frames == 8 and inputs.dark_frame.shape == inputs.views[
+        0
+    ].spectral.cube.shape == (24, 40, 5)
     cam = st.snapshot_camera
-    truth = cam.dark_dn(0.0, cfg.devices.snapshot_camera.integration_ms)  # no warm-up here: constant in time
+    truth = cam.dark_dn(
+        0.0, cfg.devices.snapshot_camera.integration_ms
+    )  # no warm-up here: constant in time
     assert np.std(truth) > 1.5  # DSNU, dark-current spread and hot pixels are on
     err = inputs.dark_frame - truth
     # read noise 1.5 DN / sqrt(8) frames, plus rounding
-    assert np.sqrt(np.mean(err ** 2)) < 0.75 and np.abs(err).max() < 3.5
+    assert np.sqrt(np.mean(err**2)) < 0.75 and np.abs(err).max() < 3.5
 
 
 def test_a_welded_contact_fails_the_snapshot_capture_before_any_view(tmp_path) -> None:
@@ -87,7 +100,9 @@ def test_a_welded_contact_fails_the_snapshot_capture_before_any_view(tmp_path) -
     st.lights[0] = WeldedLight(st.lights[0])
     res = run(capture_async(cfg, "p", tmp_path, process=False, station=st))
     o = res.outcome
-    assert o.outcome == "failed" and "LampsNotDark" in o.reason and "sees light" in o.reason, o.reason
+    assert o.outcome == "failed" and "LampsNotDark" in o.reason and "sees light" in o.reason, (
+        o.reason
+    )
     assert st.lights[0].name in o.fault_device and o.phase == "dark"
     assert o.views_recorded == 0 and o.dark_frames == cfg.capture.dark_frames
     # a configured dark level tightens the check; a dark station passes it
@@ -129,7 +144,9 @@ def registered(tmp_path_factory):
     assert res.outcome.outcome == "completed", res.outcome.reason
     inputs = load_capture(res.mcap_path)
     own = run_pipeline(inputs, tmp / "own", ["registration"])
-    old = run_pipeline(dataclasses.replace(inputs, dark_frame=None, dark_frames=0), tmp / "old", ["registration"])
+    old = run_pipeline(
+        dataclasses.replace(inputs, dark_frame=None, dark_frames=0), tmp / "old", ["registration"]
+    )
     return cfg, st, inputs, own, old
 
 
@@ -157,7 +174,7 @@ def test_the_captures_dark_removes_what_a_per_band_dark_leaves(registered) -> No
     per_band = np.median(inputs.dark_frame.reshape(-1, inputs.dark_frame.shape[2]), axis=0)
     err_own = cloud_own.spectra - signal
     err_band = (cloud_old.spectra - per_band) - signal
-    rms_own, rms_band = np.sqrt(np.mean(err_own ** 2)), np.sqrt(np.mean(err_band ** 2))
+    rms_own, rms_band = np.sqrt(np.mean(err_own**2)), np.sqrt(np.mean(err_band**2))
     assert rms_own < 0.6, rms_own
     assert rms_band > 1.2, rms_band
     assert rms_band > 2.5 * rms_own

@@ -8,7 +8,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from calibration.spectral import HG_AR_LINES_NM, SpectralCalibration, load_spectral_calibration, measure_smile
+from calibration.spectral import (
+    HG_AR_LINES_NM,
+    SpectralCalibration,
+    load_spectral_calibration,
+    measure_smile,
+)
 from drivers.sim.configure import with_simulation
 from drivers.sim.imperfections import LineSensorModel, source_image, true_keystone_px, true_smile_px
 from drivers.sim.timeloop import run
@@ -68,7 +73,9 @@ def test_the_sim_shows_smile_keystone_and_non_uniformity(cfg, frames) -> None:
     d6, d12 = sensor.dark_dn(32.0, 6.0, 0.0), sensor.dark_dn(32.0, 12.0, 0.0)
     assert 0.5 < float(np.mean(d12 - d6)) < 3.0
     later = sensor.dark_dn(32.0, 12.0, 3600.0)
-    assert float(np.mean(later - d12)) > 0.3  # the sensor warmed by ~3.5 K: dark current up by ~40 %
+    assert (
+        float(np.mean(later - d12)) > 0.3
+    )  # the sensor warmed by ~3.5 K: dark current up by ~40 %
     # hot pixels stand out in the dark frame
     assert sensor.hot.sum() >= 1 and np.all(fr["dark"][sensor.hot] > np.median(fr["dark"]) + 200)
 
@@ -87,12 +94,18 @@ def test_smile_keystone_and_bad_pixels_are_measured(cfg, frames, measured) -> No
     v = np.arange(pixels)
     for b in (50, bands // 2, bands - 50):
         err = measured.smile(v, np.full(pixels, b)) + true_smile_px(sensor.smile_px, pixels)
-        assert np.abs(err).max() < 0.1, (b, np.abs(err).max())  # issue 15: within 0.1 px of the truth
+        assert np.abs(err).max() < 0.1, (
+            b,
+            np.abs(err).max(),
+        )  # issue 15: within 0.1 px of the truth
     vv, bb = np.meshgrid(v, np.arange(bands), indexing="ij")
     err = measured.keystone(vv, bb) + true_keystone_px(sensor.keystone_px, pixels, bands)
     assert np.abs(err).max() < 0.05
     # 582 bands resolve both: significant, applied, and the uncertainty covers the error
-    for name, unit, true in (("smile", "bands", -sensor.smile_px), ("keystone", "px", -sensor.keystone_px)):
+    for name, unit, true in (
+        ("smile", "bands", -sensor.smile_px),
+        ("keystone", "px", -sensor.keystone_px),
+    ):
         m = measured.metrics[name]
         assert m["significant"] and m["applied"], m
         assert abs(m[f"effect_{unit}"] - true) < max(3 * m[f"effect_sigma_{unit}"], 0.02), (name, m)
@@ -104,8 +117,13 @@ def test_the_calibration_file_round_trips_and_refuses_others(cfg, measured, tmp_
     from calibration.model import CalibrationError
 
     path = measured.save(tmp_path / "s.json")
-    back = load_spectral_calibration(path, cfg.station_id, pixels=measured.pixels, bands=measured.bands)
-    assert np.allclose(back.smile_coef, measured.smile_coef) and back.created_utc == measured.created_utc
+    back = load_spectral_calibration(
+        path, cfg.station_id, pixels=measured.pixels, bands=measured.bands
+    )
+    assert (
+        np.allclose(back.smile_coef, measured.smile_coef)
+        and back.created_utc == measured.created_utc
+    )
     assert back.age_days() < 1
     with pytest.raises(CalibrationError, match="for station"):
         load_spectral_calibration(path, "elsewhere")
@@ -122,12 +140,15 @@ def test_correction_recovers_the_ideal_spectra() -> None:
     pixels, bands, lines = 200, 120, 6
     wl = np.linspace(400, 1000, bands)
     rng = np.random.default_rng(1)
-    settings = LineCameraImperfections(prnu=0, dsnu_dn=0, dark_current_dn_per_ms=0, hot_pixel_fraction=0,
-                                       dead_pixel_fraction=0)
+    settings = LineCameraImperfections(
+        prnu=0, dsnu_dn=0, dark_current_dn_per_ms=0, hot_pixel_fraction=0, dead_pixel_fraction=0
+    )
     sensor = LineSensorModel.draw(settings, pixels, bands, rng)
     # a smooth scene: spectra varying across the line
     x = np.arange(pixels)[:, None] / pixels
-    ideal = (1000 * (1 + 0.5 * np.sin(6 * x)) * (1 + 0.3 * np.cos(wl[None, :] / 80.0))).astype(np.float32)
+    ideal = (1000 * (1 + 0.5 * np.sin(6 * x)) * (1 + 0.3 * np.cos(wl[None, :] / 80.0))).astype(
+        np.float32
+    )
     cube = np.stack([sensor.optics(ideal)] * lines)
     cal = SpectralCalibration("t", pixels, bands, np.zeros(6), np.zeros(5), np.zeros((0, 2), int))
     # the measured displacements are the truth's negatives: fit them exactly from the truth
@@ -135,9 +156,12 @@ def test_correction_recovers_the_ideal_spectra() -> None:
 
     vv, bb = np.meshgrid(np.arange(pixels), np.arange(bands), indexing="ij")
     vn, bn = _norm(vv.ravel(), pixels), _norm(bb.ravel(), bands)
-    cal.smile_coef = np.linalg.lstsq(_smile_terms(vn, bn), -np.repeat(true_smile_px(1.5, pixels), bands), rcond=None)[0]
-    cal.keystone_coef = np.linalg.lstsq(_keystone_terms(vn, bn), -true_keystone_px(0.5, pixels, bands).ravel(),
-                                        rcond=None)[0]
+    cal.smile_coef = np.linalg.lstsq(
+        _smile_terms(vn, bn), -np.repeat(true_smile_px(1.5, pixels), bands), rcond=None
+    )[0]
+    cal.keystone_coef = np.linalg.lstsq(
+        _keystone_terms(vn, bn), -true_keystone_px(0.5, pixels, bands).ravel(), rcond=None
+    )[0]
 
     def sample(u, v):
         return cube[np.rint(u).astype(int), np.rint(v).astype(int)].astype(np.float32)
@@ -170,13 +194,24 @@ def test_fusion_applies_the_spectral_calibration(tmp_path, measured) -> None:
 
     cap = cached_capture("fusion_small.yaml")
     pixels, bands = cap.inputs.cube.shape[1:]
-    cal = SpectralCalibration(cap.inputs.station.station_id, pixels, bands, np.zeros(6), np.zeros(5),
-                              np.zeros((0, 2), int), source="test")
+    cal = SpectralCalibration(
+        cap.inputs.station.station_id,
+        pixels,
+        bands,
+        np.zeros(6),
+        np.zeros(5),
+        np.zeros((0, 2), int),
+        source="test",
+    )
     path = cal.save(tmp_path / "s.json")
     plain = run_pipeline(cap.inputs, tmp_path / "a", ["fusion"])
     assert plain.metrics["fusion_spectral_correction"].startswith("none")
-    inputs = dataclasses.replace(cap.inputs, options=dataclasses.replace(cap.inputs.options, spectral_calibration=path,
-                                                                         export_cube=False))
+    inputs = dataclasses.replace(
+        cap.inputs,
+        options=dataclasses.replace(
+            cap.inputs.options, spectral_calibration=path, export_cube=False
+        ),
+    )
     fixed = run_pipeline(inputs, tmp_path / "b", ["fusion"])
     assert fixed.errors == {} and str(path) in fixed.metrics["fusion_spectral_correction"]
     # zero displacements: the same spectra

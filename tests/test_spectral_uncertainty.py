@@ -34,18 +34,26 @@ def coarse():
             await station.close()
 
     frames = run(go())
-    return cfg, station, measure(frames, cfg.station_id, cfg.devices.line_camera.bands.wavelengths(), "test")
+    return (
+        cfg,
+        station,
+        measure(frames, cfg.station_id, cfg.devices.line_camera.bands.wavelengths(), "test"),
+    )
 
 
 def test_the_smile_below_its_uncertainty_is_not_applied(coarse) -> None:
     cfg, station, cal = coarse
     sm, km = cal.metrics["smile"], cal.metrics["keystone"]
-    assert station.line_camera.sensor.smile_px == pytest.approx(0.15, abs=0.01)  # the truth: 1.5 nm, 10 nm bands
+    assert station.line_camera.sensor.smile_px == pytest.approx(
+        0.15, abs=0.01
+    )  # the truth: 1.5 nm, 10 nm bands
     # measured, but no larger than two of its uncertainties
     assert not sm["significant"] and not sm["applied"]
     assert abs(sm["effect_bands"]) <= 2 * sm["effect_sigma_bands"]
     assert np.any(np.array(sm["measured_coef"]) != 0)
-    assert np.all(cal.smile_coef == 0)  # not applied: the fusion samples the recorded bands as they are
+    assert np.all(
+        cal.smile_coef == 0
+    )  # not applied: the fusion samples the recorded bands as they are
     assert np.all(cal.smile(np.arange(cal.pixels), np.full(cal.pixels, 30)) == 0)
     # the keystone is measured well from the comb and applied
     assert km["significant"] and km["applied"]
@@ -64,12 +72,14 @@ def test_a_bias_shared_by_a_lines_samples_is_not_averaged_away() -> None:
     group = np.repeat(np.arange(lines), pixels)
     bias = rng.uniform(-0.3, 0.3, lines)[group]
     vn, bn = (v - (pixels - 1) / 2) / ((pixels - 1) / 2), (b - (bands - 1) / 2) / ((bands - 1) / 2)
-    y = 0.2 * vn ** 2 + bias + rng.normal(0, 0.01, len(v))
+    y = 0.2 * vn**2 + bias + rng.normal(0, 0.01, len(v))
     t = _smile_terms(vn, bn)
     coef = np.linalg.lstsq(t, y, rcond=None)[0]
     keep = np.ones(len(y), bool)
     cov = coefficient_covariance(t, y, coef, keep, group)
-    naive = coefficient_covariance(t, y, coef, keep, np.arange(len(y)) % 97)  # "groups" that share nothing
+    naive = coefficient_covariance(
+        t, y, coef, keep, np.arange(len(y)) % 97
+    )  # "groups" that share nothing
     assert np.trace(cov) > 10 * np.trace(naive)
     e = effect(coef, cov, _smile_terms, pixels, bands, "bands")
     assert e["effect_sigma_bands"] > 0.05

@@ -24,7 +24,13 @@ def test_every_sensor_and_lamp_hangs_from_the_station_at_its_mounting(name) -> N
     msg = frames.station_frame_transforms(cfg, 1_700_000_000_000_000_123)
     by = {tf.child_frame_id: tf for tf in msg.transforms}
     cams = {"depth": cfg.devices.depth}
-    cams.update({k: getattr(cfg.devices, k) for k in ("line_camera", "snapshot_camera") if getattr(cfg.devices, k)})
+    cams.update(
+        {
+            k: getattr(cfg.devices, k)
+            for k in ("line_camera", "snapshot_camera")
+            if getattr(cfg.devices, k)
+        }
+    )
     assert set(by) == set(cams) | {frames.lamp_frame(lamp.name) for lamp in cfg.devices.lights}
     for tf in msg.transforms:
         assert tf.parent_frame_id == frames.ROOT_FRAME
@@ -33,26 +39,50 @@ def test_every_sensor_and_lamp_hangs_from_the_station_at_its_mounting(name) -> N
         pose = dev.pose.to_pose()
         tf = by[child]
         t_mm = np.array([tf.translation.x, tf.translation.y, tf.translation.z]) * 1000.0
-        np.testing.assert_allclose(t_mm, pose.translation, atol=1e-9)  # the optical centre, in metres
+        np.testing.assert_allclose(
+            t_mm, pose.translation, atol=1e-9
+        )  # the optical centre, in metres
         q = [tf.rotation.x, tf.rotation.y, tf.rotation.z, tf.rotation.w]
         np.testing.assert_allclose(Rotation.from_quat(q).as_matrix(), pose.rotation, atol=1e-12)
         # camera -> station: the optical axis (camera +z) looks down at the plant, or across for the snapshot rig
         assert pose.rotation[2, 2] < -0.5, (child, pose.rotation[:, 2])
     for lamp in cfg.devices.lights:
         tf = by[frames.lamp_frame(lamp.name)]
-        np.testing.assert_allclose(np.array([tf.translation.x, tf.translation.y, tf.translation.z]) * 1000,
-                                   lamp.position_mm)
+        np.testing.assert_allclose(
+            np.array([tf.translation.x, tf.translation.y, tf.translation.z]) * 1000,
+            lamp.position_mm,
+        )
         assert tf.rotation.w == 1.0
 
 
 EXAMPLES = {
-    schemas.TOPIC_LINE_META: {"index": 3, "timestamp_ns": 10, "mid_exposure_ns": 16, "stage_position_mm": 100.25,
-                              "exposure_ms": 12.0, "saturated_fraction": 0.0},
-    schemas.TOPIC_SNAPSHOT_META: {"view": 0, "angle_deg": 0.01, "commanded_deg": 0.0, "bands": 2, "rows": 4, "cols": 5,
-                                  "wavelengths_nm": [650.0, 662.5], "exposure_ms": 25.0, "timestamp_ns": 1,
-                                  "sequence": 0},
+    schemas.TOPIC_LINE_META: {
+        "index": 3,
+        "timestamp_ns": 10,
+        "mid_exposure_ns": 16,
+        "stage_position_mm": 100.25,
+        "exposure_ms": 12.0,
+        "saturated_fraction": 0.0,
+    },
+    schemas.TOPIC_SNAPSHOT_META: {
+        "view": 0,
+        "angle_deg": 0.01,
+        "commanded_deg": 0.0,
+        "bands": 2,
+        "rows": 4,
+        "cols": 5,
+        "wavelengths_nm": [650.0, 662.5],
+        "exposure_ms": 25.0,
+        "timestamp_ns": 1,
+        "sequence": 0,
+    },
     schemas.TOPIC_LIGHTS: {"name": "halogen", "on": False, "safe": True},
-    schemas.TOPIC_EVENTS: {"event": "scan_done", "time_ns": 5, "lines_recorded": 130, "lines_lost": 0},
+    schemas.TOPIC_EVENTS: {
+        "event": "scan_done",
+        "time_ns": 5,
+        "lines_recorded": 130,
+        "lines_lost": 0,
+    },
 }
 
 
@@ -74,4 +104,7 @@ def test_the_schema_of_each_json_channel_is_its_model(topic) -> None:
 
 def test_a_topic_without_a_model_keeps_the_generic_schema() -> None:
     assert schemas.json_schema_for("/somewhere/else") == ("somewhere.else", schemas.JSON_SCHEMA)
-    assert messages.json_schema_bytes(messages.LampState) == schemas.json_schema_for(schemas.TOPIC_LIGHTS)[1]
+    assert (
+        messages.json_schema_bytes(messages.LampState)
+        == schemas.json_schema_for(schemas.TOPIC_LIGHTS)[1]
+    )

@@ -33,7 +33,9 @@ def holder():
     """Another process that owns the station of configs/pushbroom.sim.yaml."""
     cfg = load_station(CONFIG)
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    p = subprocess.Popen([sys.executable, "-c", HOLD, cfg.station_id], stdout=subprocess.PIPE, text=True, env=env)
+    p = subprocess.Popen(
+        [sys.executable, "-c", HOLD, cfg.station_id], stdout=subprocess.PIPE, text=True, env=env
+    )
     try:
         assert p.stdout is not None and p.stdout.readline().strip() == "held"
         yield cfg, p
@@ -86,20 +88,36 @@ def test_second_daemon_refuses_at_once(holder, tmp_path):
     assert d.station is None  # never built, let alone connected
 
 
-@pytest.mark.parametrize("argv", [
-    ["capture", "--config", str(CONFIG), "--plant", "p-01", "--no-process"],
-    ["run", "--config", str(CONFIG), "--max-captures", "1"],
-    ["calibrate", "spectral", "--config", str(CONFIG)],
-])
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["capture", "--config", str(CONFIG), "--plant", "p-01", "--no-process"],
+        ["run", "--config", str(CONFIG), "--max-captures", "1"],
+        ["calibrate", "spectral", "--config", str(CONFIG)],
+    ],
+)
 def test_cli_exits_busy_with_one_line(holder, tmp_path, argv):
     _, p = holder
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    argv = argv + ["--out", str(tmp_path / ("out" if argv[0] in ("capture", "run") else "spectral.json"))]
+    argv = argv + [
+        "--out",
+        str(tmp_path / ("out" if argv[0] in ("capture", "run") else "spectral.json")),
+    ]
     t0 = time.monotonic()
-    r = subprocess.run([sys.executable, "-m", "plantfuse_station.cli", *argv], capture_output=True, text=True,
-                       env=env, timeout=60, cwd=tmp_path)
+    r = subprocess.run(
+        [sys.executable, "-m", "plantfuse_station.cli", *argv],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=60,
+        cwd=tmp_path,
+    )
     assert r.returncode == Exit.STATION_BUSY, (r.returncode, r.stdout, r.stderr)
-    lines = [ln for ln in r.stderr.splitlines() if ln.strip() and "simulated station on virtual time" not in ln]
+    lines = [
+        ln
+        for ln in r.stderr.splitlines()
+        if ln.strip() and "simulated station on virtual time" not in ln
+    ]
     assert len(lines) == 1 and f"pid {p.pid}" in lines[0], r.stderr
     assert "Traceback" not in r.stderr
     assert not list((tmp_path / "out").glob("*.mcap")) if (tmp_path / "out").exists() else True

@@ -22,7 +22,14 @@ from plantfuse_station.geometry import geometry_from_config, load_geometry
 ROOT = Path(__file__).resolve().parents[1]
 PRODUCT = ("plantfuse_station", "calibration", "processing", "drivers")
 # attributes through which the hidden truth is reached
-TRUTH_ATTRIBUTES = {"simulation", "sim_config", "truth", "true_intrinsics", "mounting_error", "mounting_seed"}
+TRUTH_ATTRIBUTES = {
+    "simulation",
+    "sim_config",
+    "truth",
+    "true_intrinsics",
+    "mounting_error",
+    "mounting_seed",
+}
 
 
 # `plantfuse sim truth` (drivers/sim/truth_file.py through its command module) is the simulator's
@@ -34,7 +41,9 @@ def _product_files() -> list[Path]:
     out = []
     for top in PRODUCT:
         for p in sorted((ROOT / top).rglob("*.py")):
-            if (ROOT / "drivers" / "sim") in p.parents or p.relative_to(ROOT).as_posix() in TRUTH_TOOLS:
+            if (ROOT / "drivers" / "sim") in p.parents or p.relative_to(
+                ROOT
+            ).as_posix() in TRUTH_TOOLS:
                 continue
             out.append(p)
     return out
@@ -60,8 +69,10 @@ def truth_reads(source: str) -> list[tuple[int, str]]:
 
 
 def test_the_checker_finds_the_ways_in() -> None:
-    src = ("x = cfg.simulation.seed\ny = data['simulation']\nz = world.truth.depth_pose\n"
-           "from drivers.sim.truth import station_truth\nfrom drivers.sim import truth\nok = cfg.devices\n")
+    src = (
+        "x = cfg.simulation.seed\ny = data['simulation']\nz = world.truth.depth_pose\n"
+        "from drivers.sim.truth import station_truth\nfrom drivers.sim import truth\nok = cfg.devices\n"
+    )
     lines = [line for line, _ in truth_reads(src)]
     assert set(lines) == {1, 2, 3, 4, 5}
 
@@ -83,7 +94,9 @@ def test_the_truth_command_is_the_only_way_in_and_nothing_reads_its_files() -> N
     assert reads and {what for _, what in reads} == {"import drivers.sim.truth_file"}, reads
     for p in _product_files():
         src = p.read_text()
-        assert "truth_file" not in src and "plantfuse.sim_truth" not in src and "truth.json" not in src, p
+        assert (
+            "truth_file" not in src and "plantfuse.sim_truth" not in src and "truth.json" not in src
+        ), p
         if p.name != "cli.py":
             assert "commands.sim" not in src and "commands import sim" not in src, p
 
@@ -102,12 +115,21 @@ def test_the_truth_defaults_to_nominal_plus_realistic_errors() -> None:
             off = np.linalg.norm(truth.lamps[light.name] - np.asarray(light.position_mm))
             assert 0.5 < off < 30.0
         if d.line_camera is not None:
-            rel = truth.line_camera_optics.focal_length_px / d.line_camera.optics.focal_length_px - 1
+            rel = (
+                truth.line_camera_optics.focal_length_px / d.line_camera.optics.focal_length_px - 1
+            )
             assert 0 < abs(rel) <= 0.02 + 1e-12
         if d.snapshot_camera is not None:  # its intrinsics error is off until it can be calibrated
-            assert truth.snapshot_intrinsics.undistorted() == d.snapshot_camera.intrinsics.to_intrinsics()
-            moved = with_simulation(cfg, mounting_error=cfg.simulation.mounting_error.model_copy(
-                update={"area_focal_fraction": 0.015}))
+            assert (
+                truth.snapshot_intrinsics.undistorted()
+                == d.snapshot_camera.intrinsics.to_intrinsics()
+            )
+            moved = with_simulation(
+                cfg,
+                mounting_error=cfg.simulation.mounting_error.model_copy(
+                    update={"area_focal_fraction": 0.015}
+                ),
+            )
             rel = station_truth(moved).snapshot_intrinsics.fx / d.snapshot_camera.intrinsics.fx - 1
             assert 0 < abs(rel) <= 0.03 + 1e-12
         # stable for the station, whatever plant it images
@@ -123,9 +145,12 @@ def test_ideal_truth_is_the_nominal_station_and_explicit_truth_wins() -> None:
     assert ideal.line_camera_optics.focal_length_px == lc.optics.focal_length_px
     from drivers.sim.settings import SimulationTruth
 
-    told = SimulationTruth.model_validate({"line_camera": {"optics": {"focal_length_px": 2600.0,
-                                                                      "principal_point_px": 390.0}},
-                                           "lights": {"halogen_west": [-50.0, 0.0, 500.0]}})
+    told = SimulationTruth.model_validate(
+        {
+            "line_camera": {"optics": {"focal_length_px": 2600.0, "principal_point_px": 390.0}},
+            "lights": {"halogen_west": [-50.0, 0.0, 500.0]},
+        }
+    )
     t = station_truth(with_simulation(cfg, truth=told))
     assert t.line_camera_optics.focal_length_px == 2600.0
     assert np.allclose(t.lamps["halogen_west"], [-50.0, 0.0, 500.0])
@@ -164,7 +189,11 @@ def test_in_the_endtoend_benchmark_only_the_scorer_reads_the_truth() -> None:
     truth, and nothing else in the benchmark does (every endtoend module, present or future)."""
     bench = ROOT / "benchmarks"
     modules = sorted({*bench.glob("endtoend*.py"), *bench.glob("bench_endtoend*.py")})
-    assert {p.name for p in modules} >= {"bench_endtoend.py", "endtoend_station.py", "endtoend_score.py"}
+    assert {p.name for p in modules} >= {
+        "bench_endtoend.py",
+        "endtoend_station.py",
+        "endtoend_score.py",
+    }
     for p in modules:
         if p.name in ("endtoend_score.py", "endtoend_station.py"):
             continue
@@ -174,14 +203,22 @@ def test_in_the_endtoend_benchmark_only_the_scorer_reads_the_truth() -> None:
     runner = (bench / "bench_endtoend.py").read_text()
     for node in ast.walk(ast.parse(runner)):
         if isinstance(node, ast.Attribute):
-            assert node.attr not in {"objects", "leaves", "leaf_truth", "from_config", "present_plant"}, node.attr
+            assert node.attr not in {
+                "objects",
+                "leaves",
+                "leaf_truth",
+                "from_config",
+                "present_plant",
+            }, node.attr
     station_reads = truth_reads((bench / "endtoend_station.py").read_text())
     assert {what for _, what in station_reads} <= {"'simulation' key"}, station_reads
     src = (bench / "endtoend_station.py").read_text()
     for node in ast.walk(ast.parse(src)):  # the simulation section is written, not read
         if isinstance(node, ast.Attribute):
             assert node.attr not in TRUTH_ATTRIBUTES, node.attr
-    assert truth_reads((bench / "endtoend_score.py").read_text()), "the scorer is the truth's reader"
+    assert truth_reads((bench / "endtoend_score.py").read_text()), (
+        "the scorer is the truth's reader"
+    )
 
 
 class _Poison:

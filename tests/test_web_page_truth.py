@@ -30,13 +30,26 @@ def _get(url: str) -> tuple[int, str]:
 
 
 def test_zaber_flags_become_sentences_and_a_level():
-    notes = explain_health(True, "WR (no reference position), NI (command interrupted)", {"warnings": ["WR", "NI"]})
-    assert notes.level == "warning" and notes.summary == "WARNING"  # W*: a warning in Zaber's manual
-    assert notes.explained[0].startswith("no reference position: the stage lost its reference position")
-    assert "(Zaber flag WR)" in notes.explained[0] and "interrupted by a newer command" in notes.explained[1]
+    notes = explain_health(
+        True, "WR (no reference position), NI (command interrupted)", {"warnings": ["WR", "NI"]}
+    )
+    assert (
+        notes.level == "warning" and notes.summary == "WARNING"
+    )  # W*: a warning in Zaber's manual
+    assert notes.explained[0].startswith(
+        "no reference position: the stage lost its reference position"
+    )
+    assert (
+        "(Zaber flag WR)" in notes.explained[0]
+        and "interrupted by a newer command" in notes.explained[1]
+    )
     stall = explain_health(False, "FS (stalled and stopped)", {"warnings": ["FS", "NI"]})
-    assert stall.level == "problem" and stall.summary == "PROBLEM" and "obstacle" in stall.explained[0]
-    notice = explain_health(True, "NI (command interrupted), NC (manual control)", {"warnings": ["NI", "NC"]})
+    assert (
+        stall.level == "problem" and stall.summary == "PROBLEM" and "obstacle" in stall.explained[0]
+    )
+    notice = explain_health(
+        True, "NI (command interrupted), NC (manual control)", {"warnings": ["NI", "NC"]}
+    )
     assert notice.level == "note" and notice.summary == "ok, 2 notes"
     plain = explain_health(False, "no reply", {})
     assert plain.level == "problem" and plain.explained == ["no reply"]
@@ -58,15 +71,38 @@ LONG_ID = "greenhouse-north-bench-07_plant-A-0123456789_20261222T014501Z_retry-2
 
 
 def _truthful_status(web: WebServer) -> None:
-    web.on_status({"station_id": "st-truth", "state": "idle", "current": None, "simulated_time": True,
-                   "updated_utc": "2026-12-22T01:45:01Z",
-                   "next": [{"entry": "every-morning-before-the-lights", "due_utc": "2026-12-23T05:00:00Z",
-                             "plants": [f"plant-{k:03d}-with-a-long-name" for k in range(12)]}],
-                   "last": [{"capture_id": f"{LONG_ID}-{k}", "outcome": "completed"} for k in range(5)]
-                   + [{"capture_id": "<script>alert(1)</script>", "outcome": "failed", "reason": "<b>x</b>"}]})
-    web._health = {"stage": {"ok": True, "detail": "WR (no reference position), NI (command interrupted)",
-                             "values": {"warnings": ["WR", "NI"]}},
-                   "depth": {"ok": True, "detail": ""}}
+    web.on_status(
+        {
+            "station_id": "st-truth",
+            "state": "idle",
+            "current": None,
+            "simulated_time": True,
+            "updated_utc": "2026-12-22T01:45:01Z",
+            "next": [
+                {
+                    "entry": "every-morning-before-the-lights",
+                    "due_utc": "2026-12-23T05:00:00Z",
+                    "plants": [f"plant-{k:03d}-with-a-long-name" for k in range(12)],
+                }
+            ],
+            "last": [{"capture_id": f"{LONG_ID}-{k}", "outcome": "completed"} for k in range(5)]
+            + [
+                {
+                    "capture_id": "<script>alert(1)</script>",
+                    "outcome": "failed",
+                    "reason": "<b>x</b>",
+                }
+            ],
+        }
+    )
+    web._health = {
+        "stage": {
+            "ok": True,
+            "detail": "WR (no reference position), NI (command interrupted)",
+            "values": {"warnings": ["WR", "NI"]},
+        },
+        "depth": {"ok": True, "detail": ""},
+    }
     web.on_record(("json", "/lights", {"name": "lamp_w", "on": True}, 1))
     web.on_record(("json", "/lights", {"name": "lamp_e", "on": False}, 2))
 
@@ -80,11 +116,16 @@ def test_status_page_shows_lamps_simulated_time_and_flags_in_words(page):
     assert re.search(r'id="lamp-lamp_w" class="lamp-on">on<', html)
     assert re.search(r'id="lamp-lamp_e" class="lamp-off">off<', html)
     devices = html.split('id="devices"')[1].split("</table>")[0]
-    assert '<td class="level-warning">WARNING</td>' in devices and "no reference position: the stage lost its reference" in devices
+    assert (
+        '<td class="level-warning">WARNING</td>' in devices
+        and "no reference position: the stage lost its reference" in devices
+    )
     assert "(Zaber flag NI)" in devices
     warnings = html.split('id="card-warnings"')[1].split("</section>")[0]
     assert "stage: no reference position" in warnings
-    assert "<script>alert(1)</script>" not in html and "&lt;script&gt;alert(1)&lt;/script&gt;" in html
+    assert (
+        "<script>alert(1)</script>" not in html and "&lt;script&gt;alert(1)&lt;/script&gt;" in html
+    )
     st = json.loads(_get(f"http://127.0.0.1:{web.port}/api/status")[1])
     assert st["lamps"]["lamp_w"]["state"] == "on" and st["devices"]["stage"]["level"] == "warning"
 
@@ -99,9 +140,14 @@ def test_page_and_status_command_count_the_same_captures(page):
     # a processed capture needs its products and scratch too: more than the recording alone
     assert cap.capture_bytes > estimate_capture_bytes(cfg) and cap.with_processing
     alone = disk_capacity(cfg, out, process=False)
-    assert alone.capture_bytes == estimate_capture_bytes(cfg) and alone.captures_fit >= cap.captures_fit
+    assert (
+        alone.capture_bytes == estimate_capture_bytes(cfg)
+        and alone.captures_fit >= cap.captures_fit
+    )
     code, html = _get(f"http://127.0.0.1:{web.port}/")
-    assert f'<b id="fit">{fit_cli}</b>' in html and "as <code>plantfuse status</code> counts" in html
+    assert (
+        f'<b id="fit">{fit_cli}</b>' in html and "as <code>plantfuse status</code> counts" in html
+    )
 
 
 def test_a_daemon_on_the_serial_zaber_stage_reads_flags_and_lamps(tmp_path):
@@ -121,8 +167,6 @@ def test_a_daemon_on_the_serial_zaber_stage_reads_flags_and_lamps(tmp_path):
     for flag in stage["values"].get("warnings", []):  # every flag the controller raised is in words
         assert any(f"(Zaber flag {flag})" in e for e in stage["explained"])
         assert f"Zaber flag {flag}" in html
-
-
 
 
 OVERFLOW_JS = """
@@ -167,7 +211,9 @@ def test_the_lamp_card_follows_a_switching_without_a_reload(page, browser):
     browser.get(f"http://127.0.0.1:{web.port}/")
     lamp = browser.find_element("id", "lamp-lamp_w")
     assert lamp.text == "on" and lamp.get_attribute("class") == "lamp-on"
-    web.on_record(("json", "/lights", {"name": "lamp_w", "on": False, "safe": True}, 3))  # the capture's lamps-off
+    web.on_record(
+        ("json", "/lights", {"name": "lamp_w", "on": False, "safe": True}, 3)
+    )  # the capture's lamps-off
     deadline = time.monotonic() + 10
     while lamp.text != "off" and time.monotonic() < deadline:
         time.sleep(0.1)

@@ -25,9 +25,13 @@ def schlick_fresnel(cos_d: np.ndarray, f0: float | np.ndarray = 0.04) -> np.ndar
     return f0 + (1.0 - f0) * (1.0 - cos_d) ** 5
 
 
-def cook_torrance_factors(normal: np.ndarray, to_light: np.ndarray, to_view: np.ndarray,
-                          roughness: np.ndarray | float, f0: float | np.ndarray = 0.04
-                          ) -> tuple[np.ndarray, np.ndarray]:
+def cook_torrance_factors(
+    normal: np.ndarray,
+    to_light: np.ndarray,
+    to_view: np.ndarray,
+    roughness: np.ndarray | float,
+    f0: float | np.ndarray = 0.04,
+) -> tuple[np.ndarray, np.ndarray]:
     """Per-sample factors (diffuse, specular) such that the reflected radiance is
     ``E * (kd * rho * diffuse + ks * specular)`` for irradiance ``E`` on the surface.
 
@@ -42,7 +46,12 @@ def cook_torrance_factors(normal: np.ndarray, to_light: np.ndarray, to_view: np.
     lit = (cos_i > 0) & (cos_o > 0)
     ci = np.clip(cos_i, 1e-6, 1.0)
     co = np.clip(cos_o, 1e-6, 1.0)
-    spec = (ggx_distribution(cos_h, roughness) * schlick_fresnel(cos_d, f0)
-            * smith_g1(ci, roughness) * smith_g1(co, roughness) / (4.0 * ci * co))
+    spec = (
+        ggx_distribution(cos_h, roughness)
+        * schlick_fresnel(cos_d, f0)
+        * smith_g1(ci, roughness)
+        * smith_g1(co, roughness)
+        / (4.0 * ci * co)
+    )
     diffuse = np.where(lit, 1.0 / np.pi, 0.0)
     return diffuse, np.where(lit, spec, 0.0)

@@ -13,8 +13,18 @@ from typing import Any, AsyncIterator
 
 import numpy as np
 
-from drivers.base import (DepthFrame, DepthSensor, DeviceHealth, Light, LinearStage, LineFrame,
-                          LineScanCamera, RotationStage, SnapshotCamera, SnapshotFrame)
+from drivers.base import (
+    DepthFrame,
+    DepthSensor,
+    DeviceHealth,
+    Light,
+    LinearStage,
+    LineFrame,
+    LineScanCamera,
+    RotationStage,
+    SnapshotCamera,
+    SnapshotFrame,
+)
 from drivers.clock import loop_time_of_ns, now_ns
 from drivers.errors import DeviceDisconnected, DeviceFault, DeviceTimeout
 from drivers.aio import wait_for
@@ -41,11 +51,16 @@ class NoiseBank:
         if n > len(self.bank) // 2:
             return self.rng.standard_normal(shape, dtype=np.float32)
         start = int(self.rng.integers(0, len(self.bank) - n))
-        return self.bank[start:start + n].reshape(shape)
+        return self.bank[start : start + n].reshape(shape)
 
 
-def sensor_dn(expected: np.ndarray, noise: NoiseBank, dark_dn: float | np.ndarray, read_noise_dn: float, max_dn: int
-              ) -> tuple[np.ndarray, float]:
+def sensor_dn(
+    expected: np.ndarray,
+    noise: NoiseBank,
+    dark_dn: float | np.ndarray,
+    read_noise_dn: float,
+    max_dn: int,
+) -> tuple[np.ndarray, float]:
     """Digitise expected signal (DN above dark): shot noise, read noise, dark offset, clipping.
     Works in float32 in place: this runs once per line at the camera's line rate."""
     sig = np.maximum(expected, 0.0, dtype=np.float32)
@@ -54,7 +69,9 @@ def sensor_dn(expected: np.ndarray, noise: NoiseBank, dark_dn: float | np.ndarra
     np.sqrt(sigma, out=sigma)
     sigma *= noise.draw(sig.shape)
     sigma += sig
-    sigma += np.asarray(dark_dn, np.float32) + np.float32(0.5)  # + 0.5: round to nearest on the truncating cast below
+    sigma += np.asarray(dark_dn, np.float32) + np.float32(
+        0.5
+    )  # + 0.5: round to nearest on the truncating cast below
     saturated = float(np.count_nonzero(sigma >= max_dn + 0.5)) / sigma.size
     np.clip(sigma, 0.0, max_dn + 0.25, out=sigma)
     return sigma.astype(np.uint16), saturated
@@ -89,7 +106,9 @@ class _Threaded(_SimConnection):
 
     def _executor(self) -> concurrent.futures.ThreadPoolExecutor:
         if self._pool is None:
-            self._pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix=f"sim-{self.name}")
+            self._pool = concurrent.futures.ThreadPoolExecutor(
+                1, thread_name_prefix=f"sim-{self.name}"
+            )
         return self._pool
 
     async def _render(self, fn, *args):
@@ -111,8 +130,13 @@ class SimLinearStage(_SimConnection, LinearStage):
     """In-process simulated linear stage (``serial: false``); the serial path puts the real
     Zaber driver in front of :class:`drivers.sim.zaber_controller.SimZaberController`."""
 
-    def __init__(self, name: str, world: SimWorld, position_noise_mm: float = 0.0,
-                 axis: AxisMechanics | None = None) -> None:
+    def __init__(
+        self,
+        name: str,
+        world: SimWorld,
+        position_noise_mm: float = 0.0,
+        axis: AxisMechanics | None = None,
+    ) -> None:
         super().__init__(name)
         self.world = world
         resolved = axis if axis is not None else world.stage  # default: the scanning stage
@@ -125,8 +149,12 @@ class SimLinearStage(_SimConnection, LinearStage):
         return asyncio.get_running_loop().time()
 
     async def describe(self) -> dict[str, Any]:
-        return {"model": "simulated linear stage", "travel_mm": list(self.travel_mm),
-                "max_speed_mm_s": self.axis.max_speed, "accel_mm_s2": self.axis.accel}
+        return {
+            "model": "simulated linear stage",
+            "travel_mm": list(self.travel_mm),
+            "max_speed_mm_s": self.axis.max_speed,
+            "accel_mm_s2": self.axis.accel,
+        }
 
     async def home(self, timeout: float = 60.0) -> None:
         self._require_connected()
@@ -139,8 +167,13 @@ class SimLinearStage(_SimConnection, LinearStage):
             raise DeviceTimeout(self.name, f"move needs {delay:.1f} s, timeout {timeout:.1f} s")
         await asyncio.sleep(max(0.0, delay))
 
-    async def move_to(self, position_mm: float, speed_mm_s: float | None = None, wait: bool = True,
-                      timeout: float = 60.0) -> None:
+    async def move_to(
+        self,
+        position_mm: float,
+        speed_mm_s: float | None = None,
+        wait: bool = True,
+        timeout: float = 60.0,
+    ) -> None:
         self._require_connected()
         try:
             arrival = self.axis.move_abs(self._t(), position_mm, speed_mm_s, ripple=True)
@@ -178,7 +211,10 @@ class SimRotationStage(_SimConnection, RotationStage):
         self.axis = world.rotation
 
     async def describe(self) -> dict[str, Any]:
-        return {"model": "simulated rotating holder", "axis_position_mm": self.world.rotation_axis_mm.tolist()}
+        return {
+            "model": "simulated rotating holder",
+            "axis_position_mm": self.world.rotation_axis_mm.tolist(),
+        }
 
     def _t(self) -> float:
         return asyncio.get_running_loop().time()
@@ -195,8 +231,9 @@ class SimRotationStage(_SimConnection, RotationStage):
         self._require_connected()
         await self._arrive(self.axis.home(self._t()), timeout)
 
-    async def move_to(self, position: float, speed: float | None = None, wait: bool = True,
-                      timeout: float = 60.0) -> None:
+    async def move_to(
+        self, position: float, speed: float | None = None, wait: bool = True, timeout: float = 60.0
+    ) -> None:
         self._require_connected()
         try:
             arrival = self.axis.move_abs(self._t(), position, speed)
@@ -205,7 +242,9 @@ class SimRotationStage(_SimConnection, RotationStage):
         if wait:
             await self._arrive(arrival, timeout)
         elif arrival - self._t() > timeout:
-            raise DeviceTimeout(self.name, f"rotation needs {arrival - self._t():.1f} s, timeout {timeout:.1f} s")
+            raise DeviceTimeout(
+                self.name, f"rotation needs {arrival - self._t():.1f} s, timeout {timeout:.1f} s"
+            )
 
     async def position(self, timeout: float = 5.0) -> tuple[float, int]:
         self._require_connected()
@@ -229,14 +268,19 @@ class SimLight(_SimConnection, Light):
         lamp = self.world.lamps[self.name]
         # what a driver knows is the station file's (nominal) position, not the hidden truth
         nominal = {light.name: light.position_mm for light in self.world.config.devices.lights}
-        return {"model": "simulated halogen lamp", "position_mm": list(nominal.get(self.name, ())),
-                "power_w": lamp.power_w}
+        return {
+            "model": "simulated halogen lamp",
+            "position_mm": list(nominal.get(self.name, ())),
+            "power_w": lamp.power_w,
+        }
 
     async def set_on(self, on: bool, timeout: float = 2.0) -> None:
         if on:  # switching off is always allowed: it is the safe state
             self._require_connected()
         self.world.lamps[self.name].switch(bool(on), asyncio.get_running_loop().time())
-        self.world.events.append((asyncio.get_running_loop().time(), f"{self.name} {'on' if on else 'off'}"))
+        self.world.events.append(
+            (asyncio.get_running_loop().time(), f"{self.name} {'on' if on else 'off'}")
+        )
 
     async def is_on(self, timeout: float = 2.0) -> bool:
         return self.world.lamps[self.name].on
@@ -261,15 +305,24 @@ class SimLineCamera(_Threaded, LineScanCamera):
         self.integration_ms = cfg.integration_ms
         truth = world.truth
         if truth.line_camera_pose is None or truth.line_camera_optics is None:
-            raise ValueError(f"{name}: the simulated station has no line camera (devices.line_camera is not set)")
+            raise ValueError(
+                f"{name}: the simulated station has no line camera (devices.line_camera is not set)"
+            )
         self.truth = LineCameraTruth(truth.line_camera_pose, truth.line_camera_optics)
         sim = world.sim_config
         wl = self.wavelengths_nm
-        self.sensor = LineSensorModel.draw(sim.imperfections.line_camera, cfg.pixels, len(wl),
-                                           np.random.default_rng([int(sim.seed) & 0xFFFFFFFF, 0x11E]), sim.ideal,
-                                           float(wl[1] - wl[0]) if len(wl) > 1 else 1.0)
+        self.sensor = LineSensorModel.draw(
+            sim.imperfections.line_camera,
+            cfg.pixels,
+            len(wl),
+            np.random.default_rng([int(sim.seed) & 0xFFFFFFFF, 0x11E]),
+            sim.ideal,
+            float(wl[1] - wl[0]) if len(wl) > 1 else 1.0,
+        )
         self.supersample = supersample
-        self._response = (LINE_CAMERA_K * cfg.gain_dn_per_unit * silicon_response(self.wavelengths_nm)).astype(np.float32)
+        self._response = (
+            LINE_CAMERA_K * cfg.gain_dn_per_unit * silicon_response(self.wavelengths_nm)
+        ).astype(np.float32)
         self._noise = NoiseBank(world.device_rng())
         self._queue: asyncio.Queue[LineFrame] | None = None
         self._task: asyncio.Task | None = None
@@ -281,7 +334,9 @@ class SimLineCamera(_Threaded, LineScanCamera):
 
     async def set_shutter(self, closed: bool) -> None:
         if not getattr(self.cfg, "shutter", False):
-            raise DeviceFault(self.name, "this simulated camera has no shutter (line_camera.shutter)")
+            raise DeviceFault(
+                self.name, "this simulated camera has no shutter (line_camera.shutter)"
+            )
         self.shutter_closed = bool(closed)
 
     async def close(self) -> None:
@@ -300,14 +355,22 @@ class SimLineCamera(_Threaded, LineScanCamera):
             self._pulses.put_nowait(t_ns)
 
     async def describe(self) -> dict[str, Any]:
-        return {"model": "simulated pushbroom line camera", "pixels": self.pixels,
-                "bands": len(self.wavelengths_nm), "wavelengths_nm": self.wavelengths_nm.tolist(),
-                "bit_depth": self.cfg.bit_depth, "frame_rate_hz": self.frame_rate_hz,
-                "integration_ms": self.integration_ms}
+        return {
+            "model": "simulated pushbroom line camera",
+            "pixels": self.pixels,
+            "bands": len(self.wavelengths_nm),
+            "wavelengths_nm": self.wavelengths_nm.tolist(),
+            "bit_depth": self.cfg.bit_depth,
+            "frame_rate_hz": self.frame_rate_hz,
+            "integration_ms": self.integration_ms,
+        }
 
     async def configure(self, frame_rate_hz: float, integration_ms: float) -> None:
         if integration_ms > 1000.0 / frame_rate_hz:
-            raise DeviceFault(self.name, f"integration {integration_ms} ms exceeds frame period at {frame_rate_hz} Hz")
+            raise DeviceFault(
+                self.name,
+                f"integration {integration_ms} ms exceeds frame period at {frame_rate_hz} Hz",
+            )
         self.frame_rate_hz = frame_rate_hz
         self.integration_ms = integration_ms
 
@@ -324,13 +387,20 @@ class SimLineCamera(_Threaded, LineScanCamera):
             return np.zeros((self.pixels, len(self.wavelengths_nm)), np.float32), position
         source = getattr(self.world, "calibration_source", None)
         if source is not None:  # a spectral-line lamp or a comb target fills the slit
-            return source_image(source, self.pixels, self.wavelengths_nm, 0.5 * self.max_dn), position
+            return source_image(
+                source, self.pixels, self.wavelengths_nm, 0.5 * self.max_dn
+            ), position
         speed = abs(self.world.stage.velocity(t_mid)) if self.world.stage is not None else 0.0
         half = self.integration_ms / 2000.0
-        dn = self.world.line_radiance(self.truth, self.wavelengths_nm, [position], ss_v=self.supersample,
-                                      band_scale=self._response * self.integration_ms,
-                                      scan_blur_mm=speed * self.integration_ms / 1000.0,
-                                      exposure_s=(t_mid - half, t_mid + half))
+        dn = self.world.line_radiance(
+            self.truth,
+            self.wavelengths_nm,
+            [position],
+            ss_v=self.supersample,
+            band_scale=self._response * self.integration_ms,
+            scan_blur_mm=speed * self.integration_ms / 1000.0,
+            exposure_s=(t_mid - half, t_mid + half),
+        )
         return dn, position
 
     def expected_dn(self, t_mid: float) -> np.ndarray:
@@ -344,8 +414,13 @@ class SimLineCamera(_Threaded, LineScanCamera):
         return self.sensor.dark_dn(self.cfg.dark_dn, self.integration_ms, t_mid)
 
     def _produce(self, t_mid: float) -> tuple[np.ndarray, float]:
-        return sensor_dn(self.expected_dn(t_mid), self._noise, self.dark_level(t_mid), self.cfg.read_noise_dn,
-                         self.max_dn)
+        return sensor_dn(
+            self.expected_dn(t_mid),
+            self._noise,
+            self.dark_level(t_mid),
+            self.cfg.read_noise_dn,
+            self.max_dn,
+        )
 
     async def start(self) -> None:
         self._require_connected()
@@ -379,7 +454,9 @@ class SimLineCamera(_Threaded, LineScanCamera):
             t_end = t_start + self.integration_ms / 1000.0
             await asyncio.sleep(max(0.0, t_end - loop.time()))
             data, sat = await self._render(self._produce, (t_start + t_end) / 2)
-            self._deliver(LineFrame(self._counter, t_ns, data, self.integration_ms, saturated_fraction=sat))
+            self._deliver(
+                LineFrame(self._counter, t_ns, data, self.integration_ms, saturated_fraction=sat)
+            )
             self._counter += 1
 
     async def _run(self) -> None:
@@ -394,7 +471,9 @@ class SimLineCamera(_Threaded, LineScanCamera):
             await asyncio.sleep(max(0.0, t_end - loop.time()))
             data, sat = await self._render(self._produce, (t_start + t_end) / 2)
             stamp = now_ns() - int(round((loop.time() - t_start) * 1e9))
-            frame = LineFrame(self._counter, stamp, data, self.integration_ms, saturated_fraction=sat)
+            frame = LineFrame(
+                self._counter, stamp, data, self.integration_ms, saturated_fraction=sat
+            )
             self._counter += 1
             if self._queue.qsize() >= self.cfg.buffer_lines:
                 self._queue.get_nowait()
@@ -429,14 +508,22 @@ class SimLineCamera(_Threaded, LineScanCamera):
             try:
                 yield await wait_for(self._queue.get(), timeout)
             except asyncio.TimeoutError:
-                if self._task is not None and self._task.done() and self._task.exception() is not None:
-                    raise DeviceFault(self.name, f"acquisition failed: {self._task.exception()!r}") from None
+                if (
+                    self._task is not None
+                    and self._task.done()
+                    and self._task.exception() is not None
+                ):
+                    raise DeviceFault(
+                        self.name, f"acquisition failed: {self._task.exception()!r}"
+                    ) from None
                 raise DeviceTimeout(self.name, f"no line within {timeout:.2f} s") from None
 
 
 # ------------------------------------------------------------------------------ depth
 COLOR_EXPOSURE_MS = (0.01, 200.0)  # the colour camera's exposure range
-AE_TARGET = 0.85  # auto-exposure: the image's highlights (AE_PERCENTILE) at this fraction of full scale
+AE_TARGET = (
+    0.85  # auto-exposure: the image's highlights (AE_PERCENTILE) at this fraction of full scale
+)
 AE_PERCENTILE = 99.5
 AE_MAX_STEP = 4.0  # at most this factor from one frame's exposure to the next
 
@@ -449,8 +536,14 @@ def auto_exposure_step(linear: np.ndarray, exposure_ms: float) -> float:
     few frames; it meters the mean of a region of interest instead, which a bright target on a
     dark background would still clip). A black image opens the exposure by ``AE_MAX_STEP``."""
     peak = np.asarray(linear, float).max(axis=2)
-    metered = float(np.percentile(peak, AE_PERCENTILE)) * exposure_ms  # clipping is 1.0: this is unclipped
-    factor = AE_MAX_STEP if metered <= 0 else float(np.clip(AE_TARGET / metered, 1 / AE_MAX_STEP, AE_MAX_STEP))
+    metered = (
+        float(np.percentile(peak, AE_PERCENTILE)) * exposure_ms
+    )  # clipping is 1.0: this is unclipped
+    factor = (
+        AE_MAX_STEP
+        if metered <= 0
+        else float(np.clip(AE_TARGET / metered, 1 / AE_MAX_STEP, AE_MAX_STEP))
+    )
     return float(np.clip(exposure_ms * factor, *COLOR_EXPOSURE_MS))
 
 
@@ -463,13 +556,21 @@ class SimDepthSensor(_Threaded, DepthSensor):
         self.cfg = cfg
         self.world = world
         self.modality = "tof" if cfg.kind == "sim_tof" else "rgbd"
-        self.intrinsics = world.truth.depth_intrinsics  # its factory calibration, reported with every frame
+        self.intrinsics = (
+            world.truth.depth_intrinsics
+        )  # its factory calibration, reported with every frame
         self.pose: Pose = world.truth.depth_pose  # hidden truth
         self.rng = world.device_rng()
         sim = world.sim_config
         # the IR amplitude of a 50 % surface at 0.7 m: the noise_mm_at_700 reference
-        self.errors = DepthNoiseModel(sim.imperfections.depth, self.modality, self.intrinsics.fx, self.rng,
-                                      TOF_AMPLITUDE_K * 0.5 / 0.49, sim.ideal)
+        self.errors = DepthNoiseModel(
+            sim.imperfections.depth,
+            self.modality,
+            self.intrinsics.fx,
+            self.rng,
+            TOF_AMPLITUDE_K * 0.5 / 0.49,
+            sim.ideal,
+        )
         self._cache: tuple[tuple, dict] | None = None
         self._seq = 0
         # the colour camera's exposure (RGB-D): fixed, or auto (None) as a RealSense's RGB sensor
@@ -477,11 +578,17 @@ class SimDepthSensor(_Threaded, DepthSensor):
         self.color_auto_exposure = bool(getattr(cfg, "color_auto_exposure", False))
 
     async def describe(self) -> dict[str, Any]:
-        out: dict[str, Any] = {"model": f"simulated {'ToF' if self.modality == 'tof' else 'RGB-D'} depth sensor",
-               "modality": self.modality, "intrinsics": self.intrinsics.to_dict(),
-               "range_mm": [self.cfg.min_range_mm, self.cfg.max_range_mm]}
+        out: dict[str, Any] = {
+            "model": f"simulated {'ToF' if self.modality == 'tof' else 'RGB-D'} depth sensor",
+            "modality": self.modality,
+            "intrinsics": self.intrinsics.to_dict(),
+            "range_mm": [self.cfg.min_range_mm, self.cfg.max_range_mm],
+        }
         if self.modality == "rgbd":
-            out.update(color_exposure_ms=self.color_exposure_ms, color_auto_exposure=self.color_auto_exposure)
+            out.update(
+                color_exposure_ms=self.color_exposure_ms,
+                color_auto_exposure=self.color_auto_exposure,
+            )
         return out
 
     async def set_color_exposure(self, exposure_ms: float | None) -> float | None:
@@ -489,9 +596,15 @@ class SimDepthSensor(_Threaded, DepthSensor):
         (:func:`auto_exposure_step`); returns the previous setting (None: it was auto)."""
         if self.modality != "rgbd":
             raise DeviceFault(self.name, "a ToF sensor has no colour camera")
-        if exposure_ms is not None and not COLOR_EXPOSURE_MS[0] <= exposure_ms <= COLOR_EXPOSURE_MS[1]:
-            raise DeviceFault(self.name, f"colour exposure {exposure_ms} ms outside {COLOR_EXPOSURE_MS[0]}.."
-                                         f"{COLOR_EXPOSURE_MS[1]} ms")
+        if (
+            exposure_ms is not None
+            and not COLOR_EXPOSURE_MS[0] <= exposure_ms <= COLOR_EXPOSURE_MS[1]
+        ):
+            raise DeviceFault(
+                self.name,
+                f"colour exposure {exposure_ms} ms outside {COLOR_EXPOSURE_MS[0]}.."
+                f"{COLOR_EXPOSURE_MS[1]} ms",
+            )
         previous = None if self.color_auto_exposure else self.color_exposure_ms
         self.color_auto_exposure = exposure_ms is None
         if exposure_ms is not None:
@@ -512,8 +625,11 @@ class SimDepthSensor(_Threaded, DepthSensor):
 
     def _clean(self, t: float) -> dict:
         carrier = self.world.carrier_pose(t)
-        key = (tuple(np.round(carrier.matrix().ravel(), 6)), id(self.world.scene),
-               tuple(lamp.on for lamp in self.world.lamps.values()))
+        key = (
+            tuple(np.round(carrier.matrix().ravel(), 6)),
+            id(self.world.scene),
+            tuple(lamp.on for lamp in self.world.lamps.values()),
+        )
         if self._cache is not None and self._cache[0] == key:
             return self._cache[1]
         out = self.world.depth_render(self.pose, self.intrinsics, t)
@@ -534,8 +650,13 @@ class SimDepthSensor(_Threaded, DepthSensor):
                 "sigma": sigma * self.errors.sigma_gain(clean.get("amplitude")),
                 "biased": z + self.errors.systematic(z),
                 "edges": self.errors.edge_map(z),
-                "invalid": (~np.isfinite(z) | (z < self.cfg.min_range_mm) | (z > self.cfg.max_range_mm)
-                            | (clean["incidence_deg"] > self.cfg.max_incidence_deg))}
+                "invalid": (
+                    ~np.isfinite(z)
+                    | (z < self.cfg.min_range_mm)
+                    | (z > self.cfg.max_range_mm)
+                    | (clean["incidence_deg"] > self.cfg.max_incidence_deg)
+                ),
+            }
         return still
 
     def _frame(self, t: float) -> dict:
@@ -549,7 +670,9 @@ class SimDepthSensor(_Threaded, DepthSensor):
         amp = None
         if self.modality == "tof":
             a = clean["amplitude"]
-            amp = (a + np.sqrt(np.clip(a, 0, None)) * self.rng.standard_normal(a.shape) + 5.0).astype(np.float32)
+            amp = (
+                a + np.sqrt(np.clip(a, 0, None)) * self.rng.standard_normal(a.shape) + 5.0
+            ).astype(np.float32)
         color, exposure = self._color(clean) if self.modality == "rgbd" else (None, None)
         return {"depth": noisy, "amplitude": amp, "color": color, "color_exposure_ms": exposure}
 
@@ -560,8 +683,15 @@ class SimDepthSensor(_Threaded, DepthSensor):
         t = loop.time()
         out = await self._render(self._frame, t)
         self._seq += 1
-        return DepthFrame(out["depth"], self.intrinsics, now_ns(), self._seq, amplitude=out["amplitude"],
-                          color=out["color"], color_exposure_ms=out["color_exposure_ms"])
+        return DepthFrame(
+            out["depth"],
+            self.intrinsics,
+            now_ns(),
+            self._seq,
+            amplitude=out["amplitude"],
+            color=out["color"],
+            color_exposure_ms=out["color_exposure_ms"],
+        )
 
     async def health(self) -> DeviceHealth:
         return DeviceHealth(self.connected, "" if self.connected else "not connected")
@@ -577,7 +707,9 @@ class SimSnapshotCamera(_Threaded, SnapshotCamera):
         self.intrinsics = cfg.intrinsics.to_intrinsics()  # nominal: what the driver reports
         truth = world.truth
         if truth.snapshot_intrinsics is None or truth.snapshot_pose is None:
-            raise ValueError(f"{name}: the simulated station has no snapshot camera (devices.snapshot_camera is not set)")
+            raise ValueError(
+                f"{name}: the simulated station has no snapshot camera (devices.snapshot_camera is not set)"
+            )
         self.true_intrinsics: PinholeIntrinsics = truth.snapshot_intrinsics  # hidden truth, renders
         self.pose: Pose = truth.snapshot_pose  # hidden truth
         self.max_dn = (1 << cfg.bit_depth) - 1
@@ -586,15 +718,23 @@ class SimSnapshotCamera(_Threaded, SnapshotCamera):
         sim = world.sim_config
         shape = (self.true_intrinsics.height, self.true_intrinsics.width, len(self.wavelengths_nm))
         # its own generator (as the line camera's): drawing it leaves the other devices' noise as it was
-        self.sensor = AreaDarkModel.draw(sim.imperfections.snapshot_camera, shape,
-                                         np.random.default_rng([int(sim.seed) & 0xFFFFFFFF, 0x5AD]), sim.ideal)
+        self.sensor = AreaDarkModel.draw(
+            sim.imperfections.snapshot_camera,
+            shape,
+            np.random.default_rng([int(sim.seed) & 0xFFFFFFFF, 0x5AD]),
+            sim.ideal,
+        )
         self._seq = 0
         self._shading_cache: tuple[tuple, tuple, np.ndarray] | None = None
 
     async def describe(self) -> dict[str, Any]:
-        return {"model": "simulated snapshot multispectral camera", "bands": len(self.wavelengths_nm),
-                "wavelengths_nm": self.wavelengths_nm.tolist(), "intrinsics": self.intrinsics.to_dict(),
-                "bit_depth": self.cfg.bit_depth}
+        return {
+            "model": "simulated snapshot multispectral camera",
+            "bands": len(self.wavelengths_nm),
+            "wavelengths_nm": self.wavelengths_nm.tolist(),
+            "intrinsics": self.intrinsics.to_dict(),
+            "bit_depth": self.cfg.bit_depth,
+        }
 
     def _shading(self, t: float) -> np.ndarray | None:
         """The scene's shading coefficients (:meth:`SimWorld.pinhole_shading`), kept while the
@@ -603,8 +743,15 @@ class SimSnapshotCamera(_Threaded, SnapshotCamera):
         w = self.world
         if not w.lamps_on():
             return None
-        key = (tuple(np.round(w.carrier_pose(t).matrix().ravel(), 6)), id(w.scene), id(w.raycaster),
-               tuple((lamp.on, *np.asarray(lamp.position_mm, float).tolist()) for lamp in w.lamps.values()))
+        key = (
+            tuple(np.round(w.carrier_pose(t).matrix().ravel(), 6)),
+            id(w.scene),
+            id(w.raycaster),
+            tuple(
+                (lamp.on, *np.asarray(lamp.position_mm, float).tolist())
+                for lamp in w.lamps.values()
+            ),
+        )
         if self._shading_cache is None or self._shading_cache[0] != key:
             # the scene and raycaster are held with it, so their ids cannot be reused by others
             shading = w.pinhole_shading(self.pose, self.true_intrinsics, t, self.supersample)
@@ -612,8 +759,15 @@ class SimSnapshotCamera(_Threaded, SnapshotCamera):
         return self._shading_cache[2]
 
     def expected(self, t: float, integration_ms: float) -> np.ndarray:
-        rad = self.world.pinhole_radiance(self.pose, self.true_intrinsics, t, self.wavelengths_nm,
-                                          ss=self.supersample, exposure_ms=integration_ms, shading=self._shading(t))
+        rad = self.world.pinhole_radiance(
+            self.pose,
+            self.true_intrinsics,
+            t,
+            self.wavelengths_nm,
+            ss=self.supersample,
+            exposure_ms=integration_ms,
+            shading=self._shading(t),
+        )
         resp = SNAPSHOT_K * self.cfg.gain_dn_per_unit * silicon_response(self.wavelengths_nm)
         return rad * resp * integration_ms
 
@@ -622,8 +776,13 @@ class SimSnapshotCamera(_Threaded, SnapshotCamera):
         return self.sensor.dark_dn(self.cfg.dark_dn, integration_ms, t)
 
     def _shoot(self, t: float, integration_ms: float) -> np.ndarray:
-        dn, _ = sensor_dn(self.expected(t, integration_ms), self._noise, self.dark_dn(t, integration_ms),
-                          self.cfg.read_noise_dn, self.max_dn)
+        dn, _ = sensor_dn(
+            self.expected(t, integration_ms),
+            self._noise,
+            self.dark_dn(t, integration_ms),
+            self.cfg.read_noise_dn,
+            self.max_dn,
+        )
         return dn
 
     async def capture(self, integration_ms: float, timeout: float = 5.0) -> SnapshotFrame:
@@ -633,4 +792,6 @@ class SimSnapshotCamera(_Threaded, SnapshotCamera):
         await asyncio.sleep(integration_ms / 1000.0)
         cube = await self._render(self._shoot, t0 + integration_ms / 2000.0, integration_ms)
         self._seq += 1
-        return SnapshotFrame(cube, self.wavelengths_nm, self.intrinsics, now_ns(), integration_ms, self._seq)
+        return SnapshotFrame(
+            cube, self.wavelengths_nm, self.intrinsics, now_ns(), integration_ms, self._seq
+        )

@@ -38,8 +38,12 @@ class GaugeScan:
     line_indices: np.ndarray
 
 
-def simulate_gauge_capture(cfg: SimulatedStation, depth_frames: int | None = None,
-                           cube_out: np.ndarray | None = None, seed: int | None = None) -> GaugeScan:
+def simulate_gauge_capture(
+    cfg: SimulatedStation,
+    depth_frames: int | None = None,
+    cube_out: np.ndarray | None = None,
+    seed: int | None = None,
+) -> GaugeScan:
     """Scan the scene of ``cfg`` (normally ``simulation.scene: gauge``) and take the averaged
     depth frame before it. ``cube_out`` may be a preallocated (e.g. memmap) array of at least
     the scan's lines; the returned cube is a view of it."""
@@ -70,9 +74,13 @@ def simulate_gauge_capture(cfg: SimulatedStation, depth_frames: int | None = Non
     valid = np.isfinite(stack).sum(0)
     total = np.where(np.isfinite(stack), stack, 0.0).sum(0)
     # a pixel counts where at least half the frames saw it (the daemon's averaging rule)
-    dmean = np.where(valid >= max(1, n_depth // 2), total / np.maximum(valid, 1), np.nan).astype(np.float32)
+    dmean = np.where(valid >= max(1, n_depth // 2), total / np.maximum(valid, 1), np.nan).astype(
+        np.float32
+    )
     amp = np.mean([f["amplitude"] for f in frames], 0).astype(np.float32)
-    dframe = DepthFrame(dmean, depth.intrinsics, int(t * 1e9), amplitude=amp, frames_averaged=n_depth)
+    dframe = DepthFrame(
+        dmean, depth.intrinsics, int(t * 1e9), amplitude=amp, frames_averaged=n_depth
+    )
 
     # the scan: camera free-running while the stage moves at scan speed
     t0 = t + 0.1
@@ -87,17 +95,28 @@ def simulate_gauge_capture(cfg: SimulatedStation, depth_frames: int | None = Non
         cube = np.empty((n, lc.pixels, lc.bands.count), np.uint16)
     else:
         if cube_out.shape[0] < n or cube_out.shape[1:] != (lc.pixels, lc.bands.count):
-            raise ValueError(f"cube_out has shape {cube_out.shape}; the scan needs ({n}, {lc.pixels}, {lc.bands.count})")
+            raise ValueError(
+                f"cube_out has shape {cube_out.shape}; the scan needs ({n}, {lc.pixels}, {lc.bands.count})"
+            )
         cube = cube_out[:n]
     positions = np.empty(n)
     for k, tm in enumerate(t_mid):
         expected, pos = cam.render_line(float(tm))
-        expected = cam.sensor.response(cam.sensor.optics(expected))  # the spectrograph's imperfections
-        cube[k], _ = sensor_dn(expected, cam._noise, cam.dark_level(float(tm)), cam.cfg.read_noise_dn, cam.max_dn)
+        expected = cam.sensor.response(
+            cam.sensor.optics(expected)
+        )  # the spectrograph's imperfections
+        cube[k], _ = sensor_dn(
+            expected, cam._noise, cam.dark_level(float(tm)), cam.cfg.read_noise_dn, cam.max_dn
+        )
         positions[k] = pos
     if stage_noise:
         positions = positions + world.rng.normal(0.0, stage_noise, n)
-    return GaugeScan(depth=dframe, depth_stage_position_mm=float(depth_pos), cube=cube,
-                     wavelengths_nm=cam.wavelengths_nm, line_positions_mm=positions,
-                     line_timestamps_ns=np.round(t_mid * 1e9).astype(np.int64), line_indices=np.arange(n))
-
+    return GaugeScan(
+        depth=dframe,
+        depth_stage_position_mm=float(depth_pos),
+        cube=cube,
+        wavelengths_nm=cam.wavelengths_nm,
+        line_positions_mm=positions,
+        line_timestamps_ns=np.round(t_mid * 1e9).astype(np.int64),
+        line_indices=np.arange(n),
+    )

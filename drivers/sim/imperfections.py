@@ -39,7 +39,7 @@ def _axes(pixels: int, bands: int) -> tuple[np.ndarray, np.ndarray]:
 def true_smile_px(smile_px: float, pixels: int) -> np.ndarray:
     """Band-centre shift (bands) per across-track pixel: ``smile_px`` x v^2."""
     v, _ = _axes(pixels, 2)
-    return smile_px * v ** 2
+    return smile_px * v**2
 
 
 def true_keystone_px(keystone_px: float, pixels: int, bands: int) -> np.ndarray:
@@ -48,11 +48,15 @@ def true_keystone_px(keystone_px: float, pixels: int, bands: int) -> np.ndarray:
     return keystone_px * v[:, None] * b[None, :]
 
 
-def _bilinear_taps(shape: tuple[int, int], smile_px: float, keystone_px: float) -> tuple[np.ndarray, np.ndarray]:
+def _bilinear_taps(
+    shape: tuple[int, int], smile_px: float, keystone_px: float
+) -> tuple[np.ndarray, np.ndarray]:
     """Flat indices (4, n) and weights (4, n) of bilinear sampling at the distorted coordinates
     (the same for every line, so computed once: the sim keeps up with the line rate)."""
     p, nb = shape
-    vv, bb = np.meshgrid(np.arange(p, dtype=np.float64), np.arange(nb, dtype=np.float64), indexing="ij")
+    vv, bb = np.meshgrid(
+        np.arange(p, dtype=np.float64), np.arange(nb, dtype=np.float64), indexing="ij"
+    )
     bb = np.clip(bb + true_smile_px(smile_px, p)[:, None], 0, nb - 1)
     vv = np.clip(vv + true_keystone_px(keystone_px, p, nb), 0, p - 1)
     v0 = np.minimum(np.floor(vv).astype(int), p - 2) if p > 1 else np.zeros_like(vv, int)
@@ -60,7 +64,11 @@ def _bilinear_taps(shape: tuple[int, int], smile_px: float, keystone_px: float) 
     fv, fb = vv - v0, bb - b0
     v1, b1 = np.minimum(v0 + 1, p - 1), np.minimum(b0 + 1, nb - 1)
     idx = np.stack([v0 * nb + b0, v0 * nb + b1, v1 * nb + b0, v1 * nb + b1]).reshape(4, -1)
-    w = np.stack([(1 - fv) * (1 - fb), (1 - fv) * fb, fv * (1 - fb), fv * fb]).reshape(4, -1).astype(np.float32)
+    w = (
+        np.stack([(1 - fv) * (1 - fb), (1 - fv) * fb, fv * (1 - fb), fv * fb])
+        .reshape(4, -1)
+        .astype(np.float32)
+    )
     return idx, w
 
 
@@ -86,7 +94,11 @@ class _DarkSignal:
     def dark_dn(self, base_dn: float, integration_ms: float, t_s: float) -> np.ndarray:
         """Expected dark level in DN (the sensor's shape) at session time ``t_s``."""
         factor = 2.0 ** (self.temperature_rise_k(t_s) / self.dark_doubling_k)
-        dark = np.float32(base_dn) + self.dsnu_dn + self.dark_rate * np.float32(integration_ms * factor)
+        dark = (
+            np.float32(base_dn)
+            + self.dsnu_dn
+            + self.dark_rate * np.float32(integration_ms * factor)
+        )
         return np.where(self.hot, dark + np.float32(self.hot_dn), dark).astype(np.float32)
 
 
@@ -108,21 +120,52 @@ class LineSensorModel(_DarkSignal):
     _taps: tuple[np.ndarray, np.ndarray] | None = None
 
     @classmethod
-    def draw(cls, settings, pixels: int, bands: int, rng: np.random.Generator, ideal: bool = False,
-             band_step_nm: float = 1.0) -> LineSensorModel:
+    def draw(
+        cls,
+        settings,
+        pixels: int,
+        bands: int,
+        rng: np.random.Generator,
+        ideal: bool = False,
+        band_step_nm: float = 1.0,
+    ) -> LineSensorModel:
         s = settings
         shape = (pixels, bands)
         gain = 1.0 + s.prnu * rng.standard_normal(shape)
         dsnu = s.dsnu_dn * rng.standard_normal(shape)
-        dark_rate = s.dark_current_dn_per_ms * np.exp(s.dark_current_spread * rng.standard_normal(shape))
+        dark_rate = s.dark_current_dn_per_ms * np.exp(
+            s.dark_current_spread * rng.standard_normal(shape)
+        )
         u = rng.random(shape)
         hot = u < s.hot_pixel_fraction
         dead = (u >= s.hot_pixel_fraction) & (u < s.hot_pixel_fraction + s.dead_pixel_fraction)
         if ideal:
-            return cls(0.0, 0.0, np.ones(shape), np.zeros(shape), np.zeros(shape), np.zeros(shape, bool),
-                       np.zeros(shape, bool), 0.0, 0.0, 1.0, 1.0)
-        return cls(s.smile_nm / band_step_nm, s.keystone_px, gain.astype(np.float32), dsnu.astype(np.float32),
-                   dark_rate.astype(np.float32), hot, dead, s.hot_dn, s.warmup_k, s.warmup_s, s.dark_doubling_k)
+            return cls(
+                0.0,
+                0.0,
+                np.ones(shape),
+                np.zeros(shape),
+                np.zeros(shape),
+                np.zeros(shape, bool),
+                np.zeros(shape, bool),
+                0.0,
+                0.0,
+                1.0,
+                1.0,
+            )
+        return cls(
+            s.smile_nm / band_step_nm,
+            s.keystone_px,
+            gain.astype(np.float32),
+            dsnu.astype(np.float32),
+            dark_rate.astype(np.float32),
+            hot,
+            dead,
+            s.hot_dn,
+            s.warmup_k,
+            s.warmup_s,
+            s.dark_doubling_k,
+        )
 
     @property
     def pixels(self) -> int:
@@ -168,16 +211,27 @@ class AreaDarkModel(_DarkSignal):
     dark_doubling_k: float
 
     @classmethod
-    def draw(cls, settings, shape: tuple[int, int, int], rng: np.random.Generator, ideal: bool = False
-             ) -> AreaDarkModel:
+    def draw(
+        cls, settings, shape: tuple[int, int, int], rng: np.random.Generator, ideal: bool = False
+    ) -> AreaDarkModel:
         s = settings
         if ideal or s is None:
             z = np.zeros(shape, np.float32)
             return cls(z, z, np.zeros(shape, bool), 0.0, 0.0, 1.0, 1.0)
         dsnu = (s.dsnu_dn * rng.standard_normal(shape)).astype(np.float32)
-        rate = (s.dark_current_dn_per_ms * np.exp(s.dark_current_spread * rng.standard_normal(shape))).astype(np.float32)
+        rate = (
+            s.dark_current_dn_per_ms * np.exp(s.dark_current_spread * rng.standard_normal(shape))
+        ).astype(np.float32)
         hot = rng.random(shape) < s.hot_pixel_fraction
-        return cls(dsnu, rate, hot, float(s.hot_dn), float(s.warmup_k), float(s.warmup_s), float(s.dark_doubling_k))
+        return cls(
+            dsnu,
+            rate,
+            hot,
+            float(s.hot_dn),
+            float(s.warmup_k),
+            float(s.warmup_s),
+            float(s.dark_doubling_k),
+        )
 
 
 # ------------------------------------------------------------------------------ calibration sources
@@ -185,7 +239,9 @@ class AreaDarkModel(_DarkSignal):
 _LINE_STRENGTH = (0.6, 1.0, 0.9, 0.5, 0.5, 0.8, 0.9, 0.6, 0.5, 0.4)
 
 
-def source_image(name: str, pixels: int, wavelengths_nm: np.ndarray, full_scale_dn: float) -> np.ndarray:
+def source_image(
+    name: str, pixels: int, wavelengths_nm: np.ndarray, full_scale_dn: float
+) -> np.ndarray:
     """Ideal spectrograph image (pixels, bands), DN above dark, of a calibration source filling
     the slit: ``hg_ar`` (a diffuser lit by an Hg/Ar lamp: emission lines of 2.5 nm FWHM at the
     wavelengths of :data:`drivers.reference_materials.HG_AR_LINES_NM`), ``flat`` (a diffuser lit by a
@@ -196,10 +252,13 @@ def source_image(name: str, pixels: int, wavelengths_nm: np.ndarray, full_scale_
 
     wl = np.asarray(wavelengths_nm, float)
     v = (np.arange(pixels) - (pixels - 1) / 2) / max((pixels - 1) / 2, 1)
-    vignetting = 1.0 - 0.2 * v ** 2
+    vignetting = 1.0 - 0.2 * v**2
     if name == "hg_ar":
         sigma = 2.5 / 2.3548
-        spec = sum(a * np.exp(-0.5 * ((wl - line) / sigma) ** 2) for a, line in zip(_LINE_STRENGTH, HG_AR_LINES_NM))
+        spec = sum(
+            a * np.exp(-0.5 * ((wl - line) / sigma) ** 2)
+            for a, line in zip(_LINE_STRENGTH, HG_AR_LINES_NM)
+        )
         spec = spec * silicon_response(wl)
         img = vignetting[:, None] * spec[None, :]
     elif name == "flat":
@@ -238,8 +297,15 @@ class DepthNoiseModel:
       ``edge_hole_probability``.
     """
 
-    def __init__(self, settings, modality: str, fx: float, rng: np.random.Generator, reference_amplitude: float,
-                 ideal: bool = False) -> None:
+    def __init__(
+        self,
+        settings,
+        modality: str,
+        fx: float,
+        rng: np.random.Generator,
+        reference_amplitude: float,
+        ideal: bool = False,
+    ) -> None:
         self.s = settings
         self.modality = modality
         self.fx = fx
@@ -255,7 +321,7 @@ class DepthNoiseModel:
         if rho == 0 or self._state is None or self._state.shape != shape:
             self._state = e
         else:
-            self._state = rho * self._state + np.sqrt(1 - rho ** 2) * e
+            self._state = rho * self._state + np.sqrt(1 - rho**2) * e
         return self._state
 
     def sigma_gain(self, amplitude: np.ndarray | None) -> np.ndarray | float:
@@ -279,7 +345,11 @@ class DepthNoiseModel:
         if self.ideal or self.modality != "tof":
             return np.zeros_like(z)
         s = self.s
-        bias = s.wiggle_mm * np.sin(2 * np.pi * np.nan_to_num(z) / s.wiggle_period_mm) if s.wiggle_mm else 0.0
+        bias = (
+            s.wiggle_mm * np.sin(2 * np.pi * np.nan_to_num(z) / s.wiggle_period_mm)
+            if s.wiggle_mm
+            else 0.0
+        )
         if s.multipath_gain:
             from scipy import ndimage
 
@@ -304,8 +374,9 @@ class DepthNoiseModel:
         """Flying pixels (ToF) or holes (RGB-D) at depth jumps of the clean depth."""
         return self.apply_edges(self.edge_map(z_clean), z_noisy)
 
-    def apply_edges(self, edge_map: tuple[np.ndarray, np.ndarray, np.ndarray] | None, z_noisy: np.ndarray
-                    ) -> np.ndarray:
+    def apply_edges(
+        self, edge_map: tuple[np.ndarray, np.ndarray, np.ndarray] | None, z_noisy: np.ndarray
+    ) -> np.ndarray:
         """:meth:`edges` with the clean depth's :meth:`edge_map` already computed."""
         if self.ideal or edge_map is None:
             return z_noisy
@@ -356,15 +427,26 @@ class LampBehaviour:
     def from_settings(cls, s, ideal: bool = False) -> LampBehaviour:
         if ideal or s is None:
             return cls()
-        return cls(s.warmup_fraction, s.warmup_tau_s, s.drift_fraction, s.drift_tau_s, s.flicker_depth, s.mains_hz,
-                   s.ageing_per_100h, s.hours)
+        return cls(
+            s.warmup_fraction,
+            s.warmup_tau_s,
+            s.drift_fraction,
+            s.drift_tau_s,
+            s.flicker_depth,
+            s.mains_hz,
+            s.ageing_per_100h,
+            s.hours,
+        )
 
     def warmup(self, since_on_s: float | None) -> float:
         if since_on_s is None:  # switched on long ago (or set on directly by a test helper)
             return 1.0
         tau = max(since_on_s, 0.0)
-        return float(1.0 - self.warmup_fraction * np.exp(-tau / self.warmup_tau_s)
-                     - self.drift_fraction * np.exp(-tau / self.drift_tau_s))
+        return float(
+            1.0
+            - self.warmup_fraction * np.exp(-tau / self.warmup_tau_s)
+            - self.drift_fraction * np.exp(-tau / self.drift_tau_s)
+        )
 
     def flicker(self, t0: float, t1: float) -> float:
         """Mean of ``1 + depth cos(w t)`` over [t0, t1] (the instantaneous value when t1 == t0)."""
@@ -380,5 +462,8 @@ class LampBehaviour:
 
     def output(self, t0: float, t1: float, on_since: float | None, hours_on: float = 0.0) -> float:
         mid = 0.5 * (t0 + t1)
-        return (self.warmup(None if on_since is None else mid - on_since) * self.flicker(t0, t1)
-                * self.ageing(hours_on))
+        return (
+            self.warmup(None if on_since is None else mid - on_since)
+            * self.flicker(t0, t1)
+            * self.ageing(hours_on)
+        )

@@ -49,10 +49,12 @@ def parse_name(name: str) -> LeafBiochemistry:
     if not name.startswith(PREFIX):
         raise ValueError(f"not a PROSPECT spectrum name: {name!r}")
     values: dict[str, float] = {}
-    for part in name[len(PREFIX):].split(","):
+    for part in name[len(PREFIX) :].split(","):
         key, _, value = part.partition("=")
         if key not in _FIELDS:
-            raise ValueError(f"PROSPECT spectrum name {name!r}: unknown parameter {key!r} (known: {_FIELDS})")
+            raise ValueError(
+                f"PROSPECT spectrum name {name!r}: unknown parameter {key!r} (known: {_FIELDS})"
+            )
         values[key] = float(value)
     return LeafBiochemistry(**values)
 
@@ -61,8 +63,9 @@ def parse_name(name: str) -> LeafBiochemistry:
 def _model_reflectance(bio: LeafBiochemistry) -> np.ndarray:
     import prosail  # imported here: only scenes with PROSPECT leaves need it (and numba's start-up)
 
-    _, refl, _ = prosail.run_prospect(bio.n, bio.cab, bio.car, 0.0, bio.cw, bio.cm, ant=bio.ant,
-                                      prospect_version="D")
+    _, refl, _ = prosail.run_prospect(
+        bio.n, bio.cab, bio.car, 0.0, bio.cw, bio.cm, ant=bio.ant, prospect_version="D"
+    )
     out = np.asarray(refl, float)
     out.setflags(write=False)
     return out
@@ -85,11 +88,19 @@ def named_reflectance(name: str):
 PLANT_MEAN = LeafBiochemistry()
 PLANT_SPREAD = {"n": 0.08, "cab": 0.30, "car": 0.25, "ant": 0.6, "cw": 0.20, "cm": 0.20}
 LEAF_SPREAD = {"n": 0.04, "cab": 0.20, "car": 0.15, "ant": 0.4, "cw": 0.10, "cm": 0.10}
-BOUNDS = {"n": (1.05, 2.5), "cab": (8.0, 90.0), "car": (1.5, 20.0), "ant": (0.0, 8.0),
-          "cw": (0.004, 0.04), "cm": (0.002, 0.015)}
+BOUNDS = {
+    "n": (1.05, 2.5),
+    "cab": (8.0, 90.0),
+    "car": (1.5, 20.0),
+    "ant": (0.0, 8.0),
+    "cw": (0.004, 0.04),
+    "cm": (0.002, 0.015),
+}
 
 
-def _vary(base: LeafBiochemistry, spread: dict[str, float], rng: np.random.Generator) -> LeafBiochemistry:
+def _vary(
+    base: LeafBiochemistry, spread: dict[str, float], rng: np.random.Generator
+) -> LeafBiochemistry:
     values = asdict(base)
     for k, s in spread.items():
         lo, hi = BOUNDS[k]

@@ -107,7 +107,11 @@ class AxisMechanics:
         x_rev = -math.inf
         reversed_ = False
         for seg in reversed([s for s in self.segments if s.t0 <= t]):
-            d = math.copysign(1.0, seg.v0) if seg.v0 else (math.copysign(1.0, seg.a) if seg.a else 0.0)
+            d = (
+                math.copysign(1.0, seg.v0)
+                if seg.v0
+                else (math.copysign(1.0, seg.a) if seg.a else 0.0)
+            )
             if d == 0.0:
                 continue
             if direction == 0.0:
@@ -171,7 +175,9 @@ class AxisMechanics:
         x, _ = self._truncate(t)
         self._rest(t, x)
 
-    def move_abs(self, t: float, target: float, speed: float | None = None, ripple: bool = False) -> float:
+    def move_abs(
+        self, t: float, target: float, speed: float | None = None, ripple: bool = False
+    ) -> float:
         """Plan a trapezoidal move to ``target``; returns the arrival time."""
         if not self.low <= target <= self.high:
             raise ValueError(f"target {target:.4f} outside travel [{self.low}, {self.high}]")
@@ -199,9 +205,13 @@ class AxisMechanics:
             x1 = x + sgn * d_acc
             rip = self.ripple if ripple else 0.0
             n_periods = max(1, round(t_cruise / self.ripple_period))
-            self.segments.append(Segment(t + t_acc, x1, sgn * speed, 0.0, t_cruise, rip, t_cruise / n_periods))
+            self.segments.append(
+                Segment(t + t_acc, x1, sgn * speed, 0.0, t_cruise, rip, t_cruise / n_periods)
+            )
             x2 = x1 + sgn * speed * t_cruise
-            self.segments.append(Segment(t + t_acc + t_cruise, x2, sgn * speed, -sgn * self.accel, t_acc))
+            self.segments.append(
+                Segment(t + t_acc + t_cruise, x2, sgn * speed, -sgn * self.accel, t_acc)
+            )
             t_end = t + 2 * t_acc + t_cruise
         self._rest(t_end, target)
         return t_end

@@ -78,17 +78,36 @@ def draw_plant(seed: int, leaves: tuple[int, int] = (3, 6)) -> PlantDraw:
     for k in range(n):
         length = float(rng.uniform(45.0, 100.0))
         width = float(length * rng.uniform(0.40, 0.70))
-        pose_draws = [rng.uniform(5.0, 65.0), rng.uniform(-15.0, 15.0), rng.uniform(0.0, 8.0),
-                      rng.uniform(0.0, 0.15 * length), rng.uniform(0.0, 30.0)]
+        pose_draws = [
+            rng.uniform(5.0, 65.0),
+            rng.uniform(-15.0, 15.0),
+            rng.uniform(0.0, 8.0),
+            rng.uniform(0.0, 0.15 * length),
+            rng.uniform(0.0, 30.0),
+        ]
         again = np.random.default_rng([seed, 3, k])
         for attempt in range(REDRAWS + 1):
-            if attempt:  # a collision: draw where and how the blade sits again (same size, same leaf)
-                pose_draws = [again.uniform(5.0, 65.0), again.uniform(-15.0, 15.0), pose_draws[2],
-                              again.uniform(0.0, 0.15 * length), again.uniform(0.0, 30.0)]
+            if (
+                attempt
+            ):  # a collision: draw where and how the blade sits again (same size, same leaf)
+                pose_draws = [
+                    again.uniform(5.0, 65.0),
+                    again.uniform(-15.0, 15.0),
+                    pose_draws[2],
+                    again.uniform(0.0, 0.15 * length),
+                    again.uniform(0.0, 30.0),
+                ]
             incl, jitter, cup, arch, drop = (float(x) for x in pose_draws)
-            leaf = LeafDraw(length_mm=length, width_mm=width, inclination_deg=incl,
-                            azimuth_deg=az0 + sector * k / n + jitter, cupping_mm=cup, arch_mm=arch,
-                            base_height_mm=stem_top - 4.0 - drop, biochemistry=bio[k])
+            leaf = LeafDraw(
+                length_mm=length,
+                width_mm=width,
+                inclination_deg=incl,
+                azimuth_deg=az0 + sector * k / n + jitter,
+                cupping_mm=cup,
+                arch_mm=arch,
+                base_height_mm=stem_top - 4.0 - drop,
+                biochemistry=bio[k],
+            )
             mesh = leaf_mesh((0.0, 0.0, 0.0), leaf)
             if not any(blades_collide(mesh, other, LEAF_CLEARANCE_MM) for other in placed):
                 out.append(leaf)
@@ -97,16 +116,23 @@ def draw_plant(seed: int, leaves: tuple[int, int] = (3, 6)) -> PlantDraw:
     return PlantDraw(seed, pot_h, pot_d, stem_top, tuple(out))
 
 
-def leaf_mesh(centre_mm: tuple[float, float, float] | np.ndarray, leaf: LeafDraw) -> tuple[np.ndarray, np.ndarray]:
+def leaf_mesh(
+    centre_mm: tuple[float, float, float] | np.ndarray, leaf: LeafDraw
+) -> tuple[np.ndarray, np.ndarray]:
     """(vertices, triangles) of one drawn leaf on a plant centred at ``centre_mm``."""
     c = np.asarray(centre_mm, float)
     lv, lt = blade_mesh(leaf.length_mm, leaf.width_mm, leaf.cupping_mm, leaf.arch_mm)
-    pose = Pose.from_euler_deg((c[0], c[1], c[2] + leaf.base_height_mm), (0.0, -leaf.inclination_deg,
-                                                                        leaf.azimuth_deg), order="xyz")
+    pose = Pose.from_euler_deg(
+        (c[0], c[1], c[2] + leaf.base_height_mm),
+        (0.0, -leaf.inclination_deg, leaf.azimuth_deg),
+        order="xyz",
+    )
     return pose.apply(lv + np.array([4.0, 0.0, 0.0])), lt
 
 
-def blades_collide(a: tuple[np.ndarray, np.ndarray], b: tuple[np.ndarray, np.ndarray], clearance_mm: float) -> bool:
+def blades_collide(
+    a: tuple[np.ndarray, np.ndarray], b: tuple[np.ndarray, np.ndarray], clearance_mm: float
+) -> bool:
     """Whether two leaf meshes intersect (an edge of one crosses the other's triangles) or
     come closer than ``clearance_mm`` (vertex to surface, both ways)."""
     import open3d as o3d
@@ -120,7 +146,9 @@ def blades_collide(a: tuple[np.ndarray, np.ndarray], b: tuple[np.ndarray, np.nda
 
     for (va, ta), (vb, tb) in ((a, b), (b, a)):
         # quick reject: bounding boxes apart by more than the clearance
-        if np.any(va.min(0) - clearance_mm > vb.max(0)) or np.any(vb.min(0) - clearance_mm > va.max(0)):
+        if np.any(va.min(0) - clearance_mm > vb.max(0)) or np.any(
+            vb.min(0) - clearance_mm > va.max(0)
+        ):
             return False
         rc = scene((vb, tb))
         if float(rc.compute_distance(tensor(va.astype(np.float32))).numpy().min()) < clearance_mm:
@@ -133,10 +161,12 @@ def blades_collide(a: tuple[np.ndarray, np.ndarray], b: tuple[np.ndarray, np.nda
     return False
 
 
-def blade_mesh(length: float, width: float, cupping: float, arch: float, n_s: int = 40, n_w: int = 24
-               ) -> tuple[np.ndarray, np.ndarray]:
+def blade_mesh(
+    length: float, width: float, cupping: float, arch: float, n_s: int = 40, n_w: int = 24
+) -> tuple[np.ndarray, np.ndarray]:
     """An elliptic blade in its local frame, midrib along +x from the base: margins sag by
     ``cupping`` (z down, quadratic across), the tip droops by ``arch`` (quadratic along)."""
+
     def f(s: np.ndarray, w: np.ndarray) -> np.ndarray:
         half = 0.5 * width * np.sqrt(np.clip(1.0 - (2.0 * s - 1.0) ** 2, 0.0, 1.0))
         z = -cupping * w**2 * np.sin(np.pi * s) ** 0.5 - arch * s**2
@@ -145,22 +175,44 @@ def blade_mesh(length: float, width: float, cupping: float, arch: float, n_s: in
     return grid_mesh(f, n_s, n_w, (0.0, 1.0), (-1.0, 1.0))
 
 
-def plant_scene(centre_mm: tuple[float, float, float], draw: PlantDraw, with_platform: bool = True) -> Scene:
+def plant_scene(
+    centre_mm: tuple[float, float, float], draw: PlantDraw, with_platform: bool = True
+) -> Scene:
     """The meshes of a drawn plant centred at ``centre_mm``: pot, soil, stem and leaves, each leaf
     with its own PROSPECT-D spectrum (``leaf_optics.parse_name(leaf.material.spectrum)`` gives its
     biochemistry back to a scorer)."""
     c = np.asarray(centre_mm, float)
     scene = Scene()
     if with_platform:
-        scene.add(SceneObject("platform", *plane_mesh(c[0] - 700, c[1] - 700, c[0] + 700, c[1] + 700, c[2]), CLOTH))
+        scene.add(
+            SceneObject(
+                "platform", *plane_mesh(c[0] - 700, c[1] - 700, c[0] + 700, c[1] + 700, c[2]), CLOTH
+            )
+        )
     r = draw.pot_diameter_mm / 2
-    scene.add(SceneObject("pot", *cylinder_mesh(c, r, c[2], c[2] + draw.pot_height_mm, cap=False),
-                          Material("pot", ks=0.03, roughness=0.5)))
-    scene.add(SceneObject("soil", *cylinder_mesh(c, r * 0.97, c[2], c[2] + draw.pot_height_mm - 8.0, cap=True),
-                          Material("soil", roughness=0.9)))
+    scene.add(
+        SceneObject(
+            "pot",
+            *cylinder_mesh(c, r, c[2], c[2] + draw.pot_height_mm, cap=False),
+            Material("pot", ks=0.03, roughness=0.5),
+        )
+    )
+    scene.add(
+        SceneObject(
+            "soil",
+            *cylinder_mesh(c, r * 0.97, c[2], c[2] + draw.pot_height_mm - 8.0, cap=True),
+            Material("soil", roughness=0.9),
+        )
+    )
     stem_bio = draw.leaves[0].biochemistry
-    scene.add(SceneObject("stem", *cylinder_mesh(c, 2.5, c[2] + draw.pot_height_mm - 8.0, c[2] + draw.stem_top_mm, n=12),
-                          Material(spectrum_name(stem_bio), ks=0.02, roughness=0.5), is_plant=True))
+    scene.add(
+        SceneObject(
+            "stem",
+            *cylinder_mesh(c, 2.5, c[2] + draw.pot_height_mm - 8.0, c[2] + draw.stem_top_mm, n=12),
+            Material(spectrum_name(stem_bio), ks=0.02, roughness=0.5),
+            is_plant=True,
+        )
+    )
     for k, leaf in enumerate(draw.leaves):
         verts, lt = leaf_mesh(c, leaf)
         material = Material(spectrum_name(leaf.biochemistry), kd=1.0, ks=0.06, roughness=0.35)

@@ -32,9 +32,16 @@ def _rs_intrinsics(rs, intr: PinholeIntrinsics, coeffs=(0.0, 0.0, 0.0, 0.0, 0.0)
 class SoftwareRealSense:
     """A two-sensor RealSense software device: depth ``depth_intr`` and colour ``color_intr``."""
 
-    def __init__(self, color_intr: PinholeIntrinsics, depth_intr: PinholeIntrinsics, fps: float = 30.0,
-                 depth_units_m: float = 0.001, serial: str = "SIM-RS-0001", color_coeffs=(0.0,) * 5,
-                 depth_to_color_m: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> None:
+    def __init__(
+        self,
+        color_intr: PinholeIntrinsics,
+        depth_intr: PinholeIntrinsics,
+        fps: float = 30.0,
+        depth_units_m: float = 0.001,
+        serial: str = "SIM-RS-0001",
+        color_coeffs=(0.0,) * 5,
+        depth_to_color_m: tuple[float, float, float] = (0.0, 0.0, 0.0),
+    ) -> None:
         import pyrealsense2 as rs
 
         self.rs = rs
@@ -73,11 +80,17 @@ class SoftwareRealSense:
         raw = np.nan_to_num(depth_mm / (self.depth_units_m * 1000.0), nan=0.0)
         z16 = np.ascontiguousarray(np.clip(np.round(raw), 0, 65535).astype(np.uint16))
         rgb = np.ascontiguousarray(color, np.uint8)
-        for sensor, profile, data, bpp in ((self.depth_sensor, self.depth_profile, z16, 2),
-                                           (self.color_sensor, self.color_profile, rgb, 3)):
+        for sensor, profile, data, bpp in (
+            (self.depth_sensor, self.depth_profile, z16, 2),
+            (self.color_sensor, self.color_profile, rgb, 3),
+        ):
             f = rs.software_video_frame()
             f.pixels, f.bpp, f.stride = data, bpp, data.shape[1] * bpp
-            f.timestamp, f.domain, f.frame_number = float(t_ms), rs.timestamp_domain.hardware_clock, self._n
+            f.timestamp, f.domain, f.frame_number = (
+                float(t_ms),
+                rs.timestamp_domain.hardware_clock,
+                self._n,
+            )
             f.profile = profile.as_video_stream_profile()
             if bpp == 2:
                 f.depth_units = self.depth_units_m
@@ -101,8 +114,14 @@ class SimRealSenseFeed(SoftwareRealSense):
     def __init__(self, cfg, world) -> None:  # cfg: RealSenseConfig
         color = cfg.intrinsics.to_intrinsics()
         scale = cfg.depth_width / color.width
-        depth = PinholeIntrinsics(cfg.depth_width, cfg.depth_height, color.fx * scale, color.fy * scale,
-                                  (color.cx + 0.5) * scale - 0.5, (color.cy + 0.5) * cfg.depth_height / color.height - 0.5)
+        depth = PinholeIntrinsics(
+            cfg.depth_width,
+            cfg.depth_height,
+            color.fx * scale,
+            color.fy * scale,
+            (color.cx + 0.5) * scale - 0.5,
+            (color.cy + 0.5) * cfg.depth_height / color.height - 0.5,
+        )
         super().__init__(color, depth, cfg.frame_rate_hz)
         self.cfg, self.world = cfg, world
         self.pose = cfg.pose.to_pose()
@@ -113,10 +132,17 @@ class SimRealSenseFeed(SoftwareRealSense):
 
     def _clean(self, t: float) -> dict:
         carrier = self.world.carrier_pose(t)
-        key = (tuple(np.round(carrier.matrix().ravel(), 6)), tuple(lamp.on for lamp in self.world.lamps.values()))
+        key = (
+            tuple(np.round(carrier.matrix().ravel(), 6)),
+            tuple(lamp.on for lamp in self.world.lamps.values()),
+        )
         if self._cache is None or self._cache[0] != key:
-            out = {"depth_mm": self.world.depth_render(self.pose, self.depth_intr, t)["depth_mm"],
-                   "color": self.world.rgb_render(self.pose, self.color_intr, t, exposure_ms=10.0, ss=1)}
+            out = {
+                "depth_mm": self.world.depth_render(self.pose, self.depth_intr, t)["depth_mm"],
+                "color": self.world.rgb_render(
+                    self.pose, self.color_intr, t, exposure_ms=10.0, ss=1
+                ),
+            }
             self._cache = (key, out)
         return self._cache[1]
 
@@ -137,7 +163,9 @@ class SimRealSenseFeed(SoftwareRealSense):
     def open(self) -> Any:
         if self._thread is None:
             self._stop.clear()
-            self._thread = threading.Thread(target=self._run, name="sim-realsense-feed", daemon=True)
+            self._thread = threading.Thread(
+                target=self._run, name="sim-realsense-feed", daemon=True
+            )
             self._thread.start()
         return self.device
 

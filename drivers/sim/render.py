@@ -37,7 +37,9 @@ class Lamp:
     temperature_k: float = 3000.0
     on: bool = False
     on_since: float | None = None  # sim time of the last switch-on (None: warmed up long ago)
-    hours_on: float = 0.0  # on-time accumulated in this simulation (h), before the current switch-on
+    hours_on: float = (
+        0.0  # on-time accumulated in this simulation (h), before the current switch-on
+    )
     behaviour: Any = None  # drivers.sim.imperfections.LampBehaviour (None: a constant source)
 
     def switch(self, on: bool, t: float) -> None:
@@ -54,7 +56,9 @@ class Lamp:
         if self.behaviour is None or t0 is None:
             return 1.0
         t1 = t0 if t1 is None else t1
-        hours = self.hours_on + (max(0.0, t0 - self.on_since) / 3600.0 if self.on_since is not None else 0.0)
+        hours = self.hours_on + (
+            max(0.0, t0 - self.on_since) / 3600.0 if self.on_since is not None else 0.0
+        )
         return self.behaviour.output(t0, t1, self.on_since, hours)
 
     @property
@@ -76,6 +80,7 @@ class Hits:
 
 def _square_wave_box(t: np.ndarray, width: np.ndarray) -> np.ndarray:
     """Box-filtered square wave (+1 on [0,1), -1 on [1,2), period 2) of ``width`` at ``t``."""
+
     def antiderivative(x: np.ndarray) -> np.ndarray:
         m = np.mod(x, 2.0)
         return 1.0 - np.abs(m - 1.0)
@@ -106,8 +111,12 @@ class Raycaster:
         self._ks = np.array([m.ks for m in mats] + [0.0])
         self._rough = np.array([m.roughness for m in mats] + [1.0])
         self._f0 = np.array([m.f0 for m in mats] + [0.04])
-        self._white = np.array([self._basis_index[m.checker.white if m.checker else m.spectrum] for m in mats] + [0])
-        self._black = np.array([self._basis_index[m.checker.black if m.checker else m.spectrum] for m in mats] + [0])
+        self._white = np.array(
+            [self._basis_index[m.checker.white if m.checker else m.spectrum] for m in mats] + [0]
+        )
+        self._black = np.array(
+            [self._basis_index[m.checker.black if m.checker else m.spectrum] for m in mats] + [0]
+        )
         self._checker_objs = [i for i, m in enumerate(mats) if m.checker is not None]
         self.is_plant = np.array([o.is_plant for o in scene.objects] + [False])
         self.leaf_id = np.array([o.leaf_id for o in scene.objects] + [-1])
@@ -140,7 +149,11 @@ class Raycaster:
                     vn = ob.vertex_normals
                     assert vn is not None  # ``smooth`` holds only objects with vertex normals
                     u, v = uv[sel, 0], uv[sel, 1]
-                    n = (1 - u - v)[:, None] * vn[tri[:, 0]] + u[:, None] * vn[tri[:, 1]] + v[:, None] * vn[tri[:, 2]]
+                    n = (
+                        (1 - u - v)[:, None] * vn[tri[:, 0]]
+                        + u[:, None] * vn[tri[:, 1]]
+                        + v[:, None] * vn[tri[:, 2]]
+                    )
                     normal[sel] = n / np.linalg.norm(n, axis=1, keepdims=True)
         flip = np.einsum("ij,ij->i", normal, d) > 0
         normal[flip] *= -1
@@ -173,7 +186,9 @@ class Raycaster:
             assert ch is not None
             local = ch.frame.inverse().apply(hits.point[sel])
             if fp_all.ndim == 2:
-                ext = fp_all[sel] @ np.abs(ch.frame.rotation[:2, :2])  # platform-axis extents -> local
+                ext = fp_all[sel] @ np.abs(
+                    ch.frame.rotation[:2, :2]
+                )  # platform-axis extents -> local
                 fx, fy = ext[:, 0] / ch.square_mm, ext[:, 1] / ch.square_mm
             else:
                 fx = fy = np.broadcast_to(fp_all, hits.obj.shape)[sel] / ch.square_mm
@@ -182,7 +197,9 @@ class Raycaster:
             w[sel] = 0.5 * (1.0 + sx * sy)
         return w
 
-    def albedo_at(self, hits: Hits, wl_nm: np.ndarray, footprint_mm: np.ndarray | float = 0.0) -> np.ndarray:
+    def albedo_at(
+        self, hits: Hits, wl_nm: np.ndarray, footprint_mm: np.ndarray | float = 0.0
+    ) -> np.ndarray:
         """Diffuse albedo spectra (N, bands) of the hit surfaces (zero for misses)."""
         wl = np.atleast_1d(np.asarray(wl_nm, float))
         basis = np.stack([SPECTRA[n](wl) if n != "flat" else np.ones_like(wl) for n in self.basis])
@@ -192,8 +209,14 @@ class Raycaster:
         out[~hits.hit] = 0.0
         return out
 
-    def shade(self, hits: Hits, view_origin: np.ndarray, lamps: list[tuple[np.ndarray, float]],
-              footprint_mm: np.ndarray | float, shadows: bool = True) -> np.ndarray:
+    def shade(
+        self,
+        hits: Hits,
+        view_origin: np.ndarray,
+        lamps: list[tuple[np.ndarray, float]],
+        footprint_mm: np.ndarray | float,
+        shadows: bool = True,
+    ) -> np.ndarray:
         """Radiance coefficients (lamps, N, basis): radiance at wavelength l of sample i is
         ``sum_j lamp_spectrum_j(l) * C[j, i, :] @ basis(l)`` (W sr^-1 m^-2 per unit spectrum).
 
@@ -221,7 +244,9 @@ class Raycaster:
                     sub = np.flatnonzero(lit)
                     blocked = self.occluded(p[sub], nrm[sub], lamp_pos)
                     irr[sub[blocked]] = 0.0
-            diff, spec = cook_torrance_factors(nrm, to_light, to_view, self._rough[ob], self._f0[ob])
+            diff, spec = cook_torrance_factors(
+                nrm, to_light, to_view, self._rough[ob], self._f0[ob]
+            )
             dcoef = irr * self._kd[ob] * diff
             rows = idx
             np.add.at(out[j], (rows, self._white[ob]), dcoef * w)
@@ -263,7 +288,9 @@ def radiance(coef: np.ndarray, lamp_spectra: np.ndarray, basis: np.ndarray) -> n
     n_lamps, n, k = coef.shape
     if n_lamps == 0:
         return np.zeros((n, basis.shape[1]), np.float32)
-    stacked = (lamp_spectra[:, None, :] * basis[None, :, :]).reshape(n_lamps * k, -1).astype(np.float32)
+    stacked = (
+        (lamp_spectra[:, None, :] * basis[None, :, :]).reshape(n_lamps * k, -1).astype(np.float32)
+    )
     flat = np.ascontiguousarray(coef.transpose(1, 0, 2).reshape(n, n_lamps * k), dtype=np.float32)
     with _single_threaded_blas():
         return flat @ stacked

@@ -14,9 +14,22 @@ from pydantic import Field
 
 from drivers.settings import IntrinsicsConfig, LineOptics, PoseConfig, Strict, Vec3
 
-__all__ = ["DepthImperfections", "Imperfections", "LampImperfections", "LensImperfections",
-           "LineCameraImperfections", "MountingErrors", "PlantSpec", "SimulatedStation", "SimulationConfig", "SimulationTruth",
-           "SnapshotCameraImperfections", "StageImperfections", "TrueCamera", "TrueLineCamera"]
+__all__ = [
+    "DepthImperfections",
+    "Imperfections",
+    "LampImperfections",
+    "LensImperfections",
+    "LineCameraImperfections",
+    "MountingErrors",
+    "PlantSpec",
+    "SimulatedStation",
+    "SimulationConfig",
+    "SimulationTruth",
+    "SnapshotCameraImperfections",
+    "StageImperfections",
+    "TrueCamera",
+    "TrueLineCamera",
+]
 
 
 class PlantSpec(Strict):
@@ -37,30 +50,45 @@ class MountingErrors(Strict):
     (a tape-measured mounting is good to a few mm and about a degree; a lens's focal length to
     1-2 % of its datasheet value)."""
 
-    position_mm: float = Field(default=2.0, ge=0, description="camera and depth-sensor centres, per axis")
+    position_mm: float = Field(
+        default=2.0, ge=0, description="camera and depth-sensor centres, per axis"
+    )
     rotation_deg: float = Field(default=0.5, ge=0, description="per Euler angle")
-    focal_fraction: float = Field(default=0.01, ge=0, lt=0.2, description="line camera: relative focal length "
-                                                                         "error (the gauge fit measures it)")
+    focal_fraction: float = Field(
+        default=0.01,
+        ge=0,
+        lt=0.2,
+        description="line camera: relative focal length error (the gauge fit measures it)",
+    )
     principal_point_px: float = Field(default=1.5, ge=0, description="line camera")
     area_focal_fraction: float = Field(
-        default=0.0, ge=0, lt=0.2, description="snapshot camera: relative focal length error. 0 by default: "
-                                               "processing takes the snapshot intrinsics its frames report, "
-                                               "and no area-camera intrinsics calibration exists yet")
+        default=0.0,
+        ge=0,
+        lt=0.2,
+        description="snapshot camera: relative focal length error. 0 by default: "
+        "processing takes the snapshot intrinsics its frames report, "
+        "and no area-camera intrinsics calibration exists yet",
+    )
     area_principal_point_px: float = Field(default=0.0, ge=0, description="snapshot camera")
-    lamp_position_mm: float = Field(default=5.0, ge=0, description="lamp filament positions, per axis")
+    lamp_position_mm: float = Field(
+        default=5.0, ge=0, description="lamp filament positions, per axis"
+    )
 
 
 class TrueLineCamera(Strict):
     pose: PoseConfig | None = None
     optics: LineOptics | None = None
-    distortion: tuple[float, float] | None = Field(default=None, description="across-track (k1, k2)")
+    distortion: tuple[float, float] | None = Field(
+        default=None, description="across-track (k1, k2)"
+    )
 
 
 class TrueCamera(Strict):
     pose: PoseConfig | None = None
     intrinsics: IntrinsicsConfig | None = None
     distortion: tuple[float, float, float, float, float] | None = Field(
-        default=None, description="Brown-Conrady (k1, k2, p1, p2, k3), OpenCV order")
+        default=None, description="Brown-Conrady (k1, k2, p1, p2, k3), OpenCV order"
+    )
 
 
 class SimulationTruth(Strict):
@@ -70,21 +98,38 @@ class SimulationTruth(Strict):
     line_camera: TrueLineCamera = TrueLineCamera()
     snapshot_camera: TrueCamera = TrueCamera()
     depth: TrueCamera = TrueCamera()
-    lights: dict[str, Vec3] = Field(default_factory=dict, description="lamp name -> true position (mm)")
+    lights: dict[str, Vec3] = Field(
+        default_factory=dict, description="lamp name -> true position (mm)"
+    )
 
 
 class LineCameraImperfections(Strict):
     """A simulated pushbroom spectrograph's departures from the ideal (drivers/sim/imperfections.py);
     0 turns an effect off."""
 
-    smile_nm: float = Field(default=1.5, ge=0, le=20, description="band-centre shift at the line's ends (nm; "
-                                                                   "1.5 bands of a 1-nm-per-band spectrograph)")
-    keystone_px: float = Field(default=0.5, ge=0, le=5, description="across-track shift at the frame's corners (px)")
-    prnu: float = Field(default=0.01, ge=0, lt=0.5, description="per-pixel gain spread (relative, 1 sigma)")
-    dsnu_dn: float = Field(default=1.5, ge=0, description="per-pixel dark offset spread (DN, 1 sigma)")
+    smile_nm: float = Field(
+        default=1.5,
+        ge=0,
+        le=20,
+        description="band-centre shift at the line's ends (nm; "
+        "1.5 bands of a 1-nm-per-band spectrograph)",
+    )
+    keystone_px: float = Field(
+        default=0.5, ge=0, le=5, description="across-track shift at the frame's corners (px)"
+    )
+    prnu: float = Field(
+        default=0.01, ge=0, lt=0.5, description="per-pixel gain spread (relative, 1 sigma)"
+    )
+    dsnu_dn: float = Field(
+        default=1.5, ge=0, description="per-pixel dark offset spread (DN, 1 sigma)"
+    )
     dark_current_dn_per_ms: float = Field(default=0.2, ge=0)
-    dark_current_spread: float = Field(default=0.3, ge=0, description="per-pixel dark current spread (log, 1 sigma)")
-    dark_doubling_k: float = Field(default=7.0, gt=0, description="dark current doubles every this many kelvin")
+    dark_current_spread: float = Field(
+        default=0.3, ge=0, description="per-pixel dark current spread (log, 1 sigma)"
+    )
+    dark_doubling_k: float = Field(
+        default=7.0, gt=0, description="dark current doubles every this many kelvin"
+    )
     warmup_k: float = Field(default=4.0, ge=0, description="sensor warm-up over a session (K)")
     warmup_s: float = Field(default=1800.0, gt=0, description="warm-up time constant")
     hot_pixel_fraction: float = Field(default=2e-5, ge=0, lt=0.01)
@@ -98,10 +143,16 @@ class SnapshotCameraImperfections(Strict):
     them on). Every band of a mosaic sensor is its own set of pixels, so each effect is per pixel
     and band."""
 
-    dsnu_dn: float = Field(default=0.0, ge=0, description="per-pixel dark offset spread (DN, 1 sigma)")
+    dsnu_dn: float = Field(
+        default=0.0, ge=0, description="per-pixel dark offset spread (DN, 1 sigma)"
+    )
     dark_current_dn_per_ms: float = Field(default=0.0, ge=0)
-    dark_current_spread: float = Field(default=0.3, ge=0, description="per-pixel dark current spread (log, 1 sigma)")
-    dark_doubling_k: float = Field(default=7.0, gt=0, description="dark current doubles every this many kelvin")
+    dark_current_spread: float = Field(
+        default=0.3, ge=0, description="per-pixel dark current spread (log, 1 sigma)"
+    )
+    dark_doubling_k: float = Field(
+        default=7.0, gt=0, description="dark current doubles every this many kelvin"
+    )
     warmup_k: float = Field(default=0.0, ge=0, description="sensor warm-up over a session (K)")
     warmup_s: float = Field(default=1800.0, gt=0, description="warm-up time constant")
     hot_pixel_fraction: float = Field(default=0.0, ge=0, lt=0.01)
@@ -112,37 +163,69 @@ class DepthImperfections(Strict):
     """A simulated depth sensor's departures from independent Gaussian noise
     (drivers/sim/imperfections.py: DepthNoiseModel); 0 turns an effect off."""
 
-    temporal_correlation: float = Field(default=0.5, ge=0, lt=1, description="frame-to-frame noise correlation")
-    amplitude_noise: bool = Field(default=True, description="ToF: noise grows as 1/sqrt(IR amplitude)")
+    temporal_correlation: float = Field(
+        default=0.5, ge=0, lt=1, description="frame-to-frame noise correlation"
+    )
+    amplitude_noise: bool = Field(
+        default=True, description="ToF: noise grows as 1/sqrt(IR amplitude)"
+    )
     max_noise_gain: float = Field(default=4.0, ge=1)
-    wiggle_mm: float = Field(default=1.0, ge=0, description="ToF distance-dependent systematic error amplitude")
+    wiggle_mm: float = Field(
+        default=1.0, ge=0, description="ToF distance-dependent systematic error amplitude"
+    )
     wiggle_period_mm: float = Field(default=900.0, gt=0)
-    multipath_gain: float = Field(default=0.2, ge=0, description="ToF: bias per mm a pixel lies behind its "
-                                                                 "neighbourhood (concave parts)")
+    multipath_gain: float = Field(
+        default=0.2,
+        ge=0,
+        description="ToF: bias per mm a pixel lies behind its neighbourhood (concave parts)",
+    )
     multipath_max_mm: float = Field(default=5.0, ge=0)
-    flying_pixel_probability: float = Field(default=0.5, ge=0, le=1, description="ToF: at depth jumps")
+    flying_pixel_probability: float = Field(
+        default=0.5, ge=0, le=1, description="ToF: at depth jumps"
+    )
     edge_jump_mm: float = Field(default=25.0, gt=0)
-    disparity_subpixel: float = Field(default=1 / 16, ge=0, description="RGB-D disparity quantum (px)")
+    disparity_subpixel: float = Field(
+        default=1 / 16, ge=0, description="RGB-D disparity quantum (px)"
+    )
     baseline_mm: float = Field(default=50.0, gt=0, description="RGB-D stereo baseline")
-    edge_hole_probability: float = Field(default=0.6, ge=0, le=1, description="RGB-D: invalid at depth jumps")
+    edge_hole_probability: float = Field(
+        default=0.6, ge=0, le=1, description="RGB-D: invalid at depth jumps"
+    )
 
 
 class LampImperfections(Strict):
     """A simulated halogen lamp's departures from a constant source (drivers/sim/imperfections.py:
     LampBehaviour); 0 turns an effect off (the defaults: the shipped sim configs turn them on)."""
 
-    warmup_fraction: float = Field(default=0.0, ge=0, lt=1, description="output missing at switch-on "
-                                                                        "(the filament heating), recovering "
-                                                                        "with warmup_tau_s")
+    warmup_fraction: float = Field(
+        default=0.0,
+        ge=0,
+        lt=1,
+        description="output missing at switch-on "
+        "(the filament heating), recovering "
+        "with warmup_tau_s",
+    )
     warmup_tau_s: float = Field(default=0.4, gt=0)
-    drift_fraction: float = Field(default=0.0, ge=0, lt=0.5, description="slow warm-up drift over minutes "
-                                                                         "(bulb wall, reflector, housing)")
+    drift_fraction: float = Field(
+        default=0.0,
+        ge=0,
+        lt=0.5,
+        description="slow warm-up drift over minutes (bulb wall, reflector, housing)",
+    )
     drift_tau_s: float = Field(default=150.0, gt=0)
-    flicker_depth: float = Field(default=0.0, ge=0, lt=0.5, description="relative output modulation at twice "
-                                                                        "the mains frequency")
+    flicker_depth: float = Field(
+        default=0.0,
+        ge=0,
+        lt=0.5,
+        description="relative output modulation at twice the mains frequency",
+    )
     mains_hz: float = Field(default=50.0, gt=0)
-    ageing_per_100h: float = Field(default=0.0, ge=0, lt=0.5, description="relative output lost per 100 h on")
-    hours: float = Field(default=0.0, ge=0, description="the lamps' hours on when the simulation starts")
+    ageing_per_100h: float = Field(
+        default=0.0, ge=0, lt=0.5, description="relative output lost per 100 h on"
+    )
+    hours: float = Field(
+        default=0.0, ge=0, description="the lamps' hours on when the simulation starts"
+    )
 
 
 class StageImperfections(Strict):
@@ -150,10 +233,18 @@ class StageImperfections(Strict):
     effect off (the defaults: the shipped sim configs turn them on). The speed ripple is the stage's
     own ``speed_ripple``."""
 
-    backlash_mm: float = Field(default=0.0, ge=0, le=1, description="lost motion on reversal: the carriage "
-                                                                     "stays put for this much motor travel")
-    encoder_mm: float = Field(default=0.0, ge=0, le=0.1, description="resolution of the reported position "
-                                                                     "(an encoder's count)")
+    backlash_mm: float = Field(
+        default=0.0,
+        ge=0,
+        le=1,
+        description="lost motion on reversal: the carriage stays put for this much motor travel",
+    )
+    encoder_mm: float = Field(
+        default=0.0,
+        ge=0,
+        le=0.1,
+        description="resolution of the reported position (an encoder's count)",
+    )
 
 
 class LensImperfections(Strict):
@@ -165,7 +256,9 @@ class LensImperfections(Strict):
 
     depth: bool = True
     snapshot: bool = True
-    line_camera: bool = Field(default=True, description="across-track distortion of the pushbroom lens")
+    line_camera: bool = Field(
+        default=True, description="across-track distortion of the pushbroom lens"
+    )
     scale: float = Field(default=1.0, ge=0, le=3)
 
 
@@ -185,14 +278,20 @@ class SimulationConfig(Strict):
     scene: Literal["plant", "gauge", "hemispheres", "white_panel", "empty"] = "plant"
     seed: int = 0
     plants: Literal["fixed", "per_id"] = Field(
-        default="fixed", description="fixed: every capture sees the one plant of `plant` (seeded by `seed`); "
-                                     "per_id: each plant id is its own generated plant with its own noise "
-                                     "(drivers/sim/plants.py, PROSPECT-D leaf spectra)")
-    ideal: bool = Field(default=False, description="the sim is exactly the nominal station, with no "
-                                                   "mounting errors and no sensor imperfections")
+        default="fixed",
+        description="fixed: every capture sees the one plant of `plant` (seeded by `seed`); "
+        "per_id: each plant id is its own generated plant with its own noise "
+        "(drivers/sim/plants.py, PROSPECT-D leaf spectra)",
+    )
+    ideal: bool = Field(
+        default=False,
+        description="the sim is exactly the nominal station, with no "
+        "mounting errors and no sensor imperfections",
+    )
     mounting_error: MountingErrors = MountingErrors()
-    mounting_seed: int | None = Field(default=None, description="draw of the mounting errors (default: "
-                                                                "from station_id)")
+    mounting_seed: int | None = Field(
+        default=None, description="draw of the mounting errors (default: from station_id)"
+    )
     truth: SimulationTruth = SimulationTruth()
     imperfections: Imperfections = Imperfections()
     plant: PlantSpec = PlantSpec()

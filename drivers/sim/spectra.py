@@ -19,6 +19,7 @@ KB = 1.380649e-23
 
 def blackbody_shape(wl_nm: np.ndarray, temperature_k: float) -> np.ndarray:
     """Planck spectral radiance at ``temperature_k``, scaled to a mean of 1 over 400-1000 nm."""
+
     def planck(wl: np.ndarray) -> np.ndarray:
         lam = np.asarray(wl, float) * 1e-9
         return 1.0 / (lam**5 * (np.exp(H * C / (lam * KB * temperature_k)) - 1.0))
@@ -105,13 +106,15 @@ class _SpectraTable(dict):
         return fn
 
 
-SPECTRA = _SpectraTable({
-    "leaf": leaf_reflectance,
-    "paper_white": paper_white,
-    "ink_black": ink_black,
-    "black_cloth": black_cloth,
-    "ptfe": ptfe,
-    "soil": soil,
-    "pot": pot_plastic,
-    "platform": platform_grey,
-})
+SPECTRA = _SpectraTable(
+    {
+        "leaf": leaf_reflectance,
+        "paper_white": paper_white,
+        "ink_black": ink_black,
+        "black_cloth": black_cloth,
+        "ptfe": ptfe,
+        "soil": soil,
+        "pot": pot_plastic,
+        "platform": platform_grey,
+    }
+)

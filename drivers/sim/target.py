@@ -39,14 +39,23 @@ def target_scene(board_pose: Pose, squares: tuple[int, int], square_mm: float) -
     # the print: square (i, j) is black when i + j is even (a Checker's white is i + j even, so
     # its frame starts one square in)
     frame = board_pose.compose(Pose(np.eye(3), np.array([-m, 0.0, -0.01])))
-    printed = Material("paper_white", kd=1.0, ks=0.02, roughness=0.7, checker=Checker(frame, square_mm))
+    printed = Material(
+        "paper_white", kd=1.0, ks=0.02, roughness=0.7, checker=Checker(frame, square_mm)
+    )
     scene.add(SceneObject("target_print", *quad(0.0, 0.0, w, h, -0.01), printed))
     scene.add(SceneObject("target_board", *quad(-m, -m, w + m, h + m, 0.0), PAPER))
     return scene
 
 
-def target_poses_camera(intr: PinholeIntrinsics, squares: tuple[int, int], square_mm: float, count: int,
-                        seed: int = 0, accept: Callable[[Pose], bool] | None = None, tries: int = 25) -> list[Pose]:
+def target_poses_camera(
+    intr: PinholeIntrinsics,
+    squares: tuple[int, int],
+    square_mm: float,
+    count: int,
+    seed: int = 0,
+    accept: Callable[[Pose], bool] | None = None,
+    tries: int = 25,
+) -> list[Pose]:
     """``count`` board -> camera poses covering the image (see the module docstring). With
     ``accept``, a pose it refuses is drawn again (at the same image position for the grid's poses),
     up to ``tries`` times; the last draw stands."""
@@ -61,8 +70,13 @@ def target_poses_camera(intr: PinholeIntrinsics, squares: tuple[int, int], squar
     return out
 
 
-def _draw_pose(rng: np.random.Generator, k: int, intr: PinholeIntrinsics, squares: tuple[int, int],
-               square_mm: float) -> Pose:
+def _draw_pose(
+    rng: np.random.Generator,
+    k: int,
+    intr: PinholeIntrinsics,
+    squares: tuple[int, int],
+    square_mm: float,
+) -> Pose:
     nx, ny = squares
     w, h = nx * square_mm, ny * square_mm
     dist = w * intr.fx / (_FILL * intr.width)
@@ -113,8 +127,14 @@ class SimTargetHolder:
         self._intr = intr
         # a ToF's IR image is lit by its own illuminator; every other camera by the station's lamps
         self._lamp_lit = not (camera == "depth" and "tof" in str(cfg.devices.depth.kind))
-        self._poses = target_poses_camera(intr, self.squares, self.square_mm, self.positions,
-                                          seed=int(world.sim_config.seed), accept=self._sensible)
+        self._poses = target_poses_camera(
+            intr,
+            self.squares,
+            self.square_mm,
+            self.positions,
+            seed=int(world.sim_config.seed),
+            accept=self._sensible,
+        )
         self._saved = world.scene
         self._kept: list[Scene] = []  # device caches key on id(scene): keep the scenes alive
 
@@ -125,13 +145,19 @@ class SimTargetHolder:
         nx, ny = self.squares
         m = self.square_mm
         ii, jj = np.meshgrid(np.arange(1, nx), np.arange(1, ny))
-        corners = board_camera.apply(np.stack([ii.ravel() * m, jj.ravel() * m, np.zeros(ii.size)], 1))
+        corners = board_camera.apply(
+            np.stack([ii.ravel() * m, jj.ravel() * m, np.zeros(ii.size)], 1)
+        )
         if np.any(corners[:, 2] <= 0):
             return False
         uv = self._intr.project(corners)
         w, h = self._intr.width, self._intr.height
-        if np.any((uv[:, 0] < margin_px) | (uv[:, 0] > w - 1 - margin_px) | (uv[:, 1] < margin_px)
-                  | (uv[:, 1] > h - 1 - margin_px)):
+        if np.any(
+            (uv[:, 0] < margin_px)
+            | (uv[:, 0] > w - 1 - margin_px)
+            | (uv[:, 1] < margin_px)
+            | (uv[:, 1] > h - 1 - margin_px)
+        ):
             return False
         if not self._lamp_lit:
             return True

@@ -77,7 +77,11 @@ class VirtualTimeLoop(asyncio.SelectorEventLoop):
     # ---------------------------------------------------------------- real work that holds time
     def track(self, fut: "asyncio.Future[T] | concurrent.futures.Future[T]") -> "asyncio.Future[T]":
         """Hold virtual time while ``fut`` (real work outside the loop) is outstanding."""
-        afut = asyncio.wrap_future(fut, loop=self) if isinstance(fut, concurrent.futures.Future) else fut
+        afut = (
+            asyncio.wrap_future(fut, loop=self)
+            if isinstance(fut, concurrent.futures.Future)
+            else fut
+        )
         self._outstanding += 1
 
         def _done(_: Any) -> None:
@@ -122,9 +126,13 @@ def expect_io(real_s: float = 0.25, writer_fd: int | None = None) -> None:
         loop.expect_io(real_s, writer_fd)
 
 
-def run(main: Coroutine[Any, Any, T], *, virtual: bool = True, start_wall_ns: int | None = None) -> T:
+def run(
+    main: Coroutine[Any, Any, T], *, virtual: bool = True, start_wall_ns: int | None = None
+) -> T:
     """Run ``main`` on a :class:`VirtualTimeLoop` (``virtual=False``: paced like real time)."""
-    with asyncio.Runner(loop_factory=lambda: VirtualTimeLoop(start_wall_ns, realtime=not virtual)) as runner:
+    with asyncio.Runner(
+        loop_factory=lambda: VirtualTimeLoop(start_wall_ns, realtime=not virtual)
+    ) as runner:
         return runner.run(main)
 
 

@@ -28,7 +28,9 @@ from .settings import SimulatedStation
 
 __all__ = ["StationTruth", "station_truth"]
 
-_STREAM = 0x7E57  # the truth's own random stream: adding a draw elsewhere does not move the mounting
+_STREAM = (
+    0x7E57  # the truth's own random stream: adding a draw elsewhere does not move the mounting
+)
 _LENS_STREAM = 0x1E45  # the lenses' own stream: switching a lens on or off moves nothing else
 
 # Typical Brown-Conrady coefficients (k1, k2, p1, p2, k3) of each lens kind, which each station
@@ -59,7 +61,10 @@ class StationTruth:
     depth_intrinsics: PinholeIntrinsics
     lamps: dict[str, np.ndarray]
 
-    line_camera_distortion: tuple[float, float] = (0.0, 0.0)  # across-track (k1, k2), also in the optics
+    line_camera_distortion: tuple[float, float] = (
+        0.0,
+        0.0,
+    )  # across-track (k1, k2), also in the optics
 
     @property
     def depth_to_line_camera(self) -> Pose:
@@ -77,8 +82,9 @@ def _perturbed_pose(nominal, rng: np.random.Generator, err, ideal: bool) -> Pose
     return Pose.from_euler_deg(pos, rot)
 
 
-def _perturbed_intrinsics(nominal: PinholeIntrinsics, rng: np.random.Generator, err,
-                          ideal: bool) -> PinholeIntrinsics:
+def _perturbed_intrinsics(
+    nominal: PinholeIntrinsics, rng: np.random.Generator, err, ideal: bool
+) -> PinholeIntrinsics:
     df, dfy, dc = rng.standard_normal(), rng.standard_normal(), rng.standard_normal(2)
     if ideal or (err.area_focal_fraction == 0 and err.area_principal_point_px == 0):
         return nominal
@@ -86,13 +92,24 @@ def _perturbed_intrinsics(nominal: PinholeIntrinsics, rng: np.random.Generator, 
     scale = 1.0 + np.clip(frac * df, -2 * frac, 2 * frac)
     aspect = 1.0 + 0.001 * np.clip(dfy, -2, 2)  # pixels are square to 0.1 %
     c = err.area_principal_point_px
-    return PinholeIntrinsics(nominal.width, nominal.height, nominal.fx * scale, nominal.fy * scale * aspect,
-                             nominal.cx + c * dc[0], nominal.cy + c * dc[1])
+    return PinholeIntrinsics(
+        nominal.width,
+        nominal.height,
+        nominal.fx * scale,
+        nominal.fy * scale * aspect,
+        nominal.cx + c * dc[0],
+        nominal.cy + c * dc[1],
+    )
 
 
-def _lens(kind: str, rng: np.random.Generator, on: bool, scale: float) -> tuple[float, float, float, float, float]:
+def _lens(
+    kind: str, rng: np.random.Generator, on: bool, scale: float
+) -> tuple[float, float, float, float, float]:
     typical = np.asarray(TYPICAL_LENS[kind], float)
-    radial, tangential = rng.standard_normal(5), rng.standard_normal(2)  # drawn always: streams stay aligned
+    radial, tangential = (
+        rng.standard_normal(5),
+        rng.standard_normal(2),
+    )  # drawn always: streams stay aligned
     if not on:
         return (0.0, 0.0, 0.0, 0.0, 0.0)
     d = typical * (1.0 + 0.1 * np.clip(radial, -2, 2))
@@ -107,10 +124,16 @@ def station_truth(cfg: SimulatedStation) -> StationTruth:
     camera, depth sensor, lamps), each whether or not the truth overrides it."""
     sim = simulation_of(cfg)
     # one station keeps its errors whatever plant (``seed``) it images
-    mseed = sim.mounting_seed if sim.mounting_seed is not None else zlib.crc32(cfg.station_id.encode())
-    draws = _Draws(np.random.default_rng([int(mseed) & 0xFFFFFFFF, _STREAM]),
-                   np.random.default_rng([int(mseed) & 0xFFFFFFFF, _LENS_STREAM]), sim.mounting_error, sim.ideal,
-                   sim.imperfections.lens)
+    mseed = (
+        sim.mounting_seed if sim.mounting_seed is not None else zlib.crc32(cfg.station_id.encode())
+    )
+    draws = _Draws(
+        np.random.default_rng([int(mseed) & 0xFFFFFFFF, _STREAM]),
+        np.random.default_rng([int(mseed) & 0xFFFFFFFF, _LENS_STREAM]),
+        sim.mounting_error,
+        sim.ideal,
+        sim.imperfections.lens,
+    )
     told = sim.truth
     d = cfg.devices
     line_pose = line_optics = None
@@ -123,7 +146,9 @@ def station_truth(cfg: SimulatedStation) -> StationTruth:
         snap_pose, snap_intr = _true_snapshot_camera(d.snapshot_camera, told.snapshot_camera, draws)
     depth_pose, depth_intr = _true_depth(d.depth, told.depth, draws)
     lamps = _true_lamps(d.lights, told.lights, draws)
-    return StationTruth(line_pose, line_optics, snap_pose, snap_intr, depth_pose, depth_intr, lamps, line_k)
+    return StationTruth(
+        line_pose, line_optics, snap_pose, snap_intr, depth_pose, depth_intr, lamps, line_k
+    )
 
 
 @dataclass
@@ -154,8 +179,10 @@ def _true_line_camera(lc: Any, told: Any, dr: _Draws) -> tuple[Pose, LineCameraO
     dk = dr.lens_rng.standard_normal(2)
     lk = (0.0, 0.0)
     if dr.lens.line_camera and not dr.ideal:
-        lk = (float(TYPICAL_LINE_LENS[0] * (1 + 0.1 * np.clip(dk[0], -2, 2)) * dr.lens.scale),
-              float(TYPICAL_LINE_LENS[1] * dr.lens.scale))
+        lk = (
+            float(TYPICAL_LINE_LENS[0] * (1 + 0.1 * np.clip(dk[0], -2, 2)) * dr.lens.scale),
+            float(TYPICAL_LINE_LENS[1] * dr.lens.scale),
+        )
     if told.distortion is not None:
         lk = tuple(float(x) for x in told.distortion)  # type: ignore[assignment]
     return pose, LineCameraOptics(lc.pixels, float(f), float(c), lk[0], lk[1])
@@ -194,11 +221,15 @@ def _true_lamps(lights: Any, told: dict[str, Any], dr: _Draws) -> dict[str, np.n
     lamps: dict[str, np.ndarray] = {}
     for light in lights:
         dl = dr.rng.standard_normal(3)
-        pos = np.asarray(light.position_mm, float) + (0.0 if dr.ideal else dr.err.lamp_position_mm * dl)
+        pos = np.asarray(light.position_mm, float) + (
+            0.0 if dr.ideal else dr.err.lamp_position_mm * dl
+        )
         if light.name in told:
             pos = np.asarray(told[light.name], float)
         lamps[light.name] = pos
     unknown = sorted(set(told) - set(lamps))
     if unknown:
-        raise ValueError(f"simulation.truth.lights names lamps the station does not have: {unknown}")
+        raise ValueError(
+            f"simulation.truth.lights names lamps the station does not have: {unknown}"
+        )
     return lamps

@@ -54,20 +54,30 @@ class SimWorld:
     _plant_scene: Scene | None
     _previous_scene: Scene
 
-    def __init__(self, scene: Scene, lamps: list[Lamp], seed: int = 0,
-                 stage: AxisMechanics | None = None, rotation: AxisMechanics | None = None,
-                 rotation_axis_mm: np.ndarray | None = None) -> None:
+    def __init__(
+        self,
+        scene: Scene,
+        lamps: list[Lamp],
+        seed: int = 0,
+        stage: AxisMechanics | None = None,
+        rotation: AxisMechanics | None = None,
+        rotation_axis_mm: np.ndarray | None = None,
+    ) -> None:
         self.scene = scene
         self.lamps = {lamp.name: lamp for lamp in lamps}
         self.stage = stage
         self.rotation = rotation
-        self.rotation_axis_mm = np.zeros(3) if rotation_axis_mm is None else np.asarray(rotation_axis_mm, float)
+        self.rotation_axis_mm = (
+            np.zeros(3) if rotation_axis_mm is None else np.asarray(rotation_axis_mm, float)
+        )
         self.rng = np.random.default_rng(seed)
         self._device_rngs: list[np.random.Generator] = []
         self.plant_id: str | None = None
         self._raycaster: Raycaster | None = None
         self.events: list[tuple[float, str]] = []  # (time, what) physical events, for tests
-        self.calibration_source: str | None = None  # a source in front of the line camera: hg_ar, comb
+        self.calibration_source: str | None = (
+            None  # a source in front of the line camera: hg_ar, comb
+        )
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -78,37 +88,61 @@ class SimWorld:
         sim = simulation_of(cfg)
         truth = station_truth(cfg)
         d = cfg.devices
-        lamps = [Lamp(light.name, truth.lamps[light.name], light.power_w, light.color_temperature_k)
-                 for light in d.lights]
+        lamps = [
+            Lamp(light.name, truth.lamps[light.name], light.power_w, light.color_temperature_k)
+            for light in d.lights
+        ]
         stage = rotation = None
         axis = None
         if d.stage is not None:
             s = d.stage
             ripple = getattr(s, "speed_ripple", 0.0)
             si = sim.imperfections.stage
-            stage = AxisMechanics(s.travel_mm[0], s.travel_mm[1], s.max_speed_mm_s, s.accel_mm_s2, ripple=ripple,
-                                  ripple_period=getattr(s, "speed_ripple_period_s", 3.0), position0=s.travel_mm[0],
-                                  backlash=0.0 if sim.ideal else si.backlash_mm,
-                                  encoder=0.0 if sim.ideal else si.encoder_mm)
+            stage = AxisMechanics(
+                s.travel_mm[0],
+                s.travel_mm[1],
+                s.max_speed_mm_s,
+                s.accel_mm_s2,
+                ripple=ripple,
+                ripple_period=getattr(s, "speed_ripple_period_s", 3.0),
+                position0=s.travel_mm[0],
+                backlash=0.0 if sim.ideal else si.backlash_mm,
+                encoder=0.0 if sim.ideal else si.encoder_mm,
+            )
         if d.rotation is not None:
             r = d.rotation
-            rotation = AxisMechanics(-1e9, 1e9, getattr(r, "max_speed_deg_s", 60.0), getattr(r, "accel_deg_s2", 120.0))
+            rotation = AxisMechanics(
+                -1e9, 1e9, getattr(r, "max_speed_deg_s", 60.0), getattr(r, "accel_deg_s2", 120.0)
+            )
             axis = np.asarray(r.axis_position_mm, float)
-        scene = build_scene(sim, cfg.family, cfg.calibration.gauge_origin_mm, cfg.calibration.gauge_board_mm)
+        scene = build_scene(
+            sim, cfg.family, cfg.calibration.gauge_origin_mm, cfg.calibration.gauge_board_mm
+        )
         from .imperfections import LampBehaviour
 
         behaviour = LampBehaviour.from_settings(sim.imperfections.lamps, sim.ideal)
         for lamp in lamps:
             lamp.behaviour = behaviour
-        world = cls(scene, lamps, seed=sim.seed, stage=stage, rotation=rotation, rotation_axis_mm=axis)
+        world = cls(
+            scene, lamps, seed=sim.seed, stage=stage, rotation=rotation, rotation_axis_mm=axis
+        )
         world.config = cfg
         world.sim_config = sim
         world._plant_scene = scene if sim.scene == "plant" else None
         world.truth = truth
         # the positioner brings the station to a plant; the simulated scene does not move with it
         p = d.positioner
-        world.positioner = None if p is None else AxisMechanics(p.travel_mm[0], p.travel_mm[1], p.max_speed_mm_s,
-                                                                p.accel_mm_s2, position0=p.travel_mm[0])
+        world.positioner = (
+            None
+            if p is None
+            else AxisMechanics(
+                p.travel_mm[0],
+                p.travel_mm[1],
+                p.max_speed_mm_s,
+                p.accel_mm_s2,
+                position0=p.travel_mm[0],
+            )
+        )
         return world
 
     # ------------------------------------------------------------------ scene state
@@ -165,8 +199,14 @@ class SimWorld:
         origin = np.asarray(reference_rig_origin(self.config.family, sim), float)
         span = 240.0 if self.config.family == "snapshot" else 120.0
         height = sim.plant.height_mm
-        pos = origin + [(ih - (n_h - 1) / 2) * span / (n_h - 1), 0.0, height * 0.1 * iv * (10 / max(n_v, 1))]
-        self.set_scene(hemisphere_scene(tuple(pos), sim.hemisphere_count, sim.hemisphere_diameter_mm))
+        pos = origin + [
+            (ih - (n_h - 1) / 2) * span / (n_h - 1),
+            0.0,
+            height * 0.1 * iv * (10 / max(n_v, 1)),
+        ]
+        self.set_scene(
+            hemisphere_scene(tuple(pos), sim.hemisphere_count, sim.hemisphere_diameter_mm)
+        )
         return {"index": index, "x_mm": float(pos[0]), "y_mm": float(pos[1]), "z_mm": float(pos[2])}
 
     @property
@@ -197,7 +237,9 @@ class SimWorld:
         return Pose(np.eye(3), np.array([0.0, -position_mm, 0.0]))
 
     # ------------------------------------------------------------------ rendering
-    def _trace(self, carrier: Pose, origin_station: np.ndarray, dirs_station: np.ndarray) -> tuple[Hits, np.ndarray]:
+    def _trace(
+        self, carrier: Pose, origin_station: np.ndarray, dirs_station: np.ndarray
+    ) -> tuple[Hits, np.ndarray]:
         inv = carrier.inverse()
         origin = inv.apply(origin_station)
         dirs = dirs_station @ inv.rotation.T
@@ -208,9 +250,16 @@ class SimWorld:
         on = self.lamps_on()
         return [(inv.apply(lamp.position_mm), lamp.intensity_w_sr) for lamp in on], on
 
-    def line_radiance(self, truth: LineCameraTruth, wl_nm: np.ndarray, stage_positions_mm: ArrayLike,
-                      ss_v: int = 3, band_scale: np.ndarray | None = None, scan_blur_mm: float = 0.0,
-                      exposure_s: tuple[float, float] | None = None) -> np.ndarray:
+    def line_radiance(
+        self,
+        truth: LineCameraTruth,
+        wl_nm: np.ndarray,
+        stage_positions_mm: ArrayLike,
+        ss_v: int = 3,
+        band_scale: np.ndarray | None = None,
+        scan_blur_mm: float = 0.0,
+        exposure_s: tuple[float, float] | None = None,
+    ) -> np.ndarray:
         """Spectral radiance (pixels, bands) seen by a line camera whose exposure sweeps the
         given stage positions (one sub-sample per position, equally weighted), multiplied by
         ``band_scale`` (bands,) if given (a sensor response folded into the spectral basis).
@@ -228,10 +277,12 @@ class SimWorld:
         positions = np.atleast_1d(np.asarray(stage_positions_mm, float))
         ss_u = len(positions)
         sub_u = (np.arange(ss_u) + 0.5) / ss_u - 0.5
-        vv = (v[:, None, None] + sub_v[None, :, None] + 0 * sub_u[None, None, :])
-        uu = (0 * v[:, None, None] + 0 * sub_v[None, :, None] + sub_u[None, None, :])
+        vv = v[:, None, None] + sub_v[None, :, None] + 0 * sub_u[None, None, :]
+        uu = 0 * v[:, None, None] + 0 * sub_v[None, :, None] + sub_u[None, None, :]
         # across the line through the lens's across-track distortion (LineCameraOptics)
-        dc = np.stack([optics.undistort((vv - optics.principal_point_px) / f), uu / f, np.ones_like(vv)], -1)
+        dc = np.stack(
+            [optics.undistort((vv - optics.principal_point_px) / f), uu / f, np.ones_like(vv)], -1
+        )
         dc /= np.linalg.norm(dc, axis=-1, keepdims=True)
         dirs = dc @ truth.pose.rotation.T  # (pixels, ss_v, ss_u, 3)
         basis = self.raycaster.spectral_basis(wl_nm)
@@ -263,9 +314,16 @@ class SimWorld:
         hits, _ = self._trace(carrier, pose.translation, dirs @ pose.rotation.T)
         return hits, carrier
 
-    def pinhole_radiance(self, pose: Pose, intr: PinholeIntrinsics, t: float, wl_nm: np.ndarray,
-                         ss: int = 2, exposure_ms: float | None = None,
-                         shading: np.ndarray | None = None) -> np.ndarray:
+    def pinhole_radiance(
+        self,
+        pose: Pose,
+        intr: PinholeIntrinsics,
+        t: float,
+        wl_nm: np.ndarray,
+        ss: int = 2,
+        exposure_ms: float | None = None,
+        shading: np.ndarray | None = None,
+    ) -> np.ndarray:
         """Spectral radiance (H, W, bands) of a pinhole camera at time ``t``, ``ss`` x ``ss``
         supersampled; with ``exposure_ms`` the lamps' output is that of an exposure of that
         length centred on ``t``. ``shading``: :meth:`pinhole_shading` of the same camera,
@@ -276,11 +334,16 @@ class SimWorld:
         acc = self.pinhole_shading(pose, intr, t, ss) if shading is None else shading
         basis = self.raycaster.spectral_basis(wl_nm)
         half = (exposure_ms or 0.0) / 2000.0
-        spectra = (np.stack([lamp.spectrum(wl_nm) * lamp.output(t - half, t + half) for lamp in on]) if on
-                   else np.zeros((0, len(wl_nm))))
+        spectra = (
+            np.stack([lamp.spectrum(wl_nm) * lamp.output(t - half, t + half) for lamp in on])
+            if on
+            else np.zeros((0, len(wl_nm)))
+        )
         return radiance(acc, spectra, basis).reshape(intr.height, intr.width, -1)
 
-    def pinhole_shading(self, pose: Pose, intr: PinholeIntrinsics, t: float, ss: int = 2) -> np.ndarray:
+    def pinhole_shading(
+        self, pose: Pose, intr: PinholeIntrinsics, t: float, ss: int = 2
+    ) -> np.ndarray:
         """The geometric part of :meth:`pinhole_radiance`: shading coefficients (lamps on,
         H*W, basis) of the spectral basis per lamp, ``ss`` x ``ss`` supersampled. A function of
         the camera, the scene, the carrier's pose at ``t`` and which lamps are on, not of the
@@ -300,8 +363,9 @@ class SimWorld:
         acc /= ss * ss
         return acc
 
-    def depth_render(self, pose: Pose, intr: PinholeIntrinsics, t: float, ir_wavelength_nm: float = 850.0
-                     ) -> dict[str, np.ndarray]:
+    def depth_render(
+        self, pose: Pose, intr: PinholeIntrinsics, t: float, ir_wavelength_nm: float = 850.0
+    ) -> dict[str, np.ndarray]:
         """Noise-free z-depth (mm, NaN for no hit), incidence angle, IR amplitude (active
         illumination co-located with the sensor) and truth masks at time ``t``."""
         hits, carrier = self.pinhole_trace(pose, intr, t)
@@ -315,17 +379,31 @@ class SimWorld:
         cos_inc = np.einsum("ij,ij->i", hits.normal, to_cam / np.maximum(dist, 1e-9)[:, None])
         footprint = np.where(hits.hit, hits.t, 0.0) / intr.fx
         albedo = self.raycaster.albedo_at(hits, np.array([ir_wavelength_nm]), footprint)[:, 0]
-        amp = np.where(hits.hit, TOF_AMPLITUDE_K * albedo * np.clip(cos_inc, 0, 1)
-                       / np.maximum(dist / 1000.0, 1e-3) ** 2, 0.0)
+        amp = np.where(
+            hits.hit,
+            TOF_AMPLITUDE_K
+            * albedo
+            * np.clip(cos_inc, 0, 1)
+            / np.maximum(dist / 1000.0, 1e-3) ** 2,
+            0.0,
+        )
         obj = hits.obj
         rc = self.raycaster
         plant = np.where(obj >= 0, rc.is_plant[np.clip(obj, 0, None)], False)
         leaf = np.where(obj >= 0, rc.leaf_id[np.clip(obj, 0, None)], -1)
-        return {"depth_mm": depth.reshape(h, w), "incidence_deg": np.degrees(np.arccos(np.clip(cos_inc, -1, 1))).reshape(h, w),
-                "amplitude": amp.reshape(h, w), "plant_mask": plant.reshape(h, w), "leaf_id": leaf.reshape(h, w),
-                "object": obj.reshape(h, w), "point_platform": hits.point.reshape(h, w, 3)}
+        return {
+            "depth_mm": depth.reshape(h, w),
+            "incidence_deg": np.degrees(np.arccos(np.clip(cos_inc, -1, 1))).reshape(h, w),
+            "amplitude": amp.reshape(h, w),
+            "plant_mask": plant.reshape(h, w),
+            "leaf_id": leaf.reshape(h, w),
+            "object": obj.reshape(h, w),
+            "point_platform": hits.point.reshape(h, w, 3),
+        }
 
-    def rgb_render(self, pose: Pose, intr: PinholeIntrinsics, t: float, exposure_ms: float, ss: int = 2) -> np.ndarray:
+    def rgb_render(
+        self, pose: Pose, intr: PinholeIntrinsics, t: float, exposure_ms: float, ss: int = 2
+    ) -> np.ndarray:
         """sRGB-encoded colour image (H, W, 3) uint8."""
         return srgb8(self.rgb_linear(pose, intr, t, ss) * exposure_ms)
 
@@ -367,7 +445,9 @@ def reference_rig_origin(family: str, sim) -> tuple[float, float, float]:
     return (c[0] + ox, c[1] + oy, c[2] + oz)
 
 
-def build_scene(sim, family: str, gauge_origin_mm=(53.0, 20.0, 0.0), gauge_board_mm: float = 3.0) -> Scene:
+def build_scene(
+    sim, family: str, gauge_origin_mm=(53.0, 20.0, 0.0), gauge_board_mm: float = 3.0
+) -> Scene:
     """The scene named by the simulation config. The gauge is placed where the station config
     says it is (``calibration.gauge_origin_mm``), shifted by ``scene_origin_mm`` (which lets a
     test misplace it)."""
@@ -376,7 +456,9 @@ def build_scene(sim, family: str, gauge_origin_mm=(53.0, 20.0, 0.0), gauge_board
         g = gauge_origin_mm
         return gauge_scene((g[0] + ox, g[1] + oy, g[2] + oz), board_mm=gauge_board_mm)
     if sim.scene == "hemispheres":
-        return hemisphere_scene(reference_rig_origin(family, sim), sim.hemisphere_count, sim.hemisphere_diameter_mm)
+        return hemisphere_scene(
+            reference_rig_origin(family, sim), sim.hemisphere_count, sim.hemisphere_diameter_mm
+        )
     if sim.scene == "white_panel":
         c = plant_centre(family)
         return white_panel_scene((c[0] + ox, c[1] + oy, c[2] + oz))
@@ -385,13 +467,22 @@ def build_scene(sim, family: str, gauge_origin_mm=(53.0, 20.0, 0.0), gauge_board
         return plant_scene(c, leaves=1, seed=sim.seed).__class__()
     c = plant_centre(family)
     p = sim.plant
-    return plant_scene((c[0] + ox, c[1] + oy, c[2] + oz), leaves=p.leaves, seed=sim.seed,
-                       leaf_length_mm=p.leaf_length_mm, leaf_width_mm=p.leaf_width_mm,
-                       inclination_deg=p.inclination_deg, curvature_mm=p.curvature_mm,
-                       height_mm=p.height_mm, pot_diameter_mm=p.pot_diameter_mm)
+    return plant_scene(
+        (c[0] + ox, c[1] + oy, c[2] + oz),
+        leaves=p.leaves,
+        seed=sim.seed,
+        leaf_length_mm=p.leaf_length_mm,
+        leaf_width_mm=p.leaf_width_mm,
+        inclination_deg=p.inclination_deg,
+        curvature_mm=p.curvature_mm,
+        height_mm=p.height_mm,
+        pot_diameter_mm=p.pot_diameter_mm,
+    )
 
 
-def line_camera_dn(rad: np.ndarray, wl_nm: np.ndarray, integration_ms: float, gain: float) -> np.ndarray:
+def line_camera_dn(
+    rad: np.ndarray, wl_nm: np.ndarray, integration_ms: float, gain: float
+) -> np.ndarray:
     """Expected (noise-free, dark-free) DN of a line/snapshot sensor from radiance."""
     return LINE_CAMERA_K * gain * integration_ms * rad * silicon_response(wl_nm)
 

@@ -44,10 +44,22 @@ class SimZaberController:
     """One simulated single-axis Zaber device. ``units_per_microstep`` is mm (linear) or
     degrees (rotary) per microstep."""
 
-    def __init__(self, mechanics: AxisMechanics, units_per_microstep: float, *, device: int = 1, axis: int = 1,
-                 baudrate: int = 115200, position_noise: float = 0.0, rng: np.random.Generator | None = None,
-                 reply_checksum: bool = True, firmware: str = "7.38", device_id: int = 50419,
-                 name: str = "sim-zaber", events: list[tuple[float, str]] | None = None) -> None:
+    def __init__(
+        self,
+        mechanics: AxisMechanics,
+        units_per_microstep: float,
+        *,
+        device: int = 1,
+        axis: int = 1,
+        baudrate: int = 115200,
+        position_noise: float = 0.0,
+        rng: np.random.Generator | None = None,
+        reply_checksum: bool = True,
+        firmware: str = "7.38",
+        device_id: int = 50419,
+        name: str = "sim-zaber",
+        events: list[tuple[float, str]] | None = None,
+    ) -> None:
         self.mech = mechanics
         self.upm = units_per_microstep
         self.device = device
@@ -60,11 +72,15 @@ class SimZaberController:
         self.device_id = device_id
         self.name = name
         self.events = events  # the world's physical-event log (SimWorld.events), if given
-        self.maxspeed = mechanics.max_speed  # units/s: the speed of move abs/rel without a per-move speed
+        self.maxspeed = (
+            mechanics.max_speed
+        )  # units/s: the speed of move abs/rel without a per-move speed
         self.flags: set[str] = set() if mechanics.homed else {"WR"}
         self.alerts_enabled = False
         self.silent = False
-        self.received: collections.deque[tuple[float, bytes]] = collections.deque(maxlen=10000)  # for tests
+        self.received: collections.deque[tuple[float, bytes]] = collections.deque(
+            maxlen=10000
+        )  # for tests
         self._master: int | None = None
         self._slave: int | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -143,7 +159,7 @@ class SimZaberController:
                 break
             i = min(idx)
             line = bytes(self._rx[:i])
-            del self._rx[:i + 1]
+            del self._rx[: i + 1]
             if not line.strip():
                 continue
             now = self._loop.time()
@@ -219,8 +235,18 @@ class SimZaberController:
         t = self._t()
         status = zp.Status.BUSY if self.mech.busy(t) else zp.Status.IDLE
         axis = cmd.axis if cmd.axis else 0
-        self._reply_later(zp.format_reply(self.device, axis, cmd.message_id, flag, status, self._top_flag(),
-                                          data, self.reply_checksum))
+        self._reply_later(
+            zp.format_reply(
+                self.device,
+                axis,
+                cmd.message_id,
+                flag,
+                status,
+                self._top_flag(),
+                data,
+                self.reply_checksum,
+            )
+        )
 
     def _execute(self, cmd: zp.Command) -> Any:
         t = self._t()
@@ -278,7 +304,9 @@ class SimZaberController:
             raise _Reject("BADDATA") from None
 
     def _limits(self) -> tuple[int, int]:
-        return int(math.ceil(self.mech.low / self.upm - 1e-9)), int(math.floor(self.mech.high / self.upm + 1e-9))
+        return int(math.ceil(self.mech.low / self.upm - 1e-9)), int(
+            math.floor(self.mech.high / self.upm + 1e-9)
+        )
 
     def _move(self, t: float, args: list[str]) -> int:
         if not args:
@@ -318,8 +346,12 @@ class SimZaberController:
         saved = self.mech.accel
         self.mech.accel = accel
         try:
-            self.mech.move_abs(t, min(max(target * self.upm, self.mech.low), self.mech.high),
-                               min(speed, self.mech.max_speed), ripple=True)
+            self.mech.move_abs(
+                t,
+                min(max(target * self.upm, self.mech.low), self.mech.high),
+                min(speed, self.mech.max_speed),
+                ripple=True,
+            )
         finally:
             self.mech.accel = saved
         self._event(t, f"move_to {target * self.upm:.3f}")
@@ -387,7 +419,9 @@ class SimZaberController:
         def fire() -> None:
             self._alert_handle = None
             if not self.mech.busy(self._t()):
-                self._reply_later(zp.format_alert(self.device, self.axis, zp.Status.IDLE, self._top_flag()))
+                self._reply_later(
+                    zp.format_alert(self.device, self.axis, zp.Status.IDLE, self._top_flag())
+                )
 
         self._alert_handle = self._loop.call_at(idle_at, fire)
 
@@ -419,7 +453,10 @@ class _OnSimulatedPort:
         await super().connect(timeout)  # type: ignore[misc]
 
     async def describe(self) -> dict[str, Any]:
-        return {**await super().describe(), "controller": "simulated Zaber controller (pseudo-terminal)"}  # type: ignore[misc]
+        return {
+            **await super().describe(),  # type: ignore[misc]
+            "controller": "simulated Zaber controller (pseudo-terminal)",
+        }
 
 
 class SimSerialZaberStage(_OnSimulatedPort, ZaberLinearStage):
@@ -427,8 +464,14 @@ class SimSerialZaberStage(_OnSimulatedPort, ZaberLinearStage):
     station exercises the real serial driver."""
 
     def __init__(self, name: str, controller: SimZaberController, **kwargs: Any) -> None:
-        super().__init__(name, "(pty opened on connect)", device=controller.device, axis=controller.axis,
-                         mm_per_microstep=controller.upm, **kwargs)
+        super().__init__(
+            name,
+            "(pty opened on connect)",
+            device=controller.device,
+            axis=controller.axis,
+            mm_per_microstep=controller.upm,
+            **kwargs,
+        )
         self.controller = controller
         announce_writes(self)
 
@@ -438,7 +481,13 @@ class SimSerialZaberRotation(_OnSimulatedPort, ZaberRotationStage):
     snapshot station's holder turned by the bytes a Zaber rotary stage would get."""
 
     def __init__(self, name: str, controller: SimZaberController, **kwargs: Any) -> None:
-        super().__init__(name, "(pty opened on connect)", device=controller.device, axis=controller.axis,
-                         deg_per_microstep=controller.upm, **kwargs)
+        super().__init__(
+            name,
+            "(pty opened on connect)",
+            device=controller.device,
+            axis=controller.axis,
+            deg_per_microstep=controller.upm,
+            **kwargs,
+        )
         self.controller = controller
         announce_writes(self)

@@ -114,7 +114,11 @@ _FLAG_RE = re.compile(r"^(?:--|[FWN][A-Z])$")
 
 def flag_severity(flag: str) -> str:
     """``fault``, ``warning``, ``notice`` or ``none`` for a two-letter warning flag."""
-    return {"F": "fault", "W": "warning", "N": "notice"}.get(flag[:1], "none") if flag != "--" else "none"
+    return (
+        {"F": "fault", "W": "warning", "N": "notice"}.get(flag[:1], "none")
+        if flag != "--"
+        else "none"
+    )
 
 
 def describe_flag(flag: str) -> str:
@@ -200,13 +204,17 @@ class Reply:
         try:
             return int(self.data)
         except ValueError:
-            raise ProtocolError(source, f"expected an integer in the data field, got {self.data!r}", self.raw) from None
+            raise ProtocolError(
+                source, f"expected an integer in the data field, got {self.data!r}", self.raw
+            ) from None
 
     def float_value(self, source: str = "zaber") -> float:
         try:
             return float(self.data)
         except ValueError:
-            raise ProtocolError(source, f"expected a number in the data field, got {self.data!r}", self.raw) from None
+            raise ProtocolError(
+                source, f"expected a number in the data field, got {self.data!r}", self.raw
+            ) from None
 
 
 @dataclass(frozen=True)
@@ -295,7 +303,9 @@ def parse_message(line: bytes, source: str = "zaber", require_checksum: bool = F
     if kind == b"#":
         return Info(device, axis, msg_id, " ".join(rest), raw)
     if len(rest) < 4:
-        raise ProtocolError(source, f"reply needs flag, status, warning and data; got {len(rest)} field(s)", raw)
+        raise ProtocolError(
+            source, f"reply needs flag, status, warning and data; got {len(rest)} field(s)", raw
+        )
     try:
         flag = Flag(rest[0])
     except ValueError:
@@ -322,12 +332,19 @@ def _warning(tok: str, raw: bytes, source: str) -> str:
 def check_reply(reply: Reply, command: Command, source: str = "zaber") -> Reply:
     """Check that ``reply`` answers ``command`` (same device, axis and message id)."""
     if command.device != 0 and reply.device != command.device:
-        raise ProtocolError(source, f"reply from device {reply.device}, expected {command.device}", reply.raw)
+        raise ProtocolError(
+            source, f"reply from device {reply.device}, expected {command.device}", reply.raw
+        )
     if command.axis != 0 and reply.axis not in (command.axis, 0):
-        raise ProtocolError(source, f"reply for axis {reply.axis}, expected {command.axis}", reply.raw)
+        raise ProtocolError(
+            source, f"reply for axis {reply.axis}, expected {command.axis}", reply.raw
+        )
     if reply.message_id != command.message_id:
-        raise ProtocolError(source, f"reply has message id {reply.message_id}, expected {command.message_id}",
-                            reply.raw)
+        raise ProtocolError(
+            source,
+            f"reply has message id {reply.message_id}, expected {command.message_id}",
+            reply.raw,
+        )
     return reply
 
 
@@ -335,11 +352,15 @@ def parse_warnings(reply: Reply, source: str = "zaber") -> list[str]:
     """The flags of a ``warnings`` reply, whose data is ``NN [FLAG ...]``."""
     tok = reply.data.split()
     if not tok or not tok[0].isdigit():
-        raise ProtocolError(source, f"warnings reply data {reply.data!r} does not start with a count", reply.raw)
+        raise ProtocolError(
+            source, f"warnings reply data {reply.data!r} does not start with a count", reply.raw
+        )
     n = int(tok[0])
     flags = tok[1:]
     if len(flags) != n:
-        raise ProtocolError(source, f"warnings reply says {n} flag(s) but lists {len(flags)}", reply.raw)
+        raise ProtocolError(
+            source, f"warnings reply says {n} flag(s) but lists {len(flags)}", reply.raw
+        )
     for f in flags:
         _warning(f, reply.raw, source)
     return flags
@@ -368,8 +389,16 @@ def parse_command(line: bytes, source: str = "zaber") -> tuple[Command, bool | N
         raise ProtocolError(source, str(e), raw) from None
 
 
-def format_reply(device: int, axis: int, message_id: int | None, flag: Flag | str, status: Status | str,
-                 warning: str, data: str | int, checksum: bool = False) -> bytes:
+def format_reply(
+    device: int,
+    axis: int,
+    message_id: int | None,
+    flag: Flag | str,
+    status: Status | str,
+    warning: str,
+    data: str | int,
+    checksum: bool = False,
+) -> bytes:
     parts = [f"{device:02d}", str(axis)]
     if message_id is not None:
         parts.append(f"{message_id:02d}")
@@ -381,7 +410,11 @@ def format_reply(device: int, axis: int, message_id: int | None, flag: Flag | st
 
 
 def format_info(device: int, axis: int, message_id: int | None, text: str) -> bytes:
-    parts = [f"{device:02d}", str(axis)] + ([f"{message_id:02d}"] if message_id is not None else []) + [text]
+    parts = (
+        [f"{device:02d}", str(axis)]
+        + ([f"{message_id:02d}"] if message_id is not None else [])
+        + [text]
+    )
     return b"#" + " ".join(parts).encode("ascii") + b"\r\n"
 
 
@@ -394,16 +427,32 @@ def home(device: int, axis: int, message_id: int | None = None) -> Command:
     return Command(device, axis, "home", message_id)
 
 
-def move_abs(device: int, axis: int, position_ustep: int, speed_data: int | None = None,
-             accel_data: int | None = None, message_id: int | None = None) -> Command:
+def move_abs(
+    device: int,
+    axis: int,
+    position_ustep: int,
+    speed_data: int | None = None,
+    accel_data: int | None = None,
+    message_id: int | None = None,
+) -> Command:
     """``move abs``; with ``speed_data`` (and ``accel_data``) the firmware-7 per-move form
     ``move abs POS SPEED ACCEL``."""
-    return Command(device, axis, _move_text("abs", position_ustep, speed_data, accel_data), message_id)
+    return Command(
+        device, axis, _move_text("abs", position_ustep, speed_data, accel_data), message_id
+    )
 
 
-def move_rel(device: int, axis: int, distance_ustep: int, speed_data: int | None = None,
-             accel_data: int | None = None, message_id: int | None = None) -> Command:
-    return Command(device, axis, _move_text("rel", distance_ustep, speed_data, accel_data), message_id)
+def move_rel(
+    device: int,
+    axis: int,
+    distance_ustep: int,
+    speed_data: int | None = None,
+    accel_data: int | None = None,
+    message_id: int | None = None,
+) -> Command:
+    return Command(
+        device, axis, _move_text("rel", distance_ustep, speed_data, accel_data), message_id
+    )
 
 
 def _move_text(kind: str, value: int, speed: int | None, accel: int | None) -> str:
@@ -440,7 +489,9 @@ def get(device: int, axis: int, setting: str, message_id: int | None = None) -> 
     return Command(device, axis, f"get {setting}", message_id)
 
 
-def set_(device: int, axis: int, setting: str, value: int | float, message_id: int | None = None) -> Command:
+def set_(
+    device: int, axis: int, setting: str, value: int | float, message_id: int | None = None
+) -> Command:
     return Command(device, axis, f"set {setting} {value}", message_id)
 
 

@@ -40,8 +40,16 @@ class ZaberAxis:
     """Request/reply on one device axis. ``checksum``: send LRC checksums (replies are
     verified whenever they carry one; ``require_reply_checksum`` rejects replies without)."""
 
-    def __init__(self, name: str, transport: SerialLineTransport, device: int = 1, axis: int = 1,
-                 checksum: bool = True, require_reply_checksum: bool = False, retries: int = 1) -> None:
+    def __init__(
+        self,
+        name: str,
+        transport: SerialLineTransport,
+        device: int = 1,
+        axis: int = 1,
+        checksum: bool = True,
+        require_reply_checksum: bool = False,
+        retries: int = 1,
+    ) -> None:
         self.name = name
         self.transport = transport
         self.device = device
@@ -63,7 +71,9 @@ class ZaberAxis:
         self._abandoned.discard(mid)
         return mid
 
-    async def request(self, text: str, timeout: float = DEFAULT_TIMEOUT_S) -> tuple[zp.Reply, float, float]:
+    async def request(
+        self, text: str, timeout: float = DEFAULT_TIMEOUT_S
+    ) -> tuple[zp.Reply, float, float]:
         """Send ``text`` and return the reply with the loop times just before the write and
         just after the reply arrived. Rejections are returned, not raised (see :meth:`ok`)."""
         attempts = 1 + (self.retries if _retry_safe(text) else 0)
@@ -88,12 +98,17 @@ class ZaberAxis:
             while True:
                 remaining = deadline - loop.time()
                 if remaining <= 0:
-                    raise DeviceTimeout(self.name, f"no reply to {text or 'status'!r} within {timeout:.3f} s")
+                    raise DeviceTimeout(
+                        self.name, f"no reply to {text or 'status'!r} within {timeout:.3f} s"
+                    )
                 try:
                     line = await self.transport.read_line(remaining)
                 except DeviceTimeout as e:
-                    raise DeviceTimeout(self.name, f"no reply to {text or 'status'!r} from device {self.device} "
-                                                   f"axis {self.axis} within {timeout:.3f} s") from e
+                    raise DeviceTimeout(
+                        self.name,
+                        f"no reply to {text or 'status'!r} from device {self.device} "
+                        f"axis {self.axis} within {timeout:.3f} s",
+                    ) from e
                 msg = zp.parse_message(line, self.name, self.require_reply_checksum)
                 if isinstance(msg, zp.Alert):
                     self.alerts.append(msg)
@@ -112,16 +127,24 @@ class ZaberAxis:
             self._abandoned.add(cmd.message_id)  # its reply, if it comes, is stale
             raise
 
-    async def ok(self, text: str, timeout: float = DEFAULT_TIMEOUT_S, faults: bool = True) -> zp.Reply:
+    async def ok(
+        self, text: str, timeout: float = DEFAULT_TIMEOUT_S, faults: bool = True
+    ) -> zp.Reply:
         """Send ``text``; raise :class:`DeviceFault` if it is rejected or (``faults``) the
         reply carries a fault flag (F*: stall, encoder error, driver disabled, ...)."""
         reply, _, _ = await self.request(text, timeout)
         if not reply.ok:
-            raise DeviceFault(self.name, f"device {self.device} axis {self.axis} rejected "
-                                         f"{text or 'status'!r}: {reply.rejection_text()}")
+            raise DeviceFault(
+                self.name,
+                f"device {self.device} axis {self.axis} rejected "
+                f"{text or 'status'!r}: {reply.rejection_text()}",
+            )
         if faults and reply.fault:
-            raise DeviceFault(self.name, f"device {self.device} axis {self.axis} reports fault "
-                                         f"{zp.describe_flag(reply.fault)} after {text or 'status'!r}")
+            raise DeviceFault(
+                self.name,
+                f"device {self.device} axis {self.axis} reports fault "
+                f"{zp.describe_flag(reply.fault)} after {text or 'status'!r}",
+            )
         return reply
 
     async def get_int(self, setting: str, timeout: float = DEFAULT_TIMEOUT_S) -> int:
@@ -164,8 +187,16 @@ class _ZaberDevice:
 
     name: str
 
-    def _init_axis(self, name: str, port: str, baudrate: int, device: int, axis: int, timeout_s: float,
-                   checksum: bool) -> None:
+    def _init_axis(
+        self,
+        name: str,
+        port: str,
+        baudrate: int,
+        device: int,
+        axis: int,
+        timeout_s: float,
+        checksum: bool,
+    ) -> None:
         self.port = port
         self.transport = SerialLineTransport(name, port, baudrate)
         self.axis = ZaberAxis(name, self.transport, device, axis, checksum=checksum)
@@ -210,9 +241,15 @@ class _ZaberDevice:
         except Exception as e:  # noqa: BLE001 - health reports, never raises
             return DeviceHealth(False, f"{e}")
         faults = [f for f in flags if zp.flag_severity(f) == "fault"]
-        return DeviceHealth(not faults, ", ".join(zp.describe_flag(f) for f in flags),
-                            {"warnings": flags, "protocol_errors": self.axis.protocol_errors,
-                             "round_trip_s": self.axis.last_round_trip_s})
+        return DeviceHealth(
+            not faults,
+            ", ".join(zp.describe_flag(f) for f in flags),
+            {
+                "warnings": flags,
+                "protocol_errors": self.axis.protocol_errors,
+                "round_trip_s": self.axis.last_round_trip_s,
+            },
+        )
 
     async def _move_and_wait(self, text: str, wait: bool, timeout: float, what: str) -> None:
         self._require()
@@ -235,10 +272,21 @@ class _ZaberDevice:
 class ZaberLinearStage(_ZaberDevice, LinearStage):
     """A Zaber linear stage (or a linear axis of a Zaber controller) in mm."""
 
-    def __init__(self, name: str, port: str, *, baudrate: int = 115200, device: int = 1, axis: int = 1,
-                 mm_per_microstep: float = 0.000047625, travel_mm: tuple[float, float] = (0.0, 300.0),
-                 max_speed_mm_s: float = 50.0, accel_mm_s2: float = 200.0, timeout_s: float = 5.0,
-                 checksum: bool = True) -> None:
+    def __init__(
+        self,
+        name: str,
+        port: str,
+        *,
+        baudrate: int = 115200,
+        device: int = 1,
+        axis: int = 1,
+        mm_per_microstep: float = 0.000047625,
+        travel_mm: tuple[float, float] = (0.0, 300.0),
+        max_speed_mm_s: float = 50.0,
+        accel_mm_s2: float = 200.0,
+        timeout_s: float = 5.0,
+        checksum: bool = True,
+    ) -> None:
         LinearStage.__init__(self, name)
         self._init_axis(name, port, baudrate, device, axis, timeout_s, checksum)
         self.mm_per_microstep = mm_per_microstep
@@ -248,9 +296,18 @@ class ZaberLinearStage(_ZaberDevice, LinearStage):
 
     @classmethod
     def from_config(cls, name: str, cfg) -> ZaberLinearStage:  # cfg: ZaberStageConfig
-        return cls(name, cfg.port, baudrate=cfg.baudrate, device=cfg.device_address, axis=cfg.axis,
-                   mm_per_microstep=cfg.mm_per_microstep, travel_mm=cfg.travel_mm,
-                   max_speed_mm_s=cfg.max_speed_mm_s, accel_mm_s2=cfg.accel_mm_s2, timeout_s=cfg.timeout_s)
+        return cls(
+            name,
+            cfg.port,
+            baudrate=cfg.baudrate,
+            device=cfg.device_address,
+            axis=cfg.axis,
+            mm_per_microstep=cfg.mm_per_microstep,
+            travel_mm=cfg.travel_mm,
+            max_speed_mm_s=cfg.max_speed_mm_s,
+            accel_mm_s2=cfg.accel_mm_s2,
+            timeout_s=cfg.timeout_s,
+        )
 
     # ------------------------------------------------------------------ units
     def to_ustep(self, mm: float) -> int:
@@ -271,25 +328,40 @@ class ZaberLinearStage(_ZaberDevice, LinearStage):
         try:
             # the station's speed and acceleration limits become the controller's (written only
             # when they differ: the settings live in the controller's non-volatile memory)
-            for setting, value in (("maxspeed", self.speed_data(self.max_speed_mm_s)),
-                                   ("accel", self.accel_data(self.accel_mm_s2))):
+            for setting, value in (
+                ("maxspeed", self.speed_data(self.max_speed_mm_s)),
+                ("accel", self.accel_data(self.accel_mm_s2)),
+            ):
                 if await self.axis.get_int(setting, self.io_timeout_s) != value:
                     await self.axis.ok(f"set {setting} {value}", self.io_timeout_s)
-            lo, hi = self.to_mm(self.info["limit_min_ustep"]), self.to_mm(self.info["limit_max_ustep"])
+            lo, hi = (
+                self.to_mm(self.info["limit_min_ustep"]),
+                self.to_mm(self.info["limit_max_ustep"]),
+            )
         except BaseException:
             await self.close()
             raise
         tol = self.mm_per_microstep  # the travel ends need not fall on whole microsteps
         if self.travel_mm[0] < lo - tol or self.travel_mm[1] > hi + tol:
             await self.close()
-            raise DeviceFault(self.name, f"configured travel {list(self.travel_mm)} mm exceeds the controller's "
-                                         f"limits [{lo:.4f}, {hi:.4f}] mm")
+            raise DeviceFault(
+                self.name,
+                f"configured travel {list(self.travel_mm)} mm exceeds the controller's "
+                f"limits [{lo:.4f}, {hi:.4f}] mm",
+            )
 
     async def describe(self) -> dict[str, Any]:
-        return {"model": "Zaber ASCII linear stage", "port": self.port, "device_address": self.axis.device,
-                "axis": self.axis.axis, "mm_per_microstep": self.mm_per_microstep,
-                "travel_mm": list(self.travel_mm), "max_speed_mm_s": self.max_speed_mm_s,
-                "accel_mm_s2": self.accel_mm_s2, **{k: v for k, v in self.info.items() if k != "warnings"}}
+        return {
+            "model": "Zaber ASCII linear stage",
+            "port": self.port,
+            "device_address": self.axis.device,
+            "axis": self.axis.axis,
+            "mm_per_microstep": self.mm_per_microstep,
+            "travel_mm": list(self.travel_mm),
+            "max_speed_mm_s": self.max_speed_mm_s,
+            "accel_mm_s2": self.accel_mm_s2,
+            **{k: v for k, v in self.info.items() if k != "warnings"},
+        }
 
     # ------------------------------------------------------------------ motion
     async def home(self, timeout: float = 60.0) -> None:
@@ -300,30 +372,47 @@ class ZaberLinearStage(_ZaberDevice, LinearStage):
         between two microsteps goes to the nearest one the controller accepts."""
         lo, hi = self.travel_mm
         if not lo <= position_mm <= hi:
-            raise DeviceFault(self.name, f"target {position_mm:.4f} mm outside the configured travel [{lo}, {hi}] mm")
+            raise DeviceFault(
+                self.name,
+                f"target {position_mm:.4f} mm outside the configured travel [{lo}, {hi}] mm",
+            )
         u = self.to_ustep(position_mm)
         if "limit_min_ustep" in self.info:
             u = min(max(u, self.info["limit_min_ustep"]), self.info["limit_max_ustep"])
         return u
 
-    async def move_to(self, position_mm: float, speed_mm_s: float | None = None, wait: bool = True,
-                      timeout: float = 60.0) -> None:
+    async def move_to(
+        self,
+        position_mm: float,
+        speed_mm_s: float | None = None,
+        wait: bool = True,
+        timeout: float = 60.0,
+    ) -> None:
         target = self._target_ustep(position_mm)
         text = f"move abs {target}"
         if speed_mm_s is not None:
             if speed_mm_s <= 0 or speed_mm_s > self.max_speed_mm_s:
-                raise DeviceFault(self.name, f"speed {speed_mm_s} mm/s outside (0, {self.max_speed_mm_s}]")
+                raise DeviceFault(
+                    self.name, f"speed {speed_mm_s} mm/s outside (0, {self.max_speed_mm_s}]"
+                )
             # firmware 7 per-move form: move abs POS SPEED ACCEL leaves the maxspeed setting alone
-            text = zp.move_abs(0, 0, target, self.speed_data(speed_mm_s), self.accel_data(self.accel_mm_s2)).text
+            text = zp.move_abs(
+                0, 0, target, self.speed_data(speed_mm_s), self.accel_data(self.accel_mm_s2)
+            ).text
         await self._move_and_wait(text, wait, timeout, f"move to {position_mm:.3f} mm")
 
-    async def move_relative(self, distance_mm: float, wait: bool = True, timeout: float = 60.0) -> None:
-        await self._move_and_wait(f"move rel {self.to_ustep(distance_mm)}", wait, timeout,
-                                  f"move by {distance_mm:.3f} mm")
+    async def move_relative(
+        self, distance_mm: float, wait: bool = True, timeout: float = 60.0
+    ) -> None:
+        await self._move_and_wait(
+            f"move rel {self.to_ustep(distance_mm)}", wait, timeout, f"move by {distance_mm:.3f} mm"
+        )
 
     async def move_at(self, speed_mm_s: float) -> None:
         if abs(speed_mm_s) > self.max_speed_mm_s:
-            raise DeviceFault(self.name, f"speed {speed_mm_s} mm/s exceeds max_speed_mm_s {self.max_speed_mm_s}")
+            raise DeviceFault(
+                self.name, f"speed {speed_mm_s} mm/s exceeds max_speed_mm_s {self.max_speed_mm_s}"
+            )
         self._require()
         await self.axis.ok(f"move vel {self.speed_data(speed_mm_s)}", self.io_timeout_s)
 
@@ -347,27 +436,50 @@ class ZaberLinearStage(_ZaberDevice, LinearStage):
 class ZaberRotationStage(_ZaberDevice, RotationStage):
     """A Zaber rotary stage in degrees."""
 
-    def __init__(self, name: str, port: str, *, baudrate: int = 115200, device: int = 1, axis: int = 1,
-                 deg_per_microstep: float = 0.000234375, timeout_s: float = 5.0, checksum: bool = True) -> None:
+    def __init__(
+        self,
+        name: str,
+        port: str,
+        *,
+        baudrate: int = 115200,
+        device: int = 1,
+        axis: int = 1,
+        deg_per_microstep: float = 0.000234375,
+        timeout_s: float = 5.0,
+        checksum: bool = True,
+    ) -> None:
         RotationStage.__init__(self, name)
         self._init_axis(name, port, baudrate, device, axis, timeout_s, checksum)
         self.deg_per_microstep = deg_per_microstep
 
     @classmethod
     def from_config(cls, name: str, cfg) -> ZaberRotationStage:  # cfg: ZaberRotationConfig
-        return cls(name, cfg.port, baudrate=cfg.baudrate, device=cfg.device_address, axis=cfg.axis,
-                   deg_per_microstep=cfg.deg_per_microstep, timeout_s=cfg.timeout_s)
+        return cls(
+            name,
+            cfg.port,
+            baudrate=cfg.baudrate,
+            device=cfg.device_address,
+            axis=cfg.axis,
+            deg_per_microstep=cfg.deg_per_microstep,
+            timeout_s=cfg.timeout_s,
+        )
 
     async def connect(self, timeout: float = DEFAULT_TIMEOUT_S) -> None:
         await self._open(timeout)
 
     async def describe(self) -> dict[str, Any]:
-        return {"model": "Zaber ASCII rotary stage", "port": self.port, "device_address": self.axis.device,
-                "axis": self.axis.axis, "deg_per_microstep": self.deg_per_microstep,
-                **{k: v for k, v in self.info.items() if k != "warnings"}}
+        return {
+            "model": "Zaber ASCII rotary stage",
+            "port": self.port,
+            "device_address": self.axis.device,
+            "axis": self.axis.axis,
+            "deg_per_microstep": self.deg_per_microstep,
+            **{k: v for k, v in self.info.items() if k != "warnings"},
+        }
 
-    async def move_to(self, position: float, speed: float | None = None, wait: bool = True,
-                      timeout: float = 60.0) -> None:
+    async def move_to(
+        self, position: float, speed: float | None = None, wait: bool = True, timeout: float = 60.0
+    ) -> None:
         """Absolute rotation (degrees); ``speed`` (deg/s) is sent with the move (firmware 7's
         ``move abs POS SPEED ACCEL``, with the controller's own acceleration)."""
         target = int(round(position / self.deg_per_microstep))
@@ -377,7 +489,9 @@ class ZaberRotationStage(_ZaberDevice, RotationStage):
                 raise DeviceFault(self.name, f"speed {speed} deg/s must be positive")
             self._require()
             accel = await self.axis.get_int("accel", self.io_timeout_s)
-            text = zp.move_abs(0, 0, target, zp.speed_to_data(speed / self.deg_per_microstep), accel).text
+            text = zp.move_abs(
+                0, 0, target, zp.speed_to_data(speed / self.deg_per_microstep), accel
+            ).text
         await self._move_and_wait(text, wait, timeout, f"rotation to {position:.3f} deg")
 
     async def position(self, timeout: float = DEFAULT_TIMEOUT_S) -> tuple[float, int]:

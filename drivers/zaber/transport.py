@@ -65,22 +65,33 @@ class SerialLineTransport:
         loop = asyncio.get_running_loop()
 
         def _open():
-            return serial.serial_for_url(self.port, baudrate=self.baudrate, timeout=0, write_timeout=0,
-                                         exclusive=True) if "://" in self.port else \
-                serial.Serial(self.port, baudrate=self.baudrate, timeout=0, write_timeout=0, exclusive=True)
+            return (
+                serial.serial_for_url(
+                    self.port, baudrate=self.baudrate, timeout=0, write_timeout=0, exclusive=True
+                )
+                if "://" in self.port
+                else serial.Serial(
+                    self.port, baudrate=self.baudrate, timeout=0, write_timeout=0, exclusive=True
+                )
+            )
 
         try:
             ser = await wait_for(loop.run_in_executor(None, _open), timeout)
         except asyncio.TimeoutError:
-            raise DeviceTimeout(self.name, f"opening {self.port} took longer than {timeout:.1f} s") from None
+            raise DeviceTimeout(
+                self.name, f"opening {self.port} took longer than {timeout:.1f} s"
+            ) from None
         except (OSError, serial.SerialException) as e:
             raise DeviceDisconnected(self.name, f"cannot open {self.port}: {e}") from None
         try:
             fd = ser.fileno()
         except Exception:  # noqa: BLE001 - URL handlers without a file descriptor
             ser.close()
-            raise DeviceDisconnected(self.name, f"{self.port} has no file descriptor; only device paths "
-                                                f"and fd-backed pyserial URLs are supported") from None
+            raise DeviceDisconnected(
+                self.name,
+                f"{self.port} has no file descriptor; only device paths "
+                f"and fd-backed pyserial URLs are supported",
+            ) from None
         os.set_blocking(fd, False)
         self._serial, self._fd, self._loop = ser, fd, loop
         self._buf.clear()
@@ -146,7 +157,7 @@ class SerialLineTransport:
             if i < 0:
                 break
             line = bytes(self._buf[:i]).rstrip(b"\r")
-            del self._buf[:i + 1]
+            del self._buf[: i + 1]
             self._lines.append(line)
         if len(self._buf) > MAX_LINE:
             self._lines.append(bytes(self._buf))
@@ -166,8 +177,11 @@ class SerialLineTransport:
             await wait_for(self._waiter, timeout)
         except asyncio.TimeoutError:
             partial = bytes(self._buf)
-            raise DeviceTimeout(self.name, f"no reply within {timeout:.3f} s"
-                                           + (f" (partial line {partial!r})" if partial else "")) from None
+            raise DeviceTimeout(
+                self.name,
+                f"no reply within {timeout:.3f} s"
+                + (f" (partial line {partial!r})" if partial else ""),
+            ) from None
         finally:
             self._waiter = None
         return self._lines.popleft()
@@ -194,7 +208,9 @@ class SerialLineTransport:
             try:
                 await wait_for(self._drained, timeout)
             except asyncio.TimeoutError:
-                raise DeviceTimeout(self.name, f"write of {len(data)} bytes did not drain in {timeout:.3f} s") from None
+                raise DeviceTimeout(
+                    self.name, f"write of {len(data)} bytes did not drain in {timeout:.3f} s"
+                ) from None
             finally:
                 self._drained = None
         if self._lost is not None:

@@ -14,7 +14,10 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-from plantfuse_station.acquisition.preflight import estimate_capture_bytes, estimate_processing_bytes
+from plantfuse_station.acquisition.preflight import (
+    estimate_capture_bytes,
+    estimate_processing_bytes,
+)
 from plantfuse_station.config import StationConfig
 
 
@@ -33,9 +36,13 @@ class DiskCapacity:
 
     def to_dict(self) -> dict[str, Any]:
         """The status document's ``disk`` entry (GB and MB rounded for the page)."""
-        return {**asdict(self), "free_gb": round(self.free_bytes / 1e9, 2),
-                "total_gb": round(self.total_bytes / 1e9, 2), "capture_mb": round(self.capture_bytes / 1e6, 1),
-                "reserve_mb": round(self.reserve_bytes / 1e6, 1)}
+        return {
+            **asdict(self),
+            "free_gb": round(self.free_bytes / 1e9, 2),
+            "total_gb": round(self.total_bytes / 1e9, 2),
+            "capture_mb": round(self.capture_bytes / 1e6, 1),
+            "reserve_mb": round(self.reserve_bytes / 1e6, 1),
+        }
 
 
 def existing_parent(path: Path) -> Path:
@@ -55,5 +62,13 @@ def disk_capacity(cfg: StationConfig, out_dir: Path, *, process: bool = True) ->
     per_capture = capture + int(products)
     reserve = int(cfg.storage.min_free_mb * 1e6)
     fit = max(0, (usage.free - reserve - int(scratch)) // per_capture) if per_capture > 0 else 0
-    return DiskCapacity(str(probe), int(usage.free), int(usage.total), per_capture, int(scratch), reserve, int(fit),
-                        process)
+    return DiskCapacity(
+        str(probe),
+        int(usage.free),
+        int(usage.total),
+        per_capture,
+        int(scratch),
+        reserve,
+        int(fit),
+        process,
+    )

@@ -18,8 +18,17 @@ from typing import Any
 
 from plantfuse_station.config import StationConfig
 from plantfuse_station.exit_codes import STOP_SIGNALS
-from plantfuse_station.recordings.processing_queue import ProcessingQueue, ProcessingResult, products_dir_for
-from plantfuse_station.acquisition.sequence import CaptureOutcome, CaptureSequence, Progress, complete_despite_cancel
+from plantfuse_station.recordings.processing_queue import (
+    ProcessingQueue,
+    ProcessingResult,
+    products_dir_for,
+)
+from plantfuse_station.acquisition.sequence import (
+    CaptureOutcome,
+    CaptureSequence,
+    Progress,
+    complete_despite_cancel,
+)
 from plantfuse_station.acquisition.station import Station, StationConnectError, build_station
 
 log = logging.getLogger(__name__)
@@ -48,12 +57,17 @@ class CaptureResult:
         return out + list(self.product_files.values())
 
     def to_dict(self) -> dict[str, Any]:
-        return {"mcap_path": str(self.mcap_path) if self.mcap_path else None, "outcome": self.outcome.to_dict(),
-                "products_dir": str(self.products_dir) if self.products_dir else None,
-                "product_files": {k: str(v) for k, v in self.product_files.items()},
-                "products_mcap": str(self.products_mcap) if self.products_mcap else None,
-                "processing_errors": self.processing_errors, "processing_warnings": self.processing_warnings,
-                "processing_outcome": self.processing_outcome, "processing_aborted": self.processing_aborted}
+        return {
+            "mcap_path": str(self.mcap_path) if self.mcap_path else None,
+            "outcome": self.outcome.to_dict(),
+            "products_dir": str(self.products_dir) if self.products_dir else None,
+            "product_files": {k: str(v) for k, v in self.product_files.items()},
+            "products_mcap": str(self.products_mcap) if self.products_mcap else None,
+            "processing_errors": self.processing_errors,
+            "processing_warnings": self.processing_warnings,
+            "processing_outcome": self.processing_outcome,
+            "processing_aborted": self.processing_aborted,
+        }
 
     @property
     def processing_outcome(self) -> str:
@@ -62,17 +76,28 @@ class CaptureResult:
         if self.processing_aborted:
             return "aborted"
         if not self.processing_requested:
-            return "not requested" if self.outcome.outcome not in ("refused", "aborted") else "not run"
+            return (
+                "not requested" if self.outcome.outcome not in ("refused", "aborted") else "not run"
+            )
         if self.processing is None:
             return "not run"
         return "failed" if self.processing_errors else "completed"
 
 
-async def run_capture(station: Station, plant_id: str, out_dir: Path, *, process: bool = True,
-                      queue: ProcessingQueue | None = None, hardware_lock: asyncio.Lock | None = None,
-                      progress: Progress | None = None, wait_processing: bool = True,
-                      compression: str | None = None, started: Any = None, position: str | None = None
-                      ) -> tuple[CaptureResult, asyncio.Future | None]:
+async def run_capture(
+    station: Station,
+    plant_id: str,
+    out_dir: Path,
+    *,
+    process: bool = True,
+    queue: ProcessingQueue | None = None,
+    hardware_lock: asyncio.Lock | None = None,
+    progress: Progress | None = None,
+    wait_processing: bool = True,
+    compression: str | None = None,
+    started: Any = None,
+    position: str | None = None,
+) -> tuple[CaptureResult, asyncio.Future | None]:
     """Capture on ``station`` and (``process``) queue the MCAP for processing.
 
     Returns the result and, when processing was queued but not awaited
@@ -85,8 +110,16 @@ async def run_capture(station: Station, plant_id: str, out_dir: Path, *, process
     from plantfuse_station.acquisition.retry import with_retries
 
     with_retries(station)  # repeat the device calls that are safe to repeat (idempotent)
-    seq = CaptureSequence(station, plant_id, Path(out_dir), hardware_lock=hardware_lock, progress=progress,
-                          compression=compression, position=position, process=process)
+    seq = CaptureSequence(
+        station,
+        plant_id,
+        Path(out_dir),
+        hardware_lock=hardware_lock,
+        progress=progress,
+        compression=compression,
+        position=position,
+        process=process,
+    )
     if started is not None:
         started(seq)
     outcome = await seq.run()
@@ -106,8 +139,9 @@ async def run_capture(station: Station, plant_id: str, out_dir: Path, *, process
     return result, None
 
 
-def _queue_processing(station: Station, mcap_path: Path, queue: ProcessingQueue, progress: Progress | None
-                      ) -> asyncio.Future:
+def _queue_processing(
+    station: Station, mcap_path: Path, queue: ProcessingQueue, progress: Progress | None
+) -> asyncio.Future:
     """Hand a recorded capture to the processing queue; the future of its :class:`ProcessingResult`."""
     stages = list(station.config.processing.stages)
     if progress is not None:
@@ -115,7 +149,9 @@ def _queue_processing(station: Station, mcap_path: Path, queue: ProcessingQueue,
     return asyncio.ensure_future(queue.process(mcap_path, products_dir_for(mcap_path), stages))
 
 
-async def _wait_processing(fut: asyncio.Future, queue: ProcessingQueue, own_queue: bool) -> ProcessingResult:
+async def _wait_processing(
+    fut: asyncio.Future, queue: ProcessingQueue, own_queue: bool
+) -> ProcessingResult:
     """Wait for a capture's processing; a queue of our own is closed after it, and ended at once
     when the wait is cancelled (a stop signal: rather than wait for the workers)."""
     try:
@@ -138,7 +174,6 @@ def apply_processing_result(result: CaptureResult, proc: ProcessingResult) -> No
     result.processing_errors = dict(proc.errors)
     result.processing_warnings = {k: list(v) for k, v in proc.warnings.items()}
     result.metrics = dict(proc.metrics)
-
 
 
 class SignalStop:
@@ -186,9 +221,16 @@ def install_sigterm(task: asyncio.Task) -> SignalStop:
     return SignalStop().install(task)
 
 
-async def capture_async(cfg: StationConfig, plant_id: str, out_dir: Path, *, process: bool = True,
-                        progress: Progress | None = None, station: Station | None = None,
-                        position: str | None = None) -> CaptureResult:
+async def capture_async(
+    cfg: StationConfig,
+    plant_id: str,
+    out_dir: Path,
+    *,
+    process: bool = True,
+    progress: Progress | None = None,
+    station: Station | None = None,
+    position: str | None = None,
+) -> CaptureResult:
     """Build (unless given), connect, capture, process, close. A stop signal at any phase
     (connecting included) aborts safely: the station is made safe, the file closed with the
     outcome ``aborted``, the signal and the phase; during processing it stops the workers."""
@@ -197,8 +239,15 @@ async def capture_async(cfg: StationConfig, plant_id: str, out_dir: Path, *, pro
 
     async def connect_and_capture() -> CaptureResult:
         await station.connect()
-        result, _ = await run_capture(station, plant_id, Path(out_dir), process=process, progress=progress,
-                                      started=lambda s: holder.update(seq=s), position=position)
+        result, _ = await run_capture(
+            station,
+            plant_id,
+            Path(out_dir),
+            process=process,
+            progress=progress,
+            started=lambda s: holder.update(seq=s),
+            position=position,
+        )
         return result
 
     task = asyncio.ensure_future(connect_and_capture())
@@ -209,7 +258,11 @@ async def capture_async(cfg: StationConfig, plant_id: str, out_dir: Path, *, pro
         except StationConnectError as e:
             return _refused_at_connect(cfg, plant_id, e)
         except asyncio.CancelledError as e:
-            why = str(e.args[0]) if e.args and e.args[0] else (stop.signals[0] if stop.signals else "cancelled")
+            why = (
+                str(e.args[0])
+                if e.args and e.args[0]
+                else (stop.signals[0] if stop.signals else "cancelled")
+            )
             return _stopped_result(cfg, plant_id, holder.get("seq"), why)
     finally:
         try:
@@ -220,19 +273,35 @@ async def capture_async(cfg: StationConfig, plant_id: str, out_dir: Path, *, pro
 
 def _refused_at_connect(cfg: StationConfig, plant_id: str, e: StationConnectError) -> CaptureResult:
     """Devices missing at connect: nothing moved, the capture is refused with every device named."""
-    o = CaptureOutcome("", plant_id, cfg.family, outcome="refused", phase="connect",
-                       reason=f"{len(e.problems)} device(s) not available", devices_unavailable=e.problems)
+    o = CaptureOutcome(
+        "",
+        plant_id,
+        cfg.family,
+        outcome="refused",
+        phase="connect",
+        reason=f"{len(e.problems)} device(s) not available",
+        devices_unavailable=e.problems,
+    )
     log.error("capture refused: devices not available: %s", e, extra={"console": False})
     return CaptureResult(None, o)
 
 
-def _stopped_result(cfg: StationConfig, plant_id: str, seq: CaptureSequence | None, why: str) -> CaptureResult:
+def _stopped_result(
+    cfg: StationConfig, plant_id: str, seq: CaptureSequence | None, why: str
+) -> CaptureResult:
     """The result of a capture stopped by ``why`` (a signal's name or a cancel reason): while
     connecting (nothing recorded), during processing (the acquisition's outcome kept, the
     processing aborted), or during the acquisition (its outcome says so)."""
     if seq is None:
-        o = CaptureOutcome("", plant_id, cfg.family, outcome="aborted", reason=why, phase="connect",
-                           signal=why if why.startswith("SIG") else "")
+        o = CaptureOutcome(
+            "",
+            plant_id,
+            cfg.family,
+            outcome="aborted",
+            reason=why,
+            phase="connect",
+            signal=why if why.startswith("SIG") else "",
+        )
         return CaptureResult(None, o)
     if seq.outcome.outcome in ("running", "completed", "incomplete"):
         seq.outcome.warnings.append(f"processing aborted ({why})")
@@ -245,9 +314,16 @@ async def _close_station(station: Station) -> None:
     await station.close()
 
 
-def capture_once(cfg: StationConfig, plant_id: str, out_dir: Path, *, process: bool = True,
-                 virtual: bool = True, progress: bool | Progress = False, position: str | None = None
-                 ) -> CaptureResult:
+def capture_once(
+    cfg: StationConfig,
+    plant_id: str,
+    out_dir: Path,
+    *,
+    process: bool = True,
+    virtual: bool = True,
+    progress: bool | Progress = False,
+    position: str | None = None,
+) -> CaptureResult:
     """Run one capture on a fresh station and wait for its processing.
 
     ``virtual``: a simulated station runs on virtual time (much faster than real time);
@@ -257,12 +333,27 @@ def capture_once(cfg: StationConfig, plant_id: str, out_dir: Path, *, process: b
     from plantfuse_station.acquisition.station_lock import station_lock
 
     with station_lock(cfg.station_id):  # StationBusy before a progress bar or a folder appears
-        return _capture_owned(cfg, plant_id, Path(out_dir), process=process, virtual=virtual, progress=progress,
-                              position=position)
+        return _capture_owned(
+            cfg,
+            plant_id,
+            Path(out_dir),
+            process=process,
+            virtual=virtual,
+            progress=progress,
+            position=position,
+        )
 
 
-def _capture_owned(cfg: StationConfig, plant_id: str, out_dir: Path, *, process: bool, virtual: bool,
-                   progress: bool | Progress, position: str | None) -> CaptureResult:
+def _capture_owned(
+    cfg: StationConfig,
+    plant_id: str,
+    out_dir: Path,
+    *,
+    process: bool,
+    virtual: bool,
+    progress: bool | Progress,
+    position: str | None,
+) -> CaptureResult:
     from plantfuse_station.acquisition.station import run_on_station_clock
 
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -273,9 +364,16 @@ def _capture_owned(cfg: StationConfig, plant_id: str, out_dir: Path, *, process:
         from plantfuse_station.progress import CaptureProgress
 
         with CaptureProgress(f"{cfg.station_id} / {plant_id}") as bar:
-            return run_on_station_clock(cfg, capture_async(cfg, plant_id, out_dir, process=process,
-                                                           progress=bar.update, position=position),
-                                        virtual=on_virtual)
+            return run_on_station_clock(
+                cfg,
+                capture_async(
+                    cfg, plant_id, out_dir, process=process, progress=bar.update, position=position
+                ),
+                virtual=on_virtual,
+            )
     cb = progress if callable(progress) else None
-    return run_on_station_clock(cfg, capture_async(cfg, plant_id, out_dir, process=process, progress=cb,
-                                                   position=position), virtual=on_virtual)
+    return run_on_station_clock(
+        cfg,
+        capture_async(cfg, plant_id, out_dir, process=process, progress=cb, position=position),
+        virtual=on_virtual,
+    )

@@ -27,14 +27,20 @@ from plantfuse_station.recordings import schemas
 
 log = logging.getLogger("plantfuse_station.acquisition.sequence")
 
-SATURATED_LINE_FRACTION = 0.01  # a line with more samples than this at full scale counts as saturated
+SATURATED_LINE_FRACTION = (
+    0.01  # a line with more samples than this at full scale counts as saturated
+)
 LATE_LINE_S = 0.25  # a line delivered later than this after its exposure ended counts as late
 POSITION_TOLERANCE_MM = 0.5  # a positioner that stops farther from its target failed the move
 WATCHDOG_SLACK_S = 30.0  # added to every phase's limit: longer than a device call's own timeout and its retries, so the typed device error comes first
 RUNAWAY_MARGIN = 0.05  # a scan may record 5 % more lines than its run (run-up to run-out) plans
 DARK_LINES = 10  # lines averaged for the lamps-off dark check
-SNAPSHOT_DARK_PERCENTILE = 99.0  # the snapshot dark check judges this percentile of the dark frames' mean
-SNAPSHOT_DARK_FULL_SCALE = 0.10  # its limit without a configured dark level: this fraction of full scale
+SNAPSHOT_DARK_PERCENTILE = (
+    99.0  # the snapshot dark check judges this percentile of the dark frames' mean
+)
+SNAPSHOT_DARK_FULL_SCALE = (
+    0.10  # its limit without a configured dark level: this fraction of full scale
+)
 BACKLASH_APPROACH_MM = 1.0  # the depth / scan-start position is approached from this far below it
 LAMP_OFF_SETTLE_S = 0.3  # a halogen filament's glow after switching off (~0.1-0.3 s)
 
@@ -53,7 +59,9 @@ class WatchdogAbort(RuntimeError):
     """A phase overran its planned duration by the plan's ``watchdog_factor``."""
 
     def __init__(self, phase: str, planned_s: float, limit_s: float) -> None:
-        super().__init__(f"watchdog: phase {phase} ran over {limit_s:.1f} s (planned {planned_s:.1f} s)")
+        super().__init__(
+            f"watchdog: phase {phase} ran over {limit_s:.1f} s (planned {planned_s:.1f} s)"
+        )
         self.phase = phase
 
 
@@ -86,7 +94,9 @@ class CaptureContext:
     phase: str = "start"
     poll_t: list[int] = field(default_factory=list)  # stage polls of the scan: time (ns) ...
     poll_x: list[float] = field(default_factory=list)  # ... and measured position (mm)
-    not_the_scene: dict[str, str] = field(default_factory=dict)  # device -> why its images are not of the scene
+    not_the_scene: dict[str, str] = field(
+        default_factory=dict
+    )  # device -> why its images are not of the scene
 
     @property
     def cfg(self) -> StationConfig:
@@ -123,17 +133,30 @@ class CaptureContext:
     def event(self, event: str, **fields: Any) -> None:
         """Log the event and record it on ``TOPIC_EVENTS`` and as a ``foxglove.Log`` line."""
         t = now_ns()
-        log.info("capture %s: %s %s", self.outcome.capture_id, event, fields or "",
-                 extra={"station": self.cfg.station_id, "capture_id": self.outcome.capture_id, "phase": self.phase})
+        log.info(
+            "capture %s: %s %s",
+            self.outcome.capture_id,
+            event,
+            fields or "",
+            extra={
+                "station": self.cfg.station_id,
+                "capture_id": self.outcome.capture_id,
+                "phase": self.phase,
+            },
+        )
         if self.rec is not None and self.rec.is_open:
-            record_event(self.rec, self.outcome.capture_id, {"event": event, "time_ns": t, **fields}, t)
+            record_event(
+                self.rec, self.outcome.capture_id, {"event": event, "time_ns": t, **fields}, t
+            )
 
     def event_quiet(self, event: str, **fields: Any) -> None:
         """``event`` for the failure path: a failed recorder must not hide the first error."""
         try:
             self.event(event, **fields)
         except Exception as e:  # noqa: BLE001
-            log.warning("capture %s: could not record event %s: %s", self.outcome.capture_id, event, e)
+            log.warning(
+                "capture %s: could not record event %s: %s", self.outcome.capture_id, event, e
+            )
 
     async def lights(self, on: bool) -> None:
         """Every lamp on or off, each switch recorded on ``TOPIC_LIGHTS``."""

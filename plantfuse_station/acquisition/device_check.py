@@ -17,15 +17,32 @@ from typing import Any, Awaitable, Callable
 import numpy as np
 
 from plantfuse_station.config import StationConfig
-from plantfuse_station.acquisition.device_verdicts import (Status, Verdict, format_values, judge_line_rate,
-                                                           judge_temperatures, judge_timestamp_source)
+from plantfuse_station.acquisition.device_verdicts import (
+    Status,
+    Verdict,
+    format_values,
+    judge_line_rate,
+    judge_temperatures,
+    judge_timestamp_source,
+)
 from plantfuse_station.acquisition.station import Station, build_station
 from drivers.aio import wait_for
 
 JOG_MM = 1.0
 JOG_TOLERANCE_MM = 0.05
-IDENTITY_KEYS = ("model", "vendor", "serial_number", "user_id", "name", "firmware", "firmware_version",
-                 "board_serial", "port", "device_class", "source")
+IDENTITY_KEYS = (
+    "model",
+    "vendor",
+    "serial_number",
+    "user_id",
+    "name",
+    "firmware",
+    "firmware_version",
+    "board_serial",
+    "port",
+    "device_class",
+    "source",
+)
 
 
 @dataclass
@@ -60,22 +77,30 @@ class DeviceCheck:
         self.results: list[CheckResult] = []
         self.connected: set[str] = set()
 
-    async def _step(self, device: str, check: str, fn: Callable[[], Awaitable[str | Verdict]]) -> bool:
+    async def _step(
+        self, device: str, check: str, fn: Callable[[], Awaitable[str | Verdict]]
+    ) -> bool:
         t0 = time.monotonic()
         try:
             got = await wait_for(fn(), self.timeout_s + 30.0)
             v = got if isinstance(got, Verdict) else Verdict(got)
-            self.results.append(CheckResult(device, check, v.status != "fail", v.text(), time.monotonic() - t0,
-                                            v.status))
+            self.results.append(
+                CheckResult(
+                    device, check, v.status != "fail", v.text(), time.monotonic() - t0, v.status
+                )
+            )
             return v.status != "fail"
         except Exception as e:  # noqa: BLE001 - every failure is a row of the table
-            self.results.append(CheckResult(device, check, False, f"{type(e).__name__}: {e}", time.monotonic() - t0))
+            self.results.append(
+                CheckResult(device, check, False, f"{type(e).__name__}: {e}", time.monotonic() - t0)
+            )
             return False
 
     async def run(self) -> list[CheckResult]:
         st = self.station
         try:
             for name, dev in st.devices().items():
+
                 async def connect(dev=dev) -> str:
                     await dev.connect(self.timeout_s)
                     return _identity(await dev.describe())
@@ -87,9 +112,13 @@ class DeviceCheck:
                         h = await dev.health()
                         if not h.ok:
                             raise RuntimeError(h.detail or "unhealthy")
-                        values = {k: v for k, v in h.values.items() if not (h.detail and k == "warnings")}
+                        values = {
+                            k: v for k, v in h.values.items() if not (h.detail and k == "warnings")
+                        }
                         shown = ", ".join(x for x in (h.detail, format_values(values)) if x) or "ok"
-                        limits = getattr(getattr(self.cfg.devices, name, None), "temperature_range_c", None)
+                        limits = getattr(
+                            getattr(self.cfg.devices, name, None), "temperature_range_c", None
+                        )
                         return Verdict(shown).add(judge_temperatures(h.values, limits))
 
                     await self._step(name, "health", health)
@@ -97,8 +126,16 @@ class DeviceCheck:
                 await self._step(st.stage.name, f"jog {JOG_MM:g} mm and back", self._jog)
             for light in st.lights:
                 if light.name in self.connected:
-                    await self._step(light.name, "switch on, read back", functools.partial(self._lamp, light, True))
-                    await self._step(light.name, "switch off, read back", functools.partial(self._lamp, light, False))
+                    await self._step(
+                        light.name,
+                        "switch on, read back",
+                        functools.partial(self._lamp, light, True),
+                    )
+                    await self._step(
+                        light.name,
+                        "switch off, read back",
+                        functools.partial(self._lamp, light, False),
+                    )
             if st.line_camera is not None and st.line_camera.name in self.connected:
                 await self._step(st.line_camera.name, "grab lines", self._lines)
             if st.snapshot_camera is not None and st.snapshot_camera.name in self.connected:
@@ -122,14 +159,18 @@ class DeviceCheck:
         x2, _ = await stage.position()
         moved, back = x1 - x0, x2 - x0
         if abs(abs(moved) - JOG_MM) > JOG_TOLERANCE_MM or abs(back) > JOG_TOLERANCE_MM:
-            raise RuntimeError(f"commanded {target - x0:+.3f} mm, moved {moved:+.3f} mm; back at {back:+.3f} mm")
+            raise RuntimeError(
+                f"commanded {target - x0:+.3f} mm, moved {moved:+.3f} mm; back at {back:+.3f} mm"
+            )
         return f"from {x0:.3f} mm: moved {moved:+.3f} mm, back within {abs(back):.3f} mm (travel {lo:g}..{hi:g})"
 
     async def _lamp(self, light, on: bool) -> str:
         await light.set_on(on)
         state = await light.is_on()
         if state != on:
-            raise RuntimeError(f"switched {'on' if on else 'off'}, reads back {'on' if state else 'off'}")
+            raise RuntimeError(
+                f"switched {'on' if on else 'off'}, reads back {'on' if state else 'off'}"
+            )
         return f"reads back {'on' if on else 'off'} (the board's relay state, not the light: docs/hardware.md)"
 
     async def _lines(self) -> Verdict:
@@ -156,10 +197,16 @@ class DeviceCheck:
         rate = (len(stamps) - 1) / (span_ns / 1e9) if span_ns > 0 else 0.0
         if first is None:
             raise RuntimeError("no line arrived")
-        gaps = int(np.sum(np.maximum(np.diff(np.asarray(indices, np.int64)) - 1, 0))) if len(indices) > 1 else 0
+        gaps = (
+            int(np.sum(np.maximum(np.diff(np.asarray(indices, np.int64)) - 1, 0)))
+            if len(indices) > 1
+            else 0
+        )
         lost = max(cam.dropped_lines - dropped0, gaps)
-        v = Verdict(f"first line after {first * 1000:.0f} ms, {rate:.1f} lines/s over {len(stamps)} (configured "
-                    f"{lc.frame_rate_hz:g}), lost {lost}, peak {peak} of {cam.max_dn} DN, saturated {sat:.1%}")
+        v = Verdict(
+            f"first line after {first * 1000:.0f} ms, {rate:.1f} lines/s over {len(stamps)} (configured "
+            f"{lc.frame_rate_hz:g}), lost {lost}, peak {peak} of {cam.max_dn} DN, saturated {sat:.1%}"
+        )
         v.add(judge_line_rate(rate, lc.frame_rate_hz, lost, len(stamps)))
         return v.add(await self._timestamps(cam))
 
@@ -168,7 +215,9 @@ class DeviceCheck:
         try:
             desc = await dev.describe()
         except Exception as e:  # noqa: BLE001 - a description is a courtesy; the grab itself passed
-            return Verdict("", warnings=[f"timestamps: could not read the source ({type(e).__name__}: {e})"])
+            return Verdict(
+                "", warnings=[f"timestamps: could not read the source ({type(e).__name__}: {e})"]
+            )
         source = desc.get("timestamp_source") or desc.get("timestamp_domain")
         return judge_timestamp_source(str(source) if source else None)
 
@@ -181,8 +230,10 @@ class DeviceCheck:
         dt = time.monotonic() - t0
         max_dn = (1 << sc.bit_depth) - 1
         sat = float(np.count_nonzero(frame.cube >= max_dn)) / frame.cube.size
-        v = Verdict(f"{frame.cube.shape[1]} x {frame.cube.shape[0]} x {frame.cube.shape[2]} bands in "
-                    f"{dt * 1000:.0f} ms, peak {int(frame.cube.max())} of {max_dn} DN, saturated {sat:.1%}")
+        v = Verdict(
+            f"{frame.cube.shape[1]} x {frame.cube.shape[0]} x {frame.cube.shape[2]} bands in "
+            f"{dt * 1000:.0f} ms, peak {int(frame.cube.max())} of {max_dn} DN, saturated {sat:.1%}"
+        )
         return v.add(await self._timestamps(cam))
 
     async def _depth(self) -> Verdict:
@@ -191,8 +242,11 @@ class DeviceCheck:
         dt = time.monotonic() - t0
         z = frame.depth_mm[np.isfinite(frame.depth_mm)]
         rng = f", {np.percentile(z, 5):.0f}..{np.percentile(z, 95):.0f} mm" if z.size else ""
-        v = Verdict(f"{frame.depth_mm.shape[1]} x {frame.depth_mm.shape[0]} in {dt * 1000:.0f} ms, "
-                    f"valid {frame.valid_fraction:.1%}{rng}" + (", with colour" if frame.color is not None else ""))
+        v = Verdict(
+            f"{frame.depth_mm.shape[1]} x {frame.depth_mm.shape[0]} in {dt * 1000:.0f} ms, "
+            f"valid {frame.valid_fraction:.1%}{rng}"
+            + (", with colour" if frame.color is not None else "")
+        )
         return v.add(await self._timestamps(self.station.depth))
 
     async def _leave_safe(self) -> None:
@@ -213,10 +267,18 @@ class DeviceCheck:
                 moving = await st.stage.is_moving()
             except Exception as e:  # noqa: BLE001
                 problems.append(f"{st.stage.name}: {e}")
-        problems += [f"lamp {n} still on" for n in lamps_on] + (["stage still moving"] if moving else [])
-        self.results.append(CheckResult("station", "left safe (lamps off, stage stopped)", not problems,
-                                        "; ".join(problems) or "all lamps read off, stage stopped",
-                                        time.monotonic() - t0))
+        problems += [f"lamp {n} still on" for n in lamps_on] + (
+            ["stage still moving"] if moving else []
+        )
+        self.results.append(
+            CheckResult(
+                "station",
+                "left safe (lamps off, stage stopped)",
+                not problems,
+                "; ".join(problems) or "all lamps read off, stage stopped",
+                time.monotonic() - t0,
+            )
+        )
 
 
 async def check_station(cfg: StationConfig, timeout_s: float = 10.0) -> list[CheckResult]:

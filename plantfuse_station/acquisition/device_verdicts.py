@@ -26,10 +26,10 @@ MIN_RATE_FRACTION = 0.98
 TRUSTED_TIMESTAMPS = {"device", "host_software_trigger", "hardware_clock", "global_time"}
 UNTRUSTED_TIMESTAMPS = {
     "host_arrival_minus_exposure": "the camera has no device clock: frames are stamped on arrival minus the "
-                                   "exposure, so transfer latency and its jitter shift every stamp (and the stage "
-                                   "position matched to it)",
+    "exposure, so transfer latency and its jitter shift every stamp (and the stage "
+    "position matched to it)",
     "system_time": "frames are stamped with the host's arrival time, not the sensor's clock (transfer latency "
-                   "and jitter in every stamp)",
+    "and jitter in every stamp)",
 }
 
 
@@ -47,7 +47,11 @@ class Verdict:
 
     def text(self) -> str:
         """The detail followed by the reasons (``FAIL: ...; WARN: ...``)."""
-        parts = [self.detail] + [f"FAIL: {r}" for r in self.failures] + [f"WARN: {r}" for r in self.warnings]
+        parts = (
+            [self.detail]
+            + [f"FAIL: {r}" for r in self.failures]
+            + [f"WARN: {r}" for r in self.warnings]
+        )
         return "; ".join(p for p in parts if p)
 
     def add(self, other: Verdict) -> Verdict:
@@ -64,8 +68,10 @@ def judge_line_rate(rate_hz: float, configured_hz: float, lost: int, lines: int)
     if lines < 2:
         v.failures.append(f"only {lines} line(s) arrived: no rate")
     elif rate_hz < MIN_RATE_FRACTION * configured_hz:
-        v.failures.append(f"{rate_hz:.1f} lines/s is {rate_hz / configured_hz:.0%} of the configured "
-                          f"{configured_hz:g} (below {MIN_RATE_FRACTION:.0%})")
+        v.failures.append(
+            f"{rate_hz:.1f} lines/s is {rate_hz / configured_hz:.0%} of the configured "
+            f"{configured_hz:g} (below {MIN_RATE_FRACTION:.0%})"
+        )
     if lost > 0:
         v.failures.append(f"{lost} line(s) lost of {lines + lost}")
     return v
@@ -87,7 +93,9 @@ def judge_temperatures(values: dict[str, Any], range_c: tuple[float, float] | No
     """Every ``*temperature_c`` health value against the datasheet range."""
     v = Verdict("")
     if range_c is not None and not range_c[0] < range_c[1]:
-        v.failures.append(f"temperature_range_c {list(range_c)} is empty: give [low, high] from the datasheet")
+        v.failures.append(
+            f"temperature_range_c {list(range_c)} is empty: give [low, high] from the datasheet"
+        )
         return v
     for key, value in values.items():
         if not key.endswith("temperature_c"):

@@ -26,8 +26,12 @@ from collections.abc import Sequence
 from typing import Any
 
 RECORDER_CHUNK_BYTES = 4 << 20  # the recorder's MCAP chunk (Recorder's default chunk_size)
-RESERVE_SLACK_BYTES = 16 << 20  # the tail beyond the chunk in progress: events, lamps, outcome, summary, footer
-BULK_KINDS = frozenset({"image", "snapshot"})  # queue items refused and dropped once the disk is full
+RESERVE_SLACK_BYTES = (
+    16 << 20
+)  # the tail beyond the chunk in progress: events, lamps, outcome, summary, footer
+BULK_KINDS = frozenset(
+    {"image", "snapshot"}
+)  # queue items refused and dropped once the disk is full
 
 _serial = itertools.count()
 
@@ -55,7 +59,9 @@ class DiskReserve:
         self.path = Path(folder) / f".plantfuse-reserve-{os.getpid()}-{next(_serial)}"
         self.size = int(size)
         self.full = threading.Event()
-        self.dropped: collections.Counter[str] = collections.Counter()  # topic -> bulk messages not written
+        self.dropped: collections.Counter[str] = (
+            collections.Counter()
+        )  # topic -> bulk messages not written
         self._held = False
 
     def hold(self) -> DiskReserve:
@@ -72,8 +78,10 @@ class DiskReserve:
             os.close(fd)
             self.path.unlink(missing_ok=True)
             if e.errno == errno.ENOSPC:
-                raise DiskFull(f"{self.path.parent}: no room for the recording's reserve "
-                               f"({self.size / 1e6:.0f} MB)") from None
+                raise DiskFull(
+                    f"{self.path.parent}: no room for the recording's reserve "
+                    f"({self.size / 1e6:.0f} MB)"
+                ) from None
             raise
         os.close(fd)
         self._held = True
@@ -98,7 +106,7 @@ def _write_zeros(fd: int, size: int) -> None:
     block = bytes(1 << 20)
     left = size
     while left > 0:
-        left -= os.write(fd, block[:min(left, len(block))])
+        left -= os.write(fd, block[: min(left, len(block))])
 
 
 class ReservedFile:

@@ -70,8 +70,14 @@ class ChunkedWriter:
     ``"none"``, ``"lz4"`` or ``"zstd"`` (level 3, as python-mcap). ``data_crc``: also compute the
     data section CRC for the DataEnd record (off by default, as in python-mcap)."""
 
-    def __init__(self, stream: BinaryIO, *, chunk_size: int = 4 << 20, compression: str = "lz4",
-                 data_crc: bool = False) -> None:
+    def __init__(
+        self,
+        stream: BinaryIO,
+        *,
+        chunk_size: int = 4 << 20,
+        compression: str = "lz4",
+        data_crc: bool = False,
+    ) -> None:
         if compression not in COMPRESSIONS:
             raise ValueError(f"compression {compression!r} not one of {list(COMPRESSIONS)}")
         if chunk_size <= 0:
@@ -90,9 +96,17 @@ class ChunkedWriter:
         self._chunk_indexes: list[ChunkIndex] = []
         self._attachment_indexes: list[AttachmentIndex] = []
         self._metadata_indexes: list[MetadataIndex] = []
-        self._stats = Statistics(attachment_count=0, channel_count=0, channel_message_counts=defaultdict(int),
-                                 chunk_count=0, message_count=0, metadata_count=0, message_start_time=0,
-                                 message_end_time=0, schema_count=0)
+        self._stats = Statistics(
+            attachment_count=0,
+            channel_count=0,
+            channel_message_counts=defaultdict(int),
+            chunk_count=0,
+            message_count=0,
+            metadata_count=0,
+            message_start_time=0,
+            message_end_time=0,
+            schema_count=0,
+        )
         self._finished = False
         self._reset_chunk()
 
@@ -104,7 +118,9 @@ class ChunkedWriter:
                 self._data_crc = zlib.crc32(p, self._data_crc)
         if self._fd is None:
             write_record = getattr(self._stream, "write_record", None)
-            if write_record is not None:  # a stream that keeps whole records (disk_reserve.ReservedFile)
+            if (
+                write_record is not None
+            ):  # a stream that keeps whole records (disk_reserve.ReservedFile)
                 write_record(pieces)
                 self._pos += sum(memoryview(p).nbytes for p in pieces)
                 return
@@ -173,15 +189,32 @@ class ChunkedWriter:
         size = sum(memoryview(p).nbytes for p in data)
         name = b"" if self.compression == "none" else self.compression.encode()
         body = 8 + 8 + 8 + 4 + 4 + len(name) + 8 + size
-        head = (_CHUNK_HEAD.pack(Opcode.CHUNK, body, self._chunk_start, self._chunk_end, self._chunk_len,
-                                 self._chunk_crc)
-                + struct.pack("<I", len(name)) + name + struct.pack("<Q", size))
+        head = (
+            _CHUNK_HEAD.pack(
+                Opcode.CHUNK,
+                body,
+                self._chunk_start,
+                self._chunk_end,
+                self._chunk_len,
+                self._chunk_crc,
+            )
+            + struct.pack("<I", len(name))
+            + name
+            + struct.pack("<Q", size)
+        )
         start = self._pos
         self._write([head, *data])
-        index = ChunkIndex(message_start_time=self._chunk_start, message_end_time=self._chunk_end,
-                           chunk_start_offset=start, chunk_length=1 + 8 + body, message_index_offsets={},
-                           message_index_length=0, compression=name.decode(), compressed_size=size,
-                           uncompressed_size=self._chunk_len)
+        index = ChunkIndex(
+            message_start_time=self._chunk_start,
+            message_end_time=self._chunk_end,
+            chunk_start_offset=start,
+            chunk_length=1 + 8 + body,
+            message_index_offsets={},
+            message_index_length=0,
+            compression=name.decode(),
+            compressed_size=size,
+            uncompressed_size=self._chunk_len,
+        )
         builder = RecordBuilder()
         first = self._pos
         for channel_id, records in self._chunk_index.items():
@@ -207,12 +240,22 @@ class ChunkedWriter:
         self._add_to_chunk([builder.end()])
         return schema.id
 
-    def register_channel(self, topic: str, message_encoding: str, schema_id: int,
-                         metadata: dict[str, str] | None = None) -> int:
+    def register_channel(
+        self,
+        topic: str,
+        message_encoding: str,
+        schema_id: int,
+        metadata: dict[str, str] | None = None,
+    ) -> int:
         if schema_id != 0 and schema_id not in self._schemas:
             raise McapWriteError(f"channel {topic!r}: schema id {schema_id} was never registered")
-        channel = Channel(id=len(self._channels) + 1, topic=topic, message_encoding=message_encoding,
-                          schema_id=schema_id, metadata=dict(metadata or {}))
+        channel = Channel(
+            id=len(self._channels) + 1,
+            topic=topic,
+            message_encoding=message_encoding,
+            schema_id=schema_id,
+            metadata=dict(metadata or {}),
+        )
         self._channels[channel.id] = channel
         self._stats.channel_count += 1
         builder = RecordBuilder()
@@ -220,17 +263,29 @@ class ChunkedWriter:
         self._add_to_chunk([builder.end()])
         return channel.id
 
-    def add_message(self, channel_id: int, log_time: int, data: Buffer | Sequence[Buffer], publish_time: int,
-                    sequence: int = 0) -> None:
+    def add_message(
+        self,
+        channel_id: int,
+        log_time: int,
+        data: Buffer | Sequence[Buffer],
+        publish_time: int,
+        sequence: int = 0,
+    ) -> None:
         """Add one message; ``data`` is its payload, or a sequence of buffers that make it up in
         order (each referenced, not copied, until the chunk is written: do not modify them)."""
         if channel_id not in self._channels:
             raise McapWriteError(f"message on channel id {channel_id}, which was never registered")
-        parts: Sequence[Buffer] = (data,) if isinstance(data, (bytes, bytearray, memoryview)) else data
+        parts: Sequence[Buffer] = (
+            (data,) if isinstance(data, (bytes, bytearray, memoryview)) else data
+        )
         size = sum(memoryview(p).nbytes for p in parts)
-        head = _MESSAGE_HEAD.pack(Opcode.MESSAGE, 2 + 4 + 8 + 8 + size, channel_id, sequence, log_time, publish_time)
+        head = _MESSAGE_HEAD.pack(
+            Opcode.MESSAGE, 2 + 4 + 8 + 8 + size, channel_id, sequence, log_time, publish_time
+        )
         st = self._stats
-        st.message_start_time = log_time if st.message_count == 0 else min(log_time, st.message_start_time)
+        st.message_start_time = (
+            log_time if st.message_count == 0 else min(log_time, st.message_start_time)
+        )
         st.message_end_time = max(log_time, st.message_end_time)
         st.channel_message_counts[channel_id] += 1
         st.message_count += 1
@@ -252,14 +307,25 @@ class ChunkedWriter:
         self._metadata_indexes.append(MetadataIndex(offset=offset, length=length, name=name))
         self._stats.metadata_count += 1
 
-    def add_attachment(self, create_time: int, log_time: int, name: str, media_type: str, data: bytes) -> None:
+    def add_attachment(
+        self, create_time: int, log_time: int, name: str, media_type: str, data: bytes
+    ) -> None:
         builder = RecordBuilder()
-        Attachment(create_time=create_time, log_time=log_time, name=name, media_type=media_type,
-                   data=data).write(builder)
+        Attachment(
+            create_time=create_time, log_time=log_time, name=name, media_type=media_type, data=data
+        ).write(builder)
         offset, length = self._write_records(builder)
-        self._attachment_indexes.append(AttachmentIndex(offset=offset, length=length, create_time=create_time,
-                                                        log_time=log_time, data_size=len(data), name=name,
-                                                        media_type=media_type))
+        self._attachment_indexes.append(
+            AttachmentIndex(
+                offset=offset,
+                length=length,
+                create_time=create_time,
+                log_time=log_time,
+                data_size=len(data),
+                name=name,
+                media_type=media_type,
+            )
+        )
         self._stats.attachment_count += 1
 
     def flush(self) -> None:
@@ -287,8 +353,13 @@ class ChunkedWriter:
             begin = builder.count
             for r in records:
                 r.write(builder)
-            offsets.append(SummaryOffset(group_opcode=opcode, group_start=summary_start + begin,
-                                         group_length=builder.count - begin))
+            offsets.append(
+                SummaryOffset(
+                    group_opcode=opcode,
+                    group_start=summary_start + begin,
+                    group_length=builder.count - begin,
+                )
+            )
 
         group(Opcode.SCHEMA, list(self._schemas.values()))
         group(Opcode.CHANNEL, list(self._channels.values()))
@@ -301,9 +372,13 @@ class ChunkedWriter:
             o.write(builder)
         summary = builder.end()
         crc = zlib.crc32(summary)
-        crc = zlib.crc32(struct.pack("<BQQQ", Opcode.FOOTER, 8 + 8 + 4, summary_start, offset_start), crc)
+        crc = zlib.crc32(
+            struct.pack("<BQQQ", Opcode.FOOTER, 8 + 8 + 4, summary_start, offset_start), crc
+        )
         footer = RecordBuilder()
-        Footer(summary_start=summary_start, summary_offset_start=offset_start, summary_crc=crc).write(footer)
+        Footer(
+            summary_start=summary_start, summary_offset_start=offset_start, summary_crc=crc
+        ).write(footer)
         self._write([summary, footer.end(), MAGIC])
         self._finished = True
         try:

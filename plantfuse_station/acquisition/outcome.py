@@ -21,21 +21,27 @@ class CaptureOutcome:
     lines_recorded: int = 0
     lines_lost: int = 0
     lines_in_scan: int = 0  # lines whose measured position lies in [scan_start_mm, scan_end_mm]
-    lines_saturated: int = 0  # lines with more than SATURATED_LINE_FRACTION of their samples at full scale
+    lines_saturated: int = (
+        0  # lines with more than SATURATED_LINE_FRACTION of their samples at full scale
+    )
     lines_late: int = 0
     index_gap_lines: int = 0
     device_dropped_lines: int = 0
     undelivered_lines: int = 0  # exposed before the scan end, still undelivered when it had to stop
     views_expected: int = 0
     views_recorded: int = 0
-    dark_frames: int = 0  # snapshot: spectral frames recorded with the lamps off (the capture's dark)
+    dark_frames: int = (
+        0  # snapshot: spectral frames recorded with the lamps off (the capture's dark)
+    )
     depth_frames: int = 0
     depth_stage_position_mm: float | None = None
     calibration: str = ""  # path used, or ""
     calibration_problem: str = ""
     recorder: dict[str, Any] = field(default_factory=dict)
     safe_errors: list[str] = field(default_factory=list)
-    device_retries: int = 0  # device calls that failed and were repeated (plantfuse_station.acquisition.retry)
+    device_retries: int = (
+        0  # device calls that failed and were repeated (plantfuse_station.acquisition.retry)
+    )
     device_retries_recovered: int = 0  # of those, calls a later attempt completed
     fault_device: str = ""  # the device whose error ended the capture, if any
     warnings: list[str] = field(default_factory=list)
@@ -44,7 +50,9 @@ class CaptureOutcome:
     phase: str = ""  # the phase the capture was in when it ended other than completed
     signal: str = ""  # the signal that aborted it (SIGINT, SIGTERM, SIGHUP), if one did
     lines_max: int = 0  # the runaway guard: a scan stops with a fault beyond this many lines
-    devices_unavailable: dict[str, str] = field(default_factory=dict)  # refused at connect: device -> reason
+    devices_unavailable: dict[str, str] = field(
+        default_factory=dict
+    )  # refused at connect: device -> reason
     disk_full: bool = False  # the recording ran out of disk space; what was recorded before is kept
 
     @property

@@ -30,8 +30,11 @@ async def pushbroom(ctx: CaptureContext, plan: PushbroomPlan) -> None:
     geo = flyscan.scan_geometry(ctx, plan)
     if lcfg.dark_level_dn is not None:
         await dark.check_line_dark(ctx, lcfg)
-    await lamps.warm_up(ctx, move_s(geo.far_mm - geo.low_mm, scfg.max_speed_mm_s, scfg.accel_mm_s2),
-                        lambda: flyscan.approach_from_below(ctx, geo))
+    await lamps.warm_up(
+        ctx,
+        move_s(geo.far_mm - geo.low_mm, scfg.max_speed_mm_s, scfg.accel_mm_s2),
+        lambda: flyscan.approach_from_below(ctx, geo),
+    )
     await cam.configure(lcfg.frame_rate_hz, lcfg.integration_ms)
     async with ctx.watch("depth", plan.depth_frames / ctx.cfg.devices.depth.frame_rate_hz):
         await depth.depth_at_rest(ctx, plan.depth_frames)
@@ -39,7 +42,9 @@ async def pushbroom(ctx: CaptureContext, plan: PushbroomPlan) -> None:
         await flyscan.fly_scan(ctx, geo.scan)
     await flyscan.return_stage(ctx, plan, geo)
     if plan.dark_lines:
-        async with ctx.watch("dark", LAMP_OFF_SETTLE_S + 3 * plan.dark_lines / lcfg.frame_rate_hz + 1.0):
+        async with ctx.watch(
+            "dark", LAMP_OFF_SETTLE_S + 3 * plan.dark_lines / lcfg.frame_rate_hz + 1.0
+        ):
             await dark.line_dark_reference(ctx, lcfg, plan.dark_lines)
     ctx.event("done")
 
@@ -51,8 +56,10 @@ async def snapshot(ctx: CaptureContext, plan: SnapshotPlan) -> None:
     ctx.outcome.views_expected = plan.views
     holder = views.holder_motion(ctx)
     if plan.dark_frames:
-        async with ctx.watch("dark", LAMP_OFF_SETTLE_S + plan.dark_frames * (scfg.integration_ms / 1000.0 + 0.1)
-                             + 1.0):
+        async with ctx.watch(
+            "dark",
+            LAMP_OFF_SETTLE_S + plan.dark_frames * (scfg.integration_ms / 1000.0 + 0.1) + 1.0,
+        ):
             await dark.snapshot_dark(ctx, scfg, plan.dark_frames)
 
     async def to_start() -> None:

@@ -34,7 +34,10 @@ def calibration_age_warnings(cfg: StationConfig) -> list[str]:
 
     out = []
     commands = {"spectral": "plantfuse calibrate spectral", "white": "plantfuse calibrate white"}
-    for kind, path in (("spectral", spectral_calibration_path(cfg)), ("white", white_reference_path(cfg))):
+    for kind, path in (
+        ("spectral", spectral_calibration_path(cfg)),
+        ("white", white_reference_path(cfg)),
+    ):
         limit = cfg.calibration.max_age_days.get(kind)
         if limit is None or not path.exists():
             continue
@@ -46,8 +49,10 @@ def calibration_age_warnings(cfg: StationConfig) -> list[str]:
         age = age_days(created)
         if age > limit:
             when = f"{age:.0f} days old (made {created})" if np.isfinite(age) else "undated"
-            out.append(f"{kind} calibration {path} is {when}, older than calibration.max_age_days.{kind} "
-                       f"({limit:g}); run `{commands[kind]} --config ...`")
+            out.append(
+                f"{kind} calibration {path} is {when}, older than calibration.max_age_days.{kind} "
+                f"({limit:g}); run `{commands[kind]} --config ...`"
+            )
     return out
 
 
@@ -75,8 +80,10 @@ def estimate_capture_bytes(cfg: StationConfig) -> int:
     di = d.depth.intrinsics.to_intrinsics()
     depth_frame = di.width * di.height * (4 + (4 if d.depth.kind.endswith("tof") else 3))
     if isinstance(cfg.capture, PushbroomPlan):
-        return (_line_cube_bytes(cfg, extra_lines=64 + cfg.capture.dark_lines)  # 64: slack
-                + cfg.capture.depth_frames * depth_frame)
+        return (
+            _line_cube_bytes(cfg, extra_lines=64 + cfg.capture.dark_lines)  # 64: slack
+            + cfg.capture.depth_frames * depth_frame
+        )
     assert d.snapshot_camera is not None
     si = d.snapshot_camera.intrinsics.to_intrinsics()
     spectral = si.width * si.height * d.snapshot_camera.bands.count * 2
@@ -127,16 +134,23 @@ def check_disk(cfg: StationConfig, out_dir: Path, *, process: bool = True) -> st
         sprobe, sfree = free_bytes(Path(env))
         if not _same_disk(sprobe, probe):
             if sfree < scratch:
-                return (f"not enough free disk in PLANTFUSE_CACHE_DIR={env}: {sfree / 1e6:.0f} MB free, processing "
-                        f"needs {scratch / 1e6:.0f} MB of scratch")
+                return (
+                    f"not enough free disk in PLANTFUSE_CACHE_DIR={env}: {sfree / 1e6:.0f} MB free, processing "
+                    f"needs {scratch / 1e6:.0f} MB of scratch"
+                )
             scratch = 0
     need = capture + products + scratch + reserve + held
     if free < need:
-        what = (f"its processing {(products + scratch) / 1e6:.0f} MB (stages {', '.join(cfg.processing.stages)})"
-                if process else "no processing (--no-process)")
-        return (f"not enough free disk in {out_dir}: {free / 1e6:.0f} MB free, a capture needs "
-                f"{capture / 1e6:.0f} MB, {what}, the recording's reserve {held / 1e6:.0f} MB, plus "
-                f"storage.min_free_mb ({cfg.storage.min_free_mb:.0f} MB)")
+        what = (
+            f"its processing {(products + scratch) / 1e6:.0f} MB (stages {', '.join(cfg.processing.stages)})"
+            if process
+            else "no processing (--no-process)"
+        )
+        return (
+            f"not enough free disk in {out_dir}: {free / 1e6:.0f} MB free, a capture needs "
+            f"{capture / 1e6:.0f} MB, {what}, the recording's reserve {held / 1e6:.0f} MB, plus "
+            f"storage.min_free_mb ({cfg.storage.min_free_mb:.0f} MB)"
+        )
     return ""
 
 
@@ -175,8 +189,10 @@ def calibration_problems(ctx: CaptureContext, calibration: CalibrationCheck) -> 
 
             needing = stages_needing_calibration(list(cfg.processing.stages))
             if needing:
-                o.warnings.append(f"processing stages {needing} need a calibration and will fail: "
-                                  f"{calibration.problem}")
+                o.warnings.append(
+                    f"processing stages {needing} need a calibration and will fail: "
+                    f"{calibration.problem}"
+                )
     else:
         o.calibration = str(calibration.path)
     o.warnings += calibration_age_warnings(cfg)

@@ -37,7 +37,13 @@ import numpy as np
 from mcap_protobuf.schema import build_file_descriptor_set
 
 from plantfuse_station.acquisition.mcap_writer import COMPRESSIONS, ChunkedWriter
-from plantfuse_station.acquisition.disk_reserve import BULK_KINDS, DiskFull, DiskReserve, ReservedFile, reserve_bytes
+from plantfuse_station.acquisition.disk_reserve import (
+    BULK_KINDS,
+    DiskFull,
+    DiskReserve,
+    ReservedFile,
+    reserve_bytes,
+)
 from plantfuse_station.recordings import schemas
 
 log = logging.getLogger(__name__)
@@ -51,7 +57,9 @@ class RecorderError(RuntimeError):
     """The recording failed (disk full, writer thread died); the message says why."""
 
 
-def capture_file_name(station_id: str, plant_id: str, started_ns: int, simulated: bool = False) -> str:
+def capture_file_name(
+    station_id: str, plant_id: str, started_ns: int, simulated: bool = False
+) -> str:
     """``<station>_<plant>_<UTC yyyymmddThhmmssZ>.mcap``; the plant id is made file-name safe.
 
     ``simulated``: the stamp is on the simulator's virtual clock (it starts at the wall clock but
@@ -91,9 +99,17 @@ class Recorder:
     and non-blocking unless the queue is full), then ``close()`` (or ``aclose()`` on a loop).
     """
 
-    def __init__(self, path: str | Path, *, compression: str = "zstd", chunk_size: int = 4 << 20,
-                 flush_interval_s: float = 0.5, queue_messages: int = 512, fsync: bool = True,
-                 disk_reserve: bool = False) -> None:
+    def __init__(
+        self,
+        path: str | Path,
+        *,
+        compression: str = "zstd",
+        chunk_size: int = 4 << 20,
+        flush_interval_s: float = 0.5,
+        queue_messages: int = 512,
+        fsync: bool = True,
+        disk_reserve: bool = False,
+    ) -> None:
         if compression not in COMPRESSION:
             raise ValueError(f"compression {compression!r} not one of {sorted(COMPRESSION)}")
         self.path = Path(path)
@@ -115,7 +131,9 @@ class Recorder:
         self._sync_stop = False
         self._syncer: threading.Thread | None = None
         # disk full at any moment: room held back for the end of the file (disk_reserve.py)
-        self.disk: DiskReserve | None = DiskReserve(self.path.parent, reserve_bytes(chunk_size)) if disk_reserve else None
+        self.disk: DiskReserve | None = (
+            DiskReserve(self.path.parent, reserve_bytes(chunk_size)) if disk_reserve else None
+        )
 
     # ------------------------------------------------------------------ lifecycle
     def open(self) -> Recorder:
@@ -125,14 +143,19 @@ class Recorder:
         else:  # the reserve first: no file when there is no room for it
             reserve = self.disk.hold()
             self._file = cast(BinaryIO, ReservedFile(open(self.path, "xb", buffering=0), reserve))
-        self._writer = ChunkedWriter(self._file, chunk_size=self.chunk_size, compression=self.compression)
+        self._writer = ChunkedWriter(
+            self._file, chunk_size=self.chunk_size, compression=self.compression
+        )
         from plantfuse_station import __version__
 
         self._writer.start(profile=PROFILE, library=f"plantfuse-station {__version__}")
-        self._thread = threading.Thread(target=self._run, name=f"recorder-{self.path.stem}", daemon=True)
+        self._thread = threading.Thread(
+            target=self._run, name=f"recorder-{self.path.stem}", daemon=True
+        )
         if self.fsync:
-            self._syncer = threading.Thread(target=self._sync_loop, name=f"recorder-sync-{self.path.stem}",
-                                            daemon=True)
+            self._syncer = threading.Thread(
+                target=self._sync_loop, name=f"recorder-sync-{self.path.stem}", daemon=True
+            )
             self._syncer.start()
         self._thread.start()
         return self
@@ -197,7 +220,9 @@ class Recorder:
                     break
                 except queue.Full:
                     if self._error is not None or not self._thread.is_alive():
-                        raise RecorderError(f"{self.path}: writer stopped: {self._error!r}") from self._error
+                        raise RecorderError(
+                            f"{self.path}: writer stopped: {self._error!r}"
+                        ) from self._error
             self.stats.stall_s += time.perf_counter() - t0
         self.stats.max_queue = max(self.stats.max_queue, self._queue.qsize())
         if self.tap is not None:
@@ -206,21 +231,48 @@ class Recorder:
             except Exception:  # noqa: BLE001 - a live viewer never breaks a recording
                 log.exception("recorder tap failed")
 
-    def image(self, topic: str, array: np.ndarray, encoding: str, timestamp_ns: int, log_time_ns: int,
-              frame_id: str, sequence: int = 0) -> None:
+    def image(
+        self,
+        topic: str,
+        array: np.ndarray,
+        encoding: str,
+        timestamp_ns: int,
+        log_time_ns: int,
+        frame_id: str,
+        sequence: int = 0,
+    ) -> None:
         """Queue an array as a foxglove.RawImage (the array must not be modified afterwards)."""
         self._put(("image", topic, array, encoding, timestamp_ns, log_time_ns, frame_id, sequence))
 
-    def snapshot(self, topic: str, cube: np.ndarray, timestamp_ns: int, log_time_ns: int,
-                 frame_id: str = "snapshot_camera", sequence: int = 0) -> None:
+    def snapshot(
+        self,
+        topic: str,
+        cube: np.ndarray,
+        timestamp_ns: int,
+        log_time_ns: int,
+        frame_id: str = "snapshot_camera",
+        sequence: int = 0,
+    ) -> None:
         self._put(("snapshot", topic, cube, timestamp_ns, log_time_ns, frame_id, sequence))
 
-    def proto(self, topic: str, message: Any, log_time_ns: int, publish_time_ns: int | None = None,
-              sequence: int = 0) -> None:
+    def proto(
+        self,
+        topic: str,
+        message: Any,
+        log_time_ns: int,
+        publish_time_ns: int | None = None,
+        sequence: int = 0,
+    ) -> None:
         self._put(("proto", topic, message, log_time_ns, publish_time_ns, sequence))
 
-    def json(self, topic: str, obj: Any, log_time_ns: int, publish_time_ns: int | None = None,
-             sequence: int = 0) -> None:
+    def json(
+        self,
+        topic: str,
+        obj: Any,
+        log_time_ns: int,
+        publish_time_ns: int | None = None,
+        sequence: int = 0,
+    ) -> None:
         self._put(("json", topic, obj, log_time_ns, publish_time_ns, sequence))
 
     def metadata(self, name: str, data: dict[str, Any]) -> None:
@@ -238,7 +290,10 @@ class Recorder:
         if schema_key not in self._schemas:
             if proto_cls is not None:
                 self._schemas[schema_key] = self._writer.register_schema(
-                    proto_cls.DESCRIPTOR.full_name, "protobuf", build_file_descriptor_set(proto_cls).SerializeToString())
+                    proto_cls.DESCRIPTOR.full_name,
+                    "protobuf",
+                    build_file_descriptor_set(proto_cls).SerializeToString(),
+                )
             else:
                 name, schema = schemas.json_schema_for(topic)
                 self._schemas[schema_key] = self._writer.register_schema(name, "jsonschema", schema)
@@ -247,7 +302,9 @@ class Recorder:
         self._channels[topic] = ch
         return ch
 
-    def _write_proto(self, topic: str, msg: Any, log_time: int, publish_time: int | None, seq: int) -> None:
+    def _write_proto(
+        self, topic: str, msg: Any, log_time: int, publish_time: int | None, seq: int
+    ) -> None:
         assert self._writer is not None
         cls = type(msg)
         ch = self._channel(topic, cls.DESCRIPTOR.full_name, cls)
@@ -257,8 +314,14 @@ class Recorder:
         self.stats.messages += 1
         self.stats.bytes += len(data)
 
-    def _write_image(self, topic: str, parts: tuple[bytes, memoryview], log_time: int, publish_time: int,
-                     seq: int) -> None:
+    def _write_image(
+        self,
+        topic: str,
+        parts: tuple[bytes, memoryview],
+        log_time: int,
+        publish_time: int,
+        seq: int,
+    ) -> None:
         assert self._writer is not None
         ch = self._channel(topic, schemas.RawImage.DESCRIPTOR.full_name, schemas.RawImage)
         self._writer.add_message(ch, log_time, parts, publish_time, seq)
@@ -273,10 +336,14 @@ class Recorder:
             return
         if kind == "image":
             _, topic, array, encoding, ts, log_time, frame_id, seq = item
-            self._write_image(topic, schemas.raw_image_parts(array, encoding, ts, frame_id), log_time, ts, seq)
+            self._write_image(
+                topic, schemas.raw_image_parts(array, encoding, ts, frame_id), log_time, ts, seq
+            )
         elif kind == "snapshot":
             _, topic, cube, ts, log_time, frame_id, seq = item
-            self._write_image(topic, schemas.snapshot_image_parts(cube, ts, frame_id), log_time, ts, seq)
+            self._write_image(
+                topic, schemas.snapshot_image_parts(cube, ts, frame_id), log_time, ts, seq
+            )
         elif kind == "proto":
             _, topic, msg, log_time, pub, seq = item
             self._write_proto(topic, msg, log_time, pub, seq)

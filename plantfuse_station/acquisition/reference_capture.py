@@ -55,7 +55,9 @@ class OperatorRig:
 
     async def move_to(self, index: int) -> dict[str, Any]:
         loop = asyncio.get_running_loop()
-        await loop.run_in_executor(None, self.prompt, f"place the references at rig position {index} and press Enter")
+        await loop.run_in_executor(
+            None, self.prompt, f"place the references at rig position {index} and press Enter"
+        )
         return {"index": index}
 
 
@@ -84,8 +86,14 @@ async def depth_average(station: Station, frames: int):
     return mean, last.intrinsics
 
 
-async def auto_exposure(station: Station, integration_ms: float, max_dn: int, target_fraction: float,
-                         dark: np.ndarray, tries: int = 4):
+async def auto_exposure(
+    station: Station,
+    integration_ms: float,
+    max_dn: int,
+    target_fraction: float,
+    dark: np.ndarray,
+    tries: int = 4,
+):
     """A snapshot frame whose brightest pixels stay below ``target_fraction`` of ``max_dn``: the
     integration time is shortened up to ``tries`` times while the 99.99th percentile is above it."""
     cam = station.snapshot_camera
@@ -117,34 +125,60 @@ class _Samples:
         self.groups.append(np.full(len(s.rate), position))
 
 
-def _dataset(cfg, geometry: StationGeometry, samples: _Samples, wl: np.ndarray | None,
-             dark: np.ndarray, n_positions: int, hint: str) -> ReferenceDataset:
+def _dataset(
+    cfg,
+    geometry: StationGeometry,
+    samples: _Samples,
+    wl: np.ndarray | None,
+    dark: np.ndarray,
+    n_positions: int,
+    hint: str,
+) -> ReferenceDataset:
     """The training set of the samples gathered per rig position; ValueError with ``hint`` when
     there is none."""
     if not samples.feats or sum(len(f) for f in samples.feats) == 0 or wl is None:
         raise ValueError(f"no reference samples were captured: {hint}")
     refl = geometry.reference_material.at(wl)
-    return ReferenceDataset(np.concatenate(samples.feats), samples.names, np.concatenate(samples.rates), wl,
-                            np.concatenate(samples.groups), dark, refl,
-                            {"station_id": cfg.station_id, "family": cfg.family, "positions": n_positions,
-                             "reference_material": geometry.reference_material.name})
+    return ReferenceDataset(
+        np.concatenate(samples.feats),
+        samples.names,
+        np.concatenate(samples.rates),
+        wl,
+        np.concatenate(samples.groups),
+        dark,
+        refl,
+        {
+            "station_id": cfg.station_id,
+            "family": cfg.family,
+            "positions": n_positions,
+            "reference_material": geometry.reference_material.name,
+        },
+    )
 
 
-def _snapshot_views(geometry: StationGeometry, spectral_in_depth: Pose | None,
-                    spectral_intrinsics: PinholeIntrinsics | None) -> tuple[Pose, Pose, PinholeIntrinsics | None]:
+def _snapshot_views(
+    geometry: StationGeometry,
+    spectral_in_depth: Pose | None,
+    spectral_intrinsics: PinholeIntrinsics | None,
+) -> tuple[Pose, Pose, PinholeIntrinsics | None]:
     """(snapshot camera pose, depth pose, snapshot intrinsics or None: the frames' own): the
     geometry file's, or the fitted registration model and calibrated lens where given."""
     spec_pose, depth_pose = geometry.spectral_pose(), geometry.depth_pose()
     if spectral_in_depth is not None:
         spec_pose = depth_pose.compose(spectral_in_depth)
-    spec_intr = (geometry.spectral_camera.intrinsics.to_intrinsics()
-                 if geometry.spectral_camera and geometry.spectral_camera.intrinsics else None)
+    spec_intr = (
+        geometry.spectral_camera.intrinsics.to_intrinsics()
+        if geometry.spectral_camera and geometry.spectral_camera.intrinsics
+        else None
+    )
     if spectral_intrinsics is not None:
         spec_intr = spectral_intrinsics
     return spec_pose, depth_pose, spec_intr
 
 
-async def _snapshot_dark_then_lamps(station: Station, integration_ms: float) -> tuple[np.ndarray, np.ndarray]:
+async def _snapshot_dark_then_lamps(
+    station: Station, integration_ms: float
+) -> tuple[np.ndarray, np.ndarray]:
     """The snapshot camera's dark level (median DN per band, every lamp off) and its wavelengths;
     then every lamp on and warmed up."""
     cam = station.snapshot_camera
@@ -177,19 +211,37 @@ async def _snapshot_position(station: Station, setup: _SnapshotSetup) -> tuple[A
     """The reference samples at the rig's current position: the mean depth frame, one snapshot
     exposed to ``target_fraction`` of full scale; and the exposure used (ms)."""
     depth, dintr = await depth_average(station, station.config.capture.depth_frames)
-    frame = await auto_exposure(station, setup.integration_ms, setup.max_dn, setup.target_fraction, setup.dark)
+    frame = await auto_exposure(
+        station, setup.integration_ms, setup.max_dn, setup.target_fraction, setup.dark
+    )
     intr = setup.spectral_intrinsics or frame.intrinsics
-    s = await asyncio.get_running_loop().run_in_executor(None, lambda: snapshot_reference_samples(
-        depth, dintr, setup.depth_pose, frame.cube, intr, setup.spectral_pose, setup.lamps_mm, frame.exposure_ms,
-        setup.dark, setup.max_dn))
+    s = await asyncio.get_running_loop().run_in_executor(
+        None,
+        lambda: snapshot_reference_samples(
+            depth,
+            dintr,
+            setup.depth_pose,
+            frame.cube,
+            intr,
+            setup.spectral_pose,
+            setup.lamps_mm,
+            frame.exposure_ms,
+            setup.dark,
+            setup.max_dn,
+        ),
+    )
     return s, frame.exposure_ms
 
 
-async def capture_snapshot_references(station: Station, geometry: StationGeometry, rig: ReferenceRig,
-                                      positions: list[int] | None = None, target_fraction: float = 0.8,
-                                      spectral_in_depth: Pose | None = None,
-                                      spectral_intrinsics: PinholeIntrinsics | None = None,
-                                      ) -> tuple[ReferenceDataset, CaptureReport]:
+async def capture_snapshot_references(
+    station: Station,
+    geometry: StationGeometry,
+    rig: ReferenceRig,
+    positions: list[int] | None = None,
+    target_fraction: float = 0.8,
+    spectral_in_depth: Pose | None = None,
+    spectral_intrinsics: PinholeIntrinsics | None = None,
+) -> tuple[ReferenceDataset, CaptureReport]:
     """Capture the references at ``positions`` (default: every rig position) with a connected
     snapshot ``station``; returns the training set and a per-position report.
 
@@ -198,15 +250,27 @@ async def capture_snapshot_references(station: Station, geometry: StationGeometr
     surveyed snapshot pose and nominal intrinsics when given."""
     cfg, cam = station.config, station.snapshot_camera
     if cam is None or cfg.devices.snapshot_camera is None:
-        raise ValueError(f"station {cfg.station_id!r} has no snapshot camera; reference capture needs one")
+        raise ValueError(
+            f"station {cfg.station_id!r} has no snapshot camera; reference capture needs one"
+        )
     scfg = cfg.devices.snapshot_camera
-    spec_pose, depth_pose, spec_intr = _snapshot_views(geometry, spectral_in_depth, spectral_intrinsics)
+    spec_pose, depth_pose, spec_intr = _snapshot_views(
+        geometry, spectral_in_depth, spectral_intrinsics
+    )
     positions = list(range(rig.positions)) if positions is None else list(positions)
     report = CaptureReport()
     dark, wl = await _snapshot_dark_then_lamps(station, scfg.integration_ms)
     report.dark_dn = dark
-    setup = _SnapshotSetup(spec_pose, depth_pose, spec_intr, geometry.lamp_positions(cfg)[1], scfg.integration_ms,
-                           (1 << scfg.bit_depth) - 1, target_fraction, dark)
+    setup = _SnapshotSetup(
+        spec_pose,
+        depth_pose,
+        spec_intr,
+        geometry.lamp_positions(cfg)[1],
+        scfg.integration_ms,
+        (1 << scfg.bit_depth) - 1,
+        target_fraction,
+        dark,
+    )
     samples = _Samples()
     try:
         for k in positions:
@@ -218,7 +282,15 @@ async def capture_snapshot_references(station: Station, geometry: StationGeometr
     finally:
         for light in station.lights:
             await light.set_on(False)
-    ds = _dataset(cfg, geometry, samples, wl, dark, len(positions), "are the hemispheres in view of both cameras?")
+    ds = _dataset(
+        cfg,
+        geometry,
+        samples,
+        wl,
+        dark,
+        len(positions),
+        "are the hemispheres in view of both cameras?",
+    )
     return ds, report
 
 
@@ -240,16 +312,31 @@ async def _dark_lines(station: Station, lines: int = 24) -> np.ndarray:
     return np.median(np.stack(got).reshape(-1, got[0].shape[-1]), axis=0).astype(float)
 
 
-def _pushbroom_samples(mcap: Path, calibration: PushbroomCalibration, lamps_mm: Any, integration_ms: float,
-                       dark: np.ndarray, max_dn: int) -> tuple[Any, np.ndarray]:
+def _pushbroom_samples(
+    mcap: Path,
+    calibration: PushbroomCalibration,
+    lamps_mm: Any,
+    integration_ms: float,
+    dark: np.ndarray,
+    max_dn: int,
+) -> tuple[Any, np.ndarray]:
     """The reference samples of one recorded scan (read back from its MCAP) and its wavelengths."""
     from plantfuse_station.recordings.replay import load_capture
 
     inputs = load_capture(mcap)
     if inputs.depth is None or inputs.cube is None or inputs.line_positions_mm is None:
         raise RuntimeError(f"{mcap}: reference capture has no depth frame, lines or line positions")
-    s = pushbroom_reference_samples(inputs.depth.depth_mm, calibration, float(inputs.depth_stage_position_mm or 0.0),
-                                    inputs.cube, inputs.line_positions_mm, lamps_mm, integration_ms, dark, max_dn)
+    s = pushbroom_reference_samples(
+        inputs.depth.depth_mm,
+        calibration,
+        float(inputs.depth_stage_position_mm or 0.0),
+        inputs.cube,
+        inputs.line_positions_mm,
+        lamps_mm,
+        integration_ms,
+        dark,
+        max_dn,
+    )
     return s, np.asarray(inputs.wavelengths_nm, float)
 
 
@@ -259,20 +346,29 @@ async def _record_reference_scan(station: Station, k: int, out_dir: Path) -> Pat
 
     result, _ = await run_capture(station, f"reference-{k:02d}", out_dir, process=False)
     if not result.ok or result.mcap_path is None:
-        raise RuntimeError(f"rig position {k}: reference capture {result.outcome.outcome}: {result.outcome.reason}")
+        raise RuntimeError(
+            f"rig position {k}: reference capture {result.outcome.outcome}: {result.outcome.reason}"
+        )
     return result.mcap_path
 
 
-async def capture_pushbroom_references(station: Station, geometry: StationGeometry, rig: ReferenceRig,
-                                       calibration: PushbroomCalibration, positions: list[int] | None = None,
-                                       work_dir: Path | None = None, keep_captures: bool = False
-                                       ) -> tuple[ReferenceDataset, CaptureReport]:
+async def capture_pushbroom_references(
+    station: Station,
+    geometry: StationGeometry,
+    rig: ReferenceRig,
+    calibration: PushbroomCalibration,
+    positions: list[int] | None = None,
+    work_dir: Path | None = None,
+    keep_captures: bool = False,
+) -> tuple[ReferenceDataset, CaptureReport]:
     """Capture the references at ``positions`` with a connected pushbroom ``station``: one
     recorded scan per rig position (kept in ``work_dir`` when ``keep_captures``)."""
     cfg = station.config
     lcfg = cfg.devices.line_camera
     if station.line_camera is None or lcfg is None:
-        raise ValueError(f"station {cfg.station_id!r} has no line camera; pushbroom reference capture needs one")
+        raise ValueError(
+            f"station {cfg.station_id!r} has no line camera; pushbroom reference capture needs one"
+        )
     max_dn = (1 << lcfg.bit_depth) - 1
     integration_ms = float(lcfg.integration_ms)
     _, lamps_mm = geometry.lamp_positions(cfg)
@@ -289,8 +385,9 @@ async def capture_pushbroom_references(station: Station, geometry: StationGeomet
         for k in positions:
             where = await rig.move_to(k)
             mcap = await _record_reference_scan(station, k, out_dir)
-            s, wl = await loop.run_in_executor(None, _pushbroom_samples, mcap, calibration, lamps_mm,
-                                               integration_ms, dark, max_dn)
+            s, wl = await loop.run_in_executor(
+                None, _pushbroom_samples, mcap, calibration, lamps_mm, integration_ms, dark, max_dn
+            )
             if not keep_captures:
                 mcap.unlink(missing_ok=True)
             samples.add(s, k)
@@ -301,5 +398,7 @@ async def capture_pushbroom_references(station: Station, geometry: StationGeomet
             await light.set_on(False)
         if own_dir and not keep_captures:
             shutil.rmtree(out_dir, ignore_errors=True)
-    ds = _dataset(cfg, geometry, samples, wl, dark, len(positions), "are the hemispheres in the scanned area?")
+    ds = _dataset(
+        cfg, geometry, samples, wl, dark, len(positions), "are the hemispheres in the scanned area?"
+    )
     return ds, report

@@ -29,10 +29,25 @@ import logging
 from dataclasses import dataclass
 from typing import Any, Awaitable, Callable, Iterator, TypeVar
 
-from drivers.base import (DepthFrame, DepthSensor, Device, DeviceHealth, Light, LinearStage, MotionStage,
-                          RotationStage,
-                          SnapshotCamera, SnapshotFrame)
-from drivers.errors import DeviceDisconnected, DeviceError, DeviceFault, DeviceTimeout, ProtocolError
+from drivers.base import (
+    DepthFrame,
+    DepthSensor,
+    Device,
+    DeviceHealth,
+    Light,
+    LinearStage,
+    MotionStage,
+    RotationStage,
+    SnapshotCamera,
+    SnapshotFrame,
+)
+from drivers.errors import (
+    DeviceDisconnected,
+    DeviceError,
+    DeviceFault,
+    DeviceTimeout,
+    ProtocolError,
+)
 
 log = logging.getLogger(__name__)
 T = TypeVar("T")
@@ -93,8 +108,13 @@ class _Retrying:
     log: list[RetryEvent]
     name: str
 
-    async def _call(self, call: str, fn: Callable[[], Awaitable[T]], retry_on: tuple[type[BaseException], ...],
-                    check: Callable[[T], str] | None = None) -> T:
+    async def _call(
+        self,
+        call: str,
+        fn: Callable[[], Awaitable[T]],
+        retry_on: tuple[type[BaseException], ...],
+        check: Callable[[T], str] | None = None,
+    ) -> T:
         loop = asyncio.get_running_loop()
         delays = list(self.policy.delays())
         failed: list[RetryEvent] = []
@@ -104,8 +124,16 @@ class _Retrying:
                 problem = check(result) if check is not None else ""
                 if not problem:
                     if failed:
-                        self.log.append(RetryEvent(loop.time(), self.name, call, attempt, "", recovered=True))
-                        log.warning("%s: %s worked at attempt %d after: %s", self.name, call, attempt, failed[-1].error)
+                        self.log.append(
+                            RetryEvent(loop.time(), self.name, call, attempt, "", recovered=True)
+                        )
+                        log.warning(
+                            "%s: %s worked at attempt %d after: %s",
+                            self.name,
+                            call,
+                            attempt,
+                            failed[-1].error,
+                        )
                     return result
                 err: BaseException = DeviceFault(self.name, problem)
             except retry_on as e:
@@ -114,7 +142,9 @@ class _Retrying:
             failed.append(ev)
             self.log.append(ev)
             if attempt == self.policy.attempts:
-                self.log.append(RetryEvent(loop.time(), self.name, call, attempt, ev.error, recovered=False))
+                self.log.append(
+                    RetryEvent(loop.time(), self.name, call, attempt, ev.error, recovered=False)
+                )
                 log.error("%s: %s failed %d times; last: %s", self.name, call, attempt, ev.error)
                 raise _with_history(err, attempt, failed[0].error) from err
             await asyncio.sleep(delays[attempt - 1])
@@ -122,7 +152,11 @@ class _Retrying:
                 try:
                     await reconnect(self.inner)
                 except DeviceError as e:  # still gone: the next attempt fails and backs off again
-                    self.log.append(RetryEvent(loop.time(), self.name, "connect", attempt, f"{type(e).__name__}: {e}"))
+                    self.log.append(
+                        RetryEvent(
+                            loop.time(), self.name, "connect", attempt, f"{type(e).__name__}: {e}"
+                        )
+                    )
         raise AssertionError("unreachable")
 
     def _own(self, **attrs: Any) -> None:
@@ -143,8 +177,12 @@ class _Retrying:
         # setting an attribute the proxy does not have (a test patching a sim internal)
         # reaches the wrapped device, which is where it is used
         inner = self.__dict__.get("inner")
-        if (inner is not None and name not in self.__dict__ and not hasattr(type(self), name)
-                and hasattr(inner, name)):
+        if (
+            inner is not None
+            and name not in self.__dict__
+            and not hasattr(type(self), name)
+            and hasattr(inner, name)
+        ):
             setattr(inner, name, value)
         else:
             object.__setattr__(self, name, value)
@@ -196,7 +234,9 @@ class RetryingSnapshotCamera(_Retrying, SnapshotCamera):
         self._own(wavelengths_nm=inner.wavelengths_nm, intrinsics=inner.intrinsics)
 
     async def capture(self, integration_ms: float, timeout: float = 5.0) -> SnapshotFrame:
-        return await self._call("capture", lambda: self.inner.capture(integration_ms, timeout), _LINK)
+        return await self._call(
+            "capture", lambda: self.inner.capture(integration_ms, timeout), _LINK
+        )
 
 
 class RetryingLight(_Retrying, Light):
@@ -220,10 +260,14 @@ class _RetryingMotion(_Retrying):
     inner: MotionStage
 
     async def position(self, timeout: float = 5.0) -> tuple[float, int]:
-        return await self._call("position", lambda: self.inner.position(timeout), (DeviceDisconnected,))
+        return await self._call(
+            "position", lambda: self.inner.position(timeout), (DeviceDisconnected,)
+        )
 
     async def is_moving(self, timeout: float = 5.0) -> bool:
-        return await self._call("is_moving", lambda: self.inner.is_moving(timeout), (DeviceDisconnected,))
+        return await self._call(
+            "is_moving", lambda: self.inner.is_moving(timeout), (DeviceDisconnected,)
+        )
 
     async def stop(self, timeout: float = 5.0) -> None:
         await self._call("stop", lambda: self.inner.stop(timeout), _LINK)
@@ -240,8 +284,13 @@ class RetryingLinearStage(_RetryingMotion, LinearStage):
     async def home(self, timeout: float = 60.0) -> None:
         await self.inner.home(timeout)
 
-    async def move_to(self, position_mm: float, speed_mm_s: float | None = None, wait: bool = True,
-                      timeout: float = 60.0) -> None:
+    async def move_to(
+        self,
+        position_mm: float,
+        speed_mm_s: float | None = None,
+        wait: bool = True,
+        timeout: float = 60.0,
+    ) -> None:
         await self.inner.move_to(position_mm, speed_mm_s, wait, timeout)
 
     async def move_at(self, speed_mm_s: float) -> None:
@@ -258,8 +307,9 @@ class RetryingRotationStage(_RetryingMotion, RotationStage):
     async def home(self, timeout: float = 60.0) -> None:
         await self.inner.home(timeout)
 
-    async def move_to(self, position: float, speed: float | None = None, wait: bool = True,
-                      timeout: float = 60.0) -> None:
+    async def move_to(
+        self, position: float, speed: float | None = None, wait: bool = True, timeout: float = 60.0
+    ) -> None:
         await self.inner.move_to(position, speed, wait, timeout)
 
 

@@ -26,7 +26,9 @@ log = logging.getLogger(__name__)
 
 ATTEMPTS = 6
 FIRST_BACKOFF_S = 0.2  # then 0.4, 0.8, 1.6, 3.2: a re-enumerating USB adapter is back within ~5 s
-SAFE_POLICY = RetryPolicy(attempts=ATTEMPTS, first_backoff_s=FIRST_BACKOFF_S, factor=2.0, max_backoff_s=3.2)
+SAFE_POLICY = RetryPolicy(
+    attempts=ATTEMPTS, first_backoff_s=FIRST_BACKOFF_S, factor=2.0, max_backoff_s=3.2
+)
 CALL_TIMEOUT_S = 5.0
 STAGE_SETTLE_S = 3.0  # deceleration to rest after stop (50 mm/s at 200 mm/s^2 takes 0.25 s)
 
@@ -46,7 +48,9 @@ class SafeResult:
             if name in self.unsafe:
                 out.append(f"{name}: NOT SAFE after {self.attempts[name]} attempt(s): {errs[-1]}")
             elif errs:
-                out.append(f"{name}: safe after {self.attempts[name]} attempt(s) (first error: {errs[0]})")
+                out.append(
+                    f"{name}: safe after {self.attempts[name]} attempt(s) (first error: {errs[0]})"
+                )
         return out
 
 
@@ -57,7 +61,9 @@ async def _verify(dev: Device) -> str:
             return "read-back: lamp still on"
     elif isinstance(dev, LinearStage):
         try:
-            await wait_for(dev.wait_idle(timeout=STAGE_SETTLE_S, poll_s=0.05), STAGE_SETTLE_S + CALL_TIMEOUT_S)
+            await wait_for(
+                dev.wait_idle(timeout=STAGE_SETTLE_S, poll_s=0.05), STAGE_SETTLE_S + CALL_TIMEOUT_S
+            )
         except asyncio.TimeoutError:
             return "read-back: stage still moving"
     return ""
@@ -95,14 +101,26 @@ async def _safe_one(dev: Device, result: SafeResult, policy: RetryPolicy) -> Non
         result.errors[dev.name] = errors
 
 
-async def make_safe_all(devices: dict[str, Device] | list[Device], *, attempts: int = ATTEMPTS,
-                        first_backoff_s: float = FIRST_BACKOFF_S) -> SafeResult:
+async def make_safe_all(
+    devices: dict[str, Device] | list[Device],
+    *,
+    attempts: int = ATTEMPTS,
+    first_backoff_s: float = FIRST_BACKOFF_S,
+) -> SafeResult:
     """Make every device safe concurrently, verify, retry with back-off (:data:`SAFE_POLICY`,
     or ``attempts``/``first_backoff_s`` in its place); never raises (but is cancellable). See the
     module docstring."""
     devs = list(devices.values()) if isinstance(devices, dict) else list(devices)
-    policy = SAFE_POLICY if (attempts, first_backoff_s) == (ATTEMPTS, FIRST_BACKOFF_S) else \
-        RetryPolicy(attempts=attempts, first_backoff_s=first_backoff_s, factor=2.0, max_backoff_s=float("inf"))
+    policy = (
+        SAFE_POLICY
+        if (attempts, first_backoff_s) == (ATTEMPTS, FIRST_BACKOFF_S)
+        else RetryPolicy(
+            attempts=attempts,
+            first_backoff_s=first_backoff_s,
+            factor=2.0,
+            max_backoff_s=float("inf"),
+        )
+    )
     result = SafeResult()
     await asyncio.gather(*(_safe_one(d, result, policy) for d in devs))
     return result

@@ -24,24 +24,50 @@ from pathlib import Path
 from drivers.clock import now_ns, time_is_simulated
 
 from plantfuse_station.acquisition import plans
-from plantfuse_station.acquisition.capture_context import (CaptureContext, LampsNotDark, PreflightError, Progress,
-                                                           RunawayScan, WatchdogAbort, complete_despite_cancel)
+from plantfuse_station.acquisition.capture_context import (
+    CaptureContext,
+    LampsNotDark,
+    PreflightError,
+    Progress,
+    RunawayScan,
+    WatchdogAbort,
+    complete_despite_cancel,
+)
 from plantfuse_station.acquisition.disk_reserve import DiskFull
 from plantfuse_station.acquisition.outcome import CaptureOutcome
 from plantfuse_station.acquisition.phases.finish import finish, judge
 from plantfuse_station.acquisition.phases.header import write_header
 from plantfuse_station.acquisition.phases.positioning import go_to_position
-from plantfuse_station.acquisition.preflight import (CalibrationCheck, calibration_age_warnings, check_calibration,
-                                                     check_disk, estimate_capture_bytes, estimate_processing_bytes,
-                                                     preflight)
+from plantfuse_station.acquisition.preflight import (
+    CalibrationCheck,
+    calibration_age_warnings,
+    check_calibration,
+    check_disk,
+    estimate_capture_bytes,
+    estimate_processing_bytes,
+    preflight,
+)
 from plantfuse_station.acquisition.recorder import Recorder, capture_file_name, unique_path
 from plantfuse_station.acquisition.station import Station
 from plantfuse_station.config import PushbroomPlan, StationConfig
 from plantfuse_station.plant_ids import check_plant_id
 
-__all__ = ["CaptureOutcome", "CaptureSequence", "CalibrationCheck", "LampsNotDark", "PreflightError", "Progress",
-           "RunawayScan", "WatchdogAbort", "calibration_age_warnings", "check_calibration", "check_disk",
-           "complete_despite_cancel", "estimate_capture_bytes", "estimate_processing_bytes"]
+__all__ = [
+    "CaptureOutcome",
+    "CaptureSequence",
+    "CalibrationCheck",
+    "LampsNotDark",
+    "PreflightError",
+    "Progress",
+    "RunawayScan",
+    "WatchdogAbort",
+    "calibration_age_warnings",
+    "check_calibration",
+    "check_disk",
+    "complete_despite_cancel",
+    "estimate_capture_bytes",
+    "estimate_processing_bytes",
+]
 
 log = logging.getLogger(__name__)
 
@@ -54,10 +80,19 @@ class CaptureSequence:
     capture will not be processed, so preflight reserves disk for the acquisition only.
     """
 
-    def __init__(self, station: Station, plant_id: str, out_dir: Path, *,
-                 hardware_lock: asyncio.Lock | None = None, progress: Progress | None = None,
-                 compression: str | None = None, fsync: bool = True, position: str | None = None,
-                 process: bool = True) -> None:
+    def __init__(
+        self,
+        station: Station,
+        plant_id: str,
+        out_dir: Path,
+        *,
+        hardware_lock: asyncio.Lock | None = None,
+        progress: Progress | None = None,
+        compression: str | None = None,
+        fsync: bool = True,
+        position: str | None = None,
+        process: bool = True,
+    ) -> None:
         check_plant_id(plant_id)  # never rewritten into a file name: refused
         self.station = station
         self.cfg: StationConfig = station.config
@@ -67,8 +102,14 @@ class CaptureSequence:
         self.fsync = fsync
         self.process = process
         self.mcap_path: Path | None = None
-        self.ctx = CaptureContext(station, plant_id, self.out_dir, CaptureOutcome("", plant_id, self.cfg.family),
-                                  position=position or None, progress_cb=progress)
+        self.ctx = CaptureContext(
+            station,
+            plant_id,
+            self.out_dir,
+            CaptureOutcome("", plant_id, self.cfg.family),
+            position=position or None,
+            progress_cb=progress,
+        )
 
     @property
     def outcome(self) -> CaptureOutcome:
@@ -85,8 +126,11 @@ class CaptureSequence:
     async def _run_locked(self) -> CaptureOutcome:
         ctx, o = self.ctx, self.ctx.outcome
         o.started_ns = now_ns()
-        o.capture_id = Path(capture_file_name(self.cfg.station_id, ctx.plant_id, o.started_ns,
-                                              simulated=time_is_simulated())).stem
+        o.capture_id = Path(
+            capture_file_name(
+                self.cfg.station_id, ctx.plant_id, o.started_ns, simulated=time_is_simulated()
+            )
+        ).stem
         ctx.phase = "preflight"
         ctx.progress("preflight", 0.0)
         try:
@@ -122,9 +166,17 @@ class CaptureSequence:
         o.capture_id = self.mcap_path.stem
         with capture_log(self.mcap_path.with_suffix("") / "capture.log"):
             st = self.cfg.storage
-            self.ctx.rec = Recorder(self.mcap_path, compression=self.compression, flush_interval_s=st.flush_interval_s,
-                                    queue_messages=st.queue_messages, fsync=self.fsync, disk_reserve=True).open()
-            self.ctx.rec.tap = getattr(self.station, "record_tap", None)  # live observers (operation.observer)
+            self.ctx.rec = Recorder(
+                self.mcap_path,
+                compression=self.compression,
+                flush_interval_s=st.flush_interval_s,
+                queue_messages=st.queue_messages,
+                fsync=self.fsync,
+                disk_reserve=True,
+            ).open()
+            self.ctx.rec.tap = getattr(
+                self.station, "record_tap", None
+            )  # live observers (operation.observer)
             yield
 
     async def _acquire(self, calibration: CalibrationCheck) -> None:
@@ -133,8 +185,15 @@ class CaptureSequence:
         ctx, o = self.ctx, self.ctx.outcome
         try:
             await write_header(ctx, calibration)
-            ctx.event("started", plant_id=ctx.plant_id, family=self.cfg.family, position=ctx.position or "")
-            if self.station.world is not None:  # a simulated station: the plant is placed in front of it
+            ctx.event(
+                "started",
+                plant_id=ctx.plant_id,
+                family=self.cfg.family,
+                position=ctx.position or "",
+            )
+            if (
+                self.station.world is not None
+            ):  # a simulated station: the plant is placed in front of it
                 self.station.world.present_plant(ctx.plant_id)
             if ctx.position is not None:
                 await go_to_position(ctx, ctx.position)
@@ -156,8 +215,16 @@ class CaptureSequence:
         except Exception as e:  # noqa: BLE001 - every failure ends in a safe station and a closed file
             o.outcome, o.reason, o.phase = "failed", f"{type(e).__name__}: {e}", ctx.phase
             o.fault_device = getattr(e, "device", "")
-            log.error("capture %s failed in phase %s: %s", o.capture_id, ctx.phase, e, exc_info=True)
-            ctx.event_quiet("fault", device=o.fault_device, error=type(e).__name__, message=str(e), phase=ctx.phase)
+            log.error(
+                "capture %s failed in phase %s: %s", o.capture_id, ctx.phase, e, exc_info=True
+            )
+            ctx.event_quiet(
+                "fault",
+                device=o.fault_device,
+                error=type(e).__name__,
+                message=str(e),
+                phase=ctx.phase,
+            )
 
     def _aborted(self, e: asyncio.CancelledError) -> None:
         o = self.ctx.outcome

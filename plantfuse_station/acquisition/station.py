@@ -18,7 +18,15 @@ from collections.abc import AsyncIterator
 from dataclasses import dataclass, field
 from typing import Any, Coroutine, TypeVar
 
-from drivers.base import DepthSensor, Device, Light, LinearStage, LineScanCamera, RotationStage, SnapshotCamera
+from drivers.base import (
+    DepthSensor,
+    Device,
+    Light,
+    LinearStage,
+    LineScanCamera,
+    RotationStage,
+    SnapshotCamera,
+)
 
 from plantfuse_station.config import StationConfig
 from plantfuse_station.stages.contracts import CaptureInputs
@@ -48,8 +56,12 @@ def serial_port_hint(port: str) -> str:
     try:
         from serial.tools import list_ports
 
-        ports = [f"{p.device} ({p.vid:04x}:{p.pid:04x} {p.description})" if p.vid is not None else p.device
-                 for p in list_ports.comports()]
+        ports = [
+            f"{p.device} ({p.vid:04x}:{p.pid:04x} {p.description})"
+            if p.vid is not None
+            else p.device
+            for p in list_ports.comports()
+        ]
     except Exception:  # noqa: BLE001 - the hint is a courtesy
         ports = []
     present = ", ".join(ports) if ports else "none"
@@ -68,14 +80,27 @@ class Station:
     positioner: LinearStage | None = None
     world: Any = None  # drivers.sim.world.SimWorld for a simulated station
     _closers: list[Any] = field(default_factory=list)
-    retry_log: list[Any] = field(default_factory=list)  # filled by plantfuse_station.acquisition.retry.with_retries
-    never_connected: set[str] = field(default_factory=set)  # devices whose connect failed and never succeeded
-    record_tap: Any = None  # set by the daemon: live observers of each recorded message (operation.observer)
+    retry_log: list[Any] = field(
+        default_factory=list
+    )  # filled by plantfuse_station.acquisition.retry.with_retries
+    never_connected: set[str] = field(
+        default_factory=set
+    )  # devices whose connect failed and never succeeded
+    record_tap: Any = (
+        None  # set by the daemon: live observers of each recorded message (operation.observer)
+    )
 
     def devices(self) -> dict[str, Device]:
         out: dict[str, Device] = {}
-        for dev in (self.stage, self.rotation, self.positioner, self.line_camera, self.snapshot_camera, self.depth,
-                    *self.lights):
+        for dev in (
+            self.stage,
+            self.rotation,
+            self.positioner,
+            self.line_camera,
+            self.snapshot_camera,
+            self.depth,
+            *self.lights,
+        ):
             if dev is not None:
                 out[dev.name] = dev
         return out
@@ -84,7 +109,9 @@ class Station:
         """Connect every device (all of them tried, concurrently); raises
         :class:`StationConnectError` listing every one that failed, with a hint for serial ports."""
         devices = self.devices()
-        results = await asyncio.gather(*(dev.connect(timeout) for dev in devices.values()), return_exceptions=True)
+        results = await asyncio.gather(
+            *(dev.connect(timeout) for dev in devices.values()), return_exceptions=True
+        )
         problems: dict[str, str] = {}
         for (name, dev), res in zip(devices.items(), results):
             if isinstance(res, asyncio.CancelledError):
@@ -109,14 +136,18 @@ class Station:
 
         text = str(e) if isinstance(e, DeviceError) else f"{type(e).__name__}: {e}"
         prefix = f"{name}: "
-        text = text[len(prefix):] if text.startswith(prefix) else text
+        text = text[len(prefix) :] if text.startswith(prefix) else text
         port = self._port_of(name)
         hint = serial_port_hint(port) if port else ""
         return text + (f" -- {hint}" if hint else "")
 
     def _port_of(self, name: str) -> str:
         d = self.config.devices
-        for dev_name, c in (("stage", d.stage), ("rotation", d.rotation), ("positioner", d.positioner)):
+        for dev_name, c in (
+            ("stage", d.stage),
+            ("rotation", d.rotation),
+            ("positioner", d.positioner),
+        ):
             if name == dev_name and c is not None:
                 return str(getattr(c, "port", "") or "")
         return ""
@@ -167,9 +198,17 @@ def build_station(cfg: StationConfig) -> Station:
     d = cfg.devices
     closers: list[Any] = []
     stage = _build_stage(d.stage, world, closers) if d.stage is not None else None
-    positioner = (_build_stage(d.positioner, world, closers, "positioner", # only SimWorld.from_config sets a positioner
-                                  getattr(world, "positioner", None) if world else None)
-                  if d.positioner is not None else None)
+    positioner = (
+        _build_stage(
+            d.positioner,
+            world,
+            closers,
+            "positioner",  # only SimWorld.from_config sets a positioner
+            getattr(world, "positioner", None) if world else None,
+        )
+        if d.positioner is not None
+        else None
+    )
     rotation = _build_rotation(d.rotation, world, closers) if d.rotation is not None else None
     line = _build_line_camera(d.line_camera, world) if d.line_camera is not None else None
     snap = _build_snapshot(d.snapshot_camera, world) if d.snapshot_camera is not None else None
@@ -183,8 +222,13 @@ def is_simulated(cfg: StationConfig) -> bool:
     return cfg.is_simulated or any(k.startswith("sim") for k in _kinds(cfg))
 
 
-def run_on_station_clock(cfg: StationConfig, main: Coroutine[Any, Any, T], *, virtual: bool = True,
-                         start_wall_ns: int | None = None) -> T:
+def run_on_station_clock(
+    cfg: StationConfig,
+    main: Coroutine[Any, Any, T],
+    *,
+    virtual: bool = True,
+    start_wall_ns: int | None = None,
+) -> T:
     """Run ``main`` on the clock the station lives on: a simulated station on the simulator's
     virtual-time loop (``virtual=False``: paced like real time), hardware on asyncio's own loop.
     Code that waits for real work off the loop holds that clock through :func:`drivers.clock.hold`.
@@ -214,10 +258,19 @@ def simulated_gauge_capture(cfg: StationConfig, **kwargs: Any) -> CaptureInputs:
 
     scan = simulate_gauge_capture(cfg, **kwargs)
     return CaptureInputs(
-        capture_id=f"{cfg.station_id}-gauge-sim", station=cfg, calibration=None, family="pushbroom",
-        plant_id="gauge", depth=scan.depth, depth_stage_position_mm=scan.depth_stage_position_mm, cube=scan.cube,
-        wavelengths_nm=scan.wavelengths_nm, line_positions_mm=scan.line_positions_mm,
-        line_timestamps_ns=scan.line_timestamps_ns, line_indices=scan.line_indices)
+        capture_id=f"{cfg.station_id}-gauge-sim",
+        station=cfg,
+        calibration=None,
+        family="pushbroom",
+        plant_id="gauge",
+        depth=scan.depth,
+        depth_stage_position_mm=scan.depth_stage_position_mm,
+        cube=scan.cube,
+        wavelengths_nm=scan.wavelengths_nm,
+        line_positions_mm=scan.line_positions_mm,
+        line_timestamps_ns=scan.line_timestamps_ns,
+        line_indices=scan.line_indices,
+    )
 
 
 def simulated_scene(cfg: StationConfig, scene: str) -> StationConfig:
@@ -230,7 +283,9 @@ def simulated_scene(cfg: StationConfig, scene: str) -> StationConfig:
 def simulated_reference_rig(station: Station):
     """The reference rig of a simulated station (:class:`drivers.sim.reference_rig.SimReferenceRig`)."""
     if station.world is None:
-        raise ValueError(f"station {station.config.station_id!r} is not simulated: its rig is moved by the operator")
+        raise ValueError(
+            f"station {station.config.station_id!r} is not simulated: its rig is moved by the operator"
+        )
     from drivers.sim.reference_rig import SimReferenceRig
 
     return SimReferenceRig(station.world)
@@ -240,7 +295,9 @@ def simulated_target_holder(station: Station, camera: str, positions: int | None
     """The calibration target held in front of ``camera`` of a simulated station
     (:class:`drivers.sim.target.SimTargetHolder`)."""
     if station.world is None:
-        raise ValueError(f"station {station.config.station_id!r} is not simulated: the operator holds the target")
+        raise ValueError(
+            f"station {station.config.station_id!r} is not simulated: the operator holds the target"
+        )
     from drivers.sim.target import SimTargetHolder
 
     return SimTargetHolder(station.world, camera, positions)
@@ -248,8 +305,11 @@ def simulated_target_holder(station: Station, camera: str, positions: int | None
 
 def _kinds(cfg: StationConfig) -> list[str]:
     d = cfg.devices
-    kinds = [x.kind for x in (d.stage, d.rotation, d.positioner, d.line_camera, d.snapshot_camera, d.depth)
-             if x is not None]
+    kinds = [
+        x.kind
+        for x in (d.stage, d.rotation, d.positioner, d.line_camera, d.snapshot_camera, d.depth)
+        if x is not None
+    ]
     return kinds + [light.kind for light in d.lights]
 
 
@@ -261,11 +321,23 @@ def _build_stage(c, world, closers, name: str = "stage", axis=None) -> LinearSta
         # the real Zaber driver, talking Zaber ASCII through a pty to the simulated controller
         from drivers.sim.zaber_controller import SimSerialZaberStage, SimZaberController
 
-        controller = SimZaberController(axis, c.mm_per_microstep, position_noise=c.position_noise_mm,
-                                        rng=world.rng, name=name, events=world.events)
+        controller = SimZaberController(
+            axis,
+            c.mm_per_microstep,
+            position_noise=c.position_noise_mm,
+            rng=world.rng,
+            name=name,
+            events=world.events,
+        )
         closers.append(controller.close)
-        return SimSerialZaberStage(name, controller, travel_mm=c.travel_mm, max_speed_mm_s=c.max_speed_mm_s,
-                                   accel_mm_s2=c.accel_mm_s2, timeout_s=c.timeout_s)
+        return SimSerialZaberStage(
+            name,
+            controller,
+            travel_mm=c.travel_mm,
+            max_speed_mm_s=c.max_speed_mm_s,
+            accel_mm_s2=c.accel_mm_s2,
+            timeout_s=c.timeout_s,
+        )
     if c.kind == "sim":
         from drivers.sim.devices import SimLinearStage
 
@@ -279,8 +351,9 @@ def _build_rotation(c, world, closers) -> RotationStage:
     if c.kind == "sim" and c.serial:
         from drivers.sim.zaber_controller import SimSerialZaberRotation, SimZaberController
 
-        controller = SimZaberController(world.rotation, c.deg_per_microstep, rng=world.rng, name="rotation",
-                                        events=world.events)
+        controller = SimZaberController(
+            world.rotation, c.deg_per_microstep, rng=world.rng, name="rotation", events=world.events
+        )
         closers.append(controller.close)
         return SimSerialZaberRotation("rotation", controller, timeout_s=c.timeout_s)
     if c.kind == "sim":

@@ -31,8 +31,10 @@ class StationBusy(RuntimeError):
     def __init__(self, station_id: str, path: Path, holder: str) -> None:
         pid, _, command = holder.partition(" ")
         who = f"pid {pid} ({command})" if pid.isdigit() else "another process (holder unknown)"
-        super().__init__(f"station {station_id} is in use by {who}; lock {path}. Wait for it, or stop it "
-                         f"(`plantfuse stop --config ...` for a daemon)")
+        super().__init__(
+            f"station {station_id} is in use by {who}; lock {path}. Wait for it, or stop it "
+            f"(`plantfuse stop --config ...` for a daemon)"
+        )
         self.station_id, self.path, self.holder = station_id, path, holder
         self.pid = int(pid) if pid.isdigit() else None
 
@@ -43,7 +45,10 @@ def lock_path(station_id: str) -> Path:
 
 
 def _command() -> str:
-    return " ".join(Path(sys.argv[0]).name if i == 0 else a for i, a in enumerate(sys.argv)) or "python"
+    return (
+        " ".join(Path(sys.argv[0]).name if i == 0 else a for i, a in enumerate(sys.argv))
+        or "python"
+    )
 
 
 def _take(path: Path, station_id: str) -> int:

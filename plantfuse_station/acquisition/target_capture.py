@@ -46,8 +46,12 @@ class OperatorHolder:
 
     async def move_to(self, index: int) -> dict[str, Any]:
         loop = asyncio.get_running_loop()
-        await loop.run_in_executor(None, self.prompt, f"hold the target in pose {index + 1} of {self.positions} "
-                                                      "(tilted, reaching another part of the image) and press Enter")
+        await loop.run_in_executor(
+            None,
+            self.prompt,
+            f"hold the target in pose {index + 1} of {self.positions} "
+            "(tilted, reaching another part of the image) and press Enter",
+        )
         return {"index": index}
 
 
@@ -96,15 +100,18 @@ async def lamps_lit(station: Station) -> AsyncIterator[None]:
             await light.set_on(False)
 
 
-async def capture_target_views(station: Station, holder: TargetHolder, camera: str,
-                               positions: list[int] | None = None) -> tuple[list[np.ndarray], PinholeIntrinsics]:
+async def capture_target_views(
+    station: Station, holder: TargetHolder, camera: str, positions: list[int] | None = None
+) -> tuple[list[np.ndarray], PinholeIntrinsics]:
     """One grey image of the target per pose of ``holder`` in ``camera`` (``snapshot``,
     ``depth``, or ``color``: the RGB-D's colour camera) of a connected station; returns the images
     and the intrinsics the camera reports."""
     cfg = station.config
     if camera == "color" and station.depth.modality != "rgbd":
-        raise ValueError(f"station {cfg.station_id!r} has a ToF depth sensor: no colour camera (use --camera depth "
-                         "for its IR image)")
+        raise ValueError(
+            f"station {cfg.station_id!r} has a ToF depth sensor: no colour camera (use --camera depth "
+            "for its IR image)"
+        )
     positions = list(range(holder.positions)) if positions is None else list(positions)
     images: list[np.ndarray] = []
     reported: PinholeIntrinsics | None = None
@@ -123,14 +130,18 @@ async def capture_target_views(station: Station, holder: TargetHolder, camera: s
                 if camera == "snapshot":
                     if station.snapshot_camera is None or cfg.devices.snapshot_camera is None:
                         raise ValueError(f"station {cfg.station_id!r} has no snapshot camera")
-                    frame = await station.snapshot_camera.capture(cfg.devices.snapshot_camera.integration_ms)
+                    frame = await station.snapshot_camera.capture(
+                        cfg.devices.snapshot_camera.integration_ms
+                    )
                     images.append(grey(frame.cube))
                     reported = frame.intrinsics
                 elif camera in ("depth", "color"):
                     f = await (settled_color_frame(station) if auto else station.depth.capture())
                     img = f.color if f.color is not None else f.amplitude
                     if img is None:
-                        raise ValueError("the depth sensor gives neither a colour nor an IR amplitude image")
+                        raise ValueError(
+                            "the depth sensor gives neither a colour nor an IR amplitude image"
+                        )
                     images.append(grey(img))
                     reported = f.intrinsics
                 else:
@@ -142,8 +153,9 @@ async def capture_target_views(station: Station, holder: TargetHolder, camera: s
     return images, reported
 
 
-async def capture_target_pairs(station: Station, holder: TargetHolder, positions: list[int] | None = None
-                               ) -> tuple[list[np.ndarray], list[np.ndarray], PinholeIntrinsics, PinholeIntrinsics]:
+async def capture_target_pairs(
+    station: Station, holder: TargetHolder, positions: list[int] | None = None
+) -> tuple[list[np.ndarray], list[np.ndarray], PinholeIntrinsics, PinholeIntrinsics]:
     """For each pose of ``holder``, one grey image of the target from the RGB-D's colour camera and
     one from the snapshot camera, taken without moving the target (the registration calibration,
     :mod:`calibration.camera_pair`). Returns the colour images, the snapshot images and the
@@ -161,10 +173,14 @@ async def capture_target_pairs(station: Station, holder: TargetHolder, positions
             await holder.move_to(k)
             f = await station.depth.capture()
             if f.color is None:
-                raise ValueError("the RGB-D sensor gives no colour image: the registration target needs one")
+                raise ValueError(
+                    "the RGB-D sensor gives no colour image: the registration target needs one"
+                )
             colour.append(grey(f.color))
             rep_c = f.intrinsics
-            frame = await station.snapshot_camera.capture(cfg.devices.snapshot_camera.integration_ms)
+            frame = await station.snapshot_camera.capture(
+                cfg.devices.snapshot_camera.integration_ms
+            )
             snapshot.append(grey(frame.cube))
             rep_s = frame.intrinsics
     if rep_c is None or rep_s is None:

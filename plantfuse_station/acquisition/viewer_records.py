@@ -15,10 +15,20 @@ from plantfuse_station.recordings.frames import station_frame_transforms
 
 def record_frame_tree(rec: Recorder, cfg: StationConfig, timestamp_ns: int) -> None:
     """Every sensor and lamp frame attached to the station root, once, at the capture's start."""
-    rec.proto(schemas.TOPIC_FRAMES, station_frame_transforms(cfg, timestamp_ns), timestamp_ns, timestamp_ns)
+    rec.proto(
+        schemas.TOPIC_FRAMES,
+        station_frame_transforms(cfg, timestamp_ns),
+        timestamp_ns,
+        timestamp_ns,
+    )
 
 
 def record_event(rec: Recorder, capture_id: str, event: dict[str, Any], timestamp_ns: int) -> None:
     """A capture event on ``/capture/events`` (JSON) and as a ``foxglove.Log`` line on ``/capture/log``."""
     rec.json(schemas.TOPIC_EVENTS, event, timestamp_ns)
-    rec.proto(schemas.TOPIC_LOG, schemas.event_log(event, timestamp_ns, capture_id), timestamp_ns, timestamp_ns)
+    rec.proto(
+        schemas.TOPIC_LOG,
+        schemas.event_log(event, timestamp_ns, capture_id),
+        timestamp_ns,
+        timestamp_ns,
+    )

@@ -44,7 +44,9 @@ class Step:
     name: str
     what: str
     place: str  # what the operator puts on the stage
-    argv: Callable[[str, Path, str, bool], list[str]]  # (station file, out dir, id, simulated) -> arguments
+    argv: Callable[
+        [str, Path, str, bool], list[str]
+    ]  # (station file, out dir, id, simulated) -> arguments
     outputs: Callable[[Path, str], list[Path]]
     needs: tuple[str, ...] = ()  # steps whose results it uses (a failure there skips it)
 
@@ -53,44 +55,128 @@ def _files(*names: str) -> Callable[[Path, str], list[Path]]:
     return lambda out, sid: [out / n.format(sid=sid) for n in names]
 
 
-GEOMETRY = Step("geometry", "station geometry file (mounting, lamps, reference material) from the station file",
-                "nothing", lambda cfg, out, sid, sim: [], _files("{sid}.geometry.yaml"))
+GEOMETRY = Step(
+    "geometry",
+    "station geometry file (mounting, lamps, reference material) from the station file",
+    "nothing",
+    lambda cfg, out, sid, sim: [],
+    _files("{sid}.geometry.yaml"),
+)
 PUSHBROOM = (
     GEOMETRY,
-    Step("white", "white reference and dark frame of the line camera", "the white PTFE panel, flat under the line",
-         lambda cfg, out, sid, sim: ["calibrate", "white", "--config", cfg, "--out", str(out / f"{sid}.white.npz")],
-         _files("{sid}.white.npz")),
-    Step("spectral", "smile, keystone and bad pixels of the spectrograph",
-         "the Hg/Ar lamp, then the halogen, then the comb, behind the diffuser (the step asks for each)",
-         lambda cfg, out, sid, sim: ["calibrate", "spectral", "--config", cfg, "--out", str(out / f"{sid}.spectral.json")],
-         _files("{sid}.spectral.json")),
-    Step("gauge", "line camera (focal length, principal point, distortion, pose) and depth sensor pose",
-         "the reference gauge, at calibration.gauge_origin_mm on the platform",
-         lambda cfg, out, sid, sim: ["calibrate", "gauge", "--config", cfg, "--out", str(out / f"{sid}.json"),
-                                "--direct-sim"] if sim else
-         ["calibrate", "gauge", "--config", cfg, "--out", str(out / f"{sid}.json")],
-         _files("{sid}.json")),
-    Step("lamps", "lamp positions from the reference hemispheres' shading", "the reference rig with its hemispheres",
-         lambda cfg, out, sid, sim: ["calibrate", "lamps", "--config", cfg, "--geometry", str(out / f"{sid}.geometry.yaml")],
-         _files("{sid}.geometry.yaml"), ("geometry", "gauge", "intrinsics", "registration")),
-    Step("reference", "reference (hemisphere) model of the light field", "the reference rig with its hemispheres",
-         lambda cfg, out, sid, sim: ["calibrate", "reference", "--config", cfg, "--geometry",
-                                str(out / f"{sid}.geometry.yaml"), "--out", str(out / f"{sid}.reference.json")],
-         _files("{sid}.reference.json", "{sid}.reference.npz", "{sid}.reference.pt"),
-         ("geometry", "gauge", "intrinsics", "registration", "lamps")),
+    Step(
+        "white",
+        "white reference and dark frame of the line camera",
+        "the white PTFE panel, flat under the line",
+        lambda cfg, out, sid, sim: [
+            "calibrate",
+            "white",
+            "--config",
+            cfg,
+            "--out",
+            str(out / f"{sid}.white.npz"),
+        ],
+        _files("{sid}.white.npz"),
+    ),
+    Step(
+        "spectral",
+        "smile, keystone and bad pixels of the spectrograph",
+        "the Hg/Ar lamp, then the halogen, then the comb, behind the diffuser (the step asks for each)",
+        lambda cfg, out, sid, sim: [
+            "calibrate",
+            "spectral",
+            "--config",
+            cfg,
+            "--out",
+            str(out / f"{sid}.spectral.json"),
+        ],
+        _files("{sid}.spectral.json"),
+    ),
+    Step(
+        "gauge",
+        "line camera (focal length, principal point, distortion, pose) and depth sensor pose",
+        "the reference gauge, at calibration.gauge_origin_mm on the platform",
+        lambda cfg, out, sid, sim: (
+            [
+                "calibrate",
+                "gauge",
+                "--config",
+                cfg,
+                "--out",
+                str(out / f"{sid}.json"),
+                "--direct-sim",
+            ]
+            if sim
+            else ["calibrate", "gauge", "--config", cfg, "--out", str(out / f"{sid}.json")]
+        ),
+        _files("{sid}.json"),
+    ),
+    Step(
+        "lamps",
+        "lamp positions from the reference hemispheres' shading",
+        "the reference rig with its hemispheres",
+        lambda cfg, out, sid, sim: [
+            "calibrate",
+            "lamps",
+            "--config",
+            cfg,
+            "--geometry",
+            str(out / f"{sid}.geometry.yaml"),
+        ],
+        _files("{sid}.geometry.yaml"),
+        ("geometry", "gauge", "intrinsics", "registration"),
+    ),
+    Step(
+        "reference",
+        "reference (hemisphere) model of the light field",
+        "the reference rig with its hemispheres",
+        lambda cfg, out, sid, sim: [
+            "calibrate",
+            "reference",
+            "--config",
+            cfg,
+            "--geometry",
+            str(out / f"{sid}.geometry.yaml"),
+            "--out",
+            str(out / f"{sid}.reference.json"),
+        ],
+        _files("{sid}.reference.json", "{sid}.reference.npz", "{sid}.reference.pt"),
+        ("geometry", "gauge", "intrinsics", "registration", "lamps"),
+    ),
 )
 SNAPSHOT = (
     GEOMETRY,
-    Step("intrinsics", "snapshot camera lens (focal length, principal point, distortion)",
-         "the chessboard target (the step poses it)",
-         lambda cfg, out, sid, sim: ["calibrate", "intrinsics", "--config", cfg, "--camera", "snapshot", "--out",
-                                str(out / f"{sid}.intrinsics.json")],
-         _files("{sid}.intrinsics.json")),
-    Step("registration", "camera pair (snapshot camera in the RGB-D frame) from the chessboard target",
-         "the chessboard target, seen by both cameras",
-         lambda cfg, out, sid, sim: ["calibrate", "registration", "--config", cfg, "--target", "--out",
-                                str(out / f"{sid}.json")],
-         _files("{sid}.json")),
+    Step(
+        "intrinsics",
+        "snapshot camera lens (focal length, principal point, distortion)",
+        "the chessboard target (the step poses it)",
+        lambda cfg, out, sid, sim: [
+            "calibrate",
+            "intrinsics",
+            "--config",
+            cfg,
+            "--camera",
+            "snapshot",
+            "--out",
+            str(out / f"{sid}.intrinsics.json"),
+        ],
+        _files("{sid}.intrinsics.json"),
+    ),
+    Step(
+        "registration",
+        "camera pair (snapshot camera in the RGB-D frame) from the chessboard target",
+        "the chessboard target, seen by both cameras",
+        lambda cfg, out, sid, sim: [
+            "calibrate",
+            "registration",
+            "--config",
+            cfg,
+            "--target",
+            "--out",
+            str(out / f"{sid}.json"),
+        ],
+        _files("{sid}.json"),
+    ),
     PUSHBROOM[4],
     PUSHBROOM[5],
 )
@@ -101,13 +187,27 @@ def register(sub: argparse._SubParsersAction) -> None:
     from plantfuse_station.commands.calibrate import calibrate_group
 
     text = "run every calibration the station needs, in order, with a report"
-    p = calibrate_group(sub).add_parser("all", help=text, description=__doc__.split("\n\n")[0] if __doc__ else text)
+    p = calibrate_group(sub).add_parser(
+        "all", help=text, description=__doc__.split("\n\n")[0] if __doc__ else text
+    )
     p.add_argument("--config", required=True, metavar="STATION", help="station file")
-    p.add_argument("--out-dir", metavar="DIR", help="calibration folder to write (default: see the description)")
-    p.add_argument("--steps", metavar="A,B", help="only these steps (default: all of the family's, in order)")
-    p.add_argument("--dry-run", action="store_true", help="print the plan; measure nothing, write nothing")
-    p.add_argument("--json", action="store_true", help="print the report as JSON (and nothing else)")
-    p.add_argument("--yes", action="store_true", help="hardware: do not wait for Enter before each step")
+    p.add_argument(
+        "--out-dir",
+        metavar="DIR",
+        help="calibration folder to write (default: see the description)",
+    )
+    p.add_argument(
+        "--steps", metavar="A,B", help="only these steps (default: all of the family's, in order)"
+    )
+    p.add_argument(
+        "--dry-run", action="store_true", help="print the plan; measure nothing, write nothing"
+    )
+    p.add_argument(
+        "--json", action="store_true", help="print the report as JSON (and nothing else)"
+    )
+    p.add_argument(
+        "--yes", action="store_true", help="hardware: do not wait for Enter before each step"
+    )
     p.set_defaults(func=run_all)
 
 
@@ -138,8 +238,10 @@ def station_for(cfg: StationConfig, out: Path) -> str:
     import yaml
 
     path = out / f"{cfg.station_id}.station.yaml"
-    path.write_text(f"# {cfg.source_path} with its calibration in this folder (plantfuse calibrate all)\n"
-                    + yaml.safe_dump(data, sort_keys=False, default_flow_style=None, width=110))
+    path.write_text(
+        f"# {cfg.source_path} with its calibration in this folder (plantfuse calibrate all)\n"
+        + yaml.safe_dump(data, sort_keys=False, default_flow_style=None, width=110)
+    )
     return str(path)
 
 
@@ -168,20 +270,31 @@ def _gauge_figures(out: Path, sid: str) -> dict[str, Any]:
     d = json.loads((out / f"{sid}.json").read_text())
     if "focal_length_px" not in d:  # a snapshot calibration file
         return _registration_figures(out, sid)
-    t = d.get("depth_to_camera", {}).get("translation_mm") or d.get("depth_to_camera", {}).get("translation")
-    f = {"focal_length_px": d.get("focal_length_px"), "principal_point_px": d.get("principal_point_px"),
-         "rms_u_px": d.get("rms_u_px"), "rms_v_px": d.get("rms_v_px")}
+    t = d.get("depth_to_camera", {}).get("translation_mm") or d.get("depth_to_camera", {}).get(
+        "translation"
+    )
+    f = {
+        "focal_length_px": d.get("focal_length_px"),
+        "principal_point_px": d.get("principal_point_px"),
+        "rms_u_px": d.get("rms_u_px"),
+        "rms_v_px": d.get("rms_v_px"),
+    }
     if t is not None:
         f["depth_to_camera_mm"] = [round(float(x), 3) for x in t]
-    f["depth_range_offset_mm"] = d.get("depth_range_offset_mm", 0.0)  # 0: none measured above its uncertainty
+    f["depth_range_offset_mm"] = d.get(
+        "depth_range_offset_mm", 0.0
+    )  # 0: none measured above its uncertainty
     u = d.get("uncertainty") or {}
     for k, v in u.items():
         if k not in ("method", "samples"):
             f[f"sigma_{k}"] = v
     if "depth_to_camera_translation_mm" in u:
         f["sigma_depth_to_camera_mm"] = u["depth_to_camera_translation_mm"]
-    f["residuals"] = [(r.get("camera_du"), r.get("camera_dv")) for r in d.get("residuals", [])
-                      if r.get("camera_du") is not None]
+    f["residuals"] = [
+        (r.get("camera_du"), r.get("camera_dv"))
+        for r in d.get("residuals", [])
+        if r.get("camera_du") is not None
+    ]
     return f
 
 
@@ -190,13 +303,18 @@ def _registration_figures(out: Path, sid: str) -> dict[str, Any]:
 
     d = json.loads((out / f"{sid}.json").read_text())
     m = d.get("snapshot_registration") or {}
-    figs: dict[str, Any] = {k: m[k] for k in ("poses", "rms_px", "transfer_rms_px", "held_out_transfer_rms_px")
-                            if k in m}
+    figs: dict[str, Any] = {
+        k: m[k]
+        for k in ("poses", "rms_px", "transfer_rms_px", "held_out_transfer_rms_px")
+        if k in m
+    }
     if "rvec" in m and "tvec_mm" in m:
         from scipy.spatial.transform import Rotation
 
         r = Rotation.from_rotvec(np.asarray(m["rvec"], float)).as_matrix()
-        figs["snapshot_centre_mm"] = [round(float(x), 3) for x in -r.T @ np.asarray(m["tvec_mm"], float)]
+        figs["snapshot_centre_mm"] = [
+            round(float(x), 3) for x in -r.T @ np.asarray(m["tvec_mm"], float)
+        ]
         u = m.get("uncertainty") or {}
         if "centre_mm" in u:
             figs["sigma_snapshot_centre_mm"] = u["centre_mm"]
@@ -205,10 +323,15 @@ def _registration_figures(out: Path, sid: str) -> dict[str, Any]:
 
 def _spectral_figures(out: Path, sid: str) -> dict[str, Any]:
     m = json.loads((out / f"{sid}.spectral.json").read_text())["metrics"]
-    return {"smile_bands": m["smile"].get("effect_bands"), "sigma_smile_bands": m["smile"].get("effect_sigma_bands"),
-            "smile_applied": m["smile"].get("applied"), "keystone_px": m["keystone"].get("effect_px"),
-            "sigma_keystone_px": m["keystone"].get("effect_sigma_px"), "keystone_applied": m["keystone"].get("applied"),
-            "bad_pixels": m.get("bad_pixels")}
+    return {
+        "smile_bands": m["smile"].get("effect_bands"),
+        "sigma_smile_bands": m["smile"].get("effect_sigma_bands"),
+        "smile_applied": m["smile"].get("applied"),
+        "keystone_px": m["keystone"].get("effect_px"),
+        "sigma_keystone_px": m["keystone"].get("effect_sigma_px"),
+        "keystone_applied": m["keystone"].get("applied"),
+        "bad_pixels": m.get("bad_pixels"),
+    }
 
 
 def _white_figures(out: Path, sid: str) -> dict[str, Any]:
@@ -217,14 +340,20 @@ def _white_figures(out: Path, sid: str) -> dict[str, Any]:
     with np.load(out / f"{sid}.white.npz", allow_pickle=False) as z:
         meta = json.loads(str(z["meta"])) if "meta" in z.files else {}
     m = meta.get("metrics", {})
-    return {k: m[k] for k in ("prnu_rms", "dead_pixels", "weak_bands", "output_vs_previous") if k in m}
+    return {
+        k: m[k] for k in ("prnu_rms", "dead_pixels", "weak_bands", "output_vs_previous") if k in m
+    }
 
 
 def _geometry_figures(out: Path, sid: str) -> dict[str, Any]:
     from plantfuse_station.geometry import load_geometry
 
     geo = load_geometry(out / f"{sid}.geometry.yaml", sid)
-    return {"lamps_mm": {lamp.name: [round(float(x), 2) for x in lamp.position_mm] for lamp in geo.lamps or []}}
+    return {
+        "lamps_mm": {
+            lamp.name: [round(float(x), 2) for x in lamp.position_mm] for lamp in geo.lamps or []
+        }
+    }
 
 
 def _intrinsics_figures(out: Path, sid: str) -> dict[str, Any]:
@@ -251,9 +380,15 @@ def _reference_figures(out: Path, sid: str) -> dict[str, Any]:
 
 
 _FIGURES: dict[str, Callable[[Path, str], dict[str, Any]]] = {
-    "geometry": _geometry_figures, "white": _white_figures, "spectral": _spectral_figures, "gauge": _gauge_figures,
-    "lamps": _geometry_figures, "reference": _reference_figures, "intrinsics": _intrinsics_figures,
-    "registration": _registration_figures}
+    "geometry": _geometry_figures,
+    "white": _white_figures,
+    "spectral": _spectral_figures,
+    "gauge": _gauge_figures,
+    "lamps": _geometry_figures,
+    "reference": _reference_figures,
+    "intrinsics": _intrinsics_figures,
+    "registration": _registration_figures,
+}
 
 
 def changes(new: dict[str, Any], old: dict[str, Any]) -> dict[str, Any]:
@@ -319,8 +454,13 @@ def _with_progress(label: str, work: Callable[[], int], quiet: bool) -> int:
     from rich.console import Console
     from rich.progress import Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
 
-    with Progress(SpinnerColumn(), TextColumn("{task.description}"), TimeElapsedColumn(),
-                  console=Console(file=sys.stderr), transient=True) as progress:
+    with Progress(
+        SpinnerColumn(),
+        TextColumn("{task.description}"),
+        TimeElapsedColumn(),
+        console=Console(file=sys.stderr),
+        transient=True,
+    ) as progress:
         progress.add_task(label, total=None)
         return work()
 
@@ -339,8 +479,11 @@ def run_all(args: argparse.Namespace) -> int:
         wanted = [s.strip() for s in args.steps.split(",") if s.strip()]
         unknown = [s for s in wanted if s not in [st.name for st in steps]]
         if unknown:
-            print(f"calibrate all: unknown step(s) {unknown} for a {cfg.family} station; its steps are "
-                  f"{[st.name for st in steps]}", file=sys.stderr)
+            print(
+                f"calibrate all: unknown step(s) {unknown} for a {cfg.family} station; its steps are "
+                f"{[st.name for st in steps]}",
+                file=sys.stderr,
+            )
             return Exit.USAGE
         steps = tuple(s for s in steps if s.name in wanted)
     out = Path(args.out_dir).expanduser().resolve() if args.out_dir else default_out_dir(cfg)
@@ -384,7 +527,9 @@ def run_all(args: argparse.Namespace) -> int:
             res.command = "plantfuse " + " ".join(argv)
             log = out / "logs" / f"{step.name}.log"
             res.log = str(log)
-            rc = _with_progress(f"{step.name} ...", _step_runner(argv, log, simulated or quiet), quiet)
+            rc = _with_progress(
+                f"{step.name} ...", _step_runner(argv, log, simulated or quiet), quiet
+            )
             if rc != 0:
                 tail = log.read_text().strip().splitlines()[-3:] if log.exists() else []
                 res.error = f"exit {rc}: " + " | ".join(tail)
@@ -397,12 +542,24 @@ def run_all(args: argparse.Namespace) -> int:
         res.status = "ok"
         res.figures = figures(step.name, out, sid)
         if res.log and Path(res.log).exists():
-            res.kept += [line.split(": ", 1)[1] for line in Path(res.log).read_text().splitlines()
-                         if line.startswith("previous kept: ")]
+            res.kept += [
+                line.split(": ", 1)[1]
+                for line in Path(res.log).read_text().splitlines()
+                if line.startswith("previous kept: ")
+            ]
         res.changed = changes(res.figures, res.previous)
-        say(f"      done ({res.seconds:.0f} s)" + (f"; previous kept in {Path(res.kept[0]).parent}" if res.kept else ""))
-    report: dict[str, Any] = {"station_id": sid, "family": cfg.family, "out_dir": str(out), "station_file": station_file,
-              "created_utc": stamp, "steps": [r.as_dict() for r in results]}
+        say(
+            f"      done ({res.seconds:.0f} s)"
+            + (f"; previous kept in {Path(res.kept[0]).parent}" if res.kept else "")
+        )
+    report: dict[str, Any] = {
+        "station_id": sid,
+        "family": cfg.family,
+        "out_dir": str(out),
+        "station_file": station_file,
+        "created_utc": stamp,
+        "steps": [r.as_dict() for r in results],
+    }
     (out / "report.json").write_text(json.dumps(report, indent=1, default=str))
     png = _report_png(results, out / "report.png", sid)
     report["report_png"] = str(png) if png else None
@@ -412,8 +569,10 @@ def run_all(args: argparse.Namespace) -> int:
         _print_table(results)
         say(f"report: {out / 'report.json'}" + (f", {png}" if png else ""))
         if station_file != str(cfg.source_path):
-            say(f"to capture with this calibration: --config {station_file} (or point processing.calibration of "
-                f"{cfg.source_path} at {out / (sid + '.json')})")
+            say(
+                f"to capture with this calibration: --config {station_file} (or point processing.calibration of "
+                f"{cfg.source_path} at {out / (sid + '.json')})"
+            )
     return failed  # the failed step's exit status (its command's), else 0
 
 
@@ -441,29 +600,56 @@ def _geometry_step(cfg: StationConfig, out: Path, res: StepResult) -> int:
     return 0
 
 
-def _dry_run(cfg: StationConfig, steps: tuple[Step, ...], out: Path, args: argparse.Namespace) -> int:
+def _dry_run(
+    cfg: StationConfig, steps: tuple[Step, ...], out: Path, args: argparse.Namespace
+) -> int:
     sid = cfg.station_id
     plan = []
     for step in steps:
         outputs = step.outputs(out, sid)
-        argv = step.argv(str(out / f"{sid}.station.yaml"), out, sid, cfg.is_simulated) if step.name != "geometry" else []
-        plan.append({"step": step.name, "what": step.what, "place": step.place,
-                     "command": ("plantfuse " + " ".join(argv)) if argv else "python -m plantfuse_station.geometry",
-                     "writes": [str(p) for p in outputs],
-                     "keeps_previous": [str(p) for p in outputs if p.exists()]})
+        argv = (
+            step.argv(str(out / f"{sid}.station.yaml"), out, sid, cfg.is_simulated)
+            if step.name != "geometry"
+            else []
+        )
+        plan.append(
+            {
+                "step": step.name,
+                "what": step.what,
+                "place": step.place,
+                "command": ("plantfuse " + " ".join(argv))
+                if argv
+                else "python -m plantfuse_station.geometry",
+                "writes": [str(p) for p in outputs],
+                "keeps_previous": [str(p) for p in outputs if p.exists()],
+            }
+        )
     if args.json:
-        print(json.dumps({"station_id": sid, "family": cfg.family, "out_dir": str(out), "dry_run": True,
-                          "steps": plan}))
+        print(
+            json.dumps(
+                {
+                    "station_id": sid,
+                    "family": cfg.family,
+                    "out_dir": str(out),
+                    "dry_run": True,
+                    "steps": plan,
+                }
+            )
+        )
         return 0
-    print(f"calibrate all (dry run, nothing measured): {sid}, {cfg.family}, "
-          f"{'simulated' if cfg.is_simulated else 'hardware'}; would write into {out}")
+    print(
+        f"calibrate all (dry run, nothing measured): {sid}, {cfg.family}, "
+        f"{'simulated' if cfg.is_simulated else 'hardware'}; would write into {out}"
+    )
     for k, p in enumerate(plan, 1):
         print(f"[{k}/{len(plan)}] {p['step']}: {p['what']}")
         if p["place"] != "nothing":
             print(f"      place: {p['place']}")
         print(f"      runs:  {p['command']}")
-        print(f"      writes: {', '.join(p['writes'])}" + (f" (previous kept: {len(p['keeps_previous'])})"
-                                                         if p["keeps_previous"] else ""))
+        print(
+            f"      writes: {', '.join(p['writes'])}"
+            + (f" (previous kept: {len(p['keeps_previous'])})" if p["keeps_previous"] else "")
+        )
     return 0
 
 
@@ -486,8 +672,13 @@ def headline(figs: dict[str, Any]) -> str:
             continue
         sd = figs.get(f"sigma_{k}")
         parts.append(f"{k} {_fmt(v)}" + (f" +- {_fmt(sd)}" if sd is not None else ""))
-    extra = {k[6:]: v for k, v in figs.items() if k.startswith("sigma_") and k[6:] not in figs
-             and k not in ("sigma_method", "sigma_samples")}
+    extra = {
+        k[6:]: v
+        for k, v in figs.items()
+        if k.startswith("sigma_")
+        and k[6:] not in figs
+        and k not in ("sigma_method", "sigma_samples")
+    }
     if extra:
         parts.append("uncertainties: " + "; ".join(f"{k} {_fmt(v)}" for k, v in extra.items()))
     return "; ".join(parts)
@@ -501,10 +692,19 @@ def _print_table(results: list[StepResult]) -> None:
     for col in ("step", "status", "s", "figures (+- standard uncertainty)", "changed (old -> new)"):
         table.add_column(col, overflow="fold")
     for r in results:
-        ch = "; ".join(f"{k} {_fmt(v[0])} -> {_fmt(v[1])}" if isinstance(v, list) and len(v) == 2 else f"{k}: {_fmt(v)}"
-                       for k, v in r.changed.items()) or ("(first)" if not r.previous else "-")
-        table.add_row(r.name, r.status if not r.error else f"{r.status}: {r.error}", f"{r.seconds:.0f}",
-                      headline(r.figures), ch)
+        ch = "; ".join(
+            f"{k} {_fmt(v[0])} -> {_fmt(v[1])}"
+            if isinstance(v, list) and len(v) == 2
+            else f"{k}: {_fmt(v)}"
+            for k, v in r.changed.items()
+        ) or ("(first)" if not r.previous else "-")
+        table.add_row(
+            r.name,
+            r.status if not r.error else f"{r.status}: {r.error}",
+            f"{r.seconds:.0f}",
+            headline(r.figures),
+            ch,
+        )
     Console().print(table)
 
 
@@ -532,7 +732,10 @@ def _report_png(results: list[StepResult], path: Path, sid: str) -> Path | None:
         ax.axvline(0, lw=0.5, color="k")
     else:
         top = 0.94
-    lines = [f"calibration of {sid}, {datetime.now(timezone.utc).isoformat(timespec='seconds')}", ""]
+    lines = [
+        f"calibration of {sid}, {datetime.now(timezone.utc).isoformat(timespec='seconds')}",
+        "",
+    ]
     for r in results:
         lines.append(f"{r.name}: {r.status} ({r.seconds:.0f} s){'  ' + r.error if r.error else ''}")
         for part in headline(r.figures).split("; "):

@@ -37,12 +37,18 @@ def register(sub: argparse._SubParsersAction) -> None:
     text = "fit an area camera's intrinsics and lens distortion from a chessboard in several poses"
     p = calibrate_group(sub).add_parser("intrinsics", help=text, description=text)
     p.add_argument("--config", required=True, help="station file")
-    p.add_argument("--camera", required=True, choices=["snapshot", "depth", "color"],
-                   help="snapshot: the snapshot camera; depth: the ToF's IR image or the RGB-D's colour image; "
-                        "color: the RGB-D's colour camera (stored as the depth entry)")
+    p.add_argument(
+        "--camera",
+        required=True,
+        choices=["snapshot", "depth", "color"],
+        help="snapshot: the snapshot camera; depth: the ToF's IR image or the RGB-D's colour image; "
+        "color: the RGB-D's colour camera (stored as the depth entry)",
+    )
     p.add_argument("--views", type=int, help="target poses (default: calibration.target_views)")
     p.add_argument("--held-out", type=int, default=4, help="views kept out of the fit to check it")
-    p.add_argument("--out", help="intrinsics file (default: <calibration folder>/<station_id>.intrinsics.json)")
+    p.add_argument(
+        "--out", help="intrinsics file (default: <calibration folder>/<station_id>.intrinsics.json)"
+    )
     p.set_defaults(func=run_intrinsics)
 
 
@@ -51,7 +57,11 @@ def run_intrinsics(args: argparse.Namespace) -> int:
     from calibration.model import CalibrationError
 
     from plantfuse_station import __version__
-    from plantfuse_station.acquisition.station import build_station, run_on_station_clock, simulated_target_holder
+    from plantfuse_station.acquisition.station import (
+        build_station,
+        run_on_station_clock,
+        simulated_target_holder,
+    )
     from plantfuse_station.acquisition.target_capture import OperatorHolder, capture_target_views
     from plantfuse_station.geometry import intrinsics_path
 
@@ -64,14 +74,24 @@ def run_intrinsics(args: argparse.Namespace) -> int:
         print(f"station {cfg.station_id} has no snapshot camera", file=sys.stderr)
         return EXIT_ERROR
     if args.camera == "color" and cfg.devices.depth.kind in ("sim_tof", "kinect_v2"):
-        print(f"station {cfg.station_id} has a ToF depth sensor ({cfg.devices.depth.kind}): no colour camera; "
-              "use --camera depth for its IR image", file=sys.stderr)
+        print(
+            f"station {cfg.station_id} has a ToF depth sensor ({cfg.devices.depth.kind}): no colour camera; "
+            "use --camera depth for its IR image",
+            file=sys.stderr,
+        )
         return EXIT_ERROR
-    entry = "depth" if args.camera == "color" else args.camera  # the RGB-D's depth is registered to colour
+    entry = (
+        "depth" if args.camera == "color" else args.camera
+    )  # the RGB-D's depth is registered to colour
     views = int(args.views or cfg.calibration.target_views)
-    target = TargetSpec(tuple(cfg.calibration.target_squares), float(cfg.calibration.target_square_mm))  # type: ignore[arg-type]
+    cols, rows = cfg.calibration.target_squares
+    target = TargetSpec((int(cols), int(rows)), float(cfg.calibration.target_square_mm))
     station = build_station(cfg)
-    holder = simulated_target_holder(station, args.camera, views) if station.world is not None else OperatorHolder(views)
+    holder = (
+        simulated_target_holder(station, args.camera, views)
+        if station.world is not None
+        else OperatorHolder(views)
+    )
 
     async def go():
         async with station.connected():
@@ -79,7 +99,9 @@ def run_intrinsics(args: argparse.Namespace) -> int:
 
     images, reported = run_on_station_clock(cfg, go())
     try:
-        fit = calibrate_intrinsics(images, target, reported.undistorted(), held_out=max(0, args.held_out))
+        fit = calibrate_intrinsics(
+            images, target, reported.undistorted(), held_out=max(0, args.held_out)
+        )
     except CalibrationError as e:
         print(f"intrinsics calibration failed: {e}", file=sys.stderr)
         return EXIT_ERROR
@@ -90,14 +112,32 @@ def run_intrinsics(args: argparse.Namespace) -> int:
         out = out.with_name(out.stem + ".rejected.json")
     save_area_intrinsics(out, cfg.station_id, entry, fit, target, __version__)
     i = fit.intrinsics
-    print(json.dumps({"camera": args.camera, "entry": entry, "file": str(out), "views": len(fit.views),
-                      "missed": fit.missed,
-                      "rms_px": round(fit.rms_px, 4),
-                      "held_out_rms_px": None if fit.held_out_rms_px is None else round(fit.held_out_rms_px, 4),
-                      "fx": round(i.fx, 3), "fy": round(i.fy, 3), "cx": round(i.cx, 3), "cy": round(i.cy, 3),
-                      "distortion": [round(x, 6) for x in i.distortion], "uncertainty": fit.uncertainty}))
+    print(
+        json.dumps(
+            {
+                "camera": args.camera,
+                "entry": entry,
+                "file": str(out),
+                "views": len(fit.views),
+                "missed": fit.missed,
+                "rms_px": round(fit.rms_px, 4),
+                "held_out_rms_px": None
+                if fit.held_out_rms_px is None
+                else round(fit.held_out_rms_px, 4),
+                "fx": round(i.fx, 3),
+                "fy": round(i.fy, 3),
+                "cx": round(i.cx, 3),
+                "cy": round(i.cy, 3),
+                "distortion": [round(x, 6) for x in i.distortion],
+                "uncertainty": fit.uncertainty,
+            }
+        )
+    )
     if rejected:
-        print(f"held-out RMS {held:.3f} px exceeds calibration.max_rms_px {cfg.calibration.max_rms_px}: "
-              f"not saved as current ({out})", file=sys.stderr)
+        print(
+            f"held-out RMS {held:.3f} px exceeds calibration.max_rms_px {cfg.calibration.max_rms_px}: "
+            f"not saved as current ({out})",
+            file=sys.stderr,
+        )
         return EXIT_REJECTED
     return 0

@@ -43,13 +43,27 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = calibrate_group(sub).add_parser("lamps", help=text, description=text)
     p.add_argument("--config", required=True, help="snapshot or pushbroom station file")
     p.add_argument("--positions", default=DEFAULT_POSITIONS, help="rig positions (comma-separated)")
-    p.add_argument("--depth-frames", type=int, default=DEFAULT_DEPTH_FRAMES, help="depth frames averaged per rig position")
-    p.add_argument("--bands", type=int, default=DEFAULT_PUSHBROOM_BANDS,
-                   help="pushbroom: spectral bands read per scan (over the camera's range; their mean is fitted)")
-    p.add_argument("--hemisphere-diameter-mm", type=float, default=100.0, help="the references' diameter")
+    p.add_argument(
+        "--depth-frames",
+        type=int,
+        default=DEFAULT_DEPTH_FRAMES,
+        help="depth frames averaged per rig position",
+    )
+    p.add_argument(
+        "--bands",
+        type=int,
+        default=DEFAULT_PUSHBROOM_BANDS,
+        help="pushbroom: spectral bands read per scan (over the camera's range; their mean is fitted)",
+    )
+    p.add_argument(
+        "--hemisphere-diameter-mm", type=float, default=100.0, help="the references' diameter"
+    )
     p.add_argument("--geometry", help="geometry file to update (default: beside the calibration)")
-    p.add_argument("--dry-run", action="store_true",
-                   help="print what would be measured and written; measure nothing, change no file")
+    p.add_argument(
+        "--dry-run",
+        action="store_true",
+        help="print what would be measured and written; measure nothing, change no file",
+    )
     p.set_defaults(func=run_lamps)
 
 
@@ -58,15 +72,23 @@ def _any_hemisphere(report: list[dict], args: argparse.Namespace) -> bool:
     positions that showed none."""
     empty = [r["rig_position"] for r in report if r["spheres"] == 0]
     if len(empty) == len(report):
-        print(f"calibrate lamps: no hemisphere of {args.hemisphere_diameter_mm:g} mm found in the depth image at any "
-              f"rig position ({args.positions}); are the references on the rig?", file=sys.stderr)
+        print(
+            f"calibrate lamps: no hemisphere of {args.hemisphere_diameter_mm:g} mm found in the depth image at any "
+            f"rig position ({args.positions}); are the references on the rig?",
+            file=sys.stderr,
+        )
         return False
     if empty:
-        print(f"calibrate lamps: no hemisphere at rig positions {empty}; fitting the others", file=sys.stderr)
+        print(
+            f"calibrate lamps: no hemisphere at rig positions {empty}; fitting the others",
+            file=sys.stderr,
+        )
     return True
 
 
-def _report_and_write(lamps: list, result: dict, report: list[dict], geo, gpath, dry_run: bool) -> int:
+def _report_and_write(
+    lamps: list, result: dict, report: list[dict], geo, gpath, dry_run: bool
+) -> int:
     """Print the fitted lamps and the per-position report (one JSON line); write the lamps into the
     geometry file unless ``dry_run``."""
     from plantfuse_station.geometry import write_geometry
@@ -87,8 +109,17 @@ def run_lamps(args: argparse.Namespace) -> int:
     from plantfuse_station import __version__
     from plantfuse_station.acquisition.lamp_capture import capture_hemisphere_views
     from plantfuse_station.acquisition.reference_capture import OperatorRig
-    from plantfuse_station.acquisition.station import build_station, run_on_station_clock, simulated_reference_rig
-    from plantfuse_station.geometry import LampPosition, geometry_path, intrinsics_path, load_geometry
+    from plantfuse_station.acquisition.station import (
+        build_station,
+        run_on_station_clock,
+        simulated_reference_rig,
+    )
+    from plantfuse_station.geometry import (
+        LampPosition,
+        geometry_path,
+        intrinsics_path,
+        load_geometry,
+    )
     from processing.registration.camera_model import CameraModelError, camera_model_from_calibration
 
     try:
@@ -101,39 +132,58 @@ def run_lamps(args: argparse.Namespace) -> int:
     try:
         positions = [int(x) for x in str(args.positions).split(",") if x.strip()]
     except ValueError:
-        print(f"calibrate lamps: --positions {args.positions!r} is not a comma-separated list of integers", file=sys.stderr)
+        print(
+            f"calibrate lamps: --positions {args.positions!r} is not a comma-separated list of integers",
+            file=sys.stderr,
+        )
         return EXIT_ERROR
     if not positions or args.depth_frames < 1:
-        print("calibrate lamps: give at least one rig position and one depth frame", file=sys.stderr)
+        print(
+            "calibrate lamps: give at least one rig position and one depth frame", file=sys.stderr
+        )
         return EXIT_ERROR
     if args.dry_run:
         return _plan(cfg, geo, gpath, positions, args)
     if cfg.family == "pushbroom":
         return _run_pushbroom(args, cfg, geo, gpath, positions)
     if cfg.family != "snapshot":
-        print(f"calibrate lamps is for snapshot and pushbroom stations; {cfg.station_id} is {cfg.family!r}",
-              file=sys.stderr)
+        print(
+            f"calibrate lamps is for snapshot and pushbroom stations; {cfg.station_id} is {cfg.family!r}",
+            file=sys.stderr,
+        )
         return EXIT_ERROR
     try:
         cal_path = cfg.resolve(cfg.processing.calibration)
-        calibration = json.loads(cal_path.read_text()) if cal_path is not None and cal_path.exists() else None
+        calibration = (
+            json.loads(cal_path.read_text()) if cal_path is not None and cal_path.exists() else None
+        )
         model = camera_model_from_calibration(calibration)
         intr = load_area_intrinsics(intrinsics_path(cfg), cfg.station_id).get("snapshot")
     except (CameraModelError, CalibrationError, OSError, ValueError) as e:
         print(f"calibrate lamps: {e}", file=sys.stderr)
         return EXIT_ERROR
     if model is None:
-        print("calibrate lamps needs the registration camera model (plantfuse calibrate registration)", file=sys.stderr)
+        print(
+            "calibrate lamps needs the registration camera model (plantfuse calibrate registration)",
+            file=sys.stderr,
+        )
         return EXIT_ERROR
     rvec, tvec = model.pose
-    cam_pose = Pose.from_rotvec(np.asarray(rvec, float), np.asarray(tvec, float)).inverse()  # snapshot -> RGB-D
+    cam_pose = Pose.from_rotvec(
+        np.asarray(rvec, float), np.asarray(tvec, float)
+    ).inverse()  # snapshot -> RGB-D
     station = build_station(cfg)
-    rig = simulated_reference_rig(station) if station.world is not None else OperatorRig(max(positions) + 1)
+    rig = (
+        simulated_reference_rig(station)
+        if station.world is not None
+        else OperatorRig(max(positions) + 1)
+    )
 
     async def go():
         async with station.connected():
-            return await capture_hemisphere_views(station, rig, positions, args.hemisphere_diameter_mm / 2,
-                                                  args.depth_frames)
+            return await capture_hemisphere_views(
+                station, rig, positions, args.hemisphere_diameter_mm / 2, args.depth_frames
+            )
 
     views, report = run_on_station_clock(cfg, go())
     if not _any_hemisphere(report, args):
@@ -151,14 +201,29 @@ def run_lamps(args: argparse.Namespace) -> int:
             print(f"lamp {name}: {e}", file=sys.stderr)
             return EXIT_ERROR
         pos = depth_pose.apply(fit.position)
-        figures = {"moved_mm": round(float(np.linalg.norm(pos - start)), 2),
-                   "depth_frame_mm": [round(float(x), 2) for x in fit.position], "pixels": fit.pixels,
-                   "rms_relative": round(fit.rms_relative, 4), "camera_shift_mm": round(fit.pose_shift_mm, 2),
-                   "camera_turn_deg": round(fit.pose_turn_deg, 3), "rig_positions": positions,
-                   "depth_frames": args.depth_frames, "position_sigma_depth_frame_mm": _sigma(fit.position_sigma_mm)}
-        prov = make_provenance(command.strip(), cfg.model_dump_json(), __version__) | {"method": "hemisphere images, "
-                               "lamp and snapshot pose fitted together (calibration.lamp_pose)", "fit": figures}
-        lamps.append(LampPosition(name=name, position_mm=(float(pos[0]), float(pos[1]), float(pos[2])), provenance=prov))
+        figures = {
+            "moved_mm": round(float(np.linalg.norm(pos - start)), 2),
+            "depth_frame_mm": [round(float(x), 2) for x in fit.position],
+            "pixels": fit.pixels,
+            "rms_relative": round(fit.rms_relative, 4),
+            "camera_shift_mm": round(fit.pose_shift_mm, 2),
+            "camera_turn_deg": round(fit.pose_turn_deg, 3),
+            "rig_positions": positions,
+            "depth_frames": args.depth_frames,
+            "position_sigma_depth_frame_mm": _sigma(fit.position_sigma_mm),
+        }
+        prov = make_provenance(command.strip(), cfg.model_dump_json(), __version__) | {
+            "method": "hemisphere images, "
+            "lamp and snapshot pose fitted together (calibration.lamp_pose)",
+            "fit": figures,
+        }
+        lamps.append(
+            LampPosition(
+                name=name,
+                position_mm=(float(pos[0]), float(pos[1]), float(pos[2])),
+                provenance=prov,
+            )
+        )
         result[name] = {"position_mm": [round(float(x), 2) for x in pos]} | figures
     return _report_and_write(lamps, result, report, geo, gpath, args.dry_run)
 
@@ -166,10 +231,16 @@ def run_lamps(args: argparse.Namespace) -> int:
 def _plan(cfg, geo, gpath, positions: list[int], args: argparse.Namespace) -> int:
     """The dry run: what the measurement would do, from the files alone."""
     names, nominal = geo.lamp_positions(cfg)
-    scans = f"{len(positions) * len(names)} scans ({len(positions)} rig positions x {len(names)} lamps, " \
-            f"{args.bands} bands)" if cfg.family == "pushbroom" else f"{len(positions)} rig positions, each lamp alone"
-    print(f"calibrate lamps (dry run, nothing measured): {cfg.station_id}, {cfg.family}; {scans}, "
-          f"{args.depth_frames} depth frames per position, hemispheres {args.hemisphere_diameter_mm:g} mm")
+    scans = (
+        f"{len(positions) * len(names)} scans ({len(positions)} rig positions x {len(names)} lamps, "
+        f"{args.bands} bands)"
+        if cfg.family == "pushbroom"
+        else f"{len(positions)} rig positions, each lamp alone"
+    )
+    print(
+        f"calibrate lamps (dry run, nothing measured): {cfg.station_id}, {cfg.family}; {scans}, "
+        f"{args.depth_frames} depth frames per position, hemispheres {args.hemisphere_diameter_mm:g} mm"
+    )
     for name, start in zip(names, nominal):
         print(f"  {name}: now at [{', '.join(f'{x:.1f}' for x in start)}] mm")
     print(f"would write the lamp positions into {gpath}")
@@ -182,7 +253,9 @@ def _sigma(sd) -> list[float] | None:
 
 
 def _command_line() -> str:
-    return "plantfuse calibrate lamps " + " ".join(sys.argv[3:] if sys.argv[1:3] == ["calibrate", "lamps"] else [])
+    return "plantfuse calibrate lamps " + " ".join(
+        sys.argv[3:] if sys.argv[1:3] == ["calibrate", "lamps"] else []
+    )
 
 
 def _run_pushbroom(args: argparse.Namespace, cfg, geo, gpath, positions: list[int]) -> int:
@@ -194,7 +267,11 @@ def _run_pushbroom(args: argparse.Namespace, cfg, geo, gpath, positions: list[in
     from plantfuse_station import __version__
     from plantfuse_station.acquisition.lamp_capture import capture_pushbroom_hemisphere_scans
     from plantfuse_station.acquisition.reference_capture import OperatorRig
-    from plantfuse_station.acquisition.station import build_station, run_on_station_clock, simulated_reference_rig
+    from plantfuse_station.acquisition.station import (
+        build_station,
+        run_on_station_clock,
+        simulated_reference_rig,
+    )
     from plantfuse_station.geometry import LampPosition
 
     lcfg = cfg.devices.line_camera
@@ -212,23 +289,39 @@ def _run_pushbroom(args: argparse.Namespace, cfg, geo, gpath, positions: list[in
     except CalibrationError as e:
         print(f"calibrate lamps needs the station's gauge calibration: {e}", file=sys.stderr)
         return EXIT_ERROR
-    if calibration.depth_pose_station is None or calibration.camera_pose_station is None \
-            or calibration.depth_intrinsics is None:
-        print(f"calibrate lamps: {cal_path} lacks the station poses or depth intrinsics "
-              "(re-run plantfuse calibrate gauge)", file=sys.stderr)
+    if (
+        calibration.depth_pose_station is None
+        or calibration.camera_pose_station is None
+        or calibration.depth_intrinsics is None
+    ):
+        print(
+            f"calibrate lamps: {cal_path} lacks the station poses or depth intrinsics "
+            "(re-run plantfuse calibrate gauge)",
+            file=sys.stderr,
+        )
         return EXIT_ERROR
     # few bands and the requested depth frames: each lamp's scan only needs the shading
     bands = lcfg.bands.model_copy(update={"count": min(args.bands, lcfg.bands.count)})
-    scan_cfg = cfg.model_copy(update={
-        "devices": cfg.devices.model_copy(update={"line_camera": lcfg.model_copy(update={"bands": bands})}),
-        "capture": cfg.capture.model_copy(update={"depth_frames": args.depth_frames})})
+    scan_cfg = cfg.model_copy(
+        update={
+            "devices": cfg.devices.model_copy(
+                update={"line_camera": lcfg.model_copy(update={"bands": bands})}
+            ),
+            "capture": cfg.capture.model_copy(update={"depth_frames": args.depth_frames}),
+        }
+    )
     station = build_station(scan_cfg)
-    rig = simulated_reference_rig(station) if station.world is not None else OperatorRig(max(positions) + 1)
+    rig = (
+        simulated_reference_rig(station)
+        if station.world is not None
+        else OperatorRig(max(positions) + 1)
+    )
 
     async def go():
         async with station.connected():
-            return await capture_pushbroom_hemisphere_scans(station, rig, calibration, positions,
-                                                            args.hemisphere_diameter_mm / 2)
+            return await capture_pushbroom_hemisphere_scans(
+                station, rig, calibration, positions, args.hemisphere_diameter_mm / 2
+            )
 
     try:
         scans, report = run_on_station_clock(scan_cfg, go())
@@ -241,21 +334,43 @@ def _run_pushbroom(args: argparse.Namespace, cfg, geo, gpath, positions: list[in
     lamps, result = [], {}
     for name, start in zip(names, nominal):
         try:
-            samples = [pushbroom_sphere_samples(s.image, s.line_positions_mm, calibration, s.depth_stage_position_mm,
-                                                s.spheres, s.group) for s in scans[name]]
+            samples = [
+                pushbroom_sphere_samples(
+                    s.image,
+                    s.line_positions_mm,
+                    calibration,
+                    s.depth_stage_position_mm,
+                    s.spheres,
+                    s.group,
+                )
+                for s in scans[name]
+            ]
             fit = fit_lamp(samples, start)
         except (CalibrationError, KeyError) as e:
             print(f"lamp {name}: {e}", file=sys.stderr)
             return EXIT_ERROR
         pos = fit.position
-        figures = {"moved_mm": round(float(np.linalg.norm(pos - start)), 2), "samples": fit.samples,
-                   "position_sigma_mm": _sigma(fit.position_sigma_mm),
-                   "rms_relative": round(fit.rms_relative, 4), "rig_positions": positions,
-                   "depth_frames": args.depth_frames, "bands": bands.count}
+        figures = {
+            "moved_mm": round(float(np.linalg.norm(pos - start)), 2),
+            "samples": fit.samples,
+            "position_sigma_mm": _sigma(fit.position_sigma_mm),
+            "rms_relative": round(fit.rms_relative, 4),
+            "rig_positions": positions,
+            "depth_frames": args.depth_frames,
+            "bands": bands.count,
+        }
         prov = make_provenance(_command_line().strip(), cfg.model_dump_json(), __version__) | {
             "method": "pushbroom hemisphere scans, each lamp alone, read through the gauge calibration "
-                      "(calibration.pushbroom_lamps, calibration.lamps.fit_lamp)",
-            "calibration": str(cal_path), "fit": figures}
-        lamps.append(LampPosition(name=name, position_mm=(float(pos[0]), float(pos[1]), float(pos[2])), provenance=prov))
+            "(calibration.pushbroom_lamps, calibration.lamps.fit_lamp)",
+            "calibration": str(cal_path),
+            "fit": figures,
+        }
+        lamps.append(
+            LampPosition(
+                name=name,
+                position_mm=(float(pos[0]), float(pos[1]), float(pos[2])),
+                provenance=prov,
+            )
+        )
         result[name] = {"position_mm": [round(float(x), 2) for x in pos]} | figures
     return _report_and_write(lamps, result, report, geo, gpath, args.dry_run)

@@ -47,14 +47,29 @@ def register(sub: argparse._SubParsersAction) -> None:
     text = "fit the snapshot camera's pose relative to the RGB-D camera from a multi-view capture"
     p = calibrate_group(sub).add_parser("registration", help=text, description=text)
     p.add_argument("--config", required=True, help="snapshot station file")
-    p.add_argument("--target", action="store_true",
-                   help="fit from the chessboard target seen by both cameras (default: a multi-view plant capture)")
-    p.add_argument("--views", type=int, help="--target: target poses (default: calibration.target_views)")
-    p.add_argument("--held-out", type=int, default=3, help="--target: poses kept out of the fit to check it")
-    p.add_argument("--from", dest="from_mcap", help="use this recorded capture instead of capturing")
-    p.add_argument("--out", help="calibration JSON to update (default: the station's processing.calibration)")
-    p.add_argument("--min-views", type=int, default=8,
-                   help="registered views a fit needs to be saved (joint fits over fewer are unreliable)")
+    p.add_argument(
+        "--target",
+        action="store_true",
+        help="fit from the chessboard target seen by both cameras (default: a multi-view plant capture)",
+    )
+    p.add_argument(
+        "--views", type=int, help="--target: target poses (default: calibration.target_views)"
+    )
+    p.add_argument(
+        "--held-out", type=int, default=3, help="--target: poses kept out of the fit to check it"
+    )
+    p.add_argument(
+        "--from", dest="from_mcap", help="use this recorded capture instead of capturing"
+    )
+    p.add_argument(
+        "--out", help="calibration JSON to update (default: the station's processing.calibration)"
+    )
+    p.add_argument(
+        "--min-views",
+        type=int,
+        default=8,
+        help="registered views a fit needs to be saved (joint fits over fewer are unreliable)",
+    )
     p.add_argument("--work-dir", help="where the capture is recorded (default: beside --out)")
     p.set_defaults(func=run_registration)
 
@@ -70,12 +85,17 @@ def run_registration(args: argparse.Namespace) -> int:
         print(e, file=sys.stderr)
         return Exit.USAGE  # a mistake in the station file or a file it names
     if cfg.family != "snapshot":
-        print(f"calibrate registration is for snapshot stations; {cfg.station_id} is {cfg.family!r}", file=sys.stderr)
+        print(
+            f"calibrate registration is for snapshot stations; {cfg.station_id} is {cfg.family!r}",
+            file=sys.stderr,
+        )
         return EXIT_ERROR
     out = Path(args.out) if args.out else cfg.resolve(cfg.processing.calibration)
     if out is None:
-        print("no --out and no processing.calibration in the station file: where should the model go?",
-              file=sys.stderr)
+        print(
+            "no --out and no processing.calibration in the station file: where should the model go?",
+            file=sys.stderr,
+        )
         return EXIT_ERROR
     try:
         existing = _read_existing(out, cfg.station_id)
@@ -107,22 +127,34 @@ def run_registration(args: argparse.Namespace) -> int:
     model, report = fit_camera_model(views)
     source = f"capture {args.from_mcap}" if args.from_mcap else f"capture of {cfg.station_id}"
     where = f" (recorded under {work.resolve()})" if not args.from_mcap else ""
-    print(f"{report['registered']} of {len(inputs.views)} views registered ({time.perf_counter() - t0:.1f} s){where}")
+    print(
+        f"{report['registered']} of {len(inputs.views)} views registered ({time.perf_counter() - t0:.1f} s){where}"
+    )
     for line in report["failed"]:
         print(f"  {line}")
     if model is None:
         print(f"calibration failed: {report['reason']}", file=sys.stderr)
         return EXIT_ERROR
-    info = {"views": report["registered"], "inliers": report["inliers"], "ecc": report["ecc"],
-            "per_view_spread_px": report["per_view_spread_px"], "source": source,
-            "created": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds")}
+    info = {
+        "views": report["registered"],
+        "inliers": report["inliers"],
+        "ecc": report["ecc"],
+        "per_view_spread_px": report["per_view_spread_px"],
+        "source": source,
+        "created": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
+    }
     model = dataclasses.replace(model, info=info)
     angle = float(np.degrees(np.linalg.norm(model.rvec)))
-    print(f"snapshot camera in the RGB-D frame: centre {np.round(report['centre_mm'], 1).tolist()} mm, "
-          f"rotation {angle:.2f} deg; per-view fits within {report['per_view_spread_px']:.2f} px of it (median)")
+    print(
+        f"snapshot camera in the RGB-D frame: centre {np.round(report['centre_mm'], 1).tolist()} mm, "
+        f"rotation {angle:.2f} deg; per-view fits within {report['per_view_spread_px']:.2f} px of it (median)"
+    )
 
-    rejection = (f"{report['registered']} registered views < --min-views {args.min_views}"
-                 if report["registered"] < args.min_views else None)
+    rejection = (
+        f"{report['registered']} registered views < --min-views {args.min_views}"
+        if report["registered"] < args.min_views
+        else None
+    )
     return _save_model(out, existing, cfg.station_id, model, rejection)
 
 
@@ -138,7 +170,10 @@ def _save_model(out: Path, existing: dict, station_id: str, model, rejection: st
     if rejection is not None:
         rejected = out.with_name(out.stem + ".rejected.json")
         rejected.write_text(json.dumps(data, indent=2) + "\n")
-        print(f"calibration REJECTED: {rejection}; written to {rejected}, {out} left as it was", file=sys.stderr)
+        print(
+            f"calibration REJECTED: {rejection}; written to {rejected}, {out} left as it was",
+            file=sys.stderr,
+        )
         return EXIT_REJECTED
     _save(out, data)
     print(f"calibration saved: {out.resolve()} ({KEY})")
@@ -158,13 +193,19 @@ def _run_target(cfg, args: argparse.Namespace, out: Path, existing: dict) -> int
     from calibration.intrinsics import TargetSpec
     from calibration.model import CalibrationError
 
-    from plantfuse_station.acquisition.station import build_station, run_on_station_clock, simulated_target_holder
+    from plantfuse_station.acquisition.station import (
+        build_station,
+        run_on_station_clock,
+        simulated_target_holder,
+    )
     from plantfuse_station.acquisition.target_capture import OperatorHolder, capture_target_pairs
     from plantfuse_station.stages.stage_files import area_intrinsics
     from processing.registration.camera_model import CameraModel
 
     views = int(args.views or cfg.calibration.target_views)
-    target = TargetSpec(tuple(cfg.calibration.target_squares), float(cfg.calibration.target_square_mm))
+    target = TargetSpec(
+        tuple(cfg.calibration.target_squares), float(cfg.calibration.target_square_mm)
+    )
     try:
         calibrated = area_intrinsics(cfg)
     except (ValueError, CalibrationError) as e:
@@ -173,7 +214,11 @@ def _run_target(cfg, args: argparse.Namespace, out: Path, existing: dict) -> int
     t0 = time.perf_counter()
     station = build_station(cfg)
     # the snapshot camera sees less: the board is held where it fills its view
-    holder = simulated_target_holder(station, "snapshot", views) if station.world is not None else OperatorHolder(views)
+    holder = (
+        simulated_target_holder(station, "snapshot", views)
+        if station.world is not None
+        else OperatorHolder(views)
+    )
 
     async def go():
         async with station.connected():
@@ -186,31 +231,55 @@ def _run_target(cfg, args: argparse.Namespace, out: Path, existing: dict) -> int
     assert d.snapshot_camera is not None  # checked by the caller (snapshot family)
     nominal = d.snapshot_camera.pose.to_pose().inverse().compose(d.depth.pose.to_pose()).rotation
     try:
-        fit = fit_camera_pair(colour, snapshot, target, ci, si, nominal, held_out=max(0, args.held_out))
+        fit = fit_camera_pair(
+            colour, snapshot, target, ci, si, nominal, held_out=max(0, args.held_out)
+        )
     except CalibrationError as e:
         print(f"calibration failed: {e}", file=sys.stderr)
         return EXIT_ERROR
-    held = fit.held_out_transfer_rms_px if fit.held_out_transfer_rms_px is not None else fit.transfer_rms_px
-    info = {"source": "target", "poses": len(fit.poses), "held_out_poses": len(fit.held_out_poses),
-            "missed_poses": fit.missed, "rms_px": fit.rms_px, "transfer_rms_px": fit.transfer_rms_px,
-            "held_out_transfer_rms_px": fit.held_out_transfer_rms_px, "uncertainty": fit.uncertainty,
-            "intrinsics": {"rgbd": "intrinsics file" if "depth" in calibrated else "reported by the sensor",
-                           "snapshot": "intrinsics file" if "snapshot" in calibrated else "reported by the camera"},
-            "target": {"squares": list(target.squares), "square_mm": target.square_mm},
-            "created": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds")}
+    held = (
+        fit.held_out_transfer_rms_px
+        if fit.held_out_transfer_rms_px is not None
+        else fit.transfer_rms_px
+    )
+    info = {
+        "source": "target",
+        "poses": len(fit.poses),
+        "held_out_poses": len(fit.held_out_poses),
+        "missed_poses": fit.missed,
+        "rms_px": fit.rms_px,
+        "transfer_rms_px": fit.transfer_rms_px,
+        "held_out_transfer_rms_px": fit.held_out_transfer_rms_px,
+        "uncertainty": fit.uncertainty,
+        "intrinsics": {
+            "rgbd": "intrinsics file" if "depth" in calibrated else "reported by the sensor",
+            "snapshot": "intrinsics file" if "snapshot" in calibrated else "reported by the camera",
+        },
+        "target": {"squares": list(target.squares), "square_mm": target.square_mm},
+        "created": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
+    }
     model = CameraModel(fit.rvec, fit.tvec_mm, ci.undistorted(), si.undistorted(), info)
     angle = float(np.degrees(np.linalg.norm(fit.rvec)))
-    print(f"target seen by both cameras in {len(fit.poses) + len(fit.held_out_poses)} of {len(colour)} poses "
-          f"({time.perf_counter() - t0:.1f} s); RMS {fit.rms_px:.3f} px, transfer colour -> snapshot "
-          f"{fit.transfer_rms_px:.3f} px fitted, {held:.3f} px held out")
-    print(f"snapshot camera in the RGB-D frame: centre {np.round(fit.centre_mm, 1).tolist()} mm, "
-          f"rotation {angle:.2f} deg")
+    print(
+        f"target seen by both cameras in {len(fit.poses) + len(fit.held_out_poses)} of {len(colour)} poses "
+        f"({time.perf_counter() - t0:.1f} s); RMS {fit.rms_px:.3f} px, transfer colour -> snapshot "
+        f"{fit.transfer_rms_px:.3f} px fitted, {held:.3f} px held out"
+    )
+    print(
+        f"snapshot camera in the RGB-D frame: centre {np.round(fit.centre_mm, 1).tolist()} mm, "
+        f"rotation {angle:.2f} deg"
+    )
     if fit.uncertainty:
         u = fit.uncertainty
-        print(f"  +- centre {np.round(u['centre_mm'], 3).tolist()} mm, rotation {np.round(u['rotation_deg'], 4).tolist()} "
-              f"deg (standard uncertainty, {u['method']})")
-    rejection = (f"held-out transfer RMS {held:.3f} px exceeds calibration.max_rms_px {cfg.calibration.max_rms_px}"
-                 if held > cfg.calibration.max_rms_px else None)
+        print(
+            f"  +- centre {np.round(u['centre_mm'], 3).tolist()} mm, rotation {np.round(u['rotation_deg'], 4).tolist()} "
+            f"deg (standard uncertainty, {u['method']})"
+        )
+    rejection = (
+        f"held-out transfer RMS {held:.3f} px exceeds calibration.max_rms_px {cfg.calibration.max_rms_px}"
+        if held > cfg.calibration.max_rms_px
+        else None
+    )
     return _save_model(out, existing, cfg.station_id, model, rejection)
 
 
@@ -220,12 +289,15 @@ def _read_existing(path: Path, station_id: str) -> dict:
     try:
         data = json.loads(path.read_text())
     except json.JSONDecodeError as e:
-        raise ValueError(f"{path}: not JSON ({e.msg} at line {e.lineno}, column {e.colno}); "
-                         "not overwriting it") from None
+        raise ValueError(
+            f"{path}: not JSON ({e.msg} at line {e.lineno}, column {e.colno}); not overwriting it"
+        ) from None
     if not isinstance(data, dict):
         raise ValueError(f"{path}: expected a JSON object, not overwriting it")
     if data.get("station_id", station_id) != station_id:
-        raise ValueError(f"{path}: calibration is for station {data.get('station_id')!r}, not {station_id!r}")
+        raise ValueError(
+            f"{path}: calibration is for station {data.get('station_id')!r}, not {station_id!r}"
+        )
     return data
 
 
@@ -245,19 +317,38 @@ def fit_camera_model(views):
     failed += [f"view {i}: no depth" for i, _, vr in registered if vr.geometry is None]
     report = {"registered": len(done), "failed": failed}
     if len(done) < 2:
-        return None, {**report, "reason": f"{len(done)} view(s) registered with depth; a camera model needs at least 2"}
+        return None, {
+            **report,
+            "reason": f"{len(done)} view(s) registered with depth; a camera model needs at least 2",
+        }
     _, joint = consolidate_views(done, params)
     if not joint.get("joint"):
         return None, {**report, "reason": joint.get("reason", "joint camera fit failed")}
-    pose = (np.asarray(joint["moving_pose"]["rvec"], float), np.asarray(joint["moving_pose"]["tvec_mm"], float))
-    spread = [mapping_drift_px(geo, (np.asarray(v.registration.info["moving_pose"]["rvec"]),
-                                     np.asarray(v.registration.info["moving_pose"]["tvec_mm"])),
-                               pose, v.prepared.fixed_mask)
-              for v in done if (geo := v.geometry) is not None and "moving_pose" in v.registration.info]
+    pose = (
+        np.asarray(joint["moving_pose"]["rvec"], float),
+        np.asarray(joint["moving_pose"]["tvec_mm"], float),
+    )
+    spread = [
+        mapping_drift_px(
+            geo,
+            (
+                np.asarray(v.registration.info["moving_pose"]["rvec"]),
+                np.asarray(v.registration.info["moving_pose"]["tvec_mm"]),
+            ),
+            pose,
+            v.prepared.fixed_mask,
+        )
+        for v in done
+        if (geo := v.geometry) is not None and "moving_pose" in v.registration.info
+    ]
     r, _ = cv2.Rodrigues(pose[0])
     g = done[0].geometry
     assert g is not None  # done keeps the views with depth geometry
     model = CameraModel(pose[0], pose[1], g.fixed, g.moving)
-    return model, {**report, "inliers": joint.get("inliers"), "ecc": joint.get("ecc"),
-                   "per_view_spread_px": float(np.median(spread)) if spread else float("nan"),
-                   "centre_mm": (-r.T @ pose[1]).tolist()}
+    return model, {
+        **report,
+        "inliers": joint.get("inliers"),
+        "ecc": joint.get("ecc"),
+        "per_view_spread_px": float(np.median(spread)) if spread else float("nan"),
+        "centre_mm": (-r.T @ pose[1]).tolist(),
+    }

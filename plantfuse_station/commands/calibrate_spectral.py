@@ -23,23 +23,33 @@ from calibration.model import CalibrationError
 from plantfuse_station.config import ConfigError, load_station
 from plantfuse_station.commands.calibrate import calibrate_group
 
-SOURCES = (("dark", None, "cover the lens (or close the shutter)"),
-           ("hg_ar", "hg_ar", "place the Hg/Ar lamp behind the diffuser, filling the slit"),
-           ("flat", "flat", "place the halogen lamp behind the diffuser"),
-           ("comb", "comb", "put the comb target in front of the lit diffuser"))
+SOURCES = (
+    ("dark", None, "cover the lens (or close the shutter)"),
+    ("hg_ar", "hg_ar", "place the Hg/Ar lamp behind the diffuser, filling the slit"),
+    ("flat", "flat", "place the halogen lamp behind the diffuser"),
+    ("comb", "comb", "put the comb target in front of the lit diffuser"),
+)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = calibrate_group(sub).add_parser(
-        "spectral", help="measure the pushbroom spectrograph's smile, keystone and bad pixels",
-        description=__doc__.split("\n\n")[0] if __doc__ else None)
+        "spectral",
+        help="measure the pushbroom spectrograph's smile, keystone and bad pixels",
+        description=__doc__.split("\n\n")[0] if __doc__ else None,
+    )
     p.add_argument("--config", required=True, metavar="STATION", help="pushbroom station file")
-    p.add_argument("--out", metavar="FILE.json", help="default: <calibration folder>/<station_id>.spectral.json")
+    p.add_argument(
+        "--out",
+        metavar="FILE.json",
+        help="default: <calibration folder>/<station_id>.spectral.json",
+    )
     p.add_argument("--lines", type=int, default=32, help="lines averaged per source (default 32)")
     p.set_defaults(func=run_spectral)
 
 
-async def record_sources(station, lines: int, prompt: Callable[[str], str] = input) -> dict[str, np.ndarray]:
+async def record_sources(
+    station, lines: int, prompt: Callable[[str], str] = input
+) -> dict[str, np.ndarray]:
     """Averaged frames (pixels, bands) of each calibration source, lamps off."""
     cam = station.line_camera
     world = station.world
@@ -71,13 +81,20 @@ async def record_sources(station, lines: int, prompt: Callable[[str], str] = inp
     return frames
 
 
-def measure(frames: dict[str, np.ndarray], station_id: str, wavelengths_nm: np.ndarray, source: str):
+def measure(
+    frames: dict[str, np.ndarray], station_id: str, wavelengths_nm: np.ndarray, source: str
+):
     """Smile, keystone and bad pixels from the recorded sources. A displacement whose largest
     size over the frame is not above two of its standard uncertainties (the delete-one-line
     jackknife: :func:`calibration.spectral.coefficient_covariance`) is not significant: it is
     kept in the metrics as measured, and not applied (its coefficients are zero)."""
-    from calibration.spectral import (SpectralCalibration, bad_pixel_map, fill_bad_pixels, measure_keystone,
-                                      measure_smile)
+    from calibration.spectral import (
+        SpectralCalibration,
+        bad_pixel_map,
+        fill_bad_pixels,
+        measure_keystone,
+        measure_smile,
+    )
 
     bad = bad_pixel_map(frames["dark"], frames["flat"])
     # dead and hot pixels would pull the lines' and the slots' centroids: their neighbours stand in
@@ -94,8 +111,16 @@ def measure(frames: dict[str, np.ndarray], station_id: str, wavelengths_nm: np.n
         if not m["applied"]:
             coef[:] = 0.0
     pixels, bands = dark.shape
-    return SpectralCalibration(station_id, pixels, bands, smile, keystone, bad, source=source,
-                               metrics={"smile": sm, "keystone": km, "bad_pixels": int(len(bad))})
+    return SpectralCalibration(
+        station_id,
+        pixels,
+        bands,
+        smile,
+        keystone,
+        bad,
+        source=source,
+        metrics={"smile": sm, "keystone": km, "bad_pixels": int(len(bad))},
+    )
 
 
 def describe(cal) -> list[str]:
@@ -105,12 +130,19 @@ def describe(cal) -> list[str]:
         m = cal.metrics[name]
         n = len(m["lines_nm"]) if name == "smile" else m["slots"]
         at = m["effect_at"]
-        verdict = ("applied (WARNING: its uncertainty could not be estimated)" if m.get("uncertainty_unknown")
-                   else "applied" if m["applied"] else "NOT significant (below 2 uncertainties): not applied")
+        verdict = (
+            "applied (WARNING: its uncertainty could not be estimated)"
+            if m.get("uncertainty_unknown")
+            else "applied"
+            if m["applied"]
+            else "NOT significant (below 2 uncertainties): not applied"
+        )
         sd = m[f"effect_sigma_{unit}"]
         sd_text = f"{sd:.3f}" if sd is not None else "? (too few lines to estimate it)"
-        out.append(f"{name}: {m[f'effect_{unit}']:+.3f} +- {sd_text} {unit} at pixel "
-                   f"{at['pixel']:.0f}, band {at['band']:.0f} ({n} {what}, fit RMS {m[f'rms_{unit}']:.3f}): {verdict}")
+        out.append(
+            f"{name}: {m[f'effect_{unit}']:+.3f} +- {sd_text} {unit} at pixel "
+            f"{at['pixel']:.0f}, band {at['band']:.0f} ({n} {what}, fit RMS {m[f'rms_{unit}']:.3f}): {verdict}"
+        )
     return out
 
 
@@ -124,8 +156,11 @@ def run_spectral(args: argparse.Namespace) -> int:
         print(e, file=sys.stderr)
         return 2
     if cfg.devices.line_camera is None:
-        print(f"{args.config}: station {cfg.station_id!r} has no line camera; the spectral calibration is for "
-              "pushbroom stations", file=sys.stderr)
+        print(
+            f"{args.config}: station {cfg.station_id!r} has no line camera; the spectral calibration is for "
+            "pushbroom stations",
+            file=sys.stderr,
+        )
         return 2
     out = Path(args.out) if args.out else spectral_calibration_path(cfg)
     if not args.out:
@@ -141,12 +176,21 @@ def run_spectral(args: argparse.Namespace) -> int:
     frames = run_on_station_clock(cfg, go())
     wl = cfg.devices.line_camera.bands.wavelengths()
     try:
-        cal = measure(frames, cfg.station_id, wl, f"plantfuse calibrate spectral, {args.lines} lines per source")
+        cal = measure(
+            frames,
+            cfg.station_id,
+            wl,
+            f"plantfuse calibrate spectral, {args.lines} lines per source",
+        )
         from calibration.provenance import make_provenance
         from plantfuse_station import __version__
 
-        cal.provenance = make_provenance(f"plantfuse calibrate spectral --config {args.config} --lines {args.lines}",
-                                         cfg.model_dump_json(), __version__, created_utc=cal.created_utc)
+        cal.provenance = make_provenance(
+            f"plantfuse calibrate spectral --config {args.config} --lines {args.lines}",
+            cfg.model_dump_json(),
+            __version__,
+            created_utc=cal.created_utc,
+        )
     except CalibrationError as e:
         print(f"spectral calibration failed: {e}", file=sys.stderr)
         return 1
@@ -155,7 +199,10 @@ def run_spectral(args: argparse.Namespace) -> int:
     print(f"{len(cal.bad_pixels)} bad pixels")
     for name in ("smile", "keystone"):
         if not cal.metrics[name]["applied"]:
-            print(f"warning: the {name} is below its uncertainty; the fusion will not correct it", file=sys.stderr)
+            print(
+                f"warning: the {name} is below its uncertainty; the fusion will not correct it",
+                file=sys.stderr,
+            )
     kept = keep_previous(out)
     if kept:
         print(f"previous kept: {kept}")

@@ -32,13 +32,23 @@ PEAK_FRACTION = 0.85  # the panel's brightest sample may reach this fraction of 
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = calibrate_group(sub).add_parser(
-        "white", help="record the pushbroom camera's white reference (flat field) from a PTFE panel",
-        description=__doc__.split("\n\n")[0] if __doc__ else None)
+        "white",
+        help="record the pushbroom camera's white reference (flat field) from a PTFE panel",
+        description=__doc__.split("\n\n")[0] if __doc__ else None,
+    )
     p.add_argument("--config", required=True, metavar="STATION", help="pushbroom station file")
-    p.add_argument("--out", metavar="FILE.npz", help="default: <calibration folder>/<station_id>.white.npz")
-    p.add_argument("--lines", type=int, help="lines averaged per frame (default calibration.white_lines)")
-    p.add_argument("--panel-reflectance", type=float, default=0.99,
-                   help="the panel's reflectance (sintered PTFE: 0.99; default)")
+    p.add_argument(
+        "--out", metavar="FILE.npz", help="default: <calibration folder>/<station_id>.white.npz"
+    )
+    p.add_argument(
+        "--lines", type=int, help="lines averaged per frame (default calibration.white_lines)"
+    )
+    p.add_argument(
+        "--panel-reflectance",
+        type=float,
+        default=0.99,
+        help="the panel's reflectance (sintered PTFE: 0.99; default)",
+    )
     p.set_defaults(func=run_white)
 
 
@@ -61,8 +71,9 @@ async def _average(cam, lines: int) -> tuple[np.ndarray, float]:
     return (acc / n).astype(np.float32), sat
 
 
-async def record_white(station, cfg: StationConfig, lines: int, prompt: Callable[[str], str] = input
-                       ) -> tuple[np.ndarray, np.ndarray, float]:
+async def record_white(
+    station, cfg: StationConfig, lines: int, prompt: Callable[[str], str] = input
+) -> tuple[np.ndarray, np.ndarray, float]:
     """(white, dark, integration_ms): averaged frames of the lit panel and of no light."""
     from plantfuse_station.config import PushbroomPlan
 
@@ -72,10 +83,15 @@ async def record_white(station, cfg: StationConfig, lines: int, prompt: Callable
     for light in station.lights:
         await light.set_on(False)
     if station.stage is not None:
-        await station.stage.move_to((plan.scan_start_mm + plan.scan_end_mm) / 2, wait=True, timeout=60.0)
+        await station.stage.move_to(
+            (plan.scan_start_mm + plan.scan_end_mm) / 2, wait=True, timeout=60.0
+        )
     if station.world is None:
-        await loop.run_in_executor(None, prompt, "lay the PTFE white panel flat on the platform under the line "
-                                                 "camera, then press Enter")
+        await loop.run_in_executor(
+            None,
+            prompt,
+            "lay the PTFE white panel flat on the platform under the line camera, then press Enter",
+        )
     for light in station.lights:
         await light.set_on(True)
     await asyncio.sleep(max((lc.warmup_s for lc in cfg.devices.lights), default=0.0))
@@ -106,19 +122,38 @@ async def record_white(station, cfg: StationConfig, lines: int, prompt: Callable
     return white, dark, t_ms
 
 
-def white_reference(cfg: StationConfig, white: np.ndarray, dark: np.ndarray, integration_ms: float,
-                    panel_reflectance: float, command: str):
+def white_reference(
+    cfg: StationConfig,
+    white: np.ndarray,
+    dark: np.ndarray,
+    integration_ms: float,
+    panel_reflectance: float,
+    command: str,
+):
     from calibration.provenance import make_provenance
     from calibration.white import WhiteReference, measure_white
 
     rate, gain, dead, metrics = measure_white(white, dark, integration_ms)
-    return WhiteReference(cfg.station_id, rate, gain, dead, integration_ms, panel_reflectance,
-                          make_provenance(command, cfg.model_dump_json(), __version__), metrics)
+    return WhiteReference(
+        cfg.station_id,
+        rate,
+        gain,
+        dead,
+        integration_ms,
+        panel_reflectance,
+        make_provenance(command, cfg.model_dump_json(), __version__),
+        metrics,
+    )
 
 
 def run_white(args: argparse.Namespace) -> int:
     from plantfuse_station.geometry import default_output, keep_previous, white_reference_path
-    from plantfuse_station.acquisition.station import build_station, is_simulated, run_on_station_clock, simulated_scene
+    from plantfuse_station.acquisition.station import (
+        build_station,
+        is_simulated,
+        run_on_station_clock,
+        simulated_scene,
+    )
 
     try:
         cfg = load_station(args.config)
@@ -126,11 +161,16 @@ def run_white(args: argparse.Namespace) -> int:
         print(e, file=sys.stderr)
         return 2
     if cfg.devices.line_camera is None or cfg.family != "pushbroom":
-        print(f"{args.config}: station {cfg.station_id!r} is not a pushbroom station; the white reference is "
-              "for its line camera", file=sys.stderr)
+        print(
+            f"{args.config}: station {cfg.station_id!r} is not a pushbroom station; the white reference is "
+            "for its line camera",
+            file=sys.stderr,
+        )
         return 2
     if not 0 < args.panel_reflectance <= 1:
-        print(f"--panel-reflectance must be in (0, 1], got {args.panel_reflectance}", file=sys.stderr)
+        print(
+            f"--panel-reflectance must be in (0, 1], got {args.panel_reflectance}", file=sys.stderr
+        )
         return 2
     lines = max(1, args.lines or cfg.calibration.white_lines)
     out = Path(args.out) if args.out else white_reference_path(cfg)
@@ -146,16 +186,24 @@ def run_white(args: argparse.Namespace) -> int:
 
     try:
         white, dark, t_ms = run_on_station_clock(cfg, go())
-        ref = white_reference(cfg, white, dark, t_ms, args.panel_reflectance,
-                              f"plantfuse calibrate white --config {args.config}, {lines} lines per frame")
+        ref = white_reference(
+            cfg,
+            white,
+            dark,
+            t_ms,
+            args.panel_reflectance,
+            f"plantfuse calibrate white --config {args.config}, {lines} lines per frame",
+        )
     except (CalibrationError, RuntimeError) as e:
         print(f"white reference failed: {e}", file=sys.stderr)
         return 1
     previous_note = compare_with_previous(ref, out)
     m = ref.metrics
-    print(f"white reference: {lines} lines at {t_ms:.2f} ms, panel peak {m['panel_peak_dn']:.0f} DN; pixel response "
-          f"spread {100 * m['prnu_rms']:.2f} % RMS, {m['dead_pixels']} dead pixels, {m['weak_bands']} bands too "
-          f"weak for a per-pixel gain")
+    print(
+        f"white reference: {lines} lines at {t_ms:.2f} ms, panel peak {m['panel_peak_dn']:.0f} DN; pixel response "
+        f"spread {100 * m['prnu_rms']:.2f} % RMS, {m['dead_pixels']} dead pixels, {m['weak_bands']} bands too "
+        f"weak for a per-pixel gain"
+    )
     if previous_note:
         print(previous_note)
     kept = keep_previous(out)
@@ -183,5 +231,7 @@ def compare_with_previous(ref, path: Path) -> str:
     ratio = float(np.median(ref.rate[live] / old.rate[live])) if live.any() else float("nan")
     ref.metrics["output_vs_previous"] = ratio
     ref.metrics["previous_created_utc"] = old.created_utc
-    return (f"lamp output {100 * (ratio - 1):+.1f} % against the previous white reference ({old.created_utc}); "
-            f"past a few %, retrain the reference model (`plantfuse calibrate reference`)")
+    return (
+        f"lamp output {100 * (ratio - 1):+.1f} % against the previous white reference ({old.created_utc}); "
+        f"past a few %, retrain the reference model (`plantfuse calibrate reference`)"
+    )

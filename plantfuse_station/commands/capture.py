@@ -28,16 +28,35 @@ def _plant_id(text: str) -> str:
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("capture", help="capture one plant now (through the daemon if it runs)")
     p.add_argument("--config", required=True, metavar="STATION", help="station file (YAML)")
-    p.add_argument("--plant", metavar="PLANT_ID", type=_plant_id, help="plant id (default: the --position name)")
-    p.add_argument("--position", metavar="NAME", help="move the positioner to this named position first "
-                                                      "(devices.positions)")
-    p.add_argument("--out", default=None, metavar="DIR", help="output folder (default: storage.output_dir)")
-    p.add_argument("--no-process", action="store_true", help="record only; skip the processing pipeline")
-    p.add_argument("--realtime", action="store_true", help="sim stations: pace like the real station")
-    p.add_argument("--socket", default=None, help="daemon control socket (default: per-user runtime dir)")
+    p.add_argument(
+        "--plant",
+        metavar="PLANT_ID",
+        type=_plant_id,
+        help="plant id (default: the --position name)",
+    )
+    p.add_argument(
+        "--position",
+        metavar="NAME",
+        help="move the positioner to this named position first (devices.positions)",
+    )
+    p.add_argument(
+        "--out", default=None, metavar="DIR", help="output folder (default: storage.output_dir)"
+    )
+    p.add_argument(
+        "--no-process", action="store_true", help="record only; skip the processing pipeline"
+    )
+    p.add_argument(
+        "--realtime", action="store_true", help="sim stations: pace like the real station"
+    )
+    p.add_argument(
+        "--socket", default=None, help="daemon control socket (default: per-user runtime dir)"
+    )
     p.add_argument("--json", action="store_true", help="print the result as JSON")
-    p.add_argument("--list-products", action="store_true",
-                   help="list every product file (default: a summary with the main files and pictures)")
+    p.add_argument(
+        "--list-products",
+        action="store_true",
+        help="list every product file (default: a summary with the main files and pictures)",
+    )
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=run_capture_command)
 
@@ -67,7 +86,10 @@ def run_capture_command(args: argparse.Namespace) -> int:
         return 2
     plant = args.plant or args.position
     if not plant:
-        print("give --plant PLANT_ID (or --position NAME, whose name then stands for the plant)", file=sys.stderr)
+        print(
+            "give --plant PLANT_ID (or --position NAME, whose name then stands for the plant)",
+            file=sys.stderr,
+        )
         return 2
     if args.position is not None and cfg.devices.position_problem(args.position):
         print(f"{cfg.station_id}: {cfg.devices.position_problem(args.position)}", file=sys.stderr)
@@ -82,14 +104,28 @@ def run_capture_command(args: argparse.Namespace) -> int:
     sock = socket_path(cfg, args.socket)
     if daemon_listening(sock):
         print(f"daemon running on {sock}: queueing the capture there", file=sys.stderr)
-        from plantfuse_station.messages import BadRequest, CaptureReply, CaptureRequest, parse_request
+        from plantfuse_station.messages import (
+            BadRequest,
+            CaptureReply,
+            CaptureRequest,
+            parse_request,
+        )
         from plantfuse_station.operation.control import ask, config_digest
 
         try:
-            req = parse_request({"cmd": "capture", "plant_id": plant, "position": args.position,
-                                 "out_dir": str(out.resolve()) if args.out else None,  # the daemon's root unless --out
-                                 "process": not args.no_process, "config_digest": config_digest(cfg),
-                                 "config_path": cfg.source_path})
+            req = parse_request(
+                {
+                    "cmd": "capture",
+                    "plant_id": plant,
+                    "position": args.position,
+                    "out_dir": str(out.resolve())
+                    if args.out
+                    else None,  # the daemon's root unless --out
+                    "process": not args.no_process,
+                    "config_digest": config_digest(cfg),
+                    "config_path": cfg.source_path,
+                }
+            )
         except BadRequest as e:
             print(f"plantfuse capture: {e}", file=sys.stderr)
             return Exit.USAGE
@@ -108,8 +144,11 @@ def run_capture_command(args: argparse.Namespace) -> int:
             # the daemon owns the hardware: leaving the client does not stop its capture
             name = e.name if isinstance(e, SignalExit) else "SIGINT"
             where = f" --config {cfg.source_path}" if cfg.source_path else ""
-            print(f"plantfuse capture: stopped waiting ({name}); the daemon goes on with the capture. "
-                  f"`plantfuse cancel{where}` stops it safely, `plantfuse status{where}` shows it", file=sys.stderr)
+            print(
+                f"plantfuse capture: stopped waiting ({name}); the daemon goes on with the capture. "
+                f"`plantfuse cancel{where}` stops it safely, `plantfuse status{where}` shows it",
+                file=sys.stderr,
+            )
             return SignalExit(name).exit_code
         if not isinstance(reply, CaptureReply):
             print(f"daemon refused the capture: {getattr(reply, 'error', reply)}", file=sys.stderr)
@@ -117,6 +156,13 @@ def run_capture_command(args: argparse.Namespace) -> int:
         return _print_result(reply.result.to_wire(), args.json, args.list_products)
     from plantfuse_station.acquisition.capture import capture_once
 
-    res = capture_once(cfg, plant, out, process=not args.no_process, virtual=not args.realtime,
-                       progress=not args.no_progress and not args.json, position=args.position)
+    res = capture_once(
+        cfg,
+        plant,
+        out,
+        process=not args.no_process,
+        virtual=not args.realtime,
+        progress=not args.no_progress and not args.json,
+        position=args.position,
+    )
     return _print_result(res.to_dict(), args.json, args.list_products)

@@ -15,10 +15,22 @@ from typing import Any
 from plantfuse_station.messages import CaptureResultInfo, OutcomeInfo
 
 #: pictures to open first, best first (a key's stem; per-view variants rank with their kind)
-PICTURE_RANK = ("plant", "leaf_spectra", "correction_quicklook", "quicklook", "depth", "preview_rgb", "preview_depth")
+PICTURE_RANK = (
+    "plant",
+    "leaf_spectra",
+    "correction_quicklook",
+    "quicklook",
+    "depth",
+    "preview_rgb",
+    "preview_depth",
+)
 #: the data files a person opens next, by product key (per-view variants are not listed here)
-DATA_KEYS = (("multiview_ply", "point cloud (all views)"), ("cloud_ply", "point cloud"),
-             ("traits_csv", "traits"), ("cube_hdr", "cube (ENVI)"))
+DATA_KEYS = (
+    ("multiview_ply", "point cloud (all views)"),
+    ("cloud_ply", "point cloud"),
+    ("traits_csv", "traits"),
+    ("cube_hdr", "cube (ENVI)"),
+)
 SUMMARY_PICTURES = 3
 
 
@@ -33,8 +45,10 @@ def _kind(stem: str) -> tuple[int, str, int]:
 def pictures_worth_opening(product_files: dict[str, Any], n: int = SUMMARY_PICTURES) -> list[Path]:
     """At most ``n`` PNGs, one per kind: the plant figure, the leaf spectra, the correction or
     fusion quick look, ... (a whole-plant picture before a single view's)."""
-    pngs = sorted((Path(p) for p in product_files.values() if str(p).lower().endswith(".png")),
-                  key=lambda p: (_kind(p.stem), p.name))
+    pngs = sorted(
+        (Path(p) for p in product_files.values() if str(p).lower().endswith(".png")),
+        key=lambda p: (_kind(p.stem), p.name),
+    )
     out: list[Path] = []
     kinds: set[str] = set()
     for p in pngs:
@@ -70,9 +84,13 @@ def _acquisition_lines(o: OutcomeInfo) -> list[str]:
     """The outcome (with the phase it stopped in), the counts, devices, warnings, safety."""
     where = f" in phase {o.phase}" if o.phase and o.outcome in ("aborted", "failed") else ""
     counts = _counts(o) if o.outcome != "refused" else ""
-    head = f"capture {o.capture_id or '-'}: acquisition {o.outcome}{where}" + (f" ({o.reason})" if o.reason else "")
+    head = f"capture {o.capture_id or '-'}: acquisition {o.outcome}{where}" + (
+        f" ({o.reason})" if o.reason else ""
+    )
     if counts and o.outcome in ("aborted", "failed", "incomplete") and o.views_expected:
-        head += f"; {counts.removeprefix('views: ')}"  # an aborted snapshot capture says what it kept
+        head += (
+            f"; {counts.removeprefix('views: ')}"  # an aborted snapshot capture says what it kept
+        )
     rows = [head]
     if counts:
         rows.append(f"  {counts}")
@@ -88,9 +106,13 @@ def _processing_line(res: CaptureResultInfo) -> list[str]:
         return []
     failed = sorted(res.processing_errors)
     nwarn = sum(len(v) for v in res.processing_warnings.values())
-    return [f"  processing: {processing}" + (f" ({', '.join(failed)} failed)" if failed else "")
-            + (f" ({res.processing_aborted})" if res.processing_aborted else "")
-            + f"; {len(res.product_files)} product files" + (f", {nwarn} stage warning(s)" if nwarn else "")]
+    return [
+        f"  processing: {processing}"
+        + (f" ({', '.join(failed)} failed)" if failed else "")
+        + (f" ({res.processing_aborted})" if res.processing_aborted else "")
+        + f"; {len(res.product_files)} product files"
+        + (f", {nwarn} stage warning(s)" if nwarn else "")
+    ]
 
 
 def _product_lines(res: CaptureResultInfo, base: Path | None, list_products: bool) -> list[str]:
@@ -113,7 +135,10 @@ def _product_lines(res: CaptureResultInfo, base: Path | None, list_products: boo
 
 
 def _stage_problem_lines(res: CaptureResultInfo, base: Path | None) -> list[str]:
-    rows = [f"  stage {stage} failed: {_one_line(err)}" for stage, err in sorted(res.processing_errors.items())]
+    rows = [
+        f"  stage {stage} failed: {_one_line(err)}"
+        for stage, err in sorted(res.processing_errors.items())
+    ]
     for stage, msgs in sorted(res.processing_warnings.items()):
         rows.extend(f"  stage {stage} warning: {msg}" for msg in msgs)
     if base is not None and res.processing_errors:
@@ -121,11 +146,17 @@ def _stage_problem_lines(res: CaptureResultInfo, base: Path | None) -> list[str]
     return rows
 
 
-def format_capture_result(result: CaptureResultInfo | dict[str, Any], list_products: bool = False) -> list[str]:
+def format_capture_result(
+    result: CaptureResultInfo | dict[str, Any], list_products: bool = False
+) -> list[str]:
     """The lines ``plantfuse capture`` prints for a result (a
     :class:`~plantfuse_station.messages.CaptureResultInfo`, or its JSON object:
     :meth:`CaptureResult.to_dict`, a daemon's capture reply)."""
-    res = result if isinstance(result, CaptureResultInfo) else CaptureResultInfo.model_validate(result)
+    res = (
+        result
+        if isinstance(result, CaptureResultInfo)
+        else CaptureResultInfo.model_validate(result)
+    )
     rows = [*_acquisition_lines(res.outcome), *_processing_line(res)]
     if res.mcap_path:
         rows.append(f"  MCAP:      {res.mcap_path}")

@@ -11,8 +11,9 @@ from plantfuse_station.config import ConfigError, load_station, load_yaml
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("config", help="work with configuration files")
     csub = p.add_subparsers(dest="config_command", required=True, metavar="ACTION")
-    check = csub.add_parser("check", help="validate station and schedule files; print every error with its "
-                                          "field path")
+    check = csub.add_parser(
+        "check", help="validate station and schedule files; print every error with its field path"
+    )
     check.add_argument("files", nargs="+", metavar="FILE")
     check.set_defaults(func=run_check)
 
@@ -43,11 +44,17 @@ def run_check(args: argparse.Namespace) -> int:
         problems = stage_file_problems(cfg)
         missing = [p for p in problems if p.required]
         if plan:
-            print(f"{path}: processing.stages {list(cfg.processing.stages)} cannot run as listed", file=sys.stderr)
+            print(
+                f"{path}: processing.stages {list(cfg.processing.stages)} cannot run as listed",
+                file=sys.stderr,
+            )
             failed += 1
         elif missing:
-            print(f"{path}: {len(missing)} missing file(s) for the configured stages "
-                  f"({', '.join(cfg.processing.stages)})", file=sys.stderr)
+            print(
+                f"{path}: {len(missing)} missing file(s) for the configured stages "
+                f"({', '.join(cfg.processing.stages)})",
+                file=sys.stderr,
+            )
             failed += 1
         else:
             print(f"{path}: ok ({cfg.family} station {cfg.station_id!r}, {sim})")
@@ -57,9 +64,11 @@ def run_check(args: argparse.Namespace) -> int:
             print(f"  {p.line()}", file=sys.stderr if p.required else sys.stdout)
         sampling = cfg.scan_sampling()
         if sampling is not None:
-            print(f"  scan step {sampling.step_mm:.3f} mm/line, across-line footprint {sampling.footprint_mm:.3f} mm "
-                  f"at the platform ({sampling.ratio:.2f}x); square pixels at "
-                  f"{sampling.square_speed_mm_s:.2f} mm/s")
+            print(
+                f"  scan step {sampling.step_mm:.3f} mm/line, across-line footprint {sampling.footprint_mm:.3f} mm "
+                f"at the platform ({sampling.ratio:.2f}x); square pixels at "
+                f"{sampling.square_speed_mm_s:.2f} mm/s"
+            )
             for warning in sampling.warnings():
                 print(f"  warning: {warning}")
         for warning in cfg.flicker_warnings():

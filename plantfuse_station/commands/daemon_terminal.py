@@ -29,7 +29,10 @@ class TerminalReport(DaemonObserver):
     def _say(self, line: str) -> None:
         try:
             print(line, file=self.stream or sys.stderr, flush=True)
-        except (OSError, ValueError):  # the terminal is gone: the log and the status file have it all
+        except (
+            OSError,
+            ValueError,
+        ):  # the terminal is gone: the log and the status file have it all
             pass
 
     def serving_lines(self, daemon: Daemon) -> list[str]:
@@ -39,22 +42,32 @@ class TerminalReport(DaemonObserver):
 
         st = daemon.status()
         clock = " on simulated time" if st.simulated_time else ""
-        rows = [f"{daemon.cfg.station_id}: daemon {st.pid} serving{clock}",
-                f"  control socket: {daemon.socket_path}"]
+        rows = [
+            f"{daemon.cfg.station_id}: daemon {st.pid} serving{clock}",
+            f"  control socket: {daemon.socket_path}",
+        ]
         for o in self.others:
             if isinstance(o, WebServer):
-                rows.append(f"  status page:    http://{_url_host(o.cfg.host)}:{o.port}/"
-                            + (" (needs web.token)" if o.cfg.token else ""))
+                rows.append(
+                    f"  status page:    http://{_url_host(o.cfg.host)}:{o.port}/"
+                    + (" (needs web.token)" if o.cfg.token else "")
+                )
             elif isinstance(o, FoxgloveBridge):
-                rows.append(f"  Foxglove:       ws://{_url_host(o.cfg.host)}:{o.port} "
-                            f"(Foxglove: Open connection, Foxglove WebSocket)")
+                rows.append(
+                    f"  Foxglove:       ws://{_url_host(o.cfg.host)}:{o.port} "
+                    f"(Foxglove: Open connection, Foxglove WebSocket)"
+                )
         rows.append(f"  captures to:    {daemon.out_dir}")
         nxt = st.next
         if daemon.schedule is not None:
-            rows.append(f"  schedule:       {daemon.schedule.source_path or 'given'}"
-                        + (f"; next slot {nxt[0].due_utc} {nxt[0].entry}" if nxt else "; no slot ahead"))
+            rows.append(
+                f"  schedule:       {daemon.schedule.source_path or 'given'}"
+                + (f"; next slot {nxt[0].due_utc} {nxt[0].entry}" if nxt else "; no slot ahead")
+            )
         else:
-            rows.append("  schedule:       none (captures on request: plantfuse capture --config ...)")
+            rows.append(
+                "  schedule:       none (captures on request: plantfuse capture --config ...)"
+            )
         return rows
 
     async def start(self, daemon: Daemon) -> None:
@@ -76,10 +89,17 @@ def capture_line(record: dict[str, Any] | CaptureRecord) -> str:
     rec = record if isinstance(record, CaptureRecord) else CaptureRecord.model_validate(record)
     when = rec.ended_utc or rec.started_utc or ""
     who = " ".join(x for x in (rec.source, rec.entry) if x)
-    counts = (f", {rec.views_recorded} views" if rec.views_recorded
-              else f", {rec.lines_recorded} lines, {rec.lines_lost} lost" if rec.lines_recorded else "")
+    counts = (
+        f", {rec.views_recorded} views"
+        if rec.views_recorded
+        else f", {rec.lines_recorded} lines, {rec.lines_lost} lost"
+        if rec.lines_recorded
+        else ""
+    )
     why = f" ({rec.reason})" if rec.reason else ""
     safe = f"; SAFETY: {'; '.join(rec.safe_errors)}" if rec.safe_errors else ""
     where = f": {rec.mcap}" if rec.mcap else ""
-    return (f"{when} capture {rec.capture_id or '-'} ({who + ', ' if who else ''}plant {rec.plant_id}): "
-            f"{rec.outcome}{why}{counts}{safe}{where}").strip()
+    return (
+        f"{when} capture {rec.capture_id or '-'} ({who + ', ' if who else ''}plant {rec.plant_id}): "
+        f"{rec.outcome}{why}{counts}{safe}{where}"
+    ).strip()

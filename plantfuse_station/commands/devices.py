@@ -12,16 +12,26 @@ from plantfuse_station.exit_codes import Exit
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("devices", help="bring-up: list what is plugged in, check a station's devices")
+    p = sub.add_parser(
+        "devices", help="bring-up: list what is plugged in, check a station's devices"
+    )
     dsub = p.add_subparsers(dest="devices_command", required=True, metavar="ACTION")
-    lst = dsub.add_parser("list", help="serial ports, USB relay boards, pylon cameras, RealSense devices, "
-                                       "GenTL producers and vendor SDKs this machine sees")
+    lst = dsub.add_parser(
+        "list",
+        help="serial ports, USB relay boards, pylon cameras, RealSense devices, "
+        "GenTL producers and vendor SDKs this machine sees",
+    )
     lst.add_argument("--json", action="store_true", help="print the rows as JSON")
     lst.set_defaults(func=run_list)
-    chk = dsub.add_parser("check", help="connect every device of a station, jog the stage, switch the lamps, "
-                                        "grab a frame per camera; leaves everything off and stopped")
+    chk = dsub.add_parser(
+        "check",
+        help="connect every device of a station, jog the stage, switch the lamps, "
+        "grab a frame per camera; leaves everything off and stopped",
+    )
     chk.add_argument("--config", required=True, metavar="STATION", help="station file (YAML)")
-    chk.add_argument("--timeout", type=float, default=10.0, metavar="S", help="per-device timeout (s)")
+    chk.add_argument(
+        "--timeout", type=float, default=10.0, metavar="S", help="per-device timeout (s)"
+    )
     chk.add_argument("--json", action="store_true", help="print the results as JSON")
     chk.set_defaults(func=run_check)
 
@@ -46,8 +56,16 @@ def run_list(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps([f.to_dict() for f in found], indent=2))
         return 0
-    rows = [[f.family, f.name, f.detail, " ".join(f"{k}={v}" for k, v in f.ids.items() if v != ""), f.problem]
-            for f in found]
+    rows = [
+        [
+            f.family,
+            f.name,
+            f.detail,
+            " ".join(f"{k}={v}" for k, v in f.ids.items() if v != ""),
+            f.problem,
+        ]
+        for f in found
+    ]
     _table("devices this machine sees", ["family", "name", "detail", "ids", "problem"], rows)
     return 0
 
@@ -69,8 +87,15 @@ def run_check(args: argparse.Namespace) -> int:
         print(json.dumps([r.to_dict() for r in results], indent=2))
     else:
         label = {"ok": "ok", "warn": "WARN", "fail": "FAIL"}
-        rows = [[r.device, r.check, label[r.status or "fail"], f"{r.seconds:.2f}", r.detail] for r in results]
-        _table(f"devices check: {cfg.station_id}", ["device", "check", "result", "s", "detail"], rows)
-        print(f"{len(results) - len(failed) - len(warned)} of {len(results)} checks ok, {len(warned)} WARN, "
-              f"{len(failed)} FAIL" + (": the station is not fit to capture" if failed else ""))
+        rows = [
+            [r.device, r.check, label[r.status or "fail"], f"{r.seconds:.2f}", r.detail]
+            for r in results
+        ]
+        _table(
+            f"devices check: {cfg.station_id}", ["device", "check", "result", "s", "detail"], rows
+        )
+        print(
+            f"{len(results) - len(failed) - len(warned)} of {len(results)} checks ok, {len(warned)} WARN, "
+            f"{len(failed)} FAIL" + (": the station is not fit to capture" if failed else "")
+        )
     return int(Exit.REFUSED) if failed else int(Exit.OK)

@@ -19,10 +19,16 @@ from typing import Any
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("sim", help="simulator tools (simulated stations only)")
     verbs = p.add_subparsers(dest="sim_command", required=True, metavar="VERB")
-    t = verbs.add_parser("truth", help="write the simulator's truth of a simulated capture (docs/simulation.md)")
+    t = verbs.add_parser(
+        "truth", help="write the simulator's truth of a simulated capture (docs/simulation.md)"
+    )
     t.add_argument("file", metavar="CAPTURE.mcap")
-    t.add_argument("--out", required=True, metavar="DIR", help="folder for truth.json and the leaf meshes")
-    t.add_argument("--json", action="store_true", help="print the written truth.json's summary as JSON")
+    t.add_argument(
+        "--out", required=True, metavar="DIR", help="folder for truth.json and the leaf meshes"
+    )
+    t.add_argument(
+        "--json", action="store_true", help="print the written truth.json's summary as JSON"
+    )
     t.set_defaults(func=run_truth)
 
 
@@ -58,9 +64,14 @@ def recorded_context(path: Path) -> dict[str, Any]:
     else:
         sc = cfg.devices.snapshot_camera
         wl = snap_wl or ([float(w) for w in sc.bands.wavelengths()] if sc is not None else [])
-    return {"cfg": cfg, "plant_id": cap.get("plant_id", ""), "capture_id": cap.get("capture_id", path.stem),
-            "depth_stage_position_mm": depth_pos, "view_angles_deg": [angles[k] for k in sorted(angles)],
-            "wavelengths_nm": wl}
+    return {
+        "cfg": cfg,
+        "plant_id": cap.get("plant_id", ""),
+        "capture_id": cap.get("capture_id", path.stem),
+        "depth_stage_position_mm": depth_pos,
+        "view_angles_deg": [angles[k] for k in sorted(angles)],
+        "wavelengths_nm": wl,
+    }
 
 
 def run_truth(args: argparse.Namespace) -> int:
@@ -80,21 +91,40 @@ def run_truth(args: argparse.Namespace) -> int:
         return Exit.USAGE
     cfg = ctx.pop("cfg")
     if not cfg.is_simulated:
-        print(f"{path}: station {cfg.station_id!r} is not simulated: there is no simulator's truth to write",
-              file=sys.stderr)
+        print(
+            f"{path}: station {cfg.station_id!r} is not simulated: there is no simulator's truth to write",
+            file=sys.stderr,
+        )
         return Exit.USAGE
     import numpy as np
 
     from drivers.sim.truth_file import read_truth, write_truth
 
-    written = write_truth(cfg, ctx["plant_id"], out, capture_id=ctx["capture_id"],
-                          depth_stage_position_mm=ctx["depth_stage_position_mm"],
-                          view_angles_deg=ctx["view_angles_deg"], wavelengths_nm=np.asarray(ctx["wavelengths_nm"]))
+    written = write_truth(
+        cfg,
+        ctx["plant_id"],
+        out,
+        capture_id=ctx["capture_id"],
+        depth_stage_position_mm=ctx["depth_stage_position_mm"],
+        view_angles_deg=ctx["view_angles_deg"],
+        wavelengths_nm=np.asarray(ctx["wavelengths_nm"]),
+    )
     truth = read_truth(out)
     if args.json:
-        print(json.dumps({"truth": str(written), "plant_id": truth.plant_id, "leaf_count": len(truth.leaves),
-                          "plant_area_cm2": truth.plant_area_cm2}, indent=2))
+        print(
+            json.dumps(
+                {
+                    "truth": str(written),
+                    "plant_id": truth.plant_id,
+                    "leaf_count": len(truth.leaves),
+                    "plant_area_cm2": truth.plant_area_cm2,
+                },
+                indent=2,
+            )
+        )
     else:
-        print(f"{path} -> {written}: plant {truth.plant_id!r}, {len(truth.leaves)} leaves, "
-              f"{truth.plant_area_cm2:.2f} cm2 (meshes in {out / 'leaves'})")
+        print(
+            f"{path} -> {written}: plant {truth.plant_id!r}, {len(truth.leaves)} leaves, "
+            f"{truth.plant_area_cm2:.2f} cm2 (meshes in {out / 'leaves'})"
+        )
     return Exit.OK

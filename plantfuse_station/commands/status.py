@@ -8,7 +8,14 @@ import json
 import sys
 from pathlib import Path
 
-from plantfuse_station.messages import CaptureRecord, DaemonStats, DaemonStatus, ErrorReply, StatusReply, StatusRequest
+from plantfuse_station.messages import (
+    CaptureRecord,
+    DaemonStats,
+    DaemonStatus,
+    ErrorReply,
+    StatusReply,
+    StatusRequest,
+)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -28,8 +35,20 @@ def stats_line(stats: DaemonStats | dict | None) -> str:
     st = stats if isinstance(stats, DaemonStats) else DaemonStats.model_validate(stats or {})
     if not st.captures and not st.skipped and not st.missed:
         return "no captures yet"
-    parts = [f"{getattr(st, k)} {k}" for k in ("completed", "incomplete", "failed", "refused", "aborted", "skipped",
-                                              "missed", "retries") if getattr(st, k)]
+    parts = [
+        f"{getattr(st, k)} {k}"
+        for k in (
+            "completed",
+            "incomplete",
+            "failed",
+            "refused",
+            "aborted",
+            "skipped",
+            "missed",
+            "retries",
+        )
+        if getattr(st, k)
+    ]
     return f"{st.captures} capture(s)" + (f": {', '.join(parts)}" if parts else "")
 
 
@@ -61,8 +80,10 @@ def disk_lines(cfg, out_dir: Path) -> list[str]:
     except OSError as e:
         return [f"  disk: cannot read free space of {out_dir}: {e.strerror}"]
     fits = cap.captures_fit
-    rows = [f"  disk: {cap.free_bytes / 1e9:.1f} GB free in {cap.probe}; {fits} more capture(s) fit "
-            f"({cap.capture_bytes / 1e6:.0f} MB each with processing, keeping storage.min_free_mb {cfg.storage.min_free_mb:.0f} MB)"]
+    rows = [
+        f"  disk: {cap.free_bytes / 1e9:.1f} GB free in {cap.probe}; {fits} more capture(s) fit "
+        f"({cap.capture_bytes / 1e6:.0f} MB each with processing, keeping storage.min_free_mb {cfg.storage.min_free_mb:.0f} MB)"
+    ]
     if fits < DISK_WARN_CAPTURES:
         rows.append(f"  WARNING: disk space for only {fits} more capture(s)")
     return rows
@@ -71,7 +92,9 @@ def disk_lines(cfg, out_dir: Path) -> list[str]:
 def _head_line(st: DaemonStatus, live: bool) -> str:
     simulated = " (simulated time)" if st.simulated_time else ""
     if st.state == "stopped":
-        return f"station {st.station_id}: stopped since {st.stopped_utc or st.updated_utc}{simulated}"
+        return (
+            f"station {st.station_id}: stopped since {st.stopped_utc or st.updated_utc}{simulated}"
+        )
     where = "" if live else " (from the status file; daemon not reachable)"
     return f"station {st.station_id}: {st.state}{where}, updated {st.updated_utc}{simulated}"
 
@@ -80,15 +103,20 @@ def _state_lines(st: DaemonStatus) -> list[str]:
     """Clock, pause, config, stop reason, devices waited for, the capture running, the queue."""
     rows = []
     if st.clock:
-        rows.append("  clock: simulated (the simulator's virtual time, ahead of the wall clock)"
-                    if st.clock == "simulated" else "  clock: wall clock")
+        rows.append(
+            "  clock: simulated (the simulator's virtual time, ahead of the wall clock)"
+            if st.clock == "simulated"
+            else "  clock: wall clock"
+        )
     if st.paused:
         rows.append(f"  schedule paused: {st.paused}")
     if st.config_path:
         rows.append(f"  config: {st.config_path}" + (f" (user {st.user})" if st.user else ""))
     if st.stop_reason:
         rows.append(f"  stop reason: {st.stop_reason}")
-    rows.extend(f"  waiting for device {name}: {why}" for name, why in sorted(st.devices_waiting.items()))
+    rows.extend(
+        f"  waiting for device {name}: {why}" for name, why in sorted(st.devices_waiting.items())
+    )
     if st.state != "stopped":
         if st.current:
             c = st.current
@@ -104,8 +132,10 @@ def _last_capture_lines(st: DaemonStatus, live: bool) -> list[str]:
     for r in reversed(st.last[-5:]):
         processing = r.processing if live else processing_on_disk(r)
         reason = f"  ({r.reason})" if r.reason else ""
-        rows.append(f"    {r.started_utc}  {r.plant_id:<12} {r.outcome:<9} {r.source}"
-                    f" {r.entry}  processing {processing}  {r.mcap or ''}{reason}")
+        rows.append(
+            f"    {r.started_utc}  {r.plant_id:<12} {r.outcome:<9} {r.source}"
+            f" {r.entry}  processing {processing}  {r.mcap or ''}{reason}"
+        )
         for stage, msgs in sorted(r.processing_warnings.items()):
             rows.extend(f"      {stage} warning: {m}" for m in msgs)
     if not st.last:
@@ -121,7 +151,9 @@ def _next_slot_lines(st: DaemonStatus) -> list[str]:
     return rows
 
 
-def format_status(status: DaemonStatus | dict, live: bool, cfg=None, out_dir: Path | None = None) -> str:
+def format_status(
+    status: DaemonStatus | dict, live: bool, cfg=None, out_dir: Path | None = None
+) -> str:
     """The status as ``plantfuse status`` prints it (a dict is read as a :class:`DaemonStatus`)."""
     st = status if isinstance(status, DaemonStatus) else DaemonStatus.model_validate(status)
     rows = [_head_line(st, live), *_state_lines(st), f"  stats: {stats_line(st.stats)}"]
@@ -148,8 +180,14 @@ def _read_status_file(path: Path) -> DaemonStatus | None:
 
 def run_status(args: argparse.Namespace) -> int:
     from plantfuse_station.config import ConfigError, load_station
-    from plantfuse_station.operation.control import (ask, daemon_listening, output_dir, runtime_status_path,
-                                                     socket_path, status_path)
+    from plantfuse_station.operation.control import (
+        ask,
+        daemon_listening,
+        output_dir,
+        runtime_status_path,
+        socket_path,
+        status_path,
+    )
     from plantfuse_station.exit_codes import Exit
 
     try:
@@ -170,16 +208,25 @@ def run_status(args: argparse.Namespace) -> int:
         except (OSError, ValueError, asyncio.TimeoutError) as e:
             print(f"{sock}: {e}", file=sys.stderr)
     if st is None:
-        candidates = [Path(args.status)] if args.status else (
-            [status_path(cfg, args.out)] if args.out else [runtime_status_path(cfg), status_path(cfg)])
+        candidates = (
+            [Path(args.status)]
+            if args.status
+            else (
+                [status_path(cfg, args.out)]
+                if args.out
+                else [runtime_status_path(cfg), status_path(cfg)]
+            )
+        )
         for path in candidates:
             st = _read_status_file(path)
             if st is not None:
                 break
         if st is None:
-            print(f"station {cfg.station_id}: no daemon on {sock} and no status file "
-                  f"({', '.join(str(p) for p in candidates)}); has the daemon run? (plantfuse run --config ...)",
-                  file=sys.stderr)
+            print(
+                f"station {cfg.station_id}: no daemon on {sock} and no status file "
+                f"({', '.join(str(p) for p in candidates)}); has the daemon run? (plantfuse run --config ...)",
+                file=sys.stderr,
+            )
             return Exit.DAEMON
         if st.state != "stopped":
             st.state = f"{st.state} (daemon gone without stopping)"

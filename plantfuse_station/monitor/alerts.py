@@ -121,20 +121,49 @@ class Alerts(DaemonObserver):
     def on_capture_done(self, record: dict[str, Any]) -> None:
         rec = CaptureRecord.model_validate(record)
         outcome, cid = rec.outcome, rec.capture_id
-        detail = rec.model_dump(include={"capture_id", "plant_id", "outcome", "reason", "source", "entry", "mcap",
-                                         "lines_lost"})
+        detail = rec.model_dump(
+            include={
+                "capture_id",
+                "plant_id",
+                "outcome",
+                "reason",
+                "source",
+                "entry",
+                "mcap",
+                "lines_lost",
+            }
+        )
         if outcome in self.cfg.on and outcome != "completed":
-            self.raise_(Alert("capture", "alert", self.station_id,
-                              f"capture {cid} of {rec.plant_id}: {outcome}: {rec.reason}", detail))
+            self.raise_(
+                Alert(
+                    "capture",
+                    "alert",
+                    self.station_id,
+                    f"capture {cid} of {rec.plant_id}: {outcome}: {rec.reason}",
+                    detail,
+                )
+            )
         elif outcome == "completed":
-            self.resolve(Alert("capture", "resolved", self.station_id, f"capture {cid} completed again", detail))
+            self.resolve(
+                Alert(
+                    "capture", "resolved", self.station_id, f"capture {cid} completed again", detail
+                )
+            )
         safe = list(rec.safe_errors)
         if safe and "unsafe" in self.cfg.on:
-            self.raise_(Alert("unsafe", "alert", self.station_id,
-                              f"capture {cid}: the station may not be safe: {'; '.join(safe)}", {**detail,
-                                                                                               "problems": safe}))
+            self.raise_(
+                Alert(
+                    "unsafe",
+                    "alert",
+                    self.station_id,
+                    f"capture {cid}: the station may not be safe: {'; '.join(safe)}",
+                    {**detail, "problems": safe},
+                )
+            )
         elif not safe and outcome:
-            self.resolve(Alert("unsafe", "resolved", self.station_id, f"capture {cid} ended safe", detail))
+            self.resolve(
+                Alert("unsafe", "resolved", self.station_id, f"capture {cid} ended safe", detail)
+            )
 
     def on_status(self, status: dict[str, Any]) -> None:
         if "waiting" not in self.cfg.on or self._daemon is None:
@@ -146,10 +175,19 @@ class Alerts(DaemonObserver):
             self._skipped_seen = n
             if new:
                 s = new[-1]
-                self.raise_(Alert("waiting", "alert", self.station_id,
-                                  f"slot {s.entry} for {s.plant_id} skipped: {s.reason}", s.to_wire()))
+                self.raise_(
+                    Alert(
+                        "waiting",
+                        "alert",
+                        self.station_id,
+                        f"slot {s.entry} for {s.plant_id} skipped: {s.reason}",
+                        s.to_wire(),
+                    )
+                )
         elif st.state == "capturing" and self.policy.is_raised("waiting"):
-            self.resolve(Alert("waiting", "resolved", self.station_id, "scheduled captures run again", {}))
+            self.resolve(
+                Alert("waiting", "resolved", self.station_id, "scheduled captures run again", {})
+            )
 
     async def _watch_disk(self) -> None:
         from plantfuse_station.acquisition.capacity import disk_capacity
@@ -158,9 +196,13 @@ class Alerts(DaemonObserver):
         assert d is not None
         while True:
             try:
-                cap = await asyncio.to_thread(disk_capacity, d.cfg, Path(d.out_dir), process=bool(d.process))
+                cap = await asyncio.to_thread(
+                    disk_capacity, d.cfg, Path(d.out_dir), process=bool(d.process)
+                )
                 # the same count as `plantfuse status` and the page: the scratch is held back like the reserve
-                self.check_disk(cap.free_bytes, max(1, cap.capture_bytes), cap.reserve_bytes + cap.scratch_bytes)
+                self.check_disk(
+                    cap.free_bytes, max(1, cap.capture_bytes), cap.reserve_bytes + cap.scratch_bytes
+                )
             except OSError as e:
                 log.error("alerts: cannot read free disk of %s: %s", d.out_dir, e)
                 self.check_disk(0, 1, 0)
@@ -168,13 +210,31 @@ class Alerts(DaemonObserver):
 
     def check_disk(self, free_bytes: int, capture_bytes: int, reserve_bytes: float) -> None:
         fit = max(0, int((free_bytes - reserve_bytes) // max(1, capture_bytes)))
-        detail = {"free_gb": round(free_bytes / 1e9, 2), "captures_fit": fit, "capture_mb": round(capture_bytes / 1e6, 1)}
+        detail = {
+            "free_gb": round(free_bytes / 1e9, 2),
+            "captures_fit": fit,
+            "capture_mb": round(capture_bytes / 1e6, 1),
+        }
         if fit < self.cfg.low_disk_captures:
-            self.raise_(Alert("low_disk", "alert", self.station_id,
-                              f"low disk: {free_bytes / 1e9:.1f} GB free, {fit} capture(s) still fit", detail))
+            self.raise_(
+                Alert(
+                    "low_disk",
+                    "alert",
+                    self.station_id,
+                    f"low disk: {free_bytes / 1e9:.1f} GB free, {fit} capture(s) still fit",
+                    detail,
+                )
+            )
         else:
-            self.resolve(Alert("low_disk", "resolved", self.station_id,
-                               f"disk: {free_bytes / 1e9:.1f} GB free, {fit} captures fit", detail))
+            self.resolve(
+                Alert(
+                    "low_disk",
+                    "resolved",
+                    self.station_id,
+                    f"disk: {free_bytes / 1e9:.1f} GB free, {fit} captures fit",
+                    detail,
+                )
+            )
 
     # ------------------------------------------------------------------ sending
     def raise_(self, alert: Alert) -> None:
@@ -207,9 +267,15 @@ class Alerts(DaemonObserver):
     def deliver(self, a: Alert) -> None:
         body = json.dumps(a.to_json()).encode()
         for hook in self.cfg.webhooks:
-            req = urllib.request.Request(hook.url, data=body, method="POST",
-                                         headers={"Content-Type": "application/json",
-                                                  "User-Agent": "plantfuse-station alerts"})
+            req = urllib.request.Request(
+                hook.url,
+                data=body,
+                method="POST",
+                headers={
+                    "Content-Type": "application/json",
+                    "User-Agent": "plantfuse-station alerts",
+                },
+            )
             try:
                 with urllib.request.urlopen(req, timeout=hook.timeout_s) as r:
                     r.read()
@@ -223,10 +289,18 @@ class Alerts(DaemonObserver):
             msg["Subject"] = f"[{a.station_id}] {tag} {a.key}: {a.summary}"[:200]
             msg["From"] = em.sender
             msg["To"] = ", ".join(em.to)
-            lines = [a.summary, "", f"station: {a.station_id}", f"time: {a.time_utc}", f"state: {a.state}"]
+            lines = [
+                a.summary,
+                "",
+                f"station: {a.station_id}",
+                f"time: {a.time_utc}",
+                f"state: {a.state}",
+            ]
             if a.suppressed:
-                lines.append(f"({a.suppressed} more of this kind were not sent: rate limit "
-                             f"{self.cfg.min_interval_s:.0f} s)")
+                lines.append(
+                    f"({a.suppressed} more of this kind were not sent: rate limit "
+                    f"{self.cfg.min_interval_s:.0f} s)"
+                )
             lines += ["", json.dumps(a.detail, indent=2, default=str)]
             msg.set_content("\n".join(lines))
             try:

@@ -25,7 +25,15 @@ log = logging.getLogger(__name__)
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".svg")
 # the figures made to be read first (processing/figures.py), then the others, the bare previews last
-PICTURE_ORDER = ("plant", "leaf_spectra", "quicklook", "depth", "correction_quicklook", "preview_rgb", "preview_depth")
+PICTURE_ORDER = (
+    "plant",
+    "leaf_spectra",
+    "quicklook",
+    "depth",
+    "correction_quicklook",
+    "preview_rgb",
+    "preview_depth",
+)
 
 
 def _picture_rank(rel: str) -> tuple[int, str]:
@@ -34,8 +42,17 @@ def _picture_rank(rel: str) -> tuple[int, str]:
         if stem == name or stem.startswith(name + "_view"):
             return k, rel
     return len(PICTURE_ORDER) - 2, rel
-DOWNLOAD_KINDS = {".mcap": "MCAP", ".ply": "PLY", ".hdr": "ENVI header", ".img": "ENVI data", ".raw": "ENVI data",
-                  ".csv": "CSV", ".json": "JSON"}
+
+
+DOWNLOAD_KINDS = {
+    ".mcap": "MCAP",
+    ".ply": "PLY",
+    ".hdr": "ENVI header",
+    ".img": "ENVI data",
+    ".raw": "ENVI data",
+    ".csv": "CSV",
+    ".json": "JSON",
+}
 
 
 class UnsafePath(ValueError):
@@ -105,7 +122,9 @@ class CaptureInfo:
     leaves: list[LeafRow] = field(default_factory=list)
     metrics: dict[str, Any] = field(default_factory=dict)
     wavelengths_nm: list[float] = field(default_factory=list)
-    leaf_spectra: list[list[float]] = field(default_factory=list)  # per-leaf mean spectrum (traits.json)
+    leaf_spectra: list[list[float]] = field(
+        default_factory=list
+    )  # per-leaf mean spectrum (traits.json)
     partial: str = ""  # why the products are partial (products.json completeness); "" when whole
 
     @property
@@ -114,7 +133,9 @@ class CaptureInfo:
 
     @property
     def duration_s(self) -> float | None:
-        return (self.ended_ns - self.started_ns) / 1e9 if self.ended_ns and self.started_ns else None
+        return (
+            (self.ended_ns - self.started_ns) / 1e9 if self.ended_ns and self.started_ns else None
+        )
 
     @property
     def thumbnail(self) -> str | None:
@@ -134,15 +155,22 @@ class CaptureInfo:
         if self.partial:
             out = {"leaf_count": float("nan"), "leaf_area_cm2": float("nan")}
         for key in ("inclination_deg", "ndvi", "pri", "ci_red_edge", "rep_nm"):
-            vals = [(getattr(r, key), r.area_cm2) for r in self.leaves if math.isfinite(getattr(r, key))]
+            vals = [
+                (getattr(r, key), r.area_cm2) for r in self.leaves if math.isfinite(getattr(r, key))
+            ]
             w = sum(a for _, a in vals)
             out[key] = sum(v * a for v, a in vals) / w if vals and w > 0 else float("nan")
         return out
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
-        d.update(started_utc=self.started_utc, ended_utc=_iso(self.ended_ns), duration_s=self.duration_s,
-                 thumbnail=self.thumbnail, plant=_finite(self.plant_traits()))
+        d.update(
+            started_utc=self.started_utc,
+            ended_utc=_iso(self.ended_ns),
+            duration_s=self.duration_s,
+            thumbnail=self.thumbnail,
+            plant=_finite(self.plant_traits()),
+        )
         d["leaves"] = [_finite(asdict(r)) for r in self.leaves]
         d.pop("leaf_spectra")
         return d
@@ -263,7 +291,9 @@ class Catalog:
     def _load(self, mcap: Path, prod: Path) -> CaptureInfo:
         meta = _read_mcap_meta(mcap)
         cap = meta.get("capture", {})
-        info = CaptureInfo(capture_id=mcap.stem, plant_id=cap.get("plant_id", ""), mcap=self.rel(mcap))
+        info = CaptureInfo(
+            capture_id=mcap.stem, plant_id=cap.get("plant_id", ""), mcap=self.rel(mcap)
+        )
         info.started_ns = int(cap.get("started_ns") or 0)
         if "outcome" in meta:
             _read_outcome(info, meta["outcome"])
@@ -309,10 +339,23 @@ class Catalog:
                 spectrum = [num(v) for v in leaf.get("mean_spectrum", [])]
                 if len(spectrum) == len(wl):
                     info.leaf_spectra.append(spectrum)
-                idx = spectral_indices(np.asarray(wl, float), np.asarray(spectrum, float)) \
-                    if wl and len(spectrum) == len(wl) else {}
-                ndvi, pri, ci = (num(leaf.get(k, idx.get(k))) for k in ("ndvi", "pri", "ci_red_edge"))
-                info.leaves.append(LeafRow(int(leaf.get("leaf_id", 0)), num(leaf.get("area_cm2")),
-                                           num(leaf.get("inclination_deg")), ndvi, pri, ci,
-                                           num(leaf.get("red_edge_position_nm", idx.get("rep_nm")))))
+                idx = (
+                    spectral_indices(np.asarray(wl, float), np.asarray(spectrum, float))
+                    if wl and len(spectrum) == len(wl)
+                    else {}
+                )
+                ndvi, pri, ci = (
+                    num(leaf.get(k, idx.get(k))) for k in ("ndvi", "pri", "ci_red_edge")
+                )
+                info.leaves.append(
+                    LeafRow(
+                        int(leaf.get("leaf_id", 0)),
+                        num(leaf.get("area_cm2")),
+                        num(leaf.get("inclination_deg")),
+                        ndvi,
+                        pri,
+                        ci,
+                        num(leaf.get("red_edge_position_nm", idx.get("rep_nm"))),
+                    )
+                )
             break  # one view's table (multiview stations: traits.json of the fused cloud)

@@ -76,7 +76,9 @@ class FoxgloveBridge(DaemonObserver):
         self._pose_rate = _Rate(cfg.pose_rate_hz)
         self._depth_rate = _Rate(cfg.depth_rate_hz)
         self._wf_rate = _Rate(cfg.waterfall_rate_hz)
-        self._waterfall: collections.deque[np.ndarray] = collections.deque(maxlen=cfg.waterfall_lines)
+        self._waterfall: collections.deque[np.ndarray] = collections.deque(
+            maxlen=cfg.waterfall_lines
+        )
 
     # ------------------------------------------------------------------ observer (daemon loop)
     async def start(self, daemon: Daemon | None = None) -> None:
@@ -84,11 +86,21 @@ class FoxgloveBridge(DaemonObserver):
 
     def start_server(self) -> None:
         import foxglove
-        from foxglove.channels import LogChannel, PointCloudChannel, PoseInFrameChannel, RawImageChannel
+        from foxglove.channels import (
+            LogChannel,
+            PointCloudChannel,
+            PoseInFrameChannel,
+            RawImageChannel,
+        )
 
         self._ctx = foxglove.Context()
-        self._server = foxglove.start_server(name="plantfuse-station", host=self.cfg.host, port=self.cfg.port,
-                                             context=self._ctx, message_backlog_size=self.cfg.client_backlog)
+        self._server = foxglove.start_server(
+            name="plantfuse-station",
+            host=self.cfg.host,
+            port=self.cfg.port,
+            context=self._ctx,
+            message_backlog_size=self.cfg.client_backlog,
+        )
         self.port = self._server.port
         c = self._ctx
         self._ch = {
@@ -177,26 +189,47 @@ class FoxgloveBridge(DaemonObserver):
                 self._image("waterfall", np.ascontiguousarray(wf), "mono16", ts, "line_camera")
         elif kind == "depth":
             _, depth, ts = msg
-            self._image("depth", np.ascontiguousarray(depth, dtype=np.float32), "32FC1", ts, "depth")
+            self._image(
+                "depth", np.ascontiguousarray(depth, dtype=np.float32), "32FC1", ts, "depth"
+            )
         elif kind == "pose":
             ft = msg[1]
             t, r = ft.translation, ft.rotation
-            self._ch["stage"].log(PoseInFrame(timestamp=_ts(_stamp_ns(ft.timestamp)), frame_id=ft.parent_frame_id,
-                                              pose=Pose(position=Vector3(x=t.x, y=t.y, z=t.z),
-                                                        orientation=Quaternion(x=r.x, y=r.y, z=r.z, w=r.w))))
+            self._ch["stage"].log(
+                PoseInFrame(
+                    timestamp=_ts(_stamp_ns(ft.timestamp)),
+                    frame_id=ft.parent_frame_id,
+                    pose=Pose(
+                        position=Vector3(x=t.x, y=t.y, z=t.z),
+                        orientation=Quaternion(x=r.x, y=r.y, z=r.z, w=r.w),
+                    ),
+                )
+            )
             self.counts["stage"] += 1
         elif kind == "lights":
             _, obj, ts = msg
-            messages.LampState.model_validate(obj)  # what the channel's schema promises (else logged)
+            messages.LampState.model_validate(
+                obj
+            )  # what the channel's schema promises (else logged)
             self._ch["lights"].log(json.dumps(obj, default=str).encode(), log_time=int(ts))
             self.counts["lights"] += 1
         elif kind == "event":
             _, obj, ts = msg
             event = messages.CaptureEvent.model_validate(obj)
             self._ch["events"].log(json.dumps(obj, default=str).encode(), log_time=int(ts))
-            fields = {k: v for k, v in event.model_dump(exclude_none=True).items() if k not in ("event", "time_ns")}
-            self._ch["log"].log(Log(timestamp=_ts(int(ts)), level=LogLevel.Info, name="capture",
-                                    message=f"{event.event} {json.dumps(fields, default=str)}"))
+            fields = {
+                k: v
+                for k, v in event.model_dump(exclude_none=True).items()
+                if k not in ("event", "time_ns")
+            }
+            self._ch["log"].log(
+                Log(
+                    timestamp=_ts(int(ts)),
+                    level=LogLevel.Info,
+                    name="capture",
+                    message=f"{event.event} {json.dumps(fields, default=str)}",
+                )
+            )
             self.counts["events"] += 1
         elif kind == "cloud":
             self._cloud(Path(msg[1]))
@@ -205,13 +238,27 @@ class FoxgloveBridge(DaemonObserver):
         from foxglove.messages import RawImage
 
         h, w = arr.shape[:2]
-        self._ch[key].log(RawImage(timestamp=_ts(int(ts)), frame_id=frame, width=w, height=h, encoding=encoding,
-                                   step=w * arr.dtype.itemsize, data=arr.tobytes()))
+        self._ch[key].log(
+            RawImage(
+                timestamp=_ts(int(ts)),
+                frame_id=frame,
+                width=w,
+                height=h,
+                encoding=encoding,
+                step=w * arr.dtype.itemsize,
+                data=arr.tobytes(),
+            )
+        )
         self.counts[key] += 1
 
     def _cloud(self, products_dir: Path) -> None:
         """The first PLY of the products, x/y/z (mm -> m) and its colours, decimated to ``cloud_max_points``."""
-        from foxglove.messages import PackedElementField, PackedElementFieldNumericType, PointCloud, Pose
+        from foxglove.messages import (
+            PackedElementField,
+            PackedElementFieldNumericType,
+            PointCloud,
+            Pose,
+        )
         from plyfile import PlyData
 
         plys = sorted(products_dir.glob("*.ply")) if products_dir.is_dir() else []
@@ -222,23 +269,43 @@ class FoxgloveBridge(DaemonObserver):
         step = max(1, int(np.ceil(n / self.cfg.cloud_max_points)))
         v = v[::step]
         names = v.dtype.names or ()
-        pts = np.zeros(len(v), dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1"), ("green", "u1"),
-                                      ("blue", "u1"), ("alpha", "u1")])
+        pts = np.zeros(
+            len(v),
+            dtype=[
+                ("x", "<f4"),
+                ("y", "<f4"),
+                ("z", "<f4"),
+                ("red", "u1"),
+                ("green", "u1"),
+                ("blue", "u1"),
+                ("alpha", "u1"),
+            ],
+        )
         for c in "xyz":
             pts[c] = np.asarray(v[c], np.float64) / 1000.0
         for c in ("red", "green", "blue"):
             pts[c] = v[c] if c in names else 200
         pts["alpha"] = 255
         F = PackedElementFieldNumericType
-        fields = [PackedElementField(name="x", offset=0, type=F.Float32),
-                  PackedElementField(name="y", offset=4, type=F.Float32),
-                  PackedElementField(name="z", offset=8, type=F.Float32),
-                  PackedElementField(name="red", offset=12, type=F.Uint8),
-                  PackedElementField(name="green", offset=13, type=F.Uint8),
-                  PackedElementField(name="blue", offset=14, type=F.Uint8),
-                  PackedElementField(name="alpha", offset=15, type=F.Uint8)]
-        self._ch["cloud"].log(PointCloud(timestamp=_ts(time.time_ns()), frame_id="station", pose=Pose(),
-                                         point_stride=16, fields=fields, data=pts.tobytes()))
+        fields = [
+            PackedElementField(name="x", offset=0, type=F.Float32),
+            PackedElementField(name="y", offset=4, type=F.Float32),
+            PackedElementField(name="z", offset=8, type=F.Float32),
+            PackedElementField(name="red", offset=12, type=F.Uint8),
+            PackedElementField(name="green", offset=13, type=F.Uint8),
+            PackedElementField(name="blue", offset=14, type=F.Uint8),
+            PackedElementField(name="alpha", offset=15, type=F.Uint8),
+        ]
+        self._ch["cloud"].log(
+            PointCloud(
+                timestamp=_ts(time.time_ns()),
+                frame_id="station",
+                pose=Pose(),
+                point_stride=16,
+                fields=fields,
+                data=pts.tobytes(),
+            )
+        )
         self.counts["cloud"] += 1
 
 

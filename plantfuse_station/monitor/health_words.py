@@ -18,7 +18,7 @@ from drivers.zaber.protocol import WARNING_FLAGS, flag_severity
 #: What the operator should know or do, for the flags a station meets in practice.
 FLAG_ADVICE: dict[str, str] = {
     "WR": "the stage lost its reference position (powered up or reconnected); the positions it reports "
-          "are not referenced until it is homed",
+    "are not referenced until it is homed",
     "WH": "the stage has not been homed; positions are not yet referenced",
     "NI": "a move was interrupted by a newer command (normal after a stop or a cancelled capture)",
     "NC": "the stage is under manual control (knob or joystick)",

@@ -32,9 +32,12 @@ def file_url(rel: str) -> str:
 
 @lru_cache(maxsize=1)
 def environment() -> Environment:
-    env = Environment(loader=PackageLoader("plantfuse_station.monitor", "templates"),
-                      autoescape=select_autoescape(["html", "htm"], default_for_string=True, default=True),
-                      trim_blocks=True, lstrip_blocks=True)
+    env = Environment(
+        loader=PackageLoader("plantfuse_station.monitor", "templates"),
+        autoescape=select_autoescape(["html", "htm"], default_for_string=True, default=True),
+        trim_blocks=True,
+        lstrip_blocks=True,
+    )
     env.filters["num"] = fmt_num
     env.filters["urlquote"] = lambda v: quote(str(v))
     env.filters["file_url"] = file_url

@@ -8,7 +8,9 @@ from plantfuse_station.monitor_config import AlertsConfig, FoxgloveConfig, WebCo
 from plantfuse_station.operation.observer import DaemonObserver
 
 
-def build_observers(cfg: Any, *, web: str | None = None, foxglove: str | None = None) -> list[DaemonObserver]:
+def build_observers(
+    cfg: Any, *, web: str | None = None, foxglove: str | None = None
+) -> list[DaemonObserver]:
     """The web page, the Foxglove bridge and the alerts the station asks for; raises ValueError
     (one line naming the option) for a bad ``HOST:PORT`` or an unsafe web setting."""
     from plantfuse_station.monitor.web import WebServer, check_web_config, parse_host_port
@@ -21,7 +23,9 @@ def build_observers(cfg: Any, *, web: str | None = None, foxglove: str | None = 
     if wcfg is not None:
         check_web_config(wcfg)
         out.append(WebServer(wcfg))
-    fcfg: FoxgloveConfig | None = cfg.foxglove if cfg.foxglove is not None and cfg.foxglove.enabled else None
+    fcfg: FoxgloveConfig | None = (
+        cfg.foxglove if cfg.foxglove is not None and cfg.foxglove.enabled else None
+    )
     if foxglove is not None:
         host, port = parse_host_port(foxglove, (fcfg or FoxgloveConfig()).port)
         fcfg = (fcfg or FoxgloveConfig()).model_copy(update={"host": host, "port": port})

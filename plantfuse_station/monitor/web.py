@@ -65,15 +65,39 @@ log = logging.getLogger(__name__)
 COOKIE = "plantfuse_token"
 
 TRAIT_PLOTS = [  # key, title, axis label, note (reference), smallest y span shown
-    ("leaf_area_cm2", "Leaf area", "leaf area (cm²)", "sum of the leaves' surface areas (depth grid triangulated "
-                                                      "inside each leaf; processing/traits.py)", 1.0),
-    ("inclination_deg", "Leaf inclination", "inclination (deg)", "area-weighted mean of the leaves' plane normals "
-                                                                 "against vertical", 1.0),
+    (
+        "leaf_area_cm2",
+        "Leaf area",
+        "leaf area (cm²)",
+        "sum of the leaves' surface areas (depth grid triangulated "
+        "inside each leaf; processing/traits.py)",
+        1.0,
+    ),
+    (
+        "inclination_deg",
+        "Leaf inclination",
+        "inclination (deg)",
+        "area-weighted mean of the leaves' plane normals against vertical",
+        1.0,
+    ),
     ("ndvi", "NDVI", "NDVI (1)", "(R800 − R670)/(R800 + R670); Rouse et al. 1974", 0.02),
     ("pri", "PRI", "PRI (1)", "(R531 − R570)/(R531 + R570); Gamon et al. 1992", 0.01),
-    ("ci_red_edge", "Chlorophyll index red-edge", "CI red-edge (1)", "R800/R710 − 1; Gitelson et al. 2003", 0.05),
-    ("rep_nm", "Red-edge position", "REP (nm)", "linear four-point method; Guyot & Baret 1988", 1.0),
+    (
+        "ci_red_edge",
+        "Chlorophyll index red-edge",
+        "CI red-edge (1)",
+        "R800/R710 − 1; Gitelson et al. 2003",
+        0.05,
+    ),
+    (
+        "rep_nm",
+        "Red-edge position",
+        "REP (nm)",
+        "linear four-point method; Guyot & Baret 1988",
+        1.0,
+    ),
 ]
+
 
 class WebRefused(ValueError):
     """The web section asks for something unsafe (non-loopback without a token, ...)."""
@@ -82,10 +106,18 @@ class WebRefused(ValueError):
 def check_web_config(web_cfg: WebConfig) -> None:
     """Refuse at start what must not run: a network bind without a token, one token for both."""
     if not is_loopback(web_cfg.host) and not web_cfg.token:
-        raise WebRefused(f"web.host {web_cfg.host!r} is not loopback: refusing to serve the station on the network "
-                         f"without web.token (set a token of 16+ characters, or bind 127.0.0.1)")
-    if web_cfg.control_token and web_cfg.token and hmac.compare_digest(web_cfg.control_token, web_cfg.token):
-        raise WebRefused("web.control_token must differ from web.token (control is a separate right)")
+        raise WebRefused(
+            f"web.host {web_cfg.host!r} is not loopback: refusing to serve the station on the network "
+            f"without web.token (set a token of 16+ characters, or bind 127.0.0.1)"
+        )
+    if (
+        web_cfg.control_token
+        and web_cfg.token
+        and hmac.compare_digest(web_cfg.control_token, web_cfg.token)
+    ):
+        raise WebRefused(
+            "web.control_token must differ from web.token (control is a separate right)"
+        )
 
 
 def parse_host_port(value: str, default_port: int) -> tuple[str, int]:
@@ -113,7 +145,9 @@ class WebServer(DaemonObserver):
 
     wants_records = True  # the lamp switchings a capture records, for the lamp card
 
-    def __init__(self, cfg: WebConfig, out_dir: Path | None = None, station_cfg: Any = None) -> None:
+    def __init__(
+        self, cfg: WebConfig, out_dir: Path | None = None, station_cfg: Any = None
+    ) -> None:
         check_web_config(cfg)
         self.cfg = cfg
         self.out_dir = out_dir
@@ -148,7 +182,9 @@ class WebServer(DaemonObserver):
         self.catalog = Catalog(self.out_dir)
         ready = threading.Event()
         err: list[BaseException] = []
-        self._thread = threading.Thread(target=self._thread_main, args=(ready, err), name="web", daemon=True)
+        self._thread = threading.Thread(
+            target=self._thread_main, args=(ready, err), name="web", daemon=True
+        )
         self._thread.start()
         ready.wait(15.0)
         if err:
@@ -172,15 +208,23 @@ class WebServer(DaemonObserver):
             self._thread.join(10.0)
 
     def on_status(self, status: dict[str, Any] | msg.DaemonStatus) -> None:
-        st = status if isinstance(status, msg.DaemonStatus) else msg.DaemonStatus.model_validate(status)
+        st = (
+            status
+            if isinstance(status, msg.DaemonStatus)
+            else msg.DaemonStatus.model_validate(status)
+        )
         self._status = st
         if st.current is None:
             self._progress = None
 
     def on_progress(self, plant_id: str, phase: str, fraction: float, detail: str) -> None:
-        self._progress = msg.ProgressEvent(plant_id=plant_id, phase=phase,
-                                           fraction=min(max(round(float(fraction), 4), 0.0), 1.0),
-                                           detail=detail, wall_ns=time.time_ns())
+        self._progress = msg.ProgressEvent(
+            plant_id=plant_id,
+            phase=phase,
+            fraction=min(max(round(float(fraction), 4), 0.0), 1.0),
+            detail=detail,
+            wall_ns=time.time_ns(),
+        )
 
     def on_record(self, item: tuple) -> None:
         """A lamp switched during a capture (``("json", "/lights", payload, time_ns)``, a
@@ -194,8 +238,13 @@ class WebServer(DaemonObserver):
             self._set_lamp(lamp.name, lamp.on, "as the capture recorded it")
 
     def _set_lamp(self, name: str, on: bool | None, source: str) -> None:
-        state: Literal["on", "off", "unknown"] = "unknown" if on is None else ("on" if on else "off")
-        self._lamps = {**self._lamps, name: msg.LampCard(on=on, state=state, source=source, wall_ns=time.time_ns())}
+        state: Literal["on", "off", "unknown"] = (
+            "unknown" if on is None else ("on" if on else "off")
+        )
+        self._lamps = {
+            **self._lamps,
+            name: msg.LampCard(on=on, state=state, source=source, wall_ns=time.time_ns()),
+        }
 
     async def _poll_health(self) -> None:
         """Device health and lamp states every 30 s while no capture holds the hardware (never
@@ -208,12 +257,20 @@ class WebServer(DaemonObserver):
                 for name, dev in d.station.devices().items():
                     try:
                         h = await asyncio.wait_for(dev.health(), 5.0)
-                        out[name] = {"ok": bool(h.ok), "detail": h.detail, "values": _plain(h.values)}
+                        out[name] = {
+                            "ok": bool(h.ok),
+                            "detail": h.detail,
+                            "values": _plain(h.values),
+                        }
                     except Exception as e:  # noqa: BLE001
                         out[name] = {"ok": False, "detail": f"{type(e).__name__}: {e}"}
                     if isinstance(dev, Light):
                         try:
-                            self._set_lamp(name, await asyncio.wait_for(dev.is_on(), 5.0), "read from the relay")
+                            self._set_lamp(
+                                name,
+                                await asyncio.wait_for(dev.is_on(), 5.0),
+                                "read from the relay",
+                            )
                         except Exception:  # noqa: BLE001
                             self._set_lamp(name, None, "the relay did not answer")
                 self._health = out
@@ -278,8 +335,11 @@ class WebServer(DaemonObserver):
             if not hmac.compare_digest(given.encode(), tok.encode()):
                 if request.path.startswith("/api/") or request.path.startswith("/files/"):
                     return web.json_response({"ok": False, "error": "token required"}, status=401)
-                return web.Response(status=401, text="401: this station needs its token (open the page with "
-                                                     "?token=...)", content_type="text/plain")
+                return web.Response(
+                    status=401,
+                    text="401: this station needs its token (open the page with ?token=...)",
+                    content_type="text/plain",
+                )
             resp = await handler(request)
             if request.query.get("token") and COOKIE not in request.cookies:
                 resp.set_cookie(COOKIE, tok, httponly=True, samesite="Strict")
@@ -289,13 +349,19 @@ class WebServer(DaemonObserver):
     def _control_allowed(self, request: web.Request) -> web.Response | None:
         ct = self.cfg.control_token
         if not ct:
-            return web.json_response({"ok": False, "error": "read-only station: no web.control_token configured"},
-                                     status=403)
+            return web.json_response(
+                {"ok": False, "error": "read-only station: no web.control_token configured"},
+                status=403,
+            )
         h = request.headers.get("X-Control-Token", "")
         if not hmac.compare_digest(h.encode(), ct.encode()):
-            return web.json_response({"ok": False, "error": "control token required (X-Control-Token)"}, status=403)
+            return web.json_response(
+                {"ok": False, "error": "control token required (X-Control-Token)"}, status=403
+            )
         if self._daemon is None or self._daemon_loop is None:
-            return web.json_response({"ok": False, "error": "no daemon behind this page"}, status=503)
+            return web.json_response(
+                {"ok": False, "error": "no daemon behind this page"}, status=503
+            )
         return None
 
     # ------------------------------------------------------------------ data
@@ -310,7 +376,9 @@ class WebServer(DaemonObserver):
             return msg.DiskInfo(free_gb=round(u.free / 1e9, 2), total_gb=round(u.total / 1e9, 2))
         process = bool(getattr(self._daemon, "process", True))
         try:
-            return msg.DiskInfo.model_validate(disk_capacity(self.station_cfg, self.out_dir, process=process).to_dict())
+            return msg.DiskInfo.model_validate(
+                disk_capacity(self.station_cfg, self.out_dir, process=process).to_dict()
+            )
         except OSError:
             return msg.DiskInfo()
 
@@ -318,9 +386,14 @@ class WebServer(DaemonObserver):
         out = {}
         for name, h in self._health.items():
             words = explain_health(bool(h.get("ok")), str(h.get("detail") or ""), h.get("values"))
-            out[name] = msg.DeviceHealth(ok=bool(h.get("ok")), detail=str(h.get("detail") or ""),
-                                         values=_plain(h.get("values") or {}), level=words.level,
-                                         summary=words.summary, explained=list(words.explained))
+            out[name] = msg.DeviceHealth(
+                ok=bool(h.get("ok")),
+                detail=str(h.get("detail") or ""),
+                values=_plain(h.get("values") or {}),
+                level=words.level,
+                summary=words.summary,
+                explained=list(words.explained),
+            )
         return out
 
     def status_doc(self) -> msg.PageStatus:
@@ -342,33 +415,65 @@ class WebServer(DaemonObserver):
                 warnings.append(f"capture {rec.capture_id}: {rec.outcome} {rec.reason}".strip())
         for s in st.skipped[-3:]:
             warnings.append(f"slot {s.entry} for {s.plant_id} skipped: {s.reason}")
-        return msg.PageStatus(**dict(st), progress=self._progress if st.current else None, disk=disk,
-                              devices=devices, lamps=dict(self._lamps), warnings=warnings)
+        return msg.PageStatus(
+            **dict(st),
+            progress=self._progress if st.current else None,
+            disk=disk,
+            devices=devices,
+            lamps=dict(self._lamps),
+            warnings=warnings,
+        )
 
     async def _catalog(self, fn, *args):
         return await asyncio.to_thread(fn, *args)
 
     # ------------------------------------------------------------------ html
     def _page(self, template: str, title: str, **context: Any) -> web.Response:
-        html = render(template, title=title, station_id=self._status.station_id,
-                      simulated_time=self._status.simulated_time, **context)
+        html = render(
+            template,
+            title=title,
+            station_id=self._status.station_id,
+            simulated_time=self._status.simulated_time,
+            **context,
+        )
         return web.Response(text=html, content_type="text/html")
 
     # ------------------------------------------------------------------ pages
     async def page_status(self, request: web.Request) -> web.Response:
         s = self.status_doc()
         p, cur = s.progress, s.current
-        return self._page("status.html", "status", s=s, p=p, cur=cur, running=bool(p and cur),
-                          next=s.next[:5], devices=s.devices, lamps=s.lamps, d=s.disk,
-                          last=list(reversed(s.last[-5:])), refresh_ms=int(self.cfg.refresh_s * 1000))
+        return self._page(
+            "status.html",
+            "status",
+            s=s,
+            p=p,
+            cur=cur,
+            running=bool(p and cur),
+            next=s.next[:5],
+            devices=s.devices,
+            lamps=s.lamps,
+            d=s.disk,
+            last=list(reversed(s.last[-5:])),
+            refresh_ms=int(self.cfg.refresh_s * 1000),
+        )
 
     async def page_captures(self, request: web.Request) -> web.Response:
         assert self.catalog is not None
         caps = await self._catalog(self.catalog.captures, self.cfg.captures_listed)
-        rows = [{"capture_id": c.capture_id, "plant_id": c.plant_id, "thumbnail": c.thumbnail,
-                 "started_utc": c.started_utc, "outcome": c.outcome, "duration_s": c.duration_s,
-                 "n_warnings": len(c.warnings) + sum(len(v) for v in c.processing_warnings.values())
-                 + len(c.processing_errors)} for c in caps]
+        rows = [
+            {
+                "capture_id": c.capture_id,
+                "plant_id": c.plant_id,
+                "thumbnail": c.thumbnail,
+                "started_utc": c.started_utc,
+                "outcome": c.outcome,
+                "duration_s": c.duration_s,
+                "n_warnings": len(c.warnings)
+                + sum(len(v) for v in c.processing_warnings.values())
+                + len(c.processing_errors),
+            }
+            for c in caps
+        ]
         return self._page("captures.html", "captures", caps=rows)
 
     async def page_capture(self, request: web.Request) -> web.Response:
@@ -376,9 +481,13 @@ class WebServer(DaemonObserver):
         c = await self._catalog(self.catalog.capture, request.match_info["cid"])
         if c is None:
             raise web.HTTPNotFound(text="no such capture")
-        warnings = [*([f"partial: {c.partial}; no plant totals"] if c.partial else []), *c.warnings, *c.safe_errors,
-                    *(f"{k}: {v}" for k, v in c.processing_errors.items()),
-                    *(f"{k}: {w}" for k, ws in c.processing_warnings.items() for w in ws)]
+        warnings = [
+            *([f"partial: {c.partial}; no plant totals"] if c.partial else []),
+            *c.warnings,
+            *c.safe_errors,
+            *(f"{k}: {v}" for k, v in c.processing_errors.items()),
+            *(f"{k}: {w}" for k, ws in c.processing_warnings.items() for w in ws),
+        ]
         q = c.quantity or "?"
         spectra = ""
         if c.leaf_spectra and c.wavelengths_nm:
@@ -386,12 +495,25 @@ class WebServer(DaemonObserver):
             med = [statistics.median(v) for v in cols]
             q1 = [_quantile(v, 0.25) for v in cols]
             q3 = [_quantile(v, 0.75) for v in cols]
-            spectra = band_chart(c.wavelengths_nm, med, q1, q3, y_label=f"{q}",
-                                 title="Leaf spectra: median and interquartile range",
-                                 note=f"n = {len(c.leaf_spectra)} leaves (mask: leaf points of the traits stage); "
-                                      f"each leaf's mean spectrum")
-        return self._page("capture.html", c.capture_id, c=c, warnings=warnings, quantity=q, spectra=Markup(spectra),
-                          duration=f"{c.duration_s:.1f} s" if c.duration_s else "?")
+            spectra = band_chart(
+                c.wavelengths_nm,
+                med,
+                q1,
+                q3,
+                y_label=f"{q}",
+                title="Leaf spectra: median and interquartile range",
+                note=f"n = {len(c.leaf_spectra)} leaves (mask: leaf points of the traits stage); "
+                f"each leaf's mean spectrum",
+            )
+        return self._page(
+            "capture.html",
+            c.capture_id,
+            c=c,
+            warnings=warnings,
+            quantity=q,
+            spectra=Markup(spectra),
+            duration=f"{c.duration_s:.1f} s" if c.duration_s else "?",
+        )
 
     async def page_plants(self, request: web.Request) -> web.Response:
         assert self.catalog is not None
@@ -404,8 +526,16 @@ class WebServer(DaemonObserver):
             t = c.plant_traits()
             if not t:
                 continue
-            out.append({"capture_id": c.capture_id, "plant_id": c.plant_id, "time_utc": c.started_utc,
-                        "time_ns": c.started_ns, "quantity": c.quantity, **t})
+            out.append(
+                {
+                    "capture_id": c.capture_id,
+                    "plant_id": c.plant_id,
+                    "time_utc": c.started_utc,
+                    "time_ns": c.started_ns,
+                    "quantity": c.quantity,
+                    **t,
+                }
+            )
         return out
 
     async def page_plant(self, request: web.Request) -> web.Response:
@@ -420,24 +550,57 @@ class WebServer(DaemonObserver):
             x = [r["time_ns"] / 1e9 for r in rows]
             labels = [str(r["time_utc"]).replace("T", " ").rstrip("Z") for r in rows]
             for key, title, ylab, note, span in TRAIT_PLOTS:
-                charts.append(Markup(line_chart(x, {title: [r.get(key, float("nan")) for r in rows]}, x_labels=labels,
-                                         y_label=ylab, title=title, note=note, css_id=f"chart-{key}", min_span=span)))
-        return self._page("plant.html", f"plant {pid}", pid=pid, caps=caps, n_traits=len(rows), charts=charts,
-                          not_reflectance=any(r["quantity"] != "reflectance" for r in rows))
+                charts.append(
+                    Markup(
+                        line_chart(
+                            x,
+                            {title: [r.get(key, float("nan")) for r in rows]},
+                            x_labels=labels,
+                            y_label=ylab,
+                            title=title,
+                            note=note,
+                            css_id=f"chart-{key}",
+                            min_span=span,
+                        )
+                    )
+                )
+        return self._page(
+            "plant.html",
+            f"plant {pid}",
+            pid=pid,
+            caps=caps,
+            n_traits=len(rows),
+            charts=charts,
+            not_reflectance=any(r["quantity"] != "reflectance" for r in rows),
+        )
 
     async def plant_csv(self, request: web.Request) -> web.Response:
         assert self.catalog is not None
         pid = request.match_info["pid"]
         rows = self._plant_series(await self._catalog(self.catalog.plant, pid))
         buf = io.StringIO()
-        cols = ["capture_id", "plant_id", "time_utc", "leaf_count", "leaf_area_cm2", "inclination_deg", "ndvi", "pri",
-                "ci_red_edge", "rep_nm", "quantity"]
+        cols = [
+            "capture_id",
+            "plant_id",
+            "time_utc",
+            "leaf_count",
+            "leaf_area_cm2",
+            "inclination_deg",
+            "ndvi",
+            "pri",
+            "ci_red_edge",
+            "rep_nm",
+            "quantity",
+        ]
         w = csv.DictWriter(buf, fieldnames=cols, extrasaction="ignore")
         w.writeheader()
         for r in rows:
             w.writerow({k: _round(r.get(k)) for k in cols})
-        return web.Response(text=buf.getvalue(), content_type="text/csv",
-                            headers={"Content-Disposition": f'attachment; filename="{quote(pid)}_traits.csv"'})
+        return web.Response(
+            text=buf.getvalue(),
+            content_type="text/csv",
+            headers={"Content-Disposition": f'attachment; filename="{quote(pid)}_traits.csv"'},
+        )
 
     async def file(self, request: web.Request) -> web.StreamResponse:
         assert self.out_dir is not None
@@ -457,7 +620,9 @@ class WebServer(DaemonObserver):
     async def api_captures(self, request: web.Request) -> web.Response:
         assert self.catalog is not None
         try:
-            limit = min(int(request.query.get("limit", self.cfg.captures_listed)), self.cfg.captures_listed)
+            limit = min(
+                int(request.query.get("limit", self.cfg.captures_listed)), self.cfg.captures_listed
+            )
         except ValueError:
             return web.json_response({"ok": False, "error": "limit must be an integer"}, status=400)
         caps = await self._catalog(self.catalog.captures, limit)
@@ -475,9 +640,17 @@ class WebServer(DaemonObserver):
         pid = request.match_info["pid"]
         caps = await self._catalog(self.catalog.plant, pid)
         if not caps:
-            return web.json_response({"ok": False, "error": "no captures of this plant"}, status=404)
-        return web.json_response({"plant_id": pid, "captures": [c.capture_id for c in caps],
-                                  "traits": self._plant_series(caps)}, dumps=_dumps)
+            return web.json_response(
+                {"ok": False, "error": "no captures of this plant"}, status=404
+            )
+        return web.json_response(
+            {
+                "plant_id": pid,
+                "captures": [c.capture_id for c in caps],
+                "traits": self._plant_series(caps),
+            },
+            dumps=_dumps,
+        )
 
     async def control_capture(self, request: web.Request) -> web.Response:
         refused = self._control_allowed(request)
@@ -488,7 +661,9 @@ class WebServer(DaemonObserver):
         except ValueError:
             return _error(400, "body must be JSON")
         if not isinstance(body, dict):
-            return _error(400, f"body must be a JSON object with a 'plant_id', got {type(body).__name__}")
+            return _error(
+                400, f"body must be a JSON object with a 'plant_id', got {type(body).__name__}"
+            )
         try:  # the page may ask for a plant (and a position), nothing else
             req = msg.CaptureRequest(cmd="capture", **body)
         except (ValueError, TypeError) as e:
@@ -563,7 +738,11 @@ def _round(v: Any) -> Any:
 
 
 def _dumps(obj: Any) -> str:
-    return json.dumps(obj, default=str, allow_nan=False) if _all_finite(obj) else json.dumps(_clean(obj), default=str)
+    return (
+        json.dumps(obj, default=str, allow_nan=False)
+        if _all_finite(obj)
+        else json.dumps(_clean(obj), default=str)
+    )
 
 
 def _all_finite(o: Any) -> bool:

@@ -75,7 +75,9 @@ def _line(obj: dict[str, Any] | msg.Message, **extra: Any) -> bytes:
     return json.dumps({**wire, **extra}, default=str).encode() + b"\n"
 
 
-async def request(path: Path, obj: dict[str, Any] | msg.Message, timeout: float | None = None) -> dict[str, Any]:
+async def request(
+    path: Path, obj: dict[str, Any] | msg.Message, timeout: float | None = None
+) -> dict[str, Any]:
     """One JSON request line to the daemon, one JSON reply line back (as its JSON object)."""
     reader, writer = await wait_for(asyncio.open_unix_connection(str(path), limit=1 << 24), 5.0)
     try:
@@ -89,9 +91,12 @@ async def request(path: Path, obj: dict[str, Any] | msg.Message, timeout: float 
         writer.close()
 
 
-async def request_streaming(path: Path, obj: dict[str, Any] | msg.Message,
-                            on_progress: Callable[[str, float, str], None] | None,
-                            timeout: float | None = None) -> dict[str, Any]:
+async def request_streaming(
+    path: Path,
+    obj: dict[str, Any] | msg.Message,
+    on_progress: Callable[[str, float, str], None] | None,
+    timeout: float | None = None,
+) -> dict[str, Any]:
     """``request`` with ``stream: true``: the daemon's
     :class:`~plantfuse_station.messages.ProgressLine` lines go to ``on_progress`` until the
     reply line."""
@@ -113,9 +118,16 @@ async def request_streaming(path: Path, obj: dict[str, Any] | msg.Message,
         writer.close()
 
 
-async def ask(path: Path, req: msg.StatusRequest | msg.StopRequest | msg.CancelRequest | msg.QueueRequest |
-              msg.CaptureRequest, timeout: float | None = None,
-              on_progress: Callable[[str, float, str], None] | None = None) -> msg.Message:
+async def ask(
+    path: Path,
+    req: msg.StatusRequest
+    | msg.StopRequest
+    | msg.CancelRequest
+    | msg.QueueRequest
+    | msg.CaptureRequest,
+    timeout: float | None = None,
+    on_progress: Callable[[str, float, str], None] | None = None,
+) -> msg.Message:
     """Send a request model, read its reply model (:func:`plantfuse_station.messages.parse_reply`:
     the command's reply or an :class:`~plantfuse_station.messages.ErrorReply`); with
     ``on_progress`` a capture streams its progress there. ValueError when the reply does not fit."""

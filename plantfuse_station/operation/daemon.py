@@ -75,6 +75,7 @@ def _user() -> str:
     except Exception:  # noqa: BLE001
         return str(os.getuid())
 
+
 PRIORITY_MANUAL, PRIORITY_RETRY, PRIORITY_SCHEDULE = 0, 1, 2
 DISK_RECHECK_S = 30.0  # while paused on a full disk, free space is looked at this often
 CONNECT_FIRST_RETRY_S, CONNECT_MAX_RETRY_S = 1.0, 60.0  # back-off while devices are missing
@@ -96,8 +97,15 @@ class Job:
     progress: Any = None  # (phase, fraction, detail) callback: streams to the requesting client
 
     def describe(self) -> msg.JobInfo:
-        return msg.JobInfo(plant_id=self.plant_id, source=self.source, entry=self.entry, attempt=self.attempt,
-                           due_utc=_iso(self.due_ns), due_ns=self.due_ns, position=self.position or "")
+        return msg.JobInfo(
+            plant_id=self.plant_id,
+            source=self.source,
+            entry=self.entry,
+            attempt=self.attempt,
+            due_utc=_iso(self.due_ns),
+            due_ns=self.due_ns,
+            position=self.position or "",
+        )
 
     def answer(self, reply: msg.Message) -> None:
         """Answer the client that asked for this job (once; later answers are dropped)."""
@@ -111,10 +119,20 @@ DaemonStats = msg.DaemonStats
 
 
 class Daemon:
-    def __init__(self, cfg: StationConfig, schedule: Schedule | None = None, *, out_dir: Path | None = None,
-                 socket: Path | None = None, status: Path | None = None, max_captures: int | None = None,
-                 until_ns: int | None = None, process: bool = True, station: Station | None = None,
-                 observers: list[DaemonObserver] | None = None) -> None:
+    def __init__(
+        self,
+        cfg: StationConfig,
+        schedule: Schedule | None = None,
+        *,
+        out_dir: Path | None = None,
+        socket: Path | None = None,
+        status: Path | None = None,
+        max_captures: int | None = None,
+        until_ns: int | None = None,
+        process: bool = True,
+        station: Station | None = None,
+        observers: list[DaemonObserver] | None = None,
+    ) -> None:
         self.cfg = cfg
         self.schedule = schedule
         if schedule is not None:
@@ -146,7 +164,9 @@ class Daemon:
         self.lock = asyncio.Lock()
         self.queue = ProcessingQueue(cfg.processing.workers)
         self.started_ns = 0
-        self.observers: list[DaemonObserver] = list(observers or [])  # web page, live stream, alerts
+        self.observers: list[DaemonObserver] = list(
+            observers or []
+        )  # web page, live stream, alerts
         self.paused = ""  # why the schedule is paused (a full disk), or ""
 
     # ------------------------------------------------------------------ status
@@ -154,18 +174,33 @@ class Daemon:
         state = "paused" if self.paused and self.state == "idle" else self.state
         t = now_ns()
         return msg.DaemonStatus(
-            station_id=self.cfg.station_id, pid=os.getpid(), state=state, updated_ns=t, updated_utc=_iso(t),
-            started_utc=_iso(self.started_ns), socket=str(self.socket_path), output_dir=str(self.out_dir),
+            station_id=self.cfg.station_id,
+            pid=os.getpid(),
+            state=state,
+            updated_ns=t,
+            updated_utc=_iso(t),
+            started_utc=_iso(self.started_ns),
+            socket=str(self.socket_path),
+            output_dir=str(self.out_dir),
             current=self.current.describe() if self.current else None,
-            queued=self._jobs.qsize() if self._jobs else 0, processing_pending=self.queue.pending,
-            last=[r.model_copy(deep=True) for r in list(self.history)[-10:]], next=self._upcoming(5),
-            skipped=list(self.skipped)[-20:], stats=self.stats.model_copy(),
+            queued=self._jobs.qsize() if self._jobs else 0,
+            processing_pending=self.queue.pending,
+            last=[r.model_copy(deep=True) for r in list(self.history)[-10:]],
+            next=self._upcoming(5),
+            skipped=list(self.skipped)[-20:],
+            stats=self.stats.model_copy(),
             schedule_last_seen_ns=self._planner.last_seen_ns if self._planner else None,
-            schedule=self.schedule.source_path if self.schedule else None, stop_reason=self.stop_reason,
-            config_path=self.cfg.source_path or "", config_digest=control.config_digest(self.cfg), user=_user(),
-            stopped_utc=_iso(t) if self.state == "stopped" else None, simulated_time=self._simulated_time(),
-            devices_waiting=dict(self.device_problems), clock="simulated" if self._simulated_time() else "wall",
-            paused=self.paused or None)
+            schedule=self.schedule.source_path if self.schedule else None,
+            stop_reason=self.stop_reason,
+            config_path=self.cfg.source_path or "",
+            config_digest=control.config_digest(self.cfg),
+            user=_user(),
+            stopped_utc=_iso(t) if self.state == "stopped" else None,
+            simulated_time=self._simulated_time(),
+            devices_waiting=dict(self.device_problems),
+            clock="simulated" if self._simulated_time() else "wall",
+            paused=self.paused or None,
+        )
 
     def _upcoming(self, n: int) -> list[msg.SlotInfo]:
         if self._planner is None:
@@ -183,8 +218,10 @@ class Daemon:
         except OSError as e:
             log.error("cannot write status %s: %s", self.status_path, e)
         try:
-            control.write_json_atomic(control.runtime_status_path(self.cfg),
-                                      {**wire, "status_file": str(self.status_path)})
+            control.write_json_atomic(
+                control.runtime_status_path(self.cfg),
+                {**wire, "status_file": str(self.status_path)},
+            )
         except OSError as e:
             log.warning("cannot write the runtime status copy: %s", e)
         notify(self.observers, "on_status", wire)
@@ -256,7 +293,10 @@ class Daemon:
         waited = (now_ns() - job.due_ns) / 1e9
         if waited <= self.schedule.max_wait_s:
             return False
-        self._skip(job, f"waited {waited:.0f} s for the hardware (max_wait_s {self.schedule.max_wait_s:.0f})")
+        self._skip(
+            job,
+            f"waited {waited:.0f} s for the hardware (max_wait_s {self.schedule.max_wait_s:.0f})",
+        )
         return True
 
     async def _run_job(self, job: Job) -> None:
@@ -267,10 +307,20 @@ class Daemon:
         self.state = "capturing"
         self._write_status()
         holder: dict[str, Any] = {}
-        self._capture_task = asyncio.ensure_future(run_capture(
-            self.station, job.plant_id, job.out_dir, process=job.process and self.process, queue=self.queue,
-            hardware_lock=self.lock, wait_processing=False, started=lambda s: holder.update(seq=s),
-            position=job.position, progress=self._progress_cb(job)))
+        self._capture_task = asyncio.ensure_future(
+            run_capture(
+                self.station,
+                job.plant_id,
+                job.out_dir,
+                process=job.process and self.process,
+                queue=self.queue,
+                hardware_lock=self.lock,
+                wait_processing=False,
+                started=lambda s: holder.update(seq=s),
+                position=job.position,
+                progress=self._progress_cb(job),
+            )
+        )
         try:
             result, proc_fut = await self._capture_task
         except asyncio.CancelledError:
@@ -295,7 +345,9 @@ class Daemon:
             job.answer(_capture_reply(aborted))
         job.answer(msg.ErrorReply(error=f"capture aborted: {self.stop_reason or 'cancelled'}"))
 
-    def _after_capture(self, job: Job, result: CaptureResult, proc_fut: asyncio.Future | None) -> None:
+    def _after_capture(
+        self, job: Job, result: CaptureResult, proc_fut: asyncio.Future | None
+    ) -> None:
         rec = self._record(job, result)
         if result.outcome.disk_full and not self.paused:
             self._pause_for_disk(result.outcome.reason)
@@ -308,7 +360,9 @@ class Daemon:
             self.stats.scheduled += 1
         self._write_status()
         if self.max_captures is not None and self.stats.scheduled >= self.max_captures:
-            self._request_stop(f"max captures ({self.max_captures} scheduled) reached", graceful=True)
+            self._request_stop(
+                f"max captures ({self.max_captures} scheduled) reached", graceful=True
+            )
 
     def _pause_for_disk(self, reason: str) -> None:
         """The disk filled: scheduled captures are skipped (said in status) until
@@ -342,31 +396,62 @@ class Daemon:
         if o.outcome in ("completed", "incomplete", "failed", "refused", "aborted"):
             setattr(self.stats, o.outcome, getattr(self.stats, o.outcome) + 1)
         rec = msg.CaptureRecord(
-            **job.describe().model_dump(), capture_id=o.capture_id, outcome=o.outcome, reason=o.reason,
+            **job.describe().model_dump(),
+            capture_id=o.capture_id,
+            outcome=o.outcome,
+            reason=o.reason,
             started_utc=_iso(o.started_ns) if o.started_ns else None,
             ended_utc=_iso(o.ended_ns) if o.ended_ns else None,
-            mcap=str(result.mcap_path) if result.mcap_path else None, lines_recorded=o.lines_recorded,
-            lines_lost=o.lines_lost, views_recorded=o.views_recorded, safe_errors=list(o.safe_errors),
-            processing="queued" if job.process and self.process and result.mcap_path else "none")
+            mcap=str(result.mcap_path) if result.mcap_path else None,
+            lines_recorded=o.lines_recorded,
+            lines_lost=o.lines_lost,
+            views_recorded=o.views_recorded,
+            safe_errors=list(o.safe_errors),
+            processing="queued" if job.process and self.process and result.mcap_path else "none",
+        )
         self.history.append(rec)
         notify(self.observers, "on_capture_done", rec.to_wire())
-        log.info("capture %s (%s %s): %s %s", o.capture_id, job.source, job.plant_id, o.outcome, o.reason)
+        log.info(
+            "capture %s (%s %s): %s %s", o.capture_id, job.source, job.plant_id, o.outcome, o.reason
+        )
         return rec
 
     def _maybe_retry(self, job: Job, outcome: CaptureOutcome) -> None:
-        if outcome.outcome not in ("failed", "refused", "incomplete") or job.source == "manual" or self.schedule is None:
+        if (
+            outcome.outcome not in ("failed", "refused", "incomplete")
+            or job.source == "manual"
+            or self.schedule is None
+        ):
             return
         policy = self.schedule.retry
         if job.attempt >= policy.attempts:
-            log.error("capture of %s (%s) failed after %d retries; giving up on this slot",
-                      job.plant_id, job.entry, job.attempt)
+            log.error(
+                "capture of %s (%s) failed after %d retries; giving up on this slot",
+                job.plant_id,
+                job.entry,
+                job.attempt,
+            )
             return
         delay = policy.delay_s(job.attempt + 1)
         self.stats.retries += 1
-        retry = Job(job.plant_id, "retry", now_ns() + int(delay * 1e9), job.out_dir, job.process, job.entry,
-                    job.attempt + 1, position=job.position)
-        log.warning("retrying %s (%s) in %.0f s (retry %d of %d)", job.plant_id, job.entry, delay,
-                    retry.attempt, policy.attempts)
+        retry = Job(
+            job.plant_id,
+            "retry",
+            now_ns() + int(delay * 1e9),
+            job.out_dir,
+            job.process,
+            job.entry,
+            job.attempt + 1,
+            position=job.position,
+        )
+        log.warning(
+            "retrying %s (%s) in %.0f s (retry %d of %d)",
+            job.plant_id,
+            job.entry,
+            delay,
+            retry.attempt,
+            policy.attempts,
+        )
 
         async def later() -> None:
             await asyncio.sleep(delay)
@@ -374,8 +459,9 @@ class Daemon:
 
         self._spawn(later())
 
-    async def _await_processing(self, job: Job, result: CaptureResult, rec: msg.CaptureRecord,
-                                fut: asyncio.Future) -> None:
+    async def _await_processing(
+        self, job: Job, result: CaptureResult, rec: msg.CaptureRecord, fut: asyncio.Future
+    ) -> None:
         try:
             proc = await fut
             _apply(result, proc)
@@ -399,6 +485,7 @@ class Daemon:
             if client is not None:
                 client(phase, fraction, detail)
             notify(self.observers, "on_progress", job.plant_id, phase, fraction, detail)
+
         return cb
 
     def _spawn(self, coro) -> asyncio.Task:
@@ -421,7 +508,15 @@ class Daemon:
             for slot in slots:
                 busy = self._busy()  # the plants of one slot belong together
                 for plant, position in slot.targets:
-                    job = Job(plant, "schedule", slot.due_ns, self.out_dir, True, slot.entry, position=position)
+                    job = Job(
+                        plant,
+                        "schedule",
+                        slot.due_ns,
+                        self.out_dir,
+                        True,
+                        slot.entry,
+                        position=position,
+                    )
                     if busy and self.schedule.overlap == "skip":
                         self._skip(job, "a capture was running (overlap: skip)")
                         continue
@@ -437,8 +532,10 @@ class Daemon:
             try:
                 line = await reader.readline()
             except ValueError:  # no newline within the limit
-                reply: msg.Message = msg.ErrorReply(error=f"bad request: a request line is at most {REQUEST_LIMIT} "
-                                                          "bytes", code="bad_request")
+                reply: msg.Message = msg.ErrorReply(
+                    error=f"bad request: a request line is at most {REQUEST_LIMIT} bytes",
+                    code="bad_request",
+                )
             else:
                 if not line:
                     return
@@ -453,15 +550,23 @@ class Daemon:
         finally:
             writer.close()
 
-    async def _dispatch(self, req: dict[str, Any], writer: asyncio.StreamWriter | None = None) -> dict[str, Any]:
+    async def _dispatch(
+        self, req: dict[str, Any], writer: asyncio.StreamWriter | None = None
+    ) -> dict[str, Any]:
         """A request given as its JSON object (tests, in-process callers): its reply's JSON
         object; :class:`~plantfuse_station.messages.BadRequest` for a bad request."""
         reply = await self.handle_request(msg.parse_request(req), writer)
         return reply.to_wire()
 
-    async def handle_request(self, req: msg.StatusRequest | msg.StopRequest | msg.CancelRequest |
-                             msg.QueueRequest | msg.CaptureRequest,
-                             writer: asyncio.StreamWriter | None = None) -> msg.Message:
+    async def handle_request(
+        self,
+        req: msg.StatusRequest
+        | msg.StopRequest
+        | msg.CancelRequest
+        | msg.QueueRequest
+        | msg.CaptureRequest,
+        writer: asyncio.StreamWriter | None = None,
+    ) -> msg.Message:
         """Answer one parsed control request, by its type. A handler's own failure is an
         :class:`~plantfuse_station.messages.ErrorReply` (logged), never the daemon's end."""
         try:
@@ -481,8 +586,12 @@ class Daemon:
             return msg.ErrorReply(error=f"{req.cmd}: {e}")
         except Exception as e:  # noqa: BLE001 - a request never takes the daemon down
             log.exception("control request %s failed", req.cmd)
-            return msg.ErrorReply(error=f"{req.cmd}: internal error {type(e).__name__}: {e}", code="internal")
-        raise AssertionError(f"no handler for {type(req).__name__}")  # pragma: no cover - the union is closed
+            return msg.ErrorReply(
+                error=f"{req.cmd}: internal error {type(e).__name__}: {e}", code="internal"
+            )
+        raise AssertionError(
+            f"no handler for {type(req).__name__}"
+        )  # pragma: no cover - the union is closed
 
     def _cmd_cancel(self, req: msg.CancelRequest) -> msg.CancelReply:
         if self._capture_task is None or self.current is None:
@@ -494,8 +603,11 @@ class Daemon:
 
     def _cmd_queue(self) -> msg.QueueReply:
         pending = sorted(list(self._jobs._queue)) if self._jobs is not None else []  # type: ignore[attr-defined]
-        return msg.QueueReply(current=self.current.describe() if self.current else None,
-                              pending=[job.describe() for _, _, job in pending], next=self._upcoming(10))
+        return msg.QueueReply(
+            current=self.current.describe() if self.current else None,
+            pending=[job.describe() for _, _, job in pending],
+            next=self._upcoming(10),
+        )
 
     def _config_mismatch(self, req: msg.CaptureRequest) -> msg.ErrorReply | None:
         """The refusal of a request that comes with another configuration of this station."""
@@ -506,20 +618,26 @@ class Daemon:
         return msg.ErrorReply(
             code="config_mismatch",
             error=f"this daemon runs {self.cfg.source_path or '(no file)'}, the request comes with "
-                  f"{req.config_path or 'another file'}: a different configuration of station "
-                  f"{self.cfg.station_id} (digest {mine} here, {theirs} there); capture with "
-                  f"--config {self.cfg.source_path}, or stop the daemon first (plantfuse stop)")
+            f"{req.config_path or 'another file'}: a different configuration of station "
+            f"{self.cfg.station_id} (digest {mine} here, {theirs} there); capture with "
+            f"--config {self.cfg.source_path}, or stop the daemon first (plantfuse stop)",
+        )
 
     def _not_accepting(self) -> msg.ErrorReply | None:
         """Why no capture can be queued now (stopping, devices missing), or None."""
         if self._stop is not None and self._stop.is_set():
             return msg.ErrorReply(error="daemon is stopping")
         if self.device_problems:
-            return msg.ErrorReply(code="waiting_for_devices", error="waiting for devices: " + "; ".join(
-                f"{n}: {why}" for n, why in sorted(self.device_problems.items())))
+            return msg.ErrorReply(
+                code="waiting_for_devices",
+                error="waiting for devices: "
+                + "; ".join(f"{n}: {why}" for n, why in sorted(self.device_problems.items())),
+            )
         return None
 
-    async def _cmd_capture(self, req: msg.CaptureRequest, writer: asyncio.StreamWriter | None) -> msg.Message:
+    async def _cmd_capture(
+        self, req: msg.CaptureRequest, writer: asyncio.StreamWriter | None
+    ) -> msg.Message:
         """Queue a manual capture (first in the queue); the reply comes when it and its
         processing are done. ``stream``: progress lines go to the client meanwhile."""
         refusal = self._config_mismatch(req) or self._not_accepting()
@@ -529,12 +647,25 @@ class Daemon:
             return msg.ErrorReply(
                 code="out_mismatch",
                 error=f"this daemon writes every capture to {self.out_dir} (its output root, where its page "
-                      f"and status look), not {req.out_dir}: capture without --out, or stop the daemon "
-                      f"and start it with --out {req.out_dir}")
+                f"and status look), not {req.out_dir}: capture without --out, or stop the daemon "
+                f"and start it with --out {req.out_dir}",
+            )
         fut: asyncio.Future[msg.Message] = asyncio.get_running_loop().create_future()
         progress = _progress_streamer(writer) if req.stream and writer is not None else None
-        self.submit(Job(req.plant_id, "manual", now_ns(), self.out_dir, req.process, "manual", reply=fut,
-                        position=req.position, progress=progress), PRIORITY_MANUAL)
+        self.submit(
+            Job(
+                req.plant_id,
+                "manual",
+                now_ns(),
+                self.out_dir,
+                req.process,
+                "manual",
+                reply=fut,
+                position=req.position,
+                progress=progress,
+            ),
+            PRIORITY_MANUAL,
+        )
         return await fut
 
     async def _serve(self) -> None:
@@ -546,7 +677,9 @@ class Daemon:
         path.parent.mkdir(mode=0o700, parents=True, exist_ok=True)
         old = os.umask(0o177)  # the socket is created 0600: no window with wider permissions
         try:
-            self._server = await asyncio.start_unix_server(self._handle, str(path), limit=REQUEST_LIMIT)
+            self._server = await asyncio.start_unix_server(
+                self._handle, str(path), limit=REQUEST_LIMIT
+            )
         finally:
             os.umask(old)
         os.chmod(path, 0o600)
@@ -564,8 +697,13 @@ class Daemon:
                 self.state = "waiting for devices"
                 self.device_problems = dict(e.problems)
                 for name, why in e.problems.items():
-                    log.warning("waiting for devices: %s: %s (retry in %.0f s)", name, why, delay,
-                                extra={"station": self.cfg.station_id})
+                    log.warning(
+                        "waiting for devices: %s: %s (retry in %.0f s)",
+                        name,
+                        why,
+                        delay,
+                        extra={"station": self.cfg.station_id},
+                    )
                 self._write_status()
                 wait_s = delay
                 if self.until_ns is not None:
@@ -611,7 +749,9 @@ class Daemon:
         self.station = self.station or build_station(self.cfg)
         if self.schedule is not None:
             prev = self._previous_last_seen()
-            self._planner = SlotPlanner(self.schedule, prev if prev and prev < now_ns() else now_ns())
+            self._planner = SlotPlanner(
+                self.schedule, prev if prev and prev < now_ns() else now_ns()
+            )
         self._signal_handlers(install=True)
         tasks: list[asyncio.Task] = []
         started_observers: list[DaemonObserver] = []
@@ -687,7 +827,9 @@ class Daemon:
             await asyncio.gather(asyncio.shield(self._capture_task), return_exceptions=True)
         return code
 
-    async def _shut_down(self, tasks: list[asyncio.Task], started_observers: list[DaemonObserver]) -> None:
+    async def _shut_down(
+        self, tasks: list[asyncio.Task], started_observers: list[DaemonObserver]
+    ) -> None:
         """Tasks cancelled, queued requests answered, the socket removed, the hardware made safe
         and closed, then the observers stopped (they report the stop)."""
         self.state = "stopping"

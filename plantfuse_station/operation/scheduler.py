@@ -37,7 +37,16 @@ from plantfuse_station.plant_ids import check_plant_id
 from plantfuse_station.acquisition.retry import RetryPolicy as DeviceRetryPolicy
 
 _DURATION = re.compile(r"^\s*(\d+(?:\.\d+)?)\s*(ms|s|sec|min|m|h|d)?\s*$")
-_UNITS = {"ms": 1e-3, "s": 1.0, "sec": 1.0, None: 1.0, "min": 60.0, "m": 60.0, "h": 3600.0, "d": 86400.0}
+_UNITS = {
+    "ms": 1e-3,
+    "s": 1.0,
+    "sec": 1.0,
+    None: 1.0,
+    "min": 60.0,
+    "m": 60.0,
+    "h": 3600.0,
+    "d": 86400.0,
+}
 
 
 def parse_duration_s(value: Any) -> float:
@@ -80,8 +89,12 @@ class RetryPolicy(_Strict):
     def policy(self) -> DeviceRetryPolicy:
         """The station's one retry policy (:class:`plantfuse_station.acquisition.retry.RetryPolicy`) with
         these values: ``attempts`` here counts the retries, there every attempt."""
-        return DeviceRetryPolicy(attempts=self.attempts + 1, first_backoff_s=self.backoff_s, factor=self.factor,
-                                 max_backoff_s=self.max_backoff_s)
+        return DeviceRetryPolicy(
+            attempts=self.attempts + 1,
+            first_backoff_s=self.backoff_s,
+            factor=self.factor,
+            max_backoff_s=self.max_backoff_s,
+        )
 
     def delay_s(self, retry: int) -> float:
         """Delay before retry number ``retry`` (1-based)."""
@@ -123,7 +136,9 @@ class Entry(_Strict):
         if (self.cron is None) == (self.every is None):
             raise ValueError(f"entry {self.name!r}: give exactly one of cron or every")
         if bool(self.plants) == bool(self.positions):
-            raise ValueError(f"entry {self.name!r}: give exactly one of plants or positions (a non-empty list)")
+            raise ValueError(
+                f"entry {self.name!r}: give exactly one of plants or positions (a non-empty list)"
+            )
         return self
 
     @property
@@ -173,8 +188,12 @@ class Schedule(_Strict):
 def check_positions(schedule: Schedule, devices, source: str = "schedule") -> None:
     """Raise :class:`ConfigError` naming every entry position the station (``devices``, its
     :class:`~plantfuse_station.config.DevicesConfig`) cannot capture at."""
-    problems = [(f"entries.{k}.positions", devices.position_problem(p), p)
-                for k, e in enumerate(schedule.entries) for p in e.positions if devices.position_problem(p)]
+    problems = [
+        (f"entries.{k}.positions", devices.position_problem(p), p)
+        for k, e in enumerate(schedule.entries)
+        for p in e.positions
+        if devices.position_problem(p)
+    ]
     if problems:
         raise ConfigError(schedule.source_path or source, problems)
 
@@ -224,7 +243,9 @@ def _raw_next(entry: Entry, after_ns: int, tz: ZoneInfo) -> int:
     return a + k * step
 
 
-def slots_between(entry: Entry, start_ns: int, end_ns: int, tz: ZoneInfo, limit: int = 10_000) -> list[int]:
+def slots_between(
+    entry: Entry, start_ns: int, end_ns: int, tz: ZoneInfo, limit: int = 10_000
+) -> list[int]:
     """Slots in ``(start_ns, end_ns]`` (at most ``limit``)."""
     out: list[int] = []
     t = start_ns
@@ -261,7 +282,12 @@ class SlotPlanner:
 
     def next_due(self) -> tuple[int, Entry]:
         tz = self.schedule.tz
-        best = min(((next_slot_ns(e, self.last_seen_ns, tz), k) for k, e in enumerate(self.schedule.entries)))
+        best = min(
+            (
+                (next_slot_ns(e, self.last_seen_ns, tz), k)
+                for k, e in enumerate(self.schedule.entries)
+            )
+        )
         return best[0], self.schedule.entries[best[1]]
 
     def upcoming(self, now_ns: int, n: int = 5) -> list[dict[str, Any]]:
@@ -271,7 +297,14 @@ class SlotPlanner:
             t = now_ns
             for _ in range(n):
                 t = next_slot_ns(e, t, tz)
-                out.append({"entry": e.name, "due_ns": t, "due_utc": iso_utc(t), "plants": [p for p, _ in e.targets]})
+                out.append(
+                    {
+                        "entry": e.name,
+                        "due_ns": t,
+                        "due_utc": iso_utc(t),
+                        "plants": [p for p, _ in e.targets],
+                    }
+                )
         return sorted(out, key=lambda d: d["due_ns"])[:n]
 
     def due(self, now_ns: int, count_limit: int = 1000) -> list[Slot]:
@@ -288,10 +321,23 @@ class SlotPlanner:
             older = slots_between(e, self.last_seen_ns, latest - 1, tz, limit=count_limit)
             missed = older if keep else older + [latest]
             for s in missed:
-                self.missed.append({"entry": e.name, "due_ns": s, "due_utc": iso_utc(s), "reason": "missed (downtime)"})
+                self.missed.append(
+                    {
+                        "entry": e.name,
+                        "due_ns": s,
+                        "due_utc": iso_utc(s),
+                        "reason": "missed (downtime)",
+                    }
+                )
             if len(older) >= count_limit:
-                self.missed.append({"entry": e.name, "due_ns": latest, "due_utc": iso_utc(latest),
-                                    "reason": f"more than {count_limit} slots missed; not all listed"})
+                self.missed.append(
+                    {
+                        "entry": e.name,
+                        "due_ns": latest,
+                        "due_utc": iso_utc(latest),
+                        "reason": f"more than {count_limit} slots missed; not all listed",
+                    }
+                )
             if keep:
                 fire.append(Slot(e.name, latest, e.targets))
         self.last_seen_ns = max(self.last_seen_ns, now_ns)
@@ -306,7 +352,9 @@ def prev_slot_ns(entry: Entry, at_or_before_ns: int, tz: ZoneInfo, floor_ns: int
             t = _ns(it.get_prev(datetime))
             if t <= floor_ns:
                 return None
-            if entry.window is None or entry.window.contains(_dt(t, tz).timetz().replace(tzinfo=None)):
+            if entry.window is None or entry.window.contains(
+                _dt(t, tz).timetz().replace(tzinfo=None)
+            ):
                 return t
         return None
     assert entry.every is not None

@@ -26,7 +26,9 @@ class SignalExit(BaseException):
         return 128 + int(getattr(signal, self.name))
 
 
-RECEIVED: list[str] = []  # every stop signal _raise saw (a C extension's import may swallow the exception)
+RECEIVED: list[
+    str
+] = []  # every stop signal _raise saw (a C extension's import may swallow the exception)
 
 
 def _raise(signum: int, _frame) -> None:

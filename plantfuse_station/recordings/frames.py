@@ -34,8 +34,12 @@ def lamp_frame(name: str) -> str:
 
 
 def _transform(child: str, pose: Pose, timestamp_ns: int) -> FrameTransform:
-    ft = FrameTransform(timestamp=stamp(timestamp_ns), parent_frame_id=ROOT_FRAME, child_frame_id=child)
-    ft.translation.x, ft.translation.y, ft.translation.z = (np.asarray(pose.translation, float) / 1000.0).tolist()
+    ft = FrameTransform(
+        timestamp=stamp(timestamp_ns), parent_frame_id=ROOT_FRAME, child_frame_id=child
+    )
+    ft.translation.x, ft.translation.y, ft.translation.z = (
+        np.asarray(pose.translation, float) / 1000.0
+    ).tolist()
     x, y, z, w = Rotation.from_matrix(pose.rotation).as_quat().tolist()
     ft.rotation.x, ft.rotation.y, ft.rotation.z, ft.rotation.w = x, y, z, w
     return ft
@@ -56,5 +60,8 @@ def station_frames(cfg: StationConfig) -> dict[str, Pose]:
 
 def station_frame_transforms(cfg: StationConfig, timestamp_ns: int) -> FrameTransforms:
     """The fixed frame tree of a station as one message (see the module docstring)."""
-    return FrameTransforms(transforms=[_transform(child, pose, timestamp_ns)
-                                       for child, pose in station_frames(cfg).items()])
+    return FrameTransforms(
+        transforms=[
+            _transform(child, pose, timestamp_ns) for child, pose in station_frames(cfg).items()
+        ]
+    )

@@ -23,13 +23,18 @@ class LineMeta(_Message):
     """One pushbroom line's timing and where the stage was when it was exposed."""
 
     model_config = ConfigDict(extra="forbid", title="plantfuse.LineMeta")
-    index: int = Field(ge=0, description="line index as the camera counted it (the message's sequence too)")
+    index: int = Field(
+        ge=0, description="line index as the camera counted it (the message's sequence too)"
+    )
     timestamp_ns: int = Field(description="device timestamp of the line, UTC ns")
     mid_exposure_ns: int = Field(description="middle of the exposure, UTC ns (host clock)")
-    stage_position_mm: float = Field(description="measured stage position at mid-exposure, mm "
-                                                 "(position reports interpolated)")
+    stage_position_mm: float = Field(
+        description="measured stage position at mid-exposure, mm (position reports interpolated)"
+    )
     exposure_ms: float = Field(ge=0, description="exposure time, ms")
-    saturated_fraction: float = Field(ge=0, le=1, description="share of the line's samples at full scale")
+    saturated_fraction: float = Field(
+        ge=0, le=1, description="share of the line's samples at full scale"
+    )
 
 
 class SnapshotMeta(_Message):
@@ -54,8 +59,11 @@ class LampState(_Message):
     model_config = ConfigDict(extra="forbid", title="plantfuse.LampState")
     name: str = Field(description="lamp name from the station file (its frame is lamp/<name>)")
     on: bool = Field(description="true: switched on; false: switched off")
-    safe: bool = Field(default=False, description="true on the record written when the station was made "
-                                                  "safe at the end of the capture")
+    safe: bool = Field(
+        default=False,
+        description="true on the record written when the station was made "
+        "safe at the end of the capture",
+    )
 
 
 class CaptureEvent(_Message):
@@ -64,11 +72,16 @@ class CaptureEvent(_Message):
     ``outcome``: outcome, reason), so further fields are allowed."""
 
     model_config = ConfigDict(extra="allow", title="plantfuse.CaptureEvent")
-    event: str = Field(min_length=1, description="what happened: started, lights_on, depth_start, ..., outcome")
+    event: str = Field(
+        min_length=1, description="what happened: started, lights_on, depth_start, ..., outcome"
+    )
     time_ns: int = Field(description="host time of the event, UTC ns")
-    outcome: str | None = Field(default=None, description="on the outcome event: completed, partial, "
-                                                          "aborted or failed")
-    reason: str | None = Field(default=None, description="on the outcome event: why it was not completed")
+    outcome: str | None = Field(
+        default=None, description="on the outcome event: completed, partial, aborted or failed"
+    )
+    reason: str | None = Field(
+        default=None, description="on the outcome event: why it was not completed"
+    )
 
 
 #: every JSON channel model of a capture file

@@ -60,10 +60,18 @@ class ProcessingResult:
         """The worker's summary (a :class:`~plantfuse_station.messages.ProcessingSummary`, or its
         JSON object) as the daemon keeps it."""
         s = d if isinstance(d, ProcessingSummary) else ProcessingSummary.model_validate(d)
-        return cls(Path(s.mcap_path), Path(s.products_dir), {k: Path(v) for k, v in s.files.items()},
-                   dict(s.metrics), dict(s.errors), list(s.stages_run),
-                   Path(s.products_mcap) if s.products_mcap else None, Path(s.manifest) if s.manifest else None,
-                   s.seconds, {k: list(v) for k, v in s.warnings.items()})
+        return cls(
+            Path(s.mcap_path),
+            Path(s.products_dir),
+            {k: Path(v) for k, v in s.files.items()},
+            dict(s.metrics),
+            dict(s.errors),
+            list(s.stages_run),
+            Path(s.products_mcap) if s.products_mcap else None,
+            Path(s.manifest) if s.manifest else None,
+            s.seconds,
+            {k: list(v) for k, v in s.warnings.items()},
+        )
 
 
 def products_dir_for(mcap_path: Path) -> Path:
@@ -95,9 +103,13 @@ def product_clouds(data: StageData) -> dict[str, SpectralCloud]:
     return out
 
 
-def write_products_mcap(path: Path, capture_id: str, summary: dict[str, Any],
-                        clouds: dict[str, SpectralCloud] | None = None,
-                        stamp_ns: int | None = None) -> Path:
+def write_products_mcap(
+    path: Path,
+    capture_id: str,
+    summary: dict[str, Any],
+    clouds: dict[str, SpectralCloud] | None = None,
+    stamp_ns: int | None = None,
+) -> Path:
     """Record the products of one capture into ``path`` (an MCAP of its own); ``clouds``
     (topic suffix -> :class:`processing.cloud.SpectralCloud`) become ``foxglove.PointCloud``
     messages on ``/products/cloud/<suffix>``, in the frame the cloud names (``cloud.frame``).
@@ -114,11 +126,17 @@ def write_products_mcap(path: Path, capture_id: str, summary: dict[str, Any],
     with open(tmp, "wb") as f:
         w = Writer(f, compression=CompressionType.ZSTD)
         w.start(profile="plantfuse-products", library=f"plantfuse-station {__version__}")
-        w.add_metadata("products", {"capture_id": capture_id, "stages_run": json.dumps(summary["stages_run"]),
-                                    "errors": json.dumps(summary["errors"]),
-                                    "warnings": json.dumps(summary.get("warnings", {})),
-                                    "metrics": json.dumps(summary["metrics"], default=_jsonable),
-                                    "software_version": __version__})
+        w.add_metadata(
+            "products",
+            {
+                "capture_id": capture_id,
+                "stages_run": json.dumps(summary["stages_run"]),
+                "errors": json.dumps(summary["errors"]),
+                "warnings": json.dumps(summary.get("warnings", {})),
+                "metrics": json.dumps(summary["metrics"], default=_jsonable),
+                "software_version": __version__,
+            },
+        )
         _write_product_files(w, summary["files"], t)
         if clouds:
             _write_product_clouds(w, clouds, t)
@@ -127,8 +145,13 @@ def write_products_mcap(path: Path, capture_id: str, summary: dict[str, Any],
     return path
 
 
-MEDIA_TYPES = {".png": "image/png", ".json": "application/json", ".ply": "application/ply", ".csv": "text/csv",
-               ".npy": "application/x-npy"}
+MEDIA_TYPES = {
+    ".png": "image/png",
+    ".json": "application/json",
+    ".ply": "application/ply",
+    ".csv": "text/csv",
+    ".npy": "application/x-npy",
+}
 
 
 def _write_product_files(w: Any, files: dict[str, Any], t: int) -> None:
@@ -152,7 +175,9 @@ def _write_product_files(w: Any, files: dict[str, Any], t: int) -> None:
             image_schema = register_schema(w, schemas.CompressedImage)
         if key not in image_channels:
             image_channels[key] = w.register_channel(f"/products/{key}", "protobuf", image_schema)
-        msg = schemas.CompressedImage(timestamp=schemas.stamp(t), frame_id=key, data=data, format="png")
+        msg = schemas.CompressedImage(
+            timestamp=schemas.stamp(t), frame_id=key, data=data, format="png"
+        )
         w.add_message(image_channels[key], t, msg.SerializeToString(), t)
 
 
@@ -174,8 +199,12 @@ def _write_product_clouds(w: Any, clouds: dict[str, SpectralCloud], t: int) -> N
         w.add_message(ch, t, msg.SerializeToString(), t)
 
 
-def process_capture(mcap_path: str, out_dir: str | None, stages: list[str] | None = None,
-                    calibration_override: str | None = None) -> dict[str, Any]:
+def process_capture(
+    mcap_path: str,
+    out_dir: str | None,
+    stages: list[str] | None = None,
+    calibration_override: str | None = None,
+) -> dict[str, Any]:
     """Worker entry point (runs in a child process): load, run the pipeline, write products.
     Never raises: failures are in the returned summary's ``errors``."""
     from plantfuse_station.logs import capture_log
@@ -187,15 +216,25 @@ def process_capture(mcap_path: str, out_dir: str | None, stages: list[str] | Non
         return _process_capture(mcap, out, stages, calibration_override)
 
 
-def _process_capture(mcap: Path, out: Path, stages: list[str] | None, calibration_override: str | None
-                     ) -> dict[str, Any]:
+def _process_capture(
+    mcap: Path, out: Path, stages: list[str] | None, calibration_override: str | None
+) -> dict[str, Any]:
     from plantfuse_station.stages.completeness import capture_completeness
     from plantfuse_station.stages.pipeline import run_pipeline
     from plantfuse_station.recordings.replay import load_capture
 
     t0 = time.perf_counter()
-    summary: dict[str, Any] = {"mcap_path": str(mcap), "products_dir": str(out), "files": {}, "metrics": {},
-                               "errors": {}, "warnings": {}, "stages_run": [], "products_mcap": None, "manifest": None}
+    summary: dict[str, Any] = {
+        "mcap_path": str(mcap),
+        "products_dir": str(out),
+        "files": {},
+        "metrics": {},
+        "errors": {},
+        "warnings": {},
+        "stages_run": [],
+        "products_mcap": None,
+        "manifest": None,
+    }
     capture_id = mcap.stem
     started_ns = 0
     clouds: dict[str, SpectralCloud] = {}
@@ -214,10 +253,14 @@ def _process_capture(mcap: Path, out: Path, stages: list[str] | None, calibratio
         summary["stages_run"] = list(products.stages_run)
         if inputs.calibration is None:
             for name, err in summary["errors"].items():
-                summary["errors"][name] = f"{err} (no calibration: {inputs.recording.calibration_problem})"
-        summary["inputs"] = {"truncated": inputs.recording.truncated,
-                             "outcome": inputs.recording.outcome_name,
-                             "calibration_source": inputs.recording.calibration_source}
+                summary["errors"][name] = (
+                    f"{err} (no calibration: {inputs.recording.calibration_problem})"
+                )
+        summary["inputs"] = {
+            "truncated": inputs.recording.truncated,
+            "outcome": inputs.recording.outcome_name,
+            "calibration_source": inputs.recording.calibration_source,
+        }
         # lines or views missing mark every product partial (stages/completeness.py)
         summary["completeness"] = capture_completeness(inputs).model_dump()
         summary["partial"] = bool(summary["completeness"]["partial"])
@@ -231,15 +274,21 @@ def _process_capture(mcap: Path, out: Path, stages: list[str] | None, calibratio
     return summary
 
 
-def write_products_folder(out: Path, capture_id: str, started_ns: int, summary: dict[str, Any],
-                          clouds: dict[str, SpectralCloud]) -> dict[str, Any]:
+def write_products_folder(
+    out: Path,
+    capture_id: str,
+    started_ns: int,
+    summary: dict[str, Any],
+    clouds: dict[str, SpectralCloud],
+) -> dict[str, Any]:
     """The two files every products folder has, live or reprocessed: ``products.mcap``
     (:func:`write_products_mcap`) and ``products.json`` (the summary, with the paths of the
     files in the folder relative to it, so the folder can be moved). Fills ``summary``'s
     ``products_mcap`` and ``manifest`` (absolute paths) and returns it."""
     try:
-        summary["products_mcap"] = str(write_products_mcap(out / "products.mcap", capture_id, summary, clouds,
-                                                           started_ns))
+        summary["products_mcap"] = str(
+            write_products_mcap(out / "products.mcap", capture_id, summary, clouds, started_ns)
+        )
     except Exception as e:  # noqa: BLE001 - the capture and the other products stay
         summary["errors"]["products_mcap"] = f"{type(e).__name__}: {e}"
     manifest = out / "products.json"
@@ -250,6 +299,7 @@ def write_products_folder(out: Path, capture_id: str, started_ns: int, summary: 
 
 def manifest_doc(summary: dict[str, Any], folder: Path) -> dict[str, Any]:
     """``products.json``'s content: ``summary`` with paths inside ``folder`` made relative."""
+
     def rel(v: Any) -> Any:
         if v is None:
             return None
@@ -293,24 +343,41 @@ class ProcessingQueue:
     def _executor(self) -> concurrent.futures.ProcessPoolExecutor:
         if self._pool is None:
             self._pool = concurrent.futures.ProcessPoolExecutor(
-                self.workers, mp_context=multiprocessing.get_context(self.mp_context), initializer=_worker_init)
+                self.workers,
+                mp_context=multiprocessing.get_context(self.mp_context),
+                initializer=_worker_init,
+            )
         return self._pool
 
-    async def process(self, mcap_path: Path, out_dir: Path | None = None, stages: list[str] | None = None,
-                      calibration_override: Path | None = None) -> ProcessingResult:
+    async def process(
+        self,
+        mcap_path: Path,
+        out_dir: Path | None = None,
+        stages: list[str] | None = None,
+        calibration_override: Path | None = None,
+    ) -> ProcessingResult:
         from drivers.clock import hold
 
         self.pending += 1
         try:
-            fut = self._executor().submit(process_capture, str(mcap_path), str(out_dir) if out_dir else None,
-                                          stages, str(calibration_override) if calibration_override else None)
+            fut = self._executor().submit(
+                process_capture,
+                str(mcap_path),
+                str(out_dir) if out_dir else None,
+                stages,
+                str(calibration_override) if calibration_override else None,
+            )
             try:
                 summary = await hold(fut)
             except concurrent.futures.process.BrokenProcessPool as e:
                 self._pool = None
                 out = out_dir or products_dir_for(Path(mcap_path))
-                summary = {"mcap_path": str(mcap_path), "products_dir": str(out), "files": {},
-                           "errors": {"worker": f"processing worker died: {e}"}}
+                summary = {
+                    "mcap_path": str(mcap_path),
+                    "products_dir": str(out),
+                    "files": {},
+                    "errors": {"worker": f"processing worker died: {e}"},
+                }
             result = ProcessingResult.from_summary(summary)
             self.done.append(result)
             return result

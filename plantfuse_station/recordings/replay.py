@@ -33,7 +33,13 @@ from drivers.flyscan import interp_positions
 
 from plantfuse_station.recordings import schemas
 from plantfuse_station.config import ConfigError, StationConfig, parse_station
-from plantfuse_station.stages.pipeline import CaptureInputs, LampInfo, RecordingInfo, SnapshotView, StationCalibration
+from plantfuse_station.stages.pipeline import (
+    CaptureInputs,
+    LampInfo,
+    RecordingInfo,
+    SnapshotView,
+    StationCalibration,
+)
 
 log = logging.getLogger(__name__)
 
@@ -68,8 +74,9 @@ class CaptureLog:
         return json.loads(m["json"])
 
 
-def scan_capture(path: str | Path, on_message: Callable[[str, Message, CaptureLog], None] | None = None
-                 ) -> CaptureLog:
+def scan_capture(
+    path: str | Path, on_message: Callable[[str, Message, CaptureLog], None] | None = None
+) -> CaptureLog:
     """One pass over ``path``; ``on_message(topic, message, log)`` for every message.
 
     Read with the salvage reader (:mod:`plantfuse_station.recordings.salvage`): a recording cut short
@@ -98,12 +105,16 @@ def damage_summary(rep) -> str:
     """One line for a damaged or unfinished file (a SalvageReport), naming byte offsets."""
     parts = []
     if rep.truncated_at is not None:
-        parts.append(f"truncated at byte {rep.truncated_at} of {rep.size} (recording did not finish; no summary)")
+        parts.append(
+            f"truncated at byte {rep.truncated_at} of {rep.size} (recording did not finish; no summary)"
+        )
     elif not rep.complete:
         parts.append("file has no footer (recording did not finish)")
     if rep.chunks_dropped:
-        parts.append(f"{len(rep.chunks_dropped)} damaged chunk(s) skipped at byte(s) "
-                     + ", ".join(str(d.offset) for d in rep.chunks_dropped if d.kind != "truncated"))
+        parts.append(
+            f"{len(rep.chunks_dropped)} damaged chunk(s) skipped at byte(s) "
+            + ", ".join(str(d.offset) for d in rep.chunks_dropped if d.kind != "truncated")
+        )
     other = [d for d in rep.damage if d.kind != "truncated"]
     if other:
         parts.append("; ".join(f"{d.kind} at byte {d.offset}" for d in other))
@@ -121,8 +132,12 @@ def _record(out: CaptureLog, r: Any, on_message) -> None:
         if topic is None:
             raise CaptureFileError(f"{out.path}: message on unknown channel {r.channel_id}")
         out.counts[topic] = out.counts.get(topic, 0) + 1
-        out.first_log_ns = r.log_time if out.first_log_ns is None else min(out.first_log_ns, r.log_time)
-        out.last_log_ns = r.log_time if out.last_log_ns is None else max(out.last_log_ns, r.log_time)
+        out.first_log_ns = (
+            r.log_time if out.first_log_ns is None else min(out.first_log_ns, r.log_time)
+        )
+        out.last_log_ns = (
+            r.log_time if out.last_log_ns is None else max(out.last_log_ns, r.log_time)
+        )
         if on_message is not None:
             on_message(topic, r, out)
     elif isinstance(r, Metadata):
@@ -131,10 +146,14 @@ def _record(out: CaptureLog, r: Any, on_message) -> None:
         out.attachments[r.name] = bytes(r.data)
 
 
-def iter_messages(path: str | Path, topics: set[str] | None = None) -> Iterator[tuple[str, Message]]:
+def iter_messages(
+    path: str | Path, topics: set[str] | None = None
+) -> Iterator[tuple[str, Message]]:
     """Every (topic, raw message) of a capture file in file order (small files; tests, tools)."""
     got: list[tuple[str, Message]] = []
-    scan_capture(path, lambda t, m, _: got.append((t, m)) if topics is None or t in topics else None)
+    scan_capture(
+        path, lambda t, m, _: got.append((t, m)) if topics is None or t in topics else None
+    )
     yield from got
 
 
@@ -159,7 +178,9 @@ class DepthAverager:
             self.count = np.zeros(depth.shape, np.int32)
             self.first_ts = ts
         elif self.sum.shape != depth.shape:
-            raise CaptureFileError(f"depth frame shape {depth.shape} differs from the first {self.sum.shape}")
+            raise CaptureFileError(
+                f"depth frame shape {depth.shape} differs from the first {self.sum.shape}"
+            )
         self.sum += np.where(valid, depth, 0.0)
         self.count += valid
         self.frames += 1
@@ -169,7 +190,9 @@ class DepthAverager:
         self.amp_sum = amp.astype(np.float64) if self.amp_sum is None else self.amp_sum + amp
 
     def add_color(self, color: np.ndarray) -> None:
-        self.color_sum = color.astype(np.float64) if self.color_sum is None else self.color_sum + color
+        self.color_sum = (
+            color.astype(np.float64) if self.color_sum is None else self.color_sum + color
+        )
         self.colors += 1
 
     def frame(self, intrinsics: PinholeIntrinsics, sequence: int = 0) -> DepthFrame:
@@ -177,11 +200,19 @@ class DepthAverager:
             raise CaptureFileError("no depth frames recorded")
         need = max(1, int(np.ceil(MIN_VALID_FRACTION * self.frames)))
         with np.errstate(invalid="ignore", divide="ignore"):
-            mean = np.where(self.count >= need, self.sum / np.maximum(self.count, 1), np.nan).astype(np.float32)
+            mean = np.where(
+                self.count >= need, self.sum / np.maximum(self.count, 1), np.nan
+            ).astype(np.float32)
         amp = None if self.amp_sum is None else (self.amp_sum / self.frames).astype(np.float32)
-        color = None if self.color_sum is None else np.clip(np.rint(self.color_sum / self.colors), 0, 255).astype(np.uint8)
+        color = (
+            None
+            if self.color_sum is None
+            else np.clip(np.rint(self.color_sum / self.colors), 0, 255).astype(np.uint8)
+        )
         mid = self.first_ts + (self.last_ts - self.first_ts) // 2
-        return DepthFrame(mean, intrinsics, mid, sequence, amplitude=amp, color=color, frames_averaged=self.frames)
+        return DepthFrame(
+            mean, intrinsics, mid, sequence, amplitude=amp, color=color, frames_averaged=self.frames
+        )
 
 
 def average_depth(frames: list[np.ndarray]) -> np.ndarray:
@@ -192,7 +223,9 @@ def average_depth(frames: list[np.ndarray]) -> np.ndarray:
     assert avg.sum is not None and avg.count is not None
     need = max(1, int(np.ceil(MIN_VALID_FRACTION * avg.frames)))
     with np.errstate(invalid="ignore", divide="ignore"):
-        return np.where(avg.count >= need, avg.sum / np.maximum(avg.count, 1), np.nan).astype(np.float32)
+        return np.where(avg.count >= need, avg.sum / np.maximum(avg.count, 1), np.nan).astype(
+            np.float32
+        )
 
 
 # ------------------------------------------------------------------------------ load
@@ -200,8 +233,10 @@ def _cache_dir(mcap_path: Path) -> Path:
     """Where the cube's scratch file goes: ``$PLANTFUSE_CACHE_DIR``, else a ``.cache`` folder
     beside the capture (the disk preflight checked; ``/tmp`` may be RAM), else the temp dir."""
     env = os.environ.get("PLANTFUSE_CACHE_DIR")
-    for d in ([Path(env)] if env else []) + [mcap_path.resolve().parent / ".cache",
-                                             Path(tempfile.gettempdir()) / "plantfuse-cache"]:
+    for d in ([Path(env)] if env else []) + [
+        mcap_path.resolve().parent / ".cache",
+        Path(tempfile.gettempdir()) / "plantfuse-cache",
+    ]:
         try:
             d.mkdir(parents=True, exist_ok=True)
             if os.access(d, os.W_OK):
@@ -215,7 +250,9 @@ def _load_override(path: Path, cfg: StationConfig) -> dict[str, Any]:
     if cfg.family == "pushbroom":
         from calibration.model import load_calibration, station_optics
 
-        load_calibration(path, cfg.station_id, **station_optics(cfg))  # validates, names the field on error
+        load_calibration(
+            path, cfg.station_id, **station_optics(cfg)
+        )  # validates, names the field on error
     try:
         data = json.loads(Path(path).read_text())
     except (OSError, json.JSONDecodeError) as e:
@@ -228,25 +265,48 @@ def _load_override(path: Path, cfg: StationConfig) -> dict[str, Any]:
 def station_of(log_: CaptureLog) -> StationConfig:
     meta = log_.metadata.get("station_config")
     if meta is None or "json" not in meta:
-        raise CaptureFileError(f"{log_.path}: no station_config metadata (not a plantfuse capture?)")
+        raise CaptureFileError(
+            f"{log_.path}: no station_config metadata (not a plantfuse capture?)"
+        )
     try:
         return parse_station(json.loads(meta["json"]), meta.get("source_path") or str(log_.path))
     except (ConfigError, json.JSONDecodeError) as e:
         raise CaptureFileError(f"{log_.path}: recorded station config is not valid: {e}") from None
 
 
-def load_capture(mcap_path: str | Path, calibration_override: Path | None = None, *,
-                 cache_dir: Path | None = None) -> CaptureInputs:
+def load_capture(
+    mcap_path: str | Path,
+    calibration_override: Path | None = None,
+    *,
+    cache_dir: Path | None = None,
+) -> CaptureInputs:
     """Everything the pipeline needs, from the capture file alone (see module docstring)."""
     mcap_path = Path(mcap_path)
     scratch_dir = Path(cache_dir) if cache_dir is not None else _cache_dir(mcap_path)
     scratch_dir.mkdir(parents=True, exist_ok=True)
-    fd, scratch_name = tempfile.mkstemp(prefix=f"{mcap_path.stem}.", suffix=".cube", dir=scratch_dir)
+    fd, scratch_name = tempfile.mkstemp(
+        prefix=f"{mcap_path.stem}.", suffix=".cube", dir=scratch_dir
+    )
     scratch = os.fdopen(fd, "wb")
-    st: dict[str, Any] = {"line_shape": None, "line_seq": [], "line_ts": [], "line_rx": [],
-                          "meta": {}, "poll_t": [], "poll_x": [], "events": [], "depth": {},
-                          "depth_cal": None, "snap_cal": None, "snap_img": {}, "snap_meta": {}, "holder": {},
-                          "dark_sum": None, "dark_n": 0, "snap_dark": []}
+    st: dict[str, Any] = {
+        "line_shape": None,
+        "line_seq": [],
+        "line_ts": [],
+        "line_rx": [],
+        "meta": {},
+        "poll_t": [],
+        "poll_x": [],
+        "events": [],
+        "depth": {},
+        "depth_cal": None,
+        "snap_cal": None,
+        "snap_img": {},
+        "snap_meta": {},
+        "holder": {},
+        "dark_sum": None,
+        "dark_n": 0,
+        "snap_dark": [],
+    }
 
     def averager(view: int) -> DepthAverager:
         return st["depth"].setdefault(view, DepthAverager())
@@ -256,22 +316,32 @@ def load_capture(mcap_path: str | Path, calibration_override: Path | None = None
         if topic == schemas.TOPIC_LINE:
             img = schemas.RawImage.FromString(m.data)
             shape = (img.height, img.width)
-            if img.encoding != "mono16" or img.step != 2 * img.width or len(img.data) != 2 * img.width * img.height:
+            if (
+                img.encoding != "mono16"
+                or img.step != 2 * img.width
+                or len(img.data) != 2 * img.width * img.height
+            ):
                 raise CaptureFileError(f"{where}: line is not a packed mono16 image")
             if st["line_shape"] is None:
                 st["line_shape"] = shape
             elif st["line_shape"] != shape:
-                raise CaptureFileError(f"{where}: line shape {shape} differs from {st['line_shape']}")
+                raise CaptureFileError(
+                    f"{where}: line shape {shape} differs from {st['line_shape']}"
+                )
             scratch.write(img.data)
             st["line_seq"].append(m.sequence)
             st["line_ts"].append(schemas.stamp_ns(img.timestamp))
             st["line_rx"].append(m.log_time)
         elif topic == schemas.TOPIC_DARK_LINE:
-            dark = schemas.decode_raw_image(schemas.RawImage.FromString(m.data), where).astype(np.float64)
+            dark = schemas.decode_raw_image(schemas.RawImage.FromString(m.data), where).astype(
+                np.float64
+            )
             if st["dark_sum"] is None:
                 st["dark_sum"] = dark
             elif st["dark_sum"].shape != dark.shape:
-                raise CaptureFileError(f"{where}: dark line shape {dark.shape} differs from {st['dark_sum'].shape}")
+                raise CaptureFileError(
+                    f"{where}: dark line shape {dark.shape} differs from {st['dark_sum'].shape}"
+                )
             else:
                 st["dark_sum"] += dark
             st["dark_n"] += 1
@@ -284,15 +354,25 @@ def load_capture(mcap_path: str | Path, calibration_override: Path | None = None
             st["poll_x"].append(schemas.stage_position_of(ft))
         elif topic == schemas.TOPIC_DEPTH:
             img = schemas.RawImage.FromString(m.data)
-            averager(m.sequence).add_depth(schemas.decode_raw_image(img, where), schemas.stamp_ns(img.timestamp))
+            averager(m.sequence).add_depth(
+                schemas.decode_raw_image(img, where), schemas.stamp_ns(img.timestamp)
+            )
         elif topic == schemas.TOPIC_AMPLITUDE:
-            averager(m.sequence).add_amplitude(schemas.decode_raw_image(schemas.RawImage.FromString(m.data), where))
+            averager(m.sequence).add_amplitude(
+                schemas.decode_raw_image(schemas.RawImage.FromString(m.data), where)
+            )
         elif topic == schemas.TOPIC_COLOR:
-            averager(m.sequence).add_color(schemas.decode_raw_image(schemas.RawImage.FromString(m.data), where))
+            averager(m.sequence).add_color(
+                schemas.decode_raw_image(schemas.RawImage.FromString(m.data), where)
+            )
         elif topic == schemas.TOPIC_DEPTH_CAL:
-            st["depth_cal"] = schemas.decode_camera_calibration(schemas.CameraCalibration.FromString(m.data), where)
+            st["depth_cal"] = schemas.decode_camera_calibration(
+                schemas.CameraCalibration.FromString(m.data), where
+            )
         elif topic == schemas.TOPIC_SNAPSHOT_CAL:
-            st["snap_cal"] = schemas.decode_camera_calibration(schemas.CameraCalibration.FromString(m.data), where)
+            st["snap_cal"] = schemas.decode_camera_calibration(
+                schemas.CameraCalibration.FromString(m.data), where
+            )
         elif topic == schemas.TOPIC_SNAPSHOT:
             st["snap_img"][m.sequence] = (schemas.RawImage.FromString(m.data), where)
         elif topic == schemas.TOPIC_SNAPSHOT_DARK:
@@ -301,7 +381,9 @@ def load_capture(mcap_path: str | Path, calibration_override: Path | None = None
             d = json.loads(m.data)
             st["snap_meta"][int(d["view"])] = d
         elif topic == schemas.TOPIC_HOLDER:
-            st["holder"][m.sequence] = schemas.holder_angle_of(schemas.FrameTransform.FromString(m.data))
+            st["holder"][m.sequence] = schemas.holder_angle_of(
+                schemas.FrameTransform.FromString(m.data)
+            )
         elif topic == schemas.TOPIC_EVENTS:
             st["events"].append(json.loads(m.data))
 
@@ -319,31 +401,53 @@ def load_capture(mcap_path: str | Path, calibration_override: Path | None = None
             pass
 
 
-def _assemble(mcap_path: Path, lg: CaptureLog, st: dict[str, Any], scratch: Path,
-              calibration_override: Path | None) -> CaptureInputs:
+def _assemble(
+    mcap_path: Path,
+    lg: CaptureLog,
+    st: dict[str, Any],
+    scratch: Path,
+    calibration_override: Path | None,
+) -> CaptureInputs:
     cfg = station_of(lg)
     cap = lg.metadata.get("capture", {})
     outcome = lg.meta_json("outcome")
     calibration: StationCalibration | None = None
     if calibration_override is not None:
-        calibration = StationCalibration(_load_override(Path(calibration_override), cfg), str(calibration_override))
+        calibration = StationCalibration(
+            _load_override(Path(calibration_override), cfg), str(calibration_override)
+        )
     elif "calibration.json" in lg.attachments:
         doc = json.loads(lg.attachments["calibration.json"])
         if not isinstance(doc, dict):
             raise CaptureFileError(f"{mcap_path}: attachment calibration.json is not a JSON object")
         calibration = StationCalibration(doc, "recorded")
-    lamps = [LampInfo(lc.name, np.asarray(lc.position_mm, float), lc.power_w) for lc in cfg.devices.lights]
+    lamps = [
+        LampInfo(lc.name, np.asarray(lc.position_mm, float), lc.power_w)
+        for lc in cfg.devices.lights
+    ]
     cal_meta = lg.metadata.get("calibration", {})
-    recording = RecordingInfo(mcap_path=str(mcap_path), outcome=outcome, truncated=lg.truncated,
-                              calibration_source="" if calibration is None else calibration.source,
-                              calibration_problem="" if calibration is not None else
-                              (cal_meta.get("problem") or "no calibration recorded or given"),
-                              events=list(st["events"]),
-                              lines_planned=_header_count(cap, "lines_expected", mcap_path),
-                              views_planned=_header_count(cap, "views_expected", mcap_path))
-    inputs = CaptureInputs(capture_id=cap.get("capture_id", mcap_path.stem), station=cfg, calibration=calibration,
-                           family=cfg.family, plant_id=cap.get("plant_id", ""),
-                           started_ns=int(cap.get("started_ns", 0) or 0), lamps=lamps, recording=recording)
+    recording = RecordingInfo(
+        mcap_path=str(mcap_path),
+        outcome=outcome,
+        truncated=lg.truncated,
+        calibration_source="" if calibration is None else calibration.source,
+        calibration_problem=""
+        if calibration is not None
+        else (cal_meta.get("problem") or "no calibration recorded or given"),
+        events=list(st["events"]),
+        lines_planned=_header_count(cap, "lines_expected", mcap_path),
+        views_planned=_header_count(cap, "views_expected", mcap_path),
+    )
+    inputs = CaptureInputs(
+        capture_id=cap.get("capture_id", mcap_path.stem),
+        station=cfg,
+        calibration=calibration,
+        family=cfg.family,
+        plant_id=cap.get("plant_id", ""),
+        started_ns=int(cap.get("started_ns", 0) or 0),
+        lamps=lamps,
+        recording=recording,
+    )
     if cfg.family == "pushbroom":
         _assemble_pushbroom(inputs, cfg, st, scratch, mcap_path)
     else:
@@ -357,14 +461,17 @@ def _header_count(cap: dict[str, str], key: str, mcap_path: Path) -> int:
     try:
         value = int(raw)
     except ValueError:
-        raise CaptureFileError(f"{mcap_path}: capture metadata {key} = {raw!r} is not a count") from None
+        raise CaptureFileError(
+            f"{mcap_path}: capture metadata {key} = {raw!r} is not a count"
+        ) from None
     if value < 0:
         raise CaptureFileError(f"{mcap_path}: capture metadata {key} = {value} is negative")
     return value
 
 
-def _assemble_pushbroom(inputs: CaptureInputs, cfg: StationConfig, st: dict[str, Any], scratch: Path,
-                        mcap_path: Path) -> None:
+def _assemble_pushbroom(
+    inputs: CaptureInputs, cfg: StationConfig, st: dict[str, Any], scratch: Path, mcap_path: Path
+) -> None:
     lcfg = cfg.devices.line_camera
     assert lcfg is not None
     if 0 in st["depth"]:
@@ -379,15 +486,19 @@ def _assemble_pushbroom(inputs: CaptureInputs, cfg: StationConfig, st: dict[str,
     if st["dark_n"]:
         dark = (st["dark_sum"] / st["dark_n"]).astype(np.float32)
         if dark.shape != (lcfg.pixels, lcfg.bands.count):
-            raise CaptureFileError(f"{mcap_path}: dark lines are {dark.shape[0]} x {dark.shape[1]}, the recorded "
-                                   f"config says {lcfg.pixels} pixels x {lcfg.bands.count} bands")
+            raise CaptureFileError(
+                f"{mcap_path}: dark lines are {dark.shape[0]} x {dark.shape[1]}, the recorded "
+                f"config says {lcfg.pixels} pixels x {lcfg.bands.count} bands"
+            )
         inputs.dark_frame, inputs.dark_lines = dark, int(st["dark_n"])
     if n == 0:
         return
     pixels, bands = st["line_shape"]
     if (pixels, bands) != (lcfg.pixels, lcfg.bands.count):
-        raise CaptureFileError(f"{mcap_path}: lines are {pixels} x {bands}, the recorded config says "
-                               f"{lcfg.pixels} pixels x {lcfg.bands.count} bands")
+        raise CaptureFileError(
+            f"{mcap_path}: lines are {pixels} x {bands}, the recorded config says "
+            f"{lcfg.pixels} pixels x {lcfg.bands.count} bands"
+        )
     seq = np.asarray(st["line_seq"], np.int64)
     if np.any(np.diff(seq) <= 0):
         raise CaptureFileError(f"{mcap_path}: line indices are not increasing in file order")
@@ -403,19 +514,27 @@ def _assemble_pushbroom(inputs: CaptureInputs, cfg: StationConfig, st: dict[str,
     missing = ~np.isfinite(pos)
     if missing.any():
         if len(st["poll_t"]) < 2:
-            raise CaptureFileError(f"{mcap_path}: {int(missing.sum())} lines have no measured position and "
-                                   f"the file has too few stage poses to interpolate one")
+            raise CaptureFileError(
+                f"{mcap_path}: {int(missing.sum())} lines have no measured position and "
+                f"the file has too few stage poses to interpolate one"
+            )
         mid = ts[missing] + int(lcfg.integration_ms * 5e5)
         order = np.argsort(np.asarray(st["poll_t"]))
-        pos[missing] = interp_positions(mid, np.asarray(st["poll_t"], np.int64)[order],
-                                        np.asarray(st["poll_x"])[order])
+        pos[missing] = interp_positions(
+            mid, np.asarray(st["poll_t"], np.int64)[order], np.asarray(st["poll_x"])[order]
+        )
         inputs.recording.positions_interpolated_from_poses = int(missing.sum())
     inputs.line_positions_mm = pos
     inputs.recording.line_received_ns = np.asarray(st["line_rx"], np.int64)
-    inputs.recording.stage_poses = (np.asarray(st["poll_t"], np.int64), np.asarray(st["poll_x"], float))
+    inputs.recording.stage_poses = (
+        np.asarray(st["poll_t"], np.int64),
+        np.asarray(st["poll_x"], float),
+    )
 
 
-def _assemble_snapshot(inputs: CaptureInputs, cfg: StationConfig, st: dict[str, Any], mcap_path: Path) -> None:
+def _assemble_snapshot(
+    inputs: CaptureInputs, cfg: StationConfig, st: dict[str, Any], mcap_path: Path
+) -> None:
     scfg = cfg.devices.snapshot_camera
     assert scfg is not None
     for view in sorted(st["snap_img"]):
@@ -428,14 +547,24 @@ def _assemble_snapshot(inputs: CaptureInputs, cfg: StationConfig, st: dict[str, 
             raise CaptureFileError(f"{mcap_path}: snapshot views without recorded intrinsics")
         if view not in st["depth"]:
             raise CaptureFileError(f"{mcap_path}: view {view} has no depth frames")
-        spectral = SnapshotFrame(cube, wl, st["snap_cal"], schemas.stamp_ns(img.timestamp),
-                                 float(meta.get("exposure_ms", scfg.integration_ms)), int(meta.get("sequence", view)))
+        spectral = SnapshotFrame(
+            cube,
+            wl,
+            st["snap_cal"],
+            schemas.stamp_ns(img.timestamp),
+            float(meta.get("exposure_ms", scfg.integration_ms)),
+            int(meta.get("sequence", view)),
+        )
         angle = float(meta.get("angle_deg", st["holder"].get(view, 0.0)))
-        inputs.views.append(SnapshotView(angle, st["depth"][view].frame(st["depth_cal"], view), spectral))
+        inputs.views.append(
+            SnapshotView(angle, st["depth"][view].frame(st["depth_cal"], view), spectral)
+        )
     _assemble_snapshot_dark(inputs, scfg, st["snap_dark"], mcap_path)
 
 
-def _assemble_snapshot_dark(inputs: CaptureInputs, scfg: Any, frames: list[tuple[Any, str]], mcap_path: Path) -> None:
+def _assemble_snapshot_dark(
+    inputs: CaptureInputs, scfg: Any, frames: list[tuple[Any, str]], mcap_path: Path
+) -> None:
     """The capture's own dark: the mean (rows, cols, bands) of its ``TOPIC_SNAPSHOT_DARK`` frames
     (none in recordings made before captures took them: ``inputs.dark_frame`` stays None)."""
     if not frames:
@@ -445,11 +574,15 @@ def _assemble_snapshot_dark(inputs: CaptureInputs, scfg: Any, frames: list[tuple
     for img, where in frames:
         cube = schemas.decode_snapshot(img, bands, where)
         if acc is not None and cube.shape != acc.shape:
-            raise CaptureFileError(f"{where}: dark frame shape {cube.shape} differs from {acc.shape}")
+            raise CaptureFileError(
+                f"{where}: dark frame shape {cube.shape} differs from {acc.shape}"
+            )
         acc = cube.astype(np.float64) if acc is None else acc + cube
     assert acc is not None
     if inputs.views and acc.shape != inputs.views[0].spectral.cube.shape:
-        raise CaptureFileError(f"{mcap_path}: dark frames are {acc.shape}, the snapshot views "
-                               f"{inputs.views[0].spectral.cube.shape}")
+        raise CaptureFileError(
+            f"{mcap_path}: dark frames are {acc.shape}, the snapshot views "
+            f"{inputs.views[0].spectral.cube.shape}"
+        )
     inputs.dark_frame = (acc / len(frames)).astype(np.float32)
     inputs.dark_frames = len(frames)

@@ -97,11 +97,28 @@ TIMING_SUFFIX = "_seconds"  # metrics so named are run timings, kept out of the 
 INDEX_COLUMNS = ("capture", "plant", "time", "station", "outcome", "reason", "product")
 
 # files whose content shapes a product (relative to the repository/site-packages root)
-_SOFTWARE_SOURCES = ("plantfuse_station/stages/pipeline.py", "plantfuse_station/recordings/replay.py",
-                     "plantfuse_station/recordings/schemas.py", "plantfuse_station/recordings/reprocess.py",
-                     "plantfuse_station/stages", "processing", "calibration", "drivers/geometry.py")
-_SOFTWARE_LIBRARIES = ("numpy", "scipy", "opencv-python-headless", "open3d", "SimpleITK", "scikit-image",
-                       "torch", "mcap", "mcap-protobuf-support", "protobuf")
+_SOFTWARE_SOURCES = (
+    "plantfuse_station/stages/pipeline.py",
+    "plantfuse_station/recordings/replay.py",
+    "plantfuse_station/recordings/schemas.py",
+    "plantfuse_station/recordings/reprocess.py",
+    "plantfuse_station/stages",
+    "processing",
+    "calibration",
+    "drivers/geometry.py",
+)
+_SOFTWARE_LIBRARIES = (
+    "numpy",
+    "scipy",
+    "opencv-python-headless",
+    "open3d",
+    "SimpleITK",
+    "scikit-image",
+    "torch",
+    "mcap",
+    "mcap-protobuf-support",
+    "protobuf",
+)
 
 
 class ReprocessError(RuntimeError):
@@ -156,7 +173,9 @@ def software_identity() -> dict[str, str]:
 
 
 def key_digest(key: dict[str, Any]) -> str:
-    return hashlib.sha256(json.dumps(key, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+    return hashlib.sha256(
+        json.dumps(key, sort_keys=True, separators=(",", ":")).encode()
+    ).hexdigest()
 
 
 # ------------------------------------------------------------------------------ jobs
@@ -213,10 +232,12 @@ def mcap_profile(path: str | Path) -> str | None:
     n = int.from_bytes(head[17:21], "little")
     if 21 + n > len(head):
         return None
-    return head[21:21 + n].decode("utf-8", "replace")
+    return head[21 : 21 + n].decode("utf-8", "replace")
 
 
-def find_captures(specs: str | Path | Sequence[str | Path], exclude: Iterable[str | Path] = ()) -> list[Path]:
+def find_captures(
+    specs: str | Path | Sequence[str | Path], exclude: Iterable[str | Path] = ()
+) -> list[Path]:
     """MCAP files named by ``specs``: directories (searched recursively), glob patterns
     (``**`` allowed) or files. Paths under any of ``exclude`` (the output directory) are left
     out, and so are products MCAPs that live processing writes beside the captures (profile
@@ -254,10 +275,18 @@ def product_names(captures: Sequence[Path]) -> dict[Path, str]:
     return {c: c.relative_to(root).with_suffix("").as_posix() for c in captures}
 
 
-def make_jobs(captures: Sequence[Path], out_dir: str | Path, stages: Sequence[str] | None, *,
-              calibration: str | Path | None = None, reference_model: str | Path | None = None,
-              stage_modules: Sequence[str] = (), force: bool = False,
-              input_files: Sequence[str | Path] = (), rehash: bool = False) -> list[Job]:
+def make_jobs(
+    captures: Sequence[Path],
+    out_dir: str | Path,
+    stages: Sequence[str] | None,
+    *,
+    calibration: str | Path | None = None,
+    reference_model: str | Path | None = None,
+    stage_modules: Sequence[str] = (),
+    force: bool = False,
+    input_files: Sequence[str | Path] = (),
+    rehash: bool = False,
+) -> list[Job]:
     out = Path(out_dir).resolve()
     cal_hash = ref_hash = None
     if calibration is not None:
@@ -265,7 +294,9 @@ def make_jobs(captures: Sequence[Path], out_dir: str | Path, stages: Sequence[st
         try:
             cal_hash = sha256_file(calibration)
         except OSError as e:
-            raise ReprocessError(f"--calibration {calibration}: cannot read: {e.strerror}") from None
+            raise ReprocessError(
+                f"--calibration {calibration}: cannot read: {e.strerror}"
+            ) from None
     if reference_model is not None:
         reference_model = Path(reference_model).resolve()
         try:
@@ -279,10 +310,23 @@ def make_jobs(captures: Sequence[Path], out_dir: str | Path, stages: Sequence[st
         except OSError as e:
             raise ReprocessError(f"--input-file {f}: cannot read: {e}") from None
     names = product_names(list(captures))
-    return [Job(str(c), names[c], str(out), None if stages is None else tuple(stages),
-                None if calibration is None else str(calibration), cal_hash,
-                None if reference_model is None else str(reference_model), ref_hash,
-                tuple(stage_modules), force, tuple(sorted(extra)), rehash) for c in captures]
+    return [
+        Job(
+            str(c),
+            names[c],
+            str(out),
+            None if stages is None else tuple(stages),
+            None if calibration is None else str(calibration),
+            cal_hash,
+            None if reference_model is None else str(reference_model),
+            ref_hash,
+            tuple(stage_modules),
+            force,
+            tuple(sorted(extra)),
+            rehash,
+        )
+        for c in captures
+    ]
 
 
 # ------------------------------------------------------------------------------ the worker side
@@ -388,33 +432,50 @@ def _process(job: Job) -> Result:
         return Result.failed(job, f"cannot read {capture}: {e.strerror}")
     key = job_key(job, digest)
     old = read_manifest(final)
-    if (not job.force and old is not None and old.get("key") == key and old.get("outcome") == "done"):
+    if not job.force and old is not None and old.get("key") == key and old.get("outcome") == "done":
         info = old.get("capture", {})
-        return Result(job.capture, job.name, "skipped", "unchanged", str(info.get("capture_id", "")),
-                      str(info.get("plant_id", "")), str(info.get("station_id", "")),
-                      int(info.get("started_ns", 0)), flatten_metrics(old.get("metrics", {})))
+        return Result(
+            job.capture,
+            job.name,
+            "skipped",
+            "unchanged",
+            str(info.get("capture_id", "")),
+            str(info.get("plant_id", "")),
+            str(info.get("station_id", "")),
+            int(info.get("started_ns", 0)),
+            flatten_metrics(old.get("metrics", {})),
+        )
 
     from plantfuse_station.stages.completeness import capture_completeness
     from plantfuse_station.stages.pipeline import run_pipeline
     from plantfuse_station.recordings.replay import load_capture
 
-    inputs = load_capture(capture, calibration_override=None if job.calibration is None else Path(job.calibration))
+    inputs = load_capture(
+        capture, calibration_override=None if job.calibration is None else Path(job.calibration)
+    )
     if job.reference_model is not None:
         inputs.reference_model = Path(job.reference_model)
     warnings = capture_warnings(inputs.recording)
     done = capture_completeness(inputs)  # lines or views missing: every product says partial
     if done.partial:
         warnings.append(f"partial: {done.reason}; products marked partial, no plant totals")
-    info = {"capture_id": str(inputs.capture_id), "plant_id": str(inputs.plant_id),
-            "station_id": str(inputs.station.station_id), "family": str(inputs.family),
-            "started_ns": int(inputs.started_ns), "file": capture.name}
+    info = {
+        "capture_id": str(inputs.capture_id),
+        "plant_id": str(inputs.plant_id),
+        "station_id": str(inputs.station.station_id),
+        "family": str(inputs.family),
+        "started_ns": int(inputs.started_ns),
+        "file": capture.name,
+    }
 
     partial_root = out / PARTIAL
     partial_root.mkdir(parents=True, exist_ok=True)
     tmp = partial_root / f"{job.name.replace('/', '__')}.{uuid.uuid4().hex[:12]}"
     tmp.mkdir()
     try:
-        stages = list(job.stages) if job.stages is not None else list(inputs.station.processing.stages)
+        stages = (
+            list(job.stages) if job.stages is not None else list(inputs.station.processing.stages)
+        )
         products = run_pipeline(inputs, tmp, stages)
         recording = inputs.recording
         del inputs  # the cube (memmap) goes before the next job arrives
@@ -425,13 +486,27 @@ def _process(job: Job) -> Result:
         metrics, timings = split_timings(json_safe(products.metrics))
         # the same products folder as a live capture's: products.mcap and products.json (no
         # timings, no absolute paths: the same inputs give the same bytes)
-        summary = {"mcap_path": capture.name, "products_dir": str(tmp), "files": dict(products.files),
-                   "metrics": metrics, "errors": {}, "warnings": dict(products.warnings),
-                   "stages_run": list(products.stages_run), "products_mcap": None, "manifest": None,
-                   "inputs": {"truncated": recording.truncated, "outcome": recording.outcome_name,
-                              "calibration_source": Path(recording.calibration_source).name},
-                   "completeness": done.model_dump(), "partial": done.partial}
-        write_products_folder(tmp, info["capture_id"], info["started_ns"], summary, product_clouds(products.data))
+        summary = {
+            "mcap_path": capture.name,
+            "products_dir": str(tmp),
+            "files": dict(products.files),
+            "metrics": metrics,
+            "errors": {},
+            "warnings": dict(products.warnings),
+            "stages_run": list(products.stages_run),
+            "products_mcap": None,
+            "manifest": None,
+            "inputs": {
+                "truncated": recording.truncated,
+                "outcome": recording.outcome_name,
+                "calibration_source": Path(recording.calibration_source).name,
+            },
+            "completeness": done.model_dump(),
+            "partial": done.partial,
+        }
+        write_products_folder(
+            tmp, info["capture_id"], info["started_ns"], summary, product_clouds(products.data)
+        )
         if summary["errors"]:
             return Result.failed(job, f"products: {summary['errors']}", **_info_kw(info))
         manifest = {
@@ -446,14 +521,23 @@ def _process(job: Job) -> Result:
             "files": _file_table(tmp),
             "metrics": metrics,
         }
-        _write_durable(tmp / MANIFEST, (json.dumps(manifest, indent=2, sort_keys=True, allow_nan=False) + "\n").encode())
+        _write_durable(
+            tmp / MANIFEST,
+            (json.dumps(manifest, indent=2, sort_keys=True, allow_nan=False) + "\n").encode(),
+        )
         _fsync_dir(tmp)
         commit(tmp, final, partial_root)
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
-    return Result(job.capture, job.name, "done", "; ".join(warnings), **_info_kw(info),
-                  metrics={**flatten_metrics(metrics), **flatten_metrics(timings)})
+    return Result(
+        job.capture,
+        job.name,
+        "done",
+        "; ".join(warnings),
+        **_info_kw(info),
+        metrics={**flatten_metrics(metrics), **flatten_metrics(timings)},
+    )
 
 
 def capture_warnings(recording: RecordingInfo) -> list[str]:
@@ -472,8 +556,12 @@ def capture_warnings(recording: RecordingInfo) -> list[str]:
 
 
 def _info_kw(info: dict[str, Any]) -> dict[str, Any]:
-    return {"capture_id": info["capture_id"], "plant_id": info["plant_id"], "station_id": info["station_id"],
-            "started_ns": info["started_ns"]}
+    return {
+        "capture_id": info["capture_id"],
+        "plant_id": info["plant_id"],
+        "station_id": info["station_id"],
+        "started_ns": info["started_ns"],
+    }
 
 
 def _file_table(root: Path) -> dict[str, dict[str, Any]]:
@@ -482,7 +570,10 @@ def _file_table(root: Path) -> dict[str, dict[str, Any]]:
     for p in sorted(q for q in root.rglob("*") if q.is_file()):
         with open(p, "rb") as f:
             os.fsync(f.fileno())
-        table[p.relative_to(root).as_posix()] = {"sha256": sha256_file(p), "bytes": p.stat().st_size}
+        table[p.relative_to(root).as_posix()] = {
+            "sha256": sha256_file(p),
+            "bytes": p.stat().st_size,
+        }
     return table
 
 
@@ -543,6 +634,7 @@ def split_timings(metrics: dict[str, Any]) -> tuple[dict[str, Any], dict[str, An
     """Split off run timings (metrics named ``*_seconds``, at any depth) from the metrics of
     the product. A stage's wall time differs on every run, so it goes to the run's index and
     not into the manifest, which must be the same bytes for the same inputs."""
+
     def split(d: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
         keep: dict[str, Any] = {}
         timing: dict[str, Any] = {}
@@ -612,7 +704,9 @@ def output_lock(out_dir: Path) -> Iterator[None]:
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
-            raise ReprocessError(f"{out_dir} is in use by another reprocess run (lock {out_dir / LOCK})") from None
+            raise ReprocessError(
+                f"{out_dir} is in use by another reprocess run (lock {out_dir / LOCK})"
+            ) from None
         yield
     finally:
         os.close(fd)
@@ -630,12 +724,23 @@ def clean_partial(out_dir: Path) -> int:
     return n
 
 
-def reprocess(specs: str | Path | Sequence[str | Path], out_dir: str | Path, *,
-              stages: Sequence[str] | None = None, calibration: str | Path | None = None,
-              reference_model: str | Path | None = None, workers: int | None = None,
-              scheduler: str | Any | None = None, tasks_per_child: int = DEFAULT_TASKS_PER_CHILD,
-              stage_modules: Sequence[str] = (), force: bool = False, input_files: Sequence[str | Path] = (),
-              rehash: bool = False, on_start: Callable[[int], None] | None = None, on_result: OnResult | None = None) -> RunReport:
+def reprocess(
+    specs: str | Path | Sequence[str | Path],
+    out_dir: str | Path,
+    *,
+    stages: Sequence[str] | None = None,
+    calibration: str | Path | None = None,
+    reference_model: str | Path | None = None,
+    workers: int | None = None,
+    scheduler: str | Any | None = None,
+    tasks_per_child: int = DEFAULT_TASKS_PER_CHILD,
+    stage_modules: Sequence[str] = (),
+    force: bool = False,
+    input_files: Sequence[str | Path] = (),
+    rehash: bool = False,
+    on_start: Callable[[int], None] | None = None,
+    on_result: OnResult | None = None,
+) -> RunReport:
     """Reprocess every capture ``specs`` names into ``out_dir`` (see the module docstring).
 
     ``scheduler``: a Dask scheduler address (or a ``dask.distributed.Client``/cluster object);
@@ -648,14 +753,27 @@ def reprocess(specs: str | Path | Sequence[str | Path], out_dir: str | Path, *,
     out = Path(out_dir).resolve()
     captures = find_captures(specs, exclude=[out])
     if not captures:
-        raise ReprocessError(f"no MCAP captures found in {list(specs) if not isinstance(specs, (str, Path)) else specs}")
+        raise ReprocessError(
+            f"no MCAP captures found in {list(specs) if not isinstance(specs, (str, Path)) else specs}"
+        )
     check_stages(stages, stage_modules)
     with output_lock(out):
         stale = clean_partial(out)
         if stale:
-            log.warning("%s: removed %d unfinished product(s) left by an interrupted run", out, stale)
-        jobs = make_jobs(captures, out, stages, calibration=calibration, reference_model=reference_model,
-                         stage_modules=stage_modules, force=force, input_files=input_files, rehash=rehash)
+            log.warning(
+                "%s: removed %d unfinished product(s) left by an interrupted run", out, stale
+            )
+        jobs = make_jobs(
+            captures,
+            out,
+            stages,
+            calibration=calibration,
+            reference_model=reference_model,
+            stage_modules=stage_modules,
+            force=force,
+            input_files=input_files,
+            rehash=rehash,
+        )
         if on_start is not None:
             on_start(len(jobs))
         results: list[Result] = []
@@ -702,8 +820,13 @@ def check_stages(stages: Sequence[str] | None, stage_modules: Sequence[str] = ()
         raise ReprocessError(f"unknown stage(s) {unknown}; known: {sorted(known)}")
 
 
-def run_local(jobs: Sequence[Job], workers: int, tasks_per_child: int, on_result: OnResult,
-              log_path: Path | None = None) -> None:
+def run_local(
+    jobs: Sequence[Job],
+    workers: int,
+    tasks_per_child: int,
+    on_result: OnResult,
+    log_path: Path | None = None,
+) -> None:
     """Run ``jobs`` on ``workers`` spawned processes, each replaced after ``tasks_per_child``.
 
     At most ``workers`` jobs are handed to the pool at a time (a new one as each finishes):
@@ -722,15 +845,24 @@ def run_local(jobs: Sequence[Job], workers: int, tasks_per_child: int, on_result
     while queue:
         lost, queue = _run_pool(queue, workers, tasks_per_child, on_result, log_path)
         if lost:
-            log.warning("a worker process died; rerunning %d capture(s) one at a time to find which", len(lost))
+            log.warning(
+                "a worker process died; rerunning %d capture(s) one at a time to find which",
+                len(lost),
+            )
         for job in lost:
+
             def again_result(res: Result, job: Job = job) -> None:
                 on_result(_made_in_this_run(res, job, started_ns))
 
             again, _ = _run_pool([job], 1, tasks_per_child, again_result, log_path)
             if again:
-                on_result(Result.failed(job, "worker process died while processing this capture "
-                                             "(crashed, killed, or out of memory)"))
+                on_result(
+                    Result.failed(
+                        job,
+                        "worker process died while processing this capture "
+                        "(crashed, killed, or out of memory)",
+                    )
+                )
 
 
 def _made_in_this_run(res: Result, job: Job, started_ns: int) -> Result:
@@ -738,19 +870,34 @@ def _made_in_this_run(res: Result, job: Job, started_ns: int) -> Result:
     rerun, it is found unchanged ("skipped"), but it was made in this run, so it is "done"."""
     manifest = Path(job.out_dir) / job.name / MANIFEST
     if res.outcome == "skipped" and manifest.exists() and manifest.stat().st_mtime_ns >= started_ns:
-        return Result(**{**res.__dict__, "outcome": "done", "reason": "finished just before a worker process died"})
+        return Result(
+            **{
+                **res.__dict__,
+                "outcome": "done",
+                "reason": "finished just before a worker process died",
+            }
+        )
     return res
 
 
 def _worker_init(log_path: str | None, level: int) -> None:
     """Initializer of a local worker process: its log records go to the run's log file."""
     if log_path is not None:
-        logging.basicConfig(filename=log_path, level=level, force=True,
-                            format=f"%(asctime)s %(levelname)s [{os.getpid()}] %(name)s: %(message)s")
+        logging.basicConfig(
+            filename=log_path,
+            level=level,
+            force=True,
+            format=f"%(asctime)s %(levelname)s [{os.getpid()}] %(name)s: %(message)s",
+        )
 
 
-def _run_pool(jobs: Sequence[Job], workers: int, tasks_per_child: int, on_result: OnResult,
-              log_path: Path | None = None) -> tuple[list[Job], list[Job]]:
+def _run_pool(
+    jobs: Sequence[Job],
+    workers: int,
+    tasks_per_child: int,
+    on_result: OnResult,
+    log_path: Path | None = None,
+) -> tuple[list[Job], list[Job]]:
     """Run ``jobs`` on one pool, ``workers`` in flight at a time. Returns the jobs lost when
     the pool broke and those not yet started (both empty when all finished)."""
     import multiprocessing
@@ -758,10 +905,16 @@ def _run_pool(jobs: Sequence[Job], workers: int, tasks_per_child: int, on_result
 
     todo = list(jobs)
     todo.reverse()  # pop() from the end keeps the submission order
-    pool = ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=multiprocessing.get_context("spawn"),
-                               max_tasks_per_child=tasks_per_child, initializer=_worker_init,
-                               initargs=(None if log_path is None else str(log_path),
-                                         min(logging.getLogger().getEffectiveLevel(), logging.WARNING)))
+    pool = ProcessPoolExecutor(
+        max_workers=min(workers, len(jobs)),
+        mp_context=multiprocessing.get_context("spawn"),
+        max_tasks_per_child=tasks_per_child,
+        initializer=_worker_init,
+        initargs=(
+            None if log_path is None else str(log_path),
+            min(logging.getLogger().getEffectiveLevel(), logging.WARNING),
+        ),
+    )
     running: dict[Any, Job] = {}
     lost: list[Job] = []
     try:
@@ -798,14 +951,18 @@ def run_dask(jobs: Sequence[Job], scheduler: str | Any, on_result: OnResult) -> 
     try:
         client: Client = Client(scheduler) if own else cast(Client, scheduler)
     except (OSError, TimeoutError, ValueError) as e:
-        raise ReprocessError(f"--scheduler {scheduler}: cannot connect to the Dask scheduler: {e}") from None
+        raise ReprocessError(
+            f"--scheduler {scheduler}: cannot connect to the Dask scheduler: {e}"
+        ) from None
     try:
         for warning in check_dask_workers(client):
             log.warning("%s", warning)
         run_id = uuid.uuid4().hex[:8]
         futures = {}
         for i, job in enumerate(jobs):
-            fut = client.submit(process_job, job, key=f"plantfuse-reprocess-{run_id}-{i}", pure=False)
+            fut = client.submit(
+                process_job, job, key=f"plantfuse-reprocess-{run_id}-{i}", pure=False
+            )
             futures[fut] = job
         for fut in as_completed(futures):
             job = futures.pop(fut)
@@ -829,8 +986,10 @@ def check_dask_workers(client: Any) -> list[str]:
     for addr, w in client.scheduler_info().get("workers", {}).items():
         threads, limit = w.get("nthreads", 1), w.get("memory_limit", 0)
         if threads > 1:
-            out.append(f"dask worker {addr} has {threads} threads: it will hold {threads} captures at once; "
-                       "start workers with --nthreads 1")
+            out.append(
+                f"dask worker {addr} has {threads} threads: it will hold {threads} captures at once; "
+                "start workers with --nthreads 1"
+            )
         if not limit:
             out.append(f"dask worker {addr} has no memory limit; start it with --memory-limit")
     return out
@@ -842,10 +1001,22 @@ def index_rows(results: Sequence[Result]) -> tuple[list[str], list[dict[str, Any
     cols = list(INDEX_COLUMNS) + [c for c in metric_cols if c not in INDEX_COLUMNS]
     rows = []
     for r in results:
-        when = (datetime.fromtimestamp(r.started_ns / 1e9, tz=timezone.utc).isoformat(timespec="milliseconds")
-                .replace("+00:00", "Z") if r.started_ns else "")
-        row = {"capture": Path(r.capture).name, "plant": r.plant_id, "time": when, "station": r.station_id,
-               "outcome": r.outcome, "reason": r.reason, "product": r.name if r.outcome != "failed" else ""}
+        when = (
+            datetime.fromtimestamp(r.started_ns / 1e9, tz=timezone.utc)
+            .isoformat(timespec="milliseconds")
+            .replace("+00:00", "Z")
+            if r.started_ns
+            else ""
+        )
+        row = {
+            "capture": Path(r.capture).name,
+            "plant": r.plant_id,
+            "time": when,
+            "station": r.station_id,
+            "outcome": r.outcome,
+            "reason": r.reason,
+            "product": r.name if r.outcome != "failed" else "",
+        }
         row.update({k: v for k, v in r.metrics.items() if k not in INDEX_COLUMNS})
         rows.append(row)
     return cols, rows
@@ -877,4 +1048,3 @@ def write_index(results: Sequence[Result], out_dir: Path) -> tuple[Path, Path | 
         pd.DataFrame(rows, columns=cols).to_parquet(tmpq, index=False)
         os.replace(tmpq, parquet)
     return csv_path, parquet
-

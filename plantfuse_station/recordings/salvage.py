@@ -56,8 +56,23 @@ from typing import Any, Callable, Iterable, Iterator
 from mcap.data_stream import ReadDataStream
 from mcap.opcode import Opcode
 from mcap.stream_reader import CRCValidationError, StreamReader, breakup_chunk
-from mcap.records import (Attachment, AttachmentIndex, Channel, Chunk, ChunkIndex, DataEnd, Footer, Header,
-                          Message, MessageIndex, Metadata, MetadataIndex, Schema, Statistics, SummaryOffset)
+from mcap.records import (
+    Attachment,
+    AttachmentIndex,
+    Channel,
+    Chunk,
+    ChunkIndex,
+    DataEnd,
+    Footer,
+    Header,
+    Message,
+    MessageIndex,
+    Metadata,
+    MetadataIndex,
+    Schema,
+    Statistics,
+    SummaryOffset,
+)
 
 try:
     import zstandard
@@ -123,12 +138,19 @@ class SalvageReport:
     metadata: int = 0
     attachments: int = 0
     orphan_messages: int = 0  # messages whose channel was never found
-    unverified_messages: int = 0  # read from a torn last chunk (SalvageReader(partial=True)); no CRC
+    unverified_messages: int = (
+        0  # read from a torn last chunk (SalvageReader(partial=True)); no CRC
+    )
     finished: bool = False
 
     @property
     def clean(self) -> bool:
-        return self.complete and not self.chunks_dropped and not self.damage and self.orphan_messages == 0
+        return (
+            self.complete
+            and not self.chunks_dropped
+            and not self.damage
+            and self.orphan_messages == 0
+        )
 
     @property
     def total_messages(self) -> int:
@@ -142,39 +164,63 @@ class SalvageReport:
         if self.clean:
             state = "complete and intact"
         elif self.truncated_at is not None:
-            state = (f"truncated at byte {self.truncated_at} of {self.size}: no "
-                     f"{'footer' if self.has_summary else 'summary or footer'}; read up to byte {self.intact_until}")
+            state = (
+                f"truncated at byte {self.truncated_at} of {self.size}: no "
+                f"{'footer' if self.has_summary else 'summary or footer'}; read up to byte {self.intact_until}"
+            )
         elif not self.complete:
             state = "incomplete: no footer"
         else:
             state = "complete, but damaged"
-        lines = [f"{self.path}: {state}",
-                 f"  {self.total_messages} message(s) in {self.chunks_ok} intact chunk(s); "
-                 f"{len(self.chunks_dropped)} chunk(s) dropped; {self.schemas} schema(s), {self.channels} channel(s), "
-                 f"{self.metadata} metadata, {self.attachments} attachment(s)"]
+        lines = [
+            f"{self.path}: {state}",
+            f"  {self.total_messages} message(s) in {self.chunks_ok} intact chunk(s); "
+            f"{len(self.chunks_dropped)} chunk(s) dropped; {self.schemas} schema(s), {self.channels} channel(s), "
+            f"{self.metadata} metadata, {self.attachments} attachment(s)",
+        ]
         for topic, n in sorted(self.messages.items()):
-            exp = "" if self.expected is None else f" of {self.expected.get(topic, 0)} in the summary"
+            exp = (
+                "" if self.expected is None else f" of {self.expected.get(topic, 0)} in the summary"
+            )
             lines.append(f"  {topic}: {n}{exp}")
         for d in self.problems():
             lines.append(f"  {d.describe()}")
         if self.channels_from_damaged_chunks:
-            lines.append(f"  channel definitions taken from damaged chunks: {self.channels_from_damaged_chunks}")
+            lines.append(
+                f"  channel definitions taken from damaged chunks: {self.channels_from_damaged_chunks}"
+            )
         if self.orphan_messages:
-            lines.append(f"  {self.orphan_messages} message(s) dropped: their channel definition was lost")
+            lines.append(
+                f"  {self.orphan_messages} message(s) dropped: their channel definition was lost"
+            )
         if self.unverified_messages:
-            lines.append(f"  {self.unverified_messages} message(s) read from the torn last chunk (no CRC to check)")
+            lines.append(
+                f"  {self.unverified_messages} message(s) read from the torn last chunk (no CRC to check)"
+            )
         return "\n".join(lines)
 
     def to_dict(self) -> dict:
-        return {"path": self.path, "size": self.size, "complete": self.complete, "clean": self.clean,
-                "has_summary": self.has_summary, "truncated_at": self.truncated_at,
-                "intact_until": self.intact_until, "messages": dict(self.messages), "expected": self.expected,
-                "chunks_ok": self.chunks_ok,
-                "chunks_dropped": [vars(d) for d in self.chunks_dropped],
-                "damage": [vars(d) for d in self.damage], "schemas": self.schemas, "channels": self.channels,
-                "channels_from_damaged_chunks": list(self.channels_from_damaged_chunks),
-                "metadata": self.metadata, "attachments": self.attachments,
-                "orphan_messages": self.orphan_messages, "unverified_messages": self.unverified_messages}
+        return {
+            "path": self.path,
+            "size": self.size,
+            "complete": self.complete,
+            "clean": self.clean,
+            "has_summary": self.has_summary,
+            "truncated_at": self.truncated_at,
+            "intact_until": self.intact_until,
+            "messages": dict(self.messages),
+            "expected": self.expected,
+            "chunks_ok": self.chunks_ok,
+            "chunks_dropped": [vars(d) for d in self.chunks_dropped],
+            "damage": [vars(d) for d in self.damage],
+            "schemas": self.schemas,
+            "channels": self.channels,
+            "channels_from_damaged_chunks": list(self.channels_from_damaged_chunks),
+            "metadata": self.metadata,
+            "attachments": self.attachments,
+            "orphan_messages": self.orphan_messages,
+            "unverified_messages": self.unverified_messages,
+        }
 
 
 # ------------------------------------------------------------------------------ record parsing
@@ -201,19 +247,33 @@ def _parse(opcode: int, body: bytes | memoryview, exact: bool = False):
         rec = reader(stream)
     except _BadRecord:
         raise
-    except Exception as e:  # EndOfFile, UnicodeDecodeError, struct.error: the bytes are not this record
-        raise _BadRecord(f"{Opcode(opcode).name.lower()} record does not parse ({type(e).__name__})") from None
+    except (
+        Exception
+    ) as e:  # EndOfFile, UnicodeDecodeError, struct.error: the bytes are not this record
+        raise _BadRecord(
+            f"{Opcode(opcode).name.lower()} record does not parse ({type(e).__name__})"
+        ) from None
     if exact and stream.count != n:
-        raise _BadRecord(f"{Opcode(opcode).name.lower()} record has {n - stream.count} unexplained byte(s)")
+        raise _BadRecord(
+            f"{Opcode(opcode).name.lower()} record has {n - stream.count} unexplained byte(s)"
+        )
     return rec
 
 
 _READERS: dict[int, Callable[[ReadDataStream], Any]] = {
-    Opcode.HEADER: Header.read, Opcode.FOOTER: Footer.read, Opcode.SCHEMA: Schema.read,
-    Opcode.CHANNEL: Channel.read, Opcode.CHUNK: Chunk.read, Opcode.METADATA: Metadata.read,
-    Opcode.ATTACHMENT: Attachment.read, Opcode.DATA_END: DataEnd.read, Opcode.STATISTICS: Statistics.read,
-    Opcode.MESSAGE_INDEX: MessageIndex.read, Opcode.CHUNK_INDEX: ChunkIndex.read,
-    Opcode.ATTACHMENT_INDEX: AttachmentIndex.read, Opcode.METADATA_INDEX: MetadataIndex.read,
+    Opcode.HEADER: Header.read,
+    Opcode.FOOTER: Footer.read,
+    Opcode.SCHEMA: Schema.read,
+    Opcode.CHANNEL: Channel.read,
+    Opcode.CHUNK: Chunk.read,
+    Opcode.METADATA: Metadata.read,
+    Opcode.ATTACHMENT: Attachment.read,
+    Opcode.DATA_END: DataEnd.read,
+    Opcode.STATISTICS: Statistics.read,
+    Opcode.MESSAGE_INDEX: MessageIndex.read,
+    Opcode.CHUNK_INDEX: ChunkIndex.read,
+    Opcode.ATTACHMENT_INDEX: AttachmentIndex.read,
+    Opcode.METADATA_INDEX: MetadataIndex.read,
     Opcode.SUMMARY_OFFSET: SummaryOffset.read,
 }
 # indexes and summary offsets are parsed only to check that they are what they claim to be
@@ -228,7 +288,9 @@ def _decompress(chunk: Chunk) -> bytes:
         if zstandard is None:
             raise _BadRecord("zstd chunk but the zstandard module is missing")
         try:
-            return zstandard.ZstdDecompressor().decompress(chunk.data, max_output_size=chunk.uncompressed_size)
+            return zstandard.ZstdDecompressor().decompress(
+                chunk.data, max_output_size=chunk.uncompressed_size
+            )
         except zstandard.ZstdError as e:
             raise _BadRecord(f"zstd frame does not decompress: {e}") from None
     if chunk.compression == "lz4":
@@ -252,7 +314,7 @@ def _chunk_records(data: bytes) -> tuple[list, str | None]:
         op, length = _HEAD.unpack_from(data, pos)
         if length > n - pos - 9:
             return out, f"record at chunk offset {pos} runs past the chunk"
-        body = memoryview(data)[pos + 9:pos + 9 + length]
+        body = memoryview(data)[pos + 9 : pos + 9 + length]
         if op in (Opcode.SCHEMA, Opcode.CHANNEL, Opcode.MESSAGE):
             try:
                 out.append(_parse(op, body))
@@ -298,13 +360,18 @@ class SalvageReader:
         size = os.fstat(self._file.fileno()).st_size
         if size < len(MAGIC):
             self._file.close()
-            raise McapFormatError(self.path, 0, f"not an MCAP file: it has {size} byte(s), fewer than the "
-                                                 "8-byte MCAP magic")
+            raise McapFormatError(
+                self.path,
+                0,
+                f"not an MCAP file: it has {size} byte(s), fewer than the 8-byte MCAP magic",
+            )
         self._mm = mmap.mmap(self._file.fileno(), 0, access=mmap.ACCESS_READ)
-        if self._mm[:len(MAGIC)] != MAGIC:
-            head = bytes(self._mm[:len(MAGIC)])
+        if self._mm[: len(MAGIC)] != MAGIC:
+            head = bytes(self._mm[: len(MAGIC)])
             self.close()
-            raise McapFormatError(self.path, 0, f"not an MCAP file: magic is {head!r}, expected {MAGIC!r}")
+            raise McapFormatError(
+                self.path, 0, f"not an MCAP file: magic is {head!r}, expected {MAGIC!r}"
+            )
         self.size = size
         self.report = SalvageReport(str(self.path), size)
         self.schemas: dict[int, Schema] = {}
@@ -315,7 +382,9 @@ class SalvageReader:
         self._no_sync_from: int | None = None
         self._from_damaged: set[int] = set()
         self._summary_stats: Statistics | None = None
-        self._summary_chunks: dict[int, int] = {}  # chunk offset -> length, from the summary's chunk index
+        self._summary_chunks: dict[
+            int, int
+        ] = {}  # chunk offset -> length, from the summary's chunk index
         self._chunks_seen: set[int] = set()
         self._read_summary()
 
@@ -338,23 +407,32 @@ class SalvageReader:
         schemas and statistics (never trusted blindly: only used to fill gaps and to compare)."""
         mm, size = self._mm, self.size
         foot_len = 9 + 20
-        if size < len(MAGIC) * 2 + foot_len or mm[size - len(MAGIC):] != MAGIC:
+        if size < len(MAGIC) * 2 + foot_len or mm[size - len(MAGIC) :] != MAGIC:
             return
         start = size - len(MAGIC) - foot_len
         op, length = _HEAD.unpack_from(mm, start)
         if op != Opcode.FOOTER or length != 20:
             return
-        footer = Footer.read(ReadDataStream(io.BytesIO(mm[start + 9:start + 9 + 20])))
+        footer = Footer.read(ReadDataStream(io.BytesIO(mm[start + 9 : start + 9 + 20])))
         if not 0 < footer.summary_start < start:
             return
         if footer.summary_crc != 0:
-            crc = zlib.crc32(mm[footer.summary_start:start])
-            crc = zlib.crc32(struct.pack("<BQQQ", Opcode.FOOTER, 20, footer.summary_start,
-                                         footer.summary_offset_start), crc)
+            crc = zlib.crc32(mm[footer.summary_start : start])
+            crc = zlib.crc32(
+                struct.pack(
+                    "<BQQQ", Opcode.FOOTER, 20, footer.summary_start, footer.summary_offset_start
+                ),
+                crc,
+            )
             if crc != footer.summary_crc:
-                self.report.damage.append(Damage(footer.summary_start, "crc_mismatch",
-                                                 "summary section CRC does not match; summary ignored",
-                                                 start - footer.summary_start))
+                self.report.damage.append(
+                    Damage(
+                        footer.summary_start,
+                        "crc_mismatch",
+                        "summary section CRC does not match; summary ignored",
+                        start - footer.summary_start,
+                    )
+                )
                 return
         pos = footer.summary_start
         stats = None
@@ -364,7 +442,7 @@ class SalvageReader:
                 return  # summary does not frame: ignore it
             if op in (Opcode.SCHEMA, Opcode.CHANNEL, Opcode.STATISTICS, Opcode.CHUNK_INDEX):
                 try:
-                    rec = _parse(op, mm[pos + 9:pos + 9 + length])
+                    rec = _parse(op, mm[pos + 9 : pos + 9 + length])
                 except _BadRecord:
                     return
                 if isinstance(rec, Schema):
@@ -407,7 +485,7 @@ class SalvageReader:
         if fr is None or fr[0] not in _RESYNC_OPS:
             return False
         op, length = fr
-        body = self._mm[pos + 9:pos + 9 + length]
+        body = self._mm[pos + 9 : pos + 9 + length]
         try:
             rec = _parse(op, body, exact=True)
         except _BadRecord:
@@ -436,8 +514,14 @@ class SalvageReader:
 
         if self._no_sync_from is not None and start >= self._no_sync_from:
             return None  # already searched: nothing trustworthy after here
-        ops = sorted(_RESYNC_OPS - ({int(Opcode.MESSAGE), int(Opcode.SCHEMA), int(Opcode.CHANNEL)}
-                                    if self._chunked else set()))
+        ops = sorted(
+            _RESYNC_OPS
+            - (
+                {int(Opcode.MESSAGE), int(Opcode.SCHEMA), int(Opcode.CHANNEL)}
+                if self._chunked
+                else set()
+            )
+        )
         block = 1 << 24
         pos = start
         while pos < self.size - 9:
@@ -446,10 +530,16 @@ class SalvageReader:
             n = len(b) - 8
             if n <= 0:
                 break
-            cand = np.isin(b[:n], ops) & (b[5:n + 5] == 0) & (b[6:n + 6] == 0) & (b[7:n + 7] == 0) & (b[8:n + 8] == 0)
+            cand = (
+                np.isin(b[:n], ops)
+                & (b[5 : n + 5] == 0)
+                & (b[6 : n + 6] == 0)
+                & (b[7 : n + 7] == 0)
+                & (b[8 : n + 8] == 0)
+            )
             for i in np.flatnonzero(cand):
                 p = pos + int(i)
-                length = int.from_bytes(self._mm[p + 1:p + 9], "little")
+                length = int.from_bytes(self._mm[p + 1 : p + 9], "little")
                 if length <= self.size - p - 9 and self._verified_at(p):
                     return p
             pos += n
@@ -457,7 +547,9 @@ class SalvageReader:
         return None
 
     # ---------------------------------------------------------------- the pass
-    def records(self) -> Iterator[Schema | Channel | tuple[Channel, Message] | Metadata | Attachment]:
+    def records(
+        self,
+    ) -> Iterator[Schema | Channel | tuple[Channel, Message] | Metadata | Attachment]:
         """Every intact record in file order: schemas and channels as they are defined (before
         the first message that uses them), messages as ``(channel, message)``, metadata and
         attachments. Fills :attr:`report` as it goes.
@@ -497,13 +589,30 @@ class SalvageReader:
         rep = self.report
         for off, length in sorted(self._summary_chunks.items()):
             if off not in self._chunks_seen and not any(d.offset == off for d in rep.problems()):
-                rep.chunks_dropped.append(Damage(off, "bad_record", "the summary indexes a chunk here that did not "
-                                                 "read as one (its opcode or length is damaged)", length))
+                rep.chunks_dropped.append(
+                    Damage(
+                        off,
+                        "bad_record",
+                        "the summary indexes a chunk here that did not "
+                        "read as one (its opcode or length is damaged)",
+                        length,
+                    )
+                )
         if rep.expected is not None and not rep.problems():
-            short = {t: (n, rep.messages.get(t, 0)) for t, n in rep.expected.items() if rep.messages.get(t, 0) != n}
+            short = {
+                t: (n, rep.messages.get(t, 0))
+                for t, n in rep.expected.items()
+                if rep.messages.get(t, 0) != n
+            }
             if short:
-                rep.damage.append(Damage(rep.intact_until, "count_mismatch", "messages read differ from the "
-                                         f"summary statistics (topic: expected, read): {short}"))
+                rep.damage.append(
+                    Damage(
+                        rep.intact_until,
+                        "count_mismatch",
+                        "messages read differ from the "
+                        f"summary statistics (topic: expected, read): {short}",
+                    )
+                )
 
     def _spec_run(self, start: int, pending: list[Message]):
         """Read records from ``start`` with python-mcap's stream reader until the file ends
@@ -512,15 +621,25 @@ class SalvageReader:
         f = self._file
         at = start
         f.seek(0 if start == len(MAGIC) else start)
-        reader = _SpecReader(f, skip_magic=start != len(MAGIC), emit_chunks=True, validate_crcs=True)
+        reader = _SpecReader(
+            f, skip_magic=start != len(MAGIC), emit_chunks=True, validate_crcs=True
+        )
         it = iter(reader.records)
         while True:
             try:
                 rec = next(it)
             except CRCValidationError as e:
-                if isinstance(e.record, DataEnd):  # bytes outside the chunks changed: say so, read on
-                    self.report.damage.append(Damage(at, "crc_mismatch", f"data section CRC 0x{e.actual:08x} "
-                                                     f"!= recorded 0x{e.expected:08x}", 9 + 4))
+                if isinstance(
+                    e.record, DataEnd
+                ):  # bytes outside the chunks changed: say so, read on
+                    self.report.damage.append(
+                        Damage(
+                            at,
+                            "crc_mismatch",
+                            f"data section CRC 0x{e.actual:08x} != recorded 0x{e.expected:08x}",
+                            9 + 4,
+                        )
+                    )
                 return at
             except Exception:  # noqa: BLE001 - EndOfFile, a field that does not parse, an unknown opcode
                 return at
@@ -547,7 +666,9 @@ class SalvageReader:
                 if self.partial:
                     yield from self._partial_chunk(pos, pending)
                 return None
-            self._damage(Damage(pos, "unreadable_bytes", "record framing broken; resynchronised", nxt - pos))
+            self._damage(
+                Damage(pos, "unreadable_bytes", "record framing broken; resynchronised", nxt - pos)
+            )
             return nxt
         op, length = fr
         end = pos + 9 + length
@@ -557,19 +678,33 @@ class SalvageReader:
                 # nothing trustworthy follows: garbage to the end (often the zero-filled
                 # blocks a filesystem leaves after a crash)
                 rep.truncated_at = pos
-                zeros = not any(mm[pos:self.size])
-                self._damage(Damage(pos, "unreadable_bytes", f"no MCAP record in the last {self.size - pos} "
-                                    f"bytes{' (all zero: space allocated but never written)' if zeros else ''}",
-                                    self.size - pos))
+                zeros = not any(mm[pos : self.size])
+                self._damage(
+                    Damage(
+                        pos,
+                        "unreadable_bytes",
+                        f"no MCAP record in the last {self.size - pos} "
+                        f"bytes{' (all zero: space allocated but never written)' if zeros else ''}",
+                        self.size - pos,
+                    )
+                )
                 return None
             if nxt < end:
-                rep.damage.append(Damage(pos, "unreadable_bytes", f"opcode 0x{op:02x} is not MCAP; "
-                                         "resynchronised", nxt - pos))
+                rep.damage.append(
+                    Damage(
+                        pos,
+                        "unreadable_bytes",
+                        f"opcode 0x{op:02x} is not MCAP; resynchronised",
+                        nxt - pos,
+                    )
+                )
                 return nxt
-            rep.damage.append(Damage(pos, "unknown_record", f"opcode 0x{op:02x} skipped", 9 + length))
+            rep.damage.append(
+                Damage(pos, "unknown_record", f"opcode 0x{op:02x} skipped", 9 + length)
+            )
             return end
         try:
-            rec = _parse(op, mm[pos + 9:end], exact=True)
+            rec = _parse(op, mm[pos + 9 : end], exact=True)
         except _BadRecord as e:
             nxt = self._resync(pos + 1)
             stop = nxt if nxt is not None else end
@@ -607,26 +742,46 @@ class SalvageReader:
                 rep.attachments += 1
                 yield rec
             else:
-                rep.damage.append(Damage(pos, "crc_mismatch", f"attachment {rec.name!r}: CRC does not match",
-                                         end - pos))
+                rep.damage.append(
+                    Damage(
+                        pos,
+                        "crc_mismatch",
+                        f"attachment {rec.name!r}: CRC does not match",
+                        end - pos,
+                    )
+                )
 
     def _footer(self, pos: int, end: int) -> None:
         rep = self.report
         rep.intact_until = end
-        if self._mm[end:end + len(MAGIC)] == MAGIC and end + len(MAGIC) == self.size:
+        if self._mm[end : end + len(MAGIC)] == MAGIC and end + len(MAGIC) == self.size:
             rep.complete = True
         else:
-            rep.damage.append(Damage(end, "bad_record", "footer not followed by the closing magic", self.size - end))
+            rep.damage.append(
+                Damage(
+                    end, "bad_record", "footer not followed by the closing magic", self.size - end
+                )
+            )
         return None
 
     def _attachment_crc_ok(self, pos: int, rec: Attachment) -> bool:
         """The attachment's CRC (0: not written) over its fields up to the data; it follows the
         data, so any padding a newer writer appends comes after it."""
-        at = pos + 9 + 16 + 4 + len(rec.name.encode()) + 4 + len(rec.media_type.encode()) + 8 + len(rec.data)
+        at = (
+            pos
+            + 9
+            + 16
+            + 4
+            + len(rec.name.encode())
+            + 4
+            + len(rec.media_type.encode())
+            + 8
+            + len(rec.data)
+        )
         if at + 4 > self.size:
             return False
         (crc,) = struct.unpack_from("<I", self._mm, at)
-        return crc == 0 or zlib.crc32(self._mm[pos + 9:at]) == crc
+        return crc == 0 or zlib.crc32(self._mm[pos + 9 : at]) == crc
 
     def _damage(self, dmg: Damage) -> None:
         """File a problem: a skipped range that starts with a chunk opcode is a dropped chunk."""
@@ -638,9 +793,16 @@ class SalvageReader:
         if have >= 9:
             op, length = _HEAD.unpack_from(self._mm, pos)
             name = Opcode(op).name.lower() if op in _KNOWN else f"opcode 0x{op:02x}"
-            return Damage(pos, "truncated", f"{name} record of {9 + length} bytes has only {have} "
-                          "bytes before the end of the file", have)
-        return Damage(pos, "truncated", f"{have} byte(s) of an incomplete record header at the end", have)
+            return Damage(
+                pos,
+                "truncated",
+                f"{name} record of {9 + length} bytes has only {have} "
+                "bytes before the end of the file",
+                have,
+            )
+        return Damage(
+            pos, "truncated", f"{have} byte(s) of an incomplete record header at the end", have
+        )
 
     def _partial_chunk(self, pos: int, pending: list[Message]):
         """Messages from the start of a chunk whose end is missing (the process died while the
@@ -655,11 +817,11 @@ class SalvageReader:
         try:
             # chunk header: start, end, uncompressed size (8 each), crc (4), compression string, data length (8)
             (clen,) = struct.unpack_from("<I", mm, head + 28)
-            compression = bytes(mm[head + 32:head + 32 + clen]).decode()
+            compression = bytes(mm[head + 32 : head + 32 + clen]).decode()
             data_at = head + 32 + clen + 8
         except (struct.error, UnicodeDecodeError):
             return
-        raw = bytes(mm[data_at:self.size])
+        raw = bytes(mm[data_at : self.size])
         try:
             if compression == "":
                 data = raw
@@ -695,10 +857,16 @@ class SalvageReader:
             recs, _ = _chunk_records(data)
             self._salvage_definitions(recs)
             n_msgs = sum(isinstance(r, Message) for r in recs)
-            rep.chunks_dropped.append(Damage(pos, "crc_mismatch",
-                                             f"chunk CRC 0x{zlib.crc32(data):08x} != recorded "
-                                             f"0x{chunk.uncompressed_crc:08x}", size,
-                                             messages_lost=n_msgs or None))
+            rep.chunks_dropped.append(
+                Damage(
+                    pos,
+                    "crc_mismatch",
+                    f"chunk CRC 0x{zlib.crc32(data):08x} != recorded "
+                    f"0x{chunk.uncompressed_crc:08x}",
+                    size,
+                    messages_lost=n_msgs or None,
+                )
+            )
             return
         recs, problem = _chunk_records(data)
         if problem is not None:
@@ -773,8 +941,9 @@ class SalvageReader:
         yield ch, msg
 
     # ---------------------------------------------------------------- conveniences
-    def iter_messages(self, topics: Iterable[str] | None = None
-                      ) -> Iterator[tuple[Schema | None, Channel, Message]]:
+    def iter_messages(
+        self, topics: Iterable[str] | None = None
+    ) -> Iterator[tuple[Schema | None, Channel, Message]]:
         """``(schema, channel, message)`` like ``mcap.reader``'s ``iter_messages``, in file order,
         for every intact message (optionally only on ``topics``)."""
         want = None if topics is None else set(topics)
@@ -808,7 +977,16 @@ def is_complete(path: str | os.PathLike) -> bool:
         head = f.read(len(MAGIC))
         f.seek(size - len(MAGIC) - 29)
         tail = f.read()
-    return head == MAGIC and tail[-len(MAGIC):] == MAGIC and tail[0] == Opcode.FOOTER
+    return head == MAGIC and tail[-len(MAGIC) :] == MAGIC and tail[0] == Opcode.FOOTER
 
 
-__all__ = ["McapFormatError", "Damage", "SalvageReport", "SalvageReader", "open_mcap", "scan", "is_complete", "MAGIC"]
+__all__ = [
+    "McapFormatError",
+    "Damage",
+    "SalvageReport",
+    "SalvageReader",
+    "open_mcap",
+    "scan",
+    "is_complete",
+    "MAGIC",
+]

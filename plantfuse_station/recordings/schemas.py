@@ -69,11 +69,15 @@ TOPIC_COLOR = "/depth/color"
 TOPIC_DEPTH_CAL = "/depth/calibration"
 TOPIC_LINE = "/line_camera/line"
 TOPIC_LINE_META = "/line_camera/line_meta"
-TOPIC_DARK_LINE = "/line_camera/dark"  # lines with the lamps off (or the shutter closed): the capture's dark
+TOPIC_DARK_LINE = (
+    "/line_camera/dark"  # lines with the lamps off (or the shutter closed): the capture's dark
+)
 TOPIC_STAGE = "/stage/pose"
 TOPIC_HOLDER = "/holder/pose"
 TOPIC_SNAPSHOT = "/snapshot/cube"
-TOPIC_SNAPSHOT_DARK = "/snapshot/dark"  # frames with the lamps off before the views: the capture's dark
+TOPIC_SNAPSHOT_DARK = (
+    "/snapshot/dark"  # frames with the lamps off before the views: the capture's dark
+)
 TOPIC_SNAPSHOT_CAL = "/snapshot/calibration"
 TOPIC_SNAPSHOT_META = "/snapshot/meta"
 TOPIC_LIGHTS = "/lights"
@@ -81,21 +85,34 @@ TOPIC_EVENTS = "/capture/events"
 TOPIC_LOG = "/capture/log"
 TOPIC_FRAMES = "/station/frames"
 
-PROTO_TYPES = {"RawImage": RawImage, "CameraCalibration": CameraCalibration,
-               "FrameTransform": FrameTransform, "CompressedImage": CompressedImage,
-               "FrameTransforms": FrameTransforms, "Log": Log}
+PROTO_TYPES = {
+    "RawImage": RawImage,
+    "CameraCalibration": CameraCalibration,
+    "FrameTransform": FrameTransform,
+    "CompressedImage": CompressedImage,
+    "FrameTransforms": FrameTransforms,
+    "Log": Log,
+}
 
 # the model of every JSON channel: its schema record is the model's JSON Schema
 JSON_MODELS: dict[str, type[BaseModel]] = {
-    TOPIC_LINE_META: messages.LineMeta, TOPIC_SNAPSHOT_META: messages.SnapshotMeta,
-    TOPIC_LIGHTS: messages.LampState, TOPIC_EVENTS: messages.CaptureEvent,
+    TOPIC_LINE_META: messages.LineMeta,
+    TOPIC_SNAPSHOT_META: messages.SnapshotMeta,
+    TOPIC_LIGHTS: messages.LampState,
+    TOPIC_EVENTS: messages.CaptureEvent,
 }
 
 # encodings: numpy dtype and channels of each RawImage encoding used here (little-endian)
-_ENCODINGS: dict[str, tuple[str, int]] = {"mono16": ("<u2", 1), "32FC1": ("<f4", 1), "rgb8": ("u1", 3),
-                                          "mono8": ("u1", 1)}
+_ENCODINGS: dict[str, tuple[str, int]] = {
+    "mono16": ("<u2", 1),
+    "32FC1": ("<f4", 1),
+    "rgb8": ("u1", 3),
+    "mono8": ("u1", 1),
+}
 
-JSON_SCHEMA = json.dumps({"type": "object"}).encode()  # a JSON topic with no model (none in a capture)
+JSON_SCHEMA = json.dumps(
+    {"type": "object"}
+).encode()  # a JSON topic with no model (none in a capture)
 
 
 def json_schema_for(topic: str) -> tuple[str, bytes]:
@@ -126,9 +143,13 @@ def _image_array(array: np.ndarray, encoding: str) -> tuple[np.ndarray, int]:
     :class:`SchemaError` for a shape the encoding does not take."""
     dtype, channels = _ENCODINGS[encoding]
     a = np.ascontiguousarray(array, dtype=np.dtype(dtype))
-    if (channels == 1 and a.ndim != 2) or (channels > 1 and (a.ndim != 3 or a.shape[2] != channels)):
-        raise SchemaError(f"{encoding} image needs shape (H, W{', %d' % channels if channels > 1 else ''}), "
-                          f"got {a.shape}")
+    if (channels == 1 and a.ndim != 2) or (
+        channels > 1 and (a.ndim != 3 or a.shape[2] != channels)
+    ):
+        raise SchemaError(
+            f"{encoding} image needs shape (H, W{', %d' % channels if channels > 1 else ''}), "
+            f"got {a.shape}"
+        )
     return a, channels
 
 
@@ -136,8 +157,15 @@ def raw_image(array: np.ndarray, encoding: str, timestamp_ns: int, frame_id: str
     """A RawImage of a 2-D (or H x W x 3 for rgb8) array, stored little-endian, row-major."""
     a, channels = _image_array(array, encoding)
     h, w = a.shape[:2]
-    return RawImage(timestamp=stamp(timestamp_ns), frame_id=frame_id, width=w, height=h, encoding=encoding,
-                    step=w * channels * a.dtype.itemsize, data=a.tobytes())
+    return RawImage(
+        timestamp=stamp(timestamp_ns),
+        frame_id=frame_id,
+        width=w,
+        height=h,
+        encoding=encoding,
+        step=w * channels * a.dtype.itemsize,
+        data=a.tobytes(),
+    )
 
 
 def _varint(n: int) -> bytes:
@@ -149,24 +177,35 @@ def _varint(n: int) -> bytes:
             return bytes(out)
 
 
-_RAW_IMAGE_DATA_TAG = bytes([(RawImage.DESCRIPTOR.fields_by_name["data"].number << 3) | 2])  # length-delimited
+_RAW_IMAGE_DATA_TAG = bytes(
+    [(RawImage.DESCRIPTOR.fields_by_name["data"].number << 3) | 2]
+)  # length-delimited
 
 
-def raw_image_parts(array: np.ndarray, encoding: str, timestamp_ns: int, frame_id: str) -> tuple[bytes, memoryview]:
+def raw_image_parts(
+    array: np.ndarray, encoding: str, timestamp_ns: int, frame_id: str
+) -> tuple[bytes, memoryview]:
     """The serialised :func:`raw_image` message as two buffers, its head and the array's own
     bytes (no copy of a contiguous little-endian array): the head is the message without
     ``data``, then ``data``'s tag and length. Protobuf parsers read fields in any order, so
     ``head + bytes(view)`` parses to the same RawImage as ``raw_image(...)``."""
     a, channels = _image_array(array, encoding)
     h, w = a.shape[:2]
-    head = RawImage(timestamp=stamp(timestamp_ns), frame_id=frame_id, width=w, height=h, encoding=encoding,
-                    step=w * channels * a.dtype.itemsize).SerializeToString()
+    head = RawImage(
+        timestamp=stamp(timestamp_ns),
+        frame_id=frame_id,
+        width=w,
+        height=h,
+        encoding=encoding,
+        step=w * channels * a.dtype.itemsize,
+    ).SerializeToString()
     view = a.reshape(-1).view(np.uint8).data
     return head + _RAW_IMAGE_DATA_TAG + _varint(view.nbytes), view
 
 
-def snapshot_image_parts(cube: np.ndarray, timestamp_ns: int,
-                         frame_id: str = "snapshot_camera") -> tuple[bytes, memoryview]:
+def snapshot_image_parts(
+    cube: np.ndarray, timestamp_ns: int, frame_id: str = "snapshot_camera"
+) -> tuple[bytes, memoryview]:
     """:func:`snapshot_image` as :func:`raw_image_parts` gives it (the band-sequential copy is
     the only one)."""
     if cube.ndim != 3:
@@ -184,15 +223,19 @@ def decode_raw_image(msg: RawImage, where: str = "") -> np.ndarray:
     item = np.dtype(dtype).itemsize
     row = msg.width * channels * item
     if msg.step < row or len(msg.data) != msg.step * msg.height:
-        raise SchemaError(f"{where}: RawImage {msg.width}x{msg.height} {msg.encoding} with step {msg.step} "
-                          f"does not match its {len(msg.data)} data bytes")
+        raise SchemaError(
+            f"{where}: RawImage {msg.width}x{msg.height} {msg.encoding} with step {msg.step} "
+            f"does not match its {len(msg.data)} data bytes"
+        )
     buf = np.frombuffer(msg.data, dtype=np.uint8).reshape(msg.height, msg.step)[:, :row]
     a = np.ascontiguousarray(buf).view(np.dtype(dtype))
     shape = (msg.height, msg.width, channels) if channels > 1 else (msg.height, msg.width)
     return a.reshape(shape).astype(np.dtype(dtype).newbyteorder("="), copy=False)
 
 
-def snapshot_image(cube: np.ndarray, timestamp_ns: int, frame_id: str = "snapshot_camera") -> RawImage:
+def snapshot_image(
+    cube: np.ndarray, timestamp_ns: int, frame_id: str = "snapshot_camera"
+) -> RawImage:
     """(rows, cols, bands) cube -> mono16 RawImage of height bands*rows (band-sequential)."""
     if cube.ndim != 3:
         raise SchemaError(f"snapshot cube must be (rows, cols, bands), got shape {cube.shape}")
@@ -204,18 +247,30 @@ def snapshot_image(cube: np.ndarray, timestamp_ns: int, frame_id: str = "snapsho
 def decode_snapshot(msg: RawImage, bands: int, where: str = "") -> np.ndarray:
     a = decode_raw_image(msg, where)
     if bands <= 0 or a.shape[0] % bands:
-        raise SchemaError(f"{where}: snapshot image height {a.shape[0]} is not a multiple of {bands} bands")
+        raise SchemaError(
+            f"{where}: snapshot image height {a.shape[0]} is not a multiple of {bands} bands"
+        )
     rows = a.shape[0] // bands
     return np.ascontiguousarray(np.moveaxis(a.reshape(bands, rows, a.shape[1]), 0, 2))
 
 
 # ------------------------------------------------------------------------------ calibration / pose
-def camera_calibration(intr: PinholeIntrinsics, timestamp_ns: int, frame_id: str) -> CameraCalibration:
+def camera_calibration(
+    intr: PinholeIntrinsics, timestamp_ns: int, frame_id: str
+) -> CameraCalibration:
     k = [intr.fx, 0.0, intr.cx, 0.0, intr.fy, intr.cy, 0.0, 0.0, 1.0]
     p = [intr.fx, 0.0, intr.cx, 0.0, 0.0, intr.fy, intr.cy, 0.0, 0.0, 0.0, 1.0, 0.0]
-    return CameraCalibration(timestamp=stamp(timestamp_ns), frame_id=frame_id, width=intr.width,
-                             height=intr.height, distortion_model="plumb_bob", D=list(intr.distortion), K=k,
-                             R=[1.0, 0, 0, 0, 1.0, 0, 0, 0, 1.0], P=p)
+    return CameraCalibration(
+        timestamp=stamp(timestamp_ns),
+        frame_id=frame_id,
+        width=intr.width,
+        height=intr.height,
+        distortion_model="plumb_bob",
+        D=list(intr.distortion),
+        K=k,
+        R=[1.0, 0, 0, 0, 1.0, 0, 0, 0, 1.0],
+        P=p,
+    )
 
 
 def decode_camera_calibration(msg: CameraCalibration, where: str = "") -> PinholeIntrinsics:
@@ -224,16 +279,27 @@ def decode_camera_calibration(msg: CameraCalibration, where: str = "") -> Pinhol
     k = list(msg.K)
     d = [float(x) for x in msg.D]
     if d and (msg.distortion_model not in ("plumb_bob", "") or len(d) != 5):
-        raise SchemaError(f"{where}: CameraCalibration distortion {msg.distortion_model!r} with {len(d)} "
-                          "coefficients; expected plumb_bob (k1, k2, p1, p2, k3)")
-    return PinholeIntrinsics(int(msg.width), int(msg.height), k[0], k[4], k[2], k[5],
-                             tuple(d) if d else (0.0,) * 5)  # type: ignore[arg-type]
+        raise SchemaError(
+            f"{where}: CameraCalibration distortion {msg.distortion_model!r} with {len(d)} "
+            "coefficients; expected plumb_bob (k1, k2, p1, p2, k3)"
+        )
+    return PinholeIntrinsics(
+        int(msg.width),
+        int(msg.height),
+        k[0],
+        k[4],
+        k[2],
+        k[5],
+        tuple(d) if d else (0.0,) * 5,  # type: ignore[arg-type]
+    )
 
 
 def stage_transform(position_mm: float, timestamp_ns: int) -> FrameTransform:
     """Platform frame in the station frame: a platform point q is at q - p Y (conventions.md).
     Translation in metres, as Foxglove expects."""
-    ft = FrameTransform(timestamp=stamp(timestamp_ns), parent_frame_id="station", child_frame_id="platform")
+    ft = FrameTransform(
+        timestamp=stamp(timestamp_ns), parent_frame_id="station", child_frame_id="platform"
+    )
     ft.translation.y = -position_mm / 1000.0
     ft.rotation.w = 1.0
     return ft
@@ -243,13 +309,17 @@ def stage_position_of(msg: FrameTransform) -> float:
     return -msg.translation.y * 1000.0
 
 
-def holder_transform(angle_deg: float, timestamp_ns: int, axis_mm: tuple[float, float, float]) -> FrameTransform:
+def holder_transform(
+    angle_deg: float, timestamp_ns: int, axis_mm: tuple[float, float, float]
+) -> FrameTransform:
     """Holder frame in the station frame: rotation about the vertical axis through ``axis_mm``."""
     a = np.radians(angle_deg)
     c, s = np.cos(a), np.sin(a)
     ax = np.asarray(axis_mm, float)
     t = ax - np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]]) @ ax
-    ft = FrameTransform(timestamp=stamp(timestamp_ns), parent_frame_id="station", child_frame_id="holder")
+    ft = FrameTransform(
+        timestamp=stamp(timestamp_ns), parent_frame_id="station", child_frame_id="holder"
+    )
     ft.translation.x, ft.translation.y, ft.translation.z = (t / 1000.0).tolist()
     ft.rotation.z, ft.rotation.w = float(np.sin(a / 2)), float(np.cos(a / 2))
     return ft
@@ -278,7 +348,9 @@ def event_log(event: dict[str, Any], timestamp_ns: int, capture_id: str) -> Log:
         level = Log.Level.ERROR
     elif name in _WARNING_EVENTS:
         level = Log.Level.WARNING
-    return Log(timestamp=stamp(timestamp_ns), level=level, message=text, name=f"capture {capture_id}")
+    return Log(
+        timestamp=stamp(timestamp_ns), level=level, message=text, name=f"capture {capture_id}"
+    )
 
 
 def _short(v: Any) -> str:

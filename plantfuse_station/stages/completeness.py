@@ -37,8 +37,14 @@ def lines_in_span(positions_mm: np.ndarray | None, start_mm: float, end_mm: floa
     return int(np.count_nonzero(np.isfinite(p) & (p >= lo) & (p <= hi)))
 
 
-def judge(unit: Literal["lines", "views"], planned: int, recorded: int, outcome: str = "", outcome_reason: str = "",
-          truncated: str = "") -> Completeness:
+def judge(
+    unit: Literal["lines", "views"],
+    planned: int,
+    recorded: int,
+    outcome: str = "",
+    outcome_reason: str = "",
+    truncated: str = "",
+) -> Completeness:
     """The completeness of a recording that planned ``planned`` lines or views (0: not known)
     and holds ``recorded`` of them (lines: in the scan span)."""
     cut = f"; the file {truncated}" if truncated else ""
@@ -47,12 +53,22 @@ def judge(unit: Literal["lines", "views"], planned: int, recorded: int, outcome:
         limit = max(1.0, LINE_TOLERANCE_FRACTION * planned) if unit == "lines" else 0.0
         if missing > limit:
             what = "in the scan span" if unit == "lines" else "recorded"
-            return Completeness(partial=True, unit=unit, planned=planned, recorded=recorded,
-                                reason=f"{recorded} of {planned} planned {unit} {what} ({missing} missing){cut}")
+            return Completeness(
+                partial=True,
+                unit=unit,
+                planned=planned,
+                recorded=recorded,
+                reason=f"{recorded} of {planned} planned {unit} {what} ({missing} missing){cut}",
+            )
     if outcome == "incomplete":
-        return Completeness(partial=True, unit=unit, planned=planned or None, recorded=recorded,
-                            reason=f"the acquisition recorded itself incomplete: {outcome_reason or 'no reason'}"
-                                   + cut)
+        return Completeness(
+            partial=True,
+            unit=unit,
+            planned=planned or None,
+            recorded=recorded,
+            reason=f"the acquisition recorded itself incomplete: {outcome_reason or 'no reason'}"
+            + cut,
+        )
     return Completeness(partial=False, unit=unit, planned=planned or None, recorded=recorded)
 
 

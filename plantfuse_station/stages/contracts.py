@@ -132,7 +132,9 @@ class StageOptions:
 
     def __post_init__(self) -> None:
         if self.correction_method not in ("ann", "search"):
-            raise ValueError(f"correction_method must be 'ann' or 'search', got {self.correction_method!r}")
+            raise ValueError(
+                f"correction_method must be 'ann' or 'search', got {self.correction_method!r}"
+            )
         for name in ("edge_radius_px", "normal_window"):
             if int(getattr(self, name)) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)!r}")
@@ -150,7 +152,9 @@ class RecordingInfo:
     calibration_problem: str = ""  # why there is no calibration
     events: list[dict[str, object]] = field(default_factory=list)
     line_received_ns: np.ndarray | None = None  # pushbroom: host time each line arrived
-    stage_poses: tuple[np.ndarray, np.ndarray] | None = None  # (times ns, positions mm) of the stage polls
+    stage_poses: tuple[np.ndarray, np.ndarray] | None = (
+        None  # (times ns, positions mm) of the stage polls
+    )
     positions_interpolated_from_poses: int = 0  # lines whose position came from the stage polls
     # what the capture's header says it planned (0: not recorded); stages.completeness judges
     lines_planned: int = 0
@@ -209,7 +213,9 @@ class StageData:
     # per view, in view order: DN clouds (fusion, registration), replaced by reflectance clouds
     # by the correction stage
     clouds: list[SpectralCloud] | None = None
-    clouds_dn: list[SpectralCloud] | None = None  # the DN clouds, kept when correction replaced them
+    clouds_dn: list[SpectralCloud] | None = (
+        None  # the DN clouds, kept when correction replaced them
+    )
     registrations: list[Registration] | None = None  # snapshot: each registered view's mapping
     # snapshot: the views as registration used them, lenses undistorted (pinhole intrinsics)
     pinhole_views: list[SnapshotView] | None = None

@@ -23,8 +23,14 @@ import numpy as np
 from calibration.reference_model import ReferenceModel, load_reference_model
 from processing.segmentation import plant_mask
 from processing.cloud import SpectralCloud
-from processing.correction import (AnnReference, CorrectionBounds, SearchReference, correct_cloud, depth_origin,
-                                  flag_summary)
+from processing.correction import (
+    AnnReference,
+    CorrectionBounds,
+    SearchReference,
+    correct_cloud,
+    depth_origin,
+    flag_summary,
+)
 from processing.export import ply_sidecar_path, write_ply
 
 from plantfuse_station.config import LineCameraConfig, SnapshotConfig
@@ -34,8 +40,13 @@ from plantfuse_station.stages.pipeline import CaptureInputs, Products, register_
 log = logging.getLogger(__name__)
 
 
-def _quicklook(path: Path, wl: np.ndarray, before: list[np.ndarray], after: list[np.ndarray],
-               inputs: CaptureInputs) -> Path:
+def _quicklook(
+    path: Path,
+    wl: np.ndarray,
+    before: list[np.ndarray],
+    after: list[np.ndarray],
+    inputs: CaptureInputs,
+) -> Path:
     from processing.figures import Caption, correction_figure
 
     caption = Caption(inputs.capture_id, inputs.plant_id, None, len(before), inputs.family)
@@ -54,8 +65,10 @@ def _camera(inputs: CaptureInputs) -> LineCameraConfig | SnapshotConfig:
     d = inputs.station.devices
     cam = d.line_camera if inputs.family == "pushbroom" else d.snapshot_camera
     if cam is None:
-        raise ValueError(f"station {inputs.station.station_id!r} has no "
-                         f"{'line_camera' if inputs.family == 'pushbroom' else 'snapshot_camera'} in its devices")
+        raise ValueError(
+            f"station {inputs.station.station_id!r} has no "
+            f"{'line_camera' if inputs.family == 'pushbroom' else 'snapshot_camera'} in its devices"
+        )
     return cam
 
 
@@ -67,13 +80,19 @@ def _integration_ms(inputs: CaptureInputs, cloud: SpectralCloud) -> float:
     return float(_camera(inputs).integration_ms)
 
 
-@register_stage("correction", needs=("clouds",), uses=("reference_model", "lamps", "views", "pinhole_views"),
-                gives=("clouds", "clouds_dn"))
+@register_stage(
+    "correction",
+    needs=("clouds",),
+    uses=("reference_model", "lamps", "views", "pinhole_views"),
+    gives=("clouds", "clouds_dn"),
+)
 def correction_stage(inputs: CaptureInputs, products: Products) -> None:
     clouds = products.data.clouds
     if not clouds:
-        raise ValueError("no point cloud to correct: the fusion (or registration) stage must run before "
-                         "correction and succeed")
+        raise ValueError(
+            "no point cloud to correct: the fusion (or registration) stage must run before "
+            "correction and succeed"
+        )
     cfg = inputs.station
     model = _model(inputs)
     gpath = geometry_path(cfg)
@@ -87,25 +106,33 @@ def correction_stage(inputs: CaptureInputs, products: Products) -> None:
         raise ValueError("the reference model lacks dark_dn or reference_reflectance; retrain it")
     opt = inputs.options
     method = opt.correction_method
-    predictor: AnnReference | SearchReference = AnnReference(model) if method == "ann" else SearchReference(model)
+    predictor: AnnReference | SearchReference = (
+        AnnReference(model) if method == "ann" else SearchReference(model)
+    )
     max_dn = (1 << _camera(inputs).bit_depth) - 1
     out: list[SpectralCloud] = []
     before: list[np.ndarray] = []
     after: list[np.ndarray] = []
     flags_all: list[np.ndarray] = []
     for c in clouds:
-        if len(c.wavelengths_nm) != len(model.wavelengths_nm) or not np.allclose(c.wavelengths_nm, model.wavelengths_nm,
-                                                                               atol=0.5):
-            raise ValueError(f"view {c.view_id}: cloud bands do not match the reference model's "
-                             f"({len(c.wavelengths_nm)} vs {len(model.wavelengths_nm)})")
+        if len(c.wavelengths_nm) != len(model.wavelengths_nm) or not np.allclose(
+            c.wavelengths_nm, model.wavelengths_nm, atol=0.5
+        ):
+            raise ValueError(
+                f"view {c.view_id}: cloud bands do not match the reference model's "
+                f"({len(c.wavelengths_nm)} vs {len(model.wavelengths_nm)})"
+            )
         stand_in = c.view_origin_mm is None or c.view_origin_stand_in
         if stand_in and inputs.family == "snapshot" and gpath.exists():
             # the registration stage records the RGB-D centre (the snapshot camera's is poorly
             # determined by its fit); the reference model was trained with the surveyed one
             geo = load_geometry(gpath, cfg.station_id)
             if geo.spectral_camera is not None:
-                c = dataclasses.replace(c, view_origin_mm=geo.spectral_pose().translation.copy(),
-                                        view_origin_stand_in=False)
+                c = dataclasses.replace(
+                    c,
+                    view_origin_mm=geo.spectral_pose().translation.copy(),
+                    view_origin_stand_in=False,
+                )
         if c.dark_frame_subtracted:
             # fusion subtracted the capture's own dark frame, per pixel and band
             dark = np.zeros(len(c.wavelengths_nm))
@@ -115,19 +142,40 @@ def correction_stage(inputs: CaptureInputs, products: Products) -> None:
             dark = np.asarray(model.dark_dn, float) - float(c.dark_subtracted_dn)
         t_ms = _integration_ms(inputs, c)
         shadow = None
-        views = products.data.pinhole_views or inputs.views  # the grid the cloud indexes: undistorted
+        views = (
+            products.data.pinhole_views or inputs.views
+        )  # the grid the cloud indexes: undistorted
         if inputs.family == "snapshot" and gpath.exists() and 0 <= c.view_id < len(views):
             frame = views[c.view_id].rgbd
-            shadow = (frame.depth_mm, frame.intrinsics, load_geometry(gpath, cfg.station_id).depth_pose())
+            shadow = (
+                frame.depth_mm,
+                frame.intrinsics,
+                load_geometry(gpath, cfg.station_id).depth_pose(),
+            )
         if inputs.family == "snapshot" and gpath.exists() and depth_origin(c) is None:
             # the normals' ray fit needs the RGB-D centre; registered clouds are in the station
             # frame by the surveyed mounting (or a fit close to it)
-            c = dataclasses.replace(c, depth_origin_mm=np.asarray(
-                load_geometry(gpath, cfg.station_id).depth_pose().translation, float).copy())
-        rc, info = correct_cloud(c, predictor, lamps, t_ms, dark, model.reference_reflectance, max_dn,
-                                 CorrectionBounds(), model.y_max, shadow_depth=shadow,
-                                 edge_radius_px=int(opt.edge_radius_px), window=int(opt.normal_window),
-                                 normal_residual_factor=opt.normal_residual_factor)
+            c = dataclasses.replace(
+                c,
+                depth_origin_mm=np.asarray(
+                    load_geometry(gpath, cfg.station_id).depth_pose().translation, float
+                ).copy(),
+            )
+        rc, info = correct_cloud(
+            c,
+            predictor,
+            lamps,
+            t_ms,
+            dark,
+            model.reference_reflectance,
+            max_dn,
+            CorrectionBounds(),
+            model.y_max,
+            shadow_depth=shadow,
+            edge_radius_px=int(opt.edge_radius_px),
+            window=int(opt.normal_window),
+            normal_residual_factor=opt.normal_residual_factor,
+        )
         flags = info["flags"]
         flags_all.append(flags)
         if c.plant_mask is not None:
@@ -140,15 +188,29 @@ def correction_stage(inputs: CaptureInputs, products: Products) -> None:
         # flags as one int per point: the OR of the per-band bits (the per-band array stays in memory)
         # colours: the cloud's own (snapshot: RGB-D), else pseudo-RGB of the reflectance with
         # flagged (NaN) points grey (processing.export.cloud_rgb), the same in the products MCAP
-        ply = write_ply(products.path(f"reflectance_view{c.view_id:02d}.ply"), rc,
-                        {"reflectance_flags": np.bitwise_or.reduce(flags, axis=1).astype(np.int32)})
+        ply = write_ply(
+            products.path(f"reflectance_view{c.view_id:02d}.ply"),
+            rc,
+            {"reflectance_flags": np.bitwise_or.reduce(flags, axis=1).astype(np.int32)},
+        )
         products.add_file(f"reflectance_ply_view{c.view_id}", ply)
         products.add_file(f"reflectance_ply_view{c.view_id}_bands", ply_sidecar_path(ply))
         out.append(rc)
     products.data.clouds_dn = clouds
     products.data.clouds = out
-    png = _quicklook(products.path("correction_quicklook.png"), np.asarray(model.wavelengths_nm), before, after, inputs)
+    png = _quicklook(
+        products.path("correction_quicklook.png"),
+        np.asarray(model.wavelengths_nm),
+        before,
+        after,
+        inputs,
+    )
     products.add_file("correction_quicklook", png)
     summary = flag_summary(np.concatenate(flags_all)) if flags_all else {}
-    products.metrics["correction"] = {"method": method, "reference_model": model.meta.get("source", ""),
-                                      "reference_r2": model.r2, "views": len(out), "flags": summary}
+    products.metrics["correction"] = {
+        "method": method,
+        "reference_model": model.meta.get("source", ""),
+        "reference_r2": model.r2,
+        "views": len(out),
+        "flags": summary,
+    }

@@ -39,12 +39,16 @@ class StageInputError(ValueError):
 def pushbroom_calibration(inputs: CaptureInputs) -> PushbroomCalibration:
     station_id = inputs.station.station_id
     if inputs.calibration is None:
-        raise CalibrationError(f"capture {inputs.capture_id}: no calibration; run `plantfuse calibrate gauge` "
-                               f"for station {station_id!r} (processing.calibration in the station file)")
+        raise CalibrationError(
+            f"capture {inputs.capture_id}: no calibration; run `plantfuse calibrate gauge` "
+            f"for station {station_id!r} (processing.calibration in the station file)"
+        )
     cal = inputs.calibration.pushbroom(f"capture {inputs.capture_id} calibration")
     if cal.station_id != station_id:
-        raise CalibrationError(f"capture {inputs.capture_id}: calibration is for station {cal.station_id!r}, "
-                               f"not {station_id!r}; refusing to use it")
+        raise CalibrationError(
+            f"capture {inputs.capture_id}: calibration is for station {cal.station_id!r}, "
+            f"not {station_id!r}; refusing to use it"
+        )
     return cal
 
 
@@ -66,8 +70,13 @@ def spectral_calibration(inputs: CaptureInputs) -> tuple[SpectralCalibration | N
     if cube is None:
         spectral = load_spectral_calibration(path, cfg.station_id)
     else:
-        spectral = load_spectral_calibration(path, cfg.station_id, pixels=cube.shape[1], bands=cube.shape[2])
-    return spectral, f"smile, keystone, {len(spectral.bad_pixels)} bad pixels from {path} ({spectral.created_utc})"
+        spectral = load_spectral_calibration(
+            path, cfg.station_id, pixels=cube.shape[1], bands=cube.shape[2]
+        )
+    return (
+        spectral,
+        f"smile, keystone, {len(spectral.bad_pixels)} bad pixels from {path} ({spectral.created_utc})",
+    )
 
 
 def white_reference(inputs: CaptureInputs) -> tuple[WhiteReference | None, str]:
@@ -90,7 +99,9 @@ def white_reference(inputs: CaptureInputs) -> tuple[WhiteReference | None, str]:
     return ref, f"{path} ({ref.created_utc}, {len(ref.dead)} dead pixels)"
 
 
-def radiometry(inputs: CaptureInputs, products: Products) -> tuple[Radiometry, WhiteReference | None]:
+def radiometry(
+    inputs: CaptureInputs, products: Products
+) -> tuple[Radiometry, WhiteReference | None]:
     """(:class:`processing.radiometry.Radiometry`, white reference or None): the capture's own dark
     frame (its dark lines) and the white reference's flat field. A recording without dark lines
     (made before captures took them) keeps its DN; the correction stage then subtracts the
@@ -99,13 +110,21 @@ def radiometry(inputs: CaptureInputs, products: Products) -> tuple[Radiometry, W
     if inputs.dark_frame is not None:
         dark_note = f"capture's own: mean of {inputs.dark_lines} dark lines"
     else:
-        dark_note = "none in this capture: the correction stage uses the reference model's dark level"
-        products.warn("fusion", f"capture {inputs.capture_id} has no dark lines (recorded before captures took "
-                                f"them, or capture.dark_lines: 0): spectra keep the sensor's dark level; the "
-                                f"correction stage subtracts the reference model's, which misses this capture's "
-                                f"dark current and per-pixel offsets")
-    rad = Radiometry(inputs.dark_frame, None if white is None else white.gain,
-                     f"dark: {dark_note}; flat field: {white_note}")
+        dark_note = (
+            "none in this capture: the correction stage uses the reference model's dark level"
+        )
+        products.warn(
+            "fusion",
+            f"capture {inputs.capture_id} has no dark lines (recorded before captures took "
+            f"them, or capture.dark_lines: 0): spectra keep the sensor's dark level; the "
+            f"correction stage subtracts the reference model's, which misses this capture's "
+            f"dark current and per-pixel offsets",
+        )
+    rad = Radiometry(
+        inputs.dark_frame,
+        None if white is None else white.gain,
+        f"dark: {dark_note}; flat field: {white_note}",
+    )
     return rad, white
 
 
@@ -116,19 +135,31 @@ def backlash_corrected(inputs: CaptureInputs) -> tuple[np.ndarray | None, str]:
     its carriage is ``backlash_mm`` ahead of where the motor position says, relative to them."""
     pos = inputs.line_positions_mm
     cfg = inputs.station
-    b = float(getattr(cfg.devices.stage, "backlash_mm", 0.0) or 0.0) if cfg.devices.stage is not None else 0.0
+    b = (
+        float(getattr(cfg.devices.stage, "backlash_mm", 0.0) or 0.0)
+        if cfg.devices.stage is not None
+        else 0.0
+    )
     if pos is None or not b or getattr(cfg.capture, "direction", "forward") != "reverse":
         return pos, "none" if not b else "none (a forward scan)"
-    return np.asarray(pos, float) + b, f"reverse scan: positions + {b:g} mm (devices.stage.backlash_mm)"
+    return np.asarray(
+        pos, float
+    ) + b, f"reverse scan: positions + {b:g} mm (devices.stage.backlash_mm)"
 
 
-@register_stage("fusion", families=("pushbroom",),
-                needs=("calibration", "depth", "cube", "depth_stage_position_mm", "line_positions_mm"),
-                uses=("wavelengths_nm",), gives=("clouds",))
+@register_stage(
+    "fusion",
+    families=("pushbroom",),
+    needs=("calibration", "depth", "cube", "depth_stage_position_mm", "line_positions_mm"),
+    uses=("wavelengths_nm",),
+    gives=("clouds",),
+)
 def fusion_stage(inputs: CaptureInputs, products: Products) -> None:
     depth, cube, depth_x = inputs.depth, inputs.cube, inputs.depth_stage_position_mm
     if depth is None or cube is None or depth_x is None:  # checked by the pipeline (needs)
-        raise StageInputError(f"capture {inputs.capture_id}: fusion needs depth, cube and depth_stage_position_mm")
+        raise StageInputError(
+            f"capture {inputs.capture_id}: fusion needs depth, cube and depth_stage_position_mm"
+        )
     cal = pushbroom_calibration(inputs)
     spectral, spectral_note = spectral_calibration(inputs)
     rad, white = radiometry(inputs, products)
@@ -139,9 +170,19 @@ def fusion_stage(inputs: CaptureInputs, products: Products) -> None:
     from plantfuse_station.stages.stage_files import area_intrinsics
 
     depth_intr = area_intrinsics(inputs.station).get("depth", depth.intrinsics)
-    cloud = fuse_pushbroom(depth.depth_mm, depth_intr, cal, depth_x, cube, positions,
-                           inputs.wavelengths_nm, inputs.options.fusion, spectral,
-                           rad, None if white is None else white.dead_mask())
+    cloud = fuse_pushbroom(
+        depth.depth_mm,
+        depth_intr,
+        cal,
+        depth_x,
+        cube,
+        positions,
+        inputs.wavelengths_nm,
+        inputs.options.fusion,
+        spectral,
+        rad,
+        None if white is None else white.dead_mask(),
+    )
     seconds = time.perf_counter() - t0
     cloud.meta.update(capture_id=inputs.capture_id, plant_id=inputs.plant_id)
     products.data.clouds = [cloud]
@@ -149,25 +190,55 @@ def fusion_stage(inputs: CaptureInputs, products: Products) -> None:
     offset = 0.0 if cloud.dark_frame_subtracted else float(inputs.options.dark_dn)
     cloud.meta["radiometry"] = rad.note  # provenance (products.json), read by no other stage
     vi = ndvi(cloud.spectra, cloud.wavelengths_nm, offset=offset) if len(cloud) else np.zeros(0)
-    ply = products.add_file("cloud_ply", write_ply(products.path("cloud.ply"), cloud, {"ndvi": vi.astype(np.float32)}))
+    ply = products.add_file(
+        "cloud_ply", write_ply(products.path("cloud.ply"), cloud, {"ndvi": vi.astype(np.float32)})
+    )
     products.add_file("cloud_ply_bands", ply_sidecar_path(ply))
     if inputs.options.export_cube:
-        hdr, raw = write_envi(products.path("cube"), cube, inputs.wavelengths_nm,
-                             extra={"plantfuse capture": inputs.capture_id})
+        hdr, raw = write_envi(
+            products.path("cube"),
+            cube,
+            inputs.wavelengths_nm,
+            extra={"plantfuse capture": inputs.capture_id},
+        )
         products.add_file("cube_hdr", hdr)
         products.add_file("cube_raw", raw)
     # top views in mm (colour composite, height, NDVI) and the depth frame with its colour bar
     caption = Caption(inputs.capture_id, inputs.plant_id, family="pushbroom")
-    products.add_file("quicklook_png", plant_figure(
-        products.path("quicklook.png"), cloud, vi, offset=offset, caption=caption,
-        title=f"fused cloud seen from above, {len(cloud)} points"))
-    products.add_file("depth_png", depth_figure(products.path("depth.png"), depth.depth_mm,
-                                                title=f"depth frame (mean of {depth.frames_averaged} frames)"
-                                                if depth.frames_averaged > 1 else "depth frame", caption=caption))
+    products.add_file(
+        "quicklook_png",
+        plant_figure(
+            products.path("quicklook.png"),
+            cloud,
+            vi,
+            offset=offset,
+            caption=caption,
+            title=f"fused cloud seen from above, {len(cloud)} points",
+        ),
+    )
+    products.add_file(
+        "depth_png",
+        depth_figure(
+            products.path("depth.png"),
+            depth.depth_mm,
+            title=f"depth frame (mean of {depth.frames_averaged} frames)"
+            if depth.frames_averaged > 1
+            else "depth frame",
+            caption=caption,
+        ),
+    )
     counts = cloud.meta["counts"]
-    products.metrics.update({
-        "fusion_points": counts["fused"], "fusion_seconds": seconds,
-        "fusion_dropped": {k: v for k, v in counts.items() if k not in ("fused", "depth_pixels")},
-        "fusion_frame": cloud.frame, "fusion_positions_smoothed": cloud.meta["positions_smoothed"],
-        "fusion_spectral_correction": spectral_note, "fusion_radiometry": rad.note,
-        "fusion_backlash": backlash_note})
+    products.metrics.update(
+        {
+            "fusion_points": counts["fused"],
+            "fusion_seconds": seconds,
+            "fusion_dropped": {
+                k: v for k, v in counts.items() if k not in ("fused", "depth_pixels")
+            },
+            "fusion_frame": cloud.frame,
+            "fusion_positions_smoothed": cloud.meta["positions_smoothed"],
+            "fusion_spectral_correction": spectral_note,
+            "fusion_radiometry": rad.note,
+            "fusion_backlash": backlash_note,
+        }
+    )

@@ -13,7 +13,9 @@ from plantfuse_station.stages.pipeline import CaptureInputs, Products, register_
 from plantfuse_station.stages.plant_views import holder_axis
 
 
-@register_stage("multiview", families=("snapshot",), needs=("clouds", "views"), gives=("multiview",))
+@register_stage(
+    "multiview", families=("snapshot",), needs=("clouds", "views"), gives=("multiview",)
+)
 def multiview_stage(inputs: CaptureInputs, products: Products) -> None:
     if inputs.family != "snapshot":
         raise ValueError("the multiview stage is for the snapshot station (rotating holder)")
@@ -24,7 +26,9 @@ def multiview_stage(inputs: CaptureInputs, products: Products) -> None:
     angles = []
     for c in clouds:
         if not 0 <= c.view_id < len(inputs.views):
-            raise ValueError(f"cloud view_id {c.view_id} has no holder angle ({len(inputs.views)} views captured)")
+            raise ValueError(
+                f"cloud view_id {c.view_id} has no holder angle ({len(inputs.views)} views captured)"
+            )
         angles.append(inputs.views[c.view_id].angle_deg)
     use = []
     for c in clouds:
@@ -35,8 +39,13 @@ def multiview_stage(inputs: CaptureInputs, products: Products) -> None:
     res = merge_views(clouds, angles, point, direction, use=use)
     products.data.multiview = res
     views = np.zeros(len(res.cloud), int) if res.voxel_views is None else res.voxel_views
-    ply = products.add_file("multiview_ply", write_ply(products.path("multiview.ply"), res.cloud,
-                                                       {"views": views.astype(np.int32)}))
+    ply = products.add_file(
+        "multiview_ply",
+        write_ply(products.path("multiview.ply"), res.cloud, {"views": views.astype(np.int32)}),
+    )
     products.add_file("multiview_ply_bands", ply_sidecar_path(ply))
-    products.metrics["multiview"] = {**res.spread, "views": len(clouds),
-                                     "icp_rmse_mm": [float(x) for x in res.icp_rmse_mm]}
+    products.metrics["multiview"] = {
+        **res.spread,
+        "views": len(clouds),
+        "icp_rmse_mm": [float(x) for x in res.icp_rmse_mm],
+    }

@@ -33,12 +33,37 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from plantfuse_station.stages.contracts import (CaptureInputs, Family, LampInfo, Products, RecordingInfo,
-                                                SnapshotView, StageData, StageOptions, StationCalibration)
+from plantfuse_station.stages.contracts import (
+    CaptureInputs,
+    Family,
+    LampInfo,
+    Products,
+    RecordingInfo,
+    SnapshotView,
+    StageData,
+    StageOptions,
+    StationCalibration,
+)
 
-__all__ = ["CaptureInputs", "LampInfo", "Products", "RecordingInfo", "SnapshotView", "StageData", "StageOptions",
-           "StationCalibration", "StageSpec", "StageContractError", "register_stage", "available_stages",
-           "stage_specs", "stages_needing_calibration", "plan_problems", "missing_needs", "run_pipeline"]
+__all__ = [
+    "CaptureInputs",
+    "LampInfo",
+    "Products",
+    "RecordingInfo",
+    "SnapshotView",
+    "StageData",
+    "StageOptions",
+    "StationCalibration",
+    "StageSpec",
+    "StageContractError",
+    "register_stage",
+    "available_stages",
+    "stage_specs",
+    "stages_needing_calibration",
+    "plan_problems",
+    "missing_needs",
+    "run_pipeline",
+]
 
 log = logging.getLogger(__name__)
 
@@ -47,7 +72,7 @@ DATA_FIELDS = frozenset(f.name for f in dataclasses.fields(StageData))
 # what a missing input is, in an operator's words
 _WHAT = {
     "calibration": "the station calibration (processing.calibration in the station file; "
-                   "`plantfuse calibrate ...` makes one)",
+    "`plantfuse calibrate ...` makes one)",
     "depth": "a depth frame",
     "depth_stage_position_mm": "the stage position at the depth frame (the depth_done event)",
     "cube": "hyperspectral lines",
@@ -91,24 +116,39 @@ STAGE_MODULES = [
 ]
 
 
-def register_stage(name: str, *, needs: Sequence[str] = (), uses: Sequence[str] = (), gives: Sequence[str] = (),
-                   families: Sequence[Family] = ()) -> Callable[[StageFn], StageFn]:
+def register_stage(
+    name: str,
+    *,
+    needs: Sequence[str] = (),
+    uses: Sequence[str] = (),
+    gives: Sequence[str] = (),
+    families: Sequence[Family] = (),
+) -> Callable[[StageFn], StageFn]:
     """Register ``fn`` as stage ``name`` with its declaration (see the module's docstring).
     A name that is not a field of :class:`CaptureInputs` or :class:`StageData` (``gives``: of
     :class:`StageData`) raises :class:`StageContractError` here, at import, not mid-capture."""
-    for kind, names, allowed in (("needs", needs, INPUT_FIELDS | DATA_FIELDS), ("uses", uses, INPUT_FIELDS | DATA_FIELDS),
-                                 ("gives", gives, DATA_FIELDS)):
+    for kind, names, allowed in (
+        ("needs", needs, INPUT_FIELDS | DATA_FIELDS),
+        ("uses", uses, INPUT_FIELDS | DATA_FIELDS),
+        ("gives", gives, DATA_FIELDS),
+    ):
         bad = [n for n in names if n not in allowed]
         if bad:
-            raise StageContractError(f"stage {name!r} {kind} {bad}: not a field of "
-                                     f"{'StageData' if kind == 'gives' else 'CaptureInputs or StageData'} "
-                                     f"(known: {sorted(allowed)})")
+            raise StageContractError(
+                f"stage {name!r} {kind} {bad}: not a field of "
+                f"{'StageData' if kind == 'gives' else 'CaptureInputs or StageData'} "
+                f"(known: {sorted(allowed)})"
+            )
     bad_family = [f for f in families if f not in ("pushbroom", "snapshot")]
     if bad_family:
-        raise StageContractError(f"stage {name!r} families {bad_family}: not 'pushbroom' or 'snapshot'")
+        raise StageContractError(
+            f"stage {name!r} families {bad_family}: not 'pushbroom' or 'snapshot'"
+        )
 
     def deco(fn: StageFn) -> StageFn:
-        _STAGES[name] = StageSpec(name, fn, tuple(needs), tuple(uses), tuple(gives), tuple(families))
+        _STAGES[name] = StageSpec(
+            name, fn, tuple(needs), tuple(uses), tuple(gives), tuple(families)
+        )
         return fn
 
     return deco
@@ -150,13 +190,17 @@ def plan_problems(stages: Sequence[str], family: Family | None = None) -> list[s
             out.append(f"unknown stage {name!r}; known: {sorted(specs)}")
             continue
         if family is not None and spec.families and family not in spec.families:
-            out.append(f"stage {name!r} is for the {' or '.join(spec.families)} station, not {family!r}")
+            out.append(
+                f"stage {name!r} is for the {' or '.join(spec.families)} station, not {family!r}"
+            )
             continue
         for need in spec.needs:
             if need in DATA_FIELDS and need not in given:
                 givers = _givers(need, specs, name)
-                out.append(f"stage {name!r} needs {need!r} ({_WHAT.get(need, need)}), which no stage before it "
-                           f"gives (given by: {', '.join(givers) or 'no registered stage'})")
+                out.append(
+                    f"stage {name!r} needs {need!r} ({_WHAT.get(need, need)}), which no stage before it "
+                    f"gives (given by: {', '.join(givers) or 'no registered stage'})"
+                )
         given.update(spec.gives)
     return out
 
@@ -175,8 +219,10 @@ def missing_needs(spec: StageSpec, inputs: CaptureInputs, products: Products) ->
     """Why ``spec`` cannot run on this capture (its family, or the needs that are missing,
     each named with where it comes from), None when it can."""
     if spec.families and inputs.family not in spec.families:
-        return (f"stage {spec.name!r} is for the {' or '.join(spec.families)} station; capture "
-                f"{inputs.capture_id} is from a {inputs.family} station")
+        return (
+            f"stage {spec.name!r} is for the {' or '.join(spec.families)} station; capture "
+            f"{inputs.capture_id} is from a {inputs.family} station"
+        )
     missing = []
     for need in spec.needs:
         if need in DATA_FIELDS:
@@ -184,8 +230,13 @@ def missing_needs(spec: StageSpec, inputs: CaptureInputs, products: Products) ->
                 givers = _givers(need, stage_specs(), spec.name)
                 ran = [g for g in givers if g in products.stages_run]
                 failed = [g for g in givers if g in products.errors]
-                why = (f"{', '.join(failed)} failed" if failed else f"{', '.join(ran)} gave none" if ran
-                       else f"given by {' or '.join(givers) or 'no registered stage'}, which must run before it")
+                why = (
+                    f"{', '.join(failed)} failed"
+                    if failed
+                    else f"{', '.join(ran)} gave none"
+                    if ran
+                    else f"given by {' or '.join(givers) or 'no registered stage'}, which must run before it"
+                )
                 missing.append(f"{need!r} ({_WHAT.get(need, need)}; {why})")
         elif _absent(getattr(inputs, need)):
             extra = ""
@@ -221,7 +272,13 @@ def run_pipeline(inputs: CaptureInputs, out_dir: Path, stages: list[str]) -> Pro
             spec.fn(inputs, products)
         except Exception as e:  # noqa: BLE001 - a failing stage must not lose the capture
             products.errors[name] = f"{type(e).__name__}: {e}"
-            log.error("capture %s: stage %s failed: %s\n%s", inputs.capture_id, name, e, traceback.format_exc())
+            log.error(
+                "capture %s: stage %s failed: %s\n%s",
+                inputs.capture_id,
+                name,
+                e,
+                traceback.format_exc(),
+            )
             continue
         not_given = [g for g in spec.gives if _absent(getattr(products.data, g))]
         if not_given:

@@ -34,11 +34,15 @@ def holder_axis(inputs: CaptureInputs) -> tuple[np.ndarray, np.ndarray]:
         return np.asarray(ax.position_mm, float), np.asarray(ax.direction, float)
     if cfg.devices.rotation is not None:
         return np.asarray(cfg.devices.rotation.axis_position_mm, float), np.array([0.0, 0.0, 1.0])
-    raise ValueError(f"station {cfg.station_id!r}: no holder axis (neither the geometry file {gpath} "
-                     "nor devices.rotation gives one)")
+    raise ValueError(
+        f"station {cfg.station_id!r}: no holder axis (neither the geometry file {gpath} "
+        "nor devices.rotation gives one)"
+    )
 
 
-def view_poses(inputs: CaptureInputs, products: Products, clouds: list[SpectralCloud]) -> list[Pose]:
+def view_poses(
+    inputs: CaptureInputs, products: Products, clouds: list[SpectralCloud]
+) -> list[Pose]:
     """Per cloud: its frame -> the holder frame (see the module docstring)."""
     mv = products.data.multiview
     if mv is not None and len(mv.view_poses) == len(clouds):
@@ -47,7 +51,9 @@ def view_poses(inputs: CaptureInputs, products: Products, clouds: list[SpectralC
     out = []
     for c in clouds:
         if not 0 <= c.view_id < len(inputs.views):
-            raise ValueError(f"cloud view_id {c.view_id} has no holder angle ({len(inputs.views)} views captured)")
+            raise ValueError(
+                f"cloud view_id {c.view_id} has no holder angle ({len(inputs.views)} views captured)"
+            )
         out.append(holder_pose(inputs.views[c.view_id].angle_deg, point, direction).inverse())
     return out
 
@@ -59,9 +65,15 @@ class PlantOfViews:
     per_view: list[list[LeafTraits]]  # each view's measurement of the physical leaves it saw
 
 
-def plant_of_views(inputs: CaptureInputs, products: Products, clouds: list[SpectralCloud],
-                   view_labels: list[np.ndarray], ndvi_offsets: list[float], min_leaf_area_mm2: float = 300.0,
-                   plant_masks: list[np.ndarray] | None = None) -> PlantOfViews:
+def plant_of_views(
+    inputs: CaptureInputs,
+    products: Products,
+    clouds: list[SpectralCloud],
+    view_labels: list[np.ndarray],
+    ndvi_offsets: list[float],
+    min_leaf_area_mm2: float = 300.0,
+    plant_masks: list[np.ndarray] | None = None,
+) -> PlantOfViews:
     """Physical leaves of the views' segmentations (``view_labels[k]``: cloud ``k``'s own leaf
     labels) and their merged traits (leaves whose merged area is below ``min_leaf_area_mm2``
     dropped, the others numbered 0...; ``plant_masks[k]``: cloud ``k``'s plant mask, whose points
@@ -70,8 +82,10 @@ def plant_of_views(inputs: CaptureInputs, products: Products, clouds: list[Spect
     poses = view_poses(inputs, products, clouds)
     identity = identify_leaves([p.apply(c.points_mm) for p, c in zip(poses, clouds)], view_labels)
     masks = plant_masks if plant_masks is not None else [None] * len(clouds)
-    per_view = [leaf_traits(c, lab, ndvi_offset=off, plant=m)
-                for c, lab, off, m in zip(clouds, identity.labels, ndvi_offsets, masks)]
+    per_view = [
+        leaf_traits(c, lab, ndvi_offset=off, plant=m)
+        for c, lab, off, m in zip(clouds, identity.labels, ndvi_offsets, masks)
+    ]
     leaves = merge_view_leaves(per_view, [p.rotation for p in poses], identity)
     # a physical leaf no view measured a leaf's area of (slivers the vote left) is not a leaf
     keep = [m for m in leaves if m.traits.area_cm2 * 100.0 >= min_leaf_area_mm2]

@@ -43,8 +43,10 @@ def check_calibration(cfg: StationConfig) -> CalibrationCheck:
         if not isinstance(data, dict):
             raise ValueError(f"{path}: expected a JSON object")
         if data.get("station_id", cfg.station_id) != cfg.station_id:
-            raise ValueError(f"{path}: calibration is for station {data.get('station_id')!r}, "
-                             f"not {cfg.station_id!r}")
+            raise ValueError(
+                f"{path}: calibration is for station {data.get('station_id')!r}, "
+                f"not {cfg.station_id!r}"
+            )
         if cfg.family == "snapshot":
             from processing.registration.camera_model import camera_model_from_calibration
 
@@ -103,18 +105,43 @@ def stage_file_problems(cfg: StationConfig) -> list[StageFileProblem]:
         if not ip.exists():
             problem = f"{ip} does not exist"
         if problem:
-            out.append(StageFileProblem("registration", "snapshot camera intrinsics", ip,
-                                        f"{problem}; the snapshot images are registered without undistortion "
-                                        "(`plantfuse calibrate intrinsics --camera snapshot`)", required=False))
+            out.append(
+                StageFileProblem(
+                    "registration",
+                    "snapshot camera intrinsics",
+                    ip,
+                    f"{problem}; the snapshot images are registered without undistortion "
+                    "(`plantfuse calibrate intrinsics --camera snapshot`)",
+                    required=False,
+                )
+            )
     if "correction" in stages:
         ref = reference_model_path(cfg)
         if not ref.exists():
-            where = "processing.reference_model" if cfg.processing.reference_model else "the default path"
-            out.append(StageFileProblem("correction", "reference model", ref, f"{ref} does not exist ({where}; "
-                                        "train one with `plantfuse calibrate reference`)"))
+            where = (
+                "processing.reference_model"
+                if cfg.processing.reference_model
+                else "the default path"
+            )
+            out.append(
+                StageFileProblem(
+                    "correction",
+                    "reference model",
+                    ref,
+                    f"{ref} does not exist ({where}; "
+                    "train one with `plantfuse calibrate reference`)",
+                )
+            )
         geo = geometry_path(cfg)
         if not geo.exists():
-            out.append(StageFileProblem("correction", "geometry file", geo,
-                                        f"{geo} does not exist; the lamp positions will come from the capture's "
-                                        "recorded lamps", required=False))
+            out.append(
+                StageFileProblem(
+                    "correction",
+                    "geometry file",
+                    geo,
+                    f"{geo} does not exist; the lamp positions will come from the capture's "
+                    "recorded lamps",
+                    required=False,
+                )
+            )
     return out

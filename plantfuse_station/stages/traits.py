@@ -44,8 +44,10 @@ from plantfuse_station.stages.plant_views import plant_of_views
 def traits_stage(inputs: CaptureInputs, products: Products) -> None:
     clouds = products.data.clouds
     if not clouds:
-        raise StageInputError(f"capture {inputs.capture_id}: no point cloud to measure: the fusion (or "
-                              f"registration) stage must run before traits and succeed")
+        raise StageInputError(
+            f"capture {inputs.capture_id}: no point cloud to measure: the fusion (or "
+            f"registration) stage must run before traits and succeed"
+        )
     opt = inputs.options
     completeness = capture_completeness(inputs)
     results: list[list[LeafTraits]] = []
@@ -53,13 +55,18 @@ def traits_stage(inputs: CaptureInputs, products: Products) -> None:
     offsets: list[float] = []
     plants: list[np.ndarray] = []
     for k, cloud in enumerate(clouds):
-        offset = (float(opt.dark_dn) - float(cloud.dark_subtracted_dn)
-                  if cloud.quantity == "dn" and not cloud.dark_frame_subtracted else 0.0)
+        offset = (
+            float(opt.dark_dn) - float(cloud.dark_subtracted_dn)
+            if cloud.quantity == "dn" and not cloud.dark_frame_subtracted
+            else 0.0
+        )
         box = None if opt.box_mm is None else np.asarray(opt.box_mm, float)
         plant = plant_mask(cloud, float(opt.ndvi_threshold), box, bool(opt.use_ndvi), offset)
         labels = label_leaves(cloud, plant, min_leaf_area_mm2=float(opt.min_leaf_area_mm2))
         traits = leaf_traits(cloud, labels, ndvi_offset=offset, plant=plant)
-        cloud.attributes["plant"] = plant | (labels >= 0)  # a leaf's rim is plant, whatever its spectrum
+        cloud.attributes["plant"] = plant | (
+            labels >= 0
+        )  # a leaf's rim is plant, whatever its spectrum
         cloud.attributes["leaf_id"] = labels
         offsets.append(offset)
         plants.append(plant)
@@ -68,13 +75,31 @@ def traits_stage(inputs: CaptureInputs, products: Products) -> None:
             products.path("diagnostics").mkdir(exist_ok=True)
             stem = f"diagnostics/{stem}"
         # the tables a scientist opens (docs/data_dictionary.md, generated from processing/trait_schema.py)
-        _, files = write_leaf_traits(products.out_dir, stem, traits, cloud.wavelengths_nm, capture_id=inputs.capture_id,
-                                     plant_id=inputs.plant_id, started_ns=inputs.started_ns, view=k,
-                                     quantity=cloud.quantity, completeness=completeness, frame=cloud.frame or None,
-                                     plant_points=int(plant.sum()), points=len(cloud))
+        _, files = write_leaf_traits(
+            products.out_dir,
+            stem,
+            traits,
+            cloud.wavelengths_nm,
+            capture_id=inputs.capture_id,
+            plant_id=inputs.plant_id,
+            started_ns=inputs.started_ns,
+            view=k,
+            quantity=cloud.quantity,
+            completeness=completeness,
+            frame=cloud.frame or None,
+            plant_points=int(plant.sum()),
+            points=len(cloud),
+        )
         # the figure's leaf spectra from the same points as the traits' (the leaf on the plant mask)
-        _figures(inputs, products, cloud, np.where(plant, labels, -1), offset, "" if len(clouds) == 1 else f"_view{k}",
-                 _caption(inputs, k, len(clouds)))
+        _figures(
+            inputs,
+            products,
+            cloud,
+            np.where(plant, labels, -1),
+            offset,
+            "" if len(clouds) == 1 else f"_view{k}",
+            _caption(inputs, k, len(clouds)),
+        )
         key = stem.removeprefix("diagnostics/")
         products.add_file(f"{key}_csv", files["csv"])
         products.add_file(f"{key}_json", files["json"])
@@ -85,49 +110,92 @@ def traits_stage(inputs: CaptureInputs, products: Products) -> None:
         results = [_merged_plant(inputs, products, clouds, offsets, plants, completeness)]
     products.data.traits = results
     leaves = [t for view in results for t in view]
-    products.metrics.update({
-        "leaf_count": len(leaves),
-        "leaf_area_cm2": [round(t.area_cm2, 3) for t in leaves],
-        "leaf_area_measured_cm2": [round(t.area_measured_cm2, 3) for t in leaves],
-        "leaf_visible_fraction": [round(t.visible_fraction, 4) for t in leaves],
-        "leaf_quality": [t.quality for t in leaves],
-        "leaf_inclination_deg": [round(t.inclination_deg, 3) for t in leaves],
-        # no plant total from a partial scan (the leaves seen are not the plant); a whole one sums each
-        # leaf's estimate and says how much of it the outline model added
-        "plant_area_cm2": None if completeness.partial else (float(np.sum([t.area_cm2 for t in leaves]))
-                                                             if leaves else 0.0),
-        "plant_area_measured_cm2": None if completeness.partial else (
-            float(np.sum([t.area_measured_cm2 for t in leaves])) if leaves else 0.0),
-        "plant_area_estimated_cm2": None if completeness.partial else (
-            float(np.sum([t.area_cm2 - t.area_measured_cm2 for t in leaves])) if leaves else 0.0)})
+    products.metrics.update(
+        {
+            "leaf_count": len(leaves),
+            "leaf_area_cm2": [round(t.area_cm2, 3) for t in leaves],
+            "leaf_area_measured_cm2": [round(t.area_measured_cm2, 3) for t in leaves],
+            "leaf_visible_fraction": [round(t.visible_fraction, 4) for t in leaves],
+            "leaf_quality": [t.quality for t in leaves],
+            "leaf_inclination_deg": [round(t.inclination_deg, 3) for t in leaves],
+            # no plant total from a partial scan (the leaves seen are not the plant); a whole one sums each
+            # leaf's estimate and says how much of it the outline model added
+            "plant_area_cm2": None
+            if completeness.partial
+            else (float(np.sum([t.area_cm2 for t in leaves])) if leaves else 0.0),
+            "plant_area_measured_cm2": None
+            if completeness.partial
+            else (float(np.sum([t.area_measured_cm2 for t in leaves])) if leaves else 0.0),
+            "plant_area_estimated_cm2": None
+            if completeness.partial
+            else (
+                float(np.sum([t.area_cm2 - t.area_measured_cm2 for t in leaves])) if leaves else 0.0
+            ),
+        }
+    )
     if completeness.partial:
         products.metrics["partial"] = completeness.reason
         products.warn("traits", f"partial data, no plant totals: {completeness.reason}")
 
 
-def _merged_plant(inputs: CaptureInputs, products: Products, clouds: list[SpectralCloud],
-                  offsets: list[float], plants: list[np.ndarray], completeness: Completeness) -> list[LeafTraits]:
+def _merged_plant(
+    inputs: CaptureInputs,
+    products: Products,
+    clouds: list[SpectralCloud],
+    offsets: list[float],
+    plants: list[np.ndarray],
+    completeness: Completeness,
+) -> list[LeafTraits]:
     """The views as one plant: ``traits.csv``/``traits.json`` of its physical leaves and
     ``products.metrics["plant"]``."""
-    plant = plant_of_views(inputs, products, clouds, [c.attributes["leaf_id"] for c in clouds], offsets,
-                           float(inputs.options.min_leaf_area_mm2), plants)
+    plant = plant_of_views(
+        inputs,
+        products,
+        clouds,
+        [c.attributes["leaf_id"] for c in clouds],
+        offsets,
+        float(inputs.options.min_leaf_area_mm2),
+        plants,
+    )
     leaves = [m.traits for m in plant.leaves]
     wl = clouds[0].wavelengths_nm
     _, files = write_leaf_traits(
-        products.out_dir, "traits", leaves, wl, capture_id=inputs.capture_id, plant_id=inputs.plant_id,
-        started_ns=inputs.started_ns, view=-1, quantity=clouds[0].quantity, completeness=completeness,
-        frame="holder", views=len(clouds), plant_points=int(sum(int(np.sum(c.attributes["plant"])) for c in clouds)),
+        products.out_dir,
+        "traits",
+        leaves,
+        wl,
+        capture_id=inputs.capture_id,
+        plant_id=inputs.plant_id,
+        started_ns=inputs.started_ns,
+        view=-1,
+        quantity=clouds[0].quantity,
+        completeness=completeness,
+        frame="holder",
+        views=len(clouds),
+        plant_points=int(sum(int(np.sum(c.attributes["plant"])) for c in clouds)),
         points=int(sum(len(c) for c in clouds)),
-        leaf_views=[{"leaf_id": m.traits.leaf_id, "views": [clouds[k].view_id for k in m.views],
-                     "area_by_view_cm2": [round(a, 3) for a in m.area_by_view_cm2],
-                     "area_view": clouds[m.area_view].view_id} for m in plant.leaves])
+        leaf_views=[
+            {
+                "leaf_id": m.traits.leaf_id,
+                "views": [clouds[k].view_id for k in m.views],
+                "area_by_view_cm2": [round(a, 3) for a in m.area_by_view_cm2],
+                "area_view": clouds[m.area_view].view_id,
+            }
+            for m in plant.leaves
+        ],
+    )
     products.add_file("traits_csv", files["csv"])
     products.add_file("traits_json", files["json"])
     products.add_file("traits_plant_csv", files["plant_csv"])
     products.add_file("traits_schema", files["schema"])
-    summary: dict[str, Any] = {**plant_summary(leaves, wl), "views": len(clouds),
-                               "view_leaf_counts": [int(len(np.unique(lab[lab >= 0])))
-                                                    for lab in (c.attributes["view_leaf_id"] for c in clouds)]}
+    summary: dict[str, Any] = {
+        **plant_summary(leaves, wl),
+        "views": len(clouds),
+        "view_leaf_counts": [
+            int(len(np.unique(lab[lab >= 0])))
+            for lab in (c.attributes["view_leaf_id"] for c in clouds)
+        ],
+    }
     if completeness.partial:  # no plant total from a partial capture
         summary["plant_area_cm2"] = None
     products.metrics["plant"] = summary
@@ -138,19 +206,41 @@ def _caption(inputs: CaptureInputs, k: int, clouds: int) -> Caption:
     """Which capture, plant and view a traits picture shows (one cloud of a snapshot capture: the
     merged views)."""
     views = max(len(inputs.views), clouds)
-    return Caption(inputs.capture_id, inputs.plant_id, None if clouds == 1 else k, views, inputs.family)
+    return Caption(
+        inputs.capture_id, inputs.plant_id, None if clouds == 1 else k, views, inputs.family
+    )
 
 
-def _figures(inputs: CaptureInputs, products: Products, cloud: SpectralCloud, labels: np.ndarray, offset: float,
-             suffix: str, caption: Caption) -> None:
+def _figures(
+    inputs: CaptureInputs,
+    products: Products,
+    cloud: SpectralCloud,
+    labels: np.ndarray,
+    offset: float,
+    suffix: str,
+    caption: Caption,
+) -> None:
     """``plant.png`` (top views in mm) and ``leaf_spectra.png``; a figure that fails is a warning,
     never a lost traits table."""
     vi = ndvi(cloud.spectra, cloud.wavelengths_nm, offset=offset) if len(cloud) else np.zeros(0)
     title = "plant seen from above: colour, height, NDVI"
     try:
-        products.add_file(f"plant_figure{suffix}", plant_figure(products.path(f"plant{suffix}.png"), cloud, vi,
-                                                                offset=offset, title=title, caption=caption))
-        products.add_file(f"leaf_spectra{suffix}", leaf_spectra_figure(products.path(f"leaf_spectra{suffix}.png"),
-                                                                       cloud, labels, caption=caption))
+        products.add_file(
+            f"plant_figure{suffix}",
+            plant_figure(
+                products.path(f"plant{suffix}.png"),
+                cloud,
+                vi,
+                offset=offset,
+                title=title,
+                caption=caption,
+            ),
+        )
+        products.add_file(
+            f"leaf_spectra{suffix}",
+            leaf_spectra_figure(
+                products.path(f"leaf_spectra{suffix}.png"), cloud, labels, caption=caption
+            ),
+        )
     except Exception as e:  # noqa: BLE001
         products.warn("traits", f"figure not written: {type(e).__name__}: {e}")

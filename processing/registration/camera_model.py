@@ -58,9 +58,13 @@ class CameraModel:
         return self.rvec, self.tvec_mm
 
     def to_dict(self) -> dict[str, Any]:
-        return {"rvec": [float(x) for x in self.rvec], "tvec_mm": [float(x) for x in self.tvec_mm],
-                "rgbd_intrinsics": self.rgbd_intrinsics.to_dict(),
-                "snapshot_intrinsics": self.snapshot_intrinsics.to_dict(), **self.info}
+        return {
+            "rvec": [float(x) for x in self.rvec],
+            "tvec_mm": [float(x) for x in self.tvec_mm],
+            "rgbd_intrinsics": self.rgbd_intrinsics.to_dict(),
+            "snapshot_intrinsics": self.snapshot_intrinsics.to_dict(),
+            **self.info,
+        }
 
     @classmethod
     def from_dict(cls, d: Any, where: str = KEY) -> CameraModel:
@@ -76,11 +80,15 @@ class CameraModel:
             except (TypeError, ValueError):
                 raise CameraModelError(f"{where}.{name}: not numbers (got {d[name]!r})") from None
             if v.shape != (3,) or not np.isfinite(v).all():
-                raise CameraModelError(f"{where}.{name}: expected 3 finite numbers (got {d[name]!r})")
+                raise CameraModelError(
+                    f"{where}.{name}: expected 3 finite numbers (got {d[name]!r})"
+                )
             vecs[name] = v
         if np.linalg.norm(vecs["rvec"]) > np.pi:
-            raise CameraModelError(f"{where}.rvec: rotation of {np.degrees(np.linalg.norm(vecs['rvec'])):.0f} deg "
-                                   f"is not a rotation vector (|rvec| <= pi)")
+            raise CameraModelError(
+                f"{where}.rvec: rotation of {np.degrees(np.linalg.norm(vecs['rvec'])):.0f} deg "
+                f"is not a rotation vector (|rvec| <= pi)"
+            )
         intr = {}
         for name in ("rgbd_intrinsics", "snapshot_intrinsics"):
             try:
@@ -90,21 +98,35 @@ class CameraModel:
             except (TypeError, ValueError) as e:
                 raise CameraModelError(f"{where}.{name}: {e}") from None
         info = {k: v for k, v in d.items() if k not in ("rvec", "tvec_mm", *intr)}
-        return cls(vecs["rvec"], vecs["tvec_mm"], intr["rgbd_intrinsics"], intr["snapshot_intrinsics"], info)
+        return cls(
+            vecs["rvec"],
+            vecs["tvec_mm"],
+            intr["rgbd_intrinsics"],
+            intr["snapshot_intrinsics"],
+            info,
+        )
 
-    def check_cameras(self, rgbd: PinholeIntrinsics, snapshot: PinholeIntrinsics, rel_tol: float = 0.01) -> None:
+    def check_cameras(
+        self, rgbd: PinholeIntrinsics, snapshot: PinholeIntrinsics, rel_tol: float = 0.01
+    ) -> None:
         """Raise :class:`CameraModelError` unless the capture's cameras are the calibrated ones
         (same image sizes, focal lengths and principal points within ``rel_tol``): a model
         fitted for other intrinsics would map to the wrong pixels without any sign of it."""
-        for name, stored, got in (("rgbd_intrinsics", self.rgbd_intrinsics, rgbd),
-                                  ("snapshot_intrinsics", self.snapshot_intrinsics, snapshot)):
+        for name, stored, got in (
+            ("rgbd_intrinsics", self.rgbd_intrinsics, rgbd),
+            ("snapshot_intrinsics", self.snapshot_intrinsics, snapshot),
+        ):
             if (stored.width, stored.height) != (got.width, got.height):
-                raise CameraModelError(f"{KEY}.{name}: calibrated for {stored.width}x{stored.height}, "
-                                       f"the capture's frames are {got.width}x{got.height}")
+                raise CameraModelError(
+                    f"{KEY}.{name}: calibrated for {stored.width}x{stored.height}, "
+                    f"the capture's frames are {got.width}x{got.height}"
+                )
             for attr in ("fx", "fy", "cx", "cy"):
                 a, b = getattr(stored, attr), getattr(got, attr)
                 if abs(a - b) > rel_tol * max(abs(b), 1.0):
-                    raise CameraModelError(f"{KEY}.{name}.{attr}: calibrated {a:g}, the capture's frames say {b:g}")
+                    raise CameraModelError(
+                        f"{KEY}.{name}.{attr}: calibrated {a:g}, the capture's frames say {b:g}"
+                    )
 
 
 def camera_model_from_calibration(calibration: dict | None) -> CameraModel | None:
@@ -114,8 +136,12 @@ def camera_model_from_calibration(calibration: dict | None) -> CameraModel | Non
     return CameraModel.from_dict(calibration[KEY])
 
 
-def mapping_drift_px(geometry: DepthGeometry, pose_a: tuple[NDArray, NDArray], pose_b: tuple[NDArray, NDArray],
-                     mask: NDArray[np.bool_]) -> float:
+def mapping_drift_px(
+    geometry: DepthGeometry,
+    pose_a: tuple[NDArray, NDArray],
+    pose_b: tuple[NDArray, NDArray],
+    mask: NDArray[np.bool_],
+) -> float:
     """Mean distance (snapshot pixels) between the mappings of two poses over ``mask``'s pixels
     with valid depth: how far a capture's own camera model is from the stored one where it
     matters, on the plant (a pose difference alone says little: rotation and translation trade

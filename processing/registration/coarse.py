@@ -68,7 +68,9 @@ class Features:
 
 @dataclass
 class CoarseResult:
-    transform: NDArray[np.float64] | None  # 3x3: fixed (working) px -> moving px (camera: best-fit homography)
+    transform: (
+        NDArray[np.float64] | None
+    )  # 3x3: fixed (working) px -> moving px (camera: best-fit homography)
     ssim: float
     model: str = ""
     c: float = float("nan")
@@ -78,14 +80,18 @@ class CoarseResult:
     rounds: int = 0
     evaluations: int = 0
     history: list[float] = field(default_factory=list)
-    pose: tuple[NDArray, NDArray] | None = None  # camera model: (rvec, tvec) fixed camera -> moving camera
+    pose: tuple[NDArray, NDArray] | None = (
+        None  # camera model: (rvec, tvec) fixed camera -> moving camera
+    )
 
 
 def to_u8(image: NDArray) -> NDArray[np.uint8]:
     return np.clip(np.asarray(image, np.float32) * 255.0 + 0.5, 0, 255).astype(np.uint8)
 
 
-def sift_features(image: NDArray, mask: NDArray[np.bool_] | None, p: CoarseParams = CoarseParams()) -> Features:
+def sift_features(
+    image: NDArray, mask: NDArray[np.bool_] | None, p: CoarseParams = CoarseParams()
+) -> Features:
     """SIFT keypoints and descriptors of a [0, 1] image inside a (dilated) mask."""
     sift = cv2.SIFT.create(nfeatures=p.max_features, contrastThreshold=p.contrast_threshold)
     img = to_u8(image)
@@ -103,21 +109,24 @@ def sift_features(image: NDArray, mask: NDArray[np.bool_] | None, p: CoarseParam
         img, m = img[r0:r1, c0:c1], m[r0:r1, c0:c1]
     kps, desc = sift.detectAndCompute(img, m)
     if desc is None or len(kps) == 0:
-        return Features(np.zeros((0, 2), np.float32), np.zeros(0, np.float32), np.zeros((0, 128), np.float32))
+        return Features(
+            np.zeros((0, 2), np.float32), np.zeros(0, np.float32), np.zeros((0, 128), np.float32)
+        )
     pts = np.array([k.pt for k in kps], np.float32) + np.array([c0, r0], np.float32)
     return Features(pts, np.array([k.response for k in kps], np.float32), desc.astype(np.float32))
 
 
 def descriptor_distances(a: Features, b: Features) -> NDArray[np.float32]:
     """Euclidean distances between all descriptor pairs (Na, Nb)."""
-    aa = (a.descriptors ** 2).sum(1)[:, None]
-    bb = (b.descriptors ** 2).sum(1)[None, :]
+    aa = (a.descriptors**2).sum(1)[:, None]
+    bb = (b.descriptors**2).sum(1)[None, :]
     d2 = aa + bb - 2.0 * a.descriptors @ b.descriptors.T
     return np.sqrt(np.clip(d2, 0, None)).astype(np.float32)
 
 
-def mutual_matches(dist: NDArray[np.float32], keep_a: NDArray[np.bool_], keep_b: NDArray[np.bool_]
-                   ) -> tuple[NDArray[np.intp], NDArray[np.intp], NDArray[np.float32]]:
+def mutual_matches(
+    dist: NDArray[np.float32], keep_a: NDArray[np.bool_], keep_b: NDArray[np.bool_]
+) -> tuple[NDArray[np.intp], NDArray[np.intp], NDArray[np.float32]]:
     """Mutual nearest neighbours among the kept keypoints: (index in a, index in b, distance)."""
     ia, ib = np.flatnonzero(keep_a), np.flatnonzero(keep_b)
     if len(ia) == 0 or len(ib) == 0:
@@ -131,8 +140,9 @@ def mutual_matches(dist: NDArray[np.float32], keep_a: NDArray[np.bool_], keep_b:
     return ia[ra], ib[best_b[ra]], sub[ra, best_b[ra]]
 
 
-def fit_model(model: str, src: NDArray, dst: NDArray, ransac_px: float, seed: int = 0
-              ) -> tuple[NDArray[np.float64] | None, int]:
+def fit_model(
+    model: str, src: NDArray, dst: NDArray, ransac_px: float, seed: int = 0
+) -> tuple[NDArray[np.float64] | None, int]:
     """Robust fit of ``model`` (src -> dst); returns (3x3 or None, inlier count)."""
     if model not in MODELS:
         raise ValueError(f"unknown transformation model {model!r}; choose from {MODELS}")
@@ -142,11 +152,19 @@ def fit_model(model: str, src: NDArray, dst: NDArray, ransac_px: float, seed: in
     dst = np.ascontiguousarray(dst, np.float32)
     cv2.setRNGSeed(seed)
     if model == "similarity":
-        m, inl = cv2.estimateAffinePartial2D(src, dst, method=cv2.RANSAC, ransacReprojThreshold=ransac_px,
-                                             maxIters=2000, confidence=0.995)
+        m, inl = cv2.estimateAffinePartial2D(
+            src,
+            dst,
+            method=cv2.RANSAC,
+            ransacReprojThreshold=ransac_px,
+            maxIters=2000,
+            confidence=0.995,
+        )
     elif model == "affine":
         if len(src) < 4:
-            m, inl = cv2.estimateAffine2D(src, dst, method=cv2.RANSAC, ransacReprojThreshold=ransac_px)
+            m, inl = cv2.estimateAffine2D(
+                src, dst, method=cv2.RANSAC, ransacReprojThreshold=ransac_px
+            )
         else:
             u = cv2.UsacParams()
             u.sampler, u.score = cv2.SAMPLING_UNIFORM, cv2.SCORE_METHOD_MAGSAC
@@ -154,7 +172,9 @@ def fit_model(model: str, src: NDArray, dst: NDArray, ransac_px: float, seed: in
             u.loMethod, u.loIterations, u.loSampleSize = cv2.LOCAL_OPTIM_SIGMA, 10, 14
             m, inl = cv2.estimateAffine2D(src, dst, params=u)
     elif model == "projective":
-        m, inl = cv2.findHomography(src, dst, cv2.USAC_MAGSAC, ransac_px, maxIters=2000, confidence=0.995)
+        m, inl = cv2.findHomography(
+            src, dst, cv2.USAC_MAGSAC, ransac_px, maxIters=2000, confidence=0.995
+        )
     else:
         raise ValueError(f"unknown transformation model {model!r}; choose from {MODELS}")
     if m is None or not np.all(np.isfinite(m)):
@@ -180,14 +200,19 @@ class _Scorer:
     """SSIM of the moving image warped onto the fixed image, on the fixed plant mask's bounding
     box (plus a margin), inside the union of both plant masks."""
 
-    def __init__(self, fixed, moving, fixed_mask, moving_mask, margin: int = 16, geometry=None, grid=None) -> None:
+    def __init__(
+        self, fixed, moving, fixed_mask, moving_mask, margin: int = 16, geometry=None, grid=None
+    ) -> None:
         self.geometry, self.grid = geometry, grid
         rows, cols = np.nonzero(fixed_mask)
         self.r0, self.c0 = max(rows.min() - margin, 0), max(cols.min() - margin, 0)
-        r1, c1 = min(rows.max() + margin + 1, fixed.shape[0]), min(cols.max() + margin + 1, fixed.shape[1])
+        r1, c1 = (
+            min(rows.max() + margin + 1, fixed.shape[0]),
+            min(cols.max() + margin + 1, fixed.shape[1]),
+        )
         self.shape = (r1 - self.r0, c1 - self.c0)
-        self.fixed = fixed[self.r0:r1, self.c0:c1]
-        self.fmask = fixed_mask[self.r0:r1, self.c0:c1]
+        self.fixed = fixed[self.r0 : r1, self.c0 : c1]
+        self.fmask = fixed_mask[self.r0 : r1, self.c0 : c1]
         self.moving = moving
         self.mmask = moving_mask.astype(np.float32)
         self.shift = np.array([[1, 0, self.c0], [0, 1, self.r0], [0, 0, 1.0]])
@@ -199,12 +224,16 @@ class _Scorer:
         return masked_ssim_fast(self.fixed, warped, self.fmask | wmask)
 
     def crop_pixels(self) -> NDArray:
-        cols, rows = np.meshgrid(np.arange(self.shape[1], dtype=float) + self.c0,
-                                 np.arange(self.shape[0], dtype=float) + self.r0)
+        cols, rows = np.meshgrid(
+            np.arange(self.shape[1], dtype=float) + self.c0,
+            np.arange(self.shape[0], dtype=float) + self.r0,
+        )
         return np.stack([cols, rows], -1)
 
     def camera(self, pose: tuple[NDArray, NDArray]) -> float:
-        q = self.geometry.map_fixed(pose[0], pose[1], self.grid.to_fixed(self.crop_pixels())).astype(np.float32)
+        q = self.geometry.map_fixed(
+            pose[0], pose[1], self.grid.to_fixed(self.crop_pixels())
+        ).astype(np.float32)
         q = np.nan_to_num(q, nan=-10.0)
         warped = cv2.remap(self.moving, q[..., 0], q[..., 1], cv2.INTER_CUBIC, borderValue=0)
         wmask = cv2.remap(self.mmask, q[..., 0], q[..., 1], cv2.INTER_NEAREST, borderValue=0) > 0.5
@@ -224,8 +253,15 @@ def _span(values: list[float], nodes: NDArray, lo: float, hi: float) -> tuple[fl
     return max(a, lo), min(b, hi)
 
 
-def coarse_register(fixed: NDArray, moving: NDArray, fixed_mask: NDArray[np.bool_], moving_mask: NDArray[np.bool_],
-                    p: CoarseParams = CoarseParams(), geometry=None, grid=None) -> CoarseResult:
+def coarse_register(
+    fixed: NDArray,
+    moving: NDArray,
+    fixed_mask: NDArray[np.bool_],
+    moving_mask: NDArray[np.bool_],
+    p: CoarseParams = CoarseParams(),
+    geometry=None,
+    grid=None,
+) -> CoarseResult:
     """Adaptive-threshold feature registration (module docstring). The transform maps fixed
     pixels to moving pixels (sample the moving image at ``T @ x``). With ``geometry`` (a
     :class:`~processing.registration.geometry.DepthGeometry`) and ``grid`` (the
@@ -239,7 +275,9 @@ def coarse_register(fixed: NDArray, moving: NDArray, fixed_mask: NDArray[np.bool
     score = _Scorer(fixed, moving, fixed_mask, moving_mask, geometry=geometry, grid=grid)
     unknown = [m for m in p.models if m not in MODELS + DEPTH_MODELS]
     if unknown:
-        raise ValueError(f"CoarseParams.models: unknown {unknown}; choose from {MODELS + DEPTH_MODELS}")
+        raise ValueError(
+            f"CoarseParams.models: unknown {unknown}; choose from {MODELS + DEPTH_MODELS}"
+        )
     models = [m for m in p.models if m != "camera" or geometry is not None]
     resp = np.concatenate([ff.response, fm.response])
     c_lo, c_hi = float(resp.min()), float(resp.max())
@@ -277,7 +315,9 @@ class _GridSearch:
     """One coarse search's state: every (model, match set) fitted and scored once (``cache``),
     and the best result so far (``best``)."""
 
-    def __init__(self, ff, fm, dist, score, models: list[str], p: CoarseParams, geometry, grid) -> None:
+    def __init__(
+        self, ff, fm, dist, score, models: list[str], p: CoarseParams, geometry, grid
+    ) -> None:
         self.ff, self.fm, self.dist, self.score = ff, fm, dist, score
         self.models, self.p, self.geometry, self.grid = models, p, geometry, grid
         self.cache: dict[tuple[str, bytes], tuple[float, object, int]] = {}
@@ -312,13 +352,18 @@ class _GridSearch:
         if model == "camera":
             from .geometry import fit_camera
 
-            pose, inl = fit_camera(self.geometry, self.grid.to_fixed(src), dst, p.ransac_px, p.seed) \
-                if len(src) >= MIN_MATCHES["camera"] else (None, 0)
+            pose, inl = (
+                fit_camera(self.geometry, self.grid.to_fixed(src), dst, p.ransac_px, p.seed)
+                if len(src) >= MIN_MATCHES["camera"]
+                else (None, 0)
+            )
             return (self.score.camera(pose) if pose is not None else -np.inf), pose, inl
         h, inl = fit_model(model, src, dst, p.ransac_px, p.seed)
         return (self.score(h) if h is not None and plausible(h) else -np.inf), h, inl
 
-    def _keep(self, s: float, model: str, h, c: float, d: float, matches: int, inliers: int) -> None:
+    def _keep(
+        self, s: float, model: str, h, c: float, d: float, matches: int, inliers: int
+    ) -> None:
         best = self.best
         best.ssim, best.model = s, model
         if model == "camera":

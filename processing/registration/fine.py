@@ -32,7 +32,9 @@ class FineParams:
     iterations: int = 10  # per block
     max_blocks: int = 12  # per pyramid level
     e2: float = 1e-3
-    sigma_px: float = 4.0  # displacement-field smoothing (px); 2 fits intensity noise, 4-6 follow geometry
+    sigma_px: float = (
+        4.0  # displacement-field smoothing (px); 2 fits intensity noise, 4-6 follow geometry
+    )
     max_step_px: float = 0.5
     levels: int = 2
     threads: int = 2
@@ -47,15 +49,28 @@ class FineResult:
     history: list[float] = field(default_factory=list)
 
 
-def warp_by_field(moving: NDArray, disp: NDArray, interpolation: int = cv2.INTER_LINEAR) -> NDArray[np.float32]:
+def warp_by_field(
+    moving: NDArray, disp: NDArray, interpolation: int = cv2.INTER_LINEAR
+) -> NDArray[np.float32]:
     """``moving(x + d(x))`` on the field's grid."""
     h, w = disp.shape[:2]
     cols, rows = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
-    return np.asarray(cv2.remap(np.asarray(moving, np.float32), cols + disp[..., 0], rows + disp[..., 1], interpolation,
-                                borderMode=cv2.BORDER_CONSTANT, borderValue=0), np.float32)
+    return np.asarray(
+        cv2.remap(
+            np.asarray(moving, np.float32),
+            cols + disp[..., 0],
+            rows + disp[..., 1],
+            interpolation,
+            borderMode=cv2.BORDER_CONSTANT,
+            borderValue=0,
+        ),
+        np.float32,
+    )
 
 
-def _filter(p: FineParams) -> sitk.FastSymmetricForcesDemonsRegistrationFilter | sitk.DemonsRegistrationFilter:
+def _filter(
+    p: FineParams,
+) -> sitk.FastSymmetricForcesDemonsRegistrationFilter | sitk.DemonsRegistrationFilter:
     f: sitk.FastSymmetricForcesDemonsRegistrationFilter | sitk.DemonsRegistrationFilter
     if p.variant == "symmetric":
         sym = sitk.FastSymmetricForcesDemonsRegistrationFilter()
@@ -78,8 +93,14 @@ def _to_sitk_field(d: NDArray) -> sitk.Image:
     return sitk.GetImageFromArray(d.astype(np.float64), isVector=True)
 
 
-def _level(fixed: NDArray, moving: NDArray, mask: NDArray[np.bool_], disp: NDArray, p: FineParams, sigma: float
-           ) -> tuple[NDArray, float, float, int, list[float]]:
+def _level(
+    fixed: NDArray,
+    moving: NDArray,
+    mask: NDArray[np.bool_],
+    disp: NDArray,
+    p: FineParams,
+    sigma: float,
+) -> tuple[NDArray, float, float, int, list[float]]:
     f = _filter(FineParams(**{**p.__dict__, "sigma_px": sigma}))
     fi = sitk.GetImageFromArray(fixed.astype(np.float32))
     mi = sitk.GetImageFromArray(moving.astype(np.float32))
@@ -101,20 +122,23 @@ def _level(fixed: NDArray, moving: NDArray, mask: NDArray[np.bool_], disp: NDArr
     return best_d, best_s, start, blocks, history
 
 
-def demons_refine(fixed: NDArray, moving: NDArray, mask: NDArray[np.bool_], p: FineParams = FineParams()
-                  ) -> FineResult:
+def demons_refine(
+    fixed: NDArray, moving: NDArray, mask: NDArray[np.bool_], p: FineParams = FineParams()
+) -> FineResult:
     """Non-rigid refinement of a coarse-aligned pair on the same grid; SSIM inside ``mask``."""
     fixed = np.asarray(fixed, np.float32)
     moving = np.asarray(moving, np.float32)
     if fixed.shape != moving.shape or mask.shape != fixed.shape:
-        raise ValueError(f"fixed {fixed.shape}, moving {moving.shape} and mask {mask.shape} must share one grid")
+        raise ValueError(
+            f"fixed {fixed.shape}, moving {moving.shape} and mask {mask.shape} must share one grid"
+        )
     h, w = fixed.shape
     disp = np.zeros((h, w, 2), np.float32)
     history: list[float] = []
     blocks = 0
     start = None
     for lev in range(p.levels - 1, -1, -1):
-        k = 2 ** lev
+        k = 2**lev
         if min(h, w) // k < 16:
             continue
         if k > 1:
@@ -125,10 +149,18 @@ def demons_refine(fixed: NDArray, moving: NDArray, mask: NDArray[np.bool_], p: F
             dl = cv2.resize(disp, size, interpolation=cv2.INTER_LINEAR) / k
         else:
             fl, ml, mk, dl = fixed, moving, mask, disp
-        dl, s, s0, b, hist = _level(fl, ml, mk, dl, p, p.sigma_px if k == 1 else max(p.sigma_px / k, 1.0))
+        dl, s, s0, b, hist = _level(
+            fl, ml, mk, dl, p, p.sigma_px if k == 1 else max(p.sigma_px / k, 1.0)
+        )
         start = s0 if start is None else start
         blocks += b
         history += hist
         disp = dl if k == 1 else cv2.resize(dl, (w, h), interpolation=cv2.INTER_LINEAR) * k
     final = masked_ssim(fixed, warp_by_field(moving, disp), mask)
-    return FineResult(disp.astype(np.float32), final, float(start if start is not None else final), blocks, history)
+    return FineResult(
+        disp.astype(np.float32),
+        final,
+        float(start if start is not None else final),
+        blocks,
+        history,
+    )

@@ -37,7 +37,9 @@ class DepthGeometry:
     def __post_init__(self) -> None:
         d = np.asarray(self.depth_mm, np.float32)
         if d.shape != (self.fixed.height, self.fixed.width):
-            raise ValueError(f"depth_mm is {d.shape}, fixed intrinsics say {(self.fixed.height, self.fixed.width)}")
+            raise ValueError(
+                f"depth_mm is {d.shape}, fixed intrinsics say {(self.fixed.height, self.fixed.width)}"
+            )
         valid = np.isfinite(d) & (d > 0)
         if not valid.any():
             raise ValueError("depth_mm has no valid pixel")
@@ -53,7 +55,9 @@ class DepthGeometry:
         x = np.asarray(x, float).reshape(-1, 2)
         c = np.clip(np.rint(x[:, 0]).astype(int), 0, self.fixed.width - 1)
         r = np.clip(np.rint(x[:, 1]).astype(int), 0, self.fixed.height - 1)
-        z = (self.filled if filled else np.where(self.valid, self.depth_mm, np.nan))[r, c].astype(float)
+        z = (self.filled if filled else np.where(self.valid, self.depth_mm, np.nan))[r, c].astype(
+            float
+        )
         f = self.fixed
         return np.stack([(x[:, 0] - f.cx) / f.fx * z, (x[:, 1] - f.cy) / f.fy * z, z], -1)
 
@@ -68,7 +72,9 @@ class DepthGeometry:
     def map_fixed(self, rvec: NDArray, tvec: NDArray, x: NDArray) -> NDArray[np.float64]:
         """The camera-model mapping of fixed pixels ``x`` (..., 2) to moving pixels."""
         shape = np.shape(x)
-        return self.project(rvec, tvec, self.points(np.reshape(x, (-1, 2)), filled=True)).reshape(shape)
+        return self.project(rvec, tvec, self.points(np.reshape(x, (-1, 2)), filled=True)).reshape(
+            shape
+        )
 
     def full_map(self, rvec: NDArray, tvec: NDArray) -> NDArray[np.float32]:
         """The mapping (H_f, W_f, 2) on the whole fixed grid, in closed form:
@@ -86,17 +92,21 @@ class DepthGeometry:
             return np.stack([h[0] / h[2], h[1] / h[2]], -1)
 
 
-def fit_camera(geom: DepthGeometry, fixed_px: NDArray, moving_px: NDArray, ransac_px: float, seed: int = 0
-               ) -> tuple[tuple[NDArray, NDArray] | None, int]:
+def fit_camera(
+    geom: DepthGeometry, fixed_px: NDArray, moving_px: NDArray, ransac_px: float, seed: int = 0
+) -> tuple[tuple[NDArray, NDArray] | None, int]:
     """Relative pose (rvec, tvec: fixed camera -> moving camera) from matches, PnP + RANSAC,
     then Levenberg-Marquardt on the inliers."""
     pts = geom.points(fixed_px)
     ok = np.isfinite(pts).all(1)
-    return _fit_pnp(pts[ok], np.asarray(moving_px, float)[ok], geom.moving.matrix(), ransac_px, seed)
+    return _fit_pnp(
+        pts[ok], np.asarray(moving_px, float)[ok], geom.moving.matrix(), ransac_px, seed
+    )
 
 
-def _fit_pnp(obj: NDArray, img: NDArray, k: NDArray, ransac_px: float, seed: int
-             ) -> tuple[tuple[NDArray, NDArray] | None, int]:
+def _fit_pnp(
+    obj: NDArray, img: NDArray, k: NDArray, ransac_px: float, seed: int
+) -> tuple[tuple[NDArray, NDArray] | None, int]:
     if len(obj) < 6:
         return None, 0
     obj = np.ascontiguousarray(obj, np.float64)
@@ -106,8 +116,16 @@ def _fit_pnp(obj: NDArray, img: NDArray, k: NDArray, ransac_px: float, seed: int
     # SQPnP asserts on degenerate minimal samples (near-collinear points): fall back to EPnP
     for flags in (cv2.SOLVEPNP_SQPNP, cv2.SOLVEPNP_EPNP):
         try:
-            good, rvec, tvec, inl = cv2.solvePnPRansac(obj, img, k, None, iterationsCount=500,
-                                                       reprojectionError=ransac_px, confidence=0.995, flags=flags)
+            good, rvec, tvec, inl = cv2.solvePnPRansac(
+                obj,
+                img,
+                k,
+                None,
+                iterationsCount=500,
+                reprojectionError=ransac_px,
+                confidence=0.995,
+                flags=flags,
+            )
             break
         except cv2.error:
             continue
@@ -122,8 +140,14 @@ def _fit_pnp(obj: NDArray, img: NDArray, k: NDArray, ransac_px: float, seed: int
     return (rvec.ravel(), tvec.ravel()), int(len(inl))
 
 
-def fit_camera_dense(geom: DepthGeometry, mapping, mask: NDArray[np.bool_], ransac_px: float = 1.0,
-                     max_points: int = 4000, seed: int = 0) -> tuple[tuple[NDArray, NDArray] | None, int]:
+def fit_camera_dense(
+    geom: DepthGeometry,
+    mapping,
+    mask: NDArray[np.bool_],
+    ransac_px: float = 1.0,
+    max_points: int = 4000,
+    seed: int = 0,
+) -> tuple[tuple[NDArray, NDArray] | None, int]:
     """The camera model closest to a dense fixed -> moving mapping over ``mask`` (e.g. the Demons
     result): PnP + RANSAC on a subsample, LM on the inliers. ``mapping`` is an (H_f, W_f, 2)
     array or a function of fixed pixels (N, 2) -> moving pixels (N, 2)."""
@@ -141,9 +165,14 @@ def fit_camera_dense(geom: DepthGeometry, mapping, mask: NDArray[np.bool_], rans
     return fit_camera(geom, x[ok], q[ok], ransac_px, seed)
 
 
-def fit_camera_joint(geoms: list[DepthGeometry], mappings: list, masks: list[NDArray[np.bool_]],
-                     ransac_px: float = 1.0, points_per_view: int = 3000, seed: int = 0
-                     ) -> tuple[tuple[NDArray, NDArray] | None, int]:
+def fit_camera_joint(
+    geoms: list[DepthGeometry],
+    mappings: list,
+    masks: list[NDArray[np.bool_]],
+    ransac_px: float = 1.0,
+    points_per_view: int = 3000,
+    seed: int = 0,
+) -> tuple[tuple[NDArray, NDArray] | None, int]:
     """One camera model for several views: the RGB-D and snapshot cameras are rigidly mounted
     together, so their relative pose is the same in every view of a capture. Fitting it to the
     correspondences of all views at once (each view's own depth gives its 3-D points) averages
@@ -171,9 +200,15 @@ def fit_camera_joint(geoms: list[DepthGeometry], mappings: list, masks: list[NDA
     return _fit_pnp(np.concatenate(objs), np.concatenate(imgs), k.matrix(), ransac_px, seed)
 
 
-def covisible_region(geom: DepthGeometry, pose: tuple[NDArray, NDArray], mask: NDArray[np.bool_],
-                     erode_px: int = 1, jump_mm: float = 15.0, jump_margin_px: int = 2,
-                     occlusion_tol_mm: float = 10.0) -> NDArray[np.bool_]:
+def covisible_region(
+    geom: DepthGeometry,
+    pose: tuple[NDArray, NDArray],
+    mask: NDArray[np.bool_],
+    erode_px: int = 1,
+    jump_mm: float = 15.0,
+    jump_margin_px: int = 2,
+    occlusion_tol_mm: float = 10.0,
+) -> NDArray[np.bool_]:
     """Fixed pixels of ``mask`` whose intensity the moving camera really sees at the camera
     model's mapping: valid depth, ``erode_px`` inside the mask's edge, not within
     ``jump_margin_px`` of a depth discontinuity (a jump of more than ``jump_mm`` inside a 3 x 3
@@ -195,7 +230,9 @@ def covisible_region(geom: DepthGeometry, pose: tuple[NDArray, NDArray], mask: N
     zmin = cv2.erode(np.nan_to_num(z, nan=1e9), np.ones((3, 3), np.uint8))
     jump = (zmax - zmin) > jump_mm  # also true next to invalid depth
     if jump_margin_px > 0:
-        jump = cv2.dilate(jump.astype(np.uint8), np.ones((2 * jump_margin_px + 1,) * 2, np.uint8)).astype(bool)
+        jump = cv2.dilate(
+            jump.astype(np.uint8), np.ones((2 * jump_margin_px + 1,) * 2, np.uint8)
+        ).astype(bool)
     m &= ~jump
     if not m.any():
         return m
@@ -217,7 +254,15 @@ def covisible_region(geom: DepthGeometry, pose: tuple[NDArray, NDArray], mask: N
     with np.errstate(invalid="ignore", divide="ignore"):
         u = np.rint(mv.fx * pm[:, 0] / pm[:, 2] + mv.cx)
         v = np.rint(mv.fy * pm[:, 1] / pm[:, 2] + mv.cy)
-    inside = np.isfinite(u) & np.isfinite(v) & (pm[:, 2] > 0) & (u >= 0) & (u < mv.width) & (v >= 0) & (v < mv.height)
+    inside = (
+        np.isfinite(u)
+        & np.isfinite(v)
+        & (pm[:, 2] > 0)
+        & (u >= 0)
+        & (u < mv.width)
+        & (v >= 0)
+        & (v < mv.height)
+    )
     flat = np.full(len(rows), -1, np.int64)
     flat[inside] = v[inside].astype(np.int64) * mv.width + u[inside].astype(np.int64)
     zbuf: NDArray = np.full(mv.height * mv.width, np.float32(1e9), np.float32)
@@ -271,7 +316,9 @@ class _EccTerm:
         self.pts = v.geometry.points(np.stack([cols, rows], 1).astype(float), filled=True)
         t = f[rows, cols].astype(np.float64)
         t -= t.mean()
-        self.tmpl = t / max(float(np.linalg.norm(t)), 1e-12)  # unit norm: every view weighs the same
+        self.tmpl = t / max(
+            float(np.linalg.norm(t)), 1e-12
+        )  # unit norm: every view weighs the same
 
     def evaluate(self, p: NDArray, with_jacobian: bool):
         """ECC of the pose ``p`` = (rvec, t) and, if asked, the Jacobian of the normalised warped
@@ -316,8 +363,13 @@ def _compose(p: NDArray, dp: NDArray) -> NDArray:
     return np.concatenate([rv.ravel(), p[3:] + dp[3:]])
 
 
-def refine_camera_ecc_views(views: list[EccView], pose: tuple[NDArray, NDArray], iterations: int = 20,
-                            smooth_px: float = 1.0, tol: float = 1e-3) -> tuple[tuple[NDArray, NDArray], float, int]:
+def refine_camera_ecc_views(
+    views: list[EccView],
+    pose: tuple[NDArray, NDArray],
+    iterations: int = 20,
+    smooth_px: float = 1.0,
+    tol: float = 1e-3,
+) -> tuple[tuple[NDArray, NDArray], float, int]:
     """Refine one camera-model pose by maximising the mean enhanced correlation coefficient of
     ``fixed`` and ``moving`` sampled through the model, over each view's ``region``
     (Evangelidis & Psarakis 2008, the forward-additive update of ``cv2.findTransformECC``, with
@@ -336,7 +388,11 @@ def refine_camera_ecc_views(views: list[EccView], pose: tuple[NDArray, NDArray],
         rho = float(np.mean([r for r, _, _ in parts]))
         if not jac or any(j is None for _, _, j in parts):
             return rho, None, None
-        return rho, np.concatenate([w for _, w, _ in parts]), np.concatenate([j for _, _, j in parts])
+        return (
+            rho,
+            np.concatenate([w for _, w, _ in parts]),
+            np.concatenate([j for _, _, j in parts]),
+        )
 
     tmpl = np.concatenate([t.tmpl for t in terms])
     tn2 = float(tmpl @ tmpl)
@@ -370,8 +426,16 @@ def refine_camera_ecc_views(views: list[EccView], pose: tuple[NDArray, NDArray],
     return (p[:3], p[3:]), rho, it
 
 
-def refine_camera_ecc(geom: DepthGeometry, fixed: NDArray, moving: NDArray, region: NDArray[np.bool_],
-                      pose: tuple[NDArray, NDArray], iterations: int = 20, smooth_px: float = 1.0
-                      ) -> tuple[tuple[NDArray, NDArray], float, int]:
+def refine_camera_ecc(
+    geom: DepthGeometry,
+    fixed: NDArray,
+    moving: NDArray,
+    region: NDArray[np.bool_],
+    pose: tuple[NDArray, NDArray],
+    iterations: int = 20,
+    smooth_px: float = 1.0,
+) -> tuple[tuple[NDArray, NDArray], float, int]:
     """:func:`refine_camera_ecc_views` for one view."""
-    return refine_camera_ecc_views([EccView(geom, fixed, moving, region)], pose, iterations, smooth_px)
+    return refine_camera_ecc_views(
+        [EccView(geom, fixed, moving, region)], pose, iterations, smooth_px
+    )

@@ -9,7 +9,9 @@ from numpy.typing import NDArray
 from skimage.metrics import structural_similarity
 
 
-def masked_ssim(a: NDArray, b: NDArray, mask: NDArray[np.bool_] | None = None, data_range: float = 1.0) -> float:
+def masked_ssim(
+    a: NDArray, b: NDArray, mask: NDArray[np.bool_] | None = None, data_range: float = 1.0
+) -> float:
     """Mean of the SSIM map (``structural_similarity(..., full=True)``, Gaussian-weighted
     window, sigma 1.5, as Wang et al.) over ``mask``; the whole image when ``mask`` is None.
     Computed on the mask's bounding box (plus the window margin) to save time."""
@@ -27,12 +29,21 @@ def masked_ssim(a: NDArray, b: NDArray, mask: NDArray[np.bool_] | None = None, d
     c0, c1 = max(cols.min() - pad, 0), min(cols.max() + pad + 1, a.shape[1])
     if min(r1 - r0, c1 - c0) < 7:
         return float("nan")
-    _, smap = structural_similarity(a[r0:r1, c0:c1], b[r0:r1, c0:c1], data_range=data_range, full=True,
-                                    gaussian_weights=True, sigma=1.5, use_sample_covariance=False)
+    _, smap = structural_similarity(
+        a[r0:r1, c0:c1],
+        b[r0:r1, c0:c1],
+        data_range=data_range,
+        full=True,
+        gaussian_weights=True,
+        sigma=1.5,
+        use_sample_covariance=False,
+    )
     return float(smap[mask[r0:r1, c0:c1]].mean())
 
 
-def ssim_map_fast(a: NDArray, b: NDArray, data_range: float = 1.0, sigma: float = 1.5) -> NDArray[np.float32]:
+def ssim_map_fast(
+    a: NDArray, b: NDArray, data_range: float = 1.0, sigma: float = 1.5
+) -> NDArray[np.float32]:
     """The SSIM map of :func:`masked_ssim` (Gaussian window, population covariance, the
     constants of Wang et al.) with OpenCV filters: the same numbers, several times faster, for
     the inner loops of the searches (the reported figures use scikit-image)."""
@@ -52,14 +63,18 @@ def ssim_map_fast(a: NDArray, b: NDArray, data_range: float = 1.0, sigma: float 
     return ((2 * ma * mb + c1) * (2 * cov + c2)) / ((ma * ma + mb * mb + c1) * (va + vb + c2))
 
 
-def masked_ssim_fast(a: NDArray, b: NDArray, mask: NDArray[np.bool_], data_range: float = 1.0) -> float:
+def masked_ssim_fast(
+    a: NDArray, b: NDArray, mask: NDArray[np.bool_], data_range: float = 1.0
+) -> float:
     """:func:`masked_ssim` with :func:`ssim_map_fast` (whole image; callers crop)."""
     if not mask.any():
         return float("nan")
     return float(ssim_map_fast(a, b, data_range)[mask].mean())
 
 
-def end_point_error(mapping: NDArray, truth: NDArray, mask: NDArray[np.bool_]) -> NDArray[np.float64]:
+def end_point_error(
+    mapping: NDArray, truth: NDArray, mask: NDArray[np.bool_]
+) -> NDArray[np.float64]:
     """Per-pixel Euclidean distance (pixels of the moving image) between an estimated and the
     true fixed -> moving mapping (H, W, 2) over ``mask``; pixels where either is NaN (outside
     the moving frame, occluded) count only if the estimate is NaN and the truth is not, as

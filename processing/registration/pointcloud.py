@@ -16,10 +16,18 @@ from processing.cloud import SpectralCloud
 from .result import Registration
 
 
-def spectral_cloud(reg: Registration, cube: NDArray, wavelengths_nm: NDArray, depth_mm: NDArray,
-                   intrinsics: PinholeIntrinsics, mask: NDArray[np.bool_], pose: Pose | None = None,
-                   view_id: int = 0, dark_dn: float | NDArray = 0.0, meta: dict[str, object] | None = None
-                   ) -> SpectralCloud:
+def spectral_cloud(
+    reg: Registration,
+    cube: NDArray,
+    wavelengths_nm: NDArray,
+    depth_mm: NDArray,
+    intrinsics: PinholeIntrinsics,
+    mask: NDArray[np.bool_],
+    pose: Pose | None = None,
+    view_id: int = 0,
+    dark_dn: float | NDArray = 0.0,
+    meta: dict[str, object] | None = None,
+) -> SpectralCloud:
     """One view's cloud. ``pose`` (RGB-D camera -> station) puts the points in the station frame;
     without it they stay in the camera frame (``cloud.frame`` says which: "station" or
     "camera:rgbd"). ``view_origin_mm`` is the RGB-D camera's centre standing in for the snapshot
@@ -28,9 +36,13 @@ def spectral_cloud(reg: Registration, cube: NDArray, wavelengths_nm: NDArray, de
     cube's grid, sampled at each point's snapshot pixel as the cube is (``dark_frame_subtracted``)."""
     depth = np.asarray(depth_mm, np.float32)
     if depth.shape != (intrinsics.height, intrinsics.width):
-        raise ValueError(f"depth_mm is {depth.shape}, intrinsics say {(intrinsics.height, intrinsics.width)}")
+        raise ValueError(
+            f"depth_mm is {depth.shape}, intrinsics say {(intrinsics.height, intrinsics.width)}"
+        )
     if depth.shape != tuple(reg.fixed_shape):
-        raise ValueError(f"depth_mm is {depth.shape}, the registration's fixed image was {reg.fixed_shape}")
+        raise ValueError(
+            f"depth_mm is {depth.shape}, the registration's fixed image was {reg.fixed_shape}"
+        )
     mapping = reg.mapping()
     sel = np.asarray(mask, bool) & np.isfinite(depth) & np.isfinite(mapping[..., 0])
     rows, cols = np.nonzero(sel)
@@ -51,20 +63,35 @@ def spectral_cloud(reg: Registration, cube: NDArray, wavelengths_nm: NDArray, de
     mp = reg.info.get("moving_pose")
     if mp is not None:
         r, _ = cv2.Rodrigues(np.asarray(mp["rvec"], float))
-        m["snapshot_centre_estimate_rgbd_frame_mm"] = (-r.T @ np.asarray(mp["tvec_mm"], float)).tolist()
+        m["snapshot_centre_estimate_rgbd_frame_mm"] = (
+            -r.T @ np.asarray(mp["tvec_mm"], float)
+        ).tolist()
     frame = "camera:rgbd"
     if pose is not None:
         pts = pose.apply(pts)
         origin = pose.apply(origin)
         frame = "station"
     m.update(meta or {})
-    return SpectralCloud(pts.astype(np.float64), spectra.astype(np.float32), np.asarray(wavelengths_nm, float),
-                         np.stack([rows, cols], 1), (int(depth.shape[0]), int(depth.shape[1])), origin, None, "dn",
-                         view_id, {}, m, frame=frame, depth_pose_station=pose,
-                         # the lattice's pixel footprint, for traits
-                         depth_intrinsics=intrinsics, view_origin_stand_in=True,
-                         dark_subtracted_dn=0.0 if frame_dark else float(dark_dn),
-                         dark_frame_subtracted=bool(frame_dark))
+    return SpectralCloud(
+        pts.astype(np.float64),
+        spectra.astype(np.float32),
+        np.asarray(wavelengths_nm, float),
+        np.stack([rows, cols], 1),
+        (int(depth.shape[0]), int(depth.shape[1])),
+        origin,
+        None,
+        "dn",
+        view_id,
+        {},
+        m,
+        frame=frame,
+        depth_pose_station=pose,
+        # the lattice's pixel footprint, for traits
+        depth_intrinsics=intrinsics,
+        view_origin_stand_in=True,
+        dark_subtracted_dn=0.0 if frame_dark else float(dark_dn),
+        dark_frame_subtracted=bool(frame_dark),
+    )
 
 
 def bilinear(cube: NDArray[np.float32], q: NDArray) -> NDArray[np.float32]:
@@ -76,5 +103,6 @@ def bilinear(cube: NDArray[np.float32], q: NDArray) -> NDArray[np.float32]:
     y0 = np.minimum(np.floor(y).astype(int), h - 2)
     fx = (x - x0)[:, None].astype(np.float32)
     fy = (y - y0)[:, None].astype(np.float32)
-    return ((cube[y0, x0] * (1 - fx) + cube[y0, x0 + 1] * fx) * (1 - fy)
-            + (cube[y0 + 1, x0] * (1 - fx) + cube[y0 + 1, x0 + 1] * fx) * fy)
+    return (cube[y0, x0] * (1 - fx) + cube[y0, x0 + 1] * fx) * (1 - fy) + (
+        cube[y0 + 1, x0] * (1 - fx) + cube[y0 + 1, x0 + 1] * fx
+    ) * fy

@@ -40,7 +40,9 @@ class MaskParams:
     nir_nm: float = 800.0
     ndvi_threshold: float = 0.4
     dark_dn: float = 16.0  # sensor offset removed before NDVI
-    min_nir_fraction: float = 0.03  # NIR signal below this fraction of the 99th percentile is background
+    min_nir_fraction: float = (
+        0.03  # NIR signal below this fraction of the 99th percentile is background
+    )
     open_px: int = 1
     close_px: int = 2
     min_area_px: int = 30
@@ -55,26 +57,44 @@ def band_nearest(wavelengths_nm: NDArray, target_nm: float) -> int:
     i = int(np.argmin(np.abs(wl - target_nm)))
     spacing = float(np.median(np.abs(np.diff(wl)))) if len(wl) > 1 else np.inf
     if abs(wl[i] - target_nm) > max(spacing, 1.0):
-        raise ValueError(f"no band near {target_nm} nm: bands span {wl.min():.1f}-{wl.max():.1f} nm")
+        raise ValueError(
+            f"no band near {target_nm} nm: bands span {wl.min():.1f}-{wl.max():.1f} nm"
+        )
     return i
 
 
-def clean_mask(mask: NDArray[np.bool_], open_px: int = 1, close_px: int = 2, min_area_px: int = 30) -> NDArray[np.bool_]:
+def clean_mask(
+    mask: NDArray[np.bool_], open_px: int = 1, close_px: int = 2, min_area_px: int = 30
+) -> NDArray[np.bool_]:
     """Morphological clean-up: opening (specks), closing (holes, gaps), small components removed."""
     m = np.asarray(mask, bool).astype(np.uint8)
     if open_px > 0:
-        m = np.asarray(cv2.morphologyEx(m, cv2.MORPH_OPEN,
-                                        cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * open_px + 1,) * 2)), np.uint8)
+        m = np.asarray(
+            cv2.morphologyEx(
+                m,
+                cv2.MORPH_OPEN,
+                cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * open_px + 1,) * 2),
+            ),
+            np.uint8,
+        )
     if close_px > 0:
-        m = np.asarray(cv2.morphologyEx(m, cv2.MORPH_CLOSE,
-                                        cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * close_px + 1,) * 2)), np.uint8)
+        m = np.asarray(
+            cv2.morphologyEx(
+                m,
+                cv2.MORPH_CLOSE,
+                cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * close_px + 1,) * 2),
+            ),
+            np.uint8,
+        )
     out = m.astype(bool)
     if min_area_px > 1:
         out = remove_small_objects(out, max_size=min_area_px - 1)
     return out
 
 
-def rgbd_plant_mask(color: NDArray[np.uint8], depth_mm: NDArray | None, p: MaskParams = MaskParams()) -> NDArray[np.bool_]:
+def rgbd_plant_mask(
+    color: NDArray[np.uint8], depth_mm: NDArray | None, p: MaskParams = MaskParams()
+) -> NDArray[np.bool_]:
     """Plant pixels of an RGB-D frame: HSV thresholds (vegetation hue, saturated, lit) and, when
     depth is given, a depth window (invalid depth counts as background)."""
     color = np.asarray(color)
@@ -83,7 +103,12 @@ def rgbd_plant_mask(color: NDArray[np.uint8], depth_mm: NDArray | None, p: MaskP
     hsv = cv2.cvtColor(color, cv2.COLOR_RGB2HSV_FULL).astype(np.float32)
     hue = hsv[..., 0] * (360.0 / 256.0)
     sat, val = hsv[..., 1] / 255.0, hsv[..., 2] / 255.0
-    m = (hue >= p.hue_deg[0]) & (hue <= p.hue_deg[1]) & (sat >= p.min_saturation) & (val >= p.min_value)
+    m = (
+        (hue >= p.hue_deg[0])
+        & (hue <= p.hue_deg[1])
+        & (sat >= p.min_saturation)
+        & (val >= p.min_value)
+    )
     if depth_mm is not None:
         d = np.asarray(depth_mm)
         if d.shape != color.shape[:2]:
@@ -92,12 +117,15 @@ def rgbd_plant_mask(color: NDArray[np.uint8], depth_mm: NDArray | None, p: MaskP
             m &= np.isfinite(d) & (d >= p.depth_range_mm[0]) & (d <= p.depth_range_mm[1])
     m = clean_mask(m, p.open_px, p.close_px, p.min_area_px)
     if depth_mm is not None and p.edge_behind_mm is not None:
-        m &= ~behind_neighbours(np.asarray(depth_mm, np.float32), m, p.edge_behind_mm, p.edge_behind_px)
+        m &= ~behind_neighbours(
+            np.asarray(depth_mm, np.float32), m, p.edge_behind_mm, p.edge_behind_px
+        )
     return m
 
 
-def behind_neighbours(depth_mm: NDArray[np.float32], mask: NDArray[np.bool_], jump_mm: float,
-                      radius_px: int = 1) -> NDArray[np.bool_]:
+def behind_neighbours(
+    depth_mm: NDArray[np.float32], mask: NDArray[np.bool_], jump_mm: float, radius_px: int = 1
+) -> NDArray[np.bool_]:
     """Pixels of ``mask`` more than ``jump_mm`` behind the nearest depth of ``mask`` within
     ``radius_px`` (a (2r + 1)-square neighbourhood).
 
@@ -113,22 +141,35 @@ def behind_neighbours(depth_mm: NDArray[np.float32], mask: NDArray[np.bool_], ju
         return mask & (depth_mm - nearest > jump_mm)
 
 
-def ndvi(cube: NDArray, wavelengths_nm: NDArray, red_nm: float = 670.0, nir_nm: float = 800.0,
-         dark_dn: float = 0.0) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+def ndvi(
+    cube: NDArray,
+    wavelengths_nm: NDArray,
+    red_nm: float = 670.0,
+    nir_nm: float = 800.0,
+    dark_dn: float = 0.0,
+) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
     """NDVI = (NIR - red) / (NIR + red) from the bands nearest ``red_nm`` and ``nir_nm``
     (dark offset removed); returns (ndvi, nir)."""
-    r = np.clip(cube[..., band_nearest(wavelengths_nm, red_nm)].astype(np.float32) - dark_dn, 0, None)
-    n = np.clip(cube[..., band_nearest(wavelengths_nm, nir_nm)].astype(np.float32) - dark_dn, 0, None)
+    r = np.clip(
+        cube[..., band_nearest(wavelengths_nm, red_nm)].astype(np.float32) - dark_dn, 0, None
+    )
+    n = np.clip(
+        cube[..., band_nearest(wavelengths_nm, nir_nm)].astype(np.float32) - dark_dn, 0, None
+    )
     with np.errstate(invalid="ignore", divide="ignore"):
         v = np.where(n + r > 0, (n - r) / (n + r), 0.0).astype(np.float32)
     return v, n
 
 
-def spectral_plant_mask(cube: NDArray, wavelengths_nm: NDArray, p: MaskParams = MaskParams()) -> NDArray[np.bool_]:
+def spectral_plant_mask(
+    cube: NDArray, wavelengths_nm: NDArray, p: MaskParams = MaskParams()
+) -> NDArray[np.bool_]:
     """Plant pixels of a snapshot cube: NDVI above threshold where the NIR signal is above noise."""
     cube = np.asarray(cube)
     if cube.ndim != 3 or cube.shape[2] != len(wavelengths_nm):
-        raise ValueError(f"cube must be (rows, cols, {len(wavelengths_nm)}) to match wavelengths_nm, got {cube.shape}")
+        raise ValueError(
+            f"cube must be (rows, cols, {len(wavelengths_nm)}) to match wavelengths_nm, got {cube.shape}"
+        )
     v, nir = ndvi(cube, wavelengths_nm, p.red_nm, p.nir_nm, p.dark_dn)
     floor = p.min_nir_fraction * max(float(np.percentile(nir, 99)), 1e-6)
     return clean_mask((v >= p.ndvi_threshold) & (nir > floor), p.open_px, p.close_px, p.min_area_px)
@@ -143,15 +184,21 @@ def to_unit(image: NDArray, mask: NDArray[np.bool_] | None = None) -> NDArray[np
     return np.clip((a - lo) / max(hi - lo, 1e-6), 0.0, 1.0)
 
 
-def match_to(moving: NDArray, fixed: NDArray, moving_mask: NDArray[np.bool_], fixed_mask: NDArray[np.bool_],
-             background: float = 0.0) -> NDArray[np.float32]:
+def match_to(
+    moving: NDArray,
+    fixed: NDArray,
+    moving_mask: NDArray[np.bool_],
+    fixed_mask: NDArray[np.bool_],
+    background: float = 0.0,
+) -> NDArray[np.float32]:
     """Histogram-match the plant pixels of ``moving`` to those of ``fixed`` (001_..., step 1);
     background pixels are set to ``background`` (the images are segmented)."""
     out = np.full(moving.shape, background, np.float32)
     if moving_mask.sum() < 2 or fixed_mask.sum() < 2:
         return out
-    out[moving_mask] = match_histograms(np.asarray(moving, np.float32)[moving_mask],
-                                        np.asarray(fixed, np.float32)[fixed_mask])
+    out[moving_mask] = match_histograms(
+        np.asarray(moving, np.float32)[moving_mask], np.asarray(fixed, np.float32)[fixed_mask]
+    )
     return out
 
 
@@ -169,15 +216,25 @@ class Prepared:
     moving_full: NDArray[np.float32] | None = None
 
 
-def prepare_pair(color: NDArray[np.uint8], depth_mm: NDArray | None, cube: NDArray, wavelengths_nm: NDArray,
-                 moving_nm: float = PAPER_MOVING_NM, p: MaskParams = MaskParams()) -> Prepared:
+def prepare_pair(
+    color: NDArray[np.uint8],
+    depth_mm: NDArray | None,
+    cube: NDArray,
+    wavelengths_nm: NDArray,
+    moving_nm: float = PAPER_MOVING_NM,
+    p: MaskParams = MaskParams(),
+) -> Prepared:
     """Step 1 for one view (see module docstring)."""
     fmask = rgbd_plant_mask(color, depth_mm, p)
     mmask = spectral_plant_mask(cube, wavelengths_nm, p)
     if not fmask.any():
-        raise ValueError("no plant pixels in the RGB-D frame (HSV/depth thresholds left an empty mask)")
+        raise ValueError(
+            "no plant pixels in the RGB-D frame (HSV/depth thresholds left an empty mask)"
+        )
     if not mmask.any():
-        raise ValueError("no plant pixels in the snapshot frame (NDVI threshold left an empty mask)")
+        raise ValueError(
+            "no plant pixels in the snapshot frame (NDVI threshold left an empty mask)"
+        )
     band = band_nearest(wavelengths_nm, moving_nm)
     fixed_full = to_unit(color[..., 1], fmask)
     fixed = np.where(fmask, fixed_full, 0.0).astype(np.float32)

@@ -70,7 +70,9 @@ class RegistrationParams:
     # pixels, so leaf edges come from image content, not from two different segmentations
     # (HSV vs NDVI) whose boundaries disagree by a fraction of a pixel; < 0: the segmented images
     fine_region_px: int = 3
-    depth_model: bool = True  # let the depth-aware camera model compete in step 2 (needs depth + intrinsics)
+    depth_model: bool = (
+        True  # let the depth-aware camera model compete in step 2 (needs depth + intrinsics)
+    )
     depth_refine: bool = True  # after step 3, consolidate into the camera model (depth_consolidate)
     depth_ransac_px: float = 1.0
     # ECC refinement of the fitted camera model, one pass per smoothing scale; off by default:
@@ -99,7 +101,9 @@ class RegistrationParams:
     camera_model_drift_warn_px: float = 1.0
 
 
-def working_scale(fixed: PinholeIntrinsics | None, moving: PinholeIntrinsics | None) -> tuple[float, float]:
+def working_scale(
+    fixed: PinholeIntrinsics | None, moving: PinholeIntrinsics | None
+) -> tuple[float, float]:
     """Resampling of the fixed image that gives it the moving camera's pixel pitch (<= 1)."""
     if fixed is None or moving is None:
         return (1.0, 1.0)
@@ -110,8 +114,9 @@ def _resize(img: NDArray, shape: tuple[int, int], interp: int) -> NDArray:
     return cv2.resize(img, (shape[1], shape[0]), interpolation=interp)
 
 
-def scaled_fixed(fixed: NDArray, fixed_mask: NDArray[np.bool_], scale: tuple[float, float]
-                 ) -> tuple[NDArray[np.float32], NDArray[np.bool_], tuple[float, float]]:
+def scaled_fixed(
+    fixed: NDArray, fixed_mask: NDArray[np.bool_], scale: tuple[float, float]
+) -> tuple[NDArray[np.float32], NDArray[np.bool_], tuple[float, float]]:
     """The fixed image and mask on the working scale; returns the exact scale achieved."""
     if scale == (1.0, 1.0):
         return fixed.astype(np.float32), fixed_mask, scale
@@ -122,11 +127,17 @@ def scaled_fixed(fixed: NDArray, fixed_mask: NDArray[np.bool_], scale: tuple[flo
     return f, m, (shape[1] / w, shape[0] / h)
 
 
-def _roi(fixed_mask: NDArray[np.bool_], warped_mask: NDArray[np.bool_], footprint: NDArray[np.bool_], margin: int
-         ) -> tuple[int, int, int, int]:
+def _roi(
+    fixed_mask: NDArray[np.bool_],
+    warped_mask: NDArray[np.bool_],
+    footprint: NDArray[np.bool_],
+    margin: int,
+) -> tuple[int, int, int, int]:
     m = (fixed_mask | warped_mask) & footprint
     if not m.any():
-        raise RegistrationError("the coarse transform puts no plant pixel inside the snapshot camera's footprint")
+        raise RegistrationError(
+            "the coarse transform puts no plant pixel inside the snapshot camera's footprint"
+        )
     rows, cols = np.nonzero(m)
     h, w = fixed_mask.shape
     r0, c0 = max(rows.min() - margin, 0), max(cols.min() - margin, 0)
@@ -135,11 +146,18 @@ def _roi(fixed_mask: NDArray[np.bool_], warped_mask: NDArray[np.bool_], footprin
 
 
 @blas_single_thread
-def register_pair(fixed: NDArray, moving: NDArray, fixed_mask: NDArray[np.bool_] | None = None,
-                  moving_mask: NDArray[np.bool_] | None = None, scale: tuple[float, float] = (1.0, 1.0),
-                  params: RegistrationParams = RegistrationParams(), method: str = "sift-demons",
-                  geometry: DepthGeometry | None = None, fixed_full: NDArray | None = None,
-                  moving_full: NDArray | None = None) -> Registration:
+def register_pair(
+    fixed: NDArray,
+    moving: NDArray,
+    fixed_mask: NDArray[np.bool_] | None = None,
+    moving_mask: NDArray[np.bool_] | None = None,
+    scale: tuple[float, float] = (1.0, 1.0),
+    params: RegistrationParams = RegistrationParams(),
+    method: str = "sift-demons",
+    geometry: DepthGeometry | None = None,
+    fixed_full: NDArray | None = None,
+    moving_full: NDArray | None = None,
+) -> Registration:
     """Register ``moving`` to ``fixed`` (both [0, 1], segmented and brightness-balanced, step 1):
     adaptive feature coarse registration (step 2) then Demons (step 3). ``geometry`` (depth
     registered to ``fixed`` and both intrinsics) adds the depth-aware camera model to step 2.
@@ -148,30 +166,61 @@ def register_pair(fixed: NDArray, moving: NDArray, fixed_mask: NDArray[np.bool_]
     fixed = np.asarray(fixed, np.float32)
     moving = np.asarray(moving, np.float32)
     if fixed.ndim != 2 or moving.ndim != 2:
-        raise ValueError(f"fixed and moving must be 2-D images, got {fixed.shape} and {moving.shape}")
+        raise ValueError(
+            f"fixed and moving must be 2-D images, got {fixed.shape} and {moving.shape}"
+        )
     fmask = np.ones(fixed.shape, bool) if fixed_mask is None else np.asarray(fixed_mask, bool)
     mmask = np.ones(moving.shape, bool) if moving_mask is None else np.asarray(moving_mask, bool)
     fw, fwm, scale = scaled_fixed(fixed, fmask, scale)
-    coarse = coarse_register(fw, moving, fwm, mmask, params.coarse, geometry if params.depth_model else None,
-                             WorkGrid(scale, (0, 0), fw.shape))
+    coarse = coarse_register(
+        fw,
+        moving,
+        fwm,
+        mmask,
+        params.coarse,
+        geometry if params.depth_model else None,
+        WorkGrid(scale, (0, 0), fw.shape),
+    )
     if coarse.transform is None:
-        raise RegistrationError(f"coarse registration found no transform ({coarse.evaluations} candidates fitted)")
+        raise RegistrationError(
+            f"coarse registration found no transform ({coarse.evaluations} candidates fitted)"
+        )
     t_coarse = time.perf_counter() - t0
     hm, wm = moving.shape
     # a camera pose comes only from the depth-aware model, i.e. with a geometry
-    coarse_map = geometry.full_map(*coarse.pose) if coarse.pose is not None and geometry is not None else None
-    whole = Registration(method, coarse.transform, WorkGrid(scale, (0, 0), fw.shape), fixed.shape, moving.shape,
-                         coarse_map=coarse_map)
+    coarse_map = (
+        geometry.full_map(*coarse.pose)
+        if coarse.pose is not None and geometry is not None
+        else None
+    )
+    whole = Registration(
+        method,
+        coarse.transform,
+        WorkGrid(scale, (0, 0), fw.shape),
+        fixed.shape,
+        moving.shape,
+        coarse_map=coarse_map,
+    )
     q = np.nan_to_num(whole.working_mapping(), nan=-10.0)
-    footprint = cv2.remap(np.ones((hm, wm), np.float32), q[..., 0], q[..., 1], cv2.INTER_NEAREST, borderValue=0) > 0.5
-    warped_mask = cv2.remap(mmask.astype(np.float32), q[..., 0], q[..., 1], cv2.INTER_NEAREST, borderValue=0) > 0.5
+    footprint = (
+        cv2.remap(
+            np.ones((hm, wm), np.float32), q[..., 0], q[..., 1], cv2.INTER_NEAREST, borderValue=0
+        )
+        > 0.5
+    )
+    warped_mask = (
+        cv2.remap(mmask.astype(np.float32), q[..., 0], q[..., 1], cv2.INTER_NEAREST, borderValue=0)
+        > 0.5
+    )
     r0, r1, c0, c1 = _roi(fwm, warped_mask, footprint, params.roi_margin_px)
     shift = np.array([[1, 0, c0], [0, 1, r0], [0, 0, 1.0]])
     t_roi = coarse.transform @ shift
     grid = WorkGrid(scale, (c0, r0), (r1 - r0, c1 - c0))
     # the fixed pixels the moving camera sees (2 px inside its frame edge): histogram matching,
     # SSIM and Demons use only these, or the unseen part of the fixed image biases all three
-    seen = cv2.erode(footprint.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)[r0:r1, c0:c1]
+    seen = cv2.erode(footprint.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)[
+        r0:r1, c0:c1
+    ]
     f_roi, fm_roi = fw[r0:r1, c0:c1], fwm[r0:r1, c0:c1] & seen
     qr = q[r0:r1, c0:c1]
     m_roi = cv2.remap(moving, qr[..., 0], qr[..., 1], cv2.INTER_CUBIC, borderValue=0)
@@ -184,11 +233,25 @@ def register_pair(fixed: NDArray, moving: NDArray, fixed_mask: NDArray[np.bool_]
         region = cv2.dilate(fm_roi.astype(np.uint8), k).astype(bool) & seen
         ffull, _, _ = scaled_fixed(np.asarray(fixed_full, np.float32), fmask, scale)
         f_roi = np.where(region, ffull[r0:r1, c0:c1], 0.0).astype(np.float32)
-        mf = cv2.remap(np.asarray(moving_full, np.float32), qr[..., 0], qr[..., 1], cv2.INTER_CUBIC, borderValue=0)
+        mf = cv2.remap(
+            np.asarray(moving_full, np.float32),
+            qr[..., 0],
+            qr[..., 1],
+            cv2.INTER_CUBIC,
+            borderValue=0,
+        )
         m_roi = match_to(mf, f_roi, region, region)
-    info = {"coarse_model": coarse.model, "coarse_c": coarse.c, "coarse_d": coarse.d, "matches": coarse.matches,
-            "inliers": coarse.inliers, "coarse_rounds": coarse.rounds, "coarse_evaluations": coarse.evaluations,
-            "coarse_history": coarse.history, "seconds_coarse": t_coarse}
+    info = {
+        "coarse_model": coarse.model,
+        "coarse_c": coarse.c,
+        "coarse_d": coarse.d,
+        "matches": coarse.matches,
+        "inliers": coarse.inliers,
+        "coarse_rounds": coarse.rounds,
+        "coarse_evaluations": coarse.evaluations,
+        "coarse_history": coarse.history,
+        "seconds_coarse": t_coarse,
+    }
     if coarse.pose is not None:
         info["moving_pose"] = {"rvec": coarse.pose[0].tolist(), "tvec_mm": coarse.pose[1].tolist()}
     disp = None
@@ -198,17 +261,34 @@ def register_pair(fixed: NDArray, moving: NDArray, fixed_mask: NDArray[np.bool_]
         disp = fine.displacement
         ssim = fine.ssim
         info.update({"demons_blocks": fine.blocks, "demons_history": fine.history})
-    reg = Registration(method, t_roi, grid, fixed.shape, moving.shape, disp, ssim, ssim_coarse,
-                       time.perf_counter() - t0, info, coarse_map)
+    reg = Registration(
+        method,
+        t_roi,
+        grid,
+        fixed.shape,
+        moving.shape,
+        disp,
+        ssim,
+        ssim_coarse,
+        time.perf_counter() - t0,
+        info,
+        coarse_map,
+    )
     if geometry is not None and params.depth_refine:
         reg = depth_consolidate(reg, geometry, fixed, moving, fmask, mmask, params)
     reg.seconds = time.perf_counter() - t0
     return reg
 
 
-def depth_consolidate(reg: Registration, geometry: DepthGeometry, fixed: NDArray, moving: NDArray,
-                      fixed_mask: NDArray[np.bool_], moving_mask: NDArray[np.bool_], params: RegistrationParams
-                      ) -> Registration:
+def depth_consolidate(
+    reg: Registration,
+    geometry: DepthGeometry,
+    fixed: NDArray,
+    moving: NDArray,
+    fixed_mask: NDArray[np.bool_],
+    moving_mask: NDArray[np.bool_],
+    params: RegistrationParams,
+) -> Registration:
     """Replace the registration by the depth-aware camera model closest to it (PnP + RANSAC + LM
     on thousands of Demons correspondences inside the plant mask), optionally refined by ECC on
     the segmented images (``params.ecc_smoothing_px``; see :mod:`.geometry`).
@@ -223,7 +303,9 @@ def depth_consolidate(reg: Registration, geometry: DepthGeometry, fixed: NDArray
     intensity-driven errors out. If the fit fails the input registration is returned unchanged."""
     from .geometry import fit_camera_dense, refine_camera_ecc
 
-    pose, inliers = fit_camera_dense(geometry, reg.map_points, fixed_mask, ransac_px=params.depth_ransac_px)
+    pose, inliers = fit_camera_dense(
+        geometry, reg.map_points, fixed_mask, ransac_px=params.depth_ransac_px
+    )
     if pose is None:
         reg.info["depth_refine"] = "camera fit failed"
         return reg
@@ -232,30 +314,73 @@ def depth_consolidate(reg: Registration, geometry: DepthGeometry, fixed: NDArray
     rho = float("nan")
     its = []
     for sigma in params.ecc_smoothing_px:
-        pose, rho, it = refine_camera_ecc(geometry, fixed, moving, region, pose, smooth_px=sigma,
-                                          iterations=params.ecc_iterations)
+        pose, rho, it = refine_camera_ecc(
+            geometry, fixed, moving, region, pose, smooth_px=sigma, iterations=params.ecc_iterations
+        )
         its.append(it)
-    return camera_registration(reg, geometry, pose, reg.method + "-depth", fixed, moving, fixed_mask, moving_mask,
-                               info={"dense_inliers": inliers, "ecc": rho, "ecc_iterations": its})
+    return camera_registration(
+        reg,
+        geometry,
+        pose,
+        reg.method + "-depth",
+        fixed,
+        moving,
+        fixed_mask,
+        moving_mask,
+        info={"dense_inliers": inliers, "ecc": rho, "ecc_iterations": its},
+    )
 
 
-def camera_registration(reg: Registration, geometry: DepthGeometry, pose: tuple[NDArray, NDArray], method: str,
-                        fixed: NDArray, moving: NDArray, fixed_mask: NDArray[np.bool_],
-                        moving_mask: NDArray[np.bool_], extra_seconds: float = 0.0, info: dict | None = None
-                        ) -> Registration:
+def camera_registration(
+    reg: Registration,
+    geometry: DepthGeometry,
+    pose: tuple[NDArray, NDArray],
+    method: str,
+    fixed: NDArray,
+    moving: NDArray,
+    fixed_mask: NDArray[np.bool_],
+    moving_mask: NDArray[np.bool_],
+    extra_seconds: float = 0.0,
+    info: dict | None = None,
+) -> Registration:
     """``reg`` with its mapping replaced by the camera model ``pose`` through ``geometry``,
     named ``method`` and scored like every other result (:func:`registered_ssim`); the SSIM
     ``reg`` reached (Demons') is kept as ``info["ssim_demons"]``."""
-    out = Registration(method, reg.transform, reg.grid, reg.fixed_shape, reg.moving_shape, None, float("nan"),
-                       reg.ssim_coarse, reg.seconds + extra_seconds, dict(reg.info), geometry.full_map(*pose))
+    out = Registration(
+        method,
+        reg.transform,
+        reg.grid,
+        reg.fixed_shape,
+        reg.moving_shape,
+        None,
+        float("nan"),
+        reg.ssim_coarse,
+        reg.seconds + extra_seconds,
+        dict(reg.info),
+        geometry.full_map(*pose),
+    )
     out.ssim = registered_ssim(out, fixed, moving, fixed_mask, moving_mask)
-    out.info.update({"ssim_demons": reg.info.get("ssim_demons", reg.ssim), **(info or {}),
-                     "moving_pose": {"rvec": np.asarray(pose[0]).tolist(), "tvec_mm": np.asarray(pose[1]).tolist()}})
+    out.info.update(
+        {
+            "ssim_demons": reg.info.get("ssim_demons", reg.ssim),
+            **(info or {}),
+            "moving_pose": {
+                "rvec": np.asarray(pose[0]).tolist(),
+                "tvec_mm": np.asarray(pose[1]).tolist(),
+            },
+        }
+    )
     return out
 
 
-def registered_ssim(reg: Registration, fixed: NDArray, moving: NDArray, fixed_mask: NDArray[np.bool_],
-                    moving_mask: NDArray[np.bool_], masks: str = "fixed") -> float:
+def registered_ssim(
+    reg: Registration,
+    fixed: NDArray,
+    moving: NDArray,
+    fixed_mask: NDArray[np.bool_],
+    moving_mask: NDArray[np.bool_],
+    masks: str = "fixed",
+) -> float:
     """SSIM of any registration result on its working grid inside the fixed plant mask, with the
     moving image brightness-balanced after warping (the common score of the comparison table).
 
@@ -271,14 +396,21 @@ def registered_ssim(reg: Registration, fixed: NDArray, moving: NDArray, fixed_ma
         raise ValueError(f"masks is {masks!r}; expected 'fixed' or 'own'")
     fw, fwm, _ = scaled_fixed(np.asarray(fixed, np.float32), fixed_mask, reg.grid.scale)
     (c0, r0), (h, w) = reg.grid.origin, reg.grid.shape
-    f, fm = fw[r0:r0 + h, c0:c0 + w], fwm[r0:r0 + h, c0:c0 + w]
+    f, fm = fw[r0 : r0 + h, c0 : c0 + w], fwm[r0 : r0 + h, c0 : c0 + w]
     if f.shape != (h, w):
         raise ValueError("registration grid does not fit the fixed image")
     q = reg.working_mapping()
-    m = cv2.remap(np.asarray(moving, np.float32), q[..., 0], q[..., 1], cv2.INTER_LINEAR, borderValue=0)
+    m = cv2.remap(
+        np.asarray(moving, np.float32), q[..., 0], q[..., 1], cv2.INTER_LINEAR, borderValue=0
+    )
     if masks == "fixed":
         return masked_ssim(f, match_to(m, f, fm, fm), fm)
-    mm = cv2.remap(moving_mask.astype(np.float32), q[..., 0], q[..., 1], cv2.INTER_NEAREST, borderValue=0) > 0.5
+    mm = (
+        cv2.remap(
+            moving_mask.astype(np.float32), q[..., 0], q[..., 1], cv2.INTER_NEAREST, borderValue=0
+        )
+        > 0.5
+    )
     return masked_ssim(f, match_to(m, f, mm, fm), fm)
 
 
@@ -291,8 +423,9 @@ class ViewRegistration:
 
 
 @blas_single_thread
-def consolidate_views(views: list[ViewRegistration], params: RegistrationParams = RegistrationParams()
-                      ) -> tuple[list[Registration], dict]:
+def consolidate_views(
+    views: list[ViewRegistration], params: RegistrationParams = RegistrationParams()
+) -> tuple[list[Registration], dict]:
     """One camera model for all views of a capture (:func:`.geometry.fit_camera_joint`), fitted
     to every view's registration inside its plant mask; returns the views' new registrations
     (method ``...-joint``, same order) and a summary. Views without depth are passed through."""
@@ -301,20 +434,42 @@ def consolidate_views(views: list[ViewRegistration], params: RegistrationParams 
     t0 = time.perf_counter()
     use = [v for v in views if v.geometry is not None]
     if len(use) < 2:
-        return [v.registration for v in views], {"joint": False, "reason": "fewer than 2 views with depth"}
-    pose, inliers = fit_camera_joint([g for v in use if (g := v.geometry) is not None],
-                                     [v.registration.map_points for v in use],
-                                     [v.prepared.fixed_mask for v in use], params.depth_ransac_px)
+        return [v.registration for v in views], {
+            "joint": False,
+            "reason": "fewer than 2 views with depth",
+        }
+    pose, inliers = fit_camera_joint(
+        [g for v in use if (g := v.geometry) is not None],
+        [v.registration.map_points for v in use],
+        [v.prepared.fixed_mask for v in use],
+        params.depth_ransac_px,
+    )
     if pose is None:
-        return [v.registration for v in views], {"joint": False, "reason": "joint camera fit failed"}
+        return [v.registration for v in views], {
+            "joint": False,
+            "reason": "joint camera fit failed",
+        }
     ecc: dict = {}
     if params.joint_ecc_smoothing_px:
         pose, ecc = _refine_joint_ecc(use, pose, params)
     seconds = (time.perf_counter() - t0) / len(use)
-    out = [v.registration if v.geometry is None else
-           _with_camera_pose(v, pose, "joint", seconds, {"joint_inliers": inliers}) for v in views]
-    return out, {"joint": True, "inliers": inliers, "views": len(use), "seconds_per_view": seconds, **ecc,
-                 "moving_pose": {"rvec": np.asarray(pose[0]).tolist(), "tvec_mm": np.asarray(pose[1]).tolist()}}
+    out = [
+        v.registration
+        if v.geometry is None
+        else _with_camera_pose(v, pose, "joint", seconds, {"joint_inliers": inliers})
+        for v in views
+    ]
+    return out, {
+        "joint": True,
+        "inliers": inliers,
+        "views": len(use),
+        "seconds_per_view": seconds,
+        **ecc,
+        "moving_pose": {
+            "rvec": np.asarray(pose[0]).tolist(),
+            "tvec_mm": np.asarray(pose[1]).tolist(),
+        },
+    }
 
 
 @blas_single_thread
@@ -333,18 +488,34 @@ def apply_camera_model(views: list[ViewRegistration], model) -> list[Registratio
     return out
 
 
-def _with_camera_pose(v: ViewRegistration, pose: tuple[NDArray, NDArray], kind: str, extra_seconds: float = 0.0,
-                      info: dict | None = None) -> Registration:
+def _with_camera_pose(
+    v: ViewRegistration,
+    pose: tuple[NDArray, NDArray],
+    kind: str,
+    extra_seconds: float = 0.0,
+    info: dict | None = None,
+) -> Registration:
     """:func:`camera_registration` of one view (method ``...-depth-<kind>``)."""
     reg, pr = v.registration, v.prepared
     if v.geometry is None:
         raise RegistrationError(f"{reg.method}: a camera model needs the view's depth geometry")
-    return camera_registration(reg, v.geometry, pose, reg.method.removesuffix("-depth") + f"-depth-{kind}",
-                               pr.fixed, pr.moving, pr.fixed_mask, pr.moving_mask, extra_seconds, info)
+    return camera_registration(
+        reg,
+        v.geometry,
+        pose,
+        reg.method.removesuffix("-depth") + f"-depth-{kind}",
+        pr.fixed,
+        pr.moving,
+        pr.fixed_mask,
+        pr.moving_mask,
+        extra_seconds,
+        info,
+    )
 
 
-def _refine_joint_ecc(views: list[ViewRegistration], pose: tuple[NDArray, NDArray], params: RegistrationParams
-                      ) -> tuple[tuple[NDArray, NDArray], dict]:
+def _refine_joint_ecc(
+    views: list[ViewRegistration], pose: tuple[NDArray, NDArray], params: RegistrationParams
+) -> tuple[tuple[NDArray, NDArray], dict]:
     """ECC refinement of the joint camera model (:func:`.geometry.refine_camera_ecc_views`) on the
     unsegmented G and 740 nm images, over each view's co-visible plant pixels under the fitted
     pose (:func:`.geometry.covisible_region`).
@@ -360,8 +531,13 @@ def _refine_joint_ecc(views: list[ViewRegistration], pose: tuple[NDArray, NDArra
     for v in views:
         if v.geometry is None:
             raise RegistrationError("ECC refinement needs every view's depth geometry")
-        region = covisible_region(v.geometry, pose, v.prepared.fixed_mask, jump_mm=params.covisible_jump_mm,
-                                  occlusion_tol_mm=params.covisible_occlusion_tol_mm)
+        region = covisible_region(
+            v.geometry,
+            pose,
+            v.prepared.fixed_mask,
+            jump_mm=params.covisible_jump_mm,
+            occlusion_tol_mm=params.covisible_occlusion_tol_mm,
+        )
         pr = v.prepared
         fixed = pr.fixed if pr.fixed_full is None else pr.fixed_full
         moving = pr.moving if pr.moving_full is None else pr.moving_full
@@ -370,13 +546,24 @@ def _refine_joint_ecc(views: list[ViewRegistration], pose: tuple[NDArray, NDArra
     for sigma in params.joint_ecc_smoothing_px:
         pose, rho, it = refine_camera_ecc_views(ecc_views, pose, params.joint_ecc_iterations, sigma)
         its.append(it)
-    return pose, {"ecc": rho, "ecc_iterations": its, "covisible_px": [int(e.region.sum()) for e in ecc_views]}
+    return pose, {
+        "ecc": rho,
+        "ecc_iterations": its,
+        "covisible_px": [int(e.region.sum()) for e in ecc_views],
+    }
 
 
 @blas_single_thread
-def register_view(color: NDArray[np.uint8], depth_mm: NDArray | None, cube: NDArray, wavelengths_nm: NDArray,
-                  fixed_intrinsics: PinholeIntrinsics | None = None, moving_intrinsics: PinholeIntrinsics | None = None,
-                  params: RegistrationParams = RegistrationParams(), method=None) -> ViewRegistration:
+def register_view(
+    color: NDArray[np.uint8],
+    depth_mm: NDArray | None,
+    cube: NDArray,
+    wavelengths_nm: NDArray,
+    fixed_intrinsics: PinholeIntrinsics | None = None,
+    moving_intrinsics: PinholeIntrinsics | None = None,
+    params: RegistrationParams = RegistrationParams(),
+    method=None,
+) -> ViewRegistration:
     """Steps 1-3 for one snapshot-station view: colour + registered depth (fixed) and a snapshot
     cube (moving). ``method(fixed, moving, fmask, mmask, scale)`` replaces the proposed method
     (the baselines); default :func:`register_pair`."""
@@ -385,11 +572,26 @@ def register_view(color: NDArray[np.uint8], depth_mm: NDArray | None, cube: NDAr
     scale = working_scale(fixed_intrinsics, moving_intrinsics)
     geom = None
     if method is None:
-        if depth_mm is not None and fixed_intrinsics is not None and moving_intrinsics is not None \
-                and (params.depth_model or params.depth_refine):
-            geom = DepthGeometry(np.asarray(depth_mm, np.float32), fixed_intrinsics, moving_intrinsics)
-        reg = register_pair(prep.fixed, prep.moving, prep.fixed_mask, prep.moving_mask, scale, params, geometry=geom,
-                            fixed_full=prep.fixed_full, moving_full=prep.moving_full)
+        if (
+            depth_mm is not None
+            and fixed_intrinsics is not None
+            and moving_intrinsics is not None
+            and (params.depth_model or params.depth_refine)
+        ):
+            geom = DepthGeometry(
+                np.asarray(depth_mm, np.float32), fixed_intrinsics, moving_intrinsics
+            )
+        reg = register_pair(
+            prep.fixed,
+            prep.moving,
+            prep.fixed_mask,
+            prep.moving_mask,
+            scale,
+            params,
+            geometry=geom,
+            fixed_full=prep.fixed_full,
+            moving_full=prep.moving_full,
+        )
     else:
         reg = method(prep.fixed, prep.moving, prep.fixed_mask, prep.moving_mask, scale)
     reg.seconds = time.perf_counter() - t0

@@ -70,8 +70,14 @@ class Registration:
         if self.coarse_map is None:
             return apply_h(self.transform, p)
         x = self.grid.to_fixed(p).astype(np.float32)
-        return cv2.remap(self.coarse_map, x[..., 0], x[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
-                         borderValue=np.nan).astype(np.float64)
+        return cv2.remap(
+            self.coarse_map,
+            x[..., 0],
+            x[..., 1],
+            cv2.INTER_LINEAR,
+            borderMode=cv2.BORDER_CONSTANT,
+            borderValue=np.nan,
+        ).astype(np.float64)
 
     def working_mapping(self) -> NDArray[np.float32]:
         """Moving (col, row) of each working-grid pixel, (rows, cols, 2)."""
@@ -91,8 +97,14 @@ class Registration:
         p = self.grid.from_fixed(np.stack([cols, rows], -1))
         if self.displacement is not None:
             pf = p.astype(np.float32)
-            d = cv2.remap(self.displacement, pf[..., 0], pf[..., 1], cv2.INTER_LINEAR,
-                          borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+            d = cv2.remap(
+                self.displacement,
+                pf[..., 0],
+                pf[..., 1],
+                cv2.INTER_LINEAR,
+                borderMode=cv2.BORDER_CONSTANT,
+                borderValue=0,
+            )
             p = p + d
         if self.coarse_map is not None and self.displacement is None:
             q = self.coarse_map.astype(np.float64)  # exact on the fixed grid
@@ -100,7 +112,12 @@ class Registration:
             q = self._coarse(p)
         hm, wm = self.moving_shape
         with np.errstate(invalid="ignore"):
-            inside = (q[..., 0] >= -0.5) & (q[..., 0] <= wm - 0.5) & (q[..., 1] >= -0.5) & (q[..., 1] <= hm - 0.5)
+            inside = (
+                (q[..., 0] >= -0.5)
+                & (q[..., 0] <= wm - 0.5)
+                & (q[..., 1] >= -0.5)
+                & (q[..., 1] <= hm - 0.5)
+            )
         q = q.copy()
         q[~inside] = np.nan
         return q.astype(np.float32)
@@ -112,20 +129,39 @@ class Registration:
         p = self.grid.from_fixed(x)
         if self.displacement is not None:
             pf = p.astype(np.float32).reshape(-1, 1, 2)
-            d = cv2.remap(self.displacement, pf[..., 0], pf[..., 1], cv2.INTER_LINEAR,
-                          borderMode=cv2.BORDER_CONSTANT, borderValue=0).reshape(-1, 2)
+            d = cv2.remap(
+                self.displacement,
+                pf[..., 0],
+                pf[..., 1],
+                cv2.INTER_LINEAR,
+                borderMode=cv2.BORDER_CONSTANT,
+                borderValue=0,
+            ).reshape(-1, 2)
             p = p + d
         elif self.coarse_map is not None:
-            c = np.clip(np.rint(x).astype(int), 0, [self.fixed_shape[1] - 1, self.fixed_shape[0] - 1])
+            c = np.clip(
+                np.rint(x).astype(int), 0, [self.fixed_shape[1] - 1, self.fixed_shape[0] - 1]
+            )
             return self.coarse_map[c[:, 1], c[:, 0]].astype(np.float64)
         if self.coarse_map is None:
             return apply_h(self.transform, p)
         xf = self.grid.to_fixed(p).astype(np.float32).reshape(-1, 1, 2)
-        return cv2.remap(self.coarse_map, xf[..., 0], xf[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
-                         borderValue=np.nan).reshape(-1, 2).astype(np.float64)
+        return (
+            cv2.remap(
+                self.coarse_map,
+                xf[..., 0],
+                xf[..., 1],
+                cv2.INTER_LINEAR,
+                borderMode=cv2.BORDER_CONSTANT,
+                borderValue=np.nan,
+            )
+            .reshape(-1, 2)
+            .astype(np.float64)
+        )
 
-    def warp(self, image: NDArray, mapping: NDArray | None = None, interpolation: int = cv2.INTER_LINEAR
-             ) -> NDArray[np.float32]:
+    def warp(
+        self, image: NDArray, mapping: NDArray | None = None, interpolation: int = cv2.INTER_LINEAR
+    ) -> NDArray[np.float32]:
         """Resample a moving-grid image (H_m, W_m) or cube (H_m, W_m, B) onto the fixed grid;
         NaN outside the moving frame. Pass ``mapping`` to reuse one already computed."""
         m = self.mapping() if mapping is None else mapping
@@ -139,23 +175,47 @@ class Registration:
         return out
 
 
-def _remap(img: NDArray[np.float32], mx: NDArray, my: NDArray, interpolation: int) -> NDArray[np.float32]:
+def _remap(
+    img: NDArray[np.float32], mx: NDArray, my: NDArray, interpolation: int
+) -> NDArray[np.float32]:
     """cv2.remap in chunks of at most 4 channels (its per-call channel limit is not documented
     for every interpolation)."""
     mx = mx.astype(np.float32)
     my = my.astype(np.float32)
     if img.ndim == 2:
-        return np.asarray(cv2.remap(img, mx, my, interpolation, borderMode=cv2.BORDER_REPLICATE), np.float32)
-    parts = [cv2.remap(np.ascontiguousarray(img[..., i:i + 4]), mx, my, interpolation, borderMode=cv2.BORDER_REPLICATE)
-             for i in range(0, img.shape[2], 4)]
+        return np.asarray(
+            cv2.remap(img, mx, my, interpolation, borderMode=cv2.BORDER_REPLICATE), np.float32
+        )
+    parts = [
+        cv2.remap(
+            np.ascontiguousarray(img[..., i : i + 4]),
+            mx,
+            my,
+            interpolation,
+            borderMode=cv2.BORDER_REPLICATE,
+        )
+        for i in range(0, img.shape[2], 4)
+    ]
     parts = [p[..., None] if p.ndim == 2 else p for p in parts]
     return np.concatenate(parts, axis=-1)
 
 
-def warp_to_grid(moving: NDArray, transform: NDArray, shape: tuple[int, int], interpolation: int = cv2.INTER_CUBIC
-                 ) -> NDArray[np.float32]:
+def warp_to_grid(
+    moving: NDArray,
+    transform: NDArray,
+    shape: tuple[int, int],
+    interpolation: int = cv2.INTER_CUBIC,
+) -> NDArray[np.float32]:
     """Moving image resampled on a (rows, cols) grid through ``transform`` (grid px -> moving px),
     bicubic as the paper (step 2); zero outside the moving frame."""
-    return np.asarray(cv2.warpPerspective(np.asarray(moving, np.float32), np.asarray(transform, np.float64),
-                                          (shape[1], shape[0]), flags=interpolation | cv2.WARP_INVERSE_MAP,
-                                          borderMode=cv2.BORDER_CONSTANT, borderValue=0), np.float32)
+    return np.asarray(
+        cv2.warpPerspective(
+            np.asarray(moving, np.float32),
+            np.asarray(transform, np.float64),
+            (shape[1], shape[0]),
+            flags=interpolation | cv2.WARP_INVERSE_MAP,
+            borderMode=cv2.BORDER_CONSTANT,
+            borderValue=0,
+        ),
+        np.float32,
+    )

@@ -16,8 +16,19 @@ from typing import Any, AsyncIterator
 
 import numpy as np
 
-from drivers.base import (DepthFrame, DepthSensor, Device, DeviceHealth, Light, LinearStage, LineFrame,
-                          LineScanCamera, RotationStage, SnapshotCamera, SnapshotFrame)
+from drivers.base import (
+    DepthFrame,
+    DepthSensor,
+    Device,
+    DeviceHealth,
+    Light,
+    LinearStage,
+    LineFrame,
+    LineScanCamera,
+    RotationStage,
+    SnapshotCamera,
+    SnapshotFrame,
+)
 from drivers.errors import DeviceDisconnected, DeviceFault, DeviceTimeout
 
 
@@ -31,9 +42,11 @@ class _Outage:
     _defaults: dict[str, Any]
 
     def _remember_defaults(self) -> None:
-        self._defaults = {k: (set(v) if isinstance(v, set) else v) for k, v in vars(self).items()
-                          if k not in ("inner", "name", "_defaults") and not k.startswith("_")
-                          and not callable(v)}
+        self._defaults = {
+            k: (set(v) if isinstance(v, set) else v)
+            for k, v in vars(self).items()
+            if k not in ("inner", "name", "_defaults") and not k.startswith("_") and not callable(v)
+        }
 
     def disarm(self) -> None:
         """Every fault off (the link back, counters kept)."""
@@ -127,11 +140,15 @@ class FaultyLineCamera(_Outage, LineScanCamera):
                 await asyncio.sleep(timeout)
                 raise DeviceTimeout(self.name, f"no line within {timeout:.2f} s")
             this, k = k, k + 1
-            if this in self.drop or (self.drop_every and this % self.drop_every == self.drop_every - 1):
+            if this in self.drop or (
+                self.drop_every and this % self.drop_every == self.drop_every - 1
+            ):
                 self.dropped_here += 1
                 continue
             if self.saturate_from is not None and this >= self.saturate_from:
-                line = replace(line, data=np.full_like(line.data, self.max_dn), saturated_fraction=1.0)
+                line = replace(
+                    line, data=np.full_like(line.data, self.max_dn), saturated_fraction=1.0
+                )
             self.delivered += 1
             yield line
 
@@ -276,12 +293,19 @@ class FaultyLinearStage(_Outage, LinearStage):
         self._link()
         await self.inner.home(timeout)
 
-    async def move_to(self, position_mm: float, speed_mm_s: float | None = None, wait: bool = True,
-                      timeout: float = 60.0) -> None:
+    async def move_to(
+        self,
+        position_mm: float,
+        speed_mm_s: float | None = None,
+        wait: bool = True,
+        timeout: float = 60.0,
+    ) -> None:
         self._link()
         if self.reject_moves > 0:
             self.reject_moves -= 1
-            raise DeviceFault(self.name, f"controller rejected move to {position_mm:.3f} mm: RJ BUSY")
+            raise DeviceFault(
+                self.name, f"controller rejected move to {position_mm:.3f} mm: RJ BUSY"
+            )
         await self.inner.move_to(position_mm, speed_mm_s, wait, timeout)
 
     async def move_at(self, speed_mm_s: float) -> None:
@@ -320,12 +344,15 @@ class FaultyRotationStage(_Outage, RotationStage):
         self._link()
         await self.inner.home(timeout)
 
-    async def move_to(self, position: float, speed: float | None = None, wait: bool = True,
-                      timeout: float = 60.0) -> None:
+    async def move_to(
+        self, position: float, speed: float | None = None, wait: bool = True, timeout: float = 60.0
+    ) -> None:
         self._link()
         if self.reject_moves > 0:
             self.reject_moves -= 1
-            raise DeviceFault(self.name, f"controller rejected rotation to {position:.2f} deg: RJ BUSY")
+            raise DeviceFault(
+                self.name, f"controller rejected rotation to {position:.2f} deg: RJ BUSY"
+            )
         await self.inner.move_to(position, speed, wait, timeout)
 
     async def position(self, timeout: float = 5.0) -> tuple[float, int]:
@@ -361,9 +388,13 @@ def wrap_station(station) -> dict[str, Device]:
     """Put a faulty wrapper (faults disarmed) in front of every device of ``station`` and return
     the wrappers by device name. ``station.world`` is untouched: it is what tests check."""
     out: dict[str, Device] = {}
-    for slot, cls in (("line_camera", FaultyLineCamera), ("stage", FaultyLinearStage),
-                      ("rotation", FaultyRotationStage), ("depth", FaultyDepthSensor),
-                      ("snapshot_camera", FaultySnapshotCamera)):
+    for slot, cls in (
+        ("line_camera", FaultyLineCamera),
+        ("stage", FaultyLinearStage),
+        ("rotation", FaultyRotationStage),
+        ("depth", FaultyDepthSensor),
+        ("snapshot_camera", FaultySnapshotCamera),
+    ):
         dev = getattr(station, slot)
         if dev is not None:
             value, fake = _wrap(dev, cls)

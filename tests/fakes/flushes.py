@@ -14,7 +14,9 @@ class FlushCounter:
     ``flushed[-1]`` is the number of lines guaranteed on disk; ``on_flush(n)`` is called from
     the writer thread after each flush (the SIGKILL child writes it to a pipe-safe log)."""
 
-    def __init__(self, on_flush: Callable[[int], None] | None = None, topic: str | None = None) -> None:
+    def __init__(
+        self, on_flush: Callable[[int], None] | None = None, topic: str | None = None
+    ) -> None:
         self.on_flush = on_flush
         self.topic = topic
         self.flushed: list[int] = []

@@ -55,8 +55,15 @@ def _flush_log(path: Path) -> list[int]:
     return [int(x) for x in text.split("\n")[:-1] if x.strip()]  # the last piece may be torn
 
 
-def kill_mid_scan(config: Path, out_dir: Path, *, kill_after_lines: int, delay_s: float = 0.0,
-                  virtual: bool = False, timeout_s: float = 60.0) -> KillResult:
+def kill_mid_scan(
+    config: Path,
+    out_dir: Path,
+    *,
+    kill_after_lines: int,
+    delay_s: float = 0.0,
+    virtual: bool = False,
+    timeout_s: float = 60.0,
+) -> KillResult:
     """Run the child, SIGKILL it ``delay_s`` after at least ``kill_after_lines`` lines are
     flushed (a delay that is not a multiple of the flush interval lands mid-chunk)."""
     from plantfuse_station.recordings.salvage import open_mcap
@@ -70,20 +77,26 @@ def kill_mid_scan(config: Path, out_dir: Path, *, kill_after_lines: int, delay_s
     if virtual:
         cmd.append("--virtual")
     t0 = time.monotonic()
-    child = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    child = subprocess.Popen(
+        cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE
+    )
     try:
         while True:
             if child.poll() is not None:
                 err = child.stderr.read().decode(errors="replace") if child.stderr else ""
-                raise RuntimeError(f"capture finished (rc {child.returncode}) before {kill_after_lines} lines "
-                                   f"were flushed; flush log {_flush_log(log_path)}\n{err[-2000:]}")
+                raise RuntimeError(
+                    f"capture finished (rc {child.returncode}) before {kill_after_lines} lines "
+                    f"were flushed; flush log {_flush_log(log_path)}\n{err[-2000:]}"
+                )
             log = _flush_log(log_path)
             if log and log[-1] >= kill_after_lines:
                 time.sleep(delay_s)
                 os.kill(child.pid, signal.SIGKILL)
                 break
             if time.monotonic() - t0 > timeout_s:
-                raise RuntimeError(f"no {kill_after_lines} flushed lines within {timeout_s} s: {log}")
+                raise RuntimeError(
+                    f"no {kill_after_lines} flushed lines within {timeout_s} s: {log}"
+                )
             time.sleep(0.005)
         child.wait(10)
     finally:
@@ -99,7 +112,16 @@ def kill_mid_scan(config: Path, out_dir: Path, *, kill_after_lines: int, delay_s
     with src:
         seqs = [m.sequence for _s, _c, m in src.iter_messages(topics={"/line_camera/line"})]
         report = src.report
-    return KillResult(mcaps[-1], log[-1] if log else 0, len(log), len(seqs), seqs, report, child.returncode, child_s)
+    return KillResult(
+        mcaps[-1],
+        log[-1] if log else 0,
+        len(log),
+        len(seqs),
+        seqs,
+        report,
+        child.returncode,
+        child_s,
+    )
 
 
 # ------------------------------------------------------------------------------ child
@@ -123,7 +145,13 @@ def main(argv: list[str]) -> int:
     from plantfuse_station.acquisition.capture import capture_once
     from plantfuse_station.config import load_station
 
-    capture_once(load_station(args.config), "killed-plant", Path(args.out_dir), process=False, virtual=args.virtual)
+    capture_once(
+        load_station(args.config),
+        "killed-plant",
+        Path(args.out_dir),
+        process=False,
+        virtual=args.virtual,
+    )
     return 0
 
 

@@ -28,15 +28,25 @@ def chunk_layout(data: bytes) -> list[ChunkSpan]:
     for rec in reader.records:
         end = stream.tell()
         if isinstance(rec, Chunk):
-            msgs = tuple((r.channel_id, r.sequence) for r in breakup_chunk(rec) if isinstance(r, Message))
+            msgs = tuple(
+                (r.channel_id, r.sequence) for r in breakup_chunk(rec) if isinstance(r, Message)
+            )
             spans.append(ChunkSpan(pos, end, msgs))
         pos = end
     return spans
 
 
-def write_sample(path: str | os.PathLike, *, lines: int = 300, compression: CompressionType = CompressionType.ZSTD,
-                 chunk_size: int = 16_000, chunked: bool = True, flush_every: int = 40, seed: int = 0,
-                 attachment: bool = True) -> dict[tuple[str, int], bytes]:
+def write_sample(
+    path: str | os.PathLike,
+    *,
+    lines: int = 300,
+    compression: CompressionType = CompressionType.ZSTD,
+    chunk_size: int = 16_000,
+    chunked: bool = True,
+    flush_every: int = 40,
+    seed: int = 0,
+    attachment: bool = True,
+) -> dict[tuple[str, int], bytes]:
     """A small recording shaped like the station's (a line topic, an event topic, metadata,
     an attachment); returns {(topic, sequence): payload} for every message written."""
     import numpy as np

@@ -45,8 +45,10 @@ class SerialTap:
         self._master: int | None = None
         self._slave: int | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
-        self._faults = {"device": {"drop": 0, "garble": 0, "delay": 0.0},
-                        "host": {"drop": 0, "garble": 0, "delay": 0.0}}
+        self._faults = {
+            "device": {"drop": 0, "garble": 0, "delay": 0.0},
+            "host": {"drop": 0, "garble": 0, "delay": 0.0},
+        }
         self.mask = 0x04
         self.bytes = {"device": 0, "host": 0}
         self.dropped = {"device": 0, "host": 0}
@@ -179,9 +181,15 @@ async def tap_serial_stage(station) -> SerialTap:
         parent, holder = holder, holder.inner
     ctl = holder.controller  # SimSerialZaberStage
     tap = SerialTap(ctl.start())
-    stage = ZaberLinearStage(holder.name, tap.start(), mm_per_microstep=holder.mm_per_microstep,
-                             travel_mm=holder.travel_mm, max_speed_mm_s=holder.max_speed_mm_s,
-                             accel_mm_s2=holder.accel_mm_s2, timeout_s=holder.io_timeout_s)
+    stage = ZaberLinearStage(
+        holder.name,
+        tap.start(),
+        mm_per_microstep=holder.mm_per_microstep,
+        travel_mm=holder.travel_mm,
+        max_speed_mm_s=holder.max_speed_mm_s,
+        accel_mm_s2=holder.accel_mm_s2,
+        timeout_s=holder.io_timeout_s,
+    )
     announce_writes(stage)  # same-loop peer: hold the clock for bytes in flight
     if parent is None:
         station.stage = stage

@@ -33,26 +33,44 @@ def _arm_disk(d, rng, disk):
 
 
 FAULTS: dict[str, Callable[[dict, random.Random, Any], None]] = {
-    "camera lines dropped": lambda d, rng, _: setattr(d["line_camera"], "drop_every", rng.randint(3, 12)),
-    "camera stalls mid-scan": lambda d, rng, _: setattr(d["line_camera"], "stall_after", rng.randint(5, 40)),
-    "camera saturates": lambda d, rng, _: setattr(d["line_camera"], "saturate_from", rng.randint(0, 40)),
-    "camera vanishes mid-scan": lambda d, rng, _: (setattr(d["line_camera"], "vanish_after", rng.randint(5, 40)),
-                                                   setattr(d["line_camera"], "vanish_s", 2.0)),
-    "depth frame timeout (once)": lambda d, rng, _: setattr(d["depth"], "no_frame", {d["depth"].calls}),
-    "depth no frame at all": lambda d, rng, _: setattr(d["depth"], "no_frame",
-                                                       set(range(d["depth"].calls, d["depth"].calls + 50))),
-    "depth all pixels invalid": lambda d, rng, _: setattr(d["depth"], "all_invalid",
-                                                          set(range(d["depth"].calls, d["depth"].calls + 50))),
-    "lamp fails to switch on (once)": lambda d, rng, _: setattr(_lamp(d, rng), "fail_on_attempts", 1),
+    "camera lines dropped": lambda d, rng, _: setattr(
+        d["line_camera"], "drop_every", rng.randint(3, 12)
+    ),
+    "camera stalls mid-scan": lambda d, rng, _: setattr(
+        d["line_camera"], "stall_after", rng.randint(5, 40)
+    ),
+    "camera saturates": lambda d, rng, _: setattr(
+        d["line_camera"], "saturate_from", rng.randint(0, 40)
+    ),
+    "camera vanishes mid-scan": lambda d, rng, _: (
+        setattr(d["line_camera"], "vanish_after", rng.randint(5, 40)),
+        setattr(d["line_camera"], "vanish_s", 2.0),
+    ),
+    "depth frame timeout (once)": lambda d, rng, _: setattr(
+        d["depth"], "no_frame", {d["depth"].calls}
+    ),
+    "depth no frame at all": lambda d, rng, _: setattr(
+        d["depth"], "no_frame", set(range(d["depth"].calls, d["depth"].calls + 50))
+    ),
+    "depth all pixels invalid": lambda d, rng, _: setattr(
+        d["depth"], "all_invalid", set(range(d["depth"].calls, d["depth"].calls + 50))
+    ),
+    "lamp fails to switch on (once)": lambda d, rng, _: setattr(
+        _lamp(d, rng), "fail_on_attempts", 1
+    ),
     "lamp fails to switch on": lambda d, rng, _: setattr(_lamp(d, rng), "fail_on", True),
-    "lamp relay sticks on": lambda d, rng, _: setattr(_lamp(d, rng), "stuck_on_attempts", rng.randint(1, 3)),
+    "lamp relay sticks on": lambda d, rng, _: setattr(
+        _lamp(d, rng), "stuck_on_attempts", rng.randint(1, 3)
+    ),
     "stage rejects move": lambda d, rng, _: setattr(d["stage"], "reject_moves", 1),
-    "stage port vanishes briefly": lambda d, rng, _: (setattr(d["stage"], "vanish_after_polls",
-                                                              d["stage"].polls + rng.randint(3, 20)),
-                                                      setattr(d["stage"], "vanish_s", 0.5)),
-    "stage port vanishes": lambda d, rng, _: (setattr(d["stage"], "vanish_after_polls",
-                                                      d["stage"].polls + rng.randint(3, 20)),
-                                              setattr(d["stage"], "vanish_s", 3.0)),
+    "stage port vanishes briefly": lambda d, rng, _: (
+        setattr(d["stage"], "vanish_after_polls", d["stage"].polls + rng.randint(3, 20)),
+        setattr(d["stage"], "vanish_s", 0.5),
+    ),
+    "stage port vanishes": lambda d, rng, _: (
+        setattr(d["stage"], "vanish_after_polls", d["stage"].polls + rng.randint(3, 20)),
+        setattr(d["stage"], "vanish_s", 3.0),
+    ),
     "disk fills up": _arm_disk,
 }
 
@@ -78,16 +96,25 @@ def _vanish_and_return(tap, after_s: float) -> None:
 
 # byte-level faults on the serial line (tests/fakes/serial.py), armed mid-scan
 SERIAL_FAULTS: dict[str, Callable[[dict, random.Random, Any], None]] = {
-    "serial reply garbled": lambda d, rng, _: _when_scanning(d, lambda: d["_tap"].garble(1, to="host")),
-    "serial reply bytes dropped": lambda d, rng, _: _when_scanning(d, lambda: d["_tap"].drop(40, to="host")),
-    "serial reply delayed past timeout": lambda d, rng, _: _when_scanning(d, lambda: d["_tap"].delay(6.0)),
+    "serial reply garbled": lambda d, rng, _: _when_scanning(
+        d, lambda: d["_tap"].garble(1, to="host")
+    ),
+    "serial reply bytes dropped": lambda d, rng, _: _when_scanning(
+        d, lambda: d["_tap"].drop(40, to="host")
+    ),
+    "serial reply delayed past timeout": lambda d, rng, _: _when_scanning(
+        d, lambda: d["_tap"].delay(6.0)
+    ),
     "serial port vanishes and comes back": lambda d, rng, _: _when_scanning(
-        d, lambda: _vanish_and_return(d["_tap"], rng.uniform(0.3, 3.0))),
+        d, lambda: _vanish_and_return(d["_tap"], rng.uniform(0.3, 3.0))
+    ),
 }
 
 
 def _lamp(d: dict, rng: random.Random):
-    lamps = sorted(k for k in d if not k.startswith("_") and (k.startswith("lamp") or k.startswith("halogen")))
+    lamps = sorted(
+        k for k in d if not k.startswith("_") and (k.startswith("lamp") or k.startswith("halogen"))
+    )
     return d[rng.choice(lamps)]
 
 
@@ -126,8 +153,10 @@ class SoakStats:
     def recovered(self) -> int:
         """Captures with a fault injected that still completed because a retry or reconnect
         worked (a saturated capture completes with a warning, but is not 'recovered')."""
-        return sum(c.fault != "none" and c.outcome == "completed" and c.retries_recovered > 0
-                   for c in self.captures)
+        return sum(
+            c.fault != "none" and c.outcome == "completed" and c.retries_recovered > 0
+            for c in self.captures
+        )
 
     @property
     def lines_lost(self) -> int:
@@ -143,10 +172,12 @@ class SoakStats:
 
     def summary(self) -> str:
         by = collections.Counter((c.fault, c.outcome) for c in self.captures)
-        lines = [f"captures: {len(self.captures)}  completed: {self.completed}  faulted: {self.faulted}  "
-                 f"recovered: {self.recovered}  recorded lines lost: {self.lines_lost}  "
-                 f"lamps left on after a fault: {self.lamps_left_on}  stage left moving: {self.stage_left_moving}",
-                 f"daemon: {self.daemon}  virtual time: {self.virtual_s:.0f} s"]
+        lines = [
+            f"captures: {len(self.captures)}  completed: {self.completed}  faulted: {self.faulted}  "
+            f"recovered: {self.recovered}  recorded lines lost: {self.lines_lost}  "
+            f"lamps left on after a fault: {self.lamps_left_on}  stage left moving: {self.stage_left_moving}",
+            f"daemon: {self.daemon}  virtual time: {self.virtual_s:.0f} s",
+        ]
         for (fault, outcome), n in sorted(by.items()):
             lines.append(f"  {fault:32s} {outcome:11s} x{n}")
         return "\n".join(lines)
@@ -172,8 +203,16 @@ class _Disk:
             f.capacity = min(f.capacity, f.written + 2000)
 
 
-def run_soak(config: Path, out_dir: Path, *, captures: int = 50, seed: int = 0, faults: dict | None = None,
-             every_s: float = 60.0, serial: bool = False) -> SoakStats:
+def run_soak(
+    config: Path,
+    out_dir: Path,
+    *,
+    captures: int = 50,
+    seed: int = 0,
+    faults: dict | None = None,
+    every_s: float = 60.0,
+    serial: bool = False,
+) -> SoakStats:
     """Run the daemon for ``captures`` captures with random faults; see the module docstring.
 
     Faults are drawn in rounds: each round is a random permutation of every fault plus one
@@ -219,10 +258,15 @@ def run_soak(config: Path, out_dir: Path, *, captures: int = 50, seed: int = 0, 
             tap = await tap_serial_stage(station)
         devs: dict[str, Any] = dict(wrap_station(station))
         devs["_world"], devs["_tap"] = station.world, tap
-        schedule = Schedule.model_validate({
-            "timezone": "UTC", "overlap": "wait", "max_wait_s": 1e6,
-            "retry": {"attempts": 1, "backoff_s": 5.0, "factor": 2.0, "max_backoff_s": 60.0},
-            "entries": [{"name": "soak", "every": every_s, "plants": ["soak-plant"]}]})
+        schedule = Schedule.model_validate(
+            {
+                "timezone": "UTC",
+                "overlap": "wait",
+                "max_wait_s": 1e6,
+                "retry": {"attempts": 1, "backoff_s": 5.0, "factor": 2.0, "max_backoff_s": 60.0},
+                "entries": [{"name": "soak", "every": every_s, "plants": ["soak-plant"]}],
+            }
+        )
 
         async def faulty_run_capture(st, plant_id, out, **kw):
             if not deck:
@@ -256,15 +300,32 @@ def run_soak(config: Path, out_dir: Path, *, captures: int = 50, seed: int = 0, 
                         readable = sum(1 for _ in src.iter_messages(topics={LINE}))
                 except McapFormatError:
                     readable = 0
-            stats.captures.append(CaptureRecord(name, o.outcome, o.reason, flushes.lines_flushed, readable, unsafe,
-                                                getattr(o, "device_retries", 0),
-                                                getattr(o, "device_retries_recovered", 0),
-                                                fault_device=getattr(o, "fault_device", "")))
+            stats.captures.append(
+                CaptureRecord(
+                    name,
+                    o.outcome,
+                    o.reason,
+                    flushes.lines_flushed,
+                    readable,
+                    unsafe,
+                    getattr(o, "device_retries", 0),
+                    getattr(o, "device_retries_recovered", 0),
+                    fault_device=getattr(o, "fault_device", ""),
+                )
+            )
             return result, fut
 
         daemon_mod.run_capture = faulty_run_capture
-        d = daemon_mod.Daemon(cfg, schedule, out_dir=out_dir, socket=out_dir / "ctl.sock",
-                              status=out_dir / "status.json", max_captures=captures, process=False, station=station)
+        d = daemon_mod.Daemon(
+            cfg,
+            schedule,
+            out_dir=out_dir,
+            socket=out_dir / "ctl.sock",
+            status=out_dir / "status.json",
+            max_captures=captures,
+            process=False,
+            station=station,
+        )
         t0 = asyncio.get_running_loop().time()
         await d.run()
         stats.virtual_s = asyncio.get_running_loop().time() - t0

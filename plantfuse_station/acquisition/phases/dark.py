@@ -10,9 +10,16 @@ import numpy as np
 
 from drivers.clock import now_ns
 
-from plantfuse_station.acquisition.capture_context import (DARK_LINES, LAMP_OFF_SETTLE_S, SATURATED_LINE_FRACTION,
-                                                           SNAPSHOT_DARK_FULL_SCALE, SNAPSHOT_DARK_PERCENTILE,
-                                                           CaptureContext, LampsNotDark, log)
+from plantfuse_station.acquisition.capture_context import (
+    DARK_LINES,
+    LAMP_OFF_SETTLE_S,
+    SATURATED_LINE_FRACTION,
+    SNAPSHOT_DARK_FULL_SCALE,
+    SNAPSHOT_DARK_PERCENTILE,
+    CaptureContext,
+    LampsNotDark,
+    log,
+)
 from plantfuse_station.config import LineCameraCommon as LineCameraConfig
 from plantfuse_station.config import SnapshotCommon as SnapshotCameraConfig
 from plantfuse_station.recordings import schemas
@@ -40,12 +47,21 @@ async def check_line_dark(ctx: CaptureContext, lcfg: LineCameraConfig) -> float:
         await cam.stop()
     level = float(np.median(means))
     limit = lcfg.dark_level_dn + lcfg.dark_tolerance_dn
-    ctx.event("dark_check", mean_dn=level, dark_level_dn=lcfg.dark_level_dn, limit_dn=limit, lines=len(means))
+    ctx.event(
+        "dark_check",
+        mean_dn=level,
+        dark_level_dn=lcfg.dark_level_dn,
+        limit_dn=limit,
+        lines=len(means),
+    )
     if level > limit:
-        raise LampsNotDark(_lamp_names(ctx), f"lamps read back off but {cam.name} sees light: dark lines at "
-                                             f"{level:.1f} DN, dark level {lcfg.dark_level_dn:g} + "
-                                             f"{lcfg.dark_tolerance_dn:g} DN (a welded relay contact, a lamp on "
-                                             f"another circuit, room light)")
+        raise LampsNotDark(
+            _lamp_names(ctx),
+            f"lamps read back off but {cam.name} sees light: dark lines at "
+            f"{level:.1f} DN, dark level {lcfg.dark_level_dn:g} + "
+            f"{lcfg.dark_tolerance_dn:g} DN (a welded relay contact, a lamp on "
+            f"another circuit, room light)",
+        )
     return level
 
 
@@ -58,7 +74,9 @@ class DarkLines:
     means: list[float] = field(default_factory=list)
 
 
-async def _read_dark_lines(ctx: CaptureContext, lcfg: LineCameraConfig, n: int, tally: DarkLines) -> None:
+async def _read_dark_lines(
+    ctx: CaptureContext, lcfg: LineCameraConfig, n: int, tally: DarkLines
+) -> None:
     """``n`` lines with no light, recorded on ``TOPIC_DARK_LINE``, counted in ``tally``."""
     cam, rec = ctx.station.line_camera, ctx.recorder
     assert cam is not None
@@ -73,8 +91,15 @@ async def _read_dark_lines(ctx: CaptureContext, lcfg: LineCameraConfig, n: int, 
             if line.saturated_fraction > SATURATED_LINE_FRACTION:
                 tally.saturated += 1
             else:
-                rec.image(schemas.TOPIC_DARK_LINE, line.data, "mono16", line.timestamp_ns, now_ns(),
-                          "line_camera", tally.recorded)
+                rec.image(
+                    schemas.TOPIC_DARK_LINE,
+                    line.data,
+                    "mono16",
+                    line.timestamp_ns,
+                    now_ns(),
+                    "line_camera",
+                    tally.recorded,
+                )
                 tally.means.append(float(line.data.mean()))
                 tally.recorded += 1
             if tally.recorded + tally.saturated >= n:
@@ -103,23 +128,35 @@ async def line_dark_reference(ctx: CaptureContext, lcfg: LineCameraConfig, n: in
     except asyncio.CancelledError:
         raise
     except Exception as e:  # noqa: BLE001 - the scan is recorded; only its dark reference is lost
-        o.warnings.append(f"{cam.name}: dark lines failed after {tally.recorded} of {n} ({e}); processing falls "
-                          f"back to the reference model's dark level")
+        o.warnings.append(
+            f"{cam.name}: dark lines failed after {tally.recorded} of {n} ({e}); processing falls "
+            f"back to the reference model's dark level"
+        )
         log.warning("capture %s: dark lines failed: %s", o.capture_id, e)
     recorded, saturated, level = tally.recorded, tally.saturated, tally.means
     if saturated:
-        o.warnings.append(f"{cam.name}: {saturated} of {recorded + saturated} dark lines ({how}) at full scale "
-                          f"were left out: is light reaching the sensor?")
-    ctx.event("dark_lines", lines=recorded, saturated=saturated, how=how,
-              mean_dn=float(np.median(level)) if level else None, integration_ms=lcfg.integration_ms)
+        o.warnings.append(
+            f"{cam.name}: {saturated} of {recorded + saturated} dark lines ({how}) at full scale "
+            f"were left out: is light reaching the sensor?"
+        )
+    ctx.event(
+        "dark_lines",
+        lines=recorded,
+        saturated=saturated,
+        how=how,
+        mean_dn=float(np.median(level)) if level else None,
+        integration_ms=lcfg.integration_ms,
+    )
     return recorded
 
 
 def _snapshot_dark_limit(scfg: SnapshotCameraConfig) -> tuple[float, str]:
     """The dark frames' limit (DN) and how it was set."""
     if scfg.dark_level_dn is not None:
-        return (scfg.dark_level_dn + scfg.dark_tolerance_dn,
-                f"dark level {scfg.dark_level_dn:g} + {scfg.dark_tolerance_dn:g} DN")
+        return (
+            scfg.dark_level_dn + scfg.dark_tolerance_dn,
+            f"dark level {scfg.dark_level_dn:g} + {scfg.dark_tolerance_dn:g} DN",
+        )
     max_dn = (1 << scfg.bit_depth) - 1
     return SNAPSHOT_DARK_FULL_SCALE * max_dn, f"{SNAPSHOT_DARK_FULL_SCALE:.0%} of full scale"
 
@@ -148,17 +185,29 @@ async def snapshot_dark(ctx: CaptureContext, scfg: SnapshotCameraConfig, n: int)
     acc: np.ndarray | None = None
     for k in range(n):
         frame = await cam.capture(scfg.integration_ms)
-        ctx.recorder.snapshot(schemas.TOPIC_SNAPSHOT_DARK, frame.cube, frame.timestamp_ns, now_ns(), sequence=k)
+        ctx.recorder.snapshot(
+            schemas.TOPIC_SNAPSHOT_DARK, frame.cube, frame.timestamp_ns, now_ns(), sequence=k
+        )
         acc = frame.cube.astype(np.float64) if acc is None else acc + frame.cube
         o.dark_frames += 1
     assert acc is not None
     mean = acc / n
     level = float(np.percentile(mean, SNAPSHOT_DARK_PERCENTILE))
     limit, basis = _snapshot_dark_limit(scfg)
-    ctx.event("dark_frames", frames=n, how="lamps off", integration_ms=scfg.integration_ms,
-              median_dn=float(np.median(mean)), p99_dn=level, limit_dn=limit)
+    ctx.event(
+        "dark_frames",
+        frames=n,
+        how="lamps off",
+        integration_ms=scfg.integration_ms,
+        median_dn=float(np.median(mean)),
+        p99_dn=level,
+        limit_dn=limit,
+    )
     if level > limit:
-        raise LampsNotDark(_lamp_names(ctx), f"lamps read back off but {cam.name} sees light: dark frames at "
-                                             f"{level:.1f} DN (99th percentile), limit {limit:.1f} DN ({basis}; a "
-                                             f"welded relay contact, a lamp on another circuit, room light)")
+        raise LampsNotDark(
+            _lamp_names(ctx),
+            f"lamps read back off but {cam.name} sees light: dark frames at "
+            f"{level:.1f} DN (99th percentile), limit {limit:.1f} DN ({basis}; a "
+            f"welded relay contact, a lamp on another circuit, room light)",
+        )
     return n

@@ -12,8 +12,9 @@ from plantfuse_station.recordings import schemas
 STILL_MM = 0.05  # the stage moved during the depth frames if its polls differ by more
 
 
-async def depth_frames(ctx: CaptureContext, n: int, view: int, phase: str, base: float,
-                       span: float) -> list[DepthFrame]:
+async def depth_frames(
+    ctx: CaptureContext, n: int, view: int, phase: str, base: float, span: float
+) -> list[DepthFrame]:
     """``n`` depth frames (with amplitude or colour where the sensor gives them) for ``view``;
     progress from ``base`` over ``span``."""
     rec, depth = ctx.recorder, ctx.station.depth
@@ -22,13 +23,30 @@ async def depth_frames(ctx: CaptureContext, n: int, view: int, phase: str, base:
         frame = await depth.capture()
         t = now_ns()
         if i == 0:
-            rec.proto(schemas.TOPIC_DEPTH_CAL, schemas.camera_calibration(frame.intrinsics, frame.timestamp_ns,
-                                                                          "depth"), t, frame.timestamp_ns, view)
-        rec.image(schemas.TOPIC_DEPTH, frame.depth_mm, "32FC1", frame.timestamp_ns, t, "depth", view)
+            rec.proto(
+                schemas.TOPIC_DEPTH_CAL,
+                schemas.camera_calibration(frame.intrinsics, frame.timestamp_ns, "depth"),
+                t,
+                frame.timestamp_ns,
+                view,
+            )
+        rec.image(
+            schemas.TOPIC_DEPTH, frame.depth_mm, "32FC1", frame.timestamp_ns, t, "depth", view
+        )
         if frame.amplitude is not None:
-            rec.image(schemas.TOPIC_AMPLITUDE, frame.amplitude, "32FC1", frame.timestamp_ns, t, "depth", view)
+            rec.image(
+                schemas.TOPIC_AMPLITUDE,
+                frame.amplitude,
+                "32FC1",
+                frame.timestamp_ns,
+                t,
+                "depth",
+                view,
+            )
         if frame.color is not None:
-            rec.image(schemas.TOPIC_COLOR, frame.color, "rgb8", frame.timestamp_ns, t, "depth", view)
+            rec.image(
+                schemas.TOPIC_COLOR, frame.color, "rgb8", frame.timestamp_ns, t, "depth", view
+            )
         frames.append(frame)
         ctx.outcome.depth_frames += 1
         ctx.progress(phase, base + span * (i + 1) / n, f"depth {i + 1}/{n}")
@@ -46,7 +64,9 @@ async def depth_at_rest(ctx: CaptureContext, n: int) -> float:
     await depth_frames(ctx, n, 0, "depth", 0.05, 0.1)
     x1, _ = await ctx.poll_stage()
     if abs(x1 - x0) > STILL_MM:
-        raise DeviceFault(stage.name, f"stage moved during the depth frames ({x0:.3f} -> {x1:.3f} mm)")
+        raise DeviceFault(
+            stage.name, f"stage moved during the depth frames ({x0:.3f} -> {x1:.3f} mm)"
+        )
     at = float((x0 + x1) / 2)
     ctx.outcome.depth_stage_position_mm = at
     ctx.event("depth_done", stage_position_mm=at, frames=n)

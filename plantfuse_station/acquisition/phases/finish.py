@@ -24,10 +24,16 @@ def judge(ctx: CaptureContext) -> tuple[str, str]:
     if ctx.cfg.family == "pushbroom":
         missing = o.lines_expected - o.lines_in_scan
         if missing > max(1, INCOMPLETE_FRACTION * o.lines_expected):
-            cam = ctx.station.line_camera.name if ctx.station.line_camera is not None else "line_camera"
-            return "incomplete", (f"{cam}: {o.lines_in_scan} of {o.lines_expected} expected lines cover the scan "
-                                  f"({missing} missing; {o.lines_lost} lost in transport, "
-                                  f"{o.lines_recorded} recorded in all)")
+            cam = (
+                ctx.station.line_camera.name
+                if ctx.station.line_camera is not None
+                else "line_camera"
+            )
+            return "incomplete", (
+                f"{cam}: {o.lines_in_scan} of {o.lines_expected} expected lines cover the scan "
+                f"({missing} missing; {o.lines_lost} lost in transport, "
+                f"{o.lines_recorded} recorded in all)"
+            )
     elif o.views_recorded < o.views_expected:
         return "incomplete", f"{o.views_recorded} of {o.views_expected} views recorded"
     return "completed", ""
@@ -46,8 +52,15 @@ def record_retries(ctx: CaptureContext) -> None:
     o.device_retries_recovered = sum(1 for ev in mine if ev.recovered is True)
     for ev in mine:
         t_ns = now_ns() - int((loop.time() - ev.time_s) * 1e9)
-        ctx.event_quiet("device_retry", device=ev.device, call=ev.call, attempt=ev.attempt, error=ev.error,
-                        recovered=ev.recovered, at_ns=t_ns)
+        ctx.event_quiet(
+            "device_retry",
+            device=ev.device,
+            call=ev.call,
+            attempt=ev.attempt,
+            error=ev.error,
+            recovered=ev.recovered,
+            at_ns=t_ns,
+        )
 
 
 async def _stop_camera(ctx: CaptureContext) -> list[str]:
@@ -66,7 +79,10 @@ async def make_safe(ctx: CaptureContext) -> list[str]:
     then every axis at rest, not decelerating. Returns the problems."""
     cam_errors, safe_errors = await asyncio.gather(_stop_camera(ctx), ctx.station.make_safe())
     errors = list(cam_errors) + list(safe_errors)
-    for axis in (ctx.station.stage, ctx.station.rotation):  # the scanning stage, the snapshot holder
+    for axis in (
+        ctx.station.stage,
+        ctx.station.rotation,
+    ):  # the scanning stage, the snapshot holder
         if axis is None:
             continue
         try:
@@ -92,13 +108,21 @@ async def account_disk_full(ctx: CaptureContext) -> None:
     o.views_recorded = max(0, o.views_recorded - views)
     dropped = sum(disk.dropped.values())
     if o.outcome == "completed" and not dropped:
-        o.warnings.append(f"disk full at the end of the recording: {rec.path.parent} has no room left")
+        o.warnings.append(
+            f"disk full at the end of the recording: {rec.path.parent} has no room left"
+        )
         return
-    kept = (f"{o.views_recorded} of {o.views_expected} views kept" if ctx.cfg.family == "snapshot"
-            else f"{o.lines_recorded} lines kept")
+    kept = (
+        f"{o.views_recorded} of {o.views_expected} views kept"
+        if ctx.cfg.family == "snapshot"
+        else f"{o.lines_recorded} lines kept"
+    )
     o.outcome = "failed"
-    o.reason = (f"disk full in phase {o.phase or ctx.phase}: {rec.path.parent} has no room left; the capture "
-                f"stopped safe, {kept}" + (f" ({dropped} queued frames/lines were not written)" if dropped else ""))
+    o.reason = (
+        f"disk full in phase {o.phase or ctx.phase}: {rec.path.parent} has no room left; the capture "
+        f"stopped safe, {kept}"
+        + (f" ({dropped} queued frames/lines were not written)" if dropped else "")
+    )
 
 
 def _record_end(ctx: CaptureContext) -> str:
@@ -109,11 +133,15 @@ def _record_end(ctx: CaptureContext) -> str:
     try:  # a failed recorder must not stop the outcome from being returned
         for light in ctx.station.lights:
             if rec.is_open:
-                rec.json(schemas.TOPIC_LIGHTS, {"name": light.name, "on": False, "safe": True}, now_ns())
+                rec.json(
+                    schemas.TOPIC_LIGHTS, {"name": light.name, "on": False, "safe": True}, now_ns()
+                )
         o.ended_ns = now_ns()
         o.recorder = asdict(rec.stats)
         ctx.event("outcome", outcome=o.outcome, reason=o.reason)
-        rec.metadata("outcome", {"json": json.dumps(o.to_dict()), "outcome": o.outcome, "reason": o.reason})
+        rec.metadata(
+            "outcome", {"json": json.dumps(o.to_dict()), "outcome": o.outcome, "reason": o.reason}
+        )
     except Exception as e:  # noqa: BLE001
         return str(e)
     return ""

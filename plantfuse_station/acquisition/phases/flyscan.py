@@ -24,9 +24,17 @@ from drivers.clock import now_ns
 from drivers.errors import DeviceFault
 from drivers.flyscan import FlyStatus, LineCameraFlyer, ScanPlan, StageFlyer, interp_positions
 
-from plantfuse_station.acquisition.capture_context import (BACKLASH_APPROACH_MM, LATE_LINE_S, RUNAWAY_MARGIN,
-                                                           SATURATED_LINE_FRACTION, CaptureContext, RunawayScan,
-                                                           log, move_s, move_timeout)
+from plantfuse_station.acquisition.capture_context import (
+    BACKLASH_APPROACH_MM,
+    LATE_LINE_S,
+    RUNAWAY_MARGIN,
+    SATURATED_LINE_FRACTION,
+    CaptureContext,
+    RunawayScan,
+    log,
+    move_s,
+    move_timeout,
+)
 from plantfuse_station.config import PushbroomPlan
 from plantfuse_station.recordings import schemas
 
@@ -49,12 +57,23 @@ def scan_geometry(ctx: CaptureContext, plan: PushbroomPlan) -> ScanGeometry:
     stage, scfg, lcfg = ctx.station.stage, ctx.cfg.devices.stage, ctx.cfg.devices.line_camera
     assert stage is not None and scfg is not None and lcfg is not None
     lo, hi = stage.travel_mm
-    run = plan.scan_speed_mm_s ** 2 / (2 * scfg.accel_mm_s2) + plan.scan_speed_mm_s * RUN_UP_AT_SPEED_S
+    run = (
+        plan.scan_speed_mm_s**2 / (2 * scfg.accel_mm_s2) + plan.scan_speed_mm_s * RUN_UP_AT_SPEED_S
+    )
     rest, far = max(lo, plan.scan_start_mm - run), min(hi, plan.scan_end_mm + run)
     run_from, run_to = (rest, far) if plan.direction == "forward" else (far, rest)
-    scan = ScanPlan(plan.scan_start_mm, plan.scan_end_mm, plan.scan_speed_mm_s, run_from, run_to,
-                    lcfg.frame_rate_hz, lcfg.integration_ms, direction=plan.direction,
-                    trigger=lcfg.line_trigger, poll_hz=plan.position_poll_hz)
+    scan = ScanPlan(
+        plan.scan_start_mm,
+        plan.scan_end_mm,
+        plan.scan_speed_mm_s,
+        run_from,
+        run_to,
+        lcfg.frame_rate_hz,
+        lcfg.integration_ms,
+        direction=plan.direction,
+        trigger=lcfg.line_trigger,
+        poll_hz=plan.position_poll_hz,
+    )
     return ScanGeometry(rest, far, lo, scan)
 
 
@@ -63,8 +82,12 @@ def scan_planned_s(ctx: CaptureContext, geo: ScanGeometry) -> float:
     move to the far end first."""
     scfg, lcfg = ctx.cfg.devices.stage, ctx.cfg.devices.line_camera
     assert scfg is not None and lcfg is not None
-    return (geo.scan.run_s + lcfg.buffer_lines / lcfg.frame_rate_hz + 1.0
-            + move_s(abs(geo.scan.run_from_mm - geo.rest_mm), scfg.max_speed_mm_s, scfg.accel_mm_s2))
+    return (
+        geo.scan.run_s
+        + lcfg.buffer_lines / lcfg.frame_rate_hz
+        + 1.0
+        + move_s(abs(geo.scan.run_from_mm - geo.rest_mm), scfg.max_speed_mm_s, scfg.accel_mm_s2)
+    )
 
 
 async def approach_from_below(ctx: CaptureContext, geo: ScanGeometry) -> None:
@@ -91,7 +114,9 @@ async def return_stage(ctx: CaptureContext, plan: PushbroomPlan, geo: ScanGeomet
     async with ctx.watch("return", move_s(span, back_speed, scfg.accel_mm_s2)):
         ctx.event("return_start")
         ctx.progress("return", 0.95, "stage back")
-        await stage.move_to(geo.rest_mm, speed_mm_s=back_speed, wait=True, timeout=move_timeout(span, back_speed))
+        await stage.move_to(
+            geo.rest_mm, speed_mm_s=back_speed, wait=True, timeout=move_timeout(span, back_speed)
+        )
         await ctx.lights(False)
     ctx.event("lights_off")
 
@@ -107,11 +132,17 @@ class ScanRecord:
         self.ctx, self.scan, self.rec, self.o = ctx, scan, ctx.recorder, ctx.outcome
         self.frame_period = 1.0 / lcfg.frame_rate_hz
         self.lag_s = lcfg.buffer_lines * self.frame_period + 1.0
-        self.cam_name = ctx.station.line_camera.name if ctx.station.line_camera is not None else "line camera"
+        self.cam_name = (
+            ctx.station.line_camera.name if ctx.station.line_camera is not None else "line camera"
+        )
         # the runaway guard: the lines of the whole run (run-up to run-out) and the delivery
         # lag, plus a margin; a stream that goes on beyond is a camera that did not stop
-        self.lines_max = int(np.ceil((scan.run_s + self.lag_s) * lcfg.frame_rate_hz * (1.0 + RUNAWAY_MARGIN)))
-        self.pending: list[tuple[LineFrame, int]] = []  # lines whose mid-exposure is after the last poll
+        self.lines_max = int(
+            np.ceil((scan.run_s + self.lag_s) * lcfg.frame_rate_hz * (1.0 + RUNAWAY_MARGIN))
+        )
+        self.pending: list[
+            tuple[LineFrame, int]
+        ] = []  # lines whose mid-exposure is after the last poll
         self.last_index: int | None = None
         self.last_mid_ns = -1
         self.end_ns: int | None = None  # when a measured position was first past the region
@@ -124,14 +155,25 @@ class ScanRecord:
     def line(self, line: LineFrame) -> None:
         o = self.o
         t_rx = now_ns()
-        self.rec.image(schemas.TOPIC_LINE, line.data, "mono16", line.timestamp_ns, t_rx, "line_camera", line.index)
+        self.rec.image(
+            schemas.TOPIC_LINE,
+            line.data,
+            "mono16",
+            line.timestamp_ns,
+            t_rx,
+            "line_camera",
+            line.index,
+        )
         if self.last_index is not None and line.index > self.last_index + 1:
             o.index_gap_lines += line.index - self.last_index - 1
         self.last_index = line.index
         o.lines_recorded += 1
         if o.lines_recorded >= o.lines_max:
-            raise RunawayScan(self.cam_name, f"runaway scan: {o.lines_recorded} lines recorded, the run "
-                                             f"plans at most {o.lines_max}")
+            raise RunawayScan(
+                self.cam_name,
+                f"runaway scan: {o.lines_recorded} lines recorded, the run "
+                f"plans at most {o.lines_max}",
+            )
         if line.saturated_fraction > SATURATED_LINE_FRACTION:
             o.lines_saturated += 1
         if (t_rx - line.timestamp_ns) / 1e9 - line.exposure_ms / 1000.0 > LATE_LINE_S:
@@ -157,14 +199,25 @@ class ScanRecord:
             line.stage_position_mm = float(x)
             if self.scan.in_region(float(x)):
                 self.o.lines_in_scan += 1
-            self.rec.json(schemas.TOPIC_LINE_META,
-                          {"index": line.index, "timestamp_ns": line.timestamp_ns, "mid_exposure_ns": tm,
-                           "stage_position_mm": float(x), "exposure_ms": line.exposure_ms,
-                           "saturated_fraction": line.saturated_fraction}, now_ns(), line.timestamp_ns,
-                          line.index)
-        del self.pending[:len(ready)]
+            self.rec.json(
+                schemas.TOPIC_LINE_META,
+                {
+                    "index": line.index,
+                    "timestamp_ns": line.timestamp_ns,
+                    "mid_exposure_ns": tm,
+                    "stage_position_mm": float(x),
+                    "exposure_ms": line.exposure_ms,
+                    "saturated_fraction": line.saturated_fraction,
+                },
+                now_ns(),
+                line.timestamp_ns,
+                line.index,
+            )
+        del self.pending[: len(ready)]
 
-    async def until_past_region(self, end: FlyStatus, reading: asyncio.Task[None], stage_fly: StageFlyer) -> None:
+    async def until_past_region(
+        self, end: FlyStatus, reading: asyncio.Task[None], stage_fly: StageFlyer
+    ) -> None:
         """Until the stage's ``complete`` is done; a device error of either side is raised."""
         finished, _ = await asyncio.wait({end.future, reading}, return_when=asyncio.FIRST_COMPLETED)
         for t in finished:
@@ -180,17 +233,25 @@ class ScanRecord:
         completed only once the stream has reached the moment the stage passed the region."""
         o = self.o
         caught = asyncio.get_running_loop().create_task(self.caught_up.wait())
-        await asyncio.wait({caught, reading}, timeout=self.lag_s, return_when=asyncio.FIRST_COMPLETED)
+        await asyncio.wait(
+            {caught, reading}, timeout=self.lag_s, return_when=asyncio.FIRST_COMPLETED
+        )
         caught.cancel()
         if reading.done():
             reading.result()  # a device error while catching up
             raise DeviceFault(self.cam_name, "line stream ended during the scan")
         if not self.caught_up.is_set():
             end = self.end_ns or 0
-            missing = int((end - self.last_mid_ns) / 1e9 / self.frame_period) if self.last_mid_ns > 0 else 0
+            missing = (
+                int((end - self.last_mid_ns) / 1e9 / self.frame_period)
+                if self.last_mid_ns > 0
+                else 0
+            )
             o.undelivered_lines = max(missing, 0)
-            o.warnings.append(f"line stream still behind the scan end {self.lag_s:.1f} s after it; "
-                              f"~{o.undelivered_lines} lines exposed before the scan end were never delivered")
+            o.warnings.append(
+                f"line stream still behind the scan end {self.lag_s:.1f} s after it; "
+                f"~{o.undelivered_lines} lines exposed before the scan end were never delivered"
+            )
 
     async def close(self, stage_fly: StageFlyer, reading: asyncio.Task[None] | None) -> None:
         """End polling and reading, bounded: a task that ignored its cancellation must not keep
@@ -202,28 +263,42 @@ class ScanRecord:
         if tasks:
             _, stuck = await asyncio.wait(tasks, timeout=0.5)
             for t in stuck:
-                log.error("capture %s: task %s did not end when cancelled", self.o.capture_id, t.get_name())
+                log.error(
+                    "capture %s: task %s did not end when cancelled",
+                    self.o.capture_id,
+                    t.get_name(),
+                )
         self.stamp(True)
 
     def account(self, device_dropped: int, polls: int) -> None:
         o = self.o
         o.device_dropped_lines = device_dropped
         o.lines_lost = max(o.index_gap_lines, o.device_dropped_lines) + o.undelivered_lines
-        self.ctx.event("scan_done", lines_recorded=o.lines_recorded, lines_lost=o.lines_lost,
-                        lines_late=o.lines_late, index_gap_lines=o.index_gap_lines,
-                        device_dropped_lines=o.device_dropped_lines, polls=polls)
+        self.ctx.event(
+            "scan_done",
+            lines_recorded=o.lines_recorded,
+            lines_lost=o.lines_lost,
+            lines_late=o.lines_late,
+            index_gap_lines=o.index_gap_lines,
+            device_dropped_lines=o.device_dropped_lines,
+            polls=polls,
+        )
         if o.lines_lost:
             o.warnings.append(f"{o.lines_lost} lines lost during the scan")
         if o.lines_saturated:
-            o.warnings.append(f"{self.cam_name}: {o.lines_saturated} of {o.lines_recorded} lines saturated "
-                              f"(more than {SATURATED_LINE_FRACTION:.0%} of samples at full scale)")
+            o.warnings.append(
+                f"{self.cam_name}: {o.lines_saturated} of {o.lines_recorded} lines saturated "
+                f"(more than {SATURATED_LINE_FRACTION:.0%} of samples at full scale)"
+            )
             self.ctx.event("saturation", device=self.cam_name, lines=o.lines_saturated)
 
 
 def _scan_progress(ctx: CaptureContext):
     def progress(current: float, fraction: float, phase: str, **_: Any) -> None:
         ctx.phase = phase
-        ctx.progress("scan", 0.15 + 0.8 * fraction, f"{current:.1f} mm, {ctx.outcome.lines_recorded} lines")
+        ctx.progress(
+            "scan", 0.15 + 0.8 * fraction, f"{current:.1f} mm, {ctx.outcome.lines_recorded} lines"
+        )
 
     return progress
 
@@ -236,13 +311,24 @@ async def fly_scan(ctx: CaptureContext, scan: ScanPlan) -> None:
     stage, cam, scfg = ctx.station.stage, ctx.station.line_camera, ctx.cfg.devices.stage
     assert stage is not None and cam is not None and scfg is not None
     record = ScanRecord(ctx, scan)
-    stage_fly = StageFlyer(stage, on_position=ctx.record_pose, position_timeout_s=ctx.stage_timeout(),
-                           travel_speed_mm_s=scfg.max_speed_mm_s)
+    stage_fly = StageFlyer(
+        stage,
+        on_position=ctx.record_pose,
+        position_timeout_s=ctx.stage_timeout(),
+        travel_speed_mm_s=scfg.max_speed_mm_s,
+    )
     cam_fly = LineCameraFlyer(cam)
     ctx.outcome.lines_max = record.lines_max
-    ctx.event("scan_start", start_mm=scan.start_mm, end_mm=scan.end_mm, speed_mm_s=scan.speed_mm_s,
-              run_from_mm=scan.run_from_mm, run_to_mm=scan.run_to_mm, direction=scan.direction,
-              trigger=scan.trigger)
+    ctx.event(
+        "scan_start",
+        start_mm=scan.start_mm,
+        end_mm=scan.end_mm,
+        speed_mm_s=scan.speed_mm_s,
+        run_from_mm=scan.run_from_mm,
+        run_to_mm=scan.run_to_mm,
+        direction=scan.direction,
+        trigger=scan.trigger,
+    )
     ctx.poll_t.clear()
     ctx.poll_x.clear()
     await stage_fly.prepare(scan)

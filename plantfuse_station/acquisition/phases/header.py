@@ -16,10 +16,16 @@ from plantfuse_station.recordings import schemas
 
 def _capture_metadata(ctx: CaptureContext) -> dict[str, object]:
     o, cfg = ctx.outcome, ctx.cfg
-    return {"capture_id": o.capture_id, "station_id": cfg.station_id, "plant_id": ctx.plant_id,
-            "family": cfg.family, "started_ns": o.started_ns, "position": ctx.position or "",
-            "lines_expected": cfg.expected_lines() if cfg.family == "pushbroom" else 0,
-            "views_expected": getattr(cfg.capture, "views", 0)}
+    return {
+        "capture_id": o.capture_id,
+        "station_id": cfg.station_id,
+        "plant_id": ctx.plant_id,
+        "family": cfg.family,
+        "started_ns": o.started_ns,
+        "position": ctx.position or "",
+        "lines_expected": cfg.expected_lines() if cfg.family == "pushbroom" else 0,
+        "views_expected": getattr(cfg.capture, "views", 0),
+    }
 
 
 def _write_files(ctx: CaptureContext, calibration: CalibrationCheck) -> None:
@@ -33,13 +39,26 @@ def _write_files(ctx: CaptureContext, calibration: CalibrationCheck) -> None:
     rec.metadata("station_config", {"json": cfg_json, "source_path": cfg.source_path or ""})
     rec.attachment("station_config.json", "application/json", cfg_json.encode(), t)
     if cfg.source_path and Path(cfg.source_path).exists():
-        rec.attachment("station_config.yaml", "application/yaml", Path(cfg.source_path).read_bytes(), t)
+        rec.attachment(
+            "station_config.yaml", "application/yaml", Path(cfg.source_path).read_bytes(), t
+        )
     if calibration.data is not None:
-        rec.attachment("calibration.json", "application/json", json.dumps(calibration.data, indent=2).encode(), t)
+        rec.attachment(
+            "calibration.json",
+            "application/json",
+            json.dumps(calibration.data, indent=2).encode(),
+            t,
+        )
         rec.metadata("calibration", {"path": str(calibration.path), "status": "ok"})
     else:
-        rec.metadata("calibration", {"path": str(calibration.path or ""), "status": "missing",
-                                     "problem": calibration.problem})
+        rec.metadata(
+            "calibration",
+            {
+                "path": str(calibration.path or ""),
+                "status": "missing",
+                "problem": calibration.problem,
+            },
+        )
 
 
 async def write_header(ctx: CaptureContext, calibration: CalibrationCheck) -> None:

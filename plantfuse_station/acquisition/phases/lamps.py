@@ -9,7 +9,9 @@ from typing import Awaitable, Callable
 from plantfuse_station.acquisition.capture_context import CaptureContext
 
 
-async def warm_up(ctx: CaptureContext, move_planned_s: float, meanwhile: Callable[[], Awaitable[None]]) -> None:
+async def warm_up(
+    ctx: CaptureContext, move_planned_s: float, meanwhile: Callable[[], Awaitable[None]]
+) -> None:
     """Every lamp on, then ``meanwhile()`` (a move planned to take ``move_planned_s``), then the
     rest of the longest lamp warm-up; phase ``warm-up`` under the watchdog."""
     warmup = ctx.warmup_s()

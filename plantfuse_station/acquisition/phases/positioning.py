@@ -4,8 +4,12 @@ from __future__ import annotations
 
 from drivers.errors import DeviceFault
 
-from plantfuse_station.acquisition.capture_context import (POSITION_TOLERANCE_MM, CaptureContext, move_s,
-                                                           move_timeout)
+from plantfuse_station.acquisition.capture_context import (
+    POSITION_TOLERANCE_MM,
+    CaptureContext,
+    move_s,
+    move_timeout,
+)
 
 
 async def go_to_position(ctx: CaptureContext, position: str) -> float:
@@ -18,11 +22,15 @@ async def go_to_position(ctx: CaptureContext, position: str) -> float:
     ctx.event("positioning", position=position, target_mm=target)
     lo, hi = pcfg.travel_mm
     async with ctx.watch("positioning", move_s(hi - lo, pcfg.max_speed_mm_s, pcfg.accel_mm_s2)):
-        await positioner.move_to(target, wait=True, timeout=move_timeout(hi - lo, pcfg.max_speed_mm_s))
+        await positioner.move_to(
+            target, wait=True, timeout=move_timeout(hi - lo, pcfg.max_speed_mm_s)
+        )
         measured, _ = await positioner.position(timeout=pcfg.timeout_s)
     if abs(measured - target) > POSITION_TOLERANCE_MM:
-        raise DeviceFault(positioner.name, f"stopped at {measured:.3f} mm, not at position {position!r} "
-                                           f"({target:.3f} mm)")
+        raise DeviceFault(
+            positioner.name,
+            f"stopped at {measured:.3f} mm, not at position {position!r} ({target:.3f} mm)",
+        )
     ctx.outcome.position, ctx.outcome.position_mm = position, float(measured)
     ctx.event("positioned", position=position, target_mm=target, measured_mm=float(measured))
     return float(measured)

@@ -36,35 +36,69 @@ def holder_motion(ctx: CaptureContext) -> HolderMotion:
     rcfg = ctx.cfg.devices.rotation
     assert rcfg is not None
     ax, ay, az = rcfg.axis_position_mm
-    return HolderMotion((float(ax), float(ay), float(az)), getattr(rcfg, "max_speed_deg_s", DEFAULT_TURN_SPEED_DEG_S),
-                        getattr(rcfg, "accel_deg_s2", DEFAULT_TURN_ACCEL_DEG_S2))
+    return HolderMotion(
+        (float(ax), float(ay), float(az)),
+        getattr(rcfg, "max_speed_deg_s", DEFAULT_TURN_SPEED_DEG_S),
+        getattr(rcfg, "accel_deg_s2", DEFAULT_TURN_ACCEL_DEG_S2),
+    )
 
 
 def view_planned_s(ctx: CaptureContext, plan: SnapshotPlan, holder: HolderMotion) -> float:
     """One view's planned duration: the turn, the settling, the depth frames, the exposure."""
     scfg = ctx.cfg.devices.snapshot_camera
     assert scfg is not None
-    return (holder.turn_s(360.0 / plan.views) + plan.settle_s
-            + plan.depth_frames / ctx.cfg.devices.depth.frame_rate_hz + scfg.integration_ms / 1000.0 + 1.0)
+    return (
+        holder.turn_s(360.0 / plan.views)
+        + plan.settle_s
+        + plan.depth_frames / ctx.cfg.devices.depth.frame_rate_hz
+        + scfg.integration_ms / 1000.0
+        + 1.0
+    )
 
 
-def _record_frame(ctx: CaptureContext, frame: SnapshotFrame, view: int, measured: float, angle: float) -> None:
+def _record_frame(
+    ctx: CaptureContext, frame: SnapshotFrame, view: int, measured: float, angle: float
+) -> None:
     rec, t = ctx.recorder, now_ns()
     if view == 0:
-        rec.proto(schemas.TOPIC_SNAPSHOT_CAL, schemas.camera_calibration(frame.intrinsics, frame.timestamp_ns,
-                                                                         "snapshot_camera"), t, frame.timestamp_ns, view)
+        rec.proto(
+            schemas.TOPIC_SNAPSHOT_CAL,
+            schemas.camera_calibration(frame.intrinsics, frame.timestamp_ns, "snapshot_camera"),
+            t,
+            frame.timestamp_ns,
+            view,
+        )
     rec.snapshot(schemas.TOPIC_SNAPSHOT, frame.cube, frame.timestamp_ns, t, sequence=view)
-    rec.json(schemas.TOPIC_SNAPSHOT_META,
-             {"view": view, "angle_deg": measured, "commanded_deg": angle, "bands": int(frame.cube.shape[2]),
-              "rows": int(frame.cube.shape[0]), "cols": int(frame.cube.shape[1]),
-              "wavelengths_nm": np.asarray(frame.wavelengths_nm), "exposure_ms": frame.exposure_ms,
-              "timestamp_ns": frame.timestamp_ns, "sequence": frame.sequence}, t, frame.timestamp_ns, view)
+    rec.json(
+        schemas.TOPIC_SNAPSHOT_META,
+        {
+            "view": view,
+            "angle_deg": measured,
+            "commanded_deg": angle,
+            "bands": int(frame.cube.shape[2]),
+            "rows": int(frame.cube.shape[0]),
+            "cols": int(frame.cube.shape[1]),
+            "wavelengths_nm": np.asarray(frame.wavelengths_nm),
+            "exposure_ms": frame.exposure_ms,
+            "timestamp_ns": frame.timestamp_ns,
+            "sequence": frame.sequence,
+        },
+        t,
+        frame.timestamp_ns,
+        view,
+    )
 
 
-async def record_view(ctx: CaptureContext, plan: SnapshotPlan, holder: HolderMotion, view: int) -> float:
+async def record_view(
+    ctx: CaptureContext, plan: SnapshotPlan, holder: HolderMotion, view: int
+) -> float:
     """View ``view``: rotate, settle, the holder's measured angle, depth frames, one spectral
     frame; returns the measured angle (degrees)."""
-    rot, snap, scfg = ctx.station.rotation, ctx.station.snapshot_camera, ctx.cfg.devices.snapshot_camera
+    rot, snap, scfg = (
+        ctx.station.rotation,
+        ctx.station.snapshot_camera,
+        ctx.cfg.devices.snapshot_camera,
+    )
     assert rot is not None and snap is not None and scfg is not None
     base, span = 0.05 + 0.9 * view / plan.views, 0.9 / plan.views
     angle = plan.start_angle_deg + 360.0 * view / plan.views
@@ -73,7 +107,9 @@ async def record_view(ctx: CaptureContext, plan: SnapshotPlan, holder: HolderMot
     await asyncio.sleep(plan.settle_s)
     measured, _ = await rot.position()
     t = now_ns()
-    ctx.recorder.proto(schemas.TOPIC_HOLDER, schemas.holder_transform(measured, t, holder.axis_mm), t, t, view)
+    ctx.recorder.proto(
+        schemas.TOPIC_HOLDER, schemas.holder_transform(measured, t, holder.axis_mm), t, t, view
+    )
     ctx.event("view_start", view=view, angle_deg=measured, commanded_deg=angle)
     await depth_frames(ctx, plan.depth_frames, view, "views", base, span * 0.5)
     frame = await snap.capture(scfg.integration_ms)
