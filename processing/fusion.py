@@ -91,9 +91,16 @@ class Footprint:
     counts: dict[str, int]
 
 
-def scan_footprint(depth_mm: np.ndarray, valid: np.ndarray, intrinsics: PinholeIntrinsics,
-                   calibration: PushbroomModel, depth_stage_position_mm: float, u_of, lines: int,
-                   pixels: int) -> Footprint | None:
+def scan_footprint(
+    depth_mm: np.ndarray,
+    valid: np.ndarray,
+    intrinsics: PinholeIntrinsics,
+    calibration: PushbroomModel,
+    depth_stage_position_mm: float,
+    u_of,
+    lines: int,
+    pixels: int,
+) -> Footprint | None:
     """Where in the depth image the scan is, found cheaply: the undistorted pixel rays are
     computed exactly on a grid every ``FOOTPRINT_STEP`` pixels and interpolated bilinearly in
     between (the lens's undistortion is smooth), the points projected (``u_of``: stage position
@@ -119,7 +126,10 @@ def scan_footprint(depth_mm: np.ndarray, valid: np.ndarray, intrinsics: PinholeI
     ri, rt = interp(rk, h)
     ci, ct = interp(ck, w)
     top = coarse[ri][:, ci] * (1 - ct)[None, :, None] + coarse[ri][:, ci + 1] * ct[None, :, None]
-    bottom = coarse[ri + 1][:, ci] * (1 - ct)[None, :, None] + coarse[ri + 1][:, ci + 1] * ct[None, :, None]
+    bottom = (
+        coarse[ri + 1][:, ci] * (1 - ct)[None, :, None]
+        + coarse[ri + 1][:, ci + 1] * ct[None, :, None]
+    )
     rays = top * (1 - rt)[:, None, None] + bottom * rt[:, None, None]
     # the interpolation's error where it is largest, the cells' centres
     mr = np.minimum(rk[:-1] + step / 2, h - 1).astype(int)
@@ -130,7 +140,9 @@ def scan_footprint(depth_mm: np.ndarray, valid: np.ndarray, intrinsics: PinholeI
         return None
     z = np.where(valid, depth_mm, np.nan)
     z_min, z_max = float(np.nanmin(z)), float(np.nanmax(z))
-    tolerance_mm = 0.5 * min(abs(calibration.scan_step_mm), z_min / abs(calibration.focal_length_px))
+    tolerance_mm = 0.5 * min(
+        abs(calibration.scan_step_mm), z_min / abs(calibration.focal_length_px)
+    )
     if not err * z_max <= tolerance_mm:
         return None
     flat = np.flatnonzero(valid)
@@ -150,7 +162,9 @@ def scan_footprint(depth_mm: np.ndarray, valid: np.ndarray, intrinsics: PinholeI
         out_scan = ~(np.isfinite(u) & (u >= 0) & (u <= lines - 1))
         out_line = ~(np.isfinite(v) & (v >= 0) & (v <= pixels - 1))
     near = np.zeros(h * w, bool)
-    near[flat[in_scan & in_line]] = True  # behind-camera points too: the box decides nothing about them
+    near[flat[in_scan & in_line]] = (
+        True  # behind-camera points too: the box decides nothing about them
+    )
     near = near.reshape(h, w)
     rows, cols = np.flatnonzero(near.any(1)), np.flatnonzero(near.any(0))
     if len(rows) == 0:
@@ -163,19 +177,29 @@ def scan_footprint(depth_mm: np.ndarray, valid: np.ndarray, intrinsics: PinholeI
     inside = np.zeros((h, w), bool)
     inside[r0:r1, c0:c1] = True
     out = ~inside.reshape(-1)[flat]  # valid pixels outside the box: none is near the scan or line
-    counts = {"invalid_depth": int((~valid & ~inside).sum()),
-              "behind_camera": int((out & behind).sum()),
-              "outside_scan": int((out & ~behind & out_scan).sum()),
-              "outside_line": int((out & ~behind & ~out_scan & out_line).sum())}
+    counts = {
+        "invalid_depth": int((~valid & ~inside).sum()),
+        "behind_camera": int((out & behind).sum()),
+        "outside_scan": int((out & ~behind & out_scan).sum()),
+        "outside_line": int((out & ~behind & ~out_scan & out_line).sum()),
+    }
     return Footprint(slice(int(r0), int(r1)), slice(int(c0), int(c1)), counts)
 
 
-def _fuse_footprint(fp: Footprint, depth_mm: np.ndarray, intrinsics: PinholeIntrinsics, args: tuple,
-                    kwargs: dict) -> SpectralCloud:
+def _fuse_footprint(
+    fp: Footprint, depth_mm: np.ndarray, intrinsics: PinholeIntrinsics, args: tuple, kwargs: dict
+) -> SpectralCloud:
     """Fuse the footprint's window and give the cloud the whole image's pixel indices and counts."""
     r0, c0 = fp.rows.start, fp.cols.start
-    window = PinholeIntrinsics(fp.cols.stop - c0, fp.rows.stop - r0, intrinsics.fx, intrinsics.fy,
-                               intrinsics.cx - c0, intrinsics.cy - r0, intrinsics.distortion)
+    window = PinholeIntrinsics(
+        fp.cols.stop - c0,
+        fp.rows.stop - r0,
+        intrinsics.fx,
+        intrinsics.fy,
+        intrinsics.cx - c0,
+        intrinsics.cy - r0,
+        intrinsics.distortion,
+    )
     cloud = fuse_pushbroom(depth_mm[fp.rows, fp.cols], window, *args, **kwargs)
     counts = cloud.meta["counts"]
     for k, n in fp.counts.items():
@@ -189,25 +213,38 @@ def _fuse_footprint(fp: Footprint, depth_mm: np.ndarray, intrinsics: PinholeIntr
     return cloud
 
 
-def validate_inputs(depth_mm: np.ndarray, intrinsics: PinholeIntrinsics, cube: np.ndarray,
-                    line_positions_mm: np.ndarray | None, wavelengths_nm: np.ndarray | None,
-                    calibration: PushbroomModel) -> None:
+def validate_inputs(
+    depth_mm: np.ndarray,
+    intrinsics: PinholeIntrinsics,
+    cube: np.ndarray,
+    line_positions_mm: np.ndarray | None,
+    wavelengths_nm: np.ndarray | None,
+    calibration: PushbroomModel,
+) -> None:
     if depth_mm.ndim != 2 or depth_mm.shape != (intrinsics.height, intrinsics.width):
-        raise FusionError(f"depth_mm has shape {depth_mm.shape}, intrinsics say "
-                          f"({intrinsics.height}, {intrinsics.width})")
+        raise FusionError(
+            f"depth_mm has shape {depth_mm.shape}, intrinsics say "
+            f"({intrinsics.height}, {intrinsics.width})"
+        )
     if cube.ndim != 3:
         raise FusionError(f"cube must be (lines, pixels, bands); got shape {cube.shape}")
     lines, pixels, bands = cube.shape
     if lines < 2:
         raise FusionError(f"cube has {lines} line(s); fusion needs at least 2")
     if pixels != calibration.line_pixels:
-        raise FusionError(f"cube has {pixels} pixels per line, the calibration is for {calibration.line_pixels}")
+        raise FusionError(
+            f"cube has {pixels} pixels per line, the calibration is for {calibration.line_pixels}"
+        )
     if wavelengths_nm is not None and len(wavelengths_nm) != bands:
-        raise FusionError(f"wavelengths_nm has {len(wavelengths_nm)} entries, the cube {bands} bands")
+        raise FusionError(
+            f"wavelengths_nm has {len(wavelengths_nm)} entries, the cube {bands} bands"
+        )
     if line_positions_mm is not None:
         pos = np.asarray(line_positions_mm, float)
         if pos.shape != (lines,):
-            raise FusionError(f"line_positions_mm has shape {pos.shape}, expected ({lines},) (one per line)")
+            raise FusionError(
+                f"line_positions_mm has shape {pos.shape}, expected ({lines},) (one per line)"
+            )
         bad = np.flatnonzero(~np.isfinite(pos))
         if len(bad):
             raise FusionError(f"line_positions_mm[{bad[0]}] is {pos[bad[0]]}")
@@ -224,14 +261,20 @@ def monotonic_positions(positions_mm: np.ndarray) -> tuple[np.ndarray, bool]:
         return pos, False
     from scipy.signal import savgol_filter
 
-    smooth = savgol_filter(pos, min(9, len(pos) - (1 - len(pos) % 2)), 1, mode="interp") if len(pos) >= 3 else pos
+    smooth = (
+        savgol_filter(pos, min(9, len(pos) - (1 - len(pos) % 2)), 1, mode="interp")
+        if len(pos) >= 3
+        else pos
+    )
     d = np.diff(smooth)
     if np.all(d > 0) or np.all(d < 0):
         return smooth, True
     sign = np.sign(np.median(d)) or 1.0
     k = int(np.flatnonzero(d * sign <= 0)[0])
-    raise FusionError(f"line_positions_mm is not monotonic: line {k + 1} at {pos[k + 1]:.4f} mm after line {k} "
-                      f"at {pos[k]:.4f} mm (did the stage stop or reverse during the scan?)")
+    raise FusionError(
+        f"line_positions_mm is not monotonic: line {k + 1} at {pos[k + 1]:.4f} mm after line {k} "
+        f"at {pos[k]:.4f} mm (did the stage stop or reverse during the scan?)"
+    )
 
 
 class _Scan(NamedTuple):
@@ -260,10 +303,19 @@ class _Projected:
     smoothed: bool  # the recorded line positions were smoothed to make them monotonic
 
 
-def fuse_pushbroom(depth_mm: np.ndarray, intrinsics: PinholeIntrinsics, calibration: PushbroomModel,
-                   depth_stage_position_mm: float, cube: np.ndarray, line_positions_mm: np.ndarray | None,
-                   wavelengths_nm: np.ndarray | None = None, options: FusionOptions = FusionOptions(),
-                   spectral=None, radiometry=None, bad_mask: np.ndarray | None = None) -> SpectralCloud:
+def fuse_pushbroom(
+    depth_mm: np.ndarray,
+    intrinsics: PinholeIntrinsics,
+    calibration: PushbroomModel,
+    depth_stage_position_mm: float,
+    cube: np.ndarray,
+    line_positions_mm: np.ndarray | None,
+    wavelengths_nm: np.ndarray | None = None,
+    options: FusionOptions = FusionOptions(),
+    spectral=None,
+    radiometry=None,
+    bad_mask: np.ndarray | None = None,
+) -> SpectralCloud:
     """Hyperspectral point cloud: one cube spectrum per visible depth point (see module doc).
     ``radiometry`` (a :class:`processing.radiometry.Radiometry`: the capture's dark frame and the
     white reference's flat field) turns the recorded DN into dark-subtracted, flat-fielded signal
@@ -279,8 +331,12 @@ def fuse_pushbroom(depth_mm: np.ndarray, intrinsics: PinholeIntrinsics, calibrat
     if fp is not None:
         from dataclasses import replace
 
-        rest = {"options": replace(options, footprint_crop=False), "spectral": spectral,
-                "radiometry": radiometry, "bad_mask": bad_mask}
+        rest = {
+            "options": replace(options, footprint_crop=False),
+            "spectral": spectral,
+            "radiometry": radiometry,
+            "bad_mask": bad_mask,
+        }
         return _fuse_footprint(fp, depth_mm, intrinsics, scan, rest)
     counts["invalid_depth"] = int((~valid).sum())
     depth_mm, valid = _without_flying_pixels(depth_mm, valid, intrinsics, options, counts)
@@ -296,12 +352,21 @@ def fuse_pushbroom(depth_mm: np.ndarray, intrinsics: PinholeIntrinsics, calibrat
     return cloud
 
 
-def _footprint_of(depth_mm: np.ndarray, valid: np.ndarray, intrinsics: PinholeIntrinsics, scan: _Scan,
-                  options: FusionOptions) -> Footprint | None:
+def _footprint_of(
+    depth_mm: np.ndarray,
+    valid: np.ndarray,
+    intrinsics: PinholeIntrinsics,
+    scan: _Scan,
+    options: FusionOptions,
+) -> Footprint | None:
     """The window of the depth image around the scan's footprint, when ``options`` crop to it
     (None: fuse the whole image)."""
     calibration, positions = scan.calibration, scan.line_positions_mm
-    if not options.footprint_crop or positions is None or options.positions not in ("recorded", "constant_speed"):
+    if (
+        not options.footprint_crop
+        or positions is None
+        or options.positions not in ("recorded", "constant_speed")
+    ):
         return None
     first = float(positions[0])
     if options.positions == "recorded":
@@ -310,23 +375,37 @@ def _footprint_of(depth_mm: np.ndarray, valid: np.ndarray, intrinsics: PinholeIn
         def u_of(p):
             return calibration.u_from_positions(p, pos_fp)
     else:
+
         def u_of(p):
             return calibration.u_from_positions(p, None, first_line_position_mm=first)
+
     lines, pixels = scan.cube.shape[:2]
-    return scan_footprint(depth_mm, valid, intrinsics, calibration, scan.depth_stage_position_mm, u_of, lines,
-                          pixels)
+    return scan_footprint(
+        depth_mm, valid, intrinsics, calibration, scan.depth_stage_position_mm, u_of, lines, pixels
+    )
 
 
-def _without_flying_pixels(depth_mm: np.ndarray, valid: np.ndarray, intrinsics: PinholeIntrinsics,
-                           options: FusionOptions, counts: dict[str, int]) -> tuple[np.ndarray, np.ndarray]:
+def _without_flying_pixels(
+    depth_mm: np.ndarray,
+    valid: np.ndarray,
+    intrinsics: PinholeIntrinsics,
+    options: FusionOptions,
+    counts: dict[str, int],
+) -> tuple[np.ndarray, np.ndarray]:
     """The depth image with its flying pixels repaired (or dropped from ``valid``, or kept), as
     ``options.flying_pixels`` says; their numbers go into ``counts``."""
     if options.flying_pixels == "keep":
         return depth_mm, valid
     if options.flying_pixels not in ("repair", "drop"):
-        raise FusionError(f"options.flying_pixels is {options.flying_pixels!r}; expected 'repair', 'drop' or 'keep'")
-    fly = flying_pixels(depth_mm, intrinsics.fx, options.max_stretch)  # a mixed ToF return is no surface point
-    if options.flying_pixels == "repair":  # ... but its pixel is: back to the surface it mostly sees
+        raise FusionError(
+            f"options.flying_pixels is {options.flying_pixels!r}; expected 'repair', 'drop' or 'keep'"
+        )
+    fly = flying_pixels(
+        depth_mm, intrinsics.fx, options.max_stretch
+    )  # a mixed ToF return is no surface point
+    if (
+        options.flying_pixels == "repair"
+    ):  # ... but its pixel is: back to the surface it mostly sees
         depth_mm = repair_flying_pixels(depth_mm, fly, intrinsics.fx, options.max_stretch)
         lost = fly & ~np.isfinite(depth_mm)
         counts["flying_pixels_repaired"] = int((fly & ~lost).sum())
@@ -335,8 +414,13 @@ def _without_flying_pixels(depth_mm: np.ndarray, valid: np.ndarray, intrinsics: 
     return depth_mm, valid & ~fly
 
 
-def _project(depth_mm: np.ndarray, valid: np.ndarray, intrinsics: PinholeIntrinsics, scan: _Scan,
-             options: FusionOptions) -> _Projected:
+def _project(
+    depth_mm: np.ndarray,
+    valid: np.ndarray,
+    intrinsics: PinholeIntrinsics,
+    scan: _Scan,
+    options: FusionOptions,
+) -> _Projected:
     """The valid depth pixels unprojected (range offset removed) and projected into the cube
     (Eq. 1-8)."""
     calibration = scan.calibration
@@ -348,21 +432,33 @@ def _project(depth_mm: np.ndarray, valid: np.ndarray, intrinsics: PinholeIntrins
     return _Projected(grid, flat, pts, p_star, u, v, x_cam, smoothed)
 
 
-def _line_coordinate(p_star: np.ndarray, line_positions_mm: np.ndarray | None, calibration: PushbroomModel,
-                     options: FusionOptions) -> tuple[np.ndarray, bool]:
+def _line_coordinate(
+    p_star: np.ndarray,
+    line_positions_mm: np.ndarray | None,
+    calibration: PushbroomModel,
+    options: FusionOptions,
+) -> tuple[np.ndarray, bool]:
     """The cube line coordinate ``u`` of each point's imaging stage position, from the recorded line
     positions or the constant-speed model; and whether the recorded positions were smoothed."""
     if options.positions == "recorded":
         if line_positions_mm is None:
-            raise FusionError("line_positions_mm is missing; fusion with options.positions='recorded' needs "
-                              "the recorded stage position of every line")
+            raise FusionError(
+                "line_positions_mm is missing; fusion with options.positions='recorded' needs "
+                "the recorded stage position of every line"
+            )
         pos, smoothed = monotonic_positions(line_positions_mm)
         return calibration.u_from_positions(p_star, pos), smoothed
     if options.positions == "constant_speed":
         if line_positions_mm is None:
-            raise FusionError("line_positions_mm is missing: the constant-speed model needs the first line's position")
-        return calibration.u_from_positions(p_star, None, first_line_position_mm=float(line_positions_mm[0])), False
-    raise FusionError(f"options.positions is {options.positions!r}; expected 'recorded' or 'constant_speed'")
+            raise FusionError(
+                "line_positions_mm is missing: the constant-speed model needs the first line's position"
+            )
+        return calibration.u_from_positions(
+            p_star, None, first_line_position_mm=float(line_positions_mm[0])
+        ), False
+    raise FusionError(
+        f"options.positions is {options.positions!r}; expected 'recorded' or 'constant_speed'"
+    )
 
 
 def _in_view(prj: _Projected, cube_shape: tuple[int, ...], counts: dict[str, int]) -> np.ndarray:
@@ -379,12 +475,21 @@ def _in_view(prj: _Projected, cube_shape: tuple[int, ...], counts: dict[str, int
     return ~behind & in_scan & in_line
 
 
-def _unoccluded(keep: np.ndarray, prj: _Projected, valid: np.ndarray, intrinsics: PinholeIntrinsics,
-                calibration: PushbroomModel, options: FusionOptions, counts: dict[str, int]) -> np.ndarray:
+def _unoccluded(
+    keep: np.ndarray,
+    prj: _Projected,
+    valid: np.ndarray,
+    intrinsics: PinholeIntrinsics,
+    calibration: PushbroomModel,
+    options: FusionOptions,
+    counts: dict[str, int],
+) -> np.ndarray:
     """``keep`` without the points ``options.occlusion`` finds hidden (z-buffer, then ray cast)."""
     if options.occlusion in ("zbuffer", "raycast"):
         dist = np.linalg.norm(prj.x_cam, axis=1)
-        occ = zbuffer_occluded(prj.u, prj.v, dist, keep, calibration.line_pixels, options.zbuffer_tolerance_mm)
+        occ = zbuffer_occluded(
+            prj.u, prj.v, dist, keep, calibration.line_pixels, options.zbuffer_tolerance_mm
+        )
         counts["occluded_zbuffer"] = int(occ.sum())
         keep = keep & ~occ
     if options.occlusion == "raycast":
@@ -393,16 +498,27 @@ def _unoccluded(keep: np.ndarray, prj: _Projected, valid: np.ndarray, intrinsics
         swath = np.zeros(valid.size, bool)
         swath[prj.flat[keep]] = True
         swath = ndimage.binary_dilation(swath.reshape(valid.shape), iterations=2) & valid
-        occ = ray_occluded(prj.grid, swath, intrinsics.fx, prj.pts, prj.x_cam, calibration, keep, options)
+        occ = ray_occluded(
+            prj.grid, swath, intrinsics.fx, prj.pts, prj.x_cam, calibration, keep, options
+        )
         counts["occluded_raycast"] = int(occ.sum())
         keep = keep & ~occ
     elif options.occlusion not in ("zbuffer", "none"):
-        raise FusionError(f"options.occlusion is {options.occlusion!r}; expected 'raycast', 'zbuffer' or 'none'")
+        raise FusionError(
+            f"options.occlusion is {options.occlusion!r}; expected 'raycast', 'zbuffer' or 'none'"
+        )
     return keep
 
 
-def _sample_spectra(cube: np.ndarray, u: np.ndarray, v: np.ndarray, options: FusionOptions, spectral,
-                    radiometry, bad_mask: np.ndarray | None) -> np.ndarray:
+def _sample_spectra(
+    cube: np.ndarray,
+    u: np.ndarray,
+    v: np.ndarray,
+    options: FusionOptions,
+    spectral,
+    radiometry,
+    bad_mask: np.ndarray | None,
+) -> np.ndarray:
     """The cube's spectra at (u, v): dark-subtracted and flat-fielded with ``radiometry``, corrected
     for smile, keystone and bad pixels with ``spectral`` and ``bad_mask``."""
     _, pixels, bands = cube.shape
@@ -412,27 +528,48 @@ def _sample_spectra(cube: np.ndarray, u: np.ndarray, v: np.ndarray, options: Fus
 
     if radiometry is not None:
         if radiometry.shape not in (None, (pixels, bands)):
-            raise FusionError(f"the dark / flat-field frames are {radiometry.shape[0]} x {radiometry.shape[1]}, "
-                              f"the cube's lines are {pixels} x {bands}")
+            raise FusionError(
+                f"the dark / flat-field frames are {radiometry.shape[0]} x {radiometry.shape[1]}, "
+                f"the cube's lines are {pixels} x {bands}"
+            )
         recorded = radiometry.wrap(recorded)
     if spectral is None and (bad_mask is None or not np.any(bad_mask)):
         return recorded(u, v)
     from .spectral import sample_corrected
 
-    if spectral is None:  # bad pixels (the white reference's dead ones) only: their neighbours stand in
+    if (
+        spectral is None
+    ):  # bad pixels (the white reference's dead ones) only: their neighbours stand in
+
         def none(vv: np.ndarray, bb: np.ndarray) -> np.ndarray:
             return np.zeros(np.broadcast(vv, bb).shape)
 
-        return sample_corrected(recorded, u, v, pixels, bands, none, none, np.asarray(bad_mask, bool))
+        return sample_corrected(
+            recorded, u, v, pixels, bands, none, none, np.asarray(bad_mask, bool)
+        )
     if (spectral.pixels, spectral.bands) != (pixels, bands):
-        raise FusionError(f"the spectral calibration is for a {spectral.pixels} x {spectral.bands} frame, "
-                          f"the cube's lines are {pixels} x {bands}")
-    bad = spectral.bad_mask() if bad_mask is None else spectral.bad_mask() | np.asarray(bad_mask, bool)
+        raise FusionError(
+            f"the spectral calibration is for a {spectral.pixels} x {spectral.bands} frame, "
+            f"the cube's lines are {pixels} x {bands}"
+        )
+    bad = (
+        spectral.bad_mask()
+        if bad_mask is None
+        else spectral.bad_mask() | np.asarray(bad_mask, bool)
+    )
     return sample_corrected(recorded, u, v, pixels, bands, spectral.smile, spectral.keystone, bad)
 
 
-def _spectral_cloud(prj: _Projected, sel: np.ndarray, spectra: np.ndarray, scan: _Scan, shape: tuple[int, ...],
-                    intrinsics: PinholeIntrinsics, options: FusionOptions, counts: dict[str, int]) -> SpectralCloud:
+def _spectral_cloud(
+    prj: _Projected,
+    sel: np.ndarray,
+    spectra: np.ndarray,
+    scan: _Scan,
+    shape: tuple[int, ...],
+    intrinsics: PinholeIntrinsics,
+    options: FusionOptions,
+    counts: dict[str, int],
+) -> SpectralCloud:
     """The points ``sel`` as a cloud in its frame (station when the calibration knows the depth
     pose, else the depth sensor's): rigid as at depth time, with their view vectors (camera centre
     minus point, at imaging time) and imaging displacements."""
@@ -440,28 +577,53 @@ def _spectral_cloud(prj: _Projected, sel: np.ndarray, spectra: np.ndarray, scan:
     lines, pixels, bands = scan.cube.shape
     d2c = calibration.depth_to_camera
     pose = calibration.depth_pose_station
-    r_cam = d2c.rotation.T if pose is None else pose.rotation @ d2c.rotation.T  # camera -> cloud frame
+    r_cam = (
+        d2c.rotation.T if pose is None else pose.rotation @ d2c.rotation.T
+    )  # camera -> cloud frame
     points = prj.pts[sel] if pose is None else pose.apply(prj.pts[sel])
     motion = r_cam @ np.asarray(calibration.platform_motion_camera, float)
     rows, cols = np.divmod(prj.flat[sel], shape[1])
     wl = scan.wavelengths_nm if scan.wavelengths_nm is not None else np.arange(bands)
     return SpectralCloud(
-        points_mm=points, spectra=spectra, wavelengths_nm=np.asarray(wl, float),
-        grid_index=np.stack([rows, cols], 1), grid_shape=(shape[0], shape[1]),
-        view_origin_mm=-(prj.x_cam[sel] @ r_cam.T), quantity="dn",
-        attributes={"u": prj.u[sel].astype(np.float32), "v": prj.v[sel].astype(np.float32),
-                    "stage_position_mm": prj.p_star[sel]},
+        points_mm=points,
+        spectra=spectra,
+        wavelengths_nm=np.asarray(wl, float),
+        grid_index=np.stack([rows, cols], 1),
+        grid_shape=(shape[0], shape[1]),
+        view_origin_mm=-(prj.x_cam[sel] @ r_cam.T),
+        quantity="dn",
+        attributes={
+            "u": prj.u[sel].astype(np.float32),
+            "v": prj.v[sel].astype(np.float32),
+            "stage_position_mm": prj.p_star[sel],
+        },
         imaging_shift_mm=(prj.p_star[sel] - dsp)[:, None] * motion[None, :],
-        frame="depth" if pose is None else "station", depth_pose_station=pose, depth_intrinsics=intrinsics,
-        meta={"depth_stage_position_mm": float(dsp), "platform_motion": motion.tolist(),
-              "positions": options.positions, "positions_smoothed": prj.smoothed, "occlusion": options.occlusion,
-              "counts": counts, "cube_shape": [lines, pixels, bands], "calibration_station": calibration.station_id,
-              "calibration_model": calibration.model})
+        frame="depth" if pose is None else "station",
+        depth_pose_station=pose,
+        depth_intrinsics=intrinsics,
+        meta={
+            "depth_stage_position_mm": float(dsp),
+            "platform_motion": motion.tolist(),
+            "positions": options.positions,
+            "positions_smoothed": prj.smoothed,
+            "occlusion": options.occlusion,
+            "counts": counts,
+            "cube_shape": [lines, pixels, bands],
+            "calibration_station": calibration.station_id,
+            "calibration_model": calibration.model,
+        },
+    )
 
 
 # ------------------------------------------------------------------------------ visibility
-def zbuffer_occluded(u: np.ndarray, v: np.ndarray, dist: np.ndarray, keep: np.ndarray, pixels: int,
-                     tolerance_mm: float) -> np.ndarray:
+def zbuffer_occluded(
+    u: np.ndarray,
+    v: np.ndarray,
+    dist: np.ndarray,
+    keep: np.ndarray,
+    pixels: int,
+    tolerance_mm: float,
+) -> np.ndarray:
     """Points farther than the nearest point on the same cube pixel by more than ``tolerance_mm``."""
     idx = np.flatnonzero(keep)
     out = np.zeros(len(u), bool)
@@ -478,8 +640,16 @@ def zbuffer_occluded(u: np.ndarray, v: np.ndarray, dist: np.ndarray, keep: np.nd
     return out
 
 
-def ray_occluded(grid: np.ndarray, surface_mask: np.ndarray, fx: float, pts: np.ndarray, x_cam: np.ndarray,
-                 calibration: PushbroomModel, keep: np.ndarray, options: FusionOptions) -> np.ndarray:
+def ray_occluded(
+    grid: np.ndarray,
+    surface_mask: np.ndarray,
+    fx: float,
+    pts: np.ndarray,
+    x_cam: np.ndarray,
+    calibration: PushbroomModel,
+    keep: np.ndarray,
+    options: FusionOptions,
+) -> np.ndarray:
     """Points whose ray to the camera centre at their imaging time meets the depth surface.
 
     In the camera frame at depth time the point is ``Q`` and, at its imaging time, the camera
@@ -514,8 +684,13 @@ def ray_occluded(grid: np.ndarray, surface_mask: np.ndarray, fx: float, pts: np.
 
 
 # ------------------------------------------------------------------------------ sampling
-def sample_cube(cube: np.ndarray, u: np.ndarray, v: np.ndarray, block_bytes: int = 32 << 20,
-                release_pages: bool = True) -> np.ndarray:
+def sample_cube(
+    cube: np.ndarray,
+    u: np.ndarray,
+    v: np.ndarray,
+    block_bytes: int = 32 << 20,
+    release_pages: bool = True,
+) -> np.ndarray:
     """Bilinear samples (N, bands) float32 of ``cube[u, v, :]`` at fractional (u, v), streamed.
 
     Points are visited in order of their line; each block of lines is gathered from directly
@@ -543,7 +718,9 @@ def sample_cube(cube: np.ndarray, u: np.ndarray, v: np.ndarray, block_bytes: int
         b = a + per_block  # point lines a .. b-1, reading a .. b
         stop = int(np.searchsorted(su, b, side="left"))
         sel = order[start:stop]
-        at = u0[sel] * pixels + v0[sel]  # the (u0, v0) sample; the others are +1, +pixels, +pixels+1
+        at = (
+            u0[sel] * pixels + v0[sel]
+        )  # the (u0, v0) sample; the others are +1, +pixels, +pixels+1
         wu, wv = fu[sel, None], fv[sel, None]
         acc = samples[at].astype(np.float32)
         acc *= (1 - wu) * (1 - wv)
@@ -565,13 +742,19 @@ def release_memmap_pages(cube: np.ndarray, line_a: int, line_b: int) -> None:
     A no-op for in-memory arrays and where the platform lacks madvise."""
     mm = getattr(cube, "base", None)
     # only the memmap that owns its mapping: a slice's page ranges are not its line ranges
-    if not isinstance(mm, mmap.mmap) or not hasattr(mmap, "MADV_DONTNEED") or not cube.flags.c_contiguous:
+    if (
+        not isinstance(mm, mmap.mmap)
+        or not hasattr(mmap, "MADV_DONTNEED")
+        or not cube.flags.c_contiguous
+    ):
         return
     line_bytes = int(np.prod(cube.shape[1:])) * cube.dtype.itemsize
     start = int(getattr(cube, "offset", 0)) + line_a * line_bytes
     stop = int(getattr(cube, "offset", 0)) + line_b * line_bytes
     # memmap maps from an allocation-granularity-aligned offset; the buffer starts there
-    map_start = int(getattr(cube, "offset", 0)) - (int(getattr(cube, "offset", 0)) % mmap.ALLOCATIONGRANULARITY)
+    map_start = int(getattr(cube, "offset", 0)) - (
+        int(getattr(cube, "offset", 0)) % mmap.ALLOCATIONGRANULARITY
+    )
     page = mmap.PAGESIZE
     lo = ((start - map_start) // page) * page
     hi = ((stop - map_start) // page) * page  # whole pages only; partial ones stay mapped

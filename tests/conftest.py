@@ -95,12 +95,37 @@ SLOW: dict[str, str] = {
     "test_config.py::test_config_check_reports_each_missing_stage_file": "the CLI in subprocesses (~26 s loaded)",
     "test_config.py::test_config_check_command": "the CLI in subprocesses (~24 s loaded)",
     "test_sim_plants.py::test_generated_leaves_never_pass_through_each_other": "generates many plants (~24 s loaded)",
-    "test_products_tools.py::test_582_band_ply_reads_in_open3d_legacy_and_tensor_and_plyfile":
-        "20,000 points x 582 bands through Open3D in a subprocess (~18 s loaded)",
+    "test_products_tools.py::test_582_band_ply_reads_in_open3d_legacy_and_tensor_and_plyfile": "20,000 points x 582 bands through Open3D in a subprocess (~18 s loaded)",
     "test_mcap_conformance.py::test_salvage_reader_reads_every_record_exactly": "all 416 conformance inputs",
     "test_mcap_conformance.py::test_inspect_and_replay_read_every_input_exactly": "all 416 conformance inputs",
     "test_mcap_conformance.py::test_recover_copies_every_input_exactly": "all 416 conformance inputs",
     "test_monitor_alerts.py::test_daemon_failed_capture_raises_an_alert": "a daemon capture that fails",
+}
+
+
+# ------------------------------------------------------------------------ the real-time modules
+# `bash scripts/test.sh` runs the suite in two parts: everything else on every core (pytest-xdist,
+# one worker per core, a module's tests on one worker), then these modules alone, one test at a
+# time. They judge what happens on the wall clock (frame rates of the vendors' SDK emulation, lines
+# lost in real time, signals, page latency, a browser), which a test beside them on the other core
+# would distort.
+REALTIME: dict[str, str] = {
+    "test_drivers_pylon.py": "pylon camera emulation at its frame rate",
+    "test_drivers_realsense.py": "RealSense software devices and .bag playback in real time",
+    "test_drivers_zaber_stage.py": "the stage's serial protocol on the wall clock",
+    "test_emulated_stations.py": "both stations through the vendors' emulators, every line and its position",
+    "test_faults_recording.py": "lines lost, killed processes and a recorder on the wall clock",
+    "test_faults_soak.py": "captures with random faults in real time",
+    "test_interrupts.py": "signals to the process group in every phase, within 0.5 s",
+    "test_monitor_web.py": "the page under load beside a real-time capture",
+    "test_monitor_foxglove.py": "Foxglove clients beside a real-time capture",
+    "test_web_page_truth.py": "chromium measuring the page",
+    "test_timeloop.py": "virtual against wall time",
+    "test_daemon_clock.py": "the daemon on the wall clock",
+    "test_flyscan.py": "fly scans timed on the wall clock",
+    "test_station_lock.py": "a second owner refused at once",
+    "test_disk_full.py": "a tmpfs filled during a real-time scan",
+    "test_terminal_output.py": "the daemon's terminal while it serves",
 }
 
 
@@ -110,6 +135,8 @@ def pytest_collection_modifyitems(config, items):  # noqa: ARG001 - pytest's hoo
         test = getattr(item, "originalname", item.name)
         if name in SLOW or f"{name}::{test}" in SLOW:
             item.add_marker(pytest.mark.slow)
+        if name in REALTIME:
+            item.add_marker(pytest.mark.realtime)
 
 
 @pytest.fixture(scope="module")
@@ -120,7 +147,13 @@ def browser():
 
     opts = webdriver.ChromeOptions()
     opts.binary_location = "/usr/bin/chromium"
-    for a in ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage", "--window-size=1280,900"):
+    for a in (
+        "--headless=new",
+        "--no-sandbox",
+        "--disable-gpu",
+        "--disable-dev-shm-usage",
+        "--window-size=1280,900",
+    ):
         opts.add_argument(a)
     drv = webdriver.Chrome(service=Service("/usr/bin/chromedriver"), options=opts)
     drv.set_page_load_timeout(30)
