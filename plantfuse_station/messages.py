@@ -27,6 +27,7 @@ from pydantic import (
     ConfigDict,
     Field,
     JsonValue,
+    RootModel,
     TypeAdapter,
     ValidationError,
     field_validator,
@@ -537,6 +538,63 @@ class PageStatus(DaemonStatus):
     warnings: list[str] = Field(default_factory=list)
 
 
+# ------------------------------------------------------------------------------ captures
+class LeafInfo(Message):
+    """A leaf of a capture's traits table (``None``: the figure could not be computed)."""
+
+    leaf_id: int
+    area_cm2: float | None = None
+    inclination_deg: float | None = None
+    ndvi: float | None = None
+    pri: float | None = None
+    ci_red_edge: float | None = None
+    rep_nm: float | None = None
+
+
+class CaptureSummary(Message):
+    """A recorded capture as the page's catalogue reads it (``/api/captures`` lists them,
+    ``/api/captures/{id}`` answers one). Paths are relative to the output folder."""
+
+    capture_id: str
+    plant_id: str
+    mcap: str = Field(description="the capture file")
+    started_ns: int = 0
+    ended_ns: int = 0
+    started_utc: str | None = None
+    ended_utc: str | None = None
+    duration_s: float | None = None
+    outcome: str = Field(
+        default="unknown", description="completed, incomplete, failed, refused, aborted or unknown"
+    )
+    reason: str = ""
+    warnings: list[str] = Field(default_factory=list)
+    safe_errors: list[str] = Field(default_factory=list)
+    lines_recorded: int = 0
+    lines_lost: int = 0
+    products: str | None = Field(default=None, description="the products folder")
+    processing_errors: dict[str, str] = Field(default_factory=dict)
+    processing_warnings: dict[str, list[str]] = Field(default_factory=dict)
+    images: list[str] = Field(default_factory=list)
+    thumbnail: str | None = None
+    downloads: list[tuple[str, str]] = Field(
+        default_factory=list, description="(kind, path) of each downloadable product"
+    )
+    quantity: str = Field(default="", description="of the traits' spectra: reflectance or dn")
+    leaves: list[LeafInfo] = Field(default_factory=list)
+    plant: dict[str, float | None] = Field(
+        default_factory=dict, description="plant-level figures (None: not computable, partial)"
+    )
+    metrics: dict[str, JsonValue] = Field(
+        default_factory=dict, description="the stages' figures (products.json)"
+    )
+    wavelengths_nm: list[float] = Field(default_factory=list)
+    partial: str = Field(default="", description="why the products are partial; '' when whole")
+
+
+class CaptureList(RootModel[list[CaptureSummary]]):
+    """``/api/captures``: the last captures, newest first."""
+
+
 #: every model of this module, by name (``/api/schema`` adds the MCAP channels' models)
 MODELS: tuple[type[BaseModel], ...] = (
     StatusRequest,
@@ -567,6 +625,9 @@ MODELS: tuple[type[BaseModel], ...] = (
     DeviceHealth,
     LampCard,
     PageStatus,
+    LeafInfo,
+    CaptureSummary,
+    CaptureList,
 )
 
 

@@ -86,6 +86,23 @@ PROGRESS = msg.ProgressEvent(
     plant_id="P-1", phase="scan", fraction=0.5, detail="455/911 lines", wall_ns=7
 )
 
+LEAF = msg.LeafInfo(leaf_id=1, area_cm2=3.5, inclination_deg=20.0, ndvi=0.7, pri=None)
+CAPTURE = msg.CaptureSummary(
+    capture_id="st_P-1_20261222T060000Z",
+    plant_id="P-1",
+    mcap="st_P-1_20261222T060000Z.mcap",
+    started_ns=1,
+    ended_ns=2_000_000_001,
+    duration_s=2.0,
+    outcome="completed",
+    images=["st_P-1_20261222T060000Z/quicklook.png"],
+    thumbnail="st_P-1_20261222T060000Z/quicklook.png",
+    downloads=[("MCAP", "st_P-1_20261222T060000Z.mcap")],
+    leaves=[LEAF],
+    plant={"leaf_count": 1.0, "leaf_area_cm2": 3.5, "pri": None},
+    metrics={"registration": {"views": 3, "joint": {"joint": True}}},
+    wavelengths_nm=[550.0, 670.0],
+)
 EXAMPLES: list[msg.Message | msg.BaseModel] = [
     msg.StatusRequest(cmd="status"),
     msg.StopRequest(cmd="stop", reason="maintenance"),
@@ -144,6 +161,9 @@ EXAMPLES: list[msg.Message | msg.BaseModel] = [
         lamps={"left": msg.LampCard(on=True, state="on", source="relay", wall_ns=2)},
         warnings=["w"],
     ),
+    LEAF,
+    CAPTURE,
+    msg.CaptureList([CAPTURE, msg.CaptureSummary(capture_id="c0", plant_id="P-1", mcap="c0.mcap")]),
 ]
 
 

@@ -10,9 +10,11 @@ import urllib.request
 from pathlib import Path
 
 import pytest
+from jsonschema import Draft202012Validator, ValidationError
 
 from monitor_helpers import DaemonThread, add_traits
 from plantfuse_station.config import load_station
+from plantfuse_station.messages import CaptureList, CaptureSummary
 from plantfuse_station.monitor.catalog import UnsafePath, safe_path
 from plantfuse_station.monitor_config import WebConfig
 from plantfuse_station.monitor.setup import build_observers
@@ -294,6 +296,17 @@ def test_api_gives_captures_and_plant_traits(station):
     auth = {"Authorization": f"Bearer {TOKEN}"}
     caps = json.loads(_get(_url(web, "/api/captures"), auth)[1])
     assert len(caps) == 3 and all(c["outcome"] == "completed" for c in caps)
+    # the replies are the messages /api/schema describes
+    schema = json.loads(_get(_url(web, "/api/schema"), auth)[1])
+    Draft202012Validator(schema["CaptureList"]).validate(caps)
+    listed = CaptureList.model_validate(caps).root
+    assert all(c.leaves and c.plant["leaf_area_cm2"] for c in listed)
+    code, one = _get(_url(web, f"/api/captures/{caps[0]['capture_id']}"), auth)
+    assert code == 200
+    Draft202012Validator(schema["CaptureSummary"]).validate(json.loads(one))
+    assert CaptureSummary.model_validate_json(one) == listed[0]
+    with pytest.raises(ValidationError):  # the schema is strict: a stray field does not fit
+        Draft202012Validator(schema["CaptureSummary"]).validate({**caps[0], "extra": 1})
     plant = json.loads(_get(_url(web, "/api/plants/plant-a"), auth)[1])
     areas = [t["leaf_area_cm2"] for t in plant["traits"]]
     assert len(areas) == 3 and areas == sorted(areas)  # the fixture's plant grows

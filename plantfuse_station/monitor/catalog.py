@@ -19,6 +19,7 @@ from typing import Any
 
 import numpy as np
 
+from plantfuse_station.messages import CaptureSummary
 from processing.indices import spectral_indices
 
 log = logging.getLogger(__name__)
@@ -162,18 +163,19 @@ class CaptureInfo:
             out[key] = sum(v * a for v, a in vals) / w if vals and w > 0 else float("nan")
         return out
 
-    def to_dict(self) -> dict[str, Any]:
+    def summary(self) -> CaptureSummary:
+        """This capture as the ``/api/captures`` message (non-finite figures as ``None``)."""
         d = asdict(self)
+        d.pop("leaf_spectra")
         d.update(
             started_utc=self.started_utc,
             ended_utc=_iso(self.ended_ns),
             duration_s=self.duration_s,
             thumbnail=self.thumbnail,
             plant=_finite(self.plant_traits()),
+            leaves=[_finite(asdict(r)) for r in self.leaves],
         )
-        d["leaves"] = [_finite(asdict(r)) for r in self.leaves]
-        d.pop("leaf_spectra")
-        return d
+        return CaptureSummary.model_validate(d)
 
 
 def _finite(d: dict[str, Any]) -> dict[str, Any]:

@@ -626,14 +626,15 @@ class WebServer(DaemonObserver):
         except ValueError:
             return web.json_response({"ok": False, "error": "limit must be an integer"}, status=400)
         caps = await self._catalog(self.catalog.captures, limit)
-        return web.json_response([c.to_dict() for c in caps], dumps=_dumps)
+        listed = msg.CaptureList([c.summary() for c in caps])
+        return web.json_response(listed.model_dump(mode="json"), dumps=_dumps)
 
     async def api_capture(self, request: web.Request) -> web.Response:
         assert self.catalog is not None
         c = await self._catalog(self.catalog.capture, request.match_info["cid"])
         if c is None:
             return web.json_response({"ok": False, "error": "no such capture"}, status=404)
-        return web.json_response(c.to_dict(), dumps=_dumps)
+        return web.json_response(c.summary().to_wire(), dumps=_dumps)
 
     async def api_plant(self, request: web.Request) -> web.Response:
         assert self.catalog is not None

@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Literal, Mapping
 
 import numpy as np
+from pydantic import JsonValue
 
 from drivers.base import DepthFrame, SnapshotFrame
 from drivers.geometry import Pose
@@ -227,7 +228,7 @@ class StageData:
 class Products:
     out_dir: Path
     files: dict[str, Path] = field(default_factory=dict)
-    metrics: dict[str, object] = field(default_factory=dict)
+    metrics: dict[str, JsonValue] = field(default_factory=dict)  # JSON figures: products.json
     data: StageData = field(default_factory=StageData)  # in-memory hand-over between stages
     errors: dict[str, str] = field(default_factory=dict)
     stages_run: list[str] = field(default_factory=list)

@@ -19,6 +19,7 @@ import logging
 from pathlib import Path
 
 import numpy as np
+from pydantic import JsonValue
 
 from calibration.reference_model import ReferenceModel, load_reference_model
 from processing.segmentation import plant_mask
@@ -206,7 +207,9 @@ def correction_stage(inputs: CaptureInputs, products: Products) -> None:
         inputs,
     )
     products.add_file("correction_quicklook", png)
-    summary = flag_summary(np.concatenate(flags_all)) if flags_all else {}
+    summary: dict[str, JsonValue] = (
+        dict(flag_summary(np.concatenate(flags_all))) if flags_all else {}
+    )
     products.metrics["correction"] = {
         "method": method,
         "reference_model": model.meta.get("source", ""),

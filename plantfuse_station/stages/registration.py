@@ -41,6 +41,7 @@ import logging
 from typing import Any, Mapping, Sequence
 
 import numpy as np
+from pydantic import JsonValue
 
 from drivers.geometry import PinholeIntrinsics, Pose
 from plantfuse_station.config import StationConfig
@@ -237,7 +238,7 @@ def registration_stage(
         **_summary(report, ok),
         "joint": joint,
         "camera_model": stored,
-        "undistorted": undistorted,
+        "undistorted": dict(undistorted),
         "dark": (
             f"capture's own: mean of {inputs.dark_frames} dark frames, per pixel and band"
             if dark is not None
@@ -295,7 +296,7 @@ def _views_mapping(
     model: CameraModel | None,
     params: RegistrationParams,
     capture_id: str,
-) -> tuple[list[Registration], dict[str, Any], dict[str, object]]:
+) -> tuple[list[Registration], dict[str, Any], dict[str, JsonValue]]:
     """Each view's mapping: the stored camera model for a capture of few views, else the views'
     joint camera model (001_..., "Multimodal image registration": one rig, one mapping), else each
     view's own fit. Returns (registrations, the joint fit's report, the stored model's report)."""
@@ -392,7 +393,7 @@ def _view_cloud(
     return cloud
 
 
-def _stored_model_report(model: CameraModel | None) -> dict[str, object]:
+def _stored_model_report(model: CameraModel | None) -> dict[str, JsonValue]:
     if model is None:
         return {"stored": False, "used": False}
     return {
@@ -405,7 +406,7 @@ def _stored_model_report(model: CameraModel | None) -> dict[str, object]:
 
 
 def _report_drift(
-    stored: dict[str, object],
+    stored: dict[str, JsonValue],
     model: CameraModel,
     joint: dict[str, Any],
     vrs: list[ViewRegistration],
