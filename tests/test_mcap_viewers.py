@@ -109,6 +109,9 @@ def test_a_message_that_breaks_its_model_fails_its_schema(recorded) -> None:
     assert not lamps.is_valid({"name": "lamp", "on": True, "colour": "red"})
     events = jsonschema.Draft202012Validator(got["schemas"][schemas.TOPIC_EVENTS])
     assert not events.is_valid({"event": "started"})  # no time
+    assert events.is_valid({"event": "outcome", "time_ns": 1, "outcome": "failed", "reason": "x"})
+    assert not events.is_valid({"event": "outcome", "time_ns": 1, "lines": 3})  # not its field
+    assert not events.is_valid({"event": "no such event", "time_ns": 1})
 
 
 def test_every_frame_used_by_an_image_reaches_the_station_root(recorded) -> None:
@@ -161,3 +164,14 @@ def test_the_log_level_follows_what_happened() -> None:
         schemas.event_log({"event": "lights_on", "warmup_s": 2.0}, 1, "c").message
         == "lights_on: warmup_s=2"
     )
+
+
+def test_each_event_s_fields_are_the_event_model_s_fields() -> None:
+    """The per-event table and the model's optional fields are the same set (a field no event
+    carries, or an event field the model does not describe, is a drift)."""
+    from plantfuse_station.recordings.messages import EVENT_FIELDS, CaptureEvent
+
+    used = {f for fields in EVENT_FIELDS.values() for f in fields}
+    assert used == set(CaptureEvent.model_fields) - {"event", "time_ns"}
+    with pytest.raises(ValueError, match="event 'done' carries no lines"):
+        CaptureEvent.model_validate({"event": "done", "time_ns": 1, "lines": 3})
