@@ -84,18 +84,7 @@ def identify_leaves(
     between views (the multiview ICP's RMSE) and stay below the gap between leaves lying over one
     another.
     """
-    if len(points_mm) != len(labels):
-        raise ValueError(f"{len(points_mm)} views of points but {len(labels)} of labels")
-    if voxel_mm <= 0:
-        raise ValueError(f"voxel_mm must be > 0, got {voxel_mm}")
-    if not 0 < min_overlap <= 1:
-        raise ValueError(f"min_overlap must be in (0, 1], got {min_overlap}")
-    n_views = len(points_mm)
-    for v, (p, lab) in enumerate(zip(points_mm, labels)):
-        if np.ndim(p) != 2 or np.shape(p)[1] != 3 or len(p) != len(lab):
-            raise ValueError(
-                f"view {v}: points {np.shape(p)} and labels {np.shape(lab)} do not match (N, 3) / (N,)"
-            )
+    _check_inputs(points_mm, labels, voxel_mm, min_overlap)
     leaf_sel = [
         (np.asarray(lab) >= 0) & np.all(np.isfinite(p), 1) for p, lab in zip(points_mm, labels)
     ]
@@ -106,21 +95,80 @@ def identify_leaves(
                 for p, s in zip(points_mm, leaf_sel)
             ]
         )
-        if n_views
+        if len(points_mm)
         else np.zeros((0, 3), np.int64)
     )
-    empty = [np.full(len(lab), -1, np.int64) for lab in labels]
     if not len(q_all):
+        empty = [np.full(len(lab), -1, np.int64) for lab in labels]
         return LeafIdentity(
             empty, 0, voxel_mm, np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros(0, int), 0
         )
+    vt = _voxel_table(q_all, labels, leaf_sel, voxel_mm)
+    # 1. segments matched across views by voxel overlap, best first, one segment per view per group
+    group = _union_groups(_candidate_pairs(vt, min_overlap), vt.seg_view)
+    # 2. each voxel: the group most views seeing it put it in (ties: the larger group)
+    gsize = np.bincount(group[vt.table[vt.table >= 0]], minlength=vt.n_seg)
+    votes = np.where(vt.table >= 0, group[np.maximum(vt.table, 0)], -1)
+    comp = _majority(votes, gsize)
+    comp = _split_spanning(comp, vt.table, votes, gsize, vt.centres)
+    # 3. small groups join their most-touching neighbour
+    a, b = _adjacent_pairs(vt.uniq, q_all[vt.first])
+    comp = _absorb_small(comp, a, b, min_voxels)
+    ok = comp >= 0
+    ids, sizes = np.unique(comp[ok], return_counts=True)
+    rank = np.full(vt.n_seg, -1, np.int64)
+    rank[ids[np.argsort(-sizes, kind="stable")]] = np.arange(len(ids))
+    voxel_leaf = np.where(ok, rank[np.maximum(comp, 0)], -1)
+    out = _point_labels(voxel_leaf, vt.vox, leaf_sel, labels)
+    seen = vt.table >= 0
+    views_per_leaf = np.array(
+        [int(np.any(seen[voxel_leaf == k], 0).sum()) for k in range(len(ids))], int
+    )
+    cut = int(np.sum((voxel_leaf[a] != voxel_leaf[b])))
+    return LeafIdentity(out, len(ids), voxel_mm, voxel_leaf, vt.centres, views_per_leaf, cut)
+
+
+def _check_inputs(
+    points_mm: list[np.ndarray], labels: list[np.ndarray], voxel_mm: float, min_overlap: float
+) -> None:
+    """Clear errors for views and labels that do not pair up and for bad settings."""
+    if len(points_mm) != len(labels):
+        raise ValueError(f"{len(points_mm)} views of points but {len(labels)} of labels")
+    if voxel_mm <= 0:
+        raise ValueError(f"voxel_mm must be > 0, got {voxel_mm}")
+    if not 0 < min_overlap <= 1:
+        raise ValueError(f"min_overlap must be in (0, 1], got {min_overlap}")
+    for v, (p, lab) in enumerate(zip(points_mm, labels)):
+        if np.ndim(p) != 2 or np.shape(p)[1] != 3 or len(p) != len(lab):
+            raise ValueError(
+                f"view {v}: points {np.shape(p)} and labels {np.shape(lab)} do not match (N, 3) / (N,)"
+            )
+
+
+@dataclass
+class _VoxelTable:
+    """The occupied voxels and, per voxel and view, that view's majority segment there."""
+
+    uniq: np.ndarray  # (M,) packed voxel keys
+    first: np.ndarray  # (M,) a leaf point in each voxel
+    vox: np.ndarray  # (N,) voxel of each leaf point, views concatenated
+    centres: np.ndarray  # (M, 3) voxel centres, mm
+    table: np.ndarray  # (M, n_views) segment index or -1
+    seg_view: np.ndarray  # (n_seg,) the view of each segment
+    seg_size: np.ndarray  # (n_seg,) voxels where the segment is its view's majority
+    n_seg: int
+
+
+def _voxel_table(
+    q_all: np.ndarray, labels: list[np.ndarray], leaf_sel: list[np.ndarray], voxel_mm: float
+) -> _VoxelTable:
+    """Voxelise the leaf points ``q_all`` (integer voxel coordinates, views concatenated) and
+    tabulate each view's segments: (view, label) -> index, each view's majority one per voxel."""
+    n_views = len(labels)
     views = np.concatenate([np.full(int(s.sum()), v, np.int64) for v, s in enumerate(leaf_sel)])
     labs = np.concatenate([np.asarray(lab, np.int64)[s] for lab, s in zip(labels, leaf_sel)])
-    keys = _pack(q_all)
-    uniq, first, vox = np.unique(keys, return_index=True, return_inverse=True)
-    m = len(uniq)
+    uniq, first, vox = np.unique(_pack(q_all), return_index=True, return_inverse=True)
     centres = (q_all[first] + 0.5) * voxel_mm
-    # segments: (view, label) -> index; each view's majority segment per voxel
     seg_keys, seg_of_point = np.unique(views * (int(labs.max()) + 1) + labs, return_inverse=True)
     seg_view = seg_keys // (int(labs.max()) + 1)
     n_seg = len(seg_keys)
@@ -129,11 +177,18 @@ def identify_leaves(
     order = np.lexsort((-cnt, seg_view[ps], pv))
     pv, ps = pv[order], ps[order]
     head = np.r_[True, (pv[1:] != pv[:-1]) | (seg_view[ps][1:] != seg_view[ps][:-1])]
-    table = np.full((m, n_views), -1, np.int64)  # voxel x view -> segment
+    table = np.full((len(uniq), n_views), -1, np.int64)  # voxel x view -> segment
     table[pv[head], seg_view[ps[head]]] = ps[head]
     seg_size = np.bincount(table[table >= 0], minlength=n_seg)
-    # 1. segments matched across views by voxel overlap, best first, one segment per view per group
-    cand = []
+    return _VoxelTable(uniq, first, vox, centres, table, seg_view, seg_size, n_seg)
+
+
+def _candidate_pairs(vt: _VoxelTable, min_overlap: float) -> list[tuple[float, int, int]]:
+    """(IoU, segment, segment) of every two segments of different views sharing at least
+    ``min_overlap`` of the smaller one's voxels."""
+    n_seg, table, seg_size = vt.n_seg, vt.table, vt.seg_size
+    cand: list[tuple[float, int, int]] = []
+    n_views = table.shape[1]
     for i in range(n_views):
         for j in range(i + 1, n_views):
             both = (table[:, i] >= 0) & (table[:, j] >= 0)
@@ -145,6 +200,13 @@ def identify_leaves(
             iou = sc / (seg_size[s] + seg_size[t] - sc)
             keep = ov >= min_overlap
             cand += list(zip(iou[keep].tolist(), s[keep].tolist(), t[keep].tolist()))
+    return cand
+
+
+def _union_groups(cand: list[tuple[float, int, int]], seg_view: np.ndarray) -> np.ndarray:
+    """Group of each segment: candidate pairs joined best IoU first (union-find), never two
+    segments of one view in a group."""
+    n_seg = len(seg_view)
     parent = list(range(n_seg))
     members: list[set[int]] = [{int(seg_view[k])} for k in range(n_seg)]
 
@@ -160,32 +222,20 @@ def identify_leaves(
             continue
         parent[rt] = rs
         members[rs] |= members[rt]
-    group = np.array([root(k) for k in range(n_seg)], np.int64)
-    # 2. each voxel: the group most views seeing it put it in (ties: the larger group)
-    gsize = np.bincount(group[table[table >= 0]], minlength=n_seg)
-    votes = np.where(table >= 0, group[np.maximum(table, 0)], -1)
-    comp = _majority(votes, gsize)
-    comp = _split_spanning(comp, table, votes, gsize, centres)
-    # 3. small groups join their most-touching neighbour
-    a, b = _adjacent_pairs(uniq, q_all[first])
-    comp = _absorb_small(comp, a, b, min_voxels)
-    ok = comp >= 0
-    ids, sizes = np.unique(comp[ok], return_counts=True)
-    rank = np.full(n_seg, -1, np.int64)
-    rank[ids[np.argsort(-sizes, kind="stable")]] = np.arange(len(ids))
-    voxel_leaf = np.where(ok, rank[np.maximum(comp, 0)], -1)
+    return np.array([root(k) for k in range(n_seg)], np.int64)
+
+
+def _point_labels(
+    voxel_leaf: np.ndarray, vox: np.ndarray, leaf_sel: list[np.ndarray], labels: list[np.ndarray]
+) -> list[np.ndarray]:
+    """Each view's points' physical leaf ids (-1 off the leaves) from their voxels'."""
     out, start = [], 0
     for s, lab in zip(leaf_sel, labels):
         res = np.full(len(lab), -1, np.int64)
         res[s] = voxel_leaf[vox[start : start + int(s.sum())]]
         start += int(s.sum())
         out.append(res)
-    seen = table >= 0
-    views_per_leaf = np.array(
-        [int(np.any(seen[voxel_leaf == k], 0).sum()) for k in range(len(ids))], int
-    )
-    cut = int(np.sum((voxel_leaf[a] != voxel_leaf[b])))
-    return LeafIdentity(out, len(ids), voxel_mm, voxel_leaf, centres, views_per_leaf, cut)
+    return out
 
 
 def _majority(votes: np.ndarray, gsize: np.ndarray) -> np.ndarray:

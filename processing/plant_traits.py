@@ -68,56 +68,71 @@ def merge_view_leaves(
     out = []
     for leaf in range(identity.count):
         seen = [(k, t) for k, traits in enumerate(per_view) for t in traits if t.leaf_id == leaf]
-        if not seen:
-            continue
-        areas = [t.area_measured_cm2 for _, t in seen]  # what each view measured of the leaf
-        _, mesh, best = union_leaf_area(areas, [t.area_mesh_cm2 for _, t in seen])
-        top = seen[best][1]  # the view that saw most of it: its whole-leaf estimate and shape
-        w = np.asarray(areas, float)
-        w = w / w.sum() if w.sum() > 0 else np.full(len(w), 1.0 / len(w))
-        normals = []
-        for k, t in seen:
-            n = np.asarray(view_rotations[k], float) @ np.asarray(t.normal, float)
-            normals.append(n if n[2] >= 0 else -n)
-        n_mean = (np.asarray(normals) * w[:, None]).sum(0)
-        n_mean = n_mean / max(float(np.linalg.norm(n_mean)), 1e-12)
-        incl = (
-            float(np.degrees(np.arccos(np.clip(n_mean[2], 0.0, 1.0))))
-            if all(np.isfinite(t.inclination_deg) for _, t in seen)
-            else float("nan")
-        )
-        vox = identity.voxel_leaf == leaf
-        centroid = identity.voxel_centres_mm[vox].mean(0) if vox.any() else np.full(3, np.nan)
-        spectra = np.asarray([t.mean_spectrum for _, t in seen], float)
-        azimuth = (
-            float(np.degrees(np.arctan2(n_mean[1], n_mean[0])) % 360.0)
-            if np.hypot(n_mean[0], n_mean[1]) > 1e-6
-            else float("nan")
-        )
-        merged = LeafTraits(
-            leaf_id=leaf,
-            points=int(sum(t.points for _, t in seen)),
-            area_cm2=top.area_cm2,
-            area_mesh_cm2=mesh,
-            inclination_deg=incl,
-            normal=n_mean.tolist(),
-            centroid_mm=centroid.tolist(),
-            ndvi_mean=float(np.sum(w * np.asarray([t.ndvi_mean for _, t in seen], float))),
-            mean_spectrum=(spectra * w[:, None]).sum(0).tolist(),
-            area_measured_cm2=top.area_measured_cm2,
-            area_cm2_low=top.area_cm2_low,
-            area_cm2_high=top.area_cm2_high,
-            visible_fraction=top.visible_fraction,
-            azimuth_deg=azimuth,
-            length_mm=top.length_mm,
-            width_mm=top.width_mm,
-            quality=top.quality,
-            clean_points=int(sum(max(t.clean_points, 0) for _, t in seen)),
-        )
-        out.append(
-            MergedLeaf(merged, [k for k, _ in seen], [float(a) for a in areas], seen[best][0])
-        )
+        if seen:
+            out.append(_merge_leaf(leaf, seen, view_rotations, identity))
     return out
+
+
+def _merge_leaf(
+    leaf: int,
+    seen: list[tuple[int, LeafTraits]],
+    view_rotations: list[np.ndarray],
+    identity: LeafIdentity,
+) -> MergedLeaf:
+    """The physical leaf ``leaf`` from the views that saw it (``seen``: view index, traits)."""
+    areas = [t.area_measured_cm2 for _, t in seen]  # what each view measured of the leaf
+    _, mesh, best = union_leaf_area(areas, [t.area_mesh_cm2 for _, t in seen])
+    top = seen[best][1]  # the view that saw most of it: its whole-leaf estimate and shape
+    w = np.asarray(areas, float)
+    w = w / w.sum() if w.sum() > 0 else np.full(len(w), 1.0 / len(w))
+    n_mean = _mean_holder_normal(seen, view_rotations, w)
+    incl = (
+        float(np.degrees(np.arccos(np.clip(n_mean[2], 0.0, 1.0))))
+        if all(np.isfinite(t.inclination_deg) for _, t in seen)
+        else float("nan")
+    )
+    vox = identity.voxel_leaf == leaf
+    centroid = identity.voxel_centres_mm[vox].mean(0) if vox.any() else np.full(3, np.nan)
+    spectra = np.asarray([t.mean_spectrum for _, t in seen], float)
+    azimuth = (
+        float(np.degrees(np.arctan2(n_mean[1], n_mean[0])) % 360.0)
+        if np.hypot(n_mean[0], n_mean[1]) > 1e-6
+        else float("nan")
+    )
+    merged = LeafTraits(
+        leaf_id=leaf,
+        points=int(sum(t.points for _, t in seen)),
+        area_cm2=top.area_cm2,
+        area_mesh_cm2=mesh,
+        inclination_deg=incl,
+        normal=n_mean.tolist(),
+        centroid_mm=centroid.tolist(),
+        ndvi_mean=float(np.sum(w * np.asarray([t.ndvi_mean for _, t in seen], float))),
+        mean_spectrum=(spectra * w[:, None]).sum(0).tolist(),
+        area_measured_cm2=top.area_measured_cm2,
+        area_cm2_low=top.area_cm2_low,
+        area_cm2_high=top.area_cm2_high,
+        visible_fraction=top.visible_fraction,
+        azimuth_deg=azimuth,
+        length_mm=top.length_mm,
+        width_mm=top.width_mm,
+        quality=top.quality,
+        clean_points=int(sum(max(t.clean_points, 0) for _, t in seen)),
+    )
+    return MergedLeaf(merged, [k for k, _ in seen], [float(a) for a in areas], seen[best][0])
+
+
+def _mean_holder_normal(
+    seen: list[tuple[int, LeafTraits]], view_rotations: list[np.ndarray], w: np.ndarray
+) -> np.ndarray:
+    """Unit ``w``-weighted mean of the views' leaf-plane normals turned into the holder frame,
+    each flipped up (z >= 0) first."""
+    normals = []
+    for k, t in seen:
+        n = np.asarray(view_rotations[k], float) @ np.asarray(t.normal, float)
+        normals.append(n if n[2] >= 0 else -n)
+    n_mean = (np.asarray(normals) * w[:, None]).sum(0)
+    return n_mean / max(float(np.linalg.norm(n_mean)), 1e-12)
 
 
 def plant_summary(leaves: list[LeafTraits], wavelengths_nm: np.ndarray) -> dict[str, float]:

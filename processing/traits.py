@@ -44,8 +44,8 @@ from scipy import ndimage
 from .cloud import SpectralCloud
 from .depthgrid import DEFAULT_MAX_STRETCH, grid_triangles, organise, triangle_areas
 from .leaf_spectra import clean_points, leaf_spectrum
-from .leaf_surface import LeafSurfaceError, leaf_surface
-from .occlusion import Completion, classify_boundary, complete_leaf
+from .leaf_surface import LeafSurface, LeafSurfaceError, leaf_surface
+from .occlusion import BoundaryClasses, Completion, classify_boundary, complete_leaf
 from .segmentation import depth_frame_points, depth_fx, ndvi
 
 
@@ -209,6 +209,25 @@ def fitted_pixel_areas(
     return np.where(mask & np.isfinite(per), per, 0.0)
 
 
+@dataclass(frozen=True)
+class _LeafContext:
+    """What every leaf of one cloud shares: the lattice, its optics and the settings."""
+
+    grid_index: np.ndarray
+    grid_shape: tuple[int, int]
+    fx: float
+    fy: float
+    pixel_area: np.ndarray | None
+    depth_pts: np.ndarray
+    grid: np.ndarray
+    vi: np.ndarray
+    clean: np.ndarray
+    max_stretch: float
+    fill_holes_px: int
+    smooth_sigma_px: float
+    small_points: int
+
+
 def leaf_traits(
     cloud: SpectralCloud,
     labels: np.ndarray,
@@ -231,110 +250,177 @@ def leaf_traits(
             "the cloud has no grid_index/grid_shape: leaf area needs the organised depth grid"
         )
     fx = depth_fx(cloud) if fx is None else fx
-    fy = float(cloud.depth_intrinsics.fy) if cloud.depth_intrinsics is not None else fx
-    intr = cloud.depth_intrinsics
-    pixel_area = (
-        normalised_pixel_areas(intr.pixel_rays())
-        if intr is not None
-        and intr.has_distortion
-        and (intr.height, intr.width) == tuple(cloud.grid_shape)
-        else None
-    )
     depth_pts = depth_frame_points(cloud)
-    grid = organise(depth_pts, cloud.grid_index, cloud.grid_shape)
-    vi = ndvi(cloud.spectra, cloud.wavelengths_nm, offset=ndvi_offset)
-    vertical = cloud.frame == "station"
-    clean = clean_points(cloud)
-    out: list[LeafTraits] = []
-    for leaf in np.unique(labels[labels >= 0]):
-        sel = labels == leaf
-        gi = cloud.grid_index[sel]
-        mask = np.zeros(cloud.grid_shape, bool)
-        mask[gi[:, 0], gi[:, 1]] = True
-        leaf_grid = smooth_leaf_depth(
-            np.where(mask[..., None], grid, np.nan), mask, smooth_sigma_px
+    ctx = _LeafContext(
+        grid_index=cloud.grid_index,
+        grid_shape=cloud.grid_shape,
+        fx=fx,
+        fy=float(cloud.depth_intrinsics.fy) if cloud.depth_intrinsics is not None else fx,
+        pixel_area=_distorted_pixel_area(cloud),
+        depth_pts=depth_pts,
+        grid=organise(depth_pts, cloud.grid_index, cloud.grid_shape),
+        vi=ndvi(cloud.spectra, cloud.wavelengths_nm, offset=ndvi_offset),
+        clean=clean_points(cloud),
+        max_stretch=max_stretch,
+        fill_holes_px=fill_holes_px,
+        smooth_sigma_px=smooth_sigma_px,
+        small_points=small_points,
+    )
+    return [
+        _one_leaf_traits(cloud, labels == leaf, int(leaf), ctx, plant)
+        for leaf in np.unique(labels[labels >= 0])
+    ]
+
+
+def _distorted_pixel_area(cloud: SpectralCloud) -> np.ndarray | None:
+    """Each pixel's area on the normalised image plane when the depth lens has distortion and
+    the cloud's lattice is the sensor's; None for ``1 / (fx fy)``."""
+    intr = cloud.depth_intrinsics
+    if (
+        intr is not None
+        and intr.has_distortion
+        and cloud.grid_shape is not None
+        and (intr.height, intr.width) == tuple(cloud.grid_shape)
+    ):
+        return normalised_pixel_areas(intr.pixel_rays())
+    return None
+
+
+def _one_leaf_traits(
+    cloud: SpectralCloud,
+    sel: np.ndarray,
+    leaf: int,
+    ctx: _LeafContext,
+    plant: np.ndarray | None,
+) -> LeafTraits:
+    """Traits of the leaf whose points are ``sel``: denoise, fit, measure, complete, flag."""
+    gi = ctx.grid_index[sel]
+    mask = np.zeros(ctx.grid_shape, bool)
+    mask[gi[:, 0], gi[:, 1]] = True
+    leaf_grid = smooth_leaf_depth(
+        np.where(mask[..., None], ctx.grid, np.nan), mask, ctx.smooth_sigma_px
+    )
+    own = leaf_grid[gi[:, 0], gi[:, 1]]
+    surface = _fit_surface(own)
+    normals = _surface_normals(surface, ctx.grid.shape, gi, own)
+    per = fitted_pixel_areas(leaf_grid, mask, normals, ctx.fx, ctx.fy, pixel_area=ctx.pixel_area)
+    measured = float(per.sum()) + _filled_holes(mask, per, ctx.fill_holes_px)
+    centroid, normal = _leaf_plane(
+        cloud, ctx.depth_pts[sel], leaf_grid[gi[:, 0], gi[:, 1], 2], per[gi[:, 0], gi[:, 1]]
+    )
+    incl, azimuth = _orientation(normal, cloud.frame == "station")
+    classes = classify_boundary(ctx.grid, mask, ctx.fx)
+    if surface is not None:
+        done, length, width, mesh_mm2 = _completed_extent(
+            surface, own, leaf_grid, classes, measured, float(np.median(own[:, 2])) / ctx.fx
         )
-        _, mesh_grid_mm2, _ = pixel_surface_areas(leaf_grid, mask, fx, max_stretch, 0)
-        own = leaf_grid[gi[:, 0], gi[:, 1]]
-        try:
-            surface = leaf_surface(own)
-        except LeafSurfaceError:
-            surface = None
-        normals = np.zeros(grid.shape)
-        if surface is not None:
-            normals[gi[:, 0], gi[:, 1]] = surface.normals_at(own)
-        else:
-            normals[..., 2] = 1.0
-        per = fitted_pixel_areas(leaf_grid, mask, normals, fx, fy, pixel_area=pixel_area)
-        measured = float(per.sum()) + _filled_holes(mask, per, fill_holes_px)
-        weights = per[gi[:, 0], gi[:, 1]]
-        # the plane fit uses the same (denoised) surface, in the cloud's frame
-        scale = leaf_grid[gi[:, 0], gi[:, 1], 2] / depth_pts[sel, 2]
-        pts = _to_cloud_frame(cloud, depth_pts[sel] * scale[:, None])
-        centroid, normal = plane_fit(pts, np.maximum(weights, 1e-9))
-        incl = (
-            float(np.degrees(np.arccos(np.clip(abs(normal[2]), 0.0, 1.0))))
-            if vertical
-            else float("nan")
-        )
-        azimuth = (
-            float(np.degrees(np.arctan2(normal[1], normal[0])) % 360.0)
-            if vertical and np.hypot(normal[0], normal[1]) > 1e-6
-            else float("nan")
-        )
-        classes = classify_boundary(grid, mask, fx)
-        spacing = float(np.median(own[:, 2])) / fx
-        if surface is not None:
-            free = leaf_grid[classes.free]
-            hidden_by = leaf_grid[classes.occluded | classes.image_edge]
-            done = complete_leaf(
-                surface, own, free, hidden_by, measured, classes.occluded_share, spacing
-            )
-            s_lo, s_hi, t_lo, t_hi = done.extent_st_mm
-            length = surface.arc_length(0, s_lo, s_hi) + spacing
-            width = surface.arc_length(1, t_lo, t_hi) + spacing
-            mesh_mm2 = surface.mesh_area_mm2
-        else:
-            done = complete_leaf_none(measured)
-            length = width = float("nan")
-            mesh_mm2 = mesh_grid_mm2
-        visible = measured / done.estimate_mm2 if done.estimate_mm2 > 0 else float("nan")
-        if int(sel.sum()) < small_points:
-            quality = "small"
-        elif classes.image_edge.any():
-            quality = "at_image_edge"
-        elif visible < 0.95 or (not done.completed and classes.occluded_share > 0.25):
-            quality = "partly_hidden"
-        else:
-            quality = "ok"
-        # the leaf's spectrum: its points on the plant mask (not the rim rejoined by depth) without
-        # correction flags (processing.leaf_spectra), as every picture and table shows it
-        spec = leaf_spectrum(
-            cloud, sel & plant if plant is not None and (sel & plant).any() else sel, clean
-        )
-        out.append(
-            LeafTraits(
-                int(leaf),
-                int(sel.sum()),
-                done.estimate_mm2 / 100.0,
-                mesh_mm2 / 100.0,
-                incl,
-                normal.tolist(),
-                centroid.tolist(),
-                float(vi[spec.points].mean()),
-                spec.mean.tolist(),
-                clean_points=spec.clean_points,
-                area_measured_cm2=measured / 100.0,
-                area_cm2_low=done.low_mm2 / 100.0,
-                area_cm2_high=done.high_mm2 / 100.0,
-                visible_fraction=float(visible),
-                azimuth_deg=azimuth,
-                length_mm=float(length),
-                width_mm=float(width),
-                quality=quality,
-            )
-        )
-    return out
+    else:
+        done = complete_leaf_none(measured)
+        length = width = float("nan")
+        mesh_mm2 = pixel_surface_areas(leaf_grid, mask, ctx.fx, ctx.max_stretch, 0)[1]
+    visible = measured / done.estimate_mm2 if done.estimate_mm2 > 0 else float("nan")
+    quality = _quality(int(sel.sum()) < ctx.small_points, classes, visible, done)
+    # the leaf's spectrum: its points on the plant mask (not the rim rejoined by depth) without
+    # correction flags (processing.leaf_spectra), as every picture and table shows it
+    spec = leaf_spectrum(
+        cloud, sel & plant if plant is not None and (sel & plant).any() else sel, ctx.clean
+    )
+    return LeafTraits(
+        leaf,
+        int(sel.sum()),
+        done.estimate_mm2 / 100.0,
+        mesh_mm2 / 100.0,
+        incl,
+        normal.tolist(),
+        centroid.tolist(),
+        float(ctx.vi[spec.points].mean()),
+        spec.mean.tolist(),
+        clean_points=spec.clean_points,
+        area_measured_cm2=measured / 100.0,
+        area_cm2_low=done.low_mm2 / 100.0,
+        area_cm2_high=done.high_mm2 / 100.0,
+        visible_fraction=float(visible),
+        azimuth_deg=azimuth,
+        length_mm=float(length),
+        width_mm=float(width),
+        quality=quality,
+    )
+
+
+def _leaf_plane(
+    cloud: SpectralCloud, depth_pts: np.ndarray, smoothed_z: np.ndarray, weights: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """The leaf's area-weighted plane (:func:`plane_fit`) through the same denoised surface as
+    the area (its points moved along their rays to ``smoothed_z``), in the cloud's frame."""
+    scale = smoothed_z / depth_pts[:, 2]
+    pts = _to_cloud_frame(cloud, depth_pts * scale[:, None])
+    return plane_fit(pts, np.maximum(weights, 1e-9))
+
+
+def _completed_extent(
+    surface: LeafSurface,
+    own: np.ndarray,
+    leaf_grid: np.ndarray,
+    classes: BoundaryClasses,
+    measured: float,
+    spacing: float,
+) -> tuple[Completion, float, float, float]:
+    """The completed leaf (:func:`processing.occlusion.complete_leaf`), its length and width
+    along the fitted surface (plus one pixel spacing) and the surface's mesh area (mm2)."""
+    free = leaf_grid[classes.free]
+    hidden_by = leaf_grid[classes.occluded | classes.image_edge]
+    done = complete_leaf(surface, own, free, hidden_by, measured, classes.occluded_share, spacing)
+    s_lo, s_hi, t_lo, t_hi = done.extent_st_mm
+    length = surface.arc_length(0, s_lo, s_hi) + spacing
+    width = surface.arc_length(1, t_lo, t_hi) + spacing
+    return done, length, width, surface.mesh_area_mm2
+
+
+def _fit_surface(own: np.ndarray) -> LeafSurface | None:
+    """The leaf's fitted surface (:mod:`processing.leaf_surface`), None for too few points."""
+    try:
+        return leaf_surface(own)
+    except LeafSurfaceError:
+        return None
+
+
+def _surface_normals(
+    surface: LeafSurface | None, shape: tuple[int, ...], gi: np.ndarray, own: np.ndarray
+) -> np.ndarray:
+    """The fitted surface's normals at the leaf's pixels (H, W, 3); +Z where none was fitted."""
+    normals = np.zeros(shape)
+    if surface is not None:
+        normals[gi[:, 0], gi[:, 1]] = surface.normals_at(own)
+    else:
+        normals[..., 2] = 1.0
+    return normals
+
+
+def _orientation(normal: np.ndarray, vertical: bool) -> tuple[float, float]:
+    """Inclination from the vertical and azimuth (CCW from +X, [0, 360)) of a plane's normal,
+    degrees; NaN without a vertical (depth frame) or, for the azimuth, a level leaf."""
+    incl = (
+        float(np.degrees(np.arccos(np.clip(abs(normal[2]), 0.0, 1.0))))
+        if vertical
+        else float("nan")
+    )
+    azimuth = (
+        float(np.degrees(np.arctan2(normal[1], normal[0])) % 360.0)
+        if vertical and np.hypot(normal[0], normal[1]) > 1e-6
+        else float("nan")
+    )
+    return incl, azimuth
+
+
+def _quality(small: bool, classes: BoundaryClasses, visible: float, done: Completion) -> str:
+    """The leaf's flag: "small", "at_image_edge", "partly_hidden" or "ok", first that holds."""
+    if small:
+        return "small"
+    if classes.image_edge.any():
+        return "at_image_edge"
+    if visible < 0.95 or (not done.completed and classes.occluded_share > 0.25):
+        return "partly_hidden"
+    return "ok"
 
 
 def complete_leaf_none(measured_mm2: float) -> Completion:
