@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from calibration.reference_model import ReferenceModel, load_reference_model
+from drivers.geometry import PinholeIntrinsics, Pose
 from processing.segmentation import plant_mask
 from processing.cloud import SpectralCloud
 from processing.correction import (
@@ -80,6 +81,18 @@ def _integration_ms(inputs: CaptureInputs, cloud: SpectralCloud) -> float:
     return float(_camera(inputs).integration_ms)
 
 
+@dataclasses.dataclass
+class _Setup:
+    """What every view's correction shares."""
+
+    model: ReferenceModel
+    predictor: AnnReference | SearchReference
+    lamps: np.ndarray  # (L, 3) lamp positions, mm
+    reference_reflectance: np.ndarray  # the model's reference panel, per band
+    max_dn: int
+    gpath: Path  # the station's geometry file (may not exist)
+
+
 @register_stage(
     "correction",
     needs=("clouds",),
@@ -93,6 +106,41 @@ def correction_stage(inputs: CaptureInputs, products: Products) -> None:
             "no point cloud to correct: the fusion (or registration) stage must run before "
             "correction and succeed"
         )
+    setup = _setup(inputs)
+    out: list[SpectralCloud] = []
+    before: list[np.ndarray] = []
+    after: list[np.ndarray] = []
+    flags_all: list[np.ndarray] = []
+    for c in clouds:
+        rc, flags, plant_before, plant_after = _correct_view(inputs, products, setup, c)
+        flags_all.append(flags)
+        before.append(plant_before)
+        after.append(plant_after)
+        out.append(rc)
+    products.data.clouds_dn = clouds
+    products.data.clouds = out
+    model = setup.model
+    png = _quicklook(
+        products.path("correction_quicklook.png"),
+        np.asarray(model.wavelengths_nm),
+        before,
+        after,
+        inputs,
+    )
+    products.add_file("correction_quicklook", png)
+    summary = flag_summary(np.concatenate(flags_all)) if flags_all else {}
+    products.metrics["correction"] = {
+        "method": inputs.options.correction_method,
+        "reference_model": model.meta.get("source", ""),
+        "reference_r2": model.r2,
+        "views": len(out),
+        "flags": summary,
+    }
+
+
+def _setup(inputs: CaptureInputs) -> _Setup:
+    """The reference model, its predictor, the lamp positions (the geometry file, else the
+    capture's lamps) and the camera's full scale; clear errors when one is missing."""
     cfg = inputs.station
     model = _model(inputs)
     gpath = geometry_path(cfg)
@@ -104,113 +152,116 @@ def correction_stage(inputs: CaptureInputs, products: Products) -> None:
         raise ValueError(f"no lamp positions: neither {gpath} nor the capture's lamps give them")
     if model.dark_dn is None or model.reference_reflectance is None:
         raise ValueError("the reference model lacks dark_dn or reference_reflectance; retrain it")
-    opt = inputs.options
-    method = opt.correction_method
     predictor: AnnReference | SearchReference = (
-        AnnReference(model) if method == "ann" else SearchReference(model)
+        AnnReference(model) if inputs.options.correction_method == "ann" else SearchReference(model)
     )
     max_dn = (1 << _camera(inputs).bit_depth) - 1
-    out: list[SpectralCloud] = []
-    before: list[np.ndarray] = []
-    after: list[np.ndarray] = []
-    flags_all: list[np.ndarray] = []
-    for c in clouds:
-        if len(c.wavelengths_nm) != len(model.wavelengths_nm) or not np.allclose(
-            c.wavelengths_nm, model.wavelengths_nm, atol=0.5
-        ):
-            raise ValueError(
-                f"view {c.view_id}: cloud bands do not match the reference model's "
-                f"({len(c.wavelengths_nm)} vs {len(model.wavelengths_nm)})"
-            )
-        stand_in = c.view_origin_mm is None or c.view_origin_stand_in
-        if stand_in and inputs.family == "snapshot" and gpath.exists():
-            # the registration stage records the RGB-D centre (the snapshot camera's is poorly
-            # determined by its fit); the reference model was trained with the surveyed one
-            geo = load_geometry(gpath, cfg.station_id)
-            if geo.spectral_camera is not None:
-                c = dataclasses.replace(
-                    c,
-                    view_origin_mm=geo.spectral_pose().translation.copy(),
-                    view_origin_stand_in=False,
-                )
-        if c.dark_frame_subtracted:
-            # fusion subtracted the capture's own dark frame, per pixel and band
-            dark = np.zeros(len(c.wavelengths_nm))
-        else:
-            # a capture without dark lines (or a registered snapshot cloud): the reference model's
-            # dark level, less what the registration stage may have taken off the spectra already
-            dark = np.asarray(model.dark_dn, float) - float(c.dark_subtracted_dn)
-        t_ms = _integration_ms(inputs, c)
-        shadow = None
-        views = (
-            products.data.pinhole_views or inputs.views
-        )  # the grid the cloud indexes: undistorted
-        if inputs.family == "snapshot" and gpath.exists() and 0 <= c.view_id < len(views):
-            frame = views[c.view_id].rgbd
-            shadow = (
-                frame.depth_mm,
-                frame.intrinsics,
-                load_geometry(gpath, cfg.station_id).depth_pose(),
-            )
-        if inputs.family == "snapshot" and gpath.exists() and depth_origin(c) is None:
-            # the normals' ray fit needs the RGB-D centre; registered clouds are in the station
-            # frame by the surveyed mounting (or a fit close to it)
-            c = dataclasses.replace(
-                c,
-                depth_origin_mm=np.asarray(
-                    load_geometry(gpath, cfg.station_id).depth_pose().translation, float
-                ).copy(),
-            )
-        rc, info = correct_cloud(
-            c,
-            predictor,
-            lamps,
-            t_ms,
-            dark,
-            model.reference_reflectance,
-            max_dn,
-            CorrectionBounds(),
-            model.y_max,
-            shadow_depth=shadow,
-            edge_radius_px=int(opt.edge_radius_px),
-            window=int(opt.normal_window),
-            normal_residual_factor=opt.normal_residual_factor,
+    return _Setup(model, predictor, lamps, model.reference_reflectance, max_dn, gpath)
+
+
+def _correct_view(
+    inputs: CaptureInputs, products: Products, setup: _Setup, c: SpectralCloud
+) -> tuple[SpectralCloud, np.ndarray, np.ndarray, np.ndarray]:
+    """One view's reflectance cloud, its per-band flags and the plant's spectra before (DN rate)
+    and after (unflagged reflectance); writes the view's reflectance PLY."""
+    model, opt = setup.model, inputs.options
+    if len(c.wavelengths_nm) != len(model.wavelengths_nm) or not np.allclose(
+        c.wavelengths_nm, model.wavelengths_nm, atol=0.5
+    ):
+        raise ValueError(
+            f"view {c.view_id}: cloud bands do not match the reference model's "
+            f"({len(c.wavelengths_nm)} vs {len(model.wavelengths_nm)})"
         )
-        flags = info["flags"]
-        flags_all.append(flags)
-        if c.plant_mask is not None:
-            plant = np.asarray(c.plant_mask, bool)
-        else:  # a fused pushbroom cloud covers the whole scan: the plant is what NDVI says
-            plant = plant_mask(c, float(opt.ndvi_threshold), offset=float(np.mean(dark)))
-        good = plant & ~np.any(flags != 0, 1)
-        before.append(info["plant_rate"][plant])
-        after.append(rc.spectra[good])
-        # flags as one int per point: the OR of the per-band bits (the per-band array stays in memory)
-        # colours: the cloud's own (snapshot: RGB-D), else pseudo-RGB of the reflectance with
-        # flagged (NaN) points grey (processing.export.cloud_rgb), the same in the products MCAP
-        ply = write_ply(
-            products.path(f"reflectance_view{c.view_id:02d}.ply"),
-            rc,
-            {"reflectance_flags": np.bitwise_or.reduce(flags, axis=1).astype(np.int32)},
-        )
-        products.add_file(f"reflectance_ply_view{c.view_id}", ply)
-        products.add_file(f"reflectance_ply_view{c.view_id}_bands", ply_sidecar_path(ply))
-        out.append(rc)
-    products.data.clouds_dn = clouds
-    products.data.clouds = out
-    png = _quicklook(
-        products.path("correction_quicklook.png"),
-        np.asarray(model.wavelengths_nm),
-        before,
-        after,
-        inputs,
+    c = _with_spectral_origin(inputs, c, setup.gpath)
+    dark = _dark_dn(model, c)
+    t_ms = _integration_ms(inputs, c)
+    shadow = _shadow_depth(inputs, products, c, setup.gpath)
+    c = _with_depth_origin(inputs, c, setup.gpath)
+    rc, info = correct_cloud(
+        c,
+        setup.predictor,
+        setup.lamps,
+        t_ms,
+        dark,
+        setup.reference_reflectance,
+        setup.max_dn,
+        CorrectionBounds(),
+        model.y_max,
+        shadow_depth=shadow,
+        edge_radius_px=int(opt.edge_radius_px),
+        window=int(opt.normal_window),
+        normal_residual_factor=opt.normal_residual_factor,
     )
-    products.add_file("correction_quicklook", png)
-    summary = flag_summary(np.concatenate(flags_all)) if flags_all else {}
-    products.metrics["correction"] = {
-        "method": method,
-        "reference_model": model.meta.get("source", ""),
-        "reference_r2": model.r2,
-        "views": len(out),
-        "flags": summary,
-    }
+    flags = info["flags"]
+    if c.plant_mask is not None:
+        plant = np.asarray(c.plant_mask, bool)
+    else:  # a fused pushbroom cloud covers the whole scan: the plant is what NDVI says
+        plant = plant_mask(c, float(opt.ndvi_threshold), offset=float(np.mean(dark)))
+    good = plant & ~np.any(flags != 0, 1)
+    # flags as one int per point: the OR of the per-band bits (the per-band array stays in memory)
+    # colours: the cloud's own (snapshot: RGB-D), else pseudo-RGB of the reflectance with
+    # flagged (NaN) points grey (processing.export.cloud_rgb), the same in the products MCAP
+    ply = write_ply(
+        products.path(f"reflectance_view{c.view_id:02d}.ply"),
+        rc,
+        {"reflectance_flags": np.bitwise_or.reduce(flags, axis=1).astype(np.int32)},
+    )
+    products.add_file(f"reflectance_ply_view{c.view_id}", ply)
+    products.add_file(f"reflectance_ply_view{c.view_id}_bands", ply_sidecar_path(ply))
+    return rc, flags, info["plant_rate"][plant], rc.spectra[good]
+
+
+def _with_spectral_origin(inputs: CaptureInputs, c: SpectralCloud, gpath: Path) -> SpectralCloud:
+    """A snapshot cloud whose view origin is a stand-in gets the surveyed spectral camera's
+    centre: the registration stage records the RGB-D centre (the snapshot camera's is poorly
+    determined by its fit); the reference model was trained with the surveyed one."""
+    stand_in = c.view_origin_mm is None or c.view_origin_stand_in
+    if stand_in and inputs.family == "snapshot" and gpath.exists():
+        geo = load_geometry(gpath, inputs.station.station_id)
+        if geo.spectral_camera is not None:
+            return dataclasses.replace(
+                c,
+                view_origin_mm=geo.spectral_pose().translation.copy(),
+                view_origin_stand_in=False,
+            )
+    return c
+
+
+def _with_depth_origin(inputs: CaptureInputs, c: SpectralCloud, gpath: Path) -> SpectralCloud:
+    """A snapshot cloud without a depth origin gets the surveyed RGB-D centre: the normals' ray
+    fit needs it; registered clouds are in the station frame by the surveyed mounting (or a fit
+    close to it)."""
+    if inputs.family == "snapshot" and gpath.exists() and depth_origin(c) is None:
+        return dataclasses.replace(
+            c,
+            depth_origin_mm=np.asarray(
+                load_geometry(gpath, inputs.station.station_id).depth_pose().translation, float
+            ).copy(),
+        )
+    return c
+
+
+def _dark_dn(model: ReferenceModel, c: SpectralCloud) -> np.ndarray:
+    """The dark level still in the cloud's spectra, per band."""
+    if c.dark_frame_subtracted:
+        # fusion subtracted the capture's own dark frame, per pixel and band
+        return np.zeros(len(c.wavelengths_nm))
+    # a capture without dark lines (or a registered snapshot cloud): the reference model's
+    # dark level, less what the registration stage may have taken off the spectra already
+    return np.asarray(model.dark_dn, float) - float(c.dark_subtracted_dn)
+
+
+def _shadow_depth(
+    inputs: CaptureInputs, products: Products, c: SpectralCloud, gpath: Path
+) -> tuple[np.ndarray, PinholeIntrinsics, Pose] | None:
+    """The snapshot view's depth image, its intrinsics and the depth camera's pose, for the
+    cast-shadow test; None for the pushbroom station or without a geometry file."""
+    views = products.data.pinhole_views or inputs.views  # the grid the cloud indexes: undistorted
+    if inputs.family == "snapshot" and gpath.exists() and 0 <= c.view_id < len(views):
+        frame = views[c.view_id].rgbd
+        return (
+            frame.depth_mm,
+            frame.intrinsics,
+            load_geometry(gpath, inputs.station.station_id).depth_pose(),
+        )
+    return None

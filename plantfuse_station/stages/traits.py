@@ -22,6 +22,7 @@ less what the cloud's source took off already, ``SpectralCloud.dark_subtracted_d
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -40,6 +41,17 @@ from plantfuse_station.stages.fusion import StageInputError
 from plantfuse_station.stages.plant_views import plant_of_views
 
 
+@dataclass
+class _ViewTraits:
+    """One cloud's segmentation and leaf traits."""
+
+    cloud: SpectralCloud
+    offset: float  # DN offset removed before NDVI
+    plant: np.ndarray  # the plant mask (spectral/box), before the leaves' rims join it
+    labels: np.ndarray  # leaf label of each point, -1 none
+    traits: list[LeafTraits]
+
+
 @register_stage("traits", needs=("clouds",), gives=("traits",))
 def traits_stage(inputs: CaptureInputs, products: Products) -> None:
     clouds = products.data.clouds
@@ -48,94 +60,115 @@ def traits_stage(inputs: CaptureInputs, products: Products) -> None:
             f"capture {inputs.capture_id}: no point cloud to measure: the fusion (or "
             f"registration) stage must run before traits and succeed"
         )
-    opt = inputs.options
     completeness = capture_completeness(inputs)
-    results: list[list[LeafTraits]] = []
     merge = inputs.family == "snapshot" and len(clouds) > 1
-    offsets: list[float] = []
-    plants: list[np.ndarray] = []
+    views: list[_ViewTraits] = []
     for k, cloud in enumerate(clouds):
-        offset = (
-            float(opt.dark_dn) - float(cloud.dark_subtracted_dn)
-            if cloud.quantity == "dn" and not cloud.dark_frame_subtracted
-            else 0.0
-        )
-        box = None if opt.box_mm is None else np.asarray(opt.box_mm, float)
-        plant = plant_mask(cloud, float(opt.ndvi_threshold), box, bool(opt.use_ndvi), offset)
-        labels = label_leaves(cloud, plant, min_leaf_area_mm2=float(opt.min_leaf_area_mm2))
-        traits = leaf_traits(cloud, labels, ndvi_offset=offset, plant=plant)
-        cloud.attributes["plant"] = plant | (
-            labels >= 0
-        )  # a leaf's rim is plant, whatever its spectrum
-        cloud.attributes["leaf_id"] = labels
-        offsets.append(offset)
-        plants.append(plant)
-        stem = "traits" if len(clouds) == 1 else f"traits_view{k}"
-        if merge:  # the plant's table is the merged one; each view's is a diagnostic
-            products.path("diagnostics").mkdir(exist_ok=True)
-            stem = f"diagnostics/{stem}"
-        # the tables a scientist opens (docs/data_dictionary.md, generated from processing/trait_schema.py)
-        _, files = write_leaf_traits(
-            products.out_dir,
-            stem,
-            traits,
-            cloud.wavelengths_nm,
-            capture_id=inputs.capture_id,
-            plant_id=inputs.plant_id,
-            started_ns=inputs.started_ns,
-            view=k,
-            quantity=cloud.quantity,
-            completeness=completeness,
-            frame=cloud.frame or None,
-            plant_points=int(plant.sum()),
-            points=len(cloud),
-        )
-        # the figure's leaf spectra from the same points as the traits' (the leaf on the plant mask)
-        _figures(
-            inputs,
-            products,
-            cloud,
-            np.where(plant, labels, -1),
-            offset,
-            "" if len(clouds) == 1 else f"_view{k}",
-            _caption(inputs, k, len(clouds)),
-        )
-        key = stem.removeprefix("diagnostics/")
-        products.add_file(f"{key}_csv", files["csv"])
-        products.add_file(f"{key}_json", files["json"])
-        products.add_file(f"{key}_plant_csv", files["plant_csv"])
-        products.add_file("traits_schema", files["schema"])
-        results.append(traits)
+        view = _measure_view(inputs, cloud)
+        _write_view(inputs, products, view, k, len(clouds), merge, completeness)
+        views.append(view)
+    results = [v.traits for v in views]
     if merge:
+        offsets = [v.offset for v in views]
+        plants = [v.plant for v in views]
         results = [_merged_plant(inputs, products, clouds, offsets, plants, completeness)]
     products.data.traits = results
-    leaves = [t for view in results for t in view]
-    products.metrics.update(
-        {
-            "leaf_count": len(leaves),
-            "leaf_area_cm2": [round(t.area_cm2, 3) for t in leaves],
-            "leaf_area_measured_cm2": [round(t.area_measured_cm2, 3) for t in leaves],
-            "leaf_visible_fraction": [round(t.visible_fraction, 4) for t in leaves],
-            "leaf_quality": [t.quality for t in leaves],
-            "leaf_inclination_deg": [round(t.inclination_deg, 3) for t in leaves],
-            # no plant total from a partial scan (the leaves seen are not the plant); a whole one sums each
-            # leaf's estimate and says how much of it the outline model added
-            "plant_area_cm2": None
-            if completeness.partial
-            else (float(np.sum([t.area_cm2 for t in leaves])) if leaves else 0.0),
-            "plant_area_measured_cm2": None
-            if completeness.partial
-            else (float(np.sum([t.area_measured_cm2 for t in leaves])) if leaves else 0.0),
-            "plant_area_estimated_cm2": None
-            if completeness.partial
-            else (
-                float(np.sum([t.area_cm2 - t.area_measured_cm2 for t in leaves])) if leaves else 0.0
-            ),
-        }
-    )
+    products.metrics.update(_trait_metrics([t for view in results for t in view], completeness))
     if completeness.partial:
         products.metrics["partial"] = completeness.reason
         products.warn("traits", f"partial data, no plant totals: {completeness.reason}")
+
+
+def _measure_view(inputs: CaptureInputs, cloud: SpectralCloud) -> _ViewTraits:
+    """One cloud's plant mask, leaves and leaf traits; sets its ``plant`` and ``leaf_id``
+    attributes."""
+    opt = inputs.options
+    offset = (
+        float(opt.dark_dn) - float(cloud.dark_subtracted_dn)
+        if cloud.quantity == "dn" and not cloud.dark_frame_subtracted
+        else 0.0
+    )
+    box = None if opt.box_mm is None else np.asarray(opt.box_mm, float)
+    plant = plant_mask(cloud, float(opt.ndvi_threshold), box, bool(opt.use_ndvi), offset)
+    labels = label_leaves(cloud, plant, min_leaf_area_mm2=float(opt.min_leaf_area_mm2))
+    traits = leaf_traits(cloud, labels, ndvi_offset=offset, plant=plant)
+    cloud.attributes["plant"] = plant | (
+        labels >= 0
+    )  # a leaf's rim is plant, whatever its spectrum
+    cloud.attributes["leaf_id"] = labels
+    return _ViewTraits(cloud, offset, plant, labels, traits)
+
+
+def _write_view(
+    inputs: CaptureInputs,
+    products: Products,
+    view: _ViewTraits,
+    k: int,
+    n_clouds: int,
+    merge: bool,
+    completeness: Completeness,
+) -> None:
+    """View ``k``'s trait tables and figures (diagnostics when the views are merged into one
+    plant)."""
+    cloud = view.cloud
+    stem = "traits" if n_clouds == 1 else f"traits_view{k}"
+    if merge:  # the plant's table is the merged one; each view's is a diagnostic
+        products.path("diagnostics").mkdir(exist_ok=True)
+        stem = f"diagnostics/{stem}"
+    # the tables a scientist opens (docs/data_dictionary.md, generated from processing/trait_schema.py)
+    _, files = write_leaf_traits(
+        products.out_dir,
+        stem,
+        view.traits,
+        cloud.wavelengths_nm,
+        capture_id=inputs.capture_id,
+        plant_id=inputs.plant_id,
+        started_ns=inputs.started_ns,
+        view=k,
+        quantity=cloud.quantity,
+        completeness=completeness,
+        frame=cloud.frame or None,
+        plant_points=int(view.plant.sum()),
+        points=len(cloud),
+    )
+    # the figure's leaf spectra from the same points as the traits' (the leaf on the plant mask)
+    _figures(
+        inputs,
+        products,
+        cloud,
+        np.where(view.plant, view.labels, -1),
+        view.offset,
+        "" if n_clouds == 1 else f"_view{k}",
+        _caption(inputs, k, n_clouds),
+    )
+    key = stem.removeprefix("diagnostics/")
+    products.add_file(f"{key}_csv", files["csv"])
+    products.add_file(f"{key}_json", files["json"])
+    products.add_file(f"{key}_plant_csv", files["plant_csv"])
+    products.add_file("traits_schema", files["schema"])
+
+
+def _trait_metrics(leaves: list[LeafTraits], completeness: Completeness) -> dict[str, Any]:
+    """The leaves' figures for ``products.metrics``; no plant total from a partial scan (the
+    leaves seen are not the plant), a whole one sums each leaf's estimate and says how much of
+    it the outline model added."""
+
+    def total(values: list[float]) -> float | None:
+        if completeness.partial:
+            return None
+        return float(np.sum(values)) if leaves else 0.0
+
+    return {
+        "leaf_count": len(leaves),
+        "leaf_area_cm2": [round(t.area_cm2, 3) for t in leaves],
+        "leaf_area_measured_cm2": [round(t.area_measured_cm2, 3) for t in leaves],
+        "leaf_visible_fraction": [round(t.visible_fraction, 4) for t in leaves],
+        "leaf_quality": [t.quality for t in leaves],
+        "leaf_inclination_deg": [round(t.inclination_deg, 3) for t in leaves],
+        "plant_area_cm2": total([t.area_cm2 for t in leaves]),
+        "plant_area_measured_cm2": total([t.area_measured_cm2 for t in leaves]),
+        "plant_area_estimated_cm2": total([t.area_cm2 - t.area_measured_cm2 for t in leaves]),
+    }
 
 
 def _merged_plant(
