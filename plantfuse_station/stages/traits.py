@@ -33,7 +33,7 @@ from processing.figures import Caption, leaf_spectra_figure, plant_figure
 from processing.segmentation import label_leaves, ndvi, plant_mask
 from processing.trait_products import write_leaf_traits
 from processing.trait_schema import Completeness
-from processing.plant_traits import plant_summary
+from processing.plant_traits import MergedLeaf, plant_summary
 from processing.traits import LeafTraits, leaf_traits
 
 from plantfuse_station.stages.completeness import capture_completeness
@@ -207,15 +207,7 @@ def _merged_plant(
         views=len(clouds),
         plant_points=int(sum(int(np.sum(c.attributes["plant"])) for c in clouds)),
         points=int(sum(len(c) for c in clouds)),
-        leaf_views=[
-            {
-                "leaf_id": m.traits.leaf_id,
-                "views": [clouds[k].view_id for k in m.views],
-                "area_by_view_cm2": [round(a, 3) for a in m.area_by_view_cm2],
-                "area_view": clouds[m.area_view].view_id,
-            }
-            for m in plant.leaves
-        ],
+        leaf_views=[_leaf_views(m, clouds) for m in plant.leaves],
     )
     products.add_file("traits_csv", files["csv"])
     products.add_file("traits_json", files["json"])
@@ -233,6 +225,16 @@ def _merged_plant(
         summary["plant_area_cm2"] = None
     products.metrics["plant"] = summary
     return leaves
+
+
+def _leaf_views(m: MergedLeaf, clouds: list[SpectralCloud]) -> dict[str, Any]:
+    """Which views saw a merged leaf, what each measured and whose measurement is its area."""
+    return {
+        "leaf_id": m.traits.leaf_id,
+        "views": [clouds[k].view_id for k in m.views],
+        "area_by_view_cm2": [round(a, 3) for a in m.area_by_view_cm2],
+        "area_view": clouds[m.area_view].view_id,
+    }
 
 
 def _caption(inputs: CaptureInputs, k: int, clouds: int) -> Caption:
