@@ -7,6 +7,7 @@ scan span, or the views recorded (plantfuse_station/stages/completeness.py)."""
 from __future__ import annotations
 
 import json
+from collections import Counter
 from pathlib import Path
 
 import pytest
@@ -49,8 +50,12 @@ def recorded(tmp_path_factory):
 
     cfg = load_station(CONFIGS / "fusion_small.yaml")
     cfg = cfg.model_copy(
-        update={"capture": cfg.capture.model_copy(update={"depth_frames": 3})}
-    )  # fewer renders
+        update={
+            "capture": cfg.capture.model_copy(update={"depth_frames": 3}),  # fewer renders
+            # a chunk every 50 ms of wall clock: many line chunks to cut between, whatever the load
+            "storage": cfg.storage.model_copy(update={"flush_interval_s": 0.05}),
+        }
+    )
     root = tmp_path_factory.mktemp("partial")
     res = capture_once(cfg, "partial-1", root, process=False, virtual=True)
     assert res.outcome.outcome == "completed"
@@ -70,6 +75,25 @@ def _replay(mcap: Path, cal: Path, out: Path) -> tuple[int, dict, dict]:
     )
 
 
+def _cut_after_half_the_lines(data: bytes) -> int:
+    """A byte inside the first chunk after the one where half of the recording's lines are in:
+    the file keeps at least half of its lines (the plant's middle, where its leaves are) and
+    loses the rest. The writer closes chunks by size and by its flush interval on the wall
+    clock, so how many lines a chunk holds depends on the machine's load: the cut follows the
+    lines, not the chunks' order."""
+    chunks = chunk_layout(data)
+    per_channel = Counter(ch for c in chunks for ch, _ in c.messages)
+    lines = per_channel.most_common(1)[0][0]  # the line images: the most messages of any channel
+    total, seen = per_channel[lines], 0
+    for k, c in enumerate(chunks[:-1]):
+        seen += sum(1 for ch, _ in c.messages if ch == lines)
+        if 2 * seen >= total:
+            after = chunks[k + 1]
+            assert any(ch == lines for ch, _ in after.messages), "no lines after the cut"
+            return (after.offset + after.end) // 2
+    raise AssertionError(f"half of the {total} lines are only in the last chunk: no cut keeps half")
+
+
 def test_a_whole_recording_is_not_partial(recorded, tmp_path, capsys) -> None:
     mcap, cal = recorded
     code, manifest, traits = _replay(mcap, cal, tmp_path / "whole")
@@ -86,10 +110,8 @@ def test_a_truncated_recording_replays_partial_with_its_own_exit_code(
 ) -> None:
     mcap, cal = recorded
     data = mcap.read_bytes()
-    chunks = [c for c in chunk_layout(data) if len(c.messages) > 5]  # the line chunks
-    cut = chunks[len(chunks) // 2]
     short = tmp_path / "cut.mcap"
-    short.write_bytes(data[: (cut.offset + cut.end) // 2])
+    short.write_bytes(data[: _cut_after_half_the_lines(data)])
 
     code, manifest, traits = _replay(short, cal, tmp_path / "cut")
     out = capsys.readouterr().out
