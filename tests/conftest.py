@@ -100,6 +100,11 @@ SLOW: dict[str, str] = {
     "test_mcap_conformance.py::test_inspect_and_replay_read_every_input_exactly": "all 416 conformance inputs",
     "test_mcap_conformance.py::test_recover_copies_every_input_exactly": "all 416 conformance inputs",
     "test_monitor_alerts.py::test_daemon_failed_capture_raises_an_alert": "a daemon capture that fails",
+    "test_benchmarks_smoke.py::test_benchmark_smoke_form_runs": "each benchmark's smoke form (captures, "
+    "fits; ~2 min together)",
+    "test_calibration_orientation.py::test_without_the_travel_the_mirror_is_as_good_and_the_message_says_what_separates": (
+        "two gauge fits (~17 s)"
+    ),
 }
 
 
