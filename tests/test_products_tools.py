@@ -1,6 +1,6 @@
 """Products at the quick start's band count (582) read by the tools users open them with, not by
 our own reader: Open3D (legacy and tensor API, in a subprocess, so an abort inside RPly fails the
-test instead of killing pytest), plyfile, and Spectral Python for the ENVI cube."""
+test instead of killing pytest), plyfile, Spectral Python and GDAL for the ENVI cube."""
 
 from __future__ import annotations
 
@@ -196,3 +196,36 @@ def test_582_band_envi_cube_reads_in_spectral_python(tmp_path) -> None:
     for r, c in [(0, 0), (7, 300), (47, 781), (20, 555)]:
         np.testing.assert_array_equal(np.asarray(img.read_pixel(r, c)), cube[r, c])
     np.testing.assert_array_equal(np.asarray(img.read_band(321)), cube[:, :, 321])
+
+
+GDALINFO = shutil.which("gdalinfo")
+
+
+@pytest.mark.skipif(
+    GDALINFO is None,
+    reason="gdalinfo is not installed (Debian package gdal-bin; scripts/setup.sh installs it)",
+)
+def test_582_band_envi_cube_reads_in_gdal(tmp_path) -> None:
+    """GDAL's command line (what QGIS and rasterio read with) opens the cube through its ENVI
+    driver: size, band count, data type, each band's wavelength, and the values of a few pixels."""
+    rng = np.random.default_rng(6)
+    cube = rng.integers(0, 4096, (24, 782, BANDS)).astype(np.uint16)
+    wl = np.linspace(400.0, 1000.0, BANDS)
+    _, raw = write_envi(tmp_path / "cube", cube, wl)
+    proc = subprocess.run(
+        [GDALINFO, "-json", str(raw)], capture_output=True, text=True, timeout=120
+    )
+    assert proc.returncode == 0, proc.stderr
+    info = json.loads(proc.stdout)
+    assert info["driverShortName"] == "ENVI" and info["size"] == [782, 24]
+    assert len(info["bands"]) == BANDS and {b["type"] for b in info["bands"]} == {"UInt16"}
+    got = [float(b["description"].split()[0]) for b in info["bands"]]
+    np.testing.assert_allclose(got, wl, atol=5e-4)
+    for r, c, b in [(0, 0, 0), (7, 300, 321), (23, 781, BANDS - 1)]:
+        loc = subprocess.run(
+            ["gdallocationinfo", "-valonly", "-b", str(b + 1), str(raw), str(c), str(r)],
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
+        assert loc.returncode == 0 and int(loc.stdout.strip()) == cube[r, c, b], loc.stderr
