@@ -130,6 +130,14 @@ def main(argv: list[str] | None = None) -> int:
         help="CPU-bound load processes a benchmark that takes them (daemon) runs beside its "
         "real-time part (default: the benchmark's own)",
     )
+    parser.add_argument(
+        "--variants",
+        type=int,
+        default=None,
+        metavar="N",
+        help="the first N variants of a benchmark that draws station variants "
+        "(calibration_robustness)",
+    )
     args = parser.parse_args(argv)
     names = args.names or discover()
     unknown = [n for n in names if n not in discover()]
@@ -154,6 +162,10 @@ def main(argv: list[str] | None = None) -> int:
         kwargs: dict[str, object] = {} if args.load is None else {"load": args.load}
         if kwargs and "load" not in params:
             parser.error(f"benchmark {name!r} takes no --load")
+        if args.variants is not None:
+            if "variants" not in params:
+                parser.error(f"benchmark {name!r} takes no --variants")
+            kwargs["variants"] = args.variants
         if args.smoke:
             if "smoke" not in params:
                 parser.error(f"benchmark {name!r} has no smoke form (run(smoke=True))")

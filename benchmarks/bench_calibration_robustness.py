@@ -15,12 +15,21 @@ calibration never reads it). ``PLANTFUSE_ROBUSTNESS_VARIANTS`` (default 20) vari
   +-150 mm and pitched +-5 deg, the snapshot camera moved +-15 mm and turned +-2 deg beside the
   RGB-D sensor, its lens within +-10 %; ``plantfuse calibrate registration --target``.
 
+Both families also move their lamps (up to ``LAMP_MOVE_MM`` per axis in the station file, the
+simulator's hidden lamp-position error on top) and run ``plantfuse calibrate lamps`` on the
+variant's own calibration: the lamps' errors from the truth, in the gauge's station frame
+(pushbroom) or the RGB-D sensor's frame (snapshot: the frame the lamps are measured in and the
+depth points come from), and the share of their axes inside the reported 95 % intervals.
+
 Figures: each family's share of variants that calibrate; the 95th percentiles of the line camera's
 focal-length error (%), of the depth pose's error (mm) and of the camera pair's (the snapshot
 camera's centre in the RGB-D frame, mm); and the share of the checked quantities whose error lies
 inside the reported 95 % interval (1.96 standard uncertainties): focal length, principal point,
 camera centre and depth position per axis (pushbroom), the snapshot camera's centre per axis
-(snapshot). ``--smoke``: one variant per family with fewer depth frames and target views (5).
+(snapshot); the lamps' ``lamp_position_error_mm_p95`` (all lamps, and per family), the share of
+variants whose lamps calibrate and their interval coverage. ``--smoke``: one variant per family
+with fewer depth frames, target views (5) and lamp rig positions (2); ``--variants N``: the
+first N variants per family.
 """
 
 from __future__ import annotations
@@ -48,6 +57,10 @@ SMALL = ROOT / "tests" / "configs" / "calibration_small.yaml"
 SNAPSHOT = ROOT / "tests" / "configs" / "registration_snapshot.yaml"
 VARIANTS = int(os.environ.get("PLANTFUSE_ROBUSTNESS_VARIANTS", "20"))
 Z95 = 1.96
+LAMP_MOVE_MM = 40.0
+# calibrate lamps in the benchmark: 4 rig positions (the default), few depth frames and bands
+# (the shading is what is fitted; each lamp is one scan or one image per position)
+LAMP_ARGS = ["--depth-frames", "3", "--bands", "4"]
 
 
 @dataclass
@@ -58,6 +71,10 @@ class Score:
     inside: int = 0
     checked: int = 0
     reason: str = ""
+    lamp_mm: list[float] = field(default_factory=list)  # each lamp's position error
+    lamp_inside: int = 0
+    lamp_checked: int = 0
+    lamp_reason: str = ""  # why calibrate lamps failed ("" when it did not)
 
 
 def pushbroom_variant(rng: np.random.Generator, k: int, smoke: bool = False) -> tuple[dict, dict]:
@@ -91,6 +108,7 @@ def pushbroom_variant(rng: np.random.Generator, k: int, smoke: bool = False) -> 
     data["capture"]["scan_start_mm"], data["capture"]["scan_end_mm"] = -60.0, 320.0
     data["capture"]["scan_speed_mm_s"] = speed
     data["simulation"]["mounting_seed"] = 1000 + k
+    lamps = move_lamps(data, k)
     if smoke:
         data["capture"]["depth_frames"] = 5
     return data, {
@@ -101,6 +119,7 @@ def pushbroom_variant(rng: np.random.Generator, k: int, smoke: bool = False) -> 
         "speed_mm_s": round(speed, 1),
         "depth_move_mm": d_move.round(1).tolist(),
         "depth_turn_deg": d_turn.round(2).tolist(),
+        "lamp_move_mm": lamps,
     }
 
 
@@ -123,13 +142,29 @@ def snapshot_variant(rng: np.random.Generator, k: int, smoke: bool = False) -> t
     sp["rotation_deg"] = (np.asarray(sp["rotation_deg"], float) + turn).round(3).tolist()
     intr = dev["snapshot_camera"]["intrinsics"]
     intr["fx"], intr["fy"] = round(intr["fx"] * lens, 2), round(intr["fy"] * lens, 2)
+    lamps = move_lamps(data, k)
     return data, {
         "lift_mm": round(lift, 1),
         "pitch_deg": round(pitch, 2),
         "snapshot_move_mm": move.round(1).tolist(),
         "snapshot_turn_deg": turn.round(2).tolist(),
         "lens": round(lens, 3),
+        "lamp_move_mm": lamps,
     }
+
+
+def move_lamps(data: dict, k: int) -> list[list[float]]:
+    """Each lamp of the station file moved by up to ``LAMP_MOVE_MM`` per axis (a lab places its
+    lamps where it likes; the station file says where, as tape-measured, and the simulator adds its
+    own hidden lamp-position error to that). Drawn from a generator of their own, so the other draws
+    of variant ``k`` are those of the runs without lamps."""
+    rng = np.random.default_rng(5000 + k)
+    moves = []
+    for light in data["devices"]["lights"]:
+        d = rng.uniform(-LAMP_MOVE_MM, LAMP_MOVE_MM, 3)
+        light["position_mm"] = (np.asarray(light["position_mm"], float) + d).round(1).tolist()
+        moves.append(d.round(1).tolist())
+    return moves
 
 
 def _run_cli(argv: list[str]) -> tuple[int, str]:
@@ -155,7 +190,53 @@ def _last_line(text: str) -> str:
     return lines[-1] if lines else ""
 
 
-def score_pushbroom(data: dict, desc: dict, folder: Path) -> Score:
+def calibrate_lamps(data: dict, calibration: Path, folder: Path, smoke: bool) -> tuple[dict, str]:
+    """``plantfuse calibrate lamps`` on the variant, from its own calibration (``processing.calibration``
+    = ``calibration``) and a geometry file written from its station file (the operator's first step,
+    ``python -m plantfuse_station.geometry``): the fitted lamps by name ({} and the reason on failure)."""
+    import copy
+
+    from plantfuse_station.geometry import geometry_from_config, load_geometry, write_geometry
+
+    data = copy.deepcopy(data)
+    data["processing"]["calibration"] = str(calibration)
+    station = folder / "station-lamps.yaml"
+    station.write_text(yaml.safe_dump(json.loads(json.dumps(data, default=float))))
+    cfg = load_station(station)
+    gpath = folder / f"{cfg.station_id}.geometry.yaml"
+    write_geometry(geometry_from_config(cfg), gpath)
+    extra = ["--positions", "3,45"] if smoke else []
+    rc, text = _run_cli(
+        ["calibrate", "lamps", "--config", str(station), "--geometry", str(gpath)]
+        + LAMP_ARGS
+        + extra
+    )
+    if rc != 0:
+        return {}, f"calibrate lamps exit {rc}: {_last_line(text)}"
+    geo = load_geometry(gpath, cfg.station_id)
+    return {lamp.name: lamp for lamp in geo.lamps or []}, ""
+
+
+def lamp_errors(fitted: dict, truth_lamps: dict, to_frame=None) -> tuple[list[float], int, int]:
+    """Each fitted lamp's distance (mm) from its true place, and how many of its axes lie inside
+    the fit's reported 95 % interval (of how many). ``to_frame``: the frame the reported
+    uncertainty is in, as (fitted-position map, true-position map)."""
+    errs, inside, checked = [], 0, 0
+    for name, lamp in fitted.items():
+        pos, true = np.asarray(lamp.position_mm, float), np.asarray(truth_lamps[name], float)
+        if to_frame is not None:
+            pos, true = to_frame[0](pos), to_frame[1](true)
+        err = pos - true
+        errs.append(float(np.linalg.norm(err)))
+        fit = (lamp.provenance or {}).get("fit", {})
+        sd = fit.get("position_sigma_mm") or fit.get("position_sigma_depth_frame_mm")
+        if sd is not None:
+            inside += int((np.abs(err) <= Z95 * np.asarray(sd, float)).sum())
+        checked += 3
+    return errs, inside, checked
+
+
+def score_pushbroom(data: dict, desc: dict, folder: Path, smoke: bool = False) -> Score:
     station = _write_station(data, folder)
     out = folder / "cal.json"
     rc, text = _run_cli(
@@ -186,10 +267,14 @@ def score_pushbroom(data: dict, desc: dict, folder: Path) -> Score:
         ]
     )
     ok = np.abs(errs) <= Z95 * sds
+    # the lamps in the gauge calibration's station frame (the gauge defines it)
+    fitted, why = calibrate_lamps(data, out, folder, smoke)
+    lamp_mm, l_in, l_n = lamp_errors(fitted, t.lamps)
     return Score(
         True,
         desc,
         {
+            "lamp_mm": np.round(lamp_mm, 2).tolist(),
             "focal_pct": abs(cal.focal_length_px / f_true - 1) * 100,
             "depth_mm": float(np.linalg.norm(errs[5:8])),
             "depth_z_mm": float(errs[7]),
@@ -198,10 +283,14 @@ def score_pushbroom(data: dict, desc: dict, folder: Path) -> Score:
         },
         int(ok.sum()),
         len(errs),
+        lamp_mm=lamp_mm,
+        lamp_inside=l_in,
+        lamp_checked=l_n,
+        lamp_reason=why,
     )
 
 
-def score_snapshot(data: dict, desc: dict, folder: Path, views: int) -> Score:
+def score_snapshot(data: dict, desc: dict, folder: Path, views: int, smoke: bool = False) -> Score:
     station = _write_station(data, folder)
     out = folder / "cal.json"
     rc, text = _run_cli(
@@ -231,15 +320,28 @@ def score_snapshot(data: dict, desc: dict, folder: Path, views: int) -> Score:
     # no reported uncertainty (fewer than 4 fitted poses) counts as an interval that misses
     sd = np.asarray(model.get("uncertainty", {}).get("centre_mm", [np.nan] * 3), float)
     ok = np.abs(err) <= Z95 * sd
+    # the lamps relative to the RGB-D sensor: calibrate lamps measures them in its frame and places
+    # them in the station frame through the geometry file's (tape-measured) RGB-D pose, which the
+    # depth points pass through too; its reported uncertainty is in that frame
+    fitted, why = calibrate_lamps(data, out, folder, smoke)
+    tape = load_station(station).devices.depth.pose.to_pose()
+    frames = (tape.inverse().apply, t.depth_pose.inverse().apply)
+    lamp_mm, l_in, l_n = lamp_errors(fitted, t.lamps, frames)
     return Score(
         True,
         desc,
         {
             "pair_mm": float(np.linalg.norm(err)),
+            "pair_err_mm": np.round(err, 2).tolist(),
             "z_over_sigma": np.round(np.abs(err) / sd, 1).tolist(),
+            "lamp_mm": np.round(lamp_mm, 2).tolist(),
         },
         int(ok.sum()),
         len(err),
+        lamp_mm=lamp_mm,
+        lamp_inside=l_in,
+        lamp_checked=l_n,
+        lamp_reason=why,
     )
 
 
@@ -247,10 +349,11 @@ def p95(a: list[float]) -> float:
     return float(np.percentile(a, 95)) if a else float("nan")
 
 
-def run(quick: bool = False, smoke: bool = False) -> list[Figure]:
+def run(quick: bool = False, smoke: bool = False, variants: int | None = None) -> list[Figure]:
     """``smoke``: 1 variant per family, 5 depth frames, 5 target views (the form CI runs);
-    ``quick``: 5 per family."""
-    n = 1 if smoke else 5 if quick else VARIANTS
+    ``quick``: 5 per family; ``variants``: the first that many per family (the same draws as
+    the full run's first ones)."""
+    n = variants if variants is not None else 1 if smoke else 5 if quick else VARIANTS
     views = 5 if smoke else 6
     scores: dict[str, list[Score]] = {"pushbroom": [], "snapshot": []}
     rngs = {"pushbroom": np.random.default_rng(24), "snapshot": np.random.default_rng(25)}
@@ -262,15 +365,17 @@ def run(quick: bool = False, smoke: bool = False) -> list[Figure]:
                 folder.mkdir()
                 try:
                     s = (
-                        score_pushbroom(data, desc, folder)
+                        score_pushbroom(data, desc, folder, smoke)
                         if family == "pushbroom"
-                        else score_snapshot(data, desc, folder, views)
+                        else score_snapshot(data, desc, folder, views, smoke)
                     )
                 except Exception as e:  # a crash is a failed variant, with its reason
                     s = Score(False, desc, reason=f"{type(e).__name__}: {e}")
                 scores[family].append(s)
                 print(
-                    f"{family} {k} {desc}: " + (f"{s.errors}" if s.ok else f"FAILED: {s.reason}"),
+                    f"{family} {k} {desc}: "
+                    + (f"{s.errors}" if s.ok else f"FAILED: {s.reason}")
+                    + (f" LAMPS FAILED: {s.lamp_reason}" if s.lamp_reason else ""),
                     flush=True,
                 )
     pb, sn = scores["pushbroom"], scores["snapshot"]
@@ -292,6 +397,24 @@ def run(quick: bool = False, smoke: bool = False) -> list[Figure]:
             "depth_pose_z_error_mm_p95", p95([abs(s.errors["depth_z_mm"]) for s in ok_pb]), "mm"
         ),
         Figure("camera_pair_error_mm_p95", p95([s.errors["pair_mm"] for s in ok_sn]), "mm"),
+        Figure(
+            "lamp_position_error_mm_p95", p95([e for s in ok_pb + ok_sn for e in s.lamp_mm]), "mm"
+        ),
+        Figure(
+            "lamp_position_error_mm_p95_pushbroom", p95([e for s in ok_pb for e in s.lamp_mm]), "mm"
+        ),
+        Figure(
+            "lamp_position_error_mm_p95_snapshot", p95([e for s in ok_sn for e in s.lamp_mm]), "mm"
+        ),
+        Figure(
+            "lamp_success_fraction",
+            sum(not s.lamp_reason for s in ok_pb + ok_sn) / max(len(ok_pb + ok_sn), 1),
+        ),
+        Figure(
+            "coverage_95pct_interval_lamps",
+            sum(s.lamp_inside for s in ok_pb + ok_sn)
+            / max(sum(s.lamp_checked for s in ok_pb + ok_sn), 1),
+        ),
         Figure("coverage_95pct_interval", inside / max(checked, 1)),
         Figure("coverage_95pct_interval_pushbroom", share(ok_pb)),
         Figure("coverage_95pct_interval_snapshot", share(ok_sn)),

@@ -1,8 +1,12 @@
 """Light-field reflectance correction on the simulated snapshot station (001_..., issue 7).
 
-The reflectance and multiview figures are a **ceiling** (README's table says so): the clouds are
-built from the sim's true poses (no registration). ``python -m benchmarks endtoend`` measures the
-same through the station's own calibration and registration (issue 16).
+The reflectance and multiview figures are a **ceiling** (README's table says so): the flat white
+is placed at the plant's true mean height and the points are scored on the true leaf masks. The
+clouds are mapped into the snapshot image by the station's stored camera model and calibrated
+lens where its calibration has them (``run(stored_camera=True)``), else by the geometry file's
+surveyed poses and nominal pinhole (README: on the realistic sim the latter is ~11 px off, the
+reflectance RMSE reduction 40 % against 88.6 %, ``benchmarks/correction_inputs.py``).
+``python -m benchmarks endtoend`` measures the same through the station's own calibration and registration (issue 16).
 
 1. Reference model: the Teflon hemispheres captured at every rig position (the station's own
    capture code, :mod:`plantfuse_station.acquisition.reference_capture`), the MLP trained with a 70/15/15 split
@@ -84,14 +88,19 @@ PAPER_IMAGE_POINTS = 911_120
 
 
 def reference_cache(cfg, positions: list[int]) -> Path:
-    """Keyed by the station and geometry files, the positions and the sample-extraction code
+    """Keyed by the station, geometry, camera model and lens files, the positions and the sample-extraction code
     (:mod:`calibration.reference_data`: its masks and normals decide the samples)."""
     import calibration.reference_data as extraction
 
+    from plantfuse_station.geometry import intrinsics_path
+
+    # the camera model and lens map the samples too (run(stored_camera=True))
+    mapping = [cfg.resolve(cfg.processing.calibration), intrinsics_path(cfg)]
     key = hashlib.sha256(
         CONFIG.read_bytes()
         + repr(positions).encode()
         + geometry_path(cfg).read_bytes()
+        + b"".join(p.read_bytes() for p in mapping if p is not None and p.exists())
         + Path(extraction.__file__).read_bytes()
     ).hexdigest()[:16]
     return ROOT / "benchmarks" / "results" / f"correction_reference_{key}.npz"
@@ -226,9 +235,18 @@ def _rmse_per_point(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.sqrt(np.mean((a - b) ** 2, axis=1))  # Eq. 4 inner term
 
 
-def run(quick: bool = False, smoke: bool = False) -> list[Figure]:
+def run(
+    quick: bool = False, smoke: bool = False, speed: bool = True, stored_camera: bool = True
+) -> list[Figure]:
+    """The figures of the module doc; ``speed=False`` leaves out the timings of step 4.
+
+    ``stored_camera``: each depth point's snapshot pixel from the station's stored camera model
+    and calibrated lens (as ``plantfuse calibrate reference`` and the pipeline do) where the
+    calibration has them; False: the geometry file's surveyed poses and nominal pinhole."""
     cfg = load_station(CONFIG)
     geo = load_geometry(geometry_path(cfg), cfg.station_id)
+    if stored_camera:
+        geo = _with_stored_camera(cfg, geo)
     n_pos = cfg.simulation.reference_rig_positions
     if smoke:
         positions = [int(p) for p in np.linspace(0, n_pos - 1, 8)]
@@ -396,6 +414,8 @@ def run(quick: bool = False, smoke: bool = False) -> list[Figure]:
         Figure(f"leaf_normal_error_median_deg_{k}", float(np.median(np.concatenate(e))), "deg")
         for k, e in errs.items()
     ]
+    if not speed:
+        return figs
 
     # speed on a 911,120-point image: features + prediction + reflectance and flags
     rng = np.random.default_rng(0)
@@ -441,6 +461,20 @@ def run(quick: bool = False, smoke: bool = False) -> list[Figure]:
         ),
     ]
     return figs
+
+
+def _with_stored_camera(cfg, geo):
+    """``geo`` with the snapshot camera placed by the calibration's camera model (in the RGB-D
+    frame, composed with the geometry file's depth pose) and its calibrated lens, where present."""
+    from benchmarks.correction_inputs import SwappedGeometry
+    from plantfuse_station.commands.calibrate_reference import _snapshot_camera_from_data
+
+    spectral_in_depth, lens = _snapshot_camera_from_data(cfg)
+    if spectral_in_depth is None:
+        return geo
+    return SwappedGeometry(
+        geo, spectral_pose=geo.depth_pose().compose(spectral_in_depth), spectral_intr=lens
+    )
 
 
 def _supported(model, ds: ReferenceDataset, features: np.ndarray) -> np.ndarray:

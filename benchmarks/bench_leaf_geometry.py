@@ -22,6 +22,7 @@ the visible-fraction estimate's mean |error|.
 
 from __future__ import annotations
 
+import os
 import sys
 from pathlib import Path
 
@@ -33,6 +34,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))  # the sim-capture helper lives with the tests
 
 PLANTS = [f"e2e-plant-{k:02d}" for k in range(1, 7)]
+# the traits stage's default (StageOptions.claim_mixed_rims); PLANTFUSE_CLAIM_MIXED_RIMS=1 scores it
+CLAIM_MIXED_RIMS = os.environ.get("PLANTFUSE_CLAIM_MIXED_RIMS") == "1"
 
 
 def station(variant: str):
@@ -54,7 +57,7 @@ def station(variant: str):
 def score_plant(cfg, plant_id: str) -> list[dict]:
     from fusion_sim import build_capture, leaf_visible_fraction
     from processing.fusion import FusionOptions, fuse_pushbroom
-    from processing.segmentation import label_leaves, plant_mask
+    from processing.segmentation import claim_mixed_rims, label_leaves, plant_mask
     from processing.traits import leaf_traits
 
     cap = build_capture(cfg, plant_id=plant_id)
@@ -73,8 +76,10 @@ def score_plant(cfg, plant_id: str) -> list[dict]:
     r, c = cloud.grid_index.T
     true_leaf = cap.clean_depth["leaf_id"][r, c]
     plant = plant_mask(cloud, 0.5)
-    labels = label_leaves(cloud, plant)
-    by_id = {t.leaf_id: t for t in leaf_traits(cloud, labels, plant=plant)}
+    labels, mixed = label_leaves(cloud, plant), None  # as the traits stage (claim off by default)
+    if CLAIM_MIXED_RIMS:
+        labels, mixed = claim_mixed_rims(cloud, labels)
+    by_id = {t.leaf_id: t for t in leaf_traits(cloud, labels, plant=plant, mixed=mixed)}
     rows = []
     for truth in cap.leaf_truth:
         leaf = truth["leaf_id"]

@@ -23,9 +23,12 @@ Writes ``benchmarks/results/traits_bland_altman.png`` and ``traits_measured_vs_t
 Each family runs in its own process, and within it the next plant is captured while the
 processing workers measure the last.
 
-``--quick`` (the smoke form): 2 plants per family, 20 pushbroom bands, 2 snapshot views and the
-shipped calibrations copied in place of the CLI calibrations; its figures say nothing about
-accuracy.
+``--quick`` and ``--smoke`` (the smoke form, :data:`QUICK`): 2 plants per family, 20 pushbroom
+bands, 5 pushbroom depth frames and lines at 15 Hz (0.94 mm apart), 2 snapshot views, the
+shipped calibrations copied in place of the CLI calibrations, and both families in one process
+one after the other on one processing worker (the imports paid twice, not four times); the
+same capture sequence, processing queue, stages, scoring, keys and plots as the full form. Its
+figures say nothing about accuracy.
 """
 
 from __future__ import annotations
@@ -37,12 +40,16 @@ import tempfile
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import yaml
 
 from benchmarks.common import Figure
 from benchmarks.endtoend_station import ROOT, Sizes, StationFiles, write_station
+
+if TYPE_CHECKING:
+    from plantfuse_station.recordings.processing_queue import ProcessingQueue
 
 PLANTS = 12
 PLANT_IDS = tuple(f"traits-plant-{k:02d}" for k in range(1, 25))
@@ -55,10 +62,28 @@ class TraitsSizes:
     plants: int = PLANTS
     station: Sizes = Sizes()
     cli_calibration: bool = True  # False: the shipped calibrations (the smoke form)
+    # None: the shipped station's. The pushbroom's depth frames averaged (taken with the stage at
+    # rest) and line rate (Hz): the stage speed stays, so fewer lines over the same scan (fusion
+    # places each line at its recorded stage position)
+    pushbroom_depth_frames: int | None = None
+    line_rate_hz: float | None = None
+    # True: the families one after the other in this process on one processing worker
+    # (:func:`run_shared`); False: each in its own process with its own worker
+    shared_process: bool = False
 
 
+# the smoke form: 2 plants (the fewest with limits of agreement), 5 pushbroom depth frames (the
+# snapshot keeps its 20: with 2 or 5 its leaves found fell from 0.8 to 0.4 or 0.5 and its leaf
+# area error rose from 39 to 211 or 184 %), a quarter of the pushbroom lines (0.94 mm apart instead of 0.23: still two lines over each
+# ToF pixel's ~1.9 mm footprint at 0.7 m, and the leaves' geometry is the ToF's), 20 bands,
+# 2 snapshot views (the fewest the multiview merge takes)
 QUICK = TraitsSizes(
-    plants=2, station=replace(Sizes(), pushbroom_bands=20, snapshot_views=2), cli_calibration=False
+    plants=2,
+    station=replace(Sizes(), pushbroom_bands=20, snapshot_views=2),
+    cli_calibration=False,
+    pushbroom_depth_frames=5,
+    line_rate_hz=15.0,
+    shared_process=True,
 )
 
 
@@ -72,6 +97,10 @@ def prepare_station(
     for path in (files.station, files.gauge):
         data = yaml.safe_load(path.read_text())
         data["processing"]["stages"] = STAGES[family]
+        if family == "pushbroom" and sizes.pushbroom_depth_frames is not None:
+            data["capture"]["depth_frames"] = sizes.pushbroom_depth_frames
+        if family == "pushbroom" and sizes.line_rate_hz is not None:
+            data["devices"]["line_camera"]["frame_rate_hz"] = sizes.line_rate_hz
         path.write_text(yaml.safe_dump(data, sort_keys=False))
     t0 = time.perf_counter()
     station_id = yaml.safe_load(files.station.read_text())["station_id"]
@@ -117,21 +146,20 @@ def prepare_station(
     return files, time.perf_counter() - t0
 
 
-async def capture_plants(files: StationFiles, plant_ids: list[str], out_dir: Path) -> list[dict]:
-    """Capture and process each plant as the daemon does: one station, one processing queue."""
+async def _capture(
+    files: StationFiles, plant_ids: list[str], out_dir: Path, queue: ProcessingQueue
+) -> list[tuple]:
+    """Capture each plant on one station as the daemon does, its processing queued on ``queue``
+    (the next plant is captured while the workers process the last); the pending results."""
     from plantfuse_station.acquisition.capture import run_capture
     from plantfuse_station.acquisition.station import build_station
     from plantfuse_station.config import load_station
-    from plantfuse_station.recordings.processing_queue import ProcessingQueue
 
-    cfg = load_station(files.station)
-    station = build_station(cfg)
-    queue = ProcessingQueue(cfg.processing.workers)
-    out: list[dict] = []
+    station = build_station(load_station(files.station))
     pending = []
     await station.connect()
     try:
-        for plant_id in plant_ids:  # the next plant is captured while the workers process the last
+        for plant_id in plant_ids:
             t0 = time.perf_counter()
             result, fut = await run_capture(
                 station, plant_id, out_dir, queue=queue, wait_processing=False
@@ -141,38 +169,66 @@ async def capture_plants(files: StationFiles, plant_ids: list[str], out_dir: Pat
                     f"capture of {plant_id} {result.outcome.outcome}: {result.outcome.reason}"
                 )
             pending.append((plant_id, result, fut, time.perf_counter() - t0))
-        for plant_id, result, fut, t_capture in pending:
-            proc = await fut
-            if proc.errors:
-                raise RuntimeError(f"processing of {plant_id} failed: {proc.errors}")
-            out.append(
-                {
-                    "plant_id": plant_id,
-                    "mcap": str(result.mcap_path),
-                    "products": str(proc.products_dir),
-                    "capture_seconds": t_capture,
-                    "processing_seconds": proc.seconds,
-                }
-            )
     finally:
         await station.make_safe()
         await station.close()
-        await queue.aclose()
+    return pending
+
+
+async def _collect(pending: list[tuple]) -> list[dict]:
+    out: list[dict] = []
+    for plant_id, result, fut, t_capture in pending:
+        proc = await fut
+        if proc.errors:
+            raise RuntimeError(f"processing of {plant_id} failed: {proc.errors}")
+        out.append(
+            {
+                "plant_id": plant_id,
+                "mcap": str(result.mcap_path),
+                "products": str(proc.products_dir),
+                "capture_seconds": t_capture,
+                "processing_seconds": proc.seconds,
+            }
+        )
     return out
 
 
-def run_family(
-    family: str, work: Path, sizes: TraitsSizes, log: list[str]
-) -> tuple[dict[str, float], list]:
-    from drivers.sim.timeloop import run as run_loop
+async def capture_plants(files: StationFiles, plant_ids: list[str], out_dir: Path) -> list[dict]:
+    """Capture and process each plant as the daemon does: one station, one processing queue."""
+    from plantfuse_station.config import load_station
+    from plantfuse_station.recordings.processing_queue import ProcessingQueue
 
+    queue = ProcessingQueue(load_station(files.station).processing.workers)
+    try:
+        return await _collect(await _capture(files, plant_ids, out_dir, queue))
+    finally:
+        await queue.aclose()
+
+
+async def capture_families(
+    stations: dict[str, StationFiles], plant_ids: list[str]
+) -> dict[str, list[dict]]:
+    """Every family's plants captured one station after the other on one processing queue (one
+    worker: a worker reads the station from each capture's MCAP alone), so that one process
+    captures while one processes and the imports are paid by two processes, not by four."""
+    from plantfuse_station.recordings.processing_queue import ProcessingQueue
+
+    queue = ProcessingQueue(1)
+    try:
+        pending = {
+            f: await _capture(files, plant_ids, files.folder / "captures", queue)
+            for f, files in stations.items()
+        }
+        return {f: await _collect(p) for f, p in pending.items()}
+    finally:
+        await queue.aclose()
+
+
+def _score_family(
+    family: str, files: StationFiles, caps: list[dict], t_cal: float
+) -> tuple[dict[str, float], list]:
     from benchmarks import traits_score as score
 
-    files, t_cal = prepare_station(family, work, sizes, log)
-    caps = run_loop(
-        capture_plants(files, list(PLANT_IDS[: sizes.plants]), files.folder / "captures"),
-        virtual=True,
-    )
     plants = [
         score.score_capture(
             family, files.station, c["plant_id"], Path(c["mcap"]), Path(c["products"])
@@ -188,6 +244,46 @@ def run_family(
         }
     )
     return figs, plants
+
+
+def run_family(
+    family: str, work: Path, sizes: TraitsSizes, log: list[str]
+) -> tuple[dict[str, float], list]:
+    from drivers.sim.timeloop import run as run_loop
+
+    files, t_cal = prepare_station(family, work, sizes, log)
+    caps = run_loop(
+        capture_plants(files, list(PLANT_IDS[: sizes.plants]), files.folder / "captures"),
+        virtual=True,
+    )
+    return _score_family(family, files, caps, t_cal)
+
+
+def run_shared(
+    families: tuple[str, ...], work: Path, sizes: TraitsSizes, log: list[str]
+) -> tuple[dict[str, float], dict[str, list]]:
+    """The smoke form's structure: the families in this process one after the other, one
+    processing worker for both (:func:`capture_families`); ``<family>_seconds`` is then the
+    family's calibration, capture and processing seconds summed (they overlap in wall time)."""
+    from drivers.sim.timeloop import run as run_loop
+
+    prepared = {f: prepare_station(f, work, sizes, log) for f in families}
+    # the snapshot first: its processing is the longer, so the pushbroom's is the run's tail
+    order = sorted(families, key=lambda f: f != "snapshot")
+    caps = run_loop(
+        capture_families({f: prepared[f][0] for f in order}, list(PLANT_IDS[: sizes.plants])),
+        virtual=True,
+    )
+    figs: dict[str, float] = {}
+    scored: dict[str, list] = {}
+    for f in families:
+        files, t_cal = prepared[f]
+        ff, scored[f] = _score_family(f, files, caps[f], t_cal)
+        ff[f"{f}_seconds"] = t_cal + sum(
+            c["capture_seconds"] + c["processing_seconds"] for c in caps[f]
+        )
+        figs.update(ff)
+    return figs, scored
 
 
 def _family_job(family: str, work: Path, sizes: TraitsSizes, part: Path) -> None:
@@ -207,18 +303,60 @@ def _family_job(family: str, work: Path, sizes: TraitsSizes, part: Path) -> None
         part.write_text(json.dumps(doc, default=float))
 
 
+def _run_processes(
+    families: tuple[str, ...],
+    work: Path,
+    sizes: TraitsSizes,
+    results: Path,
+    figs: dict[str, float],
+    scored: dict[str, list],
+    log: list[str],
+) -> None:
+    """The full form's structure: each family in its own process (two cores), each with its own
+    processing worker; fills ``figs``, ``scored`` and ``log``."""
+    import multiprocessing
+
+    from benchmarks import traits_score as score
+
+    ctx = multiprocessing.get_context("spawn")
+    procs = [
+        ctx.Process(
+            target=_family_job,
+            args=(f, work, sizes, work / f"{f}.part.json"),
+            name=f"traits-{f}",
+        )
+        for f in families
+    ]
+    for proc in procs:
+        proc.start()
+    for proc in procs:
+        proc.join()
+    for family in families:
+        part = work / f"{family}.part.json"
+        if part.exists():
+            doc = json.loads(part.read_text())
+            figs.update(doc["figures"])
+            scored[family] = [score.PlantScore(**p) for p in doc["plants"]]
+            log += doc["log"]
+    (results / "traits.log").write_text("\n".join(log) + "\n")
+    failed = [f for f, proc in zip(families, procs) if proc.exitcode != 0]
+    if failed:
+        raise RuntimeError(
+            f"traits: the {', '.join(failed)} family failed; see {results / 'traits.log'}"
+        )
+
+
 def run(
     quick: bool = False,
     results_dir: Path | None = None,
     families: tuple[str, ...] = ("pushbroom", "snapshot"),
     smoke: bool = False,
 ) -> list[Figure]:
-    """The families, each in its own process (two cores), figures returned; ``traits.leaves.json``
+    """The families (each in its own process, or the smoke form's one process:
+    :attr:`TraitsSizes.shared_process`), figures returned; ``traits.leaves.json``
     (every scored leaf and plant), ``traits.log`` (the CLI calibrations' output) and the two PNGs
     in ``results_dir`` (default benchmarks/results). ``PLANTFUSE_TRAITS_PLANTS`` sets the plant
     count (default :data:`PLANTS`; the smoke form 2)."""
-    import multiprocessing
-
     from benchmarks import traits_score as score
 
     sizes = QUICK if quick or smoke else TraitsSizes()
@@ -234,32 +372,13 @@ def run(
     scored: dict[str, list] = {}
     log: list[str] = []
     try:
-        ctx = multiprocessing.get_context("spawn")
-        procs = [
-            ctx.Process(
-                target=_family_job,
-                args=(f, work, sizes, work / f"{f}.part.json"),
-                name=f"traits-{f}",
-            )
-            for f in families
-        ]
-        for proc in procs:
-            proc.start()
-        for proc in procs:
-            proc.join()
-        for family in families:
-            part = work / f"{family}.part.json"
-            if part.exists():
-                doc = json.loads(part.read_text())
-                figs.update(doc["figures"])
-                scored[family] = [score.PlantScore(**p) for p in doc["plants"]]
-                log += doc["log"]
-        (results / "traits.log").write_text("\n".join(log) + "\n")
-        failed = [f for f, proc in zip(families, procs) if proc.exitcode != 0]
-        if failed:
-            raise RuntimeError(
-                f"traits: the {', '.join(failed)} family failed; see {results / 'traits.log'}"
-            )
+        if sizes.shared_process:
+            try:
+                figs, scored = run_shared(families, work, sizes, log)
+            finally:
+                (results / "traits.log").write_text("\n".join(log) + "\n")
+        else:
+            _run_processes(families, work, sizes, results, figs, scored, log)
     finally:
         if not keep:
             shutil.rmtree(work, ignore_errors=True)

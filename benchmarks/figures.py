@@ -246,7 +246,7 @@ ROWS: tuple[Row, ...] = (
         "correction",
         ("reflectance_rmse_reduction_pct", "reflectance_rmse_all_leaf_reduction_pct"),
         "78",
-        ceiling="clouds built from the sim's true poses (no registration), true leaf masks",
+        ceiling="flat white at the plant's true mean height, true leaf masks; clouds mapped by the stored camera model",
         untraced="90.6 / -10 (issue 16)",
     ),
     Row(
@@ -254,7 +254,7 @@ ROWS: tuple[Row, ...] = (
         "correction",
         ("multiview_distance_reduction_pct",),
         "60.7",
-        ceiling="clouds built from the sim's true poses",
+        ceiling="flat white at the plant's true mean height, true leaf masks",
         untraced="87.3",
     ),
     Row(

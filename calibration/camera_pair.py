@@ -8,7 +8,12 @@ distant plant: the snapshot camera's rotation trades against its translation alo
 baseline's normal. On the end-to-end sim a 9-view fit put the camera ~40 mm from its true place
 (rotation ~2 deg off), 1.0-1.3 px mean end-point error on other plants; the true pose through the
 same scorer gives 0.01-0.05 px (notes/snapreg.md). A flat board with ~50 corners, tilted into many
-poses and seen sharply by both cameras, fixes all six degrees of freedom.
+poses and seen sharply by both cameras, fixes all six degrees of freedom -- if it is held at
+several distances: a turn ``a`` of the pair and a move ``a d`` across the view shift a board at
+distance ``d`` alike, so with every pose at ~1.1 m (the board filling a third of the snapshot's
+view) a 0.1 deg turn hid a ~2 mm move (half-size test station, 6 poses of which 5 fitted: 2.1-2.9
+mm off along the baseline and across it; from 0.55 to 1.45 times that distance, the poses
+``drivers.sim.target.PAIR_DISTANCES`` holds: 0.14-0.29 mm).
 
 Model: both images are made pinhole first (each camera's corners undistorted with its own
 distortion: the RGB-D colour lens as the sensor reports it or as ``calibrate intrinsics

@@ -462,27 +462,28 @@ def _expected_polarity(T: np.ndarray, ij: np.ndarray) -> np.ndarray:
 def _place(
     gauge: Gauge, T: np.ndarray, ab: np.ndarray, pol: np.ndarray, only_plane: int | None = None
 ) -> tuple[int, np.ndarray, int]:
-    """Best offset of one component under orientation ``T``: (score, offset, runner-up)."""
-    m = ab @ T.T
+    """Best offset of one component under orientation ``T``: (score, offset, runner-up).
+
+    Every candidate offset is scored at once: a corner scores +1 where it lands on a gauge
+    corner (of ``only_plane``, if given) with the polarity it shows, -2 otherwise. Ties go to the
+    first offset in (i0, j0) row order."""
+    m = np.rint(ab @ T.T).astype(int)
     n = gauge.lower_squares
     lo_i, hi_i = 1 - m[:, 0].max(), n - 1 - m[:, 0].min()
     lo_j, hi_j = 1 - m[:, 1].max(), n - 1 - m[:, 1].min()
-    best = (-(10**9), np.zeros(2, int))
-    scores = []
-    for i0 in range(lo_i - 1, hi_i + 2):
-        for j0 in range(lo_j - 1, hi_j + 2):
-            ij = m + (i0, j0)
-            plane = gauge.plane_of(ij)
-            good = ((plane >= 0) if only_plane is None else (plane == only_plane)) & (
-                _expected_polarity(T, ij) == pol
-            )
-            s = int(good.sum() - 2 * (~good).sum())
-            scores.append(s)
-            if s > best[0]:
-                best = (s, np.array([i0, j0]))
-    scores.sort()
-    runner = scores[-2] if len(scores) > 1 else -(10**9)
-    return best[0], best[1], runner
+    i0, j0 = np.meshgrid(
+        np.arange(lo_i - 1, hi_i + 2), np.arange(lo_j - 1, hi_j + 2), indexing="ij"
+    )
+    offsets = np.column_stack([i0.ravel(), j0.ravel()])
+    ij = m[None, :, :] + offsets[:, None, :]  # (offsets, corners, 2)
+    plane = gauge.plane_of(ij.reshape(-1, 2)).reshape(ij.shape[:2])
+    on_gauge = (plane >= 0) if only_plane is None else (plane == only_plane)
+    good = on_gauge & (_expected_polarity(T, ij.reshape(-1, 2)).reshape(ij.shape[:2]) == pol)
+    n_good = good.sum(axis=1)
+    scores = n_good - 2 * (good.shape[1] - n_good)
+    k = int(np.argmax(scores))
+    runner = int(np.sort(scores)[-2]) if len(scores) > 1 else -(10**9)
+    return int(scores[k]), offsets[k].copy(), runner
 
 
 SYMMETRY_NAMES: dict[tuple[tuple[int, ...], ...], str] = {

@@ -30,11 +30,12 @@ from drivers.geometry import Pose
 SIGNIFICANCE = 2.0  # an offset is applied when |delta| exceeds this many standard uncertainties
 
 
-def correct_range(points_depth: np.ndarray, offset_mm: float) -> np.ndarray:
+def correct_range(points_depth: np.ndarray, offset_mm: float | np.ndarray) -> np.ndarray:
     """Depth-frame points (n, 3) with the range offset removed: each moved along its own ray so
-    that its z-depth becomes ``z - offset_mm``. Points with z <= 0 or non-finite stay as they are."""
+    that its z-depth becomes ``z - offset_mm`` (one offset, or one per point). Points with z <= 0
+    or non-finite stay as they are."""
     p = np.asarray(points_depth, float)
-    if not offset_mm:
+    if np.isscalar(offset_mm) and not offset_mm:
         return p
     z = p[..., 2]
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -102,6 +103,72 @@ def fit_range_offset(
         sd = float("inf")
     r = res.fun.reshape(-1, 3)
     return RangeFit(_pose(res.x, r0), float(res.x[-1]), sd, r, float(np.sqrt((r**2).sum(1).mean())))
+
+
+@dataclass
+class RangeSlope:
+    """The local slope of the sensor's range error over the gauge's depth span, fitted with the
+    pose and offset (see :func:`fit_range_slope`)."""
+
+    slope: float  # measured z-depth error per mm of z-depth, about ``z_ref_mm``
+    slope_sd: float  # its standard uncertainty (least-squares covariance)
+    z_ref_mm: float  # the z-depth the slope is taken about (the corners' median)
+    pose: Pose  # the depth pose fitted with offset and slope
+    offset_mm: float  # the offset at ``z_ref_mm`` fitted with the slope
+
+    @property
+    def significant(self) -> bool:
+        return bool(abs(self.slope) > SIGNIFICANCE * self.slope_sd)
+
+
+def _residuals_slope(
+    x: np.ndarray, src: np.ndarray, dst: np.ndarray, r0: np.ndarray, z_ref: float
+) -> np.ndarray:
+    pose = _pose(x[:-1], r0)
+    z = src[:, 2]
+    offset = x[-2] + x[-1] * (z - z_ref)  # per point: offset plus slope x depth from z_ref
+    return (correct_range(src, offset) @ pose.rotation.T + pose.translation - dst).ravel()
+
+
+def fit_range_slope(
+    src: np.ndarray,
+    dst: np.ndarray,
+    fit: RangeFit,
+    hold_rotation: bool = False,
+    f_scale_mm: float = 1.0,
+) -> RangeSlope:
+    """The range error's slope over the gauge's depth span, fitted with the pose and offset.
+
+    The ToF's wiggling error is a slow oscillation of the range error with distance (period ~1 m,
+    amplitude ~1 mm): over the gauge's 50 mm it is an offset plus a slope of up to ~0.007 mm/mm,
+    which stretches the measured gauge along the sensor's rays by up to ~0.35 mm between the board
+    and the cuboid's top. The gauge's known plane spacing measures that stretch:
+
+        g = R (p * (z - delta - beta (z - z_ref)) / z) + t
+
+    The slope describes only the gauge's span, not the range a plant fills (the wiggle turns
+    within a period), so it is not applied to the measured points: the difference it makes to the
+    depth pose is a measured systematic of the offset-only fit (:mod:`calibration.uncertainty`)."""
+    src, dst = np.asarray(src, float), np.asarray(dst, float)
+    z_ref = float(np.median(src[:, 2]))
+    r0 = np.asarray(fit.pose.rotation, float)
+    x0, scale = _start(fit.pose, fit.offset_mm, hold_rotation)
+    # the slope's scale: its effect over the gauge's ~50 mm of depth, per mm
+    x0, scale = np.r_[x0, 0.0], np.r_[scale, 1e-3]
+    res = least_squares(
+        _residuals_slope,
+        x0,
+        args=(src, dst, r0, z_ref),
+        loss="soft_l1",
+        f_scale=f_scale_mm,
+        x_scale=scale,
+    )
+    s2 = float((res.fun**2).sum() / max(res.fun.size - len(x0), 1))
+    try:
+        sd = float(np.sqrt(max((np.linalg.inv(res.jac.T @ res.jac) * s2)[-1, -1], 0.0)))
+    except np.linalg.LinAlgError:
+        sd = float("inf")
+    return RangeSlope(float(res.x[-1]), sd, z_ref, _pose(res.x[:-1], r0), float(res.x[-2]))
 
 
 def bootstrap_range(

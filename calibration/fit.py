@@ -363,6 +363,16 @@ def fit_line_camera(
     )
     block_id = np.unique(block, axis=0, return_inverse=True)[1].ravel()
     cov = covariance_at(resid_final, x_fit, clusters=np.concatenate([block_id, block_id]))
+    # ... and so do the corners one pixel column images (across-track residuals: the column's
+    # gain and dark pattern, the lens's misfit at that field angle) and those one line images
+    # (along-track residuals: the stage position and timing of the line), wherever on the gauge:
+    # the larger of the two covariances per parameter
+    lines = np.floor(u[sel] / PIXEL_CLUSTER).astype(np.int64)
+    columns = np.floor(v[sel] / PIXEL_CLUSTER).astype(np.int64)
+    cov = larger_covariance(
+        cov,
+        covariance_at(resid_final, x_fit, clusters=np.concatenate([lines, columns + (1 << 32)])),
+    )
     p, vp = _project(x_fit, g, rot_fixed, with_k1)
     u_pred = u_of_stage_position(p, pos)
     if rot_fixed is None:
@@ -407,6 +417,17 @@ def covariance_at(
     d = np.diag(cov)
     scale = np.sqrt(np.maximum(np.diag(sandwich) / np.where(d > 0, d, np.inf), 1.0))
     return cov * np.outer(scale, scale)
+
+
+PIXEL_CLUSTER = 4.0  # lines or pixel columns whose corners share one cluster (a corner window)
+
+
+def larger_covariance(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Of two covariances of the same parameters, the one with each parameter's larger variance:
+    ``a``'s correlations, its standard deviations raised to ``b``'s where those are larger."""
+    da, db = np.diag(a), np.diag(b)
+    scale = np.sqrt(np.maximum(db / np.where(da > 0, da, np.inf), 1.0))
+    return a * np.outer(scale, scale)
 
 
 def _refine_k1(

@@ -32,7 +32,15 @@ from .fit import (
     summarise,
     u_of_stage_position,
 )
-from .depth_range import SIGNIFICANCE, RangeFit, bootstrap_range, correct_range, fit_range_offset
+from .depth_range import (
+    SIGNIFICANCE,
+    RangeFit,
+    RangeSlope,
+    bootstrap_range,
+    correct_range,
+    fit_range_offset,
+    fit_range_slope,
+)
 from .gauge import PLANES, Gauge
 from .model import CalibrationError
 
@@ -337,6 +345,7 @@ class RangeOffset:
     poses: list  # bootstrap poses of the range-corrected fit
     rigid_pose: Pose  # the rigid fit's pose (the offset absorbed)
     applied: bool
+    slope: RangeSlope | None = None  # the range error's slope over the gauge (not applied)
 
     @property
     def note(self) -> str:
@@ -347,6 +356,14 @@ class RangeOffset:
                 f"(the rigid fit's pose moves {np.linalg.norm(self.rigid_pose.translation - self.fit.pose.translation):.2f} mm)"
             )
         return f"depth range offset {o:+.2f} +- {sd:.2f} mm: NOT significant, not applied"
+
+    @property
+    def slope_shift_mm(self) -> np.ndarray:
+        """How far the depth pose moves (station frame, mm per axis) when the range error's slope
+        over the gauge is fitted too: a measured systematic of the applied (offset-only) pose."""
+        if self.slope is None:
+            return np.zeros(3)
+        return np.asarray(self.slope.pose.translation - self.fit.pose.translation, float)
 
 
 CONCAVE_RINGS = 2  # lower-board corners within this many squares of the cuboid's base: not in the depth pose fit
@@ -388,4 +405,5 @@ def range_offset(
     )
     sd = max(fit.offset_sd_mm, float(offsets.std()))
     applied = bool(np.isfinite(sd) and abs(fit.offset_mm) > SIGNIFICANCE * sd)
-    return RangeOffset(fit, sd, poses, rig.pose, applied)
+    slope = fit_range_slope(src, dst, fit, hold_rotation=hold_rotation)
+    return RangeOffset(fit, sd, poses, rig.pose, applied, slope)

@@ -173,9 +173,20 @@ class LampFit:
     scales: np.ndarray  # per group
     rms_relative: float  # residual RMS / mean signal
     samples: int
-    # standard uncertainty (mm, per axis) from the fit's covariance; neighbouring pixels' residuals
-    # are correlated (one hemisphere's shading error spans many), so it is a lower bound
+    # standard uncertainty (mm, per axis) from the fit's covariance, clustered by hemisphere (one
+    # hemisphere's pixels share its errors: its centre and radius from the depth, its shading)
     position_sigma_mm: np.ndarray | None = None
+
+
+HEMISPHERE_CELL_MM = 100.0  # samples of one rig position within one such cell: one cluster
+
+
+def hemisphere_clusters(s: ShadingSamples) -> np.ndarray:
+    """A label per sample: its rig position and the ``HEMISPHERE_CELL_MM`` cell its point lies in
+    (a cell the size of a reference hemisphere, so about one hemisphere per label)."""
+    cell = np.floor(np.asarray(s.points, float) / HEMISPHERE_CELL_MM).astype(np.int64)
+    keys = np.column_stack([np.asarray(s.group, np.int64), cell])
+    return np.unique(keys, axis=0, return_inverse=True)[1].ravel()
 
 
 def fit_lamp(samples: list[ShadingSamples], start: np.ndarray) -> LampFit:
@@ -219,7 +230,9 @@ def fit_lamp(samples: list[ShadingSamples], start: np.ndarray) -> LampFit:
     r = resid(x, keep)
     from .fit import covariance_at
 
-    cov = covariance_at(lambda z: resid(z, keep), x, x_scale=100.0)
+    cov = covariance_at(
+        lambda z: resid(z, keep), x, clusters=hemisphere_clusters(s)[keep], x_scale=100.0
+    )
     sd = np.sqrt(np.maximum(np.diag(cov), 0.0)) if np.isfinite(cov).all() else None
     return LampFit(
         x,

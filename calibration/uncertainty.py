@@ -5,7 +5,9 @@
 * the depth sensor's pose and range offset (:mod:`calibration.depth_range`): a bootstrap of
   their joint fit over blocks of neighbouring depth corners (neighbours share errors); where the
   offset is not significant and so not applied, the pose it would have moved by is added in
-  quadrature (a systematic term measured on the same data);
+  quadrature (a systematic term measured on the same data), and so is the pose shift that the
+  range error's slope over the gauge's depth span makes (:func:`calibration.depth_range.fit_range_slope`:
+  fitted, not applied);
 * the depth-to-camera transform, composed of the two: Monte Carlo, camera parameters drawn from
   their covariance and depth poses from the bootstrap.
 
@@ -56,10 +58,13 @@ def gauge_uncertainty(
     systematic term."""
     boots: list[Pose] = depth.poses
     bias = np.asarray(depth_pose.translation, float) - np.asarray(depth.fit.pose.translation, float)
+    # the range error's slope over the gauge, not in the applied model: the pose shift it makes
+    slope_shift = np.asarray(getattr(depth, "slope_shift_mm", np.zeros(3)), float)
     out: dict[str, Any] = {
         "method": "camera: least-squares covariance inv(J^T J) s^2; depth pose and range "
         f"offset: bootstrap of their joint fit over blocks of 2 x 2 corners "
-        f"({len(boots)} resamplings), the unapplied range offset's effect added; "
+        f"({len(boots)} resamplings), the unapplied range offset's effect and the pose shift "
+        "of the range error's slope over the gauge (fitted, not applied) added; "
         "depth_to_camera: Monte Carlo of the two",
         "samples": len(boots),
     }
@@ -77,18 +82,28 @@ def gauge_uncertainty(
         if idx["rotation"] is not None:
             out["camera_rotation_deg"] = [float(x) for x in np.degrees(sd[idx["rotation"]])]
     spread = np.std([p.translation for p in boots], axis=0)
-    out["depth_translation_mm"] = [float(x) for x in np.hypot(spread, bias)]
+    out["depth_translation_mm"] = [float(x) for x in np.sqrt(spread**2 + bias**2 + slope_shift**2)]
     out["depth_rotation_deg"] = _rot_sd_deg(boots, depth.fit.pose)
     out["depth_range_offset_mm"] = float(depth.offset_sd_mm)
+    sl = getattr(depth, "slope", None)
+    if sl is not None:  # the measured systematic, with what it is
+        out["depth_range_slope"] = {
+            "slope_mm_per_mm": float(sl.slope),
+            "sd_mm_per_mm": float(sl.slope_sd),
+            "z_ref_mm": float(sl.z_ref_mm),
+            "depth_pose_shift_mm": [float(x) for x in slope_shift],
+            "applied": False,
+        }
     if cam_ok:
         assert cov is not None and cam.params is not None
         rng = np.random.default_rng(seed + 1)
         draws = rng.multivariate_normal(cam.params, cov, size=len(boots), method="eigh")
         ref = cam.pose.inverse().compose(depth.fit.pose)
         d2c = [_camera_pose(x, cam).inverse().compose(b) for x, b in zip(draws, boots)]
-        bias_cam = cam.pose.rotation.T @ bias
+        rt = cam.pose.rotation.T
+        spread_cam = np.std([p.translation for p in d2c], axis=0)
         out["depth_to_camera_translation_mm"] = [
-            float(x) for x in np.hypot(np.std([p.translation for p in d2c], axis=0), bias_cam)
+            float(x) for x in np.sqrt(spread_cam**2 + (rt @ bias) ** 2 + (rt @ slope_shift) ** 2)
         ]
         out["depth_to_camera_rotation_deg"] = _rot_sd_deg(d2c, ref)
     return out
@@ -112,4 +127,12 @@ def describe(u: dict[str, Any]) -> list[str]:
         "depth_to_camera_translation_mm": "depth->camera t (mm)",
         "depth_to_camera_rotation_deg": "depth->camera rotation (deg)",
     }
-    return [f"  +- {label}: {v(u[k])}" for k, label in names.items() if k in u]
+    lines = [f"  +- {label}: {v(u[k])}" for k, label in names.items() if k in u]
+    sl = u.get("depth_range_slope")
+    if isinstance(sl, dict) and "slope_mm_per_mm" in sl:
+        lines.append(
+            f"  depth range slope over the gauge: {sl['slope_mm_per_mm']:+.4f} +- "
+            f"{sl['sd_mm_per_mm']:.4f} mm/mm (not applied; it would move the depth pose by "
+            f"{v(sl['depth_pose_shift_mm'])} mm, counted in the depth position's uncertainty)"
+        )
+    return lines

@@ -17,7 +17,24 @@ holder_axis:
   direction: [0.0, 0.0, 1.0]
 lamps:
 - name: halogen
-  position_mm: [350.0, -550.0, 700.0]
+  position_mm: [356.4587568792464, -553.3498869076714, 702.1425918610079]
+  provenance:
+    command: plantfuse calibrate lamps
+    config_digest: sha256:b66c9e5b4e62466a3de947553adf483e45630c2e32e7d50c1e2e998509f2e453
+    created_utc: '2026-12-22T08:21:14+00:00'
+    software: 0.1.0
+    source_capture: ''
+    method: hemisphere images, lamp and snapshot pose fitted together (calibration.lamp_pose)
+    fit:
+      moved_mm: 7.58
+      depth_frame_mm: [356.46, -66.76, 200.69]
+      pixels: 42263
+      rms_relative: 0.006
+      camera_shift_mm: 0.41
+      camera_turn_deg: 0.007
+      rig_positions: [3, 24, 45, 66]
+      depth_frames: 5
+      position_sigma_depth_frame_mm: [0.094, 0.051, 0.169]
 reference_material:
   name: sintered PTFE
   spectrum:

@@ -68,7 +68,7 @@ capture:
   position_poll_hz: 20.0
 
 processing:
-  stages: [fusion, correction, traits]
+  stages: [fusion, correction, traits, model]
   calibration: ../calibrations/pushbroom-lab-01.json
 
 storage:

@@ -49,7 +49,7 @@ simulation:
     stage: {backlash_mm: 0.03, encoder_mm: 0.005}
 
 processing:
-  stages: [preview, fusion, correction, traits]
+  stages: [preview, fusion, correction, traits, model]
   calibration: ../calibrations/pushbroom-sim-01.json
 
 storage:

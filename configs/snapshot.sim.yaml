@@ -48,7 +48,7 @@ simulation:
                       hot_pixel_fraction: 2.0e-5}
 
 processing:
-  stages: [preview, registration, correction, multiview, traits]
+  stages: [preview, registration, correction, multiview, traits, model]
   # the registration camera model (snapshot camera pose in the RGB-D frame), fitted from a 15-view
   # capture: plantfuse calibrate registration --config configs/snapshot.sim.yaml; captures of fewer
   # than 8 views use it, the others fit their own and report the drift from it. The surveyed

@@ -16,6 +16,7 @@ COMMAND_MODULES = [
     "plantfuse_station.commands.config_check",
     "plantfuse_station.commands.capture",
     "plantfuse_station.commands.calibrate",
+    "plantfuse_station.commands.calibrate_heads",  # after calibrate: its gauge verb's heads form
     "plantfuse_station.commands.run",
     "plantfuse_station.commands.status",
     "plantfuse_station.commands.daemon_control",

@@ -439,12 +439,45 @@ class UsbRelayConfig(LightCommon):
 LightConfig = Annotated[Union[SimLightConfig, UsbRelayConfig], Field(discriminator="kind")]
 
 
+PRIMARY_HEAD = "top"  # the one head of a station file with ``line_camera`` + ``depth``
+
+
+class HeadConfig(Strict):
+    """One pushbroom head: a line camera and the depth sensor mounted with it, each with its own
+    pose in the station frame (000_..., section 3.4: a top and a side head, each with its depth
+    sensor, sharing the stage and the lamps)."""
+
+    name: str = Field(min_length=1, max_length=32, pattern=r"^[a-z][a-z0-9_]*$")
+    line_camera: LineCameraConfig
+    depth: DepthConfig | None = None
+
+    @model_validator(mode="after")
+    def _has_depth(self) -> HeadConfig:
+        if self.depth is None:
+            raise ValueError(
+                f"head {self.name!r} has no depth sensor (heads[].depth): every head's line "
+                "camera is calibrated and fused through its own depth sensor"
+            )
+        return self
+
+    @property
+    def depth_sensor(self) -> DepthConfig:
+        assert self.depth is not None  # the validator holds it
+        return self.depth
+
+
 class DevicesConfig(Strict):
     stage: StageConfig | None = None
     rotation: RotationConfig | None = None
     line_camera: LineCameraConfig | None = None
     snapshot_camera: SnapshotConfig | None = None
     depth: DepthConfig
+    heads: list[HeadConfig] | None = Field(
+        default=None,
+        description="a pushbroom station with several heads (line camera + depth sensor each, "
+        "sharing the stage and lamps); the first head is the primary one, which "
+        "`line_camera` and `depth` then name (they may be omitted)",
+    )
     lights: list[LightConfig] = Field(min_length=1)
     # a second linear axis that brings the station to a plant (gantry over a bench, conveyor):
     # a capture with a position moves it there first; schedules can list positions
@@ -452,6 +485,54 @@ class DevicesConfig(Strict):
     positions: dict[str, float] = Field(
         default_factory=dict, description="named positioner positions (mm), e.g. {bench-A-1: 120.0}"
     )
+
+    @model_validator(mode="before")
+    @classmethod
+    def _primary_head(cls, data: Any) -> Any:
+        """With ``heads``, ``line_camera`` and ``depth`` default to the first head's."""
+        if isinstance(data, dict) and isinstance(data.get("heads"), list) and data["heads"]:
+            first = data["heads"][0]
+            if isinstance(first, dict):
+                data = dict(data)
+                for key in ("line_camera", "depth"):
+                    if data.get(key) is None and first.get(key) is not None:
+                        data[key] = first[key]
+        return data
+
+    @model_validator(mode="after")
+    def _heads(self) -> DevicesConfig:
+        if self.heads is None:
+            return self
+        if not self.heads:
+            raise ValueError("heads: give at least one head, or leave heads out")
+        if self.snapshot_camera is not None or self.rotation is not None:
+            raise ValueError(
+                "heads are pushbroom heads: a station with heads has no snapshot_camera or rotation"
+            )
+        names = [h.name for h in self.heads]
+        dup = sorted({n for n in names if names.count(n) > 1})
+        if dup:
+            raise ValueError(f"head names must be unique; repeated: {dup}")
+        first = self.heads[0]
+        if self.line_camera != first.line_camera or self.depth != first.depth:
+            raise ValueError(
+                f"devices.line_camera and devices.depth, when given beside heads, must be the "
+                f"first head's ({first.name!r}); leave them out"
+            )
+        return self
+
+    def head_list(self) -> list[HeadConfig]:
+        """Every pushbroom head, the primary one first; a one-head file is one head named
+        ``top``. Empty for a station without a line camera."""
+        if self.heads:
+            return list(self.heads)
+        if self.line_camera is None:
+            return []
+        return [HeadConfig(name=PRIMARY_HEAD, line_camera=self.line_camera, depth=self.depth)]
+
+    @property
+    def multi_head(self) -> bool:
+        return bool(self.heads) and len(self.heads or []) > 1
 
     @field_validator("lights")
     @classmethod
@@ -696,6 +777,8 @@ class StationConfig(Strict):
             if d is not None
         ]
         kinds += [light.kind for light in self.devices.lights]
+        for head in self.devices.heads or []:
+            kinds += [head.line_camera.kind, head.depth_sensor.kind]
         return all(k.startswith("sim") for k in kinds)
 
     @model_validator(mode="after")
@@ -718,11 +801,44 @@ class StationConfig(Strict):
                     f"capture.scan_speed_mm_s ({self.capture.scan_speed_mm_s}) exceeds "
                     f"devices.stage.max_speed_mm_s ({d.stage.max_speed_mm_s})"
                 )
+            if d.heads:
+                rates = {h.line_camera.frame_rate_hz for h in d.heads}
+                if len(rates) > 1:
+                    raise ValueError(
+                        f"heads: every head's line camera runs at one frame rate on the one "
+                        f"scan; got {sorted(rates)} Hz"
+                    )
         else:
+            if d.heads:
+                raise ValueError("devices.heads are pushbroom heads; this is a snapshot station")
             missing = [n for n in ("rotation", "snapshot_camera") if getattr(d, n) is None]
             if missing:
                 raise ValueError(f"a snapshot station needs devices {missing}")
         return self
+
+    def head_names(self) -> list[str]:
+        """The pushbroom heads' names, the primary head first."""
+        return [h.name for h in self.devices.head_list()]
+
+    def for_head(self, name: str) -> StationConfig:
+        """This station as seen by head ``name``: its ``line_camera`` and ``depth`` are the head's,
+        and the head is first in ``heads`` (so one-head code -- the simulator, the gauge fit,
+        fusion -- runs unchanged on each head). A one-head station is returned as it is."""
+        heads = self.devices.head_list()
+        by_name = {h.name: h for h in heads}
+        if name not in by_name:
+            raise ValueError(f"unknown head {name!r}; the station has {sorted(by_name)}")
+        if not self.devices.heads:
+            return self
+        head = by_name[name]
+        devices = self.devices.model_copy(
+            update={
+                "line_camera": head.line_camera,
+                "depth": head.depth_sensor,
+                "heads": [head, *(h for h in heads if h.name != name)],
+            }
+        )
+        return self.model_copy(update={"devices": devices})
 
     def expected_lines(self) -> int:
         """Lines a pushbroom scan yields: scan length / (speed / frame rate)."""

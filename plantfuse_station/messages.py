@@ -364,6 +364,11 @@ class OutcomeInfo(BaseModel):
     lines_max: int = 0
     devices_unavailable: dict[str, str] = Field(default_factory=dict)
     disk_full: bool = False
+    heads: dict[str, dict[str, int]] = Field(
+        default_factory=dict,
+        description="a several-head station: each head's line accounting (lines_expected, "
+        "lines_recorded, lines_lost, lines_in_scan, ...) by head name, the primary head first",
+    )
 
     def to_wire(self) -> dict[str, Any]:
         return self.model_dump(mode="json")

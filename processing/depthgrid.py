@@ -278,22 +278,36 @@ def repair_flying_pixels(
         side = np.where(zp - lo < hi - zp, lo, np.where(zp - lo > hi - zp, hi, np.nan))
         member = np.isfinite(nz) & (np.abs(nz - side[:, None]) <= jump[:, None])
     ok &= np.isfinite(side) & member.any(axis=1)
-    # weighted least-squares plane over the members (weights 0/1): normal equations per pixel
-    m = member.astype(float)
-    basis = np.stack([np.ones_like(dc), dc, dr], 1).astype(float)  # (window^2, 3)
-    a = np.einsum("nk,ki,kj->nij", m, basis, basis)
-    b = np.einsum("nk,ki,nk->ni", m, basis, np.nan_to_num(nz))
-    solvable = ok & (np.abs(np.linalg.det(a)) > 1e-6)
-    est = np.full(len(rows), np.nan)
-    if solvable.any():
-        est[solvable] = np.linalg.solve(a[solvable], b[solvable][..., None])[:, 0, 0]
-    few = ok & ~solvable
-    if few.any():
-        est[few] = np.nanmedian(np.where(member[few], nz[few], np.nan), axis=1)
+    est = np.where(ok, window_plane(nz, member, basis_window(dr, dc)), np.nan)
     # a plane fit far outside its members' depths (an extrapolation gone wrong) is not trusted
     with np.errstate(invalid="ignore"):
         span_lo = np.nanmin(np.where(member, nz, np.inf), axis=1) - jump
         span_hi = np.nanmax(np.where(member, nz, -np.inf), axis=1) + jump
         est = np.where((est >= span_lo) & (est <= span_hi), est, np.nan)
     out[rows, cols] = est
+    return out
+
+
+def basis_window(dr: np.ndarray, dc: np.ndarray) -> np.ndarray:
+    """The plane basis ``(1, dc, dr)`` of a window's offsets, (K, 3)."""
+    return np.stack([np.ones_like(dc), dc, dr], 1).astype(float)
+
+
+def window_plane(nz: np.ndarray, member: np.ndarray, basis: np.ndarray) -> np.ndarray:
+    """Per row of ``nz`` (N, K window depths), the least-squares plane ``z = a + b dc + c dr``
+    (``basis``: :func:`basis_window`) through the ``member`` entries, evaluated at the window's
+    centre (``a``): the normal equations per row, weights 0/1. The members' median where they
+    do not span a plane, NaN with none."""
+    member = member & np.isfinite(nz)
+    has = member.any(1)
+    m = member.astype(float)
+    a = np.einsum("nk,ki,kj->nij", m, basis, basis)
+    b = np.einsum("nk,ki,nk->ni", m, basis, np.nan_to_num(nz))
+    solvable = has & (np.abs(np.linalg.det(a)) > 1e-6)
+    out = np.full(len(nz), np.nan)
+    if solvable.any():
+        out[solvable] = np.linalg.solve(a[solvable], b[solvable][..., None])[:, 0, 0]
+    few = has & ~solvable
+    if few.any():
+        out[few] = np.nanmedian(np.where(member[few], nz[few], np.nan), axis=1)
     return out

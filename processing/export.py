@@ -215,11 +215,16 @@ def parse_ply_wavelengths(comments: Iterable[str], bands: int | None = None) -> 
     return np.array([found[k] for k in range(n)])
 
 
-def ply_header(cloud: SpectralCloud, dtype: np.dtype, comments: Iterable[str] = ()) -> bytes:
+def ply_header(
+    cloud: SpectralCloud, dtype: np.dtype, comments: Iterable[str] = (), faces: int | None = None
+) -> bytes:
+    """The PLY header of ``cloud``'s vertices (``dtype``); with ``faces``, a triangle mesh: a
+    ``face`` element of that many ``vertex_indices`` lists (uchar count, int indices) after them."""
+    what = "spectral cloud" if faces is None else "spectral mesh"
     lines = [
         "ply",
         "format binary_little_endian 1.0",
-        f"comment plantfuse-station spectral cloud: frame {cloud.frame or '?'}, "
+        f"comment plantfuse-station {what}: frame {cloud.frame or '?'}, "
         f"quantity {cloud.quantity}, view {cloud.view_id}",
         f"comment bands {cloud.spectra.shape[1]}: properties {band_property(0)} ..., wavelengths below and in "
         "the sidecar .bands.json; scalar_ prefix: CloudCompare scalar fields",
@@ -229,6 +234,8 @@ def ply_header(cloud: SpectralCloud, dtype: np.dtype, comments: Iterable[str] = 
     lines.append(f"element vertex {len(cloud)}")
     fields: dict[str, Any] = dict(dtype.fields or {})
     lines += [f"property {_ply_type(fields[n][0])} {n}" for n in dtype.names or ()]
+    if faces is not None:
+        lines += [f"element face {faces}", "property list uchar int vertex_indices"]
     lines.append("end_header")
     long = [ln[:40] for ln in lines if len(ln) > PLY_MAX_HEADER_LINE]
     if long:
@@ -244,11 +251,14 @@ def ply_sidecar_path(ply_path: str | Path) -> Path:
     return p.with_name(p.stem + ".bands.json")
 
 
-def ply_sidecar(cloud: SpectralCloud, ply_name: str, dtype: np.dtype) -> dict[str, Any]:
+def ply_sidecar(
+    cloud: SpectralCloud, ply_name: str, dtype: np.dtype, faces: int | None = None
+) -> dict[str, Any]:
     wl = np.asarray(cloud.wavelengths_nm, float)
     return {
         "ply": ply_name,
         "points": len(cloud),
+        **({} if faces is None else {"faces": faces}),
         "quantity": cloud.quantity,
         "unit": "reflectance (0-1)" if cloud.quantity == "reflectance" else "DN",
         "frame": cloud.frame,
@@ -288,9 +298,12 @@ def write_ply(
     scalars: dict[str, np.ndarray] | None = None,
     rgb: np.ndarray | None = None,
     chunk: int = 32768,
+    faces: np.ndarray | None = None,
 ) -> Path:
     """Binary little-endian PLY of the cloud with every band as a vertex property, and its
-    sidecar :func:`ply_sidecar_path`. ``rgb`` overrides :func:`cloud_rgb` (the cloud's colour)."""
+    sidecar :func:`ply_sidecar_path`. ``rgb`` overrides :func:`cloud_rgb` (the cloud's colour).
+    ``faces`` (F, 3) vertex indices make it a triangle mesh (a ``face`` element after the
+    vertices, as Open3D's and CloudCompare's PLY readers take a mesh)."""
     path = Path(path)
     scalars = dict(scalars or {})
     for name, arr in scalars.items():
@@ -300,17 +313,36 @@ def write_ply(
             raise ExportError(f"PLY scalar name {name!r} is not usable")
     rgb = cloud_rgb(cloud) if rgb is None else np.asarray(rgb, np.uint8)
     dt = cloud_vertex_dtype(cloud, scalars)
+    tri = None if faces is None else _face_records(faces, len(cloud))
+    n_faces = None if tri is None else len(tri)
     tmp = _atomic(path)
     with open(tmp, "wb") as f:
-        f.write(ply_header(cloud, dt))
+        f.write(ply_header(cloud, dt, faces=n_faces))
         for a in range(0, len(cloud), chunk):
             f.write(cloud_vertex_array(cloud, scalars, slice(a, a + chunk), rgb).tobytes())
+        if tri is not None:
+            f.write(tri.tobytes())
     side = ply_sidecar_path(path)
     stmp = _atomic(side)
-    stmp.write_text(json.dumps(ply_sidecar(cloud, path.name, dt), indent=1) + "\n")
+    stmp.write_text(json.dumps(ply_sidecar(cloud, path.name, dt, n_faces), indent=1) + "\n")
     os.replace(stmp, side)
     os.replace(tmp, path)
     return path
+
+
+def _face_records(faces: np.ndarray, vertices: int) -> np.ndarray:
+    """The PLY ``face`` records (uchar 3, three int32 indices) of triangles ``faces`` (F, 3)."""
+    f = np.asarray(faces)
+    if f.ndim != 2 or f.shape[1] != 3:
+        raise ExportError(f"PLY faces have shape {f.shape}, expected (F, 3)")
+    if len(f) and (f.min() < 0 or f.max() >= vertices):
+        raise ExportError(
+            f"PLY face indices span {int(f.min())}..{int(f.max())}, outside 0..{vertices - 1}"
+        )
+    out = np.empty(len(f), np.dtype([("n", "u1"), ("v", "<i4", (3,))]))
+    out["n"] = 3
+    out["v"] = f
+    return out
 
 
 # ------------------------------------------------------------------------------ ENVI

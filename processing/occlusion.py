@@ -17,8 +17,9 @@ surface-per-plane ratio. The fit is trusted only when the free margin is at leas
 the ellipse covers the visible leaf (>= 90 % of it within one spacing) and it does not claim a
 leaf more than ``max_completion`` times the visible one; otherwise nothing is completed and the
 bounds say how little is known (upper bound: the visible area scaled up by the whole outline
-over its free part). The bounds of a completion are the 10th and 90th percentiles over fits to
-bootstrap resamples of the free margin.
+over its free part). The bounds of a completion are the 5th and 95th percentiles over fits to
+the free margin with one to three of its eight arcs left out, widened to at least the hidden
+stretch of the outline times the free margin's own radial misfit to the ellipse (1.96 RMS).
 """
 
 from __future__ import annotations
@@ -222,16 +223,17 @@ def complete_leaf(
         float(lo[1] + (t_idx[0] - pad) * cell),
         float(lo[1] + (t_idx[-1] - pad) * cell),
     )
-    rng = np.random.default_rng(seed)
-    draws = []
-    for _ in range(bootstrap):
-        got = hidden(free[rng.integers(0, len(free), len(free))])
-        if got is not None:
-            draws.append(got[0])
+    draws = [
+        got[0]
+        for got in (hidden(sub) for sub in _margin_arcs(free, bootstrap, seed))
+        if got is not None
+    ]
     if len(draws) < bootstrap // 2:
         lo_h, hi_h = 0.0, max(h0 * 2.0, fallback_high / ratio - measured_mm2 / ratio)
     else:
-        lo_h, hi_h = float(np.percentile(draws, 10)), float(np.percentile(draws, 90))
+        lo_h, hi_h = float(np.percentile(draws, 5)), float(np.percentile(draws, 95))
+        band = _outline_misfit_band(free, occluded_share)
+        lo_h, hi_h = max(0.0, min(lo_h, h0 - band)), max(hi_h, h0 + band)
     lo_h, hi_h = min(lo_h, h0), max(hi_h, h0)
     return Completion(
         measured_mm2,
@@ -241,3 +243,48 @@ def complete_leaf(
         True,
         extent,
     )
+
+
+def _margin_arcs(
+    free: np.ndarray, draws: int, seed: int, arcs: int = 8, max_drop: int = 3
+) -> list[np.ndarray]:
+    """Subsets of the free margin (M, 2, in the leaf's plane) for the bounds: each leaves out one
+    to ``max_drop`` contiguous arcs of ``arcs`` around the margin's centre (the margin's points
+    ordered by angle). Neighbouring margin pixels are not independent draws of the outline, so
+    resampling them one by one says how well the ellipse is pinned by pixels it already has;
+    dropping arcs says how much it depends on which stretch of the outline happened to be seen,
+    which is what an occluder decides."""
+    rng = np.random.default_rng(seed)
+    angle = np.arctan2(*(free - free.mean(0)).T[::-1])
+    arc = np.minimum((np.argsort(np.argsort(angle, kind="stable")) * arcs) // len(free), arcs - 1)
+    out = []
+    for _ in range(draws):
+        start, length = int(rng.integers(0, arcs)), int(rng.integers(1, max_drop + 1))
+        drop = np.isin(arc, (start + np.arange(length)) % arcs)
+        if (~drop).sum() >= 5:
+            out.append(free[~drop])
+    return out
+
+
+def _outline_misfit_band(free: np.ndarray, occluded_share: float) -> float:
+    """Area (mm2, in the leaf's plane) by which the hidden part may differ from the ellipse's:
+    the hidden stretch of the outline (``occluded_share`` of the ellipse's perimeter, Ramanujan's
+    approximation) times 1.96 x the RMS radial misfit of the free margin to the ellipse fitted to
+    all of it. A blade whose visible outline is not an ellipse is no ellipse where it is hidden
+    either: the free margin's own misfit says by how much the model can be wrong there."""
+    try:
+        (cx, cy), (a, b), ang = cv2.fitEllipseDirect(free.astype(np.float32))
+    except cv2.error:
+        return 0.0
+    if not (np.isfinite([cx, cy, a, b, ang]).all() and a > 0 and b > 0):
+        return 0.0
+    ra, rb = a / 2.0, b / 2.0
+    c, s = np.cos(np.radians(ang)), np.sin(np.radians(ang))
+    d = free - (cx, cy)
+    u, v = d[:, 0] * c + d[:, 1] * s, -d[:, 0] * s + d[:, 1] * c
+    rho = np.hypot(u / ra, v / rb)  # 1 on the ellipse
+    radial = (rho - 1.0) * np.hypot(u, v) / np.maximum(rho, 1e-9)  # along the ray from the centre
+    rms = float(np.sqrt(np.mean(radial**2)))
+    h = ((ra - rb) / (ra + rb)) ** 2
+    perimeter = np.pi * (ra + rb) * (1 + 3 * h / (10 + np.sqrt(4 - 3 * h)))
+    return float(occluded_share * perimeter * 1.96 * rms)

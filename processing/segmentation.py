@@ -28,6 +28,8 @@ from scipy import ndimage
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
+from processing.depthgrid import basis_window, window_plane
+
 from .cloud import SpectralCloud
 from .depthgrid import (
     DEFAULT_MAX_KINK,
@@ -182,21 +184,24 @@ def _reattach(
     want = np.zeros((h, w), bool)
     want[gi[plant, 0], gi[plant, 1]] = True
     horiz, vert = edges
+    # (edge image, slice of this pixel, slice of its neighbour, their 3-D distance) for the four
+    # neighbours; a pixel pair's distance is the same both ways and in every round
+    s, e, a = slice(None), slice(None, -1), slice(1, None)
+    d_row = np.linalg.norm(grid[s, e] - grid[s, a], axis=-1)
+    d_col = np.linalg.norm(grid[e, s] - grid[a, s], axis=-1)
+    steps = (
+        (horiz, (s, e), (s, a), d_row),
+        (horiz, (s, a), (s, e), d_row),
+        (vert, (e, s), (a, s), d_col),
+        (vert, (a, s), (e, s), d_col),
+    )
     for _ in range(rounds):
         free = want & (lab < 0)
         if not free.any():
             break
         best = np.full((h, w), np.inf)
         new = lab.copy()
-        # (edge image, slice of this pixel, slice of its neighbour) for the four neighbours
-        s, e, a = slice(None), slice(None, -1), slice(1, None)
-        for ok, me, nb in (
-            (horiz, (s, e), (s, a)),
-            (horiz, (s, a), (s, e)),
-            (vert, (e, s), (a, s)),
-            (vert, (a, s), (e, s)),
-        ):
-            d = np.linalg.norm(grid[me] - grid[nb], axis=-1)
+        for ok, me, nb, d in steps:
             take = ok & free[me] & (lab[nb] >= 0) & (d < best[me])
             best[me] = np.where(take, d, best[me])
             new[me] = np.where(take, lab[nb], new[me])
@@ -204,6 +209,186 @@ def _reattach(
             break
         lab = new
     return lab[gi[:, 0], gi[:, 1]]
+
+
+def leaf_depth_noise(z: np.ndarray, lab: np.ndarray) -> dict[int, float]:
+    """Each leaf's depth noise (mm, robust SD) from its own pixels: a pixel's depth less the mean
+    of its four labelled neighbours (exact on any plane, so the leaf's tilt does not count),
+    1.4826 x the median absolute value, scaled by ``1 / sqrt(1 + 1/4)`` for the neighbours' own
+    noise. Leaves with fewer than 8 such pixels get the median of the others (or 0)."""
+    h, w = lab.shape
+    total = np.zeros((h, w))
+    count = np.zeros((h, w))
+    zz = np.where(lab >= 0, z, 0.0)
+    for dr, dc in ((-1, 0), (1, 0), (0, -1), (0, 1)):
+        nb = np.full((h, w), -2, np.int64)
+        nz = np.zeros((h, w))
+        src_r = slice(max(dr, 0), h + min(dr, 0))
+        src_c = slice(max(dc, 0), w + min(dc, 0))
+        dst_r = slice(max(-dr, 0), h + min(-dr, 0))
+        dst_c = slice(max(-dc, 0), w + min(-dc, 0))
+        nb[dst_r, dst_c] = lab[src_r, src_c]
+        nz[dst_r, dst_c] = zz[src_r, src_c]
+        ok = (nb == lab) & (lab >= 0)
+        total += np.where(ok, nz, 0.0)
+        count += ok
+    same = count == 4
+    resid = np.where(same, zz - total / np.maximum(count, 1), np.nan)
+    out: dict[int, float] = {}
+    for leaf in np.unique(lab[lab >= 0]):
+        r = resid[(lab == leaf) & same]
+        if len(r) >= 8:
+            out[int(leaf)] = float(1.4826 * np.median(np.abs(r)) / np.sqrt(1.25))
+    fallback = float(np.median(list(out.values()))) if out else 0.0
+    return {int(k): out.get(int(k), fallback) for k in np.unique(lab[lab >= 0])}
+
+
+def claim_mixed_rims(
+    cloud: SpectralCloud,
+    labels: np.ndarray,
+    fx: float | None = None,
+    max_stretch: float = DEFAULT_MAX_STRETCH,
+    window: int = 5,
+    rounds: int = 2,
+    noise_sigmas: float = 3.0,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Give a leaf the unlabelled depth points at its outline that are its mixed returns:
+    ``(labels, claimed)``, ``claimed`` the points given (per point, bool).
+
+    A ToF pixel over a leaf's edge mixes the leaf's return with the one behind (or before) it, so
+    its depth lies between the two surfaces (a "flying pixel", :func:`processing.depthgrid.
+    flying_pixels`; those the fusion could not give back to a surface stay where they were
+    measured). Its edges to the leaf fail the jump test, and its fused spectrum, sampled at that
+    depth, is the background's, so neither the plant mask nor the grid's parts take it.
+
+    Each unlabelled point with a leaf ``L`` among its 8-neighbours is tested against every
+    surface of its ``window`` x ``window`` neighbourhood: each leaf ``M`` there (``L`` too) is a
+    least-squares plane ``z = a + b dc + c dr`` through ``M``'s points (those labelled before the
+    claim) evaluated at the pixel, along its ray; the unlabelled points that lie on a surface
+    (within a jump of the nearest or farthest depth of their 3 x 3) are the background. The
+    point goes to ``L`` when either
+
+    * it lies on ``L``'s plane within ``noise_sigmas`` x ``L``'s depth noise
+      (:func:`leaf_depth_noise`) and nearer it than any other leaf's plane: ``L``'s own pixel, its
+      edges cut by noise; or
+    * it lies between ``L``'s plane and a background surface more than a jump behind or before
+      it (background points beyond the point, seen from ``L``, by more than a pixel footprint),
+      nearer ``L`` than that surface and than every other leaf's plane, and no other leaf's
+      plane lies on its far side within a jump of it or beyond: a mix of ``L`` and the background
+      whose centre ray (the larger share of the return) is on ``L``.
+
+    A point between two leaves' planes is a mix of two leaves whose share cannot be told from
+    its depth: it is left unlabelled, as is one with two or more unlabelled 8-neighbours within
+    a pixel footprint of its depth (it lies on a surface of its own: the stem at the leaf's
+    base). ``rounds``: repeated, so a mixed run two pixels deep is taken from the leaf outward
+    (the planes stay those of the points labelled before the claim)."""
+    fx = depth_fx(cloud) if fx is None else fx
+    if cloud.grid_index is None or cloud.grid_shape is None:
+        raise SegmentationError(
+            "the cloud has no grid_index/grid_shape: leaves need the organised depth grid"
+        )
+    labels = np.asarray(labels)
+    if labels.shape != (len(cloud),):
+        raise SegmentationError(f"labels must be ({len(cloud)},); got shape {labels.shape}")
+    h, w = cloud.grid_shape
+    gi = cloud.grid_index
+    grid = organise(depth_frame_points(cloud), gi, (h, w))
+    z = grid[..., 2]
+    valid = np.isfinite(z)
+    lab = np.full((h, w), -1, np.int64)
+    lab[gi[:, 0], gi[:, 1]] = labels
+    core = lab.copy()  # the planes are fitted to these
+    noise = leaf_depth_noise(np.where(valid, z, 0.0), core)
+    zs = np.where(valid, z, np.nan)
+    lo3 = ndimage.minimum_filter(np.where(valid, z, np.inf), size=3, mode="nearest")
+    hi3 = ndimage.maximum_filter(np.where(valid, z, -np.inf), size=3, mode="nearest")
+    jump_img = max_stretch * np.sqrt(2.0) * np.where(valid, z, 0.0) / fx
+    with np.errstate(invalid="ignore"):
+        on_surface = valid & ~((z - lo3 > jump_img) & (hi3 - z > jump_img))
+    r = window // 2
+    dr, dc = (a.ravel() for a in np.mgrid[-r : r + 1, -r : r + 1])
+    ring = (np.abs(dr) <= 1) & (np.abs(dc) <= 1) & ((dr != 0) | (dc != 0))
+    basis = basis_window(dr, dc)
+    for _ in range(rounds):
+        near_leaf = ndimage.maximum_filter(lab, size=3, mode="constant", cval=-1) >= 0
+        rows, cols = np.nonzero(valid & (lab < 0) & near_leaf)
+        if not len(rows):
+            break
+        rr, cc = rows[:, None] + dr[None, :], cols[:, None] + dc[None, :]
+        inside = (rr >= 0) & (rr < h) & (cc >= 0) & (cc < w)
+        rr, cc = np.clip(rr, 0, h - 1), np.clip(cc, 0, w - 1)
+        nz = np.where(inside, zs[rr, cc], np.nan)
+        nl = np.where(inside, lab[rr, cc], -1)  # adjacency: the labels so far
+        nc = np.where(inside, core[rr, cc], -1)  # planes: the labels before the claim
+        zp = z[rows, cols]
+        footprint = zp / fx
+        jump = max_stretch * np.sqrt(2.0) * footprint
+        with np.errstate(invalid="ignore"):
+            own = (ring[None, :] & (nl < 0) & (np.abs(nz - zp[:, None]) <= footprint[:, None])).sum(
+                1
+            )
+            back = inside & on_surface[rr, cc] & (nl < 0) & ((dr != 0) | (dc != 0))[None, :]
+        leaves = np.unique(nc[nc >= 0])
+        planes = np.full((len(rows), len(leaves)), np.nan)
+        for k, leaf in enumerate(leaves):
+            planes[:, k] = window_plane(nz, nc == leaf, basis)
+        adjacent = (
+            np.stack([(ring[None, :] & (nl == leaf)).any(1) for leaf in leaves], 1)
+            if len(leaves)
+            else np.zeros((len(rows), 0), bool)
+        )
+        take = np.full(len(rows), -1, np.int64)
+        best = np.full(len(rows), np.inf)
+        for k, leaf in enumerate(leaves):
+            zl = planes[:, k]
+            d_leaf = np.abs(zp - zl)
+            others = np.delete(planes, k, axis=1)
+            with np.errstate(invalid="ignore"):
+                d_others = (
+                    np.nanmin(
+                        np.where(np.isfinite(others), np.abs(others - zp[:, None]), np.inf), axis=1
+                    )
+                    if others.shape[1]
+                    else np.full(len(rows), np.inf)
+                )
+                side = np.sign(zp - zl)
+                # another leaf's plane on the far side of the point from L (or within a jump of it)
+                beyond = (
+                    (
+                        np.isfinite(others)
+                        & (
+                            (np.sign(others - zp[:, None]) == side[:, None])
+                            | (np.abs(others - zp[:, None]) <= jump[:, None])
+                        )
+                    ).any(1)
+                    if others.shape[1]
+                    else np.zeros(len(rows), bool)
+                )
+                # the background: surface points beyond the point, seen from L
+                bg = (
+                    back
+                    & (np.abs(nz - zl[:, None]) > jump[:, None])
+                    & (np.sign(nz - zp[:, None]) == side[:, None])
+                    & (np.abs(nz - zp[:, None]) > footprint[:, None])
+                )
+                d_bg = np.nanmin(np.where(bg, np.abs(nz - zp[:, None]), np.inf), axis=1)
+                on_leaf = d_leaf <= noise_sigmas * noise.get(int(leaf), 0.0)
+                mixed = np.isfinite(d_bg) & (d_leaf < d_bg) & ~beyond
+                ok = (
+                    adjacent[:, k]
+                    & np.isfinite(zl)
+                    & (d_leaf < d_others)
+                    & (own < 2)
+                    & (on_leaf | mixed)
+                    & (d_leaf < best)
+                )
+            best = np.where(ok, d_leaf, best)
+            take = np.where(ok, leaf, take)
+        if not (take >= 0).any():
+            break
+        lab[rows[take >= 0], cols[take >= 0]] = take[take >= 0]
+    out = lab[gi[:, 0], gi[:, 1]]
+    return out, (out >= 0) & (labels < 0)
 
 
 def depth_frame_points(cloud: SpectralCloud) -> np.ndarray:

@@ -36,7 +36,7 @@ Here:
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 from scipy import ndimage
@@ -98,18 +98,23 @@ def plane_fit(
     return c, (n if n[2] >= 0 else -n)
 
 
-def smooth_leaf_depth(grid: np.ndarray, mask: np.ndarray, sigma_px: float) -> np.ndarray:
+def smooth_leaf_depth(
+    grid: np.ndarray, mask: np.ndarray, sigma_px: float, support: np.ndarray | None = None
+) -> np.ndarray:
     """Denoise a leaf's organised points along their rays by first-order normalized convolution
     (Knutsson & Westin): at each pixel, a Gaussian-weighted (``sigma_px``) least-squares plane
     ``z = a + b dc + c dr`` through the leaf's own pixels only, evaluated at the pixel. Exact for
     a plane, also at the leaf's rim (unlike a plain masked mean, which pulls rim depths inward
     on a tilted leaf), so it removes the ToF noise that would otherwise wrinkle the triangulated
     surface (a single frame's 1.4 mm noise on 2.5 mm pixels inflates the area by tens of %)
-    while a gently curved blade is kept to well under a millimetre."""
+    while a gently curved blade is kept to well under a millimetre. ``support`` (default
+    ``mask``): the pixels the planes are fitted to; the other pixels of ``mask`` get their
+    neighbours' plane along their own rays (a mixed return's measured depth is not the leaf's)."""
     if sigma_px <= 0 or not mask.any():
         return grid
-    z = np.where(mask, grid[..., 2], 0.0)
-    m = mask.astype(float)
+    fit = mask if support is None else (support & mask)
+    z = np.where(fit, grid[..., 2], 0.0)
+    m = fit.astype(float)
     r = int(np.ceil(3 * sigma_px))
     dr, dc = np.mgrid[-r : r + 1, -r : r + 1].astype(float)
     g = np.exp(-(dr**2 + dc**2) / (2 * sigma_px**2))
@@ -226,6 +231,7 @@ class _LeafContext:
     fill_holes_px: int
     smooth_sigma_px: float
     small_points: int
+    mixed: np.ndarray | None
 
 
 def leaf_traits(
@@ -238,13 +244,18 @@ def leaf_traits(
     smooth_sigma_px: float = 1.0,
     small_points: int = 30,
     plant: np.ndarray | None = None,
+    mixed: np.ndarray | None = None,
 ) -> list[LeafTraits]:
     """Traits of every leaf (label >= 0) of ``cloud``; the leaf's depth is first denoised by
     :func:`smooth_leaf_depth` (``smooth_sigma_px = 0`` to measure the raw points). The measured
     area is :func:`fitted_pixel_areas` over the leaf's pixels (small holes filled at the leaf's
     median pixel area); the hidden part and the bounds are :mod:`processing.occlusion`'s.
     ``plant``: the plant mask; a leaf's mean spectrum and NDVI use only its points on it (its
-    rim points off the mask carry background spectra)."""
+    rim points off the mask carry background spectra). ``mixed`` (per point, bool): the leaf
+    points whose depth is a mixed return, not the leaf's
+    (:func:`processing.segmentation.claim_mixed_rims`): they are read at the leaf's denoised
+    surface along their rays (:func:`smooth_leaf_depth` ``support``), left out of the surface
+    fit, and counted at their neighbours' footprint (:func:`neighbour_footprints`)."""
     if cloud.grid_index is None or cloud.grid_shape is None:
         raise ValueError(
             "the cloud has no grid_index/grid_shape: leaf area needs the organised depth grid"
@@ -265,11 +276,33 @@ def leaf_traits(
         fill_holes_px=fill_holes_px,
         smooth_sigma_px=smooth_sigma_px,
         small_points=small_points,
+        mixed=_point_mask(mixed, len(cloud), "mixed"),
     )
     return [
         _one_leaf_traits(cloud, labels == leaf, int(leaf), ctx, plant)
         for leaf in np.unique(labels[labels >= 0])
     ]
+
+
+def _leaf_window(ctx: _LeafContext, sel: np.ndarray) -> tuple[_LeafContext, np.ndarray]:
+    """The context cut to the leaf's bounding box on the lattice and a margin wider than every
+    neighbourhood the leaf's measurement looks at (the denoising kernel, the footprint window,
+    the outline's 4-neighbours), and the leaf's lattice indices in it: the same figures as on
+    the whole lattice, without convolving the whole sensor image once per leaf. The box is
+    clipped to the image, so the leaf meets the window's border only at the image's."""
+    gi = ctx.grid_index[sel]
+    h, w = ctx.grid_shape
+    margin = int(np.ceil(3 * ctx.smooth_sigma_px)) + 3
+    r0, c0 = np.maximum(gi.min(0) - margin, 0)
+    r1, c1 = np.minimum(gi.max(0) + margin + 1, (h, w))
+    cut = (slice(int(r0), int(r1)), slice(int(c0), int(c1)))
+    window = replace(
+        ctx,
+        grid_shape=(int(r1 - r0), int(c1 - c0)),
+        grid=ctx.grid[cut],
+        pixel_area=None if ctx.pixel_area is None else ctx.pixel_area[cut],
+    )
+    return window, gi - np.array([r0, c0])
 
 
 def _distorted_pixel_area(cloud: SpectralCloud) -> np.ndarray | None:
@@ -294,16 +327,26 @@ def _one_leaf_traits(
     plant: np.ndarray | None,
 ) -> LeafTraits:
     """Traits of the leaf whose points are ``sel``: denoise, fit, measure, complete, flag."""
-    gi = ctx.grid_index[sel]
+    ctx, gi = _leaf_window(ctx, sel)
     mask = np.zeros(ctx.grid_shape, bool)
     mask[gi[:, 0], gi[:, 1]] = True
+    off_pts = ctx.mixed[sel] if ctx.mixed is not None else np.zeros(len(gi), bool)
+    if off_pts.all():  # nothing measured on the leaf itself: read every point as measured
+        off_pts = np.zeros(len(gi), bool)
+    off = np.zeros(ctx.grid_shape, bool)
+    off[gi[off_pts, 0], gi[off_pts, 1]] = True
     leaf_grid = smooth_leaf_depth(
-        np.where(mask[..., None], ctx.grid, np.nan), mask, ctx.smooth_sigma_px
+        np.where(mask[..., None], ctx.grid, np.nan),
+        mask,
+        ctx.smooth_sigma_px,
+        support=(mask & ~off) if off.any() else None,
     )
     own = leaf_grid[gi[:, 0], gi[:, 1]]
-    surface = _fit_surface(own)
+    surface = _fit_surface(own[~off_pts])  # the surface from the points measured on it
     normals = _surface_normals(surface, ctx.grid.shape, gi, own)
     per = fitted_pixel_areas(leaf_grid, mask, normals, ctx.fx, ctx.fy, pixel_area=ctx.pixel_area)
+    if off.any():
+        per = neighbour_footprints(per, mask & ~off, off)
     measured = float(per.sum()) + _filled_holes(mask, per, ctx.fill_holes_px)
     centroid, normal = _leaf_plane(
         cloud, ctx.depth_pts[sel], leaf_grid[gi[:, 0], gi[:, 1], 2], per[gi[:, 0], gi[:, 1]]
@@ -345,6 +388,33 @@ def _one_leaf_traits(
         width_mm=float(width),
         quality=quality,
     )
+
+
+def neighbour_footprints(
+    per: np.ndarray, core: np.ndarray, off: np.ndarray, window: int = 5
+) -> np.ndarray:
+    """Each ``off`` pixel (a mixed return) counted at the mean footprint of the ``core`` pixels
+    of its ``window`` x ``window`` neighbourhood, at most the leaf's median footprint: its own
+    depth is not the leaf's, and the fitted surface's normal past the margin's measured points
+    is an extrapolation, so its own footprint there is not measured."""
+    k = np.ones((window, window))
+    total = ndimage.correlate(np.where(core, per, 0.0), k, mode="constant")
+    count = ndimage.correlate(core.astype(float), k, mode="constant")
+    median = float(np.median(per[core])) if core.any() else 0.0
+    fill = np.where(count > 0, total / np.maximum(count, 1.0), median)
+    return np.where(off, np.minimum(fill, median), per)
+
+
+def _point_mask(values: np.ndarray | None, n: int, name: str) -> np.ndarray | None:
+    """A per-point boolean mask checked against the cloud's length, or None."""
+    if values is None:
+        return None
+    arr = np.asarray(values)
+    if arr.shape != (n,) or arr.dtype != bool:
+        raise ValueError(
+            f"{name} must be a boolean mask of the cloud's {n} points; got {arr.dtype} {arr.shape}"
+        )
+    return arr
 
 
 def _leaf_plane(

@@ -37,6 +37,14 @@ def snapshot_cfg():
 # a calibration or model fit, real time (vendor SDK emulation, signals) or a browser. The full suite
 # runs them all as before. tests/test_slow_marks.py fails when a module that captures is not listed.
 SLOW: dict[str, str] = {
+    "test_heads_capture.py::test_two_head_capture_records_both_heads_with_no_line_lost": (
+        "captures the tiny two-head station"
+    ),
+    "test_heads_capture.py::test_replay_reads_each_head": "replays the two-head capture",
+    "test_heads_capture.py::test_events_name_the_side_heads_scan": "reads the two-head capture",
+    "test_heads_fusion.py::test_fusion_stage_merges_both_heads_with_provenance": (
+        "captures a two-head scan of the whole plant and fuses both heads"
+    ),
     "test_daemon_clock.py": "runs the daemon on the simulated station",
     "test_disk_full.py": "captures onto a small tmpfs that fills, and the daemon pausing",
     "test_fusion_footprint.py": "fuses a full-size capture with and without the scan footprint",
@@ -78,6 +86,8 @@ SLOW: dict[str, str] = {
     "test_mcap_viewers.py": "captures of both families read as Foxglove reads them",
     "test_monitor_foxglove.py": "a capture streamed to a websocket client",
     "test_monitor_web.py": "a real browser (chromium) on the status page",
+    "test_plant_model_page.py": "chromium drawing the capture page's 3-D view",
+    "test_plant_model_sim.py": "a simulated capture fused, measured and meshed",
     "test_operator_mistakes.py": "the CLI in subprocesses, captures included",
     "test_positions.py": "captures at positioner positions",
     "test_radiometry.py": "captures with dark lines and white references",
@@ -125,6 +135,7 @@ REALTIME: dict[str, str] = {
     "test_monitor_web.py": "the page under load beside a real-time capture",
     "test_monitor_foxglove.py": "Foxglove clients beside a real-time capture",
     "test_web_page_truth.py": "chromium measuring the page",
+    "test_plant_model_page.py": "chromium drawing WebGL",
     "test_timeloop.py": "virtual against wall time",
     "test_daemon_clock.py": "the daemon on the wall clock",
     "test_flyscan.py": "fly scans timed on the wall clock",

@@ -86,25 +86,31 @@ def test_registered_with_the_runner():
 
 @pytest.mark.slow
 def test_smoke_form_end_to_end(tmp_path):
-    """``--quick`` on the pushbroom: 2 generated plants captured, processed and scored; every
-    issue key present, the PNGs written. (Minutes on a shared 2-core machine.)"""
+    """The smoke form on both families: 2 generated plants each captured through the daemon's
+    capture sequence, processed by a processing worker and scored against the truth; every
+    issue key present and finite, the PNGs written. (About a minute of CPU.)"""
     from benchmarks.bench_traits import run
 
-    figs = {f.name: f.value for f in run(quick=True, results_dir=tmp_path, families=("pushbroom",))}
+    figs = {f.name: f.value for f in run(smoke=True, results_dir=tmp_path)}
     for key in (
         "pushbroom_leaf_area_visible_error_pct",
         "pushbroom_plant_area_error_pct_p95",
         "pushbroom_leaves_found_fraction",
+        "snapshot_plant_area_error_pct_p95",
+        "snapshot_leaf_count_correct_fraction",
         "leaf_area_r2",
         "leaf_inclination_error_deg",
-        "pushbroom_leaf_area_bias_cm2",
-        "pushbroom_leaf_area_loa_low_cm2",
-        "pushbroom_leaf_area_loa_high_cm2",
+    ) + tuple(
+        f"{fam}_leaf_area_{k}_cm2"
+        for fam in ("pushbroom", "snapshot")
+        for k in ("bias", "loa_low", "loa_high")
     ):
         assert key in figs and np.isfinite(figs[key]), key
-    assert figs["pushbroom_plants"] == 2 and figs["pushbroom_leaves_true"] >= 2
+    for fam in ("pushbroom", "snapshot"):
+        assert figs[f"{fam}_plants"] == 2 and figs[f"{fam}_leaves_true"] >= 2, fam
+        assert figs[f"{fam}_leaves_matched"] >= 1, fam  # products were scored, not only read
     assert 0 <= figs["pushbroom_leaves_found_fraction"] <= 1
     assert (tmp_path / "traits_bland_altman.png").stat().st_size > 1000
     assert (tmp_path / "traits_measured_vs_true.png").stat().st_size > 1000
     leaves = json.loads((tmp_path / "traits.leaves.json").read_text())
-    assert len(leaves["pushbroom"]) == 2
+    assert len(leaves["pushbroom"]) == len(leaves["snapshot"]) == 2

@@ -196,3 +196,43 @@ def test_depth_points_at_corners_on_noisy_planes_with_a_step():
     assert np.abs(pts - true).max() < 1.5  # 2 mm per-pixel noise, ~25 pixels
     _, ok2 = depth_points_at(np.full_like(noisy, np.nan), intr, rc, radius_px=3.0)
     assert not ok2.any()
+
+
+def _z_over_seeds(seeds: range, pattern_px: float = 0.05) -> np.ndarray:
+    """Per seed, the focal length's and principal point's errors over their reported standard
+    uncertainties, for corners with a fixed pattern per pixel (every corner a pixel images shares
+    its error, as the pixel's gain and dark pattern make it) and a little independent noise."""
+    g = Gauge()
+    pts = np.vstack([g.corners("lower"), g.corners("upper")])
+    pos = _positions()
+    pose, f, cv = _camera()
+    z = []
+    for seed in seeds:
+        rng = np.random.default_rng(seed)
+        uv = _observe(pose, f, cv, pts, pos)
+        pixel_error = rng.normal(0.0, pattern_px, 1000)
+        uv[:, 1] += pixel_error[np.clip(np.round(uv[:, 1]).astype(int), 0, 999)]
+        uv += rng.normal(0.0, 0.005, uv.shape)
+        fit = fit_line_camera(uv[:, 0], uv[:, 1], pts, pos, distortion=False)
+        sd = np.sqrt(np.diag(fit.covariance))
+        z.append([(fit.focal_length_px - f) / sd[6], (fit.principal_point_px - cv) / sd[7]])
+    return np.array(z)
+
+
+def test_the_line_camera_uncertainty_counts_errors_shared_along_pixel_columns(monkeypatch):
+    """A pixel's fixed pattern is shared by every gauge corner it images, along the whole scan:
+    the covariance clustered by pixel column (and line) brings the focal length's and principal
+    point's errors near their reported uncertainties (measured over 20 seeds: RMS error/sigma
+    1.86 and 1.23, 0.72 of them inside the 95 % interval: the sandwich over ~100 column clusters
+    still runs a little small); clustered by 2 x 2 gauge squares alone they were 5.8 and 3.6
+    sigmas off (0.45 inside)."""
+    import calibration.fit as fit_module
+
+    with_columns = _z_over_seeds(range(20))
+    monkeypatch.setattr(fit_module, "larger_covariance", lambda a, b: a)
+    blocks_only = _z_over_seeds(range(20))
+    rms = lambda z: np.sqrt((z**2).mean(0))  # noqa: E731
+    cover = lambda z: float((np.abs(z) <= 1.96).mean())  # noqa: E731
+    assert np.all(rms(with_columns) < 2.0) and cover(with_columns) >= 0.7, with_columns
+    assert np.all(rms(blocks_only) > 2 * rms(with_columns)), (rms(blocks_only), rms(with_columns))
+    assert cover(blocks_only) < cover(with_columns) - 0.2

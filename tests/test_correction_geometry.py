@@ -21,9 +21,20 @@ ROOT = Path(__file__).resolve().parents[1]
 def test_shipped_geometry_matches_the_sim_mounting(name):
     cfg = load_station(ROOT / "configs" / name)
     shipped = load_geometry(geometry_path(cfg), cfg.station_id)
-    assert shipped == geometry_from_config(cfg), (
+    nominal = geometry_from_config(cfg)
+    measured = [lamp for lamp in shipped.lamps or [] if lamp.provenance is not None]
+    # lamps measured by `plantfuse calibrate lamps` carry their provenance; the rest is the survey
+    assert shipped.model_copy(update={"lamps": nominal.lamps}) == nominal, (
         f"regenerate: python -m plantfuse_station.geometry configs/{name}"
     )
+    tape = dict(zip(*nominal.lamp_positions()))
+    for lamp in shipped.lamps or []:
+        if lamp.provenance is None:
+            assert np.allclose(lamp.position_mm, tape[lamp.name]), lamp.name
+    for lamp in measured:
+        assert lamp.provenance["command"] == "plantfuse calibrate lamps"
+        off = np.linalg.norm(np.subtract(lamp.position_mm, tape[lamp.name]))
+        assert 0 < off < 3 * np.sqrt(3) * shipped.survey.lamp_position_error_mm, lamp.name
 
 
 def test_geometry_validation_names_fields(tmp_path):

@@ -95,3 +95,38 @@ def test_the_offset_is_kept_in_the_calibration_file_and_a_bad_one_is_named():
     assert PushbroomCalibration.from_dict(d).depth_range_offset_mm == 0.0  # older files: no offset
     with pytest.raises(CalibrationError, match="depth_range_offset_mm"):
         PushbroomCalibration.from_dict({**d, "depth_range_offset_mm": "one"})
+
+
+def wiggled(phase: float, noise_mm: float = 0.05, seed: int = 5):
+    """The gauge read by a ToF whose range error wiggles (1 mm, 900 mm period) with ``phase``
+    (radians at the board's distance): over the gauge's 50 mm an offset plus a slope."""
+    g, ij, plane = gauge_corners()
+    p = TRUE_POSE.inverse().apply(g)
+    z = p[:, 2]
+    err = 1.0 * np.sin(2 * np.pi * (z - 673.0) / 900.0 + phase)
+    p = p * ((z + err) / z)[:, None]
+    return p + np.random.default_rng(seed).normal(0.0, noise_mm, p.shape), g
+
+
+def test_the_range_slope_over_the_gauge_is_measured_and_is_what_moves_the_offset_only_pose():
+    """At the wiggle's steepest (slope 2 pi / 900 = 0.007 mm/mm; measured 0.0068 +- 0.0001) the
+    offset-only fit's pose is off by ~0.07 mm (0.03 mm along y, 0.06 along z); the fit with the
+    slope finds the slope and puts the pose within 0.035 mm, and the shift between the two poses
+    is about as large as the offset-only pose's error, against it along z (what the uncertainty adds as a measured systematic)."""
+    from calibration.depth_range import fit_range_slope
+
+    src, dst = wiggled(0.0)
+    fit = fit_range_offset(src, dst, fit_rigid(src, dst).pose)
+    off = fit.pose.translation - TRUE_POSE.translation
+    assert np.linalg.norm(off) > 0.05
+    sl = fit_range_slope(src, dst, fit)
+    assert sl.significant and abs(sl.slope - 2 * np.pi / 900.0) < 3 * sl.slope_sd + 5e-4
+    assert np.linalg.norm(sl.pose.translation - TRUE_POSE.translation) < 0.035
+    shift = sl.pose.translation - fit.pose.translation
+    assert np.linalg.norm(shift) > 0.7 * np.linalg.norm(off) and shift[2] * off[2] < 0
+    # where the wiggle turns (no slope) the slope is not significant and the poses agree
+    src, dst = wiggled(np.pi / 2)
+    fit = fit_range_offset(src, dst, fit_rigid(src, dst).pose)
+    sl = fit_range_slope(src, dst, fit)
+    assert abs(sl.slope) < 0.0015  # a seventh of the steepest
+    assert np.linalg.norm(sl.pose.translation - fit.pose.translation) < 0.02

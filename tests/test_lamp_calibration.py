@@ -151,3 +151,15 @@ def test_sphere_and_lamp_on_synthetic_shading() -> None:
             [sphere_samples(np.ones((240, 320)), intr, cam, [Sphere(centre * 9, r, 0.0, 0)], 0)],
             lamp,
         )
+
+
+def test_hemisphere_clusters_label_one_hemisphere_per_rig_position():
+    """The lamp fit's covariance clusters: samples of one rig position within one hemisphere-sized
+    cell share a label; another position or another cell is another label."""
+    from calibration.lamps import HEMISPHERE_CELL_MM, ShadingSamples, hemisphere_clusters
+
+    c = HEMISPHERE_CELL_MM
+    pts = np.array([[10.0, 10.0, 600.0], [40.0, 30.0, 620.0], [10.0 + c, 10.0, 600.0]] * 2)
+    s = ShadingSamples(pts, np.zeros_like(pts), np.ones(6), np.array([0, 0, 0, 1, 1, 1]))
+    lab = hemisphere_clusters(s)
+    assert lab[0] == lab[1] and len({lab[0], lab[2], lab[3], lab[5]}) == 4

@@ -121,7 +121,7 @@ def test_calibrate_registration_from_the_target_is_near_the_truth(station, capsy
     rel = truth.snapshot_pose.inverse().compose(truth.depth_pose)
     r, _ = cv2.Rodrigues(np.asarray(model["rvec"]))
     centre = -r.T @ np.asarray(model["tvec_mm"])
-    assert np.linalg.norm(centre - (-rel.rotation.T @ rel.translation)) < 3.0, centre
+    assert np.linalg.norm(centre - (-rel.rotation.T @ rel.translation)) < 1.0, centre
     assert np.degrees(np.linalg.norm(cv2.Rodrigues(r @ rel.rotation.T)[0])) < 0.15
     # what registration sees: a plant point ~1 m away mapped within a fraction of a snapshot pixel
     pts = np.array([[x, y, 1000.0] for x in (-100, 0, 100) for y in (-80, 0, 80)])
@@ -165,3 +165,28 @@ def test_target_refuses_a_recording(station, tmp_path, capsys):
         == 1
     )
     assert "does not take --from" in capsys.readouterr().err
+
+
+@pytest.mark.slow  # a target capture through the CLI (~1 min on a loaded machine)
+def test_a_variant_that_missed_the_pair_goal_meets_it_with_the_board_near_and_far(tmp_path, capsys):
+    """The robustness benchmark's snapshot variant 8 (tripod 133 mm up, the snapshot camera moved
+    15 mm and turned 1 deg, a 5 % shorter lens): with every board pose at ~1.1 m its camera pair
+    was 2.6 mm off (a 0.1 deg turn trading against a move along the baseline); with the poses
+    from 0.55 to 1.45 times that distance the 5 fitted poses put it within the 0.5 mm goal."""
+    from benchmarks.bench_calibration_robustness import snapshot_variant
+
+    rng = np.random.default_rng(25)  # the benchmark's draws, in its order
+    for k in range(9):
+        data, _ = snapshot_variant(rng, k)
+    path = tmp_path / "station.yaml"
+    path.write_text(yaml.safe_dump(json.loads(json.dumps(data, default=float))))
+    out = tmp_path / "cal.json"
+    argv = ["calibrate", "registration", "--config", str(path), "--target", "--views", "6"]
+    assert main(argv + ["--held-out", "1", "--out", str(out)]) == 0, capsys.readouterr().err
+    model = json.loads(out.read_text())["snapshot_registration"]
+    truth = station_truth(load_station(path))
+    rel = truth.snapshot_pose.inverse().compose(truth.depth_pose)
+    r, _ = cv2.Rodrigues(np.asarray(model["rvec"]))
+    err = -r.T @ np.asarray(model["tvec_mm"]) - (-rel.rotation.T @ rel.translation)
+    assert np.linalg.norm(err) < 0.5, err
+    assert np.degrees(np.linalg.norm(cv2.Rodrigues(r @ rel.rotation.T)[0])) < 0.03

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import asyncio
 import concurrent.futures
+import zlib
 from typing import Any, AsyncIterator
 
 import numpy as np
@@ -294,10 +295,13 @@ class SimLineCamera(_Threaded, LineScanCamera):
     """Free-running pushbroom camera: line k is exposed over [t0 + k/rate, + integration] and
     rendered from the scene at the stage position of mid-exposure."""
 
-    def __init__(self, name: str, cfg, world: SimWorld, supersample: int = 2) -> None:
+    def __init__(
+        self, name: str, cfg, world: SimWorld, supersample: int = 2, head: str | None = None
+    ) -> None:
         super().__init__(name)
         self.cfg = cfg
         self.world = world
+        self.head = head
         self.pixels = cfg.pixels
         self.wavelengths_nm = cfg.bands.wavelengths()
         self.max_dn = (1 << cfg.bit_depth) - 1
@@ -308,14 +312,23 @@ class SimLineCamera(_Threaded, LineScanCamera):
             raise ValueError(
                 f"{name}: the simulated station has no line camera (devices.line_camera is not set)"
             )
-        self.truth = LineCameraTruth(truth.line_camera_pose, truth.line_camera_optics)
+        # a head of a several-head station renders from that head's pose and optics
+        th = truth.head(head) if head is not None else None
+        self.truth = (
+            LineCameraTruth(th.line_camera_pose, th.line_camera_optics)
+            if th is not None
+            else LineCameraTruth(truth.line_camera_pose, truth.line_camera_optics)
+        )
         sim = world.sim_config
         wl = self.wavelengths_nm
+        stream = [int(sim.seed) & 0xFFFFFFFF, 0x11E]
+        if head is not None:  # each head's spectrograph has its own imperfections
+            stream.append(zlib.crc32(head.encode()))
         self.sensor = LineSensorModel.draw(
             sim.imperfections.line_camera,
             cfg.pixels,
             len(wl),
-            np.random.default_rng([int(sim.seed) & 0xFFFFFFFF, 0x11E]),
+            np.random.default_rng(stream),
             sim.ideal,
             float(wl[1] - wl[0]) if len(wl) > 1 else 1.0,
         )
@@ -551,15 +564,16 @@ class SimDepthSensor(_Threaded, DepthSensor):
     """ToF (``sim_tof``: depth + IR amplitude) or RGB-D (``sim_rgbd``: colour + registered
     depth). Depth noise grows with the square of range: sigma = noise_mm_at_700 * (z / 700)^2."""
 
-    def __init__(self, name: str, cfg, world: SimWorld) -> None:
+    def __init__(self, name: str, cfg, world: SimWorld, head: str | None = None) -> None:
         super().__init__(name)
         self.cfg = cfg
         self.world = world
+        self.head = head
         self.modality = "tof" if cfg.kind == "sim_tof" else "rgbd"
-        self.intrinsics = (
-            world.truth.depth_intrinsics
-        )  # its factory calibration, reported with every frame
-        self.pose: Pose = world.truth.depth_pose  # hidden truth
+        th = world.truth.head(head) if head is not None else None
+        # its factory calibration, reported with every frame; its pose is hidden truth
+        self.intrinsics = th.depth_intrinsics if th is not None else world.truth.depth_intrinsics
+        self.pose: Pose = th.depth_pose if th is not None else world.truth.depth_pose
         self.rng = world.device_rng()
         sim = world.sim_config
         # the IR amplitude of a 50 % surface at 0.7 m: the noise_mm_at_700 reference

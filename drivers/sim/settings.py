@@ -28,6 +28,7 @@ __all__ = [
     "SnapshotCameraImperfections",
     "StageImperfections",
     "TrueCamera",
+    "TrueHead",
     "TrueLineCamera",
 ]
 
@@ -91,13 +92,25 @@ class TrueCamera(Strict):
     )
 
 
+class TrueHead(Strict):
+    """The actual line camera and depth sensor of one head of a several-head station."""
+
+    line_camera: TrueLineCamera = TrueLineCamera()
+    depth: TrueCamera = TrueCamera()
+
+
 class SimulationTruth(Strict):
     """The actual poses and optics of a simulated station, where a test wants to state them; what is
-    not stated is the nominal value plus a draw of :class:`MountingErrors`."""
+    not stated is the nominal value plus a draw of :class:`MountingErrors`. A station with
+    ``devices.heads`` states its heads' truth in ``heads`` (by head name), not in
+    ``line_camera`` / ``depth``."""
 
     line_camera: TrueLineCamera = TrueLineCamera()
     snapshot_camera: TrueCamera = TrueCamera()
     depth: TrueCamera = TrueCamera()
+    heads: dict[str, TrueHead] = Field(
+        default_factory=dict, description="head name -> its true line camera and depth sensor"
+    )
     lights: dict[str, Vec3] = Field(
         default_factory=dict, description="lamp name -> true position (mm)"
     )

@@ -3,7 +3,7 @@ front of one camera in a sequence of poses (as an operator holds it while watchi
 
 The board (``calibration.target_squares`` x ``target_square_mm``, a white margin of one square)
 is placed, for pose ``k``, in the camera's frame: at a distance where it fills ~35 % of the image
-width, shifted over a 3 x 3 grid of image positions so its corners reach the image's corners,
+width (times 0.9-1.15; a camera pair's poses go nearer and farther, ``PAIR_DISTANCES``), shifted over a 3 x 3 grid of image positions so its corners reach the image's corners,
 tilted by 20-40 degrees about a random axis in its plane and turned about the optical axis -- the pose variety
 OpenCV's calibration guide asks for (Zhang's method needs non-parallel views). The poses use
 the camera's true mounting (the operator sees the live image), nothing else does. A pose that
@@ -22,6 +22,13 @@ from drivers.geometry import PinholeIntrinsics, Pose
 from .scene import PAPER, Checker, Material, Scene, SceneObject
 
 _FILL = 0.35  # board width / image width
+# the distance, as a multiple of the one where the board fills ``_FILL``: one camera's intrinsics
+# (Zhang) want the board's corners everywhere in the image; a camera pair's pose wants the board
+# near and far as well, or its rotation trades against its translation (the board's shift at its
+# distance d is the same for a turn of a and a move of a d: with all poses at ~1.1 m a
+# 0.1 deg turn hides a 2 mm move)
+DISTANCES = (0.9, 1.15)
+PAIR_DISTANCES = (0.55, 1.45)
 
 
 def target_scene(board_pose: Pose, squares: tuple[int, int], square_mm: float) -> Scene:
@@ -55,6 +62,7 @@ def target_poses_camera(
     seed: int = 0,
     accept: Callable[[Pose], bool] | None = None,
     tries: int = 25,
+    distances: tuple[float, float] = DISTANCES,
 ) -> list[Pose]:
     """``count`` board -> camera poses covering the image (see the module docstring). With
     ``accept``, a pose it refuses is drawn again (at the same image position for the grid's poses),
@@ -63,7 +71,7 @@ def target_poses_camera(
     out = []
     for k in range(count):
         for _ in range(tries):
-            pose = _draw_pose(rng, k, intr, squares, square_mm)
+            pose = _draw_pose(rng, k, intr, squares, square_mm, distances)
             if accept is None or accept(pose):
                 break
         out.append(pose)
@@ -76,6 +84,7 @@ def _draw_pose(
     intr: PinholeIntrinsics,
     squares: tuple[int, int],
     square_mm: float,
+    distances: tuple[float, float] = DISTANCES,
 ) -> Pose:
     nx, ny = squares
     w, h = nx * square_mm, ny * square_mm
@@ -94,7 +103,7 @@ def _draw_pose(
     from scipy.spatial.transform import Rotation
 
     rot = Rotation.from_euler("xyz", [tilt_x, tilt_y, turn], degrees=True).as_matrix()
-    z = dist * rng.uniform(0.9, 1.15)
+    z = dist * rng.uniform(*distances)
     # room for the tilted board: the centre moves out to where the board's half-size still fits
     reach_x = max(half_x * z / dist - 0.6 * w, 0.0)
     reach_y = max(half_y * z / dist - 0.6 * h, 0.0)
@@ -108,7 +117,13 @@ class SimTargetHolder:
     the ToF's IR image or the RGB-D's colour image) of a simulated station: :meth:`move_to` puts
     the board at pose ``index``."""
 
-    def __init__(self, world: Any, camera: str, positions: int | None = None) -> None:
+    def __init__(
+        self,
+        world: Any,
+        camera: str,
+        positions: int | None = None,
+        distances: tuple[float, float] = DISTANCES,
+    ) -> None:
         cfg = world.config
         t = world.truth
         if camera == "snapshot":
@@ -134,6 +149,7 @@ class SimTargetHolder:
             self.positions,
             seed=int(world.sim_config.seed),
             accept=self._sensible,
+            distances=distances,
         )
         self._saved = world.scene
         self._kept: list[Scene] = []  # device caches key on id(scene): keep the scenes alive

@@ -16,7 +16,7 @@ processing must get the same numbers from data (tests/test_truth_apart.py enforc
 from __future__ import annotations
 
 import zlib
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -26,7 +26,7 @@ from drivers.geometry import LineCameraOptics, PinholeIntrinsics, Pose
 from .configure import simulation_of
 from .settings import SimulatedStation
 
-__all__ = ["StationTruth", "station_truth"]
+__all__ = ["HeadTruth", "StationTruth", "station_truth"]
 
 _STREAM = (
     0x7E57  # the truth's own random stream: adding a draw elsewhere does not move the mounting
@@ -50,6 +50,20 @@ TYPICAL_LINE_LENS = (-0.12, 0.0)  # across-track (k1, k2)
 
 
 @dataclass(frozen=True)
+class HeadTruth:
+    """Actual geometry of one pushbroom head: its line camera and its depth sensor."""
+
+    line_camera_pose: Pose
+    line_camera_optics: LineCameraOptics
+    depth_pose: Pose
+    depth_intrinsics: PinholeIntrinsics
+
+    @property
+    def depth_to_line_camera(self) -> Pose:
+        return self.line_camera_pose.inverse().compose(self.depth_pose)
+
+
+@dataclass(frozen=True)
 class StationTruth:
     """Actual geometry of a simulated station (station frame, mm)."""
 
@@ -65,6 +79,19 @@ class StationTruth:
         0.0,
         0.0,
     )  # across-track (k1, k2), also in the optics
+    # every pushbroom head by name, the primary one (whose line camera and depth sensor the fields
+    # above are) first; empty for a station without a line camera
+    heads: dict[str, HeadTruth] = field(default_factory=dict)
+
+    def head(self, name: str | None) -> HeadTruth:
+        """Head ``name`` (None: the primary head)."""
+        if not self.heads:
+            raise ValueError("the simulated station has no pushbroom head")
+        if name is None:
+            return next(iter(self.heads.values()))
+        if name not in self.heads:
+            raise ValueError(f"no head {name!r}; the station has {sorted(self.heads)}")
+        return self.heads[name]
 
     @property
     def depth_to_line_camera(self) -> Pose:
@@ -136,6 +163,13 @@ def station_truth(cfg: SimulatedStation) -> StationTruth:
     )
     told = sim.truth
     d = cfg.devices
+    if getattr(d, "heads", None):
+        return _several_heads_truth(cfg, sim, int(mseed) & 0xFFFFFFFF, draws)
+    if told.heads:
+        raise ValueError(
+            "simulation.truth.heads is for a station with devices.heads; a one-head station "
+            "states simulation.truth.line_camera and .depth"
+        )
     line_pose = line_optics = None
     line_k = (0.0, 0.0)
     if d.line_camera is not None:
@@ -146,8 +180,56 @@ def station_truth(cfg: SimulatedStation) -> StationTruth:
         snap_pose, snap_intr = _true_snapshot_camera(d.snapshot_camera, told.snapshot_camera, draws)
     depth_pose, depth_intr = _true_depth(d.depth, told.depth, draws)
     lamps = _true_lamps(d.lights, told.lights, draws)
+    heads = {}
+    if line_pose is not None and line_optics is not None:
+        heads["top"] = HeadTruth(line_pose, line_optics, depth_pose, depth_intr)
     return StationTruth(
-        line_pose, line_optics, snap_pose, snap_intr, depth_pose, depth_intr, lamps, line_k
+        line_pose, line_optics, snap_pose, snap_intr, depth_pose, depth_intr, lamps, line_k, heads
+    )
+
+
+def _several_heads_truth(cfg: Any, sim: Any, mseed: int, draws: _Draws) -> StationTruth:
+    """A several-head station: each head's mounting and lens drawn from its own streams (seeded
+    by the station and the head's name, so a head keeps its errors whatever the order or number
+    of heads), the lamps from the station's stream."""
+    told = sim.truth
+    if told.line_camera != type(told.line_camera)() or told.depth != type(told.depth)():
+        raise ValueError(
+            "a station with devices.heads states its heads' truth in simulation.truth.heads "
+            "(by head name), not in simulation.truth.line_camera / .depth"
+        )
+    heads_cfg = list(cfg.devices.heads)
+    unknown = sorted(set(told.heads) - {h.name for h in heads_cfg})
+    if unknown:
+        raise ValueError(f"simulation.truth.heads names heads the station does not have: {unknown}")
+    heads: dict[str, HeadTruth] = {}
+    for h in heads_cfg:
+        key = zlib.crc32(h.name.encode())
+        hd = _Draws(
+            np.random.default_rng([mseed, _STREAM, key]),
+            np.random.default_rng([mseed, _LENS_STREAM, key]),
+            draws.err,
+            draws.ideal,
+            draws.lens,
+        )
+        th = told.heads.get(h.name)
+        lpose, loptics = _true_line_camera(
+            h.line_camera, th.line_camera if th else type(told.line_camera)(), hd
+        )
+        dpose, dintr = _true_depth(h.depth, th.depth if th else type(told.depth)(), hd)
+        heads[h.name] = HeadTruth(lpose, loptics, dpose, dintr)
+    lamps = _true_lamps(cfg.devices.lights, told.lights, draws)
+    p = next(iter(heads.values()))
+    return StationTruth(
+        p.line_camera_pose,
+        p.line_camera_optics,
+        None,
+        None,
+        p.depth_pose,
+        p.depth_intrinsics,
+        lamps,
+        (p.line_camera_optics.k1, p.line_camera_optics.k2),
+        heads,
     )
 
 

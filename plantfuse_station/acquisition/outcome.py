@@ -7,6 +7,31 @@ from typing import Any
 
 
 @dataclass
+class HeadLines:
+    """The line accounting of one of a several-head station's other heads (the primary head's is
+    in the :class:`CaptureOutcome` itself, as for a one-head station)."""
+
+    capture_id: str
+    head: str
+    lines_expected: int = 0
+    lines_recorded: int = 0
+    lines_lost: int = 0
+    lines_in_scan: int = 0
+    lines_saturated: int = 0
+    lines_late: int = 0
+    index_gap_lines: int = 0
+    device_dropped_lines: int = 0
+    undelivered_lines: int = 0
+    lines_max: int = 0
+    warnings: list[str] = field(default_factory=list)
+
+    def summary(self) -> dict[str, Any]:
+        d = asdict(self)
+        del d["capture_id"], d["head"], d["warnings"]
+        return d
+
+
+@dataclass
 class CaptureOutcome:
     """What happened to one capture; written into the MCAP as metadata ``outcome``."""
 
@@ -54,6 +79,9 @@ class CaptureOutcome:
         default_factory=dict
     )  # refused at connect: device -> reason
     disk_full: bool = False  # the recording ran out of disk space; what was recorded before is kept
+    # a several-head station: each head's line accounting by head name (the primary head's
+    # figures are also the fields above)
+    heads: dict[str, dict[str, Any]] = field(default_factory=dict)
 
     @property
     def ok(self) -> bool:

@@ -46,6 +46,13 @@ async def pushbroom(ctx: CaptureContext, plan: PushbroomPlan) -> None:
             "dark", LAMP_OFF_SETTLE_S + 3 * plan.dark_lines / lcfg.frame_rate_hz + 1.0
         ):
             await dark.line_dark_reference(ctx, lcfg, plan.dark_lines)
+        heads = {h.name: h for h in ctx.cfg.devices.head_list()}
+        for head in ctx.station.other_heads:  # each other head's own dark, in turn
+            hcfg = heads[head.name].line_camera
+            async with ctx.watch(
+                "dark", LAMP_OFF_SETTLE_S + 3 * plan.dark_lines / hcfg.frame_rate_hz + 1.0
+            ):
+                await dark.line_dark_reference(ctx, hcfg, plan.dark_lines, head)
     ctx.event("done")
 
 

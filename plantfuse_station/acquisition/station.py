@@ -68,6 +68,18 @@ def serial_port_hint(port: str) -> str:
     return f"{port} is not present; serial ports present: {present} (check the cable, or set the port in the station file)"
 
 
+@dataclass(frozen=True)
+class StationHead:
+    """One pushbroom head's devices: its line camera and its depth sensor. ``topic_head`` is the
+    name its recorded topics carry (None for the primary head, which keeps the one-head topics;
+    :func:`plantfuse_station.recordings.schemas.head_topic`)."""
+
+    name: str
+    line_camera: LineScanCamera
+    depth: DepthSensor
+    topic_head: str | None
+
+
 @dataclass
 class Station:
     config: StationConfig
@@ -89,6 +101,17 @@ class Station:
     record_tap: Any = (
         None  # set by the daemon: live observers of each recorded message (operation.observer)
     )
+    # the pushbroom heads after the primary one (whose devices are line_camera and depth)
+    other_heads: list[StationHead] = field(default_factory=list)
+
+    def heads(self) -> list[StationHead]:
+        """Every pushbroom head, the primary one (``line_camera`` + ``depth``) first; empty for a
+        station without a line camera."""
+        if self.line_camera is None:
+            return []
+        names = self.config.head_names()
+        primary = StationHead(names[0] if names else "top", self.line_camera, self.depth, None)
+        return [primary, *self.other_heads]
 
     def devices(self) -> dict[str, Device]:
         out: dict[str, Device] = {}
@@ -99,6 +122,7 @@ class Station:
             self.line_camera,
             self.snapshot_camera,
             self.depth,
+            *(d for h in self.other_heads for d in (h.line_camera, h.depth)),
             *self.lights,
         ):
             if dev is not None:
@@ -210,11 +234,28 @@ def build_station(cfg: StationConfig) -> Station:
         else None
     )
     rotation = _build_rotation(d.rotation, world, closers) if d.rotation is not None else None
-    line = _build_line_camera(d.line_camera, world) if d.line_camera is not None else None
+    heads = d.heads or []
+    primary = heads[0].name if heads else None  # a one-head file renders its one head as today
+    line = (
+        _build_line_camera(d.line_camera, world, head=primary)
+        if d.line_camera is not None
+        else None
+    )
     snap = _build_snapshot(d.snapshot_camera, world) if d.snapshot_camera is not None else None
-    depth = _build_depth(d.depth, world)
+    depth = _build_depth(d.depth, world, head=primary)
     lights = [_build_light(light, world) for light in d.lights]
-    return Station(cfg, depth, lights, stage, rotation, line, snap, positioner, world, closers)
+    others = [
+        StationHead(
+            h.name,
+            _build_line_camera(h.line_camera, world, f"{h.name}_line_camera", head=h.name),
+            _build_depth(h.depth_sensor, world, f"{h.name}_depth", head=h.name),
+            h.name,
+        )
+        for h in heads[1:]
+    ]
+    station = Station(cfg, depth, lights, stage, rotation, line, snap, positioner, world, closers)
+    station.other_heads = others
+    return station
 
 
 def is_simulated(cfg: StationConfig) -> bool:
@@ -251,15 +292,11 @@ def run_on_station_clock(
         return asyncio.run(main)
 
 
-def simulated_gauge_capture(cfg: StationConfig, **kwargs: Any) -> CaptureInputs:
-    """The simulator's gauge scan without the daemon (:func:`drivers.sim.gauge_capture.simulate_gauge_capture`),
-    as the capture inputs a gauge calibration takes."""
-    from drivers.sim.gauge_capture import simulate_gauge_capture
-
-    scan = simulate_gauge_capture(cfg, **kwargs)
+def _gauge_inputs(cfg: StationConfig, station: StationConfig, scan: Any) -> CaptureInputs:
+    """One head's simulated gauge scan as the capture inputs a gauge calibration takes."""
     return CaptureInputs(
         capture_id=f"{cfg.station_id}-gauge-sim",
-        station=cfg,
+        station=station,
         calibration=None,
         family="pushbroom",
         plant_id="gauge",
@@ -271,6 +308,24 @@ def simulated_gauge_capture(cfg: StationConfig, **kwargs: Any) -> CaptureInputs:
         line_timestamps_ns=scan.line_timestamps_ns,
         line_indices=scan.line_indices,
     )
+
+
+def simulated_gauge_capture(cfg: StationConfig, **kwargs: Any) -> CaptureInputs:
+    """The simulator's gauge scan without the daemon (:func:`drivers.sim.gauge_capture.simulate_gauge_capture`),
+    as the capture inputs a gauge calibration takes."""
+    from drivers.sim.gauge_capture import simulate_gauge_capture
+
+    return _gauge_inputs(cfg, cfg, simulate_gauge_capture(cfg, **kwargs))
+
+
+def simulated_gauge_capture_heads(cfg: StationConfig) -> dict[str, CaptureInputs]:
+    """The simulator's one gauge scan that every head of a several-head station sees
+    (:func:`drivers.sim.gauge_capture.simulate_gauge_capture_heads`), as each head's capture
+    inputs (``station``: the head's one-head view), by head name."""
+    from drivers.sim.gauge_capture import simulate_gauge_capture_heads
+
+    scans = simulate_gauge_capture_heads(cfg)
+    return {name: _gauge_inputs(cfg, cfg.for_head(name), scan) for name, scan in scans.items()}
 
 
 def simulated_scene(cfg: StationConfig, scene: str) -> StationConfig:
@@ -291,16 +346,19 @@ def simulated_reference_rig(station: Station):
     return SimReferenceRig(station.world)
 
 
-def simulated_target_holder(station: Station, camera: str, positions: int | None = None):
+def simulated_target_holder(
+    station: Station, camera: str, positions: int | None = None, pair: bool = False
+):
     """The calibration target held in front of ``camera`` of a simulated station
-    (:class:`drivers.sim.target.SimTargetHolder`)."""
+    (:class:`drivers.sim.target.SimTargetHolder`); ``pair``: for a camera pair's pose, near and far
+    (``drivers.sim.target.PAIR_DISTANCES``)."""
     if station.world is None:
         raise ValueError(
             f"station {station.config.station_id!r} is not simulated: the operator holds the target"
         )
-    from drivers.sim.target import SimTargetHolder
+    from drivers.sim.target import DISTANCES, PAIR_DISTANCES, SimTargetHolder
 
-    return SimTargetHolder(station.world, camera, positions)
+    return SimTargetHolder(station.world, camera, positions, PAIR_DISTANCES if pair else DISTANCES)
 
 
 def _kinds(cfg: StationConfig) -> list[str]:
@@ -310,6 +368,8 @@ def _kinds(cfg: StationConfig) -> list[str]:
         for x in (d.stage, d.rotation, d.positioner, d.line_camera, d.snapshot_camera, d.depth)
         if x is not None
     ]
+    for h in d.heads or []:
+        kinds += [h.line_camera.kind, h.depth_sensor.kind]
     return kinds + [light.kind for light in d.lights]
 
 
@@ -365,18 +425,21 @@ def _build_rotation(c, world, closers) -> RotationStage:
     return ZaberRotationStage.from_config("rotation", c)
 
 
-def _build_line_camera(c, world) -> LineScanCamera:
+def _build_line_camera(
+    c, world, name: str = "line_camera", head: str | None = None
+) -> LineScanCamera:
+    """A line camera; ``head``: the simulated head it is (its pose and optics in the sim)."""
     if c.kind == "sim":
         from drivers.sim.devices import SimLineCamera
 
-        return SimLineCamera("line_camera", c, world)
+        return SimLineCamera(name, c, world, head=head)
     if c.kind == "pylon":
         from drivers.pylon import PylonLineCamera
 
-        return PylonLineCamera("line_camera", c)
+        return PylonLineCamera(name, c)
     from drivers.vendor import GenicamLineCamera
 
-    return GenicamLineCamera("line_camera", c)
+    return GenicamLineCamera(name, c)
 
 
 def _build_snapshot(c, world) -> SnapshotCamera:
@@ -393,11 +456,12 @@ def _build_snapshot(c, world) -> SnapshotCamera:
     return XimeaSnapshotCamera("snapshot_camera", c)
 
 
-def _build_depth(c, world) -> DepthSensor:
+def _build_depth(c, world, name: str = "depth", head: str | None = None) -> DepthSensor:
+    """A depth sensor; ``head``: the simulated head it belongs to (its pose in the sim)."""
     if c.kind in ("sim_tof", "sim_rgbd"):
         from drivers.sim.devices import SimDepthSensor
 
-        return SimDepthSensor("depth", c, world)
+        return SimDepthSensor(name, c, world, head=head)
     if c.kind == "realsense":
         from drivers.realsense import RealSenseSensor
 
@@ -406,10 +470,10 @@ def _build_depth(c, world) -> DepthSensor:
             from drivers.sim.realsense_feed import SimRealSenseFeed
 
             source = SimRealSenseFeed(c, world)
-        return RealSenseSensor("depth", c, source=source)
+        return RealSenseSensor(name, c, source=source)
     from drivers.vendor import AzureKinectSensor, KinectV2Sensor
 
-    return KinectV2Sensor("depth", c) if c.kind == "kinect_v2" else AzureKinectSensor("depth", c)
+    return KinectV2Sensor(name, c) if c.kind == "kinect_v2" else AzureKinectSensor(name, c)
 
 
 def _build_light(c, world) -> Light:

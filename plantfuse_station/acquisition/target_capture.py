@@ -40,9 +40,12 @@ class TargetHolder(Protocol):
 class OperatorHolder:
     """The operator holds the target in pose ``index`` and presses Enter (read off the loop)."""
 
-    def __init__(self, positions: int, prompt: Callable[[str], str] = input) -> None:
+    def __init__(
+        self, positions: int, prompt: Callable[[str], str] = input, hint: str = ""
+    ) -> None:
         self.positions = positions
         self.prompt = prompt
+        self.hint = hint  # what else the poses need (a camera pair: near and far)
 
     async def move_to(self, index: int) -> dict[str, Any]:
         loop = asyncio.get_running_loop()
@@ -50,7 +53,7 @@ class OperatorHolder:
             None,
             self.prompt,
             f"hold the target in pose {index + 1} of {self.positions} "
-            "(tilted, reaching another part of the image) and press Enter",
+            f"(tilted, reaching another part of the image{self.hint}) and press Enter",
         )
         return {"index": index}
 

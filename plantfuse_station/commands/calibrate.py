@@ -282,6 +282,13 @@ def run_gauge(args: argparse.Namespace) -> int:
         return Exit.USAGE  # a mistake in the station file or a file it names
     out = Path(args.out)
     work = Path(args.work_dir) if args.work_dir else out.parent / f"{out.stem}-capture"
+    if cfg.devices.multi_head:  # plantfuse_station.commands.calibrate_heads runs these
+        print(
+            f"{args.config} has several heads: `plantfuse calibrate gauge` calibrates them "
+            "together (plantfuse_station.commands.calibrate_heads.run_gauge_any)",
+            file=sys.stderr,
+        )
+        return Exit.USAGE
     t0 = time.perf_counter()
     try:
         inputs = acquire(cfg, args.from_mcap, args.direct_sim, work)

@@ -8,8 +8,9 @@ Two ways to fit it:
   poses in front of the snapshot camera, seen at the same time by the RGB-D's colour camera; the
   pose comes from both cameras' corners (:mod:`calibration.camera_pair`, ``stereoCalibrate`` with
   each camera's intrinsics fixed: the calibrated ones from ``<station_id>.intrinsics.json`` where
-  ``calibrate intrinsics`` wrote them, else what the cameras report). A fit whose held-out
-  transfer RMS exceeds ``calibration.max_rms_px`` is rejected.
+  ``calibrate intrinsics`` wrote them, else what the cameras report). The board goes near and far
+  in turn (at one distance the pair's rotation trades against its translation). A fit whose
+  held-out transfer RMS exceeds ``calibration.max_rms_px`` is rejected.
 * without it: a multi-view capture of any plant on the holder (or ``--from`` a recorded one);
   every view is registered (001_..., "Multimodal image registration") and one camera model is
   fitted to all of them (:func:`processing.registration.register.consolidate_views`). No object
@@ -187,6 +188,12 @@ def _save(out: Path, data: dict) -> None:
     tmp.replace(out)
 
 
+PAIR_HINT = (
+    "; near and far in turn: from where the board fills most of the snapshot camera's view to "
+    "where it fills a quarter of it"
+)
+
+
 def _run_target(cfg, args: argparse.Namespace, out: Path, existing: dict) -> int:
     """``--target``: the pose from the chessboard seen by both cameras (:mod:`calibration.camera_pair`)."""
     from calibration.camera_pair import fit_camera_pair
@@ -214,10 +221,11 @@ def _run_target(cfg, args: argparse.Namespace, out: Path, existing: dict) -> int
     t0 = time.perf_counter()
     station = build_station(cfg)
     # the snapshot camera sees less: the board is held where it fills its view
+    # ... near and far: at one distance the pair's rotation trades against its translation
     holder = (
-        simulated_target_holder(station, "snapshot", views)
+        simulated_target_holder(station, "snapshot", views, pair=True)
         if station.world is not None
-        else OperatorHolder(views)
+        else OperatorHolder(views, hint=PAIR_HINT)
     )
 
     async def go():

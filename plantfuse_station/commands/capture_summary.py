@@ -28,6 +28,7 @@ PICTURE_RANK = (
 DATA_KEYS = (
     ("multiview_ply", "point cloud (all views)"),
     ("cloud_ply", "point cloud"),
+    ("plant_model_ply", "plant model (mesh; plant_model.glb for viewers)"),
     ("traits_csv", "traits"),
     ("cube_hdr", "cube (ENVI)"),
 )

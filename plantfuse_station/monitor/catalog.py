@@ -53,6 +53,7 @@ DOWNLOAD_KINDS = {
     ".raw": "ENVI data",
     ".csv": "CSV",
     ".json": "JSON",
+    ".glb": "glTF",
 }
 
 
@@ -317,7 +318,7 @@ class Catalog:
             rel = self.rel(f)
             if f.suffix.lower() in IMAGE_SUFFIXES:
                 info.images.append(rel)
-            elif f.suffix.lower() in (".ply", ".hdr", ".img", ".raw", ".csv"):
+            elif f.suffix.lower() in (".ply", ".hdr", ".img", ".raw", ".csv", ".glb"):
                 info.downloads.append((DOWNLOAD_KINDS[f.suffix.lower()], rel))
         info.images.sort(key=_picture_rank)
         self._load_traits(info, prod)

@@ -8,7 +8,11 @@ live figures from the JSON API; no build chain):
   device health with controller flags in words, free disk and how many captures still fit (the
   count of ``plantfuse status``), warnings; a "simulated time" marker on a simulated clock;
 - ``/captures``: the last captures with thumbnail, outcome, duration, warnings;
-- ``/captures/{id}``: every picture, the traits table, the spectra, downloads (MCAP, PLY, ENVI);
+- ``/captures/{id}``: every picture, the traits table, the spectra, downloads (MCAP, PLY, ENVI,
+  glTF), and a 3-D view of the plant model (raw WebGL, ``/static/model_view.js``) coloured by
+  RGB, NDVI or a band; ``/api/captures/{id}/model`` describes the model and
+  ``/api/captures/{id}/model/values?field=ndvi|band=K`` gives one value per model vertex
+  (float32; :mod:`plantfuse_station.monitor.model_api`);
 - ``/plants`` and ``/plants/{id}``: a plant's traits over time (plots) and ``traits.csv``;
 - ``/api/...``: the same as JSON (``/api/status`` a :class:`~plantfuse_station.messages.PageStatus`);
   ``/api/schema``: the JSON Schema of every message model (control requests and replies, status,
@@ -52,6 +56,7 @@ from plantfuse_station.monitor.catalog import Catalog, CaptureInfo, UnsafePath, 
 from plantfuse_station.monitor_config import WebConfig, is_loopback
 from plantfuse_station.operation.observer import DaemonObserver
 from plantfuse_station.monitor.health_words import explain_health
+from plantfuse_station.monitor import model_api
 from plantfuse_station.monitor.pages import render
 from plantfuse_station.monitor.svg import band_chart, line_chart
 from plantfuse_station.recordings import messages as mcap_messages
@@ -308,6 +313,9 @@ class WebServer(DaemonObserver):
         r.add_get("/api/schema", self.api_schema)
         r.add_get("/api/captures", self.api_captures)
         r.add_get("/api/captures/{cid}", self.api_capture)
+        r.add_get("/api/captures/{cid}/model", self.api_model)
+        r.add_get("/api/captures/{cid}/model/values", self.api_model_values)
+        r.add_get("/static/model_view.js", self.static_model_view)
         r.add_get("/api/plants/{pid}", self.api_plant)
         r.add_post("/api/control/capture", self.control_capture)
         r.add_post("/api/control/cancel", self.control_cancel)
@@ -505,10 +513,12 @@ class WebServer(DaemonObserver):
                 note=f"n = {len(c.leaf_spectra)} leaves (mask: leaf points of the traits stage); "
                 f"each leaf's mean spectrum",
             )
+        model = await asyncio.to_thread(self._model_info, c)
         return self._page(
             "capture.html",
             c.capture_id,
             c=c,
+            model=model,
             warnings=warnings,
             quantity=q,
             spectra=Markup(spectra),
@@ -609,6 +619,61 @@ class WebServer(DaemonObserver):
         except UnsafePath as e:
             return web.json_response({"ok": False, "error": str(e)}, status=404)
         return web.FileResponse(p)
+
+    def _model_dir(self, c: CaptureInfo) -> Path:
+        assert self.out_dir is not None
+        if not c.products:
+            raise model_api.ModelNotFound(f"capture {c.capture_id} has no products")
+        return safe_path(self.out_dir, f"{c.products}/{model_api.GLB_NAME}").parent
+
+    def _model_info(self, c: CaptureInfo) -> dict[str, Any] | None:
+        """The capture's plant model for the page (None: there is none)."""
+        try:
+            return model_api.model_info(self._model_dir(c))
+        except (model_api.ModelNotFound, UnsafePath):
+            return None
+
+    async def static_model_view(self, request: web.Request) -> web.Response:
+        js = (Path(__file__).parent / "templates" / "model_view.js").read_text()
+        return web.Response(text=js, content_type="application/javascript")
+
+    async def api_model(self, request: web.Request) -> web.Response:
+        assert self.catalog is not None
+        c = await self._catalog(self.catalog.capture, request.match_info["cid"])
+        if c is None:
+            return web.json_response({"ok": False, "error": "no such capture"}, status=404)
+        info = await asyncio.to_thread(self._model_info, c)
+        if info is None:
+            return web.json_response({"ok": False, "error": "no plant model"}, status=404)
+        rel = f"{c.products}/"
+        info = {
+            **info,
+            "glb": "/files/" + quote(rel + info["glb"]),
+            "ply": "/files/" + quote(rel + info["ply"]),
+        }
+        return web.json_response(info, dumps=_dumps)
+
+    async def api_model_values(self, request: web.Request) -> web.Response:
+        assert self.catalog is not None
+        c = await self._catalog(self.catalog.capture, request.match_info["cid"])
+        if c is None:
+            return web.json_response({"ok": False, "error": "no such capture"}, status=404)
+        q = request.query
+        try:
+            band = int(q["band"]) if "band" in q else None
+        except ValueError:
+            return web.json_response({"ok": False, "error": "band must be an integer"}, status=400)
+
+        def read() -> bytes:
+            return model_api.model_values(self._model_dir(c), q.get("field"), band)
+
+        try:
+            data = await asyncio.to_thread(read)
+        except (model_api.ModelNotFound, UnsafePath) as e:
+            return web.json_response({"ok": False, "error": str(e)}, status=404)
+        except model_api.BadModelRequest as e:
+            return web.json_response({"ok": False, "error": str(e)}, status=400)
+        return web.Response(body=data, content_type="application/octet-stream")
 
     # ------------------------------------------------------------------ api
     async def api_status(self, request: web.Request) -> web.Response:

@@ -73,7 +73,7 @@ EVENT_FIELDS: dict[str, tuple[str, ...]] = {
     "positioned": ("position", "target_mm", "measured_mm"),
     "lights_on": ("warmup_s",),
     "dark_check": ("mean_dn", "dark_level_dn", "limit_dn", "lines"),
-    "dark_lines": ("lines", "saturated", "how", "mean_dn", "integration_ms"),
+    "dark_lines": ("lines", "saturated", "how", "mean_dn", "integration_ms", "device"),
     "dark_frames": ("frames", "how", "integration_ms", "median_dn", "p99_dn", "limit_dn"),
     "depth_start": ("frames",),
     "depth_done": ("stage_position_mm", "frames"),
@@ -94,6 +94,7 @@ EVENT_FIELDS: dict[str, tuple[str, ...]] = {
         "index_gap_lines",
         "device_dropped_lines",
         "polls",
+        "device",
     ),
     "return_start": (),
     "lights_off": (),
@@ -200,7 +201,9 @@ class CaptureEvent(_Message):
     phase: str | None = Field(default=None, description="watchdog, fault: the phase it stopped in")
     message: str | None = Field(default=None, description="watchdog, fault: what went wrong")
     device: str | None = Field(
-        default=None, description="saturation, fault, device_retry: the device"
+        default=None,
+        description="saturation, fault, device_retry: the device; scan_done, dark_lines: a "
+        "several-head station's other head's line camera",
     )
     error: str | None = Field(
         default=None, description="fault, device_retry: the exception's type or text"

@@ -279,8 +279,13 @@ def load_capture(
     calibration_override: Path | None = None,
     *,
     cache_dir: Path | None = None,
+    head: str | None = None,
 ) -> CaptureInputs:
-    """Everything the pipeline needs, from the capture file alone (see module docstring)."""
+    """Everything the pipeline needs, from the capture file alone (see module docstring).
+
+    ``head``: on a several-head station, another head than the primary one: its lines and depth
+    frames (its ``/heads/<name>/...`` topics) with the shared stage poses and events, and its
+    one-head view of the station (:meth:`StationConfig.for_head`) as ``station``."""
     mcap_path = Path(mcap_path)
     scratch_dir = Path(cache_dir) if cache_dir is not None else _cache_dir(mcap_path)
     scratch_dir.mkdir(parents=True, exist_ok=True)
@@ -313,6 +318,9 @@ def load_capture(
 
     def on_message(topic: str, m: Message, lg: CaptureLog) -> None:
         where = f"{mcap_path}: {topic} message at log time {m.log_time}"
+        topic_head, topic = schemas.split_head_topic(topic)
+        if topic_head != head and topic in schemas.HEAD_TOPICS:
+            return  # another head's
         if topic == schemas.TOPIC_LINE:
             img = schemas.RawImage.FromString(m.data)
             shape = (img.height, img.width)
@@ -392,7 +400,15 @@ def load_capture(
             lg = scan_capture(mcap_path, on_message)
         finally:
             scratch.close()
-        return _assemble(mcap_path, lg, st, Path(scratch_name), calibration_override)
+        inputs = _assemble(mcap_path, lg, st, Path(scratch_name), calibration_override, head)
+        if head is None and inputs.station.devices.multi_head:  # the other heads too
+            for name in inputs.station.head_names()[1:]:
+                other = load_capture(
+                    mcap_path, calibration_override, cache_dir=cache_dir, head=name
+                )
+                other.calibration = inputs.calibration
+                inputs.heads[name] = other
+        return inputs
     finally:
         # the cube stays readable through its memory map; the name can go now (POSIX)
         try:
@@ -407,8 +423,16 @@ def _assemble(
     st: dict[str, Any],
     scratch: Path,
     calibration_override: Path | None,
+    head: str | None = None,
 ) -> CaptureInputs:
     cfg = station_of(lg)
+    if head is not None:
+        if head not in cfg.head_names()[1:]:
+            raise CaptureFileError(
+                f"{mcap_path}: no other head {head!r} in the recorded station (its heads: "
+                f"{cfg.head_names()}; the primary one is read without a head)"
+            )
+        cfg = cfg.for_head(head)
     cap = lg.metadata.get("capture", {})
     outcome = lg.meta_json("outcome")
     calibration: StationCalibration | None = None

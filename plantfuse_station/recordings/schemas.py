@@ -85,6 +85,47 @@ TOPIC_EVENTS = "/capture/events"
 TOPIC_LOG = "/capture/log"
 TOPIC_FRAMES = "/station/frames"
 
+HEADS_PREFIX = "/heads/"  # the topics of a several-head station's other heads: /heads/<name>/...
+
+
+def head_topic(topic: str, head: str | None) -> str:
+    """The topic ``topic`` of pushbroom head ``head``: the primary head (None) keeps the one-head
+    topics (``/line_camera/line``), another head has its own (``/heads/side/line_camera/line``)."""
+    return topic if head is None else f"{HEADS_PREFIX}{head}{topic}"
+
+
+def head_frame_id(frame_id: str, head: str | None) -> str:
+    """The frame id ``frame_id`` (``line_camera``, ``depth``) of pushbroom head ``head``: the
+    primary head (None) keeps the one-head name, another head's is prefixed (``side_depth``), as
+    its devices are named."""
+    return frame_id if head is None else f"{head}_{frame_id}"
+
+
+def split_head_topic(topic: str) -> tuple[str | None, str]:
+    """(head, one-head topic) of a recorded topic; head None for the primary head's topics."""
+    if not topic.startswith(HEADS_PREFIX):
+        return None, topic
+    rest = topic[len(HEADS_PREFIX) :]
+    head, sep, tail = rest.partition("/")
+    if not head or not sep:
+        return None, topic
+    return head, "/" + tail
+
+
+# the topics each pushbroom head records on its own (the others -- stage poses, lamps, events --
+# the heads share)
+HEAD_TOPICS = frozenset(
+    {
+        TOPIC_DEPTH,
+        TOPIC_AMPLITUDE,
+        TOPIC_COLOR,
+        TOPIC_DEPTH_CAL,
+        TOPIC_LINE,
+        TOPIC_LINE_META,
+        TOPIC_DARK_LINE,
+    }
+)
+
 PROTO_TYPES = {
     "RawImage": RawImage,
     "CameraCalibration": CameraCalibration,
@@ -117,7 +158,7 @@ JSON_SCHEMA = json.dumps(
 
 def json_schema_for(topic: str) -> tuple[str, bytes]:
     """Name and JSON Schema bytes of the schema record a JSON topic's channel refers to."""
-    model = JSON_MODELS.get(topic)
+    model = JSON_MODELS.get(split_head_topic(topic)[1])
     if model is None:
         return topic.strip("/").replace("/", "."), JSON_SCHEMA
     return str(model.model_config.get("title") or model.__name__), messages.json_schema_bytes(model)

@@ -31,6 +31,7 @@ if TYPE_CHECKING:  # heavy imports (torch, SimpleITK), only for the annotations
     from calibration.model import PushbroomCalibration
     from calibration.reference_model import ReferenceModel
     from processing.multiview import MultiviewResult
+    from processing.plant_model import PlantModel
     from processing.registration import RegistrationParams
     from processing.registration.camera_model import CameraModel
     from processing.registration.result import Registration
@@ -130,6 +131,11 @@ class StageOptions:
     box_mm: tuple[tuple[float, float], tuple[float, float], tuple[float, float]] | None = None
     use_ndvi: bool = True
     min_leaf_area_mm2: float = 300.0
+    # the ToF's unlabelled mixed returns at leaf outlines rejoin their leaf (pushbroom only). Off:
+    # on the realistic sim it raises the share of labelled points (0.41 -> 0.77 of well-seen
+    # leaves at >= 98 %) but unmasks touching-leaf errors (worst whole-leaf area 2.54 -> 3.53 %)
+    # and worsens the pushbroom plant area p95 (8.44 -> 8.82 %): benchmarks leaf_geometry, traits
+    claim_mixed_rims: bool = False
 
     def __post_init__(self) -> None:
         if self.correction_method not in ("ann", "search"):
@@ -204,6 +210,9 @@ class CaptureInputs:
     reference_model: ReferenceModel | Path | None = None
     options: StageOptions = field(default_factory=StageOptions)
     recording: RecordingInfo = field(default_factory=RecordingInfo)
+    # a several-head pushbroom station: the other heads' inputs by head name (each with its
+    # lines, depth frame and its one-head view of the station); empty for one head
+    heads: dict[str, CaptureInputs] = field(default_factory=dict)
 
 
 @dataclass
@@ -222,6 +231,11 @@ class StageData:
     pinhole_views: list[SnapshotView] | None = None
     multiview: MultiviewResult | None = None  # snapshot: the merged plant model
     traits: list[list[LeafTraits]] | None = None  # per cloud: its leaves
+    model: PlantModel | None = None  # the plant as a triangle mesh with per-vertex spectra
+    # a several-head pushbroom station: every head's DN cloud (the primary head's is clouds[0]),
+    # and their merge in the station frame (per-point attributes "head" and "shared")
+    head_clouds: dict[str, SpectralCloud] | None = None
+    merged_cloud: SpectralCloud | None = None
 
 
 @dataclass

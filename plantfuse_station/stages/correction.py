@@ -17,11 +17,11 @@ from __future__ import annotations
 import dataclasses
 import logging
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 from pydantic import JsonValue
 
-from calibration.reference_model import ReferenceModel, load_reference_model
 from drivers.geometry import PinholeIntrinsics, Pose
 from processing.segmentation import plant_mask
 from processing.cloud import SpectralCloud
@@ -38,6 +38,9 @@ from processing.export import ply_sidecar_path, write_ply
 from plantfuse_station.config import LineCameraConfig, SnapshotConfig
 from plantfuse_station.geometry import geometry_path, load_geometry, reference_model_path
 from plantfuse_station.stages.pipeline import CaptureInputs, Products, register_stage
+
+if TYPE_CHECKING:  # torch loads only when a correction runs (~2 s of every daemon's start)
+    from calibration.reference_model import ReferenceModel
 
 log = logging.getLogger(__name__)
 
@@ -56,6 +59,8 @@ def _quicklook(
 
 
 def _model(inputs: CaptureInputs) -> ReferenceModel:
+    from calibration.reference_model import ReferenceModel, load_reference_model
+
     m = inputs.reference_model
     if isinstance(m, ReferenceModel):
         return m

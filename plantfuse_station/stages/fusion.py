@@ -227,6 +227,10 @@ def fusion_stage(inputs: CaptureInputs, products: Products) -> None:
             caption=caption,
         ),
     )
+    if inputs.heads:  # a several-head station: every head fused and merged
+        from plantfuse_station.stages.fusion_heads import fuse_other_heads
+
+        fuse_other_heads(inputs, products, cloud)
     counts = cloud.meta["counts"]
     products.metrics.update(
         {

@@ -84,6 +84,7 @@ _WHAT = {
     "pinhole_views": "the undistorted snapshot views",
     "multiview": "the merged multiview model",
     "traits": "leaf traits",
+    "model": "the plant model (mesh)",
 }
 
 StageFn = Callable[[CaptureInputs, Products], None]

@@ -17,7 +17,10 @@ and ``products.metrics["plant"]`` the plant's figures. Each view's own table sta
 (default 0.5), ``box_mm`` (000_...'s box threshold, ((xmin, xmax), (ymin, ymax), (zmin, zmax))
 in the cloud's frame), ``use_ndvi`` (default True), ``dark_dn`` (DN offset removed before NDVI,
 less what the cloud's source took off already, ``SpectralCloud.dark_subtracted_dn``),
-``min_leaf_area_mm2``.
+``min_leaf_area_mm2``, ``claim_mixed_rims`` (default False): on the pushbroom station (a ToF
+depth sensor) the unlabelled mixed returns at each leaf's outline join their leaf
+(:func:`processing.segmentation.claim_mixed_rims`) and are measured at its surface; the RGB-D
+sensor's stepped depth is not tested for them.
 """
 
 from __future__ import annotations
@@ -30,7 +33,7 @@ import numpy as np
 from plantfuse_station.stages.pipeline import CaptureInputs, Products, register_stage
 from processing.cloud import SpectralCloud
 from processing.figures import Caption, leaf_spectra_figure, plant_figure
-from processing.segmentation import label_leaves, ndvi, plant_mask
+from processing.segmentation import claim_mixed_rims, label_leaves, ndvi, plant_mask
 from processing.trait_products import write_leaf_traits
 from processing.trait_schema import Completeness
 from processing.plant_traits import MergedLeaf, plant_summary
@@ -91,7 +94,10 @@ def _measure_view(inputs: CaptureInputs, cloud: SpectralCloud) -> _ViewTraits:
     box = None if opt.box_mm is None else np.asarray(opt.box_mm, float)
     plant = plant_mask(cloud, float(opt.ndvi_threshold), box, bool(opt.use_ndvi), offset)
     labels = label_leaves(cloud, plant, min_leaf_area_mm2=float(opt.min_leaf_area_mm2))
-    traits = leaf_traits(cloud, labels, ndvi_offset=offset, plant=plant)
+    mixed = None
+    if opt.claim_mixed_rims and inputs.family == "pushbroom":  # the ToF's outline returns
+        labels, mixed = claim_mixed_rims(cloud, labels)
+    traits = leaf_traits(cloud, labels, ndvi_offset=offset, plant=plant, mixed=mixed)
     cloud.attributes["plant"] = plant | (
         labels >= 0
     )  # a leaf's rim is plant, whatever its spectrum

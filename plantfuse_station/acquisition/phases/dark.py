@@ -20,6 +20,7 @@ from plantfuse_station.acquisition.capture_context import (
     LampsNotDark,
     log,
 )
+from plantfuse_station.acquisition.station import StationHead
 from plantfuse_station.config import LineCameraCommon as LineCameraConfig
 from plantfuse_station.config import SnapshotCommon as SnapshotCameraConfig
 from plantfuse_station.recordings import schemas
@@ -75,10 +76,19 @@ class DarkLines:
 
 
 async def _read_dark_lines(
-    ctx: CaptureContext, lcfg: LineCameraConfig, n: int, tally: DarkLines
+    ctx: CaptureContext,
+    lcfg: LineCameraConfig,
+    n: int,
+    tally: DarkLines,
+    head: StationHead | None = None,
 ) -> None:
-    """``n`` lines with no light, recorded on ``TOPIC_DARK_LINE``, counted in ``tally``."""
-    cam, rec = ctx.station.line_camera, ctx.recorder
+    """``n`` lines with no light, recorded on ``TOPIC_DARK_LINE`` (of ``head``: its own topic),
+    counted in ``tally``."""
+    cam = head.line_camera if head is not None else ctx.station.line_camera
+    rec = ctx.recorder
+    th = head.topic_head if head is not None else None
+    topic = schemas.head_topic(schemas.TOPIC_DARK_LINE, th)
+    frame_id = schemas.head_frame_id("line_camera", th)
     assert cam is not None
     await cam.set_trigger("internal")
     await cam.configure(lcfg.frame_rate_hz, lcfg.integration_ms)
@@ -92,12 +102,12 @@ async def _read_dark_lines(
                 tally.saturated += 1
             else:
                 rec.image(
-                    schemas.TOPIC_DARK_LINE,
+                    topic,
                     line.data,
                     "mono16",
                     line.timestamp_ns,
                     now_ns(),
-                    "line_camera",
+                    frame_id,
                     tally.recorded,
                 )
                 tally.means.append(float(line.data.mean()))
@@ -110,21 +120,25 @@ async def _read_dark_lines(
             await cam.set_shutter(False)
 
 
-async def line_dark_reference(ctx: CaptureContext, lcfg: LineCameraConfig, n: int) -> int:
+async def line_dark_reference(
+    ctx: CaptureContext, lcfg: LineCameraConfig, n: int, head: StationHead | None = None
+) -> int:
     """The pushbroom capture's own dark: ``n`` lines at the scan's rate and integration with no
     light on the sensor -- the shutter closed where the camera has one (``line_camera.shutter``),
     else the lamps off (they are, after the scan) -- on ``TOPIC_DARK_LINE``. The dark level
     depends on the integration time and the sensor temperature, so it is taken at the scan's
     settings, seconds after it. Lines at full scale are left out and said; a camera error here
     costs the dark reference, not the scan already recorded: processing then falls back to the
-    reference model's dark level, with a warning. Returns the lines recorded."""
-    cam, o = ctx.station.line_camera, ctx.outcome
+    reference model's dark level, with a warning. Returns the lines recorded. ``head``: one of
+    a several-head station's other heads (its camera, its own dark topic)."""
+    cam = head.line_camera if head is not None else ctx.station.line_camera
+    o = ctx.outcome
     assert cam is not None
     how = "shutter closed" if lcfg.shutter else "lamps off"
     ctx.progress("dark", 0.97, f"{n} dark lines, {how}")
     tally = DarkLines()
     try:
-        await _read_dark_lines(ctx, lcfg, n, tally)
+        await _read_dark_lines(ctx, lcfg, n, tally, head)
     except asyncio.CancelledError:
         raise
     except Exception as e:  # noqa: BLE001 - the scan is recorded; only its dark reference is lost
@@ -146,6 +160,7 @@ async def line_dark_reference(ctx: CaptureContext, lcfg: LineCameraConfig, n: in
         how=how,
         mean_dn=float(np.median(level)) if level else None,
         integration_ms=lcfg.integration_ms,
+        **({} if head is None else {"device": cam.name}),
     )
     return recorded
 

@@ -34,6 +34,14 @@ def judge(ctx: CaptureContext) -> tuple[str, str]:
                 f"({missing} missing; {o.lines_lost} lost in transport, "
                 f"{o.lines_recorded} recorded in all)"
             )
+        for name, h in list(o.heads.items())[1:]:  # a several-head station's other heads
+            missing = h["lines_expected"] - h["lines_in_scan"]
+            if missing > max(1, INCOMPLETE_FRACTION * h["lines_expected"]):
+                return "incomplete", (
+                    f"head {name}: {h['lines_in_scan']} of {h['lines_expected']} expected lines "
+                    f"cover the scan ({missing} missing; {h['lines_lost']} lost in transport, "
+                    f"{h['lines_recorded']} recorded in all)"
+                )
     elif o.views_recorded < o.views_expected:
         return "incomplete", f"{o.views_recorded} of {o.views_expected} views recorded"
     return "completed", ""
@@ -64,14 +72,19 @@ def record_retries(ctx: CaptureContext) -> None:
 
 
 async def _stop_camera(ctx: CaptureContext) -> list[str]:
-    cam = ctx.station.line_camera
-    if cam is None:
-        return []
-    try:
-        await wait_for(cam.stop(), 5.0)
-    except Exception as e:  # noqa: BLE001
-        return [f"{cam.name}: stop failed: {e!r}"]
-    return []
+    """Every line camera stopped (every head's, on a several-head station)."""
+    cams = [ctx.station.line_camera] + [
+        h.line_camera for h in getattr(ctx.station, "other_heads", [])
+    ]
+    errors = []
+    for cam in cams:
+        if cam is None:
+            continue
+        try:
+            await wait_for(cam.stop(), 5.0)
+        except Exception as e:  # noqa: BLE001
+            errors.append(f"{cam.name}: stop failed: {e!r}")
+    return errors
 
 
 async def make_safe(ctx: CaptureContext) -> list[str]:

@@ -35,6 +35,8 @@ from plantfuse_station.acquisition.capture_context import (
     move_s,
     move_timeout,
 )
+from plantfuse_station.acquisition.outcome import CaptureOutcome, HeadLines
+from plantfuse_station.acquisition.station import StationHead
 from plantfuse_station.config import PushbroomPlan
 from plantfuse_station.recordings import schemas
 
@@ -126,15 +128,31 @@ class ScanRecord:
     polled stage positions interpolated to mid-exposure), and the line accounting (lost, late,
     saturated, runaway, undelivered) in the outcome."""
 
-    def __init__(self, ctx: CaptureContext, scan: ScanPlan) -> None:
+    def __init__(
+        self, ctx: CaptureContext, scan: ScanPlan, head: StationHead | None = None
+    ) -> None:
+        """``head``: one of a several-head station's other heads, whose lines go to its own
+        topics and are counted in its own :class:`HeadLines` (default: the primary head, counted
+        in the outcome)."""
         lcfg = ctx.cfg.devices.line_camera
+        self.topic_head = head.topic_head if head is not None else None
+        if self.topic_head is not None:
+            assert head is not None
+            lcfg = {h.name: h for h in ctx.cfg.devices.head_list()}[head.name].line_camera
         assert lcfg is not None
-        self.ctx, self.scan, self.rec, self.o = ctx, scan, ctx.recorder, ctx.outcome
+        self.ctx, self.scan, self.rec = ctx, scan, ctx.recorder
+        self.o: CaptureOutcome | HeadLines = (
+            ctx.outcome
+            if self.topic_head is None
+            else HeadLines(ctx.outcome.capture_id, self.topic_head, ctx.outcome.lines_expected)
+        )
+        self.frame_id = schemas.head_frame_id("line_camera", self.topic_head)
+        self.topic_line = schemas.head_topic(schemas.TOPIC_LINE, self.topic_head)
+        self.topic_meta = schemas.head_topic(schemas.TOPIC_LINE_META, self.topic_head)
         self.frame_period = 1.0 / lcfg.frame_rate_hz
         self.lag_s = lcfg.buffer_lines * self.frame_period + 1.0
-        self.cam_name = (
-            ctx.station.line_camera.name if ctx.station.line_camera is not None else "line camera"
-        )
+        cam = head.line_camera if head is not None else ctx.station.line_camera
+        self.cam_name = cam.name if cam is not None else "line camera"
         # the runaway guard: the lines of the whole run (run-up to run-out) and the delivery
         # lag, plus a margin; a stream that goes on beyond is a camera that did not stop
         self.lines_max = int(
@@ -156,12 +174,12 @@ class ScanRecord:
         o = self.o
         t_rx = now_ns()
         self.rec.image(
-            schemas.TOPIC_LINE,
+            self.topic_line,
             line.data,
             "mono16",
             line.timestamp_ns,
             t_rx,
-            "line_camera",
+            self.frame_id,
             line.index,
         )
         if self.last_index is not None and line.index > self.last_index + 1:
@@ -200,7 +218,7 @@ class ScanRecord:
             if self.scan.in_region(float(x)):
                 self.o.lines_in_scan += 1
             self.rec.json(
-                schemas.TOPIC_LINE_META,
+                self.topic_meta,
                 {
                     "index": line.index,
                     "timestamp_ns": line.timestamp_ns,
@@ -270,10 +288,25 @@ class ScanRecord:
                 )
         self.stamp(True)
 
+    async def close_reading(self, reading: asyncio.Task[None] | None) -> None:
+        """An other head's part of :meth:`close`: its reading ended (bounded), its pending lines
+        positioned (the stage's polling is the primary head's to end)."""
+        if reading is not None:
+            reading.cancel()
+            _, stuck = await asyncio.wait({reading}, timeout=0.5)
+            for t in stuck:
+                log.error(
+                    "capture %s: task %s did not end when cancelled",
+                    self.o.capture_id,
+                    t.get_name(),
+                )
+        self.stamp(True)
+
     def account(self, device_dropped: int, polls: int) -> None:
         o = self.o
         o.device_dropped_lines = device_dropped
         o.lines_lost = max(o.index_gap_lines, o.device_dropped_lines) + o.undelivered_lines
+        who = {} if self.topic_head is None else {"device": self.cam_name}
         self.ctx.event(
             "scan_done",
             lines_recorded=o.lines_recorded,
@@ -282,6 +315,7 @@ class ScanRecord:
             index_gap_lines=o.index_gap_lines,
             device_dropped_lines=o.device_dropped_lines,
             polls=polls,
+            **who,
         )
         if o.lines_lost:
             o.warnings.append(f"{o.lines_lost} lines lost during the scan")
@@ -304,10 +338,12 @@ def _scan_progress(ctx: CaptureContext):
 
 
 async def fly_scan(ctx: CaptureContext, scan: ScanPlan) -> None:
-    """The scan as a fly scan: prepare the stage and the line camera, kick both off, record
-    poses and lines until the stage is past the region, let the line stream catch up with that
-    moment, complete the camera, stop the stage. The phase is ``run-up`` until the stage enters
-    the region, then ``scan``."""
+    """The scan as a fly scan: prepare the stage and the line camera(s), kick them off, record
+    poses and lines until the stage is past the region, let the line streams catch up with that
+    moment, complete the cameras, stop the stage. The phase is ``run-up`` until the stage enters
+    the region, then ``scan``. A several-head station runs every head's line camera on the one
+    scan (:class:`OtherHeads`), each line stamped with its own device time and the measured
+    stage position then."""
     stage, cam, scfg = ctx.station.stage, ctx.station.line_camera, ctx.cfg.devices.stage
     assert stage is not None and cam is not None and scfg is not None
     record = ScanRecord(ctx, scan)
@@ -318,6 +354,7 @@ async def fly_scan(ctx: CaptureContext, scan: ScanPlan) -> None:
         travel_speed_mm_s=scfg.max_speed_mm_s,
     )
     cam_fly = LineCameraFlyer(cam)
+    others = OtherHeads(ctx, scan)
     ctx.outcome.lines_max = record.lines_max
     ctx.event(
         "scan_start",
@@ -333,20 +370,108 @@ async def fly_scan(ctx: CaptureContext, scan: ScanPlan) -> None:
     ctx.poll_x.clear()
     await stage_fly.prepare(scan)
     await cam_fly.prepare(scan, pulses=stage_fly)
+    await others.prepare(scan, stage_fly)
     reading: asyncio.Task[None] | None = None
     try:
         await stage_fly.kickoff()
         await cam_fly.kickoff()
+        await others.kickoff()
         end = stage_fly.complete()
         end.watch(_scan_progress(ctx))
         reading = asyncio.get_running_loop().create_task(record.read(cam_fly), name="line-reader")
-        await record.until_past_region(end, reading, stage_fly)
+        others.start_reading()
+        await others.until_past_region(record, end, reading, stage_fly)
         await record.catch_up(reading)
+        await others.catch_up()
         await cam_fly.complete()
+        await others.complete()
         await stage_fly.end_polling()
         await stage_fly.poll()  # brackets the last lines (the stage is in its run-out)
         await asyncio.sleep(3 * record.frame_period)  # what the camera delivered before it stopped
     finally:
+        await others.close()
         await record.close(stage_fly, reading)
     await stage.stop()
     record.account(cam_fly.dropped_lines, len(ctx.poll_t))
+    others.account()
+
+
+class OtherHeads:
+    """The line cameras of a several-head station's other heads in the primary head's fly scan:
+    each with its own :class:`ScanRecord` (own topics, own line accounting in
+    ``outcome.heads``), prepared, kicked off, read, completed and closed beside the primary
+    head's camera. Empty (every step a no-op) on a one-head station."""
+
+    def __init__(self, ctx: CaptureContext, scan: ScanPlan) -> None:
+        self.ctx = ctx
+        self.heads = [
+            (ScanRecord(ctx, scan, h), LineCameraFlyer(h.line_camera))
+            for h in getattr(ctx.station, "other_heads", [])
+        ]
+        self.readings: list[asyncio.Task[None]] = []
+        for r, _ in self.heads:
+            r.o.lines_max = r.lines_max
+
+    async def prepare(self, scan: ScanPlan, stage_fly: StageFlyer) -> None:
+        for _, fly in self.heads:
+            await fly.prepare(scan, pulses=stage_fly)
+
+    async def kickoff(self) -> None:
+        for _, fly in self.heads:
+            await fly.kickoff()
+
+    def start_reading(self) -> None:
+        loop = asyncio.get_running_loop()
+        self.readings = [
+            loop.create_task(r.read(fly), name=f"line-reader-{r.topic_head}")
+            for r, fly in self.heads
+        ]
+
+    async def until_past_region(
+        self, record: ScanRecord, end: FlyStatus, reading: asyncio.Task[None], stage_fly: StageFlyer
+    ) -> None:
+        """Until the stage is past the region; a line stream of any head that ends first (a
+        device error, a stream that stopped) fails the scan."""
+        if not self.heads:
+            await record.until_past_region(end, reading, stage_fly)
+            return
+        streams = {reading, *self.readings}
+        finished, _ = await asyncio.wait(
+            {end.future, *streams}, return_when=asyncio.FIRST_COMPLETED
+        )
+        for t in finished:
+            t.result()
+        for r, rd in [(record, reading), *zip((r for r, _ in self.heads), self.readings)]:
+            if rd in finished:
+                raise DeviceFault(r.cam_name, "line stream ended during the scan")
+            r.end_ns = stage_fly.end_passed_ns
+            if r.end_ns is not None and r.last_mid_ns >= r.end_ns:
+                r.caught_up.set()
+
+    async def catch_up(self) -> None:
+        for (r, _), rd in zip(self.heads, self.readings):
+            await r.catch_up(rd)
+
+    async def complete(self) -> None:
+        for _, fly in self.heads:
+            await fly.complete()
+
+    async def close(self) -> None:
+        readings: list[asyncio.Task[None] | None] = [*self.readings]
+        readings += [None] * (len(self.heads) - len(readings))
+        for (r, _), rd in zip(self.heads, readings):
+            await r.close_reading(rd)
+
+    def account(self) -> None:
+        """Each head's line accounting into ``outcome.heads`` (the primary head's first) and its
+        warnings into the outcome's, named by camera."""
+        o = self.ctx.outcome
+        if not self.heads:
+            return
+        keys = HeadLines("", "").summary().keys()
+        o.heads = {self.ctx.station.heads()[0].name: {k: getattr(o, k) for k in keys}}
+        for r, fly in self.heads:
+            r.account(fly.dropped_lines, len(self.ctx.poll_t))
+            assert isinstance(r.o, HeadLines)
+            o.warnings += [f"{r.cam_name}: {w}" for w in r.o.warnings]
+            o.heads[r.o.head] = r.o.summary()
