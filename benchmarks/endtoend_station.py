@@ -104,3 +104,43 @@ def write_station(family: str, ideal: bool, work: Path, sizes: Sizes) -> Station
     return StationFiles(
         family, ideal, folder, station, gauge_path, registration, cal_dir / f"{station_id}.json"
     )
+
+
+def write_heads_station(
+    work: Path,
+    bands: int,
+    depth_frames: int | None = None,
+    line_rate_hz: float | None = None,
+    stages: list[str] | None = None,
+) -> StationFiles:
+    """The shipped two-head station (``configs/pushbroom-two-heads.sim.yaml``: top + side) in a
+    fresh folder, every head's line camera at ``bands`` bands (and ``line_rate_hz``), its
+    shipped calibration copied in (a gauge calibration of every head, ``plantfuse calibrate
+    gauge`` on that station) and ``simulation.plants: per_id``."""
+    folder = Path(work) / "two_heads"
+    cal_dir = folder / "calibration"
+    cal_dir.mkdir(parents=True, exist_ok=True)
+    data = yaml.safe_load((ROOT / "configs" / "pushbroom-two-heads.sim.yaml").read_text())
+    station_id = data["station_id"]
+    for suffix in (".json", ".geometry.yaml"):
+        src = ROOT / "calibrations" / f"{station_id}{suffix}"
+        if src.exists():
+            shutil.copy(src, cal_dir / src.name)
+    data["processing"]["calibration"] = f"calibration/{station_id}.json"
+    data["processing"].pop("reference_model", None)
+    if stages is not None:
+        data["processing"]["stages"] = list(stages)
+    data["storage"]["output_dir"] = "captures"
+    for head in data["devices"]["heads"]:
+        head["line_camera"]["bands"]["count"] = bands
+        if line_rate_hz is not None:
+            head["line_camera"]["frame_rate_hz"] = line_rate_hz
+    if depth_frames is not None:
+        data["capture"]["depth_frames"] = depth_frames
+    sim = data.setdefault("simulation", {})
+    sim["plants"] = "per_id"
+    station = folder / "station.yaml"
+    station.write_text(yaml.safe_dump(data, sort_keys=False))
+    return StationFiles(
+        "two_heads", False, folder, station, station, station, cal_dir / f"{station_id}.json"
+    )

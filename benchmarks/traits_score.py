@@ -315,3 +315,96 @@ def measured_vs_true_png(scored: dict[str, list[PlantScore]], path: Path) -> Pat
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def _scored(
+    family: str, plant_id: str, true_leaves: list[dict], found: list[dict], vis
+) -> PlantScore:
+    """One plant's leaves matched and scored; ``vis(leaf_id)``: the leaf's visible-fraction
+    columns."""
+    rows = []
+    for t, f in match_leaves(true_leaves, found):
+        rows.append(
+            {
+                "leaf_id": t["leaf_id"],
+                "area_true_cm2": float(t["area_cm2"]),
+                "inclination_true_deg": float(t["inclination_deg"]),
+                **vis(t["leaf_id"]),
+                "area_cm2": None if f is None else float(f["area_cm2"]),
+                "inclination_deg": None if f is None else float(f["inclination_deg"]),
+            }
+        )
+    return PlantScore(
+        family,
+        plant_id,
+        rows,
+        float(sum(t["area_cm2"] for t in true_leaves)),
+        float(sum(float(f["area_cm2"]) for f in found)),
+        len(true_leaves),
+        len(found),
+    )
+
+
+def score_heads_capture(
+    station_yaml: Path, plant_id: str, mcap: Path, products: Path
+) -> tuple[PlantScore, PlantScore]:
+    """A several-head capture scored twice on the same plant: the plant's traits of all heads
+    (``traits.json``) and the primary head's alone (``diagnostics/traits_head_<top>.json``, what
+    the one-head traits stage gives on the same cloud). Each true leaf carries the share each
+    head's depth sensor sees (``visible_<head>``); ``visible_fraction`` is the primary head's
+    (partly hidden = hidden from the top) and ``visible_any`` the best head's."""
+    import json
+
+    from plantfuse_station.recordings.replay import load_capture
+
+    inputs = load_capture(mcap)
+    names = inputs.station.head_names()
+    stage = {names[0]: float(inputs.depth_stage_position_mm)}
+    stage.update({n: float(h.depth_stage_position_mm) for n, h in inputs.heads.items()})
+    truth = truth_for(station_yaml, plant_id, np.array([0.0, -stage[names[0]], 0.0]))
+    true_leaves = truth.leaves()
+    visible: dict[str, dict[int, float]] = {}
+    for n in names:
+        head = truth.world.truth.head(n)
+        scene = (
+            truth
+            if stage[n] == stage[names[0]]
+            else truth_for(station_yaml, plant_id, np.array([0.0, -stage[n], 0.0]))
+        )
+        visible[n] = scene.visible_fraction(head.depth_pose, head.depth_intrinsics)
+
+    def vis(leaf_id: int) -> dict[str, float]:
+        per = {f"visible_{n}": float(visible[n].get(leaf_id, float("nan"))) for n in names}
+        return {
+            **per,
+            "visible_fraction": per[f"visible_{names[0]}"],
+            "visible_any": float(np.nanmax(list(per.values()))),
+        }
+
+    both = _found_leaves(products)
+    one = json.loads((products / "diagnostics" / f"traits_head_{names[0]}.json").read_text())
+    return (
+        _scored("two_heads", plant_id, true_leaves, both, vis),
+        _scored("top_only", plant_id, true_leaves, one["leaves"], vis),
+    )
+
+
+def layout_figures(layout: str, plants: list[PlantScore], found_key: str) -> dict[str, float]:
+    """The pushbroom family's figures (:func:`family_figures`) of one station layout, named
+    ``<layout>_...``; leaves found of those ``found_key`` (``visible_fraction``: the top's,
+    ``visible_any``: any head's) sees >= :data:`FOUND_VISIBLE` of; and the partly hidden
+    leaves' area error (hidden from the top: ``visible_fraction`` < VISIBLE_WHOLE)."""
+    figs = family_figures("pushbroom", plants)
+    out = {layout + k[len("pushbroom") :]: v for k, v in figs.items()}
+    leaves = [leaf for p in plants for leaf in p.leaves]
+    must = [leaf for leaf in leaves if leaf[found_key] >= FOUND_VISIBLE]
+    out[f"{layout}_leaves_found_fraction"] = (
+        float(np.mean([leaf["area_cm2"] is not None for leaf in must])) if must else float("nan")
+    )
+    out[f"{layout}_leaves_must_find"] = float(len(must))
+    hidden = [leaf for leaf in leaves if leaf["visible_fraction"] < VISIBLE_WHOLE]
+    out[f"{layout}_hidden_leaf_area_error_pct"] = (
+        float(np.mean([_area_error_pct(leaf) for leaf in hidden])) if hidden else float("nan")
+    )
+    out[f"{layout}_hidden_leaves"] = float(len(hidden))
+    return out

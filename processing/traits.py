@@ -246,7 +246,37 @@ def leaf_traits(
     plant: np.ndarray | None = None,
     mixed: np.ndarray | None = None,
 ) -> list[LeafTraits]:
-    """Traits of every leaf (label >= 0) of ``cloud``; the leaf's depth is first denoised by
+    """Traits of every leaf (label >= 0) of ``cloud`` (:func:`leaf_traits_and_areas` without the
+    per-point footprints)."""
+    return leaf_traits_and_areas(
+        cloud,
+        labels,
+        fx,
+        max_stretch,
+        ndvi_offset,
+        fill_holes_px,
+        smooth_sigma_px,
+        small_points,
+        plant,
+        mixed,
+    )[0]
+
+
+def leaf_traits_and_areas(
+    cloud: SpectralCloud,
+    labels: np.ndarray,
+    fx: float | None = None,
+    max_stretch: float = DEFAULT_MAX_STRETCH,
+    ndvi_offset: float = 0.0,
+    fill_holes_px: int = 4,
+    smooth_sigma_px: float = 1.0,
+    small_points: int = 30,
+    plant: np.ndarray | None = None,
+    mixed: np.ndarray | None = None,
+) -> tuple[list[LeafTraits], np.ndarray]:
+    """Traits of every leaf (label >= 0) of ``cloud`` and each point's footprint on its leaf's
+    fitted surface (N,) mm2 (0 off the leaves; what ``area_measured_cm2`` sums, less the filled
+    holes), for measuring a leaf over several heads (:mod:`processing.heads_traits`); the leaf's depth is first denoised by
     :func:`smooth_leaf_depth` (``smooth_sigma_px = 0`` to measure the raw points). The measured
     area is :func:`fitted_pixel_areas` over the leaf's pixels (small holes filled at the leaf's
     median pixel area); the hidden part and the bounds are :mod:`processing.occlusion`'s.
@@ -278,10 +308,14 @@ def leaf_traits(
         small_points=small_points,
         mixed=_point_mask(mixed, len(cloud), "mixed"),
     )
-    return [
-        _one_leaf_traits(cloud, labels == leaf, int(leaf), ctx, plant)
-        for leaf in np.unique(labels[labels >= 0])
-    ]
+    areas = np.zeros(len(cloud))
+    out = []
+    for leaf in np.unique(labels[labels >= 0]):
+        sel = labels == leaf
+        traits, per_point = _one_leaf_traits(cloud, sel, int(leaf), ctx, plant)
+        areas[sel] = per_point
+        out.append(traits)
+    return out, areas
 
 
 def _leaf_window(ctx: _LeafContext, sel: np.ndarray) -> tuple[_LeafContext, np.ndarray]:
@@ -325,8 +359,9 @@ def _one_leaf_traits(
     leaf: int,
     ctx: _LeafContext,
     plant: np.ndarray | None,
-) -> LeafTraits:
-    """Traits of the leaf whose points are ``sel``: denoise, fit, measure, complete, flag."""
+) -> tuple[LeafTraits, np.ndarray]:
+    """Traits of the leaf whose points are ``sel``: denoise, fit, measure, complete, flag; and
+    the footprint (mm2) of each of its points, in the order of ``sel``'s points."""
     ctx, gi = _leaf_window(ctx, sel)
     mask = np.zeros(ctx.grid_shape, bool)
     mask[gi[:, 0], gi[:, 1]] = True
@@ -368,7 +403,7 @@ def _one_leaf_traits(
     spec = leaf_spectrum(
         cloud, sel & plant if plant is not None and (sel & plant).any() else sel, ctx.clean
     )
-    return LeafTraits(
+    traits = LeafTraits(
         leaf,
         int(sel.sum()),
         done.estimate_mm2 / 100.0,
@@ -388,6 +423,7 @@ def _one_leaf_traits(
         width_mm=float(width),
         quality=quality,
     )
+    return traits, per[gi[:, 0], gi[:, 1]]
 
 
 def neighbour_footprints(

@@ -64,6 +64,26 @@ def traits_stage(inputs: CaptureInputs, products: Products) -> None:
             f"registration) stage must run before traits and succeed"
         )
     completeness = capture_completeness(inputs)
+    if inputs.heads and products.data.head_clouds:  # several heads: one plant of all heads
+        from plantfuse_station.stages.heads_traits import measure_heads
+
+        leaves = measure_heads(inputs, products, clouds[0], _measure_view, completeness)
+        primary = clouds[0]
+        _figures(
+            inputs,
+            products,
+            primary,
+            np.where(primary.attributes["plant"], primary.attributes["leaf_id"], -1),
+            _ndvi_offset(inputs, primary),
+            "",
+            _caption(inputs, 0, 1),
+        )
+        products.data.traits = [leaves]
+        products.metrics.update(_trait_metrics(leaves, completeness))
+        if completeness.partial:
+            products.metrics["partial"] = completeness.reason
+            products.warn("traits", f"partial data, no plant totals: {completeness.reason}")
+        return
     merge = inputs.family == "snapshot" and len(clouds) > 1
     views: list[_ViewTraits] = []
     for k, cloud in enumerate(clouds):
@@ -86,11 +106,7 @@ def _measure_view(inputs: CaptureInputs, cloud: SpectralCloud) -> _ViewTraits:
     """One cloud's plant mask, leaves and leaf traits; sets its ``plant`` and ``leaf_id``
     attributes."""
     opt = inputs.options
-    offset = (
-        float(opt.dark_dn) - float(cloud.dark_subtracted_dn)
-        if cloud.quantity == "dn" and not cloud.dark_frame_subtracted
-        else 0.0
-    )
+    offset = _ndvi_offset(inputs, cloud)
     box = None if opt.box_mm is None else np.asarray(opt.box_mm, float)
     plant = plant_mask(cloud, float(opt.ndvi_threshold), box, bool(opt.use_ndvi), offset)
     labels = label_leaves(cloud, plant, min_leaf_area_mm2=float(opt.min_leaf_area_mm2))
@@ -103,6 +119,13 @@ def _measure_view(inputs: CaptureInputs, cloud: SpectralCloud) -> _ViewTraits:
     )  # a leaf's rim is plant, whatever its spectrum
     cloud.attributes["leaf_id"] = labels
     return _ViewTraits(cloud, offset, plant, labels, traits)
+
+
+def _ndvi_offset(inputs: CaptureInputs, cloud: SpectralCloud) -> float:
+    """The DN offset removed before NDVI: the dark level less what the cloud's source took off."""
+    if cloud.quantity == "dn" and not cloud.dark_frame_subtracted:
+        return float(inputs.options.dark_dn) - float(cloud.dark_subtracted_dn)
+    return 0.0
 
 
 def _write_view(
