@@ -51,7 +51,7 @@ from scipy import ndimage
 
 from .cloud import SpectralCloud
 from .segmentation import depth_frame_points
-from .traits import LeafTraits
+from .traits import LeafTraits, leaf_traits_and_areas
 
 EY = np.array([0.0, 1.0, 0.0])
 
@@ -63,6 +63,7 @@ __all__ = [
     "coverage",
     "covering_labels",
     "identify_head_leaves",
+    "leaves_over_heads",
     "heads_plant",
     "union_leaf_areas",
 ]
@@ -139,8 +140,10 @@ def covering_labels(
     point of ``head.cloud``) of the head's pixel that covers it, -1 where none does. A pixel
     covers a point when its point is a leaf's at the same depth along the ray (within
     ``tolerance_mm`` plus the depth step to the pixel's neighbours), or when it is the leaf's
-    free outline: a pixel next to that leaf that sees something farther or nothing (the head's
-    centre-ray rule counted the part of its outline pixels there)."""
+    free outline: a pixel next to that leaf that sees something farther (the head's centre-ray
+    rule counted the part of its outline pixels there). A pixel with no point (no depth
+    return, or a point fusion dropped because the head's spectral camera could not see it)
+    covers nothing: that head did not count the surface there."""
     return _seen_by(points_station_mm, head, labels, tolerance_mm)[0]
 
 
@@ -172,7 +175,7 @@ def _seen_by(
     dz = np.where(finite, zr, 0.0) - d[idx, 2]
     same = (lab[r, c] >= 0) & finite & (np.abs(dz) <= tol)
     near = ndimage.grey_dilation(lab, size=(3, 3))  # a neighbouring leaf's label (-1 none)
-    rim = (lab[r, c] < 0) & (near[r, c] >= 0) & (~finite | (dz > tol))
+    rim = (lab[r, c] < 0) & (near[r, c] >= 0) & finite & (dz > tol)
     out[idx] = np.where(same, lab[r, c], np.where(rim, near[r, c], -1))
     before[idx] = np.where((lab[r, c] >= 0) & finite & (dz < -tol), lab[r, c], -1)
     return out, before
@@ -204,10 +207,13 @@ def _thin_gaps_covered(
     cloud: SpectralCloud, on: np.ndarray, covered: np.ndarray, opening_px: int
 ) -> np.ndarray:
     """``covered`` with the uncovered leaf points in bands narrower than ``opening_px`` pixels
-    (a morphological opening of the uncovered leaf pixels on the head's own lattice) counted as
-    covered: a one- or two-pixel seam along another head's outline is the two heads' outline
-    rules and calibration disagreeing (mixed returns, half a pixel of misregistration), not
-    surface that head missed; a hidden part another head measured is an area, and survives."""
+    (a morphological opening of the uncovered leaf pixels on the head's own lattice, a square of
+    ``opening_px`` pixels) counted as covered: a one-pixel seam along another head's outline is
+    the two heads' outline rules and calibration disagreeing (mixed returns, half a pixel of
+    misregistration), not surface that head missed; a hidden part another head measured is an
+    area, and survives. 2 (the default): on development plants (not the benchmark's), 1 (no
+    opening) added 0.5-2.7 cm2 to leaves the top saw whole, 3 dropped a fifth of the hidden
+    part the side measured."""
     if opening_px <= 1 or cloud.grid_index is None or cloud.grid_shape is None:
         return covered
     gi = cloud.grid_index
@@ -247,7 +253,7 @@ def heads_plant(
     per_head_point_areas: list[np.ndarray],
     identity: HeadsIdentity,
     tolerance_mm: float = 2.0,
-    opening_px: int = 3,
+    opening_px: int = 2,
 ) -> HeadsPlant:
     """The physical leaves of ``identity`` measured over all heads (module docstring, steps 3-4).
     ``per_head_traits[k]``/``per_head_point_areas[k]``: head ``k`` measured with the physical
@@ -475,3 +481,27 @@ def _labels_from_earlier(
             out[rest] = first_new + added
             added += 1
     return out, added
+
+
+def leaves_over_heads(
+    heads: list[HeadLeaves],
+    ndvi_offsets: list[float] | None = None,
+    plant_masks: list[np.ndarray | None] | None = None,
+    tolerance_mm: float = 2.0,
+) -> HeadsPlant:
+    """Steps 2-4 of the module docstring on the heads' own segmentations (``heads[k].labels``):
+    physical ids (:func:`identify_head_leaves`), each head's measurement of them
+    (:func:`processing.traits.leaf_traits_and_areas`; ``ndvi_offsets[k]``, ``plant_masks[k]``
+    as :func:`processing.traits.leaf_traits` takes them) and their union (:func:`heads_plant`)."""
+    offsets = ndvi_offsets if ndvi_offsets is not None else [0.0] * len(heads)
+    masks = plant_masks if plant_masks is not None else [None] * len(heads)
+    if not len(heads) == len(offsets) == len(masks):
+        raise ValueError("leaves_over_heads: one NDVI offset and plant mask per head")
+    identity = identify_head_leaves(heads, tolerance_mm)
+    measured = [
+        leaf_traits_and_areas(h.cloud, identity.labels[k], ndvi_offset=off, plant=m)
+        for k, (h, off, m) in enumerate(zip(heads, offsets, masks))
+    ]
+    return heads_plant(
+        heads, [m[0] for m in measured], [m[1] for m in measured], identity, tolerance_mm
+    )

@@ -25,13 +25,12 @@ from processing.heads_traits import (
     HeadLeaves,
     HeadsLeaf,
     HeadsPlant,
-    heads_plant,
-    identify_head_leaves,
+    leaves_over_heads,
 )
 from processing.plant_traits import plant_summary
 from processing.trait_products import write_leaf_traits
 from processing.trait_schema import Completeness
-from processing.traits import LeafTraits, leaf_traits_and_areas
+from processing.traits import LeafTraits
 
 __all__ = ["head_stage_positions", "measure_heads"]
 
@@ -69,14 +68,9 @@ def measure_heads(
     for n in names:  # each head alone, its own leaf ids: a diagnostic
         _write_table(inputs, products, f"diagnostics/traits_head_{n}", views[n].traits, clouds[n])
     heads = [HeadLeaves(n, clouds[n], views[n].labels, stage[n]) for n in names]
-    identity = identify_head_leaves(heads)
-    measured = [
-        leaf_traits_and_areas(
-            clouds[n], identity.labels[k], ndvi_offset=views[n].offset, plant=views[n].plant
-        )
-        for k, n in enumerate(names)
-    ]
-    plant = heads_plant(heads, [m[0] for m in measured], [m[1] for m in measured], identity)
+    plant = leaves_over_heads(
+        heads, [views[n].offset for n in names], [views[n].plant for n in names]
+    )
     leaves = _renumber(plant, clouds, float(inputs.options.min_leaf_area_mm2))
     _write_table(
         inputs,
@@ -85,6 +79,7 @@ def measure_heads(
         [m.traits for m in leaves],
         primary,
         leaf_heads=[_leaf_heads(m) for m in leaves],
+        heads=names,
         points=int(sum(len(c) for c in clouds.values())),
         plant_points=int(sum(int(np.sum(v.plant)) for v in views.values())),
     )
@@ -139,6 +134,7 @@ def _write_table(
     leaves: list[LeafTraits],
     cloud: SpectralCloud,
     leaf_heads: list[dict[str, Any]] | None = None,
+    heads: list[str] | None = None,
     points: int | None = None,
     plant_points: int | None = None,
 ) -> None:
@@ -160,7 +156,7 @@ def _write_table(
         if plant_points is None
         else plant_points,
         points=len(cloud) if points is None else points,
-        **({} if leaf_heads is None else {"heads": len(leaf_heads), "leaf_heads": leaf_heads}),
+        **({} if leaf_heads is None else {"heads": heads, "leaf_heads": leaf_heads}),
     )
     key = stem.removeprefix("diagnostics/")
     for kind in ("csv", "json", "plant_csv"):
