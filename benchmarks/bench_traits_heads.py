@@ -16,7 +16,7 @@ leaves found: two heads of those any head sees >= 80 % of, the top alone of thos
 >= 80 % of. ``two_heads_*_ratio``: two heads over the top alone.
 
 Sizes (``PLANTFUSE_TRAITS_PLANTS``, default 4; ``PLANTFUSE_TRAITS_BANDS``, default 60): the
-smoke form 1 plant, 20 bands, 5 depth frames, lines at 15 Hz.
+smoke form 2 plants, 20 bands, 5 depth frames, lines at 15 Hz.
 """
 
 from __future__ import annotations
@@ -43,7 +43,8 @@ def run(quick: bool = False, results_dir: Path | None = None, smoke: bool = Fals
     from drivers.sim.timeloop import run as run_loop
 
     small = quick or smoke
-    plants = int(os.environ.get("PLANTFUSE_TRAITS_PLANTS", 1 if small else PLANTS))
+    # the smoke form: 2 plants, the fewest with limits of agreement (every figure finite)
+    plants = int(os.environ.get("PLANTFUSE_TRAITS_PLANTS", 2 if small else PLANTS))
     bands = int(os.environ.get("PLANTFUSE_TRAITS_BANDS", 20 if small else 60))
     if smoke and results_dir is None:  # never over the committed results
         results_dir = Path(tempfile.mkdtemp(prefix="traits-heads-smoke-"))

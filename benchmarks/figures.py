@@ -38,6 +38,7 @@ class Row:
 E2E_PB = "end to end, pushbroom (realistic / ideal sim)"
 E2E_SN = "end to end, snapshot (realistic / ideal sim)"
 NOT_GIVEN = "not given"
+TWO_HEADS = "two-head pushbroom (top + side), two heads / top head alone, same captures"
 NOT_GIVEN_LEAF = "not given (one leaf: 32.2 cm2)"
 
 
@@ -461,6 +462,35 @@ ROWS: tuple[Row, ...] = (
         "reprocess",
         ("reprocess_captures_per_min_1_workers", "reprocess_captures_per_min_2_workers"),
         untraced="58 / 63",
+    ),
+    # ---- the two-head station (issue 25, item 4): the same captures scored twice
+    Row(
+        f"{TWO_HEADS}: leaf area error over all leaves, %",
+        "traits_heads",
+        ("two_heads_leaf_area_error_pct", "top_only_leaf_area_error_pct"),
+        NOT_GIVEN,
+        "<= 3 (two heads)",
+    ),
+    Row(
+        f"{TWO_HEADS}: leaf area error, leaves partly hidden from the top, %",
+        "traits_heads",
+        ("two_heads_hidden_leaf_area_error_pct", "top_only_hidden_leaf_area_error_pct"),
+        NOT_GIVEN,
+        "<= 5 (two heads)",
+    ),
+    Row(
+        f"{TWO_HEADS}: plant area error p95, %",
+        "traits_heads",
+        ("two_heads_plant_area_error_pct_p95", "top_only_plant_area_error_pct_p95"),
+        NOT_GIVEN,
+        "<= 3 (two heads)",
+    ),
+    Row(
+        f"{TWO_HEADS}: leaves found",
+        "traits_heads",
+        ("two_heads_leaves_found_fraction", "top_only_leaves_found_fraction"),
+        NOT_GIVEN,
+        ">= 0.99 (two heads)",
     ),
 )
 

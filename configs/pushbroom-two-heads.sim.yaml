@@ -69,7 +69,8 @@ simulation:
     stage: {backlash_mm: 0.03, encoder_mm: 0.005}
 
 processing:
-  stages: [preview, fusion, correction, traits]
+  # model after traits: the plant model meshes the primary head and what the other heads added
+  stages: [preview, fusion, correction, traits, model]
   calibration: ../calibrations/pushbroom-two-heads-sim-01.json
 
 storage:

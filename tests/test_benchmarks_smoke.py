@@ -40,6 +40,7 @@ SLOW = {
     "interrupts",
     "web",
     "reference_models",
+    "traits_heads",  # two two-head captures and their processing: ~40 s of CPU
 }
 # broken in the full form as well; strict, so the test fails once the benchmark is fixed and this is stale
 BROKEN = {

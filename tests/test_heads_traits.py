@@ -247,6 +247,7 @@ def two_head_traits(tmp_path_factory):
     from plantfuse_station.recordings.replay import load_capture
     from plantfuse_station.stages.contracts import Products, StationCalibration
     from plantfuse_station.stages.fusion import fusion_stage
+    from plantfuse_station.stages.model import model_stage
     from plantfuse_station.stages.traits import traits_stage
     from sim_truth import truth_calibration
     from test_heads_fusion import TINY
@@ -267,6 +268,7 @@ def two_head_traits(tmp_path_factory):
     products.out_dir.mkdir()
     fusion_stage(inputs, products)
     traits_stage(inputs, products)
+    model_stage(inputs, products)
     return inputs, products
 
 
@@ -297,3 +299,17 @@ def test_traits_stage_measures_the_plant_of_all_heads(two_head_traits) -> None:
         c = cloud if n != "top" else products.data.clouds[0]
         assert {"leaf_id", "head_leaf_id", "leaf_area_counted"} <= set(c.attributes)
         assert not np.any(c.attributes["leaf_area_counted"] & (c.attributes["leaf_id"] < 0))
+
+
+def test_the_model_meshes_each_patch_once_with_its_head(two_head_traits) -> None:
+    _, products = two_head_traits
+    model = products.data.model
+    top = products.data.clouds[0]
+    side = products.data.head_clouds["side"]
+    counted = side.attributes["leaf_area_counted"]
+    # the primary head's plant and the side's leaf surface the top did not see, nothing twice
+    assert len(model) == int(top.attributes["plant"].sum()) + int(counted.sum())
+    assert int((model.head == 0).sum()) == int(top.attributes["plant"].sum())
+    assert int((model.head == 1).sum()) == int(counted.sum())
+    assert products.metrics["plant_model"]["heads"] == ([0, 1] if counted.any() else [0])
+    assert products.files["plant_model_ply"].exists()

@@ -2,7 +2,8 @@
 (:mod:`processing.plant_model`; 000_..., 3.4: "meshed point clouds with a hyperspectral texture").
 
 Pushbroom: the fused (corrected, when the correction ran) cloud's plant points, its depth lattice
-triangulated per head. Snapshot: the merged multiview model (``products.data.multiview``, holder
+triangulated per head; on a several-head station also every other head's leaf surface that no
+earlier head saw (:func:`heads_model_clouds`), per-vertex ``head`` provenance. Snapshot: the merged multiview model (``products.data.multiview``, holder
 frame) meshed by ball pivoting, each vertex taking its leaf, colour and view from the nearest
 view point. Run after ``traits`` so that vertices carry their leaf (``leaf_id``; -1 everywhere
 when traits did not run) and the plant mask.
@@ -17,9 +18,11 @@ model vertex in ``_SOURCE_VERTEX``); gives ``products.data.model``.
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 
 import numpy as np
 
+from drivers.geometry import Pose
 from plantfuse_station.stages.fusion import StageInputError
 from plantfuse_station.stages.pipeline import CaptureInputs, Products, register_stage
 from processing.cloud import SpectralCloud
@@ -62,7 +65,51 @@ def build_model(inputs: CaptureInputs, products: Products) -> PlantModel:
             )
         points = [p.apply(c.points_mm) for p, c in zip(mv.view_poses, clouds)]
         return model_from_merged(mv.cloud, clouds, points, ndvi_offset(inputs, mv.cloud))
+    if inputs.heads and products.data.head_clouds:
+        parts = heads_model_clouds(inputs, products, clouds[0])
+        return model_from_clouds(parts, [ndvi_offset(inputs, c) for c in parts])
     return model_from_clouds(clouds, [ndvi_offset(inputs, c) for c in clouds])
+
+
+def heads_model_clouds(
+    inputs: CaptureInputs, products: Products, primary: SpectralCloud
+) -> list[SpectralCloud]:
+    """A several-head station's model: the primary head's plant points, and of every other head
+    the leaf points whose footprint the traits stage counted in their leaf's union area (surface
+    no earlier head saw: :mod:`processing.heads_traits`), each head's on its own lattice, moved
+    to the primary head's stage position, with its ``head`` index on every vertex. So the
+    model's surface, like the leaf areas, holds each patch once."""
+    from plantfuse_station.stages.heads_traits import head_stage_positions
+
+    head_clouds = products.data.head_clouds or {}
+    names = inputs.station.head_names()
+    stage = head_stage_positions(inputs)
+    parts = [replace(primary, attributes={**primary.attributes, "head": np.zeros(len(primary))})]
+    for k, name in enumerate(names[1:], start=1):
+        c = head_clouds[name]
+        counted = c.attributes.get("leaf_area_counted")
+        if counted is None:
+            raise StageInputError(
+                f"capture {inputs.capture_id}: on a several-head station the model meshes what "
+                "the traits stage counted of each head: traits must run before model"
+            )
+        shift = (stage[name] - stage[names[0]]) * np.array([0.0, 1.0, 0.0])
+        pose = c.depth_pose_station
+        parts.append(
+            replace(
+                c,
+                points_mm=np.asarray(c.points_mm, float) + shift,
+                depth_pose_station=None
+                if pose is None
+                else Pose(pose.rotation, pose.translation + shift),
+                attributes={
+                    **c.attributes,
+                    "plant": np.asarray(counted, bool),
+                    "head": np.full(len(c), k),
+                },
+            )
+        )
+    return parts
 
 
 @register_stage("model", needs=("clouds",), uses=("multiview", "traits"), gives=("model",))
