@@ -15,7 +15,7 @@ captures. ``*_hidden_leaf_area_error_pct``: the leaves the top's depth sensor se
 leaves found: two heads of those any head sees >= 80 % of, the top alone of those it sees
 >= 80 % of. ``two_heads_*_ratio``: two heads over the top alone.
 
-Sizes (``PLANTFUSE_TRAITS_PLANTS``, default 4; ``PLANTFUSE_TRAITS_BANDS``, default 60): the
+Sizes (``PLANTFUSE_TRAITS_PLANTS``, default 6; ``PLANTFUSE_TRAITS_BANDS``, default 60): the
 smoke form 2 plants, 20 bands, 5 depth frames, lines at 15 Hz.
 """
 
@@ -32,7 +32,7 @@ import numpy as np
 
 from benchmarks.common import Figure
 
-PLANTS = 4
+PLANTS = 6
 RESULTS = Path(__file__).resolve().parent / "results"
 
 

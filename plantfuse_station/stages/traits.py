@@ -8,6 +8,11 @@ count, areas and inclinations in ``products.metrics``; from a partial recording
 (:mod:`plantfuse_station.stages.completeness`) every row is marked ``partial`` and there is no
 plant total (``plant_area_cm2`` is None). Options (``inputs.options``): ``ndvi_threshold``
 
+Several heads of one pushbroom station (``inputs.heads``, ``products.data.head_clouds``) are one
+plant: every head is segmented as one cloud is, and the leaves are measured on the union of their
+heads' surfaces (:mod:`plantfuse_station.stages.heads_traits`); ``traits.*`` hold the plant's
+leaves, ``diagnostics/traits_head_<name>.*`` each head alone.
+
 Several views of one plant (the snapshot station's holder turns it) are one plant: each view is
 segmented on its own depth grid, its leaves get their physical leaf ids across views and the
 views' measurements are merged into one record per leaf (:mod:`plantfuse_station.stages.plant_views`);
