@@ -26,8 +26,13 @@ surface two heads saw is counted once.
    (within ``tolerance_mm`` plus the depth step to the next pixel there: the two points are up
    to half a pixel apart on a sloping leaf). The nearest pixel is the one whose centre ray's
    footprint holds the point, the rule that decides a one-head leaf's outline, so a covered point
-   is surface head ``i`` has counted already. A pixel of head ``i`` that sees a nearer surface
-   there (an occluder) or nothing does not cover it: that surface is hidden from head ``i``.
+   is surface head ``i`` has counted already; so is a point on a background pixel next to one
+   of head ``i``'s leaves (its free outline, whose pixels' centre-ray rule counted that part).
+   A pixel of head ``i`` that sees a nearer surface there (an occluder) or has no point (no
+   return, or a point its fusion dropped because its spectral camera could not see it) does not
+   cover it: head ``i`` did not count that surface. Uncovered seams one pixel wide (the two
+   lattices' outline rules and half a pixel of misregistration) count as covered
+   (:func:`_thin_gaps_covered`).
 4. **Union area**: the leaf's heads in the station's order (the primary, top head first: its
    view is the frontal one of most leaves, and the one-head figures are its); the first
    head's measured area, plus each other head's footprints of the leaf points no head before it
@@ -39,7 +44,7 @@ surface two heads saw is counted once.
 Inclination and azimuth are of the footprint-weighted mean of the heads' leaf-plane normals (all
 in the station frame), the centroid the footprint-weighted mean of the leaf's counted points (each
 patch of the leaf once); the mean spectrum and NDVI are the primary head's when it saw the leaf (its spectra may
-be reflectance; the other heads' are DN above their own dark), else the head's that measured most.
+be reflectance; the other heads' are DN above their own dark), else the first head's that saw it.
 """
 
 from __future__ import annotations
