@@ -27,6 +27,10 @@
 * ``prerendered_lines_lost``: the same real-time capture with the sim camera's lines rendered
   beforehand (its pacing, buffer and overrun accounting unchanged): a camera exactly as fast as
   the real one, so any line lost is lost by the daemon's path (reader, poller, recorder).
+* ``two_heads_lines_lost`` (issue 25): the prerendered capture of the two-head station
+  (configs/pushbroom-two-heads.sim.yaml: two full-size line cameras at 60 Hz, 2 x 54.6 MB/s into
+  one recorder), lines summed over both heads; ``recorder_throughput_ratio_to_two_heads_line_rate``
+  is the recorder's throughput over the two heads' data rate.
 * ``lines_lost_under_load``: that prerendered capture again with ``load`` CPU-bound processes
   (``python -m benchmarks daemon --load N``, default 2: both cores of this machine busy) running
   beside it for its whole length, as when reprocessing or the page share the station computer.
@@ -50,6 +54,7 @@ from plantfuse_station.config import load_station
 from plantfuse_station.acquisition.recorder import Recorder
 
 CONFIG = Path(__file__).resolve().parents[1] / "configs" / "pushbroom.sim.yaml"
+TWO_HEADS = Path(__file__).resolve().parents[1] / "configs" / "pushbroom-two-heads.sim.yaml"
 LINE_RATE_MB_S = 782 * 582 * 2 * 60 / 1e6  # 54.6 MB/s
 
 
@@ -164,12 +169,29 @@ def _python_mcap_mb_s(path: Path, lines: list[np.ndarray], n: int, compression: 
     return n * lines[0].nbytes / 1e6 / dt
 
 
-def _realtime_capture(out: Path, scan_s: float, prerendered: bool = False) -> dict[str, float]:
+def _prerender(station, cam) -> None:
+    """The sim camera's own pacing, buffer and overrun logic, with lines rendered beforehand: a
+    camera exactly as fast as the real one, so only the daemon's path can lose lines."""
+    orig = cam._produce
+    for lamp in station.world.lamps.values():
+        lamp.on = True
+    pool = [orig(0.0) for _ in range(8)]
+    for lamp in station.world.lamps.values():
+        lamp.on = False
+    k = iter(range(1 << 30))
+    cam._produce = lambda t_mid: pool[next(k) % len(pool)]
+
+
+def _realtime_capture(
+    out: Path, scan_s: float, prerendered: bool = False, config: Path = CONFIG
+) -> dict[str, float]:
+    """One real-time capture of ``config`` with its scan cut to ``scan_s``; the line figures are
+    summed over every head of the station (one for the shipped station)."""
     from drivers.sim.timeloop import run
     from plantfuse_station.acquisition.capture import capture_async
     from plantfuse_station.acquisition.station import build_station
 
-    cfg = load_station(CONFIG)
+    cfg = load_station(config)
     plan = cfg.capture.model_copy(
         update={"scan_end_mm": cfg.capture.scan_start_mm + scan_s * cfg.capture.scan_speed_mm_s}
     )
@@ -187,15 +209,8 @@ def _realtime_capture(out: Path, scan_s: float, prerendered: bool = False) -> di
 
     cam._produce = produce
     if prerendered:
-        # the sim camera's own pacing, buffer and overrun logic, with lines rendered beforehand:
-        # a camera exactly as fast as the real one, so only the daemon's path can lose lines
-        for lamp in station.world.lamps.values():
-            lamp.on = True
-        pool = [orig(0.0) for _ in range(8)]
-        for lamp in station.world.lamps.values():
-            lamp.on = False
-        k = iter(range(1 << 30))
-        cam._produce = lambda t_mid: pool[next(k) % len(pool)]
+        for head in station.heads():
+            _prerender(station, head.line_camera)
     wall: dict[str, float] = {}
 
     async def main():
@@ -213,12 +228,21 @@ def _realtime_capture(out: Path, scan_s: float, prerendered: bool = False) -> di
         plan.return_speed_mm_s or cfg.devices.stage.max_speed_mm_s
     )
     capture_s = (o.ended_ns - o.started_ns) / 1e9
+    # a several-head capture's ``heads`` holds every head's accounting, the primary's first
+    per_head = list(o.heads.values()) or [
+        {k: getattr(o, k) for k in ("lines_expected", "lines_recorded", "lines_lost", "lines_late")}
+    ]
+
+    def total(key: str) -> float:
+        return float(sum(h.get(key, 0) for h in per_head))
+
     return {
         "outcome_ok": float(o.outcome == "completed"),
-        "lines_expected": float(o.lines_expected),
-        "lines_recorded": float(o.lines_recorded),
-        "lines_lost": float(o.lines_lost),
-        "lines_late": float(o.lines_late),
+        "heads": float(len(per_head)),
+        "lines_expected": total("lines_expected"),
+        "lines_recorded": total("lines_recorded"),
+        "lines_lost": total("lines_lost"),
+        "lines_late": total("lines_late"),
         "capture_wall_s": capture_s,
         "capture_overhead_ratio": (capture_s - warmup) / travel_s,
         "stage_travel_s": travel_s,
@@ -304,6 +328,23 @@ def run(quick: bool = False, load: int = 2, smoke: bool = False) -> list[Figure]
             Figure("lines_lost_under_load", loaded["lines_lost"], "lines"),
             Figure("lines_late_under_load", loaded["lines_late"], "lines"),
             Figure("capture_overhead_ratio_under_load", loaded["capture_overhead_ratio"], "x"),
+        ]
+        for p in tmp.glob("*.mcap"):
+            p.unlink()
+        # issue 25 item 5: two full-size heads (2 x 54.6 MB/s at 60 Hz) on one recorder
+        two = _realtime_capture(tmp, scan_s, prerendered=True, config=TWO_HEADS)
+        figs += [
+            Figure("two_heads_heads", two["heads"], ""),
+            Figure("two_heads_lines_expected", two["lines_expected"], "lines"),
+            Figure("two_heads_lines_recorded", two["lines_recorded"], "lines"),
+            Figure("two_heads_lines_lost", two["lines_lost"], "lines"),
+            Figure("two_heads_lines_late", two["lines_late"], "lines"),
+            Figure("two_heads_capture_completed", two["outcome_ok"], ""),
+            Figure(
+                "recorder_throughput_ratio_to_two_heads_line_rate",
+                ours / (2 * LINE_RATE_MB_S),
+                "x",
+            ),
         ]
         return figs
     finally:

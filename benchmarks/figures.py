@@ -196,6 +196,14 @@ ROWS: tuple[Row, ...] = (
         untraced="0",
     ),
     Row(
+        "two full-size heads at 60 Hz (2 x 54.6 MB/s, prerendered lines, 10 s segment): lines lost / "
+        "recorder throughput over the two heads' line rate, x",
+        "daemon",
+        ("two_heads_lines_lost", "recorder_throughput_ratio_to_two_heads_line_rate"),
+        "",
+        "0 / >= 2",
+    ),
+    Row(
         "capture overhead (real-time wall less warm-up, over stage travel), x",
         "daemon",
         ("capture_overhead_ratio",),
