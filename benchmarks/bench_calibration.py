@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from benchmarks.common import Figure
+from benchmarks.common import Figure, cpu_seconds
 from calibration.model import PushbroomCalibration
 from drivers.sim.truth import station_truth
 from plantfuse_station.commands.calibrate import calibrate_inputs, gauge_station
@@ -93,10 +93,11 @@ def run(quick: bool = False, smoke: bool = False) -> list[Figure]:
         if quick
         else [(0.0, 20), (0.75, 20), (1.5, 20), (3.0, 20), (1.5, 1), (6.0, 1)]
     )
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), cpu_seconds()
     scan = simulate_gauge_capture(_with(base, bands=bands, noise=0.0))
     figs = [
         Figure("sim_gauge_capture_seconds", time.perf_counter() - t0, "s"),
+        Figure("sim_gauge_capture_cpu_seconds", cpu_seconds() - c0, "s"),
         Figure("cube_bands", float(bands)),
     ]
     cam_t, dep_t, d2c_t, f_t = _truth(base)
@@ -106,9 +107,9 @@ def run(quick: bool = False, smoke: bool = False) -> list[Figure]:
         depth_only = simulate_gauge_capture(_with(base, bands=4, noise=noise), depth_frames=frames)
         scan.depth = depth_only.depth
         tag = f"noise{noise:g}mm" + ("" if frames == 20 else f"_{frames}frame")
-        t1 = time.perf_counter()
+        t1, c1 = time.perf_counter(), cpu_seconds()
         fit = calibrate_inputs(scan, cfg)
-        seconds = time.perf_counter() - t1
+        seconds, cpu = time.perf_counter() - t1, cpu_seconds() - c1
         cal = fit.calibration
         pp = cal.per_plane
         vmax, vrms = _volume_error(cal, base, true_cal)
@@ -116,6 +117,7 @@ def run(quick: bool = False, smoke: bool = False) -> list[Figure]:
             Figure(f"volume_projection_error_max_px_{tag}", vmax, "px"),
             Figure(f"volume_projection_error_rms_px_{tag}", vrms, "px"),
             Figure(f"calibration_seconds_{tag}", seconds, "s"),
+            Figure(f"calibration_cpu_seconds_{tag}", cpu, "s"),
             Figure(f"focal_error_pct_{tag}", 100 * abs(cal.focal_length_px / f_t - 1), "%"),
             Figure(
                 f"d2c_translation_error_mm_{tag}",

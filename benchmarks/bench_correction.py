@@ -52,7 +52,7 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.common import Figure, best_of
+from benchmarks.common import Figure, best_of, best_of_cpu, cpu_seconds
 from calibration.reference_data import snapshot_cloud
 from calibration.reference_model import ReferenceDataset, train_reference_model
 from drivers.sim.render import Hits
@@ -252,10 +252,10 @@ def run(
         positions = [int(p) for p in np.linspace(0, n_pos - 1, 8)]
     else:
         positions = list(range(0, n_pos, 5)) if quick else list(range(n_pos))
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), cpu_seconds()
     ds = _reference_dataset(cfg, geo, positions, cache_it=not smoke)
-    t_capture = time.perf_counter() - t0
-    t0 = time.perf_counter()
+    t_capture, cpu_capture = time.perf_counter() - t0, cpu_seconds() - c0
+    t0, c0 = time.perf_counter(), cpu_seconds()
     model = train_reference_model(
         ds,
         station_id=cfg.station_id,
@@ -266,7 +266,7 @@ def run(
         max_train_samples=120_000,
         threads=2,
     )
-    t_train = time.perf_counter() - t0
+    t_train, cpu_train = time.perf_counter() - t0, cpu_seconds() - c0
     figs = [
         Figure("reference_r2", model.r2),
         Figure("reference_rmse_norm", float(model.metrics["test"]["rmse_norm_mean"])),
@@ -274,7 +274,10 @@ def run(
         Figure("reference_positions", float(len(positions))),
         Figure("reference_train_epochs", float(model.metrics["epochs"])),
         Figure("reference_train_seconds", t_train, "s"),
+        Figure("reference_train_cpu_seconds", cpu_train, "s"),
         Figure("reference_capture_seconds", t_capture, "s"),
+        # a cached data set (module doc) makes both near 0: no capture ran
+        Figure("reference_capture_cpu_seconds", cpu_capture, "s"),
     ]
 
     n_views = 2 if smoke else 5 if quick else 15
@@ -436,9 +439,13 @@ def run(
         )
         reflectance_from_rates(plant, r, rho, bounds, ref_max)
 
+    ann_s, ann_cpu = best_of_cpu(lambda: correct_with(ann), 1 if smoke else 2)
+    search_s, search_cpu = best_of_cpu(lambda: correct_with(search), 1)
     figs += [
-        Figure("ann_seconds_per_image", best_of(lambda: correct_with(ann), 1 if smoke else 2), "s"),
-        Figure("search_seconds_per_image", best_of(lambda: correct_with(search), 1), "s"),
+        Figure("ann_seconds_per_image", ann_s, "s"),
+        Figure("ann_cpu_seconds_per_image", ann_cpu, "s"),
+        Figure("search_seconds_per_image", search_s, "s"),
+        Figure("search_cpu_seconds_per_image", search_cpu, "s"),
         Figure("image_points", float(image_points)),
     ]
     h, w = (180, 320) if smoke else (720, 1280)  # the figures' names keep the full size's

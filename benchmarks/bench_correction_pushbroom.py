@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.common import Figure
+from benchmarks.common import Figure, cpu_seconds
 from drivers.sim.devices import SimLineCamera
 from drivers.sim.scene import TEFLON, Scene, SceneObject, plane_mesh
 from drivers.sim.spectra import leaf_reflectance, ptfe
@@ -67,9 +67,9 @@ def run(quick: bool = False, smoke: bool = False) -> list[Figure]:
     with tempfile.TemporaryDirectory() as tmp:
         result = capture_once(cfg, "bench-correction", Path(tmp), process=False)
         inputs = load_capture(result.mcap_path)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), cpu_seconds()
         products_c = run_pipeline(inputs, Path(tmp) / "products", ["fusion", "correction"])
-        t_pipeline = time.perf_counter() - t0
+        t_pipeline, cpu_pipeline = time.perf_counter() - t0, cpu_seconds() - c0
         if products_c.errors:
             raise RuntimeError(f"pipeline failed: {products_c.errors}")
         assert products_c.data.clouds_dn and products_c.data.clouds
@@ -103,4 +103,5 @@ def run(quick: bool = False, smoke: bool = False) -> list[Figure]:
         Figure("pushbroom_reflectance_rmse_corrected", r_corr),
         Figure("pushbroom_reflectance_rmse_reduction_pct", 100.0 * (1.0 - r_corr / r_flat), "%"),
         Figure("pushbroom_fusion_and_correction_seconds", t_pipeline, "s"),
+        Figure("pushbroom_fusion_and_correction_cpu_seconds", cpu_pipeline, "s"),
     ]

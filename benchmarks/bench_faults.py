@@ -21,7 +21,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from benchmarks.common import Figure, best_of
+from benchmarks.common import Figure, best_of, cpu_seconds
 
 ROOT = Path(__file__).resolve().parents[1]
 CFG = ROOT / "tests" / "configs" / "faults_pushbroom.yaml"
@@ -35,7 +35,7 @@ def _soak(captures: int, tmp: Path, serial: bool = False) -> list[Figure]:
     quiet = logging.getLogger("plantfuse_station")
     level = quiet.level
     quiet.setLevel(logging.CRITICAL)  # every injected fault logs its traceback
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), cpu_seconds()
     try:
         s = run_soak(
             SERIAL_CFG if serial else CFG,
@@ -46,7 +46,7 @@ def _soak(captures: int, tmp: Path, serial: bool = False) -> list[Figure]:
         )
     finally:
         quiet.setLevel(level)
-    wall = time.perf_counter() - t0
+    wall, cpu = time.perf_counter() - t0, cpu_seconds() - c0
     print(s.summary())
     disk = [c for c in s.captures if c.fault == "disk fills up"]
     if serial:
@@ -59,6 +59,7 @@ def _soak(captures: int, tmp: Path, serial: bool = False) -> list[Figure]:
             Figure("soak_serial_lamps_left_on", s.lamps_left_on),
             Figure("soak_serial_stage_left_moving", s.stage_left_moving),
             Figure("soak_serial_wall_s_per_capture", wall / max(1, len(s.captures)), "s"),
+            Figure("soak_serial_cpu_s_per_capture", cpu / max(1, len(s.captures)), "s"),
         ]
     return [
         Figure("soak_captures", len(s.captures)),
@@ -75,6 +76,7 @@ def _soak(captures: int, tmp: Path, serial: bool = False) -> list[Figure]:
         ),
         Figure("soak_virtual_hours", s.virtual_s / 3600, "h"),
         Figure("soak_wall_s_per_capture", wall / max(1, len(s.captures)), "s"),
+        Figure("soak_cpu_s_per_capture", cpu / max(1, len(s.captures)), "s"),
     ]
 
 

@@ -28,7 +28,7 @@ from benchmarks.figures import RESULTS, ROOT, ROWS
 # runs them, `-m "not slow"` leaves them out. Measured (CPU s, load 8-17): sim + serial + lens
 # ~60 together, emulated 9, daemon 13, faults 20, registration_baseline 35, interrupts 40,
 # fusion 22, correction_pushbroom 26, calibration 48, registration 66 (4 methods; 2 since), web 74,
-# correction 154, reference_models > 140
+# correction 154, reference_models > 140, reprocess 65 (its reference calibration 18 of them)
 SLOW = {
     "endtoend",
     "correction",
@@ -42,10 +42,7 @@ SLOW = {
     "reference_models",
 }
 # broken in the full form as well; strict, so the test fails once the benchmark is fixed and this is stale
-BROKEN = {
-    "reprocess": "the correction stage finds no reference model for the benchmark's station "
-    "(calibrations/reprocess-bench.reference.json), so every capture fails"
-}
+BROKEN: dict[str, str] = {}
 
 
 def _results_state() -> dict[str, tuple[int, int]]:
