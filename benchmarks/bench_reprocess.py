@@ -155,7 +155,7 @@ def idle_worker_rss_mb() -> float:
     import sys
 
     code = (
-        "from plantfuse_station import reprocess, replay; "
+        "from plantfuse_station.recordings import reprocess, replay; "
         "from plantfuse_station.stages.pipeline import available_stages; available_stages(); "
         "print(reprocess.peak_rss_mb())"
     )
@@ -220,7 +220,8 @@ def _cpu_now() -> float:
 
 
 def run(quick: bool = False, smoke: bool = False) -> list[Figure]:
-    """``smoke``: 2 captures, a reference model from 3 rig positions and 20 epochs, no memory run;
+    """``smoke``: 2 captures, a reference model from 4 rig positions and 20 epochs, no memory run
+    but the idle worker's RSS;
     ``quick``: 4 captures, 10 rig positions; full: 16 captures, 35 rig positions (every other one)."""
     from plantfuse_station.stages.pipeline import available_stages
     from plantfuse_station.recordings.reprocess import reprocess
@@ -282,6 +283,8 @@ def run(quick: bool = False, smoke: bool = False) -> list[Figure]:
         figures.append(Figure("reprocess_cpus_available", len(os.sched_getaffinity(0))))
         if not quick:
             figures += large_capture_memory(root, stages)
+        else:  # the idle worker's imports still checked (a subprocess, ~3 s)
+            figures.append(Figure("reprocess_idle_worker_rss_mb", idle_worker_rss_mb(), "MB"))
         figures.append(
             Figure("reprocess_load_average_1min", os.getloadavg()[0])
         )  # a shared machine: context

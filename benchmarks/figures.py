@@ -228,9 +228,9 @@ ROWS: tuple[Row, ...] = (
         untraced="0.95 / 0.12",
     ),
     Row(
-        "registration: end-point error px / SSIM / s per pair",
+        "registration: end-point error px / SSIM / s per pair (wall / CPU)",
         "registration",
-        ("end_point_error_px", "ssim_mean", "seconds_per_pair"),
+        ("end_point_error_px", "ssim_mean", "seconds_per_pair", "cpu_seconds_per_pair"),
         "- / 0.931 / 1.93 s",
         untraced="0.27 / 0.942 / 0.28",
     ),
@@ -258,9 +258,14 @@ ROWS: tuple[Row, ...] = (
         untraced="87.3",
     ),
     Row(
-        "correction of a 911,120-point image, ANN / search, s",
+        "correction of a 911,120-point image, ANN / search, s (wall / CPU each)",
         "correction",
-        ("ann_seconds_per_image", "search_seconds_per_image"),
+        (
+            "ann_seconds_per_image",
+            "ann_cpu_seconds_per_image",
+            "search_seconds_per_image",
+            "search_cpu_seconds_per_image",
+        ),
         "144 / 744",
         untraced="0.51 / 4.2",
     ),
@@ -457,9 +462,14 @@ ROWS: tuple[Row, ...] = (
         "0 / 0 / 0 / 0; 1 / 1",
     ),
     Row(
-        "reprocessing: captures per minute, 1 and 2 workers",
+        "reprocessing: captures per minute, 1 and 2 workers; worker CPU s per capture, 1 and 2 workers",
         "reprocess",
-        ("reprocess_captures_per_min_1_workers", "reprocess_captures_per_min_2_workers"),
+        (
+            "reprocess_captures_per_min_1_workers",
+            "reprocess_captures_per_min_2_workers",
+            "reprocess_task_cpu_seconds_mean_1_workers",
+            "reprocess_task_cpu_seconds_mean_2_workers",
+        ),
         untraced="58 / 63",
     ),
 )

@@ -65,3 +65,37 @@ def test_run_record_names_commit_date_and_load() -> None:
     assert len(rec["commit"]) == 40 or rec["commit"] == "unknown"
     assert rec["date_utc"][:2] == "20" and rec["load_1min_start"] == 1.5 and rec["cpus"] >= 1
     json.dumps(rec)
+
+
+def test_every_row_is_traced_to_a_committed_result() -> None:
+    """Issue 27, item 9: no row of README's table is "not in the committed results"."""
+    untraced = [
+        line.split(" | ")[0] for line in table().splitlines() if "not in the committed" in line
+    ]
+    assert not untraced, f"rows with no committed result: {untraced}"
+
+
+# run records written before the runner measured CPU time: each rerun drops out; none may join
+RECORDS_WITHOUT_CPU = {"emulated", "endtoend", "interrupts", "lens", "realism", "traits", "web"}
+
+
+def test_run_records_state_load_at_start_and_end_and_cpu_time() -> None:
+    """Issue 27, item 9: every committed run record gives the 1-min load at start and end and,
+    but for the older records listed above, the run's CPU time beside its wall time."""
+    results = ROOT / "benchmarks" / "results"
+    records = {
+        p.name[: -len(".run.json")]: json.loads(p.read_text()) for p in results.glob("*.run.json")
+    }
+    assert records
+    no_load = sorted(
+        n for n, r in records.items() if "load_1min_start" not in r or "load_1min_end" not in r
+    )
+    assert not no_load, f"run records without the load at start and end: {no_load}"
+    no_cpu = {n for n, r in records.items() if r.get("cpu_seconds") is None}
+    assert no_cpu <= RECORDS_WITHOUT_CPU, (
+        f"new run records without cpu_seconds: {no_cpu - RECORDS_WITHOUT_CPU}"
+    )
+    stale = RECORDS_WITHOUT_CPU - no_cpu
+    assert not stale, (
+        f"these records have cpu_seconds now; drop them from RECORDS_WITHOUT_CPU: {stale}"
+    )
