@@ -433,9 +433,9 @@ ROWS: tuple[Row, ...] = (
         untraced="1.0",
     ),
     Row(
-        "soak: captures with random faults, lines lost / lamps left on",
+        "soak: captures with random faults, lines lost / lamps left on / captures",
         "faults",
-        ("soak_lines_lost", "soak_lamps_left_on"),
+        ("soak_lines_lost", "soak_lamps_left_on", "soak_captures"),
         untraced="0 / 0 over 200 captures",
     ),
     Row(
