@@ -58,6 +58,9 @@ def _results_state() -> dict[str, tuple[int, int]]:
 # wall clock by design: the night and throughput run a schedule on the wall clock): run them with
 # PLANTFUSE_BENCH_SMOKE=all; every benchmark's smoke form is still checked to exist, in CI too
 HEAVY = SLOW | {"traits", "night", "leaf_geometry", "calibration_robustness", "throughput"}
+# run by CI (the full suite) but left out of `-m "not slow"`: reprocess's smoke form calibrates
+# its own reference model (~65 s of CPU)
+QUICK_OMITS = {"reprocess"}
 RUN_HEAVY = os.environ.get("PLANTFUSE_BENCH_SMOKE", "") == "all"
 
 
@@ -73,7 +76,7 @@ def test_every_benchmark_has_a_smoke_form(name: str) -> None:
 def _params() -> list:
     out = []
     for n in discover():
-        marks = [pytest.mark.slow] if n in SLOW else []
+        marks = [pytest.mark.slow] if n in SLOW | QUICK_OMITS else []
         if n in HEAVY and not RUN_HEAVY:
             marks.append(
                 pytest.mark.skip(
