@@ -34,8 +34,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))  # the sim-capture helper lives with the tests
 
 PLANTS = [f"e2e-plant-{k:02d}" for k in range(1, 7)]
-# the traits stage's default (StageOptions.claim_mixed_rims); PLANTFUSE_CLAIM_MIXED_RIMS=1 scores it
-CLAIM_MIXED_RIMS = os.environ.get("PLANTFUSE_CLAIM_MIXED_RIMS") == "1"
+# the traits stage's default (StageOptions.claim_mixed_rims: on); PLANTFUSE_CLAIM_MIXED_RIMS=0: off
+CLAIM_MIXED_RIMS = os.environ.get("PLANTFUSE_CLAIM_MIXED_RIMS", "") != "0"
 
 
 def station(variant: str):
@@ -76,10 +76,13 @@ def score_plant(cfg, plant_id: str) -> list[dict]:
     r, c = cloud.grid_index.T
     true_leaf = cap.clean_depth["leaf_id"][r, c]
     plant = plant_mask(cloud, 0.5)
-    labels, mixed = label_leaves(cloud, plant), None  # as the traits stage (claim off by default)
+    labels, mixed = label_leaves(cloud, plant), None  # as the traits stage
     if CLAIM_MIXED_RIMS:
         labels, mixed = claim_mixed_rims(cloud, labels)
-    by_id = {t.leaf_id: t for t in leaf_traits(cloud, labels, plant=plant, mixed=mixed)}
+    by_id = {  # the depth image too, as the traits stage gives it (outline classes, unfused pixels)
+        t.leaf_id: t
+        for t in leaf_traits(cloud, labels, plant=plant, mixed=mixed, depth_mm=i.depth.depth_mm)
+    }
     rows = []
     for truth in cap.leaf_truth:
         leaf = truth["leaf_id"]

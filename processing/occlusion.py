@@ -4,16 +4,28 @@
 4-neighbour off the leaf) is classified by what lies beyond it: a *free margin* when every such
 neighbour is a farther surface (the soil, a lower leaf) or a surface at the leaf's own depth
 that is not on the plant; *occluded* when one of them is a nearer surface (beyond a tolerance of
-half a pixel footprint) or a depth dropout (no return, a removed mixed pixel, a point outside the
-spectral scan): the leaf may go on under it; *at the image edge* when it is on the image border.
+half a pixel footprint): the leaf may go on under it; *at the image edge* when it is on the image
+border. A depth dropout beyond the outline (no return, a removed mixed pixel, a point outside
+the spectral scan) is looked through along the same row or column, up to ``gap_px`` pixels: the
+ToF's mixed returns, removed by the fusion (:func:`processing.depthgrid.flying_pixels`), leave a
+gap of one to three pixels around *every* leaf, whatever lies behind it. The first surface
+beyond the gap decides as above (a nearer one hides the leaf, a farther one or the leaf itself
+does not); a gap wider than ``gap_px`` (nothing measured there) counts as occluded, since the
+leaf may go on in it, unless another of the pixel's directions sees past the outline (a row
+crosses a narrow gap along a shallow edge over many pixels). Counting every dropout as an occluder (the earlier rule) made fully
+visible leaves 40-60 % "occluded" on the realistic ToF and had their outline "completed" by up
+to +137 % (``benchmarks/bench_plant_area.py``).
 
 **The hidden part.** A leaf blade's outline is modelled, in the leaf's own plane (the fitted
 :class:`processing.leaf_surface.LeafSurface`), as an ellipse: symmetric about its midrib,
 widest in the middle; no generator's outline is assumed beyond that. The ellipse is fitted to
 the free-margin pixels only (Fitzgibbon's direct least-squares ellipse, OpenCV
 ``fitEllipseDirect``), so the occluded stretches do not pull it in; the hidden area is the part
-of the ellipse the visible leaf does not cover, carried onto the surface by the visible part's
-surface-per-plane ratio. The fit is trusted only when the free margin is at least five pixels,
+of the ellipse the visible leaf does not cover and that lies behind an occluded stretch of the
+outline (its nearest outline pixel is an occluded one, not a free margin: the leaf would have been
+seen beyond a free margin), carried onto the surface by the visible part's surface-per-plane
+ratio. (Taking every connected part of the ellipse outside the leaf that touched an occluded
+pixel let one occluded corner add the whole misfit of an ellipse along a long free margin.) The fit is trusted only when the free margin is at least five pixels,
 the ellipse covers the visible leaf (>= 90 % of it within one spacing) and it does not claim a
 leaf more than ``max_completion`` times the visible one; otherwise nothing is completed and the
 bounds say how little is known (upper bound: the visible area scaled up by the whole outline
@@ -29,6 +41,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 from scipy import ndimage
+from scipy.spatial import cKDTree
 
 from .leaf_surface import LeafSurface
 
@@ -50,11 +63,19 @@ class BoundaryClasses:
 
 
 def classify_boundary(
-    grid: np.ndarray, leaf: np.ndarray, fx: float, tolerance_px: float = 0.5
+    grid: np.ndarray,
+    leaf: np.ndarray,
+    fx: float,
+    tolerance_px: float = 0.5,
+    gap_px: int = 4,
 ) -> BoundaryClasses:
     """Outline pixels of ``leaf`` (H, W bool) on the organised depth grid (H, W, 3; depth frame,
     NaN where no depth), classified as in the module docstring. ``tolerance_px``: how much
-    nearer (in pixel footprints at the leaf's depth) a neighbour must be to hide the leaf."""
+    nearer (in pixel footprints at the leaf's depth) a neighbour must be to hide the leaf;
+    ``gap_px``: how wide a dropout beyond the outline is looked through (0: every dropout
+    hides the leaf)."""
+    if gap_px < 0:
+        raise ValueError(f"gap_px must be >= 0; got {gap_px}")
     h, w = leaf.shape
     z = grid[..., 2]
     valid = np.isfinite(z)
@@ -63,19 +84,42 @@ def classify_boundary(
     edge = np.zeros_like(leaf)
     edge[0, :], edge[-1, :], edge[:, 0], edge[:, -1] = True, True, True, True
     edge &= leaf
-    zp = np.pad(np.where(valid, z, np.nan), 1, constant_values=np.nan)
-    inside = np.pad(np.ones_like(leaf), 1, constant_values=False)
-    lp = np.pad(leaf, 1, constant_values=False)
+    reach = gap_px + 1
+    zp = np.pad(np.where(valid, z, np.nan), reach, constant_values=np.nan)
+    inside = np.pad(np.ones_like(leaf), reach, constant_values=False)
+    lp = np.pad(leaf, reach, constant_values=False)
     tol = tolerance_px * np.where(valid, z, 0.0) / fx
+
+    def shifted(img: np.ndarray, dr: int, dc: int, k: int) -> np.ndarray:
+        return img[reach + k * dr : reach + k * dr + h, reach + k * dc : reach + k * dc + w]
+
+    blind = np.zeros_like(leaf)  # a dropout beyond the outline with nothing within the gap
+    seen_free = np.zeros_like(leaf)  # a direction that saw a farther surface (or the leaf)
     for dr, dc in ((-1, 0), (1, 0), (0, -1), (0, 1)):
-        nb_leaf = lp[1 + dr : 1 + dr + h, 1 + dc : 1 + dc + w]
-        nb_in = inside[1 + dr : 1 + dr + h, 1 + dc : 1 + dc + w]
-        nb_z = zp[1 + dr : 1 + dr + h, 1 + dc : 1 + dc + w]
-        off = leaf & ~nb_leaf
+        off = leaf & ~shifted(lp, dr, dc, 1)
         boundary |= off
+        # the first measured pixel (or the leaf again) along the direction, within the gap
+        seen_z = np.full((h, w), np.nan)
+        seen_leaf = np.zeros((h, w), bool)
+        pending = off & shifted(inside, dr, dc, 1)
+        for k in range(1, reach + 1):
+            nz = shifted(zp, dr, dc, k)
+            nl = shifted(lp, dr, dc, k) & (k > 1)
+            hit = pending & (np.isfinite(nz) | nl)
+            seen_z = np.where(hit, nz, seen_z)
+            seen_leaf |= hit & nl
+            pending &= ~hit
+            if k < reach:
+                pending &= shifted(inside, dr, dc, k + 1)
         with np.errstate(invalid="ignore"):
-            nearer = nb_z < z - tol
-        occluded |= off & nb_in & (~np.isfinite(nb_z) | nearer)
+            nearer = ~seen_leaf & (seen_z < z - tol)
+        unseen = off & shifted(inside, dr, dc, 1) & ~np.isfinite(seen_z) & ~seen_leaf
+        occluded |= off & nearer
+        blind |= unseen
+        seen_free |= off & ~nearer & ~unseen
+    # a gap seen through in no direction hides the leaf only where no other direction saw past
+    # the outline: along a shallow edge a row crosses a 2-px gap over many pixels
+    occluded |= blind & ~seen_free
     return BoundaryClasses(boundary, occluded & ~edge, edge & boundary)
 
 
@@ -186,27 +230,19 @@ def complete_leaf(
         near = cv2.dilate(ell, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (9, 9)))
         if (big & near).sum() < 0.9 * big.sum():
             return None  # the ellipse does not cover the visible leaf: not its outline
-        # only what lies behind the occluded stretches of the outline is hidden; where the
-        # ellipse passes a free margin by a little, that is the model's misfit, not leaf
-        seeds = np.zeros_like(big)
-        ij = np.round((hid - lo) / cell).astype(int) + pad
-        okij = (
-            (ij[:, 0] >= 0)
-            & (ij[:, 0] < big.shape[1])
-            & (ij[:, 1] >= 0)
-            & (ij[:, 1] < big.shape[0])
-        )
-        seeds[ij[okij, 1], ij[okij, 0]] = 1
-        r = int(np.ceil(1.5 * spacing_mm / cell))
-        seeds = cv2.dilate(
-            seeds, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
-        )
-        lab, n = ndimage.label(ell & (1 - big))
-        if n:
-            keep = np.unique(lab[(seeds > 0) & (lab > 0)])
-            extra = np.isin(lab, keep[keep > 0])
+        # only what lies behind the occluded stretches of the outline is hidden: a part of the
+        # ellipse whose nearest outline pixel is a free margin would have been seen there (the
+        # ellipse passing a free margin is the model's misfit, not leaf)
+        extra = (ell > 0) & (big == 0)
+        if extra.any() and len(hid):
+            rows, cols = np.nonzero(extra)
+            st_cells = lo + (np.stack([cols, rows], 1) - pad) * cell
+            outline = np.concatenate([free, hid])
+            _, nearest = cKDTree(outline).query(st_cells)
+            behind = nearest >= len(free)
+            extra[rows[~behind], cols[~behind]] = False
         else:
-            extra = np.zeros(big.shape, bool)
+            extra[:] = False
         union = big | extra.astype(np.uint8)
         return float(extra.sum() * cell**2), union
 

@@ -211,6 +211,75 @@ def _reattach(
     return lab[gi[:, 0], gi[:, 1]]
 
 
+def depth_image_points(cloud: SpectralCloud, depth_mm: np.ndarray) -> np.ndarray:
+    """The depth image the cloud was fused from (H, W; z in mm along the depth sensor's axis, NaN
+    or <= 0: no return) as organised points in the depth sensor's frame (H, W, 3; NaN where no
+    return), through the cloud's ``depth_intrinsics`` (their lens distortion too)."""
+    intr = cloud.depth_intrinsics
+    if intr is None or cloud.grid_shape is None:
+        raise SegmentationError("the cloud has no depth_intrinsics/grid_shape: cannot place pixels")
+    z = np.asarray(depth_mm, float)
+    if z.shape != tuple(cloud.grid_shape) or (intr.height, intr.width) != z.shape:
+        raise SegmentationError(
+            f"depth_mm must be the cloud's depth grid {tuple(cloud.grid_shape)} (intrinsics "
+            f"{intr.height} x {intr.width}); got shape {z.shape}"
+        )
+    return intr.unproject(np.where(np.isfinite(z) & (z > 0), z, np.nan))
+
+
+def unfused_leaf_pixels(
+    cloud: SpectralCloud,
+    labels: np.ndarray,
+    depth_mm: np.ndarray,
+    fx: float | None = None,
+    max_stretch: float = DEFAULT_MAX_STRETCH,
+    max_kink: float | None = DEFAULT_MAX_KINK,
+    rounds: int = 40,
+) -> np.ndarray:
+    """The leaf (H, W labels, -1: none) of each depth pixel that has a return but no fused point
+    and continues a leaf's surface: the depth sensor saw the leaf there, the spectral camera did
+    not (the point was hidden from it by the leaf itself or a neighbour, 000_... section 2.3's
+    occlusion test, or lay outside its scan or line), so the fusion dropped it with its spectrum.
+    Its depth still measures the leaf's area and outline (:func:`processing.traits.leaf_traits`
+    ``depth_mm``).
+
+    The same edge rules as :func:`label_leaves` on the depth image's own points (jump-free and,
+    with ``max_kink``, smooth continuations, lone crossings cut), the leaves grown from their
+    labelled points into the unfused pixels only, ``rounds`` pixels deep at most, each pixel
+    taking its nearest (3-D) labelled 4-neighbour; fused pixels are never relabelled. On held-out
+    generated plants on the realistic sim 3.7 % of the leaves' depth pixels had no fused point
+    (up to 35 % of a leaf; ``benchmarks/bench_plant_area.py``)."""
+    fx = depth_fx(cloud) if fx is None else fx
+    if cloud.grid_index is None or cloud.grid_shape is None:
+        raise SegmentationError(
+            "the cloud has no grid_index/grid_shape: leaves need the organised depth grid"
+        )
+    labels = np.asarray(labels)
+    if labels.shape != (len(cloud),):
+        raise SegmentationError(f"labels must be ({len(cloud)},); got shape {labels.shape}")
+    if rounds < 0:
+        raise SegmentationError(f"rounds must be >= 0; got {rounds}")
+    h, w = cloud.grid_shape
+    gi = cloud.grid_index
+    grid = depth_image_points(cloud, depth_mm)
+    fused = np.zeros((h, w), bool)
+    fused[gi[:, 0], gi[:, 1]] = True
+    grid[fused] = organise(depth_frame_points(cloud), gi, (h, w))[fused]
+    valid = np.isfinite(grid).all(-1)
+    horiz, vert, _ = edge_ok(grid, valid, fx, max_stretch)
+    if max_kink is not None:
+        horiz, vert = drop_lone_crossings(
+            (horiz, vert), smooth_continuation(grid, horiz, vert, fx, max_kink)
+        )
+    lab = np.full((h, w), -1, np.int64)
+    lab[gi[:, 0], gi[:, 1]] = labels
+    every = np.stack(np.nonzero(np.ones((h, w), bool)), 1)
+    grown = _reattach(
+        lab.ravel(), (valid & ~fused).ravel(), grid, every, (horiz, vert), rounds=rounds
+    ).reshape(h, w)
+    return np.where(fused, -1, grown)
+
+
 def leaf_depth_noise(z: np.ndarray, lab: np.ndarray) -> dict[int, float]:
     """Each leaf's depth noise (mm, robust SD) from its own pixels: a pixel's depth less the mean
     of its four labelled neighbours (exact on any plane, so the leaf's tilt does not count),

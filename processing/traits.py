@@ -46,7 +46,13 @@ from .depthgrid import DEFAULT_MAX_STRETCH, grid_triangles, organise, triangle_a
 from .leaf_spectra import clean_points, leaf_spectrum
 from .leaf_surface import LeafSurface, LeafSurfaceError, leaf_surface
 from .occlusion import BoundaryClasses, Completion, classify_boundary, complete_leaf
-from .segmentation import depth_frame_points, depth_fx, ndvi
+from .segmentation import (
+    depth_fx,
+    depth_frame_points,
+    depth_image_points,
+    ndvi,
+    unfused_leaf_pixels,
+)
 
 
 @dataclass
@@ -232,6 +238,8 @@ class _LeafContext:
     smooth_sigma_px: float
     small_points: int
     mixed: np.ndarray | None
+    outline_grid: np.ndarray  # ``grid`` with the depth image's points where none was fused
+    unfused: np.ndarray | None  # (H, W) leaf of each unfused depth pixel on a leaf (-1: none)
 
 
 def leaf_traits(
@@ -245,6 +253,7 @@ def leaf_traits(
     small_points: int = 30,
     plant: np.ndarray | None = None,
     mixed: np.ndarray | None = None,
+    depth_mm: np.ndarray | None = None,
 ) -> list[LeafTraits]:
     """Traits of every leaf (label >= 0) of ``cloud``; the leaf's depth is first denoised by
     :func:`smooth_leaf_depth` (``smooth_sigma_px = 0`` to measure the raw points). The measured
@@ -255,13 +264,21 @@ def leaf_traits(
     points whose depth is a mixed return, not the leaf's
     (:func:`processing.segmentation.claim_mixed_rims`): they are read at the leaf's denoised
     surface along their rays (:func:`smooth_leaf_depth` ``support``), left out of the surface
-    fit, and counted at their neighbours' footprint (:func:`neighbour_footprints`)."""
+    fit, and counted at their neighbours' footprint (:func:`neighbour_footprints`).
+    ``depth_mm`` (H, W; the grid's shape): the depth image the cloud was fused from (z along the
+    depth sensor's axis, mm; NaN or 0: no return). The outline's neighbours that carry no fused
+    point (outside the spectral scan or line, hidden from the spectral camera, a removed mixed
+    return) are then told nearer or farther by their measured depth
+    (:func:`processing.occlusion.classify_boundary`) instead of counting as dropouts, and those
+    that continue a leaf's surface (:func:`processing.segmentation.unfused_leaf_pixels`) are
+    measured with it: the depth sensor saw the leaf there, only its spectrum is missing."""
     if cloud.grid_index is None or cloud.grid_shape is None:
         raise ValueError(
             "the cloud has no grid_index/grid_shape: leaf area needs the organised depth grid"
         )
     fx = depth_fx(cloud) if fx is None else fx
     depth_pts = depth_frame_points(cloud)
+    grid = organise(depth_pts, cloud.grid_index, cloud.grid_shape)
     ctx = _LeafContext(
         grid_index=cloud.grid_index,
         grid_shape=cloud.grid_shape,
@@ -269,7 +286,7 @@ def leaf_traits(
         fy=float(cloud.depth_intrinsics.fy) if cloud.depth_intrinsics is not None else fx,
         pixel_area=_distorted_pixel_area(cloud),
         depth_pts=depth_pts,
-        grid=organise(depth_pts, cloud.grid_index, cloud.grid_shape),
+        grid=grid,
         vi=ndvi(cloud.spectra, cloud.wavelengths_nm, offset=ndvi_offset),
         clean=clean_points(cloud),
         max_stretch=max_stretch,
@@ -277,6 +294,8 @@ def leaf_traits(
         smooth_sigma_px=smooth_sigma_px,
         small_points=small_points,
         mixed=_point_mask(mixed, len(cloud), "mixed"),
+        outline_grid=grid if depth_mm is None else _outline_grid(cloud, grid, depth_mm),
+        unfused=None if depth_mm is None else unfused_leaf_pixels(cloud, labels, depth_mm, fx),
     )
     return [
         _one_leaf_traits(cloud, labels == leaf, int(leaf), ctx, plant)
@@ -284,7 +303,7 @@ def leaf_traits(
     ]
 
 
-def _leaf_window(ctx: _LeafContext, sel: np.ndarray) -> tuple[_LeafContext, np.ndarray]:
+def _leaf_window(ctx: _LeafContext, sel: np.ndarray, leaf: int) -> tuple[_LeafContext, np.ndarray]:
     """The context cut to the leaf's bounding box on the lattice and a margin wider than every
     neighbourhood the leaf's measurement looks at (the denoising kernel, the footprint window,
     the outline's 4-neighbours), and the leaf's lattice indices in it: the same figures as on
@@ -293,16 +312,30 @@ def _leaf_window(ctx: _LeafContext, sel: np.ndarray) -> tuple[_LeafContext, np.n
     gi = ctx.grid_index[sel]
     h, w = ctx.grid_shape
     margin = int(np.ceil(3 * ctx.smooth_sigma_px)) + 3
-    r0, c0 = np.maximum(gi.min(0) - margin, 0)
-    r1, c1 = np.minimum(gi.max(0) + margin + 1, (h, w))
+    span = gi
+    if ctx.unfused is not None:  # the leaf's unfused pixels are measured with it
+        extra = np.argwhere(ctx.unfused == leaf)
+        span = np.concatenate([gi, extra]) if len(extra) else gi
+    r0, c0 = np.maximum(span.min(0) - margin, 0)
+    r1, c1 = np.minimum(span.max(0) + margin + 1, (h, w))
     cut = (slice(int(r0), int(r1)), slice(int(c0), int(c1)))
     window = replace(
         ctx,
         grid_shape=(int(r1 - r0), int(c1 - c0)),
         grid=ctx.grid[cut],
+        outline_grid=ctx.outline_grid[cut],
+        unfused=None if ctx.unfused is None else ctx.unfused[cut],
         pixel_area=None if ctx.pixel_area is None else ctx.pixel_area[cut],
     )
     return window, gi - np.array([r0, c0])
+
+
+def _outline_grid(cloud: SpectralCloud, grid: np.ndarray, depth_mm: np.ndarray) -> np.ndarray:
+    """The organised points with, where the cloud has none, the depth image's own points
+    (:func:`processing.segmentation.depth_image_points`): what the outline's classification
+    reads beyond a leaf, and where an unfused leaf pixel is."""
+    raw = depth_image_points(cloud, depth_mm)
+    return np.where(np.isfinite(grid[..., 2])[..., None], grid, raw)
 
 
 def _distorted_pixel_area(cloud: SpectralCloud) -> np.ndarray | None:
@@ -327,7 +360,7 @@ def _one_leaf_traits(
     plant: np.ndarray | None,
 ) -> LeafTraits:
     """Traits of the leaf whose points are ``sel``: denoise, fit, measure, complete, flag."""
-    ctx, gi = _leaf_window(ctx, sel)
+    ctx, gi = _leaf_window(ctx, sel, leaf)
     mask = np.zeros(ctx.grid_shape, bool)
     mask[gi[:, 0], gi[:, 1]] = True
     off_pts = ctx.mixed[sel] if ctx.mixed is not None else np.zeros(len(gi), bool)
@@ -347,12 +380,19 @@ def _one_leaf_traits(
     per = fitted_pixel_areas(leaf_grid, mask, normals, ctx.fx, ctx.fy, pixel_area=ctx.pixel_area)
     if off.any():
         per = neighbour_footprints(per, mask & ~off, off)
+    if ctx.unfused is not None and surface is not None:  # the leaf the spectral camera missed
+        extra = _on_surface(surface, ctx.outline_grid, ctx.unfused == leaf, ctx.fx)
+        if extra.any():
+            leaf_grid[extra] = ctx.outline_grid[extra]
+            per = neighbour_footprints(per, mask & ~off, extra)
+            mask = mask | extra
+            own = leaf_grid[mask]
     measured = float(per.sum()) + _filled_holes(mask, per, ctx.fill_holes_px)
     centroid, normal = _leaf_plane(
         cloud, ctx.depth_pts[sel], leaf_grid[gi[:, 0], gi[:, 1], 2], per[gi[:, 0], gi[:, 1]]
     )
     incl, azimuth = _orientation(normal, cloud.frame == "station")
-    classes = classify_boundary(ctx.grid, mask, ctx.fx)
+    classes = classify_boundary(ctx.outline_grid, mask, ctx.fx)
     if surface is not None:
         done, length, width, mesh_mm2 = _completed_extent(
             surface, own, leaf_grid, classes, measured, float(np.median(own[:, 2])) / ctx.fx
@@ -444,6 +484,29 @@ def _completed_extent(
     length = surface.arc_length(0, s_lo, s_hi) + spacing
     width = surface.arc_length(1, t_lo, t_hi) + spacing
     return done, length, width, surface.mesh_area_mm2
+
+
+def _on_surface(
+    surface: LeafSurface, points: np.ndarray, candidates: np.ndarray, fx: float
+) -> np.ndarray:
+    """The ``candidates`` (H, W bool) whose point (``points`` H, W, 3) lies on the leaf's fitted
+    surface: within 3 x its robust residual or three pixel footprints (``z / fx``; the raw
+    depth of one pixel, not denoised, spread to 2-7 footprints about the surface on held-out
+    generated plants, background pixels reached through a smooth join 5-28), whichever is larger,
+    of its height field. A leaf grown into unfused pixels
+    (:func:`processing.segmentation.unfused_leaf_pixels`) through a smooth join onto another
+    surface (the soil, the stem) keeps only its own. Each kept pixel is counted at its
+    neighbours' footprint (:func:`neighbour_footprints`): its own depth is one noisy return and
+    the surface's normal there an extrapolation."""
+    out = candidates.copy()
+    if not out.any():
+        return out
+    p = points[out]
+    st = surface.plane_coords(p)
+    off = np.abs(st[:, 2] - surface.height(st[:, :2]))
+    tol = np.maximum(3.0 * surface.residual_mm, 3.0 * p[:, 2] / fx)
+    out[out] = np.isfinite(off) & (off <= tol)
+    return out
 
 
 def _fit_surface(own: np.ndarray) -> LeafSurface | None:

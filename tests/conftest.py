@@ -75,6 +75,9 @@ SLOW: dict[str, str] = {
     "test_faults_soak.py": "many captures with random faults",
     "test_flyscan.py": "captures in both directions and triggers",
     "test_fusion_sim.py": "full-size captures fused",
+    "test_segmentation_plants.py": (
+        "captures two generated plants on the small station with the full-size ToF (~40 s)"
+    ),
     "test_inspect_summary.py": "a processed capture and its products file",
     "test_interrupts.py": "real-time captures interrupted by signals",
     "test_intrinsics_calibration.py": "chessboard views and intrinsics fits",

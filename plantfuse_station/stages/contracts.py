@@ -131,11 +131,14 @@ class StageOptions:
     box_mm: tuple[tuple[float, float], tuple[float, float], tuple[float, float]] | None = None
     use_ndvi: bool = True
     min_leaf_area_mm2: float = 300.0
-    # the ToF's unlabelled mixed returns at leaf outlines rejoin their leaf (pushbroom only). Off:
-    # on the realistic sim it raises the share of labelled points (0.41 -> 0.77 of well-seen
-    # leaves at >= 98 %) but unmasks touching-leaf errors (worst whole-leaf area 2.54 -> 3.53 %)
-    # and worsens the pushbroom plant area p95 (8.44 -> 8.82 %): benchmarks leaf_geometry, traits
-    claim_mixed_rims: bool = False
+    # the ToF's unlabelled mixed returns at leaf outlines rejoin their leaf (pushbroom only). On
+    # since the outline classes look through the ToF's dropout gaps and read the depth image
+    # (processing.occlusion): on 8 held-out plants x 2 realistic stations (benchmarks
+    # plant_area) it raised the leaves labelled >= 98 % 0.72 -> 0.90 (shipped ToF) and
+    # 0.41 -> 0.79, and moved the plant area bias -7.7 -> -6.4 % and -8.0 -> -6.4 % (p95
+    # 16.6 -> 15.1 % and 17.0 -> 15.9 %). It was off before because, with every dropout counted as
+    # an occluder, it made plant areas worse (p95 8.44 -> 8.82 %, benchmarks traits)
+    claim_mixed_rims: bool = True
 
     def __post_init__(self) -> None:
         if self.correction_method not in ("ann", "search"):

@@ -17,7 +17,7 @@ and ``products.metrics["plant"]`` the plant's figures. Each view's own table sta
 (default 0.5), ``box_mm`` (000_...'s box threshold, ((xmin, xmax), (ymin, ymax), (zmin, zmax))
 in the cloud's frame), ``use_ndvi`` (default True), ``dark_dn`` (DN offset removed before NDVI,
 less what the cloud's source took off already, ``SpectralCloud.dark_subtracted_dn``),
-``min_leaf_area_mm2``, ``claim_mixed_rims`` (default False): on the pushbroom station (a ToF
+``min_leaf_area_mm2``, ``claim_mixed_rims`` (default True): on the pushbroom station (a ToF
 depth sensor) the unlabelled mixed returns at each leaf's outline join their leaf
 (:func:`processing.segmentation.claim_mixed_rims`) and are measured at its surface; the RGB-D
 sensor's stepped depth is not tested for them.
@@ -97,12 +97,33 @@ def _measure_view(inputs: CaptureInputs, cloud: SpectralCloud) -> _ViewTraits:
     mixed = None
     if opt.claim_mixed_rims and inputs.family == "pushbroom":  # the ToF's outline returns
         labels, mixed = claim_mixed_rims(cloud, labels)
-    traits = leaf_traits(cloud, labels, ndvi_offset=offset, plant=plant, mixed=mixed)
+    traits = leaf_traits(
+        cloud,
+        labels,
+        ndvi_offset=offset,
+        plant=plant,
+        mixed=mixed,
+        depth_mm=_depth_image(inputs, cloud),
+    )
     cloud.attributes["plant"] = plant | (
         labels >= 0
     )  # a leaf's rim is plant, whatever its spectrum
     cloud.attributes["leaf_id"] = labels
     return _ViewTraits(cloud, offset, plant, labels, traits)
+
+
+def _depth_image(inputs: CaptureInputs, cloud: SpectralCloud) -> np.ndarray | None:
+    """The depth frame a one-head pushbroom cloud was fused from (its lattice), for the leaves'
+    outline classes (:func:`processing.traits.leaf_traits` ``depth_mm``); None otherwise."""
+    depth = inputs.depth
+    if inputs.family != "pushbroom" or inputs.heads or depth is None:
+        return None
+    image = np.asarray(depth.depth_mm)
+    intr = cloud.depth_intrinsics
+    lattice = None if intr is None else (intr.height, intr.width)
+    if cloud.grid_shape is None or image.shape != tuple(cloud.grid_shape) or lattice != image.shape:
+        return None
+    return image
 
 
 def _write_view(
