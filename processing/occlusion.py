@@ -25,13 +25,15 @@ of the ellipse the visible leaf does not cover and that lies behind an occluded 
 outline (its nearest outline pixel is an occluded one, not a free margin: the leaf would have been
 seen beyond a free margin), carried onto the surface by the visible part's surface-per-plane
 ratio. (Taking every connected part of the ellipse outside the leaf that touched an occluded
-pixel let one occluded corner add the whole misfit of an ellipse along a long free margin.) The fit is trusted only when the free margin is at least five pixels,
+pixel let one occluded corner add the whole misfit of an ellipse along a long free margin; that
+larger area is kept as a floor of the upper bound.) The fit is trusted only when the free margin is at least five pixels,
 the ellipse covers the visible leaf (>= 90 % of it within one spacing) and it does not claim a
 leaf more than ``max_completion`` times the visible one; otherwise nothing is completed and the
 bounds say how little is known (upper bound: the visible area scaled up by the whole outline
 over its free part). The bounds of a completion are the 5th and 95th percentiles over fits to
 the free margin with one to three of its eight arcs left out, widened to at least the hidden
-stretch of the outline times the free margin's own radial misfit to the ellipse (1.96 RMS).
+stretch of the outline times the free margin's own radial misfit to the ellipse (1.96 RMS), and
+the upper one to at least the model-free bound above.
 """
 
 from __future__ import annotations
@@ -202,7 +204,7 @@ def complete_leaf(
     if len(free) < 5:
         return fallback
 
-    def hidden(points: np.ndarray) -> tuple[float, np.ndarray] | None:
+    def hidden(points: np.ndarray) -> tuple[float, np.ndarray, float] | None:
         try:
             (cx, cy), (a, b), ang = cv2.fitEllipseDirect(points.astype(np.float32))
         except cv2.error:
@@ -234,22 +236,26 @@ def complete_leaf(
         # ellipse whose nearest outline pixel is a free margin would have been seen there (the
         # ellipse passing a free margin is the model's misfit, not leaf)
         extra = (ell > 0) & (big == 0)
+        reach = 0.0  # every part of the ellipse beyond the leaf that reaches behind an occluder
         if extra.any() and len(hid):
             rows, cols = np.nonzero(extra)
             st_cells = lo + (np.stack([cols, rows], 1) - pad) * cell
             outline = np.concatenate([free, hid])
             _, nearest = cKDTree(outline).query(st_cells)
             behind = nearest >= len(free)
+            parts, _ = ndimage.label(extra)
+            touched = np.unique(parts[rows[behind], cols[behind]])
+            reach = float(np.isin(parts, touched[touched > 0]).sum() * cell**2)
             extra[rows[~behind], cols[~behind]] = False
         else:
             extra[:] = False
         union = big | extra.astype(np.uint8)
-        return float(extra.sum() * cell**2), union
+        return float(extra.sum() * cell**2), union, reach
 
     first = hidden(free)
     if first is None:
         return fallback
-    h0, union = first
+    h0, union, reach0 = first
     s_idx = np.flatnonzero(union.any(0))
     t_idx = np.flatnonzero(union.any(1))
     pad = (union.shape[1] - vis_img.shape[1]) // 2
@@ -270,7 +276,14 @@ def complete_leaf(
         lo_h, hi_h = float(np.percentile(draws, 5)), float(np.percentile(draws, 95))
         band = _outline_misfit_band(free, occluded_share)
         lo_h, hi_h = max(0.0, min(lo_h, h0 - band)), max(hi_h, h0 + band)
-    lo_h, hi_h = min(lo_h, h0), max(hi_h, h0)
+    # the upper bound reaches at least as far as the ellipse does behind the occluded stretches
+    # (the nearest-outline rule keeps the estimate from a free margin's misfit, but a leaf hidden
+    # under an occluder may go on past where its visible outline's nearest pixel is free) and as
+    # the model-free bound (the visible area scaled by the whole outline over its free part): on
+    # the leaf_geometry benchmark's hidden leaves the ellipse's own spread held the truth for
+    # 27-60 % of them, nearly all of the others above it
+    lo_h = min(lo_h, h0)
+    hi_h = max(hi_h, h0, reach0, (fallback_high - measured_mm2) / ratio)
     return Completion(
         measured_mm2,
         measured_mm2 + h0 * ratio,
