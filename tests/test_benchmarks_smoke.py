@@ -59,7 +59,14 @@ def _results_state() -> dict[str, tuple[int, int]]:
 # smoke forms too heavy for CI's budget on this 2-core machine (minutes of CPU each, or minutes of
 # wall clock by design: the night and throughput run a schedule on the wall clock): run them with
 # PLANTFUSE_BENCH_SMOKE=all; every benchmark's smoke form is still checked to exist, in CI too
-HEAVY = SLOW | {"traits", "night", "leaf_geometry", "calibration_robustness", "throughput"}
+HEAVY = SLOW | {
+    "traits",
+    "night",
+    "leaf_geometry",
+    "plant_area",
+    "calibration_robustness",
+    "throughput",
+}
 RUN_HEAVY = os.environ.get("PLANTFUSE_BENCH_SMOKE", "") == "all"
 
 
