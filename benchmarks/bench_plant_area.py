@@ -24,7 +24,19 @@ The plant total (sum of every label's ``area_cm2``, as ``plant_area_cm2``) less 
 Figures are the causes' mean over plants as % of the true plant area, the plant area error's
 bias and p95 of |error|, and the segmentation and whole-leaf figures of the issue.
 
-    python -m benchmarks plant_area            # 8 plants x 2 variants (~4 min on 2 cores)
+Measured (results/plant_area.json, % of the true plant, mean of 8; ``ship`` variant): before
+this benchmark's fixes (main 629bce7) missed_hidden -0.8, merged -1.2, unlabelled -1.6, impure
++0.7, rule_whole -0.7, rule_hidden -2.9, completion +2.0 (whole leaves over-completed by up to
++137 % behind the ToF's dropout ring, cancelling the under-completed hidden ones), bias -4.4 %,
+p95 15.6 %; after (gap look-through, depth image, nearest-outline completion, mixed rims
+claimed) unlabelled -0.9, rule_hidden -1.8, completion -2.0, bias -6.5 %, p95 15.1 %. What
+limits p95: leaves 3-18 % visible (missed or merged, -6 and -10 % of their plants) and the
+ellipse under-completing leaves 40-75 % visible (-27 to -58 %). Tried and not kept: the step
+rule loosened (max_kink 0.9 / 1.2: real leaves found 0.97 -> 0.93 / 0.90, merges), and small
+step-cut pieces joined across jump-free edges (p95 -> 14.0 / 13.7 %, but whole-leaf |error|
+3.1 -> 4.3 % and 6.1 -> 7.7 %: rim pieces became leaves of their own).
+
+    python -m benchmarks plant_area            # 8 plants x 2 variants (~2-3 min on 2 cores)
     python -m benchmarks plant_area --quick    # 3 plants
 """
 
