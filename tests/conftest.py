@@ -148,7 +148,32 @@ REALTIME: dict[str, str] = {
 }
 
 
+# the modules that take longest (minutes of CPU in a timed full run), longest first: the parallel
+# part hands modules to its workers in collection order, so starting these first keeps one
+# worker from running a long module alone at the end (longest-processing-time-first)
+LONGEST_FIRST: tuple[str, ...] = (
+    "test_bench_traits.py",
+    "test_calibration_range.py",
+    "test_benchmarks_smoke.py",
+    "test_reprocess.py",
+    "test_lamp_calibration.py",
+    "test_operator_mistakes.py",
+    "test_calibration_sim.py",
+    "test_lamp_calibration_pushbroom.py",
+    "test_registration_target.py",
+    "test_calibration_orientation.py",
+    "test_color_intrinsics.py",
+    "test_intrinsics_calibration.py",
+)
+
+
+def _module_rank(item) -> int:
+    name = Path(str(item.fspath)).name
+    return LONGEST_FIRST.index(name) if name in LONGEST_FIRST else len(LONGEST_FIRST)
+
+
 def pytest_collection_modifyitems(config, items):  # noqa: ARG001 - pytest's hook signature
+    items.sort(key=_module_rank)  # stable: every module keeps its own order
     for item in items:
         name = Path(str(item.fspath)).name
         test = getattr(item, "originalname", item.name)
