@@ -54,11 +54,11 @@ def station(variant: str):
     return cfg
 
 
-def score_plant(cfg, plant_id: str) -> list[dict]:
-    from fusion_sim import build_capture, leaf_visible_fraction
+def fused_sim_capture(cfg, plant_id: str):
+    """(capture, cloud): the simulated capture of ``plant_id`` on ``cfg`` fused as the fusion stage
+    does with the benchmark's calibration (``tests/fusion_sim.build_capture``)."""
+    from fusion_sim import build_capture
     from processing.fusion import FusionOptions, fuse_pushbroom
-    from processing.segmentation import claim_mixed_rims, label_leaves, plant_mask
-    from processing.traits import leaf_traits
 
     cap = build_capture(cfg, plant_id=plant_id)
     i = cap.inputs
@@ -72,6 +72,15 @@ def score_plant(cfg, plant_id: str) -> list[dict]:
         i.wavelengths_nm,
         FusionOptions(),
     )
+    return cap, cloud
+
+
+def score_plant(cfg, plant_id: str) -> list[dict]:
+    from fusion_sim import leaf_visible_fraction
+    from processing.segmentation import claim_mixed_rims, label_leaves, plant_mask
+    from processing.traits import leaf_traits
+
+    cap, cloud = fused_sim_capture(cfg, plant_id)
     visible = leaf_visible_fraction(cap)
     r, c = cloud.grid_index.T
     true_leaf = cap.clean_depth["leaf_id"][r, c]
@@ -81,7 +90,9 @@ def score_plant(cfg, plant_id: str) -> list[dict]:
         labels, mixed = claim_mixed_rims(cloud, labels)
     by_id = {  # the depth image too, as the traits stage gives it (outline classes, unfused pixels)
         t.leaf_id: t
-        for t in leaf_traits(cloud, labels, plant=plant, mixed=mixed, depth_mm=i.depth.depth_mm)
+        for t in leaf_traits(
+            cloud, labels, plant=plant, mixed=mixed, depth_mm=cap.inputs.depth.depth_mm
+        )
     }
     rows = []
     for truth in cap.leaf_truth:

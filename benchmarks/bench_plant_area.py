@@ -74,23 +74,12 @@ CLAIM_MIXED_RIMS = os.environ.get("PLANTFUSE_CLAIM_MIXED_RIMS", "") != "0"
 
 def measure(cfg, plant_id: str):
     """(capture, cloud, labels, traits by label, true leaf per point) as the traits stage."""
-    from fusion_sim import build_capture
-    from processing.fusion import FusionOptions, fuse_pushbroom
+    from benchmarks.bench_leaf_geometry import fused_sim_capture
     from processing.segmentation import claim_mixed_rims, label_leaves, plant_mask
     from processing.traits import leaf_traits
 
-    cap = build_capture(cfg, plant_id=plant_id)
+    cap, cloud = fused_sim_capture(cfg, plant_id)
     i = cap.inputs
-    cloud = fuse_pushbroom(
-        i.depth.depth_mm,
-        i.depth.intrinsics,
-        i.calibration.pushbroom("bench"),
-        i.depth_stage_position_mm,
-        i.cube,
-        i.line_positions_mm,
-        i.wavelengths_nm,
-        FusionOptions(),
-    )
     plant = plant_mask(cloud, 0.5)
     labels, mixed = label_leaves(cloud, plant), None
     if CLAIM_MIXED_RIMS:
