@@ -85,6 +85,7 @@ def test_registered_with_the_runner():
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(900)  # ~2 min on a quiet machine; it passed 300 s at load 8-9
 def test_smoke_form_end_to_end(tmp_path):
     """The smoke form on both families: 2 generated plants each captured through the daemon's
     capture sequence, processed by a processing worker and scored against the truth; every
