@@ -149,3 +149,50 @@ def test_events_name_the_side_heads_scan(two_head_capture) -> None:
         if json.loads(m.data)["event"] == "scan_done"
     ]
     assert [d.get("device") for d in done] == [None, "side_line_camera"]
+
+
+def test_sigterm_mid_scan_of_two_heads_ends_safe_with_every_recorded_line(tmp_path) -> None:
+    """SIGTERM while the stage carries the plant past both heads: aborted, every lamp off, the
+    stage stopped mid-travel, and the file keeps each head's recorded lines, readable per head."""
+    import asyncio
+    import os
+    import signal
+
+    from drivers.sim.timeloop import run
+    from plantfuse_station.acquisition.capture import capture_async
+    from plantfuse_station.recordings.inspect import inspect_capture
+
+    cfg = load_station(TINY)
+    station = build_station(cfg)
+    start, end = cfg.capture.scan_start_mm, cfg.capture.scan_end_mm
+    stage = station.world.stage
+
+    async def kill_mid_scan() -> None:
+        loop = asyncio.get_running_loop()
+        while not start + 0.4 * (end - start) < stage.position(loop.time()) < end:
+            await asyncio.sleep(0.01)
+        os.kill(os.getpid(), signal.SIGTERM)
+
+    async def main():
+        loop = asyncio.get_running_loop()
+        killer = asyncio.ensure_future(kill_mid_scan())
+        res = await capture_async(cfg, "sig", tmp_path, process=False, station=station)
+        killer.cancel()
+        await asyncio.sleep(0.5)  # the stage stays stopped, the lamps off
+        lamps_off = not any(lamp.on for lamp in station.world.lamps.values())
+        return res, lamps_off and not stage.busy(loop.time()), stage.position(loop.time())
+
+    res, safe, pos = run(main())
+    o = res.outcome
+    assert o.outcome == "aborted" and o.reason == "SIGTERM", o.reason
+    assert safe
+    assert start < pos < end + 1.0  # stopped mid-travel, not run on to the end
+    assert list(o.heads) == ["top", "side"]
+    d = inspect_capture(res.mcap_path)
+    assert d["complete"] and d["outcome"] == "aborted"
+    for name, h in o.heads.items():
+        assert 0 < h["lines_recorded"] < h["lines_expected"] + 1, (name, h)
+        inputs = load_capture(res.mcap_path, head=None if name == "top" else name)
+        assert inputs.cube.shape[0] == h["lines_recorded"], name  # nothing recorded was lost
+        assert np.all(np.isfinite(inputs.line_positions_mm)), name
+    assert signal.getsignal(signal.SIGTERM) == signal.SIG_DFL

@@ -391,6 +391,7 @@ async def fly_scan(ctx: CaptureContext, scan: ScanPlan) -> None:
     finally:
         await others.close()
         await record.close(stage_fly, reading)
+        others.record_counts()  # what every head recorded, should the scan end here
     await stage.stop()
     record.account(cam_fly.dropped_lines, len(ctx.poll_t))
     others.account()
@@ -462,16 +463,23 @@ class OtherHeads:
         for (r, _), rd in zip(self.heads, readings):
             await r.close_reading(rd)
 
-    def account(self) -> None:
-        """Each head's line accounting into ``outcome.heads`` (the primary head's first) and its
-        warnings into the outcome's, named by camera."""
+    def record_counts(self) -> None:
+        """Each head's line counts as they stand into ``outcome.heads`` (the primary head's
+        first): an aborted or failed scan keeps what every head recorded; :meth:`account`
+        completes them after a whole scan."""
         o = self.ctx.outcome
         if not self.heads:
             return
         keys = HeadLines("", "").summary().keys()
         o.heads = {self.ctx.station.heads()[0].name: {k: getattr(o, k) for k in keys}}
+        for r, _ in self.heads:
+            assert isinstance(r.o, HeadLines)
+            o.heads[r.o.head] = r.o.summary()
+
+    def account(self) -> None:
+        """Each head's line accounting into ``outcome.heads`` and its warnings into the
+        outcome's, named by camera."""
         for r, fly in self.heads:
             r.account(fly.dropped_lines, len(self.ctx.poll_t))
-            assert isinstance(r.o, HeadLines)
-            o.warnings += [f"{r.cam_name}: {w}" for w in r.o.warnings]
-            o.heads[r.o.head] = r.o.summary()
+            self.ctx.outcome.warnings += [f"{r.cam_name}: {w}" for w in r.o.warnings]
+        self.record_counts()
