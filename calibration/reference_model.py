@@ -30,6 +30,8 @@ state dict (``.pt``) and the search database (``.npz``) beside it.
 from __future__ import annotations
 
 import json
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
@@ -238,6 +240,40 @@ class ReferenceModel:
         bad = ~np.isfinite(f).all(1)
         out[bad] = np.nan
         return out
+
+    @contextmanager
+    def block_threads(self, threads: int = INFERENCE_THREADS) -> Iterator[None]:
+        """Torch on ``threads`` intra-op threads while :meth:`predict_into` runs blocks on
+        several Python threads (each block's ``addmm`` on its caller's thread: torch's own pool
+        on a loaded 2-core machine made 8,192-row blocks ~10x slower, measured)."""
+        prev = torch.get_num_threads()
+        torch.set_num_threads(max(1, threads))
+        try:
+            yield
+        finally:
+            torch.set_num_threads(prev)
+
+    def predict_into(self, features: np.ndarray, out: np.ndarray) -> None:
+        """:meth:`predict` of one block (n, F) into ``out`` (n, B) float32, on the calling
+        thread and the torch thread count it has (for :func:`processing.correction_image.
+        correct_image`, which runs blocks on several threads): the same folded layers, so the
+        same numbers as :meth:`predict` to float32 rounding."""
+        f = np.ascontiguousarray(features, np.float32)
+        if f.ndim != 2 or f.shape[1] != len(self.names):
+            raise ValueError(
+                f"features must be (N, {len(self.names)}) with columns {self.names}, got {f.shape}"
+            )
+        if out.shape != (len(f), len(self.wavelengths_nm)) or out.dtype != np.float32:
+            raise ValueError(
+                f"out must be float32 {(len(f), len(self.wavelengths_nm))}, got {out.dtype} {out.shape}"
+            )
+        w1t, b1, w2t, b2, x0 = self._folded()
+        with torch.inference_mode():
+            x = torch.from_numpy(f)
+            h = torch.addmm(b1, x - x0, w1t)
+            h.tanh_()
+            torch.addmm(b2, h, w2t, out=torch.from_numpy(out))
+        out[~np.isfinite(f).all(1)] = np.nan
 
     def _folded(
         self,

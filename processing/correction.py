@@ -18,6 +18,7 @@ highlights and from reference predictions near zero): see the ``FLAG_*`` bits.
 
 from __future__ import annotations
 
+from contextlib import AbstractContextManager
 from dataclasses import dataclass, replace
 from typing import Literal, Protocol, overload
 
@@ -51,6 +52,8 @@ __all__ = [
     "AnnReference",
     "SearchReference",
     "reflectance_from_rates",
+    "reflectance_block",
+    "reference_floor",
     "cloud_normals",
     "cloud_features",
     "correct_cloud",
@@ -118,6 +121,14 @@ class AnnReference:
     def predict(self, features: np.ndarray) -> np.ndarray:
         return self.model.predict(features)
 
+    def predict_into(self, features: np.ndarray, out: np.ndarray) -> None:
+        """One block into ``out`` on the calling thread (``ReferenceModel.predict_into``)."""
+        self.model.predict_into(features, out)
+
+    def block_threads(self) -> AbstractContextManager[None]:
+        """The model's thread setting for :meth:`predict_into` blocks (one torch thread each)."""
+        return self.model.block_threads()
+
 
 class SearchReference:
     """Nearest reference sample in feature space (001_..., "Model comparison"): weighted Euclidean
@@ -159,6 +170,45 @@ class SearchReference:
         return out
 
 
+def reference_floor(
+    bounds: CorrectionBounds, reference_max: np.ndarray | None, n_bands: int
+) -> np.ndarray:
+    """The reference rate (B,) float32 below which a point has no usable reference:
+    ``bounds.min_reference_fraction`` x the band's largest training rate, at least 1e-12."""
+    floor = np.zeros(n_bands, np.float32)
+    if reference_max is not None:
+        floor = bounds.min_reference_fraction * np.asarray(reference_max, np.float32)
+    return np.maximum(floor, np.float32(1e-12)).astype(np.float32)
+
+
+def reflectance_block(
+    pr: np.ndarray,
+    rr: np.ndarray,
+    rho: np.ndarray,
+    floor: np.ndarray,
+    bounds: CorrectionBounds,
+    refl: np.ndarray,
+    flags: np.ndarray,
+) -> None:
+    """:func:`reflectance_from_rates` on float32 rates ``pr``, ``rr`` (n, B), written into
+    ``refl`` (n, B) float32 and ``flags`` (n, B) uint8 (the saturation bit aside): in place, on
+    uint8 views of the boolean masks, so a block that fits the CPU cache costs a few passes."""
+    no_ref = ~(rr > floor)  # also NaN
+    with np.errstate(divide="ignore", invalid="ignore"):
+        np.divide(pr, rr, out=refl)
+    refl *= rho
+    refl[no_ref] = np.nan
+    np.multiply(no_ref.view(np.uint8), np.uint8(FLAG_NO_REFERENCE), out=flags)
+    with np.errstate(invalid="ignore"):
+        flags |= (refl < 0).view(np.uint8)  # FLAG_NEGATIVE == 1
+        near = refl < np.float32(bounds.near_zero)
+        near &= refl >= 0
+        flags |= near.view(np.uint8) << np.uint8(1)  # FLAG_NEAR_ZERO == 2
+        flags |= (refl > np.float32(bounds.upper)).view(np.uint8) << np.uint8(
+            2
+        )  # FLAG_ABOVE_BOUND == 4
+
+
 def reflectance_from_rates(
     plant_rate: np.ndarray,
     reference_rate: np.ndarray,
@@ -176,24 +226,11 @@ def reflectance_from_rates(
     rho = np.asarray(reference_reflectance, np.float32)
     if rho.shape != (pr.shape[1],):
         raise ValueError(f"reference reflectance must have {pr.shape[1]} bands, got {rho.shape}")
-    floor = np.zeros(pr.shape[1], np.float32)
-    if reference_max is not None:
-        floor = bounds.min_reference_fraction * np.asarray(reference_max, np.float32)
-    # in place on float32 and uint8 views of the boolean masks: 10^6 points x 25 bands in ~0.2 s
-    no_ref = ~(rr > np.maximum(floor, np.float32(1e-12)))  # also NaN
-    with np.errstate(divide="ignore", invalid="ignore"):
-        refl = np.divide(pr, rr)
-    refl *= rho
-    refl[no_ref] = np.nan
-    flags = no_ref.view(np.uint8) * np.uint8(FLAG_NO_REFERENCE)
-    with np.errstate(invalid="ignore"):
-        flags |= (refl < 0).view(np.uint8)  # FLAG_NEGATIVE == 1
-        near = refl < np.float32(bounds.near_zero)
-        near &= refl >= 0
-        flags |= near.view(np.uint8) << np.uint8(1)  # FLAG_NEAR_ZERO == 2
-        flags |= (refl > np.float32(bounds.upper)).view(np.uint8) << np.uint8(
-            2
-        )  # FLAG_ABOVE_BOUND == 4
+    refl = np.empty(pr.shape, np.float32)
+    flags = np.empty(pr.shape, np.uint8)
+    reflectance_block(
+        pr, rr, rho, reference_floor(bounds, reference_max, pr.shape[1]), bounds, refl, flags
+    )
     if saturated is not None:
         flags[np.asarray(saturated, bool)] |= FLAG_SATURATED
     return refl, flags

@@ -1,0 +1,104 @@
+"""processing.correction_image.correct_image (issue 27 item 4) gives what the three-step path
+(light-field features -> the reference model's predict -> reflectance_from_rates) gives, to
+float32 rounding: reflectance within 1e-5 relative (a few float32 ulps through the net's two
+layers and the division), the same NaNs, the same flags."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from benchmarks.bench_correction_speed import synthetic_image
+from processing.correction import (
+    FLAG_SATURATED,
+    AnnReference,
+    CorrectionBounds,
+    SearchReference,
+    reflectance_from_rates,
+)
+from processing.correction_image import correct_image
+from processing.lightfield import light_field_features
+
+REL = 1e-5
+
+
+def _three_step(im, predictor, max_dn=None):
+    m = im["model"]
+    lf = light_field_features(im["points"], im["normals"], im["view"], im["lamps"])
+    cols = [lf.names.index(c) for c in predictor.names]
+    r = predictor.predict(lf.features[:, cols])
+    plant = (np.asarray(im["dn"], np.float32) - np.asarray(im["dark"], np.float32)) / np.float32(
+        im["integration_ms"]
+    )
+    sat = None if max_dn is None else im["dn"] >= max_dn
+    return reflectance_from_rates(
+        plant, r, m.reference_reflectance, CorrectionBounds(), m.y_max, sat
+    )
+
+
+@pytest.fixture(scope="module")
+def image():
+    im = synthetic_image(6_000, seed=3)
+    im["normals"][:40] = np.nan  # no normal: no features, no reference
+    im["normals"][40:60] = 0.0
+    return im
+
+
+def _fast(im, predictor, **kw):
+    m = im["model"]
+    return correct_image(
+        im["points"],
+        im["normals"],
+        im["view"],
+        im["lamps"],
+        predictor,
+        im["dn"],
+        im["dark"],
+        im["integration_ms"],
+        m.reference_reflectance,
+        CorrectionBounds(),
+        m.y_max,
+        **kw,
+    )
+
+
+def _assert_same(a_refl, a_flags, b_refl, b_flags):
+    assert np.array_equal(np.isnan(a_refl), np.isnan(b_refl))
+    ok = np.isfinite(a_refl)
+    assert ok.mean() > 0.9
+    rel = np.abs(a_refl[ok] - b_refl[ok]) / np.maximum(np.abs(b_refl[ok]), 1e-3)
+    assert rel.max() <= REL, rel.max()
+    assert np.array_equal(a_flags, b_flags)
+
+
+@pytest.mark.parametrize("workers,chunk", [(1, 1000), (2, 512), (3, 1 << 13)])
+def test_ann_one_pass_equals_three_steps(image, workers, chunk):
+    ann = AnnReference(image["model"])
+    ref, ref_flags = _three_step(image, ann, max_dn=3500)
+    got = _fast(image, ann, workers=workers, chunk=chunk, max_dn=3500)
+    _assert_same(got.reflectance, got.flags, ref, ref_flags)
+    assert np.isnan(got.reflectance[:60]).all()
+    assert ((got.flags & FLAG_SATURATED) != 0).any()
+    flags = got.flags & ~np.uint8(FLAG_SATURATED)
+    assert np.unique(flags).size >= 3  # several flag kinds met, not a trivial image
+
+
+def test_search_predictor_without_block_form(image):
+    search = SearchReference(image["model"], workers=1)
+    ref, ref_flags = _three_step(image, search)
+    got = _fast(image, search, workers=2, chunk=700)
+    assert np.array_equal(got.reflectance, ref, equal_nan=True)
+    assert np.array_equal(got.flags, ref_flags)
+
+
+def test_bad_input_names_the_field(image):
+    ann = AnnReference(image["model"])
+    with pytest.raises(ValueError, match="dn must be"):
+        im = dict(image, dn=image["dn"][:10])
+        _fast(im, ann)
+    with pytest.raises(ValueError, match="normals shape"):
+        _fast(dict(image, normals=image["normals"][:10]), ann)
+    with pytest.raises(ValueError, match="workers"):
+        _fast(image, ann, workers=0)
+    with pytest.raises(ValueError, match="lamp count differs"):
+        _fast(dict(image, lamps=np.vstack([image["lamps"], image["lamps"]])), ann)
