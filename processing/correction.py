@@ -190,23 +190,26 @@ def reflectance_block(
     refl: np.ndarray,
     flags: np.ndarray,
 ) -> None:
-    """:func:`reflectance_from_rates` on float32 rates ``pr``, ``rr`` (n, B), written into
+    """:func:`reflectance_from_rates` on float32 rates ``pr``, ``rr`` (n, B) with ``rho`` and
+    ``floor`` (B,) or tiled to (n, B), written into
     ``refl`` (n, B) float32 and ``flags`` (n, B) uint8 (the saturation bit aside): in place, on
     uint8 views of the boolean masks, so a block that fits the CPU cache costs a few passes."""
-    no_ref = ~(rr > floor)  # also NaN
+    ok = rr > floor  # False also for NaN
     with np.errstate(divide="ignore", invalid="ignore"):
-        np.divide(pr, rr, out=refl)
+        np.divide(pr, np.where(ok, rr, np.float32(np.nan)), out=refl)  # NaN without a reference
     refl *= rho
-    refl[no_ref] = np.nan
-    np.multiply(no_ref.view(np.uint8), np.uint8(FLAG_NO_REFERENCE), out=flags)
+    # uint8 adds and multiplies, not shifts (numpy's uint8 shifts are not vectorised: ~10x slower)
+    np.subtract(np.uint8(1), ok.view(np.uint8), out=flags)
+    flags *= np.uint8(FLAG_NO_REFERENCE)
     with np.errstate(invalid="ignore"):
-        flags |= (refl < 0).view(np.uint8)  # FLAG_NEGATIVE == 1
-        near = refl < np.float32(bounds.near_zero)
-        near &= refl >= 0
-        flags |= near.view(np.uint8) << np.uint8(1)  # FLAG_NEAR_ZERO == 2
-        flags |= (refl > np.float32(bounds.upper)).view(np.uint8) << np.uint8(
-            2
-        )  # FLAG_ABOVE_BOUND == 4
+        # negative -> 2 - 1 == FLAG_NEGATIVE; 0 <= r < near_zero -> 2 == FLAG_NEAR_ZERO
+        low = (refl < np.float32(bounds.near_zero)).view(np.uint8)
+        low += low
+        low -= (refl < 0).view(np.uint8)
+        flags |= low
+        above = (refl > np.float32(bounds.upper)).view(np.uint8)
+        above *= np.uint8(FLAG_ABOVE_BOUND)
+        flags |= above
 
 
 def reflectance_from_rates(

@@ -33,9 +33,60 @@ from .correction import (
     reference_floor,
     reflectance_block,
 )
-from .lightfield import _features_block, feature_names
+from .lightfield import feature_names
 
-__all__ = ["ImageCorrection", "correct_image", "default_workers"]
+__all__ = ["ImageCorrection", "correct_image", "default_workers", "features_block"]
+
+
+def _angle_deg(cos: np.ndarray) -> np.ndarray:
+    """Degrees from cosines, clipped to [-1, 1] (rounding), in place."""
+    np.clip(cos, -1.0, 1.0, out=cos)
+    np.arccos(cos, out=cos)
+    return np.degrees(cos, out=cos)
+
+
+def features_block(
+    p: np.ndarray, n: np.ndarray, vo: np.ndarray, lamps: np.ndarray, out: np.ndarray
+) -> None:
+    """:func:`processing.lightfield.light_field_features` of one block (Fig. 1C; the same
+    definitions, orientation toward the viewer and degenerate azimuth rule as
+    :func:`processing.lightfield._features_block`) into ``out`` (n, 3L + 5), on the vectors'
+    components as contiguous rows (no (n, 3) einsums, no per-lamp unit tangent arrays):
+    the same float64 values to a few ulps."""
+    n_l = len(lamps)
+    pt = np.ascontiguousarray(p.T)  # (3, n)
+    nt = np.array(n.T, float)  # normalised in place below
+    v = (vo[:, None] if vo.ndim == 1 else vo.T) - pt
+    d_v = np.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
+    with np.errstate(invalid="ignore", divide="ignore"):
+        v /= d_v
+        nt /= np.sqrt(nt[0] * nt[0] + nt[1] * nt[1] + nt[2] * nt[2])
+        c_v = nt[0] * v[0] + nt[1] * v[1] + nt[2] * v[2]
+        flip = c_v < 0  # orient toward the viewer
+        nt[:, flip] *= -1.0
+        np.abs(c_v, out=c_v)
+        has_n = np.isfinite(nt).all(0)
+        vt = v - c_v * nt  # the view direction's tangential part
+        vt_norm = np.sqrt(vt[0] * vt[0] + vt[1] * vt[1] + vt[2] * vt[2])
+        out[:, n_l] = d_v
+        out[:, 2 * n_l + 1] = _angle_deg(c_v.copy())
+        for k, lamp in enumerate(lamps):
+            lu = lamp[:, None] - pt
+            d = np.sqrt(lu[0] * lu[0] + lu[1] * lu[1] + lu[2] * lu[2])
+            lu /= d
+            out[:, k] = d
+            c_l = nt[0] * lu[0] + nt[1] * lu[1] + nt[2] * lu[2]
+            lu -= c_l * nt  # the lamp direction's tangential part
+            out[:, n_l + 1 + k] = _angle_deg(c_l)
+            lt_norm = np.sqrt(lu[0] * lu[0] + lu[1] * lu[1] + lu[2] * lu[2])
+            cos_az = lu[0] * vt[0] + lu[1] * vt[1] + lu[2] * vt[2]
+            cos_az /= lt_norm * vt_norm
+            az = _angle_deg(cos_az)
+            # undefined when either direction is along the normal: no azimuth, take 0
+            az[(lt_norm < 1e-9) | (vt_norm < 1e-9)] = 0.0
+            out[:, 2 * n_l + 2 + k] = az
+    out[:, 3 * n_l + 2 :] = p
+    out[~has_n] = np.nan
 
 
 @dataclass(frozen=True)
@@ -112,7 +163,12 @@ def correct_image(
     cols = [names.index(c) for c in predictor.names]
     identity = cols == list(range(len(names)))
     bounds = CorrectionBounds() if bounds is None else bounds
-    floor = reference_floor(bounds, reference_max, n_b)
+    # per-band rows tiled to a block: same-shape loops are ~4x faster than (B,)-row broadcasts
+    rows = min(chunk, len(p))
+    floor = np.ascontiguousarray(
+        np.broadcast_to(reference_floor(bounds, reference_max, n_b), (rows, n_b))
+    )
+    rho_t = np.ascontiguousarray(np.broadcast_to(rho, (rows, n_b)))
     t = np.float32(integration_ms)
     refl = np.empty((len(p), n_b), np.float32)
     flags = np.empty((len(p), n_b), np.uint8)
@@ -121,7 +177,7 @@ def correct_image(
     def block(s: int) -> None:
         e = min(s + chunk, len(p))
         f = np.empty((e - s, len(names)))
-        _features_block(p[s:e], n[s:e], vo if vo.ndim == 1 else vo[s:e], lamps, f)
+        features_block(p[s:e], n[s:e], vo if vo.ndim == 1 else vo[s:e], lamps, f)
         f_in = f if identity else f[:, cols]
         if into is not None:
             rr = np.empty((e - s, n_b), np.float32)
@@ -130,7 +186,8 @@ def correct_image(
             rr = np.asarray(predictor.predict(f_in), np.float32)
         pr = np.subtract(d[s:e], dark, dtype=np.float32)
         pr /= t
-        reflectance_block(pr, rr, rho, floor, bounds, refl[s:e], flags[s:e])
+        k = e - s
+        reflectance_block(pr, rr, rho_t[:k], floor[:k], bounds, refl[s:e], flags[s:e])
         if max_dn is not None:
             flags[s:e][d[s:e] >= max_dn] |= FLAG_SATURATED
 

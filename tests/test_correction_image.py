@@ -102,3 +102,24 @@ def test_bad_input_names_the_field(image):
         _fast(image, ann, workers=0)
     with pytest.raises(ValueError, match="lamp count differs"):
         _fast(dict(image, lamps=np.vstack([image["lamps"], image["lamps"]])), ann)
+
+
+@pytest.mark.parametrize("lamps_n,per_point_view", [(1, False), (3, True)])
+def test_features_block_equals_light_field_features(lamps_n, per_point_view):
+    from processing.correction_image import features_block
+
+    rng = np.random.default_rng(lamps_n)
+    p = rng.uniform(-200, 200, (3000, 3))
+    n = rng.normal(size=(3000, 3))
+    n[:5] = np.nan
+    n[5:8] = 0.0
+    lamps = rng.uniform(-800, 800, (lamps_n, 3))
+    vo = rng.uniform(-900, 900, (3000, 3)) if per_point_view else np.array([55.0, -750.0, 780.0])
+    if per_point_view:  # one viewer along the point's normal: the degenerate azimuth
+        vo[8] = p[8] + 100 * n[8] / np.linalg.norm(n[8])
+    ref = light_field_features(p, n, vo, lamps).features
+    got = np.empty_like(ref)
+    features_block(p, n, vo, lamps, got)
+    assert np.array_equal(np.isnan(got), np.isnan(ref))
+    ok = np.isfinite(ref)
+    np.testing.assert_allclose(got[ok], ref[ok], rtol=1e-9, atol=1e-9)
