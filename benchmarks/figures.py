@@ -279,6 +279,28 @@ ROWS: tuple[Row, ...] = (
         untraced="0.51 / 4.2",
     ),
     Row(
+        "correction of a 911,120-point synthetic image, ANN one pass on every core / on one thread, s (wall / CPU each)",
+        "correction_speed",
+        (
+            "ann_seconds_per_image",
+            "ann_cpu_seconds_per_image",
+            "ann_one_worker_seconds_per_image",
+            "ann_one_worker_cpu_seconds_per_image",
+        ),
+        "144",
+        "<= 0.3",
+    ),
+    Row(
+        "the same, three steps over the whole image (the path on main) / one (N, 20) x (20, 25) matmul, s (wall / CPU each)",
+        "correction_speed",
+        (
+            "three_step_seconds_per_image",
+            "three_step_cpu_seconds_per_image",
+            "matmul_seconds_per_image",
+            "matmul_cpu_seconds_per_image",
+        ),
+    ),
+    Row(
         "pushbroom reflectance RMSE reduction vs flat white, %",
         "correction_pushbroom",
         ("pushbroom_reflectance_rmse_reduction_pct",),

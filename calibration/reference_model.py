@@ -273,7 +273,9 @@ class ReferenceModel:
             h = torch.addmm(b1, x - x0, w1t)
             h.tanh_()
             torch.addmm(b2, h, w2t, out=torch.from_numpy(out))
-        out[~np.isfinite(f).all(1)] = np.nan
+        # a row with a NaN or infinite feature: its sum through one small matmul is not finite
+        # (an axis-1 all() over 8 columns costs ~10x more)
+        out[~np.isfinite(f @ np.ones(f.shape[1], np.float32))] = np.nan
 
     def _folded(
         self,

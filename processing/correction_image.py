@@ -62,10 +62,10 @@ def features_block(
         v /= d_v
         nt /= np.sqrt(nt[0] * nt[0] + nt[1] * nt[1] + nt[2] * nt[2])
         c_v = nt[0] * v[0] + nt[1] * v[1] + nt[2] * v[2]
+        has_n = np.isfinite(c_v)  # False for a zero, NaN or infinite normal
         flip = c_v < 0  # orient toward the viewer
         nt[:, flip] *= -1.0
         np.abs(c_v, out=c_v)
-        has_n = np.isfinite(nt).all(0)
         vt = v - c_v * nt  # the view direction's tangential part
         vt_norm = np.sqrt(vt[0] * vt[0] + vt[1] * vt[1] + vt[2] * vt[2])
         out[:, n_l] = d_v
@@ -86,7 +86,8 @@ def features_block(
             az[(lt_norm < 1e-9) | (vt_norm < 1e-9)] = 0.0
             out[:, 2 * n_l + 2 + k] = az
     out[:, 3 * n_l + 2 :] = p
-    out[~has_n] = np.nan
+    if not has_n.all():
+        out[~has_n] = np.nan
 
 
 @dataclass(frozen=True)
@@ -120,7 +121,7 @@ def correct_image(
     bounds: CorrectionBounds | None = None,
     reference_max: np.ndarray | None = None,
     max_dn: int | None = None,
-    chunk: int = 1 << 13,
+    chunk: int = 1 << 14,
     workers: int | None = None,
 ) -> ImageCorrection:
     """Reflectance and flags of ``N`` points (``points_mm`` (N, 3) station frame, unit
