@@ -170,6 +170,7 @@ def correct_image(
         np.broadcast_to(reference_floor(bounds, reference_max, n_b), (rows, n_b))
     )
     rho_t = np.ascontiguousarray(np.broadcast_to(rho, (rows, n_b)))
+    dark_t = np.ascontiguousarray(np.broadcast_to(dark, (rows, n_b)))
     t = np.float32(integration_ms)
     refl = np.empty((len(p), n_b), np.float32)
     flags = np.empty((len(p), n_b), np.uint8)
@@ -185,9 +186,9 @@ def correct_image(
             into(f_in, rr)
         else:
             rr = np.asarray(predictor.predict(f_in), np.float32)
-        pr = np.subtract(d[s:e], dark, dtype=np.float32)
-        pr /= t
         k = e - s
+        pr = np.subtract(d[s:e], dark_t[:k], dtype=np.float32)
+        pr /= t
         reflectance_block(pr, rr, rho_t[:k], floor[:k], bounds, refl[s:e], flags[s:e])
         if max_dn is not None:
             flags[s:e][d[s:e] >= max_dn] |= FLAG_SATURATED
