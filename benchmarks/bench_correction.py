@@ -27,8 +27,9 @@ reflectance RMSE reduction 40 % against 88.6 %, ``benchmarks/correction_inputs.p
    ``leaf_normal_error_median_deg_{ray,svd}``: the evaluated leaf points' normals against the
    sim's true ones, by the ray fit the correction uses and by the SVD plane fit.
 4. Speed for a 911,120-point image (the paper's data set size): ANN and KD-tree search, features
-   included (``ann_seconds_per_image``, ``search_seconds_per_image``; paper 2.4 and 12.4 min in
-   MATLAB) and the normal estimators on a 720 x 1280 depth image.
+   included (``ann_seconds_per_image``: :func:`processing.correction_image.correct_image`, one
+   blockwise pass, since issue 27; ``search_seconds_per_image``: the three whole-image steps;
+   paper 2.4 and 12.4 min in MATLAB) and the normal estimators on a 720 x 1280 depth image.
 
 Support: ``reflectance_rmse_supported_*`` repeat the comparison on the evaluated points whose
 features lie within the reference samples' reach (nearest training sample, in the model's
@@ -73,6 +74,7 @@ from processing.correction import (
     correct_cloud,
     reflectance_from_rates,
 )
+from processing.correction_image import correct_image
 from processing.lightfield import (
     light_field_features,
     normals_cross,
@@ -439,7 +441,24 @@ def run(
         )
         reflectance_from_rates(plant, r, rho, bounds, ref_max)
 
-    ann_s, ann_cpu = best_of_cpu(lambda: correct_with(ann), 1 if smoke else 2)
+    def correct_ann_one_pass() -> None:
+        # processing.correction_image.correct_image: the same numbers, in one blockwise pass on
+        # every core (benchmarks correction_speed times both forms against each other)
+        correct_image(
+            pts,
+            nrm,
+            c0.view_origin_mm,
+            lamps,
+            ann,
+            dn,
+            dark,
+            c0.integration_ms,
+            rho,
+            bounds,
+            ref_max,
+        )
+
+    ann_s, ann_cpu = best_of_cpu(correct_ann_one_pass, 1 if smoke else 2)
     search_s, search_cpu = best_of_cpu(lambda: correct_with(search), 1)
     figs += [
         Figure("ann_seconds_per_image", ann_s, "s"),
