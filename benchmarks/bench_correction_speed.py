@@ -24,7 +24,8 @@ What limits it (cProfile of one thread, 56 blocks of 16,384 points, load ~3 on 2
 5abaf4e): features ~0.27 s (three arccos and four square roots a point in float64), the net
 ~0.26 s (torch's ``tanh_`` 0.11 s, the two ``addmm`` 0.11 s: the output layer alone is the
 ``matmul`` row), reflectance and flags ~0.16 s, plant rate ~0.05 s: ~0.56 s of CPU, so <= 0.3 s
-needs both cores. Not kept: the layers as numpy (OpenBLAS) matmuls with the biases folded in
+needs both cores (measured at 36c4a18 when both were free, load 1.5: 0.342 s wall, 0.64 s CPU;
+under load 2.6-4.8 one core is left and the two workers are no faster than one). Not kept: the layers as numpy (OpenBLAS) matmuls with the biases folded in
 (1.3x faster single-threaded in isolation, but 2x slower in the pipeline with OpenBLAS's own
 threads under load, and 1.4e-5 relative from the reference path, beyond the 1e-5 held).
 ``smoke``: 20,000 points, one run.
