@@ -42,6 +42,9 @@ SLOW: dict[str, str] = {
     ),
     "test_heads_capture.py::test_replay_reads_each_head": "replays the two-head capture",
     "test_heads_capture.py::test_events_name_the_side_heads_scan": "reads the two-head capture",
+    "test_heads_capture.py::test_sigterm_mid_scan_of_two_heads_ends_safe_with_every_recorded_line": (
+        "captures the tiny two-head station and interrupts it"
+    ),
     "test_heads_fusion.py::test_fusion_stage_merges_both_heads_with_provenance": (
         "captures a two-head scan of the whole plant and fuses both heads"
     ),

@@ -47,6 +47,7 @@ def test_every_module_that_captures_is_slow() -> None:
 QUICK_WITH_SMALL_STATIONS = {
     "test_devices_verdicts.py": "device checks of the 64-pixel daemon station (~5 s each)",
     "test_monitor_alerts.py": "its one daemon capture is marked slow by name",
+    "test_heads_capture.py": "its captures of the tiny two-head station are marked slow by name",
     "test_truth_apart.py": "its one processed capture is marked slow by name",
     "test_slow_marks.py": "names the heavy calls, calls none",
     "test_messages.py": "serves a Daemon's control socket only (no devices, no capture; ~1 s a test)",
