@@ -99,26 +99,12 @@ def score_capture(
         truth = truth_for(station_yaml, plant_id, np.zeros(3))  # holder frame = platform at angle 0
         true_leaves = truth.leaves()
         visible = {t["leaf_id"]: float("nan") for t in true_leaves}
-    rows = []
-    for t, f in match_leaves(true_leaves, found):
-        rows.append(
-            {
-                "leaf_id": t["leaf_id"],
-                "area_true_cm2": float(t["area_cm2"]),
-                "inclination_true_deg": float(t["inclination_deg"]),
-                "visible_fraction": float(visible.get(t["leaf_id"], float("nan"))),
-                "area_cm2": None if f is None else float(f["area_cm2"]),
-                "inclination_deg": None if f is None else float(f["inclination_deg"]),
-            }
-        )
-    return PlantScore(
+    return _scored(
         family,
         plant_id,
-        rows,
-        float(sum(t["area_cm2"] for t in true_leaves)),
-        float(sum(float(f["area_cm2"]) for f in found)),
-        len(true_leaves),
-        len(found),
+        true_leaves,
+        found,
+        lambda leaf_id: {"visible_fraction": float(visible.get(leaf_id, float("nan")))},
     )
 
 
