@@ -32,11 +32,12 @@ surface two heads saw is counted once.
    return, or a point its fusion dropped because its spectral camera could not see it) does not
    cover it: head ``i`` did not count that surface. Uncovered seams one pixel wide (the two
    lattices' outline rules and half a pixel of misregistration) count as covered
-   (:func:`_thin_gaps_covered`).
+   (:func:`processing.leaf_union.thin_gaps_covered`).
 4. **Union area**: the leaf's heads in the station's order (the primary, top head first: its
    view is the frontal one of most leaves, and the one-head figures are its); the first
    head's measured area, plus each other head's footprints of the leaf points no head before it
-   covers (:func:`union_leaf_areas`). The whole-leaf estimate completes what no head saw: the
+   covers (:func:`processing.leaf_union.union_leaf_areas`, as for the snapshot station's
+   views). The whole-leaf estimate completes what no head saw: the
    first head's own completion (:mod:`processing.occlusion`) estimated its hidden part, the other
    heads measured some of it, so the estimate is ``max(union, first head's estimate)``;
    ``visible_fraction = union / estimate`` counts all heads.
@@ -55,6 +56,8 @@ import numpy as np
 from scipy import ndimage
 
 from .cloud import SpectralCloud
+from .leaf_union import coverage_matrix, union_estimate, union_leaf_areas
+from .leaf_union import union_quality as _quality
 from .segmentation import depth_frame_points
 from .traits import LeafTraits, leaf_traits_and_areas
 
@@ -208,50 +211,6 @@ def _depth_step(z: np.ndarray) -> np.ndarray:
     return np.where(np.isfinite(m), m, np.nan)
 
 
-def _thin_gaps_covered(
-    cloud: SpectralCloud, on: np.ndarray, covered: np.ndarray, opening_px: int
-) -> np.ndarray:
-    """``covered`` with the uncovered leaf points in bands narrower than ``opening_px`` pixels
-    (a morphological opening of the uncovered leaf pixels on the head's own lattice, a square of
-    ``opening_px`` pixels) counted as covered: a one-pixel seam along another head's outline is
-    the two heads' outline rules and calibration disagreeing (mixed returns, half a pixel of
-    misregistration), not surface that head missed; a hidden part another head measured is an
-    area, and survives. 2 (the default): on development plants (not the benchmark's), 1 (no
-    opening) added 0.5-2.7 cm2 to leaves the top saw whole, 3 dropped a fifth of the hidden
-    part the side measured."""
-    if opening_px <= 1 or cloud.grid_index is None or cloud.grid_shape is None:
-        return covered
-    gi = cloud.grid_index
-    gap = np.zeros(cloud.grid_shape, bool)
-    unc = on & ~covered
-    gap[gi[unc, 0], gi[unc, 1]] = True
-    kept = ndimage.binary_opening(gap, np.ones((opening_px, opening_px), bool))
-    return on & ~kept[gi[:, 0], gi[:, 1]] | (covered & ~on)
-
-
-def union_leaf_areas(
-    leaf_areas_mm2: list[np.ndarray], covered: list[list[np.ndarray | None]], order: list[int]
-) -> tuple[float, list[float], float, list[np.ndarray]]:
-    """One leaf over its heads (step 4): ``leaf_areas_mm2[k]`` head ``k``'s footprints of the
-    leaf's points, ``covered[k][i]`` which of them head ``i`` covers (None for ``i == k``),
-    ``order`` the heads, base first. Returns (union mm2, each head's added mm2, the shared mm2
-    not counted again, per head the points counted)."""
-    added = [0.0] * len(leaf_areas_mm2)
-    counted = [np.zeros(len(a), bool) for a in leaf_areas_mm2]
-    shared = 0.0
-    for pos, k in enumerate(order):
-        a = np.asarray(leaf_areas_mm2[k], float)
-        seen_before = np.zeros(len(a), bool)
-        for i in order[:pos]:
-            cov = covered[k][i]
-            if cov is not None:
-                seen_before |= cov
-        counted[k] = ~seen_before
-        added[k] = float(a[~seen_before].sum())
-        shared += float(a[seen_before].sum())
-    return float(sum(added)), added, shared, counted
-
-
 def heads_plant(
     heads: list[HeadLeaves],
     per_head_traits: list[list[LeafTraits]],
@@ -268,17 +227,17 @@ def heads_plant(
     if not (n == len(per_head_traits) == len(per_head_point_areas) == len(identity.labels)):
         raise ValueError("heads_plant: one cloud, traits, point areas and labels per head")
     # cov[j][i]: which of head j's points head i covers (leaf points only are ever used)
-    cov: list[list[np.ndarray | None]] = [[None] * n for _ in range(n)]
-    for j, hj in enumerate(heads):
-        on = identity.labels[j] >= 0
-        for i, hi in enumerate(heads):
-            if i == j:
-                continue
-            c = np.zeros(len(hj.cloud), bool)
-            if on.any():
-                pts = _in_frame(hj.cloud.points_mm[on], hj.stage_mm, hi.stage_mm)
-                c[on] = coverage(pts, hi, identity.labels[i], tolerance_mm)
-            cov[j][i] = _thin_gaps_covered(hj.cloud, on, c, opening_px)
+    cov = coverage_matrix(
+        [h.cloud for h in heads],
+        identity.labels,
+        lambda j, i, pts: coverage(
+            _in_frame(pts, heads[j].stage_mm, heads[i].stage_mm),
+            heads[i],
+            identity.labels[i],
+            tolerance_mm,
+        ),
+        opening_px,
+    )
     counted = {h.name: np.zeros(len(h.cloud), bool) for h in heads}
     leaves = []
     for leaf in range(identity.count):
@@ -319,16 +278,13 @@ def _leaf_over_heads(
     _, added, shared, counted = union_leaf_areas(areas, covered, order)
     base = by_k[order[0]]
     # the base head's own measurement includes its filled dropouts; the others' added footprints
-    union = base.area_measured_cm2 * 100.0 + sum(added[k] for k in order[1:])
-    estimate = max(union, base.area_cm2 * 100.0)
-    high = base.area_cm2_high * 100.0 if np.isfinite(base.area_cm2_high) else float("nan")
+    union, estimate, high, visible = union_estimate(base, sum(added[k] for k in order[1:]))
     w = np.array([max(by_k[k].area_measured_cm2, 0.0) for k in order], float)
     w = w / w.sum() if w.sum() > 0 else np.full(len(order), 1.0 / len(order))
     normal = _mean_normal([by_k[k].normal for k in order], w)
     vertical = all(np.isfinite(by_k[k].inclination_deg) for k in order)
     centroid = _union_centroid(heads, sels, areas, counted, order)
     spec = by_k[0] if 0 in by_k else base  # the primary head's spectra when it saw the leaf
-    visible = union / estimate if estimate > 0 else float("nan")
     traits = LeafTraits(
         leaf_id=leaf,
         points=int(sum(t.points for _, t in seen)),
@@ -341,7 +297,7 @@ def _leaf_over_heads(
         mean_spectrum=list(spec.mean_spectrum),
         area_measured_cm2=union / 100.0,
         area_cm2_low=union / 100.0,
-        area_cm2_high=max(high, estimate) / 100.0 if np.isfinite(high) else float("nan"),
+        area_cm2_high=high / 100.0,
         visible_fraction=float(visible),
         azimuth_deg=_azimuth(normal),
         length_mm=base.length_mm,
@@ -404,18 +360,6 @@ def _azimuth(normal: np.ndarray) -> float:
     if np.hypot(normal[0], normal[1]) <= 1e-6:
         return float("nan")
     return float(np.degrees(np.arctan2(normal[1], normal[0])) % 360.0)
-
-
-def _quality(traits: list[LeafTraits], visible: float) -> str:
-    """ "small" when every head's view was small, "at_image_edge" when every head's was at its
-    image edge, "partly_hidden" when all heads together saw < 95 % of the estimate, else "ok"."""
-    if all(t.quality == "small" for t in traits):
-        return "small"
-    if all(t.quality == "at_image_edge" for t in traits):
-        return "at_image_edge"
-    if not visible >= 0.95:
-        return "partly_hidden"
-    return "ok"
 
 
 @dataclass

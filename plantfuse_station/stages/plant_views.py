@@ -1,6 +1,7 @@
 """The snapshot station's views as one plant, for the traits stage: each view's leaves given
 their physical leaf ids (:func:`processing.leaf_identity.identify_leaves`) in the holder frame, and
-the per-view measurements merged into one record per leaf (:mod:`processing.plant_traits`).
+the per-view measurements merged into one record per leaf (:mod:`processing.plant_traits`), its
+area the union of the surfaces the views saw of it, shared surface counted once.
 
 The holder frame is the multiview stage's (its ICP-refined per-view poses) when it ran on these
 clouds, else the holder axis's nominal rotation by each view's angle (the station geometry file's
@@ -16,8 +17,8 @@ from drivers.geometry import Pose
 from processing.cloud import SpectralCloud
 from processing.leaf_identity import LeafIdentity, identify_leaves
 from processing.multiview import holder_pose
-from processing.plant_traits import MergedLeaf, merge_view_leaves
-from processing.traits import LeafTraits, leaf_traits
+from processing.plant_traits import MergedLeaf, ViewSurfaces, merge_view_leaves
+from processing.traits import LeafTraits, leaf_traits_and_areas
 
 from plantfuse_station.geometry import geometry_path, load_geometry
 from plantfuse_station.stages.pipeline import CaptureInputs, Products
@@ -82,11 +83,13 @@ def plant_of_views(
     poses = view_poses(inputs, products, clouds)
     identity = identify_leaves([p.apply(c.points_mm) for p, c in zip(poses, clouds)], view_labels)
     masks = plant_masks if plant_masks is not None else [None] * len(clouds)
-    per_view = [
-        leaf_traits(c, lab, ndvi_offset=off, plant=m)
+    measured = [
+        leaf_traits_and_areas(c, lab, ndvi_offset=off, plant=m)
         for c, lab, off, m in zip(clouds, identity.labels, ndvi_offsets, masks)
     ]
-    leaves = merge_view_leaves(per_view, [p.rotation for p in poses], identity)
+    per_view = [m[0] for m in measured]
+    surfaces = ViewSurfaces(list(clouds), poses, [m[1] for m in measured])
+    leaves = merge_view_leaves(per_view, [p.rotation for p in poses], identity, surfaces)
     # a physical leaf no view measured a leaf's area of (slivers the vote left) is not a leaf
     keep = [m for m in leaves if m.traits.area_cm2 * 100.0 >= min_leaf_area_mm2]
     new_id = np.full(identity.count + 1, -1, np.int64)

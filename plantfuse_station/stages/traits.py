@@ -15,8 +15,10 @@ leaves, ``diagnostics/traits_head_<name>.*`` each head alone.
 
 Several views of one plant (the snapshot station's holder turns it) are one plant: each view is
 segmented on its own depth grid, its leaves get their physical leaf ids across views and the
-views' measurements are merged into one record per leaf (:mod:`plantfuse_station.stages.plant_views`);
-``traits.*`` then hold the physical leaves (``view`` -1: all views, centroids in the holder frame)
+views' measurements are merged into one record per leaf (:mod:`plantfuse_station.stages.plant_views`),
+its area the union of the views' surfaces (:mod:`processing.plant_traits`);
+``traits.*`` then hold the physical leaves (``view`` -1: all views, centroids in the holder frame;
+``meta.leaf_views``: per leaf the views, each one's own area, what each added, the shared area)
 and ``products.metrics["plant"]`` the plant's figures. Each view's own table stays as a diagnostic,
 ``diagnostics/traits_view<k>.*``, with that view's segmentation. Options (``inputs.options``): ``ndvi_threshold``
 (default 0.5), ``box_mm`` (000_...'s box threshold, ((xmin, xmax), (ymin, ymax), (zmin, zmax))
@@ -283,12 +285,17 @@ def _merged_plant(
 
 
 def _leaf_views(m: MergedLeaf, clouds: list[SpectralCloud]) -> dict[str, Any]:
-    """Which views saw a merged leaf, what each measured and whose measurement is its area."""
+    """Which views saw a merged leaf, what each measured alone, what each added to the union
+    (the base view, ``area_view``, its whole measurement) and the surface a later view saw
+    again (``area_shared_cm2``)."""
     return {
         "leaf_id": m.traits.leaf_id,
         "views": [clouds[k].view_id for k in m.views],
         "area_by_view_cm2": [round(a, 3) for a in m.area_by_view_cm2],
         "area_view": clouds[m.area_view].view_id,
+        "area_union": m.union,
+        "area_added_by_view_cm2": [round(a, 3) for a in m.added_by_view_cm2],
+        "area_shared_cm2": round(m.shared_cm2, 3),
     }
 
 
