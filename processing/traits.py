@@ -284,6 +284,7 @@ def leaf_traits_and_areas(
     plant: np.ndarray | None = None,
     mixed: np.ndarray | None = None,
     depth_mm: np.ndarray | None = None,
+    measure_unfused: bool = True,
 ) -> tuple[list[LeafTraits], np.ndarray]:
     """Traits of every leaf (label >= 0) of ``cloud`` and each point's footprint on its leaf's
     fitted surface (N,) mm2 (0 off the leaves; what ``area_measured_cm2`` sums, less the filled
@@ -303,7 +304,10 @@ def leaf_traits_and_areas(
     return) are then told nearer or farther by their measured depth
     (:func:`processing.occlusion.classify_boundary`) instead of counting as dropouts, and those
     that continue a leaf's surface (:func:`processing.segmentation.unfused_leaf_pixels`) are
-    measured with it: the depth sensor saw the leaf there, only its spectrum is missing."""
+    measured with it: the depth sensor saw the leaf there, only its spectrum is missing.
+    ``measure_unfused=False``: the depth image only classifies the outline, the leaf is its
+    fused points (whose footprints are the whole measured area: a union over several depth
+    images, :mod:`processing.leaf_union`, counts a surface by its points)."""
     if cloud.grid_index is None or cloud.grid_shape is None:
         raise ValueError(
             "the cloud has no grid_index/grid_shape: leaf area needs the organised depth grid"
@@ -327,7 +331,11 @@ def leaf_traits_and_areas(
         small_points=small_points,
         mixed=_point_mask(mixed, len(cloud), "mixed"),
         outline_grid=grid if depth_mm is None else _outline_grid(cloud, grid, depth_mm),
-        unfused=None if depth_mm is None else unfused_leaf_pixels(cloud, labels, depth_mm, fx),
+        unfused=(
+            None
+            if depth_mm is None or not measure_unfused
+            else unfused_leaf_pixels(cloud, labels, depth_mm, fx)
+        ),
     )
     areas = np.zeros(len(cloud))
     out = []

@@ -23,7 +23,7 @@ from processing.traits import LeafTraits, leaf_traits_and_areas
 from plantfuse_station.geometry import geometry_path, load_geometry
 from plantfuse_station.stages.pipeline import CaptureInputs, Products
 
-__all__ = ["holder_axis", "view_poses", "PlantOfViews", "plant_of_views"]
+__all__ = ["holder_axis", "view_poses", "view_depth", "PlantOfViews", "plant_of_views"]
 
 
 def holder_axis(inputs: CaptureInputs) -> tuple[np.ndarray, np.ndarray]:
@@ -59,6 +59,23 @@ def view_poses(
     return out
 
 
+def view_depth(inputs: CaptureInputs, cloud: SpectralCloud) -> np.ndarray | None:
+    """The RGB-D depth frame (mm, NaN or 0: no return) a view's cloud was made from, when its
+    lattice is the cloud's: its leaves' outlines are then classified against what the sensor
+    measured beyond them (:func:`processing.occlusion.classify_boundary`), not against the
+    edge of the registration's plant mask (the cloud has no point past it, which read as a
+    dropout wider than the gap looked through: a hidden margin on every leaf against the
+    background). None otherwise."""
+    if not 0 <= cloud.view_id < len(inputs.views):
+        return None
+    depth = np.asarray(inputs.views[cloud.view_id].rgbd.depth_mm, float)
+    intr = cloud.depth_intrinsics
+    lattice = None if intr is None else (intr.height, intr.width)
+    if cloud.grid_shape is None or depth.shape != tuple(cloud.grid_shape) or lattice != depth.shape:
+        return None
+    return depth
+
+
 @dataclass
 class PlantOfViews:
     leaves: list[MergedLeaf]
@@ -84,7 +101,14 @@ def plant_of_views(
     identity = identify_leaves([p.apply(c.points_mm) for p, c in zip(poses, clouds)], view_labels)
     masks = plant_masks if plant_masks is not None else [None] * len(clouds)
     measured = [
-        leaf_traits_and_areas(c, lab, ndvi_offset=off, plant=m)
+        leaf_traits_and_areas(
+            c,
+            lab,
+            ndvi_offset=off,
+            plant=m,
+            depth_mm=view_depth(inputs, c),
+            measure_unfused=False,  # the union counts a surface by its points
+        )
         for c, lab, off, m in zip(clouds, identity.labels, ndvi_offsets, masks)
     ]
     per_view = [m[0] for m in measured]
