@@ -17,7 +17,16 @@ each voxel it has leaf points in its majority label there.
    the groups of whole leaves form before a segment that spans two leaves is considered), never into
    a group that already holds a segment of the same view: within one view, the segmentation's
    boundaries stand, and a segment spanning two leaves joins one of them only.
-2. *Voxels voted.* Each voxel takes the group that most of the views seeing it put it in. So a view
+2. *Voxels voted.* Each voxel takes the group that most of the views seeing it put it in, a tie
+   going to the smaller group of segments of two or more views (a group of one view's segment
+   alone, the second piece of a leaf seen past an occluder, loses ties as before): as many
+   views split that surface off as lumped it in with a
+   neighbour, and a segment boundary is what a view saw (a depth step, a gap), a lumped segment
+   only what it did not. (Ties went to the larger group before: of four views, two that
+   segmented two touching leaves as one and two that split them tie on every voxel of the
+   smaller leaf, and the larger group, the one the lumped segments joined, took it: on the
+   generated development plants ``traits-plant-02`` and ``-04`` a leaf of 11 or 23 cm2 was lost
+   into its neighbour, which read 25-58 % large.) So a view
    that merged two touching leaves into one segment is outvoted, voxel by voxel, by the views that
    split them (on the voxels of a segment that falls in several groups, its own view's vote is
    dropped: the other views decide, and the voxels only it saw take the group of its nearest voxel
@@ -108,9 +117,10 @@ def identify_leaves(
     group = _union_groups(_candidate_pairs(vt, min_overlap), vt.seg_view)
     # 2. each voxel: the group most views seeing it put it in (ties: the larger group)
     gsize = np.bincount(group[vt.table[vt.table >= 0]], minlength=vt.n_seg)
+    rank = _tie_rank(gsize, np.bincount(group, minlength=vt.n_seg))
     votes = np.where(vt.table >= 0, group[np.maximum(vt.table, 0)], -1)
-    comp = _majority(votes, gsize)
-    comp = _split_spanning(comp, vt.table, votes, gsize, vt.centres)
+    comp = _majority(votes, rank)
+    comp = _split_spanning(comp, vt.table, votes, rank, vt.centres)
     # 3. small groups join their most-touching neighbour
     a, b = _adjacent_pairs(vt.uniq, q_all[vt.first])
     comp = _absorb_small(comp, a, b, min_voxels)
@@ -238,17 +248,25 @@ def _point_labels(
     return out
 
 
-def _majority(votes: np.ndarray, gsize: np.ndarray) -> np.ndarray:
-    """Per row of ``votes`` (voxel x view, group or -1) the most voted group (ties: the larger
-    group; -1 where no view voted)."""
-    m, n_groups = len(votes), len(gsize)
+def _tie_rank(gsize: np.ndarray, gviews: np.ndarray) -> np.ndarray:
+    """Per group, its rank in a tie of votes (lower wins; module docstring, step 2): a group of
+    segments of two or more views before one of a single view's segment; among the former the
+    smaller, among the latter the larger. ``gsize``: voxels, ``gviews``: views (segments)."""
+    top = int(gsize.max(initial=0)) + 1
+    return np.where(gviews >= 2, gsize, 2 * top - gsize)
+
+
+def _majority(votes: np.ndarray, rank: np.ndarray) -> np.ndarray:
+    """Per row of ``votes`` (voxel x view, group or -1) the most voted group (ties: the lower
+    ``rank``, :func:`_tie_rank`; -1 where no view voted)."""
+    m, n_groups = len(votes), len(rank)
     rows, cols = np.nonzero(votes >= 0)
     out = np.full(m, -1, np.int64)
     if not len(rows):
         return out
     vp, vc = np.unique(rows * n_groups + votes[rows, cols], return_counts=True)
     vvox, vgrp = vp // n_groups, vp % n_groups
-    order = np.lexsort((-gsize[vgrp], -vc, vvox))
+    order = np.lexsort((rank[vgrp], -vc, vvox))
     best = order[np.r_[True, vvox[order][1:] != vvox[order][:-1]]]
     out[vvox[best]] = vgrp[best]
     return out
@@ -258,13 +276,14 @@ def _split_spanning(
     comp: np.ndarray,
     table: np.ndarray,
     votes: np.ndarray,
-    gsize: np.ndarray,
+    rank: np.ndarray,
     centres: np.ndarray,
     min_share: float = 0.1,
 ) -> np.ndarray:
     """A segment whose voxels that other views saw too fall in several groups by the vote (at
     least ``min_share`` of them in each of two) spans several leaves (its view merged them): its view's vote is dropped on its voxels, which take the other views' majority,
-    or, where no other view saw them, the group of the nearest of its voxels that others decided."""
+    or, where no other view saw them, the group of the nearest of its voxels that others decided
+    (``rank``: the groups' tie ranks, :func:`_tie_rank`)."""
     from scipy.spatial import cKDTree
 
     comp = comp.copy()
@@ -280,7 +299,7 @@ def _split_spanning(
                 continue
             others = votes[mine].copy()
             others[:, v] = -1
-            decided = _majority(others, gsize)
+            decided = _majority(others, rank)
             ok = decided >= 0
             if not ok.any():
                 continue

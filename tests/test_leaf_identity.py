@@ -145,3 +145,25 @@ def test_merged_leaf_is_not_the_sum_over_views():
     assert union_leaf_area([3.0, 5.0, 4.0], [2.9, 4.8, 3.9]) == (5.0, 4.8, 1)
     with pytest.raises(ValueError, match="view rotations"):
         merge_view_leaves(per_view, rotations[:2], ident)
+
+
+def test_a_split_seen_by_half_the_views_stands():
+    """Two touching leaves, four views: two segment them apart, two as one segment. Every voxel
+    of either leaf is a tie between the views that split and those that lumped; the split (what
+    a view saw) wins, and each lumped segment is divided by the other views' vote."""
+    rng = np.random.default_rng(7)
+    p1, p2 = leaf_points(1), leaf_points(2)
+    pts, labels, true = [], [], []
+    for v, angle in enumerate((0.0, 90.0, 180.0, 270.0)):
+        p = np.vstack([p1, p2]) + rng.normal(0, 0.5, (len(p1) + len(p2), 3))
+        t = np.r_[np.zeros(len(p1), int), np.ones(len(p2), int)]
+        own = t.copy() if v in (0, 2) else np.zeros(len(t), int)  # views 1 and 3 lump them
+        pts.append(p)
+        labels.append(own)
+        true.append(t)
+    ident = identify_leaves(pts, labels)
+    assert ident.count == 2
+    for lab, t in zip(ident.labels, true):
+        a, b = np.bincount(lab[t == 0]).argmax(), np.bincount(lab[t == 1]).argmax()
+        assert a != b
+        assert np.mean(lab[t == 0] == a) > 0.97 and np.mean(lab[t == 1] == b) > 0.97
