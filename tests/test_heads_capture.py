@@ -151,6 +151,20 @@ def test_events_name_the_side_heads_scan(two_head_capture) -> None:
     assert [d.get("device") for d in done] == [None, "side_line_camera"]
 
 
+def test_inspect_counts_each_heads_lines(two_head_capture) -> None:
+    from plantfuse_station.recordings.inspect import format_inspection, inspect_capture
+
+    _, r = two_head_capture
+    d = inspect_capture(r.mcap_path)
+    side = r.outcome.heads["side"]
+    assert d["lines"]["recorded"] == r.outcome.heads["top"]["lines_recorded"]
+    assert d["lines"]["heads"] == {
+        "side": {"recorded": side["lines_recorded"], "lost": 0, "late": side["lines_late"]}
+    }
+    text = format_inspection(d)
+    assert f"  head side  recorded {side['lines_recorded']} lines, lost 0, late" in text
+
+
 def test_sigterm_mid_scan_of_two_heads_ends_safe_with_every_recorded_line(tmp_path) -> None:
     """SIGTERM while the stage carries the plant past both heads: aborted, every lamp off, the
     stage stopped mid-travel, and the file keeps each head's recorded lines, readable per head."""

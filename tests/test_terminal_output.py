@@ -123,6 +123,33 @@ def test_an_aborted_snapshot_capture_says_how_many_views_it_recorded(tmp_path):
     assert "  views: 7 of 15 recorded" in lines
 
 
+def test_a_two_head_capture_counts_every_heads_lines(tmp_path):
+    o = CaptureOutcome(
+        "cap",
+        "p",
+        "pushbroom",
+        outcome="aborted",
+        reason="SIGTERM",
+        phase="scan",
+        lines_expected=922,
+        lines_recorded=400,
+        lines_lost=0,
+    )
+    o.heads = {
+        "top": {"lines_expected": 922, "lines_recorded": 400, "lines_lost": 0, "lines_late": 0},
+        "side": {"lines_expected": 922, "lines_recorded": 397, "lines_lost": 2, "lines_late": 1},
+    }
+    lines = format_capture_result(CaptureResult(tmp_path / "cap.mcap", o).to_dict())
+    assert lines[0] == "capture cap: acquisition aborted in phase scan (SIGTERM)"
+    assert lines[1] == (
+        "  lines: head top 400 recorded (922 expected), 0 lost, 0 late; "
+        "head side 397 recorded (922 expected), 2 lost, 1 late"
+    )
+    o.heads = {}  # a one-head station: the outcome's own counts, as before
+    lines = format_capture_result(CaptureResult(tmp_path / "cap.mcap", o).to_dict())
+    assert lines[1] == "  lines: 400 recorded (922 expected), 0 lost, 0 late"
+
+
 def test_a_real_capture_prints_its_summary(tmp_path, capsys):
     rc = main(
         [

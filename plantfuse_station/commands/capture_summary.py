@@ -63,9 +63,26 @@ def pictures_worth_opening(product_files: dict[str, Any], n: int = SUMMARY_PICTU
     return out
 
 
+def _line_counts(recorded: int, expected: int, lost: int, late: int) -> str:
+    return f"{recorded} recorded ({expected} expected), {lost} lost, {late} late"
+
+
 def _counts(o: OutcomeInfo) -> str:
+    if o.family == "pushbroom" and len(o.heads) > 1:  # every head's lines, the primary first
+        return "lines: " + "; ".join(
+            f"head {name} "
+            + _line_counts(
+                c.get("lines_recorded", 0),
+                c.get("lines_expected", 0),
+                c.get("lines_lost", 0),
+                c.get("lines_late", 0),
+            )
+            for name, c in o.heads.items()
+        )
     if o.family == "pushbroom":
-        return f"lines: {o.lines_recorded} recorded ({o.lines_expected} expected), {o.lines_lost} lost, {o.lines_late} late"
+        return "lines: " + _line_counts(
+            o.lines_recorded, o.lines_expected, o.lines_lost, o.lines_late
+        )
     if o.views_expected:
         return f"views: {o.views_recorded} of {o.views_expected} recorded"
     return ""

@@ -105,6 +105,8 @@ def inspect_capture(path: str | Path) -> dict[str, Any]:
     }
     if cap.get("family") == "pushbroom":
         out["lines"] = _lines(lg, cap, outcome, seen)
+        if heads := _other_heads(lg, outcome):
+            out["lines"]["heads"] = heads
     elif cap.get("family") == "snapshot":
         out["views"] = {
             "expected": int(cap.get("views_expected", 0) or 0),
@@ -192,6 +194,27 @@ def _lines(
     if seen.min_mm is not None and seen.max_mm is not None:
         ln["position_range_mm"] = [seen.min_mm, seen.max_mm]
     return ln
+
+
+def _other_heads(lg: CaptureLog, outcome: dict[str, Any] | None) -> dict[str, dict[str, Any]]:
+    """A several-head station's other heads: per head (by name), its recorded lines (on its own
+    ``/heads/<name>/...`` line topic) and, where the outcome has them, its lost and late lines."""
+    by_outcome = (outcome or {}).get("heads") or {}
+    names = sorted(
+        t[len(schemas.HEADS_PREFIX) : -len(schemas.TOPIC_LINE)]
+        for t in lg.topics.values()
+        if t.startswith(schemas.HEADS_PREFIX) and t.endswith(schemas.TOPIC_LINE)
+    )
+    out: dict[str, dict[str, Any]] = {}
+    for name in names:
+        row: dict[str, Any] = {
+            "recorded": lg.counts.get(schemas.head_topic(schemas.TOPIC_LINE, name), 0)
+        }
+        if isinstance(by_outcome.get(name), dict):
+            row["lost"] = int(by_outcome[name].get("lines_lost") or 0)
+            row["late"] = int(by_outcome[name].get("lines_late") or 0)
+        out[name] = row
+    return out
 
 
 def _lamps(seen: _Collect) -> dict[str, dict[str, Any]]:
@@ -291,6 +314,11 @@ def format_inspection(d: dict[str, Any]) -> str:
                 else " (processing falls back to the reference model's dark level)"
             )
         )
+        for name, h in ln.get("heads", {}).items():
+            rows.append(
+                f"  head {name}  recorded {h['recorded']} lines"
+                + (f", lost {h['lost']}, late {h['late']}" if "lost" in h else "")
+            )
     if "views" in d:
         vw = d["views"]
         rows.append(
