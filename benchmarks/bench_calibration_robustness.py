@@ -9,7 +9,10 @@ calibration never reads it). ``PLANTFUSE_ROBUSTNESS_VARIANTS`` (default 20) vari
   turned within +-5 deg per axis, raised or lowered within +-150 mm, a lens within +-10 % of the
   nominal focal length, a line rate in 20-100 Hz (the integration the rate allows), a scan speed
   in 25-45 mm/s, the depth sensor's mounting moved by +-20 mm and turned +-2 deg, and its own hidden
-  mounting error (``simulation.mounting_seed``); ``plantfuse calibrate gauge --direct-sim``.
+  mounting error (``simulation.mounting_seed``); ``plantfuse calibrate gauge`` through the
+  capture sequence, as an operator runs it (not ``--direct-sim``: the lamps' hemisphere scans go
+  through the capture sequence, and a gauge calibrated on the simulator's direct path put every
+  lamp 0.4 mm further off along the scan on the ideal simulator, -0.68 against -0.31 mm).
 * **snapshot**: the half-size registration test station (tests/configs/registration_snapshot.yaml,
   the default mounting errors, a pinhole snapshot lens) with the tripod raised or lowered within
   +-150 mm and pitched +-5 deg, the snapshot camera moved +-15 mm and turned +-2 deg beside the
@@ -240,7 +243,7 @@ def score_pushbroom(data: dict, desc: dict, folder: Path, smoke: bool = False) -
     station = _write_station(data, folder)
     out = folder / "cal.json"
     rc, text = _run_cli(
-        ["calibrate", "gauge", "--config", str(station), "--out", str(out), "--direct-sim"]
+        ["calibrate", "gauge", "--config", str(station), "--out", str(out)]
     )
     if rc != 0 or not out.exists():
         return Score(False, desc, reason=f"exit {rc}: {_last_line(text)}")
