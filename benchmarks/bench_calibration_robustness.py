@@ -242,9 +242,7 @@ def lamp_errors(fitted: dict, truth_lamps: dict, to_frame=None) -> tuple[list[fl
 def score_pushbroom(data: dict, desc: dict, folder: Path, smoke: bool = False) -> Score:
     station = _write_station(data, folder)
     out = folder / "cal.json"
-    rc, text = _run_cli(
-        ["calibrate", "gauge", "--config", str(station), "--out", str(out)]
-    )
+    rc, text = _run_cli(["calibrate", "gauge", "--config", str(station), "--out", str(out)])
     if rc != 0 or not out.exists():
         return Score(False, desc, reason=f"exit {rc}: {_last_line(text)}")
     from calibration.model import load_calibration
