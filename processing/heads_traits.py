@@ -49,14 +49,15 @@ be reflectance; the other heads' are DN above their own dark), else the first he
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 from scipy import ndimage
 
 from .cloud import SpectralCloud
-from .segmentation import depth_frame_points
-from .traits import LeafTraits, leaf_traits_and_areas
+from .segmentation import depth_frame_points, depth_image_points
+from .traits import LeafFootprints, LeafTraits, leaf_traits_and_footprints
 
 EY = np.array([0.0, 1.0, 0.0])
 
@@ -65,6 +66,8 @@ __all__ = [
     "HeadsIdentity",
     "HeadsLeaf",
     "HeadsPlant",
+    "HeadPixels",
+    "head_pixels",
     "coverage",
     "covering_labels",
     "identify_head_leaves",
@@ -82,6 +85,27 @@ class HeadLeaves:
     cloud: SpectralCloud  # station frame, organised (grid_index), with depth pose and intrinsics
     labels: np.ndarray  # (N,) the head's own leaf labels, -1 none
     stage_mm: float  # stage position at the head's depth frame
+    depth_mm: np.ndarray | None = None  # (H, W) the depth frame the cloud was fused from
+    mixed: np.ndarray | None = None  # (N,) leaf points whose depth is a mixed return
+
+
+@dataclass
+class HeadPixels:
+    """One head's measured pixels: its cloud's points (first, in the cloud's order) and the
+    unfused depth pixels its leaves were measured with (:class:`processing.traits.LeafFootprints`:
+    the depth sensor saw the leaf there, the head's spectral camera did not)."""
+
+    rc: np.ndarray  # (M, 2) lattice indices
+    points_mm: np.ndarray  # (M, 3) station frame, stage at the head's depth frame
+    depth_z_mm: np.ndarray  # (M,) z along the head's depth sensor's axis
+    labels: np.ndarray  # (M,) physical leaf id, -1 none
+    areas_mm2: np.ndarray  # (M,) footprint on the leaf (0 off the leaves)
+    fused: int  # the first ``fused`` entries are the cloud's points
+
+    def unfused(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The unfused pixels' lattice indices, labels and depth z."""
+        f = self.fused
+        return self.rc[f:], self.labels[f:], self.depth_z_mm[f:]
 
 
 @dataclass
@@ -110,18 +134,66 @@ def _in_frame(points: np.ndarray, from_stage_mm: float, to_stage_mm: float) -> n
     return np.asarray(points, float) + (from_stage_mm - to_stage_mm) * EY
 
 
-def _organised(head: HeadLeaves, labels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Head's (H, W) physical-leaf label image (-1 none) and its depth-frame z image (NaN)."""
+Unfused = tuple[np.ndarray, np.ndarray, np.ndarray]  # a head's unfused pixels: rc, labels, z
+
+
+def _organised(
+    head: HeadLeaves, labels: np.ndarray, unfused: Unfused | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Head's (H, W) physical-leaf label image (-1 none) and its depth-frame z image (NaN),
+    with ``unfused`` (lattice indices, labels, z of the unfused pixels the head measured its
+    leaves with) on pixels that have no point."""
     cloud = head.cloud
     if cloud.grid_index is None or cloud.grid_shape is None:
         raise ValueError(f"head {head.name}: the cloud has no grid_index/grid_shape")
     h, w = cloud.grid_shape
     lab = np.full((h, w), -1, np.int64)
     z = np.full((h, w), np.nan)
+    if unfused is not None and len(unfused[0]):
+        rc, ul, uz = unfused
+        lab[rc[:, 0], rc[:, 1]] = ul
+        z[rc[:, 0], rc[:, 1]] = uz
     gi = cloud.grid_index
     lab[gi[:, 0], gi[:, 1]] = labels
     z[gi[:, 0], gi[:, 1]] = depth_frame_points(cloud)[:, 2]
     return lab, z
+
+
+def head_pixels(head: HeadLeaves, labels: np.ndarray, footprints: LeafFootprints) -> HeadPixels:
+    """Head ``head``'s measured pixels (:class:`HeadPixels`) from its physical ``labels`` (per
+    point) and its leaves' footprints; the unfused pixels are placed from ``head.depth_mm``
+    through the head's calibrated depth pose and intrinsics."""
+    cloud = head.cloud
+    if cloud.grid_index is None or cloud.depth_pose_station is None:
+        raise ValueError(f"head {head.name}: the cloud has no grid_index or depth pose")
+    pa = np.asarray(footprints.point_mm2, float)
+    if pa.shape != (len(cloud),):
+        raise ValueError(
+            f"head {head.name}: point footprints must be ({len(cloud)},); got {pa.shape}"
+        )
+    rc = [np.asarray(cloud.grid_index, np.int64)]
+    pts = [np.asarray(cloud.points_mm, float)]
+    z = [depth_frame_points(cloud)[:, 2]]
+    lab = [np.asarray(labels, np.int64)]
+    area = [pa]
+    extra = np.argwhere(np.asarray(footprints.unfused_labels) >= 0)
+    if len(extra) and head.depth_mm is not None:
+        d = depth_image_points(cloud, head.depth_mm)[extra[:, 0], extra[:, 1]]
+        ok = np.isfinite(d).all(axis=1)
+        extra, d = extra[ok], d[ok]
+        rc.append(extra)
+        pts.append(cloud.depth_pose_station.apply(d))
+        z.append(d[:, 2])
+        lab.append(np.asarray(footprints.unfused_labels)[extra[:, 0], extra[:, 1]])
+        area.append(np.asarray(footprints.unfused_mm2, float)[extra[:, 0], extra[:, 1]])
+    return HeadPixels(
+        np.concatenate(rc),
+        np.concatenate(pts),
+        np.concatenate(z),
+        np.concatenate(lab),
+        np.concatenate(area),
+        len(cloud),
+    )
 
 
 def coverage(
@@ -129,10 +201,11 @@ def coverage(
     head: HeadLeaves,
     labels: np.ndarray,
     tolerance_mm: float = 2.0,
+    unfused: Unfused | None = None,
 ) -> np.ndarray:
     """Per point (station frame, stage at ``head.stage_mm``): does head ``head`` see it as leaf
     surface? See the module docstring, step 3 (:func:`covering_labels` >= 0)."""
-    return covering_labels(points_station_mm, head, labels, tolerance_mm) >= 0
+    return covering_labels(points_station_mm, head, labels, tolerance_mm, unfused) >= 0
 
 
 def covering_labels(
@@ -140,34 +213,44 @@ def covering_labels(
     head: HeadLeaves,
     labels: np.ndarray,
     tolerance_mm: float = 2.0,
+    unfused: Unfused | None = None,
 ) -> np.ndarray:
     """Per point (station frame, stage at ``head.stage_mm``): the leaf label (``labels``, per
-    point of ``head.cloud``) of the head's pixel that covers it, -1 where none does. A pixel
+    point of ``head.cloud``; ``unfused``: the unfused pixels the head measured its leaves with,
+    their lattice indices, labels and depth z) of the head's pixel that covers it, -1 where
+    none does. A pixel
     covers a point when its point is a leaf's at the same depth along the ray (within
     ``tolerance_mm`` plus the depth step to the pixel's neighbours), or when it is the leaf's
     free outline: a pixel next to that leaf that sees something farther (the head's centre-ray
     rule counted the part of its outline pixels there). A pixel with no point (no depth
     return, or a point fusion dropped because the head's spectral camera could not see it)
     covers nothing: that head did not count the surface there."""
-    return _seen_by(points_station_mm, head, labels, tolerance_mm)[0]
+    return _seen_by(points_station_mm, head, labels, tolerance_mm, unfused)[0]
 
 
 def _seen_by(
-    points_station_mm: np.ndarray, head: HeadLeaves, labels: np.ndarray, tolerance_mm: float
-) -> tuple[np.ndarray, np.ndarray]:
-    """Per point: the covering leaf label (:func:`covering_labels`) and the label of a leaf the
-    head sees in front of it (nearer along the ray by more than the tolerance; -1 none)."""
+    points_station_mm: np.ndarray,
+    head: HeadLeaves,
+    labels: np.ndarray,
+    tolerance_mm: float,
+    unfused: Unfused | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per point: the covering leaf label (:func:`covering_labels`), the label of a leaf the
+    head sees in front of it (nearer along the ray by more than the tolerance; -1 none) and
+    whether the head sees it, at its depth, as surface that is no leaf of its own (a plant part
+    its segmentation left out, or the soil)."""
     cloud = head.cloud
     if cloud.depth_pose_station is None or cloud.depth_intrinsics is None:
         raise ValueError(f"head {head.name}: the cloud has no depth pose or intrinsics")
-    lab, z = _organised(head, labels)
+    lab, z = _organised(head, labels, unfused)
     h, w = lab.shape
     d = cloud.depth_pose_station.inverse().apply(np.asarray(points_station_mm, float))
     out = np.full(len(d), -1, np.int64)
     before = np.full(len(d), -1, np.int64)
+    plain = np.zeros(len(d), bool)
     front = d[:, 2] > 1.0
     if not front.any():
-        return out, before
+        return out, before, plain
     uv = cloud.depth_intrinsics.project(d[front])
     c, r = np.rint(uv[:, 0]).astype(np.int64), np.rint(uv[:, 1]).astype(np.int64)
     inb = (r >= 0) & (r < h) & (c >= 0) & (c < w)
@@ -183,7 +266,8 @@ def _seen_by(
     rim = (lab[r, c] < 0) & (near[r, c] >= 0) & finite & (dz > tol)
     out[idx] = np.where(same, lab[r, c], np.where(rim, near[r, c], -1))
     before[idx] = np.where((lab[r, c] >= 0) & finite & (dz < -tol), lab[r, c], -1)
-    return out, before
+    plain[idx] = (lab[r, c] < 0) & finite & (np.abs(dz) <= tol) & ~rim
+    return out, before, plain
 
 
 def _depth_step(z: np.ndarray) -> np.ndarray:
@@ -209,24 +293,27 @@ def _depth_step(z: np.ndarray) -> np.ndarray:
 
 
 def _thin_gaps_covered(
-    cloud: SpectralCloud, on: np.ndarray, covered: np.ndarray, opening_px: int
+    rc: np.ndarray,
+    grid_shape: tuple[int, int],
+    on: np.ndarray,
+    covered: np.ndarray,
+    opening_px: int,
 ) -> np.ndarray:
-    """``covered`` with the uncovered leaf points in bands narrower than ``opening_px`` pixels
-    (a morphological opening of the uncovered leaf pixels on the head's own lattice, a square of
-    ``opening_px`` pixels) counted as covered: a one-pixel seam along another head's outline is
-    the two heads' outline rules and calibration disagreeing (mixed returns, half a pixel of
-    misregistration), not surface that head missed; a hidden part another head measured is an
-    area, and survives. 2 (the default): on development plants (not the benchmark's), 1 (no
-    opening) added 0.5-2.7 cm2 to leaves the top saw whole, 3 dropped a fifth of the hidden
-    part the side measured."""
-    if opening_px <= 1 or cloud.grid_index is None or cloud.grid_shape is None:
+    """``covered`` with the uncovered leaf pixels (``rc``: their lattice indices on the head's
+    own lattice ``grid_shape``) in bands narrower than ``opening_px`` pixels (a morphological
+    opening of the uncovered leaf pixels, a square of ``opening_px`` pixels) counted as covered:
+    a one-pixel seam along another head's outline is the two heads' outline rules and
+    calibration disagreeing (mixed returns, half a pixel of misregistration), not surface that
+    head missed; a hidden part another head measured is an area, and survives. 2 (the
+    default): on development plants (not the benchmark's), 1 (no opening) added 0.5-2.7 cm2 to
+    leaves the top saw whole, 3 dropped a fifth of the hidden part the side measured."""
+    if opening_px <= 1:
         return covered
-    gi = cloud.grid_index
-    gap = np.zeros(cloud.grid_shape, bool)
+    gap = np.zeros(grid_shape, bool)
     unc = on & ~covered
-    gap[gi[unc, 0], gi[unc, 1]] = True
+    gap[rc[unc, 0], rc[unc, 1]] = True
     kept = ndimage.binary_opening(gap, np.ones((opening_px, opening_px), bool))
-    return on & ~kept[gi[:, 0], gi[:, 1]] | (covered & ~on)
+    return on & ~kept[rc[:, 0], rc[:, 1]] | (covered & ~on)
 
 
 def union_leaf_areas(
@@ -255,30 +342,43 @@ def union_leaf_areas(
 def heads_plant(
     heads: list[HeadLeaves],
     per_head_traits: list[list[LeafTraits]],
-    per_head_point_areas: list[np.ndarray],
+    per_head_point_areas: Sequence[np.ndarray | LeafFootprints],
     identity: HeadsIdentity,
     tolerance_mm: float = 2.0,
     opening_px: int = 2,
 ) -> HeadsPlant:
     """The physical leaves of ``identity`` measured over all heads (module docstring, steps 3-4).
     ``per_head_traits[k]``/``per_head_point_areas[k]``: head ``k`` measured with the physical
-    ids ``identity.labels[k]`` (:func:`processing.traits.leaf_traits_and_areas`); head 0 is the
-    primary one, whose stage position is the leaves' frame."""
+    ids ``identity.labels[k]`` (:func:`processing.traits.leaf_traits_and_footprints`: with its
+    unfused pixels' footprints, or each point's footprint alone); head 0 is the primary one,
+    whose stage position is the leaves' frame."""
     n = len(heads)
     if not (n == len(per_head_traits) == len(per_head_point_areas) == len(identity.labels)):
         raise ValueError("heads_plant: one cloud, traits, point areas and labels per head")
-    # cov[j][i]: which of head j's points head i covers (leaf points only are ever used)
+    pix = [
+        head_pixels(h, identity.labels[k], _footprints(h, a))
+        for k, (h, a) in enumerate(zip(heads, per_head_point_areas))
+    ]
+    unf = [p.unfused() for p in pix]
+    # cov[j][i]: which of head j's pixels head i covers (leaf pixels only are ever used)
     cov: list[list[np.ndarray | None]] = [[None] * n for _ in range(n)]
     for j, hj in enumerate(heads):
-        on = identity.labels[j] >= 0
+        on = pix[j].labels >= 0
         for i, hi in enumerate(heads):
             if i == j:
                 continue
-            c = np.zeros(len(hj.cloud), bool)
+            c = np.zeros(len(on), bool)
             if on.any():
-                pts = _in_frame(hj.cloud.points_mm[on], hj.stage_mm, hi.stage_mm)
-                c[on] = coverage(pts, hi, identity.labels[i], tolerance_mm)
-            cov[j][i] = _thin_gaps_covered(hj.cloud, on, c, opening_px)
+                pts = _in_frame(pix[j].points_mm[on], hj.stage_mm, hi.stage_mm)
+                c[on] = coverage(pts, hi, identity.labels[i], tolerance_mm, unf[i])
+            shape = hj.cloud.grid_shape
+            cov[j][i] = (
+                c
+                if shape is None
+                else _thin_gaps_covered(
+                    pix[j].rc, (int(shape[0]), int(shape[1])), on, c, opening_px
+                )
+            )
     counted = {h.name: np.zeros(len(h.cloud), bool) for h in heads}
     leaves = []
     for leaf in range(identity.count):
@@ -287,10 +387,12 @@ def heads_plant(
         ]
         if not seen:
             continue
-        merged = _leaf_over_heads(leaf, seen, heads, per_head_point_areas, identity, cov)
-        for h in heads:
-            sel = identity.labels[heads.index(h)] == leaf
-            counted[h.name][sel] = merged[1].get(h.name, np.zeros(int(sel.sum()), bool))
+        merged = _leaf_over_heads(leaf, seen, heads, pix, cov)
+        for k, h in enumerate(heads):
+            sel = pix[k].labels == leaf
+            got = merged[1].get(h.name, np.zeros(int(sel.sum()), bool))
+            fused = sel[: pix[k].fused]
+            counted[h.name][fused] = got[: int(fused.sum())]
         leaves.append(merged[0])
     return HeadsPlant(
         leaves,
@@ -301,20 +403,30 @@ def heads_plant(
     )
 
 
+def _footprints(head: HeadLeaves, areas: np.ndarray | LeafFootprints) -> LeafFootprints:
+    """``areas`` as :class:`processing.traits.LeafFootprints` (points' footprints alone: no
+    unfused pixels)."""
+    if isinstance(areas, LeafFootprints):
+        return areas
+    shape = head.cloud.grid_shape or (0, 0)
+    return LeafFootprints(np.asarray(areas, float), np.zeros(shape), np.full(shape, -1, np.int64))
+
+
 def _leaf_over_heads(
     leaf: int,
     seen: list[tuple[int, LeafTraits]],
     heads: list[HeadLeaves],
-    point_areas: list[np.ndarray],
-    identity: HeadsIdentity,
+    pix: list[HeadPixels],
     cov: list[list[np.ndarray | None]],
 ) -> tuple[HeadsLeaf, dict[str, np.ndarray]]:
-    """The physical leaf ``leaf`` from the heads that saw it (``seen``: head index, traits)."""
+    """The physical leaf ``leaf`` from the heads that saw it (``seen``: head index, traits);
+    ``pix[k]``: head ``k``'s measured pixels, ``cov[j][i]``: which of them head ``i`` covers.
+    Also returns, per head, which of the leaf's pixels its union area counts."""
     by_k = dict(seen)
     measured = {k: t.area_measured_cm2 for k, t in seen}
     order = sorted(measured)  # the station's order of heads: the primary head first
-    sels = [identity.labels[k] == leaf for k in range(len(heads))]
-    areas = [point_areas[k][sels[k]] for k in range(len(heads))]
+    sels = [p.labels == leaf for p in pix]
+    areas = [p.areas_mm2[sels[k]] for k, p in enumerate(pix)]
     covered = [[None if c is None else c[sels[k]] for c in cov[k]] for k in range(len(heads))]
     _, added, shared, counted = union_leaf_areas(areas, covered, order)
     base = by_k[order[0]]
@@ -326,7 +438,7 @@ def _leaf_over_heads(
     w = w / w.sum() if w.sum() > 0 else np.full(len(order), 1.0 / len(order))
     normal = _mean_normal([by_k[k].normal for k in order], w)
     vertical = all(np.isfinite(by_k[k].inclination_deg) for k in order)
-    centroid = _union_centroid(heads, sels, areas, counted, order)
+    centroid = _union_centroid(heads, pix, sels, areas, counted, order)
     spec = by_k[0] if 0 in by_k else base  # the primary head's spectra when it saw the leaf
     visible = union / estimate if estimate > 0 else float("nan")
     traits = LeafTraits(
@@ -365,17 +477,18 @@ def _leaf_over_heads(
 
 def _union_centroid(
     heads: list[HeadLeaves],
+    pix: list[HeadPixels],
     sels: list[np.ndarray],
     areas: list[np.ndarray],
     counted: list[np.ndarray],
     order: list[int],
 ) -> np.ndarray:
-    """Footprint-weighted mean of the leaf's counted points (each patch once) in the station
+    """Footprint-weighted mean of the leaf's counted pixels (each patch once) in the station
     frame at the primary head's stage position."""
     ref = heads[0].stage_mm
     pts, w = [], []
     for k in order:
-        p = _in_frame(heads[k].cloud.points_mm[sels[k]], heads[k].stage_mm, ref)
+        p = _in_frame(pix[k].points_mm[sels[k]], heads[k].stage_mm, ref)
         pts.append(p[counted[k]])
         w.append(np.asarray(areas[k], float)[counted[k]])
     p, ww = np.concatenate(pts), np.concatenate(w)
@@ -427,12 +540,16 @@ class HeadsIdentity:
     new_in_head: list[int]  # per head: physical leaves no earlier head saw
 
 
-def identify_head_leaves(heads: list[HeadLeaves], tolerance_mm: float = 2.0) -> HeadsIdentity:
+def identify_head_leaves(
+    heads: list[HeadLeaves], tolerance_mm: float = 2.0, min_new_leaf_mm2: float = 300.0
+) -> HeadsIdentity:
     """Physical leaf ids across heads (module docstring, step 2): the primary head's leaves are
     the first physical leaves; each later head's leaf point takes the physical leaf of the pixel
     of an earlier head that covers it (:func:`covering_labels`), its other points the leaf of
-    the nearest covered point of their own segment, and a segment no earlier head covers at all
-    is a new physical leaf."""
+    the nearest covered point of their own segment, and the connected parts of a segment no
+    earlier head covers are new physical leaves when larger than ``min_new_leaf_mm2``
+    (projected on the head's image: a lower bound of their area) and else join that nearest
+    leaf (:func:`_labels_from_earlier`)."""
     if not heads:
         raise ValueError("identify_head_leaves: no heads")
     first = np.asarray(heads[0].labels, np.int64)
@@ -443,7 +560,7 @@ def identify_head_leaves(heads: list[HeadLeaves], tolerance_mm: float = 2.0) -> 
     count = len(ids)
     new = [count]
     for k in range(1, len(heads)):
-        lab_k, added = _labels_from_earlier(heads, labels, k, count, tolerance_mm)
+        lab_k, added = _labels_from_earlier(heads, labels, k, count, tolerance_mm, min_new_leaf_mm2)
         labels.append(lab_k)
         new.append(added)
         count += added
@@ -451,41 +568,105 @@ def identify_head_leaves(heads: list[HeadLeaves], tolerance_mm: float = 2.0) -> 
 
 
 def _labels_from_earlier(
-    heads: list[HeadLeaves], labels: list[np.ndarray], k: int, first_new: int, tol: float
+    heads: list[HeadLeaves],
+    labels: list[np.ndarray],
+    k: int,
+    first_new: int,
+    tol: float,
+    min_new_leaf_mm2: float = 300.0,
 ) -> tuple[np.ndarray, int]:
     """Head ``k``'s points' physical leaves from the heads before it (``labels``), and how many
-    new physical leaves (numbered from ``first_new``) its uncovered segments are."""
+    new physical leaves (numbered from ``first_new``) its uncovered parts are.
+
+    A point an earlier head covers takes that head's leaf. Of a segment's other points, one
+    joins the leaf of the segment's nearest covered point unless an earlier head sees that leaf
+    in front of it (a leaf does not hide itself: the segment joined a leaf hidden under it) or
+    sees the point itself, at its depth, as no leaf (the earlier head's segmentation left that
+    surface out: it is another leaf the segment ran into, not the covered leaf's hidden part;
+    on the benchmark's development plants a side segment across a steep leaf the top did not
+    segment and the leaf beside it gave that leaf 7.5 cm2 of the other's area). The points
+    left are split into their connected parts on the head's lattice (8-neighbours); a part
+    whose projected area (``z^2 / (fx fy)`` per pixel, a lower bound of its area) is at least
+    ``min_new_leaf_mm2`` is a new physical leaf (a leaf hidden from the earlier heads, or one
+    they did not segment), a smaller one is a sliver of the segment's leaf (a noisy or
+    misregistered stretch of its margin) and joins the nearest covered leaf, when there is one."""
     from scipy.spatial import cKDTree
 
     hk = heads[k]
     own = np.asarray(hk.labels, np.int64)
     out = np.full(len(own), -1, np.int64)
     behind = np.full(len(own), -1, np.int64)  # the earlier head's leaf seen in front of it
+    plain = np.zeros(len(own), bool)  # an earlier head sees it as no leaf of its own
     on = np.flatnonzero(own >= 0)
     for i in range(k):
         todo = on[out[on] < 0]
         if not len(todo):
             break
         pts = _in_frame(hk.cloud.points_mm[todo], hk.stage_mm, heads[i].stage_mm)
-        cover, front = _seen_by(pts, heads[i], labels[i], tol)
+        cover, front, seen_plain = _seen_by(pts, heads[i], labels[i], tol)
         out[todo] = cover
         behind[todo] = np.where(behind[todo] >= 0, behind[todo], front)
+        plain[todo] |= seen_plain & (cover < 0)
+    px_mm2 = _projected_pixel_mm2(hk.cloud)
     added = 0
     for seg in np.unique(own[on]):
         m = own == seg
         got = np.flatnonzero(m & (out >= 0))
         rest = np.flatnonzero(m & (out < 0))
+        near = np.full(len(rest), -1, np.int64)
         if len(got) and len(rest):
             _, nn = cKDTree(hk.cloud.points_mm[got]).query(hk.cloud.points_mm[rest])
             near = out[got[nn]]
-            # a leaf does not hide itself: a point under the leaf it would join is another leaf
-            ok = near != behind[rest]
+            ok = (near != behind[rest]) & ~plain[rest]
             out[rest[ok]] = near[ok]
-            rest = rest[~ok]
-        if len(rest):  # the segment's part no earlier head saw: a leaf hidden from them
-            out[rest] = first_new + added
-            added += 1
+            rest, near = rest[~ok], near[~ok]
+        for part in _connected_parts(hk.cloud, rest):
+            if px_mm2[rest[part]].sum() >= min_new_leaf_mm2 or not (near[part] >= 0).any():
+                out[rest[part]] = first_new + added  # a leaf hidden from the earlier heads
+                added += 1
+            else:  # a sliver of the segment's leaf: the one it borders most
+                out[rest[part]] = _bordering_leaf(hk.cloud, rest[part], got, out, near[part])
     return out, added
+
+
+def _bordering_leaf(
+    cloud: SpectralCloud, part: np.ndarray, got: np.ndarray, out: np.ndarray, near: np.ndarray
+) -> int:
+    """The physical leaf of the covered points ``got`` (of the same segment) that border the
+    points ``part`` most on the lattice (8-neighbours), else the commonest of their nearest
+    covered points' leaves ``near``."""
+    if cloud.grid_index is not None and cloud.grid_shape is not None and len(got):
+        gi = cloud.grid_index
+        mask = np.zeros(cloud.grid_shape, bool)
+        mask[gi[part, 0], gi[part, 1]] = True
+        ring = ndimage.binary_dilation(mask, np.ones((3, 3), bool)) & ~mask
+        touching = got[ring[gi[got, 0], gi[got, 1]]]
+        if len(touching):
+            return int(np.bincount(out[touching]).argmax())
+    return int(np.bincount(near[near >= 0]).argmax())
+
+
+def _projected_pixel_mm2(cloud: SpectralCloud) -> np.ndarray:
+    """Per point: its pixel's area projected at its depth, ``z^2 / (fx fy)`` (mm2)."""
+    if cloud.depth_intrinsics is None:
+        raise ValueError("the cloud has no depth intrinsics: cannot size its pixels")
+    z = depth_frame_points(cloud)[:, 2]
+    return z**2 / (float(cloud.depth_intrinsics.fx) * float(cloud.depth_intrinsics.fy))
+
+
+def _connected_parts(cloud: SpectralCloud, idx: np.ndarray) -> list[np.ndarray]:
+    """The points ``idx`` of ``cloud`` split into their 8-connected parts on its lattice, as
+    positions in ``idx``."""
+    if not len(idx):
+        return []
+    if cloud.grid_index is None or cloud.grid_shape is None:
+        return [np.arange(len(idx))]
+    gi = cloud.grid_index[idx]
+    mask = np.zeros(cloud.grid_shape, bool)
+    mask[gi[:, 0], gi[:, 1]] = True
+    comp, n = ndimage.label(mask, np.ones((3, 3), bool))
+    at = comp[gi[:, 0], gi[:, 1]]
+    return [np.flatnonzero(at == c) for c in range(1, n + 1) if (at == c).any()]
 
 
 def leaves_over_heads(
@@ -493,6 +674,7 @@ def leaves_over_heads(
     ndvi_offsets: list[float] | None = None,
     plant_masks: list[np.ndarray | None] | None = None,
     tolerance_mm: float = 2.0,
+    min_new_leaf_mm2: float = 300.0,
 ) -> HeadsPlant:
     """Steps 2-4 of the module docstring on the heads' own segmentations (``heads[k].labels``):
     physical ids (:func:`identify_head_leaves`), each head's measurement of them
@@ -502,9 +684,16 @@ def leaves_over_heads(
     masks = plant_masks if plant_masks is not None else [None] * len(heads)
     if not len(heads) == len(offsets) == len(masks):
         raise ValueError("leaves_over_heads: one NDVI offset and plant mask per head")
-    identity = identify_head_leaves(heads, tolerance_mm)
+    identity = identify_head_leaves(heads, tolerance_mm, min_new_leaf_mm2)
     measured = [
-        leaf_traits_and_areas(h.cloud, identity.labels[k], ndvi_offset=off, plant=m)
+        leaf_traits_and_footprints(
+            h.cloud,
+            identity.labels[k],
+            ndvi_offset=off,
+            plant=m,
+            mixed=h.mixed,
+            depth_mm=h.depth_mm,
+        )
         for k, (h, off, m) in enumerate(zip(heads, offsets, masks))
     ]
     return heads_plant(

@@ -220,6 +220,15 @@ def fitted_pixel_areas(
     return np.where(mask & np.isfinite(per), per, 0.0)
 
 
+@dataclass
+class LeafFootprints:
+    """Where a cloud's leaf areas come from (:func:`leaf_traits_and_footprints`)."""
+
+    point_mm2: np.ndarray  # (N,) each point's footprint on its leaf (0 off the leaves)
+    unfused_mm2: np.ndarray  # (H, W) each counted unfused depth pixel's footprint (0 elsewhere)
+    unfused_labels: np.ndarray  # (H, W) the leaf of each counted unfused pixel (-1 none)
+
+
 @dataclass(frozen=True)
 class _LeafContext:
     """What every leaf of one cloud shares: the lattice, its optics and the settings."""
@@ -285,9 +294,41 @@ def leaf_traits_and_areas(
     mixed: np.ndarray | None = None,
     depth_mm: np.ndarray | None = None,
 ) -> tuple[list[LeafTraits], np.ndarray]:
-    """Traits of every leaf (label >= 0) of ``cloud`` and each point's footprint on its leaf's
-    fitted surface (N,) mm2 (0 off the leaves; what ``area_measured_cm2`` sums, less the filled
-    holes), for measuring a leaf over several heads (:mod:`processing.heads_traits`); the leaf's depth is first denoised by
+    """Traits of every leaf and each point's footprint (mm2) on its leaf
+    (:func:`leaf_traits_and_footprints` without the unfused pixels' footprints)."""
+    traits, fp = leaf_traits_and_footprints(
+        cloud,
+        labels,
+        fx,
+        max_stretch,
+        ndvi_offset,
+        fill_holes_px,
+        smooth_sigma_px,
+        small_points,
+        plant,
+        mixed,
+        depth_mm,
+    )
+    return traits, fp.point_mm2
+
+
+def leaf_traits_and_footprints(
+    cloud: SpectralCloud,
+    labels: np.ndarray,
+    fx: float | None = None,
+    max_stretch: float = DEFAULT_MAX_STRETCH,
+    ndvi_offset: float = 0.0,
+    fill_holes_px: int = 4,
+    smooth_sigma_px: float = 1.0,
+    small_points: int = 30,
+    plant: np.ndarray | None = None,
+    mixed: np.ndarray | None = None,
+    depth_mm: np.ndarray | None = None,
+) -> tuple[list[LeafTraits], LeafFootprints]:
+    """Traits of every leaf (label >= 0) of ``cloud`` and the footprints their area sums
+    (:class:`LeafFootprints`: each point's on its leaf's fitted surface, (N,) mm2, 0 off the
+    leaves, and each counted unfused depth pixel's, (H, W); together what ``area_measured_cm2``
+    sums, less the filled holes), for measuring a leaf over several heads (:mod:`processing.heads_traits`); the leaf's depth is first denoised by
     :func:`smooth_leaf_depth` (``smooth_sigma_px = 0`` to measure the raw points). The measured
     area is :func:`fitted_pixel_areas` over the leaf's pixels (small holes filled at the leaf's
     median pixel area); the hidden part and the bounds are :mod:`processing.occlusion`'s.
@@ -330,19 +371,25 @@ def leaf_traits_and_areas(
         unfused=None if depth_mm is None else unfused_leaf_pixels(cloud, labels, depth_mm, fx),
     )
     areas = np.zeros(len(cloud))
+    unfused_mm2 = np.zeros(cloud.grid_shape)
+    unfused_labels = np.full(cloud.grid_shape, -1, np.int64)
     out = []
     for leaf in np.unique(labels[labels >= 0]):
         sel = labels == leaf
-        traits, per_point = _one_leaf_traits(cloud, sel, int(leaf), ctx, plant)
+        traits, per_point, (rc, per_px) = _one_leaf_traits(cloud, sel, int(leaf), ctx, plant)
         areas[sel] = per_point
+        unfused_mm2[rc[:, 0], rc[:, 1]] = per_px
+        unfused_labels[rc[:, 0], rc[:, 1]] = int(leaf)
         out.append(traits)
-    return out, areas
+    return out, LeafFootprints(areas, unfused_mm2, unfused_labels)
 
 
-def _leaf_window(ctx: _LeafContext, sel: np.ndarray, leaf: int) -> tuple[_LeafContext, np.ndarray]:
+def _leaf_window(
+    ctx: _LeafContext, sel: np.ndarray, leaf: int
+) -> tuple[_LeafContext, np.ndarray, np.ndarray]:
     """The context cut to the leaf's bounding box on the lattice and a margin wider than every
     neighbourhood the leaf's measurement looks at (the denoising kernel, the footprint window,
-    the outline's 4-neighbours), and the leaf's lattice indices in it: the same figures as on
+    the outline's 4-neighbours), the leaf's lattice indices in it and the window's origin: the same figures as on
     the whole lattice, without convolving the whole sensor image once per leaf. The box is
     clipped to the image, so the leaf meets the window's border only at the image's."""
     gi = ctx.grid_index[sel]
@@ -363,7 +410,8 @@ def _leaf_window(ctx: _LeafContext, sel: np.ndarray, leaf: int) -> tuple[_LeafCo
         unfused=None if ctx.unfused is None else ctx.unfused[cut],
         pixel_area=None if ctx.pixel_area is None else ctx.pixel_area[cut],
     )
-    return window, gi - np.array([r0, c0])
+    origin = np.array([r0, c0])
+    return window, gi - origin, origin
 
 
 def _outline_grid(cloud: SpectralCloud, grid: np.ndarray, depth_mm: np.ndarray) -> np.ndarray:
@@ -394,10 +442,13 @@ def _one_leaf_traits(
     leaf: int,
     ctx: _LeafContext,
     plant: np.ndarray | None,
-) -> tuple[LeafTraits, np.ndarray]:
-    """Traits of the leaf whose points are ``sel``: denoise, fit, measure, complete, flag; and
-    the footprint (mm2) of each of its points, in the order of ``sel``'s points."""
-    ctx, gi = _leaf_window(ctx, sel, leaf)
+) -> tuple[LeafTraits, np.ndarray, tuple[np.ndarray, np.ndarray]]:
+    """Traits of the leaf whose points are ``sel``: denoise, fit, measure, complete, flag; the
+    footprint (mm2) of each of its points, in the order of ``sel``'s points; and the lattice
+    indices (K, 2) and footprints (K,) of the unfused pixels measured with it."""
+    ctx, gi, origin = _leaf_window(ctx, sel, leaf)
+    counted_rc = np.zeros((0, 2), np.int64)
+    counted_mm2 = np.zeros(0)
     mask = np.zeros(ctx.grid_shape, bool)
     mask[gi[:, 0], gi[:, 1]] = True
     off_pts = ctx.mixed[sel] if ctx.mixed is not None else np.zeros(len(gi), bool)
@@ -424,6 +475,8 @@ def _one_leaf_traits(
             per = neighbour_footprints(per, mask & ~off, extra)
             mask = mask | extra
             own = leaf_grid[mask]
+            counted_rc = np.argwhere(extra) + origin
+            counted_mm2 = per[extra]
     measured = float(per.sum()) + _filled_holes(mask, per, ctx.fill_holes_px)
     centroid, normal = _leaf_plane(
         cloud, ctx.depth_pts[sel], leaf_grid[gi[:, 0], gi[:, 1], 2], per[gi[:, 0], gi[:, 1]]
@@ -465,7 +518,7 @@ def _one_leaf_traits(
         width_mm=float(width),
         quality=quality,
     )
-    return traits, per[gi[:, 0], gi[:, 1]]
+    return traits, per[gi[:, 0], gi[:, 1]], (counted_rc, counted_mm2)
 
 
 def neighbour_footprints(

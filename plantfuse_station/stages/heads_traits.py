@@ -31,6 +31,7 @@ from processing.plant_traits import plant_summary
 from processing.trait_products import write_leaf_traits
 from processing.trait_schema import Completeness
 from processing.traits import LeafTraits
+from plantfuse_station.stages.traits import head_depth_image
 
 __all__ = ["head_stage_positions", "measure_heads"]
 
@@ -52,24 +53,33 @@ def measure_heads(
     inputs: CaptureInputs,
     products: Products,
     primary: SpectralCloud,
-    measure_view: Callable[[CaptureInputs, SpectralCloud], Any],
+    measure_view: Callable[[CaptureInputs, SpectralCloud, np.ndarray | None], Any],
     completeness: Completeness,
 ) -> list[LeafTraits]:
-    """Every head segmented (``measure_view``: the one-head stage's segmentation of a cloud,
-    giving ``.plant``, ``.labels``, ``.offset``, ``.traits``), the leaves identified across heads
+    """Every head segmented (``measure_view``: the one-head stage's segmentation of a cloud with
+    the head's own depth frame, giving ``.plant``, ``.labels``, ``.offset``, ``.traits``,
+    ``.mixed``; the depth pixels a head's spectral camera missed on its leaves are measured
+    with them, as on a one-head station), the leaves identified across heads
     and measured on their union; writes the plant's tables, the per-head diagnostics and the
     metrics; returns the plant's leaves."""
     head_clouds = products.data.head_clouds or {}
     names = inputs.station.head_names()
     stage = head_stage_positions(inputs)
     clouds = {n: (primary if k == 0 else head_clouds[n]) for k, n in enumerate(names)}
-    views = {n: measure_view(inputs, clouds[n]) for n in names}
+    own = {n: (inputs if k == 0 else inputs.heads[n]) for k, n in enumerate(names)}
+    depth = {n: head_depth_image(own[n], clouds[n]) for n in names}
+    views = {n: measure_view(inputs, clouds[n], depth[n]) for n in names}
     products.path("diagnostics").mkdir(exist_ok=True)
     for n in names:  # each head alone, its own leaf ids: a diagnostic
         _write_table(inputs, products, f"diagnostics/traits_head_{n}", views[n].traits, clouds[n])
-    heads = [HeadLeaves(n, clouds[n], views[n].labels, stage[n]) for n in names]
+    heads = [
+        HeadLeaves(n, clouds[n], views[n].labels, stage[n], depth[n], views[n].mixed) for n in names
+    ]
     plant = leaves_over_heads(
-        heads, [views[n].offset for n in names], [views[n].plant for n in names]
+        heads,
+        [views[n].offset for n in names],
+        [views[n].plant for n in names],
+        min_new_leaf_mm2=float(inputs.options.min_leaf_area_mm2),
     )
     leaves = _renumber(plant, clouds, float(inputs.options.min_leaf_area_mm2))
     _write_table(

@@ -58,6 +58,7 @@ class _ViewTraits:
     plant: np.ndarray  # the plant mask (spectral/box), before the leaves' rims join it
     labels: np.ndarray  # leaf label of each point, -1 none
     traits: list[LeafTraits]
+    mixed: np.ndarray | None = None  # leaf points whose depth is a mixed return (ToF rims)
 
 
 @register_stage("traits", needs=("clouds",), gives=("traits",))
@@ -107,9 +108,12 @@ def traits_stage(inputs: CaptureInputs, products: Products) -> None:
         products.warn("traits", f"partial data, no plant totals: {completeness.reason}")
 
 
-def _measure_view(inputs: CaptureInputs, cloud: SpectralCloud) -> _ViewTraits:
+def _measure_view(
+    inputs: CaptureInputs, cloud: SpectralCloud, depth_mm: np.ndarray | None = None
+) -> _ViewTraits:
     """One cloud's plant mask, leaves and leaf traits; sets its ``plant`` and ``leaf_id``
-    attributes."""
+    attributes. ``depth_mm``: the depth frame a head's cloud was fused from (a several-head
+    station's; a one-head pushbroom cloud's is the capture's own, :func:`_depth_image`)."""
     opt = inputs.options
     offset = _ndvi_offset(inputs, cloud)
     box = None if opt.box_mm is None else np.asarray(opt.box_mm, float)
@@ -124,13 +128,13 @@ def _measure_view(inputs: CaptureInputs, cloud: SpectralCloud) -> _ViewTraits:
         ndvi_offset=offset,
         plant=plant,
         mixed=mixed,
-        depth_mm=_depth_image(inputs, cloud),
+        depth_mm=_depth_image(inputs, cloud) if depth_mm is None else depth_mm,
     )
     cloud.attributes["plant"] = plant | (
         labels >= 0
     )  # a leaf's rim is plant, whatever its spectrum
     cloud.attributes["leaf_id"] = labels
-    return _ViewTraits(cloud, offset, plant, labels, traits)
+    return _ViewTraits(cloud, offset, plant, labels, traits, mixed)
 
 
 def _ndvi_offset(inputs: CaptureInputs, cloud: SpectralCloud) -> float:
@@ -143,8 +147,16 @@ def _ndvi_offset(inputs: CaptureInputs, cloud: SpectralCloud) -> float:
 def _depth_image(inputs: CaptureInputs, cloud: SpectralCloud) -> np.ndarray | None:
     """The depth frame a one-head pushbroom cloud was fused from (its lattice), for the leaves'
     outline classes (:func:`processing.traits.leaf_traits` ``depth_mm``); None otherwise."""
+    if inputs.heads:  # a several-head station: each head's own (stages/heads_traits.py)
+        return None
+    return head_depth_image(inputs, cloud)
+
+
+def head_depth_image(inputs: CaptureInputs, cloud: SpectralCloud) -> np.ndarray | None:
+    """The depth frame of ``inputs`` (a head's own inputs on a several-head station) when
+    ``cloud`` was fused from it (its lattice and intrinsics' shape); None otherwise."""
     depth = inputs.depth
-    if inputs.family != "pushbroom" or inputs.heads or depth is None:
+    if inputs.family != "pushbroom" or depth is None:
         return None
     image = np.asarray(depth.depth_mm)
     intr = cloud.depth_intrinsics
