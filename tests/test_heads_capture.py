@@ -135,8 +135,21 @@ def test_replay_reads_each_head(two_head_capture) -> None:
     # the same virtual-clock tick, so here the times coincide line for line)
     assert len(side.line_timestamps_ns) == len(side.line_indices) == side.cube.shape[0]
     assert np.all(np.diff(side.line_timestamps_ns) > 0)
-    with pytest.raises(CaptureFileError, match="no other head 'front'"):
+    with pytest.raises(CaptureFileError, match=r"no head 'front' .*\['top', 'side'\]"):
         load_capture(r.mcap_path, head="front")
+
+
+def test_replay_accepts_the_primary_heads_name(two_head_capture) -> None:
+    _, r = two_head_capture
+    plain = load_capture(r.mcap_path)
+    named = load_capture(r.mcap_path, head="top")  # the primary head's own name: as without
+    assert named.station.head_names() == ["top", "side"]
+    assert list(named.heads) == ["side"]
+    assert named.cube is not None and plain.cube is not None
+    assert np.array_equal(np.asarray(named.cube), np.asarray(plain.cube))
+    assert np.array_equal(named.line_positions_mm, plain.line_positions_mm)
+    assert np.array_equal(np.nan_to_num(named.depth.depth_mm), np.nan_to_num(plain.depth.depth_mm))
+    assert named.heads["side"].cube is not None
 
 
 def test_events_name_the_side_heads_scan(two_head_capture) -> None:

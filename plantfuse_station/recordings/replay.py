@@ -285,8 +285,12 @@ def load_capture(
 
     ``head``: on a several-head station, another head than the primary one: its lines and depth
     frames (its ``/heads/<name>/...`` topics) with the shared stage poses and events, and its
-    one-head view of the station (:meth:`StationConfig.for_head`) as ``station``."""
+    one-head view of the station (:meth:`StationConfig.for_head`) as ``station``; the primary
+    head's own name reads the capture as without ``head`` (the other heads in ``heads``), and a
+    name the recorded station has not is refused, naming the heads it has."""
     mcap_path = Path(mcap_path)
+    if head is not None and head == _recorded_primary_head(mcap_path):
+        head = None
     scratch_dir = Path(cache_dir) if cache_dir is not None else _cache_dir(mcap_path)
     scratch_dir.mkdir(parents=True, exist_ok=True)
     fd, scratch_name = tempfile.mkstemp(
@@ -417,6 +421,25 @@ def load_capture(
             pass
 
 
+def _recorded_primary_head(mcap_path: Path) -> str | None:
+    """The primary head's name of the station recorded in ``mcap_path`` (its ``station_config``
+    metadata, which the capture's header writes before any message: the file is read up to it);
+    None when the file has none (:func:`_assemble` then names what is wrong)."""
+    from plantfuse_station.recordings.salvage import McapFormatError, open_mcap
+
+    try:
+        reader = open_mcap(mcap_path)
+    except McapFormatError as e:
+        raise CaptureFileError(str(e)) from None
+    with reader:
+        for rec in reader.records():
+            r = rec[1] if isinstance(rec, tuple) else rec
+            if isinstance(r, Metadata) and r.name == "station_config":
+                lg = CaptureLog(mcap_path, metadata={"station_config": dict(r.metadata)})
+                return station_of(lg).head_names()[0]
+    return None
+
+
 def _assemble(
     mcap_path: Path,
     lg: CaptureLog,
@@ -429,8 +452,8 @@ def _assemble(
     if head is not None:
         if head not in cfg.head_names()[1:]:
             raise CaptureFileError(
-                f"{mcap_path}: no other head {head!r} in the recorded station (its heads: "
-                f"{cfg.head_names()}; the primary one is read without a head)"
+                f"{mcap_path}: no head {head!r} in the recorded station (its heads: "
+                f"{cfg.head_names()})"
             )
         cfg = cfg.for_head(head)
     cap = lg.metadata.get("capture", {})
