@@ -15,6 +15,13 @@ captures. ``*_hidden_leaf_area_error_pct``: the leaves the top's depth sensor se
 leaves found: two heads of those any head sees >= 80 % of, the top alone of those it sees
 >= 80 % of. ``two_heads_*_ratio``: two heads over the top alone.
 
+The merged model (``merged_cloud.ply``, issue 25's goals: point error <= 1.0 mm mean, the heads'
+disagreement on shared surface <= 0.5 mm median): ``two_heads_model_point_error[_<head>]_{mean,
+p95}_mm``, the distance of the merged cloud's plant points (all, and each head's) to the true
+plant surface (benchmarks/traits_score.py :func:`score_heads_model`), pooled over the plants;
+``two_heads_model_disagreement_top_side_median_mm``, the median over the plants of the fusion
+stage's own figure (median distance along the normal between paired points of the two heads).
+
 Sizes (``PLANTFUSE_TRAITS_PLANTS``, default 6; ``PLANTFUSE_TRAITS_BANDS``, default 60): the
 smoke form 2 plants, 20 bands, 5 depth frames, lines at 15 Hz.
 """
@@ -71,6 +78,12 @@ def run(quick: bool = False, results_dir: Path | None = None, smoke: bool = Fals
             )
             for c in caps
         ]
+        models = [
+            score.score_heads_model(
+                files.station, c["plant_id"], Path(c["mcap"]), Path(c["products"])
+            )
+            for c in caps
+        ]
     finally:
         if not keep:
             shutil.rmtree(work, ignore_errors=True)
@@ -79,6 +92,7 @@ def run(quick: bool = False, results_dir: Path | None = None, smoke: bool = Fals
     figs = {
         **score.layout_figures("two_heads", two, "visible_any"),
         **score.layout_figures("top_only", one, "visible_fraction"),
+        **score.model_figures("two_heads", models),
     }
     for key in ("leaf_area_error_pct", "hidden_leaf_area_error_pct", "plant_area_error_pct_p95"):
         base = figs[f"top_only_{key}"]

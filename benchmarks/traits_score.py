@@ -375,6 +375,72 @@ def score_heads_capture(
     )
 
 
+@dataclass
+class ModelScore:
+    """One several-head capture's merged model against the true plant surface."""
+
+    plant_id: str
+    errors_mm: dict[str, np.ndarray]  # "all" and per head: distance of plant points to the plant
+    disagreement_mm: dict[str, float]  # per pair of heads: the fusion's median on shared surface
+
+
+def score_heads_model(station_yaml: Path, plant_id: str, mcap: Path, products: Path) -> ModelScore:
+    """The merged model's point error (issue 25's goal: <= 1.0 mm mean): every point of
+    ``merged_cloud.ply`` (station frame, the stage at the primary head's depth frame) whose
+    nearest true surface is a plant part, its distance to that surface (the rule of
+    benchmarks/endtoend_score.py :func:`score_pushbroom` for one head's cloud), over all points
+    and per head (the ``head`` scalar: whose point it is); and the head-to-head disagreement on
+    shared surface that the fusion stage measured (``fusion_head_disagreement_mm`` in
+    ``products.json``, median distance along the normal)."""
+    import json
+
+    from benchmarks.endtoend_score import read_ply
+    from plantfuse_station.recordings.replay import load_capture
+
+    inputs = load_capture(mcap)
+    names = inputs.station.head_names()
+    truth = truth_for(
+        station_yaml, plant_id, np.array([0.0, -float(inputs.depth_stage_position_mm), 0.0])
+    )
+    pts, _, extra = read_ply(products / "merged_cloud.ply")
+    dist, obj = truth.closest(pts)
+    plant = np.array([o.is_plant for o in truth.objects])[obj]
+    head = np.asarray(extra.get("head", np.zeros(len(pts))), int)
+    errors = {"all": dist[plant]}
+    errors.update({n: dist[plant & (head == k)] for k, n in enumerate(names)})
+    disagreement: dict[str, float] = {}
+    summary = products / "products.json"
+    if summary.exists():
+        metrics = json.loads(summary.read_text()).get("metrics", {})
+        for pair, d in (metrics.get("fusion_head_disagreement_mm") or {}).items():
+            disagreement[pair] = float(d.get("median_mm", float("nan")))
+    return ModelScore(plant_id, errors, disagreement)
+
+
+def model_figures(layout: str, scores: list[ModelScore]) -> dict[str, float]:
+    """Mean and p95 point error of the merged models (all points and per head, pooled over the
+    plants) and the median over plants of the head-to-head disagreement, ``<layout>_model_*``."""
+    out: dict[str, float] = {}
+    keys = sorted({k for s in scores for k in s.errors_mm}, key=lambda k: (k != "all", k))
+    for k in keys:
+        e = np.concatenate([s.errors_mm[k] for s in scores if k in s.errors_mm])
+        tag = "" if k == "all" else f"_{k}"
+        out[f"{layout}_model_point_error{tag}_mean_mm"] = (
+            float(e.mean()) if len(e) else float("nan")
+        )
+        out[f"{layout}_model_point_error{tag}_p95_mm"] = (
+            float(np.percentile(e, 95)) if len(e) else float("nan")
+        )
+        out[f"{layout}_model_points{tag}"] = float(len(e))
+    pairs = sorted({p for s in scores for p in s.disagreement_mm})
+    for pair in pairs:
+        v = [s.disagreement_mm[pair] for s in scores if pair in s.disagreement_mm]
+        out[f"{layout}_model_disagreement_{pair.replace('/', '_')}_median_mm"] = float(
+            np.nanmedian(v)
+        )
+    return out
+
+
 def layout_figures(layout: str, plants: list[PlantScore], found_key: str) -> dict[str, float]:
     """The pushbroom family's figures (:func:`family_figures`) of one station layout, named
     ``<layout>_...``; leaves found of those ``found_key`` (``visible_fraction``: the top's,
