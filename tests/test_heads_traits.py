@@ -313,3 +313,75 @@ def test_the_model_meshes_each_patch_once_with_its_head(two_head_traits) -> None
     assert int((model.head == 1).sum()) == int(counted.sum())
     assert products.metrics["plant_model"]["heads"] == ([0, 1] if counted.any() else [0])
     assert products.files["plant_model_ply"].exists()
+
+
+def _depth_image(cloud: SpectralCloud) -> np.ndarray:
+    """The depth frame a rendered cloud stands for (z along the sensor's axis; NaN no return)."""
+    from processing.segmentation import depth_frame_points
+
+    z = np.full(cloud.grid_shape, np.nan)
+    z[cloud.grid_index[:, 0], cloud.grid_index[:, 1]] = depth_frame_points(cloud)[:, 2]
+    return z
+
+
+def head_missing(name: str, pose: Pose, leaves: list[Ellipse], drop) -> HeadLeaves:
+    """A head whose fusion dropped the points ``drop(points, obj)`` selects (its line camera did
+    not see them), with the whole depth frame its depth sensor took."""
+    cloud, obj = render(pose, leaves)
+    depth = _depth_image(cloud)
+    keep = ~drop(cloud.points_mm, obj)
+    cut = SpectralCloud(
+        points_mm=cloud.points_mm[keep],
+        spectra=cloud.spectra[keep],
+        wavelengths_nm=WL,
+        grid_index=cloud.grid_index[keep],
+        grid_shape=cloud.grid_shape,
+        quantity="reflectance",
+        frame="station",
+        depth_pose_station=pose,
+        depth_intrinsics=INTR,
+    )
+    plant = plant_mask(cut)
+    cut.attributes["plant"] = plant
+    return HeadLeaves(name, cut, label_leaves(cut, plant), 0.0, depth_mm=depth)
+
+
+def test_surface_only_the_sides_depth_saw_is_counted_once() -> None:
+    """Issue 25: the side's depth sensor sees a part of the lower leaf hidden from the top that
+    its own line camera does not (fusion dropped those points); the top's line camera misses a
+    strip of the upper leaf that its depth sensor sees. Each head's depth frame measures what its
+    spectral camera missed: the hidden part is counted (from the side's depth), the strip once
+    (the top's depth counted it; the side's points there add nothing)."""
+    leaves = [LOWER, UPPER]
+
+    def side_drop(p: np.ndarray, obj: np.ndarray) -> np.ndarray:
+        return (obj == 0) & ~seen_from(TOP, leaves, 0, p)
+
+    def top_drop(p: np.ndarray, obj: np.ndarray) -> np.ndarray:
+        return (obj == 1) & (p[:, 0] < 85.0)
+
+    top = head_missing("top", TOP, leaves, top_drop)
+    side = head_missing("side", SIDE, leaves, side_drop)
+    side_cloud, side_obj = render(SIDE, leaves)
+    assert side_drop(side_cloud.points_mm, side_obj).sum() > 100  # the side misses a real part
+    pts = LOWER.samples(0.5)
+    by_top, by_side = seen_from(TOP, leaves, 0, pts), seen_from(SIDE, leaves, 0, pts)
+    true_lower = LOWER.area_mm2() / 100.0
+    seen_any, seen_top = (by_top | by_side).mean() * true_lower, by_top.mean() * true_lower
+    plant = leaves_over_heads([top, side])
+    lower, upper = _leaf_at(plant, LOWER.c), _leaf_at(plant, UPPER.c)
+    assert len(plant.leaves) == 2
+    assert lower.traits.area_measured_cm2 == pytest.approx(seen_any, rel=0.04)
+    assert lower.added_by_head_cm2["side"] == pytest.approx(seen_any - seen_top, rel=0.25)
+    true_upper = UPPER.area_mm2() / 100.0
+    assert upper.traits.area_measured_cm2 == pytest.approx(true_upper, rel=0.03)
+    assert upper.added_by_head_cm2["side"] < 0.02 * true_upper  # the strip is not counted twice
+    # without the depth frames (the fused clouds alone) the hidden part is missing
+    blind = leaves_over_heads(
+        [HeadLeaves(h.name, h.cloud, h.labels, h.stage_mm) for h in (top, side)]
+    )
+    assert _leaf_at(blind, LOWER.c).traits.area_measured_cm2 < seen_any - 0.5 * (
+        seen_any - seen_top
+    )
+    # (the strip the top's camera missed the side's points fill there: counted once either way)
+    assert _leaf_at(blind, UPPER.c).traits.area_measured_cm2 == pytest.approx(true_upper, rel=0.03)
