@@ -9,13 +9,22 @@ surface two heads saw is counted once.
 
 1. **Per head**: each head's cloud is segmented on its own depth grid and measured as a one-head
    cloud, with each leaf point's footprint (mm2) kept
-   (:func:`processing.traits.leaf_traits_and_areas`).
+   (:func:`processing.traits.leaf_traits_and_footprints`); with the head's own depth frame
+   (``HeadLeaves.depth_mm``) the depth pixels on a leaf that its line camera missed (fusion
+   dropped them) are measured with the leaf as on a one-head station
+   (:func:`processing.segmentation.unfused_leaf_pixels`), placed in the station frame through
+   the head's calibrated depth pose (:func:`head_pixels`), and take part in steps 3-4 as the
+   head's points do: a surface only the side's depth sensor saw is counted, and one the top's
+   depth saw but not its camera is not counted again from the side.
 2. **Identity** (:func:`identify_head_leaves`): the primary head's leaves are the first
    physical leaves; a later head's leaf point takes the physical leaf of the earlier head's pixel
    that covers it (step 3), its other points the leaf of the nearest covered point of their own
    segment unless that leaf is seen in front of them (a leaf does not hide itself: the segment
-   joined a leaf hidden under it), and the rest of a segment no earlier head covers is a new
-   physical leaf (one hidden from the top). The snapshot station's voxel vote (:func:`processing.leaf_identity.identify_leaves`)
+   joined a leaf hidden under it) or the earlier head sees the point as no leaf, and the
+   connected parts left are new physical leaves (hidden from the top, or not segmented there)
+   when large enough, else slivers of the leaf they border (:func:`_labels_from_earlier`); the
+   earlier head's plant points a new leaf covers (and its own unfiltered pieces of that surface)
+   join the new leaf, so it is measured from every head that saw it (:func:`_adopt_new_leaves`). The snapshot station's voxel vote (:func:`processing.leaf_identity.identify_leaves`)
    was tried first and does not fit two heads: with two views every voxel both see is a tie,
    which goes to the larger group, so a side segment spanning two top leaves joined them into
    one (a 51 cm2 and a 35 cm2 leaf read as one of 80 cm2 on a development plant); the points'
@@ -39,7 +48,9 @@ surface two heads saw is counted once.
    covers (:func:`union_leaf_areas`). The whole-leaf estimate completes what no head saw: the
    first head's own completion (:mod:`processing.occlusion`) estimated its hidden part, the other
    heads measured some of it, so the estimate is ``max(union, first head's estimate)``;
-   ``visible_fraction = union / estimate`` counts all heads.
+   ``visible_fraction = union / estimate`` counts all heads. The first head's upper bound
+   (``area_cm2_high``: its outline bounds what it could not see) caps what the others add:
+   more is another leaf's surface joined to this one.
 
 Inclination and azimuth are of the footprint-weighted mean of the heads' leaf-plane normals (all
 in the station frame), the centroid the footprint-weighted mean of the leaf's counted points (each
@@ -56,10 +67,17 @@ import numpy as np
 from scipy import ndimage
 
 from .cloud import SpectralCloud
-from .segmentation import depth_frame_points, depth_image_points
+from .segmentation import depth_frame_points, depth_image_points, label_leaves
 from .traits import LeafFootprints, LeafTraits, leaf_traits_and_footprints
 
 EY = np.array([0.0, 1.0, 0.0])
+# a covering pixel's depth tolerance: ``tolerance_mm`` plus this share of the depth step to its
+# neighbours (the point is up to half a pixel from the pixel's centre ray on a sloping leaf).
+# On traits-plant-01..03 (the benchmark's first three plants; 04-06 were not looked at): the
+# whole step 10.5 % all-leaves error, half 10.0 %, none 14.1 % (a steep leaf's own points
+# uncovered by its own pixels)
+STEP_SHARE = 0.5
+
 
 __all__ = [
     "HeadLeaves",
@@ -258,7 +276,7 @@ def _seen_by(
     r, c = r[inb], c[inb]
     step = _depth_step(z)
     zr = z[r, c]
-    tol = tolerance_mm + np.where(np.isfinite(step[r, c]), step[r, c], 0.0)
+    tol = tolerance_mm + STEP_SHARE * np.where(np.isfinite(step[r, c]), step[r, c], 0.0)
     finite = np.isfinite(zr)
     dz = np.where(finite, zr, 0.0) - d[idx, 2]
     same = (lab[r, c] >= 0) & finite & (np.abs(dz) <= tol)
@@ -430,6 +448,16 @@ def _leaf_over_heads(
     covered = [[None if c is None else c[sels[k]] for c in cov[k]] for k in range(len(heads))]
     _, added, shared, counted = union_leaf_areas(areas, covered, order)
     base = by_k[order[0]]
+    high_mm2 = base.area_cm2_high * 100.0
+    more = sum(added[k] for k in order[1:])
+    room = high_mm2 - base.area_measured_cm2 * 100.0
+    if np.isfinite(high_mm2) and more > max(room, 0.0):
+        # the base head's outline bounds what it did not see (processing.occlusion's upper
+        # bound): more than that from the other heads is surface of another leaf
+        scale = max(room, 0.0) / more
+        for k in order[1:]:
+            shared += added[k] * (1.0 - scale)
+            added[k] *= scale
     # the base head's own measurement includes its filled dropouts; the others' added footprints
     union = base.area_measured_cm2 * 100.0 + sum(added[k] for k in order[1:])
     estimate = max(union, base.area_cm2 * 100.0)
@@ -541,7 +569,10 @@ class HeadsIdentity:
 
 
 def identify_head_leaves(
-    heads: list[HeadLeaves], tolerance_mm: float = 2.0, min_new_leaf_mm2: float = 300.0
+    heads: list[HeadLeaves],
+    tolerance_mm: float = 2.0,
+    min_new_leaf_mm2: float = 300.0,
+    plant_masks: list[np.ndarray | None] | None = None,
 ) -> HeadsIdentity:
     """Physical leaf ids across heads (module docstring, step 2): the primary head's leaves are
     the first physical leaves; each later head's leaf point takes the physical leaf of the pixel
@@ -549,7 +580,11 @@ def identify_head_leaves(
     the nearest covered point of their own segment, and the connected parts of a segment no
     earlier head covers are new physical leaves when larger than ``min_new_leaf_mm2``
     (projected on the head's image: a lower bound of their area) and else join that nearest
-    leaf (:func:`_labels_from_earlier`)."""
+    leaf (:func:`_labels_from_earlier`). An earlier head's points that are no leaf of its own
+    but plant (``plant_masks[i]``, all points when None) and that a later head's new leaf
+    covers take that leaf (:func:`_adopt_new_leaves`): the earlier head saw the leaf and its
+    segmentation left it out (a steep leaf broken into slivers by its depth steps), so it
+    measures it there too."""
     if not heads:
         raise ValueError("identify_head_leaves: no heads")
     first = np.asarray(heads[0].labels, np.int64)
@@ -563,8 +598,49 @@ def identify_head_leaves(
         lab_k, added = _labels_from_earlier(heads, labels, k, count, tolerance_mm, min_new_leaf_mm2)
         labels.append(lab_k)
         new.append(added)
+        if added:
+            masks = plant_masks if plant_masks is not None else [None] * len(heads)
+            for i in range(k):
+                labels[i] = _adopt_new_leaves(
+                    heads[i], labels[i], masks[i], heads[k], lab_k, count, tolerance_mm
+                )
         count += added
     return HeadsIdentity(labels, count, new)
+
+
+def _adopt_new_leaves(
+    head: HeadLeaves,
+    labels: np.ndarray,
+    plant: np.ndarray | None,
+    later: HeadLeaves,
+    later_labels: np.ndarray,
+    first_new: int,
+    tol: float,
+) -> np.ndarray:
+    """``labels`` (head ``head``'s physical ids) with its points that are no leaf but plant
+    (``plant``; None: any) given the new leaf (id >= ``first_new``) of ``later`` that covers
+    them (:func:`covering_labels` with ``later``'s labels, new leaves only)."""
+    free = (np.asarray(labels) < 0) & (np.ones(len(labels), bool) if plant is None else plant)
+    idx = np.flatnonzero(free)
+    if not len(idx):
+        return labels
+    only_new = np.where(np.asarray(later_labels) >= first_new, later_labels, -1)
+    pts = _in_frame(head.cloud.points_mm[idx], head.stage_mm, later.stage_mm)
+    got = _seen_by(pts, later, only_new, tol)[0]
+    out = np.array(labels, copy=True)
+    out[idx] = np.where(got >= first_new, got, out[idx])
+    if not (got >= first_new).any():
+        return out
+    # the head's own pieces of that surface (its segmentation's parts without the size
+    # filter, on the free points): a piece the new leaf covers in part is that leaf's whole
+    pieces = label_leaves(head.cloud, free, min_leaf_area_mm2=0.0)
+    for piece in np.unique(pieces[idx[got >= first_new]]):
+        if piece < 0:
+            continue
+        in_piece = pieces == piece
+        taken = out[in_piece & (out >= first_new)]
+        out[in_piece] = np.bincount(taken).argmax()
+    return out
 
 
 def _labels_from_earlier(
@@ -684,7 +760,7 @@ def leaves_over_heads(
     masks = plant_masks if plant_masks is not None else [None] * len(heads)
     if not len(heads) == len(offsets) == len(masks):
         raise ValueError("leaves_over_heads: one NDVI offset and plant mask per head")
-    identity = identify_head_leaves(heads, tolerance_mm, min_new_leaf_mm2)
+    identity = identify_head_leaves(heads, tolerance_mm, min_new_leaf_mm2, list(masks))
     measured = [
         leaf_traits_and_footprints(
             h.cloud,
