@@ -385,3 +385,24 @@ def test_surface_only_the_sides_depth_saw_is_counted_once() -> None:
     )
     # (the strip the top's camera missed the side's points fill there: counted once either way)
     assert _leaf_at(blind, UPPER.c).traits.area_measured_cm2 == pytest.approx(true_upper, rel=0.03)
+
+
+def test_a_leaf_the_tops_segmentation_left_out_is_measured_from_both_heads() -> None:
+    """The side's segment of a leaf the top saw but did not segment (its labels -1 there, as a
+    steep leaf broken into pieces below the size filter) is a new leaf, and the top's plant
+    points it covers join it: the leaf is measured once, from both heads."""
+    leaves = [LOWER, UPPER]
+    top = head("top", TOP, leaves)
+    side = head("side", SIDE, leaves)
+    _, obj = render(TOP, leaves)
+    upper_top = top.labels[obj == 1]
+    gone = np.isin(top.labels, np.unique(upper_top[upper_top >= 0]))
+    assert gone.sum() > 0.9 * (obj == 1).sum()
+    top = HeadLeaves("top", top.cloud, np.where(gone, -1, top.labels), 0.0)
+    plant = leaves_over_heads([top, side], plant_masks=[top.cloud.attributes["plant"], None])
+    upper = _leaf_at(plant, UPPER.c)
+    assert upper.heads == ["top", "side"]  # the top measures it too
+    true = UPPER.area_mm2() / 100.0
+    assert upper.measured_by_head_cm2["top"] > 0.9 * true
+    assert upper.traits.area_measured_cm2 == pytest.approx(true, rel=0.04)
+    assert len(plant.leaves) == 2
