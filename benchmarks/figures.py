@@ -532,6 +532,25 @@ ROWS: tuple[Row, ...] = (
         NOT_GIVEN,
         ">= 0.99 (two heads)",
     ),
+    Row(
+        "two-head pushbroom: merged model's point error to the true plant surface, mean, mm "
+        "(all points / top's / side's)",
+        "traits_heads",
+        (
+            "two_heads_model_point_error_mean_mm",
+            "two_heads_model_point_error_top_mean_mm",
+            "two_heads_model_point_error_side_mean_mm",
+        ),
+        NOT_GIVEN,
+        "<= 1.0 (all)",
+    ),
+    Row(
+        "two-head pushbroom: head-to-head disagreement on shared surface, median, mm",
+        "traits_heads",
+        ("two_heads_model_disagreement_top_side_median_mm",),
+        NOT_GIVEN,
+        "<= 0.5",
+    ),
 )
 
 
