@@ -31,7 +31,7 @@ from processing.plant_traits import plant_summary
 from processing.trait_products import write_leaf_traits
 from processing.trait_schema import Completeness
 from processing.traits import LeafTraits
-from plantfuse_station.stages.traits import head_depth_image
+from plantfuse_station.stages.depth_image import head_depth_image
 
 __all__ = ["head_stage_positions", "measure_heads"]
 

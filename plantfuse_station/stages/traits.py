@@ -45,6 +45,7 @@ from processing.plant_traits import MergedLeaf, plant_summary
 from processing.traits import LeafTraits, leaf_traits
 
 from plantfuse_station.stages.completeness import capture_completeness
+from plantfuse_station.stages.depth_image import head_depth_image
 from plantfuse_station.stages.fusion import StageInputError
 from plantfuse_station.stages.plant_views import plant_of_views
 
@@ -150,20 +151,6 @@ def _depth_image(inputs: CaptureInputs, cloud: SpectralCloud) -> np.ndarray | No
     if inputs.heads:  # a several-head station: each head's own (stages/heads_traits.py)
         return None
     return head_depth_image(inputs, cloud)
-
-
-def head_depth_image(inputs: CaptureInputs, cloud: SpectralCloud) -> np.ndarray | None:
-    """The depth frame of ``inputs`` (a head's own inputs on a several-head station) when
-    ``cloud`` was fused from it (its lattice and intrinsics' shape); None otherwise."""
-    depth = inputs.depth
-    if inputs.family != "pushbroom" or depth is None:
-        return None
-    image = np.asarray(depth.depth_mm)
-    intr = cloud.depth_intrinsics
-    lattice = None if intr is None else (intr.height, intr.width)
-    if cloud.grid_shape is None or image.shape != tuple(cloud.grid_shape) or lattice != image.shape:
-        return None
-    return image
 
 
 def _write_view(
