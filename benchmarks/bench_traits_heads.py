@@ -20,7 +20,10 @@ disagreement on shared surface <= 0.5 mm median): ``two_heads_model_point_error[
 p95}_mm``, the distance of the merged cloud's plant points (all, and each head's) to the true
 plant surface (benchmarks/traits_score.py :func:`score_heads_model`), pooled over the plants;
 ``two_heads_model_disagreement_top_side_median_mm``, the median over the plants of the fusion
-stage's own figure (median distance along the normal between paired points of the two heads).
+stage's own figure (median distance along the normal between paired points of the two heads,
+so both heads' depth noise is in it), and ``..._surface_top_side_median_mm`` the two surfaces'
+distance with each head's noise averaged out over 4 mm (benchmarks/traits_score.py
+:func:`surface_disagreement_mm`).
 
 Sizes (``PLANTFUSE_TRAITS_PLANTS``, default 6; ``PLANTFUSE_TRAITS_BANDS``, default 60): the
 smoke form 2 plants, 20 bands, 5 depth frames, lines at 15 Hz.

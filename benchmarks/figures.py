@@ -545,9 +545,13 @@ ROWS: tuple[Row, ...] = (
         "<= 1.0 (all)",
     ),
     Row(
-        "two-head pushbroom: head-to-head disagreement on shared surface, median, mm",
+        "two-head pushbroom: head-to-head disagreement on shared surface, median, mm "
+        "(paired points, as the fusion reports it / the surfaces, noise averaged over 4 mm)",
         "traits_heads",
-        ("two_heads_model_disagreement_top_side_median_mm",),
+        (
+            "two_heads_model_disagreement_top_side_median_mm",
+            "two_heads_model_disagreement_surface_top_side_median_mm",
+        ),
         NOT_GIVEN,
         "<= 0.5",
     ),

@@ -391,7 +391,9 @@ def score_heads_model(station_yaml: Path, plant_id: str, mcap: Path, products: P
     benchmarks/endtoend_score.py :func:`score_pushbroom` for one head's cloud), over all points
     and per head (the ``head`` scalar: whose point it is); and the head-to-head disagreement on
     shared surface that the fusion stage measured (``fusion_head_disagreement_mm`` in
-    ``products.json``, median distance along the normal)."""
+    ``products.json``, median distance along the normal between paired points), beside the
+    surfaces' own (:func:`surface_disagreement_mm` between the primary head's ``cloud.ply`` and
+    each other head's ``cloud_<name>.ply``, the whole shared surface, the platform's too)."""
     import json
 
     from benchmarks.endtoend_score import read_ply
@@ -409,12 +411,54 @@ def score_heads_model(station_yaml: Path, plant_id: str, mcap: Path, products: P
     errors = {"all": dist[plant]}
     errors.update({n: dist[plant & (head == k)] for k, n in enumerate(names)})
     disagreement: dict[str, float] = {}
+    stage = {names[0]: float(inputs.depth_stage_position_mm)}
+    stage.update({n: float(h.depth_stage_position_mm) for n, h in inputs.heads.items()})
+    first, _, _ = read_ply(products / "cloud.ply")
+    for n in names[1:]:  # the surfaces, each head's noise averaged out
+        other, _, _ = read_ply(products / f"cloud_{n}.ply")
+        other = other + np.array([0.0, stage[n] - stage[names[0]], 0.0])
+        d = surface_disagreement_mm(first, other)
+        disagreement[f"surface_{names[0]}/{n}"] = float(np.median(d)) if len(d) else float("nan")
     summary = products / "products.json"
     if summary.exists():
         metrics = json.loads(summary.read_text()).get("metrics", {})
         for pair, d in (metrics.get("fusion_head_disagreement_mm") or {}).items():
             disagreement[pair] = float(d.get("median_mm", float("nan")))
     return ModelScore(plant_id, errors, disagreement)
+
+
+def surface_disagreement_mm(
+    a_pts: np.ndarray, b_pts: np.ndarray, radius_mm: float = 4.0, min_neighbours: int = 6
+) -> np.ndarray:
+    """Distance between two heads' surfaces where both saw the same surface, with each head's
+    depth noise averaged out: at every point of ``a`` with at least ``min_neighbours`` points of
+    each cloud within ``radius_mm``, the two neighbourhoods' centroids' distance along the
+    normal of their pooled plane (PCA), for normals of the two neighbourhoods within 30 deg. The
+    fusion's own figure pairs single points, so it holds both heads' noise (two ToF points of
+    sigma s differ by a median of 0.95 s along the normal)."""
+    from scipy.spatial import cKDTree
+
+    ta, tb = cKDTree(a_pts), cKDTree(b_pts)
+    out = []
+    for i, (na, nb) in enumerate(
+        zip(
+            ta.query_ball_point(a_pts, radius_mm),
+            tb.query_ball_point(a_pts, radius_mm),
+        )
+    ):
+        if len(na) < min_neighbours or len(nb) < min_neighbours:
+            continue
+        pa, pb = a_pts[na], b_pts[nb]
+        ca, cb = pa.mean(0), pb.mean(0)
+        normals = []
+        for p, c in ((pa, ca), (pb, cb)):
+            normals.append(np.linalg.svd(p - c, full_matrices=False)[2][2])
+        if abs(float(normals[0] @ normals[1])) < np.cos(np.radians(30.0)):
+            continue
+        both = np.concatenate([pa - ca, pb - cb])
+        n = np.linalg.svd(both, full_matrices=False)[2][2]
+        out.append(abs(float((cb - ca) @ n)))
+    return np.asarray(out)
 
 
 def model_figures(layout: str, scores: list[ModelScore]) -> dict[str, float]:
