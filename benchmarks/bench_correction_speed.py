@@ -28,6 +28,10 @@ needs both cores (measured at 36c4a18 when both were free, load 1.5: 0.342 s wal
 under load 2.6-4.8 one core is left and the two workers are no faster than one). Not kept: the layers as numpy (OpenBLAS) matmuls with the biases folded in
 (1.3x faster single-threaded in isolation, but 2x slower in the pipeline with OpenBLAS's own
 threads under load, and 1.4e-5 relative from the reference path, beyond the 1e-5 held).
+``stage_*``: the station's correction stage call on a full-size snapshot view (the RGB-D
+lattice, 911,120 valid points, cast shadows from its depth image), one-pass against three-step
+core in the same run (:func:`stage_figures`).
+
 ``smoke``: 20,000 points, one run.
 """
 
@@ -80,6 +84,70 @@ def synthetic_image(n_points: int, seed: int = 0) -> dict:
         "dark": dark,
         "integration_ms": float(cfg.devices.snapshot_camera.integration_ms),
     }
+
+
+def lattice_image(shape: tuple[int, int] = (720, 1280), n_points: int | None = None, seed: int = 0):
+    """A full-size snapshot view as the registration stage hands it to the correction stage: an
+    organised cloud on the RGB-D lattice (``shape``; the shipped station's depth intrinsics
+    scaled to it) of ``n_points`` valid pixels (default: all), a wavy surface ~1.1 m from the
+    depth camera with raised discs on it (leaves over a background: edges and cast shadows),
+    25-band DN, the station's geometry-file poses. Returns ``(cloud, kwargs)``: the
+    :func:`processing.correction.correct_cloud` arguments the stage passes, shadow test
+    included."""
+    from drivers.geometry import PinholeIntrinsics
+    from processing.cloud import SpectralCloud
+
+    cfg = load_station(CONFIG)
+    geo = load_geometry(geometry_path(cfg), cfg.station_id)
+    _, lamps = geo.lamp_positions(cfg)
+    model = load_reference_model(MODEL, cfg.station_id)
+    h, w = shape
+    full = cfg.devices.depth.intrinsics.to_intrinsics()
+    sx, sy = w / full.width, h / full.height
+    intr = PinholeIntrinsics(
+        w, h, full.fx * sx, full.fy * sy, (full.cx + 0.5) * sx - 0.5, (full.cy + 0.5) * sy - 0.5
+    )
+    rng = np.random.default_rng(seed)
+    r, c = np.mgrid[0:h, 0:w] / np.array([h, w])[:, None, None]
+    depth = 1080.0 + 60.0 * np.sin(6 * np.pi * c) * np.cos(4 * np.pi * r)
+    for cy, cx, rad in rng.uniform([0.2, 0.2, 0.04], [0.8, 0.8, 0.1], (6, 3)):
+        depth[(r - cy) ** 2 + ((c - cx) * w / h) ** 2 < rad**2] -= 150.0
+    depth += rng.normal(0.0, 1.0, depth.shape)
+    n_valid = h * w if n_points is None else n_points
+    if not 0 < n_valid <= h * w:
+        raise ValueError(f"n_points must be in 1..{h * w}, got {n_points}")
+    drop = rng.choice(h * w, h * w - n_valid, replace=False)
+    depth.reshape(-1)[drop] = np.nan
+    pose = geo.depth_pose()
+    rows, cols = np.nonzero(np.isfinite(depth))
+    pts = pose.apply(intr.unproject(depth)[rows, cols])
+    dark = np.asarray(model.dark_dn, float)
+    n_b = len(model.wavelengths_nm)
+    spectra = rng.uniform(dark, 4000.0, (len(rows), n_b)).astype(np.float32)
+    cloud = SpectralCloud(
+        pts,
+        spectra,
+        np.asarray(model.wavelengths_nm, float),
+        np.column_stack([rows, cols]),
+        (h, w),
+        np.asarray(geo.spectral_pose().translation, float).reshape(3),
+        frame="station",
+        depth_pose_station=pose,
+        depth_intrinsics=intr,
+    )
+    assert model.reference_reflectance is not None
+    kwargs = {
+        "predictor": AnnReference(model),
+        "lamps_mm": lamps,
+        "integration_ms": float(cfg.devices.snapshot_camera.integration_ms),
+        "dark_dn": dark,
+        "reference_reflectance": model.reference_reflectance,
+        "max_dn": 4095,
+        "bounds": CorrectionBounds(),
+        "reference_max": model.y_max,
+        "shadow_depth": (depth.astype(np.float32), intr, pose),
+    }
+    return cloud, kwargs
 
 
 def three_step(im: dict) -> tuple[np.ndarray, np.ndarray]:
@@ -141,6 +209,11 @@ def one_pass(im: dict, workers: int | None = None) -> tuple[np.ndarray, np.ndarr
 def run(quick: bool = False, smoke: bool = False) -> list[Figure]:
     n = 20_000 if smoke else PAPER_IMAGE_POINTS
     repeat = 1 if smoke else 3
+    return core_figures(n, repeat) + stage_figures(n, 2 if repeat > 1 else 1)
+
+
+def core_figures(n: int, repeat: int) -> list[Figure]:
+    """The correction core alone on :func:`synthetic_image` (see the module's docstring)."""
     im = synthetic_image(n)
     ref, ref_flags = three_step(im)
     fast, fast_flags = one_pass(im)
@@ -180,3 +253,35 @@ def run(quick: bool = False, smoke: bool = False) -> list[Figure]:
         Figure("ann_ratio_to_matmul", walls["ann"] / walls["matmul"], "x"),
     ]
     return figs
+
+
+def stage_figures(n: int, repeat: int) -> list[Figure]:
+    """The correction stage's own call (:func:`processing.correction.correct_cloud`, as
+    ``plantfuse_station/stages/correction.py`` makes it, ``keep=("plant_rate",)``) on a
+    full-size snapshot view of ``n`` points (:func:`lattice_image`; smoke: a 120 x 200 lattice):
+    normals by the ray fit, features -> rate -> reflectance, edges, normal-fit and cast-shadow
+    flags; the one-pass core against the three-step core (``one_pass=False``, the stage at
+    85c790a) in the same run."""
+    from processing.correction import correct_cloud
+
+    shape = (120, 200) if n < 100_000 else (720, 1280)
+    cloud, kw = lattice_image(shape, min(n, shape[0] * shape[1]))
+    slow, _ = correct_cloud(cloud, **kw, keep=("plant_rate",), one_pass=False)
+    fast, _ = correct_cloud(cloud, **kw, keep=("plant_rate",))
+    same = np.array_equal(slow.reflectance_flags, fast.reflectance_flags)
+    del slow, fast
+    walls, cpus = {}, {}
+    for name, one in (("three_step", False), ("one_pass", True)):
+        walls[name], cpus[name] = best_of_cpu(
+            lambda one=one: correct_cloud(cloud, **kw, keep=("plant_rate",), one_pass=one), repeat
+        )
+    return [
+        Figure("stage_image_points", float(len(cloud))),
+        Figure("stage_flags_equal", float(same)),
+        Figure("stage_three_step_seconds_per_image", walls["three_step"], "s"),
+        Figure("stage_three_step_cpu_seconds_per_image", cpus["three_step"], "s"),
+        Figure("stage_one_pass_seconds_per_image", walls["one_pass"], "s"),
+        Figure("stage_one_pass_cpu_seconds_per_image", cpus["one_pass"], "s"),
+        Figure("stage_one_pass_speedup", walls["three_step"] / walls["one_pass"], "x"),
+        Figure("stage_one_pass_cpu_ratio", cpus["one_pass"] / cpus["three_step"], "x"),
+    ]

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 from contextlib import AbstractContextManager
 from dataclasses import dataclass, replace
+from collections.abc import Collection
 from typing import Literal, Protocol, overload
 
 import numpy as np
@@ -28,6 +29,7 @@ from scipy.spatial import cKDTree
 from .cloud import SpectralCloud
 from .lightfield import (
     LightField,
+    feature_names,
     light_field_features,
     normals_ray,
     normals_svd,
@@ -57,9 +59,13 @@ __all__ = [
     "cloud_normals",
     "cloud_features",
     "correct_cloud",
+    "INTERMEDIATES",
     "flag_summary",
     "depth_origin",
 ]
+
+# the intermediate arrays correct_cloud can return beside its flags
+INTERMEDIATES = ("reference_rate", "plant_rate", "features")
 
 FLAG_NEGATIVE = 1  # reflectance < 0 (plant signal below dark)
 FLAG_NEAR_ZERO = 2  # 0 <= reflectance < bounds.near_zero
@@ -378,10 +384,20 @@ def correct_cloud(
     edge_radius_px: int = 2,
     normal_residual_factor: float | None = 3.0,
     normal_residual_min_mm: float = 1.5,
+    keep: Collection[str] = INTERMEDIATES,
+    one_pass: bool = True,
 ) -> tuple[SpectralCloud, dict[str, np.ndarray]]:
     """Correct a DN cloud to reflectance. Returns the reflectance cloud (flags in
     ``reflectance_flags``, the features in ``attributes["light_field"]``) and the
-    intermediate arrays (``reference_rate``, ``plant_rate``, ``flags``, ``features``).
+    intermediate arrays: ``flags`` and those of :data:`INTERMEDIATES` named in ``keep``
+    (``reference_rate``, ``plant_rate``, ``features``; a caller that needs fewer saves their
+    memory).
+
+    Features -> reference rate -> reflectance run in one blockwise pass
+    (:func:`processing.correction_image.correct_image`, issue 27 item 4); ``one_pass=False``
+    runs them as three whole-image steps (light-field features, ``predictor.predict``,
+    :func:`reflectance_from_rates`), the same numbers to float32 rounding (tests hold them
+    equal; the benchmark's baseline).
 
     Points within ``edge_radius_px`` of another surface get ``FLAG_EDGE`` (needs the organised
     lattice; the radius should cover the spectral pixel footprint on the depth lattice); with
@@ -397,23 +413,44 @@ def correct_cloud(
         raise ValueError(f"correct_cloud needs a DN cloud, got quantity {cloud.quantity!r}")
     if integration_ms <= 0:
         raise ValueError(f"integration_ms must be positive, got {integration_ms}")
+    unknown = sorted(set(keep) - set(INTERMEDIATES))
+    if unknown:
+        raise ValueError(f"keep names {unknown}; known intermediates: {list(INTERMEDIATES)}")
     pts, view, _ = imaging_geometry(cloud)
     normals, resid = cloud_normals(cloud, window, return_residual=True)
-    lf = light_field_features(pts, normals, view, lamps_mm)
-    missing = [n for n in predictor.names if n not in lf.names]
-    if missing:
-        raise ValueError(
-            f"the reference model was trained on features {predictor.names}, "
-            f"this station gives {lf.names} (lamp count differs; missing {missing})"
-        )
-    cols = [lf.names.index(n) for n in predictor.names]
     dn = np.asarray(cloud.spectra, np.float32)
-    plant_rate = (dn - np.asarray(dark_dn, np.float32)) / np.float32(integration_ms)
-    ref_rate = predictor.predict(lf.features[:, cols])
-    sat = None if max_dn is None else dn >= max_dn
-    refl, flags = reflectance_from_rates(
-        plant_rate, ref_rate, reference_reflectance, bounds, reference_max, sat
-    )
+    if one_pass:
+        refl, flags, inter = _one_pass(
+            pts,
+            normals,
+            view,
+            lamps_mm,
+            predictor,
+            dn,
+            dark_dn,
+            integration_ms,
+            reference_reflectance,
+            bounds,
+            reference_max,
+            max_dn,
+            keep,
+        )
+    else:
+        refl, flags, inter = _three_steps(
+            pts,
+            normals,
+            view,
+            lamps_mm,
+            predictor,
+            dn,
+            dark_dn,
+            integration_ms,
+            reference_reflectance,
+            bounds,
+            reference_max,
+            max_dn,
+        )
+    features = inter["features"]
     edges = cloud_edges(cloud, normals, edge_radius_px) if edge_radius_px > 0 else None
     if edges is not None:
         flags[edges] |= FLAG_EDGE
@@ -428,11 +465,11 @@ def correct_cloud(
             sh |= shadowed(pts, lamp, *shadow_depth)
         flags[sh] |= FLAG_SHADOW
     attrs = dict(cloud.attributes)
-    attrs["light_field"] = lf.features.astype(np.float32)
+    attrs["light_field"] = features.astype(np.float32, copy=False)
     meta = {
         **cloud.meta,
         "correction_method": predictor.method,
-        "light_field_names": lf.names,
+        "light_field_names": feature_names(len(np.atleast_2d(lamps_mm))),
         "flags": {name: bit for bit, name in FLAG_NAMES.items()},
     }
     # the normals the features were computed with go with the cloud (and into its PLY)
@@ -445,9 +482,93 @@ def correct_cloud(
         normals=np.asarray(normals, np.float32),
         reflectance_flags=flags,
     )
-    return out, {
-        "reference_rate": ref_rate,
-        "plant_rate": plant_rate,
-        "flags": flags,
-        "features": lf.features,
-    }
+    return out, {"flags": flags, **{k: inter[k] for k in INTERMEDIATES if k in keep}}
+
+
+def _three_steps(
+    pts: np.ndarray,
+    normals: np.ndarray,
+    view: np.ndarray,
+    lamps_mm: np.ndarray,
+    predictor: ReferencePredictor,
+    dn: np.ndarray,
+    dark_dn: np.ndarray,
+    integration_ms: float,
+    reference_reflectance: np.ndarray,
+    bounds: CorrectionBounds,
+    reference_max: np.ndarray | None,
+    max_dn: int | None,
+) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]:
+    """Reflectance, flags and the intermediates as three whole-image steps."""
+    lf = light_field_features(pts, normals, view, lamps_mm)
+    _check_names(predictor, lf.names)
+    cols = [lf.names.index(n) for n in predictor.names]
+    plant_rate = (dn - np.asarray(dark_dn, np.float32)) / np.float32(integration_ms)
+    ref_rate = predictor.predict(lf.features[:, cols])
+    sat = None if max_dn is None else dn >= max_dn
+    refl, flags = reflectance_from_rates(
+        plant_rate, ref_rate, reference_reflectance, bounds, reference_max, sat
+    )
+    inter = {"reference_rate": ref_rate, "plant_rate": plant_rate, "features": lf.features}
+    return refl, flags, inter
+
+
+def _one_pass(
+    pts: np.ndarray,
+    normals: np.ndarray,
+    view: np.ndarray,
+    lamps_mm: np.ndarray,
+    predictor: ReferencePredictor,
+    dn: np.ndarray,
+    dark_dn: np.ndarray,
+    integration_ms: float,
+    reference_reflectance: np.ndarray,
+    bounds: CorrectionBounds,
+    reference_max: np.ndarray | None,
+    max_dn: int | None,
+    keep: Collection[str],
+) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]:
+    """The same by :func:`processing.correction_image.correct_image`, the features always
+    (the cloud carries them, float32 unless ``keep`` asks for the float64 array), the rates
+    when ``keep`` names them."""
+    from .correction_image import correct_image  # it imports this module
+
+    lamps = np.atleast_2d(np.asarray(lamps_mm, float))
+    _check_names(predictor, feature_names(len(lamps)))
+    n, n_b = len(pts), dn.shape[1]
+    features = np.empty(
+        (n, len(feature_names(len(lamps)))), np.float64 if "features" in keep else np.float32
+    )
+    inter = {"features": features}
+    for k in ("plant_rate", "reference_rate"):
+        if k in keep:
+            inter[k] = np.empty((n, n_b), np.float32)
+    # one camera centre for every point (a snapshot view): pass it once, not N times
+    vo = view[0] if len(view) and view.strides[0] == 0 else view
+    im = correct_image(
+        pts,
+        normals,
+        vo,
+        lamps,
+        predictor,
+        dn,
+        dark_dn,
+        integration_ms,
+        reference_reflectance,
+        bounds,
+        reference_max,
+        max_dn,
+        features_out=features,
+        plant_rate_out=inter.get("plant_rate"),
+        reference_rate_out=inter.get("reference_rate"),
+    )
+    return im.reflectance, im.flags, inter
+
+
+def _check_names(predictor: ReferencePredictor, names: list[str]) -> None:
+    missing = [n for n in predictor.names if n not in names]
+    if missing:
+        raise ValueError(
+            f"the reference model was trained on features {predictor.names}, "
+            f"this station gives {names} (lamp count differs; missing {missing})"
+        )

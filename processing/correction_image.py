@@ -100,6 +100,20 @@ class ImageCorrection:
     flags: np.ndarray
 
 
+def _check_out(
+    name: str, out: np.ndarray | None, shape: tuple[int, int], dtypes: tuple[type, ...]
+) -> None:
+    """An output array given to :func:`correct_image`: its shape, dtype and C order."""
+    if out is None:
+        return
+    if out.shape != shape or out.dtype not in dtypes or not out.flags.c_contiguous:
+        want = " or ".join(np.dtype(t).name for t in dtypes)
+        raise ValueError(
+            f"{name} must be a C-contiguous {want} array of shape {shape}, "
+            f"got {out.dtype} {out.shape}"
+        )
+
+
 def default_workers() -> int:
     """The cores this process may run on."""
     try:
@@ -123,13 +137,23 @@ def correct_image(
     max_dn: int | None = None,
     chunk: int = 1 << 14,
     workers: int | None = None,
+    features_out: np.ndarray | None = None,
+    plant_rate_out: np.ndarray | None = None,
+    reference_rate_out: np.ndarray | None = None,
 ) -> ImageCorrection:
     """Reflectance and flags of ``N`` points (``points_mm`` (N, 3) station frame, unit
     ``normals`` (N, 3), seen from ``view_origin_mm`` (3,) or (N, 3), lit by ``lamps_mm`` (L, 3))
     with plant DN ``dn`` (N, B) at ``integration_ms``: the features -> reference rate ->
     reflectance path of :func:`processing.correction.correct_cloud` (without its edge, shadow
     and normal-fit flags, which need the organised lattice), in blocks of ``chunk`` points on
-    ``workers`` threads (default: every core)."""
+    ``workers`` threads (default: every core).
+
+    The intermediate arrays of the three-step path, for a caller that keeps them (the station's
+    correction stage via :func:`processing.correction.correct_cloud`), are written block by block
+    into the arrays given: ``features_out`` (N, 3L + 5), every feature in
+    :func:`processing.lightfield.feature_names` order, float64 or float32 (cast per block);
+    ``plant_rate_out`` (N, B) float32, ``(DN - dark) / t``; ``reference_rate_out`` (N, B)
+    float32, the predictor's rate. Each costs one extra write of its array, not a pass."""
     p = np.asarray(points_mm, float).reshape(-1, 3)
     n = np.asarray(normals, float).reshape(-1, 3)
     if n.shape != p.shape:
@@ -172,22 +196,33 @@ def correct_image(
     rho_t = np.ascontiguousarray(np.broadcast_to(rho, (rows, n_b)))
     dark_t = np.ascontiguousarray(np.broadcast_to(dark, (rows, n_b)))
     t = np.float32(integration_ms)
+    _check_out("features_out", features_out, (len(p), len(names)), (np.float64, np.float32))
+    _check_out("plant_rate_out", plant_rate_out, (len(p), n_b), (np.float32,))
+    _check_out("reference_rate_out", reference_rate_out, (len(p), n_b), (np.float32,))
     refl = np.empty((len(p), n_b), np.float32)
     flags = np.empty((len(p), n_b), np.uint8)
     into = getattr(predictor, "predict_into", None)
 
     def block(s: int) -> None:
         e = min(s + chunk, len(p))
-        f = np.empty((e - s, len(names)))
+        k = e - s
+        direct = features_out is not None and features_out.dtype == np.float64
+        f = features_out[s:e] if direct and features_out is not None else np.empty((k, len(names)))
         features_block(p[s:e], n[s:e], vo if vo.ndim == 1 else vo[s:e], lamps, f)
+        if features_out is not None and not direct:
+            features_out[s:e] = f  # float32: cast per block
         f_in = f if identity else f[:, cols]
         if into is not None:
-            rr = np.empty((e - s, n_b), np.float32)
+            rr = reference_rate_out[s:e] if reference_rate_out is not None else None
+            if rr is None:
+                rr = np.empty((k, n_b), np.float32)
             into(f_in, rr)
         else:
             rr = np.asarray(predictor.predict(f_in), np.float32)
-        k = e - s
-        pr = np.subtract(d[s:e], dark_t[:k], dtype=np.float32)
+            if reference_rate_out is not None:
+                reference_rate_out[s:e] = rr
+        pr = plant_rate_out[s:e] if plant_rate_out is not None else np.empty((k, n_b), np.float32)
+        np.subtract(d[s:e], dark_t[:k], out=pr, dtype=np.float32)
         pr /= t
         reflectance_block(pr, rr, rho_t[:k], floor[:k], bounds, refl[s:e], flags[s:e])
         if max_dn is not None:

@@ -62,10 +62,10 @@ def _fast(im, predictor, **kw):
     )
 
 
-def _assert_same(a_refl, a_flags, b_refl, b_flags):
+def _assert_same(a_refl, a_flags, b_refl, b_flags, min_finite=0.9):
     assert np.array_equal(np.isnan(a_refl), np.isnan(b_refl))
     ok = np.isfinite(a_refl)
-    assert ok.mean() > 0.9
+    assert ok.mean() > min_finite
     rel = np.abs(a_refl[ok] - b_refl[ok]) / np.maximum(np.abs(b_refl[ok]), 1e-3)
     assert rel.max() <= REL, rel.max()
     assert np.array_equal(a_flags, b_flags)
@@ -123,3 +123,76 @@ def test_features_block_equals_light_field_features(lamps_n, per_point_view):
     assert np.array_equal(np.isnan(got), np.isnan(ref))
     ok = np.isfinite(ref)
     np.testing.assert_allclose(got[ok], ref[ok], rtol=1e-9, atol=1e-9)
+
+
+@pytest.fixture(scope="module")
+def lattice():
+    from benchmarks.bench_correction_speed import lattice_image
+
+    return lattice_image((60, 96), n_points=60 * 96 - 300, seed=4)
+
+
+def test_correct_cloud_one_pass_equals_three_steps(lattice):
+    """The station's correction stage path (processing.correction.correct_cloud) on the one-pass
+    core gives today's three-step outputs: reflectance, every flag (edges, normal fit, cast
+    shadows, saturation among them), the light-field features on the cloud and the
+    intermediates."""
+    from processing.correction import FLAG_EDGE, FLAG_SHADOW, INTERMEDIATES, correct_cloud
+
+    cloud, kw = lattice
+    cloud.spectra[:50, 3] = 4095.0  # saturated
+    slow, si = correct_cloud(cloud, **kw, one_pass=False)
+    fast, fi = correct_cloud(cloud, **kw)
+    # the lattice's edges and discs put ~15 % of the points outside the reference's support
+    _assert_same(fast.spectra, fi["flags"], slow.spectra, si["flags"], min_finite=0.7)
+    assert np.array_equal(fast.reflectance_flags, slow.reflectance_flags)
+    for bit in (FLAG_EDGE, FLAG_SHADOW, FLAG_SATURATED):
+        assert np.any(fi["flags"] & bit), bit  # the lattice meets every geometric flag
+    assert set(fi) == {"flags", *INTERMEDIATES}
+    np.testing.assert_array_equal(fi["plant_rate"], si["plant_rate"])
+    ok = np.isfinite(si["reference_rate"])
+    assert np.array_equal(ok, np.isfinite(fi["reference_rate"]))
+    np.testing.assert_allclose(fi["reference_rate"][ok], si["reference_rate"][ok], rtol=REL)
+    assert fi["features"].dtype == np.float64
+    np.testing.assert_allclose(fi["features"], si["features"], rtol=1e-9, atol=1e-9)
+    assert fast.attributes["light_field"].dtype == np.float32
+    np.testing.assert_allclose(
+        fast.attributes["light_field"], slow.attributes["light_field"], rtol=1e-6
+    )
+    assert fast.meta["light_field_names"] == slow.meta["light_field_names"]
+    np.testing.assert_array_equal(fast.normals, slow.normals)
+
+
+def test_correct_cloud_keeps_only_what_is_asked(lattice):
+    from processing.correction import correct_cloud
+
+    cloud, kw = lattice
+    full, fi = correct_cloud(cloud, **kw)
+    part, pi = correct_cloud(cloud, **kw, keep=("plant_rate",))
+    assert set(pi) == {"flags", "plant_rate"}
+    assert np.array_equal(part.spectra, full.spectra, equal_nan=True)
+    assert np.array_equal(pi["flags"], fi["flags"])
+    np.testing.assert_allclose(
+        part.attributes["light_field"], full.attributes["light_field"], rtol=1e-6
+    )
+    with pytest.raises(ValueError, match="keep names \\['rates'\\]"):
+        correct_cloud(cloud, **kw, keep=("rates",))
+
+
+def test_output_arrays_are_checked(image):
+    ann = AnnReference(image["model"])
+    n, n_b = image["dn"].shape
+    with pytest.raises(ValueError, match="plant_rate_out must be a C-contiguous float32"):
+        _fast(image, ann, plant_rate_out=np.empty((n, n_b)))
+    with pytest.raises(ValueError, match="features_out"):
+        _fast(image, ann, features_out=np.empty((n - 1, 8)))
+    got = np.empty((n, n_b), np.float32)
+    rates = _fast(image, ann, reference_rate_out=got, chunk=999)
+    want = ann.predict(
+        light_field_features(
+            image["points"], image["normals"], image["view"], image["lamps"]
+        ).features
+    )
+    ok = np.isfinite(want)
+    assert np.array_equal(ok, np.isfinite(got)) and rates.reflectance.shape == got.shape
+    np.testing.assert_allclose(got[ok], want[ok], rtol=REL)

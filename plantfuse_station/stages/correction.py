@@ -199,6 +199,7 @@ def _correct_view(
         edge_radius_px=int(opt.edge_radius_px),
         window=int(opt.normal_window),
         normal_residual_factor=opt.normal_residual_factor,
+        keep=("plant_rate",),  # the features stay on the cloud; the reference rate is not used
     )
     flags = info["flags"]
     if c.plant_mask is not None:
