@@ -82,8 +82,8 @@ def _fit_lines(parts: list[str], width_chars: int, sep: str) -> list[str]:
 
 def _suptitle(fig: Figure, what: str, caption: Caption | None, title: str = "") -> None:
     """On top of every picture: what it shows, and which capture, plant and view, wrapped to the
-    figure's width (about 0.55 em a character)."""
-    width_chars = max(20, int(fig.get_figwidth() * 72 / (0.55 * SUPTITLE_PT)))
+    figure's width (about 0.6 em a character)."""
+    width_chars = max(20, int(fig.get_figwidth() * 72 / (0.6 * SUPTITLE_PT)))
     lines = _fit_lines([p.strip() for p in (title or what).split(";")], width_chars, "; ")
     if caption is not None:
         lines += _fit_lines(caption.line().split(" · "), width_chars, " · ")
@@ -91,12 +91,62 @@ def _suptitle(fig: Figure, what: str, caption: Caption | None, title: str = "") 
 
 
 def _new_figure(figsize: tuple[float, float], dpi: int = 100) -> Figure:
+    """A figure without a layout engine: :func:`_place` sets its margins (a layout engine costs a
+    whole extra draw per picture, ~40 % of a capture's quick-look CPU, issue 27)."""
     import matplotlib
 
     matplotlib.use("Agg")
     from matplotlib.figure import Figure
 
-    return Figure(figsize=figsize, dpi=dpi, layout="constrained")
+    return Figure(figsize=figsize, dpi=dpi)
+
+
+LINE = 1.25  # a text line's height over its font size
+TITLE_PAD_PT = 6.0  # matplotlib's axes.titlepad
+
+
+def _lines(text: str) -> int:
+    return text.count("\n") + 1 if text else 0
+
+
+def _place(
+    fig: Figure,
+    *,
+    left: float,
+    right: float,
+    bottom: float,
+    wspace: float = 0.0,
+    hspace: float = 0.0,
+) -> None:
+    """Margins and gaps of the figure's subplot grid, in inches (``left``: y tick labels and axis
+    label; ``right``: a colour bar's ticks and label or a legend beside the last panel;
+    ``wspace``/``hspace``: between panels), and a top margin that holds the suptitle's lines
+    and the tallest panel title: the fixed layout that replaces matplotlib's constrained
+    layout, from the text's line counts and font sizes instead of a measuring draw."""
+    w_in, h_in = fig.get_size_inches()
+    sup = fig.get_suptitle()
+    top = 0.02 * h_in + _lines(sup) * SUPTITLE_PT * LINE / 72 + 0.12
+    titled = [ax for ax in fig.axes if ax.get_title() and getattr(ax, "_colorbar", None) is None]
+    if titled:
+        top += (
+            max(_lines(ax.get_title()) * float(ax.title.get_fontsize()) * LINE for ax in titled)
+            / 72
+        )
+        top += TITLE_PAD_PT / 72
+    specs = [ax.get_subplotspec() for ax in fig.axes]
+    gs = next((sp.get_topmost_subplotspec().get_gridspec() for sp in specs if sp), None)
+    rows, cols = gs.get_geometry() if gs is not None else (1, 1)
+    # matplotlib's wspace and hspace are fractions of the mean panel width and height
+    ax_w = max((w_in - left - right - (cols - 1) * wspace) / cols, 0.1)
+    ax_h = max((h_in - top - bottom - (rows - 1) * hspace) / rows, 0.1)
+    fig.subplots_adjust(
+        left=left / w_in,
+        right=1 - right / w_in,
+        bottom=bottom / h_in,
+        top=max(1 - top / h_in, bottom / h_in + 0.05),
+        wspace=wspace / ax_w,
+        hspace=hspace / ax_h,
+    )
 
 
 def _axis_labels(frame: str, family: str) -> tuple[str, str, str]:
@@ -219,6 +269,7 @@ def make_plant_figure(
             ax.text(0.5, 0.5, "no points", ha="center", transform=ax.transAxes)
             ax.set_xlabel(xlab)
         axes[0].set_ylabel(ylab)
+        _place(fig, left=0.9, right=0.3, bottom=0.65, wspace=0.3)
         return fig
     if cell_mm is None:  # about the points' own spacing
         span = max(np.ptp(pts[:, 0]), np.ptp(pts[:, 1]), 1.0)
@@ -252,6 +303,8 @@ def make_plant_figure(
         ax.set_xlabel(xlab)
         _scale_bar(ax, ext)
     axes[0].set_ylabel(ylab)
+    # the colour bars sit in their panels' slots; their ticks and labels need the gaps
+    _place(fig, left=0.8, right=0.85, bottom=0.6, wspace=0.8)
     return fig
 
 
@@ -299,6 +352,7 @@ def make_depth_figure(
     )
     ax.title.set_fontsize(9)
     ax.set_facecolor("black")
+    _place(fig, left=0.8, right=1.0, bottom=0.6)
     return fig
 
 
@@ -319,10 +373,11 @@ def spectra_panel(
     ylabel: str,
     mask: str,
     centres: dict[str, np.ndarray] | None = None,
-) -> None:
+) -> bool:
     """Median (or the given ``centres``, e.g. the traits' mean spectra) and interquartile band of
     each series of spectra (n, B); the title says which, n and the mask, a legend only when there
-    is more than one series."""
+    is more than one series. True when the legend sits beside the panel (room for it on the
+    right)."""
     w = np.asarray(wavelengths_nm, float)
     ns = []
     for k, (name, s) in enumerate(series.items()):
@@ -343,6 +398,7 @@ def spectra_panel(
     what = "median" if centres is None else "mean (as in traits.csv)"
     ax.set_title(f"{what} and interquartile range; {n_txt}\nmask: {mask}", fontsize=9)
     ax.set(xlabel="wavelength (nm)", ylabel=ylabel)
+    return len(series) > 3
 
 
 def composite_note(nm: list[float], true: bool) -> str:
@@ -368,6 +424,7 @@ def make_scan_preview(
         xlabel="pixel along the slit (across the stage travel)",
         ylabel="line (scan order, along the stage travel)",
     )
+    _place(fig, left=0.8, right=0.25, bottom=0.6)
     return fig
 
 
@@ -411,6 +468,7 @@ def make_view_sheet(
         ax.set_xticks([])
         ax.set_yticks([])
     axes[(rows - 1) * cols].set(xlabel="column (px)", ylabel="row (px)")
+    _place(fig, left=0.35, right=0.1, bottom=0.35, wspace=0.1, hspace=0.3)
     return fig
 
 
@@ -442,11 +500,13 @@ def make_depth_sheet(
         ax.set_title(_view_title(k, angles_deg), fontsize=9)
         ax.set_xticks([])
         ax.set_yticks([])
+    axes.ravel()[(rows - 1) * cols].set(xlabel="column (px)", ylabel="row (px)")
+    # before the colour bar: it takes its room from the panels' places as they are
+    _place(fig, left=0.35, right=0.85, bottom=0.35, wspace=0.1, hspace=0.3)
     if im is not None:
         fig.colorbar(
             im, ax=axes, label=f"distance from the {sensor} (mm)", shrink=0.8, extend="both"
         )
-    axes.ravel()[(rows - 1) * cols].set(xlabel="column (px)", ylabel="row (px)")
     return fig
 
 
@@ -530,15 +590,19 @@ def make_correction_figure(
             "AFTER the correction: reflectance",
         ),
     ]
+    bar = legend = False  # a colour bar (in the panel's place) or a legend right of each panel
     for a, series, ylab, mask, label in panels:
         if len(series) > MANY_VIEWS:
             _views_panel(fig, a, wavelengths_nm, series, names, ylab, mask, label)
+            bar = True
         else:
-            spectra_panel(a, wavelengths_nm, dict(zip(names, series)), ylab, mask)
+            legend |= spectra_panel(a, wavelengths_nm, dict(zip(names, series)), ylab, mask)
             a.set_title(f"{label}\n{a.get_title()}", fontsize=9)
     finite = [np.asarray(x, float) for x in after if len(x)]
     hi = float(np.nanpercentile(np.concatenate(finite), 99.5)) if finite else 1.0
     ax[1].set_ylim(0, max(1.0, hi * 1.05) if np.isfinite(hi) else 1.0)
+    right, gap = (1.3, 2.05) if legend else (0.75, 1.55) if bar else (0.25, 1.0)
+    _place(fig, left=0.85, right=right, bottom=0.6, wspace=gap)
     return fig
 
 
@@ -587,14 +651,15 @@ def leaf_spectra_figure(
         spec = leaf_spectrum(cloud, labels == i, clean)
         series[f"leaf {i}"] = spectra[spec.points]
         centres[f"leaf {i}"] = spec.mean
-    fig = Figure(figsize=(7, 4.2), dpi=95, layout="constrained")
+    fig = Figure(figsize=(7, 4.2), dpi=95)
     ax = fig.subplots()
     q = "reflectance (1)" if cloud.quantity == "reflectance" else "DN"
     if series:
-        spectra_panel(ax, cloud.wavelengths_nm, series, q, mask, centres)
+        beside = spectra_panel(ax, cloud.wavelengths_nm, series, q, mask, centres)
     else:
-        spectra_panel(
+        beside = spectra_panel(
             ax, cloud.wavelengths_nm, {"plant": np.zeros((0, len(cloud.wavelengths_nm)))}, q, mask
         )
     _suptitle(fig, f"spectra of each leaf ({len(ids)} leaves)", caption, title)
+    _place(fig, left=0.85, right=1.3 if beside else 0.25, bottom=0.6)
     return _save(fig, Path(path))

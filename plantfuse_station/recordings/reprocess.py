@@ -880,8 +880,29 @@ def _made_in_this_run(res: Result, job: Job, started_ns: int) -> Result:
     return res
 
 
-def _worker_init(log_path: str | None, level: int) -> None:
-    """Initializer of a local worker process: its log records go to the run's log file."""
+# what a worker imports at its start rather than in its first capture: the stages (matplotlib
+# with them) and, when a correction may run, the reference model's torch (2-3 s, issue 27)
+WARM_MODULES = (
+    "plantfuse_station.stages.pipeline",
+    "processing.figures",
+    "matplotlib.figure",
+    "matplotlib.backends.backend_agg",
+    "mpl_toolkits.axes_grid1.anchored_artists",
+)
+WARM_CORRECTION = ("calibration.reference_model",)
+
+
+def warm_modules(jobs: Sequence[Job]) -> tuple[str, ...]:
+    """The modules a worker for ``jobs`` imports when it starts (:data:`WARM_MODULES`, and the
+    reference model's when a job runs the correction stage or the station's own stages)."""
+    corr = any(j.stages is None or "correction" in j.stages for j in jobs)
+    return WARM_MODULES + (WARM_CORRECTION if corr else ())
+
+
+def _worker_init(log_path: str | None, level: int, warm: Sequence[str] = ()) -> None:
+    """Initializer of a local worker process: its log records go to the run's log file, and the
+    ``warm`` modules are imported (the stages registered), so a worker's first capture costs
+    what the others do."""
     if log_path is not None:
         logging.basicConfig(
             filename=log_path,
@@ -889,6 +910,25 @@ def _worker_init(log_path: str | None, level: int) -> None:
             force=True,
             format=f"%(asctime)s %(levelname)s [{os.getpid()}] %(name)s: %(message)s",
         )
+    t0 = time.perf_counter()
+    for name in warm:
+        try:
+            importlib.import_module(name)
+        except Exception:  # noqa: BLE001 - the job that needs it reports the failure
+            log.warning("worker start: cannot import %s", name, exc_info=True)
+    if "plantfuse_station.stages.pipeline" in warm:
+        from plantfuse_station.stages.pipeline import available_stages
+
+        available_stages()
+    if "matplotlib.figure" in warm:  # the fonts load at a figure's first text
+        import io
+
+        from matplotlib.figure import Figure
+
+        fig = Figure(figsize=(1, 1), dpi=10)
+        fig.suptitle("warm")
+        fig.savefig(io.BytesIO(), format="png")
+    log.debug("worker start: %d modules imported in %.2f s", len(warm), time.perf_counter() - t0)
 
 
 def _run_pool(
@@ -913,6 +953,7 @@ def _run_pool(
         initargs=(
             None if log_path is None else str(log_path),
             min(logging.getLogger().getEffectiveLevel(), logging.WARNING),
+            warm_modules(jobs),
         ),
     )
     running: dict[Any, Job] = {}
