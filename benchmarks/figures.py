@@ -493,6 +493,17 @@ ROWS: tuple[Row, ...] = (
         "0 / 0 / 0 / 0; 1 / 1",
     ),
     Row(
+        "the correction stage's call on a full-size snapshot view (911,120 points on the RGB-D "
+        "lattice: normals, edges, cast shadows), one-pass core / three-step core, s (wall / CPU each)",
+        "correction_speed",
+        (
+            "stage_one_pass_seconds_per_image",
+            "stage_one_pass_cpu_seconds_per_image",
+            "stage_three_step_seconds_per_image",
+            "stage_three_step_cpu_seconds_per_image",
+        ),
+    ),
+    Row(
         "reprocessing: captures per minute, 1 and 2 workers; worker CPU s per capture, 1 and 2 workers",
         "reprocess",
         (
