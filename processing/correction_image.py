@@ -26,7 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .correction import (
+from .correction_core import (
     FLAG_SATURATED,
     CorrectionBounds,
     ReferencePredictor,

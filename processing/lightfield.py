@@ -51,6 +51,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
 
+from drivers.geometry import distort_normalized
+
 __all__ = [
     "normals_svd",
     "normals_ray",
@@ -411,7 +413,7 @@ def shadowed(
     max_mm: float = 300.0,
     tol_mm: float = 3.0,
     thickness_mm: float = 25.0,
-    chunk: int = 20000,
+    chunk: int = 8192,
 ) -> np.ndarray:
     """Cast-shadow test in the depth image ("screen-space" shadows): True where the segment from
     a point (N, 3) toward the lamp passes behind the surface the depth camera sees, within
@@ -427,26 +429,41 @@ def shadowed(
     p = np.asarray(points_mm, float).reshape(-1, 3)
     lamp = np.asarray(lamp_mm, float).reshape(3)
     z = np.asarray(depth_mm, float)
+    h, w = z.shape
+    z_at = np.append(z.ravel(), np.nan)  # the last entry stands for "outside the image"
     inv = depth_pose.inverse()
+    rt = inv.rotation.T
+    fx, fy, cx, cy = intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy
+    lens = intrinsics.distortion if intrinsics.has_distortion else None
     steps = np.arange(start_mm, max_mm, step_mm)
     out = np.zeros(len(p), bool)
+    # the segment is a line in the camera frame too: move each point and its direction once and
+    # walk the samples' x, y, z as (n, steps) arrays (not every sample through the pose and
+    # intrinsics as (n, steps, 3) arrays: ~3x faster, the same answers)
     for s in range(0, len(p), chunk):
         q = p[s : s + chunk]
         to_l = lamp - q
         dist = np.linalg.norm(to_l, axis=1, keepdims=True)
         d = to_l / np.maximum(dist, 1e-9)
         t = np.minimum(steps[None, :], dist - 1.0)  # never past the lamp
-        samples = q[:, None, :] + d[:, None, :] * t[..., None]
-        cam = inv.apply(samples)
+        qc = q @ rt + inv.translation
+        dc = d @ rt
+        zc = dc[:, 2:3] * t
+        zc += qc[:, 2:3]
         with np.errstate(divide="ignore", invalid="ignore"):
-            px = intrinsics.project(cam)  # through the lens distortion, if any
-            col, row = np.rint(px[..., 0]), np.rint(px[..., 1])
-        inside = (
-            (cam[..., 2] > 0) & (col >= 0) & (col < z.shape[1]) & (row >= 0) & (row < z.shape[0])
-        )
-        zi = np.full(cam.shape[:2], np.nan)
-        zi[inside] = z[row[inside].astype(np.int64), col[inside].astype(np.int64)]
-        behind = cam[..., 2] - zi
+            x = dc[:, 0:1] * t
+            x += qc[:, 0:1]
+            x /= zc
+            y = dc[:, 1:2] * t
+            y += qc[:, 1:2]
+            y /= zc
+            if lens is not None:  # through the lens distortion, as intrinsics.project does
+                x, y = distort_normalized(x, y, lens)
+            col = np.rint(fx * x + cx)
+            row = np.rint(fy * y + cy)
+            inside = (zc > 0) & (col >= 0) & (col < w) & (row >= 0) & (row < h)
+        pixel = np.where(inside, row * w + col, h * w).astype(np.intp)
+        behind = zc - z_at[pixel]
         with np.errstate(invalid="ignore"):
             hit = (behind > tol_mm) & (behind < thickness_mm)
         out[s : s + chunk] = hit.any(axis=1)
