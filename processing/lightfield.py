@@ -486,11 +486,25 @@ def surface_edges(
     pad = np.pad(p, [(r, r), (r, r), (0, 0)], constant_values=np.nan)
     h, w = p.shape[:2]
     edge = np.zeros((h, w), bool)
-    for dy in range(2 * r + 1):
-        for dx in range(2 * r + 1):
-            q = pad[dy : dy + h, dx : dx + w]
-            off = np.abs(np.einsum("ijk,ijk->ij", q - p, n))
-            with np.errstate(invalid="ignore"):
-                edge |= ~np.isfinite(q).all(-1) | (off > max_offset_mm)
+    # per component planes (contiguous rows), the neighbours' validity once for the padded grid
+    pc = [np.ascontiguousarray(pad[..., k]) for k in range(3)]
+    c = [np.ascontiguousarray(p[..., k]) for k in range(3)]
+    nc = [np.ascontiguousarray(n[..., k]) for k in range(3)]
+    missing = ~np.isfinite(pad).all(-1)
+    off = np.empty((h, w))
+    tmp = np.empty((h, w))
+    with np.errstate(invalid="ignore"):
+        for dy in range(2 * r + 1):
+            for dx in range(2 * r + 1):
+                # the neighbour's distance off the point's tangent plane: |(q - p) . n|
+                np.subtract(pc[0][dy : dy + h, dx : dx + w], c[0], out=off)
+                off *= nc[0]
+                for k in (1, 2):
+                    np.subtract(pc[k][dy : dy + h, dx : dx + w], c[k], out=tmp)
+                    tmp *= nc[k]
+                    off += tmp
+                np.abs(off, out=off)
+                edge |= missing[dy : dy + h, dx : dx + w]
+                edge |= off > max_offset_mm
     valid = np.isfinite(p).all(-1) & np.isfinite(n).all(-1)
     return edge & valid

@@ -1,6 +1,8 @@
-"""processing.lightfield.shadowed (the cast-shadow test, FLAG_SHADOW): the same answers as the
-sample-by-sample definition (every sample moved into the depth camera's frame and projected
-through the lens), and the shadow a plate casts on the floor under a lamp."""
+"""The correction stage's lattice tests in their fast forms (issue 27) give the answers of their
+definitions: processing.lightfield.shadowed (the cast-shadow test, FLAG_SHADOW) those of every
+sample moved into the depth camera's frame and projected through the lens, and the shadow a plate
+casts on the floor under a lamp; processing.lightfield.surface_edges (FLAG_EDGE) those of the
+(q - p) . n tangent-plane offset of every neighbour."""
 
 from __future__ import annotations
 
@@ -8,7 +10,7 @@ import numpy as np
 import pytest
 
 from drivers.geometry import PinholeIntrinsics, Pose
-from processing.lightfield import shadowed
+from processing.lightfield import shadowed, surface_edges
 
 
 def _by_definition(p, lamp, z, intr, pose, start=6.0, step=5.0, max_mm=300.0, tol=3.0, thick=25.0):
@@ -61,3 +63,35 @@ def test_a_plate_shades_the_floor_under_it():
     lamp = np.array([0.0, 0.0, 900.0])
     got = shadowed(np.vstack([floor, plate]), lamp, z, intr, pose, max_mm=1000.0)
     np.testing.assert_array_equal(got, [True, True, False, False, False])
+
+
+def _edges_by_definition(p, n, r=2, max_offset_mm=3.0):
+    pad = np.pad(p, [(r, r), (r, r), (0, 0)], constant_values=np.nan)
+    h, w = p.shape[:2]
+    edge = np.zeros((h, w), bool)
+    for dy in range(2 * r + 1):
+        for dx in range(2 * r + 1):
+            q = pad[dy : dy + h, dx : dx + w]
+            off = np.abs(np.einsum("ijk,ijk->ij", q - p, n))
+            with np.errstate(invalid="ignore"):
+                edge |= ~np.isfinite(q).all(-1) | (off > max_offset_mm)
+    return edge & np.isfinite(p).all(-1) & np.isfinite(n).all(-1)
+
+
+@pytest.mark.parametrize("radius", [1, 2, 3])
+def test_surface_edges_equal_the_definition(radius):
+    from benchmarks.bench_correction_speed import lattice_image
+    from processing.correction import cloud_normals
+
+    cloud, _ = lattice_image((90, 160), n_points=90 * 160 - 500, seed=6)
+    h, w = cloud.grid_shape
+    r, c = np.asarray(cloud.grid_index).T
+    gp = np.full((h, w, 3), np.nan)
+    gn = np.full((h, w, 3), np.nan)
+    gp[r, c] = cloud.points_mm
+    gn[r, c] = cloud_normals(cloud)
+    gn[5, 5] = np.nan  # a point without a normal is no edge
+    want = _edges_by_definition(gp, gn, radius)
+    got = surface_edges(gp, gn, radius)
+    assert 0 < want.sum() < want.size and not got[5, 5]
+    np.testing.assert_array_equal(got, want)
