@@ -493,6 +493,17 @@ ROWS: tuple[Row, ...] = (
         "0 / 0 / 0 / 0; 1 / 1",
     ),
     Row(
+        "the correction stage's call on a full-size snapshot view (911,120 points on the RGB-D "
+        "lattice: normals, edges, cast shadows), one-pass core / three-step core, s (wall / CPU each)",
+        "correction_speed",
+        (
+            "stage_one_pass_seconds_per_image",
+            "stage_one_pass_cpu_seconds_per_image",
+            "stage_three_step_seconds_per_image",
+            "stage_three_step_cpu_seconds_per_image",
+        ),
+    ),
+    Row(
         "reprocessing: captures per minute, 1 and 2 workers; worker CPU s per capture, 1 and 2 workers",
         "reprocess",
         (
@@ -531,6 +542,29 @@ ROWS: tuple[Row, ...] = (
         ("two_heads_leaves_found_fraction", "top_only_leaves_found_fraction"),
         NOT_GIVEN,
         ">= 0.99 (two heads)",
+    ),
+    Row(
+        "two-head pushbroom: merged model's point error to the true plant surface, mean, mm "
+        "(all points / top's / side's)",
+        "traits_heads",
+        (
+            "two_heads_model_point_error_mean_mm",
+            "two_heads_model_point_error_top_mean_mm",
+            "two_heads_model_point_error_side_mean_mm",
+        ),
+        NOT_GIVEN,
+        "<= 1.0 (all)",
+    ),
+    Row(
+        "two-head pushbroom: head-to-head disagreement on shared surface, median, mm "
+        "(paired points, as the fusion reports it / the surfaces, noise averaged over 4 mm)",
+        "traits_heads",
+        (
+            "two_heads_model_disagreement_top_side_median_mm",
+            "two_heads_model_disagreement_surface_top_side_median_mm",
+        ),
+        NOT_GIVEN,
+        "<= 0.5",
     ),
 )
 

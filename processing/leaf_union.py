@@ -10,8 +10,10 @@ measure a leaf the same way, here:
 1. **Per source** (a head or a view), the leaf's points and each point's footprint (mm2) on
    the leaf's fitted surface, from that source's own depth lattice
    (:func:`processing.traits.leaf_traits_and_areas`).
-2. **Coverage** (:func:`coverage_matrix`): ``cov[j][i]`` says which of source ``j``'s leaf
-   points source ``i`` saw as leaf surface; the rule is the caller's (a point projected into
+2. **Coverage** (:func:`coverage_matrix` for clouds; the heads run the same loop over their
+   measured pixels, unfused depth pixels included, :func:`processing.heads_traits.heads_plant`):
+   ``cov[j][i]`` says which of source ``j``'s leaf points source ``i`` saw as leaf surface; the
+   rule is the caller's (a point projected into
    ``i``'s depth image through its calibrated pose and lens, the pixel a leaf pixel at the same
    depth: :func:`processing.heads_traits.coverage`), the frames too (the stage positions of the
    heads, the holder poses of the views). Uncovered seams one pixel wide (two lattices' outline
@@ -71,29 +73,40 @@ def coverage_matrix(
             c = np.zeros(len(cj), bool)
             if on.any():
                 c[on] = covers(j, i, cj.points_mm[on])
-            cov[j][i] = thin_gaps_covered(cj, on, c, opening_px)
+            shape = cj.grid_shape
+            cov[j][i] = (
+                c
+                if shape is None or cj.grid_index is None
+                else thin_gaps_covered(
+                    cj.grid_index, (int(shape[0]), int(shape[1])), on, c, opening_px
+                )
+            )
     return cov
 
 
 def thin_gaps_covered(
-    cloud: SpectralCloud, on: np.ndarray, covered: np.ndarray, opening_px: int
+    rc: np.ndarray,
+    grid_shape: tuple[int, int],
+    on: np.ndarray,
+    covered: np.ndarray,
+    opening_px: int,
 ) -> np.ndarray:
-    """``covered`` with the uncovered leaf points in bands narrower than ``opening_px`` pixels
-    (a morphological opening of the uncovered leaf pixels on the source's own lattice, a square
-    of ``opening_px`` pixels) counted as covered: a one-pixel seam along another source's
-    outline is the two sources' outline rules and calibration disagreeing (mixed returns, half a
-    pixel of misregistration), not surface that source missed; a hidden part another source
-    measured is an area, and survives. 2 (the default): on the two-head station's development
-    plants (not the benchmark's), 1 (no opening) added 0.5-2.7 cm2 to leaves the top saw whole,
-    3 dropped a fifth of the hidden part the side measured."""
-    if opening_px <= 1 or cloud.grid_index is None or cloud.grid_shape is None:
+    """``covered`` with the uncovered leaf pixels (``rc``: their lattice indices on the
+    source's own lattice ``grid_shape``) in bands narrower than ``opening_px`` pixels (a
+    morphological opening of the uncovered leaf pixels, a square of ``opening_px`` pixels)
+    counted as covered: a one-pixel seam along another source's outline is the two sources'
+    outline rules and calibration disagreeing (mixed returns, half a pixel of misregistration),
+    not surface that source missed; a hidden part another source measured is an area, and
+    survives. 2 (the default): on the two-head station's development plants (not the
+    benchmark's), 1 (no opening) added 0.5-2.7 cm2 to leaves the top saw whole, 3 dropped a
+    fifth of the hidden part the side measured."""
+    if opening_px <= 1:
         return covered
-    gi = cloud.grid_index
-    gap = np.zeros(cloud.grid_shape, bool)
+    gap = np.zeros(grid_shape, bool)
     unc = on & ~covered
-    gap[gi[unc, 0], gi[unc, 1]] = True
+    gap[rc[unc, 0], rc[unc, 1]] = True
     kept = ndimage.binary_opening(gap, np.ones((opening_px, opening_px), bool))
-    return on & ~kept[gi[:, 0], gi[:, 1]] | (covered & ~on)
+    return on & ~kept[rc[:, 0], rc[:, 1]] | (covered & ~on)
 
 
 def union_leaf_areas(

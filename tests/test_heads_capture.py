@@ -135,8 +135,21 @@ def test_replay_reads_each_head(two_head_capture) -> None:
     # the same virtual-clock tick, so here the times coincide line for line)
     assert len(side.line_timestamps_ns) == len(side.line_indices) == side.cube.shape[0]
     assert np.all(np.diff(side.line_timestamps_ns) > 0)
-    with pytest.raises(CaptureFileError, match="no other head 'front'"):
+    with pytest.raises(CaptureFileError, match=r"no head 'front' .*\['top', 'side'\]"):
         load_capture(r.mcap_path, head="front")
+
+
+def test_replay_accepts_the_primary_heads_name(two_head_capture) -> None:
+    _, r = two_head_capture
+    plain = load_capture(r.mcap_path)
+    named = load_capture(r.mcap_path, head="top")  # the primary head's own name: as without
+    assert named.station.head_names() == ["top", "side"]
+    assert list(named.heads) == ["side"]
+    assert named.cube is not None and plain.cube is not None
+    assert np.array_equal(np.asarray(named.cube), np.asarray(plain.cube))
+    assert np.array_equal(named.line_positions_mm, plain.line_positions_mm)
+    assert np.array_equal(np.nan_to_num(named.depth.depth_mm), np.nan_to_num(plain.depth.depth_mm))
+    assert named.heads["side"].cube is not None
 
 
 def test_events_name_the_side_heads_scan(two_head_capture) -> None:
@@ -149,6 +162,20 @@ def test_events_name_the_side_heads_scan(two_head_capture) -> None:
         if json.loads(m.data)["event"] == "scan_done"
     ]
     assert [d.get("device") for d in done] == [None, "side_line_camera"]
+
+
+def test_inspect_counts_each_heads_lines(two_head_capture) -> None:
+    from plantfuse_station.recordings.inspect import format_inspection, inspect_capture
+
+    _, r = two_head_capture
+    d = inspect_capture(r.mcap_path)
+    side = r.outcome.heads["side"]
+    assert d["lines"]["recorded"] == r.outcome.heads["top"]["lines_recorded"]
+    assert d["lines"]["heads"] == {
+        "side": {"recorded": side["lines_recorded"], "lost": 0, "late": side["lines_late"]}
+    }
+    text = format_inspection(d)
+    assert f"  head side  recorded {side['lines_recorded']} lines, lost 0, late" in text
 
 
 def test_sigterm_mid_scan_of_two_heads_ends_safe_with_every_recorded_line(tmp_path) -> None:
