@@ -346,37 +346,21 @@ def correct_cloud(
     pts, view, _ = imaging_geometry(cloud)
     normals, resid = cloud_normals(cloud, window, return_residual=True)
     dn = np.asarray(cloud.spectra, np.float32)
-    if one_pass:
-        refl, flags, inter = _one_pass(
-            pts,
-            normals,
-            view,
-            lamps_mm,
-            predictor,
-            dn,
-            dark_dn,
-            integration_ms,
-            reference_reflectance,
-            bounds,
-            reference_max,
-            max_dn,
-            keep,
-        )
-    else:
-        refl, flags, inter = _three_steps(
-            pts,
-            normals,
-            view,
-            lamps_mm,
-            predictor,
-            dn,
-            dark_dn,
-            integration_ms,
-            reference_reflectance,
-            bounds,
-            reference_max,
-            max_dn,
-        )
+    steps = (
+        pts,
+        normals,
+        view,
+        lamps_mm,
+        predictor,
+        dn,
+        dark_dn,
+        integration_ms,
+        reference_reflectance,
+        bounds,
+        reference_max,
+        max_dn,
+    )
+    refl, flags, inter = _one_pass(*steps, keep) if one_pass else _three_steps(*steps)
     features = inter["features"]
     edges = cloud_edges(cloud, normals, edge_radius_px) if edge_radius_px > 0 else None
     if edges is not None:
