@@ -384,7 +384,9 @@ class DepthNoiseModel:
         if self.modality == "tof" and self.s.flying_pixel_probability:
             fly = edge & (self.rng.random(edge.shape) < self.s.flying_pixel_probability)
             w = self.rng.random(edge.shape)
-            return np.where(fly, lo + w * (hi - lo), z_noisy)
+            # lo/hi are infinite off the edges (a window with no return); only edge pixels are kept
+            with np.errstate(invalid="ignore"):
+                return np.where(fly, lo + w * (hi - lo), z_noisy)
         if self.modality == "rgbd" and self.s.edge_hole_probability:
             hole = edge & (self.rng.random(edge.shape) < self.s.edge_hole_probability)
             return np.where(hole, np.nan, z_noisy)
