@@ -334,8 +334,9 @@ def test_browser_status_page_shows_a_running_capture_progress_changing(station, 
         phase = browser.find_element("id", "phase").text
         if prog.is_displayed():
             seen.append((phase, prog.get_attribute("value")))
-        if (
+        if (  # the page has shown the scan with its progress moving (not only warm-up/depth)
             len({v for _, v in seen}) >= 3
+            and any(p == "scan" for p, _ in seen)
             and browser.find_element("id", "state").text.lower() == "capturing"
         ):
             break
