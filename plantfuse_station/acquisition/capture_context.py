@@ -13,7 +13,7 @@ import contextlib
 import logging
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, AsyncIterator, Callable
+from typing import Any, AsyncIterator, Awaitable, Callable, TypeVar
 
 from drivers.clock import now_ns
 from drivers.errors import DeviceFault
@@ -26,6 +26,7 @@ from plantfuse_station.config import StationConfig
 from plantfuse_station.recordings import schemas
 
 log = logging.getLogger("plantfuse_station.acquisition.sequence")
+T = TypeVar("T")
 
 SATURATED_LINE_FRACTION = (
     0.01  # a line with more samples than this at full scale counts as saturated
@@ -190,6 +191,31 @@ class CaptureContext:
         x, t = await self.station.stage.position(timeout=self.stage_timeout())
         self.record_pose(x, t)
         return x, t
+
+
+SIDE_TASK_STOP_S = 5.0  # a side task cancelled with its main awaitable is waited for this long
+
+
+async def alongside(main: Awaitable[T], side: Awaitable[Any]) -> T:
+    """``main`` awaited with ``side`` running beside it (the dark lines during the stage's return),
+    both to their end; ``main``'s result. When ``main`` fails or is cancelled (an interrupt, the
+    watchdog), ``side`` is cancelled and waited for (bounded by ``SIDE_TASK_STOP_S``, so its own
+    ``finally`` stops its device) before ``main``'s exception goes on unchanged -- not wrapped in
+    an exception group, so the caller's handlers see the typed device error. An error of
+    ``side`` after ``main`` ended goes on too."""
+    task = asyncio.ensure_future(side)
+    try:
+        result = await main
+    except BaseException:
+        task.cancel()
+        _, stuck = await asyncio.wait({task}, timeout=SIDE_TASK_STOP_S)
+        if stuck:
+            log.error("task %s did not end when cancelled", task.get_name())
+        elif not task.cancelled() and task.exception() is not None:
+            log.warning("beside a failed step: %r", task.exception())
+        raise
+    await task  # to its end (cancelled with the caller: its ``finally`` runs before this ends)
+    return result
 
 
 async def complete_despite_cancel(aw: Any) -> Any:

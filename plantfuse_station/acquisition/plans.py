@@ -1,8 +1,9 @@
 """Capture plans: the phases of one capture, in order, per station family.
 
-Pushbroom (000_..., section 2.1): [dark check] -> lamps on and warm-up while the stage runs to
-its start -> depth frames with the stage at rest -> fly scan -> stage back, lamps off -> the
-capture's own dark lines.
+Pushbroom (000_..., section 2.1): [dark check] -> lamps on, and while they warm up the stage
+runs to its start and the depth frames are taken with it at rest there -> fly scan -> lamps off,
+and the stage back with the capture's own dark lines (every head's at once) taken meanwhile: a
+line camera with no light on it records its dark level wherever the stage is.
 
 Snapshot (001_..., section 2.1): the capture's own dark frames (lamps off) -> lamps on and
 warm-up while the holder turns to its start -> one view per holder angle (rotate, settle,
@@ -22,38 +23,58 @@ from plantfuse_station.config import PushbroomPlan, SnapshotPlan
 
 
 async def pushbroom(ctx: CaptureContext, plan: PushbroomPlan) -> None:
-    """Lamps, depth first while the plant is still, then the spectral fly scan."""
-    stage, cam = ctx.station.stage, ctx.station.line_camera
-    scfg, lcfg = ctx.cfg.devices.stage, ctx.cfg.devices.line_camera
-    assert stage is not None and cam is not None and scfg is not None and lcfg is not None
+    """Lamps on; while they warm up, the stage to its start and depth at rest; the fly scan; lamps
+    off, and the stage back with every head's dark lines taken meanwhile."""
+    cam, lcfg = ctx.station.line_camera, ctx.cfg.devices.line_camera
+    assert cam is not None and lcfg is not None
     ctx.outcome.lines_expected = ctx.cfg.expected_lines()
     geo = flyscan.scan_geometry(ctx, plan)
     if lcfg.dark_level_dn is not None:
         await dark.check_line_dark(ctx, lcfg)
     await lamps.warm_up(
         ctx,
-        move_s(geo.far_mm - geo.low_mm, scfg.max_speed_mm_s, scfg.accel_mm_s2),
-        lambda: flyscan.approach_from_below(ctx, geo),
+        to_start_planned_s(ctx, geo) + depth_planned_s(ctx, plan),
+        lambda: to_start_and_depth(ctx, plan, geo),
     )
     await cam.configure(lcfg.frame_rate_hz, lcfg.integration_ms)
-    async with ctx.watch("depth", plan.depth_frames / ctx.cfg.devices.depth.frame_rate_hz):
-        await depth.depth_at_rest(ctx, plan.depth_frames)
     async with ctx.watch("run-up", flyscan.scan_planned_s(ctx, geo)):  # "scan" once in the region
         await flyscan.fly_scan(ctx, geo.scan)
-    await flyscan.return_stage(ctx, plan, geo)
-    if plan.dark_lines:
-        async with ctx.watch(
-            "dark", LAMP_OFF_SETTLE_S + 3 * plan.dark_lines / lcfg.frame_rate_hz + 1.0
-        ):
-            await dark.line_dark_reference(ctx, lcfg, plan.dark_lines)
-        heads = {h.name: h for h in ctx.cfg.devices.head_list()}
-        for head in ctx.station.other_heads:  # each other head's own dark, in turn
-            hcfg = heads[head.name].line_camera
-            async with ctx.watch(
-                "dark", LAMP_OFF_SETTLE_S + 3 * plan.dark_lines / hcfg.frame_rate_hz + 1.0
-            ):
-                await dark.line_dark_reference(ctx, hcfg, plan.dark_lines, head)
+    n = plan.dark_lines
+    await flyscan.return_stage(
+        ctx,
+        plan,
+        geo,
+        (lambda: dark.every_head_dark(ctx, n)) if n else None,
+        max(dark.dark_lines_planned_s(h.line_camera, n) for h in ctx.cfg.devices.head_list()),
+    )
     ctx.event("done")
+
+
+def to_start_planned_s(ctx: CaptureContext, geo: flyscan.ScanGeometry) -> float:
+    """The planned run to the depth / scan-start position (at most the stage's whole span)."""
+    scfg = ctx.cfg.devices.stage
+    assert scfg is not None
+    return move_s(geo.far_mm - geo.low_mm, scfg.max_speed_mm_s, scfg.accel_mm_s2)
+
+
+def depth_planned_s(ctx: CaptureContext, plan: PushbroomPlan) -> float:
+    """The planned depth frames of every head (one head after the other)."""
+    heads = max(1, len(ctx.cfg.devices.head_list()))
+    return heads * plan.depth_frames / ctx.cfg.devices.depth.frame_rate_hz
+
+
+async def to_start_and_depth(
+    ctx: CaptureContext, plan: PushbroomPlan, geo: flyscan.ScanGeometry
+) -> None:
+    """What the lamps' warm-up leaves time for: the stage to the scan's start, then the depth
+    frames with the stage at rest there (000_..., section 2.1: depth first, the plant still).
+    The ToF sensor measures its own modulated light; the lamps are on already, their output
+    still rising, which adds ambient light (shot noise) no greater than a warm lamp's. The
+    phase is ``depth`` for the frames and ``warm-up`` again while the filament finishes."""
+    await flyscan.approach_from_below(ctx, geo)
+    async with ctx.watch("depth", depth_planned_s(ctx, plan)):
+        await depth.depth_at_rest(ctx, plan.depth_frames)
+    ctx.phase = "warm-up"
 
 
 async def snapshot(ctx: CaptureContext, plan: SnapshotPlan) -> None:

@@ -165,6 +165,29 @@ async def line_dark_reference(
     return recorded
 
 
+def dark_lines_planned_s(lcfg: LineCameraConfig, n: int) -> float:
+    """The planned duration of ``n`` dark lines of one camera: the lamps' settle, three line
+    periods a line (start, delivery, the reader), and a second for the camera's start and stop."""
+    return LAMP_OFF_SETTLE_S + 3 * n / lcfg.frame_rate_hz + 1.0
+
+
+async def every_head_dark(ctx: CaptureContext, n: int) -> list[int]:
+    """Every head's own dark reference (:func:`line_dark_reference`) at the same time, the
+    primary head's first in the result: each camera has its own sensor, topic and tally, and
+    none needs another's lines, so a two-head station pays for one dark, not two in turn.
+    Cancelled (an interrupt, the watchdog), every head's reading is cancelled with it and each
+    camera stopped in its own ``finally``."""
+    lcfg = ctx.cfg.devices.line_camera
+    assert lcfg is not None
+    heads = {h.name: h for h in ctx.cfg.devices.head_list()}
+    reads = [line_dark_reference(ctx, lcfg, n)]
+    reads += [
+        line_dark_reference(ctx, heads[head.name].line_camera, n, head)
+        for head in getattr(ctx.station, "other_heads", [])
+    ]
+    return list(await asyncio.gather(*reads))
+
+
 def _snapshot_dark_limit(scfg: SnapshotCameraConfig) -> tuple[float, str]:
     """The dark frames' limit (DN) and how it was set."""
     if scfg.dark_level_dn is not None:

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import asyncio
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Awaitable, Callable
 
 import numpy as np
 
@@ -31,6 +31,7 @@ from plantfuse_station.acquisition.capture_context import (
     SATURATED_LINE_FRACTION,
     CaptureContext,
     RunawayScan,
+    alongside,
     log,
     move_s,
     move_timeout,
@@ -107,20 +108,36 @@ async def approach_from_below(ctx: CaptureContext, geo: ScanGeometry) -> None:
     await stage.move_to(pre, wait=True, timeout=timeout)
 
 
-async def return_stage(ctx: CaptureContext, plan: PushbroomPlan, geo: ScanGeometry) -> None:
-    """The stage back to its rest position (at ``return_speed_mm_s``), then the lamps off."""
+async def return_stage(
+    ctx: CaptureContext,
+    plan: PushbroomPlan,
+    geo: ScanGeometry,
+    meanwhile: Callable[[], Awaitable[Any]] | None = None,
+    meanwhile_planned_s: float = 0.0,
+) -> None:
+    """Lamps off, then the stage back to its rest position (at ``return_speed_mm_s``) with
+    ``meanwhile()`` (the capture's dark lines, taken with the lamps off) running beside the
+    move; the phase ends when both have, with the stage at rest. The scan is recorded when this
+    starts, so nothing needs the lamps any more: switching them off first keeps them off for
+    the whole return, also should the return fail or be interrupted (``finish`` then stops the
+    stage, switches every lamp off again and waits for the stage to be at rest)."""
     stage, scfg = ctx.station.stage, ctx.cfg.devices.stage
     assert stage is not None and scfg is not None
     back_speed = plan.return_speed_mm_s or scfg.max_speed_mm_s
     span = geo.far_mm - geo.rest_mm
-    async with ctx.watch("return", move_s(span, back_speed, scfg.accel_mm_s2)):
+    planned = max(move_s(span, back_speed, scfg.accel_mm_s2), meanwhile_planned_s)
+    async with ctx.watch("return", planned):
         ctx.event("return_start")
-        ctx.progress("return", 0.95, "stage back")
-        await stage.move_to(
+        ctx.progress("return", 0.95, "stage back, lamps off")
+        await ctx.lights(False)
+        ctx.event("lights_off")
+        move = stage.move_to(
             geo.rest_mm, speed_mm_s=back_speed, wait=True, timeout=move_timeout(span, back_speed)
         )
-        await ctx.lights(False)
-    ctx.event("lights_off")
+        if meanwhile is None:
+            await move
+        else:
+            await alongside(move, meanwhile())
 
 
 class ScanRecord:
