@@ -23,7 +23,14 @@
 * ``phase_<name>_s`` / ``phase_<name>_cpu_s``: that capture's wall time and the process's CPU
   time (all threads) per phase (preflight, header, positioning, lamps: warm-up while the stage
   runs to its start, depth, scan, return, dark_lines, finish), timed around the phase
-  functions (:mod:`benchmarks.phase_timing`); what the overhead ratio is made of.
+  functions (:mod:`benchmarks.phase_timing`); what the overhead ratio is made of. Since issue
+  27 item 2 the phases overlap and no longer add up to the wall time: ``depth`` runs inside
+  ``lamps`` (the frames during the warm-up, the stage at rest at the scan start) and
+  ``dark_lines`` inside ``return`` (every head's at once, lamps off, while the stage goes back;
+  on a two-head station ``dark_lines`` sums the heads' concurrent calls). With a sim camera
+  slower than its line rate (``sim_line_render_ms`` over 16.7 ms) the scan phase also holds the
+  stream's catch-up after the stage left the region (up to the camera's 256-line buffer):
+  the simulator's lag, which ``prerendered_capture_overhead_ratio`` leaves out.
 * ``prerendered_lines_lost``: the same real-time capture with the sim camera's lines rendered
   beforehand (its pacing, buffer and overrun accounting unchanged): a camera exactly as fast as
   the real one, so any line lost is lost by the daemon's path (reader, poller, recorder).

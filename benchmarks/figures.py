@@ -205,9 +205,12 @@ ROWS: tuple[Row, ...] = (
         "0 / >= 2",
     ),
     Row(
-        "capture overhead (real-time wall less warm-up, over stage travel), x",
+        "capture overhead (real-time wall less warm-up, over stage travel): sim camera / "
+        "prerendered lines (a camera exactly as fast as the real one), x",
         "daemon",
-        ("capture_overhead_ratio",),
+        ("capture_overhead_ratio", "prerendered_capture_overhead_ratio"),
+        "",
+        "<= 1.10 / <= 1.10",
         untraced="1.15",
     ),
     Row(
