@@ -247,3 +247,31 @@ def test_snapshot_capture_turns_the_holder_through_the_zaber_driver(tmp_path):
         0.0, abs=step
     )
     assert not any(lamp.on for lamp in station.world.lamps.values())
+
+
+def test_line_positions_through_the_zaber_driver_are_unbiased(tmp_path):
+    """Through the real Zaber driver on its simulated controller (serial), at 42.5 mm/s: the
+    lines' measured positions carry no bias from the position polls' time stamps (the middle of
+    the round trip read every position 0.56 ms late: 0.024 mm along the scan)."""
+    import yaml
+
+    data = yaml.safe_load((CONFIGS / "daemon_pushbroom.yaml").read_text())
+    data["devices"]["stage"]["serial"] = True
+    data["capture"]["scan_speed_mm_s"] = 42.5
+    data["capture"]["scan_end_mm"] = 150.0
+    path = tmp_path / "station.yaml"
+    path.write_text(yaml.safe_dump(data))
+    cfg = load_station(path)
+    station = build_station(cfg)
+    produced = _record_lines(station)
+
+    async def main():
+        return await capture_async(cfg, "plant-7", tmp_path / "out", process=False, station=station)
+
+    res = run(main())
+    inputs = load_capture(res.mcap_path)
+    true_pos = np.array([x for _, x in produced])
+    assert len(inputs.line_positions_mm) == len(true_pos)
+    err = inputs.line_positions_mm - true_pos
+    assert abs(np.median(err)) < 0.004
+    assert np.abs(err).max() < 0.1

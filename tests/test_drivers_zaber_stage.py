@@ -113,9 +113,12 @@ def test_constant_speed_move_with_position_polls():
             pos = np.array([p for p, _ in samples])
             t = np.array([loop_time_of_ns(s) for _, s in samples])
             truth = np.array([mech.position(x) for x in t])
-            # the stamp is the middle of the round trip: its error is the asymmetry of the
-            # command and reply transmission times (~1 ms at 115200 baud) times the speed
-            assert np.abs(pos - truth).max() < speed * 1.5e-3
+            # the stamp is when the controller read its position: the command's wire time
+            # into the round trip (not its middle, which is late by half the difference of the
+            # reply's and the command's wire times, 0.56 ms at 115200 baud: 8 um here)
+            err = pos - truth
+            assert abs(np.median(err)) < speed * 0.1e-3
+            assert np.abs(err).max() < speed * 0.3e-3
             cruise = t > t[0] + 0.2
             fit = np.polyfit(t[cruise], pos[cruise], 1)
             assert fit[0] == pytest.approx(speed, rel=1e-3)
@@ -384,3 +387,16 @@ def test_recovery_after_the_port_vanished():
         ctl.close()
 
     run(main())
+
+
+def test_position_latch_time_from_wire_times():
+    from drivers.zaber.stage import position_latch_s
+
+    byte = 10.0 / 115200
+    # 19-byte command, 31-byte reply, 1 ms off the wire (driver, USB) shared both ways
+    rtt = 50 * byte + 1e-3
+    assert position_latch_s(rtt, 19, 31, 115200) == pytest.approx(19 * byte + 0.5e-3)
+    # exactly the wire times: read as the command's last byte arrived
+    assert position_latch_s(50 * byte, 19, 31, 115200) == pytest.approx(19 * byte)
+    # a link faster than its nominal baud rate (a bare pty, USB-native): the middle
+    assert position_latch_s(1e-4, 19, 31, 115200) == pytest.approx(0.5e-4)

@@ -36,6 +36,21 @@ def _retry_safe(text: str) -> bool:
     return any(text == p or text.startswith(p + " ") for p in _RETRY_SAFE)
 
 
+def position_latch_s(
+    round_trip_s: float, command_bytes: int, reply_bytes: int, baudrate: int
+) -> float:
+    """When, after the command's first byte left the host, a Zaber controller read the position
+    it replies with: the command's wire time plus half of what the round trip spent off the
+    wire. A round trip shorter than the two lines' wire times is a link faster than its nominal
+    baud rate (a USB-native controller, a bare pseudo-terminal): then the middle of it."""
+    byte_s = 10.0 / baudrate
+    t_cmd, t_reply = command_bytes * byte_s, reply_bytes * byte_s
+    off_wire = round_trip_s - t_cmd - t_reply
+    if off_wire < -byte_s:  # a byte's time of slack for clock rounding
+        return round_trip_s / 2.0
+    return t_cmd + max(off_wire, 0.0) / 2.0
+
+
 class ZaberAxis:
     """Request/reply on one device axis. ``checksum``: send LRC checksums (replies are
     verified whenever they carry one; ``require_reply_checksum`` rejects replies without)."""
@@ -64,6 +79,7 @@ class ZaberAxis:
         self.protocol_errors = 0
         self.last_warning = "--"
         self.last_round_trip_s = 0.0
+        self.last_wire_bytes = (0, 0)  # the last exchange's (command, reply) line lengths
 
     def _take_id(self) -> int:
         mid = self._next_id
@@ -94,7 +110,8 @@ class ZaberAxis:
         t_send = loop.time()
         deadline = t_send + timeout
         try:
-            await self.transport.write(cmd.encode(self.checksum), timeout)
+            sent = cmd.encode(self.checksum)
+            await self.transport.write(sent, timeout)
             while True:
                 remaining = deadline - loop.time()
                 if remaining <= 0:
@@ -120,6 +137,7 @@ class ZaberAxis:
                 zp.check_reply(msg, cmd, self.name)
                 t_recv = loop.time()
                 self.last_round_trip_s = t_recv - t_send
+                self.last_wire_bytes = (len(sent), len(line) + 2)  # the reply ends in CR LF
                 self.last_warning = msg.warning
                 return msg, t_send, t_recv
         except (DeviceTimeout, ProtocolError, asyncio.CancelledError):
@@ -173,13 +191,23 @@ class ZaberAxis:
             await asyncio.sleep(poll_s)
 
     async def position(self, timeout: float = DEFAULT_TIMEOUT_S) -> tuple[int, int]:
-        """Position (microsteps) and the host time (ns) it was valid: the middle of the round
-        trip, the best estimate without a device clock (error <= half the round trip)."""
+        """Position (microsteps) and the host time (ns) it was valid, without a device clock.
+
+        The controller reads its position once the command's last byte has arrived and then
+        sends the reply; the two lines take their own time on the wire (ten bit times a byte,
+        8N1), and the reply is the longer one (``@01 1 12 OK BUSY -- 123456`` against
+        ``/1 1 12 get pos``). The rest of the round trip (driver, USB, scheduling) is taken to
+        be the same both ways. The plain middle of the round trip would be late by half the
+        difference of the two wire times: 0.56 ms at 115200 baud, 0.024 mm at 42.5 mm/s, the
+        same sign on every line of a scan."""
         reply, t_send, t_recv = await self.request("get pos", timeout)
         if not reply.ok:
             raise DeviceFault(self.name, f"get pos rejected: {reply.rejection_text()}")
-        stamp = now_ns() - int(round((t_recv - t_send) / 2 * 1e9))
-        return reply.int_value(self.name), stamp
+        t_valid = t_send + position_latch_s(
+            t_recv - t_send, *self.last_wire_bytes, self.transport.baudrate
+        )
+        now = asyncio.get_running_loop().time()
+        return reply.int_value(self.name), now_ns() - int(round((now - t_valid) * 1e9))
 
 
 class _ZaberDevice:
