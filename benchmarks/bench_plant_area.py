@@ -36,6 +36,18 @@ rule loosened (max_kink 0.9 / 1.2: real leaves found 0.97 -> 0.93 / 0.90, merges
 step-cut pieces joined across jump-free edges (p95 -> 14.0 / 13.7 %, but whole-leaf |error|
 3.1 -> 4.3 % and 6.1 -> 7.7 %: rim pieces became leaves of their own).
 
+With the step rule's local noise floor, the surface-sized size filter and the neck split
+(processing/segmentation.py, d5477c7; main 85c790a measured in the same run, load 9-14 on 2
+cores), ``ship`` / ``real``: leaves found 1.0 -> 0.966 / 0.966 -> 0.931 (more merges: merged
+-1.2 -> -3.2 / -1.5 -> -4.7 % of the plant), labelled >= 98 % 0.897 -> 0.897 / 0.793 -> 0.862,
+whole-leaf |error| mean 3.1 -> 3.6 / 6.1 -> 4.0 %, max 6.6 -> 9.5 / 31.9 -> 10.4 %, plant area
+p95 15.1 -> 12.5 / 15.9 -> 13.2 %. On the development plants (traits-plant-01..16,
+e2e-plant-01..06, seg-plant-15/40, both variants) leaves found went 0.944 -> 0.981 and labelled
+>= 98 % 0.764 -> 0.826: the held-out merges are what the local floor costs. With the local
+floor off by default (neck split and surface-sized filter kept; 6567914, load 3-8) every figure
+here is main's again, to the last digit (neither the split nor the filter fires on these
+plants: ``ship`` per-plant figures equal main's): leaves found 1.0 / 0.966, plant p95 15.1 / 15.9 %, whole-leaf max 6.6 / 31.9 %.
+
     python -m benchmarks plant_area            # 8 plants x 2 variants (~2-3 min on 2 cores)
     python -m benchmarks plant_area --quick    # 3 plants
 """
@@ -46,6 +58,7 @@ import json
 import os
 import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -72,8 +85,10 @@ WHOLE = 0.995
 CLAIM_MIXED_RIMS = os.environ.get("PLANTFUSE_CLAIM_MIXED_RIMS", "") != "0"
 
 
-def measure(cfg, plant_id: str):
-    """(capture, cloud, labels, traits by label, true leaf per point) as the traits stage."""
+def measure(cfg, plant_id: str, **label_options: Any):
+    """(capture, cloud, labels, traits by label, true leaf per point) as the traits stage;
+    ``label_options``: keywords for :func:`processing.segmentation.label_leaves` (default: the
+    stage's), e.g. ``local_window=9`` to score an option off by default."""
     from benchmarks.bench_leaf_geometry import fused_sim_capture
     from processing.segmentation import claim_mixed_rims, label_leaves, plant_mask
     from processing.traits import leaf_traits
@@ -81,7 +96,7 @@ def measure(cfg, plant_id: str):
     cap, cloud = fused_sim_capture(cfg, plant_id)
     i = cap.inputs
     plant = plant_mask(cloud, 0.5)
-    labels, mixed = label_leaves(cloud, plant), None
+    labels, mixed = label_leaves(cloud, plant, **label_options), None
     if CLAIM_MIXED_RIMS:
         labels, mixed = claim_mixed_rims(cloud, labels)
     traits = {

@@ -12,6 +12,8 @@ ToF depth (a few tenths of a millimetre against a 2-3 mm pixel) never reaches th
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 
 DEFAULT_MAX_STRETCH = 4.0
@@ -100,6 +102,8 @@ def smooth_continuation(
     fx: float,
     max_kink: float = DEFAULT_MAX_KINK,
     noise_sigmas: float = 1.5,
+    local_window: int = 0,
+    local_max_gain: float = 2.0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Drop the lattice edges where the surface does not continue smoothly: a *step* smaller than
     the jump rule's (one leaf lying a few millimetres over another, two leaves meeting near the
@@ -121,8 +125,26 @@ def smooth_continuation(
     median over the surface, which is mostly smooth, over 0.6745; 1.5 of them by default: 0.9 mm
     on the ideal sim's 20-frame average, 1.4 mm on the realistic one's, under the 0.8-footprint
     limit of 1.2 mm or near it), so a noisy depth image (one ToF frame, 1.4 mm on 2 mm pixels) is
-    not shattered into pixels: there the cut is weaker, and only larger steps are found. ``horiz``/``vert`` are :func:`edge_ok`'s edges; returns the
-    edges kept.
+    not shattered into pixels: there the cut is weaker, and only larger steps are found.
+
+    ``local_window`` (pixels, odd; 0: off): the noise floor is also read locally, per pixel, from
+    the second differences in a ``local_window`` x ``local_window`` window around it (their
+    median over 0.6745, along the same axis; at least :data:`LOCAL_MIN_SAMPLES` of them), and
+    an edge's floor is the larger of the whole surface's and its two pixels' local ones. A ToF
+    pixel's depth noise is not the same everywhere: it grows as the return's amplitude falls,
+    and a blade inclined 55-65 deg to the ray returns a fraction of a flat one's light and
+    spreads a 3 mm depth range over each pixel, so its second differences are 1.5-2 times the
+    plant's median (traits-plant-03 leaf 4, 56 deg: 0.63/0.83 mm against 0.57 mm), and the
+    whole-surface floor cut 17-38 % of its edges, shattering it into ~60 parts each smaller
+    than a leaf. A step between leaves is a line: it holds a minority of any window's
+    differences, so the window's median stays that of the surface's noise. The local floor is
+    at most ``local_max_gain`` times the whole surface's: a blade at the jump rule's steepest
+    (75.5 deg) returns cos 75.5 deg = 0.25 of a flat one's light, and amplitude-limited noise
+    grows as 1 / sqrt(amplitude), so 2 times; a surface noisier than that is not a leaf that
+    the grid keeps (the black cloth under the plant, whose points carry a leaf's spectrum where
+    the spectral camera sees a leaf above them: 3.6-5.6 times, traits-plant-04 and -09; left
+    unbounded it stayed whole and became a 13 cm2 "leaf").
+    ``horiz``/``vert`` are :func:`edge_ok`'s edges; returns the edges kept.
     """
     fp = _footprint(points, fx)
 
@@ -143,15 +165,59 @@ def smooth_continuation(
         most[sl(0, n - 1)] = np.maximum(most[sl(0, n - 1)], change)
         spacing = 0.5 * (fp[sl(0, -1)] + fp[sl(1, None)])
         limit = max_kink * spacing
+        both = ok[sl(1, None)] & ok[sl(0, n - 1)]
         if noise_sigmas:  # never below the depth noise's own second differences
-            measured = change[ok[sl(1, None)] & ok[sl(0, n - 1)]]
+            measured = change[both]
             if len(measured) >= 20:
                 sigma = float(np.median(measured)) / 0.6745  # |N(0, s)| has median 0.6745 s
                 limit = np.maximum(limit, noise_sigmas * sigma)
+            if local_window > 0:
+                # each difference |d_i - d_{i-1}| belongs to the pixel between its two edges
+                px = np.full(fp.shape, np.nan)
+                px[sl(1, n)] = np.where(both, change, np.nan)
+                local = _local_sigma(px, local_window)
+                if len(measured) >= 20:
+                    local = np.minimum(local, local_max_gain * sigma)
+                edge_sigma = np.fmax(local[sl(0, -1)], local[sl(1, None)])
+                with np.errstate(invalid="ignore"):
+                    limit = np.where(
+                        np.isfinite(edge_sigma),
+                        np.maximum(limit, noise_sigmas * edge_sigma),
+                        limit,
+                    )
         with np.errstate(invalid="ignore"):
             return ok & ~(most > limit)
 
     return along(horiz, 1), along(vert, 0)
+
+
+# the fewest second differences a local noise floor is read from (a 9 x 9 window over a leaf
+# holds ~70; along a leaf's rim fewer)
+LOCAL_MIN_SAMPLES = 15
+
+
+def _local_sigma(values: np.ndarray, window: int) -> np.ndarray:
+    """Per pixel, the robust SD (median over 0.6745) of the finite ``values`` in the
+    ``window`` x ``window`` window around it; NaN where the pixel's own value is not finite or
+    fewer than :data:`LOCAL_MIN_SAMPLES` are."""
+    if window < 3 or window % 2 == 0:
+        raise ValueError(f"local_window must be an odd number >= 3; got {window}")
+    r = window // 2
+    out = np.full(values.shape, np.nan)
+    rows, cols = np.nonzero(np.isfinite(values))
+    if not len(rows):
+        return out
+    padded = np.pad(values, r, constant_values=np.nan)
+    dr, dc = (a.ravel() for a in np.mgrid[-r : r + 1, -r : r + 1])
+    for start in range(0, len(rows), 20000):  # bounded memory on a full ToF image
+        rr, cc = rows[start : start + 20000], cols[start : start + 20000]
+        win = padded[rr[:, None] + r + dr[None, :], cc[:, None] + r + dc[None, :]]
+        count = np.isfinite(win).sum(1)
+        with np.errstate(invalid="ignore"), warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            med = np.nanmedian(win, axis=1)
+        out[rr, cc] = np.where(count >= LOCAL_MIN_SAMPLES, med / 0.6745, np.nan)
+    return out
 
 
 def drop_lone_crossings(

@@ -17,7 +17,11 @@ passes the step test by chance would join two leaves); the rim pixels those cuts
 back to their nearest leaf. This was
 chosen over Open3D's DBSCAN: the grid already gives each point its true neighbours, so there is
 no radius to tune against the point spacing (which grows with depth), it is linear in the
-number of points, and it is deterministic. Parts smaller than ``min_leaf_area_mm2`` (the stem
+number of points, and it is deterministic. A part made of two blades joined by a narrow
+bridge is split there (a watershed seeded by distance-transform maxima, :func:`_split_necks`).
+The step rule's noise floor can also be read locally (``local_window``: a blade steep to the
+ToF's rays returns less light and is noisier); it is off by default (see
+:data:`DEFAULT_LOCAL_WINDOW`). Parts smaller than ``min_leaf_area_mm2`` of surface (the stem
 seen end-on, specks) are not leaves.
 """
 
@@ -31,14 +35,39 @@ from scipy.sparse.csgraph import connected_components
 from processing.depthgrid import basis_window, window_plane
 
 from .cloud import SpectralCloud
+from .seg_join import join_smooth_parts
 from .depthgrid import (
     DEFAULT_MAX_KINK,
     DEFAULT_MAX_STRETCH,
     drop_lone_crossings,
     edge_ok,
+    grid_triangles,
     organise,
     smooth_continuation,
+    triangle_areas,
 )
+
+
+# the step rule's local noise floor (:func:`processing.depthgrid.smooth_continuation`
+# ``local_window``; 9 x 9 pixels, ~14 mm at 0.6 m, is the size tried): off by default. Ablation
+# on the development plants (traits-plant-01..16, e2e-plant-01..06, seg-plant-15/40, ship + real
+# variants: 48 captures, 161 leaves >= 80 % visible), leaves found / merged / missed /
+# labelled >= 98 %, and captures with a leaf split in two:
+#   main (none of the three)             152 / 3 / 6 / 123, split 1
+#   neck split + surface filter (this)   160 / 0 / 1 / 124, split 5 (51 cm2)
+#   the same with the local floor        158 / 3 / 0 / 133, split 0
+#   local floor alone                    155 / 4 / 2 / 132
+#   neck split alone / filter alone      155 / 0 / 6 / 124 and 157 / 3 / 1 / 123
+# The local floor keeps steep blades whole but lets real steps between leaves through (merges;
+# the held-out plants of benchmarks/bench_plant_area.py lost leaves with it, ship 1.0 -> 0.966).
+DEFAULT_LOCAL_WINDOW = 0
+# the neck split (:func:`_split_necks`): bridges up to 2 x 2 + 1 = 5 pixels wide are cut
+DEFAULT_NECK_PX = 2
+# the local floor at most this many times the whole surface's (depthgrid.smooth_continuation)
+DEFAULT_LOCAL_MAX_GAIN = 2.0
+# parts joined across a smooth boundary (processing.seg_join.join_smooth_parts; None: off)
+DEFAULT_JOIN_MAX_GAP: float | None = None
+DEFAULT_JOIN_MAX_ANGLE_DEG = 25.0
 
 
 class SegmentationError(ValueError):
@@ -102,14 +131,27 @@ def label_leaves(
     min_leaf_area_mm2: float = 300.0,
     max_kink: float | None = DEFAULT_MAX_KINK,
     rim_px: int = 2,
+    local_window: int = DEFAULT_LOCAL_WINDOW,
+    neck_px: int = DEFAULT_NECK_PX,
+    local_max_gain: float = DEFAULT_LOCAL_MAX_GAIN,
+    join_max_gap: float | None = DEFAULT_JOIN_MAX_GAP,
+    join_max_angle_deg: float = DEFAULT_JOIN_MAX_ANGLE_DEG,
 ) -> np.ndarray:
     """Leaf label per point (-1: not a leaf), parts numbered by decreasing size.
 
     ``fx`` is the depth camera's focal length in pixels (default: the cloud's ``depth_intrinsics``); it sets the
-    jump rule's pixel footprint, and the size filter uses each point's footprint ``(z / fx)^2``.
+    jump rule's pixel footprint. The size filter uses each point's surface area (the jump-free
+    lattice triangles it is a corner of, :func:`_surface_per_point`), not its projected
+    footprint ``(z / fx)^2``: a blade at 57 deg to the ray projects to half its area, and
+    ``traits-plant-15`` leaf 3 (11.3 cm2, 119 points) fell under the filter whole.
     ``max_kink`` (pixel footprints; None: off) also cuts where the surface steps without a jump
     (:func:`processing.depthgrid.smooth_continuation`): leaves lying a few millimetres over one
-    another, or meeting at the stem, are otherwise one part.
+    another, or meeting at the stem, are otherwise one part. ``local_window`` (pixels; 0: off,
+    the default): that rule's noise floor is also read locally (steep blades are noisier: it
+    labels more of their points, ``traits-plant-06`` leaf 2 0.54 -> 0.98 of them, but lets real
+    steps between leaves through, merging them; :data:`DEFAULT_LOCAL_WINDOW`).
+    ``neck_px`` (0: off): parts shaped like two blades joined by a bridge up to
+    ``2 neck_px + 1`` pixels wide are split there (:func:`_split_necks`).
 
     ``rim_px``: points off the plant mask that continue a leaf's surface smoothly (joined to it
     by an edge that is jump-free and, with ``max_kink``, smooth) join that leaf, up to ``rim_px``
@@ -134,7 +176,15 @@ def label_leaves(
     horiz, vert, _ = edge_ok(grid, mask, fx, max_stretch)
     jump_free = (horiz, vert)
     if max_kink is not None:
-        horiz, vert = smooth_continuation(grid, horiz, vert, fx, max_kink)
+        horiz, vert = smooth_continuation(
+            grid,
+            horiz,
+            vert,
+            fx,
+            max_kink,
+            local_window=local_window,
+            local_max_gain=local_max_gain,
+        )
         horiz, vert = drop_lone_crossings(jump_free, (horiz, vert))
     node = np.full((h, w), -1, np.int64)
     node[gi[:, 0], gi[:, 1]] = np.arange(len(cloud))
@@ -146,13 +196,19 @@ def label_leaves(
     graph = coo_matrix((np.ones(len(src)), (src, dst)), shape=(n, n))
     _, comp = connected_components(graph, directed=False)
     comp = np.where(plant, comp, -1)
-    footprint = (depth_pts[:, 2] / fx) ** 2
+    if max_kink is not None and join_max_gap is not None:
+        comp = join_smooth_parts(comp, gi, grid, jump_free, fx, join_max_gap, join_max_angle_deg)
+    footprint = _surface_per_point(grid, mask, gi, fx, max_stretch, (depth_pts[:, 2] / fx) ** 2)
     labels = np.full(n, -1, np.int64)
     ids = np.unique(comp[comp >= 0])
     areas = ndimage.sum_labels(footprint, comp, ids) if len(ids) else np.zeros(0)
     big = [(a, k) for a, k in zip(areas, ids) if a >= min_leaf_area_mm2]
     for new, (_, k) in enumerate(sorted(big, key=lambda t: -t[0])):
         labels[comp == k] = new
+    if neck_px > 0 and len(big):
+        labels = _split_necks(
+            labels, gi, (h, w), grid, (horiz, vert), footprint, neck_px, min_leaf_area_mm2
+        )
     if max_kink is not None:  # the pixels the step cut left alone go back to their nearest leaf
         labels = _reattach(labels, plant, grid, gi, jump_free)
     if rim_px > 0:  # the leaf's outermost pixels whose spectra missed the leaf
@@ -161,9 +217,124 @@ def label_leaves(
         every[gi[valid, 0], gi[valid, 1]] = True
         ah, av, _ = edge_ok(grid, every, fx, max_stretch)
         if max_kink is not None:
-            ah, av = drop_lone_crossings((ah, av), smooth_continuation(grid, ah, av, fx, max_kink))
+            ah, av = drop_lone_crossings(
+                (ah, av),
+                smooth_continuation(
+                    grid,
+                    ah,
+                    av,
+                    fx,
+                    max_kink,
+                    local_window=local_window,
+                    local_max_gain=local_max_gain,
+                ),
+            )
         labels = _reattach(labels, valid, grid, gi, (ah, av), rounds=rim_px)
     return labels
+
+
+def _split_necks(
+    labels: np.ndarray,
+    gi: np.ndarray,
+    shape: tuple[int, int],
+    grid: np.ndarray,
+    edges: tuple[np.ndarray, np.ndarray],
+    footprint: np.ndarray,
+    neck_px: int,
+    min_leaf_area_mm2: float,
+) -> np.ndarray:
+    """Split each part at a neck, a watershed seeded by the distance transform: the part's
+    pixels more than ``neck_px`` pixels from its outline (Euclidean distance transform of its
+    mask, holes filled) are its cores (8-connected); where a part has two or more cores each
+    of which grows back (through the part's kept edges ``edges``, nearest in 3-D first, as
+    :func:`_reattach`) to at least ``min_leaf_area_mm2`` (``footprint``: mm2 per point), it is
+    split between them, the largest piece keeping the part's label. Two blades that touch in
+    the image over a few pixels (at a step the step rule leaks through, or at the same height)
+    make one part shaped like two blobs joined by a bridge: ``traits-plant-16`` leaves 0 and 1,
+    four pixel edges, one kept. A single blade, convex or nearly so, has one core. Labels are
+    renumbered by decreasing area."""
+    h, w = shape
+    lab = np.full((h, w), -1, np.int64)
+    lab[gi[:, 0], gi[:, 1]] = labels
+    area = np.zeros((h, w))
+    area[gi[:, 0], gi[:, 1]] = footprint
+    horiz, vert = edges
+    out = lab.copy()
+    nxt = int(labels.max()) + 1
+    for part in range(int(labels.max()) + 1):
+        m = lab == part
+        if not m.any():
+            continue
+        rows, cols = np.nonzero(m)
+        r0, r1, c0, c1 = rows.min(), rows.max() + 1, cols.min(), cols.max() + 1
+        inside = m[r0:r1, c0:c1]
+        # holes (ToF dropouts, unfused pixels) are the blade's own: filled, so that they make
+        # no false necks
+        sub = np.pad(ndimage.binary_fill_holes(inside), 1)
+        dist = ndimage.distance_transform_edt(sub)[1:-1, 1:-1]
+        cores, k = ndimage.label(dist > neck_px, structure=np.ones((3, 3)))
+        if k < 2:
+            continue
+        seed = np.where(inside & (cores > 0), cores - 1, -1)
+        box = (slice(r0, r1), slice(c0, c1))
+        sh = horiz[r0:r1, c0 : c1 - 1] & inside[:, :-1] & inside[:, 1:]
+        sv = vert[r0 : r1 - 1, c0:c1] & inside[:-1, :] & inside[1:, :]
+        cells = np.stack(np.nonzero(np.ones(inside.shape, bool)), 1)
+        grown = _reattach(
+            seed.ravel(),
+            (inside & (seed < 0)).ravel(),
+            grid[box],
+            cells,
+            (sh, sv),
+            rounds=2 * (r1 - r0 + c1 - c0),
+        ).reshape(inside.shape)
+        sizes = ndimage.sum_labels(area[box], grown, np.arange(k))
+        keep = sizes >= min_leaf_area_mm2
+        if keep.sum() < 2:
+            continue
+        first = True
+        region = out[box]
+        for j in np.flatnonzero(keep)[np.argsort(-sizes[keep], kind="stable")]:
+            sel = inside & (grown == j)
+            region[sel] = part if first else nxt
+            if not first:
+                nxt += 1
+            first = False
+        # the pixels of the small cores (and any not reached) stay with the largest piece
+        region[inside & ~np.isin(grown, np.flatnonzero(keep))] = part
+    res = out[gi[:, 0], gi[:, 1]]
+    # renumber by decreasing size
+    ids = np.unique(res[res >= 0])
+    sizes = ndimage.sum_labels(footprint, res, ids)
+    order = ids[np.argsort(-sizes, kind="stable")]
+    remap = np.full(int(res.max()) + 2, -1, np.int64)
+    remap[order] = np.arange(len(order))
+    return np.where(res >= 0, remap[np.maximum(res, 0)], -1)
+
+
+def _surface_per_point(
+    grid: np.ndarray,
+    mask: np.ndarray,
+    gi: np.ndarray,
+    fx: float,
+    max_stretch: float,
+    footprint: np.ndarray,
+) -> np.ndarray:
+    """Surface area (mm2) each point stands for: the mean of twice the areas of the jump-free
+    lattice triangles (:func:`processing.depthgrid.grid_triangles` over ``mask``) it is a corner
+    of; its pixel footprint (``footprint``, the projected area) where it is in none."""
+    h, w = mask.shape
+    tris = grid_triangles(grid, mask, fx, max_stretch)
+    total = np.zeros(h * w)
+    count = np.zeros(h * w)
+    if len(tris):
+        areas = triangle_areas(grid.reshape(-1, 3), tris)
+        for k in range(3):
+            np.add.at(total, tris[:, k], 2.0 * areas)
+            np.add.at(count, tris[:, k], 1.0)
+    flat = gi[:, 0] * w + gi[:, 1]
+    c = count[flat]
+    return np.where(c > 0, total[flat] / np.maximum(c, 1.0), footprint)
 
 
 def _reattach(
