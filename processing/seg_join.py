@@ -180,7 +180,7 @@ def join_smooth_parts(
     max_ratio: float = 1.5,
     min_edges: int = 3,
     radius: int = 5,
-    span: int = 3,
+    span: int = 5,
     min_part_px: int = 10,
 ) -> np.ndarray:
     """Part id per point (``comp``, -1: none; ``gi`` its grid pixel) after joining the parts of

@@ -261,10 +261,7 @@ def _split_necks(
     horiz, vert = edges
     out = lab.copy()
     nxt = int(labels.max()) + 1
-    for part in range(int(labels.max()) + 1):
-        m = lab == part
-        if not m.any():
-            continue
+    for part, m in _connected_pieces(lab, int(labels.max()) + 1):
         rows, cols = np.nonzero(m)
         r0, r1, c0, c1 = rows.min(), rows.max() + 1, cols.min(), cols.max() + 1
         inside = m[r0:r1, c0:c1]
@@ -310,6 +307,21 @@ def _split_necks(
     remap = np.full(int(res.max()) + 2, -1, np.int64)
     remap[order] = np.arange(len(order))
     return np.where(res >= 0, remap[np.maximum(res, 0)], -1)
+
+
+def _connected_pieces(lab: np.ndarray, parts: int) -> list[tuple[int, np.ndarray]]:
+    """(part, mask) for each 8-connected piece of each part ``0..parts-1`` of the label image
+    ``lab``. A part joined across a smooth boundary (:func:`processing.seg_join.join_smooth_parts`)
+    can be two pieces apart in the image, the fragments between them not yet reattached; the
+    neck split looks at each piece, so that the gap between them is not taken for a neck."""
+    out: list[tuple[int, np.ndarray]] = []
+    for part in range(parts):
+        whole = lab == part
+        if not whole.any():
+            continue
+        pieces, k = ndimage.label(whole, structure=np.ones((3, 3)))
+        out.extend((part, pieces == j) for j in range(1, k + 1))
+    return out
 
 
 def _surface_per_point(

@@ -122,6 +122,17 @@ def test_two_blades_joined_by_a_bridge_split_at_the_bridge() -> None:
     assert (out[right] == out[25, 58]).mean() > 0.97
 
 
+def test_part_joined_across_a_gap_is_not_split_at_the_gap() -> None:
+    """A part made of two pieces apart in the image (a blade the step rule cut in two, joined
+    again by processing.seg_join, the fragments between not yet reattached) has a core in each
+    piece; the gap between them is not a neck."""
+    h, w = 50, 80
+    mask = np.zeros((h, w), bool)
+    mask[10:40, 8:38] = True
+    mask[10:40, 41:72] = True  # three columns of fragments between
+    assert set(np.unique(_split(mask)[mask])) == {0}
+
+
 def test_one_blade_is_not_split() -> None:
     h, w = 50, 80
     ellipse = np.zeros((h, w), bool)
