@@ -21,7 +21,8 @@ number of points, and it is deterministic. A part made of two blades joined by a
 bridge is split there (a watershed seeded by distance-transform maxima, :func:`_split_necks`).
 The step rule's noise floor can also be read locally (``local_window``: a blade steep to the
 ToF's rays returns less light and is noisier); it is off by default (see
-:data:`DEFAULT_LOCAL_WINDOW`). Parts smaller than ``min_leaf_area_mm2`` of surface (the stem
+:data:`DEFAULT_LOCAL_WINDOW`): it merges leaves. Instead, parts of one blade that the rule cut
+apart are joined again where the boundary between them is smooth (:mod:`processing.seg_join`). Parts smaller than ``min_leaf_area_mm2`` of surface (the stem
 seen end-on, specks) are not leaves.
 """
 
@@ -65,8 +66,15 @@ DEFAULT_LOCAL_WINDOW = 0
 DEFAULT_NECK_PX = 2
 # the local floor at most this many times the whole surface's (depthgrid.smooth_continuation)
 DEFAULT_LOCAL_MAX_GAIN = 2.0
-# parts joined across a smooth boundary (processing.seg_join.join_smooth_parts; None: off)
-DEFAULT_JOIN_MAX_GAP: float | None = None
+# parts joined across a smooth boundary (processing.seg_join.join_smooth_parts; None: off): on the
+# same development plants, neck split + surface filter + this join (0.6 footprints; 0.8 gave the
+# same) 160 / 0 / 1 / 128, split 1 (6.3 cm2, traits-plant-12 real): the splits of the steep
+# blades gone without a merge. A rescue of shattered blades (leaf-sized jump-free sets of
+# unlabelled points) found traits-plant-15 leaf 3 (real) but made 12-26 cm2 "leaves" of the
+# black cloth (traits-plant-04), and with a depth-noise gate found nothing: not kept. Capping
+# the local floor lower did not remove its merges (real: 1.25 and 1.5 times merged 2 leaves
+# as 2 times did).
+DEFAULT_JOIN_MAX_GAP: float | None = 0.6
 DEFAULT_JOIN_MAX_ANGLE_DEG = 25.0
 
 
@@ -152,6 +160,12 @@ def label_leaves(
     steps between leaves through, merging them; :data:`DEFAULT_LOCAL_WINDOW`).
     ``neck_px`` (0: off): parts shaped like two blades joined by a bridge up to
     ``2 neck_px + 1`` pixels wide are split there (:func:`_split_necks`).
+    ``join_max_gap`` (pixel footprints; None: off): before the size filter, parts that the step
+    rule cut apart across a smooth boundary (the step between them, fitted from tens of
+    pixels on either side, at most this; normals within ``join_max_angle_deg``) are joined
+    (:func:`processing.seg_join.join_smooth_parts`): a steep blade whose own noise crossed the
+    rule's floor is one leaf again, ``traits-plant-06`` leaf 2 0.54 -> 0.96 of its points, while
+    a leaf over another (steps of 1.3-4 footprints on the development plants) stays apart.
 
     ``rim_px``: points off the plant mask that continue a leaf's surface smoothly (joined to it
     by an edge that is jump-free and, with ``max_kink``, smooth) join that leaf, up to ``rim_px``

@@ -107,8 +107,9 @@ def test_steep_leaves_found(ship) -> None:
             marks=pytest.mark.xfail(
                 strict=True,
                 reason="known gap: without the local noise floor (the default, it merges "
-                "leaves elsewhere) a steep blade is split in two (traits-plant-03/-06: split "
-                "+22 cm2) and keeps 0.54-0.93 of its points under one label",
+                "leaves elsewhere) the steep blades keep 0.925 (traits-plant-03 leaf 4) and "
+                "0.964 (traits-plant-06 leaf 2, joined again across its smooth cut) of their "
+                "points under one label",
             ),
         ),
         9,
@@ -124,6 +125,21 @@ def test_steep_leaves_found_whole(ship, local_window: int | None) -> None:
         assert row["cause"] == "found" and row["labelled"] >= 0.97, (plant_id, row)
         assert all(r["cause"] == "found" for r in _seen(p)), (plant_id, _seen(p))
         assert p["causes"]["non_leaf"] == 0.0 and p["causes"]["split"] == 0.0, p["causes"]
+
+
+def test_steep_blade_cut_in_two_is_joined_again(ship) -> None:
+    """``traits-plant-06`` leaf 2 (62 deg, seen whole): the step rule's whole-plant floor cut it
+    into two parts facing each other across a line of fragments (0.54 of its points under its
+    label, 22 cm2 under another's). The smooth-boundary join (label_leaves ``join_max_gap``, the
+    default) makes it one leaf again: >= 95 % of its points (0.964 measured), nothing split off
+    and no leaf of the plant merged."""
+    p = _plant(ship, "traits-plant-06")
+    row = next(r for r in p["leaves"] if r["leaf"] == 2)
+    assert row["cause"] == "found" and row["labelled"] >= 0.95, row
+    assert p["causes"]["split"] == 0.0 and p["causes"]["merged"] == 0.0, p["causes"]
+    # without the join it is split again
+    off = decompose(*measure(ship, "traits-plant-06", join_max_gap=None))
+    assert off["causes"]["split"] > 10.0, off["causes"]
 
 
 def test_touching_leaves_split_at_their_boundary(ship) -> None:
@@ -146,7 +162,7 @@ def test_touching_leaves_split_at_their_boundary(ship) -> None:
             marks=pytest.mark.xfail(
                 strict=True,
                 reason="known gap: without the local noise floor (the default, it merges "
-                "leaves) traits-plant-06 leaf 2 (62 deg) keeps 0.54 of its points",
+                "leaves) traits-plant-03 leaf 4 (56 deg) keeps 0.925 of its points",
             ),
         ),
         9,
