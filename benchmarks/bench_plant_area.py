@@ -47,6 +47,11 @@ e2e-plant-01..06, seg-plant-15/40, both variants) leaves found went 0.944 -> 0.9
 floor off by default (neck split and surface-sized filter kept; 6567914, load 3-8) every figure
 here is main's again, to the last digit (neither the split nor the filter fires on these
 plants: ``ship`` per-plant figures equal main's): leaves found 1.0 / 0.966, plant p95 15.1 / 15.9 %, whole-leaf max 6.6 / 31.9 %.
+With the smooth-boundary join of the parts of one blade the step rule cut apart
+(processing/seg_join.py, on by default; 6dcf5d7, full form, load 10.5-15.1): leaves found
+1.0 / 0.966 and merged -1.2 / -1.5 % of the plant as before; labelled >= 98 % 0.897 -> 0.931 /
+0.793 -> 0.828, split 0 / 0.97 -> 0 %, whole-leaf |error| mean 3.1 -> 3.3 / 6.1 -> 4.0 %, max
+6.6 -> 6.6 / 31.9 -> 8.1 %, plant area p95 15.1 -> 14.8 / 15.9 -> 15.8 %.
 
     python -m benchmarks plant_area            # 8 plants x 2 variants (~2-3 min on 2 cores)
     python -m benchmarks plant_area --quick    # 3 plants
