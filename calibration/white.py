@@ -42,6 +42,7 @@ class WhiteReference:
     panel_reflectance: float
     provenance: dict[str, Any] = field(default_factory=dict)
     metrics: dict[str, Any] = field(default_factory=dict)
+    head: str | None = None  # the head of a several-head station whose line camera this is
 
     @property
     def pixels(self) -> int:
@@ -76,6 +77,7 @@ class WhiteReference:
             "provenance": self.provenance,
             "metrics": self.metrics,
             "created_utc": self.created_utc,
+            "head": self.head,
         }
         buf = io.BytesIO()
         np.savez_compressed(
@@ -94,7 +96,10 @@ def load_white_reference(
     station_id: str | None = None,
     pixels: int | None = None,
     bands: int | None = None,
+    head: str | None = None,
 ) -> WhiteReference:
+    """The white reference saved at ``path``; with ``station_id``, ``pixels``, ``bands`` or
+    ``head`` given, one made for another station, frame or head is an error."""
     path = Path(path)
     try:
         with np.load(path, allow_pickle=False) as z:
@@ -127,7 +132,10 @@ def load_white_reference(
         float(meta.get("panel_reflectance", 0.0)),
         dict(meta.get("provenance", {})),
         dict(meta.get("metrics", {})),
+        meta.get("head"),
     )
+    if head is not None and ref.head is not None and ref.head != head:
+        raise CalibrationError(f"{path}: white reference is for head {ref.head!r}, not {head!r}")
     if station_id is not None and ref.station_id != station_id:
         raise CalibrationError(
             f"{path}: white reference is for station {ref.station_id!r}, not {station_id!r}"
@@ -203,3 +211,10 @@ def measure_white(
         "smooth_degree": int(degree),
     }
     return rate, gain, np.argwhere(dead), metrics
+
+
+def panel_signal_per_ms(ref: WhiteReference) -> np.ndarray:
+    """The panel's flat-fielded signal per ms (pixels, bands): ``rate / gain``, what a fused
+    sample of the panel (dark-subtracted, divided by ``gain``: :mod:`processing.radiometry`)
+    reads per ms of integration. Dead pixels (gain 1) keep their rate; fusion replaces them."""
+    return np.asarray(ref.rate, float) / np.asarray(ref.gain, float)

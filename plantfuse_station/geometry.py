@@ -164,14 +164,27 @@ def geometry_path(cfg: StationConfig) -> Path:
     return calibration_dir(cfg) / f"{cfg.station_id}.geometry.yaml"
 
 
-def spectral_calibration_path(cfg: StationConfig) -> Path:
-    """``<calibration folder>/<station_id>.spectral.json`` (``plantfuse calibrate spectral``)."""
-    return calibration_dir(cfg) / f"{cfg.station_id}.spectral.json"
+def _head_infix(cfg: StationConfig, head: str | None) -> str:
+    """'' for the primary head (or ``head`` None: a one-head station's files keep their names),
+    else ``.<head>``; an unknown head is an error naming the station's heads."""
+    if head is None:
+        return ""
+    names = cfg.head_names()
+    if head not in names:
+        raise ValueError(f"station {cfg.station_id!r} has no head {head!r} (heads: {names})")
+    return "" if head == names[0] else f".{head}"
 
 
-def white_reference_path(cfg: StationConfig) -> Path:
-    """``<calibration folder>/<station_id>.white.npz`` (``plantfuse calibrate white``)."""
-    return calibration_dir(cfg) / f"{cfg.station_id}.white.npz"
+def spectral_calibration_path(cfg: StationConfig, head: str | None = None) -> Path:
+    """``<calibration folder>/<station_id>.spectral.json`` (``plantfuse calibrate spectral``); a
+    several-head station's other heads: ``<station_id>.<head>.spectral.json``."""
+    return calibration_dir(cfg) / f"{cfg.station_id}{_head_infix(cfg, head)}.spectral.json"
+
+
+def white_reference_path(cfg: StationConfig, head: str | None = None) -> Path:
+    """``<calibration folder>/<station_id>.white.npz`` (``plantfuse calibrate white``); a
+    several-head station's other heads: ``<station_id>.<head>.white.npz``."""
+    return calibration_dir(cfg) / f"{cfg.station_id}{_head_infix(cfg, head)}.white.npz"
 
 
 def intrinsics_path(cfg: StationConfig) -> Path:
@@ -179,8 +192,13 @@ def intrinsics_path(cfg: StationConfig) -> Path:
     return calibration_dir(cfg) / f"{cfg.station_id}.intrinsics.json"
 
 
-def reference_model_path(cfg: StationConfig) -> Path:
-    """``processing.reference_model``, else ``<calibration folder>/<station_id>.reference.json``."""
+def reference_model_path(cfg: StationConfig, head: str | None = None) -> Path:
+    """``processing.reference_model``, else ``<calibration folder>/<station_id>.reference.json``;
+    a several-head station's other heads: ``<station_id>.<head>.reference.json`` (the light field
+    a reference model learns is its own camera's: another head's does not apply)."""
+    infix = _head_infix(cfg, head)
+    if infix:
+        return calibration_dir(cfg) / f"{cfg.station_id}{infix}.reference.json"
     p = cfg.resolve(cfg.processing.reference_model)
     return p if p is not None else calibration_dir(cfg) / f"{cfg.station_id}.reference.json"
 

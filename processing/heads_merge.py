@@ -18,7 +18,9 @@ the better view's:
 * of a shared pair the worse point is dropped: its surface keeps the better head's spectrum.
 
 The merged cloud says which head each point's spectrum comes from (``attributes["head"]``, the
-head's index) and whether its surface was seen by another head too (``attributes["shared"]``).
+head's index), whether its surface was seen by another head too (``attributes["shared"]``) and
+whether its spectrum is flat-white reflectance without the light-field correction
+(``attributes["flat_white"]``). The heads' clouds must be one quantity (all reflectance or all DN).
 The head-to-head disagreement on shared surface is the distance along the normal between the
 paired points (median, per pair of heads): what the merged model's surfaces would be doubled by.
 """
@@ -95,6 +97,9 @@ def merge_heads(
     bands = {c.spectra.shape[1] for c in clouds}
     if len(bands) > 1:
         raise ValueError(f"merge_heads: the heads' clouds have different band counts {bands}")
+    quantities = {n: c.quantity for n, c in zip(names, clouds)}
+    if len(set(quantities.values())) > 1:
+        raise ValueError(f"merge_heads: the heads' spectra are not one quantity {quantities}")
     ref = depth_stage_positions_mm[0]
     pts = [_to_reference(c, p, ref) for c, p in zip(clouds, depth_stage_positions_mm)]
     qual = [
@@ -169,7 +174,13 @@ def _concatenate(
 
     first = clouds[0]
     head = np.concatenate([np.full(int(k.sum()), h, np.int32) for h, k in enumerate(keep)])
-    attributes = {"head": head, "shared": np.concatenate([s[k] for s, k in zip(shared, keep)])}
+    flat = [np.asarray(c.attributes.get("flat_white", np.zeros(len(c))), np.uint8) for c in clouds]
+    attributes = {
+        "head": head,
+        "shared": np.concatenate([s[k] for s, k in zip(shared, keep)]),
+        # 1: the point's spectrum is flat-white reflectance, no light-field correction
+        "flat_white": np.concatenate([f[k] for f, k in zip(flat, keep)]),
+    }
     return SpectralCloud(
         points_mm=np.concatenate([p[k] for p, k in zip(pts, keep)]),
         spectra=np.concatenate([np.asarray(c.spectra)[k] for c, k in zip(clouds, keep)]),

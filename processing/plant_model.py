@@ -366,6 +366,14 @@ def model_from_clouds(
     if not clouds:
         raise PlantModelError("no cloud to mesh")
     nb = clouds[0].spectra.shape[1]
+    quantities = [c.quantity for c in clouds]
+    if len(set(quantities)) > 1:
+        raise PlantModelError(
+            f"the clouds' spectra are not one quantity ({quantities}): a model does not mix DN "
+            "with reflectance"
+        )
+    # 1 on a vertex whose spectrum is flat-white reflectance only (no light-field correction)
+    flat_white = any("flat_white" in c.attributes for c in clouds)
     parts = []
     for k, c in enumerate(clouds):
         if c.spectra.shape[1] != nb:
@@ -398,6 +406,9 @@ def model_from_clouds(
                 centre=_sensor_centre(c),
             )
         )
+        if flat_white:
+            parts[-1]["flat_white"] = _attribute(c, "flat_white", 0)[idx].astype(np.uint8)
+            parts[-1]["extra_keys"] = ["flat_white"]
     return _assemble(parts, clouds[0], "depth lattice", {"smooth_sigma_px": smooth_sigma_px})
 
 

@@ -5,7 +5,9 @@ keystone and bad pixels (:mod:`calibration.spectral`) and save them as
 With the station lamps off, the line camera records averaged frames of: nothing (dark), a diffuser
 lit by an Hg/Ar line lamp (smile), a diffuser lit by a halogen lamp (flat: dead pixels) and the
 halogen behind a comb of narrow slots (keystone). On a simulated station the sim puts each
-source in front of the camera; on a real one the operator does and presses Enter.
+source in front of the camera; on a real one the operator does and presses Enter. A station with
+several heads: every head's line camera in turn (or ``--head NAME``), each saved as
+``<station_id>.<head>.spectral.json`` (the primary head keeps ``<station_id>.spectral.json``).
 """
 
 from __future__ import annotations
@@ -44,14 +46,22 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="default: <calibration folder>/<station_id>.spectral.json",
     )
     p.add_argument("--lines", type=int, default=32, help="lines averaged per source (default 32)")
+    p.add_argument(
+        "--head",
+        metavar="NAME",
+        help="a several-head station: only this head (default: every head in turn)",
+    )
     p.set_defaults(func=run_spectral)
 
 
 async def record_sources(
-    station, lines: int, prompt: Callable[[str], str] = input
+    station, lines: int, prompt: Callable[[str], str] = input, head: str | None = None
 ) -> dict[str, np.ndarray]:
-    """Averaged frames (pixels, bands) of each calibration source, lamps off."""
+    """Averaged frames (pixels, bands) of each calibration source, lamps off, seen by head
+    ``head``'s line camera (None: the primary one)."""
     cam = station.line_camera
+    if head is not None:
+        cam = {h.name: h for h in station.heads()}[head].line_camera
     world = station.world
     frames: dict[str, np.ndarray] = {}
     for light in station.lights:
@@ -147,7 +157,6 @@ def describe(cal) -> list[str]:
 
 
 def run_spectral(args: argparse.Namespace) -> int:
-    from plantfuse_station.geometry import default_output, keep_previous, spectral_calibration_path
     from plantfuse_station.acquisition.station import build_station, run_on_station_clock
 
     try:
@@ -162,50 +171,80 @@ def run_spectral(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return 2
-    out = Path(args.out) if args.out else spectral_calibration_path(cfg)
-    if not args.out:
-        out, note = default_output(cfg, out)
-        if note:
-            print(note)
+    names = cfg.head_names()
+    multi = cfg.devices.multi_head
+    if args.head is not None and args.head not in names:
+        print(f"--head {args.head}: station {cfg.station_id!r} has heads {names}", file=sys.stderr)
+        return 2
+    heads: list[str | None] = (
+        [args.head] if args.head is not None else list(names) if multi else [None]
+    )
+    if args.out and len(heads) > 1:
+        print(
+            f"--out names one file; station {cfg.station_id!r} has heads {names}: give --head too",
+            file=sys.stderr,
+        )
+        return 2
     station = build_station(cfg)
 
     async def go():
         async with station.connected():
-            return await record_sources(station, max(1, args.lines))
+            return [await record_sources(station, max(1, args.lines), head=h) for h in heads]
 
-    frames = run_on_station_clock(cfg, go())
-    wl = cfg.devices.line_camera.bands.wavelengths()
+    recorded = run_on_station_clock(cfg, go())
+    for head, frames in zip(heads, recorded):
+        code = _save_spectral(args, cfg, head if multi else None, frames)
+        if code:
+            return code
+    return 0
+
+
+def _save_spectral(args: argparse.Namespace, cfg, head: str | None, frames) -> int:
+    """Measure one head's spectral calibration from its recorded sources and save it."""
+    from plantfuse_station.geometry import default_output, keep_previous, spectral_calibration_path
+
+    out = Path(args.out) if args.out else spectral_calibration_path(cfg, head)
+    if not args.out:
+        out, note = default_output(cfg, out)
+        if note:
+            print(note)
+    what = f" --head {head}" if head is not None else ""
+    label = f"head {head}: " if head is not None else ""
+    lcfg = cfg.for_head(head).devices.line_camera if head is not None else cfg.devices.line_camera
+    wl = lcfg.bands.wavelengths()
     try:
         cal = measure(
             frames,
             cfg.station_id,
             wl,
-            f"plantfuse calibrate spectral, {args.lines} lines per source",
+            f"plantfuse calibrate spectral{what}, {args.lines} lines per source",
         )
+        if head is not None:
+            cal.metrics["head"] = head
         from calibration.provenance import make_provenance
         from plantfuse_station import __version__
 
         cal.provenance = make_provenance(
-            f"plantfuse calibrate spectral --config {args.config} --lines {args.lines}",
+            f"plantfuse calibrate spectral --config {args.config}{what} --lines {args.lines}",
             cfg.model_dump_json(),
             __version__,
             created_utc=cal.created_utc,
         )
     except CalibrationError as e:
-        print(f"spectral calibration failed: {e}", file=sys.stderr)
+        print(f"{label}spectral calibration failed: {e}", file=sys.stderr)
         return 1
     for line in describe(cal):
-        print(line)
-    print(f"{len(cal.bad_pixels)} bad pixels")
+        print(label + line)
+    print(f"{label}{len(cal.bad_pixels)} bad pixels")
     for name in ("smile", "keystone"):
         if not cal.metrics[name]["applied"]:
             print(
-                f"warning: the {name} is below its uncertainty; the fusion will not correct it",
+                f"warning: {label}the {name} is below its uncertainty; the fusion will not correct it",
                 file=sys.stderr,
             )
     kept = keep_previous(out)
     if kept:
         print(f"previous kept: {kept}")
     cal.save(out)
-    print(f"spectral calibration saved: {out}")
+    print(f"{label}spectral calibration saved: {out}")
     return 0

@@ -4,7 +4,9 @@ per-pixel, per-band flat field (:mod:`calibration.white`) as
 ``<calibration folder>/<station_id>.white.npz``, which the fusion stage then applies.
 
 Per session or on a schedule (OpenHSI / Specim practice); a capture's preflight warns when it is
-older than ``calibration.max_age_days.white``. On a simulated station the sim lays its PTFE panel
+older than ``calibration.max_age_days.white``. A station with several heads: every head's line
+camera in turn (or ``--head NAME``), each saved as ``<station_id>.<head>.white.npz`` (the primary
+head keeps ``<station_id>.white.npz``), so each head's fusion finds its own. On a simulated station the sim lays its PTFE panel
 on the platform; on a real one the operator does and presses Enter. The integration time is the
 capture's, shortened if the panel would saturate (the flat field is relative, so the signal per
 ms is what is kept).
@@ -38,7 +40,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--config", required=True, metavar="STATION", help="pushbroom station file")
     p.add_argument(
-        "--out", metavar="FILE.npz", help="default: <calibration folder>/<station_id>.white.npz"
+        "--out",
+        metavar="FILE.npz",
+        help="default: <calibration folder>/<station_id>.white.npz (other heads: "
+        "<station_id>.<head>.white.npz); with several heads, give --head too",
+    )
+    p.add_argument(
+        "--head",
+        metavar="NAME",
+        help="a several-head station: only this head (default: every head in turn)",
     )
     p.add_argument(
         "--lines", type=int, help="lines averaged per frame (default calibration.white_lines)"
@@ -72,12 +82,21 @@ async def _average(cam, lines: int) -> tuple[np.ndarray, float]:
 
 
 async def record_white(
-    station, cfg: StationConfig, lines: int, prompt: Callable[[str], str] = input
+    station,
+    cfg: StationConfig,
+    lines: int,
+    prompt: Callable[[str], str] = input,
+    head: str | None = None,
 ) -> tuple[np.ndarray, np.ndarray, float]:
-    """(white, dark, integration_ms): averaged frames of the lit panel and of no light."""
+    """(white, dark, integration_ms): averaged frames of the lit panel and of no light, seen by
+    head ``head``'s line camera (None: the primary one)."""
     from plantfuse_station.config import PushbroomPlan
 
     cam, lcfg, plan = station.line_camera, cfg.devices.line_camera, cfg.capture
+    if head is not None:
+        by_name = {h.name: h for h in station.heads()}
+        cam = by_name[head].line_camera
+        lcfg = cfg.for_head(head).devices.line_camera
     assert lcfg is not None and isinstance(plan, PushbroomPlan)
     loop = asyncio.get_running_loop()
     for light in station.lights:
@@ -129,6 +148,7 @@ def white_reference(
     integration_ms: float,
     panel_reflectance: float,
     command: str,
+    head: str | None = None,
 ):
     from calibration.provenance import make_provenance
     from calibration.white import WhiteReference, measure_white
@@ -143,6 +163,7 @@ def white_reference(
         panel_reflectance,
         make_provenance(command, cfg.model_dump_json(), __version__),
         metrics,
+        head,
     )
 
 
@@ -173,44 +194,66 @@ def run_white(args: argparse.Namespace) -> int:
         )
         return 2
     lines = max(1, args.lines or cfg.calibration.white_lines)
-    out = Path(args.out) if args.out else white_reference_path(cfg)
-    if not args.out:
-        out, note = default_output(cfg, out)
-        if note:
-            print(note)
+    names = cfg.head_names()
+    multi = cfg.devices.multi_head
+    if args.head is not None and args.head not in names:
+        print(f"--head {args.head}: station {cfg.station_id!r} has heads {names}", file=sys.stderr)
+        return 2
+    heads: list[str | None] = (
+        [args.head] if args.head is not None else list(names) if multi else [None]
+    )
+    if args.out and len(heads) > 1:
+        print(
+            f"--out names one file; station {cfg.station_id!r} has heads {names}: give --head too",
+            file=sys.stderr,
+        )
+        return 2
     station = build_station(simulated_scene(cfg, "white_panel") if is_simulated(cfg) else cfg)
 
     async def go():
         async with station.connected():
-            return await record_white(station, cfg, lines)
+            return [await record_white(station, cfg, lines, head=h) for h in heads]
 
     try:
-        white, dark, t_ms = run_on_station_clock(cfg, go())
-        ref = white_reference(
-            cfg,
-            white,
-            dark,
-            t_ms,
-            args.panel_reflectance,
-            f"plantfuse calibrate white --config {args.config}, {lines} lines per frame",
-        )
+        recorded = run_on_station_clock(cfg, go())
     except (CalibrationError, RuntimeError) as e:
         print(f"white reference failed: {e}", file=sys.stderr)
         return 1
-    previous_note = compare_with_previous(ref, out)
-    m = ref.metrics
-    print(
-        f"white reference: {lines} lines at {t_ms:.2f} ms, panel peak {m['panel_peak_dn']:.0f} DN; pixel response "
-        f"spread {100 * m['prnu_rms']:.2f} % RMS, {m['dead_pixels']} dead pixels, {m['weak_bands']} bands too "
-        f"weak for a per-pixel gain"
-    )
-    if previous_note:
-        print(previous_note)
-    kept = keep_previous(out)
-    if kept:
-        print(f"previous kept: {kept}")
-    ref.save(out)
-    print(f"white reference saved: {out}")
+    for head, (white, dark, t_ms) in zip(heads, recorded):
+        out = Path(args.out) if args.out else white_reference_path(cfg, head)
+        if not args.out:
+            out, note = default_output(cfg, out)
+            if note:
+                print(note)
+        what = f" --head {head}" if head is not None and multi else ""
+        try:
+            ref = white_reference(
+                cfg,
+                white,
+                dark,
+                t_ms,
+                args.panel_reflectance,
+                f"plantfuse calibrate white --config {args.config}{what}, {lines} lines per frame",
+                head if multi else None,
+            )
+        except CalibrationError as e:
+            print(f"white reference{what} failed: {e}", file=sys.stderr)
+            return 1
+        previous_note = compare_with_previous(ref, out)
+        m = ref.metrics
+        label = f"head {head}: " if multi else ""
+        print(
+            f"{label}white reference: {lines} lines at {t_ms:.2f} ms, panel peak "
+            f"{m['panel_peak_dn']:.0f} DN; pixel response spread {100 * m['prnu_rms']:.2f} % RMS, "
+            f"{m['dead_pixels']} dead pixels, {m['weak_bands']} bands too weak for a per-pixel gain"
+        )
+        if previous_note:
+            print(previous_note)
+        kept = keep_previous(out)
+        if kept:
+            print(f"previous kept: {kept}")
+        ref.save(out)
+        print(f"{label}white reference saved: {out}")
     return 0
 
 
@@ -224,7 +267,7 @@ def compare_with_previous(ref, path: Path) -> str:
     if not path.exists():
         return ""
     try:
-        old = load_white_reference(path, ref.station_id, ref.pixels, ref.bands)
+        old = load_white_reference(path, ref.station_id, ref.pixels, ref.bands, head=ref.head)
     except CalibrationError as e:
         return f"previous white reference not compared: {e}"
     live = ~(ref.dead_mask() | old.dead_mask()) & (old.rate > 0)

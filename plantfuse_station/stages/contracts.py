@@ -235,9 +235,14 @@ class StageData:
     multiview: MultiviewResult | None = None  # snapshot: the merged plant model
     traits: list[list[LeafTraits]] | None = None  # per cloud: its leaves
     model: PlantModel | None = None  # the plant as a triangle mesh with per-vertex spectra
-    # a several-head pushbroom station: every head's DN cloud (the primary head's is clouds[0]),
-    # and their merge in the station frame (per-point attributes "head" and "shared")
+    # a several-head pushbroom station: every head's cloud in reflectance (flat-white, per-point
+    # attribute "flat_white" = 1, until the correction stage puts in the light-field corrected
+    # cloud of each head that has a reference model; DN for a head without a white reference),
+    # their DN clouds (the fusion's, for the correction; the primary head's is clouds_dn[0] /
+    # clouds[0] before correction), and their merge in the station frame (per-point attributes
+    # "head", "shared", "flat_white")
     head_clouds: dict[str, SpectralCloud] | None = None
+    head_clouds_dn: dict[str, SpectralCloud] | None = None
     merged_cloud: SpectralCloud | None = None
 
 

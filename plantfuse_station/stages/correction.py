@@ -10,6 +10,7 @@ writes one PLY per view and a quick-look PNG of the plant's mean spectrum before
 ``inputs.options.correction_method`` = ``"ann"`` (default) or ``"search"``;
 ``inputs.options.edge_radius_px`` (default 2) sets how close to another surface a point is
 flagged as an edge. For the snapshot station the views' depth images give the cast-shadow test.
+A several-head station's other heads: :mod:`plantfuse_station.stages.correction_heads`.
 """
 
 from __future__ import annotations
@@ -125,6 +126,11 @@ def correction_stage(inputs: CaptureInputs, products: Products) -> None:
         out.append(rc)
     products.data.clouds_dn = clouds
     products.data.clouds = out
+    heads: dict[str, str] = {}
+    if inputs.heads and products.data.head_clouds is not None:  # several heads: each one's own
+        from plantfuse_station.stages.correction_heads import correct_other_heads
+
+        heads = correct_other_heads(inputs, products, out[0], setup.lamps)
     model = setup.model
     png = _quicklook(
         products.path("correction_quicklook.png"),
@@ -143,6 +149,7 @@ def correction_stage(inputs: CaptureInputs, products: Products) -> None:
         "reference_r2": model.r2,
         "views": len(out),
         "flags": summary,
+        **({"heads": dict(heads)} if heads else {}),
     }
 
 

@@ -230,7 +230,7 @@ def fusion_stage(inputs: CaptureInputs, products: Products) -> None:
     if inputs.heads:  # a several-head station: every head fused and merged
         from plantfuse_station.stages.fusion_heads import fuse_other_heads
 
-        fuse_other_heads(inputs, products, cloud)
+        fuse_other_heads(inputs, products, cloud, white, spectral)
     counts = cloud.meta["counts"]
     products.metrics.update(
         {

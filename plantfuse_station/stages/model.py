@@ -9,7 +9,10 @@ view point. Run after ``traits`` so that vertices carry their leaf (``leaf_id``;
 when traits did not run) and the plant mask.
 
 Writes ``plant_model.ply`` (binary PLY triangle mesh: ``x y z``, normals, colours, the scalars
-``ndvi``, ``leaf_id``, ``head``, ``view`` and every band as ``scalar_band_NNN``; wavelengths in
+``ndvi``, ``leaf_id``, ``head``, ``view``, on a several-head station ``flat_white`` (1: the
+vertex's spectrum is flat-white reflectance, its head has no light-field correction) and every band
+as ``scalar_band_NNN``; a several-head model is reflectance from every head, never DN beside
+reflectance; wavelengths in
 the comments and ``plant_model.bands.json``) and ``plant_model.glb`` (glTF 2.0, vertex colours,
 the viewer's copy: at most :data:`processing.plant_model.VIEWER_MAX_FACES` faces, each vertex's
 model vertex in ``_SOURCE_VERTEX``); gives ``products.data.model``.
@@ -84,6 +87,17 @@ def heads_model_clouds(
     head_clouds = products.data.head_clouds or {}
     names = inputs.station.head_names()
     stage = head_stage_positions(inputs)
+    own = head_clouds.get(names[0])
+    if primary.quantity == "dn" and own is not None and own.quantity != "dn":
+        # no correction ran: the primary head's flat-white reflectance (the same points)
+        primary = replace(own, attributes={**own.attributes, **primary.attributes})
+    dn = [n for n in names[1:] if n in head_clouds and head_clouds[n].quantity == "dn"]
+    if dn and primary.quantity != "dn":
+        raise StageInputError(
+            f"capture {inputs.capture_id}: head(s) {dn} have no white reference, so their spectra "
+            f"are DN beside the {names[0]} head's reflectance; the model does not mix them: run "
+            f"`plantfuse calibrate white --config STATION --head {dn[0]}` and reprocess"
+        )
     parts = [replace(primary, attributes={**primary.attributes, "head": np.zeros(len(primary))})]
     for k, name in enumerate(names[1:], start=1):
         c = head_clouds[name]
