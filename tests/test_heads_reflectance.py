@@ -188,3 +188,28 @@ def test_a_white_reference_of_another_head_is_refused(calibrated_heads, tmp_path
     _, _, cal = calibrated_heads
     with pytest.raises(CalibrationError, match="head 'side', not 'top'"):
         load_white_reference(cal / "heads-tiny.side.white.npz", "heads-tiny", head="top")
+
+
+@pytest.mark.parametrize("verb", ["white", "spectral"])
+def test_calibrate_names_the_heads_when_asked_for_one_it_lacks_or_one_file_for_all(
+    verb, capsys
+) -> None:
+    from plantfuse_station.cli import main
+
+    assert main(["calibrate", verb, "--config", str(TINY), "--head", "bottom"]) == 2
+    assert "has heads ['top', 'side']" in capsys.readouterr().err
+    assert main(["calibrate", verb, "--config", str(TINY), "--out", "x.npz"]) == 2
+    assert "give --head too" in capsys.readouterr().err
+
+
+def test_per_head_calibration_paths() -> None:
+    from plantfuse_station.config import load_station
+    from plantfuse_station.geometry import reference_model_path, white_reference_path
+
+    cfg = load_station(TINY)
+    assert white_reference_path(cfg).name == "heads-tiny.white.npz"
+    assert white_reference_path(cfg, "top").name == "heads-tiny.white.npz"
+    assert white_reference_path(cfg, "side").name == "heads-tiny.side.white.npz"
+    assert reference_model_path(cfg, "side").name == "heads-tiny.side.reference.json"
+    with pytest.raises(ValueError, match="no head 'bottom'"):
+        white_reference_path(cfg, "bottom")
