@@ -566,6 +566,43 @@ ROWS: tuple[Row, ...] = (
         NOT_GIVEN,
         "<= 0.5",
     ),
+    # ---- every head's spectra in reflectance (issue 25, item 3): the same captures twice
+    Row(
+        "two-head pushbroom, side-only model vertices against the true leaf reflectance, median "
+        "|R - R_true| at 670 / 800 nm, after (side flat-white) / before (side DN, main)",
+        "heads_reflectance",
+        (
+            "after_side_only_red_abs_error_median",
+            "after_side_only_nir_abs_error_median",
+            "before_side_only_red_abs_error_median",
+            "before_side_only_nir_abs_error_median",
+        ),
+        NOT_GIVEN,
+    ),
+    Row(
+        "two-head pushbroom, side-only model vertices: median R / R_true at 670 / 800 nm, after "
+        "(flat-white) / top head's vertices (light-field corrected), same run",
+        "heads_reflectance",
+        (
+            "after_side_only_red_ratio_median",
+            "after_side_only_nir_ratio_median",
+            "after_top_red_ratio_median",
+            "after_top_nir_ratio_median",
+        ),
+        NOT_GIVEN,
+    ),
+    Row(
+        "two-head pushbroom, head-to-head reflectance disagreement on shared leaf surface, median "
+        "|R_top - R_side| at 670 / 800 nm, after / before",
+        "heads_reflectance",
+        (
+            "after_head_disagreement_red_median",
+            "after_head_disagreement_nir_median",
+            "before_head_disagreement_red_median",
+            "before_head_disagreement_nir_median",
+        ),
+        NOT_GIVEN,
+    ),
 )
 
 

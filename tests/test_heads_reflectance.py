@@ -191,15 +191,11 @@ def test_a_white_reference_of_another_head_is_refused(calibrated_heads, tmp_path
 
 
 @pytest.mark.parametrize("verb", ["white", "spectral"])
-def test_calibrate_names_the_heads_when_asked_for_one_it_lacks_or_one_file_for_all(
-    verb, capsys
-) -> None:
+def test_calibrate_names_the_heads_when_asked_for_one_it_lacks(verb, capsys) -> None:
     from plantfuse_station.cli import main
 
     assert main(["calibrate", verb, "--config", str(TINY), "--head", "bottom"]) == 2
     assert "has heads ['top', 'side']" in capsys.readouterr().err
-    assert main(["calibrate", verb, "--config", str(TINY), "--out", "x.npz"]) == 2
-    assert "give --head too" in capsys.readouterr().err
 
 
 def test_per_head_calibration_paths() -> None:
@@ -213,3 +209,9 @@ def test_per_head_calibration_paths() -> None:
     assert reference_model_path(cfg, "side").name == "heads-tiny.side.reference.json"
     with pytest.raises(ValueError, match="no head 'bottom'"):
         white_reference_path(cfg, "bottom")
+    from plantfuse_station.commands.calibrate_white import _out_path
+
+    # --out on several heads: the primary head's file, the others beside it with their names
+    assert _out_path("/c/x.npz", cfg, "top", True) == Path("/c/x.npz")
+    assert _out_path("/c/x.npz", cfg, "side", True) == Path("/c/heads-tiny.side.white.npz")
+    assert _out_path("/c/x.npz", cfg, "side", False) == Path("/c/x.npz")  # --head side

@@ -43,7 +43,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--out",
         metavar="FILE.json",
-        help="default: <calibration folder>/<station_id>.spectral.json",
+        help="default: <calibration folder>/<station_id>.spectral.json (other heads: "
+        "<station_id>.<head>.spectral.json); several heads: the primary head's, the others' "
+        "beside it",
     )
     p.add_argument("--lines", type=int, default=32, help="lines averaged per source (default 32)")
     p.add_argument(
@@ -179,12 +181,6 @@ def run_spectral(args: argparse.Namespace) -> int:
     heads: list[str | None] = (
         [args.head] if args.head is not None else list(names) if multi else [None]
     )
-    if args.out and len(heads) > 1:
-        print(
-            f"--out names one file; station {cfg.station_id!r} has heads {names}: give --head too",
-            file=sys.stderr,
-        )
-        return 2
     station = build_station(cfg)
 
     async def go():
@@ -193,17 +189,19 @@ def run_spectral(args: argparse.Namespace) -> int:
 
     recorded = run_on_station_clock(cfg, go())
     for head, frames in zip(heads, recorded):
-        code = _save_spectral(args, cfg, head if multi else None, frames)
+        code = _save_spectral(args, cfg, head if multi else None, frames, len(heads) > 1)
         if code:
             return code
     return 0
 
 
-def _save_spectral(args: argparse.Namespace, cfg, head: str | None, frames) -> int:
+def _save_spectral(
+    args: argparse.Namespace, cfg, head: str | None, frames, several: bool = False
+) -> int:
     """Measure one head's spectral calibration from its recorded sources and save it."""
-    from plantfuse_station.geometry import default_output, keep_previous, spectral_calibration_path
+    from plantfuse_station.geometry import default_output, keep_previous
 
-    out = Path(args.out) if args.out else spectral_calibration_path(cfg, head)
+    out = _out_path(args.out, cfg, head, several)
     if not args.out:
         out, note = default_output(cfg, out)
         if note:
@@ -248,3 +246,15 @@ def _save_spectral(args: argparse.Namespace, cfg, head: str | None, frames) -> i
     cal.save(out)
     print(f"{label}spectral calibration saved: {out}")
     return 0
+
+
+def _out_path(out: str | None, cfg, head: str | None, several: bool) -> Path:
+    """Where head ``head``'s file goes: ``--out`` (one head, or the primary head of several),
+    another head's default name in ``--out``'s folder, else the default path."""
+    from plantfuse_station.geometry import spectral_calibration_path
+
+    if not out:
+        return spectral_calibration_path(cfg, head)
+    if several and head is not None and head != cfg.head_names()[0]:
+        return Path(out).parent / spectral_calibration_path(cfg, head).name
+    return Path(out)

@@ -43,7 +43,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--out",
         metavar="FILE.npz",
         help="default: <calibration folder>/<station_id>.white.npz (other heads: "
-        "<station_id>.<head>.white.npz); with several heads, give --head too",
+        "<station_id>.<head>.white.npz); several heads: the primary head's, the others' beside it",
     )
     p.add_argument(
         "--head",
@@ -168,7 +168,7 @@ def white_reference(
 
 
 def run_white(args: argparse.Namespace) -> int:
-    from plantfuse_station.geometry import default_output, keep_previous, white_reference_path
+    from plantfuse_station.geometry import default_output, keep_previous
     from plantfuse_station.acquisition.station import (
         build_station,
         is_simulated,
@@ -202,12 +202,6 @@ def run_white(args: argparse.Namespace) -> int:
     heads: list[str | None] = (
         [args.head] if args.head is not None else list(names) if multi else [None]
     )
-    if args.out and len(heads) > 1:
-        print(
-            f"--out names one file; station {cfg.station_id!r} has heads {names}: give --head too",
-            file=sys.stderr,
-        )
-        return 2
     station = build_station(simulated_scene(cfg, "white_panel") if is_simulated(cfg) else cfg)
 
     async def go():
@@ -220,7 +214,7 @@ def run_white(args: argparse.Namespace) -> int:
         print(f"white reference failed: {e}", file=sys.stderr)
         return 1
     for head, (white, dark, t_ms) in zip(heads, recorded):
-        out = Path(args.out) if args.out else white_reference_path(cfg, head)
+        out = _out_path(args.out, cfg, head, len(heads) > 1)
         if not args.out:
             out, note = default_output(cfg, out)
             if note:
@@ -278,3 +272,15 @@ def compare_with_previous(ref, path: Path) -> str:
         f"lamp output {100 * (ratio - 1):+.1f} % against the previous white reference ({old.created_utc}); "
         f"past a few %, retrain the reference model (`plantfuse calibrate reference`)"
     )
+
+
+def _out_path(out: str | None, cfg, head: str | None, several: bool) -> Path:
+    """Where head ``head``'s file goes: ``--out`` (one head, or the primary head of several),
+    another head's default name in ``--out``'s folder, else the default path."""
+    from plantfuse_station.geometry import white_reference_path
+
+    if not out:
+        return white_reference_path(cfg, head)
+    if several and head is not None and head != cfg.head_names()[0]:
+        return Path(out).parent / white_reference_path(cfg, head).name
+    return Path(out)
