@@ -9,12 +9,14 @@ Plants ``traits-plant-NN`` (``simulation.plants: per_id``), captured by the capt
 capture then processed twice in this process, stages ``fusion, correction, traits, model``:
 
 * ``after``: as shipped (the top head light-field corrected, the side head flat-white reflectance);
-* ``before``: main's behaviour before this work, the heads' white and spectral calibration files
+* ``before``: main's behaviour before this work (no ``model`` stage, see below), the heads' white and spectral calibration files
   moved aside (the top head light-field corrected from unflat-fielded DN, the side head DN above
   dark).
 
-Scored (the truth only here): the plant model's side-only vertices (``head`` 1: surface the top
-head did not see) against the true leaf reflectance of the leaf under them (nearest true surface
+Scored (the truth only here): the side-only leaf points (the side head's leaf points the traits
+stage counted: surface the top head did not see, what the plant model meshes as its ``head`` 1
+vertices; taken from the head clouds, since this code's model stage refuses main's DN beside
+reflectance, so ``before`` runs without it) against the true leaf reflectance of the leaf under them (nearest true surface
 within 3 mm is a leaf; PROSPECT-D at the bands), median |R - R_true| and median R / R_true at a
 red (670 nm) and a NIR (800 nm) band; the same for the top head's vertices beside them; and the
 head-to-head disagreement on shared surface: leaf points of the two heads' clouds
@@ -93,11 +95,34 @@ def _band(wl: np.ndarray, nm: float) -> int:
     return int(np.argmin(np.abs(np.asarray(wl, float) - nm)))
 
 
-def _vertex_scores(model, truth, wl: np.ndarray) -> dict[str, dict[str, np.ndarray]]:
-    """Per head index: (R, R_true) at the red and NIR bands of the model's leaf vertices."""
+def _leaf_points(products, names: list[str], stage: dict[str, float]):
+    """(points (N, 3) at the primary head's stage position, spectra, head index) of what the plant
+    model meshes: the primary head's leaf points and each other head's leaf points the traits
+    stage counted (surface no earlier head saw: the model's ``head`` > 0 vertices,
+    plantfuse_station/stages/model.py :func:`heads_model_clouds`), from the head clouds, so that
+    main's behaviour (whose model mixed DN in) is scored the same way."""
+    clouds = products.data.head_clouds or {}
+    pts, spec, head = [], [], []
+    for k, n in enumerate(names):
+        # the primary head: its leaf ids on clouds[0] (traits), its reflectance in head_clouds
+        # (light-field corrected, or flat-white without a correction; the same points)
+        c = products.data.clouds[0] if k == 0 else clouds[n]
+        spectra = np.asarray(clouds.get(n, c).spectra, float)
+        leaf = np.asarray(c.attributes.get("leaf_id", np.full(len(c), -1)), int) >= 0
+        if k > 0:
+            leaf &= np.asarray(c.attributes.get("leaf_area_counted", np.zeros(len(c))), bool)
+        shift = (stage[n] - stage[names[0]]) * np.array([0.0, 1.0, 0.0])
+        pts.append(np.asarray(c.points_mm, float)[leaf] + shift)
+        spec.append(spectra[leaf])
+        head.append(np.full(int(leaf.sum()), k))
+    return np.concatenate(pts), np.concatenate(spec), np.concatenate(head)
+
+
+def _vertex_scores(pts, spectra, head, truth, wl: np.ndarray) -> dict[str, dict[str, np.ndarray]]:
+    """Per head index: (R, R_true) at the red and NIR bands of the leaf points."""
     from drivers.sim.leaf_optics import parse_name, reflectance
 
-    dist, obj = truth.closest(np.asarray(model.vertices_mm, float))
+    dist, obj = truth.closest(pts)
     objects = truth.objects
     out: dict[str, dict[str, np.ndarray]] = {}
     bands = {"red": _band(wl, RED_NM), "nir": _band(wl, NIR_NM)}
@@ -107,11 +132,11 @@ def _vertex_scores(model, truth, wl: np.ndarray) -> dict[str, dict[str, np.ndarr
         if o.leaf_id >= 0
     }
     on_leaf = np.array([i in true for i in obj]) & (dist < LEAF_MM)
-    for h in np.unique(model.head):
-        sel = np.flatnonzero(on_leaf & (model.head == h))
+    for h in np.unique(head):
+        sel = np.flatnonzero(on_leaf & (head == h))
         rows: dict[str, np.ndarray] = {"n": np.array([len(sel)])}
         for name, b in bands.items():
-            rows[f"{name}_r"] = np.asarray(model.spectra[sel, b], float)
+            rows[f"{name}_r"] = np.asarray(spectra[sel, b], float)
             rows[f"{name}_true"] = np.array([true[int(obj[i])][b] for i in sel], float)
         out[str(int(h))] = rows
     return out
@@ -127,11 +152,12 @@ def _disagreement(inputs, products, wl: np.ndarray) -> dict[str, np.ndarray]:
     stage = head_stage_positions(inputs)
     clouds = products.data.head_clouds or {}
     top, side = clouds[names[0]], clouds[names[1]]
+    ids = products.data.clouds[0].attributes  # the primary head's leaf ids (traits)
     a = np.asarray(top.points_mm, float)
     b = np.asarray(side.points_mm, float) + (stage[names[1]] - stage[names[0]]) * np.array(
         [0.0, 1.0, 0.0]
     )
-    la = np.asarray(top.attributes.get("leaf_id", np.zeros(len(a))), int) >= 0
+    la = np.asarray(ids.get("leaf_id", np.zeros(len(a))), int) >= 0
     lb = np.asarray(side.attributes.get("leaf_id", np.zeros(len(b))), int) >= 0
     ia = np.flatnonzero(la)
     ib = np.flatnonzero(lb)
@@ -156,6 +182,7 @@ def run(quick: bool = False, results_dir: Path | None = None, smoke: bool = Fals
     from benchmarks.bench_traits import PLANT_IDS, capture_plants
     from benchmarks.endtoend_score import truth_for
     from drivers.sim.timeloop import run as run_loop
+    from plantfuse_station.stages.heads_traits import head_stage_positions
 
     small = quick or smoke
     plants = int(os.environ.get("PLANTFUSE_HEADSPEC_PLANTS", 1 if small else PLANTS))
@@ -187,21 +214,31 @@ def run(quick: bool = False, results_dir: Path | None = None, smoke: bool = Fals
                         cal_dir.glob(f"{sid}*.spectral.json")
                     ):
                         moved.append(shutil.move(str(p), str(aside / p.name)))
+                # before: no model stage (this code refuses main's DN-beside-reflectance model)
+                stages = STAGES if variant == "after" else STAGES[:-1]
                 try:
-                    inputs, products = _process(mcap, work / f"{mcap.stem}-{variant}", STAGES)
+                    inputs, products = _process(mcap, work / f"{mcap.stem}-{variant}", stages)
                 finally:
                     for p in moved:
                         shutil.move(p, str(cal_dir / Path(p).name))
-                if products.data.model is None:
+                if variant == "after" and products.data.model is None:
                     raise RuntimeError(f"{c['plant_id']} {variant}: no model ({products.errors})")
-                wl = np.asarray(products.data.model.wavelengths_nm, float)
+                wl = np.asarray(products.data.clouds[0].wavelengths_nm, float)
                 truth = truth_for(
                     files.station,
                     c["plant_id"],
                     np.array([0.0, -float(inputs.depth_stage_position_mm), 0.0]),
                 )
-                scores = _vertex_scores(products.data.model, truth, wl)
+                names = inputs.station.head_names()
+                stage = head_stage_positions(inputs)
+                scores = _vertex_scores(*_leaf_points(products, names, stage), truth, wl)
                 dis = _disagreement(inputs, products, wl)
+                if variant == "after":  # the model's own side-only vertices: no DN scale
+                    m = products.data.model
+                    v = np.asarray(m.spectra[m.head > 0], float)
+                    v = v[np.isfinite(v)]
+                    acc0 = pooled[variant]
+                    acc0.setdefault("model_side_values", []).append(v)
                 acc = pooled[variant]
                 for h, rows in scores.items():
                     for k, v in rows.items():
@@ -209,8 +246,10 @@ def run(quick: bool = False, results_dir: Path | None = None, smoke: bool = Fals
                 for k, v in dis.items():
                     acc.setdefault(f"dis_{k}", []).append(v)
                 row[variant] = {
-                    "model_quantity": products.data.model.quantity,
-                    "side_only_vertices": int(scores.get("1", {}).get("n", [0])[0]),
+                    "model_quantity": None
+                    if products.data.model is None
+                    else products.data.model.quantity,
+                    "side_only_points": int(scores.get("1", {}).get("n", [0])[0]),
                     "heads_reflectance": products.metrics.get("fusion_heads_reflectance"),
                     "disagreement_pairs": int(len(dis["nir"])),
                 }
@@ -223,7 +262,7 @@ def run(quick: bool = False, results_dir: Path | None = None, smoke: bool = Fals
     for variant, acc in pooled.items():
         cat = {k: np.concatenate(v) if v else np.zeros(0) for k, v in acc.items()}
         for h, who in (("1", "side_only"), ("0", "top")):
-            figs[f"{variant}_{who}_vertices"] = float(cat.get(f"{h}_n", np.zeros(0)).sum())
+            figs[f"{variant}_{who}_points"] = float(cat.get(f"{h}_n", np.zeros(0)).sum())
             for band in ("red", "nir"):
                 r = cat.get(f"{h}_{band}_r", np.zeros(0))
                 t = cat.get(f"{h}_{band}_true", np.zeros(0))
@@ -239,6 +278,13 @@ def run(quick: bool = False, results_dir: Path | None = None, smoke: bool = Fals
             figs[f"{variant}_head_disagreement_{band}_median"] = _median(
                 cat.get(f"dis_{band}", np.zeros(0))
             )
+    mv = pooled["after"].get("model_side_values", [])
+    mv_all = np.concatenate(mv) if mv else np.zeros(0)
+    figs["after_model_side_vertex_values"] = float(len(mv_all))
+    figs["after_model_side_vertex_in_0_1p5_fraction"] = (
+        float(np.mean((mv_all >= 0) & (mv_all <= 1.5))) if len(mv_all) else float("nan")
+    )
+    figs["after_model_side_vertex_max"] = float(mv_all.max()) if len(mv_all) else float("nan")
     for band in ("red", "nir"):
         b = figs[f"before_side_only_{band}_abs_error_median"]
         a = figs[f"after_side_only_{band}_abs_error_median"]
