@@ -215,3 +215,20 @@ def test_per_head_calibration_paths() -> None:
     assert _out_path("/c/x.npz", cfg, "top", True) == Path("/c/x.npz")
     assert _out_path("/c/x.npz", cfg, "side", True) == Path("/c/heads-tiny.side.white.npz")
     assert _out_path("/c/x.npz", cfg, "side", False) == Path("/c/x.npz")  # --head side
+
+
+def test_preflight_warns_about_an_old_white_reference_of_any_head(tmp_path) -> None:
+    from calibration.provenance import make_provenance
+    from calibration.white import WhiteReference
+    from plantfuse_station.acquisition.preflight import calibration_age_warnings
+    from plantfuse_station.config import load_yaml, parse_station
+
+    data = load_yaml(TINY)
+    data["processing"]["calibration"] = str(tmp_path / "cal" / "none.json")
+    cfg = parse_station(data, str(TINY))
+    old = make_provenance("test", "{}", "0", created_utc="2020-01-01T00:00:00+00:00")
+    WhiteReference(
+        cfg.station_id, np.ones((48, 6)), np.ones((48, 6)), np.zeros((0, 2), int), 12.0, 0.99, old
+    ).save(tmp_path / "cal" / "heads-tiny.side.white.npz")
+    w = calibration_age_warnings(cfg)
+    assert len(w) == 1 and "heads-tiny.side.white.npz" in w[0]

@@ -25,7 +25,7 @@ from plantfuse_station.stages.stage_files import CalibrationCheck, check_calibra
 def calibration_age_warnings(cfg: StationConfig) -> list[str]:
     """A warning for each radiometric / spectral calibration of a pushbroom station older than
     ``calibration.max_age_days`` of its kind (spectral: smile, keystone, bad pixels; white: the
-    flat field). A missing or unreadable file is not warned about here: the fusion stage says
+    flat field), every head's on a several-head station. A missing or unreadable file is not warned about here: the fusion stage says
     what it applied."""
     if cfg.family != "pushbroom":
         return []
@@ -34,9 +34,14 @@ def calibration_age_warnings(cfg: StationConfig) -> list[str]:
 
     out = []
     commands = {"spectral": "plantfuse calibrate spectral", "white": "plantfuse calibrate white"}
-    for kind, path in (
-        ("spectral", spectral_calibration_path(cfg)),
-        ("white", white_reference_path(cfg)),
+    heads: list[str | None] = list(cfg.head_names()) if cfg.devices.multi_head else [None]
+    for kind, path in (  # every head's own files on a several-head station
+        (kind, path)
+        for head in heads
+        for kind, path in (
+            ("spectral", spectral_calibration_path(cfg, head)),
+            ("white", white_reference_path(cfg, head)),
+        )
     ):
         limit = cfg.calibration.max_age_days.get(kind)
         if limit is None or not path.exists():
