@@ -568,8 +568,9 @@ ROWS: tuple[Row, ...] = (
     ),
     # ---- every head's spectra in reflectance (issue 25, item 3): the same captures twice
     Row(
-        "two-head pushbroom, side-only model vertices against the true leaf reflectance, median "
-        "|R - R_true| at 670 / 800 nm, after (side flat-white) / before (side DN, main)",
+        "two-head pushbroom, side-only leaf points (the model's side vertices) against the true "
+        "leaf reflectance, median abs(R - R_true) at 670 / 800 nm, after (side flat-white) / "
+        "before (side DN, main)",
         "heads_reflectance",
         (
             "after_side_only_red_abs_error_median",
@@ -580,8 +581,8 @@ ROWS: tuple[Row, ...] = (
         NOT_GIVEN,
     ),
     Row(
-        "two-head pushbroom, side-only model vertices: median R / R_true at 670 / 800 nm, after "
-        "(flat-white) / top head's vertices (light-field corrected), same run",
+        "two-head pushbroom, side-only leaf points: median R / R_true at 670 / 800 nm, after "
+        "(flat-white) / the top head's leaf points (light-field corrected), same run",
         "heads_reflectance",
         (
             "after_side_only_red_ratio_median",
@@ -592,8 +593,8 @@ ROWS: tuple[Row, ...] = (
         NOT_GIVEN,
     ),
     Row(
-        "two-head pushbroom, head-to-head reflectance disagreement on shared leaf surface, median "
-        "|R_top - R_side| at 670 / 800 nm, after / before",
+        "two-head pushbroom, head-to-head disagreement on shared leaf surface (points within "
+        "2 mm), median abs(R_top - R_side) at 670 / 800 nm, after / before (top R vs side DN)",
         "heads_reflectance",
         (
             "after_head_disagreement_red_median",
