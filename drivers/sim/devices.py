@@ -70,9 +70,8 @@ def sensor_dn(
     np.sqrt(sigma, out=sigma)
     sigma *= noise.draw(sig.shape)
     sigma += sig
-    sigma += np.asarray(dark_dn, np.float32) + np.float32(
-        0.5
-    )  # + 0.5: round to nearest on the truncating cast below
+    sigma += np.asarray(dark_dn, np.float32)
+    sigma += np.float32(0.5)  # round to nearest on the truncating cast below
     saturated = float(np.count_nonzero(sigma >= max_dn + 0.5)) / sigma.size
     np.clip(sigma, 0.0, max_dn + 0.25, out=sigma)
     return sigma.astype(np.uint16), saturated
@@ -420,7 +419,7 @@ class SimLineCamera(_Threaded, LineScanCamera):
         """Noise-free DN above dark as the real sensor records it: the ideal image through the
         spectrograph's smile and keystone and the pixels' gains."""
         ideal, _ = self.render_line(t_mid)
-        return self.sensor.response(self.sensor.optics(ideal))
+        return self.sensor.record(ideal)
 
     def dark_level(self, t_mid: float) -> np.ndarray | float:
         """Expected dark level (DN): per pixel and band, at the sensor's temperature at ``t_mid``."""

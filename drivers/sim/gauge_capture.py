@@ -146,9 +146,7 @@ def _simulate(
         positions = np.empty(n)
         for k, tm in enumerate(t_mid):
             expected, pos = cam.render_line(float(tm))
-            expected = cam.sensor.response(
-                cam.sensor.optics(expected)
-            )  # the spectrograph's imperfections
+            expected = cam.sensor.record(expected)  # the spectrograph's imperfections
             cube[k], _ = sensor_dn(
                 expected, cam._noise, cam.dark_level(float(tm)), cam.cfg.read_noise_dn, cam.max_dn
             )

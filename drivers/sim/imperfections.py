@@ -72,6 +72,25 @@ def _bilinear_taps(
     return idx, w
 
 
+def _recording_taps(
+    shape: tuple[int, int], smile_px: float, keystone_px: float, gain: np.ndarray, dead: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per output pixel, the four flat indices (n, 4) int32 and weights (n, 4) float32 of the
+    bilinear taps of :func:`_bilinear_taps` times that pixel's gain (0 if dead); with neither
+    smile nor keystone, the pixel itself with its gain."""
+    n = shape[0] * shape[1]
+    g = np.where(dead, 0.0, gain).astype(np.float32).reshape(-1)
+    if smile_px == 0 and keystone_px == 0:
+        idx = np.repeat(np.arange(n, dtype=np.int32)[:, None], 4, axis=1)
+        w = np.zeros((n, 4), np.float32)
+        w[:, 0] = g
+        return idx, w
+    idx64, w4 = _bilinear_taps(shape, smile_px, keystone_px)
+    idx = np.ascontiguousarray(idx64.T, dtype=np.int32)
+    w = np.ascontiguousarray((w4 * g[None, :]).T, dtype=np.float32)
+    return idx, w
+
+
 class _DarkSignal:
     """The dark level of a simulated sensor, shared by the line and area models (their dataclass
     fields): offset + DSNU + dark current growing with the integration and doubling every
@@ -92,14 +111,29 @@ class _DarkSignal:
         return float(self.warmup_k * (1.0 - np.exp(-max(t_s, 0.0) / self.warmup_s)))
 
     def dark_dn(self, base_dn: float, integration_ms: float, t_s: float) -> np.ndarray:
-        """Expected dark level in DN (the sensor's shape) at session time ``t_s``."""
-        factor = 2.0 ** (self.temperature_rise_k(t_s) / self.dark_doubling_k)
-        dark = (
-            np.float32(base_dn)
-            + self.dsnu_dn
-            + self.dark_rate * np.float32(integration_ms * factor)
+        """Expected dark level in DN (the sensor's shape) at session time ``t_s``: the part that
+        does not change with time (offset, DSNU, hot pixels) is summed once per ``base_dn``,
+        so a line costs one multiply-add (this runs at the camera's line rate)."""
+        dark = self._dark_static(float(base_dn)) + self.dark_rate * np.float32(
+            self.dark_current_ms(integration_ms, t_s)
         )
-        return np.where(self.hot, dark + np.float32(self.hot_dn), dark).astype(np.float32)
+        return dark.astype(np.float32, copy=False)
+
+    def dark_current_ms(self, integration_ms: float, t_s: float) -> float:
+        """The integration time the dark rate is multiplied by at ``t_s``: ``integration_ms``
+        x 2^(temperature rise / ``dark_doubling_k``)."""
+        return integration_ms * 2.0 ** (self.temperature_rise_k(t_s) / self.dark_doubling_k)
+
+    def _dark_static(self, base_dn: float) -> np.ndarray:
+        """``base_dn`` + DSNU + ``hot_dn`` on the hot pixels (float32, read-only, cached)."""
+        cache: dict[float, np.ndarray] = self.__dict__.setdefault("_dark_cache", {})
+        static = cache.get(base_dn)
+        if static is None:
+            static = (np.float32(base_dn) + self.dsnu_dn).astype(np.float32)
+            static[self.hot] += np.float32(self.hot_dn)
+            static.setflags(write=False)
+            cache[base_dn] = static
+        return static
 
 
 @dataclass
@@ -191,6 +225,36 @@ class LineSensorModel(_DarkSignal):
         out = image * self.gain
         out[self.dead] = 0.0
         return out
+
+    def recording_taps(self) -> tuple[np.ndarray, np.ndarray]:
+        """The smile/keystone taps with the gains folded in (:func:`_recording_taps`), built
+        once per sensor: what :meth:`record` applies to every line."""
+        taps = self.__dict__.get("_recording_taps")
+        if taps is None:
+            taps = _recording_taps(
+                self.gain.shape, self.smile_px, self.keystone_px, self.gain, self.dead
+            )
+            for a in taps:
+                a.setflags(write=False)
+            self.__dict__["_recording_taps"] = taps
+        return taps
+
+    def record(self, image: np.ndarray) -> np.ndarray:
+        """``response(optics(image))`` as one sparse product (four taps per pixel, the gain
+        folded into their weights), equal to the two steps up to float32 rounding."""
+        if image.shape != self.gain.shape:
+            raise ValueError(f"image shape {image.shape}: this sensor is {self.gain.shape}")
+        op = self.__dict__.get("_record_op")
+        if op is None:
+            import scipy.sparse
+
+            idx, w = self.recording_taps()
+            n = idx.shape[0]
+            indptr = np.arange(0, 4 * n + 1, 4, dtype=np.int32)
+            op = scipy.sparse.csr_matrix((w.reshape(-1), idx.reshape(-1), indptr), shape=(n, n))
+            self.__dict__["_record_op"] = op
+        flat = np.ascontiguousarray(image, dtype=np.float32).reshape(-1)
+        return np.asarray(op @ flat, np.float32).reshape(image.shape)
 
 
 @dataclass

@@ -248,9 +248,9 @@ class Raycaster:
                 nrm, to_light, to_view, self._rough[ob], self._f0[ob]
             )
             dcoef = irr * self._kd[ob] * diff
-            rows = idx
-            np.add.at(out[j], (rows, self._white[ob]), dcoef * w)
-            np.add.at(out[j], (rows, self._black[ob]), dcoef * (1 - w))
+            rows = idx  # distinct samples: a fancy-indexed += adds each once (no np.add.at needed)
+            out[j, rows, self._white[ob]] += dcoef * w
+            out[j, rows, self._black[ob]] += dcoef * (1 - w)
             out[j, rows, k - 1] += irr * self._ks[ob] * spec
         return out
 

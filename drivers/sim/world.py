@@ -272,19 +272,9 @@ class SimWorld:
         :class:`drivers.sim.imperfections.LampBehaviour`)."""
         optics = truth.optics
         f = optics.focal_length_px
-        v = np.arange(optics.pixels, dtype=float)
-        sub_v = (np.arange(ss_v) + 0.5) / ss_v - 0.5
         positions = np.atleast_1d(np.asarray(stage_positions_mm, float))
         ss_u = len(positions)
-        sub_u = (np.arange(ss_u) + 0.5) / ss_u - 0.5
-        vv = v[:, None, None] + sub_v[None, :, None] + 0 * sub_u[None, None, :]
-        uu = 0 * v[:, None, None] + 0 * sub_v[None, :, None] + sub_u[None, None, :]
-        # across the line through the lens's across-track distortion (LineCameraOptics)
-        dc = np.stack(
-            [optics.undistort((vv - optics.principal_point_px) / f), uu / f, np.ones_like(vv)], -1
-        )
-        dc /= np.linalg.norm(dc, axis=-1, keepdims=True)
-        dirs = dc @ truth.pose.rotation.T  # (pixels, ss_v, ss_u, 3)
+        dirs = _line_dirs(truth, ss_v, ss_u)  # (pixels, ss_v, ss_u, 3)
         basis = self.raycaster.spectral_basis(wl_nm)
         on = self.lamps_on()
         if not on:  # a dark room: no radiance at all
@@ -421,6 +411,37 @@ def srgb8(linear: np.ndarray) -> np.ndarray:
     lin = np.clip(linear, 0, None)
     srgb = np.where(lin <= 0.0031308, 12.92 * lin, 1.055 * np.power(lin, 1 / 2.4) - 0.055)
     return np.clip(srgb * 255 + 0.5, 0, 255).astype(np.uint8)
+
+
+_LINE_DIRS: dict[tuple[int, int, int, int], tuple[Pose, LineCameraOptics, np.ndarray]] = {}
+
+
+def _line_dirs(truth: LineCameraTruth, ss_v: int, ss_u: int) -> np.ndarray:
+    """Unit ray directions (pixels, ss_v, ss_u, 3), station frame, of a line camera's sub-pixel
+    samples, through the lens's across-track distortion (:class:`LineCameraOptics`); the same
+    for every line, so computed once per camera pose, optics and supersampling (the cache keys
+    on the objects' identity and keeps them alive, so an id is never reused while cached)."""
+    key = (id(truth.pose), id(truth.optics), ss_v, ss_u)
+    hit = _LINE_DIRS.get(key)
+    if hit is not None and hit[0] is truth.pose and hit[1] is truth.optics:
+        return hit[2]
+    if len(_LINE_DIRS) >= 32:
+        _LINE_DIRS.clear()
+    optics = truth.optics
+    f = optics.focal_length_px
+    v = np.arange(optics.pixels, dtype=float)
+    sub_v = (np.arange(ss_v) + 0.5) / ss_v - 0.5
+    sub_u = (np.arange(ss_u) + 0.5) / ss_u - 0.5
+    vv = v[:, None, None] + sub_v[None, :, None] + 0 * sub_u[None, None, :]
+    uu = 0 * v[:, None, None] + 0 * sub_v[None, :, None] + sub_u[None, None, :]
+    dc = np.stack(
+        [optics.undistort((vv - optics.principal_point_px) / f), uu / f, np.ones_like(vv)], -1
+    )
+    dc /= np.linalg.norm(dc, axis=-1, keepdims=True)
+    dirs = dc @ truth.pose.rotation.T
+    dirs.setflags(write=False)
+    _LINE_DIRS[key] = (truth.pose, truth.optics, dirs)
+    return dirs
 
 
 @lru_cache(maxsize=8)
