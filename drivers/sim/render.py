@@ -255,8 +255,22 @@ class Raycaster:
         return out
 
     def spectral_basis(self, wl_nm: np.ndarray) -> np.ndarray:
+        """The scene's basis spectra (K, bands) at ``wl_nm``; read-only, computed once per
+        wavelength grid (a camera asks for the same grid every line, and a spectrum is a
+        function of its name alone)."""
         wl = np.asarray(wl_nm, float)
-        return np.stack([SPECTRA[n](wl) if n != "flat" else np.ones_like(wl) for n in self.basis])
+        cache: dict[bytes, np.ndarray] = self.__dict__.setdefault("_basis_cache", {})
+        key = wl.tobytes()
+        basis = cache.get(key)
+        if basis is None:
+            basis = np.stack(
+                [SPECTRA[n](wl) if n != "flat" else np.ones_like(wl) for n in self.basis]
+            )
+            basis.setflags(write=False)
+            if len(cache) >= 16:
+                cache.clear()
+            cache[key] = basis
+        return basis
 
 
 def to_platform(carrier: Pose, points_station: np.ndarray) -> np.ndarray:
