@@ -145,3 +145,19 @@ def test_full_size_line_matches_main(cam: SimLineCamera) -> None:
     flips = np.abs(dn.mean(0, dtype=np.float64) - band_dn) * dn.shape[0]  # DN moved per band
     assert flips.max() <= 3.01 and flips.sum() <= 60
     assert sat == pytest.approx(saved["saturated"], abs=1e-5)
+
+
+def test_record_of_an_ideal_and_a_small_sensor() -> None:
+    """No smile or keystone: the gains only (here none); a small distorted sensor: the taps."""
+    from drivers.sim.imperfections import LineSensorModel
+    from drivers.sim.settings import LineCameraImperfections
+
+    rng = np.random.default_rng(1)
+    image = rng.uniform(0, 100, (40, 16)).astype(np.float32)
+    ideal = LineSensorModel.draw(LineCameraImperfections(), 40, 16, rng, ideal=True)
+    np.testing.assert_array_equal(ideal.record(image), image)
+    real = LineSensorModel.draw(LineCameraImperfections(), 40, 16, rng, band_step_nm=10.0)
+    assert real.smile_px != 0
+    np.testing.assert_allclose(
+        real.record(image), real.response(real.optics(image)), rtol=2e-6, atol=1e-4
+    )

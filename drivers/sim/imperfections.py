@@ -244,6 +244,8 @@ class LineSensorModel(_DarkSignal):
         folded into their weights), equal to the two steps up to float32 rounding."""
         if image.shape != self.gain.shape:
             raise ValueError(f"image shape {image.shape}: this sensor is {self.gain.shape}")
+        if self.smile_px == 0 and self.keystone_px == 0:  # an ideal spectrograph: gains only
+            return self.response(self.optics(image))
         op = self.__dict__.get("_record_op")
         if op is None:
             import scipy.sparse
