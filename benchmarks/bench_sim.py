@@ -1,7 +1,9 @@
 """Simulated line camera: rendering rate versus the 60 Hz the real camera produces.
 
 The baseline is the real camera's line rate from the station config; the figure that matters is
-``sim_line_rate_ratio_to_camera`` (> 1: the simulation outruns the camera it replaces). Beside
+``sim_line_rate_ratio_to_camera`` (> 1: the simulation outruns the camera it replaces; wall
+time, so a loaded machine lowers it) and ``sim_line_cpu_rate_ratio_to_camera`` (the same from
+the CPU time per line: what a core of its own would give). Beside
 it, in the same run and on the same lines, main 4bac865's sensor path (the ideal line through
 ``sensor.optics`` then ``sensor.response``, the dark level summed whole every line, then
 ``sensor_dn``) against today's (one precomputed sparse product and a cached static dark part):
@@ -86,5 +88,7 @@ def run(quick: bool = False, smoke: bool = False) -> list[Figure]:
         Figure("sim_line_rate_hz", rate, "Hz"),
         Figure("camera_line_rate_hz", camera_rate, "Hz"),
         Figure("sim_line_rate_ratio_to_camera", rate / camera_rate, "x"),
+        # what a core of its own would give: a loaded machine stretches the wall time, not this
+        Figure("sim_line_cpu_rate_ratio_to_camera", 1.0 / cpu / camera_rate, "x"),
         Figure("sim_line_throughput_mb_s", rate * mb, "MB/s"),
     ]

@@ -174,9 +174,14 @@ ROWS: tuple[Row, ...] = (
     ),
     # ---- component benchmarks
     Row(
-        "sim line rendering vs the camera's 60 Hz (782 px x 582 bands), x",
+        "sim line rendering vs the camera's 60 Hz (782 px x 582 bands): wall / from CPU time"
+        " per line / speed-up over main 4bac865's sensor path in the same run, x",
         "sim",
-        ("sim_line_rate_ratio_to_camera",),
+        (
+            "sim_line_rate_ratio_to_camera",
+            "sim_line_cpu_rate_ratio_to_camera",
+            "sim_line_speedup_vs_old_sensor_path",
+        ),
         untraced="2.3-3.2",
     ),
     Row(
