@@ -248,15 +248,29 @@ class Raycaster:
                 nrm, to_light, to_view, self._rough[ob], self._f0[ob]
             )
             dcoef = irr * self._kd[ob] * diff
-            rows = idx
-            np.add.at(out[j], (rows, self._white[ob]), dcoef * w)
-            np.add.at(out[j], (rows, self._black[ob]), dcoef * (1 - w))
+            rows = idx  # distinct samples: a fancy-indexed += adds each once (no np.add.at needed)
+            out[j, rows, self._white[ob]] += dcoef * w
+            out[j, rows, self._black[ob]] += dcoef * (1 - w)
             out[j, rows, k - 1] += irr * self._ks[ob] * spec
         return out
 
     def spectral_basis(self, wl_nm: np.ndarray) -> np.ndarray:
+        """The scene's basis spectra (K, bands) at ``wl_nm``; read-only, computed once per
+        wavelength grid (a camera asks for the same grid every line, and a spectrum is a
+        function of its name alone)."""
         wl = np.asarray(wl_nm, float)
-        return np.stack([SPECTRA[n](wl) if n != "flat" else np.ones_like(wl) for n in self.basis])
+        cache: dict[bytes, np.ndarray] = self.__dict__.setdefault("_basis_cache", {})
+        key = wl.tobytes()
+        basis = cache.get(key)
+        if basis is None:
+            basis = np.stack(
+                [SPECTRA[n](wl) if n != "flat" else np.ones_like(wl) for n in self.basis]
+            )
+            basis.setflags(write=False)
+            if len(cache) >= 16:
+                cache.clear()
+            cache[key] = basis
+        return basis
 
 
 def to_platform(carrier: Pose, points_station: np.ndarray) -> np.ndarray:
