@@ -32,7 +32,6 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import tempfile
 import time
 from pathlib import Path
 
@@ -184,15 +183,14 @@ def run(quick: bool = False, results_dir: Path | None = None, smoke: bool = Fals
     from drivers.sim.timeloop import run as run_loop
     from plantfuse_station.stages.heads_traits import head_stage_positions
 
+    from benchmarks.common import result_and_work_folders
+
     small = quick or smoke
     plants = int(os.environ.get("PLANTFUSE_HEADSPEC_PLANTS", 1 if small else PLANTS))
     bands = int(os.environ.get("PLANTFUSE_HEADSPEC_BANDS", 20 if small else BANDS))
-    if smoke and results_dir is None:
-        results_dir = Path(tempfile.mkdtemp(prefix="heads-reflectance-smoke-"))
-    results = Path(results_dir) if results_dir is not None else RESULTS
-    results.mkdir(parents=True, exist_ok=True)
-    keep = os.environ.get("PLANTFUSE_HEADSPEC_KEEP")
-    work = Path(keep) if keep else Path(tempfile.mkdtemp(prefix="plantfuse-headspec-"))
+    results, work = result_and_work_folders(
+        smoke, results_dir, RESULTS, "PLANTFUSE_HEADSPEC_KEEP", "heads-reflectance"
+    )
     t0 = time.perf_counter()
     pooled: dict[str, dict[str, list[np.ndarray]]] = {"after": {}, "before": {}}
     per_plant: list[dict] = []
@@ -256,7 +254,7 @@ def run(quick: bool = False, results_dir: Path | None = None, smoke: bool = Fals
                 del inputs, products
             per_plant.append(row)
     finally:
-        if not keep:
+        if not os.environ.get("PLANTFUSE_HEADSPEC_KEEP"):
             shutil.rmtree(work, ignore_errors=True)
     figs: dict[str, float] = {}
     for variant, acc in pooled.items():

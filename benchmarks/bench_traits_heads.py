@@ -34,7 +34,6 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import tempfile
 import time
 from pathlib import Path
 
@@ -52,16 +51,15 @@ def run(quick: bool = False, results_dir: Path | None = None, smoke: bool = Fals
     from benchmarks.endtoend_station import write_heads_station
     from drivers.sim.timeloop import run as run_loop
 
+    from benchmarks.common import result_and_work_folders
+
     small = quick or smoke
     # the smoke form: 2 plants, the fewest with limits of agreement (every figure finite)
     plants = int(os.environ.get("PLANTFUSE_TRAITS_PLANTS", 2 if small else PLANTS))
     bands = int(os.environ.get("PLANTFUSE_TRAITS_BANDS", 20 if small else 60))
-    if smoke and results_dir is None:  # never over the committed results
-        results_dir = Path(tempfile.mkdtemp(prefix="traits-heads-smoke-"))
-    results = Path(results_dir) if results_dir is not None else RESULTS
-    results.mkdir(parents=True, exist_ok=True)
-    keep = os.environ.get("PLANTFUSE_TRAITS_KEEP")
-    work = Path(keep) if keep else Path(tempfile.mkdtemp(prefix="plantfuse-traits-heads-"))
+    results, work = result_and_work_folders(
+        smoke, results_dir, RESULTS, "PLANTFUSE_TRAITS_KEEP", "traits-heads"
+    )
     t0 = time.perf_counter()
     try:
         files = write_heads_station(
@@ -88,7 +86,7 @@ def run(quick: bool = False, results_dir: Path | None = None, smoke: bool = Fals
             for c in caps
         ]
     finally:
-        if not keep:
+        if not os.environ.get("PLANTFUSE_TRAITS_KEEP"):
             shutil.rmtree(work, ignore_errors=True)
     two = [s[0] for s in scored]
     one = [s[1] for s in scored]

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import os
 import time
 from dataclasses import dataclass
@@ -43,3 +45,21 @@ def best_of_cpu(fn: Callable[[], object], repeat: int = 3) -> tuple[float, float
         if wall < best[0]:
             best = (wall, cpu)
     return best
+
+
+def result_and_work_folders(
+    smoke: bool, results_dir: Path | None, default: Path, keep_env: str, prefix: str
+) -> tuple[Path, Path]:
+    """Where a benchmark writes its results (a fresh temporary folder for the smoke form unless
+    ``results_dir`` is given: never over the committed results) and its scratch work (the folder
+    named by the environment variable ``keep_env`` when set, to keep it, else a temporary one)."""
+    import os
+    import tempfile
+
+    if smoke and results_dir is None:
+        results_dir = Path(tempfile.mkdtemp(prefix=f"{prefix}-smoke-"))
+    results = Path(results_dir) if results_dir is not None else default
+    results.mkdir(parents=True, exist_ok=True)
+    keep = os.environ.get(keep_env)
+    work = Path(keep) if keep else Path(tempfile.mkdtemp(prefix=f"plantfuse-{prefix}-"))
+    return results, work

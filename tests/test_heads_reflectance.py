@@ -209,12 +209,26 @@ def test_per_head_calibration_paths() -> None:
     assert reference_model_path(cfg, "side").name == "heads-tiny.side.reference.json"
     with pytest.raises(ValueError, match="no head 'bottom'"):
         white_reference_path(cfg, "bottom")
-    from plantfuse_station.commands.calibrate_white import _out_path
+    from plantfuse_station.commands._heads import head_output_path, heads_to_calibrate
+    from plantfuse_station.geometry import spectral_calibration_path
 
     # --out on several heads: the primary head's file, the others beside it with their names
-    assert _out_path("/c/x.npz", cfg, "top", True) == Path("/c/x.npz")
-    assert _out_path("/c/x.npz", cfg, "side", True) == Path("/c/heads-tiny.side.white.npz")
-    assert _out_path("/c/x.npz", cfg, "side", False) == Path("/c/x.npz")  # --head side
+    def out(path: str, head: str, several: bool, default=white_reference_path) -> Path:
+        return head_output_path(path, cfg, head, several, default)
+
+    assert out("/c/x.npz", "top", True) == Path("/c/x.npz")
+    assert out("/c/x.npz", "side", True) == Path("/c/heads-tiny.side.white.npz")
+    assert out("/c/x.npz", "side", False) == Path("/c/x.npz")  # --head side
+    assert out("/c/x.json", "side", True, spectral_calibration_path) == Path(
+        "/c/heads-tiny.side.spectral.json"
+    )
+    assert head_output_path(None, cfg, "side", True, white_reference_path) == white_reference_path(
+        cfg, "side"
+    )
+    assert heads_to_calibrate(cfg, None) == (["top", "side"], "")
+    assert heads_to_calibrate(cfg, "side") == (["side"], "")
+    heads, problem = heads_to_calibrate(cfg, "bottom")
+    assert heads == [] and "--head bottom" in problem and "top" in problem
 
 
 def test_preflight_warns_about_an_old_white_reference_of_any_head(tmp_path) -> None:

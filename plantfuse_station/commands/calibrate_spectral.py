@@ -15,13 +15,13 @@ from __future__ import annotations
 import argparse
 import asyncio
 import sys
-from pathlib import Path
 from typing import Callable
 
 import numpy as np
 
 from calibration.model import CalibrationError
 
+from plantfuse_station.commands._heads import head_output_path, heads_to_calibrate
 from plantfuse_station.config import ConfigError, load_station
 from plantfuse_station.commands.calibrate import calibrate_group
 
@@ -173,14 +173,11 @@ def run_spectral(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return 2
-    names = cfg.head_names()
     multi = cfg.devices.multi_head
-    if args.head is not None and args.head not in names:
-        print(f"--head {args.head}: station {cfg.station_id!r} has heads {names}", file=sys.stderr)
+    heads, problem = heads_to_calibrate(cfg, args.head)
+    if problem:
+        print(problem, file=sys.stderr)
         return 2
-    heads: list[str | None] = (
-        [args.head] if args.head is not None else list(names) if multi else [None]
-    )
     station = build_station(cfg)
 
     async def go():
@@ -199,9 +196,9 @@ def _save_spectral(
     args: argparse.Namespace, cfg, head: str | None, frames, several: bool = False
 ) -> int:
     """Measure one head's spectral calibration from its recorded sources and save it."""
-    from plantfuse_station.geometry import default_output, keep_previous
+    from plantfuse_station.geometry import default_output, keep_previous, spectral_calibration_path
 
-    out = _out_path(args.out, cfg, head, several)
+    out = head_output_path(args.out, cfg, head, several, spectral_calibration_path)
     if not args.out:
         out, note = default_output(cfg, out)
         if note:
@@ -246,15 +243,3 @@ def _save_spectral(
     cal.save(out)
     print(f"{label}spectral calibration saved: {out}")
     return 0
-
-
-def _out_path(out: str | None, cfg, head: str | None, several: bool) -> Path:
-    """Where head ``head``'s file goes: ``--out`` (one head, or the primary head of several),
-    another head's default name in ``--out``'s folder, else the default path."""
-    from plantfuse_station.geometry import spectral_calibration_path
-
-    if not out:
-        return spectral_calibration_path(cfg, head)
-    if several and head is not None and head != cfg.head_names()[0]:
-        return Path(out).parent / spectral_calibration_path(cfg, head).name
-    return Path(out)

@@ -25,6 +25,7 @@ import numpy as np
 from calibration.model import CalibrationError
 
 from plantfuse_station import __version__
+from plantfuse_station.commands._heads import head_output_path, heads_to_calibrate
 from plantfuse_station.config import ConfigError, StationConfig, load_station
 from plantfuse_station.commands.calibrate import calibrate_group
 
@@ -168,7 +169,7 @@ def white_reference(
 
 
 def run_white(args: argparse.Namespace) -> int:
-    from plantfuse_station.geometry import default_output, keep_previous
+    from plantfuse_station.geometry import default_output, keep_previous, white_reference_path
     from plantfuse_station.acquisition.station import (
         build_station,
         is_simulated,
@@ -194,14 +195,11 @@ def run_white(args: argparse.Namespace) -> int:
         )
         return 2
     lines = max(1, args.lines or cfg.calibration.white_lines)
-    names = cfg.head_names()
     multi = cfg.devices.multi_head
-    if args.head is not None and args.head not in names:
-        print(f"--head {args.head}: station {cfg.station_id!r} has heads {names}", file=sys.stderr)
+    heads, problem = heads_to_calibrate(cfg, args.head)
+    if problem:
+        print(problem, file=sys.stderr)
         return 2
-    heads: list[str | None] = (
-        [args.head] if args.head is not None else list(names) if multi else [None]
-    )
     station = build_station(simulated_scene(cfg, "white_panel") if is_simulated(cfg) else cfg)
 
     async def go():
@@ -214,7 +212,7 @@ def run_white(args: argparse.Namespace) -> int:
         print(f"white reference failed: {e}", file=sys.stderr)
         return 1
     for head, (white, dark, t_ms) in zip(heads, recorded):
-        out = _out_path(args.out, cfg, head, len(heads) > 1)
+        out = head_output_path(args.out, cfg, head, len(heads) > 1, white_reference_path)
         if not args.out:
             out, note = default_output(cfg, out)
             if note:
@@ -272,15 +270,3 @@ def compare_with_previous(ref, path: Path) -> str:
         f"lamp output {100 * (ratio - 1):+.1f} % against the previous white reference ({old.created_utc}); "
         f"past a few %, retrain the reference model (`plantfuse calibrate reference`)"
     )
-
-
-def _out_path(out: str | None, cfg, head: str | None, several: bool) -> Path:
-    """Where head ``head``'s file goes: ``--out`` (one head, or the primary head of several),
-    another head's default name in ``--out``'s folder, else the default path."""
-    from plantfuse_station.geometry import white_reference_path
-
-    if not out:
-        return white_reference_path(cfg, head)
-    if several and head is not None and head != cfg.head_names()[0]:
-        return Path(out).parent / white_reference_path(cfg, head).name
-    return Path(out)
