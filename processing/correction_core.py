@@ -36,7 +36,7 @@ FLAG_NO_REFERENCE = (
     8  # no features (no normal) or predicted reference below bounds.min_reference_fraction
 )
 FLAG_SATURATED = 16  # the plant DN was at full scale
-FLAG_EDGE = 32  # within two pixels of another surface: mixed spectrum, unreliable normal
+FLAG_EDGE = 32  # near another surface, off its own plane, or a margin pixel reading unlike its leaf
 FLAG_SHADOW = 64  # a lamp is blocked by another surface (cast shadow; not correctable, see lightfield.shadowed)
 FLAG_NORMAL = 128  # the normal's plane fit does not fit its window (fold, margin, another surface): unreliable
 FLAG_NAMES = {

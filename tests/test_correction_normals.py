@@ -5,7 +5,7 @@ import pytest
 
 from calibration.reference_data import fit_sphere, reference_normals
 from processing.cloud import SpectralCloud
-from processing.correction import FLAG_NORMAL, cloud_normals, correct_cloud, depth_origin
+from processing.correction import FLAG_EDGE, FLAG_NORMAL, cloud_normals, correct_cloud, depth_origin
 from processing.lightfield import light_field_features, normals_ray, normals_svd
 
 from test_correction_lightfield import angle_err_deg, sphere_cloud
@@ -135,9 +135,19 @@ def test_correct_cloud_flags_unreliable_normals_at_a_fold():
         depth_origin_mm=np.zeros(3),
     )
     lamp = np.array([0.0, 0.0, -100.0])
-    _, info = correct_cloud(cloud, _Flat(), lamp, 1.0, np.zeros(2), np.ones(2), edge_radius_px=0)
+    # the centred windows (one_sided=False) straddle the step: their fits are flagged
+    _, info = correct_cloud(
+        cloud, _Flat(), lamp, 1.0, np.zeros(2), np.ones(2), edge_radius_px=0, one_sided=False
+    )
     bad = np.any(info["flags"] & FLAG_NORMAL, 1).reshape(h, w)
     assert bad[10:-10, 38:42].all() and not bad[10:-10, 10:30].any()
+    # one-sided windows (the default) fit each side of the step alone: good normals, no normal
+    # flag; the step itself stays an edge (another surface within two pixels)
+    _, info = correct_cloud(cloud, _Flat(), lamp, 1.0, np.zeros(2), np.ones(2), edge_radius_px=2)
+    flags = info["flags"].reshape(h, w, -1)
+    assert not np.any(flags[10:-10, 10:-10] & FLAG_NORMAL)
+    edge = np.any(flags & FLAG_EDGE, -1)
+    assert edge[10:-10, 38:42].all() and not edge[10:-10, 10:30].any()
     _, info = correct_cloud(
         cloud,
         _Flat(),
