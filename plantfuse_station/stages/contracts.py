@@ -123,6 +123,10 @@ class StageOptions:
     registration: RegistrationParams | None = None
     # correction (001_..., Fig. 3B)
     correction_method: Literal["ann", "search"] = "ann"
+    # "separable": the reference rate's spectral shape from the reference samples, its size from
+    # the model (processing.reference_shape; keeps band ratios such as the red-edge CI free of the
+    # model's per-band errors); "model": the model's own rate in every band
+    reference_shape: Literal["model", "separable"] = "model"
     edge_radius_px: int = 2
     normal_window: int = 7
     normal_residual_factor: float | None = 3.0
@@ -144,6 +148,10 @@ class StageOptions:
         if self.correction_method not in ("ann", "search"):
             raise ValueError(
                 f"correction_method must be 'ann' or 'search', got {self.correction_method!r}"
+            )
+        if self.reference_shape not in ("model", "separable"):
+            raise ValueError(
+                f"reference_shape must be 'model' or 'separable', got {self.reference_shape!r}"
             )
         for name in ("edge_radius_px", "normal_window"):
             if int(getattr(self, name)) < 0:

@@ -8,6 +8,9 @@ else the capture's lamps), replaces the clouds with reflectance clouds (per poin
 in ``SpectralCloud.reflectance_flags``; the DN clouds stay in ``products.data.clouds_dn``),
 writes one PLY per view and a quick-look PNG of the plant's mean spectrum before and after.
 ``inputs.options.correction_method`` = ``"ann"`` (default) or ``"search"``;
+``inputs.options.reference_shape`` = ``"separable"`` takes the reference rate's spectral shape from
+the model's reference samples and only its size from the model
+(:class:`processing.reference_shape.SeparableReference`);
 ``inputs.options.edge_radius_px`` (default 2) sets how close to another surface a point is
 flagged as an edge. For the snapshot station the views' depth images give the cast-shadow test.
 """
@@ -34,6 +37,7 @@ from processing.correction import (
     flag_summary,
 )
 from processing.export import ply_sidecar_path, write_ply
+from processing.reference_shape import SeparableReference, reference_shape
 
 from plantfuse_station.config import LineCameraConfig, SnapshotConfig
 from plantfuse_station.geometry import geometry_path, load_geometry, reference_model_path
@@ -92,7 +96,7 @@ class _Setup:
     """What every view's correction shares."""
 
     model: ReferenceModel
-    predictor: AnnReference | SearchReference
+    predictor: AnnReference | SearchReference | SeparableReference
     lamps: np.ndarray  # (L, 3) lamp positions, mm
     reference_reflectance: np.ndarray  # the model's reference panel, per band
     max_dn: int
@@ -160,9 +164,16 @@ def _setup(inputs: CaptureInputs) -> _Setup:
         raise ValueError(f"no lamp positions: neither {gpath} nor the capture's lamps give them")
     if model.dark_dn is None or model.reference_reflectance is None:
         raise ValueError("the reference model lacks dark_dn or reference_reflectance; retrain it")
-    predictor: AnnReference | SearchReference = (
+    predictor: AnnReference | SearchReference | SeparableReference = (
         AnnReference(model) if inputs.options.correction_method == "ann" else SearchReference(model)
     )
+    if inputs.options.reference_shape == "separable":
+        if model.database_rate is None:
+            raise ValueError(
+                "options.reference_shape 'separable' needs the reference model's sample database "
+                "(retrain it with plantfuse calibrate reference)"
+            )
+        predictor = SeparableReference(predictor, reference_shape(model.database_rate))
     max_dn = (1 << _camera(inputs).bit_depth) - 1
     return _Setup(model, predictor, lamps, model.reference_reflectance, max_dn, gpath)
 
