@@ -204,8 +204,20 @@ def test_correct_cloud_recovers_reflectance(model):
     for pred in (AnnReference(model), SearchReference(model)):
         out, info = correct_cloud(cloud, pred, lamp, 10.0, np.full(3, 16.0), np.full(3, 0.97))
         assert out.quantity == "reflectance"
-        interior = ~np.any(info["flags"] & FLAG_EDGE, 1)
-        assert interior.sum() > 200 and np.any(info["flags"] & FLAG_EDGE)  # the patch border
+        # the patch border reads as the patch (one surface, one reflectance): corrected, not
+        # flagged; flagging the whole outer ring (edge_mixed_tolerance=None) marks it
+        assert not np.any(info["flags"] & FLAG_EDGE)
+        _, ring = correct_cloud(
+            cloud,
+            pred,
+            lamp,
+            10.0,
+            np.full(3, 16.0),
+            np.full(3, 0.97),
+            edge_mixed_tolerance=None,
+        )
+        interior = ~np.any(ring["flags"] & FLAG_EDGE, 1)
+        assert interior.sum() > 200 and not interior.all()
         err = np.abs(out.spectra[interior] - 0.4)
         assert np.median(err) < (0.02 if pred.method == "ann" else 0.06), pred.method
         assert out.reflectance_flags.shape == out.spectra.shape
