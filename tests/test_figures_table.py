@@ -76,7 +76,7 @@ def test_every_row_is_traced_to_a_committed_result() -> None:
 
 
 # run records written before the runner measured CPU time: each rerun drops out; none may join
-RECORDS_WITHOUT_CPU = {"emulated", "endtoend", "interrupts", "lens", "realism", "traits", "web"}
+RECORDS_WITHOUT_CPU = {"emulated", "interrupts", "lens", "realism", "traits", "web"}
 
 
 def test_run_records_state_load_at_start_and_end_and_cpu_time() -> None:
