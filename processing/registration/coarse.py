@@ -33,7 +33,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from .metrics import masked_ssim_fast
+from .metrics import SsimReference
 from .result import apply_h, warp_to_grid
 
 MODELS = ("similarity", "affine", "projective")  # the paper's Eq. 2 models
@@ -213,6 +213,7 @@ class _Scorer:
         self.shape = (r1 - self.r0, c1 - self.c0)
         self.fixed = fixed[self.r0 : r1, self.c0 : c1]
         self.fmask = fixed_mask[self.r0 : r1, self.c0 : c1]
+        self.ref = SsimReference(self.fixed)
         self.moving = moving
         self.mmask = moving_mask.astype(np.float32)
         self.shift = np.array([[1, 0, self.c0], [0, 1, self.r0], [0, 0, 1.0]])
@@ -221,7 +222,7 @@ class _Scorer:
         hc = h @ self.shift
         warped = warp_to_grid(self.moving, hc, self.shape)
         wmask = warp_to_grid(self.mmask, hc, self.shape, cv2.INTER_NEAREST) > 0.5
-        return masked_ssim_fast(self.fixed, warped, self.fmask | wmask)
+        return self.ref.score(warped, self.fmask | wmask)
 
     def crop_pixels(self) -> NDArray:
         cols, rows = np.meshgrid(
@@ -237,7 +238,7 @@ class _Scorer:
         q = np.nan_to_num(q, nan=-10.0)
         warped = cv2.remap(self.moving, q[..., 0], q[..., 1], cv2.INTER_CUBIC, borderValue=0)
         wmask = cv2.remap(self.mmask, q[..., 0], q[..., 1], cv2.INTER_NEAREST, borderValue=0) > 0.5
-        return masked_ssim_fast(self.fixed, warped, self.fmask | wmask)
+        return self.ref.score(warped, self.fmask | wmask)
 
 
 def _nodes(lo: float, hi: float, parts: int, keep_low: bool) -> NDArray[np.float64]:

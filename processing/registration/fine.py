@@ -37,6 +37,9 @@ class FineParams:
     )
     max_step_px: float = 0.5
     levels: int = 2
+    # the finest pyramid level Demons runs at (0: full resolution); coarser levels' fields are
+    # upsampled to the full grid
+    finest_level: int = 0
     threads: int = 2
 
 
@@ -137,7 +140,11 @@ def demons_refine(
     history: list[float] = []
     blocks = 0
     start = None
-    for lev in range(p.levels - 1, -1, -1):
+    if not 0 <= p.finest_level < max(p.levels, 1):
+        raise ValueError(
+            f"FineParams.finest_level is {p.finest_level}; expected 0 <= it < levels ({p.levels})"
+        )
+    for lev in range(p.levels - 1, p.finest_level - 1, -1):
         k = 2**lev
         if min(h, w) // k < 16:
             continue

@@ -63,6 +63,37 @@ def ssim_map_fast(
     return ((2 * ma * mb + c1) * (2 * cov + c2)) / ((ma * ma + mb * mb + c1) * (va + vb + c2))
 
 
+class SsimReference:
+    """:func:`masked_ssim_fast` against one fixed image ``a`` scored against many candidates
+    (the coarse search, step 2): the blurred mean and second moment of ``a`` are computed once,
+    the same numbers as :func:`ssim_map_fast` (same filters, same operation order)."""
+
+    def __init__(self, a: NDArray, data_range: float = 1.0, sigma: float = 1.5) -> None:
+        self.a = np.asarray(a, np.float32)
+        r = int(3.5 * sigma + 0.5)
+        self.k, self.sigma = (2 * r + 1, 2 * r + 1), sigma
+        self.c1, self.c2 = (0.01 * data_range) ** 2, (0.03 * data_range) ** 2
+        self.ma = self._blur(self.a)
+        self.va = self._blur(self.a * self.a) - self.ma * self.ma
+
+    def _blur(self, x: NDArray) -> NDArray:
+        return cv2.GaussianBlur(x, self.k, self.sigma, borderType=cv2.BORDER_REFLECT)
+
+    def score(self, b: NDArray, mask: NDArray[np.bool_]) -> float:
+        """``masked_ssim_fast(a, b, mask)``."""
+        b = np.asarray(b, np.float32)
+        if b.shape != self.a.shape:
+            raise ValueError(f"SSIM needs equal shapes, got {self.a.shape} and {b.shape}")
+        if not mask.any():
+            return float("nan")
+        ma, c1, c2 = self.ma, self.c1, self.c2
+        mb = self._blur(b)
+        vb = self._blur(b * b) - mb * mb
+        cov = self._blur(self.a * b) - ma * mb
+        s = ((2 * ma * mb + c1) * (2 * cov + c2)) / ((ma * ma + mb * mb + c1) * (self.va + vb + c2))
+        return float(s[mask].mean())
+
+
 def masked_ssim_fast(
     a: NDArray, b: NDArray, mask: NDArray[np.bool_], data_range: float = 1.0
 ) -> float:

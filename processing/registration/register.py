@@ -36,6 +36,7 @@ full colour grid (:meth:`Registration.mapping`).
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
 
@@ -75,6 +76,12 @@ class RegistrationParams:
     )
     depth_refine: bool = True  # after step 3, consolidate into the camera model (depth_consolidate)
     depth_ransac_px: float = 1.0
+    # when the Demons field only feeds the camera-model fit (depth_refine with depth), Demons
+    # stops at this pyramid level (FineParams.finest_level; 1: half resolution). On 15 simulated
+    # views the full-resolution blocks never raised the SSIM above the upsampled half-resolution
+    # field's, so the kept field, the fit and the joint model were the same; they cost ~0.08 s
+    # CPU per pair. None: params.fine as given
+    depth_demons_finest_level: int | None = 1
     # ECC refinement of the fitted camera model, one pass per smoothing scale; off by default:
     # the G/740 nm correlation peaks up to ~1 px away from the true pose on the simulated
     # station (it helped on an earlier version of the sim scene, hurt on the current one)
@@ -114,6 +121,11 @@ def _resize(img: NDArray, shape: tuple[int, int], interp: int) -> NDArray:
     return cv2.resize(img, (shape[1], shape[0]), interpolation=interp)
 
 
+def _scaled_shape(shape: tuple[int, ...], scale: tuple[float, float]) -> tuple[int, int]:
+    h, w = shape[:2]
+    return (max(int(round(h * scale[1])), 8), max(int(round(w * scale[0])), 8))
+
+
 def scaled_fixed(
     fixed: NDArray, fixed_mask: NDArray[np.bool_], scale: tuple[float, float]
 ) -> tuple[NDArray[np.float32], NDArray[np.bool_], tuple[float, float]]:
@@ -121,10 +133,17 @@ def scaled_fixed(
     if scale == (1.0, 1.0):
         return fixed.astype(np.float32), fixed_mask, scale
     h, w = fixed.shape
-    shape = (max(int(round(h * scale[1])), 8), max(int(round(w * scale[0])), 8))
+    shape = _scaled_shape(fixed.shape, scale)
     f = _resize(fixed.astype(np.float32), shape, cv2.INTER_AREA)
     m = _resize(fixed_mask.astype(np.float32), shape, cv2.INTER_AREA) >= 0.5
     return f, m, (shape[1] / w, shape[0] / h)
+
+
+def scaled_image(fixed: NDArray, scale: tuple[float, float]) -> NDArray[np.float32]:
+    """The image alone as :func:`scaled_fixed` resamples it (no mask to resample)."""
+    if scale == (1.0, 1.0):
+        return np.asarray(fixed, np.float32)
+    return _resize(np.asarray(fixed, np.float32), _scaled_shape(fixed.shape, scale), cv2.INTER_AREA)
 
 
 def _roi(
@@ -231,7 +250,7 @@ def register_pair(
     if params.fine_region_px >= 0 and fixed_full is not None and moving_full is not None:
         k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * params.fine_region_px + 1,) * 2)
         region = cv2.dilate(fm_roi.astype(np.uint8), k).astype(bool) & seen
-        ffull, _, _ = scaled_fixed(np.asarray(fixed_full, np.float32), fmask, scale)
+        ffull = scaled_image(fixed_full, scale)
         f_roi = np.where(region, ffull[r0:r1, c0:c1], 0.0).astype(np.float32)
         mf = cv2.remap(
             np.asarray(moving_full, np.float32),
@@ -257,7 +276,11 @@ def register_pair(
     disp = None
     ssim = ssim_coarse
     if params.demons:
-        fine = demons_refine(f_roi, m_roi, fm_roi, params.fine)
+        fp = params.fine
+        if geometry is not None and params.depth_refine and params.depth_demons_finest_level:
+            level = min(params.depth_demons_finest_level, max(fp.levels - 1, 0))
+            fp = dataclasses.replace(fp, finest_level=max(fp.finest_level, level))
+        fine = demons_refine(f_roi, m_roi, fm_roi, fp)
         disp = fine.displacement
         ssim = fine.ssim
         info.update({"demons_blocks": fine.blocks, "demons_history": fine.history})
@@ -275,7 +298,7 @@ def register_pair(
         coarse_map,
     )
     if geometry is not None and params.depth_refine:
-        reg = depth_consolidate(reg, geometry, fixed, moving, fmask, mmask, params)
+        reg = depth_consolidate(reg, geometry, fixed, moving, fmask, mmask, params, (fw, fwm))
     reg.seconds = time.perf_counter() - t0
     return reg
 
@@ -288,6 +311,7 @@ def depth_consolidate(
     fixed_mask: NDArray[np.bool_],
     moving_mask: NDArray[np.bool_],
     params: RegistrationParams,
+    scaled: tuple[NDArray, NDArray[np.bool_]] | None = None,
 ) -> Registration:
     """Replace the registration by the depth-aware camera model closest to it (PnP + RANSAC + LM
     on thousands of Demons correspondences inside the plant mask), optionally refined by ECC on
@@ -300,7 +324,8 @@ def depth_consolidate(
     scoring an SSIM (0.945) close to the truth's (0.962). The
     camera model cannot bend to fit those differences, but it does follow the parallax exactly,
     so fitted to the dense Demons field (thousands of correspondences) it averages the
-    intensity-driven errors out. If the fit fails the input registration is returned unchanged."""
+    intensity-driven errors out. If the fit fails the input registration is returned unchanged.
+    ``scaled``: the fixed image and mask already on ``reg``'s working scale (saves resampling)."""
     from .geometry import fit_camera_dense, refine_camera_ecc
 
     pose, inliers = fit_camera_dense(
@@ -328,6 +353,7 @@ def depth_consolidate(
         fixed_mask,
         moving_mask,
         info={"dense_inliers": inliers, "ecc": rho, "ecc_iterations": its},
+        scaled=scaled,
     )
 
 
@@ -342,6 +368,7 @@ def camera_registration(
     moving_mask: NDArray[np.bool_],
     extra_seconds: float = 0.0,
     info: dict | None = None,
+    scaled: tuple[NDArray, NDArray[np.bool_]] | None = None,
 ) -> Registration:
     """``reg`` with its mapping replaced by the camera model ``pose`` through ``geometry``,
     named ``method`` and scored like every other result (:func:`registered_ssim`); the SSIM
@@ -359,7 +386,7 @@ def camera_registration(
         dict(reg.info),
         geometry.full_map(*pose),
     )
-    out.ssim = registered_ssim(out, fixed, moving, fixed_mask, moving_mask)
+    out.ssim = registered_ssim(out, fixed, moving, fixed_mask, moving_mask, scaled=scaled)
     out.info.update(
         {
             "ssim_demons": reg.info.get("ssim_demons", reg.ssim),
@@ -380,6 +407,7 @@ def registered_ssim(
     fixed_mask: NDArray[np.bool_],
     moving_mask: NDArray[np.bool_],
     masks: str = "fixed",
+    scaled: tuple[NDArray, NDArray[np.bool_]] | None = None,
 ) -> float:
     """SSIM of any registration result on its working grid inside the fixed plant mask, with the
     moving image brightness-balanced after warping (the common score of the comparison table).
@@ -391,10 +419,17 @@ def registered_ssim(
     *outside* the fixed mask: background that the snapshot camera sees covered by a leaf
     (parallax), which any geometrically correct mapping must show there, and the two
     segmentations' disagreement. On the simulated station the true mapping scores 0.79 under
-    ``"own"`` and 0.96 under ``"fixed"`` (``python -m benchmarks registration``)."""
+    ``"own"`` and 0.96 under ``"fixed"`` (``python -m benchmarks registration``).
+
+    ``scaled``: ``fixed`` and ``fixed_mask`` already resampled to ``reg.grid.scale``
+    (:func:`scaled_fixed`), e.g. by :func:`register_pair`: the same score without resampling
+    the full colour frame again."""
     if masks not in ("fixed", "own"):
         raise ValueError(f"masks is {masks!r}; expected 'fixed' or 'own'")
-    fw, fwm, _ = scaled_fixed(np.asarray(fixed, np.float32), fixed_mask, reg.grid.scale)
+    if scaled is None:
+        fw, fwm, _ = scaled_fixed(np.asarray(fixed, np.float32), fixed_mask, reg.grid.scale)
+    else:
+        fw, fwm = scaled
     (c0, r0), (h, w) = reg.grid.origin, reg.grid.shape
     f, fm = fw[r0 : r0 + h, c0 : c0 + w], fwm[r0 : r0 + h, c0 : c0 + w]
     if f.shape != (h, w):
