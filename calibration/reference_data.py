@@ -52,6 +52,7 @@ __all__ = [
     "board_plane_mask",
     "fit_sphere",
     "reference_normals",
+    "reference_box",
     "snapshot_reference_samples",
     "pushbroom_reference_samples",
     "ReferenceSamples",
@@ -175,6 +176,29 @@ def reference_normals(
     return normals, keep
 
 
+def reference_box(mask: np.ndarray, margin: int) -> tuple[slice, slice]:
+    """The (rows, cols) box of the True pixels of ``mask`` (H, W) grown by ``margin`` pixels on
+    each side (clipped to the image); the whole image when none is True.
+
+    Every per-pixel step of the sample extraction looks at most ``erode_px`` (erosion), one
+    (:func:`processing.lightfield.neighbour_spread`), ``normal_window // 2`` (the plane fit)
+    or two (:func:`processing.lightfield.surface_edges`) pixels away from a reference pixel, and
+    pixels outside the mask are not references, so with ``margin`` above all of those the steps
+    on the box give the same samples as on the whole image (the plane fit's centring point
+    differs: float rounding only)."""
+    if margin < 0:
+        raise ValueError(f"margin must be >= 0 pixels, got {margin}")
+    rows = np.flatnonzero(mask.any(axis=1))
+    cols = np.flatnonzero(mask.any(axis=0))
+    if not len(rows):
+        return slice(None), slice(None)
+    h, w = mask.shape
+    return (
+        slice(max(0, int(rows[0]) - margin), min(h, int(rows[-1]) + margin + 1)),
+        slice(max(0, int(cols[0]) - margin), min(w, int(cols[-1]) + margin + 1)),
+    )
+
+
 def _clean_mask(
     mask: np.ndarray, points: np.ndarray, erode_px: int, spread_factor: float = 3.0
 ) -> np.ndarray:
@@ -259,10 +283,14 @@ def snapshot_reference_samples(
             f"depth image {depth_mm.shape} does not match its intrinsics "
             f"({depth_intr.height}, {depth_intr.width})"
         )
-    pts = depth_pose.apply(depth_intr.unproject(depth_mm))
+    full = depth_pose.apply(depth_intr.unproject(depth_mm))
     cam_centre = spec_pose.translation
-    mask, _ = board_plane_mask(pts, cam_centre, min_height_mm)
+    mask, _ = board_plane_mask(full, cam_centre, min_height_mm)
     counts = {"reference_pixels": int(mask.sum())}
+    # the references fill a small part of the depth image: the per-pixel steps below run on the
+    # box around them (:func:`reference_box`; the same answers as on the whole image)
+    box = reference_box(mask, erode_px + normal_window + 2)
+    pts, mask = full[box], mask[box]
     mask = _clean_mask(mask, pts, erode_px)
     normals, mask = reference_normals(pts, mask, normal_window)
     mask &= np.isfinite(normals).all(-1)
@@ -276,7 +304,7 @@ def snapshot_reference_samples(
     p = pts[mask]
     n = normals[mask]
     visible, uv = visible_in_camera(
-        p, pts[np.isfinite(pts).all(-1)], spec_intr, spec_pose, zbuffer_tol_mm
+        p, full[np.isfinite(full).all(-1)], spec_intr, spec_pose, zbuffer_tol_mm
     )
     counts["visible_to_spectral"] = int(visible.sum())
     val, peak = sample_bilinear(frame, uv[visible, 0], uv[visible, 1])

@@ -263,6 +263,13 @@ class DepthSensor(Device):
 
         raise DeviceFault(self.name, f"{type(self).__name__} has no colour exposure control")
 
+    async def set_color_enabled(self, enabled: bool) -> bool:
+        """Whether frames carry the RGB-D colour image (a depth-only capture, such as the
+        reference rig's, need not pay for it); returns the previous setting. A sensor that
+        cannot leave its colour out keeps delivering it (this default: colour stays on), so a
+        caller must not rely on ``DepthFrame.color`` being None afterwards."""
+        return True
+
 
 class Light(Device):
     """A lamp on a relay or dimmer."""

@@ -584,8 +584,10 @@ class SimDepthSensor(_Threaded, DepthSensor):
             TOF_AMPLITUDE_K * 0.5 / 0.49,
             sim.ideal,
         )
-        self._cache: tuple[tuple, dict] | None = None
+        self._cache: tuple[tuple, Any, dict] | None = None  # (key, the scene it keys on, render)
         self._seq = 0
+        # frames carry the colour image (RGB-D); off: the colour render is not made at all
+        self.color_enabled = self.modality == "rgbd"
         # the colour camera's exposure (RGB-D): fixed, or auto (None) as a RealSense's RGB sensor
         self.color_exposure_ms = float(getattr(cfg, "color_exposure_ms", 10.0))
         self.color_auto_exposure = bool(getattr(cfg, "color_auto_exposure", False))
@@ -624,6 +626,14 @@ class SimDepthSensor(_Threaded, DepthSensor):
             self.color_exposure_ms = float(exposure_ms)
         return previous
 
+    async def set_color_enabled(self, enabled: bool) -> bool:
+        """Colour on or off in the frames (RGB-D; a ToF sensor has none: stays off); off, the
+        colour render (the costliest part of a frame of a new scene) is skipped. Returns the
+        previous setting."""
+        previous = self.color_enabled
+        self.color_enabled = bool(enabled) and self.modality == "rgbd"
+        return previous
+
     def _color(self, clean: dict) -> tuple[np.ndarray, float]:
         """This frame's sRGB colour at the current exposure (encoded once per scene and
         exposure), and that exposure; auto-exposure then sets the next frame's."""
@@ -644,11 +654,13 @@ class SimDepthSensor(_Threaded, DepthSensor):
             tuple(lamp.on for lamp in self.world.lamps.values()),
         )
         if self._cache is not None and self._cache[0] == key:
-            return self._cache[1]
-        out = self.world.depth_render(self.pose, self.intrinsics, t)
-        if self.modality == "rgbd":
+            out = self._cache[2]
+        else:
+            out = self.world.depth_render(self.pose, self.intrinsics, t)
+            # the scene is held with the render, so its id cannot be reused by another scene
+            self._cache = (key, self.world.scene, out)
+        if self.color_enabled and "color_linear" not in out:
             out["color_linear"] = self.world.rgb_linear(self.pose, self.intrinsics, t)
-        self._cache = (key, out)
         return out
 
     def _still(self, clean: dict) -> dict:
@@ -676,17 +688,19 @@ class SimDepthSensor(_Threaded, DepthSensor):
         clean = self._clean(t)
         z = clean["depth_mm"]
         still = self._still(clean)
-        noisy = still["biased"] + still["sigma"] * self.errors.unit_noise(z.shape)
+        noisy = still["sigma"] * self.errors.unit_noise(z.shape)
+        noisy += still["biased"]
         noisy = self.errors.quantise(self.errors.apply_edges(still["edges"], noisy))
         invalid = still["invalid"] | (self.rng.random(z.shape) < self.cfg.dropout_fraction)
-        noisy = np.where(invalid, np.nan, noisy).astype(np.float32)
+        noisy = noisy.astype(np.float32)
+        noisy[invalid] = np.nan
         amp = None
         if self.modality == "tof":
             a = clean["amplitude"]
             amp = (
                 a + np.sqrt(np.clip(a, 0, None)) * self.rng.standard_normal(a.shape) + 5.0
             ).astype(np.float32)
-        color, exposure = self._color(clean) if self.modality == "rgbd" else (None, None)
+        color, exposure = self._color(clean) if self.color_enabled else (None, None)
         return {"depth": noisy, "amplitude": amp, "color": color, "color_exposure_ms": exposure}
 
     async def capture(self, timeout: float = 5.0) -> DepthFrame:

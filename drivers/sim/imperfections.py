@@ -386,8 +386,10 @@ class DepthNoiseModel:
         rho = 0.0 if self.ideal else float(self.s.temporal_correlation)
         if rho == 0 or self._state is None or self._state.shape != shape:
             self._state = e
-        else:
-            self._state = rho * self._state + np.sqrt(1 - rho**2) * e
+        else:  # rho * state + sqrt(1 - rho^2) * e, in place (the same values, no temporaries)
+            e *= np.sqrt(1 - rho**2)
+            self._state *= rho
+            self._state += e
         return self._state
 
     def sigma_gain(self, amplitude: np.ndarray | None) -> np.ndarray | float:
@@ -463,9 +465,17 @@ class DepthNoiseModel:
         if self.ideal or self.modality != "rgbd" or not self.s.disparity_subpixel:
             return z
         fb = self.fx * self.s.baseline_mm
-        d = fb / np.where(np.isfinite(z) & (z > 0), z, np.nan)
-        q = np.round(d / self.s.disparity_subpixel) * self.s.disparity_subpixel
-        return np.where(np.isfinite(q) & (q > 0), fb / np.where(q > 0, q, 1.0), np.nan)
+        # in place on one array (a full frame per call): z <= 0 or NaN gives a disparity that
+        # is not finite or not positive, so it ends NaN as a masked input would
+        with np.errstate(divide="ignore", invalid="ignore"):
+            q = np.divide(fb, z)
+            q /= self.s.disparity_subpixel
+            np.round(q, out=q)
+            q *= self.s.disparity_subpixel
+            ok = np.isfinite(q) & (q > 0)
+            np.divide(fb, q, out=q)
+        q[~ok] = np.nan
+        return q
 
 
 # ------------------------------------------------------------------------------ lamps

@@ -272,6 +272,9 @@ async def capture_snapshot_references(
         dark,
     )
     samples = _Samples()
+    # the references are sampled from the depth and the spectral frame: the RGB-D colour image
+    # is not used, so the sensor leaves it out where it can (the simulator then skips its render)
+    color_was = await station.depth.set_color_enabled(False)
     try:
         for k in positions:
             where = await rig.move_to(k)
@@ -280,6 +283,7 @@ async def capture_snapshot_references(
             report.positions.append({**where, "integration_ms": exposure_ms, **s.counts})
             log.info("rig position %d: %d samples at %.2f ms", k, s.counts["samples"], exposure_ms)
     finally:
+        await station.depth.set_color_enabled(color_was)
         for light in station.lights:
             await light.set_on(False)
     ds = _dataset(

@@ -224,6 +224,9 @@ class RetryingDepthSensor(_Retrying, DepthSensor):
     async def set_color_exposure(self, exposure_ms: float | None) -> float | None:
         return await self.inner.set_color_exposure(exposure_ms)
 
+    async def set_color_enabled(self, enabled: bool) -> bool:
+        return await self.inner.set_color_enabled(enabled)
+
 
 class RetryingSnapshotCamera(_Retrying, SnapshotCamera):
     inner: SnapshotCamera  # the wrapped driver, with its own interface
