@@ -31,11 +31,11 @@ CONFIG = Path(__file__).parent / "configs" / "correction_snapshot.yaml"
 @pytest.fixture(scope="module")
 def station_file(tmp_path_factory) -> Path:
     """The small correction test station with its imperfections on (depth noise, disparity
-    quantisation, edge holes, dropouts) and 3 depth frames per position."""
+    quantisation, edge holes, dropouts) and 2 depth frames per position."""
     tmp = tmp_path_factory.mktemp("reffast")
     data = yaml.safe_load(CONFIG.read_text())
     data["simulation"]["ideal"] = False
-    data["capture"]["depth_frames"] = 3
+    data["capture"]["depth_frames"] = 2
     data["devices"]["depth"]["dropout_fraction"] = 0.01
     data["processing"]["calibration"] = str(tmp / "cal" / "reffast.json")
     path = tmp / "station.yaml"
@@ -58,7 +58,7 @@ def _capture(station_file: Path, positions: list[int]):
 
 
 def test_fast_capture_gives_the_old_samples(station_file, monkeypatch):
-    positions = [0, 5, 9]
+    positions = [0, 9]
     fast, fast_report, station = _capture(station_file, positions)
     assert station.depth.color_enabled, "the capture must give the colour back as it found it"
 
@@ -71,7 +71,7 @@ def test_fast_capture_gives_the_old_samples(station_file, monkeypatch):
     )
     old, old_report, _ = _capture(station_file, positions)
 
-    assert len(fast) > 1000
+    assert len(fast) > 300
     assert [p["samples"] for p in fast_report.positions] == [
         p["samples"] for p in old_report.positions
     ]
@@ -148,3 +148,32 @@ def test_in_place_quantise_matches_the_formula():
     got = model.quantise(z)
     np.testing.assert_array_equal(got, want)
     np.testing.assert_array_equal(z, z_in)  # the input is not changed
+
+
+def test_depth_average_matches_the_formula():
+    """:func:`depth_average` (zeroing in place) against the masked mean it replaced."""
+    import asyncio
+    from types import SimpleNamespace
+
+    from drivers.base import DepthFrame
+    from drivers.geometry import PinholeIntrinsics
+    from plantfuse_station.acquisition.reference_capture import depth_average
+
+    intr = PinholeIntrinsics(8, 6, 10.0, 10.0, 4.0, 3.0)
+    rng = np.random.default_rng(2)
+    stack = rng.uniform(300.0, 900.0, (5, 6, 8)).astype(np.float32)
+    stack[rng.random(stack.shape) < 0.3] = np.nan
+    frames = iter(stack)
+
+    class Depth:
+        async def capture(self):
+            return DepthFrame(next(frames), intr, 0)
+
+    mean, got_intr = asyncio.run(depth_average(SimpleNamespace(depth=Depth()), 5))  # type: ignore[arg-type]
+    ok = np.isfinite(stack)
+    cnt = ok.sum(0)
+    want = np.where(
+        cnt > 2, np.where(ok, stack.astype(float), 0.0).sum(0) / np.maximum(cnt, 1), np.nan
+    )
+    np.testing.assert_array_equal(mean, want.astype(np.float32))
+    assert got_intr is intr

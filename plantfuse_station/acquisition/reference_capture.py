@@ -76,10 +76,14 @@ async def depth_average(station: Station, frames: int):
     for _ in range(frames):
         f = await station.depth.capture()
         last = f
-        d = f.depth_mm.astype(float)
+        d = f.depth_mm.astype(float)  # a copy: invalid pixels are zeroed in place
         ok = np.isfinite(d)
-        acc = np.where(ok, d, 0.0) if acc is None else acc + np.where(ok, d, 0.0)
-        cnt = ok.astype(int) if cnt is None else cnt + ok
+        d[~ok] = 0.0
+        if acc is None or cnt is None:
+            acc, cnt = d, ok.astype(int)
+        else:
+            acc += d
+            cnt += ok
     assert last is not None and acc is not None and cnt is not None
     with np.errstate(invalid="ignore", divide="ignore"):
         mean = np.where(cnt > frames // 2, acc / np.maximum(cnt, 1), np.nan).astype(np.float32)
