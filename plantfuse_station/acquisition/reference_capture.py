@@ -76,10 +76,14 @@ async def depth_average(station: Station, frames: int):
     for _ in range(frames):
         f = await station.depth.capture()
         last = f
-        d = f.depth_mm.astype(float)
+        d = f.depth_mm.astype(float)  # a copy: invalid pixels are zeroed in place
         ok = np.isfinite(d)
-        acc = np.where(ok, d, 0.0) if acc is None else acc + np.where(ok, d, 0.0)
-        cnt = ok.astype(int) if cnt is None else cnt + ok
+        d[~ok] = 0.0
+        if acc is None or cnt is None:
+            acc, cnt = d, ok.astype(int)
+        else:
+            acc += d
+            cnt += ok
     assert last is not None and acc is not None and cnt is not None
     with np.errstate(invalid="ignore", divide="ignore"):
         mean = np.where(cnt > frames // 2, acc / np.maximum(cnt, 1), np.nan).astype(np.float32)
@@ -272,6 +276,9 @@ async def capture_snapshot_references(
         dark,
     )
     samples = _Samples()
+    # the references are sampled from the depth and the spectral frame: the RGB-D colour image
+    # is not used, so the sensor leaves it out where it can (the simulator then skips its render)
+    color_was = await station.depth.set_color_enabled(False)
     try:
         for k in positions:
             where = await rig.move_to(k)
@@ -280,6 +287,7 @@ async def capture_snapshot_references(
             report.positions.append({**where, "integration_ms": exposure_ms, **s.counts})
             log.info("rig position %d: %d samples at %.2f ms", k, s.counts["samples"], exposure_ms)
     finally:
+        await station.depth.set_color_enabled(color_was)
         for light in station.lights:
             await light.set_on(False)
     ds = _dataset(
