@@ -70,7 +70,9 @@ __all__ = [
 
 
 # ------------------------------------------------------------------------------ normals
-def _check_grid(points: np.ndarray) -> np.ndarray:
+def check_grid(points: np.ndarray) -> np.ndarray:
+    """``points`` as a float organised cloud (H, W, 3) of at least 3 x 3; ValueError naming the
+    shape otherwise."""
     p = np.asarray(points, float)
     if p.ndim != 3 or p.shape[2] != 3:
         raise ValueError(f"organised point cloud must have shape (H, W, 3), got {p.shape}")
@@ -79,7 +81,7 @@ def _check_grid(points: np.ndarray) -> np.ndarray:
     return p
 
 
-def _box_sum(a: np.ndarray, k: int) -> np.ndarray:
+def box_sum(a: np.ndarray, k: int) -> np.ndarray:
     """Sum of ``a`` (H, W, ...) over the k x k window centred on each pixel (zero padding), by
     an integral image."""
     r = k // 2
@@ -106,17 +108,17 @@ def normals_svd(
     plane along the view ray instead (the paper's Discussion, "Normal vector estimation"):
     :func:`neighbour_spread` finds those.
     """
-    p = _check_grid(points)
+    p = check_grid(points)
     if window < 3 or window % 2 == 0:
         raise ValueError(f"window must be an odd size >= 3, got {window}")
     valid = np.all(np.isfinite(p), axis=2)
     # centre on the cloud mean: the scatter is a difference of large sums otherwise
     centre = p[valid].mean(0) if valid.any() else np.zeros(3)
     q = np.where(valid[..., None], p - centre, 0.0)
-    n = _box_sum(valid.astype(float), window)
-    s1 = _box_sum(q, window)
+    n = box_sum(valid.astype(float), window)
+    s1 = box_sum(q, window)
     iu = np.array([0, 0, 0, 1, 1, 2]), np.array([0, 1, 2, 1, 2, 2])
-    s2 = _box_sum(q[..., iu[0]] * q[..., iu[1]], window)
+    s2 = box_sum(q[..., iu[0]] * q[..., iu[1]], window)
     ok = valid & (n >= min_points)
     if mask is not None:
         ok &= np.asarray(mask, bool)
@@ -159,7 +161,7 @@ def normals_ray(
     surface, large where the window straddles a fold, a leaf margin or another surface, i.e.
     where the normal is not the surface's (:func:`processing.correction.correct_cloud` flags them).
     """
-    p = _check_grid(points)
+    p = check_grid(points)
     if window < 3 or window % 2 == 0:
         raise ValueError(f"window must be an odd size >= 3, got {window}")
     o = np.asarray(origin, float).reshape(3)
@@ -184,7 +186,7 @@ def normals_ray(
     a0, b0, w0 = a[valid].mean(), b[valid].mean(), w[valid].mean()
     a, b, w = (np.where(valid, v - m, 0.0) for v, m in ((a, a0), (b, b0), (w, w0)))
     stack = np.stack([valid.astype(float), a, b, w, a * a, a * b, b * b, a * w, b * w, w * w], -1)
-    s = _box_sum(stack, window)
+    s = box_sum(stack, window)
     ok = valid & (s[..., 0] >= min_points)
     if mask is not None:
         ok &= np.asarray(mask, bool)
@@ -221,7 +223,7 @@ def neighbour_spread(points: np.ndarray, window: int = 3) -> np.ndarray:
     """Largest distance (mm, (H, W)) from each point to a valid point of its window: a few
     times the pixel footprint on a smooth surface, large where the window straddles a depth
     step, so its normal is not the surface's. NaN for invalid points."""
-    p = _check_grid(points)
+    p = check_grid(points)
     r = window // 2
     pad = np.pad(p, [(r, r), (r, r), (0, 0)], constant_values=np.nan)
     h, w = p.shape[:2]
@@ -237,7 +239,7 @@ def neighbour_spread(points: np.ndarray, window: int = 3) -> np.ndarray:
 def normals_svd_reference(points: np.ndarray, window: int = 3, min_points: int = 5) -> np.ndarray:
     """The literal method of 001_... (Fig. 2B): SVD of the centred points of every window.
     Slow (one SVD per pixel, batched); for tests and the benchmark."""
-    p = _check_grid(points)
+    p = check_grid(points)
     r = window // 2
     pad = np.pad(p, [(r, r), (r, r), (0, 0)], constant_values=np.nan)
     win = sliding_window_view(pad, (window, window), axis=(0, 1))  # (H, W, 3, k, k)
@@ -258,7 +260,7 @@ def normals_cross(points: np.ndarray) -> np.ndarray:
     """Unit normals (H, W, 3) as the cross product of the central differences along rows and
     columns: the plane through the 4-neighbours, no eigen-decomposition. Falls back to one-sided
     differences where a neighbour is invalid; NaN where neither side is."""
-    p = _check_grid(points)
+    p = check_grid(points)
     pad = np.pad(p, [(1, 1), (1, 1), (0, 0)], constant_values=np.nan)
     c = pad[1:-1, 1:-1]
 
@@ -480,7 +482,7 @@ def surface_edges(
     unreliable, so a light-field correction of them is not trustworthy. The tangent-plane
     distance, unlike a Euclidean one, does not flag foreshortened surfaces seen at grazing
     angles."""
-    p = _check_grid(points)
+    p = check_grid(points)
     n = np.asarray(normals, float)
     r = radius
     pad = np.pad(p, [(r, r), (r, r), (0, 0)], constant_values=np.nan)

@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .lightfield import _box_sum, _check_grid
+from .lightfield import box_sum, check_grid
 
 __all__ = ["normals_ray_one_sided", "margin_edges", "OneSidedNormals"]
 
@@ -76,7 +76,7 @@ def normals_ray_one_sided(
     ``min_points`` valid points; a window shifted by ``window // 2`` toward a side or corner
     needs ``shifted_min_fraction`` of its pixels valid and replaces the centred fit only when its
     RMS residual times ``prefer`` is below the centred one's."""
-    p = _check_grid(points)
+    p = check_grid(points)
     if window < 3 or window % 2 == 0:
         raise ValueError(f"window must be an odd size >= 3, got {window}")
     if prefer < 1.0:
@@ -104,7 +104,7 @@ def normals_ray_one_sided(
     stack = np.stack(
         [valid.astype(float), a, b, wv, a * a, a * b, b * b, a * wv, b * wv, wv * wv], -1
     )
-    sums = _box_sum(stack, window)
+    sums = box_sum(stack, window)
     need = valid if mask is None else valid & np.asarray(mask, bool)
     ys, xs = np.nonzero(need)
     r = window // 2
@@ -184,7 +184,7 @@ def margin_edges(
     surface), a missing neighbour within ``missing_radius`` px (0: none; the spectral sample's
     reach over the margin), or (``offset_mm``, from :func:`normals_ray_one_sided`) the point's own
     range more than ``max_own_offset_mm`` off its fitted plane."""
-    p = _check_grid(points)
+    p = check_grid(points)
     n = np.asarray(normals, float)
     if n.shape != p.shape:
         raise ValueError(f"normals shape {n.shape} does not match points {p.shape}")
@@ -225,7 +225,7 @@ def margin_ring(valid: np.ndarray, radius: int = 1) -> np.ndarray:
     if radius < 1:
         return np.zeros(v.shape, bool)
     k = 2 * radius + 1
-    return v & (_box_sum(v.astype(float), k) < k * k - 0.5)
+    return v & (box_sum(v.astype(float), k) < k * k - 0.5)
 
 
 def mixed_margin(
@@ -246,8 +246,8 @@ def mixed_margin(
     v = np.asarray(value, float)
     t = np.asarray(trusted, bool) & np.isfinite(v)
     k = 2 * radius + 1
-    n = _box_sum(t.astype(float), k)
-    s = _box_sum(np.where(t, v, 0.0), k)
+    n = box_sum(t.astype(float), k)
+    s = box_sum(np.where(t, v, 0.0), k)
     with np.errstate(invalid="ignore", divide="ignore"):
         ref = s / n
         bad = ~(np.abs(v / ref - 1.0) <= tolerance)

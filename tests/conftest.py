@@ -65,6 +65,7 @@ SLOW: dict[str, str] = {
     "test_correction_sim.py": "calibration, reference training and captures",
     "test_daemon_abort.py": "captures aborted in every phase",
     "test_daemon_capture.py": "full captures of both families, processed",
+    "test_capture_overlap.py": "captures of the small one- and two-head stations, interrupted and faulted",
     "test_daemon_contract.py": "a daemon in a subprocess taking captures",
     "test_daemon_replay.py": "captures replayed through the CLI",
     "test_daemon_schedule.py": "a daemon running scheduled captures",

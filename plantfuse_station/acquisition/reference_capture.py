@@ -275,6 +275,29 @@ async def capture_snapshot_references(
         target_fraction,
         dark,
     )
+    samples = await _sample_snapshot_positions(station, rig, positions, setup, report)
+    ds = _dataset(
+        cfg,
+        geometry,
+        samples,
+        wl,
+        dark,
+        len(positions),
+        "are the hemispheres in view of both cameras?",
+    )
+    return ds, report
+
+
+async def _sample_snapshot_positions(
+    station: Station,
+    rig: ReferenceRig,
+    positions: list[int],
+    setup: _SnapshotSetup,
+    report: CaptureReport,
+) -> _Samples:
+    """The references' samples at every rig position in turn (each position's counts into
+    ``report``); the lamps off at the end, whatever happens."""
+    assert station.depth is not None
     samples = _Samples()
     # the references are sampled from the depth and the spectral frame: the RGB-D colour image
     # is not used, so the sensor leaves it out where it can (the simulator then skips its render)
@@ -290,16 +313,7 @@ async def capture_snapshot_references(
         await station.depth.set_color_enabled(color_was)
         for light in station.lights:
             await light.set_on(False)
-    ds = _dataset(
-        cfg,
-        geometry,
-        samples,
-        wl,
-        dark,
-        len(positions),
-        "are the hemispheres in view of both cameras?",
-    )
-    return ds, report
+    return samples
 
 
 async def _dark_lines(station: Station, lines: int = 24) -> np.ndarray:
